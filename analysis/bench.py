@@ -86,14 +86,17 @@ def _cast(params, dtype):
     return jtu.tree_map(lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, params)
 
 
-def batch_params(sc, B: int, dtype, seed: int = 0):
-    """B variants: attack bias and the global gain swept (everything else shared)."""
+def batch_params(sc, B: int, dtype, seed: int = 0, attack_only: bool = False):
+    """B variants: attack bias and the global gain swept (everything else shared); with
+    ``attack_only`` the attack bias alone (the twin is then shared under CRN)."""
     rng = np.random.default_rng(seed)
     p = _cast(sc.params, dtype)
     pb = sweep.broadcast_params(p, B)
     N = sc.config.n_agents
     bias = rng.uniform(-2.0, 2.0, size=(B, N, 2)) * np.asarray(p.attack_on)[None, :, None]
     kg = rng.uniform(1.5, 2.5, size=(B, 1)) * np.ones((1, N))
+    if attack_only:
+        return pb._replace(attack_bias=jnp.asarray(bias, dtype))
     return pb._replace(attack_bias=jnp.asarray(bias, dtype), kappa_g=jnp.asarray(kg, dtype),
                        kappa_g_max=jnp.asarray(kg.max(axis=1), dtype))
 
@@ -228,13 +231,15 @@ def measure_ablations(P, log):
         ("noise off (cfg.noise=False), twin", dict(noise="crn", sc=dict(noise=False)), "float64"),
         ("independent noise, no twin", dict(sc=dict(twin=False)), "float64"),
         ("CRN, no twin", dict(noise="crn", sc=dict(twin=False)), "float64"),
+        ("CRN, only attack numbers swept (one shared twin)", dict(noise="crn", attack_only=True), "float64"),
         ("independent noise (threefry), twin", dict(), "float32"),
         ("independent noise (hash generator), twin", dict(noise="hash"), "float32"),
         ("CRN (one shared draw), twin", dict(noise="crn"), "float32"),
+        ("CRN, only attack numbers swept (one shared twin)", dict(noise="crn", attack_only=True), "float32"),
     ]
     for label, kw, dname in cases:
         sc = scenario(N, **kw.get("sc", {}))
-        pb = batch_params(sc, B, jnp.dtype(dname))
+        pb = batch_params(sc, B, jnp.dtype(dname), attack_only=kw.get("attack_only", False))
         steps = 20
         compiled, args, tc = compile_chunk(sc.config, pb, noise=kw.get("noise", "independent"),
                                            key=kw.get("key"), n_steps=steps)
@@ -287,53 +292,150 @@ def profile_step(P, log):
     return top
 
 
+def _best_wall(fn, args, repeats: int = 10) -> float:
+    jax.block_until_ready(fn(*args))
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
 def measure_peak(log):
-    """Measured elementwise peak: one fused loop of 64 multiply-adds per element (in L2)."""
-    res = {}
+    """This machine's measured limits for XLA elementwise code, per dtype.
+
+    * ``ops``: XLA-counted operations per second of one fused elementwise loop, the better of a
+      single dependent chain of 64 multiply-adds per element and 8 independent streams of 32
+      multiply-adds (the latter keeps the FMA pipelines busy; the former is latency-bound);
+    * ``bandwidth``: bytes per second of a streaming update ``x <- a x + b`` (one read, one write
+      per element and step, scanned in place) for an array resident in the last-level cache
+      (2 MiB) and one in DRAM (128 MiB);
+    * ``normals``: standard normals per second of the kernel's generators (threefry + erf-inverse,
+      the counter hash of ``noise="hash"``), drawn as the kernel draws them (one ``(60, 10^4)``
+      float32 block per step).
+    """
+    from jax import lax
+
+    res = dict(ops={}, chain={}, streams={}, bandwidth={}, normals={})
     for dname in ("float64", "float32"):
         dtype = jnp.dtype(dname)
-        n = 1 << 16  # 512 KiB of float64: stays in L2
+        a, b = jnp.asarray(1.0000001, dtype), jnp.asarray(1e-7, dtype)
 
         def chain(x, a, b):
             for _ in range(64):
                 x = x * a + b
             return x
 
-        x = jnp.ones((n,), dtype)
-        a, b = jnp.asarray(1.0000001, dtype), jnp.asarray(1e-7, dtype)
+        def streams(xs, a, b):
+            xs = list(xs)
+            for _ in range(32):
+                xs = [x * a + b for x in xs]
+            return sum(xs[1:], xs[0])
+
+        x = jnp.ones((1 << 16,), dtype)
         f = jax.jit(chain).lower(x, a, b).compile()
-        wall = time_call(f, (x, a, b), repeats=20)
-        ops = f.cost_analysis().get("flops", 128.0 * n)
-        res[dname] = ops / wall
-        log(f"  elementwise peak {dname}: {ops / wall / 1e9:.2f} G XLA-ops/s")
+        res["chain"][dname] = f.cost_analysis()["flops"] / _best_wall(f, (x, a, b), 20)
+        xs = tuple(jnp.full((1 << 15,), i + 1.0, dtype) for i in range(8))
+        g = jax.jit(streams).lower(xs, a, b).compile()
+        res["streams"][dname] = g.cost_analysis()["flops"] / _best_wall(g, (xs, a, b), 20)
+        res["ops"][dname] = max(res["chain"][dname], res["streams"][dname])
+        log(f"  elementwise peak {dname}: {res['ops'][dname] / 1e9:.2f} G XLA-ops/s "
+            f"(dependent chain {res['chain'][dname] / 1e9:.2f}, 8 streams {res['streams'][dname] / 1e9:.2f})")
+    for name, n in (("llc", 1 << 18), ("dram", 1 << 24)):
+        steps = 20
+
+        def stream(x):
+            return lax.fori_loop(0, steps, lambda i, y: y * 1.0000001 + 1e-7, x)
+
+        x = jnp.ones((n,), jnp.float64)
+        h = jax.jit(stream).lower(x).compile()
+        res["bandwidth"][name] = 2 * 8 * n * steps / _best_wall(h, (x,), 5)
+        log(f"  stream bandwidth ({name}, {8 * n / 2**20:.0f} MiB): {res['bandwidth'][name] / 1e9:.1f} GB/s")
+    shape, steps = (60, 10_000), 20
+    gens = {
+        "threefry": lambda k: S.standard_normal(jr.fold_in(jr.key(0), k), shape, jnp.float32),
+        "hash": lambda k: sweep.hash_normals(jr.key(0), k, shape, jnp.float32),
+    }
+    for name, gen in gens.items():
+        def draw(c, gen=gen):
+            return lax.fori_loop(0, steps, lambda k, acc: acc + gen(k), c)
+
+        c0 = jnp.zeros(shape, jnp.float32)
+        h = jax.jit(draw).lower(c0).compile()
+        res["normals"][name] = shape[0] * shape[1] * steps / _best_wall(h, (c0,), 5)
+        log(f"  normals/s ({name}): {res['normals'][name]:.3g}")
     return res
 
 
+_SHAPE_OPS = frozenset(
+    """parameter constant bitcast get-tuple-element tuple broadcast slice fusion copy transpose
+    concatenate iota reshape gather while conditional call dynamic-slice dynamic-update-slice
+    custom-call pad""".split()
+)
+
+
+def hlo_inventory(hlo_text: str, per: float) -> dict:
+    """Arithmetic of an optimized HLO module per ``per`` (agent-steps): element-ops by element type
+    (``f64``, ``f32``, integer, predicate; data movement such as slices and broadcasts excluded) and
+    the number of fused loops (kernels) in the module."""
+    import re
+
+    pat = re.compile(r"\s*(?:ROOT )?%[\w.\-]+ = (\w+)\[([\d,]*)\][^ ]* ([a-z][\w\-]*)\(")
+    inv: dict = {}
+    kernels = 0
+    for line in hlo_text.splitlines():
+        m = pat.match(line)
+        if not m:
+            continue
+        dt, shp, op = m.groups()
+        if op == "fusion":
+            kernels += 1
+        if op in _SHAPE_OPS:
+            continue
+        n = int(np.prod([int(v) for v in shp.split(",") if v])) if shp else 1
+        kind = dt if dt in ("f64", "f32") else ("pred" if dt == "pred" else "int")
+        inv[kind] = inv.get(kind, 0.0) + n / per
+    return dict(ops=inv, kernels=kernels)
+
+
 def measure_roofline(P, rows, peak, log):
-    """XLA-counted operations per agent-step of the compiled step (body counted once)."""
+    """Roofline of the compiled step: XLA ``cost_analysis()`` operations and bytes per agent-step
+    (body counted once: the difference of unroll=2 and unroll=1), arithmetic intensity, and the
+    attainable rate ``min(compute peak, intensity x bandwidth)`` against the measured limits."""
     if not P["roofline"]:
         return {}
     N, B = P["roofline"]
     sc = scenario(N)
-    pb = batch_params(sc, B, jnp.float64)
-    c1, _, _ = compile_chunk(sc.config, pb, n_steps=10, unroll=1)
-    c2, _, _ = compile_chunk(sc.config, pb, n_steps=10, unroll=2)
-    f1, f2 = c1.cost_analysis()["flops"], c2.cost_analysis()["flops"]
-    b1, b2 = c1.cost_analysis()["bytes accessed"], c2.cost_analysis()["bytes accessed"]
-    per_step = (f2 - f1) if f2 > f1 else f1  # unroll=2 holds the body twice
-    ops = per_step / (B * N)
-    bytes_ = ((b2 - b1) if b2 > b1 else b1) / (B * N)
-    out = dict(N=N, B=B, ops_per_agent_step=ops, bytes_per_agent_step=bytes_)
+    out = dict(N=N, B=B)
     for dname in ("float64", "float32"):
-        cand = [r for r in rows if r["impl"] == "jax" and r["dtype"] == dname and r["N"] == N]
-        if not cand:
-            continue
-        best = max(cand, key=lambda r: r["B"])
-        achieved = ops * best["agent_steps_per_s"]
-        out[dname] = dict(B=best["B"], achieved_ops_per_s=achieved, peak_ops_per_s=peak[dname],
-                          fraction=achieved / peak[dname])
-        log(f"  roofline {dname}: {ops:.0f} ops/agent-step x {best['agent_steps_per_s']:.3g} = "
-            f"{achieved / 1e9:.2f} G ops/s = {100 * achieved / peak[dname]:.1f} % of the measured peak")
+        pb = batch_params(sc, B, jnp.dtype(dname))
+        c1, _, _ = compile_chunk(sc.config, pb, n_steps=10, unroll=1)
+        c2, _, _ = compile_chunk(sc.config, pb, n_steps=10, unroll=2)
+        f1, f2 = c1.cost_analysis()["flops"], c2.cost_analysis()["flops"]
+        b1, b2 = c1.cost_analysis()["bytes accessed"], c2.cost_analysis()["bytes accessed"]
+        ops = ((f2 - f1) if f2 > f1 else f1) / (B * N)
+        bytes_ = ((b2 - b1) if b2 > b1 else b1) / (B * N)
+        inv = hlo_inventory(c1.as_text(), B * N)
+        r = dict(ops_per_agent_step=ops, bytes_per_agent_step=bytes_, intensity=ops / bytes_,
+                 inventory=inv["ops"], kernels=inv["kernels"])
+        cand = [x for x in rows if x["impl"] == "jax" and x["dtype"] == dname and x["N"] == N]
+        if cand:
+            best = max(cand, key=lambda x: x["B"])
+            rate = best["agent_steps_per_s"]
+            bw = peak["bandwidth"]["llc"]
+            roof = min(peak["ops"][dname], r["intensity"] * bw)
+            achieved = ops * rate
+            r.update(B_rate=best["B"], rate=rate, achieved_ops_per_s=achieved,
+                     achieved_bytes_per_s=bytes_ * rate, attainable_ops_per_s=roof,
+                     fraction=achieved / roof, fraction_compute=achieved / peak["ops"][dname],
+                     bound="memory" if r["intensity"] * bw < peak["ops"][dname] else "compute",
+                     attainable_rate=roof / ops)
+            log(f"  roofline {dname}: {ops:.0f} ops and {bytes_:.0f} B per agent-step "
+                f"(intensity {r['intensity']:.2f} ops/B); achieved {achieved / 1e9:.2f} G ops/s = "
+                f"{100 * r['fraction']:.0f} % of the {r['bound']} roof ({roof / 1e9:.2f} G ops/s), "
+                f"{100 * r['fraction_compute']:.0f} % of the compute peak")
+        out[dname] = r
     return out
 
 
@@ -508,21 +610,36 @@ def _report(P, preset, env, rows, checks, ablations, prof, peak, roof, recompile
     L.append("")
     # roofline
     L += ["## Roofline", ""]
+    L += ["Measured limits of this machine for XLA elementwise code (`measure_peak`): "
+          + "; ".join(f"{d} {peak['ops'][d] / 1e9:.1f} G ops/s (8 independent multiply-add streams; "
+                      f"a single dependent chain reaches {peak['chain'][d] / 1e9:.1f})" for d in peak["ops"])
+          + f"; stream bandwidth {peak['bandwidth']['llc'] / 1e9:.1f} GB/s for a 2 MiB array "
+          f"(last-level cache), {peak['bandwidth']['dram'] / 1e9:.1f} GB/s for 128 MiB (DRAM); "
+          f"standard normals {peak['normals']['threefry']:.3g}/s (threefry + erf-inverse) and "
+          f"{peak['normals']['hash']:.3g}/s (counter hash), drawn as the kernel draws them.", ""]
     if roof:
-        L += [f"XLA `cost_analysis()` of the compiled step (N={roof['N']}, B={roof['B']}, f64, body "
-              f"counted once; difference of unroll=2 and unroll=1): **{roof['ops_per_agent_step']:.0f} "
-              f"operations per agent-step** (XLA counts every elementwise op, integer RNG ops, compares "
-              f"and selects included; the twin doubles the step) and {roof['bytes_per_agent_step']:.0f} "
-              f"bytes accessed per agent-step.", ""]
+        L += [f"Compiled step at N={roof['N']}, B={roof['B']} (XLA `cost_analysis()`, body counted once: "
+              "unroll=2 minus unroll=1; XLA counts every elementwise op, the generator's integer ops, "
+              "compares and selects included; the twin doubles the step). Attainable = min(compute "
+              "peak, intensity x cache bandwidth); achieved = ops per agent-step x the measured "
+              "throughput at the largest B of the grid.", "",
+              "| dtype | ops / agent-step | bytes / agent-step | ops / byte | fused loops in the module "
+              "| element-ops / agent-step (f64, f32, int, pred) | achieved | attainable | of roof "
+              "| of compute peak |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
         for dname in ("float64", "float32"):
-            if dname in roof:
-                r = roof[dname]
-                L.append(f"* {dname}: achieved {r['achieved_ops_per_s'] / 1e9:.2f} G ops/s at B={r['B']} "
-                         f"vs measured elementwise peak {r['peak_ops_per_s'] / 1e9:.2f} G ops/s "
-                         f"(one fused loop of 64 multiply-adds): **{100 * r['fraction']:.1f} %**.")
+            r = roof.get(dname)
+            if not r or "rate" not in r:
+                continue
+            inv = r["inventory"]
+            mix = ", ".join(f"{inv.get(k, 0.0):.0f}" for k in ("f64", "f32", "int", "pred"))
+            L.append(f"| {dname} | {r['ops_per_agent_step']:.0f} | {r['bytes_per_agent_step']:.0f} | "
+                     f"{r['intensity']:.2f} | {r['kernels']} | {mix} | "
+                     f"{r['achieved_ops_per_s'] / 1e9:.2f} G ops/s, {r['achieved_bytes_per_s'] / 1e9:.1f} GB/s "
+                     f"(B={r['B_rate']}) | {r['attainable_ops_per_s'] / 1e9:.2f} G ops/s ({r['bound']}) | "
+                     f"**{100 * r['fraction']:.0f} %** | {100 * r['fraction_compute']:.0f} % |")
     else:
-        L.append("(skipped in this preset; measured elementwise peak "
-                 + ", ".join(f"{k} {v / 1e9:.2f} G ops/s" for k, v in peak.items()) + ")")
+        L.append("(compiled-step roofline skipped in this preset)")
     L.append("")
     # ablations / profile
     L += ["## Profile of the step", ""]
@@ -539,7 +656,7 @@ def _report(P, preset, env, rows, checks, ablations, prof, peak, roof, recompile
         for r in prof:
             L.append(f"| `{r['kernel'][:60]}` | {100 * r['share']:.1f} % |")
         L.append("")
-    L += _targets(P, head, jrows, ratios, roof, ablations)
+    L += _targets(P, head, jrows, ratios, roof, ablations, peak)
     return "\n".join(L) + "\n", ratios, head
 
 
@@ -550,7 +667,7 @@ def _headline(P, jrows):
     return max(cand, key=lambda r: r["B"])
 
 
-def _targets(P, head, jrows, ratios, roof, ablations):
+def _targets(P, head, jrows, ratios, roof, ablations, peak):
     L = ["## Targets (issue 4)", ""]
     if not head:
         return L
@@ -573,28 +690,87 @@ def _targets(P, head, jrows, ratios, roof, ablations):
     if "vs_plain" in ratios:
         L.append(line("vs plain NumPy", f"{ratios['vs_plain']:.0f}x", ">= 5000x", ratios["vs_plain"] >= 5000))
     L.append(line("compile per structure group", f"{comp:.1f} s", "< 10 s", comp < 10))
-    L += ["", "### Gap analysis", "",
-          "* **Random numbers dominate the independent-noise kernel.** One step of one scenario "
-          "consumes N n (2 + D) standard normals (here 60 for N = 6, after skipping the zero-std "
-          "channel); XLA's CPU threefry + erf-inverse produce roughly 3-4e7 normals/s on this "
-          "machine (rbg is no faster), which by itself caps independent noise near "
-          "3-5e6 agent-steps/s; compare the independent and CRN rows of the ablation table. "
-          "Common random numbers (`noise=\"crn\"`) remove this cost (one draw per step for the "
-          "whole batch) at the price of correlating the variants.",
-          "* **The twin doubles the deterministic work** (compare the no-twin rows).",
-          "* **The rest is memory traffic between XLA fusions**: the step compiles to ~45 fused "
-          "loops over the batch (see the profile; the largest are the controller / estimator "
-          "fusions and the divergence-freeze selects), and the bytes accessed per agent-step "
-          "above exceed what 2 cores stream at the target rate. XLA's CPU backend does not fuse "
-          "across reductions (the divergence check over all agents gates every state update) "
-          "or gathers (neighbour lookups).",
-          "* What was done (each measured): batch-last structure-of-arrays evaluation of the "
-          "one-scenario step (`sweep.batch_last`, no transposes; vmap with `in_axes=-1` "
-          "relayouts everything batch-major), fences that stop XLA from recomputing "
-          "transcendentals (desired-trajectory sin/cos, RNG) inside broadcasting fusions (2.5x), "
-          "one materialized noise draw per step (2.4x for noisy runs), batch-level RNG, shared "
-          "(unbatched) Params leaves, unrolled tiny sums instead of dots/reductions, summaries "
-          "in the carry, closed-form / isotropic EIF (already).", ""]
+    L += ["", "### Gap analysis (computed from the measurements above)", ""]
+    L += _gap_lines(head, f32[0] if f32 else None, roof, ablations, peak)
+    L += ["* What was done (each measured when it was introduced): batch-last structure-of-arrays "
+          "evaluation of the one-scenario step (`sweep.batch_last`; vmap with `in_axes=-1` relayouts "
+          "everything batch-major), fences that stop XLA from recomputing transcendentals "
+          "(desired-trajectory sin/cos, the generator) inside broadcasting fusions, one materialized "
+          "noise draw per step, batch-level RNG, shared (unbatched) Params leaves, unrolled tiny "
+          "sums instead of dots/reductions, summaries in the carry, closed-form / isotropic EIF, "
+          "noise drawn in float32,"
+          " one attack-free twin per chunk when only attack numbers vary under CRN.",
+          "* What would close more of it: a step that XLA compiles to a few fused loops (fewer "
+          "bytes per agent-step), aggregating the per-edge relative noise into its two sufficient "
+          "statistics per agent (exact in distribution; fewer normals), a GPU.", ""]
+    return L
+
+
+def _abl(ablations, dname, case):
+    for a in ablations or ():
+        if a["dtype"] == dname and a["case"] == case:
+            return a
+    return None
+
+
+def normals_per_agent_step(n_agents: int) -> float:
+    """Standard normals one agent-step of the benchmark scenario draws (zero-std channels skipped)."""
+    sc = scenario(n_agents)
+    p = sc.params
+    stds = (p.noise_gps, p.noise_vel, p.noise_rel, p.noise_relvel)
+    drawn = sum(size for size, sd in zip(sweep._channel_sizes(sc.config), stds) if np.any(np.asarray(sd) != 0))
+    return drawn / n_agents
+
+
+def _gap_lines(head, f32row, roof, ablations, peak):
+    """The gap to the targets, each line a computation on measured numbers."""
+    L = []
+    per = normals_per_agent_step(head["N"])
+    for dname, row, target in (("float64", head, 2e7), ("float32", f32row, 4e7)):
+        r = roof.get(dname) if roof else None
+        if not row or not r or "rate" not in r:
+            continue
+        need_ops = target * r["ops_per_agent_step"]
+        need_bw = target * r["bytes_per_agent_step"]
+        L.append(f"* **{dname}: the op count of the compiled step sets the ceiling.** "
+                 f"{target:.0e} agent-steps/s x {r['ops_per_agent_step']:.0f} ops = "
+                 f"{need_ops / 1e9:.1f} G ops/s, {need_ops / peak['ops'][dname]:.1f}x the measured "
+                 f"compute peak; x {r['bytes_per_agent_step']:.0f} B = {need_bw / 1e9:.0f} GB/s, "
+                 f"{need_bw / peak['bandwidth']['llc']:.1f}x the cache stream bandwidth. Even at the "
+                 f"roof this step would reach {r['attainable_rate']:.3g} agent-steps/s; the kernel "
+                 f"achieves {100 * r['fraction']:.0f} % of that ({row['agent_steps_per_s']:.3g}).")
+    ind = _abl(ablations, "float64", "independent noise (threefry), twin")
+    crn = _abl(ablations, "float64", "CRN (one shared draw), twin")
+    notwin = _abl(ablations, "float64", "CRN, no twin")
+    hsh = _abl(ablations, "float64", "independent noise (hash generator), twin")
+    if ind and crn:
+        share = 1.0 - crn["ms_per_step"] / ind["ms_per_step"]
+        line = (f"* **Random numbers: {100 * share:.0f} % of the independent-noise step** "
+                f"({ind['ms_per_step']:.1f} ms/step with threefry vs {crn['ms_per_step']:.1f} ms with one "
+                f"shared draw). At {peak['normals']['threefry']:.3g} threefry normals/s and {per:.0f} normals "
+                f"per agent-step, the generator alone caps the pipeline at "
+                f"{peak['normals']['threefry'] / per:.3g} agent-steps/s")
+        if hsh:
+            line += (f"; the counter hash ({peak['normals']['hash']:.3g}/s) lifts that cap to "
+                     f"{peak['normals']['hash'] / per:.3g} and the step to {hsh['agent_steps_per_s']:.3g}")
+        L.append(line + ".")
+    if crn and notwin:
+        L.append(f"* **The attack-free twin: {100 * (1 - notwin['ms_per_step'] / crn['ms_per_step']):.0f} % "
+                 f"of the CRN step** ({crn['ms_per_step']:.1f} vs {notwin['ms_per_step']:.1f} ms/step): it "
+                 "is a second closed loop, needed for the recovery test and Rbar_s^exp.")
+        shared = _abl(ablations, "float64", "CRN, only attack numbers swept (one shared twin)")
+        if shared:
+            L[-1] = L[-1][:-1] + (f"; when only attack numbers are swept under CRN the twin is one "
+                                  f"computation for the whole chunk: {shared['ms_per_step']:.1f} ms/step, "
+                                  f"{shared['agent_steps_per_s']:.3g} agent-steps/s.")
+    r = roof.get("float64") if roof else None
+    if r and "rate" in r:
+        L.append(f"* **Below the roof: {r['kernels']} fused loops in the compiled chunk** (nearly all "
+                 f"of them the step's). XLA's CPU backend splits the step into loops over the batch "
+                 f"that exchange "
+                 f"{r['bytes_per_agent_step']:.0f} B per agent-step through memory and run far below "
+                 f"the streaming rate (slices of the neighbour-slot arrays, broadcasts and selects in "
+                 f"their index arithmetic); the profile above lists the largest.")
     return L
 
 

@@ -22,6 +22,7 @@ unstable kind makes :math:`\dot\xi_i = \sigma(\kappa_{gi} c_{ai} - 1)\xi_i`: div
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 
 from jaxtvfc._types import AgentScalar, AgentVector, ScalarLike
 from jaxtvfc.config import Params
@@ -56,6 +57,33 @@ def deceive(params: Params, t: ScalarLike, x: AgentVector, xi: AgentVector, acti
         - params.attack_ca[:, None] * xi
     )
     return x + active[:, None] * (spoof - x)
+
+
+ATTACK_FIELDS = (
+    "attack_on", "attack_t_start", "attack_t_end", "attack_scale", "attack_bias", "attack_rate",
+    "attack_ca", "attack_xi_nominal",
+)
+"""The Params fields that describe the attack (and nothing else)."""
+
+
+def attack_free(params: Params) -> Params:
+    """The same scenario with no attack: every attack field replaced by a neutral constant.
+
+    The result does not depend on the attack numbers at all (not even through a product with 0),
+    so the attack-free twin of a batch of variants that differ only in attack numbers is one
+    shared computation in the batched kernel. The GPS reading it yields equals that of the
+    attacked system with its attack gated off, bit for bit (``x + 0 (x - x) = x``).
+    """
+    return params._replace(
+        attack_on=jnp.zeros_like(params.attack_on),
+        attack_t_start=jnp.zeros_like(params.attack_t_start),
+        attack_t_end=jnp.zeros_like(params.attack_t_end),
+        attack_scale=jnp.ones_like(params.attack_scale),
+        attack_bias=jnp.zeros_like(params.attack_bias),
+        attack_rate=jnp.zeros_like(params.attack_rate),
+        attack_ca=jnp.zeros_like(params.attack_ca),
+        attack_xi_nominal=jnp.ones_like(params.attack_xi_nominal),
+    )
 
 
 def attack_settings(kind: str, n_dim: int, *, delta=None, bias=None, rate=None, c_a=None) -> dict:

@@ -13,8 +13,8 @@ Step k (time :math:`t_k = k\,\Delta t`), for one scenario:
    estimate (``cl``, ``cl_gain``). Steps 2-4 run every ``command_every`` steps (command held).
 5. **Actuate and integrate**: saturation, first-order lag, exact ZOH (:mod:`jaxtvfc.dynamics`).
 6. **Score**: index of the true state at :math:`t_k` (:mod:`jaxtvfc.metrics`), folded into the
-   running summaries; the attack-free *twin* (same noise, attacks gated off) runs alongside
-   when ``Config.reference_twin``.
+   running summaries; the attack-free *twin* (same noise, every attack field neutral:
+   :func:`jaxtvfc.attacks.attack_free`) runs alongside when ``Config.reference_twin``.
 
 Divergence (NOTES items 3 and 16): when a tracking error exceeds ``divergence_bound`` or any state
 turns non-finite, the run is flagged, its state frozen at the last good step, and its index is 0
@@ -89,9 +89,11 @@ class SystemState(NamedTuple):
 
 
 class SimState(NamedTuple):
-    """Scan carry: the system(s), running metrics and the step counter."""
+    """Scan carry: the system, its attack-free twin (``None`` without one), running metrics and
+    the step counter."""
 
     system: SystemState
+    twin: Optional[SystemState]
     metrics: metrics.MetricState
     step: Int[Array, ""]
 
@@ -194,11 +196,10 @@ def init_system(cfg: Config, params: Params) -> SystemState:
 
 
 def init_sim(cfg: Config, params: Params) -> SimState:
-    """Initial scan carry (the twin, if any, stacked on a leading axis of 2: attacked, clean)."""
-    sys0 = init_system(cfg, params)
-    if cfg.reference_twin:
-        sys0 = jtu.tree_map(lambda a: jnp.stack([a, a]), sys0)
-    return SimState(sys0, metrics.init_metrics(cfg, params), jnp.zeros((), jnp.int32))
+    """Initial scan carry (the twin, if any, starts from the same state)."""
+    twin = init_system(cfg, attacks.attack_free(params)) if cfg.reference_twin else None
+    return SimState(init_system(cfg, params), twin, metrics.init_metrics(cfg, params),
+                    jnp.zeros((), jnp.int32))
 
 
 def _system_step(cfg: Config, params: Params, s: SystemState, k, des, des_sensed, noise: NoiseSample, gate):
@@ -329,21 +330,22 @@ def sim_step(cfg: Config, params: Params, state: SimState, noise: NoiseSample):
         des_sensed = trajectories.desired(cfg, params, t - cfg.latency_steps * jnp.asarray(cfg.dt, dtype))
     else:
         des_sensed = des
+    system, out = _system_step(cfg, params, state.system, k, des, des_sensed, noise, jnp.ones((), dtype))
     if cfg.reference_twin:
-        gates = jnp.asarray([1.0, 0.0], dtype)
-        system, outs = jax.vmap(_system_step, in_axes=(None, None, 0, None, None, None, None, 0))(
-            cfg, params, state.system, k, des, des_sensed, noise, gates
+        # The same closed loop, same noise, with the attack fields neutral (not merely gated):
+        # shared by every variant that differs only in attack numbers in the batched kernel.
+        twin, tout = _system_step(
+            cfg, attacks.attack_free(params), state.twin, k, des, des_sensed, noise, jnp.zeros((), dtype)
         )
-        out = jtu.tree_map(lambda a: a[0], outs)
-        out = out._replace(index_ref=outs.index[1])
+        out = out._replace(index_ref=tout.index)
     else:
-        system, out = _system_step(cfg, params, state.system, k, des, des_sensed, noise, jnp.ones((), dtype))
+        twin = None
         out = out._replace(index_ref=jnp.ones((), dtype))
     alarm = out.kl >= params.chi
     m = metrics.metrics_step(
         cfg, params, state.metrics, k, out.index, out.index_ref, alarm, out.attack_active, out.diverged
     )
-    return SimState(system, m, k + 1), out
+    return SimState(system, twin, m, k + 1), out
 
 
 def run_scan(cfg: Config, params: Params, state: SimState, noise_fn, n_steps: int, record_every: int):

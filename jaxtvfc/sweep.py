@@ -28,7 +28,7 @@ import jax.tree_util as jtu
 import numpy as np
 from jax import lax
 
-from jaxtvfc import metrics
+from jaxtvfc import attacks, metrics
 from jaxtvfc.config import Config, Params
 from jaxtvfc.simulate import (
     NoiseSample,
@@ -503,7 +503,26 @@ def _batch_noise(cfg: Config, key, k, batch: int, dtype, noise: str, draw: tuple
     return _split_noise(cfg, jnp.concatenate(parts)), True
 
 
-_STATE_FLAGS = SimState(True, True, False)
+def _noise_batched(cfg: Config, noise: str) -> bool:
+    return bool(cfg.noise) and noise != "crn"
+
+
+def twin_batched(cfg: Config, vary: tuple, noise: str) -> bool:
+    """Whether the attack-free twin differs across the chunk (static, host-side).
+
+    The twin runs with neutral attack fields (:func:`jaxtvfc.attacks.attack_free`), so it varies
+    only with batched noise or a varying non-attack leaf. Otherwise (common random numbers and
+    only attack numbers swept, the typical attack sweep) it is computed once per step for the
+    whole chunk instead of once per variant.
+    """
+    if _noise_batched(cfg, noise):
+        return True
+    return any(v for name, v in zip(Params._fields, vary) if name not in attacks.ATTACK_FIELDS)
+
+
+def _state_flags(cfg: Config, vary: tuple, noise: str) -> SimState:
+    twin = twin_batched(cfg, vary, noise) if cfg.reference_twin else None
+    return SimState(True, twin, True, False)
 
 
 @functools.partial(
@@ -517,7 +536,8 @@ def _fast_chunk(cfg: Config, params: Params, key, live, *, batch: int, vary: tup
     """
     pflags = Params(*vary)
     dtype = params.x0.dtype
-    state = batch_last(lambda p: init_sim(cfg, p), batch, (pflags,), _STATE_FLAGS)(params)
+    flags = _state_flags(cfg, vary, noise)
+    state = batch_last(lambda p: init_sim(cfg, p), batch, (pflags,), flags)(params)
 
     def body(st, _):
         z, zb = _batch_noise(cfg, key, st.step, batch, dtype, noise, draw)
@@ -525,7 +545,7 @@ def _fast_chunk(cfg: Config, params: Params, key, live, *, batch: int, vary: tup
         # generator into each consumer and regenerates the numbers there (twin included).
         z = lax.cond(live, lambda a: a, lambda a: jtu.tree_map(jnp.zeros_like, a), z)
         step = batch_last(
-            lambda p, s, zz: sim_step(cfg, p, s, zz)[0], batch, (pflags, _STATE_FLAGS, zb), _STATE_FLAGS,
+            lambda p, s, zz: sim_step(cfg, p, s, zz)[0], batch, (pflags, flags, zb), flags,
             fence_pred=live,
         )
         return step(params, st, z), None

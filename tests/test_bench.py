@@ -27,3 +27,14 @@ def test_tiny_bench_writes_report(tmp_path):
     report = (tmp_path / "REPORT.md").read_text()
     assert "Throughput" in report and "No GPU" in report and "Targets" in report
     json.loads((tmp_path / "bench.json").read_text())
+
+
+def test_hlo_inventory_counts_elementwise_arithmetic():
+    import jax
+    import jax.numpy as jnp
+
+    x = jnp.ones((100,), jnp.float64)
+    txt = jax.jit(lambda v: jnp.sqrt(v * 2.0 + 1.0)).lower(x).compile().as_text()
+    inv = bench.hlo_inventory(txt, 100)
+    assert inv["ops"]["f64"] == 3.0  # multiply, add, sqrt per element; broadcasts not counted
+    assert inv["kernels"] >= 1

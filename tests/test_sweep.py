@@ -159,15 +159,15 @@ def test_batch_last_equals_per_item_and_vmap():
     stack_last = lambda xs: jtu.tree_map(lambda *a: jnp.stack(a, axis=-1), *xs)  # noqa: E731
     stack_first = lambda xs: jtu.tree_map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
     st_l = stack_last(states)._replace(step=states[0].step)
-    flags = (True, S.SimState(True, True, False), True)
+    flags = (True, S.SimState(True, True, True, False), True)
 
     def step(p, s, z):
         return S.sim_step(cfg, p, s, z)[0]
 
-    bl = sweep.batch_last(step, B, flags, S.SimState(True, True, False),
+    bl = sweep.batch_last(step, B, flags, S.SimState(True, True, True, False),
                           fence_pred=jnp.asarray(True))
     got = jax.jit(bl)(stack_last(ps), st_l, stack_last(noises))
-    axes = S.SimState(0, 0, None)
+    axes = S.SimState(0, 0, 0, None)
     vm = jax.jit(jax.vmap(step, in_axes=(0, axes, 0), out_axes=axes))(
         stack_first(ps), stack_first(states)._replace(step=states[0].step), stack_first(noises)
     )
@@ -188,6 +188,30 @@ def test_shared_leaves_equal_batched_leaves():
     b = sweep.run_batch_fast(sc.config, pb, jr.key(2), noise="crn", chunk_size=2,
                              vary=list(jaxtvfc.Params._fields))
     _assert_summary_close(a, b, atol=1e-12)
+
+
+def test_attack_only_sweep_shares_one_twin():
+    """CRN + only attack numbers swept: the twin is one computation for the chunk, same numbers."""
+    sc = _scenario(scenario=dict(mode="none"))  # the attack reaches the controller
+    p = sc.params
+    scs = [
+        jaxtvfc.with_params(sc, attack_bias=np.asarray(p.attack_bias) * (1.0 + 0.7 * i),
+                            attack_scale=1.0 + 0.1 * i)
+        for i in range(4)
+    ]
+    pb = sweep.stack_params([s.params for s in scs])
+    vflags = sweep.varying_leaves(pb)
+    assert not sweep.twin_batched(sc.config, vflags, "crn")
+    assert sweep.twin_batched(sc.config, vflags, "independent")
+    key = jr.key(3)
+    shared = sweep.run_batch_fast(sc.config, pb, key, noise="crn", chunk_size=2)
+    per_variant = sweep.run_batch_fast(sc.config, pb, key, noise="crn", chunk_size=2,
+                                       vary=list(jaxtvfc.Params._fields))
+    _assert_summary_close(shared, per_variant, atol=1e-12)
+    for i, s in enumerate(scs):
+        ref = jax.device_get(jaxtvfc.simulate(s, key, record_every=0).summary)
+        _assert_summary_close(jtu.tree_map(lambda x: x[i], shared), ref)
+    assert np.ptp(np.asarray(shared.restoration_window)) > 0  # the attacked systems do differ
 
 
 def take2(pb):
