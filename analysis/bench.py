@@ -292,16 +292,6 @@ def profile_step(P, log):
     return top
 
 
-def _best_wall(fn, args, repeats: int = 10) -> float:
-    jax.block_until_ready(fn(*args))
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best
-
-
 def measure_peak(log):
     """This machine's measured limits for XLA elementwise code, per dtype.
 
@@ -335,10 +325,10 @@ def measure_peak(log):
 
         x = jnp.ones((1 << 16,), dtype)
         f = jax.jit(chain).lower(x, a, b).compile()
-        res["chain"][dname] = f.cost_analysis()["flops"] / _best_wall(f, (x, a, b), 20)
+        res["chain"][dname] = f.cost_analysis()["flops"] / time_call(f, (x, a, b), 20)
         xs = tuple(jnp.full((1 << 15,), i + 1.0, dtype) for i in range(8))
         g = jax.jit(streams).lower(xs, a, b).compile()
-        res["streams"][dname] = g.cost_analysis()["flops"] / _best_wall(g, (xs, a, b), 20)
+        res["streams"][dname] = g.cost_analysis()["flops"] / time_call(g, (xs, a, b), 20)
         res["ops"][dname] = max(res["chain"][dname], res["streams"][dname])
         log(f"  elementwise peak {dname}: {res['ops'][dname] / 1e9:.2f} G XLA-ops/s "
             f"(dependent chain {res['chain'][dname] / 1e9:.2f}, 8 streams {res['streams'][dname] / 1e9:.2f})")
@@ -350,7 +340,7 @@ def measure_peak(log):
 
         x = jnp.ones((n,), jnp.float64)
         h = jax.jit(stream).lower(x).compile()
-        res["bandwidth"][name] = 2 * 8 * n * steps / _best_wall(h, (x,), 5)
+        res["bandwidth"][name] = 2 * 8 * n * steps / time_call(h, (x,), 5)
         log(f"  stream bandwidth ({name}, {8 * n / 2**20:.0f} MiB): {res['bandwidth'][name] / 1e9:.1f} GB/s")
     shape, steps = (60, 10_000), 20
     gens = {
@@ -363,7 +353,7 @@ def measure_peak(log):
 
         c0 = jnp.zeros(shape, jnp.float32)
         h = jax.jit(draw).lower(c0).compile()
-        res["normals"][name] = shape[0] * shape[1] * steps / _best_wall(h, (c0,), 5)
+        res["normals"][name] = shape[0] * shape[1] * steps / time_call(h, (c0,), 5)
         log(f"  normals/s ({name}): {res['normals'][name]:.3g}")
     return res
 
