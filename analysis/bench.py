@@ -105,9 +105,7 @@ def compile_chunk(cfg, pb, noise="independent", key=None, n_steps=100, unroll=1)
     """Lower and compile the fast chunk for batched Params ``pb``: (compiled, args, seconds)."""
     B = sweep.batch_size(pb)
     vary = sweep.varying_leaves(pb)
-    draw = (True, True, True, bool(np.any(np.asarray(pb.noise_relvel) != 0)))
-    if noise not in ("independent", "hash"):
-        draw = (True,) * 4
+    draw = sweep.drawn_channels(pb, vary, noise)
     if key is None:
         key = jr.key(0)
     args = (sweep.to_soa(pb, vary), key, jnp.asarray(True))
@@ -706,10 +704,9 @@ def _abl(ablations, dname, case):
 def normals_per_agent_step(n_agents: int) -> float:
     """Standard normals one agent-step of the benchmark scenario draws (zero-std channels skipped)."""
     sc = scenario(n_agents)
-    p = sc.params
-    stds = (p.noise_gps, p.noise_vel, p.noise_rel, p.noise_relvel)
-    drawn = sum(size for size, sd in zip(sweep._channel_sizes(sc.config), stds) if np.any(np.asarray(sd) != 0))
-    return drawn / n_agents
+    pb = sweep.broadcast_params(sc.params, 1)
+    draw = sweep.drawn_channels(pb, sweep.varying_leaves(pb), "independent")
+    return sum(size for size, d in zip(sweep._channel_sizes(sc.config), draw) if d) / n_agents
 
 
 def _gap_lines(head, f32row, roof, ablations, peak):
@@ -745,14 +742,15 @@ def _gap_lines(head, f32row, roof, ablations, peak):
                      f"{peak['normals']['hash'] / per:.3g} and the step to {hsh['agent_steps_per_s']:.3g}")
         L.append(line + ".")
     if crn and notwin:
-        L.append(f"* **The attack-free twin: {100 * (1 - notwin['ms_per_step'] / crn['ms_per_step']):.0f} % "
-                 f"of the CRN step** ({crn['ms_per_step']:.1f} vs {notwin['ms_per_step']:.1f} ms/step): it "
-                 "is a second closed loop, needed for the recovery test and Rbar_s^exp.")
+        line = (f"* **The attack-free twin: {100 * (1 - notwin['ms_per_step'] / crn['ms_per_step']):.0f} % "
+                f"of the CRN step** ({crn['ms_per_step']:.1f} vs {notwin['ms_per_step']:.1f} ms/step): it "
+                "is a second closed loop, needed for the recovery test and Rbar_s^exp")
         shared = _abl(ablations, "float64", "CRN, only attack numbers swept (one shared twin)")
         if shared:
-            L[-1] = L[-1][:-1] + (f"; when only attack numbers are swept under CRN the twin is one "
-                                  f"computation for the whole chunk: {shared['ms_per_step']:.1f} ms/step, "
-                                  f"{shared['agent_steps_per_s']:.3g} agent-steps/s.")
+            line += (f"; when only attack numbers are swept under CRN the twin is one computation for "
+                     f"the whole chunk: {shared['ms_per_step']:.1f} ms/step, "
+                     f"{shared['agent_steps_per_s']:.3g} agent-steps/s")
+        L.append(line + ".")
     r = roof.get("float64") if roof else None
     if r and "rate" in r:
         L.append(f"* **Below the roof: {r['kernels']} fused loops in the compiled chunk** (nearly all "

@@ -155,20 +155,18 @@ def fig10_12(out, scen, res):
         _per_agent(ax, sc, tr["time"][0], tr["kl"], "D_KL", f"Fig. 10: KL divergence, mode {m}", log=True,
                    hline=float(sc.params.chi))
     names.append(_save(fig, out, "fig10_kl"))
-    fig, axes = plt.subplots(1, 2, figsize=(13, 4.2))
-    for ax, kind in zip(axes, ("unstable", "uhybrid")):
-        name = f"sim_res_{kind}_cl_gain"
-        tr, sc = res[name]["traj"], scen[name]
-        _per_agent(ax, sc, tr["time"][0], tr["beta"], "beta", f"Fig. 11: GPS quality beta (cl_gain, agent 4 {kind})")
-        ax.set_ylim(-0.05, 1.05)
-    names.append(_save(fig, out, "fig11_beta"))
-    fig, axes = plt.subplots(1, 2, figsize=(13, 4.2))
-    for ax, kind in zip(axes, ("unstable", "uhybrid")):
-        name = f"sim_res_{kind}_cl_gain"
-        tr, sc = res[name]["traj"], scen[name]
-        _per_agent(ax, sc, tr["time"][0], tr["kappa_g"], "kappa_g", f"Fig. 12: kappa_g (cl_gain, agent 4 {kind})")
-        ax.axvline(float(sc.params.t_tune), color="0.3", ls=":", lw=0.8)
-    names.append(_save(fig, out, "fig12_kappa"))
+    for field, title, stem in (("beta", "Fig. 11: GPS quality beta", "fig11_beta"),
+                               ("kappa_g", "Fig. 12: kappa_g", "fig12_kappa")):
+        fig, axes = plt.subplots(1, 2, figsize=(13, 4.2))
+        for ax, kind in zip(axes, ("unstable", "uhybrid")):
+            name = f"sim_res_{kind}_cl_gain"
+            tr, sc = res[name]["traj"], scen[name]
+            _per_agent(ax, sc, tr["time"][0], tr[field], field, f"{title} (cl_gain, agent 4 {kind})")
+            if field == "beta":
+                ax.set_ylim(-0.05, 1.05)
+            else:
+                ax.axvline(float(sc.params.t_tune), color="0.3", ls=":", lw=0.8)
+        names.append(_save(fig, out, stem))
     return names
 
 

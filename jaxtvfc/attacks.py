@@ -44,7 +44,7 @@ def deceive(params: Params, t: ScalarLike, x: AgentVector, xi: AgentVector, acti
         t: time [s].
         x: true positions ``(N, n)``.
         xi: the attacker's :math:`\xi_i` ``(N, n)``.
-        active: attack indicator ``(N,)`` from :func:`attack_active` (times any twin gate).
+        active: attack indicator ``(N,)`` from :func:`attack_active`.
 
     Returns:
         GPS positions ``(N, n)``.
@@ -59,10 +59,11 @@ def deceive(params: Params, t: ScalarLike, x: AgentVector, xi: AgentVector, acti
     return x + active[:, None] * (spoof - x)
 
 
-ATTACK_FIELDS = (
-    "attack_on", "attack_t_start", "attack_t_end", "attack_scale", "attack_bias", "attack_rate",
-    "attack_ca", "attack_xi_nominal",
+_NEUTRAL = dict(
+    attack_on=0.0, attack_t_start=0.0, attack_t_end=0.0, attack_scale=1.0, attack_bias=0.0,
+    attack_rate=0.0, attack_ca=0.0, attack_xi_nominal=1.0,
 )
+ATTACK_FIELDS = tuple(_NEUTRAL)
 """The Params fields that describe the attack (and nothing else)."""
 
 
@@ -71,19 +72,10 @@ def attack_free(params: Params) -> Params:
 
     The result does not depend on the attack numbers at all (not even through a product with 0),
     so the attack-free twin of a batch of variants that differ only in attack numbers is one
-    shared computation in the batched kernel. The GPS reading it yields equals that of the
-    attacked system with its attack gated off, bit for bit (``x + 0 (x - x) = x``).
+    shared computation in the batched kernel. Its GPS reading is the true position exactly
+    (``x + 0 (x - x) = x``).
     """
-    return params._replace(
-        attack_on=jnp.zeros_like(params.attack_on),
-        attack_t_start=jnp.zeros_like(params.attack_t_start),
-        attack_t_end=jnp.zeros_like(params.attack_t_end),
-        attack_scale=jnp.ones_like(params.attack_scale),
-        attack_bias=jnp.zeros_like(params.attack_bias),
-        attack_rate=jnp.zeros_like(params.attack_rate),
-        attack_ca=jnp.zeros_like(params.attack_ca),
-        attack_xi_nominal=jnp.ones_like(params.attack_xi_nominal),
-    )
+    return params._replace(**{f: jnp.full_like(getattr(params, f), v) for f, v in _NEUTRAL.items()})
 
 
 def attack_settings(kind: str, n_dim: int, *, delta=None, bias=None, rate=None, c_a=None) -> dict:

@@ -202,7 +202,7 @@ def init_sim(cfg: Config, params: Params) -> SimState:
                     jnp.zeros((), jnp.int32))
 
 
-def _system_step(cfg: Config, params: Params, s: SystemState, k, des, des_sensed, noise: NoiseSample, gate):
+def _system_step(cfg: Config, params: Params, s: SystemState, k, des, des_sensed, noise: NoiseSample):
     """Advance one closed loop by one step; returns ``(new_state, StepOut-without-index_ref)``.
 
     ``des_sensed`` is the desired motion at the measurement time (``latency_steps`` earlier): the
@@ -224,7 +224,7 @@ def _system_step(cfg: Config, params: Params, s: SystemState, k, des, des_sensed
         hist_x, hist_v = s.hist_position, s.hist_velocity
     kappa_att = params.attack_xi_nominal * params.kappa_g + (1.0 - params.attack_xi_nominal) * s.kappa_g
     xi_att = controller.formation_xi(cfg, params, x_s - des_sensed[0], v_s - des_sensed[1], kappa_att)
-    active = gate * attacks.attack_active(params, t)
+    active = attacks.attack_active(params, t)
     gps_clean = attacks.deceive(params, t, x_s, xi_att, active)
     fresh = Readings(
         gps=gps_clean + params.noise_gps[None] * noise.gps,
@@ -330,13 +330,11 @@ def sim_step(cfg: Config, params: Params, state: SimState, noise: NoiseSample):
         des_sensed = trajectories.desired(cfg, params, t - cfg.latency_steps * jnp.asarray(cfg.dt, dtype))
     else:
         des_sensed = des
-    system, out = _system_step(cfg, params, state.system, k, des, des_sensed, noise, jnp.ones((), dtype))
+    system, out = _system_step(cfg, params, state.system, k, des, des_sensed, noise)
     if cfg.reference_twin:
-        # The same closed loop, same noise, with the attack fields neutral (not merely gated):
-        # shared by every variant that differs only in attack numbers in the batched kernel.
-        twin, tout = _system_step(
-            cfg, attacks.attack_free(params), state.twin, k, des, des_sensed, noise, jnp.zeros((), dtype)
-        )
+        # The same closed loop, same noise, attack fields neutral: shared by every variant that
+        # differs only in attack numbers in the batched kernel.
+        twin, tout = _system_step(cfg, attacks.attack_free(params), state.twin, k, des, des_sensed, noise)
         out = out._replace(index_ref=tout.index)
     else:
         twin = None

@@ -468,6 +468,21 @@ def _channel_sizes(cfg: Config) -> tuple:
     return (N * n, N * n, N * D * n, N * D * n)
 
 
+_NOISE_STDS = ("noise_gps", "noise_vel", "noise_rel", "noise_relvel")
+
+
+def drawn_channels(params: Params, vflags: tuple, noise: str) -> tuple:
+    """Per noise channel (GPS, velocity, relative position, relative velocity), whether the
+    batch-level generator draws it: a channel whose std is zero in every variant is skipped
+    (its draws would be multiplied by 0). Only ``independent``/``hash`` skip; host-side."""
+    if noise not in ("independent", "hash"):
+        return (True,) * len(_NOISE_STDS)
+    return tuple(
+        bool(np.any(np.asarray(getattr(params, nm)) != 0)) or vflags[Params._fields.index(nm)]
+        for nm in _NOISE_STDS
+    )
+
+
 def _batch_noise(cfg: Config, key, k, batch: int, dtype, noise: str, draw: tuple):
     """Step k's noise for a chunk: ``(NoiseSample, batched flag)``.
 
@@ -654,14 +669,7 @@ def run_batch_fast(
         if unknown:
             raise ValueError(f"vary names unknown Params fields: {sorted(unknown)}")
         vflags = tuple(f in vary for f in Params._fields)
-    draw = (True,) * 4
-    if noise in ("independent", "hash"):
-        stds = (first.noise_gps, first.noise_vel, first.noise_rel, first.noise_relvel)
-        names = ("noise_gps", "noise_vel", "noise_rel", "noise_relvel")
-        draw = tuple(
-            bool(np.any(np.asarray(s) != 0)) or vflags[Params._fields.index(nm)]
-            for s, nm in zip(stds, names)
-        )
+    draw = drawn_channels(first, vflags, noise)
     devs = list(jax.local_devices()[:1]) if devices is None else list(devices)
     outs, pending = [], []
 
