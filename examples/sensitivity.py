@@ -13,11 +13,10 @@ import jax.random as jr  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxtvfc  # noqa: E402
-from jaxtvfc.simulate import simulate_one  # noqa: E402
 
 sc = jaxtvfc.make_scenario(
     scenario=dict(duration=30.0, mode="none", record_every=0),
-    attack=[dict(agent=1, kind="u_hybrid", delta=1.0, bias=[-1.0, -1.0], c_a=0.1, t_start=15.0, t_end=25.0)],
+    attack=[dict(agent=1, kind="custom", delta=1.0, bias=[-1.0, -1.0], c_a=0.1, t_start=15.0, t_end=25.0)],
     metrics=dict(window=[15.0, 30.0]),
 )
 cfg, p0 = sc.config, sc.params
@@ -30,7 +29,7 @@ def restoration(scale, bias_gain, ca):
         attack_bias=p0.attack_bias.at[0].multiply(bias_gain),
         attack_ca=p0.attack_ca.at[0].set(ca),
     )
-    return simulate_one(cfg, p, key, 0).summary.restoration_window
+    return jaxtvfc.simulate_one(cfg, p, key, 0).summary.restoration_window
 
 
 grad_fn = jax.jit(jax.vmap(jax.value_and_grad(restoration, argnums=(0, 1, 2))))

@@ -6,7 +6,8 @@ r"""Time-varying formation-tracking controller (``eq:control:input``) and CL-bas
           + \sigma\sum_{j\in\mathcal N_i} w_{ij}(r_{ji} - h_{ji}),\qquad
     f^g_i = (\dot x_i - \dot h_i) + \sigma(x^g_i - h_i),
 
-with :math:`r_{ji} = x_i - x_j` (measured relative displacement), :math:`h_{ji} = h_i - h_j`, and
+with one :math:`\sigma_{fi}` per agent (``Params.sigma``, ``(N, n, n)``; a file may give one
+matrix for all), :math:`r_{ji} = x_i - x_j` (measured relative displacement), :math:`h_{ji} = h_i - h_j`, and
 :math:`x^g_i` whichever position the resilience mode feeds the global term (raw GPS or the
 ``alg:1`` estimate). With exact positions the closed loop obeys :math:`\dot\xi = -\sigma\xi` for
 :math:`\xi_i = \dot{\tilde x}_i + \kappa_{gi}\tilde x_i + \kappa_f e_i`, :math:`e = (L\otimes I)\tilde x`
@@ -21,12 +22,27 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from jaxtvfc import _linalg, graph
-from jaxtvfc._types import AgentScalar, AgentVector, EdgeVector, ScalarLike
+from jaxtvfc._types import AgentMatrix, AgentScalar, AgentVector, Array, Bool, EdgeVector, ScalarLike
 from jaxtvfc.config import Config, Params
 
+__all__ = ["formation_xi", "control_input", "tune_gain", "reached"]
 
-def _sigma_apply(sigma, x):
-    return _linalg.small_matvec(sigma, x)
+
+def _sigma_apply(sigma: AgentMatrix, x: AgentVector) -> AgentVector:
+    r""":math:`\sigma_{fi} x_i` for every agent (one matrix per agent, ``eq:control:input``)."""
+    return _linalg.agent_matvec(sigma, x)
+
+
+def reached(t: ScalarLike, t_on: ScalarLike) -> Bool[Array, ""]:
+    r"""``t >= t_on`` for a step time ``t = k dt``, exact on the step grid.
+
+    ``k dt`` is rounded: for ``t_on`` a multiple of ``dt`` in exact arithmetic, ``fl(k dt)`` may fall
+    one ulp short of ``fl(t_on)`` and the switch would come one step late. A tolerance of 64 ulps
+    of ``t_on`` (far below any step) makes the switch land on step ``k = t_on / dt`` exactly.
+    """
+    t = jnp.asarray(t)
+    tol = 64 * jnp.finfo(t.dtype).eps * jnp.maximum(1.0, jnp.abs(t_on))
+    return t >= t_on - tol
 
 
 def formation_xi(
@@ -76,7 +92,8 @@ def control_input(
 
 
 def tune_gain(params: Params, kappa_g: AgentScalar, beta: AgentScalar, t: ScalarLike, dt: ScalarLike) -> AgentScalar:
-    r"""One projected Euler step of ``eq:CL:gain:regu`` (active for ``t >= t_tune``)."""
+    r"""One projected Euler step of ``eq:CL:gain:regu`` (active from the step at ``t_tune``, exactly:
+    :func:`reached`)."""
     rate = params.gamma * jnp.tanh(params.sigma_beta * (beta - params.chi_beta))
-    on = (t >= params.t_tune).astype(kappa_g.dtype)
+    on = reached(t, params.t_tune).astype(kappa_g.dtype)
     return jnp.clip(kappa_g + on * dt * rate, 0.0, params.kappa_g_max)

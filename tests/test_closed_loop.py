@@ -25,14 +25,68 @@ def _scenario(duration=4.0, dt=0.01, mode="none", gains=None, attack=(), offset_
     return jaxtvfc.make_scenario(**base)
 
 
-def _xi_error(dt):
-    sc = _scenario(dt=dt)
+def _xi_error(dt, sigma=None):
+    sc = _scenario(dt=dt) if sigma is None else _scenario(
+        dt=dt, gains=dict(kappa_f=2.0, kappa_g=2.0, sigma=sigma))
     tr = jaxtvfc.simulate(sc).trajectory
     t = np.asarray(tr.time)
     xi = np.asarray(tr.xi)
-    sigma = np.asarray(sc.params.sigma)
-    pred = np.stack([xi[0] @ scipy.linalg.expm(-sigma * s).T for s in t])
+    sigma = np.asarray(sc.params.sigma)  # (N, n, n): sigma_fi of agent i
+    pred = np.stack([
+        np.stack([scipy.linalg.expm(-sigma[i] * s) @ xi[0, i] for i in range(xi.shape[1])]) for s in t
+    ])
     return np.max(np.abs(xi - pred)) / np.max(np.abs(xi[0]))
+
+
+# One sigma_fi per agent (eq:control:input): non-symmetric, different speeds.
+SIGMA_PER_AGENT = [
+    [[1.0, 0.3], [0.0, 0.6]],
+    [[0.5, 0.0], [0.2, 1.5]],
+    [[2.0, -0.3], [0.3, 2.0]],
+    [[0.8, 0.0], [0.0, 0.8]],
+    [[1.2, 0.4], [-0.1, 0.7]],
+    [[0.4, 0.1], [0.1, 0.9]],
+]
+
+
+def test_theorem1_holds_per_agent_with_one_sigma_per_agent():
+    """eq:dxi:cls with sigma_fi per agent: xi_i(t) = expm(-sigma_fi t) xi_i(0), first order in dt."""
+    e1, e2 = _xi_error(0.01, SIGMA_PER_AGENT), _xi_error(0.005, SIGMA_PER_AGENT)
+    assert e2 < 2e-2
+    assert 1.7 < e1 / e2 < 2.3
+
+
+def test_per_agent_sigma_equal_to_one_matrix_is_bit_identical():
+    """sigma given once (shared) and as N equal per-agent matrices: the same run, bit for bit."""
+    one = [[1.0, 0.3], [0.0, 0.6]]
+    a = jaxtvfc.simulate(_scenario(gains=dict(kappa_f=2.0, kappa_g=2.0, sigma=one)))
+    b = jaxtvfc.simulate(_scenario(gains=dict(kappa_f=2.0, kappa_g=2.0, sigma=[one] * 6)))
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_per_agent_sigma_forms_load_and_mismatch_is_refused():
+    """Scalar, n-vector (diagonal), n x n, or one per agent; a wrong count names the field."""
+    eye = np.eye(2)
+    for value, want in (
+        (0.5, 0.5 * eye), ([1.0, 2.0], np.diag([1.0, 2.0])), ([[1.0, 0.1], [0.0, 1.0]], [[1.0, 0.1], [0.0, 1.0]]),
+    ):
+        sig = np.asarray(jaxtvfc.make_scenario(gains=dict(sigma=value)).params.sigma)
+        assert sig.shape == (6, 2, 2)
+        np.testing.assert_array_equal(sig, np.broadcast_to(want, (6, 2, 2)))
+    per = [[[float(i + 1), 0.0], [0.0, 1.0]] for i in range(6)]
+    sig = np.asarray(jaxtvfc.make_scenario(gains=dict(sigma=per)).params.sigma)
+    np.testing.assert_array_equal(sig[:, 0, 0], np.arange(1, 7))
+    scalars = np.asarray(jaxtvfc.make_scenario(gains=dict(sigma=[1, 2, 3, 4, 5, 6])).params.sigma)
+    np.testing.assert_array_equal(scalars[:, 1, 1], np.arange(1, 7))  # N scalars: s_i I per agent
+    with pytest.raises(jaxtvfc.ScenarioError) as info:
+        jaxtvfc.make_scenario(gains=dict(sigma=per[:4]))
+    assert info.value.field == "gains.sigma"
+    bad = [row for row in per]
+    bad[2] = [[-1.0, 0.0], [0.0, 1.0]]
+    with pytest.raises(jaxtvfc.ScenarioError) as info:
+        jaxtvfc.make_scenario(gains=dict(sigma=bad))
+    assert info.value.field == "gains.sigma" and "agent 3" in info.value.message
 
 
 def test_theorem1_xi_follows_expm_and_error_is_first_order_in_dt():

@@ -169,7 +169,7 @@ def test_toml_round_trip(tmp_path):
     # Gains: scalar, per-agent list, diagonal list -> matrix.
     assert float(p.kappa_f) == 1.5
     np.testing.assert_array_equal(_np(p.kappa_g), [0.5, 1.0, 1.5, 2.0, 2.5])
-    np.testing.assert_array_equal(_np(p.sigma), np.diag([1.0, 2.0, 3.0]))
+    np.testing.assert_array_equal(_np(p.sigma), np.broadcast_to(np.diag([1.0, 2.0, 3.0]), (5, 3, 3)))
     # Trajectory: scalar amplitude broadcast, period -> omega.
     np.testing.assert_array_equal(_np(p.traj_center), [1, 2, 3])
     np.testing.assert_array_equal(_np(p.traj_amplitude), [0.5, 0.5, 0.5])
@@ -225,7 +225,7 @@ def test_defaults_follow_the_documented_choices():
     assert cfg.isotropic_filter and cfg.noise and cfg.reference_twin and cfg.record_every == 10
     assert float(p.kappa_f) == 2.0
     np.testing.assert_array_equal(_np(p.kappa_g), 2.0)
-    np.testing.assert_array_equal(_np(p.sigma), np.eye(2))
+    np.testing.assert_array_equal(_np(p.sigma), np.broadcast_to(np.eye(2), (6, 2, 2)))  # one sigma_fi per agent
     np.testing.assert_array_equal(_np(p.edge_weights), 1.0)
     np.testing.assert_array_equal(_np(p.attack_on), 0.0)
     np.testing.assert_allclose(_np(p.Q), 0.02**2 * np.eye(2), rtol=1e-15)
@@ -329,6 +329,7 @@ def test_toml_infinite_t_end_and_u_max_are_allowed(tmp_path):
             """
     [[attack]]
     agent = 1
+    bias = [1.0, 0.0]
     t_end = inf
     [realism]
     u_max = inf
@@ -406,7 +407,7 @@ BAD = [
     ),
     (
         "duplicate-attacked-agent",
-        "[[attack]]\nagent = 1\n[[attack]]\nagent = 1\nkind = 'hybrid'\n",
+        "[[attack]]\nagent = 1\nbias = 1.0\n[[attack]]\nagent = 1\nkind = 'hybrid'\n",
         "attack[1].agent",
         "twice",
     ),

@@ -1,0 +1,582 @@
+r"""The declared numbers: every dynamic number of a scenario, declared once.
+
+Each field of :class:`Params` carries its declaration (:class:`Decl`) in its annotation
+(``Annotated[<array type>, Decl(...)]``): the TOML key it is written under, its unit, its shape
+rule, its default, its bounds and one line of meaning. Everything else is derived from these
+declarations, nothing is listed twice:
+
+* the container itself (:class:`Params`, a ``NamedTuple`` of arrays: ``vmap``/``grad`` work over
+  every leaf) and its shapes (:func:`params_shapes`);
+* the defaults (:func:`default_params`) and the host-side validation of bounds and finiteness
+  (:func:`validate`; cross-field rules such as ``t_end > t_start`` follow in the same function);
+* the TOML loader of :mod:`jaxtvfc.scenario` (which reads each key as declared), the mapping from
+  a dotted scenario key (``gains.kappa_g``, ``attack[0].delta``) to its leaf (:func:`leaf_of_key`),
+  and the schema tables of ``docs/scenario.md`` (generated; a test fails when they drift).
+
+Why one flat ``NamedTuple`` and not one nested container per concept (dynamax's
+``ParamsLGSSM(initial, dynamics, emissions)``): every declaration names its concept
+(``Decl.section``, the TOML section), so the grouping is still there (:func:`section_fields`),
+but the leaves stay one level deep. The batched kernel decides per *leaf* what varies across a
+chunk and what is shared (the attack-free twin, common noise), a ``_replace`` stays one call, and
+the names users already write (``params.kappa_g``, ``params.attack_bias``) stay stable. A nested
+tree would buy nothing the section tag does not give, at the cost of a second path per leaf.
+
+This module sits at the bottom of the import graph: it imports no other jaxtvfc module except
+the errors and type aliases (a Config is only read for its sizes).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import typing
+from typing import Annotated, Any, NamedTuple, Optional, Union
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxtvfc._types import AgentMatrix, AgentScalar, AgentVector, Array, Float, Matrix, Scalar, Vector
+from jaxtvfc.errors import ScenarioError
+
+__all__ = [
+    "Decl",
+    "Params",
+    "DECLS",
+    "default_float_dtype",
+    "default_params",
+    "params_shapes",
+    "validate",
+    "leaf_of_key",
+    "section_fields",
+    "check_plain",
+]
+
+# Symbols of the shape rules: N agents, n dimensions, E edges, K formation keyframes, M waypoints.
+_SYMBOLS = ("N", "n", "E", "K", "M")
+
+# How a value is written in a scenario file (documented in docs/scenario.md, "Shapes of numbers").
+FORMS = {
+    "number": "number",
+    "vector": "n-vector",  # scalar (every axis) or n numbers
+    "agents": "per agent",  # scalar (every agent) or N numbers
+    "matrix": "matrix",  # scalar s (s I), n numbers (diagonal) or n x n
+    "agent_matrix": "matrix or one per agent",  # matrix, or a list of N matrices
+    "agent_array": "N x n array",
+    "pair": "[t0, t1]",
+    "attack": "per attack table",  # one value per [[attack]] table (number or n-vector)
+    "derived": "",  # built by the loader from other keys (shape rule still declared)
+    # Config (static) fields:
+    "int": "int",
+    "bool": "bool",
+    "choice": "choice",
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Decl:
+    """Declaration of one scenario number.
+
+    Attributes:
+        key: dotted TOML key (``"gains.kappa_f"``); attack numbers are written per ``[[attack]]``
+            table as ``"attack[].delta"`` (``attack[q].delta`` in messages and sweep keys).
+        shape: the leaf's shape rule in the symbols N, n, E, K, M (``("N", "n")``).
+        default: the value when the key is absent (broadcast to the shape), or ``None`` when it
+            is derived (``default_doc`` says from what).
+        doc: one line of meaning (the docs table's last column).
+        unit: SI unit (empty for dimensionless).
+        form: how the value is written in a file, one of :data:`FORMS`.
+        lo, hi: bounds (``None`` = unbounded); ``lo_open``/``hi_open`` make them strict.
+        allow_inf: ``inf`` is a valid value (stored as given, or as 1e9 s for "never" times).
+        allowed: a finite set of allowed values (e.g. 0/1 flags).
+        default_doc: the default as the docs print it (default: ``repr`` of ``default``).
+        type_doc: the docs' type column, when the form and bounds do not say it all.
+        attack_neutral: for attack numbers, the value that means "no attack" (the attack-free
+            twin sets every attack field to it).
+    """
+
+    key: str
+    shape: tuple[str, ...]
+    default: Any
+    doc: str
+    unit: str = ""
+    form: str = "number"
+    lo: Optional[Union[int, float]] = None
+    hi: Optional[Union[int, float]] = None
+    lo_open: bool = False
+    hi_open: bool = False
+    allow_inf: bool = False
+    allowed: Optional[tuple[Union[int, float], ...]] = None
+    default_doc: Optional[str] = None
+    type_doc: Optional[str] = None
+    attack_neutral: Optional[Union[int, float]] = None
+
+    @property
+    def section(self) -> str:
+        """The TOML section (``"gains"``, ``"attack"``, ...)."""
+        return self.key.split(".", 1)[0].replace("[]", "")
+
+    @property
+    def name(self) -> str:
+        """The key inside its section (``"kappa_f"``)."""
+        return self.key.split(".", 1)[1]
+
+    def bounds_text(self) -> str:
+        """The bounds in words (``">= 0"``, ``"in (0, 1]"``)."""
+        if self.allowed is not None:
+            return " or ".join(_fmt(v) for v in self.allowed)
+        if self.lo is not None and self.hi is not None:
+            return f"in {'(' if self.lo_open else '['}{_fmt(self.lo)}, {_fmt(self.hi)}{')' if self.hi_open else ']'}"
+        if self.lo is not None:
+            return f"{'>' if self.lo_open else '>='} {_fmt(self.lo)}"
+        if self.hi is not None:
+            return f"{'<' if self.hi_open else '<='} {_fmt(self.hi)}"
+        return ""
+
+    def check_value(self, field: str, value: Union[int, float]) -> None:
+        """Raise :class:`ScenarioError` on ``field`` if one number breaks the declared bounds."""
+        if math.isnan(value) or (math.isinf(value) and not self.allow_inf):
+            raise ScenarioError(field, f"must be finite, got {value!r}")
+        if self.allowed is not None:
+            if value not in self.allowed:
+                raise ScenarioError(field, f"must be {self.bounds_text()}, got {value!r}")
+            return
+        bad = (
+            (self.lo is not None and (value <= self.lo if self.lo_open else value < self.lo))
+            or (self.hi is not None and (value >= self.hi if self.hi_open else value > self.hi))
+        )
+        if bad:
+            word = "lie" if self.lo is not None and self.hi is not None else "be"
+            raise ScenarioError(field, f"must {word} {self.bounds_text()}, got {_fmt(value)}")
+
+
+def _fmt(v: Union[int, float]) -> str:
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def _neutral(v: float) -> dict:
+    return dict(attack_neutral=v)
+
+
+_NEVER = 1e9  # "never" times are stored as 1e9 s
+DEFAULT_PERIOD = 15.0  # s: the simulation section's lemniscate period (files may give period or omega)
+
+
+class Params(NamedTuple):
+    r"""Dynamic numbers of one scenario (every leaf an array; ``vmap``/``grad`` work over all).
+
+    Each field's declaration (TOML key, unit, shape, default, bounds, meaning) is its annotation's
+    :class:`Decl`; ``docs/scenario.md`` prints them as tables. Shapes: N agents, n dimensions,
+    E edges, K formation keyframes, M trajectory waypoints.
+    """
+
+    # gains: eq:control:input
+    kappa_f: Annotated[Scalar, Decl(("gains.kappa_f"), (), 2.0, "local (formation) gain κ_f", lo=0.0)]
+    kappa_g: Annotated[AgentScalar, Decl(
+        "gains.kappa_g", ("N",), 2.0, "nominal global gains κ_gi (also the initial value of the tuned gain)",
+        form="agents", lo=0.0)]
+    sigma: Annotated[AgentMatrix, Decl(
+        "gains.sigma", ("N", "n", "n"), 1.0,
+        "σ_fi of `eq:control:input`: one matrix for every agent, or a list of N (one per agent); "
+        "eigenvalues with positive real part", unit="1/s", form="agent_matrix", default_doc="`1` (= I_n)")]
+    edge_weights: Annotated[Float[Array, " n_edges"], Decl(
+        "graph.weights", ("E",), 1.0,
+        "w_ij; a list follows the edges sorted as 0-based `(i, j)` pairs with i < j (`Scenario.config.edges`)",
+        form="derived", lo=0.0, lo_open=True, type_doc="number > 0, or one per edge")]
+    # trajectory: the desired centre h^d(t)
+    traj_center: Annotated[Vector, Decl("trajectory.center", ("n",), 0.0, "c", unit="m", form="vector")]
+    traj_amplitude: Annotated[Vector, Decl(
+        "trajectory.amplitude", ("n",), None, "A", unit="m", form="vector",
+        default_doc="`[-2.5, -2.4]` (2-D), `[-2.5, -2.4, 0]` (3-D)")]
+    traj_omega: Annotated[Scalar, Decl(
+        "trajectory.omega", (), 2 * math.pi / DEFAULT_PERIOD, "ω (overrides `period`)", unit="rad/s",
+        default_doc="from `period`")]
+    traj_waypoints: Annotated[Float[Array, "n_waypoints dim"], Decl(
+        "trajectory.waypoints", ("M", "n"), 0.0, "`keyframes`: at least two positions", unit="m",
+        form="derived", default_doc="", type_doc="list of n-vectors")]
+    traj_times: Annotated[Float[Array, " n_waypoints"], Decl(
+        "trajectory.times", ("M",), None, "`keyframes`: one time per waypoint", unit="s", form="derived",
+        default_doc="", type_doc="increasing list")]
+    # formation: offsets h̄_i(t)
+    formation_offsets: Annotated[Float[Array, "n_keyframes n_agents dim"], Decl(
+        "formation.keyframes", ("K", "N", "n"), None,
+        "the formation schedule, see below (leaves: offsets h̄_i and `[t_reach, t_leave]` per keyframe)",
+        form="derived", type_doc="list of tables", default_doc='`[{shape = "hexagon", reach = 0}]`')]
+    formation_times: Annotated[Float[Array, "n_keyframes 2"], Decl(
+        "formation.keyframes", ("K", "2"), None, "per keyframe `[t_reach, t_leave]`", unit="s",
+        form="derived", allow_inf=True, default_doc="`[[0, never]]`")]
+    z_wave_amp: Annotated[Scalar, Decl(
+        "formation.z_wave_amp", (), 0.0,
+        "experiments' vertical offsets A_z sin(ω_z t + iπ), i = 1..N, added to the last axis (3-D only; ignored in 2-D)",
+        unit="m", lo=0.0)]
+    z_wave_omega: Annotated[Scalar, Decl(
+        "formation.z_wave_omega", (), 0.0, "ω_z (the experiments: `0.15`, `0.05π ≈ 0.1571`)", unit="rad/s")]
+    # attack: eq:deception_attack, one [[attack]] table per attacked agent
+    attack_on: Annotated[AgentScalar, Decl(
+        "attack[].agent", ("N",), 0.0,
+        "the attacked agent (each at most once); the leaf is 1 for attacked agents, 0 otherwise",
+        form="derived", allowed=(0.0, 1.0), type_doc="agent number", default_doc="required", **_neutral(0.0))]
+    attack_t_start: Annotated[AgentScalar, Decl(
+        "attack[].t_start", ("N",), 15.0, "onset t_a", unit="s", form="attack", **_neutral(0.0))]
+    attack_t_end: Annotated[AgentScalar, Decl(
+        "attack[].t_end", ("N",), _NEVER, "end of the window (exclusive)", unit="s", form="attack",
+        allow_inf=True, default_doc="never", type_doc="number > t_start (`inf` allowed)", **_neutral(0.0))]
+    attack_scale: Annotated[AgentScalar, Decl(
+        "attack[].delta", ("N",), 1.0, "δ (scale)", form="attack", **_neutral(1.0))]
+    attack_bias: Annotated[AgentVector, Decl(
+        "attack[].bias", ("N", "n"), 0.0, "Δ", unit="m", form="attack", type_doc="n-vector", **_neutral(0.0))]
+    attack_rate: Annotated[AgentVector, Decl(
+        "attack[].rate", ("N", "n"), 0.0, "ramp rate r (GPS drag-off)", unit="m/s", form="attack",
+        type_doc="n-vector", **_neutral(0.0))]
+    attack_ca: Annotated[AgentScalar, Decl(
+        "attack[].c_a", ("N",), 0.0, "unstable-attack gain c_a", form="attack", lo=0.0, **_neutral(0.0))]
+    attack_xi_nominal: Annotated[Scalar, Decl(
+        "metrics.attack_xi_nominal", (), 1.0,
+        "which κ_g the attacker's ξ uses: 1 = nominal, 0 = the current tuned one, in between a blend",
+        lo=0.0, hi=1.0, **_neutral(1.0))]
+    # noise: measurement noise standard deviations per axis
+    noise_gps: Annotated[Vector, Decl("noise.gps", ("n",), 5e-4, "GPS position", unit="m", form="vector", lo=0.0)]
+    noise_rel: Annotated[Vector, Decl(
+        "noise.rel", ("n",), 5e-4, "relative displacement to each neighbour", unit="m", form="vector", lo=0.0)]
+    noise_vel: Annotated[Vector, Decl(
+        "noise.vel", ("n",), 0.02, "own velocity (IMU/odometry)", unit="m/s", form="vector", lo=0.0)]
+    noise_relvel: Annotated[Vector, Decl(
+        "noise.relvel", ("n",), 0.0, "relative velocity to each neighbour", unit="m/s", form="vector", lo=0.0)]
+    # estimator: alg:1
+    Q: Annotated[Matrix, Decl(
+        "estimator.Q", ("n", "n"), 0.02**2, "process noise covariance (`eq:P_predict`)", unit="m²",
+        form="matrix", lo=0.0, default_doc="`0.02^2` (I)", type_doc="matrix, PSD")]
+    R_gps: Annotated[Matrix, Decl(
+        "estimator.R_gps", ("n", "n"), (5e-4) ** 2, "GPS covariance (`eq:Phi_update`)", unit="m²",
+        form="matrix", lo=0.0, default_doc="`(5e-4)^2` (I)", type_doc="matrix, symmetric PD")]
+    R_rel: Annotated[Matrix, Decl(
+        "estimator.R_rel", ("n", "n"), (5e-4) ** 2, "relative-measurement covariance", unit="m²",
+        form="matrix", lo=0.0, default_doc="`(5e-4)^2` (I)", type_doc="matrix, symmetric PD")]
+    P0: Annotated[Matrix, Decl(
+        "estimator.P0", ("n", "n"), None, "initial estimate covariance", unit="m²", form="matrix", lo=0.0,
+        default_doc="`R_gps`", type_doc="matrix, symmetric PD")]
+    velocity_blend: Annotated[Scalar, Decl(
+        "estimator.velocity_blend", (), 0.0,
+        "velocity in the prediction: 0 = v(k−1) (Algorithm 1's input), 1 = v(k) (`eq:state_estimate`), "
+        "0.5 = exact under zero-order hold", lo=0.0, hi=1.0)]
+    chi: Annotated[Scalar, Decl(
+        "estimator.chi", (), 5.0, "KL threshold χ: accept GPS when D < χ; β = 1 − sat(D/χ)", lo=0.0, lo_open=True)]
+    # tuning: eq:CL:gain:regu
+    gamma: Annotated[Scalar, Decl("tuning.gamma", (), 1.0, "γ", unit="1/s", lo=0.0)]
+    sigma_beta: Annotated[Scalar, Decl("tuning.sigma_beta", (), 3.0, "σ_β", lo=0.0)]
+    chi_beta: Annotated[Scalar, Decl("tuning.chi_beta", (), 0.5, "χ_β", lo=0.0, hi=1.0, lo_open=True)]
+    kappa_g_max: Annotated[Scalar, Decl(
+        "tuning.kappa_g_max", (), None, "projection bound (the experiments' figure caption: 0.4)", lo=0.0,
+        default_doc="max of `gains.kappa_g`")]
+    t_tune: Annotated[Scalar, Decl(
+        "tuning.t_tune", (), 10.0, "tuning start (taken at the first step k with k dt >= t_tune, exactly)",
+        unit="s")]
+    # index: eq:perf:index
+    vartheta: Annotated[Scalar, Decl("index.vartheta", (), 10.0, "ϑ", lo=0.0, lo_open=True)]
+    alpha: Annotated[Scalar, Decl("index.alpha", (), 5.0, "α_f^g", lo=0.0)]
+    # metrics: eq:def:RS, eq:def:RS:exp
+    recover_eps: Annotated[Scalar, Decl(
+        "metrics.recover_eps", (), 1e-3, "a step is *recovered* when I(t) >= I_ref(t) − eps", lo=0.0)]
+    window: Annotated[Float[Array, " 2"], Decl(
+        "metrics.window", ("2",), (15.0, 40.0),
+        "fixed window of `modified_restoration` (`eq:def:RS:exp`, Table I) and `restoration_window`",
+        unit="s", form="pair", type_doc="`[t0, t1]`, t0 < t1")]
+    divergence_bound: Annotated[Scalar, Decl(
+        "metrics.divergence_bound", (), 1e6, "a tracking error above this flags the run `diverged`", unit="m",
+        lo=0.0, lo_open=True, allow_inf=True)]
+    # realism: beyond the ideal model
+    u_max: Annotated[Scalar, Decl(
+        "realism.u_max", (), math.inf, "actuator saturation on \\|u_i\\|", unit="m/s²", lo=0.0, lo_open=True,
+        allow_inf=True, type_doc="number > 0 (`inf` allowed)")]
+    actuator_tau: Annotated[Scalar, Decl(
+        "realism.actuator_tau", (), 0.0, "first-order actuator lag", unit="s", lo=0.0)]
+    # initial: Assumption 5
+    x0: Annotated[AgentVector, Decl(
+        "initial.x0", ("N", "n"), None, "initial positions", unit="m", form="agent_array",
+        default_doc="desired positions h_i(0)")]
+    v0: Annotated[AgentVector, Decl(
+        "initial.v0", ("N", "n"), None, "initial velocities", unit="m/s", form="agent_array",
+        default_doc="desired velocities ḣ_i(0)")]
+    xhat0: Annotated[AgentVector, Decl(
+        "initial.xhat0", ("N", "n"), None, "initial estimates", unit="m", form="agent_array",
+        default_doc="`x0` (after `offset`)")]
+
+
+DECLS: dict[str, Decl] = {
+    name: hint.__metadata__[0]
+    for name, hint in typing.get_type_hints(Params, include_extras=True).items()
+}
+"""Params field -> its :class:`Decl` (read off the annotations: the one declaration)."""
+
+_KEY_TO_FIELDS: dict[str, tuple[str, ...]] = {}
+for _name, _d in DECLS.items():
+    _KEY_TO_FIELDS[_d.key] = _KEY_TO_FIELDS.get(_d.key, ()) + (_name,)
+
+
+def section_fields(section: str) -> tuple[str, ...]:
+    """The Params fields declared under one TOML section (``"attack"``, ``"gains"``, ...)."""
+    return tuple(n for n, d in DECLS.items() if d.section == section)
+
+
+def leaf_of_key(key: str) -> tuple[str, Optional[int]]:
+    """Map a dotted scenario key to its Params leaf (and attack table index).
+
+    ``"gains.kappa_g"`` -> ``("kappa_g", None)``; ``"attack[0].delta"`` -> ``("attack_scale", 0)``
+    (the sweep layer then maps attack table 0 to its agent's row).
+
+    Raises:
+        ScenarioError: the key names no single Params leaf.
+    """
+    q = None
+    head, _, rest = key.partition(".")
+    if head.startswith("attack[") and head.endswith("]"):
+        idx = head[len("attack["):-1]
+        if not idx.isdigit():
+            raise ScenarioError(key, "attack tables are indexed by integers: attack[0].delta")
+        q = int(idx)
+        norm = f"attack[].{rest}"
+    else:
+        norm = key
+    fields = _KEY_TO_FIELDS.get(norm, ())
+    if len(fields) != 1:
+        known = sorted(k.replace("attack[]", "attack[q]") for k, f in _KEY_TO_FIELDS.items() if len(f) == 1)
+        raise ScenarioError(key, f"not a numeric scenario key; allowed: {', '.join(known)}")
+    return fields[0], q
+
+
+def default_float_dtype():
+    """float64 when ``jax_enable_x64`` is on (jaxtvfc's entry points turn it on), else float32."""
+    return jnp.float64 if jax.config.read("jax_enable_x64") else jnp.float32
+
+
+def _dims(cfg, n_keyframes: int = 1, n_waypoints: int = 2) -> dict:
+    return dict(N=cfg.n_agents, n=cfg.dim, E=cfg.n_edges, K=n_keyframes, M=n_waypoints)
+
+
+def _shape(decl: Decl, dims: dict) -> tuple[int, ...]:
+    return tuple(dims[s] if s in _SYMBOLS else int(s) for s in decl.shape)
+
+
+def params_shapes(cfg, n_keyframes: int = 1, n_waypoints: int = 2) -> dict:
+    """Expected shape of every Params field for ``cfg`` (from the declared shape rules)."""
+    dims = _dims(cfg, n_keyframes, n_waypoints)
+    return {name: _shape(d, dims) for name, d in DECLS.items()}
+
+
+def _matrix_default(value, n: int) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    return arr * np.eye(n) if arr.ndim == 0 else (np.diag(arr) if arr.ndim == 1 else arr)
+
+
+def _derived_defaults(cfg, base: dict) -> dict:
+    """Defaults that depend on the structure or on other numbers (``Decl.default is None``)."""
+    N, n = cfg.n_agents, cfg.dim
+    out = {}
+    if base.get("traj_amplitude") is None:
+        out["traj_amplitude"] = np.array([-2.5, -2.4, 0.0][:n])
+    if base.get("traj_times") is None:
+        out["traj_times"] = np.array([0.0, 1.0])
+    if base.get("formation_offsets") is None:
+        ring = np.stack([np.cos(2 * np.pi * np.arange(N) / N), np.sin(2 * np.pi * np.arange(N) / N)], axis=1)
+        offsets = np.zeros((1, N, n))
+        offsets[0, :, :2] = ring
+        out["formation_offsets"] = offsets
+    if base.get("formation_times") is None:
+        out["formation_times"] = np.array([[0.0, _NEVER]])
+    if base.get("P0") is None:
+        out["P0"] = base["R_gps"]
+    if base.get("kappa_g_max") is None:
+        out["kappa_g_max"] = float(np.max(np.asarray(base["kappa_g"], dtype=float)))
+    for name in ("x0", "v0", "xhat0"):  # placeholders: the desired motion at t = 0 fills them
+        if base.get(name) is None:
+            out[name] = np.zeros((N, n))
+    return out
+
+
+def _initial_state(cfg, params: Params, given: dict) -> Params:
+    """Assumption 5: start on the desired motion, x0 = h(0), v0 = ḣ(0), x̂0 = x0, unless given."""
+    from jaxtvfc import trajectories  # above this module in the import graph; needed only here
+
+    h0, hd0, _ = trajectories.desired(cfg, params, jnp.zeros((), params.x0.dtype))
+    x0 = params.x0 if given["x0"] else h0
+    v0 = params.v0 if given["v0"] else hd0
+    xhat0 = params.xhat0 if given["xhat0"] else x0
+    return params._replace(x0=x0, v0=v0, xhat0=xhat0)
+
+
+def default_params(cfg, dtype=None, **overrides: Any) -> Params:
+    r"""Params with the declared defaults (the paper's simulation section), overridden by keyword.
+
+    Defaults (each from its :class:`Decl`): :math:`\kappa_f = \kappa_g = 2`, :math:`\sigma = I`,
+    unit weights, the 2-D lemniscate of the simulation section (amplitudes ``[-5/2, -12/5]``,
+    period 15 s), one regular-polygon formation of radius 1 m, no attack, the experiments' noise
+    (:math:`Q = 0.02^2 I`, :math:`R = (5\cdot10^{-4})^2 I`; NOTES item 6), :math:`\chi = 5`, tuning
+    :math:`\gamma = 1, \sigma_\beta = 3, \chi_\beta = 0.5` from 10 s with bound
+    :math:`\kappa_{g,\max} = \max\kappa_g`, :math:`\vartheta = 10, \alpha = 5`; agents start on
+    the desired motion (Assumption 5: :math:`x_0 = h(0), \dot x_0 = \dot h(0), \hat x_0 = x_0`).
+    Matrix fields accept a scalar (times I) or a diagonal; ``sigma`` also one matrix for every
+    agent.
+
+    Args:
+        cfg: the static structure (only its sizes are read).
+        dtype: float dtype of every leaf (default :func:`default_float_dtype`).
+        **overrides: any Params field, as array-likes (broadcast to its declared shape).
+
+    Returns:
+        A validated :class:`Params`.
+
+    Raises:
+        ScenarioError: an override has an unknown name, a wrong shape, or an invalid value.
+    """
+    dtype = dtype or default_float_dtype()
+    unknown = set(overrides) - set(DECLS)
+    if unknown:
+        raise ScenarioError(sorted(unknown)[0], f"unknown parameter; allowed: {', '.join(Params._fields)}")
+    base = {name: d.default for name, d in DECLS.items()}
+    base.update(overrides)
+    for name, d in DECLS.items():
+        if d.form in ("matrix", "agent_matrix") and base[name] is not None:
+            try:
+                arr = np.asarray(base[name], dtype=float)
+            except (TypeError, ValueError):
+                continue  # reported below as "must be numeric"
+            if arr.ndim <= 1:
+                base[name] = _matrix_default(arr, cfg.dim)
+    given = {name: base[name] is not None for name in ("x0", "v0", "xhat0")}
+    base.update(_derived_defaults(cfg, base))
+    K = int(np.shape(base["formation_offsets"])[0]) if np.ndim(base["formation_offsets"]) == 3 else 1
+    M = int(np.shape(base["traj_times"])[0]) if np.ndim(base["traj_times"]) == 1 else 2
+    shapes = params_shapes(cfg, K, M)
+    leaves = {}
+    for name in Params._fields:
+        val = base[name]
+        try:
+            arr = np.asarray(val, dtype=float)
+        except (TypeError, ValueError):
+            raise ScenarioError(name, f"must be numeric, got {val!r}") from None
+        want = shapes[name]
+        if arr.shape != want:
+            try:
+                arr = np.broadcast_to(arr, want)
+            except ValueError:
+                raise ScenarioError(
+                    name, f"has shape {arr.shape}, expected {want} (or broadcastable to it)"
+                ) from None
+        leaves[name] = jnp.asarray(arr, dtype=dtype)
+    params = _initial_state(cfg, Params(**leaves), given)
+    validate(cfg, params)
+    return params
+
+
+def _psd(name: str, arr: np.ndarray, strict: bool = True) -> None:
+    if not np.allclose(arr, arr.T, rtol=1e-9, atol=0.0):
+        raise ScenarioError(name, "must be symmetric")
+    w = np.linalg.eigvalsh(arr)
+    if (strict and np.any(w <= 0)) or np.any(w < 0):
+        raise ScenarioError(name, f"must be positive {'definite' if strict else 'semidefinite'}")
+
+
+def _check_bounds(name: str, decl: Decl, arr: np.ndarray) -> None:
+    flat = arr.reshape(-1)
+    for v in flat:
+        if math.isnan(v) or (math.isinf(v) and not decl.allow_inf):
+            raise ScenarioError(name, "must be finite (no NaN or inf)")
+    if decl.form in ("matrix", "agent_matrix"):
+        return  # matrices: definiteness below, not elementwise bounds
+    for v in flat:
+        try:
+            decl.check_value(name, float(v))
+        except ScenarioError as err:
+            if decl.allowed is not None:
+                raise ScenarioError(name, f"must be {decl.bounds_text()} per agent") from None
+            raise ScenarioError(name, err.message.rsplit(", got", 1)[0] + f", got {arr.tolist()}") from None
+
+
+def validate(cfg, params: Params) -> None:
+    """Check one scenario's numbers host-side (skipped for traced values).
+
+    First every leaf against its declaration (shape, finiteness, bounds), then the rules that
+    relate several numbers (attack windows, metric window, keyframe times, definiteness).
+
+    Raises:
+        ScenarioError: naming the first offending field (its Params name; the scenario loader
+            renames it to the TOML key through the declaration).
+    """
+    leaves = params._asdict()
+    if any(isinstance(v, jax.core.Tracer) for v in leaves.values()):
+        return
+    K = int(np.shape(params.formation_offsets)[0])
+    M = int(np.shape(params.traj_times)[0])
+    shapes = params_shapes(cfg, K, M)
+    arrs = {}
+    for name, val in leaves.items():
+        arr = np.asarray(val, dtype=np.float64)
+        if arr.shape != shapes[name]:
+            raise ScenarioError(name, f"has shape {arr.shape}, expected {shapes[name]}")
+        _check_bounds(name, DECLS[name], arr)
+        arrs[name] = arr
+    on = arrs["attack_on"] > 0
+    late = on & (arrs["attack_t_end"] <= arrs["attack_t_start"])
+    if np.any(late):
+        i = int(np.nonzero(late)[0][0])
+        raise ScenarioError(
+            f"attack[agent {i + 1}].t_end",
+            f"must be > t_start ({arrs['attack_t_start'][i]:g}), got {arrs['attack_t_end'][i]:g}",
+        )
+    if arrs["window"][1] <= arrs["window"][0]:
+        raise ScenarioError("window", "must satisfy t0 < t1")
+    ft = arrs["formation_times"]
+    if np.any(ft[:, 1] < ft[:, 0]) or np.any(ft[1:, 0] < ft[:-1, 1]):
+        raise ScenarioError("formation_times", "keyframes need t_reach <= t_leave <= next keyframe's t_reach")
+    if np.any(np.diff(arrs["traj_times"]) <= 0):
+        raise ScenarioError("traj_times", "must be strictly increasing")
+    for i, sig in enumerate(arrs["sigma"]):
+        if np.any(np.linalg.eigvals(sig).real <= 0):
+            who = "" if np.all(arrs["sigma"] == sig) else f" (agent {i + 1})"
+            raise ScenarioError("sigma", f"must have eigenvalues with positive real part{who}")
+    for name in ("R_gps", "R_rel", "P0"):
+        _psd(name, arrs[name], strict=True)
+    _psd("Q", arrs["Q"], strict=False)
+    if cfg.isotropic_filter:
+        for name in ("Q", "R_gps", "R_rel", "P0"):
+            m = arrs[name]
+            if not np.allclose(m, m[0, 0] * np.eye(cfg.dim), rtol=1e-12, atol=0.0):
+                raise ScenarioError(
+                    name,
+                    "isotropic_filter = true needs a multiple of the identity; "
+                    "set isotropic_filter = false for a general matrix",
+                )
+
+
+def check_plain(field: str, decl: Decl, value: Any) -> None:
+    """Check one plain Python value (a Config field, a file's scalar key) against ``decl``.
+
+    ``int`` forms want a Python/TOML integer (not a bool, not ``6.0``), ``bool`` forms a boolean,
+    ``number`` forms a finite real number (unless ``allow_inf``); then the declared bounds.
+
+    Raises:
+        ScenarioError: on ``field``, saying what is allowed.
+    """
+    if decl.form == "bool":
+        if not isinstance(value, (bool, np.bool_)):
+            raise ScenarioError(field, f"must be true or false, got {value!r}")
+        return
+    if decl.form == "int":
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            what = decl.bounds_text()
+            if decl.allowed is not None:
+                raise ScenarioError(field, f"must be {what}, got {value!r}")
+            raise ScenarioError(field, f"must be an integer {what}, got {value!r}".replace("  ", " "))
+        if decl.allowed is not None and value not in decl.allowed:
+            raise ScenarioError(field, f"must be {decl.bounds_text()}, got {value!r}")
+        if decl.lo is not None and value < decl.lo:
+            raise ScenarioError(field, f"must be an integer {decl.bounds_text()}, got {value!r}")
+        return
+    if decl.form in ("number", "attack"):
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+            raise ScenarioError(field, f"must be a number, got {value!r}")
+        decl.check_value(field, float(value))
+        return
+    if decl.form in ("choice", "derived"):
+        return  # checked by their own parsers (enums, graph builders)
+    raise ValueError(f"check_plain: form {decl.form!r} is not a plain value")
