@@ -90,7 +90,7 @@ def safe_norm(x, axis=-1):
 
 
 # Small static axes (neighbour slots D, space n), unrolled (performance, STYLE H). Under the
-# batch-last vmap of :mod:`jaxtvfc.sweep` a ``reduce`` or ``dot`` over a tiny axis ends an XLA
+# batch-last vmap of :mod:`jaxtvfc.batch` a ``reduce`` or ``dot`` over a tiny axis ends an XLA
 # fusion (and a ``dot`` forces a batch-major relayout with transposes), while slices and adds fuse
 # into one elementwise loop over the batch. Same sums, same order of additions up to rounding.
 
@@ -113,6 +113,16 @@ def small_sum(x, axis):
 def small_matvec(a, x):
     """``einsum("ab,...b->...a", a, x)`` for a small ``(n, n)`` matrix, unrolled."""
     rows = [small_sum(a[i][(None,) * (x.ndim - 1)] * x, -1) for i in range(a.shape[0])]
+    return jnp.stack(rows, axis=-1)
+
+
+def agent_matvec(a, x):
+    """``einsum("iab,ib->ia", a, x)``: one small ``(n, n)`` matrix per agent, unrolled.
+
+    Row by row the same products and sums as :func:`small_matvec` with a shared matrix, so a
+    per-agent stack of equal matrices gives bit-identical results.
+    """
+    rows = [small_sum(a[:, i, :] * x, -1) for i in range(a.shape[-2])]
     return jnp.stack(rows, axis=-1)
 
 
