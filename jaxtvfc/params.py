@@ -28,6 +28,7 @@ the errors and type aliases (a Config is only read for its sizes).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import typing
 from typing import Annotated, Any, NamedTuple, Optional, Union
@@ -393,11 +394,17 @@ def _derived_defaults(cfg, base: dict) -> dict:
     return out
 
 
-def _initial_state(cfg, params: Params, given: dict) -> Params:
-    """Assumption 5: start on the desired motion, x0 = h(0), v0 = ḣ(0), x̂0 = x0, unless given."""
+@functools.lru_cache(maxsize=64)
+def _desired_at_zero(cfg):
+    """``trajectories.desired(cfg, params, 0)`` compiled once per Config (eager: ~45 ms a call)."""
     from jaxtvfc import trajectories  # above this module in the import graph; needed only here
 
-    h0, hd0, _ = trajectories.desired(cfg, params, jnp.zeros((), params.x0.dtype))
+    return jax.jit(lambda p: trajectories.desired(cfg, p, jnp.zeros((), p.x0.dtype))[:2])
+
+
+def _initial_state(cfg, params: Params, given: dict) -> Params:
+    """Assumption 5: start on the desired motion, x0 = h(0), v0 = ḣ(0), x̂0 = x0, unless given."""
+    h0, hd0 = _desired_at_zero(cfg)(params)
     x0 = params.x0 if given["x0"] else h0
     v0 = params.v0 if given["v0"] else hd0
     xhat0 = params.xhat0 if given["xhat0"] else x0
