@@ -6,6 +6,8 @@ user never sees a traceback from deep inside JAX for a malformed scenario.
 
 from __future__ import annotations
 
+__all__ = ["GraphError", "JaxtvfcError", "ScenarioError", "SweepError"]
+
 
 class JaxtvfcError(Exception):
     """Base class of every error jaxtvfc raises on purpose (the CLI maps it to exit code 2)."""
@@ -27,3 +29,8 @@ class ScenarioError(JaxtvfcError, ValueError):
 
 class GraphError(ScenarioError):
     """The sensing graph is malformed or disconnected."""
+
+
+class SweepError(ScenarioError):
+    """A sweep spec (or a command-line override) is malformed: ``field`` is its place in the spec
+    (``sweep.grid[1].values[3]``) or the override's key."""

@@ -1,0 +1,849 @@
+r"""Sweep specs: a TOML file describing a family of variants of one scenario.
+
+A spec names a base scenario, fixed overrides (``[sweep.set]``) and axes: ``[[sweep.grid]]``
+(Cartesian product), ``[[sweep.zip]]`` (keys varied together, crossed with the grid) and
+``[sweep.random]`` (n random variants, crossed with the grid). Every key is a scenario key
+exactly as written in a scenario file (``gains.kappa_g``, ``attack[0].bias``,
+``scenario.mode``), so it is checked by the scenario declarations (:mod:`jaxtvfc.params`,
+:class:`~jaxtvfc.config.Config`), never by a second table. See ``docs/sweep.md``.
+
+:func:`load_spec` parses and checks the file (unknown keys, empty axes, unequal zip lengths,
+wrong shapes or types, non-finite numbers, values that fail the scenario's validation: each
+refused naming the key, ``sweep.grid[1].values[3]``). :func:`plan` turns a spec into
+:class:`Group`\ s: one per distinct static structure (Config), each with the batched Params of
+its variants (only the leaves that vary carry a batch axis), ready for one compiled kernel.
+
+Building a variant is *defined* as loading the base scenario document with the variant's keys
+set (:func:`variant_document` + :func:`jaxtvfc.scenario.build_scenario`); :func:`plan` gets the
+same numbers without building every variant, by building each axis point once and combining the
+Params leaves each point changes (derived defaults included, e.g. ``tuning.kappa_g_max`` follows
+``gains.kappa_g``). Where two axes touch the same leaf it falls back to building every variant of
+the group, and it spot-checks assembled variants against full builds.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import itertools
+import json
+import math
+import re
+import tomllib
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+
+from jaxtvfc.config import Config
+from jaxtvfc.errors import ScenarioError, SweepError
+from jaxtvfc.params import Params
+from jaxtvfc.scenario import KEYFRAME_KEYS, SCHEMA, Scenario, build_scenario
+
+__all__ = [
+    "Axis",
+    "RandomAxis",
+    "SweepSpec",
+    "Group",
+    "Plan",
+    "METRICS",
+    "NOISE_MODES",
+    "load_spec",
+    "parse_spec",
+    "parse_key",
+    "set_key",
+    "variant_document",
+    "plan",
+    "parse_override",
+]
+
+NOISE_MODES = ("common", "independent")
+"""``common``: draw d of every variant sees the same noise; ``independent``: every (variant, draw)
+its own stream."""
+
+METRICS = (
+    "restoration",
+    "restoration_window",
+    "modified_restoration",
+    "time_to_recover",
+    "min_index",
+    "recovered",
+    "diverged",
+    "detection_delay",
+    "detected",
+    "false_alarm_rate",
+)
+"""Metric names a spec may ask for (``metrics = [...]``; default: all)."""
+
+_SWEEP_KEYS = ("name", "description", "base", "seeds", "seed", "noise", "metrics", "set", "grid", "zip", "random")
+_DISTS = {"uniform": 2, "loguniform": 2, "normal": 2, "choice": None}
+_SEGMENT = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)(?:\[(\d+)\])?$")
+
+
+# --- dotted keys ---------------------------------------------------------------------------------
+
+
+def parse_key(key: str, field: str) -> list[tuple[str, Optional[int]]]:
+    """Split a scenario key (``attack[0].bias``, ``formation.keyframes[1].shape``) into segments.
+
+    Raises:
+        SweepError: on ``field`` if the key is malformed or names no scenario key.
+    """
+    if not isinstance(key, str) or not key:
+        raise SweepError(field, f"must be a scenario key such as 'gains.kappa_g', got {key!r}")
+    segs = []
+    for part in key.split("."):
+        m = _SEGMENT.match(part)
+        if not m:
+            raise SweepError(field, f"malformed key {key!r} (segments look like name or name[index])")
+        segs.append((m.group(1), None if m.group(2) is None else int(m.group(2))))
+    section, idx = segs[0]
+    if section not in SCHEMA:
+        raise SweepError(field, f"unknown section {section!r} in {key!r}; allowed: {', '.join(SCHEMA)}")
+    if section == "attack":
+        if idx is None:
+            raise SweepError(field, f"attack keys name their table: 'attack[0].{segs[1][0] if len(segs) > 1 else 'delta'}'")
+    elif idx is not None:
+        raise SweepError(field, f"section {section!r} is not a list: drop the [{idx}]")
+    if len(segs) < 2:
+        raise SweepError(field, f"{key!r} names a section, not a key")
+    name, sub = segs[1]
+    if name not in SCHEMA[section]:
+        raise SweepError(field, f"unknown key {key!r}; allowed in [{section}]: {', '.join(SCHEMA[section])}")
+    if section == "formation" and name == "keyframes" and sub is not None and len(segs) == 3:
+        if segs[2][0] not in KEYFRAME_KEYS or segs[2][1] is not None:
+            raise SweepError(field, f"unknown keyframe key in {key!r}; allowed: {', '.join(KEYFRAME_KEYS)}")
+    elif sub is not None or len(segs) > 2:
+        raise SweepError(field, f"malformed key {key!r}")
+    return segs
+
+
+def set_key(doc: dict, key: str, value: Any, field: str = "key") -> None:
+    """Set a scenario key in a parsed scenario document (in place).
+
+    ``attack[q]`` must name an existing ``[[attack]]`` table of the base scenario; other sections
+    are created as needed.
+    """
+    segs = parse_key(key, field)
+    (section, idx), (name, sub) = segs[0], segs[1]
+    if section == "attack":
+        tables = doc.get("attack", [])
+        if isinstance(tables, dict):
+            tables = doc["attack"] = [tables]
+        assert idx is not None
+        if idx >= len(tables):
+            raise SweepError(field, f"{key!r}: the base scenario has {len(tables)} [[attack]] table(s) (attack[0]..)")
+        tables[idx][name] = value
+        return
+    table = doc.setdefault(section, {})
+    if not isinstance(table, dict):
+        raise SweepError(field, f"[{section}] of the base scenario is not a table")
+    if sub is None:
+        table[name] = value
+        return
+    kfs = table.get("keyframes", [{"shape": "hexagon", "reach": 0.0}])
+    if sub >= len(kfs):
+        raise SweepError(field, f"{key!r}: the base scenario has {len(kfs)} formation keyframe(s)")
+    table["keyframes"] = kfs
+    kfs[sub][segs[2][0]] = value
+
+
+def parse_override(text: str, field: str = "override") -> tuple[str, Any]:
+    """``"gains.kappa_g=0.5"`` -> ``("gains.kappa_g", 0.5)`` (the value is parsed as TOML).
+
+    Hydra-style dotted overrides for the command line; strings may be written bare
+    (``scenario.mode=cl``). The key is checked like a spec key; the value is checked when the
+    scenario is built.
+    """
+    if "=" not in text:
+        raise SweepError(field, f"{text!r} is not KEY=VALUE (e.g. gains.kappa_g=0.5)")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    parse_key(key, field)
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()  # bare string (scenario.mode=cl)
+    return key, value
+
+
+# --- the spec ------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Axis:
+    """One axis of the variant product.
+
+    Attributes:
+        kind: ``"grid"`` or ``"zip"`` (or ``"random"``, see :class:`RandomAxis`).
+        keys: the scenario keys it sets.
+        points: one tuple of values (one per key) per point.
+        field: its place in the spec (``sweep.grid[0]``), for messages.
+        scale: ``"linear"``, ``"log"`` (a ``logspace`` axis) or ``"category"``.
+    """
+
+    kind: str
+    keys: tuple[str, ...]
+    points: tuple[tuple[Any, ...], ...]
+    field: str
+    scale: str = "linear"
+
+
+@dataclasses.dataclass(frozen=True)
+class RandomAxis(Axis):
+    """``[sweep.random]``: n points drawn from per-key distributions (seeded by the spec's seed)."""
+
+    dists: tuple[tuple[str, str, tuple], ...] = ()
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepSpec:
+    """A parsed, checked sweep spec.
+
+    Attributes:
+        name: the sweep's name (default: the file's stem).
+        description: free text.
+        base: the base scenario document (parsed TOML), before ``set``.
+        base_path: where it came from (``None`` for an inline ``[base]``).
+        seeds: Monte Carlo noise draws per variant.
+        seed: master seed.
+        noise: ``"common"`` or ``"independent"``.
+        metrics: metric names to keep.
+        set: fixed overrides ``key -> value``.
+        axes: grid axes, then zip axes, then the random axis (row-major variant order).
+        text: the spec file's text as given (hashed for resume).
+    """
+
+    name: str
+    description: str
+    base: dict
+    base_path: Optional[Path]
+    seeds: int
+    seed: int
+    noise: str
+    metrics: tuple[str, ...]
+    set: dict
+    axes: tuple[Axis, ...]
+    text: str = ""
+
+    @property
+    def keys(self) -> tuple[str, ...]:
+        """Every swept key, in axis order."""
+        return tuple(k for a in self.axes for k in a.keys)
+
+    @property
+    def n_variants(self) -> int:
+        """Number of variants (product of the axis lengths)."""
+        return math.prod(len(a.points) for a in self.axes) if self.axes else 1
+
+    def resolved(self) -> dict:
+        """The spec with every default filled in (``resolved.toml``), JSON/TOML-ready."""
+        out: dict[str, Any] = dict(
+            name=self.name, description=self.description, seeds=self.seeds, seed=self.seed,
+            noise=self.noise, metrics=list(self.metrics), set=dict(self.set),
+            grid=[], zip=[],
+        )
+        if self.base_path is not None:
+            out["base"] = str(self.base_path)
+        for a in self.axes:
+            if isinstance(a, RandomAxis):
+                out["random"] = {"n": len(a.points), **{k: {d: list(args)} for k, d, args in a.dists}}
+            elif a.kind == "grid":
+                out["grid"].append({"key": a.keys[0], "values": [p[0] for p in a.points]})
+            else:
+                out["zip"].append({"keys": list(a.keys), "values": [list(p) for p in a.points]})
+        return {"sweep": out, "base": self.base}
+
+    def digest(self) -> str:
+        """A hash of what determines the results (the resolved spec and the base scenario)."""
+        blob = json.dumps(_jsonable(self.resolved()), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return repr(x)
+    if hasattr(x, "isoformat"):
+        return x.isoformat()
+    return x
+
+
+def _check_finite(field: str, value) -> None:
+    """Refuse NaN/inf anywhere inside a value (inf only where a scenario key allows it is
+    accepted later by the scenario loader: here only NaN)."""
+    if isinstance(value, float) and math.isnan(value):
+        raise SweepError(field, "must be finite (no NaN)")
+    if isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            _check_finite(f"{field}[{i}]", v)
+
+
+def _int(field: str, value, lo: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < lo:
+        raise SweepError(field, f"must be an integer >= {lo}, got {value!r}")
+    return value
+
+
+def _number(field: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(float(value)):
+        raise SweepError(field, f"must be a finite number, got {value!r}")
+    return float(value)
+
+
+def _space(field: str, entry: dict) -> tuple[list, str]:
+    """The values of one grid axis: ``values``, ``linspace`` or ``logspace``."""
+    given = [k for k in ("values", "linspace", "logspace") if k in entry]
+    if len(given) != 1:
+        raise SweepError(field, f"give exactly one of values, linspace, logspace (got {given or 'none'})")
+    how = given[0]
+    if how == "values":
+        values = entry["values"]
+        if not isinstance(values, list) or not values:
+            raise SweepError(f"{field}.values", "must be a non-empty list")
+        for i, v in enumerate(values):
+            _check_finite(f"{field}.values[{i}]", v)
+        return values, "category" if any(isinstance(v, (str, list, bool)) for v in values) else "linear"
+    spec = entry[how]
+    if not isinstance(spec, list) or len(spec) != 3:
+        raise SweepError(f"{field}.{how}", f"must be [lo, hi, n], got {spec!r}")
+    lo, hi = _number(f"{field}.{how}[0]", spec[0]), _number(f"{field}.{how}[1]", spec[1])
+    n = _int(f"{field}.{how}[2]", spec[2], 1)
+    if how == "linspace":
+        return [float(v) for v in np.linspace(lo, hi, n)], "linear"
+    if lo <= 0 or hi <= 0:
+        raise SweepError(f"{field}.logspace", f"bounds are values (not exponents) and must be > 0, got {spec!r}")
+    return [float(v) for v in np.geomspace(lo, hi, n)], "log"
+
+
+def _random_axis(table: dict, seed: int, field: str) -> RandomAxis:
+    if not isinstance(table, dict):
+        raise SweepError(field, "must be a table: n = ..., then key = { uniform = [lo, hi] }")
+    if "n" not in table:
+        raise SweepError(f"{field}.n", "required (the number of random variants)")
+    n = _int(f"{field}.n", table["n"], 1)
+    dists = []
+    for key, d in table.items():
+        if key == "n":
+            continue
+        kf = f'{field}."{key}"'
+        parse_key(key, kf)
+        if not isinstance(d, dict) or len(d) != 1:
+            raise SweepError(kf, f"must be one distribution {{ {' | '.join(_DISTS)} = [...] }}, got {d!r}")
+        (kind, args), = d.items()
+        if kind not in _DISTS:
+            raise SweepError(f"{kf}.{kind}", f"unknown distribution; allowed: {', '.join(_DISTS)}")
+        if not isinstance(args, list) or not args or (_DISTS[kind] and len(args) != _DISTS[kind]):
+            raise SweepError(f"{kf}.{kind}", f"needs {'a non-empty list' if kind == 'choice' else '[a, b]'}, got {args!r}")
+        if kind != "choice":
+            a, b = (_number(f"{kf}.{kind}[{i}]", v) for i, v in enumerate(args))
+            if kind in ("uniform", "loguniform") and not a < b:
+                raise SweepError(f"{kf}.{kind}", f"needs lo < hi, got {args!r}")
+            if kind == "loguniform" and a <= 0:
+                raise SweepError(f"{kf}.{kind}", f"needs lo > 0, got {args!r}")
+            if kind == "normal" and b <= 0:
+                raise SweepError(f"{kf}.{kind}", f"needs a standard deviation > 0, got {args!r}")
+        else:
+            for i, v in enumerate(args):
+                _check_finite(f"{kf}.choice[{i}]", v)
+        dists.append((key, kind, tuple(args)))
+    if not dists:
+        raise SweepError(field, "names no key to draw")
+    rng = np.random.default_rng([seed, 0x5EED])  # independent of the noise streams
+    cols = []
+    for _key, kind, args in dists:
+        if kind == "uniform":
+            cols.append([float(v) for v in rng.uniform(args[0], args[1], n)])
+        elif kind == "loguniform":
+            cols.append([float(v) for v in np.exp(rng.uniform(math.log(args[0]), math.log(args[1]), n))])
+        elif kind == "normal":
+            cols.append([float(v) for v in rng.normal(args[0], args[1], n)])
+        else:
+            cols.append([args[i] for i in rng.integers(0, len(args), n)])
+    points = tuple(zip(*cols))
+    return RandomAxis("random", tuple(k for k, _, _ in dists), points, field, "linear", tuple(dists))
+
+
+def parse_spec(doc: dict, root: Optional[Path] = None, name: str = "sweep", text: str = "") -> SweepSpec:
+    """Check a parsed spec document and return a :class:`SweepSpec` (see the module docstring).
+
+    Args:
+        doc: the parsed TOML (``{"sweep": {...}}``, optionally ``{"base": {...}}`` inline).
+        root: directory that a relative ``sweep.base`` path is resolved against.
+        name: default name (the file's stem).
+        text: the file's text (kept for ``spec.toml`` and the hash).
+
+    Raises:
+        SweepError: naming the first offending key.
+    """
+    if not isinstance(doc, dict):
+        raise SweepError("<root>", "a sweep spec must be a table")
+    for key in doc:
+        if key not in ("sweep", "base"):
+            raise SweepError(key, "unknown section; allowed: sweep, base")
+    sw = doc.get("sweep")
+    if not isinstance(sw, dict):
+        raise SweepError("sweep", "required: a [sweep] table")
+    for key in sw:
+        if key not in _SWEEP_KEYS:
+            raise SweepError(f"sweep.{key}", f"unknown key; allowed: {', '.join(_SWEEP_KEYS)}")
+    # The base scenario: a file (relative to the spec) or an inline [base] table, not both.
+    base_path = None
+    if "base" in sw and "base" in doc:
+        raise SweepError("sweep.base", "give the base scenario either as a file (sweep.base) or inline ([base]), not both")
+    if "base" in sw:
+        if not isinstance(sw["base"], str):
+            raise SweepError("sweep.base", f"must be a path to a scenario file, got {sw['base']!r}")
+        base_path = Path(sw["base"])
+        if not base_path.is_absolute():
+            base_path = (root or Path.cwd()) / base_path
+        try:
+            base = tomllib.loads(base_path.read_text())
+        except OSError as err:
+            raise SweepError("sweep.base", f"cannot read {base_path} ({err.strerror})") from None
+        except tomllib.TOMLDecodeError as err:
+            raise SweepError("sweep.base", f"{base_path}: TOML syntax error: {err}") from None
+    else:
+        base = doc.get("base", {})
+        if not isinstance(base, dict):
+            raise SweepError("base", "must be a table (an inline scenario)")
+    base = copy.deepcopy(base)
+    try:
+        build_scenario(copy.deepcopy(base))
+    except ScenarioError as err:
+        raise SweepError(f"base.{err.field}" if base_path is None else "sweep.base",
+                         f"{err.field}: {err.message}" if base_path is not None else err.message) from None
+
+    name = sw.get("name", name)
+    if not isinstance(name, str) or not re.match(r"^[A-Za-z0-9_.\-]+$", name):
+        raise SweepError("sweep.name", f"must be a plain name (letters, digits, _ . -), got {name!r}")
+    description = sw.get("description", "")
+    if not isinstance(description, str):
+        raise SweepError("sweep.description", "must be a string")
+    seeds = _int("sweep.seeds", sw.get("seeds", 1), 1)
+    seed = _int("sweep.seed", sw.get("seed", 0), 0)
+    noise = sw.get("noise", "common")
+    if noise not in NOISE_MODES:
+        raise SweepError("sweep.noise", f"unknown mode {noise!r}; allowed: {', '.join(NOISE_MODES)}")
+    metrics = sw.get("metrics", list(METRICS))
+    if not isinstance(metrics, list) or not metrics:
+        raise SweepError("sweep.metrics", f"must be a non-empty list of metric names: {', '.join(METRICS)}")
+    for i, m in enumerate(metrics):
+        if m not in METRICS:
+            raise SweepError(f"sweep.metrics[{i}]", f"unknown metric {m!r}; allowed: {', '.join(METRICS)}")
+
+    fixed = sw.get("set", {})
+    if not isinstance(fixed, dict):
+        raise SweepError("sweep.set", 'must be a table of "key" = value')
+    for key, value in fixed.items():
+        parse_key(key, f'sweep.set."{key}"')
+        _check_finite(f'sweep.set."{key}"', value)
+
+    axes: list[Axis] = []
+    seen: dict[str, str] = {}
+
+    def claim(key: str, field: str) -> None:
+        if key in seen:
+            raise SweepError(field, f"{key!r} is already swept by {seen[key]}")
+        if key in fixed:
+            raise SweepError(field, f"{key!r} is also fixed in sweep.set")
+        seen[key] = field
+
+    grid = sw.get("grid", [])
+    if not isinstance(grid, list):
+        raise SweepError("sweep.grid", "must be a list of [[sweep.grid]] tables")
+    for i, entry in enumerate(grid):
+        f = f"sweep.grid[{i}]"
+        if not isinstance(entry, dict):
+            raise SweepError(f, "must be a table {key, values | linspace | logspace}")
+        for k in entry:
+            if k not in ("key", "values", "linspace", "logspace"):
+                raise SweepError(f"{f}.{k}", "unknown key; allowed: key, values, linspace, logspace")
+        if "key" not in entry:
+            raise SweepError(f"{f}.key", "required")
+        parse_key(entry["key"], f"{f}.key")
+        claim(entry["key"], f)
+        values, scale = _space(f, entry)
+        axes.append(Axis("grid", (entry["key"],), tuple((v,) for v in values), f, scale))
+
+    zips = sw.get("zip", [])
+    if not isinstance(zips, list):
+        raise SweepError("sweep.zip", "must be a list of [[sweep.zip]] tables")
+    for i, entry in enumerate(zips):
+        f = f"sweep.zip[{i}]"
+        if not isinstance(entry, dict):
+            raise SweepError(f, "must be a table {keys, values}")
+        for k in entry:
+            if k not in ("keys", "values"):
+                raise SweepError(f"{f}.{k}", "unknown key; allowed: keys, values")
+        keys = entry.get("keys")
+        if not isinstance(keys, list) or not keys:
+            raise SweepError(f"{f}.keys", "must be a non-empty list of scenario keys")
+        for j, key in enumerate(keys):
+            parse_key(key, f"{f}.keys[{j}]")
+            claim(key, f)
+        values = entry.get("values")
+        if not isinstance(values, list) or not values:
+            raise SweepError(f"{f}.values", "must be a non-empty list (one row of values per point)")
+        for j, row in enumerate(values):
+            if not isinstance(row, list) or len(row) != len(keys):
+                raise SweepError(f"{f}.values[{j}]", f"must list one value per key ({len(keys)}), got {row!r}")
+            _check_finite(f"{f}.values[{j}]", row)
+        axes.append(Axis("zip", tuple(keys), tuple(tuple(r) for r in values), f, "category"))
+
+    if "random" in sw:
+        ra = _random_axis(sw["random"], seed, "sweep.random")
+        for key in ra.keys:
+            claim(key, "sweep.random")
+        axes.append(ra)
+
+    spec = SweepSpec(name, description, base, base_path, seeds, seed, noise, tuple(metrics), dict(fixed),
+                     tuple(axes), text)
+    _check_points(spec)
+    return spec
+
+
+def load_spec(path) -> SweepSpec:
+    """Read and check a sweep spec file.
+
+    Raises:
+        SweepError: unreadable file, TOML syntax error, or any invalid key or value.
+    """
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as err:
+        raise SweepError(str(p), f"cannot read sweep spec ({err.strerror})") from None
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise SweepError(str(p), f"TOML syntax error: {err}") from None
+    return parse_spec(doc, p.parent, p.stem, text)
+
+
+# --- variants ------------------------------------------------------------------------------------
+
+
+def _base_document(spec: SweepSpec) -> dict:
+    doc = copy.deepcopy(spec.base)
+    for key, value in spec.set.items():
+        set_key(doc, key, copy.deepcopy(value), f'sweep.set."{key}"')
+    return doc
+
+
+def variant_document(spec: SweepSpec, point_index: tuple[int, ...]) -> dict:
+    """The scenario document of one variant (base, ``set``, then one point of every axis)."""
+    doc = _base_document(spec)
+    for axis, p in zip(spec.axes, point_index):
+        for key, value in zip(axis.keys, axis.points[p]):
+            set_key(doc, key, copy.deepcopy(value), axis.field)
+    return doc
+
+
+def _build(doc: dict, field: str) -> Scenario:
+    try:
+        return build_scenario(doc)
+    except ScenarioError as err:
+        raise SweepError(field, f"{err.field}: {err.message}") from None
+
+
+def _point_field(axis: Axis, p: int) -> str:
+    if isinstance(axis, RandomAxis):
+        return f"{axis.field}[{p}]"
+    return f"{axis.field}.values[{p}]"
+
+
+def _check_points(spec: SweepSpec) -> None:
+    """Every axis point, on the base with ``set``, must build (errors name the point)."""
+    base = _base_document(spec)
+    try:
+        build_scenario(copy.deepcopy(base))
+    except ScenarioError as err:
+        key = next((k for k in spec.set if k.split("[")[0].split(".")[0] == err.field.split("[")[0].split(".")[0]), None)
+        raise SweepError(f'sweep.set."{key}"' if key else "sweep.set", f"{err.field}: {err.message}") from None
+    for axis in spec.axes:
+        if isinstance(axis, RandomAxis):
+            continue  # drawn values: checked when the plan is built (vectorized bounds)
+        for p, values in enumerate(axis.points):
+            doc = copy.deepcopy(base)
+            for key, value in zip(axis.keys, values):
+                set_key(doc, key, copy.deepcopy(value), axis.field)
+            _build(doc, _point_field(axis, p))
+
+
+# --- the plan: groups of one Config ----------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Group:
+    """Variants sharing one static structure: one compiled kernel.
+
+    Attributes:
+        index: group number (order of first appearance).
+        config: the shared :class:`~jaxtvfc.config.Config`.
+        variants: global variant indices, ``(B,)``.
+        params: Params whose varying leaves carry a leading batch axis ``B`` (in ``varying``);
+            the other leaves are the group's shared values.
+        varying: names of the batched leaves.
+        attack_leaves_only: whether only attack leaves vary (the attack-free twin is shared).
+    """
+
+    index: int
+    config: Config
+    variants: np.ndarray
+    params: Params
+    varying: tuple[str, ...]
+
+    @property
+    def size(self) -> int:
+        """Number of variants in the group."""
+        return int(self.variants.shape[0])
+
+
+@dataclasses.dataclass
+class Plan:
+    """What a sweep runs: the groups and the variant table (one row per variant)."""
+
+    spec: SweepSpec
+    groups: list[Group]
+    variants: Any  # pandas.DataFrame: variant, group, one column per swept key
+
+    @property
+    def n_variants(self) -> int:
+        """Number of variants."""
+        return self.spec.n_variants
+
+
+def _leaf_diff(a: Params, b: Params) -> dict:
+    """Leaves of ``b`` that differ from ``a`` (as NumPy arrays)."""
+    out = {}
+    for name in Params._fields:
+        x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
+        if x.shape != y.shape or not np.array_equal(x, y):
+            out[name] = y
+    return out
+
+
+def _point_indices(spec: SweepSpec) -> np.ndarray:
+    """(V, n_axes) point index of every variant, row-major over the axes."""
+    lens = [len(a.points) for a in spec.axes]
+    if not lens:
+        return np.zeros((1, 0), dtype=np.int64)
+    grids = np.meshgrid(*[np.arange(n) for n in lens], indexing="ij")
+    return np.stack([g.reshape(-1) for g in grids], axis=1)
+
+
+def _column(values: list) -> list:
+    return [tuple(v) if isinstance(v, list) else v for v in values]
+
+
+def plan(spec: SweepSpec, *, spot_checks: int = 3, max_builds: int = 20000) -> Plan:
+    """Group the variants by static structure and assemble each group's batched Params.
+
+    Args:
+        spec: a checked spec.
+        spot_checks: per group, this many variants (first, last, and random ones) are also built
+            in full and compared with the assembled Params (a mismatch switches the group to full
+            builds).
+        max_builds: refuse a plan that would need more full scenario builds than this (each is
+            ~10 ms), naming the axes that force them.
+
+    Returns:
+        :class:`Plan`.
+
+    Raises:
+        SweepError: a variant fails validation (naming its axis point), or the plan is too large.
+    """
+    import pandas as pd
+
+    base_doc = _base_document(spec)
+    base = build_scenario(copy.deepcopy(base_doc))
+    idx = _point_indices(spec)
+    V = idx.shape[0]
+
+    # Which axes change the structure? (Config differs for some point.)
+    point_sc: dict[tuple[int, int], Scenario] = {}
+
+    def point_scenario(a: int, p: int, on: dict) -> Scenario:
+        doc = copy.deepcopy(on)
+        axis = spec.axes[a]
+        for key, value in zip(axis.keys, axis.points[p]):
+            set_key(doc, key, copy.deepcopy(value), axis.field)
+        return _build(doc, _point_field(axis, p))
+
+    structural = []
+    for a, axis in enumerate(spec.axes):
+        if isinstance(axis, RandomAxis):
+            probe = point_scenario(a, 0, base_doc)
+            if probe.config != base.config:
+                structural.append(a)
+            continue
+        for p in range(len(axis.points)):
+            sc = point_scenario(a, p, base_doc)
+            point_sc[(a, p)] = sc
+            if sc.config != base.config:
+                structural.append(a)
+                break
+    numeric = [a for a in range(len(spec.axes)) if a not in structural]
+    n_struct_builds = math.prod(len(spec.axes[a].points) for a in structural) if structural else 1
+    if any(isinstance(spec.axes[a], RandomAxis) for a in structural) and n_struct_builds > max_builds:
+        raise SweepError("sweep.random", f"the random keys change the static structure: {n_struct_builds} "
+                         f"compiled groups is more than {max_builds}")
+
+    # One group per combination of structural points (merged when two give the same Config).
+    groups: list[Group] = []
+    by_config: dict[Config, int] = {}
+    group_of = np.zeros(V, dtype=np.int64)
+    struct_keys = idx[:, structural] if structural else np.zeros((V, 0), dtype=np.int64)
+    combos = {tuple(r) for r in struct_keys.tolist()}
+    members: dict[Config, list[np.ndarray]] = {}
+    combo_doc: dict[Config, dict] = {}
+    combo_base: dict[Config, Scenario] = {}
+    for combo in sorted(combos):
+        doc = copy.deepcopy(base_doc)
+        for a, p in zip(structural, combo):
+            axis = spec.axes[a]
+            for key, value in zip(axis.keys, axis.points[p]):
+                set_key(doc, key, copy.deepcopy(value), axis.field)
+        field = ", ".join(_point_field(spec.axes[a], p) for a, p in zip(structural, combo)) or "sweep"
+        sc = _build(doc, field)
+        rows = np.nonzero((struct_keys == np.asarray(combo)).all(axis=1))[0] if structural else np.arange(V)
+        members.setdefault(sc.config, []).append(rows)
+        combo_doc.setdefault(sc.config, doc)
+        combo_base.setdefault(sc.config, sc)
+
+    builds = 0
+    rng = np.random.default_rng(spec.seed)
+    for cfg, row_lists in members.items():
+        rows = np.sort(np.concatenate(row_lists))
+        g_index = len(groups)
+        by_config[cfg] = g_index
+        group_of[rows] = g_index
+        # Assemble from per-point leaf differences relative to the group's base.
+        g_doc = combo_doc[cfg]
+        g_base = combo_base[cfg]
+        diffs: dict[int, list[dict]] = {}
+        touched: dict[int, set] = {}
+        full = len(row_lists) > 1  # merged structural combos: build each variant
+        for a in numeric:
+            axis = spec.axes[a]
+            lst = []
+            for p in range(len(axis.points)):
+                if not structural and (a, p) in point_sc:
+                    sc = point_sc[(a, p)]
+                else:
+                    sc = point_scenario(a, p, g_doc)
+                    builds += 1
+                if sc.config != cfg:
+                    full = True
+                lst.append(_leaf_diff(g_base.params, sc.params))
+            diffs[a] = lst
+            touched[a] = set().union(*[set(d) for d in lst])
+        for a, b in itertools.combinations(numeric, 2):
+            if touched[a] & touched[b]:
+                full = True
+        leaves = {name: np.asarray(getattr(g_base.params, name)) for name in Params._fields}
+        varying = sorted(set().union(*touched.values())) if touched else []
+        B = rows.shape[0]
+        if full:
+            if B > max_builds:
+                raise SweepError(
+                    "sweep", f"group {g_index} needs {B} full scenario builds (axes touching the same numbers: "
+                    f"{', '.join(spec.axes[a].field for a in numeric)}); more than {max_builds}")
+            batched = _build_each(spec, idx[rows], g_base.params)
+            builds += B
+        else:
+            batched = {}
+            for name in varying:
+                arr = np.broadcast_to(leaves[name], (B,) + leaves[name].shape).copy()
+                for a in numeric:
+                    if name in touched[a]:
+                        pts = idx[rows, a]
+                        for p in np.unique(pts):
+                            if name in diffs[a][p]:
+                                arr[pts == p] = diffs[a][p][name]
+                batched[name] = arr
+            # Insurance: a few variants built in full must equal the assembled ones.
+            checks = sorted({0, B - 1} | set(rng.integers(0, B, max(0, spot_checks - 2)).tolist()))
+            for r in checks[:spot_checks]:
+                sc = build_scenario(variant_document(spec, tuple(int(i) for i in idx[rows[r]])))
+                builds += 1
+                got = {n: (batched[n][r] if n in batched else leaves[n]) for n in Params._fields}
+                if sc.config != cfg or any(not np.array_equal(np.asarray(getattr(sc.params, n)), got[n])
+                                           for n in Params._fields):
+                    batched = _build_each(spec, idx[rows], g_base.params)
+                    builds += B
+                    break
+        varying = tuple(sorted(batched))
+        import jax.numpy as jnp
+
+        dtype = g_base.params.x0.dtype
+        params = Params(**{n: jnp.asarray(batched[n] if n in batched else leaves[n], dtype) for n in Params._fields})
+        _validate_batch(cfg, params, varying, rows, spec, idx)
+        groups.append(Group(g_index, cfg, rows, params, varying))
+
+    table = {"variant": np.arange(V), "group": group_of}
+    for a, axis in enumerate(spec.axes):
+        for j, key in enumerate(axis.keys):
+            table[key] = _column([axis.points[p][j] for p in idx[:, a]])
+    return Plan(spec, groups, pd.DataFrame(table))
+
+
+def _build_each(spec: SweepSpec, point_rows: np.ndarray, like: Params) -> dict:
+    """Build every variant in full; return the leaves that vary, batched."""
+    ps = [build_scenario(variant_document(spec, tuple(int(i) for i in r))).params for r in point_rows]
+    out = {}
+    for name in Params._fields:
+        arrs = [np.asarray(getattr(p, name)) for p in ps]
+        if any(a.shape != arrs[0].shape or not np.array_equal(a, arrs[0]) for a in arrs[1:]) or not np.array_equal(
+            arrs[0], np.asarray(getattr(like, name))
+        ):
+            out[name] = np.stack(arrs)
+    return out
+
+
+def _validate_batch(cfg: Config, params: Params, varying: tuple, rows, spec: SweepSpec, idx) -> None:
+    """The declared bounds and cross-field rules on every assembled variant (vectorized).
+
+    Axis points were each built (so validated) on their own; this catches what only a
+    combination breaks (a drawn value out of bounds, t_start from one axis after t_end from
+    another).
+    """
+    from jaxtvfc.params import DECLS, validate
+
+    if not varying:
+        return
+    bad = np.zeros(len(rows), dtype=bool)
+    for name in varying:
+        d = DECLS[name]
+        arr = np.asarray(getattr(params, name), dtype=float).reshape(len(rows), -1)
+        ok = ~np.isnan(arr) & (np.isfinite(arr) | d.allow_inf)
+        if d.form not in ("matrix", "agent_matrix"):
+            if d.lo is not None:
+                ok &= (arr > d.lo) if d.lo_open else (arr >= d.lo)
+            if d.hi is not None:
+                ok &= (arr < d.hi) if d.hi_open else (arr <= d.hi)
+            if d.allowed is not None:
+                ok &= np.isin(arr, d.allowed)
+        bad |= ~ok.all(axis=1)
+    on = np.asarray(params.attack_on) > 0
+    t0, t1 = np.asarray(params.attack_t_start), np.asarray(params.attack_t_end)
+    bad |= np.broadcast_to((on & (t1 <= t0)).any(axis=-1), bad.shape)
+    w = np.asarray(params.window).reshape(-1, 2)
+    bad |= np.broadcast_to(w[:, 1] <= w[:, 0], bad.shape)
+    if bad.any():
+        r = int(np.nonzero(bad)[0][0])
+        one = Params(*[np.asarray(x)[r] if n in varying else np.asarray(x) for n, x in zip(Params._fields, params)])
+        where = ", ".join(
+            f"{a.field}" + (f"[{idx[rows[r], k]}]" if isinstance(a, RandomAxis) else f".values[{idx[rows[r], k]}]")
+            for k, a in enumerate(spec.axes)
+        )
+        try:
+            validate(cfg, one)
+        except ScenarioError as err:
+            raise SweepError(where or "sweep", f"variant {int(rows[r])}: {err.field}: {err.message}") from None
+        raise SweepError(where or "sweep", f"variant {int(rows[r])} breaks a declared bound")

@@ -1,0 +1,204 @@
+"""Sweep specs (``jaxtvfc.sweep.spec``): parsing, the bad-spec table, and the plan.
+
+* a table of malformed specs, each refused with :class:`jaxtvfc.errors.SweepError` naming the key
+  as written in the spec (``sweep.grid[1].values[3]``), before anything runs;
+* the plan's assembled Params equal building every variant's scenario document in full (derived
+  defaults included: ``tuning.kappa_g_max`` follows a swept ``gains.kappa_g``), structural keys
+  group variants by Config, and two axes touching one leaf fall back to full builds;
+* the variant order is row-major over the axes; random axes are reproducible from the seed;
+* dotted command-line overrides parse as TOML values and are checked like spec keys.
+"""
+
+from __future__ import annotations
+
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jaxtvfc.errors import SweepError
+from jaxtvfc.params import Params
+from jaxtvfc.scenario import build_scenario
+from jaxtvfc.sweep.spec import load_spec, parse_override, plan, variant_document
+
+BASE = """
+[scenario]
+duration = 2.0
+mode = "none"
+[[attack]]
+agent = 1
+kind = "additive"
+t_start = 0.5
+t_end = 1.5
+bias = [1.0, 1.0]
+"""
+
+
+def _spec(tmp_path: Path, body: str, base: str = BASE) -> Path:
+    (tmp_path / "base.toml").write_text(textwrap.dedent(base))
+    path = tmp_path / "spec.toml"
+    path.write_text(textwrap.dedent(body))
+    return path
+
+
+HEAD = '[sweep]\nbase = "base.toml"\n'
+
+BAD_SPECS = [
+    # (id, spec body, expected .field, phrase)
+    ("no-sweep-table", "[base]\n", "sweep", "required"),
+    ("unknown-section", HEAD + "[sweeps]\n", "sweeps", "unknown section"),
+    ("unknown-sweep-key", HEAD + "sed = 3\n", "sweep.sed", "unknown key"),
+    ("missing-base-file", '[sweep]\nbase = "nope.toml"\n', "sweep.base", "cannot read"),
+    ("seeds-zero", HEAD + "seeds = 0\n", "sweep.seeds", ">= 1"),
+    ("seeds-float", HEAD + "seeds = 2.5\n", "sweep.seeds", "integer"),
+    ("noise-mode", HEAD + 'noise = "shared"\n', "sweep.noise", "common, independent"),
+    ("metric-name", HEAD + 'metrics = ["restoration", "speed"]\n', "sweep.metrics[1]", "unknown metric"),
+    ("grid-unknown-key", HEAD + '[[sweep.grid]]\nkey = "gains.kappa_x"\nvalues = [1.0]\n', "sweep.grid[0].key",
+     "unknown key"),
+    ("grid-unknown-section", HEAD + '[[sweep.grid]]\nkey = "gainz.kappa_g"\nvalues = [1.0]\n', "sweep.grid[0].key",
+     "unknown section"),
+    ("grid-empty", HEAD + '[[sweep.grid]]\nkey = "gains.kappa_g"\nvalues = []\n', "sweep.grid[0].values", "non-empty"),
+    ("grid-two-spaces", HEAD + '[[sweep.grid]]\nkey = "gains.kappa_g"\nvalues = [1.0]\nlinspace = [0, 1, 3]\n',
+     "sweep.grid[0]", "exactly one"),
+    ("grid-linspace-shape", HEAD + '[[sweep.grid]]\nkey = "gains.kappa_g"\nlinspace = [0, 1]\n',
+     "sweep.grid[0].linspace", "[lo, hi, n]"),
+    ("grid-logspace-nonpositive", HEAD + '[[sweep.grid]]\nkey = "estimator.chi"\nlogspace = [0, 2, 3]\n',
+     "sweep.grid[0].logspace", "> 0"),
+    ("grid-nan", HEAD + '[[sweep.grid]]\nkey = "gains.kappa_g"\nvalues = [1.0, nan]\n', "sweep.grid[0].values[1]",
+     "finite"),
+    ("grid-negative-gain", HEAD + '[[sweep.grid]]\nkey = "gains.kappa_g"\nvalues = [1.0, 2.0, -1.0, 3.0]\n',
+     "sweep.grid[0].values[2]", ">= 0"),
+    ("grid-wrong-shape", HEAD + '[[sweep.grid]]\nkey = "attack[0].bias"\nvalues = [[1.0, 1.0], [1.0, 2.0, 3.0]]\n',
+     "sweep.grid[0].values[1]", "list of 2"),
+    ("grid-wrong-type", HEAD + '[[sweep.grid]]\nkey = "scenario.n_agents"\nvalues = [6, 6.5]\n',
+     "sweep.grid[0].values[1]", "integer"),
+    ("grid-N-below-3", HEAD + '[[sweep.grid]]\nkey = "scenario.n_agents"\nvalues = [6, 2]\n', "sweep.grid[0].values[1]",
+     ">= 3"),
+    ("grid-disconnected", '[sweep]\n[[sweep.grid]]\nkey = "graph.edges"\nvalues = [[[1, 2], [2, 3], [3, 1]], '
+     '[[1, 2], [2, 3], [4, 5], [5, 6]]]\n[base.graph]\nkind = "explicit"\nedges = [[1, 2], [2, 3], [3, 4], [4, 5], '
+     '[5, 6], [6, 1]]\n', "sweep.grid[0].values[0]", "disconnected"),
+    ("grid-bad-mode", HEAD + '[[sweep.grid]]\nkey = "scenario.mode"\nvalues = ["none", "robust"]\n',
+     "sweep.grid[0].values[1]", "allowed"),
+    ("attack-table-missing", HEAD + '[[sweep.grid]]\nkey = "attack[1].delta"\nvalues = [2.0]\n', "sweep.grid[0]",
+     "1 [[attack]] table"),
+    ("attack-without-index", HEAD + '[[sweep.grid]]\nkey = "attack.delta"\nvalues = [2.0]\n', "sweep.grid[0].key",
+     "attack[0]"),
+    ("key-twice", HEAD + '[[sweep.grid]]\nkey = "gains.kappa_g"\nvalues = [1.0]\n[[sweep.grid]]\nkey = "gains.kappa_g"\n'
+     "values = [2.0]\n", "sweep.grid[1]", "already swept"),
+    ("zip-unequal", HEAD + '[[sweep.zip]]\nkeys = ["attack[0].t_start", "attack[0].t_end"]\nvalues = [[0.2, 1.0], [0.3]]\n',
+     "sweep.zip[0].values[1]", "one value per key"),
+    ("zip-window-reversed", HEAD + '[[sweep.zip]]\nkeys = ["attack[0].t_start", "attack[0].t_end"]\n'
+     "values = [[0.2, 1.0], [1.2, 0.8]]\n", "sweep.zip[0].values[1]", "t_start"),
+    ("random-no-n", HEAD + '[sweep.random]\n"gains.kappa_g" = { uniform = [0.0, 1.0] }\n', "sweep.random.n", "required"),
+    ("random-bad-dist", HEAD + '[sweep.random]\nn = 4\n"gains.kappa_g" = { beta = [1.0, 1.0] }\n',
+     'sweep.random."gains.kappa_g".beta', "unknown distribution"),
+    ("random-reversed", HEAD + '[sweep.random]\nn = 4\n"gains.kappa_g" = { uniform = [2.0, 1.0] }\n',
+     'sweep.random."gains.kappa_g".uniform', "lo < hi"),
+    ("random-out-of-bounds", HEAD + '[sweep.random]\nn = 50\n"gains.kappa_g" = { uniform = [-1.0, 1.0] }\n',
+     "sweep.random", ">= 0"),
+    ("set-unknown-key", HEAD + '[sweep.set]\n"scenario.durration" = 3.0\n', 'sweep.set."scenario.durration"',
+     "unknown key"),
+    ("set-bad-value", HEAD + '[sweep.set]\n"scenario.dt" = -0.01\n', 'sweep.set."scenario.dt"', "> 0"),
+    ("neutral-kind", HEAD + '[[sweep.grid]]\nkey = "attack[0].bias"\nvalues = [[1.0, 0.0], [0.0, 0.0]]\n',
+     "sweep.grid[0].values[1]", "needs bias"),
+]
+
+
+@pytest.mark.parametrize("name,body,field,phrase", BAD_SPECS, ids=[b[0] for b in BAD_SPECS])
+def test_bad_spec_is_refused_naming_the_key(tmp_path, name, body, field, phrase):
+    del name
+    path = _spec(tmp_path, body)
+    with pytest.raises(SweepError) as info:
+        plan(load_spec(path))
+    # A drawn value is named by its draw: sweep.random[17].
+    assert info.value.field == field or info.value.field.startswith(field + "["), str(info.value)
+    assert phrase in info.value.message, info.value.message
+
+
+def test_plan_equals_building_every_variant(tmp_path):
+    """The assembled Params (per-point leaf differences) equal full builds of every variant."""
+    path = _spec(tmp_path, HEAD + textwrap.dedent("""
+        seeds = 2
+        [[sweep.grid]]
+        key = "gains.kappa_g"          # also moves the default tuning.kappa_g_max
+        values = [0.5, 1.0, 2.5]
+        [[sweep.grid]]
+        key = "scenario.mode"          # structural: one group per mode
+        values = ["none", "cl_gain"]
+        [[sweep.zip]]
+        keys = ["attack[0].t_start", "attack[0].t_end"]
+        values = [[0.2, 1.0], [0.4, 1.8]]
+        [sweep.random]
+        n = 3
+        "attack[0].delta" = { uniform = [1.5, 2.5] }
+    """))
+    spec = load_spec(path)
+    p = plan(spec)
+    assert spec.n_variants == 3 * 2 * 2 * 3 == len(p.variants)
+    assert len(p.groups) == 2 and {g.config.mode.value for g in p.groups} == {"none", "cl_gain"}
+    assert "kappa_g_max" in p.groups[0].varying
+    rows = p.variants
+    for g in p.groups:
+        for b, v in enumerate(g.variants):
+            point = []
+            for a, axis in enumerate(spec.axes):
+                n_after = int(np.prod([len(x.points) for x in spec.axes[a + 1:]]))
+                point.append((int(v) // n_after) % len(axis.points))
+            sc = build_scenario(variant_document(spec, tuple(int(i) for i in point)))
+            assert sc.config == g.config
+            for name in Params._fields:
+                leaf = np.asarray(getattr(g.params, name))
+                got = leaf[b] if name in g.varying else leaf
+                np.testing.assert_array_equal(got, np.asarray(getattr(sc.params, name)), err_msg=name)
+            assert rows.loc[int(v), "gains.kappa_g"] == spec.axes[0].points[point[0]][0]
+
+
+def test_axes_touching_the_same_leaf_fall_back_to_full_builds(tmp_path):
+    path = _spec(tmp_path, HEAD + textwrap.dedent("""
+        [[sweep.grid]]
+        key = "gains.kappa_g"
+        values = [0.5, 3.0]
+        [[sweep.grid]]
+        key = "tuning.kappa_g_max"
+        values = [1.0, 4.0]
+    """))
+    spec = load_spec(path)
+    g = plan(spec).groups[0]
+    np.testing.assert_array_equal(np.asarray(g.params.kappa_g_max), [1.0, 4.0, 1.0, 4.0])
+    np.testing.assert_array_equal(np.asarray(g.params.kappa_g)[:, 0], [0.5, 0.5, 3.0, 3.0])
+
+
+def test_random_axis_is_reproducible_and_seeded(tmp_path):
+    body = HEAD + 'seed = {seed}\n[sweep.random]\nn = 5\n"gains.kappa_f" = {{ loguniform = [0.1, 10.0] }}\n'
+    a = load_spec(_spec(tmp_path, body.format(seed=1))).axes[0].points
+    b = load_spec(_spec(tmp_path, body.format(seed=1))).axes[0].points
+    c = load_spec(_spec(tmp_path, body.format(seed=2))).axes[0].points
+    assert a == b and a != c
+    assert all(0.1 <= v[0] <= 10.0 for v in a)
+
+
+def test_inline_base_and_digest_changes_with_the_spec(tmp_path):
+    path = tmp_path / "s.toml"
+    path.write_text('[sweep]\nseeds = 2\n[base.scenario]\nduration = 1.0\n')
+    d1 = load_spec(path).digest()
+    path.write_text('[sweep]\nseeds = 3\n[base.scenario]\nduration = 1.0\n')
+    assert load_spec(path).digest() != d1
+
+
+@pytest.mark.parametrize(
+    "text,key,value",
+    [("gains.kappa_g=0.5", "gains.kappa_g", 0.5), ("attack[0].bias=[1, 2]", "attack[0].bias", [1, 2]),
+     ("scenario.mode=cl", "scenario.mode", "cl"), ('scenario.mode="cl_gain"', "scenario.mode", "cl_gain"),
+     ("scenario.n_agents=8", "scenario.n_agents", 8)],
+)
+def test_overrides_parse_as_toml_values(text, key, value):
+    assert parse_override(text) == (key, value)
+
+
+@pytest.mark.parametrize("text,field", [("gains.kappa_g", "override"), ("gains.kapa_g=1", "override"),
+                                        ("attack.delta=2", "override")])
+def test_bad_overrides_are_refused(text, field):
+    with pytest.raises(SweepError) as info:
+        parse_override(text)
+    assert info.value.field == field
