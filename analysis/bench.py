@@ -8,8 +8,8 @@ Writes ``REPORT.md``, ``throughput.csv`` and ``throughput.png`` under ``--out`` 
   detector + ``cl_gain`` + the attack-free twin, summary mode — for B x N x dtype; the kernel is
   :func:`jaxtvfc.sweep.run_batch_fast`'s compiled chunk, run for ``n_steps`` steps (throughput is
   per step; a 6000-step run takes ``6000 / n_steps`` times as long);
-* the same loop in the tests' plain NumPy reference (``tests/reference/closed_loop_np.py``) and in
-  :mod:`analysis.numpy_batched`, with ratios (and a check that both agree with the kernel);
+* the same loop in the plain NumPy reference the tests use (:mod:`jaxtvfc.analysis.closed_loop_np`)
+  and in :mod:`jaxtvfc.analysis.numpy_batched`, with ratios (and a check that both agree with the kernel);
 * ablations of the kernel (noise modes, RNG implementation, twin off) = the profile of the step,
   plus an XLA profiler breakdown of the step's fusions;
 * compile time per structure group and the no-recompile check across chunks;
@@ -23,7 +23,6 @@ Float64 is enabled by the CLI before this module is imported; float32 rows cast 
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 import os
 import platform
@@ -41,8 +40,6 @@ import numpy as np
 import jaxtvfc
 from jaxtvfc import simulate_module as S
 from jaxtvfc import sweep
-
-ROOT = Path(__file__).resolve().parents[1]
 
 PRESETS = {
     "full": dict(Bs=(1, 100, 1000, 10000), Ns=(6, 24, 96), dtypes=("float64", "float32"),
@@ -62,14 +59,10 @@ MODE = "cl_gain"
 
 
 def _reference():
-    """The tests' plain NumPy reference, imported by path (the repository root on sys.path)."""
-    if str(ROOT) not in sys.path:  # it imports tests.reference.kalman_np
-        sys.path.insert(0, str(ROOT))
-    path = ROOT / "tests" / "reference" / "closed_loop_np.py"
-    spec = importlib.util.spec_from_file_location("closed_loop_np", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    """The plain NumPy reference of the closed loop (shipped, so the bench runs from a wheel)."""
+    from jaxtvfc.analysis import closed_loop_np
+
+    return closed_loop_np
 
 
 def scenario(n_agents: int, twin: bool = True, noise: bool = True):
@@ -142,7 +135,10 @@ def measure_grid(P, log):
                 steps = _steps_for(B, N, rate if B >= 100 else rate * B / 300, P)
                 compiled, args, tc = compile_chunk(sc.config, pb, n_steps=steps)
                 out = compiled(*args)
-                assert jtu.tree_leaves(out)[0].dtype in (dtype, jnp.bool_) or True
+                wrong = {jtu.keystr(k): str(x.dtype) for k, x in jtu.tree_leaves_with_path(out)
+                         if x.dtype not in (dtype, jnp.bool_)}
+                if wrong:  # the report would label numbers with the wrong precision
+                    raise RuntimeError(f"{dname} chunk returned leaves of another dtype: {wrong}")
                 dt_out = str(out.restoration.dtype)
                 wall = time_call(compiled, args, repeats=2 if B * N * steps < 5e6 else 1)
                 thr = B * N * steps / wall
@@ -158,7 +154,7 @@ def measure_grid(P, log):
 
 def measure_numpy(P, log):
     ref = _reference()
-    from analysis import numpy_batched
+    from jaxtvfc.analysis import numpy_batched
 
     rows, checks = [], {}
     # (a) plain NumPy reference: one scenario, time and agents looped in Python.
@@ -363,7 +359,7 @@ _SHAPE_OPS = frozenset(
 )
 
 
-def hlo_inventory(hlo_text: str, per: float) -> dict:
+def hlo_inventory(hlo_text: str, per: int | float) -> dict:
     """Arithmetic of an optimized HLO module per ``per`` (agent-steps): element-ops by element type
     (``f64``, ``f32``, integer, predicate; data movement such as slices and broadcasts excluded) and
     the number of fused loops (kernels) in the module."""
@@ -451,8 +447,7 @@ import json, resource, sys, time
 import jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp, numpy as np
-sys.path.insert(0, {root!r})
-from analysis import bench
+from jaxtvfc.analysis import bench
 from jaxtvfc import sweep
 V, chunk, steps = {V}, {chunk}, {steps}
 sc = bench.scenario(6)
@@ -478,10 +473,10 @@ def measure_rss(P, log):
         return []
     out = []
     for V in P["rss"]:
-        code = _RSS_SCRIPT.format(root=str(ROOT), V=V, chunk=P["rss_chunk"], steps=10)
+        code = _RSS_SCRIPT.format(V=V, chunk=P["rss_chunk"], steps=10)
         env = dict(os.environ)
         r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
-                           cwd=str(ROOT), timeout=600)
+                           timeout=600)
         if r.returncode != 0:
             log(f"  RSS run for {V} variants failed: {r.stderr[-400:]}")
             continue
@@ -530,7 +525,7 @@ def _report(P, preset, env, rows, checks, ablations, prof, peak, roof, recompile
     jrows = [r for r in rows if r["impl"] == "jax"]
     L = [f"# jaxtvfc benchmark ({preset} preset)", ""]
     L += [f"Machine: {env['cpu']} ({env['cores']} cores), {env['platform']}; JAX {env['jax']} on "
-          f"{env['devices']}. **No GPU was available in this session**: every number is CPU.",
+          f"{env['devices']}. {env['device_note']}",
           f"Whole benchmark: {wall:.0f} s. Timings are best-of-few wall times; "
           f"{env['load_note']}", ""]
     L += ["Scenario: N agents on a ring with chords, 2-D lemniscate, mode `cl_gain` (EIF + KL detector "
@@ -762,6 +757,28 @@ def _gap_lines(head, f32row, roof, ablations, peak):
     return L
 
 
+def device_note(devices) -> str:
+    """One sentence on what the numbers ran on, from the devices JAX detected at run time.
+
+    Args:
+        devices: ``jax.devices()`` (anything with ``platform`` and ``device_kind``), the default
+            device first.
+
+    Returns:
+        The detected devices by platform and kind, and whether an accelerator was among them.
+    """
+    counts: dict = {}
+    for d in devices:
+        counts[(d.platform, d.device_kind)] = counts.get((d.platform, d.device_kind), 0) + 1
+    listed = ", ".join(f"{n} x {plat} ({kind})" for (plat, kind), n in counts.items())
+    first = devices[0]
+    if all(d.platform == "cpu" for d in devices):
+        return (f"Devices detected by JAX: {listed}. **No GPU or other accelerator was detected**: "
+                "every number is CPU.")
+    return (f"Devices detected by JAX: {listed}. The JAX rows ran on the default device, "
+            f"{first.platform} ({first.device_kind}); the NumPy rows on the host CPU.")
+
+
 def run(out, preset: str = "full", log=print) -> dict:
     """Run the benchmark with a preset (``full``, ``quick`` or ``tiny``); returns the numbers."""
     P = PRESETS[preset]
@@ -784,7 +801,8 @@ def run(out, preset: str = "full", log=print) -> dict:
     except OSError:
         pass
     env = dict(cpu=cpu, cores=os.cpu_count(), platform=platform.platform(), jax=jax.__version__,
-               devices=", ".join(str(d) for d in jax.devices()), load_note=load_note)
+               devices=", ".join(str(d) for d in jax.devices()), device_note=device_note(jax.devices()),
+               load_note=load_note)
     log(f"jaxtvfc bench ({preset}): {cpu}, {os.cpu_count()} cores, JAX {jax.__version__}, {jax.devices()}")
     log("throughput grid:")
     rows = measure_grid(P, log)

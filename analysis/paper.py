@@ -34,8 +34,10 @@ from typing import Optional
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-SWEEPS = ROOT / "sweeps" / "paper"
+from jaxtvfc import _resources
+
+#: The paper's scenario files: ``sweeps/paper`` in a checkout, package data in a wheel.
+SWEEPS = _resources.sweeps_dir() / "paper"
 
 #: Table I of the paper (Scenario 1, experiments), Rbar_s^exp in percent.
 PAPER_TABLE1 = {
@@ -234,7 +236,7 @@ def mc_stats(x) -> dict:
                 p2_5=float(np.percentile(x, 2.5)), p97_5=float(np.percentile(x, 97.5)))
 
 
-def fmt_ci(st: dict, scale: float = 1.0, digits: int = 3) -> str:
+def fmt_ci(st: dict, scale: int | float = 1.0, digits: int = 3) -> str:
     """``mean [lo, hi]`` (just ``mean`` for one seed)."""
     if st["n"] == 0 or not np.isfinite(st["mean"]):
         return "n/a"
@@ -319,7 +321,7 @@ def run(args, log=print) -> dict:
     import jax
 
     import jaxtvfc
-    from analysis import paper_plots
+    from jaxtvfc.analysis import paper_plots
 
     t_start = time.perf_counter()
     cache = _enable_cache()

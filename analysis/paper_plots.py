@@ -1,7 +1,7 @@
 """Figures of ``jaxtvfc paper`` (host side, matplotlib): the paper's panels, readable at a glance.
 
 Every ``fig_*`` function takes the loaded scenarios and the in-memory results of
-:func:`analysis.paper.run_groups` and writes ``<name>.png`` and ``<name>.pdf``. Noisy cases are
+:func:`jaxtvfc.analysis.paper.run_groups` and writes ``<name>.png`` and ``<name>.pdf``. Noisy cases are
 drawn as the mean over seeds with a 2.5-97.5 % band; attack windows are shaded per agent.
 """
 
@@ -15,7 +15,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from analysis.plots import shade_attacks  # noqa: E402
+from jaxtvfc.analysis.plots import shade_attacks  # noqa: E402
 
 DPI = 80
 AGENT_COLORS = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown"]

@@ -25,11 +25,11 @@ def _enable_precision(args) -> None:
 
 
 def _run_analysis(name: str, args) -> int:
-    """Enable the precision, then hand ``args`` to ``analysis.<name>.main``."""
+    """Enable the precision, then hand ``args`` to ``jaxtvfc.analysis.<name>.main``."""
     import importlib
 
     _enable_precision(args)
-    return importlib.import_module(f"analysis.{name}").main(args)
+    return importlib.import_module(f"jaxtvfc.analysis.{name}").main(args)
 
 
 def _to_json(summary) -> dict:
@@ -93,7 +93,7 @@ class RunCommand:
         (out / "metrics.json").write_text(json.dumps(m, indent=2) + "\n")
         sweep.timeseries_frame(res.trajectory).to_parquet(out / "timeseries.parquet", index=False)
         if not args.no_plot:
-            from analysis import plots
+            from jaxtvfc.analysis import plots
 
             plots.overview(sc, res.trajectory, out / "overview.png")
         print(

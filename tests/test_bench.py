@@ -2,10 +2,12 @@
 
 import csv
 import json
+import types
 
+import jax
 import numpy as np
 
-from analysis import bench
+from jaxtvfc.analysis import bench
 
 
 def test_tiny_bench_writes_report(tmp_path):
@@ -25,12 +27,25 @@ def test_tiny_bench_writes_report(tmp_path):
     assert data["checks"]["numpy_batched_vs_jax"] < 1e-10
     assert data["checks"]["numpy_plain_vs_jax"] < 1e-10
     report = (tmp_path / "REPORT.md").read_text()
-    assert "Throughput" in report and "No GPU" in report and "Targets" in report
+    assert "Throughput" in report and "Targets" in report
+    # The device sentence is the one for the devices detected now, naming each platform and kind.
+    assert bench.device_note(jax.devices()) in report
+    for d in jax.devices():
+        assert f"{d.platform} ({d.device_kind})" in report
     json.loads((tmp_path / "bench.json").read_text())
 
 
+def test_device_note_names_what_was_detected():
+    cpu = types.SimpleNamespace(platform="cpu", device_kind="cpu")
+    gpu = types.SimpleNamespace(platform="gpu", device_kind="NVIDIA H100 80GB HBM3")
+    only_cpu = bench.device_note([cpu])
+    assert "1 x cpu (cpu)" in only_cpu and "No GPU" in only_cpu
+    with_gpu = bench.device_note([gpu, gpu])
+    assert "2 x gpu (NVIDIA H100 80GB HBM3)" in with_gpu and "No GPU" not in with_gpu
+    assert "default device, gpu (NVIDIA H100 80GB HBM3)" in with_gpu
+
+
 def test_hlo_inventory_counts_elementwise_arithmetic():
-    import jax
     import jax.numpy as jnp
 
     x = jnp.ones((100,), jnp.float64)

@@ -25,7 +25,7 @@ import jaxtvfc
 from jaxtvfc import detector, estimator
 from jaxtvfc.config import Config, default_params
 from tests.helpers import run_kernel, tol
-from tests.reference import closed_loop_np as ref
+from jaxtvfc.analysis import closed_loop_np as ref
 from tests.reference import kalman_np as kf
 
 STOCHASTIC_SAMPLES = 20

@@ -8,6 +8,7 @@ noise-free / fine-step scenarios derived from the shipped ``sweeps/paper`` files
 from __future__ import annotations
 
 import argparse
+import json
 import math
 
 import jax.random as jr
@@ -16,7 +17,7 @@ import pandas as pd
 import pytest
 
 import jaxtvfc
-from analysis import paper
+from jaxtvfc.analysis import paper
 from jaxtvfc import sweep
 
 FIGURES = [
@@ -60,7 +61,10 @@ def test_quick_writes_every_file_with_finite_metrics(quick):
     for c in res["claims"]:
         assert c["id"] in report
     assert "Every choice the paper left open" in report
-    assert res["info"]["wall_s"] < 60.0 * 3  # generous: --quick targets < 1 min on an idle 2-core box
+    # Timings are recorded (speed itself is measured by `jaxtvfc bench`, not asserted by a test).
+    info = json.loads((out / "run_info.json").read_text())
+    assert (info["quick"], info["seeds"]) == (True, 2)
+    assert math.isfinite(info["wall_s"]) and info["wall_s"] > 0
 
 
 def test_attack_free_index_near_one(quick):

@@ -22,7 +22,7 @@ import jaxtvfc
 from jaxtvfc import simulate_module
 from jaxtvfc.config import default_params
 from tests.helpers import assert_tree_allclose, run_kernel, tol
-from tests.reference import closed_loop_np as ref
+from jaxtvfc.analysis import closed_loop_np as ref
 
 _GENERAL_2D = dict(
     Q=[[4.0e-4, 1.0e-4], [1.0e-4, 2.0e-4]],

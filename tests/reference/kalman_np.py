@@ -13,11 +13,15 @@ with. Everything is written for one agent with full ``(n, n)`` matrices and ``np
   i.e. :math:`z = s_{ij} - h_j`, :math:`H = -I`; several neighbours are applied one after another.
 * :math:`D(\mathcal N_p\|\mathcal N_q) = \tfrac12[(\mu_q-\mu_p)^T\Sigma_q^{-1}(\mu_q-\mu_p)
   + \mathrm{tr}(\Sigma_q^{-1}\Sigma_p) - n + \ln(\det\Sigma_q/\det\Sigma_p)]`.
+  (``kl_gaussian_cov``: defined in the shipped closed-loop reference
+  :mod:`jaxtvfc.analysis.closed_loop_np`, which ``jaxtvfc bench`` times, and imported here.)
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from jaxtvfc.analysis.closed_loop_np import kl_gaussian_cov  # noqa: F401 (one textbook KL, shipped)
 
 
 def kf_predict(x, P, v, dt, Q):
@@ -50,18 +54,6 @@ def kf_update_relative(x, P, rel_list, h_nbr_list, R):
     for s_ij, h_j in zip(rel_list, h_nbr_list):
         x, P = kf_update(x, P, np.asarray(s_ij) - np.asarray(h_j), -np.eye(n), np.asarray(R))
     return x, P
-
-
-def kl_gaussian_cov(mu_p, Sigma_p, mu_q, Sigma_q):
-    r"""Textbook :math:`D(\mathcal N(\mu_p,\Sigma_p)\,\|\,\mathcal N(\mu_q,\Sigma_q))` (covariance form)."""
-    mu_p, mu_q = np.asarray(mu_p, np.float64), np.asarray(mu_q, np.float64)
-    Sigma_p, Sigma_q = np.asarray(Sigma_p, np.float64), np.asarray(Sigma_q, np.float64)
-    n = mu_p.shape[0]
-    d = mu_q - mu_p
-    Sq_inv = np.linalg.inv(Sigma_q)
-    _, logdet_q = np.linalg.slogdet(Sigma_q)
-    _, logdet_p = np.linalg.slogdet(Sigma_p)
-    return 0.5 * (d @ Sq_inv @ d + np.trace(Sq_inv @ Sigma_p) - n + logdet_q - logdet_p)
 
 
 def random_spd(rng, n, scale=1.0, cond=10.0):

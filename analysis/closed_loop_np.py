@@ -27,6 +27,11 @@ Public:
 
 * :func:`run_reference` ``(cfg, params, noise_fn) -> dict`` of per-step arrays plus ``summary``.
 * :func:`standard_noise` / :func:`noise_fn_from` pre-sample the standard normals for both sides.
+* :func:`kl_gaussian_cov`, the textbook covariance-form Gaussian KL (the tests' covariance-form
+  Kalman filter, ``tests/reference/kalman_np.py``, uses the same one).
+
+It ships with the package (``jaxtvfc.analysis.closed_loop_np``) because ``jaxtvfc bench`` times
+it; the tests import it from there.
 """
 
 from __future__ import annotations
@@ -37,7 +42,21 @@ import math
 import numpy as np
 
 from jaxtvfc.config import neighbour_table  # the one shared convention (neighbour slot order)
-from tests.reference.kalman_np import kl_gaussian_cov  # textbook covariance-form Gaussian KL
+
+
+def kl_gaussian_cov(mu_p, Sigma_p, mu_q, Sigma_q):
+    r"""Textbook :math:`D(\mathcal N(\mu_p,\Sigma_p)\,\|\,\mathcal N(\mu_q,\Sigma_q))` (covariance form):
+    :math:`\tfrac12[(\mu_q-\mu_p)^T\Sigma_q^{-1}(\mu_q-\mu_p) + \mathrm{tr}(\Sigma_q^{-1}\Sigma_p) - n
+    + \ln(\det\Sigma_q/\det\Sigma_p)]`."""
+    mu_p, mu_q = np.asarray(mu_p, np.float64), np.asarray(mu_q, np.float64)
+    Sigma_p, Sigma_q = np.asarray(Sigma_p, np.float64), np.asarray(Sigma_q, np.float64)
+    n = mu_p.shape[0]
+    d = mu_q - mu_p
+    Sq_inv = np.linalg.inv(Sigma_q)
+    _, logdet_q = np.linalg.slogdet(Sigma_q)
+    _, logdet_p = np.linalg.slogdet(Sigma_p)
+    return 0.5 * (d @ Sq_inv @ d + np.trace(Sq_inv @ Sigma_p) - n + logdet_q - logdet_p)
+
 
 SUMMARY_FIELDS = (
     "restoration",
