@@ -40,6 +40,7 @@ __all__ = [
     "with_params",
     "schema_markdown",
     "toml_key",
+    "read_toml",
 ]
 
 
@@ -486,6 +487,23 @@ def build_scenario(spec: dict[str, Any]) -> Scenario:
     return Scenario(cfg, params, str(sc.get("name", "scenario")), seed, str(sc.get("description", "")))
 
 
+def read_toml(path, what: str = "scenario file", error=ScenarioError) -> tuple[dict, str]:
+    """Read and parse a TOML file: ``(document, text)``.
+
+    Raises:
+        error: (a :class:`ScenarioError` subclass) on the path: unreadable file or TOML syntax error.
+    """
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise error(str(p), f"cannot read {what} ({getattr(err, 'strerror', None) or err})") from None
+    try:
+        return tomllib.loads(text), text
+    except tomllib.TOMLDecodeError as err:
+        raise error(str(p), f"TOML syntax error: {err}") from None
+
+
 def load_scenario(path) -> Scenario:
     """Read and validate a TOML scenario file.
 
@@ -493,14 +511,7 @@ def load_scenario(path) -> Scenario:
         ScenarioError: unreadable file, TOML syntax error, or any invalid field.
     """
     p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as err:
-        raise ScenarioError(str(p), f"cannot read scenario file ({err.strerror})") from None
-    try:
-        spec = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ScenarioError(str(p), f"TOML syntax error: {err}") from None
+    spec, _ = read_toml(p)
     scenario = build_scenario(spec)
     if scenario.name == "scenario":
         scenario = scenario._replace(name=p.stem)

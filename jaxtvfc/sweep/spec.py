@@ -39,7 +39,7 @@ import numpy as np
 from jaxtvfc.config import Config
 from jaxtvfc.errors import ScenarioError, SweepError
 from jaxtvfc.params import Params
-from jaxtvfc.scenario import KEYFRAME_KEYS, SCHEMA, Scenario, build_scenario
+from jaxtvfc.scenario import KEYFRAME_KEYS, SCHEMA, Scenario, build_scenario, read_toml
 
 __all__ = [
     "Axis",
@@ -402,11 +402,9 @@ def parse_spec(doc: dict, root: Optional[Path] = None, name: str = "sweep", text
         if not base_path.is_absolute():
             base_path = (root or Path.cwd()) / base_path
         try:
-            base = tomllib.loads(base_path.read_text())
-        except OSError as err:
-            raise SweepError("sweep.base", f"cannot read {base_path} ({err.strerror})") from None
-        except tomllib.TOMLDecodeError as err:
-            raise SweepError("sweep.base", f"{base_path}: TOML syntax error: {err}") from None
+            base, _ = read_toml(base_path)
+        except ScenarioError as err:
+            raise SweepError("sweep.base", f"{err.field}: {err.message}") from None
     else:
         base = doc.get("base", {})
         if not isinstance(base, dict):
@@ -514,14 +512,7 @@ def load_spec(path) -> SweepSpec:
         SweepError: unreadable file, TOML syntax error, or any invalid key or value.
     """
     p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as err:
-        raise SweepError(str(p), f"cannot read sweep spec ({err.strerror})") from None
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise SweepError(str(p), f"TOML syntax error: {err}") from None
+    doc, text = read_toml(p, "sweep spec", SweepError)
     return parse_spec(doc, p.parent, p.stem, text)
 
 
