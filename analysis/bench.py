@@ -6,7 +6,7 @@ Writes ``REPORT.md``, ``throughput.csv`` and ``throughput.png`` under ``--out`` 
 * **throughput** in agent-steps/s (variants x agents x steps / wall time, compile excluded and
   reported separately) of the full pipeline — noise on (independent per variant), EIF + KL
   detector + ``cl_gain`` + the attack-free twin, summary mode — for B x N x dtype; the kernel is
-  :func:`jaxtvfc.sweep.run_batch_fast`'s compiled chunk, run for ``n_steps`` steps (throughput is
+  :func:`jaxtvfc.batch.run_batch_fast`'s compiled chunk, run for ``n_steps`` steps (throughput is
   per step; a 6000-step run takes ``6000 / n_steps`` times as long);
 * the same loop in the plain NumPy reference the tests use (:mod:`jaxtvfc.analysis.closed_loop_np`)
   and in :mod:`jaxtvfc.analysis.numpy_batched`, with ratios (and a check that both agree with the kernel);
@@ -38,8 +38,7 @@ import jax.tree_util as jtu
 import numpy as np
 
 import jaxtvfc
-from jaxtvfc import simulate_module as S
-from jaxtvfc import sweep
+from jaxtvfc import batch
 
 PRESETS = {
     "full": dict(Bs=(1, 100, 1000, 10000), Ns=(6, 24, 96), dtypes=("float64", "float32"),
@@ -84,7 +83,7 @@ def batch_params(sc, B: int, dtype, seed: int = 0, attack_only: bool = False):
     ``attack_only`` the attack bias alone (the twin is then shared under CRN)."""
     rng = np.random.default_rng(seed)
     p = _cast(sc.params, dtype)
-    pb = sweep.broadcast_params(p, B)
+    pb = batch.broadcast_params(p, B)
     N = sc.config.n_agents
     bias = rng.uniform(-2.0, 2.0, size=(B, N, 2)) * np.asarray(p.attack_on)[None, :, None]
     kg = rng.uniform(1.5, 2.5, size=(B, 1)) * np.ones((1, N))
@@ -96,15 +95,15 @@ def batch_params(sc, B: int, dtype, seed: int = 0, attack_only: bool = False):
 
 def compile_chunk(cfg, pb, noise="independent", key=None, n_steps=100, unroll=1):
     """Lower and compile the fast chunk for batched Params ``pb``: (compiled, args, seconds)."""
-    B = sweep.batch_size(pb)
-    vary = sweep.varying_leaves(pb)
-    draw = sweep.drawn_channels(pb, vary, noise)
+    B = batch.batch_size(pb)
+    vary = batch._varying_leaves(pb)
+    draw = jaxtvfc.noise.drawn_channels(pb, vary, noise)
     if key is None:
         key = jr.key(0)
-    args = (sweep.to_soa(pb, vary), key, jnp.asarray(True))
+    args = (batch._to_soa(pb, vary), key, jnp.asarray(True))
     kw = dict(batch=B, vary=vary, noise=noise, draw=draw, n_steps=int(n_steps), unroll=unroll)
     t0 = time.perf_counter()
-    compiled = sweep._fast_chunk.lower(cfg, *args, **kw).compile()
+    compiled = batch._fast_chunk.lower(cfg, *args, **kw).compile()
     return compiled, args, time.perf_counter() - t0
 
 
@@ -193,8 +192,8 @@ def measure_numpy(P, log):
     B, T2 = 3, 150
     pb = batch_params(sc, B, jnp.float64)
     key = jr.key(11)
-    fast = sweep.run_batch_fast(cfg, pb, key, noise="crn", n_steps=T2)
-    draws = [S.draw_noise(cfg, key, jnp.asarray(k, jnp.int32), jnp.float64)._asdict() for k in range(T2)]
+    fast = batch.run_batch_fast(cfg, pb, key, noise="crn", n_steps=T2)
+    draws = [jaxtvfc.noise.draw_noise(cfg, key, jnp.asarray(k, jnp.int32), jnp.float64)._asdict() for k in range(T2)]
     draws = [{a: np.asarray(b) for a, b in d.items()} for d in draws]
     nb = numpy_batched.run_batched(cfg, pb, B, lambda k: draws[k],
                                    lambda t: ref.desired_motion(cfg, pdict, t), n_steps=T2)
@@ -338,8 +337,8 @@ def measure_peak(log):
         log(f"  stream bandwidth ({name}, {8 * n / 2**20:.0f} MiB): {res['bandwidth'][name] / 1e9:.1f} GB/s")
     shape, steps = (60, 10_000), 20
     gens = {
-        "threefry": lambda k: S.standard_normal(jr.fold_in(jr.key(0), k), shape, jnp.float32),
-        "hash": lambda k: sweep.hash_normals(jr.key(0), k, shape, jnp.float32),
+        "threefry": lambda k: jaxtvfc.noise.standard_normal(jr.fold_in(jr.key(0), k), shape, jnp.float32),
+        "hash": lambda k: jaxtvfc.noise.hash_normals(jr.key(0), k, shape, jnp.float32),
     }
     for name, gen in gens.items():
         def draw(c, gen=gen):
@@ -429,14 +428,14 @@ def check_recompile(log):
     pb = batch_params(sc, 24, jnp.float64)
     kw = dict(noise="independent", chunk_size=8, n_steps=20, vary=["attack_bias", "kappa_g", "kappa_g_max"])
     t0 = time.perf_counter()
-    sweep.run_batch_fast(cfg, sweep.take(pb, 0, 8), **kw)
+    batch.run_batch_fast(cfg, batch.take(pb, 0, 8), **kw)
     first = time.perf_counter() - t0
-    before = sweep.fast_cache_size()
+    before = batch.fast_cache_size()
     pb2 = batch_params(sc, 24, jnp.float64, seed=5)
     t0 = time.perf_counter()
-    sweep.run_batch_fast(cfg, pb2, jr.key(3), **kw)  # 3 chunks, new numbers
+    batch.run_batch_fast(cfg, pb2, jr.key(3), **kw)  # 3 chunks, new numbers
     again = time.perf_counter() - t0
-    ok = sweep.fast_cache_size() == before
+    ok = batch.fast_cache_size() == before
     log(f"  no-recompile: 3 new chunks with new numbers -> {'no' if ok else 'NEW'} compilation "
         f"(first call {first:.2f} s incl. compile, later call {again:.2f} s)")
     return dict(ok=ok, first_call_s=first, later_call_s=again)
@@ -448,7 +447,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp, numpy as np
 from jaxtvfc.analysis import bench
-from jaxtvfc import sweep
+from jaxtvfc import batch
 V, chunk, steps = {V}, {chunk}, {steps}
 sc = bench.scenario(6)
 base = bench.batch_params(sc, chunk, jnp.float64)
@@ -456,9 +455,9 @@ rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 def chunk_params(a, b):  # built on demand: host memory holds one chunk of inputs
     rng = np.random.default_rng(a)
     bias = rng.uniform(-2, 2, size=(b - a, 6, 2)) * np.asarray(sc.params.attack_on)[None, :, None]
-    return sweep.take(base, 0, b - a)._replace(attack_bias=jnp.asarray(bias))
+    return batch.take(base, 0, b - a)._replace(attack_bias=jnp.asarray(bias))
 t0 = time.perf_counter()
-res = sweep.run_batch_fast(sc.config, chunk_params, batch=V, chunk_size=chunk, n_steps=steps,
+res = batch.run_batch_fast(sc.config, chunk_params, batch=V, chunk_size=chunk, n_steps=steps,
                            vary=["attack_bias", "kappa_g", "kappa_g_max"])
 wall = time.perf_counter() - t0
 table = sum(np.asarray(x).nbytes for x in res)
@@ -676,7 +675,7 @@ def _targets(P, head, jrows, ratios, roof, ablations, peak):
     L += ["", "### Gap analysis (computed from the measurements above)", ""]
     L += _gap_lines(head, f32[0] if f32 else None, roof, ablations, peak)
     L += ["* What was done (each measured when it was introduced): batch-last structure-of-arrays "
-          "evaluation of the one-scenario step (`sweep.batch_last`; vmap with `in_axes=-1` relayouts "
+          "evaluation of the one-scenario step (`batch.batch_last`; vmap with `in_axes=-1` relayouts "
           "everything batch-major), fences that stop XLA from recomputing transcendentals "
           "(desired-trajectory sin/cos, the generator) inside broadcasting fusions, one materialized "
           "noise draw per step, batch-level RNG, shared (unbatched) Params leaves, unrolled tiny "
@@ -699,9 +698,9 @@ def _abl(ablations, dname, case):
 def normals_per_agent_step(n_agents: int) -> float:
     """Standard normals one agent-step of the benchmark scenario draws (zero-std channels skipped)."""
     sc = scenario(n_agents)
-    pb = sweep.broadcast_params(sc.params, 1)
-    draw = sweep.drawn_channels(pb, sweep.varying_leaves(pb), "independent")
-    return sum(size for size, d in zip(sweep._channel_sizes(sc.config), draw) if d) / n_agents
+    pb = batch.broadcast_params(sc.params, 1)
+    draw = jaxtvfc.noise.drawn_channels(pb, batch._varying_leaves(pb), "independent")
+    return sum(size for size, d in zip(jaxtvfc.noise._channel_sizes(sc.config), draw) if d) / n_agents
 
 
 def _gap_lines(head, f32row, roof, ablations, peak):

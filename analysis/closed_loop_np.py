@@ -1,7 +1,7 @@
 r"""Plain NumPy reference of the whole closed loop (STYLE F25): slow, obvious, no JAX.
 
 Written straight from the paper's equations with Python loops over time, agents and neighbours,
-following the step semantics documented in :mod:`jaxtvfc.simulate` (and the metric definitions
+following the step semantics documented in :mod:`jaxtvfc._simulate` (and the metric definitions
 of :mod:`jaxtvfc.metrics`). The only thing shared with the library is the neighbour-slot
 convention :func:`jaxtvfc.config.neighbour_table` (so that both sides can consume the same noise
 array); everything else — desired motion and its derivatives, sensing, the deception formula,

@@ -1,6 +1,6 @@
 r"""Batched NumPy implementation of the closed loop (benchmark comparator, no JAX).
 
-The same step as :func:`jaxtvfc.simulate.sim_step` — sensing with the deception formula and
+The same step as :func:`jaxtvfc.sim_step` — sensing with the deception formula and
 noise, ``alg:1`` (isotropic EIF: predict, trial GPS update, KL, beta, accept or cooperative
 localization), the ``eq:CL:gain:regu`` tuning, ``eq:control:input``, saturation, actuator lag,
 exact ZOH, divergence freezing, the attack-free twin and every running metric of

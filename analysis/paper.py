@@ -1,10 +1,10 @@
 r"""``jaxtvfc paper``: reproduce the paper's figures, Table I and a claim-by-claim report.
 
-Pipeline (host side; the numerics are :func:`jaxtvfc.sweep.run_batch`):
+Pipeline (host side; the numerics are :func:`jaxtvfc.batch.run_batch`):
 
 1. Load every case of ``sweeps/paper/*.toml`` (:data:`CASES` says which figure/table each serves).
 2. Group the cases by :class:`~jaxtvfc.config.Config` (one compiled kernel each) and run every group
-   in ONE :func:`~jaxtvfc.sweep.run_batch` call: noisy cases over ``seeds`` keys (common random
+   in ONE :func:`~jaxtvfc.batch.run_batch` call: noisy cases over ``seeds`` keys (common random
    numbers: seed s is the same key in every case, so paired differences are meaningful),
    deterministic (noise-free) cases over one key. Trajectories are recorded every 0.1 s.
 3. Attack-free cases that equal the attack-free *twin* of an attacked case (same Config, same keys:
@@ -155,7 +155,7 @@ def run_groups(scenarios: dict, seeds: int, log=print):
     """
     import jax.numpy as jnp
 
-    from jaxtvfc import sweep
+    from jaxtvfc.batch import run_batch, seed_keys, stack_params
 
     groups: dict = {}
     for c in CASES:
@@ -168,11 +168,11 @@ def run_groups(scenarios: dict, seeds: int, log=print):
         for c in cases:
             n = seeds if c.noisy else 1
             ps += [scenarios[c.name].params] * n
-            keys.append(sweep.seed_keys(0, n))
+            keys.append(seed_keys(0, n))
             spans.append((c.name, len(ps) - n, len(ps)))
         every = max(1, int(round(0.1 / cfg.dt)))
         t0 = time.perf_counter()
-        res = sweep.run_batch(cfg, sweep.stack_params(ps), jnp.concatenate(keys), record_every=every)
+        res = run_batch(cfg, stack_params(ps), jnp.concatenate(keys), record_every=every)
         return res, spans, len(ps), time.perf_counter() - t0
 
     # Two groups at a time: XLA compiles one program on one core, so overlapping the groups'

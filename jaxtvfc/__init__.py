@@ -2,12 +2,19 @@
 under GPS deception attacks (Liu, Liu, Song, "Resilient Time-Varying Formation Tracking for
 Mobile Robot Networks under Deception Attacks on Positioning").
 
+Public API: the closed loop (``simulate``, ``simulate_one``, ``init_sim``, ``sim_step`` and their
+containers, from the private ``jaxtvfc._simulate``), the scenario entry points, and one module
+per concept as a namespace: ``attacks``, ``batch`` (the batch engine), ``config``, ``controller``,
+``detector``, ``dynamics``, ``errors``, ``estimator``, ``graph``, ``metrics``, ``noise``,
+``scenario``, ``sensors``, ``tables`` (pandas), ``trajectories``.
+
 Library code never touches ``jax.config``; call :func:`enable_x64` (the CLI and the tests do)
 *before* creating arrays to get the default float64 precision.
 """
 
 from jaxtvfc import (
     attacks as attacks,
+    batch as batch,
     config as config,
     controller as controller,
     detector as detector,
@@ -16,9 +23,20 @@ from jaxtvfc import (
     estimator as estimator,
     graph as graph,
     metrics as metrics,
+    noise as noise,
     scenario as scenario,
-    simulate as simulate_module,  # noqa: F401  (the module; jaxtvfc.simulate is the function)
+    sensors as sensors,
+    tables as tables,
     trajectories as trajectories,
+)
+from jaxtvfc._simulate import (
+    SimResult as SimResult,
+    SimState as SimState,
+    StepOut as StepOut,
+    init_sim as init_sim,
+    sim_step as sim_step,
+    simulate as simulate,
+    simulate_one as simulate_one,
 )
 from jaxtvfc.config import Config as Config, Mode as Mode, Params as Params
 from jaxtvfc.errors import JaxtvfcError as JaxtvfcError, ScenarioError as ScenarioError
@@ -28,9 +46,19 @@ from jaxtvfc.scenario import (
     make_scenario as make_scenario,
     with_params as with_params,
 )
-from jaxtvfc.simulate import simulate as simulate
 
 __version__ = "0.1.0"
+
+__all__ = [
+    # concept modules
+    "attacks", "batch", "config", "controller", "detector", "dynamics", "errors", "estimator",
+    "graph", "metrics", "noise", "scenario", "sensors", "tables", "trajectories",
+    # the closed loop
+    "SimResult", "SimState", "StepOut", "init_sim", "sim_step", "simulate", "simulate_one",
+    # scenarios and containers
+    "Config", "Mode", "Params", "Scenario", "load_scenario", "make_scenario", "with_params",
+    "JaxtvfcError", "ScenarioError", "enable_x64", "__version__",
+]
 
 
 def enable_x64(enable: bool = True) -> None:

@@ -72,7 +72,7 @@ class RunCommand:
         import jax.random as jr
 
         import jaxtvfc
-        from jaxtvfc import sweep
+        from jaxtvfc import tables
 
         sc = jaxtvfc.load_scenario(args.scenario)
         if args.float32:
@@ -91,7 +91,7 @@ class RunCommand:
         m.update(scenario=sc.name, seed=seed, wall_s=wall, n_steps=sc.config.n_steps,
                  mode=sc.config.mode.value, x64=bool(jax.config.read("jax_enable_x64")))
         (out / "metrics.json").write_text(json.dumps(m, indent=2) + "\n")
-        sweep.timeseries_frame(res.trajectory).to_parquet(out / "timeseries.parquet", index=False)
+        tables.timeseries_frame(res.trajectory).to_parquet(out / "timeseries.parquet", index=False)
         if not args.no_plot:
             from jaxtvfc.analysis import plots
 

@@ -14,6 +14,8 @@ import jax.numpy as jnp
 from jaxtvfc._linalg import safe_norm
 from jaxtvfc._types import AgentVector, ScalarLike
 
+__all__ = ["actuator_step", "saturate", "zoh_step"]
+
 
 def zoh_step(x: AgentVector, v: AgentVector, a: AgentVector, dt: ScalarLike):
     r"""Exact ZOH step of :math:`\ddot x = a` with ``a`` constant over ``dt``.

@@ -20,6 +20,9 @@ NOTES item 16); ``eq:state_est_update`` is evaluated in the algebraically identi
 :math:`\hat x^+ = \hat x^- + \Phi^{+,-1} H^T R^{-1}(s - \hat s)`. Inverses are closed-form 2x2/3x3
 (:mod:`jaxtvfc._linalg`). With ``Config.isotropic_filter`` every covariance is a multiple of the
 identity and :math:`\Phi` is carried as one scalar per agent (exact, not an approximation).
+
+The statistic that tests the GPS update (``eq:KLD``) and the accept/reject step of ``alg:1`` live
+in :mod:`jaxtvfc.detector`; this module is the filter algebra only.
 """
 
 from __future__ import annotations
@@ -31,6 +34,8 @@ import jax.numpy as jnp
 from jaxtvfc import _linalg
 from jaxtvfc._types import AgentScalar, AgentVector, Array, Float, ScalarLike
 from jaxtvfc.config import Config, Params
+
+__all__ = ["EIFState", "covariance", "eif_predict", "eif_update_gps", "eif_update_relative", "init_eif"]
 
 
 class EIFState(NamedTuple):
@@ -134,25 +139,3 @@ def eif_update_relative(
     gain = jnp.einsum("iab,bc->iac", _linalg.spd_inv(info), R_inv)
     return position_pred + _linalg.matvec(gain, innov), info
 
-
-def kl_gaussian(cfg: Config, mean_p, info_p, mean_q, info_q):
-    r"""``eq:KLD``: :math:`D(\mathcal N(\mu_p, \Phi_p^{-1}) \| \mathcal N(\mu_q, \Phi_q^{-1}))`
-
-    .. math:: \tfrac12\big[(\mu_q-\mu_p)^T\Phi_q(\mu_q-\mu_p) + \mathrm{tr}(\Phi_q\Phi_p^{-1})
-              + \ln\det\Phi_p - \ln\det\Phi_q - n\big]
-
-    in information form, per agent ``(N,)`` (p = prediction, q = GPS-updated posterior).
-    """
-    d = mean_q - mean_p
-    n = cfg.dim
-    if cfg.isotropic_filter:
-        ratio = info_q / info_p
-        return 0.5 * (info_q * _linalg.small_sum(d * d, -1) + n * ratio - n * jnp.log(ratio) - n)
-    P_p = _linalg.spd_inv(info_p)
-    return 0.5 * (
-        _linalg.quad(info_q, d)
-        + _linalg.trace_prod(info_q, P_p)
-        + _linalg.spd_logdet(info_p)
-        - _linalg.spd_logdet(info_q)
-        - n
-    )

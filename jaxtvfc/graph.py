@@ -20,6 +20,25 @@ from jaxtvfc._types import AgentVector, Array, EdgeVector, Float
 from jaxtvfc.config import Config, neighbour_table
 from jaxtvfc.errors import GraphError
 
+__all__ = [
+    "algebraic_connectivity",
+    "check_connected",
+    "complete",
+    "degrees",
+    "displacement",
+    "gather_neighbours",
+    "k_nearest",
+    "laplacian",
+    "laplacian_apply",
+    "neighbour_mask",
+    "neighbour_weights",
+    "path",
+    "random_connected",
+    "ring",
+    "ring_with_chords",
+    "star",
+]
+
 Edges = tuple[tuple[int, int], ...]
 
 

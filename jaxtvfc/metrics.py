@@ -41,6 +41,16 @@ from jaxtvfc._linalg import safe_norm, small_sum
 from jaxtvfc._types import AgentBool, AgentInt, AgentScalar, AgentVector, Array, Bool, Int, Scalar
 from jaxtvfc.config import Config, Params
 
+__all__ = [
+    "MetricState",
+    "Summary",
+    "attack_onset",
+    "finalize",
+    "init_metrics",
+    "metrics_step",
+    "performance_index",
+]
+
 
 def performance_index(cfg: Config, params: Params, x_tilde: AgentVector) -> Scalar:
     """``eq:perf:index`` of one configuration of tracking errors ``(N, n)``."""
@@ -132,7 +142,7 @@ def metrics_step(
     Args:
         index: this step's index (already 0 if diverged).
         index_ref: attack-free twin's index (1 without a twin).
-        alarm: ``D >= chi`` per agent.
+        alarm: the detector's alarm per agent (``DetectorOut.alarm``; the KL test: ``D >= chi``).
         active: attack indicator per agent.
         diverged: the run's diverged flag at this step.
     """

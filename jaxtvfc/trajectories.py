@@ -31,6 +31,16 @@ from jaxtvfc._types import AgentVector, Float, ScalarLike, Vector
 from jaxtvfc.config import Config, Params, Trajectory
 from jaxtvfc.errors import ScenarioError
 
+__all__ = [
+    "SHAPES",
+    "center_position",
+    "desired",
+    "desired_position",
+    "formation_offset",
+    "shape_offsets",
+    "smoothstep",
+]
+
 SHAPES = ("hexagon", "polygon", "rectangle", "triangle", "line")
 
 

@@ -72,7 +72,8 @@ def assert_tree_allclose(
 @functools.partial(jax.jit, static_argnames=("cfg", "n_steps"))
 def _kernel(cfg, params, noise, n_steps):
     from jaxtvfc import metrics
-    from jaxtvfc.simulate import NoiseSample, init_sim, run_scan
+    from jaxtvfc._simulate import init_sim, run_scan
+    from jaxtvfc.noise import NoiseSample
 
     def noise_fn(k):
         return NoiseSample(
@@ -84,13 +85,13 @@ def _kernel(cfg, params, noise, n_steps):
 
 
 def run_kernel(cfg, params, noise: dict, n_steps: int | None = None, *, device: bool = False) -> dict:
-    """Run ``jaxtvfc.simulate.run_scan`` (every step recorded) on pre-sampled standard normals.
+    """Run ``jaxtvfc._simulate.run_scan`` (every step recorded) on pre-sampled standard normals.
 
     Args:
         cfg, params: the scenario (Params leaves in the dtype to run in).
         noise: ``gps, vel (T, N, n)``, ``rel, relvel (T, N, D, n)`` arrays (e.g. from
             ``tests.reference.closed_loop_np.standard_noise``); zeros are used when ``cfg.noise``
-            is false, as :func:`jaxtvfc.simulate.draw_noise` does.
+            is false, as :func:`jaxtvfc.noise.draw_noise` does.
         n_steps: steps to run (default ``cfg.n_steps``).
         device: return the raw device pytrees ``(StepOut, Summary, final SimState)`` instead.
 

@@ -12,11 +12,13 @@ import inspect
 import types
 
 import jax
+import pytest
 
 import jaxtvfc
 
 MODULES = {
     "attacks",
+    "batch",
     "config",
     "controller",
     "detector",
@@ -25,12 +27,72 @@ MODULES = {
     "estimator",
     "graph",
     "metrics",
+    "noise",
     "scenario",
-    "simulate_module",
+    "sensors",
+    "tables",
     "trajectories",
 }
-FUNCTIONS = {"load_scenario", "simulate", "make_scenario", "with_params", "enable_x64"}
-CLASSES = {"Scenario", "Config", "Params", "Mode", "ScenarioError", "JaxtvfcError"}
+FUNCTIONS = {
+    "enable_x64",
+    "init_sim",
+    "load_scenario",
+    "make_scenario",
+    "sim_step",
+    "simulate",
+    "simulate_one",
+    "with_params",
+}
+CLASSES = {
+    "Config",
+    "JaxtvfcError",
+    "Mode",
+    "Params",
+    "Scenario",
+    "ScenarioError",
+    "SimResult",
+    "SimState",
+    "StepOut",
+}
+# The documented public surface of each module whose ``__all__`` this change introduced or
+# reshaped (internals carry a leading underscore).
+MODULE_ALL = {
+    "batch": {
+        "batch_last",
+        "batch_size",
+        "broadcast_params",
+        "fast_cache_size",
+        "run_batch",
+        "run_batch_fast",
+        "seed_keys",
+        "stack_params",
+        "take",
+    },
+    "detector": {
+        "DetectorOut",
+        "DetectorState",
+        "detector_step",
+        "gps_quality",
+        "idle_output",
+        "init_detector",
+        "kl_gaussian",
+        "resilient_update",
+    },
+    "noise": {
+        "NOISE_MODES",
+        "NoiseSample",
+        "draw_noise",
+        "drawn_channels",
+        "hash_normals",
+        "noise_from_flat",
+        "noise_size",
+        "standard_normal",
+        "zero_noise",
+    },
+    "sensors": {"Readings", "SensorState", "init_sensors", "sensors_step"},
+    "tables": {"SUMMARY_SCALARS", "summary_frame", "timeseries_frame"},
+    "estimator": {"EIFState", "covariance", "eif_predict", "eif_update_gps", "eif_update_relative", "init_eif"},
+}
 
 
 def test_public_names_exist():
@@ -38,12 +100,33 @@ def test_public_names_exist():
     assert not missing, f"missing from jaxtvfc: {sorted(missing)}"
 
 
+def test_package_all_is_the_pinned_surface():
+    assert set(jaxtvfc.__all__) == MODULES | FUNCTIONS | CLASSES | {"__version__"}
+
+
 def test_modules_are_modules_of_the_package():
     for name in MODULES:
         mod = getattr(jaxtvfc, name)
         assert isinstance(mod, types.ModuleType), name
-        real = "simulate" if name == "simulate_module" else name
-        assert mod.__name__ == f"jaxtvfc.{real}"
+        assert mod.__name__ == f"jaxtvfc.{name}"
+
+
+def test_module_public_surfaces():
+    for name, expected in MODULE_ALL.items():
+        mod = getattr(jaxtvfc, name)
+        assert set(mod.__all__) == expected, name
+        for attr in expected:
+            assert hasattr(mod, attr), f"{name}.{attr}"
+
+
+def test_public_modules_declare_all():
+    """Every concept module states its surface; a declared name must exist."""
+    declared = set(MODULE_ALL) | {"dynamics", "errors", "graph", "metrics", "trajectories"}
+    for name in MODULES:
+        mod = getattr(jaxtvfc, name)
+        assert name not in declared or hasattr(mod, "__all__"), name
+        missing = [a for a in getattr(mod, "__all__", ()) if not hasattr(mod, a)]
+        assert not missing, f"{name}.__all__ names missing attributes: {missing}"
 
 
 def test_reexports_are_the_module_objects():
@@ -56,14 +139,24 @@ def test_reexports_are_the_module_objects():
     assert jaxtvfc.with_params is jaxtvfc.scenario.with_params
     assert jaxtvfc.ScenarioError is jaxtvfc.errors.ScenarioError
     assert jaxtvfc.JaxtvfcError is jaxtvfc.errors.JaxtvfcError
+    from jaxtvfc import _simulate
+
+    for name in ("simulate", "simulate_one", "init_sim", "sim_step", "SimResult", "SimState", "StepOut"):
+        assert getattr(jaxtvfc, name) is getattr(_simulate, name), name
 
 
 def test_simulate_is_the_function_even_after_importing_every_submodule():
-    """Importing ``jaxtvfc.simulate`` elsewhere must not shadow the ``jaxtvfc.simulate`` function."""
-    for name in ("simulate", "cli", "metrics", "estimator"):
-        importlib.import_module(f"jaxtvfc.{name}")
+    """No module is called ``jaxtvfc.simulate`` (the closed loop is the private ``_simulate``), so
+    importing every submodule cannot shadow the ``simulate`` function."""
+    import pkgutil
+
+    for info in pkgutil.iter_modules(jaxtvfc.__path__):
+        if info.name != "__main__":
+            importlib.import_module(f"jaxtvfc.{info.name}")
+    with pytest.raises(ModuleNotFoundError):
+        importlib.import_module("jaxtvfc.simulate")
     assert callable(jaxtvfc.simulate) and not isinstance(jaxtvfc.simulate, types.ModuleType)
-    assert jaxtvfc.simulate is jaxtvfc.simulate_module.simulate
+    assert jaxtvfc.simulate.__module__ == "jaxtvfc._simulate"
 
 
 def test_signatures():

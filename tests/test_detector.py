@@ -31,7 +31,7 @@ from tests.reference import kalman_np as kf
 STOCHASTIC_SAMPLES = 20
 N_AGENTS = 4
 
-kl_jit = jax.jit(estimator.kl_gaussian, static_argnames="cfg")
+kl_jit = jax.jit(detector.kl_gaussian, static_argnames="cfg")
 
 
 @functools.lru_cache(maxsize=None)
@@ -219,17 +219,18 @@ def test_large_additive_attack_detected_at_first_step():
 @pytest.mark.parametrize("isotropic", [True, False])
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_detector_functions_preserve_dtype(dtype, isotropic):
-    """STYLE D19: ``resilient_update`` and ``gps_quality`` keep f32 / f64."""
+    """STYLE D19: ``resilient_update``, ``detector_step`` and ``gps_quality`` keep f32 / f64."""
     cfg = _cfg(2, isotropic)
     p = default_params(cfg, dtype=dtype)
     rng = np.random.default_rng(0)
     arr = lambda a: jnp.asarray(a, dtype)  # noqa: E731
     st = estimator.init_eif(cfg, p)
     gps = np.asarray(p.x0, np.float64) + np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
-    new, out = jax.jit(detector.resilient_update, static_argnames="cfg")(
+    new, dstate, out = jax.jit(detector.resilient_update, static_argnames="cfg")(
         cfg,
         p,
         st,
+        detector.init_detector(cfg, p),
         arr(rng.standard_normal((N_AGENTS, 2))),
         arr(gps),
         arr(2 * np.asarray(p.x0, np.float64)),
@@ -237,10 +238,16 @@ def test_detector_functions_preserve_dtype(dtype, isotropic):
         arr(0.01),
     )
     assert not bool(out.accepted[1]) and bool(out.accepted[0])  # both branches taken
-    for leaf in jax.tree_util.tree_leaves((new, out.kl, out.beta)):
+    np.testing.assert_array_equal(np.asarray(out.alarm), ~np.asarray(out.accepted))
+    assert dstate == detector.init_detector(cfg, p)  # the KL test carries nothing
+    for leaf in jax.tree_util.tree_leaves((new, out.statistic, out.quality)):
         assert leaf.dtype == dtype
         assert np.all(np.isfinite(np.asarray(leaf)))
-    assert out.accepted.dtype == jnp.bool_
+    assert out.accepted.dtype == out.alarm.dtype == jnp.bool_
+    idle = detector.idle_output(cfg, dtype)
+    assert jax.tree_util.tree_structure(idle) == jax.tree_util.tree_structure(out)
+    for a, b in zip(idle, out):
+        assert (a.shape, a.dtype) == (b.shape, b.dtype)
     beta = jax.jit(detector.gps_quality)(arr([0.0, 3.0, 9.0]), arr(5.0))
     assert beta.dtype == dtype
     np.testing.assert_allclose(np.asarray(beta), [1.0, 0.4, 0.0], **tol(dtype))

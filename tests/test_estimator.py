@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxtvfc import estimator
+from jaxtvfc import detector, estimator
 from jaxtvfc.config import Config, default_params
 from tests.helpers import assert_tree_allclose, tol
 from tests.reference import kalman_np as kf
@@ -113,7 +113,7 @@ def test_isotropic_path_equals_general_path(dim):
     """
     cfg_iso, cfg_gen = _cfg(dim, True), _cfg(dim, False)
     rng = np.random.default_rng(200 + dim)
-    kl = jax.jit(estimator.kl_gaussian, static_argnames="cfg")
+    kl = jax.jit(detector.kl_gaussian, static_argnames="cfg")
     for _ in range(STOCHASTIC_SAMPLES):
         params, scale = _params(cfg_iso, rng, isotropic=True)
         pos_i = pos_g = jnp.asarray(rng.standard_normal((N_AGENTS, dim)))
@@ -245,7 +245,8 @@ def test_information_matrix_spd_and_posterior_no_wider(dim, isotropic):
 @pytest.mark.parametrize("isotropic", [True, False])
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_estimator_functions_preserve_dtype(dtype, isotropic):
-    """STYLE D19: init_eif, eif_predict, eif_update_gps, eif_update_relative, kl_gaussian, covariance."""
+    """STYLE D19: init_eif, eif_predict, eif_update_gps, eif_update_relative, covariance (and the
+    detector's kl_gaussian on their output)."""
     cfg = _cfg(3, isotropic)
     rng = np.random.default_rng(7)
     params, scale = _params(cfg, rng, isotropic=True, dtype=dtype)
@@ -257,7 +258,7 @@ def test_estimator_functions_preserve_dtype(dtype, isotropic):
         pred = estimator.eif_predict(cfg, params, st.position, st.info_matrix, v, dt)
         gps = estimator.eif_update_gps(cfg, params, *pred, z)
         rel = estimator.eif_update_relative(cfg, params, *pred, pseudo, n_nbr)
-        d = estimator.kl_gaussian(cfg, *pred, *gps)
+        d = detector.kl_gaussian(cfg, *pred, *gps)
         return st, pred, gps, rel, d, estimator.covariance(cfg, gps[1])
 
     out = chain(

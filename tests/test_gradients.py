@@ -8,7 +8,6 @@ from jax.test_util import check_grads
 
 import jaxtvfc
 from jaxtvfc import controller, dynamics
-from jaxtvfc import simulate_module as simulate
 
 
 def _scenario(mode="none"):
@@ -26,7 +25,7 @@ def _metrics_fn(sc):
 
     def f(scale, bias, ca):
         p = p0._replace(attack_scale=scale, attack_bias=bias, attack_ca=ca)
-        s = simulate.simulate_one(cfg, p, key, 0).summary
+        s = jaxtvfc.simulate_one(cfg, p, key, 0).summary
         return jnp.stack([s.restoration_window, s.modified_restoration])
 
     return f

@@ -18,7 +18,7 @@ import pytest
 
 import jaxtvfc
 from jaxtvfc.analysis import paper
-from jaxtvfc import sweep
+from jaxtvfc import batch
 
 FIGURES = [
     "fig3_index_snapshots",
@@ -127,7 +127,7 @@ def test_unstable_growth_rate_matches_lyapunov():
         base._replace(config=cfg),
         attack_t_start=[3.0] * 6, attack_t_end=[1e9] * 6, attack_on=[0, 0, 0, 1, 0, 0], attack_bias=np.zeros((6, 2)),
     )
-    res = sweep.run_batch(cfg, sweep.broadcast_params(sc.params, 2), sweep.seed_keys(0, 2), record_every=5)
+    res = batch.run_batch(cfg, batch.broadcast_params(sc.params, 2), batch.seed_keys(0, 2), record_every=5)
     traj = {k: np.asarray(v) for k, v in res.trajectory._asdict().items()}
     slopes, n = paper.xi_growth_rate(traj, 3, 3.0)
     p = sc.params

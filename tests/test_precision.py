@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import jaxtvfc
-from jaxtvfc import simulate_module as simulate
+from jaxtvfc import _simulate, noise
 
 TOL_INDEX = 2e-3  # f32 vs f64 index agreement (absolute), stated in the README
 
@@ -43,15 +43,15 @@ def _paper_like(dim):
 def _run(sc, dtype, key):
     cfg = sc.config
     p = jtu.tree_map(lambda x: jnp.asarray(x, dtype), sc.params)
-    size = simulate.noise_size(cfg)
+    size = noise.noise_size(cfg)
 
     def noise_fn(k):  # identical draws for both precisions: drawn in f64, cast
         z = jr.normal(jr.fold_in(key, k), (size,), jnp.float64)
-        return simulate.noise_from_flat(cfg, z.astype(dtype))
+        return noise.noise_from_flat(cfg, z.astype(dtype))
 
     @jax.jit
     def go(p):
-        st, tr = simulate.run_scan(cfg, p, simulate.init_sim(cfg, p), noise_fn, cfg.n_steps, 1)
+        st, tr = _simulate.run_scan(cfg, p, jaxtvfc.init_sim(cfg, p), noise_fn, cfg.n_steps, 1)
         return jaxtvfc.metrics.finalize(cfg, p, st.metrics, cfg.n_steps), tr
 
     return go(p)
@@ -78,9 +78,9 @@ def test_sim_step_preserves_dtype(dtype):
     sc = _paper_like(2)
     cfg = sc.config
     p = jtu.tree_map(lambda x: jnp.asarray(x, dtype), sc.params)
-    st = simulate.init_sim(cfg, p)
-    noise = simulate.draw_noise(cfg, jr.key(0), 0, dtype)
-    new, out = jax.jit(simulate.sim_step, static_argnums=0)(cfg, p, st, noise)
+    st = jaxtvfc.init_sim(cfg, p)
+    z = noise.draw_noise(cfg, jr.key(0), 0, dtype)
+    new, out = jax.jit(jaxtvfc.sim_step, static_argnums=0)(cfg, p, st, z)
     for leaf in jtu.tree_leaves((new, out)):
         if jnp.issubdtype(leaf.dtype, jnp.floating):
             assert leaf.dtype == dtype

@@ -19,7 +19,6 @@ import numpy as np
 import pytest
 
 import jaxtvfc
-from jaxtvfc import simulate_module
 from jaxtvfc.config import default_params
 from tests.helpers import assert_tree_allclose, run_kernel, tol
 from jaxtvfc.analysis import closed_loop_np as ref
@@ -178,7 +177,7 @@ def test_public_simulate_matches_reference_on_its_own_noise():
     sc = _scenario("3d_gain_iso")
     cfg, p = sc.config, sc.params
     key = jr.key(3)
-    draw = jax.jit(jax.vmap(lambda k: simulate_module.draw_noise(cfg, key, k, jnp.float64)))
+    draw = jax.jit(jax.vmap(lambda k: jaxtvfc.noise.draw_noise(cfg, key, k, jnp.float64)))
     noise = {k: np.asarray(v) for k, v in draw(jnp.arange(cfg.n_steps))._asdict().items()}
     res = jaxtvfc.simulate(sc, key, record_every=1)
     got = {k: np.asarray(v) for k, v in res.trajectory._asdict().items()}
@@ -249,8 +248,8 @@ def test_sim_step_preserves_dtype(dtype):
     )
     noise = ref.standard_noise(cfg, cfg.n_steps, seed=0)
     outs, summary, final = run_kernel(cfg, p, noise, device=True)
-    init = simulate_module.init_sim(cfg, p)
-    drawn = simulate_module.draw_noise(cfg, jr.key(0), jnp.asarray(3), dtype)
+    init = jaxtvfc.init_sim(cfg, p)
+    drawn = jaxtvfc.noise.draw_noise(cfg, jr.key(0), jnp.asarray(3), dtype)
     n_float = 0
     for tree in (init, final, outs, summary, drawn):
         for path, leaf in jtu.tree_flatten_with_path(tree)[0]:

@@ -7,8 +7,9 @@ import jax.tree_util as jtu
 import numpy as np
 
 import jaxtvfc
-from jaxtvfc import simulate_module as simulate
-from jaxtvfc.sweep import stack_params
+from jaxtvfc import _simulate
+from jaxtvfc.batch import stack_params
+from jaxtvfc.noise import draw_noise
 
 
 def _scenario():
@@ -28,7 +29,7 @@ def test_vmap_over_params_and_keys_equals_one_by_one():
         for s, c in ((1.0, 5.0), (1.2, 3.0), (0.7, 50.0))
     ]
     keys = jr.split(jr.key(5), 3)
-    batched = jax.jit(jax.vmap(lambda p, k: simulate.simulate_one(cfg, p, k, 5)))(stack_params(ps), keys)
+    batched = jax.jit(jax.vmap(lambda p, k: jaxtvfc.simulate_one(cfg, p, k, 5)))(stack_params(ps), keys)
     for i in range(3):
         one = jaxtvfc.simulate(sc, keys[i], params=ps[i])
         for a, b in zip(jtu.tree_leaves(one), jtu.tree_leaves(batched)):
@@ -38,10 +39,10 @@ def test_vmap_over_params_and_keys_equals_one_by_one():
 def test_jit_equals_eager_on_a_step():
     sc = _scenario()
     cfg, p = sc.config, sc.params
-    st = simulate.init_sim(cfg, p)
-    noise = simulate.draw_noise(cfg, jr.key(0), 0, jnp.float64)
-    eager = simulate.sim_step(cfg, p, st, noise)
-    jitted = jax.jit(simulate.sim_step, static_argnums=0)(cfg, p, st, noise)
+    st = jaxtvfc.init_sim(cfg, p)
+    noise = draw_noise(cfg, jr.key(0), 0, jnp.float64)
+    eager = jaxtvfc.sim_step(cfg, p, st, noise)
+    jitted = jax.jit(jaxtvfc.sim_step, static_argnums=0)(cfg, p, st, noise)
     for a, b in zip(jtu.tree_leaves(eager), jtu.tree_leaves(jitted)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-14)
 
@@ -49,13 +50,13 @@ def test_jit_equals_eager_on_a_step():
 def test_new_numbers_do_not_recompile():
     sc = _scenario()
     jaxtvfc.simulate(sc, seed=0)
-    before = simulate._simulate_jit._cache_size()
+    before = _simulate._simulate_jit._cache_size()
     for s in (0.5, 2.0, 3.0):
         sc2 = jaxtvfc.with_params(sc, attack_scale=sc.params.attack_scale * s, kappa_f=1.0 + s)
         jaxtvfc.simulate(sc2, seed=int(s * 10))
-    assert simulate._simulate_jit._cache_size() == before
+    assert _simulate._simulate_jit._cache_size() == before
     # An equal but separately built Config hashes equal and reuses the kernel.
     again = _scenario()
     assert again.config == sc.config and hash(again.config) == hash(sc.config)
     jaxtvfc.simulate(again, seed=1)
-    assert simulate._simulate_jit._cache_size() == before
+    assert _simulate._simulate_jit._cache_size() == before

@@ -1,8 +1,8 @@
-"""The fast batched kernel of :mod:`jaxtvfc.sweep` (batch-last SoA, batch-level RNG, chunks).
+"""The batch engine :mod:`jaxtvfc.batch` (batch-last SoA, batch-level RNG, chunks).
 
 * CRN batch == per-scenario :func:`jaxtvfc.simulate` with the same key (~1e-10);
 * noise-free batch == one-by-one runs; ``per_variant`` keys == ``simulate`` per key;
-* independent mode: different noise per variant, standard-normal moments;
+* independent vs CRN noise across identical variants (the generators: ``test_noise.py``);
 * transforms: ``batch_last(f)(xs)[..., i] == f(xs[i])`` == ``vmap``; ``jit`` invariance;
 * a second chunk / call with new numbers does not recompile (STYLE F29).
 """
@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 import jaxtvfc
-from jaxtvfc import simulate_module as S
-from jaxtvfc import sweep
+from jaxtvfc import batch
+from jaxtvfc.noise import draw_noise
 
 TOL = 1e-10
 
@@ -61,7 +61,7 @@ def test_crn_batch_equals_simulate_same_key():
     sc = _scenario()
     scs = _variants(sc, 4)
     key = jr.key(7)
-    res = sweep.run_batch_fast(sc.config, sweep.stack_params([s.params for s in scs]), key,
+    res = batch.run_batch_fast(sc.config, batch.stack_params([s.params for s in scs]), key,
                                noise="crn", chunk_size=2)
     for i, s in enumerate(scs):
         ref = jax.device_get(jaxtvfc.simulate(s, key, record_every=0).summary)
@@ -71,7 +71,7 @@ def test_crn_batch_equals_simulate_same_key():
 def test_noise_free_batch_equals_one_by_one():
     sc = _scenario(scenario=dict(noise=False))
     scs = _variants(sc, 4)
-    res = sweep.run_batch_fast(sc.config, sweep.stack_params([s.params for s in scs]))
+    res = batch.run_batch_fast(sc.config, batch.stack_params([s.params for s in scs]))
     for i, s in enumerate(scs):
         ref = jax.device_get(jaxtvfc.simulate(s, jr.key(123), record_every=0).summary)
         _assert_summary_close(jtu.tree_map(lambda x: x[i], res), ref)
@@ -84,35 +84,14 @@ def test_per_variant_keys_and_run_batch_equal_simulate():
                    realism=dict(sense_every=2, command_every=2, latency_steps=1, u_max=5.0,
                                 actuator_tau=0.05))
     scs = _variants(sc, 3)
-    keys = sweep.seed_keys(3, 3)
-    pb = sweep.stack_params([s.params for s in scs])
-    res = sweep.run_batch_fast(sc.config, pb, keys, noise="per_variant")
-    res2 = sweep.run_batch(sc.config, pb, keys)
+    keys = batch.seed_keys(3, 3)
+    pb = batch.stack_params([s.params for s in scs])
+    res = batch.run_batch_fast(sc.config, pb, keys, noise="per_variant")
+    res2 = batch.run_batch(sc.config, pb, keys)
     for i, s in enumerate(scs):
         ref = jax.device_get(jaxtvfc.simulate(s, keys[i], record_every=0).summary)
         _assert_summary_close(jtu.tree_map(lambda x: x[i], res), ref)
         _assert_summary_close(jtu.tree_map(lambda x: x[i], res2.summary), ref)
-
-
-def test_independent_noise_differs_per_variant_with_standard_moments():
-    cfg = _scenario().config
-    B = 4000
-    z, batched = sweep._batch_noise(cfg, jr.key(0), jnp.asarray(3), B, jnp.float64, "independent",
-                                    (True,) * 4)
-    assert batched
-    flat = np.concatenate([np.asarray(a).reshape(-1, B) for a in z])  # (size, B)
-    assert flat.shape == (S.noise_size(cfg), B)
-    n = flat.size
-    assert abs(flat.mean()) < 5 / np.sqrt(n)
-    assert abs(flat.var() - 1.0) < 5 * np.sqrt(2.0 / n)
-    # variants are different draws, uncorrelated with each other
-    c = np.corrcoef(flat[:, :50].T)
-    off = c[~np.eye(50, dtype=bool)]
-    assert np.all(np.abs(off) < 5 / np.sqrt(flat.shape[0]))
-    # another step gives other numbers
-    z2, _ = sweep._batch_noise(cfg, jr.key(0), jnp.asarray(4), B, jnp.float64, "independent",
-                               (True,) * 4)
-    assert not np.allclose(np.asarray(z2.gps), np.asarray(z.gps))
 
 
 VARY = ["kappa_f", "traj_omega", "attack_bias"]  # what _variants changes
@@ -121,20 +100,11 @@ VARY = ["kappa_f", "traj_omega", "attack_bias"]  # what _variants changes
 def test_independent_vs_crn_across_identical_variants():
     """Identical variants: CRN gives identical results, independent noise does not."""
     sc = _scenario()
-    pb = sweep.broadcast_params(sc.params, 4)
-    crn = sweep.run_batch_fast(sc.config, pb, jr.key(1), noise="crn", vary=VARY, chunk_size=2)
-    ind = sweep.run_batch_fast(sc.config, pb, jr.key(1), noise="independent", vary=VARY, chunk_size=2)
+    pb = batch.broadcast_params(sc.params, 4)
+    crn = batch.run_batch_fast(sc.config, pb, jr.key(1), noise="crn", vary=VARY, chunk_size=2)
+    ind = batch.run_batch_fast(sc.config, pb, jr.key(1), noise="independent", vary=VARY, chunk_size=2)
     assert np.all(crn.restoration_window == crn.restoration_window[0])
     assert len(set(np.round(ind.restoration_window, 14))) == 4  # also across chunks
-
-
-def test_rbg_keys_give_standard_normals():
-    cfg = _scenario().config
-    z, _ = sweep._batch_noise(cfg, jr.key(0, impl="rbg"), jnp.asarray(2), 3000, jnp.float64,
-                              "independent", (True, True, True, False))
-    g = np.asarray(z.gps)
-    assert abs(g.mean()) < 5 / np.sqrt(g.size) and abs(g.var() - 1) < 5 * np.sqrt(2 / g.size)
-    assert np.all(np.asarray(z.relvel) == 0.0)  # a zero-std channel is not drawn
 
 
 def _one_step_inputs(sc, B, seed=0):
@@ -142,11 +112,11 @@ def _one_step_inputs(sc, B, seed=0):
     ps = [s.params for s in scs]
     states, noises = [], []
     for i, p in enumerate(ps):
-        st = S.init_sim(sc.config, p)
-        z = S.draw_noise(sc.config, jr.key(seed + i), jnp.asarray(0), jnp.float64)
-        st, _ = S.sim_step(sc.config, p, st, z)  # a non-trivial state
+        st = jaxtvfc.init_sim(sc.config, p)
+        z = draw_noise(sc.config, jr.key(seed + i), jnp.asarray(0), jnp.float64)
+        st, _ = jaxtvfc.sim_step(sc.config, p, st, z)  # a non-trivial state
         states.append(st)
-        noises.append(S.draw_noise(sc.config, jr.key(seed + i), jnp.asarray(1), jnp.float64))
+        noises.append(draw_noise(sc.config, jr.key(seed + i), jnp.asarray(1), jnp.float64))
     return ps, states, noises
 
 
@@ -159,15 +129,15 @@ def test_batch_last_equals_per_item_and_vmap():
     stack_last = lambda xs: jtu.tree_map(lambda *a: jnp.stack(a, axis=-1), *xs)  # noqa: E731
     stack_first = lambda xs: jtu.tree_map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
     st_l = stack_last(states)._replace(step=states[0].step)
-    flags = (True, S.SimState(True, True, True, False), True)
+    flags = (True, jaxtvfc.SimState(True, True, True, False), True)
 
     def step(p, s, z):
-        return S.sim_step(cfg, p, s, z)[0]
+        return jaxtvfc.sim_step(cfg, p, s, z)[0]
 
-    bl = sweep.batch_last(step, B, flags, S.SimState(True, True, True, False),
+    bl = batch.batch_last(step, B, flags, jaxtvfc.SimState(True, True, True, False),
                           fence_pred=jnp.asarray(True))
     got = jax.jit(bl)(stack_last(ps), st_l, stack_last(noises))
-    axes = S.SimState(0, 0, 0, None)
+    axes = jaxtvfc.SimState(0, 0, 0, None)
     vm = jax.jit(jax.vmap(step, in_axes=(0, axes, 0), out_axes=axes))(
         stack_first(ps), stack_first(states)._replace(step=states[0].step), stack_first(noises)
     )
@@ -183,9 +153,9 @@ def test_batch_last_equals_per_item_and_vmap():
 def test_shared_leaves_equal_batched_leaves():
     """Passing a leaf shared (unbatched) or batched gives the same numbers."""
     sc = _scenario()
-    pb = sweep.stack_params([s.params for s in _variants(sc, 4)])
-    a = sweep.run_batch_fast(sc.config, pb, jr.key(2), noise="crn", chunk_size=2)
-    b = sweep.run_batch_fast(sc.config, pb, jr.key(2), noise="crn", chunk_size=2,
+    pb = batch.stack_params([s.params for s in _variants(sc, 4)])
+    a = batch.run_batch_fast(sc.config, pb, jr.key(2), noise="crn", chunk_size=2)
+    b = batch.run_batch_fast(sc.config, pb, jr.key(2), noise="crn", chunk_size=2,
                              vary=list(jaxtvfc.Params._fields))
     _assert_summary_close(a, b, atol=1e-12)
 
@@ -199,13 +169,13 @@ def test_attack_only_sweep_shares_one_twin():
                             attack_scale=1.0 + 0.1 * i)
         for i in range(4)
     ]
-    pb = sweep.stack_params([s.params for s in scs])
-    vflags = sweep.varying_leaves(pb)
-    assert not sweep.twin_batched(sc.config, vflags, "crn")
-    assert sweep.twin_batched(sc.config, vflags, "independent")
+    pb = batch.stack_params([s.params for s in scs])
+    vflags = batch._varying_leaves(pb)
+    assert not batch._twin_batched(sc.config, vflags, "crn")
+    assert batch._twin_batched(sc.config, vflags, "independent")
     key = jr.key(3)
-    shared = sweep.run_batch_fast(sc.config, pb, key, noise="crn", chunk_size=2)
-    per_variant = sweep.run_batch_fast(sc.config, pb, key, noise="crn", chunk_size=2,
+    shared = batch.run_batch_fast(sc.config, pb, key, noise="crn", chunk_size=2)
+    per_variant = batch.run_batch_fast(sc.config, pb, key, noise="crn", chunk_size=2,
                                        vary=list(jaxtvfc.Params._fields))
     _assert_summary_close(shared, per_variant, atol=1e-12)
     for i, s in enumerate(scs):
@@ -215,20 +185,20 @@ def test_attack_only_sweep_shares_one_twin():
 
 
 def take2(pb):
-    return sweep.take(pb, 0, 2)
+    return batch.take(pb, 0, 2)
 
 
 def test_second_chunk_and_call_do_not_recompile():
     sc = _scenario()
-    pb = sweep.stack_params([s.params for s in _variants(sc, 5)])
+    pb = batch.stack_params([s.params for s in _variants(sc, 5)])
     kw = dict(noise="independent", chunk_size=2, vary=VARY)
-    sweep.run_batch_fast(sc.config, take2(pb), jr.key(9), **kw)  # compile (or reuse) once
-    before = sweep.fast_cache_size()
-    r1 = sweep.run_batch_fast(sc.config, pb, jr.key(0), **kw)  # 3 chunks (last one padded)
-    assert sweep.fast_cache_size() == before
+    batch.run_batch_fast(sc.config, take2(pb), jr.key(9), **kw)  # compile (or reuse) once
+    before = batch.fast_cache_size()
+    r1 = batch.run_batch_fast(sc.config, pb, jr.key(0), **kw)  # 3 chunks (last one padded)
+    assert batch.fast_cache_size() == before
     pb2 = pb._replace(attack_bias=pb.attack_bias * 3.0, kappa_f=pb.kappa_f + 1.0)
-    r2 = sweep.run_batch_fast(sc.config, pb2, jr.key(5), **kw)
-    assert sweep.fast_cache_size() == before
+    r2 = batch.run_batch_fast(sc.config, pb2, jr.key(5), **kw)
+    assert batch.fast_cache_size() == before
     assert r1.restoration.shape == r2.restoration.shape == (5,)
     assert not np.allclose(r1.restoration_window, r2.restoration_window)
 
@@ -236,33 +206,10 @@ def test_second_chunk_and_call_do_not_recompile():
 def test_callable_params_chunks_built_on_demand():
     sc = _scenario()
     scs = _variants(sc, 4)
-    pb = sweep.stack_params([s.params for s in scs])
-    full = sweep.run_batch_fast(sc.config, pb, jr.key(4), noise="crn", chunk_size=2)
-    lazy = sweep.run_batch_fast(sc.config, lambda a, b: sweep.take(pb, a, b), jr.key(4), batch=4,
+    pb = batch.stack_params([s.params for s in scs])
+    full = batch.run_batch_fast(sc.config, pb, jr.key(4), noise="crn", chunk_size=2)
+    lazy = batch.run_batch_fast(sc.config, lambda a, b: batch.take(pb, a, b), jr.key(4), batch=4,
                                 noise="crn", chunk_size=2)
     _assert_summary_close(full, lazy, atol=1e-12)
     with pytest.raises(ValueError):
-        sweep.run_batch_fast(sc.config, lambda a, b: sweep.take(pb, a, b), noise="crn")
-
-
-def test_hash_normals_moments_and_independence():
-    """The ``hash`` generator: standard-normal moments, no correlation across index, step or key."""
-    import jax.random as jr
-
-    from jaxtvfc.sweep import hash_normals
-
-    key = jr.key(7)
-    n = 200_000
-    z = np.asarray(hash_normals(key, 3, (n,), jnp.float64))
-    se = 1 / np.sqrt(n)
-    assert abs(z.mean()) < 5 * se
-    assert abs(z.var() - 1) < 5 * np.sqrt(2) * se
-    assert abs(np.mean(z**4) - 3) < 5 * np.sqrt(96) * se
-    assert abs(np.mean(z[1:] * z[:-1])) < 5 * se  # neighbouring counters
-    z_next = np.asarray(hash_normals(key, 4, (n,), jnp.float64))
-    z_key = np.asarray(hash_normals(jr.fold_in(key, 1), 3, (n,), jnp.float64))
-    assert abs(np.mean(z * z_next)) < 5 * se and abs(np.mean(z * z_key)) < 5 * se
-    np.testing.assert_array_equal(z, np.asarray(hash_normals(key, 3, (n,), jnp.float64)))
-    # Tail probabilities of a standard normal (within Monte Carlo error).
-    p2 = np.mean(np.abs(z) > 2.0)
-    assert abs(p2 - 0.0455) < 5 * np.sqrt(0.0455 * 0.9545 / n)
+        batch.run_batch_fast(sc.config, lambda a, b: batch.take(pb, a, b), noise="crn")

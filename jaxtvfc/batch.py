@@ -1,18 +1,24 @@
-r"""Batches of scenarios: the one place scenarios are vmapped (STYLE C12), and host-side tables.
+r"""The batch engine: the one place scenarios are vmapped (STYLE C12, H42).
+
+Public surface:
 
 * :func:`stack_params` / :func:`broadcast_params` build a batched :class:`~jaxtvfc.config.Params`
-  (leading batch axis on every leaf).
+  (leading batch axis on every leaf); :func:`batch_size`, :func:`take` and :func:`seed_keys` go
+  with them.
 * :func:`run_batch` runs B scenarios sharing one Config under B noise keys: with trajectories,
   ``jit(vmap(simulate_one))`` with the batch axis first; in summary mode (``record_every=0``) the
   fast kernel below with per-variant keys (same numbers). Memory-bounded chunks; one compiled
   kernel per (Config, chunk size).
 * :func:`run_batch_fast` is the fast kernel: batch as the *last* axis (structure of arrays,
-  :func:`batch_last` around the one-scenario :func:`~jaxtvfc.simulate.sim_step`), time scanned
-  outside, each step's noise drawn for the whole chunk at once from one step key (or shared by
-  all variants: common random numbers), summaries carried in the scan, chunks that never
-  recompile.
-* :func:`summary_frame` / :func:`timeseries_frame` turn results into pandas tables (pandas appears
-  only here, at the end of the pipeline).
+  :func:`batch_last` around the one-scenario :func:`jaxtvfc.sim_step`), time scanned outside,
+  each step's noise drawn for the whole chunk at once (:mod:`jaxtvfc.noise`, one of
+  :data:`~jaxtvfc.noise.NOISE_MODES`), Params leaves equal across the batch and the attack-free
+  twin shared, summaries carried in the scan, chunks that never recompile
+  (:func:`fast_cache_size`).
+* :func:`batch_last` evaluates a one-scenario function with the batch as every value's trailing
+  axis (a jaxpr interpreter; forward only).
+
+Tables of the results: :mod:`jaxtvfc.tables`.
 """
 
 from __future__ import annotations
@@ -29,18 +35,21 @@ import numpy as np
 from jax import lax
 
 from jaxtvfc import attacks, metrics
+from jaxtvfc._simulate import SimResult, SimState, init_sim, sim_step, simulate_one
 from jaxtvfc.config import Config, Params
-from jaxtvfc.simulate import (
-    NoiseSample,
-    SimResult,
-    SimState,
-    init_sim,
-    noise_size,
-    sim_step,
-    simulate_one,
-    standard_normal,
-    zero_noise,
-)
+from jaxtvfc.noise import NOISE_MODES, _batch_noise, drawn_channels
+
+__all__ = [
+    "batch_last",
+    "batch_size",
+    "broadcast_params",
+    "fast_cache_size",
+    "run_batch",
+    "run_batch_fast",
+    "seed_keys",
+    "stack_params",
+    "take",
+]
 
 
 def stack_params(ps: Sequence[Params]) -> Params:
@@ -93,7 +102,7 @@ def run_batch(
             partial chunk is padded so that every call reuses one compiled kernel.
 
     Returns:
-        :class:`~jaxtvfc.simulate.SimResult` with host (NumPy) arrays, batch axis first.
+        :class:`~jaxtvfc.SimResult` with host (NumPy) arrays, batch axis first.
     """
     B = batch_size(params)
     if keys is None:
@@ -395,40 +404,12 @@ def _prefix_flags(prefix, tree):
     jtu.tree_map(expand, prefix, tree, is_leaf=lambda x: x is None or isinstance(x, bool))
     return out
 
+
 # ----------------------------------------------------------------------------------------------
 # The fast batched kernel: batch last, batch-level RNG, summaries only, memory-bounded chunks.
 
-NOISE_MODES = ("independent", "hash", "crn", "per_variant")
 
-
-def _mix32(x):
-    """``lowbias32`` integer finalizer (C. Wellons' hash-prospector): a bijection of uint32."""
-    x = x ^ (x >> 16)
-    x = x * jnp.uint32(0x7FEB352D)
-    x = x ^ (x >> 15)
-    x = x * jnp.uint32(0x846CA68B)
-    return x ^ (x >> 16)
-
-
-def hash_normals(key, k, shape, dtype):
-    r"""Counter-based standard normals: hash of (key, step, index) -> uniform -> erf-inverse.
-
-    A cheaper alternative to threefry for the ``hash`` noise mode: two rounds of a 32-bit integer
-    hash per number instead of threefry's 20. Uniforms have 23 bits, so the normals are
-    truncated at :math:`|z| \approx 5.3` (probability ~1e-7). Not cryptographic; its moments and
-    independence are checked in the tests. Deterministic in ``(key, k)`` like the default path.
-    """
-    kd = jr.key_data(key).reshape(-1).astype(jnp.uint32)
-    size = int(np.prod(shape))
-    idx = jnp.arange(size, dtype=jnp.uint32)
-    step = _mix32(jnp.asarray(k).astype(jnp.uint32) * jnp.uint32(0x9E3779B9) ^ kd[0])
-    x = _mix32(_mix32(idx + kd[-1]) ^ step)
-    u = ((x >> 9).astype(jnp.float32) + 0.5) * jnp.float32(2.0**-23)
-    z = jnp.float32(np.sqrt(2.0)) * lax.erf_inv(2.0 * u - 1.0)
-    return z.reshape(shape).astype(dtype)
-
-
-def varying_leaves(params: Params) -> tuple:
+def _varying_leaves(params: Params) -> tuple:
     """Per Params field, whether the batched leaf differs across the batch (host-side check).
 
     Leaves equal for every variant are passed to the kernel *unbatched*: they are read once per
@@ -443,86 +424,18 @@ def varying_leaves(params: Params) -> tuple:
     return tuple(out)
 
 
-def to_soa(params: Params, vary: tuple) -> Params:
+def _to_soa(params: Params, vary: tuple) -> Params:
     """Batch-first Params -> kernel layout: varying leaves batch-last, shared leaves unbatched."""
     return Params(*[
         jnp.moveaxis(jnp.asarray(x), 0, -1) if v else jnp.asarray(x)[0] for x, v in zip(params, vary)
     ])
 
 
-def _split_noise(cfg: Config, flat) -> NoiseSample:
-    """Split ``(noise_size, *batch)`` normals into a :class:`NoiseSample` (batch axes kept last)."""
-    N, n, D = cfg.n_agents, cfg.dim, cfg.max_degree
-    a, b = N * n, N * D * n
-    tail = tuple(flat.shape[1:])
-    return NoiseSample(
-        gps=flat[:a].reshape((N, n) + tail),
-        vel=flat[a : 2 * a].reshape((N, n) + tail),
-        rel=flat[2 * a : 2 * a + b].reshape((N, D, n) + tail),
-        relvel=flat[2 * a + b : 2 * a + 2 * b].reshape((N, D, n) + tail),
-    )
-
-
-def _channel_sizes(cfg: Config) -> tuple:
-    N, n, D = cfg.n_agents, cfg.dim, cfg.max_degree
-    return (N * n, N * n, N * D * n, N * D * n)
-
-
-_NOISE_STDS = ("noise_gps", "noise_vel", "noise_rel", "noise_relvel")
-
-
-def drawn_channels(params: Params, vflags: tuple, noise: str) -> tuple:
-    """Per noise channel (GPS, velocity, relative position, relative velocity), whether the
-    batch-level generator draws it: a channel whose std is zero in every variant is skipped
-    (its draws would be multiplied by 0). Only ``independent``/``hash`` skip; host-side."""
-    if noise not in ("independent", "hash"):
-        return (True,) * len(_NOISE_STDS)
-    return tuple(
-        bool(np.any(np.asarray(getattr(params, nm)) != 0)) or vflags[Params._fields.index(nm)]
-        for nm in _NOISE_STDS
-    )
-
-
-def _batch_noise(cfg: Config, key, k, batch: int, dtype, noise: str, draw: tuple):
-    """Step k's noise for a chunk: ``(NoiseSample, batched flag)``.
-
-    * ``crn``: ``standard_normal(jr.fold_in(key, k), (size,))``, the very draw of
-      :func:`jaxtvfc.simulate.draw_noise`, shared (unbatched) by every variant.
-    * ``independent``: one ``standard_normal(jr.fold_in(key, k), (size', B))`` for the whole chunk;
-      channels whose standard deviation is zero in every variant (``draw`` False) are not drawn
-      (they would be multiplied by 0).
-    * ``per_variant``: ``key`` holds B keys; variant b draws exactly what ``simulate`` draws
-      with ``key[b]`` (a threefry call per variant and step: the slow path, for equality).
-    """
-    if not cfg.noise:
-        return zero_noise(cfg, dtype), False
-    size = noise_size(cfg)
-    if noise == "crn":
-        return _split_noise(cfg, standard_normal(jr.fold_in(key, k), (size,), dtype)), False
-    if noise == "per_variant":
-        flat = jax.vmap(lambda kb: standard_normal(jr.fold_in(kb, k), (size,), dtype), out_axes=-1)(key)
-        return _split_noise(cfg, flat), True
-    sizes = _channel_sizes(cfg)
-    n_draw = sum(s for s, d in zip(sizes, draw) if d)
-    if noise == "hash":
-        flat = hash_normals(key, k, (n_draw, batch), dtype)
-    else:
-        flat = standard_normal(jr.fold_in(key, k), (n_draw, batch), dtype)
-    parts, start = [], 0
-    for s, d in zip(sizes, draw):
-        if d:
-            parts.append(flat[start : start + s])
-            start += s
-        else:
-            parts.append(jnp.zeros((s, batch), dtype))
-    return _split_noise(cfg, jnp.concatenate(parts)), True
-
-
 def _noise_batched(cfg: Config, noise: str) -> bool:
     return bool(cfg.noise) and noise != "crn"
 
 
-def twin_batched(cfg: Config, vary: tuple, noise: str) -> bool:
+def _twin_batched(cfg: Config, vary: tuple, noise: str) -> bool:
     """Whether the attack-free twin differs across the chunk (static, host-side).
 
     The twin runs with neutral attack fields (:func:`jaxtvfc.attacks.attack_free`), so it varies
@@ -536,7 +449,7 @@ def twin_batched(cfg: Config, vary: tuple, noise: str) -> bool:
 
 
 def _state_flags(cfg: Config, vary: tuple, noise: str) -> SimState:
-    twin = twin_batched(cfg, vary, noise) if cfg.reference_twin else None
+    twin = _twin_batched(cfg, vary, noise) if cfg.reference_twin else None
     return SimState(True, twin, True, False)
 
 
@@ -594,7 +507,7 @@ def run_batch_fast(
     r"""Summaries of a batch of scenarios with the fast structure-of-arrays kernel.
 
     Layout: inside the kernel every batched array carries the batch as its *last* axis (SoA) and
-    each step of :func:`jaxtvfc.simulate.sim_step` is evaluated by :func:`batch_last`, so every
+    each step of :func:`jaxtvfc.sim_step` is evaluated by :func:`batch_last`, so every
     operation is one vectorized loop over the batch; time is a ``lax.scan`` outside, and only the
     running summaries of :mod:`jaxtvfc.metrics` are carried (no trajectories: memory is
     O(chunk), not O(chunk x steps)).
@@ -605,7 +518,7 @@ def run_batch_fast(
       ``standard_normal(jr.fold_in(key_c, k), (size, chunk))`` with ``key_c = jr.fold_in(key, c)`` for
       chunk c. Variants are independent; a variant's stream depends on (key, chunk size, its
       position in the chunk), so results are reproducible for a fixed ``chunk_size``.
-    * ``"hash"``: like ``independent`` but drawn by :func:`hash_normals` (a counter-based
+    * ``"hash"``: like ``independent`` but drawn by :func:`jaxtvfc.noise.hash_normals` (a counter-based
       integer hash instead of threefry: cheaper, not cryptographic, tails cut at ~5.3 sigma).
     * ``"crn"``: common random numbers: every variant (in every chunk) sees the same noise,
       exactly the draws :func:`jaxtvfc.simulate` makes with ``key``. Variants are then *not*
@@ -663,7 +576,7 @@ def run_batch_fast(
         key = jr.key(seed, impl=rng_impl) if noise != "per_variant" else jr.split(jr.key(seed, impl=rng_impl), B)
     first = get(0, min(chunk, B))
     if vary is None:
-        vflags = varying_leaves(first) if callable(params) else varying_leaves(params)
+        vflags = _varying_leaves(first) if callable(params) else _varying_leaves(params)
     else:
         unknown = set(vary) - set(Params._fields)
         if unknown:
@@ -701,7 +614,7 @@ def run_batch_fast(
         else:
             k = key
         dev = devs[c % len(devs)]
-        args = jax.device_put((to_soa(p, vflags), k, jnp.asarray(True)), dev)
+        args = jax.device_put((_to_soa(p, vflags), k, jnp.asarray(True)), dev)
         res = _fast_chunk(
             cfg, *args, batch=chunk, vary=vflags, noise=noise, draw=draw, n_steps=steps,
             unroll=int(unroll),
@@ -714,42 +627,3 @@ def run_batch_fast(
     for item in pending:
         collect(item)
     return jtu.tree_map(lambda *x: np.concatenate(x), *outs)
-
-
-SUMMARY_SCALARS = [f for f in metrics.Summary._fields if f not in ("detection_delay", "detected")]
-
-
-def summary_frame(summary: metrics.Summary, extra: Optional[dict] = None):
-    """Long-form table of batched summaries: one row per scenario, per-agent columns suffixed."""
-    import pandas as pd
-
-    data = {}
-    s = {k: np.asarray(v) for k, v in summary._asdict().items()}
-    B = s["restoration"].reshape(-1).shape[0]
-    for name in SUMMARY_SCALARS:
-        data[name] = s[name].reshape(B)
-    for name in ("detection_delay", "detected"):
-        arr = s[name].reshape(B, -1)
-        for i in range(arr.shape[1]):
-            data[f"{name}_{i + 1}"] = arr[:, i]
-    for k, v in (extra or {}).items():
-        data[k] = np.broadcast_to(np.asarray(v), (B,))
-    return pd.DataFrame(data)
-
-
-def timeseries_frame(traj) -> "object":
-    """Per-step table of one recorded trajectory (columns per agent and axis)."""
-    import pandas as pd
-
-    t = {k: np.asarray(v) for k, v in traj._asdict().items()}
-    data = {"time": t["time"], "index": t["index"], "index_ref": t["index_ref"],
-            "diverged": t["diverged"]}
-    N, n = t["position"].shape[1:]
-    axes = "xyz"[:n]
-    for i in range(N):
-        for name in ("position", "gps", "estimate", "desired"):
-            for a, ax in enumerate(axes):
-                data[f"{name}_{ax}_{i + 1}"] = t[name][:, i, a]
-        for name in ("kl", "beta", "kappa_g", "accepted", "attack_active"):
-            data[f"{name}_{i + 1}"] = t[name][:, i]
-    return pd.DataFrame(data)

@@ -1,28 +1,31 @@
 r"""The closed loop: the one module that composes the concepts into a step function.
 
+Private: its public names are re-exported by :mod:`jaxtvfc` (``jaxtvfc.simulate``,
+``jaxtvfc.simulate_one``, ``jaxtvfc.sim_step``, ...).
+
 Step k (time :math:`t_k = k\,\Delta t`), for one scenario:
 
-1. **Sense.** True state (optionally ``latency_steps`` old) gives the GPS reading — deceived by
-   :func:`jaxtvfc.attacks.deceive` inside each agent's window, with the attacker's
-   :math:`\xi` of ``eq:cls:xi`` — velocity, and relative displacement / velocity to each
-   neighbour, each plus Gaussian noise (``noise_*`` standard deviations). Sample-and-hold at
-   ``sense_every`` steps.
+1. **Sense** (:func:`jaxtvfc.sensors.sensors_step`): GPS (deceived inside each attack window),
+   velocity and relative readings of the true state, optionally ``latency_steps`` old, plus
+   noise; sample-and-hold at ``sense_every`` steps.
 2. **Estimate and detect** (``alg:1``, :func:`jaxtvfc.detector.resilient_update`).
 3. **Tune** :math:`\kappa_g` (``eq:CL:gain:regu``) in modes ``gain``/``cl_gain``.
 4. **Control** (``eq:control:input``) with the global term fed raw GPS (``none``, ``gain``) or the
-   estimate (``cl``, ``cl_gain``). Steps 2-4 run every ``command_every`` steps (command held).
+   estimate (``cl``, ``cl_gain``). Steps 2-4 run every ``command_every`` steps (command and
+   detector output held).
 5. **Actuate and integrate**: saturation, first-order lag, exact ZOH (:mod:`jaxtvfc.dynamics`).
-6. **Score**: index of the true state at :math:`t_k` (:mod:`jaxtvfc.metrics`), folded into the
-   running summaries; the attack-free *twin* (same noise, every attack field neutral:
-   :func:`jaxtvfc.attacks.attack_free`) runs alongside when ``Config.reference_twin``.
+6. **Score**: index of the true state at :math:`t_k` and the detector's alarm
+   (:mod:`jaxtvfc.metrics`), folded into the running summaries; the attack-free *twin* (same
+   noise, every attack field neutral: :func:`jaxtvfc.attacks.attack_free`) runs alongside when
+   ``Config.reference_twin``.
 
 Divergence (NOTES items 3 and 16): when a tracking error exceeds ``divergence_bound`` or any state
 turns non-finite, the run is flagged, its state frozen at the last good step, and its index is 0
 from then on; nothing non-finite reaches an output.
 
 Noise at step k is a pure function of ``(key, k)`` (``jr.fold_in``, STYLE C11): the step function
-itself takes the noise sample as an input so that the batched kernel of :mod:`jaxtvfc.sweep` can
-draw a whole batch's noise at once.
+itself takes the noise sample as an input so that the batch engine (:mod:`jaxtvfc.batch`) can
+draw a whole batch's noise at once (:mod:`jaxtvfc.noise`).
 """
 
 from __future__ import annotations
@@ -36,28 +39,25 @@ import jax.tree_util as jtu
 import numpy as np
 from jax import lax
 
-from jaxtvfc import attacks, controller, detector, dynamics, estimator, graph, metrics, trajectories
+from jaxtvfc import attacks, controller, detector, dynamics, estimator, graph, metrics, sensors, trajectories
 from jaxtvfc._linalg import small_sum
-from jaxtvfc._types import AgentBool, AgentScalar, AgentVector, Array, Bool, EdgeVector, Float, Int, Scalar
+from jaxtvfc._types import AgentBool, AgentScalar, AgentVector, Array, Bool, Int, Scalar
 from jaxtvfc.config import Config, Params, validate
+from jaxtvfc.noise import NoiseSample, draw_noise
 
-
-class NoiseSample(NamedTuple):
-    """Standard-normal draws of one step (scaled by the ``noise_*`` stds inside the step)."""
-
-    gps: AgentVector
-    vel: AgentVector
-    rel: EdgeVector
-    relvel: EdgeVector
-
-
-class Readings(NamedTuple):
-    """Sensor readings of one step (held between sensor refreshes)."""
-
-    gps: AgentVector
-    vel: AgentVector
-    rel: EdgeVector
-    relvel: EdgeVector
+__all__ = [
+    "SimResult",
+    "SimState",
+    "StepOut",
+    "SystemState",
+    "init_sim",
+    "init_system",
+    "run_scan",
+    "sim_step",
+    "simulate",
+    "simulate_one",
+    "trajectory_to_numpy",
+]
 
 
 class SystemState(NamedTuple):
@@ -69,9 +69,9 @@ class SystemState(NamedTuple):
         command: held command :math:`u_i` ``(N, n)``.
         eif: filter state.
         kappa_g: current global gains ``(N,)``.
-        readings: held sensor readings.
+        sensors: held readings and latency buffers.
+        detector: detector state.
         detection: held detector outputs.
-        hist_position, hist_velocity: latency buffers ``(L, N, n)`` (oldest first).
         diverged: flag ``()``.
     """
 
@@ -81,10 +81,9 @@ class SystemState(NamedTuple):
     command: AgentVector
     eif: estimator.EIFState
     kappa_g: AgentScalar
-    readings: Readings
+    sensors: sensors.SensorState
+    detector: detector.DetectorState
     detection: detector.DetectorOut
-    hist_position: Float[Array, "lag n_agents dim"]
-    hist_velocity: Float[Array, "lag n_agents dim"]
     diverged: Bool[Array, ""]
 
 
@@ -99,7 +98,11 @@ class SimState(NamedTuple):
 
 
 class StepOut(NamedTuple):
-    """What trajectory mode records per (decimated) step; times are :math:`t_k`."""
+    """What trajectory mode records per (decimated) step; times are :math:`t_k`.
+
+    ``kl``, ``beta`` and ``accepted`` are the detector's ``statistic``, ``quality`` and
+    ``accepted`` (:class:`~jaxtvfc.detector.DetectorOut`; the names of the paper's KL test).
+    """
 
     time: Scalar
     position: AgentVector
@@ -125,72 +128,20 @@ class SimResult(NamedTuple):
     trajectory: Optional[StepOut]
 
 
-def noise_size(cfg: Config) -> int:
-    """Number of standard normals one step of one scenario consumes."""
-    N, n, D = cfg.n_agents, cfg.dim, cfg.max_degree
-    return N * n * (2 + 2 * D)
-
-
-def noise_from_flat(cfg: Config, flat: Float[Array, " size"]) -> NoiseSample:
-    """Split a flat vector of :func:`noise_size` normals into a :class:`NoiseSample`."""
-    N, n, D = cfg.n_agents, cfg.dim, cfg.max_degree
-    a = N * n
-    b = N * D * n
-    return NoiseSample(
-        gps=flat[:a].reshape(N, n),
-        vel=flat[a : 2 * a].reshape(N, n),
-        rel=flat[2 * a : 2 * a + b].reshape(N, D, n),
-        relvel=flat[2 * a + b : 2 * a + 2 * b].reshape(N, D, n),
-    )
-
-
-def zero_noise(cfg: Config, dtype) -> NoiseSample:
-    """An all-zero sample (noise-free runs)."""
-    return noise_from_flat(cfg, jnp.zeros((noise_size(cfg),), dtype))
-
-
-def standard_normal(key, shape, dtype):
-    """Standard normals drawn in float32 and cast to ``dtype``.
-
-    Seven digits are ample for measurement noise; drawing in float32 halves the random bits (the
-    generator dominates the batched step) and gives float32 and float64 runs identical noise.
-    """
-    return jr.normal(key, shape, jnp.float32).astype(dtype)
-
-
-def draw_noise(cfg: Config, key, k, dtype) -> NoiseSample:
-    """Step k's noise for one scenario: ``standard_normal(jr.fold_in(key, k))`` (zeros if off)."""
-    if not cfg.noise:
-        return zero_noise(cfg, dtype)
-    return noise_from_flat(cfg, standard_normal(jr.fold_in(key, k), (noise_size(cfg),), dtype))
-
-
 def init_system(cfg: Config, params: Params) -> SystemState:
     """Initial state of one closed loop at :math:`t = 0`."""
-    N, n = cfg.n_agents, cfg.dim
     dtype = params.x0.dtype
-    zeros = jnp.zeros((N, n), dtype)
-    x0, v0 = params.x0, params.v0
-    readings = Readings(
-        gps=x0,
-        vel=v0,
-        rel=graph.displacement(cfg, x0),
-        relvel=graph.displacement(cfg, v0),
-    )
-    lag = cfg.latency_steps
+    zeros = jnp.zeros((cfg.n_agents, cfg.dim), dtype)
     return SystemState(
-        position=x0,
-        velocity=v0,
+        position=params.x0,
+        velocity=params.v0,
         accel=zeros,
         command=zeros,
         eif=estimator.init_eif(cfg, params),
         kappa_g=params.kappa_g,
-        readings=readings,
-        detection=detector.DetectorOut(
-            jnp.zeros((N,), dtype), jnp.ones((N,), dtype), jnp.ones((N,), bool)
-        ),
-        hist_position=jnp.broadcast_to(x0, (lag, N, n)),
-        hist_velocity=jnp.broadcast_to(v0, (lag, N, n)),
+        sensors=sensors.init_sensors(cfg, params),
+        detector=detector.init_detector(cfg, params),
+        detection=detector.idle_output(cfg, dtype),
         diverged=jnp.zeros((), bool),
     )
 
@@ -203,10 +154,13 @@ def init_sim(cfg: Config, params: Params) -> SimState:
 
 
 def _system_step(cfg: Config, params: Params, s: SystemState, k, des, des_sensed, noise: NoiseSample):
-    """Advance one closed loop by one step; returns ``(new_state, StepOut-without-index_ref)``.
+    """Advance one closed loop by one step.
 
     ``des_sensed`` is the desired motion at the measurement time (``latency_steps`` earlier): the
     attacker's :math:`\\xi` is formed from the state it spoofs, at the time it was measured.
+
+    Returns:
+        ``(new_state, StepOut-without-index_ref, alarm)``: ``alarm`` is the (held) detector's.
     """
     dtype = s.position.dtype
     dt = jnp.asarray(cfg.dt, dtype)
@@ -214,40 +168,22 @@ def _system_step(cfg: Config, params: Params, s: SystemState, k, des, des_sensed
     h, h_dot, h_ddot = des
     mask = graph.neighbour_mask(cfg)[..., None]
 
-    # 1. Sense (true state, possibly delayed).
-    if cfg.latency_steps > 0:
-        x_s, v_s = s.hist_position[0], s.hist_velocity[0]
-        hist_x = jnp.concatenate([s.hist_position[1:], s.position[None]], axis=0)
-        hist_v = jnp.concatenate([s.hist_velocity[1:], s.velocity[None]], axis=0)
-    else:
-        x_s, v_s = s.position, s.velocity
-        hist_x, hist_v = s.hist_position, s.hist_velocity
-    kappa_att = params.attack_xi_nominal * params.kappa_g + (1.0 - params.attack_xi_nominal) * s.kappa_g
-    xi_att = controller.formation_xi(cfg, params, x_s - des_sensed[0], v_s - des_sensed[1], kappa_att)
-    active = attacks.attack_active(params, t)
-    gps_clean = attacks.deceive(params, t, x_s, xi_att, active)
-    fresh = Readings(
-        gps=gps_clean + params.noise_gps[None] * noise.gps,
-        vel=v_s + params.noise_vel[None] * noise.vel,
-        rel=graph.displacement(cfg, x_s) + jnp.where(mask, params.noise_rel[None, None] * noise.rel, 0.0),
-        relvel=graph.displacement(cfg, v_s) + jnp.where(mask, params.noise_relvel[None, None] * noise.relvel, 0.0),
+    # 1. Sense.
+    sens, active = sensors.sensors_step(
+        cfg, params, s.sensors, s.position, s.velocity, s.kappa_g, k, des_sensed, noise
     )
-    if cfg.sense_every > 1:
-        tick = (k % cfg.sense_every) == 0
-        readings = jtu.tree_map(lambda a, b: jnp.where(tick, a, b), fresh, s.readings)
-    else:
-        readings = fresh
+    readings = sens.readings
 
     # 2-4. Estimate, detect, tune, control (every command_every steps).
     dt_c = dt * cfg.command_every
     n_i = jnp.asarray(graph.degrees(cfg), dtype)
     h_nbr = graph.gather_neighbours(cfg, h)
     pseudo_sum = small_sum(jnp.where(mask, h_nbr - readings.rel, 0.0), 1)
-    eif_new, det = detector.resilient_update(
-        cfg, params, s.eif, readings.vel, readings.gps, pseudo_sum, n_i, dt_c
+    eif_new, dstate, det = detector.resilient_update(
+        cfg, params, s.eif, s.detector, readings.vel, readings.gps, pseudo_sum, n_i, dt_c
     )
     if cfg.mode.tunes_gain:
-        kappa_new = controller.tune_gain(params, s.kappa_g, det.beta, t, dt_c)
+        kappa_new = controller.tune_gain(params, s.kappa_g, det.quality, t, dt_c)
     else:
         kappa_new = s.kappa_g
     pos_global = eif_new.position if cfg.mode.uses_estimate else readings.gps
@@ -258,6 +194,7 @@ def _system_step(cfg: Config, params: Params, s: SystemState, k, des, des_sensed
         ctick = (k % cfg.command_every) == 0
         pick = lambda a, b: jnp.where(ctick, a, b)  # noqa: E731
         eif_new = jtu.tree_map(pick, eif_new, s.eif)
+        dstate = jtu.tree_map(pick, dstate, s.detector)
         det = jtu.tree_map(pick, det, s.detection)
         kappa_new = pick(kappa_new, s.kappa_g)
         u_new = pick(u_new, s.command)
@@ -283,10 +220,9 @@ def _system_step(cfg: Config, params: Params, s: SystemState, k, des, des_sensed
         command=u_new,
         eif=eif_new,
         kappa_g=kappa_new,
-        readings=readings,
+        sensors=sens,
+        detector=dstate,
         detection=det,
-        hist_position=hist_x,
-        hist_velocity=hist_v,
         diverged=diverged,
     )
     new = jtu.tree_map(lambda old, nw: jnp.where(diverged, old, nw), s, new)
@@ -304,8 +240,8 @@ def _system_step(cfg: Config, params: Params, s: SystemState, k, des, des_sensed
         desired=h,
         index=index,
         index_ref=index,
-        kl=det.kl,
-        beta=det.beta,
+        kl=det.statistic,
+        beta=det.quality,
         kappa_g=kappa_new,
         accepted=det.accepted,
         xi=xi_true,
@@ -313,7 +249,7 @@ def _system_step(cfg: Config, params: Params, s: SystemState, k, des, des_sensed
         attack_active=active,
         diverged=s.diverged,
     )
-    return new, out
+    return new, out, det.alarm
 
 
 def sim_step(cfg: Config, params: Params, state: SimState, noise: NoiseSample):
@@ -330,16 +266,15 @@ def sim_step(cfg: Config, params: Params, state: SimState, noise: NoiseSample):
         des_sensed = trajectories.desired(cfg, params, t - cfg.latency_steps * jnp.asarray(cfg.dt, dtype))
     else:
         des_sensed = des
-    system, out = _system_step(cfg, params, state.system, k, des, des_sensed, noise)
+    system, out, alarm = _system_step(cfg, params, state.system, k, des, des_sensed, noise)
     if cfg.reference_twin:
         # The same closed loop, same noise, attack fields neutral: shared by every variant that
         # differs only in attack numbers in the batched kernel.
-        twin, tout = _system_step(cfg, attacks.attack_free(params), state.twin, k, des, des_sensed, noise)
+        twin, tout, _ = _system_step(cfg, attacks.attack_free(params), state.twin, k, des, des_sensed, noise)
         out = out._replace(index_ref=tout.index)
     else:
         twin = None
         out = out._replace(index_ref=jnp.ones((), dtype))
-    alarm = out.kl >= params.chi
     m = metrics.metrics_step(
         cfg, params, state.metrics, k, out.index, out.index_ref, alarm, out.attack_active, out.diverged
     )

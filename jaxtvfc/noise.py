@@ -1,0 +1,204 @@
+r"""Measurement noise: the channel table, the standard-normal generators, and a step's draws.
+
+The sensors read four noisy channels (:mod:`jaxtvfc.sensors` scales them by the ``noise_*``
+standard deviations of :class:`~jaxtvfc.config.Params`):
+
+=========  ==================  ===============
+channel    Params std          shape
+=========  ==================  ===============
+``gps``    ``noise_gps``       ``(N, n)``
+``vel``    ``noise_vel``       ``(N, n)``
+``rel``    ``noise_rel``       ``(N, D, n)``
+``relvel`` ``noise_relvel``    ``(N, D, n)``
+=========  ==================  ===============
+
+One step consumes :func:`noise_size` standard normals, laid out flat in that order (this module
+owns the one table, :data:`_CHANNELS`). Noise at step k is a pure function of ``(key, k)``
+(STYLE C11): :func:`draw_noise` is ``standard_normal(jr.fold_in(key, k))``. The batch engine
+(:mod:`jaxtvfc.batch`) draws a whole chunk's noise at once with :func:`_batch_noise`, in one of
+:data:`NOISE_MODES`; :func:`hash_normals` is the cheaper counter-based generator of the ``hash``
+mode.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+from jax import lax
+
+from jaxtvfc._types import AgentVector, Array, EdgeVector, Float
+from jaxtvfc.config import Config, Params
+
+__all__ = [
+    "NOISE_MODES",
+    "NoiseSample",
+    "draw_noise",
+    "drawn_channels",
+    "hash_normals",
+    "noise_from_flat",
+    "noise_size",
+    "standard_normal",
+    "zero_noise",
+]
+
+NOISE_MODES = ("independent", "hash", "crn", "per_variant")
+
+
+class NoiseSample(NamedTuple):
+    """Standard-normal draws of one step (scaled by the ``noise_*`` stds when sensing)."""
+
+    gps: AgentVector
+    vel: AgentVector
+    rel: EdgeVector
+    relvel: EdgeVector
+
+
+# The channel table: (NoiseSample field, Params standard deviation, one draw per neighbour slot).
+_CHANNELS = (
+    ("gps", "noise_gps", False),
+    ("vel", "noise_vel", False),
+    ("rel", "noise_rel", True),
+    ("relvel", "noise_relvel", True),
+)
+assert tuple(c[0] for c in _CHANNELS) == NoiseSample._fields
+_NOISE_STDS = tuple(c[1] for c in _CHANNELS)
+
+
+def _channel_shapes(cfg: Config) -> tuple:
+    """Shape of each channel of one step, in the flat layout's order."""
+    N, n, D = cfg.n_agents, cfg.dim, cfg.max_degree
+    return tuple((N, D, n) if per_slot else (N, n) for _, _, per_slot in _CHANNELS)
+
+
+def _channel_sizes(cfg: Config) -> tuple:
+    """Number of normals per channel, in the flat layout's order."""
+    return tuple(math.prod(s) for s in _channel_shapes(cfg))
+
+
+def noise_size(cfg: Config) -> int:
+    """Number of standard normals one step of one scenario consumes."""
+    return sum(_channel_sizes(cfg))
+
+
+def _split_noise(cfg: Config, flat) -> NoiseSample:
+    """Split ``(noise_size, *tail)`` normals into a :class:`NoiseSample` (trailing axes kept last)."""
+    tail = tuple(flat.shape[1:])
+    parts, start = [], 0
+    for shape, size in zip(_channel_shapes(cfg), _channel_sizes(cfg)):
+        parts.append(flat[start : start + size].reshape(shape + tail))
+        start += size
+    return NoiseSample(*parts)
+
+
+def noise_from_flat(cfg: Config, flat: Float[Array, " size"]) -> NoiseSample:
+    """Split a flat vector of :func:`noise_size` normals into a :class:`NoiseSample`."""
+    return _split_noise(cfg, flat)
+
+
+def zero_noise(cfg: Config, dtype) -> NoiseSample:
+    """An all-zero sample (noise-free runs)."""
+    return noise_from_flat(cfg, jnp.zeros((noise_size(cfg),), dtype))
+
+
+def standard_normal(key, shape, dtype):
+    """Standard normals drawn in float32 and cast to ``dtype``.
+
+    Seven digits are ample for measurement noise; drawing in float32 halves the random bits (the
+    generator dominates the batched step) and gives float32 and float64 runs identical noise.
+    """
+    return jr.normal(key, shape, jnp.float32).astype(dtype)
+
+
+def draw_noise(cfg: Config, key, k, dtype) -> NoiseSample:
+    """Step k's noise for one scenario: ``standard_normal(jr.fold_in(key, k))`` (zeros if off)."""
+    if not cfg.noise:
+        return zero_noise(cfg, dtype)
+    return noise_from_flat(cfg, standard_normal(jr.fold_in(key, k), (noise_size(cfg),), dtype))
+
+
+def _mix32(x):
+    """``lowbias32`` integer finalizer (C. Wellons' hash-prospector): a bijection of uint32."""
+    x = x ^ (x >> 16)
+    x = x * jnp.uint32(0x7FEB352D)
+    x = x ^ (x >> 15)
+    x = x * jnp.uint32(0x846CA68B)
+    return x ^ (x >> 16)
+
+
+def hash_normals(key, k, shape, dtype):
+    r"""Counter-based standard normals: hash of (key, step, index) -> uniform -> erf-inverse.
+
+    A cheaper alternative to threefry for the ``hash`` noise mode: two rounds of a 32-bit integer
+    hash per number instead of threefry's 20. Uniforms have 23 bits, so the normals are
+    truncated at :math:`|z| \approx 5.3` (probability ~1e-7). Not cryptographic; its moments and
+    independence are checked in the tests. Deterministic in ``(key, k)`` like the default path.
+    """
+    kd = jr.key_data(key).reshape(-1).astype(jnp.uint32)
+    size = int(np.prod(shape))
+    idx = jnp.arange(size, dtype=jnp.uint32)
+    step = _mix32(jnp.asarray(k).astype(jnp.uint32) * jnp.uint32(0x9E3779B9) ^ kd[0])
+    x = _mix32(_mix32(idx + kd[-1]) ^ step)
+    u = ((x >> 9).astype(jnp.float32) + 0.5) * jnp.float32(2.0**-23)
+    z = jnp.float32(np.sqrt(2.0)) * lax.erf_inv(2.0 * u - 1.0)
+    return z.reshape(shape).astype(dtype)
+
+
+def drawn_channels(params: Params, vflags: tuple, noise: str) -> tuple:
+    """Per noise channel (GPS, velocity, relative position, relative velocity), whether the
+    batch-level generator draws it: a channel whose std is zero in every variant is skipped
+    (its draws would be multiplied by 0). Only ``independent``/``hash`` skip; host-side.
+
+    Args:
+        params: batched Params (leading batch axis).
+        vflags: per Params field, whether it varies across the batch.
+        noise: one of :data:`NOISE_MODES`.
+    """
+    if noise not in ("independent", "hash"):
+        return (True,) * len(_NOISE_STDS)
+    return tuple(
+        bool(np.any(np.asarray(getattr(params, nm)) != 0)) or vflags[Params._fields.index(nm)]
+        for nm in _NOISE_STDS
+    )
+
+
+def _batch_noise(cfg: Config, key, k, batch: int, dtype, noise: str, draw: tuple):
+    """Step k's noise for a chunk of the batch engine: ``(NoiseSample, batched flag)``.
+
+    Batched samples carry the chunk as their trailing axis (the layout of :mod:`jaxtvfc.batch`).
+
+    * ``crn``: ``standard_normal(jr.fold_in(key, k), (size,))``, the very draw of
+      :func:`draw_noise`, shared (unbatched) by every variant.
+    * ``independent``: one ``standard_normal(jr.fold_in(key, k), (size', B))`` for the whole chunk;
+      channels whose standard deviation is zero in every variant (``draw`` False) are not drawn
+      (they would be multiplied by 0).
+    * ``hash``: like ``independent``, drawn by :func:`hash_normals`.
+    * ``per_variant``: ``key`` holds B keys; variant b draws exactly what ``simulate`` draws
+      with ``key[b]`` (a threefry call per variant and step: the slow path, for equality).
+    """
+    if not cfg.noise:
+        return zero_noise(cfg, dtype), False
+    size = noise_size(cfg)
+    if noise == "crn":
+        return _split_noise(cfg, standard_normal(jr.fold_in(key, k), (size,), dtype)), False
+    if noise == "per_variant":
+        flat = jax.vmap(lambda kb: standard_normal(jr.fold_in(kb, k), (size,), dtype), out_axes=-1)(key)
+        return _split_noise(cfg, flat), True
+    sizes = _channel_sizes(cfg)
+    n_draw = sum(s for s, d in zip(sizes, draw) if d)
+    if noise == "hash":
+        flat = hash_normals(key, k, (n_draw, batch), dtype)
+    else:
+        flat = standard_normal(jr.fold_in(key, k), (n_draw, batch), dtype)
+    parts, start = [], 0
+    for s, d in zip(sizes, draw):
+        if d:
+            parts.append(flat[start : start + s])
+            start += s
+        else:
+            parts.append(jnp.zeros((s, batch), dtype))
+    return _split_noise(cfg, jnp.concatenate(parts)), True

@@ -1,0 +1,133 @@
+r"""Sensing: what one robot network reads at step k (step 1 of the closed loop).
+
+Per agent, from the true state (``latency_steps`` steps old when ``Config.latency_steps > 0``,
+through a FIFO buffer of past states):
+
+* GPS :math:`s^{GPS}_i` — deceived by :func:`jaxtvfc.attacks.deceive` inside the agent's attack
+  window, with the attacker's :math:`\xi` of ``eq:cls:xi`` formed from the state it spoofs and the
+  desired motion at the measurement time;
+* velocity :math:`\dot x_i`;
+* relative displacement :math:`s_{ij} = x_j - x_i` and relative velocity to each neighbour slot
+  (padding slots read 0, noise included);
+
+each plus ``std * standard normal`` with the ``noise_*`` stds of Params and the draws of a
+:class:`~jaxtvfc.noise.NoiseSample` (channel layout: :mod:`jaxtvfc.noise`). The readings are
+refreshed every ``sense_every`` steps and held in between (sample-and-hold).
+
+Interface (STYLE C9): :func:`init_sensors` ``(cfg, params) -> SensorState`` and
+:func:`sensors_step` ``(cfg, params, state, position, velocity, kappa_g, k, desired_sensed, noise)
+-> (SensorState, attack_active)``; the held readings are ``state.readings``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import jax.tree_util as jtu
+
+from jaxtvfc import attacks, controller, graph
+from jaxtvfc._types import AgentScalar, AgentVector, Array, EdgeVector, Float, Int
+from jaxtvfc.config import Config, Params
+from jaxtvfc.noise import NoiseSample
+
+__all__ = ["Readings", "SensorState", "init_sensors", "sensors_step"]
+
+
+class Readings(NamedTuple):
+    """Sensor readings of one step (held between sensor refreshes)."""
+
+    gps: AgentVector
+    vel: AgentVector
+    rel: EdgeVector
+    relvel: EdgeVector
+
+
+class SensorState(NamedTuple):
+    """What the sensors carry from step to step.
+
+    Attributes:
+        readings: the held readings.
+        hist_position, hist_velocity: latency buffers ``(L, N, n)`` of the true state (oldest first).
+    """
+
+    readings: Readings
+    hist_position: Float[Array, "lag n_agents dim"]
+    hist_velocity: Float[Array, "lag n_agents dim"]
+
+
+def init_sensors(cfg: Config, params: Params) -> SensorState:
+    """Sensors at :math:`t = 0`: noise-free readings of ``x0, v0``; the buffer filled with them."""
+    N, n = cfg.n_agents, cfg.dim
+    x0, v0 = params.x0, params.v0
+    lag = cfg.latency_steps
+    return SensorState(
+        readings=Readings(
+            gps=x0, vel=v0, rel=graph.displacement(cfg, x0), relvel=graph.displacement(cfg, v0)
+        ),
+        hist_position=jnp.broadcast_to(x0, (lag, N, n)),
+        hist_velocity=jnp.broadcast_to(v0, (lag, N, n)),
+    )
+
+
+def sensors_step(
+    cfg: Config,
+    params: Params,
+    state: SensorState,
+    position: AgentVector,
+    velocity: AgentVector,
+    kappa_g: AgentScalar,
+    k: Int[Array, ""],
+    desired_sensed,
+    noise: NoiseSample,
+) -> tuple[SensorState, AgentScalar]:
+    r"""Read the sensors at step k (time :math:`t_k = k\,\Delta t`).
+
+    Args:
+        state: sensors at step k-1.
+        position, velocity: true state at :math:`t_k` ``(N, n)``.
+        kappa_g: the system's current global gains ``(N,)`` (the attacker's :math:`\xi` uses
+            ``attack_xi_nominal`` of the nominal and ``1 - attack_xi_nominal`` of these).
+        k: step index.
+        desired_sensed: ``(h, h_dot, ...)``, the desired motion at the measurement time
+            (``latency_steps`` earlier).
+        noise: this step's standard normals.
+
+    Returns:
+        ``(new_state, attack_active)``: the (possibly held) readings in ``new_state.readings``;
+        the attack indicator per agent at :math:`t_k` ``(N,)``.
+    """
+    dtype = position.dtype
+    t = k.astype(dtype) * jnp.asarray(cfg.dt, dtype)
+    mask = graph.neighbour_mask(cfg)[..., None]
+
+    # True state, possibly delayed.
+    if cfg.latency_steps > 0:
+        x_s, v_s = state.hist_position[0], state.hist_velocity[0]
+        hist_x = jnp.concatenate([state.hist_position[1:], position[None]], axis=0)
+        hist_v = jnp.concatenate([state.hist_velocity[1:], velocity[None]], axis=0)
+    else:
+        x_s, v_s = position, velocity
+        hist_x, hist_v = state.hist_position, state.hist_velocity
+
+    # Deceived GPS.
+    kappa_att = params.attack_xi_nominal * params.kappa_g + (1.0 - params.attack_xi_nominal) * kappa_g
+    xi_att = controller.formation_xi(
+        cfg, params, x_s - desired_sensed[0], v_s - desired_sensed[1], kappa_att
+    )
+    active = attacks.attack_active(params, t)
+    gps_clean = attacks.deceive(params, t, x_s, xi_att, active)
+
+    # Noise, then sample-and-hold.
+    fresh = Readings(
+        gps=gps_clean + params.noise_gps[None] * noise.gps,
+        vel=v_s + params.noise_vel[None] * noise.vel,
+        rel=graph.displacement(cfg, x_s) + jnp.where(mask, params.noise_rel[None, None] * noise.rel, 0.0),
+        relvel=graph.displacement(cfg, v_s) + jnp.where(mask, params.noise_relvel[None, None] * noise.relvel, 0.0),
+    )
+    if cfg.sense_every > 1:
+        tick = (k % cfg.sense_every) == 0
+        readings = jtu.tree_map(lambda a, b: jnp.where(tick, a, b), fresh, state.readings)
+    else:
+        readings = fresh
+    return SensorState(readings, hist_x, hist_v), active
