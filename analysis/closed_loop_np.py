@@ -314,9 +314,9 @@ def _control(cfg, p, neighbours, kappa, h, hd, hdd, vel, x_global, rel, relvel):
             hdot_ji = hd[i] - hd[j]
             sum_vel += w * (rdot_ji - hdot_ji)
             sum_pos += w * (r_ji - h_ji)
-        f_local = sum_vel + sigma @ sum_pos
-        f_global = (vel[i] - hd[i]) + sigma @ (x_global[i] - h[i])
-        u[i] = hdd[i] - sigma @ (vel[i] - hd[i]) - kappa[i] * f_global - kf * f_local
+        f_local = sum_vel + sigma[i] @ sum_pos  # sigma_fi: one matrix per agent
+        f_global = (vel[i] - hd[i]) + sigma[i] @ (x_global[i] - h[i])
+        u[i] = hdd[i] - sigma[i] @ (vel[i] - hd[i]) - kappa[i] * f_global - kf * f_local
     return u
 
 

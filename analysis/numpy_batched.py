@@ -45,8 +45,8 @@ class _Graph:
 
 
 def _sigma(sig, x):
-    """sigma @ x for per-variant (n, n, B) sigma and (..., n, B) x."""
-    return np.einsum("abz,...bz->...az", sig, x)
+    """sigma_i @ x_i for per-agent, per-variant (N, n, n, B) sigma and (N, n, B) x."""
+    return np.einsum("iabz,ibz->iaz", sig, x)
 
 
 def _norm(x):

@@ -461,7 +461,7 @@ def growth_fit(scenarios, results) -> dict:
     name = "sim_res_unstable_none"
     p = scenarios[name].params
     i = 3
-    pred = float(p.sigma[0, 0]) * (float(p.kappa_g[i]) * float(p.attack_ca[i]) - 1.0)
+    pred = float(p.sigma[i, 0, 0]) * (float(p.kappa_g[i]) * float(p.attack_ca[i]) - 1.0)
     tr = results[name]["traj"]
     slopes, counts = xi_growth_rate(tr, i, float(p.attack_t_start[i]))
     ok = np.isfinite(slopes)

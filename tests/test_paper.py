@@ -131,7 +131,7 @@ def test_unstable_growth_rate_matches_lyapunov():
     traj = {k: np.asarray(v) for k, v in res.trajectory._asdict().items()}
     slopes, n = paper.xi_growth_rate(traj, 3, 3.0)
     p = sc.params
-    pred = float(p.sigma[0, 0]) * (float(p.kappa_g[3]) * float(p.attack_ca[3]) - 1.0)
+    pred = float(p.sigma[3, 0, 0]) * (float(p.kappa_g[3]) * float(p.attack_ca[3]) - 1.0)
     assert np.all(n >= 10), n
     assert np.all(np.abs(slopes - pred) <= 0.02 * pred), (slopes, pred)
     assert math.isclose(pred, 9.0)
