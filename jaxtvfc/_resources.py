@@ -10,7 +10,6 @@ exactly these two places, in this order, and raises if neither holds the files.
 
 from __future__ import annotations
 
-import os
 from importlib import resources
 from pathlib import Path
 
@@ -27,9 +26,9 @@ def sweeps_dir() -> Path:
     Raises:
         FileNotFoundError: neither location exists (a broken installation).
     """
-    packaged = resources.files(__package__) / "data"
+    packaged = resources.files("jaxtvfc") / "data"
     if packaged.is_dir():
-        return Path(os.fspath(packaged))
+        return Path(str(packaged))  # a plain directory: jaxtvfc is never imported from a zip
     if _CHECKOUT_SWEEPS.is_dir():
         return _CHECKOUT_SWEEPS
     raise FileNotFoundError(

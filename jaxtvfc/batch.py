@@ -24,8 +24,8 @@ Tables of the results: :mod:`jaxtvfc.tables`.
 from __future__ import annotations
 
 import functools
-from collections.abc import Sequence
-from typing import Optional
+from collections.abc import Callable, Sequence
+from typing import Any, Optional, cast
 
 import jax
 import jax.numpy as jnp
@@ -341,7 +341,7 @@ def _bl_eval(ctx: _BL, jaxpr, consts, args):
     return [read(v) for v in jaxpr.outvars]
 
 
-def batch_last(fun, batch: int, in_batched, out_batched=True, fence_pred=None):
+def batch_last(fun, batch: int, in_batched, out_batched: Any = True, fence_pred=None):
     r"""Batch a one-scenario function over a *trailing* axis of size ``batch`` (SoA layout).
 
     Like ``jax.vmap(fun, in_axes=..., out_axes=-1)`` with the batch axis last, but without moving
@@ -450,7 +450,8 @@ def _twin_batched(cfg: Config, vary: tuple, noise: str) -> bool:
 
 def _state_flags(cfg: Config, vary: tuple, noise: str) -> SimState:
     twin = _twin_batched(cfg, vary, noise) if cfg.reference_twin else None
-    return SimState(True, twin, True, False)
+    # A pytree of batching flags shaped like the state (flags, not arrays: hence the ignore).
+    return SimState(True, twin, True, False)  # pyright: ignore[reportArgumentType]
 
 
 @functools.partial(
@@ -486,7 +487,7 @@ def _fast_chunk(cfg: Config, params: Params, key, live, *, batch: int, vary: tup
 
 def fast_cache_size() -> int:
     """Number of compiled fast kernels (for no-recompile checks)."""
-    return _fast_chunk._cache_size()
+    return _fast_chunk._cache_size()  # pyright: ignore[reportAttributeAccessIssue]
 
 
 def run_batch_fast(
@@ -562,11 +563,12 @@ def run_batch_fast(
     """
     if noise not in NOISE_MODES:
         raise ValueError(f"noise must be one of {NOISE_MODES}, got {noise!r}")
+    get: Callable[[int, int], Params]
     if callable(params):
         if batch is None:
             raise ValueError("batch is required when params is a callable")
         B = int(batch)
-        get = params
+        get = cast(Callable[[int, int], Params], params)
     else:
         B = batch_size(params)
         get = lambda a, b: take(params, a, b)  # noqa: E731

@@ -19,7 +19,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import functools
-from typing import Union
+from typing import TYPE_CHECKING, Union
 
 import numpy as np
 
@@ -83,6 +83,14 @@ class Trajectory(str, enum.Enum):
     KEYFRAMES = "keyframes"
 
 
+if TYPE_CHECKING:  # after __post_init__ the fields always hold the enum members
+    ModeLike = Mode
+    TrajectoryLike = Trajectory
+else:  # the constructor also takes their names
+    ModeLike = Union[Mode, str]
+    TrajectoryLike = Union[Trajectory, str]
+
+
 def _choice(enum_cls, value, field):
     if isinstance(value, enum_cls):
         return value
@@ -120,9 +128,9 @@ class Config:
         "`explicit`: undirected edges; order and duplicates do not matter, self-loops are dropped "
         "(Config holds them as 0-based pairs i < j)", form="derived", type_doc="list of `[i, j]` (1-based)",
         default_doc="required for `explicit`"))
-    mode: Union[Mode, str] = _decl(Decl(
+    mode: ModeLike = _decl(Decl(
         "scenario.mode", (), Mode.NONE, "resilience mode, see below", form="choice", default_doc="`none`"))
-    trajectory: Union[Trajectory, str] = _decl(Decl(
+    trajectory: TrajectoryLike = _decl(Decl(
         "trajectory.kind", (), Trajectory.LEMNISCATE, "family", form="choice", default_doc="`lemniscate`"))
     isotropic_filter: bool = _decl(Decl(
         "scenario.isotropic_filter", (), True,

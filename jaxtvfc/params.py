@@ -34,6 +34,7 @@ import typing
 from typing import Annotated, Any, NamedTuple, Optional, Union
 
 import jax
+import jax.core
 import jax.numpy as jnp
 import numpy as np
 
@@ -345,6 +346,9 @@ def leaf_of_key(key: str) -> tuple[str, Optional[int]]:
     return fields[0], q
 
 
+_Tracer = jax.core.Tracer
+
+
 def default_float_dtype():
     """float64 when ``jax_enable_x64`` is on (jaxtvfc's entry points turn it on), else float32."""
     return jnp.float64 if jax.config.read("jax_enable_x64") else jnp.float32
@@ -510,7 +514,7 @@ def validate(cfg, params: Params) -> None:
             renames it to the TOML key through the declaration).
     """
     leaves = params._asdict()
-    if any(isinstance(v, jax.core.Tracer) for v in leaves.values()):
+    if any(isinstance(v, _Tracer) for v in leaves.values()):
         return
     K = int(np.shape(params.formation_offsets)[0])
     M = int(np.shape(params.traj_times)[0])

@@ -21,7 +21,7 @@ import contextlib
 import math
 import tomllib
 from pathlib import Path
-from typing import Any, NamedTuple, Optional
+from typing import Any, NamedTuple, Optional, cast
 
 import numpy as np
 
@@ -464,8 +464,8 @@ def build_scenario(spec: dict[str, Any]) -> Scenario:
     with _toml_fields():
         cfg = Config(
             edges=edges,
-            mode=spec.get("scenario", {}).get("mode", Mode.NONE.value),
-            trajectory=traj_kind,
+            mode=cast(Any, spec.get("scenario", {}).get("mode", Mode.NONE.value)),  # names: Config checks them
+            trajectory=cast(Any, traj_kind),
             **{f: config_value(f) for f, d in cdecl.items() if d.form in ("int", "bool", "number")},
         )
     # x0, v0, xhat0 default to the desired motion at t = 0; the offset moves x0 (given or not).

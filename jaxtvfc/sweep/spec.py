@@ -256,8 +256,14 @@ class SweepSpec:
         return {"sweep": out, "base": self.base}
 
     def digest(self) -> str:
-        """A hash of what determines the results (the resolved spec and the base scenario)."""
-        blob = json.dumps(_jsonable(self.resolved()), sort_keys=True).encode()
+        """A hash of what determines the results (the resolved spec and the base scenario).
+
+        The base file's *path* is left out (its content is in): the same spec run from another
+        working directory, or through another relative path, has the same hash.
+        """
+        doc = self.resolved()
+        doc["sweep"].pop("base", None)
+        blob = json.dumps(_jsonable(doc), sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 
 
@@ -268,9 +274,8 @@ def _jsonable(x):
         return [_jsonable(v) for v in x]
     if isinstance(x, float) and not math.isfinite(x):
         return repr(x)
-    if hasattr(x, "isoformat"):
-        return x.isoformat()
-    return x
+    isoformat = getattr(x, "isoformat", None)  # TOML dates and times
+    return isoformat() if callable(isoformat) else x
 
 
 def _check_finite(field: str, value) -> None:
@@ -828,7 +833,8 @@ def _validate_batch(cfg: Config, params: Params, varying: tuple, rows, spec: Swe
     bad |= np.broadcast_to(w[:, 1] <= w[:, 0], bad.shape)
     if bad.any():
         r = int(np.nonzero(bad)[0][0])
-        one = Params(*[np.asarray(x)[r] if n in varying else np.asarray(x) for n, x in zip(Params._fields, params)])
+        one = Params(*[np.asarray(x)[r] if n in varying else np.asarray(x)  # pyright: ignore[reportArgumentType]
+                       for n, x in zip(Params._fields, params)])
         where = ", ".join(
             f"{a.field}" + (f"[{idx[rows[r], k]}]" if isinstance(a, RandomAxis) else f".values[{idx[rows[r], k]}]")
             for k, a in enumerate(spec.axes)
