@@ -301,11 +301,22 @@ def _number(field: str, value) -> float:
 
 
 def _space(field: str, entry: dict) -> tuple[list, str]:
-    """The values of one grid axis: ``values``, ``linspace`` or ``logspace``."""
-    given = [k for k in ("values", "linspace", "logspace") if k in entry]
+    """The values of one grid axis: ``values``, ``linspace``, ``logspace`` or ``range``."""
+    given = [k for k in ("values", "linspace", "logspace", "range") if k in entry]
     if len(given) != 1:
-        raise SweepError(field, f"give exactly one of values, linspace, logspace (got {given or 'none'})")
+        raise SweepError(field, f"give exactly one of values, linspace, logspace, range (got {given or 'none'})")
     how = given[0]
+    if how == "range":  # integers: [start, stop) or [start, stop, step], as Python's range
+        r = entry["range"]
+        if (not isinstance(r, list) or len(r) not in (2, 3)
+                or any(isinstance(v, bool) or not isinstance(v, int) for v in r)):
+            raise SweepError(f"{field}.range", f"must be [start, stop] or [start, stop, step] integers, got {r!r}")
+        if len(r) == 3 and r[2] == 0:
+            raise SweepError(f"{field}.range", "step must not be 0")
+        values = list(range(*r))
+        if not values:
+            raise SweepError(f"{field}.range", f"{r!r} is empty")
+        return values, "linear"
     if how == "values":
         values = entry["values"]
         if not isinstance(values, list) or not values:
@@ -464,8 +475,8 @@ def parse_spec(doc: dict, root: Optional[Path] = None, name: str = "sweep", text
         if not isinstance(entry, dict):
             raise SweepError(f, "must be a table {key, values | linspace | logspace}")
         for k in entry:
-            if k not in ("key", "values", "linspace", "logspace"):
-                raise SweepError(f"{f}.{k}", "unknown key; allowed: key, values, linspace, logspace")
+            if k not in ("key", "values", "linspace", "logspace", "range"):
+                raise SweepError(f"{f}.{k}", "unknown key; allowed: key, values, linspace, logspace, range")
         if "key" not in entry:
             raise SweepError(f"{f}.key", "required")
         parse_key(entry["key"], f"{f}.key")
