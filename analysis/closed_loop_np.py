@@ -545,11 +545,17 @@ def run_reference(cfg, params, noise_fn, n_steps: int | None = None) -> dict:
     T = cfg.n_steps if n_steps is None else n_steps
     idx, eid, mask = neighbour_table(cfg.n_agents, cfg.edges)
     weights = p["edge_weights"]
-    neighbours = [
-        [(int(idx[i, s]), float(weights[eid[i, s]])) for s in range(idx.shape[1]) if mask[i, s]]
-        for i in range(N)
-    ]
+    # Neighbours are the present edges only (weight > 0; 0 = absent), in neighbour-table order.
+    slots = [[s for s in range(idx.shape[1]) if mask[i, s] and weights[eid[i, s]] > 0] for i in range(N)]
+    neighbours = [[(int(idx[i, s]), float(weights[eid[i, s]])) for s in slots[i]] for i in range(N)]
     D = idx.shape[1]
+
+    def listed(z):
+        """Per-slot noise ``(N, D, n)`` -> the s-th *listed* neighbour's row reads its slot's noise."""
+        out = np.zeros_like(z)
+        for i in range(N):
+            out[i, : len(slots[i])] = z[i, slots[i]]
+        return out
     zero_noise = dict(
         gps=np.zeros((N, n)), vel=np.zeros((N, n)), rel=np.zeros((N, D, n)), relvel=np.zeros((N, D, n))
     )
@@ -566,6 +572,7 @@ def run_reference(cfg, params, noise_fn, n_steps: int | None = None) -> dict:
         noise = (
             {key: np.asarray(v, np.float64) for key, v in noise_fn(k).items()} if cfg.noise else zero_noise
         )
+        noise = dict(noise, rel=listed(noise["rel"]), relvel=listed(noise["relvel"]))
         recs = [
             _system_step(cfg, p, neighbours, sys, k, t, h, hd, hdd, noise, gate)
             for sys, gate in zip(systems, gates)

@@ -35,12 +35,14 @@ def _batched_params(params, batch: int) -> dict:
 class _Graph:
     def __init__(self, cfg, p):
         idx, eid, mask = neighbour_table(cfg.n_agents, cfg.edges)
-        self.idx, self.mask = idx, mask[:, :, None, None]
-        self.deg = mask.sum(axis=1).astype(np.float64)
+        # Present neighbours: a real slot whose edge has weight > 0 (0 = absent), per variant.
+        present = mask[:, :, None] & (p["edge_weights"][eid] > 0)  # (N, D, B)
+        self.idx, self.mask = idx, present[:, :, None, :]
+        self.deg = present.sum(axis=1).astype(np.float64)  # (N, B)
         self.w = np.where(mask[:, :, None], p["edge_weights"][eid], 0.0)  # (N, D, B)
 
     def disp(self, x):
-        """x_j - x_i per neighbour slot, 0 on padding: (N, n, B) -> (N, D, n, B)."""
+        """x_j - x_i per neighbour slot, 0 on padding and absent edges: (N, n, B) -> (N, D, n, B)."""
         return np.where(self.mask, x[self.idx] - x[:, None], 0.0)
 
 
@@ -98,7 +100,7 @@ def _step(cfg, p, g: _Graph, s: _Sys, t, h, hd, hdd, z, gate):
     beta = 1.0 - np.clip(kl / p["chi"], -1.0, 1.0)
     acc = kl < p["chi"]
     rr = 1.0 / p["R_rel"][0, 0]
-    ni = g.deg[:, None]
+    ni = g.deg
     info_cl = info_pred + ni * rr
     pos_cl = pos_pred + (rr / info_cl)[:, None] * (pseudo - ni[:, None] * pos_pred)
     xhat = np.where(acc[:, None], pos_gps, pos_cl)
@@ -140,7 +142,7 @@ def _step(cfg, p, g: _Graph, s: _Sys, t, h, hd, hdd, z, gate):
     s.kappa = np.where(keep, kappa, s.kappa)
     s.div = div
     # score the (old) true state at t_k
-    e_bar = -np.sum(g.disp(xt), axis=1) / g.deg[:, None, None]
+    e_bar = -np.sum(g.disp(xt), axis=1) / g.deg[:, None, :]
     local = np.sum(_norm(e_bar), axis=0)
     glob = np.sum(_norm(xt), axis=0)
     num = p["vartheta"] + local

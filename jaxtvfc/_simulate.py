@@ -166,7 +166,7 @@ def _system_step(cfg: Config, params: Params, s: SystemState, k, des, des_sensed
     dt = jnp.asarray(cfg.dt, dtype)
     t = k.astype(dtype) * dt
     h, h_dot, h_ddot = des
-    mask = graph.neighbour_mask(cfg)[..., None]
+    mask = graph.present(cfg, params.edge_weights)  # cooperative localization: present neighbours only
 
     # 1. Sense.
     sens, active = sensors.sensors_step(
@@ -176,9 +176,9 @@ def _system_step(cfg: Config, params: Params, s: SystemState, k, des, des_sensed
 
     # 2-4. Estimate, detect, tune, control (every command_every steps).
     dt_c = dt * cfg.command_every
-    n_i = jnp.asarray(graph.degrees(cfg), dtype)
+    n_i = graph.present_degrees(cfg, params.edge_weights).astype(dtype)
     h_nbr = graph.gather_neighbours(cfg, h)
-    pseudo_sum = small_sum(jnp.where(mask, h_nbr - readings.rel, 0.0), 1)
+    pseudo_sum = small_sum(jnp.where(mask[..., None], h_nbr - readings.rel, 0.0), 1)
     eif_new, dstate, det = detector.resilient_update(
         cfg, params, s.eif, s.detector, readings.vel, readings.gps, pseudo_sum, n_i, dt_c
     )

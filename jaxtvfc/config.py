@@ -44,6 +44,8 @@ __all__ = [
     "params_shapes",
     "validate",
     "neighbour_table",
+    "components",
+    "check_components",
 ]
 
 
@@ -183,24 +185,7 @@ class Config:
             if e in seen:
                 raise ScenarioError("graph.edges", f"duplicate edge {e!r}")
             seen.add(e)
-        root = list(range(self.n_agents))  # union-find connectivity check (lambda_2 > 0)
-
-        def find(a):
-            while root[a] != a:
-                root[a] = root[root[a]]
-                a = root[a]
-            return a
-
-        for i, j in edges:
-            root[find(i)] = find(j)
-        comps: dict[int, list[int]] = {}
-        for a in range(self.n_agents):
-            comps.setdefault(find(a), []).append(a + 1)
-        if len(comps) > 1:
-            raise GraphError(
-                "graph.edges",
-                f"sensing graph is disconnected; components (1-based): {sorted(comps.values())}",
-            )
+        check_components("graph.edges", self.n_agents, edges)  # the slot structure is connected
 
     @property
     def n_steps(self) -> int:
@@ -220,6 +205,43 @@ class Config:
     def replace(self, **changes) -> "Config":
         """Return a copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
+
+
+def components(n_agents: int, edges) -> list[list[int]]:
+    r"""Connected components of the undirected graph ``(range(n_agents), edges)`` (union-find).
+
+    Returns:
+        The components as sorted lists of 1-based agent numbers, sorted; one list iff connected
+        (:math:`\lambda_2 > 0`).
+    """
+    root = list(range(n_agents))
+
+    def find(a):
+        while root[a] != a:
+            root[a] = root[root[a]]
+            a = root[a]
+        return a
+
+    for i, j in edges:
+        root[find(int(i))] = find(int(j))
+    comps: dict[int, list[int]] = {}
+    for a in range(n_agents):
+        comps.setdefault(find(a), []).append(a + 1)
+    return sorted(comps.values())
+
+
+def check_components(field: str, n_agents: int, edges, what: str = "sensing graph") -> None:
+    """Raise unless ``edges`` connect all ``n_agents`` agents (host side).
+
+    The one connectivity rule: :class:`Config` applies it to its slot structure (``graph.edges``),
+    :func:`~jaxtvfc.params.validate` to the edges present in ``Params.edge_weights`` (weight > 0).
+
+    Raises:
+        GraphError: on ``field``, naming the components (1-based).
+    """
+    comps = components(n_agents, edges)
+    if len(comps) > 1:
+        raise GraphError(field, f"{what} is disconnected; components (1-based): {comps}")
 
 
 @functools.lru_cache(maxsize=256)

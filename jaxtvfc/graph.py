@@ -5,6 +5,16 @@ The graph's *edge set* is static structure (a tuple in :class:`~jaxtvfc.config.C
 their neighbours through a padded ``(N, D)`` table (:func:`jaxtvfc.config.neighbour_table`), so the
 cost is O(N D), not O(N^2). The weighted Laplacian :math:`L = D - A` (``eq:cls:xi`` uses
 :math:`(L \otimes I_n)\tilde x`) is provided densely for analysis and tests.
+
+Topology as data. ``Config.edges`` is the *slot structure* (which pairs may be neighbours); an edge
+is *present* when its weight is > 0 (0 = absent). Every consumer reads presence through
+:func:`present` / :func:`present_degrees`: the controller's Laplacian (a zero weight contributes
+nothing), the relative readings (absent slots read 0, like padding), the cooperative-localization
+fallback (sum and count over present neighbours only) and the performance index (unit weights,
+averaged over present neighbours). So a masked superset (e.g. the complete graph with 0 weights)
+runs the same scenario as the sparse static graph, and many topologies of one N share one
+compiled kernel (:func:`as_masked`). Connectivity of the present edges is a host-side check
+(:func:`jaxtvfc.params.validate`).
 """
 
 from __future__ import annotations
@@ -15,16 +25,20 @@ import jax.numpy as jnp
 import networkx as nx
 import numpy as np
 
-from jaxtvfc._linalg import slot_dot
-from jaxtvfc._types import AgentVector, Array, EdgeVector, Float
-from jaxtvfc.config import Config, neighbour_table
+from jaxtvfc._linalg import slot_dot, small_sum
+from jaxtvfc._types import AgentVector, Array, Bool, EdgeVector, Float, Int
+from jaxtvfc.config import Config, Params, components, neighbour_table
 from jaxtvfc.errors import GraphError
 
 __all__ = [
     "algebraic_connectivity",
+    "as_masked",
+    "attacked_degrees",
     "check_connected",
     "complete",
     "degrees",
+    "host_degrees",
+    "lambda_2",
     "displacement",
     "gather_neighbours",
     "k_nearest",
@@ -33,6 +47,8 @@ __all__ = [
     "neighbour_mask",
     "neighbour_weights",
     "path",
+    "present",
+    "present_degrees",
     "random_connected",
     "ring",
     "ring_with_chords",
@@ -125,10 +141,8 @@ def check_connected(n_agents: int, edges: Edges, weights=None, tol: float = 1e-9
     """
     lam2 = algebraic_connectivity(n_agents, edges, weights)
     if lam2 <= tol:
-        g = nx.Graph()
-        g.add_nodes_from(range(n_agents))
-        g.add_edges_from(edges)
-        comps = [sorted(int(v) + 1 for v in c) for c in nx.connected_components(g)]
+        w = np.ones(len(edges)) if weights is None else np.asarray(weights, dtype=float)
+        comps = components(n_agents, [e for e, x in zip(edges, w) if x > 0])
         raise GraphError(
             "graph.edges",
             f"sensing graph is disconnected (lambda_2 = {lam2:.3g}); components (1-based): {comps}",
@@ -137,19 +151,38 @@ def check_connected(n_agents: int, edges: Edges, weights=None, tol: float = 1e-9
 
 
 def neighbour_weights(cfg: Config, edge_weights) -> Float[Array, "n_agents max_deg"]:
-    """Per-slot weights ``(N, D)``, zero on padded slots."""
+    """Per-slot weights ``(N, D)``, zero on padded slots (and on absent edges: their weight is 0)."""
     _, eid, mask = neighbour_table(cfg.n_agents, cfg.edges)
     return jnp.where(mask, jnp.asarray(edge_weights)[eid], 0.0)
 
 
 def neighbour_mask(cfg: Config) -> np.ndarray:
-    """Boolean ``(N, D)`` mask of real neighbour slots."""
+    """Boolean ``(N, D)`` mask of the neighbour *slots* of the static structure (host constant)."""
     return neighbour_table(cfg.n_agents, cfg.edges)[2]
 
 
 def degrees(cfg: Config) -> np.ndarray:
-    """Number of neighbours :math:`n_i` of each agent ``(N,)``."""
+    """Number of neighbour slots of each agent ``(N,)`` (the degrees when every weight is > 0)."""
     return neighbour_mask(cfg).sum(axis=1)
+
+
+def present(cfg: Config, edge_weights) -> Bool[Array, "n_agents max_deg"]:
+    """``(N, D)``: slot s of agent i is a real slot *and* its edge's weight is > 0 (traceable).
+
+    The one presence rule of the library: every consumer of the neighbours reads it (no copy).
+    Its gradient is zero (a comparison); the weights themselves stay differentiable where used.
+    """
+    _, eid, mask = neighbour_table(cfg.n_agents, cfg.edges)
+    return jnp.asarray(mask) & (jnp.asarray(edge_weights)[eid] > 0)
+
+
+def present_degrees(cfg: Config, edge_weights) -> Int[Array, " n_agents"]:
+    r"""Number of present neighbours :math:`n_i` of each agent ``(N,)``, int32 (traceable).
+
+    May be 0 for an isolated agent of a masked graph (refused host-side, but traced code guards
+    every division by it).
+    """
+    return small_sum(present(cfg, edge_weights).astype(jnp.int32), 1)
 
 
 def gather_neighbours(cfg: Config, x: AgentVector) -> EdgeVector:
@@ -168,3 +201,69 @@ def laplacian_apply(cfg: Config, edge_weights, x: AgentVector) -> AgentVector:
     r""":math:`((L \otimes I_n) x)_i = \sum_j w_{ij} (x_i - x_j)` via the neighbour table."""
     w = neighbour_weights(cfg, edge_weights)
     return -slot_dot(w, displacement(cfg, x))
+
+
+# --- topology variants as data (host side) -------------------------------------------------------
+
+
+def as_masked(cfg: Config, params: Params, superset_edges=None) -> tuple[Config, Params]:
+    """The same scenario on a superset slot structure, the missing edges absent (weight 0).
+
+    Runs equal the sparse static run up to rounding (summation order over the slots), every
+    output; with noise on, the relative-reading noise is laid out over the superset's slots, so
+    draws differ (same distribution).
+
+    Args:
+        cfg: the scenario's structure (its ``edges`` must all lie in the superset).
+        params: its numbers; ``edge_weights`` may carry leading batch axes ``(..., E)``.
+        superset_edges: the slot structure to run on (default: the complete graph on N).
+
+    Returns:
+        ``(cfg_super, params_super)``: ``cfg`` with ``edges = superset_edges`` (canonical order),
+        ``params`` with ``edge_weights`` scattered onto it (0 where absent), same dtype.
+
+    Raises:
+        GraphError: an edge of ``cfg`` is not in the superset.
+    """
+    sup = complete(cfg.n_agents) if superset_edges is None else _canon(superset_edges)
+    pos = {e: k for k, e in enumerate(sup)}
+    missing = [(i + 1, j + 1) for i, j in cfg.edges if (i, j) not in pos]
+    if missing:
+        raise GraphError("graph.edges", f"edges {missing} (1-based) are not in the superset")
+    w = jnp.asarray(params.edge_weights)
+    out = jnp.zeros(w.shape[:-1] + (len(sup),), w.dtype)
+    out = out.at[..., np.array([pos[e] for e in cfg.edges], dtype=np.int32)].set(w)
+    return cfg.replace(edges=sup), params._replace(edge_weights=out)
+
+
+def _host_laplacian(n_agents: int, edges: Edges, weights) -> np.ndarray:
+    w = np.asarray(weights, dtype=np.float64)
+    idx = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    A = np.zeros(w.shape[:-1] + (n_agents, n_agents))
+    A[..., idx[:, 0], idx[:, 1]] = w
+    A[..., idx[:, 1], idx[:, 0]] = w
+    return np.eye(n_agents) * A.sum(axis=-1)[..., None, :] - A
+
+
+def lambda_2(cfg: Config, edge_weights) -> np.ndarray:
+    r""":math:`\lambda_2` of the weighted Laplacian of the present edges (host side, NumPy).
+
+    ``edge_weights`` ``(..., E)`` (batched variants) gives ``(...)``; absent edges (weight 0) add
+    nothing to :math:`L`, so this is the connectivity of the graph the controller sees.
+    """
+    L = _host_laplacian(cfg.n_agents, cfg.edges, edge_weights)
+    return np.linalg.eigvalsh(L)[..., 1]
+
+
+def host_degrees(cfg: Config, edge_weights) -> np.ndarray:
+    """Present degrees ``(..., N)`` (int) of ``edge_weights`` ``(..., E)``, host side."""
+    w = np.asarray(edge_weights, dtype=np.float64)
+    _, eid, mask = neighbour_table(cfg.n_agents, cfg.edges)
+    return (mask & (w[..., eid] > 0)).sum(axis=-1)
+
+
+def attacked_degrees(cfg: Config, edge_weights, attack_on) -> np.ndarray:
+    """Present degree of each agent where attacked, -1 elsewhere: ``(..., N)`` (table columns)."""
+    deg = host_degrees(cfg, edge_weights)
+    on = np.broadcast_to(np.asarray(attack_on) > 0, deg.shape)
+    return np.where(on, deg, -1)

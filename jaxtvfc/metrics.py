@@ -53,11 +53,16 @@ __all__ = [
 
 
 def performance_index(cfg: Config, params: Params, x_tilde: AgentVector) -> Scalar:
-    """``eq:perf:index`` of one configuration of tracking errors ``(N, n)``."""
-    mask = graph.neighbour_mask(cfg)
-    deg = jnp.asarray(mask.sum(axis=1), x_tilde.dtype)
-    rel = graph.displacement(cfg, x_tilde)  # x~_j - x~_i, 0 on padding
-    e_bar = -small_sum(rel, 1) / deg[:, None]
+    r"""``eq:perf:index`` of one configuration of tracking errors ``(N, n)``.
+
+    Unit weights, averaged over the *present* neighbours (edge weight > 0); an agent with none
+    (refused host-side) scores :math:`\bar e_i = 0` (double ``where``: no NaN, no NaN gradient).
+    """
+    mask = graph.present(cfg, params.edge_weights)
+    deg = graph.present_degrees(cfg, params.edge_weights).astype(x_tilde.dtype)
+    rel = jnp.where(mask[..., None], graph.displacement(cfg, x_tilde), 0.0)  # x~_j - x~_i, 0 if absent
+    some = (deg > 0)[:, None]
+    e_bar = jnp.where(some, -small_sum(rel, 1) / jnp.where(some, deg[:, None], 1.0), 0.0)
     local = jnp.sum(safe_norm(e_bar))
     glob = jnp.sum(safe_norm(x_tilde))
     num = params.vartheta + local

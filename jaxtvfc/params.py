@@ -183,8 +183,9 @@ class Params(NamedTuple):
         "eigenvalues with positive real part", unit="1/s", form="agent_matrix", default_doc="`1` (= I_n)")]
     edge_weights: Annotated[Float[Array, " n_edges"], Decl(
         "graph.weights", ("E",), 1.0,
-        "w_ij; a list follows the edges sorted as 0-based `(i, j)` pairs with i < j (`Scenario.config.edges`)",
-        form="derived", lo=0.0, lo_open=True, type_doc="number > 0, or one per edge")]
+        "w_ij; 0 = edge absent (the present edges must connect the agents); a list follows the edges "
+        "sorted as 0-based `(i, j)` pairs with i < j (`Scenario.config.edges`)",
+        form="derived", lo=0.0, type_doc="number >= 0, or one per edge")]
     # trajectory: the desired centre h^d(t)
     traj_center: Annotated[Vector, Decl("trajectory.center", ("n",), 0.0, "c", unit="m", form="vector")]
     traj_amplitude: Annotated[Vector, Decl(
@@ -536,6 +537,11 @@ def validate(cfg, params: Params) -> None:
         )
     if arrs["window"][1] <= arrs["window"][0]:
         raise ScenarioError("window", "must satisfy t0 < t1")
+    if np.any(arrs["edge_weights"] <= 0):  # a masked graph: the present edges must stay connected
+        from jaxtvfc.config import check_components  # above this module; the one connectivity rule
+
+        present = [e for e, w in zip(cfg.edges, arrs["edge_weights"]) if w > 0]
+        check_components("edge_weights", cfg.n_agents, present, "sensing graph of the present edges (weight > 0)")
     ft = arrs["formation_times"]
     if np.any(ft[:, 1] < ft[:, 0]) or np.any(ft[1:, 0] < ft[:-1, 1]):
         raise ScenarioError("formation_times", "keyframes need t_reach <= t_leave <= next keyframe's t_reach")
