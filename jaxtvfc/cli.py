@@ -139,7 +139,9 @@ class BenchCommand:
         return _run_analysis("bench", args)
 
 
-COMMANDS = (RunCommand, PaperCommand, BenchCommand)
+from jaxtvfc.sensitivity_cli import COMMANDS as SENSITIVITY_COMMANDS  # noqa: E402  (sensitivity, attack-search, sobol)
+
+COMMANDS = (RunCommand, PaperCommand, BenchCommand, *SENSITIVITY_COMMANDS)
 
 
 def make_parser() -> argparse.ArgumentParser:

@@ -154,6 +154,11 @@ class Config:
         unit="steps", form="int", lo=1))
     latency_steps: int = _decl(Decl(
         "realism.latency_steps", (), 0, "measurement latency", unit="steps", form="int", lo=0))
+    relax: bool = _decl(Decl(
+        "scenario.relax", (), False,
+        "smooth relaxation of the estimator's switches for gradient studies (`docs/sensitivity.md`): "
+        "sigmoid accept weight, softplus gain projection; a separate compile, never for tables",
+        form="bool"))
 
     @staticmethod
     def decls() -> dict[str, Decl]:

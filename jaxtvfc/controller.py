@@ -91,9 +91,20 @@ def control_input(
     return h_ddot - _sigma_apply(sigma, v_err) - kappa_g[:, None] * f_global - params.kappa_f * f_local
 
 
-def tune_gain(params: Params, kappa_g: AgentScalar, beta: AgentScalar, t: ScalarLike, dt: ScalarLike) -> AgentScalar:
+def tune_gain(params: Params, kappa_g: AgentScalar, beta: AgentScalar, t: ScalarLike, dt: ScalarLike,
+              relax: bool = False) -> AgentScalar:
     r"""One projected Euler step of ``eq:CL:gain:regu`` (active from the step at ``t_tune``, exactly:
-    :func:`reached`)."""
+    :func:`reached`).
+
+    With ``relax`` (``Config.relax``, gradient studies only) the projection is the smooth
+    :math:`\kappa_{\max} - \mathrm{sp}_\tau(\kappa_{\max} - \mathrm{sp}_\tau(\kappa))`,
+    :math:`\mathrm{sp}_\tau(x) = \tau\ln(1 + e^{x/\tau})`, :math:`\tau` = ``relax_tau_proj``.
+    """
     rate = params.gamma * jnp.tanh(params.sigma_beta * (beta - params.chi_beta))
     on = reached(t, params.t_tune).astype(kappa_g.dtype)
-    return jnp.clip(kappa_g + on * dt * rate, 0.0, params.kappa_g_max)
+    raw = kappa_g + on * dt * rate
+    if relax:
+        tau = params.relax_tau_proj
+        sp = lambda x: tau * jnp.logaddexp(0.0, x / tau)  # noqa: E731
+        return params.kappa_g_max - sp(params.kappa_g_max - sp(raw))
+    return jnp.clip(raw, 0.0, params.kappa_g_max)
