@@ -12,8 +12,29 @@ hybrid      :math:`\delta \ne 1`, :math:`\Delta` (Fig. 3b: 2, [-2, -2])
 unstable    :math:`\delta = 1, \Delta = 0, c_a > 0` (:math:`x - c_a\xi`)
 u_hybrid    hybrid plus :math:`c_a` (Figs. 9-12 caption, NOTES item 7)
 ramp        :math:`r \ne 0`: GPS drag-off from :math:`t_s` (plus an optional :math:`\Delta`)
+random_walk :math:`q > 0`: plus a bias :math:`b_w = q\,W(t - t_s)` integrating white noise
+replay      :math:`d > 0`: the formula applied to :math:`x_i(t - d)` instead of :math:`x_i(t)`
+stealthy    :math:`s \in (0, 1)`: plus a bias :math:`b_s` grown as fast as the detector allows
 custom      the general formula, any numbers
 =========== ======================================================
+
+The full formula (``stealthy`` is written ``stealthy_drift`` in files):
+
+.. math:: \hat x_i = \delta_i x_i(t - d_i) + \Delta_i + r_i (t - t_s) - c_{ai}\xi_i + b_{w,i} + b_{s,i}.
+
+* **random_walk**: :math:`b_w(t_k) = b_w(t_{k-1}) + q\sqrt{\Delta t}\,z_k` inside the window
+  (0 before it), :math:`z_k` standard normals of the attack's own stream (the ``walk`` channel of
+  :mod:`jaxtvfc.noise`, drawn only when ``Config.attack_walk``); :math:`E|b_w|^2 = n q^2 (t-t_s)`.
+* **replay**: the GPS replays the agent's own true position :math:`d` seconds old
+  (``round(d/dt)`` steps, from a ring buffer of ``Config.replay_buffer`` past positions in
+  :class:`AttackState`; before t = 0 the buffer holds ``x0``).
+* **stealthy_drift**: the attacker knows the filter (white box): at each step it predicts the
+  filter's innovation :math:`\mu_0 = \hat x_i^{GPS,noise-free} - \hat x_i(k|k-1)` and takes the
+  largest step :math:`u` along the unit direction :math:`e` such that the detector's statistic of
+  :math:`\mu_0 + u e` equals ``stealth`` x threshold
+  (:func:`jaxtvfc.detector.stealth_budget` gives the quadratic form; :func:`stealth_step` solves
+  it in closed form). Without noise the realized statistic equals the prediction exactly; the GPS
+  noise it cannot know adds the rest.
 
 In a scenario file the kind is checked against its numbers (:func:`check_kind`): a kind whose
 numbers are left neutral is refused rather than silently being no attack.
@@ -26,15 +47,20 @@ unstable kind makes :math:`\dot\xi_i = \sigma(\kappa_{gi} c_{ai} - 1)\xi_i`: div
 
 from __future__ import annotations
 
-import jax.numpy as jnp
+from typing import NamedTuple, Optional
 
+import jax.numpy as jnp
 import numpy as np
 
-from jaxtvfc._types import AgentScalar, AgentVector, ScalarLike
+from jaxtvfc import _linalg
+from jaxtvfc._types import AgentScalar, AgentVector, Array, Float, Int, ScalarLike
 from jaxtvfc.errors import ScenarioError
 from jaxtvfc.params import DECLS, Params
 
-__all__ = ["KINDS", "ATTACK_FIELDS", "ATTACK_NUMBERS", "attack_active", "deceive", "attack_free", "check_kind"]
+__all__ = [
+    "KINDS", "ATTACK_FIELDS", "ATTACK_NUMBERS", "AttackState", "attack_active", "deceive", "attack_free",
+    "check_kind", "init_attack", "replay_step", "stealth_step", "walk_step",
+]
 
 # Each kind names the formula's numbers it needs away from neutral; ``custom`` is the general
 # formula. Keys are the scenario file's names. Other numbers may be added to any kind (the numbers
@@ -44,6 +70,9 @@ _NEEDS = {
     "bias": ("!= 0", lambda v: bool(np.any(np.asarray(v) != 0.0))),
     "rate": ("!= 0", lambda v: bool(np.any(np.asarray(v) != 0.0))),
     "c_a": ("> 0", lambda v: bool(np.any(np.asarray(v) > 0.0))),
+    "walk": ("> 0", lambda v: bool(np.any(np.asarray(v) > 0.0))),
+    "delay": ("> 0", lambda v: bool(np.any(np.asarray(v) > 0.0))),
+    "stealth": ("> 0", lambda v: bool(np.any(np.asarray(v) > 0.0))),
 }
 KINDS: dict[str, tuple[str, ...]] = {
     "additive": ("bias",),
@@ -51,11 +80,15 @@ KINDS: dict[str, tuple[str, ...]] = {
     "unstable": ("c_a",),
     "u_hybrid": ("delta", "c_a"),
     "ramp": ("rate",),
+    "random_walk": ("walk",),
+    "replay": ("delay",),
+    "stealthy_drift": ("stealth",),
     "custom": (),
 }
 """Attack kind -> the numbers it needs away from their neutral values."""
 
-ATTACK_NUMBERS = {"delta": "attack_scale", "bias": "attack_bias", "rate": "attack_rate", "c_a": "attack_ca"}
+ATTACK_NUMBERS = {"delta": "attack_scale", "bias": "attack_bias", "rate": "attack_rate", "c_a": "attack_ca",
+                  "walk": "attack_walk_intensity", "delay": "attack_delay", "stealth": "attack_stealth_target"}
 """Scenario-file name of each number of the formula -> its Params field."""
 
 
@@ -89,7 +122,8 @@ def check_kind(kind: str, numbers: dict, field: str = "attack") -> None:
     if kind == "custom" and not any(_NEEDS[n][1](v) for n, v in numbers.items()):
         raise ScenarioError(
             f"{field}.kind",
-            "every number is neutral, so this is no attack: give delta != 1, bias != 0, rate != 0 or c_a > 0 "
+            "every number is neutral, so this is no attack: give delta != 1, bias != 0, rate != 0, c_a > 0, "
+            "walk > 0, delay > 0 or stealth > 0 "
             f"(kinds: {', '.join(KINDS)})",
         )
 
@@ -100,7 +134,8 @@ def attack_active(params: Params, t: ScalarLike) -> AgentScalar:
     return params.attack_on * inside.astype(params.attack_on.dtype)
 
 
-def deceive(params: Params, t: ScalarLike, x: AgentVector, xi: AgentVector, active: AgentScalar) -> AgentVector:
+def deceive(params: Params, t: ScalarLike, x: AgentVector, xi: AgentVector, active: AgentScalar,
+            source: Optional[AgentVector] = None) -> AgentVector:
     r"""The (noise-free) GPS position each agent receives: the attack formula where active.
 
     Args:
@@ -109,13 +144,14 @@ def deceive(params: Params, t: ScalarLike, x: AgentVector, xi: AgentVector, acti
         x: true positions ``(N, n)``.
         xi: the attacker's :math:`\xi_i` ``(N, n)``.
         active: attack indicator ``(N,)`` from :func:`attack_active`.
+        source: the positions the formula is applied to (replay: :math:`x(t - d)`; default ``x``).
 
     Returns:
         GPS positions ``(N, n)``.
     """
     elapsed = t - params.attack_t_start
     spoof = (
-        params.attack_scale[:, None] * x
+        params.attack_scale[:, None] * (x if source is None else source)
         + params.attack_bias
         + params.attack_rate * elapsed[:, None]
         - params.attack_ca[:, None] * xi
@@ -137,3 +173,86 @@ def attack_free(params: Params) -> Params:
     (``x + 0 (x - x) = x``).
     """
     return params._replace(**{f: jnp.full_like(getattr(params, f), v) for f, v in _NEUTRAL.items()})
+
+
+class AttackState(NamedTuple):
+    """What the attacker carries between steps (in the sensors' state; zero-size when unused).
+
+    Attributes:
+        walk: random-walk bias :math:`b_w` ``(N, n)`` (``(0, n)`` without ``Config.attack_walk``).
+        drift: stealthy-drift bias :math:`b_s` ``(N, n)`` (``(0, n)`` without ``Config.attack_stealth``).
+        replay: ring buffer of past true positions ``(L, N, n)``, ``L = Config.replay_buffer``;
+            step k's position is stored at row ``k % L``.
+    """
+
+    walk: Float[Array, "walk dim"]
+    drift: Float[Array, "drift dim"]
+    replay: Float[Array, "buffer n_agents dim"]
+
+
+def init_attack(cfg, params: Params) -> AttackState:
+    """The attacker at :math:`t = 0`: no bias yet; the replay buffer filled with ``x0``."""
+    N, n = cfg.n_agents, cfg.dim
+    x0 = params.x0
+    return AttackState(
+        walk=jnp.zeros((N if cfg.attack_walk else 0, n), x0.dtype),
+        drift=jnp.zeros((N if cfg.attack_stealth else 0, n), x0.dtype),
+        replay=jnp.broadcast_to(x0, (cfg.replay_buffer, N, n)),
+    )
+
+
+def walk_step(params: Params, walk: AgentVector, active: AgentScalar, z: AgentVector, dt: ScalarLike) -> AgentVector:
+    r""":math:`b_w \leftarrow b_w + q\sqrt{\Delta t}\,z` where the attack is active (held elsewhere)."""
+    step = (params.attack_walk_intensity * jnp.sqrt(jnp.asarray(dt, walk.dtype)))[:, None] * z
+    return jnp.where(active[:, None] > 0, walk + step, walk)
+
+
+def replay_step(cfg, params: Params, buffer, k: Int[Array, ""], x: AgentVector):
+    """Store step k's true positions and read each agent's own position ``delay`` earlier.
+
+    Returns:
+        ``(new_buffer, x_past)``: ``x_past[i] = x_i(t_k - round(delay_i/dt) dt)`` (``delay`` is
+        clipped to the buffer, ``Config.replay_buffer - 1`` steps; before t = 0 it reads ``x0``).
+    """
+    L = cfg.replay_buffer
+    new = buffer.at[k % L].set(x)
+    lag = jnp.clip(jnp.round(params.attack_delay / cfg.dt), 0, L - 1).astype(jnp.int32)
+    rows = (k - lag) % L
+    return new, new[rows, jnp.arange(cfg.n_agents)]
+
+
+def stealth_step(cfg, params: Params, drift: AgentVector, mu0: AgentVector, metric, budget: AgentScalar,
+                 active: AgentScalar) -> AgentVector:
+    r"""The stealthy drift's bias step: the largest :math:`u` with
+    :math:`(\mu_0 + u e)^T M (\mu_0 + u e) = m` (closed form).
+
+    With :math:`a = e^TMe`, :math:`b = e^TM\mu_0`, :math:`c = \mu_0^TM\mu_0 - m`:
+    :math:`u = (-b + \sqrt{b^2 - ac})/a`; when the target cannot be met (:math:`b^2 < ac`, the
+    statistic is already above it) :math:`u = -b/a`, the step that lowers it most.
+
+    Args:
+        drift: the bias so far :math:`b_s` ``(N, n)``.
+        mu0: the predicted noise-free innovation with the bias so far ``(N, n)``.
+        metric: :math:`M`, ``(N,)`` (isotropic filter: :math:`M = m_i I`) or ``(N, n, n)``.
+        budget: :math:`m` ``(N,)`` (:func:`jaxtvfc.detector.stealth_budget`).
+        active: attack indicator ``(N,)``; the bias only moves where it is active and the target > 0.
+
+    Returns:
+        The new bias ``(N, n)``.
+    """
+    d = params.attack_stealth_dir
+    e = d / _linalg.safe_norm(d)[:, None]
+    if cfg.isotropic_filter:
+        a = metric
+        b = metric * _linalg.small_sum(e * mu0, -1)
+        c = metric * _linalg.small_sum(mu0 * mu0, -1) - budget
+    else:
+        a = _linalg.quad(metric, e)
+        b = _linalg.small_sum(e * _linalg.matvec(metric, mu0), -1)
+        c = _linalg.quad(metric, mu0) - budget
+    disc = b * b - a * c
+    ok = disc >= 0
+    u = (-b + jnp.where(ok, jnp.sqrt(jnp.where(ok, disc, 0.0)), 0.0)) / a
+    u = jnp.where(jnp.isfinite(u), u, 0.0)
+    on = (active > 0) & (params.attack_stealth_target > 0)
+    return jnp.where(on[:, None], drift + u[:, None] * e, drift)

@@ -38,6 +38,7 @@ __all__ = [
     "Config",
     "Mode",
     "Trajectory",
+    "Detector",
     "Params",
     "default_params",
     "default_float_dtype",
@@ -83,6 +84,21 @@ class Trajectory(str, enum.Enum):
     STATIONARY = "stationary"
     CIRCLE = "circle"
     KEYFRAMES = "keyframes"
+
+
+class Detector(str, enum.Enum):
+    r"""GPS attack detector of ``alg:1`` (:mod:`jaxtvfc.detector`; numbers in Params ``det_*``).
+
+    * ``kl``: the paper's KL divergence ``eq:KLD`` against ``estimator.chi`` (the default);
+    * ``nis``: normalized innovation squared, :math:`\chi^2_n` under H0;
+    * ``nis_window``: the NIS summed over the last ``detector.window`` steps, :math:`\chi^2_{nW}`;
+    * ``cusum``: Page's CUSUM on the NIS.
+    """
+
+    KL = "kl"
+    NIS = "nis"
+    NIS_WINDOW = "nis_window"
+    CUSUM = "cusum"
 
 
 if TYPE_CHECKING:  # after __post_init__ the fields always hold the enum members
@@ -154,11 +170,22 @@ class Config:
         unit="steps", form="int", lo=1))
     latency_steps: int = _decl(Decl(
         "realism.latency_steps", (), 0, "measurement latency", unit="steps", form="int", lo=0))
-    relax: bool = _decl(Decl(
-        "scenario.relax", (), False,
-        "smooth relaxation of the estimator's switches for gradient studies (`docs/sensitivity.md`): "
-        "sigmoid accept weight, softplus gain projection; a separate compile, never for tables",
+    detector: Union[Detector, str] = _decl(Decl(
+        "detector.kind", (), Detector.KL, "GPS attack detector, see below", form="choice",
+        type_doc=" \\| ".join(f"`{m.value}`" for m in Detector), default_doc="`kl`"))
+    detector_window: int = _decl(Decl(
+        "detector.window", (), 10, "`nis_window`: W, the number of steps summed", unit="steps", form="int", lo=1))
+    attack_walk: bool = _decl(Decl(
+        "scenario.attack_walk", (), False,
+        "draw the random-walk attack's own noise stream (set by the loader when an attack has `walk > 0`)",
         form="bool"))
+    replay_buffer: int = _decl(Decl(
+        "scenario.replay_buffer", (), 0,
+        "past true positions kept for replay attacks (the loader sets at least the largest `delay`/dt + 1)",
+        unit="steps", form="int", lo=0))
+    attack_stealth: bool = _decl(Decl(
+        "scenario.attack_stealth", (), False,
+        "compile the stealthy-drift attacker (set by the loader when an attack has `stealth > 0`)", form="bool"))
 
     @staticmethod
     def decls() -> dict[str, Decl]:
@@ -168,6 +195,7 @@ class Config:
     def __post_init__(self):
         object.__setattr__(self, "mode", _choice(Mode, self.mode, "mode"))
         object.__setattr__(self, "trajectory", _choice(Trajectory, self.trajectory, "trajectory"))
+        object.__setattr__(self, "detector", _choice(Detector, self.detector, "detector.kind"))
         edges = tuple(tuple(int(a) for a in e) for e in self.edges)
         object.__setattr__(self, "edges", edges)
         for name, decl in Config.decls().items():

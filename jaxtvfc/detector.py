@@ -1,11 +1,11 @@
 r"""GPS attack detection: the one home of the statistic, the threshold test, the alarm, the GPS
 quality :math:`\beta`, and the resilient estimator of ``alg:1`` that acts on them.
 
-**Interface** (shared by every detector; the chi-square/NIS and CUSUM detectors to come return
-the same containers):
+**Interface** (shared by every detector of ``Config.detector``: ``kl``, ``nis``, ``nis_window``,
+``cusum``; each returns the same containers):
 
 * :func:`init_detector` ``(cfg, params) -> DetectorState``: what the detector carries from step
-  to step (empty for the KL test, which is memoryless; a CUSUM carries its running sums);
+  to step (zero-size for the memoryless KL and NIS tests; the window and CUSUM carry theirs);
 * :func:`detector_step` ``(cfg, params, state, prior, posterior) -> (DetectorState,
   DetectorOut)``: one test per agent, given the filter's prediction ``prior`` and its trial
   GPS-updated posterior ``posterior``, each a ``(position, info_matrix)`` pair in the information
@@ -20,6 +20,57 @@ the trial posterior (:func:`kl_gaussian`), :math:`\beta = 1 - \mathrm{sat}(D/\ch
 if :math:`D < \chi`, alarm if :math:`D \ge \chi` (``params.chi``). The two flags are
 complementary except for a non-finite statistic, which is neither trusted nor counted.
 
+**The NIS family** (``Config.detector``; numbers ``det_*``/``cusum_*`` of Params, section
+``[detector]``). With the GPS innovation :math:`\nu = s^{GPS} - \hat x(k|k-1)` and its covariance
+:math:`S = H P^- H^T + R_{gps} = P^- + R_{gps}` (:math:`H = I`, :math:`P^- = \Phi(k|k-1)^{-1}`):
+
+* ``nis``: :math:`\epsilon_k = \nu^T S^{-1}\nu` (:func:`nis_statistic`), :math:`\chi^2_n` under H0
+  when the filter's model matches the noise; threshold :math:`\tau` = ``det_threshold``, by default
+  the exact :math:`\chi^2_n` quantile at :math:`1 - \alpha` (``det_alpha``, :mod:`jaxtvfc._chi2`);
+* ``nis_window``: :math:`\sum_{j=0}^{W-1}\epsilon_{k-j}` over the last W = ``Config.detector_window``
+  steps (a shift register of W values in :class:`DetectorState`, zeros before the first W steps),
+  :math:`\chi^2_{nW}` under H0 (innovations of a matched filter are white);
+* ``cusum``: Page's CUSUM :math:`S_k = \max(0, S_{k-1} + \epsilon_k - n - d)` (``cusum_drift`` d:
+  under H0 :math:`E\epsilon = n`, so the increments drift down by d), alarm when
+  :math:`S_k \ge h` (``det_threshold``). **Reset**: with ``cusum_reset = 1`` S restarts at 0 after
+  each alarm (each alarm a fresh test, the textbook form); with 0 (default) S is kept but capped at
+  ``cusum_cap`` x h, so the alarm persists through an attack and clears within
+  :math:`\approx (\mathrm{cap} - 1)h/d` steps of its end (an uncapped S would take as many steps
+  as the attack's huge NIS values added).
+
+Each returns the same :class:`DetectorOut`: GPS accepted iff statistic < threshold, alarm iff >=,
+quality :math:`\beta = 1 - \mathrm{sat}(\text{statistic}/\tau)` (:func:`gps_quality`, as ``eq:beta``).
+
+**How KL and NIS relate** (linear-Gaussian GPS update, :math:`H = I`). The trial posterior is
+:math:`\hat x^+ = \hat x^- + K\nu`, :math:`K = P^-S^{-1}`, :math:`\Phi^+ = \Phi^- + R^{-1}`. Then
+:math:`K^T\Phi^+K = S^{-1}P^-(\Phi^- + R^{-1})P^-S^{-1} = S^{-1}P^-R^{-1}(R + P^-)S^{-1}
+= S^{-1}P^-R^{-1} = R^{-1} - S^{-1}`, :math:`\mathrm{tr}(\Phi^+P^-) - n = \mathrm{tr}(R^{-1}P^-)` and
+:math:`\ln\det\Phi^- - \ln\det\Phi^+ = -\ln\det(I + R^{-1}P^-)`, so ``eq:KLD`` is
+
+.. math:: D = \tfrac12\,\nu^T(R^{-1} - S^{-1})\,\nu
+          + \tfrac12\big[\mathrm{tr}(R^{-1}P^-) - \ln\det(I + R^{-1}P^-)\big]:
+
+an affine function of a Mahalanobis form of the innovation plus a covariance term that does not
+depend on the data. Its weight :math:`R^{-1} - S^{-1} = S^{-1/2}(S^{1/2}R^{-1}S^{1/2} - I)S^{-1/2}`
+has the generalized eigenvalues :math:`\rho_j` of :math:`(P^-, R)`, so
+:math:`\rho_{min}\,\epsilon \le \nu^T(R^{-1}-S^{-1})\nu \le \rho_{max}\,\epsilon`. With isotropic
+covariances (:math:`P^- = pI`, :math:`R = rI`, :math:`\rho = p/r`) it is exact:
+
+.. math:: D = \tfrac{\rho}{2}\,\epsilon + \tfrac n2\big(\rho - \ln(1 + \rho)\big),
+
+so the KL test :math:`D \ge \chi` *is* a NIS test with threshold
+:math:`(2\chi - n\rho + n\ln(1+\rho))/\rho` -- a threshold that moves with :math:`\rho`, i.e. with
+dt, Q and R (NOTES item 6), where the NIS test's false-alarm rate is fixed by :math:`\alpha`. (At the
+defaults, dt = 0.01 s, :math:`Q = 0.02^2 I`, :math:`R = (5\cdot10^{-4})^2 I`, the steady
+:math:`\rho \approx 0.49` and :math:`\chi = 5` is a NIS threshold of about 20, a false-alarm
+probability near :math:`4\cdot10^{-5}` per test for n = 2.) Checked numerically in
+``tests/test_detectors.py``.
+
+**The attacker's inverse** (:func:`stealth_budget`): for a stealthy drift the statistic of a
+predicted innovation :math:`\mu` is kept at ``stealth`` x threshold; each detector's condition is a
+quadratic form :math:`\mu^T M\mu \le m` (KL: :math:`M = R^{-1} - S^{-1}`; NIS family:
+:math:`M = S^{-1}`, with the window's other W - 1 values or :math:`S_{k-1}` taken off the budget).
+
 **Resilient update** (``alg:1``, :func:`resilient_update`): predict; *try* the GPS update; test;
 keep the trial if accepted, otherwise update with every neighbour's relative measurement
 predicted from the neighbour's *desired* position (communication-free cooperative localization).
@@ -31,12 +82,13 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax
+from typing import Optional
+
 import jax.numpy as jnp
 
 from jaxtvfc import _linalg, estimator
-from jaxtvfc._types import AgentBool, AgentScalar, AgentVector, ScalarLike
-from jaxtvfc.config import Config, Params
+from jaxtvfc._types import AgentBool, AgentScalar, AgentVector, Array, Float, ScalarLike
+from jaxtvfc.config import Config, Detector, Params
 
 __all__ = [
     "DetectorOut",
@@ -46,12 +98,22 @@ __all__ = [
     "idle_output",
     "init_detector",
     "kl_gaussian",
+    "nis_statistic",
     "resilient_update",
+    "stealth_budget",
 ]
 
 
 class DetectorState(NamedTuple):
-    """What a detector carries between steps (nothing for the memoryless KL test)."""
+    """What a detector carries between steps (zero-size arrays for the memoryless KL and NIS tests).
+
+    Attributes:
+        window: ``nis_window``: the last W NIS values, oldest first ``(W, N)`` (else ``(0, N)``).
+        cusum: ``cusum``: :math:`S_{k}` ``(N,)`` (else ``(0,)``).
+    """
+
+    window: Float[Array, "window n_agents"]
+    cusum: Float[Array, " cusum"]
 
 
 class DetectorOut(NamedTuple):
@@ -99,9 +161,83 @@ def gps_quality(kl: AgentScalar, chi: ScalarLike) -> AgentScalar:
 
 
 def init_detector(cfg: Config, params: Params) -> DetectorState:
-    """The detector's state at :math:`t = 0` (empty: the KL test has no memory)."""
-    del cfg, params
-    return DetectorState()
+    """The detector's state at :math:`t = 0` (empty window, :math:`S_0 = 0`; nothing for KL/NIS)."""
+    N, dtype = cfg.n_agents, params.det_threshold.dtype
+    W = cfg.detector_window if cfg.detector == Detector.NIS_WINDOW else 0
+    return DetectorState(
+        window=jnp.zeros((W, N), dtype),
+        cusum=jnp.zeros((N if cfg.detector == Detector.CUSUM else 0,), dtype),
+    )
+
+
+def _innovation_cov(cfg: Config, params: Params, info_pred):
+    """:math:`S = P^- + R_{gps}`: ``(N,)`` (isotropic) or ``(N, n, n)``."""
+    if cfg.isotropic_filter:
+        return 1.0 / info_pred + params.R_gps[0, 0]
+    return _linalg.spd_inv(info_pred) + params.R_gps[None]
+
+
+def nis_statistic(cfg: Config, params: Params, prior: tuple, gps: AgentVector) -> AgentScalar:
+    r"""Normalized innovation squared :math:`\epsilon = \nu^T S^{-1}\nu`, :math:`\nu = s^{GPS} - \hat x^-`,
+    :math:`S = P^- + R_{gps}` (closed-form 2x2/3x3 algebra; exact scalar path when isotropic).
+
+    Args:
+        prior: ``(position, info_matrix)`` of the prediction.
+        gps: GPS readings ``(N, n)``.
+    """
+    nu = gps - prior[0]
+    S = _innovation_cov(cfg, params, prior[1])
+    if cfg.isotropic_filter:
+        return _linalg.small_sum(nu * nu, -1) / S
+    return _linalg.quad(_linalg.spd_inv(S), nu)
+
+
+def _window_sum(buf):
+    return _linalg.small_sum(buf, 0) if buf.shape[0] <= 64 else jnp.sum(buf, axis=0)
+
+
+def stealth_budget(cfg: Config, params: Params, state: DetectorState, prior: tuple):
+    r"""The stealthy attacker's condition on a predicted innovation :math:`\mu`: the detector's
+    statistic is ``attack_stealth_target`` x threshold exactly when :math:`\mu^T M \mu = m`.
+
+    * ``kl``: :math:`M = R^{-1} - S^{-1}`, :math:`m = 2(s\chi - c)` with the covariance term
+      :math:`c = \tfrac12[\mathrm{tr}(R^{-1}P^-) - \ln\det(I + R^{-1}P^-)]` (see the module docstring);
+    * ``nis``: :math:`M = S^{-1}`, :math:`m = s\tau`;
+    * ``nis_window``: :math:`m = s\tau - \sum` (the other W - 1 values of the window);
+    * ``cusum``: :math:`m = s h - S_{k-1} + n + d`.
+
+    Returns:
+        ``(M, m)``: ``M`` ``(N,)`` (isotropic: :math:`M = M_i I`) or ``(N, n, n)``; ``m >= 0`` ``(N,)``.
+    """
+    n = cfg.dim
+    target = params.attack_stealth_target
+    info_pred = prior[1]
+    S = _innovation_cov(cfg, params, info_pred)
+    if cfg.isotropic_filter:
+        r = params.R_gps[0, 0]
+        S_inv = 1.0 / S
+        rho = 1.0 / (info_pred * r)
+        kl_metric = 1.0 / r - S_inv
+        kl_const = 0.5 * n * (rho - jnp.log1p(rho))
+    else:
+        S_inv = _linalg.spd_inv(S)
+        R_inv = _linalg.spd_inv(params.R_gps)
+        kl_metric = R_inv[None] - S_inv
+        kl_const = 0.5 * (
+            _linalg.trace_prod(R_inv[None], _linalg.spd_inv(info_pred))
+            - _linalg.spd_logdet(S) + _linalg.spd_logdet(params.R_gps)
+        )
+    kind = cfg.detector
+    if kind == Detector.KL:
+        metric, budget = kl_metric, 2.0 * (target * params.chi - kl_const)
+    elif kind == Detector.NIS:
+        metric, budget = S_inv, target * params.det_threshold
+    elif kind == Detector.NIS_WINDOW:
+        metric, budget = S_inv, target * params.det_threshold - _window_sum(state.window[1:])
+    else:
+        metric = S_inv
+        budget = target * params.det_threshold - state.cusum + n + params.cusum_drift
+    return metric, jnp.maximum(budget, 0.0)
 
 
 def idle_output(cfg: Config, dtype) -> DetectorOut:
@@ -116,25 +252,46 @@ def idle_output(cfg: Config, dtype) -> DetectorOut:
 
 
 def detector_step(
-    cfg: Config, params: Params, state: DetectorState, prior: tuple, posterior: tuple
+    cfg: Config, params: Params, state: DetectorState, prior: tuple, posterior: tuple,
+    gps: Optional[AgentVector] = None,
 ) -> tuple[DetectorState, DetectorOut]:
-    r"""Test every agent's trial GPS update (``eq:KLD``, ``eq:beta``).
+    r"""Test every agent's trial GPS update with the detector ``cfg.detector``.
 
     Args:
         state: detector state at k-1.
         prior: ``(position, info_matrix)`` of the prediction :math:`p_1`.
         posterior: ``(position, info_matrix)`` of the trial GPS-updated posterior :math:`p_2`.
+        gps: the GPS readings ``(N, n)`` (needed by the NIS family; the KL test reads ``posterior``).
 
     Returns:
         ``(new_state, DetectorOut)``.
     """
-    kl = kl_gaussian(cfg, *prior, *posterior)
-    out = DetectorOut(
-        statistic=kl,
-        quality=gps_quality(kl, params.chi),
-        accepted=kl < params.chi,
-        alarm=kl >= params.chi,
-    )
+    kind = cfg.detector
+    if kind == Detector.KL:
+        kl = kl_gaussian(cfg, *prior, *posterior)
+        out = DetectorOut(
+            statistic=kl,
+            quality=gps_quality(kl, params.chi),
+            accepted=kl < params.chi,
+            alarm=kl >= params.chi,
+        )
+        return state, out
+    if gps is None:
+        raise ValueError(f"detector {kind.value!r} needs the GPS readings (gps=...)")
+    nis = nis_statistic(cfg, params, prior, gps)
+    tau = params.det_threshold
+    if kind == Detector.NIS:
+        stat = nis
+    elif kind == Detector.NIS_WINDOW:
+        window = jnp.concatenate([state.window[1:], nis[None]], axis=0)
+        stat = _window_sum(window)
+        state = state._replace(window=window)
+    else:
+        s = jnp.maximum(state.cusum + nis - cfg.dim - params.cusum_drift, 0.0)
+        stat = jnp.minimum(s, params.cusum_cap * tau)
+        after = jnp.where((params.cusum_reset > 0) & (stat >= tau), 0.0, stat)
+        state = state._replace(cusum=jnp.where(jnp.isfinite(after), after, state.cusum))
+    out = DetectorOut(statistic=stat, quality=gps_quality(stat, tau), accepted=stat < tau, alarm=stat >= tau)
     return state, out
 
 
@@ -168,15 +325,8 @@ def resilient_update(
     v_used = b * velocity + (1.0 - b) * state.velocity_prev
     prior = estimator.eif_predict(cfg, params, state.position, state.info_matrix, v_used, dt)
     trial = estimator.eif_update_gps(cfg, params, *prior, gps)
-    det_state, det = detector_step(cfg, params, det_state, prior, trial)
+    det_state, det = detector_step(cfg, params, det_state, prior, trial, gps)
     pos_cl, info_cl = estimator.eif_update_relative(cfg, params, *prior, pseudo_sum, n_neighbours)
-    if getattr(cfg, "relax", False):
-        # Opt-in smooth relaxation (docs/sensitivity.md): blend with w = sigmoid((threshold - D)/tau).
-        thr = params.chi if getattr(cfg, "detector", "kl") == "kl" else params.det_threshold
-        w = jax.nn.sigmoid((thr - det.statistic) / params.relax_tau_accept)
-        pos = w[:, None] * trial[0] + (1.0 - w[:, None]) * pos_cl
-        wi = w if cfg.isotropic_filter else w[:, None, None]
-        return estimator.EIFState(pos, wi * trial[1] + (1.0 - wi) * info_cl, velocity), det_state, det
     accepted = det.accepted
     pos = jnp.where(accepted[:, None], trial[0], pos_cl)
     sel = accepted if cfg.isotropic_filter else accepted[:, None, None]

@@ -13,7 +13,21 @@ channel    Params std          shape
 =========  ==================  ===============
 
 One step consumes :func:`noise_size` standard normals, laid out flat in that order (this module
-owns the one table, :data:`_CHANNELS`). Noise at step k is a pure function of ``(key, k)``
+owns the one table, :data:`_CHANNELS`).
+
+Attack channels (:data:`_ATTACK_CHANNELS`) are the attacks' own streams, not measurement noise:
+
+=========  ==========================  ===========  ===================
+channel    Params scale                shape        drawn when
+=========  ==========================  ===========  ===================
+``walk``   ``attack_walk_intensity``   ``(N, n)``   ``Config.attack_walk``
+=========  ==========================  ===========  ===================
+
+Each is drawn from its own key, ``jr.fold_in(key, stream)`` with a fixed stream tag, then folded
+with k like the measurement noise, and only when its Config flag is set: adding a channel leaves
+every existing scenario's draws bit for bit as they were (the flat layout above is untouched). It
+is drawn even with ``Config.noise = false`` (it is the attack, not noise). Without the flag
+``NoiseSample.walk`` is ``None``. Noise at step k is a pure function of ``(key, k)``
 (STYLE C11): :func:`draw_noise` is ``standard_normal(jr.fold_in(key, k))``. The batch engine
 (:mod:`jaxtvfc.batch`) draws a whole chunk's noise at once with :func:`_batch_noise`, in one of
 :data:`NOISE_MODES`; :func:`hash_normals` is the cheaper counter-based generator of the ``hash``
@@ -23,7 +37,7 @@ mode.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -56,6 +70,7 @@ class NoiseSample(NamedTuple):
     vel: AgentVector
     rel: EdgeVector
     relvel: EdgeVector
+    walk: Optional[AgentVector] = None
 
 
 # The channel table: (NoiseSample field, Params standard deviation, one draw per neighbour slot).
@@ -65,8 +80,34 @@ _CHANNELS = (
     ("rel", "noise_rel", True),
     ("relvel", "noise_relvel", True),
 )
-assert tuple(c[0] for c in _CHANNELS) == NoiseSample._fields
+# The attack channels: (NoiseSample field, Params scale, Config flag, stream tag of its own key).
+_ATTACK_CHANNELS = (("walk", "attack_walk_intensity", "attack_walk", 0x57414C4B),)
+assert tuple(c[0] for c in _CHANNELS + _ATTACK_CHANNELS) == NoiseSample._fields
 _NOISE_STDS = tuple(c[1] for c in _CHANNELS)
+
+
+def _attack_noise(cfg: Config, key, k, dtype, batch: Optional[int] = None, noise: str = "crn") -> dict:
+    """Step k's draws of the attack channels whose Config flag is set (``{field: array}``).
+
+    ``batch`` given: the batch engine's layout (trailing batch axis) for ``noise`` (the modes of
+    :func:`_batch_noise`); otherwise one scenario's draw, as :func:`draw_noise` makes it.
+    """
+    out = {}
+    N, n = cfg.n_agents, cfg.dim
+    for field, _, flag, tag in _ATTACK_CHANNELS:
+        if not getattr(cfg, flag):
+            continue
+        if batch is None or noise == "crn":
+            out[field] = standard_normal(jr.fold_in(jr.fold_in(key, tag), k), (N, n), dtype)
+        elif noise == "per_variant":
+            out[field] = jax.vmap(
+                lambda kb: standard_normal(jr.fold_in(jr.fold_in(kb, tag), k), (N, n), dtype), out_axes=-1
+            )(key)
+        elif noise == "hash":
+            out[field] = hash_normals(jr.fold_in(key, tag), k, (N, n, batch), dtype)
+        else:
+            out[field] = standard_normal(jr.fold_in(jr.fold_in(key, tag), k), (N, n, batch), dtype)
+    return out
 
 
 def _channel_shapes(cfg: Config) -> tuple:
@@ -116,9 +157,10 @@ def standard_normal(key, shape, dtype):
 
 def draw_noise(cfg: Config, key, k, dtype) -> NoiseSample:
     """Step k's noise for one scenario: ``standard_normal(jr.fold_in(key, k))`` (zeros if off)."""
+    extra = _attack_noise(cfg, key, k, dtype)
     if not cfg.noise:
-        return zero_noise(cfg, dtype)
-    return noise_from_flat(cfg, standard_normal(jr.fold_in(key, k), (noise_size(cfg),), dtype))
+        return zero_noise(cfg, dtype)._replace(**extra)
+    return noise_from_flat(cfg, standard_normal(jr.fold_in(key, k), (noise_size(cfg),), dtype))._replace(**extra)
 
 
 def _mix32(x):
@@ -180,14 +222,17 @@ def _batch_noise(cfg: Config, key, k, batch: int, dtype, noise: str, draw: tuple
     * ``per_variant``: ``key`` holds B keys; variant b draws exactly what ``simulate`` draws
       with ``key[b]`` (a threefry call per variant and step: the slow path, for equality).
     """
+    extra = _attack_noise(cfg, key, k, dtype, batch, noise)
+    if extra and not cfg.noise and noise not in ("crn",):
+        raise ValueError("attack channels: noise = false needs noise mode 'crn' (one shared draw) here")
     if not cfg.noise:
-        return zero_noise(cfg, dtype), False
+        return zero_noise(cfg, dtype)._replace(**extra), False
     size = noise_size(cfg)
     if noise == "crn":
-        return _split_noise(cfg, standard_normal(jr.fold_in(key, k), (size,), dtype)), False
+        return _split_noise(cfg, standard_normal(jr.fold_in(key, k), (size,), dtype))._replace(**extra), False
     if noise == "per_variant":
         flat = jax.vmap(lambda kb: standard_normal(jr.fold_in(kb, k), (size,), dtype), out_axes=-1)(key)
-        return _split_noise(cfg, flat), True
+        return _split_noise(cfg, flat)._replace(**extra), True
     sizes = _channel_sizes(cfg)
     n_draw = sum(s for s, d in zip(sizes, draw) if d)
     if noise == "hash":
@@ -201,4 +246,4 @@ def _batch_noise(cfg: Config, key, k, batch: int, dtype, noise: str, draw: tuple
             start += s
         else:
             parts.append(jnp.zeros((s, batch), dtype))
-    return _split_noise(cfg, jnp.concatenate(parts)), True
+    return _split_noise(cfg, jnp.concatenate(parts))._replace(**extra), True

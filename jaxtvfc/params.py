@@ -233,6 +233,21 @@ class Params(NamedTuple):
         type_doc="n-vector", **_neutral(0.0))]
     attack_ca: Annotated[AgentScalar, Decl(
         "attack[].c_a", ("N",), 0.0, "unstable-attack gain c_a", form="attack", lo=0.0, **_neutral(0.0))]
+    attack_walk_intensity: Annotated[AgentScalar, Decl(
+        "attack[].walk", ("N",), 0.0,
+        "random-walk bias: intensity q of b(t) = q W(t) (W a standard Wiener process from the onset; "
+        "its own noise stream)", unit="m/√s", form="attack", lo=0.0, **_neutral(0.0))]
+    attack_delay: Annotated[AgentScalar, Decl(
+        "attack[].delay", ("N",), 0.0,
+        "replay: the GPS reads the agent's own true position from `delay` earlier (rounded to steps)",
+        unit="s", form="attack", lo=0.0, **_neutral(0.0))]
+    attack_stealth_target: Annotated[AgentScalar, Decl(
+        "attack[].stealth", ("N",), 0.0,
+        "stealthy drift: the bias grows as fast as the detector allows while its noise-free statistic "
+        "stays <= stealth × threshold", form="attack", lo=0.0, hi=1.0, hi_open=True, **_neutral(0.0))]
+    attack_stealth_dir: Annotated[AgentVector, Decl(
+        "attack[].direction", ("N", "n"), 1.0, "stealthy drift: direction of the bias (normalized)",
+        form="attack", type_doc="n-vector, not 0", default_doc="`1` (the diagonal)", **_neutral(1.0))]
     attack_xi_nominal: Annotated[Scalar, Decl(
         "metrics.attack_xi_nominal", (), 1.0,
         "which κ_g the attacker's ξ uses: 1 = nominal, 0 = the current tuned one, in between a blend",
@@ -264,10 +279,28 @@ class Params(NamedTuple):
         "0.5 = exact under zero-order hold", lo=0.0, hi=1.0)]
     chi: Annotated[Scalar, Decl(
         "estimator.chi", (), 5.0, "KL threshold χ: accept GPS when D < χ; β = 1 − sat(D/χ)", lo=0.0, lo_open=True)]
-    relax_tau_accept: Annotated[Scalar, Decl(
-        "estimator.relax_tau", (), 0.1,
-        "`scenario.relax`: temperature τ of the accept weight sigmoid((threshold − statistic)/τ)",
-        lo=0.0, lo_open=True)]
+    # detector: the NIS/CUSUM family of jaxtvfc.detector (the KL test uses estimator.chi)
+    det_alpha: Annotated[Scalar, Decl(
+        "detector.alpha", (), 1e-3,
+        "design false-alarm probability per test of `nis`/`nis_window`: the default `threshold` is the "
+        "chi-square quantile at 1 − alpha (n, resp. nW, degrees of freedom)", lo=0.0, hi=1.0,
+        lo_open=True, hi_open=True)]
+    det_threshold: Annotated[Scalar, Decl(
+        "detector.threshold", (), None,
+        "threshold τ of `nis`, `nis_window` (alarm when the statistic >= τ) and `cusum` (h); "
+        "quality β = 1 − sat(statistic/τ)", lo=0.0, lo_open=True,
+        default_doc="`nis`: χ²_n quantile at 1 − alpha; `nis_window`: χ²_{nW}; `cusum`: 20")]
+    cusum_drift: Annotated[Scalar, Decl(
+        "detector.drift", (), 2.0,
+        "`cusum`: drift d of S_k = max(0, S_{k−1} + NIS_k − n − d): the NIS excess tolerated per step",
+        lo=0.0)]
+    cusum_reset: Annotated[Scalar, Decl(
+        "detector.reset", (), 0.0, "`cusum`: 1 = S restarts at 0 after an alarm; 0 = S is kept (capped)",
+        allowed=(0.0, 1.0))]
+    cusum_cap: Annotated[Scalar, Decl(
+        "detector.cap", (), 2.0,
+        "`cusum` without reset: S is capped at cap × threshold (so it recovers within a few steps of "
+        "an attack's end)", lo=1.0)]
     # tuning: eq:CL:gain:regu
     gamma: Annotated[Scalar, Decl("tuning.gamma", (), 1.0, "γ", unit="1/s", lo=0.0)]
     sigma_beta: Annotated[Scalar, Decl("tuning.sigma_beta", (), 3.0, "σ_β", lo=0.0)]
@@ -278,9 +311,6 @@ class Params(NamedTuple):
     t_tune: Annotated[Scalar, Decl(
         "tuning.t_tune", (), 10.0, "tuning start (taken at the first step k with k dt >= t_tune, exactly)",
         unit="s")]
-    relax_tau_proj: Annotated[Scalar, Decl(
-        "tuning.relax_tau", (), 0.01,
-        "`scenario.relax`: temperature of the softplus projection of κ_g onto [0, κ_g,max]", lo=0.0, lo_open=True)]
     # index: eq:perf:index
     vartheta: Annotated[Scalar, Decl("index.vartheta", (), 10.0, "ϑ", lo=0.0, lo_open=True)]
     alpha: Annotated[Scalar, Decl("index.alpha", (), 5.0, "α_f^g", lo=0.0)]
@@ -398,6 +428,15 @@ def _derived_defaults(cfg, base: dict) -> dict:
         out["formation_times"] = np.array([[0.0, _NEVER]])
     if base.get("P0") is None:
         out["P0"] = base["R_gps"]
+    if base.get("det_threshold") is None:
+        kind = str(getattr(getattr(cfg, "detector", "kl"), "value", getattr(cfg, "detector", "kl")))
+        if kind == "cusum":
+            out["det_threshold"] = 20.0
+        else:
+            from jaxtvfc._chi2 import chi2_isf  # host-side, exact for integer dof
+
+            dof = n * (int(getattr(cfg, "detector_window", 1)) if kind == "nis_window" else 1)
+            out["det_threshold"] = chi2_isf(float(np.asarray(base["det_alpha"], dtype=float)), dof)
     if base.get("kappa_g_max") is None:
         out["kappa_g_max"] = float(np.max(np.asarray(base["kappa_g"], dtype=float)))
     for name in ("x0", "v0", "xhat0"):  # placeholders: the desired motion at t = 0 fills them
@@ -542,6 +581,7 @@ def validate(cfg, params: Params) -> None:
             f"attack[agent {i + 1}].t_end",
             f"must be > t_start ({arrs['attack_t_start'][i]:g}), got {arrs['attack_t_end'][i]:g}",
         )
+    _check_attack_structure(cfg, arrs, on)
     if arrs["window"][1] <= arrs["window"][0]:
         raise ScenarioError("window", "must satisfy t0 < t1")
     if np.any(arrs["edge_weights"] <= 0):  # a masked graph: the present edges must stay connected
@@ -570,6 +610,24 @@ def validate(cfg, params: Params) -> None:
                     "isotropic_filter = true needs a multiple of the identity; "
                     "set isotropic_filter = false for a general matrix",
                 )
+
+
+def _check_attack_structure(cfg, arrs: dict, on: np.ndarray) -> None:
+    """The attack numbers that need machinery compiled in (Config flags) find it: never silently
+    no attack. (The scenario loader sets the flags from the ``[[attack]]`` tables.)"""
+    if np.any(on & (arrs["attack_walk_intensity"] > 0)) and not getattr(cfg, "attack_walk", False):
+        raise ScenarioError("attack_walk_intensity", "a random walk needs Config.attack_walk = true (its noise stream)")
+    if np.any(on & (arrs["attack_stealth_target"] > 0)) and not getattr(cfg, "attack_stealth", False):
+        raise ScenarioError("attack_stealth_target", "a stealthy drift needs Config.attack_stealth = true")
+    steps = np.rint(arrs["attack_delay"] / cfg.dt)
+    L = int(getattr(cfg, "replay_buffer", 0))
+    if np.any(on & (steps > 0) & (steps > L - 1)):
+        need = int(np.max(np.where(on, steps, 0)))
+        raise ScenarioError(
+            "attack_delay", f"a replay of {need} steps needs Config.replay_buffer >= {need + 1}, got {L}")
+    d = arrs["attack_stealth_dir"]
+    if np.any(on & (arrs["attack_stealth_target"] > 0) & ~np.any(d != 0, axis=-1)):
+        raise ScenarioError("attack_stealth_dir", "must not be the zero vector")
 
 
 def check_plain(field: str, decl: Decl, value: Any) -> None:

@@ -122,7 +122,7 @@ def _all_decls() -> list[tuple[Optional[str], Decl]]:
 
 def _schema() -> dict[str, dict[str, Decl]]:
     order = ("scenario", "graph", "gains", "trajectory", "formation", "attack", "noise", "estimator",
-             "tuning", "index", "metrics", "initial", "realism")
+             "tuning", "index", "metrics", "initial", "realism", "detector")
     schema: dict[str, dict[str, Decl]] = {s: {} for s in order}
     for _, d in _all_decls():
         schema[d.section].setdefault(d.name, d)
@@ -408,6 +408,21 @@ def _build_attacks(spec: dict, N: int, n: int, ov: dict):
     return tables, kinds
 
 
+def _attack_structure(plain: dict, ov: dict) -> dict:
+    """The attack machinery the ``[[attack]]`` tables need compiled in (Config flags), at least.
+
+    A random walk needs its noise stream, a replay a buffer of ``round(delay/dt) + 1`` past
+    positions, a stealthy drift the attacker's model of the filter; a file may ask for more
+    (e.g. a larger buffer, so that a sweep over ``delay`` shares one kernel).
+    """
+    delay_steps = int(np.max(np.rint(np.asarray(ov["attack_delay"]) / plain["dt"]))) if len(ov["attack_delay"]) else 0
+    return dict(
+        attack_walk=bool(plain["attack_walk"] or np.any(np.asarray(ov["attack_walk_intensity"]) > 0)),
+        replay_buffer=max(int(plain["replay_buffer"]), delay_steps + 1 if delay_steps > 0 else 0),
+        attack_stealth=bool(plain["attack_stealth"] or np.any(np.asarray(ov["attack_stealth_target"]) > 0)),
+    )
+
+
 # --- the loader ----------------------------------------------------------------------------------
 
 
@@ -460,13 +475,16 @@ def build_scenario(spec: dict[str, Any]) -> Scenario:
         ov["traj_waypoints"] = np.stack([_vector(f"trajectory.waypoints[{i}]", w, n) for i, w in enumerate(wps)])
         ov["traj_times"] = np.array([_num(f"trajectory.times[{i}]", x) for i, x in enumerate(tts)])
     attack_tables, attack_kinds = _build_attacks(spec, N, n, ov)
+    plain = {f: config_value(f) for f, d in cdecl.items() if d.form in ("int", "bool", "number")}
+    plain.update(_attack_structure(plain, ov))
 
     with _toml_fields():
         cfg = Config(
             edges=edges,
             mode=cast(Any, spec.get("scenario", {}).get("mode", Mode.NONE.value)),  # names: Config checks them
             trajectory=cast(Any, traj_kind),
-            **{f: config_value(f) for f, d in cdecl.items() if d.form in ("int", "bool", "number")},
+            detector=cast(Any, spec.get("detector", {}).get("kind", cdecl["detector"].default.value)),
+            **plain,
         )
     # x0, v0, xhat0 default to the desired motion at t = 0; the offset moves x0 (given or not).
     offset = _vector("initial.offset", spec.get("initial", {}).get("offset", 0.0), n)

@@ -21,12 +21,12 @@ Interface (STYLE C9): :func:`init_sensors` ``(cfg, params) -> SensorState`` and
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax.numpy as jnp
 import jax.tree_util as jtu
 
-from jaxtvfc import attacks, controller, graph
+from jaxtvfc import attacks, controller, detector, estimator, graph
 from jaxtvfc._types import AgentScalar, AgentVector, Array, EdgeVector, Float, Int
 from jaxtvfc.config import Config, Params
 from jaxtvfc.noise import NoiseSample
@@ -49,11 +49,13 @@ class SensorState(NamedTuple):
     Attributes:
         readings: the held readings.
         hist_position, hist_velocity: latency buffers ``(L, N, n)`` of the true state (oldest first).
+        attack: the attacker's state (random-walk and stealthy biases, replay buffer).
     """
 
     readings: Readings
     hist_position: Float[Array, "lag n_agents dim"]
     hist_velocity: Float[Array, "lag n_agents dim"]
+    attack: attacks.AttackState
 
 
 def init_sensors(cfg: Config, params: Params) -> SensorState:
@@ -69,6 +71,7 @@ def init_sensors(cfg: Config, params: Params) -> SensorState:
         ),
         hist_position=jnp.broadcast_to(x0, (lag, N, n)),
         hist_velocity=jnp.broadcast_to(v0, (lag, N, n)),
+        attack=attacks.init_attack(cfg, params),
     )
 
 
@@ -82,6 +85,7 @@ def sensors_step(
     k: Int[Array, ""],
     desired_sensed,
     noise: NoiseSample,
+    filter_view: Optional[tuple] = None,
 ) -> tuple[SensorState, AgentScalar]:
     r"""Read the sensors at step k (time :math:`t_k = k\,\Delta t`).
 
@@ -94,6 +98,9 @@ def sensors_step(
         desired_sensed: ``(h, h_dot, ...)``, the desired motion at the measurement time
             (``latency_steps`` earlier).
         noise: this step's standard normals.
+        filter_view: ``(eif_state, detector_state, filter_dt)`` at k-1: what the stealthy-drift
+            attacker knows of the filter (needed with ``Config.attack_stealth``; its prediction is
+            exact for ``sense_every = command_every = 1``).
 
     Returns:
         ``(new_state, attack_active)``: the (possibly held) readings in ``new_state.readings``;
@@ -118,7 +125,28 @@ def sensors_step(
         cfg, params, x_s - desired_sensed[0], v_s - desired_sensed[1], kappa_att
     )
     active = attacks.attack_active(params, t)
-    gps_clean = attacks.deceive(params, t, x_s, xi_att, active)
+    atk = state.attack
+    source = None
+    if cfg.replay_buffer > 0:
+        atk_replay, source = attacks.replay_step(cfg, params, atk.replay, k, x_s)
+        atk = atk._replace(replay=atk_replay)
+    gps_clean = attacks.deceive(params, t, x_s, xi_att, active, source)
+    if cfg.attack_walk:
+        walk = attacks.walk_step(params, atk.walk, active, noise.walk, cfg.dt)
+        atk = atk._replace(walk=walk)
+        gps_clean = gps_clean + active[:, None] * walk
+    if cfg.attack_stealth:
+        if filter_view is None:
+            raise ValueError("Config.attack_stealth needs sensors_step(..., filter_view=(eif, detector, dt))")
+        eif, det_state, dt_f = filter_view
+        b = params.velocity_blend
+        v_used = b * (v_s + params.noise_vel[None] * noise.vel) + (1.0 - b) * eif.velocity_prev
+        prior = estimator.eif_predict(cfg, params, eif.position, eif.info_matrix, v_used, dt_f)
+        metric, budget = detector.stealth_budget(cfg, params, det_state, prior)
+        mu0 = gps_clean + active[:, None] * atk.drift - prior[0]
+        drift = attacks.stealth_step(cfg, params, atk.drift, mu0, metric, budget, active)
+        atk = atk._replace(drift=drift)
+        gps_clean = gps_clean + active[:, None] * drift
 
     # Noise, then sample-and-hold.
     fresh = Readings(
@@ -132,4 +160,4 @@ def sensors_step(
         readings = jtu.tree_map(lambda a, b: jnp.where(tick, a, b), fresh, state.readings)
     else:
         readings = fresh
-    return SensorState(readings, hist_x, hist_v), active
+    return SensorState(readings, hist_x, hist_v, atk), active

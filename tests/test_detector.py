@@ -239,7 +239,7 @@ def test_detector_functions_preserve_dtype(dtype, isotropic):
     )
     assert not bool(out.accepted[1]) and bool(out.accepted[0])  # both branches taken
     np.testing.assert_array_equal(np.asarray(out.alarm), ~np.asarray(out.accepted))
-    assert dstate == detector.init_detector(cfg, p)  # the KL test carries nothing
+    assert all(leaf.size == 0 for leaf in jax.tree_util.tree_leaves(dstate))  # the KL test carries nothing
     for leaf in jax.tree_util.tree_leaves((new, out.statistic, out.quality)):
         assert leaf.dtype == dtype
         assert np.all(np.isfinite(np.asarray(leaf)))

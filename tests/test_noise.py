@@ -27,16 +27,18 @@ def test_layout_is_the_channel_table_in_order():
     cfg = _scenario().config
     N, n, D = cfg.n_agents, cfg.dim, cfg.max_degree
     assert noise.noise_size(cfg) == N * n * (2 + 2 * D)
-    assert noise.NoiseSample._fields == ("gps", "vel", "rel", "relvel")
+    assert noise.NoiseSample._fields == ("gps", "vel", "rel", "relvel", "walk")  # walk: an attack's own stream
     flat = jnp.arange(noise.noise_size(cfg), dtype=jnp.float64)
     z = noise.noise_from_flat(cfg, flat)
+    assert z.walk is None  # drawn only with Config.attack_walk, from its own key
+    z = z[:4]
     assert [a.shape for a in z] == [(N, n), (N, n), (N, D, n), (N, D, n)]
     np.testing.assert_array_equal(np.concatenate([np.asarray(a).ravel() for a in z]), np.asarray(flat))
     # The batch layout: a trailing batch axis, column b is the one-scenario split of column b.
     cols = jnp.stack([flat, -flat, 2 * flat], axis=-1)
     zb = noise._split_noise(cfg, cols)
     for b in range(3):
-        for got, want in zip(zb, noise.noise_from_flat(cfg, cols[:, b])):
+        for got, want in zip(zb[:4], noise.noise_from_flat(cfg, cols[:, b])[:4]):
             np.testing.assert_array_equal(np.asarray(got[..., b]), np.asarray(want))
 
 
@@ -46,11 +48,12 @@ def test_draw_noise_is_a_function_of_key_and_step():
     a = noise.draw_noise(cfg, key, jnp.asarray(3), jnp.float64)
     b = jax.jit(noise.draw_noise, static_argnums=(0, 3))(cfg, key, jnp.asarray(3), jnp.float64)
     c = noise.draw_noise(cfg, key, jnp.asarray(4), jnp.float64)
-    for x, y, w in zip(a, b, c):
+    assert a.walk is None  # the random-walk attack's stream is drawn only with Config.attack_walk
+    for x, y, w in zip(a[:4], b[:4], c[:4]):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
         assert not np.array_equal(np.asarray(x), np.asarray(w))
     off = _scenario(noise=False).config
-    assert all(np.all(np.asarray(x) == 0) for x in noise.draw_noise(off, key, 3, jnp.float32))
+    assert all(np.all(np.asarray(x) == 0) for x in noise.draw_noise(off, key, 3, jnp.float32)[:4])
     assert noise.draw_noise(off, key, 3, jnp.float32).gps.dtype == jnp.float32
 
 
@@ -60,13 +63,13 @@ def test_crn_and_per_variant_chunk_draws_are_the_one_scenario_draws():
     one = noise.draw_noise(cfg, key, k, jnp.float64)
     crn, batched = noise._batch_noise(cfg, key, k, 3, jnp.float64, "crn", (True,) * 4)
     assert not batched
-    for x, y in zip(crn, one):
+    for x, y in zip(crn[:4], one[:4]):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     keys = jr.split(key, 3)
     pv, batched = noise._batch_noise(cfg, keys, k, 3, jnp.float64, "per_variant", (True,) * 4)
     assert batched
     for b in range(3):
-        for x, y in zip(pv, noise.draw_noise(cfg, keys[b], k, jnp.float64)):
+        for x, y in zip(pv[:4], noise.draw_noise(cfg, keys[b], k, jnp.float64)[:4]):
             np.testing.assert_array_equal(np.asarray(x[..., b]), np.asarray(y))
 
 
@@ -86,7 +89,7 @@ def test_independent_noise_differs_per_variant_with_standard_moments():
     z, batched = noise._batch_noise(cfg, jr.key(0), jnp.asarray(3), B, jnp.float64, "independent",
                                     (True,) * 4)
     assert batched
-    flat = np.concatenate([np.asarray(a).reshape(-1, B) for a in z])  # (size, B)
+    flat = np.concatenate([np.asarray(a).reshape(-1, B) for a in z[:4]])  # (size, B)
     assert flat.shape == (noise.noise_size(cfg), B)
     n = flat.size
     assert abs(flat.mean()) < 5 / np.sqrt(n)

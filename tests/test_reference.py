@@ -178,7 +178,7 @@ def test_public_simulate_matches_reference_on_its_own_noise():
     cfg, p = sc.config, sc.params
     key = jr.key(3)
     draw = jax.jit(jax.vmap(lambda k: jaxtvfc.noise.draw_noise(cfg, key, k, jnp.float64)))
-    noise = {k: np.asarray(v) for k, v in draw(jnp.arange(cfg.n_steps))._asdict().items()}
+    noise = {k: np.asarray(v) for k, v in draw(jnp.arange(cfg.n_steps))._asdict().items() if v is not None}
     res = jaxtvfc.simulate(sc, key, record_every=1)
     got = {k: np.asarray(v) for k, v in res.trajectory._asdict().items()}
     got["summary"] = {k: np.asarray(v) for k, v in res.summary._asdict().items()}
