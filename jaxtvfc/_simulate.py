@@ -184,7 +184,7 @@ def _system_step(cfg: Config, params: Params, s: SystemState, k, des, des_sensed
         cfg, params, s.eif, s.detector, readings.vel, readings.gps, pseudo_sum, n_i, dt_c
     )
     if cfg.mode.tunes_gain:
-        kappa_new = controller.tune_gain(params, s.kappa_g, det.quality, t, dt_c)
+        kappa_new = controller.tune_gain(params, s.kappa_g, det.quality, t, dt_c, relax=cfg.relax)
     else:
         kappa_new = s.kappa_g
     pos_global = eif_new.position if cfg.mode.uses_estimate else readings.gps

@@ -186,6 +186,11 @@ class Config:
     attack_stealth: bool = _decl(Decl(
         "scenario.attack_stealth", (), False,
         "compile the stealthy-drift attacker (set by the loader when an attack has `stealth > 0`)", form="bool"))
+    relax: bool = _decl(Decl(
+        "scenario.relax", (), False,
+        "smooth relaxation of the estimator's switches for gradient studies (`docs/sensitivity.md`): "
+        "sigmoid accept weight, softplus gain projection; a separate compile, never for tables",
+        form="bool"))
 
     @staticmethod
     def decls() -> dict[str, Decl]:

@@ -84,6 +84,7 @@ from typing import NamedTuple
 
 from typing import Optional
 
+import jax
 import jax.numpy as jnp
 
 from jaxtvfc import _linalg, estimator
@@ -327,6 +328,13 @@ def resilient_update(
     trial = estimator.eif_update_gps(cfg, params, *prior, gps)
     det_state, det = detector_step(cfg, params, det_state, prior, trial, gps)
     pos_cl, info_cl = estimator.eif_update_relative(cfg, params, *prior, pseudo_sum, n_neighbours)
+    if getattr(cfg, "relax", False):
+        # Opt-in smooth relaxation (docs/sensitivity.md): blend with w = sigmoid((threshold - D)/tau).
+        thr = params.chi if getattr(cfg, "detector", "kl") == "kl" else params.det_threshold
+        w = jax.nn.sigmoid((thr - det.statistic) / params.relax_tau_accept)
+        pos = w[:, None] * trial[0] + (1.0 - w[:, None]) * pos_cl
+        wi = w if cfg.isotropic_filter else w[:, None, None]
+        return estimator.EIFState(pos, wi * trial[1] + (1.0 - wi) * info_cl, velocity), det_state, det
     accepted = det.accepted
     pos = jnp.where(accepted[:, None], trial[0], pos_cl)
     sel = accepted if cfg.isotropic_filter else accepted[:, None, None]

@@ -279,6 +279,10 @@ class Params(NamedTuple):
         "0.5 = exact under zero-order hold", lo=0.0, hi=1.0)]
     chi: Annotated[Scalar, Decl(
         "estimator.chi", (), 5.0, "KL threshold χ: accept GPS when D < χ; β = 1 − sat(D/χ)", lo=0.0, lo_open=True)]
+    relax_tau_accept: Annotated[Scalar, Decl(
+        "estimator.relax_tau", (), 0.1,
+        "`scenario.relax`: temperature τ of the accept weight sigmoid((threshold − statistic)/τ)",
+        lo=0.0, lo_open=True)]
     # detector: the NIS/CUSUM family of jaxtvfc.detector (the KL test uses estimator.chi)
     det_alpha: Annotated[Scalar, Decl(
         "detector.alpha", (), 1e-3,
@@ -311,6 +315,9 @@ class Params(NamedTuple):
     t_tune: Annotated[Scalar, Decl(
         "tuning.t_tune", (), 10.0, "tuning start (taken at the first step k with k dt >= t_tune, exactly)",
         unit="s")]
+    relax_tau_proj: Annotated[Scalar, Decl(
+        "tuning.relax_tau", (), 0.01,
+        "`scenario.relax`: temperature of the softplus projection of κ_g onto [0, κ_g,max]", lo=0.0, lo_open=True)]
     # index: eq:perf:index
     vartheta: Annotated[Scalar, Decl("index.vartheta", (), 10.0, "ϑ", lo=0.0, lo_open=True)]
     alpha: Annotated[Scalar, Decl("index.alpha", (), 5.0, "α_f^g", lo=0.0)]
