@@ -38,14 +38,19 @@ def _load(path, overrides):
 def _interval(x, axis=0):
     """Mean and 95 % interval of the mean over draws (Student t); a single draw: (x, x, x)."""
     import numpy as np
-    from scipy import stats
 
     x = np.asarray(x, dtype=float)
     k = x.shape[axis]
     m = x.mean(axis)
     if k < 2:
         return m, m, m
-    half = stats.t.ppf(0.975, k - 1) * x.std(axis, ddof=1) / np.sqrt(k)
+    try:
+        from scipy import stats
+
+        q = float(stats.t.ppf(0.975, k - 1))
+    except ImportError:  # the [sensitivity] extra brings scipy; without it the normal quantile
+        q = 1.96
+    half = q * x.std(axis, ddof=1) / np.sqrt(k)
     return m, m - half, m + half
 
 
@@ -180,4 +185,162 @@ class SensitivityCommand:
         return 0
 
 
-COMMANDS = (SensitivityCommand,)
+def _save_fig(fig, path):
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"CreationDate": None} if path.suffix == ".pdf" else {"Software": None}
+    fig.savefig(path, metadata=meta, dpi=120)
+
+
+class AttackSearchCommand:
+    """The worst GPS bias profile (bounded by B m) that keeps the detector's statistic below stealth x chi."""
+
+    name = "attack-search"
+
+    @staticmethod
+    def register_parser(sub):
+        p = sub.add_parser(AttackSearchCommand.name, help=AttackSearchCommand.__doc__,
+                           description=AttackSearchCommand.__doc__)
+        p.add_argument("scenario", help="scenario TOML file (its own attacks are replaced)")
+        p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="dotted overrides (values are TOML)")
+        p.add_argument("--agent", type=int, required=True, help="attacked agent (1-based)")
+        p.add_argument("--budget", type=float, required=True, help="B: bound on |bias| [m]")
+        p.add_argument("--stealth", type=float, default=0.9, help="s: keep D <= s chi at every step")
+        p.add_argument("--knots", type=int, default=8, help="K knots of the piecewise-linear profile")
+        p.add_argument("--steps", type=int, default=40, help="optax steps")
+        p.add_argument("--lr", type=float, default=0.005, help="Adam step on knots / B")
+        p.add_argument("--start", type=float, default=0.02, help="start: ramp to start x B")
+        p.add_argument("--t-start", type=float, default=None, help="onset (default: the metrics window start)")
+        p.add_argument("--seed", type=int, default=0, help="noise seed")
+        p.add_argument("--chi-table", default="", help="comma-separated chi values: repeat the search per chi")
+        p.add_argument("--out", default="results/sensitivity", help="output folder (json, figure)")
+        return p
+
+    @staticmethod
+    def run(args) -> int:
+        _x64()
+        import jax.numpy as jnp
+        import jax.random as jr
+        import numpy as np
+
+        from jaxtvfc import attack_search as A
+
+        doc, sc = _load(args.scenario, args.overrides)
+        cfg, p = sc.config, sc.params
+        agent = args.agent - 1
+        key = jr.key(args.seed)
+        t_start = float(p.window[0]) if args.t_start is None else args.t_start
+
+        def one(params):
+            r = A.search(cfg, params, key, agent, args.budget, args.stealth, n_knots=args.knots, steps=args.steps,
+                         lr=args.lr, start_fraction=args.start, t_start=t_start)
+            peak = r.knots[int(np.argmax(np.linalg.norm(r.knots, axis=1)))]
+            ref = A.reference_attacks(cfg, params, key, agent, peak, t_start)
+            return r, ref, peak
+
+        t0 = time.perf_counter()
+        r, ref, peak = one(p)
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        rep = dict(scenario=sc.name, mode=cfg.mode.value, agent=args.agent, budget=args.budget,
+                   stealth=args.stealth, knots=args.knots, steps=args.steps, chi=r.chi,
+                   constraint="projection (budget) + exterior quadratic penalty (stealth) + exact certification",
+                   times=r.times.tolist(), profile=r.knots.tolist(), damage=r.damage, damage_start=r.damage_start,
+                   kl_max_over_chi=r.kl_max / r.chi, detected=r.detected, certify_scale=r.scale,
+                   peak=float(np.linalg.norm(peak)),
+                   reference={k: dict(damage=v[0], kl_max_over_chi=v[1] / r.chi, detected=v[2]) for k, v in ref.items()})
+        lines = [f"{sc.name} ({cfg.mode.value}), agent {args.agent}, B = {args.budget} m, stealth {args.stealth}",
+                 "", "| attack | peak [m] | damage int_W (1-I) dt | max D / chi | detected |", "|---|---|---|---|---|",
+                 f"| found profile (K={args.knots}) | {np.linalg.norm(peak):.3g} | {r.damage:.4g} | "
+                 f"{r.kl_max / r.chi:.3f} | {r.detected} |",
+                 f"| start (ramp to {args.start:g} B) | {args.start * args.budget:.3g} | {r.damage_start:.4g} | | |"]
+        for k, v in ref.items():
+            lines.append(f"| {k} (same peak) | {np.linalg.norm(peak):.3g} | {v[0]:.4g} | {v[1] / r.chi:.3g} | {v[2]} |")
+        if args.chi_table:
+            lines += ["", "| chi | damage (undetected) | max D / chi | peak [m] | detected |", "|---|---|---|---|---|"]
+            rep["chi_table"] = []
+            for c in [float(x) for x in args.chi_table.split(",")]:
+                rc, _, pk = one(p._replace(chi=jnp.asarray(c, p.chi.dtype)))
+                rep["chi_table"].append(dict(chi=c, damage=rc.damage, kl_max_over_chi=rc.kl_max / c,
+                                             peak=float(np.linalg.norm(pk)), detected=rc.detected))
+                lines.append(f"| {c:g} | {rc.damage:.4g} | {rc.kl_max / c:.3f} | {np.linalg.norm(pk):.3g} | "
+                             f"{rc.detected} |")
+        rep["wall_s"] = time.perf_counter() - t0
+        text = "\n".join(lines)
+        print(text)
+        (out / "attack_search.json").write_text(json.dumps(rep, indent=2) + "\n")
+        (out / "attack_search.md").write_text(text + "\n")
+        from jaxtvfc.analysis import sensitivity_plots
+
+        fig = sensitivity_plots.attack_search_figure(r, ref, cfg.dt, args.stealth)
+        _save_fig(fig, out / "attack_search.png")
+        return 0
+
+
+class SobolCommand:
+    """Sobol first-order and total indices (SALib) of an objective over box-uniform scenario keys."""
+
+    name = "sobol"
+
+    @staticmethod
+    def register_parser(sub):
+        p = sub.add_parser(SobolCommand.name, help=SobolCommand.__doc__, description=SobolCommand.__doc__)
+        p.add_argument("scenario", help="scenario TOML file")
+        p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="dotted overrides (values are TOML)")
+        p.add_argument("--vary", action="append", required=True, metavar="KEY=LO:HI",
+                       help="a scalar key and its uniform range, e.g. attack[0].delta=1:3 (repeat)")
+        p.add_argument("--objective", default="restoration_window")
+        p.add_argument("--n", type=int, default=256, help="SALib base sample size (a power of 2)")
+        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--out", default="results/sensitivity", help="output folder (json, figure)")
+        return p
+
+    @staticmethod
+    def run(args) -> int:
+        _x64()
+        import jax.random as jr
+        import numpy as np
+
+        from jaxtvfc import global_sensitivity as G
+
+        doc, sc = _load(args.scenario, args.overrides)
+        keys, bounds = [], []
+        for item in args.vary:
+            k, _, rng = item.partition("=")
+            lo, _, hi = rng.partition(":")
+            keys.append(k.strip())
+            bounds.append([float(lo), float(hi)])
+        f, _ = G.scenario_model(doc, sc, keys, args.objective, jr.key(args.seed))
+        problem = dict(num_vars=len(keys), names=keys, bounds=bounds)
+        t0 = time.perf_counter()
+        Si, X, Y = G.sobol_indices(problem, f, args.n, seed=args.seed)
+        wall = time.perf_counter() - t0
+        # Local elasticities at the box centre, beside the global indices.
+        centre = [f"{k}={0.5 * (lo + hi)!r}" for k, (lo, hi) in zip(keys, bounds)]
+        doc_c, sc_c = _load(args.scenario, list(args.overrides or ()) + centre)
+        loc = sensitivity_report(doc_c, sc_c, keys, args.objective, seed=args.seed)
+        rows = []
+        lines = [f"Sobol indices of {args.objective} ({len(Y)} runs, {wall:.1f} s), local elasticity at the centre",
+                 "", "| key | range | S1 [95 % conf] | ST [95 % conf] | d log J / d log p (centre) |",
+                 "|---|---|---|---|---|"]
+        for j, k in enumerate(keys):
+            r = dict(key=k, bounds=bounds[j], S1=float(Si["S1"][j]), S1_conf=float(Si["S1_conf"][j]),
+                     ST=float(Si["ST"][j]), ST_conf=float(Si["ST_conf"][j]), elasticity=loc["rows"][j]["elasticity"])
+            rows.append(r)
+            lines.append(f"| `{k}` | [{bounds[j][0]:g}, {bounds[j][1]:g}] | {r['S1']:.3f} ± {r['S1_conf']:.3f} | "
+                         f"{r['ST']:.3f} ± {r['ST_conf']:.3f} | {r['elasticity']:.3g} |")
+        text = "\n".join(lines)
+        print(text)
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "sobol.json").write_text(json.dumps(dict(objective=args.objective, n=args.n, runs=int(len(Y)),
+                                                        wall_s=wall, rows=rows, y_mean=float(np.mean(Y))),
+                                                   indent=2) + "\n")
+        (out / "sobol.md").write_text(text + "\n")
+        from jaxtvfc.analysis import sensitivity_plots
+
+        _save_fig(sensitivity_plots.sobol_figure(rows), out / "sobol.png")
+        return 0
+
+
+COMMANDS = (SensitivityCommand, AttackSearchCommand, SobolCommand)

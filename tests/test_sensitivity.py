@@ -124,3 +124,75 @@ def test_checkpointed_reverse_mode_memory_is_bounded(capsys):
         print("\nreverse-mode temp bytes, 6000 steps:", {str(k): v for k, v in temp.items()})
     assert temp["nested"] < temp["step"] < temp[None]
     assert temp["nested"] < 2e6  # ~sqrt(6000) carries
+
+
+def test_sobol_indices_of_an_additive_toy_match_the_analytic_values():
+    """Y = a x1 + b x2 (+ 0 x3), x ~ U[0, 1]^3 through our batched evaluation and SALib:
+    S1 = ST = a^2 / (a^2 + b^2), b^2 / (a^2 + b^2), 0."""
+    from jaxtvfc import global_sensitivity as G
+
+    a, b = 2.0, 1.0
+    problem = dict(num_vars=3, names=["x1", "x2", "x3"], bounds=[[0.0, 1.0]] * 3)
+    Si, X, Y = G.sobol_indices(problem, lambda x: a * x[0] + b * x[1] + 0.0 * x[2], 1024, seed=3, chunk=1000)
+    assert X.shape == (1024 * 5, 3) and Y.shape == (1024 * 5,)
+    exact = np.array([a * a, b * b, 0.0]) / (a * a + b * b)
+    for name in ("S1", "ST"):
+        err = np.abs(np.asarray(Si[name]) - exact)
+        assert np.all(err <= np.asarray(Si[name + "_conf"]) + 1e-12), (name, Si[name], Si[name + "_conf"])
+
+
+def test_sobol_of_the_closed_loop_through_the_kernel():
+    """SALib samples -> one vmapped kernel -> SALib analysis on a short run (indices in [0, 1])."""
+    from jaxtvfc import global_sensitivity as G
+
+    doc = _doc("none", duration=1.0)
+    sc = build_scenario(doc)
+    f, _ = G.scenario_model(doc, sc, ["attack[0].delta", "gains.kappa_g"], "restoration_window", jr.key(0))
+    problem = dict(num_vars=2, names=["delta", "kappa_g"], bounds=[[1.0, 2.0], [1.0, 3.0]])
+    Si, X, Y = G.sobol_indices(problem, f, 16, seed=0)
+    assert np.all(np.isfinite(Y)) and Y.shape == (16 * 4,)
+    assert np.all(np.asarray(Si["ST"]) > -0.2) and "S1_conf" in Si
+
+
+@pytest.mark.slow
+def test_attack_search_doubles_damage_and_stays_undetected():
+    """cl_gain, 8 s: the found profile does >= 2x the start's damage and is never detected when
+    re-simulated exactly (hard detector, no relaxation)."""
+    from jaxtvfc import attack_search as A
+
+    doc = dict(scenario=dict(duration=8.0, dt=0.01, mode="cl_gain", record_every=0),
+               metrics=dict(window=[2.0, 8.0]), tuning=dict(t_tune=2.0))
+    sc = build_scenario(doc)
+    r = A.search(sc.config, sc.params, jr.key(0), agent=1, budget=1.0, stealth=0.9, n_knots=6, steps=30)
+    assert r.damage >= 2.0 * r.damage_start, (r.damage, r.damage_start)
+    assert not r.detected and r.kl_max <= 0.9 * r.chi
+    # Independent exact re-simulation through the public kernel's profile hook.
+    vals, kl = A.simulate_profile(sc.config, A.neutral_attack(sc.config, sc.params, 1, 2.0), jr.key(0), 1,
+                                  jnp.asarray(r.times), jnp.asarray(r.knots))
+    assert float(jnp.max(kl)) < float(sc.params.chi)
+    np.testing.assert_allclose(float(vals[0]), r.damage, rtol=1e-12)
+
+
+@pytest.mark.slow
+def test_sensitivity_command_end_to_end(tmp_path, capsys):
+    """`jaxtvfc sensitivity FILE --wrt ... --check-fd --json` on a short scenario."""
+    import json
+
+    from jaxtvfc import cli
+
+    f = tmp_path / "s.toml"
+    f.write_text(
+        '[scenario]\nduration = 1.0\nmode = "none"\nrecord_every = 0\n'
+        '[metrics]\nwindow = [0.5, 1.0]\n'
+        '[[attack]]\nagent = 3\nkind = "additive"\nbias = [0.3, -0.2]\nt_start = 0.5\n'
+    )
+    out = tmp_path / "r.json"
+    rc = cli.main(["sensitivity", str(f), "--wrt", "attack[0].bias,gains.kappa_g", "--objective", "mean_error",
+                   "--check-fd", "--json", str(out)])
+    assert rc == 0
+    rep = json.loads(out.read_text())
+    assert rep["mode"] == "forward" and [r["input"] for r in rep["rows"]] == [
+        "attack[0].bias[0]", "attack[0].bias[1]", "gains.kappa_g"]
+    for r in rep["rows"]:
+        assert r["fd_rel_err"] < 1e-4
+    assert "d log J / d log p" in capsys.readouterr().out

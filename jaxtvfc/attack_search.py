@@ -1,0 +1,204 @@
+r"""The worst GPS spoofing profile the detector cannot see (``jaxtvfc attack-search``).
+
+Decision variable: a bias profile :math:`b(t)` on the attacked agent's GPS, piecewise linear
+through K knots :math:`b_1..b_K \in \mathbb R^n` at times equally spaced over the attack window
+(:func:`jaxtvfc.sensitivity.profile_bias`), every other attack number neutral. The GPS reads
+:math:`x_i + b(t)` from the onset :math:`t_s` on.
+
+Problem: maximize the damage :math:`J(b) = \int_W (1 - I)\,dt` (``restoration_window``) subject to
+
+* the budget :math:`\|b_k\|_2 \le B` for every knot (so :math:`\|b(t)\| \le B` at every t:
+  linear interpolation stays in the ball);
+* stealth: the attacked agent's detector statistic :math:`D_k \le s\chi` at **every** step
+  (``stealth`` s < 1).
+
+**Constraint method.** The budget is handled by *projection* (an exact, cheap Euclidean
+projection of each knot onto the ball after every optax step). The stealth constraint is one
+inequality per step (thousands, each a nonlinear function of the whole profile through the
+closed loop), so it cannot be projected onto; a barrier needs a strictly feasible path and
+breaks when a noisy step crosses; per-step augmented-Lagrangian multipliers work but add a
+state of n_steps multipliers and an outer loop for little gain here. We use an **exterior
+quadratic penalty** on the excess over a margin, :math:`\mu\sum_k \max(0, D_k/(m s\chi) - 1)^2`
+(m = 0.9), with :math:`\mu` raised geometrically, and then **certify** the result: the final
+profile is re-simulated exactly (hard detector, no relaxation, the same noise); if any step
+exceeds :math:`s\chi` the profile is shrunk by bisection on a scale factor until none does.
+While :math:`D < s\chi < \chi` the GPS is always accepted, so the hard objective has no
+accept/reject switch on the feasible set and needs no relaxation.
+
+Optimizer: ``optax.chain(optax.clip_by_global_norm(1), optax.adam(lr))`` on the knots scaled by
+B (STYLE G41), gradients in reverse mode with nested checkpointing (K x n inputs, 1 output).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+
+from jaxtvfc import sensitivity as S
+from jaxtvfc.config import Config, Params
+
+__all__ = ["SearchResult", "neutral_attack", "project_ball", "search", "simulate_profile"]
+
+
+class SearchResult(NamedTuple):
+    """Outcome of :func:`search` (host arrays).
+
+    Attributes:
+        times: knot times ``(K,)``; knots: the found profile ``(K, n)``.
+        damage: exact restoration_window of the found profile; damage_start: of the start.
+        kl_max: max over steps of the agent's statistic (exact re-simulation); chi: the threshold.
+        detected: any step with :math:`D \\ge \\chi` (must be False).
+        history: per optax step ``(damage, penalty, kl_max/(s chi))``.
+        scale: the shrink factor the certification applied (1 = none).
+    """
+
+    times: np.ndarray
+    knots: np.ndarray
+    damage: float
+    damage_start: float
+    kl_max: float
+    chi: float
+    detected: bool
+    history: np.ndarray
+    scale: float
+    kl_trace: np.ndarray
+
+
+def neutral_attack(cfg: Config, params: Params, agent: int, t_start: float) -> Params:
+    """Params with only agent ``agent`` (0-based) attacked from ``t_start``, every number neutral."""
+    from jaxtvfc import attacks
+
+    p = attacks.attack_free(params)
+    dt = p.x0.dtype
+    return p._replace(
+        attack_on=p.attack_on.at[agent].set(1.0),
+        attack_t_start=p.attack_t_start.at[agent].set(jnp.asarray(t_start, dt)),
+        attack_t_end=p.attack_t_end.at[agent].set(jnp.asarray(1e9, dt)),
+    )
+
+
+def project_ball(knots, budget):
+    """Each knot (row) onto the ball of radius ``budget``."""
+    norm = jnp.sqrt(jnp.sum(knots * knots, axis=-1, keepdims=True))
+    return knots * jnp.minimum(1.0, budget / jnp.maximum(norm, 1e-300))
+
+
+def _embed(cfg: Config, agent: int, knots):
+    """(K, n) profile of one agent -> (K, N, n)."""
+    full = jnp.zeros((knots.shape[0], cfg.n_agents, cfg.dim), knots.dtype)
+    return full.at[:, agent].set(knots)
+
+
+def simulate_profile(cfg: Config, params: Params, key, agent: int, times, knots, checkpoint=None):
+    """Exact run with the profile: ``(objective values (6,), agent's statistic per step (n_steps,))``."""
+    vals, kl = S.run_objectives(cfg, params, key, profile=(times, _embed(cfg, agent, knots)),
+                                record_kl=True, checkpoint=checkpoint)
+    return vals, kl[:, agent]
+
+
+def search(cfg: Config, params: Params, key, agent: int, budget: float, stealth: float = 0.9,
+           n_knots: int = 8, steps: int = 60, lr: float = 0.005, start_fraction: float = 0.25,
+           direction: Optional[np.ndarray] = None, t_start: Optional[float] = None,
+           margin: float = 0.9, mu0: float = 10.0, mu_growth: float = 1.1) -> SearchResult:
+    """Find the worst stealthy bias profile (see the module docstring).
+
+    Args:
+        cfg, params, key: the scenario (its own attacks are replaced) and its noise key.
+        agent: attacked agent, 0-based.
+        budget: B [m]; stealth: s.
+        n_knots: K (knot 0 at the onset, pinned to 0); steps: optax steps; lr: Adam's step on knots / B.
+        start_fraction: the start is a ramp from 0 at the onset to ``start_fraction x B`` at the
+            end along ``direction`` (default the diagonal).
+        t_start: onset (default the metrics window start).
+
+    Returns:
+        :class:`SearchResult`.
+    """
+    import optax
+
+    dtype = params.x0.dtype
+    t0 = float(params.window[0]) if t_start is None else float(t_start)
+    t1 = cfg.n_steps * cfg.dt
+    p = neutral_attack(cfg, params, agent, t0)
+    times = jnp.linspace(t0, t1, n_knots, dtype=dtype)
+    d = np.ones(cfg.dim) if direction is None else np.asarray(direction, float)
+    d = d / np.linalg.norm(d)
+    ramp = np.linspace(0.0, 1.0, n_knots)[:, None] * d[None, :] * start_fraction
+    # Knot 0 sits at the onset and is pinned to 0: a non-zero value there is a step in the GPS
+    # (an additive attack), which the detector sees at once.
+    z0 = jnp.asarray(ramp[1:], dtype)  # free knots / B
+
+    def full(zf):
+        return jnp.concatenate([jnp.zeros((1, cfg.dim), dtype), zf], axis=0)
+    chi = p.chi
+    cap = stealth * chi
+
+    def losses(z, mu):
+        vals, kl = simulate_profile(cfg, p, key, agent, times, full(z) * budget, checkpoint="nested")
+        excess = jnp.maximum(kl / (margin * cap) - 1.0, 0.0)
+        pen = mu * jnp.sum(excess * excess)
+        return -vals[0] + pen, (vals[0], pen, jnp.max(kl) / cap)
+
+    grad_fn = jax.jit(jax.value_and_grad(losses, has_aux=True))
+    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(lr))
+    state = opt.init(z0)
+    z = z0
+    hist = []
+    mu = mu0
+    best = None
+    for _ in range(steps):
+        (_, (dmg, pen, klr)), g = grad_fn(z, jnp.asarray(mu, dtype))
+        hist.append((float(dmg), float(pen), float(klr)))
+        if float(klr) <= margin and (best is None or float(dmg) > best[0]):
+            best = (float(dmg), z)
+        upd, state = opt.update(g, state, z)
+        z = project_ball(optax.apply_updates(z, upd), 1.0)
+        mu *= mu_growth
+    (_, (dmg, pen, klr)), _ = grad_fn(z, jnp.asarray(mu, dtype))
+    hist.append((float(dmg), float(pen), float(klr)))
+    if float(klr) <= margin and (best is None or float(dmg) > best[0]):
+        best = (float(dmg), z)
+    z_final = full(best[1] if best is not None else z)
+    exact = jax.jit(lambda kn: simulate_profile(cfg, p, key, agent, times, kn))
+    # Certification: exact re-simulation; shrink by bisection if any step exceeds s chi.
+    scale = 1.0
+    vals, kl = exact(z_final * budget)
+    if float(jnp.max(kl)) > float(cap):
+        lo, hi = 0.0, 1.0
+        for _ in range(30):
+            mid = 0.5 * (lo + hi)
+            _, klm = exact(z_final * budget * mid)
+            lo, hi = (mid, hi) if float(jnp.max(klm)) <= float(cap) else (lo, mid)
+        scale = lo
+        vals, kl = exact(z_final * budget * scale)
+    vals0, _ = exact(full(z0) * budget)
+    kl = np.asarray(kl)
+    return SearchResult(
+        times=np.asarray(times), knots=np.asarray(z_final * budget * scale), damage=float(vals[0]),
+        damage_start=float(vals0[0]), kl_max=float(kl.max()), chi=float(chi),
+        detected=bool(np.any(kl >= float(chi))), history=np.asarray(hist), scale=scale, kl_trace=kl,
+    )
+
+
+def reference_attacks(cfg: Config, params: Params, key, agent: int, peak, t_start: float):
+    """The paper's additive (constant :math:`\\Delta` = peak) and ramp (rate reaching ``peak`` at the end)
+    attacks from ``t_start``, simulated exactly: ``{name: (damage, kl_max, detected, kl_trace)}``."""
+    p = neutral_attack(cfg, params, agent, t_start)
+    peak = jnp.asarray(peak, p.x0.dtype)
+    span = cfg.n_steps * cfg.dt - t_start
+    out = {}
+    for name, q in (("additive", p._replace(attack_bias=p.attack_bias.at[agent].set(peak))),
+                    ("ramp", p._replace(attack_rate=p.attack_rate.at[agent].set(peak / span)))):
+        vals, kl = jax.jit(lambda q_: S.run_objectives(cfg, q_, key, record_kl=True))(q)
+        kl = np.asarray(kl[:, agent])
+        out[name] = (float(vals[0]), float(kl.max()), bool(np.any(kl >= float(p.chi))), kl)
+    return out
+
+
+def default_key(seed: int = 0):
+    """The noise key of a search (``jr.key(seed)``)."""
+    return jr.key(seed)
