@@ -97,6 +97,7 @@ def simulate_profile(cfg: Config, params: Params, key, agent: int, times, knots,
     """Exact run with the profile: ``(objective values (6,), agent's statistic per step (n_steps,))``."""
     vals, kl = S.run_objectives(cfg, params, key, profile=(times, _embed(cfg, agent, knots)),
                                 record_kl=True, checkpoint=checkpoint)
+    assert kl is not None
     return vals, kl[:, agent]
 
 

@@ -35,6 +35,13 @@ def _load(path, overrides):
     return doc, build_scenario(doc)
 
 
+def _plots():
+    """``jaxtvfc.analysis.sensitivity_plots`` (host-side figures; imported only when drawing)."""
+    import importlib
+
+    return importlib.import_module("jaxtvfc.analysis.sensitivity_plots")
+
+
 def _interval(x, axis=0):
     """Mean and 95 % interval of the mean over draws (Student t); a single draw: (x, x, x)."""
     import numpy as np
@@ -169,6 +176,7 @@ class SensitivityCommand:
         p.add_argument("--temperature", type=float, default=0.01, help="T of soft_min_index")
         p.add_argument("--mode", choices=("auto", "forward", "reverse"), default="auto")
         p.add_argument("--json", default=None, help="write the report as JSON")
+        p.add_argument("--plot", default=None, help="write a figure of the elasticities (png/pdf)")
         return p
 
     @staticmethod
@@ -182,6 +190,10 @@ class SensitivityCommand:
         if args.json:
             Path(args.json).parent.mkdir(parents=True, exist_ok=True)
             Path(args.json).write_text(json.dumps(rep, indent=2) + "\n")
+        if args.plot:
+            sensitivity_plots = _plots()
+
+            _save_fig(sensitivity_plots.sensitivity_figure(rep), args.plot)
         return 0
 
 
@@ -270,7 +282,7 @@ class AttackSearchCommand:
         print(text)
         (out / "attack_search.json").write_text(json.dumps(rep, indent=2) + "\n")
         (out / "attack_search.md").write_text(text + "\n")
-        from jaxtvfc.analysis import sensitivity_plots
+        sensitivity_plots = _plots()
 
         fig = sensitivity_plots.attack_search_figure(r, ref, cfg.dt, args.stealth)
         _save_fig(fig, out / "attack_search.png")
@@ -337,7 +349,7 @@ class SobolCommand:
                                                         wall_s=wall, rows=rows, y_mean=float(np.mean(Y))),
                                                    indent=2) + "\n")
         (out / "sobol.md").write_text(text + "\n")
-        from jaxtvfc.analysis import sensitivity_plots
+        sensitivity_plots = _plots()
 
         _save_fig(sensitivity_plots.sobol_figure(rows), out / "sobol.png")
         return 0
