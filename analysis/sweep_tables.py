@@ -1,0 +1,228 @@
+r"""Aggregate tables of a sweep (host side; ``jaxtvfc table``).
+
+:func:`aggregate` groups the tidy table of a sweep (one row per (variant, draw), see
+:mod:`jaxtvfc.sweep.store`) by some swept keys and summarises each metric over the rows of a cell:
+
+* ``<m>_mean``: the mean; ``<m>_std``: the sample standard deviation of the cell's rows (the
+  spread of the metric: over draws, and over the variants the cell pools);
+* ``<m>_ci_low``, ``<m>_ci_high``: the ``level`` (95 %) confidence interval of the mean, from the
+  **draws**: per draw d the cell's mean :math:`m_d` (over the cell's variants), then
+  :math:`\bar m \pm t_{(1+level)/2,\,D-1}\, s(m_d)/\sqrt D`. Draws are independent in both
+  noise modes, while variants of one draw share their noise under common noise, so the draws, not
+  the rows, are the Monte Carlo sample (with one variant per cell this is the textbook interval
+  over the rows). NaN with fewer than two draws;
+* ``recovered_frac``, ``diverged_frac``: fractions of the cell's runs; ``n_variants``,
+  ``n_draws``, ``n_runs``.
+
+NaN values (``detection_delay`` where not every attacked agent was flagged) are left out of
+means and deviations. Cells keep the order of the variants (the spec's axis order).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from collections.abc import Sequence
+from typing import Optional
+
+import numpy as np
+
+__all__ = ["aggregate", "load", "t_quantile", "to_markdown", "metric_columns", "swept_keys"]
+
+_BASE_COLUMNS = ("variant", "draw", "group")
+
+
+def load(out):
+    """``(table, manifest)`` of a run directory (or of a ``table.parquet`` path; manifest None
+    when there is none beside it).
+
+    Raises:
+        SweepError: no table (the sweep has not finished: rerun ``jaxtvfc sweep`` to resume it).
+    """
+    import pandas as pd
+
+    from jaxtvfc.errors import SweepError
+
+    p = Path(out)
+    table_path = p / "table.parquet" if p.is_dir() else p
+    manifest_path = table_path.parent / "manifest.json"
+    manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else None
+    if not table_path.exists():
+        if manifest is not None:
+            raise SweepError(str(p), "the sweep has no table.parquet yet (not finished): rerun the same "
+                             "`jaxtvfc sweep` command to resume it")
+        raise SweepError(str(p), "not a sweep run directory (no table.parquet)")
+    return pd.read_parquet(table_path), manifest
+
+
+def swept_keys(table, manifest: Optional[dict] = None) -> list[str]:
+    """The swept keys of a table: from the manifest's axes, else the columns between ``group``
+    and the first metric."""
+    if manifest is not None:
+        return [k for a in manifest.get("axes", []) for k in a["keys"] if k in table.columns]
+    from jaxtvfc.sweep.spec import METRICS
+
+    cols = list(table.columns)
+    start = cols.index("group") + 1 if "group" in cols else 0
+    keys = []
+    for c in cols[start:]:
+        if c in METRICS or c.split("[")[0] in METRICS:
+            break
+        keys.append(c)
+    return keys
+
+
+def metric_columns(table) -> list[str]:
+    """The table's scalar metric columns (per-agent ``m[i]`` columns excluded)."""
+    from jaxtvfc.sweep.spec import METRICS
+
+    return [c for c in table.columns if c in METRICS and c not in ("recovered", "diverged")]
+
+
+def t_quantile(p: float, df: int) -> float:
+    r"""Quantile ``p`` of Student's t with integer ``df`` degrees of freedom.
+
+    Bisection on the exact finite series of the t distribution for integer df (Abramowitz &
+    Stegun 26.7.3-4, :math:`A(t\,|\,\nu) = P(|T| \le t)`); for df > 200 the Cornish-Fisher
+    expansion in :math:`1/\nu` to third order (A&S 26.7.5), off by less than 1e-8 there.
+    """
+    from statistics import NormalDist
+
+    if not 0 < p < 1 or df < 1:
+        raise ValueError(f"t_quantile needs 0 < p < 1 and df >= 1, got p={p}, df={df}")
+    if p == 0.5:
+        return 0.0
+    if p < 0.5:
+        return -t_quantile(1 - p, df)
+    if df > 200:
+        z = NormalDist().inv_cdf(p)
+        g1 = (z**3 + z) / 4
+        g2 = (5 * z**5 + 16 * z**3 + 3 * z) / 96
+        g3 = (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / 384
+        return z + g1 / df + g2 / df**2 + g3 / df**3
+    a_target = 2 * p - 1  # P(|T| <= t)
+
+    def A(t: float) -> float:
+        th = math.atan(t / math.sqrt(df))
+        c2 = math.cos(th) ** 2
+        s = math.sin(th)
+        if df % 2 == 1:
+            term, acc = 1.0, 0.0
+            if df > 1:
+                term = math.cos(th)
+                acc = term
+                for k in range(3, df - 1, 2):
+                    term *= c2 * (k - 1) / k
+                    acc += term
+            return 2 / math.pi * (th + s * acc) if df > 1 else 2 * th / math.pi
+        term, acc = 1.0, 1.0
+        for k in range(2, df - 1, 2):
+            term *= c2 * (k - 1) / k
+            acc += term
+        return s * acc
+
+    lo, hi = 0.0, 1.0
+    while A(hi) < a_target:
+        hi *= 2
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if A(mid) < a_target:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo < 1e-13 * hi:
+            break
+    return 0.5 * (lo + hi)
+
+
+def aggregate(table, by: Optional[Sequence[str]] = None, metrics: Optional[Sequence[str]] = None,
+              level: float = 0.95, manifest: Optional[dict] = None):
+    """Aggregate a sweep's table over draws (see the module docstring).
+
+    Args:
+        table: the sweep's table (``table.parquet``).
+        by: keys (columns) to group by; default every swept key (one row per variant); ``[]``
+            pools everything into one row.
+        metrics: metric columns to summarise (default :func:`metric_columns`).
+        level: confidence level of the interval.
+        manifest: the run's manifest (for the default ``by``).
+
+    Returns:
+        pandas DataFrame, one row per cell.
+
+    Raises:
+        SweepError: an unknown key or metric (naming it and the allowed ones).
+    """
+    import pandas as pd
+
+    from jaxtvfc.errors import SweepError
+
+    by = swept_keys(table, manifest) if by is None else list(by)
+    metrics = metric_columns(table) if metrics is None else list(metrics)
+    for k in by:
+        if k not in table.columns or k in _BASE_COLUMNS[1:]:
+            allowed = [c for c in table.columns if c not in metric_columns(table)]
+            raise SweepError("--by", f"unknown key {k!r}; the table's keys: {', '.join(map(str, allowed))}")
+    for m in metrics:
+        if m not in table.columns:
+            raise SweepError("--metric", f"unknown metric {m!r}; the table has: "
+                             f"{', '.join(c for c in table.columns if c not in by and c not in _BASE_COLUMNS)}")
+    if not 0 < level < 1:
+        raise SweepError("--level", f"must be in (0, 1), got {level}")
+    df = table.copy()
+    cell = list(by) if by else ["_all"]
+    if not by:
+        df["_all"] = 0
+    values = df[metrics].astype(float)
+    frame = pd.concat([df[cell + ["variant", "draw"]], values, df[["recovered", "diverged"]].astype(float)], axis=1)
+    cells = frame.groupby(cell, sort=False, dropna=False)
+    out = cells.agg(n_variants=("variant", "nunique"), n_draws=("draw", "nunique"), n_runs=("variant", "size"))
+    per_draw = frame.groupby(cell + ["draw"], sort=False, dropna=False)[metrics].mean()
+    pd_cells = per_draw.groupby(level=list(range(len(cell))), sort=False, dropna=False)
+    means = pd_cells.mean()
+    sds = pd_cells.std(ddof=1)
+    counts = pd_cells.count()
+    spread = cells[metrics].std(ddof=1)
+    for m in metrics:
+        n = counts[m].to_numpy()
+        tq = np.array([t_quantile(0.5 + level / 2, int(k) - 1) if k >= 2 else np.nan for k in n])
+        half = tq * sds[m].to_numpy() / np.sqrt(np.maximum(n, 1))
+        mean = means[m].to_numpy()
+        out[f"{m}_mean"] = mean
+        out[f"{m}_std"] = spread[m].to_numpy()
+        out[f"{m}_ci_low"] = mean - half
+        out[f"{m}_ci_high"] = mean + half
+    fr = cells[["recovered", "diverged"]].mean()
+    out["recovered_frac"] = fr["recovered"].to_numpy()
+    out["diverged_frac"] = fr["diverged"].to_numpy()
+    out = out.reset_index()
+    if not by:
+        out = out.drop(columns=["_all"])
+    return out
+
+
+def _cell(v) -> str:
+    if isinstance(v, (bool, np.bool_)):
+        return str(bool(v)).lower()
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        return "" if np.isnan(v) else f"{float(v):.4g}"
+    return str(v).replace("|", "\\|")
+
+
+def to_markdown(df) -> str:
+    """A DataFrame as a Markdown table (numbers to 4 significant digits; NaN as blank)."""
+    cols = [str(c) for c in df.columns]
+    rows = [[_cell(v) for v in r] for r in df.itertuples(index=False)]
+    from pandas.api.types import is_bool_dtype, is_numeric_dtype
+
+    numeric = [is_numeric_dtype(df[c]) and not is_bool_dtype(df[c]) for c in df.columns]
+    widths = [max([len(c)] + [len(r[i]) for r in rows]) for i, c in enumerate(cols)]
+
+    def line(cells):
+        return "| " + " | ".join(x.rjust(w) if num else x.ljust(w) for x, w, num in zip(cells, widths, numeric)) + " |"
+
+    rule = "|" + "|".join(("-" * (w + 1) + ":") if num else ("-" * (w + 2)) for w, num in zip(widths, numeric)) + "|"
+    return "\n".join([line(cols), rule] + [line(r) for r in rows])

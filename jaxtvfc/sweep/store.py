@@ -1,0 +1,475 @@
+r"""The run directory of a sweep: nothing lost, nothing mixed (STYLE G38).
+
+``OUT/`` holds
+
+* ``spec.toml``: the spec file as given; ``resolved.toml``: the spec with every default filled in
+  (:meth:`~jaxtvfc.sweep.spec.SweepSpec.resolved`, written by :func:`toml_dumps`);
+* ``manifest.json``: the spec hash (:meth:`~jaxtvfc.sweep.spec.SweepSpec.digest`), precision,
+  package / JAX / Python versions, git revision, the chunk plan (groups and chunks), and one
+  entry per session (start and end times, what it ran, how it ended). Only the driver writes it;
+* ``chunks/chunk-NNNNNN.parquet``: one file per chunk of results, each written to a temporary
+  name, fsynced, then renamed (:func:`atomic_write`), so a file that exists is complete;
+* ``table.parquet`` (+ ``table.csv``): the assembled table, written last.
+
+A chunk's content depends only on (spec, chunk index): a rerun lists the finished chunks
+(:meth:`RunDir.finished`) and runs the rest; the assembled table is the same bit for bit.
+A directory holding another spec (a different hash or precision) is refused, never mixed.
+
+Table columns (:func:`assemble`): ``variant``, ``draw``, ``group``; every swept key as a column
+named by its key (list-valued keys as a string label, the value as written in TOML:
+``"[0.5, 0.5]"``); then the metrics (:func:`metric_columns`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime
+import json
+import math
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from collections.abc import Iterator
+from typing import Any, Optional
+
+import numpy as np
+
+from jaxtvfc.errors import SweepError
+
+__all__ = [
+    "RunDir",
+    "MANIFEST_FORMAT",
+    "assemble",
+    "atomic_write",
+    "environment",
+    "key_column",
+    "metric_columns",
+    "toml_dumps",
+    "toml_value",
+]
+
+MANIFEST_FORMAT = 1
+_CHUNK_RE = re.compile(r"^chunk-(\d{6})\.parquet$")
+_BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
+# --- TOML (a small emitter: tomllib reads, nothing in the standard library writes) ------------------
+
+
+def _toml_key(key: str) -> str:
+    return key if _BARE_KEY.match(key) else json.dumps(key, ensure_ascii=False)
+
+
+def toml_value(v: Any) -> str:
+    """One TOML value: numbers, booleans, strings, dates, arrays and inline tables."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        x = float(v)
+        if math.isnan(x):
+            return "nan"
+        if math.isinf(x):
+            return "inf" if x > 0 else "-inf"
+        return repr(x)
+    if isinstance(v, str):
+        return json.dumps(v, ensure_ascii=False)  # a TOML basic string: the same escapes
+    if isinstance(v, (datetime.date, datetime.time)):
+        return v.isoformat()
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{_toml_key(k)} = {toml_value(x)}" for k, x in v.items()) + " }" if v else "{}"
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} as TOML")
+
+
+def _is_table_array(v) -> bool:
+    return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
+
+
+def _inline(v: dict) -> bool:
+    """Small tables of plain values read best inline (``{ uniform = [0, 1] }``)."""
+    return len(v) <= 2 and not any(isinstance(x, dict) or _is_table_array(x) for x in v.values())
+
+
+def _emit(lines: list, path: list, table: dict, header: Optional[str]) -> None:
+    if header is not None:
+        lines.append("")
+        lines.append(header)
+    subs = []
+    for k, v in table.items():
+        if isinstance(v, dict) and not (path and _inline(v)):
+            subs.append((k, v, False))
+        elif _is_table_array(v):
+            subs.append((k, v, True))
+        else:
+            lines.append(f"{_toml_key(k)} = {toml_value(v)}")
+    for k, v, many in subs:
+        name = ".".join(_toml_key(p) for p in path + [k])
+        if many:
+            for item in v:
+                _emit(lines, path + [k], item, f"[[{name}]]")
+        else:
+            _emit(lines, path + [k], v, f"[{name}]")
+
+
+def toml_dumps(doc: dict) -> str:
+    """Write a document (nested dicts and lists, as :mod:`tomllib` returns them) as TOML.
+
+    ``tomllib.loads(toml_dumps(d)) == d`` for every such document (tested); floats are written
+    with ``repr`` (exact), lists of tables as ``[[arrays of tables]]``.
+    """
+    lines: list[str] = []
+    _emit(lines, [], doc, None)
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+# --- atomic files ----------------------------------------------------------------------------------
+
+
+def _fsync_dir(path: Path) -> None:
+    with contextlib.suppress(OSError):
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_write(path, mode: Optional[str] = "wb") -> Iterator[Any]:
+    """Write ``path`` through a temporary file in the same folder: fsync, then rename.
+
+    Yields the temporary file's path (``mode=None``, for writers that want a name) or an open
+    file object. The target either keeps its old content or has the whole new one; a crash
+    leaves at most a ``.tmp-*`` file, which :meth:`RunDir.clean_temporaries` removes.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{path.name}.", dir=path.parent)
+    tmp_path = Path(tmp)
+    try:
+        if mode is None:
+            os.close(fd)
+            yield tmp_path
+        else:
+            with os.fdopen(fd, mode) as f:
+                yield f
+                f.flush()
+        with open(tmp_path, "rb+") as f:
+            os.fsync(f.fileno())
+        os.chmod(tmp_path, 0o644)
+        os.replace(tmp_path, path)
+        _fsync_dir(path.parent)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp_path.unlink()
+        raise
+
+
+def write_text(path, text: str) -> None:
+    """Atomically write a text file."""
+    with atomic_write(path, "w") as f:
+        f.write(text)
+
+
+def write_parquet(path, df, metadata: Optional[dict] = None) -> None:
+    """Atomically write a DataFrame as Parquet (``metadata``: JSON under the key ``jaxtvfc``)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    if metadata is not None:
+        meta = dict(table.schema.metadata or {})
+        meta[b"jaxtvfc"] = json.dumps(metadata, sort_keys=True).encode()
+        table = table.replace_schema_metadata(meta)
+    with atomic_write(path, None) as tmp:
+        pq.write_table(table, tmp)
+
+
+def read_parquet_metadata(path) -> tuple[int, dict]:
+    """``(number of rows, jaxtvfc metadata)`` of a Parquet file (reads the footer only)."""
+    import pyarrow.parquet as pq
+
+    f = pq.ParquetFile(path)
+    meta = f.schema_arrow.metadata or {}
+    raw = meta.get(b"jaxtvfc")
+    return f.metadata.num_rows, (json.loads(raw) if raw else {})
+
+
+# --- the environment --------------------------------------------------------------------------------
+
+
+def git_revision() -> Optional[str]:
+    """The checkout's commit (``+dirty`` with uncommitted changes), or None outside a checkout."""
+    root = Path(__file__).resolve().parents[2]
+    if not (root / ".git").exists():
+        return None
+    try:
+        rev = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                             timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return rev + ("+dirty" if dirty else "") if rev else None
+
+
+def environment() -> dict:
+    """Versions and precision of this process (for the manifest)."""
+    import platform
+
+    import jax
+    import jaxlib
+
+    import jaxtvfc
+
+    return {
+        "jaxtvfc": jaxtvfc.__version__,
+        "jax": jax.__version__,
+        "jaxlib": jaxlib.__version__,
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+        "platform": f"{platform.system()}-{platform.machine()}",
+        "backend": jax.default_backend(),
+        "git": git_revision(),
+    }
+
+
+def precision() -> str:
+    """``"float64"`` or ``"float32"`` (JAX's x64 flag)."""
+    import jax
+
+    return "float64" if jax.config.read("jax_enable_x64") else "float32"
+
+
+def now() -> str:
+    """UTC time, ISO 8601 to the second."""
+    return datetime.datetime.now(datetime.timezone.utc).replace(microsecond=0).isoformat()
+
+
+# --- the run directory ---------------------------------------------------------------------------------
+
+
+class RunDir:
+    """``OUT/`` of one sweep (see the module docstring).
+
+    Args:
+        path: the directory.
+    """
+
+    OWNED = ("spec.toml", "resolved.toml", "manifest.json", "table.parquet", "table.csv")
+
+    def __init__(self, path):
+        self.path = Path(path)
+        self.chunks = self.path / "chunks"
+        self.manifest_path = self.path / "manifest.json"
+        self.table_path = self.path / "table.parquet"
+
+    def chunk_path(self, index: int) -> Path:
+        """The file of chunk ``index``."""
+        return self.chunks / f"chunk-{index:06d}.parquet"
+
+    def read_manifest(self) -> Optional[dict]:
+        """The manifest, or None when there is none."""
+        try:
+            return json.loads(self.manifest_path.read_text())
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError) as err:
+            raise SweepError(str(self.manifest_path), f"unreadable manifest ({err}); --force starts over") from None
+
+    def write_manifest(self, manifest: dict) -> None:
+        """Atomically (re)write the manifest."""
+        write_text(self.manifest_path, json.dumps(manifest, indent=1, sort_keys=False) + "\n")
+
+    def check_usable(self) -> None:
+        """Refuse a non-empty directory that is not a sweep's (it might be someone's data)."""
+        if self.path.exists() and not self.path.is_dir():
+            raise SweepError("--out", f"{self.path} exists and is not a directory")
+        if self.path.is_dir() and not self.manifest_path.exists():
+            others = [p.name for p in self.path.iterdir() if p.name not in self.OWNED + ("chunks",)]
+            if others:
+                raise SweepError("--out", f"{self.path} is not empty and holds no sweep (no manifest.json): "
+                                 f"{', '.join(sorted(others)[:5])}; pick another --out")
+
+    def clear(self) -> None:
+        """Remove what a sweep wrote here (``--force``): our files and chunk files only."""
+        for name in self.OWNED:
+            with contextlib.suppress(FileNotFoundError):
+                (self.path / name).unlink()
+        if self.chunks.is_dir():
+            for p in self.chunks.iterdir():
+                if _CHUNK_RE.match(p.name) or p.name.startswith(".tmp-"):
+                    p.unlink()
+            with contextlib.suppress(OSError):
+                self.chunks.rmdir()
+
+    def clean_temporaries(self) -> None:
+        """Remove temporary files a killed run left behind."""
+        for folder in (self.path, self.chunks):
+            if folder.is_dir():
+                for p in folder.glob(".tmp-*"):
+                    with contextlib.suppress(OSError):
+                        p.unlink()
+
+    def finished(self, chunks: list[dict], spec_hash: str) -> set[int]:
+        """Indices of the chunks whose file is complete: the right number of rows, written for
+        this spec hash (a file that fails the check is removed and run again)."""
+        done = set()
+        if not self.chunks.is_dir():
+            return done
+        by_index = {c["index"]: c for c in chunks}
+        for p in self.chunks.iterdir():
+            m = _CHUNK_RE.match(p.name)
+            if not m:
+                continue
+            c = by_index.get(int(m.group(1)))
+            try:
+                rows, meta = read_parquet_metadata(p)
+            except Exception:  # noqa: BLE001 - an unreadable file is simply not finished
+                rows, meta = -1, {}
+            if c is not None and rows == c["stop"] - c["start"] and meta.get("spec_hash") == spec_hash:
+                done.add(c["index"])
+            else:
+                p.unlink()
+        return done
+
+    def read_chunks(self, indices) -> list:
+        """The chunk tables, in index order."""
+        import pandas as pd
+
+        return [pd.read_parquet(self.chunk_path(i)) for i in sorted(indices)]
+
+    def write_spec(self, spec, text: str) -> None:
+        """``spec.toml`` (as given) and ``resolved.toml`` (every default filled in, the base
+        scenario inline: a spec that loads on its own, with the same hash)."""
+        write_text(self.path / "spec.toml", text)
+        doc = _plain(spec.resolved())
+        base = doc["sweep"].pop("base", None)
+        head = f"# {spec.name}: resolved sweep spec (spec hash {spec.digest()})\n"
+        if base is not None:
+            head += f"# base scenario {base}, inlined as [base]\n"
+        write_text(self.path / "resolved.toml", head + toml_dumps(doc))
+
+    def remove(self) -> None:  # pragma: no cover - convenience for interactive use
+        """Delete the whole directory."""
+        shutil.rmtree(self.path)
+
+
+def _plain(x):
+    """Tuples -> lists, NumPy scalars -> Python (a document TOML can hold)."""
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
+# --- table columns ---------------------------------------------------------------------------------
+
+
+def key_column(values: list):
+    """One swept key's column: numbers stay numbers (ints as int64 unless mixed with floats),
+    booleans booleans, strings strings, and list values become their TOML text
+    (``[0.5, 0.5]``), so the column is hashable (``groupby``) and survives Parquet and CSV."""
+    vals = [list(v) if isinstance(v, tuple) else v for v in values]
+    if all(isinstance(v, bool) for v in vals):
+        return np.asarray(vals, dtype=bool)
+    if all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in vals):
+        return np.asarray(vals, dtype=np.int64)
+    if all(isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) for v in vals):
+        return np.asarray(vals, dtype=np.float64)
+    return np.asarray([v if isinstance(v, str) else toml_value(v) for v in vals], dtype=object)
+
+
+SCALAR_METRICS = ("restoration", "restoration_window", "modified_restoration", "time_to_recover", "min_index",
+                  "false_alarm_rate")
+ALWAYS = ("recovered", "diverged")
+
+
+def metric_columns(summary: dict, attack_on: np.ndarray, metrics: tuple, n_agents_max: int) -> dict:
+    """The metric columns of B rows from a batched :class:`~jaxtvfc.metrics.Summary` (as a dict
+    of NumPy arrays, batch first).
+
+    * scalar metrics as they are; ``recovered`` and ``diverged`` always (the fractions of
+      ``jaxtvfc table`` and the heatmaps' hatching and contour need them);
+    * per-agent metrics (``detected``, ``detection_delay``): one summary column over the attacked
+      agents, ``detected`` = every attacked agent was flagged (False when none is attacked),
+      ``detection_delay`` = the largest delay among them (the time until all are flagged; NaN
+      unless all are); and one column per agent, ``detected[i]`` / ``detection_delay[i]``
+      for agents ``i = 1..N`` numbered as in the scenario file (``agent = 1``): False / NaN for
+      an agent that is not attacked or not flagged (and for agents beyond a smaller group's N).
+
+    Args:
+        summary: Summary fields as ``(B, ...)`` arrays.
+        attack_on: ``(B, N)`` attacked-agent flags.
+        metrics: the requested metric names.
+        n_agents_max: the largest N of the sweep (every chunk has the same columns).
+    """
+    B = np.asarray(summary["restoration"]).reshape(-1).shape[0]
+    out: dict[str, np.ndarray] = {}
+    for name in metrics:
+        if name in SCALAR_METRICS:
+            out[name] = np.asarray(summary[name]).reshape(B)
+    for name in ALWAYS:
+        out[name] = np.asarray(summary[name]).reshape(B).astype(bool)
+    if "detected" in metrics or "detection_delay" in metrics:
+        on = np.asarray(attack_on).reshape(B, -1) > 0
+        det = np.asarray(summary["detected"]).reshape(B, -1).astype(bool) & on
+        delay = np.asarray(summary["detection_delay"]).reshape(B, -1)
+        delay = np.where(det, delay, np.nan)
+        any_on = on.any(axis=1)
+        all_det = any_on & (det | ~on).all(axis=1)
+        worst = np.where(on, delay, -np.inf).max(axis=1) if on.shape[1] else np.full(B, -np.inf)
+        N = on.shape[1]
+        if "detected" in metrics:
+            out["detected"] = all_det
+        if "detection_delay" in metrics:
+            out["detection_delay"] = np.where(all_det, worst, np.nan)
+        pad = n_agents_max - N
+        if "detected" in metrics:
+            d = np.concatenate([det, np.zeros((B, pad), bool)], axis=1)
+            for i in range(n_agents_max):
+                out[f"detected[{i + 1}]"] = d[:, i]
+        if "detection_delay" in metrics:
+            d = np.concatenate([delay, np.full((B, pad), np.nan, delay.dtype)], axis=1)
+            for i in range(n_agents_max):
+                out[f"detection_delay[{i + 1}]"] = d[:, i]
+    return out
+
+
+def assemble(chunk_frames: list, variants, keys: tuple) -> Any:
+    """The final table from the chunk tables and the plan's variant table.
+
+    Rows sorted by (``variant``, ``draw``); columns ``variant, draw, group``, the swept keys
+    (:func:`key_column`), then the metric columns in chunk order.
+    """
+    import pandas as pd
+
+    rows = pd.concat(chunk_frames, ignore_index=True) if chunk_frames else pd.DataFrame()
+    rows = rows.sort_values(["variant", "draw"], kind="stable").reset_index(drop=True)
+    v = rows["variant"].to_numpy()
+    data: dict[str, Any] = {"variant": v, "draw": rows["draw"].to_numpy(), "group": rows["group"].to_numpy()}
+    for key in keys:
+        col = key_column(list(variants[key]))
+        data[key] = col[v]
+    for c in rows.columns:
+        if c not in ("variant", "draw", "group"):
+            data[c] = rows[c].to_numpy()
+    return pd.DataFrame(data)
+
+
+def python_command() -> list[str]:
+    """How this process was started, for "resume with" messages."""
+    argv = list(sys.argv)
+    if argv and Path(argv[0]).name in ("jaxtvfc", "__main__.py"):
+        argv[0] = "jaxtvfc"
+    return argv
