@@ -462,7 +462,10 @@ def _desired_at_zero(cfg):
 
 def _initial_state(cfg, params: Params, given: dict) -> Params:
     """Assumption 5: start on the desired motion, x0 = h(0), v0 = ḣ(0), x̂0 = x0, unless given."""
-    h0, hd0 = _desired_at_zero(cfg)(params)
+    # The desired motion reads neither the edge set nor the weights: one compile serves every
+    # topology of one N (a sweep over 1,000 random graphs builds 1,000 Configs).
+    motion_cfg = cfg.replace(edges=tuple((i, i + 1) for i in range(cfg.n_agents - 1)))
+    h0, hd0 = _desired_at_zero(motion_cfg)(params._replace(edge_weights=params.edge_weights[:0]))
     x0 = params.x0 if given["x0"] else h0
     v0 = params.v0 if given["v0"] else hd0
     xhat0 = params.xhat0 if given["xhat0"] else x0

@@ -12,7 +12,10 @@
   isolated agent (double ``where``);
 * ``vmap``/``jit``/``grad`` over ``edge_weights``;
 * the NumPy references (plain loops and batched) agree on a masked graph, with noise;
-* the host-side helpers (``as_masked``, ``lambda_2``, degrees).
+* the host-side helpers (``as_masked``, ``lambda_2``, degrees);
+* the sweep planner merges Configs that differ only in ``edges`` (20 random graphs of one N) into
+  one group on the complete graph, equal to the static runs, with ``lambda_2`` and the attacked
+  agents' degrees in the variant table (all 20 static runs: the ``slow`` test).
 """
 
 from __future__ import annotations
@@ -209,3 +212,49 @@ def test_host_helpers_lambda_2_and_degrees():
     for e, x in zip(SPARSE, WEIGHTS):
         assert w[sup.index(e)] == x
     assert np.count_nonzero(w) == len(SPARSE)
+
+
+def _random_graph_sweep(tmp_path, checked):
+    """``graph.seed`` over 20 random graphs: one group on the complete graph, equal to the static
+    runs of the ``checked`` seeds (each static graph is its own compile); table columns for all."""
+    from jaxtvfc.sweep.spec import load_spec, plan, variant_document
+
+    (tmp_path / "base.toml").write_text(
+        '[scenario]\nn_agents = 6\nduration = 0.6\nmode = "cl_gain"\nnoise = false\nrecord_every = 0\n'
+        '[graph]\nkind = "random"\np = 0.4\n'
+        '[tuning]\nt_tune = 0.1\n[metrics]\nwindow = [0.1, 0.5]\n'
+        '[[attack]]\nagent = 1\nkind = "additive"\nt_start = 0.2\nbias = [1.0, -0.5]\n'
+    )
+    path = tmp_path / "spec.toml"
+    path.write_text('[sweep]\nbase = "base.toml"\n[[sweep.grid]]\nkey = "graph.seed"\nrange = [0, 20]\n')
+    spec = load_spec(path)
+    pl = plan(spec)
+    assert len(pl.groups) == 1
+    g = pl.groups[0]
+    assert g.config.edges == graph.complete(N) and g.size == 20 and "edge_weights" in g.varying
+    statics = [jaxtvfc.make_scenario(**variant_document(spec, (v,))) for v in range(20)]
+    assert len({s.config.edges for s in statics}) > 10  # the seeds do draw different graphs
+    P = g.params._replace(**{n: jnp.broadcast_to(x, (g.size,) + x.shape)
+                             for n, x in g.params._asdict().items() if n not in g.varying})
+    before = batch.fast_cache_size()
+    got = batch.run_batch_fast(g.config, P, vary=g.varying)
+    assert batch.fast_cache_size() == before + 1
+    for v, s in enumerate(statics):
+        b = int(np.nonzero(g.variants == v)[0][0])
+        if v in checked:
+            want = _host(jaxtvfc.simulate(s, record_every=0).summary)
+            assert_tree_allclose(jtu.tree_map(lambda x: x[b], got), want, rtol=TOL, atol=TOL, name=f"seed {v}")
+        # Table columns: lambda_2 of the variant's own graph, the attacked agent's degree.
+        np.testing.assert_allclose(pl.variants.loc[v, "lambda_2"], graph.algebraic_connectivity(N, s.config.edges),
+                                   rtol=1e-9, atol=1e-12)
+        assert pl.variants.loc[v, "degree[1]"] == graph.degrees(s.config)[0]
+    assert "degree[2]" not in pl.variants.columns
+
+
+def test_sweep_plan_merges_random_graphs_into_one_group(tmp_path):
+    _random_graph_sweep(tmp_path, checked=(0, 7, 13, 19))
+
+
+@pytest.mark.slow
+def test_sweep_plan_random_graphs_every_seed_equals_its_static_run(tmp_path):
+    _random_graph_sweep(tmp_path, checked=range(20))

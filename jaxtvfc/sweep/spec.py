@@ -36,6 +36,7 @@ from typing import Any, Optional
 
 import numpy as np
 
+from jaxtvfc import graph
 from jaxtvfc.config import Config
 from jaxtvfc.errors import ScenarioError, SweepError
 from jaxtvfc.params import Params
@@ -710,6 +711,7 @@ def plan(spec: SweepSpec, *, spot_checks: int = 3, max_builds: int = 20000) -> P
     members: dict[Config, list[np.ndarray]] = {}
     combo_doc: dict[Config, dict] = {}
     combo_base: dict[Config, Scenario] = {}
+    built = []
     for combo in sorted(combos):
         doc = copy.deepcopy(base_doc)
         for a, p in zip(structural, combo):
@@ -719,6 +721,18 @@ def plan(spec: SweepSpec, *, spot_checks: int = 3, max_builds: int = 20000) -> P
         field = ", ".join(_point_field(spec.axes[a], p) for a, p in zip(structural, combo)) or "sweep"
         sc = _build(doc, field)
         rows = np.nonzero((struct_keys == np.asarray(combo)).all(axis=1))[0] if structural else np.arange(V)
+        built.append((doc, sc, rows))
+    # Topology as data: combos whose Configs differ only in the edge set share one group on the
+    # complete graph of their N, each variant's own edges weighted, the others at 0 (absent).
+    to_mask = _topology_merge([sc.config for _, sc, _ in built])
+    masked: set[Config] = set()  # the merged groups' Configs
+    known: dict[int, Params] = {}  # variant -> its masked Params, when a combo is the whole variant
+    for doc, sc, rows in built:
+        if sc.config in to_mask:
+            sc = _as_masked(sc)
+            masked.add(sc.config)
+            if not numeric:
+                known.update((int(r), sc.params) for r in rows)
         members.setdefault(sc.config, []).append(rows)
         combo_doc.setdefault(sc.config, doc)
         combo_base.setdefault(sc.config, sc)
@@ -761,8 +775,11 @@ def plan(spec: SweepSpec, *, spot_checks: int = 3, max_builds: int = 20000) -> P
                 raise SweepError(
                     "sweep", f"group {g_index} needs {B} full scenario builds (axes touching the same numbers: "
                     f"{', '.join(spec.axes[a].field for a in numeric)}); more than {max_builds}")
-            batched = _build_each(spec, idx[rows], g_base.params)
-            builds += B
+            if cfg in masked and not numeric:  # every variant is one structural combo, built above
+                batched = _stack_varying([known[int(r)] for r in rows], g_base.params)
+            else:
+                batched = _build_each(spec, idx[rows], g_base.params, masked=cfg in masked)
+                builds += B
         else:
             batched = {}
             for name in varying:
@@ -797,12 +814,49 @@ def plan(spec: SweepSpec, *, spot_checks: int = 3, max_builds: int = 20000) -> P
     for a, axis in enumerate(spec.axes):
         for j, key in enumerate(axis.keys):
             table[key] = _column([axis.points[p][j] for p in idx[:, a]])
+    if masked or len({g.config.edges for g in groups}) > 1 or any("edge_weights" in g.varying for g in groups):
+        table.update(_topology_columns(groups, V))
     return Plan(spec, groups, pd.DataFrame(table))
 
 
-def _build_each(spec: SweepSpec, point_rows: np.ndarray, like: Params) -> dict:
-    """Build every variant in full; return the leaves that vary, batched."""
-    ps = [build_scenario(variant_document(spec, tuple(int(i) for i in r))).params for r in point_rows]
+def _topology_merge(configs: list) -> set:
+    """The Configs that differ from another one only in ``edges`` (same N): these run masked."""
+    by_rest: dict[Config, set] = {}
+    for c in configs:
+        by_rest.setdefault(c.replace(edges=graph.complete(c.n_agents)), set()).add(c)
+    return {c for cs in by_rest.values() if len(cs) > 1 for c in cs}
+
+
+def _as_masked(sc: Scenario) -> Scenario:
+    """``sc`` on the complete graph of its N, its own edges' weights kept, the others 0."""
+    cfg, params = graph.as_masked(sc.config, sc.params)
+    return sc._replace(config=cfg, params=params)
+
+
+def _topology_columns(groups: list, V: int) -> dict:
+    """Per variant: ``lambda_2`` of the present graph, ``degree[i]`` of each attacked agent i
+    (1-based; -1 in a variant where agent i is not attacked)."""
+    lam = np.zeros(V)
+    deg: dict[int, np.ndarray] = {}
+    for g in groups:
+        w = np.broadcast_to(np.asarray(g.params.edge_weights), (g.size, g.config.n_edges))
+        on = np.broadcast_to(np.asarray(g.params.attack_on), (g.size, g.config.n_agents))
+        lam[g.variants] = graph.lambda_2(g.config, w)
+        d = graph.attacked_degrees(g.config, w, on)
+        for i in np.nonzero((on > 0).any(axis=0))[0]:
+            deg.setdefault(int(i), np.full(V, -1, dtype=np.int64))[g.variants] = d[:, i]
+    return {"lambda_2": lam, **{f"degree[{i + 1}]": deg[i] for i in sorted(deg)}}
+
+
+def _build_each(spec: SweepSpec, point_rows: np.ndarray, like: Params, masked: bool = False) -> dict:
+    """Build every variant in full (``masked``: on the complete graph, :func:`_as_masked`); return
+    the leaves that vary, batched."""
+    scs = [build_scenario(variant_document(spec, tuple(int(i) for i in r))) for r in point_rows]
+    return _stack_varying([(_as_masked(sc) if masked else sc).params for sc in scs], like)
+
+
+def _stack_varying(ps: list, like: Params) -> dict:
+    """The leaves that differ across ``ps`` (or from ``like``), stacked on a leading batch axis."""
     out = {}
     for name in Params._fields:
         arrs = [np.asarray(getattr(p, name)) for p in ps]
