@@ -31,6 +31,7 @@ B (STYLE G41), gradients in reverse mode with nested checkpointing (K x n inputs
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple, Optional
 
 import jax
@@ -101,6 +102,28 @@ def simulate_profile(cfg: Config, params: Params, key, agent: int, times, knots,
     return vals, kl[:, agent]
 
 
+def _full(cfg: Config, zf):
+    return jnp.concatenate([jnp.zeros((1, cfg.dim), zf.dtype), zf], axis=0)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "agent"))
+def _loss_grad(cfg, agent, z, mu, p, times, key, budget, cap, margin):
+    """Value and gradient of -damage + penalty (compiled once per Config and agent)."""
+
+    def losses(z):
+        vals, kl = simulate_profile(cfg, p, key, agent, times, _full(cfg, z) * budget, checkpoint="nested")
+        excess = jnp.maximum(kl / (margin * cap) - 1.0, 0.0)
+        pen = mu * jnp.sum(excess * excess)
+        return -vals[0] + pen, (vals[0], pen, jnp.max(kl) / cap)
+
+    return jax.value_and_grad(losses, has_aux=True)(z)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "agent"))
+def _exact(cfg, agent, p, times, key, knots):
+    return simulate_profile(cfg, p, key, agent, times, knots)
+
+
 def search(cfg: Config, params: Params, key, agent: int, budget: float, stealth: float = 0.9,
            n_knots: int = 8, steps: int = 60, lr: float = 0.005, start_fraction: float = 0.25,
            direction: Optional[np.ndarray] = None, t_start: Optional[float] = None,
@@ -132,19 +155,12 @@ def search(cfg: Config, params: Params, key, agent: int, budget: float, stealth:
     # Knot 0 sits at the onset and is pinned to 0: a non-zero value there is a step in the GPS
     # (an additive attack), which the detector sees at once.
     z0 = jnp.asarray(ramp[1:], dtype)  # free knots / B
-
-    def full(zf):
-        return jnp.concatenate([jnp.zeros((1, cfg.dim), dtype), zf], axis=0)
     chi = p.chi
     cap = stealth * chi
 
-    def losses(z, mu):
-        vals, kl = simulate_profile(cfg, p, key, agent, times, full(z) * budget, checkpoint="nested")
-        excess = jnp.maximum(kl / (margin * cap) - 1.0, 0.0)
-        pen = mu * jnp.sum(excess * excess)
-        return -vals[0] + pen, (vals[0], pen, jnp.max(kl) / cap)
+    def grad_fn(z, mu):
+        return _loss_grad(cfg, agent, z, mu, p, times, key, budget, cap, margin)
 
-    grad_fn = jax.jit(jax.value_and_grad(losses, has_aux=True))
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(lr))
     state = opt.init(z0)
     z = z0
@@ -163,8 +179,11 @@ def search(cfg: Config, params: Params, key, agent: int, budget: float, stealth:
     hist.append((float(dmg), float(pen), float(klr)))
     if float(klr) <= margin and (best is None or float(dmg) > best[0]):
         best = (float(dmg), z)
-    z_final = full(best[1] if best is not None else z)
-    exact = jax.jit(lambda kn: simulate_profile(cfg, p, key, agent, times, kn))
+    z_final = _full(cfg, best[1] if best is not None else z)
+
+    def exact(kn):
+        return _exact(cfg, agent, p, times, key, kn)
+
     # Certification: exact re-simulation; shrink by bisection if any step exceeds s chi.
     scale = 1.0
     vals, kl = exact(z_final * budget)
@@ -176,13 +195,18 @@ def search(cfg: Config, params: Params, key, agent: int, budget: float, stealth:
             lo, hi = (mid, hi) if float(jnp.max(klm)) <= float(cap) else (lo, mid)
         scale = lo
         vals, kl = exact(z_final * budget * scale)
-    vals0, _ = exact(full(z0) * budget)
+    vals0, _ = exact(_full(cfg, z0) * budget)
     kl = np.asarray(kl)
     return SearchResult(
         times=np.asarray(times), knots=np.asarray(z_final * budget * scale), damage=float(vals[0]),
         damage_start=float(vals0[0]), kl_max=float(kl.max()), chi=float(chi),
         detected=bool(np.any(kl >= float(chi))), history=np.asarray(hist), scale=scale, kl_trace=kl,
     )
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def _run_kl(cfg, q, key):
+    return S.run_objectives(cfg, q, key, record_kl=True)
 
 
 def reference_attacks(cfg: Config, params: Params, key, agent: int, peak, t_start: float):
@@ -194,7 +218,7 @@ def reference_attacks(cfg: Config, params: Params, key, agent: int, peak, t_star
     out = {}
     for name, q in (("additive", p._replace(attack_bias=p.attack_bias.at[agent].set(peak))),
                     ("ramp", p._replace(attack_rate=p.attack_rate.at[agent].set(peak / span)))):
-        vals, kl = jax.jit(lambda q_: S.run_objectives(cfg, q_, key, record_kl=True))(q)
+        vals, kl = _run_kl(cfg, q, key)
         kl = np.asarray(kl[:, agent])
         out[name] = (float(vals[0]), float(kl.max()), bool(np.any(kl >= float(p.chi))), kl)
     return out
