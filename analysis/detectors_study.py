@@ -1,0 +1,176 @@
+"""Detectors x attacks (issue 13): ROC curves, detection delays and restoration under ``cl_gain``.
+
+Reproduce (a few minutes on 2 cores; writes ``results/detectors/``)::
+
+    python -m analysis.detectors_study --out results/detectors
+
+The study runs on the batch engine directly (:func:`jaxtvfc.batch.run_batch_fast`, independent
+noise per variant): the sweep layer (``jaxtvfc sweep``) was still being built when it was written.
+The scenarios are the specs in ``sweeps/detectors/`` (``base.toml`` + the grids below, which the
+spec files restate for the sweep layer).
+
+* **ROC** (mode ``none``, no twin, 10 s, agent 1 attacked from 3 s): for each detector a threshold
+  grid (the chi-square quantiles of ``ALPHAS``, their KL equivalents, CUSUM thresholds ``CUSUM_H``)
+  x attack kind x magnitude x ``DRAWS`` noise draws, all in one compiled kernel per detector.
+  Detection probability P_D = P(agent 1 alarmed within ``HORIZON`` s of the onset); false-alarm
+  rate P_FA = alarms per agent-step of the attack-free variants (``none``: the same kernel with
+  every attack number neutral), so that an attack's effect on the neighbours' innovations (they
+  accelerate with the attacked agent) is not counted as a false alarm.
+* **Delays**: the delay distribution at each detector's default operating point.
+* **Restoration** (mode ``cl_gain``, twin on, 25 s, attack 5-15 s): restoration and
+  ``modified_restoration`` driven by each detector at its default threshold.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import gzip
+import json
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import jaxtvfc  # noqa: E402
+from jaxtvfc._chi2 import chi2_isf  # noqa: E402
+from jaxtvfc.batch import run_batch_fast, stack_params  # noqa: E402
+
+SPEC_DIR = Path(__file__).resolve().parents[1] / "sweeps" / "detectors"
+DETECTORS = ("kl", "nis", "nis_window", "cusum")
+ALPHAS = (1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 3e-2, 1e-1)
+CUSUM_H = (100.0, 60.0, 40.0, 30.0, 20.0, 14.0, 10.0, 6.0)
+ATTACKS = {  # kind -> (number, magnitudes); "none" = agent 1 in its window with every number neutral (H0)
+    "none": ("bias", (0.0,)),
+    "additive": ("bias", (1e-3, 2e-3, 4e-3)),
+    "ramp": ("rate", (0.01, 0.03, 0.1)),
+    "random_walk": ("walk", (0.003, 0.01, 0.03)),
+    "replay": ("delay", (0.05, 0.2, 1.0)),
+    "stealthy_drift": ("stealth", (0.3, 0.6, 0.9)),
+}
+DRAWS = 8
+HORIZON = 1.0
+W = 10
+
+
+def _doc(mode: str, duration: float, twin: bool, t_on: float, t_off: float, kind: str) -> dict:
+    doc = jaxtvfc.scenario.read_toml(SPEC_DIR / "base.toml")[0]
+    doc = copy.deepcopy(doc)
+    doc["scenario"].update(mode=mode, duration=duration, reference_twin=twin, record_every=0,
+                           attack_walk=True, replay_buffer=101, attack_stealth=True)
+    doc["detector"] = dict(kind=kind, window=W)
+    doc["attack"] = [dict(agent=1, kind="additive", bias=[1e-3, 0.0], t_start=t_on, t_end=t_off)]
+    return doc
+
+
+def _variant(base, kind: str, value: float):
+    """Agent 1's attack set to one kind and magnitude (every other attack number neutral)."""
+    p = base.params
+    row = np.arange(base.config.n_agents) == 0
+    z = lambda a: jnp.zeros_like(a)  # noqa: E731
+    p = p._replace(attack_bias=z(p.attack_bias), attack_rate=z(p.attack_rate))
+    vec = np.where(row[:, None], np.array([value, 0.0]), 0.0)
+    one = np.where(row, value, 0.0)
+    field = {"bias": ("attack_bias", vec), "rate": ("attack_rate", vec), "walk": ("attack_walk_intensity", one),
+             "delay": ("attack_delay", one), "stealth": ("attack_stealth_target", one)}
+    name, arr = field[ATTACKS[kind][0]]
+    return p._replace(**{name: jnp.asarray(arr, p.x0.dtype)})
+
+
+def _thresholds(kind: str, rho: float, n: int = 2):
+    """(field, values, the alphas they stand for) of a detector's threshold grid."""
+    if kind == "cusum":
+        return "det_threshold", CUSUM_H, [np.nan] * len(CUSUM_H)
+    if kind == "kl":  # the KL test is a NIS test with a rho-dependent threshold (detector docstring)
+        return "chi", [0.5 * rho * chi2_isf(a, n) + 0.5 * n * (rho - np.log1p(rho)) for a in ALPHAS], ALPHAS
+    dof = n * (W if kind == "nis_window" else 1)
+    return "det_threshold", [chi2_isf(a, dof) for a in ALPHAS], ALPHAS
+
+
+def _steady_rho(sc) -> float:
+    p = sc.params
+    qd = sc.config.dt**2 * float(p.Q[0, 0])
+    r = float(p.R_gps[0, 0])
+    post = (-qd + np.sqrt(qd * qd + 4 * qd * r)) / 2
+    return (post + qd) / r
+
+
+def roc(out: Path, seed: int = 0) -> list[dict]:
+    rows = []
+    for det in DETECTORS:
+        base = jaxtvfc.scenario.build_scenario(_doc("none", 10.0, False, 3.0, 1e9, det))
+        field, thr, alphas = _thresholds(det, _steady_rho(base))
+        ps, meta = [], []
+        for kind, (number, mags) in ATTACKS.items():
+            for mag in mags:
+                pv = _variant(base, kind, mag)
+                for ti, t in enumerate(thr):
+                    pt = pv._replace(**{field: jnp.asarray(t, pv.x0.dtype)})
+                    for d in range(DRAWS):
+                        ps.append(pt)
+                        meta.append((kind, number, mag, ti, d))
+        t0 = time.time()
+        s = run_batch_fast(base.config, stack_params(ps), seed=seed, noise="independent", chunk_size=len(ps))
+        dt_run = time.time() - t0
+        det_ok = np.asarray(s.detected)[:, 0] & (np.asarray(s.detection_delay)[:, 0] <= HORIZON)
+        for i, (kind, number, mag, ti, d) in enumerate(meta):
+            rows.append(dict(detector=det, attack=kind, number=number, magnitude=mag, threshold=float(thr[ti]),
+                             alpha=float(alphas[ti]), draw=d, detected=bool(det_ok[i]),
+                             detected_ever=bool(np.asarray(s.detected)[i, 0]),
+                             delay=float(np.asarray(s.detection_delay)[i, 0]),
+                             false_alarm_rate=float(np.asarray(s.false_alarm_rate)[i])))
+        print(f"roc {det}: {len(ps)} variants in {dt_run:.1f} s (incl. compile)", flush=True)
+    return rows
+
+
+def restoration(out: Path, seed: int = 1) -> list[dict]:
+    rows = []
+    for det in DETECTORS:
+        base = jaxtvfc.scenario.build_scenario(_doc("cl_gain", 25.0, True, 5.0, 15.0, det))
+        ps, meta = [], []
+        for kind, (number, mags) in ATTACKS.items():
+            for mag in mags:
+                if kind == "none":
+                    continue
+                pv = _variant(base, kind, mag)
+                for d in range(DRAWS):
+                    ps.append(pv)
+                    meta.append((kind, mag, d))
+        t0 = time.time()
+        s = run_batch_fast(base.config, stack_params(ps), seed=seed, noise="independent", chunk_size=len(ps))
+        print(f"restoration {det}: {len(ps)} variants in {time.time() - t0:.1f} s", flush=True)
+        for i, (kind, mag, d) in enumerate(meta):
+            rows.append(dict(detector=det, attack=kind, magnitude=mag, draw=d,
+                             restoration=float(s.restoration[i]), modified_restoration=float(s.modified_restoration[i]),
+                             min_index=float(s.min_index[i]), recovered=bool(s.recovered[i]),
+                             detected=bool(s.detected[i, 0]), delay=float(s.detection_delay[i, 0]),
+                             false_alarm_rate=float(s.false_alarm_rate[i]), diverged=bool(s.diverged[i])))
+    return rows
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="results/detectors")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    r1 = roc(out)
+    r2 = restoration(out)
+    (out / "roc.json.gz").write_bytes(gzip.compress(json.dumps(r1).encode(), mtime=0))
+    (out / "restoration.json.gz").write_bytes(gzip.compress(json.dumps(r2).encode(), mtime=0))
+    elapsed = time.time() - t0
+    (out / "runtime.txt").write_text(f"{elapsed:.0f} s wall ({jax.device_count()} device(s), x64)\n")
+    print(f"done in {elapsed:.0f} s")
+    from analysis import detectors_report
+
+    detectors_report.write(out)
+
+
+if __name__ == "__main__":
+    main()
