@@ -304,8 +304,8 @@ def test_two_devices_give_the_same_table(specs, reference, tmp_path):
 
 def test_dask_local_cluster_gives_the_same_table(specs, reference, tmp_path):
     distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None,
-                                  worker_dashboard_address=None) as cluster:
+    with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=":0",
+                                  worker_dashboard_address=":0") as cluster:
         res = run.run_sweep(load_spec(specs["independent"]), tmp_path / "out", chunk_size=4, executor="dask",
                             scheduler=cluster.scheduler_address)
     assert res.ran == res.n_chunks == 3

@@ -123,6 +123,13 @@ def _resume_command(args, out) -> list[str]:
     return argv
 
 
+def _analysis(name: str):
+    """``jaxtvfc.analysis.<name>`` (the repository's ``analysis/`` folder, installed as a subpackage)."""
+    import importlib
+
+    return importlib.import_module(f"jaxtvfc.analysis.{name}")
+
+
 def _add_precision(p) -> None:
     p.add_argument("--float32", action="store_true", help="single precision (default float64)")
 
@@ -172,6 +179,7 @@ class SweepCommand:
         out = Path(args.out) if args.out else Path("results") / "sweeps" / spec.name
         argv = _resume_command(args, out)
         resume = shlex.join(argv)
+        args._resume_hint = f"finished chunks are kept; resume with: {resume}"  # read by cli.main on a signal
 
         def work(stop):
             return runmod.run_sweep(
@@ -208,8 +216,9 @@ class TableCommand:
 
     @staticmethod
     def run(args) -> int:
-        from jaxtvfc.analysis import sweep_tables as st
         from jaxtvfc.sweep import store
+
+        st = _analysis("sweep_tables")
 
         table, manifest = st.load(args.out)
         agg = st.aggregate(table, by=_split(args.by), metrics=_split(args.metric), level=args.level,
@@ -242,8 +251,7 @@ class HeatmapCommand:
 
     @staticmethod
     def run(args) -> int:
-        from jaxtvfc.analysis import sweep_plots as sp
-
+        sp = _analysis("sweep_plots")
         fig, paths = sp.heatmap_run(args.out, x=args.x, y=args.y, metric=args.metric, facet=args.facet,
                                     path=args.path)
         sp.close(fig)
@@ -273,8 +281,9 @@ class TriangleCommand:
     @staticmethod
     def run(args) -> int:
         _enable_precision(args)
-        from jaxtvfc.analysis import sweep_plots as sp
         from jaxtvfc.errors import ScenarioError
+
+        sp = _analysis("sweep_plots")
 
         if args.seeds is not None and args.seeds < 1:
             raise ScenarioError("--seeds", f"must be >= 1, got {args.seeds}")

@@ -40,6 +40,7 @@ import signal
 import sys
 import threading
 import time
+from pathlib import Path
 from collections.abc import Callable, Sequence
 from typing import Any, Optional
 
@@ -404,7 +405,7 @@ def _run_dask(ctx: SweepContext, todo: list[dict], rd: store.RunDir, scheduler, 
         n = 0
         for fut in as_completed(futures):
             path = fut.result()
-            c = by_index[int(re.search(r"chunk-(\d+)", path).group(1))]
+            c = by_index[int(Path(path).stem.split("-")[1])]
             n += 1
             on_done(c)
             if stop is not None and stop.is_set():

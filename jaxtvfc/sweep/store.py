@@ -223,16 +223,16 @@ def git_revision() -> Optional[str]:
 def environment() -> dict:
     """Versions and precision of this process (for the manifest)."""
     import platform
+    from importlib import metadata
 
     import jax
-    import jaxlib
 
     import jaxtvfc
 
     return {
         "jaxtvfc": jaxtvfc.__version__,
         "jax": jax.__version__,
-        "jaxlib": jaxlib.__version__,
+        "jaxlib": metadata.version("jaxlib"),
         "numpy": np.__version__,
         "python": platform.python_version(),
         "platform": f"{platform.system()}-{platform.machine()}",
@@ -350,7 +350,7 @@ class RunDir:
         """``spec.toml`` (as given) and ``resolved.toml`` (every default filled in, the base
         scenario inline: a spec that loads on its own, with the same hash)."""
         write_text(self.path / "spec.toml", text)
-        doc = _plain(spec.resolved())
+        doc: dict = _plain(spec.resolved())
         base = doc["sweep"].pop("base", None)
         head = f"# {spec.name}: resolved sweep spec (spec hash {spec.digest()})\n"
         if base is not None:
@@ -415,7 +415,7 @@ def metric_columns(summary: dict, attack_on: np.ndarray, metrics: tuple, n_agent
         n_agents_max: the largest N of the sweep (every chunk has the same columns).
     """
     B = np.asarray(summary["restoration"]).reshape(-1).shape[0]
-    out: dict[str, np.ndarray] = {}
+    out: dict[str, Any] = {}
     for name in metrics:
         if name in SCALAR_METRICS:
             out[name] = np.asarray(summary[name]).reshape(B)
@@ -450,7 +450,8 @@ def assemble(chunk_frames: list, variants, keys: tuple) -> Any:
     """The final table from the chunk tables and the plan's variant table.
 
     Rows sorted by (``variant``, ``draw``); columns ``variant, draw, group``, the swept keys
-    (:func:`key_column`), then the metric columns in chunk order.
+    (:func:`key_column`), the plan's per-variant derived columns (``lambda_2`` and ``degree[i]``
+    of the attacked agents, where the graph varies), then the metric columns in chunk order.
     """
     import pandas as pd
 
@@ -461,6 +462,9 @@ def assemble(chunk_frames: list, variants, keys: tuple) -> Any:
     for key in keys:
         col = key_column(list(variants[key]))
         data[key] = col[v]
+    for c in variants.columns:  # per-variant derived columns of the plan (lambda_2, degree[i])
+        if c not in data and c not in keys:
+            data[c] = np.asarray(variants[c])[v]
     for c in rows.columns:
         if c not in ("variant", "draw", "group"):
             data[c] = rows[c].to_numpy()
