@@ -512,7 +512,9 @@ def _plot(rows, path):
     ax.legend(fontsize=7, ncol=2)
     ax.grid(True, which="both", lw=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    from jaxtvfc._io import save_figure
+
+    save_figure(fig, path, dpi=120)
     plt.close(fig)
 
 
@@ -820,23 +822,49 @@ def run(out, preset: str = "full", log=print) -> dict:
     rss = measure_rss(P, log)
     wall = time.perf_counter() - t_start
     report, ratios, head = _report(P, preset, env, rows, checks, ablations, prof, peak, roof, recompile, rss, wall)
+    from jaxtvfc import _io
+
     keys = ["impl", "dtype", "N", "B", "n_steps", "wall_s", "agent_steps_per_s", "compile_s", "out_dtype", "finite"]
-    with open(out / "throughput.csv", "w", newline="") as fh:
+    with _io.atomic_path(out / "throughput.csv") as tmp, open(tmp, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=keys)
         w.writeheader()
         for r in rows:
             w.writerow({k: r[k] for k in keys})
     _plot(rows, out / "throughput.png")
-    (out / "REPORT.md").write_text(report)
+    _io.atomic_write_text(out / "REPORT.md", report)
     data = dict(preset=preset, env=env, rows=rows, checks=checks, ablations=ablations, profile=prof,
                 peak=peak, roofline=roof, recompile=recompile, rss=rss, ratios=ratios, wall_s=wall)
-    (out / "bench.json").write_text(json.dumps(data, indent=1, default=str))
+    _io.atomic_write_text(out / "bench.json", json.dumps(data, indent=1, default=str))  # written last
     log("")
     log(report)
     return data
 
 
+DEFAULT_OUT = "results/bench"
+QUICK_OUT = "results/quick/bench"  # gitignored: a smoke run never overwrites the committed report
+
+
 def main(args) -> int:
-    """CLI entry (``jaxtvfc bench [--out DIR] [--quick]``)."""
-    run(args.out, "quick" if args.quick else "full")
+    """CLI entry (``jaxtvfc bench [--out DIR] [--quick] [--force]``).
+
+    ``--quick`` writes to ``results/quick/bench`` by default and refuses a directory holding a full
+    benchmark (its ``bench.json`` says ``preset: full``) unless ``--force``; ``--out`` is probed
+    writable before anything is measured.
+    """
+    from jaxtvfc import _io
+
+    quick = bool(getattr(args, "quick", False))
+    out = Path(getattr(args, "out", None) or (QUICK_OUT if quick else DEFAULT_OUT))
+    _io.check_out_dir(out, create=False)
+    if quick and not getattr(args, "force", False) and (out / "bench.json").is_file():
+        try:
+            previous = json.loads((out / "bench.json").read_text()).get("preset")
+        except (OSError, ValueError, AttributeError):
+            previous = None
+        if previous == "full":
+            raise _io.OutputError("--out", f"{out} holds a full benchmark (bench.json: preset = full); --quick "
+                                  f"would overwrite it: choose another --out (the default for --quick is "
+                                  f"{QUICK_OUT}) or pass --force")
+    _io.check_out_dir(out)
+    run(out, "quick" if quick else "full")
     return 0

@@ -10,31 +10,50 @@ Pipeline (host side; the numerics are :func:`jaxtvfc.batch.run_batch`):
 3. Attack-free cases that equal the attack-free *twin* of an attacked case (same Config, same keys:
    the twin sees the same noise) are read from that twin's ``index_ref`` instead of being re-run.
 4. Write figures (PNG + PDF), Table I, Monte Carlo tables (mean, 95 % interval of the mean and the
-   2.5-97.5 % spread over seeds of every metric), ``REPORT.md`` (claims vs numbers) and
-   ``run_info.json`` (timings).
+   2.5-97.5 % spread over seeds of every metric), ``REPORT.md`` (claims vs numbers) and, last,
+   ``run_info.json`` (timings, versions, git revision).
 
 Every number in the outputs is computed in this run; the only literals are the paper's own values
 (Table I, quoted for comparison) and the claims' wording.
 
-The XLA persistent compilation cache (``~/.cache/jaxtvfc/xla``; ``JAXTVFC_XLA_CACHE=<dir>`` moves
-it, ``JAXTVFC_XLA_CACHE=0`` switches it off) removes the compile time of repeated runs; the wall time
-of a cold and a warm run is reported in ``run_info.json`` / ``docs/paper.md``.
+Reliability (:mod:`jaxtvfc._io`):
+
+* **Resume.** Each compiled group's raw results are stored, as soon as the group finishes, in
+  ``<out>/.partial/group-<i>-<key>.npz`` (written atomically), ``key`` a hash of the group's
+  case files, its Config, the seeds, the precision, the JAX/jaxlib versions and jaxtvfc's source.
+  A rerun into the same directory loads the groups whose file exists and runs the others; the
+  figures and tables are assembled from the raw arrays at the end, so an interrupted-and-resumed
+  run writes the same bytes as an uninterrupted one. ``.partial`` is removed once the run is
+  complete.
+* **Complete = run_info.json.** It is removed first and written last; every file is written to a
+  temporary name and renamed; figures carry no dates. Timings live only in ``run_info.json``
+  (``REPORT.md`` has none), so a rerun leaves every other file byte-identical.
+* **No clobbering.** ``--quick`` writes to ``results/quick/paper`` by default and refuses a
+  directory that holds a full run (its ``run_info.json`` says ``quick: false``) unless ``--force``.
+* **Checked first.** ``--seeds`` and the memory the groups need (:mod:`jaxtvfc.limits`, against
+  ``--memory`` or the machine's available memory) are checked, and ``--out`` is probed writable,
+  before anything is compiled.
+
+The XLA persistent compilation cache is off by default (:mod:`jaxtvfc._xla_cache`:
+``JAXTVFC_XLA_CACHE=1`` turns it on, keyed by this CPU); the wall time of a cold and a warm run is
+reported in ``run_info.json`` / ``docs/paper.md``.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import functools
+import hashlib
 import json
 import os
-import platform
 import time
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
 
-from jaxtvfc import _resources
+from jaxtvfc import _io, _resources
 
 #: The paper's scenario files: ``sweeps/paper`` in a checkout, package data in a wheel.
 SWEEPS = _resources.sweeps_dir() / "paper"
@@ -112,17 +131,16 @@ METRICS = [
 ]
 
 
-def _enable_cache() -> Optional[str]:
-    """Point JAX's persistent compilation cache at a user cache dir (entry point only)."""
-    import jax
+DEFAULT_OUT = "results/paper"
+QUICK_OUT = "results/quick/paper"  # gitignored: a smoke test never overwrites the committed results
+PARTIAL = ".partial"  # per-group raw results of an unfinished run (resume state)
 
-    where = os.environ.get("JAXTVFC_XLA_CACHE", str(Path.home() / ".cache" / "jaxtvfc" / "xla"))
-    if where in ("", "0", "off", "none"):
-        return None
-    Path(where).mkdir(parents=True, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", where)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-    return where
+
+def _enable_cache() -> Optional[str]:
+    """The persistent compilation cache as ``JAXTVFC_XLA_CACHE`` says (off by default)."""
+    from jaxtvfc._xla_cache import enable_compile_cache
+
+    return enable_compile_cache()
 
 
 def load_cases(quick: bool):
@@ -146,50 +164,143 @@ def _quick_scenario(sc):
     return sc._replace(config=cfg.replace(duration=min(cfg.duration, dur)))
 
 
-def run_groups(scenarios: dict, seeds: int, log=print):
-    """Run every non-derived case, one ``run_batch`` call per Config.
+def _groups(scenarios: dict) -> list:
+    """``[(cfg, [Case, ...]), ...]``: the non-derived cases grouped by Config, in :data:`CASES` order."""
+    groups: dict = {}
+    for c in CASES:
+        if c.twin_of is None:
+            groups.setdefault(scenarios[c.name].config, []).append(c)
+    return list(groups.items())
+
+
+def _spans(cases, seeds: int) -> tuple[list, int]:
+    """Each case's ``(name, start, stop)`` rows in its group's batch, and the batch size."""
+    spans, n_rows = [], 0
+    for c in cases:
+        n = seeds if c.noisy else 1
+        spans.append((c.name, n_rows, n_rows + n))
+        n_rows += n
+    return spans, n_rows
+
+
+@functools.lru_cache(maxsize=1)
+def _code_digest() -> str:
+    """SHA-256 of jaxtvfc's own source files (a code change invalidates stored group results)."""
+    import jaxtvfc
+
+    root = Path(jaxtvfc.__file__).resolve().parent
+    h = hashlib.sha256()
+    for f in sorted(root.rglob("*.py")):
+        rel = f.relative_to(root)
+        if rel.parts[0] in ("analysis", "data"):
+            continue
+        h.update(str(rel).encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def group_key(cfg, cases, seeds: int) -> str:
+    """What a group's results depend on, hashed: case files, Config, seeds, precision, versions, code."""
+    import jax
+    import jaxlib
+
+    doc = dict(config=repr(cfg), cases=[[c.name, c.noisy, _io.file_digest(SWEEPS / f"{c.name}.toml")] for c in cases],
+               seeds=seeds, x64=bool(jax.config.read("jax_enable_x64")), jax=jax.__version__,
+               jaxlib=jaxlib.__version__, code=_code_digest())
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:20]
+
+
+def _save_part(path: Path, summ: dict, traj: dict, meta: dict) -> None:
+    arrays = {f"summary.{k}": v for k, v in summ.items()} | {f"traj.{k}": v for k, v in traj.items()}
+    arrays["meta"] = np.array(json.dumps(meta))
+    with _io.atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)
+
+
+def _load_part(path: Path):
+    """``(summary, traj, meta)`` of a stored group, or ``None`` if it cannot be read."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            summ = {k.split(".", 1)[1]: z[k] for k in z.files if k.startswith("summary.")}
+            traj = {k.split(".", 1)[1]: z[k] for k in z.files if k.startswith("traj.")}
+            meta = json.loads(str(z["meta"]))
+    except (OSError, ValueError, KeyError):
+        return None
+    return summ, traj, meta
+
+
+def run_groups(scenarios: dict, seeds: int, log=print, parts: Optional[Path] = None):
+    """Run every non-derived case, one ``run_batch`` call per Config (two groups at a time).
+
+    Args:
+        scenarios: case name -> Scenario.
+        seeds: Monte Carlo seeds per noisy case.
+        log: progress lines.
+        parts: where each finished group's raw results are stored (and, on a rerun, read back
+            instead of being recomputed); ``None``: nothing stored.
 
     Returns:
         ``{case: {"summary": dict of (S, ...) arrays, "traj": dict of (S, T, ...) arrays}}`` and a
-        list of per-group timing records.
+        list of per-group timing records (in group order).
     """
     import jax.numpy as jnp
 
     from jaxtvfc.batch import run_batch, seed_keys, stack_params
 
-    groups: dict = {}
-    for c in CASES:
-        if c.twin_of is not None:
+    groups = _groups(scenarios)
+    raw: dict = {}
+    paths: dict = {}
+    for gi, (cfg, cases) in enumerate(groups):
+        if parts is None:
             continue
-        groups.setdefault(scenarios[c.name].config, []).append(c)
-    results, timing = {}, []
+        paths[gi] = parts / f"group-{gi:02d}-{group_key(cfg, cases, seeds)}.npz"
+        stored = _load_part(paths[gi]) if paths[gi].is_file() else None
+        if stored is not None:
+            raw[gi] = stored
+    todo = [gi for gi in range(len(groups)) if gi not in raw]
+    if raw:
+        log(f"  resuming: {len(raw)} of {len(groups)} groups already done ({parts})")
+
     def run_group(cfg, cases):
-        ps, keys, spans = [], [], []
-        for c in cases:
-            n = seeds if c.noisy else 1
-            ps += [scenarios[c.name].params] * n
-            keys.append(seed_keys(0, n))
-            spans.append((c.name, len(ps) - n, len(ps)))
+        spans, _ = _spans(cases, seeds)
+        ps, keys = [], []
+        for c, (_, a, b) in zip(cases, spans):
+            ps += [scenarios[c.name].params] * (b - a)
+            keys.append(seed_keys(0, b - a))
         every = max(1, int(round(0.1 / cfg.dt)))
         t0 = time.perf_counter()
         res = run_batch(cfg, stack_params(ps), jnp.concatenate(keys), record_every=every)
-        return res, spans, len(ps), time.perf_counter() - t0
+        return res, time.perf_counter() - t0
 
     # Two groups at a time: XLA compiles one program on one core, so overlapping the groups'
-    # compilations uses both cores (results do not depend on the order).
-    with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
-        futures = [(cfg, cases, pool.submit(run_group, cfg, cases)) for cfg, cases in groups.items()]
-        for cfg, cases, fut in futures:
-            res, spans, batch, wall = fut.result()
-            timing.append(dict(group=[c.name for c in cases], mode=cfg.mode.value, dim=cfg.dim, dt=cfg.dt,
-                               n_steps=cfg.n_steps, batch=batch, wall_s=round(wall, 2)))
-            log(f"  {cfg.mode.value:8s} dim={cfg.dim} steps={cfg.n_steps:6d} batch={batch:3d} "
-                f"{wall:6.1f} s  ({', '.join(c.name for c in cases)})")
+    # compilations uses both cores (results do not depend on the order). The pool is shut down
+    # without waiting on the way out, so that Ctrl-C is not held up by a group still running.
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=2)
+    try:
+        futures = {pool.submit(run_group, *groups[gi]): gi for gi in todo}
+        for fut in concurrent.futures.as_completed(futures):
+            gi = futures[fut]
+            cfg, cases = groups[gi]
+            res, wall = fut.result()
             summ = {k: np.asarray(v) for k, v in res.summary._asdict().items()}
             traj = {k: np.asarray(v) for k, v in res.trajectory._asdict().items()}
-            for name, a, b in spans:
-                results[name] = dict(summary={k: v[a:b] for k, v in summ.items()},
-                                     traj={k: v[a:b] for k, v in traj.items()})
+            meta = dict(wall_s=round(wall, 2))
+            if parts is not None:
+                parts.mkdir(parents=True, exist_ok=True)
+                _save_part(paths[gi], summ, traj, meta)
+            raw[gi] = (summ, traj, meta)
+            log(f"  [{len(raw)}/{len(groups)}] {cfg.mode.value:8s} dim={cfg.dim} steps={cfg.n_steps:6d} "
+                f"batch={_spans(cases, seeds)[1]:3d} {wall:6.1f} s  ({', '.join(c.name for c in cases)})")
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
+    results, timing = {}, []
+    for gi, (cfg, cases) in enumerate(groups):
+        summ, traj, meta = raw[gi]
+        spans, batch = _spans(cases, seeds)
+        timing.append(dict(group=[c.name for c in cases], mode=cfg.mode.value, dim=cfg.dim, dt=cfg.dt,
+                           n_steps=cfg.n_steps, batch=batch, wall_s=meta["wall_s"], resumed=gi not in todo))
+        for name, a, b in spans:
+            results[name] = dict(summary={k: v[a:b] for k, v in summ.items()},
+                                 traj={k: v[a:b] for k, v in traj.items()})
     for c in CASES:  # attack-free cases from their attacked twin
         if c.twin_of is None:
             continue
@@ -316,23 +427,85 @@ def kappa_recovery(traj: dict, agent: int, t_end: float, kappa_max: float, frac:
 # ----------------------------------------------------------------------------------------------
 
 
+def check_memory(scenarios: dict, seeds: int, memory: Optional[int] = None) -> list[str]:
+    """Refuse (on ``--seeds``) a run whose groups would not fit in memory; returns warnings.
+
+    Every group's recorded trajectories stay in memory until the figures are drawn; the two
+    groups running at a time also hold their device buffers and scan carries.
+    """
+    from jaxtvfc import limits
+
+    kept, transient, records, rec_bytes = 0, [], 0, 0
+    for cfg, cases in _groups(scenarios):
+        _, batch = _spans(cases, seeds)
+        every = max(1, int(round(0.1 / cfg.dt)))
+        est = limits.estimate_memory(cfg, scenarios[cases[0].name].params, record_every=every, batch=batch, copies=1)
+        kept += est.trajectory
+        transient.append(est.trajectory + est.carry)
+        records, rec_bytes = max(records, est.records), max(rec_bytes, est.record_bytes)
+    running = sum(sorted(transient)[-2:])
+    total = limits.MemoryEstimate(records=records, record_bytes=rec_bytes, trajectory=kept + running, carry=0,
+                                  batch=seeds, detail=f"every group's records at {seeds:,} seeds, kept for the "
+                                  "figures, plus the two groups running")
+    return limits.check_memory(total, memory=memory, record_field=None, batch_field="--seeds", batch=seeds)
+
+
+def _resolve_out(args, quick: bool) -> Path:
+    out = getattr(args, "out", None)
+    return Path(out if out else (QUICK_OUT if quick else DEFAULT_OUT))
+
+
+def _refuse_clobber(out: Path, quick: bool, force: bool) -> None:
+    """A --quick run does not overwrite a full run's outputs unless forced."""
+    if not quick or force or not (out / _io.MANIFEST).is_file():
+        return
+    try:
+        previous = json.loads((out / _io.MANIFEST).read_text())
+    except (OSError, ValueError):
+        return
+    if previous.get("quick") is False:
+        raise _io.OutputError("--out", f"{out} holds a full run (run_info.json: quick = false); a --quick run "
+                              f"would overwrite it with smoke-test numbers: choose another --out (the default "
+                              f"for --quick is {QUICK_OUT}) or pass --force")
+
+
 def run(args, log=print) -> dict:
-    """Run everything and write the outputs; returns the in-memory results (used by the tests)."""
+    """Run everything and write the outputs; returns the in-memory results (used by the tests).
+
+    ``args``: ``out``, ``quick``, ``seeds``, and optionally ``memory`` (text such as ``"8GiB"``),
+    ``force``, ``quiet``.
+    """
     import jax
 
-    import jaxtvfc
+    from jaxtvfc import limits
     from jaxtvfc.analysis import paper_plots
+    from jaxtvfc.errors import ScenarioError
 
     t_start = time.perf_counter()
-    cache = _enable_cache()
     quick = bool(getattr(args, "quick", False))
-    seeds = getattr(args, "seeds", None) or (2 if quick else 32)
-    out = Path(getattr(args, "out", None) or "results/paper")
-    out.mkdir(parents=True, exist_ok=True)
-    log(f"jaxtvfc paper: {'quick' if quick else 'full'} run, {seeds} seeds per noisy case -> {out}")
+    seeds = getattr(args, "seeds", None)
+    if seeds is not None and (isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1):
+        raise ScenarioError("--seeds", f"must be an integer >= 1, got {seeds!r}")
+    seeds = seeds or (2 if quick else 32)
+    memory = getattr(args, "memory", None)
+    memory = limits.parse_size(memory) if memory is not None else None
+    if getattr(args, "quiet", False):
+        log = lambda *a, **k: None  # noqa: E731
+    out = _resolve_out(args, quick)
+    _io.check_out_dir(out, create=False)
+    _refuse_clobber(out, quick, bool(getattr(args, "force", False)))
     scenarios = load_cases(quick)
+    for w in check_memory(scenarios, seeds, memory):
+        print(f"WARNING: {w}")
+    out = _io.check_out_dir(out)
+    _io.begin_outputs(out)  # from here on the directory is incomplete until run_info.json is back
+    parts = out / PARTIAL
+    _io.remove_stale_temps(parts)
+    args._resume_hint = f"finished groups are kept in {parts}: rerun the same command to resume"
+    cache = _enable_cache()
+    log(f"jaxtvfc paper: {'quick' if quick else 'full'} run, {seeds} seeds per noisy case -> {out}")
     t0 = time.perf_counter()
-    results, timing = run_groups(scenarios, seeds, log=log)
+    results, timing = run_groups(scenarios, seeds, log=log, parts=parts)
     t_sim = time.perf_counter() - t0
     t0 = time.perf_counter()
     rows = metric_table(results)
@@ -340,20 +513,29 @@ def run(args, log=print) -> dict:
     fit = growth_fit(scenarios, results)
     figs = paper_plots.write_all(out, scenarios, results, fit)
     claim_list = claims(scenarios, results, fit)
-    wall = time.perf_counter() - t_start
-    info = dict(
-        quick=quick, seeds=seeds, wall_s=round(wall, 1), simulate_s=round(t_sim, 1),
-        outputs_s=round(time.perf_counter() - t0, 1), groups=timing, compilation_cache=cache,
-        jax=jax.__version__, jaxtvfc=jaxtvfc.__version__, x64=bool(jax.config.read("jax_enable_x64")),
-        cpu_count=os.cpu_count(), load_avg=list(os.getloadavg()), python=platform.python_version(),
-    )
     p4 = scenarios["sim_res_unstable_none"].params
-    info["growth_fit"] = dict(predicted=fit["predicted"], mean=fit["mean"], n=fit["n"], rel_err=fit["rel_err"],
-                              kgca=float(p4.kappa_g[3]) * float(p4.attack_ca[3]))
+    info = dict(
+        command="paper", quick=quick, seeds=seeds, groups=timing,
+        growth_fit=dict(predicted=fit["predicted"], mean=fit["mean"], n=fit["n"], rel_err=fit["rel_err"],
+                        kgca=float(p4.kappa_g[3]) * float(p4.attack_ca[3])),
+    )
     write_report(out, scenarios, results, rows, claim_list, figs, info)
-    (out / "run_info.json").write_text(json.dumps(info, indent=2) + "\n")
+    wall = time.perf_counter() - t_start
+    info.update(wall_s=round(wall, 1), simulate_s=round(t_sim, 1), outputs_s=round(time.perf_counter() - t0, 1),
+                compilation_cache=cache, cpu_count=os.cpu_count(), load_avg=list(os.getloadavg()),
+                **_io.provenance())
+    info["x64"] = bool(jax.config.read("jax_enable_x64"))
+    _io.atomic_write_json(out / _io.MANIFEST, info)
+    _rmtree(parts)
     log(f"done in {wall:.1f} s ({t_sim:.1f} s simulating); report: {out / 'REPORT.md'}")
     return dict(scenarios=scenarios, results=results, rows=rows, claims=claim_list, info=info, figures=figs, fit=fit)
+
+
+def _rmtree(path: Path) -> None:
+    """Remove the resume state of a completed run."""
+    import shutil
+
+    shutil.rmtree(path, ignore_errors=True)
 
 
 def main(args) -> int:
@@ -425,9 +607,11 @@ def write_tables(out, scenarios, results, rows) -> None:
     """metrics_mc.{csv,md}, table1.{csv,md}."""
     import pandas as pd
 
-    pd.DataFrame(rows).to_csv(out / "metrics_mc.csv", index=False, float_format="%.6g")
-    pd.DataFrame(table1_rows(scenarios, results)).to_csv(out / "table1.csv", index=False, float_format="%.6g")
-    (out / "table1.md").write_text(
+    with _io.atomic_path(out / "metrics_mc.csv") as tmp:
+        pd.DataFrame(rows).to_csv(tmp, index=False, float_format="%.6g")
+    with _io.atomic_path(out / "table1.csv") as tmp:
+        pd.DataFrame(table1_rows(scenarios, results)).to_csv(tmp, index=False, float_format="%.6g")
+    _io.atomic_write_text(out / "table1.md",
         "# Table I re-created (Scenario 1, Rbar_s^exp over [15, 40] s)\n\n"
         "Ours: mean [95 % interval of the mean] over the noise seeds; R_s, t_r - t_a and min I use the\n"
         "attack-free twin as reference (recovered when I >= I_ref - 1e-3). RO = resilient operation\n"
@@ -444,7 +628,7 @@ def write_tables(out, scenarios, results, rows) -> None:
                      "-" if c.twin_of else _stat(results, c.name, "false_alarm_rate", digits=2)])
     header = ["case", "figure", "seeds", "Rbar_s^exp", "R_s", "t_r - t_a [s]", "recovered", "min I",
               "mean I on window", "diverged", "false-alarm rate"]
-    (out / "metrics_mc.md").write_text(
+    _io.atomic_write_text(out / "metrics_mc.md",
         "# Every case: Monte Carlo summary (mean [95 % CI of the mean])\n\n"
         "Full statistics of every metric (mean, CI, 2.5/97.5 % spread over seeds, per-agent detection\n"
         "delays) are in `metrics_mc.csv`. Attack-free cases marked by `-` are read from the attack-free\n"
@@ -701,7 +885,8 @@ def write_report(out, scenarios, results, rows, claims_list, figs, info) -> None
         "# Reproduction report: Resilient TVFC under GPS deception attacks",
         "",
         f"Generated by `jaxtvfc paper{' --quick' if info['quick'] else ''}` ({seeds} noise seeds per noisy case, "
-        f"float64, JAX {info['jax']}); wall time {info['wall_s']} s. Every number below is computed by this run.",
+        "float64). Every number below is computed by this run; timings, versions and the git revision are in "
+        "[`run_info.json`](run_info.json).",
         "",
         "Figures: " + ", ".join(f"[`{f}`]({f})" for f in figs) + ". Tables: [`table1.md`](table1.md), "
         "[`metrics_mc.md`](metrics_mc.md) (every case and metric; full statistics in `metrics_mc.csv`).",
@@ -761,11 +946,11 @@ def write_report(out, scenarios, results, rows, claims_list, figs, info) -> None
         "",
         "## Run",
         "",
-        _md_table(["group (one compiled kernel)", "mode", "dim", "steps", "batch", "wall [s]"],
-                  [[", ".join(g["group"]), g["mode"], g["dim"], g["n_steps"], g["batch"], g["wall_s"]] for g in info["groups"]]),
+        _md_table(["group (one compiled kernel)", "mode", "dim", "steps", "batch"],
+                  [[", ".join(g["group"]), g["mode"], g["dim"], g["n_steps"], g["batch"]] for g in info["groups"]]),
         "",
-        f"Total {info['wall_s']} s on {info['cpu_count']} CPU cores (load average at the end "
-        f"{', '.join(f'{x:.1f}' for x in info['load_avg'])}); compilation cache: {info['compilation_cache'] or 'off'}.",
+        "Wall time per group and in total, the machine and the compilation cache: `run_info.json` (this report "
+        "holds no timings, so that a rerun reproduces it byte for byte).",
         "",
     ]
-    (out / "REPORT.md").write_text("\n".join(lines))
+    _io.atomic_write_text(out / "REPORT.md", "\n".join(lines))

@@ -2,7 +2,8 @@
 
 Every ``fig_*`` function takes the loaded scenarios and the in-memory results of
 :func:`jaxtvfc.analysis.paper.run_groups` and writes ``<name>.png`` and ``<name>.pdf``. Noisy cases are
-drawn as the mean over seeds with a 2.5-97.5 % band; attack windows are shaded per agent.
+drawn as the mean over seeds with a 2.5-97.5 % band; attack windows are shaded per agent. Files are
+written by :func:`jaxtvfc._io.save_figure` (atomic, no dates: a rerun gives the same bytes).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from jaxtvfc._io import save_figure  # noqa: E402
 from jaxtvfc.analysis.plots import shade_attacks  # noqa: E402
 
 DPI = 80
@@ -23,9 +25,10 @@ MODE_COLORS = {"none": "tab:red", "cl": "tab:blue", "gain": "tab:olive", "cl_gai
 
 
 def _save(fig, out: Path, name: str) -> str:
+    """PNG and PDF, each written atomically with fixed metadata (same bytes on every run)."""
     fig.tight_layout()
     for ext in ("png", "pdf"):
-        fig.savefig(out / f"{name}.{ext}", dpi=DPI)
+        save_figure(fig, out / f"{name}.{ext}", dpi=DPI)
     plt.close(fig)
     return f"{name}.png"
 

@@ -1,4 +1,12 @@
-"""Matplotlib figures (host side only; the core library never imports matplotlib)."""
+"""Matplotlib figures (host side only; the core library never imports matplotlib).
+
+:func:`overview` is the figure of ``jaxtvfc run``: one glance should say what happened. Every
+agent keeps one colour in every panel and one legend names them (attacked agents marked); attacked
+agents are drawn on top, thicker, the others thinner and lighter so that overlapping healthy
+traces do not hide the attacked one; attack windows are shaded on every time axis; the index axis
+is zoomed to the data; a panel with nothing to show says so in words instead of staying blank.
+Figures are saved atomically and deterministically (:func:`jaxtvfc._io.save_figure`).
+"""
 
 from __future__ import annotations
 
@@ -10,60 +18,178 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from jaxtvfc._io import save_figure  # noqa: E402
+
+AGENT_COLORS = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink",
+                "tab:gray", "tab:olive", "tab:cyan"]
+
+
+def agent_color(i: int) -> str:
+    """The colour of agent ``i`` (0-based) in every figure."""
+    return AGENT_COLORS[i % len(AGENT_COLORS)]
+
 
 def shade_attacks(ax, scenario, t_max=None):
-    """Shade every agent's attack window on a time axis."""
+    """Shade every agent's attack window on a time axis (the paper's figures)."""
     p = scenario.params
     on = np.asarray(p.attack_on) > 0
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for i in np.nonzero(on)[0]:
         t0 = float(p.attack_t_start[i])
         t1 = float(min(p.attack_t_end[i], t_max if t_max is not None else scenario.config.duration))
-        ax.axvspan(t0, t1, color=colors[i % len(colors)], alpha=0.12, lw=0, label=f"attack on {i + 1}")
+        ax.axvspan(t0, t1, color=agent_color(int(i)), alpha=0.12, lw=0, label=f"attack on {i + 1}")
 
 
-def overview(scenario, traj, path) -> None:
-    """Trajectories, index, KL (with threshold), beta and kappa_g panels of one run."""
-    t = np.asarray(traj.time)
-    pos = np.asarray(traj.position)
-    des = np.asarray(traj.desired)
-    N = pos.shape[1]
+def _shade(ax, scenario, label=True):
+    """:func:`shade_attacks` for the overview: windows clipped to the run, empty ones skipped."""
+    p = scenario.params
+    on = np.asarray(p.attack_on) > 0
+    for i in np.nonzero(on)[0]:
+        t0 = float(max(p.attack_t_start[i], 0.0))
+        t1 = float(min(p.attack_t_end[i], scenario.config.duration))
+        if t1 > t0:
+            ax.axvspan(t0, t1, color=agent_color(int(i)), alpha=0.12, lw=0,
+                       label=f"attack on agent {i + 1}" if label else None)
+
+
+def _no_data(ax, text: str) -> None:
+    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, fontsize=9, color="0.35",
+            wrap=True)
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
+def _zoom(ax, *series, lo_floor=None, hi_cap=None, min_span=1e-3) -> None:
+    """Set the y-limits to the finite data of ``series`` (5 % margin, at least ``min_span`` wide)."""
+    vals = np.concatenate([np.asarray(s, float).ravel() for s in series])
+    vals = vals[np.isfinite(vals)]
+    if vals.size == 0:
+        return
+    lo, hi = float(vals.min()), float(vals.max())
+    span = max(hi - lo, min_span)
+    mid = 0.5 * (lo + hi)
+    lo, hi = mid - 0.55 * span, mid + 0.55 * span
+    if lo_floor is not None:
+        lo = max(lo, lo_floor)
+    if hi_cap is not None:
+        hi = min(hi, hi_cap)
+    ax.set_ylim(lo, hi)
+
+
+def _per_agent(ax, t, y, attacked, log=False):
+    """One line per agent: attacked agents on top and thicker, the others thin and light."""
+    for i in range(y.shape[1]):
+        yi = np.asarray(y[:, i], float)
+        if log:
+            yi = np.maximum(yi, 1e-12)
+        hit = bool(attacked[i])
+        ax.plot(t, yi, color=agent_color(i), lw=1.6 if hit else 0.7, alpha=1.0 if hit else 0.5,
+                zorder=3 if hit else 2)
+    if log:
+        ax.set_yscale("log")
+        pos = np.asarray(y, float)[1:]
+        pos = pos[np.isfinite(pos) & (pos > 0)]
+        if pos.size:  # zoom past the exact zeros of the first steps
+            ax.set_ylim(max(float(np.percentile(pos, 0.5)) / 3, float(pos.min())), float(pos.max()) * 3)
+
+
+def overview(scenario, traj, path, summary=None) -> None:
+    """Trajectories, index, tracking error, KL (with threshold), beta and kappa_g of one run.
+
+    Args:
+        scenario: the :class:`~jaxtvfc.scenario.Scenario` that ran.
+        traj: its recorded :class:`~jaxtvfc.StepOut` (host arrays; ``None`` or zero records give
+            a figure that says so).
+        path: the PNG to write.
+        summary: the run's :class:`~jaxtvfc.metrics.Summary` (host arrays; optional), for the
+            divergence note.
+    """
+    cfg, p = scenario.config, scenario.params
+    N = cfg.n_agents
+    attacked = np.asarray(p.attack_on) > 0
+    t = np.asarray(traj.time) if traj is not None else np.zeros(0)
     fig, axes = plt.subplots(2, 3, figsize=(15, 8.5))
+    title = f"{scenario.name}: mode {cfg.mode.value}, {N} agents, {cfg.duration:g} s"
+    if t.size < 2:
+        for ax in axes.ravel():
+            _no_data(ax, "no recorded steps\n(record_every = 0 or longer than the run)")
+        fig.suptitle(title)
+        save_figure(fig, Path(path), dpi=90)
+        plt.close(fig)
+        return
+    pos, des = np.asarray(traj.position), np.asarray(traj.desired)
+    # Trajectories (xy), zoomed to the desired motion when an agent runs away.
     ax = axes[0, 0]
     for i in range(N):
-        ax.plot(pos[:, i, 0], pos[:, i, 1], lw=1.0, label=f"agent {i + 1}")
-        ax.plot(des[:, i, 0], des[:, i, 1], lw=0.6, ls=":", color="0.5")
-    ax.set(xlabel="x [m]", ylabel="y [m]", title="trajectories (dotted: desired)")
-    ax.axis("equal")
-    ax.legend(fontsize=7, ncol=2)
+        hit = bool(attacked[i])
+        ax.plot(des[:, i, 0], des[:, i, 1], lw=0.6, ls=":", color="0.55", zorder=1)
+        ax.plot(pos[:, i, 0], pos[:, i, 1], lw=1.4 if hit else 0.9, color=agent_color(i), alpha=1.0 if hit else 0.75,
+                zorder=3 if hit else 2)
+        ax.plot(*pos[0, i, :2], "o", ms=3, color=agent_color(i), zorder=4)
+    lo, hi = np.nanmin(des[..., :2], axis=(0, 1)), np.nanmax(des[..., :2], axis=(0, 1))
+    plo, phi = np.nanmin(pos[..., :2], axis=(0, 1)), np.nanmax(pos[..., :2], axis=(0, 1))
+    size = float(np.max(hi - lo)) or 1.0
+    if np.any(plo < lo - 2 * size) or np.any(phi > hi + 2 * size):
+        ax.set_xlim(lo[0] - 0.5 * size, hi[0] + 0.5 * size)
+        ax.set_ylim(lo[1] - 0.5 * size, hi[1] + 0.5 * size)
+        ax.text(0.02, 0.97, "zoomed to the desired motion:\nsome agents leave the view", transform=ax.transAxes,
+                va="top", fontsize=7, color="0.3")
+    else:
+        ax.set_aspect("equal", adjustable="datalim")
+    ax.set(xlabel="x [m]", ylabel="y [m]", title="trajectories (dotted: desired; dot: start)")
+    # Index and its attack-free twin, zoomed to the data.
     ax = axes[0, 1]
-    ax.plot(t, np.asarray(traj.index), label="index I")
-    ax.plot(t, np.asarray(traj.index_ref), ls="--", lw=0.8, label="attack-free twin")
-    shade_attacks(ax, scenario)
-    ax.set(xlabel="t [s]", ylabel="I", title="performance index (eq:perf:index)", ylim=(0, 1.05))
-    ax.legend(fontsize=7)
+    index, ref = np.asarray(traj.index), np.asarray(traj.index_ref)
+    _shade(ax, scenario)
+    ax.plot(t, index, color="k", lw=1.3, label="index I", zorder=3)
+    if cfg.reference_twin:
+        ax.plot(t, ref, color="0.45", ls="--", lw=0.9, label="attack-free twin I_ref", zorder=2)
+        _zoom(ax, index, ref, lo_floor=-0.02, hi_cap=1.02)
+    else:
+        _zoom(ax, index, lo_floor=-0.02, hi_cap=1.02)
+    ax.set(xlabel="t [s]", ylabel="I", title="performance index (eq:perf:index)")
+    ax.legend(fontsize=7, loc="best")
+    # Tracking error per agent.
     ax = axes[0, 2]
-    err = np.linalg.norm(pos - des, axis=-1)
-    ax.semilogy(t, np.maximum(err, 1e-12))
-    shade_attacks(ax, scenario)
-    ax.set(xlabel="t [s]", ylabel="|x_i - h_i| [m]", title="tracking error")
+    _shade(ax, scenario, label=False)
+    _per_agent(ax, t, np.linalg.norm(pos - des, axis=-1), attacked, log=True)
+    ax.set(xlabel="t [s]", ylabel="|x_i - h_i| [m]", title="tracking error per agent")
+    # Detector statistic with its threshold.
     ax = axes[1, 0]
+    _shade(ax, scenario, label=False)
     kl = np.asarray(traj.kl)
-    ax.semilogy(t, np.maximum(kl, 1e-6))
-    ax.axhline(float(scenario.params.chi), color="k", ls="--", lw=0.8, label="chi")
-    shade_attacks(ax, scenario)
-    ax.set(xlabel="t [s]", ylabel="D_KL", title="KL divergence (eq:KLD)")
-    ax.legend(fontsize=7)
-    ax = axes[1, 1]
-    ax.plot(t, np.asarray(traj.beta))
-    shade_attacks(ax, scenario)
-    ax.set(xlabel="t [s]", ylabel="beta", title="GPS quality (eq:beta)", ylim=(-0.05, 1.05))
-    ax = axes[1, 2]
-    ax.plot(t, np.asarray(traj.kappa_g))
-    shade_attacks(ax, scenario)
-    ax.set(xlabel="t [s]", ylabel="kappa_g", title=f"global gain (mode {scenario.config.mode.value})")
-    fig.suptitle(scenario.name)
-    fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
+    if cfg.mode.uses_estimate or cfg.mode.tunes_gain or np.any(kl > 0):
+        _per_agent(ax, t, np.maximum(kl, 1e-6), attacked, log=True)
+        ax.axhline(float(p.chi), color="k", ls="--", lw=0.9, label="threshold chi")
+        ax.legend(fontsize=7, loc="upper left")
+    else:
+        _no_data(ax, "the detector statistic is not used in mode none\n(all zero)")
+    ax.set(xlabel="t [s]", ylabel="D_KL", title="detector statistic (eq:KLD)")
+    # GPS quality and tuned gain.
+    for ax, field, label, ylim in ((axes[1, 1], "beta", "GPS quality beta (eq:beta)", (-0.05, 1.05)),
+                                   (axes[1, 2], "kappa_g", f"global gain kappa_g (mode {cfg.mode.value})", None)):
+        _shade(ax, scenario, label=False)
+        y = np.asarray(getattr(traj, field))
+        _per_agent(ax, t, y, attacked)
+        if ylim:
+            ax.set_ylim(*ylim)
+        else:
+            _zoom(ax, y, lo_floor=None, min_span=0.1 * max(float(np.nanmax(np.abs(y))), 1e-3))
+        if np.nanmax(y) - np.nanmin(y) < 1e-12:
+            ax.text(0.5, 0.9, "constant: every agent at the same value", ha="center", transform=ax.transAxes,
+                    fontsize=8, color="0.35")
+        ax.set(xlabel="t [s]", ylabel=field, title=label)
+    for ax in axes.ravel()[1:]:
+        ax.set_xlim(float(t[0]), float(t[-1]))
+        ax.grid(alpha=0.3)
+    if summary is not None and bool(np.asarray(summary.diverged)):
+        title += f"; diverged at t = {float(summary.diverged_time):.2f} s (state frozen, index 0 after)"
+    shown = [i for i in range(N) if N <= 12 or attacked[i]]
+    handles = [plt.Line2D([], [], color=agent_color(i), lw=1.6 if attacked[i] else 1.0,
+                          label=f"agent {i + 1}" + (" (attacked)" if attacked[i] else "")) for i in shown]
+    if len(shown) < N:
+        handles.append(plt.Line2D([], [], color="0.5", lw=0.9, label=f"{N - len(shown)} other agents (thin)"))
+    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 10), fontsize=8, frameon=False)
+    fig.suptitle(title)
+    fig.tight_layout(rect=(0, 0.04, 1, 0.97))
+    save_figure(fig, Path(path), dpi=90)
     plt.close(fig)

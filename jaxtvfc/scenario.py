@@ -25,7 +25,7 @@ from typing import Any, NamedTuple, Optional, cast
 
 import numpy as np
 
-from jaxtvfc import attacks, graph, trajectories
+from jaxtvfc import attacks, graph, limits, trajectories
 from jaxtvfc.config import Config, Mode, Trajectory
 from jaxtvfc.errors import ScenarioError
 from jaxtvfc.params import DECLS, DEFAULT_PERIOD, FORMS, Decl, Params, check_plain, default_params, validate
@@ -453,6 +453,7 @@ def build_scenario(spec: dict[str, Any]) -> Scenario:
 
     # The sizes first: every other key's shape depends on them.
     N, n = config_value("n_agents"), config_value("dim")
+    limits.check_sizes(spec, N)  # caps on what sizes every array below, before any is built
     ov: dict[str, Any] = {}
     _build_formation(spec.get("formation", {}), N, n, ov)
     edges, ov["edge_weights"] = _build_graph(spec, spec.get("graph", {}), N, ov["formation_offsets"][0])

@@ -2,8 +2,12 @@
 
 * ``--help`` on the top level and on every subcommand exits 0;
 * a tiny ``jaxtvfc run`` (2 s, hybrid attack on agent 1) writes ``metrics.json`` (strict JSON, every
-  documented key, finite numbers, ``null`` detection delays where undetected),
-  ``timeseries.parquet`` (the documented columns, consistent with the attack) and ``overview.png``.
+  documented key, finite numbers, ``null`` exactly where an event did not happen: detection delays
+  where undetected, the divergence time of a run that did not diverge),
+  ``timeseries.parquet`` (the documented columns, consistent with the attack), ``overview.png``
+  and, last, ``run_info.json``.
+
+Malformed inputs, interruptions, resume and determinism: ``tests/test_reliability.py``.
 """
 
 from __future__ import annotations
@@ -71,7 +75,7 @@ _HELP_SCRIPT = """
 import contextlib, io, json, sys
 from jaxtvfc.cli import main
 out = {}
-for argv in (["--help"], ["run", "--help"], ["paper", "--help"], ["bench", "--help"], []):
+for argv in (["--help"], ["run", "--help"], ["paper", "--help"], ["bench", "--help"], [], ["--version"]):
     stdout, stderr = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
         try:
@@ -109,6 +113,12 @@ def test_help_exits_zero(helps, argv):
 def test_missing_subcommand_is_a_usage_error(helps):
     code, _, stderr = helps[""]
     assert code == 2 and "usage: jaxtvfc" in stderr
+    assert "ERROR: COMMAND: required" in stderr and "Traceback" not in stderr
+
+
+def test_version(helps):
+    code, stdout, _ = helps["--version"]
+    assert code == 0 and stdout.strip() == "jaxtvfc 0.1.0"
 
 
 def _reject_constant(name):
@@ -138,6 +148,8 @@ def test_tiny_run_writes_metrics_timeseries_and_figure(tmp_path):
     # Agent 1's hybrid attack (GPS -> 2x - 2) is caught at once; the others are never attacked.
     assert isinstance(delay[0], float) and 0.0 <= delay[0] <= 0.05
     assert delay[1:] == [None] * 5
+    assert m["diverged_time"] is None  # did not diverge: null, where the API holds -1
+    assert "wall_s" not in m  # timings live in run_info.json only
 
     # timeseries.parquet: one row per recorded step, the documented columns.
     ts = pd.read_parquet(out / "timeseries.parquet")
@@ -161,3 +173,10 @@ def test_tiny_run_writes_metrics_timeseries_and_figure(tmp_path):
 
     png = (out / "overview.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    assert b"Software" not in png[:4096]  # deterministic: no version/time metadata
+
+    info = json.loads((out / "run_info.json").read_text(), parse_constant=_reject_constant)
+    assert info["outputs"] == ["metrics.json", "timeseries.parquet", "overview.png"]
+    assert info["seed"] == 3 and info["record_every"] == 10 and info["x64"] is True
+    assert info["scenario"]["name"] == "tiny" and info["scenario"]["config"]["mode"] == "cl_gain"
+    assert not [p.name for p in out.iterdir() if p.name.endswith(".tmp")]

@@ -1,0 +1,653 @@
+"""Reliability (issue 9): no traceback, no hang, no silent nonsense, nothing lost.
+
+* A table of malformed inputs (scenario files, flags, output paths, resource bombs): each is
+  refused with exit 2 and ``ERROR: <field>: ...`` naming the field, without a traceback, within
+  10 s, leaving the output directory empty or absent. The cases run through the real entry point
+  (:func:`jaxtvfc.cli.main`) in one interpreter (one JAX import for all), a few of them also as a
+  real ``jaxtvfc`` process.
+* ``jaxtvfc run``: ``record_every = 0`` is honoured (file and flag), ``run_info.json`` is written
+  last, Ctrl-C gives one line and exit 130, ``metrics.json`` and the Python API agree on "did not
+  happen" (one rule), ``--version``.
+* ``jaxtvfc paper --quick``: one uninterrupted reference run (session fixture) against a run that
+  is interrupted with SIGINT after its first group, killed with SIGKILL after a later one, and
+  resumed: every output but ``run_info.json`` is byte-identical (tables, report, PNG, PDF), which
+  also shows that two runs write the same bytes.
+* The compile cache is keyed by the CPU: an entry written under one CPU key is not read under
+  another.
+* The memory estimate of :mod:`jaxtvfc.limits` is within a factor of two of a measured peak RSS.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+ENV = dict(os.environ, JAX_PLATFORMS="cpu")
+ENV.pop("JAXTVFC_XLA_CACHE", None)
+
+# ----------------------------------------------------------------------------------------------
+# The table of malformed inputs
+# ----------------------------------------------------------------------------------------------
+
+ATTACK = '[[attack]]\nagent = 1\nkind = "additive"\nbias = [-2.0, -2.0]\n'
+SHORT = '[scenario]\nduration = 2.0\n[metrics]\nwindow = [0.5, 2.0]\n'
+
+
+def _kf(n):
+    return "[formation]\nkeyframes = [" + ", ".join(f'{{shape = "hexagon", reach = {i}.0, leave = {i}.5}}'
+                                                    for i in range(n)) + "]\n"
+
+
+def _wp(n):
+    return ('[trajectory]\nkind = "keyframes"\nwaypoints = [' + ", ".join(f"[{i}.0, 0.0]" for i in range(n))
+            + "]\ntimes = [" + ", ".join(f"{i}.0" for i in range(n)) + "]\n")
+
+
+# (id, scenario file text (None: no file written; bytes: raw), extra argv, the field the error names)
+FILE_CASES = [
+    # resource bombs
+    ("duration_1e9", "[scenario]\nduration = 1e9\n", [], "scenario.duration"),
+    ("dt_1e-9", "[scenario]\ndt = 1e-9\n", [], "scenario.dt"),
+    ("duration_dt_overflow", "[scenario]\nduration = 1e300\ndt = 1e-300\n", [], "scenario.d"),
+    ("steps_just_over_cap", "[scenario]\nduration = 100001.0\n", [], "scenario.duration"),
+    ("agents_1e5", "[scenario]\nn_agents = 100000\n", [], "scenario.n_agents"),
+    ("agents_1e12", "[scenario]\nn_agents = 1000000000000\n", [], "scenario.n_agents"),
+    ("agents_complete_3000", '[scenario]\nn_agents = 3000\n[graph]\nkind = "complete"\n', [], "scenario.n_agents"),
+    ("latency_1e9", "[realism]\nlatency_steps = 1000000000\n", [], "realism.latency_steps"),
+    ("latency_run_length", "[scenario]\nduration = 10.0\n[metrics]\nwindow = [1.0, 10.0]\n[realism]\nlatency_steps = 1000\n",
+     [], "realism.latency_steps"),
+    ("keyframes_100", _kf(100), [], "formation.keyframes"),
+    ("waypoints_100", _wp(100), [], "trajectory.waypoints"),
+    ("record_every_1e12", "[scenario]\nrecord_every = 1000000000000\n", [], "scenario.record_every"),
+    ("record_every_beyond_steps", "[scenario]\nrecord_every = 7000\n", [], "scenario.record_every"),
+    ("memory_bomb_recording", "[scenario]\nduration = 100000.0\nrecord_every = 1\n", [], "scenario.record_every"),
+    ("memory_budget_recording", "[scenario]\nduration = 2000.0\nrecord_every = 1\n", ["--memory", "600MiB"],
+     "scenario.record_every"),
+    # valid on their own, but a mistake (refused)
+    ("attack_after_run", ATTACK + "t_start = 100.0\n", [], "attack[0].t_start"),
+    ("attack_before_run", ATTACK + "t_start = -10.0\nt_end = -5.0\n", [], "attack[0].t_end"),
+    ("attack_between_steps", SHORT + ATTACK + "t_start = 1.001\nt_end = 1.002\n", [], "attack[0].t_start"),
+    ("second_attack_after_run", ATTACK + "t_start = 20.0\n[[attack]]\nagent = 2\nbias = [1.0, 1.0]\nt_start = 61.0\n",
+     [], "attack[1].t_start"),
+    ("window_after_run", "[metrics]\nwindow = [100.0, 200.0]\n", [], "metrics.window"),
+    ("window_before_run", "[metrics]\nwindow = [-10.0, -1.0]\n", [], "metrics.window"),
+    ("default_window_short_run", "[scenario]\nduration = 10.0\n", [], "metrics.window"),
+    ("sense_every_run_length", SHORT + "[realism]\nsense_every = 200\n", [], "realism.sense_every"),
+    ("command_every_run_length", SHORT + "[realism]\ncommand_every = 500\n", [], "realism.command_every"),
+    # declared bounds and forms
+    ("agents_2", "[scenario]\nn_agents = 2\n", [], "scenario.n_agents"),
+    ("agents_float", "[scenario]\nn_agents = 6.0\n", [], "scenario.n_agents"),
+    ("dim_4", "[scenario]\ndim = 4\n", [], "scenario.dim"),
+    ("duration_negative", "[scenario]\nduration = -1.0\n", [], "scenario.duration"),
+    ("duration_nan", "[scenario]\nduration = nan\n", [], "scenario.duration"),
+    ("dt_string", '[scenario]\ndt = "0.01"\n', [], "scenario.dt"),
+    ("dt_longer_than_run", "[scenario]\nduration = 1.0\ndt = 2.0\n", [], "scenario.duration"),
+    ("record_every_negative", "[scenario]\nrecord_every = -1\n", [], "scenario.record_every"),
+    ("latency_negative", "[realism]\nlatency_steps = -1\n", [], "realism.latency_steps"),
+    ("command_every_zero", "[realism]\ncommand_every = 0\n", [], "realism.command_every"),
+    ("mode_unknown", '[scenario]\nmode = "bogus"\n', [], "scenario.mode"),
+    ("seed_negative", "[scenario]\nseed = -1\n", [], "scenario.seed"),
+    ("kappa_f_negative", "[gains]\nkappa_f = -1.0\n", [], "gains.kappa_f"),
+    ("kappa_f_inf", "[gains]\nkappa_f = inf\n", [], "gains.kappa_f"),
+    ("kappa_f_string", '[gains]\nkappa_f = "two"\n', [], "gains.kappa_f"),
+    ("kappa_g_length", "[gains]\nkappa_g = [1.0, 2.0]\n", [], "gains.kappa_g"),
+    ("noise_negative", "[noise]\ngps = -1.0\n", [], "noise.gps"),
+    ("chi_zero", "[estimator]\nchi = 0.0\n", [], "estimator.chi"),
+    ("R_gps_negative", "[estimator]\nR_gps = -1.0\n", [], "estimator.R_gps"),
+    ("chi_beta_zero", "[tuning]\nchi_beta = 0.0\n", [], "tuning.chi_beta"),
+    ("vartheta_zero", "[index]\nvartheta = 0.0\n", [], "index.vartheta"),
+    ("divergence_bound_zero", "[metrics]\ndivergence_bound = 0.0\n", [], "metrics.divergence_bound"),
+    ("window_reversed", "[metrics]\nwindow = [5.0, 1.0]\n", [], "metrics.window"),
+    ("u_max_zero", "[realism]\nu_max = 0.0\n", [], "realism.u_max"),
+    ("period_zero", "[trajectory]\nperiod = 0.0\n", [], "trajectory.period"),
+    ("x0_shape", "[initial]\nx0 = [[0.0, 0.0]]\n", [], "initial.x0"),
+    ("unknown_section", "[bogus]\nx = 1\n", [], "bogus"),
+    ("unknown_key", "[scenario]\nbogus = 1\n", [], "scenario.bogus"),
+    ("graph_kind", '[graph]\nkind = "bogus"\n', [], "graph.kind"),
+    ("graph_disconnected", '[graph]\nkind = "explicit"\nedges = [[1, 2], [3, 4], [5, 6]]\n', [], "graph.edges"),
+    ("graph_knn_k", '[graph]\nkind = "knn"\nk = 10\n', [], "graph.k"),
+    ("graph_weight_negative", "[graph]\nweights = -1.0\n", [], "graph.weights"),
+    ("keyframe_shape", '[formation]\nkeyframes = [{shape = "blob"}]\n', [], "formation.keyframes[0].shape"),
+    ("attack_agent_7", "[[attack]]\nagent = 7\nbias = [1.0, 1.0]\n", [], "attack[0].agent"),
+    ("attack_twice", ATTACK + ATTACK, [], "attack[1].agent"),
+    ("attack_kind_unknown", '[[attack]]\nagent = 1\nkind = "bogus"\n', [], "attack[0].kind"),
+    ("attack_kind_neutral", '[[attack]]\nagent = 1\nkind = "hybrid"\ndelta = 1.0\n', [], "attack[0].delta"),
+    ("attack_end_before_start", ATTACK + "t_start = 10.0\nt_end = 5.0\n", [], "attack[0].t_end"),
+    # unreadable files
+    ("toml_syntax", "[scenario\nduration = 1\n", [], "scenario.toml"),
+    ("not_utf8", b"\xff\xfe\x00[scenario]", [], "scenario.toml"),
+    ("missing_file", None, [], "scenario.toml"),
+    # flags, checked by the same declarations as the file keys
+    ("flag_seed_negative", "", ["--seed", "-1"], "--seed"),
+    ("flag_seed_2_64", "", ["--seed", str(2**64)], "--seed"),
+    ("flag_seed_text", "", ["--seed", "abc"], "--seed"),
+    ("flag_record_every_negative", "", ["--record-every", "-5"], "--record-every"),
+    ("flag_record_every_float", "", ["--record-every", "1e3"], "--record-every"),
+    ("flag_record_every_beyond", "", ["--record-every", "100000"], "--record-every"),
+    ("flag_memory_text", "", ["--memory", "lots"], "--memory"),
+    ("flag_memory_zero", "", ["--memory", "0"], "--memory"),
+    ("flag_memory_too_small", "", ["--memory", "1MiB"], "--memory"),
+    ("flag_memory_below_baseline", "", ["--memory", "100MiB"], "--memory"),
+    ("flag_unknown", "", ["--bogus"], "--bogus"),
+    ("flag_missing_value", "", ["--record-every"], "--record-every"),
+    ("override_duration_bomb", "", ["scenario.duration=1e9"], "scenario.duration"),
+    ("override_bad_value", "", ["gains.kappa_f=-1.0"], "gains.kappa_f"),
+]
+
+# (id, argv template: {d} = the case directory, {out} = the output path; the field)
+OUT_CASES = [
+    ("out_is_file", ["run", "{d}/scenario.toml", "--out", "{d}/afile"], "--out"),
+    ("out_under_file", ["run", "{d}/scenario.toml", "--out", "{d}/afile/sub"], "--out"),
+    ("out_unwritable", ["run", "{d}/scenario.toml", "--out", "/proc/jaxtvfc-out"], "--out"),
+    ("out_empty", ["run", "{d}/scenario.toml", "--out", ""], "--out"),
+    ("out_missing", ["run", "{d}/scenario.toml"], "--out"),
+    ("paper_seeds_zero", ["paper", "--quick", "--seeds", "0", "--out", "{out}"], "--seeds"),
+    ("paper_seeds_negative", ["paper", "--quick", "--seeds", "-3", "--out", "{out}"], "--seeds"),
+    ("paper_seeds_text", ["paper", "--seeds", "many", "--out", "{out}"], "--seeds"),
+    ("paper_seeds_bomb", ["paper", "--quick", "--seeds", "1000000000", "--out", "{out}"], "--seeds"),
+    ("paper_memory_text", ["paper", "--quick", "--memory", "x", "--out", "{out}"], "--memory"),
+    ("paper_out_is_file", ["paper", "--quick", "--out", "{d}/afile"], "--out"),
+    ("paper_quick_over_full", ["paper", "--quick", "--out", "{d}/fullrun"], "--out"),
+    ("bench_out_is_file", ["bench", "--quick", "--out", "{d}/afile"], "--out"),
+    ("bench_quick_over_full", ["bench", "--quick", "--out", "{d}/fullbench"], "--out"),
+    ("command_unknown", ["bogus"], "COMMAND"),
+]
+
+CASE_IDS = [c[0] for c in FILE_CASES] + [c[0] for c in OUT_CASES]
+
+# One interpreter runs every case through the real entry point; each result records the exit code,
+# stdout, stderr, the wall time and any exception that escaped main().
+_HARNESS = """
+import contextlib, io, json, sys, time, traceback
+from jaxtvfc.cli import main
+cases = json.loads(open(sys.argv[1]).read())
+out = {}
+for case in cases:
+    stdout, stderr = io.StringIO(), io.StringIO()
+    t0 = time.perf_counter()
+    escaped = ""
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        try:
+            code = main(case["argv"])
+        except SystemExit as exc:
+            code = exc.code
+        except BaseException:
+            code, escaped = None, traceback.format_exc()
+    out[case["id"]] = dict(code=code, stdout=stdout.getvalue(), stderr=stderr.getvalue(),
+                           wall=time.perf_counter() - t0, escaped=escaped)
+print(json.dumps(out))
+"""
+
+
+def _case_argv(case_id: str, d: Path) -> tuple[list, Path]:
+    out = d / "out"
+    for cid, text, extra, _ in FILE_CASES:
+        if cid == case_id:
+            return ["run", str(d / "scenario.toml"), *extra, "--out", str(out)], out
+    for cid, argv, _ in OUT_CASES:
+        if cid == case_id:
+            return [a.format(d=d, out=out) for a in argv], out
+    raise KeyError(case_id)
+
+
+@pytest.fixture(scope="module")
+def malformed(tmp_path_factory):
+    """Every case in one interpreter: ``{id: result}`` plus each case's directory."""
+    root = tmp_path_factory.mktemp("malformed")
+    cases, dirs = [], {}
+    for cid in CASE_IDS:
+        d = root / cid
+        d.mkdir()
+        (d / "afile").write_text("not a directory\n")
+        (d / "fullrun").mkdir()
+        (d / "fullrun" / "run_info.json").write_text(json.dumps({"quick": False}))
+        (d / "fullbench").mkdir()
+        (d / "fullbench" / "bench.json").write_text(json.dumps({"preset": "full"}))
+        text = next((c[1] for c in FILE_CASES if c[0] == cid), "")
+        if isinstance(text, bytes):
+            (d / "scenario.toml").write_bytes(text)
+        elif text is not None:
+            (d / "scenario.toml").write_text(text)
+        argv, out = _case_argv(cid, d)
+        cases.append(dict(id=cid, argv=argv))
+        dirs[cid] = (d, out)
+    spec = root / "cases.json"
+    spec.write_text(json.dumps(cases))
+    proc = subprocess.run([sys.executable, "-c", _HARNESS, str(spec)], capture_output=True, text=True,
+                          timeout=600, cwd=REPO, env=ENV)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1]), dirs
+
+
+def test_the_table_has_at_least_60_cases():
+    assert len(CASE_IDS) == len(set(CASE_IDS)) >= 60
+
+
+@pytest.mark.parametrize("case_id", CASE_IDS)
+def test_malformed_input_is_refused(malformed, case_id):
+    results, dirs = malformed
+    r = results[case_id]
+    field = next(c[-1] for c in FILE_CASES + OUT_CASES if c[0] == case_id)
+    assert not r["escaped"], r["escaped"]
+    assert "Traceback" not in r["stderr"] + r["stdout"], r["stderr"]
+    assert r["code"] == 2, (r["code"], r["stderr"][-2000:])
+    errors = [line for line in r["stderr"].splitlines() if line.startswith("ERROR: ")]
+    assert len(errors) == 1, r["stderr"]
+    named = field in errors[0] if field.endswith(".toml") else errors[0].startswith(f"ERROR: {field}")
+    assert named, (field, errors[0])
+    assert r["wall"] < 10.0, r["wall"]
+    _, out = dirs[case_id]
+    if out.is_dir():
+        assert list(out.iterdir()) == [], list(out.iterdir())
+
+
+def test_resource_errors_say_what_would_allow_the_run(malformed):
+    results, _ = malformed
+    steps = results["duration_1e9"]["stderr"]
+    assert "10,000,000" in steps and "scenario.dt" in steps
+    mem = results["memory_bomb_recording"]["stderr"]
+    assert "needs about" in mem and "scenario.record_every >=" in mem and "--memory" in mem
+    budget = results["memory_budget_recording"]["stderr"]
+    assert "--memory 600 MiB" in budget, budget
+    seeds = results["paper_seeds_bomb"]["stderr"]
+    assert "--seeds" in seeds and "or fewer" in seeds, seeds
+
+
+@pytest.mark.parametrize("argv", [
+    ["run", "{d}/s.toml", "--out", "{d}/f"],
+    ["run", "{d}/bomb.toml", "--out", "{d}/o"],
+    ["run", "{d}/s.toml", "--seed", "x", "--out", "{d}/o"],
+])
+def test_a_real_process_exits_2_without_traceback(tmp_path, argv):
+    (tmp_path / "s.toml").write_text("")
+    (tmp_path / "bomb.toml").write_text("[scenario]\nduration = 1e9\n")
+    (tmp_path / "f").write_text("a file")
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "jaxtvfc", *[a.format(d=tmp_path) for a in argv]],
+                          capture_output=True, text=True, timeout=60, cwd=REPO, env=ENV)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.count("ERROR: ") == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert time.perf_counter() - t0 < 30
+    assert not (tmp_path / "o").exists()
+
+
+def test_warnings_for_valid_but_partial_windows(tmp_path):
+    """A metrics window reaching past the end is run, with a warning that says what it covers."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jaxtvfc
+    from jaxtvfc import limits
+
+    sc = jaxtvfc.make_scenario(scenario=dict(duration=20.0, mode="cl_gain"), metrics=dict(window=[15.0, 40.0]),
+                               tuning=dict(t_tune=30.0))
+    warnings = limits.sanity(sc.config, sc.params, record_every=10)
+    assert any("metrics.window" in w and "[15, 20]" in w for w in warnings), warnings
+    assert any("tuning.t_tune" in w for w in warnings), warnings
+    assert limits.sanity(sc.config, sc.params, record_every=400) != []  # 5 records: coarse
+
+
+def test_caps_apply_to_the_python_api_too():
+    import jaxtvfc
+    from jaxtvfc import limits
+
+    with pytest.raises(limits.ResourceError) as err:
+        jaxtvfc.make_scenario(scenario=dict(duration=1e9))
+    assert err.value.field == "scenario.duration"
+    assert issubclass(limits.ResourceError, jaxtvfc.ScenarioError)
+
+
+def test_parse_size():
+    from jaxtvfc.errors import ScenarioError
+    from jaxtvfc.limits import format_size, parse_size
+
+    assert parse_size("4GiB") == 4 * 2**30
+    assert parse_size("512MiB") == 512 * 2**20
+    assert parse_size("2G") == 2 * 10**9
+    assert parse_size(" 1.5 gb ") == 1.5e9
+    assert parse_size("2000000") == 2_000_000
+    for bad in ("", "x", "4 GiBs", "-1G", "0", "1e999G"):
+        with pytest.raises(ScenarioError):
+            parse_size(bad)
+    assert format_size(3 * 2**30) == "3 GiB"
+
+
+# ----------------------------------------------------------------------------------------------
+# jaxtvfc run: summary-only, manifest last, Ctrl-C, one rule for "did not happen"
+# ----------------------------------------------------------------------------------------------
+
+TINY = """
+[scenario]
+name = "tiny"
+duration = 2.0
+mode = "cl_gain"
+record_every = 0
+seed = 3
+
+[[attack]]
+agent = 1
+kind = "hybrid"
+t_start = 0.5
+t_end = 1.5
+delta = 2.0
+bias = [-2.0, -2.0]
+
+[metrics]
+window = [0.5, 2.0]
+"""
+
+
+def _cli(*args, timeout=300, **kw):
+    return subprocess.run([sys.executable, "-m", "jaxtvfc", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, cwd=REPO, env=ENV, **kw)
+
+
+def test_record_every_zero_from_the_file_and_the_flag(tmp_path):
+    """``record_every = 0`` in the file is honoured (not replaced by 10); the flag overrides both ways."""
+    sc = tmp_path / "tiny.toml"
+    sc.write_text(TINY)
+    script = textwrap.dedent(f"""
+        import json
+        from jaxtvfc.cli import main
+        codes = [main(["run", {str(sc)!r}, "--out", {str(tmp_path / "a")!r}]),
+                 main(["run", {str(sc)!r}, "--record-every", "10", "--out", {str(tmp_path / "b")!r}, "--no-plot"])]
+        print(json.dumps(codes))
+        """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300, cwd=REPO,
+                          env=ENV)
+    assert proc.returncode == 0 and json.loads(proc.stdout.strip().splitlines()[-1]) == [0, 0], proc.stderr
+    assert "summary only" in proc.stdout
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert sorted(p.name for p in a.iterdir()) == ["metrics.json", "run_info.json"]
+    info = json.loads((a / "run_info.json").read_text())
+    assert info["record_every"] == 0 and info["outputs"] == ["metrics.json"]
+    assert sorted(p.name for p in b.iterdir()) == ["metrics.json", "run_info.json", "timeseries.parquet"]
+    for key in ("jaxtvfc", "jax", "jaxlib", "python", "x64", "git", "seed", "scenario"):
+        assert key in info, key
+    assert info["seed"] == 3 and info["scenario"]["config"]["duration"] == 2.0
+    assert info["scenario"]["params"]["u_max"] == "inf"  # JSON has no inf: TOML's spelling
+    assert json.loads((a / "metrics.json").read_text()) == json.loads((b / "metrics.json").read_text()) | {
+        "record_every": 0}
+
+
+def test_metrics_json_and_the_api_agree_on_not_detected(tmp_path):
+    """One rule: the API writes -1 beside a false flag, metrics.json null in exactly those places."""
+    import jax
+    import jax.random as jr
+
+    jax.config.update("jax_enable_x64", True)
+    import jaxtvfc
+
+    path = tmp_path / "tiny.toml"
+    path.write_text(TINY)
+    proc = _cli("run", path, "--out", tmp_path / "o")
+    assert proc.returncode == 0, proc.stderr
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    sc = jaxtvfc.load_scenario(path)
+    s = jax.device_get(jaxtvfc.simulate(sc, jr.key(3), record_every=0).summary)
+    for key, flag in (("detection_delay", "detected"), ("diverged_time", "diverged")):
+        api, js, f = np.atleast_1d(getattr(s, key)), np.atleast_1d(m[key]), np.atleast_1d(m[flag])
+        assert f.tolist() == np.atleast_1d(getattr(s, flag)).tolist()
+        for a, j, ok in zip(api, js, f):
+            assert (j is None) == (not ok) and (ok or a == -1.0), (key, a, j, ok)
+            if ok:
+                assert j == pytest.approx(float(a), abs=1e-12)
+    assert m["detected"][1:3] == [False, False] and m["detection_delay"][1] is None
+    for key in ("restoration", "time_to_recover", "min_index", "modified_restoration", "false_alarm_rate"):
+        assert m[key] == pytest.approx(float(getattr(s, key)), abs=1e-12), key
+    nulls = [k for k, v in m.items() if v is None or (isinstance(v, list) and None in v)]
+    assert set(nulls) <= {"detection_delay", "diverged_time"}, nulls
+
+
+def test_version():
+    proc = _cli("--version", timeout=60)
+    assert proc.returncode == 0 and proc.stdout.strip() == "jaxtvfc 0.1.0", proc.stdout + proc.stderr
+
+
+def test_sigint_during_run_exits_130_with_one_line(tmp_path):
+    path = tmp_path / "long.toml"
+    path.write_text("[scenario]\nduration = 50000.0\nrecord_every = 0\n[metrics]\nwindow = [15.0, 40.0]\n")
+    out = tmp_path / "o"
+    proc = subprocess.Popen([sys.executable, "-m", "jaxtvfc", "run", str(path), "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=ENV)
+    deadline = time.time() + 120
+    while not out.is_dir() and time.time() < deadline:  # the directory appears once every check passed
+        time.sleep(0.2)
+    time.sleep(1.0)
+    t0 = time.perf_counter()
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr
+    assert time.perf_counter() - t0 < 15
+    assert "Traceback" not in stderr and "interrupted" in stderr, stderr
+    assert len([line for line in stderr.splitlines() if line.strip()]) == 1, stderr
+    assert not (out / "run_info.json").exists() and not (out / "metrics.json").exists()
+
+
+# ----------------------------------------------------------------------------------------------
+# jaxtvfc paper: interrupted twice, resumed, byte-identical to an uninterrupted run
+# ----------------------------------------------------------------------------------------------
+
+TIMINGS = {"run_info.json"}  # the only output that holds timings (and versions, git revision)
+
+
+@pytest.fixture(scope="session")
+def paper_cache(tmp_path_factory):
+    """A compile cache shared by this session's paper runs (keyed by this CPU; cold at start)."""
+    return tmp_path_factory.mktemp("xla_cache")
+
+
+def _paper(out, cache, **kw):
+    env = dict(ENV, JAXTVFC_XLA_CACHE=str(cache))
+    return subprocess.Popen([sys.executable, "-m", "jaxtvfc", "paper", "--quick", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=env, **kw)
+
+
+@pytest.fixture(scope="session")
+def paper_reference(tmp_path_factory, paper_cache):
+    """One uninterrupted ``jaxtvfc paper --quick`` (about 1 min), shared by the paper tests."""
+    out = tmp_path_factory.mktemp("paper_ref")
+    proc = _paper(out, paper_cache)
+    stdout, stderr = proc.communicate(timeout=1200)
+    assert proc.returncode == 0, stderr[-3000:]
+    return out
+
+
+def _parts(out: Path) -> list:
+    return sorted((out / ".partial").glob("group-*.npz")) if (out / ".partial").is_dir() else []
+
+
+def _wait_for_parts(proc, out: Path, n: int, timeout: float = 900) -> None:
+    deadline = time.time() + timeout
+    while len(_parts(out)) < n:
+        assert proc.poll() is None, proc.communicate()[1][-3000:]
+        assert time.time() < deadline, "no group finished in time"
+        time.sleep(0.1)
+
+
+def _outputs(out: Path) -> dict:
+    return {p.name: p.read_bytes() for p in sorted(out.iterdir()) if p.is_file() and p.name not in TIMINGS}
+
+
+def test_paper_interrupted_killed_and_resumed_equals_uninterrupted(tmp_path, paper_reference, paper_cache):
+    out = tmp_path / "paper"
+    # 1. SIGINT once the first group is stored: one line, exit 130, nothing marked complete.
+    proc = _paper(out, paper_cache)
+    _wait_for_parts(proc, out, 1)
+    t0 = time.perf_counter()
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr[-3000:]
+    assert time.perf_counter() - t0 < 15  # not held up by the group still running
+    assert "Traceback" not in stderr and "interrupted" in stderr and "resume" in stderr, stderr
+    assert not (out / "run_info.json").exists()
+    n_done = len(_parts(out))
+    assert n_done >= 1
+    # 2. Rerun; SIGKILL once a further group is stored: nothing that looks complete is left.
+    proc = _paper(out, paper_cache)
+    _wait_for_parts(proc, out, n_done + 1)
+    proc.send_signal(signal.SIGKILL)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == -signal.SIGKILL
+    assert not (out / "run_info.json").exists()
+    n_done = len(_parts(out))
+    # 3. Resume to the end: the stored groups are not recomputed, and every file equals the reference.
+    proc = _paper(out, paper_cache)
+    stdout, stderr = proc.communicate(timeout=1200)
+    assert proc.returncode == 0, stderr[-3000:]
+    assert f"resuming: {n_done} of 7 groups already done" in stdout, stdout
+    assert (out / "run_info.json").is_file() and not (out / ".partial").exists()
+    info = json.loads((out / "run_info.json").read_text())
+    assert sum(g["resumed"] for g in info["groups"]) == n_done
+    ref, got = _outputs(paper_reference), _outputs(out)
+    assert sorted(got) == sorted(ref)
+    assert {p for p in got if p.endswith((".png", ".pdf"))}, got.keys()
+    differ = [name for name in ref if ref[name] != got[name]]
+    assert differ == [], differ  # tables, report, PNG and PDF: byte-identical
+    assert not any(p.name.endswith(".tmp") for p in out.iterdir())
+
+
+def test_paper_outputs_hold_no_timings_or_dates(paper_reference):
+    report = (paper_reference / "REPORT.md").read_text()
+    assert not re.search(r"wall time \d|wall \[s\]|load average|\d+(\.\d+)? s wall", report)
+    for pdf in paper_reference.glob("*.pdf"):
+        data = pdf.read_bytes()
+        assert b"/CreationDate" not in data and b"/ModDate" not in data, pdf.name
+    for png in paper_reference.glob("*.png"):
+        assert b"Software" not in png.read_bytes()[:4096], png.name
+    info = json.loads((paper_reference / "run_info.json").read_text())
+    assert info["quick"] is True and info["wall_s"] > 0 and "jaxlib" in info and "git" in info
+
+
+def test_paper_quick_defaults_away_from_the_committed_results():
+    from jaxtvfc.analysis import bench, paper
+
+    assert paper.QUICK_OUT != paper.DEFAULT_OUT and paper.QUICK_OUT.startswith("results/quick/")
+    assert bench.QUICK_OUT != bench.DEFAULT_OUT and bench.QUICK_OUT.startswith("results/quick/")
+    ignored = subprocess.run(["git", "check-ignore", "-q", "results/quick/paper/table1.csv"], cwd=REPO)
+    assert ignored.returncode in (0, 128)  # 128: not a git checkout (an sdist)
+    if ignored.returncode == 0:
+        assert subprocess.run(["git", "check-ignore", "-q", "results/paper/.partial/group-00-x.npz"],
+                              cwd=REPO).returncode == 0
+
+
+@pytest.mark.slow
+def test_sigkill_while_writing_the_outputs_leaves_no_torn_file(tmp_path, paper_cache):
+    """Killed while the figures are written: every file present is whole; no run_info.json."""
+    out = tmp_path / "paper"
+    proc = _paper(out, paper_cache)
+    deadline = time.time() + 1200
+    while not (out.is_dir() and list(out.glob("*.png"))):
+        assert proc.poll() is None and time.time() < deadline
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate(timeout=60)
+    assert not (out / "run_info.json").exists()
+    for p in out.iterdir():
+        if p.suffix == ".png":
+            assert p.read_bytes().endswith(b"IEND\xaeB`\x82"), p.name
+        if p.suffix == ".pdf":
+            assert p.read_bytes().rstrip().endswith(b"%%EOF"), p.name
+
+
+# ----------------------------------------------------------------------------------------------
+# The compile cache
+# ----------------------------------------------------------------------------------------------
+
+_CACHE_SCRIPT = """
+import sys
+import jax, jax.numpy as jnp
+from jaxtvfc import _xla_cache
+_xla_cache.cpu_fingerprint = lambda cpuinfo=None: sys.argv[2]   # pretend to be another CPU
+hits = []
+jax.monitoring.register_event_listener(
+    lambda name, **kw: hits.append(name) if name == "/jax/compilation_cache/cache_hits" else None)
+where = _xla_cache.enable_compile_cache(sys.argv[1])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+f = jax.jit(lambda x: jnp.tanh(x @ x.T).sum() + jnp.sin(x).mean())
+f(jnp.ones((64, 64))).block_until_ready()
+print(where, len(hits))
+"""
+
+
+def test_compile_cache_is_keyed_by_the_cpu(tmp_path):
+    def run(key):
+        proc = subprocess.run([sys.executable, "-c", _CACHE_SCRIPT, str(tmp_path), key], capture_output=True,
+                              text=True, timeout=120, cwd=REPO, env=ENV)
+        assert proc.returncode == 0, proc.stderr
+        where, hits = proc.stdout.split()
+        return Path(where), int(hits), proc.stderr
+
+    dir_a, hits, _ = run("aaaaaaaaaaaaaaaa")
+    assert hits == 0 and dir_a.parent == tmp_path and any(dir_a.iterdir())
+    again, hits, _ = run("aaaaaaaaaaaaaaaa")
+    assert again == dir_a and hits >= 1  # same CPU: read back
+    dir_b, hits, stderr = run("bbbbbbbbbbbbbbbb")
+    assert dir_b != dir_a and hits == 0  # another CPU: the first CPU's entries are not read
+    assert "cpu_aot_loader" not in stderr
+
+
+def test_cpu_fingerprint_and_default_off(monkeypatch):
+    from jaxtvfc import _xla_cache
+
+    base = "processor\t: 0\nvendor_id\t: X\nmodel name\t: CPU 1\nflags\t\t: sse avx avx2\n\nprocessor\t: 1\n"
+    assert _xla_cache.cpu_fingerprint(base) == _xla_cache.cpu_fingerprint(base.replace("sse avx avx2", "avx2 sse avx"))
+    assert _xla_cache.cpu_fingerprint(base) != _xla_cache.cpu_fingerprint(base.replace("avx2", "avx512f"))
+    assert _xla_cache.cpu_fingerprint(base) != _xla_cache.cpu_fingerprint(base.replace("CPU 1", "CPU 2"))
+    monkeypatch.delenv(_xla_cache.ENV, raising=False)
+    assert _xla_cache.enable_compile_cache() is None
+    for off in ("0", "off", ""):
+        assert _xla_cache.enable_compile_cache(off) is None
+
+
+# ----------------------------------------------------------------------------------------------
+# The memory estimate against a measured run
+# ----------------------------------------------------------------------------------------------
+
+_RSS_SCRIPT = """
+import resource, sys
+from jaxtvfc.cli import main
+code = main(sys.argv[1:])
+print("RSS", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, code)
+"""
+
+
+def test_memory_estimate_matches_a_measured_run(tmp_path):
+    """Peak RSS of a run whose recorded trajectory dominates (N = 48, 20,000 records), within 2x."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jaxtvfc
+    from jaxtvfc import limits
+
+    path = tmp_path / "big.toml"
+    path.write_text("[scenario]\nn_agents = 48\nduration = 200.0\nrecord_every = 1\nnoise = false\n"
+                    "[metrics]\nwindow = [15.0, 40.0]\n")
+    sc = jaxtvfc.load_scenario(path)
+    est = limits.estimate_memory(sc.config, sc.params, record_every=1)
+    assert est.records == 20000 and est.trajectory > 0.5 * est.baseline
+    measured = {}
+    for every in (0, 1):
+        proc = subprocess.run([sys.executable, "-c", _RSS_SCRIPT, "run", str(path), "--record-every", str(every),
+                               "--no-plot", "--out", str(tmp_path / f"o{every}")], capture_output=True, text=True,
+                              timeout=600, cwd=REPO, env=ENV)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        line = [x for x in proc.stdout.splitlines() if x.startswith("RSS")][-1].split()
+        assert line[2] == "0", proc.stderr
+        measured[every] = int(line[1])
+    base = limits.estimate_memory(sc.config, sc.params, record_every=0)
+    assert 0.5 < base.total / measured[0] < 2.0, (base.total, measured[0])
+    assert 0.5 < est.total / measured[1] < 2.0, (est.describe(), measured[1])
+    # What the recording adds, alone (the trajectory's live copies), also within 2x.
+    assert 0.5 < (est.total - base.total) / (measured[1] - measured[0]) < 2.0, (est.describe(), measured)
