@@ -162,6 +162,9 @@ def heatmap(table, x: str, y: str, metric: str = "restoration", *, facet: Option
     from jaxtvfc.errors import SweepError
 
     scales = scales or {}
+    if x == y or facet in (x, y):
+        raise SweepError("--y" if x == y else "--facet", f"the axes and the facet need three different keys, got "
+                         f"x={x!r}, y={y!r}, facet={facet!r}")
     for opt, k in (("--x", x), ("--y", y), ("--facet", facet), ("--metric", metric)):
         if k is not None and k not in table.columns:
             raise SweepError(opt, f"{k!r} is not a column of the table; columns: {', '.join(map(str, table.columns))}")

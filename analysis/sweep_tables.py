@@ -69,7 +69,8 @@ def swept_keys(table, manifest: Optional[dict] = None) -> list[str]:
     for c in cols[start:]:
         if c in METRICS or c.split("[")[0] in METRICS:
             break
-        keys.append(c)
+        if c != "lambda_2" and not c.startswith("degree["):  # derived per-variant columns (topology)
+            keys.append(c)
     return keys
 
 
@@ -161,7 +162,7 @@ def aggregate(table, by: Optional[Sequence[str]] = None, metrics: Optional[Seque
     by = swept_keys(table, manifest) if by is None else list(by)
     metrics = metric_columns(table) if metrics is None else list(metrics)
     for k in by:
-        if k not in table.columns or k in _BASE_COLUMNS[1:]:
+        if k not in table.columns or k == "draw":
             allowed = [c for c in table.columns if c not in metric_columns(table)]
             raise SweepError("--by", f"unknown key {k!r}; the table's keys: {', '.join(map(str, allowed))}")
     for m in metrics:

@@ -2,8 +2,17 @@
 
 * :mod:`jaxtvfc.sweep.spec`: parse and check a spec, expand it into structure groups of batched
   Params (:func:`load_spec`, :func:`plan`).
+* :mod:`jaxtvfc.sweep.run`: run or resume a sweep in chunks (:func:`run_sweep`, :func:`dry_run`),
+  locally, over local devices or on a Dask cluster.
+* :mod:`jaxtvfc.sweep.store`: the run directory (spec, resolved spec, manifest, chunk files,
+  ``table.parquet``).
+* :mod:`jaxtvfc.sweep.commands`: the ``sweep``, ``table``, ``heatmap`` and ``triangle`` commands.
+
+Aggregates and figures of a finished sweep: ``jaxtvfc.analysis.sweep_tables`` and
+``jaxtvfc.analysis.sweep_plots``.
 """
 
+from jaxtvfc.sweep.run import dry_run as dry_run, run_sweep as run_sweep
 from jaxtvfc.sweep.spec import (
     Plan as Plan,
     SweepSpec as SweepSpec,
@@ -12,4 +21,4 @@ from jaxtvfc.sweep.spec import (
     plan as plan,
 )
 
-__all__ = ["Plan", "SweepSpec", "load_spec", "parse_override", "plan"]
+__all__ = ["Plan", "SweepSpec", "dry_run", "load_spec", "parse_override", "plan", "run_sweep"]
