@@ -494,6 +494,7 @@ def run(args, log=print) -> dict:
     out = _resolve_out(args, quick)
     _io.check_out_dir(out, create=False)
     _refuse_clobber(out, quick, bool(getattr(args, "force", False)))
+    cache = _enable_cache()  # before the first compilation (JAX decides once whether a cache is used)
     scenarios = load_cases(quick)
     for w in check_memory(scenarios, seeds, memory):
         print(f"WARNING: {w}")
@@ -502,7 +503,6 @@ def run(args, log=print) -> dict:
     parts = out / PARTIAL
     _io.remove_stale_temps(parts)
     args._resume_hint = f"finished groups are kept in {parts}: rerun the same command to resume"
-    cache = _enable_cache()
     log(f"jaxtvfc paper: {'quick' if quick else 'full'} run, {seeds} seeds per noisy case -> {out}")
     t0 = time.perf_counter()
     results, timing = run_groups(scenarios, seeds, log=log, parts=parts)

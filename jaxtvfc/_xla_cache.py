@@ -1,7 +1,8 @@
 """The XLA persistent compilation cache: off by default, keyed by the CPU when on.
 
-Entry points only (``jaxtvfc paper``; scripts may call :func:`enable_compile_cache` too); the
-library never touches ``jax.config``.
+Entry points only (``jaxtvfc run`` and ``jaxtvfc paper``; not ``jaxtvfc bench``, which measures
+compile times; scripts may call :func:`enable_compile_cache` too); the library never touches
+``jax.config``.
 
 Why off by default. A cached executable is machine code for the CPU that compiled it. With
 JAX/jaxlib 0.10.1 on CPU:

@@ -218,6 +218,9 @@ class RunCommand:
             check_plain("--record-every", Config.decls()["record_every"], args.record_every)
         memory = limits.parse_size(args.memory) if args.memory is not None else None
         _io.check_out_dir(args.out, create=False)
+        from jaxtvfc._xla_cache import enable_compile_cache
+
+        enable_compile_cache()  # JAXTVFC_XLA_CACHE (off by default); before anything compiles
         # 2. The scenario (the loader caps the sizes before building anything).
         sc = load_scenario(args.scenario, args.overrides)
         if args.float32:

@@ -518,7 +518,7 @@ def test_paper_interrupted_killed_and_resumed_equals_uninterrupted(tmp_path, pap
     assert not any(p.name.endswith(".tmp") for p in out.iterdir())
 
 
-def test_paper_outputs_hold_no_timings_or_dates(paper_reference):
+def test_paper_outputs_hold_no_timings_or_dates(paper_reference, paper_cache):
     report = (paper_reference / "REPORT.md").read_text()
     assert not re.search(r"wall time \d|wall \[s\]|load average|\d+(\.\d+)? s wall", report)
     for pdf in paper_reference.glob("*.pdf"):
@@ -528,6 +528,9 @@ def test_paper_outputs_hold_no_timings_or_dates(paper_reference):
         assert b"Software" not in png.read_bytes()[:4096], png.name
     info = json.loads((paper_reference / "run_info.json").read_text())
     assert info["quick"] is True and info["wall_s"] > 0 and "jaxlib" in info and "git" in info
+    # The compile cache the run was given is in use, under a CPU-keyed subdirectory.
+    used = Path(info["compilation_cache"])
+    assert used.parent == paper_cache and any(used.iterdir())
 
 
 def test_paper_quick_defaults_away_from_the_committed_results():
