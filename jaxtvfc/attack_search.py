@@ -172,8 +172,9 @@ def search(cfg: Config, params: Params, key, agent: int, budget: float, stealth:
         hist.append((float(dmg), float(pen), float(klr)))
         if float(klr) <= margin and (best is None or float(dmg) > best[0]):
             best = (float(dmg), z)
-        upd, state = opt.update(g, state, z)
-        z = project_ball(optax.apply_updates(z, upd), 1.0)
+        with jax.numpy_dtype_promotion("standard"):  # optax's bias correction: float ** int32 count
+            upd, state = opt.update(g, state, z)
+            z = project_ball(optax.apply_updates(z, upd), 1.0)
         mu *= mu_growth
     (_, (dmg, pen, klr)), _ = grad_fn(z, jnp.asarray(mu, dtype))
     hist.append((float(dmg), float(pen), float(klr)))
