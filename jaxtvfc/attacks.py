@@ -30,8 +30,8 @@ The full formula (``stealthy`` is written ``stealthy_drift`` in files):
   :class:`AttackState`; before t = 0 the buffer holds ``x0``).
 * **stealthy_drift**: the attacker knows the filter (white box): at each step it predicts the
   filter's innovation :math:`\mu_0 = \hat x_i^{GPS,noise-free} - \hat x_i(k|k-1)` and takes the
-  largest step :math:`u` along the unit direction :math:`e` such that the detector's statistic of
-  :math:`\mu_0 + u e` equals ``stealth`` x threshold
+  bias step that makes the innovation :math:`\sigma e` along the unit direction :math:`e`, with
+  the detector's statistic of it equal to ``stealth`` x threshold
   (:func:`jaxtvfc.detector.stealth_budget` gives the quadratic form; :func:`stealth_step` solves
   it in closed form). Without noise the realized statistic equals the prediction exactly; the GPS
   noise it cannot know adds the rest.
@@ -223,18 +223,20 @@ def replay_step(cfg, params: Params, buffer, k: Int[Array, ""], x: AgentVector):
 
 def stealth_step(cfg, params: Params, drift: AgentVector, mu0: AgentVector, metric, budget: AgentScalar,
                  active: AgentScalar) -> AgentVector:
-    r"""The stealthy drift's bias step: the largest :math:`u` with
-    :math:`(\mu_0 + u e)^T M (\mu_0 + u e) = m` (closed form).
+    r"""The stealthy drift's bias step: the innovation is set to :math:`\sigma e`, the largest along
+    the unit direction :math:`e` whose statistic is the target, :math:`\sigma^2 e^TMe = m`
+    (closed form :math:`\sigma = \sqrt{m / e^TMe}`).
 
-    With :math:`a = e^TMe`, :math:`b = e^TM\mu_0`, :math:`c = \mu_0^TM\mu_0 - m`:
-    :math:`u = (-b + \sqrt{b^2 - ac})/a`; when the target cannot be met (:math:`b^2 < ac`, the
-    statistic is already above it) :math:`u = -b/a`, the step that lowers it most.
+    The bias moves by :math:`\sigma e - \mu_0`: along :math:`e` as far as the detector allows, and
+    across :math:`e` it cancels the innovation's other component (the filter's own prediction error,
+    which the attacker knows), so the target is always met exactly and the along-track growth
+    :math:`\sigma - e^T\mu_0` is the largest of any step whose statistic is :math:`m`.
 
     Args:
         drift: the bias so far :math:`b_s` ``(N, n)``.
         mu0: the predicted noise-free innovation with the bias so far ``(N, n)``.
         metric: :math:`M`, ``(N,)`` (isotropic filter: :math:`M = m_i I`) or ``(N, n, n)``.
-        budget: :math:`m` ``(N,)`` (:func:`jaxtvfc.detector.stealth_budget`).
+        budget: :math:`m \ge 0` ``(N,)`` (:func:`jaxtvfc.detector.stealth_budget`).
         active: attack indicator ``(N,)``; the bias only moves where it is active and the target > 0.
 
     Returns:
@@ -242,17 +244,9 @@ def stealth_step(cfg, params: Params, drift: AgentVector, mu0: AgentVector, metr
     """
     d = params.attack_stealth_dir
     e = d / _linalg.safe_norm(d)[:, None]
-    if cfg.isotropic_filter:
-        a = metric
-        b = metric * _linalg.small_sum(e * mu0, -1)
-        c = metric * _linalg.small_sum(mu0 * mu0, -1) - budget
-    else:
-        a = _linalg.quad(metric, e)
-        b = _linalg.small_sum(e * _linalg.matvec(metric, mu0), -1)
-        c = _linalg.quad(metric, mu0) - budget
-    disc = b * b - a * c
-    ok = disc >= 0
-    u = (-b + jnp.where(ok, jnp.sqrt(jnp.where(ok, disc, 0.0)), 0.0)) / a
-    u = jnp.where(jnp.isfinite(u), u, 0.0)
+    a = metric if cfg.isotropic_filter else _linalg.quad(metric, e)
+    sigma = jnp.sqrt(jnp.maximum(budget, 0.0) / a)
+    step = sigma[:, None] * e - mu0
+    step = jnp.where(jnp.isfinite(step), step, 0.0)
     on = (active > 0) & (params.attack_stealth_target > 0)
-    return jnp.where(on[:, None], drift + u[:, None] * e, drift)
+    return jnp.where(on[:, None], drift + step, drift)

@@ -76,7 +76,9 @@ MODULE_ALL = {
         "idle_output",
         "init_detector",
         "kl_gaussian",
+        "nis_statistic",
         "resilient_update",
+        "stealth_budget",
     },
     "noise": {
         "NOISE_MODES",

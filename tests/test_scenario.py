@@ -385,7 +385,7 @@ BAD = [
     ),
     ("unknown-section", "[gainz]\nkappa_f = 1.0\n", "gainz", "unknown section"),
     ("unknown-key", "[gains]\nkappa_x = 1.0\n", "gains.kappa_x", "unknown key"),
-    ("unknown-attack-key", "[[attack]]\nagent = 1\ndelay = 3.0\n", "attack[0].delay", "unknown key"),
+    ("unknown-attack-key", "[[attack]]\nagent = 1\ndelai = 3.0\n", "attack[0].delai", "unknown key"),
     ("nan-gain", "[gains]\nkappa_f = nan\n", "gains.kappa_f", "finite"),
     ("inf-noise", "[noise]\ngps = inf\n", "noise.gps", "finite"),
     ("nan-delta", "[[attack]]\nagent = 1\nkind = 'hybrid'\ndelta = nan\n", "attack[0].delta", "finite"),
