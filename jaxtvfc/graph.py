@@ -191,10 +191,11 @@ def gather_neighbours(cfg: Config, x: AgentVector) -> EdgeVector:
     return x[idx]
 
 
-def displacement(cfg: Config, x: AgentVector) -> EdgeVector:
-    r"""Relative displacement :math:`x_j - x_i` per neighbour slot (``eq:update_r``), 0 if padded."""
-    mask = neighbour_mask(cfg)[..., None]
-    return jnp.where(mask, gather_neighbours(cfg, x) - x[:, None, :], 0.0)
+def displacement(cfg: Config, x: AgentVector, edge_weights=None) -> EdgeVector:
+    r"""Relative displacement :math:`x_j - x_i` per neighbour slot (``eq:update_r``), 0 if padded
+    and, given ``edge_weights``, 0 on absent edges (:func:`present`; one select either way)."""
+    mask = neighbour_mask(cfg) if edge_weights is None else present(cfg, edge_weights)
+    return jnp.where(mask[..., None], gather_neighbours(cfg, x) - x[:, None, :], 0.0)
 
 
 def laplacian_apply(cfg: Config, edge_weights, x: AgentVector) -> AgentVector:

@@ -56,13 +56,13 @@ def performance_index(cfg: Config, params: Params, x_tilde: AgentVector) -> Scal
     r"""``eq:perf:index`` of one configuration of tracking errors ``(N, n)``.
 
     Unit weights, averaged over the *present* neighbours (edge weight > 0); an agent with none
-    (refused host-side) scores :math:`\bar e_i = 0` (double ``where``: no NaN, no NaN gradient).
+    (refused host-side) scores :math:`\bar e_i = 0` (its sum is exactly 0 and is divided by 1: no NaN,
+    no NaN gradient).
     """
-    mask = graph.present(cfg, params.edge_weights)
     deg = graph.present_degrees(cfg, params.edge_weights).astype(x_tilde.dtype)
-    rel = jnp.where(mask[..., None], graph.displacement(cfg, x_tilde), 0.0)  # x~_j - x~_i, 0 if absent
-    some = (deg > 0)[:, None]
-    e_bar = jnp.where(some, -small_sum(rel, 1) / jnp.where(some, deg[:, None], 1.0), 0.0)
+    rel = graph.displacement(cfg, x_tilde, params.edge_weights)  # x~_j - x~_i, 0 if padded or absent
+    # With no present neighbour the sum is exactly 0, so 0 / 1 = 0: one select, on (N,) only.
+    e_bar = -small_sum(rel, 1) / jnp.where(deg > 0, deg, 1.0)[:, None]
     local = jnp.sum(safe_norm(e_bar))
     glob = jnp.sum(safe_norm(x_tilde))
     num = params.vartheta + local

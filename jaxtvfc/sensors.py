@@ -63,11 +63,10 @@ def init_sensors(cfg: Config, params: Params) -> SensorState:
     N, n = cfg.n_agents, cfg.dim
     x0, v0 = params.x0, params.v0
     lag = cfg.latency_steps
-    mask = graph.present(cfg, params.edge_weights)[..., None]  # absent edges read 0, like padding
+    w = params.edge_weights  # absent edges read 0, like padding
     return SensorState(
         readings=Readings(
-            gps=x0, vel=v0, rel=jnp.where(mask, graph.displacement(cfg, x0), 0.0),
-            relvel=jnp.where(mask, graph.displacement(cfg, v0), 0.0),
+            gps=x0, vel=v0, rel=graph.displacement(cfg, x0, w), relvel=graph.displacement(cfg, v0, w)
         ),
         hist_position=jnp.broadcast_to(x0, (lag, N, n)),
         hist_velocity=jnp.broadcast_to(v0, (lag, N, n)),
@@ -108,7 +107,8 @@ def sensors_step(
     """
     dtype = position.dtype
     t = k.astype(dtype) * jnp.asarray(cfg.dt, dtype)
-    mask = graph.present(cfg, params.edge_weights)[..., None]  # absent edges read 0, like padding
+    w = params.edge_weights
+    mask = graph.present(cfg, w)[..., None]  # absent edges read 0, like padding
 
     # True state, possibly delayed.
     if cfg.latency_steps > 0:
@@ -152,8 +152,8 @@ def sensors_step(
     fresh = Readings(
         gps=gps_clean + params.noise_gps[None] * noise.gps,
         vel=v_s + params.noise_vel[None] * noise.vel,
-        rel=jnp.where(mask, graph.displacement(cfg, x_s) + params.noise_rel[None, None] * noise.rel, 0.0),
-        relvel=jnp.where(mask, graph.displacement(cfg, v_s) + params.noise_relvel[None, None] * noise.relvel, 0.0),
+        rel=graph.displacement(cfg, x_s, w) + jnp.where(mask, params.noise_rel[None, None] * noise.rel, 0.0),
+        relvel=graph.displacement(cfg, v_s, w) + jnp.where(mask, params.noise_relvel[None, None] * noise.relvel, 0.0),
     )
     if cfg.sense_every > 1:
         tick = (k % cfg.sense_every) == 0
