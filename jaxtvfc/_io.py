@@ -235,7 +235,7 @@ def git_revision(start: Optional[Path] = None) -> Optional[dict]:
 def provenance() -> dict:
     """What every manifest records about the software and the machine (no timings)."""
     import jax
-    import jaxlib
+    import importlib.metadata
     import numpy as np
 
     import jaxtvfc
@@ -243,7 +243,7 @@ def provenance() -> dict:
     return {
         "jaxtvfc": jaxtvfc.__version__,
         "jax": jax.__version__,
-        "jaxlib": jaxlib.__version__,
+        "jaxlib": importlib.metadata.version("jaxlib"),
         "numpy": np.__version__,
         "python": platform.python_version(),
         "platform": platform.platform(),

@@ -271,6 +271,7 @@ def sim_step(cfg: Config, params: Params, state: SimState, noise: NoiseSample):
     if cfg.reference_twin:
         # The same closed loop, same noise, attack fields neutral: shared by every variant that
         # differs only in attack numbers in the batched kernel.
+        assert state.twin is not None  # init_sim builds it whenever cfg.reference_twin
         twin, tout, _ = _system_step(cfg, attacks.attack_free(params), state.twin, k, des, des_sensed, noise)
         out = out._replace(index_ref=tout.index)
     else:

@@ -74,10 +74,10 @@ def cpu_fingerprint(cpuinfo: Optional[str] = None) -> str:
         cpuinfo: the text of ``/proc/cpuinfo`` (default: read it).
     """
     import jax
-    import jaxlib
+    import importlib.metadata
 
     text = "\n".join([platform.machine(), _cpu_identity(cpuinfo), f"jax={jax.__version__}",
-                      f"jaxlib={jaxlib.__version__}"])
+                      f"jaxlib={importlib.metadata.version('jaxlib')}"])
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 

@@ -23,6 +23,7 @@ holds ``null`` in exactly those places and nowhere else. Every other number is f
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import re
 import signal
@@ -270,7 +271,7 @@ class RunCommand:
                 tables.timeseries_frame(res.trajectory).to_parquet(tmp, index=False)
             written.append("timeseries.parquet")
             if not args.no_plot:
-                from jaxtvfc.analysis import plots
+                plots = importlib.import_module("jaxtvfc.analysis.plots")  # package-dir mapped: see pyproject
 
                 plots.overview(sc, res.trajectory, out / "overview.png", summary=res.summary)
                 written.append("overview.png")

@@ -103,9 +103,11 @@ class Detector(str, enum.Enum):
 
 if TYPE_CHECKING:  # after __post_init__ the fields always hold the enum members
     ModeLike = Mode
+    DetectorLike = Detector
     TrajectoryLike = Trajectory
 else:  # the constructor also takes their names
     ModeLike = Union[Mode, str]
+    DetectorLike = Union[Detector, str]
     TrajectoryLike = Union[Trajectory, str]
 
 
@@ -170,7 +172,7 @@ class Config:
         unit="steps", form="int", lo=1))
     latency_steps: int = _decl(Decl(
         "realism.latency_steps", (), 0, "measurement latency", unit="steps", form="int", lo=0))
-    detector: Union[Detector, str] = _decl(Decl(
+    detector: DetectorLike = _decl(Decl(
         "detector.kind", (), Detector.KL, "GPS attack detector, see below", form="choice",
         type_doc=" \\| ".join(f"`{m.value}`" for m in Detector), default_doc="`kl`"))
     detector_window: int = _decl(Decl(

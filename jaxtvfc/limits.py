@@ -28,7 +28,7 @@ import math
 import os
 import re
 from pathlib import Path
-from typing import Any, Optional, Union
+from typing import Any, Optional, TypeGuard, Union
 
 from jaxtvfc.errors import ScenarioError
 
@@ -111,7 +111,7 @@ class ResourceError(ScenarioError):
 # ----------------------------------------------------------------------------------------------
 
 
-def _is_int(v) -> bool:
+def _is_int(v) -> TypeGuard[int]:
     return isinstance(v, int) and not isinstance(v, bool)
 
 

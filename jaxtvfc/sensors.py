@@ -132,6 +132,7 @@ def sensors_step(
         atk = atk._replace(replay=atk_replay)
     gps_clean = attacks.deceive(params, t, x_s, xi_att, active, source)
     if cfg.attack_walk:
+        assert noise.walk is not None  # drawn whenever cfg.attack_walk (jaxtvfc.noise)
         walk = attacks.walk_step(params, atk.walk, active, noise.walk, cfg.dt)
         atk = atk._replace(walk=walk)
         gps_clean = gps_clean + active[:, None] * walk

@@ -10,7 +10,7 @@ built, so ``import jaxtvfc`` does not pay for it.
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import Any, Optional
 
 import numpy as np
 
@@ -39,7 +39,7 @@ def summary_frame(summary: metrics.Summary, extra: Optional[dict] = None):
     return pd.DataFrame(data)
 
 
-def timeseries_frame(traj) -> "object":
+def timeseries_frame(traj) -> Any:
     """Per-step table of one recorded trajectory (columns per agent and axis)."""
     import pandas as pd
 
