@@ -1,6 +1,6 @@
 """Figures and tables of the detectors x attacks study (:mod:`analysis.detectors_study`).
 
-``python -m analysis.detectors_report results/detectors`` rewrites the figures and
+``python -m jaxtvfc.analysis.detectors_report results/detectors`` rewrites the figures and
 ``tables.md`` from ``roc.json.gz`` and ``restoration.json.gz`` (no simulation).
 """
 

@@ -2,7 +2,7 @@
 
 Reproduce (a few minutes on 2 cores; writes ``results/detectors/``)::
 
-    python -m analysis.detectors_study --out results/detectors
+    python -m jaxtvfc.analysis.detectors_study --out results/detectors
 
 The study runs on the batch engine directly (:func:`jaxtvfc.batch.run_batch_fast`, independent
 noise per variant): the sweep layer (``jaxtvfc sweep``) was still being built when it was written.
@@ -167,7 +167,7 @@ def main(argv=None) -> None:
     elapsed = time.time() - t0
     (out / "runtime.txt").write_text(f"{elapsed:.0f} s wall ({jax.device_count()} device(s), x64)\n")
     print(f"done in {elapsed:.0f} s")
-    from analysis import detectors_report
+    from jaxtvfc.analysis import detectors_report
 
     detectors_report.write(out)
 
