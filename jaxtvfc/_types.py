@@ -21,6 +21,8 @@ Matrix = Float[Array, "dim dim"]
 Vector = Float[Array, " dim"]
 AgentBool = Bool[Array, " n_agents"]
 AgentInt = Int[Array, " n_agents"]
+InfoMatrix = Union[Float[Array, " n_agents"], Float[Array, "n_agents dim dim"]]
+"""Per-agent information matrices: ``(N, n, n)``, or ``(N,)`` scalars on the isotropic path."""
 ArrayLike = Union[Array, np.ndarray, float]
 
 __all__ = [
@@ -38,5 +40,6 @@ __all__ = [
     "Vector",
     "AgentBool",
     "AgentInt",
+    "InfoMatrix",
     "ArrayLike",
 ]

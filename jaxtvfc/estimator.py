@@ -32,7 +32,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from jaxtvfc import _linalg
-from jaxtvfc._types import AgentScalar, AgentVector, Array, Float, ScalarLike
+from jaxtvfc._types import AgentScalar, AgentVector, Array, Float, InfoMatrix, Matrix, Scalar, ScalarLike
 from jaxtvfc.config import Config, Params
 
 __all__ = ["EIFState", "covariance", "eif_predict", "eif_update_gps", "eif_update_relative", "init_eif"]
@@ -49,11 +49,11 @@ class EIFState(NamedTuple):
     """
 
     position: AgentVector
-    info_matrix: Array
+    info_matrix: InfoMatrix
     velocity_prev: AgentVector
 
 
-def _iso(m):
+def _iso(m: Matrix) -> Scalar:
     return m[0, 0]
 
 
@@ -74,14 +74,16 @@ def init_eif(cfg: Config, params: Params, velocity0: AgentVector | None = None) 
     return EIFState(params.xhat0 - dt * v, info, v)
 
 
-def covariance(cfg: Config, info_matrix) -> Float[Array, "n_agents dim dim"]:
+def covariance(cfg: Config, info_matrix: InfoMatrix) -> Float[Array, "n_agents dim dim"]:
     """Full covariance matrices ``(N, n, n)`` from either information representation."""
     if cfg.isotropic_filter:
         return jnp.eye(cfg.dim, dtype=info_matrix.dtype)[None] / info_matrix[:, None, None]
     return _linalg.spd_inv(info_matrix)
 
 
-def eif_predict(cfg: Config, params: Params, position: AgentVector, info_matrix, velocity: AgentVector, dt: ScalarLike):
+def eif_predict(
+    cfg: Config, params: Params, position: AgentVector, info_matrix: InfoMatrix, velocity: AgentVector, dt: ScalarLike
+) -> tuple[AgentVector, InfoMatrix]:
     r"""``eq:state_estimate`` and ``eq:P_predict``.
 
     Returns:
@@ -95,7 +97,9 @@ def eif_predict(cfg: Config, params: Params, position: AgentVector, info_matrix,
     return pos, _linalg.spd_inv(P)
 
 
-def eif_update_gps(cfg: Config, params: Params, position_pred: AgentVector, info_pred, gps: AgentVector):
+def eif_update_gps(
+    cfg: Config, params: Params, position_pred: AgentVector, info_pred: InfoMatrix, gps: AgentVector
+) -> tuple[AgentVector, InfoMatrix]:
     r"""GPS update, :math:`H = I` (``eq:Phi_update``, ``eq:infovec_update``, ``eq:state_est_update``).
 
     Returns:
@@ -116,10 +120,10 @@ def eif_update_relative(
     cfg: Config,
     params: Params,
     position_pred: AgentVector,
-    info_pred,
+    info_pred: InfoMatrix,
     pseudo_sum: AgentVector,
     n_neighbours: AgentScalar,
-):
+) -> tuple[AgentVector, InfoMatrix]:
     r"""Sequential ``eq:update_r`` updates over all neighbours, in their exact batch form.
 
     Args:
