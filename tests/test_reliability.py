@@ -618,14 +618,18 @@ def test_cpu_fingerprint_and_default_off(monkeypatch):
 # The memory estimate against a measured run
 # ----------------------------------------------------------------------------------------------
 
+# Peak RSS as VmHWM of this process's own address space: ru_maxrss would also count the forked
+# parent's (pytest's) resident set, which Linux carries across exec.
 _RSS_SCRIPT = """
-import resource, sys
+import sys
 from jaxtvfc.cli import main
 code = main(sys.argv[1:])
-print("RSS", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024, code)
+hwm = [l for l in open("/proc/self/status") if l.startswith("VmHWM:")][0].split()[1]
+print("RSS", int(hwm) * 1024, code)
 """
 
 
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs Linux /proc")
 def test_memory_estimate_matches_a_measured_run(tmp_path):
     """Peak RSS of a run whose recorded trajectory dominates (N = 48, 20,000 records), within 2x."""
     import jax
