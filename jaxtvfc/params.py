@@ -446,7 +446,7 @@ def _derived_defaults(cfg, base: dict) -> dict:
             out["det_threshold"] = chi2_isf(float(np.asarray(base["det_alpha"], dtype=float)), dof)
     if base.get("kappa_g_max") is None:
         out["kappa_g_max"] = float(np.max(np.asarray(base["kappa_g"], dtype=float)))
-    for name in ("x0", "v0", "xhat0"):  # placeholders: the desired motion at t = 0 fills them
+    for name in ("x0", "v0", "xhat0"):  # zeros until the desired motion at t = 0 replaces them
         if base.get(name) is None:
             out[name] = np.zeros((N, n))
     return out
