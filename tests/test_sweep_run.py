@@ -379,9 +379,9 @@ def test_toml_emitter_round_trips(doc):
 
 
 def test_resolved_toml_of_real_specs_round_trips():
-    for path in sorted((REPO / "sweeps" / "studies").glob("*.toml")):
-        if "sweep" not in tomllib.loads(path.read_text()):
-            continue  # a base scenario
+    # The studies with few checked points (each grid point is built when a spec loads).
+    for name in ("grid_100k", "strength_x_gain", "unstable_map", "detector_chi"):
+        path = REPO / "sweeps" / "studies" / f"{name}.toml"
         resolved = store._plain(load_spec(path).resolved())
         assert tomllib.loads(store.toml_dumps(resolved)) == resolved, path
 
