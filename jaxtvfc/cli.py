@@ -415,6 +415,9 @@ def main(argv=None) -> int:
         return _stop(130, "interrupted (Ctrl-C)", args)
     except _Terminated:
         return _stop(143, "terminated (SIGTERM)", args)
+    except BrokenPipeError:  # `jaxtvfc table ... | head`: the reader left; no traceback
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except Exception as err:  # out of memory despite the estimate: one line, not a traceback
         if not (isinstance(err, MemoryError) or "RESOURCE_EXHAUSTED" in str(err)):
             raise
