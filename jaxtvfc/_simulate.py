@@ -253,13 +253,8 @@ def _system_step(cfg: Config, params: Params, s: SystemState, k, des, des_sensed
     return new, out, det.alarm
 
 
-def sim_step(cfg: Config, params: Params, state: SimState, noise: NoiseSample):
-    """One step of the whole scenario (system, twin, metrics) given this step's noise.
-
-    Returns:
-        ``(new_state, StepOut)`` of the attacked system (``index_ref`` = the twin's index).
-    """
-    k = state.step
+def _desired_pair(cfg: Config, params: Params, k):
+    """The desired motion at :math:`t_k` and as the (possibly late) sensors see it."""
     dtype = params.x0.dtype
     t = k.astype(dtype) * jnp.asarray(cfg.dt, dtype)
     des = trajectories.desired(cfg, params, t)
@@ -267,19 +262,59 @@ def sim_step(cfg: Config, params: Params, state: SimState, noise: NoiseSample):
         des_sensed = trajectories.desired(cfg, params, t - cfg.latency_steps * jnp.asarray(cfg.dt, dtype))
     else:
         des_sensed = des
-    system, out, alarm = _system_step(cfg, params, state.system, k, des, des_sensed, noise)
-    if cfg.reference_twin:
-        # The same closed loop, same noise, attack fields neutral: shared by every variant that
-        # differs only in attack numbers in the batched kernel.
-        assert state.twin is not None  # init_sim builds it whenever cfg.reference_twin
-        twin, tout, _ = _system_step(cfg, attacks.attack_free(params), state.twin, k, des, des_sensed, noise)
-        out = out._replace(index_ref=tout.index)
-    else:
-        twin = None
-        out = out._replace(index_ref=jnp.ones((), dtype))
+    return des, des_sensed
+
+
+def twin_step(cfg: Config, params: Params, twin: SystemState, k, noise: NoiseSample):
+    """One step of the attack-free twin (same noise, every attack field neutral).
+
+    It depends on the noise draw and the non-attack numbers only, so the batch engine computes it
+    once per group of variants sharing both (:mod:`jaxtvfc.batch`).
+
+    Returns:
+        ``(new_twin, index)``: the twin's state and its performance index at :math:`t_k`.
+    """
+    free = attacks.attack_free(params)
+    des, des_sensed = _desired_pair(cfg, free, k)
+    twin, tout, _ = _system_step(cfg, free, twin, k, des, des_sensed, noise)
+    return twin, tout.index
+
+
+def attacked_step(cfg: Config, params: Params, system: SystemState, m: metrics.MetricState, k,
+                  noise: NoiseSample, index_ref):
+    """One step of the attacked system and its running metrics, given the reference index.
+
+    Args:
+        index_ref: the attack-free twin's index at :math:`t_k` (:func:`twin_step`; 1 without a
+            twin).
+
+    Returns:
+        ``(new_system, new_metrics, StepOut)``.
+    """
+    des, des_sensed = _desired_pair(cfg, params, k)
+    system, out, alarm = _system_step(cfg, params, system, k, des, des_sensed, noise)
+    out = out._replace(index_ref=jnp.asarray(index_ref, params.x0.dtype))
     m = metrics.metrics_step(
-        cfg, params, state.metrics, k, out.index, out.index_ref, alarm, out.attack_active, out.diverged
+        cfg, params, m, k, out.index, out.index_ref, alarm, out.attack_active, out.diverged
     )
+    return system, m, out
+
+
+def sim_step(cfg: Config, params: Params, state: SimState, noise: NoiseSample):
+    """One step of the whole scenario (system, twin, metrics) given this step's noise.
+
+    Composes :func:`twin_step` (when ``cfg.reference_twin``) and :func:`attacked_step`.
+
+    Returns:
+        ``(new_state, StepOut)`` of the attacked system (``index_ref`` = the twin's index).
+    """
+    k = state.step
+    if cfg.reference_twin:
+        assert state.twin is not None  # init_sim builds it whenever cfg.reference_twin
+        twin, index_ref = twin_step(cfg, params, state.twin, k, noise)
+    else:
+        twin, index_ref = None, jnp.ones((), params.x0.dtype)
+    system, m, out = attacked_step(cfg, params, state.system, state.metrics, k, noise, index_ref)
     return SimState(system, twin, m, k + 1), out
 
 

@@ -34,10 +34,12 @@ import jax.tree_util as jtu
 import numpy as np
 from jax import lax
 
-from jaxtvfc import attacks, metrics
-from jaxtvfc._simulate import SimResult, SimState, init_sim, sim_step, simulate_one
+from jaxtvfc import _soa, attacks, metrics
+from jaxtvfc._simulate import (
+    SimResult, SimState, attacked_step, init_sim, init_system, sim_step, simulate_one, twin_step,
+)
 from jaxtvfc.config import Config, Params
-from jaxtvfc.noise import NOISE_MODES, _batch_noise, drawn_channels
+from jaxtvfc.noise import NOISE_MODES, _batch_noise, drawn_channels, zero_noise
 
 __all__ = [
     "batch_last",
@@ -485,9 +487,32 @@ def _fast_chunk(cfg: Config, params: Params, key, live, *, batch: int, vary: tup
     )(params, final.metrics)
 
 
+ENGINES = ("soa", "vmap")
+SOA_MAX_ELEMENT_OPS = 12_000
+"""Above this many element operations per step, :func:`choose_engine` picks ``vmap``: the
+scalarized program's compile time grows linearly with it (``docs/bench.md``)."""
+
+
+@functools.lru_cache(maxsize=64)
+def step_element_ops(cfg: Config) -> int:
+    """Element operations of one attacked step of ``cfg`` once unrolled (:func:`_soa.element_count`)."""
+    from jaxtvfc.params import default_params
+
+    p = default_params(cfg)
+    st = init_sim(cfg, p)
+    return _soa.element_count(
+        lambda pp, s, zz: attacked_step(cfg, pp, s.system, s.metrics, s.step, zz, 1.0), p, st,
+        zero_noise(cfg, p.x0.dtype))
+
+
+def choose_engine(cfg: Config) -> str:
+    """``"soa"`` unless the unrolled step would exceed :data:`SOA_MAX_ELEMENT_OPS`."""
+    return "soa" if step_element_ops(cfg) <= SOA_MAX_ELEMENT_OPS else "vmap"
+
+
 def fast_cache_size() -> int:
     """Number of compiled fast kernels (for no-recompile checks)."""
-    return _fast_chunk._cache_size()  # pyright: ignore[reportAttributeAccessIssue]
+    return sum(f._cache_size() for f in (_soa_chunk, _vmap_chunk))  # pyright: ignore[reportFunctionMemberAccess]
 
 
 def run_batch_fast(
@@ -504,6 +529,7 @@ def run_batch_fast(
     vary: Optional[Sequence[str]] = None,
     unroll: int = 1,
     devices: Optional[Sequence] = None,
+    engine: Optional[str] = None,
 ) -> metrics.Summary:
     r"""Summaries of a batch of scenarios with the fast structure-of-arrays kernel.
 
@@ -549,6 +575,8 @@ def run_batch_fast(
         vary: names of the Params leaves that differ across variants (default: detected from
             the data; with a callable ``params``, from the first chunk). Other leaves are shared.
         unroll: ``lax.scan`` unroll factor.
+        engine: ``"soa"`` (scalarized, :mod:`jaxtvfc._soa`) or ``"vmap"``; default
+            :func:`choose_engine` (by the size of the unrolled step).
         devices: devices to spread the chunks over, round robin (default: the first local
             device). On CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` (set before
             JAX starts) gives two devices whose chunks run concurrently; each device compiles
@@ -585,6 +613,9 @@ def run_batch_fast(
             raise ValueError(f"vary names unknown Params fields: {sorted(unknown)}")
         vflags = tuple(f in vary for f in Params._fields)
     draw = drawn_channels(first, vflags, noise)
+    eng = choose_engine(cfg) if engine is None else engine
+    if eng not in ENGINES:
+        raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
     devs = list(jax.local_devices()[:1]) if devices is None else list(devices)
     outs, pending = [], []
 
@@ -616,11 +647,8 @@ def run_batch_fast(
         else:
             k = key
         dev = devs[c % len(devs)]
-        args = jax.device_put((_to_soa(p, vflags), k, jnp.asarray(True)), dev)
-        res = _fast_chunk(
-            cfg, *args, batch=chunk, vary=vflags, noise=noise, draw=draw, n_steps=steps,
-            unroll=int(unroll),
-        )
+        res = _soa_call(cfg, p, k, vflags, noise, draw, steps, unroll=int(unroll), device=dev,
+                        engine=eng)
         # Dispatch is asynchronous: chunks on different devices run concurrently; at most two
         # chunks per device are in flight, so host memory stays O(chunk).
         pending.append((res, stop - start))
@@ -629,3 +657,235 @@ def run_batch_fast(
     for item in pending:
         collect(item)
     return jtu.tree_map(lambda *x: np.concatenate(x), *outs)
+
+
+# ----------------------------------------------------------------------------------------------
+# The scalarized structure-of-arrays kernel (:mod:`jaxtvfc._soa`), the twin once per group.
+
+
+def _is_elems(x) -> bool:
+    return isinstance(x, np.ndarray) and x.dtype == object
+
+
+def _flatten_elems(tree):
+    """A pytree of element arrays -> (flat list of elements, what rebuilds it)."""
+    leaves, treedef = jtu.tree_flatten(tree, is_leaf=_is_elems)
+    meta = (treedef, [(leaf.shape, getattr(leaf, "dtype_", None)) for leaf in leaves])
+    return [e for leaf in leaves for e in leaf.flat], meta
+
+
+def _unflatten_elems(flat, meta):
+    treedef, shapes = meta
+    leaves, i = [], 0
+    for shape, dt in shapes:
+        n = int(np.prod(shape, dtype=int))
+        arr = _soa._objarray(shape, dt)
+        for j, idx in enumerate(np.ndindex(shape)):
+            arr[idx] = flat[i + j]
+        leaves.append(arr)
+        i += n
+    return jtu.tree_unflatten(treedef, leaves)
+
+
+def _carry_cast(flat, dtypes, batch: Optional[int]):
+    """Carry elements with their logical dtypes; ``batch`` given: every element a ``(batch,)``."""
+    out = []
+    for e, dt in zip(flat, dtypes):
+        x = jnp.asarray(e, dt)
+        if batch is not None and x.ndim == 0:
+            x = lax.broadcast_in_dim(x, (batch,), ())
+        out.append(x)
+    return out
+
+
+def _leaf_dtypes(shapes_tree) -> list:
+    return [leaf.dtype for leaf in jtu.tree_leaves(shapes_tree) for _ in range(int(np.prod(leaf.shape, dtype=int)))]
+
+
+def _elements_of(tree, flags):
+    return jtu.tree_map(lambda x, b: _soa.to_elements(x, b), tree, flags)
+
+
+@functools.partial(
+    jax.jit,
+    static_argnames=("cfg", "batch", "groups", "vary", "twin_vary", "noise", "draw", "n_steps", "unroll",
+                     "fence_every"),
+)
+def _soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, live, *, batch: int,
+               groups: int, vary: tuple, twin_vary: tuple, noise: str, draw: tuple, n_steps: int,
+               unroll: int, fence_every: int):
+    """One chunk of the scalarized kernel: the ``Summary`` with a trailing batch axis.
+
+    ``params``: varying leaves ``(..., batch)``, shared leaves unbatched. ``twin_params``: the
+    twin's numbers, varying leaves ``(..., groups)``; ``gidx`` ``(batch,)`` maps each variant to
+    its twin group (``groups == 1``: one shared twin; ``groups == batch``: the identity).
+    """
+    dtype = params.x0.dtype
+    pe = _elements_of(params, Params(*vary))
+    te = _elements_of(twin_params, Params(*twin_vary))
+    one = jax.eval_shape(lambda p: init_sim(cfg, p), jtu.tree_map(
+        lambda x, v: jax.ShapeDtypeStruct(x.shape[:-1] if v else x.shape, x.dtype), params, Params(*vary)))
+    sys_flat, sys_meta = _flatten_elems(_soa.scalarize(lambda p: init_system(cfg, p), batch)(pe))
+    met_flat, met_meta = _flatten_elems(_soa.scalarize(lambda p: metrics.init_metrics(cfg, p), batch)(pe))
+    sys_dt, met_dt = _leaf_dtypes(one.system), _leaf_dtypes(one.metrics)
+    twin_on = bool(cfg.reference_twin)
+    gbatch = groups if groups > 1 else None
+    direct = twin_on and groups == 1 and not _noise_batched(cfg, noise)
+    if direct:
+        # One twin for the whole chunk: the one-scenario function itself on small arrays.
+        tw_flat, tw_meta, tw_dt = init_system(cfg, attacks.attack_free(twin_params)), None, []
+    elif twin_on:
+        tw_flat, tw_meta = _flatten_elems(
+            _soa.scalarize(lambda p: init_system(cfg, attacks.attack_free(p)), groups)(te))
+        tw_dt = _leaf_dtypes(one.twin)
+        tw_flat = _carry_cast(tw_flat, tw_dt, gbatch)
+    else:
+        tw_flat, tw_meta, tw_dt = [], None, []
+    carry0 = (_carry_cast(sys_flat, sys_dt, batch), tw_flat, _carry_cast(met_flat, met_dt, batch),
+              jnp.zeros((), jnp.int32))
+
+    fp = live if fence_every > 0 else None
+    # Hoisting pass (outside the loop): every element that depends on the Params alone.
+    zb_box = []
+
+    def _noise_shape(kk):
+        zz, zb_ = _batch_noise(cfg, key, kk, batch, dtype, noise, draw)
+        zb_box.append(zb_)
+        return zz
+
+    z_aval = jax.eval_shape(_noise_shape, jnp.zeros((), jnp.int32))
+    z_logical = jtu.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape[:-1] if zb_box[0] else a.shape, a.dtype), z_aval)
+    U = lambda tree: jtu.tree_map(_soa.unknown_like, tree)  # noqa: E731
+    k_u = _soa.unknown_like(jax.ShapeDtypeStruct((), jnp.int32))
+    r_u = _soa.unknown_like(jax.ShapeDtypeStruct((), dtype))
+    att = _soa.scalarize(lambda p, s, m, kk, zz, r: attacked_step(cfg, p, s, m, kk, zz, r), batch,
+                         fence_pred=fp, fence_every=fence_every)
+    import os
+    att_known = att(pe, U(one.system), U(one.metrics), k_u, U(z_logical), r_u, record=True) if os.environ.get('HOIST') else None
+    if twin_on and not direct:
+        tws = _soa.scalarize(lambda p, s, kk, zz: twin_step(cfg, p, s, kk, zz), groups,
+                             fence_pred=fp, fence_every=fence_every)
+        tw_known = tws(te, U(one.twin), k_u, U(z_logical), record=True)
+
+    def body(carry, _):
+        sys_c, tw_c, met_c, k = carry
+        z, zb = _batch_noise(cfg, key, k, batch, dtype, noise, draw)
+        ze = jtu.tree_map(lambda x: _soa.to_elements(x, zb), z)
+        ke = _soa.to_elements(k, False)
+        if direct:
+            tw_c, ref = twin_step(cfg, twin_params, tw_c, k, z)
+        elif twin_on:
+            tw_new, tidx = tws(te, _unflatten_elems(tw_c, tw_meta), ke, ze, known=tw_known)
+            tw_c = _carry_cast(_flatten_elems(tw_new)[0], tw_dt, gbatch)
+            ref = tidx[()]
+        if twin_on:
+            if 1 < groups < batch:
+                ref = jnp.take(jnp.asarray(ref, dtype), gidx)
+            ref_e = _soa.to_elements(jnp.asarray(ref, dtype), False)
+            if jnp.ndim(ref) == 1:
+                ref_e = np.empty((), dtype=object)
+                ref_e[()] = ref
+        else:
+            ref_e = _soa.to_elements(jnp.ones((), dtype), False)
+        sys_new, met_new, _ = att(pe, _unflatten_elems(sys_c, sys_meta), _unflatten_elems(met_c, met_meta),
+                                  ke, ze, ref_e, known=att_known)
+        sys_c = _carry_cast(_flatten_elems(sys_new)[0], sys_dt, batch)
+        met_c = _carry_cast(_flatten_elems(met_new)[0], met_dt, batch)
+        return (sys_c, tw_c, met_c, k + 1), None
+
+    (sys_c, _, met_c, _), _ = lax.scan(body, carry0, None, length=n_steps, unroll=unroll)
+    summ = _soa.scalarize(lambda p, m: metrics.finalize(cfg, p, m, n_steps), batch)(
+        pe, _unflatten_elems(met_c, met_meta))
+    return jtu.tree_map(lambda e: _soa.from_elements(e, batch), summ, is_leaf=_is_elems)
+
+
+@functools.partial(
+    jax.jit,
+    static_argnames=("cfg", "batch", "groups", "vary", "twin_vary", "noise", "draw", "n_steps", "unroll"),
+)
+def _vmap_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, batch: int, groups: int,
+                vary: tuple, twin_vary: tuple, noise: str, draw: tuple, n_steps: int, unroll: int):
+    """The same chunk as :func:`_soa_chunk` with ``jax.vmap`` (batch-first inside): for large
+    structures, where unrolling every element would explode the compile time."""
+    dtype = params.x0.dtype
+    pax = Params(*[-1 if v else None for v in vary])
+    tax = Params(*[-1 if v else None for v in twin_vary])
+    twin_on = bool(cfg.reference_twin)
+    nb = _noise_batched(cfg, noise)
+    direct = twin_on and groups == 1 and not nb
+    v_init = jax.vmap(lambda p: init_sim(cfg, p)._replace(twin=None), in_axes=(pax,))
+    state = v_init(params)
+    if direct:
+        twin = init_system(cfg, attacks.attack_free(twin_params))
+    elif twin_on:
+        twin = jax.vmap(lambda p: init_system(cfg, attacks.attack_free(p)), in_axes=(tax,))(twin_params)
+    else:
+        twin = None
+
+    def body(carry, _):
+        st, tw = carry
+        k = st.step[0]
+        z, zb = _batch_noise(cfg, key, k, batch, dtype, noise, draw)
+        zax = -1 if zb else None
+        if direct:
+            tw, ref = twin_step(cfg, twin_params, tw, k, z)
+        elif twin_on:
+            tw, ref = jax.vmap(lambda p, s, zz: twin_step(cfg, p, s, k, zz), in_axes=(tax, 0, zax))(
+                twin_params, tw, z)
+            if 1 < groups < batch:
+                ref = jnp.take(ref, gidx)
+        else:
+            ref = jnp.ones((), dtype)
+        rax = 0 if jnp.ndim(ref) == 1 else None
+        sys_, m, _ = jax.vmap(
+            lambda p, s, mm, zz, r: attacked_step(cfg, p, s, mm, k, zz, r), in_axes=(pax, 0, 0, zax, rax)
+        )(params, st.system, st.metrics, z, ref)
+        return (st._replace(system=sys_, metrics=m, step=st.step + 1), tw), None
+
+    (final, _), _ = lax.scan(body, (state, twin), None, length=n_steps, unroll=unroll)
+    summ = jax.vmap(lambda p, m: metrics.finalize(cfg, p, m, n_steps), in_axes=(pax, 0))(params, final.metrics)
+    return jtu.tree_map(lambda x: jnp.moveaxis(x, 0, -1), summ)
+
+
+def _twin_groups(params: Params, vflags: tuple, noise_batched: bool):
+    """Group the variants of a chunk by their twin's numbers (host side).
+
+    The twin depends on the noise draw and the non-attack numbers only. Returns
+    ``(groups, representative indices, gidx)``: one group when nothing the twin reads varies,
+    the identity when the noise is per variant.
+    """
+    B = batch_size(params)
+    if noise_batched:
+        return B, np.arange(B), np.arange(B)
+    cols = [np.asarray(leaf).reshape(B, -1) for name, v, leaf in zip(Params._fields, vflags, params)
+            if v and name not in attacks.ATTACK_FIELDS]
+    if not cols:
+        return 1, np.zeros(1, int), np.zeros(B, int)
+    rows = np.concatenate(cols, axis=1)
+    _, rep, inv = np.unique(rows, axis=0, return_index=True, return_inverse=True)
+    return int(rep.size), rep, inv.reshape(-1)
+
+
+def _soa_call(cfg: Config, p: Params, key, vflags: tuple, noise: str, draw: tuple, n_steps: int,
+              unroll: int = 1, device=None, fence_every: int = 0, engine: str = "soa"):
+    """Run one (padded) chunk of batch-first Params through :func:`_soa_chunk` (asynchronously)."""
+    B = batch_size(p)
+    nb = _noise_batched(cfg, noise)
+    groups, rep, gidx = _twin_groups(p, vflags, nb)
+    if nb:
+        tvary = tuple(v and f not in attacks.ATTACK_FIELDS for f, v in zip(Params._fields, vflags))
+        tp = p
+    elif groups > 1:
+        tvary = tuple(v and f not in attacks.ATTACK_FIELDS for f, v in zip(Params._fields, vflags))
+        tp = jtu.tree_map(lambda x: jnp.asarray(x)[rep], p)
+    else:
+        tvary = (False,) * len(vflags)
+        tp = jtu.tree_map(lambda x: jnp.asarray(x)[:1], p)
+    args = (_to_soa(p, vflags), _to_soa(tp, tvary), jnp.asarray(gidx, jnp.int32), key, jnp.asarray(True))
+    if device is not None:
+        args = jax.device_put(args, device)
+    if engine == "vmap":
+        return _vmap_chunk(cfg, *args[:-1], batch=B, groups=groups, vary=vflags, twin_vary=tvary,
+                           noise=noise, draw=draw, n_steps=n_steps, unroll=unroll)
+    return _soa_chunk(cfg, *args, batch=B, groups=groups, vary=vflags, twin_vary=tvary, noise=noise,
+                      draw=draw, n_steps=n_steps, unroll=unroll, fence_every=fence_every)

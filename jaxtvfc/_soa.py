@@ -1,0 +1,589 @@
+r"""Scalarized structure-of-arrays evaluation of a one-scenario function (the batch engine's core).
+
+A one-scenario step of the closed loop works on *small* logical arrays: positions ``(N, n)``,
+covariances ``(N, n, n)``, neighbour slots ``(N, D, n)``. Batched with ``jax.vmap`` each becomes
+an array with a batch axis, and XLA spends its time moving and re-laying out those small axes
+(transposes, slices, concatenations, short inner loops). :func:`scalarize` instead evaluates the
+step's jaxpr with **every element of every logical array its own value**: a ``(B,)`` vector when
+it varies across the batch, a scalar when it is shared. Then
+
+* every arithmetic equation becomes one SIMD loop over the contiguous batch per element;
+* every *structural* equation (reshape, slice, transpose, broadcast, concatenate, gather and
+  scatter with constant indices, pad, select with a constant predicate, ...) is resolved at trace
+  time: it only re-arranges Python references to elements, so XLA never sees it;
+* everything that depends on shared inputs only is computed once for the whole batch;
+* the scan carry is a flat tuple of ``(B,)`` vectors (the layout the measured yardstick found
+  fastest, ``docs/bench.md``).
+
+The one-scenario functions stay the single source of truth (STYLE C9): this module never
+re-implements the model, it re-evaluates its jaxpr. The result equals ``jax.vmap`` of the same
+function up to floating-point reassociation inside reductions (tested in
+``tests/test_soa.py``). The emitted program is ordinary JAX, so ``grad`` of a scalarized
+function works.
+
+Structural equations are evaluated by *position tracking*: the primitive itself is applied, at
+trace time, to integer arrays holding each element's position, and the output positions say
+which element lands where. Any structural primitive is therefore handled with its own exact
+semantics (gather modes, padding, negative strides) without re-implementing it here.
+
+Limits (by design, never a silent fallback): a primitive that is neither elementwise, a known
+reduction, ``dot_general``, a call, nor structural with constant index operands raises
+:class:`NotImplementedError` naming it when it meets a batched input. Equations whose inputs are
+all shared are evaluated as is (any primitive), or folded to constants when their inputs are
+constants. Unrolling is linear in the number of elements: :func:`element_count` lets the engine
+choose ``jax.vmap`` instead for large structures (e.g. 96 agents).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import jax.tree_util as jtu
+import numpy as np
+from jax import lax
+
+__all__ = ["Elements", "element_count", "from_elements", "scalarize", "to_elements"]
+
+Elements = np.ndarray  # an object array of per-element values (``(B,)`` arrays or scalars)
+
+_ELEMENTWISE = frozenset(
+    """abs acos acosh add add_any and asin asinh atan atan2 atanh cbrt ceil clamp conj copy copy_p
+    cos cosh div eq erf erf_inv erfc exp exp2 expm1 floor ge gt imag integer_pow is_finite le lgamma
+    log log1p logistic lt max min mul ne neg nextafter not or population_count pow real
+    reduce_precision rem round rsqrt select_n shift_left shift_right_arithmetic
+    shift_right_logical sign sin sinh sqrt square sub tan tanh xor convert_element_type""".split()
+)
+# Structural primitives: operands listed here are *data* (positions tracked); any other operand
+# (indices, start offsets) must be a constant.
+_STRUCTURAL_DATA: dict[str, Any] = {
+    "reshape": (0,), "transpose": (0,), "broadcast_in_dim": (0,), "squeeze": (0,),
+    "expand_dims": (0,), "slice": (0,), "rev": (0,), "concatenate": "all", "pad": (0, 1),
+    "gather": (0,), "dynamic_slice": (0,), "dynamic_update_slice": (0, 1), "scatter": (0, 2),
+    "stack": "all", "split": (0,), "copy": (0,), "copy_p": (0,),
+}
+_REDUCERS = {
+    "reduce_sum": lax.add_p, "reduce_max": lax.max_p, "reduce_min": lax.min_p,
+    "reduce_prod": lax.mul_p, "reduce_and": lax.and_p, "reduce_or": lax.or_p,
+    "reduce_xor": lax.xor_p,
+}
+_CUMULATIVE = {"cumsum": lax.add_p, "cumprod": lax.mul_p, "cummax": lax.max_p, "cummin": lax.min_p}
+_CALLS = frozenset("jit pjit closed_call core_call remat checkpoint custom_jvp_call custom_vjp_call".split())
+
+
+class _Unknown:
+    """An element not known yet (the first, hoisting pass of :func:`scalarize`)."""
+
+    __slots__ = ()
+
+    def __repr__(self):
+        return "?"
+
+
+UNKNOWN = _Unknown()
+
+
+def _is_const(e) -> bool:
+    return isinstance(e, (np.ndarray, np.generic))
+
+
+def _batched(e) -> bool:
+    return not _is_const(e) and e is not UNKNOWN and jnp.ndim(e) == 1
+
+
+def _unknown_like(shape, dtype) -> np.ndarray:
+    out = _objarray(shape, dtype, typed=True)
+    out.fill(UNKNOWN)
+    return out
+
+
+def unknown_like(x) -> np.ndarray:
+    """An element array of ``x``'s logical shape and dtype whose every element is not known yet."""
+    return _unknown_like(x.shape, x.dtype)
+
+
+class _Ctx:
+    """Evaluation context: the batch size, and counters for the engine's report."""
+
+    def __init__(self, batch: int, pred=None, fence_every: int = 0):
+        self.batch, self.pred, self.fence_every = batch, pred, fence_every
+        self.n_fences = 0
+        self.counter = 0
+        self.record: Any = None  # hoisting pass: equation number -> outputs
+        self.known: Any = None  # replay pass: the hoisting pass's record
+        self.n_ops = 0
+        self.hist: dict = {}
+        self._full: dict = {}
+        self._keep: list = []
+
+    def full(self, e, dtype):
+        """A shared element as a ``(B,)`` vector of ``dtype`` (each broadcast made once)."""
+        if _batched(e):
+            return e
+        dtype = np.dtype(dtype)
+        key = (("c", np.asarray(e).item(), str(np.asarray(e).dtype)) if _is_const(e) else ("t", id(e)), dtype)
+        hit = self._full.get(key)
+        if hit is None:
+            hit = lax.broadcast_in_dim(jnp.asarray(e, dtype), (self.batch,), ())
+            self._full[key] = hit
+            self._keep.append(e)  # keeps id(e) unique while cached
+        return hit
+
+
+class _Empty(np.ndarray):
+    """An element array that remembers its logical dtype (an empty one has no element to say it,
+    an unknown one neither)."""
+
+    dtype_: Any = None
+
+    def __array_finalize__(self, obj):
+        self.dtype_ = getattr(obj, "dtype_", None)
+
+
+def _objarray(shape, dtype=None, typed: bool = False) -> np.ndarray:
+    out = np.empty(tuple(shape), dtype=object)
+    if (out.size == 0 or typed) and dtype is not None:
+        out = out.view(_Empty)
+        out.dtype_ = np.dtype(dtype)
+    return out
+
+
+def _split_const(x) -> np.ndarray:
+    """A concrete array as an object array of NumPy 0-d scalars."""
+    a = np.asarray(x)
+    out = _objarray(a.shape)
+    for idx in np.ndindex(a.shape):
+        out[idx] = a[idx]
+    return out
+
+
+def _stack(elems: np.ndarray, dtype):
+    """Object array of shared elements -> one array of the logical shape (for a whole-array bind)."""
+    if all(_is_const(e) for e in elems.flat):
+        return np.array([np.asarray(e, dtype) for e in elems.flat], dtype=dtype).reshape(elems.shape)
+    flat = [jnp.asarray(e, dtype) for e in elems.flat]
+    if not flat:
+        return jnp.zeros(elems.shape, dtype)
+    return jnp.stack(flat).reshape(elems.shape)
+
+
+def _unstack(x) -> np.ndarray:
+    if _is_const(x) or not isinstance(x, jax.core.Tracer):
+        return _split_const(np.asarray(x))
+    out = _objarray(x.shape)
+    if x.ndim == 0:
+        out[()] = x
+        return out
+    flat = x.reshape(-1)
+    for i, idx in enumerate(np.ndindex(x.shape)):
+        out[idx] = flat[i]
+    return out
+
+
+def _bind_elementwise(ctx: _Ctx, prim, params, avals, args: Sequence[np.ndarray], out_aval, known=None):
+    """Apply an elementwise primitive element by element (operands broadcast to the output shape)."""
+    shape = out_aval.shape
+    args = [np.broadcast_to(a, shape) if a.shape != shape else a for a in args]
+    out = _objarray(shape)
+    name = prim.name
+    for idx in np.ndindex(shape):
+        if known is not None and known[idx] is not UNKNOWN:
+            out[idx] = known[idx]
+            continue
+        es = [a[idx] for a in args]
+        if any(e is UNKNOWN for e in es):
+            out[idx] = UNKNOWN
+            continue
+        if all(_is_const(e) for e in es):
+            with jax.ensure_compile_time_eval():
+                r = prim.bind(*[np.asarray(e, av.dtype) for e, av in zip(es, avals)], **params)
+            out[idx] = np.asarray(r)
+            continue
+        if name == "select_n" and _is_const(es[0]):
+            out[idx] = es[1 + int(es[0])]
+            continue
+        if any(_batched(e) for e in es):
+            es = [ctx.full(e, av.dtype) for e, av in zip(es, avals)]
+        else:
+            es = [jnp.asarray(e, av.dtype) if _is_const(e) else e for e, av in zip(es, avals)]
+        ctx.n_ops += 1
+        ctx.hist[name] = ctx.hist.get(name, 0) + 1
+        out[idx] = prim.bind(*es, **params)
+    return out
+
+
+def _fold(ctx: _Ctx, prim, items: list, dtype):
+    """Pairwise reduction of a list of elements with a binary primitive."""
+    while len(items) > 1:
+        nxt = []
+        for i in range(0, len(items) - 1, 2):
+            a, b = items[i], items[i + 1]
+            if a is UNKNOWN or b is UNKNOWN:
+                nxt.append(UNKNOWN)
+                continue
+            if _is_const(a) and _is_const(b):
+                with jax.ensure_compile_time_eval():
+                    nxt.append(np.asarray(prim.bind(np.asarray(a, dtype), np.asarray(b, dtype))))
+                continue
+            if _batched(a) or _batched(b):
+                a, b = ctx.full(a, dtype), ctx.full(b, dtype)
+            else:
+                a, b = jnp.asarray(a, dtype), jnp.asarray(b, dtype)
+            ctx.n_ops += 1
+            nxt.append(prim.bind(a, b))
+        if len(items) % 2:
+            nxt.append(items[-1])
+        items = nxt
+    return items[0]
+
+
+def _reduce(ctx: _Ctx, eqn, x: np.ndarray):
+    prim = _REDUCERS[eqn.primitive.name]
+    axes = tuple(eqn.params["axes"])
+    dtype = eqn.outvars[0].aval.dtype
+    keep = [d for d in range(x.ndim) if d not in axes]
+    xt = np.transpose(x, keep + list(axes)).reshape([x.shape[d] for d in keep] + [-1])
+    out = _objarray(xt.shape[:-1])
+    for idx in np.ndindex(out.shape):
+        items = list(xt[idx])
+        out[idx] = _fold(ctx, prim, items, dtype) if items else np.asarray(0, dtype)
+    return out
+
+
+def _cumulative(ctx: _Ctx, eqn, x: np.ndarray):
+    prim = _CUMULATIVE[eqn.primitive.name]
+    axis, reverse = eqn.params["axis"], eqn.params["reverse"]
+    dtype = eqn.outvars[0].aval.dtype
+    xt = np.moveaxis(x, axis, -1)
+    out = _objarray(xt.shape)
+    for idx in np.ndindex(xt.shape[:-1]):
+        row = list(xt[idx])
+        order = range(len(row) - 1, -1, -1) if reverse else range(len(row))
+        acc = None
+        for i in order:
+            acc = row[i] if acc is None else _fold(ctx, prim, [acc, row[i]], dtype)
+            out[idx + (i,)] = acc
+    return np.moveaxis(out, -1, axis)
+
+
+def _dot_general(ctx: _Ctx, eqn, lhs: np.ndarray, rhs: np.ndarray):
+    (lc, rc), (lb, rb) = eqn.params["dimension_numbers"]
+    dtype = eqn.outvars[0].aval.dtype
+    lf = [d for d in range(lhs.ndim) if d not in lc and d not in lb]
+    rf = [d for d in range(rhs.ndim) if d not in rc and d not in rb]
+    L = np.transpose(lhs, list(lb) + lf + list(lc))
+    R = np.transpose(rhs, list(rb) + rf + list(rc))
+    bshape = L.shape[: len(lb)]
+    lfs, rfs = L.shape[len(lb): len(lb) + len(lf)], R.shape[len(rb): len(rb) + len(rf)]
+    K = int(np.prod(L.shape[len(lb) + len(lf):], dtype=int))
+    L = L.reshape(bshape + lfs + (K,))
+    R = R.reshape(bshape + rfs + (K,))
+    out = _objarray(bshape + lfs + rfs)
+    la, ra = eqn.invars[0].aval, eqn.invars[1].aval
+    mul = lambda a, b: _bind_elementwise(  # noqa: E731
+        ctx, lax.mul_p, {}, [la, ra], [_scalar(a), _scalar(b)], jax.ShapeDtypeStruct((), dtype)
+    )[()]
+    for bi in np.ndindex(bshape):
+        for i in np.ndindex(lfs):
+            for j in np.ndindex(rfs):
+                terms = [mul(L[bi + i + (k,)], R[bi + j + (k,)]) for k in range(K)]
+                out[bi + i + j] = _fold(ctx, lax.add_p, terms, dtype) if terms else np.asarray(0, dtype)
+    return out
+
+
+def _scalar(e) -> np.ndarray:
+    o = _objarray(())
+    o[()] = e
+    return o
+
+
+def _structural(eqn, ins: list[np.ndarray]):
+    """Evaluate a structural equation by position tracking (see the module docstring)."""
+    prim, params = eqn.primitive, eqn.params
+    spec = _STRUCTURAL_DATA[prim.name]
+    data_idx = range(len(ins)) if spec == "all" else spec
+    pool: list = []
+    args = []
+    for i, (x, v) in enumerate(zip(ins, eqn.invars)):
+        if i in data_idx:
+            pos = np.arange(len(pool), len(pool) + x.size, dtype=np.int64).reshape(x.shape)
+            pool.extend(x.flat)
+            args.append(pos)
+        else:
+            if any(e is UNKNOWN for e in x.flat):
+                return [_unknown_like(o.aval.shape, o.aval.dtype) for o in eqn.outvars]
+            if not all(_is_const(e) for e in x.flat):
+                return None  # a traced index: not structural here
+            args.append(_stack(x, v.aval.dtype))
+    # Positions in a float slot would lose exactness beyond 2**53; sizes here are tiny.
+    with jax.ensure_compile_time_eval():
+        outs = prim.bind(*[jnp.asarray(a) for a in args], **params)
+    outs = list(outs) if prim.multiple_results else [outs]
+    res = []
+    for o in outs:
+        o = np.asarray(o)
+        r = _objarray(o.shape)
+        for idx in np.ndindex(o.shape):
+            r[idx] = pool[int(o[idx])]
+        res.append(r)
+    return res
+
+
+def _sub_jaxpr(params):
+    for name in ("jaxpr", "call_jaxpr", "fun_jaxpr"):
+        j = params.get(name)
+        if j is None:
+            continue
+        if hasattr(j, "consts"):
+            return j.jaxpr, j.consts
+        if hasattr(j, "eqns"):
+            return j, ()
+    return None
+
+
+def _whole(eqn, ins: list[np.ndarray]):
+    """An equation with only shared inputs: bound as is on whole arrays (folded when constant)."""
+    if any(e is UNKNOWN for x in ins for e in x.flat):
+        return [_unknown_like(v.aval.shape, v.aval.dtype) for v in eqn.outvars]
+    arrays = [_stack(x, v.aval.dtype) for x, v in zip(ins, eqn.invars)]
+    params = eqn.primitive.get_bind_params(eqn.params) if hasattr(eqn.primitive, "get_bind_params") else eqn.params
+    if all(isinstance(a, np.ndarray) for a in arrays):
+        with jax.ensure_compile_time_eval():
+            out = eqn.primitive.bind(*arrays, **params)
+    else:
+        out = eqn.primitive.bind(*arrays, **params)
+    outs = list(out) if eqn.primitive.multiple_results else [out]
+    return [_unstack(o) for o in outs]
+
+
+def _eqn(ctx: _Ctx, eqn, ins: list[np.ndarray]) -> list[np.ndarray]:
+    ctx.counter += 1
+    c = ctx.counter
+    outs = _eqn_profiled(ctx, eqn, ins)
+    if ctx.record is not None:
+        ctx.record[c] = outs
+    elif ctx.known is not None:
+        known = ctx.known.get(c)
+        if known is not None:
+            outs = [_overlay(o, k) for o, k in zip(outs, known)]
+    return outs
+
+
+def _overlay(computed: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """Elements known from the hoisting pass replace the ones just computed (now dead code)."""
+    if computed.size == 0 or not any(e is not UNKNOWN for e in known.flat):
+        return computed
+    out = computed.copy()
+    for idx in np.ndindex(known.shape):
+        if known[idx] is not UNKNOWN:
+            out[idx] = known[idx]
+    return out
+
+
+def _eqn_profiled(ctx: _Ctx, eqn, ins: list[np.ndarray]) -> list[np.ndarray]:
+    if _PROFILE is not None:
+        before = ctx.n_ops
+        out = _eqn_impl(ctx, eqn, ins)
+        if ctx.n_ops > before:
+            from jax._src import source_info_util as siu
+            fr = siu.user_frame(eqn.source_info.traceback) if eqn.source_info.traceback else None
+            key = f"{fr.file_name.split('/')[-1]}:{fr.function_name}" if fr else "?"
+            _PROFILE[key] = _PROFILE.get(key, 0) + ctx.n_ops - before
+        return out
+    return _eqn_impl(ctx, eqn, ins)
+
+
+_PROFILE: Any = None
+
+
+def _eqn_impl(ctx: _Ctx, eqn, ins: list[np.ndarray]) -> list[np.ndarray]:
+    prim, params = eqn.primitive, eqn.params
+    name = prim.name
+    if name in _CALLS:
+        sub = _sub_jaxpr(params)
+        if sub is not None:
+            jaxpr, consts = sub
+            n_in = len(jaxpr.invars)
+            return _eval(ctx, jaxpr, [_split_const(c) for c in consts], ins[len(ins) - n_in:])
+    if name in _STRUCTURAL_DATA:
+        out = _structural(eqn, ins)
+        if out is not None:
+            return out
+    if name in _ELEMENTWISE:
+        known = ctx.known.get(ctx.counter) if ctx.known is not None else None
+        return [_bind_elementwise(ctx, prim, params, [v.aval for v in eqn.invars], ins, eqn.outvars[0].aval,
+                                  None if known is None else known[0])]
+    if name in _REDUCERS:
+        return [_reduce(ctx, eqn, ins[0])]
+    if name in _CUMULATIVE:
+        return [_cumulative(ctx, eqn, ins[0])]
+    if name == "dot_general":
+        return [_dot_general(ctx, eqn, ins[0], ins[1])]
+    if any(e is UNKNOWN for x in ins for e in x.flat):
+        return [_unknown_like(v.aval.shape, v.aval.dtype) for v in eqn.outvars]
+    if not any(_batched(e) for x in ins for e in x.flat):
+        return _whole(eqn, ins)
+    raise NotImplementedError(
+        f"scalarize: primitive {name!r} with a batched input is not supported (elementwise, "
+        "reductions, dot_general, calls and structural ops with constant indices are); "
+        "use the vmap engine for this function"
+    )
+
+
+def _last_uses(jaxpr) -> dict:
+    """Per variable, the index of the last equation that reads it (outputs: past the end)."""
+    from jax.extend.core import Literal
+
+    last: dict = {}
+    for i, eqn in enumerate(jaxpr.eqns):
+        for v in eqn.invars:
+            if not isinstance(v, Literal):
+                last[v] = i
+    for v in jaxpr.outvars:
+        if not isinstance(v, Literal):
+            last[v] = len(jaxpr.eqns)
+    return last
+
+
+def _fence(ctx: _Ctx, env: dict, fresh: list, last: dict, i: int) -> None:
+    """Materialize the batched values made since the last fence that are still needed.
+
+    XLA's CPU fusion duplicates cheap elementwise producers into every consumer, so without a
+    boundary each output pulls its whole producer cone into its own loop (measured: 5x the
+    instructions, most of the compile time). A ``lax.cond`` on a runtime-true predicate is never
+    fused: its operands are computed once and read by the consumers.
+    """
+    keep = [v for v in fresh if last.get(v, -1) > i]
+    slots = [(v, idx) for v in keep for idx in np.ndindex(env[v].shape) if _batched(env[v][idx])]
+    fresh.clear()
+    if not slots:
+        return
+    vals = tuple(env[v][idx] for v, idx in slots)
+    outs = lax.cond(ctx.pred, lambda t: t, lambda t: tuple(jnp.zeros_like(x) for x in t), vals)
+    ctx.n_fences += 1
+    for (v, idx), o in zip(slots, outs):
+        arr = env[v].copy()
+        arr[idx] = o
+        env[v] = arr
+
+
+def _eval(ctx: _Ctx, jaxpr, consts: list[np.ndarray], args: list[np.ndarray]) -> list[np.ndarray]:
+    from jax.extend.core import Literal
+
+    env: dict = {}
+
+    def read(v):
+        if isinstance(v, Literal):
+            return _split_const(np.asarray(v.val, v.aval.dtype))
+        return env[v]
+
+    for v, c in zip(jaxpr.constvars, consts):
+        env[v] = c
+    for v, a in zip(jaxpr.invars, args):
+        env[v] = a
+    last = _last_uses(jaxpr) if ctx.pred is not None else {}
+    fresh: list = []
+    mark = ctx.n_ops
+    for i, eqn in enumerate(jaxpr.eqns):
+        outs = _eqn(ctx, eqn, [read(v) for v in eqn.invars])
+        for v, o in zip(eqn.outvars, outs):
+            if o.size == 0:
+                o = _objarray(o.shape, v.aval.dtype)
+            env[v] = o
+            fresh.append(v)
+        if ctx.pred is not None and ctx.n_ops - mark >= ctx.fence_every:
+            _fence(ctx, env, fresh, last, i)
+            mark = ctx.n_ops
+    return [read(v) for v in jaxpr.outvars]
+
+
+def to_elements(x, batched: bool) -> np.ndarray:
+    """An array as per-element values: batched ``s + (B,)`` -> ``(B,)`` vectors; shared -> scalars."""
+    shape = x.shape[:-1] if batched else jnp.shape(x)
+    out = _objarray(shape, jnp.result_type(x))
+    for idx in np.ndindex(shape):
+        out[idx] = x[idx]
+    return out
+
+
+def from_elements(e: np.ndarray, batch: int, dtype=None):
+    """Per-element values -> one ``s + (B,)`` array (shared elements broadcast)."""
+    ctx = _Ctx(batch)
+    flat = [ctx.full(v, dtype if dtype is not None else jnp.result_type(v)) for v in e.flat]
+    if not flat:
+        return jnp.zeros(e.shape + (batch,), dtype)
+    return jnp.stack(flat).reshape(e.shape + (batch,))
+
+
+def _logical(e: np.ndarray):
+    if e.size == 0 or getattr(e, "dtype_", None) is not None:
+        if getattr(e, "dtype_", None) is None:
+            raise ValueError("scalarize: an empty input needs its dtype (use to_elements)")
+        return jax.ShapeDtypeStruct(e.shape, e.dtype_)
+    dtypes = {jnp.result_type(v) for v in e.flat}
+    dtype = dtypes.pop() if len(dtypes) == 1 else jnp.result_type(*dtypes)
+    return jax.ShapeDtypeStruct(e.shape, dtype)
+
+
+def scalarize(fun: Callable, batch: int, fence_pred=None, fence_every: int = 400) -> Callable:
+    r"""Evaluate a one-scenario ``fun`` on per-element values (see the module docstring).
+
+    Args:
+        fun: a function of pytrees of arrays describing one scenario.
+        batch: the batch size B of the ``(B,)`` element vectors.
+
+    Returns:
+        A function taking the same pytrees with every array leaf replaced by an object array of
+        elements (:func:`to_elements`) and returning the outputs the same way.
+
+        *Hoisting* (loop-invariant code motion done at trace time): call it once with the inputs
+        that change from call to call replaced by :func:`unknown_like` arrays and
+        ``record=True``: it computes every element that depends on the known inputs only and
+        returns the record. Later calls with ``known=record`` reuse those elements instead of
+        recomputing them: in a ``lax.scan`` body, everything that depends on the Params alone
+        (presence masks, degrees, gain products, ...) is then computed once, before the loop.
+    """
+    cache: dict = {}
+
+    def wrapped(*args, record: bool = False, known=None):
+        flat, treedef = jtu.tree_flatten(args, is_leaf=lambda x: isinstance(x, np.ndarray) and x.dtype == object)
+        logical = [_logical(x) for x in flat]
+        sig = (treedef, tuple((x.shape, str(x.dtype)) for x in logical))
+        if sig not in cache:
+            cache[sig] = jax.make_jaxpr(
+                lambda *fl: fun(*jtu.tree_unflatten(treedef, fl)), return_shape=True
+            )(*logical)
+        closed, out_shape = cache[sig]
+        ctx = _Ctx(batch, fence_pred, fence_every)
+        if record:
+            ctx.record = {}
+        ctx.known = known
+        outs = _eval(ctx, closed.jaxpr, [_split_const(np.asarray(c)) for c in closed.consts], list(flat))
+        wrapped.n_ops = ctx.n_ops  # pyright: ignore[reportFunctionMemberAccess]
+        wrapped.hist = ctx.hist  # pyright: ignore[reportFunctionMemberAccess]
+        if record:
+            return ctx.record
+        return jtu.tree_unflatten(jtu.tree_structure(out_shape), outs)
+
+    return wrapped
+
+
+def element_count(fun: Callable, *args) -> int:
+    """Elements written by the arithmetic equations of ``fun``'s jaxpr (the unrolled program size)."""
+    closed = jax.make_jaxpr(fun)(*args)
+    total = 0
+
+    def walk(jx):
+        nonlocal total
+        for eqn in jx.eqns:
+            sub = _sub_jaxpr(eqn.params) if eqn.primitive.name in _CALLS else None
+            if sub is not None:
+                walk(sub[0])
+            elif eqn.primitive.name not in _STRUCTURAL_DATA:
+                total += sum(int(np.prod(v.aval.shape, dtype=int)) for v in eqn.outvars)
+
+    walk(closed.jaxpr)
+    return total
+
