@@ -1,367 +1,969 @@
-r"""``jaxtvfc bench``: throughput of the closed loop, side by side, and how close to the machine.
+r"""``jaxtvfc bench``: the throughput of what users run, beside its comparators, in one run.
 
-Writes ``REPORT.md``, ``throughput.csv`` and ``throughput.png`` under ``--out`` (default
-``results/bench``) and prints the report. Everything is one run on one machine:
+Writes ``REPORT.md``, ``throughput.csv`` (one row per measurement) and ``run_info.json`` (every
+number, the machine, the timings) under ``--out`` (default ``results/bench``; ``--quick``:
+``results/quick/bench``) and prints the report. Everything below comes from one process on one
+machine, so the ratios are meaningful even where the absolute rates are not:
 
-* **throughput** in agent-steps/s (variants x agents x steps / wall time, compile excluded and
-  reported separately) of the full pipeline — noise on (independent per variant), EIF + KL
-  detector + ``cl_gain`` + the attack-free twin, summary mode — for B x N x dtype; the kernel is
-  :func:`jaxtvfc.batch.run_batch_fast`'s compiled chunk, run for ``n_steps`` steps (throughput is
-  per step; a 6000-step run takes ``6000 / n_steps`` times as long);
-* the same loop in the plain NumPy reference the tests use (:mod:`jaxtvfc.analysis.closed_loop_np`)
-  and in :mod:`jaxtvfc.analysis.numpy_batched`, with ratios (and a check that both agree with the kernel);
-* ablations of the kernel (noise modes, RNG implementation, twin off) = the profile of the step,
-  plus an XLA profiler breakdown of the step's fusions;
-* compile time per structure group and the no-recompile check across chunks;
-* peak RSS of 1e4 and 1e5 variants in summary mode (fresh subprocesses);
-* a roofline line: XLA ``cost_analysis()`` operations per agent-step vs a measured elementwise
-  peak.
+* **headline**: the shipped strength x gain sweep (``sweeps/studies/strength_x_gain.toml``: common
+  noise, additive attack on agent 1, ``kappa_g`` swept, one structure group per resilience mode;
+  N = 6, 60 s at dt = 0.01), planned by :func:`jaxtvfc.sweep.plan` and run chunk by chunk by
+  :func:`jaxtvfc.sweep.run.run_chunks` (the code path of ``jaxtvfc sweep``), in agent-steps/s and
+  variants/s (full 6000-step runs), float64 and float32, with the compile time of every structure
+  group on its own. The shipped grid (8 x 8 points per mode) is too small for a stable rate, so
+  the full preset runs the same axes with more points (:func:`workload_plan`); the report says how
+  many;
+* beside it (the sweep's kernel, :func:`jaxtvfc.batch.run_batch_fast`, on the headline group's
+  Params, fewer steps: the kernel is a ``lax.scan``, so its cost per step is constant): the
+  independent-noise rate (the sweep's ``noise = "independent"``), N in {6, 24, 96}, a batch-size
+  scan up to ``--max-batch`` (1e6 on a GPU, memory checked up front with :mod:`jaxtvfc.limits`);
+* the batched NumPy implementation (:mod:`jaxtvfc.analysis.numpy_batched`) and the plain NumPy
+  reference (:mod:`jaxtvfc.analysis.closed_loop_np`) on the same work (a few steps; rate per
+  step), with a check that both agree with the kernel on the same noise;
+* the yardstick ``../shared/perf/proto_jax.py`` (outside the repository; run as subprocesses, its
+  best single-process layout in float32 and float64 and the 2-device run), when it is there;
+* peak RSS of fresh subprocesses at two variant counts;
+* the issue's targets, each with its measured value and *met* / *not met*, computed.
 
-Float64 is enabled by the CLI before this module is imported; float32 rows cast the Params.
+Sections. Each part of the report is a :class:`Section` in :data:`SECTIONS`: a ``measure``
+function ``(Bench) -> list of row dicts`` and an optional ``render`` ``(Bench, rows) -> lines``
+(default: a table of the rows). A new comparison (e.g. the batching engines) is one function
+decorated with :func:`section`; the targets read the rows of the sections they need.
+
+Float64 is enabled by the CLI before this module is imported; float32 rows run with x64 off
+(what ``jaxtvfc sweep --float32`` does), so the plan, the Params and the kernel are float32.
 """
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import csv
+import dataclasses
 import json
 import os
 import platform
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
+from collections.abc import Callable, Sequence
+from typing import Any, Optional
 
-import jax
-import jax.numpy as jnp
-import jax.random as jr
-import jax.tree_util as jtu
 import numpy as np
 
-import jaxtvfc
-from jaxtvfc import batch
+SPEC = "studies/strength_x_gain.toml"
+"""The headline workload: a shipped sweep spec (relative to the shipped ``sweeps/`` folder)."""
+HEADLINE_MODE = "cl_gain"
+"""The structure group whose rate is the headline (the full pipeline: EIF + KL + gain tuning)."""
+YARDSTICK = Path("..") / "shared" / "perf" / "proto_jax.py"
+"""The yardstick, relative to the repository root (it is not part of the project)."""
+YARDSTICK_ARGS = ("--impl", "soa", "--filt", "scalar", "--layout", "tuple", "--rng", "crn")
+"""The yardstick's best single-process layout (its README)."""
+
+# Batch sizes of the batch-size scan (capped by --max-batch) and the default caps.
+BATCH_SIZES = (1_000, 10_000, 100_000, 1_000_000)
+MAX_BATCH = {"full": {"cpu": 10_000, "accelerator": 1_000_000},
+             "quick": {"cpu": 1_000, "accelerator": 100_000},
+             "tiny": {"cpu": 8, "accelerator": 8}}
 
 PRESETS = {
-    "full": dict(Bs=(1, 100, 1000, 10000), Ns=(6, 24, 96), dtypes=("float64", "float32"),
-                 target_s=0.6, min_steps=8, max_steps=2000, rss=(10_000, 100_000), rss_chunk=10_000,
-                 np_plain_steps=300, np_batched=((6, 1000, 60), (6, 10000, 10), (24, 1000, 20), (96, 1000, 6)),
-                 ablate=(6, 10000), profile=(6, 1000), roofline=(6, 1000)),
-    "quick": dict(Bs=(1, 1000), Ns=(6,), dtypes=("float64", "float32"), target_s=0.3,
-                  min_steps=8, max_steps=300, rss=(1_000, 10_000), rss_chunk=1_000,
-                  np_plain_steps=100, np_batched=((6, 1000, 20),), ablate=None, profile=None,
-                  roofline=None),
-    "tiny": dict(Bs=(4,), Ns=(6,), dtypes=("float64", "float32"), target_s=0.05, min_steps=5,
-                 max_steps=20, rss=None, rss_chunk=4, np_plain_steps=10, np_batched=((6, 4, 5),),
-                 ablate=None, profile=None, roofline=None),
+    # points: points per numeric axis of the headline grid (None = the shipped grid); modes: the
+    # structure groups run (None = every mode of the spec); draws: draws of the headline group
+    # (draw 0 compiles, later draws give the warm rate; the other groups run draw 0 only).
+    "full": dict(points=64, modes=None, draws=2, dtypes=("float64", "float32"), target_s=1.0,
+                 min_steps=8, max_steps=600, independent_dtypes=("float64", "float32"),
+                 agents=(6, 24, 96), agents_B=4096, batch_dtypes=("float64", "float32"), np_plain_steps=200, np_batched_steps=10,
+                 agree_steps=150, yardstick=dict(B=10_000, T=6000, budget=8, reps=3, timeout=600),
+                 rss=(10_000, 100_000), rss_chunk=4096, rss_steps=10),
+    "quick": dict(points=None, modes=(HEADLINE_MODE,), draws=2, dtypes=("float64", "float32"),
+                  target_s=0.3, min_steps=8, max_steps=200, independent_dtypes=("float64",),
+                  agents=(), agents_B=256, batch_dtypes=("float64",), np_plain_steps=30, np_batched_steps=4, agree_steps=60,
+                  yardstick=None, rss=None, rss_chunk=1024, rss_steps=10),
+    "tiny": dict(points=2, modes=(HEADLINE_MODE,), draws=2, dtypes=("float64", "float32"),
+                 target_s=0.05, min_steps=4, max_steps=20, independent_dtypes=(),
+                 agents=(), agents_B=8, batch_dtypes=(), np_plain_steps=5, np_batched_steps=3, agree_steps=20,
+                 yardstick=dict(B=8, T=200, budget=1, reps=1, timeout=120), rss=None, rss_chunk=4,
+                 rss_steps=5),
 }
 
-MODE = "cl_gain"
+TARGETS = dict(vs_yardstick=0.5, headline_f64=2e7, headline_f32=4e7, independent_f64=1e7,
+               vs_numpy_batched=20.0, vs_numpy_plain=1e4, compile_s=10.0, rss_flat=0.10)
+"""The targets of issue 11 (``rss_flat``: peak-RSS growth beyond the result table's, as a
+fraction of the smaller run's peak, that still counts as flat)."""
 
 
-def _reference():
-    """The plain NumPy reference of the closed loop (shipped, so the bench runs from a wheel)."""
-    from jaxtvfc.analysis import closed_loop_np
-
-    return closed_loop_np
+# --------------------------------------------------------------------------------------------
+# Sections
 
 
-def scenario(n_agents: int, twin: bool = True, noise: bool = True):
-    """The benchmark scenario: N agents, full pipeline (cl_gain), an additive attack on agent 1."""
-    dim = 2
-    return jaxtvfc.make_scenario(
-        scenario=dict(n_agents=n_agents, dim=dim, mode=MODE, duration=60.0, record_every=0,
-                      reference_twin=twin, noise=noise),
-        attack=[dict(agent=1, kind="additive", t_start=15.0, t_end=35.0, bias=[1.0, -1.0])],
+@dataclasses.dataclass
+class Bench:
+    """What the sections share: the preset, the machine, and the rows measured so far."""
+
+    preset: str
+    P: dict
+    log: Callable[..., Any]
+    machine: dict
+    batch_sizes: tuple
+    yardstick: Optional[Path]
+    rows: dict = dataclasses.field(default_factory=dict)  # section name -> rows
+    notes: dict = dataclasses.field(default_factory=dict)  # section name -> report lines
+    wall: dict = dataclasses.field(default_factory=dict)  # section name -> seconds
+
+    def note(self, name: str, line: str) -> None:
+        """Add a line under section ``name`` of the report."""
+        self.notes.setdefault(name, []).append(line)
+
+    def headline(self, dtype: str) -> Optional[dict]:
+        """The headline row (the ``cl_gain`` group of the sweep) at ``dtype``."""
+        for r in self.rows.get("headline", []):
+            if r["dtype"] == dtype and r["mode"] == HEADLINE_MODE:
+                return r
+        return None
+
+
+@dataclasses.dataclass(frozen=True)
+class Section:
+    """One part of the benchmark: ``measure(bench) -> rows`` and how the report shows them."""
+
+    name: str
+    title: str
+    measure: Callable[[Bench], list]
+    render: Optional[Callable[[Bench, list], list]] = None
+    columns: tuple = ()
+
+
+SECTIONS: list[Section] = []
+"""The sections, in report order (the order they are defined in)."""
+
+
+def section(name: str, title: str, columns: Sequence[str] = (), render=None):
+    """Register ``measure`` as a section of the benchmark (decorator)."""
+
+    def register(measure):
+        SECTIONS.append(Section(name, title, measure, render, tuple(columns)))
+        return measure
+
+    return register
+
+
+# --------------------------------------------------------------------------------------------
+# The machine
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown CPU"
+
+
+def _device_memory(d) -> Optional[int]:
+    """Memory of a device in bytes as its runtime reports it (``None`` on CPU)."""
+    try:
+        stats = d.memory_stats() or {}
+    except Exception:  # noqa: BLE001 - not every backend implements memory_stats
+        return None
+    limit = stats.get("bytes_limit")
+    return int(limit) if limit else None
+
+
+def describe_machine(devices=None) -> dict:
+    """The machine as detected now: JAX devices (platform, kind, memory), CPU, cores, load."""
+    import jax
+
+    devices = list(jax.devices() if devices is None else devices)
+    try:
+        host = len(jax.devices("cpu"))
+    except RuntimeError:
+        host = 0
+    try:
+        load = os.getloadavg()[0]
+    except OSError:
+        load = float("nan")
+    return dict(
+        cpu=_cpu_model(), cores=os.cpu_count(), platform=platform.platform(), python=platform.python_version(),
+        jax=jax.__version__, host_devices=host, load=load,
+        devices=[dict(platform=d.platform, kind=d.device_kind, id=d.id, memory=_device_memory(d)) for d in devices],
+        accelerator=any(d.platform != "cpu" for d in devices), device_note=device_note(devices),
     )
 
 
-def _cast(params, dtype):
-    return jtu.tree_map(lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, params)
+def device_note(devices) -> str:
+    """One sentence on what the JAX rows ran on, from the devices JAX detected at run time.
+
+    Args:
+        devices: ``jax.devices()`` (anything with ``platform`` and ``device_kind``), the default
+            device first.
+
+    Returns:
+        The detected devices by platform and kind, and which one ran the JAX rows.
+    """
+    counts: dict = {}
+    for d in devices:
+        counts[(d.platform, d.device_kind)] = counts.get((d.platform, d.device_kind), 0) + 1
+    listed = ", ".join(f"{n} x {plat} ({kind})" for (plat, kind), n in counts.items())
+    first = devices[0]
+    accel = sorted({f"{d.platform} ({d.device_kind})" for d in devices if d.platform != "cpu"})
+    return (f"Devices detected by JAX: {listed}; accelerators: {', '.join(accel) if accel else 'none'}. "
+            f"The JAX rows ran on the default device, {first.platform} ({first.device_kind}); the NumPy "
+            "rows on the host CPU.")
 
 
-def batch_params(sc, B: int, dtype, seed: int = 0, attack_only: bool = False):
-    """B variants: attack bias and the global gain swept (everything else shared); with
-    ``attack_only`` the attack bias alone (the twin is then shared under CRN)."""
-    rng = np.random.default_rng(seed)
-    p = _cast(sc.params, dtype)
-    pb = batch.broadcast_params(p, B)
-    N = sc.config.n_agents
-    bias = rng.uniform(-2.0, 2.0, size=(B, N, 2)) * np.asarray(p.attack_on)[None, :, None]
-    kg = rng.uniform(1.5, 2.5, size=(B, 1)) * np.ones((1, N))
-    if attack_only:
-        return pb._replace(attack_bias=jnp.asarray(bias, dtype))
-    return pb._replace(attack_bias=jnp.asarray(bias, dtype), kappa_g=jnp.asarray(kg, dtype),
-                       kappa_g_max=jnp.asarray(kg.max(axis=1), dtype))
+def _machine_lines(m: dict) -> list:
+    mem = [f"{d['platform']} {d['id']} ({d['kind']}, {d['memory'] / 2**30:.0f} GiB)" for d in m["devices"]
+           if d["memory"]]
+    busy = m["load"] > 0.7 * (m["cores"] or 1)
+    return [f"Machine: {m['cpu']}, {m['cores']} cores, {m['host_devices']} JAX host device(s); "
+            f"{m['platform']}; Python {m['python']}, JAX {m['jax']}.",
+            m["device_note"] + (f" Device memory: {', '.join(mem)}." if mem else ""),
+            f"Load average at start {m['load']:.1f} on {m['cores']} cores"
+            + (" (the machine was shared: the rates are noisy and pessimistic; compare ratios)." if busy else ".")]
 
 
-def compile_chunk(cfg, pb, noise="independent", key=None, n_steps=100, unroll=1):
-    """Lower and compile the fast chunk for batched Params ``pb``: (compiled, args, seconds)."""
-    B = batch.batch_size(pb)
-    vary = batch._varying_leaves(pb)
-    draw = jaxtvfc.noise.drawn_channels(pb, vary, noise)
-    if key is None:
-        key = jr.key(0)
-    args = (batch._to_soa(pb, vary), key, jnp.asarray(True))
-    kw = dict(batch=B, vary=vary, noise=noise, draw=draw, n_steps=int(n_steps), unroll=unroll)
-    t0 = time.perf_counter()
-    compiled = batch._fast_chunk.lower(cfg, *args, **kw).compile()
-    return compiled, args, time.perf_counter() - t0
+# --------------------------------------------------------------------------------------------
+# The workload: the shipped sweep spec, planned by the sweep layer
 
 
-def time_call(compiled, args, repeats: int = 2) -> float:
-    """Best wall time of ``repeats`` calls after one warm-up call."""
-    jax.block_until_ready(compiled(*args))
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best
+def _scaled_values(values: list, n: int) -> list:
+    """``n`` points spanning the first to the last of ``values`` (geometric when they keep one
+    sign and are nonzero, as the shipped attack strengths do; else linear), vectors component-wise."""
+    a = np.asarray(values[0], float)
+    b = np.asarray(values[-1], float)
+    s = np.linspace(0.0, 1.0, n)[:, None]
+    geo = bool(np.all(a * b > 0))
+    if geo:
+        pts = np.sign(a) * np.exp(np.log(np.abs(a)) + s * (np.log(np.abs(b)) - np.log(np.abs(a))))
+    else:
+        pts = a + s * (b - a)
+    pts = pts.reshape((n,) + np.shape(values[0]))
+    return [p.tolist() if np.ndim(p) else float(p) for p in pts]
 
 
-def _steps_for(B, N, guess_rate, P):
-    return int(np.clip(P["target_s"] * guess_rate / (B * N), P["min_steps"], P["max_steps"]))
+def _scale_axis(entry: dict, n: int) -> dict:
+    """A grid axis of the spec with ``n`` points over the same range (category axes unchanged)."""
+    entry = dict(entry)
+    for kind in ("linspace", "logspace"):
+        if kind in entry:
+            entry[kind] = [entry[kind][0], entry[kind][1], int(n)]
+            return entry
+    vals = entry.get("values")
+    numeric = vals and all(isinstance(v, (int, float)) or (isinstance(v, list) and all(
+        isinstance(x, (int, float)) for x in v)) for v in vals)
+    if numeric and len(vals) >= 2:
+        entry["values"] = _scaled_values(vals, n)
+    return entry
 
 
-def measure_grid(P, log):
+def workload_document(points: Optional[int] = None, modes: Optional[Sequence[str]] = None,
+                      n_agents: Optional[int] = None, noise: Optional[str] = None) -> tuple[dict, Path]:
+    """The shipped spec :data:`SPEC` as a document, optionally scaled or restricted.
+
+    Args:
+        points: points per numeric grid axis (same range; ``None``: as shipped).
+        modes: keep only these values of the ``scenario.mode`` axis.
+        n_agents: set ``scenario.n_agents``.
+        noise: the spec's noise mode (``"common"`` as shipped, or ``"independent"``).
+
+    Returns:
+        ``(document, path of the shipped file)``.
+    """
+    from jaxtvfc import _resources
+
+    path = _resources.scenario_file(SPEC)
+    doc = tomllib.loads(path.read_text())
+    sw = doc["sweep"]
+    grid = [copy.deepcopy(e) for e in sw.get("grid", [])]
+    if points is not None:
+        grid = [_scale_axis(e, points) for e in grid]
+    if modes is not None:
+        for e in grid:
+            if e["key"] == "scenario.mode":
+                e["values"] = [m for m in e["values"] if m in modes]
+    sw["grid"] = grid
+    if n_agents is not None:
+        sw["set"] = dict(sw.get("set", {}), **{"scenario.n_agents": int(n_agents)})
+    if noise is not None:
+        sw["noise"] = noise
+    return doc, path
+
+
+def workload_plan(**kw):
+    """``(spec, plan)`` of :func:`workload_document` through the sweep layer (at the current
+    precision: float32 when x64 is off)."""
+    from jaxtvfc.sweep import spec as sweep_spec
+
+    doc, path = workload_document(**kw)
+    spec = sweep_spec.parse_spec(doc, path.parent, path.stem)
+    return spec, sweep_spec.plan(spec)
+
+
+def _headline_group(pl):
+    return next(g for g in pl.groups if g.config.mode.value == HEADLINE_MODE)
+
+
+def _describe_axes(spec) -> str:
+    return "; ".join(f"`{', '.join(a.keys)}` {len(a.points)} points" for a in spec.axes)
+
+
+def _twin_note(spec, g) -> str:
+    from jaxtvfc import attacks
+
+    if not g.config.reference_twin:
+        return "off"
+    shared = spec.noise == "common" and all(v in attacks.ATTACK_FIELDS for v in g.varying)
+    if shared:
+        return "shared by the chunk"
+    varying = [v for v in g.varying if v not in attacks.ATTACK_FIELDS]
+    return "one per variant" + (f" (`{', '.join(varying)}` vary)" if varying else " (independent noise)")
+
+
+@contextlib.contextmanager
+def _precision(dtype: str):
+    """Run the block with x64 on (``float64``) or off (``float32``), as ``jaxtvfc sweep`` would."""
+    import jax
+
+    before = jax.config.read("jax_enable_x64")
+    jax.config.update("jax_enable_x64", dtype == "float64")
+    try:
+        yield
+    finally:
+        jax.config.update("jax_enable_x64", before)
+
+
+# --------------------------------------------------------------------------------------------
+# Timing
+
+
+_COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                   "/jax/core/compile/backend_compile_duration")
+
+
+class _CompileClock:
+    """Seconds JAX reports spending on tracing, lowering and compiling (``jax.monitoring``)."""
+
+    def __init__(self):
+        self.total = 0.0
+        self.registered = False
+
+    def __call__(self, event, duration_secs, **kwargs):
+        del kwargs
+        if event in _COMPILE_EVENTS:
+            self.total += float(duration_secs)
+
+    def register(self):
+        if not self.registered:
+            import jax
+
+            jax.monitoring.register_event_duration_secs_listener(self)
+            self.registered = True
+
+
+_CLOCK = _CompileClock()
+
+
+def timed(fn: Callable[[], Any]) -> tuple[Any, float, float]:
+    """``(fn(), wall seconds, of which compiling)``; ``fn`` must return host data (synchronous)."""
+    _CLOCK.register()
+    c0, t0 = _CLOCK.total, time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t0, _CLOCK.total - c0
+
+
+def _steps_for(b: Bench, work_per_step: float, guess_rate: float) -> int:
+    P = b.P
+    return int(np.clip(P["target_s"] * guess_rate / max(work_per_step, 1.0), P["min_steps"], P["max_steps"]))
+
+
+def chunk_params(g, B: int):
+    """Batched Params of ``B`` variants of group ``g`` (its variants repeated in order), laid out
+    as the sweep lays out a chunk: varying leaves indexed, shared leaves broadcast."""
+    import jax.numpy as jnp
+
+    from jaxtvfc.params import Params
+
+    local = np.arange(B) % g.size
+    leaves = {}
+    for name in Params._fields:
+        a = np.asarray(getattr(g.params, name))
+        leaves[name] = jnp.asarray(a[local] if name in g.varying else np.broadcast_to(a, (B,) + a.shape))
+    return Params(**leaves)
+
+
+def _keys(spec, draw: int, B: int, noise: str):
+    """The sweep's noise keys of draw ``draw``: one key (common), or one per variant."""
+    import jax
+    import jax.numpy as jnp
+    import jax.random as jr
+
+    kd = jr.fold_in(jr.key(spec.seed), draw)
+    if noise == "crn":
+        return kd
+    return jax.vmap(lambda v: jr.fold_in(kd, v))(jnp.arange(B, dtype=jnp.uint32))
+
+
+def kernel_rate(spec, g, B: int, steps: int, noise: str) -> dict:
+    """Rate of the sweep's kernel on ``B`` variants of group ``g`` for ``steps`` steps: a first
+    call (compiles) on draw 0, a timed call on draw 1 (same compiled kernel)."""
+    from jaxtvfc import batch
+
+    params = chunk_params(g, B)
+
+    def call(draw):
+        return batch.run_batch_fast(g.config, params, _keys(spec, draw, B, noise), noise=noise, chunk_size=B,
+                                    vary=g.varying, n_steps=steps)
+
+    _, wall0, comp = timed(lambda: call(0))
+    out, wall, comp1 = timed(lambda: call(1))
+    if comp1 > 0.05 * wall:
+        raise RuntimeError(f"the second call compiled again ({comp1:.2f} s): the timing would include it")
+    N = g.config.n_agents
+    return dict(N=N, B=B, n_steps=steps, wall_s=wall, compile_s=comp, agent_steps_per_s=B * N * steps / wall,
+                out_dtype=str(np.asarray(out.restoration).dtype))
+
+
+# --------------------------------------------------------------------------------------------
+# Headline: the shipped sweep through the sweep path
+
+
+def _render_headline(b: Bench, rows: list) -> list:
+    L = ["| dtype | group (mode) | variants per chunk | twin | compile [s] | agent-steps/s "
+         "| variants/s (60 s runs) | rate from |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        mark = "**" if r["mode"] == HEADLINE_MODE else ""
+        L.append(f"| {r['dtype']} | {r['group']} ({r['mode']}) | {r['B']} | {r['twin']} | "
+                 f"{r['compile_s']:.1f} | {mark}{r['agent_steps_per_s']:.3g}{mark} | {r['variants_per_s']:.3g} | "
+                 f"{r['rate_from']} |")
+    if rows:
+        L += ["", f"The headline is group `{HEADLINE_MODE}` (bold). Compile = JAX's own tracing, lowering and "
+              "XLA compile time during the group's first chunk (`jax.monitoring`)."]
+    return L
+
+
+@section("headline", "Headline: the shipped strength x gain sweep, through the sweep path", render=_render_headline)
+def measure_headline(b: Bench) -> list:
+    """Every structure group of the (scaled) shipped sweep, chunk by chunk through
+    :func:`jaxtvfc.sweep.run.run_chunks`, full 6000-step runs. Group ``cl_gain`` runs ``draws``
+    draws (draw 0 compiles; the rate is from the later ones); the others draw 0 (rate = its wall
+    time minus its compile time)."""
+    from jaxtvfc.sweep import run as sweep_run
+
     rows = []
-    for dname in P["dtypes"]:
-        dtype = jnp.dtype(dname)
-        for N in P["Ns"]:
-            sc = scenario(N)
-            rate = 3e6 if dname == "float64" else 5e6
-            for B in P["Bs"]:
-                pb = batch_params(sc, B, dtype)
-                steps = _steps_for(B, N, rate if B >= 100 else rate * B / 300, P)
-                compiled, args, tc = compile_chunk(sc.config, pb, n_steps=steps)
-                out = compiled(*args)
-                wrong = {jtu.keystr(k): str(x.dtype) for k, x in jtu.tree_leaves_with_path(out)
-                         if x.dtype not in (dtype, jnp.bool_)}
-                if wrong:  # the report would label numbers with the wrong precision
-                    raise RuntimeError(f"{dname} chunk returned leaves of another dtype: {wrong}")
-                dt_out = str(out.restoration.dtype)
-                wall = time_call(compiled, args, repeats=2 if B * N * steps < 5e6 else 1)
-                thr = B * N * steps / wall
-                if B >= 100:
-                    rate = thr
-                finite = bool(np.all(np.isfinite(np.asarray(out.restoration_window))))
-                rows.append(dict(impl="jax", dtype=dname, N=N, B=B, n_steps=steps, wall_s=wall,
-                                 agent_steps_per_s=thr, compile_s=tc, out_dtype=dt_out, finite=finite))
-                log(f"  jax {dname} N={N:3d} B={B:6d} steps={steps:5d}: {thr:10.3g} agent-steps/s "
-                    f"(compile {tc:.1f} s, out {dt_out})")
+    for dname in b.P["dtypes"]:
+        with _precision(dname):
+            spec, pl = workload_plan(points=b.P["points"], modes=b.P["modes"])
+            K = sweep_run.choose_chunk_size(pl, sweep_run.available_memory() // 2)
+            ctx = sweep_run.SweepContext.build(spec, K, pl)
+            if dname == b.P["dtypes"][0]:
+                b.note("headline", f"Workload: `{SPEC}` ({spec.noise} noise, {spec.seeds} draws in the spec), "
+                       f"axes {_describe_axes(spec)} = {pl.n_variants:,} variants in {len(pl.groups)} "
+                       f"structure group(s); chunk size {K} (what `jaxtvfc sweep` picks here). "
+                       + ("Grid as shipped." if b.P["points"] is None else
+                          f"The shipped grid has 8 x 8 points per mode, too few variants per chunk for a "
+                          f"stable rate: the numeric axes run {b.P['points']} points over the same ranges."))
+            for g in pl.groups:
+                ndraw = min(b.P["draws"] if g.config.mode.value == HEADLINE_MODE else 1, spec.seeds)
+                waves = []
+                for d in range(ndraw):
+                    for c in ctx.chunks:
+                        if c["group"] == g.index and d * g.size <= c["start"] < (d + 1) * g.size:
+                            frames: list = []
+                            _, wall, comp = timed(lambda c=c, frames=frames: sweep_run.run_chunks(
+                                ctx, [c], lambda _c, f, frames=frames: frames.append(f)))
+                            float_dtypes = {str(t) for t in frames[0].dtypes if t.kind == "f"}
+                            if float_dtypes != {dname}:
+                                raise RuntimeError(f"{dname} sweep returned columns of {float_dtypes}")
+                            waves.append(dict(draw=d, rows=c["stop"] - c["start"], wall=wall, compile=comp))
+                cold = [w for w in waves if w["draw"] == 0]
+                warm = [w for w in waves if w["draw"] > 0]
+                timed_waves = warm or cold
+                wall = sum(w["wall"] - (w["compile"] if not warm else 0.0) for w in timed_waves)
+                n = sum(w["rows"] for w in timed_waves)
+                N, T = g.config.n_agents, g.config.n_steps
+                r = dict(dtype=dname, group=g.index, mode=g.config.mode.value, N=N, B=K if K < g.size else g.size,
+                         n_steps=T, twin=_twin_note(spec, g),
+                         compile_s=sum(w["compile"] for w in cold), wall_s=wall,
+                         agent_steps_per_s=n * N * T / wall, variants_per_s=n / wall,
+                         rate_from=(f"draw(s) {', '.join(str(d) for d in sorted({w['draw'] for w in warm}))}"
+                                    if warm else "draw 0 minus its compile time"))
+                rows.append(r)
+                b.log(f"  {dname} group {g.index} ({r['mode']}): {r['agent_steps_per_s']:.3g} agent-steps/s, "
+                      f"{r['variants_per_s']:.3g} variants/s, compile {r['compile_s']:.1f} s")
     return rows
 
 
-def measure_numpy(P, log):
-    ref = _reference()
+# --------------------------------------------------------------------------------------------
+# Beside it: independent noise, agents, batch size (the sweep's kernel, fewer steps)
+
+
+@section("independent", "Independent noise (the sweep's `noise = \"independent\"`: one key per variant)",
+         columns=("dtype", "N", "B", "n_steps", "compile_s", "agent_steps_per_s"))
+def measure_independent(b: Bench) -> list:
+    """The headline group with the spec's noise set to ``independent`` (per-variant keys
+    ``fold_in(fold_in(key(seed), draw), variant)``), at the headline's chunk size."""
+    rows = []
+    for dname in b.P["independent_dtypes"]:
+        with _precision(dname):
+            spec, pl = workload_plan(points=b.P["points"], modes=(HEADLINE_MODE,), noise="independent")
+            g = _headline_group(pl)
+            head = b.headline(dname)
+            B = head["B"] if head else g.size
+            guess = head["agent_steps_per_s"] / 3 if head else 1e6
+            steps = _steps_for(b, B * g.config.n_agents, guess)
+            r = dict(dtype=dname, **kernel_rate(spec, g, B, steps, "per_variant"))
+            rows.append(r)
+            b.log(f"  independent {dname} B={B}: {r['agent_steps_per_s']:.3g} agent-steps/s")
+    return rows
+
+
+@section("agents", "Agents: N in {6, 24, 96} (headline workload, common noise)",
+         columns=("dtype", "N", "B", "n_steps", "compile_s", "agent_steps_per_s"))
+def measure_agents(b: Bench) -> list:
+    """The headline group (shipped grid) with ``scenario.n_agents`` set, common noise."""
+    rows = []
+    for dname in b.P["dtypes"]:
+        with _precision(dname):
+            for N in b.P["agents"]:
+                spec, pl = workload_plan(modes=(HEADLINE_MODE,), n_agents=N)
+                g = _headline_group(pl)
+                head = b.headline(dname)
+                guess = head["agent_steps_per_s"] if head else 1e6
+                B = b.P["agents_B"]
+                r = dict(dtype=dname, **kernel_rate(spec, g, B, _steps_for(b, B * N, guess), "crn"))
+                rows.append(r)
+                b.log(f"  N={N} {dname} B={B}: {r['agent_steps_per_s']:.3g} agent-steps/s "
+                      f"(compile {r['compile_s']:.1f} s)")
+    return rows
+
+
+def plan_batch_sizes(preset: str, machine: dict, max_batch: Optional[int] = None) -> tuple[tuple, list]:
+    """The batch sizes of the batch-size scan, checked against the memory of the device.
+
+    Sizes are :data:`BATCH_SIZES` below the cap plus the cap; the cap is ``max_batch`` or the
+    preset's default for the machine (:data:`MAX_BATCH`: 1e6 with an accelerator). The memory of
+    each size (:func:`jaxtvfc.limits.estimate_memory` of the headline group at that batch, plus
+    its batched Params) is compared with the default device's memory (an accelerator's
+    ``bytes_limit``, else :func:`jaxtvfc.limits.machine_memory`).
+
+    Returns:
+        ``(sizes that fit, notes)``.
+
+    Raises:
+        ResourceError: on ``--max-batch`` when it is below 1 or when the size asked for does
+            not fit.
+    """
+    from jaxtvfc import limits
+
+    if max_batch is not None and int(max_batch) < 1:
+        raise limits.ResourceError("--max-batch", f"must be >= 1, got {max_batch}")
+    kind = "accelerator" if machine["accelerator"] else "cpu"
+    cap = int(max_batch) if max_batch is not None else MAX_BATCH[preset][kind]
+    sizes = [s for s in BATCH_SIZES if s < cap] + [cap]
+    _, pl = workload_plan(modes=(HEADLINE_MODE,))
+    g = _headline_group(pl)
+    one = g.params._replace(**{n: getattr(g.params, n)[0] for n in g.varying})
+    per_params = sum(int(np.asarray(x).nbytes) for x in one)
+    dev = machine["devices"][0]
+    budget = dev["memory"] if dev["platform"] != "cpu" and dev["memory"] else limits.machine_memory()
+    where = f"{dev['platform']} ({dev['kind']})"
+    fit, notes = [], []
+    for B in sizes:
+        est = limits.estimate_memory(g.config, one, record_every=0, batch=B)
+        need = est.total + 2 * B * per_params  # the batched Params on the host and on the device
+        if budget is None or need <= budget:
+            fit.append(B)
+            continue
+        msg = (f"B = {B:,} needs about {limits.format_size(need)} ({est.describe()}, plus the batched Params), "
+               f"more than the {limits.format_size(budget)} of {where}")
+        if max_batch is not None and B == cap:
+            raise limits.ResourceError("--max-batch", f"{msg}; use a smaller --max-batch")
+        notes.append(f"Skipped: {msg}.")
+    return tuple(fit), notes
+
+
+@section("batch", "Batch size (headline workload, common noise, one chunk of B variants)",
+         columns=("dtype", "N", "B", "n_steps", "compile_s", "agent_steps_per_s"))
+def measure_batch(b: Bench) -> list:
+    """The headline group at the batch sizes of :func:`plan_batch_sizes` (one chunk each)."""
+    rows = []
+    for dname in b.P["batch_dtypes"]:
+        with _precision(dname):
+            spec, pl = workload_plan(modes=(HEADLINE_MODE,))
+            g = _headline_group(pl)
+            head = b.headline(dname)
+            guess = head["agent_steps_per_s"] if head else 1e6
+            for B in b.batch_sizes:
+                r = dict(dtype=dname, **kernel_rate(spec, g, B, _steps_for(b, B * g.config.n_agents, guess), "crn"))
+                rows.append(r)
+                b.log(f"  B={B} {dname}: {r['agent_steps_per_s']:.3g} agent-steps/s")
+    return rows
+
+
+# --------------------------------------------------------------------------------------------
+# NumPy comparators
+
+
+@section("numpy", "NumPy comparators on the same work (float64, rate per step)",
+         columns=("case", "N", "B", "n_steps", "wall_s", "agent_steps_per_s", "headline_over_this"))
+def measure_numpy(b: Bench) -> list:
+    """The headline group (its chunk of variants, common noise: the kernel's draws of draw 0) in
+    batched NumPy and, for its first variant, in the plain NumPy reference; then the agreement of
+    both with the kernel on the same noise (max |difference| over every summary field)."""
+    import jax.numpy as jnp
+    import jax.tree_util as jtu
+
+    from jaxtvfc import batch, noise
+    from jaxtvfc.analysis import closed_loop_np as ref
     from jaxtvfc.analysis import numpy_batched
 
-    rows, checks = [], {}
-    # (a) plain NumPy reference: one scenario, time and agents looped in Python.
-    sc = scenario(6)
-    cfg, p = sc.config, sc.params
-    T = P["np_plain_steps"]
-    noise = ref.standard_noise(cfg, T, 0)
-    t0 = time.perf_counter()
-    ref.run_reference(cfg, p, ref.noise_fn_from(noise), n_steps=T)
-    wall = time.perf_counter() - t0
-    rows.append(dict(impl="numpy_plain", dtype="float64", N=6, B=1, n_steps=T, wall_s=wall,
-                     agent_steps_per_s=6 * T / wall, compile_s=0.0, out_dtype="float64", finite=True))
-    log(f"  numpy plain   N=  6 B=     1 steps={T}: {6 * T / wall:10.3g} agent-steps/s")
-    # (b) batched NumPy.
-    pdict = {k: np.asarray(v) for k, v in p._asdict().items()}
-    for N, B, steps in P["np_batched"]:
-        scN = scenario(N)
-        pb = batch_params(scN, B, jnp.float64)
-        pN = {k: np.asarray(v) for k, v in scN.params._asdict().items()}
-        rng = np.random.default_rng(1)
-        D = scN.config.max_degree
-
-        def noise_fn(k, N=N, D=D, B=B):
-            return dict(gps=rng.standard_normal((N, 2, B)), vel=rng.standard_normal((N, 2, B)),
-                        rel=rng.standard_normal((N, D, 2, B)), relvel=rng.standard_normal((N, D, 2, B)))
-
-        t0 = time.perf_counter()
-        numpy_batched.run_batched(scN.config, pb, B, noise_fn,
-                                  lambda t, c=scN.config, q=pN: ref.desired_motion(c, q, t), n_steps=steps)
-        wall = time.perf_counter() - t0
-        rows.append(dict(impl="numpy_batched", dtype="float64", N=N, B=B, n_steps=steps, wall_s=wall,
-                         agent_steps_per_s=B * N * steps / wall, compile_s=0.0, out_dtype="float64",
-                         finite=True))
-        log(f"  numpy batched N={N:3d} B={B:6d} steps={steps}: {B * N * steps / wall:10.3g} agent-steps/s")
-    # (c) agreement: batched NumPy and the plain reference vs the kernel, same noise (CRN).
-    B, T2 = 3, 150
-    pb = batch_params(sc, B, jnp.float64)
-    key = jr.key(11)
-    fast = batch.run_batch_fast(cfg, pb, key, noise="crn", n_steps=T2)
-    draws = [jaxtvfc.noise.draw_noise(cfg, key, jnp.asarray(k, jnp.int32), jnp.float64)._asdict() for k in range(T2)]
-    draws = [{a: np.asarray(b) for a, b in d.items()} for d in draws]
-    nb = numpy_batched.run_batched(cfg, pb, B, lambda k: draws[k],
-                                   lambda t: ref.desired_motion(cfg, pdict, t), n_steps=T2)
-    checks["numpy_batched_vs_jax"] = max(
-        float(np.max(np.abs(np.asarray(getattr(fast, f), float) - np.asarray(nb[f], float))))
-        for f in fast._fields)
-    p0 = jtu.tree_map(lambda x: x[0], pb)
-    pr = ref.run_reference(cfg, p0, lambda k: draws[k], n_steps=T2)["summary"]
-    checks["numpy_plain_vs_jax"] = max(
-        float(np.max(np.abs(np.asarray(getattr(fast, f), float)[0] - np.asarray(pr[f], float))))
-        for f in fast._fields)
-    log(f"  agreement (max |diff| of summaries, {T2} steps, CRN noise): batched NumPy "
-        f"{checks['numpy_batched_vs_jax']:.2e}, plain NumPy {checks['numpy_plain_vs_jax']:.2e}")
-    return rows, checks
+    P = b.P
+    with _precision("float64"):
+        spec, pl = workload_plan(points=P["points"], modes=(HEADLINE_MODE,))
+        g = _headline_group(pl)
+        cfg = g.config
+        head = b.headline("float64")
+        B = head["B"] if head else g.size
+        pb = chunk_params(g, B)
+        p0 = jtu.tree_map(lambda x: x[0], pb)
+        pdict = {k: np.asarray(v) for k, v in p0._asdict().items()}
+        key = _keys(spec, 0, B, "crn")
+        T = max(P["np_plain_steps"], P["np_batched_steps"], P["agree_steps"])
+        draws = [{a: np.asarray(z) for a, z in noise.draw_noise(cfg, key, jnp.asarray(k, jnp.int32), jnp.float64)
+                  ._asdict().items()} for k in range(T)]
+        desired = lambda t: ref.desired_motion(cfg, pdict, t)  # noqa: E731
+        rows = []
+        steps = P["np_batched_steps"]
+        _, wall, _ = timed(lambda: numpy_batched.run_batched(cfg, pb, B, lambda k: draws[k], desired, n_steps=steps))
+        rows.append(dict(case="numpy_batched", N=cfg.n_agents, B=B, n_steps=steps, wall_s=wall,
+                         agent_steps_per_s=B * cfg.n_agents * steps / wall))
+        steps = P["np_plain_steps"]
+        _, wall, _ = timed(lambda: ref.run_reference(cfg, p0, lambda k: draws[k], n_steps=steps))
+        rows.append(dict(case="numpy_plain", N=cfg.n_agents, B=1, n_steps=steps, wall_s=wall,
+                         agent_steps_per_s=cfg.n_agents * steps / wall))
+        for r in rows:
+            r["dtype"] = "float64"
+            r["headline_over_this"] = head["agent_steps_per_s"] / r["agent_steps_per_s"] if head else float("nan")
+            b.log(f"  {r['case']} B={r['B']} {r['n_steps']} steps: {r['agent_steps_per_s']:.3g} agent-steps/s")
+        # Agreement on the same noise: three variants, a short run.
+        n3, T2 = min(3, B), P["agree_steps"]
+        p3 = batch.take(pb, 0, n3)
+        fast = batch.run_batch_fast(cfg, p3, key, noise="crn", n_steps=T2, vary=g.varying)
+        nb = numpy_batched.run_batched(cfg, p3, n3, lambda k: draws[k], desired, n_steps=T2)
+        pr = ref.run_reference(cfg, p0, lambda k: draws[k], n_steps=T2)["summary"]
+        dev_b = max(float(np.max(np.abs(np.asarray(getattr(fast, f), float) - np.asarray(nb[f], float))))
+                    for f in fast._fields)
+        dev_p = max(float(np.max(np.abs(np.asarray(getattr(fast, f), float)[0] - np.asarray(pr[f], float))))
+                    for f in fast._fields)
+        for r, dev in zip(rows, (dev_b, dev_p)):
+            r["max_abs_diff_vs_kernel"] = dev
+        b.note("numpy", f"Agreement with the kernel on the same noise ({n3} variants, {T2} steps, max |diff| "
+               f"over every summary field): batched NumPy {dev_b:.1e}, plain NumPy reference {dev_p:.1e}.")
+    return rows
 
 
-def measure_ablations(P, log):
-    """Kernel variants at one size: what each part of the step costs."""
-    if not P["ablate"]:
+# --------------------------------------------------------------------------------------------
+# The yardstick
+
+
+def find_yardstick(path=None) -> tuple[Optional[Path], str]:
+    """The yardstick script: ``path``, else :data:`YARDSTICK` relative to the repository root
+    (the checkout jaxtvfc is imported from) or to the current directory.
+
+    Returns:
+        ``(path or None, where it was looked for)``.
+    """
+    if path is not None:
+        p = Path(path)
+        return (p if p.is_file() else None), str(p)
+    roots = [Path(__file__).resolve().parents[1], Path.cwd()]
+    tried = []
+    for root in roots:
+        p = (root / YARDSTICK).resolve()
+        tried.append(str(p))
+        if p.is_file():
+            return p, str(p)
+    return None, " or ".join(dict.fromkeys(tried))
+
+
+def _yardstick_runs(b: Bench) -> list:
+    Y = b.P["yardstick"]
+    base = [*YARDSTICK_ARGS, "--B", str(Y["B"]), "--T", str(Y["T"]), "--budget", str(Y["budget"]),
+            "--reps", str(Y["reps"])]
+    runs = [("soa tuple, crn (best single-process layout)", "float32", 1, base),
+            ("soa tuple, crn (best single-process layout)", "float64", 1, [*base, "--x64"])]
+    if b.machine["devices"][0]["platform"] == "cpu" and (b.machine["cores"] or 1) >= 2:
+        runs.append(("same, 2 host devices (shard_map)", "float32", 2, [*base, "--devices", "2"]))
+    else:
+        b.note("yardstick", "2-device run skipped: it needs a CPU default device and at least 2 cores.")
+    return runs
+
+
+@section("yardstick", "Yardstick (`../shared/perf/proto_jax.py`, subprocesses)",
+         columns=("case", "dtype", "devices", "B", "n_steps", "compile_s", "agent_steps_per_s",
+                  "headline_over_this", "status"))
+def measure_yardstick(b: Bench) -> list:
+    """The prototype of the issue as subprocesses (its own JSON line per run); ratio = headline /
+    yardstick at the same precision."""
+    if not b.P["yardstick"]:
+        b.note("yardstick", "Skipped in this preset.")
         return []
-    N, B = P["ablate"]
+    if b.yardstick is None:
+        b.note("yardstick", f"The yardstick is absent (looked for {b.machine.get('yardstick_looked', YARDSTICK)}): "
+               "no yardstick rows in this run.")
+        return []
+    rows = []
+    for case, dname, ndev, args in _yardstick_runs(b):
+        cmd = [sys.executable, str(b.yardstick), *args]
+        row = dict(case=case, dtype=dname, devices=ndev, B=b.P["yardstick"]["B"], command=" ".join(cmd[1:]))
+        try:
+            r = subprocess.run(cmd, capture_output=True, text=True, timeout=b.P["yardstick"]["timeout"],
+                               cwd=str(b.yardstick.parent))
+            lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
+            if r.returncode != 0 or not lines:
+                raise RuntimeError(f"exit {r.returncode}: {(r.stderr or r.stdout).strip()[-300:]}")
+            d = json.loads(lines[-1])
+            head = b.headline(dname)
+            row.update(n_steps=d["T"], compile_s=d["compile_s"], agent_steps_per_s=d["agent_steps_per_s"],
+                       headline_over_this=(head["agent_steps_per_s"] / d["agent_steps_per_s"]) if head else float("nan"),
+                       status="ok" if d.get("clean", True) else "ok (machine busy during the best rep)")
+        except (RuntimeError, subprocess.TimeoutExpired, ValueError, KeyError) as err:
+            row.update(status=f"failed: {str(err).splitlines()[-1][:200] if str(err) else type(err).__name__}")
+        rows.append(row)
+        b.log(f"  yardstick {case} {dname}: {row.get('agent_steps_per_s', float('nan')):.3g} ({row['status']})")
+    return rows
+
+
+# --------------------------------------------------------------------------------------------
+# Memory
+
+
+_RSS_SCRIPT = r"""
+import json, resource, sys
+import jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+from jaxtvfc.analysis import bench
+from jaxtvfc import batch
+V, chunk, steps = {V}, {chunk}, {steps}
+spec, pl = bench.workload_plan(modes=(bench.HEADLINE_MODE,))
+g = bench._headline_group(pl)
+base = bench.chunk_params(g, chunk)
+def peak_mb():
+    try:
+        for line in open("/proc/self/status"):
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+before = peak_mb()
+res = batch.run_batch_fast(g.config, lambda a, b: batch.take(base, 0, b - a), batch=V, chunk_size=chunk,
+                           n_steps=steps, vary=g.varying, noise="crn", key=bench._keys(spec, 0, 1, "crn"))
+table = sum(np.asarray(x).nbytes for x in res)
+print(json.dumps(dict(V=V, rss_mb=peak_mb(), rss_before_mb=before, table_mb=table / 2**20)))
+"""
+
+
+@section("memory", "Peak memory (fresh subprocesses, summary mode, inputs built per chunk)",
+         columns=("V", "chunk", "n_steps", "rss_before_mb", "rss_mb", "table_mb"))
+def measure_rss(b: Bench) -> list:
+    """Peak RSS (``VmHWM``) of the headline kernel at two variant counts, one chunk of inputs at
+    a time (``run_batch_fast(params=callable)``)."""
+    if not b.P["rss"]:
+        b.note("memory", "Skipped in this preset.")
+        return []
+    rows = []
+    for V in b.P["rss"]:
+        code = _RSS_SCRIPT.format(V=V, chunk=b.P["rss_chunk"], steps=b.P["rss_steps"])
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=900)
+        if r.returncode != 0:
+            b.note("memory", f"The run of {V:,} variants failed: {r.stderr.strip()[-300:]}")
+            continue
+        d = json.loads(r.stdout.strip().splitlines()[-1])
+        rows.append(dict(d, chunk=b.P["rss_chunk"], n_steps=b.P["rss_steps"]))
+        b.log(f"  peak RSS {V:,} variants: {d['rss_mb']:.0f} MB (table {d['table_mb']:.1f} MB)")
+    return rows
+
+
+# --------------------------------------------------------------------------------------------
+# Targets
+
+
+def _ratio(num: Optional[dict], den: Optional[dict]) -> Optional[float]:
+    if not num or not den or not den.get("agent_steps_per_s"):
+        return None
+    return num["agent_steps_per_s"] / den["agent_steps_per_s"]
+
+
+def targets(b: Bench) -> list:
+    """Every target of the issue: ``{target, measured, required, status}`` from the rows
+    (status ``met``, ``not met`` or ``not measured``)."""
     out = []
-    cases = [
-        ("independent noise (threefry), twin", dict(), "float64"),
-        ("independent noise (rbg), twin", dict(key=jr.key(0, impl="rbg")), "float64"),
-        ("independent noise (hash generator), twin", dict(noise="hash"), "float64"),
-        ("CRN (one shared draw), twin", dict(noise="crn"), "float64"),
-        ("noise off (cfg.noise=False), twin", dict(noise="crn", sc=dict(noise=False)), "float64"),
-        ("independent noise, no twin", dict(sc=dict(twin=False)), "float64"),
-        ("CRN, no twin", dict(noise="crn", sc=dict(twin=False)), "float64"),
-        ("CRN, only attack numbers swept (one shared twin)", dict(noise="crn", attack_only=True), "float64"),
-        ("independent noise (threefry), twin", dict(), "float32"),
-        ("independent noise (hash generator), twin", dict(noise="hash"), "float32"),
-        ("CRN (one shared draw), twin", dict(noise="crn"), "float32"),
-        ("CRN, only attack numbers swept (one shared twin)", dict(noise="crn", attack_only=True), "float32"),
-    ]
-    for label, kw, dname in cases:
-        sc = scenario(N, **kw.get("sc", {}))
-        pb = batch_params(sc, B, jnp.dtype(dname), attack_only=kw.get("attack_only", False))
-        steps = 20
-        compiled, args, tc = compile_chunk(sc.config, pb, noise=kw.get("noise", "independent"),
-                                           key=kw.get("key"), n_steps=steps)
-        wall = time_call(compiled, args, repeats=1)
-        thr = B * N * steps / wall
-        out.append(dict(case=label, dtype=dname, N=N, B=B, n_steps=steps, agent_steps_per_s=thr,
-                        ms_per_step=1e3 * wall / steps, compile_s=tc))
-        log(f"  ablation {dname} {label:40s}: {thr:10.3g} agent-steps/s ({1e3 * wall / steps:.2f} ms/step)")
+
+    def add(name, value, required, ok, fmt):
+        if value is None:
+            out.append(dict(target=name, measured=None, required=required, status="not measured"))
+        else:
+            out.append(dict(target=name, measured=value, text=fmt(value), required=required,
+                            status="met" if ok(value) else "not met"))
+
+    yard = {(r["dtype"], r["devices"]): r for r in b.rows.get("yardstick", []) if r.get("agent_steps_per_s")}
+    for dname in ("float32", "float64"):
+        add(f"headline / yardstick (best single-process layout), {dname}",
+            _ratio(b.headline(dname), yard.get((dname, 1))), f">= {TARGETS['vs_yardstick']}x",
+            lambda v: v >= TARGETS["vs_yardstick"], lambda v: f"{v:.2f}x")
+    for dname, key in (("float64", "headline_f64"), ("float32", "headline_f32")):
+        h = b.headline(dname)
+        add(f"headline agent-steps/s, {dname}", h["agent_steps_per_s"] if h else None, f">= {TARGETS[key]:.0e}",
+            lambda v, key=key: v >= TARGETS[key], lambda v: f"{v:.3g}")
+    ind = next((r for r in b.rows.get("independent", []) if r["dtype"] == "float64"), None)
+    add("independent noise agent-steps/s, float64", ind["agent_steps_per_s"] if ind else None,
+        f">= {TARGETS['independent_f64']:.0e}", lambda v: v >= TARGETS["independent_f64"], lambda v: f"{v:.3g}")
+    npr = {r["case"]: r for r in b.rows.get("numpy", [])}
+    head = b.headline("float64")
+    add("headline / batched NumPy (float64)", _ratio(head, npr.get("numpy_batched")),
+        f">= {TARGETS['vs_numpy_batched']:.0f}x", lambda v: v >= TARGETS["vs_numpy_batched"], lambda v: f"{v:.1f}x")
+    add("headline / plain NumPy reference (float64)", _ratio(head, npr.get("numpy_plain")),
+        f">= {TARGETS['vs_numpy_plain']:,.0f}x", lambda v: v >= TARGETS["vs_numpy_plain"], lambda v: f"{v:,.0f}x")
+    comp = [r["compile_s"] for r in b.rows.get("headline", [])]
+    add("compile per structure group (slowest of the headline groups, both dtypes)", max(comp) if comp else None,
+        f"< {TARGETS['compile_s']:.0f} s", lambda v: v < TARGETS["compile_s"], lambda v: f"{v:.1f} s")
+    rss = sorted(b.rows.get("memory", []), key=lambda r: r["V"])
+    growth = None
+    if len(rss) >= 2:
+        lo, hi = rss[0], rss[-1]
+        growth = max(hi["rss_mb"] - lo["rss_mb"] - (hi["table_mb"] - lo["table_mb"]), 0.0) / lo["rss_mb"]
+    add(f"peak RSS flat in the variant count (growth beyond the result table, {rss[0]['V']:,} -> "
+        f"{rss[-1]['V']:,} variants)" if len(rss) >= 2 else "peak RSS flat in the variant count",
+        growth, f"<= {100 * TARGETS['rss_flat']:.0f} % of the smaller run's peak",
+        lambda v: v <= TARGETS["rss_flat"], lambda v: f"{100 * v:.1f} %")
     return out
 
 
-def profile_step(P, log):
-    """XLA profiler: share of the step's time per fused kernel (one chunk call)."""
-    if not P["profile"]:
+# --------------------------------------------------------------------------------------------
+# Report
+
+
+def _cell(v) -> str:
+    if isinstance(v, float):
+        if not np.isfinite(v):
+            return "-"
+        return f"{v:.3g}" if abs(v) >= 1e-3 or v == 0 else f"{v:.1e}"
+    return "-" if v is None else str(v)
+
+
+def table_lines(rows: list, columns: Sequence[str] = ()) -> list:
+    """A Markdown table of ``rows`` (dicts) over ``columns`` (default: every key, in order)."""
+    if not rows:
         return []
-    import collections
-    import glob
-    import shutil
-    import tempfile
-
-    N, B = P["profile"]
-    sc = scenario(N)
-    pb = batch_params(sc, B, jnp.float64)
-    compiled, args, _ = compile_chunk(sc.config, pb, n_steps=50)
-    jax.block_until_ready(compiled(*args))
-    d = tempfile.mkdtemp()
-    try:
-        with jax.profiler.trace(d):
-            jax.block_until_ready(compiled(*args))
-        f = glob.glob(d + "/**/*.xplane.pb", recursive=True)[0]
-        pd = jax.profiler.ProfileData.from_file(f)
-        tot = collections.Counter()
-        for plane in pd.planes:
-            for line in plane.lines:
-                if "XLAEigen" not in line.name and "XLAPjRt" not in line.name:
-                    continue
-                for ev in line.events:
-                    if ev.name.startswith("ThunkExecutor") or ev.name.startswith("while"):
-                        continue
-                    tot[ev.name] += ev.duration_ns
-    except Exception as err:  # profiler unavailable: report, do not fail the bench
-        log(f"  profiler unavailable: {err}")
-        return []
-    finally:
-        shutil.rmtree(d, ignore_errors=True)
-    total = sum(tot.values()) or 1
-    top = [dict(kernel=k, share=v / total, ms=v / 1e6) for k, v in tot.most_common(12)]
-    for r in top[:6]:
-        log(f"  profile {r['kernel'][:40]:40s} {100 * r['share']:5.1f} %")
-    return top
+    cols = list(columns) or list(dict.fromkeys(k for r in rows for k in r))
+    return (["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+            + ["| " + " | ".join(_cell(r.get(c)) for c in cols) + " |" for r in rows])
 
 
-def measure_peak(log):
-    """This machine's measured limits for XLA elementwise code, per dtype.
+def report(b: Bench, wall: float) -> str:
+    """The Markdown report of a finished run."""
+    L = [f"# jaxtvfc benchmark ({b.preset} preset)", ""]
+    L += _machine_lines(b.machine)
+    L += ["", f"Whole benchmark: {wall:.0f} s (sections: "
+          + ", ".join(f"{k} {v:.0f} s" for k, v in b.wall.items()) + "). Rates are agent-steps/s = "
+          "variants x agents x steps / wall time, compile excluded (reported on its own); variants/s "
+          "counts complete 60 s runs. Rows beside the headline run fewer steps (column `n_steps`): the "
+          "kernel is a `lax.scan`, so the rate is per step.", ""]
+    for s in SECTIONS:
+        rows = b.rows.get(s.name, [])
+        L += [f"## {s.title}", ""]
+        body = s.render(b, rows) if s.render else table_lines(rows, s.columns)
+        if b.notes.get(s.name):
+            L += [*b.notes[s.name], ""]
+        L += body or ["(no rows)"]
+        L.append("")
+    L += ["## Targets (issue 11)", "", "| target | measured | required | |", "|---|---|---|---|"]
+    for t in targets(b):
+        status = t["status"] if t["status"] == "met" else f"**{t['status']}**"
+        L.append(f"| {t['target']} | {t.get('text', '-')} | {t['required']} | {status} |")
+    return "\n".join(L) + "\n"
 
-    * ``ops``: XLA-counted operations per second of one fused elementwise loop, the better of a
-      single dependent chain of 64 multiply-adds per element and 8 independent streams of 32
-      multiply-adds (the latter keeps the FMA pipelines busy; the former is latency-bound);
-    * ``bandwidth``: bytes per second of a streaming update ``x <- a x + b`` (one read, one write
-      per element and step, scanned in place) for an array resident in the last-level cache
-      (2 MiB) and one in DRAM (128 MiB);
-    * ``normals``: standard normals per second of the kernel's generators (threefry + erf-inverse,
-      the counter hash of ``noise="hash"``), drawn as the kernel draws them (one ``(60, 10^4)``
-      float32 block per step).
+
+# --------------------------------------------------------------------------------------------
+# Entry
+
+
+def run(out, preset: str = "full", log=print, max_batch: Optional[int] = None, yardstick=None,
+        sections: Optional[Sequence[str]] = None) -> dict:
+    """Run the benchmark with a preset (``full``, ``quick`` or ``tiny``); returns the numbers.
+
+    Args:
+        out: output directory.
+        preset: sizes (:data:`PRESETS`).
+        log: progress lines.
+        max_batch: the largest batch of the batch-size scan (default: by preset and device,
+            :data:`MAX_BATCH`).
+        yardstick: path of ``proto_jax.py`` (default: :func:`find_yardstick`).
+        sections: run only these sections (default: all of :data:`SECTIONS`).
+
+    Raises:
+        ResourceError: on ``--max-batch`` (see :func:`plan_batch_sizes`).
     """
-    from jax import lax
+    from jaxtvfc import _io
 
-    res = dict(ops={}, chain={}, streams={}, bandwidth={}, normals={})
-    for dname in ("float64", "float32"):
-        dtype = jnp.dtype(dname)
-        a, b = jnp.asarray(1.0000001, dtype), jnp.asarray(1e-7, dtype)
-
-        def chain(x, a, b):
-            for _ in range(64):
-                x = x * a + b
-            return x
-
-        def streams(xs, a, b):
-            xs = list(xs)
-            for _ in range(32):
-                xs = [x * a + b for x in xs]
-            return sum(xs[1:], xs[0])
-
-        x = jnp.ones((1 << 16,), dtype)
-        f = jax.jit(chain).lower(x, a, b).compile()
-        res["chain"][dname] = f.cost_analysis()["flops"] / time_call(f, (x, a, b), 20)
-        xs = tuple(jnp.full((1 << 15,), i + 1.0, dtype) for i in range(8))
-        g = jax.jit(streams).lower(xs, a, b).compile()
-        res["streams"][dname] = g.cost_analysis()["flops"] / time_call(g, (xs, a, b), 20)
-        res["ops"][dname] = max(res["chain"][dname], res["streams"][dname])
-        log(f"  elementwise peak {dname}: {res['ops'][dname] / 1e9:.2f} G XLA-ops/s "
-            f"(dependent chain {res['chain'][dname] / 1e9:.2f}, 8 streams {res['streams'][dname] / 1e9:.2f})")
-    for name, n in (("llc", 1 << 18), ("dram", 1 << 24)):
-        steps = 20
-
-        def stream(x):
-            return lax.fori_loop(0, steps, lambda i, y: y * 1.0000001 + 1e-7, x)
-
-        x = jnp.ones((n,), jnp.float64)
-        h = jax.jit(stream).lower(x).compile()
-        res["bandwidth"][name] = 2 * 8 * n * steps / time_call(h, (x,), 5)
-        log(f"  stream bandwidth ({name}, {8 * n / 2**20:.0f} MiB): {res['bandwidth'][name] / 1e9:.1f} GB/s")
-    shape, steps = (60, 10_000), 20
-    gens = {
-        "threefry": lambda k: jaxtvfc.noise.standard_normal(jr.fold_in(jr.key(0), k), shape, jnp.float32),
-        "hash": lambda k: jaxtvfc.noise.hash_normals(jr.key(0), k, shape, jnp.float32),
-    }
-    for name, gen in gens.items():
-        def draw(c, gen=gen):
-            return lax.fori_loop(0, steps, lambda k, acc: acc + gen(k), c)
-
-        c0 = jnp.zeros(shape, jnp.float32)
-        h = jax.jit(draw).lower(c0).compile()
-        res["normals"][name] = shape[0] * shape[1] * steps / time_call(h, (c0,), 5)
-        log(f"  normals/s ({name}): {res['normals'][name]:.3g}")
-    return res
+    t_start = time.perf_counter()
+    P = PRESETS[preset]
+    out = Path(out)
+    machine = describe_machine()
+    sizes, size_notes = plan_batch_sizes(preset, machine, max_batch)  # up front: refuse before measuring
+    ypath, looked = find_yardstick(yardstick)
+    machine["yardstick_looked"] = looked
+    b = Bench(preset, P, log, machine, sizes, ypath)
+    for line in size_notes:
+        b.note("batch", line)
+    log(f"jaxtvfc bench ({preset}): {machine['cpu']}, {machine['cores']} cores, JAX {machine['jax']}, "
+        f"{machine['device_note']}")
+    for s in SECTIONS:
+        if sections is not None and s.name not in sections:
+            continue
+        log(f"{s.name}:")
+        t0 = time.perf_counter()
+        b.rows[s.name] = s.measure(b)
+        b.wall[s.name] = time.perf_counter() - t0
+    wall = time.perf_counter() - t_start
+    text = report(b, wall)
+    rows = [dict(section=name, **r) for name, rr in b.rows.items() for r in rr]
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    out.mkdir(parents=True, exist_ok=True)
+    with _io.atomic_path(out / "throughput.csv") as tmp, open(tmp, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=keys, restval="")
+        w.writeheader()
+        w.writerows(rows)
+    _io.atomic_write_text(out / "REPORT.md", text)
+    data = dict(preset=preset, machine=machine, rows=b.rows, notes=b.notes, targets=targets(b),
+                section_wall_s=b.wall, wall_s=wall, yardstick=str(ypath) if ypath else None,
+                batch_sizes=list(sizes), git=_git_revision())
+    _io.atomic_write_json(out / "run_info.json", data)  # written last: its presence marks a complete run
+    log("")
+    log(text)
+    return data
 
 
-_SHAPE_OPS = frozenset(
-    """parameter constant bitcast get-tuple-element tuple broadcast slice fusion copy transpose
-    concatenate iota reshape gather while conditional call dynamic-slice dynamic-update-slice
-    custom-call pad""".split()
-)
+def _git_revision() -> Optional[str]:
+    try:
+        r = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
+                           cwd=str(Path(__file__).resolve().parent))
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return r.stdout.strip() or None
 
 
 def hlo_inventory(hlo_text: str, per: int | float) -> dict:
     """Arithmetic of an optimized HLO module per ``per`` (agent-steps): element-ops by element type
     (``f64``, ``f32``, integer, predicate; data movement such as slices and broadcasts excluded) and
-    the number of fused loops (kernels) in the module."""
+    the number of fused loops (kernels) in the module (STYLE H43: count them when the step changes)."""
     import re
 
     pat = re.compile(r"\s*(?:ROOT )?%[\w.\-]+ = (\w+)\[([\d,]*)\][^ ]* ([a-z][\w\-]*)\(")
@@ -382,489 +984,41 @@ def hlo_inventory(hlo_text: str, per: int | float) -> dict:
     return dict(ops=inv, kernels=kernels)
 
 
-def measure_roofline(P, rows, peak, log):
-    """Roofline of the compiled step: XLA ``cost_analysis()`` operations and bytes per agent-step
-    (body counted once: the difference of unroll=2 and unroll=1), arithmetic intensity, and the
-    attainable rate ``min(compute peak, intensity x bandwidth)`` against the measured limits."""
-    if not P["roofline"]:
-        return {}
-    N, B = P["roofline"]
-    sc = scenario(N)
-    out = dict(N=N, B=B)
-    for dname in ("float64", "float32"):
-        pb = batch_params(sc, B, jnp.dtype(dname))
-        c1, _, _ = compile_chunk(sc.config, pb, n_steps=10, unroll=1)
-        c2, _, _ = compile_chunk(sc.config, pb, n_steps=10, unroll=2)
-        f1, f2 = c1.cost_analysis()["flops"], c2.cost_analysis()["flops"]
-        b1, b2 = c1.cost_analysis()["bytes accessed"], c2.cost_analysis()["bytes accessed"]
-        ops = ((f2 - f1) if f2 > f1 else f1) / (B * N)
-        bytes_ = ((b2 - b1) if b2 > b1 else b1) / (B * N)
-        inv = hlo_inventory(c1.as_text(), B * N)
-        r = dict(ops_per_agent_step=ops, bytes_per_agent_step=bytes_, intensity=ops / bytes_,
-                 inventory=inv["ops"], kernels=inv["kernels"])
-        cand = [x for x in rows if x["impl"] == "jax" and x["dtype"] == dname and x["N"] == N]
-        if cand:
-            best = max(cand, key=lambda x: x["B"])
-            rate = best["agent_steps_per_s"]
-            bw = peak["bandwidth"]["llc"]
-            roof = min(peak["ops"][dname], r["intensity"] * bw)
-            achieved = ops * rate
-            r.update(B_rate=best["B"], rate=rate, achieved_ops_per_s=achieved,
-                     achieved_bytes_per_s=bytes_ * rate, attainable_ops_per_s=roof,
-                     fraction=achieved / roof, fraction_compute=achieved / peak["ops"][dname],
-                     bound="memory" if r["intensity"] * bw < peak["ops"][dname] else "compute",
-                     attainable_rate=roof / ops)
-            log(f"  roofline {dname}: {ops:.0f} ops and {bytes_:.0f} B per agent-step "
-                f"(intensity {r['intensity']:.2f} ops/B); achieved {achieved / 1e9:.2f} G ops/s = "
-                f"{100 * r['fraction']:.0f} % of the {r['bound']} roof ({roof / 1e9:.2f} G ops/s), "
-                f"{100 * r['fraction_compute']:.0f} % of the compute peak")
-        out[dname] = r
-    return out
-
-
-def check_recompile(log):
-    sc = scenario(6)
-    cfg = sc.config
-    pb = batch_params(sc, 24, jnp.float64)
-    kw = dict(noise="independent", chunk_size=8, n_steps=20, vary=["attack_bias", "kappa_g", "kappa_g_max"])
-    t0 = time.perf_counter()
-    batch.run_batch_fast(cfg, batch.take(pb, 0, 8), **kw)
-    first = time.perf_counter() - t0
-    before = batch.fast_cache_size()
-    pb2 = batch_params(sc, 24, jnp.float64, seed=5)
-    t0 = time.perf_counter()
-    batch.run_batch_fast(cfg, pb2, jr.key(3), **kw)  # 3 chunks, new numbers
-    again = time.perf_counter() - t0
-    ok = batch.fast_cache_size() == before
-    log(f"  no-recompile: 3 new chunks with new numbers -> {'no' if ok else 'NEW'} compilation "
-        f"(first call {first:.2f} s incl. compile, later call {again:.2f} s)")
-    return dict(ok=ok, first_call_s=first, later_call_s=again)
-
-
-_RSS_SCRIPT = r"""
-import json, resource, sys, time
-import jax
-jax.config.update("jax_enable_x64", True)
-import jax.numpy as jnp, numpy as np
-from jaxtvfc.analysis import bench
-from jaxtvfc import batch
-V, chunk, steps = {V}, {chunk}, {steps}
-sc = bench.scenario(6)
-base = bench.batch_params(sc, chunk, jnp.float64)
-rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-def chunk_params(a, b):  # built on demand: host memory holds one chunk of inputs
-    rng = np.random.default_rng(a)
-    bias = rng.uniform(-2, 2, size=(b - a, 6, 2)) * np.asarray(sc.params.attack_on)[None, :, None]
-    return batch.take(base, 0, b - a)._replace(attack_bias=jnp.asarray(bias))
-t0 = time.perf_counter()
-res = batch.run_batch_fast(sc.config, chunk_params, batch=V, chunk_size=chunk, n_steps=steps,
-                           vary=["attack_bias", "kappa_g", "kappa_g_max"])
-wall = time.perf_counter() - t0
-table = sum(np.asarray(x).nbytes for x in res)
-print(json.dumps(dict(V=V, rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                      rss_before_mb=rss0 / 1024, table_mb=table / 2**20, wall_s=wall,
-                      finite=bool(np.all(np.isfinite(res.restoration_window))))))
-"""
-
-
-def measure_rss(P, log):
-    if not P["rss"]:
-        return []
-    out = []
-    for V in P["rss"]:
-        code = _RSS_SCRIPT.format(V=V, chunk=P["rss_chunk"], steps=10)
-        env = dict(os.environ)
-        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
-                           timeout=600)
-        if r.returncode != 0:
-            log(f"  RSS run for {V} variants failed: {r.stderr[-400:]}")
-            continue
-        d = json.loads(r.stdout.strip().splitlines()[-1])
-        out.append(d)
-        log(f"  peak RSS {V:7d} variants (summary mode, chunks of {P['rss_chunk']}): "
-            f"{d['rss_mb']:.0f} MB (result table {d['table_mb']:.1f} MB)")
-    return out
-
-
-def _plot(rows, path):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7.5, 4.8))
-    for dname, ls in (("float64", "-"), ("float32", "--")):
-        for N, color in zip(sorted({r["N"] for r in rows if r["impl"] == "jax"}), ("C0", "C1", "C2")):
-            rr = sorted([r for r in rows if r["impl"] == "jax" and r["dtype"] == dname and r["N"] == N],
-                        key=lambda r: r["B"])
-            if rr:
-                ax.loglog([r["B"] for r in rr], [r["agent_steps_per_s"] for r in rr], ls, marker="o",
-                          color=color, label=f"JAX N={N} {dname}")
-    for impl, mk in (("numpy_batched", "s"), ("numpy_plain", "^")):
-        rr = [r for r in rows if r["impl"] == impl and r["N"] == 6]
-        if rr:
-            ax.loglog([r["B"] for r in rr], [r["agent_steps_per_s"] for r in rr], mk, color="k",
-                      label=f"{impl.replace('_', ' ')} N=6")
-    ax.axhline(2e7, color="0.6", lw=0.8, ls=":")
-    ax.text(1.1, 2.2e7, "target f64 (N=6, B=1e4)", fontsize=7, color="0.4")
-    ax.set(xlabel="batch B (variants)", ylabel="agent-steps / s",
-           title="closed-loop throughput (full pipeline, summary mode)")
-    ax.legend(fontsize=7, ncol=2)
-    ax.grid(True, which="both", lw=0.3)
-    fig.tight_layout()
-    from jaxtvfc._io import save_figure
-
-    save_figure(fig, path, dpi=120)
-    plt.close(fig)
-
-
-def _fmt(x):
-    return f"{x:.3g}"
-
-
-def _report(P, preset, env, rows, checks, ablations, prof, peak, roof, recompile, rss, wall):
-    jrows = [r for r in rows if r["impl"] == "jax"]
-    L = [f"# jaxtvfc benchmark ({preset} preset)", ""]
-    L += [f"Machine: {env['cpu']} ({env['cores']} cores), {env['platform']}; JAX {env['jax']} on "
-          f"{env['devices']}. {env['device_note']}",
-          f"Whole benchmark: {wall:.0f} s. Timings are best-of-few wall times; "
-          f"{env['load_note']}", ""]
-    L += ["Scenario: N agents on a ring with chords, 2-D lemniscate, mode `cl_gain` (EIF + KL detector "
-          "+ gain tuning + estimate-fed control), attack-free twin on, measurement noise on "
-          "(independent per variant, one threefry draw per step for the whole batch; the "
-          "zero-std relative-velocity channel is not drawn), summary mode. Variants differ in the "
-          "attack bias and the global gain. Throughput = B x N x steps / wall time of the compiled "
-          "chunk (compile excluded); runs use fewer than 6000 steps (column `steps`): throughput "
-          "is per step.", ""]
-    L += ["## Throughput (agent-steps/s)", "",
-          "| dtype | N | B=" + " | B=".join(str(b) for b in P["Bs"]) + " | compile [s] |",
-          "|---|---|" + "---|" * len(P["Bs"]) + "---|"]
-    for dname in P["dtypes"]:
-        for N in P["Ns"]:
-            rr = {r["B"]: r for r in jrows if r["dtype"] == dname and r["N"] == N}
-            cells = [_fmt(rr[b]["agent_steps_per_s"]) if b in rr else "-" for b in P["Bs"]]
-            comp = ", ".join(f"{rr[b]['compile_s']:.1f}" for b in P["Bs"] if b in rr)
-            L.append(f"| {dname} | {N} | " + " | ".join(cells) + f" | {comp} |")
-    L += ["", "Compile time per structure group (one Config x dtype x chunk size) is the last column, "
-          "one value per B.", ""]
-    # NumPy comparisons
-    L += ["## Against NumPy", "", "| implementation | N | B | steps | agent-steps/s |", "|---|---|---|---|---|"]
-    for r in rows:
-        if r["impl"] != "jax":
-            L.append(f"| {r['impl']} | {r['N']} | {r['B']} | {r['n_steps']} | {_fmt(r['agent_steps_per_s'])} |")
-    head = _headline(P, jrows)
-    plain = [r for r in rows if r["impl"] == "numpy_plain"]
-    nb = {(r["N"], r["B"]): r for r in rows if r["impl"] == "numpy_batched"}
-    ratios = {}
-    if head:
-        hN, hB = head["N"], head["B"]
-        if plain:
-            ratios["vs_plain"] = head["agent_steps_per_s"] / plain[0]["agent_steps_per_s"]
-        comp = nb.get((hN, hB)) or next((r for (n_, b_), r in sorted(nb.items(), key=lambda kv: -kv[0][1]) if n_ == hN), None)
-        if comp:
-            ratios["vs_batched"] = head["agent_steps_per_s"] / comp["agent_steps_per_s"]
-            ratios["batched_B"] = comp["B"]
-        L += ["", f"Ratios at N={hN}, B={hB}, float64 (JAX {_fmt(head['agent_steps_per_s'])}): "
-              f"**{ratios.get('vs_batched', float('nan')):.1f}x** batched NumPy (B={ratios.get('batched_B')}), "
-              f"**{ratios.get('vs_plain', float('nan')):.0f}x** the plain NumPy reference."]
-    L += ["", f"Agreement with the kernel on the same noise (max |diff| over all summary fields): "
-          f"batched NumPy {checks.get('numpy_batched_vs_jax', float('nan')):.1e}, plain NumPy reference "
-          f"{checks.get('numpy_plain_vs_jax', float('nan')):.1e}.", ""]
-    # recompile
-    L += ["## Compilation", "",
-          f"No-recompile check: a call of 3 chunks with new numbers after a first call compiled "
-          f"{'nothing new (OK)' if recompile['ok'] else 'AGAIN (FAIL)'} "
-          f"(first call {recompile['first_call_s']:.2f} s incl. compile, later {recompile['later_call_s']:.2f} s).", ""]
-    # memory
-    L += ["## Peak memory (summary mode)", ""]
-    if rss:
-        L += ["| variants | chunk | peak RSS [MB] | RSS before run [MB] | result table [MB] | wall [s] |",
-              "|---|---|---|---|---|---|"]
-        for d in rss:
-            L.append(f"| {d['V']} | {P['rss_chunk']} | {d['rss_mb']:.0f} | {d['rss_before_mb']:.0f} | "
-                     f"{d['table_mb']:.2f} | {d['wall_s']:.1f} |")
-        if len(rss) == 2:
-            grow = rss[1]["rss_mb"] - rss[0]["rss_mb"]
-            tgrow = rss[1]["table_mb"] - rss[0]["table_mb"]
-            L += ["", f"Growth from {rss[0]['V']} to {rss[1]['V']} variants: {grow:.0f} MB of RSS for "
-                  f"{tgrow:.1f} MB more result table: memory is bounded by the chunk, not the variant "
-                  f"count (inputs are built per chunk; nothing per step is stored)."]
-    else:
-        L.append("(skipped in this preset)")
-    L.append("")
-    # roofline
-    L += ["## Roofline", ""]
-    L += ["Measured limits of this machine for XLA elementwise code (`measure_peak`): "
-          + "; ".join(f"{d} {peak['ops'][d] / 1e9:.1f} G ops/s (8 independent multiply-add streams; "
-                      f"a single dependent chain reaches {peak['chain'][d] / 1e9:.1f})" for d in peak["ops"])
-          + f"; stream bandwidth {peak['bandwidth']['llc'] / 1e9:.1f} GB/s for a 2 MiB array "
-          f"(last-level cache), {peak['bandwidth']['dram'] / 1e9:.1f} GB/s for 128 MiB (DRAM); "
-          f"standard normals {peak['normals']['threefry']:.3g}/s (threefry + erf-inverse) and "
-          f"{peak['normals']['hash']:.3g}/s (counter hash), drawn as the kernel draws them.", ""]
-    if roof:
-        L += [f"Compiled step at N={roof['N']}, B={roof['B']} (XLA `cost_analysis()`, body counted once: "
-              "unroll=2 minus unroll=1; XLA counts every elementwise op, the generator's integer ops, "
-              "compares and selects included; the twin doubles the step). Attainable = min(compute "
-              "peak, intensity x cache bandwidth); achieved = ops per agent-step x the measured "
-              "throughput at the largest B of the grid.", "",
-              "| dtype | ops / agent-step | bytes / agent-step | ops / byte | fused loops in the module "
-              "| element-ops / agent-step (f64, f32, int, pred) | achieved | attainable | of roof "
-              "| of compute peak |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
-        for dname in ("float64", "float32"):
-            r = roof.get(dname)
-            if not r or "rate" not in r:
-                continue
-            inv = r["inventory"]
-            mix = ", ".join(f"{inv.get(k, 0.0):.0f}" for k in ("f64", "f32", "int", "pred"))
-            L.append(f"| {dname} | {r['ops_per_agent_step']:.0f} | {r['bytes_per_agent_step']:.0f} | "
-                     f"{r['intensity']:.2f} | {r['kernels']} | {mix} | "
-                     f"{r['achieved_ops_per_s'] / 1e9:.2f} G ops/s, {r['achieved_bytes_per_s'] / 1e9:.1f} GB/s "
-                     f"(B={r['B_rate']}) | {r['attainable_ops_per_s'] / 1e9:.2f} G ops/s ({r['bound']}) | "
-                     f"**{100 * r['fraction']:.0f} %** | {100 * r['fraction_compute']:.0f} % |")
-    else:
-        L.append("(compiled-step roofline skipped in this preset)")
-    L.append("")
-    # ablations / profile
-    L += ["## Profile of the step", ""]
-    if ablations:
-        L += ["Kernel variants at the headline size (20 steps each):", "",
-              "| dtype | variant | agent-steps/s | ms/step |", "|---|---|---|---|"]
-        for a in ablations:
-            L.append(f"| {a['dtype']} | {a['case']} | {_fmt(a['agent_steps_per_s'])} | {a['ms_per_step']:.2f} |")
-        L.append("")
-    if prof:
-        L += [f"XLA profiler, one chunk (N={P['profile'][0]}, B={P['profile'][1]}, f64, independent "
-              "noise): share of kernel time per fused XLA kernel:", "",
-              "| kernel | share |", "|---|---|"]
-        for r in prof:
-            L.append(f"| `{r['kernel'][:60]}` | {100 * r['share']:.1f} % |")
-        L.append("")
-    L += _targets(P, head, jrows, ratios, roof, ablations, peak)
-    return "\n".join(L) + "\n", ratios, head
-
-
-def _headline(P, jrows):
-    cand = [r for r in jrows if r["dtype"] == "float64" and r["N"] == 6]
-    if not cand:
-        return None
-    return max(cand, key=lambda r: r["B"])
-
-
-def _targets(P, head, jrows, ratios, roof, ablations, peak):
-    L = ["## Targets (issue 4)", ""]
-    if not head:
-        return L
-    f32 = [r for r in jrows if r["dtype"] == "float32" and r["N"] == head["N"] and r["B"] == head["B"]]
-    comp = max((r["compile_s"] for r in jrows), default=float("nan"))
-
-    def line(name, val, target, ok):
-        return f"| {name} | {val} | {target} | {'met' if ok else '**not met**'} |"
-
-    L += ["| target | measured | required | |", "|---|---|---|---|"]
-    L.append(line(f"f64 N=6 B={head['B']}", _fmt(head["agent_steps_per_s"]), ">= 2e7", head["agent_steps_per_s"] >= 2e7))
-    if f32:
-        L.append(line(f"f32 N=6 B={head['B']}", _fmt(f32[0]["agent_steps_per_s"]), ">= 4e7",
-                      f32[0]["agent_steps_per_s"] >= 4e7))
-    if roof.get("float64"):
-        fr = roof["float64"]["fraction"]
-        L.append(line("roofline (f64)", f"{100 * fr:.1f} %", ">= 50 %", fr >= 0.5))
-    if "vs_batched" in ratios:
-        L.append(line("vs batched NumPy", f"{ratios['vs_batched']:.1f}x", ">= 10x", ratios["vs_batched"] >= 10))
-    if "vs_plain" in ratios:
-        L.append(line("vs plain NumPy", f"{ratios['vs_plain']:.0f}x", ">= 5000x", ratios["vs_plain"] >= 5000))
-    L.append(line("compile per structure group", f"{comp:.1f} s", "< 10 s", comp < 10))
-    L += ["", "### Gap analysis (computed from the measurements above)", ""]
-    L += _gap_lines(head, f32[0] if f32 else None, roof, ablations, peak)
-    L += ["* What was done (each measured when it was introduced): batch-last structure-of-arrays "
-          "evaluation of the one-scenario step (`batch.batch_last`; vmap with `in_axes=-1` relayouts "
-          "everything batch-major), fences that stop XLA from recomputing transcendentals "
-          "(desired-trajectory sin/cos, the generator) inside broadcasting fusions, one materialized "
-          "noise draw per step, batch-level RNG, shared (unbatched) Params leaves, unrolled tiny "
-          "sums instead of dots/reductions, summaries in the carry, closed-form / isotropic EIF, "
-          "noise drawn in float32,"
-          " one attack-free twin per chunk when only attack numbers vary under CRN.",
-          "* What would close more of it: a step that XLA compiles to a few fused loops (fewer "
-          "bytes per agent-step), aggregating the per-edge relative noise into its two sufficient "
-          "statistics per agent (exact in distribution; fewer normals), a GPU.", ""]
-    return L
-
-
-def _abl(ablations, dname, case):
-    for a in ablations or ():
-        if a["dtype"] == dname and a["case"] == case:
-            return a
-    return None
-
-
-def normals_per_agent_step(n_agents: int) -> float:
-    """Standard normals one agent-step of the benchmark scenario draws (zero-std channels skipped)."""
-    sc = scenario(n_agents)
-    pb = batch.broadcast_params(sc.params, 1)
-    draw = jaxtvfc.noise.drawn_channels(pb, batch._varying_leaves(pb), "independent")
-    return sum(size for size, d in zip(jaxtvfc.noise._channel_sizes(sc.config), draw) if d) / n_agents
-
-
-def _gap_lines(head, f32row, roof, ablations, peak):
-    """The gap to the targets, each line a computation on measured numbers."""
-    L = []
-    per = normals_per_agent_step(head["N"])
-    for dname, row, target in (("float64", head, 2e7), ("float32", f32row, 4e7)):
-        r = roof.get(dname) if roof else None
-        if not row or not r or "rate" not in r:
-            continue
-        need_ops = target * r["ops_per_agent_step"]
-        need_bw = target * r["bytes_per_agent_step"]
-        L.append(f"* **{dname}: the op count of the compiled step sets the ceiling.** "
-                 f"{target:.0e} agent-steps/s x {r['ops_per_agent_step']:.0f} ops = "
-                 f"{need_ops / 1e9:.1f} G ops/s, {need_ops / peak['ops'][dname]:.1f}x the measured "
-                 f"compute peak; x {r['bytes_per_agent_step']:.0f} B = {need_bw / 1e9:.0f} GB/s, "
-                 f"{need_bw / peak['bandwidth']['llc']:.1f}x the cache stream bandwidth. Even at the "
-                 f"roof this step would reach {r['attainable_rate']:.3g} agent-steps/s; the kernel "
-                 f"achieves {100 * r['fraction']:.0f} % of that ({row['agent_steps_per_s']:.3g}).")
-    ind = _abl(ablations, "float64", "independent noise (threefry), twin")
-    crn = _abl(ablations, "float64", "CRN (one shared draw), twin")
-    notwin = _abl(ablations, "float64", "CRN, no twin")
-    hsh = _abl(ablations, "float64", "independent noise (hash generator), twin")
-    if ind and crn:
-        share = 1.0 - crn["ms_per_step"] / ind["ms_per_step"]
-        line = (f"* **Random numbers: {100 * share:.0f} % of the independent-noise step** "
-                f"({ind['ms_per_step']:.1f} ms/step with threefry vs {crn['ms_per_step']:.1f} ms with one "
-                f"shared draw). At {peak['normals']['threefry']:.3g} threefry normals/s and {per:.0f} normals "
-                f"per agent-step, the generator alone caps the pipeline at "
-                f"{peak['normals']['threefry'] / per:.3g} agent-steps/s")
-        if hsh:
-            line += (f"; the counter hash ({peak['normals']['hash']:.3g}/s) lifts that cap to "
-                     f"{peak['normals']['hash'] / per:.3g} and the step to {hsh['agent_steps_per_s']:.3g}")
-        L.append(line + ".")
-    if crn and notwin:
-        line = (f"* **The attack-free twin: {100 * (1 - notwin['ms_per_step'] / crn['ms_per_step']):.0f} % "
-                f"of the CRN step** ({crn['ms_per_step']:.1f} vs {notwin['ms_per_step']:.1f} ms/step): it "
-                "is a second closed loop, needed for the recovery test and Rbar_s^exp")
-        shared = _abl(ablations, "float64", "CRN, only attack numbers swept (one shared twin)")
-        if shared:
-            line += (f"; when only attack numbers are swept under CRN the twin is one computation for "
-                     f"the whole chunk: {shared['ms_per_step']:.1f} ms/step, "
-                     f"{shared['agent_steps_per_s']:.3g} agent-steps/s")
-        L.append(line + ".")
-    r = roof.get("float64") if roof else None
-    if r and "rate" in r:
-        L.append(f"* **Below the roof: {r['kernels']} fused loops in the compiled chunk** (nearly all "
-                 f"of them the step's). XLA's CPU backend splits the step into loops over the batch "
-                 f"that exchange "
-                 f"{r['bytes_per_agent_step']:.0f} B per agent-step through memory and run far below "
-                 f"the streaming rate (slices of the neighbour-slot arrays, broadcasts and selects in "
-                 f"their index arithmetic); the profile above lists the largest.")
-    return L
-
-
-def device_note(devices) -> str:
-    """One sentence on what the numbers ran on, from the devices JAX detected at run time.
-
-    Args:
-        devices: ``jax.devices()`` (anything with ``platform`` and ``device_kind``), the default
-            device first.
-
-    Returns:
-        The detected devices by platform and kind, and whether an accelerator was among them.
-    """
-    counts: dict = {}
-    for d in devices:
-        counts[(d.platform, d.device_kind)] = counts.get((d.platform, d.device_kind), 0) + 1
-    listed = ", ".join(f"{n} x {plat} ({kind})" for (plat, kind), n in counts.items())
-    first = devices[0]
-    if all(d.platform == "cpu" for d in devices):
-        return (f"Devices detected by JAX: {listed}. **No GPU or other accelerator was detected**: "
-                "every number is CPU.")
-    return (f"Devices detected by JAX: {listed}. The JAX rows ran on the default device, "
-            f"{first.platform} ({first.device_kind}); the NumPy rows on the host CPU.")
-
-
-def run(out, preset: str = "full", log=print) -> dict:
-    """Run the benchmark with a preset (``full``, ``quick`` or ``tiny``); returns the numbers."""
-    P = PRESETS[preset]
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    t_start = time.perf_counter()
-    try:
-        load = os.getloadavg()
-        load_note = (f"load average at start {load[0]:.1f} on {os.cpu_count()} cores"
-                     + (" (the machine was shared: numbers are noisy and pessimistic)." if load[0] > 0.7 * (os.cpu_count() or 1) else "."))
-    except OSError:
-        load_note = ""
-    cpu = platform.processor() or "unknown CPU"
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    env = dict(cpu=cpu, cores=os.cpu_count(), platform=platform.platform(), jax=jax.__version__,
-               devices=", ".join(str(d) for d in jax.devices()), device_note=device_note(jax.devices()),
-               load_note=load_note)
-    log(f"jaxtvfc bench ({preset}): {cpu}, {os.cpu_count()} cores, JAX {jax.__version__}, {jax.devices()}")
-    log("throughput grid:")
-    rows = measure_grid(P, log)
-    log("NumPy:")
-    np_rows, checks = measure_numpy(P, log)
-    rows += np_rows
-    log("compile / recompile:")
-    recompile = check_recompile(log)
-    log("ablations:")
-    ablations = measure_ablations(P, log)
-    prof = profile_step(P, log)
-    log("roofline:")
-    peak = measure_peak(log)
-    roof = measure_roofline(P, rows, peak, log)
-    log("memory:")
-    rss = measure_rss(P, log)
-    wall = time.perf_counter() - t_start
-    report, ratios, head = _report(P, preset, env, rows, checks, ablations, prof, peak, roof, recompile, rss, wall)
-    from jaxtvfc import _io
-
-    keys = ["impl", "dtype", "N", "B", "n_steps", "wall_s", "agent_steps_per_s", "compile_s", "out_dtype", "finite"]
-    with _io.atomic_path(out / "throughput.csv") as tmp, open(tmp, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=keys)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: r[k] for k in keys})
-    _plot(rows, out / "throughput.png")
-    _io.atomic_write_text(out / "REPORT.md", report)
-    data = dict(preset=preset, env=env, rows=rows, checks=checks, ablations=ablations, profile=prof,
-                peak=peak, roofline=roof, recompile=recompile, rss=rss, ratios=ratios, wall_s=wall)
-    _io.atomic_write_text(out / "bench.json", json.dumps(data, indent=1, default=str))  # written last
-    log("")
-    log(report)
-    return data
-
+_SHAPE_OPS = frozenset(
+    """parameter constant bitcast get-tuple-element tuple broadcast slice fusion copy transpose
+    concatenate iota reshape gather while conditional call dynamic-slice dynamic-update-slice
+    custom-call pad""".split()
+)
 
 DEFAULT_OUT = "results/bench"
 QUICK_OUT = "results/quick/bench"  # gitignored: a smoke run never overwrites the committed report
 
 
+def _previous_preset(out: Path) -> Optional[str]:
+    for name in ("run_info.json", "bench.json"):  # bench.json: the report format before issue 11
+        try:
+            return json.loads((out / name).read_text()).get("preset")
+        except (OSError, ValueError, AttributeError):
+            continue
+    return None
+
+
 def main(args) -> int:
-    """CLI entry (``jaxtvfc bench [--out DIR] [--quick] [--force]``).
+    """CLI entry (``jaxtvfc bench [--out DIR] [--quick] [--force] [--max-batch B] [--yardstick PATH]``).
 
     ``--quick`` writes to ``results/quick/bench`` by default and refuses a directory holding a full
-    benchmark (its ``bench.json`` says ``preset: full``) unless ``--force``; ``--out`` is probed
-    writable before anything is measured.
+    benchmark unless ``--force``; ``--out`` is probed writable and ``--max-batch`` checked against
+    the device's memory before anything is measured.
     """
     from jaxtvfc import _io
 
     quick = bool(getattr(args, "quick", False))
     out = Path(getattr(args, "out", None) or (QUICK_OUT if quick else DEFAULT_OUT))
     _io.check_out_dir(out, create=False)
-    if quick and not getattr(args, "force", False) and (out / "bench.json").is_file():
-        try:
-            previous = json.loads((out / "bench.json").read_text()).get("preset")
-        except (OSError, ValueError, AttributeError):
-            previous = None
-        if previous == "full":
-            raise _io.OutputError("--out", f"{out} holds a full benchmark (bench.json: preset = full); --quick "
-                                  f"would overwrite it: choose another --out (the default for --quick is "
-                                  f"{QUICK_OUT}) or pass --force")
+    if quick and not getattr(args, "force", False) and _previous_preset(out) == "full":
+        raise _io.OutputError("--out", f"{out} holds a full benchmark (preset = full); --quick would overwrite "
+                              f"it: choose another --out (the default for --quick is {QUICK_OUT}) or pass --force")
     _io.check_out_dir(out)
-    run(out, "quick" if quick else "full")
+    run(out, "quick" if quick else "full", max_batch=getattr(args, "max_batch", None),
+        yardstick=getattr(args, "yardstick", None))
     return 0

@@ -5,7 +5,8 @@
   ``run_info.json`` last.
 * ``jaxtvfc paper [--out results/paper] [--quick]``: reproduce the paper's figures and tables
   (``--quick`` writes to ``results/quick/paper``); an interrupted run resumes.
-* ``jaxtvfc bench [--out results/bench] [--quick]``: throughput benchmark and report.
+* ``jaxtvfc bench [--out results/bench] [--quick] [--max-batch B] [--yardstick PATH]``: throughput
+  benchmark and report.
 
 Every command enables float64 before jaxtvfc touches an array (``--float32`` opts out). Every
 input, file or flag, is checked before any work: a :class:`~jaxtvfc.errors.JaxtvfcError` (a
@@ -340,7 +341,7 @@ class PaperCommand:
 
 
 class BenchCommand:
-    """Benchmark the closed loop (throughput, ratios to NumPy, compile time, memory, roofline)."""
+    """Benchmark the shipped strength x gain sweep beside NumPy, the yardstick and the targets."""
 
     name = "bench"
 
@@ -352,6 +353,12 @@ class BenchCommand:
         p.add_argument("--quick", action="store_true", help="small sizes (smoke test)")
         p.add_argument("--force", action="store_true",
                        help="let a --quick run overwrite a directory that holds a full benchmark")
+        p.add_argument("--max-batch", type=int, default=None, metavar="B",
+                       help="largest batch of the batch-size scan (default 1e4 on CPU, 1e6 with a GPU; "
+                            "--quick: 1e3 / 1e5); checked against the device's memory before the run")
+        p.add_argument("--yardstick", default=None, metavar="PATH",
+                       help="the yardstick proto_jax.py (default ../shared/perf/proto_jax.py from the "
+                            "repository root; absent: the report says so)")
         return p
 
     @staticmethod
