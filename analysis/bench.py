@@ -40,6 +40,7 @@ import contextlib
 import copy
 import csv
 import dataclasses
+import functools
 import json
 import os
 import platform
@@ -253,8 +254,8 @@ def _scale_axis(entry: dict, n: int) -> dict:
         if kind in entry:
             entry[kind] = [entry[kind][0], entry[kind][1], int(n)]
             return entry
-    vals = entry.get("values")
-    numeric = vals and all(isinstance(v, (int, float)) or (isinstance(v, list) and all(
+    vals = entry.get("values") or []
+    numeric = all(isinstance(v, (int, float)) or (isinstance(v, list) and all(
         isinstance(x, (int, float)) for x in v)) for v in vals)
     if numeric and len(vals) >= 2:
         entry["values"] = _scaled_values(vals, n)
@@ -302,6 +303,13 @@ def workload_plan(**kw):
     doc, path = workload_document(**kw)
     spec = sweep_spec.parse_spec(doc, path.parent, path.stem)
     return spec, sweep_spec.plan(spec)
+
+
+def _reference():
+    """The plain NumPy reference of the closed loop (shipped, so the bench runs from a wheel)."""
+    from jaxtvfc.analysis import closed_loop_np
+
+    return closed_loop_np
 
 
 def _headline_group(pl):
@@ -542,6 +550,16 @@ def measure_agents(b: Bench) -> list:
     return rows
 
 
+@functools.lru_cache(maxsize=2)
+def _memory_basis(x64: Optional[bool] = None):
+    """(Config, one variant's Params, its bytes) of the headline group, per precision (cached)."""
+    del x64  # the cache key: the plan's dtype follows the precision
+    _, pl = workload_plan(modes=(HEADLINE_MODE,))
+    g = _headline_group(pl)
+    one = g.params._replace(**{n: getattr(g.params, n)[0] for n in g.varying})
+    return g.config, one, sum(int(np.asarray(x).nbytes) for x in one)
+
+
 def plan_batch_sizes(preset: str, machine: dict, max_batch: Optional[int] = None) -> tuple[tuple, list]:
     """The batch sizes of the batch-size scan, checked against the memory of the device.
 
@@ -565,16 +583,15 @@ def plan_batch_sizes(preset: str, machine: dict, max_batch: Optional[int] = None
     kind = "accelerator" if machine["accelerator"] else "cpu"
     cap = int(max_batch) if max_batch is not None else MAX_BATCH[preset][kind]
     sizes = [s for s in BATCH_SIZES if s < cap] + [cap]
-    _, pl = workload_plan(modes=(HEADLINE_MODE,))
-    g = _headline_group(pl)
-    one = g.params._replace(**{n: getattr(g.params, n)[0] for n in g.varying})
-    per_params = sum(int(np.asarray(x).nbytes) for x in one)
+    import jax
+
+    cfg, one, per_params = _memory_basis(bool(jax.config.read("jax_enable_x64")))
     dev = machine["devices"][0]
     budget = dev["memory"] if dev["platform"] != "cpu" and dev["memory"] else limits.machine_memory()
     where = f"{dev['platform']} ({dev['kind']})"
     fit, notes = [], []
     for B in sizes:
-        est = limits.estimate_memory(g.config, one, record_every=0, batch=B)
+        est = limits.estimate_memory(cfg, one, record_every=0, batch=B)
         need = est.total + 2 * B * per_params  # the batched Params on the host and on the device
         if budget is None or need <= budget:
             fit.append(B)
@@ -619,9 +636,9 @@ def measure_numpy(b: Bench) -> list:
     import jax.tree_util as jtu
 
     from jaxtvfc import batch, noise
-    from jaxtvfc.analysis import closed_loop_np as ref
     from jaxtvfc.analysis import numpy_batched
 
+    ref = _reference()
     P = b.P
     with _precision("float64"):
         spec, pl = workload_plan(points=P["points"], modes=(HEADLINE_MODE,))
@@ -720,7 +737,8 @@ def measure_yardstick(b: Bench) -> list:
     rows = []
     for case, dname, ndev, args in _yardstick_runs(b):
         cmd = [sys.executable, str(b.yardstick), *args]
-        row = dict(case=case, dtype=dname, devices=ndev, B=b.P["yardstick"]["B"], command=" ".join(cmd[1:]))
+        row: dict[str, Any] = dict(case=case, dtype=dname, devices=ndev, B=b.P["yardstick"]["B"],
+                                   command=" ".join(cmd[1:]))
         try:
             r = subprocess.run(cmd, capture_output=True, text=True, timeout=b.P["yardstick"]["timeout"],
                                cwd=str(b.yardstick.parent))
@@ -802,44 +820,44 @@ def _ratio(num: Optional[dict], den: Optional[dict]) -> Optional[float]:
 
 
 def targets(b: Bench) -> list:
-    """Every target of the issue: ``{target, measured, required, status}`` from the rows
+    """Every target of the issue: ``{key, target, measured, required, status}`` from the rows
     (status ``met``, ``not met`` or ``not measured``)."""
     out = []
 
-    def add(name, value, required, ok, fmt):
+    def add(key, name, value, required, ok, fmt):
         if value is None:
-            out.append(dict(target=name, measured=None, required=required, status="not measured"))
+            out.append(dict(key=key, target=name, measured=None, required=required, status="not measured"))
         else:
-            out.append(dict(target=name, measured=value, text=fmt(value), required=required,
+            out.append(dict(key=key, target=name, measured=value, text=fmt(value), required=required,
                             status="met" if ok(value) else "not met"))
 
     yard = {(r["dtype"], r["devices"]): r for r in b.rows.get("yardstick", []) if r.get("agent_steps_per_s")}
     for dname in ("float32", "float64"):
-        add(f"headline / yardstick (best single-process layout), {dname}",
+        add(f"vs_yardstick_{dname}", f"headline / yardstick (best single-process layout), {dname}",
             _ratio(b.headline(dname), yard.get((dname, 1))), f">= {TARGETS['vs_yardstick']}x",
             lambda v: v >= TARGETS["vs_yardstick"], lambda v: f"{v:.2f}x")
     for dname, key in (("float64", "headline_f64"), ("float32", "headline_f32")):
         h = b.headline(dname)
-        add(f"headline agent-steps/s, {dname}", h["agent_steps_per_s"] if h else None, f">= {TARGETS[key]:.0e}",
+        add(f"headline_{dname}", f"headline agent-steps/s, {dname}", h["agent_steps_per_s"] if h else None, f">= {TARGETS[key]:.0e}",
             lambda v, key=key: v >= TARGETS[key], lambda v: f"{v:.3g}")
     ind = next((r for r in b.rows.get("independent", []) if r["dtype"] == "float64"), None)
-    add("independent noise agent-steps/s, float64", ind["agent_steps_per_s"] if ind else None,
+    add("independent_float64", "independent noise agent-steps/s, float64", ind["agent_steps_per_s"] if ind else None,
         f">= {TARGETS['independent_f64']:.0e}", lambda v: v >= TARGETS["independent_f64"], lambda v: f"{v:.3g}")
     npr = {r["case"]: r for r in b.rows.get("numpy", [])}
     head = b.headline("float64")
-    add("headline / batched NumPy (float64)", _ratio(head, npr.get("numpy_batched")),
+    add("vs_numpy_batched", "headline / batched NumPy (float64)", _ratio(head, npr.get("numpy_batched")),
         f">= {TARGETS['vs_numpy_batched']:.0f}x", lambda v: v >= TARGETS["vs_numpy_batched"], lambda v: f"{v:.1f}x")
-    add("headline / plain NumPy reference (float64)", _ratio(head, npr.get("numpy_plain")),
+    add("vs_numpy_plain", "headline / plain NumPy reference (float64)", _ratio(head, npr.get("numpy_plain")),
         f">= {TARGETS['vs_numpy_plain']:,.0f}x", lambda v: v >= TARGETS["vs_numpy_plain"], lambda v: f"{v:,.0f}x")
     comp = [r["compile_s"] for r in b.rows.get("headline", [])]
-    add("compile per structure group (slowest of the headline groups, both dtypes)", max(comp) if comp else None,
+    add("compile_s", "compile per structure group (slowest of the headline groups, both dtypes)", max(comp) if comp else None,
         f"< {TARGETS['compile_s']:.0f} s", lambda v: v < TARGETS["compile_s"], lambda v: f"{v:.1f} s")
     rss = sorted(b.rows.get("memory", []), key=lambda r: r["V"])
     growth = None
     if len(rss) >= 2:
         lo, hi = rss[0], rss[-1]
         growth = max(hi["rss_mb"] - lo["rss_mb"] - (hi["table_mb"] - lo["table_mb"]), 0.0) / lo["rss_mb"]
-    add(f"peak RSS flat in the variant count (growth beyond the result table, {rss[0]['V']:,} -> "
+    add("rss_flat", f"peak RSS flat in the variant count (growth beyond the result table, {rss[0]['V']:,} -> "
         f"{rss[-1]['V']:,} variants)" if len(rss) >= 2 else "peak RSS flat in the variant count",
         growth, f"<= {100 * TARGETS['rss_flat']:.0f} % of the smaller run's peak",
         lambda v: v <= TARGETS["rss_flat"], lambda v: f"{100 * v:.1f} %")

@@ -1,4 +1,4 @@
-"""``jaxtvfc bench`` in a tiny in-process run: report files written, numbers finite."""
+"""``jaxtvfc bench``: a tiny in-process run through the sweep path, and its host-side parts."""
 
 import csv
 import json
@@ -6,43 +6,179 @@ import types
 
 import jax
 import numpy as np
+import pytest
 
 from jaxtvfc.analysis import bench
+from jaxtvfc.limits import ResourceError
+
+# A stand-in for ../shared/perf/proto_jax.py: prints a noise line, then the prototype's JSON line
+# (a rate that depends on the precision and the device count, so the ratios can be checked).
+FAKE_YARDSTICK = r"""
+import json, sys
+a = sys.argv[1:]
+x64, dev = "--x64" in a, int(a[a.index("--devices") + 1]) if "--devices" in a else 1
+assert a[:8] == ["--impl", "soa", "--filt", "scalar", "--layout", "tuple", "--rng", "crn"], a
+print("compiling ...")
+print(json.dumps(dict(B=int(a[a.index("--B") + 1]), T=int(a[a.index("--T") + 1]), compile_s=0.5,
+                      agent_steps_per_s=(2e5 if x64 else 4e5) * dev, clean=True)))
+"""
 
 
-def test_tiny_bench_writes_report(tmp_path):
-    data = bench.run(tmp_path, "tiny", log=lambda *a: None)
-    for name in ("REPORT.md", "throughput.csv", "throughput.png", "bench.json"):
-        assert (tmp_path / name).stat().st_size > 0, name
-    with open(tmp_path / "throughput.csv") as fh:
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench")
+    script = out / "proto_jax.py"
+    script.write_text(FAKE_YARDSTICK)
+    lines: list = []
+    data = bench.run(out, "tiny", log=lines.append, yardstick=script)
+    return out, data
+
+
+def test_tiny_bench_writes_report(tiny):
+    out, data = tiny
+    for name in ("REPORT.md", "throughput.csv", "run_info.json"):
+        assert (out / name).stat().st_size > 0, name
+    with open(out / "throughput.csv") as fh:
         rows = list(csv.DictReader(fh))
-    impls = {r["impl"] for r in rows}
-    assert {"jax", "numpy_plain", "numpy_batched"} <= impls
-    thr = np.array([float(r["agent_steps_per_s"]) for r in rows])
+    assert {"headline", "numpy", "yardstick"} <= {r["section"] for r in rows}
+    thr = np.array([float(r["agent_steps_per_s"]) for r in rows if r["agent_steps_per_s"]])
     assert np.all(np.isfinite(thr)) and np.all(thr > 0)
-    assert all(r["finite"] == "True" for r in rows)
-    dtypes = {(r["dtype"], r["out_dtype"]) for r in rows if r["impl"] == "jax"}
-    assert dtypes == {("float64", "float64"), ("float32", "float32")}
-    assert data["recompile"]["ok"]
-    assert data["checks"]["numpy_batched_vs_jax"] < 1e-10
-    assert data["checks"]["numpy_plain_vs_jax"] < 1e-10
-    report = (tmp_path / "REPORT.md").read_text()
-    assert "Throughput" in report and "Targets" in report
+    # The headline ran through the sweep path in both precisions, full-length runs.
+    head = {r["dtype"]: r for r in data["rows"]["headline"]}
+    assert set(head) == {"float64", "float32"}
+    for r in head.values():
+        assert r["mode"] == bench.HEADLINE_MODE and r["N"] == 6 and r["n_steps"] == 6000
+        assert r["B"] == 4  # 2 x 2 points of the shipped axes
+        assert r["compile_s"] > 0 and r["variants_per_s"] == pytest.approx(r["agent_steps_per_s"] / (6 * 6000))
+        assert r["rate_from"] == "draw(s) 1"  # draw 0 compiled; the rate is the warm draw's
+    # NumPy comparators agree with the kernel on the same noise.
+    for r in data["rows"]["numpy"]:
+        assert r["max_abs_diff_vs_kernel"] < 1e-10, r
+    json.loads((out / "run_info.json").read_text())
+
+
+def test_tiny_bench_ratios_and_targets_are_computed(tiny):
+    out, data = tiny
+    yard = {(r["dtype"], r["devices"]): r for r in data["rows"]["yardstick"]}
+    head = {r["dtype"]: r for r in data["rows"]["headline"]}
+    assert yard[("float32", 1)]["agent_steps_per_s"] == 4e5 and yard[("float64", 1)]["agent_steps_per_s"] == 2e5
+    for dname, rate in (("float32", 4e5), ("float64", 2e5)):
+        ratio = head[dname]["agent_steps_per_s"] / rate
+        assert yard[(dname, 1)]["headline_over_this"] == pytest.approx(ratio)
+        t = next(t for t in data["targets"] if t["key"] == f"vs_yardstick_{dname}")
+        assert t["measured"] == pytest.approx(ratio) and t["status"] == ("met" if ratio >= 0.5 else "not met")
+    by = {t["key"]: t for t in data["targets"]}
+    f64 = by["headline_float64"]
+    assert f64["measured"] == head["float64"]["agent_steps_per_s"]
+    assert f64["status"] == ("met" if f64["measured"] >= 2e7 else "not met")
+    assert by["independent_float64"]["status"] == "not measured"  # not in the tiny preset
+    assert by["rss_flat"]["status"] == "not measured"
+    report = (out / "REPORT.md").read_text()
+    for t in data["targets"]:
+        assert t["target"] in report
     # The device sentence is the one for the devices detected now, naming each platform and kind.
     assert bench.device_note(jax.devices()) in report
     for d in jax.devices():
         assert f"{d.platform} ({d.device_kind})" in report
-    json.loads((tmp_path / "bench.json").read_text())
+
+
+def test_targets_from_rows():
+    machine = dict(devices=[dict(platform="cpu", kind="cpu", id=0, memory=None)], cores=2)
+    b = bench.Bench("tiny", bench.PRESETS["tiny"], print, machine, (), None)
+    b.rows = dict(
+        headline=[dict(dtype="float64", mode="cl_gain", agent_steps_per_s=3e7, compile_s=4.0),
+                  dict(dtype="float32", mode="cl_gain", agent_steps_per_s=3e7, compile_s=12.0),
+                  dict(dtype="float64", mode="none", agent_steps_per_s=9e9, compile_s=2.0)],
+        independent=[dict(dtype="float64", agent_steps_per_s=5e6)],
+        numpy=[dict(case="numpy_batched", agent_steps_per_s=1e6), dict(case="numpy_plain", agent_steps_per_s=1e3)],
+        yardstick=[dict(dtype="float32", devices=1, agent_steps_per_s=1e8),
+                   dict(dtype="float64", devices=1, agent_steps_per_s=4e7),
+                   dict(dtype="float32", devices=2, agent_steps_per_s=1e6)],
+        memory=[dict(V=10, rss_mb=500.0, table_mb=1.0), dict(V=100, rss_mb=560.0, table_mb=11.0)],
+    )
+    status = {t["key"]: (t["measured"], t["status"]) for t in bench.targets(b)}
+    assert status == {
+        "vs_yardstick_float32": (pytest.approx(0.3), "not met"),  # the 2-device run is not the yardstick
+        "vs_yardstick_float64": (pytest.approx(0.75), "met"),
+        "headline_float64": (3e7, "met"),  # the cl_gain group, not the faster "none" group
+        "headline_float32": (3e7, "not met"),
+        "independent_float64": (5e6, "not met"),
+        "vs_numpy_batched": (pytest.approx(30.0), "met"),
+        "vs_numpy_plain": (pytest.approx(3e4), "met"),
+        "compile_s": (12.0, "not met"),  # the slowest group
+        "rss_flat": (pytest.approx(50 / 500), "met"),  # 60 MB growth, 10 MB of it the table
+    }
 
 
 def test_device_note_names_what_was_detected():
     cpu = types.SimpleNamespace(platform="cpu", device_kind="cpu")
     gpu = types.SimpleNamespace(platform="gpu", device_kind="NVIDIA H100 80GB HBM3")
     only_cpu = bench.device_note([cpu])
-    assert "1 x cpu (cpu)" in only_cpu and "No GPU" in only_cpu
+    assert "1 x cpu (cpu)" in only_cpu and "accelerators: none" in only_cpu
     with_gpu = bench.device_note([gpu, gpu])
-    assert "2 x gpu (NVIDIA H100 80GB HBM3)" in with_gpu and "No GPU" not in with_gpu
+    assert "2 x gpu (NVIDIA H100 80GB HBM3)" in with_gpu and "accelerators: gpu (NVIDIA H100 80GB HBM3)" in with_gpu
     assert "default device, gpu (NVIDIA H100 80GB HBM3)" in with_gpu
+
+
+def _machine(platform, memory):
+    return dict(accelerator=platform != "cpu", devices=[dict(platform=platform, kind="k", id=0, memory=memory)])
+
+
+def test_batch_sizes_go_to_1e6_on_a_gpu_and_are_checked_against_its_memory():
+    sizes, notes = bench.plan_batch_sizes("full", _machine("gpu", 80 * 2**30))
+    assert sizes == (1_000, 10_000, 100_000, 1_000_000) and notes == []
+    # A small device: the default cap drops what does not fit (and says so) ...
+    sizes, notes = bench.plan_batch_sizes("full", _machine("gpu", 2 * 2**30))
+    assert sizes and max(sizes) < 1_000_000 and notes and "1,000,000" in notes[-1]
+    # ... an explicit --max-batch that does not fit is refused before anything runs.
+    with pytest.raises(ResourceError, match="--max-batch"):
+        bench.plan_batch_sizes("full", _machine("gpu", 2 * 2**30), max_batch=1_000_000)
+    with pytest.raises(ResourceError, match="--max-batch: must be >= 1"):
+        bench.plan_batch_sizes("full", _machine("gpu", 2 * 2**30), max_batch=0)
+    assert bench.plan_batch_sizes("quick", _machine("gpu", 80 * 2**30))[0][-1] == 100_000
+    assert bench.plan_batch_sizes("full", _machine("cpu", None), max_batch=3000)[0] == (1_000, 3_000)
+
+
+def test_scaled_grid_keeps_the_axes_and_their_ranges():
+    doc, _ = bench.workload_document(points=5, modes=("cl_gain",))
+    grid = {e["key"]: e for e in doc["sweep"]["grid"]}
+    shipped, _ = bench.workload_document()
+    ship = {e["key"]: e for e in shipped["sweep"]["grid"]}
+    assert set(grid) == set(ship)
+    bias = grid["attack[0].bias"]["values"]
+    assert len(bias) == 5 and bias[0] == pytest.approx(ship["attack[0].bias"]["values"][0])
+    assert bias[-1] == pytest.approx(ship["attack[0].bias"]["values"][-1])
+    assert np.all(np.diff(np.log(-np.asarray(bias)[:, 0])) > 0)  # geometric, in order
+    assert grid["gains.kappa_g"]["logspace"] == ship["gains.kappa_g"]["logspace"][:2] + [5]
+    assert grid["scenario.mode"]["values"] == ["cl_gain"]
+
+
+def test_absent_yardstick_is_reported(tmp_path):
+    path, looked = bench.find_yardstick(tmp_path / "missing.py")
+    assert path is None and "missing.py" in looked
+    machine = dict(devices=[dict(platform="cpu", kind="cpu", id=0, memory=None)], cores=2, yardstick_looked=looked)
+    b = bench.Bench("tiny", bench.PRESETS["tiny"], lambda *a: None, machine, (), None)
+    assert bench.measure_yardstick(b) == []
+    assert "absent" in b.notes["yardstick"][0] and "missing.py" in b.notes["yardstick"][0]
+
+
+def test_section_registry_takes_a_new_section():
+    names = [s.name for s in bench.SECTIONS]
+    assert names[0] == "headline" and len(set(names)) == len(names)
+    try:
+        @bench.section("extra", "An extra section", columns=("engine", "agent_steps_per_s"))
+        def measure_extra(b):
+            return [dict(engine="e", agent_steps_per_s=1.5e6, ignored=1)]
+
+        machine = dict(devices=[], cores=1)
+        b = bench.Bench("tiny", bench.PRESETS["tiny"], print, machine, (), None)
+        b.rows["extra"] = measure_extra(b)
+        sec = bench.SECTIONS[-1]
+        assert sec.name == "extra" and sec.measure is measure_extra
+        lines = bench.table_lines(b.rows["extra"], sec.columns)
+        assert lines[0] == "| engine | agent_steps_per_s |" and lines[2] == "| e | 1.5e+06 |"
+    finally:
+        bench.SECTIONS[:] = [s for s in bench.SECTIONS if s.name != "extra"]
 
 
 def test_hlo_inventory_counts_elementwise_arithmetic():
@@ -53,3 +189,12 @@ def test_hlo_inventory_counts_elementwise_arithmetic():
     inv = bench.hlo_inventory(txt, 100)
     assert inv["ops"]["f64"] == 3.0  # multiply, add, sqrt per element; broadcasts not counted
     assert inv["kernels"] >= 1
+
+
+def test_quick_refuses_a_full_benchmark_directory(tmp_path):
+    (tmp_path / "run_info.json").write_text(json.dumps(dict(preset="full")))
+    args = types.SimpleNamespace(out=str(tmp_path), quick=True, force=False, max_batch=None, yardstick=None)
+    from jaxtvfc._io import OutputError
+
+    with pytest.raises(OutputError, match="holds a full benchmark"):
+        bench.main(args)
