@@ -161,6 +161,8 @@ OUT_CASES = [
     ("paper_quick_over_full", ["paper", "--quick", "--out", "{d}/fullrun"], "--out"),
     ("bench_out_is_file", ["bench", "--quick", "--out", "{d}/afile"], "--out"),
     ("bench_quick_over_full", ["bench", "--quick", "--out", "{d}/fullbench"], "--out"),
+    ("bench_max_batch_zero", ["bench", "--quick", "--max-batch", "0", "--out", "{out}"], "--max-batch"),
+    ("bench_max_batch_bomb", ["bench", "--quick", "--max-batch", "1000000000000", "--out", "{out}"], "--max-batch"),
     ("command_unknown", ["bogus"], "COMMAND"),
 ]
 
