@@ -588,7 +588,8 @@ def plan_batch_sizes(preset: str, machine: dict, max_batch: Optional[int] = None
     cfg, one, per_params = _memory_basis(bool(jax.config.read("jax_enable_x64")))
     dev = machine["devices"][0]
     budget = dev["memory"] if dev["platform"] != "cpu" and dev["memory"] else limits.machine_memory()
-    where = f"{dev['platform']} ({dev['kind']})"
+    where = (f"of {dev['platform']} ({dev['kind']})" if dev["platform"] != "cpu" and dev["memory"]
+             else "available on this machine")
     fit, notes = [], []
     for B in sizes:
         est = limits.estimate_memory(cfg, one, record_every=0, batch=B)
@@ -596,8 +597,9 @@ def plan_batch_sizes(preset: str, machine: dict, max_batch: Optional[int] = None
         if budget is None or need <= budget:
             fit.append(B)
             continue
-        msg = (f"B = {B:,} needs about {limits.format_size(need)} ({est.describe()}, plus the batched Params), "
-               f"more than the {limits.format_size(budget)} of {where}")
+        msg = (f"B = {B:,} needs about {limits.format_size(need)} (scan carry {limits.format_size(est.carry)}, "
+               f"batched Params {limits.format_size(2 * B * per_params)}, working set "
+               f"{limits.format_size(est.baseline)}), more than the {limits.format_size(budget)} {where}")
         if max_batch is not None and B == cap:
             raise limits.ResourceError("--max-batch", f"{msg}; use a smaller --max-batch")
         notes.append(f"Skipped: {msg}.")
