@@ -621,6 +621,17 @@ def measure_batch(b: Bench) -> list:
                 r = dict(dtype=dname, **kernel_rate(spec, g, B, _steps_for(b, B * g.config.n_agents, guess), "crn"))
                 rows.append(r)
                 b.log(f"  B={B} {dname}: {r['agent_steps_per_s']:.3g} agent-steps/s")
+    from jaxtvfc.sweep.run import MAX_CHUNK
+
+    for dname in b.P["batch_dtypes"]:
+        mine = [r for r in rows if r["dtype"] == dname]
+        head = b.headline(dname)
+        if mine and head:
+            best = max(mine, key=lambda r: r["agent_steps_per_s"])
+            b.note("batch", f"{dname}: the best rate, {best['agent_steps_per_s']:.3g} at B = {best['B']:,}, is "
+                   f"{best['agent_steps_per_s'] / head['agent_steps_per_s']:.2f}x the headline's "
+                   f"({head['agent_steps_per_s']:.3g} with chunks of {head['B']:,}; `jaxtvfc sweep` caps "
+                   f"chunks at {MAX_CHUNK:,}, or fewer to fit its memory budget).")
     return rows
 
 
