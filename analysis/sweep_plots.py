@@ -140,7 +140,8 @@ def _centres(vals: list, numeric: bool) -> np.ndarray:
 
 
 def heatmap(table, x: str, y: str, metric: str = "restoration", *, facet: Optional[str] = None,
-            scales: Optional[dict] = None, title: Optional[str] = None, cmap: str = "viridis") -> Figure:
+            scales: Optional[dict] = None, title: Optional[str] = None, cmap: Optional[str] = None,
+            label: Optional[str] = None) -> Figure:
     """A metric of a sweep over two keys (see the module docstring).
 
     Args:
@@ -151,7 +152,9 @@ def heatmap(table, x: str, y: str, metric: str = "restoration", *, facet: Option
         scales: key -> ``"linear" | "log" | "category"`` (the spec's axis scales; default linear
             for numbers, category otherwise).
         title: the figure's title.
-        cmap: colour map.
+        cmap: colour map (default ``viridis``; for a derivative or elasticity column of
+            ``jaxtvfc sensitivity SPEC`` the diverging ``RdBu_r`` on limits symmetric about 0).
+        label: the colour bar's label (default from :data:`METRIC_INFO`).
 
     Returns:
         the Figure: axes ``fig.axes[:-1]`` are the panels, ``fig.axes[-1]`` the colour bar.
@@ -191,6 +194,13 @@ def heatmap(table, x: str, y: str, metric: str = "restoration", *, facet: Option
     allv = np.concatenate([g[0].ravel() for g in grids])
     finite = allv[np.isfinite(allv)]
     vmin, vmax = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
+    from jaxtvfc.sweep.gradients import is_derivative_column
+
+    if is_derivative_column(metric):  # a sign matters: white at 0, red up, blue down
+        cmap = cmap or "RdBu_r"
+        vmax = max(abs(vmin), abs(vmax))
+        vmin = -vmax
+    cmap = cmap or "viridis"
     if vmax <= vmin:
         vmax = vmin + 1.0
     n = len(facets)
@@ -229,7 +239,7 @@ def heatmap(table, x: str, y: str, metric: str = "restoration", *, facet: Option
         if facet:
             ax.set_title(f"{facet} = {fv}")
     cbar = fig.colorbar(mesh, ax=axes, shrink=0.95)
-    cbar.set_label(_metric_label(metric))
+    cbar.set_label(label or _metric_label(metric))
     handles = []
     if any_hatch:
         handles.append(Patch(facecolor="none", edgecolor="0.15", hatch="///", label="diverged (>= half of runs)"))
@@ -241,6 +251,28 @@ def heatmap(table, x: str, y: str, metric: str = "restoration", *, facet: Option
     if title:
         fig.suptitle(title)
     return fig
+
+
+_OBJECTIVE_UNITS = {"restoration_window": "s", "rbar_exp": "1", "soft_min_index": "1", "final_error": "m",
+                    "mean_error": "m", "mean_kl": "1"}
+
+
+def _sensitivity_label(metric: str, objective: str) -> Optional[str]:
+    """Colour-bar label of a column of ``jaxtvfc sensitivity SPEC`` (None: not one of its columns)."""
+    ju = _OBJECTIVE_UNITS.get(objective, "")
+    for prefix, kind in (("dJ/d", "d"), ("elasticity/", "e"), ("p/", "p")):
+        if metric.startswith(prefix):
+            lab = metric[len(prefix):]
+            pu = key_unit(re.sub(r"\[\d+\]$", "", lab))
+            if kind == "e":
+                return f"elasticity d log J / d log {lab} [1]"
+            if kind == "p":
+                return f"{lab}" + (f" [{pu}]" if pu else "")
+            unit = ju if not pu else (f"{ju}/{pu}" if ju != "1" else f"1/{pu}")
+            return f"dJ/d {lab}" + (f" [{unit}]" if unit else "")
+    if metric == "J":
+        return f"J = {objective}" + (f" [{ju}]" if ju else "")
+    return None
 
 
 def _slug(text: str) -> str:
@@ -256,8 +288,11 @@ def heatmap_run(out, *, x: str, y: str, metric: str = "restoration", facet: Opti
     table, manifest = load(out)
     scales = {k: a["scale"] for a in (manifest or {}).get("axes", []) for k in a["keys"]}
     name = (manifest or {}).get("name", Path(out).name)
+    objective = ((manifest or {}).get("sensitivity") or {}).get("objective")
     fig = heatmap(table, x, y, metric, facet=facet, scales=scales,
-                  title=f"{name}: {metric} (mean over {table['draw'].nunique()} draw(s))")
+                  title=(f"{name}: J = {objective}" if objective else f"{name}: {metric}")
+                  + f" (mean over {table['draw'].nunique()} draw(s))",
+                  label=_sensitivity_label(metric, objective) if objective else None)
     if path is None:
         stem = f"heatmap_{_slug(metric)}_{_slug(x)}_{_slug(y)}" + (f"_by_{_slug(facet)}" if facet else "")
         path = Path(out) / "figures" / stem

@@ -75,10 +75,14 @@ def swept_keys(table, manifest: Optional[dict] = None) -> list[str]:
 
 
 def metric_columns(table) -> list[str]:
-    """The table's scalar metric columns (per-agent ``m[i]`` columns excluded)."""
+    """The table's scalar metric columns (per-agent ``m[i]`` columns excluded); in the table of
+    ``jaxtvfc sensitivity SPEC`` also ``J`` and its ``dJ/d<input>`` and ``elasticity/<input>``
+    columns (:mod:`jaxtvfc.sweep.gradients`)."""
+    from jaxtvfc.sweep.gradients import is_derivative_column
     from jaxtvfc.sweep.spec import METRICS
 
-    return [c for c in table.columns if c in METRICS and c not in ("recovered", "diverged")]
+    return [c for c in table.columns
+            if (c in METRICS and c not in ("recovered", "diverged")) or c == "J" or is_derivative_column(c)]
 
 
 def t_quantile(p: float, df: int) -> float:

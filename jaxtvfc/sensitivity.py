@@ -95,8 +95,10 @@ __all__ = [
     "KeyInput",
     "apply_inputs",
     "attack_rows",
+    "check_wrt_key",
     "choose_mode",
     "derivative",
+    "differentiable_keys",
     "fd_step",
     "init_acc",
     "objective_values",
@@ -218,6 +220,7 @@ def run_objectives(
     checkpoint: Optional[str] = None,
     profile: Optional[tuple] = None,
     record_kl: bool = False,
+    with_summary: bool = False,
 ):
     r"""Run one scenario in summary mode and return its :data:`OBJECTIVES`.
 
@@ -232,9 +235,13 @@ def run_objectives(
             and fed to the step through its Params, so the library kernel is untouched.
         record_kl: also return the attacked agents' KL statistic per step ``(n_steps, N)``
             (``attack-search``'s stealth constraint; memory linear in the horizon).
+        with_summary: also return the run's :class:`jaxtvfc.metrics.Summary` (the hard metrics
+            of a sweep table: the sweep form of ``jaxtvfc sensitivity`` writes them beside the
+            derivatives).
 
     Returns:
-        ``values (6,)`` or ``(values, kl (n_steps, N))``.
+        ``values (6,)``, then ``kl (n_steps, N)`` with ``record_kl`` and the summary with
+        ``with_summary``, as a tuple when either is set.
     """
     dtype = params.x0.dtype
     dt = jnp.asarray(cfg.dt, dtype)
@@ -276,7 +283,8 @@ def run_objectives(
     final, acc = carry
     summary = metrics.finalize(cfg, params, final.metrics, K)
     values = objective_values(summary, acc, temp)
-    return (values, kl) if record_kl else values
+    extra = ((kl,) if record_kl else ()) + ((summary,) if with_summary else ())
+    return (values, *extra) if extra else values
 
 
 # --- scenario keys -> scalar inputs ---------------------------------------------------------------
@@ -311,16 +319,57 @@ def attack_rows(doc: dict, n_agents: int) -> list[int]:
     return [int(a["agent"]) - 1 for a in tables]
 
 
+def differentiable_keys() -> list[str]:
+    """The scenario keys a derivative may be taken w.r.t. (``attack[q].<name>`` written with q):
+    every key that sets one Params leaf of numbers, less the 0/1 flags (``attack[q].agent``,
+    ``detector.reset``)."""
+    out = []
+    for leaf, d in DECLS.items():
+        if d.allowed is None and _leaf_of(d.key) == leaf:
+            out.append(d.key.replace("attack[]", "attack[q]"))
+    return out
+
+
+def _leaf_of(norm: str) -> Optional[str]:
+    try:
+        return leaf_of_key(norm.replace("attack[]", "attack[0]"))[0]
+    except ScenarioError:
+        return None
+
+
+def check_wrt_key(key: str) -> tuple[str, Optional[int]]:
+    """The Params leaf (and attack table index) of a ``--wrt`` key.
+
+    Raises:
+        ScenarioError: on the key, naming the allowed keys, if it is a structure key (a
+            :class:`~jaxtvfc.config.Config` field: one compiled kernel per value), a 0/1 flag or no
+            scenario number at all.
+    """
+    allowed = ", ".join(differentiable_keys())
+    try:
+        leaf, q = leaf_of_key(key)
+    except ScenarioError:
+        structure = {d.key for d in Config.decls().values()}
+        what = ("a structure key (the static Config: one compiled kernel per value), not a differentiable number"
+                if key in structure or key.startswith("scenario.") else "not a differentiable scenario number")
+        raise ScenarioError(key, f"{what}; allowed: {allowed}") from None
+    if DECLS[leaf].allowed is not None:
+        flags = ", ".join(f"{v:g}" for v in DECLS[leaf].allowed)
+        raise ScenarioError(key, f"a flag ({flags}), not a differentiable number; allowed: {allowed}")
+    return leaf, q
+
+
 def resolve_keys(doc: dict, params: Params, keys: Sequence[str]) -> list[KeyInput]:
     """Map dotted scenario keys to their inputs (see the module docstring).
 
     Raises:
-        ScenarioError: an unknown key, or an attack table the file does not have.
+        ScenarioError: an unknown key or a flag (:func:`check_wrt_key`), or an attack table the
+            file does not have.
     """
     rows = attack_rows(doc, params.x0.shape[0])
     out = []
     for key in keys:
-        leaf, q = leaf_of_key(key)
+        leaf, q = check_wrt_key(key)
         arr = np.asarray(getattr(params, leaf), dtype=float)
         if q is not None:
             if q >= len(rows):

@@ -1,7 +1,10 @@
 """Console commands of the sensitivity tools (registered in :mod:`jaxtvfc.cli`).
 
 * ``jaxtvfc sensitivity SCENARIO --wrt KEY,KEY --objective NAME [--seeds K] [--check-fd] [--json FILE]``:
-  value, derivative and elasticity per key (:mod:`jaxtvfc.sensitivity`);
+  value, derivative and elasticity per key (:mod:`jaxtvfc.sensitivity`); with a sweep spec
+  instead of a scenario (a file with a ``[sweep]`` table), the same at every row of the sweep's
+  grid, written as a sweep run directory (``--out``) that ``jaxtvfc table`` and
+  ``jaxtvfc heatmap`` read (:mod:`jaxtvfc.sweep.gradients`);
 * ``jaxtvfc attack-search SCENARIO --agent 1 --budget B --stealth 0.9``: the worst GPS bias
   profile the detector cannot see (:mod:`jaxtvfc.attack_search`);
 * ``jaxtvfc sobol SCENARIO --vary KEY=LO:HI ... --objective NAME``: SALib Sobol indices with the
@@ -165,26 +168,49 @@ class SensitivityCommand:
     def register_parser(sub):
         p = sub.add_parser(SensitivityCommand.name, help=SensitivityCommand.__doc__,
                            description=SensitivityCommand.__doc__)
-        p.add_argument("scenario", help="scenario TOML file")
-        p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="dotted overrides (values are TOML)")
+        p.add_argument("scenario", help="scenario TOML file, or a sweep spec (a [sweep] table: the sweep form)")
+        p.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
+                       help="dotted overrides (values are TOML; on a spec as for jaxtvfc sweep)")
         p.add_argument("--wrt", required=True, help="comma-separated keys: attack[0].bias,gains.kappa_g")
         p.add_argument("--objective", default="restoration_window",
                        help="restoration_window | rbar_exp | soft_min_index | final_error | mean_error | mean_kl")
-        p.add_argument("--seeds", type=int, default=1, help="noise draws (mean and 95 %% interval)")
-        p.add_argument("--seed", type=int, default=0, help="first seed")
-        p.add_argument("--check-fd", action="store_true", help="add central finite differences")
+        p.add_argument("--seeds", type=int, default=None,
+                       help="noise draws (mean and 95 %% interval; default 1). Sweep form: the spec's sweep.seeds")
+        p.add_argument("--seed", type=int, default=None, help="first seed (default 0). Sweep form: sweep.seed")
+        p.add_argument("--check-fd", action="store_true",
+                       help="add central finite differences (sweep form: at --fd-points rows, fd.parquet)")
         p.add_argument("--temperature", type=float, default=0.01, help="T of soft_min_index")
         p.add_argument("--mode", choices=("auto", "forward", "reverse"), default="auto")
-        p.add_argument("--json", default=None, help="write the report as JSON")
-        p.add_argument("--plot", default=None, help="write a figure of the elasticities (png/pdf)")
+        p.add_argument("--json", default=None, help="write the report as JSON (scenario form)")
+        p.add_argument("--plot", default=None, help="write a figure of the elasticities (png/pdf; scenario form)")
+        sw = p.add_argument_group("sweep form (SCENARIO is a sweep spec)")
+        sw.add_argument("--out", default=None, help="run directory (default results/sweeps/NAME-sensitivity)")
+        size = sw.add_mutually_exclusive_group()
+        size.add_argument("--chunk-size", type=int, default=None, help="rows per chunk (default: from --memory)")
+        size.add_argument("--memory", default=None, help="memory budget, e.g. 4GiB (default: half the available)")
+        sw.add_argument("--fd-points", type=int, default=None,
+                        help="rows checked by --check-fd, spread over the table (default 16; 0 = every row)")
+        sw.add_argument("--force", action="store_true", help="delete a previous run in --out and start over")
+        sw.add_argument("--csv", action="store_true", help="also write table.csv")
         return p
 
     @staticmethod
     def run(args) -> int:
         _x64()
+        if _is_sweep_spec(args.scenario):
+            return _run_sweep_form(args)
+        from jaxtvfc.errors import ScenarioError
+
+        for flag, value in (("--out", args.out), ("--chunk-size", args.chunk_size), ("--memory", args.memory),
+                            ("--fd-points", args.fd_points), ("--force", args.force or None),
+                            ("--csv", args.csv or None)):
+            if value is not None:
+                raise ScenarioError(flag, "applies to a sweep spec (the sweep form); the scenario form prints its "
+                                    "report (--json FILE, --plot FILE)")
         doc, sc = _load(args.scenario, args.overrides)
         keys = [k.strip() for k in args.wrt.split(",") if k.strip()]
-        rep = sensitivity_report(doc, sc, keys, args.objective, seeds=args.seeds, seed=args.seed,
+        rep = sensitivity_report(doc, sc, keys, args.objective, seeds=1 if args.seeds is None else args.seeds,
+                                 seed=0 if args.seed is None else args.seed,
                                  check_fd=args.check_fd, temperature=args.temperature, mode=args.mode)
         print(format_report(rep))
         if args.json:
@@ -195,6 +221,99 @@ class SensitivityCommand:
 
             _save_fig(sensitivity_plots.sensitivity_figure(rep), args.plot)
         return 0
+
+
+def _is_sweep_spec(path) -> bool:
+    """Whether a file is a sweep spec (it has a ``[sweep]`` table) rather than a scenario; an
+    unreadable file is left to the scenario loader's error."""
+    import tomllib
+
+    try:
+        doc = tomllib.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return False
+    return isinstance(doc.get("sweep"), dict)
+
+
+def _run_sweep_form(args) -> int:
+    """``jaxtvfc sensitivity SPEC.toml ...``: derivatives at every row of a sweep (resumable)."""
+    import shlex
+    import sys
+
+    from jaxtvfc.errors import ScenarioError
+    from jaxtvfc.sweep import gradients
+    from jaxtvfc.sweep import run as runmod
+    from jaxtvfc.sweep.commands import load_spec
+
+    for flag, value in (("--json", args.json), ("--plot", args.plot), ("--seeds", args.seeds),
+                        ("--seed", args.seed)):
+        if value is not None:
+            hint = {"--seeds": "sweep.seeds=K", "--seed": "sweep.seed=S"}.get(flag)
+            raise ScenarioError(flag, "applies to a scenario file; " + (
+                f"the sweep form takes its draws from the spec (override: {hint})" if hint else
+                "the sweep form writes a run directory (--out): draw it with jaxtvfc heatmap"))
+    if args.fd_points is not None and args.fd_points < 0:
+        raise ScenarioError("--fd-points", f"must be >= 0 (0: every row), got {args.fd_points}")
+    spec = load_spec(args.scenario, args.overrides)
+    keys = [k.strip() for k in args.wrt.split(",") if k.strip()]
+    memory = runmod.parse_memory(args.memory) if args.memory is not None else None
+    out = Path(args.out) if args.out else Path("results") / "sweeps" / f"{spec.name}-sensitivity"
+    argv = ["jaxtvfc", "sensitivity", str(args.scenario), *args.overrides, "--wrt", args.wrt,
+            "--objective", args.objective, "--out", str(out)]
+    if args.temperature != 0.01:
+        argv += ["--temperature", repr(args.temperature)]
+    if args.mode != "auto":
+        argv += ["--mode", args.mode]
+    resume = shlex.join(argv)
+    args._resume_hint = f"finished chunks are kept; resume with: {resume}"  # read by cli.main on a signal
+
+    def work(stop):
+        return gradients.run_gradients(
+            spec, out, keys, args.objective, temperature=args.temperature, mode=args.mode,
+            chunk_size=args.chunk_size, memory=memory, force=args.force, csv=args.csv, check_fd=args.check_fd,
+            fd_points=gradients.FD_POINTS if args.fd_points is None else args.fd_points, stop=stop,
+            command=argv, overrides=args.overrides)
+
+    try:
+        res = runmod.run_interruptible(work, lambda: f"Resume with: {resume}")
+    except runmod.Interrupted as err:
+        print(f"{err}; finished chunks are kept in {out}/chunks.\nResume with: {resume}", file=sys.stderr)
+        return 130
+    print(format_sweep_report(res, spec.name, args.objective))
+    return 0
+
+
+def format_sweep_report(res, name: str, objective: str) -> str:
+    """What the sweep form prints: the run, then per input the range of dJ/dp and d log J / d log p
+    over the grid (and the central-difference agreement)."""
+    import numpy as np
+
+    t = res.table
+    head = (f"{name}: {objective} and its derivative at {len(t):,} rows ({res.mode} mode"
+            + (f", checkpoint={res.checkpoint}" if res.checkpoint else "")
+            + f", {len(res.labels)} input(s); {res.ran} chunk(s) run, {res.skipped} already done, chunk size "
+            f"{res.chunk_size}) in {res.wall_s:.1f} s -> {res.out / 'table.parquet'}")
+    J = t["J"].to_numpy(float)
+    lines = [head, "", f"J over the grid: min {np.nanmin(J):.6g}, mean {np.nanmean(J):.6g}, max {np.nanmax(J):.6g}",
+             ""]
+    cols = ["input", "dJ/dp min", "dJ/dp mean", "dJ/dp max", "d log J / d log p mean"]
+    fd = res.fd
+    if fd is not None:
+        n_pts = fd[["variant", "draw"]].drop_duplicates().shape[0]
+        cols += [f"FD rel. err (max over {n_pts} rows)", "rows within 1e-4"]
+    lines += ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for lab in res.labels:
+        d = t[f"dJ/d{lab}"].to_numpy(float)
+        e = t[f"elasticity/{lab}"].to_numpy(float)
+        cells = [f"`{lab}`", f"{np.nanmin(d):.6g}", f"{np.nanmean(d):.6g}", f"{np.nanmax(d):.6g}",
+                 f"{np.nanmean(e):.4g}" if np.isfinite(e).any() else "nan"]
+        if fd is not None:
+            r = fd.loc[fd["input"] == lab, "rel_err"].to_numpy(float)
+            cells += [f"{np.max(r):.1e}", f"{int(np.sum(r <= 1e-4))}/{r.size}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    if fd is not None:
+        lines.append(f"\ncentral differences: {res.out / 'fd.parquet'}")
+    return "\n".join(lines)
 
 
 def _save_fig(fig, path):

@@ -1,0 +1,642 @@
+r"""Derivatives over a sweep's grid: the sweep form of ``jaxtvfc sensitivity``.
+
+``jaxtvfc sensitivity SPEC.toml --wrt KEY,KEY --objective NAME`` evaluates, at every row
+(variant, draw) of a sweep spec, one objective :math:`J` of :mod:`jaxtvfc.sensitivity`, its
+derivative w.r.t. each ``--wrt`` input and the elasticity :math:`d\log J / d\log p`, and writes
+them as a sweep run directory (:mod:`jaxtvfc.sweep.store`): ``jaxtvfc table`` and
+``jaxtvfc heatmap --metric 'dJ/d<input>'`` read it like any sweep's.
+
+**Kernel.** Per structure group of the plan (:func:`jaxtvfc.sweep.spec.plan`) one compiled
+``jit(vmap(jacfwd | jacrev))`` of :func:`value_and_derivative`, a one-scenario function, over
+the chunk's rows; the mode is picked as the scenario form picks it
+(:func:`jaxtvfc.sensitivity.choose_mode`: forward for at most 8 scalar inputs, else reverse
+with the scanned step checkpointed in nested segments). A key the spec also sweeps is fine:
+the derivative is taken at each grid point.
+
+**Inputs, at each row.** As the scenario form (:func:`jaxtvfc.sensitivity.resolve_keys`):
+``attack[q].<name>`` is the row of the q-th ``[[attack]]`` table's agent (one input per axis
+for ``bias``, ``rate``, ``direction``); any other key is one scalar :math:`p` scaling its whole
+leaf, ``leaf0 * p / p0``, with :math:`p_0` the row's largest magnitude (the value itself for a
+scalar leaf). Here :math:`p_0` is computed inside the kernel from the row's Params (traced), so
+one kernel serves every grid point.
+
+**Rows and noise** are the sweep's (:mod:`jaxtvfc.sweep.run`): group g's rows are draw-major,
+chunks never span two draws under ``common`` noise (one key
+:math:`\mathrm{fold\_in}(\mathrm{key}(seed), d)` per chunk) and row (v, d) has key
+:math:`\mathrm{fold\_in}(k_d, v)` under ``independent`` noise. So a row's ``J`` is the objective
+of exactly the run the sweep's table row describes, and its derivative is the scenario form's
+for that variant's scenario with that key.
+
+**Table** (``table.parquet``, one row per (variant, draw)): ``variant``, ``draw``, ``group``,
+the swept keys and derived columns as a sweep table, the spec's metric columns (the hard
+metrics of the same run, ``recovered`` and ``diverged`` always), then
+
+* ``J``: the objective (its name is in the manifest's ``objective``);
+* ``dJ/d<input>``: :math:`\partial J / \partial p` per scalar input, named by its label
+  (``dJ/dattack[0].delta``, ``dJ/dattack[0].bias[1]``, ``dJ/dgains.kappa_g``);
+* ``elasticity/<input>``: :math:`(\partial J/\partial p)\, p / J` (NaN where J = 0);
+* ``p/<input>``: the input's value :math:`p` at that row.
+
+**Central differences** (``check_fd``): at ``fd_points`` rows spread evenly over the table
+(every row with ``fd_points = 0``), :math:`(J(p + h) - J(p - h)) / 2h` per input with the scenario
+form's step (:func:`jaxtvfc.sensitivity.fd_step`), one ``jit(vmap(vmap))`` per group, written
+to ``fd.parquet`` (``variant, draw, group, input, p, h, ad, fd, abs_err, rel_err``).
+
+**Resume.** Chunk files are keyed by a run hash of the spec and the derivative's settings
+(keys, objective, temperature, mode): a rerun with the same command runs only the missing
+chunks; another spec or other settings in the same directory are refused, and so is a plain
+sweep's directory (and ``jaxtvfc sweep`` refuses this one).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import math
+import threading
+import time
+from collections.abc import Sequence
+from typing import Any, NamedTuple, Optional
+
+import numpy as np
+
+from jaxtvfc.errors import ScenarioError, SweepError
+from jaxtvfc.sweep import run as runmod
+from jaxtvfc.sweep import store
+from jaxtvfc.sweep.spec import Group, Plan, SweepSpec, plan
+
+__all__ = [
+    "FD_POINTS",
+    "GradientResult",
+    "WrtInput",
+    "column_names",
+    "estimate_memory",
+    "is_derivative_column",
+    "resolve_wrt",
+    "run_gradients",
+    "value_and_derivative",
+]
+
+FD_POINTS = 16
+"""Rows checked by central differences by default (spread evenly over the table)."""
+
+_KIND = "sensitivity"
+
+
+class WrtInput(NamedTuple):
+    """How one ``--wrt`` key enters the kernel (hashable: a static argument of the kernel).
+
+    Attributes:
+        key: the dotted key.
+        leaf: its Params field.
+        how: ``"row"`` (attack key: the entries of its agent's row) or ``"scale"`` (one scalar p
+            scaling the whole leaf).
+        size: number of scalar inputs.
+        slot: for ``"row"``: the column of the per-row agent-row array; else -1.
+        labels: one label per scalar input (``attack[0].bias[1]``).
+    """
+
+    key: str
+    leaf: str
+    how: str
+    size: int
+    slot: int
+    labels: tuple[str, ...]
+
+
+def column_names(labels: Sequence[str]) -> list[str]:
+    """The derivative columns of a table: ``J``, then ``dJ/d<l>``, ``elasticity/<l>``, ``p/<l>`` per label."""
+    return (["J"] + [f"dJ/d{lab}" for lab in labels] + [f"elasticity/{lab}" for lab in labels]
+            + [f"p/{lab}" for lab in labels])
+
+
+def is_derivative_column(name: str) -> bool:
+    """Whether a table column is a derivative or an elasticity (drawn with a diverging colour map)."""
+    return name.startswith(("dJ/d", "elasticity/"))
+
+
+# --- keys -> inputs --------------------------------------------------------------------------------
+
+
+def _attack_tables(doc: dict) -> list:
+    tables = doc.get("attack", [])
+    return [tables] if isinstance(tables, dict) else list(tables)
+
+
+def resolve_wrt(pl: Plan, keys: Sequence[str]) -> tuple[tuple[WrtInput, ...], dict[int, np.ndarray]]:
+    """Map ``--wrt`` keys to inputs, and per group the agent row of each attack key per variant.
+
+    Returns:
+        ``(inputs, rows)``: ``rows[g]`` is ``(B_g, n_attack_keys)`` int (0-based agent rows).
+
+    Raises:
+        ScenarioError: on the key: unknown, structural or a flag
+            (:func:`jaxtvfc.sensitivity.check_wrt_key`), repeated, an attack table the base
+            scenario does not have, or a leaf that is zero everywhere at some grid point (no
+            scale to differentiate).
+    """
+    from jaxtvfc import sensitivity as S
+    from jaxtvfc.sweep.spec import _base_document
+
+    if not keys:
+        raise ScenarioError("--wrt", "give at least one key, e.g. --wrt attack[0].delta,gains.kappa_g")
+    base = _base_document(pl.spec)
+    tables = _attack_tables(base)
+    inputs: list[WrtInput] = []
+    agent_cols: list[np.ndarray] = []  # per attack key: the 0-based agent row of every variant
+    seen: set[str] = set()
+    g0 = pl.groups[0]
+    for key in keys:
+        if key in seen:
+            raise ScenarioError(key, "given twice in --wrt")
+        seen.add(key)
+        leaf, q = S.check_wrt_key(key)
+        shape = np.shape(getattr(g0.params, leaf))[1 if leaf in g0.varying else 0:]
+        if q is not None:
+            if q >= len(tables):
+                raise ScenarioError(key, f"the sweep's base scenario has {len(tables)} [[attack]] table(s)")
+            agent_key = f"attack[{q}].agent"
+            if agent_key in pl.variants.columns:
+                agents = np.asarray(pl.variants[agent_key], dtype=np.int64)
+            else:
+                agents = np.full(pl.n_variants, int(tables[q]["agent"]), dtype=np.int64)
+            agent_cols.append(agents - 1)
+            comps = int(np.prod(shape[1:])) if len(shape) > 1 else 1
+            labels = (key,) if comps == 1 and len(shape) <= 1 else tuple(f"{key}[{c}]" for c in range(comps))
+            inputs.append(WrtInput(key, leaf, "row", comps, len(agent_cols) - 1, labels))
+        else:
+            inputs.append(WrtInput(key, leaf, "scale", 1, -1, (key,)))
+    rows = {}
+    for g in pl.groups:
+        rows[g.index] = (np.stack([c[g.variants] for c in agent_cols], axis=1) if agent_cols
+                         else np.zeros((g.size, 0), np.int64))
+        for k in inputs:
+            if k.how != "scale":
+                continue
+            a = np.asarray(getattr(g.params, k.leaf), dtype=float)
+            batched = k.leaf in g.varying
+            flat = a.reshape((g.size, -1)) if batched else a.reshape((1, -1))
+            zero = ~np.any(flat != 0, axis=1) if flat.shape[1] else np.ones(flat.shape[0], bool)
+            if zero.any():
+                v = int(g.variants[int(np.nonzero(zero)[0][0])] if batched else g.variants[0])
+                raise ScenarioError(k.key, f"is zero everywhere in variant {v} (group {g.index}): no scale to "
+                                    "differentiate; keep it non-zero over the grid")
+    return tuple(inputs), rows
+
+
+def _theta_of(params, inputs: tuple[WrtInput, ...], rows):
+    """The inputs' values at one row (traced): attack rows as they are, scale keys' p0."""
+    import jax.numpy as jnp
+
+    parts = []
+    for k in inputs:
+        leaf = getattr(params, k.leaf)
+        if k.how == "row":
+            parts.append(jnp.reshape(leaf[rows[k.slot]], (-1,)))
+        else:
+            p0 = leaf if leaf.ndim == 0 else jnp.max(jnp.abs(leaf))
+            parts.append(jnp.reshape(p0, (1,)))
+    return jnp.concatenate(parts)
+
+
+def _with_theta(params, inputs: tuple[WrtInput, ...], rows, theta, theta0):
+    """Params with the inputs set to ``theta`` (``theta0``: the row's own values, the scales' p0)."""
+    i = 0
+    changes: dict[str, Any] = {}
+    for k in inputs:
+        th = theta[i:i + k.size]
+        leaf = changes.get(k.leaf, getattr(params, k.leaf))
+        if k.how == "row":
+            leaf = leaf.at[rows[k.slot]].set(th.reshape(leaf.shape[1:]) if leaf.ndim > 1 else th[0])
+        else:
+            leaf = leaf * (th[0] / theta0[i])
+        changes[k.leaf] = leaf
+        i += k.size
+    return params._replace(**changes)
+
+
+def value_and_derivative(cfg, params, key, rows, temperature, *, inputs: tuple[WrtInput, ...], objective: str,
+                         mode: str):
+    r"""One scenario's objective, its derivative w.r.t. the inputs, their values and its summary.
+
+    Args:
+        cfg, params, key: one scenario and its noise key (:func:`jaxtvfc.simulate_one`).
+        rows: ``(n_attack_keys,)`` int: the agent row of each attack input.
+        temperature: T of ``soft_min_index``.
+        inputs: from :func:`resolve_wrt`.
+        objective: a name of :data:`jaxtvfc.sensitivity.OBJECTIVES`.
+        mode: ``"forward"`` (``jax.jacfwd``) or ``"reverse"`` (``jax.jacrev``, nested checkpoint).
+
+    Returns:
+        ``(J, dJ/dtheta (m,), theta (m,), summary)``.
+    """
+    import jax
+    from jax import lax
+
+    from jaxtvfc import sensitivity as S
+
+    idx = S.OBJECTIVES.index(objective)
+    theta0 = lax.stop_gradient(_theta_of(params, inputs, rows))
+    ckpt = "nested" if mode == "reverse" else None
+
+    def f(th):
+        v, summary = S.run_objectives(cfg, _with_theta(params, inputs, rows, th, theta0), key,
+                                      temperature=temperature, checkpoint=ckpt, with_summary=True)
+        return v[idx], (v[idx], summary)
+
+    jac_fn = jax.jacfwd if mode == "forward" else jax.jacrev
+    jac, (value, summary) = jac_fn(f, has_aux=True)(theta0)
+    return value, jac, theta0, summary
+
+
+def _objective_at(cfg, params, key, rows, theta, theta0, temperature, *, inputs, objective):
+    from jaxtvfc import sensitivity as S
+
+    v = S.run_objectives(cfg, _with_theta(params, inputs, rows, theta, theta0), key, temperature=temperature)
+    return v[S.OBJECTIVES.index(objective)]
+
+
+def _in_axes(varying: tuple[str, ...]):
+    from jaxtvfc.params import Params
+
+    return Params(**{n: (0 if n in varying else None) for n in Params._fields})
+
+
+@functools.lru_cache(maxsize=None)
+def _kernel(cfg, varying: tuple[str, ...], shared_key: bool, inputs: tuple[WrtInput, ...], objective: str, mode: str):
+    """The compiled ``jit(vmap(value_and_derivative))`` of one group (cached per static setting)."""
+    import jax
+
+    one = functools.partial(value_and_derivative, cfg, inputs=inputs, objective=objective, mode=mode)
+    return jax.jit(jax.vmap(one, in_axes=(_in_axes(varying), None if shared_key else 0, 0, None)))
+
+
+
+
+@functools.lru_cache(maxsize=None)
+def _fd_kernel(cfg, varying: tuple[str, ...], inputs: tuple[WrtInput, ...], objective: str):
+    """``jit(vmap over rows (vmap over perturbed inputs))`` of the objective alone."""
+    import jax
+
+    one = functools.partial(_objective_at, cfg, inputs=inputs, objective=objective)
+    per_row = jax.vmap(one, in_axes=(None, None, None, 0, None, None))
+    return jax.jit(jax.vmap(per_row, in_axes=(_in_axes(varying), 0, 0, 0, 0, None)))
+
+
+# --- memory ------------------------------------------------------------------------------------------
+
+
+def _tangent_factor(mode: str, n_in: int, n_steps: int) -> int:
+    """Copies of a variant's working set the derivative needs: forward mode carries the primal and
+    ``n_in`` tangents; reverse mode with nested checkpoints stores ~2 sqrt(K) carries plus one
+    segment's step residuals (a generous 8 more)."""
+    return 1 + n_in if mode == "forward" else 2 * math.isqrt(n_steps) + 8
+
+
+def _per_variant(pl: Plan, mode: str, n_in: int) -> int:
+    return max(runmod._bytes_per_variant(g, pl.spec) * _tangent_factor(mode, n_in, g.config.n_steps)
+               for g in pl.groups)
+
+
+def estimate_memory(pl: Plan, chunk_size: int, mode: str, n_in: int) -> int:
+    """Estimated peak memory (bytes) of the derivative sweep: the sweep's estimate
+    (:func:`jaxtvfc.sweep.run.estimate_memory`) with a variant's working set multiplied by the
+    tangents (:func:`_tangent_factor`) and the table widened by the derivative columns."""
+    K = min(chunk_size, max(runmod._segment(pl.spec, g) for g in pl.groups))
+    rows = pl.n_variants * pl.spec.seeds
+    return (runmod.estimate_memory(pl, 0, 1) + rows * 8 * (1 + 3 * n_in) * 3
+            + 3 * K * _per_variant(pl, mode, n_in))
+
+
+def _chunk_size(pl: Plan, mode: str, n_in: int, chunk_size: Optional[int], memory: Optional[int]) -> int:
+    """``chunk_size`` if it fits the budget, else the largest that does (at most MAX_CHUNK).
+
+    Raises:
+        SweepError: on ``--chunk-size`` (it does not fit: names the largest that does) or
+            ``--memory`` (not even one variant per chunk fits), with the estimate.
+    """
+    budget = memory if memory is not None else runmod.available_memory() // 2
+    fixed = estimate_memory(pl, 0, mode, n_in)
+    per = 3 * _per_variant(pl, mode, n_in)
+    fit = int((budget - fixed) // per)
+    where = f"--memory {runmod._fmt_bytes(budget)}" if memory is not None else \
+        f"half the available memory ({runmod._fmt_bytes(budget)})"
+    if fit < 1:
+        raise SweepError("--memory", f"the derivative sweep needs about {runmod._fmt_bytes(fixed + per)} with one "
+                         f"variant per chunk ({mode} mode, {n_in} input(s)), more than {where}")
+    if chunk_size is not None:
+        if int(chunk_size) < 1:
+            raise SweepError("--chunk-size", f"must be >= 1, got {chunk_size}")
+        need = estimate_memory(pl, int(chunk_size), mode, n_in)
+        if need > budget:
+            raise SweepError("--chunk-size", f"{chunk_size} needs about {runmod._fmt_bytes(need)} ({mode} mode, "
+                             f"{n_in} input(s)), more than {where}; use --chunk-size {fit} or less")
+        return int(chunk_size)
+    return min(fit, runmod.MAX_CHUNK)
+
+
+# --- running ------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class GradientResult:
+    """What :func:`run_gradients` did."""
+
+    out: Any
+    table: Any  # pandas.DataFrame
+    fd: Any  # pandas.DataFrame of the central-difference check, or None
+    mode: str
+    checkpoint: Optional[str]
+    labels: tuple[str, ...]
+    n_chunks: int
+    ran: int
+    skipped: int
+    wall_s: float
+    chunk_size: int
+
+
+def _run_hash(spec: SweepSpec, keys: Sequence[str], objective: str, temperature: float, mode: str) -> str:
+    blob = json.dumps(dict(kind=_KIND, spec=spec.digest(), wrt=list(keys), objective=objective,
+                           temperature=float(temperature), mode=mode), sort_keys=True).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def _chunk_leaves(g: Group, host: dict, local: np.ndarray) -> dict:
+    """The Params leaves of rows ``local``: varying leaves batched, the others shared."""
+    return {n: (a[local] if n in g.varying else a) for n, a in host.items()}
+
+
+def _row_keys(spec: SweepSpec, draws: np.ndarray, variants: np.ndarray):
+    """Per-row noise keys as the sweep draws them (common: ``fold_in(key(seed), d)``)."""
+    import jax
+    import jax.numpy as jnp
+    import jax.random as jr
+
+    if spec.noise == "independent":
+        return runmod._keys(spec, draws, variants)
+    master = jr.key(spec.seed)
+    return jax.vmap(lambda d: jr.fold_in(master, d))(jnp.asarray(draws, jnp.uint32))
+
+
+def _run_chunk(ctx: runmod.SweepContext, c: dict, inputs, rows: dict, objective: str, mode: str,
+               temperature: float, labels: tuple[str, ...]):
+    """One chunk of rows -> its table (the sweep's columns, then :func:`column_names`)."""
+    import jax
+    import jax.numpy as jnp
+    import jax.random as jr
+    import pandas as pd
+
+    from jaxtvfc.params import Params
+
+    spec = ctx.spec
+    g = ctx.plan.groups[c["group"]]
+    K = c["size"]
+    host = ctx.host_params(g)
+    local, var, dr = runmod._chunk_rows(g, c)
+    n = local.shape[0]
+    lp = runmod._pad(local, K)
+    leaves = _chunk_leaves(g, host, lp)
+    params = Params(**{k: jnp.asarray(v) for k, v in leaves.items()})
+    shared = spec.noise == "common"
+    if shared:
+        (d,) = np.unique(dr)
+        key = jr.fold_in(jr.key(spec.seed), int(d))
+    else:
+        key = runmod._keys(spec, runmod._pad(dr, K), runmod._pad(var, K))
+    dtype = params.x0.dtype
+    fn = _kernel(g.config, tuple(g.varying), shared, inputs, objective, mode)
+    value, jac, theta, summary = jax.device_get(
+        fn(params, key, jnp.asarray(rows[g.index][lp]), jnp.asarray(temperature, dtype)))
+    value, jac, theta = np.asarray(value)[:n], np.asarray(jac)[:n], np.asarray(theta)[:n]
+    fields = {k: np.asarray(v)[:n] for k, v in summary._asdict().items()}
+    on = np.broadcast_to(host["attack_on"][local] if "attack_on" in g.varying else host["attack_on"],
+                         (n, g.config.n_agents))
+    cols = store.metric_columns(fields, on, spec.metrics, ctx.n_agents_max)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        elast = jac * theta / np.where(value == 0, np.nan, value)[:, None]
+    frame: dict[str, Any] = {"variant": var.astype(np.int64), "draw": dr.astype(np.int64),
+                             "group": np.full(n, g.index, np.int64), **cols, "J": value}
+    for j, lab in enumerate(labels):
+        frame[f"dJ/d{lab}"] = jac[:, j]
+    for j, lab in enumerate(labels):
+        frame[f"elasticity/{lab}"] = elast[:, j]
+    for j, lab in enumerate(labels):
+        frame[f"p/{lab}"] = theta[:, j]
+    return pd.DataFrame(frame)
+
+
+def _fd_rows(n_rows: int, fd_points: int) -> np.ndarray:
+    """Rows of the table checked by central differences: ``fd_points`` spread evenly (0: all)."""
+    if fd_points <= 0 or fd_points >= n_rows:
+        return np.arange(n_rows)
+    return np.unique(np.round(np.linspace(0, n_rows - 1, fd_points)).astype(np.int64))
+
+
+def central_differences(ctx: runmod.SweepContext, table, inputs, rows: dict, objective: str, temperature: float,
+                        labels: tuple[str, ...], fd_points: int = FD_POINTS):
+    """Central differences at some rows of a finished derivative table, beside its derivatives.
+
+    Returns:
+        pandas DataFrame, one row per (table row, input): ``variant, draw, group, input, p, h,
+        ad, fd, abs_err, rel_err`` (``rel_err = abs_err / max(|fd|, 1e-12)``).
+    """
+    import jax
+    import jax.numpy as jnp
+    import pandas as pd
+
+    from jaxtvfc import sensitivity as S
+    from jaxtvfc.params import Params
+
+    spec = ctx.spec
+    sel = table.iloc[_fd_rows(len(table), fd_points)]
+    m = len(labels)
+    out = []
+    for g in ctx.plan.groups:
+        part = sel[sel["group"] == g.index]
+        if part.empty:
+            continue
+        pos = {int(v): i for i, v in enumerate(g.variants)}
+        local = np.array([pos[int(v)] for v in part["variant"]], dtype=np.int64)
+        var, dr = part["variant"].to_numpy(np.int64), part["draw"].to_numpy(np.int64)
+        host = ctx.host_params(g)
+        params = Params(**{k: jnp.asarray(v) for k, v in _chunk_leaves(g, host, local).items()})
+        theta = part[[f"p/{lab}" for lab in labels]].to_numpy(float)  # (R, m)
+        ad = part[[f"dJ/d{lab}" for lab in labels]].to_numpy(float)
+        h = np.vectorize(S.fd_step)(theta) if theta.size else theta
+        eye = np.eye(m)
+        pert = np.concatenate([theta[:, None, :] + h[:, None, :] * eye, theta[:, None, :] - h[:, None, :] * eye],
+                              axis=1)  # (R, 2m, m)
+        fn = _fd_kernel(g.config, tuple(g.varying), inputs, objective)
+        dtype = params.x0.dtype
+        ys = np.asarray(jax.device_get(fn(params, _row_keys(spec, dr, var), jnp.asarray(rows[g.index][local]),
+                                          jnp.asarray(pert, dtype), jnp.asarray(theta, dtype),
+                                          jnp.asarray(temperature, dtype))))
+        fd = (ys[:, :m] - ys[:, m:]) / (2 * h)
+        err = np.abs(ad - fd)
+        for j, lab in enumerate(labels):
+            out.append(pd.DataFrame(dict(
+                variant=var, draw=dr, group=np.full(len(var), g.index, np.int64), input=lab, p=theta[:, j],
+                h=h[:, j], ad=ad[:, j], fd=fd[:, j], abs_err=err[:, j],
+                rel_err=err[:, j] / np.maximum(np.abs(fd[:, j]), 1e-12))))
+    fd_table = pd.concat(out, ignore_index=True)
+    order = {lab: i for i, lab in enumerate(labels)}
+    return fd_table.sort_values(["variant", "draw", "input"], key=lambda s: s.map(order) if s.name == "input" else s,
+                                kind="stable").reset_index(drop=True)
+
+
+def _check_resume(manifest: dict, run_hash: str, chunk_size: Optional[int], out) -> None:
+    if manifest.get("spec_hash") != run_hash:
+        if manifest.get("kind") != _KIND:
+            raise SweepError("--out", f"{out} holds a sweep run, not a sensitivity run: pick another --out")
+        raise SweepError("--out", f"{out} holds another sensitivity run (run hash {manifest.get('spec_hash')}, "
+                         f"this run {run_hash}): the spec, an override, --wrt, --objective, --temperature or "
+                         "--mode changed. --force starts over (deleting its results), or pick another --out")
+    if manifest.get("precision") != store.precision():
+        raise SweepError("--out", f"{out} was run in {manifest.get('precision')}, this run is {store.precision()}; "
+                         "use the same precision to resume, or --force to start over")
+    if chunk_size is not None and int(chunk_size) != manifest["chunk_size"]:
+        raise SweepError("--chunk-size", f"{out} was started with chunk size {manifest['chunk_size']} and its "
+                         "chunk files depend on it; drop --chunk-size to resume, or --force to start over")
+
+
+def run_gradients(
+    spec: SweepSpec,
+    out,
+    wrt: Sequence[str],
+    objective: str,
+    *,
+    temperature: float = 0.01,
+    mode: str = "auto",
+    chunk_size: Optional[int] = None,
+    memory: Optional[int] = None,
+    force: bool = False,
+    csv: bool = False,
+    check_fd: bool = False,
+    fd_points: int = FD_POINTS,
+    stop: Optional[threading.Event] = None,
+    command: Optional[Sequence[str]] = None,
+    overrides: Sequence[str] = (),
+    max_chunks: Optional[int] = None,
+) -> GradientResult:
+    """Run (or resume) the derivative sweep of ``spec`` into ``out`` (see the module docstring).
+
+    Args:
+        spec: the checked spec.
+        out: the run directory.
+        wrt: scenario keys to differentiate w.r.t.
+        objective: one of :data:`jaxtvfc.sensitivity.OBJECTIVES`.
+        temperature: T of ``soft_min_index``.
+        mode: ``"auto"`` (:func:`jaxtvfc.sensitivity.choose_mode`), ``"forward"`` or ``"reverse"``.
+        chunk_size: rows per chunk (default: the largest that fits ``memory``).
+        memory: memory budget in bytes (default: half the available memory).
+        force: delete a previous run in ``out`` and start over.
+        csv: also write ``table.csv``.
+        check_fd: add the central-difference check (``fd.parquet``).
+        fd_points: rows it checks (0: every row).
+        stop: an event; when set, the run stops between chunks and raises
+            :class:`jaxtvfc.sweep.run.Interrupted`.
+        command, overrides: recorded in the manifest.
+        max_chunks: run at most this many chunks, then stop as if interrupted (tests).
+
+    Returns:
+        :class:`GradientResult`.
+
+    Raises:
+        ScenarioError: a bad ``--wrt`` key or ``--objective`` (naming it and the allowed ones).
+        SweepError: ``out`` holds another run, or the job does not fit the memory budget.
+        Interrupted: ``stop`` was set or ``max_chunks`` reached (finished chunks are kept).
+    """
+    from jaxtvfc import sensitivity as S
+
+    t0 = time.perf_counter()
+    if objective not in S.OBJECTIVES:
+        raise ScenarioError("--objective", f"unknown objective {objective!r}; allowed: {', '.join(S.OBJECTIVES)}")
+    if mode not in ("auto", "forward", "reverse"):
+        raise ScenarioError("--mode", f"unknown mode {mode!r}; allowed: auto, forward, reverse")
+    if not (isinstance(temperature, (int, float)) and math.isfinite(temperature) and temperature > 0):
+        raise ScenarioError("--temperature", f"must be a finite number > 0, got {temperature!r}")
+    keys = list(wrt)
+    rd = store.RunDir(out)
+    if force:
+        rd.clear()
+        for p in (rd.path / "fd.parquet", rd.path / "fd.csv"):
+            p.unlink(missing_ok=True)
+    rd.check_usable()
+    pl = plan(spec)
+    inputs, rows = resolve_wrt(pl, keys)
+    labels = tuple(lab for k in inputs for lab in k.labels)
+    n_in = len(labels)
+    used = S.choose_mode(n_in, 1) if mode == "auto" else mode
+    ckpt = "nested" if used == "reverse" else None
+    run_hash = _run_hash(spec, keys, objective, temperature, mode)
+    manifest = rd.read_manifest()
+    if manifest is not None:
+        _check_resume(manifest, run_hash, chunk_size, out)
+        K = int(manifest["chunk_size"])
+    else:
+        K = _chunk_size(pl, used, n_in, chunk_size, memory)
+    ctx = runmod.SweepContext.build(spec, K, pl)
+    plan_chunks = [dict(index=c["index"], group=c["group"], start=c["start"], stop=c["stop"]) for c in ctx.chunks]
+    if manifest is None:
+        rd.path.mkdir(parents=True, exist_ok=True)
+        manifest = runmod._new_manifest(spec, pl, ctx, command, overrides)
+        manifest.update(spec_hash=run_hash, sweep_spec_hash=spec.digest(), kind=_KIND)
+        manifest["sensitivity"] = dict(objective=objective, wrt=keys, inputs=list(labels), mode=used,
+                                       checkpoint=ckpt, temperature=float(temperature),
+                                       columns=column_names(labels), fd=None)
+        rd.write_spec(spec, spec.text)
+    elif plan_chunks != manifest["chunks"]:
+        raise SweepError("--out", f"{out}: the chunk plan differs from the manifest's (another jaxtvfc version?); "
+                         "--force starts over")
+    rd.clean_temporaries()
+    done = rd.finished(manifest["chunks"], run_hash)
+    todo = [c for c in ctx.chunks if c["index"] not in done]
+    if max_chunks is not None:
+        todo = todo[:max_chunks]
+    session = dict(started=store.now(), ended=None, executor="local", devices=1, skipped=len(done), ran=0,
+                   status="running")
+    manifest["sessions"].append(session)
+    rd.write_manifest(manifest)
+    ran = 0
+    try:
+        for c in todo:
+            if stop is not None and stop.is_set():
+                break
+            frame = _run_chunk(ctx, c, inputs, rows, objective, used, temperature, labels)
+            store.write_parquet(rd.chunk_path(c["index"]), frame,
+                                {"spec_hash": run_hash, "chunk": c["index"], "group": c["group"],
+                                 "rows": [c["start"], c["stop"]]})
+            ran += 1
+    except BaseException:
+        session.update(ended=store.now(), ran=ran, status="failed")
+        rd.write_manifest(manifest)
+        raise
+    session.update(ran=ran)
+    finished = rd.finished(manifest["chunks"], run_hash)
+    if len(finished) < len(ctx.chunks):
+        session.update(ended=store.now(), status="interrupted")
+        rd.write_manifest(manifest)
+        raise runmod.Interrupted(len(finished), len(ctx.chunks))
+    table = store.assemble(rd.read_chunks(range(len(ctx.chunks))), pl.variants, spec.keys)
+    meta = dict(spec_hash=run_hash, name=spec.name, seed=spec.seed, noise=spec.noise, kind=_KIND,
+                objective=objective, precision=manifest["precision"], jaxtvfc=manifest["versions"]["jaxtvfc"])
+    store.write_parquet(rd.table_path, table, meta)
+    if csv:
+        with store.atomic_write(rd.path / "table.csv", "w") as f:
+            table.to_csv(f, index=False)
+    fd = None
+    if check_fd:
+        fd = central_differences(ctx, table, inputs, rows, objective, temperature, labels, fd_points)
+        store.write_parquet(rd.path / "fd.parquet", fd, dict(spec_hash=run_hash, kind=_KIND))
+        manifest["sensitivity"]["fd"] = dict(file="fd.parquet", rows=int(fd[["variant", "draw"]].drop_duplicates()
+                                                                         .shape[0]),
+                                             max_rel_err={lab: float(fd.loc[fd["input"] == lab, "rel_err"].max())
+                                                          for lab in labels})
+    session.update(ended=store.now(), status="complete")
+    manifest.update(finished=store.now(), table=dict(file="table.parquet", rows=len(table),
+                                                      columns=list(table.columns), csv=bool(csv)))
+    rd.write_manifest(manifest)
+    return GradientResult(rd.path, table, fd, used, ckpt, labels, len(ctx.chunks), ran, len(done),
+                          time.perf_counter() - t0, K)
