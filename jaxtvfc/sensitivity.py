@@ -82,7 +82,7 @@ from jax import lax
 
 from jaxtvfc import _simulate, metrics
 from jaxtvfc._linalg import small_sum
-from jaxtvfc._types import Array, Float, Scalar
+from jaxtvfc._types import Array, Float, Scalar, ScalarLike
 from jaxtvfc.config import Config, Params
 from jaxtvfc.errors import ScenarioError
 from jaxtvfc.noise import draw_noise
@@ -216,7 +216,7 @@ def run_objectives(
     params: Params,
     key,
     *,
-    temperature: float = 0.01,
+    temperature: ScalarLike = 0.01,
     checkpoint: Optional[str] = None,
     profile: Optional[tuple] = None,
     record_kl: bool = False,
@@ -353,8 +353,9 @@ def check_wrt_key(key: str) -> tuple[str, Optional[int]]:
         what = ("a structure key (the static Config: one compiled kernel per value), not a differentiable number"
                 if key in structure or key.startswith("scenario.") else "not a differentiable scenario number")
         raise ScenarioError(key, f"{what}; allowed: {allowed}") from None
-    if DECLS[leaf].allowed is not None:
-        flags = ", ".join(f"{v:g}" for v in DECLS[leaf].allowed)
+    flag_values = DECLS[leaf].allowed
+    if flag_values is not None:
+        flags = ", ".join(f"{v:g}" for v in flag_values)
         raise ScenarioError(key, f"a flag ({flags}), not a differentiable number; allowed: {allowed}")
     return leaf, q
 

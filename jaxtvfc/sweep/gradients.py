@@ -261,7 +261,7 @@ def _objective_at(cfg, params, key, rows, theta, theta0, temperature, *, inputs,
 def _in_axes(varying: tuple[str, ...]):
     from jaxtvfc.params import Params
 
-    return Params(**{n: (0 if n in varying else None) for n in Params._fields})
+    return Params._make(0 if n in varying else None for n in Params._fields)
 
 
 @functools.lru_cache(maxsize=None)
@@ -583,9 +583,10 @@ def run_gradients(
         rd.path.mkdir(parents=True, exist_ok=True)
         manifest = runmod._new_manifest(spec, pl, ctx, command, overrides)
         manifest.update(spec_hash=run_hash, sweep_spec_hash=spec.digest(), kind=_KIND)
-        manifest["sensitivity"] = dict(objective=objective, wrt=keys, inputs=list(labels), mode=used,
-                                       checkpoint=ckpt, temperature=float(temperature),
-                                       columns=column_names(labels), fd=None)
+        sens: dict[str, Any] = dict(objective=objective, wrt=keys, inputs=list(labels), mode=used,
+                                    checkpoint=ckpt, temperature=float(temperature),
+                                    columns=column_names(labels), fd=None)
+        manifest["sensitivity"] = sens
         rd.write_spec(spec, spec.text)
     elif plan_chunks != manifest["chunks"]:
         raise SweepError("--out", f"{out}: the chunk plan differs from the manifest's (another jaxtvfc version?); "
@@ -630,10 +631,11 @@ def run_gradients(
     if check_fd:
         fd = central_differences(ctx, table, inputs, rows, objective, temperature, labels, fd_points)
         store.write_parquet(rd.path / "fd.parquet", fd, dict(spec_hash=run_hash, kind=_KIND))
-        manifest["sensitivity"]["fd"] = dict(file="fd.parquet", rows=int(fd[["variant", "draw"]].drop_duplicates()
-                                                                         .shape[0]),
-                                             max_rel_err={lab: float(fd.loc[fd["input"] == lab, "rel_err"].max())
-                                                          for lab in labels})
+        n_fd = int(fd[["variant", "draw"]].drop_duplicates().shape[0])
+        sens = manifest["sensitivity"]
+        assert isinstance(sens, dict)
+        sens["fd"] = dict(file="fd.parquet", rows=n_fd,
+                          max_rel_err={lab: float(fd.loc[fd["input"] == lab, "rel_err"].max()) for lab in labels})
     session.update(ended=store.now(), status="complete")
     manifest.update(finished=store.now(), table=dict(file="table.parquet", rows=len(table),
                                                       columns=list(table.columns), csv=bool(csv)))
