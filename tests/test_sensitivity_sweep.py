@@ -134,6 +134,15 @@ def test_every_row_equals_the_scenario_form_of_its_variant(run, files):
     assert table.groupby("variant")["J"].nunique().min() == 2 and table["J"].nunique() == 12
 
 
+def test_rows_are_the_runs_of_the_sweep(run, files):
+    """The metric columns equal ``jaxtvfc sweep``'s table of the same spec (its fast kernel, the
+    same noise key per draw): each row is the run the sweep's row describes."""
+    out = files / "plain"
+    assert cli.main(["sweep", str(files / "spec.toml"), "--out", str(out), "--quiet"]) == 0
+    a, b = pd.read_parquet(out / "table.parquet"), pd.read_parquet(run / "table.parquet")
+    pd.testing.assert_frame_equal(b[list(a.columns)], a, check_exact=False, rtol=1e-12, atol=1e-14)
+
+
 def test_central_differences_agree_at_every_row(run):
     fd = pd.read_parquet(run / "fd.parquet")
     assert len(fd) == 12 * len(LABELS) and list(fd["input"][:4]) == LABELS
@@ -210,3 +219,43 @@ def test_scenario_only_flags_and_memory_are_checked(files, tmp_path, capsys):
     assert err.startswith("ERROR: --memory: the derivative sweep needs about ") and "forward mode" in err
     assert cli.main(["sensitivity", str(files / "base.toml"), "--wrt", "gains.kappa_g", "--out", "x"]) == 2
     assert "applies to a sweep spec" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_two_groups_independent_noise_and_reverse_mode(files, tmp_path):
+    """A structure axis (two compiled groups), independent noise, and --mode reverse (nested
+    checkpoints) against forward mode and the scenario form with the row's own key."""
+    (tmp_path / "base.toml").write_text(textwrap.dedent(BASE))
+    (tmp_path / "spec.toml").write_text(textwrap.dedent("""
+        [sweep]
+        base = "base.toml"
+        seeds = 2
+        noise = "independent"
+        [[sweep.grid]]
+        key = "scenario.mode"
+        values = ["none", "cl"]
+        [[sweep.grid]]
+        key = "attack[0].delta"
+        values = [0.9, 1.2]
+        """))
+    spec = specmod.load_spec(tmp_path / "spec.toml")
+    keys = ["attack[0].delta", "estimator.chi"]
+    fwd = gradients.run_gradients(spec, tmp_path / "f", keys, "restoration_window")
+    rev = gradients.run_gradients(spec, tmp_path / "r", keys, "restoration_window", mode="reverse")
+    assert (fwd.mode, rev.mode, rev.checkpoint) == ("forward", "reverse", "nested")
+    assert sorted(fwd.table["group"].unique()) == [0, 1] and len(fwd.table) == 8
+    cols = [f"dJ/d{k}" for k in keys]
+    np.testing.assert_allclose(rev.table[cols].to_numpy(), fwd.table[cols].to_numpy(), rtol=1e-9,
+                               atol=1e-12 * np.abs(fwd.table[cols].to_numpy()).max())
+    idx = specmod._point_indices(spec)
+    for _, row in fwd.table.iterrows():
+        v, d = int(row["variant"]), int(row["draw"])
+        doc = specmod.variant_document(spec, tuple(int(i) for i in idx[v]))
+        sc = build_scenario(doc)
+        ins = S.resolve_keys(doc, sc.params, keys)
+        theta = jnp.concatenate([jnp.asarray(k.value) for k in ins])
+        key = jr.fold_in(jr.fold_in(jr.key(spec.seed), d), v)
+        jac = jax.jit(jax.jacfwd(lambda th: S.run_objectives(sc.config, S.apply_inputs(sc.params, ins, th), key)[0]))(
+            theta)
+        np.testing.assert_allclose(row[cols].to_numpy(float), np.asarray(jac),
+                                   rtol=1e-10, atol=1e-12 * float(np.max(np.abs(jac))) + 1e-300)
