@@ -175,8 +175,10 @@ class SensitivityCommand:
         p.add_argument("--objective", default="restoration_window",
                        help="restoration_window | rbar_exp | soft_min_index | final_error | mean_error | mean_kl")
         p.add_argument("--seeds", type=int, default=None,
-                       help="noise draws (mean and 95 %% interval; default 1). Sweep form: the spec's sweep.seeds")
-        p.add_argument("--seed", type=int, default=None, help="first seed (default 0). Sweep form: sweep.seed")
+                       help="noise draws (mean and 95 %% interval; default 1); sweep form: the spec's draws "
+                            "(override sweep.seeds=K)")
+        p.add_argument("--seed", type=int, default=None,
+                       help="first seed (default 0); sweep form: the spec's (override sweep.seed=S)")
         p.add_argument("--check-fd", action="store_true",
                        help="add central finite differences (sweep form: at --fd-points rows, fd.parquet)")
         p.add_argument("--temperature", type=float, default=0.01, help="T of soft_min_index")
