@@ -209,6 +209,20 @@ def test_bad_input_exits_2_naming_it(files, tmp_path, capsys, wrt, objective, fi
     assert not (tmp_path / "o").exists()  # refused before anything is written
 
 
+def test_a_key_whose_shape_changes_across_groups_is_refused(files, tmp_path, capsys):
+    (files / "dims.toml").write_text(textwrap.dedent("""
+        [sweep]
+        base = "base.toml"
+        [[sweep.zip]]
+        keys = ["scenario.dim", "attack[0].bias"]
+        values = [[2, [0.3, -0.2]], [3, [0.3, -0.2, 0.1]]]
+        """))
+    rc = cli.main(["sensitivity", str(files / "dims.toml"), "--wrt", "gains.kappa_g,attack[0].bias",
+                   "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("ERROR: attack[0].bias: has 2 input(s) in group 0 and 3 in group 1"), err
+
+
 def test_scenario_only_flags_and_memory_are_checked(files, tmp_path, capsys):
     spec = str(files / "spec.toml")
     assert cli.main(["sensitivity", spec, "--wrt", "gains.kappa_g", "--seeds", "4"]) == 2

@@ -6,6 +6,12 @@ derivative w.r.t. each ``--wrt`` input and the elasticity :math:`d\log J / d\log
 them as a sweep run directory (:mod:`jaxtvfc.sweep.store`): ``jaxtvfc table`` and
 ``jaxtvfc heatmap --metric 'dJ/d<input>'`` read it like any sweep's.
 
+:math:`J` is a functional of the performance index :math:`I` (``eq:perf:index``) or of the tracking
+error; the attack numbers enter through the deception formula (``eq:deception_attack``), the
+gains through the control input (``eq:control:input``); the accept/reject of ``alg:1`` is the
+switch where derivatives are one-sided (smoothness per objective and mode:
+:mod:`jaxtvfc.sensitivity`).
+
 **Kernel.** Per structure group of the plan (:func:`jaxtvfc.sweep.spec.plan`) one compiled
 ``jit(vmap(jacfwd | jacrev))`` of :func:`value_and_derivative`, a one-scenario function, over
 the chunk's rows; the mode is picked as the scenario form picks it
@@ -168,6 +174,14 @@ def resolve_wrt(pl: Plan, keys: Sequence[str]) -> tuple[tuple[WrtInput, ...], di
             inputs.append(WrtInput(key, leaf, "row", comps, len(agent_cols) - 1, labels))
         else:
             inputs.append(WrtInput(key, leaf, "scale", 1, -1, (key,)))
+    for g in pl.groups[1:]:  # a structure axis (scenario.dim, n_agents) may change a key's shape
+        for k in inputs:
+            shape = np.shape(getattr(g.params, k.leaf))[1 if k.leaf in g.varying else 0:]
+            comps = (int(np.prod(shape[1:])) if len(shape) > 1 else 1) if k.how == "row" else 1
+            if comps != k.size:
+                raise ScenarioError(k.key, f"has {k.size} input(s) in group 0 and {comps} in group {g.index} (a "
+                                    "structure axis changes its shape): differentiate it over a spec whose groups "
+                                    "share its shape")
     rows = {}
     for g in pl.groups:
         rows[g.index] = (np.stack([c[g.variants] for c in agent_cols], axis=1) if agent_cols
