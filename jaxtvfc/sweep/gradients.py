@@ -68,7 +68,10 @@ from typing import Any, NamedTuple, Optional
 
 import numpy as np
 
+from jaxtvfc._types import Array, Float, Int, Scalar, ScalarLike
+from jaxtvfc.config import Config
 from jaxtvfc.errors import ScenarioError, SweepError
+from jaxtvfc.params import Params
 from jaxtvfc.sweep import run as runmod
 from jaxtvfc.sweep import store
 from jaxtvfc.sweep.spec import Group, Plan, SweepSpec, plan
@@ -77,6 +80,7 @@ __all__ = [
     "FD_POINTS",
     "GradientResult",
     "WrtInput",
+    "central_differences",
     "column_names",
     "estimate_memory",
     "is_derivative_column",
@@ -231,8 +235,9 @@ def _with_theta(params, inputs: tuple[WrtInput, ...], rows, theta, theta0):
     return params._replace(**changes)
 
 
-def value_and_derivative(cfg, params, key, rows, temperature, *, inputs: tuple[WrtInput, ...], objective: str,
-                         mode: str):
+def value_and_derivative(cfg: Config, params: Params, key, rows: Int[Array, " n_attack_keys"],
+                         temperature: ScalarLike, *, inputs: tuple[WrtInput, ...], objective: str,
+                         mode: str) -> tuple[Scalar, Float[Array, " m"], Float[Array, " m"], Any]:
     r"""One scenario's objective, its derivative w.r.t. the inputs, their values and its summary.
 
     Args:
@@ -273,8 +278,6 @@ def _objective_at(cfg, params, key, rows, theta, theta0, temperature, *, inputs,
 
 
 def _in_axes(varying: tuple[str, ...]):
-    from jaxtvfc.params import Params
-
     return Params._make(0 if n in varying else None for n in Params._fields)
 
 
@@ -402,8 +405,6 @@ def _run_chunk(ctx: runmod.SweepContext, c: dict, inputs, rows: dict, objective:
     import jax.random as jr
     import pandas as pd
 
-    from jaxtvfc.params import Params
-
     spec = ctx.spec
     g = ctx.plan.groups[c["group"]]
     K = c["size"]
@@ -461,7 +462,6 @@ def central_differences(ctx: runmod.SweepContext, table, inputs, rows: dict, obj
     import pandas as pd
 
     from jaxtvfc import sensitivity as S
-    from jaxtvfc.params import Params
 
     spec = ctx.spec
     sel = table.iloc[_fd_rows(len(table), fd_points)]
