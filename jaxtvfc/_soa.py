@@ -54,7 +54,7 @@ _ELEMENTWISE = frozenset(
     cos cosh div eq erf erf_inv erfc exp exp2 expm1 floor ge gt imag integer_pow is_finite le lgamma
     log log1p logistic lt max min mul ne neg nextafter not or population_count pow real
     reduce_precision rem round rsqrt select_n shift_left shift_right_arithmetic
-    shift_right_logical sign sin sinh sqrt square sub tan tanh xor convert_element_type""".split()
+    shift_right_logical sign sin sinh sqrt square stop_gradient sub tan tanh xor convert_element_type""".split()
 )
 # Structural primitives: operands listed here are *data* (positions tracked); any other operand
 # (indices, start offsets) must be a constant.
@@ -62,7 +62,7 @@ _STRUCTURAL_DATA: dict[str, Any] = {
     "reshape": (0,), "transpose": (0,), "broadcast_in_dim": (0,), "squeeze": (0,),
     "expand_dims": (0,), "slice": (0,), "rev": (0,), "concatenate": "all", "pad": (0, 1),
     "gather": (0,), "dynamic_slice": (0,), "dynamic_update_slice": (0, 1), "scatter": (0, 2),
-    "stack": "all", "split": (0,), "copy": (0,), "copy_p": (0,),
+    "stack": "all", "split": (0,), "tile": (0,), "copy": (0,), "copy_p": (0,),
 }
 _REDUCERS = {
     "reduce_sum": lax.add_p, "reduce_max": lax.max_p, "reduce_min": lax.min_p,
@@ -252,6 +252,73 @@ def _reduce(ctx: _Ctx, eqn, x: np.ndarray):
     return out
 
 
+def _argext(ctx: _Ctx, eqn, x: np.ndarray):
+    """``argmax``/``argmin`` along one axis: a running (value, index) pair; the first extreme
+    wins, as in XLA (NaN counts as the extreme, as ``jnp.argmax`` does)."""
+    (axis,) = eqn.params["axes"]
+    itype = eqn.params["index_dtype"]
+    dtype = eqn.invars[0].aval.dtype
+    better = lax.gt_p if eqn.primitive.name == "argmax" else lax.lt_p
+    xt = np.moveaxis(x, axis, -1)
+    out = _objarray(xt.shape[:-1])
+    sd = jax.ShapeDtypeStruct((), dtype)
+    bd = jax.ShapeDtypeStruct((), np.bool_)
+    idt = jax.ShapeDtypeStruct((), itype)
+
+    def el(prim, args, avals, out_aval):
+        return _bind_elementwise(ctx, prim, {}, avals, [_scalar(a) for a in args], out_aval)[()]
+
+    for idx in np.ndindex(out.shape):
+        row = list(xt[idx])
+        best, arg = row[0], np.asarray(0, itype)
+        for i, v in enumerate(row[1:], start=1):
+            if v is UNKNOWN or best is UNKNOWN:
+                best, arg = UNKNOWN, UNKNOWN
+                continue
+            take = el(better, [v, best], [sd, sd], bd)
+            if np.issubdtype(dtype, np.floating):  # NaN wins (and the first NaN stays)
+                vnan = el(lax.ne_p, [v, v], [sd, sd], bd)
+                bnan = el(lax.ne_p, [best, best], [sd, sd], bd)
+                take = el(lax.or_p, [take, vnan], [bd, bd], bd)
+                take = el(lax.and_p, [take, el(lax.not_p, [bnan], [bd], bd)], [bd, bd], bd)
+            best = el(lax.select_n_p, [take, best, v], [bd, sd, sd], sd)
+            arg = el(lax.select_n_p, [take, arg, np.asarray(i, itype)], [bd, idt, idt], idt)
+        out[idx] = arg
+    return out
+
+
+_SCATTER_COMBINE = {"scatter-add": lax.add_p, "scatter_add": lax.add_p, "scatter-mul": lax.mul_p,
+                    "scatter_mul": lax.mul_p, "scatter-min": lax.min_p, "scatter_min": lax.min_p,
+                    "scatter-max": lax.max_p, "scatter_max": lax.max_p}
+
+
+def _scatter_combine(ctx: _Ctx, eqn, ins: list[np.ndarray]):
+    """``scatter-add`` (and mul/min/max) with constant indices: where each update lands is found
+    by scattering one-hot updates with the primitive itself; each output element then folds its
+    operand with the updates landing on it."""
+    operand, indices, updates = ins
+    if not all(_is_const(e) for e in indices.flat):
+        return None
+    idx = _stack(indices, eqn.invars[1].aval.dtype)
+    U = updates.size
+    onehot = np.eye(U, dtype=np.int32).reshape((U,) + updates.shape)
+    params = dict(eqn.params)
+    params["update_jaxpr"], params["update_consts"] = None, ()
+    zeros = np.zeros(operand.shape, np.int32)
+    with jax.ensure_compile_time_eval():
+        land = np.asarray(jax.vmap(lambda u: lax.scatter_add(
+            zeros, idx, u, params["dimension_numbers"], indices_are_sorted=params["indices_are_sorted"],
+            unique_indices=params["unique_indices"], mode=params["mode"]))(onehot))
+    prim = _SCATTER_COMBINE[eqn.primitive.name]
+    dtype = eqn.outvars[0].aval.dtype
+    flat_up = list(updates.flat)
+    out = _objarray(operand.shape)
+    for o in np.ndindex(operand.shape):
+        items = [operand[o]] + [flat_up[j] for j in range(U) for _ in range(int(land[(j,) + o]))]
+        out[o] = _fold(ctx, prim, items, dtype)
+    return [out]
+
+
 def _cumulative(ctx: _Ctx, eqn, x: np.ndarray):
     prim = _CUMULATIVE[eqn.primitive.name]
     axis, reverse = eqn.params["axis"], eqn.params["reverse"]
@@ -419,6 +486,12 @@ def _eqn_impl(ctx: _Ctx, eqn, ins: list[np.ndarray]) -> list[np.ndarray]:
         return [_reduce(ctx, eqn, ins[0])]
     if name in _CUMULATIVE:
         return [_cumulative(ctx, eqn, ins[0])]
+    if name in ("argmax", "argmin"):
+        return [_argext(ctx, eqn, ins[0])]
+    if name in _SCATTER_COMBINE:
+        out = _scatter_combine(ctx, eqn, ins)
+        if out is not None:
+            return out
     if name == "dot_general":
         return [_dot_general(ctx, eqn, ins[0], ins[1])]
     if any(e is UNKNOWN for x in ins for e in x.flat):
