@@ -75,16 +75,17 @@ PRESETS = {
     # (draw 0 compiles, later draws give the warm rate; the other groups run draw 0 only).
     "full": dict(points=64, modes=None, draws=2, dtypes=("float64", "float32"), target_s=1.0,
                  min_steps=8, max_steps=600, independent_dtypes=("float64", "float32"),
-                 agents=(6, 24, 96), agents_B=4096, batch_dtypes=("float64", "float32"), np_plain_steps=200, np_batched_steps=10,
+                 agents=(6, 24, 96), agents_B=4096, batch_dtypes=("float64", "float32"),
+                 engine_dtypes=("float64", "float32"), engines_B=4096, np_plain_steps=200, np_batched_steps=10,
                  agree_steps=150, yardstick=dict(B=10_000, T=6000, budget=8, reps=3, timeout=600),
                  rss=(10_000, 100_000), rss_chunk=4096, rss_steps=10),
     "quick": dict(points=None, modes=(HEADLINE_MODE,), draws=2, dtypes=("float64", "float32"),
                   target_s=0.3, min_steps=8, max_steps=200, independent_dtypes=("float64",),
-                  agents=(), agents_B=256, batch_dtypes=("float64",), np_plain_steps=30, np_batched_steps=4, agree_steps=60,
+                  agents=(), agents_B=256, batch_dtypes=("float64",), engine_dtypes=(), engines_B=256, np_plain_steps=30, np_batched_steps=4, agree_steps=60,
                   yardstick=None, rss=None, rss_chunk=1024, rss_steps=10),
     "tiny": dict(points=2, modes=(HEADLINE_MODE,), draws=2, dtypes=("float64", "float32"),
                  target_s=0.05, min_steps=4, max_steps=20, independent_dtypes=(),
-                 agents=(), agents_B=8, batch_dtypes=(), np_plain_steps=5, np_batched_steps=3, agree_steps=20,
+                 agents=(), agents_B=8, batch_dtypes=(), engine_dtypes=(), engines_B=8, np_plain_steps=5, np_batched_steps=3, agree_steps=20,
                  yardstick=dict(B=8, T=200, budget=1, reps=1, timeout=120), rss=None, rss_chunk=4,
                  rss_steps=5),
 }
@@ -632,6 +633,94 @@ def measure_batch(b: Bench) -> list:
                    f"{best['agent_steps_per_s'] / head['agent_steps_per_s']:.2f}x the headline's "
                    f"({head['agent_steps_per_s']:.3g} with chunks of {head['B']:,}; `jaxtvfc sweep` caps "
                    f"chunks at {MAX_CHUNK:,}, or fewer to fit its memory budget).")
+    return rows
+
+
+# --------------------------------------------------------------------------------------------
+# Engines: the same chunk evaluated four ways
+
+ENGINE_CASES = (
+    ("soa", "scalarized structure of arrays (`jaxtvfc._soa`, the engine)"),
+    ("vmap", "`jax.vmap`, batch first inside (the large-N fallback)"),
+    ("vmap_last", "`jax.vmap` with `in_axes = out_axes = -1` (batch-last carry)"),
+    ("batch_last", "the retired jaxpr interpreter `batch_last` (`analysis/retired_engine.py`)"),
+)
+
+
+def engine_rate(cfg, params, key, engine: str, steps: int) -> dict:
+    """One chunk of ``params`` (batch first) through ``engine`` for ``steps`` steps: a first call
+    (compiles), then a timed call on the same compiled kernel; same noise, sharing and twin."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxtvfc import batch
+    from jaxtvfc.noise import drawn_channels
+
+    B = batch.batch_size(params)
+    vflags = batch._varying_leaves(params)
+    draw = drawn_channels(params, vflags, "crn")
+    if engine == "batch_last":
+        from jaxtvfc.analysis import retired_engine
+
+        args = (batch._to_soa(params, vflags), key, jnp.asarray(True))
+
+        def call():
+            return jax.device_get(retired_engine.fast_chunk(
+                cfg, *args, batch=B, vary=vflags, noise="crn", draw=draw, n_steps=steps, unroll=1))
+    else:
+        eng, layout = ("vmap", "last") if engine == "vmap_last" else (engine, "first")
+
+        def call():
+            return jax.device_get(batch._soa_call(cfg, params, key, vflags, "crn", draw, steps, engine=eng,
+                                                  layout=layout))
+
+    out, first, comp = timed(call)
+    _, wall, again = timed(call)
+    wall -= again
+    return dict(N=cfg.n_agents, B=B, n_steps=steps, compile_s=comp or first - wall, wall_s=wall,
+                agent_steps_per_s=B * cfg.n_agents * steps / wall, summary=out)
+
+
+@section("engines", "Engines: one chunk of the headline group evaluated four ways (common noise, "
+         "attack numbers only swept so that every engine shares one twin)",
+         columns=("dtype", "engine", "N", "B", "n_steps", "compile_s", "agent_steps_per_s", "vs_soa",
+                  "max_rel_diff"))
+def measure_engines(b: Bench) -> list:
+    """The batching engines side by side in one run on the same chunk: the headline group's
+    variants with the gains fixed to their first value (one twin for all, which the retired engine
+    also shares), ``b.P["engines_B"]`` variants, the same common-noise draw. ``max_rel_diff``: the
+    largest relative difference of any summary field from the ``soa`` engine's."""
+    import jax.random as jr
+
+    rows = []
+    for dname in b.P["engine_dtypes"]:
+        with _precision(dname):
+            spec, pl = workload_plan(modes=(HEADLINE_MODE,))
+            g = _headline_group(pl)
+            B = b.P["engines_B"]
+            params = chunk_params(g, B)
+            params = params._replace(**{f: getattr(params, f)[:1].repeat(B, axis=0)
+                                        for f in ("kappa_g", "kappa_g_max")})
+            head = b.headline(dname)
+            steps = _steps_for(b, B * g.config.n_agents, head["agent_steps_per_s"] if head else 1e6)
+            ref = None
+            for engine, _ in ENGINE_CASES:
+                r = engine_rate(g.config, params, jr.key(spec.seed), engine, steps)
+                out = r.pop("summary")
+                if ref is None:
+                    ref, diff = out, 0.0
+                else:
+                    diff = max(float(np.nanmax(np.abs(np.asarray(a, float) - np.asarray(c, float))
+                                               / (1e-12 + np.abs(np.asarray(c, float)))))
+                               for a, c in zip(out, ref) if np.asarray(c).size)
+                rows.append(dict(dtype=dname, engine=engine, max_rel_diff=diff, **r))
+                b.log(f"  engine {engine} {dname} B={B}: {r['agent_steps_per_s']:.3g} agent-steps/s "
+                      f"(compile {r['compile_s']:.1f} s)")
+            soa = rows[-len(ENGINE_CASES)]["agent_steps_per_s"]
+            for r in rows[-len(ENGINE_CASES):]:
+                r["vs_soa"] = r["agent_steps_per_s"] / soa
+    for key, text in ENGINE_CASES:
+        b.note("engines", f"`{key}`: {text}.")
     return rows
 
 

@@ -1,4 +1,4 @@
-r"""The batch engine: the one place scenarios are vmapped (STYLE C12, H42).
+r"""The batch engine: the one place scenarios are batched (STYLE C12, H42).
 
 Public surface:
 
@@ -9,14 +9,23 @@ Public surface:
   ``jit(vmap(simulate_one))`` with the batch axis first; in summary mode (``record_every=0``) the
   fast kernel below with per-variant keys (same numbers). Memory-bounded chunks; one compiled
   kernel per (Config, chunk size).
-* :func:`run_batch_fast` is the fast kernel: batch as the *last* axis (structure of arrays,
-  :func:`batch_last` around the one-scenario :func:`jaxtvfc.sim_step`), time scanned outside,
-  each step's noise drawn for the whole chunk at once (:mod:`jaxtvfc.noise`, one of
-  :data:`~jaxtvfc.noise.NOISE_MODES`), Params leaves equal across the batch and the attack-free
-  twin shared, summaries carried in the scan, chunks that never recompile
+* :func:`run_batch_fast` is the fast kernel. The one-scenario step functions
+  (:func:`jaxtvfc._simulate.twin_step`, :func:`jaxtvfc._simulate.attacked_step`) stay the single
+  source of truth; the engine evaluates them
+
+  - ``"soa"``: *scalarized* (:mod:`jaxtvfc._soa`): every element of every small logical array
+    its own ``(B,)`` vector, structural operations resolved at trace time, everything that
+    depends on shared numbers alone computed once for the chunk, the scan carry a flat tuple of
+    vectors (the layout measured fastest, ``docs/bench.md``);
+  - ``"vmap"``: ``jax.vmap`` (batch first inside), for structures so large that unrolling every
+    element would explode the compile time (:func:`choose_engine`).
+
+  The attack-free twin depends on the noise draw and the non-attack numbers only: it is computed
+  once per group of variants sharing both (:func:`_twin_groups`) and its index gathered to the
+  group's variants. Time is a ``lax.scan`` outside, each step's noise drawn for the whole chunk at
+  once (:mod:`jaxtvfc.noise`, one of :data:`~jaxtvfc.noise.NOISE_MODES`), Params leaves equal
+  across the batch passed shared, summaries carried in the scan, chunks that never recompile
   (:func:`fast_cache_size`).
-* :func:`batch_last` evaluates a one-scenario function with the batch as every value's trailing
-  axis (a jaxpr interpreter; forward only).
 
 Tables of the results: :mod:`jaxtvfc.tables`.
 """
@@ -25,7 +34,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Sequence
-from typing import Any, Optional, cast
+from typing import Optional, cast
 
 import jax
 import jax.numpy as jnp
@@ -36,20 +45,22 @@ from jax import lax
 
 from jaxtvfc import _soa, attacks, metrics
 from jaxtvfc._simulate import (
-    SimResult, SimState, attacked_step, init_sim, init_system, sim_step, simulate_one, twin_step,
+    SimResult, attacked_step, init_sim, init_system, simulate_one, twin_step,
 )
 from jaxtvfc.config import Config, Params
 from jaxtvfc.noise import NOISE_MODES, _batch_noise, drawn_channels, zero_noise
 
 __all__ = [
-    "batch_last",
+    "ENGINES",
     "batch_size",
     "broadcast_params",
+    "choose_engine",
     "fast_cache_size",
     "run_batch",
     "run_batch_fast",
     "seed_keys",
     "stack_params",
+    "step_element_ops",
     "take",
 ]
 
@@ -129,285 +140,6 @@ def run_batch(
 
 
 # ----------------------------------------------------------------------------------------------
-# Batch-last evaluation of a one-scenario function (structure of arrays).
-#
-# ``jax.vmap(f, in_axes=-1, out_axes=-1)`` is batch-last only at its boundary: the batching rule
-# of nearly every primitive moves the batch axis to the front (``bdim_at_front``), so XLA receives
-# a program full of transposes, lays most intermediates out batch-major and ends up with inner
-# loops of length 2 (the spatial axis) instead of the batch. :func:`batch_last` evaluates the
-# jaxpr of the *one-scenario* function with every batched value carrying its batch as the
-# trailing axis: elementwise ops broadcast the unbatched operands, structural ops (slice, reshape,
-# broadcast, reduce, gather with constant indices, ...) get the trailing axis appended to their
-# parameters, and any other primitive falls back to its ordinary vmap rule. The library keeps
-# describing one scenario (STYLE C9); the result equals ``vmap`` (tested) and every op of the step
-# is a SIMD loop over the contiguous batch.
-#
-# Fences. XLA's CPU fusion happily fuses a transcendental producer into a consumer that
-# broadcasts it, recomputing e.g. the sin/cos of the desired trajectory for every element of a
-# (2, N, D, n, B) loop (measured: the largest single cost of the step). Optimization barriers do
-# not stop this on CPU (they are expanded before fusion), so a value that was computed with a
-# transcendental op and is about to be broadcast (or gathered) is passed through a
-# ``lax.cond`` on a runtime-true predicate: a conditional is never fused, so its operand is
-# materialized once and the loop reads it.
-
-_ELEMENTWISE = frozenset(
-    """abs acos acosh add add_any and asin asinh atan atan2 atanh cbrt ceil clamp conj copy copy_p
-    cos cosh div eq erf erf_inv erfc exp exp2 expm1 floor ge gt imag integer_pow is_finite le lgamma
-    log log1p logistic lt max min mul ne neg nextafter not or population_count pow real
-    reduce_precision rem round rsqrt select_n shift_left shift_right_arithmetic
-    shift_right_logical sign sin sinh sqrt square sub tan tanh xor""".split()
-)
-_EXPENSIVE = frozenset(
-    """acos acosh asin asinh atan atan2 atanh cbrt cos cosh erf erf_inv erfc exp exp2 expm1 lgamma
-    log log1p logistic pow rsqrt sin sinh sqrt tan tanh""".split()
-)
-_FENCE_GROWTH = 4  # fence a dirty value only when broadcasting multiplies its size by >= this
-_SAME_AXES = frozenset(
-    """reduce_sum reduce_max reduce_min reduce_prod reduce_and reduce_or reduce_xor argmax argmin
-    squeeze stack unstack rev cumsum cumprod cummax cummin cumlogsumexp split""".split()
-)
-_CALLS = frozenset(
-    """jit pjit closed_call core_call custom_jvp_call custom_vjp_call custom_vjp_call_jaxpr remat
-    checkpoint""".split()
-)
-
-
-class _Val:
-    """A value during batch-last evaluation: array, batched flag, and "dirty" (computed with a
-    transcendental op since it was last materialized)."""
-
-    __slots__ = ("x", "b", "dirty")
-
-    def __init__(self, x, b: bool, dirty: bool = False):
-        self.x, self.b, self.dirty = x, b, dirty
-
-
-class _BL:
-    """Evaluation context: batch size and the runtime-true fence predicate (None = no fences)."""
-
-    def __init__(self, batch: int, pred):
-        self.batch, self.pred = batch, pred
-        self.n_fences = 0
-
-    def fence(self, val: _Val):
-        if self.pred is None or not val.dirty:
-            return val.x
-        x = val.x
-        self.n_fences += 1
-        out = lax.cond(self.pred, lambda v: v, lambda v: jnp.zeros_like(v), x)
-        val.x, val.dirty = out, False  # later uses share the materialized value
-        return out
-
-    def broadcast(self, val: _Val, logical_shape, dtype):
-        """An unbatched value (logical shape ``s`` or scalar) as a batched ``s + (B,)`` array."""
-        x = jnp.asarray(self.fence(val), dtype)
-        target = tuple(logical_shape) + (self.batch,)
-        return lax.broadcast_in_dim(x, target, tuple(range(x.ndim)) if x.ndim else ())
-
-    def promote(self, val: _Val, logical_shape):
-        """A batched value (same, size-1-broadcastable or scalar logical shape) as ``s + (B,)``."""
-        target = tuple(logical_shape) + (self.batch,)
-        if val.x.shape == target:
-            return val.x
-        grow = np.prod(target) / max(1, np.prod(val.x.shape))
-        x = self.fence(val) if grow >= _FENCE_GROWTH else val.x
-        r = x.ndim - 1
-        dims = tuple(range(r)) + (len(logical_shape),) if r == len(logical_shape) else (len(logical_shape),)
-        return lax.broadcast_in_dim(x, target, dims)
-
-
-def _bl_sub_jaxpr(params):
-    for name in ("jaxpr", "call_jaxpr", "fun_jaxpr"):
-        j = params.get(name)
-        if j is None:
-            continue
-        if hasattr(j, "consts"):
-            return j.jaxpr, j.consts
-        if hasattr(j, "eqns"):
-            return j, ()
-    return None
-
-
-def _bl_eqn(ctx: _BL, eqn, ins):
-    """Evaluate one equation with some inputs batched (trailing axis); returns output values."""
-    prim, params = eqn.primitive, eqn.params
-    name = prim.name
-    out_avals = [v.aval for v in eqn.outvars]
-    multi = prim.multiple_results
-    dirty = any(v.dirty for v in ins)
-    B = ctx.batch
-
-    def done(outs, d=dirty):
-        outs = list(outs) if multi else [outs]
-        return [_Val(o, True, d) for o in outs]
-
-    if name in _CALLS:
-        sub = _bl_sub_jaxpr(params)
-        if sub is not None:
-            jaxpr, consts = sub
-            n_in = len(jaxpr.invars)
-            return _bl_eval(ctx, jaxpr, [_Val(c, False) for c in consts], ins[len(ins) - n_in:])
-    if name in _ELEMENTWISE:
-        logical = out_avals[0].shape
-        args = [
-            ctx.promote(v, logical) if v.b else ctx.broadcast(v, logical, a.aval.dtype)
-            for v, a in zip(ins, eqn.invars)
-        ]
-        return done(prim.bind(*args, **params), dirty or name in _EXPENSIVE)
-    if name in _SAME_AXES or name == "concatenate":
-        args = [v.x if v.b else ctx.broadcast(v, a.aval.shape, a.aval.dtype) for v, a in zip(ins, eqn.invars)]
-        return done(prim.bind(*args, **params))
-    v0 = ins[0]
-    x = v0.x
-    if len(ins) == 1 and v0.b:
-        if name == "broadcast_in_dim":
-            shape = tuple(params["shape"])
-            grow = np.prod(shape) / max(1, np.prod(eqn.invars[0].aval.shape))
-            src = ctx.fence(v0) if grow >= _FENCE_GROWTH else x
-            out = lax.broadcast_in_dim(src, shape + (B,), tuple(params["broadcast_dimensions"]) + (len(shape),))
-            return done(out, v0.dirty)
-        if name == "reshape" and params.get("dimensions") is None:
-            return done(lax.reshape(x, tuple(params["new_sizes"]) + (B,)))
-        if name == "slice":
-            strides = params["strides"]
-            out = lax.slice(
-                x,
-                tuple(params["start_indices"]) + (0,),
-                tuple(params["limit_indices"]) + (B,),
-                None if strides is None else tuple(strides) + (1,),
-            )
-            return done(out)
-        if name == "transpose":
-            perm = tuple(params["permutation"])
-            return done(lax.transpose(x, perm + (len(perm),)))
-        if name == "convert_element_type":
-            return done(prim.bind(x, **params))
-    if name == "gather" and v0.b and not ins[1].b:
-        dn = params["dimension_numbers"]
-        out_rank = len(out_avals[0].shape)
-        new_dn = dn._replace(offset_dims=tuple(dn.offset_dims) + (out_rank,))
-        new_params = dict(params, dimension_numbers=new_dn, slice_sizes=tuple(params["slice_sizes"]) + (B,))
-        return done(prim.bind(ctx.fence(v0), ins[1].x, **new_params), False)
-    if name == "pad" and v0.b and not ins[1].b:
-        cfgp = tuple(params["padding_config"]) + ((0, 0, 0),)
-        return done(lax.pad(x, ins[1].x, cfgp))
-    # Fallback: the primitive's own vmap rule, batch axis moved back to the end.
-    in_axes = [-1 if v.b else None for v in ins]
-    bind_params = prim.get_bind_params(params)
-
-    def call(*a):
-        return prim.bind(*a, **bind_params)
-
-    return done(jax.vmap(call, in_axes=in_axes, out_axes=-1)(*[v.x for v in ins]))
-
-
-def _bl_unbatched(ctx: _BL, eqn, ins):
-    """An equation with no batched input: evaluated as is (tracks dirtiness for fences)."""
-    prim, params = eqn.primitive, eqn.params
-    dirty = any(v.dirty for v in ins)
-    if prim.name == "broadcast_in_dim" and dirty:
-        if np.prod(params["shape"]) / max(1, np.prod(eqn.invars[0].aval.shape)) >= _FENCE_GROWTH:
-            ins = [_Val(ctx.fence(ins[0]), False)]
-            dirty = False
-    if prim.name == "gather" and ins[0].dirty:
-        ins = [_Val(ctx.fence(ins[0]), False)] + list(ins[1:])
-        dirty = False
-    out = prim.bind(*[v.x for v in ins], **prim.get_bind_params(params))
-    outs = list(out) if prim.multiple_results else [out]
-    d = dirty or prim.name in _EXPENSIVE
-    if prim.name in _CALLS:
-        d = True  # conservatively: the callee may contain transcendental ops
-    return [_Val(o, False, d) for o in outs]
-
-
-def _bl_eval(ctx: _BL, jaxpr, consts, args):
-    """Interpret ``jaxpr`` on :class:`_Val` inputs; batched values carry a trailing batch axis."""
-    from jax.extend.core import Literal
-
-    env = {}
-
-    def read(v):
-        if isinstance(v, Literal):
-            return _Val(v.val, False)
-        return env[v]
-
-    for v, c in zip(jaxpr.constvars, consts):
-        env[v] = c
-    for v, a in zip(jaxpr.invars, args):
-        env[v] = a
-    for eqn in jaxpr.eqns:
-        ins = [read(v) for v in eqn.invars]
-        outs = _bl_eqn(ctx, eqn, ins) if any(v.b for v in ins) else _bl_unbatched(ctx, eqn, ins)
-        for v, o in zip(eqn.outvars, outs):
-            env[v] = o
-    return [read(v) for v in jaxpr.outvars]
-
-
-def batch_last(fun, batch: int, in_batched, out_batched: Any = True, fence_pred=None):
-    r"""Batch a one-scenario function over a *trailing* axis of size ``batch`` (SoA layout).
-
-    Like ``jax.vmap(fun, in_axes=..., out_axes=-1)`` with the batch axis last, but without moving
-    it to the front inside (see the comment above). Forward evaluation only: transform the result
-    with ``jit``/``scan``, not with ``grad``.
-
-    Args:
-        fun: function of pytrees describing one scenario.
-        batch: batch size B.
-        in_batched: pytree prefix of the arguments (a tuple, one entry per positional argument) of
-            bools: True where the leaf carries a trailing batch axis, False where it is shared by
-            the whole batch.
-        out_batched: pytree prefix of the outputs: True forces a trailing batch axis (broadcast if
-            the value happens to be shared), False requires an unbatched output, None leaves each
-            leaf as computed.
-        fence_pred: a runtime boolean scalar that is True (e.g. a jit argument); when given,
-            transcendental results are materialized before being broadcast (see "Fences").
-
-    Returns:
-        The batched function.
-    """
-
-    def wrapped(*args):
-        flags = _prefix_flags(in_batched, args)
-        flat, treedef = jtu.tree_flatten(args)
-        logical = [
-            jax.ShapeDtypeStruct(x.shape[:-1] if b else jnp.shape(x), jnp.result_type(x))
-            for x, b in zip(flat, flags)
-        ]
-        closed, out_shape = jax.make_jaxpr(
-            lambda *fl: fun(*jtu.tree_unflatten(treedef, fl)), return_shape=True
-        )(*logical)
-        ctx = _BL(batch, fence_pred)
-        outs = _bl_eval(
-            ctx, closed.jaxpr, [_Val(c, False) for c in closed.consts],
-            [_Val(x, bool(b)) for x, b in zip(flat, flags)],
-        )
-        out_tree = jtu.tree_structure(out_shape)
-        want = _prefix_flags(out_batched, jtu.tree_unflatten(out_tree, [o.x for o in outs]))
-        final = []
-        for o, w, aval in zip(outs, want, jtu.tree_leaves(out_shape)):
-            if w is True and not o.b:
-                final.append(ctx.broadcast(_Val(o.x, False), aval.shape, aval.dtype))
-            elif w is False and o.b:
-                raise ValueError("batch_last: an output declared unbatched depends on batched inputs")
-            else:
-                final.append(o.x)
-        return jtu.tree_unflatten(out_tree, final)
-
-    return wrapped
-
-
-def _prefix_flags(prefix, tree):
-    """Broadcast a pytree prefix of flags to one flag per leaf of ``tree``."""
-    out = []
-
-    def expand(p, t):
-        out.extend([p] * len(jtu.tree_leaves(t)))
-
-    jtu.tree_map(expand, prefix, tree, is_leaf=lambda x: x is None or isinstance(x, bool))
-    return out
-
-
-# ----------------------------------------------------------------------------------------------
 # The fast batched kernel: batch last, batch-level RNG, summaries only, memory-bounded chunks.
 
 
@@ -435,56 +167,6 @@ def _to_soa(params: Params, vary: tuple) -> Params:
 
 def _noise_batched(cfg: Config, noise: str) -> bool:
     return bool(cfg.noise) and noise != "crn"
-
-
-def _twin_batched(cfg: Config, vary: tuple, noise: str) -> bool:
-    """Whether the attack-free twin differs across the chunk (static, host-side).
-
-    The twin runs with neutral attack fields (:func:`jaxtvfc.attacks.attack_free`), so it varies
-    only with batched noise or a varying non-attack leaf. Otherwise (common random numbers and
-    only attack numbers swept, the typical attack sweep) it is computed once per step for the
-    whole chunk instead of once per variant.
-    """
-    if _noise_batched(cfg, noise):
-        return True
-    return any(v for name, v in zip(Params._fields, vary) if name not in attacks.ATTACK_FIELDS)
-
-
-def _state_flags(cfg: Config, vary: tuple, noise: str) -> SimState:
-    twin = _twin_batched(cfg, vary, noise) if cfg.reference_twin else None
-    # A pytree of batching flags shaped like the state (flags, not arrays: hence the ignore).
-    return SimState(True, twin, True, False)  # pyright: ignore[reportArgumentType]
-
-
-@functools.partial(
-    jax.jit, static_argnames=("cfg", "batch", "vary", "noise", "draw", "n_steps", "unroll")
-)
-def _fast_chunk(cfg: Config, params: Params, key, live, *, batch: int, vary: tuple, noise: str,
-                draw: tuple, n_steps: int, unroll: int):
-    """One chunk of the fast kernel: ``Summary`` with a trailing batch axis.
-
-    ``live`` is a runtime ``True`` (the predicate of the fences of :func:`batch_last`).
-    """
-    pflags = Params(*vary)
-    dtype = params.x0.dtype
-    flags = _state_flags(cfg, vary, noise)
-    state = batch_last(lambda p: init_sim(cfg, p), batch, (pflags,), flags)(params)
-
-    def body(st, _):
-        z, zb = _batch_noise(cfg, key, st.step, batch, dtype, noise, draw)
-        # Materialize the draws once (a conditional is never fused): otherwise XLA fuses the
-        # generator into each consumer and regenerates the numbers there (twin included).
-        z = lax.cond(live, lambda a: a, lambda a: jtu.tree_map(jnp.zeros_like, a), z)
-        step = batch_last(
-            lambda p, s, zz: sim_step(cfg, p, s, zz)[0], batch, (pflags, flags, zb), flags,
-            fence_pred=live,
-        )
-        return step(params, st, z), None
-
-    final, _ = lax.scan(body, state, None, length=n_steps, unroll=unroll)
-    return batch_last(
-        lambda p, m: metrics.finalize(cfg, p, m, n_steps), batch, (pflags, True), True
-    )(params, final.metrics)
 
 
 ENGINES = ("soa", "vmap")
@@ -533,11 +215,12 @@ def run_batch_fast(
 ) -> metrics.Summary:
     r"""Summaries of a batch of scenarios with the fast structure-of-arrays kernel.
 
-    Layout: inside the kernel every batched array carries the batch as its *last* axis (SoA) and
-    each step of :func:`jaxtvfc.sim_step` is evaluated by :func:`batch_last`, so every
-    operation is one vectorized loop over the batch; time is a ``lax.scan`` outside, and only the
-    running summaries of :mod:`jaxtvfc.metrics` are carried (no trajectories: memory is
-    O(chunk), not O(chunk x steps)).
+    Layout: the batch is the *last* axis of every batched input; each step of the one-scenario
+    functions is evaluated by the engine (module docstring: ``"soa"`` scalarized, every element
+    a ``(B,)`` vector, or ``"vmap"``); the attack-free twin runs once per group of variants with
+    the same non-attack numbers and noise; time is a ``lax.scan`` outside, and only the running
+    summaries of :mod:`jaxtvfc.metrics` are carried (no trajectories: memory is O(chunk), not
+    O(chunk x steps)).
 
     Noise (``noise``):
 
@@ -801,49 +484,56 @@ def _soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, live
 
 @functools.partial(
     jax.jit,
-    static_argnames=("cfg", "batch", "groups", "vary", "twin_vary", "noise", "draw", "n_steps", "unroll"),
+    static_argnames=("cfg", "batch", "groups", "vary", "twin_vary", "noise", "draw", "n_steps", "unroll",
+                     "layout"),
 )
 def _vmap_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, batch: int, groups: int,
-                vary: tuple, twin_vary: tuple, noise: str, draw: tuple, n_steps: int, unroll: int):
-    """The same chunk as :func:`_soa_chunk` with ``jax.vmap`` (batch-first inside): for large
-    structures, where unrolling every element would explode the compile time."""
+                vary: tuple, twin_vary: tuple, noise: str, draw: tuple, n_steps: int, unroll: int,
+                layout: str = "first"):
+    """The same chunk as :func:`_soa_chunk` with ``jax.vmap``: for large structures, where
+    unrolling every element would explode the compile time. ``layout``: the carried state's batch
+    axis first (``"first"``, the engine) or last (``"last"``, ``in_axes=out_axes=-1``; compared in
+    ``docs/bench.md``)."""
+    ax = 0 if layout == "first" else -1
     dtype = params.x0.dtype
     pax = Params(*[-1 if v else None for v in vary])
     tax = Params(*[-1 if v else None for v in twin_vary])
     twin_on = bool(cfg.reference_twin)
     nb = _noise_batched(cfg, noise)
     direct = twin_on and groups == 1 and not nb
-    v_init = jax.vmap(lambda p: init_sim(cfg, p)._replace(twin=None), in_axes=(pax,))
-    state = v_init(params)
+    state = jax.vmap(lambda p: init_sim(cfg, p)._replace(twin=None, step=None), in_axes=(pax,),
+                     out_axes=ax)(params)
     if direct:
         twin = init_system(cfg, attacks.attack_free(twin_params))
     elif twin_on:
-        twin = jax.vmap(lambda p: init_system(cfg, attacks.attack_free(p)), in_axes=(tax,))(twin_params)
+        twin = jax.vmap(lambda p: init_system(cfg, attacks.attack_free(p)), in_axes=(tax,), out_axes=ax)(
+            twin_params)
     else:
         twin = None
 
     def body(carry, _):
-        st, tw = carry
-        k = st.step[0]
+        st, tw, k = carry
         z, zb = _batch_noise(cfg, key, k, batch, dtype, noise, draw)
         zax = -1 if zb else None
         if direct:
             tw, ref = twin_step(cfg, twin_params, tw, k, z)
         elif twin_on:
-            tw, ref = jax.vmap(lambda p, s, zz: twin_step(cfg, p, s, k, zz), in_axes=(tax, 0, zax))(
-                twin_params, tw, z)
+            tw, ref = jax.vmap(lambda p, s, zz: twin_step(cfg, p, s, k, zz), in_axes=(tax, ax, zax),
+                               out_axes=(ax, 0))(twin_params, tw, z)
             if 1 < groups < batch:
                 ref = jnp.take(ref, gidx)
         else:
             ref = jnp.ones((), dtype)
         rax = 0 if jnp.ndim(ref) == 1 else None
-        sys_, m, _ = jax.vmap(
-            lambda p, s, mm, zz, r: attacked_step(cfg, p, s, mm, k, zz, r), in_axes=(pax, 0, 0, zax, rax)
+        sys_, m = jax.vmap(
+            lambda p, s, mm, zz, r: attacked_step(cfg, p, s, mm, k, zz, r)[:2],
+            in_axes=(pax, ax, ax, zax, rax), out_axes=ax,
         )(params, st.system, st.metrics, z, ref)
-        return (st._replace(system=sys_, metrics=m, step=st.step + 1), tw), None
+        return (st._replace(system=sys_, metrics=m), tw, k + 1), None
 
-    (final, _), _ = lax.scan(body, (state, twin), None, length=n_steps, unroll=unroll)
-    summ = jax.vmap(lambda p, m: metrics.finalize(cfg, p, m, n_steps), in_axes=(pax, 0))(params, final.metrics)
+    (final, _, _), _ = lax.scan(body, (state, twin, jnp.zeros((), jnp.int32)), None, length=n_steps,
+                                unroll=unroll)
+    summ = jax.vmap(lambda p, m: metrics.finalize(cfg, p, m, n_steps), in_axes=(pax, ax))(params, final.metrics)
     return jtu.tree_map(lambda x: jnp.moveaxis(x, 0, -1), summ)
 
 
@@ -867,7 +557,8 @@ def _twin_groups(params: Params, vflags: tuple, noise_batched: bool):
 
 
 def _soa_call(cfg: Config, p: Params, key, vflags: tuple, noise: str, draw: tuple, n_steps: int,
-              unroll: int = 1, device=None, fence_every: int = 0, engine: str = "soa"):
+              unroll: int = 1, device=None, fence_every: int = 0, engine: str = "soa",
+              layout: str = "first"):
     """Run one (padded) chunk of batch-first Params through :func:`_soa_chunk` (asynchronously)."""
     B = batch_size(p)
     nb = _noise_batched(cfg, noise)
@@ -886,6 +577,6 @@ def _soa_call(cfg: Config, p: Params, key, vflags: tuple, noise: str, draw: tupl
         args = jax.device_put(args, device)
     if engine == "vmap":
         return _vmap_chunk(cfg, *args[:-1], batch=B, groups=groups, vary=vflags, twin_vary=tvary,
-                           noise=noise, draw=draw, n_steps=n_steps, unroll=unroll)
+                           noise=noise, draw=draw, n_steps=n_steps, unroll=unroll, layout=layout)
     return _soa_chunk(cfg, *args, batch=B, groups=groups, vary=vflags, twin_vary=tvary, noise=noise,
                       draw=draw, n_steps=n_steps, unroll=unroll, fence_every=fence_every)

@@ -58,14 +58,16 @@ CLASSES = {
 # reshaped (internals carry a leading underscore).
 MODULE_ALL = {
     "batch": {
-        "batch_last",
+        "ENGINES",
         "batch_size",
         "broadcast_params",
+        "choose_engine",
         "fast_cache_size",
         "run_batch",
         "run_batch_fast",
         "seed_keys",
         "stack_params",
+        "step_element_ops",
         "take",
     },
     "detector": {

@@ -3,12 +3,11 @@
 * CRN batch == per-scenario :func:`jaxtvfc.simulate` with the same key (~1e-10);
 * noise-free batch == one-by-one runs; ``per_variant`` keys == ``simulate`` per key;
 * independent vs CRN noise across identical variants (the generators: ``test_noise.py``);
-* transforms: ``batch_last(f)(xs)[..., i] == f(xs[i])`` == ``vmap``; ``jit`` invariance;
+* transforms: ``jit`` invariance;
 * a second chunk / call with new numbers does not recompile (STYLE F29).
 """
 
 import jax
-import jax.numpy as jnp
 import jax.random as jr
 import jax.tree_util as jtu
 import numpy as np
@@ -16,7 +15,6 @@ import pytest
 
 import jaxtvfc
 from jaxtvfc import batch
-from jaxtvfc.noise import draw_noise
 
 TOL = 1e-10
 
@@ -107,49 +105,6 @@ def test_independent_vs_crn_across_identical_variants():
     assert len(set(np.round(ind.restoration_window, 14))) == 4  # also across chunks
 
 
-def _one_step_inputs(sc, B, seed=0):
-    scs = _variants(sc, B)
-    ps = [s.params for s in scs]
-    states, noises = [], []
-    for i, p in enumerate(ps):
-        st = jaxtvfc.init_sim(sc.config, p)
-        z = draw_noise(sc.config, jr.key(seed + i), jnp.asarray(0), jnp.float64)
-        st, _ = jaxtvfc.sim_step(sc.config, p, st, z)  # a non-trivial state
-        states.append(st)
-        noises.append(draw_noise(sc.config, jr.key(seed + i), jnp.asarray(1), jnp.float64))
-    return ps, states, noises
-
-
-def test_batch_last_equals_per_item_and_vmap():
-    """``batch_last(f)(xs)[..., i] == f(xs[i]) == vmap(f)(xs)[i]`` for one step."""
-    sc = _scenario()
-    cfg = sc.config
-    B = 3
-    ps, states, noises = _one_step_inputs(sc, B)
-    stack_last = lambda xs: jtu.tree_map(lambda *a: jnp.stack(a, axis=-1), *xs)  # noqa: E731
-    stack_first = lambda xs: jtu.tree_map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
-    st_l = stack_last(states)._replace(step=states[0].step)
-    flags = (True, jaxtvfc.SimState(True, True, True, False), True)
-
-    def step(p, s, z):
-        return jaxtvfc.sim_step(cfg, p, s, z)[0]
-
-    bl = batch.batch_last(step, B, flags, jaxtvfc.SimState(True, True, True, False),
-                          fence_pred=jnp.asarray(True))
-    got = jax.jit(bl)(stack_last(ps), st_l, stack_last(noises))
-    axes = jaxtvfc.SimState(0, 0, 0, None)
-    vm = jax.jit(jax.vmap(step, in_axes=(0, axes, 0), out_axes=axes))(
-        stack_first(ps), stack_first(states)._replace(step=states[0].step), stack_first(noises)
-    )
-    for i in range(B):
-        one = jax.jit(step)(ps[i], states[i], noises[i])
-        mine = jtu.tree_map(lambda a: a[..., i], got._replace(step=jnp.zeros(B, jnp.int32) + got.step))
-        theirs = jtu.tree_map(lambda a: a[i], vm._replace(step=jnp.zeros(B, jnp.int32) + vm.step))
-        for a, b, c in zip(jtu.tree_leaves(mine), jtu.tree_leaves(one), jtu.tree_leaves(theirs)):
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-12)
-            np.testing.assert_allclose(np.asarray(c), np.asarray(b), rtol=0, atol=1e-12)
-
-
 def test_shared_leaves_equal_batched_leaves():
     """Passing a leaf shared (unbatched) or batched gives the same numbers."""
     sc = _scenario()
@@ -171,8 +126,8 @@ def test_attack_only_sweep_shares_one_twin():
     ]
     pb = batch.stack_params([s.params for s in scs])
     vflags = batch._varying_leaves(pb)
-    assert not batch._twin_batched(sc.config, vflags, "crn")
-    assert batch._twin_batched(sc.config, vflags, "independent")
+    assert batch._twin_groups(pb, vflags, noise_batched=False)[0] == 1
+    assert batch._twin_groups(pb, vflags, noise_batched=True)[0] == 4
     key = jr.key(3)
     shared = batch.run_batch_fast(sc.config, pb, key, noise="crn", chunk_size=2)
     per_variant = batch.run_batch_fast(sc.config, pb, key, noise="crn", chunk_size=2,

@@ -198,3 +198,25 @@ def test_quick_refuses_a_full_benchmark_directory(tmp_path):
 
     with pytest.raises(OutputError, match="holds a full benchmark"):
         bench.main(args)
+
+
+@pytest.mark.slow
+def test_engines_section_agree():
+    """The four engines of the comparison give the same summaries on one small chunk."""
+    import dataclasses
+
+    import jax.random as jr
+
+    import jaxtvfc
+    from jaxtvfc import _resources, batch
+
+    sc = jaxtvfc.load_scenario(_resources.sweeps_dir() / "studies" / "base_sim.toml")
+    cfg = dataclasses.replace(sc.config, mode="cl_gain", duration=0.5)
+    p = batch.broadcast_params(sc.params, 3)
+    p = p._replace(attack_bias=p.attack_bias * np.arange(1.0, 4.0)[:, None, None])  # (B, N, n)
+    rows = {e: bench.engine_rate(cfg, p, jr.key(0), e, 40) for e, _ in bench.ENGINE_CASES}
+    ref = rows["soa"]["summary"]
+    for e, r in rows.items():
+        assert r["agent_steps_per_s"] > 0
+        for a, c in zip(r["summary"], ref):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(c), rtol=1e-9, atol=1e-12, err_msg=e)
