@@ -73,46 +73,19 @@ _CUMULATIVE = {"cumsum": lax.add_p, "cumprod": lax.mul_p, "cummax": lax.max_p, "
 _CALLS = frozenset("jit pjit closed_call core_call remat checkpoint custom_jvp_call custom_vjp_call".split())
 
 
-class _Unknown:
-    """An element not known yet (the first, hoisting pass of :func:`scalarize`)."""
-
-    __slots__ = ()
-
-    def __repr__(self):
-        return "?"
-
-
-UNKNOWN = _Unknown()
-
-
 def _is_const(e) -> bool:
     return isinstance(e, (np.ndarray, np.generic))
 
 
 def _batched(e) -> bool:
-    return not _is_const(e) and e is not UNKNOWN and jnp.ndim(e) == 1
-
-
-def _unknown_like(shape, dtype) -> np.ndarray:
-    out = _objarray(shape, dtype, typed=True)
-    out.fill(UNKNOWN)
-    return out
-
-
-def unknown_like(x) -> np.ndarray:
-    """An element array of ``x``'s logical shape and dtype whose every element is not known yet."""
-    return _unknown_like(x.shape, x.dtype)
+    return not _is_const(e) and jnp.ndim(e) == 1
 
 
 class _Ctx:
     """Evaluation context: the batch size, and counters for the engine's report."""
 
-    def __init__(self, batch: int, pred=None, fence_every: int = 0):
-        self.batch, self.pred, self.fence_every = batch, pred, fence_every
-        self.n_fences = 0
-        self.counter = 0
-        self.record: Any = None  # hoisting pass: equation number -> outputs
-        self.known: Any = None  # replay pass: the hoisting pass's record
+    def __init__(self, batch: int):
+        self.batch = batch
         self.n_ops = 0
         self.hist: dict = {}
         self._full: dict = {}
@@ -133,8 +106,7 @@ class _Ctx:
 
 
 class _Empty(np.ndarray):
-    """An element array that remembers its logical dtype (an empty one has no element to say it,
-    an unknown one neither)."""
+    """An empty element array that remembers its logical dtype (it has no element to say it)."""
 
     dtype_: Any = None
 
@@ -142,9 +114,9 @@ class _Empty(np.ndarray):
         self.dtype_ = getattr(obj, "dtype_", None)
 
 
-def _objarray(shape, dtype=None, typed: bool = False) -> np.ndarray:
+def _objarray(shape, dtype=None) -> np.ndarray:
     out = np.empty(tuple(shape), dtype=object)
-    if (out.size == 0 or typed) and dtype is not None:
+    if out.size == 0 and dtype is not None:
         out = out.view(_Empty)
         out.dtype_ = np.dtype(dtype)
     return out
@@ -170,7 +142,7 @@ def _stack(elems: np.ndarray, dtype):
 
 
 def _unstack(x) -> np.ndarray:
-    if _is_const(x) or not isinstance(x, jax.core.Tracer):
+    if _is_const(x) or not isinstance(x, jax.core.Tracer):  # pyright: ignore[reportAttributeAccessIssue]
         return _split_const(np.asarray(x))
     out = _objarray(x.shape)
     if x.ndim == 0:
@@ -182,20 +154,14 @@ def _unstack(x) -> np.ndarray:
     return out
 
 
-def _bind_elementwise(ctx: _Ctx, prim, params, avals, args: Sequence[np.ndarray], out_aval, known=None):
+def _bind_elementwise(ctx: _Ctx, prim, params, avals, args: Sequence[np.ndarray], out_aval):
     """Apply an elementwise primitive element by element (operands broadcast to the output shape)."""
     shape = out_aval.shape
     args = [np.broadcast_to(a, shape) if a.shape != shape else a for a in args]
     out = _objarray(shape)
     name = prim.name
     for idx in np.ndindex(shape):
-        if known is not None and known[idx] is not UNKNOWN:
-            out[idx] = known[idx]
-            continue
         es = [a[idx] for a in args]
-        if any(e is UNKNOWN for e in es):
-            out[idx] = UNKNOWN
-            continue
         if all(_is_const(e) for e in es):
             with jax.ensure_compile_time_eval():
                 r = prim.bind(*[np.asarray(e, av.dtype) for e, av in zip(es, avals)], **params)
@@ -220,9 +186,6 @@ def _fold(ctx: _Ctx, prim, items: list, dtype):
         nxt = []
         for i in range(0, len(items) - 1, 2):
             a, b = items[i], items[i + 1]
-            if a is UNKNOWN or b is UNKNOWN:
-                nxt.append(UNKNOWN)
-                continue
             if _is_const(a) and _is_const(b):
                 with jax.ensure_compile_time_eval():
                     nxt.append(np.asarray(prim.bind(np.asarray(a, dtype), np.asarray(b, dtype))))
@@ -257,7 +220,7 @@ def _argext(ctx: _Ctx, eqn, x: np.ndarray):
     wins, as in XLA (NaN counts as the extreme, as ``jnp.argmax`` does)."""
     (axis,) = eqn.params["axes"]
     itype = eqn.params["index_dtype"]
-    dtype = eqn.invars[0].aval.dtype
+    dtype = eqn.invars[0].aval.dtype  # pyright: ignore[reportAttributeAccessIssue]
     better = lax.gt_p if eqn.primitive.name == "argmax" else lax.lt_p
     xt = np.moveaxis(x, axis, -1)
     out = _objarray(xt.shape[:-1])
@@ -272,9 +235,6 @@ def _argext(ctx: _Ctx, eqn, x: np.ndarray):
         row = list(xt[idx])
         best, arg = row[0], np.asarray(0, itype)
         for i, v in enumerate(row[1:], start=1):
-            if v is UNKNOWN or best is UNKNOWN:
-                best, arg = UNKNOWN, UNKNOWN
-                continue
             take = el(better, [v, best], [sd, sd], bd)
             if np.issubdtype(dtype, np.floating):  # NaN wins (and the first NaN stays)
                 vnan = el(lax.ne_p, [v, v], [sd, sd], bd)
@@ -379,8 +339,6 @@ def _structural(eqn, ins: list[np.ndarray]):
             pool.extend(x.flat)
             args.append(pos)
         else:
-            if any(e is UNKNOWN for e in x.flat):
-                return [_unknown_like(o.aval.shape, o.aval.dtype) for o in eqn.outvars]
             if not all(_is_const(e) for e in x.flat):
                 return None  # a traced index: not structural here
             args.append(_stack(x, v.aval.dtype))
@@ -412,8 +370,6 @@ def _sub_jaxpr(params):
 
 def _whole(eqn, ins: list[np.ndarray]):
     """An equation with only shared inputs: bound as is on whole arrays (folded when constant)."""
-    if any(e is UNKNOWN for x in ins for e in x.flat):
-        return [_unknown_like(v.aval.shape, v.aval.dtype) for v in eqn.outvars]
     arrays = [_stack(x, v.aval.dtype) for x, v in zip(ins, eqn.invars)]
     params = eqn.primitive.get_bind_params(eqn.params) if hasattr(eqn.primitive, "get_bind_params") else eqn.params
     if all(isinstance(a, np.ndarray) for a in arrays):
@@ -426,46 +382,6 @@ def _whole(eqn, ins: list[np.ndarray]):
 
 
 def _eqn(ctx: _Ctx, eqn, ins: list[np.ndarray]) -> list[np.ndarray]:
-    ctx.counter += 1
-    c = ctx.counter
-    outs = _eqn_profiled(ctx, eqn, ins)
-    if ctx.record is not None:
-        ctx.record[c] = outs
-    elif ctx.known is not None:
-        known = ctx.known.get(c)
-        if known is not None:
-            outs = [_overlay(o, k) for o, k in zip(outs, known)]
-    return outs
-
-
-def _overlay(computed: np.ndarray, known: np.ndarray) -> np.ndarray:
-    """Elements known from the hoisting pass replace the ones just computed (now dead code)."""
-    if computed.size == 0 or not any(e is not UNKNOWN for e in known.flat):
-        return computed
-    out = computed.copy()
-    for idx in np.ndindex(known.shape):
-        if known[idx] is not UNKNOWN:
-            out[idx] = known[idx]
-    return out
-
-
-def _eqn_profiled(ctx: _Ctx, eqn, ins: list[np.ndarray]) -> list[np.ndarray]:
-    if _PROFILE is not None:
-        before = ctx.n_ops
-        out = _eqn_impl(ctx, eqn, ins)
-        if ctx.n_ops > before:
-            from jax._src import source_info_util as siu
-            fr = siu.user_frame(eqn.source_info.traceback) if eqn.source_info.traceback else None
-            key = f"{fr.file_name.split('/')[-1]}:{fr.function_name}" if fr else "?"
-            _PROFILE[key] = _PROFILE.get(key, 0) + ctx.n_ops - before
-        return out
-    return _eqn_impl(ctx, eqn, ins)
-
-
-_PROFILE: Any = None
-
-
-def _eqn_impl(ctx: _Ctx, eqn, ins: list[np.ndarray]) -> list[np.ndarray]:
     prim, params = eqn.primitive, eqn.params
     name = prim.name
     if name in _CALLS:
@@ -479,9 +395,7 @@ def _eqn_impl(ctx: _Ctx, eqn, ins: list[np.ndarray]) -> list[np.ndarray]:
         if out is not None:
             return out
     if name in _ELEMENTWISE:
-        known = ctx.known.get(ctx.counter) if ctx.known is not None else None
-        return [_bind_elementwise(ctx, prim, params, [v.aval for v in eqn.invars], ins, eqn.outvars[0].aval,
-                                  None if known is None else known[0])]
+        return [_bind_elementwise(ctx, prim, params, [v.aval for v in eqn.invars], ins, eqn.outvars[0].aval)]
     if name in _REDUCERS:
         return [_reduce(ctx, eqn, ins[0])]
     if name in _CUMULATIVE:
@@ -494,8 +408,6 @@ def _eqn_impl(ctx: _Ctx, eqn, ins: list[np.ndarray]) -> list[np.ndarray]:
             return out
     if name == "dot_general":
         return [_dot_general(ctx, eqn, ins[0], ins[1])]
-    if any(e is UNKNOWN for x in ins for e in x.flat):
-        return [_unknown_like(v.aval.shape, v.aval.dtype) for v in eqn.outvars]
     if not any(_batched(e) for x in ins for e in x.flat):
         return _whole(eqn, ins)
     raise NotImplementedError(
@@ -505,43 +417,6 @@ def _eqn_impl(ctx: _Ctx, eqn, ins: list[np.ndarray]) -> list[np.ndarray]:
     )
 
 
-def _last_uses(jaxpr) -> dict:
-    """Per variable, the index of the last equation that reads it (outputs: past the end)."""
-    from jax.extend.core import Literal
-
-    last: dict = {}
-    for i, eqn in enumerate(jaxpr.eqns):
-        for v in eqn.invars:
-            if not isinstance(v, Literal):
-                last[v] = i
-    for v in jaxpr.outvars:
-        if not isinstance(v, Literal):
-            last[v] = len(jaxpr.eqns)
-    return last
-
-
-def _fence(ctx: _Ctx, env: dict, fresh: list, last: dict, i: int) -> None:
-    """Materialize the batched values made since the last fence that are still needed.
-
-    XLA's CPU fusion duplicates cheap elementwise producers into every consumer, so without a
-    boundary each output pulls its whole producer cone into its own loop (measured: 5x the
-    instructions, most of the compile time). A ``lax.cond`` on a runtime-true predicate is never
-    fused: its operands are computed once and read by the consumers.
-    """
-    keep = [v for v in fresh if last.get(v, -1) > i]
-    slots = [(v, idx) for v in keep for idx in np.ndindex(env[v].shape) if _batched(env[v][idx])]
-    fresh.clear()
-    if not slots:
-        return
-    vals = tuple(env[v][idx] for v, idx in slots)
-    outs = lax.cond(ctx.pred, lambda t: t, lambda t: tuple(jnp.zeros_like(x) for x in t), vals)
-    ctx.n_fences += 1
-    for (v, idx), o in zip(slots, outs):
-        arr = env[v].copy()
-        arr[idx] = o
-        env[v] = arr
-
-
 def _eval(ctx: _Ctx, jaxpr, consts: list[np.ndarray], args: list[np.ndarray]) -> list[np.ndarray]:
     from jax.extend.core import Literal
 
@@ -549,26 +424,19 @@ def _eval(ctx: _Ctx, jaxpr, consts: list[np.ndarray], args: list[np.ndarray]) ->
 
     def read(v):
         if isinstance(v, Literal):
-            return _split_const(np.asarray(v.val, v.aval.dtype))
+            return _split_const(np.asarray(v.val, v.aval.dtype))  # pyright: ignore[reportAttributeAccessIssue]
         return env[v]
 
     for v, c in zip(jaxpr.constvars, consts):
         env[v] = c
     for v, a in zip(jaxpr.invars, args):
         env[v] = a
-    last = _last_uses(jaxpr) if ctx.pred is not None else {}
-    fresh: list = []
-    mark = ctx.n_ops
-    for i, eqn in enumerate(jaxpr.eqns):
+    for eqn in jaxpr.eqns:
         outs = _eqn(ctx, eqn, [read(v) for v in eqn.invars])
         for v, o in zip(eqn.outvars, outs):
             if o.size == 0:
                 o = _objarray(o.shape, v.aval.dtype)
             env[v] = o
-            fresh.append(v)
-        if ctx.pred is not None and ctx.n_ops - mark >= ctx.fence_every:
-            _fence(ctx, env, fresh, last, i)
-            mark = ctx.n_ops
     return [read(v) for v in jaxpr.outvars]
 
 
@@ -591,16 +459,17 @@ def from_elements(e: np.ndarray, batch: int, dtype=None):
 
 
 def _logical(e: np.ndarray):
-    if e.size == 0 or getattr(e, "dtype_", None) is not None:
-        if getattr(e, "dtype_", None) is None:
+    if e.size == 0:
+        dt = getattr(e, "dtype_", None)
+        if dt is None:
             raise ValueError("scalarize: an empty input needs its dtype (use to_elements)")
-        return jax.ShapeDtypeStruct(e.shape, e.dtype_)
+        return jax.ShapeDtypeStruct(e.shape, dt)
     dtypes = {jnp.result_type(v) for v in e.flat}
     dtype = dtypes.pop() if len(dtypes) == 1 else jnp.result_type(*dtypes)
     return jax.ShapeDtypeStruct(e.shape, dtype)
 
 
-def scalarize(fun: Callable, batch: int, fence_pred=None, fence_every: int = 400) -> Callable:
+def scalarize(fun: Callable, batch: int) -> Callable:
     r"""Evaluate a one-scenario ``fun`` on per-element values (see the module docstring).
 
     Args:
@@ -609,35 +478,21 @@ def scalarize(fun: Callable, batch: int, fence_pred=None, fence_every: int = 400
 
     Returns:
         A function taking the same pytrees with every array leaf replaced by an object array of
-        elements (:func:`to_elements`) and returning the outputs the same way.
-
-        *Hoisting* (loop-invariant code motion done at trace time): call it once with the inputs
-        that change from call to call replaced by :func:`unknown_like` arrays and
-        ``record=True``: it computes every element that depends on the known inputs only and
-        returns the record. Later calls with ``known=record`` reuse those elements instead of
-        recomputing them: in a ``lax.scan`` body, everything that depends on the Params alone
-        (presence masks, degrees, gain products, ...) is then computed once, before the loop.
+        elements (:func:`to_elements`) and returning the outputs the same way. After a call, its
+        ``n_ops`` attribute is the number of element operations it emitted and ``hist`` those per
+        primitive.
     """
-    cache: dict = {}
 
-    def wrapped(*args, record: bool = False, known=None):
+    def wrapped(*args):
         flat, treedef = jtu.tree_flatten(args, is_leaf=lambda x: isinstance(x, np.ndarray) and x.dtype == object)
         logical = [_logical(x) for x in flat]
-        sig = (treedef, tuple((x.shape, str(x.dtype)) for x in logical))
-        if sig not in cache:
-            cache[sig] = jax.make_jaxpr(
-                lambda *fl: fun(*jtu.tree_unflatten(treedef, fl)), return_shape=True
-            )(*logical)
-        closed, out_shape = cache[sig]
-        ctx = _Ctx(batch, fence_pred, fence_every)
-        if record:
-            ctx.record = {}
-        ctx.known = known
+        closed, out_shape = jax.make_jaxpr(
+            lambda *fl: fun(*jtu.tree_unflatten(treedef, fl)), return_shape=True
+        )(*logical)
+        ctx = _Ctx(batch)
         outs = _eval(ctx, closed.jaxpr, [_split_const(np.asarray(c)) for c in closed.consts], list(flat))
         wrapped.n_ops = ctx.n_ops  # pyright: ignore[reportFunctionMemberAccess]
         wrapped.hist = ctx.hist  # pyright: ignore[reportFunctionMemberAccess]
-        if record:
-            return ctx.record
         return jtu.tree_unflatten(jtu.tree_structure(out_shape), outs)
 
     return wrapped

@@ -194,7 +194,7 @@ def choose_engine(cfg: Config) -> str:
 
 def fast_cache_size() -> int:
     """Number of compiled fast kernels (for no-recompile checks)."""
-    return sum(f._cache_size() for f in (_soa_chunk, _vmap_chunk))  # pyright: ignore[reportFunctionMemberAccess]
+    return sum(f._cache_size() for f in (_soa_chunk, _vmap_chunk))  # pyright: ignore[reportAttributeAccessIssue]
 
 
 def run_batch_fast(
@@ -391,12 +391,11 @@ def _elements_of(tree, flags):
 
 @functools.partial(
     jax.jit,
-    static_argnames=("cfg", "batch", "groups", "vary", "twin_vary", "noise", "draw", "n_steps", "unroll",
-                     "fence_every"),
+    static_argnames=("cfg", "batch", "groups", "vary", "twin_vary", "noise", "draw", "n_steps", "unroll"),
 )
-def _soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, live, *, batch: int,
+def _soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, batch: int,
                groups: int, vary: tuple, twin_vary: tuple, noise: str, draw: tuple, n_steps: int,
-               unroll: int, fence_every: int):
+               unroll: int):
     """One chunk of the scalarized kernel: the ``Summary`` with a trailing batch axis.
 
     ``params``: varying leaves ``(..., batch)``, shared leaves unbatched. ``twin_params``: the
@@ -427,28 +426,9 @@ def _soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, live
     carry0 = (_carry_cast(sys_flat, sys_dt, batch), tw_flat, _carry_cast(met_flat, met_dt, batch),
               jnp.zeros((), jnp.int32))
 
-    fp = live if fence_every > 0 else None
-    # Hoisting pass (outside the loop): every element that depends on the Params alone.
-    zb_box = []
-
-    def _noise_shape(kk):
-        zz, zb_ = _batch_noise(cfg, key, kk, batch, dtype, noise, draw)
-        zb_box.append(zb_)
-        return zz
-
-    z_aval = jax.eval_shape(_noise_shape, jnp.zeros((), jnp.int32))
-    z_logical = jtu.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape[:-1] if zb_box[0] else a.shape, a.dtype), z_aval)
-    U = lambda tree: jtu.tree_map(_soa.unknown_like, tree)  # noqa: E731
-    k_u = _soa.unknown_like(jax.ShapeDtypeStruct((), jnp.int32))
-    r_u = _soa.unknown_like(jax.ShapeDtypeStruct((), dtype))
-    att = _soa.scalarize(lambda p, s, m, kk, zz, r: attacked_step(cfg, p, s, m, kk, zz, r), batch,
-                         fence_pred=fp, fence_every=fence_every)
-    import os
-    att_known = att(pe, U(one.system), U(one.metrics), k_u, U(z_logical), r_u, record=True) if os.environ.get('HOIST') else None
+    att = _soa.scalarize(lambda p, s, m, kk, zz, r: attacked_step(cfg, p, s, m, kk, zz, r), batch)
     if twin_on and not direct:
-        tws = _soa.scalarize(lambda p, s, kk, zz: twin_step(cfg, p, s, kk, zz), groups,
-                             fence_pred=fp, fence_every=fence_every)
-        tw_known = tws(te, U(one.twin), k_u, U(z_logical), record=True)
+        tws = _soa.scalarize(lambda p, s, kk, zz: twin_step(cfg, p, s, kk, zz), groups)
 
     def body(carry, _):
         sys_c, tw_c, met_c, k = carry
@@ -458,7 +438,7 @@ def _soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, live
         if direct:
             tw_c, ref = twin_step(cfg, twin_params, tw_c, k, z)
         elif twin_on:
-            tw_new, tidx = tws(te, _unflatten_elems(tw_c, tw_meta), ke, ze, known=tw_known)
+            tw_new, tidx = tws(te, _unflatten_elems(tw_c, tw_meta), ke, ze)
             tw_c = _carry_cast(_flatten_elems(tw_new)[0], tw_dt, gbatch)
             ref = tidx[()]
         if twin_on:
@@ -471,7 +451,7 @@ def _soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, live
         else:
             ref_e = _soa.to_elements(jnp.ones((), dtype), False)
         sys_new, met_new, _ = att(pe, _unflatten_elems(sys_c, sys_meta), _unflatten_elems(met_c, met_meta),
-                                  ke, ze, ref_e, known=att_known)
+                                  ke, ze, ref_e)
         sys_c = _carry_cast(_flatten_elems(sys_new)[0], sys_dt, batch)
         met_c = _carry_cast(_flatten_elems(met_new)[0], met_dt, batch)
         return (sys_c, tw_c, met_c, k + 1), None
@@ -496,8 +476,8 @@ def _vmap_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, 
     ``docs/bench.md``)."""
     ax = 0 if layout == "first" else -1
     dtype = params.x0.dtype
-    pax = Params(*[-1 if v else None for v in vary])
-    tax = Params(*[-1 if v else None for v in twin_vary])
+    pax = Params(*[-1 if v else None for v in vary])  # pyright: ignore[reportArgumentType]
+    tax = Params(*[-1 if v else None for v in twin_vary])  # pyright: ignore[reportArgumentType]
     twin_on = bool(cfg.reference_twin)
     nb = _noise_batched(cfg, noise)
     direct = twin_on and groups == 1 and not nb
@@ -557,8 +537,7 @@ def _twin_groups(params: Params, vflags: tuple, noise_batched: bool):
 
 
 def _soa_call(cfg: Config, p: Params, key, vflags: tuple, noise: str, draw: tuple, n_steps: int,
-              unroll: int = 1, device=None, fence_every: int = 0, engine: str = "soa",
-              layout: str = "first"):
+              unroll: int = 1, device=None, engine: str = "soa", layout: str = "first"):
     """Run one (padded) chunk of batch-first Params through :func:`_soa_chunk` (asynchronously)."""
     B = batch_size(p)
     nb = _noise_batched(cfg, noise)
@@ -572,11 +551,11 @@ def _soa_call(cfg: Config, p: Params, key, vflags: tuple, noise: str, draw: tupl
     else:
         tvary = (False,) * len(vflags)
         tp = jtu.tree_map(lambda x: jnp.asarray(x)[:1], p)
-    args = (_to_soa(p, vflags), _to_soa(tp, tvary), jnp.asarray(gidx, jnp.int32), key, jnp.asarray(True))
+    args = (_to_soa(p, vflags), _to_soa(tp, tvary), jnp.asarray(gidx, jnp.int32), key)
     if device is not None:
         args = jax.device_put(args, device)
     if engine == "vmap":
-        return _vmap_chunk(cfg, *args[:-1], batch=B, groups=groups, vary=vflags, twin_vary=tvary,
+        return _vmap_chunk(cfg, *args, batch=B, groups=groups, vary=vflags, twin_vary=tvary,
                            noise=noise, draw=draw, n_steps=n_steps, unroll=unroll, layout=layout)
     return _soa_chunk(cfg, *args, batch=B, groups=groups, vary=vflags, twin_vary=tvary, noise=noise,
-                      draw=draw, n_steps=n_steps, unroll=unroll, fence_every=fence_every)
+                      draw=draw, n_steps=n_steps, unroll=unroll)

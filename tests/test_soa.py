@@ -3,7 +3,6 @@
 * ``scalarize(f)`` equals ``jax.vmap(f)`` on functions exercising every class of primitive
   (elementwise, reductions, cumulative, ``dot_general``, gathers/scatters with constant
   indices, pads, reversals, calls, custom-JVP calls);
-* hoisting (``record=`` / ``known=``) gives the same numbers and removes work from the replay;
 * a primitive it does not handle on a batched input is an error naming it, never a fallback;
 * ``grad`` through a scalarized function equals ``grad`` of the function;
 * the kernel: the twin once per group equals the twin per variant; the engines agree.
@@ -90,29 +89,6 @@ def test_unknown_primitive_is_an_error():
     # on shared inputs any primitive is fine (bound as is)
     out = _run(lambda a, b: jnp.sort(b) + a[0], x, jnp.arange(4.0)[::-1], shared=(1,))
     np.testing.assert_allclose(np.asarray(out), np.asarray(jnp.arange(4.0)[:, None] + x[0][None, :]))
-
-
-def test_hoisting_reuses_known_elements():
-    """Elements of the params-only part are taken from the record; numbers unchanged."""
-    def step(p, s):
-        gain = jnp.exp(p[0]) * jnp.cos(p[1:])  # params only: hoisted
-        return s * gain + jnp.sum(p) * s[::-1]
-
-    p = jr.normal(jr.key(2), (3, B))
-    s = jr.normal(jr.key(3), (2, B))
-
-    def g(p, s):
-        pe, se = _soa.to_elements(p, True), _soa.to_elements(s, True)
-        f = _soa.scalarize(step, B)
-        plain = f(pe, se)
-        n_plain = f.n_ops
-        rec = f(pe, _soa.unknown_like(jax.ShapeDtypeStruct((2,), s.dtype)), record=True)
-        hoisted = f(pe, se, known=rec)
-        assert f.n_ops < n_plain  # the replay emits only what depends on s
-        return _soa.from_elements(plain, B), _soa.from_elements(hoisted, B)
-
-    a, b = jax.jit(g)(p, s)
-    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_grad_through_scalarize():
