@@ -99,7 +99,7 @@ def simulate_profile(cfg: Config, params: Params, key, agent: int, times, knots,
     vals, kl = S.run_objectives(cfg, params, key, profile=(times, _embed(cfg, agent, knots)),
                                 record_kl=True, checkpoint=checkpoint)
     assert kl is not None
-    return vals, kl[:, agent]
+    return vals, jnp.asarray(kl)[:, agent]
 
 
 def _full(cfg: Config, zf):
