@@ -73,10 +73,10 @@ PRESETS = {
     # points: points per numeric axis of the headline grid (None = the shipped grid); modes: the
     # structure groups run (None = every mode of the spec); draws: draws of the headline group
     # (draw 0 compiles, later draws give the warm rate; the other groups run draw 0 only).
-    "full": dict(points=64, modes=None, draws=2, dtypes=("float64", "float32"), target_s=1.0,
+    "full": dict(points=128, modes=None, draws=2, dtypes=("float64", "float32"), target_s=1.0,
                  min_steps=8, max_steps=600, independent_dtypes=("float64", "float32"),
                  agents=(6, 24, 96), agents_B=4096, batch_dtypes=("float64", "float32"),
-                 engine_dtypes=("float64", "float32"), engines_B=4096, np_plain_steps=200, np_batched_steps=10,
+                 engine_dtypes=("float64", "float32"), engines_B=16384, np_plain_steps=200, np_batched_steps=10,
                  agree_steps=150, yardstick=dict(B=10_000, T=6000, budget=8, reps=3, timeout=600),
                  rss=(10_000, 100_000), rss_chunk=4096, rss_steps=10),
     "quick": dict(points=None, modes=(HEADLINE_MODE,), draws=2, dtypes=("float64", "float32"),
