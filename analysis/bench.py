@@ -323,15 +323,20 @@ def _describe_axes(spec) -> str:
 
 
 def _twin_note(spec, g) -> str:
-    from jaxtvfc import attacks
+    """How the kernel runs the attack-free twin for group ``g``: once per chunk, once per group of
+    variants with the same non-attack numbers (counted on the group's Params), or per variant."""
+    from jaxtvfc import attacks, batch
 
     if not g.config.reference_twin:
         return "off"
-    shared = spec.noise == "common" and all(v in attacks.ATTACK_FIELDS for v in g.varying)
-    if shared:
-        return "shared by the chunk"
+    if spec.noise != "common":
+        return "one per variant (independent noise)"
+    p = chunk_params(g, g.size)
+    groups, _, _ = batch._twin_groups(p, tuple(f in g.varying for f in p._fields), False)
+    if groups == 1:
+        return "one, shared by the chunk"
     varying = [v for v in g.varying if v not in attacks.ATTACK_FIELDS]
-    return "one per variant" + (f" (`{', '.join(varying)}` vary)" if varying else " (independent noise)")
+    return f"one per group: {groups} groups for {g.size:,} variants (`{', '.join(varying)}` vary)"
 
 
 @contextlib.contextmanager
