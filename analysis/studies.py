@@ -206,6 +206,9 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-run", action="store_true", help="only redraw from finished runs")
     ap.add_argument("--walls", default=None, help="a file of 'study wall_s' lines to report (measured elsewhere)")
     args = ap.parse_args(argv)
+    from jaxtvfc._devices import configure_host_devices
+
+    configure_host_devices()  # one host device per core, before JAX's backend starts
     import jax
 
     jax.config.update("jax_enable_x64", True)

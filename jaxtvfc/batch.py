@@ -40,6 +40,7 @@ from jaxtvfc.config import Config, Params
 from jaxtvfc.noise import NOISE_MODES, _batch_noise, drawn_channels
 
 __all__ = [
+    "SHARD_MIN_BATCH",
     "batch_last",
     "batch_size",
     "broadcast_params",
@@ -110,7 +111,7 @@ def run_batch(
     if record_every == 0:
         # Summary mode: the fast batch-last kernel with each variant's own key (same numbers as
         # ``jit(vmap(simulate_one))``, tested).
-        summary = run_batch_fast(cfg, params, keys, noise="per_variant", chunk_size=chunk_size)
+        summary = run_batch_fast(cfg, params, keys, noise="independent", chunk_size=chunk_size)
         return SimResult(summary, None)
     chunk = B if chunk_size is None else max(1, min(int(chunk_size), B))
     outs = []
@@ -485,9 +486,88 @@ def _fast_chunk(cfg: Config, params: Params, key, live, *, batch: int, vary: tup
     )(params, final.metrics)
 
 
+SHARD_MIN_BATCH = 128
+"""Smallest chunk that the default dispatch of :func:`run_batch_fast` shards over several local
+devices: below it the split (a second compiled program, a cross-device gather of the summaries)
+costs more than the second core gains (measured: ``docs/bench.md``, "Devices")."""
+
+
+def _batch_spec(ndim: int):
+    """PartitionSpec splitting a kernel array's *last* axis (the batch) over the mesh axis."""
+    return jax.sharding.PartitionSpec(*([None] * (ndim - 1)), "batch")
+
+
+_SHARDED: dict = {}  # static signature -> jitted sharded kernel
+
+
+def _sharded_chunk(cfg: Config, devices: tuple, batch: int, vary: tuple, noise: str, draw: tuple,
+                   n_steps: int, unroll: int):
+    """The chunk kernel under ``jax.shard_map`` on a 1-D mesh over ``devices`` (batch axis).
+
+    Every batched kernel array (varying Params leaves, the per-variant keys, the summaries)
+    carries the batch as its last axis, which is split in ``len(devices)`` equal shards; shared
+    leaves, a ``crn`` key and the fence predicate are replicated. Each device runs the
+    one-device kernel on its shard: the same program as :func:`_fast_chunk` with
+    ``batch / len(devices)``, so every variant's numbers are the same as unsharded. Built once
+    per static signature.
+    """
+    sig = (cfg, devices, batch, vary, noise, draw, n_steps, unroll)
+    if sig in _SHARDED:
+        return _SHARDED[sig]
+    mesh = jax.sharding.Mesh(np.asarray(devices, dtype=object), ("batch",))
+    P = jax.sharding.PartitionSpec
+    per = batch // len(devices)
+    kernel = functools.partial(_fast_chunk, cfg, batch=per, vary=vary, noise=noise, draw=draw,
+                               n_steps=n_steps, unroll=unroll)
+    keys_batched = noise != "crn"
+
+    def run(params, key, live):
+        in_specs = (
+            params._make([_batch_spec(jnp.ndim(x)) if v else P() for x, v in zip(params, vary)]),
+            P("batch") if keys_batched else P(),
+            P(),
+        )
+        shard_shape = lambda x, v: jax.ShapeDtypeStruct(  # noqa: E731
+            x.shape[:-1] + (per,) if v else x.shape, x.dtype)
+        shapes = jax.eval_shape(
+            kernel, params._make([shard_shape(x, v) for x, v in zip(params, vary)]),
+            shard_shape(key, keys_batched), live,
+        )
+        out_specs = jtu.tree_map(lambda s: _batch_spec(len(s.shape)), shapes)
+        # check_vma=False: batch_last binds primitives directly, mixing shard-varying and
+        # replicated operands without the ``pvary`` casts the check wants; every output is
+        # per-shard by construction (the batch is the only sharded axis, nothing is reduced over it).
+        return jax.shard_map(kernel, mesh=mesh, in_specs=in_specs, out_specs=out_specs,
+                             check_vma=False)(params, key, live)
+
+    _SHARDED[sig] = jax.jit(run)
+    return _SHARDED[sig]
+
+
 def fast_cache_size() -> int:
-    """Number of compiled fast kernels (for no-recompile checks)."""
-    return _fast_chunk._cache_size()  # pyright: ignore[reportAttributeAccessIssue]
+    """Number of compiled fast kernels (for no-recompile checks), sharded ones included."""
+    n = _fast_chunk._cache_size()  # pyright: ignore[reportAttributeAccessIssue]
+    return n + sum(f._cache_size() for f in _SHARDED.values())  # pyright: ignore[reportAttributeAccessIssue]
+
+
+@functools.partial(jax.jit, static_argnames=("n",))
+def _variant_keys(key, start, n: int):
+    """``jr.fold_in(key, v)`` for the global variant indices ``v = start, ..., start + n - 1``."""
+    idx = start + jnp.arange(n, dtype=jnp.uint32)
+    return jax.vmap(jr.fold_in, in_axes=(None, 0))(key, idx)
+
+
+def _shard_devices(devices: Optional[Sequence], chunk: int) -> list:
+    """The devices a chunk of ``chunk`` variants runs on: ``devices`` as given, or by default
+    every local device when the chunk has at least :data:`SHARD_MIN_BATCH` variants (else the
+    first one)."""
+    if devices is not None:
+        devs = list(devices)
+        if not devs:
+            raise ValueError("devices: give at least one device (or None for the default)")
+        return devs
+    local = jax.local_devices()
+    return list(local) if len(local) > 1 and chunk >= SHARD_MIN_BATCH else list(local[:1])
 
 
 def run_batch_fast(
@@ -513,14 +593,15 @@ def run_batch_fast(
     running summaries of :mod:`jaxtvfc.metrics` are carried (no trajectories: memory is
     O(chunk), not O(chunk x steps)).
 
-    Noise (``noise``):
+    Noise (``noise``; the draws of :mod:`jaxtvfc.noise`):
 
-    * ``"independent"`` (default): each step draws the noise of the whole chunk at once,
-      ``standard_normal(jr.fold_in(key_c, k), (size, chunk))`` with ``key_c = jr.fold_in(key, c)`` for
-      chunk c. Variants are independent; a variant's stream depends on (key, chunk size, its
-      position in the chunk), so results are reproducible for a fixed ``chunk_size``.
-    * ``"hash"``: like ``independent`` but drawn by :func:`jaxtvfc.noise.hash_normals` (a counter-based
-      integer hash instead of threefry: cheaper, not cryptographic, tails cut at ~5.3 sigma).
+    * ``"independent"`` (default): variant v has its own key, ``key_v = jr.fold_in(key, v)`` for
+      its global index v (or ``key[v]`` when ``key`` holds ``(B,)`` keys), and sees exactly the
+      noise ``jaxtvfc.simulate(..., key_v)`` sees. A variant's numbers are a pure function of
+      (key, v, step): independent of chunk size, its position in a chunk, padding and devices.
+    * ``"hash"``: like ``independent`` (same per-variant keys) but drawn by
+      :func:`jaxtvfc.noise.hash_normals` (a counter-based integer hash instead of threefry:
+      cheaper, not cryptographic, tails cut at ~5.3 sigma; no one-scenario counterpart).
     * ``"crn"``: common random numbers: every variant (in every chunk) sees the same noise,
       exactly the draws :func:`jaxtvfc.simulate` makes with ``key``. Variants are then *not*
       independent: their results are positively correlated, so differences between variants
@@ -528,20 +609,25 @@ def run_batch_fast(
       independent noise (classic variance reduction), while a Monte Carlo average over the
       batch does not average noise at all (it is one noise realisation). Use it to compare
       variants; use independent noise (or several CRN seeds) to estimate distributions.
-    * ``"per_variant"``: ``key`` is ``(B,)`` keys and variant b reproduces
-      ``simulate(..., key[b])`` (per-variant threefry; as slow as the naive kernel's RNG).
 
     ``rng_impl`` (e.g. ``"rbg"``) picks the key implementation when ``key`` is None.
+
+    Devices: a chunk runs on one device, or sharded over several (``jax.shard_map``, a 1-D mesh
+    over the batch axis, the chunk padded to a multiple of the device count): the tables are the
+    same bit for bit (tested). On CPU the entry points create one host device per core
+    (:mod:`jaxtvfc._devices`).
 
     Args:
         cfg: shared static structure.
         params: batched Params (leading batch axis), or a callable ``(start, stop) -> Params``
             batched over ``stop - start`` (then ``batch`` is required): chunks are built on
             demand, so host memory holds one chunk of inputs at a time.
-        key: PRNG key (``(B,)`` keys for ``per_variant``); default from ``seed``.
+        key: master PRNG key, or ``(B,)`` per-variant keys (``independent``/``hash`` only);
+            default ``jr.key(seed)``.
         batch: total number of variants (required with a callable ``params``).
         seed: used when ``key`` is None.
-        noise: ``"independent"``, ``"hash"``, ``"crn"`` or ``"per_variant"``.
+        noise: one of :data:`~jaxtvfc.noise.NOISE_MODES` (``"independent"``, ``"hash"``,
+            ``"crn"``).
         rng_impl: PRNG implementation for the default key (``None`` = JAX default, threefry).
         chunk_size: variants per compiled call (memory bound); the last chunk is padded so one
             compiled kernel serves every chunk. Default: the whole batch.
@@ -549,17 +635,16 @@ def run_batch_fast(
         vary: names of the Params leaves that differ across variants (default: detected from
             the data; with a callable ``params``, from the first chunk). Other leaves are shared.
         unroll: ``lax.scan`` unroll factor.
-        devices: devices to spread the chunks over, round robin (default: the first local
-            device). On CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` (set before
-            JAX starts) gives two devices whose chunks run concurrently; each device compiles
-            its own copy of the kernel.
+        devices: devices to shard every chunk over (default: all local devices when the chunk
+            has at least :data:`SHARD_MIN_BATCH` variants and there are several, else the first
+            local device).
 
     Returns:
         :class:`~jaxtvfc.metrics.Summary` of NumPy arrays, batch axis first.
 
     Raises:
-        ValueError: unknown noise mode, missing ``batch``, or a later chunk varying in a leaf
-            declared shared.
+        ValueError: unknown noise mode, missing ``batch``, per-variant keys with ``crn`` or of
+            the wrong length, or a later chunk varying in a leaf declared shared.
     """
     if noise not in NOISE_MODES:
         raise ValueError(f"noise must be one of {NOISE_MODES}, got {noise!r}")
@@ -575,7 +660,16 @@ def run_batch_fast(
     steps = cfg.n_steps if n_steps is None else int(n_steps)
     chunk = B if chunk_size is None else max(1, min(int(chunk_size), B))
     if key is None:
-        key = jr.key(seed, impl=rng_impl) if noise != "per_variant" else jr.split(jr.key(seed, impl=rng_impl), B)
+        key = jr.key(seed, impl=rng_impl)
+    if not jnp.issubdtype(jnp.asarray(key).dtype, jax.dtypes.prng_key):
+        raise ValueError("key: give a typed PRNG key (jax.random.key) or an array of them")
+    per_key = jnp.ndim(key) == 1
+    if per_key and noise == "crn":
+        raise ValueError("key: noise 'crn' takes one key shared by the batch, got an array of keys")
+    if per_key and key.shape[0] != B:
+        raise ValueError(f"key: {key.shape[0]} per-variant keys for a batch of {B}")
+    if jnp.ndim(key) > 1:
+        raise ValueError(f"key: one key or a (B,) array of keys, got shape {key.shape}")
     first = get(0, min(chunk, B))
     if vary is None:
         vflags = _varying_leaves(first) if callable(params) else _varying_leaves(params)
@@ -585,7 +679,18 @@ def run_batch_fast(
             raise ValueError(f"vary names unknown Params fields: {sorted(unknown)}")
         vflags = tuple(f in vary for f in Params._fields)
     draw = drawn_channels(first, vflags, noise)
-    devs = list(jax.local_devices()[:1]) if devices is None else list(devices)
+    devs = _shard_devices(devices, chunk)
+    # The compiled chunk: a multiple of the device count, at least 2 variants per device (with a
+    # batch axis of size 1 XLA drops the axis and one summary rounds differently in the last bit,
+    # measured: the padding keeps a variant's numbers the same for every chunk size).
+    width = max(2, -(-chunk // len(devs))) * len(devs)
+    if len(devs) > 1:
+        kernel = _sharded_chunk(cfg, tuple(devs), width, vflags, noise, draw, steps, int(unroll))
+        place = lambda x: x  # noqa: E731 - shard_map places the shards
+    else:
+        kernel = functools.partial(_fast_chunk, cfg, batch=width, vary=vflags, noise=noise, draw=draw,
+                                   n_steps=steps, unroll=int(unroll))
+        place = lambda x: jax.device_put(x, devs[0])  # noqa: E731
     outs, pending = [], []
 
     def collect(item):
@@ -593,10 +698,10 @@ def run_batch_fast(
         res = jax.device_get(res)
         outs.append(jtu.tree_map(lambda x: np.moveaxis(np.asarray(x), -1, 0)[:n_valid], res))
 
-    for c, start in enumerate(range(0, B, chunk)):
+    for start in range(0, B, chunk):
         stop = min(start + chunk, B)
         p = first if start == 0 else get(start, stop)
-        pad = chunk - (stop - start)
+        pad = width - (stop - start)
         if pad:
             p = jtu.tree_map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), p)
         if start > 0:
@@ -607,24 +712,19 @@ def run_batch_fast(
                         f"Params leaf {f!r} was shared in the first chunk but differs later; "
                         "pass vary=[...] naming every swept leaf"
                     )
-        if noise == "per_variant":
+        if noise == "crn":
+            k = key
+        elif per_key:
             k = key[start:stop]
             if pad:
                 k = jnp.concatenate([k, jnp.repeat(k[-1:], pad, axis=0)])
-        elif noise in ("independent", "hash"):
-            k = jr.fold_in(key, c)
         else:
-            k = key
-        dev = devs[c % len(devs)]
-        args = jax.device_put((_to_soa(p, vflags), k, jnp.asarray(True)), dev)
-        res = _fast_chunk(
-            cfg, *args, batch=chunk, vary=vflags, noise=noise, draw=draw, n_steps=steps,
-            unroll=int(unroll),
-        )
-        # Dispatch is asynchronous: chunks on different devices run concurrently; at most two
-        # chunks per device are in flight, so host memory stays O(chunk).
+            # Padding slots get the keys of the indices past the chunk; their rows are dropped.
+            k = _variant_keys(key, jnp.uint32(start), width)
+        res = kernel(*place((_to_soa(p, vflags), k, jnp.asarray(True))))
+        # Dispatch is asynchronous: at most two chunks are in flight, so host memory stays O(chunk).
         pending.append((res, stop - start))
-        if len(pending) > 2 * len(devs):
+        if len(pending) > 2:
             collect(pending.pop(0))
     for item in pending:
         collect(item)

@@ -7,7 +7,9 @@
   (``--quick`` writes to ``results/quick/paper``); an interrupted run resumes.
 * ``jaxtvfc bench [--out results/bench] [--quick]``: throughput benchmark and report.
 
-Every command enables float64 before jaxtvfc touches an array (``--float32`` opts out). Every
+Every command enables float64 before jaxtvfc touches an array (``--float32`` opts out) and, on
+CPU, creates one host device per core for the batch engine to shard over
+(:mod:`jaxtvfc._devices`; ``JAXTVFC_HOST_DEVICES=1`` opts out). Every
 input, file or flag, is checked before any work: a :class:`~jaxtvfc.errors.JaxtvfcError` (a
 malformed value, a resource limit of :mod:`jaxtvfc.limits`, an unusable ``--out``) and a usage
 error are printed as ``ERROR: <field>: <what is allowed>`` with exit code 2, never a traceback.
@@ -407,6 +409,9 @@ def main(argv=None) -> int:
     on_main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _on_sigterm) if on_main else None
     try:
+        from jaxtvfc._devices import configure_host_devices
+
+        configure_host_devices()  # one host device per core, before JAX's backend starts
         return int(args._run(args) or 0)
     except JaxtvfcError as err:
         print(f"ERROR: {err}", file=sys.stderr)

@@ -28,10 +28,18 @@ with k like the measurement noise, and only when its Config flag is set: adding 
 every existing scenario's draws bit for bit as they were (the flat layout above is untouched). It
 is drawn even with ``Config.noise = false`` (it is the attack, not noise). Without the flag
 ``NoiseSample.walk`` is ``None``. Noise at step k is a pure function of ``(key, k)``
-(STYLE C11): :func:`draw_noise` is ``standard_normal(jr.fold_in(key, k))``. The batch engine
-(:mod:`jaxtvfc.batch`) draws a whole chunk's noise at once with :func:`_batch_noise`, in one of
-:data:`NOISE_MODES`; :func:`hash_normals` is the cheaper counter-based generator of the ``hash``
-mode.
+(STYLE C11): :func:`draw_noise` is ``standard_normal(jr.fold_in(key, k))``.
+
+Streams. The batch engine (:mod:`jaxtvfc.batch`) draws a whole chunk's noise at once with
+:func:`_batch_noise`, in one of :data:`NOISE_MODES`. In the batched modes each variant has its
+own key (``jr.fold_in(master, v)`` for global variant index v, built by the engine, or given) and
+draws exactly what :func:`draw_noise` draws with it, so a variant's numbers are a pure function
+of (master key, v, k): independent of chunk size, position in the chunk, padding, device count
+and sharding. A channel whose std is zero in every variant is not drawn when it lies past the
+last drawn channel: the generator is a prefix of the full draw (partitionable threefry, the JAX
+default, counts each output word from its own index; tested), so the numbers of the drawn
+channels do not change. :func:`hash_normals` is the cheaper counter-based generator of the
+``hash`` mode (per variant key too).
 """
 
 from __future__ import annotations
@@ -60,7 +68,9 @@ __all__ = [
     "zero_noise",
 ]
 
-NOISE_MODES = ("independent", "hash", "crn", "per_variant")
+NOISE_MODES = ("independent", "hash", "crn")
+"""Noise modes of the batch engine: ``independent`` (threefry, one key per variant), ``hash``
+(the counter hash, one key per variant) and ``crn`` (one key shared by the batch)."""
 
 
 class NoiseSample(NamedTuple):
@@ -86,27 +96,28 @@ assert tuple(c[0] for c in _CHANNELS + _ATTACK_CHANNELS) == NoiseSample._fields
 _NOISE_STDS = tuple(c[1] for c in _CHANNELS)
 
 
-def _attack_noise(cfg: Config, key, k, dtype, batch: Optional[int] = None, noise: str = "crn") -> dict:
+def _attack_noise(cfg: Config, key, k, dtype, noise: Optional[str] = None) -> dict:
     """Step k's draws of the attack channels whose Config flag is set (``{field: array}``).
 
-    ``batch`` given: the batch engine's layout (trailing batch axis) for ``noise`` (the modes of
-    :func:`_batch_noise`); otherwise one scenario's draw, as :func:`draw_noise` makes it.
+    ``noise`` given: the batch engine's layout (trailing batch axis; ``key`` holds one key per
+    variant unless ``crn``) for the modes of :func:`_batch_noise`; otherwise one scenario's draw,
+    as :func:`draw_noise` makes it.
     """
     out = {}
     N, n = cfg.n_agents, cfg.dim
     for field, _, flag, tag in _ATTACK_CHANNELS:
         if not getattr(cfg, flag):
             continue
-        if batch is None or noise == "crn":
+        if noise is None or noise == "crn":
             out[field] = standard_normal(jr.fold_in(jr.fold_in(key, tag), k), (N, n), dtype)
-        elif noise == "per_variant":
-            out[field] = jax.vmap(
-                lambda kb: standard_normal(jr.fold_in(jr.fold_in(kb, tag), k), (N, n), dtype), out_axes=-1
-            )(key)
         elif noise == "hash":
-            out[field] = hash_normals(jr.fold_in(key, tag), k, (N, n, batch), dtype)
+            out[field] = jax.vmap(
+                lambda kv: hash_normals(jr.fold_in(kv, tag), k, (N, n), dtype), out_axes=-1
+            )(key)
         else:
-            out[field] = standard_normal(jr.fold_in(jr.fold_in(key, tag), k), (N, n, batch), dtype)
+            out[field] = jax.vmap(
+                lambda kv: standard_normal(jr.fold_in(jr.fold_in(kv, tag), k), (N, n), dtype), out_axes=-1
+            )(key)
     return out
 
 
@@ -192,8 +203,8 @@ def hash_normals(key, k, shape, dtype):
 
 def drawn_channels(params: Params, vflags: tuple, noise: str) -> tuple:
     """Per noise channel (GPS, velocity, relative position, relative velocity), whether the
-    batch-level generator draws it: a channel whose std is zero in every variant is skipped
-    (its draws would be multiplied by 0). Only ``independent``/``hash`` skip; host-side.
+    batch-level generator must draw it: a channel whose std is zero in every variant need not be
+    drawn (its draws would be multiplied by 0). Only ``independent``/``hash`` skip; host-side.
 
     Args:
         params: batched Params (leading batch axis).
@@ -208,42 +219,42 @@ def drawn_channels(params: Params, vflags: tuple, noise: str) -> tuple:
     )
 
 
+def _drawn_prefix(cfg: Config, draw: tuple) -> int:
+    """Normals per variant-step the batch draws: the flat layout up to its last drawn channel."""
+    sizes = _channel_sizes(cfg)
+    last = max((i for i, d in enumerate(draw) if d), default=-1)
+    return sum(sizes[: last + 1])
+
+
 def _batch_noise(cfg: Config, key, k, batch: int, dtype, noise: str, draw: tuple):
     """Step k's noise for a chunk of the batch engine: ``(NoiseSample, batched flag)``.
 
     Batched samples carry the chunk as their trailing axis (the layout of :mod:`jaxtvfc.batch`).
 
-    * ``crn``: ``standard_normal(jr.fold_in(key, k), (size,))``, the very draw of
-      :func:`draw_noise`, shared (unbatched) by every variant.
-    * ``independent``: one ``standard_normal(jr.fold_in(key, k), (size', B))`` for the whole chunk;
-      channels whose standard deviation is zero in every variant (``draw`` False) are not drawn
-      (they would be multiplied by 0).
-    * ``hash``: like ``independent``, drawn by :func:`hash_normals`.
-    * ``per_variant``: ``key`` holds B keys; variant b draws exactly what ``simulate`` draws
-      with ``key[b]`` (a threefry call per variant and step: the slow path, for equality).
+    * ``crn``: ``key`` is one key; ``standard_normal(jr.fold_in(key, k), (size,))``, the very
+      draw of :func:`draw_noise`, shared (unbatched) by every variant.
+    * ``independent``: ``key`` holds the chunk's ``(B,)`` keys; variant b draws
+      ``standard_normal(jr.fold_in(key[b], k), (size,))``, the draw of :func:`draw_noise` with
+      ``key[b]``, cut after the last channel in ``draw`` (the channels past it, zero std in every
+      variant, read 0; the cut is a prefix of the same stream, so the other numbers are unchanged).
+    * ``hash``: like ``independent``, drawn by :func:`hash_normals` from ``key[b]``.
     """
-    extra = _attack_noise(cfg, key, k, dtype, batch, noise)
-    if extra and not cfg.noise and noise not in ("crn",):
+    if noise not in NOISE_MODES:
+        raise ValueError(f"noise must be one of {NOISE_MODES}, got {noise!r}")
+    extra = _attack_noise(cfg, key, k, dtype, noise)
+    if extra and not cfg.noise and noise != "crn":
         raise ValueError("attack channels: noise = false needs noise mode 'crn' (one shared draw) here")
     if not cfg.noise:
         return zero_noise(cfg, dtype)._replace(**extra), False
     size = noise_size(cfg)
     if noise == "crn":
         return _split_noise(cfg, standard_normal(jr.fold_in(key, k), (size,), dtype))._replace(**extra), False
-    if noise == "per_variant":
-        flat = jax.vmap(lambda kb: standard_normal(jr.fold_in(kb, k), (size,), dtype), out_axes=-1)(key)
-        return _split_noise(cfg, flat)._replace(**extra), True
-    sizes = _channel_sizes(cfg)
-    n_draw = sum(s for s, d in zip(sizes, draw) if d)
+    n_draw = _drawn_prefix(cfg, draw)
     if noise == "hash":
-        flat = hash_normals(key, k, (n_draw, batch), dtype)
+        one = lambda kv: hash_normals(kv, k, (n_draw,), dtype)  # noqa: E731
     else:
-        flat = standard_normal(jr.fold_in(key, k), (n_draw, batch), dtype)
-    parts, start = [], 0
-    for s, d in zip(sizes, draw):
-        if d:
-            parts.append(flat[start : start + s])
-            start += s
-        else:
-            parts.append(jnp.zeros((s, batch), dtype))
-    return _split_noise(cfg, jnp.concatenate(parts))._replace(**extra), True
+        one = lambda kv: standard_normal(jr.fold_in(kv, k), (n_draw,), dtype)  # noqa: E731
+    flat = jax.vmap(one, out_axes=-1)(key)
+    if n_draw < size:
+        flat = jnp.concatenate([flat, jnp.zeros((size - n_draw, batch), dtype)])
+    return _split_noise(cfg, flat)._replace(**extra), True

@@ -58,6 +58,7 @@ CLASSES = {
 # reshaped (internals carry a leading underscore).
 MODULE_ALL = {
     "batch": {
+        "SHARD_MIN_BATCH",
         "batch_last",
         "batch_size",
         "broadcast_params",

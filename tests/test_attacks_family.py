@@ -165,7 +165,7 @@ def test_new_kinds_share_one_kernel_under_vmap_and_the_batch_engine():
     batched = jaxtvfc.batch.stack_params(variants)
     keys = jr.split(jr.key(5), 4)
     vm = jax.jit(jax.vmap(lambda p, k: jaxtvfc.simulate_one(cfg, p, k, 0).summary))(batched, keys)
-    fast = jaxtvfc.batch.run_batch_fast(cfg, batched, keys, noise="per_variant")
+    fast = jaxtvfc.batch.run_batch_fast(cfg, batched, keys, noise="independent")
     for i, v in enumerate(variants):
         one = jaxtvfc.simulate((cfg, v), keys[i], record_every=0).summary
         for name, a in one._asdict().items():

@@ -1,7 +1,8 @@
 """The batch engine :mod:`jaxtvfc.batch` (batch-last SoA, batch-level RNG, chunks).
 
 * CRN batch == per-scenario :func:`jaxtvfc.simulate` with the same key (~1e-10);
-* noise-free batch == one-by-one runs; ``per_variant`` keys == ``simulate`` per key;
+* noise-free batch == one-by-one runs; ``independent`` per-variant keys == ``simulate`` per key;
+* independent streams do not depend on chunk size or a variant's position (item 3 of issue 11);
 * independent vs CRN noise across identical variants (the generators: ``test_noise.py``);
 * transforms: ``batch_last(f)(xs)[..., i] == f(xs[i])`` == ``vmap``; ``jit`` invariance;
 * a second chunk / call with new numbers does not recompile (STYLE F29).
@@ -78,7 +79,8 @@ def test_noise_free_batch_equals_one_by_one():
 
 
 def test_per_variant_keys_and_run_batch_equal_simulate():
-    """``per_variant`` reproduces ``simulate(key_b)``; ``run_batch`` (summary mode) uses it."""
+    """``independent`` with ``(B,)`` keys reproduces ``simulate(key_b)``; so does ``run_batch``
+    (summary mode), and a master key gives variant v the key ``fold_in(master, v)``."""
     sc = _scenario(scenario=dict(n_agents=4, dim=3, isotropic_filter=False, mode="cl", duration=0.5),
                    formation=dict(z_wave_amp=0.05, z_wave_omega=1.0),
                    realism=dict(sense_every=2, command_every=2, latency_steps=1, u_max=5.0,
@@ -86,12 +88,16 @@ def test_per_variant_keys_and_run_batch_equal_simulate():
     scs = _variants(sc, 3)
     keys = batch.seed_keys(3, 3)
     pb = batch.stack_params([s.params for s in scs])
-    res = batch.run_batch_fast(sc.config, pb, keys, noise="per_variant")
+    res = batch.run_batch_fast(sc.config, pb, keys, noise="independent")
     res2 = batch.run_batch(sc.config, pb, keys)
+    master = jr.key(11)
+    res3 = batch.run_batch_fast(sc.config, pb, master, noise="independent", chunk_size=2)
     for i, s in enumerate(scs):
         ref = jax.device_get(jaxtvfc.simulate(s, keys[i], record_every=0).summary)
         _assert_summary_close(jtu.tree_map(lambda x: x[i], res), ref)
         _assert_summary_close(jtu.tree_map(lambda x: x[i], res2.summary), ref)
+        ref3 = jax.device_get(jaxtvfc.simulate(s, jr.fold_in(master, i), record_every=0).summary)
+        _assert_summary_close(jtu.tree_map(lambda x: x[i], res3), ref3)
 
 
 VARY = ["kappa_f", "traj_omega", "attack_bias"]  # what _variants changes
@@ -105,6 +111,29 @@ def test_independent_vs_crn_across_identical_variants():
     ind = batch.run_batch_fast(sc.config, pb, jr.key(1), noise="independent", vary=VARY, chunk_size=2)
     assert np.all(crn.restoration_window == crn.restoration_window[0])
     assert len(set(np.round(ind.restoration_window, 14))) == 4  # also across chunks
+
+
+@pytest.mark.parametrize("mode", ["independent", "hash"])
+def test_independent_streams_do_not_depend_on_chunk_size_or_position(mode):
+    """Variant v's noise is a function of (master key, v, step): the same summaries for chunk
+    sizes 1, 3, 7 and B (padding included), and a variant moved to another position with its
+    key keeps its numbers."""
+    sc = _scenario(scenario=dict(duration=0.3))
+    B = 8
+    pb = batch.stack_params([s.params for s in _variants(sc, B)])
+    key = jr.key(4)
+    runs = {c: batch.run_batch_fast(sc.config, pb, key, noise=mode, chunk_size=c, vary=VARY)
+            for c in (1, 3, 7, B)}
+    for c in (1, 3, 7):
+        for name in runs[B]._fields:
+            np.testing.assert_array_equal(getattr(runs[c], name), getattr(runs[B], name), err_msg=f"{c} {name}")
+    assert len(set(np.round(runs[B].restoration_window, 14))) == B
+    # The same variant at another position: reversed order, per-variant keys travel with it.
+    keys = jax.vmap(jr.fold_in, in_axes=(None, 0))(key, jnp.arange(B, dtype=jnp.uint32))
+    rev_p = jtu.tree_map(lambda x: x[::-1], pb)
+    rev = batch.run_batch_fast(sc.config, rev_p, keys[::-1], noise=mode, chunk_size=3, vary=VARY)
+    for name in rev._fields:
+        np.testing.assert_array_equal(getattr(rev, name)[::-1], getattr(runs[B], name), err_msg=name)
 
 
 def _one_step_inputs(sc, B, seed=0):

@@ -2,9 +2,11 @@
 engine's draws in every mode, and the generators' moments (STYLE F30, F32).
 
 * layout: :func:`noise_size` normals, split in channel order; trailing batch axes kept last;
-* ``crn`` draws are :func:`draw_noise`'s, ``per_variant`` draws are :func:`draw_noise` per key;
+* ``crn`` draws are :func:`draw_noise`'s, ``independent`` draws are :func:`draw_noise` per key
+  (cut after the last drawn channel: a prefix of the same stream);
 * independent mode: different noise per variant, standard-normal moments (threefry and rbg keys);
-* zero-std channels are not drawn; the counter-hash generator has standard-normal moments.
+* zero-std channels are not drawn; the counter-hash generator has standard-normal moments and is
+  drawn per variant key too.
 """
 
 import jax
@@ -57,7 +59,7 @@ def test_draw_noise_is_a_function_of_key_and_step():
     assert noise.draw_noise(off, key, 3, jnp.float32).gps.dtype == jnp.float32
 
 
-def test_crn_and_per_variant_chunk_draws_are_the_one_scenario_draws():
+def test_crn_and_independent_chunk_draws_are_the_one_scenario_draws():
     cfg = _scenario().config
     key, k = jr.key(2), jnp.asarray(7)
     one = noise.draw_noise(cfg, key, k, jnp.float64)
@@ -66,11 +68,23 @@ def test_crn_and_per_variant_chunk_draws_are_the_one_scenario_draws():
     for x, y in zip(crn[:4], one[:4]):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     keys = jr.split(key, 3)
-    pv, batched = noise._batch_noise(cfg, keys, k, 3, jnp.float64, "per_variant", (True,) * 4)
+    pv, batched = noise._batch_noise(cfg, keys, k, 3, jnp.float64, "independent", (True,) * 4)
     assert batched
+    # Without the relative-velocity channel: the draw stops after ``rel``, the rest is the same.
+    cut, _ = noise._batch_noise(cfg, keys, k, 3, jnp.float64, "independent", (True, True, True, False))
+    assert noise._drawn_prefix(cfg, (True, True, True, False)) < noise.noise_size(cfg)
     for b in range(3):
-        for x, y in zip(pv[:4], noise.draw_noise(cfg, keys[b], k, jnp.float64)[:4]):
+        one_b = noise.draw_noise(cfg, keys[b], k, jnp.float64)
+        for x, y in zip(pv[:4], one_b[:4]):
             np.testing.assert_array_equal(np.asarray(x[..., b]), np.asarray(y))
+        for x, y in zip(cut[:3], one_b[:3]):
+            np.testing.assert_array_equal(np.asarray(x[..., b]), np.asarray(y))
+        assert np.all(np.asarray(cut.relvel) == 0.0)
+    # hash: variant b's numbers depend on its own key only (not on the chunk around it)
+    h3, _ = noise._batch_noise(cfg, keys, k, 3, jnp.float64, "hash", (True,) * 4)
+    h1, _ = noise._batch_noise(cfg, keys[1:2], k, 1, jnp.float64, "hash", (True,) * 4)
+    for x, y in zip(h3[:4], h1[:4]):
+        np.testing.assert_array_equal(np.asarray(x[..., 1]), np.asarray(y[..., 0]))
 
 
 def test_drawn_channels_skip_zero_std_channels():
@@ -86,7 +100,8 @@ def test_drawn_channels_skip_zero_std_channels():
 def test_independent_noise_differs_per_variant_with_standard_moments():
     cfg = _scenario().config
     B = 4000
-    z, batched = noise._batch_noise(cfg, jr.key(0), jnp.asarray(3), B, jnp.float64, "independent",
+    keys = jr.split(jr.key(0), B)
+    z, batched = noise._batch_noise(cfg, keys, jnp.asarray(3), B, jnp.float64, "independent",
                                     (True,) * 4)
     assert batched
     flat = np.concatenate([np.asarray(a).reshape(-1, B) for a in z[:4]])  # (size, B)
@@ -99,14 +114,14 @@ def test_independent_noise_differs_per_variant_with_standard_moments():
     off = c[~np.eye(50, dtype=bool)]
     assert np.all(np.abs(off) < 5 / np.sqrt(flat.shape[0]))
     # another step gives other numbers
-    z2, _ = noise._batch_noise(cfg, jr.key(0), jnp.asarray(4), B, jnp.float64, "independent",
+    z2, _ = noise._batch_noise(cfg, keys, jnp.asarray(4), B, jnp.float64, "independent",
                                (True,) * 4)
     assert not np.allclose(np.asarray(z2.gps), np.asarray(z.gps))
 
 
 def test_rbg_keys_give_standard_normals():
     cfg = _scenario().config
-    z, _ = noise._batch_noise(cfg, jr.key(0, impl="rbg"), jnp.asarray(2), 3000, jnp.float64,
+    z, _ = noise._batch_noise(cfg, jr.split(jr.key(0, impl="rbg"), 3000), jnp.asarray(2), 3000, jnp.float64,
                               "independent", (True, True, True, False))
     g = np.asarray(z.gps)
     assert abs(g.mean()) < 5 / np.sqrt(g.size) and abs(g.var() - 1) < 5 * np.sqrt(2 / g.size)

@@ -19,14 +19,16 @@ device count or executor (so neither does the table, tested bit for bit):
   and key :math:`k_d`, so every row reproduces ``jaxtvfc.simulate(scenario, k_d)`` and the
   attack-free twin is shared by the chunk when only attack numbers vary;
 * ``independent``: row (v, d) has its own key :math:`\mathrm{fold\_in}(k_d, v)` (v the global
-  variant index), run with ``noise="per_variant"``.
+  variant index), run with ``noise="independent"`` and these per-variant keys.
 
 Chunk size: ``chunk_size`` (``--chunk-size``) or the largest that fits a memory budget
 (``--memory``, default half the machine's available memory; :func:`estimate_memory`), capped at
 :data:`MAX_CHUNK` so that a chunk takes seconds to a minute (resume and Ctrl-C granularity).
 
-Executors: ``local`` runs the chunks here, spread over ``devices`` (local JAX devices, one chunk
-per device at a time); ``dask`` hands whole chunks to a Dask cluster (``client.map`` over chunk
+Executors: ``local`` runs the chunks here, one at a time, each sharded over ``devices`` (local
+JAX devices; by default every local device once a chunk is large enough,
+:data:`jaxtvfc.batch.SHARD_MIN_BATCH`; the entry points create one host device per core,
+:mod:`jaxtvfc._devices`); ``dask`` hands whole chunks to a Dask cluster (``client.map`` over chunk
 indices; each task writes its chunk file and returns its path; the driver remains the only
 writer of the manifest and the table; STYLE G40).
 """
@@ -112,8 +114,9 @@ def available_memory() -> int:
         return 4 * 2**30
 
 
-def resolve_devices(devices) -> list:
-    """``None``/``1`` -> the first local device; ``"all"`` -> every local device; ``n`` -> the first n.
+def resolve_devices(devices) -> Optional[list]:
+    """``None`` -> ``None`` (the batch engine's default: every local device for large chunks);
+    ``"all"`` -> every local device; ``n`` -> the first n.
 
     Raises:
         SweepError: on ``--devices`` if more devices are asked for than there are.
@@ -121,8 +124,8 @@ def resolve_devices(devices) -> list:
     import jax
 
     local = jax.local_devices()
-    if devices in (None, 1, "1"):
-        return local[:1]
+    if devices is None:
+        return None
     if devices == "all":
         return local
     try:
@@ -133,6 +136,12 @@ def resolve_devices(devices) -> list:
         raise SweepError("--devices", f"asked for {n} devices, this process has {len(local)} "
                          "(on CPU: XLA_FLAGS=--xla_force_host_platform_device_count=N)")
     return local[:n]
+
+
+def _local_device_count() -> int:
+    import jax
+
+    return jax.local_device_count()
 
 
 # --- the chunk plan -------------------------------------------------------------------------------
@@ -177,7 +186,11 @@ def _bytes_per_variant(g: Group, spec: SweepSpec) -> int:
 
 def estimate_memory(pl: Plan, chunk_size: int, n_devices: int = 1) -> int:
     """Estimated peak resident memory of a run (bytes): the runtime, the plan, the table, and
-    the chunks in flight (at most two per device plus one being prepared)."""
+    the chunks in flight (at most two per concurrent kernel call plus one being prepared).
+
+    ``n_devices`` counts concurrent kernel calls: 1 for the local executor, which runs one chunk
+    at a time (a chunk sharded over several devices takes the host memory of one).
+    """
     per = max(_bytes_per_variant(g, pl.spec) for g in pl.groups)
     rows = pl.n_variants * pl.spec.seeds
     host = sum(int(np.asarray(getattr(g.params, n)).nbytes) for g in pl.groups for n in g.varying)
@@ -298,7 +311,7 @@ def _run_wave(ctx: SweepContext, wave: list[dict], devices: Optional[Sequence]) 
     else:
         key = _keys(spec, np.concatenate([_pad(r[2], K) for r in rows]),
                     np.concatenate([_pad(r[1], K) for r in rows]))
-        mode = "per_variant"
+        mode = "independent"
     summary = batch.run_batch_fast(g.config, params, key, noise=mode, chunk_size=K, vary=g.varying,
                                    devices=devices)
     fields = {k: np.asarray(v) for k, v in summary._asdict().items()}
@@ -315,34 +328,21 @@ def _run_wave(ctx: SweepContext, wave: list[dict], devices: Optional[Sequence]) 
     return out
 
 
-def _waves(ctx: SweepContext, todo: list[dict], n_devices: int) -> list[list[dict]]:
-    """Consecutive chunks of one group (and one draw with common noise), ``n_devices`` at a time."""
-    waves: list[list[dict]] = []
-    for c in todo:
-        g = ctx.plan.groups[c["group"]]
-        tag = (c["group"], c["start"] // g.size if ctx.spec.noise == "common" else 0)
-        if waves and len(waves[-1]) < n_devices and waves[-1][0]["_tag"] == tag:
-            waves[-1].append(dict(c, _tag=tag))
-        else:
-            waves.append([dict(c, _tag=tag)])
-    return waves
-
-
 def run_chunks(ctx: SweepContext, todo: list[dict], write: Callable[[dict, Any], None], *,
                devices: Optional[Sequence] = None, stop: Optional[threading.Event] = None,
                on_done: Optional[Callable[[dict], None]] = None) -> int:
-    """Run ``todo`` chunks here, calling ``write(chunk, table)`` for each; stop between waves
-    when ``stop`` is set. Returns the number of chunks run."""
-    devs = list(devices) if devices else None
+    """Run ``todo`` chunks here, one kernel call each (sharded over ``devices``), calling
+    ``write(chunk, table)`` for each; stop between chunks when ``stop`` is set. Returns the
+    number of chunks run."""
     n = 0
-    for wave in _waves(ctx, todo, len(devs) if devs else 1):
+    for c in todo:
         if stop is not None and stop.is_set():
             break
-        for c, frame in zip(wave, _run_wave(ctx, wave, devs)):
-            write(c, frame)
-            n += 1
-            if on_done is not None:
-                on_done(c)
+        (frame,) = _run_wave(ctx, [c], devices)
+        write(c, frame)
+        n += 1
+        if on_done is not None:
+            on_done(c)
     return n
 
 
@@ -538,7 +538,7 @@ def run_sweep(
         K = int(chunk_size)
     else:
         budget = memory if memory is not None else available_memory() // 2
-        K = choose_chunk_size(pl, budget, len(devs) if devs else 1)
+        K = choose_chunk_size(pl, budget)
     ctx = SweepContext.build(spec, K, pl)
     if manifest is None:
         rd.path.mkdir(parents=True, exist_ok=True)
@@ -555,7 +555,8 @@ def run_sweep(
     if max_chunks is not None:
         todo = todo[:max_chunks]
     session = dict(started=store.now(), ended=None, executor=executor,
-                   devices=len(devs) if devs else None, skipped=len(done), ran=0, status="running")
+                   devices=(len(devs) if devs else _local_device_count()) if executor == "local" else None,
+                   skipped=len(done), ran=0, status="running")
     manifest["sessions"].append(session)
     rd.write_manifest(manifest)
 
@@ -667,8 +668,10 @@ def run_interruptible(fn: Callable[[threading.Event], Any], message: Callable[[]
 # --- dry run ------------------------------------------------------------------------------------------------
 
 
-def _probe(g: Group, spec: SweepSpec, size: int, steps: int = 50) -> tuple[float, float]:
-    """(agent-steps per second, compile seconds) of a short warm run of group ``g``."""
+def _probe(g: Group, spec: SweepSpec, size: int, steps: int = 50,
+           devices: Optional[Sequence] = None) -> tuple[float, float]:
+    """(agent-steps per second, compile seconds) of a short warm run of group ``g`` (on
+    ``devices`` as the run would use them)."""
     import jax.numpy as jnp
     import jax.random as jr
 
@@ -682,11 +685,12 @@ def _probe(g: Group, spec: SweepSpec, size: int, steps: int = 50) -> tuple[float
     if spec.noise == "common":
         key, mode = jr.key(spec.seed), "crn"
     else:
-        key, mode = jr.split(jr.key(spec.seed), size), "per_variant"
+        key, mode = jr.split(jr.key(spec.seed), size), "independent"
     times = []
     for _ in range(2):
         t = time.perf_counter()
-        batch.run_batch_fast(g.config, P, key, noise=mode, chunk_size=size, vary=g.varying, n_steps=steps)
+        batch.run_batch_fast(g.config, P, key, noise=mode, chunk_size=size, vary=g.varying, n_steps=steps,
+                             devices=devices)
         times.append(time.perf_counter() - t)
     return size * steps * g.config.n_agents / times[1], max(times[0] - times[1], 0.0)
 
@@ -695,9 +699,12 @@ def dry_run(spec: SweepSpec, *, chunk_size: Optional[int] = None, memory: Option
             devices=None, measure: bool = True) -> str:
     """What :func:`run_sweep` would do: variants, groups, chunk plan, time and memory estimates."""
     pl = plan(spec)
+    import jax
+
     devs = resolve_devices(devices)
+    n_dev = len(devs) if devs else jax.local_device_count()
     budget = memory if memory is not None else available_memory() // 2
-    K = int(chunk_size) if chunk_size is not None else choose_chunk_size(pl, budget, len(devs))
+    K = int(chunk_size) if chunk_size is not None else choose_chunk_size(pl, budget)
     chunks = chunk_plan(pl, K)
     rows = pl.n_variants * spec.seeds
     lines = [
@@ -717,14 +724,13 @@ def dry_run(spec: SweepSpec, *, chunk_size: Optional[int] = None, memory: Option
                      f"{g.config.n_steps:5d}  {kg:5d}  {nc:6d}  {', '.join(g.varying) or '-'}")
     lines.append(f"chunks: {len(chunks)} of at most {K} runs"
                  + (" (--chunk-size)" if chunk_size is not None else f" (memory budget {_fmt_bytes(budget)})")
-                 + f", on {len(devs)} device(s)")
-    lines.append(f"memory: ~{_fmt_bytes(estimate_memory(pl, K, len(devs)))} peak (estimate)")
+                 + f", on {n_dev} device(s)")
+    lines.append(f"memory: ~{_fmt_bytes(estimate_memory(pl, K))} peak (estimate)")
     lines.append(f"work: {agent_steps:.3g} agent-steps")
     if measure:
         g0 = max(pl.groups, key=lambda g: g.size)
-        rate, compile_s = _probe(g0, spec, min(K, _segment(spec, g0), 1024))
-        est = agent_steps / (rate * len(devs)) + compile_s * len(pl.groups)
+        rate, compile_s = _probe(g0, spec, min(K, _segment(spec, g0), 1024), devices=devs)
+        est = agent_steps / rate + compile_s * len(pl.groups)
         lines.append(f"time: ~{_fmt_time(est)} (measured {rate:.3g} agent-steps/s on group {g0.index} "
-                     f"with a short warm run; compile ~{compile_s:.0f} s per group"
-                     + (", devices assumed to scale linearly" if len(devs) > 1 else "") + ")")
+                     f"with a short warm run; compile ~{compile_s:.0f} s per group)")
     return "\n".join(lines)
