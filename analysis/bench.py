@@ -97,9 +97,11 @@ def compile_chunk(cfg, pb, noise="independent", key=None, n_steps=100, unroll=1)
     """Lower and compile the fast chunk for batched Params ``pb``: (compiled, args, seconds)."""
     B = batch.batch_size(pb)
     vary = batch._varying_leaves(pb)
-    draw = jaxtvfc.noise.drawn_channels(pb, vary, noise)
+    draw = jaxtvfc.noise.drawn_channels(cfg, pb, vary, noise)
     if key is None:
         key = jr.key(0)
+    if noise != "crn":  # the kernel takes one key per variant: fold_in(master, v)
+        key = batch._variant_keys(key, jnp.uint32(0), B)
     args = (batch._to_soa(pb, vary), key, jnp.asarray(True))
     kw = dict(batch=B, vary=vary, noise=noise, draw=draw, n_steps=int(n_steps), unroll=unroll)
     t0 = time.perf_counter()
@@ -174,11 +176,8 @@ def measure_numpy(P, log):
         pb = batch_params(scN, B, jnp.float64)
         pN = {k: np.asarray(v) for k, v in scN.params._asdict().items()}
         rng = np.random.default_rng(1)
-        D = scN.config.max_degree
-
-        def noise_fn(k, N=N, D=D, B=B):
-            return dict(gps=rng.standard_normal((N, 2, B)), vel=rng.standard_normal((N, 2, B)),
-                        rel=rng.standard_normal((N, D, 2, B)), relvel=rng.standard_normal((N, D, 2, B)))
+        def noise_fn(k, N=N, B=B):
+            return {c: rng.standard_normal((N, 2, B)) for c in ("gps", "vel", "rel", "relvel", "relres")}
 
         t0 = time.perf_counter()
         numpy_batched.run_batched(scN.config, pb, B, noise_fn,
@@ -295,8 +294,8 @@ def measure_peak(log):
       per element and step, scanned in place) for an array resident in the last-level cache
       (2 MiB) and one in DRAM (128 MiB);
     * ``normals``: standard normals per second of the kernel's generators (threefry + erf-inverse,
-      the counter hash of ``noise="hash"``), drawn as the kernel draws them (one ``(60, 10^4)``
-      float32 block per step).
+      the counter hash of ``noise="hash"``), drawn as the kernel draws them (one float32 block of
+      the N = 6 scenario's normals per variant-step x 10^4 variants, one key per variant).
     """
     from jax import lax
 
@@ -335,10 +334,14 @@ def measure_peak(log):
         h = jax.jit(stream).lower(x).compile()
         res["bandwidth"][name] = 2 * 8 * n * steps / time_call(h, (x,), 5)
         log(f"  stream bandwidth ({name}, {8 * n / 2**20:.0f} MiB): {res['bandwidth'][name] / 1e9:.1f} GB/s")
-    shape, steps = (60, 10_000), 20
+    size, B, steps = round(normals_per_agent_step(6) * 6), 10_000, 20
+    shape = (size, B)
+    keys = batch._variant_keys(jr.key(0), jnp.uint32(0), B)  # one key per variant, as the kernel
     gens = {
-        "threefry": lambda k: jaxtvfc.noise.standard_normal(jr.fold_in(jr.key(0), k), shape, jnp.float32),
-        "hash": lambda k: jaxtvfc.noise.hash_normals(jr.key(0), k, shape, jnp.float32),
+        "threefry": lambda k: jax.vmap(
+            lambda kv: jaxtvfc.noise.standard_normal(jr.fold_in(kv, k), (size,), jnp.float32), out_axes=-1)(keys),
+        "hash": lambda k: jax.vmap(
+            lambda kv: jaxtvfc.noise.hash_normals(kv, k, (size,), jnp.float32), out_axes=-1)(keys),
     }
     for name, gen in gens.items():
         def draw(c, gen=gen):
@@ -701,8 +704,8 @@ def normals_per_agent_step(n_agents: int) -> float:
     """Standard normals one agent-step of the benchmark scenario draws (zero-std channels skipped)."""
     sc = scenario(n_agents)
     pb = batch.broadcast_params(sc.params, 1)
-    draw = jaxtvfc.noise.drawn_channels(pb, batch._varying_leaves(pb), "independent")
-    return sum(size for size, d in zip(jaxtvfc.noise._channel_sizes(sc.config), draw) if d) / n_agents
+    draw = jaxtvfc.noise.drawn_channels(sc.config, pb, batch._varying_leaves(pb), "independent")
+    return jaxtvfc.noise._drawn_prefix(sc.config, draw) / n_agents  # what _batch_noise draws
 
 
 def _gap_lines(head, f32row, roof, ablations, peak):

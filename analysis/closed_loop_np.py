@@ -99,16 +99,40 @@ STEP_FIELDS = (
 
 
 def standard_noise(cfg, n_steps: int, seed: int) -> dict:
-    """Standard normals for ``n_steps`` steps: ``gps, vel (T, N, n)``, ``rel, relvel (T, N, D, n)``."""
+    """Standard normals for ``n_steps`` steps: ``gps, vel, rel, relvel, relres``, each ``(T, N, n)``."""
     rng = np.random.default_rng(seed)
     N, n = cfg.n_agents, cfg.dim
-    D = neighbour_table(cfg.n_agents, cfg.edges)[0].shape[1]
-    return dict(
-        gps=rng.standard_normal((n_steps, N, n)),
-        vel=rng.standard_normal((n_steps, N, n)),
-        rel=rng.standard_normal((n_steps, N, D, n)),
-        relvel=rng.standard_normal((n_steps, N, D, n)),
-    )
+    return {c: rng.standard_normal((n_steps, N, n)) for c in ("gps", "vel", "rel", "relvel", "relres")}
+
+
+def relative_noise_sums(p, neighbours, noise) -> tuple:
+    r"""Noise of the neighbour sums of relative readings, agent by agent (the loop's only use of them).
+
+    Each agent's present neighbours j with weights :math:`w_j` and one :math:`\mathcal N(0,\sigma^2)`
+    error per neighbour: the plain sum :math:`S` has variance :math:`n\sigma^2`, the weighted sum
+    :math:`W` regresses on it with coefficient :math:`ar w = \sum_j w_j / n` and keeps a residual
+    of variance :math:`\sigma^2\sum_j (w_j - ar w)^2`; the weighted relative-velocity sum has
+    variance :math:`\sigma_v^2\sum_j w_j^2`. Drawn from ``rel`` (u), ``relres`` (v), ``relvel``.
+
+    Returns:
+        ``(S, W, V)``, lists of per-agent ``(n,)`` arrays.
+    """
+    S, W, V = [], [], []
+    for i, nbrs in enumerate(neighbours):
+        ws = [w for (_j, w) in nbrs]
+        n_i = len(ws)
+        if n_i == 0:
+            S.append(np.zeros_like(noise["rel"][i]))
+            W.append(np.zeros_like(noise["rel"][i]))
+            V.append(p["noise_relvel"] * math.sqrt(sum(w * w for w in ws)) * noise["relvel"][i])
+            continue
+        w_bar = sum(ws) / n_i
+        resid = math.sqrt(sum((w - w_bar) ** 2 for w in ws))
+        u, v = noise["rel"][i], noise["relres"][i]
+        S.append(p["noise_rel"] * math.sqrt(n_i) * u)
+        W.append(p["noise_rel"] * (w_bar * math.sqrt(n_i) * u + resid * v))
+        V.append(p["noise_relvel"] * math.sqrt(sum(w * w for w in ws)) * noise["relvel"][i])
+    return S, W, V
 
 
 def noise_fn_from(noise: dict):
@@ -223,8 +247,15 @@ def _info_update(Phi, x_lin, H, R, s, s_hat):
     return np.linalg.solve(Phi_new, phi_new), Phi_new
 
 
-def resilient_estimator(p, xhat, Phi, v_used, gps, rel_list, h_nbr_list, dt):
-    """``alg:1`` for one agent. Returns ``(xhat, Phi, kl, beta, accepted)``."""
+def resilient_estimator(p, xhat, Phi, v_used, gps, rel_list, h_nbr_list, dt, rel_noise_sum=None):
+    r"""``alg:1`` for one agent. Returns ``(xhat, Phi, kl, beta, accepted)``.
+
+    ``rel_noise_sum`` is the noise of :math:`\sum_j s_{ij}` (the readings in ``rel_list`` are then
+    noise-free): the updates depend on the readings only through their sum, so it is carried by
+    the first neighbour's reading.
+    """
+    if rel_noise_sum is not None and rel_list:
+        rel_list = [rel_list[0] + rel_noise_sum] + list(rel_list[1:])
     n = xhat.shape[0]
     eye = np.eye(n)
     # Predict (eq:state_estimate, eq:P_predict; F = I, G = dt I).
@@ -272,6 +303,7 @@ class _System:
             vel=v0.copy(),
             rel=[[x0[j] - x0[i] for (j, _w) in neighbours[i]] for i in range(N)],
             relvel=[[v0[j] - v0[i] for (j, _w) in neighbours[i]] for i in range(N)],
+            sums=tuple([np.zeros(n) for _ in range(N)] for _ in range(3)),
         )
         self.det = dict(kl=np.zeros(N), beta=np.ones(N), accepted=np.ones(N, bool))
         self.buffer = [(x0.copy(), v0.copy()) for _ in range(cfg.latency_steps)]  # oldest first
@@ -299,8 +331,9 @@ def performance_index(cfg, p, neighbours, x_tilde):
     return num / (num + float(p["alpha"]) * glob)
 
 
-def _control(cfg, p, neighbours, kappa, h, hd, hdd, vel, x_global, rel, relvel):
-    """``eq:control:input``, agent by agent, neighbour by neighbour."""
+def _control(cfg, p, neighbours, kappa, h, hd, hdd, vel, x_global, rel, relvel, wsum_noise, vsum_noise):
+    r"""``eq:control:input``, agent by agent, neighbour by neighbour; ``wsum_noise``/``vsum_noise``
+    are the noise of the measured :math:`\sum_j w_{ij} s_{ij}` and :math:`\sum_j w_{ij}\dot s_{ij}`."""
     sigma = p["sigma"]
     kf = float(p["kappa_f"])
     u = np.zeros((cfg.n_agents, cfg.dim))
@@ -314,6 +347,8 @@ def _control(cfg, p, neighbours, kappa, h, hd, hdd, vel, x_global, rel, relvel):
             hdot_ji = hd[i] - hd[j]
             sum_vel += w * (rdot_ji - hdot_ji)
             sum_pos += w * (r_ji - h_ji)
+        sum_vel = sum_vel - vsum_noise[i]  # r_ji = -s_ij: the sums' noise enters with a minus
+        sum_pos = sum_pos - wsum_noise[i]
         f_local = sum_vel + sigma[i] @ sum_pos  # sigma_fi: one matrix per agent
         f_global = (vel[i] - hd[i]) + sigma[i] @ (x_global[i] - h[i])
         u[i] = hdd[i] - sigma[i] @ (vel[i] - hd[i]) - kappa[i] * f_global - kf * f_local
@@ -357,17 +392,9 @@ def _system_step(cfg, p, neighbours, sys, k, t, h, hd, hdd, noise, gate):
     fresh = dict(
         gps=gps,
         vel=v_s + p["noise_vel"] * noise["vel"],
-        rel=[
-            [x_s[j] - x_s[i] + p["noise_rel"] * noise["rel"][i, s] for s, (j, _w) in enumerate(neighbours[i])]
-            for i in range(N)
-        ],
-        relvel=[
-            [
-                v_s[j] - v_s[i] + p["noise_relvel"] * noise["relvel"][i, s]
-                for s, (j, _w) in enumerate(neighbours[i])
-            ]
-            for i in range(N)
-        ],
+        rel=[[x_s[j] - x_s[i] for (j, _w) in neighbours[i]] for i in range(N)],
+        relvel=[[v_s[j] - v_s[i] for (j, _w) in neighbours[i]] for i in range(N)],
+        sums=relative_noise_sums(p, neighbours, noise),
     )
     readings = fresh if k % cfg.sense_every == 0 else sys.readings
 
@@ -381,7 +408,8 @@ def _system_step(cfg, p, neighbours, sys, k, t, h, hd, hdd, noise, gate):
             v_used = b * readings["vel"][i] + (1.0 - b) * sys.vel_prev[i]
             h_nbr = [h[j] for (j, _w) in neighbours[i]]
             xhat[i], Phi[i], kl[i], beta[i], accepted[i] = resilient_estimator(
-                p, sys.xhat[i], sys.Phi[i], v_used, readings["gps"][i], readings["rel"][i], h_nbr, dt_c
+                p, sys.xhat[i], sys.Phi[i], v_used, readings["gps"][i], readings["rel"][i], h_nbr, dt_c,
+                readings["sums"][0][i],
             )
         vel_prev = readings["vel"].copy()
         kappa = sys.kappa.copy()
@@ -405,6 +433,8 @@ def _system_step(cfg, p, neighbours, sys, k, t, h, hd, hdd, noise, gate):
             x_global,
             readings["rel"],
             readings["relvel"],
+            readings["sums"][1],
+            readings["sums"][2],
         )
         det = dict(kl=kl, beta=beta, accepted=accepted)
     else:
@@ -532,7 +562,7 @@ def run_reference(cfg, params, noise_fn, n_steps: int | None = None) -> dict:
     Args:
         cfg: :class:`jaxtvfc.config.Config`.
         params: :class:`jaxtvfc.config.Params` (leaves converted with ``np.asarray``).
-        noise_fn: ``k -> dict(gps (N, n), vel (N, n), rel (N, D, n), relvel (N, D, n))`` of
+        noise_fn: ``k -> dict(gps, vel, rel, relvel, relres)``, each ``(N, n)``, of
             standard normals (ignored when ``cfg.noise`` is false).
         n_steps: steps to run (default ``cfg.n_steps``).
 
@@ -548,17 +578,7 @@ def run_reference(cfg, params, noise_fn, n_steps: int | None = None) -> dict:
     # Neighbours are the present edges only (weight > 0; 0 = absent), in neighbour-table order.
     slots = [[s for s in range(idx.shape[1]) if mask[i, s] and weights[eid[i, s]] > 0] for i in range(N)]
     neighbours = [[(int(idx[i, s]), float(weights[eid[i, s]])) for s in slots[i]] for i in range(N)]
-    D = idx.shape[1]
-
-    def listed(z):
-        """Per-slot noise ``(N, D, n)`` -> the s-th *listed* neighbour's row reads its slot's noise."""
-        out = np.zeros_like(z)
-        for i in range(N):
-            out[i, : len(slots[i])] = z[i, slots[i]]
-        return out
-    zero_noise = dict(
-        gps=np.zeros((N, n)), vel=np.zeros((N, n)), rel=np.zeros((N, D, n)), relvel=np.zeros((N, D, n))
-    )
+    zero_noise = {c: np.zeros((N, n)) for c in ("gps", "vel", "rel", "relvel", "relres")}
     systems = [_System(cfg, p, neighbours)]
     gates = [1.0]
     if cfg.reference_twin:
@@ -572,7 +592,6 @@ def run_reference(cfg, params, noise_fn, n_steps: int | None = None) -> dict:
         noise = (
             {key: np.asarray(v, np.float64) for key, v in noise_fn(k).items()} if cfg.noise else zero_noise
         )
-        noise = dict(noise, rel=listed(noise["rel"]), relvel=listed(noise["relvel"]))
         recs = [
             _system_step(cfg, p, neighbours, sys, k, t, h, hd, hdd, noise, gate)
             for sys, gate in zip(systems, gates)

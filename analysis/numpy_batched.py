@@ -40,6 +40,19 @@ class _Graph:
         self.idx, self.mask = idx, present[:, :, None, :]
         self.deg = present.sum(axis=1).astype(np.float64)  # (N, B)
         self.w = np.where(mask[:, :, None], p["edge_weights"][eid], 0.0)  # (N, D, B)
+        # The relative-noise sums (jaxtvfc.sensors.relative_noise): the presence sum's std per
+        # unit noise is sqrt(n_i); the weighted sum regresses on it with s_i / n_i and keeps a
+        # residual std sqrt(sum_j (w_ij - w_bar_i)^2) (two-pass); the relative-velocity sum has
+        # std sqrt(sum_j w_ij^2).
+        wp = np.where(present, self.w, 0.0)
+        n_safe = np.maximum(self.deg, 1.0)
+        w_bar = wp.sum(axis=1) / n_safe
+        resid = np.sqrt(np.sum(np.where(present, (wp - w_bar[:, None]) ** 2, 0.0), axis=1))
+        some = self.deg > 0
+        self.c_sum = np.where(some, np.sqrt(n_safe), 0.0)  # (N, B)
+        self.c_w = np.where(some, wp.sum(axis=1) / np.sqrt(n_safe), 0.0)
+        self.c_res = resid
+        self.c_vel = np.sqrt(np.sum(wp * wp, axis=1))
 
     def disp(self, x):
         """x_j - x_i per neighbour slot, 0 on padding and absent edges: (N, n, B) -> (N, D, n, B)."""
@@ -82,11 +95,15 @@ def _step(cfg, p, g: _Graph, s: _Sys, t, h, hd, hdd, z, gate):
              + p["attack_rate"] * (t - p["attack_t_start"])[:, None] - p["attack_ca"][:, None] * xi)
     gps = x_s + active[:, None] * (spoof - x_s) + p["noise_gps"] * z["gps"]
     vel = v_s + p["noise_vel"] * z["vel"]
-    rel = g.disp(x_s) + np.where(mask, p["noise_rel"] * z["rel"], 0.0)
-    relvel = g.disp(v_s) + np.where(mask, p["noise_relvel"] * z["relvel"], 0.0)
+    rel = g.disp(x_s)
+    relvel = g.disp(v_s)
+    # Noise of the neighbour sums the loop reads (eq:CL presence sum, eq:control:input weighted sums).
+    noise_sum = p["noise_rel"] * g.c_sum[:, None] * z["rel"]
+    noise_wsum = p["noise_rel"] * (g.c_w[:, None] * z["rel"] + g.c_res[:, None] * z["relres"])
+    noise_vsum = p["noise_relvel"] * g.c_vel[:, None] * z["relvel"]
     # alg:1, isotropic EIF
     h_nbr = h[g.idx]
-    pseudo = np.sum(np.where(mask, h_nbr - rel, 0.0), axis=1)
+    pseudo = np.sum(np.where(mask, h_nbr - rel, 0.0), axis=1) - noise_sum
     b = p["velocity_blend"]
     v_used = b * vel + (1.0 - b) * s.vprev
     pos_pred = s.xhat + v_used * dt
@@ -114,7 +131,8 @@ def _step(cfg, p, g: _Graph, s: _Sys, t, h, hd, hdd, z, gate):
     sig = p["sigma"]
     dpos = rel - g.disp(np.broadcast_to(h, x_s.shape))
     dvel = relvel - g.disp(np.broadcast_to(hd, x_s.shape))
-    f_local = -np.sum(g.w[:, :, None] * dvel, axis=1) - _sigma(sig, np.sum(g.w[:, :, None] * dpos, axis=1))
+    f_local = (-(np.sum(g.w[:, :, None] * dvel, axis=1) + noise_vsum)
+               - _sigma(sig, np.sum(g.w[:, :, None] * dpos, axis=1) + noise_wsum))
     v_err = vel - hd
     f_global = v_err + _sigma(sig, x_glob - h)
     u = hdd - _sigma(sig, v_err) - kappa[:, None] * f_global - p["kappa_f"] * f_local
@@ -157,8 +175,8 @@ def run_batched(cfg, params, batch: int, noise_fn, desired_fn, n_steps=None) -> 
         cfg: shared :class:`~jaxtvfc.config.Config`.
         params: batched Params (or unbatched, broadcast).
         batch: B.
-        noise_fn: ``k -> dict(gps, vel, rel, relvel)`` of standard normals, each shaped like the
-            per-agent arrays with or without a trailing batch axis (without = shared by all).
+        noise_fn: ``k -> dict(gps, vel, rel, relvel, relres)`` of standard normals, each
+            ``(N, n)`` with or without a trailing batch axis (without = shared by all).
         desired_fn: ``t -> (h, h_dot, h_ddot)`` shared desired motion, each ``(N, n)``.
         n_steps: steps (default ``cfg.n_steps``).
 
@@ -181,7 +199,7 @@ def run_batched(cfg, params, batch: int, noise_fn, desired_fn, n_steps=None) -> 
     m = dict(cum=np.zeros(batch), rest=np.zeros(batch), last=np.full(batch, -1), mn=np.ones(batch),
              wi=np.zeros(batch), wr=np.zeros(batch), wl=np.zeros(batch), first=np.full((N, batch), -1),
              fa=np.zeros(batch), cs=np.zeros(batch), ds=np.full(batch, -1))
-    zero = dict(gps=0.0, vel=0.0, rel=0.0, relvel=0.0)
+    zero = dict(gps=0.0, vel=0.0, rel=0.0, relvel=0.0, relres=0.0)
     for k in range(T):
         t = k * dt
         h, hd, hdd = (np.asarray(a, np.float64)[..., None] for a in desired_fn(t))
@@ -189,7 +207,7 @@ def run_batched(cfg, params, batch: int, noise_fn, desired_fn, n_steps=None) -> 
             z = {}
             for name, arr in noise_fn(k).items():
                 arr = np.asarray(arr, np.float64)
-                unbatched = arr.ndim == (2 if name in ("gps", "vel") else 3)
+                unbatched = arr.ndim == 2
                 z[name] = arr[..., None] if unbatched else arr
         else:
             z = zero

@@ -179,7 +179,7 @@ def _system_step(cfg: Config, params: Params, s: SystemState, k, des, des_sensed
     dt_c = dt * cfg.command_every
     n_i = graph.present_degrees(cfg, params.edge_weights).astype(dtype)
     h_nbr = graph.gather_neighbours(cfg, h)
-    pseudo_sum = small_sum(jnp.where(mask[..., None], h_nbr - readings.rel, 0.0), 1)
+    pseudo_sum = small_sum(jnp.where(mask[..., None], h_nbr - readings.rel, 0.0), 1) - readings.rel_sum_noise
     eif_new, dstate, det = detector.resilient_update(
         cfg, params, s.eif, s.detector, readings.vel, readings.gps, pseudo_sum, n_i, dt_c
     )
@@ -189,7 +189,8 @@ def _system_step(cfg: Config, params: Params, s: SystemState, k, des, des_sensed
         kappa_new = s.kappa_g
     pos_global = eif_new.position if cfg.mode.uses_estimate else readings.gps
     u_new = controller.control_input(
-        cfg, params, kappa_new, h, h_dot, h_ddot, readings.vel, pos_global, readings.rel, readings.relvel
+        cfg, params, kappa_new, h, h_dot, h_ddot, readings.vel, pos_global, readings.rel, readings.relvel,
+        rel_noise=(readings.rel_wsum_noise, readings.relvel_wsum_noise),
     )
     if cfg.command_every > 1:
         ctick = (k % cfg.command_every) == 0

@@ -678,7 +678,7 @@ def run_batch_fast(
         if unknown:
             raise ValueError(f"vary names unknown Params fields: {sorted(unknown)}")
         vflags = tuple(f in vary for f in Params._fields)
-    draw = drawn_channels(first, vflags, noise)
+    draw = drawn_channels(cfg, first, vflags, noise)
     devs = _shard_devices(devices, chunk)
     # The compiled chunk: a multiple of the device count, at least 2 variants per device (with a
     # batch axis of size 1 XLA drops the axis and one summary rounds differently in the last bit,

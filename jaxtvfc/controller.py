@@ -19,6 +19,8 @@ Gain tuning (``eq:CL:gain:regu``): :math:`\dot\kappa_{gi} = \gamma\tanh(\sigma_\
 
 from __future__ import annotations
 
+from typing import Optional
+
 import jax.numpy as jnp
 
 from jaxtvfc import _linalg, graph
@@ -64,6 +66,7 @@ def control_input(
     global_position: AgentVector,
     rel_position: EdgeVector,
     rel_velocity: EdgeVector,
+    rel_noise: Optional[tuple[AgentVector, AgentVector]] = None,
 ) -> AgentVector:
     r"""``eq:control:input`` for every agent.
 
@@ -76,6 +79,9 @@ def control_input(
         global_position: :math:`x^g_i` fed to the global term ``(N, n)``.
         rel_position: measured :math:`x_j - x_i` per neighbour slot ``(N, D, n)`` (0 on padding).
         rel_velocity: measured :math:`\dot x_j - \dot x_i` per slot ``(N, D, n)``.
+        rel_noise: the measurement noise of :math:`\sum_j w_{ij} s_{ij}` and of
+            :math:`\sum_j w_{ij} \dot s_{ij}` ``(N, n)`` each, added to the weighted sums (the
+            per-slot readings are then noise-free: :func:`jaxtvfc.sensors.relative_noise`).
 
     Returns:
         Commanded accelerations ``(N, n)``.
@@ -85,7 +91,10 @@ def control_input(
     # r_ji - h_ji = -(s_ij - (h_j - h_i)); likewise for the rates.
     dpos = rel_position - graph.displacement(cfg, h)
     dvel = rel_velocity - graph.displacement(cfg, h_dot)
-    f_local = -_linalg.slot_dot(w, dvel) - _sigma_apply(sigma, _linalg.slot_dot(w, dpos))
+    pos_sum, vel_sum = _linalg.slot_dot(w, dpos), _linalg.slot_dot(w, dvel)
+    if rel_noise is not None:
+        pos_sum, vel_sum = pos_sum + rel_noise[0], vel_sum + rel_noise[1]
+    f_local = -vel_sum - _sigma_apply(sigma, pos_sum)
     v_err = velocity - h_dot
     f_global = v_err + _sigma_apply(sigma, global_position - h)
     return h_ddot - _sigma_apply(sigma, v_err) - kappa_g[:, None] * f_global - params.kappa_f * f_local

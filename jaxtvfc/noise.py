@@ -1,19 +1,25 @@
 r"""Measurement noise: the channel table, the standard-normal generators, and a step's draws.
 
-The sensors read four noisy channels (:mod:`jaxtvfc.sensors` scales them by the ``noise_*``
+The sensors read five noisy channels (:mod:`jaxtvfc.sensors` scales them by the ``noise_*``
 standard deviations of :class:`~jaxtvfc.config.Params`):
 
-=========  ==================  ===============
-channel    Params std          shape
-=========  ==================  ===============
-``gps``    ``noise_gps``       ``(N, n)``
-``vel``    ``noise_vel``       ``(N, n)``
-``rel``    ``noise_rel``       ``(N, D, n)``
-``relvel`` ``noise_relvel``    ``(N, D, n)``
-=========  ==================  ===============
+=========  ==================  ===========  =====================================================
+channel    Params std          shape        what it drives
+=========  ==================  ===========  =====================================================
+``gps``    ``noise_gps``       ``(N, n)``   GPS reading
+``vel``    ``noise_vel``       ``(N, n)``   own-velocity reading
+``rel``    ``noise_rel``       ``(N, n)``   neighbour sum of the relative displacements
+``relvel`` ``noise_relvel``    ``(N, n)``   weighted neighbour sum of the relative velocities
+``relres`` ``noise_rel``       ``(N, n)``   weighted displacement sum, the part not in ``rel``
+=========  ==================  ===========  =====================================================
 
-One step consumes :func:`noise_size` standard normals, laid out flat in that order (this module
-owns the one table, :data:`_CHANNELS`).
+The relative readings enter the closed loop only through neighbour sums with weights fixed in
+time (the presence mask in cooperative localization, ``eq:CL``; the edge weights in the control
+law, ``eq:control:input``), so their noise is drawn as those sums, exact in distribution
+(:func:`jaxtvfc.sensors.relative_noise`): ``3 N n`` normals per step instead of ``2 N D n``,
+and ``relres`` is skipped by the batch engine when every agent's present weights are equal
+(:func:`drawn_channels`). One step consumes :func:`noise_size` standard normals, laid out flat in
+that order (this module owns the one table, :data:`_CHANNELS`).
 
 Attack channels (:data:`_ATTACK_CHANNELS`) are the attacks' own streams, not measurement noise:
 
@@ -53,8 +59,8 @@ import jax.random as jr
 import numpy as np
 from jax import lax
 
-from jaxtvfc._types import AgentVector, Array, EdgeVector, Float
-from jaxtvfc.config import Config, Params
+from jaxtvfc._types import AgentVector, Array, Float
+from jaxtvfc.config import Config, Params, neighbour_table
 
 __all__ = [
     "NOISE_MODES",
@@ -78,17 +84,19 @@ class NoiseSample(NamedTuple):
 
     gps: AgentVector
     vel: AgentVector
-    rel: EdgeVector
-    relvel: EdgeVector
+    rel: AgentVector
+    relvel: AgentVector
+    relres: AgentVector
     walk: Optional[AgentVector] = None
 
 
-# The channel table: (NoiseSample field, Params standard deviation, one draw per neighbour slot).
+# The channel table: (NoiseSample field, Params standard deviation); every channel is (N, n).
 _CHANNELS = (
-    ("gps", "noise_gps", False),
-    ("vel", "noise_vel", False),
-    ("rel", "noise_rel", True),
-    ("relvel", "noise_relvel", True),
+    ("gps", "noise_gps"),
+    ("vel", "noise_vel"),
+    ("rel", "noise_rel"),
+    ("relvel", "noise_relvel"),
+    ("relres", "noise_rel"),
 )
 # The attack channels: (NoiseSample field, Params scale, Config flag, stream tag of its own key).
 _ATTACK_CHANNELS = (("walk", "attack_walk_intensity", "attack_walk", 0x57414C4B),)
@@ -123,8 +131,7 @@ def _attack_noise(cfg: Config, key, k, dtype, noise: Optional[str] = None) -> di
 
 def _channel_shapes(cfg: Config) -> tuple:
     """Shape of each channel of one step, in the flat layout's order."""
-    N, n, D = cfg.n_agents, cfg.dim, cfg.max_degree
-    return tuple((N, D, n) if per_slot else (N, n) for _, _, per_slot in _CHANNELS)
+    return tuple((cfg.n_agents, cfg.dim) for _ in _CHANNELS)
 
 
 def _channel_sizes(cfg: Config) -> tuple:
@@ -201,22 +208,37 @@ def hash_normals(key, k, shape, dtype):
     return z.reshape(shape).astype(dtype)
 
 
-def drawn_channels(params: Params, vflags: tuple, noise: str) -> tuple:
-    """Per noise channel (GPS, velocity, relative position, relative velocity), whether the
-    batch-level generator must draw it: a channel whose std is zero in every variant need not be
-    drawn (its draws would be multiplied by 0). Only ``independent``/``hash`` skip; host-side.
+def drawn_channels(cfg: Config, params: Params, vflags: tuple, noise: str) -> tuple:
+    """Per noise channel (:data:`_CHANNELS`), whether the batch-level generator must draw it: a
+    channel whose std is zero in every variant need not be drawn (its draws would be multiplied
+    by 0), nor ``relres`` when every agent's present edge weights are equal in every variant (its
+    coefficient is exactly 0, :func:`jaxtvfc.sensors.relative_noise`). Only
+    ``independent``/``hash`` skip; host-side.
 
     Args:
+        cfg: the static structure (its neighbour table).
         params: batched Params (leading batch axis).
         vflags: per Params field, whether it varies across the batch.
         noise: one of :data:`NOISE_MODES`.
     """
     if noise not in ("independent", "hash"):
         return (True,) * len(_NOISE_STDS)
-    return tuple(
+    out = [
         bool(np.any(np.asarray(getattr(params, nm)) != 0)) or vflags[Params._fields.index(nm)]
         for nm in _NOISE_STDS
-    )
+    ]
+    i = [c[0] for c in _CHANNELS].index("relres")
+    out[i] = out[i] and (vflags[Params._fields.index("edge_weights")] or not _equal_present_weights(cfg, params))
+    return tuple(out)
+
+
+def _equal_present_weights(cfg: Config, params: Params) -> bool:
+    """Host-side: in every variant, all present (weight > 0) edges of each agent have one weight."""
+    _, eid, mask = neighbour_table(cfg.n_agents, cfg.edges)
+    w = np.asarray(params.edge_weights)[..., eid]  # (B, N, D)
+    present = mask & (w > 0)
+    top = np.max(np.where(present, w, -np.inf), axis=-1, keepdims=True)
+    return bool(np.all(np.where(present, w == top, True)))
 
 
 def _drawn_prefix(cfg: Config, draw: tuple) -> int:

@@ -8,10 +8,13 @@ through a FIFO buffer of past states):
   desired motion at the measurement time;
 * velocity :math:`\dot x_i`;
 * relative displacement :math:`s_{ij} = x_j - x_i` and relative velocity to each neighbour slot
-  (padding slots read 0, noise included);
+  (padding slots and absent edges read 0);
 
-each plus ``std * standard normal`` with the ``noise_*`` stds of Params and the draws of a
-:class:`~jaxtvfc.noise.NoiseSample` (channel layout: :mod:`jaxtvfc.noise`). The readings are
+GPS and velocity plus ``std * standard normal`` with the ``noise_*`` stds of Params and the draws
+of a :class:`~jaxtvfc.noise.NoiseSample` (channel layout: :mod:`jaxtvfc.noise`). The relative
+readings are used only through fixed-weight neighbour sums, so their noise is carried as the
+noise of those sums (:func:`relative_noise`, exact in distribution): the per-slot ``rel``,
+``relvel`` readings are noise-free and the three sums' noise rides beside them. The readings are
 refreshed every ``sense_every`` steps and held in between (sample-and-hold).
 
 Interface (STYLE C9): :func:`init_sensors` ``(cfg, params) -> SensorState`` and
@@ -27,20 +30,34 @@ import jax.numpy as jnp
 import jax.tree_util as jtu
 
 from jaxtvfc import attacks, controller, detector, estimator, graph
+from jaxtvfc._linalg import small_sum
 from jaxtvfc._types import AgentScalar, AgentVector, Array, EdgeVector, Float, Int
 from jaxtvfc.config import Config, Params
 from jaxtvfc.noise import NoiseSample
 
-__all__ = ["Readings", "SensorState", "init_sensors", "sensors_step"]
+__all__ = ["Readings", "SensorState", "init_sensors", "relative_noise", "sensors_step"]
 
 
 class Readings(NamedTuple):
-    """Sensor readings of one step (held between sensor refreshes)."""
+    r"""Sensor readings of one step (held between sensor refreshes).
+
+    Attributes:
+        gps, vel: noisy GPS and velocity readings.
+        rel, relvel: relative displacement and velocity per neighbour slot, noise-free.
+        rel_sum_noise: noise of :math:`\sum_j m_{ij} s_{ij}` (present neighbours), the sum
+            cooperative localization reads (``eq:CL``).
+        rel_wsum_noise, relvel_wsum_noise: noise of :math:`\sum_j w_{ij} s_{ij}` and of
+            :math:`\sum_j w_{ij} \dot s_{ij}`, the sums the control law reads
+            (``eq:control:input``).
+    """
 
     gps: AgentVector
     vel: AgentVector
     rel: EdgeVector
     relvel: EdgeVector
+    rel_sum_noise: AgentVector
+    rel_wsum_noise: AgentVector
+    relvel_wsum_noise: AgentVector
 
 
 class SensorState(NamedTuple):
@@ -64,14 +81,69 @@ def init_sensors(cfg: Config, params: Params) -> SensorState:
     x0, v0 = params.x0, params.v0
     lag = cfg.latency_steps
     w = params.edge_weights  # absent edges read 0, like padding
+    zeros = jnp.zeros_like(x0)
     return SensorState(
         readings=Readings(
-            gps=x0, vel=v0, rel=graph.displacement(cfg, x0, w), relvel=graph.displacement(cfg, v0, w)
+            gps=x0, vel=v0, rel=graph.displacement(cfg, x0, w), relvel=graph.displacement(cfg, v0, w),
+            rel_sum_noise=zeros, rel_wsum_noise=zeros, relvel_wsum_noise=zeros,
         ),
         hist_position=jnp.broadcast_to(x0, (lag, N, n)),
         hist_velocity=jnp.broadcast_to(v0, (lag, N, n)),
         attack=attacks.init_attack(cfg, params),
     )
+
+
+def relative_noise(cfg: Config, params: Params, noise: NoiseSample) -> tuple[AgentVector, AgentVector, AgentVector]:
+    r"""The noise of the three neighbour sums of relative readings the closed loop reads.
+
+    With one independent :math:`\mathcal N(0, \sigma^2)` error per present slot (per axis,
+    :math:`\sigma` = ``noise_rel`` or ``noise_relvel``), presence mask :math:`m_{ij}` and edge
+    weights :math:`w_{ij}` (0 where absent), the sums :math:`S_i = \sum_j m_{ij}\epsilon_{ij}`
+    (``eq:CL``) and :math:`W_i = \sum_j w_{ij}\epsilon_{ij}` (``eq:control:input``) are jointly
+    Gaussian with covariance :math:`\sigma^2 egin{pmatrix} n_i & s_i \ s_i & q_i\end{pmatrix}`,
+    :math:`n_i = \sum_j m_{ij}`, :math:`s_i = \sum_j w_{ij}`, :math:`q_i = \sum_j w_{ij}^2`; its
+    Cholesky factor gives them from two standard normals ``rel`` (u) and ``relres`` (v):
+
+    .. math::
+        S_i = \sigma\sqrt{n_i}\,u_i,\qquad
+        W_i = \sigma\Big(rac{s_i}{\sqrt{n_i}}\,u_i + r_i\,v_i\Big),\qquad
+        r_i^2 = q_i - rac{s_i^2}{n_i} = \sum_j m_{ij} d_{ij}^2 - rac{(\sum_j m_{ij} d_{ij})^2}{n_i},
+
+    with :math:`d_{ij} = w_{ij} - \max_j w_{ij}` (so that :math:`r_i` is exactly 0 when an
+    agent's present weights are equal, and ``relres`` need not be drawn). The relative-velocity
+    sum :math:`\sum_j w_{ij}\dot\epsilon_{ij}` is :math:`\sigma_v\sqrt{q_i}` times ``relvel``.
+    Exact in distribution because the weights do not change in time and nothing else reads the
+    per-slot errors (sample-and-hold and the command period hold the sums, as they would hold
+    the readings); an isolated agent (:math:`n_i = 0`) gets 0.
+
+    Returns:
+        ``(S, W, V)`` ``(N, n)`` each: the noise of the presence sum and the weighted sum of the
+        relative displacements, and of the weighted sum of the relative velocities.
+    """
+    w = graph.neighbour_weights(cfg, params.edge_weights)  # (N, D), 0 on padding and absent edges
+    m = graph.present(cfg, params.edge_weights)
+    mf = m.astype(w.dtype)
+    n_i = small_sum(mf, 1)
+    s_i = small_sum(w, 1)
+    q_i = small_sum(w * w, 1)
+    top = jnp.max(jnp.where(m, w, -jnp.inf), axis=1, keepdims=True)
+    d = jnp.where(m, w - jnp.where(jnp.isfinite(top), top, 0.0), 0.0)
+    some = n_i > 0
+    n_safe = jnp.where(some, n_i, 1.0)
+    r2 = small_sum(d * d, 1) - small_sum(d, 1) ** 2 / n_safe
+    r = _safe_sqrt(jnp.maximum(r2, 0.0))
+    root_n = jnp.sqrt(n_safe)
+    sig, sig_v = params.noise_rel[None], params.noise_relvel[None]
+    S = jnp.where(some, root_n, 0.0)[:, None] * sig * noise.rel
+    W = sig * (jnp.where(some, s_i / root_n, 0.0)[:, None] * noise.rel + r[:, None] * noise.relres)
+    V = _safe_sqrt(q_i)[:, None] * sig_v * noise.relvel
+    return S, W, V
+
+
+def _safe_sqrt(x):
+    """``sqrt`` with a zero gradient at 0 (double ``where``, STYLE C15)."""
+    pos = x > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
 
 
 def sensors_step(
@@ -108,7 +180,6 @@ def sensors_step(
     dtype = position.dtype
     t = k.astype(dtype) * jnp.asarray(cfg.dt, dtype)
     w = params.edge_weights
-    mask = graph.present(cfg, w)[..., None]  # absent edges read 0, like padding
 
     # True state, possibly delayed.
     if cfg.latency_steps > 0:
@@ -150,11 +221,15 @@ def sensors_step(
         gps_clean = gps_clean + active[:, None] * drift
 
     # Noise, then sample-and-hold.
+    rel_sum, rel_wsum, relvel_wsum = relative_noise(cfg, params, noise)
     fresh = Readings(
         gps=gps_clean + params.noise_gps[None] * noise.gps,
         vel=v_s + params.noise_vel[None] * noise.vel,
-        rel=graph.displacement(cfg, x_s, w) + jnp.where(mask, params.noise_rel[None, None] * noise.rel, 0.0),
-        relvel=graph.displacement(cfg, v_s, w) + jnp.where(mask, params.noise_relvel[None, None] * noise.relvel, 0.0),
+        rel=graph.displacement(cfg, x_s, w),  # absent edges read 0, like padding
+        relvel=graph.displacement(cfg, v_s, w),
+        rel_sum_noise=rel_sum,
+        rel_wsum_noise=rel_wsum,
+        relvel_wsum_noise=relvel_wsum,
     )
     if cfg.sense_every > 1:
         tick = (k % cfg.sense_every) == 0

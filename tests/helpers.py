@@ -77,7 +77,8 @@ def _kernel(cfg, params, noise, n_steps):
 
     def noise_fn(k):
         return NoiseSample(
-            gps=noise["gps"][k], vel=noise["vel"][k], rel=noise["rel"][k], relvel=noise["relvel"][k]
+            gps=noise["gps"][k], vel=noise["vel"][k], rel=noise["rel"][k], relvel=noise["relvel"][k],
+            relres=noise["relres"][k],
         )
 
     final, outs = run_scan(cfg, params, init_sim(cfg, params), noise_fn, n_steps, 1)
@@ -89,7 +90,7 @@ def run_kernel(cfg, params, noise: dict, n_steps: int | None = None, *, device: 
 
     Args:
         cfg, params: the scenario (Params leaves in the dtype to run in).
-        noise: ``gps, vel (T, N, n)``, ``rel, relvel (T, N, D, n)`` arrays (e.g. from
+        noise: ``gps, vel, rel, relvel, relres`` ``(T, N, n)`` arrays (e.g. from
             ``tests.reference.closed_loop_np.standard_noise``); zeros are used when ``cfg.noise``
             is false, as :func:`jaxtvfc.noise.draw_noise` does.
         n_steps: steps to run (default ``cfg.n_steps``).

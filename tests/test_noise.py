@@ -27,20 +27,21 @@ def _scenario(**kw):
 
 def test_layout_is_the_channel_table_in_order():
     cfg = _scenario().config
-    N, n, D = cfg.n_agents, cfg.dim, cfg.max_degree
-    assert noise.noise_size(cfg) == N * n * (2 + 2 * D)
-    assert noise.NoiseSample._fields == ("gps", "vel", "rel", "relvel", "walk")  # walk: an attack's own stream
+    N, n = cfg.n_agents, cfg.dim
+    # relative readings: their neighbour sums' noise, 3 N n normals instead of 2 N D n
+    assert noise.noise_size(cfg) == N * n * 5
+    assert noise.NoiseSample._fields == ("gps", "vel", "rel", "relvel", "relres", "walk")  # walk: the attack's
     flat = jnp.arange(noise.noise_size(cfg), dtype=jnp.float64)
     z = noise.noise_from_flat(cfg, flat)
     assert z.walk is None  # drawn only with Config.attack_walk, from its own key
-    z = z[:4]
-    assert [a.shape for a in z] == [(N, n), (N, n), (N, D, n), (N, D, n)]
+    z = z[:5]
+    assert [a.shape for a in z] == [(N, n)] * 5
     np.testing.assert_array_equal(np.concatenate([np.asarray(a).ravel() for a in z]), np.asarray(flat))
     # The batch layout: a trailing batch axis, column b is the one-scenario split of column b.
     cols = jnp.stack([flat, -flat, 2 * flat], axis=-1)
     zb = noise._split_noise(cfg, cols)
     for b in range(3):
-        for got, want in zip(zb[:4], noise.noise_from_flat(cfg, cols[:, b])[:4]):
+        for got, want in zip(zb[:5], noise.noise_from_flat(cfg, cols[:, b])[:5]):
             np.testing.assert_array_equal(np.asarray(got[..., b]), np.asarray(want))
 
 
@@ -51,11 +52,11 @@ def test_draw_noise_is_a_function_of_key_and_step():
     b = jax.jit(noise.draw_noise, static_argnums=(0, 3))(cfg, key, jnp.asarray(3), jnp.float64)
     c = noise.draw_noise(cfg, key, jnp.asarray(4), jnp.float64)
     assert a.walk is None  # the random-walk attack's stream is drawn only with Config.attack_walk
-    for x, y, w in zip(a[:4], b[:4], c[:4]):
+    for x, y, w in zip(a[:5], b[:5], c[:5]):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
         assert not np.array_equal(np.asarray(x), np.asarray(w))
     off = _scenario(noise=False).config
-    assert all(np.all(np.asarray(x) == 0) for x in noise.draw_noise(off, key, 3, jnp.float32)[:4])
+    assert all(np.all(np.asarray(x) == 0) for x in noise.draw_noise(off, key, 3, jnp.float32)[:5])
     assert noise.draw_noise(off, key, 3, jnp.float32).gps.dtype == jnp.float32
 
 
@@ -63,38 +64,88 @@ def test_crn_and_independent_chunk_draws_are_the_one_scenario_draws():
     cfg = _scenario().config
     key, k = jr.key(2), jnp.asarray(7)
     one = noise.draw_noise(cfg, key, k, jnp.float64)
-    crn, batched = noise._batch_noise(cfg, key, k, 3, jnp.float64, "crn", (True,) * 4)
+    crn, batched = noise._batch_noise(cfg, key, k, 3, jnp.float64, "crn", (True,) * 5)
     assert not batched
-    for x, y in zip(crn[:4], one[:4]):
+    for x, y in zip(crn[:5], one[:5]):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     keys = jr.split(key, 3)
-    pv, batched = noise._batch_noise(cfg, keys, k, 3, jnp.float64, "independent", (True,) * 4)
+    pv, batched = noise._batch_noise(cfg, keys, k, 3, jnp.float64, "independent", (True,) * 5)
     assert batched
     # Without the relative-velocity channel: the draw stops after ``rel``, the rest is the same.
-    cut, _ = noise._batch_noise(cfg, keys, k, 3, jnp.float64, "independent", (True, True, True, False))
-    assert noise._drawn_prefix(cfg, (True, True, True, False)) < noise.noise_size(cfg)
+    cut, _ = noise._batch_noise(cfg, keys, k, 3, jnp.float64, "independent", (True, True, True, False, False))
+    assert noise._drawn_prefix(cfg, (True, True, True, False, False)) < noise.noise_size(cfg)
     for b in range(3):
         one_b = noise.draw_noise(cfg, keys[b], k, jnp.float64)
-        for x, y in zip(pv[:4], one_b[:4]):
+        for x, y in zip(pv[:5], one_b[:5]):
             np.testing.assert_array_equal(np.asarray(x[..., b]), np.asarray(y))
         for x, y in zip(cut[:3], one_b[:3]):
             np.testing.assert_array_equal(np.asarray(x[..., b]), np.asarray(y))
         assert np.all(np.asarray(cut.relvel) == 0.0)
     # hash: variant b's numbers depend on its own key only (not on the chunk around it)
-    h3, _ = noise._batch_noise(cfg, keys, k, 3, jnp.float64, "hash", (True,) * 4)
-    h1, _ = noise._batch_noise(cfg, keys[1:2], k, 1, jnp.float64, "hash", (True,) * 4)
-    for x, y in zip(h3[:4], h1[:4]):
+    h3, _ = noise._batch_noise(cfg, keys, k, 3, jnp.float64, "hash", (True,) * 5)
+    h1, _ = noise._batch_noise(cfg, keys[1:2], k, 1, jnp.float64, "hash", (True,) * 5)
+    for x, y in zip(h3[:5], h1[:5]):
         np.testing.assert_array_equal(np.asarray(x[..., 1]), np.asarray(y[..., 0]))
 
 
-def test_drawn_channels_skip_zero_std_channels():
+def test_drawn_channels_skip_zero_std_channels_and_a_zero_residual():
     sc = _scenario()
+    cfg = sc.config
     pb = jaxtvfc.batch.broadcast_params(sc.params._replace(noise_vel=jnp.zeros_like(sc.params.noise_vel)), 2)
     shared = (False,) * len(jaxtvfc.Params._fields)
-    assert noise.drawn_channels(pb, shared, "independent") == (True, False, True, False)
-    assert noise.drawn_channels(pb, shared, "crn") == (True,) * 4
+    # unit weights: every agent's present weights are equal, so the residual channel is not drawn
+    assert noise.drawn_channels(cfg, pb, shared, "independent") == (True, False, True, False, False)
+    assert noise.drawn_channels(cfg, pb, shared, "crn") == (True,) * 5
     varies = tuple(f == "noise_vel" for f in jaxtvfc.Params._fields)
-    assert noise.drawn_channels(pb, varies, "hash")[1]
+    assert noise.drawn_channels(cfg, pb, varies, "hash")[1]
+    w = np.asarray(sc.params.edge_weights).copy()
+    w[0] = 0.5  # agents 0 and 1 now see unequal weights
+    pw = jaxtvfc.batch.broadcast_params(sc.params._replace(edge_weights=jnp.asarray(w)), 2)
+    assert noise.drawn_channels(cfg, pw, shared, "independent")[4]
+    w_vary = tuple(f == "edge_weights" for f in jaxtvfc.Params._fields)
+    assert noise.drawn_channels(cfg, pb, w_vary, "independent")[4]
+    w[:] = 0.7  # equal again (not 1): exactly zero residual in the kernel too
+    pe = jaxtvfc.batch.broadcast_params(sc.params._replace(edge_weights=jnp.asarray(w)), 2)
+    assert not noise.drawn_channels(cfg, pe, shared, "independent")[4]
+    ones = jnp.ones((cfg.n_agents, cfg.dim))
+    S, W, V = jaxtvfc.sensors.relative_noise(cfg, sc.params._replace(edge_weights=jnp.asarray(w)),
+                                             noise.NoiseSample(ones, ones, ones, ones, relres=1e6 * ones))
+    np.testing.assert_allclose(np.asarray(W), 0.7 * np.asarray(S), rtol=1e-15)  # relres (x 1e6) has coefficient 0
+
+
+def test_relative_noise_sums_have_the_per_edge_covariance():
+    """The drawn sums (presence sum S, weighted sum W, weighted velocity sum V) have exactly the
+    covariance of the sums of one independent error per present neighbour slot (computed from
+    the definition), for unequal weights with an absent edge."""
+    sc = _scenario()
+    cfg = sc.config
+    N, n = cfg.n_agents, cfg.dim
+    rng = np.random.default_rng(0)
+    w = rng.uniform(0.3, 2.0, len(cfg.edges))
+    w[3] = 0.0  # an absent edge
+    p = sc.params._replace(edge_weights=jnp.asarray(w), noise_rel=jnp.asarray([0.3, 0.5]),
+                           noise_relvel=jnp.asarray([0.2, 0.1]))
+    zero, one = jnp.zeros((N, n)), jnp.ones((N, n))
+
+    def coeffs(**unit):  # each output's coefficient on one unit input channel
+        z = dict(gps=zero, vel=zero, rel=zero, relvel=zero, relres=zero)
+        z.update({k: one for k in unit})
+        return [np.asarray(a) for a in jaxtvfc.sensors.relative_noise(cfg, p, noise.NoiseSample(**z))]
+
+    S_u, W_u, _ = coeffs(rel=1)
+    S_v, W_v, _ = coeffs(relres=1)
+    _, _, V_r = coeffs(relvel=1)
+    assert np.all(S_v == 0)
+    sig, sig_v = np.asarray(p.noise_rel), np.asarray(p.noise_relvel)
+    for i in range(N):
+        nbrs = [(e, wi) for e, wi in zip(cfg.edges, w) if i in e and wi > 0]
+        m = np.ones(len(nbrs))
+        ws = np.array([wi for _, wi in nbrs])
+        np.testing.assert_allclose(S_u[i] ** 2, sig**2 * (m @ m), rtol=1e-13)
+        np.testing.assert_allclose(S_u[i] * W_u[i], sig**2 * (m @ ws), rtol=1e-13)
+        np.testing.assert_allclose(W_u[i] ** 2 + W_v[i] ** 2, sig**2 * (ws @ ws), rtol=1e-13)
+        np.testing.assert_allclose(V_r[i] ** 2, sig_v**2 * (ws @ ws), rtol=1e-13)
+    assert np.all(np.abs(W_v) > 1e-3)  # unequal weights: the residual channel is used
 
 
 def test_independent_noise_differs_per_variant_with_standard_moments():
@@ -102,9 +153,9 @@ def test_independent_noise_differs_per_variant_with_standard_moments():
     B = 4000
     keys = jr.split(jr.key(0), B)
     z, batched = noise._batch_noise(cfg, keys, jnp.asarray(3), B, jnp.float64, "independent",
-                                    (True,) * 4)
+                                    (True,) * 5)
     assert batched
-    flat = np.concatenate([np.asarray(a).reshape(-1, B) for a in z[:4]])  # (size, B)
+    flat = np.concatenate([np.asarray(a).reshape(-1, B) for a in z[:5]])  # (size, B)
     assert flat.shape == (noise.noise_size(cfg), B)
     n = flat.size
     assert abs(flat.mean()) < 5 / np.sqrt(n)
@@ -115,14 +166,14 @@ def test_independent_noise_differs_per_variant_with_standard_moments():
     assert np.all(np.abs(off) < 5 / np.sqrt(flat.shape[0]))
     # another step gives other numbers
     z2, _ = noise._batch_noise(cfg, keys, jnp.asarray(4), B, jnp.float64, "independent",
-                               (True,) * 4)
+                               (True,) * 5)
     assert not np.allclose(np.asarray(z2.gps), np.asarray(z.gps))
 
 
 def test_rbg_keys_give_standard_normals():
     cfg = _scenario().config
     z, _ = noise._batch_noise(cfg, jr.split(jr.key(0, impl="rbg"), 3000), jnp.asarray(2), 3000, jnp.float64,
-                              "independent", (True, True, True, False))
+                              "independent", (True, True, True, False, False))
     g = np.asarray(z.gps)
     assert abs(g.mean()) < 5 / np.sqrt(g.size) and abs(g.var() - 1) < 5 * np.sqrt(2 / g.size)
     assert np.all(np.asarray(z.relvel) == 0.0)  # a zero-std channel is not drawn

@@ -49,9 +49,14 @@ def test_fresh_readings_are_the_true_state_plus_scaled_noise():
     np.testing.assert_array_equal(np.asarray(active), [0.0, 1.0, 0.0, 0.0])
     mask = graph.neighbour_mask(cfg)[..., None]
     np.testing.assert_allclose(r.vel, v + 0.2 * z.vel, rtol=0, atol=1e-15)
-    np.testing.assert_allclose(r.rel, np.where(mask, graph.displacement(cfg, x) + 0.3 * z.rel, 0.0), atol=1e-15)
-    np.testing.assert_allclose(r.relvel, np.where(mask, graph.displacement(cfg, v) + 0.4 * z.relvel, 0.0), atol=1e-15)
+    # Relative readings per slot are the true displacements; their noise rides as neighbour sums.
+    np.testing.assert_allclose(r.rel, np.where(mask, graph.displacement(cfg, x), 0.0), atol=1e-15)
+    np.testing.assert_allclose(r.relvel, np.where(mask, graph.displacement(cfg, v), 0.0), atol=1e-15)
     assert np.all(np.asarray(r.rel)[~graph.neighbour_mask(cfg)] == 0.0)  # padding slots read 0
+    deg = np.asarray(graph.degrees(cfg))[:, None]  # unit weights: every sum is sqrt(n_i) sigma z
+    np.testing.assert_allclose(r.rel_sum_noise, np.sqrt(deg) * 0.3 * z.rel, rtol=1e-14)
+    np.testing.assert_allclose(r.rel_wsum_noise, np.sqrt(deg) * 0.3 * z.rel, rtol=1e-14)
+    np.testing.assert_allclose(r.relvel_wsum_noise, np.sqrt(deg) * 0.4 * z.relvel, rtol=1e-14)
     gps_err = np.asarray(r.gps - x - 0.1 * z.gps)
     np.testing.assert_allclose(gps_err[[0, 2, 3]], 0.0, atol=1e-15)
     np.testing.assert_allclose(gps_err[1], [0.5, -0.25], atol=1e-12)  # the additive attack
