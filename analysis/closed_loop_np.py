@@ -411,7 +411,7 @@ def _system_step(cfg, p, neighbours, sys, k, t, h, hd, hdd, noise, gate):
                 p, sys.xhat[i], sys.Phi[i], v_used, readings["gps"][i], readings["rel"][i], h_nbr, dt_c,
                 readings["sums"][0][i],
             )
-        vel_prev = readings["vel"].copy()
+        vel_prev = np.array(readings["vel"], dtype=np.float64)  # a copy
         kappa = sys.kappa.copy()
         if cfg.mode.value in ("gain", "cl_gain"):
             for i in range(N):

@@ -101,8 +101,11 @@ def test_relaxation_bias_shrinks_with_temperature(capsys):
         print("\nrelaxation bias, d restoration_window / d kappa_f, cl_gain, hard FD = %.6g" % fd)
         for t, gi, b in zip(np.asarray(taus), g, bias):
             print(f"  tau_accept={t:<5g} tau_proj={t / 10:<6g} relaxed dJ/dp={gi:.6g} rel. bias={b:.2e}")
-    assert np.all(np.diff(bias) <= 1e-12 + 1e-9 * bias[:-1])  # monotone
-    assert bias[-1] < 1e-4
+    # Monotone down to the central difference's own error (round-off ~eps/h = 2e-11 times |f/f'|,
+    # measured ~1e-8 relative here): below 1e-7 the comparison is between two FD-sized errors.
+    floor = 1e-7
+    assert np.all((np.diff(bias) <= 1e-12 + 1e-9 * bias[:-1]) | (bias[1:] < floor))  # monotone
+    assert bias[-1] < 1e-4 and bias[0] > 100 * floor  # and it does shrink, from far above the floor
 
 
 @pytest.mark.slow
