@@ -92,7 +92,7 @@ MODULE_ALL = {
         "standard_normal",
         "zero_noise",
     },
-    "sensors": {"Readings", "SensorState", "init_sensors", "sensors_step"},
+    "sensors": {"Readings", "SensorState", "init_sensors", "relative_noise", "sensors_step"},
     "tables": {"SUMMARY_SCALARS", "summary_frame", "timeseries_frame"},
     "estimator": {"EIFState", "covariance", "eif_predict", "eif_update_gps", "eif_update_relative", "init_eif"},
 }
