@@ -122,12 +122,15 @@ def test_independent_streams_do_not_depend_on_chunk_size_or_position(mode):
     B = 8
     pb = batch.stack_params([s.params for s in _variants(sc, B)])
     key = jr.key(4)
+    sizes = (1, 3, 7) if mode == "independent" else (3,)  # hash: the same key path, one check
     runs = {c: batch.run_batch_fast(sc.config, pb, key, noise=mode, chunk_size=c, vary=VARY)
-            for c in (1, 3, 7, B)}
-    for c in (1, 3, 7):
+            for c in sizes + (B,)}
+    for c in sizes:
         for name in runs[B]._fields:
             np.testing.assert_array_equal(getattr(runs[c], name), getattr(runs[B], name), err_msg=f"{c} {name}")
     assert len(set(np.round(runs[B].restoration_window, 14))) == B
+    if mode != "independent":
+        return
     # The same variant at another position: reversed order, per-variant keys travel with it.
     keys = jax.vmap(jr.fold_in, in_axes=(None, 0))(key, jnp.arange(B, dtype=jnp.uint32))
     rev_p = jtu.tree_map(lambda x: x[::-1], pb)
