@@ -530,7 +530,7 @@ def measure_independent(b: Bench) -> list:
             B = head["B"] if head else g.size
             guess = head["agent_steps_per_s"] / 3 if head else 1e6
             steps = _steps_for(b, B * g.config.n_agents, guess)
-            r = dict(dtype=dname, **kernel_rate(spec, g, B, steps, "per_variant"))
+            r = dict(dtype=dname, **kernel_rate(spec, g, B, steps, "independent"))
             rows.append(r)
             b.log(f"  independent {dname} B={B}: {r['agent_steps_per_s']:.3g} agent-steps/s")
     return rows
@@ -663,7 +663,7 @@ def engine_rate(cfg, params, key, engine: str, steps: int) -> dict:
 
     B = batch.batch_size(params)
     vflags = batch._varying_leaves(params)
-    draw = drawn_channels(params, vflags, "crn")
+    draw = drawn_channels(cfg, params, vflags, "crn")
     if engine == "batch_last":
         from jaxtvfc.analysis import retired_engine
 

@@ -52,6 +52,7 @@ from jaxtvfc.noise import NOISE_MODES, _batch_noise, drawn_channels, zero_noise
 
 __all__ = [
     "ENGINES",
+    "SHARD_MIN_BATCH",
     "batch_size",
     "broadcast_params",
     "choose_engine",
@@ -123,7 +124,7 @@ def run_batch(
     if record_every == 0:
         # Summary mode: the fast batch-last kernel with each variant's own key (same numbers as
         # ``jit(vmap(simulate_one))``, tested).
-        summary = run_batch_fast(cfg, params, keys, noise="per_variant", chunk_size=chunk_size)
+        summary = run_batch_fast(cfg, params, keys, noise="independent", chunk_size=chunk_size)
         return SimResult(summary, None)
     chunk = B if chunk_size is None else max(1, min(int(chunk_size), B))
     outs = []
@@ -222,14 +223,15 @@ def run_batch_fast(
     summaries of :mod:`jaxtvfc.metrics` are carried (no trajectories: memory is O(chunk), not
     O(chunk x steps)).
 
-    Noise (``noise``):
+    Noise (``noise``; the draws of :mod:`jaxtvfc.noise`):
 
-    * ``"independent"`` (default): each step draws the noise of the whole chunk at once,
-      ``standard_normal(jr.fold_in(key_c, k), (size, chunk))`` with ``key_c = jr.fold_in(key, c)`` for
-      chunk c. Variants are independent; a variant's stream depends on (key, chunk size, its
-      position in the chunk), so results are reproducible for a fixed ``chunk_size``.
-    * ``"hash"``: like ``independent`` but drawn by :func:`jaxtvfc.noise.hash_normals` (a counter-based
-      integer hash instead of threefry: cheaper, not cryptographic, tails cut at ~5.3 sigma).
+    * ``"independent"`` (default): variant v has its own key, ``key_v = jr.fold_in(key, v)`` for
+      its global index v (or ``key[v]`` when ``key`` holds ``(B,)`` keys), and sees exactly the
+      noise ``jaxtvfc.simulate(..., key_v)`` sees. A variant's numbers are a pure function of
+      (key, v, step): independent of chunk size, its position in a chunk, padding and devices.
+    * ``"hash"``: like ``independent`` (same per-variant keys) but drawn by
+      :func:`jaxtvfc.noise.hash_normals` (a counter-based integer hash instead of threefry:
+      cheaper, not cryptographic, tails cut at ~5.3 sigma; no one-scenario counterpart).
     * ``"crn"``: common random numbers: every variant (in every chunk) sees the same noise,
       exactly the draws :func:`jaxtvfc.simulate` makes with ``key``. Variants are then *not*
       independent: their results are positively correlated, so differences between variants
@@ -237,20 +239,25 @@ def run_batch_fast(
       independent noise (classic variance reduction), while a Monte Carlo average over the
       batch does not average noise at all (it is one noise realisation). Use it to compare
       variants; use independent noise (or several CRN seeds) to estimate distributions.
-    * ``"per_variant"``: ``key`` is ``(B,)`` keys and variant b reproduces
-      ``simulate(..., key[b])`` (per-variant threefry; as slow as the naive kernel's RNG).
 
     ``rng_impl`` (e.g. ``"rbg"``) picks the key implementation when ``key`` is None.
+
+    Devices: a chunk runs on one device, or sharded over several (``jax.shard_map``, a 1-D mesh
+    over the batch axis, the chunk padded to a multiple of the device count): the tables are the
+    same bit for bit (tested). On CPU the entry points create one host device per core
+    (:mod:`jaxtvfc._devices`).
 
     Args:
         cfg: shared static structure.
         params: batched Params (leading batch axis), or a callable ``(start, stop) -> Params``
             batched over ``stop - start`` (then ``batch`` is required): chunks are built on
             demand, so host memory holds one chunk of inputs at a time.
-        key: PRNG key (``(B,)`` keys for ``per_variant``); default from ``seed``.
+        key: master PRNG key, or ``(B,)`` per-variant keys (``independent``/``hash`` only);
+            default ``jr.key(seed)``.
         batch: total number of variants (required with a callable ``params``).
         seed: used when ``key`` is None.
-        noise: ``"independent"``, ``"hash"``, ``"crn"`` or ``"per_variant"``.
+        noise: one of :data:`~jaxtvfc.noise.NOISE_MODES` (``"independent"``, ``"hash"``,
+            ``"crn"``).
         rng_impl: PRNG implementation for the default key (``None`` = JAX default, threefry).
         chunk_size: variants per compiled call (memory bound); the last chunk is padded so one
             compiled kernel serves every chunk. Default: the whole batch.
@@ -260,17 +267,16 @@ def run_batch_fast(
         unroll: ``lax.scan`` unroll factor.
         engine: ``"soa"`` (scalarized, :mod:`jaxtvfc._soa`) or ``"vmap"``; default
             :func:`choose_engine` (by the size of the unrolled step).
-        devices: devices to spread the chunks over, round robin (default: the first local
-            device). On CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` (set before
-            JAX starts) gives two devices whose chunks run concurrently; each device compiles
-            its own copy of the kernel.
+        devices: devices to shard every chunk over (default: all local devices when the chunk
+            has at least :data:`SHARD_MIN_BATCH` variants and there are several, else the first
+            local device).
 
     Returns:
         :class:`~jaxtvfc.metrics.Summary` of NumPy arrays, batch axis first.
 
     Raises:
-        ValueError: unknown noise mode, missing ``batch``, or a later chunk varying in a leaf
-            declared shared.
+        ValueError: unknown noise mode or engine, missing ``batch``, per-variant keys with ``crn`` or of
+            the wrong length, or a later chunk varying in a leaf declared shared.
     """
     if noise not in NOISE_MODES:
         raise ValueError(f"noise must be one of {NOISE_MODES}, got {noise!r}")
@@ -286,7 +292,16 @@ def run_batch_fast(
     steps = cfg.n_steps if n_steps is None else int(n_steps)
     chunk = B if chunk_size is None else max(1, min(int(chunk_size), B))
     if key is None:
-        key = jr.key(seed, impl=rng_impl) if noise != "per_variant" else jr.split(jr.key(seed, impl=rng_impl), B)
+        key = jr.key(seed, impl=rng_impl)
+    if not jnp.issubdtype(jnp.asarray(key).dtype, jax.dtypes.prng_key):
+        raise ValueError("key: give a typed PRNG key (jax.random.key) or an array of them")
+    per_key = jnp.ndim(key) == 1
+    if per_key and noise == "crn":
+        raise ValueError("key: noise 'crn' takes one key shared by the batch, got an array of keys")
+    if per_key and key.shape[0] != B:
+        raise ValueError(f"key: {key.shape[0]} per-variant keys for a batch of {B}")
+    if jnp.ndim(key) > 1:
+        raise ValueError(f"key: one key or a (B,) array of keys, got shape {key.shape}")
     first = get(0, min(chunk, B))
     if vary is None:
         vflags = _varying_leaves(first) if callable(params) else _varying_leaves(params)
@@ -295,11 +310,25 @@ def run_batch_fast(
         if unknown:
             raise ValueError(f"vary names unknown Params fields: {sorted(unknown)}")
         vflags = tuple(f in vary for f in Params._fields)
-    draw = drawn_channels(first, vflags, noise)
+    draw = drawn_channels(cfg, first, vflags, noise)
     eng = choose_engine(cfg) if engine is None else engine
     if eng not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
-    devs = list(jax.local_devices()[:1]) if devices is None else list(devices)
+    devs = _shard_devices(devices, chunk)
+    # The compiled chunk: a multiple of the device count, at least 2 variants per device (with a
+    # batch axis of size 1 XLA drops the axis and one summary rounds differently in the last bit,
+    # measured: the padding keeps a variant's numbers the same for every chunk size).
+    width = max(2, -(-chunk // len(devs))) * len(devs)
+
+    def kernel(p, k):
+        arrays, (groups, gather, tvary) = _chunk_inputs(cfg, p, vflags, noise)
+        if len(devs) > 1:  # shard_map places the shards
+            return _sharded_chunk(cfg, tuple(devs), eng, width, groups, gather, vflags, tvary, noise, draw,
+                                  steps, int(unroll))(*arrays, k)
+        kw = dict(batch=width, groups=groups, gather=gather, vary=vflags, twin_vary=tvary, noise=noise,
+                  draw=draw, n_steps=steps, unroll=int(unroll))
+        fn = _vmap_chunk if eng == "vmap" else _soa_chunk
+        return fn(cfg, *jax.device_put((*arrays, k), devs[0]), **kw)
     outs, pending = [], []
 
     def collect(item):
@@ -307,10 +336,10 @@ def run_batch_fast(
         res = jax.device_get(res)
         outs.append(jtu.tree_map(lambda x: np.moveaxis(np.asarray(x), -1, 0)[:n_valid], res))
 
-    for c, start in enumerate(range(0, B, chunk)):
+    for start in range(0, B, chunk):
         stop = min(start + chunk, B)
         p = first if start == 0 else get(start, stop)
-        pad = chunk - (stop - start)
+        pad = width - (stop - start)
         if pad:
             p = jtu.tree_map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), p)
         if start > 0:
@@ -321,25 +350,24 @@ def run_batch_fast(
                         f"Params leaf {f!r} was shared in the first chunk but differs later; "
                         "pass vary=[...] naming every swept leaf"
                     )
-        if noise == "per_variant":
+        if noise == "crn":
+            k = key
+        elif per_key:
             k = key[start:stop]
             if pad:
                 k = jnp.concatenate([k, jnp.repeat(k[-1:], pad, axis=0)])
-        elif noise in ("independent", "hash"):
-            k = jr.fold_in(key, c)
         else:
-            k = key
-        dev = devs[c % len(devs)]
-        res = _soa_call(cfg, p, k, vflags, noise, draw, steps, unroll=int(unroll), device=dev,
-                        engine=eng)
-        # Dispatch is asynchronous: chunks on different devices run concurrently; at most two
-        # chunks per device are in flight, so host memory stays O(chunk).
+            # Padding slots get the keys of the indices past the chunk; their rows are dropped.
+            k = _variant_keys(key, jnp.uint32(start), width)
+        res = kernel(p, k)
+        # Dispatch is asynchronous: at most two chunks are in flight, so host memory stays O(chunk).
         pending.append((res, stop - start))
-        if len(pending) > 2 * len(devs):
+        if len(pending) > 2:
             collect(pending.pop(0))
     for item in pending:
         collect(item)
     return jtu.tree_map(lambda *x: np.concatenate(x), *outs)
+
 
 
 # ----------------------------------------------------------------------------------------------
@@ -391,16 +419,18 @@ def _elements_of(tree, flags):
 
 @functools.partial(
     jax.jit,
-    static_argnames=("cfg", "batch", "groups", "vary", "twin_vary", "noise", "draw", "n_steps", "unroll"),
+    static_argnames=("cfg", "batch", "groups", "gather", "vary", "twin_vary", "noise", "draw", "n_steps",
+                     "unroll"),
 )
 def _soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, batch: int,
-               groups: int, vary: tuple, twin_vary: tuple, noise: str, draw: tuple, n_steps: int,
-               unroll: int):
+               groups: int, gather: bool, vary: tuple, twin_vary: tuple, noise: str, draw: tuple,
+               n_steps: int, unroll: int):
     """One chunk of the scalarized kernel: the ``Summary`` with a trailing batch axis.
 
     ``params``: varying leaves ``(..., batch)``, shared leaves unbatched. ``twin_params``: the
-    twin's numbers, varying leaves ``(..., groups)``; ``gidx`` ``(batch,)`` maps each variant to
-    its twin group (``groups == 1``: one shared twin; ``groups == batch``: the identity).
+    twin's numbers, varying leaves ``(..., groups)``; with ``gather``, ``gidx`` ``(batch,)`` maps
+    each variant to its twin group (otherwise ``groups == 1``, one shared twin, or the twin is per
+    variant, ``groups == batch``).
     """
     dtype = params.x0.dtype
     pe = _elements_of(params, Params(*vary))
@@ -411,8 +441,8 @@ def _soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, b
     met_flat, met_meta = _flatten_elems(_soa.scalarize(lambda p: metrics.init_metrics(cfg, p), batch)(pe))
     sys_dt, met_dt = _leaf_dtypes(one.system), _leaf_dtypes(one.metrics)
     twin_on = bool(cfg.reference_twin)
-    gbatch = groups if groups > 1 else None
-    direct = twin_on and groups == 1 and not _noise_batched(cfg, noise)
+    direct = twin_on and groups == 1 and not gather and not _noise_batched(cfg, noise)
+    gbatch = None if direct else groups
     if direct:
         # One twin for the whole chunk: the one-scenario function itself on small arrays.
         tw_flat, tw_meta, tw_dt = init_system(cfg, attacks.attack_free(twin_params)), None, []
@@ -442,7 +472,7 @@ def _soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, b
             tw_c = _carry_cast(_flatten_elems(tw_new)[0], tw_dt, gbatch)
             ref = tidx[()]
         if twin_on:
-            if 1 < groups < batch:
+            if gather:
                 ref = jnp.take(jnp.asarray(ref, dtype), gidx)
             ref_e = _soa.to_elements(jnp.asarray(ref, dtype), False)
             if jnp.ndim(ref) == 1:
@@ -464,12 +494,12 @@ def _soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, b
 
 @functools.partial(
     jax.jit,
-    static_argnames=("cfg", "batch", "groups", "vary", "twin_vary", "noise", "draw", "n_steps", "unroll",
-                     "layout"),
+    static_argnames=("cfg", "batch", "groups", "gather", "vary", "twin_vary", "noise", "draw", "n_steps",
+                     "unroll", "layout"),
 )
 def _vmap_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, batch: int, groups: int,
-                vary: tuple, twin_vary: tuple, noise: str, draw: tuple, n_steps: int, unroll: int,
-                layout: str = "first"):
+                gather: bool, vary: tuple, twin_vary: tuple, noise: str, draw: tuple, n_steps: int,
+                unroll: int, layout: str = "first"):
     """The same chunk as :func:`_soa_chunk` with ``jax.vmap``: for large structures, where
     unrolling every element would explode the compile time. ``layout``: the carried state's batch
     axis first (``"first"``, the engine) or last (``"last"``, ``in_axes=out_axes=-1``; compared in
@@ -480,7 +510,7 @@ def _vmap_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, 
     tax = Params(*[-1 if v else None for v in twin_vary])  # pyright: ignore[reportArgumentType]
     twin_on = bool(cfg.reference_twin)
     nb = _noise_batched(cfg, noise)
-    direct = twin_on and groups == 1 and not nb
+    direct = twin_on and groups == 1 and not gather and not nb
     state = jax.vmap(lambda p: init_sim(cfg, p)._replace(twin=None, step=None), in_axes=(pax,),
                      out_axes=ax)(params)
     if direct:
@@ -500,7 +530,7 @@ def _vmap_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, 
         elif twin_on:
             tw, ref = jax.vmap(lambda p, s, zz: twin_step(cfg, p, s, k, zz), in_axes=(tax, ax, zax),
                                out_axes=(ax, 0))(twin_params, tw, z)
-            if 1 < groups < batch:
+            if gather:
                 ref = jnp.take(ref, gidx)
         else:
             ref = jnp.ones((), dtype)
@@ -536,26 +566,114 @@ def _twin_groups(params: Params, vflags: tuple, noise_batched: bool):
     return int(rep.size), rep, inv.reshape(-1)
 
 
-def _soa_call(cfg: Config, p: Params, key, vflags: tuple, noise: str, draw: tuple, n_steps: int,
-              unroll: int = 1, device=None, engine: str = "soa", layout: str = "first"):
-    """Run one (padded) chunk of batch-first Params through :func:`_soa_chunk` (asynchronously)."""
+def _chunk_inputs(cfg: Config, p: Params, vflags: tuple, noise: str):
+    """Host side of one chunk: kernel-layout arrays ``(params, twin_params, gidx)`` and the static
+    twin layout ``(groups, gather, twin_vary)`` (:func:`_twin_groups`)."""
     B = batch_size(p)
     nb = _noise_batched(cfg, noise)
     groups, rep, gidx = _twin_groups(p, vflags, nb)
-    if nb:
-        tvary = tuple(v and f not in attacks.ATTACK_FIELDS for f, v in zip(Params._fields, vflags))
-        tp = p
+    non_attack = tuple(v and f not in attacks.ATTACK_FIELDS for f, v in zip(Params._fields, vflags))
+    if nb:  # the twin reads each variant's noise: one per variant
+        tvary, tp, gather = non_attack, p, False
     elif groups > 1:
-        tvary = tuple(v and f not in attacks.ATTACK_FIELDS for f, v in zip(Params._fields, vflags))
-        tp = jtu.tree_map(lambda x: jnp.asarray(x)[rep], p)
+        tvary, tp, gather = non_attack, jtu.tree_map(lambda x: jnp.asarray(x)[rep], p), True
     else:
-        tvary = (False,) * len(vflags)
-        tp = jtu.tree_map(lambda x: jnp.asarray(x)[:1], p)
-    args = (_to_soa(p, vflags), _to_soa(tp, tvary), jnp.asarray(gidx, jnp.int32), key)
-    if device is not None:
-        args = jax.device_put(args, device)
+        tvary, tp, gather = (False,) * len(vflags), jtu.tree_map(lambda x: jnp.asarray(x)[:1], p), False
+    arrays = (_to_soa(p, vflags), _to_soa(tp, tvary), jnp.asarray(gidx, jnp.int32))
+    return arrays, (groups if not nb else B, gather, tvary)
+
+
+def _soa_call(cfg: Config, p: Params, key, vflags: tuple, noise: str, draw: tuple, n_steps: int,
+              unroll: int = 1, engine: str = "soa", layout: str = "first"):
+    """Run one chunk of batch-first Params (and its key, or ``(B,)`` keys) on the default device
+    (asynchronously): the Summary with a trailing batch axis."""
+    (pp, tp, gidx), (groups, gather, tvary) = _chunk_inputs(cfg, p, vflags, noise)
+    kw = dict(batch=batch_size(p), groups=groups, gather=gather, vary=vflags, twin_vary=tvary, noise=noise,
+              draw=draw, n_steps=n_steps, unroll=unroll)
     if engine == "vmap":
-        return _vmap_chunk(cfg, *args, batch=B, groups=groups, vary=vflags, twin_vary=tvary,
-                           noise=noise, draw=draw, n_steps=n_steps, unroll=unroll, layout=layout)
-    return _soa_chunk(cfg, *args, batch=B, groups=groups, vary=vflags, twin_vary=tvary, noise=noise,
-                      draw=draw, n_steps=n_steps, unroll=unroll)
+        return _vmap_chunk(cfg, pp, tp, gidx, key, layout=layout, **kw)
+    return _soa_chunk(cfg, pp, tp, gidx, key, **kw)
+
+
+SHARD_MIN_BATCH = 128
+"""Smallest chunk that the default dispatch of :func:`run_batch_fast` shards over several local
+devices: below it the split (a second compiled program, a cross-device gather of the summaries)
+costs more than the second core gains (measured: ``docs/bench.md``, "Devices")."""
+
+
+def _batch_spec(ndim: int):
+    """PartitionSpec splitting a kernel array's *last* axis (the batch) over the mesh axis."""
+    return jax.sharding.PartitionSpec(*([None] * (ndim - 1)), "batch")
+
+
+_SHARDED: dict = {}  # static signature -> jitted sharded kernel
+
+
+def _sharded_chunk(cfg: Config, devices: tuple, engine: str, batch: int, groups: int, gather: bool,
+                   vary: tuple, twin_vary: tuple, noise: str, draw: tuple, n_steps: int, unroll: int):
+    """The chunk kernel under ``jax.shard_map`` on a 1-D mesh over ``devices`` (batch axis).
+
+    Every batched kernel array (varying Params leaves, the per-variant keys, ``gidx``, the
+    summaries; the twin's Params too when the twin is per variant) carries the batch as its last
+    axis, split in ``len(devices)`` equal shards; shared leaves, a ``crn`` key and the twin
+    groups' Params are replicated (each device computes the few group twins itself). Each device
+    runs the one-device kernel on its shard: the same program with ``batch / len(devices)``, so
+    every variant's numbers are the same as unsharded (tested). Built once per static signature.
+    """
+    sig = (cfg, devices, engine, batch, groups, gather, vary, twin_vary, noise, draw, n_steps, unroll)
+    if sig in _SHARDED:
+        return _SHARDED[sig]
+    mesh = jax.sharding.Mesh(np.asarray(devices, dtype=object), ("batch",))
+    P = jax.sharding.PartitionSpec
+    n = len(devices)
+    per = batch // n
+    twin_per_variant = groups == batch and not gather and _noise_batched(cfg, noise)
+    fn = _vmap_chunk if engine == "vmap" else _soa_chunk
+    kernel = functools.partial(fn, cfg, batch=per, groups=per if twin_per_variant else groups, gather=gather,
+                               vary=vary, twin_vary=twin_vary, noise=noise, draw=draw, n_steps=n_steps,
+                               unroll=unroll)
+    keys_batched = noise != "crn"
+
+    def run(params, twin_params, gidx, key):
+        pspec = params._make([_batch_spec(jnp.ndim(x)) if v else P() for x, v in zip(params, vary)])
+        tspec = twin_params._make([_batch_spec(jnp.ndim(x)) if v and twin_per_variant else P()
+                                   for x, v in zip(twin_params, twin_vary)])
+        in_specs = (pspec, tspec, P("batch"), P("batch") if keys_batched else P())
+
+        def shard_shape(x, split):
+            return jax.ShapeDtypeStruct(x.shape[:-1] + (x.shape[-1] // n,) if split else x.shape, x.dtype)
+
+        shapes = jax.eval_shape(
+            kernel, params._make([shard_shape(x, v) for x, v in zip(params, vary)]),
+            twin_params._make([shard_shape(x, v and twin_per_variant) for x, v in zip(twin_params, twin_vary)]),
+            shard_shape(gidx, True), shard_shape(key, keys_batched),
+        )
+        out_specs = jtu.tree_map(lambda s: _batch_spec(len(s.shape)), shapes)
+        # check_vma=False: the scalarized step mixes shard-varying and replicated operands
+        # without the ``pvary`` casts the check wants; every output is per-shard by construction
+        # (the batch is the only sharded axis, nothing is reduced over it).
+        return jax.shard_map(kernel, mesh=mesh, in_specs=in_specs, out_specs=out_specs,
+                             check_vma=False)(params, twin_params, gidx, key)
+
+    _SHARDED[sig] = jax.jit(run)
+    return _SHARDED[sig]
+
+
+@functools.partial(jax.jit, static_argnames=("n",))
+def _variant_keys(key, start, n: int):
+    """``jr.fold_in(key, v)`` for the global variant indices ``v = start, ..., start + n - 1``."""
+    idx = start + jnp.arange(n, dtype=jnp.uint32)
+    return jax.vmap(jr.fold_in, in_axes=(None, 0))(key, idx)
+
+
+def _shard_devices(devices: Optional[Sequence], chunk: int) -> list:
+    """The devices a chunk of ``chunk`` variants runs on: ``devices`` as given, or by default
+    every local device when the chunk has at least :data:`SHARD_MIN_BATCH` variants (else the
+    first one)."""
+    if devices is not None:
+        devs = list(devices)
+        if not devs:
+            raise ValueError("devices: give at least one device (or None for the default)")
+        return devs
+    local = jax.local_devices()
+    return list(local) if len(local) > 1 and chunk >= SHARD_MIN_BATCH else list(local[:1])

@@ -59,6 +59,7 @@ CLASSES = {
 MODULE_ALL = {
     "batch": {
         "ENGINES",
+        "SHARD_MIN_BATCH",
         "batch_size",
         "broadcast_params",
         "choose_engine",
@@ -93,7 +94,7 @@ MODULE_ALL = {
         "standard_normal",
         "zero_noise",
     },
-    "sensors": {"Readings", "SensorState", "init_sensors", "sensors_step"},
+    "sensors": {"Readings", "SensorState", "init_sensors", "relative_noise", "sensors_step"},
     "tables": {"SUMMARY_SCALARS", "summary_frame", "timeseries_frame"},
     "estimator": {"EIFState", "covariance", "eif_predict", "eif_update_gps", "eif_update_relative", "init_eif"},
 }
