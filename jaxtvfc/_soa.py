@@ -381,9 +381,16 @@ def _whole(eqn, ins: list[np.ndarray]):
     return [_unstack(o) for o in outs]
 
 
+_IDENTITY = frozenset("reshard sharding_constraint pvary mesh_cast device_put optimization_barrier".split())
+"""Primitives that only place or annotate values (under ``shard_map``, ``device_put``): identities on
+the elements of one shard."""
+
+
 def _eqn(ctx: _Ctx, eqn, ins: list[np.ndarray]) -> list[np.ndarray]:
     prim, params = eqn.primitive, eqn.params
     name = prim.name
+    if name in _IDENTITY:
+        return list(ins[: len(eqn.outvars)])
     if name in _CALLS:
         sub = _sub_jaxpr(params)
         if sub is not None:

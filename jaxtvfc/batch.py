@@ -441,23 +441,29 @@ def _soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, b
     met_flat, met_meta = _flatten_elems(_soa.scalarize(lambda p: metrics.init_metrics(cfg, p), batch)(pe))
     sys_dt, met_dt = _leaf_dtypes(one.system), _leaf_dtypes(one.metrics)
     twin_on = bool(cfg.reference_twin)
-    direct = twin_on and groups == 1 and not gather and not _noise_batched(cfg, noise)
-    gbatch = None if direct else groups
-    if direct:
-        # One twin for the whole chunk: the one-scenario function itself on small arrays.
-        tw_flat, tw_meta, tw_dt = init_system(cfg, attacks.attack_free(twin_params)), None, []
-    elif twin_on:
+    # The twin. With per-variant noise it is per variant, scalarized like the attacked system.
+    # With common noise it is one per group of variants sharing the non-attack numbers, computed by
+    # ``jax.vmap`` over the groups (an axis of size 1 for a single group): the same code path for
+    # every group count, so a sweep's numbers do not depend on how its chunks group (a twin
+    # computed two ways could round differently and flip one of its detector decisions).
+    nb = _noise_batched(cfg, noise)
+    tax = Params(*[-1 if v else None for v in twin_vary])  # pyright: ignore[reportArgumentType]
+    if twin_on and nb:
         tw_flat, tw_meta = _flatten_elems(
             _soa.scalarize(lambda p: init_system(cfg, attacks.attack_free(p)), groups)(te))
         tw_dt = _leaf_dtypes(one.twin)
-        tw_flat = _carry_cast(tw_flat, tw_dt, gbatch)
+        tw_flat = _carry_cast(tw_flat, tw_dt, groups)
+    elif twin_on:
+        tw_flat = jax.vmap(lambda p: init_system(cfg, attacks.attack_free(p)), in_axes=(tax,),
+                           axis_size=groups)(twin_params)
+        tw_meta, tw_dt = None, []
     else:
         tw_flat, tw_meta, tw_dt = [], None, []
     carry0 = (_carry_cast(sys_flat, sys_dt, batch), tw_flat, _carry_cast(met_flat, met_dt, batch),
               jnp.zeros((), jnp.int32))
 
     att = _soa.scalarize(lambda p, s, m, kk, zz, r: attacked_step(cfg, p, s, m, kk, zz, r), batch)
-    if twin_on and not direct:
+    if twin_on and nb:
         tws = _soa.scalarize(lambda p, s, kk, zz: twin_step(cfg, p, s, kk, zz), groups)
 
     def body(carry, _):
@@ -465,15 +471,15 @@ def _soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, b
         z, zb = _batch_noise(cfg, key, k, batch, dtype, noise, draw)
         ze = jtu.tree_map(lambda x: _soa.to_elements(x, zb), z)
         ke = _soa.to_elements(k, False)
-        if direct:
-            tw_c, ref = twin_step(cfg, twin_params, tw_c, k, z)
-        elif twin_on:
+        if twin_on and nb:
             tw_new, tidx = tws(te, _unflatten_elems(tw_c, tw_meta), ke, ze)
-            tw_c = _carry_cast(_flatten_elems(tw_new)[0], tw_dt, gbatch)
+            tw_c = _carry_cast(_flatten_elems(tw_new)[0], tw_dt, groups)
             ref = tidx[()]
+        elif twin_on:
+            tw_c, ref = jax.vmap(lambda p, s: twin_step(cfg, p, s, k, z), in_axes=(tax, 0),
+                                 axis_size=groups)(twin_params, tw_c)
+            ref = jnp.take(ref, gidx)  # (groups,) -> (batch,)
         if twin_on:
-            if gather:
-                ref = jnp.take(jnp.asarray(ref, dtype), gidx)
             ref_e = _soa.to_elements(jnp.asarray(ref, dtype), False)
             if jnp.ndim(ref) == 1:
                 ref_e = np.empty((), dtype=object)
@@ -510,14 +516,14 @@ def _vmap_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, 
     tax = Params(*[-1 if v else None for v in twin_vary])  # pyright: ignore[reportArgumentType]
     twin_on = bool(cfg.reference_twin)
     nb = _noise_batched(cfg, noise)
-    direct = twin_on and groups == 1 and not gather and not nb
+    # The twin is vmapped even when it is one shared computation (axis of size 1), so that its
+    # numbers are those of a vmapped attacked system with no effective attack, bit for bit.
+    n_twin = batch if nb else groups
     state = jax.vmap(lambda p: init_sim(cfg, p)._replace(twin=None, step=None), in_axes=(pax,),
                      out_axes=ax)(params)
-    if direct:
-        twin = init_system(cfg, attacks.attack_free(twin_params))
-    elif twin_on:
-        twin = jax.vmap(lambda p: init_system(cfg, attacks.attack_free(p)), in_axes=(tax,), out_axes=ax)(
-            twin_params)
+    if twin_on:
+        twin = jax.vmap(lambda p: init_system(cfg, attacks.attack_free(p)), in_axes=(tax,), out_axes=ax,
+                        axis_size=n_twin)(twin_params)
     else:
         twin = None
 
@@ -525,12 +531,10 @@ def _vmap_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, 
         st, tw, k = carry
         z, zb = _batch_noise(cfg, key, k, batch, dtype, noise, draw)
         zax = -1 if zb else None
-        if direct:
-            tw, ref = twin_step(cfg, twin_params, tw, k, z)
-        elif twin_on:
+        if twin_on:
             tw, ref = jax.vmap(lambda p, s, zz: twin_step(cfg, p, s, k, zz), in_axes=(tax, ax, zax),
-                               out_axes=(ax, 0))(twin_params, tw, z)
-            if gather:
+                               out_axes=(ax, 0), axis_size=n_twin)(twin_params, tw, z)
+            if gather or n_twin == 1:
                 ref = jnp.take(ref, gidx)
         else:
             ref = jnp.ones((), dtype)
