@@ -1,6 +1,6 @@
 """The XLA persistent compilation cache: off by default, keyed by the CPU when on.
 
-Entry points only (``jaxtvfc run`` and ``jaxtvfc paper``; not ``jaxtvfc bench``, which measures
+Entry points only (``jaxtvfc run``, ``jaxtvfc sweep`` and ``jaxtvfc paper``; not ``jaxtvfc bench``, which measures
 compile times; scripts may call :func:`enable_compile_cache` too); the library never touches
 ``jax.config``.
 
