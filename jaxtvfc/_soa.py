@@ -26,8 +26,12 @@ trace time, to integer arrays holding each element's position, and the output po
 which element lands where. Any structural primitive is therefore handled with its own exact
 semantics (gather modes, padding, negative strides) without re-implementing it here.
 
+Indexing with *traced* indices (a ring buffer written at step k: ``gather``, ``scatter``,
+``dynamic_slice``, ``dynamic_update_slice``) restacks its operands into ``s + (B,)`` arrays and
+applies the primitive's own batching rule over the trailing axis, then splits the result again.
+
 Limits (by design, never a silent fallback): a primitive that is neither elementwise, a known
-reduction, ``dot_general``, a call, nor structural with constant index operands raises
+reduction, ``dot_general``, a call, nor indexing raises
 :class:`NotImplementedError` naming it when it meets a batched input. Equations whose inputs are
 all shared are evaluated as is (any primitive), or folded to constants when their inputs are
 constants. Unrolling is linear in the number of elements: :func:`element_count` lets the engine
@@ -356,6 +360,29 @@ def _structural(eqn, ins: list[np.ndarray]):
     return res
 
 
+_DYNAMIC = frozenset("""gather scatter scatter-add scatter_add scatter-mul scatter_mul scatter-min scatter_min
+    scatter-max scatter_max dynamic_slice dynamic_update_slice""".split())
+"""Indexing primitives whose indices may be traced (a ring buffer written at step k): evaluated on
+arrays restacked from the elements, with the primitive's own batching rule over the trailing batch
+axis, then split again."""
+
+
+def _dynamic(ctx: _Ctx, eqn, ins: list[np.ndarray]):
+    batched = [any(_batched(e) for e in x.flat) for x in ins]
+    arrays = [
+        (jnp.stack([ctx.full(e, v.aval.dtype) for e in x.flat], axis=0).reshape(x.shape + (ctx.batch,))
+         if x.size else jnp.zeros(x.shape + (ctx.batch,), v.aval.dtype))
+        if b else _stack(x, v.aval.dtype)
+        for x, v, b in zip(ins, eqn.invars, batched)
+    ]
+    params = eqn.primitive.get_bind_params(eqn.params)
+    ctx.n_ops += sum(int(np.prod(v.aval.shape, dtype=int)) for v in eqn.outvars)
+    out = jax.vmap(lambda *a: eqn.primitive.bind(*a, **params), in_axes=[-1 if b else None for b in batched],
+                   out_axes=-1)(*arrays)
+    outs = list(out) if eqn.primitive.multiple_results else [out]
+    return [to_elements(o, True) for o in outs]
+
+
 def _sub_jaxpr(params):
     for name in ("jaxpr", "call_jaxpr", "fun_jaxpr"):
         j = params.get(name)
@@ -417,6 +444,8 @@ def _eqn(ctx: _Ctx, eqn, ins: list[np.ndarray]) -> list[np.ndarray]:
         return [_dot_general(ctx, eqn, ins[0], ins[1])]
     if not any(_batched(e) for x in ins for e in x.flat):
         return _whole(eqn, ins)
+    if name in _DYNAMIC:
+        return _dynamic(ctx, eqn, ins)
     raise NotImplementedError(
         f"scalarize: primitive {name!r} with a batched input is not supported (elementwise, "
         "reductions, dot_general, calls and structural ops with constant indices are); "

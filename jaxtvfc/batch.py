@@ -48,7 +48,7 @@ from jaxtvfc._simulate import (
     SimResult, attacked_step, init_sim, init_system, simulate_one, twin_step,
 )
 from jaxtvfc.config import Config, Params
-from jaxtvfc.noise import NOISE_MODES, _batch_noise, drawn_channels, zero_noise
+from jaxtvfc.noise import NOISE_MODES, _batch_noise, draw_noise, drawn_channels
 
 __all__ = [
     "ENGINES",
@@ -183,9 +183,9 @@ def step_element_ops(cfg: Config) -> int:
 
     p = default_params(cfg)
     st = init_sim(cfg, p)
+    z = jax.eval_shape(lambda: draw_noise(cfg, jr.key(0), jnp.zeros((), jnp.int32), p.x0.dtype))
     return _soa.element_count(
-        lambda pp, s, zz: attacked_step(cfg, pp, s.system, s.metrics, s.step, zz, 1.0), p, st,
-        zero_noise(cfg, p.x0.dtype))
+        lambda pp, s, zz: attacked_step(cfg, pp, s.system, s.metrics, s.step, zz, 1.0), p, st, z)
 
 
 def choose_engine(cfg: Config) -> str:

@@ -168,3 +168,19 @@ def test_engine_choice_and_bad_engine(short):
     with pytest.raises(ValueError, match="engine"):
         batch.run_batch_fast(short.config, _sweep_params(short, 2, 1), jr.key(0), engine="fast")
 
+
+
+def test_traced_indices_ring_buffer():
+    """A ring buffer written and read at a traced step index (replay attacks) equals vmap."""
+    def f(buf, x, k):
+        buf = buf.at[k % 4].set(x)
+        return buf, lax.dynamic_slice_in_dim(buf, (k + 1) % 4, 2, axis=0), buf[(k + 3) % 4]
+
+    buf = jr.normal(jr.key(5), (4, 3, B))
+    x = jr.normal(jr.key(6), (3, B))
+    for k in (0, 2, 5):
+        kk = jnp.asarray(k, jnp.int32)
+        got = _run(f, buf, x, kk, shared=(2,))
+        want = _vmap(f, buf, x, kk, shared=(2,))
+        for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+            np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
