@@ -432,6 +432,7 @@ def kernel_rate(spec, g, B: int, steps: int, noise: str) -> dict:
 
     def call(draw):
         return batch.run_batch_fast(g.config, params, _keys(spec, draw, B, noise), noise=noise, chunk_size=B,
+                                    engine=batch.choose_engine(g.config),  # a full-length run's engine
                                     vary=g.varying, n_steps=steps)
 
     _, _, comp = timed(lambda: call(0))

@@ -52,7 +52,10 @@ from jaxtvfc.noise import NOISE_MODES, _batch_noise, draw_noise, drawn_channels
 
 __all__ = [
     "ENGINES",
+    "ENGINE_ENV",
     "SHARD_MIN_BATCH",
+    "SOA_MAX_ELEMENT_OPS",
+    "SOA_MIN_WORK",
     "batch_size",
     "broadcast_params",
     "choose_engine",
@@ -188,9 +191,37 @@ def step_element_ops(cfg: Config) -> int:
         lambda pp, s, zz: attacked_step(cfg, pp, s.system, s.metrics, s.step, zz, 1.0), p, st, z)
 
 
-def choose_engine(cfg: Config) -> str:
-    """``"soa"`` unless the unrolled step would exceed :data:`SOA_MAX_ELEMENT_OPS`."""
-    return "soa" if step_element_ops(cfg) <= SOA_MAX_ELEMENT_OPS else "vmap"
+SOA_MIN_WORK = 2e7
+"""Below this many agent-steps in one call, :func:`choose_engine` picks ``vmap``: the scalarized
+kernel compiles in ~4 ms per element operation (~16 s at N = 6) against ~5 s for ``vmap`` and runs
+~14x faster (1.4e7 vs 1.0e6 agent-steps/s at N = 6, measured side by side), so it pays off from
+~1.2e7 agent-steps of work (e.g. 35 variants of a 60 s run at N = 6)."""
+
+ENGINE_ENV = "JAXTVFC_ENGINE"
+"""Environment variable forcing the engine of :func:`choose_engine` (``soa`` or ``vmap``)."""
+
+
+def choose_engine(cfg: Config, work: Optional[float] = None) -> str:
+    """The engine for ``cfg``: ``"soa"`` unless the unrolled step would exceed
+    :data:`SOA_MAX_ELEMENT_OPS`, or the call's ``work`` (agent-steps) is below
+    :data:`SOA_MIN_WORK` (the compile would cost more than it saves). ``$JAXTVFC_ENGINE`` forces
+    one.
+
+    Raises:
+        ValueError: ``$JAXTVFC_ENGINE`` is not one of :data:`ENGINES`.
+    """
+    import os
+
+    forced = os.environ.get(ENGINE_ENV)
+    if forced:
+        if forced not in ENGINES:
+            raise ValueError(f"{ENGINE_ENV} must be one of {ENGINES}, got {forced!r}")
+        return forced
+    if step_element_ops(cfg) > SOA_MAX_ELEMENT_OPS:
+        return "vmap"
+    if work is not None and work < SOA_MIN_WORK:
+        return "vmap"
+    return "soa"
 
 
 def fast_cache_size() -> int:
@@ -266,7 +297,7 @@ def run_batch_fast(
             the data; with a callable ``params``, from the first chunk). Other leaves are shared.
         unroll: ``lax.scan`` unroll factor.
         engine: ``"soa"`` (scalarized, :mod:`jaxtvfc._soa`) or ``"vmap"``; default
-            :func:`choose_engine` (by the size of the unrolled step).
+            :func:`choose_engine` (by the size of the unrolled step and the call's work).
         devices: devices to shard every chunk over (default: all local devices when the chunk
             has at least :data:`SHARD_MIN_BATCH` variants and there are several, else the first
             local device).
@@ -311,7 +342,7 @@ def run_batch_fast(
             raise ValueError(f"vary names unknown Params fields: {sorted(unknown)}")
         vflags = tuple(f in vary for f in Params._fields)
     draw = drawn_channels(cfg, first, vflags, noise)
-    eng = choose_engine(cfg) if engine is None else engine
+    eng = choose_engine(cfg, work=float(B) * cfg.n_agents * steps) if engine is None else engine
     if eng not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
     devs = _shard_devices(devices, chunk)

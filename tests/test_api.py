@@ -59,7 +59,10 @@ CLASSES = {
 MODULE_ALL = {
     "batch": {
         "ENGINES",
+        "ENGINE_ENV",
         "SHARD_MIN_BATCH",
+        "SOA_MAX_ELEMENT_OPS",
+        "SOA_MIN_WORK",
         "batch_size",
         "broadcast_params",
         "choose_engine",

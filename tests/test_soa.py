@@ -138,7 +138,7 @@ def test_twin_per_group_equals_twin_per_variant(short, n_gains):
     cfg = short.config
     p = _sweep_params(short, 6, n_gains)
     key = jr.key(7)
-    got = batch.run_batch_fast(cfg, p, key, noise="crn")
+    got = batch.run_batch_fast(cfg, p, key, noise="crn", engine="soa")
     assert attacks.ATTACK_FIELDS  # the grouping relies on the declared attack fields
     for b in (0, 4):
         one = jaxtvfc.simulate(short, key, params=batch.take(p, b, b + 1)._replace(
@@ -159,8 +159,27 @@ def test_engines_agree(short, noise):
                                    rtol=1e-9, atol=1e-12, err_msg=f)
 
 
-def test_engine_choice_and_bad_engine(short):
+def test_soa_table_does_not_depend_on_how_chunks_group(short):
+    """Chunks of 2, 3 and 6 variants hold 1, 2 or 3 twin groups: the same numbers bit for bit."""
+    p = _sweep_params(short, 6, 3)
+    runs = [batch.run_batch_fast(short.config, p, jr.key(3), noise="crn", engine="soa", chunk_size=c)
+            for c in (2, 3, 6)]
+    for r in runs[1:]:
+        for f in r._fields:
+            np.testing.assert_array_equal(np.asarray(getattr(r, f)), np.asarray(getattr(runs[0], f)), err_msg=f)
+
+
+def test_engine_choice_and_bad_engine(short, monkeypatch):
+    monkeypatch.delenv(batch.ENGINE_ENV, raising=False)
     assert batch.choose_engine(short.config) == "soa"
+    assert batch.choose_engine(short.config, work=batch.SOA_MIN_WORK / 2) == "vmap"  # compile > savings
+    assert batch.choose_engine(short.config, work=batch.SOA_MIN_WORK * 2) == "soa"
+    monkeypatch.setenv(batch.ENGINE_ENV, "vmap")
+    assert batch.choose_engine(short.config) == "vmap"
+    monkeypatch.setenv(batch.ENGINE_ENV, "fast")
+    with pytest.raises(ValueError, match=batch.ENGINE_ENV):
+        batch.choose_engine(short.config)
+    monkeypatch.delenv(batch.ENGINE_ENV)
     big = jaxtvfc.make_scenario(scenario=dict(n_agents=96, dim=2, duration=1.0, mode="cl_gain"),
                                 graph=dict(kind="ring_with_chords"))
     assert batch.step_element_ops(big.config) > batch.SOA_MAX_ELEMENT_OPS

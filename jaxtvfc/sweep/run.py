@@ -314,8 +314,11 @@ def _run_wave(ctx: SweepContext, wave: list[dict], devices: Optional[Sequence]) 
         key = _keys(spec, np.concatenate([_pad(r[2], K) for r in rows]),
                     np.concatenate([_pad(r[1], K) for r in rows]))
         mode = "independent"
+    # The engine by the group's whole work (every row of every draw), not the chunk's: one engine
+    # for the group whatever the chunk size, so the table does not depend on it.
+    engine = batch.choose_engine(g.config, work=float(g.size) * spec.seeds * g.config.n_agents * g.config.n_steps)
     summary = batch.run_batch_fast(g.config, params, key, noise=mode, chunk_size=K, vary=g.varying,
-                                   devices=devices)
+                                   devices=devices, engine=engine)
     fields = {k: np.asarray(v) for k, v in summary._asdict().items()}
     attack_on = leaves["attack_on"]
     out = []
@@ -692,7 +695,8 @@ def _probe(g: Group, spec: SweepSpec, size: int, steps: int = 50,
     for _ in range(2):
         t = time.perf_counter()
         batch.run_batch_fast(g.config, P, key, noise=mode, chunk_size=size, vary=g.varying, n_steps=steps,
-                             devices=devices)
+                             devices=devices, engine=batch.choose_engine(
+                                 g.config, work=float(g.size) * spec.seeds * g.config.n_agents * g.config.n_steps))
         times.append(time.perf_counter() - t)
     return size * steps * g.config.n_agents / times[1], max(times[0] - times[1], 0.0)
 
