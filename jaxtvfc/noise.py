@@ -160,8 +160,10 @@ def noise_from_flat(cfg: Config, flat: Float[Array, " size"]) -> NoiseSample:
 
 
 def zero_noise(cfg: Config, dtype) -> NoiseSample:
-    """An all-zero sample (noise-free runs)."""
-    return noise_from_flat(cfg, jnp.zeros((noise_size(cfg),), dtype))
+    """An all-zero sample (noise-free runs), the attack channels ``cfg`` draws included (as zeros)."""
+    zeros = {field: jnp.zeros((cfg.n_agents, cfg.dim), dtype)
+             for field, _, flag, _ in _ATTACK_CHANNELS if getattr(cfg, flag)}
+    return noise_from_flat(cfg, jnp.zeros((noise_size(cfg),), dtype))._replace(**zeros)
 
 
 def standard_normal(key, shape, dtype):

@@ -60,6 +60,17 @@ def test_draw_noise_is_a_function_of_key_and_step():
     assert noise.draw_noise(off, key, 3, jnp.float32).gps.dtype == jnp.float32
 
 
+def test_zero_noise_carries_the_attack_channels_the_config_draws():
+    """The batch engine's step count (``batch.step_element_ops``) traces one step on ``zero_noise``:
+    with ``attack_walk`` the sample must hold the walk channel (zeros), as ``draw_noise`` does."""
+    cfg = _scenario(attack_walk=True).config
+    z = noise.zero_noise(cfg, jnp.float32)
+    assert z.walk is not None and z.walk.shape == (cfg.n_agents, cfg.dim) and z.walk.dtype == jnp.float32
+    assert not np.any(np.asarray(z.walk))
+    assert noise.zero_noise(_scenario().config, jnp.float64).walk is None
+    assert jaxtvfc.batch.step_element_ops(cfg) > 0  # raised AssertionError in sensors_step before
+
+
 def test_crn_and_independent_chunk_draws_are_the_one_scenario_draws():
     cfg = _scenario().config
     key, k = jr.key(2), jnp.asarray(7)
