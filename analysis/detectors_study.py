@@ -54,6 +54,8 @@ ATTACKS = {  # kind -> (number, magnitudes); "none" = agent 1 in its window with
     "stealthy_drift": ("stealth", (0.3, 0.6, 0.9)),
 }
 DRAWS = 8
+ENGINE = "vmap"  # the replay attack's ring buffer (a scatter/gather at k mod L) cannot be scalarized by
+# the soa engine, and batch.choose_engine does not yet route such configs to vmap (same numbers up to rounding)
 HORIZON = 1.0
 W = 10
 
@@ -115,7 +117,8 @@ def roc(out: Path, seed: int = 0) -> list[dict]:
                         ps.append(pt)
                         meta.append((kind, number, mag, ti, d))
         t0 = time.time()
-        s = run_batch_fast(base.config, stack_params(ps), seed=seed, noise="independent", chunk_size=len(ps))
+        s = run_batch_fast(base.config, stack_params(ps), seed=seed, noise="independent", chunk_size=len(ps),
+                           engine=ENGINE)
         dt_run = time.time() - t0
         det_ok = np.asarray(s.detected)[:, 0] & (np.asarray(s.detection_delay)[:, 0] <= HORIZON)
         for i, (kind, number, mag, ti, d) in enumerate(meta):
@@ -142,7 +145,8 @@ def restoration(out: Path, seed: int = 1) -> list[dict]:
                     ps.append(pv)
                     meta.append((kind, mag, d))
         t0 = time.time()
-        s = run_batch_fast(base.config, stack_params(ps), seed=seed, noise="independent", chunk_size=len(ps))
+        s = run_batch_fast(base.config, stack_params(ps), seed=seed, noise="independent", chunk_size=len(ps),
+                           engine=ENGINE)
         print(f"restoration {det}: {len(ps)} variants in {time.time() - t0:.1f} s", flush=True)
         for i, (kind, mag, d) in enumerate(meta):
             rows.append(dict(detector=det, attack=kind, magnitude=mag, draw=d,
