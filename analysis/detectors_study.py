@@ -54,8 +54,8 @@ ATTACKS = {  # kind -> (number, magnitudes); "none" = agent 1 in its window with
     "stealthy_drift": ("stealth", (0.3, 0.6, 0.9)),
 }
 DRAWS = 8
-ENGINE = "vmap"  # the replay attack's ring buffer (a scatter/gather at k mod L) cannot be scalarized by
-# the soa engine, and batch.choose_engine does not yet route such configs to vmap (same numbers up to rounding)
+ENGINE = "vmap"  # the engine the committed results/detectors were computed with (its small groups of
+# short runs compile faster with it; the scalarized engine gives the same numbers up to rounding)
 HORIZON = 1.0
 W = 10
 
