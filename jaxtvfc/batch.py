@@ -678,12 +678,11 @@ def _sharded_chunk(cfg: Config, devices: tuple, engine: str, batch: int, groups:
         def shard_shape(x, split):
             return jax.ShapeDtypeStruct(x.shape[:-1] + (x.shape[-1] // n,) if split else x.shape, x.dtype)
 
-        shapes = jax.eval_shape(
-            kernel, params._make([shard_shape(x, v) for x, v in zip(params, vary)]),
-            twin_params._make([shard_shape(x, v and twin_per_variant) for x, v in zip(twin_params, twin_vary)]),
-            shard_shape(gidx, True), shard_shape(key, keys_batched),
-        )
-        out_specs = jtu.tree_map(lambda s: _batch_spec(len(s.shape)), shapes)
+        # The summary's shapes from one scenario (cheap), not by tracing the whole kernel again.
+        one = params._make([jax.ShapeDtypeStruct(x.shape[:-1] if v else x.shape, x.dtype)
+                            for x, v in zip(params, vary)])
+        shapes = jax.eval_shape(lambda p: metrics.finalize(cfg, p, metrics.init_metrics(cfg, p), n_steps), one)
+        out_specs = jtu.tree_map(lambda s: _batch_spec(len(s.shape) + 1), shapes)
         # check_vma=False: the scalarized step mixes shard-varying and replicated operands
         # without the ``pvary`` casts the check wants; every output is per-shard by construction
         # (the batch is the only sharded axis, nothing is reduced over it).
