@@ -21,6 +21,7 @@ import numpy as np
 from jax import lax
 
 from jaxtvfc import attacks, metrics
+from jaxtvfc._soa import _sub_jaxpr
 from jaxtvfc._simulate import SimState, init_sim, sim_step
 from jaxtvfc.batch import _noise_batched
 from jaxtvfc.config import Config, Params
@@ -114,18 +115,6 @@ class _BL:
         return lax.broadcast_in_dim(x, target, dims)
 
 
-def _bl_sub_jaxpr(params):
-    for name in ("jaxpr", "call_jaxpr", "fun_jaxpr"):
-        j = params.get(name)
-        if j is None:
-            continue
-        if hasattr(j, "consts"):
-            return j.jaxpr, j.consts
-        if hasattr(j, "eqns"):
-            return j, ()
-    return None
-
-
 def _bl_eqn(ctx: _BL, eqn, ins):
     """Evaluate one equation with some inputs batched (trailing axis); returns output values."""
     prim, params = eqn.primitive, eqn.params
@@ -140,7 +129,7 @@ def _bl_eqn(ctx: _BL, eqn, ins):
         return [_Val(o, True, d) for o in outs]
 
     if name in _CALLS:
-        sub = _bl_sub_jaxpr(params)
+        sub = _sub_jaxpr(params)
         if sub is not None:
             jaxpr, consts = sub
             n_in = len(jaxpr.invars)

@@ -507,12 +507,7 @@ def _check_resume(manifest: dict, run_hash: str, chunk_size: Optional[int], out)
         raise SweepError("--out", f"{out} holds another sensitivity run (run hash {manifest.get('spec_hash')}, "
                          f"this run {run_hash}): the spec, an override, --wrt, --objective, --temperature or "
                          "--mode changed. --force starts over (deleting its results), or pick another --out")
-    if manifest.get("precision") != store.precision():
-        raise SweepError("--out", f"{out} was run in {manifest.get('precision')}, this run is {store.precision()}; "
-                         "use the same precision to resume, or --force to start over")
-    if chunk_size is not None and int(chunk_size) != manifest["chunk_size"]:
-        raise SweepError("--chunk-size", f"{out} was started with chunk size {manifest['chunk_size']} and its "
-                         "chunk files depend on it; drop --chunk-size to resume, or --force to start over")
+    runmod.check_resume_settings(manifest, chunk_size, out)
 
 
 def run_gradients(

@@ -471,6 +471,11 @@ def _check_resume(manifest: dict, spec: SweepSpec, chunk_size: Optional[int], ou
         raise SweepError("--out", f"{out} holds another sweep (spec hash {manifest.get('spec_hash')}, this spec "
                          f"{spec.digest()}): the spec, its base or an override changed. --force starts over "
                          "(deleting its results), or pick another --out")
+    check_resume_settings(manifest, chunk_size, out)
+
+
+def check_resume_settings(manifest: dict, chunk_size: Optional[int], out) -> None:
+    """A run directory resumes only under the precision and chunk size it was started with."""
     if manifest.get("precision") != store.precision():
         raise SweepError("--out", f"{out} was run in {manifest.get('precision')}, this run is {store.precision()}; "
                          "use the same precision to resume, or --force to start over")
