@@ -433,7 +433,7 @@ def kernel_rate(spec, g, B: int, steps: int, noise: str) -> dict:
     def call(draw):
         return batch.run_batch_fast(g.config, params, _keys(spec, draw, B, noise), noise=noise, chunk_size=B,
                                     engine=batch.choose_engine(g.config),  # a full-length run's engine
-                                    vary=g.varying, n_steps=steps)
+                                    vary=g.varying, n_steps=steps, bake_shared=True)  # as the sweep runs it
 
     _, _, comp = timed(lambda: call(0))
     out, wall, again = timed(lambda: call(1))
@@ -646,7 +646,10 @@ def measure_batch(b: Bench) -> list:
 # Engines: the same chunk evaluated four ways
 
 ENGINE_CASES = (
-    ("soa", "scalarized structure of arrays (`jaxtvfc._soa`, the engine)"),
+    ("soa", "scalarized structure of arrays (`jaxtvfc._soa`, the engine), the shared numbers compiled in as "
+            "constants as the sweep layer runs it (`bake_shared=True`)"),
+    ("soa_traced", "the same with the shared numbers traced (`bake_shared=False`, the default of "
+                   "`run_batch_fast`: one compiled kernel for any shared values)"),
     ("vmap", "`jax.vmap`, batch first inside (the large-N fallback)"),
     ("vmap_last", "`jax.vmap` with `in_axes = out_axes = -1` (batch-last carry)"),
     ("batch_last", "the retired jaxpr interpreter `batch_last` (`analysis/retired_engine.py`)"),
@@ -674,11 +677,11 @@ def engine_rate(cfg, params, key, engine: str, steps: int) -> dict:
             return jax.device_get(retired_engine.fast_chunk(
                 cfg, *args, batch=B, vary=vflags, noise="crn", draw=draw, n_steps=steps, unroll=1))
     else:
-        eng, layout = ("vmap", "last") if engine == "vmap_last" else (engine, "first")
+        eng, layout = {"vmap_last": ("vmap", "last"), "soa_traced": ("soa", "first")}.get(engine, (engine, "first"))
 
         def call():
             return jax.device_get(batch._soa_call(cfg, params, key, vflags, "crn", draw, steps, engine=eng,
-                                                  layout=layout))
+                                                  layout=layout, bake_shared=engine == "soa"))
 
     out, first, comp = timed(call)
     _, wall, again = timed(call)
@@ -687,7 +690,7 @@ def engine_rate(cfg, params, key, engine: str, steps: int) -> dict:
                 agent_steps_per_s=B * cfg.n_agents * steps / wall, summary=out)
 
 
-@section("engines", "Engines: one chunk of the headline group evaluated four ways (common noise, "
+@section("engines", "Engines: one chunk of the headline group evaluated five ways (common noise, "
          "attack numbers only swept so that every engine shares one twin)",
          columns=("dtype", "engine", "N", "B", "n_steps", "compile_s", "agent_steps_per_s", "vs_soa",
                   "max_rel_diff"))

@@ -275,10 +275,20 @@ def twin_step(cfg: Config, params: Params, twin: SystemState, k, noise: NoiseSam
     Returns:
         ``(new_twin, index)``: the twin's state and its performance index at :math:`t_k`.
     """
-    free = attacks.attack_free(params)
-    des, des_sensed = _desired_pair(cfg, free, k)
-    twin, tout, _ = _system_step(cfg, free, twin, k, des, des_sensed, noise)
+    twin, tout, _ = system_step(cfg, attacks.attack_free(params), twin, k, noise)
     return twin, tout.index
+
+
+def system_step(cfg: Config, params: Params, s: SystemState, k, noise: NoiseSample):
+    """One step of one closed loop at step k (the desired motion, then sensors, estimator,
+    detector, controller and plant): what :func:`twin_step` (with every attack field neutral)
+    and :func:`attacked_step` (before its metrics) both advance.
+
+    Returns:
+        ``(new_state, StepOut-without-index_ref, alarm)``.
+    """
+    des, des_sensed = _desired_pair(cfg, params, k)
+    return _system_step(cfg, params, s, k, des, des_sensed, noise)
 
 
 def attacked_step(cfg: Config, params: Params, system: SystemState, m: metrics.MetricState, k,
@@ -292,8 +302,7 @@ def attacked_step(cfg: Config, params: Params, system: SystemState, m: metrics.M
     Returns:
         ``(new_system, new_metrics, StepOut)``.
     """
-    des, des_sensed = _desired_pair(cfg, params, k)
-    system, out, alarm = _system_step(cfg, params, system, k, des, des_sensed, noise)
+    system, out, alarm = system_step(cfg, params, system, k, noise)
     out = out._replace(index_ref=jnp.asarray(index_ref, params.x0.dtype))
     m = metrics.metrics_step(
         cfg, params, m, k, out.index, out.index_ref, alarm, out.attack_active, out.diverged

@@ -21,11 +21,12 @@ Public surface:
     element would explode the compile time (:func:`choose_engine`).
 
   The attack-free twin depends on the noise draw and the non-attack numbers only: it is computed
-  once per group of variants sharing both (:func:`_twin_groups`) and its index gathered to the
-  group's variants. Time is a ``lax.scan`` outside, each step's noise drawn for the whole chunk at
-  once (:mod:`jaxtvfc.noise`, one of :data:`~jaxtvfc.noise.NOISE_MODES`), Params leaves equal
-  across the batch passed shared, summaries carried in the scan, chunks that never recompile
-  (:func:`fast_cache_size`).
+  once per group of variants sharing both (:func:`_twin_groups`), scalarized over the groups, and
+  its index gathered to the group's variants. Time is a ``lax.scan`` outside, each step's noise
+  drawn for the whole chunk at once (:mod:`jaxtvfc.noise`, one of
+  :data:`~jaxtvfc.noise.NOISE_MODES`), Params leaves equal across the batch passed shared (or,
+  with ``bake_shared``, compiled in as constants, :class:`_Fixed`), summaries carried in the
+  scan, chunks that never recompile (:func:`fast_cache_size`).
 
 Tables of the results: :mod:`jaxtvfc.tables`.
 """
@@ -45,7 +46,7 @@ from jax import lax
 
 from jaxtvfc import _soa, attacks, metrics
 from jaxtvfc._simulate import (
-    SimResult, attacked_step, init_sim, init_system, simulate_one, twin_step,
+    SimResult, attacked_step, init_sim, init_system, simulate_one, system_step, twin_step,
 )
 from jaxtvfc.config import Config, Params
 from jaxtvfc.noise import NOISE_MODES, _batch_noise, draw_noise, drawn_channels
@@ -244,6 +245,7 @@ def run_batch_fast(
     unroll: int = 1,
     devices: Optional[Sequence] = None,
     engine: Optional[str] = None,
+    bake_shared: bool = False,
 ) -> metrics.Summary:
     r"""Summaries of a batch of scenarios with the fast structure-of-arrays kernel.
 
@@ -301,6 +303,14 @@ def run_batch_fast(
         devices: devices to shard every chunk over (default: all local devices when the chunk
             has at least :data:`SHARD_MIN_BATCH` variants and there are several, else the first
             local device).
+        bake_shared: with the ``"soa"`` engine, compile the leaves shared by the whole batch
+            into the kernel as constants (:class:`_Fixed`): every branch on them alone (the
+            topology's presence mask, mode and detector switches, guards on gains) is resolved
+            while tracing and the branch not taken is never computed (measured on the headline
+            sweep: +12 % rate, -20 % compile, ``docs/bench.md``). The numbers are the same as
+            without (tested); the price is one compile per distinct set of shared values, so it
+            is for callers whose shared values are fixed across many calls (the sweep layer,
+            one set per structure group). Default off: one compiled kernel for any values.
 
     Returns:
         :class:`~jaxtvfc.metrics.Summary` of NumPy arrays, batch axis first.
@@ -320,6 +330,8 @@ def run_batch_fast(
     else:
         B = batch_size(params)
         get = lambda a, b: take(params, a, b)  # noqa: E731
+    if B < 1:
+        raise ValueError(f"batch: at least one variant, got {B}")
     steps = cfg.n_steps if n_steps is None else int(n_steps)
     chunk = B if chunk_size is None else max(1, min(int(chunk_size), B))
     if key is None:
@@ -352,20 +364,28 @@ def run_batch_fast(
     width = max(2, -(-chunk // len(devs))) * len(devs)
 
     def kernel(p, k):
-        arrays, (groups, gather, tvary) = _chunk_inputs(cfg, p, vflags, noise)
+        arrays, (groups, gather, tvary, fixed) = _chunk_inputs(cfg, p, vflags, noise,
+                                                               bake=bake_shared and eng == "soa")
         if len(devs) > 1:  # shard_map places the shards
             return _sharded_chunk(cfg, tuple(devs), eng, width, groups, gather, vflags, tvary, noise, draw,
-                                  steps, int(unroll))(*arrays, k)
+                                  steps, int(unroll), fixed)(*arrays, k)
         kw = dict(batch=width, groups=groups, gather=gather, vary=vflags, twin_vary=tvary, noise=noise,
                   draw=draw, n_steps=steps, unroll=int(unroll))
-        fn = _vmap_chunk if eng == "vmap" else _soa_chunk
-        return fn(cfg, *jax.device_put((*arrays, k), devs[0]), **kw)
-    outs, pending = [], []
+        if eng == "vmap":
+            return _vmap_chunk(cfg, *jax.device_put((*arrays, k), devs[0]), **kw)
+        return _soa_chunk(cfg, *jax.device_put((*arrays, k), devs[0]), fixed=fixed, **kw)
+    pending: list = []
+    out: list = []  # [Summary of preallocated (B, ...) host arrays], filled chunk by chunk
 
     def collect(item):
-        res, n_valid = item
+        # Copied into the preallocated table (no list of chunks, no final concatenation): host
+        # memory holds the table once plus the chunks in flight.
+        res, lo, hi = item
         res = jax.device_get(res)
-        outs.append(jtu.tree_map(lambda x: np.moveaxis(np.asarray(x), -1, 0)[:n_valid], res))
+        if not out:
+            out.append(jtu.tree_map(lambda x: np.empty((B,) + np.shape(x)[:-1], np.asarray(x).dtype), res))
+        jtu.tree_map(lambda dst, x: dst.__setitem__(slice(lo, hi), np.moveaxis(np.asarray(x), -1, 0)[: hi - lo]),
+                     out[0], res)
 
     for start in range(0, B, chunk):
         stop = min(start + chunk, B)
@@ -392,12 +412,12 @@ def run_batch_fast(
             k = _variant_keys(key, jnp.uint32(start), width)
         res = kernel(p, k)
         # Dispatch is asynchronous: at most two chunks are in flight, so host memory stays O(chunk).
-        pending.append((res, stop - start))
+        pending.append((res, start, stop))
         if len(pending) > 2:
             collect(pending.pop(0))
     for item in pending:
         collect(item)
-    return jtu.tree_map(lambda *x: np.concatenate(x), *outs)
+    return out[0]
 
 
 
@@ -448,82 +468,114 @@ def _elements_of(tree, flags):
     return jtu.tree_map(lambda x, b: _soa.to_elements(x, b), tree, flags)
 
 
+def _lanes(a: np.ndarray, t: np.ndarray, batch: int, width: int, dtype) -> np.ndarray:
+    """Element arrays of the attacked lanes (``batch``) and the twin's (``width``) side by side:
+    an element equal on both sides (the same value, or the same constant) stays one shared
+    element, otherwise it is the ``(batch + width,)`` vector ``[attacked, twin]``."""
+    ctx_a, ctx_t = _soa._Ctx(batch), _soa._Ctx(width)
+    out = _soa._objarray(a.shape, dtype)
+    for idx in np.ndindex(a.shape):
+        ea, et = a[idx], t[idx]
+        same = ea is et or (_soa._is_const(ea) and _soa._is_const(et) and np.asarray(ea) == np.asarray(et)
+                            and np.asarray(ea).dtype == np.asarray(et).dtype)
+        out[idx] = ea if same else jnp.concatenate([ctx_a.full(ea, dtype), ctx_t.full(et, dtype)])
+    return out
+
+
+def _take_lanes(e: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    """Lanes ``lo:hi`` of every batched element (shared elements as they are)."""
+    out = _soa._objarray(e.shape, getattr(e, "dtype_", None))
+    for idx in np.ndindex(e.shape):
+        out[idx] = e[idx][lo:hi] if _soa._batched(e[idx]) else e[idx]
+    return out
+
+
 @functools.partial(
     jax.jit,
     static_argnames=("cfg", "batch", "groups", "gather", "vary", "twin_vary", "noise", "draw", "n_steps",
-                     "unroll"),
+                     "unroll", "fixed"),
 )
 def _soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, batch: int,
                groups: int, gather: bool, vary: tuple, twin_vary: tuple, noise: str, draw: tuple,
-               n_steps: int, unroll: int):
+               n_steps: int, unroll: int, fixed: Optional["_Fixed"] = None):
     """One chunk of the scalarized kernel: the ``Summary`` with a trailing batch axis.
 
     ``params``: varying leaves ``(..., batch)``, shared leaves unbatched. ``twin_params``: the
-    twin's numbers, varying leaves ``(..., groups)``; with ``gather``, ``gidx`` ``(batch,)`` maps
-    each variant to its twin group (otherwise ``groups == 1``, one shared twin, or the twin is per
-    variant, ``groups == batch``).
+    twin's numbers, varying leaves ``(..., groups)`` (none when the chunk shares one twin); with
+    ``gather`` (common noise), ``gidx`` ``(batch,)`` maps each variant to its twin group
+    (``groups >= 2``, the last group repeated if need be, :func:`_chunk_inputs`); otherwise the
+    twin is per variant (``groups == batch``). ``fixed``: the shared leaves as constants
+    (:class:`_Fixed`), or None (traced).
+
+    The twin runs as ``groups`` extra *lanes* of the attacked system's vectors: one scalarized
+    program (:func:`jaxtvfc._simulate.system_step`) advances ``batch + groups`` closed loops, the
+    last ``groups`` with every attack field neutral (:func:`jaxtvfc.attacks.attack_free`), so
+    the twin costs ``groups / batch`` of a step and nothing to compile. An element equal in both
+    parts stays shared (:func:`_lanes`); the metrics then read the first ``batch`` lanes and the
+    twin's index gathered from the others. Every lane is a vector element whatever the group
+    count, so a sweep's numbers do not depend on how its chunks group (tested).
     """
     dtype = params.x0.dtype
+    if fixed is not None:
+        params, twin_params = fixed.apply(params, twin_params)
     pe = _elements_of(params, Params(*vary))
-    te = _elements_of(twin_params, Params(*twin_vary))
+    twin_on = bool(cfg.reference_twin)
+    G = groups if twin_on else 0
+    W = batch + G
+    if twin_on:
+        # The twin's numbers: the attack fields neutral constants, every leaf shared by both
+        # parts the attacked system's own element (one shared value, not two).
+        te = _elements_of(twin_params, Params(*twin_vary))
+        shapes = jtu.tree_map(lambda x, v: jnp.zeros(x.shape[:-1] if v else x.shape, x.dtype),
+                              twin_params, Params(*twin_vary))
+        with jax.ensure_compile_time_eval():
+            free = attacks.attack_free(shapes)
+        te = Params(*[
+            _soa._split_const(np.asarray(getattr(free, f))) if f in attacks.ATTACK_FIELDS
+            else (pa if not (v or tv) else ta)
+            for f, pa, ta, v, tv in zip(Params._fields, pe, te, vary, twin_vary)
+        ])
+        le = Params(*[_lanes(a, t, batch, G, x.dtype) for a, t, x in zip(pe, te, params)])
+    else:
+        le = pe
     one = jax.eval_shape(lambda p: init_sim(cfg, p), jtu.tree_map(
         lambda x, v: jax.ShapeDtypeStruct(x.shape[:-1] if v else x.shape, x.dtype), params, Params(*vary)))
-    sys_flat, sys_meta = _flatten_elems(_soa.scalarize(lambda p: init_system(cfg, p), batch)(pe))
+    sys_flat, sys_meta = _flatten_elems(_soa.scalarize(lambda p: init_system(cfg, p), W)(le))
     met_flat, met_meta = _flatten_elems(_soa.scalarize(lambda p: metrics.init_metrics(cfg, p), batch)(pe))
     sys_dt, met_dt = _leaf_dtypes(one.system), _leaf_dtypes(one.metrics)
-    twin_on = bool(cfg.reference_twin)
-    # The twin. With per-variant noise it is per variant, scalarized like the attacked system.
-    # With common noise it is one per group of variants sharing the non-attack numbers, computed by
-    # ``jax.vmap`` over the groups (an axis of size 1 for a single group): the same code path for
-    # every group count, so a sweep's numbers do not depend on how its chunks group (a twin
-    # computed two ways could round differently and flip one of its detector decisions).
-    nb = _noise_batched(cfg, noise)
-    tax = Params(*[-1 if v else None for v in twin_vary])  # pyright: ignore[reportArgumentType]
-    if twin_on and nb:
-        tw_flat, tw_meta = _flatten_elems(
-            _soa.scalarize(lambda p: init_system(cfg, attacks.attack_free(p)), groups)(te))
-        tw_dt = _leaf_dtypes(one.twin)
-        tw_flat = _carry_cast(tw_flat, tw_dt, groups)
-    elif twin_on:
-        tw_flat = jax.vmap(lambda p: init_system(cfg, attacks.attack_free(p)), in_axes=(tax,),
-                           axis_size=groups)(twin_params)
-        tw_meta, tw_dt = None, []
-    else:
-        tw_flat, tw_meta, tw_dt = [], None, []
-    carry0 = (_carry_cast(sys_flat, sys_dt, batch), tw_flat, _carry_cast(met_flat, met_dt, batch),
-              jnp.zeros((), jnp.int32))
+    carry0 = (_carry_cast(sys_flat, sys_dt, W), _carry_cast(met_flat, met_dt, batch), jnp.zeros((), jnp.int32))
 
-    att = _soa.scalarize(lambda p, s, m, kk, zz, r: attacked_step(cfg, p, s, m, kk, zz, r), batch)
-    if twin_on and nb:
-        tws = _soa.scalarize(lambda p, s, kk, zz: twin_step(cfg, p, s, kk, zz), groups)
+    step = _soa.scalarize(lambda p, s, kk, zz: system_step(cfg, p, s, kk, zz), W)
+    met_step = _soa.scalarize(
+        lambda p, m, kk, i, r, a, act, dv: metrics.metrics_step(cfg, p, m, kk, i, r, a, act, dv), batch)
 
     def body(carry, _):
-        sys_c, tw_c, met_c, k = carry
+        sys_c, met_c, k = carry
         z, zb = _batch_noise(cfg, key, k, batch, dtype, noise, draw)
+        if zb and G:  # per-variant noise: the twin lanes are the variants' own twins (G == batch)
+            z = jtu.tree_map(lambda x: jnp.concatenate([x, x], axis=-1), z)
         ze = jtu.tree_map(lambda x: _soa.to_elements(x, zb), z)
         ke = _soa.to_elements(k, False)
-        if twin_on and nb:
-            tw_new, tidx = tws(te, _unflatten_elems(tw_c, tw_meta), ke, ze)
-            tw_c = _carry_cast(_flatten_elems(tw_new)[0], tw_dt, groups)
-            ref = tidx[()]
-        elif twin_on:
-            tw_c, ref = jax.vmap(lambda p, s: twin_step(cfg, p, s, k, z), in_axes=(tax, 0),
-                                 axis_size=groups)(twin_params, tw_c)
-            ref = jnp.take(ref, gidx)  # (groups,) -> (batch,)
-        if twin_on:
-            ref_e = _soa.to_elements(jnp.asarray(ref, dtype), False)
-            if jnp.ndim(ref) == 1:
-                ref_e = np.empty((), dtype=object)
-                ref_e[()] = ref
+        sys_new, out, alarm = step(le, _unflatten_elems(sys_c, sys_meta), ke, ze)
+        if G:
+            idx = out.index[()]
+            if not _soa._batched(idx):  # (not reached: the twin lanes differ from the others)
+                ref = idx
+            elif gather:
+                ref = jnp.take(idx[batch:], gidx)  # (groups,) -> (batch,)
+            else:
+                ref = idx[batch:]  # the twin per variant
+            ref_e = _soa._objarray(())
+            ref_e[()] = ref
         else:
             ref_e = _soa.to_elements(jnp.ones((), dtype), False)
-        sys_new, met_new, _ = att(pe, _unflatten_elems(sys_c, sys_meta), _unflatten_elems(met_c, met_meta),
-                                  ke, ze, ref_e)
-        sys_c = _carry_cast(_flatten_elems(sys_new)[0], sys_dt, batch)
+        att = [_take_lanes(x, 0, batch) for x in (out.index, alarm, out.attack_active, out.diverged)]
+        met_new = met_step(pe, _unflatten_elems(met_c, met_meta), ke, att[0], ref_e, *att[1:])
+        sys_c = _carry_cast(_flatten_elems(sys_new)[0], sys_dt, W)
         met_c = _carry_cast(_flatten_elems(met_new)[0], met_dt, batch)
-        return (sys_c, tw_c, met_c, k + 1), None
+        return (sys_c, met_c, k + 1), None
 
-    (sys_c, _, met_c, _), _ = lax.scan(body, carry0, None, length=n_steps, unroll=unroll)
+    (_, met_c, _), _ = lax.scan(body, carry0, None, length=n_steps, unroll=unroll)
     summ = _soa.scalarize(lambda p, m: metrics.finalize(cfg, p, m, n_steps), batch)(
         pe, _unflatten_elems(met_c, met_meta))
     return jtu.tree_map(lambda e: _soa.from_elements(e, batch), summ, is_leaf=_is_elems)
@@ -582,6 +634,32 @@ def _vmap_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, 
     return jtu.tree_map(lambda x: jnp.moveaxis(x, 0, -1), summ)
 
 
+class _Fixed:
+    """The shared Params leaves of a chunk (attacked system and twin) as compile-time constants,
+    hashable by value: a static argument of :func:`_soa_chunk`, which substitutes them for the
+    traced leaves, so that :mod:`jaxtvfc._soa` sees NumPy constants and resolves every operation
+    on them alone while tracing (a select on a constant predicate is a choice, not a batched
+    select of both branches)."""
+
+    def __init__(self, params: Params, vary: tuple, twin_params: Params, twin_vary: tuple):
+        self.own = tuple((f, np.asarray(x)) for f, x, v in zip(Params._fields, params, vary) if not v)
+        # The twin's attack fields are replaced by neutral constants (:func:`attacks.attack_free`):
+        # their values are irrelevant, left traced so that they do not make chunks differ.
+        self.twin = tuple((f, np.asarray(x)) for f, x, v in zip(Params._fields, twin_params, twin_vary)
+                          if not v and f not in attacks.ATTACK_FIELDS)
+        self._key = tuple((f, a.dtype.str, a.shape, a.tobytes()) for f, a in self.own + self.twin)
+        self._hash = hash(self._key)
+
+    def __hash__(self):
+        return self._hash
+
+    def __eq__(self, other):
+        return isinstance(other, _Fixed) and self._key == other._key
+
+    def apply(self, params: Params, twin_params: Params):
+        return params._replace(**dict(self.own)), twin_params._replace(**dict(self.twin))
+
+
 def _twin_groups(params: Params, vflags: tuple, noise_batched: bool):
     """Group the variants of a chunk by their twin's numbers (host side).
 
@@ -601,33 +679,43 @@ def _twin_groups(params: Params, vflags: tuple, noise_batched: bool):
     return int(rep.size), rep, inv.reshape(-1)
 
 
-def _chunk_inputs(cfg: Config, p: Params, vflags: tuple, noise: str):
+def _chunk_inputs(cfg: Config, p: Params, vflags: tuple, noise: str, bake: bool = False):
     """Host side of one chunk: kernel-layout arrays ``(params, twin_params, gidx)`` and the static
-    twin layout ``(groups, gather, twin_vary)`` (:func:`_twin_groups`)."""
+    layout ``(groups, gather, twin_vary, fixed)``: the twin's (:func:`_twin_groups`), and with
+    ``bake`` the shared leaves as constants (:class:`_Fixed`, else None)."""
     B = batch_size(p)
     nb = _noise_batched(cfg, noise)
     groups, rep, gidx = _twin_groups(p, vflags, nb)
     non_attack = tuple(v and f not in attacks.ATTACK_FIELDS for f, v in zip(Params._fields, vflags))
     if nb:  # the twin reads each variant's noise: one per variant
         tvary, tp, gather = non_attack, p, False
-    elif groups > 1:
-        tvary, tp, gather = non_attack, jtu.tree_map(lambda x: jnp.asarray(x)[rep], p), True
     else:
-        tvary, tp, gather = (False,) * len(vflags), jtu.tree_map(lambda x: jnp.asarray(x)[:1], p), False
+        # One twin per group, at least 2 (the last repeated) and always gathered by ``gidx``: the
+        # twin's index reaches the variants by one code path for every group count (also for a
+        # chunk that holds one group, or when no non-attack number varies: one twin shared by
+        # the chunk). A single twin lane read as a shared scalar was measured 6x slower: XLA
+        # fuses the lane's whole computation into every consumer of the scalar.
+        rep = np.concatenate([rep, np.repeat(rep[-1:], max(0, 2 - groups))])
+        groups, gather = int(rep.size), True
+        tvary = non_attack if any(non_attack) else (False,) * len(vflags)
+        tp = jtu.tree_map(lambda x: jnp.asarray(x)[rep], p) if any(non_attack) else \
+            jtu.tree_map(lambda x: jnp.asarray(x)[:1], p)
     arrays = (_to_soa(p, vflags), _to_soa(tp, tvary), jnp.asarray(gidx, jnp.int32))
-    return arrays, (groups if not nb else B, gather, tvary)
+    fixed = _Fixed(arrays[0], vflags, arrays[1], tvary) if bake else None
+    return arrays, (groups if not nb else B, gather, tvary, fixed)
 
 
 def _soa_call(cfg: Config, p: Params, key, vflags: tuple, noise: str, draw: tuple, n_steps: int,
-              unroll: int = 1, engine: str = "soa", layout: str = "first"):
+              unroll: int = 1, engine: str = "soa", layout: str = "first", bake_shared: bool = False):
     """Run one chunk of batch-first Params (and its key, or ``(B,)`` keys) on the default device
     (asynchronously): the Summary with a trailing batch axis."""
-    (pp, tp, gidx), (groups, gather, tvary) = _chunk_inputs(cfg, p, vflags, noise)
+    (pp, tp, gidx), (groups, gather, tvary, fixed) = _chunk_inputs(cfg, p, vflags, noise,
+                                                                   bake=bake_shared and engine == "soa")
     kw = dict(batch=batch_size(p), groups=groups, gather=gather, vary=vflags, twin_vary=tvary, noise=noise,
               draw=draw, n_steps=n_steps, unroll=unroll)
     if engine == "vmap":
         return _vmap_chunk(cfg, pp, tp, gidx, key, layout=layout, **kw)
-    return _soa_chunk(cfg, pp, tp, gidx, key, **kw)
+    return _soa_chunk(cfg, pp, tp, gidx, key, fixed=fixed, **kw)
 
 
 SHARD_MIN_BATCH = 128
@@ -645,7 +733,8 @@ _SHARDED: dict = {}  # static signature -> jitted sharded kernel
 
 
 def _sharded_chunk(cfg: Config, devices: tuple, engine: str, batch: int, groups: int, gather: bool,
-                   vary: tuple, twin_vary: tuple, noise: str, draw: tuple, n_steps: int, unroll: int):
+                   vary: tuple, twin_vary: tuple, noise: str, draw: tuple, n_steps: int, unroll: int,
+                   fixed: Optional["_Fixed"] = None):
     """The chunk kernel under ``jax.shard_map`` on a 1-D mesh over ``devices`` (batch axis).
 
     Every batched kernel array (varying Params leaves, the per-variant keys, ``gidx``, the
@@ -655,7 +744,7 @@ def _sharded_chunk(cfg: Config, devices: tuple, engine: str, batch: int, groups:
     runs the one-device kernel on its shard: the same program with ``batch / len(devices)``, so
     every variant's numbers are the same as unsharded (tested). Built once per static signature.
     """
-    sig = (cfg, devices, engine, batch, groups, gather, vary, twin_vary, noise, draw, n_steps, unroll)
+    sig = (cfg, devices, engine, batch, groups, gather, vary, twin_vary, noise, draw, n_steps, unroll, fixed)
     if sig in _SHARDED:
         return _SHARDED[sig]
     mesh = jax.sharding.Mesh(np.asarray(devices, dtype=object), ("batch",))
@@ -663,7 +752,7 @@ def _sharded_chunk(cfg: Config, devices: tuple, engine: str, batch: int, groups:
     n = len(devices)
     per = batch // n
     twin_per_variant = groups == batch and not gather and _noise_batched(cfg, noise)
-    fn = _vmap_chunk if engine == "vmap" else _soa_chunk
+    fn = _vmap_chunk if engine == "vmap" else functools.partial(_soa_chunk, fixed=fixed)
     kernel = functools.partial(fn, cfg, batch=per, groups=per if twin_per_variant else groups, gather=gather,
                                vary=vary, twin_vary=twin_vary, noise=noise, draw=draw, n_steps=n_steps,
                                unroll=unroll)

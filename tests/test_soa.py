@@ -169,6 +169,29 @@ def test_soa_table_does_not_depend_on_how_chunks_group(short):
             np.testing.assert_array_equal(np.asarray(getattr(r, f)), np.asarray(getattr(runs[0], f)), err_msg=f)
 
 
+@pytest.mark.parametrize("noise", ["crn", "independent"])
+def test_baked_shared_numbers_equal_traced_ones(short, noise):
+    """``bake_shared``: the shared leaves compiled in as constants give the numbers of the traced
+    kernel (the branches on them resolved while tracing); chunks with the same shared values reuse
+    one compiled kernel, other values compile another (the documented price)."""
+    p = _sweep_params(short, 6, 3)
+    traced = batch.run_batch_fast(short.config, p, jr.key(2), noise=noise, engine="soa", chunk_size=3)
+    before = batch.fast_cache_size()
+    baked = batch.run_batch_fast(short.config, p, jr.key(2), noise=noise, engine="soa", chunk_size=3,
+                                 bake_shared=True)
+    assert batch.fast_cache_size() == before + 1  # two chunks, one kernel
+    for f in traced._fields:
+        np.testing.assert_allclose(np.asarray(getattr(baked, f)), np.asarray(getattr(traced, f)),
+                                   rtol=1e-12, atol=1e-14, err_msg=f)
+    other = p._replace(kappa_f=p.kappa_f * 1.5)  # a shared leaf with another value
+    again = batch.run_batch_fast(short.config, other, jr.key(2), noise=noise, engine="soa", chunk_size=3,
+                                 bake_shared=True)
+    assert batch.fast_cache_size() == before + 2
+    want = batch.run_batch_fast(short.config, other, jr.key(2), noise=noise, engine="soa", chunk_size=3)
+    np.testing.assert_allclose(np.asarray(again.restoration_window), np.asarray(want.restoration_window),
+                               rtol=1e-12, atol=1e-14)
+
+
 def test_engine_choice_and_bad_engine(short, monkeypatch):
     monkeypatch.delenv(batch.ENGINE_ENV, raising=False)
     assert batch.choose_engine(short.config) == "soa"

@@ -317,8 +317,10 @@ def _run_wave(ctx: SweepContext, wave: list[dict], devices: Optional[Sequence]) 
     # The engine by the group's whole work (every row of every draw), not the chunk's: one engine
     # for the group whatever the chunk size, so the table does not depend on it.
     engine = batch.choose_engine(g.config, work=float(g.size) * spec.seeds * g.config.n_agents * g.config.n_steps)
+    # A group's shared numbers are the same in every chunk: compiled in as constants (one compile
+    # per group, the branches on them resolved while tracing).
     summary = batch.run_batch_fast(g.config, params, key, noise=mode, chunk_size=K, vary=g.varying,
-                                   devices=devices, engine=engine)
+                                   devices=devices, engine=engine, bake_shared=True)
     fields = {k: np.asarray(v) for k, v in summary._asdict().items()}
     attack_on = leaves["attack_on"]
     out = []
@@ -700,7 +702,7 @@ def _probe(g: Group, spec: SweepSpec, size: int, steps: int = 50,
     for _ in range(2):
         t = time.perf_counter()
         batch.run_batch_fast(g.config, P, key, noise=mode, chunk_size=size, vary=g.varying, n_steps=steps,
-                             devices=devices, engine=batch.choose_engine(
+                             devices=devices, bake_shared=True, engine=batch.choose_engine(
                                  g.config, work=float(g.size) * spec.seeds * g.config.n_agents * g.config.n_steps))
         times.append(time.perf_counter() - t)
     return size * steps * g.config.n_agents / times[1], max(times[0] - times[1], 0.0)
