@@ -361,16 +361,31 @@ _COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/
 
 
 class _CompileClock:
-    """Seconds JAX reports spending on tracing, lowering and compiling (``jax.monitoring``)."""
+    """Seconds JAX reports spending on tracing, lowering and compiling (``jax.monitoring``).
+
+    The events nest (the scalarized engine traces the one-scenario step inside the kernel's own
+    trace, ``shard_map`` traces inside ``jit``): each is kept as the interval that ended when it
+    was reported, and the total is the length of their union, so nested time counts once.
+    """
 
     def __init__(self):
-        self.total = 0.0
+        self.spans: list = []
         self.registered = False
 
     def __call__(self, event, duration_secs, **kwargs):
         del kwargs
         if event in _COMPILE_EVENTS:
-            self.total += float(duration_secs)
+            end = time.perf_counter()
+            self.spans.append((end - float(duration_secs), end))
+
+    @property
+    def total(self) -> float:
+        out, reach = 0.0, -np.inf
+        for a, b in sorted(self.spans):
+            if b > reach:
+                out += b - max(a, reach)
+                reach = b
+        return out
 
     def register(self):
         if not self.registered:

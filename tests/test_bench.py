@@ -220,3 +220,16 @@ def test_engines_section_agree():
         assert r["agent_steps_per_s"] > 0
         for a, c in zip(r["summary"], ref):
             np.testing.assert_allclose(np.asarray(a), np.asarray(c), rtol=1e-9, atol=1e-12, err_msg=e)
+
+
+def test_compile_clock_counts_nested_events_once(monkeypatch):
+    """Nested compile events (a trace inside a trace) count once: the union of their intervals."""
+    clock = bench._CompileClock()
+    now = iter([10.0, 12.0, 20.0, 30.0])
+    monkeypatch.setattr(bench.time, "perf_counter", lambda: next(now))
+    ev = bench._COMPILE_EVENTS
+    clock(ev[0], 1.0)   # [9, 10]  inner trace
+    clock(ev[0], 4.0)   # [8, 12]  the outer trace around it
+    clock(ev[2], 3.0)   # [17, 20] backend compile
+    clock("/jax/other", 5.0)  # not a compile event
+    assert clock.total == pytest.approx(4.0 + 3.0)
