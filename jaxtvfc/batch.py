@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Sequence
-from typing import Optional, cast
+from typing import Any, Optional, cast
 
 import jax
 import jax.numpy as jnp
@@ -468,7 +468,7 @@ def _elements_of(tree, flags):
     return jtu.tree_map(lambda x, b: _soa.to_elements(x, b), tree, flags)
 
 
-def _lanes(a: np.ndarray, t: np.ndarray, batch: int, width: int, dtype) -> np.ndarray:
+def _lanes(a: Any, t: Any, batch: int, width: int, dtype) -> np.ndarray:
     """Element arrays of the attacked lanes (``batch``) and the twin's (``width``) side by side:
     an element equal on both sides (the same value, or the same constant) stays one shared
     element, otherwise it is the ``(batch + width,)`` vector ``[attacked, twin]``."""
@@ -530,12 +530,12 @@ def _soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, b
                               twin_params, Params(*twin_vary))
         with jax.ensure_compile_time_eval():
             free = attacks.attack_free(shapes)
-        te = Params(*[
+        te = Params._make([
             _soa._split_const(np.asarray(getattr(free, f))) if f in attacks.ATTACK_FIELDS
             else (pa if not (v or tv) else ta)
             for f, pa, ta, v, tv in zip(Params._fields, pe, te, vary, twin_vary)
         ])
-        le = Params(*[_lanes(a, t, batch, G, x.dtype) for a, t, x in zip(pe, te, params)])
+        le = Params._make([_lanes(a, t, batch, G, x.dtype) for a, t, x in zip(pe, te, params)])
     else:
         le = pe
     one = jax.eval_shape(lambda p: init_sim(cfg, p), jtu.tree_map(
