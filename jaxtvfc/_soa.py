@@ -158,6 +158,40 @@ def _unstack(x) -> np.ndarray:
     return out
 
 
+# Exactly rounded IEEE operations on constants, evaluated with NumPy at trace time (no eager XLA
+# compile per distinct operation): the same bits XLA computes (basic arithmetic, sqrt, comparisons,
+# logic, selects and float conversions are correctly rounded or exact in both).
+_NP_FLOAT = {
+    "add": np.add, "add_any": np.add, "sub": np.subtract, "mul": np.multiply, "div": np.divide,
+    "neg": np.negative, "abs": np.abs, "sqrt": np.sqrt,
+}
+_NP_ANY = {
+    "gt": np.greater, "lt": np.less, "ge": np.greater_equal, "le": np.less_equal, "eq": np.equal,
+    "ne": np.not_equal,
+}
+_NP_BOOL = {"and": np.logical_and, "or": np.logical_or, "not": np.logical_not, "xor": np.logical_xor}
+
+
+def _numpy_const(name: str, params, vals: list, out_dtype):
+    """The value of an elementwise primitive on NumPy 0-d constants, or None where NumPy is not
+    known to give XLA's bits (then the primitive is evaluated eagerly)."""
+    dts = {np.asarray(v).dtype for v in vals}
+    is_float = all(np.issubdtype(d, np.floating) for d in dts)
+    with np.errstate(all="ignore"):
+        if name in _NP_FLOAT and is_float:
+            return np.asarray(_NP_FLOAT[name](*vals), out_dtype)
+        if name in _NP_ANY and (is_float or all(np.issubdtype(d, np.integer) or d == np.bool_ for d in dts)):
+            return np.asarray(_NP_ANY[name](*vals), np.bool_)
+        if name in _NP_BOOL and dts == {np.dtype(np.bool_)}:
+            return np.asarray(_NP_BOOL[name](*vals), np.bool_)
+        if name == "select_n":
+            return np.asarray(vals[1 + int(vals[0])], out_dtype)
+        if name == "convert_element_type" and np.issubdtype(np.dtype(out_dtype), np.floating) and (
+                is_float or dts <= {np.dtype(np.bool_), np.dtype(np.int32), np.dtype(np.int64)}):
+            return np.asarray(vals[0]).astype(out_dtype)
+    return None
+
+
 def _bind_elementwise(ctx: _Ctx, prim, params, avals, args: Sequence[np.ndarray], out_aval):
     """Apply an elementwise primitive element by element (operands broadcast to the output shape)."""
     shape = out_aval.shape
@@ -167,8 +201,11 @@ def _bind_elementwise(ctx: _Ctx, prim, params, avals, args: Sequence[np.ndarray]
     for idx in np.ndindex(shape):
         es = [a[idx] for a in args]
         if all(_is_const(e) for e in es):
-            with jax.ensure_compile_time_eval():
-                r = prim.bind(*[np.asarray(e, av.dtype) for e, av in zip(es, avals)], **params)
+            vals = [np.asarray(e, av.dtype) for e, av in zip(es, avals)]
+            r = _numpy_const(name, params, vals, out_aval.dtype)
+            if r is None:
+                with jax.ensure_compile_time_eval():
+                    r = prim.bind(*vals, **params)
             out[idx] = np.asarray(r)
             continue
         if name == "select_n" and _is_const(es[0]):
@@ -191,8 +228,12 @@ def _fold(ctx: _Ctx, prim, items: list, dtype):
         for i in range(0, len(items) - 1, 2):
             a, b = items[i], items[i + 1]
             if _is_const(a) and _is_const(b):
-                with jax.ensure_compile_time_eval():
-                    nxt.append(np.asarray(prim.bind(np.asarray(a, dtype), np.asarray(b, dtype))))
+                vals = [np.asarray(a, dtype), np.asarray(b, dtype)]
+                r = _numpy_const(prim.name, {}, vals, dtype)
+                if r is None:
+                    with jax.ensure_compile_time_eval():
+                        r = prim.bind(*vals)
+                nxt.append(np.asarray(r))
                 continue
             if _batched(a) or _batched(b):
                 a, b = ctx.full(a, dtype), ctx.full(b, dtype)
@@ -330,6 +371,37 @@ def _scalar(e) -> np.ndarray:
     return o
 
 
+def _numpy_structural(name: str, params, args: list):
+    """The common structural primitives on NumPy position arrays (no eager XLA compile per shape),
+    or None for the others (then bound eagerly)."""
+    a = np.asarray(args[0])
+    if name == "reshape" and params.get("dimensions") is None:
+        return [a.reshape(tuple(params["new_sizes"]))]
+    if name == "transpose":
+        return [np.transpose(a, tuple(params["permutation"]))]
+    if name == "broadcast_in_dim":
+        shape, bdims = tuple(params["shape"]), tuple(params["broadcast_dimensions"])
+        expanded = a.reshape([a.shape[bdims.index(d)] if d in bdims else 1 for d in range(len(shape))])
+        return [np.broadcast_to(expanded, shape)]
+    if name == "squeeze":
+        return [np.squeeze(a, axis=tuple(params["dimensions"]))]
+    if name == "slice":
+        strides = params.get("strides") or (1,) * a.ndim
+        return [a[tuple(slice(lo, hi, st) for lo, hi, st in
+                        zip(params["start_indices"], params["limit_indices"], strides))]]
+    if name == "rev":
+        return [np.flip(a, axis=tuple(params["dimensions"]))]
+    if name == "concatenate":
+        return [np.concatenate([np.asarray(x) for x in args], axis=params["dimension"])]
+    if name == "dynamic_slice":  # constant starts, clamped into range as XLA does
+        sizes = tuple(params["slice_sizes"])
+        starts = [int(np.clip(int(np.asarray(i)), 0, d - z)) for i, d, z in zip(args[1:], a.shape, sizes)]
+        return [a[tuple(slice(st, st + z) for st, z in zip(starts, sizes))]]
+    if name in ("copy", "copy_p"):
+        return [a]
+    return None
+
+
 def _structural(eqn, ins: list[np.ndarray]):
     """Evaluate a structural equation by position tracking (see the module docstring)."""
     prim, params = eqn.primitive, eqn.params
@@ -347,9 +419,11 @@ def _structural(eqn, ins: list[np.ndarray]):
                 return None  # a traced index: not structural here
             args.append(_stack(x, v.aval.dtype))
     # Positions in a float slot would lose exactness beyond 2**53; sizes here are tiny.
-    with jax.ensure_compile_time_eval():
-        outs = prim.bind(*[jnp.asarray(a) for a in args], **params)
-    outs = list(outs) if prim.multiple_results else [outs]
+    outs = _numpy_structural(prim.name, params, args)
+    if outs is None:
+        with jax.ensure_compile_time_eval():
+            outs = prim.bind(*[jnp.asarray(a) for a in args], **params)
+        outs = list(outs) if prim.multiple_results else [outs]
     res = []
     for o in outs:
         o = np.asarray(o)

@@ -165,8 +165,11 @@ def _varying_leaves(params: Params) -> tuple:
 
 def _to_soa(params: Params, vary: tuple) -> Params:
     """Batch-first Params -> kernel layout: varying leaves batch-last, shared leaves unbatched."""
+    # On the host (NumPy arrays, transferred by the kernel's call): no small compiled program per
+    # leaf shape.
     return Params(*[
-        jnp.moveaxis(jnp.asarray(x), 0, -1) if v else jnp.asarray(x)[0] for x, v in zip(params, vary)
+        np.array(np.moveaxis(np.asarray(x), 0, -1) if v else np.asarray(x)[0], order="C")
+        for x, v in zip(params, vary)
     ])
 
 
@@ -698,9 +701,9 @@ def _chunk_inputs(cfg: Config, p: Params, vflags: tuple, noise: str, bake: bool 
         rep = np.concatenate([rep, np.repeat(rep[-1:], max(0, 2 - groups))])
         groups, gather = int(rep.size), True
         tvary = non_attack if any(non_attack) else (False,) * len(vflags)
-        tp = jtu.tree_map(lambda x: jnp.asarray(x)[rep], p) if any(non_attack) else \
-            jtu.tree_map(lambda x: jnp.asarray(x)[:1], p)
-    arrays = (_to_soa(p, vflags), _to_soa(tp, tvary), jnp.asarray(gidx, jnp.int32))
+        tp = jtu.tree_map(lambda x: np.asarray(x)[rep], p) if any(non_attack) else \
+            jtu.tree_map(lambda x: np.asarray(x)[:1], p)
+    arrays = (_to_soa(p, vflags), _to_soa(tp, tvary), np.asarray(gidx, np.int32))
     fixed = _Fixed(arrays[0], vflags, arrays[1], tvary) if bake else None
     return arrays, (groups if not nb else B, gather, tvary, fixed)
 
