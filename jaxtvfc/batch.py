@@ -167,7 +167,7 @@ def _to_soa(params: Params, vary: tuple) -> Params:
     """Batch-first Params -> kernel layout: varying leaves batch-last, shared leaves unbatched."""
     # On the host (NumPy arrays, transferred by the kernel's call): no small compiled program per
     # leaf shape.
-    return Params(*[
+    return Params._make([
         np.array(np.moveaxis(np.asarray(x), 0, -1) if v else np.asarray(x)[0], order="C")
         for x, v in zip(params, vary)
     ])
