@@ -196,10 +196,11 @@ def step_element_ops(cfg: Config) -> int:
 
 
 SOA_MIN_WORK = 2e7
-"""Below this many agent-steps in one call, :func:`choose_engine` picks ``vmap``: the scalarized
-kernel compiles in ~4 ms per element operation (~16 s at N = 6) against ~5 s for ``vmap`` and runs
-~14x faster (1.4e7 vs 1.0e6 agent-steps/s at N = 6, measured side by side), so it pays off from
-~1.2e7 agent-steps of work (e.g. 35 variants of a 60 s run at N = 6)."""
+"""Below this many agent-steps in one call, :func:`choose_engine` picks ``vmap``. The scalarized
+kernel compiles in ~6 s at N = 6 against ~4 s for ``vmap`` and runs ~9x faster on one device
+(1.54e7 vs 1.75e6 agent-steps/s, ``docs/bench.md``), so it pays off from a few million
+agent-steps; the threshold is kept conservative (e.g. 56 variants of a 60 s run at N = 6) so that
+short runs, and the test suite, keep the quicker compile."""
 
 ENGINE_ENV = "JAXTVFC_ENGINE"
 """Environment variable forcing the engine of :func:`choose_engine` (``soa`` or ``vmap``)."""
