@@ -192,6 +192,15 @@ def _numpy_const(name: str, params, vals: list, out_dtype):
     return None
 
 
+def _const_bind(prim, params, vals: list, out_dtype) -> np.ndarray:
+    """An elementwise primitive on constants: NumPy where it gives XLA's bits, else bound eagerly."""
+    r = _numpy_const(prim.name, params, vals, out_dtype)
+    if r is None:
+        with jax.ensure_compile_time_eval():
+            r = prim.bind(*vals, **params)
+    return np.asarray(r)
+
+
 def _bind_elementwise(ctx: _Ctx, prim, params, avals, args: Sequence[np.ndarray], out_aval):
     """Apply an elementwise primitive element by element (operands broadcast to the output shape)."""
     shape = out_aval.shape
@@ -201,12 +210,8 @@ def _bind_elementwise(ctx: _Ctx, prim, params, avals, args: Sequence[np.ndarray]
     for idx in np.ndindex(shape):
         es = [a[idx] for a in args]
         if all(_is_const(e) for e in es):
-            vals = [np.asarray(e, av.dtype) for e, av in zip(es, avals)]
-            r = _numpy_const(name, params, vals, out_aval.dtype)
-            if r is None:
-                with jax.ensure_compile_time_eval():
-                    r = prim.bind(*vals, **params)
-            out[idx] = np.asarray(r)
+            out[idx] = _const_bind(prim, params, [np.asarray(e, av.dtype) for e, av in zip(es, avals)],
+                                   out_aval.dtype)
             continue
         if name == "select_n" and _is_const(es[0]):
             out[idx] = es[1 + int(es[0])]
@@ -228,12 +233,7 @@ def _fold(ctx: _Ctx, prim, items: list, dtype):
         for i in range(0, len(items) - 1, 2):
             a, b = items[i], items[i + 1]
             if _is_const(a) and _is_const(b):
-                vals = [np.asarray(a, dtype), np.asarray(b, dtype)]
-                r = _numpy_const(prim.name, {}, vals, dtype)
-                if r is None:
-                    with jax.ensure_compile_time_eval():
-                        r = prim.bind(*vals)
-                nxt.append(np.asarray(r))
+                nxt.append(_const_bind(prim, {}, [np.asarray(a, dtype), np.asarray(b, dtype)], dtype))
                 continue
             if _batched(a) or _batched(b):
                 a, b = ctx.full(a, dtype), ctx.full(b, dtype)

@@ -603,8 +603,8 @@ def _vmap_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, 
     tax = Params(*[-1 if v else None for v in twin_vary])  # pyright: ignore[reportArgumentType]
     twin_on = bool(cfg.reference_twin)
     nb = _noise_batched(cfg, noise)
-    # The twin is vmapped even when it is one shared computation (axis of size 1), so that its
-    # numbers are those of a vmapped attacked system with no effective attack, bit for bit.
+    # The twin is vmapped over its groups (at least 2 under common noise, :func:`_chunk_inputs`)
+    # or per variant, and its index gathered to the variants.
     n_twin = batch if nb else groups
     state = jax.vmap(lambda p: init_sim(cfg, p)._replace(twin=None, step=None), in_axes=(pax,),
                      out_axes=ax)(params)
@@ -621,7 +621,7 @@ def _vmap_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, 
         if twin_on:
             tw, ref = jax.vmap(lambda p, s, zz: twin_step(cfg, p, s, k, zz), in_axes=(tax, ax, zax),
                                out_axes=(ax, 0), axis_size=n_twin)(twin_params, tw, z)
-            if gather or n_twin == 1:
+            if gather:
                 ref = jnp.take(ref, gidx)
         else:
             ref = jnp.ones((), dtype)
