@@ -536,14 +536,17 @@ def measure_headline(b: Bench) -> list:
          columns=("dtype", "N", "B", "n_steps", "compile_s", "agent_steps_per_s"))
 def measure_independent(b: Bench) -> list:
     """The headline group with the spec's noise set to ``independent`` (per-variant keys
-    ``fold_in(fold_in(key(seed), draw), variant)``), at the headline's chunk size."""
+    ``fold_in(fold_in(key(seed), draw), variant)``), at the chunk size ``jaxtvfc sweep`` picks
+    for it (half the common-noise chunk: the twin is per variant, :func:`jaxtvfc.sweep.run.max_chunk`)."""
+    from jaxtvfc.sweep import run as sweep_run
+
     rows = []
     for dname in b.P["independent_dtypes"]:
         with _precision(dname):
             spec, pl = workload_plan(points=b.P["points"], modes=(HEADLINE_MODE,), noise="independent")
             g = _headline_group(pl)
             head = b.headline(dname)
-            B = head["B"] if head else g.size
+            B = min(sweep_run.choose_chunk_size(pl, sweep_run.available_memory() // 2), g.size)
             guess = head["agent_steps_per_s"] / 3 if head else 1e6
             steps = _steps_for(b, B * g.config.n_agents, guess)
             r = dict(dtype=dname, **kernel_rate(spec, g, B, steps, "independent"))

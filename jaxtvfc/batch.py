@@ -49,7 +49,7 @@ from jaxtvfc._simulate import (
     SimResult, attacked_step, init_sim, init_system, simulate_one, system_step, twin_step,
 )
 from jaxtvfc.config import Config, Params
-from jaxtvfc.noise import NOISE_MODES, _batch_noise, draw_noise, drawn_channels
+from jaxtvfc.noise import NOISE_MODES, _batch_draw, _batch_sample, draw_noise, drawn_channels
 
 __all__ = [
     "ENGINES",
@@ -365,7 +365,9 @@ def run_batch_fast(
     # The compiled chunk: a multiple of the device count, at least 2 variants per device (with a
     # batch axis of size 1 XLA drops the axis and one summary rounds differently in the last bit,
     # measured: the padding keeps a variant's numbers the same for every chunk size).
-    width = max(2, -(-chunk // len(devs))) * len(devs)
+    # Each device's share is padded so that the kernel's vectors do not alias in the cache
+    # (:func:`_stride_friendly`).
+    width = _stride_friendly(max(2, -(-chunk // len(devs))), 3) * len(devs)
 
     def kernel(p, k):
         arrays, (groups, gather, tvary, fixed) = _chunk_inputs(cfg, p, vflags, noise,
@@ -472,18 +474,48 @@ def _elements_of(tree, flags):
     return jtu.tree_map(lambda x, b: _soa.to_elements(x, b), tree, flags)
 
 
-def _lanes(a: Any, t: Any, batch: int, width: int, dtype) -> np.ndarray:
+def _lanes(a: Any, t: Any, batch: int, width: int, dtype, pad: int = 0) -> np.ndarray:
     """Element arrays of the attacked lanes (``batch``) and the twin's (``width``) side by side:
     an element equal on both sides (the same value, or the same constant) stays one shared
-    element, otherwise it is the ``(batch + width,)`` vector ``[attacked, twin]``."""
+    element, otherwise it is the ``(batch + width + pad,)`` vector ``[attacked, twin, pad]``, the
+    ``pad`` lanes copies of the last twin lane (:func:`_stride_friendly`; never read)."""
     ctx_a, ctx_t = _soa._Ctx(batch), _soa._Ctx(width)
     out = _soa._objarray(a.shape, dtype)
     for idx in np.ndindex(a.shape):
         ea, et = a[idx], t[idx]
         same = ea is et or (_soa._is_const(ea) and _soa._is_const(et) and np.asarray(ea) == np.asarray(et)
                             and np.asarray(ea).dtype == np.asarray(et).dtype)
-        out[idx] = ea if same else jnp.concatenate([ctx_a.full(ea, dtype), ctx_t.full(et, dtype)])
+        if same:
+            out[idx] = ea
+        else:
+            tw = ctx_t.full(et, dtype)
+            out[idx] = jnp.concatenate([ctx_a.full(ea, dtype), tw] + ([jnp.repeat(tw[-1:], pad)] if pad else []))
     return out
+
+
+def _stride_friendly(n: int, twos: int) -> int:
+    """The smallest ``m >= n`` that is a multiple of 8 with at most ``twos`` factors of 2
+    (``n`` itself below 64): the lane count of the scalarized kernel's vectors.
+
+    The scalarized step keeps every element as its own ``(m,)`` vector. Measured on this
+    machine's 2-core EPYC (float64, 200 steps, 2 devices; agent-steps/s):
+
+    * ``m`` a multiple of a large power of two: the vectors all start at one offset modulo the
+      4 KiB period of the L1 cache's sets, and a fused loop over twenty of them (8 ways per set)
+      evicts its own lines: 1.89e7 against 3.33e7 (common noise, no twin, 8,192 against 8,256
+      lanes per device), 5.28e6 against 9.06e6 (independent noise, its twin per variant: 16,384
+      against 16,400 lanes per device);
+    * ``m`` not a multiple of 8 (whole 64-byte lines of float64): 3.9e6 against 3.2e7 (common
+      noise with the twin lanes, 8,199 against 8,200 variants per device).
+
+    A few padding lanes (under 0.2 % of a large chunk) avoid both.
+    """
+    if n < 64:
+        return n
+    m = -(-n // 8) * 8
+    while m % (2 ** (twos + 1)) == 0:
+        m += 8
+    return m
 
 
 def _take_lanes(e: np.ndarray, lo: int, hi: int) -> np.ndarray:
@@ -522,10 +554,11 @@ def _soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, b
     dtype = params.x0.dtype
     if fixed is not None:
         params, twin_params = fixed.apply(params, twin_params)
-    pe = _elements_of(params, Params(*vary))
     twin_on = bool(cfg.reference_twin)
+    pe = _elements_of(params, Params(*vary))
     G = groups if twin_on else 0
-    W = batch + G
+    P = _stride_friendly(batch + G, 4) - batch - G if twin_on else 0
+    W = batch + G + P
     if twin_on:
         # The twin's numbers: the attack fields neutral constants, every leaf shared by both
         # parts the attacked system's own element (one shared value, not two).
@@ -539,7 +572,7 @@ def _soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, b
             else (pa if not (v or tv) else ta)
             for f, pa, ta, v, tv in zip(Params._fields, pe, te, vary, twin_vary)
         ])
-        le = Params._make([_lanes(a, t, batch, G, x.dtype) for a, t, x in zip(pe, te, params)])
+        le = Params._make([_lanes(a, t, batch, G, x.dtype, P) for a, t, x in zip(pe, te, params)])
     else:
         le = pe
     one = jax.eval_shape(lambda p: init_sim(cfg, p), jtu.tree_map(
@@ -547,17 +580,19 @@ def _soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, b
     sys_flat, sys_meta = _flatten_elems(_soa.scalarize(lambda p: init_system(cfg, p), W)(le))
     met_flat, met_meta = _flatten_elems(_soa.scalarize(lambda p: metrics.init_metrics(cfg, p), batch)(pe))
     sys_dt, met_dt = _leaf_dtypes(one.system), _leaf_dtypes(one.metrics)
-    carry0 = (_carry_cast(sys_flat, sys_dt, W), _carry_cast(met_flat, met_dt, batch), jnp.zeros((), jnp.int32))
+    k0 = jnp.zeros((), jnp.int32)
+    carry0 = (_carry_cast(sys_flat, sys_dt, W), _carry_cast(met_flat, met_dt, batch), k0,
+              _batch_draw(cfg, key, k0, batch, noise, draw))
 
     step = _soa.scalarize(lambda p, s, kk, zz: system_step(cfg, p, s, kk, zz), W)
     met_step = _soa.scalarize(
         lambda p, m, kk, i, r, a, act, dv: metrics.metrics_step(cfg, p, m, kk, i, r, a, act, dv), batch)
 
     def body(carry, _):
-        sys_c, met_c, k = carry
-        z, zb = _batch_noise(cfg, key, k, batch, dtype, noise, draw)
+        sys_c, met_c, k, raw = carry
+        z, zb = _batch_sample(cfg, raw, batch, dtype, noise)
         if zb and G:  # per-variant noise: the twin lanes are the variants' own twins (G == batch)
-            z = jtu.tree_map(lambda x: jnp.concatenate([x, x], axis=-1), z)
+            z = jtu.tree_map(lambda x: jnp.concatenate([x, x] + ([x[..., -P:]] if P else []), axis=-1), z)
         ze = jtu.tree_map(lambda x: _soa.to_elements(x, zb), z)
         ke = _soa.to_elements(k, False)
         sys_new, out, alarm = step(le, _unflatten_elems(sys_c, sys_meta), ke, ze)
@@ -566,9 +601,9 @@ def _soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, b
             if not _soa._batched(idx):  # (not reached: the twin lanes differ from the others)
                 ref = idx
             elif gather:
-                ref = jnp.take(idx[batch:], gidx)  # (groups,) -> (batch,)
+                ref = jnp.take(idx[batch:batch + G], gidx)  # (groups,) -> (batch,)
             else:
-                ref = idx[batch:]  # the twin per variant
+                ref = idx[batch:batch + G]  # the twin per variant
             ref_e = _soa._objarray(())
             ref_e[()] = ref
         else:
@@ -577,9 +612,9 @@ def _soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, b
         met_new = met_step(pe, _unflatten_elems(met_c, met_meta), ke, att[0], ref_e, *att[1:])
         sys_c = _carry_cast(_flatten_elems(sys_new)[0], sys_dt, W)
         met_c = _carry_cast(_flatten_elems(met_new)[0], met_dt, batch)
-        return (sys_c, met_c, k + 1), None
+        return (sys_c, met_c, k + 1, _batch_draw(cfg, key, k + 1, batch, noise, draw)), None
 
-    (_, met_c, _), _ = lax.scan(body, carry0, None, length=n_steps, unroll=unroll)
+    (_, met_c, _, _), _ = lax.scan(body, carry0, None, length=n_steps, unroll=unroll)
     summ = _soa.scalarize(lambda p, m: metrics.finalize(cfg, p, m, n_steps), batch)(
         pe, _unflatten_elems(met_c, met_meta))
     return jtu.tree_map(lambda e: _soa.from_elements(e, batch), summ, is_leaf=_is_elems)
@@ -615,8 +650,8 @@ def _vmap_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, 
         twin = None
 
     def body(carry, _):
-        st, tw, k = carry
-        z, zb = _batch_noise(cfg, key, k, batch, dtype, noise, draw)
+        st, tw, k, raw = carry
+        z, zb = _batch_sample(cfg, raw, batch, dtype, noise)
         zax = -1 if zb else None
         if twin_on:
             tw, ref = jax.vmap(lambda p, s, zz: twin_step(cfg, p, s, k, zz), in_axes=(tax, ax, zax),
@@ -630,10 +665,11 @@ def _vmap_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, 
             lambda p, s, mm, zz, r: attacked_step(cfg, p, s, mm, k, zz, r)[:2],
             in_axes=(pax, ax, ax, zax, rax), out_axes=ax,
         )(params, st.system, st.metrics, z, ref)
-        return (st._replace(system=sys_, metrics=m), tw, k + 1), None
+        return (st._replace(system=sys_, metrics=m), tw, k + 1, _batch_draw(cfg, key, k + 1, batch, noise, draw)), None
 
-    (final, _, _), _ = lax.scan(body, (state, twin, jnp.zeros((), jnp.int32)), None, length=n_steps,
-                                unroll=unroll)
+    k0 = jnp.zeros((), jnp.int32)
+    carry0 = (state, twin, k0, _batch_draw(cfg, key, k0, batch, noise, draw))
+    (final, _, _, _), _ = lax.scan(body, carry0, None, length=n_steps, unroll=unroll)
     summ = jax.vmap(lambda p, m: metrics.finalize(cfg, p, m, n_steps), in_axes=(pax, ax))(params, final.metrics)
     return jtu.tree_map(lambda x: jnp.moveaxis(x, 0, -1), summ)
 
@@ -712,14 +748,22 @@ def _chunk_inputs(cfg: Config, p: Params, vflags: tuple, noise: str, bake: bool 
 def _soa_call(cfg: Config, p: Params, key, vflags: tuple, noise: str, draw: tuple, n_steps: int,
               unroll: int = 1, engine: str = "soa", layout: str = "first", bake_shared: bool = False):
     """Run one chunk of batch-first Params (and its key, or ``(B,)`` keys) on the default device
-    (asynchronously): the Summary with a trailing batch axis."""
+    (asynchronously): the Summary with a trailing batch axis. The scalarized engine runs it
+    padded to :func:`_stride_friendly` variants, as :func:`run_batch_fast` does."""
+    n = batch_size(p)
+    m = _stride_friendly(n, 3) if engine == "soa" else n
+    if m > n:
+        p = jtu.tree_map(lambda x: np.concatenate([np.asarray(x), np.repeat(np.asarray(x)[-1:], m - n, axis=0)]), p)
+        if jnp.ndim(key) == 1:
+            key = jnp.concatenate([key, jnp.repeat(key[-1:], m - n, axis=0)])
     (pp, tp, gidx), (groups, gather, tvary, fixed) = _chunk_inputs(cfg, p, vflags, noise,
                                                                    bake=bake_shared and engine == "soa")
-    kw = dict(batch=batch_size(p), groups=groups, gather=gather, vary=vflags, twin_vary=tvary, noise=noise,
+    kw = dict(batch=m, groups=groups, gather=gather, vary=vflags, twin_vary=tvary, noise=noise,
               draw=draw, n_steps=n_steps, unroll=unroll)
     if engine == "vmap":
         return _vmap_chunk(cfg, pp, tp, gidx, key, layout=layout, **kw)
-    return _soa_chunk(cfg, pp, tp, gidx, key, fixed=fixed, **kw)
+    out = _soa_chunk(cfg, pp, tp, gidx, key, fixed=fixed, **kw)
+    return out if m == n else jtu.tree_map(lambda x: x[..., :n], out)
 
 
 SHARD_MIN_BATCH = 128

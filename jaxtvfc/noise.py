@@ -39,13 +39,21 @@ is drawn even with ``Config.noise = false`` (it is the attack, not noise). Witho
 Streams. The batch engine (:mod:`jaxtvfc.batch`) draws a whole chunk's noise at once with
 :func:`_batch_noise`, in one of :data:`NOISE_MODES`. In the batched modes each variant has its
 own key (``jr.fold_in(master, v)`` for global variant index v, built by the engine, or given) and
-draws exactly what :func:`draw_noise` draws with it, so a variant's numbers are a pure function
-of (master key, v, k): independent of chunk size, position in the chunk, padding, device count
-and sharding. A channel whose std is zero in every variant is not drawn when it lies past the
-last drawn channel: the generator is a prefix of the full draw (partitionable threefry, the JAX
-default, counts each output word from its own index; tested), so the numbers of the drawn
-channels do not change. :func:`hash_normals` is the cheaper counter-based generator of the
-``hash`` mode (per variant key too).
+draws exactly what :func:`draw_noise` draws with it (threefry keys, the default; rbg keys are
+drawn under ``vmap``, whose bits differ from one key's), so a variant's numbers are a pure
+function of (master key, v, k): independent of chunk size, position in the chunk, padding,
+device count and sharding. A channel whose std is zero in every variant is not drawn when it
+lies past the last drawn channel: the generator is a prefix of the full draw (partitionable
+threefry, the JAX default, counts each output word from its own index; tested), so the numbers
+of the drawn channels do not change.
+
+Generators. ``independent`` draws threefry keys with :func:`threefry_normals`: JAX's own
+threefry hash, uniform map and erf-inverse written out, the bits of ``jax.random.normal``
+(tested), 3x faster on CPU, where JAX runs the hash as a rolled loop. :func:`hash_normals` is the
+cheaper, non-default counter hash of the ``hash`` mode (per variant key too; not threefry's
+numbers). The engine draws step k + 1 while it runs step k and carries the draws in its scan
+(:func:`_batch_draw`, :func:`_batch_sample`): drawn inside the step, XLA fuses the elementwise
+generator into every consumer of its numbers, which then recompute it.
 """
 
 from __future__ import annotations
@@ -71,6 +79,7 @@ __all__ = [
     "noise_from_flat",
     "noise_size",
     "standard_normal",
+    "threefry_normals",
     "zero_noise",
 ]
 
@@ -183,6 +192,66 @@ def draw_noise(cfg: Config, key, k, dtype) -> NoiseSample:
     return noise_from_flat(cfg, standard_normal(jr.fold_in(key, k), (noise_size(cfg),), dtype))._replace(**extra)
 
 
+_ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
+
+
+def _threefry2x32(k0, k1, x0, x1):
+    """Threefry-2x32, 20 rounds (Salmon et al., SC'11): JAX's counter hash, written out.
+
+    The very function of ``jax.random``'s ``threefry2x32`` primitive (the same rotations, key
+    schedule and round count, so the same bits; tested), unrolled: JAX lowers it on CPU as a
+    5-trip rolled loop, each trip a pass over memory; unrolled, XLA fuses the whole hash and what
+    consumes it into one loop. Arguments are ``uint32`` arrays of broadcastable shapes.
+    """
+    ks = (k0, k1, k0 ^ k1 ^ np.uint32(0x1BD11BDA))
+    x0, x1 = x0 + ks[0], x1 + ks[1]
+    for i in range(5):
+        for r in _ROTATIONS[i % 2]:
+            x0 = x0 + x1
+            x1 = x0 ^ ((x1 << np.uint32(r)) | (x1 >> np.uint32(32 - r)))
+        x0 = x0 + ks[(i + 1) % 3]
+        x1 = x1 + ks[(i + 2) % 3] + np.uint32(i + 1)
+    return x0, x1
+
+
+def threefry_normals(key_words, k, size: int, dtype):
+    r"""``standard_normal(jr.fold_in(key, k), (size,), dtype)`` for many keys at once, bit for bit.
+
+    What :func:`draw_noise` draws with each key, computed from the keys' raw words with the
+    written-out hash :func:`_threefry2x32` (partitionable threefry, the JAX default: output word
+    c is ``x0 ^ x1`` of the hash of counter ``(0, c)`` under the step key ``fold_in(key, k)``, the
+    hash of ``(0, k)``), then ``jax.random.uniform``'s mantissa map to :math:`[-1, 1)` and
+    :math:`\sqrt2\,\mathrm{erf}^{-1}`, as ``jax.random.normal`` does (tested equal). About 3x
+    faster than ``vmap(jax.random.normal)`` on CPU.
+
+    Args:
+        key_words: ``(2, *batch)`` ``uint32``: ``jr.key_data(keys)`` with the word axis first.
+        k: the step (folded in like :func:`jax.random.fold_in`).
+        size: normals per key.
+        dtype: the result's float dtype (drawn in float32, :func:`standard_normal`).
+
+    Returns:
+        ``(size, *batch)`` standard normals.
+    """
+    k0, k1 = key_words[0], key_words[1]
+    zero = jnp.zeros_like(k0)
+    f0, f1 = _threefry2x32(k0, k1, zero, zero + jnp.asarray(k).astype(jnp.uint32))
+    c = lax.broadcasted_iota(jnp.uint32, (size,) + k0.shape, 0)
+    o0, o1 = _threefry2x32(f0[None], f1[None], jnp.zeros_like(c), c)
+    one = np.float32(1.0)
+    lo = np.nextafter(np.float32(-1.0), np.float32(0.0))
+    mant = ((o0 ^ o1) >> np.uint32(32 - 23)) | np.array(one).view(np.uint32)
+    u = lax.max(lo, (lax.bitcast_convert_type(mant, jnp.float32) - one) * (one - lo) + lo)
+    return (np.float32(np.sqrt(2.0)) * lax.erf_inv(u)).astype(dtype)
+
+
+def _written_out_threefry(key) -> bool:
+    """Whether :func:`threefry_normals` reproduces ``jax.random`` for these keys: typed threefry
+    keys under the partitionable scheme (the JAX default)."""
+    return (jnp.issubdtype(key.dtype, jax.dtypes.prng_key) and str(jr.key_impl(key)) == "threefry2x32"
+            and bool(getattr(jax.config, "jax_threefry_partitionable")))
+
+
 def _mix32(x):
     """``lowbias32`` integer finalizer (C. Wellons' hash-prospector): a bijection of uint32."""
     x = x ^ (x >> 16)
@@ -196,7 +265,8 @@ def hash_normals(key, k, shape, dtype):
     r"""Counter-based standard normals: hash of (key, step, index) -> uniform -> erf-inverse.
 
     A cheaper alternative to threefry for the ``hash`` noise mode: two rounds of a 32-bit integer
-    hash per number instead of threefry's 20. Uniforms have 23 bits, so the normals are
+    hash per number instead of threefry's 20 (measured in the kernel: 1.12e7 against 1.03e7
+    agent-steps/s with :func:`threefry_normals`, float64, 8,192 variants). Uniforms have 23 bits, so the normals are
     truncated at :math:`|z| \approx 5.3` (probability ~1e-7). Not cryptographic; its moments and
     independence are checked in the tests. Deterministic in ``(key, k)`` like the default path.
     """
@@ -259,26 +329,56 @@ def _batch_noise(cfg: Config, key, k, batch: int, dtype, noise: str, draw: tuple
       draw of :func:`draw_noise`, shared (unbatched) by every variant.
     * ``independent``: ``key`` holds the chunk's ``(B,)`` keys; variant b draws
       ``standard_normal(jr.fold_in(key[b], k), (size,))``, the draw of :func:`draw_noise` with
-      ``key[b]``, cut after the last channel in ``draw`` (the channels past it, zero std in every
-      variant, read 0; the cut is a prefix of the same stream, so the other numbers are unchanged).
+      ``key[b]`` (:func:`threefry_normals` for threefry keys), cut after the last channel in
+      ``draw`` (the channels past it, zero std in every variant, read 0; the cut is a prefix of
+      the same stream, so the other numbers are unchanged).
     * ``hash``: like ``independent``, drawn by :func:`hash_normals` from ``key[b]``.
+
+    It is :func:`_batch_sample` of :func:`_batch_draw`: the engine draws step k + 1 while it
+    runs step k (the draws ride in the scan's carry, :func:`_batch_draw`).
+    """
+    return _batch_sample(cfg, _batch_draw(cfg, key, k, batch, noise, draw), batch, dtype, noise)
+
+
+def _batch_draw(cfg: Config, key, k, batch: int, noise: str, draw: tuple) -> dict:
+    """Step k's raw float32 draws for :func:`_batch_noise` (``{"flat": ..., attack channel: ...}``).
+
+    The batch engine carries them through its scan, drawn one step ahead: a value in the carry is
+    a buffer, so the generator runs once per step as its own loop. (Drawn in the step, XLA fuses
+    the elementwise generator into each of its consumers, which then all recompute it: 3x slower,
+    measured; an ``optimization_barrier`` does not survive the CPU pipeline.)
     """
     if noise not in NOISE_MODES:
         raise ValueError(f"noise must be one of {NOISE_MODES}, got {noise!r}")
-    extra = _attack_noise(cfg, key, k, dtype, noise)
-    if extra and not cfg.noise and noise != "crn":
+    raw = _attack_noise(cfg, key, k, jnp.float32, noise)
+    if raw and not cfg.noise and noise != "crn":
         raise ValueError("attack channels: noise = false needs noise mode 'crn' (one shared draw) here")
     if not cfg.noise:
-        return zero_noise(cfg, dtype)._replace(**extra), False
-    size = noise_size(cfg)
+        return raw
     if noise == "crn":
-        return _split_noise(cfg, standard_normal(jr.fold_in(key, k), (size,), dtype))._replace(**extra), False
+        raw["flat"] = standard_normal(jr.fold_in(key, k), (noise_size(cfg),), jnp.float32)
+        return raw
     n_draw = _drawn_prefix(cfg, draw)
-    if noise == "hash":
-        one = lambda kv: hash_normals(kv, k, (n_draw,), dtype)  # noqa: E731
+    if noise == "independent" and _written_out_threefry(key):
+        raw["flat"] = threefry_normals(jnp.moveaxis(jr.key_data(key), -1, 0), k, n_draw, jnp.float32)
     else:
-        one = lambda kv: standard_normal(jr.fold_in(kv, k), (n_draw,), dtype)  # noqa: E731
-    flat = jax.vmap(one, out_axes=-1)(key)
-    if n_draw < size:
-        flat = jnp.concatenate([flat, jnp.zeros((size - n_draw, batch), dtype)])
+        if noise == "hash":
+            one = lambda kv: hash_normals(kv, k, (n_draw,), jnp.float32)  # noqa: E731
+        else:
+            one = lambda kv: standard_normal(jr.fold_in(kv, k), (n_draw,), jnp.float32)  # noqa: E731
+        raw["flat"] = jax.vmap(one, out_axes=-1)(key)
+    return raw
+
+
+def _batch_sample(cfg: Config, raw: dict, batch: int, dtype, noise: str):
+    """The :class:`NoiseSample` of raw draws (:func:`_batch_draw`): ``(sample, batched flag)``."""
+    extra = {f: x.astype(dtype) for f, x in raw.items() if f != "flat"}
+    if not cfg.noise:
+        return zero_noise(cfg, dtype)._replace(**extra), False
+    flat = raw["flat"].astype(dtype)
+    if noise == "crn":
+        return _split_noise(cfg, flat)._replace(**extra), False
+    size = noise_size(cfg)
+    if flat.shape[0] < size:
+        flat = jnp.concatenate([flat, jnp.zeros((size - flat.shape[0], batch), dtype)])
     return _split_noise(cfg, flat)._replace(**extra), True

@@ -95,6 +95,7 @@ MODULE_ALL = {
         "noise_from_flat",
         "noise_size",
         "standard_normal",
+        "threefry_normals",
         "zero_noise",
     },
     "sensors": {"Readings", "SensorState", "init_sensors", "relative_noise", "sensors_step"},

@@ -6,8 +6,12 @@ engine's draws in every mode, and the generators' moments (STYLE F30, F32).
   (cut after the last drawn channel: a prefix of the same stream);
 * independent mode: different noise per variant, standard-normal moments (threefry and rbg keys);
 * zero-std channels are not drawn; the counter-hash generator has standard-normal moments and is
-  drawn per variant key too.
+  drawn per variant key too;
+* the written-out threefry (:func:`threefry_normals`) is ``jax.random.normal`` bit for bit, and
+  other key implementations or the non-partitionable scheme take ``jax.random`` itself.
 """
+
+import pytest
 
 import jax
 import jax.numpy as jnp
@@ -207,3 +211,47 @@ def test_hash_normals_moments_and_independence():
     # Tail probabilities of a standard normal (within Monte Carlo error).
     p2 = np.mean(np.abs(z) > 2.0)
     assert abs(p2 - 0.0455) < 5 * np.sqrt(0.0455 * 0.9545 / n)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_threefry_normals_are_jax_random_normal_bit_for_bit(dtype):
+    """The written-out hash, uniform map and erf-inverse give ``jax.random.normal``'s very bits
+    for every key, step and size (jitted, with the step traced as the engine traces it), and a
+    2-D batch of keys keeps its shape."""
+    keys = jr.split(jr.key(11), 257)
+    words = jnp.moveaxis(jr.key_data(keys), -1, 0)
+    fast = jax.jit(noise.threefry_normals, static_argnums=(2, 3))
+    for k in (0, 1, 5999, 2**31 - 1):
+        for size in (1, 36, 61):
+            ref = jax.vmap(lambda kv: noise.standard_normal(jr.fold_in(kv, k), (size,), dtype), out_axes=-1)(keys)
+            got = fast(words, jnp.asarray(k, jnp.int32), size, dtype)
+            assert got.dtype == dtype and got.shape == (size, 257)
+            np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
+    grid = jr.split(jr.key(5), (3, 4))
+    got = noise.threefry_normals(jnp.moveaxis(jr.key_data(grid), -1, 0), 9, 5, dtype)
+    ref = jax.vmap(jax.vmap(lambda kv: noise.standard_normal(jr.fold_in(kv, 9), (5,), dtype), out_axes=-1),
+                   out_axes=1)(grid)  # (5, 3, 4)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
+
+
+def test_the_written_out_threefry_is_used_only_where_it_is_exact():
+    """Threefry keys under the partitionable scheme take :func:`threefry_normals`; rbg keys and
+    the non-partitionable scheme (other bits) take ``jax.random`` itself, and under both
+    threefry schemes the chunk's draws are :func:`draw_noise`'s per key. (rbg keys are drawn
+    under ``vmap``, whose RngBitGenerator bits differ from one key's alone: moments only,
+    :func:`test_rbg_keys_give_standard_normals`.)"""
+    cfg = _scenario().config
+    k = jnp.asarray(4)
+    assert noise._written_out_threefry(jr.split(jr.key(0), 2))
+    assert not noise._written_out_threefry(jr.split(jr.key(0, impl="rbg"), 2))
+    keys = jr.split(jr.key(3), 4)
+    pv, _ = noise._batch_noise(cfg, keys, k, 4, jnp.float64, "independent", (True,) * 5)
+    for b in range(4):
+        for x, y in zip(pv[:5], noise.draw_noise(cfg, keys[b], k, jnp.float64)[:5]):
+            np.testing.assert_array_equal(np.asarray(x[..., b]), np.asarray(y))
+    with jax.threefry_partitionable(False):
+        keys = jr.split(jr.key(3), 4)
+        assert not noise._written_out_threefry(keys)
+        pv, _ = noise._batch_noise(cfg, keys, k, 4, jnp.float64, "independent", (True,) * 5)
+        for x, y in zip(pv[:5], noise.draw_noise(cfg, keys[2], k, jnp.float64)[:5]):
+            np.testing.assert_array_equal(np.asarray(x[..., 2]), np.asarray(y))

@@ -169,6 +169,35 @@ def test_soa_table_does_not_depend_on_how_chunks_group(short):
             np.testing.assert_array_equal(np.asarray(getattr(r, f)), np.asarray(getattr(runs[0], f)), err_msg=f)
 
 
+def test_stride_friendly_lane_counts():
+    """The smallest multiple of 8 at or above n with at most ``twos`` factors of 2 (n < 64 as is)."""
+    for twos in (3, 4):
+        for n in list(range(1, 200)) + [511, 512, 4096, 8191, 8192, 8199, 16384]:
+            m = batch._stride_friendly(n, twos)
+            if n < 64:
+                assert m == n
+                continue
+            assert m >= n and m % 8 == 0 and m % 2 ** (twos + 1) != 0
+            assert all(c % 8 or c % 2 ** (twos + 1) == 0 for c in range(n, m))  # the smallest
+    assert batch._stride_friendly(8192, 3) == 8200 and batch._stride_friendly(8199, 3) == 8200
+
+
+@pytest.mark.parametrize("noise", ["crn", "independent"])
+def test_padding_lanes_change_no_number(short, noise):
+    """A chunk of 70 variants runs as 72 (two padding variants) and, under common noise with 3
+    twin groups, 72 + 3 + 5 lanes (:func:`batch._stride_friendly`); chunks of 35 are not padded.
+    Every variant's numbers are the same bit for bit."""
+    p = _sweep_params(short, 70, 3)
+    key = jr.key(4)
+    if noise == "crn":
+        assert batch._twin_groups(p, batch._varying_leaves(p), False)[0] == 3
+        assert batch._stride_friendly(72 + 3, 4) == 80
+    runs = [batch.run_batch_fast(short.config, p, key, noise=noise, engine="soa", chunk_size=c, n_steps=40,
+                                 devices=jax.devices()[:1]) for c in (70, 35)]
+    for f in runs[0]._fields:
+        np.testing.assert_array_equal(np.asarray(getattr(runs[0], f)), np.asarray(getattr(runs[1], f)), err_msg=f)
+
+
 @pytest.mark.parametrize("noise", ["crn", "independent"])
 def test_baked_shared_numbers_equal_traced_ones(short, noise):
     """``bake_shared``: the shared leaves compiled in as constants give the numbers of the traced

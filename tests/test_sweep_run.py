@@ -334,6 +334,10 @@ def test_chunk_plan_rows_and_draw_boundaries(specs):
 def test_chunk_size_from_the_memory_budget(specs):
     pl = plan(load_spec(specs["common"]))
     assert run.choose_chunk_size(pl, 64 * 2**30) == run.MAX_CHUNK
+    # Independent noise: the twin is per variant, two closed loops per variant.
+    ind = plan(load_spec(specs["independent"]))
+    assert any(g.config.reference_twin for g in ind.groups)
+    assert run.choose_chunk_size(ind, 64 * 2**30) == run.max_chunk(ind) == run.MAX_CHUNK // 2
     fixed = run.estimate_memory(pl, 0)
     small = run.choose_chunk_size(pl, fixed + 10 * (run.estimate_memory(pl, 1) - fixed) * 3)
     assert 1 <= small < run.MAX_CHUNK

@@ -23,7 +23,9 @@ device count or executor (so neither does the table, tested bit for bit):
 
 Chunk size: ``chunk_size`` (``--chunk-size``) or the largest that fits a memory budget
 (``--memory``, default half the machine's available memory; :func:`estimate_memory`), capped at
-:data:`MAX_CHUNK` so that a chunk takes seconds to a minute (resume and Ctrl-C granularity).
+:data:`MAX_CHUNK` closed loops (:func:`max_chunk`: half as many variants under independent noise,
+whose twins are per variant) so that a chunk takes seconds to a minute (resume and Ctrl-C
+granularity).
 
 Executors: ``local`` runs the chunks here, one at a time, each sharded over ``devices`` (local
 JAX devices; by default every local device once a chunk is large enough,
@@ -62,6 +64,7 @@ __all__ = [
     "choose_chunk_size",
     "dry_run",
     "estimate_memory",
+    "max_chunk",
     "parse_memory",
     "resolve_devices",
     "run_chunks",
@@ -202,7 +205,7 @@ def estimate_memory(pl: Plan, chunk_size: int, n_devices: int = 1) -> int:
 
 
 def choose_chunk_size(pl: Plan, budget: int, n_devices: int = 1) -> int:
-    """The largest chunk size (at most :data:`MAX_CHUNK`) whose :func:`estimate_memory` fits
+    """The largest chunk size (at most :func:`max_chunk`) whose :func:`estimate_memory` fits
     ``budget`` bytes.
 
     Raises:
@@ -214,7 +217,16 @@ def choose_chunk_size(pl: Plan, budget: int, n_devices: int = 1) -> int:
     if k < 1:
         raise SweepError("--memory", f"{_fmt_bytes(budget)} is too little: the run needs about "
                          f"{_fmt_bytes(fixed + per)} with one variant per chunk")
-    return min(k, MAX_CHUNK)
+    return min(k, max_chunk(pl))
+
+
+def max_chunk(pl: Plan) -> int:
+    """The default chunk cap: :data:`MAX_CHUNK` closed loops per chunk. Under independent noise
+    each variant runs its own attack-free twin (two closed loops), so half as many variants:
+    measured on this 2-core EPYC (``cl_gain``, float64, 2 devices), 1.04e7 agent-steps/s at
+    8,192 variants per chunk, 8.95e6 at 16,384 (the kernel's vectors no longer fit the cache)."""
+    twins = pl.spec.noise == "independent" and any(g.config.reference_twin for g in pl.groups)
+    return MAX_CHUNK // 2 if twins else MAX_CHUNK
 
 
 def _fmt_bytes(n) -> str:
