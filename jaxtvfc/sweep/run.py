@@ -73,10 +73,11 @@ __all__ = [
 ]
 
 MAX_CHUNK = 16384
-"""Largest default chunk. The scalarized kernel's throughput still grows up to here (N = 6,
-``cl_gain``, float64, measured side by side: 7.2e6 agent-steps/s at 1,024 variants, 1.3e7 at
-4,096, 1.7e7 at 16,384: the per-step dispatch of its fused loops is amortized over the chunk), and
-a chunk of N = 6, 60 s runs still takes well under a minute (resume and Ctrl-C granularity)."""
+"""Largest default chunk (closed loops: :func:`max_chunk`). The scalarized kernel's throughput
+grows up to about here (N = 6, ``cl_gain``, float64, 2 host devices, ``jaxtvfc bench`` of
+2026-12-15 17:03 UTC: 2.47e7 agent-steps/s at 1,000 variants per chunk, 3.42e7 at 10,000, 3.34e7
+at 16,384: the per-step dispatch of its fused loops is amortized over the chunk), and a chunk of
+N = 6, 60 s runs still takes well under a minute (resume and Ctrl-C granularity)."""
 
 _BASE_BYTES = 768 * 2**20  # JAX runtime, compiled kernels and the plan (measured ~500 MiB)
 _STATE_FACTOR = 4  # scan carry (in and out), step temporaries: measured ~1x the state; 4x is safe
