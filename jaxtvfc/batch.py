@@ -135,10 +135,7 @@ def run_batch(
     for start in range(0, B, chunk):
         stop = min(start + chunk, B)
         p, k = take(params, start, stop), keys[start:stop]
-        pad = chunk - (stop - start)
-        if pad:
-            p = jtu.tree_map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), p)
-            k = jnp.concatenate([k, jnp.repeat(k[-1:], pad, axis=0)])
+        p, k = _pad_rows((p, k), chunk)
         res = jax.device_get(_vmapped(cfg, p, k, record_every))
         outs.append(jtu.tree_map(lambda x: np.asarray(x)[: stop - start], res))
     return jtu.tree_map(lambda *x: np.concatenate(x), *outs)
@@ -146,6 +143,15 @@ def run_batch(
 
 # ----------------------------------------------------------------------------------------------
 # The fast batched kernel: batch last, batch-level RNG, summaries only, memory-bounded chunks.
+
+
+def _pad_rows(tree, n: int):
+    """Every leaf of ``tree`` (arrays or key arrays, batch first) extended to ``n`` rows by
+    repeating its last row: the padding of a chunk, whose rows past the real ones are dropped."""
+    def pad(x):
+        extra = n - x.shape[0]
+        return x if extra <= 0 else jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)])
+    return jtu.tree_map(pad, tree)
 
 
 def _varying_leaves(params: Params) -> tuple:
@@ -396,9 +402,7 @@ def run_batch_fast(
     for start in range(0, B, chunk):
         stop = min(start + chunk, B)
         p = first if start == 0 else get(start, stop)
-        pad = width - (stop - start)
-        if pad:
-            p = jtu.tree_map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), p)
+        p = _pad_rows(p, width)
         if start > 0:
             for f, v, leaf in zip(Params._fields, vflags, p):
                 a = np.asarray(leaf)
@@ -410,9 +414,7 @@ def run_batch_fast(
         if noise == "crn":
             k = key
         elif per_key:
-            k = key[start:stop]
-            if pad:
-                k = jnp.concatenate([k, jnp.repeat(k[-1:], pad, axis=0)])
+            k = _pad_rows(key[start:stop], width)
         else:
             # Padding slots get the keys of the indices past the chunk; their rows are dropped.
             k = _variant_keys(key, jnp.uint32(start), width)
@@ -554,8 +556,8 @@ def _soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, b
     dtype = params.x0.dtype
     if fixed is not None:
         params, twin_params = fixed.apply(params, twin_params)
-    twin_on = bool(cfg.reference_twin)
     pe = _elements_of(params, Params(*vary))
+    twin_on = bool(cfg.reference_twin)
     G = groups if twin_on else 0
     P = _stride_friendly(batch + G, 4) - batch - G if twin_on else 0
     W = batch + G + P
@@ -582,7 +584,7 @@ def _soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, b
     sys_dt, met_dt = _leaf_dtypes(one.system), _leaf_dtypes(one.metrics)
     k0 = jnp.zeros((), jnp.int32)
     carry0 = (_carry_cast(sys_flat, sys_dt, W), _carry_cast(met_flat, met_dt, batch), k0,
-              _batch_draw(cfg, key, k0, batch, noise, draw))
+              _batch_draw(cfg, key, k0, noise, draw))
 
     step = _soa.scalarize(lambda p, s, kk, zz: system_step(cfg, p, s, kk, zz), W)
     met_step = _soa.scalarize(
@@ -612,7 +614,7 @@ def _soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, b
         met_new = met_step(pe, _unflatten_elems(met_c, met_meta), ke, att[0], ref_e, *att[1:])
         sys_c = _carry_cast(_flatten_elems(sys_new)[0], sys_dt, W)
         met_c = _carry_cast(_flatten_elems(met_new)[0], met_dt, batch)
-        return (sys_c, met_c, k + 1, _batch_draw(cfg, key, k + 1, batch, noise, draw)), None
+        return (sys_c, met_c, k + 1, _batch_draw(cfg, key, k + 1, noise, draw)), None
 
     (_, met_c, _, _), _ = lax.scan(body, carry0, None, length=n_steps, unroll=unroll)
     summ = _soa.scalarize(lambda p, m: metrics.finalize(cfg, p, m, n_steps), batch)(
@@ -665,10 +667,10 @@ def _vmap_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, 
             lambda p, s, mm, zz, r: attacked_step(cfg, p, s, mm, k, zz, r)[:2],
             in_axes=(pax, ax, ax, zax, rax), out_axes=ax,
         )(params, st.system, st.metrics, z, ref)
-        return (st._replace(system=sys_, metrics=m), tw, k + 1, _batch_draw(cfg, key, k + 1, batch, noise, draw)), None
+        return (st._replace(system=sys_, metrics=m), tw, k + 1, _batch_draw(cfg, key, k + 1, noise, draw)), None
 
     k0 = jnp.zeros((), jnp.int32)
-    carry0 = (state, twin, k0, _batch_draw(cfg, key, k0, batch, noise, draw))
+    carry0 = (state, twin, k0, _batch_draw(cfg, key, k0, noise, draw))
     (final, _, _, _), _ = lax.scan(body, carry0, None, length=n_steps, unroll=unroll)
     summ = jax.vmap(lambda p, m: metrics.finalize(cfg, p, m, n_steps), in_axes=(pax, ax))(params, final.metrics)
     return jtu.tree_map(lambda x: jnp.moveaxis(x, 0, -1), summ)
@@ -752,10 +754,9 @@ def _soa_call(cfg: Config, p: Params, key, vflags: tuple, noise: str, draw: tupl
     padded to :func:`_stride_friendly` variants, as :func:`run_batch_fast` does."""
     n = batch_size(p)
     m = _stride_friendly(n, 3) if engine == "soa" else n
-    if m > n:
-        p = jtu.tree_map(lambda x: np.concatenate([np.asarray(x), np.repeat(np.asarray(x)[-1:], m - n, axis=0)]), p)
-        if jnp.ndim(key) == 1:
-            key = jnp.concatenate([key, jnp.repeat(key[-1:], m - n, axis=0)])
+    p = _pad_rows(p, m)
+    if jnp.ndim(key) == 1:
+        key = _pad_rows(key, m)
     (pp, tp, gidx), (groups, gather, tvary, fixed) = _chunk_inputs(cfg, p, vflags, noise,
                                                                    bake=bake_shared and engine == "soa")
     kw = dict(batch=m, groups=groups, gather=gather, vary=vflags, twin_vary=tvary, noise=noise,

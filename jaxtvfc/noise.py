@@ -337,10 +337,10 @@ def _batch_noise(cfg: Config, key, k, batch: int, dtype, noise: str, draw: tuple
     It is :func:`_batch_sample` of :func:`_batch_draw`: the engine draws step k + 1 while it
     runs step k (the draws ride in the scan's carry, :func:`_batch_draw`).
     """
-    return _batch_sample(cfg, _batch_draw(cfg, key, k, batch, noise, draw), batch, dtype, noise)
+    return _batch_sample(cfg, _batch_draw(cfg, key, k, noise, draw), batch, dtype, noise)
 
 
-def _batch_draw(cfg: Config, key, k, batch: int, noise: str, draw: tuple) -> dict:
+def _batch_draw(cfg: Config, key, k, noise: str, draw: tuple) -> dict:
     """Step k's raw float32 draws for :func:`_batch_noise` (``{"flat": ..., attack channel: ...}``).
 
     The batch engine carries them through its scan, drawn one step ahead: a value in the carry is
