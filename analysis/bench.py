@@ -13,7 +13,7 @@ machine, so the ratios are meaningful even where the absolute rates are not:
   group on its own. The shipped grid (8 x 8 points per mode) is too small for a stable rate, so
   the full preset runs the same axes with more points (:func:`workload_plan`); the report says how
   many;
-* beside it (the sweep's kernel, :func:`jaxtvfc.batch.run_batch_fast`, on the headline group's
+* beside it (the sweep's kernel, :func:`jaxtvfc.engine.batch.run_batch_fast`, on the headline group's
   Params, fewer steps: the kernel is a ``lax.scan``, so its cost per step is constant): the
   independent-noise rate (the sweep's ``noise = "independent"``), N in {6, 24, 96}, a batch-size
   scan up to ``--max-batch`` (1e6 on a GPU, memory checked up front with :mod:`jaxtvfc.limits`);
@@ -276,7 +276,7 @@ def workload_document(points: Optional[int] = None, modes: Optional[Sequence[str
     Returns:
         ``(document, path of the shipped file)``.
     """
-    from jaxtvfc import _resources
+    from jaxtvfc import io as _resources
 
     path = _resources.scenario_file(SPEC)
     doc = tomllib.loads(path.read_text())
@@ -325,7 +325,8 @@ def _describe_axes(spec) -> str:
 def _twin_note(spec, g) -> str:
     """How the kernel runs the attack-free twin for group ``g``: once per chunk, once per group of
     variants with the same non-attack numbers (counted on the group's Params), or per variant."""
-    from jaxtvfc import attacks, batch
+    from jaxtvfc import attacks
+    from jaxtvfc.engine import batch
 
     if not g.config.reference_twin:
         return "off"
@@ -441,7 +442,7 @@ def _keys(spec, draw: int, B: int, noise: str):
 def kernel_rate(spec, g, B: int, steps: int, noise: str) -> dict:
     """Rate of the sweep's kernel on ``B`` variants of group ``g`` for ``steps`` steps: a first
     call (compiles) on draw 0, a timed call on draw 1 (same compiled kernel)."""
-    from jaxtvfc import batch
+    from jaxtvfc.engine import batch
 
     params = chunk_params(g, B)
 
@@ -664,7 +665,7 @@ def measure_batch(b: Bench) -> list:
 # Engines: the same chunk evaluated four ways
 
 ENGINE_CASES = (
-    ("soa", "scalarized structure of arrays (`jaxtvfc._soa`, the engine), the shared numbers compiled in as "
+    ("soa", "scalarized structure of arrays (`jaxtvfc.engine._soa`, the engine), the shared numbers compiled in as "
             "constants as the sweep layer runs it (`bake_shared=True`)"),
     ("soa_traced", "the same with the shared numbers traced (`bake_shared=False`, the default of "
                    "`run_batch_fast`: one compiled kernel for any shared values)"),
@@ -680,7 +681,7 @@ def engine_rate(cfg, params, key, engine: str, steps: int) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from jaxtvfc import batch
+    from jaxtvfc.engine import batch
     from jaxtvfc.noise import drawn_channels
 
     B = batch.batch_size(params)
@@ -764,7 +765,8 @@ def measure_numpy(b: Bench) -> list:
     import jax.numpy as jnp
     import jax.tree_util as jtu
 
-    from jaxtvfc import batch, noise
+    from jaxtvfc import noise
+    from jaxtvfc.engine import batch
     from jaxtvfc.analysis import numpy_batched
 
     ref = _reference()
@@ -896,7 +898,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 import numpy as np
 from jaxtvfc.analysis import bench
-from jaxtvfc import batch
+from jaxtvfc.engine import batch
 V, chunk, steps = {V}, {chunk}, {steps}
 spec, pl = bench.workload_plan(modes=(bench.HEADLINE_MODE,))
 g = bench._headline_group(pl)
@@ -1060,7 +1062,7 @@ def run(out, preset: str = "full", log=print, max_batch: Optional[int] = None, y
     Raises:
         ResourceError: on ``--max-batch`` (see :func:`plan_batch_sizes`).
     """
-    from jaxtvfc import _io
+    from jaxtvfc import io as _io
 
     t_start = time.perf_counter()
     P = PRESETS[preset]
@@ -1159,7 +1161,7 @@ def main(args) -> int:
     benchmark unless ``--force``; ``--out`` is probed writable and ``--max-batch`` checked against
     the device's memory before anything is measured.
     """
-    from jaxtvfc import _io
+    from jaxtvfc import io as _io
 
     quick = bool(getattr(args, "quick", False))
     out = Path(getattr(args, "out", None) or (QUICK_OUT if quick else DEFAULT_OUT))

@@ -3,7 +3,7 @@ r"""Plain NumPy reference of the whole closed loop (STYLE F25): slow, obvious, n
 Written straight from the paper's equations with Python loops over time, agents and neighbours,
 following the step semantics documented in :mod:`jaxtvfc._simulate` (and the metric definitions
 of :mod:`jaxtvfc.metrics`). The only thing shared with the library is the neighbour-slot
-convention :func:`jaxtvfc.config.neighbour_table` (so that both sides can consume the same noise
+convention :func:`jaxtvfc.graph.neighbour_table` (so that both sides can consume the same noise
 array); everything else — desired motion and its derivatives, sensing, the deception formula,
 ``alg:1`` with one relative update per neighbour, the KL divergence in covariance form, the gain
 tuning, ``eq:control:input``, the actuator and plant, divergence freezing, the attack-free twin
@@ -41,7 +41,7 @@ import math
 
 import numpy as np
 
-from jaxtvfc.config import neighbour_table  # the one shared convention (neighbour slot order)
+from jaxtvfc.graph import neighbour_table  # the one shared convention (neighbour slot order)
 
 
 def kl_gaussian_cov(mu_p, Sigma_p, mu_q, Sigma_q):

@@ -4,7 +4,7 @@ Reproduce (a few minutes on 2 cores; writes ``results/detectors/``)::
 
     python -m jaxtvfc.analysis.detectors_study --out results/detectors
 
-The study runs on the batch engine directly (:func:`jaxtvfc.batch.run_batch_fast`, independent
+The study runs on the batch engine directly (:func:`jaxtvfc.engine.batch.run_batch_fast`, independent
 noise per variant): the sweep layer (``jaxtvfc sweep``) was still being built when it was written.
 The scenarios are the specs in ``sweeps/detectors/`` (``base.toml`` + the grids below, which the
 spec files restate for the sweep layer).
@@ -38,8 +38,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxtvfc  # noqa: E402
-from jaxtvfc._chi2 import chi2_isf  # noqa: E402
-from jaxtvfc.batch import run_batch_fast, stack_params  # noqa: E402
+import scipy.stats  # noqa: E402
+from jaxtvfc.engine.batch import run_batch_fast, stack_params  # noqa: E402
 
 SPEC_DIR = Path(__file__).resolve().parents[1] / "sweeps" / "detectors"
 DETECTORS = ("kl", "nis", "nis_window", "cusum")
@@ -89,9 +89,9 @@ def _thresholds(kind: str, rho: float, n: int = 2):
     if kind == "cusum":
         return "det_threshold", CUSUM_H, [np.nan] * len(CUSUM_H)
     if kind == "kl":  # the KL test is a NIS test with a rho-dependent threshold (detector docstring)
-        return "chi", [0.5 * rho * chi2_isf(a, n) + 0.5 * n * (rho - np.log1p(rho)) for a in ALPHAS], ALPHAS
+        return "chi", [0.5 * rho * scipy.stats.chi2.isf(a, n) + 0.5 * n * (rho - np.log1p(rho)) for a in ALPHAS], ALPHAS
     dof = n * (W if kind == "nis_window" else 1)
-    return "det_threshold", [chi2_isf(a, dof) for a in ALPHAS], ALPHAS
+    return "det_threshold", [scipy.stats.chi2.isf(a, dof) for a in ALPHAS], ALPHAS
 
 
 def _steady_rho(sc) -> float:
@@ -161,7 +161,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="results/detectors")
     args = ap.parse_args(argv)
-    from jaxtvfc._devices import configure_host_devices
+    from jaxtvfc.resources import configure_host_devices
 
     configure_host_devices()  # one host device per core, before JAX's backend starts
     out = Path(args.out)

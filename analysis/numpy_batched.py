@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from jaxtvfc.config import neighbour_table
+from jaxtvfc.graph import neighbour_table
 
 
 def _batched_params(params, batch: int) -> dict:

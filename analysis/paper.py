@@ -1,10 +1,10 @@
 r"""``jaxtvfc paper``: reproduce the paper's figures, Table I and a claim-by-claim report.
 
-Pipeline (host side; the numerics are :func:`jaxtvfc.batch.run_batch`):
+Pipeline (host side; the numerics are :func:`jaxtvfc.engine.batch.run_batch`):
 
 1. Load every case of ``sweeps/paper/*.toml`` (:data:`CASES` says which figure/table each serves).
 2. Group the cases by :class:`~jaxtvfc.config.Config` (one compiled kernel each) and run every group
-   in ONE :func:`~jaxtvfc.batch.run_batch` call: noisy cases over ``seeds`` keys (common random
+   in ONE :func:`~jaxtvfc.engine.batch.run_batch` call: noisy cases over ``seeds`` keys (common random
    numbers: seed s is the same key in every case, so paired differences are meaningful),
    deterministic (noise-free) cases over one key. Trajectories are recorded every 0.1 s.
 3. Attack-free cases that equal the attack-free *twin* of an attacked case (same Config, same keys:
@@ -16,7 +16,7 @@ Pipeline (host side; the numerics are :func:`jaxtvfc.batch.run_batch`):
 Every number in the outputs is computed in this run; the only literals are the paper's own values
 (Table I, quoted for comparison) and the claims' wording.
 
-Reliability (:mod:`jaxtvfc._io`):
+Reliability (:mod:`jaxtvfc.io`):
 
 * **Resume.** Each compiled group's raw results are stored, as soon as the group finishes, in
   ``<out>/.partial/group-<i>-<key>.npz`` (written atomically), ``key`` a hash of the group's
@@ -34,7 +34,7 @@ Reliability (:mod:`jaxtvfc._io`):
   ``--memory`` or the machine's available memory) are checked, and ``--out`` is probed writable,
   before anything is compiled.
 
-The XLA persistent compilation cache is off by default (:mod:`jaxtvfc._xla_cache`:
+The XLA persistent compilation cache is off by default (:mod:`jaxtvfc.engine._xla_cache`:
 ``JAXTVFC_XLA_CACHE=1`` turns it on, keyed by this CPU); the wall time of a cold and a warm run is
 reported in ``run_info.json`` / ``docs/paper.md``.
 """
@@ -53,7 +53,8 @@ from typing import Optional
 
 import numpy as np
 
-from jaxtvfc import _io, _resources
+from jaxtvfc import io as _io
+from jaxtvfc import io as _resources
 
 #: The paper's scenario files: ``sweeps/paper`` in a checkout, package data in a wheel.
 SWEEPS = _resources.sweeps_dir() / "paper"
@@ -138,7 +139,7 @@ PARTIAL = ".partial"  # per-group raw results of an unfinished run (resume state
 
 def _enable_cache() -> Optional[str]:
     """The persistent compilation cache as ``JAXTVFC_XLA_CACHE`` says (off by default)."""
-    from jaxtvfc._xla_cache import enable_compile_cache
+    from jaxtvfc.engine._xla_cache import enable_compile_cache
 
     return enable_compile_cache()
 
@@ -244,7 +245,7 @@ def run_groups(scenarios: dict, seeds: int, log=print, parts: Optional[Path] = N
     """
     import jax.numpy as jnp
 
-    from jaxtvfc.batch import run_batch, seed_keys, stack_params
+    from jaxtvfc.engine.batch import run_batch, seed_keys, stack_params
 
     groups = _groups(scenarios)
     raw: dict = {}

@@ -3,7 +3,7 @@
 Every ``fig_*`` function takes the loaded scenarios and the in-memory results of
 :func:`jaxtvfc.analysis.paper.run_groups` and writes ``<name>.png`` and ``<name>.pdf``. Noisy cases are
 drawn as the mean over seeds with a 2.5-97.5 % band; attack windows are shaded per agent. Files are
-written by :func:`jaxtvfc._io.save_figure` (atomic, no dates: a rerun gives the same bytes).
+written by :func:`jaxtvfc.io.save_figure` (atomic, no dates: a rerun gives the same bytes).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxtvfc._io import save_figure  # noqa: E402
+from jaxtvfc.io import save_figure  # noqa: E402
 from jaxtvfc.analysis.plots import shade_attacks  # noqa: E402
 
 DPI = 80

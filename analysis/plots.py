@@ -5,7 +5,7 @@ agent keeps one colour in every panel and one legend names them (attacked agents
 agents are drawn on top, thicker, the others thinner and lighter so that overlapping healthy
 traces do not hide the attacked one; attack windows are shaded on every time axis; the index axis
 is zoomed to the data; a panel with nothing to show says so in words instead of staying blank.
-Figures are saved atomically and deterministically (:func:`jaxtvfc._io.save_figure`).
+Figures are saved atomically and deterministically (:func:`jaxtvfc.io.save_figure`).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxtvfc._io import save_figure  # noqa: E402
+from jaxtvfc.io import save_figure  # noqa: E402
 
 AGENT_COLORS = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink",
                 "tab:gray", "tab:olive", "tab:cyan"]

@@ -6,7 +6,7 @@ rerun (``jaxtvfc bench``, section "engines"). The library does not use it.
 JAX internals, supported no gradients, and fell back to each primitive's vmap rule on primitives it
 did not know. :func:`fast_chunk` is the kernel that used it (the twin shared by the whole chunk
 only when no non-attack number varied). It was replaced by the scalarized engine
-(:mod:`jaxtvfc._soa`, :func:`jaxtvfc.batch.run_batch_fast`) after the measured comparison.
+(:mod:`jaxtvfc.engine._soa`, :func:`jaxtvfc.engine.batch.run_batch_fast`) after the measured comparison.
 """
 
 from __future__ import annotations
@@ -21,9 +21,9 @@ import numpy as np
 from jax import lax
 
 from jaxtvfc import attacks, metrics
-from jaxtvfc._soa import _sub_jaxpr
+from jaxtvfc.engine._soa import _sub_jaxpr
 from jaxtvfc._simulate import SimState, init_sim, sim_step
-from jaxtvfc.batch import _noise_batched
+from jaxtvfc.engine.batch import _noise_batched
 from jaxtvfc.config import Config, Params
 from jaxtvfc.noise import _batch_noise
 

@@ -47,7 +47,7 @@ def _bias_magnitude(table, key: str = "attack[0].bias"):
 
 def run_all(runs: Path, quiet: bool = True) -> dict:
     """Run (or resume) every study; returns study -> wall seconds of this call."""
-    from jaxtvfc._resources import sweeps_dir
+    from jaxtvfc.io import sweeps_dir
     from jaxtvfc.sweep.run import run_sweep
     from jaxtvfc.sweep.spec import load_spec
 
@@ -206,7 +206,7 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-run", action="store_true", help="only redraw from finished runs")
     ap.add_argument("--walls", default=None, help="a file of 'study wall_s' lines to report (measured elsewhere)")
     args = ap.parse_args(argv)
-    from jaxtvfc._devices import configure_host_devices
+    from jaxtvfc.resources import configure_host_devices
 
     configure_host_devices()  # one host device per core, before JAX's backend starts
     import jax

@@ -194,7 +194,7 @@ def heatmap(table, x: str, y: str, metric: str = "restoration", *, facet: Option
     allv = np.concatenate([g[0].ravel() for g in grids])
     finite = allv[np.isfinite(allv)]
     vmin, vmax = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
-    from jaxtvfc.sweep.gradients import is_derivative_column
+    from jaxtvfc.sensitivity.gradients import is_derivative_column
 
     if is_derivative_column(metric):  # a sign matters: white at 0, red up, blue down
         cmap = cmap or "RdBu_r"
@@ -320,7 +320,7 @@ def triangle(scenario, *, seeds: Optional[int] = None, seed: Optional[int] = Non
     import jax.random as jr
 
     import jaxtvfc
-    from jaxtvfc import batch
+    from jaxtvfc.engine import batch
     from jaxtvfc.analysis.plots import shade_attacks
 
     cfg, p = scenario.config, scenario.params

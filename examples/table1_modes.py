@@ -17,7 +17,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxtvfc  # noqa: E402
-from jaxtvfc import batch  # noqa: E402
+from jaxtvfc.engine import batch  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1] / "sweeps" / "paper"
 SEEDS = 32

@@ -4,7 +4,7 @@ Mobile Robot Networks under Deception Attacks on Positioning").
 
 Public API: the closed loop (``simulate``, ``simulate_one``, ``init_sim``, ``sim_step`` and their
 containers, from the private ``jaxtvfc._simulate``), the scenario entry points, and one module
-per concept as a namespace: ``attacks``, ``batch`` (the batch engine), ``config``, ``controller``,
+per concept as a namespace: ``attacks``, ``config``, ``controller``, ``defaults``,
 ``detector``, ``dynamics``, ``errors``, ``estimator``, ``graph``, ``metrics``, ``noise``,
 ``scenario``, ``sensors``, ``tables`` (pandas), ``trajectories``.
 
@@ -14,9 +14,9 @@ Library code never touches ``jax.config``; call :func:`enable_x64` (the CLI and 
 
 from jaxtvfc import (
     attacks as attacks,
-    batch as batch,
     config as config,
     controller as controller,
+    defaults as defaults,
     detector as detector,
     dynamics as dynamics,
     errors as errors,
@@ -51,14 +51,26 @@ __version__ = "0.1.0"
 
 __all__ = [
     # concept modules
-    "attacks", "batch", "config", "controller", "detector", "dynamics", "errors", "estimator",
+    "attacks", "config", "controller", "defaults", "detector", "dynamics", "errors", "estimator",
     "graph", "metrics", "noise", "scenario", "sensors", "tables", "trajectories",
+    # the layers that use the model (packages, imported on demand)
+    "engine",
     # the closed loop
     "SimResult", "SimState", "StepOut", "init_sim", "sim_step", "simulate", "simulate_one",
     # scenarios and containers
     "Config", "Mode", "Params", "Scenario", "load_scenario", "make_scenario", "with_params",
     "JaxtvfcError", "ScenarioError", "enable_x64", "__version__",
 ]
+
+
+def __getattr__(name: str):
+    # ``jaxtvfc.engine`` (and the other layers above the model) on first use, so that importing the
+    # model never imports the layers that use it (STYLE A3).
+    if name in ("engine", "sweep", "sensitivity", "cli", "io", "resources"):
+        import importlib
+
+        return importlib.import_module(f"jaxtvfc.{name}")
+    raise AttributeError(f"module 'jaxtvfc' has no attribute {name!r}")
 
 
 def enable_x64(enable: bool = True) -> None:

@@ -18,10 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import functools
 from typing import TYPE_CHECKING, Union
-
-import numpy as np
 
 from jaxtvfc.errors import GraphError, ScenarioError
 from jaxtvfc.params import (
@@ -29,9 +26,7 @@ from jaxtvfc.params import (
     Params,
     check_plain,
     default_float_dtype,
-    default_params,
     params_shapes,
-    validate,
 )
 
 __all__ = [
@@ -40,11 +35,8 @@ __all__ = [
     "Trajectory",
     "Detector",
     "Params",
-    "default_params",
     "default_float_dtype",
     "params_shapes",
-    "validate",
-    "neighbour_table",
     "components",
     "check_components",
 ]
@@ -240,7 +232,11 @@ class Config:
     @property
     def max_degree(self) -> int:
         """Largest vertex degree (the padded neighbour-slot count D)."""
-        return int(neighbour_table(self.n_agents, self.edges)[0].shape[1])
+        degree = [0] * self.n_agents
+        for i, j in self.edges:
+            degree[i] += 1
+            degree[j] += 1
+        return max(1, max(degree))
 
     def replace(self, **changes) -> "Config":
         """Return a copy with some fields changed (validated again)."""
@@ -274,7 +270,7 @@ def check_components(field: str, n_agents: int, edges, what: str = "sensing grap
     """Raise unless ``edges`` connect all ``n_agents`` agents (host side).
 
     The one connectivity rule: :class:`Config` applies it to its slot structure (``graph.edges``),
-    :func:`~jaxtvfc.params.validate` to the edges present in ``Params.edge_weights`` (weight > 0).
+    :func:`~jaxtvfc.defaults.validate` to the edges present in ``Params.edge_weights`` (weight > 0).
 
     Raises:
         GraphError: on ``field``, naming the components (1-based).
@@ -282,28 +278,3 @@ def check_components(field: str, n_agents: int, edges, what: str = "sensing grap
     comps = components(n_agents, edges)
     if len(comps) > 1:
         raise GraphError(field, f"{what} is disconnected; components (1-based): {comps}")
-
-
-@functools.lru_cache(maxsize=256)
-def neighbour_table(n_agents: int, edges: tuple[tuple[int, int], ...]):
-    """Padded neighbour lists of an undirected graph (host-side constants).
-
-    Returns:
-        ``(index, edge_id, mask)``, each ``(N, D)`` NumPy arrays: the neighbour agent, the edge it is
-        reached by, and whether the slot is real (padded slots point at the agent itself, edge 0,
-        and are masked out).
-    """
-    nbrs = [[] for _ in range(n_agents)]
-    for eid, (i, j) in enumerate(edges):
-        nbrs[i].append((j, eid))
-        nbrs[j].append((i, eid))
-    deg = max(1, max(len(x) for x in nbrs))
-    index = np.tile(np.arange(n_agents)[:, None], (1, deg))
-    edge_id = np.zeros((n_agents, deg), dtype=np.int32)
-    mask = np.zeros((n_agents, deg), dtype=bool)
-    for i, lst in enumerate(nbrs):
-        for s, (j, eid) in enumerate(lst):
-            index[i, s] = j
-            edge_id[i, s] = eid
-            mask[i, s] = True
-    return index.astype(np.int32), edge_id, mask

@@ -26,7 +26,7 @@ complementary except for a non-finite statistic, which is neither trusted nor co
 
 * ``nis``: :math:`\epsilon_k = \nu^T S^{-1}\nu` (:func:`nis_statistic`), :math:`\chi^2_n` under H0
   when the filter's model matches the noise; threshold :math:`\tau` = ``det_threshold``, by default
-  the exact :math:`\chi^2_n` quantile at :math:`1 - \alpha` (``det_alpha``, :mod:`jaxtvfc._chi2`);
+  the exact :math:`\chi^2_n` quantile at :math:`1 - \alpha` (``det_alpha``, ``scipy.stats.chi2.isf`` in :mod:`jaxtvfc.defaults`);
 * ``nis_window``: :math:`\sum_{j=0}^{W-1}\epsilon_{k-j}` over the last W = ``Config.detector_window``
   steps (a shift register of W values in :class:`DetectorState`, zeros before the first W steps),
   :math:`\chi^2_{nW}` under H0 (innovations of a matched filter are white);

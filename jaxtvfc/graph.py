@@ -2,7 +2,7 @@ r"""Undirected weighted sensing graph: builders, Laplacian, connectivity, neighb
 
 The graph's *edge set* is static structure (a tuple in :class:`~jaxtvfc.config.Config`); its
 *weights* :math:`w_{ij}` are dynamic numbers (``Params.edge_weights``). In traced code agents reach
-their neighbours through a padded ``(N, D)`` table (:func:`jaxtvfc.config.neighbour_table`), so the
+their neighbours through a padded ``(N, D)`` table (:func:`neighbour_table`), so the
 cost is O(N D), not O(N^2). The weighted Laplacian :math:`L = D - A` (``eq:cls:xi`` uses
 :math:`(L \otimes I_n)\tilde x`) is provided densely for analysis and tests.
 
@@ -14,11 +14,12 @@ fallback (sum and count over present neighbours only) and the performance index 
 averaged over present neighbours). So a masked superset (e.g. the complete graph with 0 weights)
 runs the same scenario as the sparse static graph, and many topologies of one N share one
 compiled kernel (:func:`as_masked`). Connectivity of the present edges is a host-side check
-(:func:`jaxtvfc.params.validate`).
+(:func:`jaxtvfc.defaults.validate`).
 """
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import jax.numpy as jnp
@@ -27,10 +28,11 @@ import numpy as np
 
 from jaxtvfc._linalg import slot_dot, small_sum
 from jaxtvfc._types import AgentVector, Array, Bool, EdgeVector, Float, Int
-from jaxtvfc.config import Config, Params, components, neighbour_table
+from jaxtvfc.config import Config, Params, components
 from jaxtvfc.errors import GraphError
 
 __all__ = [
+    "neighbour_table",
     "algebraic_connectivity",
     "as_masked",
     "attacked_degrees",
@@ -268,3 +270,28 @@ def attacked_degrees(cfg: Config, edge_weights, attack_on) -> np.ndarray:
     deg = host_degrees(cfg, edge_weights)
     on = np.broadcast_to(np.asarray(attack_on) > 0, deg.shape)
     return np.where(on, deg, -1)
+
+
+@functools.lru_cache(maxsize=256)
+def neighbour_table(n_agents: int, edges: tuple[tuple[int, int], ...]):
+    """Padded neighbour lists of an undirected graph (host-side constants).
+
+    Returns:
+        ``(index, edge_id, mask)``, each ``(N, D)`` NumPy arrays: the neighbour agent, the edge it is
+        reached by, and whether the slot is real (padded slots point at the agent itself, edge 0,
+        and are masked out).
+    """
+    nbrs = [[] for _ in range(n_agents)]
+    for eid, (i, j) in enumerate(edges):
+        nbrs[i].append((j, eid))
+        nbrs[j].append((i, eid))
+    deg = max(1, max(len(x) for x in nbrs))
+    index = np.tile(np.arange(n_agents)[:, None], (1, deg))
+    edge_id = np.zeros((n_agents, deg), dtype=np.int32)
+    mask = np.zeros((n_agents, deg), dtype=bool)
+    for i, lst in enumerate(nbrs):
+        for s, (j, eid) in enumerate(lst):
+            index[i, s] = j
+            edge_id[i, s] = eid
+            mask[i, s] = True
+    return index.astype(np.int32), edge_id, mask

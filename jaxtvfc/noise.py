@@ -36,7 +36,7 @@ is drawn even with ``Config.noise = false`` (it is the attack, not noise). Witho
 ``NoiseSample.walk`` is ``None``. Noise at step k is a pure function of ``(key, k)``
 (STYLE C11): :func:`draw_noise` is ``standard_normal(jr.fold_in(key, k))``.
 
-Streams. The batch engine (:mod:`jaxtvfc.batch`) draws a whole chunk's noise at once with
+Streams. The batch engine (:mod:`jaxtvfc.engine.batch`) draws a whole chunk's noise at once with
 :func:`_batch_noise`, in one of :data:`NOISE_MODES`. In the batched modes each variant has its
 own key (``jr.fold_in(master, v)`` for global variant index v, built by the engine, or given) and
 draws exactly what :func:`draw_noise` draws with it (threefry keys, the default; rbg keys are
@@ -68,7 +68,8 @@ import numpy as np
 from jax import lax
 
 from jaxtvfc._types import AgentVector, Array, Float
-from jaxtvfc.config import Config, Params, neighbour_table
+from jaxtvfc.config import Config, Params
+from jaxtvfc.graph import neighbour_table
 
 __all__ = [
     "NOISE_MODES",
@@ -323,7 +324,7 @@ def _drawn_prefix(cfg: Config, draw: tuple) -> int:
 def _batch_noise(cfg: Config, key, k, batch: int, dtype, noise: str, draw: tuple):
     """Step k's noise for a chunk of the batch engine: ``(NoiseSample, batched flag)``.
 
-    Batched samples carry the chunk as their trailing axis (the layout of :mod:`jaxtvfc.batch`).
+    Batched samples carry the chunk as their trailing axis (the layout of :mod:`jaxtvfc.engine.batch`).
 
     * ``crn``: ``key`` is one key; ``standard_normal(jr.fold_in(key, k), (size,))``, the very
       draw of :func:`draw_noise`, shared (unbatched) by every variant.

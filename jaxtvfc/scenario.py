@@ -28,7 +28,8 @@ import numpy as np
 from jaxtvfc import attacks, graph, limits, trajectories
 from jaxtvfc.config import Config, Mode, Trajectory
 from jaxtvfc.errors import ScenarioError
-from jaxtvfc.params import DECLS, DEFAULT_PERIOD, FORMS, Decl, Params, check_plain, default_params, validate
+from jaxtvfc.params import DECLS, DEFAULT_PERIOD, FORMS, Decl, Params, check_plain
+from jaxtvfc.defaults import default_params, validate
 
 __all__ = [
     "Scenario",
@@ -144,7 +145,7 @@ def toml_key(field: str) -> str:
 def _toml_fields(attack_tables: Optional[dict] = None):
     """Re-raise a Config/Params-level ScenarioError under its TOML key (from the declaration).
 
-    ``attack_tables`` maps ``"attack[agent i]"`` (how :func:`~jaxtvfc.params.validate` names an
+    ``attack_tables`` maps ``"attack[agent i]"`` (how :func:`~jaxtvfc.defaults.validate` names an
     agent's attack) to its table, ``"attack[q]"``.
     """
     try:

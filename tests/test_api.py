@@ -18,9 +18,9 @@ import jaxtvfc
 
 MODULES = {
     "attacks",
-    "batch",
     "config",
     "controller",
+    "defaults",
     "detector",
     "dynamics",
     "errors",
@@ -57,7 +57,7 @@ CLASSES = {
 # The documented public surface of each module whose ``__all__`` this change introduced or
 # reshaped (internals carry a leading underscore).
 MODULE_ALL = {
-    "batch": {
+    "engine.batch": {
         "ENGINES",
         "ENGINE_ENV",
         "SHARD_MIN_BATCH",
@@ -105,12 +105,12 @@ MODULE_ALL = {
 
 
 def test_public_names_exist():
-    missing = (MODULES | FUNCTIONS | CLASSES | {"__version__"}) - set(dir(jaxtvfc))
+    missing = {n for n in MODULES | FUNCTIONS | CLASSES | {"__version__"} if not hasattr(jaxtvfc, n)}
     assert not missing, f"missing from jaxtvfc: {sorted(missing)}"
 
 
 def test_package_all_is_the_pinned_surface():
-    assert set(jaxtvfc.__all__) == MODULES | FUNCTIONS | CLASSES | {"__version__"}
+    assert set(jaxtvfc.__all__) == MODULES | FUNCTIONS | CLASSES | {"__version__"} | {"engine"}
 
 
 def test_modules_are_modules_of_the_package():
@@ -122,7 +122,7 @@ def test_modules_are_modules_of_the_package():
 
 def test_module_public_surfaces():
     for name, expected in MODULE_ALL.items():
-        mod = getattr(jaxtvfc, name)
+        mod = importlib.import_module(f"jaxtvfc.{name}")
         assert set(mod.__all__) == expected, name
         for attr in expected:
             assert hasattr(mod, attr), f"{name}.{attr}"
@@ -130,7 +130,7 @@ def test_module_public_surfaces():
 
 def test_public_modules_declare_all():
     """Every concept module states its surface; a declared name must exist."""
-    declared = set(MODULE_ALL) | {"dynamics", "errors", "graph", "metrics", "trajectories"}
+    declared = set(MODULE_ALL) | {"defaults", "dynamics", "errors", "graph", "metrics", "trajectories"}
     for name in MODULES:
         mod = getattr(jaxtvfc, name)
         assert name not in declared or hasattr(mod, "__all__"), name

@@ -55,7 +55,7 @@ def test_missing_structure_is_refused():
     for field, value in (("attack_walk_intensity", 0.1), ("attack_delay", 0.5), ("attack_stealth_target", 0.5)):
         bad = p._replace(**{field: jnp.asarray(np.where(np.arange(6) == 0, value, 0.0))})
         with pytest.raises(ScenarioError, match=field):
-            jaxtvfc.config.validate(cfg, bad)
+            jaxtvfc.defaults.validate(cfg, bad)
 
 
 def test_replay_equals_a_hand_built_delayed_copy():
@@ -161,11 +161,11 @@ def test_new_kinds_share_one_kernel_under_vmap_and_the_batch_engine():
         zero._replace(attack_stealth_target=row(0.5)),
     ]
     for v in variants:
-        jaxtvfc.config.validate(cfg, v)
-    batched = jaxtvfc.batch.stack_params(variants)
+        jaxtvfc.defaults.validate(cfg, v)
+    batched = jaxtvfc.engine.batch.stack_params(variants)
     keys = jr.split(jr.key(5), 4)
     vm = jax.jit(jax.vmap(lambda p, k: jaxtvfc.simulate_one(cfg, p, k, 0).summary))(batched, keys)
-    fast = jaxtvfc.batch.run_batch_fast(cfg, batched, keys, noise="independent")
+    fast = jaxtvfc.engine.batch.run_batch_fast(cfg, batched, keys, noise="independent")
     for i, v in enumerate(variants):
         one = jaxtvfc.simulate((cfg, v), keys[i], record_every=0).summary
         for name, a in one._asdict().items():

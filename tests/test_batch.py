@@ -1,4 +1,4 @@
-"""The batch engine :mod:`jaxtvfc.batch` (batch-last SoA, batch-level RNG, chunks).
+"""The batch engine :mod:`jaxtvfc.engine.batch` (batch-last SoA, batch-level RNG, chunks).
 
 * CRN batch == per-scenario :func:`jaxtvfc.simulate` with the same key (~1e-10);
 * noise-free batch == one-by-one runs; ``independent`` per-variant keys == ``simulate`` per key;
@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import jaxtvfc
-from jaxtvfc import batch
+from jaxtvfc.engine import batch
 
 TOL = 1e-10
 

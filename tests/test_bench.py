@@ -194,7 +194,7 @@ def test_hlo_inventory_counts_elementwise_arithmetic():
 def test_quick_refuses_a_full_benchmark_directory(tmp_path):
     (tmp_path / "run_info.json").write_text(json.dumps(dict(preset="full")))
     args = types.SimpleNamespace(out=str(tmp_path), quick=True, force=False, max_batch=None, yardstick=None)
-    from jaxtvfc._io import OutputError
+    from jaxtvfc.io import OutputError
 
     with pytest.raises(OutputError, match="holds a full benchmark"):
         bench.main(args)
@@ -208,7 +208,8 @@ def test_engines_section_agree():
     import jax.random as jr
 
     import jaxtvfc
-    from jaxtvfc import _resources, batch
+    from jaxtvfc import io as _resources
+    from jaxtvfc.engine import batch
 
     sc = jaxtvfc.load_scenario(_resources.sweeps_dir() / "studies" / "base_sim.toml")
     cfg = dataclasses.replace(sc.config, mode="cl_gain", duration=0.5)

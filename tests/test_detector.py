@@ -23,7 +23,8 @@ import scipy.stats
 
 import jaxtvfc
 from jaxtvfc import detector, estimator
-from jaxtvfc.config import Config, default_params
+from jaxtvfc.config import Config
+from jaxtvfc.defaults import default_params
 from tests.helpers import run_kernel, tol
 from jaxtvfc.analysis import closed_loop_np as ref
 from tests.reference import kalman_np as kf

@@ -1,7 +1,6 @@
 r"""The detector family of :mod:`jaxtvfc.detector` beyond the paper's KL test: NIS, windowed NIS,
 CUSUM (issue 13).
 
-* the exact chi-square quantile (:mod:`jaxtvfc._chi2`) against scipy;
 * the KL-NIS relation :math:`D = \tfrac12\nu^T(R^{-1} - S^{-1})\nu + \tfrac12[\mathrm{tr}(R^{-1}P^-)
   - \ln\det(I + R^{-1}P^-)]` on random SPD covariances, its isotropic form
   :math:`D = \tfrac\rho2\epsilon + \tfrac n2(\rho - \ln(1+\rho))`, and the same relation step by step
@@ -27,23 +26,14 @@ import scipy.stats
 
 import jaxtvfc
 from jaxtvfc import detector, estimator
-from jaxtvfc._chi2 import chi2_isf, chi2_sf
 from jaxtvfc.analysis import closed_loop_np as ref
-from jaxtvfc.config import Config, default_params
+from jaxtvfc.config import Config
+from jaxtvfc.defaults import default_params
 from tests.helpers import run_kernel, tol
 from tests.reference import kalman_np as kf
 
 KINDS = ("kl", "nis", "nis_window", "cusum")
 MODES = ("none", "cl", "gain", "cl_gain")
-
-
-def test_chi2_quantile_is_exact():
-    """The bisection on the closed-form survival function equals scipy to ~1e-14 (any integer dof)."""
-    for k in (1, 2, 3, 4, 5, 6, 20, 21, 60, 200):
-        for alpha in (0.5, 0.05, 1e-3, 1e-6, 1e-12):
-            np.testing.assert_allclose(chi2_isf(alpha, k), scipy.stats.chi2.isf(alpha, k), rtol=1e-13)
-            x = scipy.stats.chi2.isf(alpha, k)
-            np.testing.assert_allclose(chi2_sf(x, k), alpha, rtol=1e-11)
 
 
 def test_default_threshold_from_alpha():
@@ -154,7 +144,7 @@ def test_nis_false_alarm_rate_matches_alpha(alpha):
     """Under H0, P(NIS >= chi2_n quantile(1 - alpha)) == alpha within 4 SE (8 x 2800 x 6 samples)."""
     sc, nis, _ = _h0_runs("nis")
     n = sc.config.dim
-    tau = chi2_isf(alpha, n)
+    tau = scipy.stats.chi2.isf(alpha, n)
     _assert_rate(nis[:, _BURN_IN:] >= tau, alpha)
     # and the whole distribution: the mean is n, the KS distance to chi2_n small
     x = nis[:, _BURN_IN:].ravel()
@@ -174,7 +164,7 @@ def test_windowed_nis_false_alarm_rate_matches_alpha(alpha):
     roll = np.cumsum(nis, axis=1)
     roll[:, W:] = roll[:, W:] - roll[:, :-W]
     np.testing.assert_allclose(win, roll, rtol=1e-9, atol=1e-9)
-    tau = chi2_isf(alpha, n * W)
+    tau = scipy.stats.chi2.isf(alpha, n * W)
     starts = np.arange(_BURN_IN + W - 1, _H0_STEPS, W)
     _assert_rate(win[:, starts] >= tau, alpha)
 
@@ -296,7 +286,7 @@ def test_every_detector_in_every_mode_under_jit_and_vmap(kind, mode):
     thr = base.chi if kind == "kl" else base.det_threshold
     field = "chi" if kind == "kl" else "det_threshold"
     ps = [base._replace(**{field: thr * s}) for s in (1.0, 3.0)]
-    batched = jaxtvfc.batch.stack_params(ps)
+    batched = jaxtvfc.engine.batch.stack_params(ps)
     keys = jr.split(jr.key(0), 2)
     out = jax.jit(jax.vmap(lambda p, k: jaxtvfc.simulate_one(sc.config, p, k, 0).summary))(batched, keys)
     for i in range(2):

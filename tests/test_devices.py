@@ -1,4 +1,4 @@
-"""Host devices (:mod:`jaxtvfc._devices`) and the sharded batch (item 4 of issue 11).
+"""Host devices (:mod:`jaxtvfc.resources`) and the sharded batch (item 4 of issue 11).
 
 * the rules: ``JAXTVFC_HOST_DEVICES`` first (1 opts out, malformed values are refused naming the
   variable), a device count already in ``XLA_FLAGS`` is kept, else the affinity mask capped by a
@@ -21,7 +21,8 @@ import jax.random as jr
 import numpy as np
 import pytest
 
-from jaxtvfc import _devices, batch
+from jaxtvfc import resources as _devices
+from jaxtvfc.engine import batch
 from jaxtvfc.errors import JaxtvfcError
 
 from .test_batch import VARY, _scenario, _variants
@@ -70,7 +71,7 @@ def test_import_does_not_start_the_backend_and_configure_sets_the_flag():
         import jaxtvfc, jaxtvfc.cli, jaxtvfc.sweep.run
         from jax._src import xla_bridge
         assert not xla_bridge.backends_are_initialized()
-        from jaxtvfc._devices import configure_host_devices
+        from jaxtvfc.resources import configure_host_devices
         os.environ["JAXTVFC_HOST_DEVICES"] = "3"
         print(configure_host_devices(), os.environ["XLA_FLAGS"])
         import jax
@@ -86,7 +87,7 @@ import jax, numpy as np, jax.random as jr
 jax.config.update("jax_enable_x64", True)
 sys.path.insert(0, ".")
 from tests.test_batch import VARY, _scenario, _variants
-from jaxtvfc import batch
+from jaxtvfc.engine import batch
 assert jax.local_device_count() == 2
 sc = _scenario(scenario=dict(duration=0.3))
 pb = batch.stack_params([s.params for s in _variants(sc, 7)])

@@ -21,7 +21,8 @@ import numpy as np
 import pytest
 
 from jaxtvfc import detector, estimator
-from jaxtvfc.config import Config, default_params
+from jaxtvfc.config import Config
+from jaxtvfc.defaults import default_params
 from tests.helpers import assert_tree_allclose, tol
 from tests.reference import kalman_np as kf
 

@@ -72,7 +72,7 @@ def test_zero_noise_carries_the_attack_channels_the_config_draws():
     assert z.walk is not None and z.walk.shape == (cfg.n_agents, cfg.dim) and z.walk.dtype == jnp.float32
     assert not np.any(np.asarray(z.walk))
     assert noise.zero_noise(_scenario().config, jnp.float64).walk is None
-    assert jaxtvfc.batch.step_element_ops(cfg) > 0  # raised AssertionError in sensors_step before
+    assert jaxtvfc.engine.batch.step_element_ops(cfg) > 0  # raised AssertionError in sensors_step before
 
 
 def test_crn_and_independent_chunk_draws_are_the_one_scenario_draws():
@@ -106,7 +106,7 @@ def test_crn_and_independent_chunk_draws_are_the_one_scenario_draws():
 def test_drawn_channels_skip_zero_std_channels_and_a_zero_residual():
     sc = _scenario()
     cfg = sc.config
-    pb = jaxtvfc.batch.broadcast_params(sc.params._replace(noise_vel=jnp.zeros_like(sc.params.noise_vel)), 2)
+    pb = jaxtvfc.engine.batch.broadcast_params(sc.params._replace(noise_vel=jnp.zeros_like(sc.params.noise_vel)), 2)
     shared = (False,) * len(jaxtvfc.Params._fields)
     # unit weights: every agent's present weights are equal, so the residual channel is not drawn
     assert noise.drawn_channels(cfg, pb, shared, "independent") == (True, False, True, False, False)
@@ -115,12 +115,12 @@ def test_drawn_channels_skip_zero_std_channels_and_a_zero_residual():
     assert noise.drawn_channels(cfg, pb, varies, "hash")[1]
     w = np.asarray(sc.params.edge_weights).copy()
     w[0] = 0.5  # agents 0 and 1 now see unequal weights
-    pw = jaxtvfc.batch.broadcast_params(sc.params._replace(edge_weights=jnp.asarray(w)), 2)
+    pw = jaxtvfc.engine.batch.broadcast_params(sc.params._replace(edge_weights=jnp.asarray(w)), 2)
     assert noise.drawn_channels(cfg, pw, shared, "independent")[4]
     w_vary = tuple(f == "edge_weights" for f in jaxtvfc.Params._fields)
     assert noise.drawn_channels(cfg, pb, w_vary, "independent")[4]
     w[:] = 0.7  # equal again (not 1): exactly zero residual in the kernel too
-    pe = jaxtvfc.batch.broadcast_params(sc.params._replace(edge_weights=jnp.asarray(w)), 2)
+    pe = jaxtvfc.engine.batch.broadcast_params(sc.params._replace(edge_weights=jnp.asarray(w)), 2)
     assert not noise.drawn_channels(cfg, pe, shared, "independent")[4]
     ones = jnp.ones((cfg.n_agents, cfg.dim))
     S, W, V = jaxtvfc.sensors.relative_noise(cfg, sc.params._replace(edge_weights=jnp.asarray(w)),

@@ -116,7 +116,7 @@ def test_wheel_has_one_top_level_name_and_every_file(installed):
 def test_installed_wheel_runs_a_packaged_example(installed):
     venv, python, empty = installed["venv"], installed["python"], installed["empty"]
     probe = (
-        "import json, jaxtvfc, jaxtvfc.analysis, jaxtvfc._resources as r\n"
+        "import json, jaxtvfc, jaxtvfc.analysis, jaxtvfc.io as r\n"
         "from jaxtvfc.analysis import bench, paper\n"
         "cases = paper.load_cases(quick=True)\n"  # every paper scenario file, from the package data
         "ref = bench._reference()\n"  # the shipped NumPy reference the bench times

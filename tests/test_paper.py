@@ -18,7 +18,7 @@ import pytest
 
 import jaxtvfc
 from jaxtvfc.analysis import paper
-from jaxtvfc import batch
+from jaxtvfc.engine import batch
 
 FIGURES = [
     "fig3_index_snapshots",

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 import jaxtvfc
-from jaxtvfc.config import default_params
+from jaxtvfc.defaults import default_params
 from tests.helpers import assert_tree_allclose, run_kernel, tol
 from jaxtvfc.analysis import closed_loop_np as ref
 

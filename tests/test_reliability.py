@@ -573,7 +573,7 @@ def test_sigkill_while_writing_the_outputs_leaves_no_torn_file(tmp_path, paper_c
 _CACHE_SCRIPT = """
 import sys
 import jax, jax.numpy as jnp
-from jaxtvfc import _xla_cache
+from jaxtvfc.engine import _xla_cache
 _xla_cache.cpu_fingerprint = lambda cpuinfo=None: sys.argv[2]   # pretend to be another CPU
 hits = []
 jax.monitoring.register_event_listener(
@@ -604,7 +604,7 @@ def test_compile_cache_is_keyed_by_the_cpu(tmp_path):
 
 
 def test_cpu_fingerprint_and_default_off(monkeypatch):
-    from jaxtvfc import _xla_cache
+    from jaxtvfc.engine import _xla_cache
 
     base = "processor\t: 0\nvendor_id\t: X\nmodel name\t: CPU 1\nflags\t\t: sse avx avx2\n\nprocessor\t: 1\n"
     assert _xla_cache.cpu_fingerprint(base) == _xla_cache.cpu_fingerprint(base.replace("sse avx avx2", "avx2 sse avx"))

@@ -27,7 +27,8 @@ import pytest
 
 import jaxtvfc
 from jaxtvfc import graph, trajectories
-from jaxtvfc.config import Config, Mode, Trajectory, default_params
+from jaxtvfc.config import Config, Mode, Trajectory
+from jaxtvfc.defaults import default_params
 from jaxtvfc.errors import GraphError, ScenarioError
 
 REPO = Path(__file__).resolve().parents[1]

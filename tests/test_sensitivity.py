@@ -132,7 +132,7 @@ def test_checkpointed_reverse_mode_memory_is_bounded(capsys):
 def test_sobol_indices_of_an_additive_toy_match_the_analytic_values():
     """Y = a x1 + b x2 (+ 0 x3), x ~ U[0, 1]^3 through our batched evaluation and SALib:
     S1 = ST = a^2 / (a^2 + b^2), b^2 / (a^2 + b^2), 0."""
-    from jaxtvfc import global_sensitivity as G
+    from jaxtvfc.sensitivity import sobol as G
 
     a, b = 2.0, 1.0
     problem = dict(num_vars=3, names=["x1", "x2", "x3"], bounds=[[0.0, 1.0]] * 3)
@@ -146,7 +146,7 @@ def test_sobol_indices_of_an_additive_toy_match_the_analytic_values():
 
 def test_sobol_of_the_closed_loop_through_the_kernel():
     """SALib samples -> one vmapped kernel -> SALib analysis on a short run (indices in [0, 1])."""
-    from jaxtvfc import global_sensitivity as G
+    from jaxtvfc.sensitivity import sobol as G
 
     doc = _doc("none", duration=1.0)
     sc = build_scenario(doc)
@@ -161,7 +161,7 @@ def test_sobol_of_the_closed_loop_through_the_kernel():
 def test_attack_search_doubles_damage_and_stays_undetected():
     """cl_gain, 8 s: the found profile does >= 2x the start's damage and is never detected when
     re-simulated exactly (hard detector, no relaxation)."""
-    from jaxtvfc import attack_search as A
+    from jaxtvfc.sensitivity import attack_search as A
 
     doc = dict(scenario=dict(duration=8.0, dt=0.01, mode="cl_gain", record_every=0),
                metrics=dict(window=[2.0, 8.0]), tuning=dict(t_tune=2.0))

@@ -1,4 +1,4 @@
-"""The sweep form of ``jaxtvfc sensitivity`` (:mod:`jaxtvfc.sweep.gradients`): at every grid row its
+"""The sweep form of ``jaxtvfc sensitivity`` (:mod:`jaxtvfc.sensitivity.gradients`): at every grid row its
 derivative equals the scenario form's for that variant and noise key, and central differences;
 the run directory reads like a sweep's (``table``, ``heatmap``); resume; bad input exits 2.
 
@@ -21,7 +21,7 @@ import pytest
 from jaxtvfc import cli
 from jaxtvfc import sensitivity as S
 from jaxtvfc.scenario import build_scenario
-from jaxtvfc.sweep import gradients
+from jaxtvfc.sensitivity import gradients
 from jaxtvfc.sweep import spec as specmod
 
 BASE = """

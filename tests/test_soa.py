@@ -1,4 +1,4 @@
-"""The scalarized structure-of-arrays evaluation (:mod:`jaxtvfc._soa`) and the kernel built on it.
+"""The scalarized structure-of-arrays evaluation (:mod:`jaxtvfc.engine._soa`) and the kernel built on it.
 
 * ``scalarize(f)`` equals ``jax.vmap(f)`` on functions exercising every class of primitive
   (elementwise, reductions, cumulative, ``dot_general``, gathers/scatters with constant
@@ -20,7 +20,10 @@ import pytest
 from jax import lax
 
 import jaxtvfc
-from jaxtvfc import _resources, _soa, attacks, batch
+from jaxtvfc import attacks
+from jaxtvfc import io as _resources
+from jaxtvfc.engine import _soa
+from jaxtvfc.engine import batch
 
 B = 5
 

@@ -153,7 +153,7 @@ def test_run_command_takes_overrides(files, tmp_path, capsys):
 
 
 def test_sweep_overrides_join_the_spec(files):
-    from jaxtvfc.sweep.commands import load_spec
+    from jaxtvfc.cli.sweep import load_spec
 
     plain = load_spec(files / "spec.toml")
     spec = load_spec(files / "spec.toml", ["sweep.seeds=3", "gains.kappa_f=1.5", "sweep.noise=independent"])

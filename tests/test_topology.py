@@ -6,7 +6,7 @@
 * the masked complete graph equals the sparse static graph (noise off), every output of
   :func:`jaxtvfc.simulate` (trajectory every step and summary) to 1e-12, modes none/cl/cl_gain,
   2-D and 3-D;
-* a batch of different masks over one Config through :func:`jaxtvfc.batch.run_batch_fast`
+* a batch of different masks over one Config through :func:`jaxtvfc.engine.batch.run_batch_fast`
   compiles once and equals each static-graph run;
 * a disconnected mask is refused host-side naming the field; traced code stays finite for an
   isolated agent (double ``where``);
@@ -28,7 +28,8 @@ import numpy as np
 import pytest
 
 import jaxtvfc
-from jaxtvfc import batch, graph
+from jaxtvfc import graph
+from jaxtvfc.engine import batch
 from jaxtvfc._simulate import simulate_one
 from jaxtvfc.analysis import closed_loop_np as ref
 from jaxtvfc.analysis import numpy_batched

@@ -16,7 +16,8 @@ import pytest
 from jax.test_util import check_grads
 
 from jaxtvfc import graph, trajectories
-from jaxtvfc.config import Config, Params, Trajectory, default_params
+from jaxtvfc.config import Config, Params, Trajectory
+from jaxtvfc.defaults import default_params
 from jaxtvfc.errors import ScenarioError
 
 # Central differences in float64: step^2 * |h'''| + eps/step is ~1e-9 for these curves.

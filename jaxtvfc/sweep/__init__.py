@@ -6,16 +6,14 @@
   locally, over local devices or on a Dask cluster.
 * :mod:`jaxtvfc.sweep.store`: the run directory (spec, resolved spec, manifest, chunk files,
   ``table.parquet``).
-* :mod:`jaxtvfc.sweep.gradients`: derivatives of an objective at every row of a sweep
-  (:func:`run_gradients`; the sweep form of ``jaxtvfc sensitivity``), into the same kind of run
-  directory.
-* :mod:`jaxtvfc.sweep.commands`: the ``sweep``, ``table``, ``heatmap`` and ``triangle`` commands.
+
+Derivatives at every row of a sweep (the sweep form of ``jaxtvfc sensitivity``) live above this
+layer, in :mod:`jaxtvfc.sensitivity.gradients`; the commands in :mod:`jaxtvfc.cli.sweep`.
 
 Aggregates and figures of a finished sweep: ``jaxtvfc.analysis.sweep_tables`` and
 ``jaxtvfc.analysis.sweep_plots``.
 """
 
-from jaxtvfc.sweep.gradients import run_gradients as run_gradients
 from jaxtvfc.sweep.run import dry_run as dry_run, run_sweep as run_sweep
 from jaxtvfc.sweep.spec import (
     Plan as Plan,
@@ -25,4 +23,4 @@ from jaxtvfc.sweep.spec import (
     plan as plan,
 )
 
-__all__ = ["Plan", "SweepSpec", "dry_run", "load_spec", "parse_override", "plan", "run_gradients", "run_sweep"]
+__all__ = ["Plan", "SweepSpec", "dry_run", "load_spec", "parse_override", "plan", "run_sweep"]

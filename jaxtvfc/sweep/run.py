@@ -2,7 +2,7 @@ r"""Running a sweep: structure groups -> chunks -> the fast batch kernel -> chun
 
 :func:`run_sweep` plans the spec (:func:`jaxtvfc.sweep.spec.plan`), cuts every structure group
 into chunks (:func:`chunk_plan`), runs the chunks that have no file yet in ``OUT/chunks/`` with
-:func:`jaxtvfc.batch.run_batch_fast` (summary mode) and assembles ``OUT/table.parquet``
+:func:`jaxtvfc.engine.batch.run_batch_fast` (summary mode) and assembles ``OUT/table.parquet``
 (:mod:`jaxtvfc.sweep.store`). One compiled kernel per (group, chunk size): the last chunk of a
 group is padded to the group's chunk size.
 
@@ -29,8 +29,8 @@ granularity).
 
 Executors: ``local`` runs the chunks here, one at a time, each sharded over ``devices`` (local
 JAX devices; by default every local device once a chunk is large enough,
-:data:`jaxtvfc.batch.SHARD_MIN_BATCH`; the entry points create one host device per core,
-:mod:`jaxtvfc._devices`); ``dask`` hands whole chunks to a Dask cluster (``client.map`` over chunk
+:data:`jaxtvfc.engine.batch.SHARD_MIN_BATCH`; the entry points create one host device per core,
+:mod:`jaxtvfc.resources`); ``dask`` hands whole chunks to a Dask cluster (``client.map`` over chunk
 indices; each task writes its chunk file and returns its path; the driver remains the only
 writer of the manifest and the table; STYLE G40).
 """
@@ -305,7 +305,7 @@ def _run_wave(ctx: SweepContext, wave: list[dict], devices: Optional[Sequence]) 
     import jax.random as jr
     import pandas as pd
 
-    from jaxtvfc import batch
+    from jaxtvfc.engine import batch
     from jaxtvfc.params import Params
 
     spec = ctx.spec
@@ -700,7 +700,7 @@ def _probe(g: Group, spec: SweepSpec, size: int, steps: int = 50,
     import jax.numpy as jnp
     import jax.random as jr
 
-    from jaxtvfc import batch
+    from jaxtvfc.engine import batch
     from jaxtvfc.params import Params
 
     local = _pad(np.arange(min(size, g.size)), size)

@@ -874,7 +874,8 @@ def _validate_batch(cfg: Config, params: Params, varying: tuple, rows, spec: Swe
     combination breaks (a drawn value out of bounds, t_start from one axis after t_end from
     another).
     """
-    from jaxtvfc.params import DECLS, validate
+    from jaxtvfc.params import DECLS
+    from jaxtvfc.defaults import validate
 
     if not varying:
         return

@@ -2,7 +2,7 @@ r"""One host device per core, set up by the entry points before JAX's backend st
 
 XLA's CPU backend gives a process one device, which the batch engine keeps busy on about one
 core. With ``--xla_force_host_platform_device_count=n`` in ``XLA_FLAGS`` it exposes n host
-devices instead, and :func:`jaxtvfc.batch.run_batch_fast` shards a large chunk over them
+devices instead, and :func:`jaxtvfc.engine.batch.run_batch_fast` shards a large chunk over them
 (``jax.shard_map``), one core each. The flag is read once, when the backend initialises (the
 first array or ``jax.devices()`` call), so it must be set before that: ``import jaxtvfc`` does
 not initialise the backend (tested), and the entry points (``jaxtvfc.cli.main``, the

@@ -13,7 +13,7 @@ Public surface:
   (:func:`jaxtvfc._simulate.twin_step`, :func:`jaxtvfc._simulate.attacked_step`) stay the single
   source of truth; the engine evaluates them
 
-  - ``"soa"``: *scalarized* (:mod:`jaxtvfc._soa`): every element of every small logical array
+  - ``"soa"``: *scalarized* (:mod:`jaxtvfc.engine._soa`): every element of every small logical array
     its own ``(B,)`` vector, structural operations resolved at trace time, everything that
     depends on shared numbers alone computed once for the chunk, the scan carry a flat tuple of
     vectors (the layout measured fastest, ``docs/bench.md``);
@@ -44,7 +44,8 @@ import jax.tree_util as jtu
 import numpy as np
 from jax import lax
 
-from jaxtvfc import _soa, attacks, metrics
+from jaxtvfc import attacks, metrics
+from jaxtvfc.engine import _soa
 from jaxtvfc._simulate import (
     SimResult, attacked_step, init_sim, init_system, simulate_one, system_step, twin_step,
 )
@@ -192,7 +193,7 @@ scalarized program's compile time grows linearly with it (``docs/bench.md``)."""
 @functools.lru_cache(maxsize=64)
 def step_element_ops(cfg: Config) -> int:
     """Element operations of one attacked step of ``cfg`` once unrolled (:func:`_soa.element_count`)."""
-    from jaxtvfc.params import default_params
+    from jaxtvfc.defaults import default_params
 
     p = default_params(cfg)
     st = init_sim(cfg, p)
@@ -288,7 +289,7 @@ def run_batch_fast(
     Devices: a chunk runs on one device, or sharded over several (``jax.shard_map``, a 1-D mesh
     over the batch axis, the chunk padded to a multiple of the device count): the tables are the
     same bit for bit (tested). On CPU the entry points create one host device per core
-    (:mod:`jaxtvfc._devices`).
+    (:mod:`jaxtvfc.resources`).
 
     Args:
         cfg: shared static structure.
@@ -308,7 +309,7 @@ def run_batch_fast(
         vary: names of the Params leaves that differ across variants (default: detected from
             the data; with a callable ``params``, from the first chunk). Other leaves are shared.
         unroll: ``lax.scan`` unroll factor.
-        engine: ``"soa"`` (scalarized, :mod:`jaxtvfc._soa`) or ``"vmap"``; default
+        engine: ``"soa"`` (scalarized, :mod:`jaxtvfc.engine._soa`) or ``"vmap"``; default
             :func:`choose_engine` (by the size of the unrolled step and the call's work).
         devices: devices to shard every chunk over (default: all local devices when the chunk
             has at least :data:`SHARD_MIN_BATCH` variants and there are several, else the first
@@ -430,7 +431,7 @@ def run_batch_fast(
 
 
 # ----------------------------------------------------------------------------------------------
-# The scalarized structure-of-arrays kernel (:mod:`jaxtvfc._soa`), the twin once per group.
+# The scalarized structure-of-arrays kernel (:mod:`jaxtvfc.engine._soa`), the twin once per group.
 
 
 def _is_elems(x) -> bool:
@@ -679,7 +680,7 @@ def _vmap_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, 
 class _Fixed:
     """The shared Params leaves of a chunk (attacked system and twin) as compile-time constants,
     hashable by value: a static argument of :func:`_soa_chunk`, which substitutes them for the
-    traced leaves, so that :mod:`jaxtvfc._soa` sees NumPy constants and resolves every operation
+    traced leaves, so that :mod:`jaxtvfc.engine._soa` sees NumPy constants and resolves every operation
     on them alone while tracing (a select on a constant predicate is a choice, not a batched
     select of both branches)."""
 

@@ -4,9 +4,9 @@
   value, derivative and elasticity per key (:mod:`jaxtvfc.sensitivity`); with a sweep spec
   instead of a scenario (a file with a ``[sweep]`` table), the same at every row of the sweep's
   grid, written as a sweep run directory (``--out``) that ``jaxtvfc table`` and
-  ``jaxtvfc heatmap`` read (:mod:`jaxtvfc.sweep.gradients`);
+  ``jaxtvfc heatmap`` read (:mod:`jaxtvfc.sensitivity.gradients`);
 * ``jaxtvfc attack-search SCENARIO --agent 1 --budget B --stealth 0.9``: the worst GPS bias
-  profile the detector cannot see (:mod:`jaxtvfc.attack_search`);
+  profile the detector cannot see (:mod:`jaxtvfc.sensitivity.attack_search`);
 * ``jaxtvfc sobol SCENARIO --vary KEY=LO:HI ... --objective NAME``: SALib Sobol indices with the
   model evaluations batched through the kernel.
 
@@ -76,7 +76,7 @@ def sensitivity_report(doc, sc, keys, objective: str, seeds: int = 1, seed: int 
     import jax.numpy as jnp
     import numpy as np
 
-    from jaxtvfc import sensitivity as S
+    from jaxtvfc.sensitivity import derivatives as S
     from jaxtvfc.errors import ScenarioError
 
     if objective not in S.OBJECTIVES:
@@ -243,9 +243,9 @@ def _run_sweep_form(args) -> int:
     import sys
 
     from jaxtvfc.errors import ScenarioError
-    from jaxtvfc.sweep import gradients
+    from jaxtvfc.sensitivity import gradients
     from jaxtvfc.sweep import run as runmod
-    from jaxtvfc.sweep.commands import load_spec
+    from jaxtvfc.cli.sweep import load_spec
 
     for flag, value in (("--json", args.json), ("--plot", args.plot), ("--seeds", args.seeds),
                         ("--seed", args.seed)):
@@ -356,7 +356,7 @@ class AttackSearchCommand:
         import jax.random as jr
         import numpy as np
 
-        from jaxtvfc import attack_search as A
+        from jaxtvfc.sensitivity import attack_search as A
 
         doc, sc = _load(args.scenario, args.overrides)
         cfg, p = sc.config, sc.params
@@ -434,7 +434,7 @@ class SobolCommand:
         import jax.random as jr
         import numpy as np
 
-        from jaxtvfc import global_sensitivity as G
+        from jaxtvfc.sensitivity import sobol as G
 
         doc, sc = _load(args.scenario, args.overrides)
         keys, bounds = [], []

@@ -147,7 +147,7 @@ def resolve_wrt(pl: Plan, keys: Sequence[str]) -> tuple[tuple[WrtInput, ...], di
             scenario does not have, or a leaf that is zero everywhere at some grid point (no
             scale to differentiate).
     """
-    from jaxtvfc import sensitivity as S
+    from jaxtvfc.sensitivity import derivatives as S
     from jaxtvfc.sweep.spec import _base_document
 
     if not keys:
@@ -254,7 +254,7 @@ def value_and_derivative(cfg: Config, params: Params, key, rows: Int[Array, " n_
     import jax
     from jax import lax
 
-    from jaxtvfc import sensitivity as S
+    from jaxtvfc.sensitivity import derivatives as S
 
     idx = S.OBJECTIVES.index(objective)
     theta0 = lax.stop_gradient(_theta_of(params, inputs, rows))
@@ -271,7 +271,7 @@ def value_and_derivative(cfg: Config, params: Params, key, rows: Int[Array, " n_
 
 
 def _objective_at(cfg, params, key, rows, theta, theta0, temperature, *, inputs, objective):
-    from jaxtvfc import sensitivity as S
+    from jaxtvfc.sensitivity import derivatives as S
 
     v = S.run_objectives(cfg, _with_theta(params, inputs, rows, theta, theta0), key, temperature=temperature)
     return v[S.OBJECTIVES.index(objective)]
@@ -461,7 +461,7 @@ def central_differences(ctx: runmod.SweepContext, table, inputs, rows: dict, obj
     import jax.numpy as jnp
     import pandas as pd
 
-    from jaxtvfc import sensitivity as S
+    from jaxtvfc.sensitivity import derivatives as S
 
     spec = ctx.spec
     sel = table.iloc[_fd_rows(len(table), fd_points)]
@@ -557,7 +557,7 @@ def run_gradients(
         SweepError: ``out`` holds another run, or the job does not fit the memory budget.
         Interrupted: ``stop`` was set or ``max_chunks`` reached (finished chunks are kept).
     """
-    from jaxtvfc import sensitivity as S
+    from jaxtvfc.sensitivity import derivatives as S
 
     t0 = time.perf_counter()
     if objective not in S.OBJECTIVES:

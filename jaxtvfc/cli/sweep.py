@@ -177,7 +177,7 @@ class SweepCommand:
                                  devices=args.devices if args.executor == "local" else None))
             return 0
         out = Path(args.out) if args.out else Path("results") / "sweeps" / spec.name
-        from jaxtvfc._xla_cache import enable_compile_cache
+        from jaxtvfc.engine._xla_cache import enable_compile_cache
 
         enable_compile_cache()  # JAXTVFC_XLA_CACHE (off by default): reruns and resumes skip the compile
         argv = _resume_command(args, out)

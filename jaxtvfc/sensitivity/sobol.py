@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxtvfc import sensitivity as S
+from jaxtvfc.sensitivity import derivatives as S
 
 __all__ = ["evaluate_batched", "scenario_model", "sobol_indices"]
 

@@ -31,6 +31,7 @@ import platform
 import subprocess
 import tempfile
 from collections.abc import Iterator
+from importlib import resources as _importlib_resources
 from pathlib import Path
 from typing import Any, Optional
 
@@ -50,6 +51,8 @@ __all__ = [
     "provenance",
     "remove_stale_temps",
     "save_figure",
+    "scenario_file",
+    "sweeps_dir",
 ]
 
 MANIFEST = "run_info.json"
@@ -256,3 +259,50 @@ def provenance() -> dict:
 def file_digest(path) -> str:
     """SHA-256 of a file's bytes (hex)."""
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+# Package data: where the shipped scenario files are, in a wheel and in a checkout. The repository
+# keeps them in the top-level ``sweeps/`` folder (data only); the wheel ships the same files as the
+# package data ``jaxtvfc/data/`` (pyproject maps ``jaxtvfc.data`` to ``sweeps``). An editable install
+# imports ``jaxtvfc`` from the checkout, where the files are the checkout's ``sweeps/``.
+
+_CHECKOUT_SWEEPS = Path(__file__).resolve().parent.parent / "sweeps"
+
+
+def sweeps_dir() -> Path:
+    """The folder holding ``examples/`` and ``paper/`` scenario files.
+
+    Returns:
+        ``<site-packages>/jaxtvfc/data`` for an installed wheel, ``<checkout>/sweeps`` for an
+        editable install or a checkout.
+
+    Raises:
+        FileNotFoundError: neither location exists (a broken installation).
+    """
+    packaged = _importlib_resources.files("jaxtvfc") / "data"
+    if packaged.is_dir():
+        return Path(str(packaged))  # a plain directory: jaxtvfc is never imported from a zip
+    if _CHECKOUT_SWEEPS.is_dir():
+        return _CHECKOUT_SWEEPS
+    raise FileNotFoundError(
+        f"jaxtvfc's scenario files are missing: neither {packaged} (wheel) nor "
+        f"{_CHECKOUT_SWEEPS} (checkout) exists; reinstall jaxtvfc"
+    )
+
+
+def scenario_file(name: str) -> Path:
+    """A shipped scenario file by its path relative to :func:`sweeps_dir`.
+
+    Args:
+        name: e.g. ``"examples/demo.toml"`` or ``"paper/sim_fig3a_no_attack.toml"``.
+
+    Returns:
+        The file's path on disk.
+
+    Raises:
+        FileNotFoundError: no such shipped file.
+    """
+    path = sweeps_dir() / name
+    if not path.is_file():
+        raise FileNotFoundError(f"no shipped scenario file {name!r} in {path.parent}")
+    return path

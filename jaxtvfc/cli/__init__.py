@@ -10,12 +10,12 @@
 
 Every command enables float64 before jaxtvfc touches an array (``--float32`` opts out) and, on
 CPU, creates one host device per core for the batch engine to shard over
-(:mod:`jaxtvfc._devices`; ``JAXTVFC_HOST_DEVICES=1`` opts out). Every
+(:mod:`jaxtvfc.resources`; ``JAXTVFC_HOST_DEVICES=1`` opts out). Every
 input, file or flag, is checked before any work: a :class:`~jaxtvfc.errors.JaxtvfcError` (a
 malformed value, a resource limit of :mod:`jaxtvfc.limits`, an unusable ``--out``) and a usage
 error are printed as ``ERROR: <field>: <what is allowed>`` with exit code 2, never a traceback.
 Ctrl-C prints one line and exits with 130 (SIGTERM: 143); outputs are written atomically and
-``run_info.json`` last (:mod:`jaxtvfc._io`), so an interrupted directory never looks complete.
+``run_info.json`` last (:mod:`jaxtvfc.io`), so an interrupted directory never looks complete.
 
 ``metrics.json`` and the Python API write "did not happen" the same way, by one rule: the API's
 fixed-shape :class:`~jaxtvfc.metrics.Summary` holds ``-1`` beside a false flag
@@ -208,11 +208,13 @@ class RunCommand:
         import jax
         import jax.random as jr
 
-        from jaxtvfc import _io, limits, tables
-        from jaxtvfc.config import Config, validate
+        from jaxtvfc import limits, tables
+        from jaxtvfc import io as _io
+        from jaxtvfc.config import Config
+        from jaxtvfc.defaults import validate
         from jaxtvfc.params import check_plain
         from jaxtvfc.scenario import INPUT_KEYS
-        from jaxtvfc.sweep.commands import load_scenario
+        from jaxtvfc.cli.sweep import load_scenario
 
         # 1. Flags, by the declarations of the file keys they stand for; the output path.
         if args.seed is not None:
@@ -222,7 +224,7 @@ class RunCommand:
             check_plain("--record-every", Config.decls()["record_every"], args.record_every)
         memory = limits.parse_size(args.memory) if args.memory is not None else None
         _io.check_out_dir(args.out, create=False)
-        from jaxtvfc._xla_cache import enable_compile_cache
+        from jaxtvfc.engine._xla_cache import enable_compile_cache
 
         enable_compile_cache()  # JAXTVFC_XLA_CACHE (off by default); before anything compiles
         # 2. The scenario (the loader caps the sizes before building anything).
@@ -368,9 +370,9 @@ class BenchCommand:
         return _run_analysis("bench", args)
 
 
-from jaxtvfc.sweep.commands import COMMANDS as SWEEP_COMMANDS  # noqa: E402  (sweep, table, heatmap, triangle)
+from jaxtvfc.cli.sweep import COMMANDS as SWEEP_COMMANDS  # noqa: E402  (sweep, table, heatmap, triangle)
 
-from jaxtvfc.sensitivity_cli import COMMANDS as SENSITIVITY_COMMANDS  # noqa: E402  (sensitivity, attack-search, sobol)
+from jaxtvfc.cli.sensitivity import COMMANDS as SENSITIVITY_COMMANDS  # noqa: E402  (sensitivity, attack-search, sobol)
 
 COMMANDS = (RunCommand, PaperCommand, BenchCommand, *SWEEP_COMMANDS, *SENSITIVITY_COMMANDS)
 
@@ -416,7 +418,7 @@ def main(argv=None) -> int:
     on_main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _on_sigterm) if on_main else None
     try:
-        from jaxtvfc._devices import configure_host_devices
+        from jaxtvfc.resources import configure_host_devices
 
         configure_host_devices()  # one host device per core, before JAX's backend starts
         return int(args._run(args) or 0)

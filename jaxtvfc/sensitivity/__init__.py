@@ -1,0 +1,37 @@
+"""Sensitivity: how a run's outcome moves with its numbers.
+
+* :mod:`jaxtvfc.sensitivity.derivatives`: the differentiable objectives of one run and their
+  derivatives w.r.t. scenario keys (forward or reverse mode, checked by central differences).
+* :mod:`jaxtvfc.sensitivity.gradients`: the sweep form: objective and derivatives at every row of
+  a sweep, resumable, into a run directory like a sweep's.
+* :mod:`jaxtvfc.sensitivity.attack_search`: the worst attack within a budget (optax, projected).
+* :mod:`jaxtvfc.sensitivity.sobol`: global variance-based indices (SALib) over the batch kernel.
+
+The public names of :mod:`~jaxtvfc.sensitivity.derivatives` are re-exported here.
+"""
+
+from jaxtvfc.sensitivity import derivatives as derivatives
+from jaxtvfc.sensitivity.derivatives import (
+    OBJECTIVES as OBJECTIVES,
+    SMOOTHNESS as SMOOTHNESS,
+    KeyInput as KeyInput,
+    ObjectiveAcc as ObjectiveAcc,
+    apply_inputs as apply_inputs,
+    attack_rows as attack_rows,
+    check_wrt_key as check_wrt_key,
+    choose_mode as choose_mode,
+    derivative as derivative,
+    differentiable_keys as differentiable_keys,
+    fd_step as fd_step,
+    init_acc as init_acc,
+    objective_values as objective_values,
+    profile_bias as profile_bias,
+    resolve_keys as resolve_keys,
+    run_objectives as run_objectives,
+)
+
+__all__ = [
+    "OBJECTIVES", "SMOOTHNESS", "KeyInput", "ObjectiveAcc", "apply_inputs", "attack_rows",
+    "check_wrt_key", "choose_mode", "derivative", "derivatives", "differentiable_keys", "fd_step",
+    "init_acc", "objective_values", "profile_bias", "resolve_keys", "run_objectives",
+]
