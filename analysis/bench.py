@@ -16,10 +16,12 @@ machine, so the ratios are meaningful even where the absolute rates are not:
 * beside it (the sweep's kernel, :func:`jaxtvfc.engine.batch.run_batch_fast`, on the headline group's
   Params, fewer steps: the kernel is a ``lax.scan``, so its cost per step is constant): the
   independent-noise rate (the sweep's ``noise = "independent"``), N in {6, 24, 96}, a batch-size
-  scan up to ``--max-batch`` (1e6 on a GPU, memory checked up front with :mod:`jaxtvfc.limits`);
+  scan up to ``--max-batch`` (1e6 on a GPU, memory checked up front with :mod:`jaxtvfc.resources`);
 * the batched NumPy implementation (:mod:`jaxtvfc.analysis.numpy_batched`) and the plain NumPy
-  reference (:mod:`jaxtvfc.analysis.closed_loop_np`) on the same work (a few steps; rate per
-  step), with a check that both agree with the kernel on the same noise;
+  reference (the suite's oracle ``tests/reference/closed_loop_np.py``, loaded from the checkout
+  when there is one: it is not in the wheel, and an installed bench skips its row with a line
+  saying so) on the same work (a few steps; rate per step), with a check that both agree with
+  the kernel on the same noise;
 * the yardstick ``../shared/perf/proto_jax.py`` (outside the repository; run as subprocesses, its
   best single-process layout in float32 and float64 and the 2-device run), when it is there;
 * peak RSS of fresh subprocesses at two variant counts;
@@ -306,11 +308,40 @@ def workload_plan(**kw):
     return spec, sweep_spec.plan(spec)
 
 
-def _reference():
-    """The plain NumPy reference of the closed loop (shipped, so the bench runs from a wheel)."""
-    from jaxtvfc.analysis import closed_loop_np
+REFERENCE = Path("tests") / "reference" / "closed_loop_np.py"
+"""The plain NumPy reference of the closed loop, relative to the repository root: the suite's
+oracle, not shipped in the wheel."""
 
-    return closed_loop_np
+
+def _reference():
+    """``(module or None, where it was looked for)``: the plain NumPy reference of the closed loop,
+    loaded from the checkout this package is imported from (``analysis/`` sits at its root)."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / REFERENCE
+    if not path.is_file():
+        return None, str(path)
+    spec = importlib.util.spec_from_file_location("_jaxtvfc_bench_closed_loop_np", path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod, str(path)
+
+
+def _desired_table(cfg, params, n_steps: int) -> list:
+    """The library's desired motion (:func:`jaxtvfc.trajectories.desired`) at steps ``0..n_steps-1``
+    as NumPy ``(h, h_dot, h_ddot)`` per step, computed before any NumPy comparator is timed (the
+    batched NumPy implementation takes the shared desired motion as an input)."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxtvfc import trajectories
+
+    dtype = params.x0.dtype
+    t = jnp.arange(n_steps, dtype=dtype) * jnp.asarray(cfg.dt, dtype)
+    h, hd, hdd = (np.asarray(a, np.float64) for a in
+                  jax.jit(jax.vmap(lambda s: trajectories.desired(cfg, params, s)))(t))
+    return [(h[k], hd[k], hdd[k]) for k in range(n_steps)]
 
 
 def _headline_group(pl):
@@ -428,15 +459,16 @@ def chunk_params(g, B: int):
 
 
 def _keys(spec, draw: int, B: int, noise: str):
-    """The sweep's noise keys of draw ``draw``: one key (common), or one per variant."""
-    import jax
-    import jax.numpy as jnp
+    """The sweep's noise keys of draw ``draw`` (:func:`jaxtvfc.noise.fold_key`): one key (common),
+    or one per variant."""
     import jax.random as jr
+    import numpy as np
 
-    kd = jr.fold_in(jr.key(spec.seed), draw)
-    if noise == "crn":
-        return kd
-    return jax.vmap(lambda v: jr.fold_in(kd, v))(jnp.arange(B, dtype=jnp.uint32))
+    from jaxtvfc.noise import fold_key
+
+    if noise == "common":
+        return fold_key(jr.key(spec.seed), draw)
+    return fold_key(jr.key(spec.seed), draw, np.arange(B))
 
 
 def kernel_rate(spec, g, B: int, steps: int, noise: str) -> dict:
@@ -569,7 +601,7 @@ def measure_agents(b: Bench) -> list:
                 head = b.headline(dname)
                 guess = head["agent_steps_per_s"] if head else 1e6
                 B = b.P["agents_B"]
-                r = dict(dtype=dname, **kernel_rate(spec, g, B, _steps_for(b, B * N, guess), "crn"))
+                r = dict(dtype=dname, **kernel_rate(spec, g, B, _steps_for(b, B * N, guess), "common"))
                 rows.append(r)
                 b.log(f"  N={N} {dname} B={B}: {r['agent_steps_per_s']:.3g} agent-steps/s "
                       f"(compile {r['compile_s']:.1f} s)")
@@ -591,9 +623,9 @@ def plan_batch_sizes(preset: str, machine: dict, max_batch: Optional[int] = None
 
     Sizes are :data:`BATCH_SIZES` below the cap plus the cap; the cap is ``max_batch`` or the
     preset's default for the machine (:data:`MAX_BATCH`: 1e6 with an accelerator). The memory of
-    each size (:func:`jaxtvfc.limits.estimate_memory` of the headline group at that batch, plus
+    each size (:func:`jaxtvfc.resources.estimate_memory` of the headline group at that batch, plus
     its batched Params) is compared with the default device's memory (an accelerator's
-    ``bytes_limit``, else :func:`jaxtvfc.limits.machine_memory`).
+    ``bytes_limit``, else :func:`jaxtvfc.resources.machine_memory`).
 
     Returns:
         ``(sizes that fit, notes)``.
@@ -602,10 +634,10 @@ def plan_batch_sizes(preset: str, machine: dict, max_batch: Optional[int] = None
         ResourceError: on ``--max-batch`` when it is below 1 or when the size asked for does
             not fit.
     """
-    from jaxtvfc import limits
+    from jaxtvfc import resources
 
     if max_batch is not None and int(max_batch) < 1:
-        raise limits.ResourceError("--max-batch", f"must be >= 1, got {max_batch}")
+        raise resources.ResourceError("--max-batch", f"must be >= 1, got {max_batch}")
     kind = "accelerator" if machine["accelerator"] else "cpu"
     cap = int(max_batch) if max_batch is not None else MAX_BATCH[preset][kind]
     sizes = [s for s in BATCH_SIZES if s < cap] + [cap]
@@ -613,21 +645,21 @@ def plan_batch_sizes(preset: str, machine: dict, max_batch: Optional[int] = None
 
     cfg, one, per_params = _memory_basis(bool(jax.config.read("jax_enable_x64")))
     dev = machine["devices"][0]
-    budget = dev["memory"] if dev["platform"] != "cpu" and dev["memory"] else limits.machine_memory()
+    budget = dev["memory"] if dev["platform"] != "cpu" and dev["memory"] else resources.machine_memory()
     where = (f"of {dev['platform']} ({dev['kind']})" if dev["platform"] != "cpu" and dev["memory"]
              else "available on this machine")
     fit, notes = [], []
     for B in sizes:
-        est = limits.estimate_memory(cfg, one, record_every=0, batch=B)
+        est = resources.estimate_memory(cfg, one, record_every=0, batch=B)
         need = est.total + 2 * B * per_params  # the batched Params on the host and on the device
         if budget is None or need <= budget:
             fit.append(B)
             continue
-        msg = (f"B = {B:,} needs about {limits.format_size(need)} (scan carry {limits.format_size(est.carry)}, "
-               f"batched Params {limits.format_size(2 * B * per_params)}, working set "
-               f"{limits.format_size(est.baseline)}), more than the {limits.format_size(budget)} {where}")
+        msg = (f"B = {B:,} needs about {resources.format_size(need)} (scan carry {resources.format_size(est.carry)}, "
+               f"batched Params {resources.format_size(2 * B * per_params)}, working set "
+               f"{resources.format_size(est.baseline)}), more than the {resources.format_size(budget)} {where}")
         if max_batch is not None and B == cap:
-            raise limits.ResourceError("--max-batch", f"{msg}; use a smaller --max-batch")
+            raise resources.ResourceError("--max-batch", f"{msg}; use a smaller --max-batch")
         notes.append(f"Skipped: {msg}.")
     return tuple(fit), notes
 
@@ -644,7 +676,7 @@ def measure_batch(b: Bench) -> list:
             head = b.headline(dname)
             guess = head["agent_steps_per_s"] if head else 1e6
             for B in b.batch_sizes:
-                r = dict(dtype=dname, **kernel_rate(spec, g, B, _steps_for(b, B * g.config.n_agents, guess), "crn"))
+                r = dict(dtype=dname, **kernel_rate(spec, g, B, _steps_for(b, B * g.config.n_agents, guess), "common"))
                 rows.append(r)
                 b.log(f"  B={B} {dname}: {r['agent_steps_per_s']:.3g} agent-steps/s")
     from jaxtvfc.sweep.run import MAX_CHUNK
@@ -671,7 +703,6 @@ ENGINE_CASES = (
                    "`run_batch_fast`: one compiled kernel for any shared values)"),
     ("vmap", "`jax.vmap`, batch first inside (the large-N fallback)"),
     ("vmap_last", "`jax.vmap` with `in_axes = out_axes = -1` (batch-last carry)"),
-    ("batch_last", "the retired jaxpr interpreter `batch_last` (`analysis/retired_engine.py`)"),
 )
 
 
@@ -679,28 +710,18 @@ def engine_rate(cfg, params, key, engine: str, steps: int) -> dict:
     """One chunk of ``params`` (batch first) through ``engine`` for ``steps`` steps: a first call
     (compiles), then a timed call on the same compiled kernel; same noise, sharing and twin."""
     import jax
-    import jax.numpy as jnp
 
     from jaxtvfc.engine import batch
     from jaxtvfc.noise import drawn_channels
 
     B = batch.batch_size(params)
     vflags = batch._varying_leaves(params)
-    draw = drawn_channels(cfg, params, vflags, "crn")
-    if engine == "batch_last":
-        from jaxtvfc.analysis import retired_engine
+    draw = drawn_channels(cfg, params, vflags, "common")
+    eng, layout = {"vmap_last": ("vmap", "last"), "soa_traced": ("soa", "first")}.get(engine, (engine, "first"))
 
-        args = (batch._to_soa(params, vflags), key, jnp.asarray(True))
-
-        def call():
-            return jax.device_get(retired_engine.fast_chunk(
-                cfg, *args, batch=B, vary=vflags, noise="crn", draw=draw, n_steps=steps, unroll=1))
-    else:
-        eng, layout = {"vmap_last": ("vmap", "last"), "soa_traced": ("soa", "first")}.get(engine, (engine, "first"))
-
-        def call():
-            return jax.device_get(batch._soa_call(cfg, params, key, vflags, "crn", draw, steps, engine=eng,
-                                                  layout=layout, bake_shared=engine == "soa"))
+    def call():
+        return jax.device_get(batch._soa_call(cfg, params, key, vflags, "common", draw, steps, engine=eng,
+                                              layout=layout, bake_shared=engine == "soa"))
 
     out, first, comp = timed(call)
     _, wall, again = timed(call)
@@ -709,14 +730,14 @@ def engine_rate(cfg, params, key, engine: str, steps: int) -> dict:
                 agent_steps_per_s=B * cfg.n_agents * steps / wall, summary=out)
 
 
-@section("engines", "Engines: one chunk of the headline group evaluated five ways (common noise, "
+@section("engines", "Engines: one chunk of the headline group evaluated four ways (common noise, "
          "attack numbers only swept so that every engine shares one twin)",
          columns=("dtype", "engine", "N", "B", "n_steps", "compile_s", "agent_steps_per_s", "vs_soa",
                   "max_rel_diff"))
 def measure_engines(b: Bench) -> list:
     """The batching engines side by side in one run on the same chunk: the headline group's
-    variants with the gains fixed to their first value (one twin for all, which the retired engine
-    also shares), ``b.P["engines_B"]`` variants, the same common-noise draw. ``max_rel_diff``: the
+    variants with the gains fixed to their first value (one twin for all),
+    ``b.P["engines_B"]`` variants, the same common-noise draw. ``max_rel_diff``: the
     largest relative difference of any summary field from the ``soa`` engine's."""
     import jax.random as jr
 
@@ -761,7 +782,11 @@ def measure_engines(b: Bench) -> list:
 def measure_numpy(b: Bench) -> list:
     """The headline group (its chunk of variants, common noise: the kernel's draws of draw 0) in
     batched NumPy and, for its first variant, in the plain NumPy reference; then the agreement of
-    both with the kernel on the same noise (max |difference| over every summary field)."""
+    both with the kernel on the same noise (max |difference| over every summary field).
+
+    The plain reference is the suite's oracle (:data:`REFERENCE`, in the checkout, not the wheel):
+    where it is absent its row is skipped and the section says so. The batched implementation is
+    fed the library's desired motion (:func:`_desired_table`, computed before the timing)."""
     import jax.numpy as jnp
     import jax.tree_util as jtu
 
@@ -769,7 +794,7 @@ def measure_numpy(b: Bench) -> list:
     from jaxtvfc.engine import batch
     from jaxtvfc.analysis import numpy_batched
 
-    ref = _reference()
+    ref, looked = _reference()
     P = b.P
     with _precision("float64"):
         spec, pl = workload_plan(points=P["points"], modes=(HEADLINE_MODE,))
@@ -779,21 +804,26 @@ def measure_numpy(b: Bench) -> list:
         B = head["B"] if head else g.size
         pb = chunk_params(g, B)
         p0 = jtu.tree_map(lambda x: x[0], pb)
-        pdict = {k: np.asarray(v) for k, v in p0._asdict().items()}
-        key = _keys(spec, 0, B, "crn")
+        key = _keys(spec, 0, B, "common")
         T = max(P["np_plain_steps"], P["np_batched_steps"], P["agree_steps"])
         draws = [{a: np.asarray(z) for a, z in noise.draw_noise(cfg, key, jnp.asarray(k, jnp.int32), jnp.float64)
                   ._asdict().items()} for k in range(T)]
-        desired = lambda t: ref.desired_motion(cfg, pdict, t)  # noqa: E731
+        table = _desired_table(cfg, p0, T)
+        desired = lambda t: table[int(round(t / cfg.dt))]  # noqa: E731
         rows = []
         steps = P["np_batched_steps"]
         _, wall, _ = timed(lambda: numpy_batched.run_batched(cfg, pb, B, lambda k: draws[k], desired, n_steps=steps))
         rows.append(dict(case="numpy_batched", N=cfg.n_agents, B=B, n_steps=steps, wall_s=wall,
                          agent_steps_per_s=B * cfg.n_agents * steps / wall))
         steps = P["np_plain_steps"]
-        _, wall, _ = timed(lambda: ref.run_reference(cfg, p0, lambda k: draws[k], n_steps=steps))
-        rows.append(dict(case="numpy_plain", N=cfg.n_agents, B=1, n_steps=steps, wall_s=wall,
-                         agent_steps_per_s=cfg.n_agents * steps / wall))
+        if ref is not None:
+            _, wall, _ = timed(lambda: ref.run_reference(cfg, p0, lambda k: draws[k], n_steps=steps))
+            rows.append(dict(case="numpy_plain", N=cfg.n_agents, B=1, n_steps=steps, wall_s=wall,
+                             agent_steps_per_s=cfg.n_agents * steps / wall))
+        else:
+            b.note("numpy", f"The plain NumPy reference row is skipped: the reference is the test suite's oracle "
+                   f"and is not installed with the package (looked for {looked}); run `jaxtvfc bench` from a "
+                   "checkout of the repository for it.")
         for r in rows:
             r["dtype"] = "float64"
             r["headline_over_this"] = head["agent_steps_per_s"] / r["agent_steps_per_s"] if head else float("nan")
@@ -801,17 +831,21 @@ def measure_numpy(b: Bench) -> list:
         # Agreement on the same noise: three variants, a short run.
         n3, T2 = min(3, B), P["agree_steps"]
         p3 = batch.take(pb, 0, n3)
-        fast = batch.run_batch_fast(cfg, p3, key, noise="crn", n_steps=T2, vary=g.varying)
+        fast = batch.run_batch_fast(cfg, p3, key, noise="common", n_steps=T2, vary=g.varying)
         nb = numpy_batched.run_batched(cfg, p3, n3, lambda k: draws[k], desired, n_steps=T2)
-        pr = ref.run_reference(cfg, p0, lambda k: draws[k], n_steps=T2)["summary"]
         dev_b = max(float(np.max(np.abs(np.asarray(getattr(fast, f), float) - np.asarray(nb[f], float))))
                     for f in fast._fields)
-        dev_p = max(float(np.max(np.abs(np.asarray(getattr(fast, f), float)[0] - np.asarray(pr[f], float))))
-                    for f in fast._fields)
-        for r, dev in zip(rows, (dev_b, dev_p)):
+        devs, said = [dev_b], f"batched NumPy {dev_b:.1e}"
+        if ref is not None:
+            pr = ref.run_reference(cfg, p0, lambda k: draws[k], n_steps=T2)["summary"]
+            dev_p = max(float(np.max(np.abs(np.asarray(getattr(fast, f), float)[0] - np.asarray(pr[f], float))))
+                        for f in fast._fields)
+            devs.append(dev_p)
+            said += f", plain NumPy reference {dev_p:.1e}"
+        for r, dev in zip(rows, devs):
             r["max_abs_diff_vs_kernel"] = dev
         b.note("numpy", f"Agreement with the kernel on the same noise ({n3} variants, {T2} steps, max |diff| "
-               f"over every summary field): batched NumPy {dev_b:.1e}, plain NumPy reference {dev_p:.1e}.")
+               f"over every summary field): {said}.")
     return rows
 
 
@@ -913,7 +947,7 @@ def peak_mb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 before = peak_mb()
 res = batch.run_batch_fast(g.config, lambda a, b: batch.take(base, 0, b - a), batch=V, chunk_size=chunk,
-                           n_steps=steps, vary=g.varying, noise="crn", key=bench._keys(spec, 0, 1, "crn"))
+                           n_steps=steps, vary=g.varying, noise="common", key=bench._keys(spec, 0, 1, "common"))
 table = sum(np.asarray(x).nbytes for x in res)
 print(json.dumps(dict(V=V, rss_mb=peak_mb(), rss_before_mb=before, table_mb=table / 2**20)))
 """

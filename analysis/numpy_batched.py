@@ -10,7 +10,7 @@ a careful NumPy programmer would write, vectorized over variants.
 
 Scope (asserted): ``isotropic_filter``, ``sense_every = command_every = 1``, no latency; the
 desired motion :math:`h, \dot h, \ddot h` is shared by the batch and supplied by ``desired_fn``
-(the bench passes the NumPy reference's analytic :func:`desired_motion`); every other Params leaf
+(the bench passes the library's, tabulated before the timing); every other Params leaf
 may differ per variant.
 """
 

@@ -234,3 +234,15 @@ def test_compile_clock_counts_nested_events_once(monkeypatch):
     clock(ev[2], 3.0)   # [17, 20] backend compile
     clock("/jax/other", 5.0)  # not a compile event
     assert clock.total == pytest.approx(4.0 + 3.0)
+
+
+def test_plain_reference_is_loaded_from_the_checkout_or_skipped(monkeypatch, tmp_path):
+    """The plain NumPy row's reference is the suite's oracle: found in a checkout, absent (so the
+    row is skipped) when the bench runs from an installed wheel."""
+    from jaxtvfc.analysis import bench
+
+    ref, where = bench._reference()
+    assert ref is not None and callable(ref.run_reference), where
+    monkeypatch.setattr(bench, "REFERENCE", tmp_path / "absent.py")
+    ref, where = bench._reference()
+    assert ref is None and where == str(tmp_path / "absent.py")

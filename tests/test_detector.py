@@ -26,7 +26,7 @@ from jaxtvfc import detector, estimator
 from jaxtvfc.config import Config
 from jaxtvfc.defaults import default_params
 from tests.helpers import run_kernel, tol
-from jaxtvfc.analysis import closed_loop_np as ref
+from tests.reference import closed_loop_np as ref
 from tests.reference import kalman_np as kf
 
 STOCHASTIC_SAMPLES = 20

@@ -26,7 +26,7 @@ import scipy.stats
 
 import jaxtvfc
 from jaxtvfc import detector, estimator
-from jaxtvfc.analysis import closed_loop_np as ref
+from tests.reference import closed_loop_np as ref
 from jaxtvfc.config import Config
 from jaxtvfc.defaults import default_params
 from tests.helpers import run_kernel, tol

@@ -21,7 +21,7 @@ import pytest
 import jaxtvfc
 from jaxtvfc.defaults import default_params
 from tests.helpers import assert_tree_allclose, run_kernel, tol
-from jaxtvfc.analysis import closed_loop_np as ref
+from tests.reference import closed_loop_np as ref
 
 _GENERAL_2D = dict(
     Q=[[4.0e-4, 1.0e-4], [1.0e-4, 2.0e-4]],

@@ -8,7 +8,7 @@ import pytest
 
 import jaxtvfc
 from tests.helpers import assert_tree_allclose, run_kernel
-from jaxtvfc.analysis import closed_loop_np as ref
+from tests.reference import closed_loop_np as ref
 
 PAPER = Path(__file__).resolve().parents[1] / "sweeps" / "paper"
 

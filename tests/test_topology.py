@@ -31,7 +31,7 @@ import jaxtvfc
 from jaxtvfc import graph
 from jaxtvfc.engine import batch
 from jaxtvfc._simulate import simulate_one
-from jaxtvfc.analysis import closed_loop_np as ref
+from tests.reference import closed_loop_np as ref
 from jaxtvfc.analysis import numpy_batched
 from jaxtvfc.errors import GraphError
 from tests.helpers import assert_tree_allclose, run_kernel, tol

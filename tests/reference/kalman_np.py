@@ -13,15 +13,15 @@ with. Everything is written for one agent with full ``(n, n)`` matrices and ``np
   i.e. :math:`z = s_{ij} - h_j`, :math:`H = -I`; several neighbours are applied one after another.
 * :math:`D(\mathcal N_p\|\mathcal N_q) = \tfrac12[(\mu_q-\mu_p)^T\Sigma_q^{-1}(\mu_q-\mu_p)
   + \mathrm{tr}(\Sigma_q^{-1}\Sigma_p) - n + \ln(\det\Sigma_q/\det\Sigma_p)]`.
-  (``kl_gaussian_cov``: defined in the shipped closed-loop reference
-  :mod:`jaxtvfc.analysis.closed_loop_np`, which ``jaxtvfc bench`` times, and imported here.)
+  (``kl_gaussian_cov``: defined in the closed-loop reference :mod:`tests.reference.closed_loop_np`
+  and imported here.)
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from jaxtvfc.analysis.closed_loop_np import kl_gaussian_cov  # noqa: F401 (one textbook KL, shipped)
+from tests.reference.closed_loop_np import kl_gaussian_cov  # noqa: F401 (one textbook KL)
 
 
 def kf_predict(x, P, v, dt, Q):

@@ -30,8 +30,9 @@ Public:
 * :func:`kl_gaussian_cov`, the textbook covariance-form Gaussian KL (the tests' covariance-form
   Kalman filter, ``tests/reference/kalman_np.py``, uses the same one).
 
-It ships with the package (``jaxtvfc.analysis.closed_loop_np``) because ``jaxtvfc bench`` times
-it; the tests import it from there.
+It is a test oracle and lives with the tests (``tests.reference.closed_loop_np``, not in the
+wheel). ``jaxtvfc bench`` run from a checkout loads it from this file for its "plain NumPy
+reference" row; from an installed wheel that row is skipped with a line saying why.
 """
 
 from __future__ import annotations
