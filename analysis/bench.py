@@ -515,13 +515,14 @@ def measure_headline(b: Bench) -> list:
     :func:`jaxtvfc.sweep.run.run_chunks`, full 6000-step runs. Group ``cl_gain`` runs ``draws``
     draws (draw 0 compiles; the rate is from the later ones); the others draw 0 (rate = its wall
     time minus its compile time)."""
+    from jaxtvfc.resources import memory_budget
     from jaxtvfc.sweep import run as sweep_run
 
     rows = []
     for dname in b.P["dtypes"]:
         with _precision(dname):
             spec, pl = workload_plan(points=b.P["points"], modes=b.P["modes"])
-            K = sweep_run.choose_chunk_size(pl, sweep_run.available_memory() // 2)
+            K = sweep_run.choose_chunk_size(pl, memory_budget())
             ctx = sweep_run.SweepContext.build(spec, K, pl)
             if dname == b.P["dtypes"][0]:
                 b.note("headline", f"Workload: `{SPEC}` ({spec.noise} noise, {spec.seeds} draws in the spec), "
@@ -571,6 +572,7 @@ def measure_independent(b: Bench) -> list:
     """The headline group with the spec's noise set to ``independent`` (per-variant keys
     ``fold_in(fold_in(key(seed), draw), variant)``), at the chunk size ``jaxtvfc sweep`` picks
     for it (half the common-noise chunk: the twin is per variant, :func:`jaxtvfc.sweep.run.max_chunk`)."""
+    from jaxtvfc.resources import memory_budget
     from jaxtvfc.sweep import run as sweep_run
 
     rows = []
@@ -579,7 +581,7 @@ def measure_independent(b: Bench) -> list:
             spec, pl = workload_plan(points=b.P["points"], modes=(HEADLINE_MODE,), noise="independent")
             g = _headline_group(pl)
             head = b.headline(dname)
-            B = min(sweep_run.choose_chunk_size(pl, sweep_run.available_memory() // 2), g.size)
+            B = min(sweep_run.choose_chunk_size(pl, memory_budget()), g.size)
             guess = head["agent_steps_per_s"] / 3 if head else 1e6
             steps = _steps_for(b, B * g.config.n_agents, guess)
             r = dict(dtype=dname, **kernel_rate(spec, g, B, steps, "independent"))
@@ -1129,20 +1131,11 @@ def run(out, preset: str = "full", log=print, max_batch: Optional[int] = None, y
     _io.atomic_write_text(out / "REPORT.md", text)
     data = dict(preset=preset, machine=machine, rows=b.rows, notes=b.notes, targets=targets(b),
                 section_wall_s=b.wall, wall_s=wall, yardstick=str(ypath) if ypath else None,
-                batch_sizes=list(sizes), git=_git_revision())
+                batch_sizes=list(sizes), git=_io.git_revision())
     _io.atomic_write_json(out / "run_info.json", data)  # written last: its presence marks a complete run
     log("")
     log(text)
     return data
-
-
-def _git_revision() -> Optional[str]:
-    try:
-        r = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
-                           cwd=str(Path(__file__).resolve().parent))
-    except (OSError, subprocess.TimeoutExpired):
-        return None
-    return r.stdout.strip() or None
 
 
 def hlo_inventory(hlo_text: str, per: int | float) -> dict:

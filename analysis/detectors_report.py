@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxtvfc.io import save_figure
+
 DET_ORDER = ("kl", "nis", "nis_window", "cusum")
 ATT_ORDER = ("additive", "ramp", "random_walk", "replay", "stealthy_drift")
 UNITS = {"bias": "m", "rate": "m/s", "walk": "m/√s", "delay": "s", "stealth": "× threshold"}
@@ -92,7 +94,7 @@ def write(out: Path) -> None:
                title="colour: detector; dotted / dashed / solid: small / middle / large magnitude "
                      "(rates below 1e-6 drawn at 1e-6)", title_fontsize=8)
     fig.tight_layout(rect=(0, 0.14, 1, 1))
-    fig.savefig(out / "roc.png", dpi=110)
+    save_figure(fig, out / "roc.png", dpi=110)
     plt.close(fig)
 
     # Delays at each detector's operating point (pooled FA <= 1e-3), middle magnitude.
@@ -111,7 +113,7 @@ def write(out: Path) -> None:
         ax.set_ylabel("detection delay [s]")
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(out / "delays.png", dpi=110)
+    save_figure(fig, out / "delays.png", dpi=110)
     plt.close(fig)
 
     # Restoration under cl_gain.
@@ -131,7 +133,7 @@ def write(out: Path) -> None:
         ax.grid(alpha=0.3)
     fig.legend(loc="lower center", ncol=4, fontsize=8, frameon=False)
     fig.tight_layout(rect=(0, 0.08, 1, 1))
-    fig.savefig(out / "restoration.png", dpi=110)
+    save_figure(fig, out / "restoration.png", dpi=110)
     plt.close(fig)
 
     # Tables.

@@ -10,13 +10,12 @@ of memory inside XLA, or computing nonsense. Two entry points, called at two mom
   everything after them (agents, formation keyframes, trajectory waypoints, steps, latency
   buffer). These hold for every use of a scenario (the loader itself, the Python API, every
   command): past them the loader's own arrays, the compiled program or its step counter blow up.
-* :func:`check_run` — called by the commands once the run's options are known (decimation, batch,
-  precision, ``--memory``), before anything is compiled: the sanity rules (valid on their own but
-  almost certainly a mistake: refused or warned, see :data:`RULES`) and the memory estimate
-  (:func:`estimate_memory`, from the shapes of the outputs and the scan carry, compared with the
-  machine's available memory and the ``--memory`` budget). They live at the command level because
-  the estimate depends on the options and because a Python user building a short test scenario
-  with the default metrics window is not making a mistake worth refusing.
+* :func:`sanity` — called by the commands (through :func:`jaxtvfc.resources.check_run`, which adds
+  the memory estimate of :mod:`jaxtvfc.resources`) once the run's options are known, before
+  anything is compiled: the rules for values that are valid on their own but almost certainly a
+  mistake (refused or warned, see :data:`RULES`). They live at the command level because a
+  Python user building a short test scenario with the default metrics window is not making a
+  mistake worth refusing.
 
 The caps are module constants (``jaxtvfc.limits.MAX_STEPS = ...`` raises one deliberately).
 """
@@ -25,10 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
-import re
-from pathlib import Path
-from typing import Any, Optional, TypeGuard, Union
+from typing import Any, Optional, TypeGuard
 
 from jaxtvfc.errors import ScenarioError
 
@@ -40,18 +36,13 @@ __all__ = [
     "MAX_STEPS",
     "MAX_WAYPOINTS",
     "RULES",
-    "MemoryEstimate",
+    "SanityWarning",
     "ResourceError",
-    "check_memory",
-    "check_run",
     "check_seed",
     "check_sizes",
     "check_steps",
-    "estimate_memory",
-    "format_size",
-    "machine_memory",
-    "parse_size",
     "sanity",
+    "sanity_rows",
 ]
 
 MAX_AGENTS = 1000
@@ -74,19 +65,6 @@ MAX_LATENCY_STEPS = 10_000
 
 MAX_SEED = 2**63 - 1
 """Largest noise seed ``jax.random.key`` accepts (a signed 64-bit integer)."""
-
-BASELINE_BYTES = 448 * 2**20
-"""Working set of a jaxtvfc process before its outputs: Python, JAX, XLA and one compiled closed
-loop (measured peak RSS of a summary-only ``jaxtvfc run``: 375 MiB at N = 48, 370-420 MiB at N = 6)."""
-
-TRAJECTORY_COPIES = 3
-"""Live copies of a recorded trajectory at the peak of ``jaxtvfc run``: the scan's output buffer,
-the pandas frame and the Arrow table written to Parquet (measured: recording 20,000 steps of
-N = 48, 124 MB, raised the peak RSS by 308 MiB = 2.6 copies; ``tests/test_reliability.py``)."""
-
-CARRY_COPIES = 3
-"""Live copies of the scan carry (the latency buffers dominate it): carry in, carry out, and the
-shifted FIFO."""
 
 RULES = {
     "attack window outside the run": "refused (the attack would never act)",
@@ -210,219 +188,136 @@ def check_seed(field: str, seed: Any) -> int:
 
 
 # ----------------------------------------------------------------------------------------------
-# Memory
-# ----------------------------------------------------------------------------------------------
-
-# The units of ``jaxtvfc sweep --memory`` (jaxtvfc.sweep.run): K/M/G/T alone are decimal.
-_UNITS = {"": 1, "b": 1, "k": 10**3, "kb": 10**3, "m": 10**6, "mb": 10**6, "g": 10**9, "gb": 10**9,
-          "t": 10**12, "tb": 10**12, "kib": 2**10, "mib": 2**20, "gib": 2**30, "tib": 2**40}
-
-
-def parse_size(text: str, field: str = "--memory") -> int:
-    """``"4GiB"``, ``"512MiB"``, ``"2G"`` (= 2e9), ``"1.5GB"``, ``"2000000"`` -> bytes.
-
-    Raises:
-        ScenarioError: on ``field`` for anything else, or a size that is not positive.
-    """
-    m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+(?:[eE][+-]?[0-9]+)?)\s*([a-zA-Z]*)\s*", str(text))
-    unit = m.group(2).lower() if m else None
-    if m is None or unit not in _UNITS:
-        raise ScenarioError(field, f"must be a size such as 4GiB, 512MiB, 2G or 1.5GB, got {text!r}")
-    value = float(m.group(1)) * _UNITS[unit]
-    if not math.isfinite(value) or value < 2**20:
-        raise ScenarioError(field, f"must be at least 1 MiB, got {text!r}")
-    return int(value)
-
-
-def format_size(n: Union[int, float]) -> str:
-    """Bytes in binary units (``"1.5 GiB"``)."""
-    for unit, f in (("TiB", 2**40), ("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
-        if abs(n) >= f:
-            return f"{n / f:.3g} {unit}"
-    return f"{n:.0f} B"
-
-
-def _read_int(path: str) -> Optional[int]:
-    try:
-        text = Path(path).read_text().strip()
-    except OSError:
-        return None
-    return int(text) if text.isdigit() else None
-
-
-def machine_memory() -> Optional[int]:
-    """Bytes this process could still use: ``MemAvailable`` (``/proc/meminfo``; else ``sysconf``),
-    capped by a cgroup memory limit when one is set. ``None`` when nothing can be read."""
-    avail = None
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemAvailable:"):
-                avail = int(line.split()[1]) * 1024
-                break
-    except (OSError, ValueError, IndexError):
-        pass
-    if avail is None:
-        try:
-            avail = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-        except (ValueError, OSError, AttributeError):
-            avail = None
-    for limit_file, usage_file in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
-                                   ("/sys/fs/cgroup/memory/memory.limit_in_bytes",
-                                    "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
-        limit = _read_int(limit_file)
-        if limit is not None and limit < 2**60:
-            room = max(limit - (_read_int(usage_file) or 0), 0)
-            avail = room if avail is None else min(avail, room)
-            break
-    return avail
-
-
-@dataclasses.dataclass(frozen=True)
-class MemoryEstimate:
-    """Peak memory of a run, by part (bytes).
-
-    Attributes:
-        records: recorded steps per scenario.
-        record_bytes: bytes of one recorded step of one scenario.
-        trajectory: recorded trajectories, all live copies.
-        carry: the scan carry (state, twin, latency buffers), all live copies.
-        baseline: Python, JAX and the compiled program.
-    """
-
-    records: int
-    record_bytes: int
-    trajectory: int
-    carry: int
-    baseline: int = BASELINE_BYTES
-    copies: int = 1
-    batch: int = 1
-    detail: str = ""  # replaces the "records x bytes x runs x copies" breakdown when given
-
-    @property
-    def total(self) -> int:
-        """Sum of the parts."""
-        return self.trajectory + self.carry + self.baseline
-
-    def describe(self) -> str:
-        """``about 1.2 GiB (trajectory ..., carry ..., working set ...)``."""
-        times = "".join(f" x {k:,} {w}" for k, w in ((self.batch, "runs"), (self.copies, "copies")) if k > 1)
-        detail = self.detail or f"{self.records:,} steps x {format_size(self.record_bytes)}{times}"
-        return (f"about {format_size(self.total)} (recorded trajectory {format_size(self.trajectory)}: "
-                f"{detail}; scan carry {format_size(self.carry)}; working set {format_size(self.baseline)})")
-
-
-def _tree_bytes(tree) -> int:
-    import jax
-
-    return int(sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree_util.tree_leaves(tree)))
-
-
-_RECORD_BYTES: dict = {}
-
-
-def _record_bytes(n_agents: int, dim: int, dtype: str, cfg, params) -> int:
-    """Bytes of one recorded step (one :class:`~jaxtvfc.StepOut`), traced once per (N, n, dtype).
-
-    ``jax.eval_shape`` of :func:`jaxtvfc.simulate_one` recording every step of a two-step run:
-    the shapes of every recorded field, which depend on N, n and the float dtype only.
-    """
-    key_ = (n_agents, dim, dtype)
-    if key_ not in _RECORD_BYTES:
-        import jax
-        import jax.random as jr
-
-        from jaxtvfc._simulate import simulate_one
-
-        try:
-            short = cfg.replace(duration=2 * cfg.dt)  # the record's shape does not depend on the length
-        except ScenarioError:
-            short = cfg
-        key = jax.ShapeDtypeStruct((), jr.key(0).dtype)
-        out = jax.eval_shape(lambda p, k: simulate_one(short, p, k, 1).trajectory, params, key)
-        _RECORD_BYTES[key_] = _tree_bytes(out) // max(jax.tree_util.tree_leaves(out)[0].shape[0], 1)
-    return _RECORD_BYTES[key_]
-
-
-def estimate_memory(cfg, params, *, record_every: int, batch: int = 1, copies: int = TRAJECTORY_COPIES,
-                    baseline: int = BASELINE_BYTES) -> MemoryEstimate:
-    """Peak memory of ``batch`` runs of one Config, from the shapes (nothing is compiled or run).
-
-    ``jax.eval_shape`` of :func:`jaxtvfc.simulate_one` gives the bytes of one recorded step (every
-    :class:`~jaxtvfc.StepOut` field; ``n_steps // record_every`` of them are kept) and of
-    :func:`jaxtvfc.init_sim` the scan carry's (latency and replay buffers included); each is
-    multiplied by ``batch`` and its live copies.
-    """
-    import jax
-
-    from jaxtvfc._simulate import init_sim
-
-    carry = _tree_bytes(jax.eval_shape(lambda p: init_sim(cfg, p), params))
-    records, per_record = 0, 0
-    if record_every > 0:
-        records = cfg.n_steps // record_every
-        dtype = jax.tree_util.tree_leaves(params)[0].dtype
-        per_record = _record_bytes(cfg.n_agents, cfg.dim, str(dtype), cfg, params)
-    return MemoryEstimate(records=records, record_bytes=per_record,
-                          trajectory=batch * copies * records * per_record,
-                          carry=batch * CARRY_COPIES * carry, baseline=baseline, copies=copies, batch=batch)
-
-
-def check_memory(estimate: MemoryEstimate, *, memory: Optional[int] = None, memory_field: str = "--memory",
-                 record_field: Optional[str] = "scenario.record_every", record_every: int = 0,
-                 batch_field: Optional[str] = None, batch: int = 1) -> list[str]:
-    """Refuse an estimate above the budget (``memory``, else the machine's available memory).
-
-    The error names the setting that would make the job fit: the decimation (with the smallest
-    value that fits) when the trajectory dominates and ``record_field`` is given, else the batch
-    (with the largest that fits), else ``--memory`` (with the size needed).
-
-    Returns:
-        Warnings (an explicit ``--memory`` above the machine's available memory).
-
-    Raises:
-        ResourceError: on the setting to change.
-    """
-    warnings: list[str] = []
-    avail = machine_memory()
-    if memory is None:
-        limit, where = avail, "the memory available on this machine"
-    else:
-        limit, where = memory, f"{memory_field} {format_size(memory)}"
-        if avail is not None and memory > avail:
-            warnings.append(f"{memory_field} {format_size(memory)} is more than this machine has available "
-                            f"({format_size(avail)}): the run may be killed for memory")
-    if limit is None or estimate.total <= limit:
-        return warnings
-    need = f"the run needs {estimate.describe()}, more than {where} ({format_size(limit)})"
-    room = limit - estimate.baseline - estimate.carry
-    if record_field is not None and estimate.trajectory > 0 and room > 0 and estimate.trajectory >= estimate.carry:
-        # The trajectory shrinks as 1 / record_every.
-        fit = max(record_every + 1, math.ceil(estimate.trajectory * record_every / room))
-        raise ResourceError(record_field, f"{need}; record fewer steps ({record_field} >= {fit}, or 0 for the "
-                            f"summary only), or raise {memory_field}")
-    per_item = (estimate.trajectory + estimate.carry) / max(batch, 1)
-    fit = int((limit - estimate.baseline) // per_item) if limit > estimate.baseline and per_item > 0 else 0
-    if batch_field is not None and batch > 1 and fit >= 1:
-        raise ResourceError(batch_field, f"{need}; use {batch_field} {fit} or fewer, or raise {memory_field}")
-    raise ResourceError(memory_field, f"{need}; raise {memory_field} to at least {format_size(estimate.total)} "
-                        "on a machine that has it, or shrink the scenario (realism.latency_steps, scenario.n_agents)")
-
-
-# ----------------------------------------------------------------------------------------------
 # Sanity (valid, but almost certainly a mistake)
 # ----------------------------------------------------------------------------------------------
 
 
-def _steps_in(t0: float, t1: float, dt: float, n_steps: int) -> int:
-    """How many step times ``k dt`` (``0 <= k < n_steps``) fall in ``[t0, t1)``."""
-    lo = max(0, math.ceil(t0 / dt - 1e-9)) if math.isfinite(t0) else 0
-    hi = min(n_steps, math.ceil(t1 / dt - 1e-9)) if math.isfinite(t1) else n_steps
-    return max(0, hi - lo)
+def _steps_in(t0, t1, dt: float, n_steps: int):
+    """How many step times ``k dt`` (``0 <= k < n_steps``) fall in ``[t0, t1)`` (elementwise)."""
+    import numpy as np
+
+    t0, t1 = np.asarray(t0, float), np.asarray(t1, float)
+    with np.errstate(invalid="ignore"):
+        lo = np.where(np.isfinite(t0), np.maximum(0.0, np.ceil(t0 / dt - 1e-9)), 0.0)
+        hi = np.where(np.isfinite(t1), np.minimum(float(n_steps), np.ceil(t1 / dt - 1e-9)), float(n_steps))
+    return np.maximum(0.0, hi - lo)
+
+
+# The sanity rules' Params leaves and their per-scenario rank (a batch adds one leading axis).
+_SANITY_LEAVES = {"attack_on": 1, "attack_t_start": 1, "attack_t_end": 1, "window": 1, "t_tune": 0}
+
+
+@dataclasses.dataclass(frozen=True)
+class SanityWarning:
+    """A warned sanity rule over a batch: its field, the message of its first row, how many rows."""
+
+    field: str
+    message: str
+    row: int
+    count: int
+
+
+def sanity_rows(cfg, params, *, record_every: Optional[int] = None, record_field: str = "scenario.record_every",
+                attack_names: Optional[dict[int, str]] = None,
+                row_name: Optional[Any] = None) -> list[SanityWarning]:
+    """The sanity rules of :data:`RULES` for one Config and a batch of its scenarios (vectorized).
+
+    The one implementation behind :func:`sanity` (``jaxtvfc run``: one scenario) and the sweep's
+    plan (:func:`jaxtvfc.sweep.spec.plan`: every variant of a structure group): the rule leaves
+    (attack windows, metrics window, ``t_tune``) may carry a leading batch axis, the others are
+    shared.
+
+    Args:
+        cfg, params: the Config and the (possibly batched) Params.
+        record_every: the decimation the run will use (``None``: ``cfg.record_every``).
+        record_field: how to name the decimation in messages.
+        attack_names: agent index -> its ``[[attack]]`` table; default ``"attack[agent i]"``.
+        row_name: ``row -> text`` naming a batch row in a refusal (``"variant 3 (gains.kappa_g =
+            0.5)"``); the error then reads ``ScenarioError(<field>, "<row>: <message>")``.
+
+    Returns:
+        One :class:`SanityWarning` per warned rule (its first row and the number of rows).
+
+    Raises:
+        ScenarioError: the first refused case (first row, first rule), naming its field.
+    """
+    import numpy as np
+
+    def refuse(row: int, field: str, message: str):
+        if row_name is not None:
+            message = f"{row_name(row)}: {message}"
+        raise ScenarioError(field, message)
+
+    leaves = {}
+    for name, rank in _SANITY_LEAVES.items():
+        a = np.asarray(getattr(params, name), float)
+        leaves[name] = a.reshape((-1,) + a.shape[a.ndim - rank:])
+    B = max(a.shape[0] for a in leaves.values())
+    leaves = {k: np.broadcast_to(a, (B,) + a.shape[1:]) for k, a in leaves.items()}
+    out: list[SanityWarning] = []
+
+    def warn(field: str, mask, message_fn) -> None:
+        mask = np.broadcast_to(np.asarray(mask, bool), (B,))
+        if mask.any():
+            r = int(np.argmax(mask))
+            out.append(SanityWarning(field, message_fn(r), r, int(mask.sum())))
+
+    n, dt = cfg.n_steps, cfg.dt
+    t_end = n * dt
+    every = cfg.record_every if record_every is None else record_every
+    if every > n:
+        refuse(0, record_field, f"must be at most the step count ({n:,}) or 0 for the summary only, got "
+                                f"{every:,}: no step would be recorded")
+    if 0 < every and n // every < 10:
+        warn(record_field, True, lambda r: f"{record_field} = {every:,} keeps only {n // every} of {n:,} steps: the "
+                                           "timeseries and overview are coarse")
+    if cfg.latency_steps >= n:
+        refuse(0, "realism.latency_steps", f"must be below the step count ({n:,}), got {cfg.latency_steps:,}: no "
+                                           "delayed reading would arrive within the run")
+    for name in ("sense_every", "command_every"):
+        v = getattr(cfg, name)
+        if v >= n:
+            refuse(0, f"realism.{name}", f"must be below the step count ({n:,}), got {v:,}: the whole run would use "
+                                         "one sample")
+    on = leaves["attack_on"] > 0
+    t0s, t1s = leaves["attack_t_start"], leaves["attack_t_end"]
+    dead = on & (_steps_in(t0s, t1s, dt, n) == 0)
+    if dead.any():
+        r, i = (int(x) for x in np.argwhere(dead)[0])
+        table = (attack_names or {}).get(i, f"attack[agent {i + 1}]")
+        t0, t1 = float(t0s[r, i]), float(t1s[r, i])
+        which = "t_end" if t1 <= 0 else "t_start"
+        refuse(r, f"{table}.{which}", f"the attack window [{t0:g}, {min(t1, 1e9):g}) s holds no step of the run "
+                                      f"[0, {t_end:g}) s: the attack would never act; move it inside the run or "
+                                      "remove the [[attack]] table")
+    w = leaves["window"]
+    w0s, w1s = w[:, 0], w[:, 1]
+    empty = _steps_in(w0s, w1s, dt, n) == 0
+    if empty.any():
+        r = int(np.argmax(empty))
+        w0, w1 = float(w0s[r]), float(w1s[r])
+        refuse(r, "metrics.window", f"[{w0:g}, {w1:g}] s holds no step of the run [0, {t_end:g}) s: "
+                                    f"modified_restoration and the window metrics would cover nothing; set a window "
+                                    f"inside [0, {t_end:g}]")
+
+    def partial(r: int) -> str:
+        w0, w1 = float(w0s[r]), float(w1s[r])
+        return (f"metrics.window [{w0:g}, {w1:g}] s reaches outside the run [0, {t_end:g}] s: the window metrics "
+                f"cover [{max(w0, 0):g}, {min(w1, t_end):g}] s only (mean_index_window is still divided by the full "
+                f"{w1 - w0:g} s)")
+
+    warn("metrics.window", (w0s < 0) | (w1s > t_end + 1e-9 * max(1.0, t_end)), partial)
+    if cfg.mode.tunes_gain:
+        tt = leaves["t_tune"]
+        warn("tuning.t_tune", tt >= t_end, lambda r: f"tuning.t_tune = {float(tt[r]):g} s is after the end of the "
+                                                      f"run ({t_end:g} s): kappa_g is never tuned in mode "
+                                                      f"{cfg.mode.value}")
+    return out
 
 
 def sanity(cfg, params, *, record_every: Optional[int] = None, record_field: str = "scenario.record_every",
            attack_names: Optional[dict[int, str]] = None) -> list[str]:
-    """The sanity rules of :data:`RULES` for one scenario.
+    """The sanity rules of :data:`RULES` for one scenario (:func:`sanity_rows` with one row).
 
     Args:
         cfg, params: the scenario.
@@ -437,66 +332,5 @@ def sanity(cfg, params, *, record_every: Optional[int] = None, record_field: str
     Raises:
         ScenarioError: a refused case, naming its field.
     """
-    import numpy as np
-
-    warnings: list[str] = []
-    n, dt = cfg.n_steps, cfg.dt
-    t_end = n * dt
-    every = cfg.record_every if record_every is None else record_every
-    if every > n:
-        raise ScenarioError(record_field, f"must be at most the step count ({n:,}) or 0 for the summary only, got "
-                            f"{every:,}: no step would be recorded")
-    if 0 < every and n // every < 10:
-        warnings.append(f"{record_field} = {every:,} keeps only {n // every} of {n:,} steps: the timeseries and "
-                        "overview are coarse")
-    if cfg.latency_steps >= n:
-        raise ScenarioError("realism.latency_steps", f"must be below the step count ({n:,}), got "
-                            f"{cfg.latency_steps:,}: no delayed reading would arrive within the run")
-    for name in ("sense_every", "command_every"):
-        v = getattr(cfg, name)
-        if v >= n:
-            raise ScenarioError(f"realism.{name}", f"must be below the step count ({n:,}), got {v:,}: the whole "
-                                "run would use one sample")
-    on = np.asarray(params.attack_on) > 0
-    t0s, t1s = np.asarray(params.attack_t_start, float), np.asarray(params.attack_t_end, float)
-    for i in np.nonzero(on)[0]:
-        table = (attack_names or {}).get(int(i), f"attack[agent {i + 1}]")
-        t0, t1 = float(t0s[i]), float(t1s[i])
-        if _steps_in(t0, t1, dt, n) == 0:
-            which = "t_end" if t1 <= 0 else "t_start"
-            raise ScenarioError(f"{table}.{which}", f"the attack window [{t0:g}, {min(t1, 1e9):g}) s holds no step "
-                                f"of the run [0, {t_end:g}) s: the attack would never act; move it inside the run "
-                                "or remove the [[attack]] table")
-    w0, w1 = (float(x) for x in np.asarray(params.window, float))
-    inside = _steps_in(w0, w1, dt, n)
-    if inside == 0:
-        raise ScenarioError("metrics.window", f"[{w0:g}, {w1:g}] s holds no step of the run [0, {t_end:g}) s: "
-                            f"modified_restoration and the window metrics would cover nothing; set a window "
-                            f"inside [0, {t_end:g}]")
-    if w0 < 0 or w1 > t_end + 1e-9 * max(1.0, t_end):
-        warnings.append(f"metrics.window [{w0:g}, {w1:g}] s reaches outside the run [0, {t_end:g}] s: the window "
-                        f"metrics cover [{max(w0, 0):g}, {min(w1, t_end):g}] s only (mean_index_window is still "
-                        f"divided by the full {w1 - w0:g} s)")
-    if cfg.mode.tunes_gain and float(params.t_tune) >= t_end:
-        warnings.append(f"tuning.t_tune = {float(params.t_tune):g} s is after the end of the run ({t_end:g} s): "
-                        f"kappa_g is never tuned in mode {cfg.mode.value}")
-    return warnings
-
-
-def check_run(cfg, params, *, record_every: int, record_field: str = "scenario.record_every",
-              batch: int = 1, batch_field: Optional[str] = None, memory: Optional[int] = None,
-              memory_field: str = "--memory", attack_names: Optional[dict[int, str]] = None,
-              copies: int = TRAJECTORY_COPIES) -> tuple[MemoryEstimate, list[str]]:
-    """Everything a command checks before compiling: :func:`sanity`, then the memory budget.
-
-    Returns:
-        ``(estimate, warnings)``.
-
-    Raises:
-        ScenarioError: a refused case (:class:`ResourceError` for resources), naming the setting.
-    """
-    warnings = sanity(cfg, params, record_every=record_every, record_field=record_field, attack_names=attack_names)
-    est = estimate_memory(cfg, params, record_every=record_every, batch=batch, copies=copies)
-    warnings += check_memory(est, memory=memory, memory_field=memory_field, record_field=record_field,
-                             record_every=record_every, batch_field=batch_field, batch=batch)
-    return est, warnings
+    return [w.message for w in sanity_rows(cfg, params, record_every=record_every, record_field=record_field,
+                                           attack_names=attack_names)]

@@ -12,19 +12,22 @@ Malformed inputs, interruptions, resume and determinism: ``tests/test_reliabilit
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
-import os
-import subprocess
-import sys
+import re
+import textwrap
+import types
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 
+from jaxtvfc.cli import main
+
 REPO = Path(__file__).resolve().parents[1]
-ENV = dict(os.environ, JAX_PLATFORMS="cpu")
 
 TINY = """
 [scenario]
@@ -59,41 +62,25 @@ METRIC_KEYS = (
 )
 
 
-def _cli(*args, timeout=300):
-    return subprocess.run(
-        [sys.executable, "-m", "jaxtvfc", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        cwd=REPO,
-        env=ENV,
-    )
-
-
-# One interpreter runs every --help through the real entry point (saves a JAX import per command).
-_HELP_SCRIPT = """
-import contextlib, io, json, sys
-from jaxtvfc.cli import main
-out = {}
-for argv in (["--help"], ["run", "--help"], ["paper", "--help"], ["bench", "--help"], [], ["--version"]):
+def _cli(*args) -> types.SimpleNamespace:
+    """``jaxtvfc ARGS`` in this process (``jaxtvfc.cli.main``), its output captured: stdout and
+    stderr are plain text streams, not terminals (as under nohup, a batch job or a pipe)."""
     stdout, stderr = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
         try:
-            code = main(argv)
-        except SystemExit as exc:
+            code = main([str(a) for a in args])
+        except SystemExit as exc:  # argparse: --help, --version, usage errors
             code = exc.code
-    out[" ".join(argv)] = [code, stdout.getvalue(), stderr.getvalue()]
-print(json.dumps(out))
-"""
+    return types.SimpleNamespace(returncode=code, stdout=stdout.getvalue(), stderr=stderr.getvalue())
 
 
 @pytest.fixture(scope="module")
 def helps():
-    proc = subprocess.run(
-        [sys.executable, "-c", _HELP_SCRIPT], capture_output=True, text=True, timeout=120, cwd=REPO, env=ENV
-    )
-    assert proc.returncode == 0, proc.stderr
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    out = {}
+    for argv in (["--help"], ["run", "--help"], ["paper", "--help"], ["bench", "--help"], [], ["--version"]):
+        r = _cli(*argv)
+        out[" ".join(argv)] = [r.returncode, r.stdout, r.stderr]
+    return out
 
 
 @pytest.mark.parametrize("argv", ["--help", "run --help", "paper --help", "bench --help"])
@@ -180,3 +167,51 @@ def test_tiny_run_writes_metrics_timeseries_and_figure(tmp_path):
     assert info["seed"] == 3 and info["record_every"] == 10 and info["x64"] is True
     assert info["scenario"]["name"] == "tiny" and info["scenario"]["config"]["mode"] == "cl_gain"
     assert not [p.name for p in out.iterdir() if p.name.endswith(".tmp")]
+
+
+SPEC = """
+[sweep]
+name = "progress"
+base = "tiny.toml"
+seeds = 1
+
+[[sweep.grid]]
+key = "gains.kappa_g"
+values = [0.5, 1.0, 1.5, 2.0]
+"""
+
+
+def test_sweep_progress_off_a_terminal_is_one_line_per_chunk(tmp_path):
+    """Issue 20 item 7: under nohup, in a batch job or a pipe (stderr not a terminal) a sweep
+    writes one plain line per chunk on stderr: done / total, rate and ETA."""
+    (tmp_path / "tiny.toml").write_text(TINY.replace("record_every = 10", "record_every = 0"))
+    (tmp_path / "spec.toml").write_text(textwrap.dedent(SPEC))
+    out = tmp_path / "out"
+    r = _cli("sweep", tmp_path / "spec.toml", "--out", out, "--chunk-size", "1")
+    assert r.returncode == 0, r.stderr
+    lines = [line for line in r.stderr.splitlines() if line.startswith("progress: ")]
+    # The start, then one line per chunk (4 variants, 1 per chunk).
+    assert len(lines) == 5, r.stderr
+    pattern = re.compile(r"^progress: (\d+)/4 variants \(\d+ %\), (\S+) variants/s, elapsed \S+, ETA (\S+)$")
+    done = []
+    for line in lines:
+        m = pattern.match(line)
+        assert m, line
+        done.append(int(m.group(1)))
+    assert done == [0, 1, 2, 3, 4]
+    assert float(pattern.match(lines[-1]).group(2)) > 0 and pattern.match(lines[-1]).group(3) == "00:00"
+    # --quiet: no progress at all.
+    q = _cli("sweep", tmp_path / "spec.toml", "--out", tmp_path / "q", "--chunk-size", "1", "--quiet")
+    assert q.returncode == 0 and "progress: " not in q.stderr, q.stderr
+
+
+def test_memory_flag_has_one_grammar(tmp_path):
+    """``--memory`` of run and sweep: the same sizes accepted and the same refusal (exit 2)."""
+    (tmp_path / "tiny.toml").write_text(TINY)
+    (tmp_path / "spec.toml").write_text(textwrap.dedent(SPEC))
+    for argv in (["run", tmp_path / "tiny.toml", "--out", tmp_path / "o"], ["sweep", tmp_path / "spec.toml",
+                                                                              "--dry-run"]):
+        r = _cli(*argv, "--memory", "4 parsecs")
+        assert r.returncode == 2 and r.stderr.strip().splitlines()[-1] == (
+            "ERROR: --memory: must be a size such as 4GiB, 512MiB, 2G or 1.5GB, got '4 parsecs'"), r.stderr
+        assert "Traceback" not in r.stderr

@@ -33,6 +33,7 @@ import pandas as pd
 import pytest
 
 import jaxtvfc
+from jaxtvfc import cli
 from jaxtvfc.errors import SweepError
 from jaxtvfc.scenario import build_scenario
 from jaxtvfc.sweep import run, store
@@ -162,11 +163,12 @@ def test_run_directory_files(specs, reference):
     assert resolved.digest() == spec.digest() and resolved.n_variants == spec.n_variants
     m = json.loads((out / "manifest.json").read_text())
     assert m["spec_hash"] == spec.digest() and m["precision"] == "float64"
-    assert {"jaxtvfc", "jax", "jaxlib", "python", "git"} <= set(m["versions"])
+    assert {"jaxtvfc", "jax", "jaxlib", "numpy", "python"} <= set(m["versions"]) and "git" in m and "host" in m
+    assert m["format"] == 1 and m["command"] == "sweep"  # the manifest core of jaxtvfc.io.new_manifest
     assert m["started"] and m["finished"] and m["sessions"][-1]["status"] == "complete"
     assert [g["mode"] for g in m["groups"]] == ["none", "cl_gain"]
     assert sorted(p.name for p in (out / "chunks").iterdir()) == [f"chunk-{i:06d}.parquet" for i in range(len(m["chunks"]))]
-    assert not list(out.rglob(".tmp-*"))
+    assert not [p for p in out.rglob(".*") if p.name.endswith(".tmp")]
     _same(pd.read_parquet(out / "table.parquet"), reference["common"].table)
     assert {a["field"]: a["scale"] for a in m["axes"]}["sweep.grid[1]"] == "log"
 
@@ -256,6 +258,7 @@ def long_spec(tmp_path_factory):
     return path, ref.table
 
 
+@pytest.mark.slow  # the kill/resume matrix: real processes, signals
 def test_sigkill_mid_sweep_then_resume_equals_an_uninterrupted_run(long_spec, tmp_path):
     path, ref = long_spec
     out = tmp_path / "out"
@@ -271,9 +274,10 @@ def test_sigkill_mid_sweep_then_resume_equals_an_uninterrupted_run(long_spec, tm
     res = run.run_sweep(load_spec(path), out)  # the same spec: the chunk size comes from the manifest
     assert res.skipped == done and res.ran == 40 - done
     _same(res.table, ref)
-    assert not list(out.rglob(".tmp-*"))
+    assert not [p for p in out.rglob(".*") if p.name.endswith(".tmp")]
 
 
+@pytest.mark.slow
 def test_ctrl_c_finishes_the_chunk_says_how_to_resume_and_exits_130(long_spec, tmp_path):
     path, ref = long_spec
     out = tmp_path / "out"
@@ -347,16 +351,12 @@ def test_chunk_size_from_the_memory_budget(specs):
     assert info.value.field == "--memory"
 
 
-@pytest.mark.parametrize("text,value", [("4GiB", 4 * 2**30), ("512MiB", 512 * 2**20), ("2G", 2 * 10**9),
-                                        ("1.5gib", int(1.5 * 2**30)), ("1e9", 10**9)])
-def test_parse_memory(text, value):
-    assert run.parse_memory(text) == value
-
-
-@pytest.mark.parametrize("text", ["four", "4 parsecs", "-1G", "0"])
-def test_parse_memory_refuses(text):
-    with pytest.raises(SweepError, match="not a size"):
-        run.parse_memory(text)
+@pytest.mark.parametrize("text", ["four", "4 parsecs", "-1G", "0", "1KiB"])
+def test_sweep_memory_flag_refuses(text, specs, capsys):
+    # The one --memory grammar (jaxtvfc.resources.parse_size), through the sweep command.
+    assert cli.main(["sweep", str(specs["common"]), "--memory", text, "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ERROR: --memory: must be") and "Traceback" not in err, err
 
 
 def test_dry_run_reports_the_plan(specs):
@@ -378,7 +378,7 @@ TOML_DOCS = [
 
 
 @pytest.mark.parametrize("doc", TOML_DOCS)
-def test_toml_emitter_round_trips(doc):
+def test_toml_writer_round_trips(doc):
     assert tomllib.loads(store.toml_dumps(doc)) == doc
 
 
@@ -391,14 +391,20 @@ def test_resolved_toml_of_real_specs_round_trips():
 
 
 def test_atomic_write_leaves_the_old_file_on_failure(tmp_path):
+    from jaxtvfc import io
+
     target = tmp_path / "f.txt"
-    store.write_text(target, "old")
+    io.atomic_write_text(target, "old")
     with pytest.raises(RuntimeError):
-        with store.atomic_write(target, "w") as f:
+        with io.atomic_open(target, "w") as f:
             f.write("new, half")
             raise RuntimeError("crash")
     assert target.read_text() == "old"
     assert [p.name for p in tmp_path.iterdir()] == ["f.txt"]
+    # Ordinary permissions (0o666 less the umask), like any file the process creates.
+    mask = os.umask(0)
+    os.umask(mask)
+    assert target.stat().st_mode & 0o777 == 0o666 & ~mask
 
 
 def test_key_column_types():

@@ -19,49 +19,107 @@ import json
 import time
 from pathlib import Path
 
-
-def _x64() -> None:
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
+from jaxtvfc import io
+from jaxtvfc.cli._common import analysis, enable_precision, load_scenario_doc, load_spec, memory_flag
 
 
-def _load(path, overrides):
-    """(doc, scenario) with dotted overrides applied."""
-    from jaxtvfc.scenario import build_scenario, read_toml
-    from jaxtvfc.sweep.spec import parse_override, set_key
+def _positive(flag: str, value, integer: bool = False, upper=None) -> None:
+    """A flag that must be a finite number > 0 (an integer >= 1 with ``integer``; at most ``upper``).
 
-    doc, _ = read_toml(Path(path))
-    for text in overrides or ():
-        key, value = parse_override(text)
-        set_key(doc, key, value, key)
-    return doc, build_scenario(doc)
+    Raises:
+        ScenarioError: on ``flag``.
+    """
+    import math
+
+    from jaxtvfc.errors import ScenarioError
+
+    ok = (isinstance(value, int) and value >= 1) if integer else (math.isfinite(value) and value > 0)
+    if not ok or (upper is not None and value > upper):
+        what = "an integer >= 1" if integer else "a finite number > 0"
+        raise ScenarioError(flag, f"must be {what}{f' and at most {upper:g}' if upper is not None else ''}, "
+                            f"got {value!r}")
+
+
+def _check_objective(objective: str) -> None:
+    """An objective of :data:`jaxtvfc.sensitivity.derivatives.OBJECTIVES` (else the closest named)."""
+    from jaxtvfc.errors import ScenarioError, did_you_mean
+    from jaxtvfc.sensitivity import derivatives as S
+
+    if objective not in S.OBJECTIVES:
+        raise ScenarioError("--objective", f"unknown objective {objective!r}{did_you_mean(objective, S.OBJECTIVES)}; "
+                            f"allowed: {', '.join(S.OBJECTIVES)}")
+
+
+def _check_figure(flag: str, path) -> None:
+    """A figure path the one figure saver (:func:`jaxtvfc.io.save_figure`) can write."""
+    from jaxtvfc.errors import ScenarioError
+
+    if path is not None and Path(path).suffix.lower() not in (".png", ".pdf", ".svg"):
+        raise ScenarioError(flag, f"must end in .png, .pdf or .svg, got {str(path)!r}")
+
+
+def parse_vary(items) -> tuple[list[str], list[list[float]]]:
+    """``["gains.kappa_g=0.4:1.2", ...]`` -> keys and ``[lo, hi]`` bounds (``jaxtvfc sobol --vary``).
+
+    Raises:
+        ScenarioError: on ``--vary``: not ``KEY=LO:HI``, an unknown key (did you mean), bounds that
+            are not finite numbers with ``LO < HI``, or a key given twice.
+    """
+    import math
+
+    from jaxtvfc.errors import ScenarioError
+    from jaxtvfc.sweep.spec import parse_key
+
+    keys, bounds = [], []
+    for item in items:
+        key, eq, rng = item.partition("=")
+        key = key.strip()
+        lo_text, colon, hi_text = rng.partition(":")
+        if not eq or not colon or not key:
+            raise ScenarioError("--vary", f"{item!r} is not KEY=LO:HI (e.g. attack[0].delta=1:3)")
+        try:
+            parse_key(key, "--vary")
+        except ScenarioError as err:
+            raise ScenarioError("--vary", err.message) from None
+        try:
+            lo, hi = float(lo_text), float(hi_text)
+        except ValueError:
+            raise ScenarioError("--vary", f"{item!r}: LO and HI must be numbers (KEY=LO:HI)") from None
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            raise ScenarioError("--vary", f"{item!r}: the bounds must be finite")
+        if not lo < hi:
+            raise ScenarioError("--vary", f"{item!r}: needs LO < HI (a uniform range), got {lo:g} >= {hi:g}"
+                                + (f"; did you mean {key}={hi:g}:{lo:g}?" if lo > hi else ""))
+        if key in keys:
+            raise ScenarioError("--vary", f"{key!r} is given twice")
+        keys.append(key)
+        bounds.append([lo, hi])
+    return keys, bounds
+
+
+def _write_timings(path: Path, command: str, wall_s: float) -> None:
+    """Timings and provenance beside a committed result, never in it (``<stem>.run_info.json``,
+    gitignored): a rerun that computes the same numbers leaves the result files byte-identical."""
+    io.atomic_write_json(path, dict(command=command, wall_s=round(wall_s, 3), **io.provenance()))
 
 
 def _plots():
     """``jaxtvfc.analysis.sensitivity_plots`` (host-side figures; imported only when drawing)."""
-    import importlib
-
-    return importlib.import_module("jaxtvfc.analysis.sensitivity_plots")
+    return analysis("sensitivity_plots")
 
 
 def _interval(x, axis=0):
-    """Mean and 95 % interval of the mean over draws (Student t); a single draw: (x, x, x)."""
+    """Mean and 95 % interval of the mean over draws (:func:`jaxtvfc.tables.mean_interval`,
+    Student t); a single draw: (x, x, x)."""
     import numpy as np
 
-    x = np.asarray(x, dtype=float)
-    k = x.shape[axis]
-    m = x.mean(axis)
-    if k < 2:
-        return m, m, m
-    try:
-        from scipy import stats
+    from jaxtvfc.tables import mean_interval
 
-        q = float(stats.t.ppf(0.975, k - 1))
-    except ImportError:  # the [sensitivity] extra brings scipy; without it the normal quantile
-        q = 1.96
-    half = q * x.std(axis, ddof=1) / np.sqrt(k)
-    return m, m - half, m + half
+    x = np.asarray(x, dtype=float)
+    if x.shape[axis] < 2:
+        m = x.mean(axis)
+        return m, m, m
+    return mean_interval(x, 0.95, axis)
 
 
 def sensitivity_report(doc, sc, keys, objective: str, seeds: int = 1, seed: int = 0, check_fd: bool = False,
@@ -77,10 +135,8 @@ def sensitivity_report(doc, sc, keys, objective: str, seeds: int = 1, seed: int 
     import numpy as np
 
     from jaxtvfc.sensitivity import derivatives as S
-    from jaxtvfc.errors import ScenarioError
 
-    if objective not in S.OBJECTIVES:
-        raise ScenarioError("--objective", f"unknown objective {objective!r}; allowed: {', '.join(S.OBJECTIVES)}")
+    _check_objective(objective)
     idx = S.OBJECTIVES.index(objective)
     cfg, p0 = sc.config, sc.params
     inputs = S.resolve_keys(doc, p0, keys)
@@ -198,7 +254,7 @@ class SensitivityCommand:
 
     @staticmethod
     def run(args) -> int:
-        _x64()
+        enable_precision(args)
         if _is_sweep_spec(args.scenario):
             return _run_sweep_form(args)
         from jaxtvfc.errors import ScenarioError
@@ -209,15 +265,28 @@ class SensitivityCommand:
             if value is not None:
                 raise ScenarioError(flag, "applies to a sweep spec (the sweep form); the scenario form prints its "
                                     "report (--json FILE, --plot FILE)")
-        doc, sc = _load(args.scenario, args.overrides)
+        _check_objective(args.objective)
+        if args.seeds is not None:
+            _positive("--seeds", args.seeds, integer=True)
+        if args.seed is not None and args.seed < 0:
+            raise ScenarioError("--seed", f"must be an integer >= 0, got {args.seed}")
+        _positive("--temperature", args.temperature)
+        _check_figure("--plot", args.plot)
         keys = [k.strip() for k in args.wrt.split(",") if k.strip()]
+        if not keys:
+            raise ScenarioError("--wrt", f"names no key, got {args.wrt!r} (e.g. --wrt attack[0].bias,gains.kappa_g)")
+        doc, sc = load_scenario_doc(args.scenario, args.overrides)
+        t0 = time.perf_counter()
         rep = sensitivity_report(doc, sc, keys, args.objective, seeds=1 if args.seeds is None else args.seeds,
                                  seed=0 if args.seed is None else args.seed,
                                  check_fd=args.check_fd, temperature=args.temperature, mode=args.mode)
         print(format_report(rep))
         if args.json:
-            Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-            Path(args.json).write_text(json.dumps(rep, indent=2) + "\n")
+            # The report without its wall time (printed above; kept in <stem>.run_info.json, gitignored): a
+            # rerun that computes the same numbers writes the same bytes.
+            path = Path(args.json)
+            io.atomic_write_text(path, json.dumps({k: v for k, v in rep.items() if k != "wall_s"}, indent=2) + "\n")
+            _write_timings(path.with_name(f"{path.stem}.run_info.json"), "sensitivity", time.perf_counter() - t0)
         if args.plot:
             sensitivity_plots = _plots()
 
@@ -245,7 +314,6 @@ def _run_sweep_form(args) -> int:
     from jaxtvfc.errors import ScenarioError
     from jaxtvfc.sensitivity import gradients
     from jaxtvfc.sweep import run as runmod
-    from jaxtvfc.cli.sweep import load_spec
 
     for flag, value in (("--json", args.json), ("--plot", args.plot), ("--seeds", args.seeds),
                         ("--seed", args.seed)):
@@ -258,7 +326,7 @@ def _run_sweep_form(args) -> int:
         raise ScenarioError("--fd-points", f"must be >= 0 (0: every row), got {args.fd_points}")
     spec = load_spec(args.scenario, args.overrides)
     keys = [k.strip() for k in args.wrt.split(",") if k.strip()]
-    memory = runmod.parse_memory(args.memory) if args.memory is not None else None
+    memory = memory_flag(args.memory)
     out = Path(args.out) if args.out else Path("results") / "sweeps" / f"{spec.name}-sensitivity"
     argv = ["jaxtvfc", "sensitivity", str(args.scenario), *args.overrides, "--wrt", args.wrt,
             "--objective", args.objective, "--out", str(out)]
@@ -319,10 +387,8 @@ def format_sweep_report(res, name: str, objective: str) -> str:
 
 
 def _save_fig(fig, path):
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"CreationDate": None} if path.suffix == ".pdf" else {"Software": None}
-    fig.savefig(path, metadata=meta, dpi=120)
+    """The sensitivity figures: :func:`jaxtvfc.io.save_figure` at 120 dpi."""
+    io.save_figure(fig, path, dpi=120)
 
 
 class AttackSearchCommand:
@@ -351,15 +417,36 @@ class AttackSearchCommand:
 
     @staticmethod
     def run(args) -> int:
-        _x64()
+        enable_precision(args)
         import jax.numpy as jnp
         import jax.random as jr
         import numpy as np
 
+        from jaxtvfc.errors import ScenarioError
         from jaxtvfc.sensitivity import attack_search as A
 
-        doc, sc = _load(args.scenario, args.overrides)
+        _positive("--budget", args.budget)
+        _positive("--stealth", args.stealth, upper=1.0)
+        _positive("--knots", args.knots, integer=True)
+        _positive("--steps", args.steps, integer=True)
+        _positive("--lr", args.lr)
+        _positive("--start", args.start, upper=1.0)
+        if args.seed < 0:
+            raise ScenarioError("--seed", f"must be an integer >= 0, got {args.seed}")
+        try:
+            chis = [float(x) for x in args.chi_table.split(",")] if args.chi_table else []
+        except ValueError:
+            raise ScenarioError("--chi-table", f"must be comma-separated numbers (e.g. 20,100,500), got "
+                                f"{args.chi_table!r}") from None
+        for c in chis:
+            _positive("--chi-table", c)
+        doc, sc = load_scenario_doc(args.scenario, args.overrides)
         cfg, p = sc.config, sc.params
+        if not 1 <= args.agent <= cfg.n_agents:
+            raise ScenarioError("--agent", f"must be an agent of the scenario, 1..{cfg.n_agents}, got {args.agent}")
+        t_end = cfg.n_steps * cfg.dt
+        if args.t_start is not None and not 0 <= args.t_start < t_end:
+            raise ScenarioError("--t-start", f"must lie in the run [0, {t_end:g}) s, got {args.t_start:g}")
         agent = args.agent - 1
         key = jr.key(args.seed)
         t_start = float(p.window[0]) if args.t_start is None else args.t_start
@@ -389,20 +476,22 @@ class AttackSearchCommand:
                  f"| start (ramp to {args.start:g} B) | {args.start * args.budget:.3g} | {r.damage_start:.4g} | | |"]
         for k, v in ref.items():
             lines.append(f"| {k} (same peak) | {np.linalg.norm(peak):.3g} | {v[0]:.4g} | {v[1] / r.chi:.3g} | {v[2]} |")
-        if args.chi_table:
+        if chis:
             lines += ["", "| chi | damage (undetected) | max D / chi | peak [m] | detected |", "|---|---|---|---|---|"]
             rep["chi_table"] = []
-            for c in [float(x) for x in args.chi_table.split(",")]:
+            for c in chis:
                 rc, _, pk = one(p._replace(chi=jnp.asarray(c, p.chi.dtype)))
                 rep["chi_table"].append(dict(chi=c, damage=rc.damage, kl_max_over_chi=rc.kl_max / c,
                                              peak=float(np.linalg.norm(pk)), detected=rc.detected))
                 lines.append(f"| {c:g} | {rc.damage:.4g} | {rc.kl_max / c:.3f} | {np.linalg.norm(pk):.3g} | "
                              f"{rc.detected} |")
-        rep["wall_s"] = time.perf_counter() - t0
         text = "\n".join(lines)
         print(text)
-        (out / "attack_search.json").write_text(json.dumps(rep, indent=2) + "\n")
-        (out / "attack_search.md").write_text(text + "\n")
+        # The numbers only (the wall time goes to attack_search.run_info.json, gitignored): a rerun that finds
+        # the same profile writes the same bytes.
+        io.atomic_write_text(out / "attack_search.json", json.dumps(rep, indent=2) + "\n")
+        io.atomic_write_text(out / "attack_search.md", text + "\n")
+        _write_timings(out / "attack_search.run_info.json", "attack-search", time.perf_counter() - t0)
         sensitivity_plots = _plots()
 
         fig = sensitivity_plots.attack_search_figure(r, ref, cfg.dt, args.stealth)
@@ -430,19 +519,19 @@ class SobolCommand:
 
     @staticmethod
     def run(args) -> int:
-        _x64()
+        enable_precision(args)
         import jax.random as jr
         import numpy as np
 
+        from jaxtvfc.errors import ScenarioError
         from jaxtvfc.sensitivity import sobol as G
 
-        doc, sc = _load(args.scenario, args.overrides)
-        keys, bounds = [], []
-        for item in args.vary:
-            k, _, rng = item.partition("=")
-            lo, _, hi = rng.partition(":")
-            keys.append(k.strip())
-            bounds.append([float(lo), float(hi)])
+        keys, bounds = parse_vary(args.vary)
+        _check_objective(args.objective)
+        _positive("--n", args.n, integer=True)
+        if args.seed < 0:
+            raise ScenarioError("--seed", f"must be an integer >= 0, got {args.seed}")
+        doc, sc = load_scenario_doc(args.scenario, args.overrides)
         f, _ = G.scenario_model(doc, sc, keys, args.objective, jr.key(args.seed))
         problem = dict(num_vars=len(keys), names=keys, bounds=bounds)
         t0 = time.perf_counter()
@@ -450,10 +539,11 @@ class SobolCommand:
         wall = time.perf_counter() - t0
         # Local elasticities at the box centre, beside the global indices.
         centre = [f"{k}={0.5 * (lo + hi)!r}" for k, (lo, hi) in zip(keys, bounds)]
-        doc_c, sc_c = _load(args.scenario, list(args.overrides or ()) + centre)
+        doc_c, sc_c = load_scenario_doc(args.scenario, list(args.overrides or ()) + centre)
         loc = sensitivity_report(doc_c, sc_c, keys, args.objective, seed=args.seed)
         rows = []
-        lines = [f"Sobol indices of {args.objective} ({len(Y)} runs, {wall:.1f} s), local elasticity at the centre",
+        print(f"{len(Y)} runs in {wall:.1f} s")
+        lines = [f"Sobol indices of {args.objective} ({len(Y)} runs), local elasticity at the centre",
                  "", "| key | range | S1 [95 % conf] | ST [95 % conf] | d log J / d log p (centre) |",
                  "|---|---|---|---|---|"]
         for j, k in enumerate(keys):
@@ -466,10 +556,11 @@ class SobolCommand:
         print(text)
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "sobol.json").write_text(json.dumps(dict(objective=args.objective, n=args.n, runs=int(len(Y)),
-                                                        wall_s=wall, rows=rows, y_mean=float(np.mean(Y))),
-                                                   indent=2) + "\n")
-        (out / "sobol.md").write_text(text + "\n")
+        # The numbers only; the wall time goes to sobol.run_info.json (gitignored).
+        io.atomic_write_text(out / "sobol.json", json.dumps(dict(objective=args.objective, n=args.n, runs=int(len(Y)),
+                                                                 rows=rows, y_mean=float(np.mean(Y))), indent=2) + "\n")
+        io.atomic_write_text(out / "sobol.md", text + "\n")
+        _write_timings(out / "sobol.run_info.json", "sobol", wall)
         sensitivity_plots = _plots()
 
         _save_fig(sensitivity_plots.sobol_figure(rows), out / "sobol.png")

@@ -26,12 +26,14 @@ leaf, ``leaf0 * p / p0``, with :math:`p_0` the row's largest magnitude (the valu
 scalar leaf). Here :math:`p_0` is computed inside the kernel from the row's Params (traced), so
 one kernel serves every grid point.
 
-**Rows and noise** are the sweep's (:mod:`jaxtvfc.sweep.run`): group g's rows are draw-major,
-chunks never span two draws under ``common`` noise (one key
+**Rows and noise** are the sweep's: the chunks run through the one chunk pipeline of
+``jaxtvfc sweep`` (:mod:`jaxtvfc.sweep.pipeline`; only the kernel differs): group g's rows are
+draw-major, chunks never span two draws under ``common`` noise (one key
 :math:`\mathrm{fold\_in}(\mathrm{key}(seed), d)` per chunk) and row (v, d) has key
-:math:`\mathrm{fold\_in}(k_d, v)` under ``independent`` noise. So a row's ``J`` is the objective
-of exactly the run the sweep's table row describes, and its derivative is the scenario form's
-for that variant's scenario with that key.
+:math:`\mathrm{fold\_in}(k_d, v)` under ``independent`` noise (:func:`jaxtvfc.noise.fold_key`).
+So a row's ``J`` is the objective of exactly the run the sweep's table row describes, and its
+derivative is the scenario form's for that variant's scenario with that key. ``hash`` noise
+(the engine's counter hash, no one-scenario form) is refused.
 
 **Table** (``table.parquet``, one row per (variant, draw)): ``variant``, ``draw``, ``group``,
 the swept keys and derived columns as a sweep table, the spec's metric columns (the hard
@@ -68,13 +70,14 @@ from typing import Any, NamedTuple, Optional
 
 import numpy as np
 
+from jaxtvfc import io, resources
 from jaxtvfc._types import Array, Float, Int, Scalar, ScalarLike
 from jaxtvfc.config import Config
 from jaxtvfc.errors import ScenarioError, SweepError
 from jaxtvfc.params import Params
+from jaxtvfc.sweep import pipeline, store
 from jaxtvfc.sweep import run as runmod
-from jaxtvfc.sweep import store
-from jaxtvfc.sweep.spec import Group, Plan, SweepSpec, plan
+from jaxtvfc.sweep.spec import Plan, SweepSpec, plan
 
 __all__ = [
     "FD_POINTS",
@@ -93,6 +96,7 @@ FD_POINTS = 16
 """Rows checked by central differences by default (spread evenly over the table)."""
 
 _KIND = "sensitivity"
+_NOISE = ("common", "independent")  # the modes of NOISE_MODES that jaxtvfc.simulate's draws reproduce
 
 
 class WrtInput(NamedTuple):
@@ -312,19 +316,14 @@ def _tangent_factor(mode: str, n_in: int, n_steps: int) -> int:
     return 1 + n_in if mode == "forward" else 2 * math.isqrt(n_steps) + 8
 
 
-def _per_variant(pl: Plan, mode: str, n_in: int) -> int:
-    return max(runmod._bytes_per_variant(g, pl.spec) * _tangent_factor(mode, n_in, g.config.n_steps)
-               for g in pl.groups)
-
-
 def estimate_memory(pl: Plan, chunk_size: int, mode: str, n_in: int) -> int:
-    """Estimated peak memory (bytes) of the derivative sweep: the sweep's estimate
-    (:func:`jaxtvfc.sweep.run.estimate_memory`) with a variant's working set multiplied by the
-    tangents (:func:`_tangent_factor`) and the table widened by the derivative columns."""
-    K = min(chunk_size, max(runmod._segment(pl.spec, g) for g in pl.groups))
+    """Estimated peak memory (bytes) of the derivative sweep: the sweep's model
+    (:func:`jaxtvfc.sweep.run.plan_memory`, one kernel call at a time) with a variant's working
+    set multiplied by the tangents (:func:`_tangent_factor`) and the table widened by the
+    derivative columns."""
     rows = pl.n_variants * pl.spec.seeds
-    return (runmod.estimate_memory(pl, 0, 1) + rows * 8 * (1 + 3 * n_in) * 3
-            + 3 * K * _per_variant(pl, mode, n_in))
+    return runmod.plan_memory(pl, chunk_size, 1, factor_fn=lambda g: _tangent_factor(mode, n_in, g.config.n_steps),
+                              extra_host=rows * 8 * (1 + 3 * n_in) * 3).total
 
 
 def _chunk_size(pl: Plan, mode: str, n_in: int, chunk_size: Optional[int], memory: Optional[int]) -> int:
@@ -334,21 +333,21 @@ def _chunk_size(pl: Plan, mode: str, n_in: int, chunk_size: Optional[int], memor
         SweepError: on ``--chunk-size`` (it does not fit: names the largest that does) or
             ``--memory`` (not even one variant per chunk fits), with the estimate.
     """
-    budget = memory if memory is not None else runmod.available_memory() // 2
+    budget = resources.memory_budget(memory)
     fixed = estimate_memory(pl, 0, mode, n_in)
-    per = 3 * _per_variant(pl, mode, n_in)
+    per = estimate_memory(pl, 1, mode, n_in) - fixed
     fit = int((budget - fixed) // per)
-    where = f"--memory {runmod._fmt_bytes(budget)}" if memory is not None else \
-        f"half the available memory ({runmod._fmt_bytes(budget)})"
+    where = f"--memory {resources.format_size(budget)}" if memory is not None else \
+        f"half the available memory ({resources.format_size(budget)})"
     if fit < 1:
-        raise SweepError("--memory", f"the derivative sweep needs about {runmod._fmt_bytes(fixed + per)} with one "
+        raise SweepError("--memory", f"the derivative sweep needs about {resources.format_size(fixed + per)} with one "
                          f"variant per chunk ({mode} mode, {n_in} input(s)), more than {where}")
     if chunk_size is not None:
         if int(chunk_size) < 1:
             raise SweepError("--chunk-size", f"must be >= 1, got {chunk_size}")
         need = estimate_memory(pl, int(chunk_size), mode, n_in)
         if need > budget:
-            raise SweepError("--chunk-size", f"{chunk_size} needs about {runmod._fmt_bytes(need)} ({mode} mode, "
+            raise SweepError("--chunk-size", f"{chunk_size} needs about {resources.format_size(need)} ({mode} mode, "
                              f"{n_in} input(s)), more than {where}; use --chunk-size {fit} or less")
         return int(chunk_size)
     return min(fit, runmod.MAX_CHUNK)
@@ -380,66 +379,31 @@ def _run_hash(spec: SweepSpec, keys: Sequence[str], objective: str, temperature:
     return hashlib.sha256(blob).hexdigest()[:16]
 
 
-def _chunk_leaves(g: Group, host: dict, local: np.ndarray) -> dict:
-    """The Params leaves of rows ``local``: varying leaves batched, the others shared."""
-    return {n: (a[local] if n in g.varying else a) for n, a in host.items()}
-
-
-def _row_keys(spec: SweepSpec, draws: np.ndarray, variants: np.ndarray):
-    """Per-row noise keys as the sweep draws them (common: ``fold_in(key(seed), d)``)."""
-    import jax
-    import jax.numpy as jnp
-    import jax.random as jr
-
-    if spec.noise == "independent":
-        return runmod._keys(spec, draws, variants)
-    master = jr.key(spec.seed)
-    return jax.vmap(lambda d: jr.fold_in(master, d))(jnp.asarray(draws, jnp.uint32))
-
-
-def _run_chunk(ctx: runmod.SweepContext, c: dict, inputs, rows: dict, objective: str, mode: str,
+def _run_chunk(ctx: pipeline.SweepContext, c: dict, inputs, rows: dict, objective: str, mode: str,
                temperature: float, labels: tuple[str, ...]):
-    """One chunk of rows -> its table (the sweep's columns, then :func:`column_names`)."""
+    """One chunk of rows -> its table (the sweep's columns, then :func:`column_names`): the
+    sweep's chunk pipeline (:mod:`jaxtvfc.sweep.pipeline`) with the derivative kernel."""
     import jax
     import jax.numpy as jnp
-    import jax.random as jr
-    import pandas as pd
 
-    spec = ctx.spec
-    g = ctx.plan.groups[c["group"]]
-    K = c["size"]
-    host = ctx.host_params(g)
-    local, var, dr = runmod._chunk_rows(g, c)
-    n = local.shape[0]
-    lp = runmod._pad(local, K)
-    leaves = _chunk_leaves(g, host, lp)
-    params = Params(**{k: jnp.asarray(v) for k, v in leaves.items()})
-    shared = spec.noise == "common"
-    if shared:
-        (d,) = np.unique(dr)
-        key = jr.fold_in(jr.key(spec.seed), int(d))
-    else:
-        key = runmod._keys(spec, runmod._pad(dr, K), runmod._pad(var, K))
+    inp = pipeline.chunk_inputs(ctx, c)
+    g, n = inp.group, inp.n
+    params = pipeline.shared_params(inp)
     dtype = params.x0.dtype
-    fn = _kernel(g.config, tuple(g.varying), shared, inputs, objective, mode)
+    fn = _kernel(g.config, tuple(g.varying), inp.noise == "common", inputs, objective, mode)
     value, jac, theta, summary = jax.device_get(
-        fn(params, key, jnp.asarray(rows[g.index][lp]), jnp.asarray(temperature, dtype)))
+        fn(params, inp.key, jnp.asarray(rows[g.index][inp.local]), jnp.asarray(temperature, dtype)))
     value, jac, theta = np.asarray(value)[:n], np.asarray(jac)[:n], np.asarray(theta)[:n]
-    fields = {k: np.asarray(v)[:n] for k, v in summary._asdict().items()}
-    on = np.broadcast_to(host["attack_on"][local] if "attack_on" in g.varying else host["attack_on"],
-                         (n, g.config.n_agents))
-    cols = store.metric_columns(fields, on, spec.metrics, ctx.n_agents_max)
     with np.errstate(divide="ignore", invalid="ignore"):
         elast = jac * theta / np.where(value == 0, np.nan, value)[:, None]
-    frame: dict[str, Any] = {"variant": var.astype(np.int64), "draw": dr.astype(np.int64),
-                             "group": np.full(n, g.index, np.int64), **cols, "J": value}
+    extra: dict[str, Any] = {"J": value}
     for j, lab in enumerate(labels):
-        frame[f"dJ/d{lab}"] = jac[:, j]
+        extra[f"dJ/d{lab}"] = jac[:, j]
     for j, lab in enumerate(labels):
-        frame[f"elasticity/{lab}"] = elast[:, j]
+        extra[f"elasticity/{lab}"] = elast[:, j]
     for j, lab in enumerate(labels):
-        frame[f"p/{lab}"] = theta[:, j]
-    return pd.DataFrame(frame)
+        extra[f"p/{lab}"] = theta[:, j]
+    return pipeline.chunk_frame(ctx, inp, summary._asdict(), extra)
 
 
 def _fd_rows(n_rows: int, fd_points: int) -> np.ndarray:
@@ -449,7 +413,7 @@ def _fd_rows(n_rows: int, fd_points: int) -> np.ndarray:
     return np.unique(np.round(np.linspace(0, n_rows - 1, fd_points)).astype(np.int64))
 
 
-def central_differences(ctx: runmod.SweepContext, table, inputs, rows: dict, objective: str, temperature: float,
+def central_differences(ctx: pipeline.SweepContext, table, inputs, rows: dict, objective: str, temperature: float,
                         labels: tuple[str, ...], fd_points: int = FD_POINTS):
     """Central differences at some rows of a finished derivative table, beside its derivatives.
 
@@ -463,7 +427,6 @@ def central_differences(ctx: runmod.SweepContext, table, inputs, rows: dict, obj
 
     from jaxtvfc.sensitivity import derivatives as S
 
-    spec = ctx.spec
     sel = table.iloc[_fd_rows(len(table), fd_points)]
     m = len(labels)
     out = []
@@ -474,8 +437,8 @@ def central_differences(ctx: runmod.SweepContext, table, inputs, rows: dict, obj
         pos = {int(v): i for i, v in enumerate(g.variants)}
         local = np.array([pos[int(v)] for v in part["variant"]], dtype=np.int64)
         var, dr = part["variant"].to_numpy(np.int64), part["draw"].to_numpy(np.int64)
-        host = ctx.host_params(g)
-        params = Params(**{k: jnp.asarray(v) for k, v in _chunk_leaves(g, host, local).items()})
+        inp = pipeline.row_inputs(ctx, g, local, dr)  # one key per row (rows span draws)
+        params = pipeline.shared_params(inp)
         theta = part[[f"p/{lab}" for lab in labels]].to_numpy(float)  # (R, m)
         ad = part[[f"dJ/d{lab}" for lab in labels]].to_numpy(float)
         h = np.vectorize(S.fd_step)(theta) if theta.size else theta
@@ -484,7 +447,7 @@ def central_differences(ctx: runmod.SweepContext, table, inputs, rows: dict, obj
                               axis=1)  # (R, 2m, m)
         fn = _fd_kernel(g.config, tuple(g.varying), inputs, objective)
         dtype = params.x0.dtype
-        ys = np.asarray(jax.device_get(fn(params, _row_keys(spec, dr, var), jnp.asarray(rows[g.index][local]),
+        ys = np.asarray(jax.device_get(fn(params, inp.key, jnp.asarray(rows[g.index][local]),
                                           jnp.asarray(pert, dtype), jnp.asarray(theta, dtype),
                                           jnp.asarray(temperature, dtype))))
         fd = (ys[:, :m] - ys[:, m:]) / (2 * h)
@@ -566,6 +529,9 @@ def run_gradients(
         raise ScenarioError("--mode", f"unknown mode {mode!r}; allowed: auto, forward, reverse")
     if not (isinstance(temperature, (int, float)) and math.isfinite(temperature) and temperature > 0):
         raise ScenarioError("--temperature", f"must be a finite number > 0, got {temperature!r}")
+    if spec.noise not in _NOISE:
+        raise SweepError("sweep.noise", f"noise {spec.noise!r} has no one-scenario form to differentiate; "
+                         f"allowed here: {', '.join(_NOISE)}")
     keys = list(wrt)
     rd = store.RunDir(out)
     if force:
@@ -586,12 +552,12 @@ def run_gradients(
         K = int(manifest["chunk_size"])
     else:
         K = _chunk_size(pl, used, n_in, chunk_size, memory)
-    ctx = runmod.SweepContext.build(spec, K, pl)
+    ctx = pipeline.SweepContext.build(spec, K, pl)
     plan_chunks = [dict(index=c["index"], group=c["group"], start=c["start"], stop=c["stop"]) for c in ctx.chunks]
     if manifest is None:
         rd.path.mkdir(parents=True, exist_ok=True)
         manifest = runmod._new_manifest(spec, pl, ctx, command, overrides)
-        manifest.update(spec_hash=run_hash, sweep_spec_hash=spec.digest(), kind=_KIND)
+        manifest.update(command="sensitivity", spec_hash=run_hash, sweep_spec_hash=spec.digest(), kind=_KIND)
         sens: dict[str, Any] = dict(objective=objective, wrt=keys, inputs=list(labels), mode=used,
                                     checkpoint=ckpt, temperature=float(temperature),
                                     columns=column_names(labels), fd=None)
@@ -605,7 +571,7 @@ def run_gradients(
     todo = [c for c in ctx.chunks if c["index"] not in done]
     if max_chunks is not None:
         todo = todo[:max_chunks]
-    session = dict(started=store.now(), ended=None, executor="local", devices=1, skipped=len(done), ran=0,
+    session = dict(started=io.now(), ended=None, executor="local", devices=1, skipped=len(done), ran=0,
                    status="running")
     manifest["sessions"].append(session)
     rd.write_manifest(manifest)
@@ -620,13 +586,13 @@ def run_gradients(
                                  "rows": [c["start"], c["stop"]]})
             ran += 1
     except BaseException:
-        session.update(ended=store.now(), ran=ran, status="failed")
+        session.update(ended=io.now(), ran=ran, status="failed")
         rd.write_manifest(manifest)
         raise
     session.update(ran=ran)
     finished = rd.finished(manifest["chunks"], run_hash)
     if len(finished) < len(ctx.chunks):
-        session.update(ended=store.now(), status="interrupted")
+        session.update(ended=io.now(), status="interrupted")
         rd.write_manifest(manifest)
         raise runmod.Interrupted(len(finished), len(ctx.chunks))
     table = store.assemble(rd.read_chunks(range(len(ctx.chunks))), pl.variants, spec.keys)
@@ -634,7 +600,7 @@ def run_gradients(
                 objective=objective, precision=manifest["precision"], jaxtvfc=manifest["versions"]["jaxtvfc"])
     store.write_parquet(rd.table_path, table, meta)
     if csv:
-        with store.atomic_write(rd.path / "table.csv", "w") as f:
+        with io.atomic_open(rd.path / "table.csv", "w", newline="") as f:
             table.to_csv(f, index=False)
     fd = None
     if check_fd:
@@ -645,9 +611,9 @@ def run_gradients(
         assert isinstance(sens, dict)
         sens["fd"] = dict(file="fd.parquet", rows=n_fd,
                           max_rel_err={lab: float(fd.loc[fd["input"] == lab, "rel_err"].max()) for lab in labels})
-    session.update(ended=store.now(), status="complete")
-    manifest.update(finished=store.now(), table=dict(file="table.parquet", rows=len(table),
-                                                      columns=list(table.columns), csv=bool(csv)))
+    session.update(ended=io.now(), status="complete")
+    io.finish_manifest(manifest, table=dict(file="table.parquet", rows=len(table), columns=list(table.columns),
+                                            csv=bool(csv)))
     rd.write_manifest(manifest)
     return GradientResult(rd.path, table, fd, used, ckpt, labels, len(ctx.chunks), ran, len(done),
                           time.perf_counter() - t0, K)

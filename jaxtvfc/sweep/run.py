@@ -6,20 +6,19 @@ into chunks (:func:`chunk_plan`), runs the chunks that have no file yet in ``OUT
 (:mod:`jaxtvfc.sweep.store`). One compiled kernel per (group, chunk size): the last chunk of a
 group is padded to the group's chunk size.
 
-Rows and chunks. Group g with :math:`B_g` variants and D draws has :math:`D B_g` rows, ordered
-draw-major (row r is draw :math:`\lfloor r / B_g \rfloor` of the group's variant
-:math:`r \bmod B_g`). Chunks are consecutive row ranges of at most K rows; with common noise a
-chunk never spans two draws (one noise key per kernel call).
-
-Noise streams depend only on (master seed, draw[, variant]), never on chunk size, group order,
-device count or executor (so neither does the table, tested bit for bit):
+Rows, chunks and noise keys are those of the one chunk pipeline (:mod:`jaxtvfc.sweep.pipeline`,
+shared with the sensitivity sweep): group g's rows are draw-major, chunks are consecutive row
+ranges of at most K rows (with common noise never spanning two draws), and the noise streams
+depend only on (master seed, draw[, variant]), never on chunk size, group order, device count or
+executor (so neither does the table, tested bit for bit):
 
 * ``common`` (default): draw d of every variant sees the noise of
-  :math:`k_d = \mathrm{fold\_in}(\mathrm{key}(seed), d)`: the chunk runs with ``noise="crn"``
-  and key :math:`k_d`, so every row reproduces ``jaxtvfc.simulate(scenario, k_d)`` and the
+  :math:`k_d = \mathrm{fold\_in}(\mathrm{key}(seed), d)` (the chunk runs with ``noise="common"``
+  and key :math:`k_d`), so every row reproduces ``jaxtvfc.simulate(scenario, k_d)`` and the
   attack-free twin is shared by the chunk when only attack numbers vary;
 * ``independent``: row (v, d) has its own key :math:`\mathrm{fold\_in}(k_d, v)` (v the global
-  variant index), run with ``noise="independent"`` and these per-variant keys.
+  variant index), run with ``noise="independent"`` and these per-variant keys; ``hash``: the same
+  keys drawn by the engine's counter hash.
 
 Chunk size: ``chunk_size`` (``--chunk-size``) or the largest that fits a memory budget
 (``--memory``, default half the machine's available memory; :func:`estimate_memory`), capped at
@@ -39,7 +38,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import re
 import signal
 import sys
 import threading
@@ -50,8 +48,11 @@ from typing import Any, Optional
 
 import numpy as np
 
+from jaxtvfc import io, resources
 from jaxtvfc.errors import SweepError
-from jaxtvfc.sweep import store
+from jaxtvfc.sweep import pipeline, store
+from jaxtvfc.sweep.pipeline import SweepContext, chunk_plan
+from jaxtvfc.sweep.spec import check_counts, table_bytes
 from jaxtvfc.sweep.spec import Group, Plan, SweepSpec, plan
 
 __all__ = [
@@ -59,14 +60,18 @@ __all__ = [
     "Interrupted",
     "SweepContext",
     "SweepResult",
-    "available_memory",
     "chunk_plan",
     "choose_chunk_size",
     "dry_run",
     "estimate_memory",
+    "plan_memory",
     "max_chunk",
-    "parse_memory",
     "resolve_devices",
+    "close_live_sessions",
+    "register_session",
+    "unregister_session",
+    "chunk_sizes",
+    "describe_chunk_sizes",
     "run_chunks",
     "run_interruptible",
     "run_sweep",
@@ -81,8 +86,6 @@ N = 6, 60 s runs still takes well under a minute (resume and Ctrl-C granularity)
 
 _BASE_BYTES = 768 * 2**20  # JAX runtime, compiled kernels and the plan (measured ~500 MiB)
 _STATE_FACTOR = 4  # scan carry (in and out), step temporaries: measured ~1x the state; 4x is safe
-_UNITS = {"": 1, "b": 1, "k": 10**3, "kb": 10**3, "m": 10**6, "mb": 10**6, "g": 10**9, "gb": 10**9,
-          "t": 10**12, "tb": 10**12, "kib": 2**10, "mib": 2**20, "gib": 2**30, "tib": 2**40}
 
 
 class Interrupted(Exception):
@@ -91,33 +94,6 @@ class Interrupted(Exception):
     def __init__(self, done: int, total: int):
         self.done, self.total = done, total
         super().__init__(f"interrupted: {done} of {total} chunks finished")
-
-
-def parse_memory(text: str) -> int:
-    """``"4GiB"``, ``"512MiB"``, ``"2G"`` (G = 10^9), ``"1e9"`` -> bytes.
-
-    Raises:
-        SweepError: on ``--memory`` if the text is not a positive size.
-    """
-    m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+(?:[eE][0-9]+)?)\s*([A-Za-z]*)\s*", str(text))
-    if not m or m.group(2).lower() not in _UNITS or float(m.group(1)) <= 0:
-        raise SweepError("--memory", f"not a size: {text!r} (e.g. 4GiB, 512MiB, 2G)")
-    return int(float(m.group(1)) * _UNITS[m.group(2).lower()])
-
-
-def available_memory() -> int:
-    """Bytes of memory available to a new process (``MemAvailable``; 4 GiB if unknown)."""
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    try:
-        return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
-    except (ValueError, OSError, AttributeError):
-        return 4 * 2**30
 
 
 def resolve_devices(devices) -> Optional[list]:
@@ -153,56 +129,50 @@ def _local_device_count() -> int:
 # --- the chunk plan -------------------------------------------------------------------------------
 
 
-def _segment(spec: SweepSpec, group: Group) -> int:
-    """Rows a chunk may span: one draw of the group (common noise) or all of it (independent)."""
-    return group.size if spec.noise == "common" else group.size * spec.seeds
+def plan_memory(pl: Plan, chunk_size: int, n_devices: int = 1, *,
+                factor_fn: Optional[Callable[[Group], int]] = None, extra_host: int = 0):
+    """Peak resident memory of a run (:func:`jaxtvfc.resources.estimate_memory`, the largest over
+    the plan's groups): the runtime (:data:`_BASE_BYTES`), the plan and the table (host), and the
+    chunks in flight (at most two per concurrent kernel call plus one being prepared), each
+    variant's scan carry, varying Params and noise draws padded by :data:`_STATE_FACTOR` for the
+    scan's double buffering and the step's temporaries, plus its summary.
 
+    Args:
+        pl: the plan.
+        chunk_size: runs per chunk (capped at the largest segment).
+        n_devices: concurrent kernel calls: 1 for the local executor, which runs one chunk at a
+            time (a chunk sharded over several devices takes the host memory of one).
+        factor_fn: group -> copies of a variant's working set (derivative tangents; default 1).
+        extra_host: host bytes beside the table (the derivative columns).
 
-def chunk_plan(pl: Plan, chunk_size: int) -> list[dict]:
-    """The chunks of a plan: ``{index, group, start, stop, size}`` (row range in the group's
-    draw-major rows; ``size`` is the group's compiled chunk size, ``min(K, segment)``)."""
-    out: list[dict] = []
-    K = int(chunk_size)
-    for g in pl.groups:
-        seg = _segment(pl.spec, g)
-        kg = min(K, seg)
-        total = g.size * pl.spec.seeds
-        for s0 in range(0, total, seg):
-            for a in range(s0, s0 + seg, kg):
-                out.append(dict(index=len(out), group=g.index, start=a, stop=min(a + kg, s0 + seg), size=kg))
-    return out
-
-
-def _bytes_per_variant(g: Group, spec: SweepSpec) -> int:
-    """Device bytes one variant of a chunk needs (state, its Params, its noise draws), padded by
-    :data:`_STATE_FACTOR` for the scan's double buffering and the step's temporaries."""
-    import jax
-
+    Returns:
+        A :class:`jaxtvfc.resources.MemoryEstimate`.
+    """
     from jaxtvfc import noise
-    from jaxtvfc._simulate import init_sim
 
-    one = g.params._replace(**{n: getattr(g.params, n)[0] for n in g.varying})
-    state = jax.eval_shape(lambda p: init_sim(g.config, p), one)
-    item = np.dtype(g.params.x0.dtype).itemsize
-    s = sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize for x in jax.tree_util.tree_leaves(state))
-    p = sum(int(np.prod(np.shape(getattr(one, n)))) * item for n in g.varying)
-    z = noise.noise_size(g.config) * item if spec.noise == "independent" else 0
-    return _STATE_FACTOR * (s + p + z) + 64 * (2 * g.config.n_agents + 16)  # + the summaries
+    rows = pl.n_variants * pl.spec.seeds
+    host = sum(int(np.asarray(getattr(g.params, n)).nbytes) for g in pl.groups for n in g.varying)
+    table = table_bytes(rows, max(g.config.n_agents for g in pl.groups))  # chunks + table + copy
+    K = min(chunk_size, max(pipeline.segment(pl.spec, g) for g in pl.groups))
+    best = None
+    for g in pl.groups:
+        one = g.params._replace(**{n: getattr(g.params, n)[0] for n in g.varying})
+        item = np.dtype(g.params.x0.dtype).itemsize
+        p = sum(int(np.prod(np.shape(getattr(one, n)))) * item for n in g.varying)
+        z = noise.noise_size(g.config) * item if pl.spec.noise != "common" else 0
+        est = resources.estimate_memory(
+            g.config, one, batch=K, carry_copies=_STATE_FACTOR, item_bytes=p + z,
+            item_overhead=64 * (2 * g.config.n_agents + 16), factor=1 if factor_fn is None else factor_fn(g),
+            in_flight=2 * n_devices + 1, host=host + table + extra_host, baseline=_BASE_BYTES)
+        if best is None or est.total > best.total:
+            best = est
+    assert best is not None, "a plan has at least one group"
+    return best
 
 
 def estimate_memory(pl: Plan, chunk_size: int, n_devices: int = 1) -> int:
-    """Estimated peak resident memory of a run (bytes): the runtime, the plan, the table, and
-    the chunks in flight (at most two per concurrent kernel call plus one being prepared).
-
-    ``n_devices`` counts concurrent kernel calls: 1 for the local executor, which runs one chunk
-    at a time (a chunk sharded over several devices takes the host memory of one).
-    """
-    per = max(_bytes_per_variant(g, pl.spec) for g in pl.groups)
-    rows = pl.n_variants * pl.spec.seeds
-    host = sum(int(np.asarray(getattr(g.params, n)).nbytes) for g in pl.groups for n in g.varying)
-    table = rows * 8 * (24 + 2 * max(g.config.n_agents for g in pl.groups)) * 3  # chunks + table + copy
-    K = min(chunk_size, max(_segment(pl.spec, g) for g in pl.groups))
-    return _BASE_BYTES + host + table + (2 * n_devices + 1) * K * per
+    """Estimated peak resident memory of a run in bytes (:func:`plan_memory`)."""
+    return plan_memory(pl, chunk_size, n_devices).total
 
 
 def choose_chunk_size(pl: Plan, budget: int, n_devices: int = 1) -> int:
@@ -213,11 +183,11 @@ def choose_chunk_size(pl: Plan, budget: int, n_devices: int = 1) -> int:
         SweepError: on ``--memory`` if not even one variant per chunk fits.
     """
     fixed = estimate_memory(pl, 0, n_devices)
-    per = max(_bytes_per_variant(g, pl.spec) for g in pl.groups) * (2 * n_devices + 1)
+    per = estimate_memory(pl, 1, n_devices) - fixed
     k = int((budget - fixed) // per)
     if k < 1:
-        raise SweepError("--memory", f"{_fmt_bytes(budget)} is too little: the run needs about "
-                         f"{_fmt_bytes(fixed + per)} with one variant per chunk")
+        raise SweepError("--memory", f"{resources.format_size(budget)} is too little: the run needs about "
+                         f"{resources.format_size(fixed + per)} with one variant per chunk")
     return min(k, max_chunk(pl))
 
 
@@ -226,16 +196,8 @@ def max_chunk(pl: Plan) -> int:
     each variant runs its own attack-free twin (two closed loops), so half as many variants:
     measured on this 2-core EPYC (``cl_gain``, float64, 2 devices), 1.04e7 agent-steps/s at
     8,192 variants per chunk, 8.95e6 at 16,384 (the kernel's vectors no longer fit the cache)."""
-    twins = pl.spec.noise == "independent" and any(g.config.reference_twin for g in pl.groups)
+    twins = pl.spec.noise != "common" and any(g.config.reference_twin for g in pl.groups)
     return MAX_CHUNK // 2 if twins else MAX_CHUNK
-
-
-def _fmt_bytes(n) -> str:
-    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
-        if abs(n) < 1024 or unit == "TiB":
-            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
-        n /= 1024
-    return str(n)  # pragma: no cover
 
 
 def _fmt_time(s) -> str:
@@ -249,105 +211,6 @@ def _fmt_time(s) -> str:
 # --- running chunks ---------------------------------------------------------------------------------
 
 
-@dataclasses.dataclass
-class SweepContext:
-    """What a process needs to run chunks of one sweep: the plan, the chunk list and host copies
-    of each group's Params (built once per process; a Dask worker keeps one per spec)."""
-
-    spec: SweepSpec
-    plan: Plan
-    chunk_size: int
-    chunks: list[dict]
-    n_agents_max: int
-    host: dict = dataclasses.field(default_factory=dict)
-
-    @classmethod
-    def build(cls, spec: SweepSpec, chunk_size: int, pl: Optional[Plan] = None) -> "SweepContext":
-        """Plan the spec (unless ``pl`` is given) and cut it into chunks."""
-        pl = plan(spec) if pl is None else pl
-        return cls(spec, pl, int(chunk_size), chunk_plan(pl, chunk_size),
-                   max(g.config.n_agents for g in pl.groups))
-
-    def host_params(self, g: Group) -> dict:
-        """The group's Params leaves as NumPy arrays (cached)."""
-        if g.index not in self.host:
-            self.host[g.index] = {n: np.asarray(getattr(g.params, n)) for n in g.params._fields}
-        return self.host[g.index]
-
-
-def _chunk_rows(g: Group, c: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(local variant index, global variant index, draw) of each row of chunk ``c``."""
-    r = np.arange(c["start"], c["stop"])
-    local = r % g.size
-    return local, g.variants[local], r // g.size
-
-
-def _keys(spec: SweepSpec, draws: np.ndarray, variants: np.ndarray):
-    """Per-row keys of the ``independent`` mode: ``fold_in(fold_in(key(seed), d), v)``."""
-    import jax
-    import jax.numpy as jnp
-    import jax.random as jr
-
-    master = jr.key(spec.seed)
-    return jax.vmap(lambda d, v: jr.fold_in(jr.fold_in(master, d), v))(
-        jnp.asarray(draws, jnp.uint32), jnp.asarray(variants, jnp.uint32))
-
-
-def _pad(a: np.ndarray, n: int) -> np.ndarray:
-    """Pad the leading axis to ``n`` by repeating the last entry."""
-    return a if a.shape[0] == n else np.concatenate([a, np.repeat(a[-1:], n - a.shape[0], axis=0)])
-
-
-def _run_wave(ctx: SweepContext, wave: list[dict], devices: Optional[Sequence]) -> list:
-    """Run chunks of one group (and, with common noise, one draw) in one kernel call, one chunk
-    per device; return one table per chunk."""
-    import jax.numpy as jnp
-    import jax.random as jr
-    import pandas as pd
-
-    from jaxtvfc.engine import batch
-    from jaxtvfc.params import Params
-
-    spec = ctx.spec
-    g = ctx.plan.groups[wave[0]["group"]]
-    K = wave[0]["size"]
-    host = ctx.host_params(g)
-    rows = [_chunk_rows(g, c) for c in wave]
-    local = np.concatenate([_pad(r[0], K) for r in rows])
-    leaves = {}
-    for name in Params._fields:
-        a = host[name]
-        leaves[name] = a[local] if name in g.varying else np.broadcast_to(a, (local.shape[0],) + a.shape)
-    params = Params(**{n: jnp.asarray(v) for n, v in leaves.items()})
-    if spec.noise == "common":
-        draws = {int(d) for r in rows for d in np.unique(r[2])}
-        assert len(draws) == 1, "a common-noise wave spans one draw"
-        key, mode = jr.fold_in(jr.key(spec.seed), draws.pop()), "crn"
-    else:
-        key = _keys(spec, np.concatenate([_pad(r[2], K) for r in rows]),
-                    np.concatenate([_pad(r[1], K) for r in rows]))
-        mode = "independent"
-    # The engine by the group's whole work (every row of every draw), not the chunk's: one engine
-    # for the group whatever the chunk size, so the table does not depend on it.
-    engine = batch.choose_engine(g.config, work=float(g.size) * spec.seeds * g.config.n_agents * g.config.n_steps)
-    # A group's shared numbers are the same in every chunk: compiled in as constants (one compile
-    # per group, the branches on them resolved while tracing).
-    summary = batch.run_batch_fast(g.config, params, key, noise=mode, chunk_size=K, vary=g.varying,
-                                   devices=devices, engine=engine, bake_shared=True)
-    fields = {k: np.asarray(v) for k, v in summary._asdict().items()}
-    attack_on = leaves["attack_on"]
-    out = []
-    for i, (c, (loc, var, dr)) in enumerate(zip(wave, rows)):
-        n = loc.shape[0]
-        sl = slice(i * K, i * K + n)
-        cols = store.metric_columns({k: v[sl] for k, v in fields.items()}, attack_on[sl], spec.metrics,
-                                    ctx.n_agents_max)
-        frame = {"variant": var.astype(np.int64), "draw": dr.astype(np.int64),
-                 "group": np.full(n, g.index, np.int64), **cols}
-        out.append(pd.DataFrame(frame))
-    return out
-
-
 def run_chunks(ctx: SweepContext, todo: list[dict], write: Callable[[dict, Any], None], *,
                devices: Optional[Sequence] = None, stop: Optional[threading.Event] = None,
                on_done: Optional[Callable[[dict], None]] = None) -> int:
@@ -358,7 +221,7 @@ def run_chunks(ctx: SweepContext, todo: list[dict], write: Callable[[dict, Any],
     for c in todo:
         if stop is not None and stop.is_set():
             break
-        (frame,) = _run_wave(ctx, [c], devices)
+        frame = pipeline.run_chunk(ctx, c, devices)
         write(c, frame)
         n += 1
         if on_done is not None:
@@ -396,7 +259,7 @@ def dask_chunk(index: int, spec: SweepSpec, out: str, chunk_size: int, x64: bool
     jax.config.update("jax_enable_x64", bool(x64))
     ctx = _worker_context(spec, int(chunk_size))
     c = ctx.chunks[index]
-    (frame,) = _run_wave(ctx, [c], None)
+    frame = pipeline.run_chunk(ctx, c)
     rd = store.RunDir(out)
     path = rd.chunk_path(index)
     store.write_parquet(path, frame, _chunk_metadata(spec.digest(), c))
@@ -451,34 +314,79 @@ class SweepResult:
     skipped: int
     wall_s: float
     chunk_size: int
+    chunk_sizes: tuple[int, ...] = ()  # the distinct row counts of the plan's chunks (the real sizes)
+    warnings: tuple[str, ...] = ()  # jaxtvfc run's sanity warnings for the spec's variants
+
+
+def chunk_sizes(chunks: list[dict]) -> tuple[int, ...]:
+    """The distinct row counts of a chunk plan, ascending (what "chunks of 64 and 126 runs" says)."""
+    return tuple(sorted({int(c["stop"]) - int(c["start"]) for c in chunks}))
+
+
+def describe_chunk_sizes(sizes: Sequence[int]) -> str:
+    """``"64 and 126 runs"``, ``"4,096 runs"``: the real chunk sizes, for a final line."""
+    words = [f"{k:,}" for k in sizes]
+    if len(words) > 4:
+        words = [words[0], "...", words[-1]]
+    text = words[0] if len(words) == 1 else ", ".join(words[:-1]) + " and " + words[-1]
+    return f"{text} run{'s' if sizes[-1] != 1 else ''}"
+
+
+# --- sessions that a second Ctrl-C or SIGTERM must close -----------------------------------------------
+
+_LIVE: dict[int, tuple] = {}  # id(session) -> (RunDir, manifest, session): "running" sessions
+_LIVE_LOCK = threading.Lock()
+
+
+def register_session(rd, manifest: dict, session: dict) -> None:
+    """Mark a manifest session as live: if the process is stopped at once (a second Ctrl-C,
+    SIGTERM) :func:`close_live_sessions` records it as interrupted before the process exits."""
+    with _LIVE_LOCK:
+        _LIVE[id(session)] = (rd, manifest, session)
+
+
+def unregister_session(session: dict) -> None:
+    """The session ended normally (complete, interrupted or failed, written by its run)."""
+    with _LIVE_LOCK:
+        _LIVE.pop(id(session), None)
+
+
+def close_live_sessions(status: str = "interrupted") -> None:
+    """Write every live session's manifest with ``status`` and an end time (best effort: the
+    process is about to exit; the manifest write is atomic, the chunk files are complete)."""
+    with _LIVE_LOCK:
+        live = list(_LIVE.values())
+        _LIVE.clear()
+    for rd, manifest, session in live:
+        try:
+            session.update(ended=io.now(), status=status)
+            rd.write_manifest(manifest)
+        except Exception:  # noqa: BLE001 - never mask the exit on the way out
+            pass
 
 
 def _new_manifest(spec: SweepSpec, pl: Plan, ctx: SweepContext, command, overrides) -> dict:
-    return {
-        "format": store.MANIFEST_FORMAT,
-        "name": spec.name,
-        "spec_hash": spec.digest(),
-        "precision": store.precision(),
-        "noise": spec.noise,
-        "seed": spec.seed,
-        "seeds": spec.seeds,
-        "n_variants": pl.n_variants,
-        "metrics": list(spec.metrics),
-        "command": list(command or []),
-        "overrides": list(overrides or []),
-        "versions": store.environment(),
-        "started": store.now(),
-        "finished": None,
-        "chunk_size": ctx.chunk_size,
-        "axes": [dict(field=a.field, kind=a.kind, keys=list(a.keys), scale=a.scale, n=len(a.points))
-                 for a in spec.axes],
-        "groups": [dict(index=g.index, size=g.size, n_agents=g.config.n_agents, mode=g.config.mode.value,
-                        n_steps=g.config.n_steps, varying=list(g.varying),
-                        chunk_size=min(ctx.chunk_size, _segment(spec, g))) for g in pl.groups],
-        "chunks": [dict(index=c["index"], group=c["group"], start=c["start"], stop=c["stop"]) for c in ctx.chunks],
-        "sessions": [],
-        "table": None,
-    }
+    return io.new_manifest(
+        "sweep",
+        name=spec.name,
+        spec_hash=spec.digest(),
+        noise=spec.noise,
+        seed=spec.seed,
+        seeds=spec.seeds,
+        n_variants=pl.n_variants,
+        metrics=list(spec.metrics),
+        argv=list(command or []),
+        overrides=list(overrides or []),
+        chunk_size=ctx.chunk_size,
+        axes=[dict(field=a.field, kind=a.kind, keys=list(a.keys), scale=a.scale, n=len(a.points))
+              for a in spec.axes],
+        groups=[dict(index=g.index, size=g.size, n_agents=g.config.n_agents, mode=g.config.mode.value,
+                     n_steps=g.config.n_steps, varying=list(g.varying),
+                     chunk_size=min(ctx.chunk_size, pipeline.segment(spec, g))) for g in pl.groups],
+        chunks=[dict(index=c["index"], group=c["group"], start=c["start"], stop=c["stop"]) for c in ctx.chunks],
+        sessions=[],
+        table=None,
+    )
 
 
 def _check_resume(manifest: dict, spec: SweepSpec, chunk_size: Optional[int], out) -> None:
@@ -491,8 +399,8 @@ def _check_resume(manifest: dict, spec: SweepSpec, chunk_size: Optional[int], ou
 
 def check_resume_settings(manifest: dict, chunk_size: Optional[int], out) -> None:
     """A run directory resumes only under the precision and chunk size it was started with."""
-    if manifest.get("precision") != store.precision():
-        raise SweepError("--out", f"{out} was run in {manifest.get('precision')}, this run is {store.precision()}; "
+    if manifest.get("precision") != io.precision():
+        raise SweepError("--out", f"{out} was run in {manifest.get('precision')}, this run is {io.precision()}; "
                          "use the same precision to resume, or --force to start over")
     if chunk_size is not None and int(chunk_size) != manifest["chunk_size"]:
         raise SweepError("--chunk-size", f"{out} was started with chunk size {manifest['chunk_size']} and its "
@@ -516,6 +424,7 @@ def run_sweep(
     overrides: Sequence[str] = (),
     spec_text: Optional[str] = None,
     max_chunks: Optional[int] = None,
+    warn: Optional[Callable[[str], None]] = None,
 ) -> SweepResult:
     """Run (or resume) a sweep into ``out`` and assemble its table.
 
@@ -529,12 +438,15 @@ def run_sweep(
         scheduler: Dask scheduler address (or a ``distributed.Client``).
         force: delete what a previous sweep wrote in ``out`` and start over.
         csv: also write ``table.csv``.
-        quiet: no progress bar (it is also off when stderr is not a terminal).
+        quiet: no progress report (:class:`jaxtvfc.io.Progress`: a bar on a terminal, one line per
+            chunk on stderr elsewhere).
         stop: an event; when set, the run stops after the chunks in progress and raises
             :class:`Interrupted`.
         command, overrides: recorded in the manifest.
         spec_text: the spec file's text, written to ``spec.toml`` (default ``spec.text``).
         max_chunks: run at most this many chunks, then stop as if interrupted (tests).
+        warn: called with each sanity warning of the plan (``jaxtvfc run``'s rules, once per
+            rule for the whole spec) before any chunk runs; they are also in the result.
 
     Returns:
         :class:`SweepResult`.
@@ -554,7 +466,10 @@ def run_sweep(
     if manifest is not None:
         _check_resume(manifest, spec, chunk_size, out)
     devs = resolve_devices(devices) if executor == "local" else None
+    check_counts(spec, memory)  # sizes from the counts, before any variant is built
     pl = plan(spec)
+    for line in pl.warnings if warn is not None else ():
+        warn(line)
     if manifest is not None:
         K = int(manifest["chunk_size"])
     elif chunk_size is not None:
@@ -562,8 +477,7 @@ def run_sweep(
             raise SweepError("--chunk-size", f"must be >= 1, got {chunk_size}")
         K = int(chunk_size)
     else:
-        budget = memory if memory is not None else available_memory() // 2
-        K = choose_chunk_size(pl, budget)
+        K = choose_chunk_size(pl, resources.memory_budget(memory))
     ctx = SweepContext.build(spec, K, pl)
     if manifest is None:
         rd.path.mkdir(parents=True, exist_ok=True)
@@ -579,19 +493,22 @@ def run_sweep(
     todo = [c for c in ctx.chunks if c["index"] not in done]
     if max_chunks is not None:
         todo = todo[:max_chunks]
-    session = dict(started=store.now(), ended=None, executor=executor,
+    session = dict(started=io.now(), ended=None, executor=executor,
                    devices=(len(devs) if devs else _local_device_count()) if executor == "local" else None,
                    skipped=len(done), ran=0, status="running")
     manifest["sessions"].append(session)
     rd.write_manifest(manifest)
+    register_session(rd, manifest, session)
 
     rows_total = sum(c["stop"] - c["start"] for c in ctx.chunks)
     rows_done = sum(c["stop"] - c["start"] for c in ctx.chunks if c["index"] in done)
-    bar = _progress(rows_total, rows_done, spec, quiet)
+    bar = io.Progress(rows_total, initial=rows_done, desc=spec.name, unit="variants" if spec.seeds == 1 else "runs",
+                      quiet=quiet)
     count = [0]
 
     def on_done(c):
         count[0] += 1
+        session["ran"] = count[0]  # what a second Ctrl-C records (close_live_sessions)
         bar.update(c["stop"] - c["start"])
 
     def write(c, frame):
@@ -603,7 +520,8 @@ def run_sweep(
         else:
             _run_dask(ctx, todo, rd, scheduler, stop=stop, on_done=on_done)
     except BaseException:
-        session.update(ended=store.now(), ran=count[0], status="failed")
+        unregister_session(session)
+        session.update(ended=io.now(), ran=count[0], status="failed")
         rd.write_manifest(manifest)
         raise
     finally:
@@ -611,7 +529,8 @@ def run_sweep(
     session.update(ran=count[0])
     finished = rd.finished(manifest["chunks"], digest)
     if len(finished) < len(ctx.chunks):
-        session.update(ended=store.now(), status="interrupted")
+        unregister_session(session)
+        session.update(ended=io.now(), status="interrupted")
         rd.write_manifest(manifest)
         raise Interrupted(len(finished), len(ctx.chunks))
     table = store.assemble(rd.read_chunks(range(len(ctx.chunks))), pl.variants, spec.keys)
@@ -619,32 +538,15 @@ def run_sweep(
                 precision=manifest["precision"], jaxtvfc=manifest["versions"]["jaxtvfc"])
     store.write_parquet(rd.table_path, table, meta)
     if csv:
-        with store.atomic_write(rd.path / "table.csv", "w") as f:
+        with io.atomic_open(rd.path / "table.csv", "w", newline="") as f:
             table.to_csv(f, index=False)
-    session.update(ended=store.now(), status="complete")
-    manifest.update(finished=store.now(), table=dict(file="table.parquet", rows=len(table),
-                                                      columns=list(table.columns), csv=bool(csv)))
+    unregister_session(session)
+    session.update(ended=io.now(), status="complete")
+    io.finish_manifest(manifest, table=dict(file="table.parquet", rows=len(table), columns=list(table.columns),
+                                            csv=bool(csv)))
     rd.write_manifest(manifest)
-    return SweepResult(rd.path, table, len(ctx.chunks), count[0], len(done), time.perf_counter() - t0, K)
-
-
-class _NoBar:
-    def update(self, n):
-        pass
-
-    def close(self):
-        pass
-
-
-def _progress(total: int, initial: int, spec: SweepSpec, quiet: bool):
-    if quiet or not sys.stderr.isatty():
-        return _NoBar()
-    try:
-        from tqdm import tqdm
-    except ImportError:  # pragma: no cover
-        return _NoBar()
-    return tqdm(total=total, initial=initial, unit="variant" if spec.seeds == 1 else "run", unit_scale=True,
-                desc=spec.name, file=sys.stderr, smoothing=0.1, dynamic_ncols=True)
+    return SweepResult(rd.path, table, len(ctx.chunks), count[0], len(done), time.perf_counter() - t0, K,
+                       chunk_sizes(ctx.chunks), tuple(pl.warnings))
 
 
 # --- Ctrl-C -----------------------------------------------------------------------------------------------
@@ -656,7 +558,10 @@ def run_interruptible(fn: Callable[[threading.Event], Any], message: Callable[[]
     130 after printing ``message()`` (the chunk in progress is dropped; finished chunk files are
     complete, so a rerun resumes).
 
-    Outside the main thread (no signal handlers there) ``fn`` runs directly.
+    Outside the main thread (no signal handlers there) ``fn`` runs directly. Whenever the
+    process stops without ``fn`` finishing (the second Ctrl-C, SIGTERM or any exception in the
+    waiting thread), the sessions ``fn`` registered (:func:`register_session`) are written as
+    ``"interrupted"`` first, so no manifest stays ``"running"``.
     """
     stop = threading.Event()
     if threading.current_thread() is not threading.main_thread():
@@ -672,6 +577,7 @@ def run_interruptible(fn: Callable[[threading.Event], Any], message: Callable[[]
     def handler(signum, frame):
         del signum, frame
         if stop.is_set():
+            close_live_sessions("interrupted")
             print(f"\nstopped; the chunk in progress is dropped. {message()}", file=sys.stderr, flush=True)
             os._exit(130)
         stop.set()
@@ -683,6 +589,9 @@ def run_interruptible(fn: Callable[[threading.Event], Any], message: Callable[[]
         worker.start()
         while worker.is_alive():
             worker.join(0.2)
+    except BaseException:  # SIGTERM (cli.main raises it here) or anything else: the process stops
+        close_live_sessions("interrupted")
+        raise
     finally:
         signal.signal(signal.SIGINT, previous)
     if "error" in box:
@@ -693,48 +602,48 @@ def run_interruptible(fn: Callable[[threading.Event], Any], message: Callable[[]
 # --- dry run ------------------------------------------------------------------------------------------------
 
 
-def _probe(g: Group, spec: SweepSpec, size: int, steps: int = 50,
+def _probe(pl: Plan, g: Group, size: int, steps: int = 200,
            devices: Optional[Sequence] = None) -> tuple[float, float]:
-    """(agent-steps per second, compile seconds) of a short warm run of group ``g`` (on
-    ``devices`` as the run would use them)."""
-    import jax.numpy as jnp
-    import jax.random as jr
-
-    from jaxtvfc.engine import batch
-    from jaxtvfc.params import Params
-
-    local = _pad(np.arange(min(size, g.size)), size)
-    leaves = {n: np.asarray(getattr(g.params, n)) for n in g.params._fields}
-    P = Params(**{n: jnp.asarray(a[local] if n in g.varying else np.broadcast_to(a, (size,) + a.shape))
-                  for n, a in leaves.items()})
-    if spec.noise == "common":
-        key, mode = jr.key(spec.seed), "crn"
-    else:
-        key, mode = jr.split(jr.key(spec.seed), size), "independent"
+    """(agent-steps per second, compile seconds) of a short warm run of group ``g``: the first
+    chunk of ``size`` rows through the sweep's pipeline (on ``devices`` as the run would use them).
+    ``size`` is the run's own chunk size: throughput grows with the chunk, so a smaller probe
+    underestimates it (the 100,000-variant study: 6.3 min estimated at 1,024 runs, 2 min 49 s run)."""
+    ctx = SweepContext.build(pl.spec, size, pl)
+    c = next(c for c in ctx.chunks if c["group"] == g.index)
+    inp = pipeline.chunk_inputs(ctx, c)
     times = []
     for _ in range(2):
         t = time.perf_counter()
-        batch.run_batch_fast(g.config, P, key, noise=mode, chunk_size=size, vary=g.varying, n_steps=steps,
-                             devices=devices, bake_shared=True, engine=batch.choose_engine(
-                                 g.config, work=float(g.size) * spec.seeds * g.config.n_agents * g.config.n_steps))
+        pipeline.run_summary(ctx, inp, devices, n_steps=steps)
         times.append(time.perf_counter() - t)
-    return size * steps * g.config.n_agents / times[1], max(times[0] - times[1], 0.0)
+    return inp.size * steps * g.config.n_agents / times[1], max(times[0] - times[1], 0.0)
 
 
 def dry_run(spec: SweepSpec, *, chunk_size: Optional[int] = None, memory: Optional[int] = None,
-            devices=None, measure: bool = True) -> str:
-    """What :func:`run_sweep` would do: variants, groups, chunk plan, time and memory estimates."""
+            devices=None, measure: bool = True, warn: Optional[Callable[[str], None]] = None) -> str:
+    """What :func:`run_sweep` would do: variants, groups, chunk plan, time and memory estimates.
+
+    The size refusals come first, from the counts (:func:`jaxtvfc.sweep.spec.check_counts`), then
+    the plan with ``jaxtvfc run``'s sanity rules (warnings go to ``warn``). The time estimate is
+    the plan's own time, a compile per group and the work at the rate of a warm run of the largest
+    group at its chunk size.
+    """
+    t_plan = time.perf_counter()
+    check_counts(spec, memory)
     pl = plan(spec)
+    t_plan = time.perf_counter() - t_plan
+    for line in pl.warnings if warn is not None else ():
+        warn(line)
     import jax
 
     devs = resolve_devices(devices)
     n_dev = len(devs) if devs else jax.local_device_count()
-    budget = memory if memory is not None else available_memory() // 2
+    budget = resources.memory_budget(memory)
     K = int(chunk_size) if chunk_size is not None else choose_chunk_size(pl, budget)
     chunks = chunk_plan(pl, K)
     rows = pl.n_variants * spec.seeds
     lines = [
-        f"sweep {spec.name} (spec hash {spec.digest()}, {store.precision()})",
+        f"sweep {spec.name} (spec hash {spec.digest()}, {io.precision()})",
         f"variants: {pl.n_variants:,} x {spec.seeds} draw(s) = {rows:,} runs, noise {spec.noise}, seed {spec.seed}",
         "axes: " + ("; ".join(f"{a.field} {', '.join(a.keys)} ({len(a.points)}, {a.scale})" for a in spec.axes)
                      or "none"),
@@ -743,20 +652,21 @@ def dry_run(spec: SweepSpec, *, chunk_size: Optional[int] = None, memory: Option
     ]
     agent_steps = 0
     for g in pl.groups:
-        kg = min(K, _segment(spec, g))
+        kg = min(K, pipeline.segment(spec, g))
         nc = sum(1 for c in chunks if c["group"] == g.index)
         agent_steps += g.size * spec.seeds * g.config.n_agents * g.config.n_steps
         lines.append(f"  {g.index:5d}  {g.size:8,d}  {g.config.n_agents:d}  {g.config.mode.value:8s}  "
                      f"{g.config.n_steps:5d}  {kg:5d}  {nc:6d}  {', '.join(g.varying) or '-'}")
     lines.append(f"chunks: {len(chunks)} of at most {K} runs"
-                 + (" (--chunk-size)" if chunk_size is not None else f" (memory budget {_fmt_bytes(budget)})")
+                 + (" (--chunk-size)" if chunk_size is not None else f" (memory budget {resources.format_size(budget)})")
                  + f", on {n_dev} device(s)")
-    lines.append(f"memory: ~{_fmt_bytes(estimate_memory(pl, K))} peak (estimate)")
+    lines.append(f"memory: ~{resources.format_size(estimate_memory(pl, K))} peak (estimate)")
     lines.append(f"work: {agent_steps:.3g} agent-steps")
     if measure:
         g0 = max(pl.groups, key=lambda g: g.size)
-        rate, compile_s = _probe(g0, spec, min(K, _segment(spec, g0), 1024), devices=devs)
-        est = agent_steps / rate + compile_s * len(pl.groups)
-        lines.append(f"time: ~{_fmt_time(est)} (measured {rate:.3g} agent-steps/s on group {g0.index} "
-                     f"with a short warm run; compile ~{compile_s:.0f} s per group)")
+        size = min(K, pipeline.segment(spec, g0))
+        rate, compile_s = _probe(pl, g0, size, steps=min(200, g0.config.n_steps), devices=devs)
+        est = t_plan + agent_steps / rate + compile_s * len(pl.groups)
+        lines.append(f"time: ~{_fmt_time(est)} (plan {t_plan:.0f} s; measured {rate:.3g} agent-steps/s on group "
+                     f"{g0.index} with a short warm run of {size:,} runs; compile ~{compile_s:.0f} s per group)")
     return "\n".join(lines)

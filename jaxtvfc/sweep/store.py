@@ -3,12 +3,14 @@ r"""The run directory of a sweep: nothing lost, nothing mixed (STYLE G38).
 ``OUT/`` holds
 
 * ``spec.toml``: the spec file as given; ``resolved.toml``: the spec with every default filled in
-  (:meth:`~jaxtvfc.sweep.spec.SweepSpec.resolved`, written by :func:`toml_dumps`);
-* ``manifest.json``: the spec hash (:meth:`~jaxtvfc.sweep.spec.SweepSpec.digest`), precision,
-  package / JAX / Python versions, git revision, the chunk plan (groups and chunks), and one
-  entry per session (start and end times, what it ran, how it ended). Only the driver writes it;
-* ``chunks/chunk-NNNNNN.parquet``: one file per chunk of results, each written to a temporary
-  name, fsynced, then renamed (:func:`atomic_write`), so a file that exists is complete;
+  (:meth:`~jaxtvfc.sweep.spec.SweepSpec.resolved`, written by :func:`toml_dumps`, ``tomli_w``);
+* ``manifest.json`` (:data:`jaxtvfc.io.SWEEP_MANIFEST`): the manifest core of
+  :func:`jaxtvfc.io.new_manifest` (precision, versions, git revision, host, start and finish
+  times), the spec hash (:meth:`~jaxtvfc.sweep.spec.SweepSpec.digest`), the chunk plan (groups
+  and chunks), and one entry per session (start and end times, what it ran, how it ended). Only
+  the driver writes it;
+* ``chunks/chunk-NNNNNN.parquet``: one file per chunk of results, each written through
+  :func:`jaxtvfc.io.atomic_path` (temporary name, fsync, rename), so a file that exists is complete;
 * ``table.parquet`` (+ ``table.csv``): the assembled table, written last.
 
 A chunk's content depends only on (spec, chunk index): a rerun lists the finished chunks
@@ -23,159 +25,51 @@ named by its key (list-valued keys as a string label, the value as written in TO
 from __future__ import annotations
 
 import contextlib
-import datetime
 import json
-import math
-import os
 import re
 import shutil
-import subprocess
 import sys
-import tempfile
 from pathlib import Path
-from collections.abc import Iterator
 from typing import Any, Optional
 
 import numpy as np
 
+from jaxtvfc import io, tables
 from jaxtvfc.errors import SweepError
 
 __all__ = [
     "RunDir",
-    "MANIFEST_FORMAT",
     "assemble",
-    "atomic_write",
-    "environment",
     "key_column",
     "metric_columns",
     "toml_dumps",
-    "toml_value",
+    "value_label",
 ]
 
-MANIFEST_FORMAT = 1
 _CHUNK_RE = re.compile(r"^chunk-(\d{6})\.parquet$")
-_BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
 
 
-# --- TOML (a small emitter: tomllib reads, nothing in the standard library writes) ------------------
-
-
-def _toml_key(key: str) -> str:
-    return key if _BARE_KEY.match(key) else json.dumps(key, ensure_ascii=False)
-
-
-def toml_value(v: Any) -> str:
-    """One TOML value: numbers, booleans, strings, dates, arrays and inline tables."""
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    if isinstance(v, (float, np.floating)):
-        x = float(v)
-        if math.isnan(x):
-            return "nan"
-        if math.isinf(x):
-            return "inf" if x > 0 else "-inf"
-        return repr(x)
-    if isinstance(v, str):
-        return json.dumps(v, ensure_ascii=False)  # a TOML basic string: the same escapes
-    if isinstance(v, (datetime.date, datetime.time)):
-        return v.isoformat()
-    if isinstance(v, dict):
-        return "{ " + ", ".join(f"{_toml_key(k)} = {toml_value(x)}" for k, x in v.items()) + " }" if v else "{}"
-    if isinstance(v, (list, tuple, np.ndarray)):
-        return "[" + ", ".join(toml_value(x) for x in v) + "]"
-    raise TypeError(f"cannot write {type(v).__name__} as TOML")
-
-
-def _is_table_array(v) -> bool:
-    return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
-
-
-def _inline(v: dict) -> bool:
-    """Small tables of plain values read best inline (``{ uniform = [0, 1] }``)."""
-    return len(v) <= 2 and not any(isinstance(x, dict) or _is_table_array(x) for x in v.values())
-
-
-def _emit(lines: list, path: list, table: dict, header: Optional[str]) -> None:
-    if header is not None:
-        lines.append("")
-        lines.append(header)
-    subs = []
-    for k, v in table.items():
-        if isinstance(v, dict) and not (path and _inline(v)):
-            subs.append((k, v, False))
-        elif _is_table_array(v):
-            subs.append((k, v, True))
-        else:
-            lines.append(f"{_toml_key(k)} = {toml_value(v)}")
-    for k, v, many in subs:
-        name = ".".join(_toml_key(p) for p in path + [k])
-        if many:
-            for item in v:
-                _emit(lines, path + [k], item, f"[[{name}]]")
-        else:
-            _emit(lines, path + [k], v, f"[{name}]")
+# --- TOML (written by tomli_w; read by tomllib) ------------------------------------------------------
 
 
 def toml_dumps(doc: dict) -> str:
     """Write a document (nested dicts and lists, as :mod:`tomllib` returns them) as TOML.
 
-    ``tomllib.loads(toml_dumps(d)) == d`` for every such document (tested); floats are written
-    with ``repr`` (exact), lists of tables as ``[[arrays of tables]]``.
+    ``tomllib.loads(toml_dumps(d)) == d`` (``tomli_w``; tested on every shipped spec's resolved
+    document). Tuples and NumPy scalars are converted to lists and Python numbers first.
     """
-    lines: list[str] = []
-    _emit(lines, [], doc, None)
-    return "\n".join(lines).lstrip("\n") + "\n"
+    import tomli_w
+
+    return tomli_w.dumps(_plain(doc))
 
 
-# --- atomic files ----------------------------------------------------------------------------------
+def value_label(v: Any) -> str:
+    """A swept list value as one label, its inline TOML/JSON text: ``[0.5, 0.5]``, ``["a", "b"]``.
 
-
-def _fsync_dir(path: Path) -> None:
-    with contextlib.suppress(OSError):
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
-@contextlib.contextmanager
-def atomic_write(path, mode: Optional[str] = "wb") -> Iterator[Any]:
-    """Write ``path`` through a temporary file in the same folder: fsync, then rename.
-
-    Yields the temporary file's path (``mode=None``, for writers that want a name) or an open
-    file object. The target either keeps its old content or has the whole new one; a crash
-    leaves at most a ``.tmp-*`` file, which :meth:`RunDir.clean_temporaries` removes.
+    For arrays of numbers, strings and booleans the JSON text is the inline TOML text (floats by
+    ``repr``, strings with the same escapes).
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{path.name}.", dir=path.parent)
-    tmp_path = Path(tmp)
-    try:
-        if mode is None:
-            os.close(fd)
-            yield tmp_path
-        else:
-            with os.fdopen(fd, mode) as f:
-                yield f
-                f.flush()
-        with open(tmp_path, "rb+") as f:
-            os.fsync(f.fileno())
-        os.chmod(tmp_path, 0o644)
-        os.replace(tmp_path, path)
-        _fsync_dir(path.parent)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp_path.unlink()
-        raise
-
-
-def write_text(path, text: str) -> None:
-    """Atomically write a text file."""
-    with atomic_write(path, "w") as f:
-        f.write(text)
+    return json.dumps(_plain(v), ensure_ascii=False)
 
 
 def write_parquet(path, df, metadata: Optional[dict] = None) -> None:
@@ -188,7 +82,7 @@ def write_parquet(path, df, metadata: Optional[dict] = None) -> None:
         meta = dict(table.schema.metadata or {})
         meta[b"jaxtvfc"] = json.dumps(metadata, sort_keys=True).encode()
         table = table.replace_schema_metadata(meta)
-    with atomic_write(path, None) as tmp:
+    with io.atomic_path(path) as tmp:
         pq.write_table(table, tmp)
 
 
@@ -202,57 +96,6 @@ def read_parquet_metadata(path) -> tuple[int, dict]:
     return f.metadata.num_rows, (json.loads(raw) if raw else {})
 
 
-# --- the environment --------------------------------------------------------------------------------
-
-
-def git_revision() -> Optional[str]:
-    """The checkout's commit (``+dirty`` with uncommitted changes), or None outside a checkout."""
-    root = Path(__file__).resolve().parents[2]
-    if not (root / ".git").exists():
-        return None
-    try:
-        rev = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
-                             timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return rev + ("+dirty" if dirty else "") if rev else None
-
-
-def environment() -> dict:
-    """Versions and precision of this process (for the manifest)."""
-    import platform
-    from importlib import metadata
-
-    import jax
-
-    import jaxtvfc
-
-    return {
-        "jaxtvfc": jaxtvfc.__version__,
-        "jax": jax.__version__,
-        "jaxlib": metadata.version("jaxlib"),
-        "numpy": np.__version__,
-        "python": platform.python_version(),
-        "platform": f"{platform.system()}-{platform.machine()}",
-        "backend": jax.default_backend(),
-        "git": git_revision(),
-    }
-
-
-def precision() -> str:
-    """``"float64"`` or ``"float32"`` (JAX's x64 flag)."""
-    import jax
-
-    return "float64" if jax.config.read("jax_enable_x64") else "float32"
-
-
-def now() -> str:
-    """UTC time, ISO 8601 to the second."""
-    return datetime.datetime.now(datetime.timezone.utc).replace(microsecond=0).isoformat()
-
-
 # --- the run directory ---------------------------------------------------------------------------------
 
 
@@ -263,12 +106,12 @@ class RunDir:
         path: the directory.
     """
 
-    OWNED = ("spec.toml", "resolved.toml", "manifest.json", "table.parquet", "table.csv")
+    OWNED = ("spec.toml", "resolved.toml", io.SWEEP_MANIFEST, "table.parquet", "table.csv")
 
     def __init__(self, path):
         self.path = Path(path)
         self.chunks = self.path / "chunks"
-        self.manifest_path = self.path / "manifest.json"
+        self.manifest_path = self.path / io.SWEEP_MANIFEST
         self.table_path = self.path / "table.parquet"
 
     def chunk_path(self, index: int) -> Path:
@@ -276,17 +119,12 @@ class RunDir:
         return self.chunks / f"chunk-{index:06d}.parquet"
 
     def read_manifest(self) -> Optional[dict]:
-        """The manifest, or None when there is none."""
-        try:
-            return json.loads(self.manifest_path.read_text())
-        except FileNotFoundError:
-            return None
-        except (OSError, ValueError) as err:
-            raise SweepError(str(self.manifest_path), f"unreadable manifest ({err}); --force starts over") from None
+        """The manifest, or None when there is none (:func:`jaxtvfc.io.read_manifest`)."""
+        return io.read_manifest(self.manifest_path, "--force starts over")
 
     def write_manifest(self, manifest: dict) -> None:
-        """Atomically (re)write the manifest."""
-        write_text(self.manifest_path, json.dumps(manifest, indent=1, sort_keys=False) + "\n")
+        """Atomically (re)write the manifest (:func:`jaxtvfc.io.write_manifest`)."""
+        io.write_manifest(self.manifest_path, manifest)
 
     def check_usable(self) -> None:
         """Refuse a non-empty directory that is not a sweep's (it might be someone's data)."""
@@ -305,7 +143,7 @@ class RunDir:
                 (self.path / name).unlink()
         if self.chunks.is_dir():
             for p in self.chunks.iterdir():
-                if _CHUNK_RE.match(p.name) or p.name.startswith(".tmp-"):
+                if _CHUNK_RE.match(p.name) or io.is_temporary(p):
                     p.unlink()
             with contextlib.suppress(OSError):
                 self.chunks.rmdir()
@@ -313,10 +151,7 @@ class RunDir:
     def clean_temporaries(self) -> None:
         """Remove temporary files a killed run left behind."""
         for folder in (self.path, self.chunks):
-            if folder.is_dir():
-                for p in folder.glob(".tmp-*"):
-                    with contextlib.suppress(OSError):
-                        p.unlink()
+            io.remove_stale_temps(folder)
 
     def finished(self, chunks: list[dict], spec_hash: str) -> set[int]:
         """Indices of the chunks whose file is complete: the right number of rows, written for
@@ -349,13 +184,13 @@ class RunDir:
     def write_spec(self, spec, text: str) -> None:
         """``spec.toml`` (as given) and ``resolved.toml`` (every default filled in, the base
         scenario inline: a spec that loads on its own, with the same hash)."""
-        write_text(self.path / "spec.toml", text)
+        io.atomic_write_text(self.path / "spec.toml", text)
         doc: dict = _plain(spec.resolved())
         base = doc["sweep"].pop("base", None)
         head = f"# {spec.name}: resolved sweep spec (spec hash {spec.digest()})\n"
         if base is not None:
             head += f"# base scenario {base}, inlined as [base]\n"
-        write_text(self.path / "resolved.toml", head + toml_dumps(doc))
+        io.atomic_write_text(self.path / "resolved.toml", head + toml_dumps(doc))
 
     def remove(self) -> None:  # pragma: no cover - convenience for interactive use
         """Delete the whole directory."""
@@ -368,6 +203,8 @@ def _plain(x):
         return {str(k): _plain(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
         return [_plain(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _plain(x.tolist())
     if isinstance(x, np.generic):
         return x.item()
     return x
@@ -387,19 +224,24 @@ def key_column(values: list):
         return np.asarray(vals, dtype=np.int64)
     if all(isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) for v in vals):
         return np.asarray(vals, dtype=np.float64)
-    return np.asarray([v if isinstance(v, str) else toml_value(v) for v in vals], dtype=object)
+    return np.asarray([v if isinstance(v, str) else value_label(v) for v in vals], dtype=object)
 
 
-SCALAR_METRICS = ("restoration", "restoration_window", "modified_restoration", "time_to_recover", "min_index",
-                  "false_alarm_rate")
 ALWAYS = ("recovered", "diverged")
+"""Flags every table holds, asked for or not (``jaxtvfc table``'s fractions, the heatmaps' hatching)."""
+
+AGENT_METRICS = ("detection_delay", "detected")
+"""The per-agent metrics (of :data:`jaxtvfc.tables.SUMMARY_PER_AGENT`) a sweep table holds: a
+summary column over the attacked agents and one column per agent (:func:`metric_columns`)."""
+assert set(AGENT_METRICS) <= set(tables.SUMMARY_PER_AGENT) and set(ALWAYS) <= set(tables.SUMMARY_SCALARS)
 
 
 def metric_columns(summary: dict, attack_on: np.ndarray, metrics: tuple, n_agents_max: int) -> dict:
     """The metric columns of B rows from a batched :class:`~jaxtvfc.metrics.Summary` (as a dict
     of NumPy arrays, batch first).
 
-    * scalar metrics as they are; ``recovered`` and ``diverged`` always (the fractions of
+    * scalar metrics (:data:`jaxtvfc.tables.SUMMARY_SCALARS`) as they are, in the order asked;
+      ``recovered`` and ``diverged`` always, after them (the fractions of
       ``jaxtvfc table`` and the heatmaps' hatching and contour need them);
     * per-agent metrics (``detected``, ``detection_delay``): one summary column over the attacked
       agents, ``detected`` = every attacked agent was flagged (False when none is attacked),
@@ -417,7 +259,7 @@ def metric_columns(summary: dict, attack_on: np.ndarray, metrics: tuple, n_agent
     B = np.asarray(summary["restoration"]).reshape(-1).shape[0]
     out: dict[str, Any] = {}
     for name in metrics:
-        if name in SCALAR_METRICS:
+        if name in tables.SUMMARY_SCALARS and name not in ALWAYS:
             out[name] = np.asarray(summary[name]).reshape(B)
     for name in ALWAYS:
         out[name] = np.asarray(summary[name]).reshape(B).astype(bool)
