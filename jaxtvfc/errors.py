@@ -6,7 +6,7 @@ user never sees a traceback from deep inside JAX for a malformed scenario.
 
 from __future__ import annotations
 
-__all__ = ["GraphError", "JaxtvfcError", "ScenarioError", "SweepError"]
+__all__ = ["GraphError", "JaxtvfcError", "ScenarioError", "SweepError", "did_you_mean"]
 
 
 class JaxtvfcError(Exception):
@@ -34,3 +34,15 @@ class GraphError(ScenarioError):
 class SweepError(ScenarioError):
     """A sweep spec (or a command-line override) is malformed: ``field`` is its place in the spec
     (``sweep.grid[1].values[3]``) or the override's key."""
+
+
+def did_you_mean(word: object, choices, prefix: str = "") -> str:
+    """``" (did you mean 'gains.kappa_g'?)"`` for the closest of ``choices`` to ``word`` (standard
+    library ``difflib``, cutoff 0.6; shown with ``prefix``), else ``""``: appended to an "unknown
+    key" message."""
+    import difflib
+
+    if not isinstance(word, str):
+        return ""
+    close = difflib.get_close_matches(word, [str(c) for c in choices], n=1, cutoff=0.6)
+    return f" (did you mean {prefix + close[0]!r}?)" if close else ""

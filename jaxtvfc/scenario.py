@@ -27,7 +27,7 @@ import numpy as np
 
 from jaxtvfc import attacks, graph, limits, trajectories
 from jaxtvfc.config import Config, Mode, Trajectory
-from jaxtvfc.errors import ScenarioError
+from jaxtvfc.errors import ScenarioError, did_you_mean
 from jaxtvfc.params import DECLS, DEFAULT_PERIOD, FORMS, Decl, Params, check_plain
 from jaxtvfc.defaults import default_params, validate
 
@@ -167,7 +167,8 @@ def _check_keys(section: str, table: Any, allowed) -> None:
         raise ScenarioError(section, "must be a table")
     for key in table:
         if key not in allowed:
-            raise ScenarioError(f"{section}.{key}", f"unknown key; allowed: {', '.join(sorted(allowed))}")
+            raise ScenarioError(f"{section}.{key}", f"unknown key{did_you_mean(key, allowed)}; "
+                               f"allowed: {', '.join(sorted(allowed))}")
 
 
 def _num(field: str, value, decl: Optional[Decl] = None) -> float:
@@ -437,7 +438,8 @@ def build_scenario(spec: dict[str, Any]) -> Scenario:
         raise ScenarioError("<root>", "a scenario must be a table")
     for section, table in spec.items():
         if section not in SCHEMA:
-            raise ScenarioError(section, f"unknown section; allowed: {', '.join(SCHEMA)}")
+            raise ScenarioError(section, f"unknown section{did_you_mean(section, SCHEMA)}; "
+                                         f"allowed: {', '.join(SCHEMA)}")
         if section != "attack":
             _check_keys(section, table, SCHEMA[section])
     cdecl = Config.decls()

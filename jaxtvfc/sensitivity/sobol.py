@@ -57,12 +57,16 @@ def scenario_model(doc: dict, sc, keys: Sequence[str], objective: str, key, temp
     """Per-sample model ``x -> objective`` of a scenario whose scalar keys are set to ``x``.
 
     Raises:
-        ValueError: a key with more than one scalar input (give a scalar key, e.g. ``attack[0].delta``).
+        ScenarioError: on ``--vary``, a key with more than one scalar input (give a scalar key, e.g.
+            ``attack[0].delta``).
     """
+    from jaxtvfc.errors import ScenarioError
+
     inputs = S.resolve_keys(doc, sc.params, keys)
     for k in inputs:
         if k.value.size != 1:
-            raise ValueError(f"{k.key}: Sobol inputs must be scalar keys")
+            raise ScenarioError("--vary", f"{k.key} holds {k.value.size} numbers: Sobol inputs must be scalar keys "
+                                "(e.g. attack[0].delta, gains.kappa_g)")
     idx = S.OBJECTIVES.index(objective)
 
     def f(x):

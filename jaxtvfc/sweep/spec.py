@@ -36,11 +36,14 @@ from typing import Any, Optional
 
 import numpy as np
 
-from jaxtvfc import graph
+from jaxtvfc import graph, tables
 from jaxtvfc.config import Config
-from jaxtvfc.errors import ScenarioError, SweepError
+from jaxtvfc.errors import ScenarioError, SweepError, did_you_mean
+from jaxtvfc.metrics import Summary
+from jaxtvfc.noise import NOISE_MODES  # the one vocabulary: common, independent, hash
 from jaxtvfc.params import Params
 from jaxtvfc.scenario import KEYFRAME_KEYS, SCHEMA, Scenario, build_scenario, read_toml
+from jaxtvfc.sweep import store
 
 __all__ = [
     "Axis",
@@ -48,6 +51,7 @@ __all__ = [
     "SweepSpec",
     "Group",
     "Plan",
+    "DEFAULT_METRICS",
     "METRICS",
     "NOISE_MODES",
     "load_spec",
@@ -57,25 +61,29 @@ __all__ = [
     "variant_document",
     "plan",
     "parse_override",
+    "check_counts",
+    "table_bytes",
+    "MAX_AXIS_POINTS",
 ]
 
-NOISE_MODES = ("common", "independent")
-"""``common``: draw d of every variant sees the same noise; ``independent``: every (variant, draw)
-its own stream."""
 
-METRICS = (
-    "restoration",
-    "restoration_window",
-    "modified_restoration",
-    "time_to_recover",
-    "min_index",
-    "recovered",
-    "diverged",
-    "detection_delay",
-    "detected",
-    "false_alarm_rate",
-)
-"""Metric names a spec may ask for (``metrics = [...]``; default: all)."""
+METRICS = tuple(f for f in Summary._fields if f in tables.SUMMARY_SCALARS or f in store.AGENT_METRICS)
+"""Metric names a spec may ask for (``metrics = [...]``), derived from
+:class:`~jaxtvfc.metrics.Summary`: every per-scenario scalar (:data:`jaxtvfc.tables.SUMMARY_SCALARS`)
+and the per-agent metrics a sweep table holds (:data:`jaxtvfc.sweep.store.AGENT_METRICS`)."""
+
+DEFAULT_METRICS = ("restoration", "restoration_window", "modified_restoration", "time_to_recover", "min_index",
+                   "recovered", "diverged", "detection_delay", "detected", "false_alarm_rate")
+"""The metrics of a spec that names none: a selection of :data:`METRICS`, in this order, which
+enters the spec hash and the table's column order; kept as it was so that existing run directories
+resume and tables stay as they were (a metric added to ``Summary`` is there when asked for)."""
+assert set(DEFAULT_METRICS) <= set(METRICS)
+
+MAX_AXIS_POINTS = 2000
+"""Distinct points of a spec's axes (grid and zip values, random draws), all axes together. Each
+point is built and checked as a scenario before the run (about 30 ms each on a 2-core CPU, twice:
+the spec check and the plan), so this cap keeps a spec's planning near a minute whatever its
+product; the variant count itself is limited by memory (:func:`check_counts`)."""
 
 _SWEEP_KEYS = ("name", "description", "base", "seeds", "seed", "noise", "metrics", "set", "grid", "zip", "random")
 _DISTS = {"uniform": 2, "loguniform": 2, "normal": 2, "choice": None}
@@ -85,11 +93,15 @@ _SEGMENT = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)(?:\[(\d+)\])?$")
 # --- dotted keys ---------------------------------------------------------------------------------
 
 
-def parse_key(key: str, field: str) -> list[tuple[str, Optional[int]]]:
+def parse_key(key: str, field: str, extra_sections: tuple[str, ...] = ()) -> list[tuple[str, Optional[int]]]:
     """Split a scenario key (``attack[0].bias``, ``formation.keyframes[1].shape``) into segments.
 
+    ``extra_sections`` are named beside the scenario sections when the section is unknown (the
+    ``sweep`` of a spec override, which the caller handles before this).
+
     Raises:
-        SweepError: on ``field`` if the key is malformed or names no scenario key.
+        SweepError: on ``field`` if the key is malformed or names no scenario key (with the
+            closest allowed name: "did you mean").
     """
     if not isinstance(key, str) or not key:
         raise SweepError(field, f"must be a scenario key such as 'gains.kappa_g', got {key!r}")
@@ -101,7 +113,9 @@ def parse_key(key: str, field: str) -> list[tuple[str, Optional[int]]]:
         segs.append((m.group(1), None if m.group(2) is None else int(m.group(2))))
     section, idx = segs[0]
     if section not in SCHEMA:
-        raise SweepError(field, f"unknown section {section!r} in {key!r}; allowed: {', '.join(SCHEMA)}")
+        allowed = (*SCHEMA, *extra_sections)
+        raise SweepError(field, f"unknown section {section!r} in {key!r}{did_you_mean(section, allowed)}; "
+                         f"allowed: {', '.join(allowed)}")
     if section == "attack":
         if idx is None:
             raise SweepError(field, f"attack keys name their table: 'attack[0].{segs[1][0] if len(segs) > 1 else 'delta'}'")
@@ -111,10 +125,12 @@ def parse_key(key: str, field: str) -> list[tuple[str, Optional[int]]]:
         raise SweepError(field, f"{key!r} names a section, not a key")
     name, sub = segs[1]
     if name not in SCHEMA[section]:
-        raise SweepError(field, f"unknown key {key!r}; allowed in [{section}]: {', '.join(SCHEMA[section])}")
+        raise SweepError(field, f"unknown key {key!r}{did_you_mean(name, SCHEMA[section], key.rsplit('.', 1)[0] + '.')}; allowed in "
+                         f"[{section}]: {', '.join(SCHEMA[section])}")
     if section == "formation" and name == "keyframes" and sub is not None and len(segs) == 3:
         if segs[2][0] not in KEYFRAME_KEYS or segs[2][1] is not None:
-            raise SweepError(field, f"unknown keyframe key in {key!r}; allowed: {', '.join(KEYFRAME_KEYS)}")
+            raise SweepError(field, f"unknown keyframe key in {key!r}{did_you_mean(segs[2][0], KEYFRAME_KEYS)}; "
+                             f"allowed: {', '.join(KEYFRAME_KEYS)}")
     elif sub is not None or len(segs) > 2:
         raise SweepError(field, f"malformed key {key!r}")
     return segs
@@ -150,22 +166,32 @@ def set_key(doc: dict, key: str, value: Any, field: str = "key") -> None:
     kfs[sub][segs[2][0]] = value
 
 
-def parse_override(text: str, field: str = "override") -> tuple[str, Any]:
+def parse_override(text: str, field: Optional[str] = None, extra_sections: tuple[str, ...] = ()) -> tuple[str, Any]:
     """``"gains.kappa_g=0.5"`` -> ``("gains.kappa_g", 0.5)`` (the value is parsed as TOML).
 
     Hydra-style dotted overrides for the command line; strings may be written bare
     (``scenario.mode=cl``). The key is checked like a spec key; the value is checked when the
-    scenario is built.
+    scenario is built. A Hydra multirun list (``gains.kappa_f=1,2``) is refused with the way to
+    sweep it: an override sets one value.
+
+    Raises:
+        SweepError: not ``KEY=VALUE``, an unknown key, or a comma list.
     """
     if "=" not in text:
-        raise SweepError(field, f"{text!r} is not KEY=VALUE (e.g. gains.kappa_g=0.5)")
+        raise SweepError(field or text, f"{text!r} is not KEY=VALUE (e.g. gains.kappa_g=0.5)")
     key, raw = text.split("=", 1)
     key = key.strip()
-    parse_key(key, field)
+    parse_key(key, field or key or "override", extra_sections)
     try:
         value = tomllib.loads(f"v = {raw.strip()}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw.strip()  # bare string (scenario.mode=cl)
+        if "," in value:
+            items = [v.strip() for v in value.split(",")]
+            raise SweepError(key, f"{raw.strip()!r} is a comma list; an override sets one value (a list value is "
+                             f"written in brackets: {key}=[{', '.join(items)}]). To sweep {key} over "
+                             f"{', '.join(items)}, write a sweep spec with [[sweep.grid]] key = \"{key}\", "
+                             f"values = [{', '.join(items)}] and run jaxtvfc sweep (docs/sweep.md)")
     return key, value
 
 
@@ -209,7 +235,7 @@ class SweepSpec:
         base_path: where it came from (``None`` for an inline ``[base]``).
         seeds: Monte Carlo noise draws per variant.
         seed: master seed.
-        noise: ``"common"`` or ``"independent"``.
+        noise: one of :data:`jaxtvfc.noise.NOISE_MODES` (``"common"``, ``"independent"``, ``"hash"``).
         metrics: metric names to keep.
         set: fixed overrides ``key -> value``.
         axes: grid axes, then zip axes, then the random axis (row-major variant order).
@@ -314,6 +340,7 @@ def _space(field: str, entry: dict) -> tuple[list, str]:
             raise SweepError(f"{field}.range", f"must be [start, stop] or [start, stop, step] integers, got {r!r}")
         if len(r) == 3 and r[2] == 0:
             raise SweepError(f"{field}.range", "step must not be 0")
+        _check_points_count(f"{field}.range", len(range(*r)))
         values = list(range(*r))
         if not values:
             raise SweepError(f"{field}.range", f"{r!r} is empty")
@@ -330,11 +357,74 @@ def _space(field: str, entry: dict) -> tuple[list, str]:
         raise SweepError(f"{field}.{how}", f"must be [lo, hi, n], got {spec!r}")
     lo, hi = _number(f"{field}.{how}[0]", spec[0]), _number(f"{field}.{how}[1]", spec[1])
     n = _int(f"{field}.{how}[2]", spec[2], 1)
+    _check_points_count(f"{field}.{how}[2]", n)
     if how == "linspace":
         return [float(v) for v in np.linspace(lo, hi, n)], "linear"
     if lo <= 0 or hi <= 0:
         raise SweepError(f"{field}.logspace", f"bounds are values (not exponents) and must be > 0, got {spec!r}")
     return [float(v) for v in np.geomspace(lo, hi, n)], "log"
+
+
+def _check_points_count(field: str, n: int) -> None:
+    """Refuse an axis of more than :data:`MAX_AXIS_POINTS` points before its values exist."""
+    if n > MAX_AXIS_POINTS:
+        raise SweepError(field, f"{n:,} points is more than the {MAX_AXIS_POINTS:,} a spec's axes may hold in all "
+                         "(each point is built and checked as a scenario before the run); use fewer values, or "
+                         "[sweep.random] with n <= the cap over the box")
+
+
+def table_bytes(rows: int, n_agents: int) -> int:
+    """Host bytes of a sweep's table of ``rows`` rows at ``n_agents`` agents (the chunk frames,
+    the assembled table and one copy while it is written): the count-only part of the memory
+    model, known before any variant is built."""
+    return rows * 8 * (24 + 2 * n_agents) * 3
+
+
+def _max_agents(spec: "SweepSpec", base_agents: int) -> int:
+    n = base_agents
+    for a in spec.axes:
+        for j, k in enumerate(a.keys):
+            if k == "scenario.n_agents":
+                n = max([n] + [int(p[j]) for p in a.points if isinstance(p[j], int) and not isinstance(p[j], bool)])
+    v = spec.set.get("scenario.n_agents")
+    return max(n, v) if isinstance(v, int) and not isinstance(v, bool) else n
+
+
+def check_counts(spec: "SweepSpec", memory: Optional[int] = None, memory_field: str = "--memory",
+                 n_agents: Optional[int] = None) -> None:
+    """Size refusals from the counts alone (variants x draws, axis points), before any variant is
+    built: called when a spec is read (against half the machine's available memory) and by
+    :func:`jaxtvfc.sweep.run.run_sweep` / ``dry_run`` with the run's ``--memory``.
+
+    Raises:
+        SweepError: naming the setting to change (the largest axis, ``sweep.seeds`` or
+            ``--memory``) and how many runs would fit.
+    """
+    from jaxtvfc import resources
+
+    points = sum(len(a.points) for a in spec.axes)
+    if points > MAX_AXIS_POINTS:
+        big = max(spec.axes, key=lambda a: len(a.points))
+        _check_points_count(big.field, points)
+    V, D = spec.n_variants, spec.seeds
+    rows = V * D
+    n = _max_agents(spec, 6 if n_agents is None else n_agents)
+    per_row = table_bytes(1, n) + 8 * (len(spec.axes) + 2)  # the table + the plan's point index
+    need = rows * per_row
+    budget = resources.memory_budget(memory)
+    if need <= budget:
+        return
+    fit = max(budget // per_row, 0)
+    product = " x ".join(f"{len(a.points):,}" for a in spec.axes) or "1"
+    big = max(spec.axes, key=lambda a: len(a.points), default=None)
+    where = "--memory" if memory is not None else "the memory budget (half of this machine's available memory)"
+    hint = (f"use fewer draws (sweep.seeds = {D:,}) or fewer values" if D > 1 else "use fewer values") + (
+        f" ({big.field} has {len(big.points):,})" if big is not None else "")
+    field = "sweep.seeds" if D > 1 and D >= max((len(a.points) for a in spec.axes), default=1) else (
+        big.field if big is not None else memory_field)
+    raise SweepError(field, f"{product} variants x {D:,} draw(s) = {rows:,} runs: their table alone needs about "
+                     f"{resources.format_size(need)}, more than {where} ({resources.format_size(budget)}); at most "
+                     f"{fit:,} runs fit: {hint}, or split the sweep")
 
 
 def _random_axis(table: dict, seed: int, field: str) -> RandomAxis:
@@ -343,6 +433,7 @@ def _random_axis(table: dict, seed: int, field: str) -> RandomAxis:
     if "n" not in table:
         raise SweepError(f"{field}.n", "required (the number of random variants)")
     n = _int(f"{field}.n", table["n"], 1)
+    _check_points_count(f"{field}.n", n)
     dists = []
     for key, d in table.items():
         if key == "n":
@@ -353,7 +444,8 @@ def _random_axis(table: dict, seed: int, field: str) -> RandomAxis:
             raise SweepError(kf, f"must be one distribution {{ {' | '.join(_DISTS)} = [...] }}, got {d!r}")
         (kind, args), = d.items()
         if kind not in _DISTS:
-            raise SweepError(f"{kf}.{kind}", f"unknown distribution; allowed: {', '.join(_DISTS)}")
+            raise SweepError(f"{kf}.{kind}", f"unknown distribution{did_you_mean(kind, _DISTS)}; "
+                             f"allowed: {', '.join(_DISTS)}")
         if not isinstance(args, list) or not args or (_DISTS[kind] and len(args) != _DISTS[kind]):
             raise SweepError(f"{kf}.{kind}", f"needs {'a non-empty list' if kind == 'choice' else '[a, b]'}, got {args!r}")
         if kind != "choice":
@@ -401,13 +493,14 @@ def parse_spec(doc: dict, root: Optional[Path] = None, name: str = "sweep", text
         raise SweepError("<root>", "a sweep spec must be a table")
     for key in doc:
         if key not in ("sweep", "base"):
-            raise SweepError(key, "unknown section; allowed: sweep, base")
+            raise SweepError(key, f"unknown section{did_you_mean(key, ('sweep', 'base'))}; allowed: sweep, base")
     sw = doc.get("sweep")
     if not isinstance(sw, dict):
         raise SweepError("sweep", "required: a [sweep] table")
     for key in sw:
         if key not in _SWEEP_KEYS:
-            raise SweepError(f"sweep.{key}", f"unknown key; allowed: {', '.join(_SWEEP_KEYS)}")
+            raise SweepError(f"sweep.{key}", f"unknown key{did_you_mean(key, _SWEEP_KEYS)}; "
+                             f"allowed: {', '.join(_SWEEP_KEYS)}")
     # The base scenario: a file (relative to the spec) or an inline [base] table, not both.
     base_path = None
     if "base" in sw and "base" in doc:
@@ -428,7 +521,7 @@ def parse_spec(doc: dict, root: Optional[Path] = None, name: str = "sweep", text
             raise SweepError("base", "must be a table (an inline scenario)")
     base = copy.deepcopy(base)
     try:
-        build_scenario(copy.deepcopy(base))
+        base_sc = build_scenario(copy.deepcopy(base))
     except ScenarioError as err:
         raise SweepError(f"base.{err.field}" if base_path is None else "sweep.base",
                          f"{err.field}: {err.message}" if base_path is not None else err.message) from None
@@ -444,12 +537,13 @@ def parse_spec(doc: dict, root: Optional[Path] = None, name: str = "sweep", text
     noise = sw.get("noise", "common")
     if noise not in NOISE_MODES:
         raise SweepError("sweep.noise", f"unknown mode {noise!r}; allowed: {', '.join(NOISE_MODES)}")
-    metrics = sw.get("metrics", list(METRICS))
+    metrics = sw.get("metrics", list(DEFAULT_METRICS))
     if not isinstance(metrics, list) or not metrics:
         raise SweepError("sweep.metrics", f"must be a non-empty list of metric names: {', '.join(METRICS)}")
     for i, m in enumerate(metrics):
         if m not in METRICS:
-            raise SweepError(f"sweep.metrics[{i}]", f"unknown metric {m!r}; allowed: {', '.join(METRICS)}")
+            raise SweepError(f"sweep.metrics[{i}]", f"unknown metric {m!r}{did_you_mean(m, METRICS)}; "
+                             f"allowed: {', '.join(METRICS)}")
 
     fixed = sw.get("set", {})
     if not isinstance(fixed, dict):
@@ -477,7 +571,8 @@ def parse_spec(doc: dict, root: Optional[Path] = None, name: str = "sweep", text
             raise SweepError(f, "must be a table {key, values | linspace | logspace}")
         for k in entry:
             if k not in ("key", "values", "linspace", "logspace", "range"):
-                raise SweepError(f"{f}.{k}", "unknown key; allowed: key, values, linspace, logspace, range")
+                raise SweepError(f"{f}.{k}", f"unknown key{did_you_mean(k, ('key', 'values', 'linspace', 'logspace', 'range'))}; "
+                                 "allowed: key, values, linspace, logspace, range")
         if "key" not in entry:
             raise SweepError(f"{f}.key", "required")
         parse_key(entry["key"], f"{f}.key")
@@ -494,7 +589,7 @@ def parse_spec(doc: dict, root: Optional[Path] = None, name: str = "sweep", text
             raise SweepError(f, "must be a table {keys, values}")
         for k in entry:
             if k not in ("keys", "values"):
-                raise SweepError(f"{f}.{k}", "unknown key; allowed: keys, values")
+                raise SweepError(f"{f}.{k}", f"unknown key{did_you_mean(k, ('keys', 'values'))}; allowed: keys, values")
         keys = entry.get("keys")
         if not isinstance(keys, list) or not keys:
             raise SweepError(f"{f}.keys", "must be a non-empty list of scenario keys")
@@ -518,6 +613,7 @@ def parse_spec(doc: dict, root: Optional[Path] = None, name: str = "sweep", text
 
     spec = SweepSpec(name, description, base, base_path, seeds, seed, noise, tuple(metrics), dict(fixed),
                      tuple(axes), text)
+    check_counts(spec, n_agents=base_sc.config.n_agents)  # from the counts, before any variant is built
     _check_points(spec)
     return spec
 
@@ -619,6 +715,7 @@ class Plan:
     spec: SweepSpec
     groups: list[Group]
     variants: Any  # pandas.DataFrame: variant, group, one column per swept key
+    warnings: list[str] = dataclasses.field(default_factory=list)  # jaxtvfc run's sanity warnings, once each
 
     @property
     def n_variants(self) -> int:
@@ -739,6 +836,7 @@ def plan(spec: SweepSpec, *, spot_checks: int = 3, max_builds: int = 20000) -> P
 
     builds = 0
     rng = np.random.default_rng(spec.seed)
+    sanity: dict[str, list] = {}  # field -> [first message, its variant, variants warned]
     for cfg, row_lists in members.items():
         rows = np.sort(np.concatenate(row_lists))
         g_index = len(groups)
@@ -808,6 +906,9 @@ def plan(spec: SweepSpec, *, spot_checks: int = 3, max_builds: int = 20000) -> P
         dtype = g_base.params.x0.dtype
         params = Params(**{n: jnp.asarray(batched[n] if n in batched else leaves[n], dtype) for n in Params._fields})
         _validate_batch(cfg, params, varying, rows, spec, idx)
+        for w in _sanity_group(cfg, params, rows, spec, idx, g_doc):
+            total = sanity.setdefault(w.field, [w.message, int(rows[w.row]), 0])
+            total[2] += w.count
         groups.append(Group(g_index, cfg, rows, params, varying))
 
     table = {"variant": np.arange(V), "group": group_of}
@@ -816,7 +917,37 @@ def plan(spec: SweepSpec, *, spot_checks: int = 3, max_builds: int = 20000) -> P
             table[key] = _column([axis.points[p][j] for p in idx[:, a]])
     if masked or len({g.config.edges for g in groups}) > 1 or any("edge_weights" in g.varying for g in groups):
         table.update(_topology_columns(groups, V))
-    return Plan(spec, groups, pd.DataFrame(table))
+    warnings = [msg if V == 1 else f"{msg} (in {n:,} of {V:,} variants; the first: {_variant_label(spec, idx, v)})"
+                for msg, v, n in sanity.values()]
+    return Plan(spec, groups, pd.DataFrame(table), warnings)
+
+
+def _variant_label(spec: SweepSpec, idx: np.ndarray, v: int) -> str:
+    """``variant 3 (attack[0].t_start = 100.0, gains.kappa_g = 0.5)``: a variant and its keys."""
+    keys = [f"{k} = {a.points[idx[v, j]][i]!r}" for j, a in enumerate(spec.axes) for i, k in enumerate(a.keys)]
+    return f"variant {v}" + (f" ({', '.join(keys)})" if keys else " (the base with sweep.set)")
+
+
+def _sanity_group(cfg: Config, params: Params, rows: np.ndarray, spec: SweepSpec, idx: np.ndarray,
+                  doc: dict) -> list:
+    """``jaxtvfc run``'s sanity rules (:func:`jaxtvfc.limits.sanity_rows`, the same code) on every
+    variant of a group: a refusal names the variant and its keys; warnings are returned (one per
+    rule, with the number of variants) for the plan to report once.
+
+    A sweep records no trajectory (summaries only), so the decimation rules do not apply.
+    """
+    from jaxtvfc import limits
+
+    tables = doc.get("attack", [])
+    tables = [tables] if isinstance(tables, dict) else tables
+    names = {a["agent"] - 1: f"attack[{q}]" for q, a in enumerate(tables if isinstance(tables, list) else [])
+             if isinstance(a, dict) and isinstance(a.get("agent"), int)}
+    try:
+        return limits.sanity_rows(cfg, params, record_every=0, attack_names=names,
+                                  row_name=lambda r: _variant_label(spec, idx, int(rows[r])))
+    except ScenarioError as err:
+        where = ", ".join(a.field for a in spec.axes) or "sweep"
+        raise SweepError(where, f"{err.field}: {err.message}") from None
 
 
 def _topology_merge(configs: list) -> set:
