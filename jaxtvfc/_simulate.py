@@ -306,7 +306,8 @@ def attacked_step(cfg: Config, params: Params, system: SystemState, m: metrics.M
     system, out, alarm = system_step(cfg, params, system, k, noise)
     out = out._replace(index_ref=jnp.asarray(index_ref, params.x0.dtype))
     m = metrics.metrics_step(
-        cfg, params, m, k, out.index, out.index_ref, alarm, out.attack_active, out.diverged
+        cfg, params, m, k, out.index, out.index_ref, alarm, out.attack_active, out.diverged,
+        out.position - out.desired,
     )
     return system, m, out
 

@@ -28,6 +28,38 @@ integrated to the end. Then
 
 Integrals are left Riemann sums with the step dt. A diverged run scores index 0 from its
 divergence on.
+
+Stability (issue 23; NOTES item 1: the unstable attack grows :math:`\xi` at
+:math:`\sigma(\kappa_g c_a - 1)`). With :math:`e_k = \max_i\|\tilde x_i(t_k)\|` the largest true
+tracking error, the fit set is every step inside an attack window (some agent attacked) of a run
+not yet diverged with ``growth_floor`` :math:`\le e_k \le \min(` ``growth_ceiling``, ``divergence_bound``
+:math:`)`. Over it, with :math:`s = t - t_a` and :math:`y = \ln e`:
+
+* ``growth_rate`` :math:`\hat\lambda = S_{sy}/S_{ss}` (least-squares slope, 1/s; 0 with fewer than
+  3 points), ``growth_rate_se`` its standard error :math:`\sqrt{(S_{yy} - S_{sy}^2/S_{ss})/((n-2)S_{ss})}`,
+  ``growth_points`` n; only the five regression sums are carried, so memory does not grow with the
+  horizon, and once the error has left the fit band more steps add nothing (horizon-independent);
+* ``unstable``: :math:`\hat\lambda >` ``growth_tol``; ``peak_error`` :math:`\max_{t\ge t_a} e` (m).
+
+Resilience family per attack window (issue 23; resmetric, arXiv 2501.18245; Sansavini's IRM;
+Bruneau's triangle; ``docs/metrics.md``). Window w is attacked agent w's: its *segment* runs from its
+onset :math:`t_{s,w}` to the next later onset of another attacked agent (or the end of the run). The
+*dip* is :math:`[t_d, t_{ns}]`: :math:`t_d` the last step before the onset, :math:`t_{ns}` the first step
+from which the segment stays recovered (:math:`I \ge I_{ref} - \varepsilon`, as above; the segment's
+end if it never does; the onset step if it never leaves). With :math:`Q = I` on the dip's n samples:
+
+* ``time_below`` :math:`dt\,\#\{k \in \text{segment}: I_k < \theta\}` (``index_threshold``);
+* ``robustness`` :math:`Q_{t_r} = \min_{dip} Q` (first minimum at :math:`t_r`);
+* ``auc`` the trapezoid mean :math:`\bar Q = (\sum Q - (Q_{t_d} + Q_{t_{ns}})/2)/(n-1)`;
+* ``recovery_rate`` :math:`1/(t_{ns} - t_d)` (1/s; resmetric's ``dip_to_recovery_rate``);
+* ``irm`` :math:`Q_{t_r}\,(\mathrm{RAPI}_{RP}/\mathrm{RAPI}_{DP})\,(\mathrm{TAPL} + 1)^{-1}\,\mathrm{RA}` with
+  :math:`\mathrm{RAPI}_{DP} = (Q_{t_d} - Q_{t_r})/(t_r - t_d)`, :math:`\mathrm{RAPI}_{RP} = (Q_{t_{ns}} -
+  Q_{t_r})/(t_{ns} - t_r)` (0 if :math:`t_{ns} = t_r`), :math:`\mathrm{TAPL} = Q_{t_d} - \bar Q`,
+  :math:`\mathrm{RA} = |(Q_{t_{ns}} - Q_{t_r})/(Q_{t_d} - Q_{t_r})|`; where there is no decline
+  (:math:`Q_{t_r} = Q_{t_d}`, which resmetric refuses) ``irm`` is :math:`Q_{t_d}/(\mathrm{TAPL}+1)`;
+* ``dip_end`` :math:`t_{ns}` (s).
+
+Agents not attacked hold 0 (``dip_end`` -1). ``resilience`` tables reduce them to the worst window.
 """
 
 from __future__ import annotations
@@ -49,6 +81,7 @@ __all__ = [
     "init_metrics",
     "metrics_step",
     "performance_index",
+    "segment_end",
 ]
 
 
@@ -76,6 +109,16 @@ def attack_onset(params: Params) -> Scalar:
     return jnp.where(jnp.any(params.attack_on > 0), t, params.window[0])
 
 
+def segment_end(params: Params) -> AgentScalar:
+    """End of each attack window's segment: the next later onset of another attacked agent
+    (the largest float when none; agents not attacked get it too)."""
+    dtype = params.attack_t_start.dtype
+    big = jnp.asarray(jnp.finfo(dtype).max, dtype)
+    ts = params.attack_t_start
+    later = (params.attack_on > 0)[None, :] & (ts[None, :] > ts[:, None])
+    return jnp.min(jnp.where(later, ts[None, :], big), axis=1)
+
+
 class MetricState(NamedTuple):
     """Running summaries carried in the scan (all fixed-shape arrays)."""
 
@@ -91,6 +134,32 @@ class MetricState(NamedTuple):
     false_alarms: Scalar
     clean_steps: Scalar
     diverged_step: Int[Array, ""]
+    # stability: regression sums of log e over the fit set, s = t - t_a
+    g_n: Scalar
+    g_s: Scalar
+    g_ss: Scalar
+    g_y: Scalar
+    g_sy: Scalar
+    g_yy: Scalar
+    peak_error: Scalar
+    # resilience family, one entry per attack window (agent)
+    w_below: AgentScalar
+    w_qd: AgentScalar
+    w_kd: AgentInt
+    w_sum: AgentScalar
+    w_n: AgentScalar
+    w_min: AgentScalar
+    w_kmin: AgentInt
+    w_last: AgentScalar
+    w_klast: AgentInt
+    w_prev_unrec: AgentBool
+    w_unrec_end: AgentBool
+    d_sum: AgentScalar
+    d_n: AgentScalar
+    d_min: AgentScalar
+    d_kmin: AgentInt
+    d_qe: AgentScalar
+    d_ke: AgentInt
 
 
 class Summary(NamedTuple):
@@ -109,12 +178,31 @@ class Summary(NamedTuple):
     diverged: Bool[Array, ""]
     diverged_time: Scalar
     attack_onset: Scalar
+    growth_rate: Scalar
+    growth_rate_se: Scalar
+    growth_points: Scalar
+    unstable: Bool[Array, ""]
+    peak_error: Scalar
+    time_below: AgentScalar
+    robustness: AgentScalar
+    recovery_rate: AgentScalar
+    auc: AgentScalar
+    irm: AgentScalar
+    dip_end: AgentScalar
+
+
+NEW_SCALARS = ("growth_rate", "growth_rate_se", "growth_points", "unstable", "peak_error")
+"""Summary scalars added by issue 23 (tables list them only where asked)."""
+PER_WINDOW = ("time_below", "robustness", "recovery_rate", "auc", "irm", "dip_end")
+"""Summary fields with one entry per attack window (agent), like ``detection_delay``."""
 
 
 def init_metrics(cfg: Config, params: Params) -> MetricState:
     """Empty running summaries."""
     dt = params.kappa_f.dtype
     z = jnp.zeros((), dt)
+    za = jnp.zeros((cfg.n_agents,), dt)
+    neg = jnp.full((cfg.n_agents,), -1, jnp.int32)
     return MetricState(
         cum_loss=z,
         restoration=z,
@@ -128,6 +216,11 @@ def init_metrics(cfg: Config, params: Params) -> MetricState:
         false_alarms=z,
         clean_steps=z,
         diverged_step=jnp.asarray(-1, jnp.int32),
+        g_n=z, g_s=z, g_ss=z, g_y=z, g_sy=z, g_yy=z, peak_error=z,
+        w_below=za, w_qd=jnp.ones((cfg.n_agents,), dt), w_kd=neg, w_sum=za, w_n=za,
+        w_min=jnp.ones((cfg.n_agents,), dt), w_kmin=neg, w_last=za, w_klast=neg,
+        w_prev_unrec=jnp.zeros((cfg.n_agents,), bool), w_unrec_end=jnp.zeros((cfg.n_agents,), bool),
+        d_sum=za, d_n=za, d_min=jnp.ones((cfg.n_agents,), dt), d_kmin=neg, d_qe=za, d_ke=neg,
     )
 
 
@@ -141,6 +234,7 @@ def metrics_step(
     alarm: AgentBool,
     active: AgentScalar,
     diverged: Bool[Array, ""],
+    x_tilde: AgentVector,
 ) -> MetricState:
     """Fold step k (time ``k dt``) into the running summaries.
 
@@ -150,6 +244,7 @@ def metrics_step(
         alarm: the detector's alarm per agent (``DetectorOut.alarm``; the KL test: ``D >= chi``).
         active: attack indicator per agent.
         diverged: the run's diverged flag at this step.
+        x_tilde: the true tracking errors :math:`x_i - h_i` at :math:`t_k` (the index's input).
     """
     dtype = index.dtype
     t = k.astype(dtype) * cfg.dt
@@ -165,6 +260,32 @@ def metrics_step(
     first = jnp.where((m.first_alarm < 0) & alarm & (active > 0), k, m.first_alarm)
     first_active = jnp.where((m.first_active < 0) & (active > 0), k, m.first_active)
     clean = (((params.attack_on <= 0) | (t < params.attack_t_start)) & ~diverged).astype(dtype)
+
+    # Stability: regression sums of y = ln e over the fit band (module docstring).
+    e = jnp.max(safe_norm(x_tilde))
+    ceiling = jnp.minimum(params.growth_ceiling, params.divergence_bound)
+    fit = jnp.any(active > 0) & ~diverged & (e >= params.growth_floor) & (e <= ceiling)
+    y = jnp.log(jnp.where(fit, e, 1.0))
+    sr = t - attack_onset(params)
+    w = fit.astype(dtype)
+    peak = jnp.where(after & ~diverged, jnp.maximum(m.peak_error, e), m.peak_error)
+
+    # Resilience family per attack window (module docstring).
+    ts = params.attack_t_start
+    attacked = params.attack_on > 0
+    in_seg = attacked & (t >= ts) & (t < segment_end(params))
+    # The dip's first sample t_d: the step before the onset (the onset step itself at t_s <= 0).
+    pre = attacked & (((t < ts) & (t + dt >= ts)) | (in_seg & (m.w_kd < 0)))
+    unrec_now = in_seg & (index < index_ref - params.recover_eps)
+    kk = jnp.broadcast_to(k, (cfg.n_agents,)).astype(jnp.int32)
+    idx = jnp.broadcast_to(index, (cfg.n_agents,))
+    w_sum = jnp.where(pre, idx, m.w_sum + jnp.where(in_seg, idx, 0.0))
+    w_n = jnp.where(pre, 1.0, m.w_n + in_seg.astype(dtype))
+    lower = pre | (in_seg & (idx < m.w_min))
+    w_min = jnp.where(lower, idx, m.w_min)
+    w_kmin = jnp.where(lower, kk, m.w_kmin)
+    w_kd = jnp.where(pre, kk, m.w_kd)
+    snap = in_seg & (m.w_prev_unrec | (m.d_ke <= w_kd))
     return MetricState(
         cum_loss=cum,
         restoration=restoration,
@@ -178,6 +299,68 @@ def metrics_step(
         false_alarms=m.false_alarms + jnp.sum(clean * alarm.astype(dtype)),
         clean_steps=m.clean_steps + jnp.sum(clean),
         diverged_step=jnp.where(diverged & (m.diverged_step < 0), k, m.diverged_step),
+        g_n=m.g_n + w,
+        g_s=m.g_s + w * sr,
+        g_ss=m.g_ss + w * sr * sr,
+        g_y=m.g_y + w * y,
+        g_sy=m.g_sy + w * sr * y,
+        g_yy=m.g_yy + w * y * y,
+        peak_error=peak,
+        w_below=m.w_below + (in_seg & (idx < params.index_threshold)).astype(dtype) * dt,
+        w_qd=jnp.where(pre, idx, m.w_qd),
+        w_kd=w_kd,
+        w_sum=w_sum,
+        w_n=w_n,
+        w_min=w_min,
+        w_kmin=w_kmin,
+        w_last=jnp.where(in_seg, idx, m.w_last),
+        w_klast=jnp.where(in_seg, kk, m.w_klast),
+        w_prev_unrec=jnp.where(in_seg, unrec_now, m.w_prev_unrec),
+        w_unrec_end=jnp.where(in_seg, unrec_now, m.w_unrec_end),
+        d_sum=jnp.where(snap, w_sum, m.d_sum),
+        d_n=jnp.where(snap, w_n, m.d_n),
+        d_min=jnp.where(snap, w_min, m.d_min),
+        d_kmin=jnp.where(snap, w_kmin, m.d_kmin),
+        d_qe=jnp.where(snap, idx, m.d_qe),
+        d_ke=jnp.where(snap, kk, m.d_ke),
+    )
+
+
+def _resilience_family(cfg: Config, params: Params, m: MetricState):
+    """Per-window ``time_below, robustness, recovery_rate, auc, irm, dip_end`` (module docstring)."""
+    dtype = m.w_sum.dtype
+    dt = jnp.asarray(cfg.dt, dtype)
+    # The dip ends at the segment's end when the last segment step is unrecovered.
+    full = m.w_unrec_end
+    q_sum = jnp.where(full, m.w_sum, m.d_sum)
+    n = jnp.where(full, m.w_n, m.d_n)
+    q_min = jnp.where(full, m.w_min, m.d_min)
+    k_min = jnp.where(full, m.w_kmin, m.d_kmin)
+    q_e = jnp.where(full, m.w_last, m.d_qe)
+    k_e = jnp.where(full, m.w_klast, m.d_ke)
+    k_d, q_d = m.w_kd, m.w_qd
+    ok = (params.attack_on > 0) & (k_e >= 0) & (n >= 2.0)
+    n_safe = jnp.where(ok, n, 2.0)
+    auc = (q_sum - 0.5 * (q_d + q_e)) / (n_safe - 1.0)
+    span = (k_e - k_d).astype(dtype) * dt
+    rate = 1.0 / jnp.where(span > 0, span, 1.0)
+    t_dec = (k_min - k_d).astype(dtype) * dt
+    t_rec = (k_e - k_min).astype(dtype) * dt
+    decline = (t_dec > 0) & (q_d > q_min)
+    rapi_dp = (q_d - q_min) / jnp.where(decline, t_dec, 1.0)
+    rapi_rp = jnp.where(t_rec > 0, (q_e - q_min) / jnp.where(t_rec > 0, t_rec, 1.0), 0.0)
+    ratio = rapi_rp / jnp.where(decline, rapi_dp, 1.0)
+    ra = jnp.abs((q_e - q_min) / jnp.where(decline, q_d - q_min, 1.0))
+    tapl = q_d - auc
+    irm = jnp.where(decline, q_min * ratio * ra / (tapl + 1.0), q_d / (tapl + 1.0))
+    zero = jnp.zeros_like(auc)
+    return (
+        jnp.where(ok, m.w_below, zero),
+        jnp.where(ok, q_min, zero),
+        jnp.where(ok, rate, zero),
+        jnp.where(ok, auc, zero),
+        jnp.where(ok, irm, zero),
+        jnp.where(ok, k_e.astype(dtype) * dt, -1.0),
     )
 
 
@@ -195,6 +378,20 @@ def finalize(cfg: Config, params: Params, m: MetricState, n_steps: int) -> Summa
     # Counted in steps from the first step inside the window (exact 0 for an immediate alarm).
     delay = jnp.where(detected, (m.first_alarm - m.first_active).astype(dtype) * dt, -1.0)
     diverged = m.diverged_step >= 0
+    # Least-squares slope of ln e on s from the carried sums (centred: S_ss = sum s^2 - (sum s)^2/n).
+    n_fit = m.g_n
+    has_fit = n_fit >= 3.0
+    n_safe = jnp.where(has_fit, n_fit, 3.0)
+    sss = m.g_ss - m.g_s * m.g_s / n_safe
+    ssy = m.g_sy - m.g_s * m.g_y / n_safe
+    syy = m.g_yy - m.g_y * m.g_y / n_safe
+    good = has_fit & (sss > 0)
+    sss_safe = jnp.where(good, sss, 1.0)
+    rate = jnp.where(good, ssy / sss_safe, 0.0)
+    rss = jnp.maximum(syy - ssy * ssy / sss_safe, 0.0)
+    var = rss / ((n_safe - 2.0) * sss_safe)
+    se = jnp.where(good & (var > 0), jnp.sqrt(jnp.where(var > 0, var, 1.0)), 0.0)
+    fam = _resilience_family(cfg, params, m)
     return Summary(
         restoration=m.restoration,
         time_to_recover=jnp.maximum(t_r - t_a, 0.0),
@@ -211,4 +408,15 @@ def finalize(cfg: Config, params: Params, m: MetricState, n_steps: int) -> Summa
         diverged=diverged,
         diverged_time=jnp.where(diverged, m.diverged_step.astype(dtype) * dt, -1.0),
         attack_onset=t_a,
+        growth_rate=rate,
+        growth_rate_se=se,
+        growth_points=m.g_n,
+        unstable=rate > params.growth_tol,
+        peak_error=m.peak_error,
+        time_below=fam[0],
+        robustness=fam[1],
+        recovery_rate=fam[2],
+        auc=fam[3],
+        irm=fam[4],
+        dip_end=fam[5],
     )

@@ -328,6 +328,22 @@ class Params(NamedTuple):
     divergence_bound: Annotated[Scalar, Decl(
         "metrics.divergence_bound", (), 1e6, "a tracking error above this flags the run `diverged`", unit="m",
         lo=0.0, lo_open=True, allow_inf=True)]
+    growth_floor: Annotated[Scalar, Decl(
+        "metrics.growth_floor", (), 0.05,
+        "`growth_rate` fits log ‖x̃‖ only over attack-window steps with floor <= ‖x̃‖_max <= ceiling "
+        "(below the floor the error is noise and formation transients)", unit="m", lo=0.0, lo_open=True)]
+    growth_ceiling: Annotated[Scalar, Decl(
+        "metrics.growth_ceiling", (), 1e4,
+        "upper end of the `growth_rate` fit (capped at `divergence_bound`; float64 keeps all digits far "
+        "below 1e15)", unit="m", lo=0.0, lo_open=True, allow_inf=True)]
+    growth_tol: Annotated[Scalar, Decl(
+        "metrics.growth_tol", (), 0.1,
+        "`unstable` = `growth_rate` above this (exponential growth; a bounded or slowly drifting error "
+        "fits a slope near 0)", unit="1/s", lo=0.0)]
+    index_threshold: Annotated[Scalar, Decl(
+        "metrics.index_threshold", (), 0.9,
+        "threshold θ of `time_below` (time with I < θ in each attack window; resmetric's "
+        "`time_below_threshold`)", lo=0.0, hi=1.0)]
     # realism: beyond the ideal model
     u_max: Annotated[Scalar, Decl(
         "realism.u_max", (), math.inf, "actuator saturation on \\|u_i\\|", unit="m/s²", lo=0.0, lo_open=True,

@@ -50,7 +50,7 @@ from jaxtvfc._simulate import (
     SimResult, attacked_step, init_sim, init_system, simulate_one, system_step, twin_step,
 )
 from jaxtvfc.config import Config, Params
-from jaxtvfc.noise import NOISE_MODES, _batch_draw, _batch_sample, draw_noise, drawn_channels
+from jaxtvfc.noise import NOISE_MODES, _batch_draw, _batch_sample, draw_noise, drawn_channels, fold_key
 
 __all__ = [
     "ENGINES",
@@ -181,7 +181,7 @@ def _to_soa(params: Params, vary: tuple) -> Params:
 
 
 def _noise_batched(cfg: Config, noise: str) -> bool:
-    return bool(cfg.noise) and noise != "crn"
+    return bool(cfg.noise) and noise != "common"
 
 
 ENGINES = ("soa", "vmap")
@@ -269,14 +269,14 @@ def run_batch_fast(
 
     Noise (``noise``; the draws of :mod:`jaxtvfc.noise`):
 
-    * ``"independent"`` (default): variant v has its own key, ``key_v = jr.fold_in(key, v)`` for
+    * ``"independent"`` (default): variant v has its own key, ``key_v = fold_key(key, v)`` for
       its global index v (or ``key[v]`` when ``key`` holds ``(B,)`` keys), and sees exactly the
       noise ``jaxtvfc.simulate(..., key_v)`` sees. A variant's numbers are a pure function of
       (key, v, step): independent of chunk size, its position in a chunk, padding and devices.
     * ``"hash"``: like ``independent`` (same per-variant keys) but drawn by
       :func:`jaxtvfc.noise.hash_normals` (a counter-based integer hash instead of threefry:
       cheaper, not cryptographic, tails cut at ~5.3 sigma; no one-scenario counterpart).
-    * ``"crn"``: common random numbers: every variant (in every chunk) sees the same noise,
+    * ``"common"``: common random numbers: every variant (in every chunk) sees the same noise,
       exactly the draws :func:`jaxtvfc.simulate` makes with ``key``. Variants are then *not*
       independent: their results are positively correlated, so differences between variants
       (e.g. mode A vs mode B, attack 1 vs attack 2) have a much lower variance than with
@@ -300,8 +300,8 @@ def run_batch_fast(
             default ``jr.key(seed)``.
         batch: total number of variants (required with a callable ``params``).
         seed: used when ``key`` is None.
-        noise: one of :data:`~jaxtvfc.noise.NOISE_MODES` (``"independent"``, ``"hash"``,
-            ``"crn"``).
+        noise: one of :data:`~jaxtvfc.noise.NOISE_MODES` (``"common"``, ``"independent"``,
+            ``"hash"``).
         rng_impl: PRNG implementation for the default key (``None`` = JAX default, threefry).
         chunk_size: variants per compiled call (memory bound); the last chunk is padded so one
             compiled kernel serves every chunk. Default: the whole batch.
@@ -327,7 +327,7 @@ def run_batch_fast(
         :class:`~jaxtvfc.metrics.Summary` of NumPy arrays, batch axis first.
 
     Raises:
-        ValueError: unknown noise mode or engine, missing ``batch``, per-variant keys with ``crn`` or of
+        ValueError: unknown noise mode or engine, missing ``batch``, per-variant keys with ``common`` or of
             the wrong length, or a later chunk varying in a leaf declared shared.
     """
     if noise not in NOISE_MODES:
@@ -350,8 +350,8 @@ def run_batch_fast(
     if not jnp.issubdtype(jnp.asarray(key).dtype, jax.dtypes.prng_key):
         raise ValueError("key: give a typed PRNG key (jax.random.key) or an array of them")
     per_key = jnp.ndim(key) == 1
-    if per_key and noise == "crn":
-        raise ValueError("key: noise 'crn' takes one key shared by the batch, got an array of keys")
+    if per_key and noise == "common":
+        raise ValueError("key: noise 'common' takes one key shared by the batch, got an array of keys")
     if per_key and key.shape[0] != B:
         raise ValueError(f"key: {key.shape[0]} per-variant keys for a batch of {B}")
     if jnp.ndim(key) > 1:
@@ -412,7 +412,7 @@ def run_batch_fast(
                         f"Params leaf {f!r} was shared in the first chunk but differs later; "
                         "pass vary=[...] naming every swept leaf"
                     )
-        if noise == "crn":
+        if noise == "common":
             k = key
         elif per_key:
             k = _pad_rows(key[start:stop], width)
@@ -589,7 +589,8 @@ def _soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, b
 
     step = _soa.scalarize(lambda p, s, kk, zz: system_step(cfg, p, s, kk, zz), W)
     met_step = _soa.scalarize(
-        lambda p, m, kk, i, r, a, act, dv: metrics.metrics_step(cfg, p, m, kk, i, r, a, act, dv), batch)
+        lambda p, m, kk, i, r, a, act, dv, pos, des: metrics.metrics_step(cfg, p, m, kk, i, r, a, act, dv,
+                                                                           pos - des), batch)
 
     def body(carry, _):
         sys_c, met_c, k, raw = carry
@@ -611,7 +612,8 @@ def _soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, b
             ref_e[()] = ref
         else:
             ref_e = _soa.to_elements(jnp.ones((), dtype), False)
-        att = [_take_lanes(x, 0, batch) for x in (out.index, alarm, out.attack_active, out.diverged)]
+        att = [_take_lanes(x, 0, batch)
+               for x in (out.index, alarm, out.attack_active, out.diverged, out.position, out.desired)]
         met_new = met_step(pe, _unflatten_elems(met_c, met_meta), ke, att[0], ref_e, *att[1:])
         sys_c = _carry_cast(_flatten_elems(sys_new)[0], sys_dt, W)
         met_c = _carry_cast(_flatten_elems(met_new)[0], met_dt, batch)
@@ -789,7 +791,7 @@ def _sharded_chunk(cfg: Config, devices: tuple, engine: str, batch: int, groups:
 
     Every batched kernel array (varying Params leaves, the per-variant keys, ``gidx``, the
     summaries; the twin's Params too when the twin is per variant) carries the batch as its last
-    axis, split in ``len(devices)`` equal shards; shared leaves, a ``crn`` key and the twin
+    axis, split in ``len(devices)`` equal shards; shared leaves, a ``common`` key and the twin
     groups' Params are replicated (each device computes the few group twins itself). Each device
     runs the one-device kernel on its shard: the same program with ``batch / len(devices)``, so
     every variant's numbers are the same as unsharded (tested). Built once per static signature.
@@ -806,7 +808,7 @@ def _sharded_chunk(cfg: Config, devices: tuple, engine: str, batch: int, groups:
     kernel = functools.partial(fn, cfg, batch=per, groups=per if twin_per_variant else groups, gather=gather,
                                vary=vary, twin_vary=twin_vary, noise=noise, draw=draw, n_steps=n_steps,
                                unroll=unroll)
-    keys_batched = noise != "crn"
+    keys_batched = noise != "common"
 
     def run(params, twin_params, gidx, key):
         pspec = params._make([_batch_spec(jnp.ndim(x)) if v else P() for x, v in zip(params, vary)])
@@ -834,9 +836,8 @@ def _sharded_chunk(cfg: Config, devices: tuple, engine: str, batch: int, groups:
 
 @functools.partial(jax.jit, static_argnames=("n",))
 def _variant_keys(key, start, n: int):
-    """``jr.fold_in(key, v)`` for the global variant indices ``v = start, ..., start + n - 1``."""
-    idx = start + jnp.arange(n, dtype=jnp.uint32)
-    return jax.vmap(jr.fold_in, in_axes=(None, 0))(key, idx)
+    """:func:`jaxtvfc.noise.fold_key` of the global variant indices ``v = start, ..., start + n - 1``."""
+    return fold_key(key, start + jnp.arange(n, dtype=jnp.uint32))
 
 
 def _shard_devices(devices: Optional[Sequence], chunk: int) -> list:
