@@ -55,24 +55,6 @@ class _Parser(argparse.ArgumentParser):
         else:
             field, text = "usage", message
         print(f"ERROR: {field}: {text}", file=sys.stderr)
-        sys.exit(2)
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse, with usage errors in the house format: ``ERROR: <field>: <message>``, exit 2."""
-
-    def error(self, message):  # noqa: D401 - argparse's hook
-        self.print_usage(sys.stderr)
-        m = re.match(r"argument ([^:]+): (.*)", message, re.S)
-        if m:
-            field, text = m.group(1).split("/")[0], m.group(2)
-        elif message.startswith("the following arguments are required: "):
-            field, text = message.split(": ", 1)[1].split(",")[0].strip(), "required"
-        elif message.startswith("unrecognized arguments: "):
-            field, text = message.split(": ", 1)[1].split()[0], "unrecognized argument; see --help"
-        else:
-            field, text = "usage", message
-        print(f"ERROR: {field}: {text}", file=sys.stderr)
         sys.exit(EXIT_USAGE)
 
 
