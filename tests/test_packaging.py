@@ -97,6 +97,7 @@ def installed(tmp_path_factory):
                 tmp=tmp)
 
 
+@pytest.mark.slow  # builds the wheel and a venv (module fixture)
 def test_wheel_has_one_top_level_name_and_every_file(installed):
     with zipfile.ZipFile(installed["wheel"]) as zf:
         names = zf.namelist()
@@ -113,6 +114,7 @@ def test_wheel_has_one_top_level_name_and_every_file(installed):
     assert not expected - set(names), f"missing from the wheel: {sorted(expected - set(names))}"
 
 
+@pytest.mark.slow
 def test_installed_wheel_runs_a_packaged_example(installed):
     venv, python, empty = installed["venv"], installed["python"], installed["empty"]
     probe = (

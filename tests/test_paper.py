@@ -1,13 +1,12 @@
 """``jaxtvfc paper``: the quick run produces every file, and the paper's qualitative claims hold.
 
 All assertions are on metrics computed here (never on saved numbers). The quick run is shared by
-the tests through a module fixture; the dt-convergence and growth-rate checks run their own short
+the tests through a session fixture (``tests/conftest.py``); the dt-convergence and growth-rate checks run their own short
 noise-free / fine-step scenarios derived from the shipped ``sweeps/paper`` files.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 
@@ -18,7 +17,7 @@ import pytest
 
 import jaxtvfc
 from jaxtvfc.analysis import paper
-from jaxtvfc.engine import batch
+from jaxtvfc import engine
 
 FIGURES = [
     "fig3_index_snapshots",
@@ -42,10 +41,9 @@ FILES = [f"{f}.{e}" for f in FIGURES for e in ("png", "pdf")] + [
 
 
 @pytest.fixture(scope="module")
-def quick(tmp_path_factory):
-    out = tmp_path_factory.mktemp("paper")
-    res = paper.run(argparse.Namespace(out=str(out), quick=True, seeds=2), log=lambda *a: None)
-    return out, res
+def quick(paper_quick):
+    """The session's shared ``paper --quick`` run (``tests/conftest.py``)."""
+    return paper_quick
 
 
 def test_quick_writes_every_file_with_finite_metrics(quick):
@@ -65,6 +63,24 @@ def test_quick_writes_every_file_with_finite_metrics(quick):
     info = json.loads((out / "run_info.json").read_text())
     assert (info["quick"], info["seeds"]) == (True, 2)
     assert math.isfinite(info["wall_s"]) and info["wall_s"] > 0
+
+
+def test_claims_come_from_the_registry(quick):
+    """One registry entry per claim (C1..C19 in report order), each rendered into REPORT.md with a
+    verdict its rule gave on this run's numbers."""
+    out, res = quick
+    assert [c.id for c in paper.CLAIMS] == [f"C{i}" for i in range(1, 20)]
+    assert [c["id"] for c in res["claims"]] == [c.id for c in paper.CLAIMS]
+    report = (out / "REPORT.md").read_text()
+    for entry, c in zip(paper.CLAIMS, res["claims"]):
+        assert c["claim"] == entry.statement and c["verdict"] in ("supported", "partly", "contradicted")
+        cells = [str(c[k]).replace("|", "\\|") for k in ("id", "figure", "claim", "ours", "verdict")]
+        assert "| " + " | ".join(cells) + " |" in report, c["id"]
+    ev = paper.Evidence(res["scenarios"], res["results"], res["fit"])
+    c1 = next(c for c in paper.CLAIMS if c.id == "C1")
+    numbers = c1.measure(ev)
+    assert c1.verdict(numbers) == ("supported" if numbers["min_index"] > 0.99 else "contradicted")
+    assert c1.verdict(dict(numbers, min_index=0.5)) == "contradicted"
 
 
 def test_attack_free_index_near_one(quick):
@@ -127,7 +143,7 @@ def test_unstable_growth_rate_matches_lyapunov():
         base._replace(config=cfg),
         attack_t_start=[3.0] * 6, attack_t_end=[1e9] * 6, attack_on=[0, 0, 0, 1, 0, 0], attack_bias=np.zeros((6, 2)),
     )
-    res = batch.run_batch(cfg, batch.broadcast_params(sc.params, 2), batch.seed_keys(0, 2), record_every=5)
+    res = engine.run_batch(cfg, engine.broadcast_params(sc.params, 2), engine.seed_keys(0, 2), record_every=5)
     traj = {k: np.asarray(v) for k, v in res.trajectory._asdict().items()}
     slopes, n = paper.xi_growth_rate(traj, 3, 3.0)
     p = sc.params

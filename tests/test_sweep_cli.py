@@ -1,26 +1,22 @@
 """The sweep layer's commands end to end (STYLE F33): ``sweep``, ``table``, ``heatmap``, ``triangle``
 and dotted overrides on ``run``/``sweep``/``triangle``.
 
-One subprocess runs ``jaxtvfc sweep`` as a user would (exit code, files, columns); the others call
-:func:`jaxtvfc.cli.main` in this process (same parser and error mapping, shared compile cache).
+Every command runs through :func:`jaxtvfc.cli.main`, the console script's entry point, in this
+process (same parser and error mapping, shared compile cache): exit code, files, columns.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
-import os
-import subprocess
-import sys
 import textwrap
-from pathlib import Path
+import types
 
 import pandas as pd
 import pytest
 
 from jaxtvfc import cli
-
-REPO = Path(__file__).resolve().parents[1]
-ENV = dict(os.environ, JAX_PLATFORMS="cpu")
 
 BASE = """
 [scenario]
@@ -62,10 +58,13 @@ def files(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def swept(files):
-    """``jaxtvfc sweep`` through a subprocess, as a user runs it."""
+    """``jaxtvfc sweep`` through :func:`jaxtvfc.cli.main` in this process (the console script's
+    entry point), its output captured."""
     out = files / "out"
-    r = subprocess.run([sys.executable, "-m", "jaxtvfc", "sweep", files / "spec.toml", "--out", out, "--csv"],
-                       cwd=REPO, env=ENV, capture_output=True, text=True, timeout=600)
+    stdout, stderr = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        code = cli.main(["sweep", str(files / "spec.toml"), "--out", str(out), "--csv"])
+    r = types.SimpleNamespace(returncode=code, stdout=stdout.getvalue(), stderr=stderr.getvalue())
     assert r.returncode == 0, r.stderr
     return out, r
 

@@ -354,7 +354,7 @@ def test_chunk_size_from_the_memory_budget(specs):
 @pytest.mark.parametrize("text", ["four", "4 parsecs", "-1G", "0", "1KiB"])
 def test_sweep_memory_flag_refuses(text, specs, capsys):
     # The one --memory grammar (jaxtvfc.resources.parse_size), through the sweep command.
-    assert cli.main(["sweep", str(specs["common"]), "--memory", text, "--dry-run"]) == 2
+    assert cli.main(["sweep", str(specs["common"]), f"--memory={text}", "--dry-run"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("ERROR: --memory: must be") and "Traceback" not in err, err
 
