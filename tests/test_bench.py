@@ -34,6 +34,7 @@ def tiny(tmp_path_factory):
     return out, data
 
 
+@pytest.mark.slow  # the whole bench end to end (tiny preset); the README's `bench --quick` runs in the slow suite too
 def test_tiny_bench_writes_report(tiny):
     out, data = tiny
     for name in ("REPORT.md", "throughput.csv", "run_info.json"):
@@ -57,6 +58,7 @@ def test_tiny_bench_writes_report(tiny):
     json.loads((out / "run_info.json").read_text())
 
 
+@pytest.mark.slow
 def test_tiny_bench_ratios_and_targets_are_computed(tiny):
     out, data = tiny
     yard = {(r["dtype"], r["devices"]): r for r in data["rows"]["yardstick"]}
@@ -209,11 +211,11 @@ def test_engines_section_agree():
 
     import jaxtvfc
     from jaxtvfc import io as _resources
-    from jaxtvfc.engine import batch
+    from jaxtvfc import engine
 
     sc = jaxtvfc.load_scenario(_resources.sweeps_dir() / "studies" / "base_sim.toml")
     cfg = dataclasses.replace(sc.config, mode="cl_gain", duration=0.5)
-    p = batch.broadcast_params(sc.params, 3)
+    p = engine.broadcast_params(sc.params, 3)
     p = p._replace(attack_bias=p.attack_bias * np.arange(1.0, 4.0)[:, None, None])  # (B, N, n)
     rows = {e: bench.engine_rate(cfg, p, jr.key(0), e, 40) for e, _ in bench.ENGINE_CASES}
     ref = rows["soa"]["summary"]
