@@ -13,7 +13,7 @@ machine, so the ratios are meaningful even where the absolute rates are not:
   group on its own. The shipped grid (8 x 8 points per mode) is too small for a stable rate, so
   the full preset runs the same axes with more points (:func:`workload_plan`); the report says how
   many;
-* beside it (the sweep's kernel, :func:`jaxtvfc.engine.batch.run_batch_fast`, on the headline group's
+* beside it (the sweep's kernel, :func:`jaxtvfc.engine.run`, on the headline group's
   Params, fewer steps: the kernel is a ``lax.scan``, so its cost per step is constant): the
   independent-noise rate (the sweep's ``noise = "independent"``), N in {6, 24, 96}, a batch-size
   scan up to ``--max-batch`` (1e6 on a GPU, memory checked up front with :mod:`jaxtvfc.resources`);
@@ -357,14 +357,14 @@ def _twin_note(spec, g) -> str:
     """How the kernel runs the attack-free twin for group ``g``: once per chunk, once per group of
     variants with the same non-attack numbers (counted on the group's Params), or per variant."""
     from jaxtvfc import attacks
-    from jaxtvfc.engine import batch
+    from jaxtvfc.engine import _twin
 
     if not g.config.reference_twin:
         return "off"
     if spec.noise != "common":
         return "one per variant (independent noise)"
     p = chunk_params(g, g.size)
-    groups, _, _ = batch._twin_groups(p, tuple(f in g.varying for f in p._fields), False)
+    groups, _, _ = _twin.twin_groups(p, tuple(f in g.varying for f in p._fields), False)
     if groups == 1:
         return "one, shared by the chunk"
     varying = [v for v in g.varying if v not in attacks.ATTACK_FIELDS]
@@ -474,14 +474,15 @@ def _keys(spec, draw: int, B: int, noise: str):
 def kernel_rate(spec, g, B: int, steps: int, noise: str) -> dict:
     """Rate of the sweep's kernel on ``B`` variants of group ``g`` for ``steps`` steps: a first
     call (compiles) on draw 0, a timed call on draw 1 (same compiled kernel)."""
-    from jaxtvfc.engine import batch
+    from jaxtvfc import engine
 
     params = chunk_params(g, B)
 
     def call(draw):
-        return batch.run_batch_fast(g.config, params, _keys(spec, draw, B, noise), noise=noise, chunk_size=B,
-                                    engine=batch.choose_engine(g.config),  # a full-length run's engine
-                                    vary=g.varying, n_steps=steps, bake_shared=True)  # as the sweep runs it
+        return engine.run(g.config, params, _keys(spec, draw, B, noise), vary=g.varying, noise=noise,
+                          engine=engine.Engine(engine.choose_engine(g.config),  # a full-length run's engine
+                                               bake_shared=True),  # as the sweep runs it
+                          chunks=B, record=engine.Record(n_steps=steps)).summary
 
     _, _, comp = timed(lambda: call(0))
     out, wall, again = timed(lambda: call(1))
@@ -702,7 +703,7 @@ ENGINE_CASES = (
     ("soa", "scalarized structure of arrays (`jaxtvfc.engine._soa`, the engine), the shared numbers compiled in as "
             "constants as the sweep layer runs it (`bake_shared=True`)"),
     ("soa_traced", "the same with the shared numbers traced (`bake_shared=False`, the default of "
-                   "`run_batch_fast`: one compiled kernel for any shared values)"),
+                   "`jaxtvfc.engine.Engine`: one compiled kernel for any shared values)"),
     ("vmap", "`jax.vmap`, batch first inside (the large-N fallback)"),
     ("vmap_last", "`jax.vmap` with `in_axes = out_axes = -1` (batch-last carry)"),
 )
@@ -713,17 +714,17 @@ def engine_rate(cfg, params, key, engine: str, steps: int) -> dict:
     (compiles), then a timed call on the same compiled kernel; same noise, sharing and twin."""
     import jax
 
-    from jaxtvfc.engine import batch
+    from jaxtvfc.engine import _batched, _kernels
     from jaxtvfc.noise import drawn_channels
 
-    B = batch.batch_size(params)
-    vflags = batch._varying_leaves(params)
+    B = _batched.batch_size(params)
+    vflags = _batched.batched_mask(_batched.varying_fields(params))
     draw = drawn_channels(cfg, params, vflags, "common")
     eng, layout = {"vmap_last": ("vmap", "last"), "soa_traced": ("soa", "first")}.get(engine, (engine, "first"))
 
     def call():
-        return jax.device_get(batch._soa_call(cfg, params, key, vflags, "common", draw, steps, engine=eng,
-                                              layout=layout, bake_shared=engine == "soa"))
+        return jax.device_get(_kernels.call_chunk(cfg, params, key, vflags, "common", draw, steps, engine=eng,
+                                                  layout=layout, bake_shared=engine == "soa"))
 
     out, first, comp = timed(call)
     _, wall, again = timed(call)
@@ -792,8 +793,7 @@ def measure_numpy(b: Bench) -> list:
     import jax.numpy as jnp
     import jax.tree_util as jtu
 
-    from jaxtvfc import noise
-    from jaxtvfc.engine import batch
+    from jaxtvfc import engine, noise
     from jaxtvfc.analysis import numpy_batched
 
     ref, looked = _reference()
@@ -832,8 +832,8 @@ def measure_numpy(b: Bench) -> list:
             b.log(f"  {r['case']} B={r['B']} {r['n_steps']} steps: {r['agent_steps_per_s']:.3g} agent-steps/s")
         # Agreement on the same noise: three variants, a short run.
         n3, T2 = min(3, B), P["agree_steps"]
-        p3 = batch.take(pb, 0, n3)
-        fast = batch.run_batch_fast(cfg, p3, key, noise="common", n_steps=T2, vary=g.varying)
+        p3 = engine.take(pb, 0, n3)
+        fast = engine.run(cfg, p3, key, vary=g.varying, noise="common", record=engine.Record(n_steps=T2)).summary
         nb = numpy_batched.run_batched(cfg, p3, n3, lambda k: draws[k], desired, n_steps=T2)
         dev_b = max(float(np.max(np.abs(np.asarray(getattr(fast, f), float) - np.asarray(nb[f], float))))
                     for f in fast._fields)
@@ -934,7 +934,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 import numpy as np
 from jaxtvfc.analysis import bench
-from jaxtvfc.engine import batch
+from jaxtvfc import engine
 V, chunk, steps = {V}, {chunk}, {steps}
 spec, pl = bench.workload_plan(modes=(bench.HEADLINE_MODE,))
 g = bench._headline_group(pl)
@@ -948,8 +948,8 @@ def peak_mb():
         pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 before = peak_mb()
-res = batch.run_batch_fast(g.config, lambda a, b: batch.take(base, 0, b - a), batch=V, chunk_size=chunk,
-                           n_steps=steps, vary=g.varying, noise="common", key=bench._keys(spec, 0, 1, "common"))
+res = engine.run(g.config, lambda a, b: engine.take(base, 0, b - a), bench._keys(spec, 0, 1, "common"), batch=V,
+                 vary=g.varying, noise="common", chunks=chunk, record=engine.Record(n_steps=steps)).summary
 table = sum(np.asarray(x).nbytes for x in res)
 print(json.dumps(dict(V=V, rss_mb=peak_mb(), rss_before_mb=before, table_mb=table / 2**20)))
 """
@@ -959,7 +959,7 @@ print(json.dumps(dict(V=V, rss_mb=peak_mb(), rss_before_mb=before, table_mb=tabl
          columns=("V", "chunk", "n_steps", "rss_before_mb", "rss_mb", "table_mb"))
 def measure_rss(b: Bench) -> list:
     """Peak RSS (``VmHWM``) of the headline kernel at two variant counts, one chunk of inputs at
-    a time (``run_batch_fast(params=callable)``)."""
+    a time (``jaxtvfc.engine.run(params=callable)``)."""
     if not b.P["rss"]:
         b.note("memory", "Skipped in this preset.")
         return []
@@ -1131,8 +1131,10 @@ def run(out, preset: str = "full", log=print, max_batch: Optional[int] = None, y
     _io.atomic_write_text(out / "REPORT.md", text)
     data = dict(preset=preset, machine=machine, rows=b.rows, notes=b.notes, targets=targets(b),
                 section_wall_s=b.wall, wall_s=wall, yardstick=str(ypath) if ypath else None,
-                batch_sizes=list(sizes), git=_io.git_revision())
-    _io.atomic_write_json(out / "run_info.json", data)  # written last: its presence marks a complete run
+                batch_sizes=list(sizes))
+    # The manifest core of jaxtvfc.io (format, command, times, provenance incl. the git revision),
+    # written last: its presence marks a complete run.
+    _io.write_manifest(out / _io.MANIFEST, _io.finish_manifest(_io.new_manifest("bench", **data)))
     log("")
     log(text)
     return data

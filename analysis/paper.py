@@ -34,7 +34,7 @@ Reliability (:mod:`jaxtvfc.io`):
   ``--memory`` or the machine's available memory) are checked, and ``--out`` is probed writable,
   before anything is compiled.
 
-The XLA persistent compilation cache is off by default (:mod:`jaxtvfc.engine._xla_cache`:
+The XLA persistent compilation cache is off by default (:func:`jaxtvfc.resources.enable_compile_cache`:
 ``JAXTVFC_XLA_CACHE=1`` turns it on, keyed by this CPU); the wall time of a cold and a warm run is
 reported in ``run_info.json`` / ``docs/paper.md``.
 """
@@ -140,7 +140,7 @@ PARTIAL = ".partial"  # per-group raw results of an unfinished run (resume state
 
 def _enable_cache() -> Optional[str]:
     """The persistent compilation cache as ``JAXTVFC_XLA_CACHE`` says (off by default)."""
-    from jaxtvfc.engine._xla_cache import enable_compile_cache
+    from jaxtvfc.resources import enable_compile_cache
 
     return enable_compile_cache()
 

@@ -235,7 +235,7 @@ def main(argv=None) -> int:
     from jaxtvfc import io
 
     io.atomic_write_text(out / "REPORT.md", "\n".join(lines))
-    io.atomic_write_json(out / io.MANIFEST, dict(command="studies", studies=walls, **io.provenance()))
+    io.write_manifest(out / io.MANIFEST, io.finish_manifest(io.new_manifest("studies", studies=walls)))
     for name, w in walls.items():
         print(f"{name}: " + ("resumed (every chunk was on disk)" if w.get("resumed") else f"{w['wall_s']:.0f} s"))
     print(f"wrote {out / 'REPORT.md'} (timings: {out / io.MANIFEST})")

@@ -454,14 +454,15 @@ def provenance() -> dict:
     }
 
 
-def new_manifest(command: str, **fields: Any) -> dict:
+def new_manifest(command: str, *, started: Optional[str] = None, **fields: Any) -> dict:
     """A manifest: the core every command shares, then the command's own ``fields``.
 
     The core: ``format`` (:data:`MANIFEST_FORMAT`), ``command`` (the subcommand), ``started``
-    (:func:`now`), ``finished`` (``None`` until :func:`finish_manifest`), and :func:`provenance`.
+    (``started``, a :func:`now` taken when the command began; default :func:`now`), ``finished``
+    (``None`` until :func:`finish_manifest`), and :func:`provenance`.
     """
-    return {"format": MANIFEST_FORMAT, "command": command, "started": now(), "finished": None,
-            **provenance(), **fields}
+    return {"format": MANIFEST_FORMAT, "command": command, "started": now() if started is None else started,
+            "finished": None, **provenance(), **fields}
 
 
 def finish_manifest(manifest: dict, **fields: Any) -> dict:

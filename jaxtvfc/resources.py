@@ -18,10 +18,13 @@ a scenario's sizes are :mod:`jaxtvfc.limits`, which the loader applies):
   :func:`check_memory` refuses an estimate above the budget, naming the setting that would fit.
 * **Host devices.** One host device per core, set up by the entry points before JAX's backend
   starts (below).
+* **Compile cache.** :func:`enable_compile_cache`: XLA's persistent compilation cache, off by
+  default and keyed by this CPU when on (section "The compile cache" below). Like the host
+  devices it is process set-up that only entry points do.
 
 XLA's CPU backend gives a process one device, which the batch engine keeps busy on about one
 core. With ``--xla_force_host_platform_device_count=n`` in ``XLA_FLAGS`` it exposes n host
-devices instead, and :func:`jaxtvfc.engine.batch.run_batch_fast` shards a large chunk over them
+devices instead, and :func:`jaxtvfc.engine.run` shards a large chunk over them
 (``jax.shard_map``), one core each. The flag is read once, when the backend initialises (the
 first array or ``jax.devices()`` call), so it must be set before that: ``import jaxtvfc`` does
 not initialise the backend (tested), and the entry points (``jaxtvfc.cli.main``, the
@@ -42,8 +45,10 @@ would be noise, the process simply keeps its devices). Library code never calls 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import os
+import platform
 import re
 import sys
 from pathlib import Path
@@ -65,7 +70,12 @@ __all__ = [
     "carry_bytes",
     "check_memory",
     "check_run",
+    "XLA_CACHE_ENV",
+    "XLA_CACHE_ROOT",
+    "cache_dir",
     "configure_host_devices",
+    "cpu_fingerprint",
+    "enable_compile_cache",
     "estimate_memory",
     "format_size",
     "machine_memory",
@@ -456,3 +466,108 @@ def check_run(cfg, params, *, record_every: int, record_field: str = "scenario.r
     warnings += check_memory(est, memory=memory, memory_field=memory_field, record_field=record_field,
                              record_every=record_every, batch_field=batch_field, batch=batch)
     return est, warnings
+
+
+# ----------------------------------------------------------------------------------------------
+# The compile cache
+# ----------------------------------------------------------------------------------------------
+# The XLA persistent compilation cache: off by default, keyed by the CPU when on.
+#
+# Entry points only (``jaxtvfc run``, ``jaxtvfc sweep`` and ``jaxtvfc paper``; not ``jaxtvfc bench``, which measures
+# compile times; scripts may call :func:`enable_compile_cache` too); the library never touches
+# ``jax.config``.
+#
+# Why off by default. A cached executable is machine code for the CPU that compiled it. With
+# JAX/jaxlib 0.10.1 on CPU:
+#
+# * on hosts whose LLVM tuning adds ``+prefer-no-gather``/``+prefer-no-scatter`` (AVX-512 Intel,
+#   e.g. Cascade Lake) *every* cached entry is rejected on reload, each with a log line "cpu_aot_loader
+#   ... Machine type used for XLA:CPU compilation doesn't match ... could lead to execution errors
+#   such as SIGILL" (jax-ml/jax#38445, openxla/xla#44565): the cache costs disk and prints 14-18
+#   alarming lines per run while saving nothing;
+# * a cache directory shared between machines (a network home, a copied container) would hand one
+#   CPU's code to another.
+#
+# Where it does work (here, an AMD EPYC: ``jaxtvfc paper --quick`` 64 s cold -> 37 s warm) it is one
+# environment variable away, and then its directory is keyed by this CPU's identity (model name and
+# feature flags from ``/proc/cpuinfo``, the machine type) and the JAX/jaxlib versions, so an entry
+# written on one CPU is never read on another.
+#
+# ``JAXTVFC_XLA_CACHE``: unset, ``0``, ``off``: no cache (default); ``1``, ``on``: on, under
+# ``~/.cache/jaxtvfc/xla``; any other value: on, under that directory. The entries go to
+# ``<root>/<machine>-<key>/``. Clear it with ``rm -rf ~/.cache/jaxtvfc/xla``.
+
+XLA_CACHE_ENV = "JAXTVFC_XLA_CACHE"
+"""Environment variable: unset/``0``/``off``: no cache; ``1``/``on``: :data:`XLA_CACHE_ROOT`; else a directory."""
+
+XLA_CACHE_ROOT = Path.home() / ".cache" / "jaxtvfc" / "xla"
+"""Where ``JAXTVFC_XLA_CACHE=1`` keeps the cache (one keyed subdirectory per CPU and JAX version)."""
+
+_OFF = ("", "0", "off", "no", "false", "none")
+_ON = ("1", "on", "yes", "true", "default")
+
+
+def _cpu_identity(cpuinfo: Optional[str] = None) -> str:
+    """Model name and feature flags of the first processor listed in ``/proc/cpuinfo``."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text(errors="replace")
+        except OSError:
+            cpuinfo = ""
+    keep = ("model name", "flags", "features", "cpu implementer", "cpu part", "vendor_id", "isa")
+    fields: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        if not line.strip():
+            if fields:
+                break  # first processor only: they are identical on one host
+            continue
+        name, _, value = line.partition(":")
+        name = name.strip().lower()
+        if name in keep:
+            value = value.strip()
+            if name in ("flags", "features"):
+                value = " ".join(sorted(value.split()))
+            fields[name] = value
+    if not fields:  # no /proc/cpuinfo (macOS, ...): what the platform module knows
+        fields["processor"] = platform.processor()
+    return "\n".join(f"{k}={v}" for k, v in sorted(fields.items()))
+
+
+def cpu_fingerprint(cpuinfo: Optional[str] = None) -> str:
+    """A short key of this CPU and the JAX/jaxlib versions (16 hex digits).
+
+    Args:
+        cpuinfo: the text of ``/proc/cpuinfo`` (default: read it).
+    """
+    import jax
+    import importlib.metadata
+
+    text = "\n".join([platform.machine(), _cpu_identity(cpuinfo), f"jax={jax.__version__}",
+                      f"jaxlib={importlib.metadata.version('jaxlib')}"])
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def cache_dir(root, fingerprint: Optional[str] = None) -> Path:
+    """The keyed cache directory ``<root>/<machine>-<fingerprint>``."""
+    return Path(root).expanduser() / f"{platform.machine() or 'cpu'}-{fingerprint or cpu_fingerprint()}"
+
+
+def enable_compile_cache(setting: Optional[str] = None) -> Optional[str]:
+    """Turn the persistent cache on as ``JAXTVFC_XLA_CACHE`` (or ``setting``) says.
+
+    Call before the first compilation.
+
+    Returns:
+        The keyed cache directory in use, or ``None`` when the cache is off.
+    """
+    import jax
+
+    value = os.environ.get(XLA_CACHE_ENV, "") if setting is None else setting
+    if value.strip().lower() in _OFF:
+        return None
+    root = XLA_CACHE_ROOT if value.strip().lower() in _ON else Path(value)
+    where = cache_dir(root)
+    where.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(where))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    return str(where)

@@ -524,8 +524,9 @@ def test_record_every_zero_from_the_file_and_the_flag(tmp_path):
     info = json.loads((a / "run_info.json").read_text())
     assert info["record_every"] == 0 and info["outputs"] == ["metrics.json"]
     assert sorted(p.name for p in b.iterdir()) == ["metrics.json", "run_info.json", "timeseries.parquet"]
-    for key in ("jaxtvfc", "jax", "jaxlib", "python", "x64", "git", "seed", "scenario"):
-        assert key in info, key
+    for key in ("format", "command", "started", "finished", "precision", "x64", "git", "host", "seed", "scenario"):
+        assert key in info, key  # the manifest core of jaxtvfc.io, then the run's own fields
+    assert {"jaxtvfc", "jax", "jaxlib", "numpy", "python"} <= set(info["versions"]) and info["command"] == "run"
     assert info["seed"] == 3 and info["scenario"]["config"]["duration"] == 2.0
     assert info["scenario"]["params"]["u_max"] == "inf"  # JSON has no inf: TOML's spelling
     assert json.loads((a / "metrics.json").read_text()) == json.loads((b / "metrics.json").read_text()) | {
@@ -725,7 +726,7 @@ def test_sigkill_while_writing_the_outputs_leaves_no_torn_file(tmp_path, paper_c
 _CACHE_SCRIPT = """
 import sys
 import jax, jax.numpy as jnp
-from jaxtvfc.engine import _xla_cache
+from jaxtvfc import resources as _xla_cache
 _xla_cache.cpu_fingerprint = lambda cpuinfo=None: sys.argv[2]   # pretend to be another CPU
 hits = []
 jax.monitoring.register_event_listener(
@@ -756,13 +757,13 @@ def test_compile_cache_is_keyed_by_the_cpu(tmp_path):
 
 
 def test_cpu_fingerprint_and_default_off(monkeypatch):
-    from jaxtvfc.engine import _xla_cache
+    from jaxtvfc import resources as _xla_cache
 
     base = "processor\t: 0\nvendor_id\t: X\nmodel name\t: CPU 1\nflags\t\t: sse avx avx2\n\nprocessor\t: 1\n"
     assert _xla_cache.cpu_fingerprint(base) == _xla_cache.cpu_fingerprint(base.replace("sse avx avx2", "avx2 sse avx"))
     assert _xla_cache.cpu_fingerprint(base) != _xla_cache.cpu_fingerprint(base.replace("avx2", "avx512f"))
     assert _xla_cache.cpu_fingerprint(base) != _xla_cache.cpu_fingerprint(base.replace("CPU 1", "CPU 2"))
-    monkeypatch.delenv(_xla_cache.ENV, raising=False)
+    monkeypatch.delenv(_xla_cache.XLA_CACHE_ENV, raising=False)
     assert _xla_cache.enable_compile_cache() is None
     for off in ("0", "off", ""):
         assert _xla_cache.enable_compile_cache(off) is None

@@ -72,7 +72,10 @@ def swept(files):
 def test_sweep_command_writes_the_run_directory(swept):
     out, r = swept
     assert "12 rows" in r.stdout and "table.parquet" in r.stdout
-    assert r.stderr == ""  # not a terminal: no progress bar
+    # Not a terminal: no bar, one progress line at the start and one per chunk (issue 20 item 7).
+    lines = r.stderr.splitlines()
+    assert lines and all(line.startswith("spec: ") and " runs (" in line and "ETA" in line for line in lines), r.stderr
+    assert lines[0].startswith("spec: 0/12 runs") and lines[-1].startswith("spec: 12/12 runs (100 %)"), r.stderr
     table = pd.read_parquet(out / "table.parquet")
     assert list(table.columns) == ["variant", "draw", "group", "attack[0].bias", "gains.kappa_g", "restoration",
                                    "time_to_recover", "min_index", "recovered", "diverged"]

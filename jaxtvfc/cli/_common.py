@@ -180,7 +180,7 @@ def load_spec(path, overrides: Sequence[str] = ()):
             name = head[len("sweep."):]
             if name not in SPEC_KEYS or "=" not in item:
                 raise SweepError(head, f"an override of the spec sets one of sweep.{', sweep.'.join(SPEC_KEYS)} "
-                                 f"(KEY=VALUE){did_you_mean(name, SPEC_KEYS)}; axes are edited in the file")
+                                 f"(KEY=VALUE){did_you_mean(name, SPEC_KEYS, 'sweep.')}; axes are edited in the file")
             sw[name] = _toml_value(item.split("=", 1)[1])
             continue
         key, value = specmod.parse_override(item, extra_sections=("sweep",))

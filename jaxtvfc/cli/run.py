@@ -111,6 +111,10 @@ class RunCommand:
         import jax
         import jax.random as jr
 
+        from jaxtvfc.io import now
+
+        started = now()
+
         from jaxtvfc import io, limits, resources, tables
         from jaxtvfc.config import Config
         from jaxtvfc.defaults import validate
@@ -125,9 +129,7 @@ class RunCommand:
             check_plain("--record-every", Config.decls()["record_every"], args.record_every)
         memory = memory_flag(args.memory)
         out_dir(args.out, create=False)
-        from jaxtvfc.engine._xla_cache import enable_compile_cache
-
-        enable_compile_cache()  # JAXTVFC_XLA_CACHE (off by default); before anything compiles
+        resources.enable_compile_cache()  # JAXTVFC_XLA_CACHE (off by default); before anything compiles
         # 2. The scenario (the loader caps the sizes before building anything).
         sc = load_scenario(args.scenario, args.overrides)
         if args.float32:
@@ -186,7 +188,7 @@ class RunCommand:
                 analysis("plots").overview(sc, res.trajectory, out / "overview.png", summary=res.summary)
                 written.append("overview.png")
         info = io.new_manifest(
-            "run", scenario_file=str(Path(args.scenario).resolve()), overrides=list(args.overrides),
+            "run", started=started, scenario_file=str(Path(args.scenario).resolve()), overrides=list(args.overrides),
             scenario=_resolved(sc), seed=seed, record_every=every, outputs=written,
             memory_estimate_bytes=estimate.total, compile_s=round(compile_s, 3), simulate_s=round(sim_s, 3),
         )

@@ -100,7 +100,7 @@ def parse_vary(items) -> tuple[list[str], list[list[float]]]:
 def _write_timings(path: Path, command: str, wall_s: float) -> None:
     """Timings and provenance beside a committed result, never in it (``<stem>.run_info.json``,
     gitignored): a rerun that computes the same numbers leaves the result files byte-identical."""
-    io.atomic_write_json(path, dict(command=command, wall_s=round(wall_s, 3), **io.provenance()))
+    io.write_manifest(path, io.finish_manifest(io.new_manifest(command, wall_s=round(wall_s, 3))))
 
 
 def _plots():
@@ -567,4 +567,6 @@ class SobolCommand:
         return 0
 
 
-COMMANDS = (SensitivityCommand, AttackSearchCommand, SobolCommand)
+from jaxtvfc.cli.calibrate import CalibrateCommand  # noqa: E402  (issue 23: its own module)
+
+COMMANDS = (SensitivityCommand, AttackSearchCommand, SobolCommand, CalibrateCommand)

@@ -73,7 +73,7 @@ class SweepCommand:
         p.add_argument("--devices", default=None,
                        help="local devices to shard each chunk over: 'all' or N (default: every local device, one "
                             "per core unless JAXTVFC_HOST_DEVICES says otherwise, for chunks of at least "
-                            "jaxtvfc.engine.batch.SHARD_MIN_BATCH runs; smaller chunks run on one)")
+                            "jaxtvfc.engine.SHARD_MIN_BATCH runs; smaller chunks run on one)")
         p.add_argument("--executor", choices=("local", "dask"), default="local", help="where chunks run")
         p.add_argument("--scheduler", default=None, help="Dask scheduler address (with --executor dask)")
         p.add_argument("--dry-run", action="store_true",
@@ -97,7 +97,7 @@ class SweepCommand:
             print(text)
             return 0
         out = Path(args.out) if args.out else Path("results") / "sweeps" / spec.name
-        from jaxtvfc.engine._xla_cache import enable_compile_cache
+        from jaxtvfc.resources import enable_compile_cache
 
         enable_compile_cache()  # JAXTVFC_XLA_CACHE (off by default): reruns and resumes skip the compile
         argv = _resume_command(args, out)
