@@ -59,6 +59,40 @@ def operating_point(pts, det, target=1e-3):
     return int(ok[np.argmax(fa[ok])]) if ok.size else int(np.argmin(fa)), fa
 
 
+def false_alarm_table(rows) -> list[str]:
+    """The attack-free NIS alarm rates with rejections off / on (:func:`detectors_study.false_alarms`):
+    the mean of the runs' rates with its 95 % Student t interval over runs (run-to-run spread,
+    :func:`jaxtvfc.tables.mean_interval`), the binomial interval it replaces, the variance factor
+    (variance of the runs' rates / the binomial variance), and the clustering of alarms."""
+    import scipy.stats
+
+    from jaxtvfc.tables import mean_interval
+
+    acc = defaultdict(list)
+    for r in rows:
+        acc[(r["mode"], r["alpha"])].append(r)
+    lines = ["## False alarms with rejections active (attack-free, NIS at the design alpha)", "",
+             "Mode `none`: an alarm changes nothing (rejections off); mode `cl`: an alarm rejects the GPS update "
+             f"and the estimate falls back on the neighbours (Algorithm 1). {len(next(iter(acc.values())))} "
+             "independent 10 s runs of 6 agents per cell; interval: 95 % Student t over the runs' rates "
+             "(run-to-run spread), beside the binomial interval that treats every agent-step as independent.", "",
+             "| mode | alpha | measured rate [95 % CI, runs] | binomial 95 % CI | variance factor | "
+             "P(alarm, given an alarm of the agent the step before) |", "|---|---|---|---|---|---|"]
+    for (mode, alpha), rs in sorted(acc.items(), key=lambda kv: (kv[0][0] != "none", kv[0][1])):
+        rate = np.array([r["alarms"] / r["agent_steps"] for r in rs])
+        m, lo, hi = mean_interval(rate)
+        n = sum(r["agent_steps"] for r in rs)
+        p = sum(r["alarms"] for r in rs) / n
+        se = np.sqrt(p * (1 - p) / n) * scipy.stats.norm.ppf(0.975)  # the binomial (normal) half-width
+        binom_var = p * (1 - p) / rs[0]["agent_steps"]
+        factor = rate.var(ddof=1) / binom_var if binom_var > 0 else float("nan")
+        prior = sum(r["prior_alarms"] for r in rs)
+        cond = sum(r["after_alarm"] for r in rs) / prior if prior else float("nan")
+        lines.append(f"| {mode} | {alpha:g} | {m:.3g} [{lo:.3g}, {hi:.3g}] | [{p - se:.3g}, {p + se:.3g}] | "
+                     f"{factor:.3g} | {cond:.3g} |")
+    return lines
+
+
 def write(out: Path) -> None:
     import matplotlib
 
@@ -169,7 +203,11 @@ def write(out: Path) -> None:
                              f"[{np.mean([r['modified_restoration'] for r in rs]):.4f}] "
                              f"det {np.mean([r['detected'] for r in rs]):.2f}")
             lines.append(f"| {att} | {m:g} {UNITS[number[att]]} | " + " | ".join(cells) + " |")
-    (out / "tables.md").write_text("\n".join(lines) + "\n")
+    if (out / "false_alarms.json.gz").exists():
+        lines += [""] + false_alarm_table(_read(out, "false_alarms"))
+    from jaxtvfc import io
+
+    io.atomic_write_text(out / "tables.md", "\n".join(lines) + "\n")
     print((out / "tables.md").read_text())
 
 

@@ -4,7 +4,7 @@ Reproduce (a few minutes on 2 cores; writes ``results/detectors/``)::
 
     python -m jaxtvfc.analysis.detectors_study --out results/detectors
 
-The study runs on the batch engine directly (:func:`jaxtvfc.engine.batch.run_batch_fast`, independent
+The study runs on the batch engine directly (:func:`jaxtvfc.engine.run`, independent
 noise per variant): the sweep layer (``jaxtvfc sweep``) was still being built when it was written.
 The scenarios are the specs in ``sweeps/detectors/`` (``base.toml`` + the grids below, which the
 spec files restate for the sweep layer).
@@ -19,6 +19,17 @@ spec files restate for the sweep layer).
 * **Delays**: the delay distribution at each detector's default operating point.
 * **Restoration** (mode ``cl_gain``, twin on, 25 s, attack 5-15 s): restoration and
   ``modified_restoration`` driven by each detector at its default threshold.
+* **False alarms with rejections active** (:func:`false_alarms`; attack-free, NIS at the design
+  alphas of ``FA_ALPHAS``, ``FA_RUNS`` independent 10 s runs): the measured alarm rate with
+  Algorithm 1's fallback switched off (mode ``none``: an alarm changes nothing) and on (mode ``cl``:
+  an alarm rejects the GPS update and the estimate falls back on the neighbours). The interval of
+  the rate is the Student t interval of the mean of the runs' rates (run-to-run spread,
+  :func:`jaxtvfc.tables.mean_interval`), not a binomial one: after a rejection the cooperative
+  estimate carries the neighbours' tracking error, so alarms cluster in time (reported as
+  P(alarm | alarm at the step before) and as the variance of the runs' rates over the binomial one).
+
+The wall time of a run goes to ``run_info.json`` (gitignored), never into the committed files, so a
+rerun that computes the same numbers leaves ``results/detectors`` byte-identical.
 """
 
 from __future__ import annotations
@@ -35,11 +46,12 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
+import jax.random as jr  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxtvfc  # noqa: E402
 import scipy.stats  # noqa: E402
-from jaxtvfc.engine.batch import run_batch_fast, stack_params  # noqa: E402
+from jaxtvfc import engine  # noqa: E402
 
 SPEC_DIR = Path(__file__).resolve().parents[1] / "sweeps" / "detectors"
 DETECTORS = ("kl", "nis", "nis_window", "cusum")
@@ -58,6 +70,9 @@ ENGINE = "vmap"  # the engine the committed results/detectors were computed with
 # short runs compile faster with it; the scalarized engine gives the same numbers up to rounding)
 HORIZON = 1.0
 W = 10
+FA_ALPHAS = (1e-3, 1e-2, 5e-2)
+FA_RUNS = 64
+FA_MODES = ("none", "cl")  # rejections off / on (Algorithm 1's fallback)
 
 
 def _doc(mode: str, duration: float, twin: bool, t_on: float, t_off: float, kind: str) -> dict:
@@ -117,8 +132,8 @@ def roc(out: Path, seed: int = 0) -> list[dict]:
                         ps.append(pt)
                         meta.append((kind, number, mag, ti, d))
         t0 = time.time()
-        s = run_batch_fast(base.config, stack_params(ps), seed=seed, noise="independent", chunk_size=len(ps),
-                           engine=ENGINE)
+        s = engine.run(base.config, engine.stack_params(ps), jr.key(seed), noise="independent", engine=ENGINE,
+                       chunks=len(ps)).summary
         dt_run = time.time() - t0
         det_ok = np.asarray(s.detected)[:, 0] & (np.asarray(s.detection_delay)[:, 0] <= HORIZON)
         for i, (kind, number, mag, ti, d) in enumerate(meta):
@@ -145,8 +160,8 @@ def restoration(out: Path, seed: int = 1) -> list[dict]:
                     ps.append(pv)
                     meta.append((kind, mag, d))
         t0 = time.time()
-        s = run_batch_fast(base.config, stack_params(ps), seed=seed, noise="independent", chunk_size=len(ps),
-                           engine=ENGINE)
+        s = engine.run(base.config, engine.stack_params(ps), jr.key(seed), noise="independent", engine=ENGINE,
+                       chunks=len(ps)).summary
         print(f"restoration {det}: {len(ps)} variants in {time.time() - t0:.1f} s", flush=True)
         for i, (kind, mag, d) in enumerate(meta):
             rows.append(dict(detector=det, attack=kind, magnitude=mag, draw=d,
@@ -154,6 +169,40 @@ def restoration(out: Path, seed: int = 1) -> list[dict]:
                              min_index=float(s.min_index[i]), recovered=bool(s.recovered[i]),
                              detected=bool(s.detected[i, 0]), delay=float(s.detection_delay[i, 0]),
                              false_alarm_rate=float(s.false_alarm_rate[i]), diverged=bool(s.diverged[i])))
+    return rows
+
+
+def false_alarms(out: Path, seed: int = 2) -> list[dict]:
+    """Attack-free alarm rates of the NIS test at the design alphas, rejections off and on.
+
+    One compiled ``jit(vmap(simulate_one))`` per mode over ``len(FA_ALPHAS) x FA_RUNS`` runs (10 s,
+    every step recorded: the alarm series is ``~accepted``), run k of every alpha on the same
+    noise key. Per run: its alarm rate over agent-steps, its alarms, and its alarms that follow an
+    alarm of the same agent at the step before.
+    """
+    del out
+    rows = []
+    keys = jr.split(jr.key(seed), FA_RUNS)
+    for mode in FA_MODES:
+        doc = _doc(mode, 10.0, False, 3.0, 1e9, "nis")
+        doc["attack"] = []
+        for flag in ("attack_walk", "attack_stealth"):
+            doc["scenario"].pop(flag, None)
+        doc["scenario"].pop("replay_buffer", None)
+        base = jaxtvfc.scenario.build_scenario(doc)
+        ps = [base.params._replace(det_threshold=jnp.asarray(scipy.stats.chi2.isf(a, 2), base.params.x0.dtype))
+              for a in FA_ALPHAS for _ in range(FA_RUNS)]
+        P = engine.stack_params(ps)
+        K = jnp.concatenate([keys] * len(FA_ALPHAS))
+        t0 = time.time()
+        run = jax.jit(jax.vmap(lambda p, k: jaxtvfc.simulate_one(base.config, p, k, 1).trajectory.accepted))
+        alarm = ~np.asarray(run(P, K))  # (runs, steps, agents)
+        print(f"false alarms {mode}: {len(ps)} runs in {time.time() - t0:.1f} s (incl. compile)", flush=True)
+        for i, a in enumerate(np.repeat(FA_ALPHAS, FA_RUNS)):
+            x = alarm[i]
+            rows.append(dict(mode=mode, alpha=float(a), run=i % FA_RUNS, agent_steps=int(x.size),
+                             alarms=int(x.sum()), after_alarm=int((x[1:] & x[:-1]).sum()),
+                             prior_alarms=int(x[:-1].sum())))
     return rows
 
 
@@ -169,11 +218,16 @@ def main(argv=None) -> None:
     t0 = time.time()
     r1 = roc(out)
     r2 = restoration(out)
-    (out / "roc.json.gz").write_bytes(gzip.compress(json.dumps(r1).encode(), mtime=0))
-    (out / "restoration.json.gz").write_bytes(gzip.compress(json.dumps(r2).encode(), mtime=0))
+    r3 = false_alarms(out)
+    from jaxtvfc import io
+
+    io.atomic_write_bytes(out / "roc.json.gz", gzip.compress(json.dumps(r1).encode(), mtime=0))
+    io.atomic_write_bytes(out / "restoration.json.gz", gzip.compress(json.dumps(r2).encode(), mtime=0))
+    io.atomic_write_bytes(out / "false_alarms.json.gz", gzip.compress(json.dumps(r3).encode(), mtime=0))
     elapsed = time.time() - t0
-    (out / "runtime.txt").write_text(f"{elapsed:.0f} s wall ({jax.device_count()} device(s), x64)\n")
-    print(f"done in {elapsed:.0f} s")
+    io.write_manifest(out / io.MANIFEST, io.finish_manifest(io.new_manifest(
+        "detectors_study", wall_s=round(elapsed, 1), devices=jax.device_count())))
+    print(f"done in {elapsed:.0f} s ({jax.device_count()} device(s), x64; {out / io.MANIFEST})")
     from jaxtvfc.analysis import detectors_report
 
     detectors_report.write(out)

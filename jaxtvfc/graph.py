@@ -213,8 +213,10 @@ def as_masked(cfg: Config, params: Params, superset_edges=None) -> tuple[Config,
     """The same scenario on a superset slot structure, the missing edges absent (weight 0).
 
     Runs equal the sparse static run up to rounding (summation order over the slots), every
-    output; with noise on, the relative-reading noise is laid out over the superset's slots, so
-    draws differ (same distribution).
+    output, with noise on as well: the relative readings' noise is drawn per agent as their
+    neighbour sums (:mod:`jaxtvfc.noise`, shape ``(N, n)``), not per slot, so the masked and the
+    sparse run see the same draws (measured on Scenario 1, noise on, 3 s: every summary field
+    and the recorded trajectory identical).
 
     Args:
         cfg: the scenario's structure (its ``edges`` must all lie in the superset).
