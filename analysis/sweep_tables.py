@@ -7,7 +7,8 @@ r"""Aggregate tables of a sweep (host side; ``jaxtvfc table``).
   spread of the metric: over draws, and over the variants the cell pools);
 * ``<m>_ci_low``, ``<m>_ci_high``: the ``level`` (95 %) confidence interval of the mean, from the
   **draws**: per draw d the cell's mean :math:`m_d` (over the cell's variants), then
-  :math:`\bar m \pm t_{(1+level)/2,\,D-1}\, s(m_d)/\sqrt D`. Draws are independent in both
+  :math:`\bar m \pm t_{(1+level)/2,\,D-1}\, s(m_d)/\sqrt D` (:func:`jaxtvfc.tables.t_half_width`,
+  scipy's t quantile). Draws are independent in both
   noise modes, while variants of one draw share their noise under common noise, so the draws, not
   the rows, are the Monte Carlo sample (with one variant per cell this is the textbook interval
   over the rows). NaN with fewer than two draws;
@@ -21,14 +22,13 @@ means and deviations. Cells keep the order of the variants (the spec's axis orde
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 from collections.abc import Sequence
 from typing import Optional
 
 import numpy as np
 
-__all__ = ["aggregate", "load", "t_quantile", "to_markdown", "metric_columns", "swept_keys"]
+__all__ = ["aggregate", "load", "to_markdown", "metric_columns", "swept_keys"]
 
 _BASE_COLUMNS = ("variant", "draw", "group")
 
@@ -80,65 +80,10 @@ def metric_columns(table) -> list[str]:
     columns (:mod:`jaxtvfc.sensitivity.gradients`)."""
     from jaxtvfc.sensitivity.gradients import is_derivative_column
     from jaxtvfc.sweep.spec import METRICS
+    from jaxtvfc.sweep.store import ALWAYS
 
     return [c for c in table.columns
-            if (c in METRICS and c not in ("recovered", "diverged")) or c == "J" or is_derivative_column(c)]
-
-
-def t_quantile(p: float, df: int) -> float:
-    r"""Quantile ``p`` of Student's t with integer ``df`` degrees of freedom.
-
-    Bisection on the exact finite series of the t distribution for integer df (Abramowitz &
-    Stegun 26.7.3-4, :math:`A(t\,|\,\nu) = P(|T| \le t)`); for df > 200 the Cornish-Fisher
-    expansion in :math:`1/\nu` to third order (A&S 26.7.5), off by less than 1e-8 there.
-    """
-    from statistics import NormalDist
-
-    if not 0 < p < 1 or df < 1:
-        raise ValueError(f"t_quantile needs 0 < p < 1 and df >= 1, got p={p}, df={df}")
-    if p == 0.5:
-        return 0.0
-    if p < 0.5:
-        return -t_quantile(1 - p, df)
-    if df > 200:
-        z = NormalDist().inv_cdf(p)
-        g1 = (z**3 + z) / 4
-        g2 = (5 * z**5 + 16 * z**3 + 3 * z) / 96
-        g3 = (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / 384
-        return z + g1 / df + g2 / df**2 + g3 / df**3
-    a_target = 2 * p - 1  # P(|T| <= t)
-
-    def A(t: float) -> float:
-        th = math.atan(t / math.sqrt(df))
-        c2 = math.cos(th) ** 2
-        s = math.sin(th)
-        if df % 2 == 1:
-            term, acc = 1.0, 0.0
-            if df > 1:
-                term = math.cos(th)
-                acc = term
-                for k in range(3, df - 1, 2):
-                    term *= c2 * (k - 1) / k
-                    acc += term
-            return 2 / math.pi * (th + s * acc) if df > 1 else 2 * th / math.pi
-        term, acc = 1.0, 1.0
-        for k in range(2, df - 1, 2):
-            term *= c2 * (k - 1) / k
-            acc += term
-        return s * acc
-
-    lo, hi = 0.0, 1.0
-    while A(hi) < a_target:
-        hi *= 2
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        if A(mid) < a_target:
-            lo = mid
-        else:
-            hi = mid
-        if hi - lo < 1e-13 * hi:
-            break
-    return 0.5 * (lo + hi)
+            if (c in METRICS and c not in ALWAYS) or c == "J" or is_derivative_column(c)]
 
 
 def aggregate(table, by: Optional[Sequence[str]] = None, metrics: Optional[Sequence[str]] = None,
@@ -162,6 +107,7 @@ def aggregate(table, by: Optional[Sequence[str]] = None, metrics: Optional[Seque
     import pandas as pd
 
     from jaxtvfc.errors import SweepError
+    from jaxtvfc.tables import t_half_width
 
     by = swept_keys(table, manifest) if by is None else list(by)
     metrics = metric_columns(table) if metrics is None else list(metrics)
@@ -191,8 +137,7 @@ def aggregate(table, by: Optional[Sequence[str]] = None, metrics: Optional[Seque
     spread = cells[metrics].std(ddof=1)
     for m in metrics:
         n = counts[m].to_numpy()
-        tq = np.array([t_quantile(0.5 + level / 2, int(k) - 1) if k >= 2 else np.nan for k in n])
-        half = tq * sds[m].to_numpy() / np.sqrt(np.maximum(n, 1))
+        half = t_half_width(sds[m].to_numpy(), n, level)
         mean = means[m].to_numpy()
         out[f"{m}_mean"] = mean
         out[f"{m}_std"] = spread[m].to_numpy()

@@ -36,9 +36,9 @@ is drawn even with ``Config.noise = false`` (it is the attack, not noise). Witho
 ``NoiseSample.walk`` is ``None``. Noise at step k is a pure function of ``(key, k)``
 (STYLE C11): :func:`draw_noise` is ``standard_normal(jr.fold_in(key, k))``.
 
-Streams. The batch engine (:mod:`jaxtvfc.engine.batch`) draws a whole chunk's noise at once with
+Streams. The batch engine (:mod:`jaxtvfc.engine`) draws a whole chunk's noise at once with
 :func:`_batch_noise`, in one of :data:`NOISE_MODES`. In the batched modes each variant has its
-own key (``jr.fold_in(master, v)`` for global variant index v, built by the engine, or given) and
+own key (``fold_key(master, v)`` for global variant index v, built by the engine, or given) and
 draws exactly what :func:`draw_noise` draws with it (threefry keys, the default; rbg keys are
 drawn under ``vmap``, whose bits differ from one key's), so a variant's numbers are a pure
 function of (master key, v, k): independent of chunk size, position in the chunk, padding,
@@ -76,6 +76,7 @@ __all__ = [
     "NoiseSample",
     "draw_noise",
     "drawn_channels",
+    "fold_key",
     "hash_normals",
     "noise_from_flat",
     "noise_size",
@@ -84,9 +85,45 @@ __all__ = [
     "zero_noise",
 ]
 
-NOISE_MODES = ("independent", "hash", "crn")
-"""Noise modes of the batch engine: ``independent`` (threefry, one key per variant), ``hash``
-(the counter hash, one key per variant) and ``crn`` (one key shared by the batch)."""
+NOISE_MODES = ("common", "independent", "hash")
+"""The noise modes, one vocabulary for sweep specs (``[sweep] noise``), the sweep and sensitivity
+pipelines and the batch engine (``noise=``): ``common`` (common random numbers: one key shared by
+the batch, every variant sees the draws of :func:`draw_noise` with it), ``independent`` (threefry,
+one key per variant) and ``hash`` (the counter hash, one key per variant)."""
+
+
+def fold_key(key, *index):
+    r"""The key of a stream index: ``jr.fold_in(... jr.fold_in(key, i_1) ..., i_m)``.
+
+    The one rule for per-draw and per-variant noise keys. A sweep's draw d of master seed s has
+    :math:`k_d = \mathrm{fold\_in}(\mathrm{key}(s), d)` (``fold_key(jr.key(s), d)``; the key of
+    every variant under ``common`` noise) and its variant v under ``independent`` noise
+    :math:`k_{d,v} = \mathrm{fold\_in}(k_d, v)` (``fold_key(jr.key(s), d, v)``); the batch engine
+    gives variant v of a master key the key ``fold_key(key, v)``.
+
+    Args:
+        key: a typed PRNG key (``jr.key(seed)``).
+        *index: non-negative integers or integer arrays (broadcast together), folded in in order.
+
+    Returns:
+        one key for scalar indices, else an array of keys of the indices' broadcast shape.
+    """
+    if not index:
+        return key
+    idx = jnp.broadcast_arrays(*(jnp.asarray(i, jnp.uint32) for i in index))
+    if idx[0].ndim == 0:
+        for i in idx:
+            key = jr.fold_in(key, i)
+        return key
+    shape = idx[0].shape
+
+    def one(*ix):
+        k = key
+        for i in ix:
+            k = jr.fold_in(k, i)
+        return k
+
+    return jax.vmap(one)(*(i.reshape(-1) for i in idx)).reshape(shape)
 
 
 class NoiseSample(NamedTuple):
@@ -118,7 +155,7 @@ def _attack_noise(cfg: Config, key, k, dtype, noise: Optional[str] = None) -> di
     """Step k's draws of the attack channels whose Config flag is set (``{field: array}``).
 
     ``noise`` given: the batch engine's layout (trailing batch axis; ``key`` holds one key per
-    variant unless ``crn``) for the modes of :func:`_batch_noise`; otherwise one scenario's draw,
+    variant unless ``common``) for the modes of :func:`_batch_noise`; otherwise one scenario's draw,
     as :func:`draw_noise` makes it.
     """
     out = {}
@@ -126,7 +163,7 @@ def _attack_noise(cfg: Config, key, k, dtype, noise: Optional[str] = None) -> di
     for field, _, flag, tag in _ATTACK_CHANNELS:
         if not getattr(cfg, flag):
             continue
-        if noise is None or noise == "crn":
+        if noise is None or noise == "common":
             out[field] = standard_normal(jr.fold_in(jr.fold_in(key, tag), k), (N, n), dtype)
         elif noise == "hash":
             out[field] = jax.vmap(
@@ -324,9 +361,9 @@ def _drawn_prefix(cfg: Config, draw: tuple) -> int:
 def _batch_noise(cfg: Config, key, k, batch: int, dtype, noise: str, draw: tuple):
     """Step k's noise for a chunk of the batch engine: ``(NoiseSample, batched flag)``.
 
-    Batched samples carry the chunk as their trailing axis (the layout of :mod:`jaxtvfc.engine.batch`).
+    Batched samples carry the chunk as their trailing axis (the layout of :mod:`jaxtvfc.engine`).
 
-    * ``crn``: ``key`` is one key; ``standard_normal(jr.fold_in(key, k), (size,))``, the very
+    * ``common``: ``key`` is one key; ``standard_normal(jr.fold_in(key, k), (size,))``, the very
       draw of :func:`draw_noise`, shared (unbatched) by every variant.
     * ``independent``: ``key`` holds the chunk's ``(B,)`` keys; variant b draws
       ``standard_normal(jr.fold_in(key[b], k), (size,))``, the draw of :func:`draw_noise` with
@@ -352,11 +389,11 @@ def _batch_draw(cfg: Config, key, k, noise: str, draw: tuple) -> dict:
     if noise not in NOISE_MODES:
         raise ValueError(f"noise must be one of {NOISE_MODES}, got {noise!r}")
     raw = _attack_noise(cfg, key, k, jnp.float32, noise)
-    if raw and not cfg.noise and noise != "crn":
-        raise ValueError("attack channels: noise = false needs noise mode 'crn' (one shared draw) here")
+    if raw and not cfg.noise and noise != "common":
+        raise ValueError("attack channels: noise = false needs noise mode 'common' (one shared draw) here")
     if not cfg.noise:
         return raw
-    if noise == "crn":
+    if noise == "common":
         raw["flat"] = standard_normal(jr.fold_in(key, k), (noise_size(cfg),), jnp.float32)
         return raw
     n_draw = _drawn_prefix(cfg, draw)
@@ -377,7 +414,7 @@ def _batch_sample(cfg: Config, raw: dict, batch: int, dtype, noise: str):
     if not cfg.noise:
         return zero_noise(cfg, dtype)._replace(**extra), False
     flat = raw["flat"].astype(dtype)
-    if noise == "crn":
+    if noise == "common":
         return _split_noise(cfg, flat)._replace(**extra), False
     size = noise_size(cfg)
     if flat.shape[0] < size:

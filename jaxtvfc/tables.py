@@ -5,20 +5,40 @@ built, so ``import jaxtvfc`` does not pay for it.
 
 * :func:`summary_frame`: batched :class:`~jaxtvfc.metrics.Summary` -> one row per scenario;
 * :func:`timeseries_frame`: one recorded trajectory (:class:`~jaxtvfc.StepOut`) -> one row per
-  recorded step.
+  recorded step;
+* :func:`mean_interval` and :func:`t_half_width`: the mean of a Monte Carlo sample and its
+  Student-t confidence interval, the one rule of every table that reports an interval of a mean
+  (``jaxtvfc table``, the scenario form of ``jaxtvfc sensitivity``).
 """
 
 from __future__ import annotations
 
+import typing
 from typing import Any, Optional
 
 import numpy as np
 
 from jaxtvfc import metrics
 
-__all__ = ["SUMMARY_SCALARS", "summary_frame", "timeseries_frame"]
+__all__ = ["SUMMARY_PER_AGENT", "SUMMARY_SCALARS", "mean_interval", "summary_frame", "t_half_width",
+           "timeseries_frame"]
 
-SUMMARY_SCALARS = [f for f in metrics.Summary._fields if f not in ("detection_delay", "detected")]
+
+def _per_agent(field: str) -> bool:
+    """Whether a :class:`~jaxtvfc.metrics.Summary` field has an agent axis (its annotation's
+    shape names ``n_agents``)."""
+    dims = getattr(typing.get_type_hints(metrics.Summary)[field], "dim_str", "")
+    return "n_agents" in dims.split()
+
+
+SUMMARY_SCALARS = tuple(f for f in metrics.Summary._fields if not _per_agent(f))
+"""The metric names of one number per scenario (values and flags), in :class:`~jaxtvfc.metrics.Summary`'s
+order: derived from its annotations, the one source of metric names (the sweep's
+:data:`jaxtvfc.sweep.spec.METRICS`, :func:`jaxtvfc.sweep.store.metric_columns` and
+``jaxtvfc.analysis.sweep_tables`` read them from here)."""
+
+SUMMARY_PER_AGENT = tuple(f for f in metrics.Summary._fields if _per_agent(f))
+"""The per-agent metric names (one number per agent), in :class:`~jaxtvfc.metrics.Summary`'s order."""
 
 
 def summary_frame(summary: metrics.Summary, extra: Optional[dict] = None):
@@ -30,7 +50,7 @@ def summary_frame(summary: metrics.Summary, extra: Optional[dict] = None):
     B = s["restoration"].reshape(-1).shape[0]
     for name in SUMMARY_SCALARS:
         data[name] = s[name].reshape(B)
-    for name in ("detection_delay", "detected"):
+    for name in SUMMARY_PER_AGENT:
         arr = s[name].reshape(B, -1)
         for i in range(arr.shape[1]):
             data[f"{name}_{i + 1}"] = arr[:, i]
@@ -55,3 +75,52 @@ def timeseries_frame(traj) -> Any:
         for name in ("kl", "beta", "kappa_g", "accepted", "attack_active"):
             data[f"{name}_{i + 1}"] = t[name][:, i]
     return pd.DataFrame(data)
+
+
+def t_half_width(sd, n, level: float = 0.95):
+    r"""Half-width of the ``level`` confidence interval of a mean of ``n`` samples of standard
+    deviation ``sd``: :math:`t_{(1+level)/2,\,n-1}\; s / \sqrt n` (Student's t quantile from
+    ``scipy.stats.t``); NaN where ``n < 2`` (no interval from one sample).
+
+    Args:
+        sd: sample standard deviation(s) (``ddof=1``).
+        n: sample size(s), broadcast with ``sd``.
+        level: confidence level in (0, 1).
+
+    Returns:
+        the half-width(s), a float for scalar inputs.
+
+    Raises:
+        ValueError: ``level`` not in (0, 1).
+    """
+    from scipy import stats
+
+    if not 0 < level < 1:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    n = np.asarray(n)
+    df = np.where(n >= 2, n - 1, np.nan)
+    q = stats.t.ppf(0.5 + level / 2, df)
+    half = q * np.asarray(sd, dtype=float) / np.sqrt(np.maximum(n, 1))
+    return float(half) if np.ndim(half) == 0 else half
+
+
+def mean_interval(x, level: float = 0.95, axis: int = 0):
+    r"""Mean of a sample and the ``level`` Student-t confidence interval of that mean.
+
+    :math:`\bar x \pm t_{(1+level)/2,\,n-1}\, s / \sqrt n` over ``axis`` (:func:`t_half_width`,
+    :math:`s` the sample standard deviation); the bounds are NaN with fewer than two samples.
+
+    Args:
+        x: the sample (n along ``axis``).
+        level: confidence level in (0, 1).
+        axis: the sample axis.
+
+    Returns:
+        ``(mean, low, high)``.
+    """
+    x = np.asarray(x, dtype=float)
+    n = x.shape[axis]
+    m = x.mean(axis)
+    sd = x.std(axis, ddof=1) if n >= 2 else np.full(np.shape(m), np.nan)
+    half = t_half_width(sd, n, level)
+    return m, m - half, m + half

@@ -57,18 +57,23 @@ CLASSES = {
 # The documented public surface of each module whose ``__all__`` this change introduced or
 # reshaped (internals carry a leading underscore).
 MODULE_ALL = {
-    "engine.batch": {
+    "engine": {
+        "Chunks",
         "ENGINES",
         "ENGINE_ENV",
+        "Engine",
+        "EngineError",
+        "Record",
         "SHARD_MIN_BATCH",
         "SOA_MAX_ELEMENT_OPS",
         "SOA_MIN_WORK",
+        "UnsupportedPrimitiveError",
         "batch_size",
         "broadcast_params",
+        "cache_size",
         "choose_engine",
-        "fast_cache_size",
+        "run",
         "run_batch",
-        "run_batch_fast",
         "seed_keys",
         "stack_params",
         "step_element_ops",
@@ -91,6 +96,7 @@ MODULE_ALL = {
         "NoiseSample",
         "draw_noise",
         "drawn_channels",
+        "fold_key",
         "hash_normals",
         "noise_from_flat",
         "noise_size",
@@ -99,7 +105,8 @@ MODULE_ALL = {
         "zero_noise",
     },
     "sensors": {"Readings", "SensorState", "init_sensors", "relative_noise", "sensors_step"},
-    "tables": {"SUMMARY_SCALARS", "summary_frame", "timeseries_frame"},
+    "tables": {"SUMMARY_PER_AGENT", "SUMMARY_SCALARS", "mean_interval", "summary_frame", "t_half_width",
+               "timeseries_frame"},
     "estimator": {"EIFState", "covariance", "eif_predict", "eif_update_gps", "eif_update_relative", "init_eif"},
 }
 
@@ -180,6 +187,13 @@ def test_signatures():
     for kw in ("seed", "params", "record_every"):
         assert sig.parameters[kw].kind is inspect.Parameter.KEYWORD_ONLY, kw
     assert params(jaxtvfc.enable_x64) == ["enable"]
+    from jaxtvfc import engine
+
+    sig = inspect.signature(engine.run)
+    assert list(sig.parameters)[:3] == ["cfg", "params", "key"]
+    for kw in ("vary", "batch", "noise", "engine", "chunks", "record"):
+        assert sig.parameters[kw].kind is inspect.Parameter.KEYWORD_ONLY, kw
+    assert len(sig.parameters) == 9
 
 
 def test_container_kinds():

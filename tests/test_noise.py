@@ -2,7 +2,7 @@
 engine's draws in every mode, and the generators' moments (STYLE F30, F32).
 
 * layout: :func:`noise_size` normals, split in channel order; trailing batch axes kept last;
-* ``crn`` draws are :func:`draw_noise`'s, ``independent`` draws are :func:`draw_noise` per key
+* ``common`` draws are :func:`draw_noise`'s, ``independent`` draws are :func:`draw_noise` per key
   (cut after the last drawn channel: a prefix of the same stream);
 * independent mode: different noise per variant, standard-normal moments (threefry and rbg keys);
 * zero-std channels are not drawn; the counter-hash generator has standard-normal moments and is
@@ -65,21 +65,21 @@ def test_draw_noise_is_a_function_of_key_and_step():
 
 
 def test_zero_noise_carries_the_attack_channels_the_config_draws():
-    """The batch engine's step count (``batch.step_element_ops``) traces one step on ``zero_noise``:
+    """The batch engine's step count (``engine.step_element_ops``) traces one step on ``zero_noise``:
     with ``attack_walk`` the sample must hold the walk channel (zeros), as ``draw_noise`` does."""
     cfg = _scenario(attack_walk=True).config
     z = noise.zero_noise(cfg, jnp.float32)
     assert z.walk is not None and z.walk.shape == (cfg.n_agents, cfg.dim) and z.walk.dtype == jnp.float32
     assert not np.any(np.asarray(z.walk))
     assert noise.zero_noise(_scenario().config, jnp.float64).walk is None
-    assert jaxtvfc.engine.batch.step_element_ops(cfg) > 0  # raised AssertionError in sensors_step before
+    assert jaxtvfc.engine.step_element_ops(cfg) > 0  # raised AssertionError in sensors_step before
 
 
 def test_crn_and_independent_chunk_draws_are_the_one_scenario_draws():
     cfg = _scenario().config
     key, k = jr.key(2), jnp.asarray(7)
     one = noise.draw_noise(cfg, key, k, jnp.float64)
-    crn, batched = noise._batch_noise(cfg, key, k, 3, jnp.float64, "crn", (True,) * 5)
+    crn, batched = noise._batch_noise(cfg, key, k, 3, jnp.float64, "common", (True,) * 5)
     assert not batched
     for x, y in zip(crn[:5], one[:5]):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
@@ -106,21 +106,21 @@ def test_crn_and_independent_chunk_draws_are_the_one_scenario_draws():
 def test_drawn_channels_skip_zero_std_channels_and_a_zero_residual():
     sc = _scenario()
     cfg = sc.config
-    pb = jaxtvfc.engine.batch.broadcast_params(sc.params._replace(noise_vel=jnp.zeros_like(sc.params.noise_vel)), 2)
+    pb = jaxtvfc.engine.broadcast_params(sc.params._replace(noise_vel=jnp.zeros_like(sc.params.noise_vel)), 2)
     shared = (False,) * len(jaxtvfc.Params._fields)
     # unit weights: every agent's present weights are equal, so the residual channel is not drawn
     assert noise.drawn_channels(cfg, pb, shared, "independent") == (True, False, True, False, False)
-    assert noise.drawn_channels(cfg, pb, shared, "crn") == (True,) * 5
+    assert noise.drawn_channels(cfg, pb, shared, "common") == (True,) * 5
     varies = tuple(f == "noise_vel" for f in jaxtvfc.Params._fields)
     assert noise.drawn_channels(cfg, pb, varies, "hash")[1]
     w = np.asarray(sc.params.edge_weights).copy()
     w[0] = 0.5  # agents 0 and 1 now see unequal weights
-    pw = jaxtvfc.engine.batch.broadcast_params(sc.params._replace(edge_weights=jnp.asarray(w)), 2)
+    pw = jaxtvfc.engine.broadcast_params(sc.params._replace(edge_weights=jnp.asarray(w)), 2)
     assert noise.drawn_channels(cfg, pw, shared, "independent")[4]
     w_vary = tuple(f == "edge_weights" for f in jaxtvfc.Params._fields)
     assert noise.drawn_channels(cfg, pb, w_vary, "independent")[4]
     w[:] = 0.7  # equal again (not 1): exactly zero residual in the kernel too
-    pe = jaxtvfc.engine.batch.broadcast_params(sc.params._replace(edge_weights=jnp.asarray(w)), 2)
+    pe = jaxtvfc.engine.broadcast_params(sc.params._replace(edge_weights=jnp.asarray(w)), 2)
     assert not noise.drawn_channels(cfg, pe, shared, "independent")[4]
     ones = jnp.ones((cfg.n_agents, cfg.dim))
     S, W, V = jaxtvfc.sensors.relative_noise(cfg, sc.params._replace(edge_weights=jnp.asarray(w)),
@@ -255,3 +255,34 @@ def test_the_written_out_threefry_is_used_only_where_it_is_exact():
         pv, _ = noise._batch_noise(cfg, keys, k, 4, jnp.float64, "independent", (True,) * 5)
         for x, y in zip(pv[:5], noise.draw_noise(cfg, keys[2], k, jnp.float64)[:5]):
             np.testing.assert_array_equal(np.asarray(x[..., 2]), np.asarray(y))
+
+
+def test_fold_key_is_the_key_both_engines_and_the_sweep_draw_with():
+    """One rule for per-draw and per-variant keys: ``fold_key(k, i, j) = fold_in(fold_in(k, i), j)``
+    (scalars and broadcast arrays); a master key gives variant v of a batch exactly the run of
+    ``jaxtvfc.simulate`` with ``fold_key(master, v)``, under both batch engines."""
+    from jaxtvfc import engine
+
+    master = jr.key(5)
+    same = lambda a, b: np.testing.assert_array_equal(jr.key_data(a), jr.key_data(b))  # noqa: E731
+    same(noise.fold_key(master), master)
+    same(noise.fold_key(master, 3), jr.fold_in(master, 3))
+    same(noise.fold_key(master, 2, 7), jr.fold_in(jr.fold_in(master, 2), 7))
+    grid = noise.fold_key(master, np.array([[0], [1]]), np.arange(3))  # (draw, variant) broadcast
+    assert grid.shape == (2, 3)
+    for d in range(2):
+        for v in range(3):
+            same(grid[d, v], jr.fold_in(jr.fold_in(master, d), v))
+    sc = jaxtvfc.make_scenario(
+        scenario=dict(n_agents=3, mode="cl_gain", duration=0.2, record_every=0),
+        attack=[dict(agent=1, kind="additive", t_start=0.05, bias=[1.0, -0.5])])
+    from jaxtvfc.engine import stack_params
+
+    pb = stack_params([sc.params._replace(kappa_f=sc.params.kappa_f * (1 + 0.1 * v)) for v in range(3)])
+    for kind in engine.ENGINES:
+        got = engine.run(sc.config, pb, master, noise="independent", engine=kind).summary
+        for v in range(3):
+            one = sc._replace(params=jax.tree_util.tree_map(lambda x: x[v], pb))
+            ref = jax.device_get(jaxtvfc.simulate(one, noise.fold_key(master, v), record_every=0).summary)
+            np.testing.assert_allclose(got.min_index[v], ref.min_index, rtol=1e-10, err_msg=kind)
+            np.testing.assert_allclose(got.restoration_window[v], ref.restoration_window, rtol=1e-10, atol=1e-12)

@@ -15,9 +15,11 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
+from scipy import stats
 from matplotlib.collections import PolyQuadMesh, QuadMesh
 from matplotlib.patches import Rectangle
 
+from jaxtvfc import tables
 from jaxtvfc.analysis import sweep_plots, sweep_tables
 from jaxtvfc.errors import SweepError
 from jaxtvfc.scenario import make_scenario
@@ -57,7 +59,7 @@ def test_aggregate_equals_a_groupby_by_hand(by):
         for m in ("restoration", "detection_delay"):
             per_draw = cell.groupby("draw")[m].mean().dropna()
             D = len(per_draw)
-            half = sweep_tables.t_quantile(0.975, D - 1) * per_draw.std(ddof=1) / np.sqrt(D)
+            half = stats.t.ppf(0.975, D - 1) * per_draw.std(ddof=1) / np.sqrt(D)
             np.testing.assert_allclose(row[f"{m}_mean"], per_draw.mean(), rtol=1e-12)
             np.testing.assert_allclose(row[f"{m}_std"], cell[m].std(ddof=1), rtol=1e-12)
             np.testing.assert_allclose(row[f"{m}_ci_low"], per_draw.mean() - half, rtol=1e-12)
@@ -87,12 +89,22 @@ def test_aggregate_refuses_unknown_names():
         sweep_tables.aggregate(t, metrics=["speed"])
 
 
-def test_t_quantiles_match_scipy():
-    stats = pytest.importorskip("scipy.stats")
-    for df in (1, 2, 3, 4, 7, 10, 31, 64, 999, 1001, 50000):
-        for p in (0.6, 0.9, 0.975, 0.995):
-            np.testing.assert_allclose(sweep_tables.t_quantile(p, df), stats.t.ppf(p, df), rtol=1e-8)
-    assert sweep_tables.t_quantile(0.025, 5) == -sweep_tables.t_quantile(0.975, 5)
+def test_mean_interval_is_the_t_interval_of_a_hand_case():
+    """x = (1, 2, 3, 6): mean 3, s = sqrt(14/3), t_{0.975, 3} from scipy; one sample has no interval."""
+    m, lo, hi = tables.mean_interval([1.0, 2.0, 3.0, 6.0])
+    half = stats.t.ppf(0.975, 3) * np.sqrt(14 / 3) / 2
+    assert m == 3.0
+    np.testing.assert_allclose([lo, hi], [3 - half, 3 + half], rtol=1e-14)
+    np.testing.assert_allclose(half, 3.4374, rtol=1e-4)  # t = 3.1824 (a t table), 3.1824 * 2.1602 / 2
+    _, lo90, _ = tables.mean_interval([1.0, 2.0, 3.0, 6.0], level=0.9)
+    assert lo90 > lo
+    _, lo1, hi1 = tables.mean_interval([2.0])
+    assert np.isnan(lo1) and np.isnan(hi1)
+    np.testing.assert_allclose(tables.t_half_width(np.array([1.0, 2.0]), np.array([2, 10])),
+                               [stats.t.ppf(0.975, 1) / np.sqrt(2), stats.t.ppf(0.975, 9) * 2 / np.sqrt(10)],
+                               rtol=1e-14)
+    with pytest.raises(ValueError, match="level"):
+        tables.t_half_width(1.0, 3, level=1.0)
 
 
 def test_heatmap_axes_read_back_from_the_figure():

@@ -568,5 +568,6 @@ class SobolCommand:
 
 
 from jaxtvfc.cli.calibrate import CalibrateCommand  # noqa: E402  (issue 23: its own module)
+from jaxtvfc.cli.gsa import GsaCommand  # noqa: E402  (issue 23: Morris, second-order Sobol)
 
-COMMANDS = (SensitivityCommand, AttackSearchCommand, SobolCommand, CalibrateCommand)
+COMMANDS = (SensitivityCommand, AttackSearchCommand, SobolCommand, CalibrateCommand, GsaCommand)

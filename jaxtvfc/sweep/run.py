@@ -2,7 +2,7 @@ r"""Running a sweep: structure groups -> chunks -> the fast batch kernel -> chun
 
 :func:`run_sweep` plans the spec (:func:`jaxtvfc.sweep.spec.plan`), cuts every structure group
 into chunks (:func:`chunk_plan`), runs the chunks that have no file yet in ``OUT/chunks/`` with
-:func:`jaxtvfc.engine.batch.run_batch_fast` (summary mode) and assembles ``OUT/table.parquet``
+:func:`jaxtvfc.engine.run` (summary mode) and assembles ``OUT/table.parquet``
 (:mod:`jaxtvfc.sweep.store`). One compiled kernel per (group, chunk size): the last chunk of a
 group is padded to the group's chunk size.
 
@@ -28,7 +28,7 @@ granularity).
 
 Executors: ``local`` runs the chunks here, one at a time, each sharded over ``devices`` (local
 JAX devices; by default every local device once a chunk is large enough,
-:data:`jaxtvfc.engine.batch.SHARD_MIN_BATCH`; the entry points create one host device per core,
+:data:`jaxtvfc.engine.SHARD_MIN_BATCH`; the entry points create one host device per core,
 :mod:`jaxtvfc.resources`); ``dask`` hands whole chunks to a Dask cluster (``client.map`` over chunk
 indices; each task writes its chunk file and returns its path; the driver remains the only
 writer of the manifest and the table; STYLE G40).

@@ -197,7 +197,7 @@ class RunDir:
         shutil.rmtree(self.path)
 
 
-def _plain(x):
+def _plain(x: Any) -> Any:
     """Tuples -> lists, NumPy scalars -> Python (a document TOML can hold)."""
     if isinstance(x, dict):
         return {str(k): _plain(v) for k, v in x.items()}
