@@ -83,7 +83,7 @@ def test_sweep_command_writes_the_run_directory(swept):
     assert list(csv.columns) == list(table.columns) and len(csv) == len(table) == 12
     pd.testing.assert_series_equal(csv["restoration"], table["restoration"], check_exact=False, rtol=1e-15)
     m = json.loads((out / "manifest.json").read_text())
-    assert m["command"][:2] == ["jaxtvfc", "sweep"] and m["table"]["rows"] == 12
+    assert m["command"] == "sweep" and m["argv"][:2] == ["jaxtvfc", "sweep"] and m["table"]["rows"] == 12
 
 
 def test_rerun_of_a_finished_sweep_runs_nothing(swept, files, capsys):
