@@ -1,0 +1,166 @@
+"""Row filters and row order of a sweep's table (``--where`` and ``--by`` of ``table``, ``heatmap``,
+``plot line``; host side).
+
+A filter is ``KEY OP VALUE`` with ``OP`` one of ``= != <= >= < >`` (``==`` is ``=``); ``VALUE`` is
+read as TOML where it parses (``0.5``, ``"cl"``, ``true``, ``[1, 1]``), else as the bare text
+(``scenario.mode=none``). Numbers match with a relative tolerance of 1e-6; a filter that keeps
+no row is an error listing the key's values (to 6 digits, enough to select one of a logspace
+axis). List-valued keys (stored as their TOML text, e.g. ``"[1, 1]"``) compare as text after normalising the spacing. Several filters all apply (AND).
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+from typing import Any, Optional
+
+import numpy as np
+
+__all__ = ["Where", "order_by", "parse_where", "select", "describe"]
+
+_OPS = ("!=", "<=", ">=", "==", "=", "<", ">")
+_RTOL = 1e-6
+
+
+class Where(tuple):
+    """One filter ``(key, op, value, text)``."""
+
+    __slots__ = ()
+
+    @property
+    def key(self) -> str:
+        """The column."""
+        return self[0]
+
+    @property
+    def op(self) -> str:
+        """The operator (``=`` for ``==``)."""
+        return self[1]
+
+    @property
+    def value(self) -> Any:
+        """The parsed value."""
+        return self[2]
+
+    @property
+    def text(self) -> str:
+        """The filter as written."""
+        return self[3]
+
+
+def _value(raw: str) -> Any:
+    import tomllib
+
+    raw = raw.strip()
+    try:
+        return tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        return raw
+
+
+def parse_where(texts: Optional[Sequence[str]]) -> list[Where]:
+    """Parse ``--where`` filters.
+
+    Raises:
+        SweepError: (field ``--where``) a filter without an operator or key.
+    """
+    from jaxtvfc.errors import SweepError
+
+    out = []
+    for text in texts or ():
+        m = re.match(r"^\s*([^=!<>]+?)\s*(!=|<=|>=|==|=|<|>)\s*(.*)$", text)
+        if not m or not m.group(1) or m.group(3) == "":
+            raise SweepError("--where", f"expected KEY=VALUE (or KEY!=, <, <=, >, >= VALUE), got {text!r}")
+        op = "=" if m.group(2) == "==" else m.group(2)
+        out.append(Where((m.group(1), op, _value(m.group(3)), text.strip())))
+    return out
+
+
+def _norm_text(v) -> str:
+    return re.sub(r"\s+", "", str(v))
+
+
+def _mask(col, w: Where):
+    import pandas as pd
+    from pandas.api.types import is_bool_dtype, is_numeric_dtype
+
+    from jaxtvfc.errors import SweepError
+
+    v = w.value
+    if is_bool_dtype(col):
+        if not isinstance(v, bool):
+            v = str(v).lower() in ("true", "1", "yes")
+        if w.op not in ("=", "!="):
+            raise SweepError("--where", f"{w.text!r}: {w.key} is true/false; use = or !=")
+        eq = col.astype(bool) == v
+        return eq if w.op == "=" else ~eq
+    if is_numeric_dtype(col) and isinstance(v, (int, float)) and not isinstance(v, bool):
+        x = col.astype(float).to_numpy()
+        close = np.isclose(x, float(v), rtol=_RTOL, atol=0.0) | (x == float(v))
+        res = {"=": close, "!=": ~close, "<": (x < v) & ~close, ">": (x > v) & ~close,
+               "<=": (x <= v) | close, ">=": (x >= v) | close}[w.op]
+        return pd.Series(res, index=col.index)
+    if w.op not in ("=", "!="):
+        raise SweepError("--where", f"{w.text!r}: {w.key} is not numeric; use = or !=")
+    target = _norm_text(v if not isinstance(v, list) else "[" + ", ".join(map(str, v)) + "]")
+    eq = col.map(_norm_text) == target
+    return eq if w.op == "=" else ~eq
+
+
+def _values_text(col, limit: int = 12) -> str:
+    vals = list(dict.fromkeys(col.tolist()))
+    shown = ", ".join(f"{v:.6g}" if isinstance(v, float) else str(v) for v in vals[:limit])
+    return shown + (f", ... ({len(vals)} values)" if len(vals) > limit else "")
+
+
+def select(table, where: Sequence[Where] | Sequence[str] | None):
+    """The rows of ``table`` that pass every filter (a copy; the index is reset).
+
+    Raises:
+        SweepError: (field ``--where``) an unknown key, or a filter that keeps no row (the message
+            lists the key's values).
+    """
+    from jaxtvfc.errors import SweepError
+
+    filters = [w if isinstance(w, Where) else parse_where([w])[0] for w in (where or ())]
+    df = table
+    for w in filters:
+        if w.key not in df.columns:
+            raise SweepError("--where", f"{w.text!r}: {w.key!r} is not a column of the table; columns: "
+                             f"{', '.join(map(str, df.columns))}")
+        kept = df[_mask(df[w.key], w).to_numpy()]
+        if kept.empty:
+            raise SweepError("--where", f"{w.text!r} keeps no row; {w.key} takes the values "
+                             f"{_values_text(df[w.key])}")
+        df = kept
+    return df.reset_index(drop=True)
+
+
+def describe(where: Sequence[Where] | Sequence[str] | None) -> str:
+    """``"where a = 1, b != x"`` for a title (``""`` without filters)."""
+    filters = [w if isinstance(w, Where) else parse_where([w])[0] for w in (where or ())]
+    if not filters:
+        return ""
+    return "where " + ", ".join(f"{w.key} {w.op} {w.value}" for w in filters)
+
+
+def order_by(agg, by: Sequence[str], reference=None):
+    """Rows of an aggregate sorted by the ``by`` keys in the order given (the first key varies
+    slowest); each key's values in their order in ``reference`` (default ``agg``): numbers
+    ascending, other values in order of first appearance (the spec's axis order)."""
+    import pandas as pd
+
+    if not by:
+        return agg
+    ref = agg if reference is None else reference
+    keys = []
+    for k in by:
+        vals = list(dict.fromkeys(ref[k].tolist()))
+        numeric = all(isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+                      for v in vals)
+        order = sorted(vals) if numeric else vals
+        rank = {v: i for i, v in enumerate(order)}
+        keys.append(pd.Series([rank.get(v, len(order)) for v in agg[k].tolist()], index=agg.index))
+    frame = pd.concat(keys, axis=1, keys=range(len(keys)))
+    idx = frame.sort_values(list(range(len(keys))), kind="stable").index
+    return agg.loc[idx].reset_index(drop=True)
