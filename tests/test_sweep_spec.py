@@ -205,3 +205,41 @@ def test_bad_overrides_are_refused(text, field):
     with pytest.raises(SweepError) as info:
         parse_override(text)
     assert info.value.field == field
+
+
+def test_noise_modes_are_one_vocabulary_and_old_spec_hashes_hold(tmp_path):
+    """Every mode of ``jaxtvfc.noise.NOISE_MODES`` is a spec's ``noise`` (the names the engine
+    takes, ``common`` included); a spec's hash is the one it had before the vocabulary was unified
+    (digests computed at commit 6121fda), so existing run directories resume."""
+    from jaxtvfc.noise import NOISE_MODES
+    from jaxtvfc.sweep.spec import DEFAULT_METRICS
+
+    assert NOISE_MODES == ("common", "independent", "hash")
+    golden = {"common": "5531cf8a9ed02c13", "independent": "00dbef6406b076fd"}
+    for mode in NOISE_MODES:
+        body = (f'[sweep]\nbase = "base.toml"\nseeds = 2\nnoise = "{mode}"\n'
+                '[[sweep.grid]]\nkey = "gains.kappa_g"\nvalues = [0.5, 1.0]\n')
+        (tmp_path / mode).mkdir()
+        spec = load_spec(_spec(tmp_path / mode, body))
+        assert spec.noise == mode
+        assert spec.metrics == DEFAULT_METRICS
+        if mode in golden:
+            assert spec.digest() == golden[mode]
+
+
+def test_metric_names_come_from_summary(tmp_path):
+    """A spec may ask for every scalar of ``Summary`` and the per-agent metrics a table holds (the
+    one derivation, ``jaxtvfc.tables``), not for per-agent fields without a table rule."""
+    from jaxtvfc import tables
+    from jaxtvfc.metrics import Summary
+    from jaxtvfc.sweep import store
+    from jaxtvfc.sweep.spec import METRICS
+
+    assert set(METRICS) == set(tables.SUMMARY_SCALARS) | set(store.AGENT_METRICS)
+    assert list(METRICS) == [f for f in Summary._fields if f in METRICS]  # Summary's order
+    spec = load_spec(_spec(tmp_path, HEAD + 'metrics = ["mean_index_window", "attack_onset", "detected"]\n'))
+    assert spec.metrics == ("mean_index_window", "attack_onset", "detected")
+    unhandled = [f for f in tables.SUMMARY_PER_AGENT if f not in store.AGENT_METRICS]
+    for name in unhandled[:1]:
+        with pytest.raises(SweepError, match="unknown metric"):
+            load_spec(_spec(tmp_path, HEAD + f'metrics = ["{name}"]\n'))
