@@ -79,3 +79,35 @@ def test_cli_calibrate_writes_report_and_refuses_bad_input(problem, tmp_path, ca
                      "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "ERROR: --target" in err and "ERROR: --free" in err
+
+
+@pytest.mark.parametrize("method", ["morris", "sobol"])
+def test_gsa_saves_samples_that_reanalyse_to_the_same_indices(problem, tmp_path, method):
+    import tomli_w
+    from SALib.analyze import morris as morris_analyze
+    from SALib.analyze import sobol as sobol_analyze
+
+    doc = problem[0]
+    path = tmp_path / "short.toml"
+    path.write_bytes(tomli_w.dumps(doc).encode())
+    out = tmp_path / method
+    args = ["gsa", str(path), "--vary", "gains.kappa_g=0.5:3", "--vary", "gains.kappa_f=0.8:4", "--method", method,
+            "--objective", "rbar_exp", "--out", str(out), "--r", "4", "--n", "8", "--seeds", "2"]
+    if method == "sobol":
+        args.append("--second-order")
+    assert cli.main(args) == 0
+    z = np.load(out / "samples.npz")
+    rep = json.loads((out / "gsa.json").read_text())
+    problem_d = dict(num_vars=2, names=list(z["names"]), bounds=z["bounds"].tolist())
+    assert rep["noise"].startswith("averaged over 2")
+    if method == "morris":
+        assert z["X"].shape == (4 * 3, 2)
+        si = morris_analyze.analyze(problem_d, z["X"], z["Y"], num_levels=4, seed=0)
+        np.testing.assert_allclose([r["mu_star"] for r in rep["rows"]], si["mu_star"], rtol=1e-12)
+        assert all(r["mu_star"] > 0 for r in rep["rows"])
+    else:
+        assert z["X"].shape == (8 * 6, 2)
+        si = sobol_analyze.analyze(problem_d, z["Y"], calc_second_order=True, seed=0)
+        np.testing.assert_allclose([r["ST"] for r in rep["rows"]], si["ST"], rtol=1e-12)
+        assert rep["S2"][0]["keys"] == ["gains.kappa_g", "gains.kappa_f"]
+        np.testing.assert_allclose(rep["S2"][0]["S2"], si["S2"][0, 1], rtol=1e-12)

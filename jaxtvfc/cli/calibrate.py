@@ -53,20 +53,20 @@ def _targets(items) -> dict:
     return out
 
 
-def _bounds(items) -> list[tuple[str, float, float]]:
+def _bounds(items, flag: str = "--free") -> list[tuple[str, float, float]]:
     from jaxtvfc.errors import ScenarioError
 
     out = []
-    for k, v in _pairs(items, "--free", "="):
+    for k, v in _pairs(items, flag, "="):
         try:
             lo, hi = (float(x) for x in v.split(":"))
         except ValueError:
-            raise ScenarioError("--free", f"{k}: expected LO:HI, got {v!r}") from None
+            raise ScenarioError(flag, f"{k}: expected LO:HI, got {v!r}") from None
         if not lo < hi:
-            raise ScenarioError("--free", f"{k}: bounds must satisfy LO < HI, got {v}")
+            raise ScenarioError(flag, f"{k}: bounds must satisfy LO < HI, got {v}")
         out.append((k, lo, hi))
     if not out:
-        raise ScenarioError("--free", "give at least one KEY=LO:HI")
+        raise ScenarioError(flag, "give at least one KEY=LO:HI")
     return out
 
 

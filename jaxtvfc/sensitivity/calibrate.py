@@ -189,8 +189,9 @@ def calibrate(rows: Sequence[Row], free: Sequence[Free], *, starts: int = 4, ste
         if it == steps:
             break
         g = jnp.where(jnp.isfinite(g), g, 0.0)
-        updates, state = upd(g, state, u)
-        u = jnp.clip(optax.apply_updates(u, updates), 0.0, 1.0)  # bounds by projection
+        with jax.numpy_dtype_promotion("standard"):  # optax's bias correction: float ** int32 count
+            updates, state = upd(g, state, u)
+            u = jnp.clip(optax.apply_updates(u, updates), 0.0, 1.0)  # bounds by projection
     b = int(np.argmin(best_l))
     theta = lo + jnp.asarray(best_u[b]) * (hi - lo)
     # One forward-mode pass gives the residuals and their Jacobian (no second compile).

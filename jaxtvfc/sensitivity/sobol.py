@@ -4,6 +4,14 @@ SALib does the statistics (STYLE G41: ``SALib.sample.sobol.sample(problem, n)`` 
 kernel -> ``SALib.analyze.sobol.analyze(problem, Y)``; its key names ``S1``, ``ST``, ``S1_conf``,
 ``ST_conf`` are kept); nothing here estimates an index. The model is any per-sample JAX function
 ``x (D,) -> scalar``, evaluated as one ``jit(vmap(f))`` per chunk (one compile).
+
+Issue 23 completes the set: :func:`sobol_indices` with ``second_order=True`` (SALib's ``S2``,
+``S2_conf``: Saltelli's cross-sample design, ``n (2D + 2)`` runs), :func:`morris_indices` (elementary
+effects screening, SALib's ``mu``, ``mu_star``, ``sigma``, ``mu_star_conf``; ``r (D + 1)`` runs), and
+the noise treatment of :func:`scenario_model`: the objective is **averaged** over ``seeds`` noise
+draws (common to every sample, so the indices are those of the seed-averaged objective; with
+``seeds = 1`` they are those of one fixed draw). :func:`save_samples` writes the sample matrix and
+the outputs so that a user can re-analyse them with SALib directly.
 """
 
 from __future__ import annotations
@@ -16,7 +24,7 @@ import numpy as np
 
 from jaxtvfc.sensitivity import derivatives as S
 
-__all__ = ["evaluate_batched", "scenario_model", "sobol_indices"]
+__all__ = ["evaluate_batched", "morris_indices", "save_samples", "scenario_model", "sobol_indices"]
 
 
 def evaluate_batched(f: Callable, X: np.ndarray, chunk: int = 4096, dtype=None) -> np.ndarray:
@@ -36,25 +44,65 @@ def evaluate_batched(f: Callable, X: np.ndarray, chunk: int = 4096, dtype=None) 
     return np.concatenate(out)
 
 
-def sobol_indices(problem: dict, f: Callable, n: int, seed: int = 0, chunk: int = 4096, dtype=None):
-    """First-order and total Sobol indices of ``f`` over ``problem`` (SALib's dict: ``num_vars``,
-    ``names``, ``bounds``).
+def sobol_indices(problem: dict, f: Callable, n: int, seed: int = 0, chunk: int = 4096, dtype=None,
+                  second_order: bool = False):
+    """First-order and total (and with ``second_order`` second-order) Sobol indices of ``f`` over
+    ``problem`` (SALib's dict: ``num_vars``, ``names``, ``bounds``).
 
     Returns:
-        ``(Si, X, Y)``: SALib's result (a dict-like with ``S1``, ``S1_conf``, ``ST``, ``ST_conf``), the
-        samples ``(n (D + 2), D)`` and the evaluations.
+        ``(Si, X, Y)``: SALib's result (a dict-like with ``S1``, ``S1_conf``, ``ST``, ``ST_conf`` and
+        ``S2``, ``S2_conf`` (D x D, upper triangle) with ``second_order``), the samples
+        ``(n (D + 2), D)`` (``n (2D + 2)`` with ``second_order``) and the evaluations.
     """
     from SALib.analyze import sobol as sobol_analyze
     from SALib.sample import sobol as sobol_sample
 
-    X = sobol_sample.sample(problem, n, calc_second_order=False, seed=seed)
+    X = sobol_sample.sample(problem, n, calc_second_order=second_order, seed=seed)
     Y = evaluate_batched(f, X, chunk=chunk, dtype=dtype)
-    Si = sobol_analyze.analyze(problem, Y, calc_second_order=False, seed=seed)
+    Si = sobol_analyze.analyze(problem, Y, calc_second_order=second_order, seed=seed)
     return Si, X, Y
 
 
-def scenario_model(doc: dict, sc, keys: Sequence[str], objective: str, key, temperature: float = 0.01):
+def morris_indices(problem: dict, f: Callable, r: int, levels: int = 4, seed: int = 0, chunk: int = 4096,
+                   dtype=None):
+    r"""Morris elementary-effects screening of ``f`` over ``problem``: ``r`` trajectories on a
+    ``levels``-level grid (SALib ``sample.morris`` / ``analyze.morris``).
+
+    :math:`\mu^*_i` (mean absolute elementary effect) ranks the inputs' influence, :math:`\sigma_i`
+    measures interaction or non-linearity (Morris 1991; Campolongo et al. 2007).
+
+    Returns:
+        ``(Si, X, Y)``: SALib's result (``mu``, ``mu_star``, ``sigma``, ``mu_star_conf``), the samples
+        ``(r (D + 1), D)`` and the evaluations.
+    """
+    from SALib.analyze import morris as morris_analyze
+    from SALib.sample import morris as morris_sample
+
+    X = morris_sample.sample(problem, r, num_levels=levels, seed=seed)
+    Y = evaluate_batched(f, X, chunk=chunk, dtype=dtype)
+    Si = morris_analyze.analyze(problem, X, Y, num_levels=levels, seed=seed)
+    return Si, X, Y
+
+
+def save_samples(path, problem: dict, X: np.ndarray, Y: np.ndarray, method: str, **meta) -> None:
+    """The sample matrix ``X``, the outputs ``Y``, the problem and ``meta`` as one ``.npz`` (atomic)."""
+    import json
+
+    from jaxtvfc import io
+
+    with io.atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, X=np.asarray(X), Y=np.asarray(Y), names=np.asarray(problem["names"]),
+                     bounds=np.asarray(problem["bounds"], dtype=float), method=np.asarray(method),
+                     meta=np.asarray(json.dumps(meta)))
+
+
+def scenario_model(doc: dict, sc, keys: Sequence[str], objective: str, key, temperature: float = 0.01,
+                   seeds: int = 1):
     """Per-sample model ``x -> objective`` of a scenario whose scalar keys are set to ``x``.
+
+    With ``seeds > 1`` the objective is averaged over ``seeds`` noise draws split from ``key``
+    (the same draws for every sample); ``seeds = 1`` uses ``key`` itself (one fixed draw).
 
     Raises:
         ScenarioError: on ``--vary``, a key with more than one scalar input (give a scalar key, e.g.
@@ -69,7 +117,17 @@ def scenario_model(doc: dict, sc, keys: Sequence[str], objective: str, key, temp
                                 "(e.g. attack[0].delta, gains.kappa_g)")
     idx = S.OBJECTIVES.index(objective)
 
-    def f(x):
-        return S.run_objectives(sc.config, S.apply_inputs(sc.params, inputs, x), key, temperature=temperature)[idx]
+    if seeds <= 1:
+        def f(x):
+            return S.run_objectives(sc.config, S.apply_inputs(sc.params, inputs, x), key,
+                                    temperature=temperature)[idx]
+    else:
+        import jax.random as jr
+
+        keys = jr.split(key, seeds)
+
+        def f(x):
+            p = S.apply_inputs(sc.params, inputs, x)
+            return jnp.mean(jax.vmap(lambda k: S.run_objectives(sc.config, p, k, temperature=temperature)[idx])(keys))
 
     return f, inputs
