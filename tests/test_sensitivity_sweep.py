@@ -209,6 +209,36 @@ def test_bad_input_exits_2_naming_it(files, tmp_path, capsys, wrt, objective, fi
     assert not (tmp_path / "o").exists()  # refused before anything is written
 
 
+def test_hash_noise_sweeps_but_is_refused_by_the_derivative_sweep(files, tmp_path, capsys):
+    """``hash`` is a spec's noise like the others (the one vocabulary): ``jaxtvfc sweep`` runs it,
+    row (v, d) drawing the engine's counter hash from ``fold_key(key(seed), d, v)``; the derivative
+    sweep refuses it (no one-scenario form), naming the modes it takes."""
+    from jaxtvfc import engine
+    from jaxtvfc.noise import fold_key
+
+    spec_path = str(files / "spec.toml")
+    rc = cli.main(["sensitivity", spec_path, "sweep.noise=\"hash\"", "--wrt", "gains.kappa_g",
+                   "--objective", OBJECTIVE, "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("ERROR: sweep.noise: ") and "common, independent" in err, err
+    out = tmp_path / "hash"
+    assert cli.main(["sweep", spec_path, "sweep.noise=\"hash\"", "--out", str(out), "--quiet"]) == 0
+    table = pd.read_parquet(out / "table.parquet")
+    pl = specmod.plan(specmod.load_spec(files / "spec.toml"))  # the noise mode does not change the plan
+    (g,) = pl.groups
+    B = g.size
+    rows = np.arange(B * pl.spec.seeds)  # draw-major
+    local, draws = rows % B, rows // B
+    params = g.params._make(
+        np.asarray(x)[local] if n in g.varying else np.broadcast_to(np.asarray(x), (len(rows),) + np.shape(x))
+        for n, x in zip(g.params._fields, g.params))
+    keys = fold_key(jr.key(pl.spec.seed), draws, g.variants[local])
+    ref = engine.run(g.config, params, keys, noise="hash", vary=g.varying).summary
+    got = table.set_index(["variant", "draw"]).loc[list(zip(g.variants[local], draws))]
+    np.testing.assert_allclose(got["min_index"].to_numpy(), ref.min_index, rtol=1e-12)
+    np.testing.assert_allclose(got["restoration"].to_numpy(), ref.restoration, rtol=1e-12, atol=1e-14)
+
+
 def test_a_key_whose_shape_changes_across_groups_is_refused(files, tmp_path, capsys):
     (files / "dims.toml").write_text(textwrap.dedent("""
         [sweep]
