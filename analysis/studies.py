@@ -32,7 +32,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxtvfc.analysis.sweep_plots import close, heatmap, save_figure  # noqa: E402
+from jaxtvfc.analysis.sweep_plots import close, heatmap, place_legend, save_figure  # noqa: E402
 from jaxtvfc.analysis.sweep_tables import load  # noqa: E402
 
 STUDIES = ("strength_x_gain", "unstable_map", "topology_random", "topology_families", "detector_chi")
@@ -68,7 +68,7 @@ def strength_x_gain(runs: Path, out: Path) -> list[str]:
     table, manifest = load(runs / "strength_x_gain")
     t = _bias_magnitude(table)
     fig = heatmap(t, "attack[0].bias", "gains.kappa_g", "modified_restoration", facet="scenario.mode",
-                  scales={"attack[0].bias": "log", "gains.kappa_g": "log"},
+                  scales={"attack[0].bias": "log", "gains.kappa_g": "log"}, scale="log",
                   title="strength_x_gain: modified restoration (mean over draws); x = |Delta| per axis")
     save_figure(fig, out / "strength_x_gain")
     close(fig)
@@ -94,34 +94,52 @@ def strength_x_gain(runs: Path, out: Path) -> list[str]:
 
 
 def unstable_map(runs: Path, out: Path) -> list[str]:
+    """The stability map drawn from the fitted exponent ``growth_rate`` (issue 23), with the theory's
+    boundary kappa_g c_a = 1 and its iso-exponent lines sigma (kappa_g c_a - 1) = 1, 5 /s."""
     table, manifest = load(runs / "unstable_map")
-    fig = heatmap(table, "attack[0].c_a", "gains.kappa_g", "diverged",
-                  scales={"attack[0].c_a": "log", "gains.kappa_g": "log"},
-                  title="unstable_map: fraction diverged (|error| > 1 m), mode none")
+    fig = heatmap(table, "attack[0].c_a", "gains.kappa_g", "growth_rate",
+                  scales={"attack[0].c_a": "log", "gains.kappa_g": "log"}, label="growth rate [1/s]",
+                  title="unstable_map: fitted growth rate of the tracking error, mode none")
     ax = fig.axes[0]
     ca = np.sort(table["attack[0].c_a"].unique())
-    ax.plot(ca, 1.0 / ca, "w--", lw=2.0, label=r"$\kappa_g c_a = 1$ (asymptotic)")
-    cell = table.groupby(["attack[0].c_a", "gains.kappa_g"])["diverged"].mean().reset_index()
+    import jaxtvfc
+
+    # sigma of the base scenario (every cell shares it): the theory's exponent sigma (kappa_g c_a - 1).
+    base = jaxtvfc.load_scenario(jaxtvfc.io.scenario_file("studies/base_unstable.toml"))
+    sigma = float(np.asarray(base.params.sigma).reshape(-1)[0])
+    ax.plot(ca, 1.0 / ca, "w--", lw=2.0, label=r"$\kappa_g c_a = 1$ (theory: growth 0)")
+    for lam, style in ((1.0, ":"), (5.0, "-.")):
+        ax.plot(ca, (1.0 + lam / sigma) / ca, "w" + style, lw=1.2,
+                label=rf"theory $\sigma(\kappa_g c_a - 1) = {lam:g}$ /s")
+    cell = table.groupby(["attack[0].c_a", "gains.kappa_g"])[["growth_rate", "unstable"]].mean().reset_index()
     product = cell["attack[0].c_a"] * cell["gains.kappa_g"]
-    theory = product > 1.0
-    sim = cell["diverged"] > 0.5
-    # Finite horizon: xi grows as e0 exp(sigma (kappa_g c_a - 1) T); fit the one unknown, ln(b/e0)/(sigma T),
-    # as the threshold on kappa_g c_a - 1 that best separates the simulated cells.
-    lower = float(product[~sim].max()) if (~sim).any() else float("nan")  # largest stable product
-    upper = float(product[sim].min()) if sim.any() else float("nan")  # smallest diverged product
-    ax.legend(loc="lower left", fontsize=8)
+    theory = sigma * (product - 1.0)
+    unstable_th = product > 1.0 + 1e-9
+    on_diag = np.isclose(product, 1.0)
+    sim = cell["unstable"] > 0.5
+    agree = float((unstable_th == sim)[~on_diag].mean())
+    rel = ((cell["growth_rate"] - theory).abs() / theory)[unstable_th]
+    # The fixed step's own exponent: x_{k+1} = (1 + dt lambda) x_k grows at ln(1 + dt lambda) / dt.
+    discrete = np.log1p(base.config.dt * theory.clip(lower=0.0)) / base.config.dt
+    rel_d = ((cell["growth_rate"] - discrete).abs() / discrete)[unstable_th]
+    stable_max = float(cell["growth_rate"][~unstable_th & ~on_diag].abs().max())
+    ax.set_ylim(float(table["gains.kappa_g"].min()), float(table["gains.kappa_g"].max()))
+    place_legend(ax)  # the heatmap's marks and the theoretical lines, below the panel
     save_figure(fig, out / "unstable_map")
     close(fig)
-    agree = float((theory == sim).mean())
-    never_below = not bool((sim & ~theory).any())
     return ["## Unstable-attack stability map (`unstable_map`)", "", "![unstable_map](unstable_map.png)", "",
-            f"{len(cell)} cells (c_a x kappa_g, log-spaced 0.1..10), mode `none`, 30 s after the onset, "
-            "`diverged` = tracking error above 1 m. "
-            f"No cell with kappa_g c_a <= 1 diverged ({never_below}); the simulated boundary lies between "
-            f"kappa_g c_a = {lower:.3g} (largest product that stayed bounded) and {upper:.3g} (smallest that "
-            f"diverged), i.e. at the theory's kappa_g c_a = 1 to the grid's resolution (a factor 10^0.1 per cell). "
-            f"The rule kappa_g c_a > 1 classifies {100 * agree:.1f} % of the cells as simulated (the rest lie on "
-            "the diagonal kappa_g c_a = 1 itself, where the growth rate is 0).", ""]
+            f"{len(cell)} cells (c_a x kappa_g, log-spaced 0.1..10), mode `none`, 30 s after the onset, coloured by "
+            "the fitted exponent `growth_rate` (least-squares slope of ln max_i |x_i - h_i| over the attack window, "
+            "between `metrics.growth_floor` and `metrics.growth_ceiling`: independent of the horizon and of "
+            "`divergence_bound`; docs/metrics.md). "
+            f"Off the diagonal kappa_g c_a = 1 (where the theory's exponent is 0), `unstable` (growth rate > "
+            f"`metrics.growth_tol`) agrees with kappa_g c_a > 1 in {100 * agree:.1f} % of the cells. Over the "
+            f"{int(unstable_th.sum())} cells with kappa_g c_a > 1 the fitted exponent is within "
+            f"{100 * float(rel.median()):.2g} % (median) and {100 * float(rel.max()):.2g} % (max) of the theory's "
+            f"sigma (kappa_g c_a - 1), and within {100 * float(rel_d.median()):.2g} % (median) and "
+            f"{100 * float(rel_d.max()):.2g} % (max) of the fixed step's own exponent ln(1 + dt lambda)/dt (the large "
+            f"exponents of the top right corner are where the two differ: dt lambda is not small there); the largest "
+            f"|growth rate| of a stable cell is {stable_max:.3g} /s.", ""]
 
 
 def topology(runs: Path, out: Path) -> list[str]:

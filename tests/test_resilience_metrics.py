@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 import jaxtvfc
-from jaxtvfc.engine import batch
+from jaxtvfc import engine
 from jaxtvfc.scenario import build_scenario, read_toml
 
 resmetric = pytest.importorskip("resmetric.metrics")
@@ -105,12 +105,13 @@ def test_family_with_no_dip_and_hand_computed_values():
     np.testing.assert_allclose(float(s.robustness[0]), min(q[b], q[b + 1]), rtol=1e-12)
 
 
+@pytest.mark.slow  # two compiles of the closed loop (soa, vmap); tests/test_soa.py covers every field cheaply
 def test_engines_compute_the_family_identically():
     sc = _scenario(duration=24.0)
-    p = batch.stack_params([sc.params, jaxtvfc.with_params(sc, attack_ca=sc.params.attack_ca * 0.5).params,
+    p = engine.stack_params([sc.params, jaxtvfc.with_params(sc, attack_ca=sc.params.attack_ca * 0.5).params,
                             jaxtvfc.with_params(sc, attack_t_start=sc.params.attack_t_start + 1.0).params])
-    a = batch.run_batch_fast(sc.config, p, jr.key(2), noise="independent", engine="soa")
-    b = batch.run_batch_fast(sc.config, p, jr.key(2), noise="independent", engine="vmap")
+    a = engine.run(sc.config, p, jr.key(2), noise="independent", engine="soa").summary
+    b = engine.run(sc.config, p, jr.key(2), noise="independent", engine="vmap").summary
     for f in FIELDS:
         np.testing.assert_allclose(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)), rtol=1e-9, atol=1e-12,
                                    err_msg=f)

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import jaxtvfc
-from jaxtvfc.engine import batch
+from jaxtvfc import engine
 from jaxtvfc.scenario import build_scenario, read_toml
 
 GRID = [(2.0, 1.0), (2.0, 0.8), (1.0, 1.5), (1.5, 2.0), (0.5, 1.0), (1.0, 0.5), (0.8, 1.0)]
@@ -32,7 +32,7 @@ def _grid_params(sc):
     ps = []
     for kg, ca in GRID:
         ps.append(jaxtvfc.with_params(sc, kappa_g=kg, attack_ca=sc.params.attack_ca * 0 + ca).params)
-    return batch.stack_params(ps)
+    return engine.stack_params(ps)
 
 
 @pytest.fixture(scope="module")
@@ -40,8 +40,7 @@ def runs():
     out = {}
     for T in (30.0, 40.0):
         sc = _scenario(T)
-        out[T] = (sc, batch.run_batch_fast(sc.config, _grid_params(sc), jr.key(0), noise="independent",
-                                           engine="vmap"))
+        out[T] = (sc, engine.run(sc.config, _grid_params(sc), jr.key(0), noise="independent", engine="vmap").summary)
     return out
 
 
@@ -75,11 +74,12 @@ def test_exponent_does_not_depend_on_the_horizon(runs):
     np.testing.assert_array_equal(np.asarray(a.unstable), np.asarray(b.unstable))
 
 
+@pytest.mark.slow  # two compiles of the closed loop (soa, vmap); tests/test_soa.py covers every field cheaply
 def test_engines_compute_stability_identically():
     sc = _scenario(14.0)
     p = _grid_params(sc)
-    a = batch.run_batch_fast(sc.config, p, jr.key(3), noise="independent", engine="soa")
-    b = batch.run_batch_fast(sc.config, p, jr.key(3), noise="independent", engine="vmap")
+    a = engine.run(sc.config, p, jr.key(3), noise="independent", engine="soa").summary
+    b = engine.run(sc.config, p, jr.key(3), noise="independent", engine="vmap").summary
     for f in ("growth_rate", "growth_rate_se", "growth_points", "unstable", "peak_error"):
         np.testing.assert_allclose(np.asarray(getattr(a, f), float), np.asarray(getattr(b, f), float),
                                    rtol=1e-9, atol=1e-12, err_msg=f)

@@ -107,7 +107,7 @@ class GsaCommand:
         out.mkdir(parents=True, exist_ok=True)
         meta = dict(objective=args.objective, method=args.method, seeds=args.seeds, seed=args.seed,
                     second_order=bool(args.second_order), scenario=str(args.scenario), overrides=list(args.overrides))
-        G.save_samples(out / "samples.npz", problem, X, Y, args.method, **meta)
+        G.save_samples(out / "samples.npz", problem, X, Y, args.method, meta)
         io.atomic_write_text(out / "gsa.json", json.dumps(dict(**meta, runs=int(len(Y)), noise=noise, rows=rows,
                                                                **extra), indent=2) + "\n")
         io.atomic_write_text(out / "gsa.md", text)

@@ -84,7 +84,7 @@ def morris_indices(problem: dict, f: Callable, r: int, levels: int = 4, seed: in
     return Si, X, Y
 
 
-def save_samples(path, problem: dict, X: np.ndarray, Y: np.ndarray, method: str, **meta) -> None:
+def save_samples(path, problem: dict, X: np.ndarray, Y: np.ndarray, method: str, meta: dict | None = None) -> None:
     """The sample matrix ``X``, the outputs ``Y``, the problem and ``meta`` as one ``.npz`` (atomic)."""
     import json
 
@@ -94,7 +94,7 @@ def save_samples(path, problem: dict, X: np.ndarray, Y: np.ndarray, method: str,
         with open(tmp, "wb") as fh:
             np.savez(fh, X=np.asarray(X), Y=np.asarray(Y), names=np.asarray(problem["names"]),
                      bounds=np.asarray(problem["bounds"], dtype=float), method=np.asarray(method),
-                     meta=np.asarray(json.dumps(meta)))
+                     meta=np.asarray(json.dumps(meta or {})))
 
 
 def scenario_model(doc: dict, sc, keys: Sequence[str], objective: str, key, temperature: float = 0.01,
