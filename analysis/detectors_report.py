@@ -70,15 +70,19 @@ def false_alarm_table(rows) -> list[str]:
 
     acc = defaultdict(list)
     for r in rows:
-        acc[(r["mode"], r["alpha"])].append(r)
+        acc[(r["setting"], r["alpha"])].append(r)
     lines = ["## False alarms with rejections active (attack-free, NIS at the design alpha)", "",
-             "Mode `none`: an alarm changes nothing (rejections off); mode `cl`: an alarm rejects the GPS update "
-             f"and the estimate falls back on the neighbours (Algorithm 1). {len(next(iter(acc.values())))} "
-             "independent 10 s runs of 6 agents per cell; interval: 95 % Student t over the runs' rates "
-             "(run-to-run spread), beside the binomial interval that treats every agent-step as independent.", "",
-             "| mode | alpha | measured rate [95 % CI, runs] | binomial 95 % CI | variance factor | "
+             "`off`: the GPS is accepted at every step and an alarm is the statistic above the alpha quantile "
+             "(counted offline); `on`: an alarm rejects the GPS update and the estimate falls back on the "
+             "neighbours (Algorithm 1), mode `none`; `on, cl`: the same with the controller on that estimate. "
+             f"{len(next(iter(acc.values())))} independent 10 s runs of 6 agents per cell (the study's base "
+             "scenario, attack-free); interval: 95 % Student t over the runs' rates (run-to-run spread), beside "
+             "the binomial interval that treats every agent-step as independent; variance factor: the variance of "
+             "the runs' rates over the binomial variance of one run's.", "",
+             "| rejections | alpha | measured rate [95 % CI, runs] | binomial 95 % CI | variance factor | "
              "P(alarm, given an alarm of the agent the step before) |", "|---|---|---|---|---|---|"]
-    for (mode, alpha), rs in sorted(acc.items(), key=lambda kv: (kv[0][0] != "none", kv[0][1])):
+    order = {"off": 0, "on": 1, "on, cl": 2}
+    for (setting, alpha), rs in sorted(acc.items(), key=lambda kv: (order.get(kv[0][0], 3), kv[0][1])):
         rate = np.array([r["alarms"] / r["agent_steps"] for r in rs])
         m, lo, hi = mean_interval(rate)
         n = sum(r["agent_steps"] for r in rs)
@@ -88,16 +92,111 @@ def false_alarm_table(rows) -> list[str]:
         factor = rate.var(ddof=1) / binom_var if binom_var > 0 else float("nan")
         prior = sum(r["prior_alarms"] for r in rs)
         cond = sum(r["after_alarm"] for r in rs) / prior if prior else float("nan")
-        lines.append(f"| {mode} | {alpha:g} | {m:.3g} [{lo:.3g}, {hi:.3g}] | [{p - se:.3g}, {p + se:.3g}] | "
+        lines.append(f"| {setting} | {alpha:g} | {m:.3g} [{lo:.3g}, {hi:.3g}] | [{p - se:.3g}, {p + se:.3g}] | "
                      f"{factor:.3g} | {cond:.3g} |")
     return lines
+
+
+def roc_envelope(fa, pd):
+    """The monotone envelope of measured ROC points: with the thresholds in decreasing order (false
+    alarms rising), the running maxima of the false-alarm rate and of P_D. A tighter threshold can
+    always be chosen, so the envelope is the operating curve the measured points support; the raw
+    points zig-zag by their Monte Carlo error (a few draws per point)."""
+    order = np.argsort(fa, kind="stable")
+    return np.maximum.accumulate(np.asarray(fa)[order]), np.maximum.accumulate(np.asarray(pd)[order])
+
+
+def draw_figures(out: Path, pts, mags, number, rest_rows, op) -> None:
+    """``roc.png``, ``delays.png`` and ``restoration.png`` in the shipped style (7.2 in wide)."""
+    from jaxtvfc.analysis.style import PALETTE, context
+
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+
+    colors = dict(zip(DET_ORDER, PALETTE[:4]))
+    styles = (":", "--", "-")
+    markers = ("v", "s", "o")
+    with context():
+        # ROC curves: one panel per attack kind; the sixth slot holds the legend.
+        fig, grid = plt.subplots(2, 3, figsize=(7.2, 4.8), sharey=True, layout="constrained")
+        axes = grid.ravel()
+        for ax, att in zip(axes, ATT_ORDER):
+            for det in DET_ORDER:
+                for m, ls, mk in zip(sorted(mags[att]), styles, markers):
+                    _, fa, pd, se, _ = pts[(det, att, m)]
+                    fa = np.maximum(fa, 1e-6)
+                    ax.plot(fa, pd, mk, color=colors[det], ms=2.5, alpha=0.45, mew=0)
+                    efa, epd = roc_envelope(fa, pd)
+                    ax.step(efa, epd, ls, where="post", color=colors[det], lw=1.0)
+            ax.set_xscale("log")
+            ax.set_xlim(8e-7, 1.2)
+            ax.set_ylim(-0.03, 1.03)
+            ax.set_title(f"{att}\n{number[att]} = " + ", ".join(f"{m:g}" for m in sorted(mags[att]))
+                         + f" {UNITS[number[att]]}", fontsize=7)
+            ax.set_xlabel("false alarms per agent-step (H0)")
+        for ax in grid[:, 0]:
+            ax.set_ylabel("P(detected within 1 s)")
+        leg_ax = axes[-1]
+        leg_ax.axis("off")
+        handles = [Line2D([], [], color=colors[d], lw=1.4, label=d) for d in DET_ORDER]
+        handles += [Line2D([], [], color="0.3", ls=ls, marker=mk, ms=3, lw=1.0, label=f"{name} magnitude")
+                    for ls, mk, name in zip(styles, markers, ("small", "middle", "large"))]
+        leg_ax.legend(handles=handles, loc="center", frameon=False, fontsize=7,
+                      title="colour: detector; line: magnitude\nmarkers: measured points; lines: their\n"
+                            "monotone envelope (rates < 1e-6 at 1e-6)")
+        save_figure(fig, out / "roc.png", dpi=200)
+        plt.close(fig)
+
+        # Delays at each detector's operating point (pooled FA <= 1e-3), middle magnitude.
+        fig, grid = plt.subplots(2, 3, figsize=(7.2, 4.2), layout="constrained")
+        axes = grid.ravel()
+        for ax, att in zip(axes, ATT_ORDER):
+            m = sorted(mags[att])[1]
+            data = []
+            for det in DET_ORDER:
+                rows = pts[(det, att, m)][4][op[det][0]]
+                d = [r["delay"] for r in rows if r["delay"] >= 0]
+                data.append(d if d else [np.nan])
+            bp = ax.boxplot(data, showfliers=True, patch_artist=True, widths=0.6, medianprops={"color": "k"})
+            for patch, det in zip(bp["boxes"], DET_ORDER):
+                patch.set_facecolor(colors[det])
+                patch.set_alpha(0.5)
+            ax.set_xticks(range(1, len(DET_ORDER) + 1), DET_ORDER)
+            ax.set_title(f"{att} {m:g} {UNITS[number[att]]}")
+            ax.set_ylabel("detection delay [s]")
+        axes[-1].axis("off")
+        axes[-1].text(0.5, 0.5, "at each detector's operating point\n(attack-free false alarms <= 1e-3\n"
+                      "per agent-step), middle magnitude;\ndraws never detected are left out",
+                      ha="center", va="center", fontsize=7, transform=axes[-1].transAxes)
+        save_figure(fig, out / "delays.png", dpi=200)
+        plt.close(fig)
+
+        # Restoration under cl_gain.
+        racc = defaultdict(list)
+        for r in rest_rows:
+            racc[(r["detector"], r["attack"], r["magnitude"])].append(r)
+        fig, grid = plt.subplots(2, 3, figsize=(7.2, 4.2), layout="constrained")
+        axes = grid.ravel()
+        for ax, att in zip(axes, ATT_ORDER):
+            ms = sorted(mags[att])
+            w = 0.2
+            for j, det in enumerate(DET_ORDER):
+                v = [np.mean([r["restoration"] for r in racc[(det, att, m)]]) for m in ms]
+                ax.bar(np.arange(len(ms)) + (j - 1.5) * w, v, w, color=colors[det], label=det)
+            ax.set_xticks(range(len(ms)), [f"{m:g}" for m in ms])
+            ax.set_title(f"{att} ({UNITS[number[att]]})")
+            ax.set_ylabel("restoration $R_s$ [s]")
+        axes[-1].axis("off")
+        axes[-1].legend(*axes[0].get_legend_handles_labels(), loc="center", frameon=False,
+                        title="mode cl_gain, mean over draws")
+        save_figure(fig, out / "restoration.png", dpi=200)
+        plt.close(fig)
 
 
 def write(out: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     roc_rows, rest_rows = _load(out)
     pts = roc_points(roc_rows)
@@ -106,69 +205,11 @@ def write(out: Path) -> None:
     for r in roc_rows:
         mags[r["attack"]].add(r["magnitude"])
         number[r["attack"]] = r["number"]
-    colors = dict(zip(DET_ORDER, ("C0", "C1", "C2", "C3")))
-    styles = (":", "--", "-")
-
-    # ROC curves: one panel per attack kind.
-    fig, axes = plt.subplots(1, len(ATT_ORDER), figsize=(4 * len(ATT_ORDER), 3.6), sharey=True)
-    for ax, att in zip(axes, ATT_ORDER):
-        for det in DET_ORDER:
-            for m, ls in zip(sorted(mags[att]), styles):
-                _, fa, pd, _, _ = pts[(det, att, m)]
-                ax.plot(np.maximum(fa, 1e-6), pd, ls, color=colors[det], marker=".",
-                        label=(det if ls == "-" else None) if att == ATT_ORDER[0] else None)
-        ax.set_xscale("log")
-        ax.set_xlim(8e-7, 1.2)
-        ax.set_title(f"{att}: {number[att]} = " + ", ".join(f"{m:g}" for m in sorted(mags[att]))
-                     + f" {UNITS[number[att]]}", fontsize=8)
-        ax.set_xlabel("false-alarm rate per agent-step (H0)")
-        ax.grid(alpha=0.3)
-    axes[0].set_ylabel("P(detected within 1 s)")
-    fig.legend(loc="lower center", ncol=4, fontsize=8, frameon=False,
-               title="colour: detector; dotted / dashed / solid: small / middle / large magnitude "
-                     "(rates below 1e-6 drawn at 1e-6)", title_fontsize=8)
-    fig.tight_layout(rect=(0, 0.14, 1, 1))
-    save_figure(fig, out / "roc.png", dpi=110)
-    plt.close(fig)
-
-    # Delays at each detector's operating point (pooled FA <= 1e-3), middle magnitude.
     op = {det: operating_point(pts, det) for det in DET_ORDER}
-    fig, axes = plt.subplots(1, len(ATT_ORDER), figsize=(4 * len(ATT_ORDER), 3.2))
-    for ax, att in zip(axes, ATT_ORDER):
-        m = sorted(mags[att])[1]
-        data = []
-        for det in DET_ORDER:
-            rows = pts[(det, att, m)][4][op[det][0]]
-            d = [r["delay"] for r in rows if r["delay"] >= 0]
-            data.append(d if d else [np.nan])
-        ax.boxplot(data, showfliers=True)
-        ax.set_xticks(range(1, len(DET_ORDER) + 1), DET_ORDER, fontsize=8)
-        ax.set_title(f"{att} {m:g} {UNITS[number[att]]}", fontsize=9)
-        ax.set_ylabel("detection delay [s]")
-        ax.grid(alpha=0.3)
-    fig.tight_layout()
-    save_figure(fig, out / "delays.png", dpi=110)
-    plt.close(fig)
-
-    # Restoration under cl_gain.
+    draw_figures(out, pts, mags, number, rest_rows, op)
     racc = defaultdict(list)
     for r in rest_rows:
         racc[(r["detector"], r["attack"], r["magnitude"])].append(r)
-    fig, axes = plt.subplots(1, len(ATT_ORDER), figsize=(4 * len(ATT_ORDER), 3.2))
-    for ax, att in zip(axes, ATT_ORDER):
-        ms = sorted(mags[att])
-        w = 0.2
-        for j, det in enumerate(DET_ORDER):
-            v = [np.mean([r["restoration"] for r in racc[(det, att, m)]]) for m in ms]
-            ax.bar(np.arange(len(ms)) + (j - 1.5) * w, v, w, color=colors[det], label=det if att == ATT_ORDER[0] else None)
-        ax.set_xticks(range(len(ms)), [f"{m:g}" for m in ms])
-        ax.set_title(f"{att} ({UNITS[number[att]]})", fontsize=9)
-        ax.set_ylabel("restoration R_s [s]")
-        ax.grid(alpha=0.3)
-    fig.legend(loc="lower center", ncol=4, fontsize=8, frameon=False)
-    fig.tight_layout(rect=(0, 0.08, 1, 1))
-    save_figure(fig, out / "restoration.png", dpi=110)
-    plt.close(fig)
 
     # Tables.
     lines = ["## Operating points (largest threshold grid point with attack-free false-alarm rate <= 1e-3 "

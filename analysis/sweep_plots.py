@@ -45,7 +45,7 @@ from jaxtvfc.analysis import rows as _rows  # noqa: E402
 from jaxtvfc.analysis.style import agent_color, styled  # noqa: E402
 
 __all__ = ["METRIC_INFO", "SCALES", "close", "heatmap", "heatmap_run", "key_unit", "line", "line_run",
-           "save_figure", "triangle"]
+           "place_legend", "save_figure", "triangle"]
 
 METRIC_INFO = {
     "restoration": ("restoration $R_s$", "s"),
@@ -345,7 +345,7 @@ def heatmap(table, x: str, y: str, metric: str = "restoration", *, facet: Option
     n = len(facets)
     if figsize is None:
         w = min(WIDTH, 1.75 * n + 1.1 + (0.45 * n if scale == "panel" else 0.0))
-        figsize = (max(w, 3.3), 2.5 if n > 1 else 2.8)
+        figsize = (max(w, 4.2), 2.9 if n > 1 else 3.4)
     fig, axes = plt.subplots(1, n, figsize=figsize, squeeze=False, layout="constrained",
                              sharey=scale != "panel" and n > 1)
     axes = list(axes[0])
@@ -411,11 +411,21 @@ def heatmap(table, x: str, y: str, metric: str = "restoration", *, facet: Option
         else:
             axes[-1].plot([], [], color=h.get_color(), lw=h.get_linewidth(), label=h.get_label())
     if handles:
-        leg = axes[-1].legend(loc="upper right", framealpha=0.9)
-        leg.get_frame().set_facecolor("0.55")
+        place_legend(axes[-1])
     if title:
         fig.suptitle(title)
     return fig
+
+
+def place_legend(ax):
+    """The legend of a heatmap panel (every labelled mark of ``ax``) below the panels, on a grey
+    frame so that the white contour and the hatching both show; call it again after adding a
+    labelled line (e.g. a theoretical boundary) to include it."""
+    handles, labels = ax.get_legend_handles_labels()
+    leg = ax.legend(handles, labels, loc="upper right", bbox_to_anchor=(1.0, -0.2), ncol=1 if len(handles) > 2 else len(handles),
+                    framealpha=1.0, borderaxespad=0.0)
+    leg.get_frame().set_facecolor("0.6")
+    return leg
 
 
 def _rel_text(relative_to) -> str:
