@@ -80,7 +80,8 @@ class SweepCommand:
                        help="print the variants, groups, chunk plan and time/memory estimates; run nothing")
         p.add_argument("--force", action="store_true", help="delete a previous run in --out and start over")
         p.add_argument("--csv", action="store_true", help="also write table.csv")
-        p.add_argument("--quiet", action="store_true", help="no progress bar")
+        p.add_argument("--quiet", action="store_true",
+                       help="no progress (default: a bar on a terminal, else one line per chunk on stderr)")
         add_precision(p)
         return p
 
