@@ -784,6 +784,7 @@ print("RSS", int(hwm) * 1024, code)
 """
 
 
+@pytest.mark.slow  # two fresh processes compiling and running N = 48 for 20,000 steps
 @pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs Linux /proc")
 def test_memory_estimate_matches_a_measured_run(tmp_path):
     """Peak RSS of a run whose recorded trajectory dominates (N = 48, 20,000 records), within 2x."""

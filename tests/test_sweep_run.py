@@ -306,6 +306,7 @@ def test_two_devices_give_the_same_table(specs, reference, tmp_path):
     _same(pd.read_parquet(out / "table.parquet"), reference["independent"].table)
 
 
+@pytest.mark.slow  # two worker processes, each importing JAX and compiling the group
 def test_dask_local_cluster_gives_the_same_table(specs, reference, tmp_path):
     distributed = pytest.importorskip("distributed")
     with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=":0",
