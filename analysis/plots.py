@@ -19,14 +19,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from jaxtvfc.io import save_figure  # noqa: E402
+from jaxtvfc.analysis.style import PALETTE, agent_color, styled  # noqa: E402
 
-AGENT_COLORS = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink",
-                "tab:gray", "tab:olive", "tab:cyan"]
-
-
-def agent_color(i: int) -> str:
-    """The colour of agent ``i`` (0-based) in every figure."""
-    return AGENT_COLORS[i % len(AGENT_COLORS)]
+AGENT_COLORS = list(PALETTE)
+"""The agents' colours (the shipped style's colour-blind-safe cycle; :func:`agent_color`)."""
 
 
 def shade_attacks(ax, scenario, t_max=None):
@@ -52,7 +48,7 @@ def _shade(ax, scenario, label=True):
 
 
 def _no_data(ax, text: str) -> None:
-    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, fontsize=9, color="0.35",
+    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, fontsize=7, color="0.35",
             wrap=True)
     ax.set_xticks([])
     ax.set_yticks([])
@@ -92,6 +88,7 @@ def _per_agent(ax, t, y, attacked, log=False):
             ax.set_ylim(max(float(np.percentile(pos, 0.5)) / 3, float(pos.min())), float(pos.max()) * 3)
 
 
+@styled
 def overview(scenario, traj, path, summary=None) -> None:
     """Trajectories, index, tracking error, KL (with threshold), beta and kappa_g of one run.
 
@@ -107,13 +104,13 @@ def overview(scenario, traj, path, summary=None) -> None:
     N = cfg.n_agents
     attacked = np.asarray(p.attack_on) > 0
     t = np.asarray(traj.time) if traj is not None else np.zeros(0)
-    fig, axes = plt.subplots(2, 3, figsize=(15, 8.5))
+    fig, axes = plt.subplots(2, 3, figsize=(7.2, 4.8))
     title = f"{scenario.name}: mode {cfg.mode.value}, {N} agents, {cfg.duration:g} s"
     if t.size < 2:
         for ax in axes.ravel():
             _no_data(ax, "no recorded steps\n(record_every = 0 or longer than the run)")
         fig.suptitle(title)
-        save_figure(fig, Path(path), dpi=90)
+        save_figure(fig, Path(path), dpi=200)
         plt.close(fig)
         return
     pos, des = np.asarray(traj.position), np.asarray(traj.desired)
@@ -121,10 +118,11 @@ def overview(scenario, traj, path, summary=None) -> None:
     ax = axes[0, 0]
     for i in range(N):
         hit = bool(attacked[i])
-        ax.plot(des[:, i, 0], des[:, i, 1], lw=0.6, ls=":", color="0.55", zorder=1)
-        ax.plot(pos[:, i, 0], pos[:, i, 1], lw=1.4 if hit else 0.9, color=agent_color(i), alpha=1.0 if hit else 0.75,
+        ax.plot(pos[:, i, 0], pos[:, i, 1], lw=1.2 if hit else 0.7, color=agent_color(i), alpha=1.0 if hit else 0.75,
                 zorder=3 if hit else 2)
-        ax.plot(*pos[0, i, :2], "o", ms=3, color=agent_color(i), zorder=4)
+        # desired motion on top, dark and dotted, so it shows where the agents track it
+        ax.plot(des[:, i, 0], des[:, i, 1], lw=0.8, ls=(0, (1, 1.5)), color="k", alpha=0.75, zorder=5)
+        ax.plot(*pos[0, i, :2], "o", ms=3, color=agent_color(i), zorder=6)
     lo, hi = np.nanmin(des[..., :2], axis=(0, 1)), np.nanmax(des[..., :2], axis=(0, 1))
     plo, phi = np.nanmin(pos[..., :2], axis=(0, 1)), np.nanmax(pos[..., :2], axis=(0, 1))
     size = float(np.max(hi - lo)) or 1.0
@@ -132,10 +130,13 @@ def overview(scenario, traj, path, summary=None) -> None:
         ax.set_xlim(lo[0] - 0.5 * size, hi[0] + 0.5 * size)
         ax.set_ylim(lo[1] - 0.5 * size, hi[1] + 0.5 * size)
         ax.text(0.02, 0.97, "zoomed to the desired motion:\nsome agents leave the view", transform=ax.transAxes,
-                va="top", fontsize=7, color="0.3")
+                va="top", fontsize=6, color="0.3")
     else:
         ax.set_aspect("equal", adjustable="datalim")
-    ax.set(xlabel="x [m]", ylabel="y [m]", title="trajectories (dotted: desired; dot: start)")
+    ax.set(xlabel="x [m]", ylabel="y [m]", title="trajectories")
+    ax.legend(handles=[plt.Line2D([], [], color="k", ls=(0, (1, 1.5)), lw=0.8, label="desired $h_i$"),
+                       plt.Line2D([], [], color="0.3", marker="o", ls="none", ms=3, label="start")],
+              loc="lower right", fontsize=6)
     # Index and its attack-free twin, zoomed to the data.
     ax = axes[0, 1]
     index, ref = np.asarray(traj.index), np.asarray(traj.index_ref)
@@ -147,7 +148,7 @@ def overview(scenario, traj, path, summary=None) -> None:
     else:
         _zoom(ax, index, lo_floor=-0.02, hi_cap=1.02)
     ax.set(xlabel="t [s]", ylabel="I", title="performance index (eq:perf:index)")
-    ax.legend(fontsize=7, loc="best")
+    ax.legend(fontsize=6, loc="best")
     # Tracking error per agent.
     ax = axes[0, 2]
     _shade(ax, scenario, label=False)
@@ -160,7 +161,7 @@ def overview(scenario, traj, path, summary=None) -> None:
     if cfg.mode.uses_estimate or cfg.mode.tunes_gain or np.any(kl > 0):
         _per_agent(ax, t, np.maximum(kl, 1e-6), attacked, log=True)
         ax.axhline(float(p.chi), color="k", ls="--", lw=0.9, label="threshold chi")
-        ax.legend(fontsize=7, loc="upper left")
+        ax.legend(fontsize=6, loc="upper left")
     else:
         _no_data(ax, "the detector statistic is not used in mode none\n(all zero)")
     ax.set(xlabel="t [s]", ylabel="D_KL", title="detector statistic (eq:KLD)")
@@ -176,7 +177,7 @@ def overview(scenario, traj, path, summary=None) -> None:
             _zoom(ax, y, lo_floor=None, min_span=0.1 * max(float(np.nanmax(np.abs(y))), 1e-3))
         if np.nanmax(y) - np.nanmin(y) < 1e-12:
             ax.text(0.5, 0.9, "constant: every agent at the same value", ha="center", transform=ax.transAxes,
-                    fontsize=8, color="0.35")
+                    fontsize=6.5, color="0.35")
         ax.set(xlabel="t [s]", ylabel=field, title=label)
     for ax in axes.ravel()[1:]:
         ax.set_xlim(float(t[0]), float(t[-1]))
@@ -188,8 +189,8 @@ def overview(scenario, traj, path, summary=None) -> None:
                           label=f"agent {i + 1}" + (" (attacked)" if attacked[i] else "")) for i in shown]
     if len(shown) < N:
         handles.append(plt.Line2D([], [], color="0.5", lw=0.9, label=f"{N - len(shown)} other agents (thin)"))
-    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 10), fontsize=8, frameon=False)
+    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 6), fontsize=6.5, frameon=False)
     fig.suptitle(title)
-    fig.tight_layout(rect=(0, 0.04, 1, 0.97))
-    save_figure(fig, Path(path), dpi=90)
+    fig.tight_layout(rect=(0, 0.07 if len(handles) > 6 else 0.045, 1, 0.97))
+    save_figure(fig, Path(path), dpi=200)
     plt.close(fig)
