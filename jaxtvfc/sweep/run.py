@@ -51,7 +51,7 @@ import numpy as np
 from jaxtvfc import io, resources
 from jaxtvfc.errors import SweepError
 from jaxtvfc.sweep import pipeline, store
-from jaxtvfc.sweep.pipeline import SweepContext, chunk_plan
+from jaxtvfc.sweep.pipeline import SweepContext, chunk_metadata, chunk_plan, chunk_records, run_chunks
 from jaxtvfc.sweep.spec import check_counts, table_bytes
 from jaxtvfc.sweep.spec import Group, Plan, SweepSpec, plan
 
@@ -211,28 +211,6 @@ def _fmt_time(s) -> str:
 # --- running chunks ---------------------------------------------------------------------------------
 
 
-def run_chunks(ctx: SweepContext, todo: list[dict], write: Callable[[dict, Any], None], *,
-               devices: Optional[Sequence] = None, stop: Optional[threading.Event] = None,
-               on_done: Optional[Callable[[dict], None]] = None) -> int:
-    """Run ``todo`` chunks here, one kernel call each (sharded over ``devices``), calling
-    ``write(chunk, table)`` for each; stop between chunks when ``stop`` is set. Returns the
-    number of chunks run."""
-    n = 0
-    for c in todo:
-        if stop is not None and stop.is_set():
-            break
-        frame = pipeline.run_chunk(ctx, c, devices)
-        write(c, frame)
-        n += 1
-        if on_done is not None:
-            on_done(c)
-    return n
-
-
-def _chunk_metadata(spec_hash: str, c: dict) -> dict:
-    return {"spec_hash": spec_hash, "chunk": c["index"], "group": c["group"], "rows": [c["start"], c["stop"]]}
-
-
 # --- Dask -----------------------------------------------------------------------------------------------
 
 
@@ -262,7 +240,7 @@ def dask_chunk(index: int, spec: SweepSpec, out: str, chunk_size: int, x64: bool
     frame = pipeline.run_chunk(ctx, c)
     rd = store.RunDir(out)
     path = rd.chunk_path(index)
-    store.write_parquet(path, frame, _chunk_metadata(spec.digest(), c))
+    store.write_parquet(path, frame, chunk_metadata(spec.digest(), c))
     return str(path)
 
 
@@ -383,7 +361,7 @@ def _new_manifest(spec: SweepSpec, pl: Plan, ctx: SweepContext, command, overrid
         groups=[dict(index=g.index, size=g.size, n_agents=g.config.n_agents, mode=g.config.mode.value,
                      n_steps=g.config.n_steps, varying=list(g.varying),
                      chunk_size=min(ctx.chunk_size, pipeline.segment(spec, g))) for g in pl.groups],
-        chunks=[dict(index=c["index"], group=c["group"], start=c["start"], stop=c["stop"]) for c in ctx.chunks],
+        chunks=chunk_records(ctx),
         sessions=[],
         table=None,
     )
@@ -483,8 +461,7 @@ def run_sweep(
         rd.path.mkdir(parents=True, exist_ok=True)
         manifest = _new_manifest(spec, pl, ctx, command, overrides)
         rd.write_spec(spec, spec.text if spec_text is None else spec_text)
-    elif [dict(index=c["index"], group=c["group"], start=c["start"], stop=c["stop"]) for c in ctx.chunks] != \
-            manifest["chunks"]:
+    elif chunk_records(ctx) != manifest["chunks"]:
         raise SweepError("--out", f"{out}: the chunk plan differs from the manifest's (another jaxtvfc version?); "
                          "--force starts over")
     rd.clean_temporaries()
@@ -497,8 +474,8 @@ def run_sweep(
                    devices=(len(devs) if devs else _local_device_count()) if executor == "local" else None,
                    skipped=len(done), ran=0, status="running")
     manifest["sessions"].append(session)
+    register_session(rd, manifest, session)  # before the manifest says "running": a hard stop closes it
     rd.write_manifest(manifest)
-    register_session(rd, manifest, session)
 
     rows_total = sum(c["stop"] - c["start"] for c in ctx.chunks)
     rows_done = sum(c["stop"] - c["start"] for c in ctx.chunks if c["index"] in done)
@@ -512,7 +489,7 @@ def run_sweep(
         bar.update(c["stop"] - c["start"])
 
     def write(c, frame):
-        store.write_parquet(rd.chunk_path(c["index"]), frame, _chunk_metadata(digest, c))
+        store.write_parquet(rd.chunk_path(c["index"]), frame, chunk_metadata(digest, c))
 
     try:
         if executor == "local":
