@@ -78,7 +78,7 @@ class CalibrateCommand:
     @staticmethod
     def register_parser(sub):
         p = sub.add_parser(CalibrateCommand.name, help=CalibrateCommand.__doc__,
-                           description=CalibrateCommand.__doc__ + "\n\n" + __doc__.split("Two forms:")[1].split("Writes")[0])
+                           description=__doc__)
         p.add_argument("spec", help="scenario TOML (with --target/--free) or a calibration study TOML ([calibrate])")
         p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="dotted scenario overrides (values are TOML)")
         p.add_argument("--target", action="append", metavar="METRIC=VALUE",
@@ -90,6 +90,8 @@ class CalibrateCommand:
         p.add_argument("--seeds", type=int, default=None, help="noise seeds averaged per evaluation")
         p.add_argument("--seed", type=int, default=0)
         p.add_argument("--relax", action="store_true", help="smooth relaxation of the estimator's switches")
+        p.add_argument("--report-only", action="store_true",
+                       help="study: re-render REPORT.md and the figure from OUT/calibration.json (no fit)")
         p.add_argument("--out", default="results/calibration", help="output folder")
         return p
 
@@ -108,7 +110,16 @@ class CalibrateCommand:
         out = Path(args.out)
         t0 = time.perf_counter()
         if "calibrate" in doc0:
-            text = C.run_study(Path(args.spec), doc0, args, out)
+            if args.report_only:  # re-render REPORT.md and the figure from calibration.json
+                results = json.loads((out / "calibration.json").read_text())
+                text = C.study_report(Path(args.spec), doc0, out, results)
+            else:
+                text = C.run_study(Path(args.spec), doc0, args, out)
+                results = json.loads((out / "calibration.json").read_text())
+            from jaxtvfc.cli._common import analysis
+
+            fig = analysis("calibration_plots").calibration_figure(results)
+            analysis("sweep_plots").save_figure(fig, out / "calibration")
             print(text)
         else:
             targets = _targets(args.target)

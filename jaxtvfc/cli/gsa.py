@@ -15,6 +15,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from jaxtvfc import io
 from jaxtvfc.cli._common import enable_precision, load_scenario_doc
@@ -71,7 +72,7 @@ class GsaCommand:
         f, _ = G.scenario_model(doc, sc, keys, args.objective, jr.key(args.seed), seeds=args.seeds)
         problem = dict(num_vars=len(keys), names=keys, bounds=bounds)
         t0 = time.perf_counter()
-        rows = []
+        rows: list[dict[str, Any]] = []
         if args.method == "morris":
             Si, X, Y = G.morris_indices(problem, f, args.r, levels=args.levels, seed=args.seed)
             for j, k in enumerate(keys):
@@ -93,7 +94,7 @@ class GsaCommand:
             if args.second_order:
                 S2 = np.asarray(Si["S2"], float)
                 S2c = np.asarray(Si["S2_conf"], float)
-                pairs = [dict(keys=[keys[i], keys[j]], S2=float(S2[i, j]), S2_conf=float(S2c[i, j]))
+                pairs: list[dict[str, Any]] = [dict(keys=[keys[i], keys[j]], S2=float(S2[i, j]), S2_conf=float(S2c[i, j]))
                          for i in range(len(keys)) for j in range(i + 1, len(keys))]
                 extra = dict(S2=pairs)
                 lines += ["", "| pair | S2 [95 % conf] |", "|---|---|"]

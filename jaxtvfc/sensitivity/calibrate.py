@@ -39,7 +39,7 @@ from jaxtvfc.config import Config, Params
 from jaxtvfc.errors import ScenarioError
 from jaxtvfc.sensitivity import derivatives as S
 
-__all__ = ["CHI2_1_95", "Free", "Row", "apply_free", "calibrate", "make_free", "report_markdown", "residual_fn", "run_study"]
+__all__ = ["CHI2_1_95", "Free", "Row", "apply_free", "calibrate", "make_free", "report_markdown", "residuals_and_jacobian", "run_study", "study_report"]
 
 CHI2_1_95 = 3.841458820694124
 """The 95 % quantile of chi-square with one degree of freedom (profile-likelihood threshold)."""
@@ -105,47 +105,64 @@ def apply_free(params: Params, free: Sequence[Free], theta) -> Params:
     return params._replace(**changes)
 
 
-def residual_fn(rows: Sequence[Row], free: Sequence[Free], keys, *, temperature: float = 0.01,
-                rel_tol: float = 0.05, abs_floor: float = 1e-3):
-    """``theta -> r`` (scaled residuals, rows and targets in order) and their labels.
+_ROW_KERNELS: dict = {}
+"""(cfg, temperature, seeds, free) -> the jitted forward-mode kernel of one row (shared by every row,
+start and call with that Config: one compile per Config)."""
 
-    ``keys`` are the noise keys every row averages over (common random numbers across rows and
-    starts, so the fit is deterministic).
-    """
+
+def _row_kernel(cfg: Config, temperature: float, n_seeds: int, free: tuple):
+    """``(params0, theta (S, D), keys) -> (values (S, 6), jac (S, 6, D))``: every start's
+    objectives (mean over the keys) and their Jacobian in one forward-mode pass."""
+    k = (cfg, float(temperature), n_seeds, free)
+    if k not in _ROW_KERNELS:
+        def one(params, theta, keys):
+            def vals(th):
+                p = apply_free(params, free, th)
+                v = jax.vmap(lambda kk: jnp.asarray(S.run_objectives(cfg, p, kk, temperature=temperature)))(keys)
+                return jnp.mean(v, axis=0)
+
+            jac, v = jax.jacfwd(lambda th: (vals(th), vals(th)), has_aux=True)(theta)
+            return v, jac
+
+        _ROW_KERNELS[k] = jax.jit(jax.vmap(one, in_axes=(None, 0, None)))
+    return _ROW_KERNELS[k]
+
+
+def _pieces(rows: Sequence[Row], rel_tol: float, abs_floor: float):
     labels, pieces = [], []
-    for r in rows:
+    for i, r in enumerate(rows):
         for m, y in r.targets.items():
             if m not in S.OBJECTIVES:
                 raise ScenarioError("--target", f"unknown metric {m!r}; allowed: {', '.join(S.OBJECTIVES)}")
             labels.append(f"{r.name}:{m}")
-            pieces.append((r, S.OBJECTIVES.index(m), float(y), rel_tol * max(abs(float(y)), abs_floor)))
+            pieces.append((i, S.OBJECTIVES.index(m), float(y), rel_tol * max(abs(float(y)), abs_floor)))
+    return labels, pieces
 
-    def values(theta):
-        out = []
-        for r in rows:
-            p = apply_free(r.params, free, theta)
-            v = jax.vmap(lambda k, p=p, r=r: S.run_objectives(r.cfg, p, k, temperature=temperature))(keys)
-            out.append(jnp.mean(v, axis=0))
-        return out
 
-    def fn(theta):
-        vals = values(theta)
-        res = []
-        for r, idx, y, s in pieces:
-            res.append((vals[rows.index(r)][idx] - y) / s)
-        return jnp.stack(res)
-
-    def metric_values(theta):
-        vals = values(theta)
-        return jnp.stack([vals[rows.index(r)][idx] for r, idx, _, _ in pieces])
-
-    return fn, metric_values, labels, [(y, s) for _, _, y, s in pieces]
+def residuals_and_jacobian(rows: Sequence[Row], free: Sequence[Free], theta, keys, *, temperature: float = 0.01,
+                           rel_tol: float = 0.05, abs_floor: float = 1e-3):
+    """Scaled residuals ``r (S, M)`` and their Jacobian ``G (S, M, D)`` at ``S`` points ``theta (S, D)``
+    (rows and targets in order), with the labels and ``(target, scale)`` of each residual."""
+    labels, pieces = _pieces(rows, rel_tol, abs_floor)
+    out = {}
+    for i, r in enumerate(rows):
+        if any(pc[0] == i for pc in pieces):
+            fn = _row_kernel(r.cfg, temperature, int(keys.shape[0]), tuple(free))
+            v, jac = fn(r.params, jnp.asarray(theta), keys)
+            out[i] = (np.asarray(v), np.asarray(jac))
+    res = np.stack([(out[i][0][:, m] - y) / s for i, m, y, s in pieces], axis=1)
+    G = np.stack([out[i][1][:, m, :] / s for i, m, y, s in pieces], axis=1)
+    return res, G, labels, [(y, s) for _, _, y, s in pieces]
 
 
 def calibrate(rows: Sequence[Row], free: Sequence[Free], *, starts: int = 4, steps: int = 40, lr: float = 0.05,
               seeds: int = 1, seed: int = 0, temperature: float = 0.01, relax: bool = False,
               rel_tol: float = 0.05, abs_floor: float = 1e-3, log=None) -> dict:
     """Fit the free numbers to the rows' targets (module docstring).
+
+    The gradient of :math:`L` is :math:`2 G^\top r` from the forward-mode Jacobian that the
+    identifiability analysis needs anyway (a handful of free numbers: forward mode is the cheap
+    direction, and one compile per Config serves the fit and the Fisher information).
 
     Returns:
         dict with ``free`` (keys, bounds), ``starts`` (start point, fitted point, loss per start),
@@ -159,52 +176,50 @@ def calibrate(rows: Sequence[Row], free: Sequence[Free], *, starts: int = 4, ste
     if relax:
         rows = [r._replace(cfg=dataclasses.replace(r.cfg, relax=True)) for r in rows]
     D = len(free)
-    lo = jnp.asarray([f.lo for f in free])
-    hi = jnp.asarray([f.hi for f in free])
+    if D == 0:
+        raise ScenarioError("--free", "give at least one free number")
+    lo = np.asarray([f.lo for f in free])
+    hi = np.asarray([f.hi for f in free])
     keys = S.seeds_keys(seed, seeds)
-    fn, _, labels, ys = residual_fn(rows, free, keys, temperature=temperature, rel_tol=rel_tol,
-                                                abs_floor=abs_floor)
-
-    def loss_u(u):
-        r = fn(lo + u * (hi - lo))
-        return jnp.sum(r * r)
-
-    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(lr))
-    vg = jax.jit(jax.vmap(jax.value_and_grad(loss_u)))
     m = max(0, int(np.ceil(np.log2(max(1, starts)))))
-    u0 = qmc.Sobol(D, scramble=True, seed=seed).random_base2(m)[:starts] if D else np.zeros((starts, 0))
+    u0 = qmc.Sobol(D, scramble=True, rng=seed).random_base2(m)[:starts]
     u = jnp.asarray(u0)
+    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(lr))
     state = jax.vmap(opt.init)(u)
     upd = jax.jit(jax.vmap(opt.update))
-    history, best_u, best_l = [], np.asarray(u), np.full(u.shape[0], np.inf)
+    history, best_u, best_l = [], np.asarray(u0), np.full(u0.shape[0], np.inf)
+    best_r = best_G = np.zeros(0)
     for it in range(steps + 1):
-        L, g = vg(u)
-        L = np.asarray(L)
+        theta = lo + np.asarray(u) * (hi - lo)
+        r, G, labels, ys = residuals_and_jacobian(rows, free, theta, keys, temperature=temperature,
+                                                  rel_tol=rel_tol, abs_floor=abs_floor)
+        L = np.sum(r * r, axis=1)
         history.append(L.tolist())
         improve = np.isfinite(L) & (L < best_l)
+        if it == 0:
+            best_r, best_G = r.copy(), G.copy()
         best_l = np.where(improve, L, best_l)
         best_u = np.where(improve[:, None], np.asarray(u), best_u)
+        best_r = np.where(improve[:, None], r, best_r)
+        best_G = np.where(improve[:, None, None], G, best_G)
         if log is not None:
             log(f"step {it}: loss per start " + ", ".join(f"{x:.4g}" for x in L))
         if it == steps:
             break
-        g = jnp.where(jnp.isfinite(g), g, 0.0)
+        g = 2.0 * np.einsum("sm,smd->sd", r, G) * (hi - lo)  # dL/du
+        g = jnp.asarray(np.where(np.isfinite(g), g, 0.0))
         with jax.numpy_dtype_promotion("standard"):  # optax's bias correction: float ** int32 count
             updates, state = upd(g, state, u)
-            u = jnp.clip(optax.apply_updates(u, updates), 0.0, 1.0)  # bounds by projection
+            u = jnp.clip(jnp.asarray(optax.apply_updates(u, updates)), 0.0, 1.0)  # bounds by projection
     b = int(np.argmin(best_l))
-    theta = lo + jnp.asarray(best_u[b]) * (hi - lo)
-    # One forward-mode pass gives the residuals and their Jacobian (no second compile).
-    G, r = jax.jit(jax.jacfwd(lambda x: (fn(x), fn(x)), has_aux=True))(theta)
-    r = np.asarray(r)
-    G = np.asarray(G).reshape(len(r), D)
+    th = lo + best_u[b] * (hi - lo)
+    r, G = best_r[b], best_G[b]
     vals = np.asarray([y + s * res for (y, s), res in zip(ys, r)])
     F = G.T @ G
-    w, V = np.linalg.eigh(F) if D else (np.zeros(0), np.zeros((0, 0)))
-    Finv = np.linalg.pinv(F, rcond=1e-10, hermitian=True) if D else np.zeros((0, 0))
-    th = np.asarray(theta)
+    w, V = np.linalg.eigh(F)
+    Finv = np.linalg.pinv(F, rcond=1e-10, hermitian=True)
+    rank = w > 1e-10 * max(float(w.max()), 1e-300)
     intervals = []
-    rank = w > 1e-10 * max(float(w.max()) if D else 0.0, 1e-300)
     for i, f in enumerate(free):
         # e_i outside the range of F (a flat direction of L): no finite interval.
         pinned = float(np.sum(V[i, :] ** 2 * rank)) > 0.999
@@ -214,9 +229,8 @@ def calibrate(rows: Sequence[Row], free: Sequence[Free], *, starts: int = 4, ste
                               at_bound=bool(np.isclose(th[i], f.lo) or np.isclose(th[i], f.hi))))
     return dict(
         free=[dict(key=f.key, lo=f.lo, hi=f.hi) for f in free],
-        starts=[dict(start=(np.asarray(lo) + u0[j] * np.asarray(hi - lo)).tolist(),
-                     fitted=(np.asarray(lo) + best_u[j] * np.asarray(hi - lo)).tolist(), loss=float(best_l[j]))
-                for j in range(len(best_l))],
+        starts=[dict(start=(lo + u0[j] * (hi - lo)).tolist(), fitted=(lo + best_u[j] * (hi - lo)).tolist(),
+                     loss=float(best_l[j])) for j in range(len(best_l))],
         best=dict(start=b, theta=th.tolist(), loss=float(best_l[b])),
         targets=[dict(label=lab, target=y, scale=s, fitted=float(v), residual=float(res))
                  for lab, (y, s), v, res in zip(labels, ys, vals, r)],
@@ -281,13 +295,26 @@ def run_study(path, doc: dict, args, out) -> str:
                 lr=args.lr or cal.get("lr", 0.1), seeds=args.seeds or cal.get("seeds", 1), seed=args.seed,
                 relax=bool(args.relax or cal.get("relax", False)), rel_tol=cal.get("rel_tol", 0.05))
     frees = cal.get("free", [])
-    results, parts = {}, []
+    results = {}
     for mode in modes:
         rows = _study_rows(path, doc, mode)
         free = [make_free(rows[0].doc, rows[0].params, f["key"], f["lo"], f["hi"]) for f in frees]
-        rep = calibrate(rows, free, **opts)
-        results[mode] = rep
-        parts.append(report_markdown(f"mode reading `{mode}`", rep))
+        results[mode] = calibrate(rows, free, log=print, **opts)
+    io.atomic_write_text(Path(out) / "calibration.json", _json.dumps(results, indent=1) + "\n")
+    return study_report(path, doc, out, results)
+
+
+def study_report(path, doc: dict, out, results: dict) -> str:
+    """``REPORT.md`` of a study from its results (``calibration.json``); returns the text."""
+    import json as _json
+
+    from jaxtvfc import io
+
+    cal = doc["calibrate"]
+    frees = cal.get("free", [])
+    modes = list(results)
+    opts = results[modes[0]]["settings"]
+    parts = [report_markdown(f"mode reading `{mode}`", results[mode]) for mode in modes]
     verdict = ["| mode reading | " + " | ".join(t["label"] for t in results[modes[0]]["targets"]) + " |",
                "|---|" + "---|" * len(results[modes[0]]["targets"])]
     for mode in modes:
@@ -296,6 +323,23 @@ def run_study(path, doc: dict, args, out) -> str:
             ok = abs(t["residual"]) <= 1.0
             cells.append(f"{t['fitted']:.4g} vs {t['target']:.4g}: {'reproduced' if ok else 'not reached'}")
         verdict.append(f"| `{mode}` | " + " | ".join(cells) + " |")
+    summary = []
+    for mode in modes:
+        rep = results[mode]
+        ok = [t["label"].split(":")[0] for t in rep["targets"] if abs(t["residual"]) <= 1.0]
+        miss = [t for t in rep["targets"] if abs(t["residual"]) > 1.0]
+        at_b = [iv["key"] for iv in rep["identifiability"]["intervals"] if iv["at_bound"]]
+        n_all = len(rep["targets"])
+        what = "all" if len(ok) == n_all else ("none" if not ok else "some")
+        line = f"* `{mode}`: reproduces {what} of the {n_all} rows ({len(ok)}: {', '.join(ok) or '-'})."
+        if miss:
+            line += " Not reached: " + "; ".join(f"{t['label'].split(':')[0]} (best {100 * t['fitted']:.3g} % against "
+                                               f"{100 * t['target']:.3g} %)" for t in miss) + "."
+            if at_b:
+                line += (" The best fit sits at the bound of " + ", ".join(f"`{k}`" for k in at_b)
+                         + ": the descent pushes out of the plausible box, so within it these numbers do not "
+                         "close the gap (a local statement: the best of the starts after the given steps).")
+        summary.append(line)
     bounds = ["| free number | bounds | source |", "|---|---|---|"]
     for f in frees:
         bounds.append(f"| `{f['key']}` | [{f['lo']:g}, {f['hi']:g}] | {f.get('source', '')} |")
@@ -305,7 +349,7 @@ def run_study(path, doc: dict, args, out) -> str:
         f"Settings: {_json.dumps(opts)}. A target counts as reproduced when its fitted value is within "
         f"rel_tol = {opts['rel_tol']:g} of it (|scaled residual| <= 1).", "",
         "## Free numbers", "", *bounds, "",
-        "## Which rows each mode reading reproduces", "", *verdict, "", *parts])
-    io.atomic_write_text(Path(out) / "calibration.json", _json.dumps(results, indent=1) + "\n")
+        "## Which rows each mode reading reproduces", "", *verdict, "", *summary, "",
+        "![calibration](calibration.png)", "", *parts])
     io.atomic_write_text(Path(out) / "REPORT.md", text + "\n")
     return text

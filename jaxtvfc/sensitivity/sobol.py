@@ -117,17 +117,15 @@ def scenario_model(doc: dict, sc, keys: Sequence[str], objective: str, key, temp
                                 "(e.g. attack[0].delta, gains.kappa_g)")
     idx = S.OBJECTIVES.index(objective)
 
-    if seeds <= 1:
-        def f(x):
-            return S.run_objectives(sc.config, S.apply_inputs(sc.params, inputs, x), key,
-                                    temperature=temperature)[idx]
-    else:
-        import jax.random as jr
+    split = jax.random.split(key, seeds) if seeds > 1 else None
 
-        keys = jr.split(key, seeds)
+    def value(x, k) -> jax.Array:
+        out = S.run_objectives(sc.config, S.apply_inputs(sc.params, inputs, x), k, temperature=temperature)
+        return jnp.asarray(out)[idx]
 
-        def f(x):
-            p = S.apply_inputs(sc.params, inputs, x)
-            return jnp.mean(jax.vmap(lambda k: S.run_objectives(sc.config, p, k, temperature=temperature)[idx])(keys))
+    def f(x):
+        if split is None:
+            return value(x, key)
+        return jnp.mean(jax.vmap(lambda k: value(x, k))(split))
 
     return f, inputs
