@@ -17,7 +17,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxtvfc  # noqa: E402
-from jaxtvfc.engine import batch  # noqa: E402
+from jaxtvfc import engine, tables  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1] / "sweeps" / "paper"
 SEEDS = 32
@@ -26,8 +26,8 @@ for case, paper in (("exp_s1_additive_clgain", 8.48), ("exp_s1_add_unstable_clga
     base = jaxtvfc.load_scenario(ROOT / f"{case}.toml")
     for mode in ("gain", "cl", "cl_gain"):
         cfg = base.config.replace(mode=mode, record_every=0)
-        res = batch.run_batch(cfg, batch.broadcast_params(base.params, SEEDS), seed=0)
+        res = engine.run_batch(cfg, engine.broadcast_params(base.params, SEEDS), seed=0)
         r = 100 * np.asarray(res.summary.modified_restoration)
-        half = 1.96 * r.std(ddof=1) / np.sqrt(SEEDS)
-        print(f"{case:<28} {mode:<8} {r.mean():16.3f} [{r.mean() - half:7.3f}, {r.mean() + half:7.3f}]"
+        mean, lo, hi = tables.mean_interval(r)  # Student t, 95 %
+        print(f"{case:<28} {mode:<8} {mean:16.3f} [{lo:7.3f}, {hi:7.3f}]"
               f" {np.asarray(res.summary.min_index).mean():7.4f}   (paper {paper} %)")

@@ -553,7 +553,7 @@ def run_gradients(
     else:
         K = _chunk_size(pl, used, n_in, chunk_size, memory)
     ctx = pipeline.SweepContext.build(spec, K, pl)
-    plan_chunks = [dict(index=c["index"], group=c["group"], start=c["start"], stop=c["stop"]) for c in ctx.chunks]
+    plan_chunks = pipeline.chunk_records(ctx)
     if manifest is None:
         rd.path.mkdir(parents=True, exist_ok=True)
         manifest = runmod._new_manifest(spec, pl, ctx, command, overrides)
@@ -576,15 +576,17 @@ def run_gradients(
     manifest["sessions"].append(session)
     rd.write_manifest(manifest)
     ran = 0
+
+    def on_done(c):
+        nonlocal ran
+        ran += 1
+
     try:
-        for c in todo:
-            if stop is not None and stop.is_set():
-                break
-            frame = _run_chunk(ctx, c, inputs, rows, objective, used, temperature, labels)
-            store.write_parquet(rd.chunk_path(c["index"]), frame,
-                                {"spec_hash": run_hash, "chunk": c["index"], "group": c["group"],
-                                 "rows": [c["start"], c["stop"]]})
-            ran += 1
+        pipeline.run_chunks(
+            ctx, todo, lambda c, frame: store.write_parquet(rd.chunk_path(c["index"]), frame,
+                                                           pipeline.chunk_metadata(run_hash, c)),
+            chunk_fn=lambda ctx, c: _run_chunk(ctx, c, inputs, rows, objective, used, temperature, labels),
+            stop=stop, on_done=on_done)
     except BaseException:
         session.update(ended=io.now(), ran=ran, status="failed")
         rd.write_manifest(manifest)

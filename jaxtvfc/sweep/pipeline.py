@@ -25,7 +25,8 @@ Noise keys (:func:`jaxtvfc.noise.fold_key`, :data:`jaxtvfc.noise.NOISE_MODES`) d
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+import threading
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple, Optional
 
 import numpy as np
@@ -39,10 +40,13 @@ __all__ = [
     "batched_params",
     "chunk_frame",
     "chunk_inputs",
+    "chunk_metadata",
     "chunk_plan",
+    "chunk_records",
     "row_inputs",
     "row_keys",
     "run_chunk",
+    "run_chunks",
     "run_summary",
     "segment",
     "shared_params",
@@ -251,3 +255,43 @@ def run_chunk(ctx: SweepContext, c: dict, devices: Optional[Sequence] = None):
     """Run chunk ``c`` of a sweep (one kernel call, sharded over ``devices``) and table it."""
     inp = chunk_inputs(ctx, c)
     return chunk_frame(ctx, inp, run_summary(ctx, inp, devices))
+
+
+def run_chunks(ctx: SweepContext, todo: list[dict], write: Callable[[dict, Any], None], *,
+               chunk_fn: Optional[Callable[[SweepContext, dict], Any]] = None,
+               devices: Optional[Sequence] = None, stop: Optional[threading.Event] = None,
+               on_done: Optional[Callable[[dict], None]] = None) -> int:
+    """Run ``todo`` chunks here, one kernel call each, calling ``write(chunk, table)`` for each;
+    stop between chunks when ``stop`` is set. Returns the number of chunks run.
+
+    Args:
+        ctx: the sweep's context.
+        todo: the chunks to run, in order.
+        write: ``(chunk, table) -> None`` (writes the chunk file).
+        chunk_fn: ``(ctx, chunk) -> table``; default :func:`run_chunk` (the sweep's kernel,
+            sharded over ``devices``); the sensitivity sweep passes its derivative kernel.
+        devices: devices of the default kernel.
+        stop: an event checked between chunks.
+        on_done: called with each chunk after its file is written.
+    """
+    n = 0
+    for c in todo:
+        if stop is not None and stop.is_set():
+            break
+        frame = run_chunk(ctx, c, devices) if chunk_fn is None else chunk_fn(ctx, c)
+        write(c, frame)
+        n += 1
+        if on_done is not None:
+            on_done(c)
+    return n
+
+
+def chunk_records(ctx: SweepContext) -> list[dict]:
+    """The chunk plan as the manifest records it: ``{index, group, start, stop}`` per chunk."""
+    return [dict(index=c["index"], group=c["group"], start=c["start"], stop=c["stop"]) for c in ctx.chunks]
+
+
+def chunk_metadata(run_hash: str, c: dict) -> dict:
+    """The metadata of chunk ``c``'s file: the run's hash (what a resume checks), its index, group
+    and row range."""
+    return {"spec_hash": run_hash, "chunk": c["index"], "group": c["group"], "rows": [c["start"], c["stop"]]}
