@@ -25,7 +25,6 @@ import re
 import signal
 import subprocess
 import sys
-import textwrap
 import time
 from pathlib import Path
 
@@ -499,26 +498,32 @@ window = [0.5, 2.0]
 """
 
 
-def _cli(*args, timeout=300, **kw):
-    return subprocess.run([sys.executable, "-m", "jaxtvfc", *map(str, args)], capture_output=True, text=True,
-                          timeout=timeout, cwd=REPO, env=ENV, **kw)
+def _cli(*args):
+    """``jaxtvfc ARGS`` through :func:`jaxtvfc.cli.main` in this process, its output captured (the
+    console script's entry point; real processes are kept for the signal tests)."""
+    import contextlib
+    import io
+    import types
+
+    from jaxtvfc.cli import main
+
+    stdout, stderr = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        try:
+            code = main([str(a) for a in args])
+        except SystemExit as exc:  # argparse: --version
+            code = exc.code
+    return types.SimpleNamespace(returncode=code, stdout=stdout.getvalue(), stderr=stderr.getvalue())
 
 
 def test_record_every_zero_from_the_file_and_the_flag(tmp_path):
     """``record_every = 0`` in the file is honoured (not replaced by 10); the flag overrides both ways."""
     sc = tmp_path / "tiny.toml"
     sc.write_text(TINY)
-    script = textwrap.dedent(f"""
-        import json
-        from jaxtvfc.cli import main
-        codes = [main(["run", {str(sc)!r}, "--out", {str(tmp_path / "a")!r}]),
-                 main(["run", {str(sc)!r}, "--record-every", "10", "--out", {str(tmp_path / "b")!r}, "--no-plot"])]
-        print(json.dumps(codes))
-        """)
-    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300, cwd=REPO,
-                          env=ENV)
-    assert proc.returncode == 0 and json.loads(proc.stdout.strip().splitlines()[-1]) == [0, 0], proc.stderr
-    assert "summary only" in proc.stdout
+    first = _cli("run", sc, "--out", tmp_path / "a")
+    second = _cli("run", sc, "--record-every", "10", "--out", tmp_path / "b", "--no-plot")
+    assert [first.returncode, second.returncode] == [0, 0], first.stderr + second.stderr
+    assert "summary only" in first.stdout + second.stdout
     a, b = tmp_path / "a", tmp_path / "b"
     assert sorted(p.name for p in a.iterdir()) == ["metrics.json", "run_info.json"]
     info = json.loads((a / "run_info.json").read_text())
@@ -563,7 +568,7 @@ def test_metrics_json_and_the_api_agree_on_not_detected(tmp_path):
 
 
 def test_version():
-    proc = _cli("--version", timeout=60)
+    proc = _cli("--version")
     assert proc.returncode == 0 and proc.stdout.strip() == "jaxtvfc 0.1.0", proc.stdout + proc.stderr
 
 
