@@ -21,8 +21,9 @@ spec files restate for the sweep layer).
   ``modified_restoration`` driven by each detector at its default threshold.
 * **False alarms with rejections active** (:func:`false_alarms`; attack-free, NIS at the design
   alphas of ``FA_ALPHAS``, ``FA_RUNS`` independent 10 s runs): the measured alarm rate with
-  Algorithm 1's fallback switched off (mode ``none``: an alarm changes nothing) and on (mode ``cl``:
-  an alarm rejects the GPS update and the estimate falls back on the neighbours). The interval of
+  Algorithm 1's rejection switched off (the GPS always accepted, alarms counted offline) and on
+  (an alarm rejects the GPS update and the estimate falls back on the neighbours; also with the
+  controller on that estimate, mode ``cl``). The interval of
   the rate is the Student t interval of the mean of the runs' rates (run-to-run spread,
   :func:`jaxtvfc.tables.mean_interval`), not a binomial one: after a rejection the cooperative
   estimate carries the neighbours' tracking error, so alarms cluster in time (reported as
@@ -72,7 +73,7 @@ HORIZON = 1.0
 W = 10
 FA_ALPHAS = (1e-3, 1e-2, 5e-2)
 FA_RUNS = 64
-FA_MODES = ("none", "cl")  # rejections off / on (Algorithm 1's fallback)
+FA_SETTINGS = (("off", "none", False), ("on", "none", True), ("on, cl", "cl", True))  # (name, mode, rejecting)
 
 
 def _doc(mode: str, duration: float, twin: bool, t_on: float, t_off: float, kind: str) -> dict:
@@ -175,33 +176,43 @@ def restoration(out: Path, seed: int = 1) -> list[dict]:
 def false_alarms(out: Path, seed: int = 2) -> list[dict]:
     """Attack-free alarm rates of the NIS test at the design alphas, rejections off and on.
 
-    One compiled ``jit(vmap(simulate_one))`` per mode over ``len(FA_ALPHAS) x FA_RUNS`` runs (10 s,
-    every step recorded: the alarm series is ``~accepted``), run k of every alpha on the same
-    noise key. Per run: its alarm rate over agent-steps, its alarms, and its alarms that follow an
-    alarm of the same agent at the step before.
+    ``off``: the GPS is accepted at every step (threshold 1e12) and an alarm is the statistic at or
+    above the alpha quantile, counted offline (the H0 loop of ``tests/test_detectors.py``); ``on``:
+    the threshold is the alpha quantile, an alarm rejects the update (Algorithm 1's fallback) and
+    is ``~accepted``; ``on, cl``: the same with the controller flying on the fallback estimate
+    (mode ``cl``). One compiled ``jit(vmap(simulate_one))`` per setting over ``len(FA_ALPHAS) x
+    FA_RUNS`` runs (10 s, every step recorded), run k of every alpha on the same noise key. Per
+    run: its alarms over its agent-steps, and its alarms that follow an alarm of the same agent at
+    the step before.
     """
     del out
     rows = []
     keys = jr.split(jr.key(seed), FA_RUNS)
-    for mode in FA_MODES:
+    for setting, mode, rejecting in FA_SETTINGS:
         doc = _doc(mode, 10.0, False, 3.0, 1e9, "nis")
         doc["attack"] = []
-        for flag in ("attack_walk", "attack_stealth"):
+        for flag in ("attack_walk", "attack_stealth", "replay_buffer"):
             doc["scenario"].pop(flag, None)
-        doc["scenario"].pop("replay_buffer", None)
         base = jaxtvfc.scenario.build_scenario(doc)
-        ps = [base.params._replace(det_threshold=jnp.asarray(scipy.stats.chi2.isf(a, 2), base.params.x0.dtype))
-              for a in FA_ALPHAS for _ in range(FA_RUNS)]
-        P = engine.stack_params(ps)
+        taus = [float(scipy.stats.chi2.isf(a, base.config.dim)) for a in FA_ALPHAS]
+        dtype = base.params.x0.dtype
+        ps = [base.params._replace(det_threshold=jnp.asarray(t if rejecting else 1e12, dtype))
+              for t in taus for _ in range(FA_RUNS)]
         K = jnp.concatenate([keys] * len(FA_ALPHAS))
         t0 = time.time()
-        run = jax.jit(jax.vmap(lambda p, k: jaxtvfc.simulate_one(base.config, p, k, 1).trajectory.accepted))
-        alarm = ~np.asarray(run(P, K))  # (runs, steps, agents)
-        print(f"false alarms {mode}: {len(ps)} runs in {time.time() - t0:.1f} s (incl. compile)", flush=True)
-        for i, a in enumerate(np.repeat(FA_ALPHAS, FA_RUNS)):
-            x = alarm[i]
-            rows.append(dict(mode=mode, alpha=float(a), run=i % FA_RUNS, agent_steps=int(x.size),
-                             alarms=int(x.sum()), after_alarm=int((x[1:] & x[:-1]).sum()),
+
+        def one(p, k):
+            tr = jaxtvfc.simulate_one(base.config, p, k, 1).trajectory
+            assert tr is not None  # record_every = 1: every step recorded
+            return tr.kl, tr.accepted
+
+        stat, accepted = (np.asarray(x) for x in jax.jit(jax.vmap(one))(engine.stack_params(ps), K))
+        print(f"false alarms {setting}: {len(ps)} runs in {time.time() - t0:.1f} s (incl. compile)", flush=True)
+        for i in range(len(ps)):
+            a, tau = FA_ALPHAS[i // FA_RUNS], taus[i // FA_RUNS]
+            x = ~accepted[i] if rejecting else stat[i] >= tau  # (steps, agents)
+            rows.append(dict(setting=setting, mode=mode, alpha=float(a), threshold=tau, run=i % FA_RUNS,
+                             agent_steps=int(x.size), alarms=int(x.sum()), after_alarm=int((x[1:] & x[:-1]).sum()),
                              prior_alarms=int(x[:-1].sum())))
     return rows
 

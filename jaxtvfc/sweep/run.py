@@ -446,8 +446,9 @@ def run_sweep(
     devs = resolve_devices(devices) if executor == "local" else None
     check_counts(spec, memory)  # sizes from the counts, before any variant is built
     pl = plan(spec)
-    for line in pl.warnings if warn is not None else ():
-        warn(line)
+    if warn is not None:
+        for line in pl.warnings:
+            warn(line)
     if manifest is not None:
         K = int(manifest["chunk_size"])
     elif chunk_size is not None:
@@ -609,8 +610,9 @@ def dry_run(spec: SweepSpec, *, chunk_size: Optional[int] = None, memory: Option
     check_counts(spec, memory)
     pl = plan(spec)
     t_plan = time.perf_counter() - t_plan
-    for line in pl.warnings if warn is not None else ():
-        warn(line)
+    if warn is not None:
+        for line in pl.warnings:
+            warn(line)
     import jax
 
     devs = resolve_devices(devices)
