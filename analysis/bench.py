@@ -92,10 +92,15 @@ PRESETS = {
                  rss_steps=5),
 }
 
-TARGETS = dict(vs_yardstick=0.5, headline_f64=2e7, headline_f32=4e7, independent_f64=1e7,
+TARGETS = dict(like_for_like=0.7, scaling=1.8, agents_96=0.5, compile_headline_s=5.0, compile_96_s=6.0,
+               vs_yardstick=0.5, headline_f64=2e7, headline_f32=4e7, independent_f64=1e7,
                vs_numpy_batched=20.0, vs_numpy_plain=1e4, compile_s=10.0, rss_flat=0.10)
-"""The targets of issue 11 (``rss_flat``: peak-RSS growth beyond the result table's, as a
-fraction of the smaller run's peak, that still counts as flat)."""
+"""The targets of issue 22 (``like_for_like``: headline / yardstick at the same device count (2)
+and dtype; ``scaling``: the headline's 2-device rate / its 1-device rate; ``agents_96``: the
+per-agent-step rate at N = 96 / at N = 6; compile of the headline group and at N = 96) and those of
+issue 11 kept as rows (``vs_yardstick``: the headline on every device / the 1-device yardstick;
+``rss_flat``: peak-RSS growth beyond the result table's, as a fraction of the smaller run's peak,
+that still counts as flat)."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -120,12 +125,12 @@ class Bench:
         """Add a line under section ``name`` of the report."""
         self.notes.setdefault(name, []).append(line)
 
-    def headline(self, dtype: str) -> Optional[dict]:
-        """The headline row (the ``cl_gain`` group of the sweep) at ``dtype``."""
-        for r in self.rows.get("headline", []):
-            if r["dtype"] == dtype and r["mode"] == HEADLINE_MODE:
-                return r
-        return None
+    def headline(self, dtype: str, devices: Optional[int] = None) -> Optional[dict]:
+        """The headline row (the ``cl_gain`` group of the sweep) at ``dtype`` on ``devices``
+        devices (default: the most devices it ran on, the sweep's default: every local device)."""
+        rows = [r for r in self.rows.get("headline", []) if r["dtype"] == dtype and r["mode"] == HEADLINE_MODE
+                and (devices is None or r.get("devices", 1) == devices)]
+        return max(rows, key=lambda r: r.get("devices", 1)) if rows else None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -497,15 +502,17 @@ def kernel_rate(spec, g, B: int, steps: int, noise: str) -> dict:
 
 
 def _render_headline(b: Bench, rows: list) -> list:
-    L = ["| dtype | group (mode) | variants per chunk | twin | compile [s] | agent-steps/s "
-         "| variants/s (60 s runs) | rate from |", "|---|---|---|---|---|---|---|---|"]
+    L = ["| dtype | group (mode) | devices | variants per chunk | twin | compile [s] | agent-steps/s "
+         "| variants/s (60 s runs) | rate from |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         mark = "**" if r["mode"] == HEADLINE_MODE else ""
-        L.append(f"| {r['dtype']} | {r['group']} ({r['mode']}) | {r['B']} | {r['twin']} | "
+        L.append(f"| {r['dtype']} | {r['group']} ({r['mode']}) | {r.get('devices', 1)} | {r['B']} | {r['twin']} | "
                  f"{r['compile_s']:.1f} | {mark}{r['agent_steps_per_s']:.3g}{mark} | {r['variants_per_s']:.3g} | "
                  f"{r['rate_from']} |")
     if rows:
-        L += ["", f"The headline is group `{HEADLINE_MODE}` (bold). Compile = JAX's own tracing, lowering and "
+        L += ["", f"The headline is group `{HEADLINE_MODE}` (bold), on every local device (the sweep's default) "
+              "and, where there are several, on one device too (the like-for-like comparison with the "
+              "yardstick's 1-device run, and the headline's own scaling). Compile = JAX's own tracing, lowering and "
               "XLA compile time during the group's first chunk (`jax.monitoring`)."]
     return L
 
@@ -516,6 +523,8 @@ def measure_headline(b: Bench) -> list:
     :func:`jaxtvfc.sweep.run.run_chunks`, full 6000-step runs. Group ``cl_gain`` runs ``draws``
     draws (draw 0 compiles; the rate is from the later ones); the others draw 0 (rate = its wall
     time minus its compile time)."""
+    import jax
+
     from jaxtvfc.resources import memory_budget
     from jaxtvfc.sweep import run as sweep_run
 
@@ -532,15 +541,20 @@ def measure_headline(b: Bench) -> list:
                        + ("Grid as shipped." if b.P["points"] is None else
                           f"The shipped grid has 8 x 8 points per mode, too few variants per chunk for a "
                           f"stable rate: the numeric axes run {b.P['points']} points over the same ranges."))
-            for g in pl.groups:
+            n_local = jax.local_device_count()
+            for g, ndev in [(g, n) for g in pl.groups for n in
+                            ((n_local, 1) if g.config.mode.value == HEADLINE_MODE and n_local > 1 else (n_local,))]:
+                # The headline group runs on every local device (the sweep's default) and, like for
+                # like with the yardstick's 1-device run, on one device.
+                devs = None if ndev == n_local else jax.local_devices()[:ndev]
                 ndraw = min(b.P["draws"] if g.config.mode.value == HEADLINE_MODE else 1, spec.seeds)
                 waves = []
                 for d in range(ndraw):
                     for c in ctx.chunks:
                         if c["group"] == g.index and d * g.size <= c["start"] < (d + 1) * g.size:
                             frames: list = []
-                            _, wall, comp = timed(lambda c=c, frames=frames: sweep_run.run_chunks(
-                                ctx, [c], lambda _c, f, frames=frames: frames.append(f)))
+                            _, wall, comp = timed(lambda c=c, frames=frames, devs=devs: sweep_run.run_chunks(
+                                ctx, [c], lambda _c, f, frames=frames: frames.append(f), devices=devs))
                             float_dtypes = {str(t) for t in frames[0].dtypes if t.kind == "f"}
                             if float_dtypes != {dname}:
                                 raise RuntimeError(f"{dname} sweep returned columns of {float_dtypes}")
@@ -551,14 +565,14 @@ def measure_headline(b: Bench) -> list:
                 wall = sum(w["wall"] - (w["compile"] if not warm else 0.0) for w in timed_waves)
                 n = sum(w["rows"] for w in timed_waves)
                 N, T = g.config.n_agents, g.config.n_steps
-                r = dict(dtype=dname, group=g.index, mode=g.config.mode.value, N=N, B=K if K < g.size else g.size,
-                         n_steps=T, twin=_twin_note(spec, g),
+                r = dict(dtype=dname, group=g.index, mode=g.config.mode.value, devices=ndev, N=N,
+                         B=K if K < g.size else g.size, n_steps=T, twin=_twin_note(spec, g),
                          compile_s=sum(w["compile"] for w in cold), wall_s=wall,
                          agent_steps_per_s=n * N * T / wall, variants_per_s=n / wall,
                          rate_from=(f"draw(s) {', '.join(str(d) for d in sorted({w['draw'] for w in warm}))}"
                                     if warm else "draw 0 minus its compile time"))
                 rows.append(r)
-                b.log(f"  {dname} group {g.index} ({r['mode']}): {r['agent_steps_per_s']:.3g} agent-steps/s, "
+                b.log(f"  {dname} group {g.index} ({r['mode']}, {ndev} device(s)): {r['agent_steps_per_s']:.3g} agent-steps/s, "
                       f"{r['variants_per_s']:.3g} variants/s, compile {r['compile_s']:.1f} s")
     return rows
 
@@ -882,7 +896,8 @@ def _yardstick_runs(b: Bench) -> list:
     runs = [("soa tuple, crn (best single-process layout)", "float32", 1, base),
             ("soa tuple, crn (best single-process layout)", "float64", 1, [*base, "--x64"])]
     if b.machine["devices"][0]["platform"] == "cpu" and (b.machine["cores"] or 1) >= 2:
-        runs.append(("same, 2 host devices (shard_map)", "float32", 2, [*base, "--devices", "2"]))
+        runs += [("same, 2 host devices (shard_map)", "float32", 2, [*base, "--devices", "2"]),
+                 ("same, 2 host devices (shard_map)", "float64", 2, [*base, "--x64", "--devices", "2"])]
     else:
         b.note("yardstick", "2-device run skipped: it needs a CPU default device and at least 2 cores.")
     return runs
@@ -893,7 +908,8 @@ def _yardstick_runs(b: Bench) -> list:
                   "headline_over_this", "status"))
 def measure_yardstick(b: Bench) -> list:
     """The prototype of the issue as subprocesses (its own JSON line per run); ratio = headline /
-    yardstick at the same precision."""
+    yardstick at the same precision and the same device count (like for like; ``-`` where the
+    headline did not run on that many devices)."""
     if not b.P["yardstick"]:
         b.note("yardstick", "Skipped in this preset.")
         return []
@@ -913,7 +929,7 @@ def measure_yardstick(b: Bench) -> list:
             if r.returncode != 0 or not lines:
                 raise RuntimeError(f"exit {r.returncode}: {(r.stderr or r.stdout).strip()[-300:]}")
             d = json.loads(lines[-1])
-            head = b.headline(dname)
+            head = b.headline(dname, ndev)
             row.update(n_steps=d["T"], compile_s=d["compile_s"], agent_steps_per_s=d["agent_steps_per_s"],
                        headline_over_this=(head["agent_steps_per_s"] / d["agent_steps_per_s"]) if head else float("nan"),
                        status="ok" if d.get("clean", True) else "ok (machine busy during the best rep)")
@@ -988,19 +1004,33 @@ def _ratio(num: Optional[dict], den: Optional[dict]) -> Optional[float]:
 
 def targets(b: Bench) -> list:
     """Every target of the issue: ``{key, target, measured, required, status}`` from the rows
-    (status ``met``, ``not met`` or ``not measured``)."""
+    (status ``met``, ``not met``, ``not measured``, or ``reported`` for a figure shown without a
+    target of its own)."""
     out = []
 
-    def add(key, name, value, required, ok, fmt):
+    def add(key, name, value, required, ok, fmt, status=None):
         if value is None:
             out.append(dict(key=key, target=name, measured=None, required=required, status="not measured"))
         else:
             out.append(dict(key=key, target=name, measured=value, text=fmt(value), required=required,
-                            status="met" if ok(value) else "not met"))
+                            status=status or ("met" if ok(value) else "not met")))
 
     yard = {(r["dtype"], r["devices"]): r for r in b.rows.get("yardstick", []) if r.get("agent_steps_per_s")}
+    like = TARGETS["like_for_like"]
     for dname in ("float32", "float64"):
-        add(f"vs_yardstick_{dname}", f"headline / yardstick (best single-process layout), {dname}",
+        add(f"like_for_like_{dname}", f"headline / yardstick, both on 2 devices, {dname}",
+            _ratio(b.headline(dname, 2), yard.get((dname, 2))), f">= {like}x",
+            lambda v: v >= like, lambda v: f"{v:.2f}x")
+    for dname in ("float32", "float64"):
+        add(f"like_for_like_1dev_{dname}", f"headline / yardstick, both on 1 device, {dname} (reported)",
+            _ratio(b.headline(dname, 1), yard.get((dname, 1))), f"({like}x at 2 devices)",
+            lambda v: True, lambda v: f"{v:.2f}x", status="reported")
+    for dname in ("float32", "float64"):
+        add(f"scaling_{dname}", f"headline scaling: its 2-device rate / its 1-device rate, {dname}",
+            _ratio(b.headline(dname, 2), b.headline(dname, 1)), f">= {TARGETS['scaling']}x",
+            lambda v: v >= TARGETS["scaling"], lambda v: f"{v:.2f}x")
+    for dname in ("float32", "float64"):
+        add(f"vs_yardstick_{dname}", f"headline (every local device) / yardstick on 1 device, {dname} (issue 11's row)",
             _ratio(b.headline(dname), yard.get((dname, 1))), f">= {TARGETS['vs_yardstick']}x",
             lambda v: v >= TARGETS["vs_yardstick"], lambda v: f"{v:.2f}x")
     for dname, key in (("float64", "headline_f64"), ("float32", "headline_f32")):
@@ -1016,9 +1046,21 @@ def targets(b: Bench) -> list:
         f">= {TARGETS['vs_numpy_batched']:.0f}x", lambda v: v >= TARGETS["vs_numpy_batched"], lambda v: f"{v:.1f}x")
     add("vs_numpy_plain", "headline / plain NumPy reference (float64)", _ratio(head, npr.get("numpy_plain")),
         f">= {TARGETS['vs_numpy_plain']:,.0f}x", lambda v: v >= TARGETS["vs_numpy_plain"], lambda v: f"{v:,.0f}x")
+    comp = [r["compile_s"] for r in b.rows.get("headline", []) if r["mode"] == HEADLINE_MODE]
+    add("compile_headline", f"compile of the headline group (`{HEADLINE_MODE}`, slowest over dtypes and device counts)",
+        max(comp) if comp else None, f"<= {TARGETS['compile_headline_s']:.0f} s",
+        lambda v: v <= TARGETS["compile_headline_s"], lambda v: f"{v:.1f} s")
     comp = [r["compile_s"] for r in b.rows.get("headline", [])]
-    add("compile_s", "compile per structure group (slowest of the headline groups, both dtypes)", max(comp) if comp else None,
+    add("compile_s", "compile per structure group (slowest of the headline groups, both dtypes; issue 11's row)",
+        max(comp) if comp else None,
         f"< {TARGETS['compile_s']:.0f} s", lambda v: v < TARGETS["compile_s"], lambda v: f"{v:.1f} s")
+    agents = {(r["dtype"], r["N"]): r for r in b.rows.get("agents", [])}
+    add("agents_96", "per-agent-step rate at N = 96 / at N = 6, float64", _ratio(agents.get(("float64", 96)),
+        agents.get(("float64", 6))), f">= {TARGETS['agents_96']}x", lambda v: v >= TARGETS["agents_96"],
+        lambda v: f"{v:.2f}x")
+    a96 = agents.get(("float64", 96))
+    add("compile_96", "compile at N = 96, float64", a96["compile_s"] if a96 else None,
+        f"<= {TARGETS['compile_96_s']:.0f} s", lambda v: v <= TARGETS["compile_96_s"], lambda v: f"{v:.1f} s")
     rss = sorted(b.rows.get("memory", []), key=lambda r: r["V"])
     growth = None
     if len(rss) >= 2:
@@ -1071,9 +1113,9 @@ def report(b: Bench, wall: float) -> str:
             L += [*b.notes[s.name], ""]
         L += body
         L.append("")
-    L += ["## Targets (issue 11)", "", "| target | measured | required | |", "|---|---|---|---|"]
+    L += ["## Targets (issues 22 and 11)", "", "| target | measured | required | |", "|---|---|---|---|"]
     for t in targets(b):
-        status = t["status"] if t["status"] == "met" else f"**{t['status']}**"
+        status = t["status"] if t["status"] in ("met", "reported") else f"**{t['status']}**"
         L.append(f"| {t['target']} | {t.get('text', '-')} | {t['required']} | {status} |")
     return "\n".join(L) + "\n"
 

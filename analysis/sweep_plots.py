@@ -341,7 +341,7 @@ def heatmap(table, x: str, y: str, metric: str = "restoration", *, facet: Option
 
     shared = norm_for(np.concatenate([g[0].ravel() for g in grids]))
     if scale == "log":
-        cmap.set_under("0.75")
+        cmap = cmap.with_extremes(under="0.75")
     n = len(facets)
     if figsize is None:
         w = min(WIDTH, 1.75 * n + 1.1 + (0.45 * n if scale == "panel" else 0.0))

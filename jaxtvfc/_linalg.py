@@ -90,7 +90,7 @@ def safe_norm(x, axis=-1):
 
 
 # Small static axes (neighbour slots D, space n), unrolled (performance, STYLE H). Under the
-# batch-last vmap of :mod:`jaxtvfc.engine.batch` a ``reduce`` or ``dot`` over a tiny axis ends an XLA
+# batch-last vmap of :mod:`jaxtvfc.engine` a ``reduce`` or ``dot`` over a tiny axis ends an XLA
 # fusion (and a ``dot`` forces a batch-major relayout with transposes), while slices and adds fuse
 # into one elementwise loop over the batch. Same sums, same order of additions up to rounding.
 

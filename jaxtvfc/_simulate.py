@@ -24,7 +24,7 @@ turns non-finite, the run is flagged, its state frozen at the last good step, an
 from then on; nothing non-finite reaches an output.
 
 Noise at step k is a pure function of ``(key, k)`` (``jr.fold_in``, STYLE C11): the step function
-itself takes the noise sample as an input so that the batch engine (:mod:`jaxtvfc.engine.batch`) can
+itself takes the noise sample as an input so that the batch engine (:mod:`jaxtvfc.engine`) can
 draw a whole batch's noise at once (:mod:`jaxtvfc.noise`).
 """
 
@@ -271,7 +271,7 @@ def twin_step(cfg: Config, params: Params, twin: SystemState, k, noise: NoiseSam
     """One step of the attack-free twin (same noise, every attack field neutral).
 
     It depends on the noise draw and the non-attack numbers only, so the batch engine computes it
-    once per group of variants sharing both (:mod:`jaxtvfc.engine.batch`).
+    once per group of variants sharing both (:mod:`jaxtvfc.engine`).
 
     Returns:
         ``(new_twin, index)``: the twin's state and its performance index at :math:`t_k`.

@@ -162,10 +162,10 @@ def test_new_kinds_share_one_kernel_under_vmap_and_the_batch_engine():
     ]
     for v in variants:
         jaxtvfc.defaults.validate(cfg, v)
-    batched = jaxtvfc.engine.batch.stack_params(variants)
+    batched = jaxtvfc.engine.stack_params(variants)
     keys = jr.split(jr.key(5), 4)
     vm = jax.jit(jax.vmap(lambda p, k: jaxtvfc.simulate_one(cfg, p, k, 0).summary))(batched, keys)
-    fast = jaxtvfc.engine.batch.run_batch_fast(cfg, batched, keys, noise="independent")
+    fast = jaxtvfc.engine.run(cfg, batched, keys, noise="independent").summary
     for i, v in enumerate(variants):
         one = jaxtvfc.simulate((cfg, v), keys[i], record_every=0).summary
         for name, a in one._asdict().items():

@@ -1,4 +1,4 @@
-"""The batch engine :mod:`jaxtvfc.engine.batch` (batch-last SoA, batch-level RNG, chunks).
+"""The batch engine :func:`jaxtvfc.engine.run` (batch-last SoA, batch-level RNG, chunks).
 
 * CRN batch == per-scenario :func:`jaxtvfc.simulate` with the same key (~1e-10);
 * noise-free batch == one-by-one runs; ``independent`` per-variant keys == ``simulate`` per key;
@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 import jaxtvfc
-from jaxtvfc.engine import batch
+from jaxtvfc import engine
+from jaxtvfc.engine import _batched, _twin
 
 TOL = 1e-10
 
@@ -61,8 +62,7 @@ def test_crn_batch_equals_simulate_same_key():
     sc = _scenario()
     scs = _variants(sc, 4)
     key = jr.key(7)
-    res = batch.run_batch_fast(sc.config, batch.stack_params([s.params for s in scs]), key,
-                               noise="crn", chunk_size=2)
+    res = engine.run(sc.config, engine.stack_params([s.params for s in scs]), key, noise="common", chunks=2).summary
     for i, s in enumerate(scs):
         ref = jax.device_get(jaxtvfc.simulate(s, key, record_every=0).summary)
         _assert_summary_close(jtu.tree_map(lambda x: x[i], res), ref)
@@ -71,7 +71,7 @@ def test_crn_batch_equals_simulate_same_key():
 def test_noise_free_batch_equals_one_by_one():
     sc = _scenario(scenario=dict(noise=False))
     scs = _variants(sc, 4)
-    res = batch.run_batch_fast(sc.config, batch.stack_params([s.params for s in scs]))
+    res = engine.run(sc.config, engine.stack_params([s.params for s in scs]), jr.key(0)).summary
     for i, s in enumerate(scs):
         ref = jax.device_get(jaxtvfc.simulate(s, jr.key(123), record_every=0).summary)
         _assert_summary_close(jtu.tree_map(lambda x: x[i], res), ref)
@@ -85,12 +85,12 @@ def test_per_variant_keys_and_run_batch_equal_simulate():
                    realism=dict(sense_every=2, command_every=2, latency_steps=1, u_max=5.0,
                                 actuator_tau=0.05))
     scs = _variants(sc, 3)
-    keys = batch.seed_keys(3, 3)
-    pb = batch.stack_params([s.params for s in scs])
-    res = batch.run_batch_fast(sc.config, pb, keys, noise="independent")
-    res2 = batch.run_batch(sc.config, pb, keys)
+    keys = engine.seed_keys(3, 3)
+    pb = engine.stack_params([s.params for s in scs])
+    res = engine.run(sc.config, pb, keys, noise="independent").summary
+    res2 = engine.run_batch(sc.config, pb, keys)
     master = jr.key(11)
-    res3 = batch.run_batch_fast(sc.config, pb, master, noise="independent", chunk_size=2)
+    res3 = engine.run(sc.config, pb, master, noise="independent", chunks=2).summary
     for i, s in enumerate(scs):
         ref = jax.device_get(jaxtvfc.simulate(s, keys[i], record_every=0).summary)
         _assert_summary_close(jtu.tree_map(lambda x: x[i], res), ref)
@@ -105,9 +105,9 @@ VARY = ["kappa_f", "traj_omega", "attack_bias"]  # what _variants changes
 def test_independent_vs_crn_across_identical_variants():
     """Identical variants: CRN gives identical results, independent noise does not."""
     sc = _scenario()
-    pb = batch.broadcast_params(sc.params, 4)
-    crn = batch.run_batch_fast(sc.config, pb, jr.key(1), noise="crn", vary=VARY, chunk_size=2)
-    ind = batch.run_batch_fast(sc.config, pb, jr.key(1), noise="independent", vary=VARY, chunk_size=2)
+    pb = engine.broadcast_params(sc.params, 4)
+    crn = engine.run(sc.config, pb, jr.key(1), vary=VARY, noise="common", chunks=2).summary
+    ind = engine.run(sc.config, pb, jr.key(1), vary=VARY, noise="independent", chunks=2).summary
     assert np.all(crn.restoration_window == crn.restoration_window[0])
     assert len(set(np.round(ind.restoration_window, 14))) == 4  # also across chunks
 
@@ -119,10 +119,10 @@ def test_independent_streams_do_not_depend_on_chunk_size_or_position(mode):
     key keeps its numbers."""
     sc = _scenario(scenario=dict(duration=0.3))
     B = 8
-    pb = batch.stack_params([s.params for s in _variants(sc, B)])
+    pb = engine.stack_params([s.params for s in _variants(sc, B)])
     key = jr.key(4)
     sizes = (1, 3, 7) if mode == "independent" else (3,)  # hash: the same key path, one check
-    runs = {c: batch.run_batch_fast(sc.config, pb, key, noise=mode, chunk_size=c, vary=VARY)
+    runs = {c: engine.run(sc.config, pb, key, vary=VARY, noise=mode, chunks=c).summary
             for c in sizes + (B,)}
     for c in sizes:
         for name in runs[B]._fields:
@@ -133,7 +133,7 @@ def test_independent_streams_do_not_depend_on_chunk_size_or_position(mode):
     # The same variant at another position: reversed order, per-variant keys travel with it.
     keys = jax.vmap(jr.fold_in, in_axes=(None, 0))(key, jnp.arange(B, dtype=jnp.uint32))
     rev_p = jtu.tree_map(lambda x: x[::-1], pb)
-    rev = batch.run_batch_fast(sc.config, rev_p, keys[::-1], noise=mode, chunk_size=3, vary=VARY)
+    rev = engine.run(sc.config, rev_p, keys[::-1], vary=VARY, noise=mode, chunks=3).summary
     for name in rev._fields:
         np.testing.assert_array_equal(getattr(rev, name)[::-1], getattr(runs[B], name), err_msg=name)
 
@@ -141,10 +141,9 @@ def test_independent_streams_do_not_depend_on_chunk_size_or_position(mode):
 def test_shared_leaves_equal_batched_leaves():
     """Passing a leaf shared (unbatched) or batched gives the same numbers."""
     sc = _scenario()
-    pb = batch.stack_params([s.params for s in _variants(sc, 4)])
-    a = batch.run_batch_fast(sc.config, pb, jr.key(2), noise="crn", chunk_size=2)
-    b = batch.run_batch_fast(sc.config, pb, jr.key(2), noise="crn", chunk_size=2,
-                             vary=list(jaxtvfc.Params._fields))
+    pb = engine.stack_params([s.params for s in _variants(sc, 4)])
+    a = engine.run(sc.config, pb, jr.key(2), noise="common", chunks=2).summary
+    b = engine.run(sc.config, pb, jr.key(2), vary=list(jaxtvfc.Params._fields), noise="common", chunks=2).summary
     _assert_summary_close(a, b, atol=1e-12)
 
 
@@ -157,14 +156,13 @@ def test_attack_only_sweep_shares_one_twin():
                             attack_scale=1.0 + 0.1 * i)
         for i in range(4)
     ]
-    pb = batch.stack_params([s.params for s in scs])
-    vflags = batch._varying_leaves(pb)
-    assert batch._twin_groups(pb, vflags, noise_batched=False)[0] == 1
-    assert batch._twin_groups(pb, vflags, noise_batched=True)[0] == 4
+    pb = engine.stack_params([s.params for s in scs])
+    vflags = _batched.batched_mask(_batched.varying_fields(pb))
+    assert _twin.twin_groups(pb, vflags, per_variant_noise=False)[0] == 1
+    assert _twin.twin_groups(pb, vflags, per_variant_noise=True)[0] == 4
     key = jr.key(3)
-    shared = batch.run_batch_fast(sc.config, pb, key, noise="crn", chunk_size=2)
-    per_variant = batch.run_batch_fast(sc.config, pb, key, noise="crn", chunk_size=2,
-                                       vary=list(jaxtvfc.Params._fields))
+    shared = engine.run(sc.config, pb, key, noise="common", chunks=2).summary
+    per_variant = engine.run(sc.config, pb, key, vary=list(jaxtvfc.Params._fields), noise="common", chunks=2).summary
     _assert_summary_close(shared, per_variant, atol=1e-12)
     for i, s in enumerate(scs):
         ref = jax.device_get(jaxtvfc.simulate(s, key, record_every=0).summary)
@@ -173,20 +171,20 @@ def test_attack_only_sweep_shares_one_twin():
 
 
 def take2(pb):
-    return batch.take(pb, 0, 2)
+    return engine.take(pb, 0, 2)
 
 
 def test_second_chunk_and_call_do_not_recompile():
     sc = _scenario()
-    pb = batch.stack_params([s.params for s in _variants(sc, 5)])
-    kw = dict(noise="independent", chunk_size=2, vary=VARY)
-    batch.run_batch_fast(sc.config, take2(pb), jr.key(9), **kw)  # compile (or reuse) once
-    before = batch.fast_cache_size()
-    r1 = batch.run_batch_fast(sc.config, pb, jr.key(0), **kw)  # 3 chunks (last one padded)
-    assert batch.fast_cache_size() == before
+    pb = engine.stack_params([s.params for s in _variants(sc, 5)])
+    kw = dict(noise="independent", chunks=2, vary=VARY)
+    engine.run(sc.config, take2(pb), jr.key(9), **kw)  # compile (or reuse) once
+    before = engine.cache_size()
+    r1 = engine.run(sc.config, pb, jr.key(0), **kw).summary  # 3 chunks (last one padded)
+    assert engine.cache_size() == before
     pb2 = pb._replace(attack_bias=pb.attack_bias * 3.0, kappa_f=pb.kappa_f + 1.0)
-    r2 = batch.run_batch_fast(sc.config, pb2, jr.key(5), **kw)
-    assert batch.fast_cache_size() == before
+    r2 = engine.run(sc.config, pb2, jr.key(5), **kw).summary
+    assert engine.cache_size() == before
     assert r1.restoration.shape == r2.restoration.shape == (5,)
     assert not np.allclose(r1.restoration_window, r2.restoration_window)
 
@@ -194,10 +192,9 @@ def test_second_chunk_and_call_do_not_recompile():
 def test_callable_params_chunks_built_on_demand():
     sc = _scenario()
     scs = _variants(sc, 4)
-    pb = batch.stack_params([s.params for s in scs])
-    full = batch.run_batch_fast(sc.config, pb, jr.key(4), noise="crn", chunk_size=2)
-    lazy = batch.run_batch_fast(sc.config, lambda a, b: batch.take(pb, a, b), jr.key(4), batch=4,
-                                noise="crn", chunk_size=2)
+    pb = engine.stack_params([s.params for s in scs])
+    full = engine.run(sc.config, pb, jr.key(4), noise="common", chunks=2).summary
+    lazy = engine.run(sc.config, lambda a, b: engine.take(pb, a, b), jr.key(4), batch=4, noise="common", chunks=2).summary
     _assert_summary_close(full, lazy, atol=1e-12)
     with pytest.raises(ValueError):
-        batch.run_batch_fast(sc.config, lambda a, b: batch.take(pb, a, b), noise="crn")
+        engine.run(sc.config, lambda a, b: engine.take(pb, a, b), jr.key(0), noise="common").summary

@@ -62,13 +62,16 @@ def test_tiny_bench_writes_report(tiny):
 def test_tiny_bench_ratios_and_targets_are_computed(tiny):
     out, data = tiny
     yard = {(r["dtype"], r["devices"]): r for r in data["rows"]["yardstick"]}
-    head = {r["dtype"]: r for r in data["rows"]["headline"]}
+    head = {r["dtype"]: r for r in data["rows"]["headline"] if r["devices"] == 1}
     assert yard[("float32", 1)]["agent_steps_per_s"] == 4e5 and yard[("float64", 1)]["agent_steps_per_s"] == 2e5
     for dname, rate in (("float32", 4e5), ("float64", 2e5)):
         ratio = head[dname]["agent_steps_per_s"] / rate
         assert yard[(dname, 1)]["headline_over_this"] == pytest.approx(ratio)
         t = next(t for t in data["targets"] if t["key"] == f"vs_yardstick_{dname}")
         assert t["measured"] == pytest.approx(ratio) and t["status"] == ("met" if ratio >= 0.5 else "not met")
+        if jax.local_device_count() == 1:  # the headline ran on one device only: like for like at 1
+            t = next(t for t in data["targets"] if t["key"] == f"like_for_like_1dev_{dname}")
+            assert t["measured"] == pytest.approx(ratio) and t["status"] == "reported"
     by = {t["key"]: t for t in data["targets"]}
     f64 = by["headline_float64"]
     assert f64["measured"] == head["float64"]["agent_steps_per_s"]
@@ -88,26 +91,43 @@ def test_targets_from_rows():
     machine = dict(devices=[dict(platform="cpu", kind="cpu", id=0, memory=None)], cores=2)
     b = bench.Bench("tiny", bench.PRESETS["tiny"], print, machine, (), None)
     b.rows = dict(
-        headline=[dict(dtype="float64", mode="cl_gain", agent_steps_per_s=3e7, compile_s=4.0),
-                  dict(dtype="float32", mode="cl_gain", agent_steps_per_s=3e7, compile_s=12.0),
-                  dict(dtype="float64", mode="none", agent_steps_per_s=9e9, compile_s=2.0)],
+        headline=[dict(dtype="float64", mode="cl_gain", devices=2, agent_steps_per_s=3e7, compile_s=4.0),
+                  dict(dtype="float64", mode="cl_gain", devices=1, agent_steps_per_s=2e7, compile_s=3.0),
+                  dict(dtype="float32", mode="cl_gain", devices=2, agent_steps_per_s=3e7, compile_s=5.5),
+                  dict(dtype="float32", mode="cl_gain", devices=1, agent_steps_per_s=1.5e7, compile_s=3.0),
+                  dict(dtype="float64", mode="none", devices=2, agent_steps_per_s=9e9, compile_s=12.0)],
         independent=[dict(dtype="float64", agent_steps_per_s=5e6)],
+        agents=[dict(dtype="float64", N=6, agent_steps_per_s=2e7, compile_s=3.0),
+                dict(dtype="float64", N=96, agent_steps_per_s=4e6, compile_s=5.0),
+                dict(dtype="float32", N=96, agent_steps_per_s=4e9, compile_s=50.0)],
         numpy=[dict(case="numpy_batched", agent_steps_per_s=1e6), dict(case="numpy_plain", agent_steps_per_s=1e3)],
         yardstick=[dict(dtype="float32", devices=1, agent_steps_per_s=1e8),
                    dict(dtype="float64", devices=1, agent_steps_per_s=4e7),
-                   dict(dtype="float32", devices=2, agent_steps_per_s=1e6)],
+                   dict(dtype="float32", devices=2, agent_steps_per_s=4e7),
+                   dict(dtype="float64", devices=2, agent_steps_per_s=5e7)],
         memory=[dict(V=10, rss_mb=500.0, table_mb=1.0), dict(V=100, rss_mb=560.0, table_mb=11.0)],
     )
     status = {t["key"]: (t["measured"], t["status"]) for t in bench.targets(b)}
     assert status == {
-        "vs_yardstick_float32": (pytest.approx(0.3), "not met"),  # the 2-device run is not the yardstick
+        # like for like: the same dtype and device count on both sides
+        "like_for_like_float32": (pytest.approx(0.75), "met"),
+        "like_for_like_float64": (pytest.approx(0.6), "not met"),
+        "like_for_like_1dev_float32": (pytest.approx(0.15), "reported"),
+        "like_for_like_1dev_float64": (pytest.approx(0.5), "reported"),
+        "scaling_float32": (pytest.approx(2.0), "met"),
+        "scaling_float64": (pytest.approx(1.5), "not met"),
+        # issue 11's row: the headline on every device against the 1-device yardstick
+        "vs_yardstick_float32": (pytest.approx(0.3), "not met"),
         "vs_yardstick_float64": (pytest.approx(0.75), "met"),
         "headline_float64": (3e7, "met"),  # the cl_gain group, not the faster "none" group
         "headline_float32": (3e7, "not met"),
         "independent_float64": (5e6, "not met"),
         "vs_numpy_batched": (pytest.approx(30.0), "met"),
         "vs_numpy_plain": (pytest.approx(3e4), "met"),
+        "compile_headline": (5.5, "not met"),  # the headline group's slowest, not the "none" group's
         "compile_s": (12.0, "not met"),  # the slowest group
+        "agents_96": (pytest.approx(0.2), "not met"),  # float64 rows only
+        "compile_96": (5.0, "met"),
         "rss_flat": (pytest.approx(50 / 500), "met"),  # 60 MB growth, 10 MB of it the table
     }
 

@@ -286,7 +286,7 @@ def test_every_detector_in_every_mode_under_jit_and_vmap(kind, mode):
     thr = base.chi if kind == "kl" else base.det_threshold
     field = "chi" if kind == "kl" else "det_threshold"
     ps = [base._replace(**{field: thr * s}) for s in (1.0, 3.0)]
-    batched = jaxtvfc.engine.batch.stack_params(ps)
+    batched = jaxtvfc.engine.stack_params(ps)
     keys = jr.split(jr.key(0), 2)
     out = jax.jit(jax.vmap(lambda p, k: jaxtvfc.simulate_one(sc.config, p, k, 0).summary))(batched, keys)
     for i in range(2):

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from jaxtvfc import resources as _devices
-from jaxtvfc.engine import batch
+from jaxtvfc import engine
 from jaxtvfc.errors import JaxtvfcError
 
 from .test_batch import VARY, _scenario, _variants
@@ -87,13 +87,13 @@ import jax, numpy as np, jax.random as jr
 jax.config.update("jax_enable_x64", True)
 sys.path.insert(0, ".")
 from tests.test_batch import VARY, _scenario, _variants
-from jaxtvfc.engine import batch
+from jaxtvfc import engine
 assert jax.local_device_count() == 2
 sc = _scenario(scenario=dict(duration=0.3))
-pb = batch.stack_params([s.params for s in _variants(sc, 7)])
+pb = engine.stack_params([s.params for s in _variants(sc, 7)])
 out = {}
-for mode in ("independent", "crn"):
-    s = batch.run_batch_fast(sc.config, pb, jr.key(4), noise=mode, chunk_size=3, vary=VARY, devices=jax.devices())
+for mode in ("independent", "common"):
+    s = engine.run(sc.config, pb, jr.key(4), vary=VARY, noise=mode, chunks=engine.Chunks(3, jax.devices())).summary
     out.update({f"{mode}.{k}": np.asarray(v) for k, v in s._asdict().items()})
 np.savez(sys.argv[1], **out)
 """
@@ -108,8 +108,8 @@ def test_two_devices_give_the_same_summaries_bit_for_bit(tmp_path):
     assert proc.returncode == 0, proc.stderr
     two = np.load(path)
     sc = _scenario(scenario=dict(duration=0.3))
-    pb = batch.stack_params([s.params for s in _variants(sc, 7)])
-    for mode in ("independent", "crn"):
-        one = batch.run_batch_fast(sc.config, pb, jr.key(4), noise=mode, chunk_size=3, vary=VARY)
+    pb = engine.stack_params([s.params for s in _variants(sc, 7)])
+    for mode in ("independent", "common"):
+        one = engine.run(sc.config, pb, jr.key(4), vary=VARY, noise=mode, chunks=3).summary
         for name, v in one._asdict().items():
             np.testing.assert_array_equal(two[f"{mode}.{name}"], np.asarray(v), err_msg=f"{mode} {name}")

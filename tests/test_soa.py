@@ -3,7 +3,8 @@
 * ``scalarize(f)`` equals ``jax.vmap(f)`` on functions exercising every class of primitive
   (elementwise, reductions, cumulative, ``dot_general``, gathers/scatters with constant
   indices, pads, reversals, calls, custom-JVP calls);
-* a primitive it does not handle on a batched input is an error naming it, never a fallback;
+* a primitive it does not handle on a batched input is an error naming it, never a fallback; its
+  tables hold the primitive objects of this JAX (no stale names);
 * ``grad`` through a scalarized function equals ``grad`` of the function;
 * the kernel: the twin once per group equals the twin per variant; the engines agree.
 """
@@ -21,9 +22,9 @@ from jax import lax
 
 import jaxtvfc
 from jaxtvfc import attacks
+from jaxtvfc import engine
 from jaxtvfc import io as _resources
-from jaxtvfc.engine import _soa
-from jaxtvfc.engine import batch
+from jaxtvfc.engine import _batched, _lanes, _soa, _twin
 
 B = 5
 
@@ -65,10 +66,16 @@ def _fns():
         return (g, s, p, x[::-1, ::2], jnp.concatenate([x, y[:3, None]], axis=1).reshape(-1),
                 jnp.roll(x, 1, axis=0), jnp.tile(y[:2], 3))
 
-    def calls(x, y):  # nested jit, custom_jvp (logsumexp, softplus), clip, stop_gradient
+    @jax.custom_vjp
+    def cube(a):
+        return a * a * a
+
+    cube.defvjp(lambda a: (cube(a), a), lambda a, ct: (3.0 * a * a * ct,))
+
+    def calls(x, y):  # nested jit, custom_jvp (logsumexp, softplus), custom_vjp, checkpoint, clip
         inner = jax.jit(lambda a: jnp.tanh(a) * 2.0)
         return (inner(x), jax.nn.logsumexp(x, axis=0), jax.nn.softplus(y), jnp.clip(x, -0.2, y[0]),
-                lax.stop_gradient(x) + x)
+                lax.stop_gradient(x) + x, cube(y), jax.checkpoint(lambda a: jnp.sin(a) * a)(x))
 
     return [mix, reduce, linalg, structure, calls]
 
@@ -86,12 +93,28 @@ def test_scalarize_equals_vmap(fn, shared):
 
 
 def test_unknown_primitive_is_an_error():
+    """A primitive without a scalarized rule on a batched input is a :class:`JaxtvfcError` naming
+    it and the ``JAXTVFC_ENGINE=vmap`` workaround, in one line."""
     x = jr.normal(jr.key(1), (4, B))
-    with pytest.raises(NotImplementedError, match="sort"):
+    with pytest.raises(engine.UnsupportedPrimitiveError, match="'sort'.*JAXTVFC_ENGINE=vmap") as info:
         _run(lambda a: jnp.sort(a), x)
+    assert isinstance(info.value, jaxtvfc.JaxtvfcError) and "\n" not in str(info.value)
+    assert info.value.primitive == "sort"
     # on shared inputs any primitive is fine (bound as is)
     out = _run(lambda a, b: jnp.sort(b) + a[0], x, jnp.arange(4.0)[::-1], shared=(1,))
     np.testing.assert_allclose(np.asarray(out), np.asarray(jnp.arange(4.0)[:, None] + x[0][None, :]))
+
+
+def test_primitive_tables_are_this_jax_s_primitives():
+    """Every table entry is a primitive object (so a name JAX dropped fails at import); the
+    checkpoint and custom-rule calls are among the inlined calls."""
+    handled = _soa.handled_primitives()
+    assert handled and all(isinstance(p, jax.extend.core.Primitive) for p in handled)
+    calls = {p.name for p in _soa._CALLS}
+    assert {"jit", "remat2", "custom_jvp_call", "custom_vjp_call"} <= calls  # remat2: jax.checkpoint
+    f = jax.checkpoint(lambda a: jnp.sin(a) * 2.0)
+    assert _soa.unhandled(f, jax.ShapeDtypeStruct((3,), jnp.float64)) == frozenset()
+    assert _soa.unhandled(jnp.sort, jax.ShapeDtypeStruct((3,), jnp.float64)) == {lax.sort_p}
 
 
 def test_grad_through_scalarize():
@@ -110,7 +133,7 @@ def test_grad_through_scalarize():
 
 
 def _sweep_params(sc, n, n_gains):
-    p = batch.broadcast_params(sc.params, n)
+    p = engine.broadcast_params(sc.params, n)
     scale = np.linspace(0.3, 2.0, n).reshape((n,) + (1,) * (p.attack_bias.ndim - 1))
     gains = (1.0 + (np.arange(n) % n_gains) / n_gains).reshape((n,) + (1,) * (p.kappa_g.ndim - 1))
     return p._replace(attack_bias=p.attack_bias * scale, kappa_g=p.kappa_g * gains)
@@ -125,14 +148,15 @@ def short():
 
 def test_twin_groups_host_side(short):
     p = _sweep_params(short, 6, 3)
-    vflags = batch._varying_leaves(p)
-    g, rep, gidx = batch._twin_groups(p, vflags, noise_batched=False)
+    vflags = _batched.batched_mask(_batched.varying_fields(p))
+    g, rep, gidx = _twin.twin_groups(p, vflags, per_variant_noise=False)
     assert g == 3 and sorted(set(gidx.tolist())) == [0, 1, 2]
     kg = np.asarray(p.kappa_g)
     np.testing.assert_array_equal(kg[rep][gidx], kg)  # every variant maps to its own numbers
-    only_attack = p._replace(kappa_g=batch.broadcast_params(short.params, 6).kappa_g)
-    assert batch._twin_groups(only_attack, batch._varying_leaves(only_attack), False)[0] == 1
-    assert batch._twin_groups(p, vflags, noise_batched=True)[0] == 6
+    only_attack = p._replace(kappa_g=engine.broadcast_params(short.params, 6).kappa_g)
+    only_mask = _batched.batched_mask(_batched.varying_fields(only_attack))
+    assert _twin.twin_groups(only_attack, only_mask, False)[0] == 1
+    assert _twin.twin_groups(p, vflags, per_variant_noise=True)[0] == 6
 
 
 @pytest.mark.parametrize("n_gains", [1, 3])
@@ -141,22 +165,22 @@ def test_twin_per_group_equals_twin_per_variant(short, n_gains):
     cfg = short.config
     p = _sweep_params(short, 6, n_gains)
     key = jr.key(7)
-    got = batch.run_batch_fast(cfg, p, key, noise="crn", engine="soa")
+    got = engine.run(cfg, p, key, noise="common", engine="soa").summary
     assert attacks.ATTACK_FIELDS  # the grouping relies on the declared attack fields
     for b in (0, 4):
-        one = jaxtvfc.simulate(short, key, params=batch.take(p, b, b + 1)._replace(
+        one = jaxtvfc.simulate(short, key, params=engine.take(p, b, b + 1)._replace(
             **{f: getattr(p, f)[b] for f in p._fields})).summary
         for f in one._fields:
             np.testing.assert_allclose(np.asarray(getattr(got, f))[b], np.asarray(getattr(one, f)),
                                        rtol=1e-9, atol=1e-12, err_msg=f)
 
 
-@pytest.mark.parametrize("noise", ["crn", "independent"])
+@pytest.mark.parametrize("noise", ["common", "independent"])
 def test_engines_agree(short, noise):
     cfg = short.config
     p = _sweep_params(short, 4, 2)
-    a = batch.run_batch_fast(cfg, p, jr.key(1), noise=noise, engine="soa")
-    b = batch.run_batch_fast(cfg, p, jr.key(1), noise=noise, engine="vmap")
+    a = engine.run(cfg, p, jr.key(1), noise=noise, engine="soa").summary
+    b = engine.run(cfg, p, jr.key(1), noise=noise, engine="vmap").summary
     for f in a._fields:
         np.testing.assert_allclose(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)),
                                    rtol=1e-9, atol=1e-12, err_msg=f)
@@ -165,7 +189,7 @@ def test_engines_agree(short, noise):
 def test_soa_table_does_not_depend_on_how_chunks_group(short):
     """Chunks of 2, 3 and 6 variants hold 1, 2 or 3 twin groups: the same numbers bit for bit."""
     p = _sweep_params(short, 6, 3)
-    runs = [batch.run_batch_fast(short.config, p, jr.key(3), noise="crn", engine="soa", chunk_size=c)
+    runs = [engine.run(short.config, p, jr.key(3), noise="common", engine="soa", chunks=c).summary
             for c in (2, 3, 6)]
     for r in runs[1:]:
         for f in r._fields:
@@ -176,71 +200,68 @@ def test_stride_friendly_lane_counts():
     """The smallest multiple of 8 at or above n with at most ``twos`` factors of 2 (n < 64 as is)."""
     for twos in (3, 4):
         for n in list(range(1, 200)) + [511, 512, 4096, 8191, 8192, 8199, 16384]:
-            m = batch._stride_friendly(n, twos)
+            m = _lanes.stride_friendly(n, twos)
             if n < 64:
                 assert m == n
                 continue
             assert m >= n and m % 8 == 0 and m % 2 ** (twos + 1) != 0
             assert all(c % 8 or c % 2 ** (twos + 1) == 0 for c in range(n, m))  # the smallest
-    assert batch._stride_friendly(8192, 3) == 8200 and batch._stride_friendly(8199, 3) == 8200
+    assert _lanes.stride_friendly(8192, 3) == 8200 and _lanes.stride_friendly(8199, 3) == 8200
 
 
-@pytest.mark.parametrize("noise", ["crn", "independent"])
+@pytest.mark.parametrize("noise", ["common", "independent"])
 def test_padding_lanes_change_no_number(short, noise):
     """A chunk of 70 variants runs as 72 (two padding variants) and, under common noise with 3
-    twin groups, 72 + 3 + 5 lanes (:func:`batch._stride_friendly`); chunks of 35 are not padded.
+    twin groups, 72 + 3 + 5 lanes (:func:`_lanes.stride_friendly`); chunks of 35 are not padded.
     Every variant's numbers are the same bit for bit."""
     p = _sweep_params(short, 70, 3)
     key = jr.key(4)
-    if noise == "crn":
-        assert batch._twin_groups(p, batch._varying_leaves(p), False)[0] == 3
-        assert batch._stride_friendly(72 + 3, 4) == 80
-    runs = [batch.run_batch_fast(short.config, p, key, noise=noise, engine="soa", chunk_size=c, n_steps=40,
-                                 devices=jax.devices()[:1]) for c in (70, 35)]
+    if noise == "common":
+        assert _twin.twin_groups(p, _batched.batched_mask(_batched.varying_fields(p)), False)[0] == 3
+        assert _lanes.stride_friendly(72 + 3, 4) == 80
+    runs = [engine.run(short.config, p, key, noise=noise, engine="soa", chunks=engine.Chunks(c, jax.devices()[:1]), record=engine.Record(n_steps=40)).summary for c in (70, 35)]
     for f in runs[0]._fields:
         np.testing.assert_array_equal(np.asarray(getattr(runs[0], f)), np.asarray(getattr(runs[1], f)), err_msg=f)
 
 
-@pytest.mark.parametrize("noise", ["crn", "independent"])
+@pytest.mark.parametrize("noise", ["common", "independent"])
 def test_baked_shared_numbers_equal_traced_ones(short, noise):
     """``bake_shared``: the shared leaves compiled in as constants give the numbers of the traced
     kernel (the branches on them resolved while tracing); chunks with the same shared values reuse
     one compiled kernel, other values compile another (the documented price)."""
     p = _sweep_params(short, 6, 3)
-    traced = batch.run_batch_fast(short.config, p, jr.key(2), noise=noise, engine="soa", chunk_size=3)
-    before = batch.fast_cache_size()
-    baked = batch.run_batch_fast(short.config, p, jr.key(2), noise=noise, engine="soa", chunk_size=3,
-                                 bake_shared=True)
-    assert batch.fast_cache_size() == before + 1  # two chunks, one kernel
+    traced = engine.run(short.config, p, jr.key(2), noise=noise, engine="soa", chunks=3).summary
+    before = engine.cache_size()
+    baked = engine.run(short.config, p, jr.key(2), noise=noise, engine=engine.Engine("soa", bake_shared=True), chunks=3).summary
+    assert engine.cache_size() == before + 1  # two chunks, one kernel
     for f in traced._fields:
         np.testing.assert_allclose(np.asarray(getattr(baked, f)), np.asarray(getattr(traced, f)),
                                    rtol=1e-12, atol=1e-14, err_msg=f)
     other = p._replace(kappa_f=p.kappa_f * 1.5)  # a shared leaf with another value
-    again = batch.run_batch_fast(short.config, other, jr.key(2), noise=noise, engine="soa", chunk_size=3,
-                                 bake_shared=True)
-    assert batch.fast_cache_size() == before + 2
-    want = batch.run_batch_fast(short.config, other, jr.key(2), noise=noise, engine="soa", chunk_size=3)
+    again = engine.run(short.config, other, jr.key(2), noise=noise, engine=engine.Engine("soa", bake_shared=True), chunks=3).summary
+    assert engine.cache_size() == before + 2
+    want = engine.run(short.config, other, jr.key(2), noise=noise, engine="soa", chunks=3).summary
     np.testing.assert_allclose(np.asarray(again.restoration_window), np.asarray(want.restoration_window),
                                rtol=1e-12, atol=1e-14)
 
 
 def test_engine_choice_and_bad_engine(short, monkeypatch):
-    monkeypatch.delenv(batch.ENGINE_ENV, raising=False)
-    assert batch.choose_engine(short.config) == "soa"
-    assert batch.choose_engine(short.config, work=batch.SOA_MIN_WORK / 2) == "vmap"  # compile > savings
-    assert batch.choose_engine(short.config, work=batch.SOA_MIN_WORK * 2) == "soa"
-    monkeypatch.setenv(batch.ENGINE_ENV, "vmap")
-    assert batch.choose_engine(short.config) == "vmap"
-    monkeypatch.setenv(batch.ENGINE_ENV, "fast")
-    with pytest.raises(ValueError, match=batch.ENGINE_ENV):
-        batch.choose_engine(short.config)
-    monkeypatch.delenv(batch.ENGINE_ENV)
+    monkeypatch.delenv(engine.ENGINE_ENV, raising=False)
+    assert engine.choose_engine(short.config) == "soa"
+    assert engine.choose_engine(short.config, work=engine.SOA_MIN_WORK / 2) == "vmap"  # compile > savings
+    assert engine.choose_engine(short.config, work=engine.SOA_MIN_WORK * 2) == "soa"
+    monkeypatch.setenv(engine.ENGINE_ENV, "vmap")
+    assert engine.choose_engine(short.config) == "vmap"
+    monkeypatch.setenv(engine.ENGINE_ENV, "fast")
+    with pytest.raises(ValueError, match=engine.ENGINE_ENV):
+        engine.choose_engine(short.config)
+    monkeypatch.delenv(engine.ENGINE_ENV)
     big = jaxtvfc.make_scenario(scenario=dict(n_agents=96, dim=2, duration=1.0, mode="cl_gain"),
                                 graph=dict(kind="ring_with_chords"))
-    assert batch.step_element_ops(big.config) > batch.SOA_MAX_ELEMENT_OPS
-    assert batch.choose_engine(big.config) == "vmap"
+    assert engine.step_element_ops(big.config) > engine.SOA_MAX_ELEMENT_OPS
+    assert engine.choose_engine(big.config) == "vmap"
     with pytest.raises(ValueError, match="engine"):
-        batch.run_batch_fast(short.config, _sweep_params(short, 2, 1), jr.key(0), engine="fast")
+        engine.run(short.config, _sweep_params(short, 2, 1), jr.key(0), engine="fast").summary
 
 
 

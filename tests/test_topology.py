@@ -6,7 +6,7 @@
 * the masked complete graph equals the sparse static graph (noise off), every output of
   :func:`jaxtvfc.simulate` (trajectory every step and summary) to 1e-12, modes none/cl/cl_gain,
   2-D and 3-D;
-* a batch of different masks over one Config through :func:`jaxtvfc.engine.batch.run_batch_fast`
+* a batch of different masks over one Config through :func:`jaxtvfc.engine.run`
   compiles once and equals each static-graph run;
 * a disconnected mask is refused host-side naming the field; traced code stays finite for an
   isolated agent (double ``where``);
@@ -29,7 +29,7 @@ import pytest
 
 import jaxtvfc
 from jaxtvfc import graph
-from jaxtvfc.engine import batch
+from jaxtvfc import engine
 from jaxtvfc._simulate import simulate_one
 from tests.reference import closed_loop_np as ref
 from jaxtvfc.analysis import numpy_batched
@@ -81,12 +81,12 @@ def test_batch_of_masks_compiles_once_and_equals_static_runs():
     masked = [graph.as_masked(s.config, s.params) for s in statics]
     cfg_m = masked[0][0]
     assert all(c == cfg_m for c, _ in masked)  # one Config: one compiled kernel
-    pb = batch.stack_params([p for _, p in masked])
-    before = batch.fast_cache_size()
-    got = batch.run_batch_fast(cfg_m, pb)
-    assert batch.fast_cache_size() == before + 1
-    batch.run_batch_fast(cfg_m, pb)  # same Config, same shapes: cached
-    assert batch.fast_cache_size() == before + 1
+    pb = engine.stack_params([p for _, p in masked])
+    before = engine.cache_size()
+    got = engine.run(cfg_m, pb, jr.key(0)).summary
+    assert engine.cache_size() == before + 1
+    engine.run(cfg_m, pb, jr.key(0)).summary  # same Config, same shapes: cached
+    assert engine.cache_size() == before + 1
     for i, s in enumerate(statics):
         want = _host(jaxtvfc.simulate(s, record_every=0).summary)
         assert_tree_allclose(jtu.tree_map(lambda x: x[i], got), want, rtol=TOL, atol=TOL, name=f"graph {i}")
@@ -180,7 +180,7 @@ def test_numpy_references_agree_on_a_masked_graph():
     # Batched NumPy: two masks in one batch vs the kernel, shared noise.
     w1 = np.asarray(p_m.edge_weights).copy()
     w1[graph.complete(N).index((0, 2))] = 1.3  # add edge 1-3
-    pb = batch.stack_params([p_m, p_m._replace(edge_weights=jnp.asarray(w1))])
+    pb = engine.stack_params([p_m, p_m._replace(edge_weights=jnp.asarray(w1))])
     pd = {name: np.asarray(v, np.float64) for name, v in p_m._asdict().items()}
     nb = numpy_batched.run_batched(
         cfg_m, pb, 2, lambda k: {a: noise[a][k] for a in noise}, lambda t: ref.desired_motion(cfg_m, pd, t)
@@ -237,9 +237,9 @@ def _random_graph_sweep(tmp_path, checked):
     assert len({s.config.edges for s in statics}) > 10  # the seeds do draw different graphs
     P = g.params._replace(**{n: jnp.broadcast_to(x, (g.size,) + x.shape)
                              for n, x in g.params._asdict().items() if n not in g.varying})
-    before = batch.fast_cache_size()
-    got = batch.run_batch_fast(g.config, P, vary=g.varying)
-    assert batch.fast_cache_size() == before + 1
+    before = engine.cache_size()
+    got = engine.run(g.config, P, jr.key(0), vary=g.varying).summary
+    assert engine.cache_size() == before + 1
     for v, s in enumerate(statics):
         b = int(np.nonzero(g.variants == v)[0][0])
         if v in checked:

@@ -8,7 +8,7 @@ import numpy as np
 
 import jaxtvfc
 from jaxtvfc import _simulate
-from jaxtvfc.engine.batch import stack_params
+from jaxtvfc.engine import stack_params
 from jaxtvfc.noise import draw_noise
 
 

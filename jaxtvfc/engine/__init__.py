@@ -1,16 +1,55 @@
 """The engine: how a batch of scenarios runs (STYLE A1, C12, H42).
 
 Everything below the engine describes one scenario (:func:`jaxtvfc.simulate_one`); this package
-is the one place scenarios are batched.
+is the one place scenarios are batched. Its public surface:
 
-* :mod:`jaxtvfc.engine.batch`: batched Params (:func:`~jaxtvfc.engine.batch.stack_params`,
-  :func:`~jaxtvfc.engine.batch.broadcast_params`), :func:`~jaxtvfc.engine.batch.run_batch`
-  (trajectories or summaries) and the fast summary kernel
-  :func:`~jaxtvfc.engine.batch.run_batch_fast` (scalarized or ``vmap``, twin groups, lanes,
-  sharding over host devices).
-* :mod:`jaxtvfc.engine._soa`: the scalarizing interpreter behind the ``"soa"`` engine.
+* :func:`run` ``(cfg, params, key, *, vary, batch, noise, engine, chunks, record)``: summaries
+  (and on request trajectories) of B scenarios sharing one Config, with the options
+  :class:`Engine` (kernel kind, shared numbers baked in, scan unroll), :class:`Chunks` (chunk
+  size, devices) and :class:`Record` (trajectory decimation, horizon); :func:`run_batch` the
+  Monte Carlo convenience over it (independent noise, one key per variant).
+* batched Params: :func:`stack_params`, :func:`broadcast_params`, :func:`batch_size`,
+  :func:`take`, :func:`seed_keys`.
+* the engine choice: :func:`choose_engine`, :data:`ENGINES`, :data:`ENGINE_ENV`,
+  :data:`SOA_MIN_WORK`, :data:`SOA_MAX_ELEMENT_OPS`, :func:`step_element_ops`; sharding:
+  :data:`SHARD_MIN_BATCH`; :func:`cache_size` (compiled kernels, for no-recompile checks);
+  the errors :class:`EngineError` and :class:`UnsupportedPrimitiveError`.
+
+Its rooms (private): ``_batched`` (batched Params, ``vary`` and the kernels' layout), ``_lanes``
+(lane counts and padding), ``_twin`` (twin groups, one chunk's host-side inputs), ``_kernels``
+(the ``soa`` and ``vmap`` chunk kernels), ``_shard`` (sharding over devices), ``_choice`` (which
+kernel), ``_options`` (the option objects), ``_run`` (the entry), ``_soa`` (the scalarizing
+interpreter and its element API).
 """
 
-from jaxtvfc.engine import batch as batch
+from jaxtvfc.engine._batched import (
+    batch_size as batch_size,
+    broadcast_params as broadcast_params,
+    seed_keys as seed_keys,
+    stack_params as stack_params,
+    take as take,
+)
+from jaxtvfc.engine._choice import (
+    ENGINE_ENV as ENGINE_ENV,
+    SOA_MAX_ELEMENT_OPS as SOA_MAX_ELEMENT_OPS,
+    SOA_MIN_WORK as SOA_MIN_WORK,
+    choose_engine as choose_engine,
+    step_element_ops as step_element_ops,
+)
+from jaxtvfc.engine._kernels import cache_size as cache_size
+from jaxtvfc.engine._options import (
+    ENGINES as ENGINES,
+    Chunks as Chunks,
+    Engine as Engine,
+    EngineError as EngineError,
+    Record as Record,
+)
+from jaxtvfc.engine._run import run as run, run_batch as run_batch
+from jaxtvfc.engine._shard import SHARD_MIN_BATCH as SHARD_MIN_BATCH
+from jaxtvfc.engine._soa import UnsupportedPrimitiveError as UnsupportedPrimitiveError
 
-__all__ = ["batch"]
+__all__ = [
+    "ENGINES", "ENGINE_ENV", "SHARD_MIN_BATCH", "SOA_MAX_ELEMENT_OPS", "SOA_MIN_WORK", "Chunks", "Engine",
+    "EngineError", "Record", "UnsupportedPrimitiveError", "batch_size", "broadcast_params", "cache_size",
+    "choose_engine", "run", "run_batch", "seed_keys", "stack_params", "step_element_ops", "take",
+]

@@ -30,12 +30,24 @@ Indexing with *traced* indices (a ring buffer written at step k: ``gather``, ``s
 ``dynamic_slice``, ``dynamic_update_slice``) restacks its operands into ``s + (B,)`` arrays and
 applies the primitive's own batching rule over the trailing axis, then splits the result again.
 
+Primitives are recognised by their objects (``lax.add_p``, ...; :func:`handled_primitives`), not
+by name. Calls (``jit``, ``closed_call``, ``jax.checkpoint``, ``custom_jvp``/``custom_vjp``) are
+inlined: their one sub-jaxpr, found in whichever equation param holds it, is evaluated in place
+(a custom rule's primal; the emitted program differentiates that primal).
+
 Limits (by design, never a silent fallback): a primitive that is neither elementwise, a known
-reduction, ``dot_general``, a call, nor indexing raises
-:class:`NotImplementedError` naming it when it meets a batched input. Equations whose inputs are
-all shared are evaluated as is (any primitive), or folded to constants when their inputs are
+reduction, ``dot_general``, a call, nor indexing raises :class:`UnsupportedPrimitiveError` (a
+:class:`~jaxtvfc.errors.JaxtvfcError`: one ``ERROR:`` line at the CLI) naming it and the
+``JAXTVFC_ENGINE=vmap`` workaround when it meets a batched input. Equations whose inputs are all
+shared are evaluated as is (any primitive), or folded to constants when their inputs are
 constants. Unrolling is linear in the number of elements: :func:`element_count` lets the engine
 choose ``jax.vmap`` instead for large structures (e.g. 96 agents).
+
+The element API (what the batch kernels use, never the internals): :func:`to_elements` /
+:func:`from_elements` between arrays and elements, :func:`constant` and :func:`single` build
+elements, :func:`is_elements` / :func:`is_batched` inspect them, :func:`pack` / :func:`unpack`
+turn a pytree of elements into a scan carry of vectors and back, :func:`concat_lanes` /
+:func:`take_lanes` join and cut the lanes of two batches.
 """
 
 from __future__ import annotations
@@ -44,37 +56,76 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import jax
+import jax.extend.core.primitives as _prims
 import jax.numpy as jnp
 import jax.tree_util as jtu
 import numpy as np
 from jax import lax
+from jax.extend.core import ClosedJaxpr, Jaxpr, Primitive
 
-__all__ = ["Elements", "element_count", "from_elements", "scalarize", "to_elements"]
+from jaxtvfc.errors import JaxtvfcError
+
+__all__ = [
+    "Elements", "UnsupportedPrimitiveError", "concat_lanes", "constant", "element_count", "from_elements",
+    "handled_primitives", "is_batched", "is_elements", "pack", "primitives", "repack", "scalarize", "single",
+    "take_lanes", "to_elements", "unhandled", "unpack",
+]
 
 Elements = np.ndarray  # an object array of per-element values (``(B,)`` arrays or scalars)
 
-_ELEMENTWISE = frozenset(
-    """abs acos acosh add add_any and asin asinh atan atan2 atanh cbrt ceil clamp conj copy copy_p
-    cos cosh div eq erf erf_inv erfc exp exp2 expm1 floor ge gt imag integer_pow is_finite le lgamma
-    log log1p logistic lt max min mul ne neg nextafter not or population_count pow real
-    reduce_precision rem round rsqrt select_n shift_left shift_right_arithmetic
-    shift_right_logical sign sin sinh sqrt square stop_gradient sub tan tanh xor convert_element_type""".split()
-)
+
+class UnsupportedPrimitiveError(JaxtvfcError, NotImplementedError):
+    """The scalarized (``soa``) engine met a primitive it cannot evaluate on a batched input.
+
+    Args:
+        primitive: the primitive's name.
+    """
+
+    def __init__(self, primitive: str):
+        self.primitive = primitive
+        super().__init__(
+            f"engine: the scalarized 'soa' engine cannot evaluate the JAX primitive {primitive!r} on batched "
+            "input (it handles elementwise operations, reductions, dot_general, calls and indexing); "
+            "set JAXTVFC_ENGINE=vmap (or engine='vmap') to run this model with jax.vmap instead")
+
+
+# The tables below are keyed by the primitive objects themselves (``lax.add_p``, ...), so a name that
+# a JAX release renames or drops fails at import, not silently at run time.
+_P = _prims
+_ELEMENTWISE: frozenset[Primitive] = frozenset([
+    _P.abs_p, _P.acos_p, _P.acosh_p, _P.add_p, _P.add_jaxvals_p, _P.and_p, _P.asin_p, _P.asinh_p, _P.atan_p,
+    _P.atan2_p, _P.atanh_p, _P.cbrt_p, _P.ceil_p, _P.clamp_p, _P.conj_p, _P.cos_p, _P.cosh_p, _P.div_p, _P.eq_p,
+    _P.erf_p, _P.erf_inv_p, _P.erfc_p, _P.exp_p, _P.exp2_p, _P.expm1_p, _P.floor_p, _P.ge_p, _P.gt_p, _P.imag_p,
+    _P.integer_pow_p, _P.is_finite_p, _P.le_p, _P.lgamma_p, _P.log_p, _P.log1p_p, _P.logistic_p, _P.lt_p,
+    _P.max_p, _P.min_p, _P.mul_p, _P.ne_p, _P.neg_p, _P.nextafter_p, _P.not_p, _P.or_p, _P.population_count_p,
+    _P.pow_p, _P.real_p, _P.reduce_precision_p, _P.rem_p, _P.round_p, _P.rsqrt_p, _P.select_n_p,
+    _P.shift_left_p, _P.shift_right_arithmetic_p, _P.shift_right_logical_p, _P.sign_p, _P.sin_p, _P.sinh_p,
+    _P.sqrt_p, _P.square_p, _P.stop_gradient_p, _P.sub_p, _P.tan_p, _P.tanh_p, _P.xor_p,
+    _P.convert_element_type_p,
+])
 # Structural primitives: operands listed here are *data* (positions tracked); any other operand
 # (indices, start offsets) must be a constant.
-_STRUCTURAL_DATA: dict[str, Any] = {
-    "reshape": (0,), "transpose": (0,), "broadcast_in_dim": (0,), "squeeze": (0,),
-    "expand_dims": (0,), "slice": (0,), "rev": (0,), "concatenate": "all", "pad": (0, 1),
-    "gather": (0,), "dynamic_slice": (0,), "dynamic_update_slice": (0, 1), "scatter": (0, 2),
-    "stack": "all", "split": (0,), "tile": (0,), "copy": (0,), "copy_p": (0,),
+_STRUCTURAL_DATA: dict[Primitive, Any] = {
+    _P.reshape_p: (0,), _P.transpose_p: (0,), _P.broadcast_in_dim_p: (0,), _P.squeeze_p: (0,),
+    _P.slice_p: (0,), _P.rev_p: (0,), _P.concatenate_p: "all", _P.pad_p: (0, 1), _P.gather_p: (0,),
+    _P.dynamic_slice_p: (0,), _P.dynamic_update_slice_p: (0, 1), _P.scatter_p: (0, 2), lax.stack_p: "all",
+    lax.split_p: (0,), lax.tile_p: (0,), _P.copy_p: (0,),
 }
-_REDUCERS = {
-    "reduce_sum": lax.add_p, "reduce_max": lax.max_p, "reduce_min": lax.min_p,
-    "reduce_prod": lax.mul_p, "reduce_and": lax.and_p, "reduce_or": lax.or_p,
-    "reduce_xor": lax.xor_p,
+_REDUCERS: dict[Primitive, Primitive] = {
+    _P.reduce_sum_p: _P.add_p, _P.reduce_max_p: _P.max_p, _P.reduce_min_p: _P.min_p,
+    _P.reduce_prod_p: _P.mul_p, _P.reduce_and_p: _P.and_p, _P.reduce_or_p: _P.or_p,
+    _P.reduce_xor_p: _P.xor_p,
 }
-_CUMULATIVE = {"cumsum": lax.add_p, "cumprod": lax.mul_p, "cummax": lax.max_p, "cummin": lax.min_p}
-_CALLS = frozenset("jit pjit closed_call core_call remat checkpoint custom_jvp_call custom_vjp_call".split())
+_CUMULATIVE: dict[Primitive, Primitive] = {
+    _P.cumsum_p: _P.add_p, _P.cumprod_p: _P.mul_p, _P.cummax_p: _P.max_p, _P.cummin_p: _P.min_p,
+}
+_ARGEXT: dict[Primitive, Primitive] = {_P.argmax_p: _P.gt_p, _P.argmin_p: _P.lt_p}
+_CALLS: frozenset[Primitive] = frozenset([
+    _P.jit_p, _P.closed_call_p, _P.call_p, _P.remat_p, _P.custom_jvp_call_p, _P.custom_vjp_call_p,
+])
+"""Call primitives: their one sub-jaxpr (:func:`_sub_jaxprs`) is evaluated inline. ``jax.checkpoint``
+(``remat_p``) is only a differentiation policy; ``custom_jvp``/``custom_vjp`` calls are evaluated
+through their primal jaxpr (the emitted program differentiates that primal)."""
 
 
 def _is_const(e) -> bool:
@@ -162,31 +213,31 @@ def _unstack(x) -> np.ndarray:
 # compile per distinct operation): the same bits XLA computes (basic arithmetic, sqrt, comparisons,
 # logic, selects and float conversions are correctly rounded or exact in both).
 _NP_FLOAT = {
-    "add": np.add, "add_any": np.add, "sub": np.subtract, "mul": np.multiply, "div": np.divide,
-    "neg": np.negative, "abs": np.abs, "sqrt": np.sqrt,
+    _P.add_p: np.add, _P.add_jaxvals_p: np.add, _P.sub_p: np.subtract, _P.mul_p: np.multiply,
+    _P.div_p: np.divide, _P.neg_p: np.negative, _P.abs_p: np.abs, _P.sqrt_p: np.sqrt,
 }
 _NP_ANY = {
-    "gt": np.greater, "lt": np.less, "ge": np.greater_equal, "le": np.less_equal, "eq": np.equal,
-    "ne": np.not_equal,
+    _P.gt_p: np.greater, _P.lt_p: np.less, _P.ge_p: np.greater_equal, _P.le_p: np.less_equal,
+    _P.eq_p: np.equal, _P.ne_p: np.not_equal,
 }
-_NP_BOOL = {"and": np.logical_and, "or": np.logical_or, "not": np.logical_not, "xor": np.logical_xor}
+_NP_BOOL = {_P.and_p: np.logical_and, _P.or_p: np.logical_or, _P.not_p: np.logical_not, _P.xor_p: np.logical_xor}
 
 
-def _numpy_const(name: str, params, vals: list, out_dtype):
+def _numpy_const(prim: Primitive, params, vals: list, out_dtype):
     """The value of an elementwise primitive on NumPy 0-d constants, or None where NumPy is not
     known to give XLA's bits (then the primitive is evaluated eagerly)."""
     dts = {np.asarray(v).dtype for v in vals}
     is_float = all(np.issubdtype(d, np.floating) for d in dts)
     with np.errstate(all="ignore"):
-        if name in _NP_FLOAT and is_float:
-            return np.asarray(_NP_FLOAT[name](*vals), out_dtype)
-        if name in _NP_ANY and (is_float or all(np.issubdtype(d, np.integer) or d == np.bool_ for d in dts)):
-            return np.asarray(_NP_ANY[name](*vals), np.bool_)
-        if name in _NP_BOOL and dts == {np.dtype(np.bool_)}:
-            return np.asarray(_NP_BOOL[name](*vals), np.bool_)
-        if name == "select_n":
+        if prim in _NP_FLOAT and is_float:
+            return np.asarray(_NP_FLOAT[prim](*vals), out_dtype)
+        if prim in _NP_ANY and (is_float or all(np.issubdtype(d, np.integer) or d == np.bool_ for d in dts)):
+            return np.asarray(_NP_ANY[prim](*vals), np.bool_)
+        if prim in _NP_BOOL and dts == {np.dtype(np.bool_)}:
+            return np.asarray(_NP_BOOL[prim](*vals), np.bool_)
+        if prim is _P.select_n_p:
             return np.asarray(vals[1 + int(vals[0])], out_dtype)
-        if name == "convert_element_type" and np.issubdtype(np.dtype(out_dtype), np.floating) and (
+        if prim is _P.convert_element_type_p and np.issubdtype(np.dtype(out_dtype), np.floating) and (
                 is_float or dts <= {np.dtype(np.bool_), np.dtype(np.int32), np.dtype(np.int64)}):
             return np.asarray(vals[0]).astype(out_dtype)
     return None
@@ -194,7 +245,7 @@ def _numpy_const(name: str, params, vals: list, out_dtype):
 
 def _const_bind(prim, params, vals: list, out_dtype) -> np.ndarray:
     """An elementwise primitive on constants: NumPy where it gives XLA's bits, else bound eagerly."""
-    r = _numpy_const(prim.name, params, vals, out_dtype)
+    r = _numpy_const(prim, params, vals, out_dtype)
     if r is None:
         with jax.ensure_compile_time_eval():
             r = prim.bind(*vals, **params)
@@ -213,7 +264,7 @@ def _bind_elementwise(ctx: _Ctx, prim, params, avals, args: Sequence[np.ndarray]
             out[idx] = _const_bind(prim, params, [np.asarray(e, av.dtype) for e, av in zip(es, avals)],
                                    out_aval.dtype)
             continue
-        if name == "select_n" and _is_const(es[0]):
+        if prim is _P.select_n_p and _is_const(es[0]):
             out[idx] = es[1 + int(es[0])]
             continue
         if any(_batched(e) for e in es):
@@ -248,7 +299,7 @@ def _fold(ctx: _Ctx, prim, items: list, dtype):
 
 
 def _reduce(ctx: _Ctx, eqn, x: np.ndarray):
-    prim = _REDUCERS[eqn.primitive.name]
+    prim = _REDUCERS[eqn.primitive]
     axes = tuple(eqn.params["axes"])
     dtype = eqn.outvars[0].aval.dtype
     keep = [d for d in range(x.ndim) if d not in axes]
@@ -266,7 +317,7 @@ def _argext(ctx: _Ctx, eqn, x: np.ndarray):
     (axis,) = eqn.params["axes"]
     itype = eqn.params["index_dtype"]
     dtype = eqn.invars[0].aval.dtype  # pyright: ignore[reportAttributeAccessIssue]
-    better = lax.gt_p if eqn.primitive.name == "argmax" else lax.lt_p
+    better = _ARGEXT[eqn.primitive]
     xt = np.moveaxis(x, axis, -1)
     out = _objarray(xt.shape[:-1])
     sd = jax.ShapeDtypeStruct((), dtype)
@@ -274,7 +325,7 @@ def _argext(ctx: _Ctx, eqn, x: np.ndarray):
     idt = jax.ShapeDtypeStruct((), itype)
 
     def el(prim, args, avals, out_aval):
-        return _bind_elementwise(ctx, prim, {}, avals, [_scalar(a) for a in args], out_aval)[()]
+        return _bind_elementwise(ctx, prim, {}, avals, [single(a) for a in args], out_aval)[()]
 
     for idx in np.ndindex(out.shape):
         row = list(xt[idx])
@@ -292,9 +343,9 @@ def _argext(ctx: _Ctx, eqn, x: np.ndarray):
     return out
 
 
-_SCATTER_COMBINE = {"scatter-add": lax.add_p, "scatter_add": lax.add_p, "scatter-mul": lax.mul_p,
-                    "scatter_mul": lax.mul_p, "scatter-min": lax.min_p, "scatter_min": lax.min_p,
-                    "scatter-max": lax.max_p, "scatter_max": lax.max_p}
+_SCATTER_COMBINE: dict[Primitive, Primitive] = {
+    _P.scatter_add_p: _P.add_p, _P.scatter_mul_p: _P.mul_p, _P.scatter_min_p: _P.min_p, _P.scatter_max_p: _P.max_p,
+}
 
 
 def _scatter_combine(ctx: _Ctx, eqn, ins: list[np.ndarray]):
@@ -314,7 +365,7 @@ def _scatter_combine(ctx: _Ctx, eqn, ins: list[np.ndarray]):
         land = np.asarray(jax.vmap(lambda u: lax.scatter_add(
             zeros, idx, u, params["dimension_numbers"], indices_are_sorted=params["indices_are_sorted"],
             unique_indices=params["unique_indices"], mode=params["mode"]))(onehot))
-    prim = _SCATTER_COMBINE[eqn.primitive.name]
+    prim = _SCATTER_COMBINE[eqn.primitive]
     dtype = eqn.outvars[0].aval.dtype
     flat_up = list(updates.flat)
     out = _objarray(operand.shape)
@@ -325,7 +376,7 @@ def _scatter_combine(ctx: _Ctx, eqn, ins: list[np.ndarray]):
 
 
 def _cumulative(ctx: _Ctx, eqn, x: np.ndarray):
-    prim = _CUMULATIVE[eqn.primitive.name]
+    prim = _CUMULATIVE[eqn.primitive]
     axis, reverse = eqn.params["axis"], eqn.params["reverse"]
     dtype = eqn.outvars[0].aval.dtype
     xt = np.moveaxis(x, axis, -1)
@@ -355,7 +406,7 @@ def _dot_general(ctx: _Ctx, eqn, lhs: np.ndarray, rhs: np.ndarray):
     out = _objarray(bshape + lfs + rfs)
     la, ra = eqn.invars[0].aval, eqn.invars[1].aval
     mul = lambda a, b: _bind_elementwise(  # noqa: E731
-        ctx, lax.mul_p, {}, [la, ra], [_scalar(a), _scalar(b)], jax.ShapeDtypeStruct((), dtype)
+        ctx, lax.mul_p, {}, [la, ra], [single(a), single(b)], jax.ShapeDtypeStruct((), dtype)
     )[()]
     for bi in np.ndindex(bshape):
         for i in np.ndindex(lfs):
@@ -365,39 +416,40 @@ def _dot_general(ctx: _Ctx, eqn, lhs: np.ndarray, rhs: np.ndarray):
     return out
 
 
-def _scalar(e) -> np.ndarray:
+def single(e) -> np.ndarray:
+    """One value (a ``(B,)`` vector or a scalar) as a 0-d element array."""
     o = _objarray(())
     o[()] = e
     return o
 
 
-def _numpy_structural(name: str, params, args: list):
+def _numpy_structural(prim: Primitive, params, args: list):
     """The common structural primitives on NumPy position arrays (no eager XLA compile per shape),
     or None for the others (then bound eagerly)."""
     a = np.asarray(args[0])
-    if name == "reshape" and params.get("dimensions") is None:
+    if prim is _P.reshape_p and params.get("dimensions") is None:
         return [a.reshape(tuple(params["new_sizes"]))]
-    if name == "transpose":
+    if prim is _P.transpose_p:
         return [np.transpose(a, tuple(params["permutation"]))]
-    if name == "broadcast_in_dim":
+    if prim is _P.broadcast_in_dim_p:
         shape, bdims = tuple(params["shape"]), tuple(params["broadcast_dimensions"])
         expanded = a.reshape([a.shape[bdims.index(d)] if d in bdims else 1 for d in range(len(shape))])
         return [np.broadcast_to(expanded, shape)]
-    if name == "squeeze":
+    if prim is _P.squeeze_p:
         return [np.squeeze(a, axis=tuple(params["dimensions"]))]
-    if name == "slice":
+    if prim is _P.slice_p:
         strides = params.get("strides") or (1,) * a.ndim
         return [a[tuple(slice(lo, hi, st) for lo, hi, st in
                         zip(params["start_indices"], params["limit_indices"], strides))]]
-    if name == "rev":
+    if prim is _P.rev_p:
         return [np.flip(a, axis=tuple(params["dimensions"]))]
-    if name == "concatenate":
+    if prim is _P.concatenate_p:
         return [np.concatenate([np.asarray(x) for x in args], axis=params["dimension"])]
-    if name == "dynamic_slice":  # constant starts, clamped into range as XLA does
+    if prim is _P.dynamic_slice_p:  # constant starts, clamped into range as XLA does
         sizes = tuple(params["slice_sizes"])
         starts = [int(np.clip(int(np.asarray(i)), 0, d - z)) for i, d, z in zip(args[1:], a.shape, sizes)]
         return [a[tuple(slice(st, st + z) for st, z in zip(starts, sizes))]]
-    if name in ("copy", "copy_p"):
+    if prim is _P.copy_p:
         return [a]
     return None
 
@@ -405,7 +457,7 @@ def _numpy_structural(name: str, params, args: list):
 def _structural(eqn, ins: list[np.ndarray]):
     """Evaluate a structural equation by position tracking (see the module docstring)."""
     prim, params = eqn.primitive, eqn.params
-    spec = _STRUCTURAL_DATA[prim.name]
+    spec = _STRUCTURAL_DATA[prim]
     data_idx = range(len(ins)) if spec == "all" else spec
     pool: list = []
     args = []
@@ -419,7 +471,7 @@ def _structural(eqn, ins: list[np.ndarray]):
                 return None  # a traced index: not structural here
             args.append(_stack(x, v.aval.dtype))
     # Positions in a float slot would lose exactness beyond 2**53; sizes here are tiny.
-    outs = _numpy_structural(prim.name, params, args)
+    outs = _numpy_structural(prim, params, args)
     if outs is None:
         with jax.ensure_compile_time_eval():
             outs = prim.bind(*[jnp.asarray(a) for a in args], **params)
@@ -434,8 +486,10 @@ def _structural(eqn, ins: list[np.ndarray]):
     return res
 
 
-_DYNAMIC = frozenset("""gather scatter scatter-add scatter_add scatter-mul scatter_mul scatter-min scatter_min
-    scatter-max scatter_max dynamic_slice dynamic_update_slice""".split())
+_DYNAMIC: frozenset[Primitive] = frozenset([
+    _P.gather_p, _P.scatter_p, _P.scatter_add_p, _P.scatter_mul_p, _P.scatter_min_p, _P.scatter_max_p,
+    _P.dynamic_slice_p, _P.dynamic_update_slice_p,
+])
 """Indexing primitives whose indices may be traced (a ring buffer written at step k): evaluated on
 arrays restacked from the elements, with the primitive's own batching rule over the trailing batch
 axis, then split again."""
@@ -457,16 +511,26 @@ def _dynamic(ctx: _Ctx, eqn, ins: list[np.ndarray]):
     return [to_elements(o, True) for o in outs]
 
 
-def _sub_jaxpr(params):
-    for name in ("jaxpr", "call_jaxpr", "fun_jaxpr"):
-        j = params.get(name)
-        if j is None:
-            continue
-        if hasattr(j, "consts"):
-            return j.jaxpr, j.consts
-        if hasattr(j, "eqns"):
-            return j, ()
-    return None
+def _sub_jaxprs(params) -> list[tuple[Any, Sequence]]:
+    """Every sub-jaxpr an equation's params hold, as ``(jaxpr, consts)``: any param value (or item
+    of a tuple/list value) that is a :class:`~jax.extend.core.ClosedJaxpr` or a
+    :class:`~jax.extend.core.Jaxpr`, whatever the param's name."""
+    out = []
+    for value in params.values():
+        for j in value if isinstance(value, (tuple, list)) else (value,):
+            if isinstance(j, ClosedJaxpr):
+                out.append((j.jaxpr, j.consts))
+            elif isinstance(j, Jaxpr):
+                out.append((j, ()))
+    return out
+
+
+def _call_body(eqn):
+    """The one sub-jaxpr of a call equation (:data:`_CALLS`), or None."""
+    if eqn.primitive not in _CALLS:
+        return None
+    subs = _sub_jaxprs(eqn.params)
+    return subs[0] if len(subs) == 1 else None
 
 
 def _whole(eqn, ins: list[np.ndarray]):
@@ -482,49 +546,76 @@ def _whole(eqn, ins: list[np.ndarray]):
     return [_unstack(o) for o in outs]
 
 
-_IDENTITY = frozenset("reshard sharding_constraint pvary mesh_cast device_put optimization_barrier".split())
-"""Primitives that only place or annotate values (under ``shard_map``, ``device_put``): identities on
-the elements of one shard."""
+_IDENTITY: frozenset[Primitive] = frozenset([_P.sharding_constraint_p, _P.device_put_p, lax.optimization_barrier_p])
+"""Primitives that only place or annotate values (``device_put``, sharding constraints, barriers):
+identities on the elements of one shard."""
 
 
 def _eqn(ctx: _Ctx, eqn, ins: list[np.ndarray]) -> list[np.ndarray]:
     prim, params = eqn.primitive, eqn.params
-    name = prim.name
-    if name in _IDENTITY:
+    if prim in _IDENTITY:
         return list(ins[: len(eqn.outvars)])
-    if name in _CALLS:
-        sub = _sub_jaxpr(params)
-        if sub is not None:
-            jaxpr, consts = sub
-            n_in = len(jaxpr.invars)
-            return _eval(ctx, jaxpr, [_split_const(c) for c in consts], ins[len(ins) - n_in:])
-    if name in _STRUCTURAL_DATA:
+    body = _call_body(eqn)
+    if body is not None:
+        jaxpr, consts = body
+        n_in = len(jaxpr.invars)
+        return _eval(ctx, jaxpr, [_split_const(c) for c in consts], ins[len(ins) - n_in:])
+    if prim in _STRUCTURAL_DATA:
         out = _structural(eqn, ins)
         if out is not None:
             return out
-    if name in _ELEMENTWISE:
+    if prim in _ELEMENTWISE:
         return [_bind_elementwise(ctx, prim, params, [v.aval for v in eqn.invars], ins, eqn.outvars[0].aval)]
-    if name in _REDUCERS:
+    if prim in _REDUCERS:
         return [_reduce(ctx, eqn, ins[0])]
-    if name in _CUMULATIVE:
+    if prim in _CUMULATIVE:
         return [_cumulative(ctx, eqn, ins[0])]
-    if name in ("argmax", "argmin"):
+    if prim in _ARGEXT:
         return [_argext(ctx, eqn, ins[0])]
-    if name in _SCATTER_COMBINE:
+    if prim in _SCATTER_COMBINE:
         out = _scatter_combine(ctx, eqn, ins)
         if out is not None:
             return out
-    if name == "dot_general":
+    if prim is _P.dot_general_p:
         return [_dot_general(ctx, eqn, ins[0], ins[1])]
     if not any(_batched(e) for x in ins for e in x.flat):
         return _whole(eqn, ins)
-    if name in _DYNAMIC:
+    if prim in _DYNAMIC:
         return _dynamic(ctx, eqn, ins)
-    raise NotImplementedError(
-        f"scalarize: primitive {name!r} with a batched input is not supported (elementwise, "
-        "reductions, dot_general, calls and structural ops with constant indices are); "
-        "use the vmap engine for this function"
-    )
+    raise UnsupportedPrimitiveError(prim.name)
+
+
+def handled_primitives() -> frozenset:
+    """The primitives :func:`scalarize` evaluates on batched inputs (any primitive is evaluated as
+    is when all its inputs are shared)."""
+    return (_ELEMENTWISE | frozenset(_STRUCTURAL_DATA) | frozenset(_REDUCERS) | frozenset(_CUMULATIVE)
+            | frozenset(_ARGEXT) | frozenset(_SCATTER_COMBINE) | _DYNAMIC | _CALLS | _IDENTITY
+            | {_P.dot_general_p})
+
+
+def primitives(fun: Callable, *args, with_operands: bool = False) -> frozenset:
+    """Every primitive of ``fun``'s jaxpr on ``args`` (abstract values suffice), the bodies of
+    calls included (as :func:`scalarize` inlines them); ``with_operands``: only those of equations
+    that have operands (an equation without any, e.g. ``iota``, can never meet a batched input)."""
+    found: set = set()
+
+    def walk(jx):
+        for eqn in jx.eqns:
+            if eqn.invars or not with_operands:
+                found.add(eqn.primitive)
+            body = _call_body(eqn)
+            if body is not None:
+                walk(body[0])
+
+    walk(jax.make_jaxpr(fun)(*args).jaxpr)
+    return frozenset(found)
+
+
+def unhandled(fun: Callable, *args) -> frozenset:
+    """The primitives of ``fun`` (:func:`primitives`) that :func:`scalarize` could meet on a
+    batched input and cannot evaluate there (empty: every equation runs scalarized whatever is
+    batched)."""
+    return primitives(fun, *args, with_operands=True) - handled_primitives()
 
 
 def _eval(ctx: _Ctx, jaxpr, consts: list[np.ndarray], args: list[np.ndarray]) -> list[np.ndarray]:
@@ -616,12 +707,91 @@ def element_count(fun: Callable, *args) -> int:
     def walk(jx):
         nonlocal total
         for eqn in jx.eqns:
-            sub = _sub_jaxpr(eqn.params) if eqn.primitive.name in _CALLS else None
-            if sub is not None:
-                walk(sub[0])
-            elif eqn.primitive.name not in _STRUCTURAL_DATA:
+            body = _call_body(eqn)
+            if body is not None:
+                walk(body[0])
+            elif eqn.primitive not in _STRUCTURAL_DATA:
                 total += sum(int(np.prod(v.aval.shape, dtype=int)) for v in eqn.outvars)
 
     walk(closed.jaxpr)
     return total
 
+
+def constant(x) -> np.ndarray:
+    """A concrete array as elements (NumPy 0-d constants: everything computed from them alone is
+    folded while tracing)."""
+    return _split_const(np.asarray(x))
+
+
+def is_elements(x) -> bool:
+    """Whether ``x`` is an element array (an object array of per-element values)."""
+    return isinstance(x, np.ndarray) and x.dtype == object
+
+
+def is_batched(e) -> bool:
+    """Whether one element is a ``(B,)`` vector (else a shared scalar or constant)."""
+    return _batched(e)
+
+
+def pack(tree, like, batch: int) -> tuple[list, Any]:
+    """A pytree of element arrays as a scan carry: the flat list of its elements, each a
+    ``(batch,)`` vector of its logical dtype (from ``like``, the tree's shapes and dtypes, e.g.
+    from :func:`jax.eval_shape`), and what :func:`unpack` needs to rebuild the tree."""
+    leaves, treedef = jtu.tree_flatten(tree, is_leaf=is_elements)
+    meta = (treedef, [(leaf.shape, getattr(leaf, "dtype_", None)) for leaf in leaves],
+            [leaf.dtype for leaf in jtu.tree_leaves(like) for _ in range(int(np.prod(leaf.shape, dtype=int)))],
+            batch)
+    return repack(tree, meta), meta
+
+
+def repack(tree, meta) -> list:
+    """The carry of a tree of the structure :func:`pack` recorded in ``meta`` (a step's output)."""
+    flat = [e for leaf in jtu.tree_leaves(tree, is_leaf=is_elements) for e in leaf.flat]
+    out = []
+    for e, dt in zip(flat, meta[2]):
+        x = jnp.asarray(e, dt)
+        if x.ndim == 0:
+            x = lax.broadcast_in_dim(x, (meta[3],), ())
+        out.append(x)
+    return out
+
+
+def unpack(flat: Sequence, meta) -> Any:
+    """The pytree of element arrays of a carry made by :func:`pack` / :func:`repack`."""
+    treedef, shapes = meta[0], meta[1]
+    leaves, i = [], 0
+    for shape, dt in shapes:
+        n = int(np.prod(shape, dtype=int))
+        arr = _objarray(shape, dt)
+        for j, idx in enumerate(np.ndindex(shape)):
+            arr[idx] = flat[i + j]
+        leaves.append(arr)
+        i += n
+    return jtu.tree_unflatten(treedef, leaves)
+
+
+def concat_lanes(a: Any, t: Any, batch: int, width: int, dtype, pad: int = 0) -> np.ndarray:
+    """Two element arrays of one logical shape, of ``batch`` and ``width`` lanes, side by side: an
+    element equal on both sides (the same value, or the same constant) stays one shared element,
+    otherwise it is the ``(batch + width + pad,)`` vector ``[a, t, pad]``, the ``pad`` lanes
+    copies of ``t``'s last lane."""
+    ctx_a, ctx_t = _Ctx(batch), _Ctx(width)
+    out = _objarray(a.shape, dtype)
+    for idx in np.ndindex(a.shape):
+        ea, et = a[idx], t[idx]
+        same = ea is et or (_is_const(ea) and _is_const(et) and np.asarray(ea) == np.asarray(et)
+                            and np.asarray(ea).dtype == np.asarray(et).dtype)
+        if same:
+            out[idx] = ea
+        else:
+            tw = ctx_t.full(et, dtype)
+            out[idx] = jnp.concatenate([ctx_a.full(ea, dtype), tw] + ([jnp.repeat(tw[-1:], pad)] if pad else []))
+    return out
+
+
+def take_lanes(e: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    """Lanes ``lo:hi`` of every batched element (shared elements as they are)."""
+    out = _objarray(e.shape, getattr(e, "dtype_", None))
+    for idx in np.ndindex(e.shape):
+        out[idx] = e[idx][lo:hi] if _batched(e[idx]) else e[idx]
+    return out

@@ -1,0 +1,66 @@
+"""Which kernel runs a Config: the scalarized ``soa`` engine or ``vmap`` (by size and work)."""
+
+from __future__ import annotations
+
+import functools
+import os
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+
+from jaxtvfc._simulate import attacked_step, init_sim
+from jaxtvfc.config import Config
+from jaxtvfc.engine import _soa
+from jaxtvfc.engine._options import ENGINES, EngineError
+from jaxtvfc.noise import draw_noise
+
+__all__ = ["ENGINES", "ENGINE_ENV", "SOA_MAX_ELEMENT_OPS", "SOA_MIN_WORK", "choose_engine", "step_element_ops"]
+
+SOA_MAX_ELEMENT_OPS = 12_000
+"""Above this many element operations per step, :func:`choose_engine` picks ``vmap``: the
+scalarized program's compile time grows linearly with it (``docs/bench.md``)."""
+
+SOA_MIN_WORK = 2e7
+"""Below this many agent-steps in one call, :func:`choose_engine` picks ``vmap``. The scalarized
+kernel compiles in ~6 s at N = 6 against ~4 s for ``vmap`` and runs ~9x faster on one device
+(1.54e7 vs 1.75e6 agent-steps/s, ``docs/bench.md``), so it pays off from a few million
+agent-steps; the threshold is kept conservative (e.g. 56 variants of a 60 s run at N = 6) so that
+short runs, and the test suite, keep the quicker compile."""
+
+ENGINE_ENV = "JAXTVFC_ENGINE"
+"""Environment variable forcing the engine of :func:`choose_engine` (``soa`` or ``vmap``)."""
+
+
+@functools.lru_cache(maxsize=64)
+def step_element_ops(cfg: Config) -> int:
+    """Element operations of one attacked step of ``cfg`` once unrolled (:func:`_soa.element_count`)."""
+    from jaxtvfc.defaults import default_params
+
+    p = default_params(cfg)
+    st = init_sim(cfg, p)
+    z = jax.eval_shape(lambda: draw_noise(cfg, jr.key(0), jnp.zeros((), jnp.int32), p.x0.dtype))
+    return _soa.element_count(
+        lambda pp, s, zz: attacked_step(cfg, pp, s.system, s.metrics, s.step, zz, 1.0), p, st, z)
+
+
+def choose_engine(cfg: Config, work: Optional[float] = None) -> str:
+    """The engine for ``cfg``: ``"soa"`` unless the unrolled step would exceed
+    :data:`SOA_MAX_ELEMENT_OPS`, or the call's ``work`` (agent-steps) is below
+    :data:`SOA_MIN_WORK` (the compile would cost more than it saves). ``$JAXTVFC_ENGINE`` forces
+    one.
+
+    Raises:
+        EngineError: ``$JAXTVFC_ENGINE`` is not one of :data:`ENGINES`.
+    """
+    forced = os.environ.get(ENGINE_ENV)
+    if forced:
+        if forced not in ENGINES:
+            raise EngineError(f"{ENGINE_ENV} must be one of {', '.join(ENGINES)}, got {forced!r}")
+        return forced
+    if step_element_ops(cfg) > SOA_MAX_ELEMENT_OPS:
+        return "vmap"
+    if work is not None and work < SOA_MIN_WORK:
+        return "vmap"
+    return "soa"

@@ -1,0 +1,99 @@
+"""The attack-free twin's groups and the host side of one chunk.
+
+The twin (the same closed loop with every attack field neutral, :func:`jaxtvfc.attacks.attack_free`)
+depends on the noise draw and the non-attack numbers only: it is computed once per group of
+variants sharing both (:func:`twin_groups`) and its index gathered to the group's variants.
+:func:`chunk_inputs` lays out one chunk for the kernels: the attacked system's Params, the twin
+groups' Params, the gather indices, and (optionally) the shared leaves as compile-time constants
+(:class:`Fixed`).
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import jax.tree_util as jtu
+import numpy as np
+
+from jaxtvfc import attacks
+from jaxtvfc.config import Config, Params
+from jaxtvfc.engine._batched import batch_size, kernel_layout
+
+__all__ = ["Fixed", "chunk_inputs", "noise_batched", "twin_groups"]
+
+
+def noise_batched(cfg: Config, noise: str) -> bool:
+    """Whether the chunk's noise differs per variant (noise on, and not ``common``)."""
+    return bool(cfg.noise) and noise != "common"
+
+
+class Fixed:
+    """The shared Params leaves of a chunk (attacked system and twin) as compile-time constants,
+    hashable by value: a static argument of the scalarized kernel, which substitutes them for the
+    traced leaves, so that :mod:`jaxtvfc.engine._soa` sees NumPy constants and resolves every
+    operation on them alone while tracing (a select on a constant predicate is a choice, not a
+    batched select of both branches)."""
+
+    def __init__(self, params: Params, batched: tuple, twin_params: Params, twin_batched: tuple):
+        self.own = tuple((f, np.asarray(x)) for f, x, v in zip(Params._fields, params, batched) if not v)
+        # The twin's attack fields are replaced by neutral constants (:func:`attacks.attack_free`):
+        # their values are irrelevant, left traced so that they do not make chunks differ.
+        self.twin = tuple((f, np.asarray(x)) for f, x, v in zip(Params._fields, twin_params, twin_batched)
+                          if not v and f not in attacks.ATTACK_FIELDS)
+        self._key = tuple((f, a.dtype.str, a.shape, a.tobytes()) for f, a in self.own + self.twin)
+        self._hash = hash(self._key)
+
+    def __hash__(self):
+        return self._hash
+
+    def __eq__(self, other):
+        return isinstance(other, Fixed) and self._key == other._key
+
+    def apply(self, params: Params, twin_params: Params):
+        """The kernel's Params with the constants in place of the traced shared leaves."""
+        return params._replace(**dict(self.own)), twin_params._replace(**dict(self.twin))
+
+
+def twin_groups(params: Params, batched: tuple, per_variant_noise: bool):
+    """Group the variants of a chunk by their twin's numbers (host side).
+
+    The twin depends on the noise draw and the non-attack numbers only. Returns
+    ``(groups, representative indices, gidx)``: one group when nothing the twin reads varies,
+    the identity when the noise is per variant.
+    """
+    B = batch_size(params)
+    if per_variant_noise:
+        return B, np.arange(B), np.arange(B)
+    cols = [np.asarray(leaf).reshape(B, -1) for name, v, leaf in zip(Params._fields, batched, params)
+            if v and name not in attacks.ATTACK_FIELDS]
+    if not cols:
+        return 1, np.zeros(1, int), np.zeros(B, int)
+    rows = np.concatenate(cols, axis=1)
+    _, rep, inv = np.unique(rows, axis=0, return_index=True, return_inverse=True)
+    return int(rep.size), rep, inv.reshape(-1)
+
+
+def chunk_inputs(cfg: Config, p: Params, batched: tuple, noise: str, bake: bool = False):
+    """Host side of one chunk: kernel-layout arrays ``(params, twin_params, gidx)`` and the static
+    layout ``(groups, gather, twin_batched, fixed)``: the twin's (:func:`twin_groups`), and with
+    ``bake`` the shared leaves as constants (:class:`Fixed`, else None)."""
+    B = batch_size(p)
+    nb = noise_batched(cfg, noise)
+    groups, rep, gidx = twin_groups(p, batched, nb)
+    non_attack = tuple(v and f not in attacks.ATTACK_FIELDS for f, v in zip(Params._fields, batched))
+    if nb:  # the twin reads each variant's noise: one per variant
+        tbatched, tp, gather = non_attack, p, False
+    else:
+        # One twin per group, at least 2 (the last repeated) and always gathered by ``gidx``: the
+        # twin's index reaches the variants by one code path for every group count (also for a
+        # chunk that holds one group, or when no non-attack number varies: one twin shared by
+        # the chunk). A single twin lane read as a shared scalar was measured 6x slower: XLA
+        # fuses the lane's whole computation into every consumer of the scalar.
+        rep = np.concatenate([rep, np.repeat(rep[-1:], max(0, 2 - groups))])
+        groups, gather = int(rep.size), True
+        tbatched = non_attack if any(non_attack) else (False,) * len(batched)
+        tp = jtu.tree_map(lambda x: np.asarray(x)[rep], p) if any(non_attack) else \
+            jtu.tree_map(lambda x: np.asarray(x)[:1], p)
+    arrays = (kernel_layout(p, batched), kernel_layout(tp, tbatched), np.asarray(gidx, np.int32))
+    fixed: Optional[Fixed] = Fixed(arrays[0], batched, arrays[1], tbatched) if bake else None
+    return arrays, (groups if not nb else B, gather, tbatched, fixed)

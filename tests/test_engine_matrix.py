@@ -1,0 +1,101 @@
+"""The two kernels of :func:`jaxtvfc.engine.run` agree: ``soa`` == ``vmap`` over a covering design.
+
+Factors: detector (kl / nis / nis_window / cusum) x attack kind (additive, hybrid, unstable, ramp,
+random_walk, replay, stealthy_drift) x dim (2 / 3) x realism (off / on) x topology (static /
+masked onto the complete graph) x noise (common / independent). Each case is one Config whose
+batch holds one variant per attack kind of the case (every attack kind of the paper is data), so
+eight cases cover every value of every factor at least twice (asserted below). Every Summary
+field is compared: floats to rounding (the scalarized program reassociates reductions), integers
+and flags exactly. Cases are small (3 agents, 8 steps) so that each compile is short.
+"""
+
+from __future__ import annotations
+
+import collections
+
+import jax.random as jr
+import numpy as np
+import pytest
+
+import jaxtvfc
+from jaxtvfc import engine, graph
+
+DETECTORS = ("kl", "nis", "nis_window", "cusum")
+ATTACKS = ("additive", "hybrid", "unstable", "ramp", "random_walk", "replay", "stealthy_drift")
+
+# (detector, dim, realism, masked, noise, attack kinds)
+CASES = (
+    ("kl", 2, False, False, "common", ("additive", "hybrid", "replay")),
+    ("kl", 3, True, True, "independent", ("unstable", "ramp", "stealthy_drift")),
+    ("nis", 2, True, True, "common", ("random_walk", "additive", "stealthy_drift")),
+    ("nis", 3, False, False, "independent", ("hybrid", "replay", "ramp")),
+    ("nis_window", 2, False, True, "independent", ("unstable", "random_walk", "additive")),
+    ("nis_window", 3, True, False, "common", ("replay", "stealthy_drift", "hybrid")),
+    ("cusum", 2, True, False, "independent", ("ramp", "unstable", "replay")),
+    ("cusum", 3, False, True, "common", ("random_walk", "stealthy_drift", "ramp")),
+)
+
+DT, STEPS = 0.01, 8
+
+
+def _attack(kind: str, dim: int) -> dict:
+    numbers = {
+        "additive": dict(bias=[-2.0] * dim),
+        "hybrid": dict(delta=2.0, bias=[-1.0] * dim),
+        "unstable": dict(c_a=5.0),
+        "ramp": dict(rate=[1.0] * dim),
+        "random_walk": dict(walk=1.0),
+        "replay": dict(delay=0.02),
+        "stealthy_drift": dict(stealth=0.5),
+    }[kind]
+    return dict(agent=1, kind=kind, t_start=0.02, **numbers)
+
+
+def _case(detector, dim, realism, masked, noise, kinds):
+    """The case's Config and batched Params (one variant per attack kind)."""
+    scenario = dict(n_agents=3, dim=dim, dt=DT, duration=DT * STEPS, mode="cl_gain", record_every=0,
+                    attack_walk="random_walk" in kinds, attack_stealth="stealthy_drift" in kinds,
+                    replay_buffer=4 if "replay" in kinds else 0)
+    sections = dict(scenario=scenario, graph=dict(kind="path"), tuning=dict(t_tune=0.0),
+                    metrics=dict(window=[0.0, DT * STEPS]), detector=dict(kind=detector))
+    if realism:
+        sections["realism"] = dict(sense_every=2, command_every=2, latency_steps=1, u_max=5.0,
+                                   actuator_tau=0.05)
+    scs = [jaxtvfc.make_scenario(attack=[_attack(k, dim)], **sections) for k in kinds]
+    cfg = scs[0].config
+    assert all(s.config == cfg for s in scs), "the attack kinds must share one Config"
+    ps = [s.params for s in scs]
+    if masked:
+        pairs = [graph.as_masked(cfg, p) for p in ps]
+        cfg, ps = pairs[0][0], [p for _, p in pairs]
+        assert len(cfg.edges) == 3  # the path's 2 edges on the complete graph's 3 slots
+    return cfg, engine.stack_params(ps)
+
+
+def test_the_design_covers_every_value_twice():
+    counts = collections.Counter()
+    for det, dim, realism, masked, noise, kinds in CASES:
+        counts.update([("detector", det), ("dim", dim), ("realism", realism), ("masked", masked),
+                       ("noise", noise)] + [("attack", k) for k in kinds])
+    values = ([("detector", d) for d in DETECTORS] + [("attack", a) for a in ATTACKS]
+              + [("dim", 2), ("dim", 3), ("realism", False), ("realism", True), ("masked", False),
+                 ("masked", True), ("noise", "common"), ("noise", "independent")])
+    assert {v: counts[v] for v in values if counts[v] < 2} == {}
+
+
+@pytest.mark.parametrize("case", CASES, ids=lambda c: "-".join(str(x) for x in c[:5]))
+def test_soa_equals_vmap(case):
+    cfg, p = _case(*case)
+    noise = case[4]
+    key = jr.key(3)
+    got = {kind: engine.run(cfg, p, key, noise=noise, engine=kind).summary for kind in engine.ENGINES}
+    soa, vm = got["soa"], got["vmap"]
+    for f in soa._fields:
+        a, b = np.asarray(getattr(soa, f)), np.asarray(getattr(vm, f))
+        assert a.shape == b.shape and a.dtype == b.dtype, f
+        if np.issubdtype(a.dtype, np.floating):
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12, err_msg=f)
+        else:
+            np.testing.assert_array_equal(a, b, err_msg=f)
+    # The attack kinds do act differently (not a vacuous comparison).
+    assert any(np.ptp(np.asarray(getattr(soa, f), float)) > 0 for f in soa._fields)
