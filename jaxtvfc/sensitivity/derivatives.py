@@ -76,7 +76,6 @@ from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
-import jax.random as jr
 import numpy as np
 from jax import lax
 
@@ -432,5 +431,8 @@ def derivative(fn: Callable, theta, mode: str = "auto", n_out: int = 1):
 
 
 def seeds_keys(seed: int, k: int):
-    """``k`` independent noise keys from ``seed``."""
-    return jr.split(jr.key(seed), k)
+    """``k`` independent noise keys from ``seed``: the engine's Monte Carlo keys
+    (:func:`jaxtvfc.engine.seed_keys`, those of ``jaxtvfc run --seeds`` and ``jaxtvfc paper``)."""
+    from jaxtvfc.engine import seed_keys
+
+    return seed_keys(seed, k)
