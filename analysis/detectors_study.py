@@ -187,7 +187,7 @@ def false_alarms(out: Path, seed: int = 2) -> list[dict]:
     """
     del out
     rows = []
-    keys = jr.split(jr.key(seed), FA_RUNS)
+    keys = engine.seed_keys(seed, FA_RUNS)  # the Monte Carlo keys of jaxtvfc run (jr.split)
     for setting, mode, rejecting in FA_SETTINGS:
         doc = _doc(mode, 10.0, False, 3.0, 1e9, "nis")
         doc["attack"] = []
