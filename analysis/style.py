@@ -16,7 +16,8 @@ from __future__ import annotations
 import contextlib
 import functools
 from pathlib import Path
-from typing import Callable, Iterator, Optional, TypeVar
+from collections.abc import Callable, Iterator
+from typing import Optional, TypeVar
 
 import matplotlib
 
