@@ -340,6 +340,23 @@ def study_report(path, doc: dict, out, results: dict) -> str:
                          + ": the descent pushes out of the plausible box, so within it these numbers do not "
                          "close the gap (a local statement: the best of the starts after the given steps).")
         summary.append(line)
+    # What the verdicts imply (every number below is read off the fits).
+    ro = [lab for lab, row in zip([t["label"] for t in results[modes[0]]["targets"]], cal.get("row", []))
+          if row.get("resilient", False)]
+    ro_best = {m: max((t["fitted"] for t in results[m]["targets"] if t["label"] in ro), default=float("nan"))
+               for m in modes}
+    ro_hit = [m for m in modes if all(abs(t["residual"]) <= 1.0 for t in results[m]["targets"] if t["label"] in ro)]
+    free_keys = ", ".join(f"`{f['key']}`" for f in frees)
+    if ro and not ro_hit:
+        summary += ["", f"No mode reading brings the resilient rows to the paper's size with {free_keys} free in "
+                    "their plausible boxes: the largest resilient-row value any fit reached is "
+                    + ", ".join(f"{100 * v:.3g} % (`{m}`)" for m, v in ro_best.items())
+                    + ". These mechanisms (inner-loop lag and sensing noise) therefore do not explain the paper's "
+                    + " / ".join(f"{100 * t['target']:.3g} %" for t in results[modes[0]]["targets"] if t["label"] in ro)
+                    + " under resilient operation in this model; the paper's experiment must hold something "
+                    "outside them (the structural numbers not fitted here: sensing and command rates, latency; "
+                    "the tuning schedule; or a different evaluation of the index), or the local descent "
+                    "(few steps, few starts) missed a region of the box."]
     bounds = ["| free number | bounds | source |", "|---|---|---|"]
     for f in frees:
         bounds.append(f"| `{f['key']}` | [{f['lo']:g}, {f['hi']:g}] | {f.get('source', '')} |")
