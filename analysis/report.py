@@ -17,8 +17,8 @@
   so the page is one file that can be mailed or archived;
 * relative links to the data files (``*.parquet``, ``*.csv``, ``*.json``, ``*.md``).
 
-The page names no absolute path and holds no timestamp of its own, so two reports of the same run
-are the same bytes. On load the script sets ``data-ready="1"`` on ``<body>`` and records the
+The page holds no timestamp of its own (the manifest's times are the run's), so two reports of
+the same run are the same bytes; links are relative, so the folder can move. On load the script sets ``data-ready="1"`` on ``<body>`` and records the
 bounding boxes of the figures in ``data-figure-boxes`` (JSON), which the browser test reads back
 with ``--dump-dom``; a URL fragment ``#sort=COLUMN`` (``#sort=-COLUMN``: descending) sorts the table
 on load.
