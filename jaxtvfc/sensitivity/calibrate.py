@@ -182,7 +182,8 @@ def calibrate(rows: Sequence[Row], free: Sequence[Free], *, starts: int = 4, ste
     hi = np.asarray([f.hi for f in free])
     keys = S.seeds_keys(seed, seeds)
     m = max(0, int(np.ceil(np.log2(max(1, starts)))))
-    u0 = qmc.Sobol(D, scramble=True, rng=seed).random_base2(m)[:starts]
+    # scipy's ``seed=`` (not ``rng=``, which draws other points): the starts of the committed study.
+    u0 = qmc.Sobol(D, scramble=True, seed=seed).random_base2(m)[:starts]  # pyright: ignore[reportCallIssue]
     u = jnp.asarray(u0)
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(lr))
     state = jax.vmap(opt.init)(u)
