@@ -25,7 +25,7 @@ TOL = 1e-10
 def _scenario(**kw):
     sc = dict(n_agents=6, mode="cl_gain", duration=1.0, record_every=0)
     sc.update(kw.pop("scenario", {}))
-    bias = [1.0, -0.5, 0.2][: sc.get("dim", 2)]
+    bias = [1.0, -0.5, 0.2][: int(sc.get("dim", 2))]
     return jaxtvfc.make_scenario(
         scenario=sc,
         attack=[dict(agent=1, kind="additive", t_start=0.5, bias=bias)],
@@ -177,13 +177,15 @@ def take2(pb):
 def test_second_chunk_and_call_do_not_recompile():
     sc = _scenario()
     pb = engine.stack_params([s.params for s in _variants(sc, 5)])
-    kw = dict(noise="independent", chunks=2, vary=VARY)
-    engine.run(sc.config, take2(pb), jr.key(9), **kw)  # compile (or reuse) once
+    def go(p, key):
+        return engine.run(sc.config, p, key, noise="independent", chunks=2, vary=VARY).summary
+
+    go(take2(pb), jr.key(9))  # compile (or reuse) once
     before = engine.cache_size()
-    r1 = engine.run(sc.config, pb, jr.key(0), **kw).summary  # 3 chunks (last one padded)
+    r1 = go(pb, jr.key(0))  # 3 chunks (last one padded)
     assert engine.cache_size() == before
     pb2 = pb._replace(attack_bias=pb.attack_bias * 3.0, kappa_f=pb.kappa_f + 1.0)
-    r2 = engine.run(sc.config, pb2, jr.key(5), **kw).summary
+    r2 = go(pb2, jr.key(5))
     assert engine.cache_size() == before
     assert r1.restoration.shape == r2.restoration.shape == (5,)
     assert not np.allclose(r1.restoration_window, r2.restoration_window)

@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 import pytest
 from jax import lax
+from jax.extend.core import Primitive
 
 import jaxtvfc
 from jaxtvfc import cli, engine, metrics
@@ -173,7 +174,7 @@ def test_primitive_inventory_of_the_closed_loop():
             assert not missing, f"{case[:5]} {name}: {sorted(p.name for p in missing)}"
             seen |= _soa.primitives(fn, *args)
     handled = _soa.handled_primitives()
-    assert all(isinstance(p, jax.extend.core.Primitive) for p in handled)
+    assert all(isinstance(p, Primitive) for p in handled)
     # The inventory is not vacuous: the closed loop uses calls, indexing and reductions.
     assert {"jit", "gather", "scatter-add", "reduce_sum", "select_n"} <= {p.name for p in seen}
 
@@ -216,6 +217,7 @@ def test_trajectories_match_summaries():
         for f in fast._fields:
             _close(getattr(slow.summary, f), getattr(fast, f), f"{noise} {f}")
     one = jaxtvfc.simulate(sc, jr.key(5), params=jax.tree.map(lambda x: x[1], pb), record_every=2)
+    assert slow.trajectory is not None and one.trajectory is not None
     np.testing.assert_allclose(slow.trajectory.index[1], np.asarray(one.trajectory.index), rtol=1e-12)
 
 

@@ -19,6 +19,7 @@ import jax.random as jr
 import numpy as np
 import pytest
 from jax import lax
+from jax.extend.core import Primitive
 
 import jaxtvfc
 from jaxtvfc import attacks
@@ -109,7 +110,7 @@ def test_primitive_tables_are_this_jax_s_primitives():
     """Every table entry is a primitive object (so a name JAX dropped fails at import); the
     checkpoint and custom-rule calls are among the inlined calls."""
     handled = _soa.handled_primitives()
-    assert handled and all(isinstance(p, jax.extend.core.Primitive) for p in handled)
+    assert handled and all(isinstance(p, Primitive) for p in handled)
     calls = {p.name for p in _soa._CALLS}
     assert {"jit", "remat2", "custom_jvp_call", "custom_vjp_call"} <= calls  # remat2: jax.checkpoint
     f = jax.checkpoint(lambda a: jnp.sin(a) * 2.0)
