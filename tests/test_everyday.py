@@ -251,3 +251,18 @@ def test_help_states_the_real_device_default(capsys):
     text = " ".join(capsys.readouterr().out.split())
     assert "(default 1)" not in text
     assert "default: every local device" in text
+
+
+def test_sobol_confidence_intervals_are_reproducible():
+    """SALib 1.6 leaves its bootstrap unseeded for seed 0 (``if seed:``): ``sobol`` reran to other
+    ``S1_conf``/``ST_conf`` bytes every time. Through the documented call, twice with seed 0."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxtvfc.sensitivity import sobol
+
+    problem = dict(num_vars=3, names=["a", "b", "c"], bounds=[[0.0, 1.0]] * 3)
+    f = lambda x: 2 * x[0] + x[1] + 0 * x[2]  # noqa: E731
+    runs = [sobol.sobol_indices(problem, f, 64, seed=0, dtype=jnp.float64)[0] for _ in range(2)]
+    for name in ("S1", "S1_conf", "ST", "ST_conf"):
+        np.testing.assert_array_equal(runs[0][name], runs[1][name])

@@ -59,7 +59,15 @@ def sobol_indices(problem: dict, f: Callable, n: int, seed: int = 0, chunk: int 
 
     X = sobol_sample.sample(problem, n, calc_second_order=second_order, seed=seed)
     Y = evaluate_batched(f, X, chunk=chunk, dtype=dtype)
-    Si = sobol_analyze.analyze(problem, Y, calc_second_order=second_order, seed=seed)
+    # SALib 1.6 seeds its bootstrap only for a truthy seed (``if seed:``): with seed 0 it draws from
+    # NumPy's global generator and the confidence intervals change from run to run. Seed that
+    # generator here (and put its state back), so equal inputs give equal bytes.
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        Si = sobol_analyze.analyze(problem, Y, calc_second_order=second_order, seed=seed)
+    finally:
+        np.random.set_state(state)
     return Si, X, Y
 
 
