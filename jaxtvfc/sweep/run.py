@@ -580,7 +580,7 @@ def run_interruptible(fn: Callable[[threading.Event], Any], message: Callable[[]
 # --- dry run ------------------------------------------------------------------------------------------------
 
 
-def _probe(pl: Plan, g: Group, size: int, steps: int = 200,
+def _probe(pl: Plan, g: Group, size: int, steps: int = 1000,
            devices: Optional[Sequence] = None) -> tuple[float, float]:
     """(agent-steps per second, compile seconds) of a short warm run of group ``g``: the first
     chunk of ``size`` rows through the sweep's pipeline (on ``devices`` as the run would use them).
@@ -644,7 +644,7 @@ def dry_run(spec: SweepSpec, *, chunk_size: Optional[int] = None, memory: Option
     if measure:
         g0 = max(pl.groups, key=lambda g: g.size)
         size = min(K, pipeline.segment(spec, g0))
-        rate, compile_s = _probe(pl, g0, size, steps=min(200, g0.config.n_steps), devices=devs)
+        rate, compile_s = _probe(pl, g0, size, steps=min(1000, g0.config.n_steps), devices=devs)
         est = t_plan + agent_steps / rate + compile_s * len(pl.groups)
         lines.append(f"time: ~{_fmt_time(est)} (plan {t_plan:.0f} s; measured {rate:.3g} agent-steps/s on group "
                      f"{g0.index} with a short warm run of {size:,} runs; compile ~{compile_s:.0f} s per group)")
