@@ -39,7 +39,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
-from matplotlib.patches import Patch, Rectangle  # noqa: E402
+from matplotlib.patches import Patch, Polygon, Rectangle  # noqa: E402
 
 from jaxtvfc.analysis import rows as _rows  # noqa: E402
 from jaxtvfc.analysis.style import agent_color, styled  # noqa: E402
@@ -346,8 +346,7 @@ def heatmap(table, x: str, y: str, metric: str = "restoration", *, facet: Option
     if figsize is None:
         w = min(WIDTH, 1.75 * n + 1.1 + (0.45 * n if scale == "panel" else 0.0))
         figsize = (max(w, 4.2), 2.9 if n > 1 else 3.4)
-    fig, axes = plt.subplots(1, n, figsize=figsize, squeeze=False, layout="constrained",
-                             sharey=scale != "panel" and n > 1)
+    fig, axes = plt.subplots(1, n, figsize=figsize, squeeze=False, layout="constrained")
     axes = list(axes[0])
     xe, ye = _edges(xs, xnum, xlog), _edges(ys, ynum, ylog)
     xc, yc = _centres(xs, xnum), _centres(ys, ynum)
@@ -372,8 +371,9 @@ def heatmap(table, x: str, y: str, metric: str = "restoration", *, facet: Option
             ax.contour(xc, yc, np.ma.masked_invalid(R), levels=[0.5], colors="white", linewidths=1.4)
             any_contour = True
         ax.set_xlabel(_label(x))
-        if k == 0 or scale == "panel" or n == 1:
-            ax.set_ylabel(_label(y))
+        ax.set_ylabel(_label(y))
+        if k > 0 and scale != "panel":
+            ax.yaxis.label.set_visible(False)  # shared y axis: the label is drawn once, on the first panel
         if xlog:
             ax.set_xscale("log")
         if ylog:
@@ -404,10 +404,10 @@ def heatmap(table, x: str, y: str, metric: str = "restoration", *, facet: Option
     if any_under:
         handles.append(Patch(facecolor="0.75", label="<= 0 (log scale)"))
     for h in handles:  # legend proxies on the last panel: a caller's ax.legend() keeps them
-        if isinstance(h, Patch):
-            axes[-1].add_patch(Rectangle((np.nan, np.nan), 0, 0, facecolor=h.get_facecolor(),
-                                         edgecolor=h.get_edgecolor(), hatch=h.get_hatch(), fill=h.get_fill(),
-                                         linewidth=0.0, label=h.get_label()))
+        if isinstance(h, Patch):  # an empty polygon: no area, not a cell (cells are Rectangles)
+            axes[-1].add_patch(Polygon(np.full((1, 2), np.nan), closed=True, facecolor=h.get_facecolor(),
+                                       edgecolor=h.get_edgecolor(), hatch=h.get_hatch(), fill=h.get_fill(),
+                                       linewidth=0.0, label=h.get_label()))
         else:
             axes[-1].plot([], [], color=h.get_color(), lw=h.get_linewidth(), label=h.get_label())
     if handles:
