@@ -69,7 +69,8 @@ YARDSTICK_ARGS = ("--impl", "soa", "--filt", "scalar", "--layout", "tuple", "--r
 BATCH_SIZES = (1_000, 10_000, 100_000, 1_000_000)
 MAX_BATCH = {"full": {"cpu": 10_000, "accelerator": 1_000_000},
              "quick": {"cpu": 1_000, "accelerator": 100_000},
-             "tiny": {"cpu": 8, "accelerator": 8}}
+             "tiny": {"cpu": 8, "accelerator": 8},
+             "device": {"cpu": 1_000_000, "accelerator": 1_000_000}}  # refused on CPU (check_preset)
 
 PRESETS = {
     # points: points per numeric axis of the headline grid (None = the shipped grid); modes: the
@@ -80,11 +81,22 @@ PRESETS = {
                  agents=(6, 24, 96), agents_B=4096, batch_dtypes=("float64", "float32"),
                  engine_dtypes=("float64", "float32"), engines_B=16384, np_plain_steps=200, np_batched_steps=10,
                  agree_steps=150, yardstick=dict(B=10_000, T=6000, budget=8, reps=3, timeout=600),
-                 rss=(10_000, 100_000), rss_chunk=4096, rss_steps=10),
+                 rss=(10_000, 100_000), rss_chunk=4096, rss_steps=10,
+                 swarm=(1_000, 3_000), swarm_B=64, swarm_steps=20, swarm_dtypes=("float64",)),
     "quick": dict(points=None, modes=(HEADLINE_MODE,), draws=2, dtypes=("float64", "float32"),
                   target_s=0.3, min_steps=8, max_steps=200, independent_dtypes=("float64",),
                   agents=(), agents_B=256, batch_dtypes=("float64",), engine_dtypes=(), engines_B=256, np_plain_steps=30, np_batched_steps=4, agree_steps=60,
                   yardstick=None, rss=None, rss_chunk=1024, rss_steps=10),
+    # An accelerator (refused on CPU): the headline group through the sweep path on ~1e5 variants
+    # (317 x 317 points), the kernel at B = 1e5 and 1e6 (batch section), the yardstick at B = 1e6,
+    # peak host memory at 1e5 and 1e6 variants, N up to 3,000; about 5 minutes on an H100-class card.
+    "device": dict(points=317, modes=(HEADLINE_MODE,), draws=2, dtypes=("float32", "float64"), target_s=1.0,
+                   min_steps=8, max_steps=300, independent_dtypes=("float64",), agents=(6, 96),
+                   agents_B=100_000, batch_dtypes=("float32", "float64"), batch_sizes=(100_000, 1_000_000),
+                   engine_dtypes=(), engines_B=256, np_plain_steps=10, np_batched_steps=3, agree_steps=30,
+                   yardstick=dict(B=1_000_000, T=600, budget=8, reps=1, timeout=150),
+                   rss=(100_000, 1_000_000), rss_chunk=100_000, rss_steps=10,
+                   swarm=(1_000, 3_000), swarm_B=1_000, swarm_steps=50, swarm_dtypes=("float32", "float64")),
     "tiny": dict(points=2, modes=(HEADLINE_MODE,), draws=2, dtypes=("float64", "float32"),
                  target_s=0.05, min_steps=4, max_steps=20, independent_dtypes=(),
                  agents=(), agents_B=8, batch_dtypes=(), engine_dtypes=(), engines_B=8, np_plain_steps=5, np_batched_steps=3, agree_steps=20,
@@ -625,6 +637,28 @@ def measure_agents(b: Bench) -> list:
     return rows
 
 
+@section("swarm", "Thousands of agents: N in {1,000, 3,000} (headline workload, common noise, sparse graph)",
+         columns=("dtype", "N", "E", "B", "n_steps", "compile_s", "agent_steps_per_s", "variants_per_s"))
+def measure_swarm(b: Bench) -> list:
+    """The headline group with ``scenario.n_agents`` = 1,000 and 3,000 (the shipped ring with
+    chords: 2-3 neighbours per agent), a small batch, few steps; variants/s counts complete
+    6000-step runs at this rate (the kernel is a ``lax.scan``: the cost per step is constant)."""
+    rows = []
+    for dname in b.P.get("swarm_dtypes", ()):
+        with _precision(dname):
+            for N in b.P["swarm"]:
+                spec, pl = workload_plan(modes=(HEADLINE_MODE,), n_agents=N)
+                g = _headline_group(pl)
+                B = b.P["swarm_B"]
+                r = dict(dtype=dname, E=g.config.n_edges,
+                         **kernel_rate(spec, g, B, b.P["swarm_steps"], "common"))
+                r["variants_per_s"] = r["agent_steps_per_s"] / (N * g.config.n_steps)
+                rows.append(r)
+                b.log(f"  N={N} {dname} B={B}: {r['agent_steps_per_s']:.3g} agent-steps/s, "
+                      f"{r['variants_per_s']:.3g} variants/s (compile {r['compile_s']:.1f} s)")
+    return rows
+
+
 @functools.lru_cache(maxsize=2)
 def _memory_basis(x64: Optional[bool] = None):
     """(Config, one variant's Params, its bytes) of the headline group, per precision (cached)."""
@@ -657,7 +691,7 @@ def plan_batch_sizes(preset: str, machine: dict, max_batch: Optional[int] = None
         raise resources.ResourceError("--max-batch", f"must be >= 1, got {max_batch}")
     kind = "accelerator" if machine["accelerator"] else "cpu"
     cap = int(max_batch) if max_batch is not None else MAX_BATCH[preset][kind]
-    sizes = [s for s in BATCH_SIZES if s < cap] + [cap]
+    sizes = [s for s in PRESETS[preset].get("batch_sizes", BATCH_SIZES) if s < cap] + [cap]
     import jax
 
     cfg, one, per_params = _memory_basis(bool(jax.config.read("jax_enable_x64")))
@@ -849,19 +883,21 @@ def measure_numpy(b: Bench) -> list:
         p3 = engine.take(pb, 0, n3)
         fast = engine.run(cfg, p3, key, vary=g.varying, noise="common", record=engine.Record(n_steps=T2)).summary
         nb = numpy_batched.run_batched(cfg, p3, n3, lambda k: draws[k], desired, n_steps=T2)
+        # The summary fields both compute (the NumPy implementations predate the growth/resilience
+        # metrics, which the NumPy references do not carry).
         dev_b = max(float(np.max(np.abs(np.asarray(getattr(fast, f), float) - np.asarray(nb[f], float))))
-                    for f in fast._fields)
+                    for f in fast._fields if f in nb)
         devs, said = [dev_b], f"batched NumPy {dev_b:.1e}"
         if ref is not None:
             pr = ref.run_reference(cfg, p0, lambda k: draws[k], n_steps=T2)["summary"]
             dev_p = max(float(np.max(np.abs(np.asarray(getattr(fast, f), float)[0] - np.asarray(pr[f], float))))
-                        for f in fast._fields)
+                        for f in fast._fields if f in pr)
             devs.append(dev_p)
             said += f", plain NumPy reference {dev_p:.1e}"
         for r, dev in zip(rows, devs):
             r["max_abs_diff_vs_kernel"] = dev
         b.note("numpy", f"Agreement with the kernel on the same noise ({n3} variants, {T2} steps, max |diff| "
-               f"over every summary field): {said}.")
+               f"over the summary fields both compute): {said}.")
     return rows
 
 
@@ -1146,6 +1182,7 @@ def run(out, preset: str = "full", log=print, max_batch: Optional[int] = None, y
     P = PRESETS[preset]
     out = Path(out)
     machine = describe_machine()
+    check_preset(preset, machine)
     sizes, size_notes = plan_batch_sizes(preset, machine, max_batch)  # up front: refuse before measuring
     ypath, looked = find_yardstick(yardstick)
     machine["yardstick_looked"] = looked
@@ -1214,6 +1251,22 @@ _SHAPE_OPS = frozenset(
 
 DEFAULT_OUT = "results/bench"
 QUICK_OUT = "results/quick/bench"  # gitignored: a smoke run never overwrites the committed report
+DEVICE_OUT = "results/device/bench"
+
+
+def check_preset(preset: str, machine: dict) -> None:
+    """Refuse the ``device`` preset without an accelerator (its sizes, B = 1e6, are for a GPU/TPU:
+    on a CPU they would run for hours).
+
+    Raises:
+        ResourceError: on ``--preset``, naming the devices found and what to run instead.
+    """
+    from jaxtvfc.resources import ResourceError
+
+    if preset == "device" and not machine["accelerator"]:
+        raise ResourceError("--preset", f"device needs an accelerator (GPU or TPU); this process has "
+                            f"{machine['device_note']} (its sizes, B = 1e6, would run for hours on CPU): "
+                            "run `jaxtvfc bench` (full) or `jaxtvfc bench --quick` here")
 
 
 def _previous_preset(out: Path) -> Optional[str]:
@@ -1234,13 +1287,19 @@ def main(args) -> int:
     """
     from jaxtvfc import io as _io
 
-    quick = bool(getattr(args, "quick", False))
-    out = Path(getattr(args, "out", None) or (QUICK_OUT if quick else DEFAULT_OUT))
+    preset = getattr(args, "preset", None) or ("quick" if getattr(args, "quick", False) else "full")
+    if getattr(args, "quick", False) and preset != "quick":
+        from jaxtvfc.resources import ResourceError
+
+        raise ResourceError("--preset", f"--quick is --preset quick; got --preset {preset} beside it")
+    quick = preset == "quick"
+    out = Path(getattr(args, "out", None) or {"quick": QUICK_OUT, "device": DEVICE_OUT}.get(preset, DEFAULT_OUT))
+    check_preset(preset, describe_machine())  # before anything is written or measured
     _io.check_out_dir(out, create=False)
     if quick and not getattr(args, "force", False) and _previous_preset(out) == "full":
         raise _io.OutputError("--out", f"{out} holds a full benchmark (preset = full); --quick would overwrite "
                               f"it: choose another --out (the default for --quick is {QUICK_OUT}) or pass --force")
     _io.check_out_dir(out)
-    run(out, "quick" if quick else "full", max_batch=getattr(args, "max_batch", None),
+    run(out, preset, max_batch=getattr(args, "max_batch", None),
         yardstick=getattr(args, "yardstick", None))
     return 0

@@ -52,6 +52,8 @@ __all__ = [
     "present",
     "present_degrees",
     "random_connected",
+    "random_geometric",
+    "geometric_radius",
     "ring",
     "ring_with_chords",
     "star",
@@ -97,12 +99,71 @@ def ring_with_chords(n_agents: int, chords=((1, 5), (2, 4))) -> Edges:
 
 
 def k_nearest(positions, k: int) -> Edges:
-    """Symmetrized k-nearest-neighbour graph of ``positions`` ``(N, n)``."""
+    """Symmetrized k-nearest-neighbour graph of ``positions`` ``(N, n)``: each agent joined to the
+    ``k`` others nearest to it (equal distances: the lower agent number first), then symmetrized.
+
+    O(N k log N) through a k-d tree (``scipy.spatial.cKDTree``), not an ``(N, N)`` distance table:
+    each agent's ``k + 8`` nearest candidates are sorted by (distance, agent); an agent whose
+    candidates end in a tie with its k-th neighbour takes every agent within that distance.
+    """
+    from scipy.spatial import cKDTree
+
     pos = np.asarray(positions, dtype=float)
-    d = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1)
-    np.fill_diagonal(d, np.inf)
-    nearest = np.argsort(d, axis=1)[:, :k]
-    return _canon((i, int(j)) for i in range(len(pos)) for j in nearest[i])
+    n = len(pos)
+    k = int(min(k, n - 1))
+    if k <= 0:
+        return ()
+    tree = cKDTree(pos)
+    m = min(n, k + 9)  # the agent itself, k neighbours, 8 more to see ties past the k-th
+    dist, idx = tree.query(pos, k=m)
+    dist, idx = dist.reshape(n, m), idx.reshape(n, m)
+    edges = []
+    for i in range(n):
+        d, j = dist[i], idx[i]
+        keep = j != i
+        d, j = d[keep], j[keep]
+        order = np.lexsort((j, d))
+        d, j = d[order], j[order]
+        if m < n and d[-1] <= d[k - 1]:  # a tie may reach past the candidates: take the whole ball
+            ball = np.array([a for a in tree.query_ball_point(pos[i], d[k - 1]) if a != i], dtype=np.int64)
+            db = np.linalg.norm(pos[ball] - pos[i], axis=-1)
+            order = np.lexsort((ball, db))
+            j = ball[order]
+        edges.extend((i, int(a)) for a in j[:k])
+    return _canon(edges)
+
+
+def random_geometric(n_agents: int, radius: float, seed: int, max_tries: int = 1000) -> Edges:
+    """Seeded random geometric graph: N points uniform in the unit square, joined when at most
+    ``radius`` apart (pairs from a k-d tree, ``scipy.spatial.cKDTree.query_pairs``: O(N log N + E);
+    connectivity from ``scipy.sparse.csgraph``), redrawn until connected.
+
+    Raises:
+        GraphError: no connected draw within ``max_tries`` (radius too small).
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(seed)
+    for _ in range(max_tries):
+        pts = rng.uniform(size=(n_agents, 2))
+        pairs = cKDTree(pts).query_pairs(radius, output_type="ndarray").reshape(-1, 2)
+        adj = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n_agents, n_agents))
+        if connected_components(adj, directed=False)[0] == 1:
+            pairs = np.sort(pairs, axis=1)
+            pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+            return tuple((int(i), int(j)) for i, j in pairs)
+    raise GraphError("graph.radius", f"no connected random geometric graph on {n_agents} agents with radius "
+                     f"{radius} in {max_tries} draws (the connectivity threshold is about sqrt(ln N / (pi N)) "
+                     f"= {np.sqrt(np.log(max(n_agents, 2)) / (np.pi * n_agents)):.3g})")
+
+
+def geometric_radius(n_agents: int) -> float:
+    r"""Default radius of :func:`random_geometric`: twice the connectivity threshold
+    :math:`\sqrt{\ln N / (\pi N)}` (connected with high probability, mean degree about
+    :math:`4 \ln N`), capped at :math:`\sqrt 2` (the unit square's diagonal)."""
+    return float(min(2.0 * np.sqrt(np.log(max(n_agents, 2)) / (np.pi * n_agents)), np.sqrt(2.0)))
 
 
 def random_connected(n_agents: int, p: float, seed: int, max_tries: int = 1000) -> Edges:
@@ -255,9 +316,43 @@ def lambda_2(cfg: Config, edge_weights) -> np.ndarray:
 
     ``edge_weights`` ``(..., E)`` (batched variants) gives ``(...)``; absent edges (weight 0) add
     nothing to :math:`L`, so this is the connectivity of the graph the controller sees.
+
+    Cost: one eigenproblem per *distinct* weight row (variants that share the graph share it).
+    Up to :data:`DENSE_LAMBDA_MAX` agents each is the dense ``eigvalsh`` of the ``(N, N)``
+    Laplacian; above, a sparse shift-invert Lanczos (``scipy.sparse.linalg.eigsh``, shift just
+    below 0) on the O(N + E) sparse Laplacian, so a sweep of thousands of agents never builds an
+    ``(N, N)`` table.
     """
-    L = _host_laplacian(cfg.n_agents, cfg.edges, edge_weights)
-    return np.linalg.eigvalsh(L)[..., 1]
+    w = np.asarray(edge_weights, dtype=np.float64)
+    batch = w.shape[:-1]
+    rows = w.reshape(-1, w.shape[-1])
+    uniq, inv = np.unique(rows, axis=0, return_inverse=True)
+    lam = np.array([_lambda_2_one(cfg.n_agents, cfg.edges, u) for u in uniq])
+    return lam[np.asarray(inv).reshape(-1)].reshape(batch)
+
+
+DENSE_LAMBDA_MAX = 1000
+"""Largest N whose :func:`lambda_2` is a dense ``eigvalsh`` (above: sparse Lanczos)."""
+
+
+def _lambda_2_one(n_agents: int, edges: Edges, w: np.ndarray) -> float:
+    if n_agents <= DENSE_LAMBDA_MAX:
+        return float(np.linalg.eigvalsh(_host_laplacian(n_agents, edges, w))[1])
+    from scipy.sparse import coo_matrix, diags
+    from scipy.sparse.linalg import eigsh
+
+    idx = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    A = coo_matrix((np.concatenate([w, w]), (np.concatenate([idx[:, 0], idx[:, 1]]),
+                                             np.concatenate([idx[:, 1], idx[:, 0]]))),
+                   shape=(n_agents, n_agents)).tocsc()
+    L = (diags(np.asarray(A.sum(axis=1)).ravel()) - A).tocsc()
+    # Shift below 0 by far less than any connected graph's lambda_2 at this N (a path's,
+    # ~ (pi / N)^2 times its smallest weight, is the smallest): the two eigenvalues nearest the
+    # shift are 0 and lambda_2, well separated after the inversion.
+    scale = float(w[w > 0].min()) if np.any(w > 0) else 1.0
+    sigma = -1e-3 * scale * (np.pi / n_agents) ** 2
+    vals = eigsh(L, k=2, sigma=sigma, which="LM", return_eigenvectors=False)
+    return float(np.sort(vals)[1])
 
 
 def host_degrees(cfg: Config, edge_weights) -> np.ndarray:

@@ -29,7 +29,9 @@ from typing import Any, Optional, TypeGuard
 from jaxtvfc.errors import ScenarioError
 
 __all__ = [
+    "DENSE_GRAPH_KINDS",
     "MAX_AGENTS",
+    "MAX_DENSE_AGENTS",
     "MAX_KEYFRAMES",
     "MAX_LATENCY_STEPS",
     "MAX_SEED",
@@ -45,9 +47,19 @@ __all__ = [
     "sanity_rows",
 ]
 
-MAX_AGENTS = 1000
-"""N: the graph builders and neighbour tables are host-side Python, O(N^2) for a complete graph
-(N = 3000 complete: 22 s in the loader alone)."""
+MAX_AGENTS = 10_000
+"""N on a sparse graph (``ring``, ``path``, ``star``, ``ring_with_chords``, ``knn``, ``geometric``,
+``explicit``): the loader's tables are O(N k) (neighbour table, k-d tree builders), but its per-agent
+checks are host-side Python (N = 10,000 ring: about 7 s in the loader on a loaded 2-core CPU), and
+one variant's state is O(N) per step."""
+
+MAX_DENSE_AGENTS = 1000
+"""N on a dense graph (``complete``, ``random`` = Erdős–Rényi): their builders visit all N^2 / 2
+pairs and the graph has O(N^2) edges, so every step costs O(N^2) (N = 3000 complete: 22 s in the
+loader alone)."""
+
+DENSE_GRAPH_KINDS = ("complete", "random")
+"""The graph kinds capped at :data:`MAX_DENSE_AGENTS`."""
 
 MAX_KEYFRAMES = 32
 """Formation keyframes: each one is unrolled into the compiled step (16 keyframes compile 5x
@@ -129,8 +141,16 @@ def check_sizes(spec: dict[str, Any], n_agents: int) -> None:
         ResourceError: naming the file key and its cap.
     """
     if n_agents > MAX_AGENTS:
-        raise ResourceError("scenario.n_agents", f"must be at most {MAX_AGENTS} (got {n_agents:,}): the graph "
-                            "and neighbour tables are built host-side, O(N^2)")
+        raise ResourceError("scenario.n_agents", f"must be at most {MAX_AGENTS:,} (got {n_agents:,}): the "
+                            "loader's per-agent tables and checks are host-side Python, O(N k) for k "
+                            "neighbours (N = 10,000 ring: seconds)")
+    gtable = spec.get("graph", {})
+    kind = gtable.get("kind") if isinstance(gtable, dict) else None
+    if kind in DENSE_GRAPH_KINDS and n_agents > MAX_DENSE_AGENTS:
+        raise ResourceError("scenario.n_agents", f"must be at most {MAX_DENSE_AGENTS:,} with graph.kind = "
+                            f"{kind!r} (got {n_agents:,}): its builder visits all N^2 / 2 pairs and every step "
+                            "costs O(N^2); sparse kinds (ring, knn, geometric, ...) go to "
+                            f"{MAX_AGENTS:,}")
     form = spec.get("formation", {})
     kfs = form.get("keyframes") if isinstance(form, dict) else None
     if isinstance(kfs, list) and len(kfs) > MAX_KEYFRAMES:

@@ -268,6 +268,12 @@ BASELINE_BYTES = 448 * 2**20
 """Working set of a jaxtvfc process before its outputs: Python, JAX, XLA and one compiled closed
 loop (measured peak RSS of a summary-only ``jaxtvfc run``: 375 MiB at N = 48, 370-420 MiB at N = 6)."""
 
+PER_AGENT_BYTES = 44 * 2**10
+"""Working set per agent beyond the scan carry: the loader's per-agent host tables and the compiled
+program's per-agent buffers (fitted to the measured peak RSS of a summary-only ``jaxtvfc run`` of a
+100-step ring scenario: 532 MiB at N = 1,000 and 619 MiB at N = 3,000, 2-core Xeon, load ~15; the
+fixed working set above measures 370-420 MiB at N = 6)."""
+
 TRAJECTORY_COPIES = 3
 """Live copies of a recorded trajectory at the peak of ``jaxtvfc run``: the scan's output buffer,
 the pandas frame and the Arrow table written to Parquet (measured: recording 20,000 steps of
@@ -371,14 +377,15 @@ def estimate_memory(cfg, params, *, record_every: int = 0, batch: int = 1, copie
 
     .. math::
 
-        \text{total} = \text{baseline} + \text{host}
+        \text{total} = \text{baseline} + N a + \text{host}
           + \underbrace{B\,c_{\text{traj}}\,\lfloor K / e \rfloor\,r}_{\text{trajectory}}
           + \underbrace{B\,n_{\text{flight}}\,f\,\bigl(c_{\text{carry}}(s + i) + o\bigr)}_{\text{carry}}
 
     with B = ``batch``, K steps, e = ``record_every`` (no trajectory when 0), r the bytes of one
     recorded step (:func:`record_bytes`), s the scan carry (:func:`carry_bytes`), i = ``item_bytes``
     (a sweep's per-variant Params and noise), o = ``item_overhead`` (its summary), f = ``factor``
-    (derivative tangents) and n_flight = ``in_flight`` (chunks alive at once).
+    (derivative tangents), n_flight = ``in_flight`` (chunks alive at once) and a =
+    :data:`PER_AGENT_BYTES`.
 
     Args:
         cfg, params: one scenario (``params`` unbatched).
@@ -391,7 +398,7 @@ def estimate_memory(cfg, params, *, record_every: int = 0, batch: int = 1, copie
         factor: multiplies a closed loop's working set (forward tangents, checkpoints).
         in_flight: kernel calls whose buffers are alive at once.
         host: host-side bytes (a sweep's plan and table).
-        baseline: the process's working set.
+        baseline: the process's working set; N x :data:`PER_AGENT_BYTES` is added to it.
     """
     carry = carry_bytes(cfg, params)
     records, per_record = 0, 0
@@ -401,8 +408,8 @@ def estimate_memory(cfg, params, *, record_every: int = 0, batch: int = 1, copie
     item = factor * (carry_copies * (carry + item_bytes) + item_overhead)
     return MemoryEstimate(records=records, record_bytes=per_record,
                           trajectory=batch * copies * records * per_record,
-                          carry=in_flight * batch * item, baseline=baseline, copies=copies, batch=batch,
-                          host=host)
+                          carry=in_flight * batch * item, baseline=baseline + cfg.n_agents * PER_AGENT_BYTES,
+                          copies=copies, batch=batch, host=host)
 
 
 def check_memory(estimate: MemoryEstimate, *, memory: Optional[int] = None, memory_field: str = "--memory",

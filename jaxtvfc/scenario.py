@@ -63,7 +63,7 @@ class Scenario(NamedTuple):
     description: str = ""
 
 
-_GRAPH_KINDS = ("ring", "path", "star", "complete", "ring_with_chords", "knn", "random", "explicit")
+_GRAPH_KINDS = ("ring", "path", "star", "complete", "ring_with_chords", "knn", "random", "geometric", "explicit")
 _PAIRS = "list of `[i, j]` (1-based)"
 
 INPUT_KEYS: dict[str, Decl] = {
@@ -84,7 +84,10 @@ INPUT_KEYS: dict[str, Decl] = {
              "keyframe*, then symmetrised", form="int", lo=1, type_doc="int in 1..N-1"),
         Decl("graph.p", (), 0.5, "`random`: Erdős–Rényi edge probability; redrawn until connected",
              lo=0.0, hi=1.0, lo_open=True),
-        Decl("graph.seed", (), 0, "`random`: graph seed (reproducible)", form="int", lo=0),
+        Decl("graph.radius", (), None, "`geometric`: agents placed uniformly in the unit square (seeded by "
+             "`graph.seed`) are joined when at most this far apart; redrawn until connected", form="derived",
+             type_doc="number in (0, 1.5]", default_doc="`2 sqrt(ln N / (π N))` (twice the connectivity threshold)"),
+        Decl("graph.seed", (), 0, "`random`, `geometric`: graph seed (reproducible)", form="int", lo=0),
         Decl("trajectory.period", (), DEFAULT_PERIOD, "period; ω = 2π/period", unit="s", lo=0.0, lo_open=True),
         Decl("formation.size", (), 1.0, "scale of the named shapes", unit="m", lo=0.0, lo_open=True),
         Decl("attack[].kind", (), "custom",
@@ -321,6 +324,13 @@ def _build_graph(spec: dict, table: dict, N: int, first_offsets: np.ndarray):
         edges = graph.k_nearest(first_offsets, k)
     elif kind == "random":
         edges = graph.random_connected(N, _input(spec, "graph.p"), _input(spec, "graph.seed"))
+    elif kind == "geometric":
+        r = table.get("radius")
+        if r is None:
+            r = graph.geometric_radius(N)
+        elif isinstance(r, bool) or not isinstance(r, (int, float)) or not 0.0 < r <= 1.5:
+            raise ScenarioError("graph.radius", f"must be a number in (0, 1.5], got {r!r}")
+        edges = graph.random_geometric(N, float(r), _input(spec, "graph.seed"))
     elif kind == "explicit":
         if "edges" not in table:
             raise ScenarioError("graph.edges", "required when graph.kind = 'explicit'")

@@ -161,6 +161,22 @@ def test_batch_sizes_go_to_1e6_on_a_gpu_and_are_checked_against_its_memory():
     assert bench.plan_batch_sizes("full", _machine("cpu", None), max_batch=3000)[0] == (1_000, 3_000)
 
 
+def test_device_preset_is_refused_on_cpu_and_sized_for_an_accelerator(tmp_path):
+    args = types.SimpleNamespace(out=str(tmp_path / "dev"), quick=False, preset="device", force=False,
+                                 max_batch=None, yardstick=None)
+    if not any(d.platform != "cpu" for d in jax.devices()):
+        with pytest.raises(ResourceError, match="--preset: device needs an accelerator"):
+            bench.main(args)
+        assert not (tmp_path / "dev").exists()  # refused before anything is written
+    with pytest.raises(ResourceError, match="--preset"):
+        bench.check_preset("device", dict(accelerator=False, device_note="1 x cpu (cpu)"))
+    bench.check_preset("device", dict(accelerator=True, device_note="1 x gpu"))  # allowed
+    with pytest.raises(ResourceError, match="--quick is --preset quick"):
+        bench.main(types.SimpleNamespace(**dict(vars(args), quick=True)))
+    # The headline kernel at B = 1e5 and 1e6, checked against the device's memory.
+    assert bench.plan_batch_sizes("device", _machine("gpu", 80 * 2**30))[0] == (100_000, 1_000_000)
+
+
 def test_scaled_grid_keeps_the_axes_and_their_ranges():
     doc, _ = bench.workload_document(points=5, modes=("cl_gain",))
     grid = {e["key"]: e for e in doc["sweep"]["grid"]}

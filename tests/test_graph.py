@@ -23,6 +23,7 @@ BUILDERS = {
     "ring_with_chords": lambda: graph.ring_with_chords(N),
     "k_nearest": lambda: graph.k_nearest(_POSITIONS, 2),
     "random_connected": lambda: graph.random_connected(N, 0.35, seed=11),
+    "random_geometric": lambda: graph.random_geometric(N, 0.8, seed=4),
 }
 
 # networkx's own generators for the structured builders (0-based).
@@ -158,3 +159,49 @@ def test_default_six_agent_graph_keeps_agents_1_and_4_apart():
     assert graph.check_connected(6, edges) > 0
     deg = np.bincount(np.array(edges).ravel(), minlength=6)
     assert set(deg.tolist()) <= {2, 3}
+
+
+def _dense_knn(pos, k):
+    """The k-nearest-neighbour graph from the full (N, N) distance table, ties to the lower agent."""
+    d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    nearest = np.argsort(d, axis=1, kind="stable")[:, :k]
+    return graph._canon((i, int(j)) for i in range(len(pos)) for j in nearest[i])
+
+
+@pytest.mark.parametrize("n,k", [(30, 1), (30, 3), (200, 5)])
+def test_k_nearest_tree_equals_the_dense_table_with_ties(n, k):
+    """The k-d tree builder (O(N k log N)) gives the dense table's graph, also on a lattice and a
+    regular polygon, where many distances tie past the tree's candidates."""
+    rng = np.random.default_rng(n + k)
+    side = int(np.ceil(np.sqrt(n)))
+    lattice = np.stack(np.meshgrid(np.arange(side), np.arange(side)), -1).reshape(-1, 2)[:n].astype(float)
+    th = 2 * np.pi * np.arange(n) / n
+    for pos in (rng.normal(size=(n, 2)), lattice, np.stack([np.cos(th), np.sin(th)], 1)):
+        assert graph.k_nearest(pos, k) == _dense_knn(pos, k)
+
+
+def test_random_geometric_is_seeded_connected_and_within_its_radius():
+    a = graph.random_geometric(300, graph.geometric_radius(300), seed=2)
+    assert a == graph.random_geometric(300, graph.geometric_radius(300), seed=2)
+    assert a != graph.random_geometric(300, graph.geometric_radius(300), seed=3)
+    assert a == graph._canon(a) and nx.is_connected(nx.Graph(list(a)))
+    with pytest.raises(GraphError, match="graph.radius"):
+        graph.random_geometric(300, 0.01, seed=0, max_tries=3)
+
+
+def test_lambda_2_dense_rows_unchanged_and_sparse_above_the_dense_limit():
+    """Up to DENSE_LAMBDA_MAX agents: the batched dense eigvalsh's values, bit for bit (one solve
+    per distinct row); above: the sparse Lanczos, against the ring's and path's closed forms."""
+    rng = np.random.default_rng(0)
+    cfg = Config(n_agents=12, edges=graph.ring_with_chords(12))
+    w = rng.uniform(0.1, 2.0, size=(4, 3, cfg.n_edges))
+    w[2] = w[0]
+    want = np.linalg.eigvalsh(graph._host_laplacian(12, cfg.edges, w))[..., 1]
+    assert np.array_equal(graph.lambda_2(cfg, w), want)
+    n = graph.DENSE_LAMBDA_MAX + 500
+    ring = Config(n_agents=n, edges=graph.ring(n))
+    np.testing.assert_allclose(graph.lambda_2(ring, np.ones((2, n))), 2 - 2 * np.cos(2 * np.pi / n), rtol=1e-8)
+    path = Config(n_agents=n, edges=graph.path(n))
+    np.testing.assert_allclose(graph.lambda_2(path, 0.5 * np.ones(n - 1)), 0.5 * (2 - 2 * np.cos(np.pi / n)),
+                               rtol=1e-8)

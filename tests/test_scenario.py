@@ -620,3 +620,39 @@ def test_with_params_replaces_leaves_and_rejects_bad_names():
     with pytest.raises(ScenarioError) as info:
         jaxtvfc.with_params(sc, kappa_g=[1.0, 2.0])
     assert info.value.field == "kappa_g"
+
+
+_SWARM = """
+[scenario]
+n_agents = {n}
+duration = 0.1
+dt = 0.01
+
+[graph]
+kind = "{kind}"
+{extra}
+
+[formation]
+keyframes = [{{ shape = "polygon", reach = 0.0 }}]
+"""
+
+
+def test_agent_limits_sparse_and_dense_graphs(tmp_path):
+    """Sparse kinds go to MAX_AGENTS, the dense builders (all N^2 / 2 pairs) stop at MAX_DENSE_AGENTS;
+    each refusal names the field, the limit and its reason (checked before any array is built)."""
+    from jaxtvfc import limits
+
+    with pytest.raises(limits.ResourceError, match=r"scenario.n_agents: must be at most 10,000 .*O\(N k\)"):
+        jaxtvfc.load_scenario(_write(tmp_path, _SWARM.format(n=10_001, kind="ring", extra="")))
+    for kind in limits.DENSE_GRAPH_KINDS:
+        with pytest.raises(limits.ResourceError, match=rf"at most 1,000 with graph.kind = '{kind}'.*N\^2"):
+            jaxtvfc.load_scenario(_write(tmp_path, _SWARM.format(n=1_001, kind=kind, extra="")))
+
+
+def test_geometric_graph_kind(tmp_path):
+    sc = jaxtvfc.load_scenario(_write(tmp_path, _SWARM.format(n=40, kind="geometric", extra="seed = 3")))
+    assert sc.config.edges == graph.random_geometric(40, graph.geometric_radius(40), 3)
+    sc = jaxtvfc.load_scenario(_write(tmp_path, _SWARM.format(n=40, kind="geometric", extra="radius = 0.5")))
+    assert sc.config.edges == graph.random_geometric(40, 0.5, 0)
+    with pytest.raises(ScenarioError, match=r"graph.radius: must be a number in \(0, 1.5\]"):
+        jaxtvfc.load_scenario(_write(tmp_path, _SWARM.format(n=40, kind="geometric", extra="radius = 0")))

@@ -2,8 +2,8 @@
 
 * ``jaxtvfc paper [--out results/paper] [--quick]``: reproduce the paper's figures and tables
   (``--quick`` writes to ``results/quick/paper``); an interrupted run resumes.
-* ``jaxtvfc bench [--out results/bench] [--quick] [--max-batch B] [--yardstick PATH]``: throughput
-  benchmark and report.
+* ``jaxtvfc bench [--out results/bench] [--quick | --preset full|quick|device] [--max-batch B]
+  [--yardstick PATH]``: throughput benchmark and report (``--preset device``: on an accelerator only).
 
 Both hand their arguments to :mod:`jaxtvfc.analysis` (``paper.main``, ``bench.main``) after the
 precision set-up of :mod:`jaxtvfc.cli._common`.
@@ -56,7 +56,11 @@ class BenchCommand:
         p = sub.add_parser(BenchCommand.name, help=BenchCommand.__doc__, description=BenchCommand.__doc__)
         p.add_argument("--out", default=None,
                        help="output directory (default results/bench; with --quick results/quick/bench)")
-        p.add_argument("--quick", action="store_true", help="small sizes (smoke test)")
+        p.add_argument("--quick", action="store_true", help="small sizes (smoke test; = --preset quick)")
+        p.add_argument("--preset", choices=("full", "quick", "device"), default=None,
+                       help="sizes: full (default), quick (= --quick), device (a GPU/TPU: the headline at "
+                            "B = 1e5 and 1e6, the yardstick and memory in about 5 minutes; refused on CPU; "
+                            "default --out results/device/bench)")
         p.add_argument("--force", action="store_true",
                        help="let a --quick run overwrite a directory that holds a full benchmark")
         p.add_argument("--max-batch", type=int, default=None, metavar="B",
