@@ -1264,9 +1264,11 @@ def check_preset(preset: str, machine: dict) -> None:
     from jaxtvfc.resources import ResourceError
 
     if preset == "device" and not machine["accelerator"]:
-        raise ResourceError("--preset", f"device needs an accelerator (GPU or TPU); this process has "
-                            f"{machine['device_note']} (its sizes, B = 1e6, would run for hours on CPU): "
-                            "run `jaxtvfc bench` (full) or `jaxtvfc bench --quick` here")
+        found = ", ".join(f"{sum(1 for e in devs if e == d)} x {d}" for d in dict.fromkeys(devs)) if (
+            devs := [f"{d['platform']} ({d['kind']})" for d in machine.get("devices", [])]) else "no devices"
+        raise ResourceError("--preset", f"device needs an accelerator (GPU or TPU); JAX found {found} here, "
+                            "and its sizes (B = 1e6) would run for hours on CPU: run `jaxtvfc bench` (full) "
+                            "or `jaxtvfc bench --quick` here")
 
 
 def _previous_preset(out: Path) -> Optional[str]:

@@ -169,8 +169,8 @@ def test_device_preset_is_refused_on_cpu_and_sized_for_an_accelerator(tmp_path):
             bench.main(args)
         assert not (tmp_path / "dev").exists()  # refused before anything is written
     with pytest.raises(ResourceError, match="--preset"):
-        bench.check_preset("device", dict(accelerator=False, device_note="1 x cpu (cpu)"))
-    bench.check_preset("device", dict(accelerator=True, device_note="1 x gpu"))  # allowed
+        bench.check_preset("device", dict(accelerator=False, devices=[dict(platform="cpu", kind="cpu")] * 2))
+    bench.check_preset("device", dict(accelerator=True, devices=[]))  # allowed
     with pytest.raises(ResourceError, match="--quick is --preset quick"):
         bench.main(types.SimpleNamespace(**dict(vars(args), quick=True)))
     # The headline kernel at B = 1e5 and 1e6, checked against the device's memory.
