@@ -625,7 +625,7 @@ def triangle(scenario, *, seeds: Optional[int] = None, seed: Optional[int] = Non
         seed: noise seed (default the scenario's).
         record_every: trajectory decimation (default 1: every step, so that the drawn area is
             the reported :math:`R_s`; coarser records draw it to within one record's width).
-        figsize: (width, height) in inches (default 3.5 x 3.1: one paper column).
+        figsize: (width, height) in inches (default 4.8 x 3.4, the legend below the axis).
 
     Returns:
         the Figure (one axis).
@@ -659,7 +659,7 @@ def triangle(scenario, *, seeds: Optional[int] = None, seed: Optional[int] = Non
     recovered = float(np.mean(summ["recovered"]))
     _, loss = loss_profile(traj, summ, float(p.recover_eps), cfg.dt)
 
-    fig, ax = plt.subplots(figsize=figsize or (3.5, 3.1), layout="constrained")
+    fig, ax = plt.subplots(figsize=figsize or (4.8, 3.4), layout="constrained")
     for i in np.nonzero(np.asarray(p.attack_on) > 0)[0]:
         t0, t1 = float(max(p.attack_t_start[i], t[0])), float(min(p.attack_t_end[i], cfg.duration))
         if t1 > t0:
@@ -672,8 +672,7 @@ def triangle(scenario, *, seeds: Optional[int] = None, seed: Optional[int] = Non
     ax.axhline(1.0, color="0.5", lw=0.5)  # R_s integrates 1 - I (eq:def:RS): the area hangs from I = 1
     dt_rec = cfg.dt * every
     ax.fill_between(np.append(t, t[-1] + dt_rec), 1.0 - np.append(loss, loss[-1]), 1.0, step="post",
-                    color="C3", alpha=0.45, lw=0, label=f"loss area $R_s$ = {R_s:.3g} s: $1 - I$, $t_a$ to $t_r$"
-                    + (" (mean of draws)" if K > 1 else ""))
+                    color="C3", alpha=0.45, lw=0, label=f"loss area $R_s$ = {R_s:.3g} s" + (" (mean of draws)" if K > 1 else ""))
     after = t >= t_a
     k = int(np.argmin(np.where(after, mean, np.inf))) if after.any() else int(np.argmin(mean))
     ax.plot([t[k]], [mean[k]], "v", color="C3", ms=5, zorder=5, label=f"min $I$ = {mean[k]:.3g} at {t[k]:.3g} s")
