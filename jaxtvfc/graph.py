@@ -102,18 +102,18 @@ def k_nearest(positions, k: int) -> Edges:
     """Symmetrized k-nearest-neighbour graph of ``positions`` ``(N, n)``: each agent joined to the
     ``k`` others nearest to it (equal distances: the lower agent number first), then symmetrized.
 
-    O(N k log N) through a k-d tree (``scipy.spatial.cKDTree``), not an ``(N, N)`` distance table:
+    O(N k log N) through a k-d tree (``scipy.spatial.KDTree``), not an ``(N, N)`` distance table:
     each agent's ``k + 8`` nearest candidates are sorted by (distance, agent); an agent whose
     candidates end in a tie with its k-th neighbour takes every agent within that distance.
     """
-    from scipy.spatial import cKDTree
+    from scipy.spatial import KDTree
 
     pos = np.asarray(positions, dtype=float)
     n = len(pos)
     k = int(min(k, n - 1))
     if k <= 0:
         return ()
-    tree = cKDTree(pos)
+    tree = KDTree(pos)
     m = min(n, k + 9)  # the agent itself, k neighbours, 8 more to see ties past the k-th
     dist, idx = tree.query(pos, k=m)
     dist, idx = dist.reshape(n, m), idx.reshape(n, m)
@@ -135,7 +135,7 @@ def k_nearest(positions, k: int) -> Edges:
 
 def random_geometric(n_agents: int, radius: float, seed: int, max_tries: int = 1000) -> Edges:
     """Seeded random geometric graph: N points uniform in the unit square, joined when at most
-    ``radius`` apart (pairs from a k-d tree, ``scipy.spatial.cKDTree.query_pairs``: O(N log N + E);
+    ``radius`` apart (pairs from a k-d tree, ``scipy.spatial.KDTree.query_pairs``: O(N log N + E);
     connectivity from ``scipy.sparse.csgraph``), redrawn until connected.
 
     Raises:
@@ -143,12 +143,12 @@ def random_geometric(n_agents: int, radius: float, seed: int, max_tries: int = 1
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
-    from scipy.spatial import cKDTree
+    from scipy.spatial import KDTree
 
     rng = np.random.default_rng(seed)
     for _ in range(max_tries):
         pts = rng.uniform(size=(n_agents, 2))
-        pairs = cKDTree(pts).query_pairs(radius, output_type="ndarray").reshape(-1, 2)
+        pairs = KDTree(pts).query_pairs(radius, output_type="ndarray").reshape(-1, 2)
         adj = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n_agents, n_agents))
         if connected_components(adj, directed=False)[0] == 1:
             pairs = np.sort(pairs, axis=1)
