@@ -53,8 +53,6 @@ __all__ = [
     # concept modules
     "attacks", "config", "controller", "defaults", "detector", "dynamics", "errors", "estimator",
     "graph", "metrics", "noise", "scenario", "sensors", "tables", "trajectories",
-    # the layers that use the model (packages, imported on demand)
-    "engine",
     # the closed loop
     "SimResult", "SimState", "StepOut", "init_sim", "sim_step", "simulate", "simulate_one",
     # scenarios and containers

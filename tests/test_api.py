@@ -117,7 +117,7 @@ def test_public_names_exist():
 
 
 def test_package_all_is_the_pinned_surface():
-    assert set(jaxtvfc.__all__) == MODULES | FUNCTIONS | CLASSES | {"__version__"} | {"engine"}
+    assert set(jaxtvfc.__all__) == MODULES | FUNCTIONS | CLASSES | {"__version__"}
 
 
 def test_modules_are_modules_of_the_package():
