@@ -18,6 +18,7 @@ from collections.abc import Sequence
 from typing import Optional
 
 import jax
+import jax.core
 import jax.numpy as jnp
 import jax.random as jr
 import jax.tree_util as jtu
@@ -34,8 +35,18 @@ __all__ = [
 
 
 def stack_params(ps: Sequence[Params]) -> Params:
-    """Stack Params of one Config on a new leading batch axis."""
-    return jtu.tree_map(lambda *x: jnp.stack(x), *ps)
+    """Stack Params of one Config on a new leading batch axis.
+
+    Concrete leaves are stacked on the host (``np.stack``, then one transfer per leaf): an eager
+    ``jnp.stack`` of B arrays compiles a B-operand kernel per leaf shape, minutes for B = 1,024
+    on a loaded 2-core machine. Traced leaves (a caller under ``jit``) use ``jnp.stack``.
+    """
+    def stack(*x):
+        if any(isinstance(v, jax.core.Tracer) for v in x):
+            return jnp.stack(x)
+        return jnp.asarray(np.stack([np.asarray(v) for v in x]), dtype=jnp.result_type(x[0]))
+
+    return jtu.tree_map(stack, *ps)
 
 
 def broadcast_params(p: Params, batch: int) -> Params:

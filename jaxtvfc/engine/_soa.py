@@ -546,9 +546,34 @@ def _whole(eqn, ins: list[np.ndarray]):
     return [_unstack(o) for o in outs]
 
 
-_IDENTITY: frozenset[Primitive] = frozenset([_P.sharding_constraint_p, _P.device_put_p, lax.optimization_barrier_p])
-"""Primitives that only place or annotate values (``device_put``, sharding constraints, barriers):
-identities on the elements of one shard."""
+def _private_primitives(*where: tuple[str, str]) -> list[Primitive]:
+    """Primitive objects JAX 0.10.1 has no public name for (``reshard`` under a mesh, ``pvary`` in
+    ``shard_map``, ``copy``): looked up by module and attribute, skipped where a JAX version lacks
+    one (never by the primitive's string name)."""
+    import importlib
+
+    found = []
+    for module, attr in where:
+        try:
+            prim = getattr(importlib.import_module(module), attr, None)
+        except ImportError:  # pragma: no cover - a JAX without the module
+            prim = None
+        if isinstance(prim, Primitive):
+            found.append(prim)
+    return found
+
+
+_IDENTITY: frozenset[Primitive] = frozenset(
+    [_P.sharding_constraint_p, _P.device_put_p, lax.optimization_barrier_p]
+    + _private_primitives(
+        ("jax._src.pjit", "reshard_p"),
+        ("jax._src.pjit", "layout_constraint_p"),
+        ("jax._src.core", "pvary_p"),
+        ("jax._src.lax.lax", "copy_p"),
+    )
+)
+"""Primitives that only place, copy or annotate values (``device_put``, sharding and layout
+constraints, ``reshard``, ``pvary``, ``copy``, barriers): identities on the elements of one shard."""
 
 
 def _eqn(ctx: _Ctx, eqn, ins: list[np.ndarray]) -> list[np.ndarray]:
