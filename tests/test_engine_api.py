@@ -133,7 +133,9 @@ def test_unhandled_primitive_is_one_error_line(seeds_only, monkeypatch, capsys):
     of its table) ends the CLI with exit 2 and one ``ERROR:`` line naming it and the workaround."""
     monkeypatch.setattr(_soa, "_ELEMENTWISE", _soa._ELEMENTWISE - {lax.mul_p})
     monkeypatch.setenv(engine.ENGINE_ENV, "soa")
-    code = cli.main(["sweep", str(seeds_only / "spec.toml"), "--out", str(seeds_only / "out-err"), "--quiet"])
+    # Another duration than the other sweep's: a Config no kernel was compiled for, so it is traced.
+    code = cli.main(["sweep", str(seeds_only / "spec.toml"), "scenario.duration=0.06", "--out",
+                     str(seeds_only / "out-err"), "--quiet"])
     err = capsys.readouterr().err
     assert code == 2, err
     lines = [ln for ln in err.splitlines() if ln.strip()]
