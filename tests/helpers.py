@@ -110,3 +110,16 @@ def run_kernel(cfg, params, noise: dict, n_steps: int | None = None, *, device: 
     out = {k: np.asarray(v) for k, v in outs._asdict().items()}
     out["summary"] = {k: np.asarray(v) for k, v in summary._asdict().items()}
     return out
+
+
+def default_sigint() -> None:
+    """``preexec_fn`` of a child that a test interrupts with SIGINT: the handler back at its default.
+
+    A shell starts background jobs (``cmd &``, ``nohup``) with SIGINT ignored, the children inherit
+    that, and Python then installs no KeyboardInterrupt handler, so a test sending SIGINT would
+    see nothing happen. Restoring the default before ``exec`` makes the child behave as under a
+    terminal, wherever the suite itself was started.
+    """
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)

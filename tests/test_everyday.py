@@ -30,6 +30,7 @@ from pathlib import Path
 import pytest
 
 from jaxtvfc.cli import main
+from tests.helpers import default_sigint
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -163,7 +164,7 @@ def test_a_hard_stop_leaves_no_session_running(tmp_path, signals):
     env = dict(os.environ, JAX_PLATFORMS="cpu", JAXTVFC_ENGINE="soa")  # the scalarized kernel's compile: seconds
     proc = subprocess.Popen([sys.executable, "-m", "jaxtvfc", "sweep", str(spec), "--out", str(out), "--chunk-size",
                              "1", "--quiet"], cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True, preexec_fn=default_sigint)
     _wait_for(out / "manifest.json", '"running"', proc)
     time.sleep(1.0)  # into the first chunk (its compile)
     lines: list[str] = []

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from tests.helpers import default_sigint
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, JAX_PLATFORMS="cpu")
@@ -577,7 +578,8 @@ def test_sigint_during_run_exits_130_with_one_line(tmp_path):
     path.write_text("[scenario]\nduration = 50000.0\nrecord_every = 0\n[metrics]\nwindow = [15.0, 40.0]\n")
     out = tmp_path / "o"
     proc = subprocess.Popen([sys.executable, "-m", "jaxtvfc", "run", str(path), "--out", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=ENV)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=ENV,
+                            preexec_fn=default_sigint)
     deadline = time.time() + 120
     while not out.is_dir() and time.time() < deadline:  # the directory appears once every check passed
         time.sleep(0.2)
@@ -606,7 +608,8 @@ def paper_cache(tmp_path_factory):
 def _paper(out, cache, **kw):
     env = dict(ENV, JAXTVFC_XLA_CACHE=str(cache))
     return subprocess.Popen([sys.executable, "-m", "jaxtvfc", "paper", "--quick", "--out", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=env, **kw)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=env,
+                            preexec_fn=default_sigint, **kw)
 
 
 @pytest.fixture(scope="session")

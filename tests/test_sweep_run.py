@@ -38,6 +38,7 @@ from jaxtvfc.errors import SweepError
 from jaxtvfc.scenario import build_scenario
 from jaxtvfc.sweep import run, store
 from jaxtvfc.sweep.spec import _point_indices, load_spec, plan, variant_document
+from tests.helpers import default_sigint
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, JAX_PLATFORMS="cpu")
@@ -223,7 +224,8 @@ def test_stop_event_then_resume(specs, reference, tmp_path):
 
 def _cli(args, **kw):
     return subprocess.Popen([sys.executable, "-m", "jaxtvfc", *map(str, args)], cwd=REPO, env=kw.pop("env", ENV),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=default_sigint, **kw)
 
 
 def _wait_for_chunk(proc, out: Path, timeout: float = 240.0) -> int:
