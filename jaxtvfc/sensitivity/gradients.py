@@ -574,6 +574,7 @@ def run_gradients(
     session = dict(started=io.now(), ended=None, executor="local", devices=1, skipped=len(done), ran=0,
                    status="running")
     manifest["sessions"].append(session)
+    runmod.register_session(rd, manifest, session)  # before the manifest says "running": a hard stop closes it
     rd.write_manifest(manifest)
     ran = 0
 
@@ -588,12 +589,14 @@ def run_gradients(
             chunk_fn=lambda ctx, c: _run_chunk(ctx, c, inputs, rows, objective, used, temperature, labels),
             stop=stop, on_done=on_done)
     except BaseException:
+        runmod.unregister_session(session)
         session.update(ended=io.now(), ran=ran, status="failed")
         rd.write_manifest(manifest)
         raise
     session.update(ran=ran)
     finished = rd.finished(manifest["chunks"], run_hash)
     if len(finished) < len(ctx.chunks):
+        runmod.unregister_session(session)
         session.update(ended=io.now(), status="interrupted")
         rd.write_manifest(manifest)
         raise runmod.Interrupted(len(finished), len(ctx.chunks))
@@ -613,6 +616,7 @@ def run_gradients(
         assert isinstance(sens, dict)
         sens["fd"] = dict(file="fd.parquet", rows=n_fd,
                           max_rel_err={lab: float(fd.loc[fd["input"] == lab, "rel_err"].max()) for lab in labels})
+    runmod.unregister_session(session)
     session.update(ended=io.now(), status="complete")
     io.finish_manifest(manifest, table=dict(file="table.parquet", rows=len(table), columns=list(table.columns),
                                             csv=bool(csv)))
