@@ -33,9 +33,12 @@ t_start = 0.5
 t_end = 1.5
 bias = [1.0, 1.0]
 """
+# A metrics window inside the 2 s run: `jaxtvfc run`, and so every sweep variant, refuses the default
+# [15, 40] s window of a 2 s run (it holds no step).
+WINDOWED = BASE + "[metrics]\nwindow = [0.5, 2.0]\n"
 
 
-def _spec(tmp_path: Path, body: str, base: str = BASE) -> Path:
+def _spec(tmp_path: Path, body: str, base: str = WINDOWED) -> Path:
     (tmp_path / "base.toml").write_text(textwrap.dedent(base))
     path = tmp_path / "spec.toml"
     path.write_text(textwrap.dedent(body))
@@ -199,12 +202,17 @@ def test_overrides_parse_as_toml_values(text, key, value):
     assert parse_override(text) == (key, value)
 
 
-@pytest.mark.parametrize("text,field", [("gains.kappa_g", "override"), ("gains.kapa_g=1", "override"),
-                                        ("attack.delta=2", "override")])
-def test_bad_overrides_are_refused(text, field):
+@pytest.mark.parametrize("text,field,phrase", [
+    ("gains.kappa_g", "gains.kappa_g", "is not KEY=VALUE"),
+    ("gains.kapa_g=1", "gains.kapa_g", "did you mean 'gains.kappa_g'?"),
+    ("attack.delta=2", "attack.delta", "'attack[0].delta'"),
+])
+def test_bad_overrides_are_refused(text, field, phrase):
+    """The error names the override's key (not the word "override") and says what would work."""
     with pytest.raises(SweepError) as info:
         parse_override(text)
     assert info.value.field == field
+    assert phrase in info.value.message
 
 
 def test_noise_modes_are_one_vocabulary_and_old_spec_hashes_hold(tmp_path):
@@ -220,7 +228,7 @@ def test_noise_modes_are_one_vocabulary_and_old_spec_hashes_hold(tmp_path):
         body = (f'[sweep]\nbase = "base.toml"\nseeds = 2\nnoise = "{mode}"\n'
                 '[[sweep.grid]]\nkey = "gains.kappa_g"\nvalues = [0.5, 1.0]\n')
         (tmp_path / mode).mkdir()
-        spec = load_spec(_spec(tmp_path / mode, body))
+        spec = load_spec(_spec(tmp_path / mode, body, base=BASE))  # the base the golden digests were taken on
         assert spec.noise == mode
         assert spec.metrics == DEFAULT_METRICS
         if mode in golden:
