@@ -187,7 +187,8 @@ def test_numpy_references_agree_on_a_masked_graph():
     )
     for b, p in enumerate([p_m, p_m._replace(edge_weights=jnp.asarray(w1))]):
         want_b = run_kernel(cfg_m, p, noise)["summary"]
-        for f in want_b:
+        assert set(ref.SUMMARY_FIELDS) <= set(nb)  # the reference's summary (no growth/resilience family)
+        for f in (f for f in want_b if f in nb):
             np.testing.assert_allclose(np.asarray(nb[f][b], float), np.asarray(want_b[f], float),
                                        **t, err_msg=f"{b}: {f}")
 
