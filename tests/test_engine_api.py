@@ -12,8 +12,6 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import textwrap
 from pathlib import Path
 
@@ -221,14 +219,3 @@ def test_trajectories_match_summaries():
     one = jaxtvfc.simulate(sc, jr.key(5), params=jax.tree.map(lambda x: x[1], pb), record_every=2)
     assert slow.trajectory is not None and one.trajectory is not None
     np.testing.assert_allclose(slow.trajectory.index[1], np.asarray(one.trajectory.index), rtol=1e-12)
-
-
-@pytest.mark.slow
-def test_table1_example_runs():
-    """``python examples/table1_modes.py`` (32 seeds of one scenario, nothing varying) prints its
-    table (it crashed on the vmap kernel before)."""
-    proc = subprocess.run([sys.executable, str(REPO / "examples" / "table1_modes.py")], capture_output=True,
-                          text=True, cwd=REPO, timeout=3000)
-    assert proc.returncode == 0, proc.stderr
-    rows = [ln for ln in proc.stdout.splitlines() if "(paper" in ln]
-    assert len(rows) == 6, proc.stdout

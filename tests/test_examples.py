@@ -160,7 +160,10 @@ def test_readme_block_runs(block, tmp_path):
 def test_example_runs(script, tmp_path):
     work = _workdir(tmp_path)
     before = _results_status()
-    assert _run([sys.executable, str(script)], work, script.name).strip()
+    out = _run([sys.executable, str(script)], work, script.name)
+    assert out.strip()
+    if script.name == "table1_modes.py":  # 32 seeds of one scenario, nothing varying (it crashed on vmap before)
+        assert len([ln for ln in out.splitlines() if "(paper" in ln]) == 6, out
     assert _results_status() == before, f"{script.name} wrote into the checkout's results/"
 
 
