@@ -39,7 +39,15 @@ import jax.tree_util as jtu
 import numpy as np
 from jax import lax
 
-from jaxtvfc import attacks, controller, detector, dynamics, estimator, graph, metrics, sensors, trajectories
+import jaxtvfc.attacks as attacks
+import jaxtvfc.controller as controller
+import jaxtvfc.detector as detector
+import jaxtvfc.dynamics as dynamics
+import jaxtvfc.estimator as estimator
+import jaxtvfc.graph as graph
+import jaxtvfc.metrics as metrics
+import jaxtvfc.sensors as sensors
+import jaxtvfc.trajectories as trajectories
 from jaxtvfc._linalg import small_sum
 from jaxtvfc._types import AgentBool, AgentScalar, AgentVector, Array, Bool, Int, Scalar
 from jaxtvfc.config import Config, Params

@@ -52,7 +52,7 @@ from typing import NamedTuple, Optional
 import jax.numpy as jnp
 import numpy as np
 
-from jaxtvfc import _linalg
+import jaxtvfc._linalg as _linalg
 from jaxtvfc._types import AgentScalar, AgentVector, Array, Float, Int, ScalarLike
 from jaxtvfc.errors import ScenarioError
 from jaxtvfc.params import DECLS, Params

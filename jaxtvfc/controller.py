@@ -23,7 +23,8 @@ from typing import Optional
 
 import jax.numpy as jnp
 
-from jaxtvfc import _linalg, graph
+import jaxtvfc._linalg as _linalg
+import jaxtvfc.graph as graph
 from jaxtvfc._types import AgentMatrix, AgentScalar, AgentVector, Array, Bool, EdgeVector, ScalarLike
 from jaxtvfc.config import Config, Params
 

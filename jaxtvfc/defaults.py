@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.stats
 
-from jaxtvfc import trajectories
+import jaxtvfc.trajectories as trajectories
 from jaxtvfc.config import check_components
 from jaxtvfc.errors import ScenarioError
 from jaxtvfc.params import DECLS, Decl, Params, _NEVER, default_float_dtype, params_shapes

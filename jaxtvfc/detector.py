@@ -87,7 +87,8 @@ from typing import Optional
 import jax
 import jax.numpy as jnp
 
-from jaxtvfc import _linalg, estimator
+import jaxtvfc._linalg as _linalg
+import jaxtvfc.estimator as estimator
 from jaxtvfc._types import AgentBool, AgentScalar, AgentVector, Array, Float, ScalarLike
 from jaxtvfc.config import Config, Detector, Params
 

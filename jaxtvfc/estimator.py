@@ -31,7 +31,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from jaxtvfc import _linalg
+import jaxtvfc._linalg as _linalg
 from jaxtvfc._types import AgentScalar, AgentVector, Array, Float, InfoMatrix, Matrix, Scalar, ScalarLike
 from jaxtvfc.config import Config, Params
 

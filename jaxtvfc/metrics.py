@@ -68,7 +68,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from jaxtvfc import graph
+import jaxtvfc.graph as graph
 from jaxtvfc._linalg import safe_norm, small_sum
 from jaxtvfc._types import AgentBool, AgentInt, AgentScalar, AgentVector, Array, Bool, Int, Scalar
 from jaxtvfc.config import Config, Params

@@ -25,7 +25,10 @@ from typing import Any, NamedTuple, Optional, cast
 
 import numpy as np
 
-from jaxtvfc import attacks, graph, limits, trajectories
+import jaxtvfc.attacks as attacks
+import jaxtvfc.graph as graph
+import jaxtvfc.limits as limits
+import jaxtvfc.trajectories as trajectories
 from jaxtvfc.config import Config, Mode, Trajectory
 from jaxtvfc.errors import ScenarioError, did_you_mean
 from jaxtvfc.params import DECLS, DEFAULT_PERIOD, FORMS, Decl, Params, check_plain

@@ -29,7 +29,11 @@ from typing import NamedTuple, Optional
 import jax.numpy as jnp
 import jax.tree_util as jtu
 
-from jaxtvfc import attacks, controller, detector, estimator, graph
+import jaxtvfc.attacks as attacks
+import jaxtvfc.controller as controller
+import jaxtvfc.detector as detector
+import jaxtvfc.estimator as estimator
+import jaxtvfc.graph as graph
 from jaxtvfc._linalg import small_sum
 from jaxtvfc._types import AgentScalar, AgentVector, Array, EdgeVector, Float, Int
 from jaxtvfc.config import Config, Params

@@ -18,8 +18,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from jaxtvfc import metrics
-
+import jaxtvfc.metrics as metrics
 __all__ = ["SUMMARY_PER_AGENT", "SUMMARY_SCALARS", "mean_interval", "summary_frame", "t_half_width",
            "timeseries_frame"]
 

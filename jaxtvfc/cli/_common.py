@@ -159,7 +159,7 @@ def load_spec(path, overrides: Sequence[str] = ()):
     import tomllib
 
     from jaxtvfc.errors import SweepError, did_you_mean
-    from jaxtvfc.sweep import spec as specmod
+    import jaxtvfc.sweep.spec as specmod
 
     if not overrides:
         return specmod.load_spec(path)

@@ -100,7 +100,7 @@ class CalibrateCommand:
         enable_precision(args)
         from jaxtvfc.errors import ScenarioError
         from jaxtvfc.scenario import read_toml
-        from jaxtvfc.sensitivity import calibrate as C
+        import jaxtvfc.sensitivity.calibrate as C
 
         for flag in ("starts", "steps", "seeds"):
             v = getattr(args, flag)

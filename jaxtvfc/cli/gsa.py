@@ -58,7 +58,7 @@ class GsaCommand:
 
         from jaxtvfc.cli.calibrate import _bounds
         from jaxtvfc.errors import ScenarioError
-        from jaxtvfc.sensitivity import sobol as G
+        import jaxtvfc.sensitivity.sobol as G
         from jaxtvfc.sensitivity.derivatives import OBJECTIVES
 
         triples = _bounds(args.vary, "--vary")

@@ -43,7 +43,7 @@ def _positive(flag: str, value, integer: bool = False, upper=None) -> None:
 def _check_objective(objective: str) -> None:
     """An objective of :data:`jaxtvfc.sensitivity.derivatives.OBJECTIVES` (else the closest named)."""
     from jaxtvfc.errors import ScenarioError, did_you_mean
-    from jaxtvfc.sensitivity import derivatives as S
+    import jaxtvfc.sensitivity.derivatives as S
 
     if objective not in S.OBJECTIVES:
         raise ScenarioError("--objective", f"unknown objective {objective!r}{did_you_mean(objective, S.OBJECTIVES)}; "
@@ -134,7 +134,7 @@ def sensitivity_report(doc, sc, keys, objective: str, seeds: int = 1, seed: int 
     import jax.numpy as jnp
     import numpy as np
 
-    from jaxtvfc.sensitivity import derivatives as S
+    import jaxtvfc.sensitivity.derivatives as S
 
     _check_objective(objective)
     idx = S.OBJECTIVES.index(objective)
@@ -312,8 +312,8 @@ def _run_sweep_form(args) -> int:
     import sys
 
     from jaxtvfc.errors import ScenarioError
-    from jaxtvfc.sensitivity import gradients
-    from jaxtvfc.sweep import run as runmod
+    import jaxtvfc.sensitivity.gradients as gradients
+    import jaxtvfc.sweep.run as runmod
 
     for flag, value in (("--json", args.json), ("--plot", args.plot), ("--seeds", args.seeds),
                         ("--seed", args.seed)):
@@ -423,7 +423,7 @@ class AttackSearchCommand:
         import numpy as np
 
         from jaxtvfc.errors import ScenarioError
-        from jaxtvfc.sensitivity import attack_search as A
+        import jaxtvfc.sensitivity.attack_search as A
 
         _positive("--budget", args.budget)
         _positive("--stealth", args.stealth, upper=1.0)
@@ -524,7 +524,7 @@ class SobolCommand:
         import numpy as np
 
         from jaxtvfc.errors import ScenarioError
-        from jaxtvfc.sensitivity import sobol as G
+        import jaxtvfc.sensitivity.sobol as G
 
         keys, bounds = parse_vary(args.vary)
         _check_objective(args.objective)

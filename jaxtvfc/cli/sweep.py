@@ -18,7 +18,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from jaxtvfc.cli import report as _fig  # the figure flags: --where, --figsize, --style
+import jaxtvfc.cli.report as _fig  # the figure flags: --where, --figsize, --style
 from jaxtvfc.cli._common import (
     add_precision,
     analysis,
@@ -88,7 +88,7 @@ class SweepCommand:
     @staticmethod
     def run(args) -> int:
         enable_precision(args)
-        from jaxtvfc.sweep import run as runmod
+        import jaxtvfc.sweep.run as runmod
 
         spec = load_spec(args.spec, args.overrides)
         memory = memory_flag(args.memory)
@@ -144,7 +144,7 @@ class TableCommand:
     @staticmethod
     def run(args) -> int:
         from jaxtvfc import io
-        from jaxtvfc.sweep import store
+        import jaxtvfc.sweep.store as store
 
         st = analysis("sweep_tables")
 

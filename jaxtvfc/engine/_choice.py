@@ -12,7 +12,7 @@ import jax.random as jr
 
 from jaxtvfc._simulate import attacked_step, init_sim
 from jaxtvfc.config import Config
-from jaxtvfc.engine import _soa
+import jaxtvfc.engine._soa as _soa
 from jaxtvfc.engine._options import ENGINES, EngineError
 from jaxtvfc.noise import draw_noise
 

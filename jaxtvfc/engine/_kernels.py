@@ -31,7 +31,7 @@ from jax import lax
 from jaxtvfc import attacks, metrics
 from jaxtvfc._simulate import attacked_step, init_sim, init_system, simulate_one, system_step, twin_step
 from jaxtvfc.config import Config, Params
-from jaxtvfc.engine import _soa
+import jaxtvfc.engine._soa as _soa
 from jaxtvfc.engine._batched import batch_size, pad_rows
 from jaxtvfc.engine._lanes import stride_friendly, twin_width
 from jaxtvfc.engine._twin import Fixed, chunk_inputs, noise_batched

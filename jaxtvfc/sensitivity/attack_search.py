@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
 
-from jaxtvfc.sensitivity import derivatives as S
+import jaxtvfc.sensitivity.derivatives as S
 from jaxtvfc.config import Config, Params
 
 __all__ = ["SearchResult", "neutral_attack", "project_ball", "search", "simulate_profile"]

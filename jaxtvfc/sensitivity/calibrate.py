@@ -37,7 +37,7 @@ import numpy as np
 
 from jaxtvfc.config import Config, Params
 from jaxtvfc.errors import ScenarioError
-from jaxtvfc.sensitivity import derivatives as S
+import jaxtvfc.sensitivity.derivatives as S
 
 __all__ = ["CHI2_1_95", "Free", "Row", "apply_free", "calibrate", "make_free", "report_markdown", "residuals_and_jacobian", "run_study", "study_report"]
 

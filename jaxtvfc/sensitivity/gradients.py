@@ -75,8 +75,9 @@ from jaxtvfc._types import Array, Float, Int, Scalar, ScalarLike
 from jaxtvfc.config import Config
 from jaxtvfc.errors import ScenarioError, SweepError
 from jaxtvfc.params import Params
-from jaxtvfc.sweep import pipeline, store
-from jaxtvfc.sweep import run as runmod
+import jaxtvfc.sweep.pipeline as pipeline
+import jaxtvfc.sweep.store as store
+import jaxtvfc.sweep.run as runmod
 from jaxtvfc.sweep.spec import Plan, SweepSpec, plan
 
 __all__ = [
@@ -151,7 +152,7 @@ def resolve_wrt(pl: Plan, keys: Sequence[str]) -> tuple[tuple[WrtInput, ...], di
             scenario does not have, or a leaf that is zero everywhere at some grid point (no
             scale to differentiate).
     """
-    from jaxtvfc.sensitivity import derivatives as S
+    import jaxtvfc.sensitivity.derivatives as S
     from jaxtvfc.sweep.spec import _base_document
 
     if not keys:
@@ -258,7 +259,7 @@ def value_and_derivative(cfg: Config, params: Params, key, rows: Int[Array, " n_
     import jax
     from jax import lax
 
-    from jaxtvfc.sensitivity import derivatives as S
+    import jaxtvfc.sensitivity.derivatives as S
 
     idx = S.OBJECTIVES.index(objective)
     theta0 = lax.stop_gradient(_theta_of(params, inputs, rows))
@@ -275,7 +276,7 @@ def value_and_derivative(cfg: Config, params: Params, key, rows: Int[Array, " n_
 
 
 def _objective_at(cfg, params, key, rows, theta, theta0, temperature, *, inputs, objective):
-    from jaxtvfc.sensitivity import derivatives as S
+    import jaxtvfc.sensitivity.derivatives as S
 
     v = S.run_objectives(cfg, _with_theta(params, inputs, rows, theta, theta0), key, temperature=temperature)
     return v[S.OBJECTIVES.index(objective)]
@@ -425,7 +426,7 @@ def central_differences(ctx: pipeline.SweepContext, table, inputs, rows: dict, o
     import jax.numpy as jnp
     import pandas as pd
 
-    from jaxtvfc.sensitivity import derivatives as S
+    import jaxtvfc.sensitivity.derivatives as S
 
     sel = table.iloc[_fd_rows(len(table), fd_points)]
     m = len(labels)
@@ -520,7 +521,7 @@ def run_gradients(
         SweepError: ``out`` holds another run, or the job does not fit the memory budget.
         Interrupted: ``stop`` was set or ``max_chunks`` reached (finished chunks are kept).
     """
-    from jaxtvfc.sensitivity import derivatives as S
+    import jaxtvfc.sensitivity.derivatives as S
 
     t0 = time.perf_counter()
     if objective not in S.OBJECTIVES:

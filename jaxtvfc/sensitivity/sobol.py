@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxtvfc.sensitivity import derivatives as S
+import jaxtvfc.sensitivity.derivatives as S
 
 __all__ = ["evaluate_batched", "morris_indices", "save_samples", "scenario_model", "sobol_indices"]
 

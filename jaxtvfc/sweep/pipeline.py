@@ -31,7 +31,7 @@ from typing import Any, NamedTuple, Optional
 
 import numpy as np
 
-from jaxtvfc.sweep import store
+import jaxtvfc.sweep.store as store
 from jaxtvfc.sweep.spec import Group, Plan, SweepSpec, plan
 
 __all__ = [

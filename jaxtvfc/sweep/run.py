@@ -50,7 +50,8 @@ import numpy as np
 
 from jaxtvfc import io, resources
 from jaxtvfc.errors import SweepError
-from jaxtvfc.sweep import pipeline, store
+import jaxtvfc.sweep.pipeline as pipeline
+import jaxtvfc.sweep.store as store
 from jaxtvfc.sweep.pipeline import SweepContext, chunk_metadata, chunk_plan, chunk_records, run_chunks
 from jaxtvfc.sweep.spec import check_counts, table_bytes
 from jaxtvfc.sweep.spec import Group, Plan, SweepSpec, plan

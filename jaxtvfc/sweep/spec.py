@@ -43,7 +43,7 @@ from jaxtvfc.metrics import Summary
 from jaxtvfc.noise import NOISE_MODES  # the one vocabulary: common, independent, hash
 from jaxtvfc.params import Params
 from jaxtvfc.scenario import KEYFRAME_KEYS, SCHEMA, Scenario, build_scenario, read_toml
-from jaxtvfc.sweep import store
+import jaxtvfc.sweep.store as store
 
 __all__ = [
     "Axis",
