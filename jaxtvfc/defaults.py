@@ -84,7 +84,7 @@ def _initial_state(cfg, params: Params, given: dict) -> Params:
     return params._replace(x0=x0, v0=v0, xhat0=xhat0)
 
 
-def default_params(cfg, dtype=None, **overrides: Any) -> Params:
+def default_params(cfg, dtype=None, *, check: bool = True, host: bool = False, **overrides: Any) -> Params:
     r"""Params with the declared defaults (the paper's simulation section), overridden by keyword.
 
     Defaults (each from its :class:`Decl`): :math:`\kappa_f = \kappa_g = 2`, :math:`\sigma = I`,
@@ -100,6 +100,10 @@ def default_params(cfg, dtype=None, **overrides: Any) -> Params:
     Args:
         cfg: the static structure (only its sizes are read).
         dtype: float dtype of every leaf (default :func:`default_float_dtype`).
+        check: run :func:`validate` on the result (a caller that changes leaves afterwards and
+            validates then, like the scenario loader, passes ``False``).
+        host: leaves as NumPy arrays instead of device arrays (a planner building thousands of
+            variants skips the transfers; ``jit`` takes either).
         **overrides: any Params field, as array-likes (broadcast to its declared shape).
 
     Returns:
@@ -109,6 +113,7 @@ def default_params(cfg, dtype=None, **overrides: Any) -> Params:
         ScenarioError: an override has an unknown name, a wrong shape, or an invalid value.
     """
     dtype = dtype or default_float_dtype()
+    np_dtype = np.dtype(jax.dtypes.canonicalize_dtype(dtype))
     unknown = set(overrides) - set(DECLS)
     if unknown:
         raise ScenarioError(sorted(unknown)[0], f"unknown parameter; allowed: {', '.join(Params._fields)}")
@@ -142,9 +147,15 @@ def default_params(cfg, dtype=None, **overrides: Any) -> Params:
                 raise ScenarioError(
                     name, f"has shape {arr.shape}, expected {want} (or broadcastable to it)"
                 ) from None
-        leaves[name] = jnp.asarray(arr, dtype=dtype)
-    params = _initial_state(cfg, Params(**leaves), given)
-    validate(cfg, params)
+        leaves[name] = np.asarray(arr, dtype=np_dtype)
+    # One transfer of every leaf (a jnp.asarray per leaf costs ~0.1 ms of dispatch each: a sweep's
+    # plan builds thousands of scenarios).
+    params = Params(**leaves) if host else Params(*jax.device_put([leaves[name] for name in Params._fields]))
+    params = _initial_state(cfg, params, given)
+    if host:
+        params = params._replace(**{n: np.asarray(getattr(params, n), np_dtype) for n in ("x0", "v0", "xhat0")})
+    if check:
+        validate(cfg, params)
     return params
 
 
@@ -158,12 +169,19 @@ def _psd(name: str, arr: np.ndarray, strict: bool = True) -> None:
 
 def _check_bounds(name: str, decl: Decl, arr: np.ndarray) -> None:
     flat = arr.reshape(-1)
-    for v in flat:
-        if math.isnan(v) or (math.isinf(v) and not decl.allow_inf):
-            raise ScenarioError(name, "must be finite (no NaN or inf)")
+    if np.isnan(flat).any() or (not decl.allow_inf and np.isinf(flat).any()):
+        raise ScenarioError(name, "must be finite (no NaN or inf)")
     if decl.form in ("matrix", "agent_matrix"):
         return  # matrices: definiteness below, not elementwise bounds
-    for v in flat:
+    if decl.allowed is not None:
+        bad = ~np.isin(flat, np.asarray(decl.allowed, dtype=float))
+    else:
+        bad = np.zeros(flat.shape, dtype=bool)
+        if decl.lo is not None:
+            bad |= flat <= decl.lo if decl.lo_open else flat < decl.lo
+        if decl.hi is not None:
+            bad |= flat >= decl.hi if decl.hi_open else flat > decl.hi
+    for v in flat[bad][:1]:  # the declaration's own check words the message
         try:
             decl.check_value(name, float(v))
         except ScenarioError as err:

@@ -441,8 +441,13 @@ def _attack_structure(plain: dict, ov: dict) -> dict:
 # --- the loader ----------------------------------------------------------------------------------
 
 
-def build_scenario(spec: dict[str, Any]) -> Scenario:
+def build_scenario(spec: dict[str, Any], *, host: bool = False) -> Scenario:
     """Build a validated :class:`Scenario` from a parsed TOML document (see :data:`SCHEMA`).
+
+    Args:
+        spec: the document.
+        host: Params leaves as NumPy arrays (a sweep's planner builds thousands of variants and
+            stacks them host-side; the default gives device arrays).
 
     Raises:
         ScenarioError: naming the first offending field as written in the file.
@@ -507,16 +512,20 @@ def build_scenario(spec: dict[str, Any]) -> Scenario:
     offset = _vector("initial.offset", spec.get("initial", {}).get("offset", 0.0), n)
     x0, xhat0 = ov.pop("x0", None), ov.pop("xhat0", None)
     with _toml_fields(attack_tables):
-        params = default_params(cfg, **ov)
-    for table, kind, numbers in attack_kinds:
-        attacks.check_kind(kind, numbers, table)
+        params = default_params(cfg, check=False, host=host, **ov)  # validated once, below, with x0 final
     x0 = (np.asarray(params.x0, dtype=float) if x0 is None else x0) + offset
     dtype = params.x0.dtype
-    import jax.numpy as jnp
+    xhat0 = x0 if xhat0 is None else xhat0
+    if host:
+        params = params._replace(x0=np.asarray(x0, dtype), xhat0=np.asarray(xhat0, dtype))
+    else:
+        import jax.numpy as jnp
 
-    params = params._replace(x0=jnp.asarray(x0, dtype), xhat0=jnp.asarray(x0 if xhat0 is None else xhat0, dtype))
-    with _toml_fields():
+        params = params._replace(x0=jnp.asarray(x0, dtype), xhat0=jnp.asarray(xhat0, dtype))
+    with _toml_fields(attack_tables):
         validate(cfg, params)
+    for table, kind, numbers in attack_kinds:
+        attacks.check_kind(kind, numbers, table)
     sc = spec.get("scenario", {})
     seed = _input(spec, "scenario.seed")
     return Scenario(cfg, params, str(sc.get("name", "scenario")), seed, str(sc.get("description", "")))

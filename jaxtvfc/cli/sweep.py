@@ -77,7 +77,10 @@ class SweepCommand:
         p.add_argument("--executor", choices=("local", "dask"), default="local", help="where chunks run")
         p.add_argument("--scheduler", default=None, help="Dask scheduler address (with --executor dask)")
         p.add_argument("--dry-run", action="store_true",
-                       help="print the variants, groups, chunk plan and time/memory estimates; run nothing")
+                       help="print the variants, groups, chunk plan and memory estimate (in seconds), then the "
+                            "time estimate from a short warm run of the largest group; run nothing")
+        p.add_argument("--no-time", action="store_true",
+                       help="with --dry-run: skip the warm run (and so the time estimate)")
         p.add_argument("--force", action="store_true", help="delete a previous run in --out and start over")
         p.add_argument("--csv", action="store_true", help="also write table.csv")
         p.add_argument("--quiet", action="store_true",
@@ -93,9 +96,9 @@ class SweepCommand:
         spec = load_spec(args.spec, args.overrides)
         memory = memory_flag(args.memory)
         if args.dry_run:
-            text = runmod.dry_run(spec, chunk_size=args.chunk_size, memory=memory,
-                                  devices=args.devices if args.executor == "local" else None, warn=_warn)
-            print(text)
+            runmod.dry_run(spec, chunk_size=args.chunk_size, memory=memory, measure=not args.no_time,
+                           devices=args.devices if args.executor == "local" else None, warn=_warn,
+                           emit=lambda text: print(text, flush=True))
             return 0
         out = Path(args.out) if args.out else Path("results") / "sweeps" / spec.name
         from jaxtvfc.resources import enable_compile_cache

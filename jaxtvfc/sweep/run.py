@@ -599,13 +599,21 @@ def _probe(pl: Plan, g: Group, size: int, steps: int = 1000,
 
 
 def dry_run(spec: SweepSpec, *, chunk_size: Optional[int] = None, memory: Optional[int] = None,
-            devices=None, measure: bool = True, warn: Optional[Callable[[str], None]] = None) -> str:
+            devices=None, measure: bool = True, warn: Optional[Callable[[str], None]] = None,
+            emit: Optional[Callable[[str], None]] = None) -> str:
     """What :func:`run_sweep` would do: variants, groups, chunk plan, time and memory estimates.
 
     The size refusals come first, from the counts (:func:`jaxtvfc.sweep.spec.check_counts`), then
     the plan with ``jaxtvfc run``'s sanity rules (warnings go to ``warn``). The time estimate is
     the plan's own time, a compile per group and the work at the rate of a warm run of the largest
-    group at its chunk size.
+    group at its chunk size (``measure=False``: no warm run, no time line).
+
+    Args:
+        emit: called with the plan's lines before the warm run and with the time line after it
+            (a terminal sees the plan in seconds, not after the compile).
+
+    Returns:
+        The whole text.
     """
     t_plan = time.perf_counter()
     check_counts(spec, memory)
@@ -642,6 +650,8 @@ def dry_run(spec: SweepSpec, *, chunk_size: Optional[int] = None, memory: Option
                  + f", on {n_dev} device(s)")
     lines.append(f"memory: ~{resources.format_size(estimate_memory(pl, K))} peak (estimate)")
     lines.append(f"work: {agent_steps:.3g} agent-steps")
+    if emit is not None:
+        emit("\n".join(lines))
     if measure:
         g0 = max(pl.groups, key=lambda g: g.size)
         size = min(K, pipeline.segment(spec, g0))
@@ -649,4 +659,6 @@ def dry_run(spec: SweepSpec, *, chunk_size: Optional[int] = None, memory: Option
         est = t_plan + agent_steps / rate + compile_s * len(pl.groups)
         lines.append(f"time: ~{_fmt_time(est)} (plan {t_plan:.0f} s; measured {rate:.3g} agent-steps/s on group "
                      f"{g0.index} with a short warm run of {size:,} runs; compile ~{compile_s:.0f} s per group)")
+        if emit is not None:
+            emit(lines[-1])
     return "\n".join(lines)

@@ -650,7 +650,7 @@ def variant_document(spec: SweepSpec, point_index: tuple[int, ...]) -> dict:
 
 def _build(doc: dict, field: str) -> Scenario:
     try:
-        return build_scenario(doc)
+        return build_scenario(doc, host=True)
     except ScenarioError as err:
         raise SweepError(field, f"{err.field}: {err.message}") from None
 
@@ -665,7 +665,7 @@ def _check_points(spec: SweepSpec) -> None:
     """Every axis point, on the base with ``set``, must build (errors name the point)."""
     base = _base_document(spec)
     try:
-        build_scenario(copy.deepcopy(base))
+        build_scenario(copy.deepcopy(base), host=True)
     except ScenarioError as err:
         key = next((k for k in spec.set if k.split("[")[0].split(".")[0] == err.field.split("[")[0].split(".")[0]), None)
         raise SweepError(f'sweep.set."{key}"' if key else "sweep.set", f"{err.field}: {err.message}") from None
@@ -766,7 +766,7 @@ def plan(spec: SweepSpec, *, spot_checks: int = 3, max_builds: int = 20000) -> P
     import pandas as pd
 
     base_doc = _base_document(spec)
-    base = build_scenario(copy.deepcopy(base_doc))
+    base = build_scenario(copy.deepcopy(base_doc), host=True)
     idx = _point_indices(spec)
     V = idx.shape[0]
 
@@ -848,8 +848,17 @@ def plan(spec: SweepSpec, *, spot_checks: int = 3, max_builds: int = 20000) -> P
         diffs: dict[int, list[dict]] = {}
         touched: dict[int, set] = {}
         full = len(row_lists) > 1  # merged structural combos: build each variant
+        by_value = False  # a random axis filled by value (_identity_diffs): more spot checks
         for a in numeric:
             axis = spec.axes[a]
+            fast = _identity_diffs(axis, cfg, g_base, lambda p: point_scenario(a, p, g_doc))
+            if fast is not None:
+                lst, n_probes = fast
+                by_value = True
+                builds += n_probes
+                diffs[a] = lst
+                touched[a] = set().union(*[set(d) for d in lst])
+                continue
             lst = []
             for p in range(len(axis.points)):
                 if not structural and (a, p) in point_sc:
@@ -880,19 +889,15 @@ def plan(spec: SweepSpec, *, spot_checks: int = 3, max_builds: int = 20000) -> P
                 builds += B
         else:
             batched = {}
-            for name in varying:
-                arr = np.broadcast_to(leaves[name], (B,) + leaves[name].shape).copy()
-                for a in numeric:
-                    if name in touched[a]:
-                        pts = idx[rows, a]
-                        for p in np.unique(pts):
-                            if name in diffs[a][p]:
-                                arr[pts == p] = diffs[a][p][name]
-                batched[name] = arr
+            for name in varying:  # one axis touches each leaf (else ``full``): gather its points' values
+                a = next(a for a in numeric if name in touched[a])
+                vals = np.stack([d.get(name, leaves[name]) for d in diffs[a]])
+                batched[name] = vals[idx[rows, a]]
             # Insurance: a few variants built in full must equal the assembled ones.
-            checks = sorted({0, B - 1} | set(rng.integers(0, B, max(0, spot_checks - 2)).tolist()))
-            for r in checks[:spot_checks]:
-                sc = build_scenario(variant_document(spec, tuple(int(i) for i in idx[rows[r]])))
+            n_checks = max(spot_checks, 8) if by_value else spot_checks
+            checks = sorted({0, B - 1} | set(rng.integers(0, B, max(0, n_checks - 2)).tolist()))
+            for r in checks[:n_checks]:
+                sc = build_scenario(variant_document(spec, tuple(int(i) for i in idx[rows[r]])), host=True)
                 builds += 1
                 got = {n: (batched[n][r] if n in batched else leaves[n]) for n in Params._fields}
                 if sc.config != cfg or any(not np.array_equal(np.asarray(getattr(sc.params, n)), got[n])
@@ -920,6 +925,80 @@ def plan(spec: SweepSpec, *, spot_checks: int = 3, max_builds: int = 20000) -> P
     warnings = [msg if V == 1 else f"{msg} (in {n:,} of {V:,} variants; the first: {_variant_label(spec, idx, v)})"
                 for msg, v, n in sanity.values()]
     return Plan(spec, groups, pd.DataFrame(table), warnings)
+
+
+# Leaves a random key may fill by value without a scenario build per point: elementwise bounds
+# only (the batch's vectorized check covers them), no definiteness, ordering, connectivity or
+# attack-structure rule.
+_NOT_BY_VALUE = frozenset({"edge_weights", "formation_times", "formation_offsets", "traj_times", "traj_waypoints",
+                           "attack_walk_intensity", "attack_stealth_target", "attack_on"})
+_MIN_POINTS_BY_VALUE = 16  # fewer random points: build each (it costs less than the probes' bookkeeping)
+
+
+def _identity_diffs(axis: Axis, cfg: Config, g_base: Scenario, build) -> Optional[tuple[list[dict], int]]:
+    """Per-point leaf differences of a random axis whose keys are copied into leaves unchanged.
+
+    A random axis of thousands of draws would otherwise build a scenario per draw. Probes (the
+    first two points and, per key, the points of its smallest and largest value) are built in
+    full; when, at every probe, every element a key touches holds exactly that key's value (in
+    the leaves' dtype) and every other element is the same, the key is a plain copy: each
+    point's differences are written from its values. Anything else (a derived number such as
+    ``det_threshold`` from ``det_alpha``, a ``max`` that a low draw does not reach, a matrix or an
+    ordering rule) returns ``None``, and the caller builds every point. The plan's vectorized
+    bound check and its spot checks of whole variants still apply.
+
+    Returns:
+        ``(diffs, probes built)`` or ``None``.
+    """
+    from jaxtvfc.params import DECLS
+
+    n = len(axis.points)
+    if not isinstance(axis, RandomAxis) or n < _MIN_POINTS_BY_VALUE:
+        return None
+    try:
+        cols = [np.asarray([pt[k] for pt in axis.points], dtype=float) for k in range(len(axis.keys))]
+    except (TypeError, ValueError):
+        return None  # a non-numeric choice (a list, a name): build each
+    if any(c.ndim != 1 for c in cols):
+        return None
+    probes = sorted({0, 1} | {int(np.argmin(c)) for c in cols} | {int(np.argmax(c)) for c in cols})
+    if any(len(np.unique(c[probes])) < 2 for c in cols):
+        return None  # a key that does not change across the probes cannot be traced to its elements
+    scs = [build(p) for p in probes]
+    if any(sc.config != cfg for sc in scs):
+        return None
+    base = {name: np.asarray(getattr(g_base.params, name)) for name in Params._fields}
+    got = [{name: np.asarray(getattr(sc.params, name)) for name in Params._fields} for sc in scs]
+    where: dict[str, list[np.ndarray]] = {}  # leaf -> per key, the flat elements holding its value
+    for name in Params._fields:
+        stack = np.stack([g[name].reshape(-1) for g in got])  # (probes, size)
+        if np.array_equal(stack, np.broadcast_to(base[name].reshape(-1), stack.shape)):
+            continue  # untouched by the axis
+        if name in _NOT_BY_VALUE or DECLS[name].form in ("matrix", "agent_matrix", "derived"):
+            return None
+        vals = [np.asarray(c[probes], stack.dtype)[:, None] for c in cols]
+        hit = [np.all(stack == v, axis=0) for v in vals]  # (size,) per key
+        owned = np.sum(hit, axis=0)
+        if np.any(owned > 1):
+            return None  # two keys with the same values: ambiguous
+        rest = owned == 0
+        if not np.all(stack[:, rest] == stack[:1, rest]):
+            return None  # an element moves without equalling a key: derived, not copied
+        if not np.array_equal(stack[0, rest], base[name].reshape(-1)[rest]):
+            return None
+        where[name] = hit
+    if not where:
+        return None
+    diffs = []
+    for p in range(n):
+        d = {}
+        for name, hit in where.items():
+            flat = base[name].reshape(-1).copy()
+            for k, mask in enumerate(hit):
+                flat[mask] = cols[k][p]
+            d[name] = flat.reshape(base[name].shape)
+        diffs.append(d)
+    return diffs, len(probes)
 
 
 def _variant_label(spec: SweepSpec, idx: np.ndarray, v: int) -> str:
@@ -982,7 +1061,7 @@ def _topology_columns(groups: list, V: int) -> dict:
 def _build_each(spec: SweepSpec, point_rows: np.ndarray, like: Params, masked: bool = False) -> dict:
     """Build every variant in full (``masked``: on the complete graph, :func:`_as_masked`); return
     the leaves that vary, batched."""
-    scs = [build_scenario(variant_document(spec, tuple(int(i) for i in r))) for r in point_rows]
+    scs = [build_scenario(variant_document(spec, tuple(int(i) for i in r)), host=True) for r in point_rows]
     return _stack_varying([(_as_masked(sc) if masked else sc).params for sc in scs], like)
 
 
