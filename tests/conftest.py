@@ -23,18 +23,32 @@ def paper_quick(tmp_path_factory):
     return out, res
 
 
+MAX_MAPPINGS = 30_000  # of vm.max_map_count's usual 65,530
+
+
+def _mappings() -> int:
+    try:
+        with open("/proc/self/maps") as maps:
+            return sum(1 for _ in maps)
+    except OSError:  # not Linux: no such limit to watch
+        return 0
+
+
 @pytest.fixture(scope="module", autouse=True)
 def _release_compiled_code():
-    """Each test module starts with empty compilation caches.
+    """Release compiled code between test modules once the process maps much of it.
 
     XLA:CPU maps every compiled executable's code into the process (several mappings each). One
     pytest process compiling the kernels of ~800 tests passed the kernel's ``vm.max_map_count``
     (65,530 here) around ``tests/test_precision.py`` and aborted inside LLVM (``Fatal Python error:
-    Aborted``, pytest exit 134). Dropping JAX's caches and the package's memoized compiled
-    functions after each module releases them (measured: the mapping count stays near its
-    one-module level instead of growing ~60,000 over the suite).
+    Aborted``, pytest exit 134; measured: 2,100 mappings after test_api, 51,000 after
+    test_estimator). Past :data:`MAX_MAPPINGS`, JAX's caches and the package's memoized compiled
+    functions are dropped after the module (a clear after every module would recompile the small
+    eager kernels each time: the suite ran ~3x slower).
     """
     yield
+    if _mappings() < MAX_MAPPINGS:
+        return
     import gc
     import sys
 

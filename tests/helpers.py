@@ -123,3 +123,18 @@ def default_sigint() -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def tiny_scenario(*, name: str | None = "tiny", mode: str = "none", attack: str = "additive",
+                  record_every: int | None = None, duration: float = 1.0) -> str:
+    """The tiny scenario file the sweep, figure and report tests share (TOML text): a ``duration``
+    (1 s) run, one ``attack`` on agent 1 over [0.3, 0.8] s (bias [1, 1]; a hybrid also delta 2),
+    metrics window [0.3, duration]."""
+    lines = ["[scenario]"] + ([f'name = "{name}"'] if name else []) + [f"duration = {duration!r}", f'mode = "{mode}"']
+    if record_every is not None:
+        lines.append(f"record_every = {record_every}")
+    lines += ["[[attack]]", "agent = 1", f'kind = "{attack}"', "t_start = 0.3", "t_end = 0.8"]
+    if attack == "hybrid":
+        lines.append("delta = 2.0")
+    lines += ["bias = [1.0, 1.0]", "[metrics]", f"window = [0.3, {duration!r}]"]
+    return "\n".join(lines) + "\n"

@@ -16,24 +16,11 @@ import pandas as pd
 import pytest
 from matplotlib.colors import LogNorm
 
+from tests.helpers import tiny_scenario
 from jaxtvfc import cli
 from jaxtvfc.analysis import paper_plots, rows, style, sweep_plots, sweep_tables
 
-BASE = """
-[scenario]
-name = "tiny"
-duration = 1.0
-mode = "none"
-record_every = 5
-[[attack]]
-agent = 1
-kind = "additive"
-t_start = 0.3
-t_end = 0.8
-bias = [1.0, 1.0]
-[metrics]
-window = [0.3, 1.0]
-"""
+BASE = tiny_scenario(record_every=5)
 
 SPEC = """
 [sweep]

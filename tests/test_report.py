@@ -19,22 +19,10 @@ import textwrap
 import numpy as np
 import pytest
 
+from tests.helpers import tiny_scenario
 from jaxtvfc import cli
 
-BASE = """
-[scenario]
-name = "tiny"
-duration = 1.0
-mode = "none"
-[[attack]]
-agent = 1
-kind = "additive"
-t_start = 0.3
-t_end = 0.8
-bias = [1.0, 1.0]
-[metrics]
-window = [0.3, 1.0]
-"""
+BASE = tiny_scenario()
 
 SPEC = """
 [sweep]

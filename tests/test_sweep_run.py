@@ -38,25 +38,12 @@ from jaxtvfc.errors import SweepError
 from jaxtvfc.scenario import build_scenario
 from jaxtvfc.sweep import run, store
 from jaxtvfc.sweep.spec import _point_indices, load_spec, plan, variant_document
-from tests.helpers import default_sigint
+from tests.helpers import default_sigint, tiny_scenario
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, JAX_PLATFORMS="cpu")
 
-BASE = """
-[scenario]
-duration = 1.0
-mode = "cl_gain"
-[[attack]]
-agent = 1
-kind = "hybrid"
-t_start = 0.3
-t_end = 0.8
-delta = 2.0
-bias = [1.0, 1.0]
-[metrics]
-window = [0.3, 1.0]
-"""
+BASE = tiny_scenario(name=None, mode="cl_gain", attack="hybrid")
 
 SPEC = """
 [sweep]

@@ -160,6 +160,50 @@ def test_plan_equals_building_every_variant(tmp_path):
             assert rows.loc[int(v), "gains.kappa_g"] == spec.axes[0].points[point[0]][0]
 
 
+def _assert_plan_is_full_builds(spec, p):
+    for g in p.groups:
+        for b, v in enumerate(g.variants):
+            point, rest = [], int(v)
+            for a in range(len(spec.axes) - 1, -1, -1):
+                point.insert(0, rest % len(spec.axes[a].points))
+                rest //= len(spec.axes[a].points)
+            sc = build_scenario(variant_document(spec, tuple(point)))
+            assert sc.config == g.config
+            for name in Params._fields:
+                leaf = np.asarray(getattr(g.params, name))
+                got = leaf[b] if name in g.varying else leaf
+                np.testing.assert_array_equal(got, np.asarray(getattr(sc.params, name)), err_msg=f"{name}, variant {v}")
+
+
+@pytest.mark.parametrize("draws", [
+    # copied keys: the plan fills them by value (a few probes built, not one build per draw)
+    '"attack[0].bias" = { uniform = [0.5, 3.0] }\n"attack[0].t_start" = { uniform = [0.1, 0.6] }\n'
+    '"gains.kappa_f" = { loguniform = [0.5, 5.0] }\n',
+    # the global gain, copied into kappa_g and (its default, max kappa_g) into tuning.kappa_g_max
+    '"gains.kappa_g" = { uniform = [0.5, 4.0] }\n',
+    # derived numbers: the period sets omega, the false-alarm rate the chi-square threshold
+    '"trajectory.period" = { uniform = [10.0, 20.0] }\n"detector.alpha" = { loguniform = [1e-4, 1e-2] }\n',
+    # a choice, with a grid axis beside it
+    '"attack[0].t_end" = { choice = [1.2, 1.5, 1.9] }\n',
+], ids=["copied", "two-leaves", "derived", "choice"])
+def test_large_random_axis_plans_as_full_builds(tmp_path, draws):
+    """A random axis of many draws is assembled (by value where the keys are plain copies, else one
+    build per draw) exactly as building every variant in full."""
+    path = _spec(tmp_path, HEAD + '[[sweep.grid]]\nkey = "gains.sigma"\nvalues = [0.5, 1.0]\n'
+                 + "[sweep.random]\nn = 40\n" + draws)
+    spec = load_spec(path)
+    p = plan(spec)
+    assert len(p.variants) == 80
+    _assert_plan_is_full_builds(spec, p)
+
+
+def test_large_random_axis_out_of_bounds_draw_is_refused(tmp_path):
+    path = _spec(tmp_path, HEAD + '[sweep.random]\nn = 50\n"gains.kappa_f" = { normal = [0.3, 1.0] }\n')
+    with pytest.raises(SweepError) as err:
+        plan(load_spec(path))
+    assert err.value.field.startswith("sweep.random[") and "kappa_f" in err.value.message
+
+
 def test_axes_touching_the_same_leaf_fall_back_to_full_builds(tmp_path):
     path = _spec(tmp_path, HEAD + textwrap.dedent("""
         [[sweep.grid]]
