@@ -12,7 +12,6 @@ Assumption 5's start on the desired motion, :math:`x_0 = h(0)`, which needs
 from __future__ import annotations
 
 import functools
-import math
 from typing import Any
 
 import jax

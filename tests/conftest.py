@@ -43,8 +43,8 @@ def _release_compiled_code():
     (65,530 here) around ``tests/test_precision.py`` and aborted inside LLVM (``Fatal Python error:
     Aborted``, pytest exit 134; measured: 2,100 mappings after test_api, 51,000 after
     test_estimator). Past :data:`MAX_MAPPINGS`, JAX's caches and the package's memoized compiled
-    functions are dropped after the module (a clear after every module would recompile the small
-    eager kernels each time: the suite ran ~3x slower).
+    functions are dropped after the module (a clear after every module would also drop the small
+    eager kernels every module shares, and recompile them each time).
     """
     yield
     if _mappings() < MAX_MAPPINGS:
@@ -61,3 +61,14 @@ def _release_compiled_code():
             if callable(clear) and getattr(obj, "__module__", None) == name:
                 clear()
     gc.collect()
+
+
+def pytest_runtest_logreport(report):
+    """``JAXTVFC_TEST_TIMES=FILE``: append each test phase's duration as it ends (a suite stopped
+    by a timeout still leaves its timings; pytest's ``--durations`` prints only at the end)."""
+    import os
+
+    path = os.environ.get("JAXTVFC_TEST_TIMES")
+    if path:
+        with open(path, "a") as f:
+            f.write(f"{report.duration:.2f}\t{report.when}\t{report.outcome}\t{report.nodeid}\n")

@@ -94,6 +94,19 @@ def test_dry_run(files, capsys):
         assert phrase in text, text
 
 
+def test_dry_run_without_time_runs_nothing(files, capsys, monkeypatch):
+    """``--no-time``: the plan and memory lines, no warm run (nothing is compiled or simulated)."""
+    import jaxtvfc.sweep.run as runmod
+
+    def no_probe(*args, **kwargs):
+        raise AssertionError("--no-time ran the warm run")
+
+    monkeypatch.setattr(runmod, "_probe", no_probe)
+    assert cli.main(["sweep", str(files / "spec.toml"), "--dry-run", "--no-time"]) == 0
+    text = capsys.readouterr().out
+    assert "structure groups: 1" in text and "memory: ~" in text and "time:" not in text, text
+
+
 def test_table_command(swept, tmp_path, capsys):
     out, _ = swept
     csv = tmp_path / "agg.csv"

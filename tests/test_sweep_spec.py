@@ -197,6 +197,24 @@ def test_large_random_axis_plans_as_full_builds(tmp_path, draws):
     _assert_plan_is_full_builds(spec, p)
 
 
+def test_a_random_axis_of_copied_keys_is_not_built_per_draw(tmp_path, monkeypatch):
+    """2,000 draws of copied keys: the plan builds a few probes and spot checks, not 2,000 scenarios
+    (the shipped 100,000-variant study plans in about a second)."""
+    import jaxtvfc.sweep.spec as spec_mod
+
+    calls = []
+    real = spec_mod.build_scenario
+    monkeypatch.setattr(spec_mod, "build_scenario", lambda *a, **k: calls.append(1) or real(*a, **k))
+    path = _spec(tmp_path, HEAD + '[sweep.random]\nn = 2000\n"attack[0].bias" = { uniform = [0.5, 3.0] }\n'
+                 '"gains.kappa_f" = { uniform = [0.5, 5.0] }\n')
+    spec = load_spec(path)
+    calls.clear()
+    p = plan(spec)
+    assert len(p.variants) == 2000 and len(calls) <= 20, len(calls)
+    kf = np.asarray(p.groups[0].params.kappa_f)
+    np.testing.assert_array_equal(kf, [pt[1] for pt in spec.axes[0].points])
+
+
 def test_large_random_axis_out_of_bounds_draw_is_refused(tmp_path):
     path = _spec(tmp_path, HEAD + '[sweep.random]\nn = 50\n"gains.kappa_f" = { normal = [0.3, 1.0] }\n')
     with pytest.raises(SweepError) as err:
