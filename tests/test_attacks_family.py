@@ -58,6 +58,7 @@ def test_missing_structure_is_refused():
             jaxtvfc.defaults.validate(cfg, bad)
 
 
+@pytest.mark.slow  # 6 s in the measured default run: out of the few-minute suite
 def test_replay_equals_a_hand_built_delayed_copy():
     """Noise-free: inside the window the GPS of the replayed agent is its own position 0.37 s earlier."""
     dt, delay, t_on, t_off = 0.01, 0.37, 1.0, 2.5
@@ -77,6 +78,7 @@ def test_replay_equals_a_hand_built_delayed_copy():
     np.testing.assert_array_equal(others, np.delete(np.asarray(tr.position), 1, axis=1))
 
 
+@pytest.mark.slow  # 8 s in the measured default run: out of the few-minute suite
 def test_random_walk_has_its_own_stream():
     """The walk's increments are q sqrt(dt) z_k with z_k the ``walk`` channel of ``draw_noise``, zero
     before the onset; the measurement-noise channels are bit-identical with and without it."""
@@ -119,6 +121,7 @@ def _stealth_run(kind, target, attack=True):
     return sc, res
 
 
+@pytest.mark.slow  # 20 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("kind", ["kl", "nis", "nis_window", "cusum"])
 def test_stealthy_drift_stays_below_target_yet_drives_the_formation_off(kind):
     """Noise-free re-simulation (the attacker's prediction is then exact): the targeted statistic
@@ -144,6 +147,7 @@ def test_stealthy_drift_stays_below_target_yet_drives_the_formation_off(kind):
     assert not bool(s.recovered) and float(s.restoration) > 0.3 and float(s.min_index) < 0.96
 
 
+@pytest.mark.slow  # 20 s in the measured default run: out of the few-minute suite
 def test_new_kinds_share_one_kernel_under_vmap_and_the_batch_engine():
     """Additive, random walk, replay and stealthy drift as four variants of one Config: vmap of
     ``simulate_one`` equals each single run; the fast batch engine (per-variant keys) equals both."""
@@ -174,6 +178,7 @@ def test_new_kinds_share_one_kernel_under_vmap_and_the_batch_engine():
     assert np.all(np.asarray(vm.detected)[:3, 0])  # additive, walk and replay are seen (and isolated by cl)
 
 
+@pytest.mark.slow  # 13 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_attack_family_preserves_dtype(dtype):
     """STYLE D19: random walk, replay and stealthy drift in one run keep float32 / float64."""

@@ -58,6 +58,7 @@ def _assert_summary_close(a, b, atol=TOL):
             np.testing.assert_allclose(x, y, rtol=0, atol=atol, err_msg=name)
 
 
+@pytest.mark.slow  # 14 s in the measured default run: out of the few-minute suite
 def test_crn_batch_equals_simulate_same_key():
     sc = _scenario()
     scs = _variants(sc, 4)
@@ -68,6 +69,7 @@ def test_crn_batch_equals_simulate_same_key():
         _assert_summary_close(jtu.tree_map(lambda x: x[i], res), ref)
 
 
+@pytest.mark.slow  # 9 s in the measured default run: out of the few-minute suite
 def test_noise_free_batch_equals_one_by_one():
     sc = _scenario(scenario=dict(noise=False))
     scs = _variants(sc, 4)
@@ -77,6 +79,7 @@ def test_noise_free_batch_equals_one_by_one():
         _assert_summary_close(jtu.tree_map(lambda x: x[i], res), ref)
 
 
+@pytest.mark.slow  # 33 s in the measured default run: out of the few-minute suite
 def test_per_variant_keys_and_run_batch_equal_simulate():
     """``independent`` with ``(B,)`` keys reproduces ``simulate(key_b)``; so does ``run_batch``
     (summary mode), and a master key gives variant v the key ``fold_in(master, v)``."""
@@ -102,6 +105,7 @@ def test_per_variant_keys_and_run_batch_equal_simulate():
 VARY = ["kappa_f", "traj_omega", "attack_bias"]  # what _variants changes
 
 
+@pytest.mark.slow  # 6 s in the measured default run: out of the few-minute suite
 def test_independent_vs_crn_across_identical_variants():
     """Identical variants: CRN gives identical results, independent noise does not."""
     sc = _scenario()
@@ -112,6 +116,7 @@ def test_independent_vs_crn_across_identical_variants():
     assert len(set(np.round(ind.restoration_window, 14))) == 4  # also across chunks
 
 
+@pytest.mark.slow  # 42 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("mode", ["independent", "hash"])
 def test_independent_streams_do_not_depend_on_chunk_size_or_position(mode):
     """Variant v's noise is a function of (master key, v, step): the same summaries for chunk
@@ -138,6 +143,7 @@ def test_independent_streams_do_not_depend_on_chunk_size_or_position(mode):
         np.testing.assert_array_equal(getattr(rev, name)[::-1], getattr(runs[B], name), err_msg=name)
 
 
+@pytest.mark.slow  # 6 s in the measured default run: out of the few-minute suite
 def test_shared_leaves_equal_batched_leaves():
     """Passing a leaf shared (unbatched) or batched gives the same numbers."""
     sc = _scenario()
@@ -147,6 +153,7 @@ def test_shared_leaves_equal_batched_leaves():
     _assert_summary_close(a, b, atol=1e-12)
 
 
+@pytest.mark.slow  # 19 s in the measured default run: out of the few-minute suite
 def test_attack_only_sweep_shares_one_twin():
     """CRN + only attack numbers swept: the twin is one computation for the chunk, same numbers."""
     sc = _scenario(scenario=dict(mode="none"))  # the attack reaches the controller

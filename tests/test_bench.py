@@ -146,6 +146,7 @@ def _machine(platform, memory):
     return dict(accelerator=platform != "cpu", devices=[dict(platform=platform, kind="k", id=0, memory=memory)])
 
 
+@pytest.mark.slow  # 5 s in the measured default run: out of the few-minute suite
 def test_batch_sizes_go_to_1e6_on_a_gpu_and_are_checked_against_its_memory():
     sizes, notes = bench.plan_batch_sizes("full", _machine("gpu", 80 * 2**30))
     assert sizes == (1_000, 10_000, 100_000, 1_000_000) and notes == []

@@ -46,6 +46,7 @@ def problem():
     return doc, sc, free, targets
 
 
+@pytest.mark.slow  # 36 s in the measured default run: out of the few-minute suite
 def test_recovers_known_numbers_within_reported_intervals(problem):
     doc, sc, free, targets = problem
     rows = [C.Row("short", sc.config, sc.params, doc, targets)]
@@ -59,6 +60,7 @@ def test_recovers_known_numbers_within_reported_intervals(problem):
     assert min(rep["identifiability"]["eigenvalues"]) > 0
 
 
+@pytest.mark.slow  # 20 s in the measured default run: out of the few-minute suite
 def test_cli_calibrate_writes_report_and_refuses_bad_input(problem, tmp_path, capsys):
     import tomli_w
 
@@ -81,6 +83,7 @@ def test_cli_calibrate_writes_report_and_refuses_bad_input(problem, tmp_path, ca
     assert "ERROR: --target" in err and "ERROR: --free" in err
 
 
+@pytest.mark.slow  # 11 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("method", ["morris", "sobol"])
 def test_gsa_saves_samples_that_reanalyse_to_the_same_indices(problem, tmp_path, method):
     import tomli_w

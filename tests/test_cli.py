@@ -112,6 +112,7 @@ def _reject_constant(name):
     raise ValueError(f"non-JSON constant {name} in metrics.json")
 
 
+@pytest.mark.slow  # 13 s in the measured default run: out of the few-minute suite
 def test_tiny_run_writes_metrics_timeseries_and_figure(tmp_path):
     scenario = tmp_path / "tiny.toml"
     scenario.write_text(TINY)
@@ -181,6 +182,7 @@ values = [0.5, 1.0, 1.5, 2.0]
 """
 
 
+@pytest.mark.slow  # 11 s in the measured default run: out of the few-minute suite
 def test_sweep_progress_off_a_terminal_is_one_line_per_chunk(tmp_path):
     """Issue 20 item 7: under nohup, in a batch job or a pipe (stderr not a terminal) a sweep
     writes one plain line per chunk on stderr: done / total, rate and ETA."""

@@ -49,6 +49,7 @@ SIGMA_PER_AGENT = [
 ]
 
 
+@pytest.mark.slow  # 12 s in the measured default run: out of the few-minute suite
 def test_theorem1_holds_per_agent_with_one_sigma_per_agent():
     """eq:dxi:cls with sigma_fi per agent: xi_i(t) = expm(-sigma_fi t) xi_i(0), first order in dt."""
     e1, e2 = _xi_error(0.01, SIGMA_PER_AGENT), _xi_error(0.005, SIGMA_PER_AGENT)
@@ -89,6 +90,7 @@ def test_per_agent_sigma_forms_load_and_mismatch_is_refused():
     assert info.value.field == "gains.sigma" and "agent 3" in info.value.message
 
 
+@pytest.mark.slow  # 6 s in the measured default run: out of the few-minute suite
 def test_theorem1_xi_follows_expm_and_error_is_first_order_in_dt():
     """eq:dxi:cls: xi(t) = expm(-sigma t) xi(0) with exact GPS; ZOH error shrinks ~linearly in dt."""
     e1, e2, e3 = _xi_error(0.02), _xi_error(0.01), _xi_error(0.005)
@@ -96,6 +98,7 @@ def test_theorem1_xi_follows_expm_and_error_is_first_order_in_dt():
     assert 1.7 < e1 / e2 < 2.3 and 1.7 < e2 / e3 < 2.3
 
 
+@pytest.mark.slow  # 4 s in the measured default run: out of the few-minute suite
 def test_local_only_reaches_consensus_on_tracking_error():
     """kappa_g = 0: the local formation is reached (x~_i -> common value), global offset remains."""
     sc = _scenario(duration=12.0, gains=dict(kappa_f=2.0, kappa_g=0.0, sigma=1.0))
@@ -107,6 +110,7 @@ def test_local_only_reaches_consensus_on_tracking_error():
     assert np.linalg.norm(xt[-1].mean(axis=0)) > 1e-2  # no global tracking without kappa_g
 
 
+@pytest.mark.slow  # 4 s in the measured default run: out of the few-minute suite
 def test_global_only_decouples_agents():
     """kappa_f = 0: perturbing agent 1 leaves every other agent exactly on its desired path."""
     sc = jaxtvfc.make_scenario(
@@ -123,6 +127,7 @@ def test_global_only_decouples_agents():
     assert err[0, 0] > 0.5 and err[-1, 0] < 0.15 * err[0, 0]
 
 
+@pytest.mark.slow  # 6 s in the measured default run: out of the few-minute suite
 def test_index_is_one_on_the_desired_motion_and_below_one_off_it():
     sc = jaxtvfc.make_scenario(scenario=dict(duration=1.0, noise=False, record_every=1))
     tr = jaxtvfc.simulate(sc).trajectory
@@ -147,6 +152,7 @@ def _log_xi_slope(c_a, kappa_g=2.0, duration=3.0):
     return slope, jaxtvfc.simulate(sc).summary
 
 
+@pytest.mark.slow  # 6 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("c_a", [0.25, 0.45, 1.0, 2.0])
 def test_unstable_attack_growth_rate_is_sigma_times_kappa_c_minus_one(c_a):
     """Unstable attack x - c_a xi: d log|xi_4|/dt = sigma (kappa_g c_a - 1) (NOTES item 1)."""
@@ -155,6 +161,7 @@ def test_unstable_attack_growth_rate_is_sigma_times_kappa_c_minus_one(c_a):
     assert slope == pytest.approx(expected, rel=0.03, abs=0.02)
 
 
+@pytest.mark.slow  # 5 s in the measured default run: out of the few-minute suite
 def test_unstable_attack_diverges_iff_kappa_c_above_one():
     """Above the threshold the run is flagged diverged with finite metrics; below it stays bounded."""
     sc_hi = _scenario(
@@ -181,6 +188,7 @@ def test_unstable_attack_diverges_iff_kappa_c_above_one():
     assert err[-1].max() < err[0].max()
 
 
+@pytest.mark.slow  # 9 s in the measured default run: out of the few-minute suite
 def test_cl_contains_the_unstable_attack():
     """With the resilient estimator in the loop (mode cl) the same attack stays bounded."""
     sc = _scenario(

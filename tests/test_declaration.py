@@ -185,6 +185,7 @@ def test_a_kind_with_its_numbers_loads_them(kind, numbers):
 # --- t_tune on the step grid -------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # 10 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("dtype,dt,t_tune", [(jnp.float64, 0.03, 0.33), (jnp.float32, 0.01, 0.05)])
 def test_t_tune_on_the_step_grid_starts_on_its_step(dtype, dt, t_tune):
     """fl(k dt) < fl(t_tune) for k = t_tune / dt exactly (0.03 * 11 = 0.32999999999999996 in float64):

@@ -217,6 +217,7 @@ def test_large_additive_attack_detected_at_first_step():
     assert not np.any(np.delete(detected, 2)) and np.all(np.delete(delay, 2) == -1.0)
 
 
+@pytest.mark.slow  # 6 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("isotropic", [True, False])
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_detector_functions_preserve_dtype(dtype, isotropic):

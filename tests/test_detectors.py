@@ -61,6 +61,7 @@ def _cfg(dim, isotropic, kind="kl"):
     return Config(n_agents=4, dim=dim, edges=((0, 1), (1, 2), (2, 3)), isotropic_filter=isotropic, detector=kind)
 
 
+@pytest.mark.slow  # 10 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("isotropic", [True, False])
 @pytest.mark.parametrize("dim", [2, 3])
 def test_kl_is_affine_in_a_mahalanobis_form_of_the_innovation(dim, isotropic):
@@ -139,6 +140,7 @@ def _assert_rate(hits, alpha, n_sd=4.0):
     return rate, se
 
 
+@pytest.mark.slow  # 5 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("alpha", [1e-3, 0.01, 0.05])
 def test_nis_false_alarm_rate_matches_alpha(alpha):
     """Under H0, P(NIS >= chi2_n quantile(1 - alpha)) == alpha within 4 SE (8 x 2800 x 6 samples)."""
@@ -152,6 +154,7 @@ def test_nis_false_alarm_rate_matches_alpha(alpha):
     assert scipy.stats.kstest(x[::7], scipy.stats.chi2(n).cdf).pvalue > 1e-3
 
 
+@pytest.mark.slow  # 5 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("alpha", [0.01, 0.05])
 def test_windowed_nis_false_alarm_rate_matches_alpha(alpha):
     """The window sum equals the offline rolling sum of the NIS; counted every W steps
@@ -184,6 +187,7 @@ def test_kl_nis_relation_in_the_closed_loop():
     assert 15 < chi_equiv < 25 and scipy.stats.chi2.sf(chi_equiv, n) < 1e-4  # rho ~ 0.49: ~20, alpha ~ 4e-5
 
 
+@pytest.mark.slow  # 4 s in the measured default run: out of the few-minute suite
 def test_cusum_statistic_is_pages_recursion():
     """The in-loop CUSUM (threshold never reached) == max(0, S + NIS - n - d) on the recorded NIS."""
     sc_c, cus, _ = _h0_runs("cusum", drift=0.5)
@@ -224,6 +228,7 @@ def _cusum_first_alarm(h, drift, shift, n_rep, n_steps, key, reset=0.0):
     return np.asarray(jax.jit(jax.vmap(run))(jr.split(key, n_rep))).ravel()
 
 
+@pytest.mark.slow  # 6 s in the measured default run: out of the few-minute suite
 def test_cusum_detection_delay_within_textbook_range():
     r"""Mean delay N (attacked steps to the first alarm) of Page's CUSUM after a step bias of
     noncentrality lambda, increments z = NIS - n - d with mean mu1 = lambda - d > 0, threshold h:
@@ -296,6 +301,7 @@ def test_every_detector_in_every_mode_under_jit_and_vmap(kind, mode):
     assert bool(np.all(np.asarray(out.detected)[:, 0]))
 
 
+@pytest.mark.slow  # 15 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("isotropic", [True, False])
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 @pytest.mark.parametrize("kind", KINDS)

@@ -64,6 +64,7 @@ def _python(code: str, **env) -> str:
     return proc.stdout
 
 
+@pytest.mark.slow  # 5 s in the measured default run: out of the few-minute suite
 def test_import_does_not_start_the_backend_and_configure_sets_the_flag():
     out = _python("""
         import os
@@ -99,6 +100,7 @@ np.savez(sys.argv[1], **out)
 """
 
 
+@pytest.mark.slow  # 56 s in the measured default run: out of the few-minute suite
 def test_two_devices_give_the_same_summaries_bit_for_bit(tmp_path):
     """The chunk of 3 is padded to 4 and split 2 + 2 over two host devices (a subprocess)."""
     path = tmp_path / "two.npz"

@@ -51,6 +51,7 @@ def _close(a, b, err_msg=""):
         np.testing.assert_array_equal(a, b, err_msg=err_msg)
 
 
+@pytest.mark.slow  # 42 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("kind", engine.ENGINES)
 def test_monte_carlo_of_one_scenario(kind, monkeypatch):
     """``run_batch(cfg, broadcast_params(p, B), seed=0)``, the README's Monte Carlo call, with no
@@ -109,6 +110,7 @@ def seeds_only(tmp_path_factory):
     return tmp
 
 
+@pytest.mark.slow  # 16 s in the measured default run: out of the few-minute suite
 def test_sweep_of_seeds_without_an_axis(seeds_only, monkeypatch, capsys):
     """``jaxtvfc sweep`` of a spec with ``seeds = 4`` and no axis: the same table on both engines,
     one row per draw, the draws different."""
@@ -126,6 +128,7 @@ def test_sweep_of_seeds_without_an_axis(seeds_only, monkeypatch, capsys):
         _close(soa[col].to_numpy(), vm[col].to_numpy(), col)
 
 
+@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
 def test_unhandled_primitive_is_one_error_line(seeds_only, monkeypatch, capsys):
     """A primitive the scalarized engine cannot evaluate on batched input (here ``mul``, taken out
     of its table) ends the CLI with exit 2 and one ``ERROR:`` line naming it and the workaround."""
@@ -206,6 +209,7 @@ def test_options_are_checked_when_built():
     assert engine.Engine("soa") == engine.Engine("soa", bake_shared=False, unroll=1)  # frozen, by value
 
 
+@pytest.mark.slow  # 32 s in the measured default run: out of the few-minute suite
 def test_trajectories_match_summaries():
     """``record=Record(every=k)`` runs ``vmap(simulate_one)`` with the keys the summary kernel
     uses: the same summaries (independent and common noise), and the trajectory of ``simulate``."""

@@ -61,6 +61,7 @@ def _info_full(cfg, info):
     return info
 
 
+@pytest.mark.slow  # 7 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("dim", [2, 3])
 def test_eif_equals_covariance_kalman_filter(dim):
     """Several predict / GPS / relative steps, information form vs covariance form (Joseph)."""
@@ -103,6 +104,7 @@ def test_eif_equals_covariance_kalman_filter(dim):
             )
 
 
+@pytest.mark.slow  # 4 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("dim", [2, 3])
 def test_isotropic_path_equals_general_path(dim):
     r"""With Q, R, P0 multiples of I the general path stays isotropic and equals the scalar path.
@@ -243,6 +245,7 @@ def test_information_matrix_spd_and_posterior_no_wider(dim, isotropic):
             assert np.all(np.linalg.eigvalsh(P_pred - P).max(axis=-1) > 0), "update added no information"
 
 
+@pytest.mark.slow  # 4 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("isotropic", [True, False])
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_estimator_functions_preserve_dtype(dtype, isotropic):

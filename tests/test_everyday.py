@@ -89,6 +89,7 @@ def test_sweep_refuses_an_attack_that_never_acts_in_one_variant(tmp_path, capsys
     assert "the attack would never act" in err
 
 
+@pytest.mark.slow  # 40 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("engine", ["auto", "soa"])
 def test_sweep_warns_once_like_run_and_states_its_chunk_sizes(tmp_path, capsys, monkeypatch, engine):
     """Three of six variants have a metrics window reaching past the end: one warning for the
@@ -117,6 +118,7 @@ def _values(n: int, scale: float) -> str:
     return "[" + ", ".join(f"{scale * (i + 1):g}" for i in range(n)) + "]"
 
 
+@pytest.mark.slow  # 20 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("case, argv, field", [
     ("issue", ["--dry-run"], "sweep.grid[0]"),  # 10^4 x 10^3 values x 100 seeds
     ("rows", ["--dry-run"], "sweep.grid[0]"),  # 1,000 x 900 values x 100 seeds: beyond the machine
@@ -155,6 +157,7 @@ def _wait_for(path: Path, text: str, proc, timeout: float = 600) -> None:
     raise AssertionError(f"{path} never held {text!r}")
 
 
+@pytest.mark.slow  # 12 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("signals", [(signal.SIGINT, signal.SIGINT), (signal.SIGTERM,)], ids=["ctrl_c_twice", "sigterm"])
 def test_a_hard_stop_leaves_no_session_running(tmp_path, signals):
     """The second Ctrl-C (and SIGTERM) stop the process at once, inside the first chunk's compile;
@@ -191,6 +194,7 @@ def test_a_hard_stop_leaves_no_session_running(tmp_path, signals):
 # --- documented commands leave committed files alone -------------------------------------------------
 
 
+@pytest.mark.slow  # 38 s in the measured default run: out of the few-minute suite
 def test_sensitivity_json_is_byte_identical_when_rerun(tmp_path, capsys):
     """The README's ``sensitivity ... --json FILE --plot FILE`` as a regeneration command: the
     second run writes the same bytes; the wall time is printed and kept in FILE's run_info."""

@@ -57,6 +57,7 @@ def table(run_dir):
 # --- heatmap ----------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # 11 s in the measured default run: out of the few-minute suite
 def test_heatmap_defaults_fit_a_paper_and_name_what_they_average(run_dir):
     fig, paths = sweep_plots.heatmap_run(run_dir, x="gains.kappa_g", y="attack[0].delta", metric="restoration")
     try:
@@ -71,6 +72,7 @@ def test_heatmap_defaults_fit_a_paper_and_name_what_they_average(run_dir):
     assert [p.suffix for p in paths] == [".png", ".pdf"] and all(p.stat().st_size > 1000 for p in paths)
 
 
+@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
 def test_heatmap_where_filters_and_the_title_says_so(run_dir, table):
     fig, _ = sweep_plots.heatmap_run(run_dir, x="gains.kappa_g", y="attack[0].delta", metric="restoration",
                                      where=["gains.kappa_f=1"], path=run_dir / "figures" / "w")
@@ -85,6 +87,7 @@ def test_heatmap_where_filters_and_the_title_says_so(run_dir, table):
         sweep_plots.close(fig)
 
 
+@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_heatmap_relative_to_is_the_difference_to_the_baseline(table):
     fig = sweep_plots.heatmap(table, "gains.kappa_g", "gains.kappa_f", "restoration", facet="attack[0].delta",
                               relative_to="attack[0].delta=0.5")
@@ -102,6 +105,7 @@ def test_heatmap_relative_to_is_the_difference_to_the_baseline(table):
         sweep_plots.close(fig)
 
 
+@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_heatmap_scales_panel_and_log(table):
     fig = sweep_plots.heatmap(table, "gains.kappa_g", "gains.kappa_f", "restoration", facet="attack[0].delta",
                               scale="panel")
@@ -124,6 +128,7 @@ def test_heatmap_scales_panel_and_log(table):
         sweep_plots.close(fig)
 
 
+@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
 def test_heatmap_cli_options_and_errors(run_dir, capsys):
     png = run_dir / "figures" / "cli.png"
     assert cli.main(["heatmap", str(run_dir), "--x", "gains.kappa_g", "--y", "attack[0].delta", "--scale", "log",
@@ -148,6 +153,7 @@ def _err(run_dir, capsys, extra):
 # --- plot line ---------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_line_is_the_mean_and_t_band_over_draws(table):
     from scipy import stats
 
@@ -174,6 +180,7 @@ def test_line_is_the_mean_and_t_band_over_draws(table):
         sweep_plots.close(fig)
 
 
+@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
 def test_plot_line_cli(run_dir, capsys):
     out = run_dir / "figures" / "line"
     assert cli.main(["plot", "line", str(run_dir), "--x", "gains.kappa_g", "--metric", "min_index",
@@ -187,6 +194,7 @@ def test_plot_line_cli(run_dir, capsys):
 # --- table ---------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_table_by_order_where_and_json(run_dir, table, capsys):
     capsys.readouterr()
     assert cli.main(["table", str(run_dir), "--by", "gains.kappa_g,attack[0].delta", "--metric", "restoration",
@@ -224,6 +232,7 @@ def test_where_grammar():
 # --- style ----------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_shipped_style_is_used_and_replaceable(table):
     import matplotlib as mpl
 
@@ -244,6 +253,7 @@ def test_shipped_style_is_used_and_replaceable(table):
     assert style.current() == "paper"
 
 
+@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
 def test_figures_are_deterministic(table, tmp_path):
     out = []
     for name in ("a", "b"):
@@ -262,6 +272,7 @@ def _polygon_area(v):
     return 0.5 * abs(np.dot(x, np.roll(y, 1)) - np.dot(y, np.roll(x, 1)))
 
 
+@pytest.mark.slow  # 24 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("seeds", [None, 3])
 def test_triangle_area_is_the_reported_restoration(seeds):
     import jax

@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
+import pytest
 from jax.test_util import check_grads
 
 import jaxtvfc
@@ -31,6 +32,7 @@ def _metrics_fn(sc):
     return f
 
 
+@pytest.mark.slow  # 12 s in the measured default run: out of the few-minute suite
 def test_grad_of_restoration_matches_central_differences():
     """d/d(delta, Delta, c_a) of R_s over a fixed window and of Rbar_s^exp vs central differences."""
     sc = _scenario()
@@ -54,6 +56,7 @@ def test_grad_of_restoration_matches_central_differences():
         assert np.all(np.abs(other) < 1e-12)
 
 
+@pytest.mark.slow  # 18 s in the measured default run: out of the few-minute suite
 def test_grad_under_vmap_equals_per_item_grad():
     sc = _scenario()
     f = _metrics_fn(sc)
@@ -69,6 +72,7 @@ def test_grad_under_vmap_equals_per_item_grad():
         np.testing.assert_allclose(batched[i], single(xs[i]), rtol=1e-10, atol=1e-14)
 
 
+@pytest.mark.slow  # 8 s in the measured default run: out of the few-minute suite
 def test_check_grads_on_smooth_step_functions():
     """check_grads (fwd and rev) on the controller, attack formula and actuator."""
     sc = _scenario()

@@ -75,6 +75,7 @@ def test_zero_noise_carries_the_attack_channels_the_config_draws():
     assert jaxtvfc.engine.step_element_ops(cfg) > 0  # raised AssertionError in sensors_step before
 
 
+@pytest.mark.slow  # 6 s in the measured default run: out of the few-minute suite
 def test_crn_and_independent_chunk_draws_are_the_one_scenario_draws():
     cfg = _scenario().config
     key, k = jr.key(2), jnp.asarray(7)
@@ -213,6 +214,7 @@ def test_hash_normals_moments_and_independence():
     assert abs(p2 - 0.0455) < 5 * np.sqrt(0.0455 * 0.9545 / n)
 
 
+@pytest.mark.slow  # 10 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_threefry_normals_are_jax_random_normal_bit_for_bit(dtype):
     """The written-out hash, uniform map and erf-inverse give ``jax.random.normal``'s very bits
@@ -234,6 +236,7 @@ def test_threefry_normals_are_jax_random_normal_bit_for_bit(dtype):
     np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
 
 
+@pytest.mark.slow  # 7 s in the measured default run: out of the few-minute suite
 def test_the_written_out_threefry_is_used_only_where_it_is_exact():
     """Threefry keys under the partitionable scheme take :func:`threefry_normals`; rbg keys and
     the non-partitionable scheme (other bits) take ``jax.random`` itself, and under both
@@ -257,6 +260,7 @@ def test_the_written_out_threefry_is_used_only_where_it_is_exact():
             np.testing.assert_array_equal(np.asarray(x[..., 2]), np.asarray(y))
 
 
+@pytest.mark.slow  # 34 s in the measured default run: out of the few-minute suite
 def test_fold_key_is_the_key_both_engines_and_the_sweep_draw_with():
     """One rule for per-draw and per-variant keys: ``fold_key(k, i, j) = fold_in(fold_in(k, i), j)``
     (scalars and broadcast arrays); a master key gives variant v of a batch exactly the run of

@@ -46,6 +46,7 @@ def quick(paper_quick):
     return paper_quick
 
 
+@pytest.mark.slow  # 103 s in the measured default run: out of the few-minute suite
 def test_quick_writes_every_file_with_finite_metrics(quick):
     out, res = quick
     for f in FILES:
@@ -65,6 +66,7 @@ def test_quick_writes_every_file_with_finite_metrics(quick):
     assert math.isfinite(info["wall_s"]) and info["wall_s"] > 0
 
 
+@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_claims_come_from_the_registry(quick):
     """One registry entry per claim (C1..C19 in report order), each rendered into REPORT.md with a
     verdict its rule gave on this run's numbers."""
@@ -83,6 +85,7 @@ def test_claims_come_from_the_registry(quick):
     assert c1.verdict(dict(numbers, min_index=0.5)) == "contradicted"
 
 
+@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_attack_free_index_near_one(quick):
     _, res = quick
     tr = res["results"]["sim_fig3a_no_attack"]["traj"]
@@ -90,6 +93,7 @@ def test_attack_free_index_near_one(quick):
     assert tr["index"][:, after].min() > 0.99
 
 
+@pytest.mark.slow  # 10 s in the measured default run: out of the few-minute suite
 def test_attack_free_gap_is_first_order_in_dt():
     """Noise-free, attack-free: 1 - I is the O(dt) zero-order-hold bias; halving dt halves it."""
     base = jaxtvfc.load_scenario(paper.SWEEPS / "sim_fig3a_no_attack.toml")
@@ -104,6 +108,7 @@ def test_attack_free_gap_is_first_order_in_dt():
     assert 1.8 < ratio < 2.2, (gaps, ratio)
 
 
+@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_resilient_operation_halves_rbar_scenario1(quick):
     _, res = quick
     r = res["results"]
@@ -113,6 +118,7 @@ def test_resilient_operation_halves_rbar_scenario1(quick):
         assert none > 0 and clg < none / 2, (suf, none, clg)
 
 
+@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("kind", ["unstable", "uhybrid"])
 def test_kappa_g_drops_and_recovers(quick, kind):
     _, res = quick
@@ -131,6 +137,7 @@ def test_kappa_g_drops_and_recovers(quick, kind):
     assert k[:, :, ~attacked].min() >= 0.9 * kmax
 
 
+@pytest.mark.slow  # 10 s in the measured default run: out of the few-minute suite
 def test_unstable_growth_rate_matches_lyapunov():
     r"""Mode none, unstable c_a = 5 on agent 4: d log|xi_4|/dt = sigma (kappa_g c_a - 1) within 2 %.
 

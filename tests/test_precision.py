@@ -57,6 +57,7 @@ def _run(sc, dtype, key):
     return go(p)
 
 
+@pytest.mark.slow  # 23 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("dim", [2, 3])
 def test_float32_agrees_with_float64(dim):
     sc = _paper_like(dim)
@@ -73,6 +74,7 @@ def test_float32_agrees_with_float64(dim):
     np.testing.assert_allclose(np.asarray(s32.detection_delay), np.asarray(s64.detection_delay), atol=1e-6)
 
 
+@pytest.mark.slow  # 10 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_sim_step_preserves_dtype(dtype):
     sc = _paper_like(2)

@@ -160,6 +160,7 @@ def _assert_exercised(sc, out):
         assert np.all(np.isfinite(v)), k
 
 
+@pytest.mark.slow  # 23 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("name", ["2d_none_iso", "2d_cl_general", "3d_cl_gain_general_realism"])
 def test_kernel_matches_reference(name):
     sc = _scenario(name)
@@ -172,6 +173,7 @@ def test_kernel_matches_reference(name):
     _compare_summary(got, want, name=name)
 
 
+@pytest.mark.slow  # 7 s in the measured default run: out of the few-minute suite
 def test_public_simulate_matches_reference_on_its_own_noise():
     """``jaxtvfc.simulate`` (fold_in noise, no twin) replayed step by step into the reference."""
     sc = _scenario("3d_gain_iso")
@@ -216,6 +218,7 @@ def test_diverging_unstable_attack_matches_reference_until_divergence():
     _compare_summary(got, want, name="diverging")
 
 
+@pytest.mark.slow  # 17 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_sim_step_preserves_dtype(dtype):
     """STYLE D19: the jitted kernel (``init_sim``, ``sim_step`` under ``run_scan``, ``finalize``) and

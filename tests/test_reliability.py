@@ -365,6 +365,7 @@ def test_the_table_has_at_least_60_cases():
     assert len(SWEEP_CASES) >= 40  # issue 20: sweep / sensitivity / sobol / attack-search cases
 
 
+@pytest.mark.slow  # 21 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("case_id", CASE_IDS)
 def test_malformed_input_is_refused(malformed, case_id):
     results, dirs = malformed
@@ -382,6 +383,7 @@ def test_malformed_input_is_refused(malformed, case_id):
         assert list(out.iterdir()) == [], list(out.iterdir())
 
 
+@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_resource_errors_say_what_would_allow_the_run(malformed):
     results, _ = malformed
     steps = results["duration_1e9"]["stderr"]
@@ -394,6 +396,7 @@ def test_resource_errors_say_what_would_allow_the_run(malformed):
     assert "--seeds" in seeds and "or fewer" in seeds, seeds
 
 
+@pytest.mark.slow  # 13 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("argv", [
     ["run", "{d}/s.toml", "--out", "{d}/f"],
     ["run", "{d}/bomb.toml", "--out", "{d}/o"],
@@ -517,6 +520,7 @@ def _cli(*args):
     return types.SimpleNamespace(returncode=code, stdout=stdout.getvalue(), stderr=stderr.getvalue())
 
 
+@pytest.mark.slow  # 14 s in the measured default run: out of the few-minute suite
 def test_record_every_zero_from_the_file_and_the_flag(tmp_path):
     """``record_every = 0`` in the file is honoured (not replaced by 10); the flag overrides both ways."""
     sc = tmp_path / "tiny.toml"
@@ -539,6 +543,7 @@ def test_record_every_zero_from_the_file_and_the_flag(tmp_path):
         "record_every": 0}
 
 
+@pytest.mark.slow  # 9 s in the measured default run: out of the few-minute suite
 def test_metrics_json_and_the_api_agree_on_not_detected(tmp_path):
     """One rule: the API writes -1 beside a false flag, metrics.json null in exactly those places."""
     import jax
@@ -573,6 +578,7 @@ def test_version():
     assert proc.returncode == 0 and proc.stdout.strip() == "jaxtvfc 0.1.0", proc.stdout + proc.stderr
 
 
+@pytest.mark.slow  # 5 s in the measured default run: out of the few-minute suite
 def test_sigint_during_run_exits_130_with_one_line(tmp_path):
     path = tmp_path / "long.toml"
     path.write_text("[scenario]\nduration = 50000.0\nrecord_every = 0\n[metrics]\nwindow = [15.0, 40.0]\n")
@@ -747,6 +753,7 @@ print(where, len(hits))
 """
 
 
+@pytest.mark.slow  # 12 s in the measured default run: out of the few-minute suite
 def test_compile_cache_is_keyed_by_the_cpu(tmp_path):
     def run(key):
         proc = subprocess.run([sys.executable, "-c", _CACHE_SCRIPT, str(tmp_path), key], capture_output=True,

@@ -52,6 +52,7 @@ def run_dir(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow  # 10 s in the measured default run: out of the few-minute suite
 def test_report_is_one_self_contained_page(run_dir):
     page = (run_dir / "report.html").read_text()
     assert page.startswith("<!DOCTYPE html>")
@@ -91,6 +92,7 @@ def test_browser_catches_a_throwing_page(tmp_path):
     assert any("undefinedFunction" in ln for ln in _console(r.stderr)), r.stderr[-2000:]
 
 
+@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
 @needs_chromium
 def test_report_loads_without_console_errors_and_sorts(run_dir, tmp_path):
     r = _chromium(["--dump-dom", (run_dir / "report.html").as_uri() + "#sort=-restoration_mean"], tmp_path)
@@ -106,6 +108,7 @@ def test_report_loads_without_console_errors_and_sorts(run_dir, tmp_path):
     assert vals == sorted(vals, reverse=True) and len(vals) == 3
 
 
+@pytest.mark.slow  # 3 s in the measured default run: out of the few-minute suite
 @needs_chromium
 def test_report_screenshot_shows_the_figures(run_dir, tmp_path):
     from PIL import Image

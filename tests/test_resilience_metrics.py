@@ -62,6 +62,7 @@ def _dips(sc, traj):
     return out
 
 
+@pytest.mark.slow  # 8 s in the measured default run: out of the few-minute suite
 def test_family_equals_resmetric(run):
     sc, res = run
     s, traj = res.summary, res.trajectory
@@ -90,6 +91,7 @@ def test_family_equals_resmetric(run):
         assert float(s.dip_end[w]) == -1.0 and float(s.auc[w]) == 0.0
 
 
+@pytest.mark.slow  # 10 s in the measured default run: out of the few-minute suite
 def test_family_with_no_dip_and_hand_computed_values():
     # An attack too weak to unrecover the run: the dip is [t_d, onset], two samples.
     sc = _scenario(duration=17.0)

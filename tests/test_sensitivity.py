@@ -45,6 +45,7 @@ def _central(f, theta):
     return ((ys[:m] - ys[m:]) / (2 * hs[:, None])).T  # (n_obj, n_in)
 
 
+@pytest.mark.slow  # 63 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("mode", ["none", "cl", "cl_gain"])
 def test_objectives_match_central_differences(mode):
     """Every objective x mode, away from switches (noise on, fixed key): AD == FD to 1e-4 relative."""
@@ -69,6 +70,7 @@ def test_forward_and_reverse_modes_agree():
     assert S.choose_mode(5, 1) == "forward" and S.choose_mode(300, 1) == "reverse"
 
 
+@pytest.mark.slow  # 12 s in the measured default run: out of the few-minute suite
 def test_run_objectives_uses_the_default_kernel_unchanged():
     """The summary objectives equal simulate_one's (same kernel, same noise), bit for bit."""
     import jaxtvfc
@@ -81,6 +83,7 @@ def test_run_objectives_uses_the_default_kernel_unchanged():
     assert float(v[1]) == float(s.modified_restoration)
 
 
+@pytest.mark.slow  # 29 s in the measured default run: out of the few-minute suite
 def test_relaxation_bias_shrinks_with_temperature(capsys):
     """cl_gain, d(restoration)/d(kappa_f) of the relaxed kernel -> the hard objective's FD as tau -> 0."""
     f, theta = _fn(_doc("cl_gain"), ["gains.kappa_f"])
@@ -144,6 +147,7 @@ def test_sobol_indices_of_an_additive_toy_match_the_analytic_values():
         assert np.all(err <= np.asarray(Si[name + "_conf"]) + 1e-12), (name, Si[name], Si[name + "_conf"])
 
 
+@pytest.mark.slow  # 4 s in the measured default run: out of the few-minute suite
 def test_sobol_of_the_closed_loop_through_the_kernel():
     """SALib samples -> one vmapped kernel -> SALib analysis on a short run (indices in [0, 1])."""
     from jaxtvfc.sensitivity import sobol as G

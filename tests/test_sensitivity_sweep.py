@@ -77,6 +77,7 @@ def run(files):
     return out
 
 
+@pytest.mark.slow  # 27 s in the measured default run: out of the few-minute suite
 def test_table_has_the_sweep_columns_then_the_derivatives(run):
     table = pd.read_parquet(run / "table.parquet")
     assert list(table.columns) == (
@@ -97,6 +98,7 @@ def test_table_has_the_sweep_columns_then_the_derivatives(run):
                            dict(index=2, group=0, start=6, stop=10), dict(index=3, group=0, start=10, stop=12)]
 
 
+@pytest.mark.slow  # 10 s in the measured default run: out of the few-minute suite
 def test_every_row_equals_the_scenario_form_of_its_variant(run, files):
     """Row (v, d): the scenario form (resolve_keys/apply_inputs/jacfwd of run_objectives) on the
     variant's own scenario, with the sweep's key fold_in(key(seed), d), to 1e-10."""
@@ -134,6 +136,7 @@ def test_every_row_equals_the_scenario_form_of_its_variant(run, files):
     assert table.groupby("variant")["J"].nunique().min() == 2 and table["J"].nunique() == 12
 
 
+@pytest.mark.slow  # 9 s in the measured default run: out of the few-minute suite
 def test_rows_are_the_runs_of_the_sweep(run, files):
     """The metric columns equal ``jaxtvfc sweep``'s table of the same spec (its fast kernel, the
     same noise key per draw): each row is the run the sweep's row describes."""
@@ -143,6 +146,7 @@ def test_rows_are_the_runs_of_the_sweep(run, files):
     pd.testing.assert_frame_equal(b[list(a.columns)], a, check_exact=False, rtol=1e-12, atol=1e-14)
 
 
+@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_central_differences_agree_at_every_row(run):
     fd = pd.read_parquet(run / "fd.parquet")
     assert len(fd) == 12 * len(LABELS) and list(fd["input"][:4]) == LABELS
@@ -152,6 +156,7 @@ def test_central_differences_agree_at_every_row(run):
     assert set(m["sensitivity"]["fd"]["max_rel_err"]) == set(LABELS) and m["sensitivity"]["fd"]["rows"] == 12
 
 
+@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
 def test_heatmap_and_table_read_the_run(run, tmp_path, capsys):
     from jaxtvfc.analysis import sweep_plots
 
@@ -172,6 +177,7 @@ def test_heatmap_and_table_read_the_run(run, tmp_path, capsys):
     assert " J_mean " in head and "dJ/dattack[0].delta_mean" in head and "elasticity/gains.kappa_g_ci_low" in head
 
 
+@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
 def test_rerun_resumes_and_other_runs_are_refused(run, files, capsys):
     spec = str(files / "spec.toml")
     capsys.readouterr()
@@ -183,6 +189,7 @@ def test_rerun_resumes_and_other_runs_are_refused(run, files, capsys):
     assert "another sweep" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
 def test_interrupted_run_resumes_to_the_same_table(run, files, tmp_path):
     spec = specmod.load_spec(files / "spec.toml")
     out = tmp_path / "part"
@@ -193,6 +200,7 @@ def test_interrupted_run_resumes_to_the_same_table(run, files, tmp_path):
     pd.testing.assert_frame_equal(res.table, pd.read_parquet(run / "table.parquet"), check_exact=True)
 
 
+@pytest.mark.slow  # 2 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("wrt, objective, field, phrase", [
     ("scenario.mode", OBJECTIVE, "scenario.mode", "structure key"),
     ("attack[0].agent", OBJECTIVE, "attack[0].agent", "a flag"),
@@ -209,6 +217,7 @@ def test_bad_input_exits_2_naming_it(files, tmp_path, capsys, wrt, objective, fi
     assert not (tmp_path / "o").exists()  # refused before anything is written
 
 
+@pytest.mark.slow  # 7 s in the measured default run: out of the few-minute suite
 def test_hash_noise_sweeps_but_is_refused_by_the_derivative_sweep(files, tmp_path, capsys):
     """``hash`` is a spec's noise like the others (the one vocabulary): ``jaxtvfc sweep`` runs it,
     row (v, d) drawing the engine's counter hash from ``fold_key(key(seed), d, v)``; the derivative
@@ -239,6 +248,7 @@ def test_hash_noise_sweeps_but_is_refused_by_the_derivative_sweep(files, tmp_pat
     np.testing.assert_allclose(got["restoration"].to_numpy(), ref.restoration, rtol=1e-12, atol=1e-14)
 
 
+@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_a_key_whose_shape_changes_across_groups_is_refused(files, tmp_path, capsys):
     (files / "dims.toml").write_text(textwrap.dedent("""
         [sweep]
@@ -253,6 +263,7 @@ def test_a_key_whose_shape_changes_across_groups_is_refused(files, tmp_path, cap
     assert rc == 2 and err.startswith("ERROR: attack[0].bias: has 2 input(s) in group 0 and 3 in group 1"), err
 
 
+@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_scenario_only_flags_and_memory_are_checked(files, tmp_path, capsys):
     spec = str(files / "spec.toml")
     assert cli.main(["sensitivity", spec, "--wrt", "gains.kappa_g", "--seeds", "4"]) == 2

@@ -93,6 +93,7 @@ def test_sample_and_hold():
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.slow  # 4 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_sensors_step_preserves_dtype(dtype):
     sc = _scenario(latency_steps=2, sense_every=2)

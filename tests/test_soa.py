@@ -81,6 +81,7 @@ def _fns():
     return [mix, reduce, linalg, structure, calls]
 
 
+@pytest.mark.slow  # 21 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("fn", _fns(), ids=lambda f: f.__name__)
 @pytest.mark.parametrize("shared", [(), (1,)])
 def test_scalarize_equals_vmap(fn, shared):
@@ -147,6 +148,7 @@ def short():
     return sc._replace(config=cfg)
 
 
+@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
 def test_twin_groups_host_side(short):
     p = _sweep_params(short, 6, 3)
     vflags = _batched.batched_mask(_batched.varying_fields(p))
@@ -160,6 +162,7 @@ def test_twin_groups_host_side(short):
     assert _twin.twin_groups(p, vflags, per_variant_noise=True)[0] == 6
 
 
+@pytest.mark.slow  # 53 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("n_gains", [1, 3])
 def test_twin_per_group_equals_twin_per_variant(short, n_gains):
     """Common noise: the grouped twin gives the numbers of ``simulate`` per variant."""
@@ -176,6 +179,7 @@ def test_twin_per_group_equals_twin_per_variant(short, n_gains):
                                        rtol=1e-9, atol=1e-12, err_msg=f)
 
 
+@pytest.mark.slow  # 68 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("noise", ["common", "independent"])
 def test_engines_agree(short, noise):
     cfg = short.config
@@ -187,6 +191,7 @@ def test_engines_agree(short, noise):
                                    rtol=1e-9, atol=1e-12, err_msg=f)
 
 
+@pytest.mark.slow  # 48 s in the measured default run: out of the few-minute suite
 def test_soa_table_does_not_depend_on_how_chunks_group(short):
     """Chunks of 2, 3 and 6 variants hold 1, 2 or 3 twin groups: the same numbers bit for bit."""
     p = _sweep_params(short, 6, 3)
@@ -210,6 +215,7 @@ def test_stride_friendly_lane_counts():
     assert _lanes.stride_friendly(8192, 3) == 8200 and _lanes.stride_friendly(8199, 3) == 8200
 
 
+@pytest.mark.slow  # 107 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("noise", ["common", "independent"])
 def test_padding_lanes_change_no_number(short, noise):
     """A chunk of 70 variants runs as 72 (two padding variants) and, under common noise with 3
@@ -225,6 +231,7 @@ def test_padding_lanes_change_no_number(short, noise):
         np.testing.assert_array_equal(np.asarray(getattr(runs[0], f)), np.asarray(getattr(runs[1], f)), err_msg=f)
 
 
+@pytest.mark.slow  # 86 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("noise", ["common", "independent"])
 def test_baked_shared_numbers_equal_traced_ones(short, noise):
     """``bake_shared``: the shared leaves compiled in as constants give the numbers of the traced
@@ -246,6 +253,7 @@ def test_baked_shared_numbers_equal_traced_ones(short, noise):
                                rtol=1e-12, atol=1e-14)
 
 
+@pytest.mark.slow  # 4 s in the measured default run: out of the few-minute suite
 def test_engine_choice_and_bad_engine(short, monkeypatch):
     monkeypatch.delenv(engine.ENGINE_ENV, raising=False)
     assert engine.choose_engine(short.config) == "soa"
@@ -266,6 +274,7 @@ def test_engine_choice_and_bad_engine(short, monkeypatch):
 
 
 
+@pytest.mark.slow  # 16 s in the measured default run: out of the few-minute suite
 def test_traced_indices_ring_buffer():
     """A ring buffer written and read at a traced step index (replay attacks) equals vmap."""
     def f(buf, x, k):

@@ -44,6 +44,7 @@ def runs():
     return out
 
 
+@pytest.mark.slow  # 21 s in the measured default run: out of the few-minute suite
 def test_exponent_matches_theory_across_grid(runs):
     sc, s = runs[40.0]
     sigma = float(np.asarray(sc.params.sigma).reshape(-1)[0])
@@ -64,6 +65,7 @@ def test_exponent_matches_theory_across_grid(runs):
             assert s.peak_error[b] < float(sc.params.growth_floor)
 
 
+@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_exponent_does_not_depend_on_the_horizon(runs):
     (sc, a), (_, b) = runs[30.0], runs[40.0]
     # Cells whose error left the fit band (above the ceiling) within 20 s of the onset: more

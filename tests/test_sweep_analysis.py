@@ -153,6 +153,7 @@ def test_heatmap_refuses_unknown_keys():
     assert info.value.field == "--x"
 
 
+@pytest.mark.slow  # 13 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("seeds", [2])
 def test_triangle_axes(seeds):
     sc = make_scenario(scenario=dict(name="tiny", duration=2.0, mode="none"),

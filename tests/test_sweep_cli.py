@@ -56,6 +56,7 @@ def swept(files):
     return out, r
 
 
+@pytest.mark.slow  # 12 s in the measured default run: out of the few-minute suite
 def test_sweep_command_writes_the_run_directory(swept):
     out, r = swept
     assert "12 rows" in r.stdout and "table.parquet" in r.stdout
@@ -73,12 +74,14 @@ def test_sweep_command_writes_the_run_directory(swept):
     assert m["command"] == "sweep" and m["argv"][:2] == ["jaxtvfc", "sweep"] and m["table"]["rows"] == 12
 
 
+@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_rerun_of_a_finished_sweep_runs_nothing(swept, files, capsys):
     out, _ = swept
     assert cli.main(["sweep", str(files / "spec.toml"), "--out", str(out), "--quiet"]) == 0
     assert "0 chunk(s) run, 2 already done" in capsys.readouterr().out
 
 
+@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_changed_spec_is_refused_with_exit_2(swept, files, capsys):
     out, _ = swept
     assert cli.main(["sweep", str(files / "spec.toml"), "sweep.seeds=3", "--out", str(out)]) == 2
@@ -86,6 +89,7 @@ def test_changed_spec_is_refused_with_exit_2(swept, files, capsys):
     assert err.startswith("ERROR: --out: ") and "another sweep" in err and "--force" in err
 
 
+@pytest.mark.slow  # 7 s in the measured default run: out of the few-minute suite
 def test_dry_run(files, capsys):
     assert cli.main(["sweep", str(files / "spec.toml"), "--dry-run", "--chunk-size", "4"]) == 0
     text = capsys.readouterr().out
@@ -94,6 +98,7 @@ def test_dry_run(files, capsys):
         assert phrase in text, text
 
 
+@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
 def test_dry_run_without_time_runs_nothing(files, capsys, monkeypatch):
     """``--no-time``: the plan and memory lines, no warm run (nothing is compiled or simulated)."""
     import jaxtvfc.sweep.run as runmod
@@ -107,6 +112,7 @@ def test_dry_run_without_time_runs_nothing(files, capsys, monkeypatch):
     assert "structure groups: 1" in text and "memory: ~" in text and "time:" not in text, text
 
 
+@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_table_command(swept, tmp_path, capsys):
     out, _ = swept
     csv = tmp_path / "agg.csv"
@@ -123,6 +129,7 @@ def test_table_command(swept, tmp_path, capsys):
     assert "ERROR: --metric: unknown metric 'speed'" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
 def test_heatmap_command(swept, capsys):
     out, _ = swept
     assert cli.main(["heatmap", str(out), "--x", "gains.kappa_g", "--y", "attack[0].bias",
@@ -135,6 +142,7 @@ def test_heatmap_command(swept, capsys):
     assert "ERROR: --y: 'nope' is not a column" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # 8 s in the measured default run: out of the few-minute suite
 def test_triangle_command_with_overrides(files, tmp_path, capsys):
     assert cli.main(["triangle", str(files / "base.toml"), "attack[0].bias=[2, 2]", "gains.kappa_g=0.5",
                      "--out", str(tmp_path / "tri")]) == 0
@@ -142,6 +150,7 @@ def test_triangle_command_with_overrides(files, tmp_path, capsys):
     assert (tmp_path / "tri.png").exists() and (tmp_path / "tri.pdf").exists()
 
 
+@pytest.mark.slow  # 12 s in the measured default run: out of the few-minute suite
 def test_run_command_takes_overrides(files, tmp_path, capsys):
     base = files / "base.toml"
     assert cli.main(["run", str(base), "--out", str(tmp_path / "a"), "--no-plot", "--record-every", "0"]) == 0
@@ -154,6 +163,7 @@ def test_run_command_takes_overrides(files, tmp_path, capsys):
     assert "ERROR: " in capsys.readouterr().err
 
 
+@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_sweep_overrides_join_the_spec(files):
     from jaxtvfc.cli.sweep import load_spec
 

@@ -92,6 +92,7 @@ def _same(a: pd.DataFrame, b: pd.DataFrame) -> None:
     pd.testing.assert_frame_equal(a.reset_index(drop=True), b.reset_index(drop=True), check_exact=True)
 
 
+@pytest.mark.slow  # 39 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("noise", ["common", "independent"])
 def test_rows_reproduce_simulate_under_their_streams(specs, reference, noise):
     spec = load_spec(specs[noise])
@@ -110,6 +111,7 @@ def test_rows_reproduce_simulate_under_their_streams(specs, reference, noise):
             assert bool(row["recovered"]) == bool(s.recovered) and bool(row["diverged"]) == bool(s.diverged)
 
 
+@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_common_noise_gives_variants_the_same_draw(reference):
     """Under common noise, two variants with equal numbers in one draw are equal; draws differ."""
     t = reference["common"].table
@@ -118,6 +120,7 @@ def test_common_noise_gives_variants_the_same_draw(reference):
     assert not np.array_equal(d0.to_numpy(), d1.to_numpy())
 
 
+@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_table_schema(reference, specs):
     spec = load_spec(specs["common"])
     t = reference["common"].table
@@ -136,6 +139,7 @@ def test_table_schema(reference, specs):
     assert (t.group == (t["scenario.mode"] == "cl_gain")).all()
 
 
+@pytest.mark.slow  # 22 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("noise,chunk", [("common", 2), ("independent", 5)])
 def test_table_does_not_depend_on_chunk_size(specs, reference, tmp_path, noise, chunk):
     res = run.run_sweep(load_spec(specs[noise]), tmp_path / "out", chunk_size=chunk)
@@ -143,6 +147,7 @@ def test_table_does_not_depend_on_chunk_size(specs, reference, tmp_path, noise, 
     _same(res.table, reference[noise].table)
 
 
+@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_run_directory_files(specs, reference):
     out = Path(reference["common"].out)
     spec = load_spec(specs["common"])
@@ -161,6 +166,7 @@ def test_run_directory_files(specs, reference):
     assert {a["field"]: a["scale"] for a in m["axes"]}["sweep.grid[1]"] == "log"
 
 
+@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
 def test_rerun_skips_finished_chunks(specs, reference):
     out = reference["common"].out
     res = run.run_sweep(load_spec(specs["common"]), out)
@@ -168,6 +174,7 @@ def test_rerun_skips_finished_chunks(specs, reference):
     _same(res.table, reference["common"].table)
 
 
+@pytest.mark.slow  # 3 s in the measured default run: out of the few-minute suite
 def test_changed_spec_or_precision_is_refused_and_force_starts_over(specs, tmp_path):
     folder = specs["common"].parent
     out = tmp_path / "out"
@@ -188,6 +195,7 @@ def test_changed_spec_or_precision_is_refused_and_force_starts_over(specs, tmp_p
     assert json.loads((out / "manifest.json").read_text())["spec_hash"] == load_spec(changed).digest()
 
 
+@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_a_folder_that_is_not_a_sweep_is_refused(specs, tmp_path):
     (tmp_path / "notes.txt").write_text("mine")
     with pytest.raises(SweepError, match="not empty"):
@@ -195,6 +203,7 @@ def test_a_folder_that_is_not_a_sweep_is_refused(specs, tmp_path):
     assert (tmp_path / "notes.txt").read_text() == "mine"
 
 
+@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
 def test_stop_event_then_resume(specs, reference, tmp_path):
     """A run stopped between chunks keeps its chunk files; the rerun completes the same table."""
     spec = load_spec(specs["independent"])
@@ -283,6 +292,7 @@ def test_ctrl_c_finishes_the_chunk_says_how_to_resume_and_exits_130(long_spec, t
     _same(res.table, ref)
 
 
+@pytest.mark.slow  # 18 s in the measured default run: out of the few-minute suite
 def test_two_devices_give_the_same_table(specs, reference, tmp_path):
     out = tmp_path / "out"
     env = dict(ENV, XLA_FLAGS="--xla_force_host_platform_device_count=2")
@@ -311,6 +321,7 @@ def test_dask_local_cluster_gives_the_same_table(specs, reference, tmp_path):
 # --- pieces -----------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
 def test_chunk_plan_rows_and_draw_boundaries(specs):
     for noise in ("common", "independent"):
         pl = plan(load_spec(specs[noise]))
@@ -325,6 +336,7 @@ def test_chunk_plan_rows_and_draw_boundaries(specs):
         assert [c["index"] for c in chunks] == list(range(len(chunks)))
 
 
+@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
 def test_chunk_size_from_the_memory_budget(specs):
     pl = plan(load_spec(specs["common"]))
     assert run.choose_chunk_size(pl, 64 * 2**30) == run.MAX_CHUNK
@@ -341,6 +353,7 @@ def test_chunk_size_from_the_memory_budget(specs):
     assert info.value.field == "--memory"
 
 
+@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("text", ["four", "4 parsecs", "-1G", "0", "1KiB"])
 def test_sweep_memory_flag_refuses(text, specs, capsys):
     # The one --memory grammar (jaxtvfc.resources.parse_size), through the sweep command.
@@ -349,6 +362,7 @@ def test_sweep_memory_flag_refuses(text, specs, capsys):
     assert err.startswith("ERROR: --memory: must be") and "Traceback" not in err, err
 
 
+@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
 def test_dry_run_reports_the_plan(specs):
     text = run.dry_run(load_spec(specs["common"]), chunk_size=4, measure=False)
     for phrase in ("12 x 2 draw(s) = 24 runs", "structure groups: 2", "cl_gain", "chunks: 8 of at most 4 runs",
@@ -372,6 +386,7 @@ def test_toml_writer_round_trips(doc):
     assert tomllib.loads(store.toml_dumps(doc)) == doc
 
 
+@pytest.mark.slow  # 6 s in the measured default run: out of the few-minute suite
 def test_resolved_toml_of_real_specs_round_trips():
     # The studies with few checked points (each grid point is built when a spec loads).
     for name in ("grid_100k", "strength_x_gain", "unstable_map", "detector_chi"):

@@ -175,6 +175,7 @@ def _assert_plan_is_full_builds(spec, p):
                 np.testing.assert_array_equal(got, np.asarray(getattr(sc.params, name)), err_msg=f"{name}, variant {v}")
 
 
+@pytest.mark.slow  # 11 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("draws", [
     # copied keys: the plan fills them by value (a few probes built, not one build per draw)
     '"attack[0].bias" = { uniform = [0.5, 3.0] }\n"attack[0].t_start" = { uniform = [0.1, 0.6] }\n'

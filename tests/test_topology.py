@@ -61,6 +61,7 @@ def _host(tree):
     return jtu.tree_map(np.asarray, jax.device_get(tree))
 
 
+@pytest.mark.slow  # 68 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("mode", ["none", "cl", "cl_gain"])
 def test_masked_complete_graph_equals_sparse_static_graph(mode, dim):
@@ -74,6 +75,7 @@ def test_masked_complete_graph_equals_sparse_static_graph(mode, dim):
     assert not want.trajectory.accepted.all()
 
 
+@pytest.mark.slow  # 30 s in the measured default run: out of the few-minute suite
 def test_batch_of_masks_compiles_once_and_equals_static_runs():
     graphs = [graph.path(N), graph.star(N), SPARSE, graph.random_connected(N, 0.4, 1)]
     rng = np.random.default_rng(0)
@@ -115,6 +117,7 @@ def test_disconnected_mask_is_refused_naming_the_field():
     assert info.value.field == "graph.edges" and "[(2, 6), (3, 5)]" in info.value.message
 
 
+@pytest.mark.slow  # 16 s in the measured default run: out of the few-minute suite
 def test_isolated_agent_in_traced_code_stays_finite():
     """Validation refuses it, but a traced run (no validation) must not produce NaN."""
     sc = _scenario("cl_gain", record_every=0)
@@ -136,6 +139,7 @@ def test_isolated_agent_in_traced_code_stays_finite():
     assert np.all(np.isfinite(np.asarray(g)))
 
 
+@pytest.mark.slow  # 26 s in the measured default run: out of the few-minute suite
 def test_vmap_jit_grad_over_edge_weights():
     sc = _scenario("cl", record_every=0)
     cfg_m, p_m = graph.as_masked(sc.config, sc.params)
@@ -165,6 +169,7 @@ def test_vmap_jit_grad_over_edge_weights():
     np.testing.assert_allclose(g[k], fd, rtol=1e-4, atol=1e-9)
 
 
+@pytest.mark.slow  # 7 s in the measured default run: out of the few-minute suite
 def test_numpy_references_agree_on_a_masked_graph():
     """Noise on: the slot layout is the superset's; both references follow the presence rule."""
     sc = _scenario("cl_gain", 2, noisy=True, record_every=0, noise=dict(gps=1e-3, vel=1e-3, rel=1e-3, relvel=1e-3))
@@ -253,6 +258,7 @@ def _random_graph_sweep(tmp_path, checked):
     assert "degree[2]" not in pl.variants.columns
 
 
+@pytest.mark.slow  # 33 s in the measured default run: out of the few-minute suite
 def test_sweep_plan_merges_random_graphs_into_one_group(tmp_path):
     _random_graph_sweep(tmp_path, checked=(0, 7, 13, 19))
 

@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import jax.random as jr
 import jax.tree_util as jtu
 import numpy as np
+import pytest
 
 import jaxtvfc
 from jaxtvfc import _simulate
@@ -21,6 +22,7 @@ def _scenario():
     )
 
 
+@pytest.mark.slow  # 22 s in the measured default run: out of the few-minute suite
 def test_vmap_over_params_and_keys_equals_one_by_one():
     sc = _scenario()
     cfg = sc.config
@@ -36,6 +38,7 @@ def test_vmap_over_params_and_keys_equals_one_by_one():
             np.testing.assert_allclose(np.asarray(b[i]), np.asarray(a), rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.slow  # 14 s in the measured default run: out of the few-minute suite
 def test_jit_equals_eager_on_a_step():
     sc = _scenario()
     cfg, p = sc.config, sc.params
