@@ -681,6 +681,7 @@ def test_paper_interrupted_killed_and_resumed_equals_uninterrupted(tmp_path, pap
     assert not any(p.name.endswith(".tmp") for p in out.iterdir())
 
 
+@pytest.mark.slow  # 111 s in the measured default run (the one test left on the shared paper --quick fixture)
 def test_paper_outputs_hold_no_timings_or_dates(paper_quick):
     out, _ = paper_quick
     report = (out / "REPORT.md").read_text()
