@@ -69,6 +69,6 @@ def pytest_runtest_logreport(report):
     import os
 
     path = os.environ.get("JAXTVFC_TEST_TIMES")
-    if path:
+    if path and "PYTEST_XDIST_WORKER" not in os.environ:  # under xdist the controller writes each once
         with open(path, "a") as f:
             f.write(f"{report.duration:.2f}\t{report.when}\t{report.outcome}\t{report.nodeid}\n")

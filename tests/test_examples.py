@@ -50,7 +50,7 @@ INSTEAD: dict[str, tuple[str | None, str]] = {
     "pip install -e '.[cuda]'": (None, "the environment is installed once, before the suite (.ci/run; on a GPU "
                                 "machine with this extra)"),
     "pytest": (None, "the suite itself (.ci/run)"),
-    "pytest -m slow": (None, "the suite itself (.ci/run)"),
+    "pytest -m slow -n 2 --dist loadfile": (None, "the suite itself (.ci/run)"),
     "ruff check . && pyright": (None, ".ci/run runs both before the suite"),
 }
 #: Blocks that need an NVIDIA GPU (the ``[cuda]`` extra): run only where JAX sees one.

@@ -245,7 +245,7 @@ def _random_graph_sweep(tmp_path, checked):
                              for n, x in g.params._asdict().items() if n not in g.varying})
     before = engine.cache_size()
     got = engine.run(g.config, P, jr.key(0), vary=g.varying).summary
-    assert engine.cache_size() == before + 1
+    assert engine.cache_size() <= before + 1  # one kernel for the 20 graphs (none if a test before compiled it)
     for v, s in enumerate(statics):
         b = int(np.nonzero(g.variants == v)[0][0])
         if v in checked:
