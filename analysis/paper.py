@@ -8,7 +8,9 @@ Pipeline (host side; the numerics are :func:`jaxtvfc.engine.run_batch`):
    numbers: seed s is the same key in every case, so paired differences are meaningful),
    deterministic (noise-free) cases over one key. Trajectories are recorded every 0.1 s.
 3. Attack-free cases that equal the attack-free *twin* of an attacked case (same Config, same keys:
-   the twin sees the same noise) are read from that twin's ``index_ref`` instead of being re-run.
+   the twin sees the same noise) take their trajectories from that twin's ``index_ref``; their
+   summary is the kernel's own, from the twin's Params (:func:`jaxtvfc.attacks.attack_free`) run
+   as rows of the same group (the metrics over every step, not rebuilt from the 0.1 s records).
 4. Write figures (PNG + PDF), Table I, Monte Carlo tables (mean, 95 % interval of the mean and the
    2.5-97.5 % spread over seeds of every metric), ``REPORT.md`` (claims vs numbers) and, last,
    ``run_info.json`` (timings, versions, git revision).
@@ -85,7 +87,8 @@ class Case:
         name: TOML stem in ``sweeps/paper``.
         figure: which figure / table of the paper it serves.
         noisy: Monte Carlo over seeds (else one noise-free run).
-        twin_of: attack-free case read from the twin of this attacked case (not re-run).
+        twin_of: attack-free case whose trajectories are read from the twin of this attacked case;
+            its summary comes from the twin's Params run as rows of the attacked case's group.
     """
 
     name: str
@@ -131,6 +134,8 @@ METRICS = [
     "diverged",
     "diverged_time",
 ]
+# An attack-free case reports these (no false-alarm rate: its table cell is "-").
+TWIN_METRICS = [m for m in METRICS if m != "false_alarm_rate"]
 
 
 DEFAULT_OUT = "results/paper"
@@ -167,12 +172,24 @@ def _quick_scenario(sc):
 
 
 def _groups(scenarios: dict) -> list:
-    """``[(cfg, [Case, ...]), ...]``: the non-derived cases grouped by Config, in :data:`CASES` order."""
+    """``[(cfg, [Case, ...]), ...]``: the cases grouped by Config, in :data:`CASES` order; a twin
+    case joins its attacked case's group (after the attacked cases of the first groups, so that
+    those keep their rows)."""
     groups: dict = {}
     for c in CASES:
         if c.twin_of is None:
             groups.setdefault(scenarios[c.name].config, []).append(c)
+    for c in CASES:
+        if c.twin_of is not None:
+            groups[scenarios[c.twin_of].config].append(c)
     return list(groups.items())
+
+
+def _case_params(scenarios: dict, c: Case):
+    """The Params a case's rows run: its own, or for a twin case its attacked case's attack-free twin."""
+    from jaxtvfc.attacks import attack_free
+
+    return scenarios[c.name].params if c.twin_of is None else attack_free(scenarios[c.twin_of].params)
 
 
 def _spans(cases, seeds: int) -> tuple[list, int]:
@@ -266,7 +283,7 @@ def run_groups(scenarios: dict, seeds: int, log=print, parts: Optional[Path] = N
         spans, _ = _spans(cases, seeds)
         ps, keys = [], []
         for c, (_, a, b) in zip(cases, spans):
-            ps += [scenarios[c.name].params] * (b - a)
+            ps += [_case_params(scenarios, c)] * (b - a)
             keys.append(seed_keys(0, b - a))
         every = max(1, int(round(0.1 / cfg.dt)))
         t0 = time.perf_counter()
@@ -303,7 +320,7 @@ def run_groups(scenarios: dict, seeds: int, log=print, parts: Optional[Path] = N
         for name, a, b in spans:
             results[name] = dict(summary={k: v[a:b] for k, v in summ.items()},
                                  traj={k: v[a:b] for k, v in traj.items()})
-    for c in CASES:  # attack-free cases from their attacked twin
+    for c in CASES:  # attack-free cases: the twin's trajectories, the kernel's summary
         if c.twin_of is None:
             continue
         src = results[c.twin_of]
@@ -312,22 +329,8 @@ def run_groups(scenarios: dict, seeds: int, log=print, parts: Optional[Path] = N
         for k in ("kl", "beta", "kappa_g", "xi", "position", "gps", "estimate", "command", "accepted"):
             tr.pop(k, None)  # the twin's internals are not recorded
         tr["attack_active"] = np.zeros_like(src["traj"]["attack_active"])
-        s = src["summary"]
-        W = scenarios[c.name].params.window
-        w_len = float(W[1] - W[0])
-        nor_mean = s["mean_index_window"] / np.where(s["modified_restoration"] < 1,
-                                                     1.0 - s["modified_restoration"], 1.0)
-        t = tr["time"][0]
-        after = t >= float(W[0])
-        zeros = np.zeros_like(s["restoration"])
-        summ = dict(
-            modified_restoration=zeros, restoration=zeros, time_to_recover=zeros,
-            recovered=np.ones_like(s["recovered"]), min_index=tr["index"][:, after].min(axis=1),
-            mean_index_window=nor_mean, restoration_window=(1.0 - nor_mean) * w_len,
-            diverged=np.zeros_like(s["diverged"]),
-            diverged_time=np.full_like(zeros, -1.0),
-        )
-        results[c.name] = dict(summary=summ, traj=tr, derived=c.twin_of)
+        own = results[c.name]["summary"]
+        results[c.name] = dict(summary={k: own[k] for k in TWIN_METRICS}, traj=tr, derived=c.twin_of)
     return results, timing
 
 
@@ -337,15 +340,17 @@ def run_groups(scenarios: dict, seeds: int, log=print, parts: Optional[Path] = N
 
 
 def mc_stats(x) -> dict:
-    """Mean, 95 % interval of the mean (normal approximation) and 2.5/97.5 % spread over seeds."""
+    """Mean, 95 % Student-t interval of the mean (:func:`jaxtvfc.tables.mean_interval`, the one rule
+    of every table) and 2.5/97.5 % spread over the finite seeds; one seed: the interval is the mean."""
+    from jaxtvfc.tables import mean_interval
+
     x = np.asarray(x, dtype=float).reshape(-1)
     x = x[np.isfinite(x)]
     n = x.size
     if n == 0:
         return dict(n=0, mean=np.nan, ci_lo=np.nan, ci_hi=np.nan, p2_5=np.nan, p97_5=np.nan)
-    m = float(x.mean())
-    half = 1.96 * float(x.std(ddof=1)) / np.sqrt(n) if n > 1 else 0.0
-    return dict(n=n, mean=m, ci_lo=m - half, ci_hi=m + half,
+    m, lo, hi = mean_interval(x) if n > 1 else (x.mean(), x.mean(), x.mean())
+    return dict(n=n, mean=float(m), ci_lo=float(lo), ci_hi=float(hi),
                 p2_5=float(np.percentile(x, 2.5)), p97_5=float(np.percentile(x, 97.5)))
 
 
@@ -990,7 +995,7 @@ OPEN_CHOICES = [
     ("Scenario 2 attack and index weights", "Not given: S1's Delta = [-1.5, -2.5, -1.0] m at 15 s, unstable c_a = 5 at 20 s, vartheta = 20, alpha = 3."),
     ("Scenario 1 trajectory", "Stationary h^d = [0, 0, 0.9] m written as a zero-amplitude lemniscate so that Scenarios 1 and 2 share a compiled kernel (identical h, hdot = hddot = 0)."),
     ("Time step and integrator", "dt = 0.01 s, exact ZOH of the double integrator; realism runs use a 1/600 s base step."),
-    ("Monte Carlo", "Noisy cases over the seeds 0..S-1 (the same keys in every case: paired comparisons); mean, 95 % interval of the mean (normal approximation) and the 2.5-97.5 % spread."),
+    ("Monte Carlo", "Noisy cases over the seeds 0..S-1 (the same keys in every case: paired comparisons); mean, 95 % Student-t interval of the mean and the 2.5-97.5 % spread."),
 ]
 
 REALISM = [

@@ -31,6 +31,7 @@ from matplotlib.lines import Line2D  # noqa: E402
 
 from jaxtvfc.io import save_figure  # noqa: E402
 from jaxtvfc.analysis.style import PALETTE, agent_color, styled  # noqa: E402
+from jaxtvfc.tables import mean_interval, t_half_width  # noqa: E402
 
 DPI = 200
 WIDTH = 7.2  # inches: a two-column paper's full width
@@ -55,10 +56,7 @@ def band(ax, t, y, color, label, lw=1.1, ls="-", alpha=0.2, zorder=2, ci=False):
     n = y.shape[0]
     if n > 1:
         if ci:
-            from scipy import stats
-
-            half = stats.t.ppf(0.975, n - 1) * y.std(axis=0, ddof=1) / np.sqrt(n)
-            lo, hi = mean - half, mean + half
+            _, lo, hi = mean_interval(y)
         else:
             lo, hi = np.percentile(y, [2.5, 97.5], axis=0)
         ax.fill_between(t, lo, hi, color=color, alpha=alpha, lw=0, zorder=zorder)
@@ -142,12 +140,10 @@ def _diff_inset(ax, bounds, t, a, b, xlim, color, title):
     """An inset of the paired difference ``a - b`` over seeds (same noise): mean and 95 % t interval
     of the mean, with the zero line; where two curves coincide this shows which is higher, and
     whether the gap is more than noise."""
-    from scipy import stats
-
     d = np.asarray(a, float) - np.asarray(b, float)
     n = d.shape[0]
     mean = d.mean(axis=0)
-    half = stats.t.ppf(0.975, n - 1) * d.std(axis=0, ddof=1) / np.sqrt(n) if n > 1 else np.zeros_like(mean)
+    half = t_half_width(d.std(axis=0, ddof=1), n) if n > 1 else np.zeros_like(mean)
     sel = (t >= xlim[0]) & (t <= xlim[1])
     peak = float(np.max(np.abs(mean[sel]) + half[sel])) or 1.0
     e = int(np.floor(np.log10(peak)))

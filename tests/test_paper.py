@@ -93,6 +93,29 @@ def test_attack_free_index_near_one(quick):
     assert tr["index"][:, after].min() > 0.99
 
 
+@pytest.mark.slow  # reads the shared quick run (slow, like its other readers)
+def test_attack_free_summaries_agree_with_their_records(quick):
+    """Each attack-free case's summary is the kernel's (every step), consistent with its 0.1 s
+    records: the minimum over every step is at most the records' minimum, and the window's loss
+    integral matches the records' over the window the (cut) run actually covers."""
+    _, res = quick
+    for c in paper.CASES:
+        if c.twin_of is None:
+            continue
+        r = res["results"][c.name]
+        s, tr = r["summary"], r["traj"]
+        w0, w1 = (float(w) for w in res["scenarios"][c.name].params.window)
+        t = tr["time"][0]
+        rec = tr["index"][:, t >= w0]
+        assert np.all(s["min_index"] <= rec.min(axis=1) + 1e-12), c.name
+        assert np.all(s["min_index"] >= rec.min(axis=1) - 1e-3), c.name
+        inw = (t >= w0) & (t < w1)
+        dt_rec = float(t[1] - t[0])
+        loss = ((1.0 - tr["index"][:, inw]) * dt_rec).sum(axis=1)
+        np.testing.assert_allclose(s["restoration_window"], loss, rtol=0.2, atol=1e-3, err_msg=c.name)
+        assert np.all(s["recovered"]) and not np.any(s["diverged"]), c.name
+
+
 @pytest.mark.slow  # 10 s in the measured default run: out of the few-minute suite
 def test_attack_free_gap_is_first_order_in_dt():
     """Noise-free, attack-free: 1 - I is the O(dt) zero-order-hold bias; halving dt halves it."""
