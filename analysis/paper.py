@@ -10,7 +10,8 @@ Pipeline (host side; the numerics are :func:`jaxtvfc.engine.run_batch`):
 3. Attack-free cases that equal the attack-free *twin* of an attacked case (same Config, same keys:
    the twin sees the same noise) take their trajectories from that twin's ``index_ref``; their
    summary is the kernel's own, from the twin's Params (:func:`jaxtvfc.attacks.attack_free`) run
-   as rows of the same group (the metrics over every step, not rebuilt from the 0.1 s records).
+   as rows of the same group (the metrics over every step, not rebuilt from the 0.1 s records),
+   except the metrics measured against the twin, which are 0 by definition.
 4. Write figures (PNG + PDF), Table I, Monte Carlo tables (mean, 95 % interval of the mean and the
    2.5-97.5 % spread over seeds of every metric), ``REPORT.md`` (claims vs numbers) and, last,
    ``run_info.json`` (timings, versions, git revision).
@@ -134,7 +135,8 @@ METRICS = [
     "diverged",
     "diverged_time",
 ]
-# An attack-free case reports these (no false-alarm rate: its table cell is "-").
+# An attack-free case reports these (no false-alarm rate: its table cell is "-"); those measured
+# against the twin are 0 by definition, the others are the kernel's.
 TWIN_METRICS = [m for m in METRICS if m != "false_alarm_rate"]
 
 
@@ -330,7 +332,13 @@ def run_groups(scenarios: dict, seeds: int, log=print, parts: Optional[Path] = N
             tr.pop(k, None)  # the twin's internals are not recorded
         tr["attack_active"] = np.zeros_like(src["traj"]["attack_active"])
         own = results[c.name]["summary"]
-        results[c.name] = dict(summary={k: own[k] for k in TWIN_METRICS}, traj=tr, derived=c.twin_of)
+        # The case is its own reference: the metrics relative to the twin are 0 (recovered: 1) by
+        # definition; the kernel's ratio 1 - I/I_ref would read as rounding noise (~1e-18).
+        zeros = np.zeros_like(own["restoration"])
+        summ = dict(modified_restoration=zeros, restoration=zeros, time_to_recover=zeros,
+                    recovered=np.ones_like(own["recovered"]))
+        summ |= {k: own[k] for k in TWIN_METRICS if k not in summ}
+        results[c.name] = dict(summary=summ, traj=tr, derived=c.twin_of)
     return results, timing
 
 
