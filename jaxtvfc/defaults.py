@@ -11,14 +11,15 @@ Assumption 5's start on the desired motion, :math:`x_0 = h(0)`, which needs
 
 from __future__ import annotations
 
+import collections
 import functools
+import threading
 from typing import Any
 
 import jax
 import jax.core
 import jax.numpy as jnp
 import numpy as np
-import scipy.stats
 
 import jaxtvfc.trajectories as trajectories
 from jaxtvfc.config import check_components
@@ -56,7 +57,11 @@ def _derived_defaults(cfg, base: dict) -> dict:
             out["det_threshold"] = 20.0
         else:
             dof = n * (int(getattr(cfg, "detector_window", 1)) if kind == "nis_window" else 1)
-            out["det_threshold"] = float(scipy.stats.chi2.isf(float(np.asarray(base["det_alpha"], dtype=float)), dof))
+            # chi2.isf(alpha, dof) is chdtri(dof, alpha) (the same bits); scipy.special, imported
+            # here, costs ~0.3 s, scipy.stats at import time ~0.7 s of every command's start.
+            from scipy.special import chdtri
+
+            out["det_threshold"] = float(chdtri(dof, float(np.asarray(base["det_alpha"], dtype=float))))
     if base.get("kappa_g_max") is None:
         out["kappa_g_max"] = float(np.max(np.asarray(base["kappa_g"], dtype=float)))
     for name in ("x0", "v0", "xhat0"):  # zeros until the desired motion at t = 0 replaces them
@@ -71,12 +76,49 @@ def _desired_at_zero(cfg):
     return jax.jit(lambda p: trajectories.desired(cfg, p, jnp.zeros((), p.x0.dtype))[:2])
 
 
+@functools.lru_cache(maxsize=64)
+def _desired_reads(cfg, avals: tuple) -> tuple:
+    """Indices of the Params leaves that ``h(0)`` reads (the others are dead inputs of its jaxpr)."""
+    leaves = [jax.ShapeDtypeStruct(shape, dtype) for shape, dtype in avals]
+    closed = jax.make_jaxpr(lambda p: trajectories.desired(cfg, p, jnp.zeros((), p.x0.dtype))[:2])(
+        Params._make(leaves))
+    jaxpr = closed.jaxpr
+    used = {id(v) for e in jaxpr.eqns for v in e.invars} | {id(v) for v in jaxpr.outvars}
+    return tuple(i for i, v in enumerate(jaxpr.invars) if id(v) in used)
+
+
+_H0_CACHE: collections.OrderedDict = collections.OrderedDict()
+_H0_CACHE_SIZE = 256
+_H0_LOCK = threading.Lock()
+
+
+def _desired_at_zero_cached(cfg, params: Params):
+    """``(h(0), ḣ(0))``, memoized by the values of the leaves it reads: the builds of a sweep that
+    vary only attack or gain numbers (the planner's probes, thousands of random draws) share one
+    call instead of one jit dispatch each (~10 ms). The values are the jitted call's own."""
+    leaves = [np.asarray(x) if not isinstance(x, jax.Array) else x for x in params]
+    avals = tuple((tuple(np.shape(x)), np.dtype(x.dtype)) for x in leaves)
+    reads = _desired_reads(cfg, avals)
+    key = (cfg, avals, tuple(np.asarray(leaves[i]).tobytes() for i in reads))
+    with _H0_LOCK:
+        hit = _H0_CACHE.get(key)
+        if hit is not None:
+            _H0_CACHE.move_to_end(key)
+            return hit
+    hit = _desired_at_zero(cfg)(params)
+    with _H0_LOCK:
+        _H0_CACHE[key] = hit
+        while len(_H0_CACHE) > _H0_CACHE_SIZE:
+            _H0_CACHE.popitem(last=False)
+    return hit
+
+
 def _initial_state(cfg, params: Params, given: dict) -> Params:
     """Assumption 5: start on the desired motion, x0 = h(0), v0 = ḣ(0), x̂0 = x0, unless given."""
     # The desired motion reads neither the edge set nor the weights: one compile serves every
     # topology of one N (a sweep over 1,000 random graphs builds 1,000 Configs).
     motion_cfg = cfg.replace(edges=tuple((i, i + 1) for i in range(cfg.n_agents - 1)))
-    h0, hd0 = _desired_at_zero(motion_cfg)(params._replace(edge_weights=params.edge_weights[:0]))
+    h0, hd0 = _desired_at_zero_cached(motion_cfg, params._replace(edge_weights=params.edge_weights[:0]))
     x0 = params.x0 if given["x0"] else h0
     v0 = params.v0 if given["v0"] else hd0
     xhat0 = params.xhat0 if given["xhat0"] else x0
