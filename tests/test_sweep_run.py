@@ -368,6 +368,12 @@ def test_dry_run_reports_the_plan(specs):
     for phrase in ("12 x 2 draw(s) = 24 runs", "structure groups: 2", "cl_gain", "chunks: 8 of at most 4 runs",
                    "memory: ~", "attack_bias, kappa_g"):
         assert phrase in text, text
+    # Under common noise a chunk holds one draw of one group: 6 rows, here in chunks of 4 and 2
+    # padded to 4, so 32 rows are computed for 24; the time estimate counts what is computed.
+    spec = load_spec(specs["common"])
+    (per_row,) = {g.config.n_agents * g.config.n_steps for g in plan(spec).groups}
+    assert f"work: {24 * per_row:.3g} agent-steps ({32 * per_row:.3g} computed" in text, text
+    assert "computed" not in run.dry_run(spec, chunk_size=6, measure=False)  # nothing padded
 
 
 TOML_DOCS = [

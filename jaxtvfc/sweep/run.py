@@ -605,8 +605,9 @@ def dry_run(spec: SweepSpec, *, chunk_size: Optional[int] = None, memory: Option
 
     The size refusals come first, from the counts (:func:`jaxtvfc.sweep.spec.check_counts`), then
     the plan with ``jaxtvfc run``'s sanity rules (warnings go to ``warn``). The time estimate is
-    the plan's own time, a compile per group and the work at the rate of a warm run of the largest
-    group at its chunk size (``measure=False``: no warm run, no time line).
+    the plan's own time, a compile per group and the computed work (every chunk at its group's
+    chunk size: the last chunk is padded) at the rate of a warm run of the largest group at its
+    chunk size (``measure=False``: no warm run, no time line).
 
     Args:
         emit: called with the plan's lines before the warm run and with the time line after it
@@ -638,25 +639,28 @@ def dry_run(spec: SweepSpec, *, chunk_size: Optional[int] = None, memory: Option
         f"structure groups: {len(pl.groups)} (one compiled kernel each)",
         "  group  variants  N  mode      steps  chunk  chunks  varying",
     ]
-    agent_steps = 0
+    agent_steps = computed = 0  # computed: every chunk runs its group's chunk size (the last one padded)
     for g in pl.groups:
         kg = min(K, pipeline.segment(spec, g))
         nc = sum(1 for c in chunks if c["group"] == g.index)
         agent_steps += g.size * spec.seeds * g.config.n_agents * g.config.n_steps
+        computed += nc * kg * g.config.n_agents * g.config.n_steps
         lines.append(f"  {g.index:5d}  {g.size:8,d}  {g.config.n_agents:d}  {g.config.mode.value:8s}  "
                      f"{g.config.n_steps:5d}  {kg:5d}  {nc:6d}  {', '.join(g.varying) or '-'}")
     lines.append(f"chunks: {len(chunks)} of at most {K} runs"
                  + (" (--chunk-size)" if chunk_size is not None else f" (memory budget {resources.format_size(budget)})")
                  + f", on {n_dev} device(s)")
     lines.append(f"memory: ~{resources.format_size(estimate_memory(pl, K))} peak (estimate)")
-    lines.append(f"work: {agent_steps:.3g} agent-steps")
+    lines.append(f"work: {agent_steps:.3g} agent-steps"
+                 + (f" ({computed:.3g} computed: each group's last chunk is padded to its chunk size)"
+                    if computed > agent_steps else ""))
     if emit is not None:
         emit("\n".join(lines))
     if measure:
         g0 = max(pl.groups, key=lambda g: g.size)
         size = min(K, pipeline.segment(spec, g0))
         rate, compile_s = _probe(pl, g0, size, steps=min(1000, g0.config.n_steps), devices=devs)
-        est = t_plan + agent_steps / rate + compile_s * len(pl.groups)
+        est = t_plan + computed / rate + compile_s * len(pl.groups)
         lines.append(f"time: ~{_fmt_time(est)} (plan {t_plan:.0f} s; measured {rate:.3g} agent-steps/s on group "
                      f"{g0.index} with a short warm run of {size:,} runs; compile ~{compile_s:.0f} s per group)")
         if emit is not None:
