@@ -45,7 +45,7 @@ INSTEAD: dict[str, tuple[str | None, str]] = {
     "sweeps/studies/grid_100k.toml --out results/sweeps/grid_100k --devices all --memory 3GiB": (
         "XLA_FLAGS=--xla_force_host_platform_device_count=2 /usr/bin/time -v jaxtvfc sweep "
         "sweeps/studies/grid_100k.toml --out results/sweeps/grid_100k --devices all --memory 3GiB --dry-run",
-        "1 h 34 min on the 2-core machine (README); the dry run plans it: variants, groups, chunks, memory "
+        "4-5 min on the 2-core machine (README); the dry run plans it: variants, groups, chunks, memory "
         "against --memory 3GiB on the two host devices"),
     "pip install -e '.[cuda]'": (None, "the environment is installed once, before the suite (.ci/run; on a GPU "
                                 "machine with this extra)"),
