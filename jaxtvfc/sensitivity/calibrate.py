@@ -34,6 +34,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy.special import chdtri
 
 from jaxtvfc.config import Config, Params
 from jaxtvfc.errors import ScenarioError
@@ -41,8 +42,9 @@ import jaxtvfc.sensitivity.derivatives as S
 
 __all__ = ["CHI2_1_95", "Free", "Row", "apply_free", "calibrate", "make_free", "report_markdown", "residuals_and_jacobian", "run_study", "study_report"]
 
-CHI2_1_95 = 3.841458820694124
-"""The 95 % quantile of chi-square with one degree of freedom (profile-likelihood threshold)."""
+CHI2_1_95 = float(chdtri(1, 0.05))
+"""The 95 % quantile of chi-square with one degree of freedom (profile-likelihood threshold), from
+scipy (``chdtri(1, 0.05)`` = ``scipy.stats.chi2.isf(0.05, 1)``, 3.8414588206941285)."""
 
 
 class Free(NamedTuple):
