@@ -357,7 +357,7 @@ def mc_stats(x) -> dict:
     n = x.size
     if n == 0:
         return dict(n=0, mean=np.nan, ci_lo=np.nan, ci_hi=np.nan, p2_5=np.nan, p97_5=np.nan)
-    m, lo, hi = mean_interval(x) if n > 1 else (x.mean(), x.mean(), x.mean())
+    m, lo, hi = mean_interval(x) if n > 1 else (x[0],) * 3
     return dict(n=n, mean=float(m), ci_lo=float(lo), ci_hi=float(hi),
                 p2_5=float(np.percentile(x, 2.5)), p97_5=float(np.percentile(x, 97.5)))
 

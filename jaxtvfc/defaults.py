@@ -70,19 +70,22 @@ def _derived_defaults(cfg, base: dict) -> dict:
     return out
 
 
+def _h0(cfg, p: Params):
+    """``(h(0), ḣ(0))``: the desired motion and its velocity at t = 0."""
+    return trajectories.desired(cfg, p, jnp.zeros((), p.x0.dtype))[:2]
+
+
 @functools.lru_cache(maxsize=64)
 def _desired_at_zero(cfg):
-    """``trajectories.desired(cfg, params, 0)`` compiled once per Config (eager: ~45 ms a call)."""
-    return jax.jit(lambda p: trajectories.desired(cfg, p, jnp.zeros((), p.x0.dtype))[:2])
+    """:func:`_h0` compiled once per Config (eager: ~45 ms a call)."""
+    return jax.jit(functools.partial(_h0, cfg))
 
 
 @functools.lru_cache(maxsize=64)
 def _desired_reads(cfg, avals: tuple) -> tuple:
-    """Indices of the Params leaves that ``h(0)`` reads (the others are dead inputs of its jaxpr)."""
+    """Indices of the Params leaves that :func:`_h0` reads (the others are dead inputs of its jaxpr)."""
     leaves = [jax.ShapeDtypeStruct(shape, dtype) for shape, dtype in avals]
-    closed = jax.make_jaxpr(lambda p: trajectories.desired(cfg, p, jnp.zeros((), p.x0.dtype))[:2])(
-        Params._make(leaves))
-    jaxpr = closed.jaxpr
+    jaxpr = jax.make_jaxpr(functools.partial(_h0, cfg))(Params._make(leaves)).jaxpr
     used = {id(v) for e in jaxpr.eqns for v in e.invars} | {id(v) for v in jaxpr.outvars}
     return tuple(i for i, v in enumerate(jaxpr.invars) if id(v) in used)
 
@@ -96,10 +99,8 @@ def _desired_at_zero_cached(cfg, params: Params):
     """``(h(0), ḣ(0))``, memoized by the values of the leaves it reads: the builds of a sweep that
     vary only attack or gain numbers (the planner's probes, thousands of random draws) share one
     call instead of one jit dispatch each (~10 ms). The values are the jitted call's own."""
-    leaves = [np.asarray(x) if not isinstance(x, jax.Array) else x for x in params]
-    avals = tuple((tuple(np.shape(x)), np.dtype(x.dtype)) for x in leaves)
-    reads = _desired_reads(cfg, avals)
-    key = (cfg, avals, tuple(np.asarray(leaves[i]).tobytes() for i in reads))
+    avals = tuple((tuple(np.shape(x)), np.dtype(x.dtype)) for x in params)
+    key = (cfg, avals, tuple(np.asarray(params[i]).tobytes() for i in _desired_reads(cfg, avals)))
     with _H0_LOCK:
         hit = _H0_CACHE.get(key)
         if hit is not None:
