@@ -48,6 +48,7 @@ import os
 import platform
 import subprocess
 import sys
+import threading
 import time
 import tomllib
 from pathlib import Path
@@ -82,7 +83,8 @@ PRESETS = {
                  engine_dtypes=("float64", "float32"), engines_B=16384, np_plain_steps=200, np_batched_steps=10,
                  agree_steps=150, yardstick=dict(B=10_000, T=6000, budget=8, reps=3, timeout=600),
                  rss=(10_000, 100_000), rss_chunk=4096, rss_steps=10,
-                 swarm=(1_000, 3_000), swarm_B=64, swarm_steps=20, swarm_dtypes=("float64",)),
+                 swarm=(1_000, 3_000, 10_000), swarm_B=64, swarm_steps=20, swarm_dtypes=("float64",),
+                 swarm_memory=(1_000, 3_000, 10_000)),
     "quick": dict(points=None, modes=(HEADLINE_MODE,), draws=2, dtypes=("float64", "float32"),
                   target_s=0.3, min_steps=8, max_steps=200, independent_dtypes=("float64",),
                   agents=(), agents_B=256, batch_dtypes=("float64",), engine_dtypes=(), engines_B=256, np_plain_steps=30, np_batched_steps=4, agree_steps=60,
@@ -106,10 +108,12 @@ PRESETS = {
 
 TARGETS = dict(like_for_like=0.7, scaling=1.8, agents_96=0.5, compile_headline_s=5.0, compile_96_s=6.0,
                vs_yardstick=0.5, headline_f64=2e7, headline_f32=4e7, independent_f64=1e7,
-               vs_numpy_batched=20.0, vs_numpy_plain=1e4, compile_s=10.0, rss_flat=0.10)
+               vs_numpy_batched=20.0, vs_numpy_plain=1e4, compile_s=10.0, rss_flat=0.10, swarm_memory=0.25)
 """The targets of issue 22 (``like_for_like``: headline / yardstick at the same device count (2)
 and dtype; ``scaling``: the headline's 2-device rate / its 1-device rate; ``agents_96``: the
-per-agent-step rate at N = 96 / at N = 6; compile of the headline group and at N = 96) and those of
+per-agent-step rate at N = 96 / at N = 6; compile of the headline group and at N = 96;
+``swarm_memory``: the largest relative gap between the memory estimate and the measured peak of the
+swarm runs) and those of
 issue 11 kept as rows (``vs_yardstick``: the headline on every device / the 1-device yardstick;
 ``rss_flat``: peak-RSS growth beyond the result table's, as a fraction of the smaller run's peak,
 that still counts as flat)."""
@@ -659,6 +663,63 @@ def measure_swarm(b: Bench) -> list:
     return rows
 
 
+SWARM_SCENARIO = "studies/base_sim.toml"
+"""The swarm memory rows' scenario (relative to the shipped ``sweeps/``): the studies' base, a ring
+with chords, its agent count overridden."""
+
+
+def _child_peak(cmd: Sequence[str], timeout: float) -> tuple[int, float, str]:
+    """``(exit status, peak RSS in MiB, stderr tail)`` of one child process (``wait4``'s
+    ``ru_maxrss``: this child alone); killed past ``timeout`` seconds."""
+    with subprocess.Popen(list(cmd), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) as p:
+        timer = threading.Timer(timeout, p.kill)
+        timer.start()
+        try:
+            assert p.stderr is not None
+            err = p.stderr.read()  # until the child exits (or is killed)
+            p.stderr.close()
+            _, status, usage = os.wait4(p.pid, 0)
+        finally:
+            timer.cancel()
+        p.returncode = os.waitstatus_to_exitcode(status)  # reaped here: Popen's exit does not wait again
+        return p.returncode, usage.ru_maxrss / 1024, err[-400:]
+
+
+@section("swarm_memory", "Thousands of agents: the memory estimate against the measured peak "
+         "(fresh `jaxtvfc run` processes, 100 steps, ring with chords)",
+         columns=("N", "record_every", "columns", "estimate_mib", "peak_mib", "estimate_over_peak", "wall_s"))
+def measure_swarm_memory(b: Bench) -> list:
+    """Peak RSS of ``jaxtvfc run`` (summary only, and recording every step into
+    ``timeseries.parquet``) at each N of the preset's ``swarm_memory``, beside the estimate the
+    command checked before it ran (``run_info.json``: :func:`jaxtvfc.resources.check_run`)."""
+    import tempfile
+
+    from jaxtvfc import io as _io
+
+    rows = []
+    base = _io.sweeps_dir() / SWARM_SCENARIO
+    for N in b.P.get("swarm_memory", ()):
+        for every in (0, 1):
+            with tempfile.TemporaryDirectory(prefix="jaxtvfc-bench-") as tmp:
+                out = Path(tmp) / "run"
+                cmd = [sys.executable, "-m", "jaxtvfc", "run", str(base), f"scenario.n_agents={N}",
+                       "scenario.duration=1.0", "metrics.window=[0.2, 0.8]", "attack[0].t_start=0.3",
+                       "--record-every", str(every), "--no-plot", "--quiet", "--out", str(out)]
+                t0 = time.perf_counter()
+                rc, peak, err = _child_peak(cmd, timeout=900.0)
+                wall = time.perf_counter() - t0
+                if rc != 0:
+                    b.note("swarm_memory", f"N = {N:,}, record_every = {every}: the run failed ({err.strip()})")
+                    continue
+                est = json.loads((out / "run_info.json").read_text())["memory_estimate_bytes"] / 2**20
+            r = dict(N=N, record_every=every, columns=4 + N * 13 if every else 0, estimate_mib=est,
+                     peak_mib=peak, estimate_over_peak=est / peak, wall_s=wall)
+            rows.append(r)
+            b.log(f"  N={N:,} record_every={every}: peak {peak:.0f} MiB, estimate {est:.0f} MiB "
+                  f"({r['estimate_over_peak']:.2f}x)")
+    return rows
+
+
 @functools.lru_cache(maxsize=2)
 def _memory_basis(x64: Optional[bool] = None):
     """(Config, one variant's Params, its bytes) of the headline group, per precision (cached)."""
@@ -1038,6 +1099,10 @@ def _ratio(num: Optional[dict], den: Optional[dict]) -> Optional[float]:
     return num["agent_steps_per_s"] / den["agent_steps_per_s"]
 
 
+def _at_n(row: Optional[dict]) -> str:
+    return f", N = {row['N']:,}, record_every = {row['record_every']}" if row else ""
+
+
 def targets(b: Bench) -> list:
     """Every target of the issue: ``{key, target, measured, required, status}`` from the rows
     (status ``met``, ``not met``, ``not measured``, or ``reported`` for a figure shown without a
@@ -1097,6 +1162,12 @@ def targets(b: Bench) -> list:
     a96 = agents.get(("float64", 96))
     add("compile_96", "compile at N = 96, float64", a96["compile_s"] if a96 else None,
         f"<= {TARGETS['compile_96_s']:.0f} s", lambda v: v <= TARGETS["compile_96_s"], lambda v: f"{v:.1f} s")
+    sm = b.rows.get("swarm_memory", [])
+    worst = max(sm, key=lambda r: abs(r["estimate_over_peak"] - 1.0)) if sm else None
+    add("swarm_memory", "memory estimate / measured peak, thousands of agents (the farthest of "
+        f"{len(sm)} runs{_at_n(worst)})",
+        worst["estimate_over_peak"] if worst else None, f"within {100 * TARGETS['swarm_memory']:.0f} %",
+        lambda v: abs(v - 1.0) <= TARGETS["swarm_memory"], lambda v: f"{v:.2f}x")
     rss = sorted(b.rows.get("memory", []), key=lambda r: r["V"])
     growth = None
     if len(rss) >= 2:

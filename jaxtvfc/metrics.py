@@ -81,6 +81,7 @@ __all__ = [
     "init_metrics",
     "metrics_step",
     "performance_index",
+    "SEGMENT_SORT_MIN_AGENTS",
     "segment_end",
 ]
 
@@ -109,14 +110,39 @@ def attack_onset(params: Params) -> Scalar:
     return jnp.where(jnp.any(params.attack_on > 0), t, params.window[0])
 
 
+SEGMENT_SORT_MIN_AGENTS = 64
+"""From this many agents on, :func:`segment_end` sorts the onsets (O(N log N) per step) instead of
+comparing every pair (an ``(N, N)`` temporary per step: 800 MB and 1e8 comparisons at N = 10,000)."""
+
+
+def _segment_end_pairs(ts, on, big) -> AgentScalar:
+    later = on[None, :] & (ts[None, :] > ts[:, None])
+    return jnp.min(jnp.where(later, ts[None, :], big), axis=1)
+
+
+def _segment_end_sorted(ts, on, big) -> AgentScalar:
+    # The attacked onsets ascending (the others at ``big``); the first one strictly later than
+    # each agent's own onset is the pairwise minimum above, the same number.
+    srt = jnp.sort(jnp.where(on, ts, big))
+    i = jnp.searchsorted(srt, ts, side="right")
+    n = ts.shape[0]
+    # (at most ``big``, as the pairwise minimum is: it always meets the agent's own ``big``)
+    return jnp.where(i < n, jnp.minimum(srt[jnp.minimum(i, n - 1)], big), big)
+
+
 def segment_end(params: Params) -> AgentScalar:
     """End of each attack window's segment: the next later onset of another attacked agent
-    (the largest float when none; agents not attacked get it too)."""
+    (the largest float when none; agents not attacked get it too).
+
+    Pairwise for up to :data:`SEGMENT_SORT_MIN_AGENTS` agents (the scalarized engine evaluates it
+    as elementwise operations), by a sort above (the same numbers; it is used only in comparisons,
+    so no gradient flows through it either way)."""
     dtype = params.attack_t_start.dtype
     big = jnp.asarray(jnp.finfo(dtype).max, dtype)
-    ts = params.attack_t_start
-    later = (params.attack_on > 0)[None, :] & (ts[None, :] > ts[:, None])
-    return jnp.min(jnp.where(later, ts[None, :], big), axis=1)
+    ts, on = params.attack_t_start, params.attack_on > 0
+    if ts.shape[0] < SEGMENT_SORT_MIN_AGENTS:
+        return _segment_end_pairs(ts, on, big)
+    return _segment_end_sorted(ts, on, big)
 
 
 class MetricState(NamedTuple):

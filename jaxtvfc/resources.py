@@ -62,6 +62,9 @@ __all__ = [
     "CARRY_COPIES",
     "ENV",
     "FLAG",
+    "PER_AGENT_BYTES",
+    "TIMESERIES_COLUMN_BYTES",
+    "TIMESERIES_FIXED_BYTES",
     "TRAJECTORY_COPIES",
     "UNKNOWN_MEMORY",
     "MemoryEstimate",
@@ -264,15 +267,24 @@ def memory_budget(memory: Optional[int] = None, fraction: float = 0.5) -> int:
 # The memory model
 # ----------------------------------------------------------------------------------------------
 
-BASELINE_BYTES = 448 * 2**20
+BASELINE_BYTES = 500 * 2**20
 """Working set of a jaxtvfc process before its outputs: Python, JAX, XLA and one compiled closed
-loop (measured peak RSS of a summary-only ``jaxtvfc run``: 375 MiB at N = 48, 370-420 MiB at N = 6)."""
+loop (measured peak RSS of a summary-only ``jaxtvfc run`` of 100 steps of the studies' base
+scenario, JAX 0.10.1, 2-core EPYC: 515 MiB at N = 6)."""
 
-PER_AGENT_BYTES = 44 * 2**10
+PER_AGENT_BYTES = 8 * 2**10
 """Working set per agent beyond the scan carry: the loader's per-agent host tables and the compiled
-program's per-agent buffers (fitted to the measured peak RSS of a summary-only ``jaxtvfc run`` of a
-100-step ring scenario: 532 MiB at N = 1,000 and 619 MiB at N = 3,000, 2-core Xeon, load ~15; the
-fixed working set above measures 370-420 MiB at N = 6)."""
+program's per-agent buffers (fitted to the same runs on a ring with chords: 538, 590 and 586 MiB
+at N = 1,000, 3,000 and 10,000; ``docs/bench.md``, "Thousands of agents")."""
+
+TIMESERIES_FIXED_BYTES = 70 * 2**20
+"""What writing ``timeseries.parquet`` adds whatever its size (pandas and pyarrow loaded, the
+writer's buffers): a recording ``jaxtvfc run`` at N = 6 peaks 70 MiB above a summary-only one."""
+
+TIMESERIES_COLUMN_BYTES = 7 * 2**10
+"""Per column of the wide per-step table (:func:`jaxtvfc.tables.timeseries_frame`: 4 + N (4n + 5)
+columns): pandas' and Arrow's per-column objects and buffers, fitted to recording runs of 100 and
+200 steps at N = 1,000, 3,000 and 10,000 (13,004 to 130,004 columns; 5-8 KiB each)."""
 
 TRAJECTORY_COPIES = 3
 """Live copies of a recorded trajectory at the peak of ``jaxtvfc run``: the scan's output buffer,
@@ -372,7 +384,7 @@ def record_bytes(cfg, params) -> int:
 def estimate_memory(cfg, params, *, record_every: int = 0, batch: int = 1, copies: int = TRAJECTORY_COPIES,
                     carry_copies: int = CARRY_COPIES, item_bytes: int = 0, item_overhead: int = 0,
                     factor: int = 1, in_flight: int = 1, host: int = 0,
-                    baseline: int = BASELINE_BYTES) -> MemoryEstimate:
+                    baseline: int = BASELINE_BYTES, timeseries: bool = False) -> MemoryEstimate:
     r"""Peak memory of ``batch`` closed loops of one Config, from the shapes (nothing is compiled or run).
 
     .. math::
@@ -385,7 +397,8 @@ def estimate_memory(cfg, params, *, record_every: int = 0, batch: int = 1, copie
     recorded step (:func:`record_bytes`), s the scan carry (:func:`carry_bytes`), i = ``item_bytes``
     (a sweep's per-variant Params and noise), o = ``item_overhead`` (its summary), f = ``factor``
     (derivative tangents), n_flight = ``in_flight`` (chunks alive at once) and a =
-    :data:`PER_AGENT_BYTES`.
+    :data:`PER_AGENT_BYTES`; a run that writes the per-step table (``timeseries``) adds
+    :data:`TIMESERIES_FIXED_BYTES` and :data:`TIMESERIES_COLUMN_BYTES` per column of it.
 
     Args:
         cfg, params: one scenario (``params`` unbatched).
@@ -399,6 +412,8 @@ def estimate_memory(cfg, params, *, record_every: int = 0, batch: int = 1, copie
         in_flight: kernel calls whose buffers are alive at once.
         host: host-side bytes (a sweep's plan and table).
         baseline: the process's working set; N x :data:`PER_AGENT_BYTES` is added to it.
+        timeseries: the run writes the per-step table of the trajectory (``jaxtvfc run`` with
+            ``record_every > 0``): its writer's working set is added to ``baseline``.
     """
     carry = carry_bytes(cfg, params)
     records, per_record = 0, 0
@@ -406,6 +421,9 @@ def estimate_memory(cfg, params, *, record_every: int = 0, batch: int = 1, copie
         records = cfg.n_steps // record_every
         per_record = record_bytes(cfg, params)
     item = factor * (carry_copies * (carry + item_bytes) + item_overhead)
+    if timeseries and record_every > 0:
+        columns = 4 + cfg.n_agents * (4 * cfg.dim + 5)  # tables.timeseries_frame
+        baseline = baseline + TIMESERIES_FIXED_BYTES + columns * TIMESERIES_COLUMN_BYTES
     return MemoryEstimate(records=records, record_bytes=per_record,
                           trajectory=batch * copies * records * per_record,
                           carry=in_flight * batch * item, baseline=baseline + cfg.n_agents * PER_AGENT_BYTES,
@@ -457,8 +475,9 @@ def check_memory(estimate: MemoryEstimate, *, memory: Optional[int] = None, memo
 def check_run(cfg, params, *, record_every: int, record_field: str = "scenario.record_every",
               batch: int = 1, batch_field: Optional[str] = None, memory: Optional[int] = None,
               memory_field: str = "--memory", attack_names: Optional[dict[int, str]] = None,
-              copies: int = TRAJECTORY_COPIES) -> tuple[MemoryEstimate, list[str]]:
-    """Everything a command checks before compiling: :func:`jaxtvfc.limits.sanity`, then the memory budget.
+              copies: int = TRAJECTORY_COPIES, timeseries: bool = False) -> tuple[MemoryEstimate, list[str]]:
+    """Everything a command checks before compiling: :func:`jaxtvfc.limits.sanity`, then the memory budget
+    (``timeseries``: the command writes the per-step table, :func:`estimate_memory`).
 
     Returns:
         ``(estimate, warnings)``.
@@ -469,7 +488,8 @@ def check_run(cfg, params, *, record_every: int, record_field: str = "scenario.r
     from jaxtvfc.limits import sanity
 
     warnings = sanity(cfg, params, record_every=record_every, record_field=record_field, attack_names=attack_names)
-    est = estimate_memory(cfg, params, record_every=record_every, batch=batch, copies=copies)
+    est = estimate_memory(cfg, params, record_every=record_every, batch=batch, copies=copies,
+                          timeseries=timeseries)
     warnings += check_memory(est, memory=memory, memory_field=memory_field, record_field=record_field,
                              record_every=record_every, batch_field=batch_field, batch=batch)
     return est, warnings

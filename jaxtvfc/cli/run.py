@@ -145,7 +145,8 @@ class RunCommand:
         seed = limits.check_seed("scenario.seed", sc.seed) if args.seed is None else args.seed
         # 3. Sanity and resources (refused or warned), then the output directory, then work.
         estimate, warnings = resources.check_run(cfg, params, record_every=every, record_field=every_field,
-                                              memory=memory, attack_names=_attack_tables(args.scenario, sc))
+                                              memory=memory, attack_names=_attack_tables(args.scenario, sc),
+                                              timeseries=True)
         if not args.quiet:
             warn(warnings)
         out = out_dir(args.out)

@@ -1,0 +1,99 @@
+"""Thousands of agents: the step holds no O(N^2) value, and the memory model meets the measured peak.
+
+The graph tables are O(N k) (tests/test_graph.py, tests/test_scenario.py); these tests look at what
+the compiled step and the command do with them at large N.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+import pytest
+
+from jaxtvfc import io as _io
+from jaxtvfc import metrics
+from jaxtvfc._simulate import simulate_one
+from jaxtvfc.scenario import build_scenario, read_toml
+
+
+def _swarm(n_agents: int, kind: str = "ring_with_chords"):
+    spec, _ = read_toml(_io.sweeps_dir() / "studies" / "base_sim.toml")
+    spec["scenario"].update(n_agents=n_agents, duration=0.05)
+    spec["graph"] = {"kind": kind, **({"k": 4} if kind == "knn" else {})}
+    spec["metrics"]["window"] = [0.01, 0.04]
+    spec["attack"][0]["t_start"] = 0.02
+    return build_scenario(spec)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_segment_end_by_sort_is_the_pairwise_minimum(dtype):
+    """The two forms of ``metrics.segment_end`` give the same numbers: random onsets, tied onsets,
+    agents not attacked, onsets at the float's overflow (``inf``), a single agent."""
+    rng = np.random.default_rng(7)
+    big = jnp.asarray(np.finfo(dtype).max, dtype)
+    pairs_fn, sorted_fn = jax.jit(metrics._segment_end_pairs), jax.jit(metrics._segment_end_sorted)
+    for trial in range(60):
+        n = (1, 5, 64, 199)[trial % 4]  # one compile per size
+        if trial % 3 == 0:
+            ts = rng.uniform(0.0, 60.0, n)
+        else:
+            ts = rng.choice(np.array([-3.0, 0.0, 5.0, 15.0, 15.0, 30.0, 1e300]), n)
+        with np.errstate(over="ignore"):
+            t = jnp.asarray(ts.astype(dtype))
+        on = jnp.asarray(rng.random(n) < rng.random())
+        pairs, srt = np.asarray(pairs_fn(t, on, big)), np.asarray(sorted_fn(t, on, big))
+        assert pairs.dtype == srt.dtype == np.dtype(dtype)
+        np.testing.assert_array_equal(pairs, srt, err_msg=f"trial {trial}, N = {n}")
+
+
+@pytest.mark.parametrize("kind", ["ring_with_chords", "knn"])
+def test_the_step_holds_no_agent_by_agent_value(kind):
+    """No value of the closed loop's jaxpr (sub-jaxprs included) has N^2 or more elements at
+    N = 300: every per-step cost and temporary is O(N k) (an (N, N) temporary is 800 MB at
+    N = 10,000)."""
+    n_agents = 300
+    sc = _swarm(n_agents, kind)
+    closed = jax.make_jaxpr(lambda p, k: simulate_one(sc.config, p, k, 1))(sc.params, jr.key(0))
+    worst: list = []
+
+    def walk(jx):
+        for eqn in jx.eqns:
+            for v in eqn.outvars:
+                size = int(np.prod(getattr(v.aval, "shape", ()), dtype=np.int64))
+                if size >= n_agents ** 2:
+                    worst.append((str(eqn.primitive), v.aval.shape, str(eqn.source_info.traceback)[-200:]))
+            for value in eqn.params.values():
+                for sub in value if isinstance(value, (tuple, list)) else (value,):
+                    inner = getattr(sub, "jaxpr", sub)
+                    if hasattr(inner, "eqns"):
+                        walk(inner)
+
+    walk(closed.jaxpr)
+    assert not worst, worst[:3]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("record_every", [0, 1])
+def test_memory_estimate_is_within_a_quarter_of_the_measured_peak(record_every):
+    """``jaxtvfc run`` at N = 3,000 (summary only, and writing every step's wide table): the
+    estimate it checked before running (``run_info.json``) is within 25 % of its peak RSS."""
+    from jaxtvfc.analysis import bench
+
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "run"
+        cmd = [sys.executable, "-m", "jaxtvfc", "run", str(_io.sweeps_dir() / bench.SWARM_SCENARIO),
+               "scenario.n_agents=3000", "scenario.duration=1.0", "metrics.window=[0.2, 0.8]",
+               "attack[0].t_start=0.3", "--record-every", str(record_every), "--no-plot", "--quiet",
+               "--out", str(out)]
+        rc, peak_mib, err = bench._child_peak(cmd, timeout=600.0)
+        assert rc == 0, err
+        est_mib = json.loads((out / "run_info.json").read_text())["memory_estimate_bytes"] / 2**20
+    assert abs(est_mib / peak_mib - 1.0) <= 0.25, (est_mib, peak_mib)
