@@ -106,6 +106,9 @@ def test_targets_from_rows():
                    dict(dtype="float32", devices=2, agent_steps_per_s=4e7),
                    dict(dtype="float64", devices=2, agent_steps_per_s=5e7)],
         memory=[dict(V=10, rss_mb=500.0, table_mb=1.0), dict(V=100, rss_mb=560.0, table_mb=11.0)],
+        swarm_memory=[dict(N=1000, record_every=0, estimate_over_peak=0.9),
+                      dict(N=3000, record_every=1, estimate_over_peak=1.3),
+                      dict(N=10000, record_every=0, estimate_over_peak=0.8)],
     )
     status = {t["key"]: (t["measured"], t["status"]) for t in bench.targets(b)}
     assert status == {
@@ -129,6 +132,7 @@ def test_targets_from_rows():
         "agents_96": (pytest.approx(0.2), "not met"),  # float64 rows only
         "compile_96": (5.0, "met"),
         "rss_flat": (pytest.approx(50 / 500), "met"),  # 60 MB growth, 10 MB of it the table
+        "swarm_memory": (pytest.approx(1.3), "not met"),  # the farthest of the three from 1
     }
 
 
