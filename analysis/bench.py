@@ -43,6 +43,7 @@ import copy
 import csv
 import dataclasses
 import functools
+import hashlib
 import json
 import os
 import platform
@@ -84,7 +85,7 @@ PRESETS = {
                  agree_steps=150, yardstick=dict(B=10_000, T=6000, budget=8, reps=3, timeout=600),
                  rss=(10_000, 100_000), rss_chunk=4096, rss_steps=10,
                  swarm=(1_000, 3_000, 10_000), swarm_B=64, swarm_steps=20, swarm_dtypes=("float64",),
-                 swarm_memory=(1_000, 3_000, 10_000)),
+                 swarm_memory=(1_000, 3_000, 10_000), vector_width=dict(B=16384, steps=300, reps=2)),
     "quick": dict(points=None, modes=(HEADLINE_MODE,), draws=2, dtypes=("float64", "float32"),
                   target_s=0.3, min_steps=8, max_steps=200, independent_dtypes=("float64",),
                   agents=(), agents_B=256, batch_dtypes=("float64",), engine_dtypes=(), engines_B=256, np_plain_steps=30, np_batched_steps=4, agree_steps=60,
@@ -214,7 +215,7 @@ def describe_machine(devices=None) -> dict:
         load = float("nan")
     return dict(
         cpu=_cpu_model(), cores=os.cpu_count(), platform=platform.platform(), python=platform.python_version(),
-        jax=jax.__version__, host_devices=host, load=load,
+        jax=jax.__version__, host_devices=host, load=load, xla_flags=os.environ.get("XLA_FLAGS", ""),
         devices=[dict(platform=d.platform, kind=d.device_kind, id=d.id, memory=_device_memory(d)) for d in devices],
         accelerator=any(d.platform != "cpu" for d in devices), device_note=device_note(devices),
     )
@@ -248,6 +249,8 @@ def _machine_lines(m: dict) -> list:
     return [f"Machine: {m['cpu']}, {m['cores']} cores, {m['host_devices']} JAX host device(s); "
             f"{m['platform']}; Python {m['python']}, JAX {m['jax']}.",
             m["device_note"] + (f" Device memory: {', '.join(mem)}." if mem else ""),
+            f"XLA_FLAGS: `{m.get('xla_flags') or '(none)'}` (the entry point's host devices and SIMD width, "
+            "`jaxtvfc.resources.configure_process`; the yardstick's subprocesses inherit them).",
             f"Load average at start {m['load']:.1f} on {m['cores']} cores"
             + (" (the machine was shared: the rates are noisy and pessimistic; compare ratios)." if busy else ".")]
 
@@ -509,8 +512,9 @@ def kernel_rate(spec, g, B: int, steps: int, noise: str) -> dict:
     out, wall, again = timed(lambda: call(1))
     wall -= again  # a second call compiles nothing (the kernel is cached); if it did, it is not run time
     N = g.config.n_agents
+    digest = hashlib.sha256(b"".join(np.ascontiguousarray(np.asarray(x)).tobytes() for x in out)).hexdigest()[:16]
     return dict(N=N, B=B, n_steps=steps, wall_s=wall, compile_s=comp, agent_steps_per_s=B * N * steps / wall,
-                recompile_s=again, out_dtype=str(np.asarray(out.restoration).dtype))
+                recompile_s=again, out_dtype=str(np.asarray(out.restoration).dtype), digest=digest)
 
 
 # --------------------------------------------------------------------------------------------
@@ -638,6 +642,57 @@ def measure_agents(b: Bench) -> list:
                 rows.append(r)
                 b.log(f"  N={N} {dname} B={B}: {r['agent_steps_per_s']:.3g} agent-steps/s "
                       f"(compile {r['compile_s']:.1f} s)")
+    return rows
+
+
+_WIDTH_SCRIPT = r"""
+import json, sys
+import jax
+if sys.argv[1] == "float64":
+    jax.config.update("jax_enable_x64", True)
+from jaxtvfc.analysis import bench
+spec, pl = bench.workload_plan(points=128, modes=(bench.HEADLINE_MODE,))
+g = bench._headline_group(pl)
+r = bench.kernel_rate(spec, g, int(sys.argv[2]), int(sys.argv[3]), "common")
+print(json.dumps(dict(compile_s=r["compile_s"], agent_steps_per_s=r["agent_steps_per_s"], digest=r["digest"])))
+"""
+
+
+@section("vector_width", "Vector width: the headline kernel with XLA's preferred SIMD width at 256 and 512 bits "
+         "(fresh subprocesses side by side, the same chunk)",
+         columns=("dtype", "width", "B", "n_steps", "compile_s", "agent_steps_per_s", "vs_256", "same_numbers"))
+def measure_vector_width(b: Bench) -> list:
+    """The evidence for :func:`jaxtvfc.resources.preferred_vector_width` on this machine: the
+    headline group's kernel (one chunk, common noise) with ``--xla_cpu_prefer_vector_width`` at
+    256 and 512 (everything else in ``XLA_FLAGS`` as the bench runs), alternated ``reps`` times;
+    the rate is the best of the reps, and the summaries' digests must agree."""
+    from jaxtvfc.resources import VECTOR_WIDTH_FLAG
+
+    V = b.P.get("vector_width")
+    if not V:
+        b.note("vector_width", "Skipped in this preset.")
+        return []
+    base = [f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(VECTOR_WIDTH_FLAG)]
+    rows = []
+    for dname in b.P["dtypes"]:
+        best: dict = {}
+        for _ in range(V["reps"]):
+            for width in (256, 512):
+                env = dict(os.environ, XLA_FLAGS=" ".join(base + [f"{VECTOR_WIDTH_FLAG}={width}"]))
+                r = subprocess.run([sys.executable, "-c", _WIDTH_SCRIPT, dname, str(V["B"]), str(V["steps"])],
+                                   capture_output=True, text=True, timeout=600, env=env)
+                if r.returncode != 0:
+                    b.note("vector_width", f"{dname} at {width} bits failed: {r.stderr.strip()[-300:]}")
+                    continue
+                d = json.loads(r.stdout.strip().splitlines()[-1])
+                if width not in best or d["agent_steps_per_s"] > best[width]["agent_steps_per_s"]:
+                    best[width] = d
+        for width, d in sorted(best.items()):
+            rows.append(dict(dtype=dname, width=width, B=V["B"], n_steps=V["steps"], compile_s=d["compile_s"],
+                             agent_steps_per_s=d["agent_steps_per_s"],
+                             vs_256=d["agent_steps_per_s"] / best[256]["agent_steps_per_s"] if 256 in best else None,
+                             same_numbers=str(d["digest"] == best[256]["digest"]) if 256 in best else "-"))
+            b.log(f"  {dname} {width} bits: {d['agent_steps_per_s']:.3g} agent-steps/s")
     return rows
 
 
@@ -1001,7 +1056,7 @@ def _yardstick_runs(b: Bench) -> list:
 
 
 @section("yardstick", "Yardstick (`../shared/perf/proto_jax.py`, subprocesses)",
-         columns=("case", "dtype", "devices", "B", "n_steps", "compile_s", "agent_steps_per_s",
+         columns=("case", "dtype", "devices", "cores_used", "B", "n_steps", "compile_s", "agent_steps_per_s",
                   "headline_over_this", "status"))
 def measure_yardstick(b: Bench) -> list:
     """The prototype of the issue as subprocesses (its own JSON line per run); ratio = headline /
@@ -1028,6 +1083,7 @@ def measure_yardstick(b: Bench) -> list:
             d = json.loads(lines[-1])
             head = b.headline(dname, ndev)
             row.update(n_steps=d["T"], compile_s=d["compile_s"], agent_steps_per_s=d["agent_steps_per_s"],
+                       cores_used=d.get("cores_used"),
                        headline_over_this=(head["agent_steps_per_s"] / d["agent_steps_per_s"]) if head else float("nan"),
                        status="ok" if d.get("clean", True) else "ok (machine busy during the best rep)")
         except (RuntimeError, subprocess.TimeoutExpired, ValueError, KeyError) as err:

@@ -221,9 +221,9 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="results/detectors")
     args = ap.parse_args(argv)
-    from jaxtvfc.resources import configure_host_devices
+    from jaxtvfc.resources import configure_process
 
-    configure_host_devices()  # one host device per core, before JAX's backend starts
+    configure_process()  # one host device per core and the SIMD width, before JAX's backend starts
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()

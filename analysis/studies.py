@@ -229,9 +229,9 @@ def main(argv=None) -> int:
     ap.add_argument("--walls", default=None,
                     help="a file of 'study wall_s' lines (measured elsewhere) for run_info.json")
     args = ap.parse_args(argv)
-    from jaxtvfc.resources import configure_host_devices
+    from jaxtvfc.resources import configure_process
 
-    configure_host_devices()  # one host device per core, before JAX's backend starts
+    configure_process()  # one host device per core and the SIMD width, before JAX's backend starts
     import jax
 
     jax.config.update("jax_enable_x64", True)

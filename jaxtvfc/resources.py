@@ -18,6 +18,9 @@ a scenario's sizes are :mod:`jaxtvfc.limits`, which the loader applies):
   :func:`check_memory` refuses an estimate above the budget, naming the setting that would fit.
 * **Host devices.** One host device per core, set up by the entry points before JAX's backend
   starts (below).
+* **SIMD width.** On a CPU with AVX-512 the entry points ask XLA's CPU code generator for 512-bit
+  vectors (:func:`preferred_vector_width`; ``JAXTVFC_VECTOR_WIDTH`` overrides), set with the host
+  devices by :func:`configure_process`.
 * **Compile cache.** :func:`enable_compile_cache`: XLA's persistent compilation cache, off by
   default and keyed by this CPU when on (section "The compile cache" below). Like the host
   devices it is process set-up that only entry points do.
@@ -28,7 +31,7 @@ devices instead, and :func:`jaxtvfc.engine.run` shards a large chunk over them
 (``jax.shard_map``), one core each. The flag is read once, when the backend initialises (the
 first array or ``jax.devices()`` call), so it must be set before that: ``import jaxtvfc`` does
 not initialise the backend (tested), and the entry points (``jaxtvfc.cli.main``, the
-``python -m`` analysis scripts) call :func:`configure_host_devices` first.
+``python -m`` analysis scripts) call :func:`configure_process` (which calls it) first.
 
 Rules, in order:
 
@@ -76,7 +79,12 @@ __all__ = [
     "XLA_CACHE_ENV",
     "XLA_CACHE_ROOT",
     "cache_dir",
+    "VECTOR_WIDTHS",
+    "VECTOR_WIDTH_ENV",
+    "VECTOR_WIDTH_FLAG",
     "configure_host_devices",
+    "configure_process",
+    "preferred_vector_width",
     "cpu_fingerprint",
     "enable_compile_cache",
     "estimate_memory",
@@ -173,6 +181,77 @@ def configure_host_devices(environ=os.environ) -> Optional[int]:
     elif len(flags) == len(environ.get("XLA_FLAGS", "").split()):
         return None  # one device and no count to remove: nothing to do
     environ["XLA_FLAGS"] = " ".join(flags)
+    return n
+
+
+VECTOR_WIDTH_ENV = "JAXTVFC_VECTOR_WIDTH"
+"""Environment variable: the SIMD width XLA's CPU code generator prefers (``256``, ``512``, or
+``xla`` for XLA's own choice); unset: :func:`preferred_vector_width`'s rule."""
+
+VECTOR_WIDTH_FLAG = "--xla_cpu_prefer_vector_width"
+"""The XLA flag that sets the preferred SIMD width (bits) of the CPU code generator."""
+
+VECTOR_WIDTHS = ("256", "512", "xla")
+"""The values :data:`VECTOR_WIDTH_ENV` accepts."""
+
+
+def _cpu_flags(cpuinfo: Optional[str] = None) -> frozenset:
+    """The first processor's feature flags in ``/proc/cpuinfo`` (empty where there is none)."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text(errors="replace")
+        except OSError:
+            return frozenset()
+    for line in cpuinfo.splitlines():
+        name, _, value = line.partition(":")
+        if name.strip().lower() in ("flags", "features"):
+            return frozenset(value.split())
+    return frozenset()
+
+
+def preferred_vector_width(environ=os.environ, cpuinfo: Optional[str] = None) -> Optional[int]:
+    """The SIMD width (bits) to ask XLA's CPU code generator for, or None to leave XLA's default.
+
+    Rules, in order: ``JAXTVFC_VECTOR_WIDTH`` (``256``, ``512``; ``xla``: None); a width already
+    in ``XLA_FLAGS`` (the user's own) is left (None); else 512 on a CPU with AVX-512 (``avx512f``),
+    else None (XLA's default is 256 bits where AVX-512 exists, to spare Intel's clock drop).
+
+    Measured on a 2-core AMD EPYC (Zen 4, AVX-512), the headline kernel (B = 16,384, 2 host
+    devices, 300 steps; pairs of runs side by side): float64 +19 % and +23 %, float32 +26 % and
+    +6 %; independent noise float64 +3 %; N = 96 on ``vmap`` -3 %; every summary bit-identical
+    (the elementwise loops only run wider; docs/bench.md, "Vector width"). ``jaxtvfc bench``
+    measures both widths side by side on the machine it runs on.
+
+    Raises:
+        JaxtvfcError: ``JAXTVFC_VECTOR_WIDTH`` is not one of :data:`VECTOR_WIDTHS`.
+    """
+    text = environ.get(VECTOR_WIDTH_ENV, "").strip().lower()
+    if text:
+        if text not in VECTOR_WIDTHS:
+            raise JaxtvfcError(f"{VECTOR_WIDTH_ENV}: must be one of {', '.join(VECTOR_WIDTHS)} (bits, or xla "
+                               f"for XLA's own choice), got {environ.get(VECTOR_WIDTH_ENV)!r}")
+        return None if text == "xla" else int(text)
+    if VECTOR_WIDTH_FLAG in environ.get("XLA_FLAGS", ""):
+        return None
+    return 512 if "avx512f" in _cpu_flags(cpuinfo) else None
+
+
+def configure_process(environ=os.environ) -> Optional[int]:
+    """An entry point's process set-up: :func:`configure_host_devices`, then the preferred SIMD
+    width (:func:`preferred_vector_width`) into ``XLA_FLAGS`` (a width set by
+    ``JAXTVFC_VECTOR_WIDTH`` replaces one there). Nothing changes once the backend has started.
+
+    Returns:
+        The device count set, or None (as :func:`configure_host_devices`).
+
+    Raises:
+        JaxtvfcError: a malformed ``JAXTVFC_HOST_DEVICES`` or ``JAXTVFC_VECTOR_WIDTH``.
+    """
+    n = configure_host_devices(environ)
+    width = preferred_vector_width(environ)
+    if width is not None and not _backend_started():
+        flags = [f for f in environ.get("XLA_FLAGS", "").split() if not f.startswith(VECTOR_WIDTH_FLAG)]
+        environ["XLA_FLAGS"] = " ".join(flags + [f"{VECTOR_WIDTH_FLAG}={width}"])
     return n
 
 

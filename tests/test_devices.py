@@ -64,6 +64,43 @@ def _python(code: str, **env) -> str:
     return proc.stdout
 
 
+_AVX512 = "processor\t: 0\nflags\t\t: fpu sse2 avx2 avx512f avx512bw\n\nprocessor\t: 1\nflags\t\t: fpu\n"
+_AVX2 = "processor\t: 0\nflags\t\t: fpu sse2 avx2 fma\n"
+
+
+def test_vector_width_rules_env_then_user_flag_then_cpu():
+    """JAXTVFC_VECTOR_WIDTH first (``xla`` leaves XLA's choice), then a width the user put in
+    XLA_FLAGS, then 512 bits on AVX-512 CPUs only; a bad value names the variable and the choices."""
+    width = _devices.preferred_vector_width
+    assert width({}, _AVX512) == 512
+    assert width({}, _AVX2) is None
+    assert width({}, "") is None  # no /proc/cpuinfo
+    assert width({"XLA_FLAGS": f"{_devices.VECTOR_WIDTH_FLAG}=256"}, _AVX512) is None
+    assert width({_devices.VECTOR_WIDTH_ENV: "256"}, _AVX512) == 256
+    assert width({_devices.VECTOR_WIDTH_ENV: " 512 "}, _AVX2) == 512
+    assert width({_devices.VECTOR_WIDTH_ENV: "XLA"}, _AVX512) is None
+    for bad in ("128", "wide", "0"):
+        with pytest.raises(JaxtvfcError, match=rf"{_devices.VECTOR_WIDTH_ENV}: must be one of 256, 512, xla"):
+            width({_devices.VECTOR_WIDTH_ENV: bad}, _AVX512)
+
+
+def test_configure_process_sets_the_width_once_and_replaces_only_its_own_flag(monkeypatch):
+    env = {_devices.ENV: "1", _devices.VECTOR_WIDTH_ENV: "512", "XLA_FLAGS": "--xla_cpu_enable_fast_math=false"}
+    monkeypatch.setattr(_devices, "_backend_started", lambda: False)
+    assert _devices.configure_process(env) is None  # one device asked for, no count to remove
+    assert env["XLA_FLAGS"].split() == ["--xla_cpu_enable_fast_math=false", f"{_devices.VECTOR_WIDTH_FLAG}=512"]
+    env[_devices.VECTOR_WIDTH_ENV] = "256"
+    _devices.configure_process(env)
+    assert env["XLA_FLAGS"].split() == ["--xla_cpu_enable_fast_math=false", f"{_devices.VECTOR_WIDTH_FLAG}=256"]
+    env[_devices.VECTOR_WIDTH_ENV] = "xla"
+    _devices.configure_process(env)  # XLA's own choice: the width the user's flags hold stays
+    assert env["XLA_FLAGS"].split()[-1] == f"{_devices.VECTOR_WIDTH_FLAG}=256"
+    monkeypatch.setattr(_devices, "_backend_started", lambda: True)
+    env[_devices.VECTOR_WIDTH_ENV] = "512"
+    _devices.configure_process(env)  # too late: nothing changes
+    assert env["XLA_FLAGS"].split()[-1] == f"{_devices.VECTOR_WIDTH_FLAG}=256"
+
+
 @pytest.mark.slow  # 5 s in the measured default run: out of the few-minute suite
 def test_import_does_not_start_the_backend_and_configure_sets_the_flag():
     out = _python("""

@@ -109,9 +109,9 @@ def main(argv=None) -> int:
     on_main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _on_sigterm) if on_main else None
     try:
-        from jaxtvfc.resources import configure_host_devices
+        from jaxtvfc.resources import configure_process
 
-        configure_host_devices()  # one host device per core, before JAX's backend starts
+        configure_process()  # one host device per core and the SIMD width, before JAX's backend starts
         return int(args._run(args) or 0)
     except JaxtvfcError as err:
         return report_error(err)
