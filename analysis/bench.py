@@ -49,7 +49,6 @@ import os
 import platform
 import subprocess
 import sys
-import threading
 import time
 import tomllib
 from pathlib import Path
@@ -454,6 +453,38 @@ class _CompileClock:
 _CLOCK = _CompileClock()
 
 
+@contextlib.contextmanager
+def one_core():
+    """Every thread of this process on one core (the first this process may use), the affinity
+    restored afterwards; yields the core, or None where affinity cannot be set (not Linux).
+
+    XLA's CPU runtime runs one device's independent fused loops on the process's thread pool, so
+    a 1-device run otherwise uses part of every core (the yardstick reports 1.9 cores used):
+    pinned, "1 device" means one core, and the 2-device / 1-device ratio is scaling per core.
+    """
+    try:
+        allowed = os.sched_getaffinity(0)
+        tasks = os.listdir("/proc/self/task")
+    except (AttributeError, OSError):
+        yield None
+        return
+    core = min(allowed)
+    for t in tasks:
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(int(t), {core})
+    try:
+        yield core
+    finally:
+        for t in os.listdir("/proc/self/task"):  # threads started meanwhile inherited the pin
+            with contextlib.suppress(OSError):
+                os.sched_setaffinity(int(t), allowed)
+
+
+def _pin_child_to_one_core() -> None:  # a subprocess's preexec_fn: before it starts any thread
+    with contextlib.suppress(AttributeError, OSError):
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+
+
 def timed(fn: Callable[[], Any]) -> tuple[Any, float, float]:
     """``(fn(), wall seconds, of which compiling)``; ``fn`` must return host data (synchronous)."""
     _CLOCK.register()
@@ -522,18 +553,22 @@ def kernel_rate(spec, g, B: int, steps: int, noise: str) -> dict:
 
 
 def _render_headline(b: Bench, rows: list) -> list:
-    L = ["| dtype | group (mode) | devices | variants per chunk | twin | compile [s] | agent-steps/s "
-         "| variants/s (60 s runs) | rate from |", "|---|---|---|---|---|---|---|---|---|"]
+    L = ["| dtype | group (mode) | devices | cores | variants per chunk | twin | compile [s] | agent-steps/s "
+         "| variants/s (60 s runs) | rate from |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         mark = "**" if r["mode"] == HEADLINE_MODE else ""
-        L.append(f"| {r['dtype']} | {r['group']} ({r['mode']}) | {r.get('devices', 1)} | {r['B']} | {r['twin']} | "
+        L.append(f"| {r['dtype']} | {r['group']} ({r['mode']}) | {r.get('devices', 1)} | {r.get('cores', '-')} | "
+                 f"{r['B']} | {r['twin']} | "
                  f"{r['compile_s']:.1f} | {mark}{r['agent_steps_per_s']:.3g}{mark} | {r['variants_per_s']:.3g} | "
                  f"{r['rate_from']} |")
     if rows:
         L += ["", f"The headline is group `{HEADLINE_MODE}` (bold), on every local device (the sweep's default) "
               "and, where there are several, on one device too (the like-for-like comparison with the "
-              "yardstick's 1-device run, and the headline's own scaling). Compile = JAX's own tracing, lowering and "
-              "XLA compile time during the group's first chunk (`jax.monitoring`)."]
+              "yardstick's 1-device run, and the headline's own scaling). The 1-device runs, here and the "
+              "yardstick's, are pinned to one core (every thread, `one_core`): unpinned, XLA's CPU runtime spreads "
+              "one device's fused loops over the thread pool and a 1-device run uses most of both cores. Compile = "
+              "JAX's own tracing, lowering and XLA compile time during the group's first chunk (`jax.monitoring`); "
+              "the compile target reads the runs on every device (a pinned run compiles on one core)."]
     return L
 
 
@@ -573,8 +608,9 @@ def measure_headline(b: Bench) -> list:
                     for c in ctx.chunks:
                         if c["group"] == g.index and d * g.size <= c["start"] < (d + 1) * g.size:
                             frames: list = []
-                            _, wall, comp = timed(lambda c=c, frames=frames, devs=devs: sweep_run.run_chunks(
-                                ctx, [c], lambda _c, f, frames=frames: frames.append(f), devices=devs))
+                            with one_core() if ndev == 1 and n_local > 1 else contextlib.nullcontext():
+                                _, wall, comp = timed(lambda c=c, frames=frames, devs=devs: sweep_run.run_chunks(
+                                    ctx, [c], lambda _c, f, frames=frames: frames.append(f), devices=devs))
                             float_dtypes = {str(t) for t in frames[0].dtypes if t.kind == "f"}
                             if float_dtypes != {dname}:
                                 raise RuntimeError(f"{dname} sweep returned columns of {float_dtypes}")
@@ -585,7 +621,8 @@ def measure_headline(b: Bench) -> list:
                 wall = sum(w["wall"] - (w["compile"] if not warm else 0.0) for w in timed_waves)
                 n = sum(w["rows"] for w in timed_waves)
                 N, T = g.config.n_agents, g.config.n_steps
-                r = dict(dtype=dname, group=g.index, mode=g.config.mode.value, devices=ndev, N=N,
+                r = dict(dtype=dname, group=g.index, mode=g.config.mode.value, devices=ndev,
+                         cores=1 if ndev == 1 else b.machine["cores"], N=N,
                          B=K if K < g.size else g.size, n_steps=T, twin=_twin_note(spec, g),
                          compile_s=sum(w["compile"] for w in cold), wall_s=wall,
                          agent_steps_per_s=n * N * T / wall, variants_per_s=n / wall,
@@ -696,7 +733,7 @@ def measure_vector_width(b: Bench) -> list:
     return rows
 
 
-@section("swarm", "Thousands of agents: N in {1,000, 3,000} (headline workload, common noise, sparse graph)",
+@section("swarm", "Thousands of agents: N in {1,000, 3,000, 10,000} (headline workload, common noise, sparse graph)",
          columns=("dtype", "N", "E", "B", "n_steps", "compile_s", "agent_steps_per_s", "variants_per_s"))
 def measure_swarm(b: Bench) -> list:
     """The headline group with ``scenario.n_agents`` = 1,000 and 3,000 (the shipped ring with
@@ -723,30 +760,16 @@ SWARM_SCENARIO = "studies/base_sim.toml"
 with chords, its agent count overridden."""
 
 
-def _child_peak(cmd: Sequence[str], timeout: float) -> tuple[int, float, str]:
-    """``(exit status, peak RSS in MiB, stderr tail)`` of one child process (``wait4``'s
-    ``ru_maxrss``: this child alone); killed past ``timeout`` seconds."""
-    with subprocess.Popen(list(cmd), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) as p:
-        timer = threading.Timer(timeout, p.kill)
-        timer.start()
-        try:
-            assert p.stderr is not None
-            err = p.stderr.read()  # until the child exits (or is killed)
-            p.stderr.close()
-            _, status, usage = os.wait4(p.pid, 0)
-        finally:
-            timer.cancel()
-        p.returncode = os.waitstatus_to_exitcode(status)  # reaped here: Popen's exit does not wait again
-        return p.returncode, usage.ru_maxrss / 1024, err[-400:]
-
-
 @section("swarm_memory", "Thousands of agents: the memory estimate against the measured peak "
          "(fresh `jaxtvfc run` processes, 100 steps, ring with chords)",
          columns=("N", "record_every", "columns", "estimate_mib", "peak_mib", "estimate_over_peak", "wall_s"))
 def measure_swarm_memory(b: Bench) -> list:
     """Peak RSS of ``jaxtvfc run`` (summary only, and recording every step into
     ``timeseries.parquet``) at each N of the preset's ``swarm_memory``, beside the estimate the
-    command checked before it ran (``run_info.json``: :func:`jaxtvfc.resources.check_run`)."""
+    command checked before it ran; both from its ``run_info.json`` (``memory_estimate_bytes``:
+    :func:`jaxtvfc.resources.check_run`; ``peak_rss_bytes``: the child's own ``VmHWM``, which a
+    parent's ``wait4`` cannot give: a child started by ``vfork`` + ``exec`` reports its parent's
+    peak there)."""
     import tempfile
 
     from jaxtvfc import io as _io
@@ -761,12 +784,15 @@ def measure_swarm_memory(b: Bench) -> list:
                        "scenario.duration=1.0", "metrics.window=[0.2, 0.8]", "attack[0].t_start=0.3",
                        "--record-every", str(every), "--no-plot", "--quiet", "--out", str(out)]
                 t0 = time.perf_counter()
-                rc, peak, err = _child_peak(cmd, timeout=900.0)
+                r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
                 wall = time.perf_counter() - t0
-                if rc != 0:
-                    b.note("swarm_memory", f"N = {N:,}, record_every = {every}: the run failed ({err.strip()})")
+                if r.returncode != 0:
+                    b.note("swarm_memory", f"N = {N:,}, record_every = {every}: the run failed "
+                           f"({r.stderr.strip()[-300:]})")
                     continue
-                est = json.loads((out / "run_info.json").read_text())["memory_estimate_bytes"] / 2**20
+                info = json.loads((out / "run_info.json").read_text())
+                est = info["memory_estimate_bytes"] / 2**20
+                peak = (info.get("peak_rss_bytes") or float("nan")) / 2**20
             r = dict(N=N, record_every=every, columns=4 + N * 13 if every else 0, estimate_mib=est,
                      peak_mib=peak, estimate_over_peak=est / peak, wall_s=wall)
             rows.append(r)
@@ -1075,8 +1101,9 @@ def measure_yardstick(b: Bench) -> list:
         row: dict[str, Any] = dict(case=case, dtype=dname, devices=ndev, B=b.P["yardstick"]["B"],
                                    command=" ".join(cmd[1:]))
         try:
+            pin = ndev == 1 and (b.machine["cores"] or 1) > 1  # like the headline's 1-device row
             r = subprocess.run(cmd, capture_output=True, text=True, timeout=b.P["yardstick"]["timeout"],
-                               cwd=str(b.yardstick.parent))
+                               cwd=str(b.yardstick.parent), preexec_fn=_pin_child_to_one_core if pin else None)
             lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
             if r.returncode != 0 or not lines:
                 raise RuntimeError(f"exit {r.returncode}: {(r.stderr or r.stdout).strip()[-300:]}")
@@ -1179,11 +1206,11 @@ def targets(b: Bench) -> list:
             _ratio(b.headline(dname, 2), yard.get((dname, 2))), f">= {like}x",
             lambda v: v >= like, lambda v: f"{v:.2f}x")
     for dname in ("float32", "float64"):
-        add(f"like_for_like_1dev_{dname}", f"headline / yardstick, both on 1 device, {dname} (reported)",
+        add(f"like_for_like_1dev_{dname}", f"headline / yardstick, both on 1 device pinned to 1 core, {dname} (reported)",
             _ratio(b.headline(dname, 1), yard.get((dname, 1))), f"({like}x at 2 devices)",
             lambda v: True, lambda v: f"{v:.2f}x", status="reported")
     for dname in ("float32", "float64"):
-        add(f"scaling_{dname}", f"headline scaling: its 2-device rate / its 1-device rate, {dname}",
+        add(f"scaling_{dname}", f"headline scaling: its 2-device rate / its 1-device rate on 1 core, {dname}",
             _ratio(b.headline(dname, 2), b.headline(dname, 1)), f">= {TARGETS['scaling']}x",
             lambda v: v >= TARGETS["scaling"], lambda v: f"{v:.2f}x")
     for dname in ("float32", "float64"):
@@ -1203,11 +1230,13 @@ def targets(b: Bench) -> list:
         f">= {TARGETS['vs_numpy_batched']:.0f}x", lambda v: v >= TARGETS["vs_numpy_batched"], lambda v: f"{v:.1f}x")
     add("vs_numpy_plain", "headline / plain NumPy reference (float64)", _ratio(head, npr.get("numpy_plain")),
         f">= {TARGETS['vs_numpy_plain']:,.0f}x", lambda v: v >= TARGETS["vs_numpy_plain"], lambda v: f"{v:,.0f}x")
-    comp = [r["compile_s"] for r in b.rows.get("headline", []) if r["mode"] == HEADLINE_MODE]
-    add("compile_headline", f"compile of the headline group (`{HEADLINE_MODE}`, slowest over dtypes and device counts)",
+    most = max((r.get("devices", 1) for r in b.rows.get("headline", [])), default=1)
+    comp = [r["compile_s"] for r in b.rows.get("headline", []) if r["mode"] == HEADLINE_MODE
+            and r.get("devices", 1) == most]
+    add("compile_headline", f"compile of the headline group (`{HEADLINE_MODE}` on every device, slowest over dtypes)",
         max(comp) if comp else None, f"<= {TARGETS['compile_headline_s']:.0f} s",
         lambda v: v <= TARGETS["compile_headline_s"], lambda v: f"{v:.1f} s")
-    comp = [r["compile_s"] for r in b.rows.get("headline", [])]
+    comp = [r["compile_s"] for r in b.rows.get("headline", []) if r.get("devices", 1) == most]
     add("compile_s", "compile per structure group (slowest of the headline groups, both dtypes; issue 11's row)",
         max(comp) if comp else None,
         f"< {TARGETS['compile_s']:.0f} s", lambda v: v < TARGETS["compile_s"], lambda v: f"{v:.1f} s")
@@ -1305,6 +1334,7 @@ def run(out, preset: str = "full", log=print, max_batch: Optional[int] = None, y
     """
     from jaxtvfc import io as _io
 
+    started = _io.now()
     t_start = time.perf_counter()
     P = PRESETS[preset]
     out = Path(out)
@@ -1326,6 +1356,17 @@ def run(out, preset: str = "full", log=print, max_batch: Optional[int] = None, y
         b.rows[s.name] = s.measure(b)
         b.wall[s.name] = time.perf_counter() - t0
     wall = time.perf_counter() - t_start
+    text, data = _write_outputs(out, b, wall, started)
+    log("")
+    log(text)
+    return data
+
+
+def _write_outputs(out: Path, b: Bench, wall: float, started: str, extra: Optional[dict] = None) -> tuple[str, dict]:
+    """REPORT.md, throughput.csv and the manifest (``run_info.json``, last) of ``b`` under ``out``;
+    returns the report's text and the numbers."""
+    from jaxtvfc import io as _io
+
     text = report(b, wall)
     rows = [dict(section=name, **r) for name, rr in b.rows.items() for r in rr]
     keys = list(dict.fromkeys(k for r in rows for k in r))
@@ -1335,15 +1376,48 @@ def run(out, preset: str = "full", log=print, max_batch: Optional[int] = None, y
         w.writeheader()
         w.writerows(rows)
     _io.atomic_write_text(out / "REPORT.md", text)
-    data = dict(preset=preset, machine=machine, rows=b.rows, notes=b.notes, targets=targets(b),
-                section_wall_s=b.wall, wall_s=wall, yardstick=str(ypath) if ypath else None,
-                batch_sizes=list(sizes))
+    data = dict(preset=b.preset, machine=b.machine, rows=b.rows, notes=b.notes, targets=targets(b),
+                section_wall_s=b.wall, wall_s=wall, yardstick=str(b.yardstick) if b.yardstick else None,
+                batch_sizes=list(b.batch_sizes), **(extra or {}))
     # The manifest core of jaxtvfc.io (format, command, times, provenance incl. the git revision),
     # written last: its presence marks a complete run.
-    _io.write_manifest(out / _io.MANIFEST, _io.finish_manifest(_io.new_manifest("bench", **data)))
-    log("")
-    log(text)
-    return data
+    _io.write_manifest(out / _io.MANIFEST, _io.finish_manifest(_io.new_manifest("bench", started=started, **data)))
+    return text, data
+
+
+def update_sections(out, names: Sequence[str], log=print) -> str:
+    """Measure the sections ``names`` again into the finished benchmark in ``out`` (its
+    ``run_info.json``), leaving every other row as it was, and rewrite its report; each updated
+    section says when it was measured (no names: the report is only redrawn). For a section whose first reading was wrong: rerunning
+    the whole benchmark would move every other number with the machine's speed.
+
+    Raises:
+        ValueError: ``out`` holds no finished benchmark, or a name is not a section.
+    """
+    from jaxtvfc import io as _io
+
+    out = Path(out)
+    prev = json.loads((out / _io.MANIFEST).read_text())
+    unknown = [n for n in names if n not in {s.name for s in SECTIONS}]
+    if prev.get("command") != "bench" or unknown:
+        raise ValueError(f"update_sections: {out} holds no finished benchmark" if not unknown
+                         else f"update_sections: no section {unknown}; sections are {[s.name for s in SECTIONS]}")
+    P = PRESETS[prev["preset"]]
+    b = Bench(prev["preset"], P, log, prev["machine"], tuple(prev["batch_sizes"]),
+              Path(prev["yardstick"]) if prev.get("yardstick") else None,
+              rows=dict(prev["rows"]), notes=dict(prev["notes"]), wall=dict(prev["section_wall_s"]))
+    when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    for s in SECTIONS:
+        if s.name in names:
+            log(f"{s.name}:")
+            b.notes[s.name] = []
+            t0 = time.perf_counter()
+            b.rows[s.name] = s.measure(b)
+            b.wall[s.name] = time.perf_counter() - t0
+            b.note(s.name, f"Measured again on {when} (`bench.update_sections`); the other sections are from the "
+                   f"run that started {prev['started']}.")
+    updated = list(prev.get("updated", [])) + ([dict(sections=list(names), at=when)] if names else [])
+    return _write_outputs(out, b, prev["wall_s"], prev["started"], extra=dict(updated=updated))[0]
 
 
 def hlo_inventory(hlo_text: str, per: int | float) -> dict:

@@ -274,10 +274,12 @@ def validate(cfg, params: Params) -> None:
         raise ScenarioError("formation_times", "keyframes need t_reach <= t_leave <= next keyframe's t_reach")
     if np.any(np.diff(arrs["traj_times"]) <= 0):
         raise ScenarioError("traj_times", "must be strictly increasing")
-    for i, sig in enumerate(arrs["sigma"]):
-        if np.any(np.linalg.eigvals(sig).real <= 0):
-            who = "" if np.all(arrs["sigma"] == sig) else f" (agent {i + 1})"
-            raise ScenarioError("sigma", f"must have eigenvalues with positive real part{who}")
+    sigmas = np.asarray(arrs["sigma"])
+    bad = np.nonzero(np.any(np.linalg.eigvals(sigmas).real <= 0, axis=-1))[0]  # one call for all agents
+    if bad.size:
+        i = int(bad[0])
+        who = "" if np.all(sigmas == sigmas[i]) else f" (agent {i + 1})"
+        raise ScenarioError("sigma", f"must have eigenvalues with positive real part{who}")
     for name in ("R_gps", "R_rel", "P0"):
         _psd(name, arrs[name], strict=True)
     _psd("Q", arrs["Q"], strict=False)

@@ -92,6 +92,7 @@ __all__ = [
     "machine_memory",
     "memory_budget",
     "parse_size",
+    "peak_rss",
     "record_bytes",
     "requested_devices",
 ]
@@ -413,6 +414,20 @@ class MemoryEstimate:
         host = f"; host data {format_size(self.host)}" if self.host else ""
         return (f"about {format_size(self.total)} (recorded trajectory {format_size(self.trajectory)}: "
                 f"{detail}; scan carry {format_size(self.carry)}; working set {format_size(self.baseline)}{host})")
+
+
+def peak_rss() -> Optional[int]:
+    """This process's peak resident memory in bytes: ``VmHWM`` of ``/proc/self/status`` (its own
+    address space), or None where there is none. (``getrusage``'s ``ru_maxrss`` is not used: a
+    process started by ``vfork`` and ``exec``, as Python's ``subprocess`` starts one, inherits its
+    parent's peak there.)"""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
 
 
 def _tree_bytes(tree) -> int:

@@ -121,11 +121,9 @@ def _perimeter_points(vertices: np.ndarray, n_points: int) -> np.ndarray:
     seg = np.roll(v, -1, axis=0) - v
     lengths = np.linalg.norm(seg, axis=1)
     cum = np.concatenate([[0.0], np.cumsum(lengths)])
-    out = []
-    for s in np.arange(n_points) * cum[-1] / n_points:
-        k = min(int(np.searchsorted(cum, s, side="right") - 1), len(v) - 1)
-        out.append(v[k] + seg[k] * (s - cum[k]) / lengths[k])
-    return np.array(out)
+    s = np.arange(n_points) * cum[-1] / n_points
+    k = np.minimum(np.searchsorted(cum, s, side="right") - 1, len(v) - 1)
+    return v[k] + seg[k] * (s - cum[k])[:, None] / lengths[k][:, None]
 
 
 def shape_offsets(name: str, n_agents: int, dim: int, size: float = 1.0) -> Float[np.ndarray, "n_agents dim"]:

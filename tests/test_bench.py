@@ -289,3 +289,27 @@ def test_plain_reference_is_loaded_from_the_checkout_or_skipped(monkeypatch, tmp
     monkeypatch.setattr(bench, "REFERENCE", tmp_path / "absent.py")
     ref, where = bench._reference()
     assert ref is None and where == str(tmp_path / "absent.py")
+
+
+def test_one_core_pins_every_thread_and_restores_them():
+    """The 1-device rows run with every thread of the process on one core (threads started while
+    pinned included), and the affinity is what it was afterwards."""
+    import os
+    import threading
+
+    if not hasattr(os, "sched_getaffinity"):
+        pytest.skip("no CPU affinity on this platform")
+    before = os.sched_getaffinity(0)
+    started = threading.Event()
+    stop = threading.Event()
+    with bench.one_core() as core:
+        assert core == min(before)
+        t = threading.Thread(target=lambda: (started.set(), stop.wait(10)))
+        t.start()
+        started.wait(10)
+        for tid in os.listdir("/proc/self/task"):
+            assert os.sched_getaffinity(int(tid)) == {core}, tid
+    for tid in os.listdir("/proc/self/task"):
+        assert os.sched_getaffinity(int(tid)) == before, tid
+    stop.set()
+    t.join()

@@ -7,6 +7,7 @@ the compiled step and the command do with them at large N.
 from __future__ import annotations
 
 import json
+import subprocess
 import sys
 
 import jax
@@ -93,7 +94,47 @@ def test_memory_estimate_is_within_a_quarter_of_the_measured_peak(record_every):
                "scenario.n_agents=3000", "scenario.duration=1.0", "metrics.window=[0.2, 0.8]",
                "attack[0].t_start=0.3", "--record-every", str(record_every), "--no-plot", "--quiet",
                "--out", str(out)]
-        rc, peak_mib, err = bench._child_peak(cmd, timeout=600.0)
-        assert rc == 0, err
-        est_mib = json.loads((out / "run_info.json").read_text())["memory_estimate_bytes"] / 2**20
-    assert abs(est_mib / peak_mib - 1.0) <= 0.25, (est_mib, peak_mib)
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr[-2000:]
+        info = json.loads((out / "run_info.json").read_text())
+    est, peak = info["memory_estimate_bytes"], info["peak_rss_bytes"]
+    assert peak > 300 * 2**20  # a whole JAX process, not a stray reading
+    assert abs(est / peak - 1.0) <= 0.25, (est / 2**20, peak / 2**20)
+
+
+def test_planning_a_swarm_sweep_never_builds_the_complete_graph(monkeypatch):
+    """The sweep plan groups Configs that differ only in their edges by every other field: at
+    N = 10,000 a copy on the complete graph had 5e7 edges (318 s and 10.4 GB for 64 variants)."""
+    from jaxtvfc import graph
+    from jaxtvfc.analysis import bench
+
+    def refuse(n_agents):
+        raise AssertionError(f"graph.complete({n_agents}) called while planning")
+
+    monkeypatch.setattr(graph, "complete", refuse)
+    _, pl = bench.workload_plan(modes=(bench.HEADLINE_MODE,), n_agents=500)
+    assert pl.n_variants == 64 and {g.config.n_agents for g in pl.groups} == {500}
+
+
+def _perimeter_points_loop(vertices, n_points):  # the per-point loop the vectorized form replaced
+    v = np.asarray(vertices, dtype=float)
+    seg = np.roll(v, -1, axis=0) - v
+    lengths = np.linalg.norm(seg, axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(lengths)])
+    out = []
+    for s in np.arange(n_points) * cum[-1] / n_points:
+        k = min(int(np.searchsorted(cum, s, side="right") - 1), len(v) - 1)
+        out.append(v[k] + seg[k] * (s - cum[k]) / lengths[k])
+    return np.array(out)
+
+
+@pytest.mark.parametrize("n_points", [1, 2, 3, 5, 6, 7, 64, 1001])
+def test_perimeter_points_are_the_per_point_loop_bit_for_bit(n_points):
+    from jaxtvfc import trajectories
+
+    rng = np.random.default_rng(n_points)
+    for vertices in (np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]]),
+                     np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 1.0], [1.0, 3.0, -1.0]]),
+                     rng.normal(size=(7, 2))):
+        np.testing.assert_array_equal(trajectories._perimeter_points(vertices, n_points),
+                                      _perimeter_points_loop(vertices, n_points).reshape(n_points, -1))

@@ -191,7 +191,8 @@ class RunCommand:
         info = io.new_manifest(
             "run", started=started, scenario_file=str(Path(args.scenario).resolve()), overrides=list(args.overrides),
             scenario=_resolved(sc), seed=seed, record_every=every, outputs=written,
-            memory_estimate_bytes=estimate.total, compile_s=round(compile_s, 3), simulate_s=round(sim_s, 3),
+            memory_estimate_bytes=estimate.total, peak_rss_bytes=resources.peak_rss(), compile_s=round(compile_s, 3),
+            simulate_s=round(sim_s, 3),
         )
         io.write_manifest(out / io.MANIFEST, io.finish_manifest(info))  # last: the directory is complete
         note = "" if every > 0 else " (record_every = 0: summary only, no timeseries or overview)"

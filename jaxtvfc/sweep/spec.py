@@ -1031,9 +1031,10 @@ def _sanity_group(cfg: Config, params: Params, rows: np.ndarray, spec: SweepSpec
 
 def _topology_merge(configs: list) -> set:
     """The Configs that differ from another one only in ``edges`` (same N): these run masked."""
-    by_rest: dict[Config, set] = {}
-    for c in configs:
-        by_rest.setdefault(c.replace(edges=graph.complete(c.n_agents)), set()).add(c)
+    by_rest: dict[tuple, set] = {}
+    for c in configs:  # keyed by every other field (not a Config on the complete graph: O(N^2) edges)
+        rest = tuple(getattr(c, f.name) for f in dataclasses.fields(c) if f.name != "edges")
+        by_rest.setdefault(rest, set()).add(c)
     return {c for cs in by_rest.values() if len(cs) > 1 for c in cs}
 
 
