@@ -84,7 +84,7 @@ PRESETS = {
                  agree_steps=150, yardstick=dict(B=10_000, T=6000, budget=8, reps=3, timeout=600),
                  rss=(10_000, 100_000), rss_chunk=4096, rss_steps=10,
                  swarm=(1_000, 3_000, 10_000), swarm_B=64, swarm_steps=20, swarm_dtypes=("float64",),
-                 swarm_memory=(1_000, 3_000, 10_000), vector_width=dict(B=16384, steps=300, reps=2)),
+                 swarm_memory=(1_000, 3_000, 10_000), vector_width=dict(B=16384, steps=300, reps=2), scale=True),
     "quick": dict(points=None, modes=(HEADLINE_MODE,), draws=2, dtypes=("float64", "float32"),
                   target_s=0.3, min_steps=8, max_steps=200, independent_dtypes=("float64",),
                   agents=(), agents_B=256, batch_dtypes=("float64",), engine_dtypes=(), engines_B=256, np_plain_steps=30, np_batched_steps=4, agree_steps=60,
@@ -1172,6 +1172,122 @@ def measure_rss(b: Bench) -> list:
     return rows
 
 
+_CLI_PEAK = r"""
+import sys
+from jaxtvfc.cli import main
+code = main(sys.argv[1:])
+hwm = [l for l in open("/proc/self/status") if l.startswith("VmHWM:")][0].split()[1]
+print("PEAK", int(hwm) * 1024, code)
+"""
+
+
+def _cli_peak(argv: list, cwd=None, timeout: int = 1800) -> tuple[int, int, float, str]:
+    """``jaxtvfc ARGV`` in a fresh process: ``(exit code, peak RSS bytes, wall s, stderr tail)``."""
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-c", _CLI_PEAK, *map(str, argv)], capture_output=True, text=True,
+                       timeout=timeout, cwd=cwd)
+    wall = time.perf_counter() - t0
+    line = [x for x in r.stdout.splitlines() if x.startswith("PEAK")]
+    if r.returncode != 0 or not line:
+        return r.returncode or 1, 0, wall, r.stderr.strip()[-300:]
+    _, peak, code = line[-1].split()
+    return int(code), int(peak), wall, r.stderr.strip()[-300:]
+
+
+def _same_files(a: Path, b: Path) -> tuple[int, list]:
+    """``(files compared, names that differ or are missing)`` of every file of ``b`` against ``a``."""
+    names = sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
+    differ = [str(n) for n in names if not (a / n).is_file() or (a / n).read_bytes() != (b / n).read_bytes()]
+    return len(names), differ
+
+
+@section("scale", "Scale and memory checks (formerly tests; fresh processes)",
+         columns=("check", "measured", "unit", "detail", "wall_s"))
+def measure_scale(b: Bench) -> list:
+    """The checks too large for a test suite on a 2-core machine, each with its criterion among the
+    targets: a long recorded run's memory estimate against its peak (N = 48, 20,000 steps, summary
+    only and every step recorded), reverse mode's XLA temporary memory over 6,000 steps with and
+    without checkpointing, the 100,000-variant study's dry run, and the full ``jaxtvfc paper``
+    (wall, peak, and every file byte-identical to the committed ``results/paper``)."""
+    import tempfile
+
+    if not b.P.get("scale"):
+        b.note("scale", "Skipped in this preset (the full preset runs it).")
+        return []
+    from jaxtvfc import io as _io
+
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="jaxtvfc-bench-") as tmp:
+        tmp = Path(tmp)
+        # 1. N = 48 x 20,000 steps: the estimate jaxtvfc run checked against its own peak.
+        big = tmp / "big.toml"
+        big.write_text("[scenario]\nn_agents = 48\nduration = 200.0\nrecord_every = 1\nnoise = false\n"
+                       "[metrics]\nwindow = [15.0, 40.0]\n")
+        for every in (0, 1):
+            out = tmp / f"big{every}"
+            t0 = time.perf_counter()
+            r = subprocess.run([sys.executable, "-m", "jaxtvfc", "run", str(big), "--record-every", str(every),
+                                "--no-plot", "--quiet", "--out", str(out)], capture_output=True, text=True, timeout=1800)
+            wall = time.perf_counter() - t0
+            if r.returncode != 0:
+                b.note("scale", f"N = 48 x 20,000 steps, record_every = {every}: failed ({r.stderr.strip()[-300:]})")
+                continue
+            info = json.loads((out / "run_info.json").read_text())
+            est, peak = info["memory_estimate_bytes"] / 2**20, info["peak_rss_bytes"] / 2**20
+            rows.append(dict(check=f"n48_steps20000_record{every}", measured=est / peak, unit="estimate / peak",
+                             detail=f"estimate {est:.0f} MiB, peak {peak:.0f} MiB", wall_s=wall))
+            b.log(f"  N = 48 x 20,000 steps, record_every = {every}: estimate {est:.0f} MiB, peak {peak:.0f} MiB")
+        # 2. Reverse mode over 6,000 steps: XLA's temporary allocation per checkpointing rule.
+        import jax
+        import jax.numpy as jnp
+        import jax.random as jr
+
+        from jaxtvfc.scenario import build_scenario
+        from jaxtvfc.sensitivity import derivatives as S
+
+        doc = dict(scenario=dict(duration=60.0, dt=0.01, mode="cl", record_every=0),
+                   attack=[dict(agent=2, kind="additive", bias=[0.3, -0.2], t_start=15.0)])
+        sc = build_scenario(doc)
+        inputs = S.resolve_keys(doc, sc.params, ["gains.kappa_g"])
+        th = jnp.asarray([2.0])
+        t0 = time.perf_counter()
+        temp = {}
+        for ck in (None, "step", "nested"):
+            def loss(t, ck=ck):
+                return S.run_objectives(sc.config, S.apply_inputs(sc.params, inputs, t), jr.key(0), checkpoint=ck)[0]
+
+            temp[str(ck)] = jax.jit(jax.grad(loss)).lower(th).compile().memory_analysis().temp_size_in_bytes
+        wall = time.perf_counter() - t0
+        for ck, v in temp.items():
+            rows.append(dict(check=f"reverse6000_{ck}", measured=v / 2**20, unit="MiB (XLA temp)",
+                             detail=f"checkpoint = {ck}", wall_s=wall / 3))
+        b.log(f"  reverse mode, 6,000 steps, temp MiB: { {k: round(v / 2**20, 1) for k, v in temp.items()} }")
+        # 3. The 100,000-variant study planned (dry run, no warm run).
+        code, peak, wall, err = _cli_peak(["sweep", _io.sweeps_dir() / "studies" / "grid_100k.toml", "--dry-run",
+                                           "--no-time", "--out", tmp / "grid_100k"])
+        if code == 0:
+            rows.append(dict(check="dry_run_100k", measured=wall, unit="s", detail=f"peak {peak / 2**20:.0f} MiB",
+                             wall_s=wall))
+            b.log(f"  100,000-variant dry run: {wall:.1f} s, peak {peak / 2**20:.0f} MiB")
+        else:
+            b.note("scale", f"The 100,000-variant dry run failed (exit {code}): {err}")
+        # 4. The full paper, against the committed results (from a checkout only).
+        committed = Path(__file__).resolve().parents[1] / "results" / "paper"
+        code, peak, wall, err = _cli_peak(["paper", "--out", tmp / "paper"], timeout=3600)
+        if code != 0:
+            b.note("scale", f"The full `jaxtvfc paper` failed (exit {code}): {err}")
+        elif committed.is_dir():
+            n, differ = _same_files(tmp / "paper", committed)
+            rows.append(dict(check="paper_full", measured=len(differ), unit="files differing",
+                             detail=f"{n} committed files compared; peak {peak / 2**20:.0f} MiB"
+                             + (f"; differ: {', '.join(differ[:5])}" if differ else ""), wall_s=wall))
+            b.log(f"  full paper: {wall:.0f} s, peak {peak / 2**20:.0f} MiB, {len(differ)} of {n} files differ")
+        else:
+            b.note("scale", f"The full paper ran in {wall:.0f} s (peak {peak / 2**20:.0f} MiB); no committed "
+                   "results/paper beside this installation to compare with.")
+    return rows
+
+
 # --------------------------------------------------------------------------------------------
 # Targets
 
@@ -1253,6 +1369,21 @@ def targets(b: Bench) -> list:
         f"{len(sm)} runs{_at_n(worst)})",
         worst["estimate_over_peak"] if worst else None, f"within {100 * TARGETS['swarm_memory']:.0f} %",
         lambda v: abs(v - 1.0) <= TARGETS["swarm_memory"], lambda v: f"{v:.2f}x")
+    sc = {r["check"]: r for r in b.rows.get("scale", [])}
+    for every in (0, 1):
+        r = sc.get(f"n48_steps20000_record{every}")
+        add(f"scale_n48_{every}", f"memory estimate / peak, N = 48 x 20,000 steps, record_every = {every}",
+            r["measured"] if r else None, "within 2x", lambda v: 0.5 < v < 2.0, lambda v: f"{v:.2f}x")
+    rev = [sc.get(f"reverse6000_{k}") for k in ("None", "step", "nested")]
+    add("scale_reverse", "reverse mode, 6,000 steps: XLA temp memory, nested checkpointing (< step < none)",
+        rev[2]["measured"] if all(rev) else None, "< 1.9 MiB and below the other two",
+        lambda v: v < 2e6 / 2**20 and v < rev[1]["measured"] < rev[0]["measured"], lambda v: f"{v:.2f} MiB")
+    r = sc.get("dry_run_100k")
+    add("scale_dry_run", "the 100,000-variant study's dry run (plan only)", r["measured"] if r else None,
+        "<= 60 s", lambda v: v <= 60.0, lambda v: f"{v:.1f} s")
+    r = sc.get("paper_full")
+    add("scale_paper", "full `jaxtvfc paper`: files differing from the committed results/paper",
+        r["measured"] if r else None, "0", lambda v: v == 0, lambda v: f"{v:.0f} ({r['detail']}, {r['wall_s']:.0f} s)")
     rss = sorted(b.rows.get("memory", []), key=lambda r: r["V"])
     growth = None
     if len(rss) >= 2:

@@ -2,6 +2,7 @@
 and the fixtures several test files share."""
 
 import argparse
+import os
 
 import jax
 import pytest
@@ -9,6 +10,13 @@ import pytest
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 jax.config.update("jax_numpy_dtype_promotion", "strict")
+
+if os.environ.get("JAXTVFC_XLA_CACHE", "").strip():
+    # .ci/run points the whole run (both suites, their xdist workers, every CLI subprocess) at one
+    # temporary persistent compilation cache: a kernel compiled by one process is loaded by the next.
+    from jaxtvfc.resources import enable_compile_cache
+
+    enable_compile_cache()
 
 
 @pytest.fixture(scope="session")
@@ -18,8 +26,12 @@ def paper_quick(tmp_path_factory):
     Read it, never write into it."""
     from jaxtvfc.analysis import paper
 
+    import time
+
     out = tmp_path_factory.mktemp("paper_quick")
+    t0 = time.perf_counter()
     res = paper.run(argparse.Namespace(out=str(out), quick=True, seeds=2), log=lambda *a, **k: None)
+    res["fixture_wall_s"] = time.perf_counter() - t0
     return out, res
 
 

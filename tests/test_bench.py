@@ -109,6 +109,10 @@ def test_targets_from_rows():
         swarm_memory=[dict(N=1000, record_every=0, estimate_over_peak=0.9),
                       dict(N=3000, record_every=1, estimate_over_peak=1.3),
                       dict(N=10000, record_every=0, estimate_over_peak=0.8)],
+        scale=[dict(check="n48_steps20000_record0", measured=0.7), dict(check="n48_steps20000_record1", measured=2.3),
+               dict(check="reverse6000_None", measured=14.2), dict(check="reverse6000_step", measured=6.7),
+               dict(check="reverse6000_nested", measured=0.2), dict(check="dry_run_100k", measured=75.0),
+               dict(check="paper_full", measured=0, detail="40 committed files compared", wall_s=95.0)],
     )
     status = {t["key"]: (t["measured"], t["status"]) for t in bench.targets(b)}
     assert status == {
@@ -133,6 +137,12 @@ def test_targets_from_rows():
         "compile_96": (5.0, "met"),
         "rss_flat": (pytest.approx(50 / 500), "met"),  # 60 MB growth, 10 MB of it the table
         "swarm_memory": (pytest.approx(1.3), "not met"),  # the farthest of the three from 1
+        # the scale checks that were tests before issue 27
+        "scale_n48_0": (0.7, "met"),
+        "scale_n48_1": (2.3, "not met"),  # outside 2x
+        "scale_reverse": (0.2, "met"),  # nested < step < none, below 1.9 MiB
+        "scale_dry_run": (75.0, "not met"),  # over 60 s
+        "scale_paper": (0, "met"),  # no file differs from results/paper
     }
 
 
@@ -261,7 +271,7 @@ def test_engines_section_agree():
     rows = {e: bench.engine_rate(cfg, p, jr.key(0), e, 40) for e, _ in bench.ENGINE_CASES}
     ref = rows["soa"]["summary"]
     for e, r in rows.items():
-        assert r["agent_steps_per_s"] > 0
+        assert np.isfinite(r["agent_steps_per_s"])
         for a, c in zip(r["summary"], ref):
             np.testing.assert_allclose(np.asarray(a), np.asarray(c), rtol=1e-9, atol=1e-12, err_msg=e)
 

@@ -185,19 +185,24 @@ def test_a_kind_with_its_numbers_loads_them(kind, numbers):
 # --- t_tune on the step grid -------------------------------------------------------------------------------
 
 
-@pytest.mark.slow  # 10 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("dtype,dt,t_tune", [(jnp.float64, 0.03, 0.33), (jnp.float32, 0.01, 0.05)])
 def test_t_tune_on_the_step_grid_starts_on_its_step(dtype, dt, t_tune):
-    """fl(k dt) < fl(t_tune) for k = t_tune / dt exactly (0.03 * 11 = 0.32999999999999996 in float64):
-    tuning must still start at step k, not k + 1."""
+    """fl(k dt) < fl(t_tune) for k = t_tune / dt exactly (0.03 * 11 = 0.32999999999999996 in float64,
+    5 * 0.01f < 0.05f in float32): tuning must still start at step k, not k + 1."""
+    from tests import tiny
+
     k = round(t_tune / dt)
     t_k = np.asarray(k, np.dtype(dtype)) * np.asarray(dt, np.dtype(dtype))
     assert t_k < np.asarray(t_tune, np.dtype(dtype))  # the premise: naive t >= t_tune is one step late
-    sc = jaxtvfc.make_scenario(
-        scenario=dict(duration=(k + 5) * dt, dt=dt, mode="gain", noise=False, record_every=1),
-        tuning=dict(t_tune=t_tune, kappa_g_max=3.0),
-    )
-    p = jax.tree_util.tree_map(lambda x: x.astype(dtype), sc.params)
-    kappa = np.asarray(jaxtvfc.simulate(sc, params=p).trajectory.kappa_g)[:, 0]
-    assert kappa[k - 1] == 2.0  # untouched up to step k - 1
-    assert kappa[k] > 2.0 + 0.5 * dt  # one Euler step of gamma tanh(sigma_beta (beta - chi_beta)) at step k
+    if dtype == jnp.float64:  # its own Config: no step count of dt = 0.01 puts fl(k dt) below fl(k / 100)
+        sc = jaxtvfc.make_scenario(
+            scenario=dict(n_agents=3, duration=(k + 5) * dt, dt=dt, mode="gain", noise=False, record_every=1),
+            tuning=dict(t_tune=t_tune, kappa_g_max=3.0))
+    else:  # the tiny gain member (dt = 0.01) in float32
+        assert tiny.DT == dt
+        sc = jaxtvfc.with_params(tiny.scenario("2d_gain_iso"), t_tune=t_tune, kappa_g_max=3.0)
+    p = jax.tree_util.tree_map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, sc.params)
+    kappa = np.asarray(jaxtvfc.simulate(sc, params=p).trajectory.kappa_g)[:, 1]  # agent 2: never attacked
+    k0 = float(sc.params.kappa_g[1])
+    assert kappa[k - 1] == k0  # untouched up to step k - 1
+    assert kappa[k] > k0 + 0.5 * dt  # one Euler step of gamma tanh(sigma_beta (beta - chi_beta)) at step k

@@ -1,5 +1,7 @@
 r"""KL detector of ``alg:1``: the statistic, its null distribution in the closed loop, the GPS
-quality :math:`\beta`, and detection of a large additive attack (STYLE F27, F30, F32, D19).
+quality :math:`\beta`, and detection of a large additive attack (STYLE F27, F30, F32). The dtypes of
+``resilient_update``, ``detector_step`` and ``gps_quality`` (STYLE D19, every detector kind) are
+checked in ``tests/test_detectors.py::test_detectors_preserve_dtype``.
 
 Null distribution (isotropic filter, GPS accepted every step, H0 = no attack, filter model matching
 the simulated noise): with prediction variance :math:`P^-` and :math:`\rho = P^-/R`, the trial
@@ -22,10 +24,9 @@ import pytest
 import scipy.stats
 
 import jaxtvfc
-from jaxtvfc import detector, estimator
+from jaxtvfc import detector
 from jaxtvfc.config import Config
-from jaxtvfc.defaults import default_params
-from tests.helpers import run_kernel, tol
+from tests.helpers import run_kernel
 from tests.reference import closed_loop_np as ref
 from tests.reference import kalman_np as kf
 
@@ -215,41 +216,3 @@ def test_large_additive_attack_detected_at_first_step():
     delay, detected = np.asarray(summary.detection_delay), np.asarray(summary.detected)
     assert detected[2] and delay[2] == 0.0
     assert not np.any(np.delete(detected, 2)) and np.all(np.delete(delay, 2) == -1.0)
-
-
-@pytest.mark.slow  # 6 s in the measured default run: out of the few-minute suite
-@pytest.mark.parametrize("isotropic", [True, False])
-@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
-def test_detector_functions_preserve_dtype(dtype, isotropic):
-    """STYLE D19: ``resilient_update``, ``detector_step`` and ``gps_quality`` keep f32 / f64."""
-    cfg = _cfg(2, isotropic)
-    p = default_params(cfg, dtype=dtype)
-    rng = np.random.default_rng(0)
-    arr = lambda a: jnp.asarray(a, dtype)  # noqa: E731
-    st = estimator.init_eif(cfg, p)
-    gps = np.asarray(p.x0, np.float64) + np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
-    new, dstate, out = jax.jit(detector.resilient_update, static_argnames="cfg")(
-        cfg,
-        p,
-        st,
-        detector.init_detector(cfg, p),
-        arr(rng.standard_normal((N_AGENTS, 2))),
-        arr(gps),
-        arr(2 * np.asarray(p.x0, np.float64)),
-        arr([1.0, 2.0, 2.0, 1.0]),
-        arr(0.01),
-    )
-    assert not bool(out.accepted[1]) and bool(out.accepted[0])  # both branches taken
-    np.testing.assert_array_equal(np.asarray(out.alarm), ~np.asarray(out.accepted))
-    assert all(leaf.size == 0 for leaf in jax.tree_util.tree_leaves(dstate))  # the KL test carries nothing
-    for leaf in jax.tree_util.tree_leaves((new, out.statistic, out.quality)):
-        assert leaf.dtype == dtype
-        assert np.all(np.isfinite(np.asarray(leaf)))
-    assert out.accepted.dtype == out.alarm.dtype == jnp.bool_
-    idle = detector.idle_output(cfg, dtype)
-    assert jax.tree_util.tree_structure(idle) == jax.tree_util.tree_structure(out)
-    for a, b in zip(idle, out):
-        assert (a.shape, a.dtype) == (b.shape, b.dtype)
-    beta = jax.jit(detector.gps_quality)(arr([0.0, 3.0, 9.0]), arr(5.0))
-    assert beta.dtype == dtype
-    np.testing.assert_allclose(np.asarray(beta), [1.0, 0.4, 0.0], **tol(dtype))

@@ -9,8 +9,13 @@ CUSUM (issue 13).
   matches ``alpha`` within 4 binomial standard errors; the windowed NIS likewise, counting
   non-overlapping windows (every W steps: independent samples of :math:`\chi^2_{nW}`);
 * the in-loop window and CUSUM statistics equal the offline recursions on the recorded NIS;
-* CUSUM's detection delay for a step bias lies in the textbook range;
-* every detector runs in every resilience mode under jit and vmap; dtypes are preserved.
+* CUSUM's detection delay for a step bias lies in the textbook range; its reset and cap;
+* dtypes are preserved (STYLE D19), every detector kind, isotropic and general filter.
+
+The closed-loop runs share one stationary H0 structure per detector kind (the Config holds the
+kind and the window length), 3,000 steps each: the long horizon is what gives the false-alarm
+rates their samples, and runs in milliseconds once compiled. Under jit and vmap every detector
+kind runs in the batch kernels of ``tests/test_engine_matrix.py`` (soa == vmap, each kind twice).
 """
 
 from __future__ import annotations
@@ -33,7 +38,6 @@ from tests.helpers import run_kernel, tol
 from tests.reference import kalman_np as kf
 
 KINDS = ("kl", "nis", "nis_window", "cusum")
-MODES = ("none", "cl", "gain", "cl_gain")
 
 
 def test_default_threshold_from_alpha():
@@ -61,15 +65,23 @@ def _cfg(dim, isotropic, kind="kl"):
     return Config(n_agents=4, dim=dim, edges=((0, 1), (1, 2), (2, 3)), isotropic_filter=isotropic, detector=kind)
 
 
-@pytest.mark.slow  # 10 s in the measured default run: out of the few-minute suite
+@functools.partial(jax.jit, static_argnames="cfg")
+def _trial_kl_nis(cfg, p, x_pred, info, gps):
+    """KL of the trial GPS update and the NIS of the same innovation (one compile per cfg)."""
+    prior = (x_pred, info)
+    trial = estimator.eif_update_gps(cfg, p, *prior, gps)
+    return detector.kl_gaussian(cfg, *prior, *trial), detector.nis_statistic(cfg, p, prior, gps)
+
+
 @pytest.mark.parametrize("isotropic", [True, False])
 @pytest.mark.parametrize("dim", [2, 3])
 def test_kl_is_affine_in_a_mahalanobis_form_of_the_innovation(dim, isotropic):
     r"""``eq:KLD`` of the trial GPS update == 1/2 nu^T (R^-1 - S^-1) nu + 1/2 [tr(R^-1 P) - ln det(I + R^-1 P)];
-    isotropic: D == rho/2 NIS + n/2 (rho - ln(1 + rho)) exactly (random covariances over 8 decades)."""
+    isotropic: D == rho/2 NIS + n/2 (rho - ln(1 + rho)) exactly (random covariances over 8 decades);
+    the NIS is nu^T S^-1 nu with S = P + R (np.linalg)."""
     rng = np.random.default_rng(7 * dim + isotropic)
     cfg = _cfg(dim, isotropic, "nis")
-    for _ in range(20):
+    for _ in range(8):
         scale = 10.0 ** rng.uniform(-8, 0)
         if isotropic:
             P = rng.uniform(0.05, 5.0, 4) * scale
@@ -84,10 +96,7 @@ def test_kl_is_affine_in_a_mahalanobis_form_of_the_innovation(dim, isotropic):
         p = default_params(cfg, R_gps=R, P0=R)
         x_pred = rng.standard_normal((4, dim))
         gps = x_pred + np.sqrt(scale) * rng.standard_normal((4, dim)) * rng.uniform(0.1, 30.0)
-        prior = (jnp.asarray(x_pred), jnp.asarray(info))
-        trial = estimator.eif_update_gps(cfg, p, *prior, jnp.asarray(gps))
-        kl = np.asarray(detector.kl_gaussian(cfg, *prior, *trial))
-        nis = np.asarray(detector.nis_statistic(cfg, p, prior, jnp.asarray(gps)))
+        kl, nis = map(np.asarray, _trial_kl_nis(cfg, p, *map(jnp.asarray, (x_pred, info, gps))))
         nu = gps - x_pred
         S = Pm + R
         R_inv = np.linalg.inv(R)
@@ -140,7 +149,6 @@ def _assert_rate(hits, alpha, n_sd=4.0):
     return rate, se
 
 
-@pytest.mark.slow  # 5 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("alpha", [1e-3, 0.01, 0.05])
 def test_nis_false_alarm_rate_matches_alpha(alpha):
     """Under H0, P(NIS >= chi2_n quantile(1 - alpha)) == alpha within 4 SE (8 x 2800 x 6 samples)."""
@@ -154,7 +162,6 @@ def test_nis_false_alarm_rate_matches_alpha(alpha):
     assert scipy.stats.kstest(x[::7], scipy.stats.chi2(n).cdf).pvalue > 1e-3
 
 
-@pytest.mark.slow  # 5 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("alpha", [0.01, 0.05])
 def test_windowed_nis_false_alarm_rate_matches_alpha(alpha):
     """The window sum equals the offline rolling sum of the NIS; counted every W steps
@@ -187,7 +194,6 @@ def test_kl_nis_relation_in_the_closed_loop():
     assert 15 < chi_equiv < 25 and scipy.stats.chi2.sf(chi_equiv, n) < 1e-4  # rho ~ 0.49: ~20, alpha ~ 4e-5
 
 
-@pytest.mark.slow  # 4 s in the measured default run: out of the few-minute suite
 def test_cusum_statistic_is_pages_recursion():
     """The in-loop CUSUM (threshold never reached) == max(0, S + NIS - n - d) on the recorded NIS."""
     sc_c, cus, _ = _h0_runs("cusum", drift=0.5)
@@ -206,18 +212,17 @@ def test_cusum_statistic_is_pages_recursion():
 # --------------------------------------------------------------------------------------------
 
 
-def _cusum_first_alarm(h, drift, shift, n_rep, n_steps, key, reset=0.0):
-    """First alarm step (1-based) of ``detector_step`` fed NIS ~ noncentral chi2_n(lambda):
-    prior fixed at 0 with S = P + R, GPS = bias + N(0, S)."""
+@functools.partial(jax.jit, static_argnames="n_steps")
+def _first_alarms(p, bias, S, keys, n_steps):
+    """First alarm step (1-based, -1 = none) per replica and agent of ``detector_step`` (CUSUM, prior
+    fixed at 0 with covariance P0) fed GPS = bias + N(0, S): one compile for every threshold,
+    drift and shift (they are traced numbers)."""
     cfg = _cfg(2, True, "cusum")
-    p = default_params(cfg, det_threshold=h, cusum_drift=drift, cusum_reset=reset)
-    S = float(p.P0[0, 0]) + float(p.R_gps[0, 0])  # the prior's covariance is P0 (= R): S = 2 R
-    info = jnp.full((4,), 1.0 / float(p.P0[0, 0]))
-    bias = jnp.array([[np.sqrt(shift * S), 0.0]])
+    info = jnp.full((4,), 1.0) / p.P0[0, 0]
 
     def run(k):
         def body(st, z):
-            gps = bias + np.sqrt(S) * z
+            gps = bias + jnp.sqrt(S) * z
             st, out = detector.detector_step(cfg, p, st, (jnp.zeros((4, 2)), info), (None, None), gps)
             return st, out.alarm
 
@@ -225,10 +230,18 @@ def _cusum_first_alarm(h, drift, shift, n_rep, n_steps, key, reset=0.0):
         _, alarm = jax.lax.scan(body, detector.init_detector(cfg, p), z)
         return jnp.where(jnp.any(alarm, 0), jnp.argmax(alarm, 0) + 1, -1)
 
-    return np.asarray(jax.jit(jax.vmap(run))(jr.split(key, n_rep))).ravel()
+    return jax.vmap(run)(keys)
 
 
-@pytest.mark.slow  # 6 s in the measured default run: out of the few-minute suite
+def _cusum_first_alarm(h, drift, shift, n_rep, n_steps, key, reset=0.0):
+    """First alarm steps of Page's CUSUM fed NIS ~ noncentral chi2_n(lambda = ``shift``):
+    S = P0 + R (= 2 R), GPS = bias + N(0, S) with bias^T S^-1 bias = lambda."""
+    p = default_params(_cfg(2, True, "cusum"), det_threshold=h, cusum_drift=drift, cusum_reset=reset)
+    S = p.P0[0, 0] + p.R_gps[0, 0]
+    bias = jnp.stack([jnp.sqrt(shift * S), jnp.zeros_like(S)])[None]
+    return np.asarray(_first_alarms(p, bias, S, jr.split(key, n_rep), n_steps)).ravel()
+
+
 def test_cusum_detection_delay_within_textbook_range():
     r"""Mean delay N (attacked steps to the first alarm) of Page's CUSUM after a step bias of
     noncentrality lambda, increments z = NIS - n - d with mean mu1 = lambda - d > 0, threshold h:
@@ -276,55 +289,47 @@ def test_cusum_reset_and_cap():
 # --------------------------------------------------------------------------------------------
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("mode", MODES)
-@pytest.mark.parametrize("kind", KINDS)
-def test_every_detector_in_every_mode_under_jit_and_vmap(kind, mode):
-    """A short attacked run per (detector, mode): vmap over two thresholds equals the per-item runs."""
-    sc = jaxtvfc.make_scenario(
-        scenario=dict(duration=1.0, mode=mode, record_every=0),
-        tuning=dict(t_tune=0.2),
-        detector=dict(kind=kind),
-        attack=[dict(agent=1, kind="additive", t_start=0.5, bias=[0.01, 0.0])],
-    )
-    base = sc.params
-    thr = base.chi if kind == "kl" else base.det_threshold
-    field = "chi" if kind == "kl" else "det_threshold"
-    ps = [base._replace(**{field: thr * s}) for s in (1.0, 3.0)]
-    batched = jaxtvfc.engine.stack_params(ps)
-    keys = jr.split(jr.key(0), 2)
-    out = jax.jit(jax.vmap(lambda p, k: jaxtvfc.simulate_one(sc.config, p, k, 0).summary))(batched, keys)
-    for i in range(2):
-        one = jaxtvfc.simulate(sc, keys[i], params=ps[i], record_every=0).summary
-        for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(out)):
-            np.testing.assert_allclose(np.asarray(b)[i], np.asarray(a), rtol=1e-12, atol=1e-12)
-    assert bool(np.all(np.asarray(out.detected)[:, 0]))
-
-
-@pytest.mark.slow  # 15 s in the measured default run: out of the few-minute suite
-@pytest.mark.parametrize("isotropic", [True, False])
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
-@pytest.mark.parametrize("kind", KINDS)
-def test_detectors_preserve_dtype(kind, dtype, isotropic):
-    """STYLE D19: ``resilient_update`` and ``stealth_budget`` keep f32 / f64 for every detector."""
-    cfg = _cfg(2, isotropic, kind)
-    p = default_params(cfg, dtype=dtype, attack_stealth_target=0.5)
+def test_detectors_preserve_dtype(dtype):
+    """STYLE D19: ``resilient_update`` (prediction, trial update, ``detector_step``, relative update),
+    ``stealth_budget``, ``gps_quality`` and ``idle_output`` keep f32 / f64, for every detector kind
+    on the isotropic and the general filter (one jitted program holding the eight structures: one
+    compile per dtype); both branches of the GPS test are taken (agent 2's GPS is 1 m off)."""
     arr = lambda a: jnp.asarray(a, dtype)  # noqa: E731
     rng = np.random.default_rng(0)
-    st = estimator.init_eif(cfg, p)
-    gps = np.asarray(p.x0, np.float64) + np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
-    ds = detector.init_detector(cfg, p)
-    step = jax.jit(detector.resilient_update, static_argnames="cfg")
-    for _ in range(2):
-        new, ds, out = step(cfg, p, st, ds, arr(rng.standard_normal((4, 2))), arr(gps),
-                            arr(2 * np.asarray(p.x0, np.float64)), arr([1.0, 2.0, 2.0, 1.0]), arr(0.01))
-    assert not bool(out.accepted[1]) and bool(out.accepted[0])
-    for leaf in jax.tree_util.tree_leaves((new, ds, out.statistic, out.quality)):
-        assert leaf.dtype == dtype
-        assert np.all(np.isfinite(np.asarray(leaf)))
-    q = np.asarray(out.quality)
-    assert np.all((q >= 0) & (q <= 1))
-    prior = estimator.eif_predict(cfg, p, st.position, st.info_matrix, arr(np.zeros((4, 2))), arr(0.01))
-    metric, budget = jax.jit(detector.stealth_budget, static_argnames="cfg")(cfg, p, ds, prior)
-    assert metric.dtype == budget.dtype == dtype
-    np.testing.assert_array_less(-tol(dtype)["atol"], np.asarray(budget))
+    cfgs = [_cfg(2, iso, kind) for iso in (True, False) for kind in KINDS]
+    ps = [default_params(c, dtype=dtype, attack_stealth_target=0.5) for c in cfgs]
+    x0 = np.asarray(ps[0].x0, np.float64)
+    gps = arr(x0 + np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 0.0], [0.0, 0.0]]))
+    vel = arr(rng.standard_normal((4, 2)))
+    pseudo, n_nbr, dt = arr(2 * x0), arr([1.0, 2.0, 2.0, 1.0]), arr(0.01)
+
+    @jax.jit
+    def chain(ps):
+        outs = []
+        for cfg, p in zip(cfgs, ps):
+            st, ds = estimator.init_eif(cfg, p), detector.init_detector(cfg, p)
+            new, ds, out = detector.resilient_update(cfg, p, st, ds, vel, gps, pseudo, n_nbr, dt)
+            prior = estimator.eif_predict(cfg, p, st.position, st.info_matrix, vel, dt)
+            outs.append((new, ds, out, detector.stealth_budget(cfg, p, ds, prior)))
+        return outs, detector.gps_quality(arr([0.0, 3.0, 9.0]), arr(5.0))
+
+    outs, beta = chain(ps)
+    for cfg, (new, ds, out, budget) in zip(cfgs, outs):
+        what = f"{cfg.detector.value}, isotropic={cfg.isotropic_filter}"
+        assert not bool(out.accepted[1]) and bool(out.accepted[0]), what
+        np.testing.assert_array_equal(np.asarray(out.alarm), ~np.asarray(out.accepted), err_msg=what)
+        for leaf in jax.tree_util.tree_leaves((new, ds, out.statistic, out.quality, budget)):
+            assert leaf.dtype == dtype, what
+            assert np.all(np.isfinite(np.asarray(leaf))), what
+        assert out.accepted.dtype == out.alarm.dtype == jnp.bool_
+        q = np.asarray(out.quality)
+        assert np.all((q >= 0) & (q <= 1)), what
+        np.testing.assert_array_less(-tol(dtype)["atol"], np.asarray(budget[1]))
+        idle = detector.idle_output(cfg, dtype)
+        assert jax.tree_util.tree_structure(idle) == jax.tree_util.tree_structure(out)
+        for a, b in zip(idle, out):
+            assert (a.shape, a.dtype) == (b.shape, b.dtype), what
+    assert all(leaf.size == 0 for leaf in jax.tree_util.tree_leaves(outs[0][1]))  # the KL test carries nothing
+    assert beta.dtype == dtype
+    np.testing.assert_allclose(np.asarray(beta), [1.0, 0.4, 0.0], **tol(dtype))

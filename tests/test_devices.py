@@ -5,8 +5,10 @@
   cgroup CPU quota;
 * ``import jaxtvfc`` (and its CLI module) does not start JAX's backend, so the entry points can
   still set the flag;
-* a batch sharded over two host devices (``jax.shard_map``, a subprocess) gives the same
-  summaries, bit for bit, as this process's one device, for independent and common noise.
+* a batch sharded over two host devices (``jax.shard_map``, one subprocess that also runs the
+  import check) gives the same summaries, bit for bit, as this process's one device: common noise
+  (the scalarized kernel with the shared numbers baked in: what a sweep runs) and, ``slow``,
+  independent noise (the ``vmap`` kernel).
 """
 
 from __future__ import annotations
@@ -14,18 +16,14 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
-import jax.random as jr
 import numpy as np
 import pytest
 
 from jaxtvfc import resources as _devices
-from jaxtvfc import engine
 from jaxtvfc.errors import JaxtvfcError
-
-from .test_batch import VARY, _scenario, _variants
+from tests.test_batch import BAKED, summary
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -55,13 +53,6 @@ def test_rules_env_then_user_flag_then_cores(tmp_path, monkeypatch):
     (v1 / "cpu" / "cpu.cfs_quota_us").write_text("300000\n")
     (v1 / "cpu" / "cpu.cfs_period_us").write_text("100000\n")
     assert _devices.available_cores(v1) == 3
-
-
-def _python(code: str, **env) -> str:
-    proc = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True,
-                          cwd=REPO, env=dict(os.environ, JAX_PLATFORMS="cpu", **env), timeout=300)
-    assert proc.returncode == 0, proc.stderr
-    return proc.stdout
 
 
 _AVX512 = "processor\t: 0\nflags\t\t: fpu sse2 avx2 avx512f avx512bw\n\nprocessor\t: 1\nflags\t\t: fpu\n"
@@ -101,54 +92,88 @@ def test_configure_process_sets_the_width_once_and_replaces_only_its_own_flag(mo
     assert env["XLA_FLAGS"].split()[-1] == f"{_devices.VECTOR_WIDTH_FLAG}=256"
 
 
-@pytest.mark.slow  # 5 s in the measured default run: out of the few-minute suite
-def test_import_does_not_start_the_backend_and_configure_sets_the_flag():
-    out = _python("""
-        import os
-        os.environ.pop("XLA_FLAGS", None)
-        import jaxtvfc, jaxtvfc.cli, jaxtvfc.sweep.run
-        from jax._src import xla_bridge
-        assert not xla_bridge.backends_are_initialized()
-        from jaxtvfc.resources import configure_host_devices
-        os.environ["JAXTVFC_HOST_DEVICES"] = "3"
-        print(configure_host_devices(), os.environ["XLA_FLAGS"])
-        import jax
-        print(jax.local_device_count())
-        print(configure_host_devices())  # too late now: nothing changes
-    """)
-    assert out.split("\n")[:3] == [f"3 {_devices.FLAG}=3", "3", "None"]
 
-
-SHARDED = """
-import sys
-import jax, numpy as np, jax.random as jr
+# The child: the import check first (no JAX array may exist before configure_host_devices), then
+# the batch of tests/test_batch.py in one chunk split 35 + 35 over the two devices, under the
+# noise modes named on its command line.
+CHILD = """
+import os, sys
+import jaxtvfc, jaxtvfc.cli, jaxtvfc.sweep.run
+from jax._src import xla_bridge
+print(xla_bridge.backends_are_initialized())
+from jaxtvfc.resources import configure_host_devices
+os.environ["JAXTVFC_HOST_DEVICES"] = "2"
+print(configure_host_devices(), os.environ["XLA_FLAGS"])
+import jax
 jax.config.update("jax_enable_x64", True)
-sys.path.insert(0, ".")
-from tests.test_batch import VARY, _scenario, _variants
+print(jax.local_device_count())
+print(configure_host_devices())  # too late now: nothing changes
+from jaxtvfc.resources import enable_compile_cache
+enable_compile_cache()  # as tests/conftest.py does: JAXTVFC_XLA_CACHE (CI) set, a rerun loads the kernels
+import numpy as np
 from jaxtvfc import engine
-assert jax.local_device_count() == 2
-sc = _scenario(scenario=dict(duration=0.3))
-pb = engine.stack_params([s.params for s in _variants(sc, 7)])
+from tests.test_batch import B, KEY, VARY, batch, scenario
+from tests.test_devices import KINDS
 out = {}
-for mode in ("independent", "common"):
-    s = engine.run(sc.config, pb, jr.key(4), vary=VARY, noise=mode, chunks=engine.Chunks(3, jax.devices())).summary
-    out.update({f"{mode}.{k}": np.asarray(v) for k, v in s._asdict().items()})
+for noise in sys.argv[2:]:
+    s = engine.run(scenario().config, batch(), KEY, vary=VARY, noise=noise, engine=KINDS[noise],
+                   chunks=engine.Chunks(B, jax.devices())).summary
+    out.update({f"{noise}.{k}": np.asarray(v) for k, v in s._asdict().items()})
 np.savez(sys.argv[1], **out)
 """
 
+# The kernel of each noise mode, as in tests/test_batch.py: common noise the scalarized kernel with
+# the shared numbers baked in (what a sweep runs, sharded over every local device), independent
+# noise the vmap kernel (the engine's choice for this small batch, named so that its element count
+# is not traced).
+KINDS = {"common": BAKED, "independent": "vmap"}
 
-@pytest.mark.slow  # 56 s in the measured default run: out of the few-minute suite
-def test_two_devices_give_the_same_summaries_bit_for_bit(tmp_path):
-    """The chunk of 3 is padded to 4 and split 2 + 2 over two host devices (a subprocess)."""
+
+def _two_devices(tmp_path, *modes):
+    """The child's printed lines, the XLA_FLAGS it started with, and its summaries on two devices.
+    While it runs, this process computes its one-device summaries (cached for the tests that
+    compare them: the two compiles overlap)."""
     path = tmp_path / "two.npz"
-    proc = subprocess.run([sys.executable, "-c", SHARDED, str(path)], capture_output=True, text=True, cwd=REPO,
-                          env=dict(os.environ, JAX_PLATFORMS="cpu",
-                                   XLA_FLAGS=f"{_devices.FLAG}=2"), timeout=600)
-    assert proc.returncode == 0, proc.stderr
-    two = np.load(path)
-    sc = _scenario(scenario=dict(duration=0.3))
-    pb = engine.stack_params([s.params for s in _variants(sc, 7)])
-    for mode in ("independent", "common"):
-        one = engine.run(sc.config, pb, jr.key(4), vary=VARY, noise=mode, chunks=3).summary
-        for name, v in one._asdict().items():
-            np.testing.assert_array_equal(two[f"{mode}.{name}"], np.asarray(v), err_msg=f"{mode} {name}")
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(_devices.FLAG))
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=flags)
+    env.pop(_devices.ENV, None)
+    proc = subprocess.Popen([sys.executable, "-c", CHILD, str(path), *modes], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=REPO, env=env)
+    try:
+        for noise in modes:
+            summary(noise, KINDS[noise])
+        out, err = proc.communicate(timeout=600)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, err
+    return out.splitlines(), flags, np.load(path)
+
+
+def _assert_same_as_one_device(two, noise):
+    """One chunk of 70 split 35 + 35 over two host devices equals one device's 72 lanes."""
+    one = summary(noise, KINDS[noise])
+    for name, v in one._asdict().items():
+        np.testing.assert_array_equal(two[f"{noise}.{name}"], np.asarray(v), err_msg=f"{noise} {name}")
+
+
+@pytest.fixture(scope="module")
+def two_devices(tmp_path_factory):
+    return _two_devices(tmp_path_factory.mktemp("devices"), "common")
+
+
+def test_import_does_not_start_the_backend_and_configure_sets_the_flag(two_devices):
+    lines, flags, _ = two_devices
+    assert lines[:4] == ["False", f"2 {' '.join(flags.split() + [f'{_devices.FLAG}=2'])}", "2", "None"]
+
+
+def test_two_devices_give_the_same_summaries_bit_for_bit(two_devices):
+    """Common noise (the twin groups replicated on both devices, the gather indices split)."""
+    _assert_same_as_one_device(two_devices[2], "common")
+
+
+@pytest.mark.slow  # a second child process and its compile (~8 s): the common-noise case above is the default
+def test_two_devices_give_the_same_summaries_bit_for_bit_independent_noise(tmp_path):
+    """Independent noise (the per-variant keys and the per-variant twins split over the devices)."""
+    _assert_same_as_one_device(_two_devices(tmp_path, "independent")[2], "independent")

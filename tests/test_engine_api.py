@@ -1,19 +1,21 @@
 """The engine's entry :func:`jaxtvfc.engine.run`, its options, and what users run on it.
 
 * a Monte Carlo run of one scenario (no number varies across the batch: ``run_batch(cfg,
-  broadcast_params(p, B), seed=0)``, a sweep spec with ``seeds = 4`` and no axis) runs on both
-  engines and gives each variant the numbers of :func:`jaxtvfc.simulate` with its key (issue 20
-  item 1: the ``vmap`` kernel raised "vmap must have at least one non-None value in in_axes");
+  broadcast_params(p, B), seed=0)``, a sweep spec with ``seeds = 2`` and no axis), on the
+  engine's choice for it (``vmap``), gives each variant the numbers of :func:`jaxtvfc.simulate`
+  with its key (issue 20 item 1: the ``vmap`` kernel raised "vmap must have at least one non-None
+  value in in_axes"); the sweep's table rows are those runs;
+* ``record=Record(every=k)`` (``run_batch(..., record_every=k)``) gives the summaries of the
+  summary kernel and the trajectories of :func:`jaxtvfc.simulate`;
 * the options are checked when built, naming the argument (:class:`jaxtvfc.engine.EngineError`);
 * the scalarized engine's primitive inventory: every primitive of the closed loop over the
   engine matrix's Configs (``tests/test_engine_matrix.py``) is handled; an unhandled one is one
   ``ERROR:`` line at the CLI naming it and ``JAXTVFC_ENGINE=vmap``.
+
+soa == vmap: ``tests/test_engine_matrix.py``.
 """
 
 from __future__ import annotations
-
-import textwrap
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -28,114 +30,107 @@ import jaxtvfc
 from jaxtvfc import cli, engine, metrics
 from jaxtvfc._simulate import init_sim, init_system, system_step
 from jaxtvfc.engine import _soa
-from jaxtvfc.noise import draw_noise
+from jaxtvfc.noise import draw_noise, fold_key
+from jaxtvfc.sweep.store import toml_dumps
+from tests import tiny
+from tests.helpers import tol
 
-from .test_engine_matrix import CASES, _case
+from .test_engine_matrix import ATTACKS, CASES, DETECTORS, _case
 
-REPO = Path(__file__).resolve().parents[1]
-
-TINY = dict(
-    scenario=dict(n_agents=3, mode="cl_gain", duration=0.05, record_every=0),
-    graph=dict(kind="path"),
-    attack=[dict(agent=1, kind="additive", t_start=0.02, bias=[1.0, -0.5])],
-    tuning=dict(t_tune=0.0),
-    metrics=dict(window=[0.0, 0.05]),
-)
+MEMBER = "2d_cl_gain_iso"  # the member of tests/test_batch.py (one compiled simulate)
+MC = 2  # variants of the Monte Carlo batch: the sweep below runs its common-noise kernel (2 lanes, nothing varying)
 
 
 def _close(a, b, err_msg=""):
     a, b = np.asarray(a), np.asarray(b)
     if np.issubdtype(a.dtype, np.floating):
-        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12, err_msg=err_msg)
+        np.testing.assert_allclose(a, b, **tol(np.float64), err_msg=err_msg)
     else:
         np.testing.assert_array_equal(a, b, err_msg=err_msg)
 
 
-@pytest.mark.slow  # 42 s in the measured default run: out of the few-minute suite
-@pytest.mark.parametrize("kind", engine.ENGINES)
-def test_monte_carlo_of_one_scenario(kind, monkeypatch):
+def _simulated(key):
+    return jax.device_get(jaxtvfc.simulate(tiny.scenario(MEMBER), key).summary)
+
+
+def test_monte_carlo_of_one_scenario():
     """``run_batch(cfg, broadcast_params(p, B), seed=0)``, the README's Monte Carlo call, with no
-    number varying: variant b is ``simulate(key_b)``; under common noise every variant is the one
-    run ``simulate(key)``."""
-    monkeypatch.setenv(engine.ENGINE_ENV, kind)  # the documented switch (the call is below SOA_MIN_WORK)
-    sc = jaxtvfc.make_scenario(**TINY)
-    B = 3
-    pb = engine.broadcast_params(sc.params, B)
-    res = engine.run_batch(sc.config, pb, seed=0)
-    keys = engine.seed_keys(0, B)
-    for b in range(B):
-        ref = jax.device_get(jaxtvfc.simulate(sc, keys[b], record_every=0).summary)
+    number varying (no batched input to the kernel but the keys): variant b is ``simulate(key_b)``;
+    under common noise (no batched input at all) every variant is ``simulate(key)``."""
+    sc = tiny.scenario(MEMBER)
+    res = engine.run_batch(sc.config, engine.broadcast_params(sc.params, MC), seed=0).summary
+    keys = engine.seed_keys(0, MC)
+    for b in range(MC):
+        ref = _simulated(keys[b])
         for f in ref._fields:
-            _close(getattr(res.summary, f)[b], getattr(ref, f), f"{kind} {f}")
-    assert np.ptp(res.summary.min_index) > 0  # independent draws differ
-    common = engine.run(sc.config, pb, jr.key(1), noise="common").summary
-    ref = jax.device_get(jaxtvfc.simulate(sc, jr.key(1), record_every=0).summary)
-    for f in ref._fields:
-        for b in range(B):
-            _close(getattr(common, f)[b], getattr(ref, f), f"{kind} common {f}")
+            _close(getattr(res, f)[b], getattr(ref, f), f"variant {b}: {f}")
+    assert res.restoration_window[0] != res.restoration_window[1]  # independent draws differ
+    # Common noise: every variant is the one run simulate(key); the twin is one for the chunk
+    # (no number it reads varies: the path of every attack-only sweep).
+    common = engine.run(sc.config, engine.broadcast_params(sc.params, MC), jr.key(1), noise="common").summary
+    ref = _simulated(jr.key(1))
+    for b in range(MC):
+        for f in ref._fields:
+            _close(getattr(common, f)[b], getattr(ref, f), f"common, variant {b}: {f}")
 
 
-BASE = """
-[scenario]
-name = "tiny"
-n_agents = 3
-duration = 0.05
-mode = "cl_gain"
-[graph]
-kind = "path"
-[tuning]
-t_tune = 0.0
-[[attack]]
-agent = 1
-kind = "additive"
-t_start = 0.02
-bias = [1.0, 1.0]
-[metrics]
-window = [0.0, 0.05]
-"""
+def test_trajectories_match_summaries():
+    """``run_batch(..., record_every=1)`` runs ``vmap(simulate_one)`` with the keys the summary
+    kernel uses: the same summaries, and each variant's trajectory is that of ``simulate``."""
+    sc = tiny.scenario(MEMBER)
+    pb = engine.broadcast_params(sc.params, MC)
+    fast = engine.run_batch(sc.config, pb, seed=0).summary
+    slow = engine.run_batch(sc.config, pb, seed=0, record_every=1)
+    for f in fast._fields:
+        _close(getattr(slow.summary, f), getattr(fast, f), f)
+    assert slow.trajectory is not None
+    for b, key in enumerate(engine.seed_keys(0, MC)):
+        one = jax.device_get(jaxtvfc.simulate(sc, key).trajectory)
+        for f in one._fields:
+            _close(np.asarray(getattr(slow.trajectory, f))[b], getattr(one, f), f"variant {b}: {f}")
+
 
 SPEC = """
 [sweep]
 base = "base.toml"
-seeds = 4
-metrics = ["restoration", "min_index"]
+seeds = 2
+metrics = ["restoration", "min_index", "restoration_window"]
 """
 
 
 @pytest.fixture(scope="module")
 def seeds_only(tmp_path_factory):
+    """A sweep spec with ``seeds = 2`` and no axis over the member (the same Config)."""
     tmp = tmp_path_factory.mktemp("seeds_only")
-    (tmp / "base.toml").write_text(textwrap.dedent(BASE))
-    (tmp / "spec.toml").write_text(textwrap.dedent(SPEC))
+    (tmp / "base.toml").write_text(toml_dumps(tiny.sections(MEMBER)))
+    (tmp / "spec.toml").write_text(SPEC)
     return tmp
 
 
-@pytest.mark.slow  # 16 s in the measured default run: out of the few-minute suite
-def test_sweep_of_seeds_without_an_axis(seeds_only, monkeypatch, capsys):
-    """``jaxtvfc sweep`` of a spec with ``seeds = 4`` and no axis: the same table on both engines,
-    one row per draw, the draws different."""
-    tables = {}
-    for kind in engine.ENGINES:
-        monkeypatch.setenv(engine.ENGINE_ENV, kind)
-        out = seeds_only / f"out-{kind}"
-        code = cli.main(["sweep", str(seeds_only / "spec.toml"), "--out", str(out), "--quiet"])
-        assert code == 0, capsys.readouterr().err
-        tables[kind] = pd.read_parquet(out / "table.parquet")
-    soa, vm = tables["soa"], tables["vmap"]
-    assert len(soa) == 4 and soa["min_index"].nunique() == 4
-    assert list(soa.columns) == list(vm.columns)
-    for col in soa.columns:
-        _close(soa[col].to_numpy(), vm[col].to_numpy(), col)
+def test_sweep_of_seeds_without_an_axis(seeds_only, capsys):
+    """``jaxtvfc sweep`` of a spec with ``seeds = 2`` and no axis (common noise, the default): one
+    row per draw, row d the numbers of ``simulate`` with the draw's key ``fold_in(key(seed), d)``
+    (each draw a chunk of one variant: the common-noise kernel of the Monte Carlo test above)."""
+    out = seeds_only / "out"
+    code = cli.main(["sweep", str(seeds_only / "spec.toml"), "--out", str(out), "--quiet"])
+    assert code == 0, capsys.readouterr().err
+    table = pd.read_parquet(out / "table.parquet")
+    assert len(table) == 2
+    for d in range(2):
+        ref = _simulated(fold_key(jr.key(0), d))
+        row = table.iloc[d]
+        for col in ("restoration", "min_index", "restoration_window"):
+            _close(row[col], getattr(ref, col), f"draw {d}: {col}")
+    assert table["min_index"].nunique() == 2
 
 
-@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
 def test_unhandled_primitive_is_one_error_line(seeds_only, monkeypatch, capsys):
     """A primitive the scalarized engine cannot evaluate on batched input (here ``mul``, taken out
     of its table) ends the CLI with exit 2 and one ``ERROR:`` line naming it and the workaround."""
     monkeypatch.setattr(_soa, "_ELEMENTWISE", _soa._ELEMENTWISE - {lax.mul_p})
     monkeypatch.setenv(engine.ENGINE_ENV, "soa")
-    # Another duration than the other sweep's: a Config no kernel was compiled for, so it is traced.
-    code = cli.main(["sweep", str(seeds_only / "spec.toml"), "scenario.duration=0.06", "--out",
+    # Another duration than the member's: a Config no kernel was compiled for, so it is traced.
+    code = cli.main(["sweep", str(seeds_only / "spec.toml"), "scenario.duration=0.31", "--out",
                      str(seeds_only / "out-err"), "--quiet"])
     err = capsys.readouterr().err
     assert code == 2, err
@@ -165,12 +160,20 @@ def _one_scenario_args(cfg, pb):
     }
 
 
+# The matrix's four cases hold every detector and attack kind, both dims, realism on and off, static
+# and masked graphs.
+INVENTORY = CASES
+
+
 def test_primitive_inventory_of_the_closed_loop():
-    """Every primitive with operands in the closed loop's jaxprs, over the engine matrix's
-    Configs (every detector, attack kind, dim, realism, topology), is one the scalarized engine
-    evaluates on batched input; its tables hold primitive objects only."""
+    """Every primitive with operands in the closed loop's jaxprs, over Configs of the engine
+    matrix holding every detector, attack kind, dim, realism and topology, is one the scalarized
+    engine evaluates on batched input; its tables hold primitive objects only."""
+    for column, values in ((0, DETECTORS), (1, (2, 3)), (2, (False, True)), (3, (False, True))):
+        assert {c[column] for c in INVENTORY} == set(values)
+    assert {k for c in INVENTORY for k in c[5]} == set(ATTACKS)
     seen: set = set()
-    for case in CASES:
+    for case in INVENTORY:
         cfg, pb = _case(*case)
         for name, (fn, args) in _one_scenario_args(cfg, pb).items():
             missing = _soa.unhandled(fn, *args)
@@ -183,8 +186,8 @@ def test_primitive_inventory_of_the_closed_loop():
 
 
 def test_options_are_checked_when_built():
-    sc = jaxtvfc.make_scenario(**TINY)
-    pb = engine.broadcast_params(sc.params, 2)
+    sc = tiny.scenario(MEMBER)
+    pb = engine.broadcast_params(sc.params, MC)
     bad = [
         (lambda: engine.Engine("fast"), "engine: one of soa, vmap"),
         (lambda: engine.Engine(unroll=0), "engine.unroll"),
@@ -207,19 +210,3 @@ def test_options_are_checked_when_built():
     assert issubclass(engine.EngineError, jaxtvfc.JaxtvfcError) and issubclass(engine.EngineError, ValueError)
     assert engine.Chunks(3, devices=jax.devices()).devices == tuple(jax.devices())
     assert engine.Engine("soa") == engine.Engine("soa", bake_shared=False, unroll=1)  # frozen, by value
-
-
-@pytest.mark.slow  # 32 s in the measured default run: out of the few-minute suite
-def test_trajectories_match_summaries():
-    """``record=Record(every=k)`` runs ``vmap(simulate_one)`` with the keys the summary kernel
-    uses: the same summaries (independent and common noise), and the trajectory of ``simulate``."""
-    sc = jaxtvfc.make_scenario(**TINY)
-    pb = engine.broadcast_params(sc.params, 2)._replace(kappa_f=jnp.array([2.0, 3.0]))
-    for noise in ("independent", "common"):
-        fast = engine.run(sc.config, pb, jr.key(5), noise=noise, engine="vmap").summary
-        slow = engine.run(sc.config, pb, jr.key(5), noise=noise, chunks=1, record=engine.Record(every=2))
-        for f in fast._fields:
-            _close(getattr(slow.summary, f), getattr(fast, f), f"{noise} {f}")
-    one = jaxtvfc.simulate(sc, jr.key(5), params=jax.tree.map(lambda x: x[1], pb), record_every=2)
-    assert slow.trajectory is not None and one.trajectory is not None
-    np.testing.assert_allclose(slow.trajectory.index[1], np.asarray(one.trajectory.index), rtol=1e-12)

@@ -4,7 +4,8 @@ Factors: detector (kl / nis / nis_window / cusum) x attack kind (additive, hybri
 random_walk, replay, stealthy_drift) x dim (2 / 3) x realism (off / on) x topology (static /
 masked onto the complete graph) x noise (common / independent). Each case is one Config whose
 batch holds one variant per attack kind of the case (every attack kind of the paper is data), so
-eight cases cover every value of every factor at least twice (asserted below). Every Summary
+four cases cover every detector and attack kind at least once and every value of the two-valued
+factors twice (asserted below; four cases, not eight: each case compiles both kernels, ~5 s). Every Summary
 field is compared: floats to rounding (the scalarized program reassociates reductions), integers
 and flags exactly. Cases are small (3 agents, 8 steps) so that each compile is short.
 """
@@ -23,16 +24,13 @@ from jaxtvfc import engine, graph
 DETECTORS = ("kl", "nis", "nis_window", "cusum")
 ATTACKS = ("additive", "hybrid", "unstable", "ramp", "random_walk", "replay", "stealthy_drift")
 
-# (detector, dim, realism, masked, noise, attack kinds)
+# (detector, dim, realism, masked, noise, attack kinds): every detector once, every attack kind at
+# least once, each two-valued factor both ways twice, and dim x realism in all four combinations.
 CASES = (
     ("kl", 2, False, False, "common", ("additive", "hybrid", "replay")),
-    ("kl", 3, True, True, "independent", ("unstable", "ramp", "stealthy_drift")),
-    ("nis", 2, True, True, "common", ("random_walk", "additive", "stealthy_drift")),
-    ("nis", 3, False, False, "independent", ("hybrid", "replay", "ramp")),
-    ("nis_window", 2, False, True, "independent", ("unstable", "random_walk", "additive")),
-    ("nis_window", 3, True, False, "common", ("replay", "stealthy_drift", "hybrid")),
-    ("cusum", 2, True, False, "independent", ("ramp", "unstable", "replay")),
-    ("cusum", 3, False, True, "common", ("random_walk", "stealthy_drift", "ramp")),
+    ("nis", 3, True, True, "independent", ("unstable", "ramp", "stealthy_drift")),
+    ("nis_window", 2, True, False, "independent", ("random_walk", "additive", "replay")),
+    ("cusum", 3, False, True, "common", ("hybrid", "stealthy_drift", "random_walk")),
 )
 
 DT, STEPS = 0.01, 8
@@ -72,15 +70,19 @@ def _case(detector, dim, realism, masked, noise, kinds):
     return cfg, engine.stack_params(ps)
 
 
-def test_the_design_covers_every_value_twice():
+def test_the_design_covers_every_value():
     counts = collections.Counter()
+    pairs = set()
     for det, dim, realism, masked, noise, kinds in CASES:
         counts.update([("detector", det), ("dim", dim), ("realism", realism), ("masked", masked),
                        ("noise", noise)] + [("attack", k) for k in kinds])
-    values = ([("detector", d) for d in DETECTORS] + [("attack", a) for a in ATTACKS]
-              + [("dim", 2), ("dim", 3), ("realism", False), ("realism", True), ("masked", False),
-                 ("masked", True), ("noise", "common"), ("noise", "independent")])
-    assert {v: counts[v] for v in values if counts[v] < 2} == {}
+        pairs.add((dim, realism))
+    once = [("detector", d) for d in DETECTORS] + [("attack", a) for a in ATTACKS]
+    twice = [("dim", 2), ("dim", 3), ("realism", False), ("realism", True), ("masked", False),
+             ("masked", True), ("noise", "common"), ("noise", "independent")]
+    assert {v: counts[v] for v in once if counts[v] < 1} == {}
+    assert {v: counts[v] for v in twice if counts[v] < 2} == {}
+    assert len(pairs) == 4  # dim x realism: every combination
 
 
 @pytest.mark.parametrize("case", CASES, ids=lambda c: "-".join(str(x) for x in c[:5]))

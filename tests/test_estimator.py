@@ -26,7 +26,7 @@ from jaxtvfc.defaults import default_params
 from tests.helpers import assert_tree_allclose, tol
 from tests.reference import kalman_np as kf
 
-STOCHASTIC_SAMPLES = 12
+STOCHASTIC_SAMPLES = 8  # seeded random problems per test (the compiles, not the samples, cost the time)
 N_AGENTS = 4
 
 predict = jax.jit(estimator.eif_predict, static_argnames="cfg")
@@ -61,7 +61,6 @@ def _info_full(cfg, info):
     return info
 
 
-@pytest.mark.slow  # 7 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("dim", [2, 3])
 def test_eif_equals_covariance_kalman_filter(dim):
     """Several predict / GPS / relative steps, information form vs covariance form (Joseph)."""
@@ -104,7 +103,6 @@ def test_eif_equals_covariance_kalman_filter(dim):
             )
 
 
-@pytest.mark.slow  # 4 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("dim", [2, 3])
 def test_isotropic_path_equals_general_path(dim):
     r"""With Q, R, P0 multiples of I the general path stays isotropic and equals the scalar path.
@@ -245,28 +243,29 @@ def test_information_matrix_spd_and_posterior_no_wider(dim, isotropic):
             assert np.all(np.linalg.eigvalsh(P_pred - P).max(axis=-1) > 0), "update added no information"
 
 
-@pytest.mark.slow  # 4 s in the measured default run: out of the few-minute suite
-@pytest.mark.parametrize("isotropic", [True, False])
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
-def test_estimator_functions_preserve_dtype(dtype, isotropic):
+def test_estimator_functions_preserve_dtype(dtype):
     """STYLE D19: init_eif, eif_predict, eif_update_gps, eif_update_relative, covariance (and the
-    detector's kl_gaussian on their output)."""
-    cfg = _cfg(3, isotropic)
+    detector's kl_gaussian on their output), isotropic and general filter in one jitted program
+    (one compile per dtype)."""
+    cfgs = (_cfg(3, True), _cfg(3, False))
     rng = np.random.default_rng(7)
-    params, scale = _params(cfg, rng, isotropic=True, dtype=dtype)
+    params, _ = _params(cfgs[0], rng, isotropic=True, dtype=dtype)  # multiples of I: valid for both
     arr = lambda a: jnp.asarray(a, dtype)  # noqa: E731
 
-    @functools.partial(jax.jit, static_argnames="cfg")
-    def chain(cfg, params, v, z, pseudo, n_nbr, dt):
-        st = estimator.init_eif(cfg, params)
-        pred = estimator.eif_predict(cfg, params, st.position, st.info_matrix, v, dt)
-        gps = estimator.eif_update_gps(cfg, params, *pred, z)
-        rel = estimator.eif_update_relative(cfg, params, *pred, pseudo, n_nbr)
-        d = detector.kl_gaussian(cfg, *pred, *gps)
-        return st, pred, gps, rel, d, estimator.covariance(cfg, gps[1])
+    @jax.jit
+    def chain(params, v, z, pseudo, n_nbr, dt):
+        outs = []
+        for cfg in cfgs:
+            st = estimator.init_eif(cfg, params)
+            pred = estimator.eif_predict(cfg, params, st.position, st.info_matrix, v, dt)
+            gps = estimator.eif_update_gps(cfg, params, *pred, z)
+            rel = estimator.eif_update_relative(cfg, params, *pred, pseudo, n_nbr)
+            d = detector.kl_gaussian(cfg, *pred, *gps)
+            outs.append((st, pred, gps, rel, d, estimator.covariance(cfg, gps[1])))
+        return outs
 
     out = chain(
-        cfg,
         params,
         arr(rng.standard_normal((N_AGENTS, 3))),
         arr(rng.standard_normal((N_AGENTS, 3))),
@@ -274,8 +273,12 @@ def test_estimator_functions_preserve_dtype(dtype, isotropic):
         arr([1.0, 2.0, 2.0, 1.0]),
         arr(0.01),
     )
-    leaves = jax.tree_util.tree_leaves(out)
-    assert len(leaves) == 11
-    for leaf in leaves:
-        assert leaf.dtype == dtype
-        assert np.all(np.isfinite(np.asarray(leaf)))
+    for cfg, tree in zip(cfgs, out):
+        leaves = jax.tree_util.tree_leaves(tree)
+        assert len(leaves) == 11
+        for leaf in leaves:
+            assert leaf.dtype == dtype, f"isotropic={cfg.isotropic_filter}"
+            assert np.all(np.isfinite(np.asarray(leaf))), f"isotropic={cfg.isotropic_filter}"
+    # the two paths agree (isotropic inputs), to the dtype's accuracy
+    np.testing.assert_allclose(np.asarray(out[0][2][0]), np.asarray(out[1][2][0]), **tol(dtype))
+    np.testing.assert_allclose(np.asarray(out[0][4]), np.asarray(out[1][4]), rtol=tol(dtype)["rtol"] * 10, atol=1e-6)

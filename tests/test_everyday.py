@@ -1,18 +1,21 @@
 """The everyday path (issue 20): what a new user runs never breaks or misleads.
 
 Every test goes through the public path a user takes (``jaxtvfc.cli.main([...])`` in-process, or a
-real ``jaxtvfc`` process where signals are under test):
+real ``jaxtvfc`` process where signals are under test), on the suite's one scenario file
+(``tests.test_sweep_cli.BASE``):
 
 * a sweep applies exactly ``jaxtvfc run``'s sanity rules to every variant: it refuses what ``run``
-  refuses (naming the variant and its keys) and warns once per spec for what ``run`` warns about;
-  run on both engines (``JAXTVFC_ENGINE=soa`` forces the scalarized one), with the final line
-  stating the real chunk sizes;
-* size refusals come from the counts, before any variant is built, in bounded memory;
-* a second Ctrl-C (and SIGTERM) leaves no manifest session ``"running"``;
-* ``sensitivity --json`` writes the same bytes when rerun (its wall time goes to a gitignored
-  ``*.run_info.json``);
+  refuses (naming the variant and its keys) and warns once per spec, in ``run``'s words, for what
+  ``run`` warns about;
+* a second Ctrl-C (and SIGTERM) leaves no manifest session ``"running"`` (slow: real signals);
+* the run_info files that hold timings beside committed results are gitignored;
 * messages that help: "did you mean", the sections an override may name (``sweep`` included), a
   comma list pointing at ``[[sweep.grid]]``; help texts state the real defaults.
+
+Size refusals from the counts (before any variant is built, in bounded memory):
+``tests/test_reliability.py`` (its table of malformed inputs); the final line's real chunk sizes:
+``tests/test_sweep_cli.py`` and ``tests/test_sweep_run.py``; the result files of the sensitivity
+tools holding no timing (their wall time in a gitignored ``*.run_info.json``): ``tests/test_cli.py``.
 """
 
 from __future__ import annotations
@@ -24,38 +27,19 @@ import subprocess
 import sys
 import threading
 import time
-import tracemalloc
 from pathlib import Path
 
 import pytest
 
 from jaxtvfc.cli import main
 from tests.helpers import default_sigint
+from tests.test_sweep_cli import BASE, write_sweep
 
 REPO = Path(__file__).resolve().parents[1]
 
-BASE = """
-[scenario]
-n_agents = 4
-duration = 0.3
-mode = "cl_gain"
-record_every = 0
-[metrics]
-window = [0.1, 0.3]
-[tuning]
-t_tune = 0.1
-[[attack]]
-agent = 1
-bias = [-1.0, -1.0]
-t_start = 0.02
-"""
-
 
 def _spec(tmp_path: Path, body: str, name: str = "t") -> Path:
-    (tmp_path / "scenario.toml").write_text(BASE)
-    path = tmp_path / f"{name}.toml"
-    path.write_text(f'[sweep]\nname = "{name}"\nbase = "scenario.toml"\n{body}')
-    return path
+    return write_sweep(tmp_path, f'[sweep]\nname = "{name}"\nbase = "base.toml"\n{body}')
 
 
 def _errors(text: str) -> list[str]:
@@ -69,78 +53,45 @@ def test_sweep_refuses_what_run_refuses_naming_the_variant(tmp_path, capsys):
     """A metrics window that holds no step of a variant's run: ``run`` refuses the scenario, the
     sweep refuses the spec with the same rule, naming the variant and its keys (it used to run and
     write restoration_window = 0 for every row)."""
-    spec = _spec(tmp_path, '[[sweep.grid]]\nkey = "scenario.duration"\nvalues = [0.3, 0.05]\n')
-    assert main(["run", str(tmp_path / "scenario.toml"), "scenario.duration=0.05", "--out", str(tmp_path / "r")]) == 2
+    spec = _spec(tmp_path, '[[sweep.grid]]\nkey = "metrics.window"\nvalues = [[0.3, 1.0], [2.0, 3.0]]\n')
+    assert main(["run", str(tmp_path / "base.toml"), "metrics.window=[2.0, 3.0]", "--out", str(tmp_path / "r")]) == 2
     (run_error,) = _errors(capsys.readouterr().err)
-    assert run_error.startswith("ERROR: metrics.window: ")
+    assert run_error.startswith("ERROR: metrics.window: [2, 3] s holds no step of the run [0, 1) s")
     assert main(["sweep", str(spec), "--out", str(tmp_path / "s")]) == 2
     (sweep_error,) = _errors(capsys.readouterr().err)
-    assert sweep_error.startswith("ERROR: sweep.grid[0]: metrics.window: variant 1 (scenario.duration = 0.05): ")
-    assert run_error.split("ERROR: metrics.window: ")[1] in sweep_error  # the same rule, word for word
-    assert not (tmp_path / "s").exists() or not any((tmp_path / "s").iterdir())
+    assert sweep_error.startswith("ERROR: sweep.grid[0]: metrics.window: variant 1 (metrics.window = [2.0, 3.0]): ")
+    assert sweep_error.endswith(run_error.split("ERROR: metrics.window: ")[1])  # the same rule, word for word
+    assert not (tmp_path / "r").exists() and not (tmp_path / "s").exists()
 
 
 def test_sweep_refuses_an_attack_that_never_acts_in_one_variant(tmp_path, capsys):
     spec = _spec(tmp_path, '[[sweep.zip]]\nkeys = ["attack[0].t_start", "attack[0].t_end"]\n'
-                           'values = [[0.1, 0.2], [0.5, 0.9]]\n')
+                           'values = [[0.3, 0.8], [1.5, 1.9]]\n')
     assert main(["sweep", str(spec), "--dry-run"]) == 2
     (err,) = _errors(capsys.readouterr().err)
-    assert "attack[0].t_start: variant 1 (attack[0].t_start = 0.5, attack[0].t_end = 0.9)" in err, err
+    assert err.startswith("ERROR: sweep.zip[0]: attack[0].t_start: variant 1 (attack[0].t_start = 1.5, "
+                          "attack[0].t_end = 1.9): the attack window [1.5, 1.9) s holds no step of the run"), err
     assert "the attack would never act" in err
 
 
-@pytest.mark.slow  # 40 s in the measured default run: out of the few-minute suite
-@pytest.mark.parametrize("engine", ["auto", "soa"])
-def test_sweep_warns_once_like_run_and_states_its_chunk_sizes(tmp_path, capsys, monkeypatch, engine):
+def test_sweep_warns_once_in_runs_words(tmp_path, capsys):
     """Three of six variants have a metrics window reaching past the end: one warning for the
-    spec (``run``'s text, with the count), the sweep runs, and the final line names the real
-    chunk sizes (4 and 2 runs: six variants per draw at --chunk-size 4)."""
-    if engine != "auto":
-        monkeypatch.setenv("JAXTVFC_ENGINE", engine)
+    spec, ``run``'s text (``jaxtvfc.resources.check_run``, what ``run`` prints before compiling)
+    with the count and the first such variant."""
+    from jaxtvfc import load_scenario, resources
+
     spec = _spec(tmp_path, 'seeds = 2\n[[sweep.grid]]\nkey = "gains.kappa_g"\nvalues = [0.5, 1.0, 2.0]\n'
-                           '[[sweep.grid]]\nkey = "metrics.window"\nvalues = [[0.1, 0.3], [0.1, 0.6]]\n')
-    (tmp_path / "one.toml").write_text(BASE.replace("window = [0.1, 0.3]", "window = [0.1, 0.6]"))
-    assert main(["run", str(tmp_path / "one.toml"), "--out", str(tmp_path / "r"), "--record-every", "0"]) == 0
-    run_warning = [line for line in capsys.readouterr().err.splitlines() if line.startswith("WARNING: metrics")]
-    assert main(["sweep", str(spec), "--out", str(tmp_path / "out"), "--chunk-size", "4", "--quiet"]) == 0
+                           '[[sweep.grid]]\nkey = "metrics.window"\nvalues = [[0.3, 1.0], [0.3, 2.0]]\n')
+    (tmp_path / "one.toml").write_text(BASE.replace("window = [0.3, 1.0]", "window = [0.3, 2.0]"))
+    sc = load_scenario(tmp_path / "one.toml")
+    _, (run_warning,) = resources.check_run(sc.config, sc.params, record_every=sc.config.record_every,
+                                            record_field="scenario.record_every", timeseries=True)
+    assert main(["sweep", str(spec), "--dry-run", "--no-time"]) == 0
     cap = capsys.readouterr()
-    warnings = [line for line in cap.err.splitlines() if line.startswith("WARNING: ")]
-    assert len(warnings) == 1, cap.err
-    assert run_warning[0] in warnings[0] and "(in 3 of 6 variants; the first: variant 1 (" in warnings[0]
-    assert "12 rows" in cap.out and "chunks of 2 and 4 runs" in cap.out, cap.out
-    assert "chunk size 16384" not in cap.out
-
-
-# --- sizes from the counts -------------------------------------------------------------------------
-
-
-def _values(n: int, scale: float) -> str:
-    return "[" + ", ".join(f"{scale * (i + 1):g}" for i in range(n)) + "]"
-
-
-@pytest.mark.slow  # 20 s in the measured default run: out of the few-minute suite
-@pytest.mark.parametrize("case, argv, field", [
-    ("issue", ["--dry-run"], "sweep.grid[0]"),  # 10^4 x 10^3 values x 100 seeds
-    ("rows", ["--dry-run"], "sweep.grid[0]"),  # 1,000 x 900 values x 100 seeds: beyond the machine
-    ("budget", ["--memory", "64MiB"], "sweep.seeds"),  # 100 x 100 values x 100 seeds: beyond --memory
-])
-def test_size_refusals_come_from_the_counts_in_bounded_memory(tmp_path, capsys, case, argv, field):
-    n1, n2 = {"issue": (10_000, 1000), "rows": (1000, 900), "budget": (100, 100)}[case]
-    spec = _spec(tmp_path, "seeds = 100\n"
-                           f'[[sweep.grid]]\nkey = "gains.kappa_g"\nvalues = {_values(n1, 1 / n1)}\n'
-                           f'[[sweep.grid]]\nkey = "gains.kappa_f"\nvalues = {_values(n2, 1 / n2)}\n')
-    tracemalloc.start()
-    try:
-        code = main(["sweep", str(spec), *argv, "--out", str(tmp_path / "out")])
-        peak = tracemalloc.get_traced_memory()[1]
-    finally:
-        tracemalloc.stop()
-    assert code == 2
-    (err,) = _errors(capsys.readouterr().err)
-    assert err.startswith(f"ERROR: {field}: "), err
-    assert peak < 2**30, peak  # far below: no variant, index or table was built
-    assert "runs fit" in err or "points is more than" in err, err
-    assert not (tmp_path / "out").exists()
+    assert cap.err == (f"WARNING: {run_warning} (in 3 of 6 variants; the first: variant 1 (gains.kappa_g = 0.5, "
+                       "metrics.window = [0.3, 2.0]))\n"), cap.err
+    assert run_warning.startswith("metrics.window [0.3, 2] s reaches outside the run [0, 1] s")
+    assert "variants: 6 x 2 draw(s) = 12 runs" in cap.out
 
 
 # --- interruptions ---------------------------------------------------------------------------------
@@ -157,7 +108,7 @@ def _wait_for(path: Path, text: str, proc, timeout: float = 600) -> None:
     raise AssertionError(f"{path} never held {text!r}")
 
 
-@pytest.mark.slow  # 12 s in the measured default run: out of the few-minute suite
+@pytest.mark.slow  # real processes under real signals
 @pytest.mark.parametrize("signals", [(signal.SIGINT, signal.SIGINT), (signal.SIGTERM,)], ids=["ctrl_c_twice", "sigterm"])
 def test_a_hard_stop_leaves_no_session_running(tmp_path, signals):
     """The second Ctrl-C (and SIGTERM) stop the process at once, inside the first chunk's compile;
@@ -194,24 +145,6 @@ def test_a_hard_stop_leaves_no_session_running(tmp_path, signals):
 # --- documented commands leave committed files alone -------------------------------------------------
 
 
-@pytest.mark.slow  # 38 s in the measured default run: out of the few-minute suite
-def test_sensitivity_json_is_byte_identical_when_rerun(tmp_path, capsys):
-    """The README's ``sensitivity ... --json FILE --plot FILE`` as a regeneration command: the
-    second run writes the same bytes; the wall time is printed and kept in FILE's run_info."""
-    (tmp_path / "scenario.toml").write_text(BASE)
-    j, png = tmp_path / "res" / "study.json", tmp_path / "res" / "study.png"
-    argv = ["sensitivity", str(tmp_path / "scenario.toml"), "--wrt", "gains.kappa_g", "--json", str(j),
-            "--plot", str(png)]
-    assert main(argv) == 0
-    first = j.read_bytes(), png.read_bytes()
-    assert main(argv) == 0
-    assert (j.read_bytes(), png.read_bytes()) == first
-    assert "wall_s" not in json.loads(first[0])
-    info = json.loads((tmp_path / "res" / "study.run_info.json").read_text())
-    assert info["command"] == "sensitivity" and info["wall_s"] > 0
-    assert " s" in capsys.readouterr().out  # the time is still printed
-
-
 def test_committed_timings_are_gitignored():
     """The run_info files that hold timings beside committed results never show in git status."""
     paths = ["results/sensitivity/study.run_info.json", "results/sensitivity/sobol.run_info.json",
@@ -236,9 +169,9 @@ def test_messages_suggest_and_point_at_the_sweep(tmp_path, capsys):
         (["sweep", str(spec), "gains.kapa_f=2", "--dry-run"], "gains.kapa_f", "did you mean 'gains.kappa_f'?"),
         (["sweep", str(spec), "sweeep.seeds=2", "--dry-run"], "sweeep.seeds", "did you mean 'sweep'?"),
         (["sweep", str(spec), "sweep.sedes=2", "--dry-run"], "sweep.sedes", "did you mean 'sweep.seeds'?"),
-        (["run", str(tmp_path / "scenario.toml"), "gains.kappa_f=1,2", "--out", str(tmp_path / "o")], "gains.kappa_f",
+        (["run", str(tmp_path / "base.toml"), "gains.kappa_f=1,2", "--out", str(tmp_path / "o")], "gains.kappa_f",
          '[[sweep.grid]] key = "gains.kappa_f", values = [1, 2]'),
-        (["sobol", str(tmp_path / "scenario.toml"), "--vary", "gains.kappa_g=1.2:0.4", "--out", str(tmp_path / "o")],
+        (["sobol", str(tmp_path / "base.toml"), "--vary", "gains.kappa_g=1.2:0.4", "--out", str(tmp_path / "o")],
          "--vary", "did you mean gains.kappa_g=0.4:1.2?"),
     ]
     for argv, field, hint in cases:

@@ -1,51 +1,34 @@
 """Figures a reader can read (issue 21): ``heatmap`` options, ``plot line``, ``table --where/--json/--by``,
 the shipped style, the triangle's area, the paper figures' shading rule.
 
-One tiny sweep (one Config: 12 variants x 3 draws of a 1 s run) feeds every CLI test; the commands run
-in-process through :func:`jaxtvfc.cli.main` and the figures are read back from the returned Figure
-objects of the documented Python functions.
+The suite's one sweep (``tests.test_sweep_cli.SPEC``: 12 variants x 2 draws of BASE, its kernel shared
+with the other sweep tests) feeds every CLI test; the commands run in-process through
+:func:`jaxtvfc.cli.main`, and the figures are read back from the Figure objects of the documented
+Python functions and compared with the table's numbers computed here with pandas.
 """
 
 from __future__ import annotations
 
 import json
-import textwrap
 
 import numpy as np
 import pandas as pd
 import pytest
 from matplotlib.colors import LogNorm
 
-from tests.helpers import tiny_scenario
 from jaxtvfc import cli
 from jaxtvfc.analysis import paper_plots, rows, style, sweep_plots, sweep_tables
+from tests.test_sweep_cli import BASE, assert_figure_files, write_sweep
 
-BASE = tiny_scenario(record_every=5)
-
-SPEC = """
-[sweep]
-base = "base.toml"
-seeds = 3
-metrics = ["restoration", "time_to_recover", "min_index", "modified_restoration"]
-[[sweep.grid]]
-key = "attack[0].delta"
-values = [0.5, 2.0]
-[[sweep.grid]]
-key = "gains.kappa_g"
-logspace = [0.5, 4.0, 3]
-[[sweep.grid]]
-key = "gains.kappa_f"
-values = [1.0, 2.0]
-"""
+BIAS = "attack[0].bias"
+LOW, HIGH = "[0.5, 0.5]", "[2, 2]"  # the bias column holds the values' TOML text
 
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("figures")
-    (tmp / "base.toml").write_text(textwrap.dedent(BASE))
-    (tmp / "spec.toml").write_text(textwrap.dedent(SPEC))
     out = tmp / "run"
-    assert cli.main(["sweep", str(tmp / "spec.toml"), "--out", str(out), "--quiet"]) == 0
+    assert cli.main(["sweep", str(write_sweep(tmp)), "--out", str(out), "--quiet"]) == 0
     return out
 
 
@@ -54,139 +37,144 @@ def table(run_dir):
     return sweep_tables.load(run_dir)[0]
 
 
+def _mesh(ax) -> np.ndarray:
+    return np.asarray(ax.collections[0].get_array())
+
+
 # --- heatmap ----------------------------------------------------------------------------------------
 
 
-@pytest.mark.slow  # 11 s in the measured default run: out of the few-minute suite
-def test_heatmap_defaults_fit_a_paper_and_name_what_they_average(run_dir):
-    fig, paths = sweep_plots.heatmap_run(run_dir, x="gains.kappa_g", y="attack[0].delta", metric="restoration")
+def test_heatmap_defaults_fit_a_paper_and_name_what_they_average(run_dir, table):
+    fig, paths = sweep_plots.heatmap_run(run_dir, x="gains.kappa_g", y=BIAS, metric="restoration")
     try:
         assert fig.get_size_inches()[0] <= 7.2
         ax = fig.axes[0]
         assert ax.get_xscale() == "log"  # a logspace axis of the spec
         assert [t.get_text() for t in ax.get_xticklabels()] == ["0.5", "1.41", "4"]
-        title = fig._suptitle.get_text()
-        assert "3 draw(s)" in title and "gains.kappa_f (2 values)" in title
+        assert [t.get_text() for t in ax.get_yticklabels()] == [LOW, HIGH]  # a list-valued key: categories
+        assert fig._suptitle.get_text() == ("spec: restoration\n(mean over 2 draw(s) and gains.kappa_f (2 values))")
+        expect = table.groupby([BIAS, "gains.kappa_g"])["restoration"].mean().unstack().to_numpy()
+        np.testing.assert_allclose(_mesh(ax).reshape(expect.shape), expect, rtol=1e-12)
     finally:
         sweep_plots.close(fig)
-    assert [p.suffix for p in paths] == [".png", ".pdf"] and all(p.stat().st_size > 1000 for p in paths)
+    assert_figure_files(paths)
 
 
-@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
-def test_heatmap_where_filters_and_the_title_says_so(run_dir, table):
-    fig, _ = sweep_plots.heatmap_run(run_dir, x="gains.kappa_g", y="attack[0].delta", metric="restoration",
-                                     where=["gains.kappa_f=1"], path=run_dir / "figures" / "w")
+def test_heatmap_where_filters_and_the_title_says_so(run_dir, table, tmp_path):
+    fig, _ = sweep_plots.heatmap_run(run_dir, x="gains.kappa_g", y=BIAS, metric="restoration",
+                                     where=["gains.kappa_f=1"], path=tmp_path / "w")
     try:
         title = fig._suptitle.get_text()
         assert "gains.kappa_f (2 values)" not in title and "where gains.kappa_f = 1" in title
-        mesh = fig.axes[0].collections[0]
         sub = table[table["gains.kappa_f"] == 1.0]
-        expect = sub.groupby(["attack[0].delta", "gains.kappa_g"])["restoration"].mean().unstack().to_numpy()
-        np.testing.assert_allclose(np.asarray(mesh.get_array()).reshape(expect.shape), expect, rtol=1e-12)
+        expect = sub.groupby([BIAS, "gains.kappa_g"])["restoration"].mean().unstack().to_numpy()
+        np.testing.assert_allclose(_mesh(fig.axes[0]).reshape(expect.shape), expect, rtol=1e-12)
     finally:
         sweep_plots.close(fig)
 
 
-@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_heatmap_relative_to_is_the_difference_to_the_baseline(table):
-    fig = sweep_plots.heatmap(table, "gains.kappa_g", "gains.kappa_f", "restoration", facet="attack[0].delta",
-                              relative_to="attack[0].delta=0.5")
+    fig = sweep_plots.heatmap(table, "gains.kappa_g", "gains.kappa_f", "restoration", facet=BIAS,
+                              relative_to=f"{BIAS}={LOW}")
     try:
         *panels, cbar = fig.axes
-        assert [a.get_title() for a in panels] == ["attack[0].delta = 2.0"]  # the baseline's panel left out
-        cell = table.groupby(["attack[0].delta", "gains.kappa_f", "gains.kappa_g"])["restoration"].mean()
-        expect = (cell.loc[2.0] - cell.loc[0.5]).unstack().to_numpy()
-        mesh = panels[0].collections[0]
-        np.testing.assert_allclose(np.asarray(mesh.get_array()).reshape(expect.shape), expect, rtol=1e-12)
-        lo, hi = mesh.get_clim()
-        assert mesh.get_cmap().name.startswith("RdBu_r") and lo == -hi
-        assert "minus attack[0].delta = 0.5" in cbar.get_ylabel()
+        assert [a.get_title() for a in panels] == [f"{BIAS} = {HIGH}"]  # the baseline's panel left out
+        cell = table.groupby([BIAS, "gains.kappa_f", "gains.kappa_g"])["restoration"].mean()
+        expect = (cell.loc[HIGH] - cell.loc[LOW]).unstack().to_numpy()
+        np.testing.assert_allclose(_mesh(panels[0]).reshape(expect.shape), expect, rtol=1e-12)
+        lo, hi = panels[0].collections[0].get_clim()
+        assert panels[0].collections[0].get_cmap().name.startswith("RdBu_r")
+        assert (lo, hi) == pytest.approx((-np.abs(expect).max(), np.abs(expect).max()), rel=1e-12)
+        assert cbar.get_ylabel().endswith(f"minus {BIAS} = {LOW}")
     finally:
         sweep_plots.close(fig)
 
 
-@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_heatmap_scales_panel_and_log(table):
-    fig = sweep_plots.heatmap(table, "gains.kappa_g", "gains.kappa_f", "restoration", facet="attack[0].delta",
-                              scale="panel")
+    fig = sweep_plots.heatmap(table, "gains.kappa_g", "gains.kappa_f", "restoration", facet=BIAS, scale="panel")
     try:
-        panels = [a for a in fig.axes if a.get_title().startswith("attack")]
+        panels = [a for a in fig.axes if a.get_title().startswith(BIAS)]
         assert len(panels) == 2 and len(fig.axes) == 4  # one colour bar per panel
-        clims = [a.collections[0].get_clim() for a in panels]
-        assert clims[0] != clims[1]
-        for a, d in zip(panels, (0.5, 2.0)):
-            v = table[table["attack[0].delta"] == d].groupby(["gains.kappa_f", "gains.kappa_g"])["restoration"].mean()
-            assert a.collections[0].get_clim() == pytest.approx((v.min(), v.max()))
+        for a, b in zip(panels, (LOW, HIGH)):
+            v = table[table[BIAS] == b].groupby(["gains.kappa_f", "gains.kappa_g"])["restoration"].mean()
+            assert a.collections[0].get_clim() == pytest.approx((v.min(), v.max()), rel=1e-12)
     finally:
         sweep_plots.close(fig)
-    fig = sweep_plots.heatmap(table, "gains.kappa_g", "gains.kappa_f", "restoration", facet="attack[0].delta",
+    fig = sweep_plots.heatmap(table, "gains.kappa_g", "gains.kappa_f", "restoration", facet=BIAS,
                               scale="log", figsize=(5.0, 2.0))
     try:
-        assert isinstance(fig.axes[0].collections[0].norm, LogNorm)
+        norm = fig.axes[0].collections[0].norm
+        cells = table.groupby([BIAS, "gains.kappa_f", "gains.kappa_g"])["restoration"].mean()
+        assert isinstance(norm, LogNorm) and (norm.vmin, norm.vmax) == pytest.approx((cells.min(), cells.max()))
         assert tuple(fig.get_size_inches()) == (5.0, 2.0)
     finally:
         sweep_plots.close(fig)
 
 
-@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
-def test_heatmap_cli_options_and_errors(run_dir, capsys):
-    png = run_dir / "figures" / "cli.png"
-    assert cli.main(["heatmap", str(run_dir), "--x", "gains.kappa_g", "--y", "attack[0].delta", "--scale", "log",
+def test_heatmap_cli_options_and_errors(run_dir, tmp_path, capsys):
+    png = tmp_path / "cli.png"
+    assert cli.main(["heatmap", str(run_dir), "--x", "gains.kappa_g", "--y", BIAS, "--scale", "log",
                      "--where", "gains.kappa_f=2", "--figsize", "4,3", "--out", str(png)]) == 0
-    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    fig, api = sweep_plots.heatmap_run(run_dir, x="gains.kappa_g", y=BIAS, scale="log", where=["gains.kappa_f=2"],
+                                       figsize=(4.0, 3.0), path=tmp_path / "api")
+    sweep_plots.close(fig)
+    assert_figure_files([png, png.with_suffix(".pdf")], like=api)
     capsys.readouterr()
-    for argv, field in ((["--where", "gains.kappa_f=3"], "--where"), (["--where", "nokey=1"], "--where"),
-                        (["--relative-to", "gains.kappa_g=0.5"], "--relative-to"), (["--figsize", "7"], "--figsize"),
-                        (["--style", "no-such-style"], "--style")):
-        assert cli.main(["heatmap", str(run_dir), "--x", "gains.kappa_g", "--y", "attack[0].delta",
+    for argv, field in ((["--where", "nokey=1"], "--where"), (["--relative-to", "gains.kappa_g=0.5"], "--relative-to"),
+                        (["--figsize", "7"], "--figsize"), (["--style", "no-such-style"], "--style")):
+        assert cli.main(["heatmap", str(run_dir), "--x", "gains.kappa_g", "--y", BIAS,
                          "--out", str(png), *argv]) == 2
         err = capsys.readouterr().err
         assert err.startswith(f"ERROR: {field}:"), err
-    assert "takes the values 1, 2" in _err(run_dir, capsys, ["--where", "gains.kappa_f=3"])
-
-
-def _err(run_dir, capsys, extra):
-    cli.main(["heatmap", str(run_dir), "--x", "gains.kappa_g", "--y", "attack[0].delta", *extra])
-    return capsys.readouterr().err
+    assert cli.main(["heatmap", str(run_dir), "--x", "gains.kappa_g", "--y", BIAS, "--where", "gains.kappa_f=3"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ERROR: --where:") and "takes the values 1, 2" in err, err
 
 
 # --- plot line ---------------------------------------------------------------------------------------
 
 
-@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_line_is_the_mean_and_t_band_over_draws(table):
     from scipy import stats
 
-    fig = sweep_plots.line(table, "gains.kappa_g", "restoration", hue="attack[0].delta", where=["gains.kappa_f=1"])
+    fig = sweep_plots.line(table, "gains.kappa_g", "restoration", hue=BIAS, where=["gains.kappa_f=1"])
     try:
         (ax,) = fig.axes
         assert ax.get_xscale() == "log"
         data = [ln for ln in ax.lines if len(ln.get_xdata())]
         assert len(data) == 2 and len(ax.collections) == 2
         sub = table[table["gains.kappa_f"] == 1.0]
-        for ln, band, d in zip(data, ax.collections, (0.5, 2.0)):
-            per = sub[sub["attack[0].delta"] == d].groupby(["gains.kappa_g", "draw"])["restoration"].mean()
+        for ln, band, b in zip(data, ax.collections, (LOW, HIGH)):
+            per = sub[sub[BIAS] == b].groupby(["gains.kappa_g", "draw"])["restoration"].mean()
             g = per.groupby(level=0)
             mean, sd, n = g.mean().to_numpy(), g.std(ddof=1).to_numpy(), g.count().to_numpy()
+            np.testing.assert_allclose(ln.get_xdata(), [0.5, 2**0.5, 4.0], rtol=1e-12)
             np.testing.assert_allclose(ln.get_ydata(), mean, rtol=1e-12)
-            half = stats.t.ppf(0.975, n - 1) * sd / np.sqrt(n)
+            half = stats.t.ppf(0.975, n - 1) * sd / np.sqrt(n)  # t with 1 degree of freedom: 2 draws
             ys = band.get_paths()[0].vertices[:, 1]
             assert ys.max() == pytest.approx((mean + half).max(), rel=1e-9)
             assert ys.min() == pytest.approx((mean - half).min(), rel=1e-9)
         labels = [t.get_text() for t in ax.get_legend().get_texts()]
-        assert labels[:2] == ["attack[0].delta = 0.5", "attack[0].delta = 2.0"]
-        assert "95 % t interval over 3 draws" in labels[2]
+        assert labels[:2] == [f"{BIAS} = {LOW}", f"{BIAS} = {HIGH}"]
+        assert "95 % t interval over 2 draws" in labels[2]
     finally:
         sweep_plots.close(fig)
 
 
-@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
-def test_plot_line_cli(run_dir, capsys):
-    out = run_dir / "figures" / "line"
-    assert cli.main(["plot", "line", str(run_dir), "--x", "gains.kappa_g", "--metric", "min_index",
-                     "--hue", "attack[0].delta", "--where", "gains.kappa_f>1.5", "--style", "ggplot",
-                     "--out", str(out)]) == 0
-    assert (run_dir / "figures" / "line.png").stat().st_size > 1000
+def test_plot_line_cli(run_dir, tmp_path, capsys):
+    """``plot line`` writes the figure of :func:`line_run` with the same options (the style too)."""
+    out = tmp_path / "line"
+    try:
+        assert cli.main(["plot", "line", str(run_dir), "--x", "gains.kappa_g", "--metric", "min_index",
+                         "--hue", BIAS, "--where", "gains.kappa_f>1.5", "--style", "ggplot", "--out", str(out)]) == 0
+        style.set_style("ggplot")
+        fig, api = sweep_plots.line_run(run_dir, x="gains.kappa_g", metric="min_index", hue=BIAS,
+                                        where=["gains.kappa_f>1.5"], path=tmp_path / "api")
+        sweep_plots.close(fig)
+    finally:
+        style.set_style(None)
+    assert_figure_files([out.with_suffix(".png"), out.with_suffix(".pdf")], like=api)
+    capsys.readouterr()
     assert cli.main(["plot", "line", str(run_dir), "--x", "gains.kappa_g", "--metric", "speed"]) == 2
     assert capsys.readouterr().err.startswith("ERROR: --metric:")
 
@@ -194,24 +182,23 @@ def test_plot_line_cli(run_dir, capsys):
 # --- table ---------------------------------------------------------------------------------------------
 
 
-@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_table_by_order_where_and_json(run_dir, table, capsys):
     capsys.readouterr()
-    assert cli.main(["table", str(run_dir), "--by", "gains.kappa_g,attack[0].delta", "--metric", "restoration",
+    assert cli.main(["table", str(run_dir), "--by", f"gains.kappa_g,{BIAS}", "--metric", "restoration",
                      "--where", "gains.kappa_f=1", "--json"]) == 0
     recs = json.loads(capsys.readouterr().out)
-    got = [(r["gains.kappa_g"], r["attack[0].delta"]) for r in recs]
+    got = [(r["gains.kappa_g"], r[BIAS]) for r in recs]
     kg = sorted(table["gains.kappa_g"].unique())
-    assert got == [(k, d) for k in kg for d in (0.5, 2.0)]  # the first --by key varies slowest
+    assert got == [(k, b) for k in kg for b in (LOW, HIGH)]  # the first --by key varies slowest
     sub = table[table["gains.kappa_f"] == 1.0]
-    expect = sub.groupby(["gains.kappa_g", "attack[0].delta"])["restoration"].mean()
+    expect = sub.groupby(["gains.kappa_g", BIAS])["restoration"].mean()
     for r in recs:
-        assert r["restoration_mean"] == pytest.approx(expect[(r["gains.kappa_g"], r["attack[0].delta"])], rel=1e-12)
-        assert r["n_runs"] == 3
+        assert r["restoration_mean"] == pytest.approx(expect[(r["gains.kappa_g"], r[BIAS])], rel=1e-12)
+        assert r["n_runs"] == 2
     path = run_dir / "agg.json"
-    assert cli.main(["table", str(run_dir), "--by", "attack[0].delta", "--json", str(path)]) == 0
-    assert "| attack[0].delta" in capsys.readouterr().out  # Markdown still printed
-    assert [r["attack[0].delta"] for r in json.loads(path.read_text())] == [0.5, 2.0]
+    assert cli.main(["table", str(run_dir), "--by", BIAS, "--json", str(path)]) == 0
+    assert f"| {BIAS}" in capsys.readouterr().out  # Markdown still printed
+    assert [r[BIAS] for r in json.loads(path.read_text())] == [LOW, HIGH]
 
 
 def test_where_grammar():
@@ -232,7 +219,6 @@ def test_where_grammar():
 # --- style ----------------------------------------------------------------------------------------------
 
 
-@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_shipped_style_is_used_and_replaceable(table):
     import matplotlib as mpl
 
@@ -240,12 +226,12 @@ def test_shipped_style_is_used_and_replaceable(table):
     with style.context():
         assert mpl.rcParams["font.size"] == 8.0
         assert mpl.rcParams["axes.prop_cycle"].by_key()["color"][0].lower() == style.PALETTE[0].lower()
-    fig = sweep_plots.heatmap(table, "gains.kappa_g", "attack[0].delta")
+    fig = sweep_plots.heatmap(table, "gains.kappa_g", BIAS)
     assert fig.axes[0].xaxis.label.get_fontsize() == 8.0
     sweep_plots.close(fig)
     style.set_style("default")
     try:
-        fig = sweep_plots.heatmap(table, "gains.kappa_g", "attack[0].delta")
+        fig = sweep_plots.heatmap(table, "gains.kappa_g", BIAS)
         assert fig.axes[0].xaxis.label.get_fontsize() == 10.0  # matplotlib's own default
         sweep_plots.close(fig)
     finally:
@@ -253,15 +239,13 @@ def test_shipped_style_is_used_and_replaceable(table):
     assert style.current() == "paper"
 
 
-@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
 def test_figures_are_deterministic(table, tmp_path):
     out = []
     for name in ("a", "b"):
-        fig = sweep_plots.line(table, "gains.kappa_g", "restoration", hue="attack[0].delta")
+        fig = sweep_plots.line(table, "gains.kappa_g", "restoration", hue=BIAS)
         out.append(sweep_plots.save_figure(fig, tmp_path / name))
         sweep_plots.close(fig)
-    for a, b in zip(*out):
-        assert a.read_bytes() == b.read_bytes(), a
+    assert_figure_files(out[0], like=out[1])
 
 
 # --- triangle ---------------------------------------------------------------------------------------
@@ -272,28 +256,32 @@ def _polygon_area(v):
     return 0.5 * abs(np.dot(x, np.roll(y, 1)) - np.dot(y, np.roll(x, 1)))
 
 
-@pytest.mark.slow  # 24 s in the measured default run: out of the few-minute suite
-@pytest.mark.parametrize("seeds", [None, 3])
-def test_triangle_area_is_the_reported_restoration(seeds):
+def test_triangle_area_is_the_reported_restoration(tmp_path):
+    """The shaded loss area is R_s of the run ``jaxtvfc run`` makes (key(seed)); the axes and the
+    annotations say what they show. (``seeds=K``, the mean and band over K draws, would compile
+    one more kernel, the batch's trajectories: not in this suite.)"""
     import jax
+    import jax.random as jr
 
     import jaxtvfc
-    from jaxtvfc import engine
 
-    sc = jaxtvfc.make_scenario(scenario=dict(name="tiny", duration=2.0, mode="none"),
-                               attack=[dict(agent=1, kind="additive", t_start=0.5, t_end=1.2, bias=[1.0, 1.0])])
-    fig = sweep_plots.triangle(sc, seeds=seeds)
+    path = tmp_path / "variant.toml"  # a variant of the suite's sweep (bias [2, 2], kappa_g 4, kappa_f 2)
+    path.write_text(BASE.replace("bias = [1.0, 1.0]", "bias = [2.0, 2.0]") + "[gains]\nkappa_g = 4.0\nkappa_f = 2.0\n")
+    sc = jaxtvfc.load_scenario(path)
+    fig = sweep_plots.triangle(sc)
     try:
         (ax,) = fig.axes
         (loss,) = [c for c in ax.collections if str(c.get_label()).startswith("loss area")]
         area = _polygon_area(loss.get_paths()[0].vertices)
-        if seeds is None:
-            r = jax.device_get(jaxtvfc.simulate(sc, jax.random.key(sc.seed))).summary.restoration
-        else:
-            keys = jax.vmap(lambda d: jax.random.fold_in(jax.random.key(sc.seed), d))(np.arange(seeds, dtype=np.uint32))
-            r = np.asarray(engine.run_batch(sc.config, engine.broadcast_params(sc.params, seeds), keys).summary.restoration)
-        assert float(np.mean(r)) > 0.05
-        assert area == pytest.approx(float(np.mean(r)), rel=1e-9, abs=1e-12)
+        r = float(jax.device_get(jaxtvfc.simulate(sc, jr.key(sc.seed), record_every=0).summary.restoration))
+        assert area == pytest.approx(r, rel=1e-9, abs=1e-12)
+        assert ax.get_xlabel() == "t [s]" and ax.get_ylabel() == "performance index $I$"
+        assert ax.get_title().startswith("resilience triangle: tiny ($t_a$ = 0.3 s")
+        labels = [tx.get_text() for tx in ax.get_legend().get_texts()]
+        assert f"loss area $R_s$ = {r:.3g} s" in labels and "attack on 1" in labels
+        assert any(s.startswith("min $I$ = ") for s in labels) and not any("band" in s for s in labels)
+        texts = [tx.get_text() for tx in ax.texts]
+        assert "$t_a$" in texts and any(s.startswith("$t_r$") for s in texts)
         # Every annotation inside the axes; the legend below them (off the min-I marker).
         for t in ax.texts:
             assert 0.0 <= t.xy[1] <= 1.0 and t.xycoords == ("data", "axes fraction")

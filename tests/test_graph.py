@@ -156,7 +156,8 @@ def test_default_six_agent_graph_keeps_agents_1_and_4_apart():
     edges = graph.ring_with_chords(6)
     assert (0, 3) not in edges  # 1-based agents 1 and 4: the paper's attacked agents
     assert edges == ((0, 1), (0, 5), (1, 2), (1, 5), (2, 3), (2, 4), (3, 4), (4, 5))  # ring + 2-6, 3-5
-    assert graph.check_connected(6, edges) > 0
+    assert graph.check_connected(6, edges) == pytest.approx(nx.algebraic_connectivity(nx.Graph(list(edges)), tol=1e-12),
+                                                            rel=1e-6)
     deg = np.bincount(np.array(edges).ravel(), minlength=6)
     assert set(deg.tolist()) <= {2, 3}
 

@@ -1,158 +1,88 @@
-"""The layering of ``jaxtvfc`` (STYLE A3), read from the source by an AST scan of every import.
+"""The layering of ``jaxtvfc`` (STYLE A3) as an import-linter contract, and the one rule it cannot see.
 
-* The model modules (the flat ``jaxtvfc/*.py`` except ``io.py``, ``resources.py`` and
-  ``__main__.py``, and ``jaxtvfc/__init__.py``) import nothing from the layers above them:
-  ``engine``, ``sweep``, ``sensitivity``, ``cli``, nor from ``io`` / ``resources``.
-* No import cycle anywhere in ``jaxtvfc``.
-
-Imports inside functions count as much as top-level ones (``ast.walk`` sees both): a deferred
-import hides a cycle from the interpreter, not from the architecture. The scanner is checked on
-a small synthetic package first, so that a scan that finds nothing is a scan that works.
+* ``[tool.importlinter]`` in ``pyproject.toml`` states the whole order of STYLE A.3 as a ``layers``
+  contract (model < engine < sweep < sensitivity < cli, every model module in its place);
+  ``lint-imports`` checks it on every import, deferred ones inside functions included. ``.ci/run``
+  runs it before the suites; here it runs once on the tree and once on a copy with a planted
+  violation, so a contract that no longer bites fails the suite.
+* import-linter reads ``import`` statements only. The host-side ``analysis`` package (installed as
+  ``jaxtvfc.analysis``) must not be reached from the library by name *or by string*
+  (``importlib.import_module("jaxtvfc.analysis....")``): only the CLI, the front door, may start it.
+  :func:`analysis_mentions` scans every string constant and import of the library for it.
 """
 
 from __future__ import annotations
 
 import ast
+import shutil
+import subprocess
 from pathlib import Path
 
-import pytest
-
-ROOT = Path(__file__).resolve().parents[1] / "jaxtvfc"
-ABOVE = ("engine", "sweep", "sensitivity", "cli", "io", "resources")
-NOT_MODEL = ("io", "resources", "__main__")
+REPO = Path(__file__).resolve().parents[1]
+ROOT = REPO / "jaxtvfc"
+FRONT_DOOR = "cli"  # jaxtvfc/cli/: the one layer allowed to start analysis
 
 
-def module_files(root: Path) -> dict[str, Path]:
-    """Dotted module name -> file, for every ``.py`` under ``root`` (a package named ``root.name``)."""
-    out = {}
+def _lint(cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(["lint-imports", "--config", str(REPO / "pyproject.toml"), "--no-cache"], cwd=cwd,
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_the_layers_contract_is_kept():
+    proc = _lint(REPO)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-2000:]
+    assert "1 kept, 0 broken" in proc.stdout
+
+
+def test_the_contract_breaks_on_a_model_module_importing_a_layer_above(tmp_path):
+    """A deferred ``import jaxtvfc.engine`` inside a function of ``config.py`` breaks it, naming both."""
+    shutil.copytree(ROOT, tmp_path / "jaxtvfc", ignore=shutil.ignore_patterns("__pycache__"))
+    config = tmp_path / "jaxtvfc" / "config.py"
+    config.write_text(config.read_text() + "\n\ndef _planted():\n    import jaxtvfc.engine\n    return jaxtvfc.engine\n")
+    proc = _lint(tmp_path)
+    assert proc.returncode == 1, proc.stdout[-3000:]
+    assert "jaxtvfc.config is not allowed to import jaxtvfc.engine" in proc.stdout
+
+
+def analysis_mentions(root: Path) -> list[str]:
+    """``"file:line: text"`` for every import of, or string naming, ``analysis`` modules in the
+    library under ``root`` outside ``root/cli`` (docstrings and comments are not code: skipped)."""
+    found = []
     for f in sorted(root.rglob("*.py")):
-        parts = (root.name, *f.relative_to(root).with_suffix("").parts)
-        name = ".".join(parts)
-        out[name.removesuffix(".__init__")] = f
-    return out
-
-
-def imports(name: str, path: Path, mods: dict[str, Path]) -> set[str]:
-    """The modules of ``mods`` that module ``name`` imports (``from pkg import sub`` names ``pkg.sub``
-    when that is a module, else ``pkg``); relative imports resolved; any depth in the file."""
-    top = next(iter(mods)).split(".")[0]
-    pkg = name if path.name == "__init__.py" else name.rpartition(".")[0]
-    found = set()
-    for node in ast.walk(ast.parse(path.read_text(), str(path))):
-        if isinstance(node, ast.ImportFrom):
-            base = node.module or ""
-            if node.level:
-                parts = pkg.split(".")
-                parts = parts[: len(parts) - (node.level - 1)]
-                base = ".".join(parts + ([base] if base else []))
-            if base.split(".")[0] != top:
-                continue
-            for alias in node.names:
-                cand = f"{base}.{alias.name}"
-                found.add(cand if cand in mods else base)
-        elif isinstance(node, ast.Import):
-            for alias in node.names:
-                if alias.name.split(".")[0] == top:
-                    found.add(alias.name)
-    return {d for d in found if d in mods and d != name}
-
-
-def import_graph(root: Path) -> dict[str, set[str]]:
-    """Module -> the package's modules it imports."""
-    mods = module_files(root)
-    return {m: imports(m, f, mods) for m, f in mods.items()}
-
-
-def model_modules(root: Path) -> list[str]:
-    """The flat model modules (and the package ``__init__``)."""
-    mods = module_files(root)
-    flat = [m for m, f in mods.items() if m.count(".") == 1 and f.name != "__init__.py"
-            and m.split(".")[1] not in NOT_MODEL]
-    return [root.name, *flat]
-
-
-def layer_violations(root: Path) -> list[str]:
-    """``"model -> layer above"`` for every model module importing engine/sweep/sensitivity/cli/io/resources."""
-    graph = import_graph(root)
-    above = tuple(f"{root.name}.{a}" for a in ABOVE)
-    return sorted(f"{m} -> {d}" for m in model_modules(root) for d in graph[m]
-                  if d in above or d.startswith(tuple(a + "." for a in above)))
-
-
-def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
-    """The strongly connected components with more than one module (Tarjan, iterative)."""
-    index: dict[str, int] = {}
-    low: dict[str, int] = {}
-    stack: list[str] = []
-    on: set[str] = set()
-    out = []
-    counter = 0
-    for start in graph:
-        if start in index:
+        rel = f.relative_to(root)
+        if rel.parts[0] == FRONT_DOOR:
             continue
-        work = [(start, iter(sorted(graph[start])))]
-        index[start] = low[start] = counter
-        counter += 1
-        stack.append(start)
-        on.add(start)
-        while work:
-            v, it = work[-1]
-            w = next(it, None)
-            if w is not None:
-                if w not in index:
-                    index[w] = low[w] = counter
-                    counter += 1
-                    stack.append(w)
-                    on.add(w)
-                    work.append((w, iter(sorted(graph[w]))))
-                elif w in on:
-                    low[v] = min(low[v], index[w])
-                continue
-            work.pop()
-            if work:
-                low[work[-1][0]] = min(low[work[-1][0]], low[v])
-            if low[v] == index[v]:
-                comp = []
-                while True:
-                    w = stack.pop()
-                    on.discard(w)
-                    comp.append(w)
-                    if w == v:
-                        break
-                if len(comp) > 1:
-                    out.append(sorted(comp))
-    return sorted(out)
+        tree = ast.parse(f.read_text(), str(f))
+        docs = {id(n.body[0].value) for n in ast.walk(tree)
+                if isinstance(n, (ast.Module, ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))
+                and n.body and isinstance(n.body[0], ast.Expr) and isinstance(n.body[0].value, ast.Constant)}
+        for node in ast.walk(tree):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                names = [node.module or ""] + [f"{node.module}.{a.name}" for a in node.names]
+            elif isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docs:
+                names = [node.value]
+            elif isinstance(node, ast.JoinedStr):  # f"jaxtvfc.analysis.{name}"
+                names = ["".join(v.value for v in node.values if isinstance(v, ast.Constant) and isinstance(v.value, str))]
+            for n in names:
+                if n.startswith(("analysis.", "jaxtvfc.analysis")) or n == "analysis":
+                    found.append(f"{rel}:{node.lineno}: {n}")
+    return sorted(set(found))
 
 
-def test_model_imports_no_layer_above_it():
-    assert model_modules(ROOT)[1:], "no model modules found"
-    assert layer_violations(ROOT) == []
+def test_the_library_never_names_analysis():
+    assert analysis_mentions(ROOT) == []
 
 
-def test_no_import_cycle_in_jaxtvfc():
-    graph = import_graph(ROOT)
-    assert len(graph) > 30 and any(graph.values())
-    assert cycles(graph) == []
-
-
-@pytest.fixture
-def toy(tmp_path):
-    """A package ``pkg``: model ``a`` (imports ``b`` at top level and ``engine.run`` inside a
-    function), model ``b`` (relative import of ``a``: a cycle), ``engine/run.py`` (imports ``a``)."""
-    root = tmp_path / "pkg"
-    (root / "engine").mkdir(parents=True)
-    (root / "__init__.py").write_text("from pkg import a as a\n")
-    (root / "a.py").write_text("import pkg.b\n\ndef f():\n    from pkg.engine import run\n    return run\n")
-    (root / "b.py").write_text("from . import a\n")
-    (root / "io.py").write_text("from pkg.engine import run\n")
-    (root / "engine" / "__init__.py").write_text("")
-    (root / "engine" / "run.py").write_text("from ..a import f\n")
-    return root
-
-
-def test_scanner_finds_layer_violations_and_cycles(toy):
-    graph = import_graph(toy)
-    assert graph["pkg.a"] == {"pkg.b", "pkg.engine.run"}
-    assert graph["pkg.b"] == {"pkg.a"} and graph["pkg.engine.run"] == {"pkg.a"}
-    assert layer_violations(toy) == ["pkg.a -> pkg.engine.run"]  # io.py is not a model module
-    assert cycles(graph) == [["pkg.a", "pkg.b", "pkg.engine.run"]]
+def test_the_string_scan_finds_planted_loads(tmp_path):
+    pkg = tmp_path / "pkg"
+    (pkg / "cli").mkdir(parents=True)
+    (pkg / "a.py").write_text('"""Docs may say jaxtvfc.analysis."""\nimport importlib\n\n'
+                              'def f(name):\n    return importlib.import_module(f"jaxtvfc.analysis.{name}")\n')
+    (pkg / "b.py").write_text("from jaxtvfc.analysis import paper\n")
+    (pkg / "c.py").write_text("X = 'analysis.bench'\n")
+    (pkg / "cli" / "d.py").write_text("from jaxtvfc.analysis import paper\n")  # the front door: allowed
+    assert analysis_mentions(pkg) == ["a.py:5: jaxtvfc.analysis.", "b.py:1: jaxtvfc.analysis",
+                                      "b.py:1: jaxtvfc.analysis.paper", "c.py:1: analysis.bench"]

@@ -1,17 +1,23 @@
-"""Measurement noise (:mod:`jaxtvfc.noise`): the channel layout, one scenario's draws, the batch
-engine's draws in every mode, and the generators' moments (STYLE F30, F32).
+"""Measurement noise (:mod:`jaxtvfc.noise`): the channel layout, the key rules, one scenario's draws,
+the batch engine's draws, the noise scaling and the generators' moments (STYLE F30, F32).
 
-* layout: :func:`noise_size` normals, split in channel order; trailing batch axes kept last;
-* ``common`` draws are :func:`draw_noise`'s, ``independent`` draws are :func:`draw_noise` per key
-  (cut after the last drawn channel: a prefix of the same stream);
-* independent mode: different noise per variant, standard-normal moments (threefry and rbg keys);
-* zero-std channels are not drawn; the counter-hash generator has standard-normal moments and is
-  drawn per variant key too;
+* layout: :func:`noise_size` normals, split in channel order by :func:`noise_from_flat`;
+  ``draw_noise(cfg, key, k)`` is ``standard_normal(fold_in(key, k))`` split so (zeros if off);
+* key rules: ``fold_key(k, i, j) = fold_in(fold_in(k, i), j)`` (scalars and broadcast arrays);
+  variant v of a batch under a master key runs exactly ``jaxtvfc.simulate`` with
+  ``fold_key(master, v)``, and per-variant keys give the same numbers (public ``engine.run`` on
+  the tiny ``kinds`` member, whose variants are the attack kinds; the engine skips the zero-std
+  ``relvel`` and the zero ``relres`` channels there, so this is also the prefix rule);
+* scaling: the sensed noise (``draw_noise`` through ``sensors_step``) has the declared standard
+  deviations per axis, ``noise_gps``, ``noise_vel`` and the neighbour sums' :math:`\\sqrt{n_i}`,
+  :math:`\\|w_i\\|` factors, within 5 standard errors of a seeded Monte Carlo; variants drawn with
+  their own keys are uncorrelated; rbg keys give standard normals too;
+* zero-std channels are not drawn; the counter-hash generator has standard-normal moments, and in
+  the engine a variant's hash numbers are a function of its own key (not of its place in the chunk);
 * the written-out threefry (:func:`threefry_normals`) is ``jax.random.normal`` bit for bit, and
-  other key implementations or the non-partitionable scheme take ``jax.random`` itself.
+  other key implementations or the non-partitionable scheme take ``jax.random`` itself (the
+  engine's own unit test: the one place the private chunk draw is called).
 """
-
-import pytest
 
 import jax
 import jax.numpy as jnp
@@ -19,7 +25,8 @@ import jax.random as jr
 import numpy as np
 
 import jaxtvfc
-from jaxtvfc import noise
+from jaxtvfc import attacks, engine, noise, sensors, trajectories
+from tests import tiny
 
 
 def _scenario(**kw):
@@ -30,7 +37,7 @@ def _scenario(**kw):
 
 
 def test_layout_is_the_channel_table_in_order():
-    cfg = _scenario().config
+    cfg = tiny.scenario("3d_gain_iso").config
     N, n = cfg.n_agents, cfg.dim
     # relative readings: their neighbour sums' noise, 3 N n normals instead of 2 N D n
     assert noise.noise_size(cfg) == N * n * 5
@@ -38,26 +45,24 @@ def test_layout_is_the_channel_table_in_order():
     flat = jnp.arange(noise.noise_size(cfg), dtype=jnp.float64)
     z = noise.noise_from_flat(cfg, flat)
     assert z.walk is None  # drawn only with Config.attack_walk, from its own key
-    z = z[:5]
-    assert [a.shape for a in z] == [(N, n)] * 5
-    np.testing.assert_array_equal(np.concatenate([np.asarray(a).ravel() for a in z]), np.asarray(flat))
-    # The batch layout: a trailing batch axis, column b is the one-scenario split of column b.
-    cols = jnp.stack([flat, -flat, 2 * flat], axis=-1)
-    zb = noise._split_noise(cfg, cols)
-    for b in range(3):
-        for got, want in zip(zb[:5], noise.noise_from_flat(cfg, cols[:, b])[:5]):
-            np.testing.assert_array_equal(np.asarray(got[..., b]), np.asarray(want))
+    assert [a.shape for a in z[:5]] == [(N, n)] * 5
+    np.testing.assert_array_equal(np.concatenate([np.asarray(a).ravel() for a in z[:5]]), np.asarray(flat))
 
 
 def test_draw_noise_is_a_function_of_key_and_step():
+    """``draw_noise(cfg, key, k) == noise_from_flat(standard_normal(fold_in(key, k), (noise_size,)))``,
+    jitted or not; another step gives other numbers; ``noise = false`` gives zeros of the dtype."""
     cfg = _scenario().config
     key = jr.key(5)
     a = noise.draw_noise(cfg, key, jnp.asarray(3), jnp.float64)
     b = jax.jit(noise.draw_noise, static_argnums=(0, 3))(cfg, key, jnp.asarray(3), jnp.float64)
     c = noise.draw_noise(cfg, key, jnp.asarray(4), jnp.float64)
+    want = noise.noise_from_flat(cfg, noise.standard_normal(jr.fold_in(key, 3), (noise.noise_size(cfg),),
+                                                            jnp.float64))
     assert a.walk is None  # the random-walk attack's stream is drawn only with Config.attack_walk
-    for x, y, w in zip(a[:5], b[:5], c[:5]):
+    for x, y, w, r in zip(a[:5], b[:5], c[:5], want[:5]):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(r))
         assert not np.array_equal(np.asarray(x), np.asarray(w))
     off = _scenario(noise=False).config
     assert all(np.all(np.asarray(x) == 0) for x in noise.draw_noise(off, key, 3, jnp.float32)[:5])
@@ -67,41 +72,141 @@ def test_draw_noise_is_a_function_of_key_and_step():
 def test_zero_noise_carries_the_attack_channels_the_config_draws():
     """The batch engine's step count (``engine.step_element_ops``) traces one step on ``zero_noise``:
     with ``attack_walk`` the sample must hold the walk channel (zeros), as ``draw_noise`` does."""
-    cfg = _scenario(attack_walk=True).config
+    cfg = tiny.scenario("kinds").config
+    assert cfg.attack_walk
     z = noise.zero_noise(cfg, jnp.float32)
     assert z.walk is not None and z.walk.shape == (cfg.n_agents, cfg.dim) and z.walk.dtype == jnp.float32
     assert not np.any(np.asarray(z.walk))
-    assert noise.zero_noise(_scenario().config, jnp.float64).walk is None
-    assert jaxtvfc.engine.step_element_ops(cfg) > 0  # raised AssertionError in sensors_step before
+    assert noise.zero_noise(cfg.replace(attack_walk=False), jnp.float64).walk is None
+    # raised AssertionError in sensors_step before; the walk adds its own operations to the step
+    assert engine.step_element_ops(cfg) > engine.step_element_ops(cfg.replace(attack_walk=False))
 
 
-@pytest.mark.slow  # 6 s in the measured default run: out of the few-minute suite
-def test_crn_and_independent_chunk_draws_are_the_one_scenario_draws():
+def test_fold_key_rules():
+    """``fold_key(k) = k``, ``fold_key(k, i) = fold_in(k, i)``, ``fold_key(k, i, j) = fold_in(fold_in(k, i), j)``,
+    and broadcast index arrays give the grid of those keys."""
+    master = jr.key(5)
+    same = lambda a, b: np.testing.assert_array_equal(jr.key_data(a), jr.key_data(b))  # noqa: E731
+    same(noise.fold_key(master), master)
+    same(noise.fold_key(master, 3), jr.fold_in(master, 3))
+    same(noise.fold_key(master, 2, 7), jr.fold_in(jr.fold_in(master, 2), 7))
+    grid = noise.fold_key(master, np.array([[0], [1]]), np.arange(3))  # (draw, variant) broadcast
+    assert grid.shape == (2, 3)
+    for d in range(2):
+        for v in range(3):
+            same(grid[d, v], jr.fold_in(jr.fold_in(master, d), v))
+    assert not np.array_equal(jr.key_data(noise.fold_key(master, 2, 7)), jr.key_data(noise.fold_key(master, 7, 2)))
+
+
+def test_batch_engine_draws_with_the_fold_key_rule():
+    """``engine.run`` (independent noise) on the ``kinds`` member, one variant per attack slot (agent 1
+    additive, 2 random walk, 3 replay, 4 stealthy drift: ``attack_on`` one-hot, the attack state of
+    every kind under vmap): variant v under a master key is ``jaxtvfc.simulate`` with
+    ``fold_key(master, v)``, and the keys ``fold_key(master, 0..3)`` given per variant give the same."""
+    sc = tiny.scenario("kinds")
+    cfg = sc.config
+    variants = [sc.params._replace(attack_on=jnp.asarray(np.eye(cfg.n_agents)[v])) for v in range(4)]
+    pb = engine.stack_params(variants)
+    shared = (False,) * len(jaxtvfc.Params._fields)
+    # relvel (zero std) and relres (equal weights) are not drawn by the engine: a cut draw
+    assert noise.drawn_channels(cfg, pb, shared, "independent") == (True, True, True, False, False)
+    master = jr.key(5)
+    got = engine.run(cfg, pb, master, noise="independent").summary
+    per_key = engine.run(cfg, pb, noise.fold_key(master, np.arange(4)), noise="independent").summary
+    for v, p in enumerate(variants):
+        one = jax.device_get(jaxtvfc.simulate(sc, noise.fold_key(master, v), params=p, record_every=1).summary)
+        for name, a in one._asdict().items():
+            np.testing.assert_allclose(np.asarray(getattr(got, name))[v], np.asarray(a), rtol=1e-9, atol=1e-12,
+                                       err_msg=f"{name} of variant {v}")
+            np.testing.assert_array_equal(np.asarray(getattr(per_key, name))[v], np.asarray(getattr(got, name))[v])
+    assert np.ptp(np.asarray(got.min_index)) > 0  # the four kinds act differently
+    assert np.all(np.asarray(got.detected)[[0, 1, 2], [0, 1, 2]])  # additive, walk and replay are seen
+
+
+def test_hash_noise_of_a_variant_is_a_function_of_its_own_key():
+    """``engine.run(noise="hash")`` on the same batch as above: reversing the variants and their keys
+    reverses the summaries bit for bit (a variant's numbers do not depend on its place in the
+    chunk), and the hash generator's numbers are not threefry's."""
+    sc = tiny.scenario("kinds")
+    cfg = sc.config
+    variants = [sc.params._replace(attack_on=jnp.asarray(np.eye(cfg.n_agents)[v])) for v in range(4)]
+    keys = noise.fold_key(jr.key(5), np.arange(4))
+    fwd = engine.run(cfg, engine.stack_params(variants), keys, noise="hash").summary
+    rev = engine.run(cfg, engine.stack_params(variants[::-1]), keys[::-1], noise="hash").summary
+    for name in fwd._fields:
+        np.testing.assert_array_equal(np.asarray(getattr(rev, name))[::-1], np.asarray(getattr(fwd, name)), err_msg=name)
+    ind = engine.run(cfg, engine.stack_params(variants), keys, noise="independent").summary
+    assert not np.array_equal(np.asarray(ind.min_index), np.asarray(fwd.min_index))
+
+
+def _sensed(cfg, p, keys, k):
+    """Readings' noise of ``sensors_step`` on ``draw_noise(cfg, key_b, k)`` per key (vmapped):
+    ``(gps - x, vel - v, rel_sum_noise, rel_wsum_noise, relvel_wsum_noise)``, each ``(B, N, n)``."""
+    t = jnp.asarray(k * cfg.dt)
+    des = trajectories.desired(cfg, p, t)
+    st = sensors.init_sensors(cfg, p)
+
+    def one(key):
+        z = noise.draw_noise(cfg, key, jnp.asarray(k), jnp.float64)
+        new, _ = sensors.sensors_step(cfg, p, st, p.x0, p.v0, p.kappa_g, jnp.asarray(k), des, z)
+        r = new.readings
+        return r.gps - p.x0, r.vel - p.v0, r.rel_sum_noise, r.rel_wsum_noise, r.relvel_wsum_noise
+
+    return [np.asarray(a) for a in jax.jit(jax.vmap(one))(keys)]
+
+
+def test_sensed_noise_has_the_declared_std():
+    """Noise scaling, Monte Carlo over B = 4000 variant keys ``fold_key(master, v)`` (the batch
+    engine's keys) on the general-filter member, attack-free: per axis the GPS and velocity errors
+    have std ``noise_gps``, ``noise_vel``; the neighbour sums std ``sqrt(n_i) noise_rel`` (presence),
+    ``||w_i|| noise_rel`` and ``||w_i|| noise_relvel`` (weights); all means 0; tolerance 5
+    standard errors (std: sigma / sqrt(2 N), N = 4000 x 4 agents per axis). Unequal stds per axis
+    and per channel, so a swapped or squared sigma shows. Different variants are uncorrelated and
+    another step draws other numbers."""
+    sc = tiny.scenario("2d_cl_gen")
+    cfg = sc.config
+    sig = dict(noise_gps=[0.1, 0.3], noise_vel=[0.2, 0.05], noise_rel=[0.3, 0.15], noise_relvel=[0.05, 0.4])
+    p = jaxtvfc.with_params(sc, **sig).params
+    p = attacks.attack_free(p)
+    B = 4000
+    keys = noise.fold_key(jr.key(0), np.arange(B))
+    gps, vel, rel_s, rel_w, relvel_w = _sensed(cfg, p, keys, 3)
+    w = np.asarray(p.edge_weights)
+    deg = np.zeros(cfg.n_agents)
+    w2 = np.zeros(cfg.n_agents)
+    for (i, j), we in zip(cfg.edges, w):
+        deg[[i, j]] += 1.0
+        w2[[i, j]] += we**2
+    assert len(set(w2)) > 1  # unequal weights: the weighted sums differ from the presence sums
+    want = {
+        "gps": (gps, np.ones(4)[:, None] * sig["noise_gps"]),
+        "vel": (vel, np.ones(4)[:, None] * sig["noise_vel"]),
+        "rel_sum": (rel_s, np.sqrt(deg)[:, None] * sig["noise_rel"]),
+        "rel_wsum": (rel_w, np.sqrt(w2)[:, None] * sig["noise_rel"]),
+        "relvel_wsum": (relvel_w, np.sqrt(w2)[:, None] * sig["noise_relvel"]),
+    }
+    n_samples = B * cfg.n_agents
+    for name, (x, std) in want.items():
+        u = (x / std).reshape(-1, cfg.dim)  # standardized per agent and axis, pooled over agents
+        assert np.all(np.abs(u.mean(0)) < 5 / np.sqrt(n_samples)), (name, u.mean(0))
+        assert np.all(np.abs(u.std(0) - 1.0) < 5 / np.sqrt(2 * n_samples)), (name, u.std(0))
+    # Variants are different draws: neighbouring variants uncorrelated (pooled over the numbers),
+    # and the numbers of one variant uncorrelated with each other (across the variants).
+    u = np.concatenate([(x / std).reshape(B, -1) for x, std in want.values()], axis=1)  # (B, 40)
+    assert abs(np.mean(u[1:] * u[:-1])) < 5 / np.sqrt(u[1:].size)
+    c = np.corrcoef(u[:, :24].T)  # gps, vel and the presence sums: 24 independent numbers
+    assert np.all(np.abs(c[~np.eye(24, dtype=bool)]) < 5 / np.sqrt(B))
+    gps4 = _sensed(cfg, p, keys[:50], 4)[0]
+    assert np.all(gps4 != gps[:50])  # another step, other numbers
+
+
+def test_rbg_keys_give_standard_normals():
+    """``draw_noise`` under vmap with rbg keys (the batch engine's path for non-threefry keys)."""
     cfg = _scenario().config
-    key, k = jr.key(2), jnp.asarray(7)
-    one = noise.draw_noise(cfg, key, k, jnp.float64)
-    crn, batched = noise._batch_noise(cfg, key, k, 3, jnp.float64, "common", (True,) * 5)
-    assert not batched
-    for x, y in zip(crn[:5], one[:5]):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    keys = jr.split(key, 3)
-    pv, batched = noise._batch_noise(cfg, keys, k, 3, jnp.float64, "independent", (True,) * 5)
-    assert batched
-    # Without the relative-velocity channel: the draw stops after ``rel``, the rest is the same.
-    cut, _ = noise._batch_noise(cfg, keys, k, 3, jnp.float64, "independent", (True, True, True, False, False))
-    assert noise._drawn_prefix(cfg, (True, True, True, False, False)) < noise.noise_size(cfg)
-    for b in range(3):
-        one_b = noise.draw_noise(cfg, keys[b], k, jnp.float64)
-        for x, y in zip(pv[:5], one_b[:5]):
-            np.testing.assert_array_equal(np.asarray(x[..., b]), np.asarray(y))
-        for x, y in zip(cut[:3], one_b[:3]):
-            np.testing.assert_array_equal(np.asarray(x[..., b]), np.asarray(y))
-        assert np.all(np.asarray(cut.relvel) == 0.0)
-    # hash: variant b's numbers depend on its own key only (not on the chunk around it)
-    h3, _ = noise._batch_noise(cfg, keys, k, 3, jnp.float64, "hash", (True,) * 5)
-    h1, _ = noise._batch_noise(cfg, keys[1:2], k, 1, jnp.float64, "hash", (True,) * 5)
-    for x, y in zip(h3[:5], h1[:5]):
-        np.testing.assert_array_equal(np.asarray(x[..., 1]), np.asarray(y[..., 0]))
+    z = jax.vmap(lambda kv: noise.draw_noise(cfg, kv, 2, jnp.float64))(jr.split(jr.key(0, impl="rbg"), 3000))
+    g = np.asarray(z.gps)
+    assert abs(g.mean()) < 5 / np.sqrt(g.size) and abs(g.var() - 1) < 5 * np.sqrt(2 / g.size)
+    assert abs(np.mean(g[1:] * g[:-1])) < 5 / np.sqrt(g[1:].size)  # neighbouring variants
 
 
 def test_drawn_channels_skip_zero_std_channels_and_a_zero_residual():
@@ -164,37 +269,6 @@ def test_relative_noise_sums_have_the_per_edge_covariance():
     assert np.all(np.abs(W_v) > 1e-3)  # unequal weights: the residual channel is used
 
 
-def test_independent_noise_differs_per_variant_with_standard_moments():
-    cfg = _scenario().config
-    B = 4000
-    keys = jr.split(jr.key(0), B)
-    z, batched = noise._batch_noise(cfg, keys, jnp.asarray(3), B, jnp.float64, "independent",
-                                    (True,) * 5)
-    assert batched
-    flat = np.concatenate([np.asarray(a).reshape(-1, B) for a in z[:5]])  # (size, B)
-    assert flat.shape == (noise.noise_size(cfg), B)
-    n = flat.size
-    assert abs(flat.mean()) < 5 / np.sqrt(n)
-    assert abs(flat.var() - 1.0) < 5 * np.sqrt(2.0 / n)
-    # variants are different draws, uncorrelated with each other
-    c = np.corrcoef(flat[:, :50].T)
-    off = c[~np.eye(50, dtype=bool)]
-    assert np.all(np.abs(off) < 5 / np.sqrt(flat.shape[0]))
-    # another step gives other numbers
-    z2, _ = noise._batch_noise(cfg, keys, jnp.asarray(4), B, jnp.float64, "independent",
-                               (True,) * 5)
-    assert not np.allclose(np.asarray(z2.gps), np.asarray(z.gps))
-
-
-def test_rbg_keys_give_standard_normals():
-    cfg = _scenario().config
-    z, _ = noise._batch_noise(cfg, jr.split(jr.key(0, impl="rbg"), 3000), jnp.asarray(2), 3000, jnp.float64,
-                              "independent", (True, True, True, False, False))
-    g = np.asarray(z.gps)
-    assert abs(g.mean()) < 5 / np.sqrt(g.size) and abs(g.var() - 1) < 5 * np.sqrt(2 / g.size)
-    assert np.all(np.asarray(z.relvel) == 0.0)  # a zero-std channel is not drawn
-
-
 def test_hash_normals_moments_and_independence():
     """The ``hash`` generator: standard-normal moments, no correlation across index, step or key."""
     key = jr.key(7)
@@ -214,79 +288,51 @@ def test_hash_normals_moments_and_independence():
     assert abs(p2 - 0.0455) < 5 * np.sqrt(0.0455 * 0.9545 / n)
 
 
-@pytest.mark.slow  # 10 s in the measured default run: out of the few-minute suite
-@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
-def test_threefry_normals_are_jax_random_normal_bit_for_bit(dtype):
+def test_threefry_normals_are_jax_random_normal_bit_for_bit():
     """The written-out hash, uniform map and erf-inverse give ``jax.random.normal``'s very bits
-    for every key, step and size (jitted, with the step traced as the engine traces it), and a
+    for every key and step (jitted, with the step traced as the engine traces it), a shorter draw
+    is a prefix of a longer one (the engine's cut draws), float64 is the float32 draw cast, and a
     2-D batch of keys keeps its shape."""
-    keys = jr.split(jr.key(11), 257)
+    keys = jr.split(jr.key(11), 64)
     words = jnp.moveaxis(jr.key_data(keys), -1, 0)
     fast = jax.jit(noise.threefry_normals, static_argnums=(2, 3))
+
+    @jax.jit
+    def ref(keys, k):
+        return jax.vmap(lambda kv: noise.standard_normal(jr.fold_in(kv, k), (61,), jnp.float32), out_axes=-1)(keys)
+
     for k in (0, 1, 5999, 2**31 - 1):
-        for size in (1, 36, 61):
-            ref = jax.vmap(lambda kv: noise.standard_normal(jr.fold_in(kv, k), (size,), dtype), out_axes=-1)(keys)
-            got = fast(words, jnp.asarray(k, jnp.int32), size, dtype)
-            assert got.dtype == dtype and got.shape == (size, 257)
-            np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
+        kk = jnp.asarray(k, jnp.int32)
+        got = fast(words, kk, 61, jnp.float32)
+        assert got.dtype == jnp.float32 and got.shape == (61, 64)
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(ref(keys, kk)))
+    k = jnp.asarray(5999, jnp.int32)
+    short = fast(words, k, 36, jnp.float64)
+    assert short.dtype == jnp.float64 and short.shape == (36, 64)
+    np.testing.assert_array_equal(np.asarray(short), np.asarray(ref(keys, k))[:36].astype(np.float64))
     grid = jr.split(jr.key(5), (3, 4))
-    got = noise.threefry_normals(jnp.moveaxis(jr.key_data(grid), -1, 0), 9, 5, dtype)
-    ref = jax.vmap(jax.vmap(lambda kv: noise.standard_normal(jr.fold_in(kv, 9), (5,), dtype), out_axes=-1),
-                   out_axes=1)(grid)  # (5, 3, 4)
-    np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
+    got = fast(jnp.moveaxis(jr.key_data(grid), -1, 0), jnp.asarray(9, jnp.int32), 5, jnp.float32)
+    want = jax.vmap(jax.vmap(lambda kv: noise.standard_normal(jr.fold_in(kv, 9), (5,), jnp.float32), out_axes=-1),
+                    out_axes=1)(grid)  # (5, 3, 4)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
 
 
-@pytest.mark.slow  # 7 s in the measured default run: out of the few-minute suite
 def test_the_written_out_threefry_is_used_only_where_it_is_exact():
-    """Threefry keys under the partitionable scheme take :func:`threefry_normals`; rbg keys and
-    the non-partitionable scheme (other bits) take ``jax.random`` itself, and under both
-    threefry schemes the chunk's draws are :func:`draw_noise`'s per key. (rbg keys are drawn
-    under ``vmap``, whose RngBitGenerator bits differ from one key's alone: moments only,
+    """The engine's own unit test (private chunk draw ``_batch_noise``, no public path): threefry
+    keys under the partitionable scheme take :func:`threefry_normals`; rbg keys and the
+    non-partitionable scheme (other bits) take ``jax.random`` itself, and under both threefry
+    schemes the chunk's draws are :func:`draw_noise`'s per key. (rbg keys are drawn under
+    ``vmap``, whose RngBitGenerator bits differ from one key's alone: moments only,
     :func:`test_rbg_keys_give_standard_normals`.)"""
     cfg = _scenario().config
     k = jnp.asarray(4)
     assert noise._written_out_threefry(jr.split(jr.key(0), 2))
     assert not noise._written_out_threefry(jr.split(jr.key(0, impl="rbg"), 2))
-    keys = jr.split(jr.key(3), 4)
-    pv, _ = noise._batch_noise(cfg, keys, k, 4, jnp.float64, "independent", (True,) * 5)
-    for b in range(4):
-        for x, y in zip(pv[:5], noise.draw_noise(cfg, keys[b], k, jnp.float64)[:5]):
-            np.testing.assert_array_equal(np.asarray(x[..., b]), np.asarray(y))
     with jax.threefry_partitionable(False):
         keys = jr.split(jr.key(3), 4)
         assert not noise._written_out_threefry(keys)
-        pv, _ = noise._batch_noise(cfg, keys, k, 4, jnp.float64, "independent", (True,) * 5)
-        for x, y in zip(pv[:5], noise.draw_noise(cfg, keys[2], k, jnp.float64)[:5]):
-            np.testing.assert_array_equal(np.asarray(x[..., 2]), np.asarray(y))
-
-
-@pytest.mark.slow  # 34 s in the measured default run: out of the few-minute suite
-def test_fold_key_is_the_key_both_engines_and_the_sweep_draw_with():
-    """One rule for per-draw and per-variant keys: ``fold_key(k, i, j) = fold_in(fold_in(k, i), j)``
-    (scalars and broadcast arrays); a master key gives variant v of a batch exactly the run of
-    ``jaxtvfc.simulate`` with ``fold_key(master, v)``, under both batch engines."""
-    from jaxtvfc import engine
-
-    master = jr.key(5)
-    same = lambda a, b: np.testing.assert_array_equal(jr.key_data(a), jr.key_data(b))  # noqa: E731
-    same(noise.fold_key(master), master)
-    same(noise.fold_key(master, 3), jr.fold_in(master, 3))
-    same(noise.fold_key(master, 2, 7), jr.fold_in(jr.fold_in(master, 2), 7))
-    grid = noise.fold_key(master, np.array([[0], [1]]), np.arange(3))  # (draw, variant) broadcast
-    assert grid.shape == (2, 3)
-    for d in range(2):
-        for v in range(3):
-            same(grid[d, v], jr.fold_in(jr.fold_in(master, d), v))
-    sc = jaxtvfc.make_scenario(
-        scenario=dict(n_agents=3, mode="cl_gain", duration=0.2, record_every=0),
-        attack=[dict(agent=1, kind="additive", t_start=0.05, bias=[1.0, -0.5])])
-    from jaxtvfc.engine import stack_params
-
-    pb = stack_params([sc.params._replace(kappa_f=sc.params.kappa_f * (1 + 0.1 * v)) for v in range(3)])
-    for kind in engine.ENGINES:
-        got = engine.run(sc.config, pb, master, noise="independent", engine=kind).summary
-        for v in range(3):
-            one = sc._replace(params=jax.tree_util.tree_map(lambda x: x[v], pb))
-            ref = jax.device_get(jaxtvfc.simulate(one, noise.fold_key(master, v), record_every=0).summary)
-            np.testing.assert_allclose(got.min_index[v], ref.min_index, rtol=1e-10, err_msg=kind)
-            np.testing.assert_allclose(got.restoration_window[v], ref.restoration_window, rtol=1e-10, atol=1e-12)
+        pv, batched = noise._batch_noise(cfg, keys, k, 4, jnp.float64, "independent", (True,) * 5)
+        assert batched
+        for b in (0, 2):
+            for x, y in zip(pv[:5], noise.draw_noise(cfg, keys[b], k, jnp.float64)[:5]):
+                np.testing.assert_array_equal(np.asarray(x[..., b]), np.asarray(y))

@@ -150,13 +150,18 @@ def test_installed_wheel_paper_quick_and_tiny_bench(installed):
     empty = installed["empty"]
     out = installed["tmp"] / "paper"
     _ok(_run([installed["script"], "paper", "--quick", "--out", out], cwd=empty, timeout=1200))
-    assert (out / "REPORT.md").stat().st_size > 0 and (out / "table1.csv").stat().st_size > 0
+    # the installed wheel's quick paper is the checkout's: same claims, same Table I rows
+    import pandas as pd
+
+    assert "Every choice the paper left open" in (out / "REPORT.md").read_text()
+    t1 = pd.read_csv(out / "table1.csv")
+    assert len(t1) == 8 and t1["rbar_pct_mean"].notna().all()
     bench_out = installed["tmp"] / "bench"
     code = ("import jax; jax.config.update('jax_enable_x64', True)\n"
             "from jaxtvfc.analysis import bench\n"
             f"bench.run({str(bench_out)!r}, 'tiny', log=lambda *a: None)\n")
     _ok(_run([installed["python"], "-c", code], cwd=empty))
-    assert (bench_out / "REPORT.md").stat().st_size > 0
+    assert "| target" in (bench_out / "REPORT.md").read_text()  # the report ends with its targets table
 
 
 def test_no_top_level_analysis_imports():

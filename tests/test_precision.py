@@ -1,16 +1,58 @@
-"""float32 vs float64 on the paper's scenarios, and dtype preservation of the step functions."""
+"""float32 vs float64: the same run (same noise draws) in both precisions agrees.
 
-import jax
+Default suite: one tiny member (3-D, cl_gain, general filter, realism: every branch of the step)
+in both dtypes on pre-drawn standard normals cast to each (``tests.helpers.run_kernel``, the
+kernels the NumPy-oracle tests compile), every decision identical and every number within
+float32 accuracy. Slow: the README's statement on the paper's 2-D and 3-D scenarios (2,000
+steps: round-off accumulates over a horizon, which is what it is about).
+"""
+
 import jax.numpy as jnp
-import jax.random as jr
 import jax.tree_util as jtu
 import numpy as np
 import pytest
 
 import jaxtvfc
-from jaxtvfc import _simulate, noise
+from tests import tiny
+from tests.helpers import run_kernel
+from tests.reference import closed_loop_np as ref
 
-TOL_INDEX = 2e-3  # f32 vs f64 index agreement (absolute), stated in the README
+TOL_INDEX = 2e-3  # f32 vs f64 index agreement (absolute) on the paper's scenarios, stated in the README
+
+
+def _f32(params):
+    return jtu.tree_map(lambda x: x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x, params)
+
+
+def test_float32_agrees_with_float64_on_a_tiny_member():
+    """Every recorded number and summary within float32 accuracy, every decision (GPS accepted,
+    alarms, detections, recovery) identical."""
+    sc = tiny.scenario("3d_cl_gen_real")
+    p = sc.params
+    # Onsets half a step off the grid: on it, k dt in float32 can fall an ulp short of t_start
+    # (5 x 0.01f < 0.05f) and the attack switch a step later than in float64 (reported).
+    p = p._replace(attack_t_start=p.attack_t_start + tiny.DT / 2,
+                   attack_t_end=jnp.where(p.attack_t_end < 1.0, p.attack_t_end + tiny.DT / 2, p.attack_t_end))
+    noise = ref.standard_noise(sc.config, sc.config.n_steps, seed=0)
+    o64 = run_kernel(sc.config, p, noise)
+    o32 = run_kernel(sc.config, _f32(p), noise)
+    assert o32["index"].dtype == np.float32 and o64["index"].dtype == np.float64
+    tiny.exercised(sc._replace(params=p), o64)
+    for field in ("accepted", "attack_active", "diverged"):
+        np.testing.assert_array_equal(o32[field], o64[field], err_msg=field)
+    np.testing.assert_array_equal(o32["kl"] >= float(p.chi), o64["kl"] >= float(p.chi))
+    np.testing.assert_allclose(o32["index"], o64["index"], rtol=0, atol=1e-5)
+    np.testing.assert_allclose(o32["kappa_g"], o64["kappa_g"], rtol=0, atol=1e-4)
+    np.testing.assert_allclose(o32["beta"], o64["beta"], rtol=0, atol=1e-3)
+    np.testing.assert_allclose(o32["kl"], o64["kl"], rtol=1e-2, atol=1e-2)
+    for field in ("position", "estimate", "gps", "command", "xi"):
+        np.testing.assert_allclose(o32[field], o64[field], rtol=1e-4, atol=1e-5, err_msg=field)
+    s32, s64 = o32["summary"], o64["summary"]
+    for field in ("detected", "recovered", "diverged", "unstable", "detection_delay", "growth_points"):
+        np.testing.assert_array_equal(s32[field], s64[field], err_msg=field)
+    for field in ("restoration", "min_index", "modified_restoration", "restoration_window", "mean_index_window",
+                  "false_alarm_rate", "time_to_recover", "peak_error", "auc", "robustness", "irm", "dip_end"):
+        np.testing.assert_allclose(s32[field], s64[field], rtol=1e-4, atol=1e-5, err_msg=field)
 
 
 def _paper_like(dim):
@@ -40,49 +82,18 @@ def _paper_like(dim):
     )
 
 
-def _run(sc, dtype, key):
-    cfg = sc.config
-    p = jtu.tree_map(lambda x: jnp.asarray(x, dtype), sc.params)
-    size = noise.noise_size(cfg)
-
-    def noise_fn(k):  # identical draws for both precisions: drawn in f64, cast
-        z = jr.normal(jr.fold_in(key, k), (size,), jnp.float64)
-        return noise.noise_from_flat(cfg, z.astype(dtype))
-
-    @jax.jit
-    def go(p):
-        st, tr = _simulate.run_scan(cfg, p, jaxtvfc.init_sim(cfg, p), noise_fn, cfg.n_steps, 1)
-        return jaxtvfc.metrics.finalize(cfg, p, st.metrics, cfg.n_steps), tr
-
-    return go(p)
-
-
-@pytest.mark.slow  # 23 s in the measured default run: out of the few-minute suite
+@pytest.mark.slow  # the README's claim on the paper's scenarios: 2,000 steps of accumulated round-off
 @pytest.mark.parametrize("dim", [2, 3])
-def test_float32_agrees_with_float64(dim):
+def test_float32_agrees_with_float64_on_the_paper_scenarios(dim):
     sc = _paper_like(dim)
-    key = jr.key(11)
-    s64, t64 = _run(sc, jnp.float64, key)
-    s32, t32 = _run(sc, jnp.float32, key)
-    assert t32.index.dtype == jnp.float32 and t64.index.dtype == jnp.float64
-    np.testing.assert_allclose(np.asarray(t32.index), np.asarray(t64.index), atol=TOL_INDEX)
-    assert float(s32.modified_restoration) == pytest.approx(float(s64.modified_restoration), abs=TOL_INDEX)
-    assert float(s32.min_index) == pytest.approx(float(s64.min_index), abs=TOL_INDEX)
-    np.testing.assert_array_equal(np.asarray(s32.detected), np.asarray(s64.detected))
-    np.testing.assert_allclose(np.asarray(t32.kappa_g), np.asarray(t64.kappa_g), atol=1e-2)
+    noise = ref.standard_noise(sc.config, sc.config.n_steps, seed=11)
+    o64 = run_kernel(sc.config, sc.params, noise)
+    o32 = run_kernel(sc.config, _f32(sc.params), noise)
+    s32, s64 = o32["summary"], o64["summary"]
+    np.testing.assert_allclose(o32["index"], o64["index"], atol=TOL_INDEX)
+    assert float(s32["modified_restoration"]) == pytest.approx(float(s64["modified_restoration"]), abs=TOL_INDEX)
+    assert float(s32["min_index"]) == pytest.approx(float(s64["min_index"]), abs=TOL_INDEX)
+    np.testing.assert_array_equal(s32["detected"], s64["detected"])
+    np.testing.assert_allclose(o32["kappa_g"], o64["kappa_g"], atol=1e-2)
     # The attacked agents are detected at the same step in both precisions.
-    np.testing.assert_allclose(np.asarray(s32.detection_delay), np.asarray(s64.detection_delay), atol=1e-6)
-
-
-@pytest.mark.slow  # 10 s in the measured default run: out of the few-minute suite
-@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
-def test_sim_step_preserves_dtype(dtype):
-    sc = _paper_like(2)
-    cfg = sc.config
-    p = jtu.tree_map(lambda x: jnp.asarray(x, dtype), sc.params)
-    st = jaxtvfc.init_sim(cfg, p)
-    z = noise.draw_noise(cfg, jr.key(0), 0, dtype)
-    new, out = jax.jit(jaxtvfc.sim_step, static_argnums=0)(cfg, p, st, z)
-    for leaf in jtu.tree_leaves((new, out)):
-        if jnp.issubdtype(leaf.dtype, jnp.floating):
-            assert leaf.dtype == dtype
+    np.testing.assert_allclose(s32["detection_delay"], s64["detection_delay"], atol=1e-6)

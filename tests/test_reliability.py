@@ -1,20 +1,23 @@
 """Reliability (issue 9): no traceback, no hang, no silent nonsense, nothing lost.
 
-* A table of malformed inputs (scenario files, flags, output paths, resource bombs): each is
-  refused with exit 2 and ``ERROR: <field>: ...`` naming the field, without a traceback,
-  leaving the output directory empty or absent. The cases run through the real entry point
-  (:func:`jaxtvfc.cli.main`) in one interpreter (one JAX import for all), a few of them also as a
-  real ``jaxtvfc`` process.
-* ``jaxtvfc run``: ``record_every = 0`` is honoured (file and flag), ``run_info.json`` is written
-  last, Ctrl-C gives one line and exit 130, ``metrics.json`` and the Python API agree on "did not
-  happen" (one rule), ``--version``.
-* ``jaxtvfc paper --quick``: one uninterrupted reference run (session fixture) against a run that
-  is interrupted with SIGINT after its first group, killed with SIGKILL after a later one, and
+* A table of malformed inputs (scenario files, flags, output paths, resource bombs, sweeps,
+  sensitivity, Sobol and the attack search): each is refused with exit 2 and
+  ``ERROR: <field>: ...`` naming the field, without a traceback, leaving the output directory
+  empty or absent; the size refusals come from the counts, in bounded memory. All cases run
+  through the real entry point (:func:`jaxtvfc.cli.main`) in one interpreter (one JAX import for
+  all, isolated from this process).
+* Sanity warnings, the caps of the Python API, ``--memory`` sizes, the machine's memory under a
+  cgroup limit.
+* ``jaxtvfc run`` interrupted by Ctrl-C: one line and exit 130 (slow: a real process).
+* ``jaxtvfc paper --quick`` (slow): one uninterrupted reference run (session fixture) against a run
+  that is interrupted with SIGINT after its first group, killed with SIGKILL after a later one, and
   resumed: every output but ``run_info.json`` is byte-identical (tables, report, PNG, PDF), which
   also shows that two runs write the same bytes.
-* The compile cache is keyed by the CPU: an entry written under one CPU key is not read under
-  another.
-* The memory estimate of :mod:`jaxtvfc.limits` is within a factor of two of a measured peak RSS.
+* The compile cache is keyed by the CPU: an entry written under one CPU key is read back under it,
+  and another CPU's key is another directory.
+
+``jaxtvfc run``'s outputs (``record_every = 0``, ``metrics.json`` against the API, ``run_info.json``
+last), ``--version`` and the console script as a real process: ``tests/test_cli.py``.
 """
 
 from __future__ import annotations
@@ -28,7 +31,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 from tests.helpers import default_sigint
 
@@ -284,15 +286,17 @@ SWEEP_CASES = [
 CASE_IDS = [c[0] for c in FILE_CASES] + [c[0] for c in OUT_CASES] + [c[0] for c in SWEEP_CASES]
 
 # One interpreter runs every case through the real entry point; each result records the exit code,
-# stdout, stderr, the wall time and any exception that escaped main().
+# stdout, stderr, the wall time, the growth of the process's peak resident memory (bytes) and any
+# exception that escaped main().
 _HARNESS = """
-import contextlib, io, json, sys, time, traceback
+import contextlib, io, json, resource, sys, time, traceback
 from jaxtvfc.cli import main
 cases = json.loads(open(sys.argv[1]).read())
 out = {}
 for case in cases:
     stdout, stderr = io.StringIO(), io.StringIO()
     t0 = time.perf_counter()
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     escaped = ""
     with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
         try:
@@ -302,7 +306,8 @@ for case in cases:
         except BaseException:
             code, escaped = None, traceback.format_exc()
     out[case["id"]] = dict(code=code, stdout=stdout.getvalue(), stderr=stderr.getvalue(),
-                           wall=time.perf_counter() - t0, escaped=escaped)
+                           wall=time.perf_counter() - t0, escaped=escaped,
+                           peak_growth=(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) * 1024)
 print(json.dumps(out))
 """
 
@@ -365,7 +370,6 @@ def test_the_table_has_at_least_60_cases():
     assert len(SWEEP_CASES) >= 40  # issue 20: sweep / sensitivity / sobol / attack-search cases
 
 
-@pytest.mark.slow  # 21 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("case_id", CASE_IDS)
 def test_malformed_input_is_refused(malformed, case_id):
     results, dirs = malformed
@@ -383,7 +387,6 @@ def test_malformed_input_is_refused(malformed, case_id):
         assert list(out.iterdir()) == [], list(out.iterdir())
 
 
-@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_resource_errors_say_what_would_allow_the_run(malformed):
     results, _ = malformed
     steps = results["duration_1e9"]["stderr"]
@@ -394,23 +397,12 @@ def test_resource_errors_say_what_would_allow_the_run(malformed):
     assert "--memory 600 MiB" in budget, budget
     seeds = results["paper_seeds_bomb"]["stderr"]
     assert "--seeds" in seeds and "or fewer" in seeds, seeds
-
-
-@pytest.mark.slow  # 13 s in the measured default run: out of the few-minute suite
-@pytest.mark.parametrize("argv", [
-    ["run", "{d}/s.toml", "--out", "{d}/f"],
-    ["run", "{d}/bomb.toml", "--out", "{d}/o"],
-    ["run", "{d}/s.toml", "--seed", "x", "--out", "{d}/o"],
-])
-def test_a_real_process_exits_2_without_traceback(tmp_path, argv):
-    (tmp_path / "s.toml").write_text("")
-    (tmp_path / "bomb.toml").write_text("[scenario]\nduration = 1e9\n")
-    (tmp_path / "f").write_text("a file")
-    proc = subprocess.run([sys.executable, "-m", "jaxtvfc", *[a.format(d=tmp_path) for a in argv]],
-                          capture_output=True, text=True, timeout=120, cwd=REPO, env=ENV)  # a hang guard
-    assert proc.returncode == 2, proc.stderr
-    assert proc.stderr.count("ERROR: ") == 1 and "Traceback" not in proc.stderr, proc.stderr
-    assert not (tmp_path / "o").exists()
+    # Sweeps too big for the machine or for --memory: refused from the counts, before any variant,
+    # index or table is built (10^4 x 10^3 values x 100 seeds would be 10^9 rows).
+    for cid in ("spec_issue_grid_1e4_x_1e3_x_100", "spec_rows_beyond_memory", "spec_rows_beyond_flag_memory"):
+        err = results[cid]["stderr"]
+        assert "runs fit" in err or "points is more than" in err, (cid, err)
+        assert results[cid]["peak_growth"] < 2**30, (cid, results[cid]["peak_growth"])
 
 
 def test_warnings_for_valid_but_partial_windows(tmp_path):
@@ -478,107 +470,11 @@ def test_machine_memory_is_capped_by_a_cgroup_limit(tmp_path):
 
 
 # ----------------------------------------------------------------------------------------------
-# jaxtvfc run: summary-only, manifest last, Ctrl-C, one rule for "did not happen"
+# jaxtvfc run: Ctrl-C
 # ----------------------------------------------------------------------------------------------
 
-TINY = """
-[scenario]
-name = "tiny"
-duration = 2.0
-mode = "cl_gain"
-record_every = 0
-seed = 3
 
-[[attack]]
-agent = 1
-kind = "hybrid"
-t_start = 0.5
-t_end = 1.5
-delta = 2.0
-bias = [-2.0, -2.0]
-
-[metrics]
-window = [0.5, 2.0]
-"""
-
-
-def _cli(*args):
-    """``jaxtvfc ARGS`` through :func:`jaxtvfc.cli.main` in this process, its output captured (the
-    console script's entry point; real processes are kept for the signal tests)."""
-    import contextlib
-    import io
-    import types
-
-    from jaxtvfc.cli import main
-
-    stdout, stderr = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
-        try:
-            code = main([str(a) for a in args])
-        except SystemExit as exc:  # argparse: --version
-            code = exc.code
-    return types.SimpleNamespace(returncode=code, stdout=stdout.getvalue(), stderr=stderr.getvalue())
-
-
-@pytest.mark.slow  # 14 s in the measured default run: out of the few-minute suite
-def test_record_every_zero_from_the_file_and_the_flag(tmp_path):
-    """``record_every = 0`` in the file is honoured (not replaced by 10); the flag overrides both ways."""
-    sc = tmp_path / "tiny.toml"
-    sc.write_text(TINY)
-    first = _cli("run", sc, "--out", tmp_path / "a")
-    second = _cli("run", sc, "--record-every", "10", "--out", tmp_path / "b", "--no-plot")
-    assert [first.returncode, second.returncode] == [0, 0], first.stderr + second.stderr
-    assert "summary only" in first.stdout + second.stdout
-    a, b = tmp_path / "a", tmp_path / "b"
-    assert sorted(p.name for p in a.iterdir()) == ["metrics.json", "run_info.json"]
-    info = json.loads((a / "run_info.json").read_text())
-    assert info["record_every"] == 0 and info["outputs"] == ["metrics.json"]
-    assert sorted(p.name for p in b.iterdir()) == ["metrics.json", "run_info.json", "timeseries.parquet"]
-    for key in ("format", "command", "started", "finished", "precision", "x64", "git", "host", "seed", "scenario"):
-        assert key in info, key  # the manifest core of jaxtvfc.io, then the run's own fields
-    assert {"jaxtvfc", "jax", "jaxlib", "numpy", "python"} <= set(info["versions"]) and info["command"] == "run"
-    assert info["seed"] == 3 and info["scenario"]["config"]["duration"] == 2.0
-    assert info["scenario"]["params"]["u_max"] == "inf"  # JSON has no inf: TOML's spelling
-    assert json.loads((a / "metrics.json").read_text()) == json.loads((b / "metrics.json").read_text()) | {
-        "record_every": 0}
-
-
-@pytest.mark.slow  # 9 s in the measured default run: out of the few-minute suite
-def test_metrics_json_and_the_api_agree_on_not_detected(tmp_path):
-    """One rule: the API writes -1 beside a false flag, metrics.json null in exactly those places."""
-    import jax
-    import jax.random as jr
-
-    jax.config.update("jax_enable_x64", True)
-    import jaxtvfc
-
-    path = tmp_path / "tiny.toml"
-    path.write_text(TINY)
-    proc = _cli("run", path, "--out", tmp_path / "o")
-    assert proc.returncode == 0, proc.stderr
-    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
-    sc = jaxtvfc.load_scenario(path)
-    s = jax.device_get(jaxtvfc.simulate(sc, jr.key(3), record_every=0).summary)
-    for key, flag in (("detection_delay", "detected"), ("diverged_time", "diverged")):
-        api, js, f = np.atleast_1d(getattr(s, key)), np.atleast_1d(m[key]), np.atleast_1d(m[flag])
-        assert f.tolist() == np.atleast_1d(getattr(s, flag)).tolist()
-        for a, j, ok in zip(api, js, f):
-            assert (j is None) == (not ok) and (ok or a == -1.0), (key, a, j, ok)
-            if ok:
-                assert j == pytest.approx(float(a), abs=1e-12)
-    assert m["detected"][1:3] == [False, False] and m["detection_delay"][1] is None
-    for key in ("restoration", "time_to_recover", "min_index", "modified_restoration", "false_alarm_rate"):
-        assert m[key] == pytest.approx(float(getattr(s, key)), abs=1e-12), key
-    nulls = [k for k, v in m.items() if v is None or (isinstance(v, list) and None in v)]
-    assert set(nulls) <= {"detection_delay", "diverged_time"}, nulls
-
-
-def test_version():
-    proc = _cli("--version")
-    assert proc.returncode == 0 and proc.stdout.strip() == "jaxtvfc 0.1.0", proc.stdout + proc.stderr
-
-
-@pytest.mark.slow  # 5 s in the measured default run: out of the few-minute suite
+@pytest.mark.slow  # a real process under Ctrl-C
 def test_sigint_during_run_exits_130_with_one_line(tmp_path):
     path = tmp_path / "long.toml"
     path.write_text("[scenario]\nduration = 50000.0\nrecord_every = 0\n[metrics]\nwindow = [15.0, 40.0]\n")
@@ -681,9 +577,11 @@ def test_paper_interrupted_killed_and_resumed_equals_uninterrupted(tmp_path, pap
     assert not any(p.name.endswith(".tmp") for p in out.iterdir())
 
 
-@pytest.mark.slow  # 111 s in the measured default run (the one test left on the shared paper --quick fixture)
+@pytest.mark.slow  # the shared paper --quick fixture (about a minute)
 def test_paper_outputs_hold_no_timings_or_dates(paper_quick):
-    out, _ = paper_quick
+    import jax
+
+    out, res = paper_quick
     report = (out / "REPORT.md").read_text()
     assert not re.search(r"wall time \d|wall \[s\]|load average|\d+(\.\d+)? s wall", report)
     for pdf in out.glob("*.pdf"):
@@ -692,7 +590,10 @@ def test_paper_outputs_hold_no_timings_or_dates(paper_quick):
     for png in out.glob("*.png"):
         assert b"Software" not in png.read_bytes()[:4096], png.name
     info = json.loads((out / "run_info.json").read_text())
-    assert info["quick"] is True and info["wall_s"] > 0 and "jaxlib" in info["versions"] and "git" in info
+    assert info["quick"] is True and info["seeds"] == 2 and info["command"] == "paper"
+    assert info["wall_s"] >= info["simulate_s"] + info["outputs_s"] - 0.15  # the whole, rounded to 0.1 s
+    assert info["wall_s"] <= res["fixture_wall_s"] + 0.05  # within the time the fixture measured around the run
+    assert info["versions"]["jaxlib"] == jax.__version__ and set(info["git"]) == {"commit", "dirty"}
 
 
 @pytest.mark.slow
@@ -748,28 +649,33 @@ jax.monitoring.register_event_listener(
     lambda name, **kw: hits.append(name) if name == "/jax/compilation_cache/cache_hits" else None)
 where = _xla_cache.enable_compile_cache(sys.argv[1])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-f = jax.jit(lambda x: jnp.tanh(x @ x.T).sum() + jnp.sin(x).mean())
-f(jnp.ones((64, 64))).block_until_ready()
-print(where, len(hits))
+f = lambda x: jnp.tanh(x @ x.T).sum() + jnp.sin(x).mean()
+jax.jit(f)(jnp.ones((64, 64))).block_until_ready()
+written = len(hits)
+jax.clear_caches()  # this process's compiled code gone: the next compile reads the persistent cache
+jax.jit(f)(jnp.ones((64, 64))).block_until_ready()
+print(where, written, len(hits))
 """
 
 
-@pytest.mark.slow  # 12 s in the measured default run: out of the few-minute suite
-def test_compile_cache_is_keyed_by_the_cpu(tmp_path):
-    def run(key):
-        proc = subprocess.run([sys.executable, "-c", _CACHE_SCRIPT, str(tmp_path), key], capture_output=True,
-                              text=True, timeout=120, cwd=REPO, env=ENV)
-        assert proc.returncode == 0, proc.stderr
-        where, hits = proc.stdout.split()
-        return Path(where), int(hits), proc.stderr
+def test_compile_cache_is_keyed_by_the_cpu(tmp_path, monkeypatch):
+    """A process under CPU key a writes the entry into the key's directory and reads it back; the
+    directory of another CPU key is another one (JAX reads only the directory it is given)."""
+    from jaxtvfc import resources
 
-    dir_a, hits, _ = run("aaaaaaaaaaaaaaaa")
-    assert hits == 0 and dir_a.parent == tmp_path and any(dir_a.iterdir())
-    again, hits, _ = run("aaaaaaaaaaaaaaaa")
-    assert again == dir_a and hits >= 1  # same CPU: read back
-    dir_b, hits, stderr = run("bbbbbbbbbbbbbbbb")
-    assert dir_b != dir_a and hits == 0  # another CPU: the first CPU's entries are not read
-    assert "cpu_aot_loader" not in stderr
+    proc = subprocess.run([sys.executable, "-c", _CACHE_SCRIPT, str(tmp_path), "a" * 16], capture_output=True,
+                          text=True, timeout=120, cwd=REPO, env=ENV)
+    assert proc.returncode == 0, proc.stderr
+    where, written, read = proc.stdout.split()
+    assert int(written) == 0 and int(read) >= 1, proc.stdout  # cold, then read back
+    dirs = {}
+    for key in ("a" * 16, "b" * 16):
+        monkeypatch.setattr(resources, "cpu_fingerprint", lambda cpuinfo=None, key=key: key)
+        dirs[key] = resources.cache_dir(tmp_path)
+    assert Path(where) == dirs["a" * 16] and dirs["a" * 16].parent == dirs["b" * 16].parent == tmp_path
+    assert dirs["b" * 16] != dirs["a" * 16] and not dirs["b" * 16].exists()
+    entries = [p for p in tmp_path.rglob("*") if p.is_file()]
+    assert entries and all(dirs["a" * 16] in p.parents for p in entries)  # what the process wrote: under key a
 
 
 def test_cpu_fingerprint_and_default_off(monkeypatch):
@@ -783,50 +689,3 @@ def test_cpu_fingerprint_and_default_off(monkeypatch):
     assert _xla_cache.enable_compile_cache() is None
     for off in ("0", "off", ""):
         assert _xla_cache.enable_compile_cache(off) is None
-
-
-# ----------------------------------------------------------------------------------------------
-# The memory estimate against a measured run
-# ----------------------------------------------------------------------------------------------
-
-# Peak RSS as VmHWM of this process's own address space: ru_maxrss would also count the forked
-# parent's (pytest's) resident set, which Linux carries across exec.
-_RSS_SCRIPT = """
-import sys
-from jaxtvfc.cli import main
-code = main(sys.argv[1:])
-hwm = [l for l in open("/proc/self/status") if l.startswith("VmHWM:")][0].split()[1]
-print("RSS", int(hwm) * 1024, code)
-"""
-
-
-@pytest.mark.slow  # two fresh processes compiling and running N = 48 for 20,000 steps
-@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs Linux /proc")
-def test_memory_estimate_matches_a_measured_run(tmp_path):
-    """Peak RSS of a run whose recorded trajectory dominates (N = 48, 20,000 records), within 2x."""
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    import jaxtvfc
-    from jaxtvfc import resources
-
-    path = tmp_path / "big.toml"
-    path.write_text("[scenario]\nn_agents = 48\nduration = 200.0\nrecord_every = 1\nnoise = false\n"
-                    "[metrics]\nwindow = [15.0, 40.0]\n")
-    sc = jaxtvfc.load_scenario(path)
-    est = resources.estimate_memory(sc.config, sc.params, record_every=1)
-    assert est.records == 20000 and est.trajectory > 0.5 * est.baseline
-    measured = {}
-    for every in (0, 1):
-        proc = subprocess.run([sys.executable, "-c", _RSS_SCRIPT, "run", str(path), "--record-every", str(every),
-                               "--no-plot", "--out", str(tmp_path / f"o{every}")], capture_output=True, text=True,
-                              timeout=600, cwd=REPO, env=ENV)
-        assert proc.returncode == 0, proc.stderr[-2000:]
-        line = [x for x in proc.stdout.splitlines() if x.startswith("RSS")][-1].split()
-        assert line[2] == "0", proc.stderr
-        measured[every] = int(line[1])
-    base = resources.estimate_memory(sc.config, sc.params, record_every=0)
-    assert 0.5 < base.total / measured[0] < 2.0, (base.total, measured[0])
-    assert 0.5 < est.total / measured[1] < 2.0, (est.describe(), measured[1])
-    # What the recording adds, alone (the trajectory's live copies), also within 2x.
-    assert 0.5 < (est.total - base.total) / (measured[1] - measured[0]) < 2.0, (est.describe(), measured)

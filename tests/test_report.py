@@ -14,45 +14,32 @@ import json
 import re
 import shutil
 import subprocess
-import textwrap
 
 import numpy as np
+import pandas as pd
 import pytest
 
-from tests.helpers import tiny_scenario
 from jaxtvfc import cli
-
-BASE = tiny_scenario()
-
-SPEC = """
-[sweep]
-base = "base.toml"
-seeds = 2
-metrics = ["restoration", "min_index"]
-[[sweep.grid]]
-key = "gains.kappa_g"
-values = [0.5, 1.0, 2.0]
-"""
+from tests.test_sweep_cli import write_sweep
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+BIAS = "attack[0].bias"
 needs_chromium = pytest.mark.skipif(CHROMIUM is None, reason="headless Chromium not installed (Debian: apt-get "
                                     "install chromium; .ci/run installs it): browser checks of report.html skipped")
 
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
+    """The suite's one sweep (``tests.test_sweep_cli.SPEC``, its kernel shared), two line plots, the page."""
     tmp = tmp_path_factory.mktemp("report")
-    (tmp / "base.toml").write_text(textwrap.dedent(BASE))
-    (tmp / "spec.toml").write_text(textwrap.dedent(SPEC))
     out = tmp / "run"
-    assert cli.main(["sweep", str(tmp / "spec.toml"), "--out", str(out), "--quiet", "--csv"]) == 0
+    assert cli.main(["sweep", str(write_sweep(tmp)), "--out", str(out), "--quiet", "--csv"]) == 0
     assert cli.main(["plot", "line", str(out), "--x", "gains.kappa_g", "--metric", "restoration"]) == 0
     assert cli.main(["plot", "line", str(out), "--x", "gains.kappa_g", "--metric", "min_index"]) == 0
     assert cli.main(["report", str(out)]) == 0
     return out
 
 
-@pytest.mark.slow  # 10 s in the measured default run: out of the few-minute suite
 def test_report_is_one_self_contained_page(run_dir):
     page = (run_dir / "report.html").read_text()
     assert page.startswith("<!DOCTYPE html>")
@@ -62,8 +49,17 @@ def test_report_is_one_self_contained_page(run_dir):
     assert html.escape('key = "gains.kappa_g"', quote=True) in page  # the spec as given
     assert "resolved.toml" in page and "Provenance" in page and "git revision" in page
     assert 'href="table.parquet"' in page and 'href="table.csv"' in page
-    rows = re.findall(r"<tr><td", page)
-    assert len(rows) == 3  # one row per variant
+    # The summary: one row per variant (spec order), its mean over the draws.
+    head = re.findall(r"<th[^>]*>(.*?)</th>", re.search(r"<thead><tr>(.*?)</tr></thead>", page).group(1))
+    assert head[:3] == ["attack[0].bias", "gains.kappa_g", "gains.kappa_f"]
+    rows = re.findall(r"<tr>(<td.*?)</tr>", page)
+    cells = [re.findall(r'data-v="([^"]*)"', r) for r in rows]
+    table = pd.read_parquet(run_dir / "table.parquet")
+    by_variant = table.groupby("variant")
+    assert [c[0] for c in cells] == by_variant[BIAS].first().tolist()
+    np.testing.assert_array_equal([float(c[1]) for c in cells], by_variant["gains.kappa_g"].first())
+    col = head.index("restoration_mean")
+    np.testing.assert_allclose([float(c[col]) for c in cells], by_variant["restoration"].mean(), rtol=1e-14)
     assert cli.main(["report", str(run_dir), "--out", str(run_dir / "again.html")]) == 0
     assert (run_dir / "again.html").read_text() == page  # same run, same bytes
 
@@ -84,6 +80,7 @@ def _console(stderr: str) -> list[str]:
     return [ln for ln in stderr.splitlines() if ":CONSOLE" in ln or "Uncaught" in ln]
 
 
+@pytest.mark.slow  # a headless browser
 @needs_chromium
 def test_browser_catches_a_throwing_page(tmp_path):
     bad = tmp_path / "bad.html"
@@ -92,7 +89,7 @@ def test_browser_catches_a_throwing_page(tmp_path):
     assert any("undefinedFunction" in ln for ln in _console(r.stderr)), r.stderr[-2000:]
 
 
-@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
+@pytest.mark.slow  # a headless browser
 @needs_chromium
 def test_report_loads_without_console_errors_and_sorts(run_dir, tmp_path):
     r = _chromium(["--dump-dom", (run_dir / "report.html").as_uri() + "#sort=-restoration_mean"], tmp_path)
@@ -105,10 +102,10 @@ def test_report_loads_without_console_errors_and_sorts(run_dir, tmp_path):
     col = re.findall(r"<th[^>]*>(.*?)</th>", head).index("restoration_mean")
     body = re.search(r"<tbody>(.*?)</tbody>", dom, re.S).group(1)
     vals = [float(re.findall(r'data-v="([^"]*)"', tr)[col]) for tr in re.findall(r"<tr>(.*?)</tr>", body)]
-    assert vals == sorted(vals, reverse=True) and len(vals) == 3
+    assert vals == sorted(vals, reverse=True) and len(vals) == 12
 
 
-@pytest.mark.slow  # 3 s in the measured default run: out of the few-minute suite
+@pytest.mark.slow  # a headless browser
 @needs_chromium
 def test_report_screenshot_shows_the_figures(run_dir, tmp_path):
     from PIL import Image

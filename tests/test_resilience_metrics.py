@@ -1,120 +1,241 @@
-"""The resilience-metric family in-jit (issue 23) against resmetric's own functions.
+"""The metric arithmetic (``jaxtvfc.metrics``) on hand-made index series, against NumPy and resmetric.
 
-resmetric (PyPI, 1.0.0rc31; arXiv 2501.18245) is a test-only dependency (the ``dev`` extra).
-On the recorded index curve of a run with two attack windows (additive on agent 1 at 15 s,
-unstable on agent 4 at 20 s), the dip of each window is located in NumPy from its definition
-(``jaxtvfc.metrics``: from the step before the onset to the first step from which the segment
-stays recovered), and resmetric's functions evaluate it:
+The public step and finalize functions (``metrics.init_metrics``, ``metrics.metrics_step``,
+``metrics.finalize``) are folded over series written here by hand (60 steps of dt = 0.01 on a tiny
+member's Config: only ``dt`` and N enter), so every definition of the module docstring is checked
+where it can fail: recovery against the twin's index with ``recover_eps``, the fixed window's
+half-open edges, the earliest onset, detection delays and false alarms, divergence, and per
+attack window the resilience family against resmetric (PyPI 1.0.0rc31; arXiv 2501.18245), a
+test-only dependency (the ``dev`` extra):
 
 * ``time_below``  == ``time_below_threshold(segment, 100 theta)[-1] * dt``;
 * ``robustness``  == ``Q_t_r = min(dip)`` (the robustness term of resmetric's IRM);
 * ``auc``         == ``get_dip_auc(q, [dip])``;
-* ``irm``         == ``get_max_dip_integrated_resilience_metric(q, [dip])``;
+* ``irm``         == ``get_max_dip_integrated_resilience_metric(q, [dip])`` (where the dip declines;
+  ``Q_t_d / (TAPL + 1)`` where it does not, which resmetric refuses);
 * ``recovery_rate`` == ``dip_to_recovery_rate((t_d, t_ns))`` in seconds.
 
-Both batch engines must give the same numbers.
+Each window's dip is located in NumPy from its definition (from the step before the onset to the
+first step from which the segment stays recovered). That the closed loop feeds these functions
+the right series is the NumPy oracle's business (``tests/test_reference.py``).
 """
 
 from __future__ import annotations
 
-import jax.random as jr
+import functools
+
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax import lax
 
 import jaxtvfc
-from jaxtvfc import engine
-from jaxtvfc.scenario import build_scenario, read_toml
+from jaxtvfc import metrics
+from tests import tiny
 
 resmetric = pytest.importorskip("resmetric.metrics")
 
-FIELDS = ("time_below", "robustness", "recovery_rate", "auc", "irm", "dip_end")
+K = 60
+DT = tiny.DT
+T = np.arange(K) * DT  # the step times exactly as metrics_step forms them (k dt in float64)
+EPS = 1e-3
+WINDOW = (0.15, 0.45)  # both edges on steps where the index moves: a closed edge would show
+THETA = 0.9
+NEVER = 1e9
 
 
-def _scenario(mode: str = "gain", duration: float = 32.0):
-    spec, _ = read_toml(jaxtvfc.io.scenario_file("paper/exp_s1_add_unstable_clgain.toml"))
-    spec["scenario"].update(duration=duration, mode=mode, record_every=1)
-    spec["metrics"]["window"] = [15.0, duration]
-    return build_scenario(spec)
+@functools.partial(jax.jit, static_argnums=0)
+def _fold(cfg, params, index, index_ref, alarm, active, diverged, x_tilde):
+    """``finalize`` of ``metrics_step`` folded over the given per-step series."""
+
+    def body(m, xs):
+        k, q, r, a, act, dv, xt = xs
+        return metrics.metrics_step(cfg, params, m, k, q, r, a, act, dv, xt), None
+
+    ks = jnp.arange(index.shape[0], dtype=jnp.int32)
+    m, _ = lax.scan(body, metrics.init_metrics(cfg, params), (ks, index, index_ref, alarm, active, diverged, x_tilde))
+    return metrics.finalize(cfg, params, m, index.shape[0])
 
 
-@pytest.fixture(scope="module")
-def run():
-    sc = _scenario()
-    return sc, jaxtvfc.simulate(sc, seed=1)
+def _case(name: str, onset: float = 0.12) -> dict:
+    """A hand-made run: attack numbers, index and twin-index series, alarms, divergence (agent 1's
+    onset at ``onset``; its dip from step 13 on)."""
+    ref = 0.9995 - 0.0002 * np.cos(3.0 * T)
+    q = ref - 0.0003  # within recover_eps of the twin: recovered
+    on, ts, te = np.zeros(4), np.full(4, 15.0), np.full(4, NEVER)
+    alarm = np.zeros((K, 4), bool)
+    diverged = np.zeros(K, bool)
+    if name in ("recovered", "unrecovered", "diverged"):
+        on[[0, 1, 3]] = 1.0
+        ts[[0, 1, 3]] = (onset, 0.20, 0.30)
+        te[0] = 0.25  # agent 1's window ends inside the run (its segment ends at agent 2's onset)
+        q[13:18] = ref[13:18] - np.array([0.05, 0.15, 0.30, 0.12, 0.01])
+        # agent 2 is attacked from 0.2 s without effect: its dip is [t_d, onset], two samples
+        q[31:42] = ref[31:42] - np.interp(np.arange(31, 42), [30, 35, 41], [0.0, 0.5, 0.002])
+        q[45] = ref[45] - 0.0008  # a recovered step that the window's open end must leave out
+        alarm[14:21, 0] = True  # detected two steps after agent 1's onset
+        alarm[5, 1] = True  # agent 2 before its onset: a false alarm; never detected after it
+        alarm[40, 2] = True  # agent 3, never attacked: a false alarm
+        alarm[30, 3] = True  # agent 4 at its onset step: delay 0
+        if name == "unrecovered":
+            q[41:] = ref[41:] - 0.01  # agent 4's dip never recovers
+        if name == "diverged":
+            diverged[50:] = True
+            q[50:] = 0.0  # the kernel scores a diverged run 0
+            alarm[52:, 2] = True  # not counted: after the divergence
+    elif name == "overlap":
+        # Agent 1's dip is still unrecovered at agent 4's onset: agent 1's dip ends at its segment's
+        # end, and agent 4's dip starts at its lowest point (no decline: the IRM's other branch).
+        on[[0, 3]] = 1.0
+        ts[[0, 3]] = (onset, 0.20)
+        q[13:33] = ref[13:33] - np.interp(np.arange(13, 33), [12, 17, 32], [0.0, 0.4, 0.0005])
+        alarm[17, 0] = True
+    elif name == "no_attack":
+        alarm[[7, 33], [1, 2]] = True
+    else:
+        raise KeyError(name)
+    act = on[None, :] * ((T[:, None] >= ts[None, :]) & (T[:, None] < te[None, :]))
+    rng = np.random.default_rng(7)
+    x_tilde = 0.05 * rng.standard_normal((K, 4, 2))
+    return dict(on=on, ts=ts, te=te, q=q, ref=ref, alarm=alarm, active=act, diverged=diverged, x_tilde=x_tilde)
 
 
-def _dips(sc, traj):
-    """(segment, dip) index ranges per attacked agent, from the definitions in NumPy."""
-    p = sc.params
-    q, ref = np.asarray(traj.index), np.asarray(traj.index_ref)
-    t = np.asarray(traj.time)
-    eps = float(p.recover_eps)
-    on = np.asarray(p.attack_on) > 0
-    ts = np.asarray(p.attack_t_start)
+CASES = ("recovered", "unrecovered", "diverged", "overlap", "no_attack")
+
+
+def _run(case: dict):
+    sc = tiny.scenario("2d_none_gen")
+    sc = jaxtvfc.with_params(sc, attack_on=case["on"], attack_t_start=case["ts"], attack_t_end=case["te"],
+                             window=np.asarray(WINDOW), recover_eps=EPS, index_threshold=THETA)
+    f = functools.partial(jnp.asarray, dtype=jnp.float64)
+    s = _fold(sc.config, sc.params, f(case["q"]), f(case["ref"]), jnp.asarray(case["alarm"]), f(case["active"]),
+              jnp.asarray(case["diverged"]), f(case["x_tilde"]))
+    return sc, {k: np.asarray(v) for k, v in s._asdict().items()}
+
+
+def _reference(case: dict) -> dict:
+    """The scalar summaries from the module docstring's definitions, in NumPy."""
+    q, ref, on, ts = case["q"], case["ref"], case["on"] > 0, case["ts"]
+    alarm, act, div = case["alarm"], case["active"], case["diverged"]
+    t_a = ts[on].min() if on.any() else WINDOW[0]
+    after = T >= t_a
+    unrec = np.nonzero(after & (q < ref - EPS))[0]
+    last = unrec[-1] if unrec.size else -1
+    k = np.arange(K)
+    in_w = (T >= WINDOW[0]) & (T < WINDOW[1])
+    first_alarm = np.array([np.argmax(alarm[:, i] & (act[:, i] > 0)) if np.any(alarm[:, i] & (act[:, i] > 0))
+                            else -1 for i in range(4)])
+    first_active = np.array([np.argmax(act[:, i] > 0) if np.any(act[:, i] > 0) else -1 for i in range(4)])
+    clean = ((~on[None, :]) | (T[:, None] < ts[None, :])) & ~div[:, None]
+    e = np.linalg.norm(case["x_tilde"], axis=-1).max(axis=-1)
+    return dict(
+        attack_onset=t_a,
+        restoration=np.sum((1.0 - q)[after & (k <= last)]) * DT,
+        recovered=last < K - 1,
+        time_to_recover=max((last + 1) * DT - t_a, 0.0) if last >= 0 else 0.0,
+        min_index=min(1.0, q[after].min()),
+        modified_restoration=np.sum((ref - q)[in_w]) / np.sum(ref[in_w]),
+        restoration_window=np.sum((1.0 - q)[in_w]) * DT,
+        mean_index_window=np.sum(q[in_w]) * DT / (WINDOW[1] - WINDOW[0]),
+        detected=first_alarm >= 0,
+        detection_delay=np.where(first_alarm >= 0, (first_alarm - first_active) * DT, -1.0),
+        false_alarm_rate=np.sum(clean & alarm) / max(np.sum(clean), 1),
+        diverged=bool(div.any()),
+        diverged_time=np.argmax(div) * DT if div.any() else -1.0,
+        peak_error=e[after & ~div].max(),
+    )
+
+
+def _dips(case: dict) -> dict:
+    """Attacked agent -> (segment, (t_d, t_ns)) step indices, from the definitions."""
+    q, ref, on, ts = case["q"], case["ref"], case["on"] > 0, case["ts"]
     out = {}
     for w in np.nonzero(on)[0]:
         later = [ts[j] for j in np.nonzero(on)[0] if ts[j] > ts[w]]
-        seg = np.nonzero((t >= ts[w]) & (t < (min(later) if later else np.inf)))[0]
+        seg = np.nonzero((T >= ts[w]) & (T < (min(later) if later else np.inf)))[0]
         b = seg[0] - 1
-        unrec = seg[q[seg] < ref[seg] - eps]
+        unrec = seg[q[seg] < ref[seg] - EPS]
         e = seg[0] if unrec.size == 0 else min(unrec[-1] + 1, seg[-1])
         out[int(w)] = (seg, (int(b), int(e)))
     return out
 
 
-@pytest.mark.slow  # 8 s in the measured default run: out of the few-minute suite
-def test_family_equals_resmetric(run):
-    sc, res = run
-    s, traj = res.summary, res.trajectory
-    q = np.asarray(traj.index)
-    dt = sc.config.dt
-    theta = float(sc.params.index_threshold)
-    dips = _dips(sc, traj)
-    assert sorted(dips) == [0, 3]
-    declined = 0
+@pytest.mark.parametrize("name", CASES)
+def test_scalar_summaries_equal_their_definitions(name):
+    """restoration, time to recover, min index, the fixed window's metrics, detection and false
+    alarms, divergence and the peak error, from each hand-made run."""
+    case = _case(name)
+    _, got = _run(case)
+    want = _reference(case)
+    for field, value in want.items():
+        np.testing.assert_allclose(got[field], value, rtol=1e-12, atol=1e-15, err_msg=field)
+
+
+def test_the_cases_exercise_every_branch():
+    """The hand-made runs are what their names say (so the comparisons above mean something)."""
+    r = {name: _reference(_case(name)) for name in CASES}
+    assert r["recovered"]["recovered"] and r["recovered"]["restoration"] > 1e-3
+    assert not r["unrecovered"]["recovered"] and not r["diverged"]["recovered"]
+    assert r["diverged"]["diverged"] and r["diverged"]["min_index"] == 0.0
+    assert list(r["recovered"]["detected"]) == [True, False, False, True]
+    assert r["recovered"]["detection_delay"][0] == pytest.approx(2 * DT)
+    assert r["no_attack"]["attack_onset"] == WINDOW[0] and r["no_attack"]["false_alarm_rate"] == 2 / (4 * K)
+    assert r["overlap"]["time_to_recover"] == pytest.approx(0.20)
+
+
+@pytest.mark.parametrize("name", CASES)
+def test_resilience_family_equals_resmetric(name):
+    case = _case(name)
+    _, s = _run(case)
+    q = case["q"]
+    dips = _dips(case)
     for w, (seg, (b, e)) in dips.items():
-        assert e > b + 1  # the attack leaves a dip
-        np.testing.assert_allclose(float(s.time_below[w]),
-                                   resmetric.time_below_threshold(list(q[seg]), 100 * theta)[-1] * dt,
-                                   rtol=1e-12, atol=1e-12)
-        np.testing.assert_allclose(float(s.robustness[w]), q[b:e + 1].min(), rtol=1e-12)
-        np.testing.assert_allclose(float(s.auc[w]), resmetric.get_dip_auc(list(q), [(b, e)])[(b, e)], rtol=1e-10)
-        np.testing.assert_allclose(float(s.recovery_rate[w]), resmetric.dip_to_recovery_rate((b * dt, e * dt)),
-                                   rtol=1e-10)
-        np.testing.assert_allclose(float(s.dip_end[w]), e * dt, rtol=1e-12)
-        if q[b:e + 1].min() < q[b]:
-            declined += 1
+        dip = q[b:e + 1]
+        np.testing.assert_allclose(s["time_below"][w], resmetric.time_below_threshold(list(q[seg]), 100 * THETA)[-1] * DT,
+                                   rtol=1e-12, atol=1e-15, err_msg="time_below")
+        np.testing.assert_allclose(s["robustness"][w], dip.min(), rtol=1e-12, err_msg="robustness")
+        auc = resmetric.get_dip_auc(list(q), [(b, e)])[(b, e)]
+        np.testing.assert_allclose(s["auc"][w], auc, rtol=1e-10, err_msg="auc")
+        np.testing.assert_allclose(s["recovery_rate"][w], resmetric.dip_to_recovery_rate((b * DT, e * DT)),
+                                   rtol=1e-10, err_msg="recovery_rate")
+        np.testing.assert_allclose(s["dip_end"][w], e * DT, rtol=1e-12, err_msg="dip_end")
+        if dip.min() < dip[0]:
             irm = resmetric.get_max_dip_integrated_resilience_metric(list(q), [(b, e)])[(b, e)]
-            np.testing.assert_allclose(float(s.irm[w]), irm, rtol=1e-9)
-    assert declined >= 1
-    for w in set(range(sc.config.n_agents)) - set(dips):
-        assert float(s.dip_end[w]) == -1.0 and float(s.auc[w]) == 0.0
+        else:  # no decline: resmetric refuses; Q_t_d / (TAPL + 1) with TAPL = Q_t_d - auc
+            irm = dip[0] / (dip[0] - auc + 1.0)
+        np.testing.assert_allclose(s["irm"][w], irm, rtol=1e-9, err_msg="irm")
+    for w in set(range(4)) - set(dips):
+        for field in ("time_below", "robustness", "recovery_rate", "auc", "irm"):
+            assert s[field][w] == 0.0, field
+        assert s["dip_end"][w] == -1.0
 
 
-@pytest.mark.slow  # 10 s in the measured default run: out of the few-minute suite
-def test_family_with_no_dip_and_hand_computed_values():
-    # An attack too weak to unrecover the run: the dip is [t_d, onset], two samples.
-    sc = _scenario(duration=17.0)
-    sc = jaxtvfc.with_params(sc, attack_bias=sc.params.attack_bias * 0.0,
-                             attack_on=sc.params.attack_on.at[3].set(0.0))
-    res = jaxtvfc.simulate(sc, seed=0)
-    s, q = res.summary, np.asarray(res.trajectory.index)
-    dt = sc.config.dt
-    b = int(round(15.0 / dt)) - 1
-    np.testing.assert_allclose(float(s.dip_end[0]), (b + 1) * dt, rtol=1e-12)
-    np.testing.assert_allclose(float(s.recovery_rate[0]), 1.0 / dt, rtol=1e-9)
-    np.testing.assert_allclose(float(s.auc[0]), 0.5 * (q[b] + q[b + 1]), rtol=1e-12)
-    np.testing.assert_allclose(float(s.robustness[0]), min(q[b], q[b + 1]), rtol=1e-12)
+def test_the_family_cases_cover_each_dip_shape():
+    """Declining dips, a two-sample dip (no effect), a dip cut at its segment's end and one
+    with no decline: each shape of the family's definitions is met above."""
+    shapes = set()
+    for name in CASES:
+        case = _case(name)
+        for w, (seg, (b, e)) in _dips(case).items():
+            dip = case["q"][b:e + 1]
+            if e == seg[0]:
+                shapes.add("two samples")
+            elif e == seg[-1]:
+                shapes.add("cut at the segment end")
+            elif dip.min() < dip[0]:
+                shapes.add("declines")
+            else:
+                shapes.add("no decline")
+    assert shapes == {"two samples", "cut at the segment end", "declines", "no decline"}
 
 
-@pytest.mark.slow  # two compiles of the closed loop (soa, vmap); tests/test_soa.py covers every field cheaply
-def test_engines_compute_the_family_identically():
-    sc = _scenario(duration=24.0)
-    p = engine.stack_params([sc.params, jaxtvfc.with_params(sc, attack_ca=sc.params.attack_ca * 0.5).params,
-                            jaxtvfc.with_params(sc, attack_t_start=sc.params.attack_t_start + 1.0).params])
-    a = engine.run(sc.config, p, jr.key(2), noise="independent", engine="soa").summary
-    b = engine.run(sc.config, p, jr.key(2), noise="independent", engine="vmap").summary
-    for f in FIELDS:
-        np.testing.assert_allclose(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)), rtol=1e-9, atol=1e-12,
-                                   err_msg=f)
-    assert np.all(np.asarray(a.dip_end)[:, [0, 3]] > 0)
+@pytest.mark.xfail(strict=True, reason="library (reported): metrics_step finds t_d by `t < t_s <= t + dt` with "
+                   "t + dt rounded (0.09 + 0.01 = 0.09999999999999999 < 0.1), so for an onset at 0.1 s the dip "
+                   "starts at the onset step, not the step before it")
+def test_the_dip_starts_the_step_before_an_onset_at_0_1_s():
+    case = _case("recovered", onset=0.10)
+    _, s = _run(case)
+    (b, e) = _dips(case)[0][1]
+    assert b == 9
+    np.testing.assert_allclose(s["recovery_rate"][0], 1.0 / ((e - b) * DT), rtol=1e-12)

@@ -93,9 +93,9 @@ def test_sample_and_hold():
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-@pytest.mark.slow  # 4 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_sensors_step_preserves_dtype(dtype):
+    """STYLE D19: ``init_sensors`` and ``sensors_step`` (latency buffer and sample-and-hold on) keep f32 / f64."""
     sc = _scenario(latency_steps=2, sense_every=2)
     cfg = sc.config
     p = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, sc.params)

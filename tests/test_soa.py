@@ -2,16 +2,18 @@
 
 * ``scalarize(f)`` equals ``jax.vmap(f)`` on functions exercising every class of primitive
   (elementwise, reductions, cumulative, ``dot_general``, gathers/scatters with constant
-  indices, pads, reversals, calls, custom-JVP calls);
+  indices, pads, reversals, calls, custom-JVP calls, a ring buffer at a traced index);
 * a primitive it does not handle on a batched input is an error naming it, never a fallback; its
   tables hold the primitive objects of this JAX (no stale names);
 * ``grad`` through a scalarized function equals ``grad`` of the function;
-* the kernel: the twin once per group equals the twin per variant; the engines agree.
+* the kernel (``common`` noise, the batch of ``tests/test_batch.py``): the twin once per group
+  equals the twin per variant (``simulate``); the table does not depend on how chunks group nor
+  on the padding lanes; shared numbers baked in give the traced numbers; the engine choice.
+
+soa == vmap over the Configs of the engine matrix: ``tests/test_engine_matrix.py``.
 """
 
 from __future__ import annotations
-
-import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -22,26 +24,34 @@ from jax import lax
 from jax.extend.core import Primitive
 
 import jaxtvfc
-from jaxtvfc import attacks
 from jaxtvfc import engine
-from jaxtvfc import io as _resources
-from jaxtvfc.engine import _batched, _lanes, _soa, _twin
+from jaxtvfc.engine import _batched, _choice, _lanes, _soa, _twin
+from tests.test_batch import (
+    B, BAKED, CHUNK, KEY, SAMPLE, VARY, assert_row, assert_same, batch, scenario, simulated, summary,
+)
 
-B = 5
+L = 5  # lanes of the scalarize unit tests
 
 
-def _run(f, *xs, shared=()):
+def _scalarized(f, shared=()):
     """``scalarize(f)`` on batch-last inputs (positions in ``shared`` unbatched) -> batch-last."""
     def g(*arrays):
         els = [_soa.to_elements(a, i not in shared) for i, a in enumerate(arrays)]
-        out = _soa.scalarize(f, B)(*els)
-        return jax.tree.map(lambda e: _soa.from_elements(e, B), out, is_leaf=lambda e: isinstance(e, np.ndarray))
-    return jax.jit(g)(*xs)
+        out = _soa.scalarize(f, L)(*els)
+        return jax.tree.map(lambda e: _soa.from_elements(e, L), out, is_leaf=lambda e: isinstance(e, np.ndarray))
+    return g
+
+
+def _run(f, *xs, shared=()):
+    """Eagerly: ``scalarize`` traces ``f`` to its jaxpr and applies its rules either way; a ``jit``
+    would compile each unrolled test function (seconds here)."""
+    return _scalarized(f, shared)(*xs)
 
 
 def _vmap(f, *xs, shared=()):
+    """The reference: ``jit(vmap(f))`` (eager, every primitive would compile on its own)."""
     axes = tuple(None if i in shared else -1 for i in range(len(xs)))
-    return jax.vmap(f, in_axes=axes, out_axes=-1)(*xs)
+    return jax.jit(jax.vmap(f, in_axes=axes, out_axes=-1))(*xs)
 
 
 def _fns():
@@ -81,23 +91,47 @@ def _fns():
     return [mix, reduce, linalg, structure, calls]
 
 
-@pytest.mark.slow  # 21 s in the measured default run: out of the few-minute suite
-@pytest.mark.parametrize("fn", _fns(), ids=lambda f: f.__name__)
-@pytest.mark.parametrize("shared", [(), (1,)])
-def test_scalarize_equals_vmap(fn, shared):
+@pytest.mark.parametrize("shared", [(), (1,)], ids=["batched", "y_shared"])
+def test_scalarize_equals_vmap(shared):
+    """Every function of :func:`_fns` at once (one compile per case), output by output."""
+    fns = _fns()
+
+    def every(x, y):
+        return {f.__name__: f(x, y) for f in fns}
+
     k1, k2 = jr.split(jr.key(0))
-    x = jr.normal(k1, (3, 3, B))
-    y = jr.normal(k2, (3, B)) if 1 not in shared else jr.normal(k2, (3,))
-    got, want = _run(fn, x, y, shared=shared), _vmap(fn, x, y, shared=shared)
-    for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
-        assert g.shape == w.shape
-        np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-12, atol=1e-12)
+    x = jr.normal(k1, (3, 3, L))
+    y = jr.normal(k2, (3, L)) if 1 not in shared else jr.normal(k2, (3,))
+    got, want = _run(every, x, y, shared=shared), _vmap(every, x, y, shared=shared)
+    assert set(got) == {f.__name__ for f in fns}
+    for name in got:
+        leaves_got, leaves_want = jax.tree.leaves(got[name]), jax.tree.leaves(want[name])
+        assert len(leaves_got) == len(leaves_want), name
+        for i, (g, w) in enumerate(zip(leaves_got, leaves_want)):
+            assert g.shape == w.shape, (name, i)
+            np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-12, atol=1e-12, err_msg=f"{name}[{i}]")
+
+
+def test_traced_indices_ring_buffer():
+    """A ring buffer written and read at a traced step index (replay attacks) equals vmap."""
+    def f(buf, x, k):
+        buf = buf.at[k % 4].set(x)
+        return buf, lax.dynamic_slice_in_dim(buf, (k + 1) % 4, 2, axis=0), buf[(k + 3) % 4]
+
+    buf = jr.normal(jr.key(5), (4, 3, L))
+    x = jr.normal(jr.key(6), (3, L))
+    run = jax.jit(_scalarized(f, shared=(2,)))  # one compile, the index traced
+    for k in (0, 2, 5):
+        kk = jnp.asarray(k, jnp.int32)
+        got, want = run(buf, x, kk), _vmap(f, buf, x, kk, shared=(2,))
+        for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+            np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
 
 
 def test_unknown_primitive_is_an_error():
     """A primitive without a scalarized rule on a batched input is a :class:`JaxtvfcError` naming
     it and the ``JAXTVFC_ENGINE=vmap`` workaround, in one line."""
-    x = jr.normal(jr.key(1), (4, B))
+    x = jr.normal(jr.key(1), (4, L))
     with pytest.raises(engine.UnsupportedPrimitiveError, match="'sort'.*JAXTVFC_ENGINE=vmap") as info:
         _run(lambda a: jnp.sort(a), x)
     assert isinstance(info.value, jaxtvfc.JaxtvfcError) and "\n" not in str(info.value)
@@ -123,83 +157,15 @@ def test_grad_through_scalarize():
     def f(x):
         return jnp.sum(jnp.tanh(x) * x[::-1]) + jnp.max(x)
 
-    x = jr.normal(jr.key(4), (4, B))
+    x = jr.normal(jr.key(4), (4, L))
 
     def loss(xb):
-        out = _soa.scalarize(f, B)(_soa.to_elements(xb, True))
-        return jnp.sum(_soa.from_elements(out, B))
+        out = _soa.scalarize(f, L)(_soa.to_elements(xb, True))
+        return jnp.sum(_soa.from_elements(out, L))
 
     got = jax.grad(loss)(x)
     want = jax.vmap(jax.grad(f), in_axes=-1, out_axes=-1)(x)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-12)
-
-
-def _sweep_params(sc, n, n_gains):
-    p = engine.broadcast_params(sc.params, n)
-    scale = np.linspace(0.3, 2.0, n).reshape((n,) + (1,) * (p.attack_bias.ndim - 1))
-    gains = (1.0 + (np.arange(n) % n_gains) / n_gains).reshape((n,) + (1,) * (p.kappa_g.ndim - 1))
-    return p._replace(attack_bias=p.attack_bias * scale, kappa_g=p.kappa_g * gains)
-
-
-@pytest.fixture(scope="module")
-def short():
-    sc = jaxtvfc.load_scenario(_resources.sweeps_dir() / "studies" / "base_sim.toml")
-    cfg = dataclasses.replace(sc.config, mode="cl_gain", duration=1.5)
-    return sc._replace(config=cfg)
-
-
-@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
-def test_twin_groups_host_side(short):
-    p = _sweep_params(short, 6, 3)
-    vflags = _batched.batched_mask(_batched.varying_fields(p))
-    g, rep, gidx = _twin.twin_groups(p, vflags, per_variant_noise=False)
-    assert g == 3 and sorted(set(gidx.tolist())) == [0, 1, 2]
-    kg = np.asarray(p.kappa_g)
-    np.testing.assert_array_equal(kg[rep][gidx], kg)  # every variant maps to its own numbers
-    only_attack = p._replace(kappa_g=engine.broadcast_params(short.params, 6).kappa_g)
-    only_mask = _batched.batched_mask(_batched.varying_fields(only_attack))
-    assert _twin.twin_groups(only_attack, only_mask, False)[0] == 1
-    assert _twin.twin_groups(p, vflags, per_variant_noise=True)[0] == 6
-
-
-@pytest.mark.slow  # 53 s in the measured default run: out of the few-minute suite
-@pytest.mark.parametrize("n_gains", [1, 3])
-def test_twin_per_group_equals_twin_per_variant(short, n_gains):
-    """Common noise: the grouped twin gives the numbers of ``simulate`` per variant."""
-    cfg = short.config
-    p = _sweep_params(short, 6, n_gains)
-    key = jr.key(7)
-    got = engine.run(cfg, p, key, noise="common", engine="soa").summary
-    assert attacks.ATTACK_FIELDS  # the grouping relies on the declared attack fields
-    for b in (0, 4):
-        one = jaxtvfc.simulate(short, key, params=engine.take(p, b, b + 1)._replace(
-            **{f: getattr(p, f)[b] for f in p._fields})).summary
-        for f in one._fields:
-            np.testing.assert_allclose(np.asarray(getattr(got, f))[b], np.asarray(getattr(one, f)),
-                                       rtol=1e-9, atol=1e-12, err_msg=f)
-
-
-@pytest.mark.slow  # 68 s in the measured default run: out of the few-minute suite
-@pytest.mark.parametrize("noise", ["common", "independent"])
-def test_engines_agree(short, noise):
-    cfg = short.config
-    p = _sweep_params(short, 4, 2)
-    a = engine.run(cfg, p, jr.key(1), noise=noise, engine="soa").summary
-    b = engine.run(cfg, p, jr.key(1), noise=noise, engine="vmap").summary
-    for f in a._fields:
-        np.testing.assert_allclose(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)),
-                                   rtol=1e-9, atol=1e-12, err_msg=f)
-
-
-@pytest.mark.slow  # 48 s in the measured default run: out of the few-minute suite
-def test_soa_table_does_not_depend_on_how_chunks_group(short):
-    """Chunks of 2, 3 and 6 variants hold 1, 2 or 3 twin groups: the same numbers bit for bit."""
-    p = _sweep_params(short, 6, 3)
-    runs = [engine.run(short.config, p, jr.key(3), noise="common", engine="soa", chunks=c).summary
-            for c in (2, 3, 6)]
-    for r in runs[1:]:
-        for f in r._fields:
-            np.testing.assert_array_equal(np.asarray(getattr(r, f)), np.asarray(getattr(runs[0], f)), err_msg=f)
 
 
 def test_stride_friendly_lane_counts():
@@ -215,77 +181,88 @@ def test_stride_friendly_lane_counts():
     assert _lanes.stride_friendly(8192, 3) == 8200 and _lanes.stride_friendly(8199, 3) == 8200
 
 
-@pytest.mark.slow  # 107 s in the measured default run: out of the few-minute suite
-@pytest.mark.parametrize("noise", ["common", "independent"])
-def test_padding_lanes_change_no_number(short, noise):
-    """A chunk of 70 variants runs as 72 (two padding variants) and, under common noise with 3
-    twin groups, 72 + 3 + 5 lanes (:func:`_lanes.stride_friendly`); chunks of 35 are not padded.
-    Every variant's numbers are the same bit for bit."""
-    p = _sweep_params(short, 70, 3)
-    key = jr.key(4)
-    if noise == "common":
-        assert _twin.twin_groups(p, _batched.batched_mask(_batched.varying_fields(p)), False)[0] == 3
-        assert _lanes.stride_friendly(72 + 3, 4) == 80
-    runs = [engine.run(short.config, p, key, noise=noise, engine="soa", chunks=engine.Chunks(c, jax.devices()[:1]), record=engine.Record(n_steps=40)).summary for c in (70, 35)]
-    for f in runs[0]._fields:
-        np.testing.assert_array_equal(np.asarray(getattr(runs[0], f)), np.asarray(getattr(runs[1], f)), err_msg=f)
+# --------------------------------------------------------------------------------------------
+# The kernel: twin groups, chunks, padding lanes, baked shared numbers (common noise)
+# --------------------------------------------------------------------------------------------
 
 
-@pytest.mark.slow  # 86 s in the measured default run: out of the few-minute suite
-@pytest.mark.parametrize("noise", ["common", "independent"])
-def test_baked_shared_numbers_equal_traced_ones(short, noise):
-    """``bake_shared``: the shared leaves compiled in as constants give the numbers of the traced
-    kernel (the branches on them resolved while tracing); chunks with the same shared values reuse
-    one compiled kernel, other values compile another (the documented price)."""
-    p = _sweep_params(short, 6, 3)
-    traced = engine.run(short.config, p, jr.key(2), noise=noise, engine="soa", chunks=3).summary
+def test_twin_groups_and_lanes_host_side():
+    """The batch holds 3 twin groups (kappa_f in pairs over three values), a chunk of 4 two, the
+    last chunk (2 variants and 2 padding rows) one, run as two (at least 2, the last repeated);
+    one chunk of 70 runs as 72 lanes, its twin's 72 + 3 as 80; attack numbers alone share one
+    twin; per-variant noise gives each variant its own."""
+    p, cfg = batch(), scenario().config
+    vflags = _batched.batched_mask(VARY)
+    g, rep, gidx = _twin.twin_groups(p, vflags, per_variant_noise=False)
+    assert g == 3 and gidx.tolist() == [(i // 2) % 3 for i in range(B)]
+    kf = np.asarray(p.kappa_f)
+    np.testing.assert_array_equal(kf[rep][gidx], kf)  # every variant maps to its own numbers
+    only_attack = p._replace(kappa_f=engine.broadcast_params(scenario().params, B).kappa_f)
+    assert _twin.twin_groups(only_attack, _batched.batched_mask(_batched.varying_fields(only_attack)), False)[0] == 1
+    assert _twin.twin_groups(p, vflags, per_variant_noise=True)[0] == B
+    host = jax.tree.map(np.asarray, p)  # (NumPy: no small eager kernel per slice)
+    for start in range(0, B, CHUNK):
+        chunk = jax.tree.map(lambda x: np.concatenate([x[start:start + CHUNK]] + [x[B - 1:]] * (start + CHUNK - B)),
+                             host)  # the last chunk padded by its last row, as the engine does
+        assert _twin.twin_groups(chunk, vflags, False)[0] == (2 if start + CHUNK <= B else 1)
+        _, (groups, gather, _, _) = _twin.chunk_inputs(cfg, chunk, vflags, "common")
+        assert groups == 2 and gather
+    assert _lanes.chunk_width(B, 1) == 72 and _lanes.twin_width(72, 3) == (5, 80)
+    assert _lanes.chunk_width(CHUNK, 1) == CHUNK and _lanes.twin_width(CHUNK, 2) == (0, CHUNK + 2)
+
+
+def test_twin_per_group_equals_twin_per_variant():
+    """Common noise: the twin computed once per group (3 groups over 70 variants, gathered) gives
+    every variant the numbers of ``simulate``, whose twin is its own; so do the shared numbers
+    compiled in as constants (``bake_shared``: the branches on them resolved while tracing)."""
+    got = summary("common", BAKED)
+    for b in SAMPLE:
+        assert_row(got, b, simulated(b, KEY), "soa common")
+    assert len(np.unique(got.restoration_window)) == 60  # the 60 distinct variants
+
+
+def test_soa_table_does_not_depend_on_how_chunks_group_nor_on_padding_lanes():
+    """One chunk of 70 (3 twin groups, 2 padding variants, 5 padding twin lanes) and 18 chunks of 4
+    (2 groups each, the last 1 group run as 2 and 2 padding variants): the same numbers bit for
+    bit; the 18 chunks, which share their shared numbers, run one compiled kernel."""
     before = engine.cache_size()
-    baked = engine.run(short.config, p, jr.key(2), noise=noise, engine=engine.Engine("soa", bake_shared=True), chunks=3).summary
-    assert engine.cache_size() == before + 1  # two chunks, one kernel
-    for f in traced._fields:
-        np.testing.assert_allclose(np.asarray(getattr(baked, f)), np.asarray(getattr(traced, f)),
-                                   rtol=1e-12, atol=1e-14, err_msg=f)
-    other = p._replace(kappa_f=p.kappa_f * 1.5)  # a shared leaf with another value
-    again = engine.run(short.config, other, jr.key(2), noise=noise, engine=engine.Engine("soa", bake_shared=True), chunks=3).summary
-    assert engine.cache_size() == before + 2
-    want = engine.run(short.config, other, jr.key(2), noise=noise, engine="soa", chunks=3).summary
-    np.testing.assert_allclose(np.asarray(again.restoration_window), np.asarray(want.restoration_window),
-                               rtol=1e-12, atol=1e-14)
+    chunked = engine.run(scenario().config, batch(), KEY, vary=VARY, noise="common", engine=BAKED,
+                         chunks=CHUNK).summary
+    assert engine.cache_size() - before <= 1
+    assert_same(chunked, summary("common", BAKED), f"chunks of {CHUNK}")
 
 
-@pytest.mark.slow  # 4 s in the measured default run: out of the few-minute suite
-def test_engine_choice_and_bad_engine(short, monkeypatch):
+def test_baked_kernels_are_keyed_by_the_shared_values():
+    """A baked kernel's static key (:class:`_twin.Fixed`) is the shared values: equal (and equally
+    hashed) for two chunks of one batch, different when a shared leaf has another value (the
+    documented price: another compile)."""
+    cfg, p = scenario().config, batch()
+    vflags = _batched.batched_mask(VARY)
+
+    def fixed(q, start):
+        chunk = jax.tree.map(lambda x: np.asarray(x)[start:start + CHUNK], q)
+        return _twin.chunk_inputs(cfg, chunk, vflags, "common", bake=True)[1][3]
+
+    assert fixed(p, 0) == fixed(p, 8) and hash(fixed(p, 0)) == hash(fixed(p, 8))
+    assert fixed(p, 0) != fixed(p._replace(gamma=p.gamma * 1.5), 0)
+    assert _twin.chunk_inputs(cfg, jax.tree.map(np.asarray, p), vflags, "common")[1][3] is None  # traced
+
+
+def test_engine_choice_and_bad_engine(monkeypatch):
+    cfg = scenario().config
     monkeypatch.delenv(engine.ENGINE_ENV, raising=False)
-    assert engine.choose_engine(short.config) == "soa"
-    assert engine.choose_engine(short.config, work=engine.SOA_MIN_WORK / 2) == "vmap"  # compile > savings
-    assert engine.choose_engine(short.config, work=engine.SOA_MIN_WORK * 2) == "soa"
+    assert engine.step_element_ops(cfg) < engine.SOA_MAX_ELEMENT_OPS
+    assert engine.choose_engine(cfg) == "soa"
+    assert engine.choose_engine(cfg, work=engine.SOA_MIN_WORK / 2) == "vmap"  # compile > savings
+    assert engine.choose_engine(cfg, work=engine.SOA_MIN_WORK * 2) == "soa"
     monkeypatch.setenv(engine.ENGINE_ENV, "vmap")
-    assert engine.choose_engine(short.config) == "vmap"
+    assert engine.choose_engine(cfg) == "vmap"
     monkeypatch.setenv(engine.ENGINE_ENV, "fast")
     with pytest.raises(ValueError, match=engine.ENGINE_ENV):
-        engine.choose_engine(short.config)
+        engine.choose_engine(cfg)
     monkeypatch.delenv(engine.ENGINE_ENV)
-    big = jaxtvfc.make_scenario(scenario=dict(n_agents=96, dim=2, duration=1.0, mode="cl_gain"),
-                                graph=dict(kind="ring_with_chords"))
-    assert engine.step_element_ops(big.config) > engine.SOA_MAX_ELEMENT_OPS
-    assert engine.choose_engine(big.config) == "vmap"
-    with pytest.raises(ValueError, match="engine"):
-        engine.run(short.config, _sweep_params(short, 2, 1), jr.key(0), engine="fast").summary
-
-
-
-@pytest.mark.slow  # 16 s in the measured default run: out of the few-minute suite
-def test_traced_indices_ring_buffer():
-    """A ring buffer written and read at a traced step index (replay attacks) equals vmap."""
-    def f(buf, x, k):
-        buf = buf.at[k % 4].set(x)
-        return buf, lax.dynamic_slice_in_dim(buf, (k + 1) % 4, 2, axis=0), buf[(k + 3) % 4]
-
-    buf = jr.normal(jr.key(5), (4, 3, B))
-    x = jr.normal(jr.key(6), (3, B))
-    for k in (0, 2, 5):
-        kk = jnp.asarray(k, jnp.int32)
-        got = _run(f, buf, x, kk, shared=(2,))
-        want = _vmap(f, buf, x, kk, shared=(2,))
-        for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
-            np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
+    # A step past the element-op limit (a large swarm) compiles too long unrolled: vmap.
+    monkeypatch.setattr(_choice, "SOA_MAX_ELEMENT_OPS", engine.step_element_ops(cfg) - 1)
+    assert engine.choose_engine(cfg, work=engine.SOA_MIN_WORK * 2) == "vmap"
+    with pytest.raises(engine.EngineError, match="engine: one of soa, vmap"):
+        engine.run(cfg, batch(), KEY, engine="fast")

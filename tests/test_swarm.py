@@ -1,14 +1,14 @@
-"""Thousands of agents: the step holds no O(N^2) value, and the memory model meets the measured peak.
+"""Thousands of agents: the step holds no O(N^2) value; the swarm paths on small inputs.
 
 The graph tables are O(N k) (tests/test_graph.py, tests/test_scenario.py); these tests look at what
-the compiled step and the command do with them at large N.
+the traced step and the sweep planner do with them at large N (jaxprs and host tables only: nothing
+here compiles the closed loop), and check the vectorized swarm forms (``metrics.segment_end`` by a
+sort, the perimeter points) against the plain forms they replaced. The memory model against the
+measured peak (N = 1,000-10,000) is a ``jaxtvfc bench`` target, not a test.
 """
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -76,30 +76,6 @@ def test_the_step_holds_no_agent_by_agent_value(kind):
 
     walk(closed.jaxpr)
     assert not worst, worst[:3]
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("record_every", [0, 1])
-def test_memory_estimate_is_within_a_quarter_of_the_measured_peak(record_every):
-    """``jaxtvfc run`` at N = 3,000 (summary only, and writing every step's wide table): the
-    estimate it checked before running (``run_info.json``) is within 25 % of its peak RSS."""
-    from jaxtvfc.analysis import bench
-
-    import tempfile
-    from pathlib import Path
-
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "run"
-        cmd = [sys.executable, "-m", "jaxtvfc", "run", str(_io.sweeps_dir() / bench.SWARM_SCENARIO),
-               "scenario.n_agents=3000", "scenario.duration=1.0", "metrics.window=[0.2, 0.8]",
-               "attack[0].t_start=0.3", "--record-every", str(record_every), "--no-plot", "--quiet",
-               "--out", str(out)]
-        r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-        assert r.returncode == 0, r.stderr[-2000:]
-        info = json.loads((out / "run_info.json").read_text())
-    est, peak = info["memory_estimate_bytes"], info["peak_rss_bytes"]
-    assert peak > 300 * 2**20  # a whole JAX process, not a stray reading
-    assert abs(est / peak - 1.0) <= 0.25, (est / 2**20, peak / 2**20)
 
 
 def test_planning_a_swarm_sweep_never_builds_the_complete_graph(monkeypatch):

@@ -6,8 +6,10 @@
 * heatmaps are read back from the Figure: one panel per facet plus one colour bar with the
   metric's unit, axis labels with the keys' units, log axes for log-spaced keys, categorical
   ticks for list-valued keys, hatched diverged cells, the recovery contour; the PNG and PDF bytes
-  are deterministic;
-* the resilience triangle of a tiny scenario: axes, the loss area and the annotations.
+  are deterministic.
+
+The resilience triangle (axes, loss area, annotations) of the suite's sweep scenario:
+``tests/test_figures.py``.
 """
 
 from __future__ import annotations
@@ -22,7 +24,6 @@ from matplotlib.patches import Rectangle
 from jaxtvfc import tables
 from jaxtvfc.analysis import sweep_plots, sweep_tables
 from jaxtvfc.errors import SweepError
-from jaxtvfc.scenario import make_scenario
 
 
 def _table(seed: int = 0) -> pd.DataFrame:
@@ -151,24 +152,3 @@ def test_heatmap_refuses_unknown_keys():
     with pytest.raises(SweepError, match="not a column") as info:
         sweep_plots.heatmap(_table(), "gains.kappa_x", "attack[0].bias")
     assert info.value.field == "--x"
-
-
-@pytest.mark.slow  # 13 s in the measured default run: out of the few-minute suite
-@pytest.mark.parametrize("seeds", [2])
-def test_triangle_axes(seeds):
-    sc = make_scenario(scenario=dict(name="tiny", duration=2.0, mode="none"),
-                       attack=[dict(agent=1, kind="additive", t_start=0.5, t_end=1.2, bias=[1.0, 1.0])])
-    fig = sweep_plots.triangle(sc, seeds=seeds, record_every=5)
-    try:
-        (ax,) = fig.axes
-        assert ax.get_xlabel() == "t [s]" and ax.get_ylabel() == "performance index $I$"
-        assert ax.get_title().startswith("resilience triangle: tiny ($t_a$ = 0.5 s")
-        labels = [tx.get_text() for tx in ax.get_legend().get_texts()]
-        assert any(s.startswith("loss area $R_s$ = ") for s in labels)
-        assert any(s.startswith("min $I$ = ") for s in labels)
-        assert any(s.startswith("attack on 1") for s in labels)
-        assert any("band" in s for s in labels) == (seeds is not None)
-        texts = [tx.get_text() for tx in ax.texts]
-        assert "$t_a$" in texts and any(s.startswith("$t_r$") for s in texts)
-    finally:
-        sweep_plots.close(fig)

@@ -1,8 +1,13 @@
 """The sweep layer's commands end to end (STYLE F33): ``sweep``, ``table``, ``heatmap``, ``triangle``
-and dotted overrides on ``run``/``sweep``/``triangle``.
+and dotted overrides, through :func:`jaxtvfc.cli.main` (the console script's entry point) in this
+process: exit codes, messages, files, columns, and the numbers against the documented functions.
 
-Every command runs through :func:`jaxtvfc.cli.main`, the console script's entry point, in this
-process (same parser and error mapping, shared compile cache): exit code, files, columns.
+The suite's one sweep lives here. :data:`BASE` is ``tests.helpers.tiny_scenario`` (6 agents, a 1 s
+run of mode none, an additive attack on agent 1 over [0.3, 0.8] s, every 5th step recorded) and
+:data:`SPEC` sweeps it over 2 biases x 3 gains (a log axis) x 2 formation gains in 2 draws of
+common noise: one Config, one compiled chunk kernel. The sweep, figure, report, sensitivity and
+CLI tests import them (with :func:`write_sweep` and :func:`run_cli`), so that a pytest process
+compiles the chunk kernel and the one-scenario kernels of BASE once.
 """
 
 from __future__ import annotations
@@ -10,14 +15,17 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import re
 import textwrap
 import types
+from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
-from tests.helpers import tiny_scenario
 from jaxtvfc import cli
+from tests.helpers import tiny_scenario
 
 BASE = tiny_scenario(record_every=5)
 
@@ -25,81 +33,121 @@ SPEC = """
 [sweep]
 base = "base.toml"
 seeds = 2
-metrics = ["restoration", "time_to_recover", "min_index"]
 [[sweep.grid]]
 key = "attack[0].bias"
 values = [[0.5, 0.5], [2, 2]]
 [[sweep.grid]]
 key = "gains.kappa_g"
 logspace = [0.5, 4.0, 3]
+[[sweep.grid]]
+key = "gains.kappa_f"
+values = [1.0, 2.0]
 """
+KEYS = ["attack[0].bias", "gains.kappa_g", "gains.kappa_f"]
+N_VARIANTS, N_DRAWS = 12, 2
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def write_sweep(folder: Path, spec: str = SPEC, base: str = BASE) -> Path:
+    """``folder/base.toml`` and ``folder/spec.toml`` (the spec's path)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "base.toml").write_text(textwrap.dedent(base))
+    path = folder / "spec.toml"
+    path.write_text(textwrap.dedent(spec))
+    return path
+
+
+def run_cli(*args) -> types.SimpleNamespace:
+    """``jaxtvfc ARGS`` in this process (:func:`jaxtvfc.cli.main`), its output captured: stdout and
+    stderr are plain text streams, not terminals (as under nohup, a batch job or a pipe)."""
+    stdout, stderr = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        try:
+            code = cli.main([str(a) for a in args])
+        except SystemExit as exc:  # argparse: --help, --version, usage errors
+            code = exc.code
+    return types.SimpleNamespace(returncode=code, stdout=stdout.getvalue(), stderr=stderr.getvalue())
+
+
+def assert_figure_files(paths, like=None) -> None:
+    """``paths`` are a whole PNG and PDF (and, given ``like``, byte-equal to those files)."""
+    png, pdf = (Path(p) for p in paths)
+    assert (png.suffix, pdf.suffix) == (".png", ".pdf")
+    assert png.read_bytes()[:8] == PNG and png.read_bytes().endswith(b"IEND\xaeB`\x82"), png
+    assert pdf.read_bytes()[:5] == b"%PDF-" and pdf.read_bytes().rstrip().endswith(b"%%EOF"), pdf
+    if like is not None:
+        for mine, theirs in zip((png, pdf), like):
+            assert mine.read_bytes() == Path(theirs).read_bytes(), (mine, theirs)
 
 
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("cli")
-    (tmp / "base.toml").write_text(textwrap.dedent(BASE))
-    (tmp / "spec.toml").write_text(textwrap.dedent(SPEC))
+    write_sweep(tmp)
     return tmp
 
 
 @pytest.fixture(scope="module")
 def swept(files):
-    """``jaxtvfc sweep`` through :func:`jaxtvfc.cli.main` in this process (the console script's
-    entry point), its output captured."""
-    out = files / "out"
-    stdout, stderr = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
-        code = cli.main(["sweep", str(files / "spec.toml"), "--out", str(out), "--csv"])
-    r = types.SimpleNamespace(returncode=code, stdout=stdout.getvalue(), stderr=stderr.getvalue())
+    """``jaxtvfc sweep spec.toml --out out --csv`` (default chunk size: one chunk per draw)."""
+    r = run_cli("sweep", files / "spec.toml", "--out", files / "out", "--csv")
     assert r.returncode == 0, r.stderr
-    return out, r
+    return files / "out", r
 
 
-@pytest.mark.slow  # 12 s in the measured default run: out of the few-minute suite
-def test_sweep_command_writes_the_run_directory(swept):
+def test_sweep_command_writes_the_run_directory(swept, files):
     out, r = swept
-    assert "12 rows" in r.stdout and "table.parquet" in r.stdout
+    # The final line states the real chunk sizes (12 runs: one draw), not the budget's 16,384.
+    assert re.fullmatch(rf"spec: 24 rows \(2 chunk\(s\) run, 0 already done; chunks of 12 runs\) in [\d.]+ s -> "
+                        rf"{re.escape(str(out / 'table.parquet'))}\n", r.stdout), r.stdout
     # Not a terminal: no bar, one progress line at the start and one per chunk (issue 20 item 7).
-    lines = r.stderr.splitlines()
-    assert lines and all(line.startswith("spec: ") and " runs (" in line and "ETA" in line for line in lines), r.stderr
-    assert lines[0].startswith("spec: 0/12 runs") and lines[-1].startswith("spec: 12/12 runs (100 %)"), r.stderr
+    done = [re.fullmatch(r"spec: (\d+)/24 runs \((\d+) %\), (\S+) runs/s, elapsed \S+, ETA (\S+)", line)
+            for line in r.stderr.splitlines()]
+    assert all(done), r.stderr
+    assert [(int(m[1]), int(m[2])) for m in done] == [(0, 0), (12, 50), (24, 100)], r.stderr
+    assert (done[0][3], done[0][4], done[-1][4]) == ("?", "?", "00:00")
     table = pd.read_parquet(out / "table.parquet")
-    assert list(table.columns) == ["variant", "draw", "group", "attack[0].bias", "gains.kappa_g", "restoration",
-                                   "time_to_recover", "min_index", "recovered", "diverged"]
+    assert list(table.columns[:6]) == ["variant", "draw", "group", *KEYS]
+    assert len(table) == N_VARIANTS * N_DRAWS
     csv = pd.read_csv(out / "table.csv")
-    assert list(csv.columns) == list(table.columns) and len(csv) == len(table) == 12
-    pd.testing.assert_series_equal(csv["restoration"], table["restoration"], check_exact=False, rtol=1e-15)
+    assert list(csv.columns) == list(table.columns)
+    for col in ("restoration", "min_index", "gains.kappa_g"):
+        np.testing.assert_allclose(csv[col], table[col], rtol=1e-15, err_msg=col)
     m = json.loads((out / "manifest.json").read_text())
-    assert m["command"] == "sweep" and m["argv"][:2] == ["jaxtvfc", "sweep"] and m["table"]["rows"] == 12
+    assert m["command"] == "sweep" and m["argv"][:3] == ["jaxtvfc", "sweep", str(files / "spec.toml")]
+    assert m["table"] == dict(file="table.parquet", rows=24, columns=list(table.columns), csv=True)
+    assert (out / "spec.toml").read_text() == (files / "spec.toml").read_text()
 
 
-@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
-def test_rerun_of_a_finished_sweep_runs_nothing(swept, files, capsys):
+def test_rerun_of_a_finished_sweep_runs_nothing(swept, files):
     out, _ = swept
-    assert cli.main(["sweep", str(files / "spec.toml"), "--out", str(out), "--quiet"]) == 0
-    assert "0 chunk(s) run, 2 already done" in capsys.readouterr().out
+    r = run_cli("sweep", files / "spec.toml", "--out", out, "--quiet")
+    assert r.returncode == 0 and "(0 chunk(s) run, 2 already done;" in r.stdout, r.stdout + r.stderr
+    assert r.stderr == ""
 
 
-@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
-def test_changed_spec_is_refused_with_exit_2(swept, files, capsys):
+def test_changed_spec_is_refused_with_exit_2(swept, files):
     out, _ = swept
-    assert cli.main(["sweep", str(files / "spec.toml"), "sweep.seeds=3", "--out", str(out)]) == 2
-    err = capsys.readouterr().err
-    assert err.startswith("ERROR: --out: ") and "another sweep" in err and "--force" in err
+    r = run_cli("sweep", files / "spec.toml", "sweep.seeds=3", "--out", out)
+    assert r.returncode == 2
+    assert r.stderr.startswith("ERROR: --out: ") and "another sweep" in r.stderr and "--force" in r.stderr
 
 
-@pytest.mark.slow  # 7 s in the measured default run: out of the few-minute suite
-def test_dry_run(files, capsys):
-    assert cli.main(["sweep", str(files / "spec.toml"), "--dry-run", "--chunk-size", "4"]) == 0
-    text = capsys.readouterr().out
-    for phrase in ("6 x 2 draw(s) = 12 runs", "structure groups: 1", "chunks: 4 of at most 4 runs", "memory: ~",
-                   "time: ~", "agent-steps/s"):
-        assert phrase in text, text
+def test_dry_run_measures_on_the_sweeps_own_kernel(swept, files):
+    """The time estimate's warm run is the first chunk at the run's own chunk size (here the
+    sweep's kernel, already compiled in this process)."""
+    r = run_cli("sweep", files / "spec.toml", "--dry-run")
+    assert r.returncode == 0, r.stderr
+    for phrase in ("variants: 12 x 2 draw(s) = 24 runs, noise common, seed 0", "structure groups: 1",
+                   "chunks: 2 of at most 16384 runs (memory budget", "memory: ~",
+                   "      0        12  6  none        100     12       2  attack_bias, kappa_f, kappa_g, kappa_g_max\n",
+                   f"work: {24 * 6 * 100:.3g} agent-steps\n", "time: ~", "agent-steps/s on group 0 with a short "
+                   "warm run of 12 runs"):
+        assert phrase in r.stdout, (phrase, r.stdout)
 
 
-@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
-def test_dry_run_without_time_runs_nothing(files, capsys, monkeypatch):
+def test_dry_run_without_time_runs_nothing(files, monkeypatch):
     """``--no-time``: the plan and memory lines, no warm run (nothing is compiled or simulated)."""
     import jaxtvfc.sweep.run as runmod
 
@@ -107,72 +155,87 @@ def test_dry_run_without_time_runs_nothing(files, capsys, monkeypatch):
         raise AssertionError("--no-time ran the warm run")
 
     monkeypatch.setattr(runmod, "_probe", no_probe)
-    assert cli.main(["sweep", str(files / "spec.toml"), "--dry-run", "--no-time"]) == 0
-    text = capsys.readouterr().out
-    assert "structure groups: 1" in text and "memory: ~" in text and "time:" not in text, text
+    r = run_cli("sweep", files / "spec.toml", "--dry-run", "--no-time", "--chunk-size", "5")
+    assert r.returncode == 0, r.stderr
+    assert "chunks: 6 of at most 5 runs (--chunk-size)" in r.stdout and "time:" not in r.stdout, r.stdout
+    # 6 chunks of 5 rows are computed for 24 (each draw's last chunk padded to 5)
+    assert f"work: {24 * 600:.3g} agent-steps ({30 * 600:.3g} computed" in r.stdout, r.stdout
 
 
-@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
-def test_table_command(swept, tmp_path, capsys):
+def test_table_command(swept, tmp_path):
     out, _ = swept
-    csv = tmp_path / "agg.csv"
-    assert cli.main(["table", str(out), "--by", "gains.kappa_g", "--metric", "restoration,min_index",
-                     "--csv", str(csv), "--parquet", str(tmp_path / "agg.parquet")]) == 0
-    md = capsys.readouterr().out.splitlines()
+    csv, parquet = tmp_path / "agg.csv", tmp_path / "agg.parquet"
+    r = run_cli("table", out, "--by", "gains.kappa_g", "--metric", "restoration,min_index", "--csv", csv,
+                "--parquet", parquet)
+    assert r.returncode == 0, r.stderr
+    md = r.stdout.splitlines()
     assert md[0].startswith("| gains.kappa_g | n_variants | n_draws | n_runs | restoration_mean |")
     assert len(md) == 2 + 3
     agg = pd.read_csv(csv)
-    assert agg["gains.kappa_g"].tolist() == pytest.approx([0.5, 2**0.5, 4.0])
-    assert (agg["n_runs"] == 4).all()
-    pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "agg.parquet"), agg, check_exact=False)
-    assert cli.main(["table", str(out), "--metric", "speed"]) == 2
-    assert "ERROR: --metric: unknown metric 'speed'" in capsys.readouterr().err
+    table = pd.read_parquet(out / "table.parquet")
+    np.testing.assert_allclose(agg["gains.kappa_g"], [0.5, 2**0.5, 4.0], rtol=1e-12)
+    # the mean over draws of each draw's mean over the cell's 4 variants (2 biases x 2 formation gains)
+    cell = table.groupby(["gains.kappa_g", "draw"])["restoration"].mean().groupby(level=0).mean()
+    np.testing.assert_allclose(agg["restoration_mean"], cell.to_numpy(), rtol=1e-12)
+    assert agg["n_runs"].tolist() == [8, 8, 8] and agg["n_variants"].tolist() == [4, 4, 4]
+    pd.testing.assert_frame_equal(pd.read_parquet(parquet), agg, check_exact=False, rtol=1e-12)
+    r = run_cli("table", out, "--metric", "speed")
+    assert r.returncode == 2 and r.stderr.startswith("ERROR: --metric: unknown metric 'speed'"), r.stderr
 
 
-@pytest.mark.slow  # 1 s in the measured default run: out of the few-minute suite
-def test_heatmap_command(swept, capsys):
+def test_heatmap_command_draws_heatmap_run(swept, tmp_path):
+    """The command writes exactly the figure :func:`heatmap_run` draws with the same options."""
+    from jaxtvfc.analysis import sweep_plots
+
     out, _ = swept
-    assert cli.main(["heatmap", str(out), "--x", "gains.kappa_g", "--y", "attack[0].bias",
-                     "--metric", "min_index"]) == 0
-    assert "wrote" in capsys.readouterr().out
-    stem = out / "figures" / "heatmap_min_index_gains.kappa_g_attack_0_.bias"
-    for ext in (".png", ".pdf"):
-        assert stem.with_name(stem.name + ext).stat().st_size > 1000
-    assert cli.main(["heatmap", str(out), "--x", "gains.kappa_g", "--y", "nope"]) == 2
-    assert "ERROR: --y: 'nope' is not a column" in capsys.readouterr().err
+    r = run_cli("heatmap", out, "--x", "gains.kappa_g", "--y", "attack[0].bias", "--metric", "min_index",
+                "--facet", "gains.kappa_f", "--scale", "panel")
+    assert r.returncode == 0, r.stderr
+    stem = out / "figures" / "heatmap_min_index_gains.kappa_g_attack_0_.bias_by_gains.kappa_f"
+    paths = [stem.with_name(stem.name + ext) for ext in (".png", ".pdf")]
+    assert r.stdout == f"wrote {paths[0]}, {paths[1]}\n"
+    fig, api = sweep_plots.heatmap_run(out, x="gains.kappa_g", y="attack[0].bias", metric="min_index",
+                                       facet="gains.kappa_f", scale="panel", path=tmp_path / "api")
+    sweep_plots.close(fig)
+    assert_figure_files(paths, like=api)
+    r = run_cli("heatmap", out, "--x", "gains.kappa_g", "--y", "nope")
+    assert r.returncode == 2 and r.stderr.startswith("ERROR: --y: 'nope' is not a column"), r.stderr
 
 
-@pytest.mark.slow  # 8 s in the measured default run: out of the few-minute suite
-def test_triangle_command_with_overrides(files, tmp_path, capsys):
-    assert cli.main(["triangle", str(files / "base.toml"), "attack[0].bias=[2, 2]", "gains.kappa_g=0.5",
-                     "--out", str(tmp_path / "tri")]) == 0
-    assert "tri.png" in capsys.readouterr().out
-    assert (tmp_path / "tri.png").exists() and (tmp_path / "tri.pdf").exists()
+def test_triangle_command_with_overrides(files, tmp_path):
+    """``triangle BASE KEY=VALUE ...``: the figure of :func:`sweep_plots.triangle` for the scenario with
+    the overrides applied (the same bytes as drawing it from an edited file)."""
+    import jaxtvfc
+    from jaxtvfc.analysis import sweep_plots
+
+    r = run_cli("triangle", files / "base.toml", "attack[0].bias=[2, 2]", "gains.kappa_f=2.0",
+                "--out", tmp_path / "tri")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout == f"wrote {tmp_path / 'tri.png'}, {tmp_path / 'tri.pdf'}\n"
+    edited = tmp_path / "edited.toml"
+    edited.write_text(BASE.replace("bias = [1.0, 1.0]", "bias = [2.0, 2.0]") + "[gains]\nkappa_f = 2.0\n")
+    fig = sweep_plots.triangle(jaxtvfc.load_scenario(edited))
+    api = sweep_plots.save_figure(fig, tmp_path / "api")
+    sweep_plots.close(fig)
+    assert_figure_files([tmp_path / "tri.png", tmp_path / "tri.pdf"], like=api)
+    r = run_cli("triangle", files / "base.toml", "--seeds", "0", "--out", tmp_path / "t0")
+    assert r.returncode == 2 and r.stderr.startswith("ERROR: --seeds: must be >= 1"), r.stderr
 
 
-@pytest.mark.slow  # 12 s in the measured default run: out of the few-minute suite
-def test_run_command_takes_overrides(files, tmp_path, capsys):
-    base = files / "base.toml"
-    assert cli.main(["run", str(base), "--out", str(tmp_path / "a"), "--no-plot", "--record-every", "0"]) == 0
-    assert cli.main(["run", str(base), "attack[0].bias=[3, 3]", "--out", str(tmp_path / "b"), "--no-plot",
-                     "--record-every", "0"]) == 0
-    a, b = (json.loads((tmp_path / d / "metrics.json").read_text()) for d in "ab")
-    assert b["restoration"] > a["restoration"]  # a stronger attack costs more
-    capsys.readouterr()
-    assert cli.main(["run", str(base), "gains.kappa_x=1", "--out", str(tmp_path / "c")]) == 2
-    assert "ERROR: " in capsys.readouterr().err
+def test_run_refuses_an_unknown_override_key(files, tmp_path):
+    r = run_cli("run", files / "base.toml", "gains.kappa_x=1", "--out", tmp_path / "c")
+    assert r.returncode == 2 and r.stderr.startswith("ERROR: gains.kappa_x: "), r.stderr
+    assert not (tmp_path / "c").exists()
 
 
-@pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
 def test_sweep_overrides_join_the_spec(files):
     from jaxtvfc.cli.sweep import load_spec
-
-    plain = load_spec(files / "spec.toml")
-    spec = load_spec(files / "spec.toml", ["sweep.seeds=3", "gains.kappa_f=1.5", "sweep.noise=independent"])
-    assert (spec.seeds, spec.noise, spec.set) == (3, "independent", {"gains.kappa_f": 1.5})
-    assert spec.digest() != plain.digest()
     from jaxtvfc.errors import SweepError
 
+    plain = load_spec(files / "spec.toml")
+    spec = load_spec(files / "spec.toml", ["sweep.seeds=3", "trajectory.period=4.0", "sweep.noise=independent"])
+    assert (spec.seeds, spec.noise, spec.set) == (3, "independent", {"trajectory.period": 4.0})
+    assert spec.digest() != plain.digest()
     with pytest.raises(SweepError, match="also fixed in sweep.set"):
         load_spec(files / "spec.toml", ["gains.kappa_g=1.0"])
     with pytest.raises(SweepError) as info:

@@ -175,7 +175,6 @@ def _assert_plan_is_full_builds(spec, p):
                 np.testing.assert_array_equal(got, np.asarray(getattr(sc.params, name)), err_msg=f"{name}, variant {v}")
 
 
-@pytest.mark.slow  # 11 s in the measured default run: out of the few-minute suite
 @pytest.mark.parametrize("draws", [
     # copied keys: the plan fills them by value (a few probes built, not one build per draw)
     '"attack[0].bias" = { uniform = [0.5, 3.0] }\n"attack[0].t_start" = { uniform = [0.1, 0.6] }\n'
@@ -188,13 +187,14 @@ def _assert_plan_is_full_builds(spec, p):
     '"attack[0].t_end" = { choice = [1.2, 1.5, 1.9] }\n',
 ], ids=["copied", "two-leaves", "derived", "choice"])
 def test_large_random_axis_plans_as_full_builds(tmp_path, draws):
-    """A random axis of many draws is assembled (by value where the keys are plain copies, else one
-    build per draw) exactly as building every variant in full."""
+    """A random axis of many draws (20: above the 16 from which copied keys are filled by value) is
+    assembled (by value where the keys are plain copies, else one build per draw) exactly as
+    building every variant in full."""
     path = _spec(tmp_path, HEAD + '[[sweep.grid]]\nkey = "gains.sigma"\nvalues = [0.5, 1.0]\n'
-                 + "[sweep.random]\nn = 40\n" + draws)
+                 + "[sweep.random]\nn = 20\n" + draws)
     spec = load_spec(path)
     p = plan(spec)
-    assert len(p.variants) == 80
+    assert len(p.variants) == 40
     _assert_plan_is_full_builds(spec, p)
 
 
