@@ -61,10 +61,11 @@ def test_quick_writes_every_file_with_finite_metrics(quick):
         assert c["id"] in report
     assert "Every choice the paper left open" in report
     # Timings are recorded (speed itself is measured by `jaxtvfc bench`, not asserted by a test): the
-    # run's wall time is at least the compile time it reports and at most the fixture's own clock.
+    # run's wall time (rounded to 0.1 s) is at most the fixture's own clock around the whole call, and
+    # at least the simulation time it reports.
     info = json.loads((out / "run_info.json").read_text())
     assert (info["quick"], info["seeds"]) == (True, 2)
-    assert math.isfinite(info["wall_s"]) and info["wall_s"] <= res["fixture_wall_s"]
+    assert info["simulate_s"] <= info["wall_s"] <= res["fixture_wall_s"] + 0.05
 
 
 @pytest.mark.slow  # 0 s in the measured default run: out of the few-minute suite
