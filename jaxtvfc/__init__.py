@@ -6,7 +6,7 @@ Public API: the closed loop (``simulate``, ``simulate_one``, ``init_sim``, ``sim
 containers, from the private ``jaxtvfc._simulate``), the scenario entry points, and one module
 per concept as a namespace: ``attacks``, ``config``, ``controller``, ``defaults``,
 ``detector``, ``dynamics``, ``errors``, ``estimator``, ``graph``, ``metrics``, ``noise``,
-``scenario``, ``sensors``, ``tables`` (pandas), ``trajectories``.
+``scenario``, ``sensors``, ``stability`` (the exact stability reference, NumPy/SciPy), ``tables`` (pandas), ``trajectories``.
 
 Library code never touches ``jax.config``; call :func:`enable_x64` (the CLI and the tests do)
 *before* creating arrays to get the default float64 precision.
@@ -26,6 +26,7 @@ from jaxtvfc import (
     noise as noise,
     scenario as scenario,
     sensors as sensors,
+    stability as stability,
     tables as tables,
     trajectories as trajectories,
 )
@@ -52,7 +53,7 @@ __version__ = "0.1.0"
 __all__ = [
     # concept modules
     "attacks", "config", "controller", "defaults", "detector", "dynamics", "errors", "estimator",
-    "graph", "metrics", "noise", "scenario", "sensors", "tables", "trajectories",
+    "graph", "metrics", "noise", "scenario", "sensors", "stability", "tables", "trajectories",
     # the closed loop
     "SimResult", "SimState", "StepOut", "init_sim", "sim_step", "simulate", "simulate_one",
     # scenarios and containers

@@ -29,17 +29,40 @@ integrated to the end. Then
 Integrals are left Riemann sums with the step dt. A diverged run scores index 0 from its
 divergence on.
 
-Stability (issue 23; NOTES item 1: the unstable attack grows :math:`\xi` at
-:math:`\sigma(\kappa_g c_a - 1)`). With :math:`e_k = \max_i\|\tilde x_i(t_k)\|` the largest true
-tracking error, the fit set is every step inside an attack window (some agent attacked) of a run
-not yet diverged with ``growth_floor`` :math:`\le e_k \le \min(` ``growth_ceiling``, ``divergence_bound``
-:math:`)`. Over it, with :math:`s = t - t_a` and :math:`y = \ln e`:
+Stability (issues 23, 28). The exact exponent these fits measure is :mod:`jaxtvfc.stability`'s
+(the engine's sampled-data loop; :math:`\sigma(\kappa_g c_a - 1)` only for :math:`\delta = 1`, Sec.
+III-B's Lyapunov derivative, NOTES item 1). With :math:`e_k = \max_i\|\tilde x_i(t_k)\|` the largest true
+tracking error, a step is *in the band* when it is inside an attack window (some agent attacked), the run
+has not diverged, and ``growth_floor`` :math:`\le e_k \le c` with :math:`c = \min(` ``growth_ceiling``,
+``divergence_bound``, :math:`10^{12})`. The band is cut into :data:`GROWTH_LEVELS` levels of equal
+width in :math:`\ln e`; each level carries its own regression sums of :math:`y = \ln e` on
+:math:`s = t - t_a` (memory does not grow with the horizon). At the end:
 
-* ``growth_rate`` :math:`\hat\lambda = S_{sy}/S_{ss}` (least-squares slope, 1/s; 0 with fewer than
-  3 points), ``growth_rate_se`` its standard error :math:`\sqrt{(S_{yy} - S_{sy}^2/S_{ss})/((n-2)S_{ss})}`,
-  ``growth_points`` n; only the five regression sums are carried, so memory does not grow with the
-  horizon, and once the error has left the fit band more steps add nothing (horizon-independent);
-* ``unstable``: :math:`\hat\lambda >` ``growth_tol``; ``peak_error`` :math:`\max_{t\ge t_a} e` (m).
+* **the fit set** is the levels within :data:`GROWTH_FIT_DECADES` decades below the top of the highest
+  level the run reached. The forced transient is what keeps the early error off the asymptotic
+  exponential: an attack's forcing :math:`(\delta - 1)h + \Delta + r(t - t_s)` (see
+  :mod:`jaxtvfc.stability`) drives a bounded response of the size of the attack (metres in the
+  studies), and slower modes decay relative to the dominant one as the error grows. Fitting only the
+  top three decades of a run that reaches the default ceiling (1e6 m) keeps every point at >= 1e3 m,
+  where a metre-sized forced response is <= 1e-3 of the error (reasoning; measured on the study's
+  U-hybrid cells the fit then matches the exact exponent to < 0.4 %, against 1-62 % too high with the
+  earlier band [0.05, 1e4] m: docs/metrics.md);
+* ``growth_rate`` :math:`\hat\lambda = S_{sy}/S_{ss}` over the fit set (1/s; NaN with fewer than 3 points),
+  ``growth_points`` its n;
+* ``growth_rate_se``: the *batch-means* error of :math:`\hat\lambda`. The levels are consecutive
+  stretches of the trajectory; a level's slope :math:`b_j` is the mean of :math:`d\ln e/dt` over its
+  stretch, and over equal-width levels the fit is close to the mean of the :math:`b_j`, so
+  :math:`\mathrm{se} = \mathrm{sd}(b_j)/\sqrt m` over the :math:`m` fitted levels with >= 3 points
+  (NaN with m < 2). Unlike the iid least-squares error it sees the serial correlation of the steps and
+  any curvature left in the band;
+* ``growth_rate_lo`` :math:`\hat\lambda - t_{0.975, m-1}\,\mathrm{se}` (the lower 95 % bound) and
+  ``unstable`` :math:`=` ``growth_rate_lo`` :math:`>` ``growth_tol`` (default 0): a test, False where
+  nothing was fitted;
+* ``growth_detect`` the detection floor (1/s): the smallest exponent that, from the error at the
+  first onset :math:`e(t_a)`, fills two levels (the least a batch-means interval needs) by the end of
+  the run, :math:`\ln(\text{floor}\cdot r^2/e(t_a))/(T - t_a)`, :math:`r` the level ratio (0 when
+  the error starts above it). Slower growth cannot be called unstable by this run;
+* ``peak_error`` :math:`\max_{t\ge t_a} e` (m).
 
 Resilience family per attack window (issue 23; resmetric, arXiv 2501.18245; Sansavini's IRM;
 Bruneau's triangle; ``docs/metrics.md``). Window w is attacked agent w's: its *segment* runs from its
@@ -70,7 +93,7 @@ import jax.numpy as jnp
 
 import jaxtvfc.graph as graph
 from jaxtvfc._linalg import safe_norm, small_sum
-from jaxtvfc._types import AgentBool, AgentInt, AgentScalar, AgentVector, Array, Bool, Int, Scalar
+from jaxtvfc._types import AgentBool, AgentInt, AgentScalar, AgentVector, Array, Bool, Float, Int, Scalar
 from jaxtvfc.config import Config, Params
 
 __all__ = [
@@ -160,13 +183,14 @@ class MetricState(NamedTuple):
     false_alarms: Scalar
     clean_steps: Scalar
     diverged_step: Int[Array, ""]
-    # stability: regression sums of log e over the fit set, s = t - t_a
-    g_n: Scalar
-    g_s: Scalar
-    g_ss: Scalar
-    g_y: Scalar
-    g_sy: Scalar
-    g_yy: Scalar
+    # stability: regression sums of y = ln e per level of the band, s = t - t_a
+    g_n: Float[Array, " levels"]
+    g_s: Float[Array, " levels"]
+    g_ss: Float[Array, " levels"]
+    g_y: Float[Array, " levels"]
+    g_sy: Float[Array, " levels"]
+    g_yy: Float[Array, " levels"]
+    g_e0: Scalar
     peak_error: Scalar
     # resilience family, one entry per attack window (agent)
     w_below: AgentScalar
@@ -206,6 +230,8 @@ class Summary(NamedTuple):
     attack_onset: Scalar
     growth_rate: Scalar
     growth_rate_se: Scalar
+    growth_rate_lo: Scalar
+    growth_detect: Scalar
     growth_points: Scalar
     unstable: Bool[Array, ""]
     peak_error: Scalar
@@ -217,8 +243,26 @@ class Summary(NamedTuple):
     dip_end: AgentScalar
 
 
-NEW_SCALARS = ("growth_rate", "growth_rate_se", "growth_points", "unstable", "peak_error")
-"""Summary scalars added by issue 23 (tables list them only where asked)."""
+NEW_SCALARS = ("growth_rate", "growth_rate_se", "growth_rate_lo", "growth_detect", "growth_points", "unstable",
+               "peak_error")
+"""Summary scalars added by issues 23 and 28 (tables list them only where asked)."""
+
+GROWTH_LEVELS = 16
+"""Levels of equal width in ln e between ``growth_floor`` and the ceiling (module docstring)."""
+GROWTH_FIT_DECADES = 3.0
+"""The fit set: the levels within this many decades below the top of the highest level reached."""
+GROWTH_CEILING_MAX = 1e12
+"""The band's ceiling is capped here (float64 keeps every digit of x - h far below 1e15)."""
+
+
+def _t975() -> tuple:
+    # Student's t 0.975 quantiles for 1..GROWTH_LEVELS - 1 degrees of freedom (scipy.stats.t.ppf).
+    from scipy import stats
+
+    return tuple(float(stats.t.ppf(0.975, df)) for df in range(1, GROWTH_LEVELS))
+
+
+_T975 = _t975()
 PER_WINDOW = ("time_below", "robustness", "recovery_rate", "auc", "irm", "dip_end")
 """Summary fields with one entry per attack window (agent), like ``detection_delay``."""
 
@@ -228,6 +272,7 @@ def init_metrics(cfg: Config, params: Params) -> MetricState:
     dt = params.kappa_f.dtype
     z = jnp.zeros((), dt)
     za = jnp.zeros((cfg.n_agents,), dt)
+    zl = jnp.zeros((GROWTH_LEVELS,), dt)
     neg = jnp.full((cfg.n_agents,), -1, jnp.int32)
     return MetricState(
         cum_loss=z,
@@ -242,7 +287,7 @@ def init_metrics(cfg: Config, params: Params) -> MetricState:
         false_alarms=z,
         clean_steps=z,
         diverged_step=jnp.asarray(-1, jnp.int32),
-        g_n=z, g_s=z, g_ss=z, g_y=z, g_sy=z, g_yy=z, peak_error=z,
+        g_n=zl, g_s=zl, g_ss=zl, g_y=zl, g_sy=zl, g_yy=zl, g_e0=z, peak_error=z,
         w_below=za, w_qd=jnp.ones((cfg.n_agents,), dt), w_kd=neg, w_sum=za, w_n=za,
         w_min=jnp.ones((cfg.n_agents,), dt), w_kmin=neg, w_last=za, w_klast=neg,
         w_prev_unrec=jnp.zeros((cfg.n_agents,), bool), w_unrec_end=jnp.zeros((cfg.n_agents,), bool),
@@ -287,13 +332,16 @@ def metrics_step(
     first_active = jnp.where((m.first_active < 0) & (active > 0), k, m.first_active)
     clean = (((params.attack_on <= 0) | (t < params.attack_t_start)) & ~diverged).astype(dtype)
 
-    # Stability: regression sums of y = ln e over the fit band (module docstring).
+    # Stability: regression sums of y = ln e per level of the band (module docstring).
     e = jnp.max(safe_norm(x_tilde))
-    ceiling = jnp.minimum(params.growth_ceiling, params.divergence_bound)
-    fit = jnp.any(active > 0) & ~diverged & (e >= params.growth_floor) & (e <= ceiling)
+    lo_ln, width = _growth_levels(params)
+    fit = jnp.any(active > 0) & ~diverged & (e >= params.growth_floor) & (e <= jnp.exp(lo_ln + GROWTH_LEVELS * width))
     y = jnp.log(jnp.where(fit, e, 1.0))
-    sr = t - attack_onset(params)
-    w = fit.astype(dtype)
+    level = jnp.clip(jnp.floor((y - lo_ln) / width), 0, GROWTH_LEVELS - 1)
+    t_a = attack_onset(params)
+    sr = t - t_a
+    w = (fit & (jnp.arange(GROWTH_LEVELS, dtype=dtype) == level)).astype(dtype)
+    onset_step = after & (t - dt < t_a)
     peak = jnp.where(after & ~diverged, jnp.maximum(m.peak_error, e), m.peak_error)
 
     # Resilience family per attack window (module docstring).
@@ -331,6 +379,7 @@ def metrics_step(
         g_y=m.g_y + w * y,
         g_sy=m.g_sy + w * sr * y,
         g_yy=m.g_yy + w * y * y,
+        g_e0=jnp.where(onset_step, e, m.g_e0),
         peak_error=peak,
         w_below=m.w_below + (in_seg & (idx < params.index_threshold)).astype(dtype) * dt,
         w_qd=jnp.where(pre, idx, m.w_qd),
@@ -390,8 +439,57 @@ def _resilience_family(cfg: Config, params: Params, m: MetricState):
     )
 
 
+def _growth_levels(params: Params):
+    """``(ln floor, level width in ln e)`` of the stability band (module docstring)."""
+    ceiling = jnp.minimum(jnp.minimum(params.growth_ceiling, params.divergence_bound), GROWTH_CEILING_MAX)
+    lo_ln = jnp.log(params.growth_floor)
+    width = jnp.maximum(jnp.log(ceiling) - lo_ln, 1e-12) / GROWTH_LEVELS
+    return lo_ln, width
+
+
+def _slope(n, s, ss, y, sy):
+    """Least-squares slope of y on s from raw sums (centred: S_ss = sum s^2 - (sum s)^2/n), NaN with
+    fewer than 3 points or no spread."""
+    ok = n >= 3.0
+    n_safe = jnp.where(ok, n, 3.0)
+    sss = ss - s * s / n_safe
+    ssy = sy - s * y / n_safe
+    good = ok & (sss > 0)
+    return jnp.where(good, ssy / jnp.where(good, sss, 1.0), jnp.nan), good
+
+
+def _growth_fit(cfg: Config, params: Params, m: MetricState, n_steps: int) -> dict:
+    r"""``growth_rate`` and its batch-means interval from the per-level sums (module docstring)."""
+    dtype = m.g_n.dtype
+    lo_ln, width = _growth_levels(params)
+    j = jnp.arange(GROWTH_LEVELS, dtype=dtype)
+    reached = m.g_n > 0
+    top = jnp.max(jnp.where(reached, j, -1.0))
+    span = jnp.ceil(GROWTH_FIT_DECADES * jnp.log(10.0) / width - 1e-9)
+    sel = reached & (j > top - span)
+    sel_w = sel.astype(dtype)
+    tot = [jnp.sum(sel_w * a) for a in (m.g_n, m.g_s, m.g_ss, m.g_y, m.g_sy)]
+    rate, _ = _slope(*tot)
+    b, good = _slope(m.g_n, m.g_s, m.g_ss, m.g_y, m.g_sy)
+    use = sel & good
+    k = jnp.sum(use.astype(dtype))
+    b0 = jnp.where(use, b, 0.0)
+    mean_b = jnp.sum(b0) / jnp.maximum(k, 1.0)
+    var_b = jnp.sum(jnp.where(use, (b0 - mean_b) ** 2, 0.0)) / jnp.maximum(k - 1.0, 1.0)
+    se = jnp.where(k >= 2.0, jnp.sqrt(var_b / jnp.maximum(k, 1.0)), jnp.nan)
+    tq = jnp.asarray(_T975, dtype)[jnp.clip(k.astype(jnp.int32) - 2, 0, GROWTH_LEVELS - 2)]
+    lo = jnp.where(k >= 2.0, rate - tq * se, jnp.nan)
+    # Detection floor: the exponent that grows e(t_a) to the top of the second level by the end.
+    t_a = attack_onset(params)
+    left = n_steps * jnp.asarray(cfg.dt, dtype) - t_a
+    need = lo_ln + 2.0 * width - jnp.log(jnp.maximum(m.g_e0, jnp.finfo(dtype).tiny))
+    detect = jnp.where(left > 0, jnp.maximum(need, 0.0) / jnp.where(left > 0, left, 1.0), jnp.nan)
+    return dict(rate=rate, se=se, lo=lo, detect=detect, n=tot[0])
+
+
 def finalize(cfg: Config, params: Params, m: MetricState, n_steps: int) -> Summary:
-    """Turn running summaries into a :class:`Summary` (no NaN or inf by construction)."""
+    """Turn running summaries into a :class:`Summary` (no inf by construction; NaN only in the
+    growth fields where nothing was fitted)."""
     dtype = m.cum_loss.dtype
     dt = jnp.asarray(cfg.dt, dtype)
     t_a = attack_onset(params)
@@ -404,19 +502,7 @@ def finalize(cfg: Config, params: Params, m: MetricState, n_steps: int) -> Summa
     # Counted in steps from the first step inside the window (exact 0 for an immediate alarm).
     delay = jnp.where(detected, (m.first_alarm - m.first_active).astype(dtype) * dt, -1.0)
     diverged = m.diverged_step >= 0
-    # Least-squares slope of ln e on s from the carried sums (centred: S_ss = sum s^2 - (sum s)^2/n).
-    n_fit = m.g_n
-    has_fit = n_fit >= 3.0
-    n_safe = jnp.where(has_fit, n_fit, 3.0)
-    sss = m.g_ss - m.g_s * m.g_s / n_safe
-    ssy = m.g_sy - m.g_s * m.g_y / n_safe
-    syy = m.g_yy - m.g_y * m.g_y / n_safe
-    good = has_fit & (sss > 0)
-    sss_safe = jnp.where(good, sss, 1.0)
-    rate = jnp.where(good, ssy / sss_safe, 0.0)
-    rss = jnp.maximum(syy - ssy * ssy / sss_safe, 0.0)
-    var = rss / ((n_safe - 2.0) * sss_safe)
-    se = jnp.where(good & (var > 0), jnp.sqrt(jnp.where(var > 0, var, 1.0)), 0.0)
+    growth = _growth_fit(cfg, params, m, n_steps)
     fam = _resilience_family(cfg, params, m)
     return Summary(
         restoration=m.restoration,
@@ -434,10 +520,12 @@ def finalize(cfg: Config, params: Params, m: MetricState, n_steps: int) -> Summa
         diverged=diverged,
         diverged_time=jnp.where(diverged, m.diverged_step.astype(dtype) * dt, -1.0),
         attack_onset=t_a,
-        growth_rate=rate,
-        growth_rate_se=se,
-        growth_points=m.g_n,
-        unstable=rate > params.growth_tol,
+        growth_rate=growth["rate"],
+        growth_rate_se=growth["se"],
+        growth_rate_lo=growth["lo"],
+        growth_detect=growth["detect"],
+        growth_points=growth["n"],
+        unstable=growth["lo"] > params.growth_tol,
         peak_error=m.peak_error,
         time_below=fam[0],
         robustness=fam[1],

@@ -330,16 +330,16 @@ class Params(NamedTuple):
         lo=0.0, lo_open=True, allow_inf=True)]
     growth_floor: Annotated[Scalar, Decl(
         "metrics.growth_floor", (), 0.05,
-        "`growth_rate` fits log ‖x̃‖ only over attack-window steps with floor <= ‖x̃‖_max <= ceiling "
-        "(below the floor the error is noise and formation transients)", unit="m", lo=0.0, lo_open=True)]
+        "lower end of the `growth_rate` band: log ‖x̃‖_max is binned in 16 log-equal levels between floor and "
+        "ceiling; the fit uses the top 3 decades reached (docs/metrics.md)", unit="m", lo=0.0, lo_open=True)]
     growth_ceiling: Annotated[Scalar, Decl(
-        "metrics.growth_ceiling", (), 1e4,
-        "upper end of the `growth_rate` fit (capped at `divergence_bound`; float64 keeps all digits far "
-        "below 1e15)", unit="m", lo=0.0, lo_open=True, allow_inf=True)]
+        "metrics.growth_ceiling", (), 1e6,
+        "upper end of the `growth_rate` band (capped at `divergence_bound` and at 1e12: float64 keeps "
+        "all digits far below 1e15)", unit="m", lo=0.0, lo_open=True, allow_inf=True)]
     growth_tol: Annotated[Scalar, Decl(
-        "metrics.growth_tol", (), 0.1,
-        "`unstable` = `growth_rate` above this (exponential growth; a bounded or slowly drifting error "
-        "fits a slope near 0)", unit="1/s", lo=0.0)]
+        "metrics.growth_tol", (), 0.0,
+        "`unstable` = the lower 95 % bound `growth_rate_lo` (batch means over the fit's levels) above this",
+        unit="1/s", lo=0.0)]
     index_threshold: Annotated[Scalar, Decl(
         "metrics.index_threshold", (), 0.9,
         "threshold θ of `time_below` (time with I < θ in each attack window; resmetric's "

@@ -30,6 +30,7 @@ MODULES = {
     "noise",
     "scenario",
     "sensors",
+    "stability",
     "tables",
     "trajectories",
 }
@@ -105,6 +106,8 @@ MODULE_ALL = {
         "zero_noise",
     },
     "sensors": {"Readings", "SensorState", "init_sensors", "relative_noise", "sensors_step"},
+    "stability": {"Exponents", "SWEEP_COLUMNS", "boundary", "closed_loop_gain", "continuous_exponent", "exponents",
+                  "sampled_exponent", "scenario_exponents", "sweep_columns", "unsupported"},
     "tables": {"SUMMARY_PER_AGENT", "SUMMARY_SCALARS", "mean_interval", "summary_frame", "t_half_width",
                "timeseries_frame"},
     "estimator": {"EIFState", "covariance", "eif_predict", "eif_update_gps", "eif_update_relative", "init_eif"},

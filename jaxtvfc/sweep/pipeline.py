@@ -31,6 +31,7 @@ from typing import Any, NamedTuple, Optional
 
 import numpy as np
 
+import jaxtvfc.stability as stability
 import jaxtvfc.sweep.store as store
 from jaxtvfc.sweep.spec import Group, Plan, SweepSpec, plan
 
@@ -246,6 +247,8 @@ def chunk_frame(ctx: SweepContext, inp: ChunkInputs, summary: dict, extra: Optio
     on = on[:n] if "attack_on" in g.varying else np.broadcast_to(on, (n,) + on.shape)
     cols = store.metric_columns({k: np.asarray(v)[:n] for k, v in summary.items()}, on, ctx.spec.metrics,
                                 ctx.n_agents_max)
+    # the exact stability reference of each row, where asked (host side: jaxtvfc.stability)
+    cols.update(stability.sweep_columns(g.config, inp.leaves, n, g.varying, ctx.spec.metrics))
     frame = {"variant": inp.variants.astype(np.int64), "draw": inp.draws.astype(np.int64),
              "group": np.full(n, g.index, np.int64), **cols, **(extra or {})}
     return pd.DataFrame(frame)

@@ -36,7 +36,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from jaxtvfc import graph, tables
+from jaxtvfc import graph, stability, tables
 from jaxtvfc.config import Config
 from jaxtvfc.errors import ScenarioError, SweepError, did_you_mean
 from jaxtvfc.metrics import Summary
@@ -67,10 +67,12 @@ __all__ = [
 ]
 
 
-METRICS = tuple(f for f in Summary._fields if f in tables.SUMMARY_SCALARS or f in store.AGENT_METRICS)
+METRICS = tuple(f for f in Summary._fields if f in tables.SUMMARY_SCALARS or f in store.AGENT_METRICS) + \
+    stability.SWEEP_COLUMNS
 """Metric names a spec may ask for (``metrics = [...]``), derived from
 :class:`~jaxtvfc.metrics.Summary`: every per-scenario scalar (:data:`jaxtvfc.tables.SUMMARY_SCALARS`)
-and the per-agent metrics a sweep table holds (:data:`jaxtvfc.sweep.store.AGENT_METRICS`)."""
+and the per-agent metrics a sweep table holds (:data:`jaxtvfc.sweep.store.AGENT_METRICS`), plus the
+exact stability reference's host-side columns (:data:`jaxtvfc.stability.SWEEP_COLUMNS`)."""
 
 DEFAULT_METRICS = ("restoration", "restoration_window", "modified_restoration", "time_to_recover", "min_index",
                    "recovered", "diverged", "detection_delay", "detected", "false_alarm_rate")
