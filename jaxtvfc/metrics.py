@@ -247,6 +247,8 @@ NEW_SCALARS = ("growth_rate", "growth_rate_se", "growth_rate_lo", "growth_detect
                "peak_error")
 """Summary scalars added by issues 23 and 28 (tables list them only where asked)."""
 
+GROWTH_NAN = ("growth_rate", "growth_rate_se", "growth_rate_lo", "growth_detect")
+"""The Summary fields that are NaN where nothing was fitted (every other field is finite)."""
 GROWTH_LEVELS = 16
 """Levels of equal width in ln e between ``growth_floor`` and the ceiling (module docstring)."""
 GROWTH_FIT_DECADES = 3.0

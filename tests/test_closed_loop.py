@@ -257,8 +257,11 @@ def test_unstable_attack_diverges_iff_kappa_c_above_one():
 
     hi, lo = run(8.0), run(0.4)
     assert bool(hi.summary.diverged) and not bool(lo.summary.diverged)
-    for leaf in jax.tree_util.tree_leaves(hi):
-        assert np.all(np.isfinite(np.asarray(leaf, dtype=float)))
+    growth = set(jaxtvfc.metrics.GROWTH_NAN)  # NaN by design: the error never entered the fit band
+    assert np.all(np.isnan([float(getattr(hi.summary, f)) for f in growth - {"growth_detect"}]))
+    for name, leaf in [*hi.summary._asdict().items(), *hi.trajectory._asdict().items()]:
+        if name not in growth:
+            assert np.all(np.isfinite(np.asarray(leaf, dtype=float))), name
     tr = hi.trajectory
     div = np.asarray(tr.diverged)
     k = int(np.argmax(div))

@@ -44,7 +44,7 @@ def _compare_summary(got, want, name=""):
 def _finite(out):
     assert not out["summary"]["diverged"]
     for k, v in out["summary"].items():
-        assert np.all(np.isfinite(v)), k
+        assert np.all(np.isfinite(v)) or k in jaxtvfc.metrics.GROWTH_NAN, k
 
 
 def test_the_oracle_family_covers_every_mode_dim_filter_and_realism():
@@ -120,7 +120,7 @@ def test_diverging_unstable_attack_matches_reference_until_divergence():
         assert bool(out["summary"]["diverged"])
         assert out["diverged"][-1] and not out["diverged"][0]
         for k, v in out["summary"].items():
-            assert np.all(np.isfinite(v)), k
+            assert np.all(np.isfinite(v)) or k in jaxtvfc.metrics.GROWTH_NAN, k
         for k in ref.STEP_FIELDS:
             assert np.all(np.isfinite(np.asarray(out[k], np.float64))), k
     k_div = int(np.argmax(want["diverged"]))

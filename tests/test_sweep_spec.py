@@ -306,8 +306,10 @@ def test_metric_names_come_from_summary(tmp_path):
     from jaxtvfc.sweep import store
     from jaxtvfc.sweep.spec import METRICS
 
-    assert set(METRICS) == set(tables.SUMMARY_SCALARS) | set(store.AGENT_METRICS)
-    assert list(METRICS) == [f for f in Summary._fields if f in METRICS]  # Summary's order
+    from jaxtvfc import stability
+
+    assert set(METRICS) == set(tables.SUMMARY_SCALARS) | set(store.AGENT_METRICS) | set(stability.SWEEP_COLUMNS)
+    assert list(METRICS) == [f for f in Summary._fields if f in METRICS] + list(stability.SWEEP_COLUMNS)
     spec = load_spec(_spec(tmp_path, HEAD + 'metrics = ["mean_index_window", "attack_onset", "detected"]\n'))
     assert spec.metrics == ("mean_index_window", "attack_onset", "detected")
     unhandled = [f for f in tables.SUMMARY_PER_AGENT if f not in store.AGENT_METRICS]
