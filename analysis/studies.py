@@ -12,8 +12,13 @@ the same numbers leaves the committed files byte-identical.
 
 * ``strength_x_gain``: where does resilient operation pay off? ``modified_restoration`` over
   attack strength x kappa_g, one panel per mode;
-* ``unstable_map``: simulated divergence over c_a x kappa_g (mode none) with the theoretical
-  boundary kappa_g c_a = 1 drawn over it, and the fraction of cells where they agree;
+* ``unstable_map``: the fitted exponent over c_a x kappa_g (mode none, delta = 1) with the exact
+  boundary of the engine's sampled-data loop (:mod:`jaxtvfc.stability`) drawn over it, and how the
+  fit and the ``unstable`` test agree with the exact exponent;
+* ``unstable_uhybrid``: the same over delta x c_a for the U-hybrid attack (the boundary moves off
+  kappa_g c_a = 1);
+* ``unstable_points``: 12 points x 64 seeds: exact sampled and continuous exponents against the
+  fitted one with its interval over seeds, and the coverage of the 95 % intervals;
 * ``topology_random`` + ``topology_families``: restoration against lambda_2 and against the
   attacked agent's degree;
 * ``detector_chi``: the KL detector's operating curve: detection rate, false-alarm rate and
@@ -35,7 +40,8 @@ import numpy as np  # noqa: E402
 from jaxtvfc.analysis.sweep_plots import close, heatmap, place_legend, save_figure  # noqa: E402
 from jaxtvfc.analysis.sweep_tables import load  # noqa: E402
 
-STUDIES = ("strength_x_gain", "unstable_map", "topology_random", "topology_families", "detector_chi")
+STUDIES = ("strength_x_gain", "unstable_map", "unstable_uhybrid", "unstable_points", "topology_random",
+           "topology_families", "detector_chi")
 
 
 def _bias_magnitude(table, key: str = "attack[0].bias"):
@@ -93,53 +99,234 @@ def strength_x_gain(runs: Path, out: Path) -> list[str]:
     return lines
 
 
+def _base_unstable():
+    import jaxtvfc
+
+    return jaxtvfc.load_scenario(jaxtvfc.io.scenario_file("studies/base_unstable.toml"))
+
+
+def _with_attack(sc, **kw):
+    """The base with agent 1's attack numbers replaced (``delta``, ``c_a``, ``kappa_g``)."""
+    import jaxtvfc
+
+    p = sc.params
+    scale, ca, kg = (np.asarray(p.attack_scale).copy(), np.asarray(p.attack_ca).copy(),
+                     np.asarray(p.kappa_g).copy())
+    if "delta" in kw:
+        scale[0] = kw["delta"]
+    if "c_a" in kw:
+        ca[0] = kw["c_a"]
+    if "kappa_g" in kw:
+        kg[:] = kw["kappa_g"]
+    return jaxtvfc.with_params(sc, attack_scale=scale, attack_ca=ca, kappa_g=kg)
+
+
+def _fit_vs_exact(cell, fit: str = "growth_rate", exact: str = "growth_exact") -> dict:
+    """Agreement of the fitted exponent and the ``unstable`` test with the exact sampled exponent
+    over a table's cells (one row per cell)."""
+    fitted = cell[fit].notna()
+    unst = cell[exact] > 0
+    above = fitted & unst & (cell[exact] > cell["growth_detect"])
+    rel = ((cell[fit] - cell[exact]).abs() / cell[exact].abs())[above]
+    called = cell["unstable"] > 0.5
+    detectable = unst & (cell[exact] > cell["growth_detect"])
+    return dict(n=len(cell), n_unst=int(unst.sum()), n_fit_unst=int(above.sum()),
+                rel_med=float(rel.median()), rel_p90=float(rel.quantile(0.9)), rel_max=float(rel.max()),
+                worst=cell.loc[rel.idxmax()] if len(rel) else None,
+                false_pos=int((called & ~unst).sum()), n_stable=int((~unst).sum()),
+                missed_det=int((~called & detectable).sum()), n_det=int(detectable.sum()),
+                missed_floor=int((~called & unst & ~detectable).sum()),
+                detect=float(cell["growth_detect"].median()))
+
+
+def _span(x) -> str:
+    return f"{min(x):.2g}..{max(x):.2g}" if len(x) else "none"
+
+
+def _cell_text(row, keys) -> str:
+    if row is None:
+        return "none"
+    where = ", ".join(f"{k.split('.')[-1]} = {row[k]:.3g}" for k in keys)
+    return f"{where}: fitted {row['growth_rate']:.4g} against exact {row['growth_exact']:.4g} /s"
+
+
 def unstable_map(runs: Path, out: Path) -> list[str]:
-    """The stability map drawn from the fitted exponent ``growth_rate`` (issue 23), with the theory's
-    boundary kappa_g c_a = 1 and its iso-exponent lines sigma (kappa_g c_a - 1) = 1, 5 /s."""
+    """The stability map drawn from the fitted exponent ``growth_rate``, with the exact boundary of
+    the engine's sampled-data loop for the base's delta (:func:`jaxtvfc.stability.boundary`, per
+    kappa_g) and the iso-exponent lines sigma (kappa_g c_a - 1) = 1, 5 /s (exact for delta = 1)."""
+    from jaxtvfc import stability
+
     table, manifest = load(runs / "unstable_map")
     fig = heatmap(table, "attack[0].c_a", "gains.kappa_g", "growth_rate",
                   scales={"attack[0].c_a": "log", "gains.kappa_g": "log"}, label="growth rate [1/s]",
-                  title="unstable_map: fitted growth rate of the tracking error, mode none")
+                  title="unstable_map: fitted growth rate, mode none, delta = 1")
     ax = fig.axes[0]
     ca = np.sort(table["attack[0].c_a"].unique())
-    import jaxtvfc
-
-    # sigma of the base scenario (every cell shares it): the theory's exponent sigma (kappa_g c_a - 1).
-    base = jaxtvfc.load_scenario(jaxtvfc.io.scenario_file("studies/base_unstable.toml"))
+    base = _base_unstable()
+    delta = float(np.asarray(base.params.attack_scale)[0])
+    # sigma of the base scenario (every cell shares it): the exponent sigma (kappa_g c_a - 1) of delta = 1.
     sigma = float(np.asarray(base.params.sigma).reshape(-1)[0])
-    ax.plot(ca, 1.0 / ca, "w--", lw=2.0, label=r"$\kappa_g c_a = 1$ (theory: growth 0)")
+    kg = np.geomspace(float(table["gains.kappa_g"].min()), float(table["gains.kappa_g"].max()), 41)
+    c_star = np.array([stability.boundary(_with_attack(base, kappa_g=k), delta) / k for k in kg])
+    # black: the stable cells left of it are blank (nothing fitted)
+    ax.plot(c_star, kg, "k--", lw=2.0, label=rf"exact boundary ($\delta = {delta:g}$, sampled-data loop)")
     for lam, style in ((1.0, ":"), (5.0, "-.")):
         ax.plot(ca, (1.0 + lam / sigma) / ca, "w" + style, lw=1.2,
-                label=rf"theory $\sigma(\kappa_g c_a - 1) = {lam:g}$ /s")
-    cell = table.groupby(["attack[0].c_a", "gains.kappa_g"])[["growth_rate", "unstable"]].mean().reset_index()
+                label=rf"$\sigma(\kappa_g c_a - 1) = {lam:g}$ /s")
+    cols = ["growth_rate", "unstable", "growth_exact", "growth_exact_ct", "growth_detect"]
+    cell = table.groupby(["attack[0].c_a", "gains.kappa_g"])[cols].mean().reset_index()
+    a = _fit_vs_exact(cell)
     product = cell["attack[0].c_a"] * cell["gains.kappa_g"]
-    theory = sigma * (product - 1.0)
-    unstable_th = product > 1.0 + 1e-9
-    on_diag = np.isclose(product, 1.0)
-    sim = cell["unstable"] > 0.5
-    agree = float((unstable_th == sim)[~on_diag].mean())
-    rel = ((cell["growth_rate"] - theory).abs() / theory)[unstable_th]
-    # The fixed step's own exponent: x_{k+1} = (1 + dt lambda) x_k grows at ln(1 + dt lambda) / dt.
-    discrete = np.log1p(base.config.dt * theory.clip(lower=0.0)) / base.config.dt
-    rel_d = ((cell["growth_rate"] - discrete).abs() / discrete)[unstable_th]
-    stable_max = float(cell["growth_rate"][~unstable_th & ~on_diag].abs().max())
+    lyap = sigma * (product - 1.0)
+    dev_ct = float((cell["growth_exact_ct"] - lyap).abs().max())
+    gap = ((cell["growth_exact_ct"] - cell["growth_exact"]) / cell["growth_exact"])[cell["growth_exact"] > 0]
+    kc_star = c_star * kg
     ax.set_ylim(float(table["gains.kappa_g"].min()), float(table["gains.kappa_g"].max()))
-    place_legend(ax)  # the heatmap's marks and the theoretical lines, below the panel
+    place_legend(ax)  # the heatmap's marks and the lines, below the panel
     save_figure(fig, out / "unstable_map")
     close(fig)
     return ["## Unstable-attack stability map (`unstable_map`)", "", "![unstable_map](unstable_map.png)", "",
-            f"{len(cell)} cells (c_a x kappa_g, log-spaced 0.1..10), mode `none`, 30 s after the onset, coloured by "
-            "the fitted exponent `growth_rate` (least-squares slope of ln max_i |x_i - h_i| over the attack window, "
-            "between `metrics.growth_floor` and `metrics.growth_ceiling`: independent of the horizon and of "
-            "`divergence_bound`; docs/metrics.md). "
-            f"Off the diagonal kappa_g c_a = 1 (where the theory's exponent is 0), `unstable` (growth rate > "
-            f"`metrics.growth_tol`) agrees with kappa_g c_a > 1 in {100 * agree:.1f} % of the cells. Over the "
-            f"{int(unstable_th.sum())} cells with kappa_g c_a > 1 the fitted exponent is within "
-            f"{100 * float(rel.median()):.2g} % (median) and {100 * float(rel.max()):.2g} % (max) of the theory's "
-            f"sigma (kappa_g c_a - 1), and within {100 * float(rel_d.median()):.2g} % (median) and "
-            f"{100 * float(rel_d.max()):.2g} % (max) of the fixed step's own exponent ln(1 + dt lambda)/dt (the large "
-            f"exponents of the top right corner are where the two differ: dt lambda is not small there); the largest "
-            f"|growth rate| of a stable cell is {stable_max:.3g} /s.", ""]
+            f"{len(cell)} cells (c_a x kappa_g, log-spaced 0.1..10), mode `none`, delta = {delta:g}, 30 s after the "
+            "onset, coloured by the fitted exponent `growth_rate` (least-squares slope of ln max_i |x_i - h_i| over "
+            "the top three decades of the band the run reached; blank: nothing fitted; docs/metrics.md). The "
+            "reference is the exact exponent of the engine's sampled-data loop, ln rho(Phi + Gamma K)/dt "
+            "(`growth_exact`, `jaxtvfc.stability`). For delta = 1 it is Sec. III-B's Lyapunov derivative: the "
+            "continuous exponent equals sigma (kappa_g c_a - 1) where that is the slowest-decaying mode "
+            f"(largest |continuous - sigma (kappa_g c_a - 1)| over the cells: {dev_ct:.3g} /s, the stable cells, "
+            "where a formation mode decays slower), and the exact boundary found by the root finder is kappa_g c_a "
+            f"= {kc_star.min():.6f}..{kc_star.max():.6f} over kappa_g. The sampled exponent sits below the "
+            f"continuous one by {100 * float(gap.median()):.2g} % (median) to {100 * float(gap.max()):.2g} % (max) "
+            f"over the {a['n_unst']} unstable cells (dt lambda is not small in the top right corner).", "",
+            f"Over the {a['n_fit_unst']} fitted unstable cells whose exact exponent is above the detection floor, "
+            f"`growth_rate` is within {100 * a['rel_med']:.2g} % (median), {100 * a['rel_p90']:.2g} % (90th "
+            f"percentile) and {100 * a['rel_max']:.2g} % (max) of the exact sampled exponent "
+            f"(the worst: {_cell_text(a['worst'], ('attack[0].c_a', 'gains.kappa_g'))}). "
+            f"`unstable` is now a test (the lower 95 % bound `growth_rate_lo` > 0): it calls {a['false_pos']} of the "
+            f"{a['n_stable']} stable cells unstable, misses {a['missed_det']} of the {a['n_det']} unstable cells "
+            f"whose exact exponent is above the run's detection floor `growth_detect` (median {a['detect']:.3g} /s: "
+            "the slowest growth that fills two levels of the band from the error at onset by the end of the run), "
+            f"and does not call the {a['missed_floor']} unstable cells below that floor.", ""]
+
+
+def unstable_uhybrid(runs: Path, out: Path) -> list[str]:
+    """The U-hybrid map delta x kappa_g c_a: fitted exponent, exact boundary (sampled-data and
+    continuous) and the paper's delta = 1 rule kappa_g c_a = 1."""
+    from jaxtvfc import stability
+
+    table, manifest = load(runs / "unstable_uhybrid")
+    base = _base_unstable()
+    kg = float(np.asarray(base.params.kappa_g)[0])
+    fig = heatmap(table, "attack[0].c_a", "attack[0].delta", "growth_rate",
+                  scales={"attack[0].c_a": "log", "attack[0].delta": "linear"}, label="growth rate [1/s]",
+                  title=f"unstable_uhybrid: fitted growth rate, kappa_g = {kg:g}")
+    ax = fig.axes[0]
+    deltas = np.linspace(float(table["attack[0].delta"].min()), float(table["attack[0].delta"].max()), 45)
+    kc = np.array([stability.boundary(base, d) for d in deltas])
+    ax.plot(kc / kg, deltas, "w--", lw=2.0, label="exact boundary (sampled-data loop)")
+    ax.axvline(1.0 / kg, color="w", ls=":", lw=1.2, label=r"$\kappa_g c_a = 1$ (the $\delta = 1$ rule)")
+    ax.set_ylim(float(table["attack[0].delta"].min()), float(table["attack[0].delta"].max()))
+    place_legend(ax)
+    save_figure(fig, out / "unstable_uhybrid")
+    close(fig)
+    cols = ["growth_rate", "unstable", "growth_exact", "growth_exact_ct", "growth_detect"]
+    cell = table.groupby(["attack[0].delta", "attack[0].c_a"])[cols].mean().reset_index()
+    a = _fit_vs_exact(cell)
+    product = kg * cell["attack[0].c_a"]
+    rule = product > 1.0
+    unst = cell["growth_exact"] > 0
+    wrong = int((rule != unst).sum())
+    lines = ["## U-hybrid stability map (`unstable_uhybrid`)", "", "![unstable_uhybrid](unstable_uhybrid.png)", "",
+             f"{len(cell)} cells (delta 0.25..3 x c_a 0.05..5 log-spaced, kappa_g = {kg:g}), the U-hybrid attack of "
+             "Figs. 9-12 (x_hat = delta x + Delta - c_a xi, Delta = [-2, -2]) on agent 1 from 10 s, mode `none`, one "
+             "seed. With delta != 1 the tracking error feeds back into xi (`jaxtvfc.stability`), so the boundary "
+             f"is not kappa_g c_a = 1: the paper's rule misclassifies {wrong} of the {len(cell)} cells. Exact "
+             "boundary (root of the sampled-data exponent; continuous in brackets):", "",
+             "| delta | kappa_g c_a at the boundary |", "|---|---|"]
+    for d in (0.25, 0.5, 1.0, 1.5, 2.0, 3.0):
+        lines.append(f"| {d:g} | {stability.boundary(base, d):.4f} ({stability.boundary(base, d, sampled=False):.4f}) |")
+    lines += ["", f"Over the {a['n_fit_unst']} fitted unstable cells whose exact exponent is above the detection "
+              f"floor, `growth_rate` is within {100 * a['rel_med']:.2g} % (median), {100 * a['rel_p90']:.2g} % (90th "
+              f"percentile) and {100 * a['rel_max']:.2g} % (max) of the exact sampled exponent (the worst: "
+              f"{_cell_text(a['worst'], ('attack[0].delta', 'attack[0].c_a'))}; the cells near the boundary, whose "
+              "slow growth does not carry the error to the ceiling within the run, so the fit keeps part of the "
+              "forced response of Delta and (delta - 1) h: docs/metrics.md). `unstable` "
+              f"calls {a['false_pos']} of the {a['n_stable']} stable cells unstable, misses {a['missed_det']} of the "
+              f"{a['n_det']} unstable cells above the detection floor (median {a['detect']:.3g} /s), and does not call "
+              f"the {a['missed_floor']} unstable cells below it.", ""]
+    return lines
+
+
+def unstable_points(runs: Path, out: Path) -> list[str]:
+    """The stability table (12 points x 64 seeds): exact sampled and continuous exponents, fitted
+    exponent with its t interval over seeds, and the coverage of the 95 % intervals."""
+    from jaxtvfc.tables import mean_interval
+
+    table, manifest = load(runs / "unstable_points")
+    base = _base_unstable()
+    kg = float(np.asarray(base.params.kappa_g)[0])
+    keys = ["attack[0].delta", "attack[0].c_a"]
+    lines = ["## Stability reference points (`unstable_points`)", "",
+             f"{table['variant'].nunique()} attacks on agent 1 (kappa_g = {kg:g}, mode `none`; delta = 1: the unstable "
+             "attack, Delta = 0; delta != 1: U-hybrid, Delta = [-2, -2]) x "
+             f"{table['draw'].nunique()} independent noise seeds (1000..1063, fresh: no test uses them). Exact: "
+             "`jaxtvfc.stability` (sampled = the engine's ZOH loop; continuous = max Re of the ODE's eigenvalues). "
+             "Fitted: mean `growth_rate` over the seeds with a fit, with the 95 % Student-t interval of that mean; "
+             "`se` the median per-run batch-means error; `unstable` the fraction of seeds the test calls unstable.",
+             "", "| delta | kappa_g c_a | exact sampled [1/s] | exact continuous [1/s] | fitted mean [95 % CI over seeds] "
+             "| seeds fitted | median se | per-run 95 % interval covers | unstable | detection floor [1/s] |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    cover_run, cover_grp, n_grp_pts = [], [], 0
+    cover_by: dict = {True: [], False: []}
+    bias_top: list = []
+    sd_top: list = []
+    K = 8
+    for (d, c), g in table.groupby(keys, sort=False):
+        ex, ct = float(g["growth_exact"].iloc[0]), float(g["growth_exact_ct"].iloc[0])
+        f = g["growth_rate"].dropna()
+        if len(f) >= 2:
+            m, lo, hi = mean_interval(f.to_numpy())
+            fit = f"{m:.5g} [{lo:.5g}, {hi:.5g}]"
+        else:
+            fit = "not fitted"
+        se = g["growth_rate_se"].median()
+        ok = g["growth_rate_lo"].notna()
+        r, lo_r = g.loc[ok, "growth_rate"], g.loc[ok, "growth_rate_lo"]
+        cov = ((lo_r <= ex) & (ex <= 2 * r - lo_r)).to_numpy()
+        cov_txt = f"{100 * cov.mean():.0f} %" if ok.any() else "-"
+        lines.append(f"| {d:g} | {kg * c:.3g} | {ex:.5g} | {ct:.5g} | {fit} | {len(f)} / {len(g)} | "
+                     f"{se:.2g} | {cov_txt} | {g['unstable'].mean():.2f} | {g['growth_detect'].median():.3g} |")
+        if ex > 0 and ok.any():
+            cover_run += list(cov)
+        if ex > 0 and len(f) == len(g):
+            n_grp_pts += 1
+            arr = g.sort_values("draw")["growth_rate"].to_numpy()
+            for k in range(len(arr) // K):
+                _, lo, hi = mean_interval(arr[k * K:(k + 1) * K])
+                cover_grp.append(lo <= ex <= hi)
+                cover_by[d == 1.0].append(lo <= ex <= hi)
+            if d != 1.0 and float(g["peak_error"].min()) >= float(np.asarray(base.params.growth_ceiling)):
+                bias_top.append(abs(float(arr.mean()) - ex) / ex)
+                sd_top.append(float(arr.std(ddof=1)) / ex)
+    cr, cg = np.mean(cover_run), np.mean(cover_grp)
+    se_r, se_g = np.sqrt(cr * (1 - cr) / len(cover_run)), np.sqrt(cg * (1 - cg) / len(cover_grp))
+    lines += ["", "**Coverage** of the 95 % intervals of the exact sampled exponent, over the unstable points:", "",
+              f"* per run (`growth_rate` +- t_{{0.975, m-1}} `growth_rate_se`, batch means over the fit's levels): "
+              f"{100 * cr:.1f} % of {len(cover_run)} runs (binomial se {100 * se_r:.1f} %);",
+              f"* over seeds (Student-t interval of the mean of {K} seeds): {100 * cg:.1f} % of {len(cover_grp)} "
+              f"intervals ({n_grp_pts} points x {len(cover_grp) // max(n_grp_pts, 1)} disjoint groups; binomial se "
+              f"{100 * se_g:.1f} %).", "",
+              f"By delta: {100 * np.mean(cover_by[True]):.0f} % of the {len(cover_by[True])} seed intervals of the "
+              f"delta = 1 points contain the exact value, {100 * np.mean(cover_by[False]):.0f} % of the "
+              f"{len(cover_by[False])} of the delta != 1 points. Once the error is metres to kilometres the noise "
+              "(millimetres) no longer moves ln e, so the seed spread is tiny, and an interval over seeds measures "
+              "only that spread. For delta != 1 the fit keeps a deterministic bias from the forced response of "
+              "Delta and (delta - 1) h, common to every seed: "
+              f"{_span(bias_top)} relative where every run reached the ceiling (seed spread {_span(sd_top)}), "
+              "more at the slow points whose band stops short of it (the table). The per-run batch-means "
+              "interval sees that curvature (the levels' slopes differ) and covers the exact value; it is "
+              "conservative (it over-covers). Cite a delta != 1 exponent with the per-run interval; the seed "
+              "interval is the Monte Carlo error of the mean fit, not of the exponent.", ""]
+    return lines
 
 
 def topology(runs: Path, out: Path) -> list[str]:
@@ -248,7 +435,7 @@ def main(argv=None) -> int:
              "Generated by `python -m jaxtvfc.analysis.studies` from the sweeps in `sweeps/studies/`; every number "
              "below is computed from their tables (wall times: README, and `run_info.json` beside this report "
              "after a run).", ""]
-    for fn in (strength_x_gain, unstable_map, topology, detector_chi):
+    for fn in (strength_x_gain, unstable_map, unstable_uhybrid, unstable_points, topology, detector_chi):
         lines += fn(runs, out)
     from jaxtvfc import io
 
