@@ -44,9 +44,10 @@ width in :math:`\ln e`; each level carries its own regression sums of :math:`y =
   :mod:`jaxtvfc.stability`) drives a bounded response of the size of the attack (metres in the
   studies), and slower modes decay relative to the dominant one as the error grows. Fitting only the
   top three decades of a run that reaches the default ceiling (1e6 m) keeps every point at >= 1e3 m,
-  where a metre-sized forced response is <= 1e-3 of the error (reasoning; measured on the study's
-  U-hybrid cells the fit then matches the exact exponent to < 0.4 %, against 1-62 % too high with the
-  earlier band [0.05, 1e4] m: docs/metrics.md);
+  where a metre-sized forced response is <= 1e-3 of the error (reasoning). Measured on the study base
+  (seed 0, U-hybrid, Delta = [-2, -2]): +0.008..+0.03 % off the exact exponent, against +7.8..+13.6 %
+  with the earlier whole band [0.05, 1e4] m (docs/metrics.md; the U-hybrid map in
+  ``results/studies/REPORT.md``);
 * ``growth_rate`` :math:`\hat\lambda = S_{sy}/S_{ss}` over the fit set (1/s; NaN with fewer than 3 points),
   ``growth_points`` its n;
 * ``growth_rate_se``: the *batch-means* error of :math:`\hat\lambda`. The levels are consecutive

@@ -161,9 +161,9 @@ def continuous_exponent(U_x, U_v) -> float:
 def sampled_exponent(U_x, U_v, dt: float) -> float:
     r""":math:`\ln\rho(\Phi + \Gamma[U_x\ U_v])/\Delta t` of the engine's ZOH step (1/s)."""
     m = U_x.shape[0]
-    I = np.eye(m)
-    Phi = np.block([[I, dt * I], [np.zeros((m, m)), I]])
-    Gam = np.vstack([0.5 * dt * dt * I, dt * I])
+    eye = np.eye(m)
+    Phi = np.block([[eye, dt * eye], [np.zeros((m, m)), eye]])
+    Gam = np.vstack([0.5 * dt * dt * eye, dt * eye])
     M = Phi + Gam @ np.hstack([U_x, U_v])
     rho = float(np.max(np.abs(np.linalg.eigvals(M))))
     return float(np.log(rho) / dt) if rho > 0 else -np.inf
@@ -273,7 +273,7 @@ def boundary(scenario, delta: Optional[float] = None, *, sampled: bool = True, c
     if sign.size == 0:
         return float("nan")
     j = int(sign[0])
-    c_star = brentq(f, cs[j], cs[j + 1], xtol=1e-13, rtol=1e-12)
+    c_star = float(brentq(f, cs[j], cs[j + 1], xtol=1e-13, rtol=np.float64(1e-12)))
     return float(np.asarray(p["kappa_g"]).reshape(-1)[int(np.argmax(on))] * c_star)
 
 

@@ -120,8 +120,9 @@ def test_the_engine_loop_is_phi_plus_gamma_k(delta, ca):
                                           np.asarray(p.attack_scale), np.asarray(p.attack_ca),
                                           np.asarray(p.attack_on))
     m = U_x.shape[0]
-    I = np.eye(m)
-    M = np.block([[I, DT * I], [np.zeros((m, m)), I]]) + np.vstack([0.5 * DT * DT * I, DT * I]) @ np.hstack([U_x, U_v])
+    eye = np.eye(m)
+    M = (np.block([[eye, DT * eye], [np.zeros((m, m)), eye]])
+         + np.vstack([0.5 * DT * DT * eye, DT * eye]) @ np.hstack([U_x, U_v]))
     z = d0.copy()
     for k in range(diff.shape[0]):
         np.testing.assert_allclose(diff[k].reshape(-1), z[:m], rtol=0, atol=1e-11 * max(1.0, np.abs(z).max()))
@@ -254,3 +255,49 @@ def test_growth_rate_of_the_closed_loop_is_the_exact_sampled_exponent():
             # growth_ceiling 1e4 over 16 levels: 3 decades are ~all of it (the earlier fit)
             r_old = float(jaxtvfc.simulate(old, seed=0, record_every=0).summary.growth_rate)
             assert abs(r_old - ex.sampled) > 0.005 * ex.sampled, (delta, ca, r_old, ex)
+
+
+def test_sweep_columns_are_each_rows_exact_exponents():
+    """The host-side sweep columns (``metrics = ["growth_exact", "growth_exact_ct"]``): per row the
+    reference of that row's numbers (a batched kappa_g and c_a, shared graph), NaN for a loop the
+    reference does not cover; a spec may ask for them."""
+    sc = tiny.scenario(MEMBER)
+    p = jaxtvfc.with_params(sc, attack_on=[1.0, 0.0, 0.0, 0.0], attack_ca=[2.0, 0.0, 0.0, 0.0]).params
+    leaves = {k: np.asarray(v) for k, v in p._asdict().items()}
+    kg = np.array([[2.0, 1.5, 2.0, 2.5], [1.0, 1.0, 1.0, 1.0], [2.0, 1.5, 2.0, 2.5]])
+    ca = np.array([[2.0, 0, 0, 0], [0.5, 0, 0, 0], [2.0, 0, 0, 0]])
+    leaves.update(kappa_g=kg, attack_ca=ca)
+    cols = stability.sweep_columns(sc.config, leaves, 3, {"kappa_g", "attack_ca"}, ("growth_exact", "growth_exact_ct"))
+    for r in range(3):
+        ex = stability.scenario_exponents((sc.config, p._replace(kappa_g=jnp.asarray(kg[r]), attack_ca=jnp.asarray(ca[r]))))
+        assert cols["growth_exact"][r] == ex.sampled and cols["growth_exact_ct"][r] == ex.continuous
+    assert cols["growth_exact"][0] > 0 > cols["growth_exact"][1]
+    other = tiny.scenario("2d_cl_gen")
+    assert np.isnan(stability.sweep_columns(other.config, leaves, 3, {"kappa_g"}, ("growth_exact",))["growth_exact"]).all()
+    assert stability.sweep_columns(sc.config, leaves, 3, set(), ("growth_rate",)) == {}
+    from jaxtvfc.sweep.spec import METRICS
+
+    assert set(stability.SWEEP_COLUMNS) <= set(METRICS)
+
+
+@pytest.mark.slow
+def test_per_run_intervals_cover_the_exact_exponent_over_fresh_seeds():
+    """Coverage: 3 unstable points (delta = 1, 2, 0.5) x 16 fresh seeds (2000..2015, used nowhere
+    else) on the study base: the per-run 95 % interval growth_rate +- (growth_rate - growth_rate_lo)
+    contains the exact sampled exponent in >= 90 % of the runs (measured on 64 other seeds x 10
+    points: 99.8 %, results/studies/REPORT.md), and the test calls every run unstable."""
+    sc = jaxtvfc.load_scenario(jaxtvfc.io.scenario_file("studies/base_unstable.toml"))
+    hits, n = 0, 0
+    for delta, ca in ((1.0, 0.75), (2.0, 1.0), (0.5, 1.0)):
+        bias = np.zeros((6, 2))
+        if delta != 1.0:
+            bias[0] = -2.0
+        q = jaxtvfc.with_params(sc, attack_scale=[delta] + [1.0] * 5, attack_ca=[ca] + [0.0] * 5, attack_bias=bias)
+        ex = stability.scenario_exponents(q).sampled
+        for seed in range(2000, 2016):
+            s = jaxtvfc.simulate(q, seed=seed, record_every=0).summary
+            r, lo = float(s.growth_rate), float(s.growth_rate_lo)
+            hits += int(lo <= ex <= 2 * r - lo)
+            n += 1
+            assert bool(s.unstable)
+    assert hits / n >= 0.9, (hits, n)
