@@ -273,7 +273,7 @@ def boundary(scenario, delta: Optional[float] = None, *, sampled: bool = True, c
     if sign.size == 0:
         return float("nan")
     j = int(sign[0])
-    c_star = float(brentq(f, cs[j], cs[j + 1], xtol=1e-13, rtol=np.float64(1e-12)))
+    c_star = float(brentq(f, cs[j], cs[j + 1], xtol=1e-13, rtol=np.float64(1e-12), full_output=False))  # type: ignore[arg-type]
     return float(np.asarray(p["kappa_g"]).reshape(-1)[int(np.argmax(on))] * c_star)
 
 
