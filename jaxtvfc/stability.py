@@ -49,9 +49,10 @@ eigenproblem is solved on one axis (:math:`2N` states); a matrix :math:`\sigma` 
 the full :math:`2Nn` system is used.
 
 Valid where the engine's loop is this linear system: mode ``none`` (no tuning, raw GPS), no
-actuator lag, no latency, ``sense_every = command_every = 1``, no replay delay; saturation and the
-noise do not change the exponent of the linearization. Elsewhere :func:`unsupported` names why and
-the sweep column is NaN. The attacks are taken as all on at once (the regime after the last onset,
+actuator lag, no latency, ``sense_every = command_every = 1``, no replay delay. The noise does not
+change the exponent; saturation (``realism.u_max`` finite) is ignored: the reference is the
+unsaturated loop, which a saturating run leaves once its command hits the bound. Elsewhere
+:func:`unsupported` names why and the sweep column is NaN. The attacks are taken as all on at once (the regime after the last onset,
 windows ending after the horizon).
 """
 
