@@ -224,6 +224,7 @@ def unstable_uhybrid(runs: Path, out: Path) -> list[str]:
     kc = np.array([stability.boundary(base, d) for d in deltas])
     ax.plot(kc / kg, deltas, "w--", lw=2.0, label="exact boundary (sampled-data loop)")
     ax.axvline(1.0 / kg, color="w", ls=":", lw=1.2, label=r"$\kappa_g c_a = 1$ (the $\delta = 1$ rule)")
+    ax.set_xlabel(rf"attack[0].c_a  ($\kappa_g c_a = {kg:g}\,c_a$)")
     ax.set_ylim(float(table["attack[0].delta"].min()), float(table["attack[0].delta"].max()))
     place_legend(ax)
     save_figure(fig, out / "unstable_uhybrid")

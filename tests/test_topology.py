@@ -110,7 +110,8 @@ def test_sweep_plan_merges_random_graphs_into_one_group(tmp_path):
     out = engine.run(g.config, iso, KEY, vary=g.varying, noise="common", engine="vmap").summary
     assert engine.cache_size() <= before + 1
     for name, x in out._asdict().items():
-        assert np.all(np.isfinite(np.asarray(x, float))), name
+        if name not in jaxtvfc.metrics.GROWTH_NAN:  # those are NaN where nothing was fitted (by design)
+            assert np.all(np.isfinite(np.asarray(x, float))), name
 
 
 def test_disconnected_mask_is_refused_naming_the_field():
