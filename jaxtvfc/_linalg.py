@@ -129,3 +129,20 @@ def agent_matvec(a, x):
 def slot_dot(w, x):
     """``einsum("is,isd->id", w, x)``: weighted sum over the (small) neighbour-slot axis."""
     return small_sum(w[..., None] * x, 1)
+
+
+def reached(t, t_on):
+    r"""``t >= t_on`` for a step time ``t = k dt``, exact on the step grid.
+
+    ``k dt`` is rounded: for ``t_on`` a multiple of ``dt`` in exact arithmetic, ``fl(k dt)`` may fall
+    one ulp short of ``fl(t_on)`` (``0.09 + 0.01 < 0.1`` in float64, ``5 x 0.01f < 0.05f`` in
+    float32) and the switch would come one step late. A tolerance of 64 ulps of ``t_on`` (far below
+    any step) makes the switch land on step ``k = t_on / dt`` exactly. ``t_on = inf`` is never
+    reached. The one rule of every time switch on the step grid: the tuning start
+    (:func:`jaxtvfc.controller.reached`), the attack windows (:func:`jaxtvfc.attacks.attack_active`)
+    and the metric windows (:func:`jaxtvfc.metrics.metrics_step`).
+    """
+    t = jnp.asarray(t)
+    t_on = jnp.asarray(t_on)
+    scale = jnp.where(jnp.isfinite(t_on), jnp.maximum(1.0, jnp.abs(t_on)), 1.0)
+    return t >= t_on - 64 * jnp.finfo(t.dtype).eps * scale

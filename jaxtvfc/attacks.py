@@ -130,7 +130,7 @@ def check_kind(kind: str, numbers: dict, field: str = "attack") -> None:
 
 def attack_active(params: Params, t: ScalarLike) -> AgentScalar:
     """1.0 where agent i's GPS is under attack at time ``t`` (window ``[t_start, t_end)``)."""
-    inside = (t >= params.attack_t_start) & (t < params.attack_t_end)
+    inside = _linalg.reached(t, params.attack_t_start) & ~_linalg.reached(t, params.attack_t_end)  # on the step grid
     return params.attack_on * inside.astype(params.attack_on.dtype)
 
 

@@ -41,11 +41,10 @@ def reached(t: ScalarLike, t_on: ScalarLike) -> Bool[Array, ""]:
 
     ``k dt`` is rounded: for ``t_on`` a multiple of ``dt`` in exact arithmetic, ``fl(k dt)`` may fall
     one ulp short of ``fl(t_on)`` and the switch would come one step late. A tolerance of 64 ulps
-    of ``t_on`` (far below any step) makes the switch land on step ``k = t_on / dt`` exactly.
+    of ``t_on`` (far below any step) makes the switch land on step ``k = t_on / dt`` exactly
+    (:func:`jaxtvfc._linalg.reached`, the rule the attack and metric windows share).
     """
-    t = jnp.asarray(t)
-    tol = 64 * jnp.finfo(t.dtype).eps * jnp.maximum(1.0, jnp.abs(t_on))
-    return t >= t_on - tol
+    return _linalg.reached(t, t_on)
 
 
 def formation_xi(

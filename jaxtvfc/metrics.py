@@ -69,7 +69,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 import jaxtvfc.graph as graph
-from jaxtvfc._linalg import safe_norm, small_sum
+from jaxtvfc._linalg import reached, safe_norm, small_sum
 from jaxtvfc._types import AgentBool, AgentInt, AgentScalar, AgentVector, Array, Bool, Int, Scalar
 from jaxtvfc.config import Config, Params
 
@@ -180,12 +180,15 @@ class MetricState(NamedTuple):
     w_klast: AgentInt
     w_prev_unrec: AgentBool
     w_unrec_end: AgentBool
+    w_cmax: AgentScalar
+    w_mdd: AgentScalar
     d_sum: AgentScalar
     d_n: AgentScalar
     d_min: AgentScalar
     d_kmin: AgentInt
     d_qe: AgentScalar
     d_ke: AgentInt
+    d_mdd: AgentScalar
 
 
 class Summary(NamedTuple):
@@ -211,16 +214,25 @@ class Summary(NamedTuple):
     peak_error: Scalar
     time_below: AgentScalar
     robustness: AgentScalar
+    robustness_mdd: AgentScalar
     recovery_rate: AgentScalar
     auc: AgentScalar
     irm: AgentScalar
+    dip_start: AgentScalar
     dip_end: AgentScalar
 
 
 NEW_SCALARS = ("growth_rate", "growth_rate_se", "growth_points", "unstable", "peak_error")
 """Summary scalars added by issue 23 (tables list them only where asked)."""
-PER_WINDOW = ("time_below", "robustness", "recovery_rate", "auc", "irm", "dip_end")
+PER_WINDOW = ("time_below", "robustness", "robustness_mdd", "recovery_rate", "auc", "irm", "dip_start", "dip_end")
 """Summary fields with one entry per attack window (agent), like ``detection_delay``."""
+PER_WINDOW_WORST = {"time_below": "max", "robustness": "min", "robustness_mdd": "min", "recovery_rate": "min",
+                    "auc": "min", "irm": "min", "dip_start": "min", "dip_end": "max"}
+"""How a table reduces a family field over a run's attack windows to one number: its worst window
+(the longest time below, the lowest robustness, AUC and IRM, the slowest recovery; the first dip
+start and the last dip end), NaN windows (below the significance gate) left out."""
+GATED = ("irm", "recovery_rate")
+"""Family fields that are NaN on a dip shallower than ``metrics.dip_min_depth`` (the gate)."""
 
 
 def init_metrics(cfg: Config, params: Params) -> MetricState:
@@ -246,7 +258,8 @@ def init_metrics(cfg: Config, params: Params) -> MetricState:
         w_below=za, w_qd=jnp.ones((cfg.n_agents,), dt), w_kd=neg, w_sum=za, w_n=za,
         w_min=jnp.ones((cfg.n_agents,), dt), w_kmin=neg, w_last=za, w_klast=neg,
         w_prev_unrec=jnp.zeros((cfg.n_agents,), bool), w_unrec_end=jnp.zeros((cfg.n_agents,), bool),
-        d_sum=za, d_n=za, d_min=jnp.ones((cfg.n_agents,), dt), d_kmin=neg, d_qe=za, d_ke=neg,
+        w_cmax=za, w_mdd=za,
+        d_sum=za, d_n=za, d_min=jnp.ones((cfg.n_agents,), dt), d_kmin=neg, d_qe=za, d_ke=neg, d_mdd=za,
     )
 
 
@@ -275,17 +288,17 @@ def metrics_step(
     dtype = index.dtype
     t = k.astype(dtype) * cfg.dt
     dt = jnp.asarray(cfg.dt, dtype)
-    after = t >= attack_onset(params)
+    after = reached(t, attack_onset(params))
     loss = 1.0 - index
     cum = m.cum_loss + jnp.where(after, loss * dt, 0.0)
     unrec = after & (index < index_ref - params.recover_eps)
     restoration = jnp.where(unrec, cum, m.restoration)
     last = jnp.where(unrec, k, m.last_unrecovered)
     min_index = jnp.where(after, jnp.minimum(m.min_index, index), m.min_index)
-    in_w = ((t >= params.window[0]) & (t < params.window[1])).astype(dtype) * dt
+    in_w = (reached(t, params.window[0]) & ~reached(t, params.window[1])).astype(dtype) * dt
     first = jnp.where((m.first_alarm < 0) & alarm & (active > 0), k, m.first_alarm)
     first_active = jnp.where((m.first_active < 0) & (active > 0), k, m.first_active)
-    clean = (((params.attack_on <= 0) | (t < params.attack_t_start)) & ~diverged).astype(dtype)
+    clean = (((params.attack_on <= 0) | ~reached(t, params.attack_t_start)) & ~diverged).astype(dtype)
 
     # Stability: regression sums of y = ln e over the fit band (module docstring).
     e = jnp.max(safe_norm(x_tilde))
@@ -299,9 +312,11 @@ def metrics_step(
     # Resilience family per attack window (module docstring).
     ts = params.attack_t_start
     attacked = params.attack_on > 0
-    in_seg = attacked & (t >= ts) & (t < segment_end(params))
-    # The dip's first sample t_d: the step before the onset (the onset step itself at t_s <= 0).
-    pre = attacked & (((t < ts) & (t + dt >= ts)) | (in_seg & (m.w_kd < 0)))
+    in_seg = attacked & reached(t, ts) & ~reached(t, segment_end(params))
+    # The dip's first sample t_d: the step before the onset (the onset step itself at t_s <= 0),
+    # both steps on the grid by the same rule as the window (t_{k+1} = (k + 1) dt, not t + dt).
+    t_next = (k + 1).astype(dtype) * cfg.dt
+    pre = attacked & ((~reached(t, ts) & reached(t_next, ts)) | (in_seg & (m.w_kd < 0)))
     unrec_now = in_seg & (index < index_ref - params.recover_eps)
     kk = jnp.broadcast_to(k, (cfg.n_agents,)).astype(jnp.int32)
     idx = jnp.broadcast_to(index, (cfg.n_agents,))
@@ -311,6 +326,11 @@ def metrics_step(
     w_min = jnp.where(lower, idx, m.w_min)
     w_kmin = jnp.where(lower, kk, m.w_kmin)
     w_kd = jnp.where(pre, kk, m.w_kd)
+    # Maximum drawdown over the dip: the running peak from t_d and the deepest relative fall below it.
+    cmax = jnp.where(pre, idx, jnp.maximum(m.w_cmax, idx))
+    fall = jnp.where(cmax > 0, (cmax - idx) / jnp.where(cmax > 0, cmax, 1.0), 0.0)
+    w_cmax = jnp.where(pre | in_seg, cmax, m.w_cmax)
+    w_mdd = jnp.where(pre, 0.0, jnp.where(in_seg, jnp.maximum(m.w_mdd, fall), m.w_mdd))
     snap = in_seg & (m.w_prev_unrec | (m.d_ke <= w_kd))
     return MetricState(
         cum_loss=cum,
@@ -343,17 +363,21 @@ def metrics_step(
         w_klast=jnp.where(in_seg, kk, m.w_klast),
         w_prev_unrec=jnp.where(in_seg, unrec_now, m.w_prev_unrec),
         w_unrec_end=jnp.where(in_seg, unrec_now, m.w_unrec_end),
+        w_cmax=w_cmax,
+        w_mdd=w_mdd,
         d_sum=jnp.where(snap, w_sum, m.d_sum),
         d_n=jnp.where(snap, w_n, m.d_n),
         d_min=jnp.where(snap, w_min, m.d_min),
         d_kmin=jnp.where(snap, w_kmin, m.d_kmin),
         d_qe=jnp.where(snap, idx, m.d_qe),
         d_ke=jnp.where(snap, kk, m.d_ke),
+        d_mdd=jnp.where(snap, w_mdd, m.d_mdd),
     )
 
 
 def _resilience_family(cfg: Config, params: Params, m: MetricState):
-    """Per-window ``time_below, robustness, recovery_rate, auc, irm, dip_end`` (module docstring)."""
+    """Per-window ``time_below, robustness, robustness_mdd, recovery_rate, auc, irm, dip_start, dip_end``
+    (module docstring); ``irm`` and ``recovery_rate`` NaN on a dip shallower than ``dip_min_depth``."""
     dtype = m.w_sum.dtype
     dt = jnp.asarray(cfg.dt, dtype)
     # The dip ends at the segment's end when the last segment step is unrecovered.
@@ -364,6 +388,7 @@ def _resilience_family(cfg: Config, params: Params, m: MetricState):
     k_min = jnp.where(full, m.w_kmin, m.d_kmin)
     q_e = jnp.where(full, m.w_last, m.d_qe)
     k_e = jnp.where(full, m.w_klast, m.d_ke)
+    mdd = jnp.where(full, m.w_mdd, m.d_mdd)
     k_d, q_d = m.w_kd, m.w_qd
     ok = (params.attack_on > 0) & (k_e >= 0) & (n >= 2.0)
     n_safe = jnp.where(ok, n, 2.0)
@@ -379,19 +404,26 @@ def _resilience_family(cfg: Config, params: Params, m: MetricState):
     ra = jnp.abs((q_e - q_min) / jnp.where(decline, q_d - q_min, 1.0))
     tapl = q_d - auc
     irm = jnp.where(decline, q_min * ratio * ra / (tapl + 1.0), q_d / (tapl + 1.0))
+    # The significance gate: a dip no deeper than the index's own fluctuation has no meaningful
+    # decline and recovery rates (IRM ~ 1 / depth^2): NaN, so tables count it instead of averaging it.
+    significant = (q_d - q_min) >= params.dip_min_depth
+    nan = jnp.full_like(auc, jnp.nan)
     zero = jnp.zeros_like(auc)
     return (
         jnp.where(ok, m.w_below, zero),
         jnp.where(ok, q_min, zero),
-        jnp.where(ok, rate, zero),
+        jnp.where(ok, 1.0 - mdd, zero),
+        jnp.where(ok, jnp.where(significant, rate, nan), zero),
         jnp.where(ok, auc, zero),
-        jnp.where(ok, irm, zero),
+        jnp.where(ok, jnp.where(significant, irm, nan), zero),
+        jnp.where(ok, k_d.astype(dtype) * dt, -1.0),
         jnp.where(ok, k_e.astype(dtype) * dt, -1.0),
     )
 
 
 def finalize(cfg: Config, params: Params, m: MetricState, n_steps: int) -> Summary:
-    """Turn running summaries into a :class:`Summary` (no NaN or inf by construction)."""
+    """Turn running summaries into a :class:`Summary` (no NaN or inf by construction, except the
+    gated ``irm`` and ``recovery_rate`` of a dip below ``metrics.dip_min_depth``: NaN)."""
     dtype = m.cum_loss.dtype
     dt = jnp.asarray(cfg.dt, dtype)
     t_a = attack_onset(params)
@@ -441,8 +473,10 @@ def finalize(cfg: Config, params: Params, m: MetricState, n_steps: int) -> Summa
         peak_error=m.peak_error,
         time_below=fam[0],
         robustness=fam[1],
-        recovery_rate=fam[2],
-        auc=fam[3],
-        irm=fam[4],
-        dip_end=fam[5],
+        robustness_mdd=fam[2],
+        recovery_rate=fam[3],
+        auc=fam[4],
+        irm=fam[5],
+        dip_start=fam[6],
+        dip_end=fam[7],
     )

@@ -344,6 +344,11 @@ class Params(NamedTuple):
         "metrics.index_threshold", (), 0.9,
         "threshold θ of `time_below` (time with I < θ in each attack window; resmetric's "
         "`time_below_threshold`)", lo=0.0, hi=1.0)]
+    dip_min_depth: Annotated[Scalar, Decl(
+        "metrics.dip_min_depth", (), 0.01,
+        "significance gate of the resilience family: a dip with Q(t_d) − min Q below this gets NaN "
+        "`irm` and `recovery_rate` (0.01: above the attack-free index's largest fall within 3 s, "
+        "7.0e-3 over 16 seeds of the paper's scenarios; docs/metrics.md)", lo=0.0)]
     # realism: beyond the ideal model
     u_max: Annotated[Scalar, Decl(
         "realism.u_max", (), math.inf, "actuator saturation on \\|u_i\\|", unit="m/s²", lo=0.0, lo_open=True,

@@ -10,10 +10,17 @@ test-only dependency (the ``dev`` extra):
 
 * ``time_below``  == ``time_below_threshold(segment, 100 theta)[-1] * dt``;
 * ``robustness``  == ``Q_t_r = min(dip)`` (the robustness term of resmetric's IRM);
+* ``robustness_mdd`` == ``1 + calculate_max_drawdown(dip)[0]`` (resmetric's 1 - MDD; its MDD is signed);
 * ``auc``         == ``get_dip_auc(q, [dip])``;
 * ``irm``         == ``get_max_dip_integrated_resilience_metric(q, [dip])`` (where the dip declines;
   ``Q_t_d / (TAPL + 1)`` where it does not, which resmetric refuses);
 * ``recovery_rate`` == ``dip_to_recovery_rate((t_d, t_ns))`` in seconds.
+
+These comparisons run with the significance gate off (``dip_min_depth = 0``); the gate itself is
+checked on its own (NaN exactly where ``Q_t_d - Q_t_r`` is below it). The export to resmetric's input
+(``jaxtvfc.tables.resmetric_figure``) is checked end to end on a tiny closed-loop run: resmetric's own
+front door (``resmetric.plot.create_plot_from_data``, the function behind its CLI) reads the export
+and its bars equal our family on the same dips.
 
 Each window's dip is located in NumPy from its definition (from the step before the onset to the
 first step from which the segment stays recovered). That the closed loop feeds these functions
@@ -104,26 +111,31 @@ def _case(name: str, onset: float = 0.12) -> dict:
 CASES = ("recovered", "unrecovered", "diverged", "overlap", "no_attack")
 
 
-def _run(case: dict):
+def _run(case: dict, gate: float = 0.0, dtype=jnp.float64, window=WINDOW):
     sc = tiny.scenario("2d_none_gen")
     sc = jaxtvfc.with_params(sc, attack_on=case["on"], attack_t_start=case["ts"], attack_t_end=case["te"],
-                             window=np.asarray(WINDOW), recover_eps=EPS, index_threshold=THETA)
-    f = functools.partial(jnp.asarray, dtype=jnp.float64)
+                             window=np.asarray(window), recover_eps=EPS, index_threshold=THETA,
+                             dip_min_depth=gate)
+    if dtype != jnp.float64:
+        sc = sc._replace(params=jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype)
+                                                       if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x,
+                                                       sc.params))
+    f = functools.partial(jnp.asarray, dtype=dtype)
     s = _fold(sc.config, sc.params, f(case["q"]), f(case["ref"]), jnp.asarray(case["alarm"]), f(case["active"]),
               jnp.asarray(case["diverged"]), f(case["x_tilde"]))
     return sc, {k: np.asarray(v) for k, v in s._asdict().items()}
 
 
-def _reference(case: dict) -> dict:
+def _reference(case: dict, window=WINDOW) -> dict:
     """The scalar summaries from the module docstring's definitions, in NumPy."""
     q, ref, on, ts = case["q"], case["ref"], case["on"] > 0, case["ts"]
     alarm, act, div = case["alarm"], case["active"], case["diverged"]
-    t_a = ts[on].min() if on.any() else WINDOW[0]
+    t_a = ts[on].min() if on.any() else window[0]
     after = T >= t_a
     unrec = np.nonzero(after & (q < ref - EPS))[0]
     last = unrec[-1] if unrec.size else -1
     k = np.arange(K)
-    in_w = (T >= WINDOW[0]) & (T < WINDOW[1])
+    in_w = (T >= window[0]) & (T < window[1])
     first_alarm = np.array([np.argmax(alarm[:, i] & (act[:, i] > 0)) if np.any(alarm[:, i] & (act[:, i] > 0))
                             else -1 for i in range(4)])
     first_active = np.array([np.argmax(act[:, i] > 0) if np.any(act[:, i] > 0) else -1 for i in range(4)])
@@ -137,7 +149,7 @@ def _reference(case: dict) -> dict:
         min_index=min(1.0, q[after].min()),
         modified_restoration=np.sum((ref - q)[in_w]) / np.sum(ref[in_w]),
         restoration_window=np.sum((1.0 - q)[in_w]) * DT,
-        mean_index_window=np.sum(q[in_w]) * DT / (WINDOW[1] - WINDOW[0]),
+        mean_index_window=np.sum(q[in_w]) * DT / (window[1] - window[0]),
         detected=first_alarm >= 0,
         detection_delay=np.where(first_alarm >= 0, (first_alarm - first_active) * DT, -1.0),
         false_alarm_rate=np.sum(clean & alarm) / max(np.sum(clean), 1),
@@ -195,6 +207,9 @@ def test_resilience_family_equals_resmetric(name):
         np.testing.assert_allclose(s["time_below"][w], resmetric.time_below_threshold(list(q[seg]), 100 * THETA)[-1] * DT,
                                    rtol=1e-12, atol=1e-15, err_msg="time_below")
         np.testing.assert_allclose(s["robustness"][w], dip.min(), rtol=1e-12, err_msg="robustness")
+        np.testing.assert_allclose(s["robustness_mdd"][w], 1.0 + resmetric.calculate_max_drawdown(list(dip))[0],
+                                   rtol=1e-12, err_msg="robustness_mdd")
+        np.testing.assert_allclose(s["dip_start"][w], b * DT, rtol=1e-12, err_msg="dip_start")
         auc = resmetric.get_dip_auc(list(q), [(b, e)])[(b, e)]
         np.testing.assert_allclose(s["auc"][w], auc, rtol=1e-10, err_msg="auc")
         np.testing.assert_allclose(s["recovery_rate"][w], resmetric.dip_to_recovery_rate((b * DT, e * DT)),
@@ -206,9 +221,9 @@ def test_resilience_family_equals_resmetric(name):
             irm = dip[0] / (dip[0] - auc + 1.0)
         np.testing.assert_allclose(s["irm"][w], irm, rtol=1e-9, err_msg="irm")
     for w in set(range(4)) - set(dips):
-        for field in ("time_below", "robustness", "recovery_rate", "auc", "irm"):
+        for field in ("time_below", "robustness", "robustness_mdd", "recovery_rate", "auc", "irm"):
             assert s[field][w] == 0.0, field
-        assert s["dip_end"][w] == -1.0
+        assert s["dip_end"][w] == -1.0 and s["dip_start"][w] == -1.0
 
 
 def test_the_family_cases_cover_each_dip_shape():
@@ -230,12 +245,77 @@ def test_the_family_cases_cover_each_dip_shape():
     assert shapes == {"two samples", "cut at the segment end", "declines", "no decline"}
 
 
-@pytest.mark.xfail(strict=True, reason="library (reported): metrics_step finds t_d by `t < t_s <= t + dt` with "
-                   "t + dt rounded (0.09 + 0.01 = 0.09999999999999999 < 0.1), so for an onset at 0.1 s the dip "
-                   "starts at the onset step, not the step before it")
 def test_the_dip_starts_the_step_before_an_onset_at_0_1_s():
+    """An onset on the step grid where ``t_d + dt`` rounds below it (``0.09 + 0.01 < 0.1`` in float64):
+    the dip starts at step 9, the step before the onset (it was located at step 10)."""
+    assert 0.09 + 0.01 < 0.1  # the rounding this test is about
     case = _case("recovered", onset=0.10)
     _, s = _run(case)
     (b, e) = _dips(case)[0][1]
     assert b == 9
+    np.testing.assert_allclose(s["dip_start"][0], 0.09, rtol=1e-12)
     np.testing.assert_allclose(s["recovery_rate"][0], 1.0 / ((e - b) * DT), rtol=1e-12)
+    dip = case["q"][b:e + 1]
+    np.testing.assert_allclose(s["auc"][0], resmetric.get_dip_auc(list(case["q"]), [(b, e)])[(b, e)], rtol=1e-10)
+    np.testing.assert_allclose(s["irm"][0], resmetric.get_max_dip_integrated_resilience_metric(
+        list(case["q"]), [(b, e)])[(b, e)], rtol=1e-9)
+    assert dip.min() < dip[0]
+
+
+def test_float32_windows_open_on_the_onset_step():
+    """In float32 ``k dt`` falls an ulp short of onsets and window edges on the grid (``5 x 0.01f <
+    0.05f``, ``30 x 0.01f < 0.3f``): the metric windows open on step ``t / dt`` all the same, so the
+    float32 fold equals the float64 one (onsets 0.05, 0.2, 0.3 s, the fixed window from 0.3 s)."""
+    assert np.float32(5) * np.float32(DT) < np.float32(0.05) and np.float32(30) * np.float32(DT) < np.float32(0.3)
+    case = _case("recovered", onset=0.05)
+    case["ts"] = np.array([0.05, 0.20, 15.0, 0.30])
+    case["active"] = case["on"][None, :] * ((T[:, None] >= case["ts"][None, :] - 1e-9)
+                                          & (T[:, None] < case["te"][None, :] - 1e-9))
+    _, s64 = _run(case, window=(0.30, 0.45))
+    _, s32 = _run(case, dtype=jnp.float32, window=(0.30, 0.45))
+    want = _reference(case, window=(0.30, 0.45))
+    for field in ("restoration", "time_to_recover", "modified_restoration", "restoration_window", "false_alarm_rate",
+                  "attack_onset", "time_below", "robustness", "robustness_mdd", "recovery_rate", "auc", "irm",
+                  "dip_start", "dip_end", "detection_delay"):
+        np.testing.assert_allclose(s32[field], s64[field], rtol=2e-5, atol=1e-6, err_msg=field)
+    for field in ("recovered", "detected"):
+        np.testing.assert_array_equal(s32[field], s64[field], err_msg=field)
+    np.testing.assert_allclose(s64["restoration_window"], want["restoration_window"], rtol=1e-12)
+    np.testing.assert_allclose(s64["dip_start"][[0, 1, 3]], [0.04, 0.19, 0.29], rtol=1e-12)
+
+
+@pytest.mark.parametrize("gate", [0.0, 0.1, 0.2, 0.5])
+def test_the_significance_gate_nans_irm_and_recovery_rate_below_its_depth(gate):
+    """``irm`` and ``recovery_rate`` are NaN exactly on the dips with ``Q_t_d - Q_t_r < dip_min_depth``;
+    the rest of the family does not move."""
+    case = _case("recovered")
+    _, off = _run(case)
+    _, on = _run(case, gate=gate)
+    q = case["q"]
+    depths = {w: q[b] - q[b:e + 1].min() for w, (_, (b, e)) in _dips(case).items()}
+    assert sorted(np.round(list(depths.values()), 3)) == [0.0, 0.3, 0.5]  # the cases straddle the gates
+    for w, depth in depths.items():
+        for field in ("irm", "recovery_rate"):
+            if depth < gate:
+                assert np.isnan(on[field][w]), (field, w)
+            else:
+                assert on[field][w] == off[field][w], (field, w)
+    for field in ("time_below", "robustness", "robustness_mdd", "auc", "dip_start", "dip_end"):
+        np.testing.assert_array_equal(on[field], off[field], err_msg=field)
+    for w in set(range(4)) - set(depths):
+        assert on["irm"][w] == 0.0 and on["recovery_rate"][w] == 0.0
+
+
+def test_float32_attack_window_opens_and_closes_on_its_steps():
+    """``attacks.attack_active`` shares the grid rule (``jaxtvfc._linalg.reached``): in float32 an
+    attack from 0.05 s to 0.3 s at dt = 0.01 is active from step 5 through step 29, as in float64."""
+    from jaxtvfc import attacks
+
+    p = tiny.scenario("2d_none_gen").params
+    p = p._replace(attack_on=jnp.asarray([1.0, 0.0, 0.0, 0.0]), attack_t_start=jnp.full(4, 0.05),
+                   attack_t_end=jnp.full(4, 0.30))
+    for dtype in (jnp.float32, jnp.float64):
+        q = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)
+                                   else x, p)
+        on = [float(attacks.attack_active(q, jnp.asarray(k, dtype) * jnp.asarray(DT, dtype))[0]) for k in range(40)]
+        assert np.nonzero(on)[0].tolist() == list(range(5, 30)), dtype
