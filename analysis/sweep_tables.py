@@ -15,8 +15,13 @@ r"""Aggregate tables of a sweep (host side; ``jaxtvfc table``).
 * ``recovered_frac``, ``diverged_frac``: fractions of the cell's runs; ``n_variants``,
   ``n_draws``, ``n_runs``.
 
-NaN values (``detection_delay`` where not every attacked agent was flagged) are left out of
-means and deviations. Cells keep the order of the variants (the spec's axis order).
+NaN values (``detection_delay`` where not every attacked agent was flagged; ``irm`` and
+``recovery_rate`` on a dip below the significance gate ``metrics.dip_min_depth``) are left out of
+means and deviations. The gated metrics (:data:`jaxtvfc.metrics.GATED`, and their per-agent
+columns) are heavy-tailed near the gate, so their cells also report the distribution over the
+cell's runs: ``<m>_median``, ``<m>_q05``, ``<m>_q95`` (NumPy's linear quantiles of the non-NaN
+runs) and ``<m>_nan``, the number of runs whose dip was gated out. Cells keep the order of the
+variants (the spec's axis order).
 """
 
 from __future__ import annotations
@@ -143,6 +148,16 @@ def aggregate(table, by: Optional[Sequence[str]] = None, metrics: Optional[Seque
         out[f"{m}_std"] = spread[m].to_numpy()
         out[f"{m}_ci_low"] = mean - half
         out[f"{m}_ci_high"] = mean + half
+    from jaxtvfc.metrics import GATED
+
+    for m in metrics:
+        if m.split("[")[0] not in GATED:
+            continue
+        col = cells[m]
+        out[f"{m}_median"] = col.median().to_numpy()
+        out[f"{m}_q05"] = col.quantile(0.05).to_numpy()
+        out[f"{m}_q95"] = col.quantile(0.95).to_numpy()
+        out[f"{m}_nan"] = col.apply(lambda c: int(c.isna().sum())).to_numpy()
     fr = cells[["recovered", "diverged"]].mean()
     out["recovered_frac"] = fr["recovered"].to_numpy()
     out["diverged_frac"] = fr["diverged"].to_numpy()

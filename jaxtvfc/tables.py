@@ -8,7 +8,9 @@ built, so ``import jaxtvfc`` does not pay for it.
   recorded step;
 * :func:`mean_interval` and :func:`t_half_width`: the mean of a Monte Carlo sample and its
   Student-t confidence interval, the one rule of every table that reports an interval of a mean
-  (``jaxtvfc table``, the scenario form of ``jaxtvfc sensitivity``).
+  (``jaxtvfc table``, the scenario form of ``jaxtvfc sensitivity``);
+* :func:`resmetric_figure`: one run's index series in resmetric's input format (a Plotly figure
+  as JSON, the file its ``resmetric`` command reads), with our dips and family beside it.
 """
 
 from __future__ import annotations
@@ -19,8 +21,8 @@ from typing import Any, Optional
 import numpy as np
 
 import jaxtvfc.metrics as metrics
-__all__ = ["SUMMARY_PER_AGENT", "SUMMARY_SCALARS", "mean_interval", "summary_frame", "t_half_width",
-           "timeseries_frame"]
+__all__ = ["SUMMARY_PER_AGENT", "SUMMARY_SCALARS", "mean_interval", "resmetric_figure", "summary_frame",
+           "t_half_width", "timeseries_frame"]
 
 
 def _per_agent(field: str) -> bool:
@@ -123,3 +125,71 @@ def mean_interval(x, level: float = 0.95, axis: int = 0):
     sd = x.std(axis, ddof=1) if n >= 2 else np.full(np.shape(m), np.nan)
     half = t_half_width(sd, n, level)
     return m, m - half, m + half
+
+
+def resmetric_figure(summary: metrics.Summary, traj, dt: float, *, index_threshold: float = 0.9,
+                     name: str = "I") -> dict:
+    r"""One run's index series as resmetric's input: a Plotly figure (``plotly.io.from_json``
+    reads it; resmetric's ``resmetric FILE`` command and ``resmetric.plot.create_plot_from_data``
+    take it), as a JSON-ready dict.
+
+    One trace, ``name``: ``x`` = the step index k (:math:`t = k\,dt`), ``y`` = the index
+    :math:`I(t_k)` (``eq:perf:index``). resmetric works on sample indices, so its dips are in k
+    and its recovery rate is per sample (ours per second: divide by dt). ``layout.meta.jaxtvfc``
+    holds what a reproduction needs: ``dt``; the twin's index ``index_ref`` (the recovery rule's
+    reference); per attacked agent (1-based, as in the scenario file) our dip ``[k_d, k_ns]``
+    (``dip_start``/``dip_end`` over dt) and our family (``jaxtvfc.metrics.PER_WINDOW``, NaN as
+    ``null``); ``manual_dips``, the dips in the text resmetric's ``--manual-dips`` parses; and
+    ``resmetric_cli``, the command that evaluates resmetric's family on exactly those dips
+    (``--threshold`` is resmetric's percent: 100 ``index_threshold``).
+
+    Args:
+        summary: the run's :class:`~jaxtvfc.metrics.Summary` (one scenario, host or device arrays).
+        traj: its recorded trajectory (:class:`~jaxtvfc.StepOut`), every step (``record_every = 1``).
+        dt: the step (``Config.dt``).
+        index_threshold: ``metrics.index_threshold`` of the run (for ``resmetric_cli``).
+        name: the trace name.
+
+    Returns:
+        the figure as a dict of lists, numbers and strings.
+
+    Raises:
+        ValueError: the trajectory is decimated (resmetric's dips are sample indices: a dip
+            between recorded samples would be rounded to other samples).
+    """
+    s = {k: np.asarray(v) for k, v in summary._asdict().items()}
+    t = np.asarray(traj.time, dtype=np.float64).reshape(-1)
+    k = np.rint(t / dt).astype(np.int64)
+    if k.size and (k[0] != 0 or np.any(np.diff(k) != 1)):
+        raise ValueError(f"record_every: the export needs every step recorded (record_every = 1); this "
+                         f"trajectory holds every {int(k[1] - k[0]) if k.size > 1 else '?'}th step")
+
+    def num(x):
+        x = float(x)
+        return x if np.isfinite(x) else None
+
+    dips, family = {}, {}
+    for i in np.nonzero(s["dip_end"].reshape(-1) >= 0)[0]:
+        kd, ke = (int(np.rint(s[f].reshape(-1)[i] / dt)) for f in ("dip_start", "dip_end"))
+        dips[str(i + 1)] = [kd, ke]
+        family[str(i + 1)] = {f: num(s[f].reshape(-1)[i]) for f in metrics.PER_WINDOW}
+    order = sorted({tuple(d) for d in dips.values()})  # agents with one onset share one dip
+    manual = "[" + ", ".join(f"({a}, {b})" for a, b in order) + "]"
+    return {
+        "data": [{"type": "scatter", "name": name, "x": k.tolist(),
+                  "y": np.asarray(traj.index, dtype=np.float64).reshape(-1).tolist()}],
+        "layout": {
+            "title": {"text": f"{name}: performance index (eq:perf:index) per step, dt = {dt:g} s"},
+            "xaxis": {"title": {"text": "step k (t = k dt)"}},
+            "meta": {"jaxtvfc": {
+                "dt": float(dt),
+                "index_threshold": float(index_threshold),
+                "index_ref": np.asarray(traj.index_ref, dtype=np.float64).reshape(-1).tolist(),
+                "dips": dips,
+                "family": family,
+                "manual_dips": manual,
+                "resmetric_cli": f"resmetric FILE --manual-dips \"{manual}\" --bars --rec-ab --dip-auc --irm --time "
+                                 f"--threshold {100 * index_threshold:g} --silent --save resmetric.html",
+            }},
+        },
+    }

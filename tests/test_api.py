@@ -105,8 +105,8 @@ MODULE_ALL = {
         "zero_noise",
     },
     "sensors": {"Readings", "SensorState", "init_sensors", "relative_noise", "sensors_step"},
-    "tables": {"SUMMARY_PER_AGENT", "SUMMARY_SCALARS", "mean_interval", "summary_frame", "t_half_width",
-               "timeseries_frame"},
+    "tables": {"SUMMARY_PER_AGENT", "SUMMARY_SCALARS", "mean_interval", "resmetric_figure", "summary_frame",
+               "t_half_width", "timeseries_frame"},
     "estimator": {"EIFState", "covariance", "eif_predict", "eif_update_gps", "eif_update_relative", "init_eif"},
 }
 

@@ -319,3 +319,60 @@ def test_float32_attack_window_opens_and_closes_on_its_steps():
                                    else x, p)
         on = [float(attacks.attack_active(q, jnp.asarray(k, dtype) * jnp.asarray(DT, dtype))[0]) for k in range(40)]
         assert np.nonzero(on)[0].tolist() == list(range(5, 30)), dtype
+
+
+# --- the export to resmetric's input, end to end ---------------------------------------------------
+
+
+def _export_run(gain: float):
+    """A tiny closed-loop run (the ``2d_none_gen`` member's Config, its start on the formation:
+    same kernel) with two recovering dips: agent 1 attacked over [0.05, 0.10) s, agent 3 over
+    [0.15, 0.20) s, the gains scaled by ``gain`` so the index recovers inside 30 steps."""
+    sec = tiny.sections("2d_none_gen")
+    del sec["initial"]
+    sc = jaxtvfc.make_scenario(**sec)
+    assert sc.config == tiny.scenario("2d_none_gen").config
+    p = sc.params
+    sc = jaxtvfc.with_params(sc, attack_on=np.array([1.0, 0.0, 1.0, 0.0]), dip_min_depth=0.0, index_threshold=0.99,
+                             attack_t_start=np.array([0.05, 1.0, 0.15, 1.0]), attack_t_end=np.array([0.10, 9.0, 0.20, 9.0]),
+                             sigma=np.asarray(p.sigma) * gain, kappa_g=np.asarray(p.kappa_g) * gain / 2)
+    return sc, jax.device_get(jaxtvfc.simulate(sc, seed=3))
+
+
+@pytest.mark.parametrize("gain", [8.0, 15.0])
+def test_export_read_by_resmetric_reproduces_the_family(gain):
+    """``tables.resmetric_figure`` -> JSON -> resmetric's front door (``create_plot_from_data`` with our
+    dips as manual dips) -> its bars equal our in-jit family on the same dips: auc, irm, recovery rate
+    (per sample / dt), time below (its count x dt over the segment), robustness (its IRM's Q_t_r) to
+    1e-12; ``robustness_mdd`` to 1e-12 where the dip's highest sample before its trough is its first
+    (gain 8), and otherwise equal to resmetric's own rule, reproduced here in NumPy (gain 15: its
+    ``extract_mdd_from_dip`` takes ``dip[j]``, j the *rank* of the highest local maximum before the
+    trough among the maxima, not its sample index)."""
+    import json
+
+    from jaxtvfc import tables
+    from jaxtvfc.analysis import resmetric_check
+
+    sc, r = _export_run(gain)
+    fig = json.loads(json.dumps(tables.resmetric_figure(r.summary, r.trajectory, sc.config.dt, index_threshold=0.99)))
+    y = np.asarray(fig["data"][0]["y"])
+    np.testing.assert_array_equal(y, np.asarray(r.trajectory.index))
+    assert fig["data"][0]["x"] == list(range(K // 2))
+    assert fig["layout"]["meta"]["jaxtvfc"]["dips"] == {"1": [4, 14], "3": [14, 29]}
+    res = resmetric_check.reproduce(fig)
+    assert res["skipped"] == [] and len(res["rows"]) == 12
+    for row in res["rows"]:
+        if row["field"] == "robustness_mdd" and not res["peak_first"][row["agent"]]:
+            b, e = (int(v) for v in row["dip"].strip("()").split(","))
+            dip = y[b:e + 1]
+            trough = int(np.argmin(dip))
+            maxima = resmetric.detect_peaks(dip[:trough])
+            peak = dip[int(np.argmax(dip[maxima]))]  # resmetric 1.0.0rc31's indexing
+            np.testing.assert_allclose(row["resmetric"], 1.0 - (peak - dip.min()) / peak, rtol=1e-12)
+            assert abs(row["ours"] - row["resmetric"]) > 1e-3  # the conventions differ here
+            continue
+        np.testing.assert_allclose(row["ours"], row["resmetric"], rtol=1e-12, atol=1e-15, err_msg=str(row))
+    irm = [row["ours"] for row in res["rows"] if row["field"] == "irm"]
+    below = [row["ours"] for row in res["rows"] if row["field"] == "time_below"]
+    assert max(irm) > 0.1 and min(below) > 0.05  # not vacuous: a recovering dip, steps below theta
+    assert res["peak_first"] == ({1: True, 3: True} if gain == 8.0 else {1: True, 3: False})

@@ -1,5 +1,7 @@
 """``jaxtvfc run SCENARIO.toml --out DIR``: one scenario -> ``metrics.json``, ``timeseries.parquet``,
-``overview.png`` (the last two only when steps are recorded), and ``run_info.json`` last.
+``overview.png`` (the last two only when steps are recorded), and ``run_info.json`` last;
+``--export-resmetric [FILE]`` also writes the index series in resmetric's input format
+(:func:`jaxtvfc.tables.resmetric_figure`; default ``DIR/resmetric.json``; every step recorded).
 
 Every input, file or flag, is checked before any work (:mod:`jaxtvfc.cli._common`); the outputs
 are written atomically and ``run_info.json`` (the manifest of :mod:`jaxtvfc.io`) last, so an
@@ -8,7 +10,9 @@ interrupted directory never looks complete.
 ``metrics.json`` and the Python API write "did not happen" the same way, by one rule: the API's
 fixed-shape :class:`~jaxtvfc.metrics.Summary` holds ``-1`` beside a false flag
 (``detection_delay`` with ``detected``, ``diverged_time`` with ``diverged``); ``metrics.json``
-holds ``null`` in exactly those places and nowhere else. Every other number is finite in both.
+holds ``null`` in exactly those places and where the significance gate made ``irm`` or
+``recovery_rate`` NaN (a dip shallower than ``metrics.dip_min_depth``). Every other number is
+finite in both.
 """
 
 from __future__ import annotations
@@ -102,6 +106,10 @@ class RunCommand:
                        help="memory budget, e.g. 4GiB (default: the memory available on this machine)")
         add_precision(p)
         p.add_argument("--no-plot", action="store_true", help="skip overview.png")
+        p.add_argument("--export-resmetric", nargs="?", const="", default=None, metavar="FILE",
+                       help="also write the index series in resmetric's input format (a Plotly figure JSON, with "
+                            "our dips and resilience family in layout.meta; default OUT/resmetric.json); records "
+                            "every step (needs --record-every 1 or unset)")
         p.add_argument("--quiet", action="store_true", help="no progress line, no warnings")
         return p
 
@@ -118,6 +126,7 @@ class RunCommand:
         from jaxtvfc import io, limits, resources, tables
         from jaxtvfc.config import Config
         from jaxtvfc.defaults import validate
+        from jaxtvfc.errors import ScenarioError
         from jaxtvfc.params import check_plain
         from jaxtvfc.scenario import INPUT_KEYS
 
@@ -142,6 +151,14 @@ class RunCommand:
             every, every_field = args.record_every, "--record-every"
         else:
             every, every_field = cfg.record_every, "scenario.record_every"
+        if args.export_resmetric is not None:
+            if args.record_every not in (None, 1):
+                raise ScenarioError("--export-resmetric", f"needs every step recorded: --record-every 1 or no "
+                                    f"--record-every (got --record-every {args.record_every})")
+            every, every_field = 1, "--export-resmetric"
+            parent = Path(args.export_resmetric).resolve().parent if args.export_resmetric else None
+            if parent is not None and not parent.is_dir():
+                raise ScenarioError("--export-resmetric", f"the folder of {args.export_resmetric!r} does not exist")
         seed = limits.check_seed("scenario.seed", sc.seed) if args.seed is None else args.seed
         # 3. Sanity and resources (refused or warned), then the output directory, then work.
         estimate, warnings = resources.check_run(cfg, params, record_every=every, record_field=every_field,
@@ -181,6 +198,12 @@ class RunCommand:
                  x64=bool(jax.config.read("jax_enable_x64")))
         io.atomic_write_json(out / "metrics.json", m)
         written = ["metrics.json"]
+        if args.export_resmetric is not None:
+            path = Path(args.export_resmetric) if args.export_resmetric else out / "resmetric.json"
+            fig = tables.resmetric_figure(res.summary, res.trajectory, cfg.dt,
+                                          index_threshold=float(params.index_threshold), name=sc.name)
+            io.atomic_write_json(path, fig)
+            written.append(str(path) if args.export_resmetric else "resmetric.json")
         if every > 0:
             with io.atomic_path(out / "timeseries.parquet") as tmp:
                 tables.timeseries_frame(res.trajectory).to_parquet(tmp, index=False)

@@ -34,7 +34,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from jaxtvfc import io, tables
+from jaxtvfc import io, metrics as _metrics, tables
 from jaxtvfc.errors import SweepError
 
 __all__ = [
@@ -230,9 +230,10 @@ def key_column(values: list):
 ALWAYS = ("recovered", "diverged")
 """Flags every table holds, asked for or not (``jaxtvfc table``'s fractions, the heatmaps' hatching)."""
 
-AGENT_METRICS = ("detection_delay", "detected")
+AGENT_METRICS = ("detection_delay", "detected") + _metrics.PER_WINDOW
 """The per-agent metrics (of :data:`jaxtvfc.tables.SUMMARY_PER_AGENT`) a sweep table holds: a
-summary column over the attacked agents and one column per agent (:func:`metric_columns`)."""
+summary column over the attacked agents and one column per agent (:func:`metric_columns`): the
+detection metrics and the resilience family (:data:`jaxtvfc.metrics.PER_WINDOW`)."""
 assert set(AGENT_METRICS) <= set(tables.SUMMARY_PER_AGENT) and set(ALWAYS) <= set(tables.SUMMARY_SCALARS)
 
 
@@ -248,7 +249,11 @@ def metric_columns(summary: dict, attack_on: np.ndarray, metrics: tuple, n_agent
       ``detection_delay`` = the largest delay among them (the time until all are flagged; NaN
       unless all are); and one column per agent, ``detected[i]`` / ``detection_delay[i]``
       for agents ``i = 1..N`` numbered as in the scenario file (``agent = 1``): False / NaN for
-      an agent that is not attacked or not flagged (and for agents beyond a smaller group's N).
+      an agent that is not attacked or not flagged (and for agents beyond a smaller group's N);
+    * the resilience family per attack window (``irm``, ``time_below``, ...): one summary column,
+      the worst window of the attacked agents (:data:`jaxtvfc.metrics.PER_WINDOW_WORST`; a window
+      NaN by the significance gate is left out; NaN when none is attacked or all are NaN), and one
+      column per agent ``irm[i]``, NaN for an agent not attacked.
 
     Args:
         summary: Summary fields as ``(B, ...)`` arrays.
@@ -285,6 +290,20 @@ def metric_columns(summary: dict, attack_on: np.ndarray, metrics: tuple, n_agent
             d = np.concatenate([delay, np.full((B, pad), np.nan, delay.dtype)], axis=1)
             for i in range(n_agents_max):
                 out[f"detection_delay[{i + 1}]"] = d[:, i]
+    on = np.asarray(attack_on).reshape(B, -1) > 0
+    pad = np.full((B, n_agents_max - on.shape[1]), np.nan)
+    for name in metrics:
+        if name not in _metrics.PER_WINDOW:
+            continue
+        v = np.where(on, np.asarray(summary[name], dtype=np.float64).reshape(B, -1), np.nan)
+        valid = ~np.isnan(v)
+        worst = _metrics.PER_WINDOW_WORST[name]
+        fill = np.inf if worst == "min" else -np.inf
+        red = getattr(np.where(valid, v, fill), worst)(axis=1) if v.shape[1] else np.full(B, fill)
+        out[name] = np.where(valid.any(axis=1), red, np.nan)
+        v = np.concatenate([v, pad], axis=1)
+        for i in range(n_agents_max):
+            out[f"{name}[{i + 1}]"] = v[:, i]
     return out
 
 
