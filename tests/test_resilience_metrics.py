@@ -30,6 +30,7 @@ the right series is the NumPy oracle's business (``tests/test_reference.py``).
 from __future__ import annotations
 
 import functools
+import json
 
 import jax
 import jax.numpy as jnp
@@ -376,3 +377,121 @@ def test_export_read_by_resmetric_reproduces_the_family(gain):
     below = [row["ours"] for row in res["rows"] if row["field"] == "time_below"]
     assert max(irm) > 0.1 and min(below) > 0.05  # not vacuous: a recovering dip, steps below theta
     assert res["peak_first"] == ({1: True, 3: True} if gain == 8.0 else {1: True, 3: False})
+
+
+# --- the family in sweeps, tables and heatmaps -----------------------------------------------------
+
+
+FAMILY_SPEC = """
+[sweep]
+base = "base.toml"
+seeds = 2
+metrics = ["irm", "recovery_rate", "time_below", "robustness", "robustness_mdd", "auc", "dip_start", "dip_end",
+           "restoration"]
+[[sweep.grid]]
+key = "attack[0].bias"
+values = [[0.5, 0.5], [2, 2]]
+[[sweep.grid]]
+key = "metrics.dip_min_depth"
+values = [0.0, 0.5]
+"""
+
+
+def test_worst_window_columns_of_the_family():
+    """``store.metric_columns`` on hand-made summaries: per-agent columns NaN where not attacked, the
+    summary column the worst attacked window (min IRM, max time below), gated NaN windows left out."""
+    from jaxtvfc.sweep import store
+
+    on = np.array([[1, 0, 1], [1, 1, 0], [0, 0, 0]], float)
+    irm = np.array([[0.4, 0.0, 0.2], [np.nan, 0.3, 0.0], [0.0, 0.0, 0.0]])
+    below = np.array([[0.1, 0.0, 0.3], [0.2, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    summary = dict(restoration=np.zeros(3), recovered=np.ones(3, bool), diverged=np.zeros(3, bool), irm=irm,
+                   time_below=below)
+    cols = store.metric_columns(summary, on, ("irm", "time_below"), 4)
+    np.testing.assert_array_equal(cols["irm"], [0.2, 0.3, np.nan])
+    np.testing.assert_array_equal(cols["time_below"], [0.3, 0.2, np.nan])
+    np.testing.assert_array_equal(cols["irm[1]"], [0.4, np.nan, np.nan])
+    np.testing.assert_array_equal(cols["irm[3]"], [0.2, np.nan, np.nan])
+    assert np.isnan(cols["irm[4]"]).all() and np.isnan(cols["irm[2]"][[0, 2]]).all()
+
+
+def test_the_family_is_swept_tabled_and_mapped(tmp_path):
+    """A sweep asks for the family: its per-agent columns are ``jaxtvfc.simulate``'s numbers of each
+    row's variant under the row's stream; ``jaxtvfc table`` reports the gated metrics as distributions
+    (median, 5-95 % quantiles, NaN count) and ``jaxtvfc heatmap`` maps them; an unknown metric is
+    refused naming the family among the allowed values."""
+    import jax.random as jr
+    import pandas as pd
+
+    from jaxtvfc.cli._common import load_scenario
+    from jaxtvfc.errors import SweepError
+    from jaxtvfc.sweep.spec import load_spec
+    from tests.test_sweep_cli import BASE, run_cli, write_sweep
+
+    path = write_sweep(tmp_path, FAMILY_SPEC, BASE)
+    out = tmp_path / "out"
+    r = run_cli("sweep", path, "--out", out, "--quiet")
+    assert r.returncode == 0, r.stderr
+    table = pd.read_parquet(out / "table.parquet")
+    fields = ("irm", "recovery_rate", "time_below", "robustness", "robustness_mdd", "auc", "dip_start", "dip_end")
+    for f in fields:
+        assert f in table.columns and f"{f}[1]" in table.columns and np.isnan(table[f"{f}[2]"]).all(), f
+        np.testing.assert_array_equal(table[f], table[f"{f}[1]"], err_msg=f)  # one attacked agent: its window
+    for _, row in table.iterrows():
+        bias = row["attack[0].bias"]
+        sc = load_scenario(tmp_path / "base.toml", [f"attack[0].bias={bias}",
+                                                    f"metrics.dip_min_depth={row['metrics.dip_min_depth']}"])
+        s = jax.device_get(jaxtvfc.simulate(sc, jr.fold_in(jr.key(0), int(row["draw"])), record_every=0).summary)
+        for f in fields:
+            np.testing.assert_allclose(row[f"{f}[1]"], np.asarray(getattr(s, f))[0], rtol=1e-12, err_msg=f)
+    deep = table["metrics.dip_min_depth"] == 0.5
+    assert table.loc[~deep, "irm"].notna().all() and table.loc[deep, "irm"].isna().all()  # the gate, swept
+
+    r = run_cli("table", out, "--by", "metrics.dip_min_depth", "--metric", "irm,recovery_rate,time_below", "--json")
+    assert r.returncode == 0, r.stderr
+    agg = pd.DataFrame(json.loads(r.stdout))
+    assert {"irm_median", "irm_q05", "irm_q95", "irm_nan", "recovery_rate_nan"} <= set(agg.columns)
+    assert "time_below_nan" not in agg.columns  # only the gated metrics
+    assert agg["irm_nan"].tolist() == [0, 4] and agg["n_runs"].tolist() == [4, 4]
+    shallow = table.loc[~deep, "irm"]
+    np.testing.assert_allclose(agg.loc[0, ["irm_median", "irm_q05", "irm_q95"]].to_numpy(float),
+                               [np.median(shallow), np.quantile(shallow, 0.05), np.quantile(shallow, 0.95)], rtol=1e-12)
+
+    r = run_cli("heatmap", out, "--x", "attack[0].bias", "--y", "metrics.dip_min_depth", "--metric", "robustness_mdd")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("wrote ") and "heatmap_robustness_mdd" in r.stdout
+
+    (tmp_path / "bad.toml").write_text(FAMILY_SPEC.replace('"irm",', '"irmm",'))
+    with pytest.raises(SweepError) as err:
+        load_spec(tmp_path / "bad.toml")
+    msg = str(err.value)
+    assert "sweep.metrics[0]" in msg and "'irmm'" in msg and "irm" in msg.split("allowed:")[1], msg
+    for f in fields:
+        assert f in msg.split("allowed:")[1], f
+
+
+def test_run_command_exports_for_resmetric(tmp_path):
+    """``jaxtvfc run BASE --out DIR --export-resmetric``: ``DIR/resmetric.json`` holds every step's
+    index (the run's ``timeseries.parquet``), and our dips and family (``metrics.json``'s numbers);
+    a decimated trajectory is refused naming the flag."""
+    import pandas as pd
+
+    from tests.test_sweep_cli import BASE, run_cli
+
+    (tmp_path / "base.toml").write_text(BASE)
+    out = tmp_path / "run"
+    r = run_cli("run", tmp_path / "base.toml", "--out", out, "--export-resmetric", "--no-plot", "--quiet")
+    assert r.returncode == 0, r.stderr
+    fig = json.loads((out / "resmetric.json").read_text())
+    m = json.loads((out / "metrics.json").read_text())
+    ts = pd.read_parquet(out / "timeseries.parquet")
+    np.testing.assert_array_equal(fig["data"][0]["y"], ts["index"].to_numpy())
+    assert fig["data"][0]["x"] == list(range(len(ts))) and len(ts) == 100
+    meta = fig["layout"]["meta"]["jaxtvfc"]
+    assert meta["dips"] == {"1": [round(m["dip_start"][0] / 0.01), round(m["dip_end"][0] / 0.01)]}
+    assert meta["dips"]["1"][0] == 29  # the step before the onset at 0.3 s
+    for f, v in meta["family"]["1"].items():
+        assert v == m[f][0], f
+    assert meta["resmetric_cli"].startswith('resmetric FILE --manual-dips "[(29, ')
+    r = run_cli("run", tmp_path / "base.toml", "--out", out, "--export-resmetric", "--record-every", "5")
+    assert r.returncode == 2 and r.stderr.startswith("ERROR: --export-resmetric: needs every step recorded"), r.stderr
