@@ -29,10 +29,9 @@ def test_float32_agrees_with_float64_on_a_tiny_member():
     alarms, detections, recovery) identical."""
     sc = tiny.scenario("3d_cl_gen_real")
     p = sc.params
-    # Onsets half a step off the grid: on it, k dt in float32 can fall an ulp short of t_start
-    # (5 x 0.01f < 0.05f) and the attack switch a step later than in float64 (reported).
-    p = p._replace(attack_t_start=p.attack_t_start + tiny.DT / 2,
-                   attack_t_end=jnp.where(p.attack_t_end < 1.0, p.attack_t_end + tiny.DT / 2, p.attack_t_end))
+    # Onsets on the step grid: k dt in float32 falls an ulp short of 0.05f (5 x 0.01f < 0.05f); the
+    # attack and metric windows switch on step t_start / dt all the same (``jaxtvfc._linalg.reached``).
+    assert np.float32(5) * np.float32(tiny.DT) < np.float32(0.05) and float(p.attack_t_start[0]) == 0.05
     noise = ref.standard_noise(sc.config, sc.config.n_steps, seed=0)
     o64 = run_kernel(sc.config, p, noise)
     o32 = run_kernel(sc.config, _f32(p), noise)
