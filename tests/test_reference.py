@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 
 import jaxtvfc
+from jaxtvfc import metrics
 from tests import tiny
 from tests.helpers import assert_tree_allclose, run_kernel, tol
 from tests.reference import closed_loop_np as ref
@@ -119,8 +120,8 @@ def test_diverging_unstable_attack_matches_reference_until_divergence():
     for out in (got, want):
         assert bool(out["summary"]["diverged"])
         assert out["diverged"][-1] and not out["diverged"][0]
-        for k, v in out["summary"].items():
-            assert np.all(np.isfinite(v)), k
+        for k, v in out["summary"].items():  # (irm, recovery_rate: NaN on a dip below the significance gate)
+            assert np.all(np.isfinite(v) | (np.isnan(v) if k in metrics.GATED else False)), k
         for k in ref.STEP_FIELDS:
             assert np.all(np.isfinite(np.asarray(out[k], np.float64))), k
     k_div = int(np.argmax(want["diverged"]))
