@@ -3,7 +3,7 @@ r"""Reproduce one run's resilience family with resmetric, from its export (issue
 ``jaxtvfc run SCENARIO --out DIR --export-resmetric`` writes ``DIR/resmetric.json``
 (:func:`jaxtvfc.tables.resmetric_figure`): the index series as the Plotly figure resmetric reads,
 our dips and family in ``layout.meta.jaxtvfc``. This module feeds that file to resmetric's own front
-door, ``resmetric.plot.create_plot_from_data`` (the function behind the ``resmetric`` command),
+door, ``resmetric.plot.create_plot_from_data`` (the function behind its ``resmetric-cli`` command),
 with the dips given as manual dips, reads resmetric's numbers off the figure it returns (its bars and
 its time-below trace) and sets them beside ours::
 
@@ -73,7 +73,6 @@ def reproduce(fig: Union[str, Path, dict], threshold: Optional[float] = None) ->
     y = np.asarray(trace["y"], dtype=np.float64)
     dt = float(meta["dt"])
     threshold = float(meta["index_threshold"]) if threshold is None else threshold
-    name = trace["name"]
     windows = sorted(((int(a), tuple(d)) for a, d in meta["dips"].items()), key=lambda w: (w[1], w[0]))
     dips = sorted({d for _, d in windows})
     declines = [d for d in dips if y[d[0]:d[1] + 1].min() < y[d[0]]]

@@ -50,6 +50,9 @@ end if it never does; the onset step if it never leaves). With :math:`Q = I` on 
 
 * ``time_below`` :math:`dt\,\#\{k \in \text{segment}: I_k < \theta\}` (``index_threshold``);
 * ``robustness`` :math:`Q_{t_r} = \min_{dip} Q` (first minimum at :math:`t_r`);
+* ``robustness_mdd`` :math:`1 - \mathrm{MDD}`, :math:`\mathrm{MDD} = \max_k (P_k - Q_k)/P_k` with
+  :math:`P_k` the running peak of the dip from :math:`t_d` (resmetric's robustness: ``mdd_to_robustness``
+  of its maximum drawdown ``calculate_max_drawdown``);
 * ``auc`` the trapezoid mean :math:`\bar Q = (\sum Q - (Q_{t_d} + Q_{t_{ns}})/2)/(n-1)`;
 * ``recovery_rate`` :math:`1/(t_{ns} - t_d)` (1/s; resmetric's ``dip_to_recovery_rate``);
 * ``irm`` :math:`Q_{t_r}\,(\mathrm{RAPI}_{RP}/\mathrm{RAPI}_{DP})\,(\mathrm{TAPL} + 1)^{-1}\,\mathrm{RA}` with
@@ -57,9 +60,18 @@ end if it never does; the onset step if it never leaves). With :math:`Q = I` on 
   Q_{t_r})/(t_{ns} - t_r)` (0 if :math:`t_{ns} = t_r`), :math:`\mathrm{TAPL} = Q_{t_d} - \bar Q`,
   :math:`\mathrm{RA} = |(Q_{t_{ns}} - Q_{t_r})/(Q_{t_d} - Q_{t_r})|`; where there is no decline
   (:math:`Q_{t_r} = Q_{t_d}`, which resmetric refuses) ``irm`` is :math:`Q_{t_d}/(\mathrm{TAPL}+1)`;
-* ``dip_end`` :math:`t_{ns}` (s).
+* ``dip_start``, ``dip_end`` :math:`t_d`, :math:`t_{ns}` (s).
 
-Agents not attacked hold 0 (``dip_end`` -1). ``resilience`` tables reduce them to the worst window.
+Significance gate: where the dip's depth :math:`Q_{t_d} - Q_{t_r}` is below ``dip_min_depth``
+(``metrics.dip_min_depth``) ``irm`` and ``recovery_rate`` are NaN (:data:`GATED`; IRM carries the
+depth squared in its denominator, so a dip at the noise level scatters it). Agents not attacked
+hold 0 (``dip_start``, ``dip_end`` -1). Sweep tables reduce the family to the worst window
+(:data:`PER_WINDOW_WORST`). Conventions against resmetric's: ``docs/metrics.md``.
+
+Every time switch (:math:`t \ge t_a`, the fixed window's edges, the segments, the dip's first
+sample, the unattacked steps of the false-alarm rate) compares the step time :math:`k\,dt` with its
+instant by :func:`jaxtvfc._linalg.reached` (64 ulps of tolerance), as the attack window does: a
+switch on the step grid lands on its step in float32 and float64 alike.
 """
 
 from __future__ import annotations

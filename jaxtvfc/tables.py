@@ -128,9 +128,9 @@ def mean_interval(x, level: float = 0.95, axis: int = 0):
 
 
 def resmetric_figure(summary: metrics.Summary, traj, dt: float, *, index_threshold: float = 0.9,
-                     name: str = "I") -> dict:
+                     name: str = "I", path: Optional[str] = None) -> dict:
     r"""One run's index series as resmetric's input: a Plotly figure (``plotly.io.from_json``
-    reads it; resmetric's ``resmetric FILE`` command and ``resmetric.plot.create_plot_from_data``
+    reads it; resmetric's ``resmetric-cli FILE`` command and ``resmetric.plot.create_plot_from_data``
     take it), as a JSON-ready dict.
 
     One trace, ``name``: ``x`` = the step index k (:math:`t = k\,dt`), ``y`` = the index
@@ -149,6 +149,7 @@ def resmetric_figure(summary: metrics.Summary, traj, dt: float, *, index_thresho
         dt: the step (``Config.dt``).
         index_threshold: ``metrics.index_threshold`` of the run (for ``resmetric_cli``).
         name: the trace name.
+        path: where the file will be written (for ``resmetric_cli``; ``FILE`` when None).
 
     Returns:
         the figure as a dict of lists, numbers and strings.
@@ -188,7 +189,7 @@ def resmetric_figure(summary: metrics.Summary, traj, dt: float, *, index_thresho
                 "dips": dips,
                 "family": family,
                 "manual_dips": manual,
-                "resmetric_cli": f"resmetric FILE --manual-dips \"{manual}\" --bars --rec-ab --dip-auc --irm --time "
+                "resmetric_cli": f"resmetric-cli {path or 'FILE'} --manual-dips \"{manual}\" --bars --rec-ab --dip-auc --irm --time "
                                  f"--threshold {100 * index_threshold:g} --silent --save resmetric.html",
             }},
         },

@@ -492,6 +492,6 @@ def test_run_command_exports_for_resmetric(tmp_path):
     assert meta["dips"]["1"][0] == 29  # the step before the onset at 0.3 s
     for f, v in meta["family"]["1"].items():
         assert v == m[f][0], f
-    assert meta["resmetric_cli"].startswith('resmetric FILE --manual-dips "[(29, ')
+    assert meta["resmetric_cli"].startswith(f'resmetric-cli {out / "resmetric.json"} --manual-dips "[(29, ')
     r = run_cli("run", tmp_path / "base.toml", "--out", out, "--export-resmetric", "--record-every", "5")
     assert r.returncode == 2 and r.stderr.startswith("ERROR: --export-resmetric: needs every step recorded"), r.stderr

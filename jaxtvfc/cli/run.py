@@ -201,7 +201,8 @@ class RunCommand:
         if args.export_resmetric is not None:
             path = Path(args.export_resmetric) if args.export_resmetric else out / "resmetric.json"
             fig = tables.resmetric_figure(res.summary, res.trajectory, cfg.dt,
-                                          index_threshold=float(params.index_threshold), name=sc.name)
+                                          index_threshold=float(params.index_threshold), name=sc.name,
+                                          path=str(path))
             io.atomic_write_json(path, fig)
             written.append(str(path) if args.export_resmetric else "resmetric.json")
         if every > 0:
