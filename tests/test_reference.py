@@ -22,7 +22,6 @@ import numpy as np
 import pytest
 
 import jaxtvfc
-from jaxtvfc import metrics
 from tests import tiny
 from tests.helpers import assert_tree_allclose, run_kernel, tol
 from tests.reference import closed_loop_np as ref
@@ -112,7 +111,8 @@ def test_diverging_unstable_attack_matches_reference_until_divergence():
     the state frozen after the flag and the twin unaffected (same Config as ``2d_none_gen``)."""
     sc = tiny.scenario("2d_none_gen")
     sc = jaxtvfc.with_params(sc, attack_scale=1.0, attack_bias=0.0, attack_ca=[0.0, 0.0, 60.0, 0.0],
-                             attack_t_end=np.inf, divergence_bound=2.0)
+                             attack_t_end=np.inf, divergence_bound=2.0,
+                             dip_min_depth=0.0)  # gate off: irm and recovery_rate must be finite too
     cfg, p = sc.config, sc.params
     noise = ref.standard_noise(cfg, cfg.n_steps, seed=5)
     got = run_kernel(cfg, p, noise)
@@ -120,8 +120,8 @@ def test_diverging_unstable_attack_matches_reference_until_divergence():
     for out in (got, want):
         assert bool(out["summary"]["diverged"])
         assert out["diverged"][-1] and not out["diverged"][0]
-        for k, v in out["summary"].items():  # (irm, recovery_rate: NaN on a dip below the significance gate)
-            assert np.all(np.isfinite(v) | (np.isnan(v) if k in metrics.GATED else False)), k
+        for k, v in out["summary"].items():
+            assert np.all(np.isfinite(v)), k
         for k in ref.STEP_FIELDS:
             assert np.all(np.isfinite(np.asarray(out[k], np.float64))), k
     k_div = int(np.argmax(want["diverged"]))

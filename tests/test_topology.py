@@ -105,7 +105,8 @@ def test_sweep_plan_merges_random_graphs_into_one_group(tmp_path):
     # traced run does not validate): every number stays finite.
     w = np.asarray(P.edge_weights).copy()
     w[0, [k for k, e in enumerate(g.config.edges) if 2 in e]] = 0.0
-    iso = P._replace(edge_weights=jnp.asarray(w))
+    # (the significance gate off: its NaN irm / recovery_rate are by design, any other NaN is not)
+    iso = P._replace(edge_weights=jnp.asarray(w), dip_min_depth=jnp.zeros_like(P.dip_min_depth))
     assert np.asarray(graph.present_degrees(g.config, iso.edge_weights[0]))[2] == 0
     out = engine.run(g.config, iso, KEY, vary=g.varying, noise="common", engine="vmap").summary
     assert engine.cache_size() <= before + 1
