@@ -145,6 +145,9 @@ FILE_CASES = [
     ("flag_missing_value", "", ["--record-every"], "--record-every"),
     ("override_duration_bomb", "", ["scenario.duration=1e9"], "scenario.duration"),
     ("override_bad_value", "", ["gains.kappa_f=-1.0"], "gains.kappa_f"),
+    ("override_dip_gate_negative", "", ["metrics.dip_min_depth=-0.1"], "metrics.dip_min_depth"),
+    ("flag_export_decimated", "", ["--export-resmetric", "--record-every", "5"], "--export-resmetric"),
+    ("flag_export_no_folder", "", ["--export-resmetric", "/nonexistent-jaxtvfc/x.json"], "--export-resmetric"),
 ]
 
 # (id, argv template: {d} = the case directory, {out} = the output path; the field)

@@ -159,6 +159,9 @@ class RunCommand:
             parent = Path(args.export_resmetric).resolve().parent if args.export_resmetric else None
             if parent is not None and not parent.is_dir():
                 raise ScenarioError("--export-resmetric", f"the folder of {args.export_resmetric!r} does not exist")
+            if args.export_resmetric and Path(args.export_resmetric).is_dir():
+                raise ScenarioError("--export-resmetric", f"{args.export_resmetric!r} is a folder; give a file name "
+                                    "(e.g. resmetric.json) or no value (OUT/resmetric.json)")
         seed = limits.check_seed("scenario.seed", sc.seed) if args.seed is None else args.seed
         # 3. Sanity and resources (refused or warned), then the output directory, then work.
         estimate, warnings = resources.check_run(cfg, params, record_every=every, record_field=every_field,
