@@ -20,7 +20,8 @@ NaN values (``detection_delay`` where not every attacked agent was flagged; ``ir
 means and deviations. The gated metrics (:data:`jaxtvfc.metrics.GATED`, and their per-agent
 columns) are heavy-tailed near the gate, so their cells also report the distribution over the
 cell's runs: ``<m>_median``, ``<m>_q05``, ``<m>_q95`` (NumPy's linear quantiles of the non-NaN
-runs) and ``<m>_nan``, the number of runs whose dip was gated out. Cells keep the order of the
+runs) and ``<m>_nan``, the number of NaN runs (a dip gated out; for the worst-window column
+also a run with no attacked agent). Cells keep the order of the
 variants (the spec's axis order).
 """
 
