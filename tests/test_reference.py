@@ -111,7 +111,8 @@ def test_diverging_unstable_attack_matches_reference_until_divergence():
     the state frozen after the flag and the twin unaffected (same Config as ``2d_none_gen``)."""
     sc = tiny.scenario("2d_none_gen")
     sc = jaxtvfc.with_params(sc, attack_scale=1.0, attack_bias=0.0, attack_ca=[0.0, 0.0, 60.0, 0.0],
-                             attack_t_end=np.inf, divergence_bound=2.0)
+                             attack_t_end=np.inf, divergence_bound=2.0,
+                             dip_min_depth=0.0)  # gate off: irm and recovery_rate must be finite too
     cfg, p = sc.config, sc.params
     noise = ref.standard_noise(cfg, cfg.n_steps, seed=5)
     got = run_kernel(cfg, p, noise)
