@@ -1,38 +1,50 @@
 """Figure of a calibration study (``jaxtvfc calibrate STUDY.toml``): per mode reading, each row's
-fitted metric against its target, and the loss of every start over the Adam steps."""
+value at the default and the calibrated numbers (held-out seeds) against its target, and the rows
+along the tolerance slice of the tuning rate."""
 
 from __future__ import annotations
 
 import numpy as np
 
+from jaxtvfc.analysis.style import PALETTE, styled
 
+
+@styled
 def calibration_figure(results: dict):
     """``results``: mode reading -> the report of :func:`jaxtvfc.sensitivity.calibrate.calibrate`."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     modes = list(results)
-    fig, axes = plt.subplots(2, len(modes), figsize=(3.4 * len(modes), 5.6), constrained_layout=True, squeeze=False)
+    fig, axes = plt.subplots(2, len(modes), figsize=(2.4 * len(modes), 4.2), constrained_layout=True, squeeze=False)
     for j, mode in enumerate(modes):
         rep = results[mode]
         labels = [t["label"].split(":")[0] for t in rep["targets"]]
+        vals = rep["check"]["values"]
         x = np.arange(len(labels))
         ax = axes[0, j]
-        ax.bar(x - 0.2, [100 * t["target"] for t in rep["targets"]], 0.4, label="paper (target)", color="0.6")
-        ax.bar(x + 0.2, [100 * t["fitted"] for t in rep["targets"]], 0.4, label="fitted", color="C0")
-        ax.set_xticks(x, labels, rotation=25, fontsize=7, ha="right")
+        ax.bar(x - 0.27, [100 * t["target"] for t in rep["targets"]], 0.27, label="paper (target)", color="0.6")
+        for k, (key, name, c) in enumerate((("default_held_out", "default", PALETTE[1]),
+                                            ("calibrated_held_out", "calibrated", PALETTE[0]))):
+            y = [100 * vals[t["label"]][key] for t in rep["targets"]]
+            e = [100 * 1.96 * vals[t["label"]][key + "_se"] for t in rep["targets"]]
+            ax.bar(x + 0.27 * k, y, 0.27, yerr=e, label=f"{name} (held-out seeds)", color=c)
+        ax.set_xticks(x, labels, rotation=25, ha="right")
         ax.set_ylabel("Rbar_s^exp [%]")
-        ax.set_title(f"mode reading `{mode}`", fontsize=9)
+        ax.set_title(f"mode reading `{mode}`")
         if j == 0:
-            ax.legend(fontsize=7)
+            ax.legend()
         ax = axes[1, j]
-        hist = np.asarray(rep["history"])
-        for s in range(hist.shape[1]):
-            ax.semilogy(hist[:, s], marker="o", ms=3, label=f"start {s}")
-        ax.set_xlabel("Adam step")
-        ax.set_ylabel("loss (sum of squared scaled residuals)")
-        if j == 0:
-            ax.legend(fontsize=7)
+        sl = rep["tolerance"].get("slice")
+        if sl:
+            for k, t in enumerate(rep["targets"]):
+                y = 100 * np.asarray(sl["fitted"][t["label"]])
+                e = 100 * 1.96 * np.asarray(sl["se"][t["label"]])
+                c = PALETTE[k % len(PALETTE)]
+                ax.errorbar(sl["values"], y, yerr=e, marker="o", ms=2, color=c, label=labels[k])
+                ax.axhspan(100 * t["target"] * 0.9, 100 * t["target"] * 1.1, color=c, alpha=0.15, lw=0)
+            ax.set_xscale("log")
+            ax.set_xlabel(f"{sl['key']} (others at the calibrated values)")
+            ax.set_ylabel("Rbar_s^exp [%] (fit seeds)")
+            if j == 0:
+                ax.legend()
     return fig

@@ -78,6 +78,7 @@ MODULE_ALL = {
         "stack_params",
         "step_element_ops",
         "take",
+        "unpaired_rbar",
     },
     "detector": {
         "DetectorOut",

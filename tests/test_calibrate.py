@@ -1,12 +1,12 @@
-"""Calibration (issue 23) on a tiny member: recover known numbers from targets the model itself
-generated, and ``gsa --method sobol`` end to end.
+"""Calibration (issues 23, 28) on a tiny member, and ``gsa --method sobol`` end to end.
 
-The tiny 2-D member (mode ``none``, 30 steps, its two attacks): targets are five objectives at
-known ``gains.kappa_g`` and ``gains.kappa_f``; ``calibrate`` starts from a Sobol design of the box
-and must land within its reported profile intervals of the truth, with small residuals; over 0.3 s
-kappa_g is pinned down tightly and kappa_f only loosely, which the intervals must say. ``gsa``
-saves samples whose outputs are the runs' objectives and which re-analyse to its indices. The
-``calibrate`` command and ``gsa``'s Morris method are ``tests/test_cli.py``'s.
+The tiny 2-D member (mode ``none``, 30 steps, its two attacks, noise on): targets are two
+objectives at known ``gains.kappa_g`` and ``gains.kappa_f`` averaged over 4 seeds of master seed 7;
+``calibrate`` fits on 4 seeds of master seed 0 (disjoint draws: the targets and the fit never share
+noise) from a Sobol design and trf least squares, and must land near the truth with every target
+within tolerance. The design's values are checked against independent ``jaxtvfc.simulate`` runs,
+the forward-mode Jacobian against central finite differences, the unpaired Rbar_s^exp against its
+NumPy formula. The ``calibrate`` command and ``gsa``'s Morris method are ``tests/test_cli.py``'s.
 """
 
 from __future__ import annotations
@@ -21,6 +21,8 @@ import tomli_w
 
 import jaxtvfc
 from jaxtvfc import cli
+from jaxtvfc.engine import unpaired_rbar
+from jaxtvfc.errors import ScenarioError
 from jaxtvfc.sensitivity import calibrate as C
 from jaxtvfc.sensitivity import derivatives as S
 from tests import tiny
@@ -28,8 +30,20 @@ from tests import tiny
 MEMBER = "2d_none_gen"
 TRUTH = {"gains.kappa_g": 1.3, "gains.kappa_f": 2.2}
 BOUNDS = {"gains.kappa_g": (0.5, 3.0), "gains.kappa_f": (0.8, 4.0)}
-METRICS = ("rbar_exp", "restoration_window", "mean_error", "final_error", "mean_kl")
-STARTS = 3  # the fixture's probe and the fit share one compiled row kernel (starts are a vmapped axis)
+METRICS = ("rbar_exp", "restoration_window")
+SEEDS = 4
+TARGET_SEED = 7  # the targets' noise; the fit uses seed 0 and holds out seed 1
+
+
+def _mean_objectives(sc, params, seed: int) -> dict:
+    """The objectives averaged over ``SEEDS`` keys of ``seed``, from independent ``simulate`` runs."""
+    keys = S.seeds_keys(seed, SEEDS)
+    out = {m: [] for m in METRICS}
+    for k in keys:
+        s = jaxtvfc.simulate(sc, k, params=params).summary
+        out["rbar_exp"].append(float(s.modified_restoration))
+        out["restoration_window"].append(float(s.restoration_window))
+    return {m: float(np.mean(v)) for m, v in out.items()}
 
 
 @pytest.fixture(scope="module")
@@ -37,47 +51,76 @@ def problem(tmp_path_factory):
     doc = tiny.sections(MEMBER)
     sc = tiny.scenario(MEMBER)
     free = [C.make_free(doc, sc.params, k, *BOUNDS[k]) for k in TRUTH]
-    truth = np.asarray(list(TRUTH.values()))
-    probe = C.Row("probe", sc.config, sc.params, doc, {m: 1.0 for m in METRICS})
-    r, _, _, ys = C.residuals_and_jacobian([probe], free, np.tile(truth, (STARTS, 1)), S.seeds_keys(0, 1))
-    targets = {m: float(y + s * r[0, i]) for i, (m, (y, s)) in enumerate(zip(METRICS, ys))}
+    truth_p = C.apply_free(sc.params, free, jnp.asarray(list(TRUTH.values())))
+    targets = _mean_objectives(sc, truth_p, TARGET_SEED)
     path = tmp_path_factory.mktemp("calibrate") / "tiny.toml"
     path.write_bytes(tomli_w.dumps(doc).encode())
     return doc, sc, free, targets, path
 
 
-def test_targets_are_the_objectives_of_the_true_numbers(problem):
-    doc, sc, free, targets, _ = problem
-    p = C.apply_free(sc.params, free, jnp.asarray(list(TRUTH.values())))
-    assert float(p.kappa_f) == pytest.approx(TRUTH["gains.kappa_f"], rel=1e-15)
-    assert float(jnp.max(p.kappa_g)) == pytest.approx(TRUTH["gains.kappa_g"], rel=1e-15)
-    s = jaxtvfc.simulate(sc, S.seeds_keys(0, 1)[0], params=p).summary
-    assert targets["rbar_exp"] == pytest.approx(float(s.modified_restoration), rel=1e-11)
-    assert targets["restoration_window"] == pytest.approx(float(s.restoration_window), rel=1e-11)
-
-
-def test_recovers_known_numbers_within_reported_intervals(problem):
+def test_recovers_known_numbers_from_other_seeds(problem):
     doc, sc, free, targets, _ = problem
     rows = [C.Row("tiny", sc.config, sc.params, doc, targets)]
-    rep = C.calibrate(rows, free, starts=STARTS, steps=30, lr=0.1, seeds=1, seed=0)
-    assert rep["best"]["loss"] < 1e-2
-    ident = rep["identifiability"]
-    F = np.asarray(ident["fisher"])
-    assert min(ident["eigenvalues"]) > 0
-    half = np.sqrt(C.CHI2_1_95 * np.diag(np.linalg.pinv(F)))
-    for iv, (key, truth), hw, f in zip(ident["intervals"], TRUTH.items(), half, free):
-        assert iv["key"] == key and iv["lo"] <= truth <= iv["hi"], (iv, truth)
-        np.testing.assert_allclose(iv["half_width"], hw, rtol=1e-8)
-        assert iv["lo"] == pytest.approx(max(f.lo, iv["value"] - hw)) and iv["hi"] == pytest.approx(min(f.hi, iv["value"] + hw))
-    kg, kf = ident["intervals"]
-    assert kg["half_width"] < 0.3 and abs(kg["value"] - TRUTH["gains.kappa_g"]) < 0.01
-    assert kf["half_width"] > kf["hi"] - kf["lo"]  # over 0.3 s kappa_f is barely identified: cut to the box
-    assert all(abs(t["residual"]) < 0.1 for t in rep["targets"])
-    # The reported fits are the runs' objectives at the fitted numbers (an independent run).
-    s = jaxtvfc.simulate(sc, S.seeds_keys(0, 1)[0], params=C.apply_free(sc.params, free, jnp.asarray(rep["best"]["theta"])))
-    fitted = {t["label"].split(":")[1]: t["fitted"] for t in rep["targets"]}
-    assert fitted["rbar_exp"] == pytest.approx(float(s.summary.modified_restoration), rel=1e-9)
-    assert fitted["restoration_window"] == pytest.approx(float(s.summary.restoration_window), rel=1e-9)
+    opts = C.CalibrateOptions(design=8, seeds=SEEDS, seed=0, holdout_seed=1, starts=2, max_nfev=6, rel_tol=0.05,
+                              mechanism_points=4, slice_key="gains.kappa_g", slice_points=4)
+    rep = C.calibrate(rows, free, opts, mechanisms=[C.Mechanism("global gain", ("gains.kappa_g",))])
+    # The solver ran and says how it ended; the best start is the lowest loss.
+    assert len(rep["starts"]) == 2 and all(s["status"] >= 0 and s["nfev"] >= 1 for s in rep["starts"])
+    assert rep["best"]["loss"] == min(s["loss"] for s in rep["starts"])
+    assert rep["best"]["loss"] <= min(rep["design"]["loss"])  # trf does not end worse than its start
+    kg, kf = rep["best"]["theta"]
+    assert abs(kg - TRUTH["gains.kappa_g"]) < 0.05, kg  # the targets pin kappa_g down (other seeds: not exact)
+    assert all(abs(t["residual"]) < 1 for t in rep["targets"])
+    # The reported fitted values are the objectives at the fitted numbers on the fit seeds (independent runs).
+    fitted = _mean_objectives(sc, C.apply_free(sc.params, free, jnp.asarray(rep["best"]["theta"])), 0)
+    for t in rep["targets"]:
+        assert t["fitted"] == pytest.approx(fitted[t["label"].split(":")[1]], rel=1e-9, abs=1e-12)
+    # The held-out check: the default numbers (kappa_g = kappa_f = 2) fit worse than the calibrated ones.
+    ck = rep["check"]["loss"]
+    assert ck["calibrated_held_out"] < ck["default_held_out"] and ck["calibrated_fit"] < ck["default_fit"]
+    # Tolerance set and slice are present and labelled; the mechanism reaches every row alone.
+    assert "not a confidence region" in rep["tolerance"]["definition"]
+    assert len(rep["tolerance"]["slice"]["values"]) == 4
+    for t in rep["targets"]:
+        reach = rep["mechanisms"][0]["rows"][t["label"]]
+        assert reach["min"] <= reach["closest"] <= reach["max"] and set(reach["at"]) == {"gains.kappa_g"}
+    assert C.report_markdown("tiny", rep).startswith("## tiny")
+
+
+def test_design_values_are_the_runs_and_jacobian_is_finite_differences(problem):
+    doc, sc, free, targets, _ = problem
+    rows = [C.Row("tiny", sc.config, sc.params, doc, targets)]
+    theta = np.asarray([1.7, 1.5])
+    ev = C.evaluate(rows, free, theta[None], S.seeds_keys(0, SEEDS))
+    ref = _mean_objectives(sc, C.apply_free(sc.params, free, jnp.asarray(theta)), 0)
+    for m in METRICS:
+        assert ev[(0, m)][0][0] == pytest.approx(ref[m], rel=1e-9, abs=1e-12), m
+    # Forward-mode Jacobian w.r.t. the unit-box coordinates against central differences.
+    keys = S.seeds_keys(0, SEEDS)
+    r, G, _, _ = C.residuals_and_jacobian(rows, free, theta, keys, rel_tol=0.05)
+    u = C._to_unit(free, theta)
+    h = 1e-5
+    for j in range(2):
+        e = np.zeros(2)
+        e[j] = h
+        rp = C.residuals_and_jacobian(rows, free, C._to_value(free, u + e), keys, rel_tol=0.05)[0]
+        rm = C.residuals_and_jacobian(rows, free, C._to_value(free, u - e), keys, rel_tol=0.05)[0]
+        np.testing.assert_allclose(G[:, j], (rp - rm) / (2 * h), rtol=1e-5, atol=1e-7)
+
+
+def test_unpaired_reference_and_options():
+    rng = np.random.default_rng(3)
+    a = rng.uniform(0.8, 0.9, (2, 5))
+    b = rng.uniform(0.98, 0.99, (2, 5))
+    np.testing.assert_allclose(unpaired_rbar(a, b, shift=0), 1 - a / b, rtol=1e-15)
+    np.testing.assert_allclose(unpaired_rbar(a, b), 1 - a / b[:, [1, 2, 3, 4, 0]], rtol=1e-15)
+    for kw, field in ((dict(holdout_seed=0), "calibrate.holdout_seed"), (dict(design=12), "calibrate.design"),
+                      (dict(starts=0), "calibrate.starts")):
+        with pytest.raises(ScenarioError) as e:
+            C.CalibrateOptions(**kw)
+        assert e.value.field == field
+    with pytest.raises(ScenarioError, match="unknown key"):
+        C.study_options(dict(lr=0.1))
 
 
 def test_gsa_sobol_second_order_over_two_draws(problem, tmp_path):

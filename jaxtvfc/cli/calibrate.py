@@ -8,8 +8,9 @@ Two forms:
   table: rows of scenarios with their targets, the free numbers with bounds and sources, and the
   mode readings to try), e.g. ``sweeps/studies/calibrate_table1.toml``.
 
-Writes ``calibration.json`` (every number), ``calibration.md`` (the report) and, for a study,
-``calibration.png``. The maths is :mod:`jaxtvfc.sensitivity.calibrate`.
+Writes ``calibration.json`` (every number), ``calibration.md`` (the report; ``REPORT.md`` for a
+study) and, for a study, ``calibration.png``. The maths is :mod:`jaxtvfc.sensitivity.calibrate`;
+this module only turns the command line into its typed :class:`~jaxtvfc.sensitivity.calibrate.CalibrateOptions`.
 """
 
 from __future__ import annotations
@@ -53,25 +54,32 @@ def _targets(items) -> dict:
     return out
 
 
-def _bounds(items, flag: str = "--free") -> list[tuple[str, float, float]]:
+def _bounds(items, flag: str = "--free", allow_log: bool = True) -> list:
+    """``KEY=LO:HI`` items -> ``(key, lo, hi)``; with ``allow_log`` (``--free``) ``KEY=LO:HI[:log]``
+    -> ``(key, lo, hi, log)``."""
     from jaxtvfc.errors import ScenarioError
 
     out = []
     for k, v in _pairs(items, flag, "="):
+        parts = v.split(":")
+        lg = allow_log and flag == "--free" and len(parts) == 3 and parts[2].strip() == "log"
+        if lg:
+            parts = parts[:2]
         try:
-            lo, hi = (float(x) for x in v.split(":"))
+            lo, hi = (float(x) for x in parts)
         except ValueError:
-            raise ScenarioError(flag, f"{k}: expected LO:HI, got {v!r}") from None
+            want = "LO:HI or LO:HI:log" if flag == "--free" and allow_log else "LO:HI"
+            raise ScenarioError(flag, f"{k}: expected {want}, got {v!r}") from None
         if not lo < hi:
             raise ScenarioError(flag, f"{k}: bounds must satisfy LO < HI, got {v}")
-        out.append((k, lo, hi))
+        out.append((k, lo, hi, lg) if flag == "--free" and allow_log else (k, lo, hi))
     if not out:
         raise ScenarioError(flag, "give at least one KEY=LO:HI")
     return out
 
 
 class CalibrateCommand:
-    """Fit free scenario numbers to target metric values by gradient descent through the closed loop."""
+    """Fit free scenario numbers to target metric values: global Sobol design, then bounded least squares."""
 
     name = "calibrate"
 
@@ -83,29 +91,43 @@ class CalibrateCommand:
         p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="dotted scenario overrides (values are TOML)")
         p.add_argument("--target", action="append", metavar="METRIC=VALUE",
                        help="a differentiable objective and its target (repeat): rbar_exp, restoration_window, ...")
-        p.add_argument("--free", action="append", metavar="KEY=LO:HI", help="a free scalar key and its bounds (repeat)")
-        p.add_argument("--starts", type=int, default=None, help="multi-start points (Sobol design of the box)")
-        p.add_argument("--steps", type=int, default=None, help="Adam steps per start")
-        p.add_argument("--lr", type=float, default=None, help="Adam learning rate (on the unit box)")
-        p.add_argument("--seeds", type=int, default=None, help="noise seeds averaged per evaluation")
-        p.add_argument("--seed", type=int, default=0)
-        p.add_argument("--relax", action="store_true", help="smooth relaxation of the estimator's switches")
+        p.add_argument("--free", action="append", metavar="KEY=LO:HI",
+                       help="a free scalar key and its bounds (repeat); KEY=LO:HI:log designs it in log10")
+        p.add_argument("--design", type=int, default=None, help="Sobol points of the global design (power of 2; default 64)")
+        p.add_argument("--starts", type=int, default=None, help="least-squares starts: the best design points (default 2)")
+        p.add_argument("--steps", type=int, default=None, dest="max_nfev",
+                       help="least-squares evaluations per start (scipy max_nfev; default 8)")
+        p.add_argument("--seeds", type=int, default=None, help="common noise seeds per evaluation (default 16)")
+        p.add_argument("--seed", type=int, default=None, help="master seed of the fit seeds (default 0)")
+        p.add_argument("--holdout-seed", type=int, default=None, help="master seed of the held-out seeds (default 1)")
+        p.add_argument("--relax", action="store_true", default=None,
+                       help="smooth relaxation of the estimator's switches")
         p.add_argument("--report-only", action="store_true",
                        help="study: re-render REPORT.md and the figure from OUT/calibration.json (no fit)")
         p.add_argument("--out", default="results/calibration", help="output folder")
         return p
 
     @staticmethod
+    def options(args, table: dict | None = None):
+        """The typed options: a study's ``[calibrate]`` table (if any), the flags given on top."""
+        from jaxtvfc.errors import ScenarioError
+        import jaxtvfc.sensitivity.calibrate as C
+
+        for flag in ("design", "starts", "max_nfev", "seeds"):
+            v = getattr(args, flag)
+            if v is not None and v < 1:
+                name = "--steps" if flag == "max_nfev" else f"--{flag}"
+                raise ScenarioError(name, f"must be an integer >= 1, got {v}")
+        over = dict(design=args.design, starts=args.starts, max_nfev=args.max_nfev, seeds=args.seeds,
+                    seed=args.seed, holdout_seed=args.holdout_seed, relax=args.relax)
+        return C.study_options(table or {}, **over)
+
+    @staticmethod
     def run(args) -> int:
         enable_precision(args)
-        from jaxtvfc.errors import ScenarioError
         from jaxtvfc.scenario import read_toml
         import jaxtvfc.sensitivity.calibrate as C
 
-        for flag in ("starts", "steps", "seeds"):
-            v = getattr(args, flag)
-            if v is not None and v < 1:
-                raise ScenarioError(f"--{flag}", f"must be an integer >= 1, got {v}")
         doc0, _ = read_toml(Path(args.spec))
         out = Path(args.out)
         t0 = time.perf_counter()
@@ -114,7 +136,8 @@ class CalibrateCommand:
                 results = json.loads((out / "calibration.json").read_text())
                 text = C.study_report(Path(args.spec), doc0, out, results)
             else:
-                text = C.run_study(Path(args.spec), doc0, args, out)
+                opts = CalibrateCommand.options(args, doc0["calibrate"])
+                text = C.run_study(Path(args.spec), doc0, opts, out)
                 results = json.loads((out / "calibration.json").read_text())
             from jaxtvfc.cli._common import analysis
 
@@ -124,11 +147,11 @@ class CalibrateCommand:
         else:
             targets = _targets(args.target)
             bounds = _bounds(args.free)
+            opts = CalibrateCommand.options(args)
             doc, sc = load_scenario_doc(args.spec, args.overrides)
-            free = [C.make_free(doc, sc.params, k, lo, hi) for k, lo, hi in bounds]
+            free = [C.make_free(doc, sc.params, k, lo, hi, log=lg) for k, lo, hi, lg in bounds]
             rows = [C.Row(sc.name, sc.config, sc.params, doc, targets)]
-            rep = C.calibrate(rows, free, starts=args.starts or 4, steps=args.steps or 40, lr=args.lr or 0.05,
-                              seeds=args.seeds or 1, seed=args.seed, relax=args.relax)
+            rep = C.calibrate(rows, free, opts, log=print)
             out.mkdir(parents=True, exist_ok=True)
             io.atomic_write_text(out / "calibration.json", json.dumps(rep, indent=1) + "\n")
             io.atomic_write_text(out / "calibration.md", f"# Calibration of `{args.spec}`\n\n"

@@ -9,7 +9,8 @@ is the one place scenarios are batched. Its public surface:
   size, devices) and :class:`Record` (trajectory decimation, horizon); :func:`run_batch` the
   Monte Carlo convenience over it (independent noise, one key per variant).
 * batched Params: :func:`stack_params`, :func:`broadcast_params`, :func:`batch_size`,
-  :func:`take`, :func:`seed_keys`.
+  :func:`take`, :func:`seed_keys`; :func:`unpaired_rbar` (Rbar_s^exp against the attack-free run
+  of another seed: the paper's two-flight reading, host side).
 * the engine choice: :func:`choose_engine`, :data:`ENGINES`, :data:`ENGINE_ENV`,
   :data:`SOA_MIN_WORK`, :data:`SOA_MAX_ELEMENT_OPS`, :func:`step_element_ops`; sharding:
   :data:`SHARD_MIN_BATCH`; :func:`cache_size` (compiled kernels, for no-recompile checks);
@@ -47,9 +48,10 @@ from jaxtvfc.engine._options import (
 from jaxtvfc.engine._run import run as run, run_batch as run_batch
 from jaxtvfc.engine._shard import SHARD_MIN_BATCH as SHARD_MIN_BATCH
 from jaxtvfc.engine._soa import UnsupportedPrimitiveError as UnsupportedPrimitiveError
+from jaxtvfc.engine._twin import unpaired_rbar as unpaired_rbar
 
 __all__ = [
     "ENGINES", "ENGINE_ENV", "SHARD_MIN_BATCH", "SOA_MAX_ELEMENT_OPS", "SOA_MIN_WORK", "Chunks", "Engine",
     "EngineError", "Record", "UnsupportedPrimitiveError", "batch_size", "broadcast_params", "cache_size",
-    "choose_engine", "run", "run_batch", "seed_keys", "stack_params", "step_element_ops", "take",
+    "choose_engine", "run", "run_batch", "seed_keys", "stack_params", "step_element_ops", "take", "unpaired_rbar",
 ]

@@ -19,7 +19,34 @@ from jaxtvfc import attacks
 from jaxtvfc.config import Config, Params
 from jaxtvfc.engine._batched import batch_size, kernel_layout
 
-__all__ = ["Fixed", "chunk_inputs", "noise_batched", "twin_groups"]
+__all__ = ["Fixed", "chunk_inputs", "noise_batched", "twin_groups", "unpaired_rbar"]
+
+
+def unpaired_rbar(index_mean, reference_mean, *, axis: int = -1, shift: int = 1) -> np.ndarray:
+    r"""Rbar_s^exp against an *unpaired* reference (host side; ``eq:def:RS:exp``).
+
+    The engine's ``modified_restoration`` divides each run by its attack-free twin on the same
+    noise (paired), which removes the flight-to-flight variability by construction. The paper's
+    Table I divides two separate flights. This is that reading: run s of the attacked case against
+    the attack-free run of seed s + ``shift`` (mod S, along ``axis``), an independent noise draw,
+
+    .. math:: \bar R_s^{unp}(s) = 1 - \int_W I_s\,dt \Big/ \int_W I^{ref}_{s + shift}\,dt
+              = 1 - \bar I_s / \bar I^{ref}_{s + shift},
+
+    with :math:`\bar I` the mean index on the window (``mean_index_window``; both runs share the
+    window, so the ratio of means is the ratio of integrals). Every attack-free run is used once,
+    so the mean over seeds is an unbiased pairing of independent flights; its spread over seeds
+    holds the attack-free run's variability, which the paired number cancels.
+
+    Args:
+        index_mean: the attacked runs' mean index on the window, seeds along ``axis``.
+        reference_mean: the attack-free runs' mean index on the window (the twins', or a separate
+            attack-free case's), the same seeds along ``axis``.
+        shift: seed offset of the reference (0 = paired; >= 1: independent).
+    """
+    a = np.asarray(index_mean, dtype=float)
+    b = np.roll(np.asarray(reference_mean, dtype=float), -int(shift), axis=axis)
+    return 1.0 - a / b
 
 
 def noise_batched(cfg: Config, noise: str) -> bool:

@@ -2,26 +2,56 @@ r"""Calibration: fit free scenario numbers to target metric values through the c
 
 A *row* is one scenario (its Config and Params) with targets :math:`y_{r,m}` for some of the
 differentiable objectives :data:`jaxtvfc.sensitivity.derivatives.OBJECTIVES` (``rbar_exp`` is
-Table I's :math:`\bar R_s^{exp}`). The free numbers :math:`\theta \in [lo, hi]` (scenario keys, one
-scalar each) are shared by every row. With :math:`J_{r,m}(\theta)` the objective averaged over the
-rows' noise seeds and the scale :math:`s_{r,m} =` ``rel_tol`` :math:`\max(|y_{r,m}|,` ``abs_floor``:math:`)`,
+Table I's :math:`\bar R_s^{exp}`, ``eq:def:RS:exp``). The free numbers :math:`\theta \in [lo, hi]`
+(scenario keys, one scalar each, :func:`make_free`) are shared by every row (one hardware). With
+:math:`J_{r,m}(\theta)` the objective averaged over S common noise seeds and the scale
+:math:`s_{r,m} =` ``rel_tol`` :math:`\max(|y_{r,m}|,` ``abs_floor``:math:`)`,
 
 .. math:: r_{r,m}(\theta) = (J_{r,m}(\theta) - y_{r,m}) / s_{r,m}, \qquad L(\theta) = \sum r^2 .
 
-**Fit.** :math:`\theta = lo + u\,(hi - lo)`; Adam on :math:`u` (optax:
-``chain(clip_by_global_norm, adam)``), each step followed by the projection :math:`u \leftarrow
-\mathrm{clip}(u, 0, 1)` (bounds by projection), from ``starts`` points of a scrambled Sobol design
-of the box (multi-start; all starts advance together as one ``vmap``). The hard switches of
-``cl``/``cl_gain`` (accept/reject, projection) are relaxed when ``relax`` is set (``Config.relax``,
-``docs/sensitivity.md``); the objectives themselves are the smooth ones of ``derivatives``.
+:math:`|r| \le 1` means "within ``rel_tol`` of the target": a *tolerance*, not a noise model (the
+paper gives one flight per row and no error bar), so :math:`L` is a distance, not a likelihood.
 
-**Identifiability** at the best start :math:`\hat\theta`: the Jacobian :math:`G = \partial r/\partial\theta`
-(forward mode), the Gauss-Newton Hessian / Fisher information :math:`F = G^\top G` (unit noise on the
-scaled residuals), its eigen-decomposition (a direction with eigenvalue :math:`\ll 1` is not pinned
-down by the targets: moving along it by one bound-width changes :math:`L` by less than 1), and
-per free number the profile interval of the quadratic model of :math:`L`:
-:math:`\hat\theta_i \pm \sqrt{\chi^2_{1,0.95}\,(F^{+})_{ii}}`, cut to the bounds (the profile of a
-quadratic is exact; ``inf`` half-width where :math:`F` is singular along :math:`e_i`).
+**The fit** (:func:`calibrate`), in three stages, each a measurement:
+
+1. *Global design.* A scrambled Sobol design (``scipy.stats.qmc``) of ``design`` points over the
+   box (a free number with ``log`` is uniform in its logarithm), every point averaged over the
+   same S fit seeds, all points x seeds of one Config in ONE batched call of the engine
+   (:func:`jaxtvfc.engine.run_batch`: ``rbar_exp`` and ``restoration_window`` are its summaries;
+   other objectives run :func:`~jaxtvfc.sensitivity.derivatives.run_objectives` under one ``vmap``).
+2. *Bounded least squares* from the ``starts`` best design points:
+   ``scipy.optimize.least_squares(method="trf")`` on the unit box of the free numbers marked
+   ``fit`` (the others are held at the start's design values: step-grid numbers such as
+   ``tuning.t_tune`` have derivative 0 almost everywhere), with the forward-mode Jacobian
+   (``jax.jacfwd`` through the closed loop, one pass carrying every tangent, the residuals and
+   Jacobian computed together). Per start: scipy's ``status`` and message, ``nfev``, ``njev``,
+   the cost :math:`\tfrac12 L`, the first-order optimality (the infinity norm of the projected
+   gradient) and which bounds are active.
+3. *Held-out check.* The default numbers (the scenario's own) and the calibrated ones are
+   evaluated on the fit seeds and on S held-out seeds (another master key: the key sets are
+   disjoint, checked), giving four losses.
+
+**Uncertainty** is a labelled *tolerance set*, never a confidence interval: the design points
+(fit seeds) whose every target is within tolerance, with each free number's range over them; and
+for the free number named ``slice_key`` (the tuning rate gamma in the Table I study) the interval
+of values whose targets are all within tolerance along a slice through the calibrated point (the
+other numbers held there; a slice, not a re-optimised profile).
+
+**Reach per mechanism.** A *mechanism* is a named group of free numbers (tuning, lag, sensor
+noise, filter): a Sobol sub-design of ``mechanism_points`` over its numbers with every other number
+at its default, evaluated in the same batched call, says which rows that mechanism alone can bring
+within tolerance and at what values (the point closest to each row's target).
+
+**A derivative that is structurally 0 at a bound is not evidence of non-identifiability.** The
+first-order lag ``realism.actuator_tau`` enters as :math:`e^{-\Delta t/\tau}` (``dynamics.actuator_step``):
+at :math:`\tau = 0` the code takes a branch (derivative exactly 0) and :math:`e^{-\Delta t/\tau}`
+is flat to all orders as :math:`\tau \to 0^+`, so a gradient method started there cannot leave it.
+The study therefore bounds the lag below by 2 ms (decay :math:`e^{-5}`, derivative non-zero) and
+relies on the global design, not on the gradient, for the region near 0.
+
+**Paired and unpaired reference.** ``rbar_exp`` is measured against the attack-free twin on the same
+noise (paired). The unpaired reading (the paper's: two separate flights) is reported beside it:
+:func:`jaxtvfc.engine.unpaired_rbar` pairs seed s with the attack-free run of seed s + 1 (mod S).
 """
 
 from __future__ import annotations
@@ -29,26 +59,29 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy.special import chdtri
 
 from jaxtvfc.config import Config, Params
 from jaxtvfc.errors import ScenarioError
 import jaxtvfc.sensitivity.derivatives as S
 
-__all__ = ["CHI2_1_95", "Free", "Row", "apply_free", "calibrate", "make_free", "report_markdown", "residuals_and_jacobian", "run_study", "study_report"]
+__all__ = ["CalibrateOptions", "Free", "Mechanism", "Row", "apply_free", "calibrate", "evaluate", "make_free",
+           "report_markdown", "residuals_and_jacobian", "run_study", "study_report"]
 
-CHI2_1_95 = float(chdtri(1, 0.05))
-"""The 95 % quantile of chi-square with one degree of freedom (profile-likelihood threshold), from
-scipy (``chdtri(1, 0.05)`` = ``scipy.stats.chi2.isf(0.05, 1)``, 3.8414588206941285)."""
+#: Objectives the engine's summary holds (the design's fast path): objective -> Summary field.
+_ENGINE_FIELDS = {"rbar_exp": "modified_restoration", "restoration_window": "restoration_window"}
 
 
 class Free(NamedTuple):
-    """One free number: a scenario key (one scalar), its Params leaf and its bounds."""
+    """One free number: a scenario key (one scalar), its Params leaf, its bounds and its default.
+
+    ``log``: the design is uniform in :math:`\\log_{10}` of the number (a scale parameter);
+    ``fit``: least squares moves it (else it is held at the start's design value).
+    """
 
     key: str
     leaf: str
@@ -56,6 +89,15 @@ class Free(NamedTuple):
     lo: float
     hi: float
     base: float
+    log: bool = False
+    fit: bool = True
+
+
+class Mechanism(NamedTuple):
+    """A named group of free numbers whose reach is measured alone (the others at their defaults)."""
+
+    name: str
+    keys: tuple[str, ...]
 
 
 class Row(NamedTuple):
@@ -68,14 +110,68 @@ class Row(NamedTuple):
     targets: dict
 
 
-def make_free(doc: dict, params: Params, key: str, lo: float, hi: float) -> Free:
+@dataclasses.dataclass(frozen=True)
+class CalibrateOptions:
+    """Options of :func:`calibrate` (the CLI and the study files build them).
+
+    Attributes:
+        design: Sobol points of the global design (a power of 2).
+        seeds: common noise seeds per evaluation (the fit seeds: ``seed_keys(seed, seeds)``).
+        seed: master seed of the fit seeds.
+        holdout_seed: master seed of the held-out seeds (must differ from ``seed``).
+        starts: least-squares starts (the best design points).
+        max_nfev: residual evaluations per start (each also computes the Jacobian).
+        rel_tol, abs_floor: the residual scale ``rel_tol * max(|y|, abs_floor)``.
+        temperature: T of ``soft_min_index``.
+        relax: ``Config.relax`` (smooth estimator switches) for every evaluation.
+        mechanism_points: Sobol points of each mechanism's sub-design.
+        slice_key: the free number of the tolerance slice through the calibrated point ("" = none).
+        slice_points: values on that slice (uniform in the number's scale, over its bounds).
+    """
+
+    design: int = 64
+    seeds: int = 16
+    seed: int = 0
+    holdout_seed: int = 1
+    starts: int = 2
+    max_nfev: int = 8
+    rel_tol: float = 0.1
+    abs_floor: float = 1e-3
+    temperature: float = 0.01
+    relax: bool = False
+    mechanism_points: int = 8
+    slice_key: str = ""
+    slice_points: int = 16
+
+    def __post_init__(self):
+        for name in ("design", "seeds", "starts", "max_nfev", "mechanism_points", "slice_points"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ScenarioError(f"calibrate.{name}", f"must be an integer >= 1, got {v!r}")
+        if self.design & (self.design - 1):
+            raise ScenarioError("calibrate.design", f"must be a power of 2 (Sobol balance), got {self.design}")
+        if self.mechanism_points & (self.mechanism_points - 1):
+            raise ScenarioError("calibrate.mechanism_points", f"must be a power of 2, got {self.mechanism_points}")
+        if self.starts > self.design:
+            raise ScenarioError("calibrate.starts", f"must be <= design ({self.design}), got {self.starts}")
+        if self.holdout_seed == self.seed:
+            raise ScenarioError("calibrate.holdout_seed", f"must differ from seed ({self.seed}): held-out seeds are disjoint")
+        if not (self.rel_tol > 0 and self.abs_floor > 0 and self.temperature > 0):
+            raise ScenarioError("calibrate.rel_tol", "rel_tol, abs_floor and temperature must be > 0")
+
+
+def make_free(doc: dict, params: Params, key: str, lo: float, hi: float, *, log: bool = False,
+              fit: bool = True) -> Free:
     """The :class:`Free` of a scenario key (``gains.kappa_g``, ``attack[0].delta``).
 
     Raises:
-        ScenarioError: on ``--free``: bounds not ordered, an unknown key, or a key holding several numbers.
+        ScenarioError: on ``--free``: bounds not ordered (or not positive with ``log``), an unknown
+            key, or a key holding several numbers.
     """
     if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
         raise ScenarioError("--free", f"{key}: bounds must be finite with LO < HI, got {lo}:{hi}")
+    if log and lo <= 0:
+        raise ScenarioError("--free", f"{key}: a log-scaled number needs LO > 0, got {lo}")
     leaf, q = S.check_wrt_key(key)
     arr = np.asarray(getattr(params, leaf), dtype=float)
     if q is not None:
@@ -84,9 +180,9 @@ def make_free(doc: dict, params: Params, key: str, lo: float, hi: float) -> Free
             raise ScenarioError("--free", f"{key}: the scenario has {len(rows)} [[attack]] table(s)")
         if arr.ndim != 1:
             raise ScenarioError("--free", f"{key} holds {arr.shape[1]} numbers: free numbers must be scalar keys")
-        return Free(key, leaf, rows[q], float(lo), float(hi), float(arr[rows[q]]))
+        return Free(key, leaf, rows[q], float(lo), float(hi), float(arr[rows[q]]), bool(log), bool(fit))
     p0 = float(np.max(np.abs(arr))) if arr.size else 0.0
-    return Free(key, leaf, None, float(lo), float(hi), p0)
+    return Free(key, leaf, None, float(lo), float(hi), p0, bool(log), bool(fit))
 
 
 def apply_free(params: Params, free: Sequence[Free], theta) -> Params:
@@ -96,7 +192,7 @@ def apply_free(params: Params, free: Sequence[Free], theta) -> Params:
     changes = {}
     for i, f in enumerate(free):
         leaf = changes.get(f.leaf, getattr(params, f.leaf))
-        th = theta[i].astype(leaf.dtype)
+        th = jnp.asarray(theta[i]).astype(leaf.dtype)
         if f.row is not None:
             leaf = leaf.at[f.row].set(th)
         elif f.base == 0.0:
@@ -107,27 +203,21 @@ def apply_free(params: Params, free: Sequence[Free], theta) -> Params:
     return params._replace(**changes)
 
 
-_ROW_KERNELS: dict = {}
-"""(cfg, temperature, seeds, free) -> the jitted forward-mode kernel of one row (shared by every row,
-start and call with that Config: one compile per Config)."""
+def _to_value(free: Sequence[Free], u, xp=np):
+    """Unit-box coordinates ``u (..., D)`` -> values (linear, or uniform in log10 for ``log``)."""
+    lo = np.asarray([np.log10(f.lo) if f.log else f.lo for f in free])
+    hi = np.asarray([np.log10(f.hi) if f.log else f.hi for f in free])
+    z = lo + u * (hi - lo)
+    is_log = np.asarray([f.log for f in free])
+    return xp.where(is_log, 10.0 ** z, z)
 
 
-def _row_kernel(cfg: Config, temperature: float, n_seeds: int, free: tuple):
-    """``(params0, theta (S, D), keys) -> (values (S, 6), jac (S, 6, D))``: every start's
-    objectives (mean over the keys) and their Jacobian in one forward-mode pass."""
-    k = (cfg, float(temperature), n_seeds, free)
-    if k not in _ROW_KERNELS:
-        def one(params, theta, keys):
-            def vals(th):
-                p = apply_free(params, free, th)
-                v = jax.vmap(lambda kk: jnp.asarray(S.run_objectives(cfg, p, kk, temperature=temperature)))(keys)
-                return jnp.mean(v, axis=0)
-
-            jac, v = jax.jacfwd(lambda th: (vals(th), vals(th)), has_aux=True)(theta)
-            return v, jac
-
-        _ROW_KERNELS[k] = jax.jit(jax.vmap(one, in_axes=(None, 0, None)))
-    return _ROW_KERNELS[k]
+def _to_unit(free: Sequence[Free], theta) -> np.ndarray:
+    theta = np.asarray(theta, float)
+    lo = np.asarray([np.log10(f.lo) if f.log else f.lo for f in free])
+    hi = np.asarray([np.log10(f.hi) if f.log else f.hi for f in free])
+    z = np.where([f.log for f in free], np.log10(np.maximum(theta, 1e-300)), theta)
+    return (z - lo) / (hi - lo)
 
 
 def _pieces(rows: Sequence[Row], rel_tol: float, abs_floor: float):
@@ -137,131 +227,375 @@ def _pieces(rows: Sequence[Row], rel_tol: float, abs_floor: float):
             if m not in S.OBJECTIVES:
                 raise ScenarioError("--target", f"unknown metric {m!r}; allowed: {', '.join(S.OBJECTIVES)}")
             labels.append(f"{r.name}:{m}")
-            pieces.append((i, S.OBJECTIVES.index(m), float(y), rel_tol * max(abs(float(y)), abs_floor)))
+            pieces.append((i, m, float(y), rel_tol * max(abs(float(y)), abs_floor)))
     return labels, pieces
 
 
+# --- evaluation: many points x common seeds in one batched call per Config --------------------------
+
+
+def _unpaired(index_mean: np.ndarray, rbar: np.ndarray) -> np.ndarray:
+    from jaxtvfc.engine import unpaired_rbar
+
+    ref = index_mean / np.where(rbar < 1, 1 - rbar, 1.0)  # the twin's mean index on the window
+    return unpaired_rbar(index_mean, ref, axis=-1)
+
+
+def evaluate(rows: Sequence[Row], free: Sequence[Free], thetas, keys, *, temperature: float = 0.01,
+             unpaired: bool = False) -> dict:
+    """Every row's target objectives at ``P`` points ``thetas (P, D)``, each averaged over ``keys``.
+
+    Rows sharing a Config run together: all their points x seeds in ONE batched call of the engine
+    (``rbar_exp``, ``restoration_window``), else of ``vmap(run_objectives)``.
+
+    Returns:
+        ``{(row index, metric): (mean (P,), standard error of the mean over seeds (P,))}`` and,
+        with ``unpaired``, ``(row index, "rbar_exp_unpaired")`` for rows targeting ``rbar_exp``.
+    """
+    from jaxtvfc.engine import run_batch, stack_params
+
+    thetas = np.atleast_2d(np.asarray(thetas, float))
+    P, K = thetas.shape[0], int(keys.shape[0])
+    out = {}
+    by_cfg: dict = {}
+    for i, r in enumerate(rows):
+        by_cfg.setdefault(r.cfg, []).append(i)
+    for cfg, idx in by_cfg.items():
+        metrics_needed = sorted({m for i in idx for m in rows[i].targets})
+        if all(m in _ENGINE_FIELDS for m in metrics_needed):
+            ps = [apply_free(rows[i].params, free, jnp.asarray(th)) for i in idx for th in thetas]
+            ps = jax.tree_util.tree_map(np.asarray, ps)
+            big = stack_params([p for p in ps for _ in range(K)])
+            kk = jnp.tile(keys, (len(ps),)) if keys.ndim == 1 else jnp.tile(keys, (len(ps), 1))
+            res = run_batch(cfg, big, kk).summary
+            for j, i in enumerate(idx):
+                sl = slice(j * P * K, (j + 1) * P * K)
+                for m in rows[i].targets:
+                    v = np.asarray(getattr(res, _ENGINE_FIELDS[m]), float)[sl].reshape(P, K)
+                    out[(i, m)] = (v.mean(1), v.std(1, ddof=1) / np.sqrt(K) if K > 1 else np.zeros(P))
+                if unpaired and "rbar_exp" in rows[i].targets:
+                    a = np.asarray(res.mean_index_window, float)[sl].reshape(P, K)
+                    rb = np.asarray(res.modified_restoration, float)[sl].reshape(P, K)
+                    u = _unpaired(a, rb)
+                    out[(i, "rbar_exp_unpaired")] = (u.mean(1), u.std(1, ddof=1) / np.sqrt(K) if K > 1 else np.zeros(P))
+        else:
+            fn = _values_kernel(cfg, float(temperature))
+            for i in idx:
+                v = np.asarray(fn(rows[i].params, tuple(free), jnp.asarray(thetas), keys))  # (P, K, 6)
+                for m in rows[i].targets:
+                    x = v[:, :, S.OBJECTIVES.index(m)]
+                    out[(i, m)] = (x.mean(1), x.std(1, ddof=1) / np.sqrt(K) if K > 1 else np.zeros(P))
+    return out
+
+
+_VALUE_KERNELS: dict = {}
+
+
+def _values_kernel(cfg: Config, temperature: float):
+    k = (cfg, temperature)
+    if k not in _VALUE_KERNELS:
+        def fn(params, free, thetas, keys):
+            def one(th, kk):
+                return jnp.asarray(S.run_objectives(cfg, apply_free(params, free, th), kk, temperature=temperature))
+            return jax.vmap(lambda th: jax.vmap(lambda kk: one(th, kk))(keys))(thetas)
+        _VALUE_KERNELS[k] = jax.jit(fn, static_argnums=(1,))
+    return _VALUE_KERNELS[k]
+
+
+def _residuals_at(rows, free, thetas, keys, pieces, temperature, unpaired=False):
+    ev = evaluate(rows, free, thetas, keys, temperature=temperature, unpaired=unpaired)
+    res = np.stack([(ev[(i, m)][0] - y) / s for i, m, y, s in pieces], axis=1)
+    vals = np.stack([ev[(i, m)][0] for i, m, _, _ in pieces], axis=1)
+    se = np.stack([ev[(i, m)][1] for i, m, _, _ in pieces], axis=1)
+    unp = (np.stack([ev[(i, "rbar_exp_unpaired")][0] if (i, "rbar_exp_unpaired") in ev else np.full(len(thetas), np.nan)
+                     for i, m, _, _ in pieces], axis=1) if unpaired else None)
+    return res, vals, se, unp
+
+
+# --- least squares: residuals and their forward-mode Jacobian --------------------------------------
+
+_ROW_KERNELS: dict = {}
+"""(cfg, temperature, free, fit mask) -> the jitted forward-mode kernel of one row (one compile per
+Config, shared by every row, start and call with that Config)."""
+
+
+def _row_kernel(cfg: Config, temperature: float, free: tuple, fit: tuple):
+    """``(params0, theta_all (D,), u_fit (F,), keys) -> (values (6,), jac (6, F))``: the objectives
+    (mean over the keys) and their Jacobian w.r.t. the fitted unit-box coordinates, one forward pass."""
+    k = (cfg, float(temperature), free, fit)
+    if k not in _ROW_KERNELS:
+        fit_idx = np.flatnonzero(fit)
+        sub = [free[j] for j in fit_idx]
+
+        def one(params, theta_all, u, keys):
+            def vals(uu):
+                th = jnp.asarray(theta_all).at[fit_idx].set(_to_value(sub, uu, jnp))
+                p = apply_free(params, free, th)
+                v = jax.vmap(lambda kk: jnp.asarray(S.run_objectives(cfg, p, kk, temperature=temperature)))(keys)
+                return jnp.mean(v, axis=0)
+
+            jac, v = jax.jacfwd(lambda uu: (vals(uu), vals(uu)), has_aux=True)(u)
+            return v, jac
+
+        _ROW_KERNELS[k] = jax.jit(one)
+    return _ROW_KERNELS[k]
+
+
 def residuals_and_jacobian(rows: Sequence[Row], free: Sequence[Free], theta, keys, *, temperature: float = 0.01,
-                           rel_tol: float = 0.05, abs_floor: float = 1e-3):
-    """Scaled residuals ``r (S, M)`` and their Jacobian ``G (S, M, D)`` at ``S`` points ``theta (S, D)``
-    (rows and targets in order), with the labels and ``(target, scale)`` of each residual."""
+                           rel_tol: float = 0.1, abs_floor: float = 1e-3):
+    """Scaled residuals ``r (M,)`` at one point ``theta (D,)`` and their Jacobian ``G (M, F)`` w.r.t.
+    the unit-box coordinates of the free numbers marked ``fit`` (forward mode), with the labels and
+    ``(target, scale)`` of each residual."""
     labels, pieces = _pieces(rows, rel_tol, abs_floor)
+    fit = tuple(bool(f.fit) for f in free)
+    sub = [f for f in free if f.fit]
+    u = jnp.asarray(_to_unit(sub, np.asarray(theta, float)[list(np.flatnonzero(fit))]))
     out = {}
     for i, r in enumerate(rows):
         if any(pc[0] == i for pc in pieces):
-            fn = _row_kernel(r.cfg, temperature, int(keys.shape[0]), tuple(free))
-            v, jac = fn(r.params, jnp.asarray(theta), keys)
+            fn = _row_kernel(r.cfg, temperature, tuple(free), fit)
+            v, jac = fn(r.params, jnp.asarray(theta, float), u, keys)
             out[i] = (np.asarray(v), np.asarray(jac))
-    res = np.stack([(out[i][0][:, m] - y) / s for i, m, y, s in pieces], axis=1)
-    G = np.stack([out[i][1][:, m, :] / s for i, m, y, s in pieces], axis=1)
+    res = np.asarray([(out[i][0][S.OBJECTIVES.index(m)] - y) / s for i, m, y, s in pieces])
+    G = np.stack([out[i][1][S.OBJECTIVES.index(m), :] / s for i, m, y, s in pieces], axis=0)
     return res, G, labels, [(y, s) for _, _, y, s in pieces]
 
 
-def calibrate(rows: Sequence[Row], free: Sequence[Free], *, starts: int = 4, steps: int = 40, lr: float = 0.05,
-              seeds: int = 1, seed: int = 0, temperature: float = 0.01, relax: bool = False,
-              rel_tol: float = 0.05, abs_floor: float = 1e-3, log=None) -> dict:
-    """Fit the free numbers to the rows' targets (module docstring).
+def _least_squares(rows, free, theta0, keys, opts: CalibrateOptions, log=None) -> dict:
+    """One bounded trf run from ``theta0`` (the fitted numbers on their unit box)."""
+    from scipy.optimize import least_squares
 
-    The gradient of :math:`L` is :math:`2 G^\top r` from the forward-mode Jacobian that the
-    identifiability analysis needs anyway (a handful of free numbers: forward mode is the cheap
-    direction, and one compile per Config serves the fit and the Fisher information).
+    fit_idx = np.flatnonzero([f.fit for f in free])
+    sub = [free[j] for j in fit_idx]
+    cache: dict = {}
 
-    Returns:
-        dict with ``free`` (keys, bounds), ``starts`` (start point, fitted point, loss per start),
-        ``best`` (fitted numbers, loss), ``targets`` (label, target, fitted value, scaled residual),
-        ``identifiability`` (eigenvalues, eigenvectors, profile intervals), ``history`` (loss per
-        step of each start).
-    """
-    import optax
+    def theta_of(u):
+        th = np.asarray(theta0, float).copy()
+        th[fit_idx] = _to_value(sub, np.asarray(u, float))
+        return th
+
+    def both(u):
+        key = tuple(np.asarray(u, float).tolist())
+        if key not in cache:
+            r, G, _, _ = residuals_and_jacobian(rows, free, theta_of(u), keys, temperature=opts.temperature,
+                                                rel_tol=opts.rel_tol, abs_floor=opts.abs_floor)
+            cache[key] = (np.where(np.isfinite(r), r, 1e6), np.where(np.isfinite(G), G, 0.0))
+            if log is not None:
+                log(f"    trf eval {len(cache)}: loss {float(np.sum(cache[key][0] ** 2)):.5g} at "
+                    + ", ".join(f"{f.key}={v:.4g}" for f, v in zip(sub, theta_of(u)[fit_idx])))
+        return cache[key]
+
+    u0 = np.clip(_to_unit(sub, np.asarray(theta0, float)[fit_idx]), 0.0, 1.0)
+    sol = least_squares(lambda u: both(u)[0], u0, jac=lambda u: both(u)[1], bounds=(0.0, 1.0), method="trf",
+                        max_nfev=opts.max_nfev, x_scale=1.0)
+    th = theta_of(sol.x)
+    return dict(start=np.asarray(theta0, float).tolist(), fitted=th.tolist(), status=int(sol.status),
+                message=str(sol.message), nfev=int(sol.nfev), njev=int(sol.njev or 0), cost=float(sol.cost),
+                loss=float(2 * sol.cost), optimality=float(sol.optimality),
+                active_bounds={f.key: int(a) for f, a in zip(sub, sol.active_mask)},
+                evaluations=len(cache))
+
+
+# --- the fit -------------------------------------------------------------------------------------
+
+
+def _sobol(d: int, n: int, seed: int) -> np.ndarray:
     from scipy.stats import qmc
 
-    if relax:
-        rows = [r._replace(cfg=dataclasses.replace(r.cfg, relax=True)) for r in rows]
-    D = len(free)
-    if D == 0:
+    m = int(np.log2(n))
+    return qmc.Sobol(d, scramble=True, seed=seed).random_base2(m)  # pyright: ignore[reportCallIssue]
+
+
+def _keys_disjoint(a, b) -> bool:
+    ka = {tuple(np.asarray(jax.random.key_data(k)).tolist()) for k in a}
+    kb = {tuple(np.asarray(jax.random.key_data(k)).tolist()) for k in b}
+    return not (ka & kb)
+
+
+def calibrate(rows: Sequence[Row], free: Sequence[Free], opts: CalibrateOptions = CalibrateOptions(), *,
+              mechanisms: Sequence[Mechanism] = (), log=None) -> dict:
+    """Fit the free numbers to the rows' targets: global design, bounded least squares from the best
+    design points, held-out check, tolerance set and reach per mechanism (module docstring).
+
+    Returns:
+        dict with ``free``, ``options``, ``design`` (points, values, losses), ``starts`` (per start:
+        start, fitted, status, message, nfev, njev, cost, optimality, active bounds), ``best``,
+        ``targets`` (label, target, scale, fitted value and its standard error, residual),
+        ``check`` (loss of the default and calibrated numbers on the fit and the held-out seeds,
+        paired and unpaired values), ``tolerance`` (design points within tolerance, the slice),
+        ``mechanisms`` (reach per mechanism).
+    """
+    if not free:
         raise ScenarioError("--free", "give at least one free number")
-    lo = np.asarray([f.lo for f in free])
-    hi = np.asarray([f.hi for f in free])
-    keys = S.seeds_keys(seed, seeds)
-    m = max(0, int(np.ceil(np.log2(max(1, starts)))))
-    # scipy's ``seed=`` (not ``rng=``, which draws other points): the starts of the committed study.
-    u0 = qmc.Sobol(D, scramble=True, seed=seed).random_base2(m)[:starts]  # pyright: ignore[reportCallIssue]
-    u = jnp.asarray(u0)
-    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(lr))
-    state = jax.vmap(opt.init)(u)
-    upd = jax.jit(jax.vmap(opt.update))
-    history, best_u, best_l = [], np.asarray(u0), np.full(u0.shape[0], np.inf)
-    best_r = best_G = np.zeros(0)
-    for it in range(steps + 1):
-        theta = lo + np.asarray(u) * (hi - lo)
-        r, G, labels, ys = residuals_and_jacobian(rows, free, theta, keys, temperature=temperature,
-                                                  rel_tol=rel_tol, abs_floor=abs_floor)
-        L = np.sum(r * r, axis=1)
-        history.append(L.tolist())
-        improve = np.isfinite(L) & (L < best_l)
-        if it == 0:
-            best_r, best_G = r.copy(), G.copy()
-        best_l = np.where(improve, L, best_l)
-        best_u = np.where(improve[:, None], np.asarray(u), best_u)
-        best_r = np.where(improve[:, None], r, best_r)
-        best_G = np.where(improve[:, None, None], G, best_G)
-        if log is not None:
-            log(f"step {it}: loss per start " + ", ".join(f"{x:.4g}" for x in L))
-        if it == steps:
-            break
-        g = 2.0 * np.einsum("sm,smd->sd", r, G) * (hi - lo)  # dL/du
-        g = jnp.asarray(np.where(np.isfinite(g), g, 0.0))
-        with jax.numpy_dtype_promotion("standard"):  # optax's bias correction: float ** int32 count
-            updates, state = upd(g, state, u)
-            u = jnp.clip(jnp.asarray(optax.apply_updates(u, updates)), 0.0, 1.0)  # bounds by projection
-    b = int(np.argmin(best_l))
-    th = lo + best_u[b] * (hi - lo)
-    r, G = best_r[b], best_G[b]
-    vals = np.asarray([y + s * res for (y, s), res in zip(ys, r)])
-    F = G.T @ G
-    w, V = np.linalg.eigh(F)
-    Finv = np.linalg.pinv(F, rcond=1e-10, hermitian=True)
-    rank = w > 1e-10 * max(float(w.max()), 1e-300)
-    intervals = []
-    for i, f in enumerate(free):
-        # e_i outside the range of F (a flat direction of L): no finite interval.
-        pinned = float(np.sum(V[i, :] ** 2 * rank)) > 0.999
-        half = float(np.sqrt(CHI2_1_95 * max(Finv[i, i], 0.0))) if pinned else np.inf
-        intervals.append(dict(key=f.key, value=float(th[i]), half_width=half,
-                              lo=float(max(f.lo, th[i] - half)), hi=float(min(f.hi, th[i] + half)),
-                              at_bound=bool(np.isclose(th[i], f.lo) or np.isclose(th[i], f.hi))))
+    if not any(f.fit for f in free):
+        raise ScenarioError("--free", "at least one free number must be fitted (fit = true)")
+    if opts.relax:
+        rows = [r._replace(cfg=dataclasses.replace(r.cfg, relax=True)) for r in rows]
+    say = log or (lambda *_: None)
+    D = len(free)
+    labels, pieces = _pieces(rows, opts.rel_tol, opts.abs_floor)
+    keys = S.seeds_keys(opts.seed, opts.seeds)
+    held = S.seeds_keys(opts.holdout_seed, opts.seeds)
+    if not _keys_disjoint(keys, held):
+        raise ScenarioError("calibrate.holdout_seed", "the held-out keys overlap the fit keys")
+    default = np.asarray([f.base for f in free])
+    for f in free:
+        if not f.lo <= f.base <= f.hi:
+            say(f"  note: the default {f.key} = {f.base:g} lies outside its box [{f.lo:g}, {f.hi:g}]")
+
+    # 1. one batched evaluation: the defaults, the global design, every mechanism's sub-design.
+    U = _sobol(D, opts.design, opts.seed)
+    design = _to_value(free, U)
+    mech_pts, mech_slices = [], []
+    for q, mech in enumerate(mechanisms):
+        idx = [next((j for j, f in enumerate(free) if f.key == k), None) for k in mech.keys]
+        if any(j is None for j in idx):
+            bad = [k for k, j in zip(mech.keys, idx) if j is None]
+            raise ScenarioError("calibrate.mechanism", f"{mech.name}: {bad} are not free numbers; allowed: "
+                                + ", ".join(f.key for f in free))
+        sub = [free[j] for j in idx]
+        pts = np.tile(default, (opts.mechanism_points, 1))
+        pts[:, idx] = _to_value(sub, _sobol(len(idx), opts.mechanism_points, opts.seed + 1 + q))
+        mech_slices.append(slice(1 + opts.design + sum(len(p) for p in mech_pts),
+                                 1 + opts.design + sum(len(p) for p in mech_pts) + len(pts)))
+        mech_pts.append(pts)
+    allpts = np.concatenate([default[None], design, *mech_pts], axis=0)
+    say(f"  design: {len(allpts)} points x {opts.seeds} seeds x {len(rows)} rows")
+    r_all, v_all, se_all, unp_all = _residuals_at(rows, free, allpts, keys, pieces, opts.temperature, unpaired=True)
+    L_all = np.sum(r_all ** 2, axis=1)
+    Ld = L_all[1:1 + opts.design]
+
+    # 2. least squares from the best design points.
+    order = np.argsort(np.where(np.isfinite(Ld), Ld, np.inf))
+    starts = []
+    for j in order[:opts.starts]:
+        say(f"  start from design point {int(j)} (loss {Ld[j]:.5g})")
+        st = _least_squares(rows, free, design[j], keys, opts, log=say)
+        st["design_point"] = int(j)
+        st["design_loss"] = float(Ld[j])
+        starts.append(st)
+    b = int(np.argmin([s["loss"] for s in starts]))
+    th = np.asarray(starts[b]["fitted"])
+
+    # 3. default and calibrated numbers on the fit and the held-out seeds (one batched call each).
+    pts = np.stack([default, th])
+    rf, vf, sef, uf = _residuals_at(rows, free, pts, keys, pieces, opts.temperature, unpaired=True)
+    rh, vh, seh, uh = _residuals_at(rows, free, pts, held, pieces, opts.temperature, unpaired=True)
+    check = dict(
+        fit_seeds=dict(seed=opts.seed, n=opts.seeds), held_out_seeds=dict(seed=opts.holdout_seed, n=opts.seeds),
+        loss=dict(default_fit=float(np.sum(rf[0] ** 2)), calibrated_fit=float(np.sum(rf[1] ** 2)),
+                  default_held_out=float(np.sum(rh[0] ** 2)), calibrated_held_out=float(np.sum(rh[1] ** 2))),
+        values={lab: dict(target=y, default_fit=float(vf[0, m]), default_fit_se=float(sef[0, m]),
+                          calibrated_fit=float(vf[1, m]), calibrated_fit_se=float(sef[1, m]),
+                          default_held_out=float(vh[0, m]), default_held_out_se=float(seh[0, m]),
+                          calibrated_held_out=float(vh[1, m]), calibrated_held_out_se=float(seh[1, m]),
+                          default_held_out_unpaired=float(uh[0, m]), calibrated_held_out_unpaired=float(uh[1, m]))
+                for m, (lab, (_, _, y, _)) in enumerate(zip(labels, pieces))},
+    )
+
+    # Uncertainty: the design's tolerance set and the slice through the calibrated point.
+    ok = np.all(np.abs(r_all[1:1 + opts.design]) <= 1.0, axis=1)
+    tol = dict(definition="design points (fit seeds) with every |scaled residual| <= 1 (within rel_tol of "
+                          "its target); a tolerance set, not a confidence region",
+               n_points=int(ok.sum()), n_design=opts.design,
+               ranges={f.key: ([float(design[ok, j].min()), float(design[ok, j].max())] if ok.any() else None)
+                       for j, f in enumerate(free)})
+    slice_rep = None
+    if opts.slice_key:
+        j = next((i for i, f in enumerate(free) if f.key == opts.slice_key), None)
+        if j is None:
+            raise ScenarioError("calibrate.slice_key", f"{opts.slice_key!r} is not a free number; allowed: "
+                                + ", ".join(f.key for f in free))
+        grid = _to_value([free[j]], np.linspace(0.0, 1.0, opts.slice_points)[:, None])[:, 0]
+        spts = np.tile(th, (opts.slice_points, 1))
+        spts[:, j] = grid
+        rs, vs, ses, _ = _residuals_at(rows, free, spts, keys, pieces, opts.temperature)
+        within = np.abs(rs) <= 1.0
+        slice_rep = dict(key=opts.slice_key, values=grid.tolist(), fitted={lab: vs[:, m].tolist() for m, lab in enumerate(labels)},
+                         se={lab: ses[:, m].tolist() for m, lab in enumerate(labels)},
+                         within={lab: within[:, m].tolist() for m, lab in enumerate(labels)},
+                         loss=np.sum(rs ** 2, axis=1).tolist())
+    tol["slice"] = slice_rep
+
+    # Reach per mechanism (sub-designs, the others at their defaults).
+    mech_rep = []
+    for mech, sl in zip(mechanisms, mech_slices):
+        rows_rep = {}
+        for m, lab in enumerate(labels):
+            vals = v_all[sl, m]
+            k = int(np.argmin(np.abs(r_all[sl, m])))
+            rows_rep[lab] = dict(min=float(vals.min()), max=float(vals.max()), reached=bool(np.any(np.abs(r_all[sl, m]) <= 1)),
+                                 closest=float(vals[k]), closest_se=float(se_all[sl, m][k]),
+                                 at={key: float(allpts[sl][k, next(i for i, f in enumerate(free) if f.key == key)])
+                                     for key in mech.keys})
+        mech_rep.append(dict(name=mech.name, keys=list(mech.keys), points=opts.mechanism_points, rows=rows_rep))
+
     return dict(
-        free=[dict(key=f.key, lo=f.lo, hi=f.hi) for f in free],
-        starts=[dict(start=(lo + u0[j] * (hi - lo)).tolist(), fitted=(lo + best_u[j] * (hi - lo)).tolist(),
-                     loss=float(best_l[j])) for j in range(len(best_l))],
-        best=dict(start=b, theta=th.tolist(), loss=float(best_l[b])),
-        targets=[dict(label=lab, target=y, scale=s, fitted=float(v), residual=float(res))
-                 for lab, (y, s), v, res in zip(labels, ys, vals, r)],
-        identifiability=dict(fisher=F.tolist(), eigenvalues=w.tolist(), eigenvectors=V.T.tolist(),
-                             intervals=intervals),
-        history=history,
-        settings=dict(starts=starts, steps=steps, lr=lr, seeds=seeds, seed=seed, temperature=temperature,
-                      relax=relax, rel_tol=rel_tol, abs_floor=abs_floor),
+        free=[dict(key=f.key, lo=f.lo, hi=f.hi, default=f.base, log=f.log, fit=f.fit) for f in free],
+        options=dataclasses.asdict(opts),
+        design=dict(points=design.tolist(), loss=Ld.tolist(), values=v_all[1:1 + opts.design].tolist(),
+                    unpaired=unp_all[1:1 + opts.design].tolist(), labels=labels,
+                    best=[int(j) for j in order[:opts.starts]]),
+        starts=starts,
+        best=dict(start=b, theta=th.tolist(), loss=float(starts[b]["loss"])),
+        targets=[dict(label=lab, target=y, scale=s, fitted=float(vf[1, m]), fitted_se=float(sef[1, m]),
+                      residual=float(rf[1, m]))
+                 for m, (lab, (_, _, y, s)) in enumerate(zip(labels, pieces))],
+        check=check,
+        tolerance=tol,
+        mechanisms=mech_rep,
     )
 
 
+def _fmt(x: float) -> str:
+    return f"{x:.4g}"
+
+
 def report_markdown(title: str, rep: dict) -> str:
-    """One fit as Markdown: fitted numbers with intervals, residual per target, the Fisher eigen-directions."""
+    """One fit as Markdown: solver diagnostics per start, fitted numbers, losses on fit and held-out
+    seeds, residual per target, the tolerance set."""
+    o = rep["options"]
     lines = [f"## {title}", "",
-             f"Best of {len(rep['starts'])} starts (start {rep['best']['start']}), loss {rep['best']['loss']:.4g}.", "",
-             "| free number | bounds | fitted | 95 % profile interval | at a bound |", "|---|---|---|---|---|"]
-    for f, iv in zip(rep["free"], rep["identifiability"]["intervals"]):
-        ivs = "unbounded (not pinned)" if iv["half_width"] == float("inf") else f"[{iv['lo']:.4g}, {iv['hi']:.4g}]"
-        lines.append(f"| `{f['key']}` | [{f['lo']:g}, {f['hi']:g}] | {iv['value']:.4g} | {ivs} | "
-                     f"{'yes' if iv['at_bound'] else 'no'} |")
-    lines += ["", "| target | value | fitted | scaled residual |", "|---|---|---|---|"]
+             f"Global design: {o['design']} Sobol points x {o['seeds']} fit seeds (seed {o['seed']}); "
+             f"least squares (scipy trf, forward-mode Jacobian, at most {o['max_nfev']} evaluations) from the "
+             f"{len(rep['starts'])} best design points; held-out: {o['seeds']} seeds of seed {o['holdout_seed']}.", "",
+             "| start (design point, its loss) | status | message | nfev | njev | cost (L/2) | optimality (grad inf-norm) | loss | active bounds |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for s in rep["starts"]:
+        act = ", ".join(f"`{k}` {'lo' if a < 0 else 'hi'}" for k, a in s["active_bounds"].items() if a) or "none"
+        lines.append(f"| {s['design_point']} ({s['design_loss']:.4g}) | {s['status']} | {s['message']} | {s['nfev']} | "
+                     f"{s['njev']} | {s['cost']:.4g} | {s['optimality']:.3g} | {s['loss']:.4g} | {act} |")
+    b = rep["best"]
+    lines += ["", "| free number | bounds | default | best design point | calibrated | fitted by trf |",
+              "|---|---|---|---|---|---|"]
+    d0 = rep["starts"][b["start"]]["start"]
+    for f, v, d in zip(rep["free"], b["theta"], d0):
+        lines.append(f"| `{f['key']}` | [{f['lo']:g}, {f['hi']:g}]{' (log)' if f['log'] else ''} | {f['default']:.4g} | "
+                     f"{d:.4g} | {v:.4g} | {'yes' if f['fit'] else 'no (held)'} |")
+    ck = rep["check"]["loss"]
+    lines += ["", "| loss L | default numbers | calibrated numbers |", "|---|---|---|",
+              f"| fit seeds | {ck['default_fit']:.4g} | {ck['calibrated_fit']:.4g} |",
+              f"| held-out seeds | {ck['default_held_out']:.4g} | {ck['calibrated_held_out']:.4g} |", "",
+              "| target | paper | default (held-out, paired) | calibrated (fit seeds) | calibrated (held-out, paired) | "
+              "calibrated (held-out, unpaired) | scaled residual (fit) |", "|---|---|---|---|---|---|---|"]
     for t in rep["targets"]:
-        lines.append(f"| {t['label']} | {t['target']:.4g} | {t['fitted']:.4g} | {t['residual']:+.3g} |")
-    keys = [f["key"] for f in rep["free"]]
-    lines += ["", "Fisher information eigen-directions (eigenvalue: direction over the free numbers):", ""]
-    for w, v in zip(rep["identifiability"]["eigenvalues"], rep["identifiability"]["eigenvectors"]):
-        comp = ", ".join(f"{c:+.2f} {k}" for c, k in zip(v, keys))
-        lines.append(f"* {w:.3g}: {comp}")
+        v = rep["check"]["values"][t["label"]]
+        lines.append(f"| {t['label']} | {_fmt(t['target'])} | {_fmt(v['default_held_out'])} +- {v['default_held_out_se']:.2g} | "
+                     f"{_fmt(v['calibrated_fit'])} +- {v['calibrated_fit_se']:.2g} | {_fmt(v['calibrated_held_out'])} +- "
+                     f"{v['calibrated_held_out_se']:.2g} | {_fmt(v['calibrated_held_out_unpaired'])} | {t['residual']:+.3g} |")
+    tol = rep["tolerance"]
+    lines += ["", f"Tolerance set: {tol['n_points']} of {tol['n_design']} design points have every target within "
+              f"rel_tol = {o['rel_tol']:g}."]
+    if tol["n_points"]:
+        lines.append("Ranges over them: " + "; ".join(f"`{k}` [{r[0]:.3g}, {r[1]:.3g}]" for k, r in tol["ranges"].items()) + ".")
+    sl = tol.get("slice")
+    if sl:
+        labs = list(sl["within"])
+        allw = np.all([sl["within"][lab] for lab in labs], axis=0)
+        inside = [v for v, w in zip(sl["values"], allw) if w]
+        lines += ["", f"Slice through the calibrated point along `{sl['key']}` ({len(sl['values'])} values, the others "
+                  "held; a slice, not a profile): " + (f"every target within tolerance for {sl['key']} in "
+                  f"[{min(inside):.3g}, {max(inside):.3g}] (grid values)." if inside else "no value brings every target within tolerance.")]
     return "\n".join(lines) + "\n"
 
 
@@ -273,103 +607,162 @@ def _study_rows(path, doc: dict, mode: str) -> list[Row]:
     from jaxtvfc.scenario import build_scenario, read_toml
 
     rows = []
-    for i, r in enumerate(doc["calibrate"].get("row", [])):
+    for r in doc["calibrate"].get("row", []):
         sdoc, _ = read_toml((path.parent / r["scenario"]).resolve())
         if r.get("resilient", False):
             sdoc["scenario"]["mode"] = mode
         sc = build_scenario(sdoc)
         rows.append(Row(r.get("name", sc.name), sc.config, sc.params, sdoc, dict(r["targets"])))
-        del i
     if not rows:
         raise ScenarioError("calibrate.row", "a study needs at least one [[calibrate.row]]")
     return rows
 
 
-def run_study(path, doc: dict, args, out) -> str:
+_OPTION_KEYS = {f.name for f in dataclasses.fields(CalibrateOptions)}
+
+
+def study_options(cal: dict, **overrides) -> CalibrateOptions:
+    """The :class:`CalibrateOptions` of a ``[calibrate]`` table (its keys that name options), with
+    ``overrides`` (not None) on top.
+
+    Raises:
+        ScenarioError: on a key of the table that is neither an option nor a study key.
+    """
+    study_keys = {"name", "modes", "row", "free", "mechanism"}
+    bad = sorted(set(cal) - _OPTION_KEYS - study_keys)
+    if bad:
+        raise ScenarioError(f"calibrate.{bad[0]}", "unknown key; allowed: " + ", ".join(sorted(_OPTION_KEYS | study_keys)))
+    kw = {k: v for k, v in cal.items() if k in _OPTION_KEYS}
+    kw.update({k: v for k, v in overrides.items() if v is not None})
+    return CalibrateOptions(**kw)
+
+
+def run_study(path, doc: dict, opts: CalibrateOptions, out, log=print) -> str:
     """Run a ``[calibrate]`` study under each mode reading; write ``calibration.json`` and
     ``REPORT.md`` into ``out``; return the report's text."""
     import json as _json
+    import time
 
     from jaxtvfc import io
 
     cal = doc["calibrate"]
     modes = cal.get("modes", ["cl_gain"])
-    opts = dict(starts=args.starts or cal.get("starts", 2), steps=args.steps or cal.get("steps", 10),
-                lr=args.lr or cal.get("lr", 0.1), seeds=args.seeds or cal.get("seeds", 1), seed=args.seed,
-                relax=bool(args.relax or cal.get("relax", False)), rel_tol=cal.get("rel_tol", 0.05))
     frees = cal.get("free", [])
+    mechs = [Mechanism(m["name"], tuple(m["keys"])) for m in cal.get("mechanism", [])]
     results = {}
     for mode in modes:
+        t0 = time.perf_counter()
+        log(f"mode reading {mode}")
         rows = _study_rows(path, doc, mode)
-        free = [make_free(rows[0].doc, rows[0].params, f["key"], f["lo"], f["hi"]) for f in frees]
-        results[mode] = calibrate(rows, free, log=print, **opts)
+        free = [make_free(rows[0].doc, rows[0].params, f["key"], f["lo"], f["hi"], log=bool(f.get("log", False)),
+                          fit=bool(f.get("fit", True))) for f in frees]
+        results[mode] = calibrate(rows, free, opts, mechanisms=mechs, log=log)
+        results[mode]["wall_s"] = round(time.perf_counter() - t0, 1)
     io.atomic_write_text(Path(out) / "calibration.json", _json.dumps(results, indent=1) + "\n")
     return study_report(path, doc, out, results)
 
 
+def _pct(x: float) -> str:
+    return f"{100 * x:.3g} %"
+
+
 def study_report(path, doc: dict, out, results: dict) -> str:
     """``REPORT.md`` of a study from its results (``calibration.json``); returns the text."""
-    import json as _json
-
     from jaxtvfc import io
 
     cal = doc["calibrate"]
     frees = cal.get("free", [])
     modes = list(results)
-    opts = results[modes[0]]["settings"]
-    parts = [report_markdown(f"mode reading `{mode}`", results[mode]) for mode in modes]
-    verdict = ["| mode reading | " + " | ".join(t["label"] for t in results[modes[0]]["targets"]) + " |",
-               "|---|" + "---|" * len(results[modes[0]]["targets"])]
-    for mode in modes:
-        cells = []
-        for t in results[mode]["targets"]:
-            ok = abs(t["residual"]) <= 1.0
-            cells.append(f"{t['fitted']:.4g} vs {t['target']:.4g}: {'reproduced' if ok else 'not reached'}")
-        verdict.append(f"| `{mode}` | " + " | ".join(cells) + " |")
-    summary = []
-    for mode in modes:
-        rep = results[mode]
-        ok = [t["label"].split(":")[0] for t in rep["targets"] if abs(t["residual"]) <= 1.0]
-        miss = [t for t in rep["targets"] if abs(t["residual"]) > 1.0]
-        at_b = [iv["key"] for iv in rep["identifiability"]["intervals"] if iv["at_bound"]]
-        n_all = len(rep["targets"])
-        what = "all" if len(ok) == n_all else ("none" if not ok else "some")
-        line = f"* `{mode}`: reproduces {what} of the {n_all} rows ({len(ok)}: {', '.join(ok) or '-'})."
-        if miss:
-            line += " Not reached: " + "; ".join(f"{t['label'].split(':')[0]} (best {100 * t['fitted']:.3g} % against "
-                                               f"{100 * t['target']:.3g} %)" for t in miss) + "."
-            if at_b:
-                line += (" The best fit sits at the bound of " + ", ".join(f"`{k}`" for k in at_b)
-                         + ": the descent pushes out of the plausible box, so within it these numbers do not "
-                         "close the gap (a local statement: the best of the starts after the given steps).")
-        summary.append(line)
-    # What the verdicts imply (every number below is read off the fits).
-    ro = [lab for lab, row in zip([t["label"] for t in results[modes[0]]["targets"]], cal.get("row", []))
-          if row.get("resilient", False)]
-    ro_best = {m: max((t["fitted"] for t in results[m]["targets"] if t["label"] in ro), default=float("nan"))
-               for m in modes}
-    ro_hit = [m for m in modes if all(abs(t["residual"]) <= 1.0 for t in results[m]["targets"] if t["label"] in ro)]
-    free_keys = ", ".join(f"`{f['key']}`" for f in frees)
-    if ro and not ro_hit:
-        summary += ["", f"No mode reading brings the resilient rows to the paper's size with {free_keys} free in "
-                    "their plausible boxes: the largest resilient-row value any fit reached is "
-                    + ", ".join(f"{100 * v:.3g} % (`{m}`)" for m, v in ro_best.items())
-                    + ". These mechanisms (inner-loop lag and sensing noise) therefore do not explain the paper's "
-                    + " / ".join(f"{100 * t['target']:.3g} %" for t in results[modes[0]]["targets"] if t["label"] in ro)
-                    + " under resilient operation in this model; the paper's experiment must hold something "
-                    "outside them (the structural numbers not fitted here: sensing and command rates, latency; "
-                    "the tuning schedule; or a different evaluation of the index), or the local descent "
-                    "(few steps, few starts) missed a region of the box."]
-    bounds = ["| free number | bounds | source |", "|---|---|---|"]
-    for f in frees:
-        bounds.append(f"| `{f['key']}` | [{f['lo']:g}, {f['hi']:g}] | {f.get('source', '')} |")
+    r0 = results[modes[0]]
+    o = r0["options"]
+    labels = [t["label"] for t in r0["targets"]]
+    short = [lab.split(":")[0] for lab in labels]
+    res_rows = [lab for lab, row in zip(labels, cal.get("row", [])) if row.get("resilient", False)]
+    wall = sum(results[m].get("wall_s", 0.0) for m in modes)
+    n_mech = len(r0["mechanisms"])
+    n_pts = 1 + o["design"] + n_mech * o["mechanism_points"]
+    bounds = ["| free number | bounds | default | fitted by least squares | source |", "|---|---|---|---|---|"]
+    for f, fr in zip(frees, r0["free"]):
+        bounds.append(f"| `{f['key']}` | [{f['lo']:g}, {f['hi']:g}]{' (log)' if f.get('log') else ''} | {fr['default']:.4g} | "
+                      f"{'yes' if fr['fit'] else 'no (design only)'} | {f.get('source', '')} |")
+
+    # Summary table: losses and values per mode reading.
+    summ = ["| mode reading | loss default (fit / held-out) | loss calibrated (fit / held-out) | "
+            + " | ".join(f"{s} (paper {_pct(t['target'])}): default / calibrated, held-out" for s, t in zip(short, r0["targets"]))
+            + " |", "|---|---|---|" + "---|" * len(labels)]
+    for m in modes:
+        ck = results[m]["check"]
+        cells = [f"{_pct(ck['values'][lab]['default_held_out'])} / {_pct(ck['values'][lab]['calibrated_held_out'])}"
+                 for lab in labels]
+        summ.append(f"| `{m}` | {ck['loss']['default_fit']:.4g} / {ck['loss']['default_held_out']:.4g} | "
+                    f"{ck['loss']['calibrated_fit']:.4g} / {ck['loss']['calibrated_held_out']:.4g} | " + " | ".join(cells) + " |")
+
+    # Reach per mechanism.
+    reach = ["| mechanism (its numbers alone, others at default) | mode reading | "
+             + " | ".join(f"{s} (paper {_pct(t['target'])})" for s, t in zip(short, r0["targets"])) + " |",
+             "|---|---|" + "---|" * len(labels)]
+    for q, mech in enumerate(r0["mechanisms"]):
+        for m in modes:
+            mr = results[m]["mechanisms"][q]
+            cells = []
+            for lab in labels:
+                x = mr["rows"][lab]
+                at = ", ".join(f"{k.split('.')[-1]}={v:.3g}" for k, v in x["at"].items())
+                cells.append(f"{_pct(x['min'])} to {_pct(x['max'])}; {'**reached**' if x['reached'] else 'not reached'} "
+                             f"(closest {_pct(x['closest'])} at {at})")
+            reach.append(f"| {mech['name']} | `{m}` | " + " | ".join(cells) + " |")
+
+    # Design-wide reach and the gamma hypothesis.
+    lines_g = []
+    for m in modes:
+        dv = np.asarray(results[m]["design"]["values"])
+        rng = "; ".join(f"{s} {_pct(dv[:, j].min())} to {_pct(dv[:, j].max())}" for j, s in enumerate(short))
+        lines_g.append(f"* `{m}`: over the {o['design']} design points (every number free at once): {rng}.")
+    hyp = []
+    for m in modes:
+        sl = results[m]["tolerance"].get("slice")
+        if not sl:
+            continue
+        within = np.all([sl["within"][lab] for lab in res_rows], axis=0) if res_rows else np.zeros(0, bool)
+        inside = [v for v, w in zip(sl["values"], within) if w]
+        th = results[m]["best"]["theta"]
+        gi = next(i for i, f in enumerate(results[m]["free"]) if f["key"] == sl["key"])
+        txt = (f"both resilient rows within {o['rel_tol']:g} of the paper for `{sl['key']}` in "
+               f"[{min(inside):.3g}, {max(inside):.3g}] /s (grid of {len(sl['values'])} values, log-uniform)"
+               if inside else "no value brings both resilient rows within tolerance")
+        hyp.append(f"* `{m}`: calibrated `{sl['key']}` = {th[gi]:.3g}; along the slice, {txt}.")
+
     text = "\n".join([
         f"# Calibration study `{cal.get('name', path.stem)}`", "",
-        f"Regenerate: `jaxtvfc calibrate {path.as_posix()} --out {Path(out).as_posix()}`. "
-        f"Settings: {_json.dumps(opts)}. A target counts as reproduced when its fitted value is within "
-        f"rel_tol = {opts['rel_tol']:g} of it (|scaled residual| <= 1).", "",
+        f"Regenerate: `jaxtvfc calibrate {path.as_posix()} --out {Path(out).as_posix()}` "
+        f"({wall:.0f} s wall for the {len(modes)} mode readings on this run's machine, in `calibration.json`). "
+        f"Per mode reading: {n_pts} points (the defaults, a {o['design']}-point Sobol design of all "
+        f"{len(frees)} free numbers, {n_mech} mechanism sub-designs of {o['mechanism_points']} points) x "
+        f"{o['seeds']} common fit seeds (seed {o['seed']}) in one batched engine call per Config; then "
+        f"scipy `least_squares` (trf, bounded, forward-mode Jacobian) from the {o['starts']} best design points "
+        f"(at most {o['max_nfev']} evaluations each); the default and calibrated numbers re-evaluated on "
+        f"{o['seeds']} held-out seeds (seed {o['holdout_seed']}, disjoint keys).", "",
+        f"Loss L = sum of squared scaled residuals (J - y) / ({o['rel_tol']:g} y): a target is *reached* when "
+        f"|J - y| <= {o['rel_tol']:g} y. This is a tolerance, not a likelihood (the paper gives one flight per row). "
+        "Values are means over seeds +- their standard error; *paired* = against the attack-free twin on the "
+        "same noise (our Rbar_s^exp), *unpaired* = against the attack-free run of another seed (the paper's two "
+        "flights, `jaxtvfc.engine.unpaired_rbar`).", "",
         "## Free numbers", "", *bounds, "",
-        "## Which rows each mode reading reproduces", "", *verdict, "", *summary, "",
-        "![calibration](calibration.png)", "", *parts])
+        "`realism.actuator_tau` starts at 2 ms, not 0: the lag enters as exp(-dt/tau), which has a branch at "
+        "tau = 0 and is flat to all orders as tau -> 0+, so its derivative there is structurally 0 (not a sign "
+        "that the lag is unidentifiable); the design, not the gradient, covers the region near 0.", "",
+        "## Default and calibrated numbers, fit and held-out seeds", "", *summ, "",
+        "## Reach per mechanism", "",
+        f"Each mechanism's numbers over a {o['mechanism_points']}-point Sobol sub-design of their box, every other "
+        "number at its default; range of each row over it, whether some point is within tolerance, and the closest "
+        "point (fit seeds).", "", *reach, "", *lines_g, "",
+        "## The tuning-rate hypothesis", "",
+        "Hypothesis (not a finding of the paper, which states gamma = 1 /s): the resilient rows of Table I "
+        "reflect a tuning rate far below 1 /s, i.e. the tuned kappa_g falls slowly after detection. Its "
+        "interval below is a tolerance interval along a slice through the calibrated point (the other "
+        "numbers held at their calibrated values), fit seeds; it is not a confidence interval and not a "
+        "re-optimised profile.", "", *hyp, "",
+        "![calibration](calibration.png)", "",
+        *[report_markdown(f"mode reading `{m}`", results[m]) for m in modes]])
     io.atomic_write_text(Path(out) / "REPORT.md", text + "\n")
     return text
