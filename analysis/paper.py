@@ -111,7 +111,7 @@ CASES = [
     ],
     *[
         c
-        for suf in ("", "_real")
+        for suf in ("", "_real", "_dist")
         for c in (
             Case(f"exp_s1_normal{suf}", "Table I, Fig. 13", twin_of=f"exp_s1_additive_none{suf}"),
             Case(f"exp_s1_additive_none{suf}", "Table I, Fig. 13"),
@@ -592,6 +592,71 @@ def table1_rows(scenarios, results) -> list[dict]:
     return rows
 
 
+TABLE1_REFERENCE_TEXT = (
+    "Paired: each run against its attack-free twin on the same noise (the engine's `modified_restoration`, "
+    "table1.md). Unpaired: run s against the attack-free run of seed s + 1 (mod S), an independent noise draw, "
+    "as the paper's Rbar_s^exp divides two separate flights (`jaxtvfc.engine.unpaired_rbar`). Mean [95 % "
+    "interval of the mean] over the seeds; the 2.5-97.5 % column is the spread of single unpaired flights. "
+    "Readings: ideal (realism off); realism on (sample-and-hold, latency, saturation, lag); velocity "
+    "disturbance (the `_dist` cases: the ideal cases with the velocity-channel noise `noise.vel` raised until "
+    "the attack-free index on the window is the experiment's 0.984 = 24.61 / 25, see sweeps/paper/exp_s1_normal_dist.toml).")
+
+#: The readings of the Table I cases: file suffix -> what the case models.
+READINGS = [
+    ("", "ideal (realism off)"),
+    ("_real", "realism on"),
+    ("_dist", "velocity disturbance"),
+]
+
+
+def unpaired_rbar_seeds(summary: dict) -> np.ndarray:
+    """Per seed, Rbar_s^exp against the attack-free run of the next seed (:func:`jaxtvfc.engine.unpaired_rbar`):
+    the paper's two-flight reading. The twin's mean index on the window is recovered from the paired
+    number, I_ref = I / (1 - Rbar) (the twin-derived attack-free case: its own index)."""
+    from jaxtvfc.engine import unpaired_rbar
+
+    a = np.asarray(summary["mean_index_window"], float)
+    r = np.asarray(summary["modified_restoration"], float)
+    return unpaired_rbar(a, a / np.where(r < 1, 1 - r, 1.0))
+
+
+def table1_reference_rows(scenarios, results) -> list[dict]:
+    """Table I under both references, paired (the twin on the same noise) and unpaired (the
+    attack-free run of another seed), for every reading of the cases, with the attack-free index."""
+    rows = []
+    for suf, reading in READINGS:
+        for base, label, ro in TABLE1_ROWS:
+            s = results[base + suf]["summary"]
+            pa, un = mc_stats(s["modified_restoration"]), mc_stats(unpaired_rbar_seeds(s))
+            a = np.asarray(s["mean_index_window"], float)
+            ref = mc_stats(a / np.where(s["modified_restoration"] < 1, 1 - s["modified_restoration"], 1.0))
+            rows.append(dict(case=base + suf, description=label, resilient_operation=ro, reading=reading,
+                             paper_rbar_pct=PAPER_TABLE1[base],
+                             paired_pct_mean=100 * pa["mean"], paired_pct_ci_lo=100 * pa["ci_lo"],
+                             paired_pct_ci_hi=100 * pa["ci_hi"], paired_pct_p2_5=100 * pa["p2_5"],
+                             paired_pct_p97_5=100 * pa["p97_5"],
+                             unpaired_pct_mean=100 * un["mean"], unpaired_pct_ci_lo=100 * un["ci_lo"],
+                             unpaired_pct_ci_hi=100 * un["ci_hi"], unpaired_pct_p2_5=100 * un["p2_5"],
+                             unpaired_pct_p97_5=100 * un["p97_5"],
+                             attack_free_index_mean=ref["mean"], seeds=pa["n"]))
+    return rows
+
+
+def table1_reference_markdown(scenarios, results) -> str:
+    """:func:`table1_reference_rows` as Markdown: one line per case and reading."""
+    body = []
+    for r in table1_reference_rows(scenarios, results):
+        ci = "[{:.3g}, {:.3g}]"
+        body.append([r["description"], r["resilient_operation"], r["reading"], f"{r['paper_rbar_pct']:.2f} %",
+                     f"{r['paired_pct_mean']:.3g} " + ci.format(r["paired_pct_ci_lo"], r["paired_pct_ci_hi"]) + " %",
+                     f"{r['unpaired_pct_mean']:.3g} " + ci.format(r["unpaired_pct_ci_lo"], r["unpaired_pct_ci_hi"]) + " %",
+                     ci.format(r["unpaired_pct_p2_5"], r["unpaired_pct_p97_5"]) + " %",
+                     f"{r['attack_free_index_mean']:.4f}"])
+    header = ["Case (Scenario 1)", "RO", "reading", "paper", "paired Rbar_s^exp", "unpaired Rbar_s^exp",
+              "unpaired: 2.5-97.5 % over seeds", "attack-free mean I on [15, 40] s"]
+    return _md_table(header, body)
+
+
 def _md_table(header, rows) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(str(x).replace("|", "\\|") for x in r) + " |" for r in rows]
@@ -623,6 +688,11 @@ def write_tables(out, scenarios, results, rows) -> None:
         pd.DataFrame(rows).to_csv(tmp, index=False, float_format="%.6g")
     with _io.atomic_path(out / "table1.csv") as tmp:
         pd.DataFrame(table1_rows(scenarios, results)).to_csv(tmp, index=False, float_format="%.6g")
+    with _io.atomic_path(out / "table1_reference.csv") as tmp:
+        pd.DataFrame(table1_reference_rows(scenarios, results)).to_csv(tmp, index=False, float_format="%.6g")
+    _io.atomic_write_text(out / "table1_reference.md",
+        "# Table I, paired and unpaired reference (Scenario 1, Rbar_s^exp over [15, 40] s)\n\n"
+        + TABLE1_REFERENCE_TEXT + "\n\n" + table1_reference_markdown(scenarios, results))
     _io.atomic_write_text(out / "table1.md",
         "# Table I re-created (Scenario 1, Rbar_s^exp over [15, 40] s)\n\n"
         "Ours: mean [95 % interval of the mean] over the noise seeds; R_s, t_r - t_a and min I use the\n"
@@ -829,8 +899,10 @@ def _c6(ev: Evidence) -> dict:
 
 @claim("C7", "Fig. 9", "With CL recovery the index never closely approaches one, even without attacks, because the estimate is less accurate than external positioning.",
        ours="mean I over [2, 15) s (no attack yet): cl {cl:.5f}, none {none:.5f}",
-       verdict=rule(lambda v: v["cl"] > 0.99, yes="contradicted", no="supported"),
-       note="Here the GPS is accepted whenever it is healthy, so the estimate is the GPS-fused EIF estimate (error ~ 5e-4 m) and the index is ~1; the paper's lower level is not reproduced.")
+       verdict=rule(lambda v: v["cl"] > 0.99, yes="not reproduced under our reading", no="supported"),
+       note="Our reading accepts the GPS whenever it is healthy, so the estimate is the GPS-fused EIF estimate (error ~ 5e-4 m) "
+            "and the index is ~1; the paper's lower level is not reproduced. The reading never tested the paper's explanation "
+            "(an estimate less accurate than external positioning, e.g. CL without GPS), so this is not a contradiction.")
 def _c7(ev: Evidence) -> dict:
     return dict(cl=ev.over("sim_res_unstable_cl", "index", 2.0, 15.0).mean(),
                 none=ev.over("sim_res_unstable_none", "index", 2.0, 15.0).mean())
@@ -901,9 +973,9 @@ def _c12(ev: Evidence) -> dict:
 
 
 def _table1_rbar(ev: Evidence) -> dict:
-    """Mean Rbar_s^exp in percent of every Table I case (realism off and on), keyed by case name."""
+    """Mean Rbar_s^exp in percent of every Table I case (every reading), keyed by case name."""
     return {k: 100 * mc_stats(ev.summary(k)["modified_restoration"])["mean"]
-            for k in [b + s for b, _, _ in TABLE1_ROWS for s in ("", "_real")]}
+            for k in [b + s for b, _, _ in TABLE1_ROWS for s, _ in READINGS]}
 
 
 @claim("C13", "Table I", "Resilient operation lowers Rbar_s^exp (23.78 % without, 8.48 % with, Scenario 1).",
@@ -917,7 +989,8 @@ def _c13(ev: Evidence) -> dict:
 
 @claim("C14", "Table I", "Adding the unstable attack on agent 4 changes Rbar_s^exp with RO only slightly (8.99 % vs 8.48 %).",
        ours="ours: {exp_s1_add_unstable_clgain:.3g} % vs {exp_s1_additive_clgain:.3g} % (off); "
-            "{exp_s1_add_unstable_clgain_real:.3g} % vs {exp_s1_additive_clgain_real:.3g} % (on)",
+            "{exp_s1_add_unstable_clgain_real:.3g} % vs {exp_s1_additive_clgain_real:.3g} % (on); criterion: "
+            "'slightly' = the two RO rows (realism off) differ by less than max(2 percentage points, half the additive RO row)",
        verdict=rule(lambda v: abs(v["exp_s1_add_unstable_clgain"] - v["exp_s1_additive_clgain"])
                     < max(2.0, 0.5 * v["exp_s1_additive_clgain"])))
 def _c14(ev: Evidence) -> dict:
@@ -925,12 +998,15 @@ def _c14(ev: Evidence) -> dict:
 
 
 @claim("C15", "Sec. V-A, Table I caption", "Without attack the index stays around 0.985 (int_15^40 Nor = 24.61).",
-       ours="mean Nor over [15, 40] s: {off:.4f} (realism off), {on:.4f} (on); integral {off_int:.3f} / {on_int:.3f}",
+       ours="mean Nor over [15, 40] s: {off:.4f} (realism off), {on:.4f} (on), {dist:.4f} (velocity disturbance); "
+            "integral {off_int:.3f} / {on_int:.3f} / {dist_int:.3f}",
        verdict=fixed("partly"),
-       note="The ideal double integrator tracks almost exactly; the quadrotors' 1.5 % loss is not modelled except through the realism layer.")
+       note="The ideal double integrator tracks almost exactly; the quadrotors' 1.5 % loss is not modelled except through the "
+            "realism layer, and by the `_dist` cases, whose velocity-channel disturbance was fitted to this level (so their "
+            "agreement is by construction, not a prediction).")
 def _c15(ev: Evidence) -> dict:
     nor = {}
-    for suf, key in (("", "off"), ("_real", "on")):
+    for suf, key in (("", "off"), ("_real", "on"), ("_dist", "dist")):
         sc = ev.scenarios["exp_s1_normal" + suf]
         W = sc.params.window
         w_len, w_eff = float(W[1] - W[0]), min(float(W[1]), sc.config.duration) - float(W[0])
@@ -998,7 +1074,8 @@ OPEN_CHOICES = [
     ("'Additive' with delta_x1 = 2 in the captions", "Additive means delta = 1 (Sec. III-B), so agent 1's additive attack is x + [-2, -2]."),
     ("Unstable onset (NOTES 2)", "Attacks start at xi ~ 0; noise (or, noise-free, the O(dt) residue) sets the growth off. Rates, not trajectories, are compared."),
     ("Restoration tolerance (NOTES 11)", "Recovered when I >= I_ref - 1e-3 against the attack-free twin with the same noise; R_s integrates 1 - I from t_a to the last unrecovered step (to the end when never recovered)."),
-    ("Rbar_s^exp reference", "Nor = attack-free twin of the same case (same noise, same mode), window [15, 40] s; duration of the experiments 40 s."),
+    ("Rbar_s^exp reference", "Nor = attack-free twin of the same case (same noise, same mode), window [15, 40] s; duration of the experiments 40 s. The paper divides two separate flights: table1_reference.md also gives the unpaired reading (the twin of the next seed)."),
+    ("Attack-free level (Table I caption: 0.985)", "The `_dist` cases raise the velocity-channel noise (noise.vel, the filter's Q unchanged) until the attack-free index on the window is 24.61 / 25, fitted by `jaxtvfc calibrate` (results/calibration/disturbance)."),
     ("Divergence (NOTES 16)", "A run whose tracking error exceeds 1e6 m is frozen and scored I = 0 from then on (flagged diverged)."),
     ("Scenario 2 attack and index weights", "Not given: S1's Delta = [-1.5, -2.5, -1.0] m at 15 s, unstable c_a = 5 at 20 s, vartheta = 20, alpha = 3."),
     ("Scenario 1 trajectory", "Stationary h^d = [0, 0, 0.9] m written as a zero-amplitude lemniscate so that Scenarios 1 and 2 share a compiled kernel (identical h, hdot = hddot = 0)."),
@@ -1013,6 +1090,71 @@ REALISM = [
     ("u_max = 3.5 m/s^2", "g tan(20 deg): the firmware's roll/pitch limit", "bitcraze/crazyflie-firmware position_controller_pid.c (rLimit = pLimit = 20 deg)"),
     ("actuator_tau = 0.1 s", "first-order lag standing in for the on-board inner loop", "assumed order of magnitude (cf. Foerster 2015, Crazyflie 2.0 system identification, ETH)"),
 ]
+
+
+#: The committed calibration study whose numbers the "why not closer" paragraph quotes (a checkout only).
+CALIBRATION_JSON = _resources.sweeps_dir().parent / "results" / "calibration" / "calibration.json"
+
+
+def _mean_pct(results, case: str) -> float:
+    return 100 * float(np.mean(results[case]["summary"]["modified_restoration"]))
+
+
+def why_not_closer(results, calibration: Optional[Path] = None) -> str:
+    """The Table I discussion, every number measured: this run's readings (ideal, realism, velocity
+    disturbance; paired and unpaired) and the calibration study's reach (``results/calibration``)."""
+    import json
+
+    base = ("exp_s1_additive_none", "exp_s1_additive_clgain", "exp_s1_add_unstable_clgain")
+    unp = {c + suf: 100 * float(np.mean(unpaired_rbar_seeds(results[c + suf]["summary"])))
+           for c in base for suf, _ in READINGS}
+    nor_dist = float(np.mean(results["exp_s1_normal_dist"]["summary"]["mean_index_window"]))
+    parts = [
+        "Our no-resilience row is {:.3g} % (paper 23.78 %), the resilient rows {:.3g} % and {:.3g} % (paper 8.48 % "
+        "and 8.99 %), realism off, paired. The reference does not explain the gap: unpaired (the attack-free run of "
+        "another seed, as the paper's two flights) the rows are {:.3g} %, {:.3g} % and {:.3g} %. Neither does the "
+        "attack-free level: the velocity disturbance that brings the attack-free index to {:.4f} (the experiment's "
+        "0.984) moves the no-resilience row to {:.3g} % paired / {:.3g} % unpaired, away from the paper (the attacked "
+        "flight's index falls with the reference's), and the resilient rows to {:.3g} % / {:.3g} %; the realism layer "
+        "moves every row by at most {:.2g} percentage points.".format(
+            _mean_pct(results, base[0]), _mean_pct(results, base[1]), _mean_pct(results, base[2]),
+            unp[base[0]], unp[base[1]], unp[base[2]], nor_dist,
+            _mean_pct(results, base[0] + "_dist"), unp[base[0] + "_dist"],
+            _mean_pct(results, base[1] + "_dist"), _mean_pct(results, base[2] + "_dist"), _realism_shift(results))]
+    path = CALIBRATION_JSON if calibration is None else calibration
+    if not path.is_file():
+        parts.append("The calibration study's numbers: `jaxtvfc calibrate sweeps/studies/calibrate_table1.toml`.")
+        return " ".join(parts)
+    cal = json.loads(path.read_text())
+    if not all("design" in cal[m] and "mechanisms" in cal[m] for m in cal):  # a study of the earlier format
+        parts.append("The calibration study's numbers: `jaxtvfc calibrate sweeps/studies/calibrate_table1.toml`.")
+        return " ".join(parts)
+    none_hi = max(max(v[0] for v in cal[m]["design"]["values"]) for m in cal)
+    mech = {}
+    for m in cal:
+        for q in cal[m]["mechanisms"]:
+            lab = [k for k in q["rows"] if k.endswith(":rbar_exp")]
+            mech.setdefault(q["name"], []).append(max(q["rows"][k]["max"] for k in lab[1:]))
+    res_hi = {n: 100 * max(v) for n, v in mech.items()}
+    gam = []
+    for m in cal:
+        sl = cal[m]["tolerance"].get("slice")
+        if not sl:
+            continue
+        labs = list(sl["within"])[1:]
+        ok = np.all([sl["within"][k] for k in labs], axis=0)
+        vals = [v for v, w in zip(sl["values"], ok) if w]
+        ck = cal[m]["check"]["values"]
+        cal_rows = [100 * ck[k]["calibrated_held_out"] for k in ck]
+        gam.append("`{}`: calibrated rows {} % on held-out seeds, both resilient rows within 10 % for gamma in {}".format(
+            m, " / ".join(f"{x:.3g}" for x in cal_rows), f"[{min(vals):.3g}, {max(vals):.3g}] /s" if vals else "no grid value"))
+    parts.append(
+        "The calibration study (results/calibration/REPORT.md: a Sobol design of every unstated number, 16 seeds per "
+        "point, bounded least squares, held-out seeds) gives the numbers behind this: no point of its design moves the "
+        "no-resilience row above {:.3g} %; of the resilient rows, each mechanism alone reaches at most {}; the tuning "
+        "rate does reach them ({}), which is a hypothesis about the experiment (gamma far below the stated 1 /s), not a "
+        "finding.".format(100 * none_hi, ", ".join(f"{v:.3g} % ({n})" for n, v in res_hi.items()), "; ".join(gam)))
+    return " ".join(parts)
 
 
 def _realism_shift(results) -> float:
@@ -1045,17 +1187,13 @@ def write_report(out, scenarios, results, rows, claims_list, figs, info) -> None
         "",
         t1,
         "",
-        "**How close, and why not closer.** The ideal double integrator with exact, instantaneous detection "
-        "(realism off) reproduces the ordering of Table I (resilient operation removes most of the additive "
-        "attack's loss; adding the unstable attack costs little) but not the magnitudes. The quadrotors' "
-        "Rbar_s^exp with RO (8.5-9 %) contains the time the tuned kappa_g needs to fall (its rate is bounded by "
-        "gamma = 1 /s), the transient before detection, and tracking imperfections our model lacks; the paper's "
-        "attack-free index (0.985, integral 24.61) already shows 1.5 % of such losses. The realism layer "
-        "(sample-and-hold, latency, saturation, lag) changes the numbers only as far as these mechanisms "
-        f"reach (here it moves Rbar_s^exp by at most {_realism_shift(results):.2g} percentage points); its parameters were "
-        "chosen from the hardware, not fitted. Remaining differences plausibly come "
-        "from unmodelled aerodynamics (downwash between close quadrotors), the inner attitude dynamics, "
-        "MOCAP dropouts and the asynchronous timing of the real loop (NOTES 15).",
+        "**How close, and why not closer.** " + why_not_closer(results),
+        "",
+        "### Table I, paired and unpaired reference",
+        "",
+        TABLE1_REFERENCE_TEXT,
+        "",
+        table1_reference_markdown(scenarios, results),
         "",
         "## Claims of the paper vs this reproduction",
         "",

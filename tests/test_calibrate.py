@@ -62,7 +62,7 @@ def test_recovers_known_numbers_from_other_seeds(problem):
     doc, sc, free, targets, _ = problem
     rows = [C.Row("tiny", sc.config, sc.params, doc, targets)]
     opts = C.CalibrateOptions(design=8, seeds=SEEDS, seed=0, holdout_seed=1, starts=2, max_nfev=6, rel_tol=0.05,
-                              mechanism_points=4, slice_key="gains.kappa_g", slice_points=4)
+                              mechanism_points=4, slice_key="gains.kappa_g", slice_points=2)
     rep = C.calibrate(rows, free, opts, mechanisms=[C.Mechanism("global gain", ("gains.kappa_g",))])
     # The solver ran and says how it ended; the best start is the lowest loss.
     assert len(rep["starts"]) == 2 and all(s["status"] >= 0 and s["nfev"] >= 1 for s in rep["starts"])
@@ -80,7 +80,7 @@ def test_recovers_known_numbers_from_other_seeds(problem):
     assert ck["calibrated_held_out"] < ck["default_held_out"] and ck["calibrated_fit"] < ck["default_fit"]
     # Tolerance set and slice are present and labelled; the mechanism reaches every row alone.
     assert "not a confidence region" in rep["tolerance"]["definition"]
-    assert len(rep["tolerance"]["slice"]["values"]) == 4
+    assert len(rep["tolerance"]["slice"]["values"]) == 2  # 2 x 4 lanes: the check's compiled shape
     for t in rep["targets"]:
         reach = rep["mechanisms"][0]["rows"][t["label"]]
         assert reach["min"] <= reach["closest"] <= reach["max"] and set(reach["at"]) == {"gains.kappa_g"}
@@ -150,3 +150,25 @@ def test_gsa_sobol_second_order_over_two_draws(problem, tmp_path):
     np.testing.assert_allclose([r["ST"] for r in rep["rows"]], si["ST"], rtol=1e-12)
     assert rep["S2"][0]["keys"] == ["gains.kappa_g", "gains.kappa_f"]
     np.testing.assert_allclose(rep["S2"][0]["S2"], si["S2"][0, 1], rtol=1e-12)
+
+
+def test_table1_reference_rows_on_hand_made_summaries():
+    """``jaxtvfc paper``'s Table I under both references: the paired column is the mean of the
+    per-seed Rbar_s^exp, the unpaired one divides seed s by the twin of seed s + 1 (NumPy here)."""
+    from jaxtvfc.analysis import paper
+
+    rng = np.random.default_rng(0)
+    results = {}
+    for base, _, _ in paper.TABLE1_ROWS:
+        for suf, _ in paper.READINGS:
+            r = rng.uniform(0.0, 0.2, 6) if base != "exp_s1_normal" else np.zeros(6)
+            results[base + suf] = dict(summary=dict(modified_restoration=r, mean_index_window=rng.uniform(0.8, 0.99, 6)))
+    rows = paper.table1_reference_rows(None, results)
+    assert len(rows) == len(paper.TABLE1_ROWS) * len(paper.READINGS)
+    for row in rows:
+        s = results[row["case"]]["summary"]
+        a, r = s["mean_index_window"], s["modified_restoration"]
+        ref = a / (1 - r)
+        assert row["paired_pct_mean"] == pytest.approx(100 * r.mean(), rel=1e-12, abs=1e-12)
+        assert row["unpaired_pct_mean"] == pytest.approx(100 * np.mean(1 - a / np.roll(ref, -1)), rel=1e-12)
+        assert row["attack_free_index_mean"] == pytest.approx(ref.mean(), rel=1e-12)

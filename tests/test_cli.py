@@ -291,7 +291,7 @@ def test_calibrate_command(tmp_path):
     (tmp_path / "base.toml").write_text(BASE)
     out = tmp_path / "cal"
     r = run_cli("calibrate", tmp_path / "base.toml", "--target", "rbar_exp=0.05", "--free", "gains.kappa_g=0.5:3",
-                "--starts", 2, "--steps", 2, "--out", out)
+                "--starts", 2, "--steps", 2, "--seeds", 1, "--design", 4, "--out", out)
     assert r.returncode == 0, r.stderr
     rep = json.loads((out / "calibration.json").read_text())
     assert len(rep["starts"]) == 2 and rep["best"]["loss"] == min(s["loss"] for s in rep["starts"])

@@ -77,7 +77,7 @@ def test_claims_come_from_the_registry(quick):
     assert [c["id"] for c in res["claims"]] == [c.id for c in paper.CLAIMS]
     report = (out / "REPORT.md").read_text()
     for entry, c in zip(paper.CLAIMS, res["claims"]):
-        assert c["claim"] == entry.statement and c["verdict"] in ("supported", "partly", "contradicted")
+        assert c["claim"] == entry.statement and c["verdict"] in ("supported", "partly", "contradicted", "not reproduced under our reading")
         cells = [str(c[k]).replace("|", "\\|") for k in ("id", "figure", "claim", "ours", "verdict")]
         assert "| " + " | ".join(cells) + " |" in report, c["id"]
     ev = paper.Evidence(res["scenarios"], res["results"], res["fit"])

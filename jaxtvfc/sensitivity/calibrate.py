@@ -59,7 +59,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
-from typing import NamedTuple, Optional
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -307,8 +307,8 @@ def _residuals_at(rows, free, thetas, keys, pieces, temperature, unpaired=False)
     res = np.stack([(ev[(i, m)][0] - y) / s for i, m, y, s in pieces], axis=1)
     vals = np.stack([ev[(i, m)][0] for i, m, _, _ in pieces], axis=1)
     se = np.stack([ev[(i, m)][1] for i, m, _, _ in pieces], axis=1)
-    unp = (np.stack([ev[(i, "rbar_exp_unpaired")][0] if (i, "rbar_exp_unpaired") in ev else np.full(len(thetas), np.nan)
-                     for i, m, _, _ in pieces], axis=1) if unpaired else None)
+    unp = np.stack([ev[(i, "rbar_exp_unpaired")][0] if (i, "rbar_exp_unpaired") in ev else np.full(len(thetas), np.nan)
+                    for i, _, _, _ in pieces], axis=1)
     return res, vals, se, unp
 
 
@@ -386,8 +386,8 @@ def _least_squares(rows, free, theta0, keys, opts: CalibrateOptions, log=None) -
         return cache[key]
 
     u0 = np.clip(_to_unit(sub, np.asarray(theta0, float)[fit_idx]), 0.0, 1.0)
-    sol = least_squares(lambda u: both(u)[0], u0, jac=lambda u: both(u)[1], bounds=(0.0, 1.0), method="trf",
-                        max_nfev=opts.max_nfev, x_scale=1.0)
+    sol = least_squares(lambda u: both(u)[0], u0, jac=lambda u: both(u)[1],  # pyright: ignore[reportArgumentType]
+                        bounds=(0.0, 1.0), method="trf", max_nfev=opts.max_nfev, x_scale=1.0)
     th = theta_of(sol.x)
     return dict(start=np.asarray(theta0, float).tolist(), fitted=th.tolist(), status=int(sol.status),
                 message=str(sol.message), nfev=int(sol.nfev), njev=int(sol.njev or 0), cost=float(sol.cost),
@@ -453,6 +453,7 @@ def calibrate(rows: Sequence[Row], free: Sequence[Free], opts: CalibrateOptions 
             bad = [k for k, j in zip(mech.keys, idx) if j is None]
             raise ScenarioError("calibrate.mechanism", f"{mech.name}: {bad} are not free numbers; allowed: "
                                 + ", ".join(f.key for f in free))
+        idx = [int(j) for j in idx if j is not None]
         sub = [free[j] for j in idx]
         pts = np.tile(default, (opts.mechanism_points, 1))
         pts[:, idx] = _to_value(sub, _sobol(len(idx), opts.mechanism_points, opts.seed + 1 + q))
@@ -495,7 +496,7 @@ def calibrate(rows: Sequence[Row], free: Sequence[Free], opts: CalibrateOptions 
 
     # Uncertainty: the design's tolerance set and the slice through the calibrated point.
     ok = np.all(np.abs(r_all[1:1 + opts.design]) <= 1.0, axis=1)
-    tol = dict(definition="design points (fit seeds) with every |scaled residual| <= 1 (within rel_tol of "
+    tol: dict = dict(definition="design points (fit seeds) with every |scaled residual| <= 1 (within rel_tol of "
                           "its target); a tolerance set, not a confidence region",
                n_points=int(ok.sum()), n_design=opts.design,
                ranges={f.key: ([float(design[ok, j].min()), float(design[ok, j].max())] if ok.any() else None)
@@ -582,7 +583,8 @@ def report_markdown(title: str, rep: dict) -> str:
         v = rep["check"]["values"][t["label"]]
         lines.append(f"| {t['label']} | {_fmt(t['target'])} | {_fmt(v['default_held_out'])} +- {v['default_held_out_se']:.2g} | "
                      f"{_fmt(v['calibrated_fit'])} +- {v['calibrated_fit_se']:.2g} | {_fmt(v['calibrated_held_out'])} +- "
-                     f"{v['calibrated_held_out_se']:.2g} | {_fmt(v['calibrated_held_out_unpaired'])} | {t['residual']:+.3g} |")
+                     f"{v['calibrated_held_out_se']:.2g} | {_fmt(v['calibrated_held_out_unpaired']) if np.isfinite(v['calibrated_held_out_unpaired']) else '-'} | "
+                     f"{t['residual']:+.3g} |")
     tol = rep["tolerance"]
     lines += ["", f"Tolerance set: {tol['n_points']} of {tol['n_design']} design points have every target within "
               f"rel_tol = {o['rel_tol']:g}."]
