@@ -13,6 +13,7 @@ from jaxtvfc.analysis.style import PALETTE, styled
 def calibration_figure(results: dict):
     """``results``: mode reading -> the report of :func:`jaxtvfc.sensitivity.calibrate.calibrate`."""
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     modes = list(results)
     fig, axes = plt.subplots(2, len(modes), figsize=(2.4 * len(modes), 4.2), constrained_layout=True, squeeze=False)
@@ -43,7 +44,8 @@ def calibration_figure(results: dict):
                 ax.errorbar(sl["values"], y, yerr=e, marker="o", ms=2, color=c, label=labels[k])
                 ax.axhspan(100 * t["target"] * 0.9, 100 * t["target"] * 1.1, color=c, alpha=0.15, lw=0)
             ax.set_xscale("log")
-            ax.set_xlabel(f"{sl['key']} (others at the calibrated values)")
+            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+            ax.set_xlabel(f"{sl['key'].split('.')[-1]} (slice; others calibrated)")
             ax.set_ylabel("Rbar_s^exp [%] (fit seeds)")
             if j == 0:
                 ax.legend()

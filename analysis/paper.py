@@ -1130,13 +1130,15 @@ def why_not_closer(results, calibration: Optional[Path] = None) -> str:
         parts.append("The calibration study's numbers: `jaxtvfc calibrate sweeps/studies/calibrate_table1.toml`.")
         return " ".join(parts)
     none_hi = max(max(v[0] for v in cal[m]["design"]["values"]) for m in cal)
-    mech = {}
+    mech: dict = {}
     for m in cal:
         for q in cal[m]["mechanisms"]:
-            lab = [k for k in q["rows"] if k.endswith(":rbar_exp")]
-            mech.setdefault(q["name"], []).append(max(q["rows"][k]["max"] for k in lab[1:]))
-    res_hi = {n: 100 * max(v) for n, v in mech.items()}
-    gam = []
+            labs = [k for k in q["rows"] if k.endswith(":rbar_exp")][1:]  # the resilient rows
+            lo, hi = min(q["rows"][k]["min"] for k in labs), max(q["rows"][k]["max"] for k in labs)
+            reached = any(q["rows"][k]["reached"] for k in labs)
+            old = mech.get(q["name"], (np.inf, -np.inf, False))
+            mech[q["name"]] = (min(old[0], lo), max(old[1], hi), old[2] or reached)
+    gam, fits = [], []
     for m in cal:
         sl = cal[m]["tolerance"].get("slice")
         if not sl:
@@ -1145,15 +1147,27 @@ def why_not_closer(results, calibration: Optional[Path] = None) -> str:
         ok = np.all([sl["within"][k] for k in labs], axis=0)
         vals = [v for v, w in zip(sl["values"], ok) if w]
         ck = cal[m]["check"]["values"]
-        cal_rows = [100 * ck[k]["calibrated_held_out"] for k in ck]
-        gam.append("`{}`: calibrated rows {} % on held-out seeds, both resilient rows within 10 % for gamma in {}".format(
-            m, " / ".join(f"{x:.3g}" for x in cal_rows), f"[{min(vals):.3g}, {max(vals):.3g}] /s" if vals else "no grid value"))
+        cal_rows = " / ".join(f"{100 * ck[k]['calibrated_held_out']:.3g}" for k in ck)
+        span = max(float(np.ptp(sl["fitted"][k])) for k in labs)
+        se = max(float(np.max(sl["se"][k])) for k in labs)
+        if vals:
+            fits.append(f"`{m}`")
+            gam.append(f"`{m}`: calibrated rows {cal_rows} % on held-out seeds, both resilient rows within 10 % for "
+                       f"gamma in [{min(vals):.3g}, {max(vals):.3g}] /s along the slice")
+        else:
+            gam.append(f"`{m}`: calibrated rows {cal_rows} % on held-out seeds"
+                       + (", at a point where the resilient rows do not depend on gamma (the tuning does not act)"
+                          if span < 2 * se else "") + ", no gamma on the slice keeps both within 10 %")
     parts.append(
         "The calibration study (results/calibration/REPORT.md: a Sobol design of every unstated number, 16 seeds per "
         "point, bounded least squares, held-out seeds) gives the numbers behind this: no point of its design moves the "
-        "no-resilience row above {:.3g} %; of the resilient rows, each mechanism alone reaches at most {}; the tuning "
-        "rate does reach them ({}), which is a hypothesis about the experiment (gamma far below the stated 1 /s), not a "
-        "finding.".format(100 * none_hi, ", ".join(f"{v:.3g} % ({n})" for n, v in res_hi.items()), "; ".join(gam)))
+        "no-resilience row above {:.3g} %. Alone (8-point sub-designs, the other numbers at their defaults) the "
+        "mechanisms move the resilient rows over {}. Jointly: {}. That a tuning rate far below the stated 1 /s fits "
+        "both resilient rows (reading {}) is a hypothesis about the experiment, not a finding.".format(
+            100 * none_hi,
+            ", ".join(f"{100 * lo:.2g}-{100 * hi:.3g} % ({n}; {'within' if r else 'never within'} 10 % of the paper)"
+                      for n, (lo, hi, r) in mech.items()),
+            "; ".join(gam), ", ".join(fits) or "none"))
     return " ".join(parts)
 
 

@@ -104,6 +104,8 @@ class CalibrateCommand:
                        help="smooth relaxation of the estimator's switches")
         p.add_argument("--report-only", action="store_true",
                        help="study: re-render REPORT.md and the figure from OUT/calibration.json (no fit)")
+        p.add_argument("--slice-only", action="store_true",
+                       help="study: recompute only the tolerance slices of OUT/calibration.json (the study's slice settings)")
         p.add_argument("--out", default="results/calibration", help="output folder")
         return p
 
@@ -135,6 +137,10 @@ class CalibrateCommand:
             if args.report_only:  # re-render REPORT.md and the figure from calibration.json
                 results = json.loads((out / "calibration.json").read_text())
                 text = C.study_report(Path(args.spec), doc0, out, results)
+            elif args.slice_only:
+                opts = CalibrateCommand.options(args, doc0["calibrate"])
+                text = C.refine_slices(Path(args.spec), doc0, opts, out)
+                results = json.loads((out / "calibration.json").read_text())
             else:
                 opts = CalibrateCommand.options(args, doc0["calibrate"])
                 text = C.run_study(Path(args.spec), doc0, opts, out)

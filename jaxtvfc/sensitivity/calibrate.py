@@ -70,7 +70,8 @@ from jaxtvfc.errors import ScenarioError
 import jaxtvfc.sensitivity.derivatives as S
 
 __all__ = ["CalibrateOptions", "Free", "Mechanism", "Row", "apply_free", "calibrate", "evaluate", "make_free",
-           "report_markdown", "residuals_and_jacobian", "run_study", "study_report"]
+           "refine_slices", "report_markdown", "residuals_and_jacobian", "run_study", "study_report", "study_options",
+           "tolerance_slice"]
 
 #: Objectives the engine's summary holds (the design's fast path): objective -> Summary field.
 _ENGINE_FIELDS = {"rbar_exp": "modified_restoration", "restoration_window": "restoration_window"}
@@ -126,7 +127,8 @@ class CalibrateOptions:
         relax: ``Config.relax`` (smooth estimator switches) for every evaluation.
         mechanism_points: Sobol points of each mechanism's sub-design.
         slice_key: the free number of the tolerance slice through the calibrated point ("" = none).
-        slice_points: values on that slice (uniform in the number's scale, over its bounds).
+        slice_points: values on that slice (uniform in the number's scale).
+        slice_lo, slice_hi: the slice's range (0, 0: the number's bounds).
     """
 
     design: int = 64
@@ -142,6 +144,8 @@ class CalibrateOptions:
     mechanism_points: int = 8
     slice_key: str = ""
     slice_points: int = 16
+    slice_lo: float = 0.0
+    slice_hi: float = 0.0
 
     def __post_init__(self):
         for name in ("design", "seeds", "starts", "max_nfev", "mechanism_points", "slice_points"):
@@ -156,6 +160,8 @@ class CalibrateOptions:
             raise ScenarioError("calibrate.starts", f"must be <= design ({self.design}), got {self.starts}")
         if self.holdout_seed == self.seed:
             raise ScenarioError("calibrate.holdout_seed", f"must differ from seed ({self.seed}): held-out seeds are disjoint")
+        if (self.slice_lo, self.slice_hi) != (0.0, 0.0) and not 0 < self.slice_lo < self.slice_hi:
+            raise ScenarioError("calibrate.slice_lo", f"need 0 < slice_lo < slice_hi, got {self.slice_lo}, {self.slice_hi}")
         if not (self.rel_tol > 0 and self.abs_floor > 0 and self.temperature > 0):
             raise ScenarioError("calibrate.rel_tol", "rel_tol, abs_floor and temperature must be > 0")
 
@@ -501,22 +507,7 @@ def calibrate(rows: Sequence[Row], free: Sequence[Free], opts: CalibrateOptions 
                n_points=int(ok.sum()), n_design=opts.design,
                ranges={f.key: ([float(design[ok, j].min()), float(design[ok, j].max())] if ok.any() else None)
                        for j, f in enumerate(free)})
-    slice_rep = None
-    if opts.slice_key:
-        j = next((i for i, f in enumerate(free) if f.key == opts.slice_key), None)
-        if j is None:
-            raise ScenarioError("calibrate.slice_key", f"{opts.slice_key!r} is not a free number; allowed: "
-                                + ", ".join(f.key for f in free))
-        grid = _to_value([free[j]], np.linspace(0.0, 1.0, opts.slice_points)[:, None])[:, 0]
-        spts = np.tile(th, (opts.slice_points, 1))
-        spts[:, j] = grid
-        rs, vs, ses, _ = _residuals_at(rows, free, spts, keys, pieces, opts.temperature)
-        within = np.abs(rs) <= 1.0
-        slice_rep = dict(key=opts.slice_key, values=grid.tolist(), fitted={lab: vs[:, m].tolist() for m, lab in enumerate(labels)},
-                         se={lab: ses[:, m].tolist() for m, lab in enumerate(labels)},
-                         within={lab: within[:, m].tolist() for m, lab in enumerate(labels)},
-                         loss=np.sum(rs ** 2, axis=1).tolist())
-    tol["slice"] = slice_rep
+    tol["slice"] = tolerance_slice(rows, free, th, opts) if opts.slice_key else None
 
     # Reach per mechanism (sub-designs, the others at their defaults).
     mech_rep = []
@@ -546,6 +537,30 @@ def calibrate(rows: Sequence[Row], free: Sequence[Free], opts: CalibrateOptions 
         tolerance=tol,
         mechanisms=mech_rep,
     )
+
+
+def tolerance_slice(rows: Sequence[Row], free: Sequence[Free], theta, opts: CalibrateOptions) -> dict:
+    """The rows along ``opts.slice_key`` through ``theta`` (the other numbers held), on the fit seeds:
+    ``slice_points`` values uniform in the number's scale over ``[slice_lo, slice_hi]`` (default:
+    its bounds), each row's mean, standard error and whether it is within tolerance."""
+    j = next((i for i, f in enumerate(free) if f.key == opts.slice_key), None)
+    if j is None:
+        raise ScenarioError("calibrate.slice_key", f"{opts.slice_key!r} is not a free number; allowed: "
+                            + ", ".join(f.key for f in free))
+    f = free[j]
+    if (opts.slice_lo, opts.slice_hi) != (0.0, 0.0):
+        f = f._replace(lo=opts.slice_lo, hi=opts.slice_hi)
+    labels, pieces = _pieces(rows, opts.rel_tol, opts.abs_floor)
+    grid = _to_value([f], np.linspace(0.0, 1.0, opts.slice_points)[:, None])[:, 0]
+    spts = np.tile(np.asarray(theta, float), (opts.slice_points, 1))
+    spts[:, j] = grid
+    rs, vs, ses, _ = _residuals_at(rows, free, spts, S.seeds_keys(opts.seed, opts.seeds), pieces, opts.temperature)
+    within = np.abs(rs) <= 1.0
+    return dict(key=opts.slice_key, lo=f.lo, hi=f.hi, values=grid.tolist(),
+                fitted={lab: vs[:, m].tolist() for m, lab in enumerate(labels)},
+                se={lab: ses[:, m].tolist() for m, lab in enumerate(labels)},
+                within={lab: within[:, m].tolist() for m, lab in enumerate(labels)},
+                loss=np.sum(rs ** 2, axis=1).tolist())
 
 
 def _fmt(x: float) -> str:
@@ -639,6 +654,29 @@ def study_options(cal: dict, **overrides) -> CalibrateOptions:
     return CalibrateOptions(**kw)
 
 
+def refine_slices(path, doc: dict, opts: CalibrateOptions, out, log=print) -> str:
+    """Recompute only the tolerance slice of every mode reading of ``out/calibration.json`` (at its
+    calibrated point, with ``opts``' slice settings), write it back and re-render the report."""
+    import json as _json
+
+    from jaxtvfc import io
+
+    cal = doc["calibrate"]
+    results = _json.loads((Path(out) / "calibration.json").read_text())
+    for mode in results:
+        log(f"slice of mode reading {mode}")
+        rows = _study_rows(path, doc, mode)
+        free = [make_free(rows[0].doc, rows[0].params, f["key"], f["lo"], f["hi"], log=bool(f.get("log", False)),
+                          fit=bool(f.get("fit", True))) for f in cal.get("free", [])]
+        if opts.relax:
+            rows = [r._replace(cfg=dataclasses.replace(r.cfg, relax=True)) for r in rows]
+        results[mode]["tolerance"]["slice"] = tolerance_slice(rows, free, results[mode]["best"]["theta"], opts)
+        results[mode]["options"].update(slice_key=opts.slice_key, slice_points=opts.slice_points,
+                                        slice_lo=opts.slice_lo, slice_hi=opts.slice_hi)
+    io.atomic_write_text(Path(out) / "calibration.json", _json.dumps(results, indent=1) + "\n")
+    return study_report(path, doc, out, results)
+
+
 def run_study(path, doc: dict, opts: CalibrateOptions, out, log=print) -> str:
     """Run a ``[calibrate]`` study under each mode reading; write ``calibration.json`` and
     ``REPORT.md`` into ``out``; return the report's text."""
@@ -721,6 +759,16 @@ def study_report(path, doc: dict, out, results: dict) -> str:
         rng = "; ".join(f"{s} {_pct(dv[:, j].min())} to {_pct(dv[:, j].max())}" for j, s in enumerate(short))
         lines_g.append(f"* `{m}`: over the {o['design']} design points (every number free at once): {rng}.")
     hyp = []
+    ri = [labels.index(lab) for lab in res_rows]
+    for m in modes:
+        dv = np.asarray(results[m]["design"]["values"])
+        ys = np.asarray([t["target"] for t in results[m]["targets"]])
+        ok = np.all(np.abs(dv[:, ri] - ys[ri]) <= o["rel_tol"] * np.abs(ys[ri]), axis=1) if ri else np.zeros(0, bool)
+        pts = np.asarray(results[m]["design"]["points"])
+        rng = "; ".join(f"`{f['key']}` [{pts[ok, j].min():.3g}, {pts[ok, j].max():.3g}]"
+                        for j, f in enumerate(results[m]["free"])) if ok.any() else ""
+        hyp.append(f"* `{m}`, design: {int(ok.sum())} of {len(ok)} design points bring both resilient rows within "
+                   f"tolerance (every number free){': ' + rng if rng else ''}.")
     for m in modes:
         sl = results[m]["tolerance"].get("slice")
         if not sl:
@@ -730,9 +778,19 @@ def study_report(path, doc: dict, out, results: dict) -> str:
         th = results[m]["best"]["theta"]
         gi = next(i for i, f in enumerate(results[m]["free"]) if f["key"] == sl["key"])
         txt = (f"both resilient rows within {o['rel_tol']:g} of the paper for `{sl['key']}` in "
-               f"[{min(inside):.3g}, {max(inside):.3g}] /s (grid of {len(sl['values'])} values, log-uniform)"
+               f"[{min(inside):.3g}, {max(inside):.3g}] /s (grid of {len(sl['values'])} values, log-uniform over "
+               f"[{sl.get('lo', min(sl['values'])):.3g}, {sl.get('hi', max(sl['values'])):.3g}])"
                if inside else "no value brings both resilient rows within tolerance")
-        hyp.append(f"* `{m}`: calibrated `{sl['key']}` = {th[gi]:.3g}; along the slice, {txt}.")
+        flat = ""
+        if res_rows:
+            span = max(float(np.ptp(sl["fitted"][lab])) for lab in res_rows)
+            se = max(float(np.max(sl["se"][lab])) for lab in res_rows)
+            if span < 2 * se:
+                flat = (f" The resilient rows do not depend on `{sl['key']}` there (their range along the slice, "
+                        f"{100 * span:.2g} percentage points, is below two standard errors): at this point the "
+                        "tuning does not act, so the fit reaches the rows' size by another route (measured: the "
+                        "slice; what blocks the tuning is not measured here).")
+        hyp.append(f"* `{m}`, slice: calibrated `{sl['key']}` = {th[gi]:.3g}; along the slice, {txt}.{flat}")
 
     text = "\n".join([
         f"# Calibration study `{cal.get('name', path.stem)}`", "",
