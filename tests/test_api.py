@@ -79,6 +79,7 @@ MODULE_ALL = {
         "stack_params",
         "step_element_ops",
         "take",
+        "unpaired_rbar",
     },
     "detector": {
         "DetectorOut",
