@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+import jaxtvfc.analysis.style  # noqa: F401  (the package's figure style, applied to rcParams on import)
+
 
 def calibration_figure(results: dict):
     """``results``: mode reading -> the report of :func:`jaxtvfc.sensitivity.calibrate.calibrate`."""

@@ -30,7 +30,7 @@ import numpy as np  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 
 from jaxtvfc.io import save_figure  # noqa: E402
-from jaxtvfc.analysis.style import PALETTE, agent_color, styled  # noqa: E402
+from jaxtvfc.analysis.style import PALETTE, agent_color, fig_title, fit_width, styled, tag_png  # noqa: E402
 from jaxtvfc.tables import mean_interval, t_half_width  # noqa: E402
 
 DPI = 200
@@ -40,11 +40,26 @@ HEALTHY = "0.45"
 
 
 def _save(fig, out: Path, name: str) -> str:
-    """PNG and PDF, each written atomically with fixed metadata (same bytes on every run)."""
+    """PNG and PDF, each written atomically with fixed metadata (same bytes on every run), at most
+    7.2 in wide, the PNG tagged with the figure's title (the report page's caption)."""
+    fit_width(fig)
     for ext in ("png", "pdf"):
         save_figure(fig, out / f"{name}.{ext}", dpi=DPI)
+    tag_png(out / f"{name}.png", fig_title(fig))
     plt.close(fig)
     return f"{name}.png"
+
+
+def legend_below(fig, axes, ncol=4):
+    """One figure legend below the panels (never over a curve) with every distinct label of ``axes``."""
+    seen, handles, labels = set(), [], []
+    for ax in axes:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            if lab not in seen:
+                seen.add(lab)
+                handles.append(h)
+                labels.append(lab)
+    return fig.legend(handles, labels, loc="outside lower center", ncol=min(ncol, len(labels)), frameon=False)
 
 
 def band(ax, t, y, color, label, lw=1.1, ls="-", alpha=0.2, zorder=2, ci=False):
@@ -310,25 +325,27 @@ def _per_agent(ax, sc, t, y, ylabel, title, log=False, hline=None, legend=True):
 def fig10_12(out, scen, res):
     """Figs. 10-12: KL divergence (with chi), beta and kappa_g per agent."""
     names = []
-    fig, axes = plt.subplots(1, 2, figsize=(WIDTH, 2.7), layout="constrained")
+    fig, axes = plt.subplots(1, 2, figsize=(WIDTH, 3.0), layout="constrained")
     for ax, m in zip(axes, ("cl", "cl_gain")):
         name = f"sim_res_unstable_{m}"
         tr, sc = res[name]["traj"], scen[name]
         _per_agent(ax, sc, tr["time"][0], tr["kl"], r"$D_{KL}$", f"Fig. 10: KL divergence, mode {m}", log=True,
-                   hline=float(sc.params.chi))
+                   hline=float(sc.params.chi), legend=False)
+    legend_below(fig, axes)
     names.append(_save(fig, out, "fig10_kl"))
     for field, title, stem, ylabel in (("beta", "Fig. 11: GPS quality", "fig11_beta", r"$\beta$"),
                                        ("kappa_g", "Fig. 12: global gain", "fig12_kappa", r"$\kappa_g$")):
-        fig, axes = plt.subplots(1, 2, figsize=(WIDTH, 2.7), layout="constrained")
+        fig, axes = plt.subplots(1, 2, figsize=(WIDTH, 3.0), layout="constrained")
         for ax, kind in zip(axes, ("unstable", "uhybrid")):
             name = f"sim_res_{kind}_cl_gain"
             tr, sc = res[name]["traj"], scen[name]
-            _per_agent(ax, sc, tr["time"][0], tr[field], ylabel, f"{title} {ylabel} (cl_gain, agent 4 {kind})")
+            _per_agent(ax, sc, tr["time"][0], tr[field], ylabel, f"{title} {ylabel} (cl_gain, agent 4 {kind})",
+                       legend=False)
             if field == "beta":
                 ax.set_ylim(-0.05, 1.05)
             else:
                 ax.axvline(float(sc.params.t_tune), color="0.3", ls=":", lw=0.7, label="tuning starts")
-                ax.legend(loc="best", fontsize=5.5)
+        legend_below(fig, axes)
         names.append(_save(fig, out, stem))
     return names
 
@@ -412,7 +429,7 @@ def fig14_16(out, scen, res):
 @styled
 def fig_growth(out, scen, res, fit):
     """The unstable attack: log|xi_4| (mode none: exponential growth; cl_gain: contained)."""
-    fig, axes = plt.subplots(1, 2, figsize=(WIDTH, 2.7), layout="constrained")
+    fig, axes = plt.subplots(1, 2, figsize=(WIDTH, 3.0), layout="constrained")
     ax = axes[0]
     name = "sim_res_unstable_none"
     tr, sc = res[name]["traj"], scen[name]
@@ -428,20 +445,24 @@ def fig_growth(out, scen, res, fit):
     ax.set(xlabel="t [s]", ylabel=r"$|\xi_4|$ [m]", xlim=(20, min(35, sc.config.duration)),
            title=f"mode none: fitted growth {fit['mean']:.4g} /s ({fit['n']} seeds)")
     shade_cases(ax, [(sc, PALETTE[4], "none")])
-    ax.legend(loc="upper left")
     ax = axes[1]
     cases = []
+    n_seeds = 1
     for m in ("cl", "cl_gain"):
         tr2 = res[f"sim_res_unstable_{m}"]["traj"]
         xi2 = np.linalg.norm(tr2["xi"][:, :, 3, :], axis=-1)
-        band(ax, t, np.log10(np.maximum(xi2, 1e-8)), MODE_COLORS[m], f"mode {m}")
+        n_seeds = xi2.shape[0]
+        # The 95 % t interval of the mean over seeds (the per-seed spread spans a decade and hid the means).
+        band(ax, t, np.log10(np.maximum(xi2, 1e-8)), MODE_COLORS[m], f"mode {m}", ci=True, alpha=0.3)
         cases.append((scen[f"sim_res_unstable_{m}"], MODE_COLORS[m], m))
+    if n_seeds > 1:
+        ax.plot([], [], " ", label=f"mean of {n_seeds} seeds, 95 % CI")
     ax.set(xlabel="t [s]", ylabel=r"$\log_{10} |\xi_4|$", title="modes cl / cl_gain: the unstable attack is contained",
            xlim=(5.0, float(t[-1])))
     _fit_ylim(ax, t, [np.log10(np.maximum(np.linalg.norm(res[f"sim_res_unstable_{m}"]["traj"]["xi"][:, :, 3, :], axis=-1), 1e-8))
                       .mean(axis=0) for m in ("cl", "cl_gain")], (5.0, float(t[-1])), pad=0.6)
     shade_cases(ax, cases)
-    ax.legend(loc="upper left")
+    legend_below(fig, axes, ncol=4)
     return _save(fig, out, "fig_unstable_growth")
 
 

@@ -5,7 +5,10 @@ A filter is ``KEY OP VALUE`` with ``OP`` one of ``= != <= >= < >`` (``==`` is ``
 read as TOML where it parses (``0.5``, ``"cl"``, ``true``, ``[1, 1]``), else as the bare text
 (``scenario.mode=none``). Numbers match with a relative tolerance of 1e-6; a filter that keeps
 no row is an error listing the key's values (to 6 digits, enough to select one of a logspace
-axis). List-valued keys (stored as their TOML text, e.g. ``"[1, 1]"``) compare as text after normalising the spacing. Several filters all apply (AND).
+axis). List-valued keys (stored as their TOML text, e.g. ``"[1, 1]"``) compare as vectors of
+numbers (``[-1,-1]`` matches ``[-1.0, -1.0]``, element-wise to 1e-6); their components and norm are
+columns too (:func:`with_columns`: ``attack[0].bias[0]``, ``|attack[0].bias|``). Several filters all
+apply (AND).
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-__all__ = ["Where", "order_by", "parse_where", "select", "describe"]
+__all__ = ["Where", "as_vector", "derived_columns", "order_by", "parse_where", "select", "describe", "with_columns"]
 
 _OPS = ("!=", "<=", ">=", "==", "=", "<", ">")
 _RTOL = 1e-6
@@ -80,6 +83,78 @@ def _norm_text(v) -> str:
     return re.sub(r"\s+", "", str(v))
 
 
+def as_vector(v) -> Optional[tuple]:
+    """A list value (a list, or its TOML text ``"[1, 1.5]"``) as a tuple of floats; None if not one."""
+    import tomllib
+
+    if isinstance(v, (list, tuple, np.ndarray)):
+        items = list(v)
+    elif isinstance(v, str) and v.strip().startswith("["):
+        try:
+            items = tomllib.loads(f"v = {v.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            return None
+    else:
+        return None
+    try:
+        return tuple(float(x) for x in items)
+    except (TypeError, ValueError):
+        return None
+
+
+def _vector_column(col) -> Optional[list]:
+    """The column's values as vectors (every value a list of numbers of one length), else None."""
+    if col.dtype != object or len(col) == 0:
+        return None
+    vecs = [as_vector(v) for v in col.tolist()]
+    if any(v is None for v in vecs) or len({len(v) for v in vecs}) != 1:  # type: ignore[arg-type]
+        return None
+    return vecs
+
+
+_COMPONENT = re.compile(r"^(.+)\[(\d+)\]$")
+_NORM = re.compile(r"^\|(.+)\|$")
+
+
+def derived_columns(table) -> list[str]:
+    """The numeric columns :func:`with_columns` offers for the table's list-valued keys: each
+    component ``KEY[i]`` and the norm ``|KEY|``."""
+    out = []
+    for c in table.columns:
+        vecs = _vector_column(table[c])
+        if vecs is not None:
+            out += [f"{c}[{i}]" for i in range(len(vecs[0]))] + [f"|{c}|"]
+    return out
+
+
+def with_columns(table, names) -> Any:
+    """``table`` with the derived numeric columns among ``names`` added (a copy where one is
+    added): ``KEY[i]`` (component i of the list-valued key KEY) and ``|KEY|`` (its Euclidean
+    norm). Names that are columns already, or not derived ones, are left alone."""
+    extra = {}
+    for name in names:
+        if name is None or name in table.columns or name in extra:
+            continue
+        m, n = _COMPONENT.match(name), _NORM.match(name)
+        base = m.group(1) if m else (n.group(1) if n else None)
+        if base is None or base not in table.columns:
+            continue
+        vecs = _vector_column(table[base])
+        if vecs is None:
+            continue
+        arr = np.asarray(vecs, float)
+        if m:
+            i = int(m.group(2))
+            if i >= arr.shape[1]:
+                continue
+            extra[name] = arr[:, i]
+        else:
+            extra[name] = np.linalg.norm(arr, axis=1)
+    if not extra:
+        return table
+    return table.assign(**extra)
+
+
 def _mask(col, w: Where):
     import pandas as pd
     from pandas.api.types import is_bool_dtype, is_numeric_dtype
@@ -94,14 +169,29 @@ def _mask(col, w: Where):
             raise SweepError("--where", f"{w.text!r}: {w.key} is true/false; use = or !=")
         eq = col.astype(bool) == v
         return eq if w.op == "=" else ~eq
-    if is_numeric_dtype(col) and isinstance(v, (int, float)) and not isinstance(v, bool):
+    if is_numeric_dtype(col) and not (isinstance(v, (int, float)) and not isinstance(v, bool)):
+        raise SweepError("--where", f"{w.text!r}: the value {w.value!r} is not a number, and {w.key} is numeric "
+                         f"(values {_values_text(col)})")
+    if is_numeric_dtype(col):
         x = col.astype(float).to_numpy()
         close = np.isclose(x, float(v), rtol=_RTOL, atol=0.0) | (x == float(v))
         res = {"=": close, "!=": ~close, "<": (x < v) & ~close, ">": (x > v) & ~close,
                "<=": (x <= v) | close, ">=": (x >= v) | close}[w.op]
         return pd.Series(res, index=col.index)
     if w.op not in ("=", "!="):
-        raise SweepError("--where", f"{w.text!r}: {w.key} is not numeric; use = or !=")
+        raise SweepError("--where", f"{w.text!r}: {w.key} is not numeric; use = or != (or a component "
+                         f"{w.key}[0] or the norm |{w.key}| of a list-valued key)")
+    vecs = _vector_column(col)
+    target_vec = as_vector(v)
+    if vecs is not None and target_vec is not None:
+        a = np.asarray(vecs, float)
+        b = np.asarray(target_vec, float)
+        if a.shape[1] != b.size:
+            eq = pd.Series(False, index=col.index)
+        else:
+            close = np.isclose(a, b[None, :], rtol=_RTOL, atol=0.0) | (a == b[None, :])
+            eq = pd.Series(close.all(axis=1), index=col.index)
+        return eq if w.op == "=" else ~eq
     target = _norm_text(v if not isinstance(v, list) else "[" + ", ".join(map(str, v)) + "]")
     eq = col.map(_norm_text) == target
     return eq if w.op == "=" else ~eq
@@ -123,11 +213,13 @@ def select(table, where: Sequence[Where] | Sequence[str] | None):
     from jaxtvfc.errors import SweepError
 
     filters = [w if isinstance(w, Where) else parse_where([w])[0] for w in (where or ())]
-    df = table
+    df = with_columns(table, [w.key for w in filters])
     for w in filters:
         if w.key not in df.columns:
+            derived = derived_columns(df)
             raise SweepError("--where", f"{w.text!r}: {w.key!r} is not a column of the table; columns: "
-                             f"{', '.join(map(str, df.columns))}")
+                             f"{', '.join(map(str, df.columns))}"
+                             + (f"; derived: {', '.join(derived)}" if derived else ""))
         kept = df[_mask(df[w.key], w).to_numpy()]
         if kept.empty:
             raise SweepError("--where", f"{w.text!r} keeps no row; {w.key} takes the values "
@@ -141,7 +233,9 @@ def describe(where: Sequence[Where] | Sequence[str] | None) -> str:
     filters = [w if isinstance(w, Where) else parse_where([w])[0] for w in (where or ())]
     if not filters:
         return ""
-    return "where " + ", ".join(f"{w.key} {w.op} {w.value}" for w in filters)
+    from jaxtvfc.analysis.style import fmt_value
+
+    return "where " + ", ".join(f"{w.key} {w.op} {fmt_value(w.value)}" for w in filters)
 
 
 def order_by(agg, by: Sequence[str], reference=None):
@@ -158,7 +252,13 @@ def order_by(agg, by: Sequence[str], reference=None):
         vals = list(dict.fromkeys(ref[k].tolist()))
         numeric = all(isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
                       for v in vals)
-        order = sorted(vals) if numeric else vals
+        vecs = [as_vector(v) for v in vals]
+        if numeric:
+            order = sorted(vals)
+        elif vals and all(v is not None for v in vecs):
+            order = [v for _, v in sorted(zip(vecs, vals), key=lambda p: p[0])]  # vectors: element-wise
+        else:
+            order = vals
         rank = {v: i for i, v in enumerate(order)}
         keys.append(pd.Series([rank.get(v, len(order)) for v in agg[k].tolist()], index=agg.index))
     frame = pd.concat(keys, axis=1, keys=range(len(keys)))

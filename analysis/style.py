@@ -2,19 +2,34 @@
 
 The shipped style ``paper`` is package data (``jaxtvfc/styles/paper.mplstyle``): paper-sized fonts
 (7-8 pt), thin lines, a light grid and the Okabe-Ito colour-blind-safe colour cycle, sized for a
-two-column paper (7.2 in full width). Every figure function of :mod:`jaxtvfc.analysis` is drawn
-under :func:`context` (the :func:`styled` decorator), so a figure looks the same from the CLI, the
-paper run, the studies and a notebook. ``--style NAME|FILE`` (or :func:`set_style`) picks another:
-a shipped name, one of matplotlib's (``matplotlib.style.available``) or a ``.mplstyle`` file.
+two-column paper (:data:`MAX_WIDTH` = 7.2 in full width).
+
+**Applied to the whole figure.** Importing this module (every figure module of
+:mod:`jaxtvfc.analysis` does, directly or through :mod:`~jaxtvfc.analysis.sweep_plots`) applies
+the current style to matplotlib's global ``rcParams`` (:func:`apply`), so whatever a caller draws
+after a drawing function returns (a legend, an annotation, a theoretical line, a whole figure of
+its own) is in the same style, not in matplotlib's defaults. The drawing functions also run under
+:func:`context` (:func:`styled`), so a figure looks the same from the CLI, the paper run, the
+studies and a notebook even where a caller changed ``rcParams``. ``--style NAME|FILE`` (or
+:func:`set_style`) picks another: a shipped name, one of matplotlib's
+(``matplotlib.style.available``) or a ``.mplstyle`` file; ``set_style("default")`` gives matplotlib's
+own defaults back. Every figure saved through :func:`jaxtvfc.analysis.sweep_plots.save_figure`
+or the paper's saver is first fitted to :data:`MAX_WIDTH` (:func:`fit_width`) and tagged with its
+title (:func:`tag_png`: the report page's caption).
 
 Colours that carry meaning across figures (one per agent, one per resilience mode) come from
-:data:`PALETTE`, the same cycle, so the style's cycle and the named colours agree.
+:data:`PALETTE`, the same cycle, so the style's cycle and the named colours agree; colour maps are
+:data:`COLORMAPS` (sequential ``viridis``, diverging ``RdBu_r``). :func:`palette_violations` is the
+check the figure tests run on every committed PNG.
 """
 
 from __future__ import annotations
 
 import contextlib
 import functools
+import struct
+import textwrap
+import zlib
 from pathlib import Path
 from collections.abc import Callable, Iterator
 from typing import Optional, TypeVar
@@ -24,8 +39,9 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-__all__ = ["PALETTE", "STYLE_DIR", "agent_color", "available", "context", "current", "resolve", "set_style",
-           "styled"]
+__all__ = ["COLORMAPS", "MAX_WIDTH", "PALETTE", "STYLE_DIR", "agent_color", "apply", "available", "context",
+           "current", "fig_title", "fit_width", "fmt_value", "palette_violations", "resolve", "set_style",
+           "styled", "tag_png", "wrap"]
 
 import jaxtvfc  # noqa: E402
 
@@ -34,6 +50,12 @@ STYLE_DIR = Path(jaxtvfc.__file__).resolve().parent / "styles"
 
 PALETTE = ("#0072B2", "#E69F00", "#009E73", "#D55E00", "#CC79A7", "#56B4E9", "#F0E442", "#000000")
 """Okabe-Ito (colour-blind safe), the order of ``paper.mplstyle``'s cycle."""
+
+COLORMAPS = ("viridis", "RdBu_r")
+"""The colour maps of the style: sequential (heatmaps of a metric) and diverging (signed values)."""
+
+MAX_WIDTH = 7.2
+"""A two-column paper's full width [in]: no saved figure is wider."""
 
 _state = {"style": "paper"}
 F = TypeVar("F", bound=Callable)
@@ -69,11 +91,24 @@ def resolve(style: Optional[str] = None) -> str:
                         "a matplotlib style (matplotlib.style.available) or a .mplstyle file")
 
 
+def apply(style: Optional[str] = None) -> None:
+    """Make ``style`` (default :func:`current`) matplotlib's global style: matplotlib's defaults,
+    then the style's settings, so every later figure of the process is drawn in it."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        matplotlib.rcdefaults()
+    matplotlib.use("Agg")
+    plt.style.use(resolve(style))
+
+
 def set_style(style: Optional[str]) -> None:
     """Draw every later figure with ``style`` (``None``: the shipped ``paper``); checked at once."""
     style = style or "paper"
     resolve(style)
     _state["style"] = style
+    apply(style)
 
 
 def current() -> str:
@@ -97,3 +132,156 @@ def styled(fn: F) -> F:
             return fn(*args, **kwargs)
 
     return wrapper  # type: ignore[return-value]
+
+
+# --- text -----------------------------------------------------------------------------------------
+
+
+def fmt_value(v) -> str:
+    """A swept value for a tick, legend or title: numbers to 4 significant digits
+    (``1.9999999999999998`` -> ``2``), lists element-wise (``[0.5, 0.5]``), text as it is."""
+    import numpy as np
+
+    if isinstance(v, (bool, np.bool_)):
+        return str(bool(v)).lower()
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        return f"{float(v):.4g}"
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return "[" + ", ".join(fmt_value(x) for x in v) + "]"
+    text = str(v)
+    if text.startswith("[") and text.endswith("]"):
+        from jaxtvfc.analysis.rows import as_vector
+
+        vec = as_vector(text)
+        if vec is not None:
+            return fmt_value(list(vec))
+    return text
+
+
+def wrap(text: str, width_in: float, fontsize: float = 8.0) -> str:
+    """``text`` wrapped to lines that fit ``width_in`` inches at ``fontsize`` points (an average
+    glyph is taken as 0.55 em wide); existing line breaks are kept."""
+    chars = max(20, int(width_in * 72.0 / (0.55 * fontsize)))
+    return "\n".join(textwrap.fill(line, chars) if line else line for line in text.split("\n"))
+
+
+def fig_title(fig) -> str:
+    """The figure's title: its suptitle, else its axes' titles (``; ``-joined), else ``""``."""
+    sup = getattr(fig, "_suptitle", None)
+    if sup is not None and sup.get_text().strip():
+        return " ".join(sup.get_text().split())
+    titles = []
+    for ax in fig.axes:
+        for t in (ax.get_title("center"), ax.get_title("left")):
+            if t.strip() and t not in titles:
+                titles.append(" ".join(t.split()))
+    return "; ".join(titles)
+
+
+# --- saving -------------------------------------------------------------------------------------
+
+
+def fit_width(fig, max_width: float = MAX_WIDTH) -> None:
+    """Shrink a figure wider than ``max_width`` inches to that width (the layout engine then lays
+    it out again at the new size); its height shrinks in proportion but not below 2.6 in (or its
+    own height, if smaller)."""
+    w, h = fig.get_size_inches()
+    if w <= max_width + 1e-9:
+        return
+    s = max_width / w
+    fig.set_size_inches(max_width, min(h, max(h * s, 2.6)))
+
+
+def tag_png(path, title: str) -> None:
+    """Add a PNG ``tEXt`` chunk ``Title`` (the report page's caption) to a PNG, in place: the
+    chunk goes after ``IHDR``, so the bytes stay deterministic; a previous ``Title`` is replaced."""
+    from jaxtvfc.io import atomic_write_bytes
+
+    p = Path(path)
+    data = p.read_bytes()
+    if not title or data[:8] != b"\x89PNG\r\n\x1a\n":
+        return
+    chunks, pos = [], 8
+    while pos < len(data):
+        (n,) = struct.unpack(">I", data[pos:pos + 4])
+        kind = data[pos + 4:pos + 8]
+        chunk = data[pos:pos + 12 + n]
+        if not (kind == b"tEXt" and data[pos + 8:pos + 14] == b"Title\x00"):
+            chunks.append(chunk)
+        pos += 12 + n
+    body = b"Title\x00" + title.encode("latin-1", "replace")
+    text = struct.pack(">I", len(body)) + b"tEXt" + body + struct.pack(">I", zlib.crc32(b"tEXt" + body) & 0xFFFFFFFF)
+    atomic_write_bytes(p, data[:8] + chunks[0] + text + b"".join(chunks[1:]))
+
+
+def png_title(path) -> str:
+    """The ``Title`` text of a PNG (:func:`tag_png`), ``""`` if none."""
+    data = Path(path).read_bytes()
+    pos = 8
+    while pos + 8 <= len(data):
+        (n,) = struct.unpack(">I", data[pos:pos + 4])
+        if data[pos + 4:pos + 8] == b"tEXt" and data[pos + 8:pos + 14] == b"Title\x00":
+            return data[pos + 14:pos + 8 + n].decode("latin-1")
+        if data[pos + 4:pos + 8] == b"IDAT":
+            break
+        pos += 12 + n
+    return ""
+
+
+# --- the palette check ----------------------------------------------------------------------------
+
+
+def _palette_points():
+    import numpy as np
+
+    pts = [np.array(matplotlib.colors.to_rgb(c)) * 255 for c in PALETTE]
+    for name in COLORMAPS:
+        cm = plt.get_cmap(name)
+        pts += list(cm(np.linspace(0, 1, 64))[:, :3] * 255)
+    return np.array(pts)
+
+
+def palette_violations(path, *, sat_min: float = 0.25, share_min: float = 0.002, tol: float = 24.0):
+    """The dominant colours of a PNG that are not the style's: ``[(rgb, share), ...]``.
+
+    A pixel counts when it is coloured (HSV saturation >= ``sat_min`` and value >= 0.2: greys,
+    black and white are always allowed). Coloured pixels are binned to 8 levels per channel; a
+    bin holding at least ``share_min`` of the image's coloured pixels is dominant. It is allowed
+    when its mean colour lies within ``tol`` (RGB units, 0-255) of a line between two allowed
+    colours or between an allowed colour and white, black or mid grey: the allowed colours are
+    :data:`PALETTE` and 64 samples of each of :data:`COLORMAPS`; the lines cover transparent fills
+    over white, antialiased edges and hatching over a colour-map cell.
+    """
+    import numpy as np
+    from PIL import Image
+
+    img = np.asarray(Image.open(path).convert("RGB"), dtype=float)
+    px = img.reshape(-1, 3)
+    mx, mn = px.max(axis=1), px.min(axis=1)
+    sat = np.where(mx > 0, (mx - mn) / np.maximum(mx, 1e-9), 0.0)
+    col = px[(sat >= sat_min) & (mx >= 0.2 * 255)]
+    if col.size == 0:
+        return []
+    bins = (col // 32).astype(int)
+    keys = bins[:, 0] * 64 + bins[:, 1] * 8 + bins[:, 2]
+    uniq, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    share = counts / len(col)
+    allowed = _palette_points()
+    anchors = np.vstack([allowed, [[255.0] * 3, [0.0] * 3, [128.0] * 3]])
+    out = []
+    for k in np.nonzero(share >= share_min)[0]:
+        c = col[inv == k].mean(axis=0)
+        # distance from c to each segment allowed[i] -> anchors[j]
+        a = allowed[:, None, :]
+        b = anchors[None, :, :]
+        ab = b - a
+        t = np.clip(((c - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-9), 0.0, 1.0)
+        d = np.linalg.norm(a + t[..., None] * ab - c, axis=-1)
+        if d.min() > tol:
+            out.append((tuple(int(round(v)) for v in c), float(share[k])))
+    return out
+
+
+apply()

@@ -28,7 +28,6 @@ Every function returns the :class:`matplotlib.figure.Figure` (tests read the axe
 from __future__ import annotations
 
 import re
-import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Optional
@@ -42,7 +41,7 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.patches import Patch, Polygon, Rectangle  # noqa: E402
 
 from jaxtvfc.analysis import rows as _rows  # noqa: E402
-from jaxtvfc.analysis.style import agent_color, styled  # noqa: E402
+from jaxtvfc.analysis.style import agent_color, fmt_value, styled, wrap  # noqa: E402
 
 __all__ = ["METRIC_INFO", "SCALES", "close", "heatmap", "heatmap_run", "key_unit", "line", "line_run",
            "place_legend", "save_figure", "triangle"]
@@ -98,19 +97,44 @@ def close(fig: Figure) -> None:
     plt.close(fig)
 
 
-def save_figure(fig: Figure, path) -> list[Path]:
-    """Write ``fig`` as PNG and PDF next to each other (``path`` with or without a suffix), through
-    :func:`jaxtvfc.io.save_figure` (deterministic bytes, atomic writes)."""
-    from jaxtvfc.io import save_figure as _save
+def figure_stem(path, field: str = "--out") -> Path:
+    """The stem of a figure path: ``x.png``, ``x.pdf`` and ``x`` -> ``x``.
+
+    Raises:
+        SweepError: (field ``--out``) another image suffix (``x.jpg``): PNG + PDF are written.
+    """
+    from jaxtvfc.errors import SweepError
 
     p = Path(path)
-    stem = p.with_suffix("") if p.suffix.lower() in (".png", ".pdf") else p
+    suffix = p.suffix.lower()
+    if suffix in (".png", ".pdf"):
+        return p.with_suffix("")
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    if suffix.lstrip(".") in FigureCanvasBase.get_supported_filetypes() or suffix in (".jpg", ".jpeg", ".gif", ".bmp",
+                                                                                  ".webp"):
+        raise SweepError(field, f"{str(path)!r}: figures are written as PNG + PDF; give a .png or .pdf path or a "
+                         f"stem without a suffix, not {p.suffix!r}")
+    return p
+
+
+def save_figure(fig: Figure, path) -> list[Path]:
+    """Write ``fig`` as PNG and PDF next to each other (``path`` with or without a suffix, see
+    :func:`figure_stem`), through :func:`jaxtvfc.io.save_figure` (deterministic bytes, atomic
+    writes), fitted to the style's width (:func:`jaxtvfc.analysis.style.fit_width`) and with its
+    title in the PNG (:func:`jaxtvfc.analysis.style.tag_png`: the report page's caption)."""
+    from jaxtvfc.analysis.style import fig_title, fit_width, tag_png
+    from jaxtvfc.io import save_figure as _save
+
+    stem = figure_stem(path)
     stem.parent.mkdir(parents=True, exist_ok=True)
+    fit_width(fig)
     written = []
     for ext in (".png", ".pdf"):
         target = stem.with_name(stem.name + ext)
         _save(fig, target, dpi=DPI)
         written.append(target)
+    tag_png(written[0], fig_title(fig))
     return written
 
 
@@ -175,21 +199,21 @@ def _edges(vals: list, numeric: bool, log: bool) -> np.ndarray:
 
 
 def _fmt(v) -> str:
-    return f"{v:.3g}"
+    return fmt_value(v)
 
 
 def _value_ticks(ax, axis: str, vals: list, numeric: bool, log: bool, max_ticks: int = 6) -> None:
-    """Ticks at swept values: at most ``max_ticks`` labelled (evenly thinned), 3 significant digits."""
+    """Ticks at swept values: at most ``max_ticks`` labelled (evenly thinned), 4 significant digits."""
     from matplotlib.ticker import FixedLocator, NullLocator
 
     a = ax.xaxis if axis == "x" else ax.yaxis
     if not numeric:
         pos = np.arange(len(vals))
-        labels = [str(v) for v in vals]
+        labels = [fmt_value(v) for v in vals]
         step = max(1, int(np.ceil(len(vals) / max_ticks)))
         a.set_major_locator(FixedLocator(pos[::step]))
         a.set_ticklabels(labels[::step])
-        if axis == "x" and max(len(s) for s in labels) * min(len(vals), max_ticks) > 30:
+        if axis == "x" and max(len(s) for s in labels) * min(len(vals), max_ticks) > 24:
             plt.setp(a.get_ticklabels(), rotation=30, ha="right")
         return
     step = max(1, int(np.ceil(len(vals) / max_ticks)))
@@ -206,7 +230,12 @@ def _centres(vals: list, numeric: bool) -> np.ndarray:
 def averaged_keys(table, keys: Sequence[str], shown: Sequence[Optional[str]]) -> list[str]:
     """The keys of ``keys`` not in ``shown`` that take more than one value in ``table``: the cells
     of a figure average over them."""
-    return [k for k in keys if k not in shown and k in table.columns and table[k].nunique(dropna=False) > 1]
+    bases = set()
+    for k in shown:
+        if k is not None:
+            bases.add(k)
+            bases.add(re.sub(r"^\|(.+)\|$", r"\1", re.sub(r"^(.+)\[\d+\]$", r"\1", k)))
+    return [k for k in keys if k not in bases and k in table.columns and table[k].nunique(dropna=False) > 1]
 
 
 def _over_text(n_draws: int, averaged: Sequence[str], table) -> str:
@@ -280,12 +309,15 @@ def heatmap(table, x: str, y: str, metric: str = "restoration", *, facet: Option
     if x == y or facet in (x, y):
         raise SweepError("--y" if x == y else "--facet", f"the axes and the facet need three different keys, got "
                          f"x={x!r}, y={y!r}, facet={facet!r}")
-    for opt, k in (("--x", x), ("--y", y), ("--facet", facet), ("--metric", metric)):
-        if k is not None and k not in table.columns:
-            raise SweepError(opt, f"{k!r} is not a column of the table; columns: {', '.join(map(str, table.columns))}")
+    if relative_to is not None and scale == "log":
+        raise SweepError("--scale", "log cannot draw a difference to a baseline (--relative-to): differences take "
+                         "both signs; use --scale shared or panel")
+    table = _rows.with_columns(table, (x, y, facet))
+    _check_columns(table, (("--x", x), ("--y", y), ("--facet", facet), ("--metric", metric)))
     df = _rows.select(table, where) if where else table.copy()
     rel_key = None
     base_cells = None
+    rel_other = None
     if relative_to is not None:
         w, base, rest = _baseline(df, relative_to)
         rel_key = w.key
@@ -293,7 +325,14 @@ def heatmap(table, x: str, y: str, metric: str = "restoration", *, facet: Option
             raise SweepError("--relative-to", f"{rel_key!r} is on an axis; the baseline must be the facet or another key")
         if rest is None:
             raise SweepError("--relative-to", f"every row has {w.text}: nothing to compare with it")
-        bkeys = [k for k in (facet, y, x) if k is not None and k != rel_key]
+        others = list(dict.fromkeys(rest[rel_key].tolist()))
+        if rel_key != facet and len(others) > 1:
+            raise SweepError("--relative-to", f"{rel_key} takes {len(others) + 1} values: with --facet {rel_key} "
+                             f"each other value gets its own panel, or pick one with --where (a difference to the "
+                             f"mean of {len(others)} values would be drawn without saying so)")
+        if rel_key != facet:
+            rel_other = others[0]
+        bkeys = [k for k in (facet, y, x) if k is not None and k != rel_key]  # type: ignore[misc]
         base = base.assign(_v=base[metric].astype(float))
         base_cells = base.groupby(bkeys, sort=False)["_v"].mean()
         df = rest.copy()
@@ -367,7 +406,8 @@ def heatmap(table, x: str, y: str, metric: str = "restoration", *, facet: Option
                                            hatch="///", edgecolor="0.15", linewidth=0.0))
                     any_hatch = True
         R = Z[2]
-        if R.shape[0] >= 2 and R.shape[1] >= 2 and np.nanmin(R) < 0.5 < np.nanmax(R):
+        # A contour interpolates between cells: only where both axes are numbers.
+        if xnum and ynum and R.shape[0] >= 2 and R.shape[1] >= 2 and np.nanmin(R) < 0.5 < np.nanmax(R):
             ax.contour(xc, yc, np.ma.masked_invalid(R), levels=[0.5], colors="white", linewidths=1.4)
             any_contour = True
         ax.set_xlabel(_label(x))
@@ -384,18 +424,18 @@ def heatmap(table, x: str, y: str, metric: str = "restoration", *, facet: Option
         _value_ticks(ax, "y", ys, ynum, ylog)
         ax.grid(False)
         if facet:
-            ax.set_title(f"{facet} = {fv}")
+            ax.set_title(wrap(f"{facet} = {fmt_value(fv)}", figsize[0] / n, 8.0))
         if scale == "panel":
             cb = fig.colorbar(mesh, ax=ax, shrink=0.95, pad=0.02)
             cb.ax.tick_params(labelsize=6)
             if k == n - 1:
                 cb.set_label(label or _metric_label(metric) if relative_to is None else
-                             f"{label or _metric_label(metric)}\nminus {_rel_text(relative_to)}")
+                             f"{label or _metric_label(metric)}\n{_rel_label(relative_to, rel_key, rel_other)}")
     if scale != "panel":
         cbar = fig.colorbar(meshes[-1], ax=axes, shrink=0.95, pad=0.02,
                             extend="min" if any_under else "neither")
         text = label or _metric_label(metric)
-        cbar.set_label(text if relative_to is None else f"{text}\nminus {_rel_text(relative_to)}")
+        cbar.set_label(text if relative_to is None else f"{text}\n{_rel_label(relative_to, rel_key, rel_other)}")
     handles = []
     if any_hatch:
         handles.append(Patch(facecolor="none", edgecolor="0.15", hatch="///", label="diverged (>= half of runs)"))
@@ -413,25 +453,49 @@ def heatmap(table, x: str, y: str, metric: str = "restoration", *, facet: Option
     if handles:
         place_legend(axes[-1])
     if title:
-        fig.suptitle(title)
+        fig.suptitle(wrap(title, figsize[0], 9.0))
     return fig
 
 
+def _check_columns(table, pairs) -> None:
+    from jaxtvfc.errors import SweepError
+
+    for opt, k in pairs:
+        if k is not None and k not in table.columns:
+            derived = _rows.derived_columns(table)
+            raise SweepError(opt, f"{k!r} is not a column of the table; columns: {', '.join(map(str, table.columns))}"
+                             + (f"; list-valued keys as numbers: {', '.join(derived)}" if derived else ""))
+
+
 def place_legend(ax):
-    """The legend of a heatmap panel (every labelled mark of ``ax``) below the panels, on a grey
-    frame so that the white contour and the hatching both show; call it again after adding a
-    labelled line (e.g. a theoretical boundary) to include it."""
+    """The legend of a heatmap (every labelled mark of ``ax``) as a figure legend below the panels
+    (never over a cell), on a grey frame so that the white contour and the hatching both show;
+    call it again after adding a labelled line (e.g. a theoretical boundary) to include it (the
+    previous one is replaced)."""
+    fig = ax.figure
+    for old in list(fig.legends):
+        if getattr(old, "_jaxtvfc_heatmap", False):
+            old.remove()
     handles, labels = ax.get_legend_handles_labels()
-    leg = ax.legend(handles, labels, loc="upper right", bbox_to_anchor=(1.0, -0.2), ncol=1 if len(handles) > 2 else len(handles),
-                    framealpha=1.0, borderaxespad=0.0)
+    ncol = max(1, min(len(handles), int(fig.get_size_inches()[0] // 2.3)))
+    leg = fig.legend(handles, labels, loc="outside lower center", ncol=ncol, framealpha=1.0)
     leg.get_frame().set_facecolor("0.6")
+    leg._jaxtvfc_heatmap = True  # type: ignore[attr-defined]
     return leg
 
 
 def _rel_text(relative_to) -> str:
     if isinstance(relative_to, str):
-        return relative_to.replace("=", " = ", 1)
-    return f"{relative_to[0]} = {relative_to[1]}"
+        k, v = relative_to.split("=", 1)
+        return f"{k.strip()} = {fmt_value(_rows.parse_where([relative_to])[0].value)}"
+    return f"{relative_to[0]} = {fmt_value(relative_to[1])}"
+
+
+def _rel_label(relative_to, key, other) -> str:
+    """``minus KEY = V`` (the facet's panels name the other values), or ``KEY = W minus KEY = V``."""
+    if other is None:
+        return f"minus {_rel_text(relative_to)}"
+    return f"({key} = {fmt_value(other)}) minus ({_rel_text(relative_to)})"
 
 
 _OBJECTIVE_UNITS = {"restoration_window": "s", "rbar_exp": "1", "soft_min_index": "1", "final_error": "m",
@@ -487,13 +551,32 @@ def heatmap_run(out, *, x: str, y: str, metric: str = "restoration", facet: Opti
     if relative_to is not None:
         head += f" minus {_rel_text(relative_to)}"
     sub = ", ".join(s for s in (_over_text(shown["draw"].nunique(), averaged, shown), _rows.describe(where)) if s)
-    fig = heatmap(table, x, y, metric, facet=facet, scales=scales, title=head + "\n" + textwrap.fill(f"({sub})", 90),
+    fig = heatmap(table, x, y, metric, facet=facet, scales=scales, title=head + "\n" + f"({sub})",
                   label=_sensitivity_label(metric, objective) if objective else None, scale=scale,
                   relative_to=relative_to, where=where, figsize=figsize)
     if path is None:
         stem = f"heatmap_{_slug(metric)}_{_slug(x)}_{_slug(y)}" + (f"_by_{_slug(facet)}" if facet else "")
-        path = Path(out) / "figures" / stem
+        path = Path(out) / "figures" / (stem + _option_slug(scale=scale if scale != "shared" else None,
+                                                            relative_to=relative_to, where=where))
     return fig, save_figure(fig, path)
+
+
+def _option_slug(scale=None, relative_to=None, where=None) -> str:
+    """The part of a default figure name that encodes its options (so that a figure drawn with
+    other options never overwrites it): ``_log``, ``_minus_KEY_VALUE``, ``_where_...``."""
+    parts = []
+    if scale:
+        parts.append(_slug(scale))
+    if relative_to is not None:
+        text = relative_to if isinstance(relative_to, str) else f"{relative_to[0]}={relative_to[1]}"
+        parts.append("minus_" + _slug(text.replace("=", "_")))
+    for w in where or ():
+        text = w if isinstance(w, str) else w.text
+        for op, name in (("!=", "_ne_"), ("<=", "_le_"), (">=", "_ge_"), ("==", "_eq_"), ("=", "_eq_"),
+                         ("<", "_lt_"), (">", "_gt_")):
+            text = text.replace(op, name)
+        parts.append("where_" + _slug(text))
+    return "".join("_" + p for p in parts)
 
 
 # --- line plots ----------------------------------------------------------------------------------
@@ -503,53 +586,64 @@ def heatmap_run(out, *, x: str, y: str, metric: str = "restoration", facet: Opti
 def line(table, x: str, metric: str, *, hue: Optional[str] = None, where: Optional[Sequence[str]] = None,
          level: float = 0.95, scales: Optional[dict] = None, title: Optional[str] = None,
          figsize: Optional[tuple[float, float]] = None, label: Optional[str] = None) -> Figure:
-    r"""A metric against one key: the mean over draws and its t confidence band, one line per
-    value of ``hue``.
+    r"""A metric against one key: the mean and its confidence band, one line per value of ``hue``.
 
-    Each point is a cell of :func:`jaxtvfc.analysis.sweep_tables.aggregate` (``by=[hue, x]``):
-    per draw the mean over the cell's variants, then the mean over the D draws with the interval
-    :math:`\bar m \pm t_{(1+level)/2,\,D-1}\, s/\sqrt D` (no band with one draw).
+    A numeric metric: each point is a cell of :func:`jaxtvfc.analysis.sweep_tables.aggregate`
+    (``by=[hue, x]``): per draw the mean over the cell's variants, then the mean over the D draws
+    with the interval :math:`\bar m \pm t_{(1+level)/2,\,D-1}\, s/\sqrt D` (no band with one
+    draw). A yes/no metric (``recovered``, ``diverged``, ``detected``): the fraction of the cell's
+    n runs with the Wilson score interval (:func:`wilson`), which stays inside [0, 1].
 
     Args:
         table: the sweep's table.
-        x: the key on the x axis (numeric: a numeric axis, log for logspace keys; else categories).
-        metric: the metric column (booleans as the fraction of runs).
+        x: the key on the x axis (numeric: a numeric axis, log for logspace keys; a list-valued
+            key's component ``KEY[i]`` or norm ``|KEY|``; else categories).
+        metric: the metric column.
         hue: one line per value of this key.
         where: row filters (:mod:`jaxtvfc.analysis.rows`).
         level: confidence level of the band.
         scales: key -> axis scale (the spec's; see :func:`heatmap`).
-        title: the axis title.
-        figsize: (width, height) in inches (default 3.5 x 2.6: one paper column).
+        title: the figure's title (wrapped to the figure's width).
+        figsize: (width, height) in inches (default 3.5 x 2.9: one paper column, the legend below).
         label: the y label (default from :data:`METRIC_INFO`).
 
     Returns:
-        the Figure (one axis; ``ax.lines`` one per hue value, ``ax.collections`` the bands).
+        the Figure (one axis; ``ax.lines`` one per hue value, ``ax.collections`` the bands; the
+        legend is a figure legend below the axis).
 
     Raises:
         SweepError: an unknown key, metric or filter; ``hue == x``.
     """
+    from pandas.api.types import is_bool_dtype
+
     from jaxtvfc.analysis.sweep_tables import aggregate
     from jaxtvfc.errors import SweepError
 
-    for opt, k in (("--x", x), ("--hue", hue), ("--metric", metric)):
-        if k is not None and k not in table.columns:
-            raise SweepError(opt, f"{k!r} is not a column of the table; columns: {', '.join(map(str, table.columns))}")
+    table = _rows.with_columns(table, (x, hue))
+    _check_columns(table, (("--x", x), ("--hue", hue), ("--metric", metric)))
     if hue == x:
         raise SweepError("--hue", f"must differ from --x ({x!r})")
     df = _rows.select(table, where) if where else table.copy()
+    yes_no = is_bool_dtype(df[metric])
     df = df.assign(_y=df[metric].astype(float))
     by = [hue, x] if hue else [x]
-    agg = aggregate(df, by=by, metrics=["_y"], level=level)
+    if yes_no:
+        g = df.groupby(by, sort=False, dropna=False)["_y"]
+        agg = g.agg(_y_mean="mean", _n="size", _k="sum").reset_index()
+        lo, hi = wilson(agg["_k"].to_numpy(), agg["_n"].to_numpy(), level)
+        agg["_y_ci_low"], agg["_y_ci_high"] = lo, hi
+    else:
+        agg = aggregate(df, by=by, metrics=["_y"], level=level)
     xs, xnum = _axis_values(df[x])
     xlog = _is_log(xs, xnum, (scales or {}).get(x))
-    fig, ax = plt.subplots(figsize=figsize or (3.5, 2.6), layout="constrained")
+    fig, ax = plt.subplots(figsize=figsize or (3.5, 2.9), layout="constrained")
     hues = _axis_values(df[hue])[0] if hue else [None]
     pos = {v: (float(v) if xnum else float(i)) for i, v in enumerate(xs)}
     for k, hv in enumerate(hues):
         sub = agg if hue is None else agg[agg[hue] == hv]
         sub = sub.assign(_p=[pos[v] for v in sub[x]]).sort_values("_p")
         color = agent_color(k)
-        lab = None if hue is None else f"{hue} = {hv}"
+        lab = None if hue is None else f"{hue} = {fmt_value(hv)}"
         ax.plot(sub["_p"], sub["_y_mean"], "o-", color=color, ms=3, label=lab)
         lo, hi = sub["_y_ci_low"].to_numpy(float), sub["_y_ci_high"].to_numpy(float)
         if np.isfinite(lo).any():
@@ -559,13 +653,36 @@ def line(table, x: str, metric: str, *, hue: Optional[str] = None, where: Option
     _value_ticks(ax, "x", xs, xnum, xlog)
     ax.set_xlabel(_label(x))
     ax.set_ylabel(label or _metric_label(metric))
-    n_draws = int(df["draw"].nunique()) if "draw" in df.columns else 1
-    band_text = f"{100 * level:g} % t interval over {n_draws} draws" if n_draws > 1 else "one draw: no band"
+    if yes_no:
+        ax.set_ylim(-0.03, 1.03)
+        n_runs = int(agg["_n"].min()), int(agg["_n"].max())
+        runs = f"{n_runs[0]}" if n_runs[0] == n_runs[1] else f"{n_runs[0]}-{n_runs[1]}"
+        band_text = f"{100 * level:g} % Wilson interval over {runs} runs per point"
+    else:
+        n_draws = int(df["draw"].nunique()) if "draw" in df.columns else 1
+        band_text = f"{100 * level:g} % t interval over {n_draws} draws" if n_draws > 1 else "one draw: no band"
     ax.plot([], [], " ", label=f"band: {band_text}")
-    ax.legend(loc="best")
+    handles, labels = ax.get_legend_handles_labels()
+    width = fig.get_size_inches()[0]
+    fig.legend(handles, labels, loc="outside lower center", ncol=1 if max(map(len, labels)) > 0.09 * width * 72 / 6.5
+               else min(2, len(labels)), frameon=False)
     if title:
-        ax.set_title(title)
+        fig.suptitle(wrap(title, width, 8.0), fontsize=8)
     return fig
+
+
+def wilson(k, n, level: float = 0.95):
+    r"""The Wilson score interval of a proportion k/n (arrays), the scipy implementation
+    (:meth:`scipy.stats.binomtest(...).proportion_ci(method="wilson")`)."""
+    from scipy.stats import binomtest
+
+    k, n = np.asarray(k, int), np.asarray(n, int)
+    lo, hi = np.full(k.shape, np.nan), np.full(k.shape, np.nan)
+    for i, (kk, nn) in enumerate(zip(k.ravel(), n.ravel())):
+        if nn > 0:
+            ci = binomtest(int(kk), int(nn)).proportion_ci(confidence_level=level, method="wilson")
+            lo.flat[i], hi.flat[i] = ci.low, ci.high
+    return lo, hi
 
 
 def line_run(out, *, x: str, metric: str, hue: Optional[str] = None, where: Optional[Sequence[str]] = None,
@@ -582,10 +699,10 @@ def line_run(out, *, x: str, metric: str, hue: Optional[str] = None, where: Opti
     averaged = averaged_keys(shown, _swept(table, manifest), (x, hue))
     sub = ", ".join(s for s in (_over_text(shown["draw"].nunique(), averaged, shown), _rows.describe(where)) if s)
     fig = line(table, x, metric, hue=hue, where=where, level=level, scales=scales, figsize=figsize,
-               title=textwrap.fill(f"{name} ({sub})", 60))
+               title=f"{name}: {metric} ({sub})")
     if path is None:
         stem = f"line_{_slug(metric)}_{_slug(x)}" + (f"_by_{_slug(hue)}" if hue else "")
-        path = Path(out) / "figures" / stem
+        path = Path(out) / "figures" / (stem + _option_slug(where=where))
     return fig, save_figure(fig, path)
 
 
@@ -657,9 +774,19 @@ def triangle(scenario, *, seeds: Optional[int] = None, seed: Optional[int] = Non
     t_r = t_a + float(np.mean(summ["time_to_recover"]))
     R_s = float(np.mean(summ["restoration"]))
     recovered = float(np.mean(summ["recovered"]))
-    _, loss = loss_profile(traj, summ, float(p.recover_eps), cfg.dt)
 
-    fig, ax = plt.subplots(figsize=figsize or (4.8, 3.4), layout="constrained")
+    per_loss, loss = loss_profile(traj, summ, float(p.recover_eps), cfg.dt * every)
+    gap = np.where(per_loss > 0, ref - index, 0.0) if K == 1 else np.where(per_loss != 0, ref - index, 0.0)
+    # The steps the metric integrates (t_a <= t_k <= t_last), drawn as right-endpoint rectangles
+    # (t_k - dt, t_k]: the area is exactly the sum, and it ends at the drawn t_r.
+    on = (per_loss != 0).any(axis=0) | (loss > 0)
+    attributable = float(np.mean(gap.sum(axis=1))) * cfg.dt * every
+    if K > 1:  # every draw has its own t_r: the areas end at the latest one, and so does its line
+        t_r_line = t_a + float(np.max(summ["time_to_recover"]))
+    else:
+        t_r_line = t_r
+
+    fig, ax = plt.subplots(figsize=figsize or (4.8, 3.6), layout="constrained")
     for i in np.nonzero(np.asarray(p.attack_on) > 0)[0]:
         t0, t1 = float(max(p.attack_t_start[i], t[0])), float(min(p.attack_t_end[i], cfg.duration))
         if t1 > t0:
@@ -671,27 +798,39 @@ def triangle(scenario, *, seeds: Optional[int] = None, seed: Optional[int] = Non
     ax.plot(t, ref_mean, color="0.35", lw=0.8, ls="--", label="attack-free twin $I_{ref}$")
     ax.axhline(1.0, color="0.5", lw=0.5)  # R_s integrates 1 - I (eq:def:RS): the area hangs from I = 1
     dt_rec = cfg.dt * every
-    ax.fill_between(np.append(t, t[-1] + dt_rec), 1.0 - np.append(loss, loss[-1]), 1.0, step="post",
-                    color="C3", alpha=0.45, lw=0, label=f"loss area $R_s$ = {R_s:.3g} s" + (" (mean of draws)" if K > 1 else ""))
+    if on.any():
+        idx = np.nonzero(on)[0]
+        ks = np.arange(idx[0], idx[-1] + 1)
+        te = np.concatenate([[t[ks[0]] - dt_rec], t[ks]])  # rectangle k spans (t_k - dt, t_k]
+        top = 1.0 - np.concatenate([[loss[ks[0]]], loss[ks]])
+        ax.fill_between(te, top, 1.0, step="pre", color="C3", alpha=0.25, lw=0,
+                        label=f"loss area $R_s$ = {R_s:.3g} s" + (" (mean of draws)" if K > 1 else ""))
+        low = np.concatenate([[mean[ks[0]]], mean[ks]])
+        high = np.concatenate([[ref_mean[ks[0]]], ref_mean[ks]])
+        ax.fill_between(te, low, np.maximum(high, low), step="pre", color="C3", alpha=0.6, lw=0,
+                        label=r"attack-attributable $\int (I_{ref} - I)\,dt$" + f" = {attributable:.3g} s")
     after = t >= t_a
     k = int(np.argmin(np.where(after, mean, np.inf))) if after.any() else int(np.argmin(mean))
     ax.plot([t[k]], [mean[k]], "v", color="C3", ms=5, zorder=5, label=f"min $I$ = {mean[k]:.3g} at {t[k]:.3g} s")
     ax.axvline(t_a, color="k", lw=0.8, ls=":")
-    ax.axvline(t_r, color="k", lw=0.8, ls="-.")
+    ax.axvline(t_r_line, color="k", lw=0.8, ls="-.")
     ymin = float(min(np.min(index), np.min(1.0 - loss)))
     span = 1.0 - ymin + 0.02
     ax.set_xlim(float(t[0]), float(t[-1]))
     ax.set_ylim(max(-0.02, ymin - 0.08 * span), 1.0 + 0.16 * span)
     inside = ("data", "axes fraction")
-    close_lines = abs(t_r - t_a) < 0.08 * (t[-1] - t[0])
+    close_lines = abs(t_r_line - t_a) < 0.08 * (t[-1] - t[0])
     ax.annotate("$t_a$", (t_a, 0.985), xycoords=inside, xytext=(-2, 0), textcoords="offset points",
                 ha="right", va="top", fontsize=7)
-    right = t_r < t[0] + 0.8 * (t[-1] - t[0])
-    ax.annotate("$t_r$" + ("" if recovered >= 0.5 else " (not recovered)"), (t_r, 0.985 if not close_lines else 0.9),
+    right = t_r_line < t[0] + 0.8 * (t[-1] - t[0])
+    tr_text = "$t_r$" + (f" (latest of {K} draws)" if K > 1 else "") + ("" if recovered >= 0.5 else " (not recovered)")
+    ax.annotate(tr_text, (t_r_line, 0.985 if not close_lines else 0.9),
                 xycoords=inside, xytext=(2 if right else -2, 0), textcoords="offset points",
                 ha="left" if right else "right", va="top", fontsize=7)
     ax.set_xlabel("t [s]")
     ax.set_ylabel("performance index $I$")
-    ax.set_title(f"resilience triangle: {scenario.name} ($t_a$ = {t_a:.3g} s, $t_r$ = {t_r:.3g} s)", fontsize=7)
+    width = fig.get_size_inches()[0]
+    ax.set_title(wrap(f"resilience triangle: {scenario.name} ($t_a$ = {t_a:.3g} s, $t_r$ = {t_r:.3g} s"
+                      + (f", mean of {K} draws" if K > 1 else "") + ")", width, 7.0), fontsize=7)
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2, fontsize=6, frameon=False)
     return fig

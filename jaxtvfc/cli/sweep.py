@@ -157,10 +157,13 @@ class TableCommand:
         by = _split(args.by)
         agg = st.aggregate(table, by=by, metrics=_split(args.metric), level=args.level, manifest=manifest)
         agg = rows.order_by(agg, by, reference=table) if by else agg  # --by order: the first key varies slowest
+        meta = _table_meta(table, manifest, agg, by, args, st)
+        print(meta["note"], file=sys.stderr)
         if args.json is not None:
             import json
 
-            text = json.dumps(json.loads(agg.to_json(orient="records", double_precision=15)), indent=1) + "\n"
+            doc = {"meta": meta, "rows": json.loads(agg.to_json(orient="records", double_precision=15))}
+            text = json.dumps(doc, indent=1) + "\n"
             if args.json == "-":
                 sys.stdout.write(text)
             else:
@@ -250,6 +253,23 @@ class TriangleCommand:
         sp.close(fig)
         print("wrote " + ", ".join(str(p) for p in paths))
         return 0
+
+
+def _table_meta(table, manifest, agg, by, args, st) -> dict:
+    """What ``jaxtvfc table`` computed: level, filters, keys, the averaged keys and what the two
+    spreads are (``_std`` over the cell's runs, ``_ci_*`` over its draws)."""
+    keys = st.swept_keys(table, manifest)
+    by = keys if by is None else by
+    averaged = [k for k in keys if k not in by and table[k].nunique(dropna=False) > 1]
+    draws = int(table["draw"].nunique())
+    over = ", ".join(f"{k} ({table[k].nunique()} values)" for k in averaged)
+    note = (f"<m>_std: the standard deviation of each cell's runs (over its {draws} draw(s)"
+            + (f" and the averaged keys {over}" if averaged else "") + f"); <m>_ci_low/high: the "
+            f"{100 * args.level:g} % t interval of the mean over the {draws} draws (per draw the cell's mean)"
+            + (f"; rows where {', '.join(args.where)}" if args.where else "") + ".")
+    return {"level": args.level, "where": list(args.where or []), "by": list(by), "averaged_keys": averaged,
+            "n_draws": draws, "n_rows": int(len(table)), "std": "over the cell's runs (draws and averaged keys)",
+            "ci": f"t interval of the mean over the {draws} draws", "note": note}
 
 
 def _split(text):
