@@ -30,7 +30,7 @@ import numpy as np  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 
 from jaxtvfc.io import save_figure  # noqa: E402
-from jaxtvfc.analysis.style import PALETTE, agent_color, fig_title, fit_width, styled, tag_png  # noqa: E402
+from jaxtvfc.analysis.style import PALETTE, agent_color, fig_title, fit_width, styled, tag_png, tidy  # noqa: E402
 from jaxtvfc.tables import mean_interval, t_half_width  # noqa: E402
 
 DPI = 200
@@ -43,6 +43,7 @@ def _save(fig, out: Path, name: str) -> str:
     """PNG and PDF, each written atomically with fixed metadata (same bytes on every run), at most
     7.2 in wide, the PNG tagged with the figure's title (the report page's caption)."""
     fit_width(fig)
+    tidy(fig)
     for ext in ("png", "pdf"):
         save_figure(fig, out / f"{name}.{ext}", dpi=DPI)
     tag_png(out / f"{name}.png", fig_title(fig))
@@ -417,12 +418,13 @@ def fig14_16(out, scen, res):
     shade_cases(ax, [(scen["exp_s2_normal"], "0.3", "normal"), (sc, MODE_COLORS["cl"], "attacked")])
     _index_axes(ax, sc, "Fig. 15: Scenario 2 index")
     _fit_ylim(ax, t, [m0, m1, np.percentile(tr["index"], 2.5, axis=0)], (1.0, float(t[-1])), pad=0.3, top=1.004)
-    ax.legend(loc="lower left", fontsize=5.5)
-    _per_agent(axes[1, 1], sc, t, tr["beta"], r"$\beta$", r"Fig. 16: $\beta$ (Scenario 2)")
+    _per_agent(axes[1, 1], sc, t, tr["beta"], r"$\beta$", r"Fig. 16: $\beta$ (Scenario 2)", legend=False)
     axes[1, 1].set_ylim(-0.05, 1.05)
-    _per_agent(axes[1, 2], sc, t, tr["kappa_g"], r"$\kappa_g$", r"Fig. 16: $\kappa_g$ (Scenario 2)")
-    fig.text(0.5, 0.003, _agent4_note(sc, tr), ha="center", va="bottom", fontsize=6, color="0.2")
-    fig.get_layout_engine().set(rect=(0, 0.05, 1, 0.95))
+    _per_agent(axes[1, 2], sc, t, tr["kappa_g"], r"$\kappa_g$", r"Fig. 16: $\kappa_g$ (Scenario 2)", legend=False)
+    # One legend for the bottom row, below it (not over the curves), with the note on agent 4 as its title.
+    leg = legend_below(fig, axes[1], ncol=4)
+    leg.set_title(_agent4_note(sc, tr), prop={"size": 6})
+    leg.get_title().set_color("0.2")
     return _save(fig, out, "fig14_16_exp_s2")
 
 

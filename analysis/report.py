@@ -481,7 +481,7 @@ def _sort_value(v) -> str:
     return str(v)
 
 
-def _summary_sweep(table, man, keys, metrics, tid: str = "summary") -> str:
+def _summary_sweep(table, man, keys, metrics, tid: str = "summary-table") -> str:
     cells = _cells(table, keys, metrics, man)
     extra = [c for c in ("n_runs",) if c in cells.columns]
     head = [(k, _key_label(k), "s") for k in keys]
@@ -547,7 +547,7 @@ def _summary_csv(run: Path) -> str:
             tds.append(f'<td class="{"n" if n else "s"}" data-v="{_esc(_sort_value(v))}">{_esc(text)}</td>')
         body.append("<tr>" + "".join(tds) + "</tr>")
     return (f'<p class="note">{_esc(csvs[0].name)} (numbers to 4 significant digits; click a head to sort).</p>'
-            f'<div class="tbl"><table class="sortable" id="summary"><thead><tr>{head}</tr></thead>'
+            f'<div class="tbl"><table class="sortable" id="summary-table"><thead><tr>{head}</tr></thead>'
             f'<tbody>{"".join(body)}</tbody></table></div>')
 
 
@@ -645,7 +645,7 @@ def _run_metrics(run: Path) -> tuple[list[str], str]:
     rows = "".join(f'<tr><td class="s">{_esc(k)}</td><td class="n">{_esc("null" if v is None else _fmt(v))}</td></tr>'
                    for k, v in scalars)
     table = ('<p class="note">metrics.json: one run, one seed, so no interval (several draws: jaxtvfc sweep or '
-             'jaxtvfc triangle --seeds K).</p><div class="tbl"><table id="metrics"><thead><tr><th class="s">metric'
+             'jaxtvfc triangle --seeds K).</p><div class="tbl"><table id="metrics-table"><thead><tr><th class="s">metric'
              f'</th><th class="n">value</th></tr></thead><tbody>{rows}</tbody></table></div>')
     return items, table
 

@@ -104,7 +104,9 @@ def as_vector(v) -> Optional[tuple]:
 
 def _vector_column(col) -> Optional[list]:
     """The column's values as vectors (every value a list of numbers of one length), else None."""
-    if col.dtype != object or len(col) == 0:
+    from pandas.api.types import is_bool_dtype, is_numeric_dtype
+
+    if is_numeric_dtype(col) or is_bool_dtype(col) or len(col) == 0:
         return None
     vecs = [as_vector(v) for v in col.tolist()]
     if any(v is None for v in vecs) or len({len(v) for v in vecs}) != 1:  # type: ignore[arg-type]

@@ -14,8 +14,9 @@ studies and a notebook even where a caller changed ``rcParams``. ``--style NAME|
 :func:`set_style`) picks another: a shipped name, one of matplotlib's
 (``matplotlib.style.available``) or a ``.mplstyle`` file; ``set_style("default")`` gives matplotlib's
 own defaults back. Every figure saved through :func:`jaxtvfc.analysis.sweep_plots.save_figure`
-or the paper's saver is first fitted to :data:`MAX_WIDTH` (:func:`fit_width`) and tagged with its
-title (:func:`tag_png`: the report page's caption).
+or the paper's saver is first fitted to :data:`MAX_WIDTH` (:func:`fit_width`), its axes titles
+wrapped and any axes legend that lies over data moved below its axes (:func:`tidy`), and the PNG
+tagged with its title (:func:`tag_png`: the report page's caption).
 
 Colours that carry meaning across figures (one per agent, one per resilience mode) come from
 :data:`PALETTE`, the same cycle, so the style's cycle and the named colours agree; colour maps are
@@ -40,8 +41,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 __all__ = ["COLORMAPS", "MAX_WIDTH", "PALETTE", "STYLE_DIR", "agent_color", "apply", "available", "context",
-           "current", "fig_title", "fit_width", "fmt_value", "palette_violations", "resolve", "set_style",
-           "styled", "tag_png", "wrap"]
+           "covers_data", "current", "fig_title", "fit_width", "fmt_value", "palette_violations", "png_title",
+           "resolve", "set_style", "styled", "tag_png", "tidy", "wrap"]
 
 import jaxtvfc  # noqa: E402
 
@@ -162,8 +163,9 @@ def fmt_value(v) -> str:
 
 def wrap(text: str, width_in: float, fontsize: float = 8.0) -> str:
     """``text`` wrapped to lines that fit ``width_in`` inches at ``fontsize`` points (an average
-    glyph is taken as 0.55 em wide); existing line breaks are kept."""
-    chars = max(20, int(width_in * 72.0 / (0.55 * fontsize)))
+    glyph is taken as 0.6 em wide: DejaVu Sans' mean width, with a margin); existing line breaks
+    are kept."""
+    chars = max(16, int(width_in * 72.0 / (0.6 * fontsize)))
     return "\n".join(textwrap.fill(line, chars) if line else line for line in text.split("\n"))
 
 
@@ -192,6 +194,108 @@ def fit_width(fig, max_width: float = MAX_WIDTH) -> None:
         return
     s = max_width / w
     fig.set_size_inches(max_width, min(h, max(h * s, 2.6)))
+
+
+def _box_points(box, n: int = 5):
+    import numpy as np
+
+    xs = np.linspace(box.x0 + 1, box.x1 - 1, n)
+    ys = np.linspace(box.y0 + 1, box.y1 - 1, n)
+    return np.array([(x, y) for x in xs for y in ys])
+
+
+def covers_data(ax, box, renderer=None) -> bool:
+    """Whether the display-space box ``box`` lies over data of ``ax``: a point of a line (its
+    segments sampled), a scatter point, a band's area (``fill_between``) or a colour mesh.
+    Shaded windows (``axvspan``: patches) and text are not data."""
+    import numpy as np
+    from matplotlib.collections import PathCollection, PolyCollection, QuadMesh
+
+    def inside(pts):
+        pts = np.asarray(pts, float).reshape(-1, 2)
+        pts = pts[np.isfinite(pts).all(axis=1)]
+        return bool(np.any((pts[:, 0] > box.x0 + 1) & (pts[:, 0] < box.x1 - 1) & (pts[:, 1] > box.y0 + 1)
+                           & (pts[:, 1] < box.y1 - 1)))
+
+    for ln in ax.lines:
+        if not ln.get_visible() or len(ln.get_xdata()) == 0:
+            continue
+        v = ln.get_transform().transform(ln.get_path().vertices)
+        if len(v) > 1 and len(v) < 2000:  # sample the segments: a two-point line crosses a box between its ends
+            f = np.linspace(0.0, 1.0, 12)[:, None, None]
+            v = (v[:-1][None] * (1 - f) + v[1:][None] * f).reshape(-1, 2)
+        if inside(v):
+            return True
+    probe = _box_points(box)
+    for c in ax.collections:
+        if not c.get_visible():
+            continue
+        if isinstance(c, QuadMesh):
+            return True
+        if isinstance(c, PathCollection) and len(c.get_offsets()):
+            if inside(c.get_offset_transform().transform(c.get_offsets())):
+                return True
+        elif isinstance(c, PolyCollection):
+            tr = c.get_transform()
+            for path in c.get_paths():
+                if path.vertices.size and path.transformed(tr).contains_points(probe).any():
+                    return True
+    return False
+
+
+def _fit_text(t, length_px: float, renderer, vertical: bool = False) -> None:
+    """Wrap a text artist so that it is at most ``length_px`` long (measured as drawn)."""
+    text = t.get_text()
+    if not text or "$" in text or "\n" in text or length_px <= 0:
+        return
+    box = t.get_window_extent(renderer)
+    size = box.height if vertical else box.width
+    if size <= length_px:
+        return
+    chars = max(12, int(len(text) * length_px / size * 0.95))
+    t.set_text(textwrap.fill(" ".join(text.split()), chars))
+
+
+def tidy(fig) -> None:
+    """What every saved figure gets: an axes legend that lies over data (:func:`covers_data`)
+    moved below its axes (figures with a layout engine), then axes titles wrapped to 1.2 x their
+    axes' width (a title may reach over the margins) and axis labels to their axes' length, as
+    drawn."""
+    engine = fig.get_layout_engine()
+    fig.canvas.draw()
+    r = fig.canvas.get_renderer()
+    if engine is not None:
+        for ax in fig.axes:
+            leg = ax.get_legend()
+            if leg is None or not leg.get_visible():
+                continue
+            anchor = leg.get_bbox_to_anchor().transformed(ax.transAxes.inverted())
+            if anchor.y1 <= 0.0 or anchor.x0 >= 1.0:  # placed outside the axes already
+                continue
+            if not covers_data(ax, leg.get_window_extent(r), r):
+                continue
+            handles, labels = list(leg.legend_handles), [tx.get_text() for tx in leg.get_texts()]
+            size = leg.get_texts()[0].get_fontsize() if labels else None
+            tight = ax.get_tightbbox(r)
+            box = ax.get_window_extent(r)
+            below = (tight.y0 - box.y0) / max(box.height, 1.0) - 0.02
+            widths = [a.get_window_extent(r).width for a in fig.axes]
+            ax.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, below), ncol=min(2, len(labels)),
+                      frameon=False, fontsize=size)
+            fig.canvas.draw()
+            if any(a.get_window_extent(r).width < 0.6 * w for a, w in zip(fig.axes, widths)):
+                ax.legend_ = leg  # below, it would squeeze the panels: keep the drawing function's choice
+                fig.canvas.draw()
+        fig.canvas.draw()
+    for _ in range(2):  # wrapping moves the layout: measure again once
+        for ax in fig.axes:
+            if ax.get_label() == "<colorbar>":
+                continue
+            box = ax.get_window_extent(r)
+            _fit_text(ax.title, 1.2 * box.width, r)
+            _fit_text(ax.xaxis.label, 1.1 * box.width, r)
+            _fit_text(ax.yaxis.label, 1.05 * box.height, r, vertical=True)
+        fig.canvas.draw()
 
 
 def tag_png(path, title: str) -> None:
@@ -257,7 +361,8 @@ def palette_violations(path, *, sat_min: float = 0.25, share_min: float = 0.002,
     import numpy as np
     from PIL import Image
 
-    img = np.asarray(Image.open(path).convert("RGB"), dtype=float)
+    with Image.open(path) as im:
+        img = np.asarray(im.convert("RGB"), dtype=float)
     px = img.reshape(-1, 3)
     mx, mn = px.max(axis=1), px.min(axis=1)
     sat = np.where(mx > 0, (mx - mn) / np.maximum(mx, 1e-9), 0.0)

@@ -2,24 +2,36 @@ r"""Figures of sweeps and single runs (host side; ``jaxtvfc heatmap``, ``jaxtvfc
 ``jaxtvfc triangle``), drawn in the shipped style (:mod:`jaxtvfc.analysis.style`).
 
 * :func:`heatmap`: a metric over two swept keys, one panel per facet value; each cell is the mean
-  over its runs; cells where at least half of the runs diverged are hatched; the boundary between
-  cells that recovered in at least half of their runs and the others is drawn as a contour.
-  Numeric keys get numeric axes with at most six labelled ticks at swept values (log axes for
-  ``logspace`` keys, from the manifest, or for positive values spaced geometrically), list-valued
-  and string keys categorical ones. Colour scales: ``shared`` (one bar), ``panel`` (one bar per
-  panel: each panel's own range) or ``log`` (shared, logarithmic; cells <= 0 grey).
+  over its runs; cells where at least half of the runs diverged are hatched; where both axes are
+  numeric, the boundary between cells that recovered in at least half of their runs and the
+  others is drawn as a contour (a contour interpolates: not over categories). Numeric keys get
+  numeric axes with at most six labelled ticks at swept values (log axes for ``logspace`` keys,
+  from the manifest, or for positive values spaced geometrically), string keys and list-valued
+  keys categorical ones; a list key's component ``KEY[i]`` or norm ``|KEY|`` is a numeric key
+  (:func:`jaxtvfc.analysis.rows.with_columns`). Colour scales: ``shared`` (one bar), ``panel``
+  (one bar per panel: each panel's own range) or ``log`` (shared, logarithmic; cells <= 0 grey).
   ``relative_to=(KEY, VALUE)`` draws the difference to the baseline rows ``KEY = VALUE`` at the
-  same cell (diverging colours centred on 0). The default size fits a two-column paper (at most
-  7.2 in wide) and the title names every key the cells average over.
+  same cell (diverging colours centred on 0); KEY must be the facet or take exactly one other
+  value (the colour bar names both), and ``log`` is refused with it. The default size fits a
+  two-column paper (at most 7.2 in wide), the title (wrapped to the figure's width) names every
+  key the cells average over, and the legend sits below the panels.
 * :func:`line`: a metric against one key, one line per value of a second key (``hue``): the mean
   over draws and its t confidence band (:func:`jaxtvfc.analysis.sweep_tables.aggregate`: per draw
-  the cell's mean, then mean +- t s/sqrt(D)).
+  the cell's mean, then mean +- t s/sqrt(D)); a yes/no metric as the fraction of runs with the
+  Wilson score interval (:func:`wilson`); the legend below the axis.
 * :func:`triangle`: Bruneau's resilience triangle of one scenario: the performance index over
-  time with the attack windows and the attack-free twin; the shaded loss area is exactly the
+  time with the attack windows and the attack-free twin; the light loss area is exactly the
   reported :math:`R_s = \int_{t_a}^{t_r}(1 - I)\,dt` (``eq:def:RS``): per draw the loss
   :math:`1 - I` on the steps the metric integrates (from :math:`t_a` to the last step below the
   twin's index minus ``recover_eps``, ``jaxtvfc.metrics``), averaged over draws and drawn as steps
-  of width dt from 1 down, so its area is the mean of the draws' :math:`R_s` (recorded every step).
+  ``[t_k, t_k + dt)`` from 1 down, so its area is the mean of the draws' :math:`R_s` (recorded
+  every step) and it ends at :math:`t_r = t_{last} + dt`, the drawn line; the dark area inside it
+  is the attack-attributable part :math:`\int (I_{ref} - I)\,dt` on the same steps (what the
+  attack cost beyond the attack-free run's own shortfall). With ``seeds=K`` both end at the
+  latest draw's :math:`t_r`, which the line marks.
+
+Values print to 4 significant digits (:func:`jaxtvfc.analysis.style.fmt_value`) in ticks, legends
+and titles.
 
 Every function returns the :class:`matplotlib.figure.Figure` (tests read the axes back);
 :func:`save_figure` writes PNG and PDF deterministically (:func:`jaxtvfc.io.save_figure`).
@@ -72,6 +84,8 @@ def key_unit(key: str) -> str:
     from jaxtvfc.config import Config
     from jaxtvfc.params import DECLS
 
+    key = re.sub(r"^\|(.+)\|$", r"\1", key)  # the norm of a list key has the key's unit
+    key = re.sub(r"(?<=[a-z_])\[\d+\]$", "", key)  # and so has a component: attack[0].bias[0]
     norm = re.sub(r"^attack\[\d+\]", "attack[]", key)
     for d in list(DECLS.values()) + list(Config.decls().values()):
         if d.key == norm:
@@ -123,12 +137,13 @@ def save_figure(fig: Figure, path) -> list[Path]:
     :func:`figure_stem`), through :func:`jaxtvfc.io.save_figure` (deterministic bytes, atomic
     writes), fitted to the style's width (:func:`jaxtvfc.analysis.style.fit_width`) and with its
     title in the PNG (:func:`jaxtvfc.analysis.style.tag_png`: the report page's caption)."""
-    from jaxtvfc.analysis.style import fig_title, fit_width, tag_png
+    from jaxtvfc.analysis.style import fig_title, fit_width, tag_png, tidy
     from jaxtvfc.io import save_figure as _save
 
     stem = figure_stem(path)
     stem.parent.mkdir(parents=True, exist_ok=True)
     fit_width(fig)
+    tidy(fig)
     written = []
     for ext in (".png", ".pdf"):
         target = stem.with_name(stem.name + ext)
@@ -477,7 +492,7 @@ def place_legend(ax):
         if getattr(old, "_jaxtvfc_heatmap", False):
             old.remove()
     handles, labels = ax.get_legend_handles_labels()
-    ncol = max(1, min(len(handles), int(fig.get_size_inches()[0] // 2.3)))
+    ncol = max(1, min(len(handles), int(fig.get_size_inches()[0] // 2.0)))
     leg = fig.legend(handles, labels, loc="outside lower center", ncol=ncol, framealpha=1.0)
     leg.get_frame().set_facecolor("0.6")
     leg._jaxtvfc_heatmap = True  # type: ignore[attr-defined]
@@ -777,8 +792,8 @@ def triangle(scenario, *, seeds: Optional[int] = None, seed: Optional[int] = Non
 
     per_loss, loss = loss_profile(traj, summ, float(p.recover_eps), cfg.dt * every)
     gap = np.where(per_loss > 0, ref - index, 0.0) if K == 1 else np.where(per_loss != 0, ref - index, 0.0)
-    # The steps the metric integrates (t_a <= t_k <= t_last), drawn as right-endpoint rectangles
-    # (t_k - dt, t_k]: the area is exactly the sum, and it ends at the drawn t_r.
+    # The steps the metric integrates (t_a <= t_k <= t_last), drawn as rectangles [t_k, t_k + dt):
+    # the area is exactly the sum, from t_a to t_r = t_last + dt (jaxtvfc.metrics), the drawn line.
     on = (per_loss != 0).any(axis=0) | (loss > 0)
     attributable = float(np.mean(gap.sum(axis=1))) * cfg.dt * every
     if K > 1:  # every draw has its own t_r: the areas end at the latest one, and so does its line
@@ -801,13 +816,13 @@ def triangle(scenario, *, seeds: Optional[int] = None, seed: Optional[int] = Non
     if on.any():
         idx = np.nonzero(on)[0]
         ks = np.arange(idx[0], idx[-1] + 1)
-        te = np.concatenate([[t[ks[0]] - dt_rec], t[ks]])  # rectangle k spans (t_k - dt, t_k]
-        top = 1.0 - np.concatenate([[loss[ks[0]]], loss[ks]])
-        ax.fill_between(te, top, 1.0, step="pre", color="C3", alpha=0.25, lw=0,
+        te = np.append(t[ks], t[ks[-1]] + dt_rec)  # rectangle k spans [t_k, t_k + dt)
+        top = 1.0 - np.append(loss[ks], loss[ks[-1]])
+        ax.fill_between(te, top, 1.0, step="post", color="C3", alpha=0.25, lw=0,
                         label=f"loss area $R_s$ = {R_s:.3g} s" + (" (mean of draws)" if K > 1 else ""))
-        low = np.concatenate([[mean[ks[0]]], mean[ks]])
-        high = np.concatenate([[ref_mean[ks[0]]], ref_mean[ks]])
-        ax.fill_between(te, low, np.maximum(high, low), step="pre", color="C3", alpha=0.6, lw=0,
+        low = np.append(mean[ks], mean[ks[-1]])
+        high = np.append(ref_mean[ks], ref_mean[ks[-1]])
+        ax.fill_between(te, low, np.maximum(high, low), step="post", color="C3", alpha=0.6, lw=0,
                         label=r"attack-attributable $\int (I_{ref} - I)\,dt$" + f" = {attributable:.3g} s")
     after = t >= t_a
     k = int(np.argmin(np.where(after, mean, np.inf))) if after.any() else int(np.argmin(mean))

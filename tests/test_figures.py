@@ -50,7 +50,7 @@ def test_heatmap_defaults_fit_a_paper_and_name_what_they_average(run_dir, table)
         assert fig.get_size_inches()[0] <= 7.2
         ax = fig.axes[0]
         assert ax.get_xscale() == "log"  # a logspace axis of the spec
-        assert [t.get_text() for t in ax.get_xticklabels()] == ["0.5", "1.41", "4"]
+        assert [t.get_text() for t in ax.get_xticklabels()] == ["0.5", "1.414", "4"]
         assert [t.get_text() for t in ax.get_yticklabels()] == [LOW, HIGH]  # a list-valued key: categories
         assert fig._suptitle.get_text() == ("spec: restoration\n(mean over 2 draw(s) and gains.kappa_f (2 values))")
         expect = table.groupby([BIAS, "gains.kappa_g"])["restoration"].mean().unstack().to_numpy()
@@ -154,7 +154,8 @@ def test_line_is_the_mean_and_t_band_over_draws(table):
             ys = band.get_paths()[0].vertices[:, 1]
             assert ys.max() == pytest.approx((mean + half).max(), rel=1e-9)
             assert ys.min() == pytest.approx((mean - half).min(), rel=1e-9)
-        labels = [t.get_text() for t in ax.get_legend().get_texts()]
+        (legend,) = fig.legends  # below the axis
+        labels = [t.get_text() for t in legend.get_texts()]
         assert labels[:2] == [f"{BIAS} = {LOW}", f"{BIAS} = {HIGH}"]
         assert "95 % t interval over 2 draws" in labels[2]
     finally:
@@ -186,7 +187,7 @@ def test_table_by_order_where_and_json(run_dir, table, capsys):
     capsys.readouterr()
     assert cli.main(["table", str(run_dir), "--by", f"gains.kappa_g,{BIAS}", "--metric", "restoration",
                      "--where", "gains.kappa_f=1", "--json"]) == 0
-    recs = json.loads(capsys.readouterr().out)
+    recs = json.loads(capsys.readouterr().out)["rows"]
     got = [(r["gains.kappa_g"], r[BIAS]) for r in recs]
     kg = sorted(table["gains.kappa_g"].unique())
     assert got == [(k, b) for k in kg for b in (LOW, HIGH)]  # the first --by key varies slowest
@@ -198,7 +199,7 @@ def test_table_by_order_where_and_json(run_dir, table, capsys):
     path = run_dir / "agg.json"
     assert cli.main(["table", str(run_dir), "--by", BIAS, "--json", str(path)]) == 0
     assert f"| {BIAS}" in capsys.readouterr().out  # Markdown still printed
-    assert [r[BIAS] for r in json.loads(path.read_text())] == [LOW, HIGH]
+    assert [r[BIAS] for r in json.loads(path.read_text())["rows"]] == [LOW, HIGH]
 
 
 def test_where_grammar():
@@ -316,3 +317,250 @@ def test_shading_belongs_to_the_cases_that_have_the_attack():
         assert spans["attack on 4 (both only)"].height < 0.05 * axbox.height  # a strip in that case's colour
     finally:
         plt.close(fig)
+
+
+def test_triangle_draws_the_attack_attributable_area_and_both_end_at_t_r(tmp_path):
+    """Beside R_s (between 1 and I), the area between I_ref and I on the same steps: NumPy over the
+    recorded trajectory of the same run; both areas end exactly at the drawn t_r line."""
+    import jax
+    import jax.random as jr
+
+    import jaxtvfc
+
+    path = tmp_path / "variant.toml"
+    path.write_text(BASE.replace("bias = [1.0, 1.0]", "bias = [2.0, 2.0]") + "[gains]\nkappa_g = 4.0\nkappa_f = 2.0\n")
+    sc = jaxtvfc.load_scenario(path)
+    res = jax.device_get(jaxtvfc.simulate(sc, jr.key(sc.seed), record_every=1))
+    tr, sm = res.trajectory, res.summary
+    t, index, ref = np.asarray(tr.time), np.asarray(tr.index), np.asarray(tr.index_ref)
+    t_a, t_r = float(sm.attack_onset), float(sm.attack_onset) + float(sm.time_to_recover)
+    steps = (t >= t_a - 1e-12) & (t < t_r - 1e-12)  # the steps restoration integrates: t_a .. t_r - dt
+    expect = float(np.sum((ref - index)[steps]) * sc.config.dt)
+    assert float(np.sum((1 - index)[steps]) * sc.config.dt) == pytest.approx(float(sm.restoration), rel=1e-9)
+    fig = sweep_plots.triangle(sc)
+    try:
+        (ax,) = fig.axes
+        (rs,) = [c for c in ax.collections if str(c.get_label()).startswith("loss area")]
+        (att,) = [c for c in ax.collections if str(c.get_label()).startswith("attack-attributable")]
+        assert _polygon_area(att.get_paths()[0].vertices) == pytest.approx(expect, rel=1e-9, abs=1e-12)
+        assert f"= {expect:.3g} s" in att.get_label()
+        vlines = sorted(float(ln.get_xdata()[0]) for ln in ax.lines if ln.get_linestyle() in ("-.",))
+        assert vlines == [pytest.approx(t_r, abs=1e-12)]
+        for area in (rs, att):
+            xs = area.get_paths()[0].vertices[:, 0]
+            assert xs.max() == pytest.approx(t_r, abs=1e-9) and xs.min() == pytest.approx(t_a, abs=1e-9)
+    finally:
+        sweep_plots.close(fig)
+
+
+# --- honest options (issue 30) -------------------------------------------------------------------
+
+
+def test_relative_to_refuses_silent_averages_and_log_and_labels_the_pair(table):
+    from jaxtvfc.errors import SweepError
+
+    with pytest.raises(SweepError, match="log cannot draw a difference") as info:
+        sweep_plots.heatmap(table, "gains.kappa_g", "gains.kappa_f", facet=BIAS, relative_to=f"{BIAS}={LOW}",
+                            scale="log")
+    assert info.value.field == "--scale"
+    three = pd.concat([table, table.assign(**{BIAS: "[3, 3]"})], ignore_index=True)
+    with pytest.raises(SweepError, match="takes 3 values: with --facet") as info:
+        sweep_plots.heatmap(three, "gains.kappa_g", "gains.kappa_f", relative_to=f"{BIAS}={LOW}")
+    assert info.value.field == "--relative-to"
+    fig = sweep_plots.heatmap(table, "gains.kappa_g", "gains.kappa_f", relative_to=f"{BIAS}={LOW}")
+    try:  # one other value: the difference is of that value, and the colour bar says which
+        cell = table.groupby([BIAS, "gains.kappa_f", "gains.kappa_g"])["restoration"].mean()
+        expect = (cell.loc[HIGH] - cell.loc[LOW]).unstack().to_numpy()
+        np.testing.assert_allclose(_mesh(fig.axes[0]).reshape(expect.shape), expect, rtol=1e-12)
+        assert fig.axes[-1].get_ylabel().endswith(f"({BIAS} = {HIGH}) minus ({BIAS} = {LOW})")
+    finally:
+        sweep_plots.close(fig)
+
+
+def test_default_figure_names_encode_the_options_and_out_suffix_is_checked(run_dir, tmp_path, capsys):
+    paths = set()
+    for kw in (dict(), dict(scale="log"), dict(where=["gains.kappa_f=1"]), dict(scale="panel", where=["gains.kappa_f>=1"])):
+        fig, written = sweep_plots.heatmap_run(run_dir, x="gains.kappa_g", y="gains.kappa_f", **kw)
+        sweep_plots.close(fig)
+        paths.add(written[0].name)
+    fig, written = sweep_plots.heatmap_run(run_dir, x="gains.kappa_g", y="gains.kappa_f", facet=BIAS,
+                                           relative_to=f"{BIAS}={LOW}")
+    sweep_plots.close(fig)
+    paths.add(written[0].name)
+    assert len(paths) == 5, paths  # five figures, five files: none overwrote another
+    assert "heatmap_restoration_gains.kappa_g_gains.kappa_f_log.png" in paths
+    assert any("_where_gains.kappa_f_eq_1" in p for p in paths) and any("_minus_attack_0_.bias" in p for p in paths)
+    capsys.readouterr()
+    assert cli.main(["heatmap", str(run_dir), "--x", "gains.kappa_g", "--y", BIAS, "--out", str(tmp_path / "x.jpg")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ERROR: --out:") and "'.jpg'" in err, err
+    assert not list(tmp_path.glob("x.jpg*"))
+
+
+def test_yes_no_metrics_get_the_wilson_interval(table):
+    """The band of ``recovered`` is the Wilson score interval of k of n runs (the closed form), inside [0, 1]."""
+    from scipy.stats import norm
+
+    t = table.assign(recovered=table["gains.kappa_g"] > 1.0)  # a yes/no column with 0 < k < n somewhere
+    t.loc[t.index[:3], "recovered"] = True
+    fig = sweep_plots.line(t, "gains.kappa_g", "recovered")
+    try:
+        (ax,) = fig.axes
+        band = ax.collections[0].get_paths()[0].vertices[:, 1]
+        g = t.groupby("gains.kappa_g")["recovered"]
+        k, n = g.sum().to_numpy(float), g.size().to_numpy(float)
+        z = norm.ppf(0.975)
+        p = k / n
+        centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+        half = z / (1 + z * z / n) * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+        assert band.min() == pytest.approx((centre - half).min(), abs=1e-12)
+        assert band.max() == pytest.approx((centre + half).max(), abs=1e-12)
+        assert 0.0 <= band.min() and band.max() <= 1.0
+        assert "Wilson" in " ".join(tx.get_text() for tx in fig.legends[0].get_texts())
+    finally:
+        sweep_plots.close(fig)
+
+
+def _overlaps(a, b) -> bool:
+    return a.x0 < b.x1 - 0.5 and b.x0 < a.x1 - 0.5 and a.y0 < b.y1 - 0.5 and b.y0 < a.y1 - 0.5
+
+
+def assert_legends_off_the_data(fig, need: bool = True) -> None:
+    """No legend's box meets a data axis' box (colour bars and insets excepted), and every text,
+    titles included, lies inside the figure."""
+    fig.canvas.draw()
+    r = fig.canvas.get_renderer()
+    data_axes = [a for a in fig.axes if a.get_label() != "<colorbar>" and a.get_navigate()]
+    legends = list(fig.legends) + [a.get_legend() for a in fig.axes if a.get_legend() is not None]
+    assert legends or not need
+    for leg in legends:
+        box = leg.get_window_extent(r)
+        for a in data_axes:
+            assert not _overlaps(box, a.get_window_extent(r)), (leg, a)
+    fbox = fig.bbox
+    for txt in [fig._suptitle] + [a.title for a in fig.axes]:
+        if txt is not None and txt.get_text():
+            b = txt.get_window_extent(r)
+            assert b.x0 >= fbox.x0 - 1 and b.x1 <= fbox.x1 + 1, txt.get_text()
+
+
+def test_labels_readable_titles_wrapped_legends_off_the_data(table):
+    long = "a long run name that would clip at one paper column: " * 3
+    t = table.assign(**{"gains.kappa_f": table["gains.kappa_f"] * (1.9999999999999998 / 2.0)})
+    fig = sweep_plots.line(t, "gains.kappa_g", "restoration", hue="gains.kappa_f", title=long)
+    try:
+        labels = [tx.get_text() for tx in fig.legends[0].get_texts()]
+        assert labels[:2] == ["gains.kappa_f = 1", "gains.kappa_f = 2"]  # not 1.9999999999999998
+        assert "\n" in fig._suptitle.get_text()
+        assert_legends_off_the_data(fig)
+    finally:
+        sweep_plots.close(fig)
+    fig = sweep_plots.heatmap(t, "gains.kappa_g", BIAS, facet="gains.kappa_f", title=long)
+    try:
+        assert [a.get_title() for a in fig.axes[:2]] == ["gains.kappa_f = 1", "gains.kappa_f = 2"]
+        assert_legends_off_the_data(fig, need=False)
+    finally:
+        sweep_plots.close(fig)
+    assert style.fmt_value(1.9999999999999998) == "2" and style.fmt_value("[0.30000000000000004, 1]") == "[0.3, 1]"
+
+
+def test_paper_legend_below_is_off_the_data():
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(7.2, 3.0), layout="constrained")
+    t = np.linspace(0, 10, 200)
+    for ax in axes:
+        for k in range(4):
+            ax.plot(t, np.sin(t + k), label=f"curve {k}")
+    paper_plots.legend_below(fig, axes)
+    try:
+        assert len(fig.legends[0].get_texts()) == 4  # one entry per distinct label
+        assert_legends_off_the_data(fig)
+    finally:
+        plt.close(fig)
+
+
+def test_style_applies_to_what_callers_draw_after_a_figure_function(table):
+    """A legend or line a caller adds after heatmap() returns, and a figure of its own, use the style."""
+    import matplotlib as mpl
+    import matplotlib.pyplot as plt
+
+    fig = sweep_plots.heatmap(table, "gains.kappa_g", BIAS)
+    ax = fig.axes[0]
+    (ln,) = ax.plot([0.5, 4], [0, 1], label="a caller's line")
+    leg = ax.legend()
+    try:
+        assert mpl.colors.to_hex(ln.get_color()) == style.PALETTE[0].lower()
+        assert leg.get_texts()[0].get_fontsize() == 6.5  # paper.mplstyle's legend.fontsize
+    finally:
+        sweep_plots.close(fig)
+    fig2, ax2 = plt.subplots()
+    try:
+        assert tuple(fig2.get_size_inches()) == (7.2, 3.0)
+        assert mpl.colors.to_hex(ax2.plot([0, 1])[0].get_color()) == style.PALETTE[0].lower()
+    finally:
+        plt.close(fig2)
+    import jaxtvfc.analysis.style as st
+
+    big, _ = plt.subplots(figsize=(13.5, 4.0))
+    st.fit_width(big)
+    assert tuple(big.get_size_inches()) == (7.2, 2.6)
+    plt.close(big)
+
+
+def _committed_pngs():
+    from pathlib import Path
+
+    return sorted((Path(__file__).resolve().parents[1] / "results").rglob("*.png"))
+
+
+@pytest.mark.parametrize("png", _committed_pngs(), ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_committed_figure_is_in_the_style(png):
+    """At most 7.2 in wide at its dpi, and every dominant colour is the palette's (Okabe-Ito, the
+    style's colour maps, their blends with white, black or grey: style.palette_violations)."""
+    from PIL import Image
+
+    with Image.open(png) as im:
+        dpi, width = im.info.get("dpi", (72, 72))[0], im.size[0]
+    assert width / dpi <= 7.2 + 0.01, f"{png.name}: {width / dpi:.2f} in wide"
+    assert style.palette_violations(png) == [], png.name
+
+
+def test_palette_check_catches_matplotlibs_default_colours(tmp_path):
+    import matplotlib.pyplot as plt
+
+    with style.context("default"):
+        fig, ax = plt.subplots(figsize=(3, 2))
+        for k in range(3):
+            ax.plot([0, 1], [k, k + 1], lw=4)
+        fig.savefig(tmp_path / "d.png", dpi=100)
+        plt.close(fig)
+    bad = style.palette_violations(tmp_path / "d.png")
+    assert len(bad) >= 2  # tab:orange and tab:green are not Okabe-Ito
+
+
+def test_where_values_lists_and_errors():
+    from jaxtvfc.errors import SweepError
+
+    t = pd.DataFrame({"k": [1.0, 2.0], "b": ["[-1.0, -1.0]", "[2.0, 2.0]"], "m": ["x", "y"]})
+    assert rows.select(t, ["b=[-1,-1]"])["k"].tolist() == [1.0]  # lists compare as numbers, not text
+    assert rows.select(t, ["b!=[-1,-1]"])["k"].tolist() == [2.0]
+    assert rows.select(t, ["b[0]<0"])["k"].tolist() == [1.0]  # a component is a column
+    with pytest.raises(SweepError, match="the value 'abc' is not a number, and k is numeric") as info:
+        rows.select(t, ["k<abc"])
+    assert info.value.field == "--where"
+    agg = pd.DataFrame({"b": ["[10, 1]", "[2, 2]", "[-1, 5]"]})
+    assert rows.order_by(agg, ["b"])["b"].tolist() == ["[-1, 5]", "[2, 2]", "[10, 1]"]  # not text order
+
+
+def test_table_json_has_metadata_and_stderr_names_the_spreads(run_dir, capsys):
+    capsys.readouterr()
+    assert cli.main(["table", str(run_dir), "--by", "gains.kappa_g", "--metric", "restoration",
+                     "--where", "gains.kappa_f=1", "--level", "0.9", "--json"]) == 0
+    out = capsys.readouterr()
+    doc = json.loads(out.out)
+    meta = doc["meta"]
+    assert meta["level"] == 0.9 and meta["where"] == ["gains.kappa_f=1"] and meta["by"] == ["gains.kappa_g"]
+    assert meta["averaged_keys"] == [BIAS] and meta["n_draws"] == 2 and len(doc["rows"]) == 3
+    assert "over its 2 draw(s) and the averaged keys attack[0].bias (2 values)" in out.err
+    assert "90 % t interval of the mean over the 2 draws" in out.err

@@ -1,10 +1,18 @@
-"""``examples/tutorial.ipynb`` runs top to bottom (nbclient, a fresh ``python3`` kernel of this
-interpreter): one scenario, a sweep, a heatmap, a line plot and a gradient (checked against a central
-difference inside the notebook). Notebooks are where these users work, so the suite executes it."""
+"""``examples/tutorial.ipynb`` is committed with its outputs, and rerunning it gives them back.
+
+The notebook teaches resilience: one attack in modes ``none`` and ``cl_gain`` with the detector's
+alarm and the resilience triangle, a small sweep with its heatmap and its report page, a gradient
+checked against a central difference, and a computed sentence interpreting each number.
+``python examples/run_tutorial.py`` regenerates the outputs; this test executes a copy in a fresh
+kernel of this interpreter (nbclient) and compares every printed number with the committed ones
+(relative 1e-6; images by count, not bytes). The default suite checks the committed outputs
+without a kernel: every code cell has run, there is no error, and the teaching is there.
+"""
 
 from __future__ import annotations
 
 import base64
+import importlib.util
 from pathlib import Path
 
 import pytest
@@ -13,31 +21,40 @@ REPO = Path(__file__).resolve().parents[1]
 NOTEBOOK = REPO / "examples" / "tutorial.ipynb"
 
 nbformat = pytest.importorskip("nbformat", reason="nbformat is in the dev extra (pip install -e '.[dev]')")
-nbclient = pytest.importorskip("nbclient", reason="nbclient is in the dev extra (pip install -e '.[dev]')")
-pytest.importorskip("ipykernel", reason="ipykernel is in the dev extra (pip install -e '.[dev]')")
 
 
-def _kernel(tmp_path) -> str:
-    """A kernelspec named for this interpreter (the notebook runs in the test's environment)."""
-    from ipykernel.kernelspec import install
-
-    prefix = tmp_path / "jupyter"
-    install(prefix=str(prefix), kernel_name="jaxtvfc-test")
-    return str(prefix / "share" / "jupyter")
+def _runner():
+    spec = importlib.util.spec_from_file_location("run_tutorial", REPO / "examples" / "run_tutorial.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)  # type: ignore[union-attr]
+    return mod
 
 
-@pytest.mark.slow  # a kernel start and a sweep: ~1 min alone, more on shared cores (.ci/run runs -m slow)
-def test_tutorial_notebook_runs(tmp_path, monkeypatch):
-    monkeypatch.setenv("JUPYTER_PATH", _kernel(tmp_path))
+def test_tutorial_is_committed_with_its_outputs():
     nb = nbformat.read(NOTEBOOK, as_version=4)
-    client = nbclient.NotebookClient(nb, timeout=900, kernel_name="jaxtvfc-test",
-                                     resources={"metadata": {"path": str(tmp_path)}})
-    client.execute()
-    outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
-    assert not [o for o in outputs if o.output_type == "error"]
-    text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")
-    assert "restoration R_s = " in text and "runs; columns:" in text and "central difference" in text
-    pngs = [o["data"]["image/png"] for o in outputs if o.output_type in ("display_data", "execute_result")
-            and "image/png" in o.get("data", {})]
-    assert len(pngs) == 2  # the heatmap and the line plot
+    run = _runner()
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    assert all(c.get("execution_count") for c in code)  # every cell ran
+    assert not [o for c in code for o in c.get("outputs", []) if o.output_type == "error"]
+    text = run.text_outputs(nb)
+    for must in ("mode none: R_s = ", "mode cl_gain: R_s = ", "alarmed on", "attributable to the attack",
+                 "95 % t interval", "report.html:", "central difference"):
+        assert must in text, must
+    lines = [ln for ln in text.splitlines() if ln.strip()]
+    assert sum(ln.startswith("-> ") for ln in lines) >= 6  # a sentence interpreting the numbers of each step
+    assert run.images(nb) == 3  # the two triangles and the heatmap
+    pngs = [o["data"]["image/png"] for c in code for o in c.get("outputs", []) if "image/png" in o.get("data", {})]
     assert all(base64.b64decode(p)[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
+
+
+@pytest.mark.slow  # a kernel start, four compiles and a sweep: ~1.5 min on two shared cores
+def test_tutorial_reruns_to_its_committed_numbers():
+    pytest.importorskip("nbclient", reason="nbclient is in the dev extra (pip install -e '.[dev]')")
+    pytest.importorskip("ipykernel", reason="ipykernel is in the dev extra (pip install -e '.[dev]')")
+    run = _runner()
+    fresh = run.execute()
+    committed = nbformat.read(NOTEBOOK, as_version=4)
+    a, b = run.numbers(fresh), run.numbers(committed)
+    assert len(a) == len(b) and len(a) > 50
+    assert a == pytest.approx(b, rel=1e-6, abs=1e-9)
+    assert run.images(fresh) == run.images(committed) == 3

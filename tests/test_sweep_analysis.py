@@ -128,11 +128,35 @@ def test_heatmap_axes_read_back_from_the_figure():
         hatched = [p for p in panels[0].patches if isinstance(p, Rectangle) and p.get_hatch()]
         assert len(hatched) == 1  # the one diverged cell (kappa_g 2, bias [2, 2], mode none)
         assert not [p for p in panels[1].patches if isinstance(p, Rectangle) and p.get_hatch()]
-        assert len(panels[0].collections) == 2  # the mesh and the recovered / not-recovered contour
-        legend = [tx.get_text() for tx in panels[1].get_legend().get_texts()]
-        assert any("diverged" in s for s in legend) and any("recovered" in s for s in legend)
+        # A list-valued y is categorical: no contour (it would interpolate between categories).
+        assert len(panels[0].collections) == 1
+        (legend,) = fig.legends  # below the panels, never over a cell
+        texts = [tx.get_text() for tx in legend.get_texts()]
+        assert any("diverged" in s for s in texts) and not any("recovered" in s for s in texts)
     finally:
         sweep_plots.close(fig)
+
+
+def test_vector_key_component_is_a_numeric_axis_with_the_contour():
+    """``attack[0].bias[0]`` (component 0 of the list key) is numeric: numeric ticks and the recovery
+    contour; ``|attack[0].bias|`` is the norm (sqrt 2 x the component here)."""
+    t = _table()
+    fig = sweep_plots.heatmap(t, "gains.kappa_g", "attack[0].bias[0]", "restoration", facet="scenario.mode",
+                              scales={"gains.kappa_g": "log"})
+    try:
+        ax = fig.axes[0]
+        assert [tl.get_text() for tl in ax.get_yticklabels()] == ["1", "2"]
+        assert ax.get_ylabel() == "attack[0].bias[0] [m]"
+        assert len(ax.collections) == 2  # the mesh and the recovered / not-recovered contour
+        rec = t[t["scenario.mode"] == "none"].groupby(["attack[0].bias", "gains.kappa_g"])["recovered"].mean()
+        assert rec.min() < 0.5 < rec.max()  # the contour has a boundary to draw
+    finally:
+        sweep_plots.close(fig)
+    from jaxtvfc.analysis import rows
+
+    d = rows.with_columns(t, ["|attack[0].bias|", "attack[0].bias[1]"])
+    np.testing.assert_allclose(d["|attack[0].bias|"], np.sqrt(2) * d["attack[0].bias[1]"], rtol=1e-15)
+    assert rows.derived_columns(t) == ["attack[0].bias[0]", "attack[0].bias[1]", "|attack[0].bias|"]
 
 
 def test_heatmap_files_are_deterministic(tmp_path):
