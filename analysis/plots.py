@@ -19,7 +19,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from jaxtvfc.io import save_figure  # noqa: E402
-from jaxtvfc.analysis.style import PALETTE, agent_color, styled  # noqa: E402
+from jaxtvfc.analysis.style import PALETTE, agent_color, styled, tag_png  # noqa: E402
 
 AGENT_COLORS = list(PALETTE)
 """The agents' colours (the shipped style's colour-blind-safe cycle; :func:`agent_color`)."""
@@ -193,4 +193,6 @@ def overview(scenario, traj, path, summary=None) -> None:
     fig.suptitle(title)
     fig.tight_layout(rect=(0, 0.07 if len(handles) > 6 else 0.045, 1, 0.97))
     save_figure(fig, Path(path), dpi=200)
+    if Path(path).suffix.lower() == ".png":
+        tag_png(path, f"overview of the run: {title}")  # the report page's caption
     plt.close(fig)

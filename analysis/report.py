@@ -71,7 +71,8 @@ figure{margin:1.2em 0}figure img{max-width:100%;height:auto;border:1px solid #ee
 dl{display:grid;grid-template-columns:max-content minmax(0,1fr);gap:2px 1em}dt{font-weight:600}dd{margin:0;overflow-wrap:anywhere}
 .note{color:#666;font-size:12px}.headline{background:#f6f8fa;border:1px solid #e3e3e3;padding:.6em 1em}
 .headline ul{margin:.3em 0;padding-left:1.3em}.cols label{margin-right:1em;white-space:nowrap;font-size:12px}
-.md table{font-size:12px}.md img{max-width:100%}code{font-size:12px;overflow-wrap:anywhere}
+.md table{font-size:12px}.md td,.md th{overflow-wrap:break-word}.md img{max-width:100%}code{font-size:12px;overflow-wrap:anywhere}
+th.k{white-space:nowrap}
 """
 
 _JS = """
@@ -487,7 +488,7 @@ def _summary_sweep(table, man, keys, metrics, tid: str = "summary-table") -> str
     head = [(k, _key_label(k), "s") for k in keys]
     head += [(m, _metric_label(m) + (" (fraction, Wilson 95 %)" if _is_yes_no(table, m) else " mean [95 % t]"), "n")
              for m in metrics]
-    head += [(c, "runs", "n") for c in extra]
+    head += [(c, "runs", "n k") for c in extra]
     ths = "".join(f'<th class="{cls}" data-name="{_esc(name)}">{_esc(text).replace(".", ".<wbr>")}</th>'
                   for name, text, cls in head)
     body = []
@@ -536,8 +537,8 @@ def _summary_csv(run: Path) -> str:
         return ""
     df = pd.read_csv(csvs[0])
     numeric = [is_numeric_dtype(df[c]) and not is_bool_dtype(df[c]) for c in df.columns]
-    head = "".join(f'<th class="{"n" if n else "s"}" data-name="{_esc(c)}">{_esc(c)}</th>'
-                   for c, n in zip(df.columns, numeric))
+    head = "".join(f'<th class="{"n" if n else "s"}" data-name="{_esc(c)}">'
+                   f'{_esc(c).replace("_", "_<wbr>").replace(".", ".<wbr>")}</th>' for c, n in zip(df.columns, numeric))
     body = []
     for row in df.head(_MAX_ROWS).itertuples(index=False):
         tds = []
@@ -630,6 +631,29 @@ def _data_files(run: Path) -> list[Path]:
 # --- the page -----------------------------------------------------------------------------------------
 
 
+def _verdicts(md: str) -> str:
+    """``"19 claims: 12 supported, 4 partly, 3 contradicted"`` from a REPORT.md table with a
+    ``verdict`` column (``""`` without one)."""
+    from collections import Counter
+
+    lines = md.split("\n")
+    for i, ln in enumerate(lines):
+        cells = [c.strip().lower() for c in ln.strip().strip("|").split("|")] if ln.startswith("|") else []
+        if "verdict" in cells and i + 1 < len(lines) and re.match(r"^\|[\s:|-]+\|\s*$", lines[i + 1]):
+            col = cells.index("verdict")
+            got = []
+            for row in lines[i + 2:]:
+                if not row.startswith("|"):
+                    break
+                parts = [c.strip() for c in re.split(r"(?<!\\)\|", row.strip().strip("|"))]
+                if len(parts) > col:
+                    got.append(re.sub(r"[*_`]", "", parts[col]).strip() or "none")
+            if got:
+                counts = Counter(got)
+                return f"{len(got)} claims: " + ", ".join(f"{n} {v}" for v, n in counts.most_common())
+    return ""
+
+
 def _run_metrics(run: Path) -> tuple[list[str], str]:
     """Headline items and a table of a ``jaxtvfc run``'s ``metrics.json``."""
     doc = _read_json(run / "metrics.json")
@@ -641,7 +665,8 @@ def _run_metrics(run: Path) -> tuple[list[str], str]:
     items = []
     for k in MAIN_METRICS + ("detected", "detection_delay"):
         if k in doc and not isinstance(doc[k], (list, dict)):
-            items.append(f"<li><b>{_esc(_plain(label(k)))}</b>: {_esc('not happened' if doc[k] is None else _fmt(doc[k]))}</li>")
+            name = _plain(label(k)).replace(" [fraction of runs]", "")  # one run: yes or no
+            items.append(f"<li><b>{_esc(name)}</b>: {_esc('not happened' if doc[k] is None else _fmt(doc[k]))}</li>")
     rows = "".join(f'<tr><td class="s">{_esc(k)}</td><td class="n">{_esc("null" if v is None else _fmt(v))}</td></tr>'
                    for k, v in scalars)
     table = ('<p class="note">metrics.json: one run, one seed, so no interval (several draws: jaxtvfc sweep or '
@@ -694,10 +719,17 @@ def build_html(run) -> str:
     head = [f"<h1>{_esc(title)}</h1>", '<div class="headline">', f"<p>{_esc('; '.join(facts))}.</p>"]
     if cmd:
         head.append(f"<p>Command: <code>{_esc(cmd)}</code></p>")
+    elif manifest:
+        head.append(f'<p class="note">The command line is not recorded by jaxtvfc {_esc(kind)} (see Provenance).</p>')
     if items:
         head.append("<p>Key numbers:</p><ul>" + "".join(items) + "</ul>")
     elif md:
-        head.append('<p>The numbers are in the <a href="#report">report</a> below (REPORT.md).</p>')
+        verdicts = _verdicts(md)
+        if verdicts:
+            head.append("<p>Key numbers: " + _esc(verdicts) + ", each with its numbers in the "
+                        '<a href="#report">report</a> below (REPORT.md).</p>')
+        else:
+            head.append('<p>The numbers are in the <a href="#report">report</a> below (REPORT.md).</p>')
     head.append("</div>")
     sections = ["".join(head)]
     if run_table:
@@ -715,7 +747,7 @@ def build_html(run) -> str:
     for f in figs:
         data = f.read_bytes()
         rel = f.relative_to(run).as_posix()
-        caption = png_title(f) or alts.get(f.name) or f.stem.replace("_", " ")
+        caption = _plain(png_title(f)) or alts.get(f.name) or f.stem.replace("_", " ")
         pdf = f.with_suffix(".pdf")
         link = (f' (<a href="{_esc(rel)}">{_esc(rel)}</a>' + (f', <a href="{_esc(pdf.relative_to(run).as_posix())}">PDF</a>'
                 if pdf.exists() else "") + ")")
@@ -724,7 +756,7 @@ def build_html(run) -> str:
     if not figs and sweep is not None:
         table, man, keys, metrics = sweep
         for data, caption in _default_figures(run, table, man, keys, metrics):
-            items_html.append(_figure_html(data, caption, caption))
+            items_html.append(_figure_html(data, _plain(caption), _plain(caption)))
         note = ('<p class="note">Default figures, drawn for this page (the run directory has none of its own; '
                 "jaxtvfc heatmap / plot line draw others into figures/).</p>")
     if items_html:

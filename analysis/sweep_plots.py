@@ -553,6 +553,8 @@ def heatmap_run(out, *, x: str, y: str, metric: str = "restoration", facet: Opti
     ``OUT/figures/heatmap_<metric>_<x>_<y>[_by_<facet>]``)."""
     from jaxtvfc.analysis.sweep_tables import load
 
+    if path is not None:
+        figure_stem(path)  # a wrong suffix is refused before any drawing
     table, manifest = load(out)
     scales = {k: a["scale"] for a in (manifest or {}).get("axes", []) for k in a["keys"]}
     name = (manifest or {}).get("name", Path(out).name)
@@ -707,6 +709,8 @@ def line_run(out, *, x: str, metric: str, hue: Optional[str] = None, where: Opti
     ``OUT/figures/line_<metric>_<x>[_by_<hue>]``)."""
     from jaxtvfc.analysis.sweep_tables import load
 
+    if path is not None:
+        figure_stem(path)  # a wrong suffix is refused before any drawing
     table, manifest = load(out)
     scales = {k: a["scale"] for a in (manifest or {}).get("axes", []) for k in a["keys"]}
     name = (manifest or {}).get("name", Path(out).name)

@@ -131,9 +131,11 @@ def test_report_of_a_run_and_of_a_results_folder(tmp_path, capsys):
     capsys.readouterr()
     assert cli.main(["report", str(res)]) == 2  # loose PNGs: not a run directory
     assert capsys.readouterr().err.startswith(f"ERROR: {res}: not a run directory")
-    (res / "REPORT.md").write_text("# Claims\n\n| claim | value |\n|---|---|\n| one | 1 |\n\n![the KL](fig10_kl.png)\n")
+    (res / "REPORT.md").write_text("# Claims\n\n| claim | value | verdict |\n|---|---|---|\n| one | \\|x\\| = 1 | supported |\n"
+                                   "| two | 2 | partly |\n| three | 3 | supported |\n\n![the KL](fig10_kl.png)\n")
     page = build_html(res)
     assert "<h1>Claims</h1>" in page and "<td>one</td>" in page and "<details><summary>REPORT.md" not in page
+    assert "Key numbers: 3 claims: 2 supported, 1 partly" in page  # the verdict column counted (\| is text)
     assert re.findall(r"<figcaption>([^<(]*)", page) == ["Fig. 3: index ", "Fig. 9 ", "Fig. 10: KL "]
     assert re.findall(r'style="width:([0-9.]+)in"', page) == ["3.00"] * 3  # sized from the PNG's inches
 

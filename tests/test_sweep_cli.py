@@ -191,7 +191,7 @@ def test_heatmap_command_draws_heatmap_run(swept, tmp_path):
     r = run_cli("heatmap", out, "--x", "gains.kappa_g", "--y", "attack[0].bias", "--metric", "min_index",
                 "--facet", "gains.kappa_f", "--scale", "panel")
     assert r.returncode == 0, r.stderr
-    stem = out / "figures" / "heatmap_min_index_gains.kappa_g_attack_0_.bias_by_gains.kappa_f"
+    stem = out / "figures" / "heatmap_min_index_gains.kappa_g_attack_0_.bias_by_gains.kappa_f_panel"  # --scale panel: in the name
     paths = [stem.with_name(stem.name + ext) for ext in (".png", ".pdf")]
     assert r.stdout == f"wrote {paths[0]}, {paths[1]}\n"
     fig, api = sweep_plots.heatmap_run(out, x="gains.kappa_g", y="attack[0].bias", metric="min_index",

@@ -245,6 +245,8 @@ class TriangleCommand:
         if args.seeds is not None and args.seeds < 1:
             raise ScenarioError("--seeds", f"must be >= 1, got {args.seeds}")
         _fig.use_style(args)
+        if args.path:
+            sp.figure_stem(args.path)  # a wrong suffix (x.jpg) is refused before the run
         sc = load_scenario(args.scenario, args.overrides)
         path = args.path or Path("results") / "runs" / sc.name / "triangle"
         fig = sp.triangle(sc, seeds=args.seeds, seed=args.seed, record_every=args.record_every,
