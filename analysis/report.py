@@ -58,6 +58,7 @@ MAIN_METRICS = ("restoration", "time_to_recover", "min_index", "recovered", "div
 
 _DATA_SUFFIXES = (".parquet", ".csv", ".json", ".md", ".toml", ".txt", ".gz")
 _MAX_ROWS = 2000
+_CSV_COLUMNS = 10  # a CSV table shows its first 10 columns; the reader chooses the others
 _MARKERS = ("manifest.json", "run_info.json", "table.parquet", "REPORT.md")
 
 _CSS = """
@@ -72,7 +73,7 @@ dl{display:grid;grid-template-columns:max-content minmax(0,1fr);gap:2px 1em}dt{f
 .note{color:#666;font-size:12px}.headline{background:#f6f8fa;border:1px solid #e3e3e3;padding:.6em 1em}
 .headline ul{margin:.3em 0;padding-left:1.3em}.cols label{margin-right:1em;white-space:nowrap;font-size:12px}
 .md table{font-size:12px}.md td,.md th{overflow-wrap:break-word}.md img{max-width:100%}code{font-size:12px;overflow-wrap:anywhere}
-th.k{white-space:nowrap}
+th.k,td.n{white-space:nowrap;overflow-wrap:normal}
 """
 
 _JS = """
@@ -547,7 +548,13 @@ def _summary_csv(run: Path) -> str:
             text = "" if isinstance(v, float) and v != v else _fmt(v)
             tds.append(f'<td class="{"n" if n else "s"}" data-v="{_esc(_sort_value(v))}">{_esc(text)}</td>')
         body.append("<tr>" + "".join(tds) + "</tr>")
-    return (f'<p class="note">{_esc(csvs[0].name)} (numbers to 4 significant digits; click a head to sort).</p>'
+    shown = _CSV_COLUMNS
+    boxes = "".join(f'<label><input type="checkbox" data-table="summary-table" data-col="{i}"'
+                    f'{" checked" if i < shown else ""}> {_esc(c)}</label>' for i, c in enumerate(df.columns))
+    more = (f" The first {shown} of its {len(df.columns)} columns are shown; choose the others under columns."
+            if len(df.columns) > shown else "")
+    return (f'<p class="note">{_esc(csvs[0].name)} (numbers to 4 significant digits; click a head to sort).{_esc(more)}'
+            f'</p><details class="cols"{" open" if more else ""}><summary>columns</summary>{boxes}</details>'
             f'<div class="tbl"><table class="sortable" id="summary-table"><thead><tr>{head}</tr></thead>'
             f'<tbody>{"".join(body)}</tbody></table></div>')
 
