@@ -19,7 +19,8 @@ sends a colleague:
    :func:`jaxtvfc.analysis.style.tag_png`), else its alt text in ``REPORT.md``, else its name;
    shown at its size in inches (CSS ``in``, at most the page's width). A sweep without figures
    gets default ones, drawn in memory (nothing is written to the run directory): per main metric
-   a heatmap over the first two swept keys, or a line plot over the one swept key.
+   that varies (at most three) a heatmap over the first two swept keys (a panel per value of a
+   third key with at most four values), or a line plot over the one swept key.
 4. **Summary table**: for a sweep one row per variant, grouped by the swept keys (the first key's
    value once per group), each metric as ``mean [95 % interval]`` with its unit in the head; the
    reader chooses the columns (check boxes, a few lines of inline JavaScript) and cells wrap, so
@@ -342,8 +343,10 @@ def _default_figures(run: Path, table, man, keys, metrics) -> list[tuple[bytes, 
     for m in metrics:
         if len(varying) >= 2:
             x, y = varying[1], varying[0]
-            averaged = sp.averaged_keys(table, keys, (x, y))
-            fig = sp.heatmap(table, x, y, m, scales=scales,
+            # a third key with a few values gets a panel each, rather than being averaged over
+            facet = next((k for k in varying[2:] if table[k].nunique() <= 4), None)
+            averaged = sp.averaged_keys(table, keys, (x, y, facet))
+            fig = sp.heatmap(table, x, y, m, scales=scales, facet=facet,
                              title=f"{name}: {m}\n({sp._over_text(table['draw'].nunique(), averaged, table)})")
         else:
             fig = sp.line(table, varying[0], m, scales=scales,

@@ -96,7 +96,7 @@ def test_report_of_a_fresh_sweep_draws_default_figures(run_dir, tmp_path):
     page = build_html(fresh)
     assert sorted(p.name for p in fresh.rglob("*")) == before
     caps = re.findall(r"<figcaption>(.*?)</figcaption>", page)
-    assert caps and caps[0] == "spec: restoration (mean over 2 draw(s) and gains.kappa_f (2 values))"
+    assert caps and caps[0] == "spec: restoration (mean over 2 draw(s))"  # gains.kappa_f: a panel per value
     assert "Default figures, drawn for this page" in page
 
 
