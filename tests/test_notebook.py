@@ -3,7 +3,7 @@
 The notebook teaches resilience: one attack in modes ``none`` and ``cl_gain`` with the detector's
 alarm and the resilience triangle, a small sweep with its heatmap and its report page, a gradient
 checked against a central difference, and a computed sentence interpreting each number.
-``python examples/run_tutorial.py`` regenerates the outputs; this test executes a copy in a fresh
+``python -m jaxtvfc.analysis.tutorial`` regenerates the outputs; this test executes a copy in a fresh
 kernel of this interpreter (nbclient) and compares every printed number with the committed ones
 (relative 1e-6; images by count, not bytes). The default suite checks the committed outputs
 without a kernel: every code cell has run, there is no error, and the teaching is there.
@@ -12,7 +12,6 @@ without a kernel: every code cell has run, there is no error, and the teaching i
 from __future__ import annotations
 
 import base64
-import importlib.util
 from pathlib import Path
 
 import pytest
@@ -24,10 +23,9 @@ nbformat = pytest.importorskip("nbformat", reason="nbformat is in the dev extra 
 
 
 def _runner():
-    spec = importlib.util.spec_from_file_location("run_tutorial", REPO / "examples" / "run_tutorial.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)  # type: ignore[union-attr]
-    return mod
+    from jaxtvfc.analysis import tutorial
+
+    return tutorial
 
 
 def test_tutorial_is_committed_with_its_outputs():
@@ -52,7 +50,7 @@ def test_tutorial_reruns_to_its_committed_numbers():
     pytest.importorskip("nbclient", reason="nbclient is in the dev extra (pip install -e '.[dev]')")
     pytest.importorskip("ipykernel", reason="ipykernel is in the dev extra (pip install -e '.[dev]')")
     run = _runner()
-    fresh = run.execute()
+    fresh = run.execute(NOTEBOOK)
     committed = nbformat.read(NOTEBOOK, as_version=4)
     a, b = run.numbers(fresh), run.numbers(committed)
     assert len(a) == len(b) and len(a) > 50

@@ -1,7 +1,7 @@
-"""Execute ``examples/tutorial.ipynb`` top to bottom and write it back with its outputs.
+"""Execute ``examples/tutorial.ipynb`` top to bottom and write it back with its outputs (host side).
 
-    python examples/run_tutorial.py            # regenerate the committed outputs (about a minute)
-    python examples/run_tutorial.py --check    # execute a copy and compare its numbers with the committed ones
+    python -m jaxtvfc.analysis.tutorial            # from the repository root: regenerate the outputs (~1.5 min)
+    python -m jaxtvfc.analysis.tutorial --check    # execute a copy; compare its numbers with the committed ones
 
 The notebook runs in a fresh kernel of this interpreter (nbclient, a kernelspec installed into a
 temporary folder), so it uses the jaxtvfc this interpreter imports. Outputs are stored without
@@ -19,7 +19,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-NOTEBOOK = Path(__file__).resolve().parent / "tutorial.ipynb"
+NOTEBOOK = Path("examples") / "tutorial.ipynb"
+"""The notebook, relative to the working directory (the repository root)."""
 _NUMBER = re.compile(r"[-+]?(?:\d+\.\d*|\.\d+|\d+)(?:[eE][-+]?\d+)?")
 
 
@@ -68,18 +69,24 @@ def images(nb) -> int:
 def main(argv=None) -> int:
     import nbformat
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m jaxtvfc.analysis.tutorial", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--notebook", default=str(NOTEBOOK), help="the notebook (default examples/tutorial.ipynb)")
     ap.add_argument("--check", action="store_true", help="execute a copy; compare its numbers with the committed ones")
     args = ap.parse_args(argv)
-    nb = execute()
+    path = Path(args.notebook)
+    if not path.is_file():
+        print(f"ERROR: --notebook: {path} is not a file (run from the repository root, or give --notebook PATH)",
+              file=sys.stderr)
+        return 2
+    nb = execute(path)
     if args.check:
-        committed = nbformat.read(str(NOTEBOOK), as_version=4)
+        committed = nbformat.read(str(path), as_version=4)
         a, b = numbers(nb), numbers(committed)
         same = len(a) == len(b) and all(abs(x - y) <= 1e-6 * max(1.0, abs(y)) for x, y in zip(a, b))
         print(f"{len(a)} numbers, {images(nb)} images: " + ("the committed ones" if same else "DIFFERENT"))
         return 0 if same and images(nb) == images(committed) else 1
-    nbformat.write(nb, str(NOTEBOOK))
-    print(f"wrote {NOTEBOOK} ({len(numbers(nb))} numbers, {images(nb)} images)")
+    nbformat.write(nb, str(path))
+    print(f"wrote {path} ({len(numbers(nb))} numbers, {images(nb)} images)")
     return 0
 
 
