@@ -449,7 +449,7 @@ def test_the_family_is_swept_tabled_and_mapped(tmp_path):
 
     r = run_cli("table", out, "--by", "metrics.dip_min_depth", "--metric", "irm,recovery_rate,time_below", "--json")
     assert r.returncode == 0, r.stderr
-    agg = pd.DataFrame(json.loads(r.stdout))
+    agg = pd.DataFrame(json.loads(r.stdout)["rows"])
     assert {"irm_median", "irm_q05", "irm_q95", "irm_nan", "recovery_rate_nan"} <= set(agg.columns)
     assert "time_below_nan" not in agg.columns  # only the gated metrics
     assert agg["irm_nan"].tolist() == [0, 4] and agg["n_runs"].tolist() == [4, 4]
