@@ -21,7 +21,9 @@ from jaxtvfc import (
     dynamics as dynamics,
     errors as errors,
     estimator as estimator,
+    extend as extend,
     graph as graph,
+    kinds as kinds,
     metrics as metrics,
     noise as noise,
     scenario as scenario,
@@ -52,7 +54,7 @@ __version__ = "0.1.0"
 __all__ = [
     # concept modules
     "attacks", "config", "controller", "defaults", "detector", "dynamics", "errors", "estimator",
-    "graph", "metrics", "noise", "scenario", "sensors", "tables", "trajectories",
+    "extend", "graph", "kinds", "metrics", "noise", "scenario", "sensors", "tables", "trajectories",
     # the closed loop
     "SimResult", "SimState", "StepOut", "init_sim", "sim_step", "simulate", "simulate_one",
     # scenarios and containers

@@ -30,7 +30,7 @@ draw a whole batch's noise at once (:mod:`jaxtvfc.noise`).
 
 from __future__ import annotations
 
-from typing import NamedTuple, Optional
+from typing import Any, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -91,7 +91,7 @@ class SystemState(NamedTuple):
     eif: estimator.EIFState
     kappa_g: AgentScalar
     sensors: sensors.SensorState
-    detector: detector.DetectorState
+    detector: Any  # the detector kind's state (jaxtvfc.kinds.DetectorKind.init)
     detection: detector.DetectorOut
     diverged: Bool[Array, ""]
 
@@ -190,7 +190,7 @@ def _system_step(cfg: Config, params: Params, s: SystemState, k, des, des_sensed
     h_nbr = graph.gather_neighbours(cfg, h)
     pseudo_sum = small_sum(jnp.where(mask[..., None], h_nbr - readings.rel, 0.0), 1) - readings.rel_sum_noise
     eif_new, dstate, det = detector.resilient_update(
-        cfg, params, s.eif, s.detector, readings.vel, readings.gps, pseudo_sum, n_i, dt_c
+        cfg, params, s.eif, s.detector, readings.vel, readings.gps, pseudo_sum, n_i, dt_c, t
     )
     if cfg.mode.tunes_gain:
         kappa_new = controller.tune_gain(params, s.kappa_g, det.quality, t, dt_c, relax=cfg.relax)

@@ -36,8 +36,14 @@ The full formula (``stealthy`` is written ``stealthy_drift`` in files):
   it in closed form). Without noise the realized statistic equals the prediction exactly; the GPS
   noise it cannot know adds the rest.
 
-In a scenario file the kind is checked against its numbers (:func:`check_kind`): a kind whose
-numbers are left neutral is refused rather than silently being no attack.
+**Kinds as a table.** Every kind is one record of :data:`jaxtvfc.kinds.ATTACKS`
+(:class:`jaxtvfc.kinds.AttackKind`, registered at the end of this module): the numbers it needs
+away from neutral and, for random walk, replay and stealthy drift, its machinery (``init``, a
+``step`` of the GPS reading's ``"source"`` or ``"reading"`` stage, the Config flag that compiles
+it in). The sensors run the enabled stages in registry order (:mod:`jaxtvfc.sensors`); a plug-in
+attack (:mod:`jaxtvfc.extend`) is one more record. In a scenario file the kind is checked against
+its numbers (:func:`check_kind`): a kind whose numbers are left neutral is refused rather than
+silently being no attack.
 
 With :math:`\xi_i = \dot{\tilde x}_i + \kappa_{gi}\tilde x_i + \kappa_f e_i` (``eq:cls:xi``), the
 unstable kind makes :math:`\dot\xi_i = \sigma(\kappa_{gi} c_{ai} - 1)\xi_i`: divergence for
@@ -47,12 +53,14 @@ unstable kind makes :math:`\dot\xi_i = \sigma(\kappa_{gi} c_{ai} - 1)\xi_i`: div
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import NamedTuple, Optional
 
 import jax.numpy as jnp
 import numpy as np
 
 import jaxtvfc._linalg as _linalg
+import jaxtvfc.kinds as kinds
 from jaxtvfc._types import AgentScalar, AgentVector, Array, Float, Int, ScalarLike
 from jaxtvfc.errors import ScenarioError
 from jaxtvfc.params import DECLS, Params
@@ -62,9 +70,9 @@ __all__ = [
     "check_kind", "init_attack", "replay_step", "stealth_step", "walk_step",
 ]
 
-# Each kind names the formula's numbers it needs away from neutral; ``custom`` is the general
-# formula. Keys are the scenario file's names. Other numbers may be added to any kind (the numbers
-# always win: ``additive`` with a ``c_a`` is a U-additive attack).
+# Each kind names the formula's numbers it needs away from neutral (its record's ``needs``);
+# ``custom`` is the general formula. Keys are the scenario file's names. Other numbers may be added
+# to any kind (the numbers always win: ``additive`` with a ``c_a`` is a U-additive attack).
 _NEEDS = {
     "delta": ("!= 1", lambda v: bool(np.any(np.asarray(v) != 1.0))),
     "bias": ("!= 0", lambda v: bool(np.any(np.asarray(v) != 0.0))),
@@ -74,31 +82,38 @@ _NEEDS = {
     "delay": ("> 0", lambda v: bool(np.any(np.asarray(v) > 0.0))),
     "stealth": ("> 0", lambda v: bool(np.any(np.asarray(v) > 0.0))),
 }
-KINDS: dict[str, tuple[str, ...]] = {
-    "additive": ("bias",),
-    "hybrid": ("delta",),
-    "unstable": ("c_a",),
-    "u_hybrid": ("delta", "c_a"),
-    "ramp": ("rate",),
-    "random_walk": ("walk",),
-    "replay": ("delay",),
-    "stealthy_drift": ("stealth",),
-    "custom": (),
-}
-"""Attack kind -> the numbers it needs away from their neutral values."""
 
 ATTACK_NUMBERS = {"delta": "attack_scale", "bias": "attack_bias", "rate": "attack_rate", "c_a": "attack_ca",
                   "walk": "attack_walk_intensity", "delay": "attack_delay", "stealth": "attack_stealth_target"}
 """Scenario-file name of each number of the formula -> its Params field."""
 
 
+class _KindTable(Mapping):
+    """Attack kind -> the numbers it needs away from their neutral values (a live view of
+    :data:`jaxtvfc.kinds.ATTACKS`, so a plug-in kind appears here once registered)."""
+
+    def __getitem__(self, name: str) -> tuple[str, ...]:
+        return kinds.ATTACKS[name].needs
+
+    def __iter__(self):
+        return iter(kinds.ATTACKS)
+
+    def __len__(self) -> int:
+        return len(kinds.ATTACKS)
+
+
+KINDS: Mapping[str, tuple[str, ...]] = _KindTable()
+"""Attack kind -> the numbers it needs away from their neutral values."""
+
+
 def check_kind(kind: str, numbers: dict, field: str = "attack") -> None:
     """Check that an attack table's numbers make its ``kind`` (host side).
 
-    A kind names the numbers it needs: ``additive`` a bias != 0, ``hybrid`` delta != 1,
-    ``unstable`` c_a > 0, ``u_hybrid`` (hybrid plus unstable) delta != 1 and c_a > 0, ``ramp``
-    rate != 0. Leaving them neutral would silently be no attack, so it is refused. ``custom`` is
-    the general formula and needs at least one non-neutral number.
+    A kind names the numbers it needs (its record's ``needs``): ``additive`` a bias != 0,
+    ``hybrid`` delta != 1, ``unstable`` c_a > 0, ``u_hybrid`` (hybrid plus unstable) delta != 1
+    and c_a > 0, ``ramp`` rate != 0. Leaving them neutral would silently be no attack, so it is
+    refused. ``custom`` is the general formula and needs at least one non-neutral number
+    (``needs_any``).
 
     Args:
         kind: the kind name.
@@ -108,10 +123,11 @@ def check_kind(kind: str, numbers: dict, field: str = "attack") -> None:
     Raises:
         ScenarioError: naming ``<field>.kind`` or the missing number.
     """
-    if kind not in KINDS:
-        raise ScenarioError(f"{field}.kind", f"unknown kind {kind!r}; allowed: {', '.join(KINDS)}")
-    for name in KINDS[kind]:
-        rule, ok = _NEEDS[name]
+    if kind not in kinds.ATTACKS:
+        raise ScenarioError(f"{field}.kind", f"unknown kind {kind!r}; allowed: {', '.join(kinds.ATTACKS)}")
+    record = kinds.ATTACKS[kind]
+    for name in record.needs:
+        rule, ok = _NEEDS[name] if name in _NEEDS else ("non-zero", _NEEDS["bias"][1])
         if name not in numbers or not ok(numbers[name]):
             got = "not given" if name not in numbers else f"got {np.asarray(numbers[name]).tolist()}"
             raise ScenarioError(
@@ -119,12 +135,12 @@ def check_kind(kind: str, numbers: dict, field: str = "attack") -> None:
                 f"kind {kind!r} needs {name} {rule} ({got}; neutral values would mean no attack; "
                 "kind = 'custom' is the general formula)",
             )
-    if kind == "custom" and not any(_NEEDS[n][1](v) for n, v in numbers.items()):
+    if record.needs_any and not any(_NEEDS[n][1](v) for n, v in numbers.items() if n in _NEEDS):
         raise ScenarioError(
             f"{field}.kind",
             "every number is neutral, so this is no attack: give delta != 1, bias != 0, rate != 0, c_a > 0, "
             "walk > 0, delay > 0 or stealth > 0 "
-            f"(kinds: {', '.join(KINDS)})",
+            f"(kinds: {', '.join(kinds.ATTACKS)})",
         )
 
 
@@ -183,22 +199,22 @@ class AttackState(NamedTuple):
         drift: stealthy-drift bias :math:`b_s` ``(N, n)`` (``(0, n)`` without ``Config.attack_stealth``).
         replay: ring buffer of past true positions ``(L, N, n)``, ``L = Config.replay_buffer``;
             step k's position is stored at row ``k % L``.
+        ext: plug-in attack kinds' states, by kind name (empty without plug-ins).
     """
 
     walk: Float[Array, "walk dim"]
     drift: Float[Array, "drift dim"]
     replay: Float[Array, "buffer n_agents dim"]
+    ext: dict = {}
 
 
 def init_attack(cfg, params: Params) -> AttackState:
-    """The attacker at :math:`t = 0`: no bias yet; the replay buffer filled with ``x0``."""
-    N, n = cfg.n_agents, cfg.dim
-    x0 = params.x0
-    return AttackState(
-        walk=jnp.zeros((N if cfg.attack_walk else 0, n), x0.dtype),
-        drift=jnp.zeros((N if cfg.attack_stealth else 0, n), x0.dtype),
-        replay=jnp.broadcast_to(x0, (cfg.replay_buffer, N, n)),
-    )
+    """The attacker at :math:`t = 0`: each kind's machinery its ``init`` (no bias yet; the replay
+    buffer filled with ``x0``; zero-size where the Config does not compile it in)."""
+    slots = {a.slot: a.init(cfg, params) for a in kinds.ATTACKS.values() if a.slot is not None and a.plugin is None}
+    p = kinds.numbers(cfg, params)
+    ext = {a.name: a.init(cfg, p) for a in kinds.plugin_kinds(cfg) if a.name in getattr(cfg, "attack_plugins", ())}
+    return AttackState(ext=ext, **slots)
 
 
 def walk_step(params: Params, walk: AgentVector, active: AgentScalar, z: AgentVector, dt: ScalarLike) -> AgentVector:
@@ -250,3 +266,62 @@ def stealth_step(cfg, params: Params, drift: AgentVector, mu0: AgentVector, metr
     step = jnp.where(jnp.isfinite(step), step, 0.0)
     on = (active > 0) & (params.attack_stealth_target > 0)
     return jnp.where(on[:, None], drift + step, drift)
+
+
+# --- the built-in kinds: one record each ----------------------------------------------------------
+
+
+def _walk_init(cfg, params: Params):
+    N, n = cfg.n_agents, cfg.dim
+    return jnp.zeros((N if cfg.attack_walk else 0, n), params.x0.dtype)
+
+
+def _drift_init(cfg, params: Params):
+    N, n = cfg.n_agents, cfg.dim
+    return jnp.zeros((N if cfg.attack_stealth else 0, n), params.x0.dtype)
+
+
+def _replay_init(cfg, params: Params):
+    return jnp.broadcast_to(params.x0, (cfg.replay_buffer, cfg.n_agents, cfg.dim))
+
+
+def _replay(cfg, params: Params, buffer, inp: kinds.AttackInput):
+    return replay_step(cfg, params, buffer, inp.k, inp.position)
+
+
+def _walk(cfg, params: Params, walk, inp: kinds.AttackInput):
+    assert inp.noise.walk is not None  # drawn whenever cfg.attack_walk (jaxtvfc.noise)
+    walk = walk_step(params, walk, inp.active, inp.noise.walk, cfg.dt)
+    return walk, inp.reading + inp.active[:, None] * walk
+
+
+def _stealthy(cfg, params: Params, drift, inp: kinds.AttackInput):
+    if inp.filter_prior is None or inp.stealth_budget is None:
+        raise ValueError("Config.attack_stealth needs sensors_step(..., filter_view=(eif, detector, dt))")
+    prior = inp.filter_prior()
+    metric, budget = inp.stealth_budget(prior)
+    mu0 = inp.reading + inp.active[:, None] * drift - prior[0]
+    drift = stealth_step(cfg, params, drift, mu0, metric, budget, inp.active)
+    return drift, inp.reading + inp.active[:, None] * drift
+
+
+_FORMULA = ("attack_scale", "attack_bias", "attack_rate", "attack_ca", "attack_t_start", "attack_t_end")
+for _kind in (
+    kinds.AttackKind("additive", ("bias",), numbers=_FORMULA, doc="delta = 1, Delta != 0"),
+    kinds.AttackKind("hybrid", ("delta",), numbers=_FORMULA, doc="delta != 1 (plus a Delta)"),
+    kinds.AttackKind("unstable", ("c_a",), numbers=_FORMULA, doc="x - c_a xi"),
+    kinds.AttackKind("u_hybrid", ("delta", "c_a"), numbers=_FORMULA, doc="hybrid plus c_a"),
+    kinds.AttackKind("ramp", ("rate",), numbers=_FORMULA, doc="GPS drag-off r (t - t_s)"),
+    kinds.AttackKind("random_walk", ("walk",), stage="reading", enabled=lambda cfg: bool(cfg.attack_walk),
+                     init=_walk_init, step=_walk, slot="walk", numbers=("attack_walk_intensity",),
+                     doc="plus a bias q W(t - t_s) of its own noise stream"),
+    kinds.AttackKind("replay", ("delay",), stage="source", enabled=lambda cfg: cfg.replay_buffer > 0,
+                     init=_replay_init, step=_replay, slot="replay", numbers=("attack_delay",),
+                     doc="the formula applied to x(t - d)"),
+    kinds.AttackKind("stealthy_drift", ("stealth",), stage="reading", enabled=lambda cfg: bool(cfg.attack_stealth),
+                     init=_drift_init, step=_stealthy, slot="drift",
+                     numbers=("attack_stealth_target", "attack_stealth_dir"),
+                     doc="plus a bias grown as fast as the detector allows"),
+    kinds.AttackKind("custom", needs_any=True, numbers=_FORMULA, doc="the general formula, any numbers"),
+):
+    kinds.ATTACKS[_kind.name] = _kind

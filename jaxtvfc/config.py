@@ -20,6 +20,7 @@ import dataclasses
 import enum
 from typing import TYPE_CHECKING, Union
 
+import jaxtvfc.kinds as kinds
 from jaxtvfc.errors import GraphError, ScenarioError
 from jaxtvfc.params import (
     Decl,
@@ -113,6 +114,28 @@ def _choice(enum_cls, value, field):
         raise ScenarioError(field, f"unknown value {value!r}; allowed: {allowed}") from None
 
 
+def _detector_choice(value):
+    """A built-in detector as its enum member, a registered plug-in's as a :class:`~jaxtvfc.kinds.KindName`."""
+    if isinstance(value, Detector):
+        return value
+    try:
+        return Detector(value)
+    except ValueError:
+        pass
+    if isinstance(value, str) and value in kinds.DETECTORS:
+        return kinds.KindName(value)
+    allowed = ", ".join(repr(k) for k in dict.fromkeys([m.value for m in Detector] + list(kinds.DETECTORS)))
+    raise ScenarioError("detector.kind", f"unknown value {value!r}; allowed: {allowed} "
+                        "(a plug-in's kind once its module is loaded: plugins = [...])")
+
+
+def _registered(table: dict, value, field: str, what: str, builtin: str):
+    if not isinstance(value, str) or (value != builtin and value not in table):
+        raise ScenarioError(field, f"unknown {what} {value!r}; allowed: {', '.join(repr(k) for k in table)} "
+                            "(a plug-in's kind once its module is loaded: plugins = [...])")
+    return value
+
+
 def _decl(decl: Decl):
     """A Config field whose declaration (key, default, bounds, meaning) is ``decl``."""
     return dataclasses.field(default=decl.default, metadata={"decl": decl})
@@ -180,6 +203,14 @@ class Config:
     attack_stealth: bool = _decl(Decl(
         "scenario.attack_stealth", (), False,
         "compile the stealthy-drift attacker (set by the loader when an attack has `stealth > 0`)", form="bool"))
+    control_law: str = _decl(Decl(
+        "scenario.control_law", (), "paper",
+        "the control law (`paper` = `eq:control:input`; a plug-in's name once its module is loaded)",
+        form="choice", default_doc="`paper`"))
+    attack_plugins: tuple[str, ...] = _decl(Decl(
+        "scenario.attack_plugins", (), (),
+        "plug-in attack kinds compiled in (set by the loader from the `[[attack]]` tables' kinds)",
+        form="derived", type_doc="list of kind names", default_doc="`[]`"))
     relax: bool = _decl(Decl(
         "scenario.relax", (), False,
         "smooth relaxation of the estimator's switches for gradient studies (`docs/sensitivity.md`): "
@@ -194,7 +225,14 @@ class Config:
     def __post_init__(self):
         object.__setattr__(self, "mode", _choice(Mode, self.mode, "mode"))
         object.__setattr__(self, "trajectory", _choice(Trajectory, self.trajectory, "trajectory"))
-        object.__setattr__(self, "detector", _choice(Detector, self.detector, "detector.kind"))
+        object.__setattr__(self, "detector", _detector_choice(self.detector))
+        object.__setattr__(self, "control_law", _registered(kinds.CONTROL_LAWS, self.control_law,
+                                                            "scenario.control_law", "control law", "paper"))
+        plugs = tuple(str(a) for a in self.attack_plugins)
+        for a in plugs:
+            if a not in kinds.ATTACKS or kinds.ATTACKS[a].plugin is None:
+                raise ScenarioError("scenario.attack_plugins", f"{a!r} is not a registered plug-in attack kind")
+        object.__setattr__(self, "attack_plugins", plugs)
         edges = tuple(tuple(int(a) for a in e) for e in self.edges)
         object.__setattr__(self, "edges", edges)
         for name, decl in Config.decls().items():
@@ -223,6 +261,11 @@ class Config:
     def n_steps(self) -> int:
         """Number of simulated steps."""
         return int(round(self.duration / self.dt))
+
+    @property
+    def n_plugin_numbers(self) -> int:
+        """Entries of ``Params.plugin_numbers`` (:func:`jaxtvfc.kinds.plugin_layout`; 0 without plug-ins)."""
+        return sum(s.size for s in kinds.plugin_layout(self))
 
     @property
     def n_edges(self) -> int:

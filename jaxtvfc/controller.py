@@ -25,10 +25,11 @@ import jax.numpy as jnp
 
 import jaxtvfc._linalg as _linalg
 import jaxtvfc.graph as graph
+import jaxtvfc.kinds as kinds
 from jaxtvfc._types import AgentMatrix, AgentScalar, AgentVector, Array, Bool, EdgeVector, ScalarLike
 from jaxtvfc.config import Config, Params
 
-__all__ = ["formation_xi", "control_input", "tune_gain", "reached"]
+__all__ = ["formation_xi", "control_input", "paper_law", "tune_gain", "reached"]
 
 
 def _sigma_apply(sigma: AgentMatrix, x: AgentVector) -> AgentVector:
@@ -98,7 +99,20 @@ def control_input(
     f_local = -vel_sum - _sigma_apply(sigma, pos_sum)
     v_err = velocity - h_dot
     f_global = v_err + _sigma_apply(sigma, global_position - h)
-    return h_ddot - _sigma_apply(sigma, v_err) - kappa_g[:, None] * f_global - params.kappa_f * f_local
+    inp = kinds.ControlInput(h, h_dot, h_ddot, velocity, global_position, kappa_g, f_global, f_local, v_err)
+    return kinds.control_law(cfg).control(cfg, kinds.numbers(cfg, params), inp)
+
+
+def paper_law(cfg: Config, params: Params, inp: kinds.ControlInput) -> AgentVector:
+    r"""``eq:control:input``: :math:`u_i = \ddot h_i - \sigma(\dot x_i - \dot h_i) - \kappa_{gi} f^g_i
+    - \kappa_f f^l_i` (the ``paper`` record of :data:`jaxtvfc.kinds.CONTROL_LAWS`)."""
+    del cfg
+    return inp.h_ddot - _sigma_apply(params.sigma, inp.v_err) - inp.kappa_g[:, None] * inp.f_global \
+        - params.kappa_f * inp.f_local
+
+
+kinds.CONTROL_LAWS["paper"] = kinds.ControlLaw(
+    "paper", paper_law, ("sigma", "kappa_f"), "eq:control:input: global/local mixing with the gains kappa_g, kappa_f")
 
 
 def tune_gain(params: Params, kappa_g: AgentScalar, beta: AgentScalar, t: ScalarLike, dt: ScalarLike,

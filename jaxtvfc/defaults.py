@@ -21,6 +21,8 @@ import jax.core
 import jax.numpy as jnp
 import numpy as np
 
+import jaxtvfc.detector  # noqa: F401  (registers the built-in detector kinds)
+import jaxtvfc.kinds as kinds
 import jaxtvfc.trajectories as trajectories
 from jaxtvfc.config import check_components
 from jaxtvfc.errors import ScenarioError
@@ -51,19 +53,15 @@ def _derived_defaults(cfg, base: dict) -> dict:
         out["formation_times"] = np.array([[0.0, _NEVER]])
     if base.get("P0") is None:
         out["P0"] = base["R_gps"]
-    if base.get("det_threshold") is None:
-        kind = str(getattr(getattr(cfg, "detector", "kl"), "value", getattr(cfg, "detector", "kl")))
-        if kind == "cusum":
-            out["det_threshold"] = 20.0
-        else:
-            dof = n * (int(getattr(cfg, "detector_window", 1)) if kind == "nis_window" else 1)
-            # chi2.isf(alpha, dof) is chdtri(dof, alpha) (the same bits); scipy.special, imported
-            # here, costs ~0.3 s, scipy.stats at import time ~0.7 s of every command's start.
-            from scipy.special import chdtri
-
-            out["det_threshold"] = float(chdtri(dof, float(np.asarray(base["det_alpha"], dtype=float))))
+    if base.get("det_threshold") is None:  # the detector kind's own rule (jaxtvfc.kinds.DETECTORS)
+        rule = kinds.detector_kind(cfg).default_threshold
+        out["det_threshold"] = 1.0 if rule is None else rule(cfg, base)
     if base.get("kappa_g_max") is None:
         out["kappa_g_max"] = float(np.max(np.asarray(base["kappa_g"], dtype=float)))
+    if base.get("plugin_numbers") is None:  # each plug-in number's declared default
+        layout = kinds.plugin_layout(cfg)
+        out["plugin_numbers"] = np.concatenate(
+            [np.broadcast_to(np.asarray(s.decl.default, dtype=float), (s.size,)) for s in layout]) if layout else np.zeros(0)
     for name in ("x0", "v0", "xhat0"):  # zeros until the desired motion at t = 0 replaces them
         if base.get(name) is None:
             out[name] = np.zeros((N, n))
@@ -264,6 +262,9 @@ def validate(cfg, params: Params) -> None:
             f"must be > t_start ({arrs['attack_t_start'][i]:g}), got {arrs['attack_t_end'][i]:g}",
         )
     _check_attack_structure(cfg, arrs, on)
+    for slot in kinds.plugin_layout(cfg):  # each plug-in number against its own declaration
+        _check_bounds(slot.decl.key.replace("attack[]", "attack[q]"), slot.decl,
+                      arrs["plugin_numbers"][slot.offset:slot.offset + slot.size])
     if arrs["window"][1] <= arrs["window"][0]:
         raise ScenarioError("window", "must satisfy t0 < t1")
     if np.any(arrs["edge_weights"] <= 0):  # a masked graph: the present edges must stay connected

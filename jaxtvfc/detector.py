@@ -1,15 +1,21 @@
 r"""GPS attack detection: the one home of the statistic, the threshold test, the alarm, the GPS
 quality :math:`\beta`, and the resilient estimator of ``alg:1`` that acts on them.
 
-**Interface** (shared by every detector of ``Config.detector``: ``kl``, ``nis``, ``nis_window``,
-``cusum``; each returns the same containers):
+**Kinds as a table.** Every detector is one record of :data:`jaxtvfc.kinds.DETECTORS`
+(:class:`jaxtvfc.kinds.DetectorKind`: ``init``, ``step``, its numbers, its threshold rule, the
+derived default of ``detector.threshold`` and its stealth rule); the four built-ins are
+registered at the end of this module, a plug-in through :mod:`jaxtvfc.extend`, and nothing here
+branches on a kind's name. The interface the loop calls:
 
-* :func:`init_detector` ``(cfg, params) -> DetectorState``: what the detector carries from step
-  to step (zero-size for the memoryless KL and NIS tests; the window and CUSUM carry theirs);
-* :func:`detector_step` ``(cfg, params, state, prior, posterior) -> (DetectorState,
-  DetectorOut)``: one test per agent, given the filter's prediction ``prior`` and its trial
+* :func:`init_detector` ``(cfg, params) -> state``: what the kind carries from step to step
+  (:class:`DetectorState` for the built-ins: zero-size for the memoryless KL and NIS tests; the
+  window and CUSUM carry theirs);
+* :func:`detector_step` ``(cfg, params, state, prior, posterior, gps, t) -> (state,
+  DetectorOut)``: the kind's ``step`` gives one statistic per agent from a
+  :class:`jaxtvfc.kinds.DetectorInput` (the filter's prediction ``prior`` and its trial
   GPS-updated posterior ``posterior``, each a ``(position, info_matrix)`` pair in the information
-  form of :mod:`jaxtvfc.estimator`;
+  form of :mod:`jaxtvfc.estimator`, the GPS reading, the innovation, time), then the one
+  threshold rule :func:`decide` with the kind's threshold;
 * :class:`DetectorOut`: ``statistic`` (the test statistic), ``quality`` (:math:`\beta \in [0, 1]`,
   1 = trusted GPS, fed to gain tuning), ``accepted`` (the GPS update is used this step) and
   ``alarm`` (the statistic crossed its threshold: the alarm the metrics count);
@@ -38,8 +44,9 @@ complementary except for a non-finite statistic, which is neither trusted nor co
   :math:`\approx (\mathrm{cap} - 1)h/d` steps of its end (an uncapped S would take as many steps
   as the attack's huge NIS values added).
 
-Each returns the same :class:`DetectorOut`: GPS accepted iff statistic < threshold, alarm iff >=,
-quality :math:`\beta = 1 - \mathrm{sat}(\text{statistic}/\tau)` (:func:`gps_quality`, as ``eq:beta``).
+Each returns the same :class:`DetectorOut` through :func:`decide`: GPS accepted iff statistic <
+threshold, alarm iff >=, quality :math:`\beta = 1 - \mathrm{sat}(\text{statistic}/\tau)`
+(:func:`gps_quality`, as ``eq:beta``).
 
 **How KL and NIS relate** (linear-Gaussian GPS update, :math:`H = I`). The trial posterior is
 :math:`\hat x^+ = \hat x^- + K\nu`, :math:`K = P^-S^{-1}`, :math:`\Phi^+ = \Phi^- + R^{-1}`. Then
@@ -80,21 +87,24 @@ Accept/reject is a ``jnp.where`` selection (both branches are cheap), never a ``
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
-from typing import Optional
+from typing import Any, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 import jaxtvfc._linalg as _linalg
 import jaxtvfc.estimator as estimator
+import jaxtvfc.kinds as kinds
 from jaxtvfc._types import AgentBool, AgentScalar, AgentVector, Array, Float, ScalarLike
-from jaxtvfc.config import Config, Detector, Params
+from jaxtvfc.config import Config, Params
+from jaxtvfc.errors import ScenarioError
 
 __all__ = [
     "DetectorOut",
     "DetectorState",
+    "StealthForms",
+    "decide",
     "detector_step",
     "gps_quality",
     "idle_output",
@@ -162,14 +172,25 @@ def gps_quality(kl: AgentScalar, chi: ScalarLike) -> AgentScalar:
     return 1.0 - jnp.clip(kl / chi, -1.0, 1.0)
 
 
-def init_detector(cfg: Config, params: Params) -> DetectorState:
-    """The detector's state at :math:`t = 0` (empty window, :math:`S_0 = 0`; nothing for KL/NIS)."""
-    N, dtype = cfg.n_agents, params.det_threshold.dtype
-    W = cfg.detector_window if cfg.detector == Detector.NIS_WINDOW else 0
-    return DetectorState(
-        window=jnp.zeros((W, N), dtype),
-        cusum=jnp.zeros((N if cfg.detector == Detector.CUSUM else 0,), dtype),
-    )
+class StealthForms(NamedTuple):
+    r"""The quadratic forms a stealth rule is built from (per agent; see :func:`stealth_budget`).
+
+    Attributes:
+        S_inv: :math:`S^{-1}` ``(N,)`` (isotropic: :math:`S^{-1} = s_i I`) or ``(N, n, n)``.
+        kl_metric: :math:`R^{-1} - S^{-1}` (same shapes).
+        kl_const: the KL test's covariance term :math:`c` ``(N,)``.
+        target: ``attack_stealth_target`` ``(N,)``.
+    """
+
+    S_inv: Array
+    kl_metric: Array
+    kl_const: Array
+    target: Array
+
+
+def init_detector(cfg: Config, params: Params):
+    """The detector's state at :math:`t = 0`: its kind's ``init`` (:data:`jaxtvfc.kinds.DETECTORS`)."""
+    return kinds.detector_kind(cfg).init(cfg, kinds.numbers(cfg, params))
 
 
 def _innovation_cov(cfg: Config, params: Params, info_pred):
@@ -198,9 +219,10 @@ def _window_sum(buf):
     return _linalg.small_sum(buf, 0) if buf.shape[0] <= 64 else jnp.sum(buf, axis=0)
 
 
-def stealth_budget(cfg: Config, params: Params, state: DetectorState, prior: tuple):
+def stealth_budget(cfg: Config, params: Params, state, prior: tuple):
     r"""The stealthy attacker's condition on a predicted innovation :math:`\mu`: the detector's
-    statistic is ``attack_stealth_target`` x threshold exactly when :math:`\mu^T M \mu = m`.
+    statistic is ``attack_stealth_target`` x threshold exactly when :math:`\mu^T M \mu = m`
+    (each kind's ``stealth`` rule, from the forms of :class:`StealthForms`):
 
     * ``kl``: :math:`M = R^{-1} - S^{-1}`, :math:`m = 2(s\chi - c)` with the covariance term
       :math:`c = \tfrac12[\mathrm{tr}(R^{-1}P^-) - \ln\det(I + R^{-1}P^-)]` (see the module docstring);
@@ -210,9 +232,11 @@ def stealth_budget(cfg: Config, params: Params, state: DetectorState, prior: tup
 
     Returns:
         ``(M, m)``: ``M`` ``(N,)`` (isotropic: :math:`M = M_i I`) or ``(N, n, n)``; ``m >= 0`` ``(N,)``.
+
+    Raises:
+        ScenarioError: the detector kind declares no stealth rule.
     """
     n = cfg.dim
-    target = params.attack_stealth_target
     info_pred = prior[1]
     S = _innovation_cov(cfg, params, info_pred)
     if cfg.isotropic_filter:
@@ -229,16 +253,12 @@ def stealth_budget(cfg: Config, params: Params, state: DetectorState, prior: tup
             _linalg.trace_prod(R_inv[None], _linalg.spd_inv(info_pred))
             - _linalg.spd_logdet(S) + _linalg.spd_logdet(params.R_gps)
         )
-    kind = cfg.detector
-    if kind == Detector.KL:
-        metric, budget = kl_metric, 2.0 * (target * params.chi - kl_const)
-    elif kind == Detector.NIS:
-        metric, budget = S_inv, target * params.det_threshold
-    elif kind == Detector.NIS_WINDOW:
-        metric, budget = S_inv, target * params.det_threshold - _window_sum(state.window[1:])
-    else:
-        metric = S_inv
-        budget = target * params.det_threshold - state.cusum + n + params.cusum_drift
+    kind = kinds.detector_kind(cfg)
+    if kind.stealth is None:
+        raise ScenarioError("attack[].stealth", f"detector {kind.name!r} declares no stealth rule, so a "
+                            "stealthy drift cannot be aimed at it")
+    metric, budget = kind.stealth(cfg, kinds.numbers(cfg, params), state,
+                                  StealthForms(S_inv, kl_metric, kl_const, params.attack_stealth_target))
     return metric, jnp.maximum(budget, 0.0)
 
 
@@ -253,48 +273,125 @@ def idle_output(cfg: Config, dtype) -> DetectorOut:
     )
 
 
+def decide(statistic: AgentScalar, threshold: ScalarLike) -> DetectorOut:
+    r"""The threshold rule every kind shares: GPS accepted iff statistic < threshold, alarm iff
+    >= threshold, quality :math:`\beta = 1 - \mathrm{sat}(\text{statistic}/\tau)` (``eq:beta``)."""
+    return DetectorOut(statistic=statistic, quality=gps_quality(statistic, threshold),
+                       accepted=statistic < threshold, alarm=statistic >= threshold)
+
+
 def detector_step(
-    cfg: Config, params: Params, state: DetectorState, prior: tuple, posterior: tuple,
-    gps: Optional[AgentVector] = None,
-) -> tuple[DetectorState, DetectorOut]:
-    r"""Test every agent's trial GPS update with the detector ``cfg.detector``.
+    cfg: Config, params: Params, state, prior: tuple, posterior: tuple,
+    gps: Optional[AgentVector] = None, t: Optional[ScalarLike] = None,
+) -> tuple[Any, DetectorOut]:
+    r"""Test every agent's trial GPS update with the detector ``cfg.detector`` (its record's
+    ``step``, then its threshold rule, :func:`decide`).
 
     Args:
         state: detector state at k-1.
         prior: ``(position, info_matrix)`` of the prediction :math:`p_1`.
         posterior: ``(position, info_matrix)`` of the trial GPS-updated posterior :math:`p_2`.
         gps: the GPS readings ``(N, n)`` (needed by the NIS family; the KL test reads ``posterior``).
+        t: time :math:`t_k` [s] (for kinds that read it).
 
     Returns:
         ``(new_state, DetectorOut)``.
     """
-    kind = cfg.detector
-    if kind == Detector.KL:
-        kl = kl_gaussian(cfg, *prior, *posterior)
-        out = DetectorOut(
-            statistic=kl,
-            quality=gps_quality(kl, params.chi),
-            accepted=kl < params.chi,
-            alarm=kl >= params.chi,
-        )
-        return state, out
-    if gps is None:
-        raise ValueError(f"detector {kind.value!r} needs the GPS readings (gps=...)")
-    nis = nis_statistic(cfg, params, prior, gps)
+    kind = kinds.detector_kind(cfg)
+    p = kinds.numbers(cfg, params)
+    state, stat = kind.step(cfg, p, state, kinds.DetectorInput(prior, posterior, gps, t))
+    return state, decide(stat, kind.threshold(cfg, p))
+
+
+# --- the built-in kinds: one record each ----------------------------------------------------------
+
+
+def _memoryless(cfg: Config, params: Params) -> DetectorState:
+    N, dtype = cfg.n_agents, params.det_threshold.dtype
+    return DetectorState(window=jnp.zeros((0, N), dtype), cusum=jnp.zeros((0,), dtype))
+
+
+def _window_init(cfg: Config, params: Params) -> DetectorState:
+    N, dtype = cfg.n_agents, params.det_threshold.dtype
+    return DetectorState(window=jnp.zeros((cfg.detector_window, N), dtype), cusum=jnp.zeros((0,), dtype))
+
+
+def _cusum_init(cfg: Config, params: Params) -> DetectorState:
+    N, dtype = cfg.n_agents, params.det_threshold.dtype
+    return DetectorState(window=jnp.zeros((0, N), dtype), cusum=jnp.zeros((N,), dtype))
+
+
+def _gps(cfg: Config, inp: kinds.DetectorInput):
+    if inp.gps is None:
+        raise ValueError(f"detector {kinds.detector_name(cfg)!r} needs the GPS readings (gps=...)")
+    return inp.gps
+
+
+def _kl_step(cfg, params, state, inp):
+    return state, kl_gaussian(cfg, *inp.prior, *inp.posterior)
+
+
+def _nis_step(cfg, params, state, inp):
+    return state, nis_statistic(cfg, params, inp.prior, _gps(cfg, inp))
+
+
+def _window_step(cfg, params, state, inp):
+    nis = nis_statistic(cfg, params, inp.prior, _gps(cfg, inp))
+    window = jnp.concatenate([state.window[1:], nis[None]], axis=0)
+    return state._replace(window=window), _window_sum(window)
+
+
+def _cusum_step(cfg, params, state, inp):
+    nis = nis_statistic(cfg, params, inp.prior, _gps(cfg, inp))
     tau = params.det_threshold
-    if kind == Detector.NIS:
-        stat = nis
-    elif kind == Detector.NIS_WINDOW:
-        window = jnp.concatenate([state.window[1:], nis[None]], axis=0)
-        stat = _window_sum(window)
-        state = state._replace(window=window)
-    else:
-        s = jnp.maximum(state.cusum + nis - cfg.dim - params.cusum_drift, 0.0)
-        stat = jnp.minimum(s, params.cusum_cap * tau)
-        after = jnp.where((params.cusum_reset > 0) & (stat >= tau), 0.0, stat)
-        state = state._replace(cusum=jnp.where(jnp.isfinite(after), after, state.cusum))
-    out = DetectorOut(statistic=stat, quality=gps_quality(stat, tau), accepted=stat < tau, alarm=stat >= tau)
-    return state, out
+    s = jnp.maximum(state.cusum + nis - cfg.dim - params.cusum_drift, 0.0)
+    stat = jnp.minimum(s, params.cusum_cap * tau)
+    after = jnp.where((params.cusum_reset > 0) & (stat >= tau), 0.0, stat)
+    return state._replace(cusum=jnp.where(jnp.isfinite(after), after, state.cusum)), stat
+
+
+def _chi2_threshold(dof_fn):
+    """The default threshold: the exact :math:`\\chi^2` quantile at 1 - ``det_alpha`` with
+    ``dof_fn(cfg)`` degrees of freedom."""
+
+    def rule(cfg, base) -> float:
+        # chi2.isf(alpha, dof) is chdtri(dof, alpha) (the same bits); scipy.special, imported
+        # here, costs ~0.3 s, scipy.stats at import time ~0.7 s of every command's start.
+        from scipy.special import chdtri
+
+        return float(chdtri(dof_fn(cfg), float(np.asarray(base["det_alpha"], dtype=float))))
+
+    return rule
+
+
+def _tau(cfg, params):
+    return params.det_threshold
+
+
+for _kind in (
+    kinds.DetectorKind(
+        "kl", _memoryless, _kl_step, lambda cfg, params: params.chi, ("chi",),
+        _chi2_threshold(lambda cfg: cfg.dim),
+        lambda cfg, params, state, f: (f.kl_metric, 2.0 * (f.target * params.chi - f.kl_const)),
+        "the paper's KL divergence `eq:KLD` of the prediction and the trial posterior against `estimator.chi`"),
+    kinds.DetectorKind(
+        "nis", _memoryless, _nis_step, _tau, ("det_alpha", "det_threshold"),
+        _chi2_threshold(lambda cfg: cfg.dim),
+        lambda cfg, params, state, f: (f.S_inv, f.target * params.det_threshold),
+        "normalized innovation squared, chi2_n under H0"),
+    kinds.DetectorKind(
+        "nis_window", _window_init, _window_step, _tau, ("det_alpha", "det_threshold"),
+        _chi2_threshold(lambda cfg: cfg.dim * int(getattr(cfg, "detector_window", 1))),
+        lambda cfg, params, state, f: (f.S_inv, f.target * params.det_threshold - _window_sum(state.window[1:])),
+        "the NIS summed over the last `detector.window` steps, chi2_{nW} under H0"),
+    kinds.DetectorKind(
+        "cusum", _cusum_init, _cusum_step, _tau, ("det_threshold", "cusum_drift", "cusum_reset", "cusum_cap"),
+        lambda cfg, base: 20.0,
+        lambda cfg, params, state, f: (
+            f.S_inv, f.target * params.det_threshold - state.cusum + cfg.dim + params.cusum_drift),
+        "Page's CUSUM on the NIS"),
+):
+    kinds.DETECTORS[_kind.name] = _kind
 
 
 def resilient_update(
@@ -307,6 +404,7 @@ def resilient_update(
     pseudo_sum: AgentVector,
     n_neighbours: AgentScalar,
     dt: ScalarLike,
+    t: Optional[ScalarLike] = None,
 ):
     r"""One step of ``alg:1`` for every agent.
 
@@ -319,6 +417,7 @@ def resilient_update(
         pseudo_sum: :math:`\sum_j (h^d_j - s_{ij})` ``(N, n)``.
         n_neighbours: :math:`n_i` ``(N,)``.
         dt: filter step [s].
+        t: time :math:`t_k` [s] (passed to the detector).
 
     Returns:
         ``(new_filter_state, new_detector_state, DetectorOut)``.
@@ -327,11 +426,11 @@ def resilient_update(
     v_used = b * velocity + (1.0 - b) * state.velocity_prev
     prior = estimator.eif_predict(cfg, params, state.position, state.info_matrix, v_used, dt)
     trial = estimator.eif_update_gps(cfg, params, *prior, gps)
-    det_state, det = detector_step(cfg, params, det_state, prior, trial, gps)
+    det_state, det = detector_step(cfg, params, det_state, prior, trial, gps, t)
     pos_cl, info_cl = estimator.eif_update_relative(cfg, params, *prior, pseudo_sum, n_neighbours)
     if getattr(cfg, "relax", False):
         # Opt-in smooth relaxation (docs/sensitivity.md): blend with w = sigmoid((threshold - D)/tau).
-        thr = params.chi if getattr(cfg, "detector", "kl") == "kl" else params.det_threshold
+        thr = kinds.detector_kind(cfg).threshold(cfg, kinds.numbers(cfg, params))
         w = jax.nn.sigmoid((thr - det.statistic) / params.relax_tau_accept)
         pos = w[:, None] * trial[0] + (1.0 - w[:, None]) * pos_cl
         wi = w if cfg.isotropic_filter else w[:, None, None]

@@ -51,8 +51,9 @@ __all__ = [
     "check_plain",
 ]
 
-# Symbols of the shape rules: N agents, n dimensions, E edges, K formation keyframes, M waypoints.
-_SYMBOLS = ("N", "n", "E", "K", "M")
+# Symbols of the shape rules: N agents, n dimensions, E edges, K formation keyframes, M waypoints,
+# X plug-in numbers (jaxtvfc.kinds.plugin_layout).
+_SYMBOLS = ("N", "n", "E", "K", "M", "X")
 
 # How a value is written in a scenario file (documented in docs/scenario.md, "Shapes of numbers").
 FORMS = {
@@ -360,6 +361,11 @@ class Params(NamedTuple):
     xhat0: Annotated[AgentVector, Decl(
         "initial.xhat0", ("N", "n"), None, "initial estimates", unit="m", form="agent_array",
         default_doc="`x0` (after `offset`)")]
+    # plug-ins: jaxtvfc.extend
+    plugin_numbers: Annotated[Float[Array, " n_plugin"], Decl(
+        "plugins.numbers", ("X",), None,
+        "the plug-in kinds' own numbers, each under its own key (`jaxtvfc.kinds.plugin_layout`); "
+        "empty without plug-ins", form="derived")]
 
 
 DECLS: dict[str, Decl] = {
@@ -413,7 +419,8 @@ def default_float_dtype():
 
 
 def _dims(cfg, n_keyframes: int = 1, n_waypoints: int = 2) -> dict:
-    return dict(N=cfg.n_agents, n=cfg.dim, E=cfg.n_edges, K=n_keyframes, M=n_waypoints)
+    return dict(N=cfg.n_agents, n=cfg.dim, E=cfg.n_edges, K=n_keyframes, M=n_waypoints,
+                X=int(getattr(cfg, "n_plugin_numbers", 0)))
 
 
 def _shape(decl: Decl, dims: dict) -> tuple[int, ...]:

@@ -27,6 +27,7 @@ import numpy as np
 
 import jaxtvfc.attacks as attacks
 import jaxtvfc.graph as graph
+import jaxtvfc.kinds as kinds
 import jaxtvfc.limits as limits
 import jaxtvfc.trajectories as trajectories
 from jaxtvfc.config import Config, Mode, Trajectory
@@ -132,12 +133,79 @@ def _schema() -> dict[str, dict[str, Decl]]:
              "tuning", "index", "metrics", "initial", "realism", "detector")
     schema: dict[str, dict[str, Decl]] = {s: {} for s in order}
     for _, d in _all_decls():
+        if d.section == "plugins":
+            continue  # Params.plugin_numbers: each plug-in number is its own key (add_plugin_keys)
         schema[d.section].setdefault(d.name, d)
     return schema
 
 
 SCHEMA: dict[str, dict[str, Decl]] = _schema()
-"""Section -> key -> declaration: every key a scenario file may hold (derived)."""
+"""Section -> key -> declaration: every key a scenario file may hold (derived; a loaded plug-in's
+numbers join their section, :func:`add_plugin_keys`)."""
+
+_PLUGIN_KEYS: dict[str, str] = {}  # key -> the plug-in kind that declared it
+
+
+def add_plugin_keys(kind: str, decls) -> None:
+    """Add a plug-in kind's own numbers to :data:`SCHEMA` (called when it registers).
+
+    Raises:
+        ScenarioError: a key that another declaration already holds.
+    """
+    for d in decls:
+        if d.section not in SCHEMA:
+            raise ScenarioError(d.key, f"plug-in numbers live in [detector], [gains] or [[attack]], not [{d.section}]")
+        owner = _PLUGIN_KEYS.get(d.key)
+        if (d.name in SCHEMA[d.section] and owner is None) or (owner is not None and owner != kind):
+            raise ScenarioError(d.key, f"is already declared{f' by the plug-in kind {owner!r}' if owner else ''}: "
+                                "a plug-in number needs a key of its own")
+    for d in decls:
+        SCHEMA[d.section][d.name] = d
+        _PLUGIN_KEYS[d.key] = kind
+
+
+def load_plugins(names, field: str = "plugins") -> None:
+    """Import the plug-in modules ``names`` (each registers its kinds through :mod:`jaxtvfc.extend`).
+
+    Raises:
+        ScenarioError: on ``plugins[i]``: not a list of module names, or a module that cannot be
+            imported (with the import's own message).
+    """
+    import importlib
+
+    if isinstance(names, str) or not isinstance(names, (list, tuple)):
+        raise ScenarioError(field, f"must be a list of importable module names, got {names!r}")
+    for i, name in enumerate(names):
+        if not isinstance(name, str) or not name:
+            raise ScenarioError(f"{field}[{i}]", f"must be a module name, got {name!r}")
+        try:
+            importlib.import_module(name)
+        except ScenarioError:
+            raise
+        except Exception as err:  # noqa: BLE001 - any import failure of user code is reported, named
+            raise ScenarioError(f"{field}[{i}]", f"cannot import plug-in module {name!r}: "
+                                f"{type(err).__name__}: {err}") from None
+
+
+def _plugin_numbers(spec: dict, cfg: Config, attack_rows: dict) -> Optional[np.ndarray]:
+    """``Params.plugin_numbers`` from the file: each plug-in number under its own key (a
+    ``[[attack]]`` number per table, on its agent's row), else its declared default."""
+    layout = kinds.plugin_layout(cfg)
+    if not layout:
+        return None
+    out = np.zeros(sum(s.size for s in layout))
+    N, n = cfg.n_agents, cfg.dim
+    for slot in layout:
+        d = slot.decl
+        val = np.broadcast_to(np.asarray(d.default, dtype=float), (slot.size,)).copy()
+        if d.section == "attack":
+            for q, (i, table) in attack_rows.items():
+                if d.name in table:
+                    val[i] = _num(f"attack[{q}].{d.name}", table[d.name], d)
+        elif d.name in spec.get(d.section, {}):
+            val[:] = np.asarray(_read(d.key, d, spec[d.section][d.name], N, n), dtype=float).reshape(-1)
+        out[slot.offset:slot.offset + slot.size] = val
+    return out
 
 _TOML_FIELD: dict[str, str] = {n: d.key for n, d in _all_decls() if n is not None and "[]" not in d.key}
 
@@ -423,6 +491,13 @@ def _build_attacks(spec: dict, N: int, n: int, ov: dict):
     return tables, kinds
 
 
+def _attack_rows(spec: dict, N: int) -> dict:
+    """Table index q -> (agent row, table) of the ``[[attack]]`` tables (already checked)."""
+    tables = spec.get("attack", [])
+    tables = [tables] if isinstance(tables, dict) else tables
+    return {q: (_agent_index(f"attack[{q}].agent", a["agent"], N), a) for q, a in enumerate(tables)}
+
+
 def _attack_structure(plain: dict, ov: dict) -> dict:
     """The attack machinery the ``[[attack]]`` tables need compiled in (Config flags), at least.
 
@@ -454,6 +529,9 @@ def build_scenario(spec: dict[str, Any], *, host: bool = False) -> Scenario:
     """
     if not isinstance(spec, dict):
         raise ScenarioError("<root>", "a scenario must be a table")
+    if "plugins" in spec:
+        load_plugins(spec["plugins"])
+        spec = {k: v for k, v in spec.items() if k != "plugins"}
     for section, table in spec.items():
         if section not in SCHEMA:
             raise ScenarioError(section, f"unknown section{did_you_mean(section, SCHEMA)}; "
@@ -499,6 +577,8 @@ def build_scenario(spec: dict[str, Any], *, host: bool = False) -> Scenario:
     attack_tables, attack_kinds = _build_attacks(spec, N, n, ov)
     plain = {f: config_value(f) for f, d in cdecl.items() if d.form in ("int", "bool", "number")}
     plain.update(_attack_structure(plain, ov))
+    plain["attack_plugins"] = tuple(dict.fromkeys(
+        k for _, k, _ in attack_kinds if k in kinds.ATTACKS and kinds.ATTACKS[k].plugin is not None))
 
     with _toml_fields():
         cfg = Config(
@@ -506,8 +586,12 @@ def build_scenario(spec: dict[str, Any], *, host: bool = False) -> Scenario:
             mode=cast(Any, spec.get("scenario", {}).get("mode", Mode.NONE.value)),  # names: Config checks them
             trajectory=cast(Any, traj_kind),
             detector=cast(Any, spec.get("detector", {}).get("kind", cdecl["detector"].default.value)),
+            control_law=spec.get("scenario", {}).get("control_law", "paper"),
             **plain,
         )
+    plug = _plugin_numbers(spec, cfg, _attack_rows(spec, N))
+    if plug is not None:
+        ov["plugin_numbers"] = plug
     # x0, v0, xhat0 default to the desired motion at t = 0; the offset moves x0 (given or not).
     offset = _vector("initial.offset", spec.get("initial", {}).get("offset", 0.0), n)
     x0, xhat0 = ov.pop("x0", None), ov.pop("xhat0", None)

@@ -34,6 +34,7 @@ import jaxtvfc.controller as controller
 import jaxtvfc.detector as detector
 import jaxtvfc.estimator as estimator
 import jaxtvfc.graph as graph
+import jaxtvfc.kinds as kinds
 from jaxtvfc._linalg import small_sum
 from jaxtvfc._types import AgentScalar, AgentVector, Array, EdgeVector, Float, Int
 from jaxtvfc.config import Config, Params
@@ -200,29 +201,7 @@ def sensors_step(
         cfg, params, x_s - desired_sensed[0], v_s - desired_sensed[1], kappa_att
     )
     active = attacks.attack_active(params, t)
-    atk = state.attack
-    source = None
-    if cfg.replay_buffer > 0:
-        atk_replay, source = attacks.replay_step(cfg, params, atk.replay, k, x_s)
-        atk = atk._replace(replay=atk_replay)
-    gps_clean = attacks.deceive(params, t, x_s, xi_att, active, source)
-    if cfg.attack_walk:
-        assert noise.walk is not None  # drawn whenever cfg.attack_walk (jaxtvfc.noise)
-        walk = attacks.walk_step(params, atk.walk, active, noise.walk, cfg.dt)
-        atk = atk._replace(walk=walk)
-        gps_clean = gps_clean + active[:, None] * walk
-    if cfg.attack_stealth:
-        if filter_view is None:
-            raise ValueError("Config.attack_stealth needs sensors_step(..., filter_view=(eif, detector, dt))")
-        eif, det_state, dt_f = filter_view
-        b = params.velocity_blend
-        v_used = b * (v_s + params.noise_vel[None] * noise.vel) + (1.0 - b) * eif.velocity_prev
-        prior = estimator.eif_predict(cfg, params, eif.position, eif.info_matrix, v_used, dt_f)
-        metric, budget = detector.stealth_budget(cfg, params, det_state, prior)
-        mu0 = gps_clean + active[:, None] * atk.drift - prior[0]
-        drift = attacks.stealth_step(cfg, params, atk.drift, mu0, metric, budget, active)
-        atk = atk._replace(drift=drift)
-        gps_clean = gps_clean + active[:, None] * drift
+    gps_clean, atk = _attack_reading(cfg, params, state.attack, k, t, x_s, v_s, xi_att, active, noise, filter_view)
 
     # Noise, then sample-and-hold.
     rel_sum, rel_wsum, relvel_wsum = relative_noise(cfg, params, noise)
@@ -241,3 +220,46 @@ def sensors_step(
     else:
         readings = fresh
     return SensorState(readings, hist_x, hist_v, atk), active
+
+
+def _attack_reading(cfg: Config, params: Params, atk, k, t, x_s, v_s, xi_att, active, noise: NoiseSample,
+                    filter_view: Optional[tuple]):
+    """The noise-free GPS reading of every agent: the attack kinds' ``"source"`` stages, the
+    deception formula (:func:`jaxtvfc.attacks.deceive`), then their ``"reading"`` stages, each
+    kind's record from :data:`jaxtvfc.kinds.ATTACKS` (only those the Config compiles in).
+
+    Returns:
+        ``(gps_clean, new_attack_state)``.
+    """
+    filter_prior = budget_fn = None
+    if filter_view is not None:
+        eif, det_state, dt_f = filter_view
+
+        def filter_prior():
+            b = params.velocity_blend
+            v_used = b * (v_s + params.noise_vel[None] * noise.vel) + (1.0 - b) * eif.velocity_prev
+            return estimator.eif_predict(cfg, params, eif.position, eif.info_matrix, v_used, dt_f)
+
+        def budget_fn(prior):
+            return detector.stealth_budget(cfg, params, det_state, prior)
+
+    p = kinds.numbers(cfg, params)
+
+    def run(kind, reading):
+        nonlocal atk
+        inp = kinds.AttackInput(k, t, x_s, v_s, xi_att, active, reading, noise, filter_prior, budget_fn)
+        if kind.plugin is None:
+            new, out = kind.step(cfg, p, getattr(atk, kind.slot), inp)
+            atk = atk._replace(**{kind.slot: new})
+        else:
+            new, out = kind.step(cfg, p, atk.ext[kind.name], inp)
+            atk = atk._replace(ext={**atk.ext, kind.name: new})
+        return out
+
+    source = None
+    for kind in kinds.attack_stages(cfg, "source"):
+        source = run(kind, source)
+    gps_clean = attacks.deceive(params, t, x_s, xi_att, active, source)
+    for kind in kinds.attack_stages(cfg, "reading"):
+        gps_clean = run(kind, gps_clean)
+    return gps_clean, atk

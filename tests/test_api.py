@@ -25,7 +25,9 @@ MODULES = {
     "dynamics",
     "errors",
     "estimator",
+    "extend",
     "graph",
+    "kinds",
     "metrics",
     "noise",
     "scenario",
@@ -82,6 +84,8 @@ MODULE_ALL = {
     "detector": {
         "DetectorOut",
         "DetectorState",
+        "StealthForms",
+        "decide",
         "detector_step",
         "gps_quality",
         "idle_output",

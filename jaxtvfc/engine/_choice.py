@@ -13,6 +13,7 @@ import jax.random as jr
 from jaxtvfc._simulate import attacked_step, init_sim
 from jaxtvfc.config import Config
 import jaxtvfc.engine._soa as _soa
+import jaxtvfc.kinds as kinds
 from jaxtvfc.engine._options import ENGINES, EngineError
 from jaxtvfc.noise import draw_noise
 
@@ -45,6 +46,32 @@ def step_element_ops(cfg: Config) -> int:
         lambda pp, s, zz: attacked_step(cfg, pp, s.system, s.metrics, s.step, zz, 1.0), p, st, z)
 
 
+@functools.lru_cache(maxsize=64)
+def plugin_unhandled(cfg: Config) -> frozenset:
+    """The primitives of ``cfg``'s attacked step the ``soa`` engine cannot scalarize (checked for
+    Configs with plug-in kinds only: the built-ins are covered by construction, ``tests/test_soa.py``)."""
+    from jaxtvfc.defaults import default_params
+
+    p = default_params(cfg)
+    st = init_sim(cfg, p)
+    z = jax.eval_shape(lambda: draw_noise(cfg, jr.key(0), jnp.zeros((), jnp.int32), p.x0.dtype))
+    return _soa.unhandled(lambda pp, s, zz: attacked_step(cfg, pp, s.system, s.metrics, s.step, zz, 1.0), p, st, z)
+
+
+def engine_for(cfg: Config, kind: str) -> str:
+    """``kind``, except that a Config with plug-in kinds whose primitives ``soa`` does not cover
+    runs on ``vmap`` (said once, :class:`jaxtvfc.extend.PluginFallbackWarning`)."""
+    if kind != "soa" or not kinds.uses_plugins(cfg):
+        return kind
+    missing = plugin_unhandled(cfg)
+    if not missing:
+        return kind
+    from jaxtvfc.extend import warn_fallback
+
+    warn_fallback(cfg, missing)
+    return "vmap"
+
+
 def choose_engine(cfg: Config, work: Optional[float] = None) -> str:
     """The engine for ``cfg``: ``"soa"`` unless the unrolled step would exceed
     :data:`SOA_MAX_ELEMENT_OPS`, or the call's ``work`` (agent-steps) is below
@@ -58,9 +85,9 @@ def choose_engine(cfg: Config, work: Optional[float] = None) -> str:
     if forced:
         if forced not in ENGINES:
             raise EngineError(f"{ENGINE_ENV} must be one of {', '.join(ENGINES)}, got {forced!r}")
-        return forced
+        return engine_for(cfg, forced)
     if step_element_ops(cfg) > SOA_MAX_ELEMENT_OPS:
         return "vmap"
     if work is not None and work < SOA_MIN_WORK:
         return "vmap"
-    return "soa"
+    return engine_for(cfg, "soa")
