@@ -211,9 +211,11 @@ class AttackState(NamedTuple):
 def init_attack(cfg, params: Params) -> AttackState:
     """The attacker at :math:`t = 0`: each kind's machinery its ``init`` (no bias yet; the replay
     buffer filled with ``x0``; zero-size where the Config does not compile it in)."""
-    slots = {a.slot: a.init(cfg, params) for a in kinds.ATTACKS.values() if a.slot is not None and a.plugin is None}
+    slots = {a.slot: a.init(cfg, params) for a in kinds.ATTACKS.values()
+             if a.slot is not None and a.init is not None and a.plugin is None}
     p = kinds.numbers(cfg, params)
-    ext = {a.name: a.init(cfg, p) for a in kinds.plugin_kinds(cfg) if a.name in getattr(cfg, "attack_plugins", ())}
+    ext = {a.name: a.init(cfg, p) for a in kinds.plugin_kinds(cfg)
+           if isinstance(a, kinds.AttackKind) and a.init is not None}
     return AttackState(ext=ext, **slots)
 
 

@@ -209,7 +209,8 @@ class Config:
         form="choice", default_doc="`paper`"))
     attack_plugins: tuple[str, ...] = _decl(Decl(
         "scenario.attack_plugins", (), (),
-        "plug-in attack kinds compiled in (set by the loader from the `[[attack]]` tables' kinds)",
+        "plug-in attack kinds compiled in (the loader adds the `[[attack]]` tables' kinds; give more so "
+        "that a sweep over attack kinds shares one kernel)",
         form="derived", type_doc="list of kind names", default_doc="`[]`"))
     relax: bool = _decl(Decl(
         "scenario.relax", (), False,

@@ -398,7 +398,7 @@ def resilient_update(
     cfg: Config,
     params: Params,
     state: estimator.EIFState,
-    det_state: DetectorState,
+    det_state: Any,
     velocity: AgentVector,
     gps: AgentVector,
     pseudo_sum: AgentVector,

@@ -43,7 +43,6 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import math
-import sys
 import warnings
 from typing import Any, Optional, Protocol, Sequence, runtime_checkable
 
@@ -238,7 +237,7 @@ def register(obj, *, module: Optional[str] = None):
 
     Args:
         obj: the kind (class or instance) with ``name``, ``numbers`` and its protocol's functions.
-        module: the plug-in's module name in messages (default: the caller's module).
+        module: the plug-in's module name in messages (default: the module defining ``obj``).
 
     Returns:
         ``obj`` (so it may decorate a class).
@@ -246,9 +245,8 @@ def register(obj, *, module: Optional[str] = None):
     Raises:
         PluginError: naming ``module:name`` and the rule broken (see the module docstring).
     """
-    if module is None:
-        frame = sys._getframe(1)
-        module = str(frame.f_globals.get("__name__", "?"))
+    if module is None:  # the module that defines the kind (a class, or an instance's class)
+        module = str(getattr(obj, "__module__", None) or getattr(type(obj), "__module__", "?"))
     mech = _mechanism(obj)
     name = getattr(obj, "name", None)
     who = f"{module}:{name}"

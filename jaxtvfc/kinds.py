@@ -18,17 +18,20 @@ public extension API (``docs/extending.md``), and runs through the very same rec
   transforms the true position the formula reads, ``"reading"`` transforms the reading after it).
 * :class:`ControlLaw`: the input ``eq:control:input`` from the global and local terms.
 
-This module sits just above :mod:`jaxtvfc.params` (it holds names and callables only) so that
+This module sits just above :mod:`jaxtvfc.params` (it holds names, callables and the plug-in
+numbers' layout) so that
 :class:`~jaxtvfc.config.Config` can check a kind's name against the registry.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple, Optional
 
 from jaxtvfc.errors import ScenarioError
+from jaxtvfc.params import Params
 
 __all__ = [
     "ATTACKS", "AttackInput", "AttackKind", "CONTROL_LAWS", "ControlInput", "ControlLaw", "DETECTORS",
@@ -299,37 +302,36 @@ def plugin_layout(cfg) -> tuple[Slot, ...]:
     return tuple(out)
 
 
+@functools.lru_cache(maxsize=256)
+def _view_class(own: tuple):
+    """A :class:`~jaxtvfc.params.Params` subclass answering the plug-in numbers ``own``
+    (``(name, offset, size, per_agent)`` each) by name (one class per layout)."""
+
+    table = {name: (o, size, per_agent) for name, o, size, per_agent in own}
+
+    def __getattr__(self, name: str):
+        if name not in table:
+            raise AttributeError(f"Params has no field or plug-in number {name!r}")
+        o, size, per_agent = table[name]
+        leaf = self.plugin_numbers
+        return leaf[o:o + size] if per_agent else leaf[o]
+
+    return type("Numbers", (Params,), {"__slots__": (), "__getattr__": __getattr__, "own": own,
+                                       "__doc__": Numbers.__doc__})
+
+
 class Numbers:
     """A Params seen with the plug-in numbers of its Config by name: every kind's functions get
     one (``p.chi`` is ``params.chi``; ``p.<name>`` a plug-in's own number, sliced out of
-    ``params.plugin_numbers`` with its declared shape)."""
-
-    __slots__ = ("_params", "_own")
-
-    def __init__(self, params, own: dict):
-        self._params = params
-        self._own = own
-
-    def __getattr__(self, name: str):
-        own = object.__getattribute__(self, "_own")
-        params = object.__getattribute__(self, "_params")
-        if name in own:
-            slot = own[name]
-            leaf = params.plugin_numbers
-            return leaf[slot.offset] if slot.size == 1 and tuple(slot.decl.shape) != ("N",) else \
-                leaf[slot.offset:slot.offset + slot.size]
-        return getattr(params, name)
-
-    @property
-    def params(self):
-        """The underlying Params."""
-        return object.__getattribute__(self, "_params")
+    ``params.plugin_numbers`` with its declared shape). It *is* a Params (a subclass per layout,
+    :func:`numbers`), so everything typed for Params takes it."""
 
 
 def numbers(cfg, params) -> Any:
     """The :class:`Numbers` view of ``params`` for ``cfg`` (``params`` itself without plug-ins, so
     the built-in kinds' programs stay what they were)."""
     layout = plugin_layout(cfg)
-    if not layout or isinstance(params, Numbers):
+    if not layout or hasattr(type(params), "own"):
         return params
-    return Numbers(params, {s.decl.name: s for s in layout})
+    cls = _view_class(tuple((s.decl.name, s.offset, s.size, tuple(s.decl.shape) == ("N",)) for s in layout))
+    return cls(*params)

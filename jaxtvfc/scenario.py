@@ -577,8 +577,11 @@ def build_scenario(spec: dict[str, Any], *, host: bool = False) -> Scenario:
     attack_tables, attack_kinds = _build_attacks(spec, N, n, ov)
     plain = {f: config_value(f) for f, d in cdecl.items() if d.form in ("int", "bool", "number")}
     plain.update(_attack_structure(plain, ov))
-    plain["attack_plugins"] = tuple(dict.fromkeys(
-        k for _, k, _ in attack_kinds if k in kinds.ATTACKS and kinds.ATTACKS[k].plugin is not None))
+    asked = spec.get("scenario", {}).get("attack_plugins", [])  # compiled in beyond the tables' (a sweep's zoo)
+    if not isinstance(asked, (list, tuple)) or not all(isinstance(a, str) for a in asked):
+        raise ScenarioError("scenario.attack_plugins", f"must be a list of plug-in attack kinds, got {asked!r}")
+    plain["attack_plugins"] = tuple(dict.fromkeys([*asked, *(
+        k for _, k, _ in attack_kinds if k in kinds.ATTACKS and kinds.ATTACKS[k].plugin is not None)]))
 
     with _toml_fields():
         cfg = Config(
@@ -712,6 +715,8 @@ def schema_markdown(section: str) -> str:
     keys = KEYFRAME_KEYS if section == "keyframe" else SCHEMA[section]
     rows = ["| key | type | unit | default | meaning |", "|---|---|---|---|---|"]
     for name, d in keys.items():
+        if d.key in _PLUGIN_KEYS:
+            continue  # a loaded plug-in's numbers are documented by the plug-in (docs/extending.md)
         rows.append(f"| `{name}` | {_type_text(d)} | {d.unit} | {_default_text(d)} | {d.doc} |")
     return "\n".join(rows) + "\n"
 

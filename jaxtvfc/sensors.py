@@ -24,6 +24,7 @@ Interface (STYLE C9): :func:`init_sensors` ``(cfg, params) -> SensorState`` and
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple, Optional
 
 import jax.numpy as jnp
@@ -231,17 +232,20 @@ def _attack_reading(cfg: Config, params: Params, atk, k, t, x_s, v_s, xi_att, ac
     Returns:
         ``(gps_clean, new_attack_state)``.
     """
-    filter_prior = budget_fn = None
+    filter_prior: Optional[Callable] = None
+    budget_fn: Optional[Callable] = None
     if filter_view is not None:
         eif, det_state, dt_f = filter_view
 
-        def filter_prior():
+        def _prior():
             b = params.velocity_blend
             v_used = b * (v_s + params.noise_vel[None] * noise.vel) + (1.0 - b) * eif.velocity_prev
             return estimator.eif_predict(cfg, params, eif.position, eif.info_matrix, v_used, dt_f)
 
-        def budget_fn(prior):
+        def _budget(prior):
             return detector.stealth_budget(cfg, params, det_state, prior)
+
+        filter_prior, budget_fn = _prior, _budget
 
     p = kinds.numbers(cfg, params)
 

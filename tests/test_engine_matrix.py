@@ -101,3 +101,56 @@ def test_soa_equals_vmap(case):
             np.testing.assert_array_equal(a, b, err_msg=f)
     # The attack kinds do act differently (not a vacuous comparison).
     assert any(np.ptp(np.asarray(getattr(soa, f), float)) > 0 for f in soa._fields)
+
+
+from tests.test_extend import _sections, registry  # noqa: E402,F401  (the plug-in kinds' fixture)
+
+
+def _plugin_case(iso: bool):
+    """Both example plug-ins (SPRT detector, oscillating spoof) on 3 agents, 8 steps; a batch of
+    4 variants differing in the plug-ins' own numbers and in a built-in attack number."""
+    sc = jaxtvfc.make_scenario(**_sections(
+        scenario=dict(n_agents=3, dim=2, dt=DT, duration=DT * STEPS, mode="cl_gain", record_every=0,
+                      isotropic_filter=iso),
+        attack=[dict(agent=1, kind="oscillating", t_start=0.02, osc_amplitude=0.05, osc_period=0.04),
+                dict(agent=2, kind="additive", t_start=0.03, bias=[-1.0, 0.5])]))
+    p = engine.broadcast_params(sc.params, 4)
+    scale = np.array([[1.0], [1.5], [0.5], [2.0]])
+    return sc.config, p._replace(plugin_numbers=p.plugin_numbers * scale,
+                                 attack_bias=p.attack_bias * scale[:, :, None])
+
+
+def _assert_same(a, b):
+    for f in a._fields:
+        x, y = np.asarray(getattr(a, f)), np.asarray(getattr(b, f))
+        if np.issubdtype(x.dtype, np.floating):
+            np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-12, err_msg=f)
+        else:
+            np.testing.assert_array_equal(x, y, err_msg=f)
+
+
+@pytest.mark.usefixtures("registry")
+def test_soa_equals_vmap_with_plugins():
+    cfg, p = _plugin_case(iso=True)
+    assert not engine._choice.plugin_unhandled(cfg)  # covered: soa runs it
+    got = {kind: engine.run(cfg, p, jr.key(5), engine=kind).summary for kind in engine.ENGINES}
+    _assert_same(got["soa"], got["vmap"])
+    assert np.ptp(np.asarray(got["soa"].restoration_window)) > 0  # the plug-in numbers do act
+
+
+@pytest.mark.usefixtures("registry")
+def test_uncovered_plugin_falls_back_to_vmap_saying_so_once():
+    import warnings
+
+    from jaxtvfc import extend
+
+    cfg, p = _plugin_case(iso=False)  # the SPRT's general-filter path calls jnp.linalg.inv
+    assert engine._choice.plugin_unhandled(cfg)
+    with pytest.warns(extend.PluginFallbackWarning, match=r"examples\.plugins\.sprt:sprt.*running it with 'vmap'"):
+        soa = engine.run(cfg, p, jr.key(5), engine="soa").summary
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        again = engine.run(cfg, p, jr.key(5), engine="soa").summary  # said once
+    vm = engine.run(cfg, p, jr.key(5), engine="vmap").summary
+    _assert_same(soa, vm)
+    _assert_same(again, vm)

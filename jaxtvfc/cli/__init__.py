@@ -75,6 +75,9 @@ def make_parser() -> argparse.ArgumentParser:
         description="Resilient time-varying formation tracking under GPS deception attacks (JAX).",
     )
     parser.add_argument("--version", action="version", version=f"jaxtvfc {_version()}")
+    parser.add_argument("--plugin", action="append", default=[], metavar="MODULE",
+                        help="import a plug-in module (its detector, attack or control-law kinds; "
+                             "docs/extending.md) before the command runs; repeatable")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for cmd in COMMANDS:
@@ -112,6 +115,10 @@ def main(argv=None) -> int:
         from jaxtvfc.resources import configure_process
 
         configure_process()  # one host device per core and the SIMD width, before JAX's backend starts
+        from jaxtvfc import extend
+
+        extend.load_entry_points()  # installed packages' plug-ins (group jaxtvfc.plugins)
+        extend.load_plugins(getattr(args, "plugin", []), field="--plugin")
         return int(args._run(args) or 0)
     except JaxtvfcError as err:
         return report_error(err)

@@ -139,7 +139,7 @@ def sensitivity_report(doc, sc, keys, objective: str, seeds: int = 1, seed: int 
     _check_objective(objective)
     idx = S.OBJECTIVES.index(objective)
     cfg, p0 = sc.config, sc.params
-    inputs = S.resolve_keys(doc, p0, keys)
+    inputs = S.resolve_keys(doc, p0, keys, cfg=cfg)
     theta0 = jnp.concatenate([jnp.asarray(k.value, p0.x0.dtype) for k in inputs])
     n_in = int(theta0.size)
     used = S.choose_mode(n_in, 1) if mode == "auto" else mode

@@ -359,8 +359,40 @@ def check_wrt_key(key: str) -> tuple[str, Optional[int]]:
     return leaf, q
 
 
-def resolve_keys(doc: dict, params: Params, keys: Sequence[str]) -> list[KeyInput]:
-    """Map dotted scenario keys to their inputs (see the module docstring).
+def _plugin_input(doc: dict, params: Params, key: str, cfg) -> Optional[KeyInput]:
+    """A plug-in number's input (an entry of ``Params.plugin_numbers``), or ``None`` for other keys."""
+    import re
+
+    import jaxtvfc.kinds as kinds
+
+    norm = re.sub(r"^attack\[\d+\]", "attack[]", key)
+    if cfg is None:
+        from jaxtvfc.scenario import build_scenario
+
+        cfg = build_scenario(dict(doc)).config
+    slots = [s for s in kinds.plugin_layout(cfg) if s.decl.key == norm]
+    if not slots:
+        return None
+    slot = slots[0]
+    arr = np.asarray(params.plugin_numbers, dtype=float)
+    if norm.startswith("attack[]"):
+        q = int(key[len("attack["):key.index("]")])
+        rows = attack_rows(doc, params.x0.shape[0])
+        if q >= len(rows):
+            raise ScenarioError(key, f"the scenario has {len(rows)} [[attack]] table(s)")
+        row = slot.offset + rows[q]
+    elif slot.size == 1:
+        row = slot.offset
+    else:
+        raise ScenarioError(key, "a per-agent plug-in number outside [[attack]] is not differentiable here; "
+                            "declare it per table (an attack) or as one number")
+    return KeyInput(key, "plugin_numbers", row, "row", np.atleast_1d(arr[row]), (key,))
+
+
+def resolve_keys(doc: dict, params: Params, keys: Sequence[str], cfg=None) -> list[KeyInput]:
+    """Map dotted scenario keys to their inputs (see the module docstring). A plug-in's own
+    number (``detector.<name>``, ``attack[q].<name>``, ``gains.<name>``; ``cfg`` gives its
+    layout, else it is read from ``doc``) is its entry of ``Params.plugin_numbers``.
 
     Raises:
         ScenarioError: an unknown key or a flag (:func:`check_wrt_key`), or an attack table the
@@ -369,6 +401,10 @@ def resolve_keys(doc: dict, params: Params, keys: Sequence[str]) -> list[KeyInpu
     rows = attack_rows(doc, params.x0.shape[0])
     out = []
     for key in keys:
+        plug = _plugin_input(doc, params, key, cfg) if params.plugin_numbers.size else None
+        if plug is not None:
+            out.append(plug)
+            continue
         leaf, q = check_wrt_key(key)
         arr = np.asarray(getattr(params, leaf), dtype=float)
         if q is not None:
