@@ -254,3 +254,32 @@ def test_sprt_stealth_rule_puts_the_statistic_on_its_target(registry):
     _, out = detector.detector_step(cfg, p, state, prior, prior, x + jnp.asarray(mu))
     target = np.asarray(p.attack_stealth_target) * np.log((1 - 0.1) / 1e-3)
     np.testing.assert_allclose(np.asarray(out.statistic)[0], target[0], rtol=1e-9)
+
+
+class _Mixing:
+    """A control-law plug-in: eq:control:input with the global term weighted by mix."""
+
+    name = "mixing"
+    numbers = (extend.Number("mix", 1.0, "weight of the global term", lo=0.0),)
+
+    @staticmethod
+    def control(cfg, p, inp):
+        return inp.h_ddot - jnp.einsum("kij,kj->ki", p.sigma, inp.v_err) \
+            - p.mix * inp.kappa_g[:, None] * inp.f_global - p.kappa_f * inp.f_local
+
+
+def test_control_law_plugin_reproduces_the_paper_law_at_mix_1(registry):
+    """At mix = 1 the plug-in is eq:control:input (controller.paper_law): the same closed loop as
+    the built-in law to rounding; at mix = 0.5 it is not (so the comparison can fail)."""
+    import tests.tiny as tiny
+
+    extend.register(_Mixing, module="tests.test_extend")
+    base = tiny.scenario("2d_cl_gain_iso")
+    ref = np.asarray(jaxtvfc.simulate(base, seed=2).trajectory.position)
+    sc = jaxtvfc.make_scenario(**{**tiny.sections("2d_cl_gain_iso"),
+                                  "scenario": {**tiny.sections("2d_cl_gain_iso")["scenario"], "control_law": "mixing"}})
+    assert sc.config.control_law == "mixing" and sc.params.plugin_numbers.shape == (1,)
+    got = np.asarray(jaxtvfc.simulate(sc, seed=2).trajectory.position)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
+    half = jaxtvfc.with_params(sc, plugin_numbers=[0.5])
+    assert np.max(np.abs(np.asarray(jaxtvfc.simulate(half, seed=2).trajectory.position) - ref)) > 1e-6
