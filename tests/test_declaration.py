@@ -42,6 +42,9 @@ def test_every_params_leaf_is_declared_once_with_a_loadable_key():
     assert tuple(DECLS) == Params._fields
     keys = {d.key for d in DECLS.values()}
     for name, d in DECLS.items():
+        if name == "plugin_numbers":  # no key of its own: each plug-in number is its own key (test_extend.py)
+            assert d.section not in SCHEMA and d.doc
+            continue
         assert d.section in SCHEMA and d.name in SCHEMA[d.section], name
         assert d.doc, name
         assert name in section_fields(d.section)
