@@ -71,6 +71,7 @@ extra forward recomputation).
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable, Sequence
 from typing import NamedTuple, Optional
 
@@ -324,6 +325,8 @@ def differentiable_keys() -> list[str]:
     ``detector.reset``)."""
     out = []
     for leaf, d in DECLS.items():
+        if leaf == "plugin_numbers":
+            continue  # no key of its own: each plug-in number is its own key (resolve_keys)
         if d.allowed is None and _leaf_of(d.key) == leaf:
             out.append(d.key.replace("attack[]", "attack[q]"))
     return out
@@ -345,6 +348,11 @@ def check_wrt_key(key: str) -> tuple[str, Optional[int]]:
             scenario number at all.
     """
     allowed = ", ".join(differentiable_keys())
+    from jaxtvfc.scenario import _PLUGIN_KEYS
+
+    if re.sub(r"^attack\[\d+\]", "attack[]", key) in _PLUGIN_KEYS:
+        raise ScenarioError(key, "a plug-in's number: the scenario form of jaxtvfc sensitivity (a scenario file) "
+                            "differentiates it; this path takes the built-in keys only: " + allowed)
     try:
         leaf, q = leaf_of_key(key)
     except ScenarioError:
@@ -361,8 +369,6 @@ def check_wrt_key(key: str) -> tuple[str, Optional[int]]:
 
 def _plugin_input(doc: dict, params: Params, key: str, cfg) -> Optional[KeyInput]:
     """A plug-in number's input (an entry of ``Params.plugin_numbers``), or ``None`` for other keys."""
-    import re
-
     import jaxtvfc.kinds as kinds
 
     norm = re.sub(r"^attack\[\d+\]", "attack[]", key)
