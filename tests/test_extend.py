@@ -205,8 +205,8 @@ def test_loading_from_a_scenario_the_cli_and_entry_points(registry, monkeypatch,
 @pytest.mark.slow
 def test_plugins_in_sweep_both_engines_report_and_sensitivity(registry, tmp_path, monkeypatch):
     """What docs/extending.md shows: the example spec swept on both engines (equal tables), its
-    report page naming the plug-ins' own keys, and d mean_kl / d sprt_lambda against central
-    differences (the scenario form of jaxtvfc sensitivity)."""
+    report page naming the plug-ins' own keys, and d mean_kl w.r.t. the plug-ins' own numbers
+    against central differences (the scenario form and the sweep form of jaxtvfc sensitivity)."""
     import json
     from pathlib import Path
 
@@ -237,6 +237,12 @@ def test_plugins_in_sweep_both_engines_report_and_sensitivity(registry, tmp_path
     rows = json.loads((tmp_path / "s.json").read_text())["rows"]
     row = rows[0]
     assert abs(row["derivative"] - row["fd"]) <= 1e-6 * abs(row["fd"]) and abs(row["fd"]) > 0.1
+    # The sweep form: d mean_kl / d (each plug-in's own number) at every row, central differences at 2.
+    assert main(["sensitivity", "examples/plugins/sweep.toml", "--wrt", "detector.sprt_lambda,attack[0].osc_amplitude",
+                 "--objective", "mean_kl", "--check-fd", "--fd-points", "2", "--out", str(tmp_path / "sw")]) == 0
+    fd = pd.read_parquet(tmp_path / "sw" / "fd.parquet")
+    assert set(fd["input"]) == {"detector.sprt_lambda", "attack[0].osc_amplitude"}
+    assert (fd["rel_err"] < 1e-6).all() and (fd["fd"].abs() > 0.1).all()
 
 
 def test_sprt_stealth_rule_puts_the_statistic_on_its_target(registry):

@@ -140,6 +140,39 @@ def _attack_tables(doc: dict) -> list:
     return [tables] if isinstance(tables, dict) else list(tables)
 
 
+def _plugin_column(pl: Plan, key: str, tables: list) -> Optional[np.ndarray]:
+    """A plug-in number's index into ``Params.plugin_numbers`` for every variant (``None``: not a
+    plug-in key). Its slot follows each group's layout (:func:`jaxtvfc.kinds.plugin_layout`)."""
+    import re
+
+    import jaxtvfc.kinds as kinds
+    from jaxtvfc.scenario import _PLUGIN_KEYS
+
+    norm = re.sub(r"^attack\[\d+\]", "attack[]", key)
+    if norm not in _PLUGIN_KEYS:
+        return None
+    col = np.zeros(pl.n_variants, np.int64)
+    for g in pl.groups:
+        slots = [sl for sl in kinds.plugin_layout(g.config) if sl.decl.key == norm]
+        if not slots:
+            raise ScenarioError(key, f"group {g.index} does not compile the plug-in kind that declares it "
+                                f"({_PLUGIN_KEYS[norm]!r}): differentiate it over a spec whose groups all use it")
+        sl = slots[0]
+        if norm.startswith("attack[]"):
+            q = int(key[len("attack["):key.index("]")])
+            if q >= len(tables):
+                raise ScenarioError(key, f"the sweep's base scenario has {len(tables)} [[attack]] table(s)")
+            agent_key = f"attack[{q}].agent"
+            agents = (np.asarray(pl.variants[agent_key], dtype=np.int64) if agent_key in pl.variants.columns
+                      else np.full(pl.n_variants, int(tables[q]["agent"]), dtype=np.int64))
+            col[g.variants] = sl.offset + agents[g.variants] - 1
+        elif sl.size == 1:
+            col[g.variants] = sl.offset
+        else:
+            raise ScenarioError(key, "a per-agent plug-in number outside [[attack]] is not differentiable here")
+    return col
+
+
 def resolve_wrt(pl: Plan, keys: Sequence[str]) -> tuple[tuple[WrtInput, ...], dict[int, np.ndarray]]:
     """Map ``--wrt`` keys to inputs, and per group the agent row of each attack key per variant.
 
@@ -167,6 +200,11 @@ def resolve_wrt(pl: Plan, keys: Sequence[str]) -> tuple[tuple[WrtInput, ...], di
         if key in seen:
             raise ScenarioError(key, "given twice in --wrt")
         seen.add(key)
+        plug = _plugin_column(pl, key, tables)
+        if plug is not None:  # a plug-in's own number: its entry of Params.plugin_numbers, per variant
+            agent_cols.append(plug)
+            inputs.append(WrtInput(key, "plugin_numbers", "row", 1, len(agent_cols) - 1, (key,)))
+            continue
         leaf, q = S.check_wrt_key(key)
         shape = np.shape(getattr(g0.params, leaf))[1 if leaf in g0.varying else 0:]
         if q is not None:
