@@ -25,7 +25,9 @@ MODULES = {
     "dynamics",
     "errors",
     "estimator",
+    "extend",
     "graph",
+    "kinds",
     "metrics",
     "noise",
     "scenario",
@@ -84,6 +86,8 @@ MODULE_ALL = {
     "detector": {
         "DetectorOut",
         "DetectorState",
+        "StealthForms",
+        "decide",
         "detector_step",
         "gps_quality",
         "idle_output",
