@@ -167,24 +167,69 @@ def add_plugin_keys(kind: str, decls) -> None:
 def load_plugins(names, field: str = "plugins") -> None:
     """Import the plug-in modules ``names`` (each registers its kinds through :mod:`jaxtvfc.extend`).
 
+    An entry is an importable module name (``"mypkg.detectors"``) or the path of a Python file
+    (``"plugins/sprt.py"``; a file's ``plugins`` paths are relative to that file, see
+    :func:`read_toml`, else to the working directory). A file is imported once per process under
+    its stem as module name, so its kinds are named ``stem:kind`` in messages.
+
     Raises:
-        ScenarioError: on ``plugins[i]``: not a list of module names, or a module that cannot be
-            imported (with the import's own message).
+        ScenarioError: on ``plugins[i]``: not a list of module names or ``.py`` paths, a missing
+            file, or a module that cannot be imported (with the import's own message).
     """
     import importlib
 
     if isinstance(names, str) or not isinstance(names, (list, tuple)):
-        raise ScenarioError(field, f"must be a list of importable module names, got {names!r}")
+        raise ScenarioError(field, f"must be a list of importable module names or .py paths, got {names!r}")
     for i, name in enumerate(names):
         if not isinstance(name, str) or not name:
-            raise ScenarioError(f"{field}[{i}]", f"must be a module name, got {name!r}")
+            raise ScenarioError(f"{field}[{i}]", f"must be a module name or a .py path, got {name!r}")
         try:
-            importlib.import_module(name)
+            if name.endswith(".py"):
+                _import_file(name, f"{field}[{i}]")
+            else:
+                importlib.import_module(name)
         except ScenarioError:
             raise
         except Exception as err:  # noqa: BLE001 - any import failure of user code is reported, named
             raise ScenarioError(f"{field}[{i}]", f"cannot import plug-in module {name!r}: "
                                 f"{type(err).__name__}: {err}") from None
+
+
+def _import_file(name: str, field: str) -> None:
+    """Import the plug-in file ``name`` once (by its resolved path) under its stem."""
+    import importlib.util
+    import sys
+
+    path = Path(name).resolve()
+    if not path.is_file():
+        raise ScenarioError(field, f"no plug-in file {name!r} (resolved to {path})")
+    for mod in list(sys.modules.values()):  # already imported (by path, or by a module name)
+        f = getattr(mod, "__file__", None)
+        if f and f.endswith(path.name) and Path(f).resolve() == path:
+            return
+    stem = path.stem
+    if stem in sys.modules:  # another module owns the stem: keep both apart
+        stem = f"{stem}_{abs(hash(str(path))):x}"
+    spec = importlib.util.spec_from_file_location(stem, path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[stem] = module
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        sys.modules.pop(stem, None)
+        raise
+
+
+def resolve_plugin_paths(doc: dict, root) -> dict:
+    """``doc`` with the ``.py`` entries of its top-level ``plugins`` list made absolute against
+    ``root`` (the directory of the file it was read from); module names and absolute paths kept."""
+    names = doc.get("plugins") if isinstance(doc, dict) else None
+    if root is None or not isinstance(names, list):
+        return doc
+    out = [str((Path(root) / n).resolve()) if isinstance(n, str) and n.endswith(".py") and not Path(n).is_absolute()
+           else n for n in names]
+    return {**doc, "plugins": out}
 
 
 def _plugin_numbers(spec: dict, cfg: Config, attack_rows: dict) -> Optional[np.ndarray]:
@@ -630,9 +675,10 @@ def read_toml(path, what: str = "scenario file", error=ScenarioError) -> tuple[d
     except (OSError, UnicodeDecodeError) as err:
         raise error(str(p), f"cannot read {what} ({getattr(err, 'strerror', None) or err})") from None
     try:
-        return tomllib.loads(text), text
+        doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise error(str(p), f"TOML syntax error: {err}") from None
+    return resolve_plugin_paths(doc, p.parent), text
 
 
 def load_scenario(path) -> Scenario:

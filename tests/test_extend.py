@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import copy
 import sys
+from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -45,8 +46,27 @@ def registry():
         scenario_mod.SCHEMA[s].update(v)
     scenario_mod._PLUGIN_KEYS.clear()
     scenario_mod._PLUGIN_KEYS.update(keys)
-    for name in [m for m in sys.modules if m.startswith("examples.plugins")]:
-        del sys.modules[name]
+    plug_dir = (Path(__file__).resolve().parents[1] / "examples" / "plugins").as_posix()
+    for name, mod in list(sys.modules.items()):  # by module name, or imported from a .py path
+        if name.startswith("examples.plugins") or str(getattr(mod, "__file__", "") or "").startswith(plug_dir):
+            del sys.modules[name]
+
+
+def test_plugin_paths_are_relative_to_their_file(registry, tmp_path, monkeypatch):
+    """``plugins = ["sprt.py", ...]`` in ``examples/plugins/sweep.toml`` is read relative to that
+    file, from any working directory (the console script has no repository on ``sys.path``); a
+    missing file is refused naming its entry."""
+    from jaxtvfc.errors import ScenarioError
+
+    repo = Path(__file__).resolve().parents[1]
+    monkeypatch.chdir(tmp_path)
+    doc, _ = scenario_mod.read_toml(repo / "examples" / "plugins" / "sweep.toml")
+    assert doc["plugins"] == [str(repo / "examples" / "plugins" / f) for f in ("sprt.py", "oscillating.py")]
+    scenario_mod.load_plugins(doc["plugins"])
+    assert kinds.DETECTORS["sprt"].plugin == "sprt" and "oscillating" in kinds.ATTACKS
+    scenario_mod.load_plugins(doc["plugins"])  # a second load is a no-op, not a name clash
+    with pytest.raises(ScenarioError, match=r"plugins\[0\].*no plug-in file"):
+        scenario_mod.load_plugins(["nowhere/det.py"])
 
 
 def _sections(**over):

@@ -4,6 +4,7 @@
   (a detector the library lacks);
 * :mod:`examples.plugins.oscillating`: a slowly oscillating GPS spoof (an attack it lacks).
 
-Load them with ``plugins = ["examples.plugins.sprt", "examples.plugins.oscillating"]`` in a
-scenario or spec (run from the repository root, or put it on ``PYTHONPATH``).
+Load them with ``plugins = ["sprt.py", "oscillating.py"]`` in a scenario or spec (paths relative
+to that file, as in ``sweep.toml`` here), or by module name (``"examples.plugins.sprt"``) with the
+repository on ``PYTHONPATH``.
 """

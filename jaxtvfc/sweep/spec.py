@@ -42,7 +42,7 @@ from jaxtvfc.errors import ScenarioError, SweepError, did_you_mean
 from jaxtvfc.metrics import Summary
 from jaxtvfc.noise import NOISE_MODES  # the one vocabulary: common, independent, hash
 from jaxtvfc.params import Params
-from jaxtvfc.scenario import KEYFRAME_KEYS, SCHEMA, Scenario, build_scenario, load_plugins, read_toml
+from jaxtvfc.scenario import KEYFRAME_KEYS, SCHEMA, Scenario, build_scenario, load_plugins, read_toml, resolve_plugin_paths
 import jaxtvfc.sweep.store as store
 
 __all__ = [
@@ -497,6 +497,7 @@ def parse_spec(doc: dict, root: Optional[Path] = None, name: str = "sweep", text
         if key not in ("sweep", "base", "plugins"):
             raise SweepError(key, f"unknown section{did_you_mean(key, ('sweep', 'base'))}; allowed: sweep, base, plugins")
     if "plugins" in doc:  # plug-in modules (jaxtvfc.extend), loaded before the base scenario is read
+        doc = resolve_plugin_paths(doc, root)
         try:
             load_plugins(doc["plugins"])
         except ScenarioError as err:
