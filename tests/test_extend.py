@@ -309,3 +309,38 @@ def test_control_law_plugin_reproduces_the_paper_law_at_mix_1(registry):
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
     half = jaxtvfc.with_params(sc, plugin_numbers=[0.5])
     assert np.max(np.abs(np.asarray(jaxtvfc.simulate(half, seed=2).trajectory.position) - ref)) > 1e-6
+
+
+def test_attack_search_searches_a_plugin_attacks_own_numbers(registry, tmp_path, monkeypatch, capsys):
+    """``jaxtvfc attack-search SCENARIO --numbers attack[0].osc_amplitude=LO:HI``: the plug-in
+    attack's own number searched in its box under the SPRT's stealth bound. Checked independently
+    by re-running the found value through the public ``simulate`` (its summary's
+    restoration_window and the recorded statistic of the attacked agent, below stealth x the SPRT's
+    threshold A = ln((1-beta)/alpha)); a search that refuses a non-attack key names it."""
+    import json
+    import math
+
+    from jaxtvfc.cli import main
+    from jaxtvfc.cli._common import load_scenario
+
+    repo = Path(__file__).resolve().parents[1]
+    scen = repo / "examples" / "plugins" / "scenario.toml"
+    out = tmp_path / "s"
+    # From a stealthy start (0.5 mm; the file's 4 mm is seen by the SPRT) the search raises the sway.
+    assert main(["attack-search", str(scen), "attack[0].osc_amplitude=0.0005", "--numbers",
+                 "attack[0].osc_amplitude=0.0001:0.01", "--steps", "6", "--lr", "0.1", "--stealth", "0.9",
+                 "--out", str(out)]) == 0
+    rep = json.loads((out / "attack_numbers.json").read_text())
+    found = rep["numbers"]["attack[0].osc_amplitude"]["found"]
+    assert 0.0005 < found <= 0.01 and rep["detected"] is False
+    sc = load_scenario(scen, [f"attack[0].osc_amplitude={found!r}"])
+    r = jaxtvfc.simulate(sc, seed=0, record_every=1)
+    np.testing.assert_allclose(float(r.summary.restoration_window), rep["damage"], rtol=1e-9)
+    tau = math.log((1 - 0.1) / 1e-3)
+    np.testing.assert_allclose(rep["threshold"], tau, rtol=1e-12)
+    stat = np.asarray(r.trajectory.kl)[:, 0]  # [[attack]] agent = 1 (1-based)
+    assert stat.max() < 0.9 * tau and np.isclose(stat.max() / tau, rep["max_statistic_over_threshold"], rtol=1e-9)
+    assert rep["damage"] > rep["damage_start"]
+    capsys.readouterr()
+    assert main(["attack-search", str(scen), "--numbers", "detector.sprt_lambda=1.5:5", "--out", str(out)]) == 2
+    assert "--numbers" in capsys.readouterr().err

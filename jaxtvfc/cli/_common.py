@@ -123,11 +123,13 @@ def load_scenario_doc(path, overrides: Sequence[str] = ()):
     Raises:
         ScenarioError: the file or an override is invalid (an override's error names its key).
     """
-    from jaxtvfc.scenario import build_scenario, read_toml
+    from jaxtvfc.scenario import build_scenario, load_plugins, read_toml
     from jaxtvfc.sweep.spec import parse_override, set_key
 
     p = Path(path)
     doc, _ = read_toml(p)
+    if overrides and "plugins" in doc:  # a plug-in's own keys must be known before an override names one
+        load_plugins(doc["plugins"])
     for text in overrides or ():
         key, value = parse_override(text)
         set_key(doc, key, value, key)
@@ -158,7 +160,8 @@ def load_spec(path, overrides: Sequence[str] = ()):
     """
     import tomllib
 
-    from jaxtvfc.errors import SweepError, did_you_mean
+    from jaxtvfc.errors import ScenarioError, SweepError, did_you_mean
+    from jaxtvfc.scenario import load_plugins, resolve_plugin_paths
     import jaxtvfc.sweep.spec as specmod
 
     if not overrides:
@@ -171,6 +174,12 @@ def load_spec(path, overrides: Sequence[str] = ()):
         raise SweepError(str(p), f"cannot read sweep spec ({err.strerror})") from None
     except tomllib.TOMLDecodeError as err:
         raise SweepError(str(p), f"TOML syntax error: {err}") from None
+    doc = resolve_plugin_paths(doc, p.parent)
+    if "plugins" in doc:  # a plug-in's own keys must be known before an override names one
+        try:
+            load_plugins(doc["plugins"])
+        except ScenarioError as err:
+            raise SweepError(err.field, err.message) from None
     sw = doc.setdefault("sweep", {})
     if not isinstance(sw, dict):
         raise SweepError("sweep", "required: a [sweep] table")

@@ -58,7 +58,7 @@ def _check_figure(flag: str, path) -> None:
         raise ScenarioError(flag, f"must end in .png, .pdf or .svg, got {str(path)!r}")
 
 
-def parse_vary(items) -> tuple[list[str], list[list[float]]]:
+def parse_vary(items, flag: str = "--vary") -> tuple[list[str], list[list[float]]]:
     """``["gains.kappa_g=0.4:1.2", ...]`` -> keys and ``[lo, hi]`` bounds (``jaxtvfc sobol --vary``).
 
     Raises:
@@ -76,22 +76,22 @@ def parse_vary(items) -> tuple[list[str], list[list[float]]]:
         key = key.strip()
         lo_text, colon, hi_text = rng.partition(":")
         if not eq or not colon or not key:
-            raise ScenarioError("--vary", f"{item!r} is not KEY=LO:HI (e.g. attack[0].delta=1:3)")
+            raise ScenarioError(flag, f"{item!r} is not KEY=LO:HI (e.g. attack[0].delta=1:3)")
         try:
-            parse_key(key, "--vary")
+            parse_key(key, flag)
         except ScenarioError as err:
-            raise ScenarioError("--vary", err.message) from None
+            raise ScenarioError(flag, err.message) from None
         try:
             lo, hi = float(lo_text), float(hi_text)
         except ValueError:
-            raise ScenarioError("--vary", f"{item!r}: LO and HI must be numbers (KEY=LO:HI)") from None
+            raise ScenarioError(flag, f"{item!r}: LO and HI must be numbers (KEY=LO:HI)") from None
         if not (math.isfinite(lo) and math.isfinite(hi)):
-            raise ScenarioError("--vary", f"{item!r}: the bounds must be finite")
+            raise ScenarioError(flag, f"{item!r}: the bounds must be finite")
         if not lo < hi:
-            raise ScenarioError("--vary", f"{item!r}: needs LO < HI (a uniform range), got {lo:g} >= {hi:g}"
+            raise ScenarioError(flag, f"{item!r}: needs LO < HI (a uniform range), got {lo:g} >= {hi:g}"
                                 + (f"; did you mean {key}={hi:g}:{lo:g}?" if lo > hi else ""))
         if key in keys:
-            raise ScenarioError("--vary", f"{key!r} is given twice")
+            raise ScenarioError(flag, f"{key!r} is given twice")
         keys.append(key)
         bounds.append([lo, hi])
     return keys, bounds
@@ -402,8 +402,12 @@ class AttackSearchCommand:
                            description=AttackSearchCommand.__doc__)
         p.add_argument("scenario", help="scenario TOML file (its own attacks are replaced)")
         p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="dotted overrides (values are TOML)")
-        p.add_argument("--agent", type=int, required=True, help="attacked agent (1-based)")
-        p.add_argument("--budget", type=float, required=True, help="B: bound on |bias| [m]")
+        p.add_argument("--agent", type=int, default=None, help="attacked agent (1-based; the profile search)")
+        p.add_argument("--budget", type=float, default=None, help="B: bound on |bias| [m] (the profile search)")
+        p.add_argument("--numbers", action="append", default=[], metavar="KEY=LO:HI",
+                       help="search the scenario's own attack numbers instead of a bias profile (built-in or a "
+                            "plug-in's, e.g. attack[0].osc_amplitude=0:0.02; repeat): the most damaging values in "
+                            "the box that stay below stealth x threshold; the scenario's attacks are kept")
         p.add_argument("--stealth", type=float, default=0.9, help="s: keep D <= s chi at every step")
         p.add_argument("--knots", type=int, default=8, help="K knots of the piecewise-linear profile")
         p.add_argument("--steps", type=int, default=40, help="optax steps")
@@ -425,8 +429,13 @@ class AttackSearchCommand:
         from jaxtvfc.errors import ScenarioError
         import jaxtvfc.sensitivity.attack_search as A
 
-        _positive("--budget", args.budget)
         _positive("--stealth", args.stealth, upper=1.0)
+        if args.numbers:
+            return AttackSearchCommand.run_numbers(args)
+        for flag, val in (("--agent", args.agent), ("--budget", args.budget)):
+            if val is None:
+                raise ScenarioError(flag, "is required by the bias-profile search (or give --numbers KEY=LO:HI)")
+        _positive("--budget", args.budget)
         _positive("--knots", args.knots, integer=True)
         _positive("--steps", args.steps, integer=True)
         _positive("--lr", args.lr)
@@ -496,6 +505,61 @@ class AttackSearchCommand:
 
         fig = sensitivity_plots.attack_search_figure(r, ref, cfg.dt, args.stealth)
         _save_fig(fig, out / "attack_search.png")
+        return 0
+
+    @staticmethod
+    def run_numbers(args) -> int:
+        """``--numbers``: :func:`jaxtvfc.sensitivity.attack_search.search_numbers` on the scenario's attacks."""
+        import jax.random as jr
+        import numpy as np
+
+        from jaxtvfc.errors import ScenarioError
+        import jaxtvfc.sensitivity.attack_search as A
+        import jaxtvfc.sensitivity.derivatives as S
+
+        _positive("--steps", args.steps, integer=True)
+        _positive("--lr", args.lr)
+        if args.seed < 0:
+            raise ScenarioError("--seed", f"must be an integer >= 0, got {args.seed}")
+        for flag, val in (("--agent", args.agent), ("--budget", args.budget), ("--chi-table", args.chi_table or None)):
+            if val is not None:
+                raise ScenarioError(flag, "belongs to the bias-profile search; --numbers searches the scenario's attacks")
+        doc, sc = load_scenario_doc(args.scenario, args.overrides)  # first: it loads the plug-ins its keys need
+        keys, bounds = parse_vary(args.numbers, "--numbers")
+        for k in keys:
+            if not k.startswith("attack["):
+                raise ScenarioError("--numbers", f"{k!r}: only attack numbers (attack[q].NAME) are searched; the "
+                                    "detector, gains and filter are the defence under test")
+        cfg, p = sc.config, sc.params
+        inputs = S.resolve_keys(doc, p, keys, cfg)
+        lo, hi = [], []
+        for k, (a, b) in zip(inputs, bounds):
+            if k.how != "row":
+                raise ScenarioError("--numbers", f"{k.key!r} is not one attack table's number")
+            lo += [a] * k.value.size
+            hi += [b] * k.value.size
+        t0 = time.perf_counter()
+        r = A.search_numbers(cfg, p, jr.key(args.seed), inputs, np.array(lo), np.array(hi), args.stealth,
+                             steps=args.steps, lr=args.lr)
+        rep = dict(scenario=sc.name, mode=cfg.mode.value, stealth=args.stealth, steps=args.steps, threshold=r.chi,
+                   constraint="box (projection) + exterior quadratic penalty (stealth) + exact certification",
+                   numbers={lab: dict(lo=float(a), hi=float(b), start=float(s0), found=float(f))
+                            for lab, a, b, s0, f in zip(r.labels, r.lo, r.hi, r.start, r.found)},
+                   damage=r.damage, damage_start=r.damage_start, max_statistic_over_threshold=r.kl_max / r.chi,
+                   detected=r.detected, certify_scale=r.scale)
+        lines = [f"{sc.name} ({cfg.mode.value}): the scenario's attack numbers, stealth {args.stealth} "
+                 f"(threshold {r.chi:.4g})", "", "| number | box | start | found |", "|---|---|---|---|"]
+        lines += [f"| {lab} | [{a:.4g}, {b:.4g}] | {s0:.4g} | {f:.4g} |"
+                  for lab, a, b, s0, f in zip(r.labels, r.lo, r.hi, r.start, r.found)]
+        lines += ["", f"damage int_W (1-I) dt: {r.damage_start:.4g} at the start -> {r.damage:.4g} found; "
+                  f"max D / threshold {r.kl_max / r.chi:.3f}; detected {r.detected}"]
+        text = "\n".join(lines)
+        print(text)
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        io.atomic_write_text(out / "attack_numbers.json", json.dumps(rep, indent=2) + "\n")
+        io.atomic_write_text(out / "attack_numbers.md", text + "\n")
+        _write_timings(out / "attack_numbers.run_info.json", "attack-search --numbers", time.perf_counter() - t0)
         return 0
 
 

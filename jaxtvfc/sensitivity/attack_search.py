@@ -42,7 +42,8 @@ import numpy as np
 import jaxtvfc.sensitivity.derivatives as S
 from jaxtvfc.config import Config, Params
 
-__all__ = ["SearchResult", "neutral_attack", "project_ball", "search", "simulate_profile"]
+__all__ = ["NumberSearchResult", "SearchResult", "neutral_attack", "project_ball", "search", "search_numbers",
+           "simulate_profile"]
 
 
 class SearchResult(NamedTuple):
@@ -67,6 +68,35 @@ class SearchResult(NamedTuple):
     history: np.ndarray
     scale: float
     kl_trace: np.ndarray
+
+
+class NumberSearchResult(NamedTuple):
+    r"""Outcome of :func:`search_numbers` (host arrays; one entry per searched input component).
+
+    Attributes:
+        labels: the inputs (dotted keys; a per-agent vector key gives one label per component).
+        lo, hi: the box; start: the scenario's values (clipped into the box); found: the result.
+        damage, damage_start: exact restoration_window at ``found`` and at ``start``.
+        kl_max: max over steps and attacked agents of the statistic at ``found``; chi: the detector
+            kind's threshold (``detector.chi`` for KL; searched numbers do not move it).
+        detected: any attacked agent-step with :math:`D \ge \chi` at ``found`` (False unless the
+            start itself is detected: then ``found`` is the start and this says so).
+        history: per optax step ``(damage, penalty, kl_max/(s chi))``.
+        scale: the certification's step from ``start`` towards the optimizer's point (1 = none).
+    """
+
+    labels: tuple
+    lo: np.ndarray
+    hi: np.ndarray
+    start: np.ndarray
+    found: np.ndarray
+    damage: float
+    damage_start: float
+    kl_max: float
+    chi: float
+    detected: bool
+    history: np.ndarray
+    scale: float
 
 
 def neutral_attack(cfg: Config, params: Params, agent: int, t_start: float) -> Params:
@@ -203,6 +233,104 @@ def search(cfg: Config, params: Params, key, agent: int, budget: float, stealth:
         damage_start=float(vals0[0]), kl_max=float(kl.max()), chi=float(chi),
         detected=bool(np.any(kl >= float(chi))), history=np.asarray(hist), scale=scale, kl_trace=kl,
     )
+
+
+def _attacked_kl(cfg: Config, q: Params, key, checkpoint=None):
+    """``(objective values (6,), max over attacked agents of the statistic per step (n_steps,))``."""
+    vals, kl = S.run_objectives(cfg, q, key, record_kl=True, checkpoint=checkpoint)
+    assert kl is not None
+    on = (q.attack_on > 0)[None, :]
+    return vals, jnp.max(jnp.where(on, jnp.asarray(kl), -jnp.inf), axis=1)
+
+
+def search_numbers(cfg: Config, params: Params, key, inputs, lo, hi, stealth: float = 0.9, steps: int = 40,
+                   lr: float = 0.05, margin: float = 0.9, mu0: float = 10.0, mu_growth: float = 1.1,
+                   ) -> NumberSearchResult:
+    """The most damaging values of the scenario's own attack numbers (built-in or a plug-in's,
+    e.g. ``attack[0].osc_amplitude``: :func:`jaxtvfc.sensitivity.derivatives.resolve_keys`) in the box
+    ``[lo, hi]`` that keep every attacked agent's statistic below ``stealth x chi``.
+
+    The same method as :func:`search` on another decision variable: the box is the projection
+    (clip of the inputs scaled to [0, 1]), stealth the exterior quadratic penalty, Adam on the
+    scaled inputs with reverse-mode gradients through the whole run (nested checkpointing); then
+    the result is certified by an exact re-simulation, and if any attacked step reaches
+    ``stealth x chi`` it is pulled back towards the (stealthy) start by bisection on the step.
+
+    Args:
+        cfg, params, key: the scenario with its attacks (kept) and its noise key.
+        inputs: ``KeyInput`` list (the searched numbers); lo, hi: bounds, one per input component.
+        stealth: s; steps: optax steps; lr: Adam's step on the inputs scaled to the box.
+
+    Returns:
+        :class:`NumberSearchResult`.
+    """
+    import optax
+
+    dtype = params.x0.dtype
+    lo_a, hi_a = jnp.asarray(lo, dtype), jnp.asarray(hi, dtype)
+    span = hi_a - lo_a
+    theta0 = jnp.clip(jnp.concatenate([jnp.asarray(k.value, dtype) for k in inputs]), lo_a, hi_a)
+    import jaxtvfc.kinds as kinds
+
+    def threshold(q):  # the detector kind's own rule (chi for KL; a plug-in's from its numbers)
+        return jnp.asarray(kinds.detector_kind(cfg).threshold(cfg, kinds.numbers(cfg, q)), dtype)
+
+    tau = threshold(params)
+    cap = jnp.asarray(stealth, dtype) * tau
+
+    def theta(z):
+        return lo_a + z * span
+
+    @jax.jit
+    def loss_grad(z, mu):
+        def losses(z):
+            vals, kl = _attacked_kl(cfg, S.apply_inputs(params, inputs, theta(z)), key, checkpoint="nested")
+            excess = jnp.maximum(kl / (margin * cap) - 1.0, 0.0)
+            pen = mu * jnp.sum(excess * excess)
+            return -vals[0] + pen, (vals[0], pen, jnp.max(kl) / cap)
+
+        return jax.value_and_grad(losses, has_aux=True)(z)
+
+    @jax.jit
+    def exact(th):
+        vals, kl = _attacked_kl(cfg, S.apply_inputs(params, inputs, th), key)
+        return vals[0], jnp.max(kl)
+
+    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(lr))
+    z = (theta0 - lo_a) / span
+    state = opt.init(z)
+    hist, best, mu = [], None, mu0
+    for i in range(steps + 1):
+        (_, (dmg, pen, klr)), g = loss_grad(z, jnp.asarray(mu, dtype))
+        hist.append((float(dmg), float(pen), float(klr)))
+        if float(klr) <= margin and (best is None or float(dmg) > best[0]):
+            best = (float(dmg), z)
+        if i == steps:
+            break
+        with jax.numpy_dtype_promotion("standard"):  # optax's bias correction: float ** int32 count
+            upd, state = opt.update(g, state, z)
+            z = jnp.clip(jnp.asarray(optax.apply_updates(z, upd)), 0.0, 1.0)  # the box: a projection
+        mu *= mu_growth
+    th_opt = theta(best[1] if best is not None else z)
+    dmg0, kl0 = exact(theta0)
+    dmg, kl = exact(th_opt)
+    scale = 1.0
+    if float(kl) >= float(cap) and float(kl0) < float(cap):  # certify: bisection from the start
+        a, b = 0.0, 1.0
+        for _ in range(30):
+            mid = 0.5 * (a + b)
+            _, klm = exact(theta0 + mid * (th_opt - theta0))
+            a, b = (mid, b) if float(klm) < float(cap) else (a, mid)
+        scale = a
+    elif float(kl) >= float(cap):  # the start itself is not stealthy: report it as is
+        scale = 0.0
+    found = theta0 + scale * (th_opt - theta0)
+    dmg, kl = exact(found)
+    labels = tuple(lab for k in inputs for lab in k.labels)
+    return NumberSearchResult(labels=labels, lo=np.asarray(lo_a), hi=np.asarray(hi_a), start=np.asarray(theta0),
+                              found=np.asarray(found), damage=float(dmg), damage_start=float(dmg0),
+                              kl_max=float(kl), chi=float(tau), detected=bool(float(kl) >= float(tau)),
+                              history=np.asarray(hist), scale=scale)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
