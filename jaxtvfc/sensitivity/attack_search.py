@@ -154,6 +154,31 @@ def _exact(cfg, agent, p, times, key, knots):
     return simulate_profile(cfg, p, key, agent, times, knots)
 
 
+def _ascend(grad_fn, z0, project, steps: int, lr: float, margin: float, mu0: float, mu_growth: float, dtype):
+    """The penalized ascent both searches share: ``steps`` Adam steps (global-norm clip 1) on
+    ``grad_fn(z, mu) -> ((loss, (damage, penalty, stat/cap)), grad)``, each followed by
+    ``project``, the penalty weight ``mu`` raised by ``mu_growth`` per step. Returns the most
+    damaging iterate whose statistic stays within ``margin`` of the cap (else the last one) and the
+    history ``(steps + 1, 3)`` of ``(damage, penalty, stat/cap)``."""
+    import optax
+
+    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(lr))
+    state = opt.init(z0)
+    z, hist, best, mu = z0, [], None, mu0
+    for i in range(steps + 1):
+        (_, (dmg, pen, klr)), g = grad_fn(z, jnp.asarray(mu, dtype))
+        hist.append((float(dmg), float(pen), float(klr)))
+        if float(klr) <= margin and (best is None or float(dmg) > best[0]):
+            best = (float(dmg), z)
+        if i == steps:
+            break
+        with jax.numpy_dtype_promotion("standard"):  # optax's bias correction: float ** int32 count
+            upd, state = opt.update(g, state, z)
+            z = project(jnp.asarray(optax.apply_updates(z, upd)))
+        mu *= mu_growth
+    return (best[1] if best is not None else z), hist
+
+
 def search(cfg: Config, params: Params, key, agent: int, budget: float, stealth: float = 0.9,
            n_knots: int = 8, steps: int = 60, lr: float = 0.005, start_fraction: float = 0.25,
            direction: Optional[np.ndarray] = None, t_start: Optional[float] = None,
@@ -172,8 +197,6 @@ def search(cfg: Config, params: Params, key, agent: int, budget: float, stealth:
     Returns:
         :class:`SearchResult`.
     """
-    import optax
-
     dtype = params.x0.dtype
     t0 = float(params.window[0]) if t_start is None else float(t_start)
     t1 = cfg.n_steps * cfg.dt
@@ -191,26 +214,8 @@ def search(cfg: Config, params: Params, key, agent: int, budget: float, stealth:
     def grad_fn(z, mu):
         return _loss_grad(cfg, agent, z, mu, p, times, key, budget, cap, margin)
 
-    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(lr))
-    state = opt.init(z0)
-    z = z0
-    hist = []
-    mu = mu0
-    best = None
-    for _ in range(steps):
-        (_, (dmg, pen, klr)), g = grad_fn(z, jnp.asarray(mu, dtype))
-        hist.append((float(dmg), float(pen), float(klr)))
-        if float(klr) <= margin and (best is None or float(dmg) > best[0]):
-            best = (float(dmg), z)
-        with jax.numpy_dtype_promotion("standard"):  # optax's bias correction: float ** int32 count
-            upd, state = opt.update(g, state, z)
-            z = project_ball(optax.apply_updates(z, upd), 1.0)
-        mu *= mu_growth
-    (_, (dmg, pen, klr)), _ = grad_fn(z, jnp.asarray(mu, dtype))
-    hist.append((float(dmg), float(pen), float(klr)))
-    if float(klr) <= margin and (best is None or float(dmg) > best[0]):
-        best = (float(dmg), z)
-    z_final = _full(cfg, best[1] if best is not None else z)
+    z_best, hist = _ascend(grad_fn, z0, lambda z: project_ball(z, 1.0), steps, lr, margin, mu0, mu_growth, dtype)
+    z_final = _full(cfg, z_best)
 
     def exact(kn):
         return _exact(cfg, agent, p, times, key, kn)
@@ -264,8 +269,6 @@ def search_numbers(cfg: Config, params: Params, key, inputs, lo, hi, stealth: fl
     Returns:
         :class:`NumberSearchResult`.
     """
-    import optax
-
     dtype = params.x0.dtype
     lo_a, hi_a = jnp.asarray(lo, dtype), jnp.asarray(hi, dtype)
     span = hi_a - lo_a
@@ -296,22 +299,9 @@ def search_numbers(cfg: Config, params: Params, key, inputs, lo, hi, stealth: fl
         vals, kl = _attacked_kl(cfg, S.apply_inputs(params, inputs, th), key)
         return vals[0], jnp.max(kl)
 
-    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(lr))
-    z = (theta0 - lo_a) / span
-    state = opt.init(z)
-    hist, best, mu = [], None, mu0
-    for i in range(steps + 1):
-        (_, (dmg, pen, klr)), g = loss_grad(z, jnp.asarray(mu, dtype))
-        hist.append((float(dmg), float(pen), float(klr)))
-        if float(klr) <= margin and (best is None or float(dmg) > best[0]):
-            best = (float(dmg), z)
-        if i == steps:
-            break
-        with jax.numpy_dtype_promotion("standard"):  # optax's bias correction: float ** int32 count
-            upd, state = opt.update(g, state, z)
-            z = jnp.clip(jnp.asarray(optax.apply_updates(z, upd)), 0.0, 1.0)  # the box: a projection
-        mu *= mu_growth
-    th_opt = theta(best[1] if best is not None else z)
+    z_best, hist = _ascend(loss_grad, (theta0 - lo_a) / span, lambda z: jnp.clip(z, 0.0, 1.0),  # the box
+                           steps, lr, margin, mu0, mu_growth, dtype)
+    th_opt = theta(z_best)
     dmg0, kl0 = exact(theta0)
     dmg, kl = exact(th_opt)
     scale = 1.0
