@@ -514,16 +514,16 @@ def chunk_params(g, B: int):
 
 
 def _keys(spec, draw: int, B: int, noise: str):
-    """The sweep's noise keys of draw ``draw`` (:func:`jaxtvfc.noise.fold_key`): one key (common),
+    """The sweep's noise keys of draw ``draw`` (:func:`jaxtvfc.noise.draw_key`): one key (common),
     or one per variant."""
     import jax.random as jr
     import numpy as np
 
-    from jaxtvfc.noise import fold_key
+    from jaxtvfc.noise import draw_key
 
     if noise == "common":
-        return fold_key(jr.key(spec.seed), draw)
-    return fold_key(jr.key(spec.seed), draw, np.arange(B))
+        return draw_key(jr.key(spec.seed), draw)
+    return draw_key(jr.key(spec.seed), draw, np.arange(B))
 
 
 def kernel_rate(spec, g, B: int, steps: int, noise: str) -> dict:
@@ -642,7 +642,7 @@ def measure_headline(b: Bench) -> list:
          columns=("dtype", "N", "B", "n_steps", "compile_s", "agent_steps_per_s"))
 def measure_independent(b: Bench) -> list:
     """The headline group with the spec's noise set to ``independent`` (per-variant keys
-    ``fold_in(fold_in(key(seed), draw), variant)``), at the chunk size ``jaxtvfc sweep`` picks
+    ``draw_key(key(seed), draw, variant)``), at the chunk size ``jaxtvfc sweep`` picks
     for it (half the common-noise chunk: the twin is per variant, :func:`jaxtvfc.sweep.run.max_chunk`)."""
     from jaxtvfc.resources import memory_budget
     from jaxtvfc.sweep import run as sweep_run

@@ -757,7 +757,7 @@ def triangle(scenario, *, seeds: Optional[int] = None, seed: Optional[int] = Non
     Args:
         scenario: a :class:`~jaxtvfc.scenario.Scenario`.
         seeds: None: one run with key ``jr.key(seed)`` (as ``jaxtvfc run``); K: K draws with keys
-            ``fold_in(jr.key(seed), d)`` (as a sweep's draws), drawn as the mean and a 5-95 % band.
+            ``draw_key(jr.key(seed), d)`` (:func:`jaxtvfc.noise.draw_key`, a sweep's draws), drawn as the mean and a 5-95 % band.
         seed: noise seed (default the scenario's).
         record_every: trajectory decimation (default 1: every step, so that the drawn area is
             the reported :math:`R_s`; coarser records draw it to within one record's width).
@@ -771,7 +771,7 @@ def triangle(scenario, *, seeds: Optional[int] = None, seed: Optional[int] = Non
 
     import jaxtvfc
     from jaxtvfc import engine
-    from jaxtvfc.noise import fold_key
+    from jaxtvfc.noise import draw_key
 
     cfg, p = scenario.config, scenario.params
     seed = scenario.seed if seed is None else int(seed)
@@ -781,7 +781,7 @@ def triangle(scenario, *, seeds: Optional[int] = None, seed: Optional[int] = Non
         traj = {k: np.asarray(v)[None] for k, v in res.trajectory._asdict().items()}
         summ = {k: np.asarray(v)[None] for k, v in res.summary._asdict().items()}
     else:
-        keys = fold_key(jr.key(seed), np.arange(int(seeds)))  # a sweep's draws d = 0..K-1
+        keys = draw_key(jr.key(seed), np.arange(int(seeds)))  # a sweep's draws d = 0..K-1
         res = engine.run_batch(cfg, engine.broadcast_params(p, int(seeds)), keys, record_every=every)
         traj = {k: np.asarray(v) for k, v in res.trajectory._asdict().items()}
         summ = {k: np.asarray(v) for k, v in res.summary._asdict().items()}

@@ -38,7 +38,7 @@ is drawn even with ``Config.noise = false`` (it is the attack, not noise). Witho
 
 Streams. The batch engine (:mod:`jaxtvfc.engine`) draws a whole chunk's noise at once with
 :func:`_batch_noise`, in one of :data:`NOISE_MODES`. In the batched modes each variant has its
-own key (``fold_key(master, v)`` for global variant index v, built by the engine, or given) and
+own key (``draw_key(master, v)`` for the batch's row v, :func:`draw_key`, built by the engine, or given) and
 draws exactly what :func:`draw_noise` draws with it (threefry keys, the default; rbg keys are
 drawn under ``vmap``, whose bits differ from one key's), so a variant's numbers are a pure
 function of (master key, v, k): independent of chunk size, position in the chunk, padding,
@@ -76,7 +76,7 @@ __all__ = [
     "NoiseSample",
     "draw_noise",
     "drawn_channels",
-    "fold_key",
+    "draw_key",
     "hash_normals",
     "noise_from_flat",
     "noise_size",
@@ -92,38 +92,43 @@ the batch, every variant sees the draws of :func:`draw_noise` with it), ``indepe
 one key per variant) and ``hash`` (the counter hash, one key per variant)."""
 
 
-def fold_key(key, *index):
-    r"""The key of a stream index: ``jr.fold_in(... jr.fold_in(key, i_1) ..., i_m)``.
+def draw_key(key, draw, variant=0):
+    r"""The one Monte Carlo key rule: the noise key of draw ``draw`` of variant ``variant``.
 
-    The one rule for per-draw and per-variant noise keys. A sweep's draw d of master seed s has
-    :math:`k_d = \mathrm{fold\_in}(\mathrm{key}(s), d)` (``fold_key(jr.key(s), d)``; the key of
-    every variant under ``common`` noise) and its variant v under ``independent`` noise
-    :math:`k_{d,v} = \mathrm{fold\_in}(k_d, v)` (``fold_key(jr.key(s), d, v)``); the batch engine
-    gives variant v of a master key the key ``fold_key(key, v)``.
+    :math:`k_{d,v} = \mathrm{threefry2x32}(\mathrm{key}(s), (v, d))`: the threefry hash of the
+    master key at the 64-bit stream counter whose high word is the variant and whose low word is
+    the draw. For variant 0 this is exactly ``jr.fold_in(key, d)`` and ``jr.split(key, K)[d]``
+    (partitionable threefry, the JAX default, hashes the counter ``(0, d)`` in both; tested), so
+    every Monte Carlo of one scenario over K draws sees the same K streams:
+    :func:`jaxtvfc.engine.run_batch` with ``seed = s`` (:func:`jaxtvfc.engine.seed_keys`), the
+    engine's row r under a master key (``draw_key(key, r)``), ``jaxtvfc paper --seeds K``,
+    ``jaxtvfc sensitivity --seeds K``, ``jaxtvfc triangle --seeds K`` and a sweep with
+    ``seeds = K`` (draw d of its variant 0, under either noise mode). A sweep's variant v under
+    ``independent`` noise draws :math:`k_{d,v}` (one key per row, a pure function of (s, d, v):
+    independent of chunking, devices and the sweep's size); under ``common`` noise every variant
+    of draw d shares :math:`k_{d,0}`.
 
     Args:
-        key: a typed PRNG key (``jr.key(seed)``).
-        *index: non-negative integers or integer arrays (broadcast together), folded in in order.
+        key: a typed threefry PRNG key (``jr.key(seed)``).
+        draw: non-negative integer (array) d < 2**32.
+        variant: non-negative integer (array) v < 2**32, broadcast with ``draw``.
 
     Returns:
-        one key for scalar indices, else an array of keys of the indices' broadcast shape.
+        one key for scalar indices, else an array of keys of their broadcast shape.
     """
-    if not index:
-        return key
-    idx = jnp.broadcast_arrays(*(jnp.asarray(i, jnp.uint32) for i in index))
-    if idx[0].ndim == 0:
-        for i in idx:
-            key = jr.fold_in(key, i)
-        return key
-    shape = idx[0].shape
+    import jax.extend.random as jexr
 
-    def one(*ix):
-        k = key
-        for i in ix:
-            k = jr.fold_in(k, i)
-        return k
+    d, v = jnp.broadcast_arrays(jnp.asarray(draw, jnp.uint32), jnp.asarray(variant, jnp.uint32))
+    data = jr.key_data(key)
+    impl = jr.key_impl(key)
 
-    return jax.vmap(one)(*(i.reshape(-1) for i in idx)).reshape(shape)
+    def one(vi, di):
+        return jexr.threefry_2x32(data, jnp.stack([vi, di]))
+
+    if d.ndim == 0:
+        return jr.wrap_key_data(one(v, d), impl=impl)
+    out = jax.vmap(one)(v.reshape(-1), d.reshape(-1))
+    return jr.wrap_key_data(out.reshape(d.shape + (2,)), impl=impl)
 
 
 class NoiseSample(NamedTuple):

@@ -16,7 +16,7 @@ tiny family (:mod:`tests.tiny`: every kind is Params of one Config, so one compi
   direction; at the function level ``stealth_budget`` + ``stealth_step`` put every detector
   kind's statistic on its target (isotropic and general filter);
 * dtypes (STYLE D19) of the attack functions. Under vmap and the batch engine the kinds run in
-  ``tests/test_noise.py::test_batch_engine_draws_with_the_fold_key_rule`` (engine == simulate on
+  ``tests/test_noise.py::test_batch_engine_draws_with_the_draw_key_rule`` (engine == simulate on
   this Config) and ``tests/test_engine_matrix.py`` (soa == vmap).
 """
 

@@ -30,7 +30,7 @@ import jaxtvfc
 from jaxtvfc import cli, engine, metrics
 from jaxtvfc._simulate import init_sim, init_system, system_step
 from jaxtvfc.engine import _soa
-from jaxtvfc.noise import draw_noise, fold_key
+from jaxtvfc.noise import draw_key, draw_noise
 from jaxtvfc.sweep.store import toml_dumps
 from tests import tiny
 from tests.helpers import tol
@@ -117,7 +117,7 @@ def test_sweep_of_seeds_without_an_axis(seeds_only, capsys):
     table = pd.read_parquet(out / "table.parquet")
     assert len(table) == 2
     for d in range(2):
-        ref = _simulated(fold_key(jr.key(0), d))
+        ref = _simulated(draw_key(jr.key(0), d))
         row = table.iloc[d]
         for col in ("restoration", "min_index", "restoration_window"):
             _close(row[col], getattr(ref, col), f"draw {d}: {col}")

@@ -3,9 +3,9 @@ the batch engine's draws, the noise scaling and the generators' moments (STYLE F
 
 * layout: :func:`noise_size` normals, split in channel order by :func:`noise_from_flat`;
   ``draw_noise(cfg, key, k)`` is ``standard_normal(fold_in(key, k))`` split so (zeros if off);
-* key rules: ``fold_key(k, i, j) = fold_in(fold_in(k, i), j)`` (scalars and broadcast arrays);
+* the key rule: ``draw_key(k, d, v)`` = threefry2x32 of the counter (v, d), ``fold_in(k, d)`` at v = 0;
   variant v of a batch under a master key runs exactly ``jaxtvfc.simulate`` with
-  ``fold_key(master, v)``, and per-variant keys give the same numbers (public ``engine.run`` on
+  ``draw_key(master, v)``, and per-variant keys give the same numbers (public ``engine.run`` on
   the tiny ``kinds`` member, whose variants are the attack kinds; the engine skips the zero-std
   ``relvel`` and the zero ``relres`` channels there, so this is also the prefix rule);
 * scaling: the sensed noise (``draw_noise`` through ``sensors_step``) has the declared standard
@@ -82,27 +82,45 @@ def test_zero_noise_carries_the_attack_channels_the_config_draws():
     assert engine.step_element_ops(cfg) > engine.step_element_ops(cfg.replace(attack_walk=False))
 
 
-def test_fold_key_rules():
-    """``fold_key(k) = k``, ``fold_key(k, i) = fold_in(k, i)``, ``fold_key(k, i, j) = fold_in(fold_in(k, i), j)``,
-    and broadcast index arrays give the grid of those keys."""
+def test_draw_key_rule():
+    """``draw_key(k, d) = fold_in(k, d) = split(k, K)[d]`` (variant 0); ``draw_key(k, d, v)`` is the
+    threefry hash of the counter ``(v, d)`` written out in NumPy (an independent reference), distinct
+    for (d, v) and (v, d); broadcast index arrays give the grid of those keys."""
     master = jr.key(5)
     same = lambda a, b: np.testing.assert_array_equal(jr.key_data(a), jr.key_data(b))  # noqa: E731
-    same(noise.fold_key(master), master)
-    same(noise.fold_key(master, 3), jr.fold_in(master, 3))
-    same(noise.fold_key(master, 2, 7), jr.fold_in(jr.fold_in(master, 2), 7))
-    grid = noise.fold_key(master, np.array([[0], [1]]), np.arange(3))  # (draw, variant) broadcast
+    same(noise.draw_key(master, 3), jr.fold_in(master, 3))
+    same(noise.draw_key(master, np.arange(6)), jr.split(master, 6))
+    same(noise.draw_key(master, 3, 0), jr.fold_in(master, 3))
+    grid = noise.draw_key(master, np.array([[0], [1]]), np.arange(3))  # (draw, variant) broadcast
     assert grid.shape == (2, 3)
+    kd = np.asarray(jr.key_data(master), np.uint32)
     for d in range(2):
         for v in range(3):
-            same(grid[d, v], jr.fold_in(jr.fold_in(master, d), v))
-    assert not np.array_equal(jr.key_data(noise.fold_key(master, 2, 7)), jr.key_data(noise.fold_key(master, 7, 2)))
+            np.testing.assert_array_equal(jr.key_data(grid[d, v]), _threefry2x32(kd, v, d))
+    assert not np.array_equal(jr.key_data(noise.draw_key(master, 2, 7)), jr.key_data(noise.draw_key(master, 7, 2)))
 
 
-def test_batch_engine_draws_with_the_fold_key_rule():
+def _threefry2x32(key, x0, x1):
+    """Threefry-2x32 (20 rounds, Salmon et al. 2011) of one counter pair, in NumPy."""
+    rot = [13, 15, 26, 6, 17, 29, 16, 24]
+    m = 0xFFFFFFFF
+    ks = [int(key[0]), int(key[1]), (int(key[0]) ^ int(key[1]) ^ 0x1BD11BDA) & m]
+    x = [(x0 + ks[0]) & m, (x1 + ks[1]) & m]
+    for i in range(5):
+        for r in rot[(i % 2) * 4:(i % 2) * 4 + 4]:
+            x[0] = (x[0] + x[1]) & m
+            x[1] = ((x[1] << r) | (x[1] >> (32 - r))) & m
+            x[1] ^= x[0]
+        x[0] = (x[0] + ks[(i + 1) % 3]) & m
+        x[1] = (x[1] + ks[(i + 2) % 3] + i + 1) & m
+    return np.array(x, np.uint32)
+
+
+def test_batch_engine_draws_with_the_draw_key_rule():
     """``engine.run`` (independent noise) on the ``kinds`` member, one variant per attack slot (agent 1
     additive, 2 random walk, 3 replay, 4 stealthy drift: ``attack_on`` one-hot, the attack state of
     every kind under vmap): variant v under a master key is ``jaxtvfc.simulate`` with
-    ``fold_key(master, v)``, and the keys ``fold_key(master, 0..3)`` given per variant give the same."""
+    ``draw_key(master, v)``, and the keys ``draw_key(master, 0..3)`` given per variant give the same."""
     sc = tiny.scenario("kinds")
     cfg = sc.config
     variants = [sc.params._replace(attack_on=jnp.asarray(np.eye(cfg.n_agents)[v])) for v in range(4)]
@@ -112,9 +130,9 @@ def test_batch_engine_draws_with_the_fold_key_rule():
     assert noise.drawn_channels(cfg, pb, shared, "independent") == (True, True, True, False, False)
     master = jr.key(5)
     got = engine.run(cfg, pb, master, noise="independent").summary
-    per_key = engine.run(cfg, pb, noise.fold_key(master, np.arange(4)), noise="independent").summary
+    per_key = engine.run(cfg, pb, noise.draw_key(master, np.arange(4)), noise="independent").summary
     for v, p in enumerate(variants):
-        one = jax.device_get(jaxtvfc.simulate(sc, noise.fold_key(master, v), params=p, record_every=1).summary)
+        one = jax.device_get(jaxtvfc.simulate(sc, noise.draw_key(master, v), params=p, record_every=1).summary)
         for name, a in one._asdict().items():
             np.testing.assert_allclose(np.asarray(getattr(got, name))[v], np.asarray(a), rtol=1e-9, atol=1e-12,
                                        err_msg=f"{name} of variant {v}")
@@ -130,7 +148,7 @@ def test_hash_noise_of_a_variant_is_a_function_of_its_own_key():
     sc = tiny.scenario("kinds")
     cfg = sc.config
     variants = [sc.params._replace(attack_on=jnp.asarray(np.eye(cfg.n_agents)[v])) for v in range(4)]
-    keys = noise.fold_key(jr.key(5), np.arange(4))
+    keys = noise.draw_key(jr.key(5), np.arange(4))
     fwd = engine.run(cfg, engine.stack_params(variants), keys, noise="hash").summary
     rev = engine.run(cfg, engine.stack_params(variants[::-1]), keys[::-1], noise="hash").summary
     for name in fwd._fields:
@@ -156,7 +174,7 @@ def _sensed(cfg, p, keys, k):
 
 
 def test_sensed_noise_has_the_declared_std():
-    """Noise scaling, Monte Carlo over B = 4000 variant keys ``fold_key(master, v)`` (the batch
+    """Noise scaling, Monte Carlo over B = 4000 variant keys ``draw_key(master, v)`` (the batch
     engine's keys) on the general-filter member, attack-free: per axis the GPS and velocity errors
     have std ``noise_gps``, ``noise_vel``; the neighbour sums std ``sqrt(n_i) noise_rel`` (presence),
     ``||w_i|| noise_rel`` and ``||w_i|| noise_relvel`` (weights); all means 0; tolerance 5
@@ -169,7 +187,7 @@ def test_sensed_noise_has_the_declared_std():
     p = jaxtvfc.with_params(sc, **sig).params
     p = attacks.attack_free(p)
     B = 4000
-    keys = noise.fold_key(jr.key(0), np.arange(B))
+    keys = noise.draw_key(jr.key(0), np.arange(B))
     gps, vel, rel_s, rel_w, relvel_w = _sensed(cfg, p, keys, 3)
     w = np.asarray(p.edge_weights)
     deg = np.zeros(cfg.n_agents)

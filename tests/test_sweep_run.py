@@ -40,6 +40,7 @@ import pytest
 import jaxtvfc
 from jaxtvfc import cli
 from jaxtvfc.errors import SweepError
+from jaxtvfc.noise import draw_key
 from jaxtvfc.scenario import build_scenario
 from jaxtvfc.sweep import run, store
 from jaxtvfc.sweep.spec import _point_indices, load_spec, plan, variant_document
@@ -105,9 +106,7 @@ def test_rows_reproduce_simulate_under_their_streams(specs, reference, name):
         if modes[-1] != "none":
             continue
         for d in range(spec.seeds):
-            key = jr.fold_in(jr.key(spec.seed), d)
-            if spec.noise == "independent":
-                key = jr.fold_in(key, v)
+            key = draw_key(jr.key(spec.seed), d, v if spec.noise == "independent" else 0)
             _assert_row(table.loc[(v, d)], jax.device_get(jaxtvfc.simulate(sc, key, record_every=0).summary), f"{v} {d}")
     assert modes == (["none", "cl_gain"] * 12 if name == "modes" else ["none"] * 12)  # the last axis varies fastest
     for g in plan(spec).groups:

@@ -26,7 +26,7 @@ import numpy as np
 
 from jaxtvfc.config import Params
 from jaxtvfc.engine._options import EngineError
-from jaxtvfc.noise import fold_key
+from jaxtvfc.noise import draw_key
 
 __all__ = [
     "batch_size", "batched_mask", "broadcast_params", "kernel_layout", "pad_rows", "seed_keys", "stack_params",
@@ -71,8 +71,9 @@ def seed_keys(seed: int, batch: int):
 
 @functools.partial(jax.jit, static_argnames=("n",))
 def variant_keys(key, start, n: int):
-    """:func:`jaxtvfc.noise.fold_key` of the global variant indices ``v = start, ..., start + n - 1``."""
-    return fold_key(key, start + jnp.arange(n, dtype=jnp.uint32))
+    """:func:`jaxtvfc.noise.draw_key` of the batch's global rows ``r = start, ..., start + n - 1``
+    (``jr.fold_in(key, r)``: the rows of a Monte Carlo run of one scenario are its draws)."""
+    return draw_key(key, start + jnp.arange(n, dtype=jnp.uint32))
 
 
 def pad_rows(tree, n: int):

@@ -50,7 +50,7 @@ def run(
 
     Noise (``noise``, one of :data:`~jaxtvfc.noise.NOISE_MODES`; the draws of :mod:`jaxtvfc.noise`):
 
-    * ``"independent"`` (default): variant v has its own key, ``key_v = fold_key(key, v)`` for
+    * ``"independent"`` (default): variant v has its own key, ``key_v = draw_key(key, v)`` (``jr.fold_in(key, v)``, :func:`jaxtvfc.noise.draw_key`) for
       its global index v (or ``key[v]`` when ``key`` holds ``(B,)`` keys), and sees exactly the
       noise ``jaxtvfc.simulate(..., key_v)`` sees. A variant's numbers are a pure function of
       (key, v, step): independent of chunk size, its position in a chunk, padding and devices.

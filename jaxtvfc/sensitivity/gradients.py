@@ -30,7 +30,7 @@ one kernel serves every grid point.
 ``jaxtvfc sweep`` (:mod:`jaxtvfc.sweep.pipeline`; only the kernel differs): group g's rows are
 draw-major, chunks never span two draws under ``common`` noise (one key
 :math:`\mathrm{fold\_in}(\mathrm{key}(seed), d)` per chunk) and row (v, d) has key
-:math:`\mathrm{fold\_in}(k_d, v)` under ``independent`` noise (:func:`jaxtvfc.noise.fold_key`).
+:math:`k_{d,v}` under ``independent`` noise (:func:`jaxtvfc.noise.draw_key`).
 So a row's ``J`` is the objective of exactly the run the sweep's table row describes, and its
 derivative is the scenario form's for that variant's scenario with that key. ``hash`` noise
 (the engine's counter hash, no one-scenario form) is refused.

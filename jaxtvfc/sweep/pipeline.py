@@ -12,7 +12,7 @@ with ``common`` noise a chunk never spans two draws (:func:`segment`: one noise 
 call). A group's last chunk is padded to the group's chunk size by repeating its last row (one
 compiled kernel per group and chunk size; the padding rows are dropped from the table).
 
-Noise keys (:func:`jaxtvfc.noise.fold_key`, :data:`jaxtvfc.noise.NOISE_MODES`) depend only on
+Noise keys (:func:`jaxtvfc.noise.draw_key`, :data:`jaxtvfc.noise.NOISE_MODES`) depend only on
 (master seed, draw[, variant]), never on chunk size, group order, device count or executor:
 
 * ``common``: draw d of every variant runs with :math:`k_d = \mathrm{fold\_in}(\mathrm{key}(seed), d)`
@@ -138,11 +138,11 @@ def row_keys(spec: SweepSpec, draws, variants):
     """The noise key of each row (one key per row, also under ``common`` noise: :math:`k_d`)."""
     import jax.random as jr
 
-    from jaxtvfc.noise import fold_key
+    from jaxtvfc.noise import draw_key
 
     if spec.noise == "common":
-        return fold_key(jr.key(spec.seed), np.asarray(draws))
-    return fold_key(jr.key(spec.seed), np.asarray(draws), np.asarray(variants))
+        return draw_key(jr.key(spec.seed), np.asarray(draws))
+    return draw_key(jr.key(spec.seed), np.asarray(draws), np.asarray(variants))
 
 
 def row_inputs(ctx: SweepContext, g: Group, local, draws, size: Optional[int] = None, *,
@@ -161,7 +161,7 @@ def row_inputs(ctx: SweepContext, g: Group, local, draws, size: Optional[int] = 
     """
     import jax.random as jr
 
-    from jaxtvfc.noise import fold_key
+    from jaxtvfc.noise import draw_key
 
     spec = ctx.spec
     local, draws = np.asarray(local, np.int64), np.asarray(draws, np.int64)
@@ -172,7 +172,7 @@ def row_inputs(ctx: SweepContext, g: Group, local, draws, size: Optional[int] = 
     leaves = {n: (a[padded] if n in g.varying else a) for n, a in host.items()}
     if one_key:
         (d,) = np.unique(draws)
-        key = fold_key(jr.key(spec.seed), int(d))
+        key = draw_key(jr.key(spec.seed), int(d))
     else:
         key = row_keys(spec, _pad(draws, K), _pad(variants, K))
     return ChunkInputs(g, K, padded, variants, draws, leaves, key, spec.noise)
