@@ -110,17 +110,11 @@ def small_sum(x, axis):
     return out
 
 
-def small_matvec(a, x):
-    """``einsum("ab,...b->...a", a, x)`` for a small ``(n, n)`` matrix, unrolled."""
-    rows = [small_sum(a[i][(None,) * (x.ndim - 1)] * x, -1) for i in range(a.shape[0])]
-    return jnp.stack(rows, axis=-1)
-
-
 def agent_matvec(a, x):
     """``einsum("iab,ib->ia", a, x)``: one small ``(n, n)`` matrix per agent, unrolled.
 
-    Row by row the same products and sums as :func:`small_matvec` with a shared matrix, so a
-    per-agent stack of equal matrices gives bit-identical results.
+    Row by row the products and sums of :func:`small_sum` over the last axis, unrolled, so a
+    per-agent stack of equal matrices gives bit-identical rows.
     """
     rows = [small_sum(a[:, i, :] * x, -1) for i in range(a.shape[-2])]
     return jnp.stack(rows, axis=-1)
