@@ -1,4 +1,4 @@
-"""Calibration (issues 23, 28) on a tiny member, and ``gsa --method sobol`` end to end.
+"""Calibration on a tiny member, and ``gsa --method sobol`` end to end.
 
 The tiny 2-D member (mode ``none``, 30 steps, its two attacks, noise on): targets are two
 objectives at known ``gains.kappa_g`` and ``gains.kappa_f`` averaged over 4 seeds of master seed 7;
@@ -21,9 +21,9 @@ import tomli_w
 
 import jaxtvfc
 from jaxtvfc import cli
-from jaxtvfc.engine import unpaired_rbar
+from jaxtvfc.engine import seed_keys, unpaired_rbar
 from jaxtvfc.errors import ScenarioError
-from jaxtvfc.sensitivity import calibrate as C
+from jaxtvfc.sensitivity import calibrate as C, calibrate_report, calibrate_study
 from jaxtvfc.sensitivity import derivatives as S
 from tests import tiny
 
@@ -37,7 +37,7 @@ TARGET_SEED = 7  # the targets' noise; the fit uses seed 0 and holds out seed 1
 
 def _mean_objectives(sc, params, seed: int) -> dict:
     """The objectives averaged over ``SEEDS`` keys of ``seed``, from independent ``simulate`` runs."""
-    keys = S.seeds_keys(seed, SEEDS)
+    keys = seed_keys(seed, SEEDS)
     out = {m: [] for m in METRICS}
     for k in keys:
         s = jaxtvfc.simulate(sc, k, params=params).summary
@@ -84,19 +84,19 @@ def test_recovers_known_numbers_from_other_seeds(problem):
     for t in rep["targets"]:
         reach = rep["mechanisms"][0]["rows"][t["label"]]
         assert reach["min"] <= reach["closest"] <= reach["max"] and set(reach["at"]) == {"gains.kappa_g"}
-    assert C.report_markdown("tiny", rep).startswith("## tiny")
+    assert calibrate_report.report_markdown("tiny", rep).startswith("## tiny")
 
 
 def test_design_values_are_the_runs_and_jacobian_is_finite_differences(problem):
     doc, sc, free, targets, _ = problem
     rows = [C.Row("tiny", sc.config, sc.params, doc, targets)]
     theta = np.asarray([1.7, 1.5])
-    ev = C.evaluate(rows, free, theta[None], S.seeds_keys(0, SEEDS))
+    ev = C.evaluate(rows, free, theta[None], seed_keys(0, SEEDS))
     ref = _mean_objectives(sc, C.apply_free(sc.params, free, jnp.asarray(theta)), 0)
     for m in METRICS:
         assert ev[(0, m)][0][0] == pytest.approx(ref[m], rel=1e-9, abs=1e-12), m
     # Forward-mode Jacobian w.r.t. the unit-box coordinates against central differences.
-    keys = S.seeds_keys(0, SEEDS)
+    keys = seed_keys(0, SEEDS)
     r, G, _, _ = C.residuals_and_jacobian(rows, free, theta, keys, rel_tol=0.05)
     u = C._to_unit(free, theta)
     h = 1e-5
@@ -120,7 +120,7 @@ def test_unpaired_reference_and_options():
             C.CalibrateOptions(**kw)
         assert e.value.field == field
     with pytest.raises(ScenarioError, match="unknown key"):
-        C.study_options(dict(lr=0.1))
+        calibrate_study.study_options(dict(lr=0.1))
 
 
 def test_gsa_sobol_second_order_over_two_draws(problem, tmp_path):

@@ -15,6 +15,7 @@ import tomli_w
 
 import jaxtvfc
 from jaxtvfc import sensitivity as S
+from jaxtvfc.engine import seed_keys
 from jaxtvfc.scenario import build_scenario
 from tests import tiny
 
@@ -22,7 +23,7 @@ MEMBER = "2d_none_gen"  # mode none: every objective is smooth (S.SMOOTHNESS)
 RESILIENT = "2d_cl_gain_iso"
 KEYS = ["attack[0].bias", "attack[0].delta", "attack[1].delta", "attack[0].c_a", "gains.kappa_g", "gains.kappa_f",
         "estimator.chi"]
-KEY = S.derivatives.seeds_keys(0, 1)[0]  # the noise of seed 0, as the CLI draws it
+KEY = seed_keys(0, 1)[0]  # the noise of seed 0, as the CLI draws it
 
 
 def _f(doc, keys):
@@ -39,7 +40,7 @@ def _f(doc, keys):
 def _central(f, theta):
     hs = np.array([S.fd_step(v) for v in np.asarray(theta)])
     pert = np.concatenate([np.asarray(theta)[None] + np.diag(hs), np.asarray(theta)[None] - np.diag(hs)])
-    ys = np.asarray(jax.jit(jax.vmap(f))(jnp.asarray(pert)))
+    ys = np.stack(jax.jit(jax.vmap(f))(jnp.asarray(pert)), axis=1)  # (2 n_in, n_obj): S.Objectives stacked
     m = theta.size
     return ((ys[:m] - ys[m:]) / (2 * hs[:, None])).T  # (n_obj, n_in)
 
@@ -57,6 +58,7 @@ def derivatives():
 
     fwd, val = jax.jit(jax.jacfwd(with_value, has_aux=True))(theta)
     rev = jax.jit(jax.jacrev(lambda t: f(t, "nested")))(theta)
+    assert isinstance(fwd, S.Objectives) and fwd.rbar_exp.shape == theta.shape  # named Jacobians
     labels = [lab for k in inputs for lab in k.labels]
     return dict(theta=np.asarray(theta), value=np.asarray(val), fwd=np.asarray(fwd), rev=np.asarray(rev),
                 fd=_central(f, theta), labels=labels)
@@ -169,19 +171,37 @@ def test_attack_search_beats_its_start_and_stays_undetected():
     assert hist[-1, 0] > hist[0, 0] and hist[0, 0] == pytest.approx(r.damage_start, rel=1e-12)
 
 
-def test_sensitivity_command_end_to_end(derivatives, tmp_path, capsys):
+def test_sensitivity_command_end_to_end(derivatives, tmp_path, capsys, monkeypatch):
     """`jaxtvfc sensitivity FILE KEY=VALUE --wrt ... --json` on the tiny member's file: the value,
-    derivative and elasticity rows are the fixture's forward-mode numbers of the same objective.
+    derivative and elasticity rows are the fixture's forward-mode numbers of the same objective;
+    the closed loop is traced once (not once more for the value), and a second call on the same
+    scenario reuses the compiled kernel (no trace) and returns the same report.
     The override drops the attack-free twin (half the kernel to compile; mean_error does not read
     it); ``--check-fd`` would compile one more kernel (AD == FD of every objective: the fixture's)."""
     from jaxtvfc import cli
+    from jaxtvfc.cli._common import load_scenario_doc
+    from jaxtvfc.sensitivity import local
 
     f = tmp_path / "s.toml"
     f.write_bytes(tomli_w.dumps(tiny.sections(MEMBER)).encode())
     out = tmp_path / "r.json"
+    traces = []
+
+    def counted(*a, **kw):
+        traces.append(1)
+        return run_objectives(*a, **kw)
+
+    run_objectives = S.derivatives.run_objectives
+    monkeypatch.setattr(S.derivatives, "run_objectives", counted)
+    monkeypatch.setattr(local, "_KERNELS", type(local._KERNELS)())  # no kernel of an earlier test
     rc = cli.main(["sensitivity", str(f), "scenario.reference_twin=false", "--wrt", "attack[0].bias,gains.kappa_g",
                    "--objective", "mean_error", "--json", str(out)])
     assert rc == 0
+    assert len(traces) == 1  # the value comes out of the Jacobian's pass (has_aux): the loop traced once
+    doc, sc = load_scenario_doc(f, ["scenario.reference_twin=false"])
+    again = local.local_sensitivity(doc, sc, ["attack[0].bias", "gains.kappa_g"], local.LocalOptions("mean_error"))
+    assert len(traces) == 1  # the same scenario again: its kernel is reused, nothing traced or compiled
+    assert again.to_json(wall=False) == json.loads(out.read_text())
     rep = json.loads(out.read_text())
     labels = ["attack[0].bias[0]", "attack[0].bias[1]", "gains.kappa_g"]
     assert rep["mode"] == "forward" and [r["input"] for r in rep["rows"]] == labels

@@ -3,7 +3,8 @@
 One module per command group, each a set of ``register_parser(subparsers)`` + ``run(args)``
 classes whose help is their docstring: :mod:`jaxtvfc.cli.run` (``run``), :mod:`jaxtvfc.cli.paper`
 (``paper``, ``bench``), :mod:`jaxtvfc.cli.sweep` (``sweep``, ``table``, ``heatmap``, ``triangle``),
-:mod:`jaxtvfc.cli.sensitivity` (``sensitivity``, ``attack-search``, ``sobol``); what they share
+:mod:`jaxtvfc.cli.sensitivity` (``sensitivity``, ``attack-search``), :mod:`jaxtvfc.cli.gsa` (``gsa``,
+its alias ``sobol``), :mod:`jaxtvfc.cli.calibrate` (``calibrate``); what they share
 (precision, loading with overrides, output checks, progress, the ``ERROR:`` convention) is
 :mod:`jaxtvfc.cli._common`.
 
@@ -60,7 +61,7 @@ class _Parser(argparse.ArgumentParser):
 
 from jaxtvfc.cli.paper import COMMANDS as PAPER_COMMANDS  # noqa: E402  (paper, bench)
 from jaxtvfc.cli.run import COMMANDS as RUN_COMMANDS  # noqa: E402  (run)
-from jaxtvfc.cli.sensitivity import COMMANDS as SENSITIVITY_COMMANDS  # noqa: E402  (sensitivity, attack-search, sobol)
+from jaxtvfc.cli.sensitivity import COMMANDS as SENSITIVITY_COMMANDS  # noqa: E402  (sensitivity, attack-search, gsa, ...)
 from jaxtvfc.cli.sweep import COMMANDS as SWEEP_COMMANDS  # noqa: E402  (sweep, table, heatmap, triangle)
 
 from jaxtvfc.cli.report import COMMANDS as REPORT_COMMANDS  # noqa: E402  (plot, report)

@@ -22,11 +22,12 @@ from __future__ import annotations
 
 import argparse
 import copy
+import math
 import sys
 import threading
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, NamedTuple, Optional
 
 from jaxtvfc.io import Progress
 
@@ -42,7 +43,9 @@ __all__ = [
     "load_spec",
     "memory_flag",
     "out_dir",
+    "Range",
     "overrides_help",
+    "parse_ranges",
     "report_error",
     "run_in_worker",
     "warn",
@@ -110,6 +113,58 @@ def analysis(name: str):
     import importlib
 
     return importlib.import_module(f"jaxtvfc.analysis.{name}")
+
+
+class Range(NamedTuple):
+    """One ``KEY=LO:HI`` item of a range flag (``log``: ``KEY=LO:HI:log``, where the flag allows it)."""
+
+    key: str
+    lo: float
+    hi: float
+    log: bool = False
+
+
+def parse_ranges(items: Sequence[str], flag: str, allow_log: bool = False) -> list[Range]:
+    """The one ``KEY=LO:HI`` grammar of the range flags (``gsa --vary``, ``attack-search --numbers``,
+    ``calibrate --free``, which also takes ``KEY=LO:HI:log``): a scenario key, two finite numbers
+    with ``LO < HI``, each key once, at least one item.
+
+    Raises:
+        ScenarioError: on ``flag``, saying what is wrong and the allowed form.
+    """
+    from jaxtvfc.errors import ScenarioError
+    from jaxtvfc.sweep.spec import parse_key
+
+    form = "KEY=LO:HI or KEY=LO:HI:log" if allow_log else "KEY=LO:HI"
+    out: list[Range] = []
+    for item in items or ():
+        key, eq, rng = str(item).partition("=")
+        key = key.strip()
+        parts = rng.split(":")
+        log = allow_log and len(parts) == 3 and parts[2].strip() == "log"
+        if log:
+            parts = parts[:2]
+        if not eq or not key or len(parts) != 2:
+            raise ScenarioError(flag, f"{item!r} is not {form} (e.g. attack[0].delta=1:3)")
+        try:
+            parse_key(key, flag)
+        except ScenarioError as err:
+            raise ScenarioError(flag, err.message) from None
+        try:
+            lo, hi = float(parts[0]), float(parts[1])
+        except ValueError:
+            raise ScenarioError(flag, f"{item!r}: LO and HI must be numbers ({form})") from None
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            raise ScenarioError(flag, f"{item!r}: the bounds must be finite ({form})")
+        if not lo < hi:
+            raise ScenarioError(flag, f"{item!r}: needs LO < HI (a uniform range), got {lo:g} >= {hi:g}"
+                                + (f"; did you mean {key}={hi:g}:{lo:g}?" if lo > hi else ""))
+        if any(r.key == key for r in out):
+            raise ScenarioError(flag, f"{key!r} is given twice")
+        out.append(Range(key, lo, hi, log))
+    if not out:
+        raise ScenarioError(flag, f"give at least one {form}")
+    return out
 
 
 # --- loading with overrides ------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""``jaxtvfc calibrate``: fit free scenario numbers to target metric values (issue 23).
+"""``jaxtvfc calibrate``: fit free scenario numbers to target metric values.
 
 Two forms:
 
@@ -9,8 +9,9 @@ Two forms:
   mode readings to try), e.g. ``sweeps/studies/calibrate_table1.toml``.
 
 Writes ``calibration.json`` (every number), ``calibration.md`` (the report; ``REPORT.md`` for a
-study) and, for a study, ``calibration.png``. The maths is :mod:`jaxtvfc.sensitivity.calibrate`;
-this module only turns the command line into its typed :class:`~jaxtvfc.sensitivity.calibrate.CalibrateOptions`.
+study) and, for a study, ``calibration.png``. The maths is :mod:`jaxtvfc.sensitivity.calibrate` (the studies:
+:mod:`jaxtvfc.sensitivity.calibrate_study`); this module only turns the command line into its
+typed :class:`~jaxtvfc.sensitivity.calibrate.CalibrateOptions` and calls one of them.
 """
 
 from __future__ import annotations
@@ -19,62 +20,29 @@ import json
 import time
 from pathlib import Path
 
-from jaxtvfc import io
-from jaxtvfc.cli._common import enable_precision, load_scenario_doc
+from jaxtvfc.cli._common import analysis, enable_precision, load_scenario_doc, parse_ranges
 
 __all__ = ["CalibrateCommand"]
 
 
-def _pairs(items, flag: str, sep: str) -> list[tuple[str, str]]:
-    from jaxtvfc.errors import ScenarioError
-
-    out = []
-    for it in items or ():
-        if sep not in it:
-            raise ScenarioError(flag, f"expected KEY{sep}VALUE, got {it!r}")
-        k, v = it.split(sep, 1) if sep == "=" else it.rsplit(sep, 1)
-        out.append((k.strip(), v.strip()))
-    return out
-
-
 def _targets(items) -> dict:
+    """``--target METRIC=VALUE`` items -> ``{metric: value}`` (a differentiable objective each)."""
     from jaxtvfc.errors import ScenarioError
-    from jaxtvfc.sensitivity.derivatives import OBJECTIVES
+    from jaxtvfc.sensitivity.derivatives import check_objective
 
     out = {}
-    for k, v in _pairs(items, "--target", "="):
-        if k not in OBJECTIVES:
-            raise ScenarioError("--target", f"unknown metric {k!r}; allowed: {', '.join(OBJECTIVES)}")
+    for it in items or ():
+        k, eq, v = str(it).partition("=")
+        k = k.strip()
+        if not eq:
+            raise ScenarioError("--target", f"expected METRIC=VALUE, got {it!r}")
+        check_objective(k, "--target")
         try:
             out[k] = float(v)
         except ValueError:
-            raise ScenarioError("--target", f"{k}: {v!r} is not a number") from None
+            raise ScenarioError("--target", f"{k}: {v.strip()!r} is not a number") from None
     if not out:
         raise ScenarioError("--target", "give at least one METRIC=VALUE")
-    return out
-
-
-def _bounds(items, flag: str = "--free", allow_log: bool = True) -> list:
-    """``KEY=LO:HI`` items -> ``(key, lo, hi)``; with ``allow_log`` (``--free``) ``KEY=LO:HI[:log]``
-    -> ``(key, lo, hi, log)``."""
-    from jaxtvfc.errors import ScenarioError
-
-    out = []
-    for k, v in _pairs(items, flag, "="):
-        parts = v.split(":")
-        lg = allow_log and flag == "--free" and len(parts) == 3 and parts[2].strip() == "log"
-        if lg:
-            parts = parts[:2]
-        try:
-            lo, hi = (float(x) for x in parts)
-        except ValueError:
-            want = "LO:HI or LO:HI:log" if flag == "--free" and allow_log else "LO:HI"
-            raise ScenarioError(flag, f"{k}: expected {want}, got {v!r}") from None
-        if not lo < hi:
-            raise ScenarioError(flag, f"{k}: bounds must satisfy LO < HI, got {v}")
-        out.append((k, lo, hi, lg) if flag == "--free" and allow_log else (k, lo, hi))
-    if not out:
-        raise ScenarioError(flag, "give at least one KEY=LO:HI")
     return out
 
 
@@ -113,7 +81,7 @@ class CalibrateCommand:
     def options(args, table: dict | None = None):
         """The typed options: a study's ``[calibrate]`` table (if any), the flags given on top."""
         from jaxtvfc.errors import ScenarioError
-        import jaxtvfc.sensitivity.calibrate as C
+        from jaxtvfc.sensitivity.calibrate_study import study_options
 
         for flag in ("design", "starts", "max_nfev", "seeds"):
             v = getattr(args, flag)
@@ -122,46 +90,39 @@ class CalibrateCommand:
                 raise ScenarioError(name, f"must be an integer >= 1, got {v}")
         over = dict(design=args.design, starts=args.starts, max_nfev=args.max_nfev, seeds=args.seeds,
                     seed=args.seed, holdout_seed=args.holdout_seed, relax=args.relax)
-        return C.study_options(table or {}, **over)
+        return study_options(table or {}, **over)
 
     @staticmethod
     def run(args) -> int:
         enable_precision(args)
         from jaxtvfc.scenario import read_toml
-        import jaxtvfc.sensitivity.calibrate as C
+        from jaxtvfc.sensitivity import calibrate_report, calibrate_study
 
         doc0, _ = read_toml(Path(args.spec))
         out = Path(args.out)
         t0 = time.perf_counter()
         if "calibrate" in doc0:
             if args.report_only:  # re-render REPORT.md and the figure from calibration.json
-                results = json.loads((out / "calibration.json").read_text())
-                text = C.study_report(Path(args.spec), doc0, out, results)
+                text = calibrate_report.study_report(Path(args.spec), doc0, out, _results(out))
             elif args.slice_only:
                 opts = CalibrateCommand.options(args, doc0["calibrate"])
-                text = C.refine_slices(Path(args.spec), doc0, opts, out)
-                results = json.loads((out / "calibration.json").read_text())
+                text = calibrate_study.refine_slices(Path(args.spec), doc0, opts, out)
             else:
                 opts = CalibrateCommand.options(args, doc0["calibrate"])
-                text = C.run_study(Path(args.spec), doc0, opts, out)
-                results = json.loads((out / "calibration.json").read_text())
-            from jaxtvfc.cli._common import analysis
-
-            fig = analysis("calibration_plots").calibration_figure(results)
+                text = calibrate_study.run_study(Path(args.spec), doc0, opts, out)
+            fig = analysis("calibration_plots").calibration_figure(_results(out))
             analysis("sweep_plots").save_figure(fig, out / "calibration")
             print(text)
         else:
             targets = _targets(args.target)
-            bounds = _bounds(args.free)
+            free = [tuple(r) for r in parse_ranges(args.free, "--free", allow_log=True)]
             opts = CalibrateCommand.options(args)
             doc, sc = load_scenario_doc(args.spec, args.overrides)
-            free = [C.make_free(doc, sc.params, k, lo, hi, log=lg) for k, lo, hi, lg in bounds]
-            rows = [C.Row(sc.name, sc.config, sc.params, doc, targets)]
-            rep = C.calibrate(rows, free, opts, log=print)
-            out.mkdir(parents=True, exist_ok=True)
-            io.atomic_write_text(out / "calibration.json", json.dumps(rep, indent=1) + "\n")
-            io.atomic_write_text(out / "calibration.md", f"# Calibration of `{args.spec}`\n\n"
-                                 + C.report_markdown(sc.name, rep))
-            print(C.report_markdown(sc.name, rep))
+            print(calibrate_study.calibrate_scenario(args.spec, doc, sc, targets, free, opts, out))
         print(f"calibrate: {time.perf_counter() - t0:.1f} s, wrote {out}")
         return 0
+
+
+def _results(out: Path) -> dict:
+    """A study's ``calibration.json``."""
+    return json.loads((out / "calibration.json").read_text())

@@ -1,30 +1,58 @@
-"""``jaxtvfc gsa``: global sensitivity, completed (issue 23): Morris screening or Sobol indices
-with second order, the sample matrix and outputs saved in the run directory.
+"""``jaxtvfc gsa``: global sensitivity, Morris screening or Sobol indices (first, total and
+second order), the sample matrix and outputs saved in the run directory; ``jaxtvfc sobol`` is its
+alias for ``--method sobol --elasticity`` in the ``sobol.*`` layout.
 
 ``jaxtvfc gsa SCENARIO.toml --vary KEY=LO:HI ... --method morris|sobol [--second-order]
-[--seeds K] --out DIR`` writes ``DIR/gsa.json`` (the indices, SALib's key names), ``DIR/gsa.md``,
-``DIR/samples.npz`` (``X``, ``Y``, names, bounds: re-analyse with SALib directly) and
-``DIR/run_info.json`` (the command, wall time). The noise is averaged over ``--seeds`` draws
+[--elasticity] [--seeds K] --out DIR`` writes ``DIR/gsa.json`` (the indices, SALib's key names),
+``DIR/gsa.md``, ``DIR/samples.npz`` (``X``, ``Y``, names, bounds: re-analyse with SALib directly)
+and ``DIR/run_info.json`` (the command, wall time). The noise is averaged over ``--seeds`` draws
 (common to every sample; default 1, one fixed draw): the indices are those of the seed-averaged
-objective, not of the noise (:mod:`jaxtvfc.sensitivity.sobol`). ``jaxtvfc sobol`` is unchanged.
+objective, not of the noise. The work is :func:`jaxtvfc.sensitivity.gsa.global_sensitivity`;
+this module turns the command line into its :class:`~jaxtvfc.sensitivity.gsa.GsaOptions`.
 """
 
 from __future__ import annotations
 
-import json
 import sys
-import time
-from pathlib import Path
-from typing import Any
 
-from jaxtvfc import io
-from jaxtvfc.cli._common import enable_precision, load_scenario_doc
+from jaxtvfc.cli._common import analysis, enable_precision, load_scenario_doc, parse_ranges
 
-__all__ = ["GsaCommand"]
+__all__ = ["GsaCommand", "SobolCommand"]
 
 
-def _f(x) -> float:
-    return float(x) if x is not None else float("nan")
+def _run(args, method: str, second_order: bool, elasticity: bool, layout: str) -> int:
+    """Parse ``--vary`` and the options, load the scenario, run :func:`global_sensitivity`, print."""
+    enable_precision(args)
+    from jaxtvfc.sensitivity.gsa import GsaOptions, global_sensitivity
+
+    ranges = parse_ranges(args.vary, "--vary")
+    opts = GsaOptions(method=method, objective=args.objective, n=args.n, r=getattr(args, "r", 10),
+                      levels=getattr(args, "levels", 4), seeds=getattr(args, "seeds", 1), seed=args.seed,
+                      second_order=second_order, elasticity=elasticity, layout=layout)
+    doc, sc = load_scenario_doc(args.scenario, args.overrides)
+    res = global_sensitivity(doc, sc, ranges, opts, args.out,
+                             provenance=dict(scenario=args.scenario, overrides=args.overrides, argv=sys.argv))
+    if layout == "sobol":
+        from pathlib import Path
+
+        from jaxtvfc import io
+
+        print(f"{len(res.Y)} runs in {res.wall_s:.1f} s")
+        print(res.text)
+        io.save_figure(analysis("sensitivity_plots").sobol_figure(res.rows), Path(args.out) / "sobol.png", dpi=120)
+    else:
+        print(res.text)
+    return 0
+
+
+def _common_flags(p, n_default: int) -> None:
+    p.add_argument("scenario", help="scenario TOML file")
+    p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="dotted overrides (values are TOML)")
+    p.add_argument("--vary", action="append", required=True, metavar="KEY=LO:HI",
+                   help="a scalar key and its uniform range, e.g. attack[0].delta=1:3 (repeat)")
+    p.add_argument("--objective", default="restoration_window")
+    p.add_argument("--n", type=int, default=n_default, help="sobol: SALib base sample size (a power of 2)")
+    p.add_argument("--seed", type=int, default=0, help="SALib's seed and the noise seed")
 
 
 class GsaCommand:
@@ -35,83 +63,39 @@ class GsaCommand:
     @staticmethod
     def register_parser(sub):
         p = sub.add_parser(GsaCommand.name, help=GsaCommand.__doc__, description=__doc__)
-        p.add_argument("scenario", help="scenario TOML file")
-        p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="dotted overrides (values are TOML)")
-        p.add_argument("--vary", action="append", required=True, metavar="KEY=LO:HI",
-                       help="a scalar key and its uniform range (repeat)")
+        _common_flags(p, 64)
         p.add_argument("--method", choices=("morris", "sobol"), default="morris")
         p.add_argument("--second-order", action="store_true", help="sobol: also S2 (n (2D + 2) runs)")
-        p.add_argument("--objective", default="restoration_window")
-        p.add_argument("--n", type=int, default=64, help="sobol: SALib base sample size (a power of 2)")
+        p.add_argument("--elasticity", action="store_true",
+                       help="also the local elasticity d log J / d log p at the box centre (jaxtvfc sensitivity)")
         p.add_argument("--r", type=int, default=10, help="morris: trajectories")
         p.add_argument("--levels", type=int, default=4, help="morris: grid levels")
         p.add_argument("--seeds", type=int, default=1, help="noise draws averaged per sample")
-        p.add_argument("--seed", type=int, default=0)
         p.add_argument("--out", required=True, help="run directory")
         return p
 
     @staticmethod
     def run(args) -> int:
-        enable_precision(args)
-        import jax.random as jr
-        import numpy as np
+        return _run(args, args.method, args.second_order, args.elasticity, "gsa")
 
-        from jaxtvfc.cli.calibrate import _bounds
-        from jaxtvfc.errors import ScenarioError
-        import jaxtvfc.sensitivity.sobol as G
-        from jaxtvfc.sensitivity.derivatives import OBJECTIVES
 
-        triples = _bounds(args.vary, "--vary")
-        keys, bounds = [k for k, _, _ in triples], [[lo, hi] for _, lo, hi in triples]
-        if args.objective not in OBJECTIVES:
-            raise ScenarioError("--objective", f"unknown objective {args.objective!r}; allowed: {', '.join(OBJECTIVES)}")
-        for flag in ("n", "r", "levels", "seeds"):
-            if getattr(args, flag) < 1:
-                raise ScenarioError(f"--{flag}", f"must be an integer >= 1, got {getattr(args, flag)}")
-        doc, sc = load_scenario_doc(args.scenario, args.overrides)
-        f, _ = G.scenario_model(doc, sc, keys, args.objective, jr.key(args.seed), seeds=args.seeds)
-        problem = dict(num_vars=len(keys), names=keys, bounds=bounds)
-        t0 = time.perf_counter()
-        rows: list[dict[str, Any]] = []
-        if args.method == "morris":
-            Si, X, Y = G.morris_indices(problem, f, args.r, levels=args.levels, seed=args.seed)
-            for j, k in enumerate(keys):
-                rows.append(dict(key=k, bounds=bounds[j], mu=_f(Si["mu"][j]), mu_star=_f(Si["mu_star"][j]),
-                                 sigma=_f(Si["sigma"][j]), mu_star_conf=_f(Si["mu_star_conf"][j])))
-            lines = ["| key | range | mu* [95 % conf] | mu | sigma |", "|---|---|---|---|---|"]
-            lines += [f"| `{r['key']}` | [{r['bounds'][0]:g}, {r['bounds'][1]:g}] | {r['mu_star']:.4g} ± "
-                      f"{r['mu_star_conf']:.2g} | {r['mu']:.4g} | {r['sigma']:.4g} |" for r in rows]
-            extra = {}
-        else:
-            Si, X, Y = G.sobol_indices(problem, f, args.n, seed=args.seed, second_order=args.second_order)
-            for j, k in enumerate(keys):
-                rows.append(dict(key=k, bounds=bounds[j], S1=_f(Si["S1"][j]), S1_conf=_f(Si["S1_conf"][j]),
-                                 ST=_f(Si["ST"][j]), ST_conf=_f(Si["ST_conf"][j])))
-            lines = ["| key | range | S1 [95 % conf] | ST [95 % conf] |", "|---|---|---|---|"]
-            lines += [f"| `{r['key']}` | [{r['bounds'][0]:g}, {r['bounds'][1]:g}] | {r['S1']:.3f} ± {r['S1_conf']:.3f} | "
-                      f"{r['ST']:.3f} ± {r['ST_conf']:.3f} |" for r in rows]
-            extra = {}
-            if args.second_order:
-                S2 = np.asarray(Si["S2"], float)
-                S2c = np.asarray(Si["S2_conf"], float)
-                pairs: list[dict[str, Any]] = [dict(keys=[keys[i], keys[j]], S2=float(S2[i, j]), S2_conf=float(S2c[i, j]))
-                         for i in range(len(keys)) for j in range(i + 1, len(keys))]
-                extra = dict(S2=pairs)
-                lines += ["", "| pair | S2 [95 % conf] |", "|---|---|"]
-                lines += [f"| `{p['keys'][0]}` x `{p['keys'][1]}` | {p['S2']:.3f} ± {p['S2_conf']:.3f} |" for p in pairs]
-        wall = time.perf_counter() - t0
-        noise = (f"averaged over {args.seeds} noise draws" if args.seeds > 1 else "one fixed noise draw") + \
-            " (common to every sample)"
-        head = [f"# {args.method} indices of `{args.objective}` ({len(Y)} runs, {noise})", ""]
-        text = "\n".join(head + lines) + "\n"
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        meta = dict(objective=args.objective, method=args.method, seeds=args.seeds, seed=args.seed,
-                    second_order=bool(args.second_order), scenario=str(args.scenario), overrides=list(args.overrides))
-        G.save_samples(out / "samples.npz", problem, X, Y, args.method, meta)
-        io.atomic_write_text(out / "gsa.json", json.dumps(dict(**meta, runs=int(len(Y)), noise=noise, rows=rows,
-                                                               **extra), indent=2) + "\n")
-        io.atomic_write_text(out / "gsa.md", text)
-        io.atomic_write_text(out / "run_info.json", json.dumps(dict(argv=sys.argv, wall_s=wall), indent=2) + "\n")
-        print(text)
-        return 0
+class SobolCommand:
+    """Alias of ``jaxtvfc gsa --method sobol --elasticity`` writing sobol.json, sobol.md and sobol.png."""
+
+    name = "sobol"
+
+    @staticmethod
+    def register_parser(sub):
+        p = sub.add_parser(SobolCommand.name, help=SobolCommand.__doc__, description=SobolCommand.__doc__)
+        _common_flags(p, 256)
+        p.add_argument("--out", default="results/sensitivity", help="output folder (json, figure)")
+        return p
+
+    @staticmethod
+    def run(args) -> int:
+        print("jaxtvfc sobol: an alias of `jaxtvfc gsa --method sobol --elasticity` (first and total indices, "
+              "the local elasticities at the box centre; sobol.json, sobol.md, sobol.png in --out)", file=sys.stderr)
+        return _run(args, "sobol", False, True, "sobol")
+
+
+COMMANDS = (GsaCommand, SobolCommand)

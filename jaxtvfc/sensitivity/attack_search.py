@@ -144,7 +144,7 @@ def _loss_grad(cfg, agent, z, mu, p, times, key, budget, cap, margin):
         vals, kl = simulate_profile(cfg, p, key, agent, times, _full(cfg, z) * budget, checkpoint="nested")
         excess = jnp.maximum(kl / (margin * cap) - 1.0, 0.0)
         pen = mu * jnp.sum(excess * excess)
-        return -vals[0] + pen, (vals[0], pen, jnp.max(kl) / cap)
+        return -vals.restoration_window + pen, (vals.restoration_window, pen, jnp.max(kl) / cap)
 
     return jax.value_and_grad(losses, has_aux=True)(z)
 
@@ -234,7 +234,7 @@ def search(cfg: Config, params: Params, key, agent: int, budget: float, stealth:
     vals0, _ = exact(_full(cfg, z0) * budget)
     kl = np.asarray(kl)
     return SearchResult(
-        times=np.asarray(times), knots=np.asarray(z_final * budget * scale), damage=float(vals[0]),
+        times=np.asarray(times), knots=np.asarray(z_final * budget * scale), damage=float(vals.restoration_window),
         damage_start=float(vals0[0]), kl_max=float(kl.max()), chi=float(chi),
         detected=bool(np.any(kl >= float(chi))), history=np.asarray(hist), scale=scale, kl_trace=kl,
     )
@@ -290,14 +290,14 @@ def search_numbers(cfg: Config, params: Params, key, inputs, lo, hi, stealth: fl
             vals, kl = _attacked_kl(cfg, S.apply_inputs(params, inputs, theta(z)), key, checkpoint="nested")
             excess = jnp.maximum(kl / (margin * cap) - 1.0, 0.0)
             pen = mu * jnp.sum(excess * excess)
-            return -vals[0] + pen, (vals[0], pen, jnp.max(kl) / cap)
+            return -vals.restoration_window + pen, (vals.restoration_window, pen, jnp.max(kl) / cap)
 
         return jax.value_and_grad(losses, has_aux=True)(z)
 
     @jax.jit
     def exact(th):
         vals, kl = _attacked_kl(cfg, S.apply_inputs(params, inputs, th), key)
-        return vals[0], jnp.max(kl)
+        return vals.restoration_window, jnp.max(kl)
 
     z_best, hist = _ascend(loss_grad, (theta0 - lo_a) / span, lambda z: jnp.clip(z, 0.0, 1.0),  # the box
                            steps, lr, margin, mu0, mu_growth, dtype)
@@ -339,7 +339,7 @@ def reference_attacks(cfg: Config, params: Params, key, agent: int, peak, t_star
                     ("ramp", p._replace(attack_rate=p.attack_rate.at[agent].set(peak / span)))):
         vals, kl = _run_kl(cfg, q, key)
         kl = np.asarray(kl[:, agent])
-        out[name] = (float(vals[0]), float(kl.max()), bool(np.any(kl >= float(p.chi))), kl)
+        out[name] = (float(vals.restoration_window), float(kl.max()), bool(np.any(kl >= float(p.chi))), kl)
     return out
 
 

@@ -58,7 +58,6 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
-from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -66,12 +65,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxtvfc.config import Config, Params
+from jaxtvfc.engine import seed_keys
 from jaxtvfc.errors import ScenarioError
 import jaxtvfc.sensitivity.derivatives as S
 
 __all__ = ["CalibrateOptions", "Free", "Mechanism", "Row", "apply_free", "calibrate", "evaluate", "make_free",
-           "refine_slices", "report_markdown", "residuals_and_jacobian", "run_study", "study_report", "study_options",
-           "tolerance_slice"]
+           "residuals_and_jacobian", "tolerance_slice"]
 
 #: Objectives the engine's summary holds (the design's fast path): objective -> Summary field.
 _ENGINE_FIELDS = {"rbar_exp": "modified_restoration", "restoration_window": "restoration_window"}
@@ -340,7 +339,11 @@ def _row_kernel(cfg: Config, temperature: float, free: tuple, fit: tuple):
                 v = jax.vmap(lambda kk: jnp.asarray(S.run_objectives(cfg, p, kk, temperature=temperature)))(keys)
                 return jnp.mean(v, axis=0)
 
-            jac, v = jax.jacfwd(lambda uu: (vals(uu), vals(uu)), has_aux=True)(u)
+            def with_value(uu):
+                v = vals(uu)
+                return v, v
+
+            jac, v = jax.jacfwd(with_value, has_aux=True)(u)  # the value from the same pass: one trace
             return v, jac
 
         _ROW_KERNELS[k] = jax.jit(one)
@@ -418,6 +421,76 @@ def _keys_disjoint(a, b) -> bool:
     return not (ka & kb)
 
 
+def _mechanism_designs(free: Sequence[Free], mechanisms: Sequence[Mechanism], default, opts: CalibrateOptions):
+    """Each mechanism's Sobol sub-design (its numbers over their box, the others at ``default``)
+    and its rows' slice in the batched evaluation (after the defaults and the global design)."""
+    mech_pts, mech_slices = [], []
+    for q, mech in enumerate(mechanisms):
+        idx = [next((j for j, f in enumerate(free) if f.key == k), None) for k in mech.keys]
+        if any(j is None for j in idx):
+            bad = [k for k, j in zip(mech.keys, idx) if j is None]
+            raise ScenarioError("calibrate.mechanism", f"{mech.name}: {bad} are not free numbers; allowed: "
+                                + ", ".join(f.key for f in free))
+        idx = [int(j) for j in idx if j is not None]
+        sub = [free[j] for j in idx]
+        pts = np.tile(default, (opts.mechanism_points, 1))
+        pts[:, idx] = _to_value(sub, _sobol(len(idx), opts.mechanism_points, opts.seed + 1 + q))
+        mech_slices.append(slice(1 + opts.design + sum(len(p) for p in mech_pts),
+                                 1 + opts.design + sum(len(p) for p in mech_pts) + len(pts)))
+        mech_pts.append(pts)
+    return mech_pts, mech_slices
+
+
+def _check(rows, free, pts, held, labels, pieces, opts: CalibrateOptions, fit) -> dict:
+    """The default and calibrated numbers ``pts`` on the fit seeds (``fit``: their residuals,
+    values and standard errors) and on the held-out seeds (one batched call)."""
+    rf, vf, sef = fit
+    rh, vh, seh, uh = _residuals_at(rows, free, pts, held, pieces, opts.temperature, unpaired=True)
+    return dict(
+        fit_seeds=dict(seed=opts.seed, n=opts.seeds), held_out_seeds=dict(seed=opts.holdout_seed, n=opts.seeds),
+        loss=dict(default_fit=float(np.sum(rf[0] ** 2)), calibrated_fit=float(np.sum(rf[1] ** 2)),
+                  default_held_out=float(np.sum(rh[0] ** 2)), calibrated_held_out=float(np.sum(rh[1] ** 2))),
+        values={lab: dict(target=y, default_fit=float(vf[0, m]), default_fit_se=float(sef[0, m]),
+                          calibrated_fit=float(vf[1, m]), calibrated_fit_se=float(sef[1, m]),
+                          default_held_out=float(vh[0, m]), default_held_out_se=float(seh[0, m]),
+                          calibrated_held_out=float(vh[1, m]), calibrated_held_out_se=float(seh[1, m]),
+                          default_held_out_unpaired=float(uh[0, m]), calibrated_held_out_unpaired=float(uh[1, m]))
+                for m, (lab, (_, _, y, _)) in enumerate(zip(labels, pieces))},
+    )
+
+
+def _reach(free, mechanisms, mech_slices, labels, allpts, evaluated, opts: CalibrateOptions) -> list:
+    """Reach per mechanism: each row's range over its sub-design, whether a point is within
+    tolerance, and the point closest to the target (``evaluated``: residuals, values, errors)."""
+    r_all, v_all, se_all = evaluated
+    mech_rep = []
+    for mech, sl in zip(mechanisms, mech_slices):
+        rows_rep = {}
+        for m, lab in enumerate(labels):
+            vals = v_all[sl, m]
+            k = int(np.argmin(np.abs(r_all[sl, m])))
+            rows_rep[lab] = dict(min=float(vals.min()), max=float(vals.max()), reached=bool(np.any(np.abs(r_all[sl, m]) <= 1)),
+                                 closest=float(vals[k]), closest_se=float(se_all[sl, m][k]),
+                                 at={key: float(allpts[sl][k, next(i for i, f in enumerate(free) if f.key == key)])
+                                     for key in mech.keys})
+        mech_rep.append(dict(name=mech.name, keys=list(mech.keys), points=opts.mechanism_points, rows=rows_rep))
+    return mech_rep
+
+
+def _fit_starts(rows, free, design, Ld, keys, opts: CalibrateOptions, say):
+    """Least squares from the ``opts.starts`` best design points: the design order, each start's
+    record and the index of the best start."""
+    order = np.argsort(np.where(np.isfinite(Ld), Ld, np.inf))
+    starts = []
+    for j in order[:opts.starts]:
+        say(f"  start from design point {int(j)} (loss {Ld[j]:.5g})")
+        st = _least_squares(rows, free, design[j], keys, opts, log=say)
+        st["design_point"] = int(j)
+        st["design_loss"] = float(Ld[j])
+        starts.append(st)
+    return order, starts, int(np.argmin([s["loss"] for s in starts]))
+
+
 def calibrate(rows: Sequence[Row], free: Sequence[Free], opts: CalibrateOptions = CalibrateOptions(), *,
               mechanisms: Sequence[Mechanism] = (), log=None) -> dict:
     """Fit the free numbers to the rows' targets: global design, bounded least squares from the best
@@ -440,8 +513,8 @@ def calibrate(rows: Sequence[Row], free: Sequence[Free], opts: CalibrateOptions 
     say = log or (lambda *_: None)
     D = len(free)
     labels, pieces = _pieces(rows, opts.rel_tol, opts.abs_floor)
-    keys = S.seeds_keys(opts.seed, opts.seeds)
-    held = S.seeds_keys(opts.holdout_seed, opts.seeds)
+    keys = seed_keys(opts.seed, opts.seeds)
+    held = seed_keys(opts.holdout_seed, opts.seeds)
     if not _keys_disjoint(keys, held):
         raise ScenarioError("calibrate.holdout_seed", "the held-out keys overlap the fit keys")
     default = np.asarray([f.base for f in free])
@@ -452,20 +525,7 @@ def calibrate(rows: Sequence[Row], free: Sequence[Free], opts: CalibrateOptions 
     # 1. one batched evaluation: the defaults, the global design, every mechanism's sub-design.
     U = _sobol(D, opts.design, opts.seed)
     design = _to_value(free, U)
-    mech_pts, mech_slices = [], []
-    for q, mech in enumerate(mechanisms):
-        idx = [next((j for j, f in enumerate(free) if f.key == k), None) for k in mech.keys]
-        if any(j is None for j in idx):
-            bad = [k for k, j in zip(mech.keys, idx) if j is None]
-            raise ScenarioError("calibrate.mechanism", f"{mech.name}: {bad} are not free numbers; allowed: "
-                                + ", ".join(f.key for f in free))
-        idx = [int(j) for j in idx if j is not None]
-        sub = [free[j] for j in idx]
-        pts = np.tile(default, (opts.mechanism_points, 1))
-        pts[:, idx] = _to_value(sub, _sobol(len(idx), opts.mechanism_points, opts.seed + 1 + q))
-        mech_slices.append(slice(1 + opts.design + sum(len(p) for p in mech_pts),
-                                 1 + opts.design + sum(len(p) for p in mech_pts) + len(pts)))
-        mech_pts.append(pts)
+    mech_pts, mech_slices = _mechanism_designs(free, mechanisms, default, opts)
     allpts = np.concatenate([default[None], design, *mech_pts], axis=0)
     say(f"  design: {len(allpts)} points x {opts.seeds} seeds x {len(rows)} rows")
     r_all, v_all, se_all, unp_all = _residuals_at(rows, free, allpts, keys, pieces, opts.temperature, unpaired=True)
@@ -473,33 +533,13 @@ def calibrate(rows: Sequence[Row], free: Sequence[Free], opts: CalibrateOptions 
     Ld = L_all[1:1 + opts.design]
 
     # 2. least squares from the best design points.
-    order = np.argsort(np.where(np.isfinite(Ld), Ld, np.inf))
-    starts = []
-    for j in order[:opts.starts]:
-        say(f"  start from design point {int(j)} (loss {Ld[j]:.5g})")
-        st = _least_squares(rows, free, design[j], keys, opts, log=say)
-        st["design_point"] = int(j)
-        st["design_loss"] = float(Ld[j])
-        starts.append(st)
-    b = int(np.argmin([s["loss"] for s in starts]))
+    order, starts, b = _fit_starts(rows, free, design, Ld, keys, opts, say)
     th = np.asarray(starts[b]["fitted"])
 
     # 3. default and calibrated numbers on the fit and the held-out seeds (one batched call each).
     pts = np.stack([default, th])
-    rf, vf, sef, uf = _residuals_at(rows, free, pts, keys, pieces, opts.temperature, unpaired=True)
-    rh, vh, seh, uh = _residuals_at(rows, free, pts, held, pieces, opts.temperature, unpaired=True)
-    check = dict(
-        fit_seeds=dict(seed=opts.seed, n=opts.seeds), held_out_seeds=dict(seed=opts.holdout_seed, n=opts.seeds),
-        loss=dict(default_fit=float(np.sum(rf[0] ** 2)), calibrated_fit=float(np.sum(rf[1] ** 2)),
-                  default_held_out=float(np.sum(rh[0] ** 2)), calibrated_held_out=float(np.sum(rh[1] ** 2))),
-        values={lab: dict(target=y, default_fit=float(vf[0, m]), default_fit_se=float(sef[0, m]),
-                          calibrated_fit=float(vf[1, m]), calibrated_fit_se=float(sef[1, m]),
-                          default_held_out=float(vh[0, m]), default_held_out_se=float(seh[0, m]),
-                          calibrated_held_out=float(vh[1, m]), calibrated_held_out_se=float(seh[1, m]),
-                          default_held_out_unpaired=float(uh[0, m]), calibrated_held_out_unpaired=float(uh[1, m]))
-                for m, (lab, (_, _, y, _)) in enumerate(zip(labels, pieces))},
-    )
-
+    rf, vf, sef, _ = _residuals_at(rows, free, pts, keys, pieces, opts.temperature, unpaired=True)
+    check = _check(rows, free, pts, held, labels, pieces, opts, (rf, vf, sef))
     # Uncertainty: the design's tolerance set and the slice through the calibrated point.
     ok = np.all(np.abs(r_all[1:1 + opts.design]) <= 1.0, axis=1)
     tol: dict = dict(definition="design points (fit seeds) with every |scaled residual| <= 1 (within rel_tol of "
@@ -508,19 +548,7 @@ def calibrate(rows: Sequence[Row], free: Sequence[Free], opts: CalibrateOptions 
                ranges={f.key: ([float(design[ok, j].min()), float(design[ok, j].max())] if ok.any() else None)
                        for j, f in enumerate(free)})
     tol["slice"] = tolerance_slice(rows, free, th, opts) if opts.slice_key else None
-
-    # Reach per mechanism (sub-designs, the others at their defaults).
-    mech_rep = []
-    for mech, sl in zip(mechanisms, mech_slices):
-        rows_rep = {}
-        for m, lab in enumerate(labels):
-            vals = v_all[sl, m]
-            k = int(np.argmin(np.abs(r_all[sl, m])))
-            rows_rep[lab] = dict(min=float(vals.min()), max=float(vals.max()), reached=bool(np.any(np.abs(r_all[sl, m]) <= 1)),
-                                 closest=float(vals[k]), closest_se=float(se_all[sl, m][k]),
-                                 at={key: float(allpts[sl][k, next(i for i, f in enumerate(free) if f.key == key)])
-                                     for key in mech.keys})
-        mech_rep.append(dict(name=mech.name, keys=list(mech.keys), points=opts.mechanism_points, rows=rows_rep))
+    mech_rep = _reach(free, mechanisms, mech_slices, labels, allpts, (r_all, v_all, se_all), opts)
 
     return dict(
         free=[dict(key=f.key, lo=f.lo, hi=f.hi, default=f.base, log=f.log, fit=f.fit) for f in free],
@@ -554,275 +582,10 @@ def tolerance_slice(rows: Sequence[Row], free: Sequence[Free], theta, opts: Cali
     grid = _to_value([f], np.linspace(0.0, 1.0, opts.slice_points)[:, None])[:, 0]
     spts = np.tile(np.asarray(theta, float), (opts.slice_points, 1))
     spts[:, j] = grid
-    rs, vs, ses, _ = _residuals_at(rows, free, spts, S.seeds_keys(opts.seed, opts.seeds), pieces, opts.temperature)
+    rs, vs, ses, _ = _residuals_at(rows, free, spts, seed_keys(opts.seed, opts.seeds), pieces, opts.temperature)
     within = np.abs(rs) <= 1.0
     return dict(key=opts.slice_key, lo=f.lo, hi=f.hi, values=grid.tolist(),
                 fitted={lab: vs[:, m].tolist() for m, lab in enumerate(labels)},
                 se={lab: ses[:, m].tolist() for m, lab in enumerate(labels)},
                 within={lab: within[:, m].tolist() for m, lab in enumerate(labels)},
                 loss=np.sum(rs ** 2, axis=1).tolist())
-
-
-def _fmt(x: float) -> str:
-    return f"{x:.4g}"
-
-
-def report_markdown(title: str, rep: dict) -> str:
-    """One fit as Markdown: solver diagnostics per start, fitted numbers, losses on fit and held-out
-    seeds, residual per target, the tolerance set."""
-    o = rep["options"]
-    lines = [f"## {title}", "",
-             f"Global design: {o['design']} Sobol points x {o['seeds']} fit seeds (seed {o['seed']}); "
-             f"least squares (scipy trf, forward-mode Jacobian, at most {o['max_nfev']} evaluations) from the "
-             f"{len(rep['starts'])} best design points; held-out: {o['seeds']} seeds of seed {o['holdout_seed']}.", "",
-             "| start (design point, its loss) | status | message | nfev | njev | cost (L/2) | optimality (grad inf-norm) | loss | active bounds |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    for s in rep["starts"]:
-        act = ", ".join(f"`{k}` {'lo' if a < 0 else 'hi'}" for k, a in s["active_bounds"].items() if a) or "none"
-        lines.append(f"| {s['design_point']} ({s['design_loss']:.4g}) | {s['status']} | {s['message']} | {s['nfev']} | "
-                     f"{s['njev']} | {s['cost']:.4g} | {s['optimality']:.3g} | {s['loss']:.4g} | {act} |")
-    b = rep["best"]
-    lines += ["", "| free number | bounds | default | best design point | calibrated | fitted by trf |",
-              "|---|---|---|---|---|---|"]
-    d0 = rep["starts"][b["start"]]["start"]
-    for f, v, d in zip(rep["free"], b["theta"], d0):
-        lines.append(f"| `{f['key']}` | [{f['lo']:g}, {f['hi']:g}]{' (log)' if f['log'] else ''} | {f['default']:.4g} | "
-                     f"{d:.4g} | {v:.4g} | {'yes' if f['fit'] else 'no (held)'} |")
-    ck = rep["check"]["loss"]
-    lines += ["", "| loss L | default numbers | calibrated numbers |", "|---|---|---|",
-              f"| fit seeds | {ck['default_fit']:.4g} | {ck['calibrated_fit']:.4g} |",
-              f"| held-out seeds | {ck['default_held_out']:.4g} | {ck['calibrated_held_out']:.4g} |", "",
-              "| target | paper | default (held-out, paired) | calibrated (fit seeds) | calibrated (held-out, paired) | "
-              "calibrated (held-out, unpaired) | scaled residual (fit) |", "|---|---|---|---|---|---|---|"]
-    for t in rep["targets"]:
-        v = rep["check"]["values"][t["label"]]
-        lines.append(f"| {t['label']} | {_fmt(t['target'])} | {_fmt(v['default_held_out'])} +- {v['default_held_out_se']:.2g} | "
-                     f"{_fmt(v['calibrated_fit'])} +- {v['calibrated_fit_se']:.2g} | {_fmt(v['calibrated_held_out'])} +- "
-                     f"{v['calibrated_held_out_se']:.2g} | {_fmt(v['calibrated_held_out_unpaired']) if np.isfinite(v['calibrated_held_out_unpaired']) else '-'} | "
-                     f"{t['residual']:+.3g} |")
-    tol = rep["tolerance"]
-    lines += ["", f"Tolerance set: {tol['n_points']} of {tol['n_design']} design points have every target within "
-              f"rel_tol = {o['rel_tol']:g}."]
-    if tol["n_points"]:
-        lines.append("Ranges over them: " + "; ".join(f"`{k}` [{r[0]:.3g}, {r[1]:.3g}]" for k, r in tol["ranges"].items()) + ".")
-    sl = tol.get("slice")
-    if sl:
-        labs = list(sl["within"])
-        allw = np.all([sl["within"][lab] for lab in labs], axis=0)
-        inside = [v for v, w in zip(sl["values"], allw) if w]
-        lines += ["", f"Slice through the calibrated point along `{sl['key']}` ({len(sl['values'])} values, the others "
-                  "held; a slice, not a profile): " + (f"every target within tolerance for {sl['key']} in "
-                  f"[{min(inside):.3g}, {max(inside):.3g}] (grid values)." if inside else "no value brings every target within tolerance.")]
-    return "\n".join(lines) + "\n"
-
-
-# --- calibration studies ([calibrate] files) ------------------------------------------------------
-
-
-def _study_rows(path, doc: dict, mode: str) -> list[Row]:
-    """The study's rows with the resilient ones set to the mode reading ``mode``."""
-    from jaxtvfc.scenario import build_scenario, read_toml
-
-    rows = []
-    for r in doc["calibrate"].get("row", []):
-        sdoc, _ = read_toml((path.parent / r["scenario"]).resolve())
-        if r.get("resilient", False):
-            sdoc["scenario"]["mode"] = mode
-        sc = build_scenario(sdoc)
-        rows.append(Row(r.get("name", sc.name), sc.config, sc.params, sdoc, dict(r["targets"])))
-    if not rows:
-        raise ScenarioError("calibrate.row", "a study needs at least one [[calibrate.row]]")
-    return rows
-
-
-_OPTION_KEYS = {f.name for f in dataclasses.fields(CalibrateOptions)}
-
-
-def study_options(cal: dict, **overrides) -> CalibrateOptions:
-    """The :class:`CalibrateOptions` of a ``[calibrate]`` table (its keys that name options), with
-    ``overrides`` (not None) on top.
-
-    Raises:
-        ScenarioError: on a key of the table that is neither an option nor a study key.
-    """
-    study_keys = {"name", "modes", "row", "free", "mechanism"}
-    bad = sorted(set(cal) - _OPTION_KEYS - study_keys)
-    if bad:
-        raise ScenarioError(f"calibrate.{bad[0]}", "unknown key; allowed: " + ", ".join(sorted(_OPTION_KEYS | study_keys)))
-    kw = {k: v for k, v in cal.items() if k in _OPTION_KEYS}
-    kw.update({k: v for k, v in overrides.items() if v is not None})
-    return CalibrateOptions(**kw)
-
-
-def refine_slices(path, doc: dict, opts: CalibrateOptions, out, log=print) -> str:
-    """Recompute only the tolerance slice of every mode reading of ``out/calibration.json`` (at its
-    calibrated point, with ``opts``' slice settings), write it back and re-render the report."""
-    import json as _json
-
-    from jaxtvfc import io
-
-    cal = doc["calibrate"]
-    results = _json.loads((Path(out) / "calibration.json").read_text())
-    for mode in results:
-        log(f"slice of mode reading {mode}")
-        rows = _study_rows(path, doc, mode)
-        free = [make_free(rows[0].doc, rows[0].params, f["key"], f["lo"], f["hi"], log=bool(f.get("log", False)),
-                          fit=bool(f.get("fit", True))) for f in cal.get("free", [])]
-        if opts.relax:
-            rows = [r._replace(cfg=dataclasses.replace(r.cfg, relax=True)) for r in rows]
-        results[mode]["tolerance"]["slice"] = tolerance_slice(rows, free, results[mode]["best"]["theta"], opts)
-        results[mode]["options"].update(slice_key=opts.slice_key, slice_points=opts.slice_points,
-                                        slice_lo=opts.slice_lo, slice_hi=opts.slice_hi)
-    io.atomic_write_text(Path(out) / "calibration.json", _json.dumps(results, indent=1) + "\n")
-    return study_report(path, doc, out, results)
-
-
-def run_study(path, doc: dict, opts: CalibrateOptions, out, log=print) -> str:
-    """Run a ``[calibrate]`` study under each mode reading; write ``calibration.json`` and
-    ``REPORT.md`` into ``out``; return the report's text."""
-    import json as _json
-    import time
-
-    from jaxtvfc import io
-
-    cal = doc["calibrate"]
-    modes = cal.get("modes", ["cl_gain"])
-    frees = cal.get("free", [])
-    mechs = [Mechanism(m["name"], tuple(m["keys"])) for m in cal.get("mechanism", [])]
-    results = {}
-    for mode in modes:
-        t0 = time.perf_counter()
-        log(f"mode reading {mode}")
-        rows = _study_rows(path, doc, mode)
-        free = [make_free(rows[0].doc, rows[0].params, f["key"], f["lo"], f["hi"], log=bool(f.get("log", False)),
-                          fit=bool(f.get("fit", True))) for f in frees]
-        results[mode] = calibrate(rows, free, opts, mechanisms=mechs, log=log)
-        results[mode]["wall_s"] = round(time.perf_counter() - t0, 1)
-    io.atomic_write_text(Path(out) / "calibration.json", _json.dumps(results, indent=1) + "\n")
-    return study_report(path, doc, out, results)
-
-
-def _pct(x: float) -> str:
-    return f"{100 * x:.3g} %"
-
-
-def study_report(path, doc: dict, out, results: dict) -> str:
-    """``REPORT.md`` of a study from its results (``calibration.json``); returns the text."""
-    from jaxtvfc import io
-
-    cal = doc["calibrate"]
-    frees = cal.get("free", [])
-    modes = list(results)
-    r0 = results[modes[0]]
-    o = r0["options"]
-    labels = [t["label"] for t in r0["targets"]]
-    short = [lab.split(":")[0] for lab in labels]
-    res_rows = [lab for lab, row in zip(labels, cal.get("row", [])) if row.get("resilient", False)]
-    wall = sum(results[m].get("wall_s", 0.0) for m in modes)
-    n_mech = len(r0["mechanisms"])
-    n_pts = 1 + o["design"] + n_mech * o["mechanism_points"]
-    bounds = ["| free number | bounds | default | fitted by least squares | source |", "|---|---|---|---|---|"]
-    for f, fr in zip(frees, r0["free"]):
-        bounds.append(f"| `{f['key']}` | [{f['lo']:g}, {f['hi']:g}]{' (log)' if f.get('log') else ''} | {fr['default']:.4g} | "
-                      f"{'yes' if fr['fit'] else 'no (design only)'} | {f.get('source', '')} |")
-
-    # Summary table: losses and values per mode reading.
-    summ = ["| mode reading | loss default (fit / held-out) | loss calibrated (fit / held-out) | "
-            + " | ".join(f"{s} (paper {_pct(t['target'])}): default / calibrated, held-out" for s, t in zip(short, r0["targets"]))
-            + " |", "|---|---|---|" + "---|" * len(labels)]
-    for m in modes:
-        ck = results[m]["check"]
-        cells = [f"{_pct(ck['values'][lab]['default_held_out'])} / {_pct(ck['values'][lab]['calibrated_held_out'])}"
-                 for lab in labels]
-        summ.append(f"| `{m}` | {ck['loss']['default_fit']:.4g} / {ck['loss']['default_held_out']:.4g} | "
-                    f"{ck['loss']['calibrated_fit']:.4g} / {ck['loss']['calibrated_held_out']:.4g} | " + " | ".join(cells) + " |")
-
-    # Reach per mechanism.
-    reach = ["| mechanism (its numbers alone, others at default) | mode reading | "
-             + " | ".join(f"{s} (paper {_pct(t['target'])})" for s, t in zip(short, r0["targets"])) + " |",
-             "|---|---|" + "---|" * len(labels)]
-    for q, mech in enumerate(r0["mechanisms"]):
-        for m in modes:
-            mr = results[m]["mechanisms"][q]
-            cells = []
-            for lab in labels:
-                x = mr["rows"][lab]
-                at = ", ".join(f"{k.split('.')[-1]}={v:.3g}" for k, v in x["at"].items())
-                cells.append(f"{_pct(x['min'])} to {_pct(x['max'])}; {'**reached**' if x['reached'] else 'not reached'} "
-                             f"(closest {_pct(x['closest'])} at {at})")
-            reach.append(f"| {mech['name']} | `{m}` | " + " | ".join(cells) + " |")
-
-    # Design-wide reach and the gamma hypothesis.
-    lines_g = []
-    for m in modes:
-        dv = np.asarray(results[m]["design"]["values"])
-        rng = "; ".join(f"{s} {_pct(dv[:, j].min())} to {_pct(dv[:, j].max())}" for j, s in enumerate(short))
-        lines_g.append(f"* `{m}`: over the {o['design']} design points (every number free at once): {rng}.")
-    hyp = []
-    ri = [labels.index(lab) for lab in res_rows]
-    for m in modes:
-        dv = np.asarray(results[m]["design"]["values"])
-        ys = np.asarray([t["target"] for t in results[m]["targets"]])
-        ok = np.all(np.abs(dv[:, ri] - ys[ri]) <= o["rel_tol"] * np.abs(ys[ri]), axis=1) if ri else np.zeros(0, bool)
-        pts = np.asarray(results[m]["design"]["points"])
-        rng = "; ".join(f"`{f['key']}` [{pts[ok, j].min():.3g}, {pts[ok, j].max():.3g}]"
-                        for j, f in enumerate(results[m]["free"])) if ok.any() else ""
-        hyp.append(f"* `{m}`, design: {int(ok.sum())} of {len(ok)} design points bring both resilient rows within "
-                   f"tolerance (every number free){': ' + rng if rng else ''}.")
-    for m in modes:
-        sl = results[m]["tolerance"].get("slice")
-        if not sl:
-            continue
-        within = np.all([sl["within"][lab] for lab in res_rows], axis=0) if res_rows else np.zeros(0, bool)
-        inside = [v for v, w in zip(sl["values"], within) if w]
-        th = results[m]["best"]["theta"]
-        gi = next(i for i, f in enumerate(results[m]["free"]) if f["key"] == sl["key"])
-        txt = (f"both resilient rows within {o['rel_tol']:g} of the paper for `{sl['key']}` in "
-               f"[{min(inside):.3g}, {max(inside):.3g}] /s (grid of {len(sl['values'])} values, log-uniform over "
-               f"[{sl.get('lo', min(sl['values'])):.3g}, {sl.get('hi', max(sl['values'])):.3g}])"
-               if inside else "no value brings both resilient rows within tolerance")
-        flat = ""
-        if res_rows:
-            span = max(float(np.ptp(sl["fitted"][lab])) for lab in res_rows)
-            se = max(float(np.max(sl["se"][lab])) for lab in res_rows)
-            if span < 2 * se:
-                flat = (f" The resilient rows do not depend on `{sl['key']}` there (their range along the slice, "
-                        f"{100 * span:.2g} percentage points, is below two standard errors): at this point the "
-                        "tuning does not act, so the fit reaches the rows' size by another route (measured: the "
-                        "slice; what blocks the tuning is not measured here).")
-        hyp.append(f"* `{m}`, slice: calibrated `{sl['key']}` = {th[gi]:.3g}; along the slice, {txt}.{flat}")
-
-    text = "\n".join([
-        f"# Calibration study `{cal.get('name', path.stem)}`", "",
-        f"Regenerate: `jaxtvfc calibrate {path.as_posix()} --out {Path(out).as_posix()}` "
-        f"({wall:.0f} s wall for the {len(modes)} mode readings on this run's machine, in `calibration.json`). "
-        f"Per mode reading: {n_pts} points (the defaults, a {o['design']}-point Sobol design of all "
-        f"{len(frees)} free numbers, {n_mech} mechanism sub-designs of {o['mechanism_points']} points) x "
-        f"{o['seeds']} common fit seeds (seed {o['seed']}) in one batched engine call per Config; then "
-        f"scipy `least_squares` (trf, bounded, forward-mode Jacobian) from the {o['starts']} best design points "
-        f"(at most {o['max_nfev']} evaluations each); the default and calibrated numbers re-evaluated on "
-        f"{o['seeds']} held-out seeds (seed {o['holdout_seed']}, disjoint keys).", "",
-        f"Loss L = sum of squared scaled residuals (J - y) / ({o['rel_tol']:g} y): a target is *reached* when "
-        f"|J - y| <= {o['rel_tol']:g} y. This is a tolerance, not a likelihood (the paper gives one flight per row). "
-        "Values are means over seeds +- their standard error; *paired* = against the attack-free twin on the "
-        "same noise (our Rbar_s^exp), *unpaired* = against the attack-free run of another seed (the paper's two "
-        "flights, `jaxtvfc.engine.unpaired_rbar`).", "",
-        "## Free numbers", "", *bounds, "",
-        "`realism.actuator_tau` starts at 2 ms, not 0: the lag enters as exp(-dt/tau), which has a branch at "
-        "tau = 0 and is flat to all orders as tau -> 0+, so its derivative there is structurally 0 (not a sign "
-        "that the lag is unidentifiable); the design, not the gradient, covers the region near 0.", "",
-        "## Default and calibrated numbers, fit and held-out seeds", "", *summ, "",
-        "## Reach per mechanism", "",
-        f"Each mechanism's numbers over a {o['mechanism_points']}-point Sobol sub-design of their box, every other "
-        "number at its default; range of each row over it, whether some point is within tolerance, and the closest "
-        "point (fit seeds).", "", *reach, "", *lines_g, "",
-        "## The tuning-rate hypothesis", "",
-        "Hypothesis (not a finding of the paper, which states gamma = 1 /s): the resilient rows of Table I "
-        "reflect a tuning rate far below 1 /s, i.e. the tuned kappa_g falls slowly after detection. Its "
-        "interval below is a tolerance interval along a slice through the calibrated point (the other "
-        "numbers held at their calibrated values), fit seeds; it is not a confidence interval and not a "
-        "re-optimised profile.", "", *hyp, "",
-        "![calibration](calibration.png)", "",
-        *[report_markdown(f"mode reading `{m}`", results[m]) for m in modes]])
-    io.atomic_write_text(Path(out) / "REPORT.md", text + "\n")
-    return text

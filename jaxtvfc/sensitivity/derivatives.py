@@ -92,23 +92,71 @@ __all__ = [
     "OBJECTIVES",
     "SMOOTHNESS",
     "ObjectiveAcc",
+    "Objectives",
     "KeyInput",
     "apply_inputs",
     "attack_rows",
+    "check_objective",
     "check_wrt_key",
     "choose_mode",
     "derivative",
     "differentiable_keys",
     "fd_step",
     "init_acc",
+    "objective",
     "objective_values",
     "profile_bias",
     "resolve_keys",
     "run_objectives",
 ]
 
-OBJECTIVES = ("restoration_window", "rbar_exp", "soft_min_index", "final_error", "mean_error", "mean_kl")
-"""The differentiable objectives, in output order of :func:`objective_values`."""
+
+class Objectives(NamedTuple):
+    r"""The differentiable objectives of one run (module docstring), one scalar each.
+
+    A pytree: ``jax.jacfwd`` / ``jax.jacrev`` of a function returning it give an ``Objectives`` of
+    Jacobians (``jac.rbar_exp``), ``vmap`` an ``Objectives`` of batches; ``jnp.stack(tuple(v))``
+    is the vector in :data:`OBJECTIVES` order.
+
+    Attributes:
+        restoration_window: :math:`\int_W (1 - I)\,dt`.
+        rbar_exp: :math:`\bar R_s^{exp}` (``eq:def:RS:exp``).
+        soft_min_index: the soft minimum of the index over the window (temperature T).
+        final_error: the RMS tracking error at the last step.
+        mean_error: the RMS tracking error averaged over the window.
+        mean_kl: the mean detector statistic over the attacked agent-steps in their windows.
+    """
+
+    restoration_window: Scalar
+    rbar_exp: Scalar
+    soft_min_index: Scalar
+    final_error: Scalar
+    mean_error: Scalar
+    mean_kl: Scalar
+
+
+OBJECTIVES = Objectives._fields
+"""The differentiable objectives' names, in the field order of :class:`Objectives`."""
+
+
+def objective(values: Objectives, name: str):
+    """The objective ``name`` of ``values`` (an :class:`Objectives`, or one of its Jacobians).
+
+    Raises:
+        ScenarioError: on ``--objective``, naming the allowed objectives, when ``name`` is none.
+    """
+    check_objective(name)
+    return getattr(values, name)
+
+
+def check_objective(name: str, field: str = "--objective") -> None:
+    """``name`` is one of :data:`OBJECTIVES` (else a :class:`ScenarioError` on ``field`` naming the closest)."""
+    from jaxtvfc.errors import did_you_mean
+
+    if name not in OBJECTIVES:
+        raise ScenarioError(field, f"unknown objective {name!r}{did_you_mean(name, OBJECTIVES)}; "
+                            f"allowed: {', '.join(OBJECTIVES)}")
+
 
 SMOOTHNESS = {
     # objective: (none, cl, cl_gain) -- where the derivative w.r.t. attack/gain/filter numbers exists
@@ -179,21 +227,21 @@ def _acc_step(cfg: Config, params: Params, acc: ObjectiveAcc, out, temperature) 
     )
 
 
-def objective_values(summary: metrics.Summary, acc: ObjectiveAcc, temperature) -> Float[Array, " 6"]:
-    """The :data:`OBJECTIVES` of one run, in order, from its summary and accumulator."""
+def objective_values(summary: metrics.Summary, acc: ObjectiveAcc, temperature) -> Objectives:
+    """The :data:`OBJECTIVES` of one run, by name, from its summary and accumulator."""
     n_w = jnp.maximum(acc.n_window, 1.0)
     has = acc.n_window > 0
     lse = jnp.where(has, acc.lse_max + jnp.log(jnp.where(has, acc.lse_sum, 1.0)) - jnp.log(n_w), 0.0)
     soft_min = jnp.where(has, -temperature * lse, 1.0)
     mean_kl = jnp.where(acc.kl_count > 0, acc.kl_sum / jnp.maximum(acc.kl_count, 1.0), 0.0)
-    return jnp.stack([
-        summary.restoration_window,
-        summary.modified_restoration,
-        soft_min,
-        acc.err_last,
-        acc.err_sum / n_w,
-        mean_kl,
-    ])
+    return Objectives(
+        restoration_window=summary.restoration_window,
+        rbar_exp=summary.modified_restoration,
+        soft_min_index=soft_min,
+        final_error=acc.err_last,
+        mean_error=acc.err_sum / n_w,
+        mean_kl=mean_kl,
+    )
 
 
 def profile_bias(times: Float[Array, " K"], knots: Float[Array, "K N n"], t) -> Float[Array, "N n"]:
@@ -222,7 +270,7 @@ def run_objectives(
     record_kl: bool = False,
     with_summary: bool = False,
 ):
-    r"""Run one scenario in summary mode and return its :data:`OBJECTIVES`.
+    r"""Run one scenario in summary mode and return its :class:`Objectives`.
 
     Args:
         cfg, params, key: as :func:`jaxtvfc.simulate_one` (the same noise).
@@ -240,7 +288,7 @@ def run_objectives(
             derivatives).
 
     Returns:
-        ``values (6,)``, then ``kl (n_steps, N)`` with ``record_kl`` and the summary with
+        the :class:`Objectives`, then ``kl (n_steps, N)`` with ``record_kl`` and the summary with
         ``with_summary``, as a tuple when either is set.
     """
     dtype = params.x0.dtype
@@ -470,11 +518,3 @@ def derivative(fn: Callable, theta, mode: str = "auto", n_out: int = 1):
         mode = choose_mode(int(np.size(theta)), n_out)
     jac = jax.jacfwd(fn)(theta) if mode == "forward" else jax.jacrev(fn)(theta)
     return jac, mode
-
-
-def seeds_keys(seed: int, k: int):
-    """``k`` independent noise keys from ``seed``: the engine's Monte Carlo keys
-    (:func:`jaxtvfc.engine.seed_keys`, those of ``jaxtvfc run --seeds`` and ``jaxtvfc paper``)."""
-    from jaxtvfc.engine import seed_keys
-
-    return seed_keys(seed, k)

@@ -5,7 +5,7 @@ kernel -> ``SALib.analyze.sobol.analyze(problem, Y)``; its key names ``S1``, ``S
 ``ST_conf`` are kept); nothing here estimates an index. The model is any per-sample JAX function
 ``x (D,) -> scalar``, evaluated as one ``jit(vmap(f))`` per chunk (one compile).
 
-Issue 23 completes the set: :func:`sobol_indices` with ``second_order=True`` (SALib's ``S2``,
+The set: :func:`sobol_indices` with ``second_order=True`` (SALib's ``S2``,
 ``S2_conf``: Saltelli's cross-sample design, ``n (2D + 2)`` runs), :func:`morris_indices` (elementary
 effects screening, SALib's ``mu``, ``mu_star``, ``sigma``, ``mu_star_conf``; ``r (D + 1)`` runs), and
 the noise treatment of :func:`scenario_model`: the objective is **averaged** over ``seeds`` noise
@@ -123,13 +123,12 @@ def scenario_model(doc: dict, sc, keys: Sequence[str], objective: str, key, temp
         if k.value.size != 1:
             raise ScenarioError("--vary", f"{k.key} holds {k.value.size} numbers: Sobol inputs must be scalar keys "
                                 "(e.g. attack[0].delta, gains.kappa_g)")
-    idx = S.OBJECTIVES.index(objective)
-
+    S.check_objective(objective)
     split = jax.random.split(key, seeds) if seeds > 1 else None
 
     def value(x, k) -> jax.Array:
         out = S.run_objectives(sc.config, S.apply_inputs(sc.params, inputs, x), k, temperature=temperature)
-        return jnp.asarray(out)[idx]
+        return getattr(out, objective)
 
     def f(x):
         if split is None:
