@@ -236,6 +236,7 @@ def test_sobol_command(tmp_path):
     r = run_cli("sobol", tmp_path / "base.toml", "--vary", "gains.kappa_g=0.5:3", "--vary", "gains.kappa_f=0.8:4",
                 "--n", 8, "--out", out)
     assert r.returncode == 0, r.stderr
+    assert "jaxtvfc sobol: an alias of `jaxtvfc gsa --method sobol --elasticity`" in r.stderr  # it says so
     rep = json.loads((out / "sobol.json").read_text())
     assert set(rep) == {"objective", "n", "runs", "rows", "y_mean"}  # the numbers only: a rerun writes the same bytes
     assert json.loads((out / "sobol.run_info.json").read_text())["command"] == "sobol"
@@ -256,6 +257,37 @@ def test_sobol_command(tmp_path):
         up, down = (_summary(build_scenario(_doc(**dict(at, **{name: p + e}))), key)["restoration_window"] for e in (h, -h))
         np.testing.assert_allclose(row["elasticity"], (up - down) / (2 * h) * p / J, rtol=1e-4, err_msg=name)
     assert (out / "sobol.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("flag,item,allow_log,message", [
+    ("--vary", "gains.kappa_g", False, "is not KEY=LO:HI"),
+    ("--vary", "gains.kappa_g=1:2:3", False, "is not KEY=LO:HI"),
+    ("--vary", "gains.kappa_g=0.1:2:log", False, "is not KEY=LO:HI"),
+    ("--vary", "=1:2", False, "is not KEY=LO:HI"),
+    ("--vary", "gains.kapa_g=1:2", False, "kappa_g"),
+    ("--numbers", "attack[0].delta=a:b", False, "LO and HI must be numbers"),
+    ("--numbers", "attack[0].delta=1:inf", False, "finite"),
+    ("--free", "gains.kappa_g=2:1", True, "did you mean gains.kappa_g=1:2?"),
+    ("--free", "gains.kappa_g=1:1:log", True, "needs LO < HI"),
+])
+def test_one_range_grammar_refuses_naming_the_flag_and_the_form(flag, item, allow_log, message):
+    """``KEY=LO:HI`` (``calibrate --free`` also ``KEY=LO:HI:log``): one parser for every range flag;
+    a bad item is a ScenarioError on that flag saying what is wrong (the allowed form where it is
+    the form)."""
+    from jaxtvfc.cli._common import Range, parse_ranges
+    from jaxtvfc.errors import ScenarioError
+
+    with pytest.raises(ScenarioError) as err:
+        parse_ranges([item], flag, allow_log=allow_log)
+    assert err.value.field == flag and message in err.value.message, err.value
+    if "form" in message or "is not" in message:
+        assert ("KEY=LO:HI:log" in err.value.message) == allow_log
+    with pytest.raises(ScenarioError, match="given twice"):
+        parse_ranges(["gains.kappa_g=1:2", "gains.kappa_g=2:3"], flag)
+    with pytest.raises(ScenarioError, match="give at least one"):
+        parse_ranges([], flag)
+    assert parse_ranges(["gains.kappa_g=0.01:2:log", "attack[0].delta=1:3"], "--free", allow_log=True) == [
+        Range("gains.kappa_g", 0.01, 2.0, True), Range("attack[0].delta", 1.0, 3.0, False)]
 
 
 def test_gsa_command_saves_samples_that_are_the_simulators_runs(tmp_path):

@@ -8,6 +8,8 @@
   :func:`load_spec` does the same for a sweep spec (a scenario key joins ``sweep.set``;
   ``sweep.seeds``, ``sweep.seed``, ``sweep.noise``, ``sweep.name`` and ``sweep.metrics`` set the
   spec's own keys).
+* **Ranges.** :func:`parse_ranges`: the one ``KEY=LO:HI`` grammar of every range flag
+  (``gsa``/``sobol --vary``, ``attack-search --numbers``, ``calibrate --free`` with ``:log``).
 * **Sizes and outputs.** :func:`memory_flag` reads ``--memory`` (:func:`jaxtvfc.resources.parse_size`);
   :func:`out_dir` checks an output directory before any work (:func:`jaxtvfc.io.check_out_dir`).
 * **Errors.** :func:`report_error`: a :class:`~jaxtvfc.errors.JaxtvfcError` is one line

@@ -326,7 +326,13 @@ Config, shared by every row, start and call with that Config)."""
 
 def _row_kernel(cfg: Config, temperature: float, free: tuple, fit: tuple):
     """``(params0, theta_all (D,), u_fit (F,), keys) -> (values (6,), jac (6, F))``: the objectives
-    (mean over the keys) and their Jacobian w.r.t. the fitted unit-box coordinates, one forward pass."""
+    (mean over the keys) and their Jacobian w.r.t. the fitted unit-box coordinates, one forward pass.
+
+    The values are traced a second time beside the Jacobian (``has_aux`` of a separate call), not
+    taken from the Jacobian's pass: the committed calibration was computed so, and taking them from
+    the same pass fuses them differently and moves the last bits of the least-squares cost
+    (measured on a 2-mode mini study: cost 44.4701273021503 -> 44.47012730215029).
+    """
     k = (cfg, float(temperature), free, fit)
     if k not in _ROW_KERNELS:
         fit_idx = np.flatnonzero(fit)
@@ -339,11 +345,7 @@ def _row_kernel(cfg: Config, temperature: float, free: tuple, fit: tuple):
                 v = jax.vmap(lambda kk: jnp.asarray(S.run_objectives(cfg, p, kk, temperature=temperature)))(keys)
                 return jnp.mean(v, axis=0)
 
-            def with_value(uu):
-                v = vals(uu)
-                return v, v
-
-            jac, v = jax.jacfwd(with_value, has_aux=True)(u)  # the value from the same pass: one trace
+            jac, v = jax.jacfwd(lambda uu: (vals(uu), vals(uu)), has_aux=True)(u)
             return v, jac
 
         _ROW_KERNELS[k] = jax.jit(one)

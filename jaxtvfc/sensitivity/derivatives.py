@@ -73,7 +73,7 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Callable, Sequence
-from typing import NamedTuple, Optional
+from typing import Any, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -269,7 +269,7 @@ def run_objectives(
     profile: Optional[tuple] = None,
     record_kl: bool = False,
     with_summary: bool = False,
-):
+) -> Any:  # Objectives, or a tuple with the extras: the flags decide
     r"""Run one scenario in summary mode and return its :class:`Objectives`.
 
     Args:
