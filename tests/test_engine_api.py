@@ -191,6 +191,7 @@ def test_options_are_checked_when_built():
     bad = [
         (lambda: engine.Engine("fast"), "engine: one of soa, vmap"),
         (lambda: engine.Engine(unroll=0), "engine.unroll"),
+        (lambda: engine.Engine(twin_skip=1), "engine.twin_skip: True or False"),
         (lambda: engine.Chunks(0), "chunks.size"),
         (lambda: engine.Chunks(2, devices=[]), "chunks.devices"),
         (lambda: engine.Record(every=-1), "record.every"),
@@ -210,3 +211,12 @@ def test_options_are_checked_when_built():
     assert issubclass(engine.EngineError, jaxtvfc.JaxtvfcError) and issubclass(engine.EngineError, ValueError)
     assert engine.Chunks(3, devices=jax.devices()).devices == tuple(jax.devices())
     assert engine.Engine("soa") == engine.Engine("soa", bake_shared=False, unroll=1)  # frozen, by value
+    # A noise mode's object is its name: the same kernel description, so no new compile.
+    assert engine.NOISE_MODES == ("common", "independent", "hash")
+    assert engine.CommonNoise() == engine.CommonNoise() and engine.CommonNoise() != engine.IndependentNoise()
+    by_name = engine.run(sc.config, pb, jr.key(1), noise="common").summary
+    n = engine.cache_size()
+    by_object = engine.run(sc.config, pb, jr.key(1), noise=engine.CommonNoise()).summary
+    assert engine.cache_size() == n
+    for a, b in zip(by_name, by_object):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -154,3 +154,50 @@ def test_uncovered_plugin_falls_back_to_vmap_saying_so_once():
     vm = engine.run(cfg, p, jr.key(5), engine="vmap").summary
     _assert_same(soa, vm)
     _assert_same(again, vm)
+
+
+# The attack-free twin's skip before the first onset (independent noise, one twin per variant):
+# the summaries with and without it are the same bit for bit on both kernels, for every attack
+# kind, with the chunk's earliest onset at the start, inside the run and after the horizon (onsets
+# are Params numbers: the three are runs of one compiled kernel each way).
+ONSETS = {
+    "start": lambda v: 0.0 if v == 0 else 0.03,  # k0 = 0: the twin from step 0 (the skip empty)
+    "inside": lambda v: 0.02 + 0.01 * (v % 4),   # k0 = 2, the variants' onsets spread over 2..5
+    "after": lambda v: 1.0,                      # past the horizon (0.08 s): the twin never runs
+}
+
+
+def _onsets(p, when: str):
+    """``p`` with agent 1's onset of variant v set by ``ONSETS[when]``."""
+    ts = np.asarray(p.attack_t_start).copy()
+    ts[:, 1] = [ONSETS[when](v) for v in range(ts.shape[0])]
+    return p._replace(attack_t_start=ts)
+
+
+def _assert_skip_exact(cfg, p):
+    assert engine._twin.twin_skip_exact(cfg, engine.IndependentNoise())
+    for kind in engine.ENGINES:
+        for when in ONSETS:
+            pw = _onsets(p, when)
+            on = engine.run(cfg, pw, jr.key(3), noise="independent", engine=engine.Engine(kind)).summary
+            off = engine.run(cfg, pw, jr.key(3), noise="independent",
+                             engine=engine.Engine(kind, twin_skip=False)).summary
+            for f in on._fields:
+                np.testing.assert_array_equal(np.asarray(getattr(on, f)), np.asarray(getattr(off, f)),
+                                              err_msg=f"{kind}, onsets {when}: {f}")
+            # Not vacuous: the twin's index is the reference of a number the attack moves.
+            assert np.ptp(np.asarray(on.modified_restoration)) > 0 or when == "after", (kind, when)
+
+
+def test_twin_skip_is_exact_for_every_attack_kind():
+    """One Config holding every attack kind (realism on: latency, held readings and commands),
+    both kernels, the three onset placements: skip on == skip off, every Summary field, bit for bit."""
+    _assert_skip_exact(*_case("kl", 2, True, False, "independent", ATTACKS))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", CASES, ids=lambda c: "-".join(str(x) for x in c[:4]))
+def test_twin_skip_is_exact_on_the_matrix(case):
+    """The same on every case of the matrix (every detector, dim, realism and topology), under
+    independent noise."""
+    _assert_skip_exact(*_case(*case[:4], "independent", case[5]))

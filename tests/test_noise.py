@@ -1,5 +1,6 @@
-"""Measurement noise (:mod:`jaxtvfc.noise`): the channel layout, the key rules, one scenario's draws,
-the batch engine's draws, the noise scaling and the generators' moments (STYLE F30, F32).
+"""Measurement noise (:mod:`jaxtvfc.noise`) and the engine's batch draws (:mod:`jaxtvfc.engine._noise`):
+the channel layout, the key rules, one scenario's draws, the batch engine's draws, the noise
+scaling and the generators' moments (STYLE F30, F32).
 
 * layout: :func:`noise_size` normals, split in channel order by :func:`noise_from_flat`;
   ``draw_noise(cfg, key, k)`` is ``standard_normal(fold_in(key, k))`` split so (zeros if off);
@@ -14,7 +15,7 @@ the batch engine's draws, the noise scaling and the generators' moments (STYLE F
   their own keys are uncorrelated; rbg keys give standard normals too;
 * zero-std channels are not drawn; the counter-hash generator has standard-normal moments, and in
   the engine a variant's hash numbers are a function of its own key (not of its place in the chunk);
-* the written-out threefry (:func:`threefry_normals`) is ``jax.random.normal`` bit for bit, and
+* the written-out threefry (``engine._noise.threefry_normals``) is ``jax.random.normal`` bit for bit, and
   other key implementations or the non-partitionable scheme take ``jax.random`` itself (the
   engine's own unit test: the one place the private chunk draw is called).
 """
@@ -26,6 +27,7 @@ import numpy as np
 
 import jaxtvfc
 from jaxtvfc import attacks, engine, noise, sensors, trajectories
+from jaxtvfc.engine import _noise
 from tests import tiny
 
 
@@ -109,7 +111,7 @@ def test_batch_engine_draws_with_the_fold_key_rule():
     pb = engine.stack_params(variants)
     shared = (False,) * len(jaxtvfc.Params._fields)
     # relvel (zero std) and relres (equal weights) are not drawn by the engine: a cut draw
-    assert noise.drawn_channels(cfg, pb, shared, "independent") == (True, True, True, False, False)
+    assert _noise.IndependentNoise().drawn(cfg, pb, shared) == (True, True, True, False, False)
     master = jr.key(5)
     got = engine.run(cfg, pb, master, noise="independent").summary
     per_key = engine.run(cfg, pb, noise.fold_key(master, np.arange(4)), noise="independent").summary
@@ -215,19 +217,19 @@ def test_drawn_channels_skip_zero_std_channels_and_a_zero_residual():
     pb = jaxtvfc.engine.broadcast_params(sc.params._replace(noise_vel=jnp.zeros_like(sc.params.noise_vel)), 2)
     shared = (False,) * len(jaxtvfc.Params._fields)
     # unit weights: every agent's present weights are equal, so the residual channel is not drawn
-    assert noise.drawn_channels(cfg, pb, shared, "independent") == (True, False, True, False, False)
-    assert noise.drawn_channels(cfg, pb, shared, "common") == (True,) * 5
+    assert _noise.IndependentNoise().drawn(cfg, pb, shared) == (True, False, True, False, False)
+    assert _noise.CommonNoise().drawn(cfg, pb, shared) == (True,) * 5
     varies = tuple(f == "noise_vel" for f in jaxtvfc.Params._fields)
-    assert noise.drawn_channels(cfg, pb, varies, "hash")[1]
+    assert _noise.HashNoise().drawn(cfg, pb, varies)[1]
     w = np.asarray(sc.params.edge_weights).copy()
     w[0] = 0.5  # agents 0 and 1 now see unequal weights
     pw = jaxtvfc.engine.broadcast_params(sc.params._replace(edge_weights=jnp.asarray(w)), 2)
-    assert noise.drawn_channels(cfg, pw, shared, "independent")[4]
+    assert _noise.IndependentNoise().drawn(cfg, pw, shared)[4]
     w_vary = tuple(f == "edge_weights" for f in jaxtvfc.Params._fields)
-    assert noise.drawn_channels(cfg, pb, w_vary, "independent")[4]
+    assert _noise.IndependentNoise().drawn(cfg, pb, w_vary)[4]
     w[:] = 0.7  # equal again (not 1): exactly zero residual in the kernel too
     pe = jaxtvfc.engine.broadcast_params(sc.params._replace(edge_weights=jnp.asarray(w)), 2)
-    assert not noise.drawn_channels(cfg, pe, shared, "independent")[4]
+    assert not _noise.IndependentNoise().drawn(cfg, pe, shared)[4]
     ones = jnp.ones((cfg.n_agents, cfg.dim))
     S, W, V = jaxtvfc.sensors.relative_noise(cfg, sc.params._replace(edge_weights=jnp.asarray(w)),
                                              noise.NoiseSample(ones, ones, ones, ones, relres=1e6 * ones))
@@ -273,16 +275,16 @@ def test_hash_normals_moments_and_independence():
     """The ``hash`` generator: standard-normal moments, no correlation across index, step or key."""
     key = jr.key(7)
     n = 200_000
-    z = np.asarray(noise.hash_normals(key, 3, (n,), jnp.float64))
+    z = np.asarray(_noise.hash_normals(key, 3, (n,), jnp.float64))
     se = 1 / np.sqrt(n)
     assert abs(z.mean()) < 5 * se
     assert abs(z.var() - 1) < 5 * np.sqrt(2) * se
     assert abs(np.mean(z**4) - 3) < 5 * np.sqrt(96) * se
     assert abs(np.mean(z[1:] * z[:-1])) < 5 * se  # neighbouring counters
-    z_next = np.asarray(noise.hash_normals(key, 4, (n,), jnp.float64))
-    z_key = np.asarray(noise.hash_normals(jr.fold_in(key, 1), 3, (n,), jnp.float64))
+    z_next = np.asarray(_noise.hash_normals(key, 4, (n,), jnp.float64))
+    z_key = np.asarray(_noise.hash_normals(jr.fold_in(key, 1), 3, (n,), jnp.float64))
     assert abs(np.mean(z * z_next)) < 5 * se and abs(np.mean(z * z_key)) < 5 * se
-    np.testing.assert_array_equal(z, np.asarray(noise.hash_normals(key, 3, (n,), jnp.float64)))
+    np.testing.assert_array_equal(z, np.asarray(_noise.hash_normals(key, 3, (n,), jnp.float64)))
     # Tail probabilities of a standard normal (within Monte Carlo error).
     p2 = np.mean(np.abs(z) > 2.0)
     assert abs(p2 - 0.0455) < 5 * np.sqrt(0.0455 * 0.9545 / n)
@@ -295,7 +297,7 @@ def test_threefry_normals_are_jax_random_normal_bit_for_bit():
     2-D batch of keys keeps its shape."""
     keys = jr.split(jr.key(11), 64)
     words = jnp.moveaxis(jr.key_data(keys), -1, 0)
-    fast = jax.jit(noise.threefry_normals, static_argnums=(2, 3))
+    fast = jax.jit(_noise.threefry_normals, static_argnums=(2, 3))
 
     @jax.jit
     def ref(keys, k):
@@ -318,7 +320,7 @@ def test_threefry_normals_are_jax_random_normal_bit_for_bit():
 
 
 def test_the_written_out_threefry_is_used_only_where_it_is_exact():
-    """The engine's own unit test (private chunk draw ``_batch_noise``, no public path): threefry
+    """The engine's own unit test (a noise mode's chunk draw, no public path): threefry
     keys under the partitionable scheme take :func:`threefry_normals`; rbg keys and the
     non-partitionable scheme (other bits) take ``jax.random`` itself, and under both threefry
     schemes the chunk's draws are :func:`draw_noise`'s per key. (rbg keys are drawn under
@@ -326,12 +328,13 @@ def test_the_written_out_threefry_is_used_only_where_it_is_exact():
     :func:`test_rbg_keys_give_standard_normals`.)"""
     cfg = _scenario().config
     k = jnp.asarray(4)
-    assert noise._written_out_threefry(jr.split(jr.key(0), 2))
-    assert not noise._written_out_threefry(jr.split(jr.key(0, impl="rbg"), 2))
+    assert _noise.written_out_threefry(jr.split(jr.key(0), 2))
+    assert not _noise.written_out_threefry(jr.split(jr.key(0, impl="rbg"), 2))
     with jax.threefry_partitionable(False):
         keys = jr.split(jr.key(3), 4)
-        assert not noise._written_out_threefry(keys)
-        pv, batched = noise._batch_noise(cfg, keys, k, 4, jnp.float64, "independent", (True,) * 5)
+        assert not _noise.written_out_threefry(keys)
+        mode = _noise.IndependentNoise()
+        pv, batched = mode.sample(cfg, mode.draw(cfg, keys, k, (True,) * 5), 4, jnp.float64)
         assert batched
         for b in (0, 2):
             for x, y in zip(pv[:5], noise.draw_noise(cfg, keys[b], k, jnp.float64)[:5]):

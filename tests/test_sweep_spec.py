@@ -282,7 +282,7 @@ def test_noise_modes_are_one_vocabulary_and_old_spec_hashes_hold(tmp_path):
     """Every mode of ``jaxtvfc.noise.NOISE_MODES`` is a spec's ``noise`` (the names the engine
     takes, ``common`` included); a spec's hash is the one it had before the vocabulary was unified
     (digests computed at commit 6121fda), so existing run directories resume."""
-    from jaxtvfc.noise import NOISE_MODES
+    from jaxtvfc.engine import NOISE_MODES
     from jaxtvfc.sweep.spec import DEFAULT_METRICS
 
     assert NOISE_MODES == ("common", "independent", "hash")

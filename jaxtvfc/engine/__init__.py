@@ -5,8 +5,10 @@ is the one place scenarios are batched. Its public surface:
 
 * :func:`run` ``(cfg, params, key, *, vary, batch, noise, engine, chunks, record)``: summaries
   (and on request trajectories) of B scenarios sharing one Config, with the options
-  :class:`Engine` (kernel kind, shared numbers baked in, scan unroll), :class:`Chunks` (chunk
-  size, devices) and :class:`Record` (trajectory decimation, horizon); :func:`run_batch` the
+  :class:`Engine` (kernel kind, shared numbers baked in, scan unroll, the twin's skip before the
+  first onset), :class:`Chunks` (chunk size, devices) and :class:`Record` (trajectory decimation,
+  horizon), and the noise mode (:data:`NOISE_MODES`, or its :class:`NoiseMode` object:
+  :class:`CommonNoise`, :class:`IndependentNoise`, :class:`HashNoise`); :func:`run_batch` the
   Monte Carlo convenience over it (independent noise, one key per variant).
 * batched Params: :func:`stack_params`, :func:`broadcast_params`, :func:`batch_size`,
   :func:`take`, :func:`seed_keys`; :func:`unpaired_rbar` (Rbar_s^exp against the attack-free run
@@ -17,8 +19,10 @@ is the one place scenarios are batched. Its public surface:
   the errors :class:`EngineError` and :class:`UnsupportedPrimitiveError`.
 
 Its rooms (private): ``_batched`` (batched Params, ``vary`` and the kernels' layout), ``_lanes``
-(lane counts and padding), ``_twin`` (twin groups, one chunk's host-side inputs), ``_kernels``
-(the ``soa`` and ``vmap`` chunk kernels), ``_shard`` (sharding over devices), ``_choice`` (which
+(lane counts and padding), ``_noise`` (the noise modes and a chunk's draws: threefry written out,
+the counter hash), ``_twin`` (twin groups, the twin's skip before the onset, one chunk's host-side
+inputs), ``_spec`` (the kernel description, the kernels' one static argument), ``_kernels`` (the
+``soa`` and ``vmap`` chunk kernels), ``_shard`` (sharding over devices), ``_choice`` (which
 kernel), ``_options`` (the option objects), ``_run`` (the entry), ``_soa`` (the scalarizing
 interpreter and its element API).
 """
@@ -38,6 +42,13 @@ from jaxtvfc.engine._choice import (
     step_element_ops as step_element_ops,
 )
 from jaxtvfc.engine._kernels import cache_size as cache_size
+from jaxtvfc.engine._noise import (
+    NOISE_MODES as NOISE_MODES,
+    CommonNoise as CommonNoise,
+    HashNoise as HashNoise,
+    IndependentNoise as IndependentNoise,
+    NoiseMode as NoiseMode,
+)
 from jaxtvfc.engine._options import (
     ENGINES as ENGINES,
     Chunks as Chunks,
@@ -51,7 +62,8 @@ from jaxtvfc.engine._soa import UnsupportedPrimitiveError as UnsupportedPrimitiv
 from jaxtvfc.engine._twin import unpaired_rbar as unpaired_rbar
 
 __all__ = [
-    "ENGINES", "ENGINE_ENV", "SHARD_MIN_BATCH", "SOA_MAX_ELEMENT_OPS", "SOA_MIN_WORK", "Chunks", "Engine",
-    "EngineError", "Record", "UnsupportedPrimitiveError", "batch_size", "broadcast_params", "cache_size",
+    "ENGINES", "ENGINE_ENV", "NOISE_MODES", "SHARD_MIN_BATCH", "SOA_MAX_ELEMENT_OPS", "SOA_MIN_WORK", "Chunks",
+    "CommonNoise", "Engine", "EngineError", "HashNoise", "IndependentNoise", "NoiseMode", "Record",
+    "UnsupportedPrimitiveError", "batch_size", "broadcast_params", "cache_size",
     "choose_engine", "run", "run_batch", "seed_keys", "stack_params", "step_element_ops", "take", "unpaired_rbar",
 ]

@@ -46,11 +46,16 @@ class Engine:
             values compile another kernel (the sweep layer bakes: a group's shared numbers are
             the same in every chunk).
         unroll: the time scan's unroll factor.
+        twin_skip: with noise per variant (one attack-free twin per variant), run the twin only
+            from the chunk's first attack onset on, where that is exact (the same numbers bit for
+            bit, :func:`jaxtvfc.engine._twin.twin_skip_exact`; False: the twin from step 0, for
+            comparisons).
     """
 
     kind: Optional[str] = None
     bake_shared: bool = False
     unroll: int = 1
+    twin_skip: bool = True
 
     def __post_init__(self):
         if self.kind is not None and self.kind not in ENGINES:
@@ -58,6 +63,8 @@ class Engine:
         if not isinstance(self.bake_shared, bool):
             raise EngineError(f"engine.bake_shared: True or False, got {self.bake_shared!r}")
         object.__setattr__(self, "unroll", _int("engine.unroll", self.unroll, 1))
+        if not isinstance(self.twin_skip, bool):
+            raise EngineError(f"engine.twin_skip: True or False, got {self.twin_skip!r}")
 
 
 @dataclasses.dataclass(frozen=True)

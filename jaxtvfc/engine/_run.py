@@ -24,12 +24,13 @@ from jaxtvfc.engine._batched import (
     batch_size, batched_mask, pad_rows, seed_keys, take, variant_keys, varying_fields,
 )
 from jaxtvfc.engine._choice import choose_engine, engine_for
-from jaxtvfc.engine._kernels import soa_chunk, trajectories, vmap_chunk
+from jaxtvfc.engine._kernels import chunk, trajectories
 from jaxtvfc.engine._lanes import chunk_width
+from jaxtvfc.engine._noise import NoiseMode, as_noise
 from jaxtvfc.engine._options import Chunks, Engine, EngineError, Record, as_chunks, as_engine
 from jaxtvfc.engine._shard import shard_devices, sharded_chunk
-from jaxtvfc.engine._twin import chunk_inputs
-from jaxtvfc.noise import NOISE_MODES, drawn_channels
+from jaxtvfc.engine._spec import Kernel
+from jaxtvfc.engine._twin import chunk_inputs, twin_skip_exact
 
 __all__ = ["run", "run_batch"]
 
@@ -41,30 +42,22 @@ def run(
     *,
     vary: Optional[Sequence[str]] = None,
     batch: Optional[int] = None,
-    noise: str = "independent",
+    noise: Union[str, NoiseMode] = "independent",
     engine: Union[None, str, Engine] = None,
     chunks: Union[None, int, Chunks] = None,
     record: Optional[Record] = None,
 ) -> SimResult:
     r"""Run a batch of scenarios of one Config: their summaries (and, on request, trajectories).
 
-    Noise (``noise``, one of :data:`~jaxtvfc.noise.NOISE_MODES`; the draws of :mod:`jaxtvfc.noise`):
-
-    * ``"independent"`` (default): variant v has its own key, ``key_v = fold_key(key, v)`` for
-      its global index v (or ``key[v]`` when ``key`` holds ``(B,)`` keys), and sees exactly the
-      noise ``jaxtvfc.simulate(..., key_v)`` sees. A variant's numbers are a pure function of
-      (key, v, step): independent of chunk size, its position in a chunk, padding and devices.
-    * ``"hash"``: like ``independent`` (same per-variant keys) but drawn by
-      :func:`jaxtvfc.noise.hash_normals` (a counter-based integer hash instead of threefry:
-      cheaper, not cryptographic, tails cut at ~5.3 sigma; no one-scenario counterpart, so
-      summaries only).
-    * ``"common"``: common random numbers: every variant (in every chunk) sees the same noise,
-      exactly the draws :func:`jaxtvfc.simulate` makes with ``key``. Variants are then *not*
-      independent: their results are positively correlated, so differences between variants
-      (e.g. mode A vs mode B, attack 1 vs attack 2) have a much lower variance than with
-      independent noise (classic variance reduction), while a Monte Carlo average over the
-      batch does not average noise at all (it is one noise realisation). Use it to compare
-      variants; use independent noise (or several common-noise seeds) to estimate distributions.
+    Noise (``noise``: a name of :data:`~jaxtvfc.engine.NOISE_MODES` or its
+    :class:`~jaxtvfc.engine.NoiseMode` object, whose docstring has its rules):
+    ``"independent"`` (default, :class:`~jaxtvfc.engine.IndependentNoise`): variant v has the key
+    ``fold_key(key, v)`` of its global index v (or ``key[v]`` for ``(B,)`` keys) and sees exactly
+    the noise ``jaxtvfc.simulate(..., key_v)`` sees, whatever the chunking, padding and devices;
+    ``"hash"`` (:class:`~jaxtvfc.engine.HashNoise`): the same keys, a cheaper counter hash (no
+    one-scenario counterpart: summaries only); ``"common"`` (:class:`~jaxtvfc.engine.CommonNoise`):
+    every variant sees the draws :func:`jaxtvfc.simulate` makes with ``key`` (common random
+    numbers: lower-variance differences between variants, but one noise realisation).
 
     A batch in which no number varies (``broadcast_params(p, B)``: a Monte Carlo run of one
     scenario) is an ordinary batch on both engines.
@@ -105,8 +98,7 @@ def run(
     rec = Record() if record is None else record
     if not isinstance(rec, Record):
         raise EngineError(f"record: a Record or None, got {record!r}")
-    if noise not in NOISE_MODES:
-        raise EngineError(f"noise: one of {', '.join(NOISE_MODES)}, got {noise!r}")
+    mode = as_noise(noise)
     get: Callable[[int, int], Params]
     if callable(params):
         if batch is None:
@@ -122,70 +114,58 @@ def run(
         raise EngineError("key: give a typed PRNG key (jax.random.key) or an array of them")
     if jnp.ndim(key) > 1:
         raise EngineError(f"key: one key or a (B,) array of keys, got shape {key.shape}")
-    per_key = jnp.ndim(key) == 1
-    if per_key and noise == "common":
-        raise EngineError("key: noise 'common' takes one key shared by the batch, got an array of keys")
-    if per_key and key.shape[0] != B:
-        raise EngineError(f"key: {key.shape[0]} per-variant keys for a batch of {B}")
-    chunk = B if chk.size is None else min(chk.size, B)
+    mode.check_key(key, B)
+    size = B if chk.size is None else min(chk.size, B)
     if rec.every:
-        return _run_trajectories(cfg, params, key, B, chunk, noise, eng, chk, rec)
+        return _run_trajectories(cfg, params, key, B, size, mode, eng, chk, rec)
     if vary is None:  # found from the data: the whole batch, or the first chunk of a callable
-        vary = varying_fields(get(0, min(chunk, B)) if callable(params) else params)
-    return SimResult(_run_summaries(cfg, get, key, B, chunk, vary, noise, eng, chk, rec), None)
+        vary = varying_fields(get(0, min(size, B)) if callable(params) else params)
+    return SimResult(_run_summaries(cfg, get, key, B, size, vary, mode, eng, chk, rec), None)
 
 
-def _run_trajectories(cfg: Config, params, key, B: int, chunk: int, noise: str, eng: Engine, chk: Chunks,
-                      rec: Record) -> SimResult:
-    """``jit(vmap(simulate_one))`` in chunks of ``chunk`` (the last padded: one compiled kernel)."""
+def _run_trajectories(cfg: Config, params, key, B: int, size: int, noise: NoiseMode, eng: Engine,
+                      chk: Chunks, rec: Record) -> SimResult:
+    """``jit(vmap(simulate_one))`` in chunks of ``size`` (the last padded: one compiled kernel)."""
     if callable(params):
         raise EngineError("params: trajectories (record.every > 0) take batched Params, not a callable")
-    if noise == "hash":
-        raise EngineError("noise: 'hash' has no one-scenario counterpart; record trajectories with "
+    if not noise.one_scenario:
+        raise EngineError(f"noise: {noise.name!r} has no one-scenario counterpart; record trajectories with "
                           "'independent' or 'common' noise")
     if eng.kind == "soa":
         raise EngineError("engine: trajectories (record.every > 0) run on the vmap kernel; give "
                           "engine=None or 'vmap'")
     if chk.devices is not None:
         raise EngineError("chunks.devices: trajectories (record.every > 0) run on the default device")
-    if noise == "common":
-        keys = jnp.broadcast_to(key, (B,))
-    elif jnp.ndim(key) == 1:
-        keys = key
-    else:
-        keys = variant_keys(key, jnp.uint32(0), B)
+    keys = noise.variant_keys(key, B)
     outs = []
-    for start in range(0, B, chunk):
-        stop = min(start + chunk, B)
-        p, k = pad_rows((take(params, start, stop), keys[start:stop]), chunk)
+    for start in range(0, B, size):
+        stop = min(start + size, B)
+        p, k = pad_rows((take(params, start, stop), keys[start:stop]), size)
         res = jax.device_get(trajectories(cfg, p, k, rec.every))
         outs.append(jtu.tree_map(lambda x: np.asarray(x)[: stop - start], res))
     return jtu.tree_map(lambda *x: np.concatenate(x), *outs)
 
 
-def _run_summaries(cfg: Config, get: Callable[[int, int], Params], key, B: int, chunk: int,
-                   vary: Sequence[str], noise: str, eng: Engine, chk: Chunks, rec: Record):
+def _run_summaries(cfg: Config, get: Callable[[int, int], Params], key, B: int, size: int,
+                   vary: Sequence[str], noise: NoiseMode, eng: Engine, chk: Chunks, rec: Record):
     """The fast kernels chunk by chunk: the Summary of preallocated ``(B, ...)`` host arrays."""
     steps = cfg.n_steps if rec.n_steps is None else rec.n_steps
-    per_key = jnp.ndim(key) == 1
-    first = get(0, min(chunk, B))
+    first = get(0, min(size, B))
     batched = batched_mask(vary)
-    draw = drawn_channels(cfg, first, batched, noise)
     kind = choose_engine(cfg, work=float(B) * cfg.n_agents * steps) if eng.kind is None else engine_for(cfg, eng.kind)
-    devs = shard_devices(chk.devices, chunk)
-    width = chunk_width(chunk, len(devs))
+    devs = shard_devices(chk.devices, size)
+    width = chunk_width(size, len(devs))
     bake = eng.bake_shared and kind == "soa"
+    skip = eng.twin_skip and twin_skip_exact(cfg, noise)
+    draw = noise.drawn(cfg, first, batched)
 
     def kernel(p, k):
         arrays, (groups, gather, tbatched, fixed) = chunk_inputs(cfg, p, batched, noise, bake=bake)
+        spec = Kernel(cfg, kind, width, groups, gather, batched, tbatched, noise, draw, steps, unroll=eng.unroll,
+                      fixed=fixed, twin_skip=skip)
         if len(devs) > 1:  # shard_map places the shards
-            return sharded_chunk(cfg, tuple(devs), kind, width, groups, gather, batched, tbatched, noise, draw,
-                                 steps, eng.unroll, fixed)(*arrays, k)
-        kw = dict(batch=width, groups=groups, gather=gather, batched=batched, twin_batched=tbatched, noise=noise,
-                  draw=draw, n_steps=steps, unroll=eng.unroll)
-        if kind == "vmap":
-            return vmap_chunk(cfg, *jax.device_put((*arrays, k), devs[0]), **kw)
-        return soa_chunk(cfg, *jax.device_put((*arrays, k), devs[0]), fixed=fixed, **kw)
+            return sharded_chunk(spec, tuple(devs))(*arrays, k)
+        return chunk(spec, *jax.device_put((*arrays, k), devs[0]))
 
     pending: list = []
     out: list = []  # [Summary of preallocated (B, ...) host arrays], filled chunk by chunk
@@ -200,26 +180,10 @@ def _run_summaries(cfg: Config, get: Callable[[int, int], Params], key, B: int, 
         jtu.tree_map(lambda dst, x: dst.__setitem__(slice(lo, hi), np.moveaxis(np.asarray(x), -1, 0)[: hi - lo]),
                      out[0], res)
 
-    for start in range(0, B, chunk):
-        stop = min(start + chunk, B)
-        p = first if start == 0 else get(start, stop)
-        p = pad_rows(p, width)
-        if start > 0:
-            for f, v, leaf in zip(Params._fields, batched, p):
-                a = np.asarray(leaf)
-                if not v and not np.all(a == np.asarray(getattr(first, f))[:1]):
-                    raise EngineError(
-                        f"vary: Params leaf {f!r} was shared in the first chunk but differs later; "
-                        "pass vary=[...] naming every swept leaf"
-                    )
-        if noise == "common":
-            k = key
-        elif per_key:
-            k = pad_rows(key[start:stop], width)
-        else:
-            # Padding slots get the keys of the indices past the chunk; their rows are dropped.
-            k = variant_keys(key, jnp.uint32(start), width)
-        res = kernel(p, k)
+    for start in range(0, B, size):
+        stop = min(start + size, B)
+        p = first if start == 0 else _check_shared(get(start, stop), first, batched)
+        res = kernel(pad_rows(p, width), _chunk_key(noise, key, start, stop, width))
         # Dispatch is asynchronous: at most two chunks are in flight, so host memory stays O(chunk).
         pending.append((res, start, stop))
         if len(pending) > 2:
@@ -227,6 +191,26 @@ def _run_summaries(cfg: Config, get: Callable[[int, int], Params], key, B: int, 
     for item in pending:
         collect(item)
     return out[0]
+
+
+def _check_shared(p: Params, first: Params, batched: tuple) -> Params:
+    """A later chunk's Params, checked to hold the first chunk's value in every shared leaf."""
+    for f, v, leaf in zip(Params._fields, batched, p):
+        if not v and not np.all(np.asarray(leaf) == np.asarray(getattr(first, f))[:1]):
+            raise EngineError(f"vary: Params leaf {f!r} was shared in the first chunk but differs later; "
+                              "pass vary=[...] naming every swept leaf")
+    return p
+
+
+def _chunk_key(noise: NoiseMode, key, start: int, stop: int, width: int):
+    """The key of the chunk ``start:stop`` (``width`` lanes): the batch's one key, the given
+    per-variant keys, or the keys ``fold_key(key, v)`` of its global variant indices (padding slots
+    get the indices past the chunk; their rows are dropped)."""
+    if not noise.per_variant:
+        return key
+    if jnp.ndim(key) == 1:
+        return pad_rows(key[start:stop], width)
+    return variant_keys(key, jnp.uint32(start), width)
 
 
 def run_batch(

@@ -10,16 +10,19 @@ groups' Params, the gather indices, and (optionally) the shared leaves as compil
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import Optional, Union
 
+import jax
+import jax.numpy as jnp
 import jax.tree_util as jtu
 import numpy as np
 
-from jaxtvfc import attacks
+from jaxtvfc import attacks, kinds
 from jaxtvfc.config import Config, Params
 from jaxtvfc.engine._batched import batch_size, kernel_layout
+from jaxtvfc.engine._noise import NoiseMode, as_noise
 
-__all__ = ["Fixed", "chunk_inputs", "noise_batched", "twin_groups", "unpaired_rbar"]
+__all__ = ["Fixed", "chunk_inputs", "first_active", "twin_groups", "twin_skip_exact", "unpaired_rbar"]
 
 
 def unpaired_rbar(index_mean, reference_mean, *, axis: int = -1, shift: int = 1) -> np.ndarray:
@@ -49,9 +52,51 @@ def unpaired_rbar(index_mean, reference_mean, *, axis: int = -1, shift: int = 1)
     return 1.0 - a / b
 
 
-def noise_batched(cfg: Config, noise: str) -> bool:
-    """Whether the chunk's noise differs per variant (noise on, and not ``common``)."""
-    return bool(cfg.noise) and noise != "common"
+def twin_skip_exact(cfg: Config, noise: NoiseMode) -> bool:
+    r"""Whether the twin of a per-variant noise chunk may start at the chunk's first attack onset.
+
+    With noise per variant the twin is one per variant and costs as much as the attacked system.
+    Before the first step :math:`k_0` at which any agent of any variant is attacked
+    (``attack_active > 0``, :func:`first_active`), the attacked system and its twin are the same
+    closed loop on the same inputs, so the twin's state at :math:`k_0` *is* the attacked one's and
+    its index before :math:`k_0` is the attacked index: the kernels run the attacked lanes alone up
+    to :math:`k_0` (the metrics reading their own index as the reference), then copy the state into
+    the twin's lanes and run both. Exact (bit for bit) when every attack-field read of the loop
+    before the onset is multiplied by the window indicator 0 (reasoning, per kind; tested on the
+    engine matrix, both engines, every built-in kind, onsets at the start, inside and after the
+    horizon):
+
+    * the deception formula (additive, hybrid, unstable, u_hybrid, ramp, custom;
+      ``eq:deception_attack``): :func:`jaxtvfc.attacks.deceive` returns
+      :math:`x + 0\,(\hat x - x) = x`, the twin's :math:`x + 0\,(x - x) = x` (for a finite
+      spoof and a true position that is not :math:`-0.0`, whose zero sign could flip);
+      the attacker's :math:`\xi` (``attack_xi_nominal``) enters only that product;
+    * random walk: its bias moves only where the window is active (``walk_step``), so it is 0 in
+      both, and the reading adds :math:`0 \cdot 0`; the walk channel is drawn from the variant's
+      key for both;
+    * replay: the buffer stores the true sensed positions (the same in both); the delayed read
+      (``attack_delay``) enters only the formula's product with 0;
+    * stealthy drift: its bias moves only where active with a target > 0 (``stealth_step``), so it
+      is 0 in both; the filter prediction and budget it computes change no state;
+    * the built-in detectors and control laws read no attack field (the stealth budget is read by
+      the attack stage only).
+
+    A plug-in kind (:mod:`jaxtvfc.extend`: a detector or control law may read attack numbers, an
+    attack's own state may evolve before its window) is not covered by this proof: a Config that
+    compiles one in runs the twin from step 0.
+    """
+    return bool(cfg.reference_twin) and noise.batched(cfg) and not kinds.uses_plugins(cfg)
+
+
+def first_active(cfg: Config, params: Params, batched: tuple, batch: int, k):
+    r"""Whether any agent of any variant of the chunk is attacked at step k (kernel-layout
+    ``params``: batched leaves batch-last): :func:`jaxtvfc.attacks.attack_active` at
+    :math:`t_k = k\,\Delta t`, the time the sensors use."""
+    dtype = params.x0.dtype
+    t = k.astype(dtype) * jnp.asarray(cfg.dt, dtype)
+    axes = Params(*[-1 if v else None for v in batched])  # pyright: ignore[reportArgumentType]
+    active = jax.vmap(lambda p: attacks.attack_active(p, t), in_axes=(axes,), axis_size=batch)(params)
+    return jnp.any(active > 0)
 
 
 class Fixed:
@@ -100,12 +145,12 @@ def twin_groups(params: Params, batched: tuple, per_variant_noise: bool):
     return int(rep.size), rep, inv.reshape(-1)
 
 
-def chunk_inputs(cfg: Config, p: Params, batched: tuple, noise: str, bake: bool = False):
+def chunk_inputs(cfg: Config, p: Params, batched: tuple, noise: Union[str, NoiseMode], bake: bool = False):
     """Host side of one chunk: kernel-layout arrays ``(params, twin_params, gidx)`` and the static
     layout ``(groups, gather, twin_batched, fixed)``: the twin's (:func:`twin_groups`), and with
     ``bake`` the shared leaves as constants (:class:`Fixed`, else None)."""
     B = batch_size(p)
-    nb = noise_batched(cfg, noise)
+    nb = as_noise(noise).batched(cfg)
     groups, rep, gidx = twin_groups(p, batched, nb)
     non_attack = tuple(v and f not in attacks.ATTACK_FIELDS for f, v in zip(Params._fields, batched))
     if nb:  # the twin reads each variant's noise: one per variant

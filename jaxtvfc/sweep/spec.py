@@ -40,7 +40,7 @@ from jaxtvfc import graph, stability, tables
 from jaxtvfc.config import Config
 from jaxtvfc.errors import ScenarioError, SweepError, did_you_mean
 from jaxtvfc.metrics import Summary
-from jaxtvfc.noise import NOISE_MODES  # the one vocabulary: common, independent, hash
+from jaxtvfc.engine import NOISE_MODES  # the one vocabulary: common, independent, hash
 from jaxtvfc.params import Params
 from jaxtvfc.scenario import KEYFRAME_KEYS, SCHEMA, Scenario, build_scenario, load_plugins, read_toml, resolve_plugin_paths
 import jaxtvfc.sweep.store as store
