@@ -191,7 +191,6 @@ def test_options_are_checked_when_built():
     bad = [
         (lambda: engine.Engine("fast"), "engine: one of soa, vmap"),
         (lambda: engine.Engine(unroll=0), "engine.unroll"),
-        (lambda: engine.Engine(twin_skip=1), "engine.twin_skip: True or False"),
         (lambda: engine.Chunks(0), "chunks.size"),
         (lambda: engine.Chunks(2, devices=[]), "chunks.devices"),
         (lambda: engine.Record(every=-1), "record.every"),

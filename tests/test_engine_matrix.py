@@ -168,14 +168,30 @@ ONSETS = {
 
 
 def _onsets(p, when: str):
-    """``p`` with agent 1's onset of variant v set by ``ONSETS[when]``."""
+    """``p`` with the onset of variant v (every agent's; the attacked one's counts) set by ``ONSETS[when]``."""
     ts = np.asarray(p.attack_t_start).copy()
-    ts[:, 1] = [ONSETS[when](v) for v in range(ts.shape[0])]
+    ts[:] = np.asarray([ONSETS[when](v) for v in range(ts.shape[0])])[:, None]
+    assert np.all(np.asarray(p.attack_on).sum(axis=1) == 1)  # one attacked agent per variant
     return p._replace(attack_t_start=ts)
+
+
+def _first_onset(cfg, p) -> int:
+    """The chunk's first attacked step as the kernels find it (``_twin.first_active``)."""
+    from jaxtvfc.engine import _batched
+
+    flags = _batched.batched_mask(_batched.varying_fields(p))
+    kl = _batched.kernel_layout(p, flags)
+    B = _batched.batch_size(p)
+    return next((k for k in range(STEPS)
+                 if engine._twin.first_active(cfg, kl, flags, B, np.asarray(k, np.int32))), STEPS)
 
 
 def _assert_skip_exact(cfg, p):
     assert engine._twin.twin_skip_exact(cfg, engine.IndependentNoise())
+    assert not engine._twin.twin_skip_exact(cfg, engine.CommonNoise())  # one twin per group: no skip
+    assert not engine._twin.twin_skip_exact(cfg, engine.IndependentNoise(), baked=True)  # measured 1-ulp apart
+    for when, k0 in (("start", 0), ("inside", 2), ("after", STEPS)):
+        assert _first_onset(cfg, _onsets(p, when)) == k0, when
     for kind in engine.ENGINES:
         for when in ONSETS:
             pw = _onsets(p, when)

@@ -48,8 +48,8 @@ class Engine:
         unroll: the time scan's unroll factor.
         twin_skip: with noise per variant (one attack-free twin per variant), run the twin only
             from the chunk's first attack onset on, where that is exact (the same numbers bit for
-            bit, :func:`jaxtvfc.engine._twin.twin_skip_exact`; False: the twin from step 0, for
-            comparisons).
+            bit: built-in kinds, shared leaves traced, :func:`jaxtvfc.engine._twin.twin_skip_exact`;
+            False: the twin from step 0, for comparisons).
     """
 
     kind: Optional[str] = None

@@ -156,7 +156,7 @@ def _run_summaries(cfg: Config, get: Callable[[int, int], Params], key, B: int, 
     devs = shard_devices(chk.devices, size)
     width = chunk_width(size, len(devs))
     bake = eng.bake_shared and kind == "soa"
-    skip = eng.twin_skip and twin_skip_exact(cfg, noise)
+    skip = eng.twin_skip and twin_skip_exact(cfg, noise, baked=bake)
     draw = noise.drawn(cfg, first, batched)
 
     def kernel(p, k):

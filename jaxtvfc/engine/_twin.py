@@ -52,7 +52,7 @@ def unpaired_rbar(index_mean, reference_mean, *, axis: int = -1, shift: int = 1)
     return 1.0 - a / b
 
 
-def twin_skip_exact(cfg: Config, noise: NoiseMode) -> bool:
+def twin_skip_exact(cfg: Config, noise: NoiseMode, baked: bool = False) -> bool:
     r"""Whether the twin of a per-variant noise chunk may start at the chunk's first attack onset.
 
     With noise per variant the twin is one per variant and costs as much as the attacked system.
@@ -83,9 +83,14 @@ def twin_skip_exact(cfg: Config, noise: NoiseMode) -> bool:
 
     A plug-in kind (:mod:`jaxtvfc.extend`: a detector or control law may read attack numbers, an
     attack's own state may evolve before its window) is not covered by this proof: a Config that
-    compiles one in runs the twin from step 0.
+    compiles one in runs the twin from step 0. Nor is a scalarized kernel with the shared leaves
+    ``baked`` in as constants (``Engine(bake_shared=True)``, the sweep's): there the twin's own
+    pre-onset run and the attacked one's were measured to differ in the last bit (1 ulp, 2.2e-16,
+    in ``robustness_mdd`` and ``auc`` of the headline group under independent noise, 264 variants,
+    120 steps, onsets inside the run; the traced kernel gave identical numbers there), so a baked
+    kernel runs the twin from step 0 too.
     """
-    return bool(cfg.reference_twin) and noise.batched(cfg) and not kinds.uses_plugins(cfg)
+    return bool(cfg.reference_twin) and noise.batched(cfg) and not kinds.uses_plugins(cfg) and not baked
 
 
 def first_active(cfg: Config, params: Params, batched: tuple, batch: int, k):
