@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from jaxtvfc.analysis import bench
-from jaxtvfc.limits import ResourceError
+from jaxtvfc.resources import ResourceError
 
 # A stand-in for ../shared/perf/proto_jax.py: prints a noise line, then the prototype's JSON line
 # (a rate that depends on the precision and the device count, so the ratios can be checked).
@@ -44,15 +44,20 @@ def test_tiny_bench_writes_report(tiny):
     assert {"headline", "numpy", "yardstick"} <= {r["section"] for r in rows}
     thr = np.array([float(r["agent_steps_per_s"]) for r in rows if r["agent_steps_per_s"]])
     assert np.all(np.isfinite(thr)) and np.all(thr > 0)
-    # The headline ran through the sweep path in both precisions, full-length runs.
-    head = {r["dtype"]: r for r in data["rows"]["headline"]}
-    assert set(head) == {"float64", "float32"}
-    for r in head.values():
+    # The headline ran through the sweep path in both precisions, full-length runs, with the paper's
+    # three metrics, the study's list and every metric side by side.
+    head = data["rows"]["headline"]
+    assert {(r["dtype"], r["metrics"]) for r in head} == {(d, m) for d in ("float64", "float32")
+                                                          for m in bench.METRIC_LISTS}
+    n_metrics = {r["metrics"]: r["n_metrics"] for r in head}
+    assert n_metrics["paper"] == 3 and n_metrics["study"] < n_metrics["every"]
+    for r in head:
         assert r["mode"] == bench.HEADLINE_MODE and r["N"] == 6 and r["n_steps"] == 6000
         assert r["B"] == 4  # 2 x 2 points of the shipped axes
         assert r["compile_s"] > 0 and r["variants_per_s"] == pytest.approx(r["agent_steps_per_s"] / (6 * 6000))
         assert r["rate_from"] == "draw(s) 1"  # draw 0 compiled; the rate is the warm draw's
-    # NumPy comparators agree with the kernel on the same noise.
+    # The batched NumPy comparator agrees with the kernel on the same noise.
+    assert [r["case"] for r in data["rows"]["numpy"]] == ["numpy_batched"]
     for r in data["rows"]["numpy"]:
         assert r["max_abs_diff_vs_kernel"] < 1e-10, r
     json.loads((out / "run_info.json").read_text())
@@ -62,24 +67,20 @@ def test_tiny_bench_writes_report(tiny):
 def test_tiny_bench_ratios_and_targets_are_computed(tiny):
     out, data = tiny
     yard = {(r["dtype"], r["devices"]): r for r in data["rows"]["yardstick"]}
-    head = {r["dtype"]: r for r in data["rows"]["headline"] if r["devices"] == 1}
     assert yard[("float32", 1)]["agent_steps_per_s"] == 4e5 and yard[("float64", 1)]["agent_steps_per_s"] == 2e5
-    for dname, rate in (("float32", 4e5), ("float64", 2e5)):
-        ratio = head[dname]["agent_steps_per_s"] / rate
-        assert yard[(dname, 1)]["headline_over_this"] == pytest.approx(ratio)
-        t = next(t for t in data["targets"] if t["key"] == f"vs_yardstick_{dname}")
-        assert t["measured"] == pytest.approx(ratio) and t["status"] == ("met" if ratio >= 0.5 else "not met")
-        if jax.local_device_count() == 1:  # the headline ran on one device only: like for like at 1
-            t = next(t for t in data["targets"] if t["key"] == f"like_for_like_1dev_{dname}")
-            assert t["measured"] == pytest.approx(ratio) and t["status"] == "reported"
+    most = max(r["devices"] for r in data["rows"]["headline"])
+    paper = {r["dtype"]: r for r in data["rows"]["headline"] if r["metrics"] == "paper" and r["devices"] == most}
+    ratios = [paper[d]["agent_steps_per_s"] / yard[(d, most)]["agent_steps_per_s"] for d in ("float32", "float64")]
     by = {t["key"]: t for t in data["targets"]}
-    f64 = by["headline_float64"]
-    assert f64["measured"] == head["float64"]["agent_steps_per_s"]
-    assert f64["status"] == ("met" if f64["measured"] >= 2e7 else "not met")
-    assert by["independent_float64"]["status"] == "not measured"  # not in the tiny preset
-    assert by["rss_flat"]["status"] == "not measured"
+    assert by["vs_yardstick"]["measured"] == pytest.approx(ratios)
+    assert by["vs_yardstick"]["status"] == ("met" if min(ratios) >= 0.8 else "not met")
+    assert yard[("float64", most)]["headline_over_this"] == pytest.approx(ratios[1])
+    assert by["compile_headline"]["measured"] == pytest.approx(max(r["compile_s"] for r in paper.values()))
+    for key in ("independent", "agents_96", "swarm"):  # not in the tiny preset
+        assert by[key]["status"] == "not measured", key
+    assert {t["key"]: t["status"] for t in data["checks"]}["rss_flat"] == "not measured"
     report = (out / "REPORT.md").read_text()
-    for t in data["targets"]:
+    for t in data["targets"] + data["checks"]:
         assert t["target"] in report
     # The device sentence is the one for the devices detected now, naming each platform and kind.
     assert bench.device_note(jax.devices()) in report
@@ -87,24 +88,56 @@ def test_tiny_bench_ratios_and_targets_are_computed(tiny):
         assert f"{d.platform} ({d.device_kind})" in report
 
 
-def test_targets_from_rows():
+def _rows_bench(**rows):
     machine = dict(devices=[dict(platform="cpu", kind="cpu", id=0, memory=None)], cores=2)
     b = bench.Bench("tiny", bench.PRESETS["tiny"], print, machine, (), None)
-    b.rows = dict(
-        headline=[dict(dtype="float64", mode="cl_gain", devices=2, agent_steps_per_s=3e7, compile_s=4.0),
-                  dict(dtype="float64", mode="cl_gain", devices=1, agent_steps_per_s=2e7, compile_s=3.0),
-                  dict(dtype="float32", mode="cl_gain", devices=2, agent_steps_per_s=3e7, compile_s=5.5),
-                  dict(dtype="float32", mode="cl_gain", devices=1, agent_steps_per_s=1.5e7, compile_s=3.0),
-                  dict(dtype="float64", mode="none", devices=2, agent_steps_per_s=9e9, compile_s=12.0)],
-        independent=[dict(dtype="float64", agent_steps_per_s=5e6)],
+    b.rows = rows
+    return b
+
+
+def test_targets_from_rows():
+    """The five targets read the right rows: the paper's-three headline at equal devices, float64
+    agents and swarms, both parts of a two-part row."""
+    head = [dict(dtype=d, mode="cl_gain", metrics=m, devices=n, agent_steps_per_s=rate, compile_s=c)
+            for d, m, n, rate, c in (("float64", "paper", 2, 4e7, 4.0), ("float64", "study", 2, 3e7, 6.0),
+                                     ("float64", "study", 1, 2e7, 3.0), ("float32", "paper", 2, 9e7, 4.5),
+                                     ("float32", "every", 2, 1e7, 9.0))]
+    head.append(dict(dtype="float64", mode="none", metrics="study", devices=2, agent_steps_per_s=9e9, compile_s=12.0))
+    b = _rows_bench(
+        headline=head,
+        independent=[dict(dtype="float64", agent_steps_per_s=1.6e7), dict(dtype="float32", agent_steps_per_s=1.0)],
         agents=[dict(dtype="float64", N=6, agent_steps_per_s=2e7, compile_s=3.0),
-                dict(dtype="float64", N=96, agent_steps_per_s=4e6, compile_s=5.0),
-                dict(dtype="float32", N=96, agent_steps_per_s=4e9, compile_s=50.0)],
-        numpy=[dict(case="numpy_batched", agent_steps_per_s=1e6), dict(case="numpy_plain", agent_steps_per_s=1e3)],
-        yardstick=[dict(dtype="float32", devices=1, agent_steps_per_s=1e8),
-                   dict(dtype="float64", devices=1, agent_steps_per_s=4e7),
-                   dict(dtype="float32", devices=2, agent_steps_per_s=4e7),
-                   dict(dtype="float64", devices=2, agent_steps_per_s=5e7)],
+                dict(dtype="float64", N=96, agent_steps_per_s=1.2e7, compile_s=11.0),
+                dict(dtype="float32", N=96, agent_steps_per_s=4e9, compile_s=1.0)],
+        swarm=[dict(dtype="float64", N=1000, agent_steps_per_s=2e7), dict(dtype="float64", N=10000,
+                                                                          agent_steps_per_s=5e6)],
+        yardstick=[dict(dtype="float32", devices=2, agent_steps_per_s=1e8),
+                   dict(dtype="float64", devices=2, agent_steps_per_s=4e7),
+                   dict(dtype="float64", devices=1, agent_steps_per_s=1.0)],
+    )
+    got = {t["key"]: (t["measured"], t["status"]) for t in bench.targets(b)}
+    assert got == {
+        "vs_yardstick": (pytest.approx([0.9, 1.0]), "met"),  # paper's three at 2 devices, f32 then f64
+        "agents_96": (pytest.approx([0.6, 11.0]), "not met"),  # the rate meets, the compile does not
+        "swarm": ([2e7, 5e6], "not met"),  # N = 10,000 below 1e7
+        "independent": (1.6e7, "met"),  # float64 only
+        "compile_headline": (4.5, "met"),  # the paper's-three rows, not the study's or the "none" group's
+    }
+    assert [t["before"] for t in bench.targets(b)] == list(bench.BEFORE.values())
+
+
+def test_checks_from_rows():
+    b = _rows_bench(
+        headline=[dict(dtype="float64", mode="cl_gain", metrics="study", devices=2, agent_steps_per_s=3e7, compile_s=4.0),
+                  dict(dtype="float64", mode="cl_gain", metrics="study", devices=1, agent_steps_per_s=2e7,
+                       compile_s=3.0),
+                  dict(dtype="float32", mode="cl_gain", metrics="study", devices=2, agent_steps_per_s=3e7,
+                       compile_s=5.5),
+                  dict(dtype="float32", mode="cl_gain", metrics="study", devices=1, agent_steps_per_s=1.5e7,
+                       compile_s=3.0),
+                  dict(dtype="float64", mode="none", metrics="study", devices=2, agent_steps_per_s=9e9,
+                       compile_s=12.0)],
+        numpy=[dict(case="numpy_batched", agent_steps_per_s=1e6)],
         memory=[dict(V=10, rss_mb=500.0, table_mb=1.0), dict(V=100, rss_mb=560.0, table_mb=11.0)],
         swarm_memory=[dict(N=1000, record_every=0, estimate_over_peak=0.9),
                       dict(N=3000, record_every=1, estimate_over_peak=1.3),
@@ -114,30 +147,14 @@ def test_targets_from_rows():
                dict(check="reverse6000_nested", measured=0.2), dict(check="dry_run_100k", measured=75.0),
                dict(check="paper_full", measured=0, detail="40 committed files compared", wall_s=95.0)],
     )
-    status = {t["key"]: (t["measured"], t["status"]) for t in bench.targets(b)}
+    status = {t["key"]: (t["measured"], t["status"]) for t in bench.checks(b)}
     assert status == {
-        # like for like: the same dtype and device count on both sides
-        "like_for_like_float32": (pytest.approx(0.75), "met"),
-        "like_for_like_float64": (pytest.approx(0.6), "not met"),
-        "like_for_like_1dev_float32": (pytest.approx(0.15), "reported"),
-        "like_for_like_1dev_float64": (pytest.approx(0.5), "reported"),
         "scaling_float32": (pytest.approx(2.0), "met"),
         "scaling_float64": (pytest.approx(1.5), "not met"),
-        # issue 11's row: the headline on every device against the 1-device yardstick
-        "vs_yardstick_float32": (pytest.approx(0.3), "not met"),
-        "vs_yardstick_float64": (pytest.approx(0.75), "met"),
-        "headline_float64": (3e7, "met"),  # the cl_gain group, not the faster "none" group
-        "headline_float32": (3e7, "not met"),
-        "independent_float64": (5e6, "not met"),
         "vs_numpy_batched": (pytest.approx(30.0), "met"),
-        "vs_numpy_plain": (pytest.approx(3e4), "met"),
-        "compile_headline": (5.5, "not met"),  # the headline group's slowest, not the "none" group's
         "compile_s": (12.0, "not met"),  # the slowest group
-        "agents_96": (pytest.approx(0.2), "not met"),  # float64 rows only
-        "compile_96": (5.0, "met"),
         "rss_flat": (pytest.approx(50 / 500), "met"),  # 60 MB growth, 10 MB of it the table
         "swarm_memory": (pytest.approx(1.3), "not met"),  # the farthest of the three from 1
-        # the scale checks that were tests before issue 27
         "scale_n48_0": (0.7, "met"),
         "scale_n48_1": (2.3, "not met"),  # outside 2x
         "scale_reverse": (0.2, "met"),  # nested < step < none, below 1.9 MiB
@@ -278,10 +295,12 @@ def test_engines_section_agree():
 
 def test_compile_clock_counts_nested_events_once(monkeypatch):
     """Nested compile events (a trace inside a trace) count once: the union of their intervals."""
-    clock = bench._CompileClock()
+    from jaxtvfc.analysis import bench_timing
+
+    clock = bench.CompileClock()
     now = iter([10.0, 12.0, 20.0, 30.0])
-    monkeypatch.setattr(bench.time, "perf_counter", lambda: next(now))
-    ev = bench._COMPILE_EVENTS
+    monkeypatch.setattr(bench_timing.time, "perf_counter", lambda: next(now))
+    ev = bench.COMPILE_EVENTS
     clock(ev[0], 1.0)   # [9, 10]  inner trace
     clock(ev[0], 4.0)   # [8, 12]  the outer trace around it
     clock(ev[2], 3.0)   # [17, 20] backend compile
@@ -289,16 +308,75 @@ def test_compile_clock_counts_nested_events_once(monkeypatch):
     assert clock.total == pytest.approx(4.0 + 3.0)
 
 
-def test_plain_reference_is_loaded_from_the_checkout_or_skipped(monkeypatch, tmp_path):
-    """The plain NumPy row's reference is the suite's oracle: found in a checkout, absent (so the
-    row is skipped) when the bench runs from an installed wheel."""
-    from jaxtvfc.analysis import bench
+def test_bench_uses_only_public_apis():
+    """The bench's modules import no private module or name of the package (``jaxtvfc.x._y``,
+    ``from jaxtvfc.x import _y``) and nothing of the test suite: it times what users run and works
+    from an installed wheel."""
+    import ast
+    from pathlib import Path
 
-    ref, where = bench._reference()
-    assert ref is not None and callable(ref.run_reference), where
-    monkeypatch.setattr(bench, "REFERENCE", tmp_path / "absent.py")
-    ref, where = bench._reference()
-    assert ref is None and where == str(tmp_path / "absent.py")
+    found = []
+    for path in sorted(Path(bench.__file__).parent.glob("bench*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                mods, names = [node.module], [a.name for a in node.names]
+            elif isinstance(node, ast.Import):
+                mods, names = [a.name for a in node.names], []
+            else:
+                continue
+            for m in mods:
+                if m.split(".")[0] == "tests" or (m.startswith("jaxtvfc") and any(
+                        p.startswith("_") for p in m.split("."))):
+                    found.append(f"{path.name}: {m}")
+                if m.startswith("jaxtvfc"):
+                    found += [f"{path.name}: {m}.{n}" for n in names if n.startswith("_")]
+        assert "tests/" not in path.read_text(), path.name
+    assert found == []
+
+
+def test_step_attribution_counts_by_source_function(tmp_path):
+    """Each arithmetic instruction of the optimized step is counted once, under the function that
+    holds its source line: closed form on a known scan (2 element-ops per element in each of three
+    functions), and the rows sum to the body's total."""
+    import importlib.util
+
+    src = tmp_path / "known_step.py"
+    src.write_text(
+        "import jax, jax.numpy as jnp\n"
+        "def inner(x):\n    return jnp.sin(x) * 3.0\n"
+        "def middle(x):\n    y = inner(x) + 1.0\n    return jnp.exp(y)\n"
+        "def outer(x):\n"
+        "    def body(c, _):\n        return middle(c) - c * 2.0, None\n"
+        "    return jax.lax.scan(body, x, None, length=5)[0]\n")
+    spec = importlib.util.spec_from_file_location("known_step", src)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    text = jax.jit(mod.outer).lower(jax.numpy.ones(16, jax.numpy.float32)).compile().as_text()
+    att = bench.step_attribution(text, 16)  # one iteration advances 16 "agent-steps"
+    f32 = {r["function"]: r["ops"].get("f32", 0.0) for r in att["rows"]}
+    assert {k: v for k, v in f32.items() if v} == {"inner": 2.0, "middle": 2.0, "outer": 2.0}
+    assert {r["file"] for r in att["rows"] if r["function"] == "inner"} == {"known_step.py"}
+    for kind, v in att["total"].items():
+        assert sum(r["ops"].get(kind, 0.0) for r in att["rows"]) == pytest.approx(v)
+    assert att["total"]["f32"] == 6.0 and att["fused_loops"] >= 1 and att["num_partitions"] == 1
+    assert sum(r["total"] for r in att["rows"]) == pytest.approx(sum(att["total"].values()))
+    assert bench.hlo_inventory(text, 16)["ops"]["f32"] >= att["total"]["f32"]  # the whole module holds the step
+
+
+@pytest.mark.slow  # a fresh process compiles the headline kernel (tiny grid) and dumps its HLO
+def test_headline_kernel_is_attributed_to_the_model():
+    """The scalarized kernel's instructions carry the model's source lines (not the interpreter's):
+    the estimator, the detector and the metrics are found in the sweep's kernel of the headline."""
+    from jaxtvfc.analysis import bench_hlo
+
+    att = bench_hlo.headline_attribution("float32", 2)
+    files = {r["file"]: 0.0 for r in att["rows"]}
+    for r in att["rows"]:
+        files[r["file"]] += r["total"]
+    assert {"jaxtvfc/estimator.py", "jaxtvfc/detector.py", "jaxtvfc/metrics.py"} <= set(files)
+    assert files.get("jaxtvfc/engine/_soa.py", 0.0) < 0.05 * sum(files.values())
+    assert att["variants"] == 4 and att["N"] == 6
 
 
 def test_one_core_pins_every_thread_and_restores_them():

@@ -62,6 +62,7 @@ import jax.tree_util as jtu
 import numpy as np
 from jax import lax
 from jax.extend.core import ClosedJaxpr, Jaxpr, Primitive
+from jax.extend.source_info_util import user_context
 
 from jaxtvfc.errors import JaxtvfcError
 
@@ -658,7 +659,9 @@ def _eval(ctx: _Ctx, jaxpr, consts: list[np.ndarray], args: list[np.ndarray]) ->
     for v, a in zip(jaxpr.invars, args):
         env[v] = a
     for eqn in jaxpr.eqns:
-        outs = _eqn(ctx, eqn, [read(v) for v in eqn.invars])
+        # The element ops carry the model's source line (HLO metadata), not the interpreter's.
+        with user_context(eqn.source_info.traceback):
+            outs = _eqn(ctx, eqn, [read(v) for v in eqn.invars])
         for v, o in zip(eqn.outvars, outs):
             if o.size == 0:
                 o = _objarray(o.shape, v.aval.dtype)

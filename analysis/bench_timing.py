@@ -1,0 +1,196 @@
+"""How the bench times: JAX's own compile clock, pinning to one core, and the kernel's rate.
+
+Every JAX row is timed through public entry points: the sweep path
+(:func:`jaxtvfc.sweep.run.run_chunks`) for the headline, :func:`jaxtvfc.engine.run` with the
+options the sweep passes (:func:`kernel_rate`) or with another engine (:func:`engine_rate`)
+for the rows beside it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import time
+from collections.abc import Callable
+from typing import Any, Optional
+
+import numpy as np
+
+COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                  "/jax/core/compile/backend_compile_duration")
+"""The ``jax.monitoring`` duration events that count as compile time."""
+
+
+class CompileClock:
+    """Seconds JAX reports spending on tracing, lowering and compiling (``jax.monitoring``).
+
+    The events nest (the scalarized engine traces the one-scenario step inside the kernel's own
+    trace, ``shard_map`` traces inside ``jit``): each is kept as the interval that ended when it
+    was reported, and the total is the length of their union, so nested time counts once.
+    """
+
+    def __init__(self):
+        self.spans: list = []
+        self.registered = False
+
+    def __call__(self, event, duration_secs, **kwargs):
+        del kwargs
+        if event in COMPILE_EVENTS:
+            end = time.perf_counter()
+            self.spans.append((end - float(duration_secs), end))
+
+    @property
+    def total(self) -> float:
+        """Seconds covered by the union of the reported intervals."""
+        out, reach = 0.0, -np.inf
+        for a, b in sorted(self.spans):
+            if b > reach:
+                out += b - max(a, reach)
+                reach = b
+        return out
+
+    def register(self):
+        """Listen to ``jax.monitoring`` (once)."""
+        if not self.registered:
+            import jax
+
+            jax.monitoring.register_event_duration_secs_listener(self)
+            self.registered = True
+
+
+_CLOCK = CompileClock()
+
+
+@contextlib.contextmanager
+def one_core():
+    """Every thread of this process on one core (the first this process may use), the affinity
+    restored afterwards; yields the core, or None where affinity cannot be set (not Linux).
+
+    XLA's CPU runtime runs one device's independent fused loops on the process's thread pool, so
+    a 1-device run otherwise uses part of every core (the yardstick reports 1.9 cores used):
+    pinned, "1 device" means one core, and the 2-device / 1-device ratio is scaling per core.
+    """
+    try:
+        allowed = os.sched_getaffinity(0)
+        tasks = os.listdir("/proc/self/task")
+    except (AttributeError, OSError):
+        yield None
+        return
+    core = min(allowed)
+    for t in tasks:
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(int(t), {core})
+    try:
+        yield core
+    finally:
+        for t in os.listdir("/proc/self/task"):  # threads started meanwhile inherited the pin
+            with contextlib.suppress(OSError):
+                os.sched_setaffinity(int(t), allowed)
+
+
+def pin_child_to_one_core() -> None:
+    """A subprocess's ``preexec_fn``: the child on one core, before it starts any thread."""
+    with contextlib.suppress(AttributeError, OSError):
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+
+
+def timed(fn: Callable[[], Any]) -> tuple[Any, float, float]:
+    """``(fn(), wall seconds, of which compiling)``; ``fn`` must return host data (synchronous)."""
+    _CLOCK.register()
+    c0, t0 = _CLOCK.total, time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t0, _CLOCK.total - c0
+
+
+def steps_for(P: dict, work_per_step: float, guess_rate: float) -> int:
+    """Steps for about ``P["target_s"]`` seconds at ``guess_rate``, clipped to the preset's range."""
+    return int(np.clip(P["target_s"] * guess_rate / max(work_per_step, 1.0), P["min_steps"], P["max_steps"]))
+
+
+def chunk_params(g, B: int):
+    """Batched Params of ``B`` variants of group ``g`` (its variants repeated in order), laid out
+    as the sweep lays out a chunk: varying leaves indexed, shared leaves broadcast."""
+    import jax.numpy as jnp
+
+    from jaxtvfc.params import Params
+
+    local = np.arange(B) % g.size
+    leaves = {}
+    for name in Params._fields:
+        a = np.asarray(getattr(g.params, name))
+        leaves[name] = jnp.asarray(a[local] if name in g.varying else np.broadcast_to(a, (B,) + a.shape))
+    return Params(**leaves)
+
+
+def noise_keys(spec, draw: int, B: int, noise: str):
+    """The sweep's noise keys of draw ``draw`` (:func:`jaxtvfc.noise.fold_key`): one key (common),
+    or one per variant."""
+    import jax.random as jr
+
+    from jaxtvfc.noise import fold_key
+
+    if noise == "common":
+        return fold_key(jr.key(spec.seed), draw)
+    return fold_key(jr.key(spec.seed), draw, np.arange(B))
+
+
+def digest(summary) -> str:
+    """A short hash of every field of a summary (bit-identity checks across runs)."""
+    return hashlib.sha256(b"".join(np.ascontiguousarray(np.asarray(x)).tobytes() for x in summary)).hexdigest()[:16]
+
+
+def kernel_rate(spec, g, B: int, steps: int, noise: str) -> dict:
+    """Rate of the sweep's kernel on ``B`` variants of group ``g`` for ``steps`` steps: a first
+    call (compiles) on draw 0, a timed call on draw 1 (same compiled kernel)."""
+    from jaxtvfc import engine
+
+    params = chunk_params(g, B)
+
+    def call(draw):
+        return engine.run(g.config, params, noise_keys(spec, draw, B, noise), vary=g.varying, noise=noise,
+                          engine=engine.Engine(engine.choose_engine(g.config),  # a full-length run's engine
+                                               bake_shared=True),  # as the sweep runs it
+                          chunks=B, record=engine.Record(n_steps=steps)).summary
+
+    _, _, comp = timed(lambda: call(0))
+    out, wall, again = timed(lambda: call(1))
+    wall -= again  # a second call compiles nothing (the kernel is cached); if it did, it is not run time
+    N = g.config.n_agents
+    return dict(N=N, B=B, n_steps=steps, wall_s=wall, compile_s=comp, agent_steps_per_s=B * N * steps / wall,
+                recompile_s=again, out_dtype=str(np.asarray(out.restoration).dtype), digest=digest(out))
+
+
+ENGINE_CASES = (
+    ("soa", "the scalarized engine (`jaxtvfc.engine.Engine(\"soa\", bake_shared=True)`), the shared numbers "
+            "compiled in as constants as the sweep layer runs it"),
+    ("soa_traced", "the same with the shared numbers traced (`bake_shared=False`, the default of "
+                   "`jaxtvfc.engine.Engine`: one compiled kernel for any shared values)"),
+    ("vmap", "`jaxtvfc.engine.Engine(\"vmap\")`: `jax.vmap` of the one-scenario step (the large-N fallback)"),
+)
+"""The engines of the engines section: ``(name, what it is)``; each runs through
+:func:`jaxtvfc.engine.run` with the :class:`~jaxtvfc.engine.Engine` it names."""
+
+_ENGINE_OPTIONS = {"soa": ("soa", True), "soa_traced": ("soa", False), "vmap": ("vmap", False)}
+
+
+def engine_rate(cfg, params, key, engine: str, steps: int, devices: Optional[list] = None) -> dict:
+    """One chunk of ``params`` (batch first) through :func:`jaxtvfc.engine.run` on ``engine`` (a
+    name of :data:`ENGINE_CASES`) for ``steps`` steps, common noise: a first call (compiles),
+    then a timed call on the same compiled kernel."""
+    import jax
+
+    from jaxtvfc import engine as E
+
+    B = E.batch_size(params)
+    kind, bake = _ENGINE_OPTIONS[engine]
+
+    def call():
+        return jax.device_get(E.run(cfg, params, key, noise="common", engine=E.Engine(kind, bake_shared=bake),
+                                    chunks=E.Chunks(B, devices), record=E.Record(n_steps=steps)).summary)
+
+    out, first, comp = timed(call)
+    _, wall, again = timed(call)
+    wall -= again
+    return dict(N=cfg.n_agents, B=B, n_steps=steps, compile_s=comp or first - wall, wall_s=wall,
+                agent_steps_per_s=B * cfg.n_agents * steps / wall, summary=out)
