@@ -7,8 +7,8 @@ the body of the module's main ``while`` loop (the time scan: one iteration is on
 into the fusions, calls and loops it reaches, and adds each arithmetic instruction's element count
 (elements written: one per output element, a transcendental counting one like an add; data
 movement such as slices, broadcasts, copies and tuples excluded) to the function that contains its
-innermost source line, found with :mod:`ast` over the source file (the top-level function or
-method around the line). Divided by the agent-steps one iteration advances, the counts are
+innermost source line, found with :mod:`ast` over the source file (the innermost named function
+around the line, qualified: ``outer.inner``). Divided by the agent-steps one iteration advances, the counts are
 element-ops per agent-step, by element type.
 
 The kernels are compiled in fresh processes that dump their optimized HLO (``--xla_dump_to``):
@@ -125,33 +125,37 @@ def _called(ins: Instr) -> list:
 
 @functools.lru_cache(maxsize=64)
 def _functions_in(path: str) -> tuple:
-    """``((first line, last line, name), ...)`` of the top-level functions, classes' methods and
-    module-level statements' owners of ``path`` (empty when it cannot be read or parsed)."""
+    """``((first line, last line, qualified name), ...)`` of every named function of ``path``, nested
+    ones as ``outer.inner`` and methods as ``Class.method`` (empty when it cannot be read or parsed)."""
     try:
         tree = ast.parse(Path(path).read_text())
     except (OSError, SyntaxError, ValueError):
         return ()
     out = []
-    for node in tree.body:
-        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-            out.append((node.lineno, node.end_lineno or node.lineno, node.name))
-        elif isinstance(node, ast.ClassDef):
-            for sub in node.body:
-                if isinstance(sub, (ast.FunctionDef, ast.AsyncFunctionDef)):
-                    out.append((sub.lineno, sub.end_lineno or sub.lineno, f"{node.name}.{sub.name}"))
+
+    def visit(node, prefix: str) -> None:
+        for sub in ast.iter_child_nodes(node):
+            if isinstance(sub, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                name = f"{prefix}{sub.name}"
+                if not isinstance(sub, ast.ClassDef):
+                    out.append((sub.lineno, sub.end_lineno or sub.lineno, name))
+                visit(sub, name + ".")
+            else:
+                visit(sub, prefix)
+
+    visit(tree, "")
     return tuple(out)
 
 
 def function_of(path: str, line: int, fallback: str = "?") -> str:
-    """The top-level function (or ``Class.method``) of ``path`` whose body holds ``line``
-    (``<module>`` outside every function; ``fallback`` when the file cannot be read)."""
+    """The innermost named function of ``path`` (qualified: ``outer.inner``, ``Class.method``;
+    lambdas count as the function around them) whose body holds ``line``; ``<module>`` outside
+    every function; ``fallback`` when the file cannot be read."""
     found = _functions_in(path)
     if not found:
         return fallback
-    for a, b, name in found:
-        if a <= line <= b:
-            return name
-    return "<module>"
+    holding = [(b - a, name) for a, b, name in found if a <= line <= b]
+    return min(holding)[1] if holding else "<module>"
 
 
 def _source(mod: HloModule, ins: Instr) -> tuple:
@@ -378,7 +382,7 @@ def _render_attribution(b: Bench, rows: list) -> list:
         L.append("Element-ops: elements written by the arithmetic instructions of one iteration of the "
                  "optimized module's main loop (the step; fusions, calls and inner loops included, data movement "
                  "excluded; a transcendental counts one), per agent-step of the variants, each attributed to the "
-                 "top-level function holding its innermost source line (HLO metadata, `ast` over the file).")
+                 "innermost named function holding its innermost source line (HLO metadata, `ast` over the file).")
     return L
 
 

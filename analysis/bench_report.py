@@ -53,6 +53,12 @@ def _row(key, name, before, required, values: list, ok, text) -> dict:
                 else values[0], text=text(values), status="met" if ok(values) else "not met")
 
 
+def _sci(v: float) -> str:
+    """``1e7``, ``1.5e7``: a rate as the targets are written."""
+    m, e = f"{v:.1e}".split("e")
+    return f"{m.rstrip('0').rstrip('.')}e{int(e)}"
+
+
 def _most_devices(b: Bench) -> int:
     return max((r.get("devices", 1) for r in b.rows.get("headline", [])), default=1)
 
@@ -81,10 +87,10 @@ def targets(b: Bench) -> list:
              lambda v: v[0] >= T["agents_96"] and v[1] <= T["compile_96_s"],
              lambda v: f"{v[0]:.2f}x (compile {v[1]:.1f} s)"),
         _row("swarm", "N = 1,000 and 10,000, sparse graph, float64 (agent-steps/s)", BEFORE["swarm"],
-             f">= {T['swarm_f64']:.0e} each", [_rate(swarm.get(1000)), _rate(swarm.get(10000))],
+             f">= {_sci(T['swarm_f64'])} each", [_rate(swarm.get(1000)), _rate(swarm.get(10000))],
              lambda v: min(v) >= T["swarm_f64"], lambda v: " / ".join(f"{x:.3g}" for x in v)),
         _row("independent", "independent noise, float64 (agent-steps/s)", BEFORE["independent"],
-             f">= {T['independent_f64']:.1e}", [_rate(ind)], lambda v: v[0] >= T["independent_f64"],
+             f">= {_sci(T['independent_f64'])}", [_rate(ind)], lambda v: v[0] >= T["independent_f64"],
              lambda v: f"{v[0]:.3g}"),
         _row("compile_headline", f"compile of the headline group (`{HEADLINE_MODE}`, paper's three metrics, every "
              "device, slowest over dtypes)", BEFORE["compile_headline"], f"<= {T['compile_headline_s']:.0f} s",

@@ -337,7 +337,7 @@ def test_bench_uses_only_public_apis():
 def test_step_attribution_counts_by_source_function(tmp_path):
     """Each arithmetic instruction of the optimized step is counted once, under the function that
     holds its source line: closed form on a known scan (2 element-ops per element in each of three
-    functions), and the rows sum to the body's total."""
+    functions, the nested one by its qualified name), and the rows sum to the body's total."""
     import importlib.util
 
     src = tmp_path / "known_step.py"
@@ -355,7 +355,7 @@ def test_step_attribution_counts_by_source_function(tmp_path):
     text = jax.jit(mod.outer).lower(jax.numpy.ones(16, jax.numpy.float32)).compile().as_text()
     att = bench.step_attribution(text, 16)  # one iteration advances 16 "agent-steps"
     f32 = {r["function"]: r["ops"].get("f32", 0.0) for r in att["rows"]}
-    assert {k: v for k, v in f32.items() if v} == {"inner": 2.0, "middle": 2.0, "outer": 2.0}
+    assert {k: v for k, v in f32.items() if v} == {"inner": 2.0, "middle": 2.0, "outer.body": 2.0}
     assert {r["file"] for r in att["rows"] if r["function"] == "inner"} == {"known_step.py"}
     for kind, v in att["total"].items():
         assert sum(r["ops"].get(kind, 0.0) for r in att["rows"]) == pytest.approx(v)

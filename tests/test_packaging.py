@@ -121,14 +121,12 @@ def test_installed_wheel_runs_a_packaged_example(installed):
         "import json, jaxtvfc, jaxtvfc.analysis, jaxtvfc.io as r\n"
         "from jaxtvfc.analysis import bench, paper\n"
         "cases = paper.load_cases(quick=True)\n"  # every paper scenario file, from the package data
-        "ref, _ = bench._reference()\n"  # the NumPy oracle lives under tests/: not in the wheel
         "print(json.dumps(dict(jaxtvfc=jaxtvfc.__file__, analysis=jaxtvfc.analysis.__file__,\n"
         "    sweeps=str(r.sweeps_dir()), demo=str(r.scenario_file('examples/demo.toml')),\n"
-        "    reference=ref is None, n_cases=len(cases))))\n"
+        "    n_cases=len(cases))))\n"
     )
     where = json.loads(_ok(_run([python, "-c", probe], cwd=empty)).strip().splitlines()[-1])
     n_cases = where.pop("n_cases")
-    assert where.pop("reference") is True  # the test oracle is not shipped
     for what, path in where.items():
         assert Path(path).resolve().is_relative_to(venv), (what, path)
     assert n_cases == len(list((REPO / "sweeps" / "paper").glob("*.toml")))

@@ -62,7 +62,7 @@ import jax.tree_util as jtu
 import numpy as np
 from jax import lax
 from jax.extend.core import ClosedJaxpr, Jaxpr, Primitive
-from jax.extend.source_info_util import user_context
+from jax.extend.source_info_util import current_name_stack, user_context
 
 from jaxtvfc.errors import JaxtvfcError
 
@@ -659,8 +659,9 @@ def _eval(ctx: _Ctx, jaxpr, consts: list[np.ndarray], args: list[np.ndarray]) ->
     for v, a in zip(jaxpr.invars, args):
         env[v] = a
     for eqn in jaxpr.eqns:
-        # The element ops carry the model's source line (HLO metadata), not the interpreter's.
-        with user_context(eqn.source_info.traceback):
+        # As jax.core.eval_jaxpr binds: the element ops carry the model's source location and name
+        # stack (HLO metadata), not the interpreter's.
+        with user_context(eqn.source_info.traceback, name_stack=current_name_stack() + eqn.source_info.name_stack):
             outs = _eqn(ctx, eqn, [read(v) for v in eqn.invars])
         for v, o in zip(eqn.outvars, outs):
             if o.size == 0:
