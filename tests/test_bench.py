@@ -54,8 +54,10 @@ def test_tiny_bench_writes_report(tiny):
     for r in head:
         assert r["mode"] == bench.HEADLINE_MODE and r["N"] == 6 and r["n_steps"] == 6000
         assert r["B"] == 4  # 2 x 2 points of the shipped axes
-        assert r["compile_s"] > 0 and r["variants_per_s"] == pytest.approx(r["agent_steps_per_s"] / (6 * 6000))
+        assert r["compile_s"] >= 0 and r["variants_per_s"] == pytest.approx(r["agent_steps_per_s"] / (6 * 6000))
         assert r["rate_from"] == "draw(s) 1"  # draw 0 compiled; the rate is the warm draw's
+    # The first list of each precision compiles; the others compile only where their kernel differs.
+    assert all(r["compile_s"] > 0 for r in head if r["metrics"] == "paper")
     # The batched NumPy comparator agrees with the kernel on the same noise.
     assert [r["case"] for r in data["rows"]["numpy"]] == ["numpy_batched"]
     for r in data["rows"]["numpy"]:
