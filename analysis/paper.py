@@ -21,13 +21,17 @@ Every number in the outputs is computed in this run; the only literals are the p
 
 Reliability (:mod:`jaxtvfc.io`):
 
-* **Resume.** Each compiled group's raw results are stored, as soon as the group finishes, in
-  ``<out>/.partial/group-<i>-<key>.npz`` (written atomically), ``key`` a hash of the group's
-  case files, its Config, the seeds, the precision, the JAX/jaxlib versions and jaxtvfc's source.
-  A rerun into the same directory loads the groups whose file exists and runs the others; the
-  figures and tables are assembled from the raw arrays at the end, so an interrupted-and-resumed
-  run writes the same bytes as an uninterrupted one. ``.partial`` is removed once the run is
-  complete.
+* **Resume.** The compiled groups are the items of one resumable session
+  (:mod:`jaxtvfc.sweep.session`, the one ``jaxtvfc sweep`` and the sensitivity sweep run
+  through) in ``<out>/.partial/``: its ``manifest.json`` and one ``chunks/chunk-NNNNNN.npz`` per
+  finished group (the group's raw summary and trajectory arrays, written atomically, carrying the
+  run's hash: a hash of every group's case files, Config, seeds, precision, JAX/jaxlib versions and
+  jaxtvfc's source). A rerun into the same directory loads the finished groups and runs the
+  others (a state of another run is cleared); the figures and tables are assembled from the raw
+  arrays at the end, so an interrupted-and-resumed run writes the same bytes as an uninterrupted
+  one. A ``KeyboardInterrupt`` ends the session ``interrupted`` and raises
+  :class:`jaxtvfc.sweep.session.Interrupted` (the CLI exits 130). ``.partial`` is removed once the
+  run is complete.
 * **Complete = run_info.json.** It is removed first and written last; every file is written to a
   temporary name and renamed; figures carry no dates. Timings live only in ``run_info.json``
   (``REPORT.md`` has none), so a rerun leaves every other file byte-identical.
@@ -44,7 +48,6 @@ reported in ``run_info.json`` / ``docs/paper.md``.
 
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
 import functools
 import hashlib
@@ -142,7 +145,7 @@ TWIN_METRICS = [m for m in METRICS if m != "false_alarm_rate"]
 
 DEFAULT_OUT = "results/paper"
 QUICK_OUT = "results/quick/paper"  # gitignored: a smoke test never overwrites the committed results
-PARTIAL = ".partial"  # per-group raw results of an unfinished run (resume state)
+PARTIAL = ".partial"  # the resume state of an unfinished run (a jaxtvfc.sweep.session directory)
 
 
 def _enable_cache() -> Optional[str]:
@@ -230,99 +233,69 @@ def group_key(cfg, cases, seeds: int) -> str:
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:20]
 
 
-def _save_part(path: Path, summ: dict, traj: dict, meta: dict) -> None:
-    arrays = {f"summary.{k}": v for k, v in summ.items()} | {f"traj.{k}": v for k, v in traj.items()}
-    arrays["meta"] = np.array(json.dumps(meta))
-    with _io.atomic_path(path) as tmp, open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)
-
-
-def _load_part(path: Path):
-    """``(summary, traj, meta)`` of a stored group, or ``None`` if it cannot be read."""
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            summ = {k.split(".", 1)[1]: z[k] for k in z.files if k.startswith("summary.")}
-            traj = {k.split(".", 1)[1]: z[k] for k in z.files if k.startswith("traj.")}
-            meta = json.loads(str(z["meta"]))
-    except (OSError, ValueError, KeyError):
-        return None
-    return summ, traj, meta
-
-
-def run_groups(scenarios: dict, seeds: int, log=print, parts: Optional[Path] = None):
-    """Run every non-derived case, one ``run_batch`` call per Config (two groups at a time).
-
-    Args:
-        scenarios: case name -> Scenario.
-        seeds: Monte Carlo seeds per noisy case.
-        log: progress lines.
-        parts: where each finished group's raw results are stored (and, on a rerun, read back
-            instead of being recomputed); ``None``: nothing stored.
-
-    Returns:
-        ``{case: {"summary": dict of (S, ...) arrays, "traj": dict of (S, T, ...) arrays}}`` and a
-        list of per-group timing records (in group order).
-    """
+def _run_group(scenarios: dict, seeds: int, cfg, cases) -> dict:
+    """One group's rows in one ``run_batch`` call: its raw summary and trajectory arrays
+    (``summary.<field>``, ``traj.<field>``, ``wall_s``), as one session item."""
     import jax.numpy as jnp
 
     from jaxtvfc.engine import run_batch, seed_keys, stack_params
 
-    groups = _groups(scenarios)
-    raw: dict = {}
-    paths: dict = {}
-    for gi, (cfg, cases) in enumerate(groups):
-        if parts is None:
-            continue
-        paths[gi] = parts / f"group-{gi:02d}-{group_key(cfg, cases, seeds)}.npz"
-        stored = _load_part(paths[gi]) if paths[gi].is_file() else None
-        if stored is not None:
-            raw[gi] = stored
-    todo = [gi for gi in range(len(groups)) if gi not in raw]
-    if raw:
-        log(f"  resuming: {len(raw)} of {len(groups)} groups already done ({parts})")
+    spans, _ = _spans(cases, seeds)
+    ps, keys = [], []
+    for c, (_, a, b) in zip(cases, spans):
+        ps += [_case_params(scenarios, c)] * (b - a)
+        keys.append(seed_keys(0, b - a))
+    every = max(1, int(round(0.1 / cfg.dt)))
+    t0 = time.perf_counter()
+    res = run_batch(cfg, stack_params(ps), jnp.concatenate(keys), record_every=every)
+    out = {f"summary.{k}": np.asarray(v) for k, v in res.summary._asdict().items()}
+    out |= {f"traj.{k}": np.asarray(v) for k, v in res.trajectory._asdict().items()}
+    out["wall_s"] = np.asarray(round(time.perf_counter() - t0, 2))
+    return out
 
-    def run_group(cfg, cases):
-        spans, _ = _spans(cases, seeds)
-        ps, keys = [], []
-        for c, (_, a, b) in zip(cases, spans):
-            ps += [_case_params(scenarios, c)] * (b - a)
-            keys.append(seed_keys(0, b - a))
-        every = max(1, int(round(0.1 / cfg.dt)))
-        t0 = time.perf_counter()
-        res = run_batch(cfg, stack_params(ps), jnp.concatenate(keys), record_every=every)
-        return res, time.perf_counter() - t0
 
-    # Two groups at a time: XLA compiles one program on one core, so overlapping the groups'
-    # compilations uses both cores (results do not depend on the order). The pool is shut down
-    # without waiting on the way out, so that Ctrl-C is not held up by a group still running.
-    pool = concurrent.futures.ThreadPoolExecutor(max_workers=2)
-    try:
-        futures = {pool.submit(run_group, *groups[gi]): gi for gi in todo}
-        for fut in concurrent.futures.as_completed(futures):
-            gi = futures[fut]
-            cfg, cases = groups[gi]
-            res, wall = fut.result()
-            summ = {k: np.asarray(v) for k, v in res.summary._asdict().items()}
-            traj = {k: np.asarray(v) for k, v in res.trajectory._asdict().items()}
-            meta = dict(wall_s=round(wall, 2))
-            if parts is not None:
-                parts.mkdir(parents=True, exist_ok=True)
-                _save_part(paths[gi], summ, traj, meta)
-            raw[gi] = (summ, traj, meta)
-            log(f"  [{len(raw)}/{len(groups)}] {cfg.mode.value:8s} dim={cfg.dim} steps={cfg.n_steps:6d} "
-                f"batch={_spans(cases, seeds)[1]:3d} {wall:6.1f} s  ({', '.join(c.name for c in cases)})")
-    finally:
-        pool.shutdown(wait=False, cancel_futures=True)
-    results, timing = {}, []
-    for gi, (cfg, cases) in enumerate(groups):
-        summ, traj, meta = raw[gi]
-        spans, batch = _spans(cases, seeds)
-        timing.append(dict(group=[c.name for c in cases], mode=cfg.mode.value, dim=cfg.dim, dt=cfg.dt,
-                           n_steps=cfg.n_steps, batch=batch, wall_s=meta["wall_s"], resumed=gi not in todo))
-        for name, a, b in spans:
-            results[name] = dict(summary={k: v[a:b] for k, v in summ.items()},
-                                 traj={k: v[a:b] for k, v in traj.items()})
-    for c in CASES:  # attack-free cases: the twin's trajectories, the kernel's summary
+def _unpack(item: dict) -> tuple[dict, dict, dict]:
+    """``(summary, traj, meta)`` of a stored group."""
+    summ = {k.split(".", 1)[1]: v for k, v in item.items() if k.startswith("summary.")}
+    traj = {k.split(".", 1)[1]: v for k, v in item.items() if k.startswith("traj.")}
+    return summ, traj, dict(wall_s=float(item["wall_s"]))
+
+
+def _run_session(scenarios: dict, seeds: int, groups: list, parts: Path, log) -> tuple[dict, set]:
+    """Every group through one resumable session in ``parts`` (:mod:`jaxtvfc.sweep.session`, NPZ
+    items, two groups at a time: XLA compiles one program on one core, so overlapping the groups'
+    compiles uses both; results do not depend on the order). A state of another run (other case
+    files, code, seeds or precision) is cleared. Returns the raw groups and the resumed indices."""
+    from jaxtvfc.sweep import session
+
+    keys = [group_key(cfg, cases, seeds) for cfg, cases in groups]
+    run_hash = hashlib.sha256(json.dumps(keys).encode()).hexdigest()[:20]
+    items = [dict(index=gi, group=gi, start=0, stop=_spans(cases, seeds)[1]) for gi, (_, cases) in enumerate(groups)]
+    rd = session.RunDir(parts, fmt=session.NPZ)
+    manifest = session.begin(rd, session.open_run(rd, run_hash, restart=True), items, lambda: _io.new_manifest(
+        "paper", spec_hash=run_hash, groups=keys, chunk_size=None, chunks=items, sessions=[]))
+    s = session.Session(rd, manifest, run_hash, items, devices=None)
+    if s.done:
+        log(f"  resuming: {len(s.done)} of {len(groups)} groups already done ({parts})")
+    raw = {gi: _unpack(item) for gi, item in zip(sorted(s.done), rd.read_items(s.done))}
+
+    def on_done(item: dict, value: dict) -> None:
+        gi = item["index"]
+        raw[gi] = _unpack(value)
+        cfg, cases = groups[gi]
+        log(f"  [{len(raw)}/{len(groups)}] {cfg.mode.value:8s} dim={cfg.dim} steps={cfg.n_steps:6d} "
+            f"batch={item['stop']:3d} {raw[gi][2]['wall_s']:6.1f} s  ({', '.join(c.name for c in cases)})")
+
+    with s.running():
+        s.run(lambda item: _run_group(scenarios, seeds, *groups[item["index"]]), workers=2, on_done=on_done)
+        s.check_complete()
+        s.complete()
+    return raw, set(s.done)
+
+
+def _derive_twins(results: dict) -> None:
+    """Attack-free cases: the twin's trajectories, the kernel's summary (in place)."""
+    for c in CASES:
         if c.twin_of is None:
             continue
         src = results[c.twin_of]
@@ -339,6 +312,45 @@ def run_groups(scenarios: dict, seeds: int, log=print, parts: Optional[Path] = N
                     recovered=np.ones_like(own["recovered"]))
         summ |= {k: own[k] for k in TWIN_METRICS if k not in summ}
         results[c.name] = dict(summary=summ, traj=tr, derived=c.twin_of)
+
+
+def run_groups(scenarios: dict, seeds: int, log=print, parts: Optional[Path] = None):
+    """Run every non-derived case, one ``run_batch`` call per Config (two groups at a time).
+
+    Args:
+        scenarios: case name -> Scenario.
+        seeds: Monte Carlo seeds per noisy case.
+        log: progress lines.
+        parts: the run's resume state (a :mod:`jaxtvfc.sweep.session` directory: each finished
+            group is stored there and, on a rerun, read back instead of being recomputed);
+            ``None``: a temporary one, removed after.
+
+    Returns:
+        ``{case: {"summary": dict of (S, ...) arrays, "traj": dict of (S, T, ...) arrays}}`` and a
+        list of per-group timing records (in group order).
+
+    Raises:
+        jaxtvfc.sweep.session.Interrupted: a ``KeyboardInterrupt`` arrived (the finished groups
+            are kept in ``parts``).
+    """
+    import tempfile
+
+    groups = _groups(scenarios)
+    if parts is None:
+        with tempfile.TemporaryDirectory(prefix="jaxtvfc-paper-") as tmp:
+            raw, resumed = _run_session(scenarios, seeds, groups, Path(tmp), log)
+    else:
+        raw, resumed = _run_session(scenarios, seeds, groups, parts, log)
+    results, timing = {}, []
+    for gi, (cfg, cases) in enumerate(groups):
+        summ, traj, meta = raw[gi]
+        spans, batch = _spans(cases, seeds)
+        timing.append(dict(group=[c.name for c in cases], mode=cfg.mode.value, dim=cfg.dim, dt=cfg.dt,
+                           n_steps=cfg.n_steps, batch=batch, wall_s=meta["wall_s"], resumed=gi in resumed))
+        for name, a, b in spans:
+            results[name] = dict(summary={k: v[a:b] for k, v in summ.items()},
+                                 traj={k: v[a:b] for k, v in traj.items()})
+    _derive_twins(results)
     return results, timing
 
 
@@ -514,8 +526,6 @@ def run(args, log=print) -> dict:
     out = _io.check_out_dir(out)
     _io.begin_outputs(out)  # from here on the directory is incomplete until run_info.json is back
     parts = out / PARTIAL
-    _io.remove_stale_temps(parts)
-    args._resume_hint = f"finished groups are kept in {parts}: rerun the same command to resume"
     log(f"jaxtvfc paper: {'quick' if quick else 'full'} run, {seeds} seeds per noisy case -> {out}")
     t0 = time.perf_counter()
     results, timing = run_groups(scenarios, seeds, log=log, parts=parts)

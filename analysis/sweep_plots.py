@@ -316,7 +316,7 @@ def heatmap(table, x: str, y: str, metric: str = "restoration", *, facet: Option
     from matplotlib.colors import LogNorm, Normalize
 
     from jaxtvfc.errors import SweepError
-    from jaxtvfc.sensitivity.gradients import is_derivative_column
+    from jaxtvfc.sensitivity.sweep_form import is_derivative_column
 
     scales = scales or {}
     if scale not in SCALES:

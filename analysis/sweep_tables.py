@@ -83,8 +83,8 @@ def swept_keys(table, manifest: Optional[dict] = None) -> list[str]:
 def metric_columns(table) -> list[str]:
     """The table's scalar metric columns (per-agent ``m[i]`` columns excluded); in the table of
     ``jaxtvfc sensitivity SPEC`` also ``J`` and its ``dJ/d<input>`` and ``elasticity/<input>``
-    columns (:mod:`jaxtvfc.sensitivity.gradients`)."""
-    from jaxtvfc.sensitivity.gradients import is_derivative_column
+    columns (:mod:`jaxtvfc.sensitivity.sweep_form`)."""
+    from jaxtvfc.sensitivity.sweep_form import is_derivative_column
     from jaxtvfc.sweep.spec import METRICS
     from jaxtvfc.sweep.store import ALWAYS
 

@@ -14,7 +14,7 @@ a scenario's sizes are :mod:`jaxtvfc.limits`, which the loader applies):
   inputs (``carry_copies``, ``factor`` for derivative tangents, ``in_flight`` chunks at once) and
   a fixed working set. ``jaxtvfc run`` and ``paper`` (:func:`check_run`), the sweep's chunk size
   (:func:`jaxtvfc.sweep.run.estimate_memory`) and the derivative sweep
-  (:func:`jaxtvfc.sensitivity.gradients.estimate_memory`) are settings of it.
+  (:func:`jaxtvfc.sensitivity.sweep_form.estimate_memory`) are settings of it.
   :func:`check_memory` refuses an estimate above the budget, naming the setting that would fit.
 * **Host devices.** One host device per core, set up by the entry points before JAX's backend
   starts (below).

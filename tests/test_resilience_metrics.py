@@ -407,7 +407,7 @@ def test_worst_window_columns_of_the_family():
     below = np.array([[0.1, 0.0, 0.3], [0.2, 0.0, 0.0], [0.0, 0.0, 0.0]])
     summary = dict(restoration=np.zeros(3), recovered=np.ones(3, bool), diverged=np.zeros(3, bool), irm=irm,
                    time_below=below)
-    cols = store.metric_columns(summary, on, ("irm", "time_below"), 4)
+    cols = store.summary_metric_columns(summary, on, ("irm", "time_below"), 4)
     np.testing.assert_array_equal(cols["irm"], [0.2, 0.3, np.nan])
     np.testing.assert_array_equal(cols["time_below"], [0.3, 0.2, np.nan])
     np.testing.assert_array_equal(cols["irm[1]"], [0.4, np.nan, np.nan])

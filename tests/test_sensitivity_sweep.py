@@ -1,4 +1,4 @@
-"""``jaxtvfc sensitivity``, both forms (:mod:`jaxtvfc.sensitivity.gradients` for a sweep spec).
+"""``jaxtvfc sensitivity``, both forms (:mod:`jaxtvfc.sensitivity.sweep_form` for a sweep spec).
 
 The objective is ``restoration_window``, which the simulator's Summary also reports, so every
 number can be checked against ``jaxtvfc.simulate`` (its kernels compiled once for the suite).
@@ -29,8 +29,9 @@ import pytest
 import jaxtvfc
 from jaxtvfc import cli
 from jaxtvfc.scenario import build_scenario
-from jaxtvfc.sensitivity import gradients
+from jaxtvfc.sensitivity import sweep_form as gradients
 from jaxtvfc.sweep import spec as specmod
+from jaxtvfc.sweep.session import Interrupted
 from tests.test_sweep_cli import write_sweep
 
 WRT = "gains.kappa_g,gains.kappa_f,attack[0].bias"
@@ -162,7 +163,7 @@ def test_rerun_resumes_and_other_runs_are_refused(run, files, capsys):
 def test_interrupted_run_resumes_to_the_same_table(run, files, tmp_path):
     spec = specmod.load_spec(files / "spec.toml")
     out = tmp_path / "part"
-    with pytest.raises(gradients.runmod.Interrupted):
+    with pytest.raises(Interrupted):
         gradients.run_gradients(spec, out, WRT.split(","), OBJECTIVE, chunk_size=5, max_chunks=4)
     res = gradients.run_gradients(spec, out, WRT.split(","), OBJECTIVE)
     assert (res.ran, res.skipped) == (2, 4)

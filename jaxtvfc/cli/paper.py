@@ -43,7 +43,14 @@ class PaperCommand:
 
     @staticmethod
     def run(args) -> int:
-        return _run_analysis("paper", args)
+        """Run ``paper.main``; a ``KeyboardInterrupt`` (SIGINT: the finished groups are kept,
+        :class:`jaxtvfc.sweep.session.Interrupted`) and SIGTERM's exception reach :func:`jaxtvfc.cli.main`,
+        which prints the resume hint set here and exits 130 (143)."""
+        enable_precision(args)
+        paper = analysis("paper")
+        parts = paper._resolve_out(args, bool(args.quick)) / paper.PARTIAL
+        args._resume_hint = f"finished groups are kept in {parts}: rerun the same command to resume"
+        return paper.main(args)
 
 
 class BenchCommand:

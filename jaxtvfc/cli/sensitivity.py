@@ -4,7 +4,7 @@
   value, derivative and elasticity per key (:mod:`jaxtvfc.sensitivity`); with a sweep spec
   instead of a scenario (a file with a ``[sweep]`` table), the same at every row of the sweep's
   grid, written as a sweep run directory (``--out``) that ``jaxtvfc table`` and
-  ``jaxtvfc heatmap`` read (:mod:`jaxtvfc.sensitivity.gradients`);
+  ``jaxtvfc heatmap`` read (:mod:`jaxtvfc.sensitivity.sweep_form`);
 * ``jaxtvfc attack-search SCENARIO --agent 1 --budget B --stealth 0.9``: the worst GPS bias
   profile the detector cannot see (:mod:`jaxtvfc.sensitivity.attack_search`);
 * ``jaxtvfc sobol SCENARIO --vary KEY=LO:HI ... --objective NAME``: SALib Sobol indices with the
@@ -312,8 +312,9 @@ def _run_sweep_form(args) -> int:
     import sys
 
     from jaxtvfc.errors import ScenarioError
-    import jaxtvfc.sensitivity.gradients as gradients
+    import jaxtvfc.sensitivity.sweep_form as gradients
     import jaxtvfc.sweep.run as runmod
+    from jaxtvfc.cli.sweep import run_interruptible
 
     for flag, value in (("--json", args.json), ("--plot", args.plot), ("--seeds", args.seeds),
                         ("--seed", args.seed)):
@@ -345,7 +346,7 @@ def _run_sweep_form(args) -> int:
             command=argv, overrides=args.overrides)
 
     try:
-        res = runmod.run_interruptible(work, lambda: f"Resume with: {resume}")
+        res = run_interruptible(work, lambda: f"Resume with: {resume}")
     except runmod.Interrupted as err:
         print(f"{err}; finished chunks are kept in {out}/chunks.\nResume with: {resume}", file=sys.stderr)
         return 130

@@ -15,8 +15,12 @@ by :func:`jaxtvfc.sweep.spec.parse_override` and checked like the file, by the l
 from __future__ import annotations
 
 import shlex
+import signal
 import sys
+import threading
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import jaxtvfc.cli.report as _fig  # the figure flags: --where, --figsize, --style
 from jaxtvfc.cli._common import (
@@ -29,6 +33,7 @@ from jaxtvfc.cli._common import (
     overrides_help,
     warn,
 )
+from jaxtvfc.sweep.session import Interrupted
 
 __all__ = [
     "SweepCommand",
@@ -36,11 +41,50 @@ __all__ = [
     "HeatmapCommand",
     "TriangleCommand",
     "COMMANDS",
+    "run_interruptible",
 ]
 
 
 
 _warn = warn  # a sanity warning of ``jaxtvfc run``'s rules, as ``run`` prints it
+
+
+# --- Ctrl-C ------------------------------------------------------------------------------------------
+
+
+def run_interruptible(fn: Callable[[threading.Event], Any], message: Callable[[], str]) -> Any:
+    """Run ``fn(stop)`` (a resumable run of :mod:`jaxtvfc.sweep.session`) under the CLI's Ctrl-C rule.
+
+    The first Ctrl-C sets ``stop``: the run finishes the chunk in progress and raises
+    :class:`~jaxtvfc.sweep.session.Interrupted` (the caller prints the resume line and exits 130).
+    A second one raises ``KeyboardInterrupt`` where the run waits: the session is recorded as
+    interrupted, this prints ``message()`` and re-raises a plain ``KeyboardInterrupt``, so that
+    :func:`jaxtvfc.cli.main` exits 130 at once (the chunk in progress is dropped; finished chunk
+    files are complete, so a rerun resumes). SIGTERM (:func:`jaxtvfc.cli.main`'s handler) reaches
+    the run the same way and exits 143. Outside the main thread (no signal handlers there) ``fn``
+    runs as it is.
+    """
+    stop = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        return fn(stop)
+
+    def handler(signum, frame):
+        del signum, frame
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set()
+        print("\nCtrl-C: finishing the chunks in progress (Ctrl-C again to stop now)", file=sys.stderr, flush=True)
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        return fn(stop)
+    except Interrupted as err:
+        if not err.dropped:
+            raise
+        print(f"\nstopped; the chunk in progress is dropped. {message()}", file=sys.stderr, flush=True)
+        raise KeyboardInterrupt from err
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _resume_command(args, out) -> list[str]:
@@ -116,8 +160,8 @@ class SweepCommand:
             )
 
         try:
-            res = runmod.run_interruptible(work, lambda: f"Resume with: {resume}")
-        except runmod.Interrupted as err:
+            res = run_interruptible(work, lambda: f"Resume with: {resume}")
+        except Interrupted as err:
             print(f"{err}; finished chunks are kept in {out}/chunks.\nResume with: {resume}", file=sys.stderr)
             return 130
         print(f"{spec.name}: {len(res.table):,} rows ({res.ran} chunk(s) run, {res.skipped} already done; chunks of "

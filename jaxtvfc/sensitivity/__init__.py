@@ -2,7 +2,7 @@
 
 * :mod:`jaxtvfc.sensitivity.derivatives`: the differentiable objectives of one run and their
   derivatives w.r.t. scenario keys (forward or reverse mode, checked by central differences).
-* :mod:`jaxtvfc.sensitivity.gradients`: the sweep form: objective and derivatives at every row of
+* :mod:`jaxtvfc.sensitivity.sweep_form`: the sweep form: objective and derivatives at every row of
   a sweep, resumable, into a run directory like a sweep's.
 * :mod:`jaxtvfc.sensitivity.attack_search`: the worst attack within a budget (optax, projected).
 * :mod:`jaxtvfc.sensitivity.sobol`: global variance-based indices (SALib) over the batch kernel.

@@ -8,7 +8,7 @@
   ``table.parquet``).
 
 Derivatives at every row of a sweep (the sweep form of ``jaxtvfc sensitivity``) live above this
-layer, in :mod:`jaxtvfc.sensitivity.gradients`; the commands in :mod:`jaxtvfc.cli.sweep`.
+layer, in :mod:`jaxtvfc.sensitivity.sweep_form`; the commands in :mod:`jaxtvfc.cli.sweep`.
 
 Aggregates and figures of a finished sweep: ``jaxtvfc.analysis.sweep_tables`` and
 ``jaxtvfc.analysis.sweep_plots``.

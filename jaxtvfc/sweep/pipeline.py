@@ -1,7 +1,7 @@
 r"""The one chunk pipeline of a sweep: rows -> padded inputs -> noise keys -> kernel -> table.
 
 Both forms of a sweep run through it: :func:`jaxtvfc.sweep.run.run_sweep` (the summary kernel of
-the batch engine, :func:`run_chunk`) and :func:`jaxtvfc.sensitivity.gradients.run_gradients`
+the batch engine, :func:`run_chunk`) and :func:`jaxtvfc.sensitivity.sweep_form.run_gradients`
 (its own derivative kernel over the same :class:`ChunkInputs`, tabled by :func:`chunk_frame`).
 So a derivative table's row describes exactly the run of the sweep table's row.
 
@@ -25,8 +25,7 @@ Noise keys (:func:`jaxtvfc.noise.fold_key`, :data:`jaxtvfc.noise.NOISE_MODES`) d
 from __future__ import annotations
 
 import dataclasses
-import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any, NamedTuple, Optional
 
 import numpy as np
@@ -41,13 +40,11 @@ __all__ = [
     "batched_params",
     "chunk_frame",
     "chunk_inputs",
-    "chunk_metadata",
     "chunk_plan",
     "chunk_records",
     "row_inputs",
     "row_keys",
     "run_chunk",
-    "run_chunks",
     "run_summary",
     "segment",
     "shared_params",
@@ -232,7 +229,7 @@ def run_summary(ctx: SweepContext, inp: ChunkInputs, devices: Optional[Sequence]
 
 def chunk_frame(ctx: SweepContext, inp: ChunkInputs, summary: dict, extra: Optional[dict] = None):
     """A chunk's table: ``variant, draw, group``, the spec's metric columns of the real rows of
-    ``summary`` (:func:`jaxtvfc.sweep.store.metric_columns`), then the ``extra`` columns.
+    ``summary`` (:func:`jaxtvfc.sweep.store.summary_metric_columns`), then the ``extra`` columns.
 
     Args:
         ctx: the sweep's context.
@@ -245,7 +242,7 @@ def chunk_frame(ctx: SweepContext, inp: ChunkInputs, summary: dict, extra: Optio
     g, n = inp.group, inp.n
     on = inp.leaves["attack_on"]
     on = on[:n] if "attack_on" in g.varying else np.broadcast_to(on, (n,) + on.shape)
-    cols = store.metric_columns({k: np.asarray(v)[:n] for k, v in summary.items()}, on, ctx.spec.metrics,
+    cols = store.summary_metric_columns({k: np.asarray(v)[:n] for k, v in summary.items()}, on, ctx.spec.metrics,
                                 ctx.n_agents_max)
     # the exact stability reference of each row, where asked (host side: jaxtvfc.stability)
     cols.update(stability.sweep_columns(g.config, inp.leaves, n, g.varying, ctx.spec.metrics))
@@ -260,41 +257,6 @@ def run_chunk(ctx: SweepContext, c: dict, devices: Optional[Sequence] = None):
     return chunk_frame(ctx, inp, run_summary(ctx, inp, devices))
 
 
-def run_chunks(ctx: SweepContext, todo: list[dict], write: Callable[[dict, Any], None], *,
-               chunk_fn: Optional[Callable[[SweepContext, dict], Any]] = None,
-               devices: Optional[Sequence] = None, stop: Optional[threading.Event] = None,
-               on_done: Optional[Callable[[dict], None]] = None) -> int:
-    """Run ``todo`` chunks here, one kernel call each, calling ``write(chunk, table)`` for each;
-    stop between chunks when ``stop`` is set. Returns the number of chunks run.
-
-    Args:
-        ctx: the sweep's context.
-        todo: the chunks to run, in order.
-        write: ``(chunk, table) -> None`` (writes the chunk file).
-        chunk_fn: ``(ctx, chunk) -> table``; default :func:`run_chunk` (the sweep's kernel,
-            sharded over ``devices``); the sensitivity sweep passes its derivative kernel.
-        devices: devices of the default kernel.
-        stop: an event checked between chunks.
-        on_done: called with each chunk after its file is written.
-    """
-    n = 0
-    for c in todo:
-        if stop is not None and stop.is_set():
-            break
-        frame = run_chunk(ctx, c, devices) if chunk_fn is None else chunk_fn(ctx, c)
-        write(c, frame)
-        n += 1
-        if on_done is not None:
-            on_done(c)
-    return n
-
-
 def chunk_records(ctx: SweepContext) -> list[dict]:
     """The chunk plan as the manifest records it: ``{index, group, start, stop}`` per chunk."""
     return [dict(index=c["index"], group=c["group"], start=c["start"], stop=c["stop"]) for c in ctx.chunks]
-
-
-def chunk_metadata(run_hash: str, c: dict) -> dict:
-    """The metadata of chunk ``c``'s file: the run's hash (what a resume checks), its index, group
-    and row range."""
-    return {"spec_hash": run_hash, "chunk": c["index"], "group": c["group"], "rows": [c["start"], c["stop"]]}

@@ -37,9 +37,6 @@ writer of the manifest and the table; STYLE G40).
 from __future__ import annotations
 
 import dataclasses
-import os
-import signal
-import sys
 import threading
 import time
 from pathlib import Path
@@ -51,8 +48,10 @@ import numpy as np
 from jaxtvfc import io, resources
 from jaxtvfc.errors import SweepError
 import jaxtvfc.sweep.pipeline as pipeline
+import jaxtvfc.sweep.session as session
 import jaxtvfc.sweep.store as store
-from jaxtvfc.sweep.pipeline import SweepContext, chunk_metadata, chunk_plan, chunk_records, run_chunks
+from jaxtvfc.sweep.pipeline import SweepContext, chunk_plan, chunk_records
+from jaxtvfc.sweep.session import Interrupted
 from jaxtvfc.sweep.spec import check_counts, table_bytes
 from jaxtvfc.sweep.spec import Group, Plan, SweepSpec, plan
 
@@ -68,14 +67,12 @@ __all__ = [
     "plan_memory",
     "max_chunk",
     "resolve_devices",
-    "close_live_sessions",
-    "register_session",
-    "unregister_session",
     "chunk_sizes",
     "describe_chunk_sizes",
-    "run_chunks",
-    "run_interruptible",
+    "new_manifest",
     "run_sweep",
+    "run_table",
+    "TableRun",
 ]
 
 MAX_CHUNK = 16384
@@ -87,14 +84,6 @@ N = 6, 60 s runs still takes well under a minute (resume and Ctrl-C granularity)
 
 _BASE_BYTES = 768 * 2**20  # JAX runtime, compiled kernels and the plan (measured ~500 MiB)
 _STATE_FACTOR = 4  # scan carry (in and out), step temporaries: measured ~1x the state; 4x is safe
-
-
-class Interrupted(Exception):
-    """The run stopped on Ctrl-C after writing the chunks it had finished."""
-
-    def __init__(self, done: int, total: int):
-        self.done, self.total = done, total
-        super().__init__(f"interrupted: {done} of {total} chunks finished")
 
 
 def resolve_devices(devices) -> Optional[list]:
@@ -209,9 +198,6 @@ def _fmt_time(s) -> str:
     return f"{s / 3600:.1f} h"
 
 
-# --- running chunks ---------------------------------------------------------------------------------
-
-
 # --- Dask -----------------------------------------------------------------------------------------------
 
 
@@ -240,12 +226,12 @@ def dask_chunk(index: int, spec: SweepSpec, out: str, chunk_size: int, x64: bool
     c = ctx.chunks[index]
     frame = pipeline.run_chunk(ctx, c)
     rd = store.RunDir(out)
-    path = rd.chunk_path(index)
-    store.write_parquet(path, frame, chunk_metadata(spec.digest(), c))
-    return str(path)
+    rd.write_item(c, frame, spec.digest())
+    return str(rd.chunk_path(index))
 
 
-def _run_dask(ctx: SweepContext, todo: list[dict], rd: store.RunDir, scheduler, *, stop, on_done) -> int:
+def _run_dask(ctx: SweepContext, s: session.Session, scheduler, *, stop, on_done) -> None:
+    """Hand the session's chunks to a Dask cluster; each task writes its chunk file (:func:`dask_chunk`)."""
     try:
         from dask.distributed import Client, as_completed
     except ImportError:  # pragma: no cover - exercised only without the extra
@@ -261,19 +247,16 @@ def _run_dask(ctx: SweepContext, todo: list[dict], rd: store.RunDir, scheduler, 
         raise SweepError("--scheduler", f"cannot reach the Dask scheduler {scheduler!r}: {err}") from None
     try:
         spec_f = client.scatter(ctx.spec, broadcast=True)
-        by_index = {c["index"]: c for c in todo}
-        futures = client.map(dask_chunk, [c["index"] for c in todo], spec=spec_f, out=str(rd.path.resolve()),
+        by_index = {c["index"]: c for c in s.todo}
+        futures = client.map(dask_chunk, list(by_index), spec=spec_f, out=str(s.rd.path.resolve()),
                              chunk_size=ctx.chunk_size, x64=bool(jax.config.read("jax_enable_x64")), pure=False)
-        n = 0
         for fut in as_completed(futures):
             path = fut.result()
-            c = by_index[int(Path(path).stem.split("-")[1])]
-            n += 1
-            on_done(c)
+            s.item_done()
+            on_done(by_index[int(Path(path).stem.split("-")[1])])
             if stop is not None and stop.is_set():
                 client.cancel([f for f in futures if not f.done()])
                 break
-        return n
     finally:
         if own:
             client.close()
@@ -311,40 +294,9 @@ def describe_chunk_sizes(sizes: Sequence[int]) -> str:
     return f"{text} run{'s' if sizes[-1] != 1 else ''}"
 
 
-# --- sessions that a second Ctrl-C or SIGTERM must close -----------------------------------------------
-
-_LIVE: dict[int, tuple] = {}  # id(session) -> (RunDir, manifest, session): "running" sessions
-_LIVE_LOCK = threading.Lock()
-
-
-def register_session(rd, manifest: dict, session: dict) -> None:
-    """Mark a manifest session as live: if the process is stopped at once (a second Ctrl-C,
-    SIGTERM) :func:`close_live_sessions` records it as interrupted before the process exits."""
-    with _LIVE_LOCK:
-        _LIVE[id(session)] = (rd, manifest, session)
-
-
-def unregister_session(session: dict) -> None:
-    """The session ended normally (complete, interrupted or failed, written by its run)."""
-    with _LIVE_LOCK:
-        _LIVE.pop(id(session), None)
-
-
-def close_live_sessions(status: str = "interrupted") -> None:
-    """Write every live session's manifest with ``status`` and an end time (best effort: the
-    process is about to exit; the manifest write is atomic, the chunk files are complete)."""
-    with _LIVE_LOCK:
-        live = list(_LIVE.values())
-        _LIVE.clear()
-    for rd, manifest, session in live:
-        try:
-            session.update(ended=io.now(), status=status)
-            rd.write_manifest(manifest)
-        except Exception:  # noqa: BLE001 - never mask the exit on the way out
-            pass
-
-
-def _new_manifest(spec: SweepSpec, pl: Plan, ctx: SweepContext, command, overrides) -> dict:
+def new_manifest(spec: SweepSpec, pl: Plan, ctx: SweepContext, argv, overrides, **fields) -> dict:
+    """A sweep's manifest before its first session (:mod:`jaxtvfc.sweep.session`): the spec's
+    settings, axes, groups and chunk plan; ``fields`` add to (or replace) them."""
     return io.new_manifest(
         "sweep",
         name=spec.name,
@@ -354,7 +306,7 @@ def _new_manifest(spec: SweepSpec, pl: Plan, ctx: SweepContext, command, overrid
         seeds=spec.seeds,
         n_variants=pl.n_variants,
         metrics=list(spec.metrics),
-        argv=list(command or []),
+        argv=list(argv or []),
         overrides=list(overrides or []),
         chunk_size=ctx.chunk_size,
         axes=[dict(field=a.field, kind=a.kind, keys=list(a.keys), scale=a.scale, n=len(a.points))
@@ -365,25 +317,81 @@ def _new_manifest(spec: SweepSpec, pl: Plan, ctx: SweepContext, command, overrid
         chunks=chunk_records(ctx),
         sessions=[],
         table=None,
-    )
+    ) | fields
 
 
-def _check_resume(manifest: dict, spec: SweepSpec, chunk_size: Optional[int], out) -> None:
-    if manifest.get("spec_hash") != spec.digest():
-        raise SweepError("--out", f"{out} holds another sweep (spec hash {manifest.get('spec_hash')}, this spec "
-                         f"{spec.digest()}): the spec, its base or an override changed. --force starts over "
-                         "(deleting its results), or pick another --out")
-    check_resume_settings(manifest, chunk_size, out)
+@dataclasses.dataclass
+class TableRun:
+    """What :func:`run_table` did."""
+
+    table: Any  # pandas.DataFrame
+    n_chunks: int
+    ran: int
+    skipped: int
 
 
-def check_resume_settings(manifest: dict, chunk_size: Optional[int], out) -> None:
-    """A run directory resumes only under the precision and chunk size it was started with."""
-    if manifest.get("precision") != io.precision():
-        raise SweepError("--out", f"{out} was run in {manifest.get('precision')}, this run is {io.precision()}; "
-                         "use the same precision to resume, or --force to start over")
-    if chunk_size is not None and int(chunk_size) != manifest["chunk_size"]:
-        raise SweepError("--chunk-size", f"{out} was started with chunk size {manifest['chunk_size']} and its "
-                         "chunk files depend on it; drop --chunk-size to resume, or --force to start over")
+def run_table(ctx: SweepContext, rd: store.RunDir, manifest: dict, run_hash: str,
+              chunk_fn: Callable[[SweepContext, dict], Any], *, table_meta: dict, csv: bool = False,
+              executor: str = "local", devices: Optional[int] = None, scheduler=None,
+              stop: Optional[threading.Event] = None, max_chunks: Optional[int] = None, quiet: bool = True,
+              finish: Optional[Callable[[Any], dict]] = None) -> TableRun:
+    """One session of a chunked run (a sweep or a sensitivity sweep): run the chunks that are not
+    finished (:class:`jaxtvfc.sweep.session.Session`), assemble and write the table, complete the run.
+
+    Args:
+        ctx: the sweep's context.
+        rd: the run directory; ``manifest``: its manifest (:func:`jaxtvfc.sweep.session.begin`).
+        run_hash: what every chunk file carries.
+        chunk_fn: ``(ctx, chunk) -> table`` of one chunk.
+        table_meta: the table file's metadata.
+        csv: also write ``table.csv``.
+        executor: ``"local"`` (the session's worker thread) or ``"dask"``; ``devices``: recorded.
+        scheduler: Dask scheduler address (or a ``distributed.Client``).
+        stop: when set, the run stops after the chunk in progress.
+        max_chunks: run at most this many chunks, then stop as if interrupted (tests).
+        quiet: no progress report (:class:`jaxtvfc.io.Progress`).
+        finish: ``table -> fields`` run after the table is written (more outputs); the fields join
+            the finished manifest.
+
+    Raises:
+        jaxtvfc.sweep.session.Interrupted: stopped before every chunk finished.
+    """
+    s = session.Session(rd, manifest, run_hash, ctx.chunks, executor=executor, devices=devices, max_items=max_chunks)
+    spec = ctx.spec
+    rows_done = sum(c["stop"] - c["start"] for c in ctx.chunks if c["index"] in s.done)
+    bar = io.Progress(sum(c["stop"] - c["start"] for c in ctx.chunks), initial=rows_done, desc=spec.name,
+                      unit="variants" if spec.seeds == 1 else "runs", quiet=quiet)
+    try:
+        with s.running():
+            if executor == "local":
+                s.run(lambda c: chunk_fn(ctx, c), stop=stop, on_done=lambda c, _: bar.update(c["stop"] - c["start"]))
+            else:
+                _run_dask(ctx, s, scheduler, stop=stop, on_done=lambda c: bar.update(c["stop"] - c["start"]))
+            s.check_complete()
+            table = store.assemble(rd.read_chunks(range(len(ctx.chunks))), ctx.plan.variants, spec.keys)
+            rd.write_table(table, table_meta, csv)
+            extra = finish(table) if finish is not None else {}
+            s.complete(table=dict(file="table.parquet", rows=len(table), columns=list(table.columns),
+                                  csv=bool(csv)), **extra)
+    finally:
+        bar.close()
+    return TableRun(table, len(ctx.chunks), s.ran, len(s.done))
+
+
+def _other_sweep(manifest: dict, spec: SweepSpec, out) -> str:
+    return (f"{out} holds another sweep (spec hash {manifest.get('spec_hash')}, this spec {spec.digest()}): the "
+            "spec, its base or an override changed. --force starts over (deleting its results), or pick another --out")
+
+
+def _chunk_size(manifest: Optional[dict], chunk_size: Optional[int], pl: Plan, memory: Optional[int]) -> int:
+    """The manifest's chunk size (a resume), else ``chunk_size``, else the memory budget's."""
+    if manifest is not None:
+        return int(manifest["chunk_size"])
+    if chunk_size is not None:
+        if int(chunk_size) < 1:
+            raise SweepError("--chunk-size", f"must be >= 1, got {chunk_size}")
+        return int(chunk_size)
+    return choose_chunk_size(pl, resources.memory_budget(memory))
 
 
 def run_sweep(
@@ -405,7 +413,7 @@ def run_sweep(
     max_chunks: Optional[int] = None,
     warn: Optional[Callable[[str], None]] = None,
 ) -> SweepResult:
-    """Run (or resume) a sweep into ``out`` and assemble its table.
+    """Run (or resume) a sweep into ``out`` and assemble its table (:func:`run_table`).
 
     Args:
         spec: the checked spec.
@@ -432,150 +440,36 @@ def run_sweep(
 
     Raises:
         SweepError: ``out`` holds another sweep or another precision, or a bad option.
-        Interrupted: ``stop`` was set (finished chunks are on disk; rerun to resume).
+        Interrupted: ``stop`` was set or a ``KeyboardInterrupt`` arrived (finished chunks are on
+            disk; rerun to resume).
     """
     t0 = time.perf_counter()
     if executor not in ("local", "dask"):
         raise SweepError("--executor", f"unknown executor {executor!r}; allowed: local, dask")
     rd = store.RunDir(out)
-    if force:
-        rd.clear()
-    rd.check_usable()
-    manifest = rd.read_manifest()
-    if manifest is not None:
-        _check_resume(manifest, spec, chunk_size, out)
+    digest = spec.digest()
+    manifest = session.open_run(rd, digest, force=force, chunk_size=chunk_size,
+                                other_run=lambda m: _other_sweep(m, spec, out))
     devs = resolve_devices(devices) if executor == "local" else None
     check_counts(spec, memory)  # sizes from the counts, before any variant is built
     pl = plan(spec)
-    if warn is not None:
-        for line in pl.warnings:
-            warn(line)
-    if manifest is not None:
-        K = int(manifest["chunk_size"])
-    elif chunk_size is not None:
-        if int(chunk_size) < 1:
-            raise SweepError("--chunk-size", f"must be >= 1, got {chunk_size}")
-        K = int(chunk_size)
-    else:
-        K = choose_chunk_size(pl, resources.memory_budget(memory))
-    ctx = SweepContext.build(spec, K, pl)
-    if manifest is None:
-        rd.path.mkdir(parents=True, exist_ok=True)
-        manifest = _new_manifest(spec, pl, ctx, command, overrides)
+    for line in pl.warnings if warn is not None else ():
+        warn(line)
+    ctx = SweepContext.build(spec, _chunk_size(manifest, chunk_size, pl, memory), pl)
+
+    def start() -> dict:
         rd.write_spec(spec, spec.text if spec_text is None else spec_text)
-    elif chunk_records(ctx) != manifest["chunks"]:
-        raise SweepError("--out", f"{out}: the chunk plan differs from the manifest's (another jaxtvfc version?); "
-                         "--force starts over")
-    rd.clean_temporaries()
-    digest = spec.digest()
-    done = rd.finished(manifest["chunks"], digest)
-    todo = [c for c in ctx.chunks if c["index"] not in done]
-    if max_chunks is not None:
-        todo = todo[:max_chunks]
-    session = dict(started=io.now(), ended=None, executor=executor,
-                   devices=(len(devs) if devs else _local_device_count()) if executor == "local" else None,
-                   skipped=len(done), ran=0, status="running")
-    manifest["sessions"].append(session)
-    register_session(rd, manifest, session)  # before the manifest says "running": a hard stop closes it
-    rd.write_manifest(manifest)
+        return new_manifest(spec, pl, ctx, command, overrides)
 
-    rows_total = sum(c["stop"] - c["start"] for c in ctx.chunks)
-    rows_done = sum(c["stop"] - c["start"] for c in ctx.chunks if c["index"] in done)
-    bar = io.Progress(rows_total, initial=rows_done, desc=spec.name, unit="variants" if spec.seeds == 1 else "runs",
-                      quiet=quiet)
-    count = [0]
-
-    def on_done(c):
-        count[0] += 1
-        session["ran"] = count[0]  # what a second Ctrl-C records (close_live_sessions)
-        bar.update(c["stop"] - c["start"])
-
-    def write(c, frame):
-        store.write_parquet(rd.chunk_path(c["index"]), frame, chunk_metadata(digest, c))
-
-    try:
-        if executor == "local":
-            run_chunks(ctx, todo, write, devices=devs, stop=stop, on_done=on_done)
-        else:
-            _run_dask(ctx, todo, rd, scheduler, stop=stop, on_done=on_done)
-    except BaseException:
-        unregister_session(session)
-        session.update(ended=io.now(), ran=count[0], status="failed")
-        rd.write_manifest(manifest)
-        raise
-    finally:
-        bar.close()
-    session.update(ran=count[0])
-    finished = rd.finished(manifest["chunks"], digest)
-    if len(finished) < len(ctx.chunks):
-        unregister_session(session)
-        session.update(ended=io.now(), status="interrupted")
-        rd.write_manifest(manifest)
-        raise Interrupted(len(finished), len(ctx.chunks))
-    table = store.assemble(rd.read_chunks(range(len(ctx.chunks))), pl.variants, spec.keys)
+    manifest = session.begin(rd, manifest, chunk_records(ctx), start)
     meta = dict(spec_hash=digest, name=spec.name, seed=spec.seed, noise=spec.noise,
                 precision=manifest["precision"], jaxtvfc=manifest["versions"]["jaxtvfc"])
-    store.write_parquet(rd.table_path, table, meta)
-    if csv:
-        with io.atomic_open(rd.path / "table.csv", "w", newline="") as f:
-            table.to_csv(f, index=False)
-    unregister_session(session)
-    session.update(ended=io.now(), status="complete")
-    io.finish_manifest(manifest, table=dict(file="table.parquet", rows=len(table), columns=list(table.columns),
-                                            csv=bool(csv)))
-    rd.write_manifest(manifest)
-    return SweepResult(rd.path, table, len(ctx.chunks), count[0], len(done), time.perf_counter() - t0, K,
-                       chunk_sizes(ctx.chunks), tuple(pl.warnings))
-
-
-# --- Ctrl-C -----------------------------------------------------------------------------------------------
-
-
-def run_interruptible(fn: Callable[[threading.Event], Any], message: Callable[[], str]) -> Any:
-    """Run ``fn(stop)`` in a worker thread; the first Ctrl-C sets ``stop`` (``fn`` finishes the
-    chunks in progress and raises :class:`Interrupted`), a second one exits at once with code
-    130 after printing ``message()`` (the chunk in progress is dropped; finished chunk files are
-    complete, so a rerun resumes).
-
-    Outside the main thread (no signal handlers there) ``fn`` runs directly. Whenever the
-    process stops without ``fn`` finishing (the second Ctrl-C, SIGTERM or any exception in the
-    waiting thread), the sessions ``fn`` registered (:func:`register_session`) are written as
-    ``"interrupted"`` first, so no manifest stays ``"running"``.
-    """
-    stop = threading.Event()
-    if threading.current_thread() is not threading.main_thread():
-        return fn(stop)
-    box: dict = {}
-
-    def target():
-        try:
-            box["value"] = fn(stop)
-        except BaseException as err:  # noqa: BLE001 - handed to the main thread
-            box["error"] = err
-
-    def handler(signum, frame):
-        del signum, frame
-        if stop.is_set():
-            close_live_sessions("interrupted")
-            print(f"\nstopped; the chunk in progress is dropped. {message()}", file=sys.stderr, flush=True)
-            os._exit(130)
-        stop.set()
-        print("\nCtrl-C: finishing the chunks in progress (Ctrl-C again to stop now)", file=sys.stderr, flush=True)
-
-    previous = signal.signal(signal.SIGINT, handler)
-    worker = threading.Thread(target=target, name="jaxtvfc-sweep", daemon=True)
-    try:
-        worker.start()
-        while worker.is_alive():
-            worker.join(0.2)
-    except BaseException:  # SIGTERM (cli.main raises it here) or anything else: the process stops
-        close_live_sessions("interrupted")
-        raise
-    finally:
-        signal.signal(signal.SIGINT, previous)
-    if "error" in box:
-        raise box["error"]
-    return box.get("value")
+    n_dev = (len(devs) if devs else _local_device_count()) if executor == "local" else None
+    res = run_table(ctx, rd, manifest, digest, lambda ctx, c: pipeline.run_chunk(ctx, c, devs), table_meta=meta,
+                    csv=csv, executor=executor, devices=n_dev, scheduler=scheduler, stop=stop,
+                    max_chunks=max_chunks, quiet=quiet)
+    return SweepResult(rd.path, res.table, res.n_chunks, res.ran, res.skipped, time.perf_counter() - t0,
+                       ctx.chunk_size, chunk_sizes(ctx.chunks), tuple(pl.warnings))
 
 
 # --- dry run ------------------------------------------------------------------------------------------------

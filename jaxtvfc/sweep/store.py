@@ -19,14 +19,12 @@ A directory holding another spec (a different hash or precision) is refused, nev
 
 Table columns (:func:`assemble`): ``variant``, ``draw``, ``group``; every swept key as a column
 named by its key (list-valued keys as a string label, the value as written in TOML:
-``"[0.5, 0.5]"``); then the metrics (:func:`metric_columns`).
+``"[0.5, 0.5]"``); then the metrics (:func:`summary_metric_columns`).
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
-import re
 import shutil
 import sys
 from pathlib import Path
@@ -35,19 +33,16 @@ from typing import Any, Optional
 import numpy as np
 
 from jaxtvfc import io, metrics as _metrics, tables
-from jaxtvfc.errors import SweepError
+import jaxtvfc.sweep.session as session
 
 __all__ = [
     "RunDir",
     "assemble",
     "key_column",
-    "metric_columns",
+    "summary_metric_columns",
     "toml_dumps",
     "value_label",
 ]
-
-_CHUNK_RE = re.compile(r"^chunk-(\d{6})\.parquet$")
-
 
 # --- TOML (written by tomli_w; read by tomllib) ------------------------------------------------------
 
@@ -99,87 +94,23 @@ def read_parquet_metadata(path) -> tuple[int, dict]:
 # --- the run directory ---------------------------------------------------------------------------------
 
 
-class RunDir:
-    """``OUT/`` of one sweep (see the module docstring).
+class RunDir(session.RunDir):
+    """``OUT/`` of one sweep or sensitivity sweep (see the module docstring): the run directory of
+    :mod:`jaxtvfc.sweep.session` with Parquet chunks, the spec files and the table.
 
     Args:
         path: the directory.
     """
 
-    OWNED = ("spec.toml", "resolved.toml", io.SWEEP_MANIFEST, "table.parquet", "table.csv")
+    OWNED = ("spec.toml", "resolved.toml", io.SWEEP_MANIFEST, "table.parquet", "table.csv", "fd.parquet", "fd.csv")
 
     def __init__(self, path):
-        self.path = Path(path)
-        self.chunks = self.path / "chunks"
-        self.manifest_path = self.path / io.SWEEP_MANIFEST
+        super().__init__(path, owned=self.OWNED)
         self.table_path = self.path / "table.parquet"
-
-    def chunk_path(self, index: int) -> Path:
-        """The file of chunk ``index``."""
-        return self.chunks / f"chunk-{index:06d}.parquet"
-
-    def read_manifest(self) -> Optional[dict]:
-        """The manifest, or None when there is none (:func:`jaxtvfc.io.read_manifest`)."""
-        return io.read_manifest(self.manifest_path, "--force starts over")
-
-    def write_manifest(self, manifest: dict) -> None:
-        """Atomically (re)write the manifest (:func:`jaxtvfc.io.write_manifest`)."""
-        io.write_manifest(self.manifest_path, manifest)
-
-    def check_usable(self) -> None:
-        """Refuse a non-empty directory that is not a sweep's (it might be someone's data)."""
-        if self.path.exists() and not self.path.is_dir():
-            raise SweepError("--out", f"{self.path} exists and is not a directory")
-        if self.path.is_dir() and not self.manifest_path.exists():
-            others = [p.name for p in self.path.iterdir() if p.name not in self.OWNED + ("chunks",)]
-            if others:
-                raise SweepError("--out", f"{self.path} is not empty and holds no sweep (no manifest.json): "
-                                 f"{', '.join(sorted(others)[:5])}; pick another --out")
-
-    def clear(self) -> None:
-        """Remove what a sweep wrote here (``--force``): our files and chunk files only."""
-        for name in self.OWNED:
-            with contextlib.suppress(FileNotFoundError):
-                (self.path / name).unlink()
-        if self.chunks.is_dir():
-            for p in self.chunks.iterdir():
-                if _CHUNK_RE.match(p.name) or io.is_temporary(p):
-                    p.unlink()
-            with contextlib.suppress(OSError):
-                self.chunks.rmdir()
-
-    def clean_temporaries(self) -> None:
-        """Remove temporary files a killed run left behind."""
-        for folder in (self.path, self.chunks):
-            io.remove_stale_temps(folder)
-
-    def finished(self, chunks: list[dict], spec_hash: str) -> set[int]:
-        """Indices of the chunks whose file is complete: the right number of rows, written for
-        this spec hash (a file that fails the check is removed and run again)."""
-        done = set()
-        if not self.chunks.is_dir():
-            return done
-        by_index = {c["index"]: c for c in chunks}
-        for p in self.chunks.iterdir():
-            m = _CHUNK_RE.match(p.name)
-            if not m:
-                continue
-            c = by_index.get(int(m.group(1)))
-            try:
-                rows, meta = read_parquet_metadata(p)
-            except Exception:  # noqa: BLE001 - an unreadable file is simply not finished
-                rows, meta = -1, {}
-            if c is not None and rows == c["stop"] - c["start"] and meta.get("spec_hash") == spec_hash:
-                done.add(c["index"])
-            else:
-                p.unlink()
-        return done
 
     def read_chunks(self, indices) -> list:
         """The chunk tables, in index order."""
-        import pandas as pd
-
-        return [pd.read_parquet(self.chunk_path(i)) for i in sorted(indices)]
+        return self.read_items(indices)
 
     def write_spec(self, spec, text: str) -> None:
         """``spec.toml`` (as given) and ``resolved.toml`` (every default filled in, the base
@@ -191,6 +122,13 @@ class RunDir:
         if base is not None:
             head += f"# base scenario {base}, inlined as [base]\n"
         io.atomic_write_text(self.path / "resolved.toml", head + toml_dumps(doc))
+
+    def write_table(self, table, metadata: dict, csv: bool = False) -> None:
+        """``table.parquet`` (with ``metadata``) and, with ``csv``, ``table.csv``, atomically."""
+        write_parquet(self.table_path, table, metadata)
+        if csv:
+            with io.atomic_open(self.path / "table.csv", "w", newline="") as f:
+                table.to_csv(f, index=False)
 
     def remove(self) -> None:  # pragma: no cover - convenience for interactive use
         """Delete the whole directory."""
@@ -232,13 +170,13 @@ ALWAYS = ("recovered", "diverged")
 
 AGENT_METRICS = ("detection_delay", "detected") + _metrics.PER_WINDOW
 """The per-agent metrics (of :data:`jaxtvfc.tables.SUMMARY_PER_AGENT`) a sweep table holds: a
-summary column over the attacked agents and one column per agent (:func:`metric_columns`): the
+summary column over the attacked agents and one column per agent (:func:`summary_metric_columns`): the
 detection metrics and the resilience family (:data:`jaxtvfc.metrics.PER_WINDOW`)."""
 assert set(AGENT_METRICS) <= set(tables.SUMMARY_PER_AGENT) and set(ALWAYS) <= set(tables.SUMMARY_SCALARS)
 
 
-def metric_columns(summary: dict, attack_on: np.ndarray, metrics: tuple, n_agents_max: int) -> dict:
-    """The metric columns of B rows from a batched :class:`~jaxtvfc.metrics.Summary` (as a dict
+def summary_metric_columns(summary: dict, attack_on: np.ndarray, metrics: tuple, n_agents_max: int) -> dict:
+    """The table's metric columns computed from a chunk's summaries: the columns of B rows from a batched :class:`~jaxtvfc.metrics.Summary` (as a dict
     of NumPy arrays, batch first).
 
     * scalar metrics (:data:`jaxtvfc.tables.SUMMARY_SCALARS`) as they are, in the order asked;

@@ -66,18 +66,20 @@ import math
 import threading
 import time
 from collections.abc import Sequence
-from typing import Any, NamedTuple, Optional
+from typing import Any, Optional
 
 import numpy as np
 
-from jaxtvfc import io, resources
+from jaxtvfc import resources
 from jaxtvfc._types import Array, Float, Int, Scalar, ScalarLike
 from jaxtvfc.config import Config
 from jaxtvfc.errors import ScenarioError, SweepError
 from jaxtvfc.params import Params
+from jaxtvfc.sensitivity.sweep_inputs import WrtInput, resolve_wrt, theta_of, with_theta
 import jaxtvfc.sweep.pipeline as pipeline
-import jaxtvfc.sweep.store as store
 import jaxtvfc.sweep.run as runmod
+import jaxtvfc.sweep.session as session
+import jaxtvfc.sweep.store as store
 from jaxtvfc.sweep.spec import Plan, SweepSpec, plan
 
 __all__ = [
@@ -100,27 +102,6 @@ _KIND = "sensitivity"
 _NOISE = ("common", "independent")  # the modes of NOISE_MODES that jaxtvfc.simulate's draws reproduce
 
 
-class WrtInput(NamedTuple):
-    """How one ``--wrt`` key enters the kernel (hashable: a static argument of the kernel).
-
-    Attributes:
-        key: the dotted key.
-        leaf: its Params field.
-        how: ``"row"`` (attack key: the entries of its agent's row) or ``"scale"`` (one scalar p
-            scaling the whole leaf).
-        size: number of scalar inputs.
-        slot: for ``"row"``: the column of the per-row agent-row array; else -1.
-        labels: one label per scalar input (``attack[0].bias[1]``).
-    """
-
-    key: str
-    leaf: str
-    how: str
-    size: int
-    slot: int
-    labels: tuple[str, ...]
-
-
 def column_names(labels: Sequence[str]) -> list[str]:
     """The derivative columns of a table: ``J``, then ``dJ/d<l>``, ``elasticity/<l>``, ``p/<l>`` per label."""
     return (["J"] + [f"dJ/d{lab}" for lab in labels] + [f"elasticity/{lab}" for lab in labels]
@@ -130,152 +111,6 @@ def column_names(labels: Sequence[str]) -> list[str]:
 def is_derivative_column(name: str) -> bool:
     """Whether a table column is a derivative or an elasticity (drawn with a diverging colour map)."""
     return name.startswith(("dJ/d", "elasticity/"))
-
-
-# --- keys -> inputs --------------------------------------------------------------------------------
-
-
-def _attack_tables(doc: dict) -> list:
-    tables = doc.get("attack", [])
-    return [tables] if isinstance(tables, dict) else list(tables)
-
-
-def _plugin_column(pl: Plan, key: str, tables: list) -> Optional[np.ndarray]:
-    """A plug-in number's index into ``Params.plugin_numbers`` for every variant (``None``: not a
-    plug-in key). Its slot follows each group's layout (:func:`jaxtvfc.kinds.plugin_layout`)."""
-    import re
-
-    import jaxtvfc.kinds as kinds
-    from jaxtvfc.scenario import _PLUGIN_KEYS
-
-    norm = re.sub(r"^attack\[\d+\]", "attack[]", key)
-    if norm not in _PLUGIN_KEYS:
-        return None
-    col = np.zeros(pl.n_variants, np.int64)
-    for g in pl.groups:
-        slots = [sl for sl in kinds.plugin_layout(g.config) if sl.decl.key == norm]
-        if not slots:
-            raise ScenarioError(key, f"group {g.index} does not compile the plug-in kind that declares it "
-                                f"({_PLUGIN_KEYS[norm]!r}): differentiate it over a spec whose groups all use it")
-        sl = slots[0]
-        if norm.startswith("attack[]"):
-            q = int(key[len("attack["):key.index("]")])
-            if q >= len(tables):
-                raise ScenarioError(key, f"the sweep's base scenario has {len(tables)} [[attack]] table(s)")
-            agent_key = f"attack[{q}].agent"
-            agents = (np.asarray(pl.variants[agent_key], dtype=np.int64) if agent_key in pl.variants.columns
-                      else np.full(pl.n_variants, int(tables[q]["agent"]), dtype=np.int64))
-            col[g.variants] = sl.offset + agents[g.variants] - 1
-        elif sl.size == 1:
-            col[g.variants] = sl.offset
-        else:
-            raise ScenarioError(key, "a per-agent plug-in number outside [[attack]] is not differentiable here")
-    return col
-
-
-def resolve_wrt(pl: Plan, keys: Sequence[str]) -> tuple[tuple[WrtInput, ...], dict[int, np.ndarray]]:
-    """Map ``--wrt`` keys to inputs, and per group the agent row of each attack key per variant.
-
-    Returns:
-        ``(inputs, rows)``: ``rows[g]`` is ``(B_g, n_attack_keys)`` int (0-based agent rows).
-
-    Raises:
-        ScenarioError: on the key: unknown, structural or a flag
-            (:func:`jaxtvfc.sensitivity.check_wrt_key`), repeated, an attack table the base
-            scenario does not have, or a leaf that is zero everywhere at some grid point (no
-            scale to differentiate).
-    """
-    import jaxtvfc.sensitivity.derivatives as S
-    from jaxtvfc.sweep.spec import _base_document
-
-    if not keys:
-        raise ScenarioError("--wrt", "give at least one key, e.g. --wrt attack[0].delta,gains.kappa_g")
-    base = _base_document(pl.spec)
-    tables = _attack_tables(base)
-    inputs: list[WrtInput] = []
-    agent_cols: list[np.ndarray] = []  # per attack key: the 0-based agent row of every variant
-    seen: set[str] = set()
-    g0 = pl.groups[0]
-    for key in keys:
-        if key in seen:
-            raise ScenarioError(key, "given twice in --wrt")
-        seen.add(key)
-        plug = _plugin_column(pl, key, tables)
-        if plug is not None:  # a plug-in's own number: its entry of Params.plugin_numbers, per variant
-            agent_cols.append(plug)
-            inputs.append(WrtInput(key, "plugin_numbers", "row", 1, len(agent_cols) - 1, (key,)))
-            continue
-        leaf, q = S.check_wrt_key(key)
-        shape = np.shape(getattr(g0.params, leaf))[1 if leaf in g0.varying else 0:]
-        if q is not None:
-            if q >= len(tables):
-                raise ScenarioError(key, f"the sweep's base scenario has {len(tables)} [[attack]] table(s)")
-            agent_key = f"attack[{q}].agent"
-            if agent_key in pl.variants.columns:
-                agents = np.asarray(pl.variants[agent_key], dtype=np.int64)
-            else:
-                agents = np.full(pl.n_variants, int(tables[q]["agent"]), dtype=np.int64)
-            agent_cols.append(agents - 1)
-            comps = int(np.prod(shape[1:])) if len(shape) > 1 else 1
-            labels = (key,) if comps == 1 and len(shape) <= 1 else tuple(f"{key}[{c}]" for c in range(comps))
-            inputs.append(WrtInput(key, leaf, "row", comps, len(agent_cols) - 1, labels))
-        else:
-            inputs.append(WrtInput(key, leaf, "scale", 1, -1, (key,)))
-    for g in pl.groups[1:]:  # a structure axis (scenario.dim, n_agents) may change a key's shape
-        for k in inputs:
-            shape = np.shape(getattr(g.params, k.leaf))[1 if k.leaf in g.varying else 0:]
-            comps = (int(np.prod(shape[1:])) if len(shape) > 1 else 1) if k.how == "row" else 1
-            if comps != k.size:
-                raise ScenarioError(k.key, f"has {k.size} input(s) in group 0 and {comps} in group {g.index} (a "
-                                    "structure axis changes its shape): differentiate it over a spec whose groups "
-                                    "share its shape")
-    rows = {}
-    for g in pl.groups:
-        rows[g.index] = (np.stack([c[g.variants] for c in agent_cols], axis=1) if agent_cols
-                         else np.zeros((g.size, 0), np.int64))
-        for k in inputs:
-            if k.how != "scale":
-                continue
-            a = np.asarray(getattr(g.params, k.leaf), dtype=float)
-            batched = k.leaf in g.varying
-            flat = a.reshape((g.size, -1)) if batched else a.reshape((1, -1))
-            zero = ~np.any(flat != 0, axis=1) if flat.shape[1] else np.ones(flat.shape[0], bool)
-            if zero.any():
-                v = int(g.variants[int(np.nonzero(zero)[0][0])] if batched else g.variants[0])
-                raise ScenarioError(k.key, f"is zero everywhere in variant {v} (group {g.index}): no scale to "
-                                    "differentiate; keep it non-zero over the grid")
-    return tuple(inputs), rows
-
-
-def _theta_of(params, inputs: tuple[WrtInput, ...], rows):
-    """The inputs' values at one row (traced): attack rows as they are, scale keys' p0."""
-    import jax.numpy as jnp
-
-    parts = []
-    for k in inputs:
-        leaf = getattr(params, k.leaf)
-        if k.how == "row":
-            parts.append(jnp.reshape(leaf[rows[k.slot]], (-1,)))
-        else:
-            p0 = leaf if leaf.ndim == 0 else jnp.max(jnp.abs(leaf))
-            parts.append(jnp.reshape(p0, (1,)))
-    return jnp.concatenate(parts)
-
-
-def _with_theta(params, inputs: tuple[WrtInput, ...], rows, theta, theta0):
-    """Params with the inputs set to ``theta`` (``theta0``: the row's own values, the scales' p0)."""
-    i = 0
-    changes: dict[str, Any] = {}
-    for k in inputs:
-        th = theta[i:i + k.size]
-        leaf = changes.get(k.leaf, getattr(params, k.leaf))
-        if k.how == "row":
-            leaf = leaf.at[rows[k.slot]].set(th.reshape(leaf.shape[1:]) if leaf.ndim > 1 else th[0])
-        else:
-            leaf = leaf * (th[0] / theta0[i])
-        changes[k.leaf] = leaf
-        i += k.size
-    return params._replace(**changes)
 
 
 def value_and_derivative(cfg: Config, params: Params, key, rows: Int[Array, " n_attack_keys"],
@@ -300,11 +135,11 @@ def value_and_derivative(cfg: Config, params: Params, key, rows: Int[Array, " n_
     import jaxtvfc.sensitivity.derivatives as S
 
     idx = S.OBJECTIVES.index(objective)
-    theta0 = lax.stop_gradient(_theta_of(params, inputs, rows))
+    theta0 = lax.stop_gradient(theta_of(params, inputs, rows))
     ckpt = "nested" if mode == "reverse" else None
 
     def f(th):
-        v, summary = S.run_objectives(cfg, _with_theta(params, inputs, rows, th, theta0), key,
+        v, summary = S.run_objectives(cfg, with_theta(params, inputs, rows, th, theta0), key,
                                       temperature=temperature, checkpoint=ckpt, with_summary=True)
         return v[idx], (v[idx], summary)
 
@@ -316,7 +151,7 @@ def value_and_derivative(cfg: Config, params: Params, key, rows: Int[Array, " n_
 def _objective_at(cfg, params, key, rows, theta, theta0, temperature, *, inputs, objective):
     import jaxtvfc.sensitivity.derivatives as S
 
-    v = S.run_objectives(cfg, _with_theta(params, inputs, rows, theta, theta0), key, temperature=temperature)
+    v = S.run_objectives(cfg, with_theta(params, inputs, rows, theta, theta0), key, temperature=temperature)
     return v[S.OBJECTIVES.index(objective)]
 
 
@@ -502,14 +337,33 @@ def central_differences(ctx: pipeline.SweepContext, table, inputs, rows: dict, o
                                 kind="stable").reset_index(drop=True)
 
 
-def _check_resume(manifest: dict, run_hash: str, chunk_size: Optional[int], out) -> None:
-    if manifest.get("spec_hash") != run_hash:
-        if manifest.get("kind") != _KIND:
-            raise SweepError("--out", f"{out} holds a sweep run, not a sensitivity run: pick another --out")
-        raise SweepError("--out", f"{out} holds another sensitivity run (run hash {manifest.get('spec_hash')}, "
-                         f"this run {run_hash}): the spec, an override, --wrt, --objective, --temperature or "
-                         "--mode changed. --force starts over (deleting its results), or pick another --out")
-    runmod.check_resume_settings(manifest, chunk_size, out)
+def _other_run(manifest: dict, run_hash: str, out) -> str:
+    if manifest.get("kind") != _KIND:
+        return f"{out} holds a sweep run, not a sensitivity run: pick another --out"
+    return (f"{out} holds another sensitivity run (run hash {manifest.get('spec_hash')}, this run {run_hash}): the "
+            "spec, an override, --wrt, --objective, --temperature or --mode changed. --force starts over (deleting "
+            "its results), or pick another --out")
+
+
+def _check_options(spec: SweepSpec, objective: str, mode: str, temperature) -> None:
+    """Refuse an unknown objective or mode, a bad temperature, a noise mode without a one-scenario form."""
+    import jaxtvfc.sensitivity.derivatives as S
+
+    if objective not in S.OBJECTIVES:
+        raise ScenarioError("--objective", f"unknown objective {objective!r}; allowed: {', '.join(S.OBJECTIVES)}")
+    if mode not in ("auto", "forward", "reverse"):
+        raise ScenarioError("--mode", f"unknown mode {mode!r}; allowed: auto, forward, reverse")
+    if not (isinstance(temperature, (int, float)) and math.isfinite(temperature) and temperature > 0):
+        raise ScenarioError("--temperature", f"must be a finite number > 0, got {temperature!r}")
+    if spec.noise not in _NOISE:
+        raise SweepError("sweep.noise", f"noise {spec.noise!r} has no one-scenario form to differentiate; "
+                         f"allowed here: {', '.join(_NOISE)}")
+
+
+def _fd_fields(fd, labels: tuple[str, ...]) -> dict:
+    """The manifest's record of the central-difference check."""
+    return dict(file="fd.parquet", rows=int(fd[["variant", "draw"]].drop_duplicates().shape[0]),
+                max_rel_err={lab: float(fd.loc[fd["input"] == lab, "rel_err"].max()) for lab in labels})
 
 
 def run_gradients(
@@ -531,7 +385,8 @@ def run_gradients(
     overrides: Sequence[str] = (),
     max_chunks: Optional[int] = None,
 ) -> GradientResult:
-    """Run (or resume) the derivative sweep of ``spec`` into ``out`` (see the module docstring).
+    """Run (or resume) the derivative sweep of ``spec`` into ``out`` (see the module docstring):
+    the session of :func:`jaxtvfc.sweep.run.run_table` with the derivative kernel.
 
     Args:
         spec: the checked spec.
@@ -546,10 +401,7 @@ def run_gradients(
         csv: also write ``table.csv``.
         check_fd: add the central-difference check (``fd.parquet``).
         fd_points: rows it checks (0: every row).
-        stop: an event; when set, the run stops between chunks and raises
-            :class:`jaxtvfc.sweep.run.Interrupted`.
-        command, overrides: recorded in the manifest.
-        max_chunks: run at most this many chunks, then stop as if interrupted (tests).
+        stop, command, overrides, max_chunks: as :func:`jaxtvfc.sweep.run.run_sweep`'s.
 
     Returns:
         :class:`GradientResult`.
@@ -557,108 +409,44 @@ def run_gradients(
     Raises:
         ScenarioError: a bad ``--wrt`` key or ``--objective`` (naming it and the allowed ones).
         SweepError: ``out`` holds another run, or the job does not fit the memory budget.
-        Interrupted: ``stop`` was set or ``max_chunks`` reached (finished chunks are kept).
+        jaxtvfc.sweep.session.Interrupted: ``stop`` was set, ``max_chunks`` reached or a
+            ``KeyboardInterrupt`` arrived (finished chunks are kept).
     """
     import jaxtvfc.sensitivity.derivatives as S
 
     t0 = time.perf_counter()
-    if objective not in S.OBJECTIVES:
-        raise ScenarioError("--objective", f"unknown objective {objective!r}; allowed: {', '.join(S.OBJECTIVES)}")
-    if mode not in ("auto", "forward", "reverse"):
-        raise ScenarioError("--mode", f"unknown mode {mode!r}; allowed: auto, forward, reverse")
-    if not (isinstance(temperature, (int, float)) and math.isfinite(temperature) and temperature > 0):
-        raise ScenarioError("--temperature", f"must be a finite number > 0, got {temperature!r}")
-    if spec.noise not in _NOISE:
-        raise SweepError("sweep.noise", f"noise {spec.noise!r} has no one-scenario form to differentiate; "
-                         f"allowed here: {', '.join(_NOISE)}")
-    keys = list(wrt)
-    rd = store.RunDir(out)
-    if force:
-        rd.clear()
-        for p in (rd.path / "fd.parquet", rd.path / "fd.csv"):
-            p.unlink(missing_ok=True)
-    rd.check_usable()
+    _check_options(spec, objective, mode, temperature)
+    keys, rd = list(wrt), store.RunDir(out)
+    run_hash = _run_hash(spec, keys, objective, temperature, mode)
+    manifest = session.open_run(rd, run_hash, force=force, chunk_size=chunk_size,
+                                other_run=lambda m: _other_run(m, run_hash, out))
     pl = plan(spec)
     inputs, rows = resolve_wrt(pl, keys)
     labels = tuple(lab for k in inputs for lab in k.labels)
-    n_in = len(labels)
-    used = S.choose_mode(n_in, 1) if mode == "auto" else mode
+    used = S.choose_mode(len(labels), 1) if mode == "auto" else mode
     ckpt = "nested" if used == "reverse" else None
-    run_hash = _run_hash(spec, keys, objective, temperature, mode)
-    manifest = rd.read_manifest()
-    if manifest is not None:
-        _check_resume(manifest, run_hash, chunk_size, out)
-        K = int(manifest["chunk_size"])
-    else:
-        K = _chunk_size(pl, used, n_in, chunk_size, memory)
+    K = int(manifest["chunk_size"]) if manifest is not None else _chunk_size(pl, used, len(labels), chunk_size, memory)
     ctx = pipeline.SweepContext.build(spec, K, pl)
-    plan_chunks = pipeline.chunk_records(ctx)
-    if manifest is None:
-        rd.path.mkdir(parents=True, exist_ok=True)
-        manifest = runmod._new_manifest(spec, pl, ctx, command, overrides)
-        manifest.update(command="sensitivity", spec_hash=run_hash, sweep_spec_hash=spec.digest(), kind=_KIND)
-        sens: dict[str, Any] = dict(objective=objective, wrt=keys, inputs=list(labels), mode=used,
-                                    checkpoint=ckpt, temperature=float(temperature),
-                                    columns=column_names(labels), fd=None)
-        manifest["sensitivity"] = sens
-        rd.write_spec(spec, spec.text)
-    elif plan_chunks != manifest["chunks"]:
-        raise SweepError("--out", f"{out}: the chunk plan differs from the manifest's (another jaxtvfc version?); "
-                         "--force starts over")
-    rd.clean_temporaries()
-    done = rd.finished(manifest["chunks"], run_hash)
-    todo = [c for c in ctx.chunks if c["index"] not in done]
-    if max_chunks is not None:
-        todo = todo[:max_chunks]
-    session = dict(started=io.now(), ended=None, executor="local", devices=1, skipped=len(done), ran=0,
-                   status="running")
-    manifest["sessions"].append(session)
-    runmod.register_session(rd, manifest, session)  # before the manifest says "running": a hard stop closes it
-    rd.write_manifest(manifest)
-    ran = 0
 
-    def on_done(c):
-        nonlocal ran
-        ran += 1
+    sens = dict(objective=objective, wrt=keys, inputs=list(labels), mode=used, checkpoint=ckpt,
+                temperature=float(temperature), columns=column_names(labels), fd=None)
+    manifest = session.begin(rd, manifest, pipeline.chunk_records(ctx), lambda: rd.write_spec(spec, spec.text) or (
+        runmod.new_manifest(spec, pl, ctx, command, overrides, command="sensitivity", spec_hash=run_hash,
+                            sweep_spec_hash=spec.digest(), kind=_KIND, sensitivity=sens)))
 
-    try:
-        pipeline.run_chunks(
-            ctx, todo, lambda c, frame: store.write_parquet(rd.chunk_path(c["index"]), frame,
-                                                           pipeline.chunk_metadata(run_hash, c)),
-            chunk_fn=lambda ctx, c: _run_chunk(ctx, c, inputs, rows, objective, used, temperature, labels),
-            stop=stop, on_done=on_done)
-    except BaseException:
-        runmod.unregister_session(session)
-        session.update(ended=io.now(), ran=ran, status="failed")
-        rd.write_manifest(manifest)
-        raise
-    session.update(ran=ran)
-    finished = rd.finished(manifest["chunks"], run_hash)
-    if len(finished) < len(ctx.chunks):
-        runmod.unregister_session(session)
-        session.update(ended=io.now(), status="interrupted")
-        rd.write_manifest(manifest)
-        raise runmod.Interrupted(len(finished), len(ctx.chunks))
-    table = store.assemble(rd.read_chunks(range(len(ctx.chunks))), pl.variants, spec.keys)
+    def finish(table) -> dict:
+        if not check_fd:
+            return {}
+        box["fd"] = fd = central_differences(ctx, table, inputs, rows, objective, temperature, labels, fd_points)
+        store.write_parquet(rd.path / "fd.parquet", fd, dict(spec_hash=run_hash, kind=_KIND))
+        return dict(sensitivity={**manifest["sensitivity"], "fd": _fd_fields(fd, labels)})
+
+    box: dict[str, Any] = {"fd": None}  # the check's table, for the result
     meta = dict(spec_hash=run_hash, name=spec.name, seed=spec.seed, noise=spec.noise, kind=_KIND,
                 objective=objective, precision=manifest["precision"], jaxtvfc=manifest["versions"]["jaxtvfc"])
-    store.write_parquet(rd.table_path, table, meta)
-    if csv:
-        with io.atomic_open(rd.path / "table.csv", "w", newline="") as f:
-            table.to_csv(f, index=False)
-    fd = None
-    if check_fd:
-        fd = central_differences(ctx, table, inputs, rows, objective, temperature, labels, fd_points)
-        store.write_parquet(rd.path / "fd.parquet", fd, dict(spec_hash=run_hash, kind=_KIND))
-        n_fd = int(fd[["variant", "draw"]].drop_duplicates().shape[0])
-        sens = manifest["sensitivity"]
-        assert isinstance(sens, dict)
-        sens["fd"] = dict(file="fd.parquet", rows=n_fd,
-                          max_rel_err={lab: float(fd.loc[fd["input"] == lab, "rel_err"].max()) for lab in labels})
-    runmod.unregister_session(session)
-    session.update(ended=io.now(), status="complete")
-    io.finish_manifest(manifest, table=dict(file="table.parquet", rows=len(table), columns=list(table.columns),
-                                            csv=bool(csv)))
-    rd.write_manifest(manifest)
-    return GradientResult(rd.path, table, fd, used, ckpt, labels, len(ctx.chunks), ran, len(done),
+    res = runmod.run_table(
+        ctx, rd, manifest, run_hash,
+        lambda ctx, c: _run_chunk(ctx, c, inputs, rows, objective, used, temperature, labels),
+        table_meta=meta, csv=csv, devices=1, stop=stop, max_chunks=max_chunks, finish=finish)
+    return GradientResult(rd.path, res.table, box["fd"], used, ckpt, labels, res.n_chunks, res.ran, res.skipped,
                           time.perf_counter() - t0, K)
