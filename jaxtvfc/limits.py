@@ -227,6 +227,67 @@ def _steps_in(t0, t1, dt: float, n_steps: int):
 _SANITY_LEAVES = {"attack_on": 1, "attack_t_start": 1, "attack_t_end": 1, "window": 1, "t_tune": 0}
 
 
+def _config_rules(cfg, every: int, record_field: str, refuse, warn) -> None:
+    """The rules on the Config's numbers: the decimation, the latency and the sample periods."""
+    n = cfg.n_steps
+    if every > n:
+        refuse(0, record_field, f"must be at most the step count ({n:,}) or 0 for the summary only, got "
+                                f"{every:,}: no step would be recorded")
+    if 0 < every and n // every < 10:
+        warn(record_field, True, lambda r: f"{record_field} = {every:,} keeps only {n // every} of {n:,} steps: the "
+                                           "timeseries and overview are coarse")
+    if cfg.latency_steps >= n:
+        refuse(0, "realism.latency_steps", f"must be below the step count ({n:,}), got {cfg.latency_steps:,}: no "
+                                           "delayed reading would arrive within the run")
+    for name in ("sense_every", "command_every"):
+        v = getattr(cfg, name)
+        if v >= n:
+            refuse(0, f"realism.{name}", f"must be below the step count ({n:,}), got {v:,}: the whole run would use "
+                                         "one sample")
+
+
+def _window_rules(cfg, leaves: dict, attack_names: Optional[dict[int, str]], refuse, warn) -> None:
+    """The rules on the (batched) windows: attacks that never act, an empty or partial metrics
+    window, a gain tuning that starts after the run."""
+    import numpy as np
+
+    n, dt = cfg.n_steps, cfg.dt
+    t_end = n * dt
+    on = leaves["attack_on"] > 0
+    t0s, t1s = leaves["attack_t_start"], leaves["attack_t_end"]
+    dead = on & (_steps_in(t0s, t1s, dt, n) == 0)
+    if dead.any():
+        r, i = (int(x) for x in np.argwhere(dead)[0])
+        table = (attack_names or {}).get(i, f"attack[agent {i + 1}]")
+        t0, t1 = float(t0s[r, i]), float(t1s[r, i])
+        which = "t_end" if t1 <= 0 else "t_start"
+        refuse(r, f"{table}.{which}", f"the attack window [{t0:g}, {min(t1, 1e9):g}) s holds no step of the run "
+                                      f"[0, {t_end:g}) s: the attack would never act; move it inside the run or "
+                                      "remove the [[attack]] table")
+    w = leaves["window"]
+    w0s, w1s = w[:, 0], w[:, 1]
+    empty = _steps_in(w0s, w1s, dt, n) == 0
+    if empty.any():
+        r = int(np.argmax(empty))
+        w0, w1 = float(w0s[r]), float(w1s[r])
+        refuse(r, "metrics.window", f"[{w0:g}, {w1:g}] s holds no step of the run [0, {t_end:g}) s: "
+                                    f"modified_restoration and the window metrics would cover nothing; set a window "
+                                    f"inside [0, {t_end:g}]")
+
+    def partial(r: int) -> str:
+        w0, w1 = float(w0s[r]), float(w1s[r])
+        return (f"metrics.window [{w0:g}, {w1:g}] s reaches outside the run [0, {t_end:g}] s: the window metrics "
+                f"cover [{max(w0, 0):g}, {min(w1, t_end):g}] s only (mean_index_window is still divided by the full "
+                f"{w1 - w0:g} s)")
+
+    warn("metrics.window", (w0s < 0) | (w1s > t_end + 1e-9 * max(1.0, t_end)), partial)
+    if cfg.mode.tunes_gain:
+        tt = leaves["t_tune"]
+        warn("tuning.t_tune", tt >= t_end, lambda r: f"tuning.t_tune = {float(tt[r]):g} s is after the end of the "
+                                                      f"run ({t_end:g} s): kappa_g is never tuned in mode "
+                                                      f"{cfg.mode.value}")
+
+
 @dataclasses.dataclass(frozen=True)
 class SanityWarning:
     """A warned sanity rule over a batch: its field, the message of its first row, how many rows."""
@@ -282,56 +343,8 @@ def sanity_rows(cfg, params, *, record_every: Optional[int] = None, record_field
             r = int(np.argmax(mask))
             out.append(SanityWarning(field, message_fn(r), r, int(mask.sum())))
 
-    n, dt = cfg.n_steps, cfg.dt
-    t_end = n * dt
-    every = cfg.record_every if record_every is None else record_every
-    if every > n:
-        refuse(0, record_field, f"must be at most the step count ({n:,}) or 0 for the summary only, got "
-                                f"{every:,}: no step would be recorded")
-    if 0 < every and n // every < 10:
-        warn(record_field, True, lambda r: f"{record_field} = {every:,} keeps only {n // every} of {n:,} steps: the "
-                                           "timeseries and overview are coarse")
-    if cfg.latency_steps >= n:
-        refuse(0, "realism.latency_steps", f"must be below the step count ({n:,}), got {cfg.latency_steps:,}: no "
-                                           "delayed reading would arrive within the run")
-    for name in ("sense_every", "command_every"):
-        v = getattr(cfg, name)
-        if v >= n:
-            refuse(0, f"realism.{name}", f"must be below the step count ({n:,}), got {v:,}: the whole run would use "
-                                         "one sample")
-    on = leaves["attack_on"] > 0
-    t0s, t1s = leaves["attack_t_start"], leaves["attack_t_end"]
-    dead = on & (_steps_in(t0s, t1s, dt, n) == 0)
-    if dead.any():
-        r, i = (int(x) for x in np.argwhere(dead)[0])
-        table = (attack_names or {}).get(i, f"attack[agent {i + 1}]")
-        t0, t1 = float(t0s[r, i]), float(t1s[r, i])
-        which = "t_end" if t1 <= 0 else "t_start"
-        refuse(r, f"{table}.{which}", f"the attack window [{t0:g}, {min(t1, 1e9):g}) s holds no step of the run "
-                                      f"[0, {t_end:g}) s: the attack would never act; move it inside the run or "
-                                      "remove the [[attack]] table")
-    w = leaves["window"]
-    w0s, w1s = w[:, 0], w[:, 1]
-    empty = _steps_in(w0s, w1s, dt, n) == 0
-    if empty.any():
-        r = int(np.argmax(empty))
-        w0, w1 = float(w0s[r]), float(w1s[r])
-        refuse(r, "metrics.window", f"[{w0:g}, {w1:g}] s holds no step of the run [0, {t_end:g}) s: "
-                                    f"modified_restoration and the window metrics would cover nothing; set a window "
-                                    f"inside [0, {t_end:g}]")
-
-    def partial(r: int) -> str:
-        w0, w1 = float(w0s[r]), float(w1s[r])
-        return (f"metrics.window [{w0:g}, {w1:g}] s reaches outside the run [0, {t_end:g}] s: the window metrics "
-                f"cover [{max(w0, 0):g}, {min(w1, t_end):g}] s only (mean_index_window is still divided by the full "
-                f"{w1 - w0:g} s)")
-
-    warn("metrics.window", (w0s < 0) | (w1s > t_end + 1e-9 * max(1.0, t_end)), partial)
-    if cfg.mode.tunes_gain:
-        tt = leaves["t_tune"]
-        warn("tuning.t_tune", tt >= t_end, lambda r: f"tuning.t_tune = {float(tt[r]):g} s is after the end of the "
-                                                      f"run ({t_end:g} s): kappa_g is never tuned in mode "
-                                                      f"{cfg.mode.value}")
+    _config_rules(cfg, cfg.record_every if record_every is None else record_every, record_field, refuse, warn)
+    _window_rules(cfg, leaves, attack_names, refuse, warn)
     return out
 
 

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxtvfc import resources as _devices
+from jaxtvfc import host as _devices
 from jaxtvfc.errors import JaxtvfcError
 from tests.test_batch import BAKED, summary
 

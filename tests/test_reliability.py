@@ -528,7 +528,9 @@ def paper_reference(tmp_path_factory, paper_cache):
 
 
 def _parts(out: Path) -> list:
-    return sorted((out / ".partial").glob("group-*.npz")) if (out / ".partial").is_dir() else []
+    """The finished groups: the session items of paper's resume state (jaxtvfc.sweep.session)."""
+    chunks = out / ".partial" / "chunks"
+    return sorted(chunks.glob("chunk-*.npz")) if chunks.is_dir() else []
 
 
 def _wait_for_parts(proc, out: Path, n: int, timeout: float = 900) -> None:
@@ -556,6 +558,8 @@ def test_paper_interrupted_killed_and_resumed_equals_uninterrupted(tmp_path, pap
     assert not (out / "run_info.json").exists()
     n_done = len(_parts(out))
     assert n_done >= 1
+    sessions = json.loads((out / ".partial" / "manifest.json").read_text())["sessions"]
+    assert [s["status"] for s in sessions] == ["interrupted"], sessions  # the sweeps' interrupt rule
     # 2. Rerun; SIGKILL once a further group is stored: nothing that looks complete is left.
     proc = _paper(out, paper_cache)
     _wait_for_parts(proc, out, n_done + 1)
@@ -564,6 +568,8 @@ def test_paper_interrupted_killed_and_resumed_equals_uninterrupted(tmp_path, pap
     assert proc.returncode == -signal.SIGKILL
     assert not (out / "run_info.json").exists()
     n_done = len(_parts(out))
+    sessions = json.loads((out / ".partial" / "manifest.json").read_text())["sessions"]
+    assert [s["status"] for s in sessions] == ["interrupted", "running"], sessions  # killed: never closed
     # 3. Resume to the end: the stored groups are not recomputed, and every file equals the reference.
     proc = _paper(out, paper_cache)
     stdout, stderr = proc.communicate(timeout=1200)
@@ -615,7 +621,7 @@ def test_paper_quick_defaults_away_from_the_committed_results():
     ignored = subprocess.run(["git", "check-ignore", "-q", "results/quick/paper/table1.csv"], cwd=REPO)
     assert ignored.returncode in (0, 128)  # 128: not a git checkout (an sdist)
     if ignored.returncode == 0:
-        assert subprocess.run(["git", "check-ignore", "-q", "results/paper/.partial/group-00-x.npz"],
+        assert subprocess.run(["git", "check-ignore", "-q", "results/paper/.partial/chunks/chunk-000000.npz"],
                               cwd=REPO).returncode == 0
 
 
@@ -645,7 +651,7 @@ def test_sigkill_while_writing_the_outputs_leaves_no_torn_file(tmp_path, paper_c
 _CACHE_SCRIPT = """
 import sys
 import jax, jax.numpy as jnp
-from jaxtvfc import resources as _xla_cache
+from jaxtvfc import host as _xla_cache
 _xla_cache.cpu_fingerprint = lambda cpuinfo=None: sys.argv[2]   # pretend to be another CPU
 hits = []
 jax.monitoring.register_event_listener(
@@ -664,7 +670,7 @@ print(where, written, len(hits))
 def test_compile_cache_is_keyed_by_the_cpu(tmp_path, monkeypatch):
     """A process under CPU key a writes the entry into the key's directory and reads it back; the
     directory of another CPU key is another one (JAX reads only the directory it is given)."""
-    from jaxtvfc import resources
+    from jaxtvfc import host
 
     proc = subprocess.run([sys.executable, "-c", _CACHE_SCRIPT, str(tmp_path), "a" * 16], capture_output=True,
                           text=True, timeout=120, cwd=REPO, env=ENV)
@@ -673,8 +679,8 @@ def test_compile_cache_is_keyed_by_the_cpu(tmp_path, monkeypatch):
     assert int(written) == 0 and int(read) >= 1, proc.stdout  # cold, then read back
     dirs = {}
     for key in ("a" * 16, "b" * 16):
-        monkeypatch.setattr(resources, "cpu_fingerprint", lambda cpuinfo=None, key=key: key)
-        dirs[key] = resources.cache_dir(tmp_path)
+        monkeypatch.setattr(host, "cpu_fingerprint", lambda cpuinfo=None, key=key: key)
+        dirs[key] = host.cache_dir(tmp_path)
     assert Path(where) == dirs["a" * 16] and dirs["a" * 16].parent == dirs["b" * 16].parent == tmp_path
     assert dirs["b" * 16] != dirs["a" * 16] and not dirs["b" * 16].exists()
     entries = [p for p in tmp_path.rglob("*") if p.is_file()]
@@ -682,7 +688,7 @@ def test_compile_cache_is_keyed_by_the_cpu(tmp_path, monkeypatch):
 
 
 def test_cpu_fingerprint_and_default_off(monkeypatch):
-    from jaxtvfc import resources as _xla_cache
+    from jaxtvfc import host as _xla_cache
 
     base = "processor\t: 0\nvendor_id\t: X\nmodel name\t: CPU 1\nflags\t\t: sse avx avx2\n\nprocessor\t: 1\n"
     assert _xla_cache.cpu_fingerprint(base) == _xla_cache.cpu_fingerprint(base.replace("sse avx avx2", "avx2 sse avx"))

@@ -4,7 +4,10 @@ r"""Running a sweep: structure groups -> chunks -> the fast batch kernel -> chun
 into chunks (:func:`chunk_plan`), runs the chunks that have no file yet in ``OUT/chunks/`` with
 :func:`jaxtvfc.engine.run` (summary mode) and assembles ``OUT/table.parquet``
 (:mod:`jaxtvfc.sweep.store`). One compiled kernel per (group, chunk size): the last chunk of a
-group is padded to the group's chunk size.
+group is padded to the group's chunk size. The manifest, the resume rule, the interrupt rule and
+the sessions are those of :mod:`jaxtvfc.sweep.session`; :func:`run_table` is the one session of
+a chunked run, shared with the sensitivity sweep (:func:`jaxtvfc.sensitivity.sweep_form.run_gradients`,
+which passes its derivative kernel).
 
 Rows, chunks and noise keys are those of the one chunk pipeline (:mod:`jaxtvfc.sweep.pipeline`,
 shared with the sensitivity sweep): group g's rows are draw-major, chunks are consecutive row

@@ -120,14 +120,14 @@ def _write_npz(path: Path, arrays: dict, metadata: dict) -> None:
 
 
 def _read_npz(path: Path) -> dict:
-    with np.load(path, allow_pickle=False) as z:
+    with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
         return {k: z[k] for k in z.files if k != "__meta__"}
 
 
 def _read_npz_meta(path: Path) -> tuple[int, dict]:
     """``(rows, metadata)``: rows is the leading length the arrays share (0-d arrays aside; -1
     when they disagree, which the resume rule reads as unfinished)."""
-    with np.load(path, allow_pickle=False) as z:
+    with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
         meta = json.loads(str(z["__meta__"]))
         lengths = {z[k].shape[0] for k in z.files if k != "__meta__" and z[k].ndim}
     return (lengths.pop() if len(lengths) == 1 else -1), meta

@@ -16,6 +16,9 @@ r"""The run directory of a sweep: nothing lost, nothing mixed (STYLE G38).
 A chunk's content depends only on (spec, chunk index): a rerun lists the finished chunks
 (:meth:`RunDir.finished`) and runs the rest; the assembled table is the same bit for bit.
 A directory holding another spec (a different hash or precision) is refused, never mixed.
+The manifest, the chunk files, that resume rule and the sessions are those of the one
+resumable-run session (:mod:`jaxtvfc.sweep.session`); :class:`RunDir` adds the spec files and
+the table.
 
 Table columns (:func:`assemble`): ``variant``, ``draw``, ``group``; every swept key as a column
 named by its key (list-valued keys as a string label, the value as written in TOML:
