@@ -19,7 +19,11 @@ from __future__ import annotations
 
 import copy
 import json
+import signal
+import subprocess
+import sys
 import textwrap
+import time
 
 import jax.random as jr
 import numpy as np
@@ -32,7 +36,10 @@ from jaxtvfc.scenario import build_scenario
 from jaxtvfc.sensitivity import sweep_form as gradients
 from jaxtvfc.sweep import spec as specmod
 from jaxtvfc.sweep.session import Interrupted
+from tests.helpers import default_sigint
+from tests.test_session import crash_mid_write, sessions, sigint_mid_chunk, sigint_to_main  # noqa: F401  (a fixture)
 from tests.test_sweep_cli import write_sweep
+from tests.test_sweep_run import ENV, REPO
 
 WRT = "gains.kappa_g,gains.kappa_f,attack[0].bias"
 LABELS = ["gains.kappa_g", "gains.kappa_f", "attack[0].bias[0]", "attack[0].bias[1]"]
@@ -168,6 +175,57 @@ def test_interrupted_run_resumes_to_the_same_table(run, files, tmp_path):
     res = gradients.run_gradients(spec, out, WRT.split(","), OBJECTIVE)
     assert (res.ran, res.skipped) == (2, 4)
     pd.testing.assert_frame_equal(res.table, pd.read_parquet(run / "table.parquet"), check_exact=True)
+
+
+def _resumable(files):
+    spec = specmod.load_spec(files / "spec.toml")
+    return lambda out: gradients.run_gradients(spec, out, WRT.split(","), OBJECTIVE, chunk_size=5)
+
+
+@pytest.mark.usefixtures("sigint_to_main")
+def test_sigint_mid_chunk_then_resume_is_byte_identical(run, files, tmp_path, monkeypatch):
+    """The sweep's interrupt rule, under a real SIGINT, for the sensitivity sweep (tests/test_session.py)."""
+    sigint_mid_chunk(_resumable(files), gradients, "_run_chunk", 6, run, tmp_path / "out", monkeypatch)
+
+
+def test_a_crash_mid_write_loses_nothing(run, files, tmp_path, monkeypatch):
+    """A full disk while a chunk file is written, a torn file, a killed writer's temporary (tests/test_session.py)."""
+    crash_mid_write(_resumable(files), 6, run, tmp_path / "out", monkeypatch)
+
+
+_PAUSED_SENSITIVITY = """
+import sys, time
+import jaxtvfc.sensitivity.sweep_form as sf
+run_chunk = sf._run_chunk
+sf._run_chunk = lambda *a, **k: time.sleep(0.4) or run_chunk(*a, **k)
+from jaxtvfc.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.slow  # a real process under Ctrl-C
+def test_ctrl_c_to_the_sensitivity_command_then_resume(run, files, tmp_path):
+    """``jaxtvfc sensitivity SPEC`` under one SIGINT: the chunk in progress finishes, exit 130 with
+    the resume line, the session ``interrupted``; the resumed table is byte-identical."""
+    out = tmp_path / "out"
+    args = ["sensitivity", str(files / "spec.toml"), "--wrt", WRT, "--objective", OBJECTIVE, "--chunk-size", "5",
+            "--out", str(out)]
+    proc = subprocess.Popen([sys.executable, "-c", _PAUSED_SENSITIVITY, *args], cwd=REPO, env=ENV,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=default_sigint)
+    t0 = time.monotonic()
+    while not ((out / "chunks").is_dir() and any((out / "chunks").glob("chunk-*.parquet"))):
+        assert proc.poll() is None, proc.communicate()[1][-3000:]
+        assert time.monotonic() - t0 < 300, "no chunk within the timeout"
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, err
+    assert "Resume with: jaxtvfc sensitivity" in err and "Traceback" not in err, err
+    last = sessions(out)[-1]
+    assert last["status"] == "interrupted" and 1 <= last["ran"] < 6
+    res = _resumable(files)(out)
+    assert res.skipped == last["ran"]
+    assert (out / "table.parquet").read_bytes() == (run / "table.parquet").read_bytes()
 
 
 @pytest.mark.parametrize("wrt, objective, field, phrase", [

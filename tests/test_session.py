@@ -1,12 +1,15 @@
 """The one resumable-run session (:mod:`jaxtvfc.sweep.session`) under its three users.
 
 The same rules for ``jaxtvfc sweep``, the sensitivity sweep and ``jaxtvfc paper`` (its NPZ
-items): an interruption (a real SIGINT delivered to this process while a chunk runs, or the
-stop event) keeps the finished items and records the session as interrupted, a crash while an
-item file is written loses nothing, and the resumed run's table is byte-identical to an
-uninterrupted one. The real ``jaxtvfc`` subprocesses under SIGINT are in
-``tests/test_sweep_run.py`` (sweep), ``tests/test_reliability.py`` (paper) and at the end here
-(the sensitivity sweep, slow). Reuses the suite's tiny sweep spec (``tests/test_sweep_cli.SPEC``).
+items): an interruption (a real SIGINT delivered to the process while a chunk runs, or the stop
+event) keeps the finished items and records the session as interrupted, a crash while an item
+file is written loses nothing, and the resumed run's table is byte-identical to an uninterrupted
+one. The checks over a chunked run are written once here (:func:`sigint_mid_chunk`,
+:func:`crash_mid_write`) and run by ``tests/test_sweep_run.py`` and
+``tests/test_sensitivity_sweep.py`` on their own module fixtures (their compiled kernels and
+uninterrupted runs); the real ``jaxtvfc`` subprocesses under SIGINT are there too (sweep,
+sensitivity sweep) and in ``tests/test_reliability.py`` (paper). Here: paper's NPZ items and
+the rule that library code installs no signal handler.
 """
 
 from __future__ import annotations
@@ -14,8 +17,6 @@ from __future__ import annotations
 import _thread
 import json
 import signal
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -25,45 +26,6 @@ import pytest
 
 from jaxtvfc.sensitivity import sweep_form
 from jaxtvfc.sweep import pipeline, run, session, store
-from jaxtvfc.sweep.spec import load_spec
-from tests.helpers import default_sigint
-from tests.test_sweep_cli import write_sweep
-from tests.test_sweep_run import ENV, REPO
-
-WRT = ["gains.kappa_g", "gains.kappa_f", "attack[0].bias"]  # tests/test_sensitivity_sweep.py's kernel
-OBJECTIVE = "restoration_window"
-
-
-@pytest.fixture(scope="module")
-def spec_path(tmp_path_factory):
-    return write_sweep(tmp_path_factory.mktemp("session"))
-
-
-def _sweep(spec, out, **kw):
-    return run.run_sweep(spec, out, **kw)  # 2 chunks: one per draw (tests/test_sweep_run.py's kernel)
-
-
-def _sensitivity(spec, out, **kw):
-    return sweep_form.run_gradients(spec, out, WRT, OBJECTIVE, chunk_size=5, **kw)  # 6 chunks: 5, 5, 2 per draw
-
-
-# form -> (run, the module and name of its chunk function, its number of chunks)
-FORMS = {"sweep": (_sweep, pipeline, "run_chunk", 2), "sensitivity": (_sensitivity, sweep_form, "_run_chunk", 6)}
-
-
-@pytest.fixture(scope="module")
-def uninterrupted(spec_path, tmp_path_factory):
-    """Each form's uninterrupted run (its directory)."""
-    tmp = tmp_path_factory.mktemp("uninterrupted")
-    spec = load_spec(spec_path)
-    for name, (fn, _, _, _) in FORMS.items():
-        fn(spec, tmp / name)
-    return tmp
-
-
-def _sessions(out: Path) -> list:
-    return json.loads((out / "manifest.json").read_text())["sessions"]
-
 
 @pytest.fixture
 def sigint_to_main():
@@ -75,13 +37,21 @@ def sigint_to_main():
     signal.signal(signal.SIGINT, previous)
 
 
-@pytest.mark.parametrize("form", list(FORMS))
-def test_sigint_mid_chunk_keeps_finished_chunks_and_the_resume_is_byte_identical(
-        form, spec_path, uninterrupted, tmp_path, monkeypatch, sigint_to_main):
-    """A SIGINT while the second chunk computes: the run raises Interrupted (the chunk dropped),
-    the first chunk's file is kept, the session reads ``interrupted``; the rerun runs the others
-    and writes the same table.parquet bytes as the uninterrupted run."""
-    fn, module, name, n = FORMS[form]
+def sessions(out: Path) -> list:
+    """The sessions of a run directory's manifest."""
+    return json.loads((out / "manifest.json").read_text())["sessions"]
+
+
+def sigint_mid_chunk(fn, module, name: str, n: int, reference: Path, out: Path, monkeypatch) -> None:
+    """A SIGINT while the second chunk computes: ``fn(out)`` raises Interrupted (the chunk
+    dropped), the first chunk's file is kept, the session reads ``interrupted``; the rerun runs
+    the other ``n - 1`` and writes the table.parquet bytes of the uninterrupted run in ``reference``.
+
+    Args:
+        fn: ``out -> result`` (a run with ``ran`` and ``skipped``).
+        module, name: where the run looks up its chunk function (patched to send the signal).
+        n: the run's chunks.
+    """
     original = getattr(module, name)
     calls = []
 
@@ -92,29 +62,25 @@ def test_sigint_mid_chunk_keeps_finished_chunks_and_the_resume_is_byte_identical
             time.sleep(1.0)
         return original(*a, **k)
 
-    spec, out = load_spec(spec_path), tmp_path / form
     monkeypatch.setattr(module, name, chunk)
     with pytest.raises(session.Interrupted) as info:
-        fn(spec, out)
+        fn(out)
     assert (info.value.done, info.value.total, info.value.dropped) == (1, n, True)
     assert isinstance(info.value, KeyboardInterrupt)
-    assert [s["status"] for s in _sessions(out)] == ["interrupted"] and _sessions(out)[0]["ended"]
+    assert [s["status"] for s in sessions(out)] == ["interrupted"] and sessions(out)[0]["ended"]
     assert sorted(p.name for p in (out / "chunks").iterdir()) == ["chunk-000000.parquet"]
     monkeypatch.setattr(module, name, original)
-    res = fn(spec, out)
+    res = fn(out)
     assert (res.ran, res.skipped) == (n - 1, 1)
-    assert [s["status"] for s in _sessions(out)] == ["interrupted", "complete"]
-    assert (out / "table.parquet").read_bytes() == (uninterrupted / form / "table.parquet").read_bytes()
+    assert [s["status"] for s in sessions(out)] == ["interrupted", "complete"]
+    assert (out / "table.parquet").read_bytes() == (reference / "table.parquet").read_bytes()
 
 
-@pytest.mark.parametrize("form", list(FORMS))
-def test_a_crash_mid_write_loses_nothing(form, spec_path, uninterrupted, tmp_path, monkeypatch):
-    """The disk fills while the last chunk's file is written: the run fails (``failed``), the
-    finished files are intact, no temporary or torn file is left; a file torn by a writer that is
-    not atomic, and a killed writer's temporary, are removed and redone by the resume, whose table
-    is byte-identical."""
-    fn, _, _, n = FORMS[form]
-    spec, out = load_spec(spec_path), tmp_path / form
+def crash_mid_write(fn, n: int, reference: Path, out: Path, monkeypatch) -> None:
+    """The disk fills while the last chunk's file is written: ``fn(out)`` fails (``failed``), the
+    finished files are intact and equal the reference's, no temporary or torn file is left; a file
+    torn by a writer that is not atomic, and a killed writer's temporary, are removed and redone by
+    the resume, whose table is byte-identical to the reference's."""
     write, last = store.write_parquet, f"chunk-{n - 1:06d}.parquet"
 
     def full_disk(path, df, metadata=None):
@@ -126,20 +92,20 @@ def test_a_crash_mid_write_loses_nothing(form, spec_path, uninterrupted, tmp_pat
 
     monkeypatch.setattr(store, "write_parquet", full_disk)
     with pytest.raises(OSError, match="No space"):
-        fn(spec, out)
+        fn(out)
     monkeypatch.setattr(store, "write_parquet", write)
-    assert [s["status"] for s in _sessions(out)] == ["failed"]
+    assert [s["status"] for s in sessions(out)] == ["failed"]
     files = sorted(p.name for p in (out / "chunks").iterdir())
     assert files == [f"chunk-{i:06d}.parquet" for i in range(n - 1)], files  # whole files only
-    ref = uninterrupted / form / "chunks"
+    ref = reference / "chunks"
     assert all((out / "chunks" / f).read_bytes() == (ref / f).read_bytes() for f in files)
     torn = (ref / "chunk-000000.parquet").read_bytes()
     (out / "chunks" / "chunk-000000.parquet").write_bytes(torn[: len(torn) // 2])  # a torn file
     (out / "chunks" / f".{last}.abc.tmp").write_bytes(b"killed mid-write")
-    res = fn(spec, out)
+    res = fn(out)
     assert (res.ran, res.skipped) == (2, n - 2)
     assert not [p for p in out.rglob("*.tmp")]
-    assert (out / "table.parquet").read_bytes() == (uninterrupted / form / "table.parquet").read_bytes()
+    assert (out / "table.parquet").read_bytes() == (reference / "table.parquet").read_bytes()
 
 
 # --- the session itself, with paper's NPZ items ----------------------------------------------------------
@@ -204,40 +170,3 @@ def test_library_code_installs_no_signal_handler_and_never_exits():
     for mod in (session, run, pipeline, store, sweep_form, paper):
         src = inspect.getsource(mod)
         assert "signal.signal" not in src and "os._exit" not in src and "sys.exit" not in src, mod.__name__
-
-
-# --- a real process: jaxtvfc sensitivity under Ctrl-C ------------------------------------------------
-
-_PAUSED_SENSITIVITY = """
-import sys, time
-import jaxtvfc.sensitivity.sweep_form as sf
-run_chunk = sf._run_chunk
-sf._run_chunk = lambda *a, **k: time.sleep(0.4) or run_chunk(*a, **k)
-from jaxtvfc.cli import main
-sys.exit(main(sys.argv[1:]))
-"""
-
-
-@pytest.mark.slow  # a real process under Ctrl-C
-def test_ctrl_c_to_the_sensitivity_command_then_resume(spec_path, uninterrupted, tmp_path):
-    """``jaxtvfc sensitivity SPEC`` under one SIGINT: the chunk in progress finishes, exit 130 with
-    the resume line, the session ``interrupted``; the resumed table is byte-identical."""
-    out = tmp_path / "out"
-    args = ["sensitivity", str(spec_path), "--wrt", ",".join(WRT), "--objective", OBJECTIVE, "--chunk-size", "5",
-            "--out", str(out)]
-    proc = subprocess.Popen([sys.executable, "-c", _PAUSED_SENSITIVITY, *args], cwd=REPO, env=ENV,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=default_sigint)
-    t0 = time.monotonic()
-    while not ((out / "chunks").is_dir() and any((out / "chunks").glob("chunk-*.parquet"))):
-        assert proc.poll() is None, proc.communicate()[1][-3000:]
-        assert time.monotonic() - t0 < 300, "no chunk within the timeout"
-        time.sleep(0.01)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=300)
-    assert proc.returncode == 130, err
-    assert "Resume with: jaxtvfc sensitivity" in err and "Traceback" not in err, err
-    last = _sessions(out)[-1]
-    assert last["status"] == "interrupted" and 1 <= last["ran"] < 6
-    res = _sensitivity(load_spec(spec_path), out)
-    assert res.skipped == last["ran"]
-    assert (out / "table.parquet").read_bytes() == (uninterrupted / "sensitivity" / "table.parquet").read_bytes()

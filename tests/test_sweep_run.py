@@ -41,9 +41,10 @@ import jaxtvfc
 from jaxtvfc import cli
 from jaxtvfc.errors import SweepError
 from jaxtvfc.scenario import build_scenario
-from jaxtvfc.sweep import run, store
+from jaxtvfc.sweep import pipeline, run, store
 from jaxtvfc.sweep.spec import _point_indices, load_spec, plan, variant_document
 from tests.helpers import default_sigint
+from tests.test_session import crash_mid_write, sigint_mid_chunk, sigint_to_main  # noqa: F401  (a fixture)
 from tests.test_sweep_cli import SPEC, write_sweep
 
 REPO = Path(__file__).resolve().parents[1]
@@ -206,6 +207,19 @@ def test_stop_event_then_resume(specs, reference, tmp_path):
     res = run.run_sweep(spec, tmp_path)
     assert (res.ran, res.skipped, res.chunk_sizes) == (1, 1, (12,))
     _same(res.table, reference["plain"].table)
+
+
+@pytest.mark.usefixtures("sigint_to_main")
+def test_sigint_mid_chunk_then_resume_is_byte_identical(specs, reference, tmp_path, monkeypatch):
+    """The session's interrupt rule under a real SIGINT (tests/test_session.py)."""
+    sigint_mid_chunk(lambda out: run.run_sweep(load_spec(specs["plain"]), out), pipeline, "run_chunk", 2,
+                     reference["plain"].out, tmp_path / "out", monkeypatch)
+
+
+def test_a_crash_mid_write_loses_nothing(specs, reference, tmp_path, monkeypatch):
+    """A full disk while a chunk file is written, a torn file, a killed writer's temporary (tests/test_session.py)."""
+    crash_mid_write(lambda out: run.run_sweep(load_spec(specs["plain"]), out), 2, reference["plain"].out,
+                    tmp_path / "out", monkeypatch)
 
 
 # --- real processes, real signals ---------------------------------------------------------------------

@@ -395,12 +395,10 @@ def run_gradients(
         objective: one of :data:`jaxtvfc.sensitivity.OBJECTIVES`.
         temperature: T of ``soft_min_index``.
         mode: ``"auto"`` (:func:`jaxtvfc.sensitivity.choose_mode`), ``"forward"`` or ``"reverse"``.
-        chunk_size: rows per chunk (default: the largest that fits ``memory``).
-        memory: memory budget in bytes (default: half the available memory).
-        force: delete a previous run in ``out`` and start over.
-        csv: also write ``table.csv``.
-        check_fd: add the central-difference check (``fd.parquet``).
-        fd_points: rows it checks (0: every row).
+        chunk_size, memory: rows per chunk (default: the largest that fits ``memory`` bytes, by
+            default half the available memory).
+        force, csv: start over (deleting a previous run in ``out``); also write ``table.csv``.
+        check_fd, fd_points: the central-difference check at ``fd_points`` rows (0: all), ``fd.parquet``.
         stop, command, overrides, max_chunks: as :func:`jaxtvfc.sweep.run.run_sweep`'s.
 
     Returns:
@@ -414,7 +412,7 @@ def run_gradients(
     """
     import jaxtvfc.sensitivity.derivatives as S
 
-    t0 = time.perf_counter()
+    t0 = time.perf_counter()  # the checks first, then the directory, then the plan
     _check_options(spec, objective, mode, temperature)
     keys, rd = list(wrt), store.RunDir(out)
     run_hash = _run_hash(spec, keys, objective, temperature, mode)
@@ -427,7 +425,6 @@ def run_gradients(
     ckpt = "nested" if used == "reverse" else None
     K = int(manifest["chunk_size"]) if manifest is not None else _chunk_size(pl, used, len(labels), chunk_size, memory)
     ctx = pipeline.SweepContext.build(spec, K, pl)
-
     sens = dict(objective=objective, wrt=keys, inputs=list(labels), mode=used, checkpoint=ckpt,
                 temperature=float(temperature), columns=column_names(labels), fd=None)
     manifest = session.begin(rd, manifest, pipeline.chunk_records(ctx), lambda: rd.write_spec(spec, spec.text) or (
@@ -444,9 +441,8 @@ def run_gradients(
     box: dict[str, Any] = {"fd": None}  # the check's table, for the result
     meta = dict(spec_hash=run_hash, name=spec.name, seed=spec.seed, noise=spec.noise, kind=_KIND,
                 objective=objective, precision=manifest["precision"], jaxtvfc=manifest["versions"]["jaxtvfc"])
-    res = runmod.run_table(
-        ctx, rd, manifest, run_hash,
-        lambda ctx, c: _run_chunk(ctx, c, inputs, rows, objective, used, temperature, labels),
-        table_meta=meta, csv=csv, devices=1, stop=stop, max_chunks=max_chunks, finish=finish)
+    res = runmod.run_table(ctx, rd, manifest, run_hash,
+                           lambda ctx, c: _run_chunk(ctx, c, inputs, rows, objective, used, temperature, labels),
+                           table_meta=meta, csv=csv, devices=1, stop=stop, max_chunks=max_chunks, finish=finish)
     return GradientResult(rd.path, res.table, box["fd"], used, ckpt, labels, res.n_chunks, res.ran, res.skipped,
                           time.perf_counter() - t0, K)

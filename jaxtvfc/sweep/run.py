@@ -70,6 +70,7 @@ __all__ = [
     "plan_memory",
     "max_chunk",
     "resolve_devices",
+    "run_chunks",
     "chunk_sizes",
     "describe_chunk_sizes",
     "new_manifest",
@@ -381,6 +382,17 @@ def run_table(ctx: SweepContext, rd: store.RunDir, manifest: dict, run_hash: str
     return TableRun(table, len(ctx.chunks), s.ran, len(s.done))
 
 
+def run_chunks(ctx: SweepContext, todo: list[dict], write: Callable[[dict, Any], None], *,
+               devices: Optional[Sequence] = None) -> int:
+    """Run ``todo`` chunks here, one after another, with the kernel of every local sweep session
+    (:func:`jaxtvfc.sweep.pipeline.run_chunk`, sharded over ``devices``), handing each table to
+    ``write(chunk, table)``: no session, no files (what ``jaxtvfc bench`` times). Returns the
+    number of chunks run."""
+    for c in todo:
+        write(c, pipeline.run_chunk(ctx, c, devices))
+    return len(todo)
+
+
 def _other_sweep(manifest: dict, spec: SweepSpec, out) -> str:
     return (f"{out} holds another sweep (spec hash {manifest.get('spec_hash')}, this spec {spec.digest()}): the "
             "spec, its base or an override changed. --force starts over (deleting its results), or pick another --out")
@@ -456,8 +468,9 @@ def run_sweep(
     devs = resolve_devices(devices) if executor == "local" else None
     check_counts(spec, memory)  # sizes from the counts, before any variant is built
     pl = plan(spec)
-    for line in pl.warnings if warn is not None else ():
-        warn(line)
+    if warn is not None:
+        for line in pl.warnings:
+            warn(line)
     ctx = SweepContext.build(spec, _chunk_size(manifest, chunk_size, pl, memory), pl)
 
     def start() -> dict:

@@ -116,7 +116,7 @@ def _write_npz(path: Path, arrays: dict, metadata: dict) -> None:
     data = {k: np.asarray(v) for k, v in arrays.items()}
     data["__meta__"] = np.array(json.dumps(metadata, sort_keys=True))
     with io.atomic_path(path) as tmp, open(tmp, "wb") as fh:
-        np.savez(fh, **data)
+        np.savez(fh, allow_pickle=False, **data)
 
 
 def _read_npz(path: Path) -> dict:
@@ -362,8 +362,8 @@ class Session:
         self.done = rd.finished(manifest["chunks"], run_hash)
         todo = [c for c in items if c["index"] not in self.done]
         self.todo = todo if max_items is None else todo[:max_items]
-        self.entry = dict(started=io.now(), ended=None, executor=executor, devices=devices,
-                          skipped=len(self.done), ran=0, status="running")
+        self.entry: dict[str, Any] = dict(started=io.now(), ended=None, executor=executor, devices=devices,
+                                          skipped=len(self.done), ran=0, status="running")
         self._guarded = False
         manifest.setdefault("sessions", []).append(self.entry)
         rd.write_manifest(manifest)
