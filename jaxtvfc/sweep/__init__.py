@@ -4,6 +4,8 @@
   Params (:func:`load_spec`, :func:`plan`).
 * :mod:`jaxtvfc.sweep.run`: run or resume a sweep in chunks (:func:`run_sweep`, :func:`dry_run`),
   locally, over local devices or on a Dask cluster.
+* :mod:`jaxtvfc.sweep.session`: the one resumable-run session (manifest, resume rule, interrupt
+  rule, sessions, the worker-thread runner) of ``sweep``, the sensitivity sweep and ``paper``.
 * :mod:`jaxtvfc.sweep.store`: the run directory (spec, resolved spec, manifest, chunk files,
   ``table.parquet``).
 
