@@ -4,7 +4,7 @@
   value, derivative and elasticity per key (:func:`jaxtvfc.sensitivity.local.local_sensitivity`);
   with a sweep spec instead of a scenario (a file with a ``[sweep]`` table), the same at every
   row of the sweep's grid, written as a sweep run directory (``--out``) that ``jaxtvfc table``
-  and ``jaxtvfc heatmap`` read (:mod:`jaxtvfc.sensitivity.gradients`);
+  and ``jaxtvfc heatmap`` read (:mod:`jaxtvfc.sensitivity.sweep_form`);
 * ``jaxtvfc attack-search SCENARIO --agent 1 --budget B --stealth 0.9``: the worst GPS bias
   profile the detector cannot see, or ``--numbers KEY=LO:HI`` the scenario's own attack numbers
   (:mod:`jaxtvfc.sensitivity.attack_report`).
@@ -138,8 +138,9 @@ def _run_sweep_form(args) -> int:
     import sys
 
     from jaxtvfc.errors import ScenarioError
-    import jaxtvfc.sensitivity.gradients as gradients
+    import jaxtvfc.sensitivity.sweep_form as sweep_form
     import jaxtvfc.sweep.run as runmod
+    from jaxtvfc.cli.sweep import run_interruptible
 
     for flag, value in (("--json", args.json), ("--plot", args.plot), ("--seeds", args.seeds),
                         ("--seed", args.seed)):
@@ -164,14 +165,14 @@ def _run_sweep_form(args) -> int:
     args._resume_hint = f"finished chunks are kept; resume with: {resume}"  # read by cli.main on a signal
 
     def work(stop):
-        return gradients.run_gradients(
+        return sweep_form.run_gradients(
             spec, out, keys, args.objective, temperature=args.temperature, mode=args.mode,
             chunk_size=args.chunk_size, memory=memory, force=args.force, csv=args.csv, check_fd=args.check_fd,
-            fd_points=gradients.FD_POINTS if args.fd_points is None else args.fd_points, stop=stop,
+            fd_points=sweep_form.FD_POINTS if args.fd_points is None else args.fd_points, stop=stop,
             command=argv, overrides=args.overrides)
 
     try:
-        res = runmod.run_interruptible(work, lambda: f"Resume with: {resume}")
+        res = run_interruptible(work, lambda: f"Resume with: {resume}")
     except runmod.Interrupted as err:
         print(f"{err}; finished chunks are kept in {out}/chunks.\nResume with: {resume}", file=sys.stderr)
         return 130

@@ -5,7 +5,7 @@
   (forward or reverse mode, checked by central differences).
 * :mod:`jaxtvfc.sensitivity.local`: the scenario form: value, derivatives, elasticities and their
   intervals over noise draws at one scenario (``jaxtvfc sensitivity SCENARIO``).
-* :mod:`jaxtvfc.sensitivity.gradients`: the sweep form: objective and derivatives at every row of
+* :mod:`jaxtvfc.sensitivity.sweep_form`: the sweep form: objective and derivatives at every row of
   a sweep, resumable, into a run directory like a sweep's.
 * :mod:`jaxtvfc.sensitivity.attack_search`: the worst attack within a budget (optax, projected);
   :mod:`jaxtvfc.sensitivity.attack_report`: the search as ``jaxtvfc attack-search``'s report.

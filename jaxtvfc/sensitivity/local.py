@@ -2,7 +2,7 @@ r"""The scenario form of the sensitivity: one objective's value, derivatives, el
 their intervals over noise draws at one scenario, with an optional central-difference check.
 
 :func:`local_sensitivity` is what ``jaxtvfc sensitivity SCENARIO.toml --wrt KEY,KEY`` computes
-(the sweep form, at every row of a sweep, is :mod:`jaxtvfc.sensitivity.gradients`). For the
+(the sweep form, at every row of a sweep, is :mod:`jaxtvfc.sensitivity.sweep_form`). For the
 scalar inputs :math:`p` of the keys (:func:`~jaxtvfc.sensitivity.derivatives.resolve_keys`) and
 ``seeds`` noise draws :math:`s` (:func:`jaxtvfc.engine.seed_keys`, the engine's Monte Carlo keys)
 it reports per input

@@ -4,11 +4,13 @@
   Params (:func:`load_spec`, :func:`plan`).
 * :mod:`jaxtvfc.sweep.run`: run or resume a sweep in chunks (:func:`run_sweep`, :func:`dry_run`),
   locally, over local devices or on a Dask cluster.
+* :mod:`jaxtvfc.sweep.session`: the one resumable-run session (manifest, resume rule, interrupt
+  rule, sessions, the worker-thread runner) of ``sweep``, the sensitivity sweep and ``paper``.
 * :mod:`jaxtvfc.sweep.store`: the run directory (spec, resolved spec, manifest, chunk files,
   ``table.parquet``).
 
 Derivatives at every row of a sweep (the sweep form of ``jaxtvfc sensitivity``) live above this
-layer, in :mod:`jaxtvfc.sensitivity.gradients`; the commands in :mod:`jaxtvfc.cli.sweep`.
+layer, in :mod:`jaxtvfc.sensitivity.sweep_form`; the commands in :mod:`jaxtvfc.cli.sweep`.
 
 Aggregates and figures of a finished sweep: ``jaxtvfc.analysis.sweep_tables`` and
 ``jaxtvfc.analysis.sweep_plots``.
