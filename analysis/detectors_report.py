@@ -1,4 +1,4 @@
-"""Figures and tables of the detectors x attacks study (:mod:`analysis.detectors_study`).
+"""Figures and tables of the detectors x attacks study (:mod:`jaxtvfc.analysis.detectors_study`).
 
 ``python -m jaxtvfc.analysis.detectors_report results/detectors`` rewrites the figures and
 ``tables.md`` from ``roc.json.gz`` and ``restoration.json.gz`` (no simulation).
@@ -106,98 +106,120 @@ def roc_envelope(fa, pd):
     return np.maximum.accumulate(np.asarray(fa)[order]), np.maximum.accumulate(np.asarray(pd)[order])
 
 
-def draw_figures(out: Path, pts, mags, number, rest_rows, op) -> None:
-    """``roc.png``, ``delays.png`` and ``restoration.png`` in the shipped style (7.2 in wide)."""
-    from jaxtvfc.analysis.style import PALETTE, context
+_STYLES = (":", "--", "-")
+_MARKERS = ("v", "s", "o")
 
+
+def _colors() -> dict:
+    from jaxtvfc.views.style import PALETTE
+
+    return dict(zip(DET_ORDER, PALETTE[:4]))
+
+
+def _roc_figure(out: Path, pts, mags, number) -> None:
+    """``roc.png``: ROC curves, one panel per attack kind; the sixth slot holds the legend."""
     import matplotlib.pyplot as plt
     from matplotlib.lines import Line2D
 
-    colors = dict(zip(DET_ORDER, PALETTE[:4]))
-    styles = (":", "--", "-")
-    markers = ("v", "s", "o")
+    colors, styles, markers = _colors(), _STYLES, _MARKERS
+    fig, grid = plt.subplots(2, 3, figsize=(7.2, 4.8), sharey=True, layout="constrained")
+    axes = grid.ravel()
+    for ax, att in zip(axes, ATT_ORDER):
+        for det in DET_ORDER:
+            for m, ls, mk in zip(sorted(mags[att]), styles, markers):
+                _, fa, pd, se, _ = pts[(det, att, m)]
+                fa = np.maximum(fa, 1e-6)
+                ax.plot(fa, pd, mk, color=colors[det], ms=2.5, alpha=0.45, mew=0)
+                efa, epd = roc_envelope(fa, pd)
+                ax.step(efa, epd, ls, where="post", color=colors[det], lw=1.0)
+        ax.set_xscale("log")
+        ax.set_xlim(8e-7, 1.2)
+        ax.set_ylim(-0.03, 1.03)
+        ax.set_title(f"{att}\n{number[att]} = " + ", ".join(f"{m:g}" for m in sorted(mags[att]))
+                     + f" {UNITS[number[att]]}", fontsize=7)
+        ax.set_xlabel("false alarms per agent-step (H0)")
+    for ax in grid[:, 0]:
+        ax.set_ylabel("P(detected within 1 s)")
+    leg_ax = axes[-1]
+    leg_ax.axis("off")
+    handles = [Line2D([], [], color=colors[d], lw=1.4, label=d) for d in DET_ORDER]
+    handles += [Line2D([], [], color="0.3", ls=ls, marker=mk, ms=3, lw=1.0, label=f"{name} magnitude")
+                for ls, mk, name in zip(styles, markers, ("small", "middle", "large"))]
+    leg_ax.legend(handles=handles, loc="center", frameon=False, fontsize=7,
+                  title="colour: detector; line: magnitude\nmarkers: measured points; lines: their\n"
+                        "monotone envelope (rates < 1e-6 at 1e-6)")
+    save_figure(fig, out / "roc.png", dpi=200)
+    plt.close(fig)
+
+
+def _delays_figure(out: Path, pts, mags, number, op) -> None:
+    """``delays.png``: the delays at each detector's operating point, middle magnitude."""
+    import matplotlib.pyplot as plt
+
+    colors = _colors()
+    # Delays at each detector's operating point (pooled FA <= 1e-3), middle magnitude.
+    fig, grid = plt.subplots(2, 3, figsize=(7.2, 4.2), layout="constrained")
+    axes = grid.ravel()
+    for ax, att in zip(axes, ATT_ORDER):
+        m = sorted(mags[att])[1]
+        data = []
+        for det in DET_ORDER:
+            rows = pts[(det, att, m)][4][op[det][0]]
+            d = [r["delay"] for r in rows if r["delay"] >= 0]
+            data.append(d if d else [np.nan])
+        bp = ax.boxplot(data, showfliers=True, patch_artist=True, widths=0.6, medianprops={"color": "k"})
+        for patch, det in zip(bp["boxes"], DET_ORDER):
+            patch.set_facecolor(colors[det])
+            patch.set_alpha(0.5)
+        ax.set_xticks(range(1, len(DET_ORDER) + 1), DET_ORDER)
+        ax.set_title(f"{att} {m:g} {UNITS[number[att]]}")
+        ax.set_ylabel("detection delay [s]")
+    axes[-1].axis("off")
+    axes[-1].text(0.5, 0.5, "at each detector's operating point\n(attack-free false alarms <= 1e-3\n"
+                  "per agent-step), middle magnitude;\ndraws never detected are left out",
+                  ha="center", va="center", fontsize=7, transform=axes[-1].transAxes)
+    save_figure(fig, out / "delays.png", dpi=200)
+    plt.close(fig)
+
+
+def _restoration_figure(out: Path, mags, number, rest_rows) -> None:
+    """``restoration.png``: restoration under ``cl_gain`` per detector and magnitude."""
+    import matplotlib.pyplot as plt
+
+    colors = _colors()
+    racc = defaultdict(list)
+    for r in rest_rows:
+        racc[(r["detector"], r["attack"], r["magnitude"])].append(r)
+    fig, grid = plt.subplots(2, 3, figsize=(7.2, 4.2), layout="constrained")
+    axes = grid.ravel()
+    for ax, att in zip(axes, ATT_ORDER):
+        ms = sorted(mags[att])
+        w = 0.2
+        for j, det in enumerate(DET_ORDER):
+            v = [np.mean([r["restoration"] for r in racc[(det, att, m)]]) for m in ms]
+            ax.bar(np.arange(len(ms)) + (j - 1.5) * w, v, w, color=colors[det], label=det)
+        ax.set_xticks(range(len(ms)), [f"{m:g}" for m in ms])
+        ax.set_title(f"{att} ({UNITS[number[att]]})")
+        ax.set_ylabel("restoration $R_s$ [s]")
+    axes[-1].axis("off")
+    axes[-1].legend(*axes[0].get_legend_handles_labels(), loc="center", frameon=False,
+                    title="mode cl_gain, mean over draws")
+    save_figure(fig, out / "restoration.png", dpi=200)
+    plt.close(fig)
+
+
+def draw_figures(out: Path, pts, mags, number, rest_rows, op) -> None:
+    """``roc.png``, ``delays.png`` and ``restoration.png`` in the shipped style (7.2 in wide)."""
+    from jaxtvfc.views.style import context
+
     with context():
-        # ROC curves: one panel per attack kind; the sixth slot holds the legend.
-        fig, grid = plt.subplots(2, 3, figsize=(7.2, 4.8), sharey=True, layout="constrained")
-        axes = grid.ravel()
-        for ax, att in zip(axes, ATT_ORDER):
-            for det in DET_ORDER:
-                for m, ls, mk in zip(sorted(mags[att]), styles, markers):
-                    _, fa, pd, se, _ = pts[(det, att, m)]
-                    fa = np.maximum(fa, 1e-6)
-                    ax.plot(fa, pd, mk, color=colors[det], ms=2.5, alpha=0.45, mew=0)
-                    efa, epd = roc_envelope(fa, pd)
-                    ax.step(efa, epd, ls, where="post", color=colors[det], lw=1.0)
-            ax.set_xscale("log")
-            ax.set_xlim(8e-7, 1.2)
-            ax.set_ylim(-0.03, 1.03)
-            ax.set_title(f"{att}\n{number[att]} = " + ", ".join(f"{m:g}" for m in sorted(mags[att]))
-                         + f" {UNITS[number[att]]}", fontsize=7)
-            ax.set_xlabel("false alarms per agent-step (H0)")
-        for ax in grid[:, 0]:
-            ax.set_ylabel("P(detected within 1 s)")
-        leg_ax = axes[-1]
-        leg_ax.axis("off")
-        handles = [Line2D([], [], color=colors[d], lw=1.4, label=d) for d in DET_ORDER]
-        handles += [Line2D([], [], color="0.3", ls=ls, marker=mk, ms=3, lw=1.0, label=f"{name} magnitude")
-                    for ls, mk, name in zip(styles, markers, ("small", "middle", "large"))]
-        leg_ax.legend(handles=handles, loc="center", frameon=False, fontsize=7,
-                      title="colour: detector; line: magnitude\nmarkers: measured points; lines: their\n"
-                            "monotone envelope (rates < 1e-6 at 1e-6)")
-        save_figure(fig, out / "roc.png", dpi=200)
-        plt.close(fig)
-
-        # Delays at each detector's operating point (pooled FA <= 1e-3), middle magnitude.
-        fig, grid = plt.subplots(2, 3, figsize=(7.2, 4.2), layout="constrained")
-        axes = grid.ravel()
-        for ax, att in zip(axes, ATT_ORDER):
-            m = sorted(mags[att])[1]
-            data = []
-            for det in DET_ORDER:
-                rows = pts[(det, att, m)][4][op[det][0]]
-                d = [r["delay"] for r in rows if r["delay"] >= 0]
-                data.append(d if d else [np.nan])
-            bp = ax.boxplot(data, showfliers=True, patch_artist=True, widths=0.6, medianprops={"color": "k"})
-            for patch, det in zip(bp["boxes"], DET_ORDER):
-                patch.set_facecolor(colors[det])
-                patch.set_alpha(0.5)
-            ax.set_xticks(range(1, len(DET_ORDER) + 1), DET_ORDER)
-            ax.set_title(f"{att} {m:g} {UNITS[number[att]]}")
-            ax.set_ylabel("detection delay [s]")
-        axes[-1].axis("off")
-        axes[-1].text(0.5, 0.5, "at each detector's operating point\n(attack-free false alarms <= 1e-3\n"
-                      "per agent-step), middle magnitude;\ndraws never detected are left out",
-                      ha="center", va="center", fontsize=7, transform=axes[-1].transAxes)
-        save_figure(fig, out / "delays.png", dpi=200)
-        plt.close(fig)
-
-        # Restoration under cl_gain.
-        racc = defaultdict(list)
-        for r in rest_rows:
-            racc[(r["detector"], r["attack"], r["magnitude"])].append(r)
-        fig, grid = plt.subplots(2, 3, figsize=(7.2, 4.2), layout="constrained")
-        axes = grid.ravel()
-        for ax, att in zip(axes, ATT_ORDER):
-            ms = sorted(mags[att])
-            w = 0.2
-            for j, det in enumerate(DET_ORDER):
-                v = [np.mean([r["restoration"] for r in racc[(det, att, m)]]) for m in ms]
-                ax.bar(np.arange(len(ms)) + (j - 1.5) * w, v, w, color=colors[det], label=det)
-            ax.set_xticks(range(len(ms)), [f"{m:g}" for m in ms])
-            ax.set_title(f"{att} ({UNITS[number[att]]})")
-            ax.set_ylabel("restoration $R_s$ [s]")
-        axes[-1].axis("off")
-        axes[-1].legend(*axes[0].get_legend_handles_labels(), loc="center", frameon=False,
-                        title="mode cl_gain, mean over draws")
-        save_figure(fig, out / "restoration.png", dpi=200)
-        plt.close(fig)
+        _roc_figure(out, pts, mags, number)
+        _delays_figure(out, pts, mags, number, op)
+        _restoration_figure(out, mags, number, rest_rows)
 
 
 def write(out: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-
+    """Rewrite the figures and ``tables.md`` of the study's folder ``out`` from its data files."""
     roc_rows, rest_rows = _load(out)
     pts = roc_points(roc_rows)
     mags = defaultdict(set)

@@ -1,4 +1,4 @@
-"""Detectors x attacks (issue 13): ROC curves, detection delays and restoration under ``cl_gain``.
+"""Detectors x attacks: ROC curves, detection delays and restoration under ``cl_gain``.
 
 Reproduce (a few minutes on 2 cores; writes ``results/detectors/``)::
 
@@ -7,7 +7,9 @@ Reproduce (a few minutes on 2 cores; writes ``results/detectors/``)::
 The study runs on the batch engine directly (:func:`jaxtvfc.engine.run`, independent
 noise per variant): the sweep layer (``jaxtvfc sweep``) was still being built when it was written.
 The scenarios are the specs in ``sweeps/detectors/`` (``base.toml`` + the grids below, which the
-spec files restate for the sweep layer).
+spec files restate for the sweep layer), read through the package data
+(:func:`jaxtvfc.io.sweeps_dir`: the checkout's ``sweeps/`` or an installed wheel's
+``jaxtvfc/data/``). Importing the module changes nothing; :func:`main` turns on float64.
 
 * **ROC** (mode ``none``, no twin, 10 s, agent 1 attacked from 3 s): for each detector a threshold
   grid (the chi-square quantiles of ``ALPHAS``, their KL equivalents, CUSUM thresholds ``CUSUM_H``)
@@ -43,18 +45,16 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+import scipy.stats
 
-jax.config.update("jax_enable_x64", True)
+import jaxtvfc
+from jaxtvfc import engine
 
-import jax.numpy as jnp  # noqa: E402
-import jax.random as jr  # noqa: E402
-import numpy as np  # noqa: E402
-
-import jaxtvfc  # noqa: E402
-import scipy.stats  # noqa: E402
-from jaxtvfc import engine  # noqa: E402
-
-SPEC_DIR = Path(__file__).resolve().parents[1] / "sweeps" / "detectors"
+SPECS = "detectors"
+"""The study's folder of the shipped scenario files (:func:`spec_dir`)."""
 DETECTORS = ("kl", "nis", "nis_window", "cusum")
 ALPHAS = (1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 3e-2, 1e-1)
 CUSUM_H = (100.0, 60.0, 40.0, 30.0, 20.0, 14.0, 10.0, 6.0)
@@ -76,8 +76,18 @@ FA_RUNS = 64
 FA_SETTINGS = (("off", "none", False), ("on", "none", True), ("on, cl", "cl", True))  # (name, mode, rejecting)
 
 
+def spec_dir() -> Path:
+    """``sweeps/detectors`` of the checkout or ``jaxtvfc/data/detectors`` of an installed wheel."""
+    from jaxtvfc.io import sweeps_dir
+
+    return sweeps_dir() / SPECS
+
+
 def _doc(mode: str, duration: float, twin: bool, t_on: float, t_off: float, kind: str) -> dict:
-    doc = jaxtvfc.scenario.read_toml(SPEC_DIR / "base.toml")[0]
+    """The study's base scenario (``base.toml``) in one mode, window and detector."""
+    from jaxtvfc.io import scenario_file
+
+    doc = jaxtvfc.scenario.read_toml(scenario_file(f"{SPECS}/base.toml"))[0]
     doc = copy.deepcopy(doc)
     doc["scenario"].update(mode=mode, duration=duration, reference_twin=twin, record_every=0,
                            attack_walk=True, replay_buffer=101, attack_stealth=True)
@@ -224,6 +234,7 @@ def main(argv=None) -> None:
     from jaxtvfc.resources import configure_process
 
     configure_process()  # one host device per core and the SIMD width, before JAX's backend starts
+    jax.config.update("jax_enable_x64", True)  # the study's numbers are float64 (never at import)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()

@@ -1,4 +1,4 @@
-r"""The index's own fluctuation, the yardstick of the dip-significance gate (issue 28 item 4).
+r"""The index's own fluctuation, the yardstick of the dip-significance gate.
 
 ``metrics.dip_min_depth`` (default 0.01) gates ``irm`` and ``recovery_rate``: a dip whose depth
 ``Q(t_d) - min Q`` is below it gets NaN. This measures how deep a "dip" the noise alone digs: the

@@ -1,9 +1,9 @@
-"""The mechanisms study (issue 31.6): detectors x attack zoo, from the sweep's table.
+"""The mechanisms study: detectors x attack zoo, from the sweep's table.
 
     jaxtvfc sweep sweeps/studies/mechanisms.toml --out results/sweeps/mechanisms
     python -m analysis.mechanisms results/sweeps/mechanisms --out results/mechanisms
 
-Reads the sweep's ``table.parquet`` (public: :func:`analysis.sweep_tables.load`), aggregates each
+Reads the sweep's ``table.parquet`` (public: :func:`jaxtvfc.views.table.load`), aggregates each
 (attack, detector) cell over its draws with :func:`jaxtvfc.tables.mean_interval` (mean and 95 %
 Student-t interval of the mean; the detected fraction with Wilson's 95 % score interval), and writes ``tables.md`` (every metric with its interval) and
 ``mechanisms.png`` (which detector wins where: the mean restoration loss R_s per cell, the lowest
@@ -70,13 +70,11 @@ def markdown(c: dict, attacks: list) -> str:
 
 def figure(c: dict, attacks: list, path: Path) -> None:
     """Mean restoration loss per (attack, detector); the lowest of each attack outlined."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.patches import Rectangle
 
-    from . import style
+    from jaxtvfc.views import style
+    from jaxtvfc.views.figure import save_figure
 
     with style.context():
         R = np.array([[c[(a, d, "restoration")][0] for d in DETECTORS] for a in attacks])
@@ -96,8 +94,6 @@ def figure(c: dict, attacks: list, path: Path) -> None:
         fig.colorbar(im, ax=ax, label="mean restoration loss R_s [s]")
         ax.set_title("Which detector wins where (lower R_s is better; outlined: lowest; % = detected)", fontsize=8)
         fig.tight_layout()
-        from .sweep_plots import save_figure
-
         save_figure(fig, path)  # PNG + PDF, deterministic bytes, the style's width, title tagged
         plt.close(fig)
 
@@ -108,7 +104,7 @@ def main(argv=None) -> None:
     ap.add_argument("run", help="the sweep's run directory (results/sweeps/mechanisms)")
     ap.add_argument("--out", default="results/mechanisms")
     args = ap.parse_args(argv)
-    from .sweep_tables import load
+    from jaxtvfc.views.table import load
 
     table, _ = load(args.run)
     attacks = list(dict.fromkeys(table["attack[0].kind"]))

@@ -81,6 +81,45 @@ class _Sys:
         self.div = np.zeros(p["kappa_f"].shape, bool)
 
 
+def _integrate(cfg, p, s: _Sys, u, h, xhat, info, vel, kappa):
+    """Saturate, actuate and integrate ``u``; commit the new state of the systems that did not
+    diverge (updates ``s`` in place); returns the divergence flags before this step."""
+    dt = cfg.dt
+    nu = _norm(u)
+    scale = np.where(nu > p["u_max"], p["u_max"] / np.where(nu > 0, nu, 1.0), 1.0)
+    u = u * scale[:, None]
+    tau = p["actuator_tau"]
+    decay = np.where(tau > 0, np.exp(-dt / np.where(tau > 0, tau, 1.0)), 0.0)
+    a = u + decay * (s.a - u)
+    x_new = s.x + s.v * dt + 0.5 * a * dt * dt
+    v_new = s.v + a * dt
+    err = np.max(np.abs(x_new - h), axis=(0, 1))
+    finite = (np.all(np.isfinite(x_new), axis=(0, 1)) & np.all(np.isfinite(v_new), axis=(0, 1))
+              & np.all(np.isfinite(xhat), axis=(0, 1)) & np.all(np.isfinite(info), axis=0))
+    div_old = s.div
+    div = div_old | ~finite | ~(err <= p["divergence_bound"])
+    keep = ~div
+    s.x = np.where(keep, x_new, s.x)
+    s.v = np.where(keep, v_new, s.v)
+    s.a = np.where(keep, a, s.a)
+    s.xhat = np.where(keep, xhat, s.xhat)
+    s.info = np.where(keep, info, s.info)
+    s.vprev = np.where(keep, vel, s.vprev)
+    s.kappa = np.where(keep, kappa, s.kappa)
+    s.div = div
+    return div_old
+
+
+def _score(p, g: _Graph, xt, div_old):
+    """The performance index (eq:perf:index) of the old true state at ``t_k`` (0 once diverged)."""
+    e_bar = -np.sum(g.disp(xt), axis=1) / g.deg[:, None, :]
+    local = np.sum(_norm(e_bar), axis=0)
+    glob = np.sum(_norm(xt), axis=0)
+    num = p["vartheta"] + local
+    index = np.where(div_old, 0.0, num / (num + p["alpha"] * glob))
+    return index
+
+
 def _step(cfg, p, g: _Graph, s: _Sys, t, h, hd, hdd, z, gate):
     """One step of one system; updates ``s`` in place, returns (index, kl, active, diverged_old)."""
     dt, n = cfg.dt, cfg.dim
@@ -136,36 +175,31 @@ def _step(cfg, p, g: _Graph, s: _Sys, t, h, hd, hdd, z, gate):
     v_err = vel - hd
     f_global = v_err + _sigma(sig, x_glob - h)
     u = hdd - _sigma(sig, v_err) - kappa[:, None] * f_global - p["kappa_f"] * f_local
-    # actuate, integrate
-    nu = _norm(u)
-    scale = np.where(nu > p["u_max"], p["u_max"] / np.where(nu > 0, nu, 1.0), 1.0)
-    u = u * scale[:, None]
-    tau = p["actuator_tau"]
-    decay = np.where(tau > 0, np.exp(-dt / np.where(tau > 0, tau, 1.0)), 0.0)
-    a = u + decay * (s.a - u)
-    x_new = s.x + s.v * dt + 0.5 * a * dt * dt
-    v_new = s.v + a * dt
-    err = np.max(np.abs(x_new - h), axis=(0, 1))
-    finite = (np.all(np.isfinite(x_new), axis=(0, 1)) & np.all(np.isfinite(v_new), axis=(0, 1))
-              & np.all(np.isfinite(xhat), axis=(0, 1)) & np.all(np.isfinite(info), axis=0))
-    div_old = s.div
-    div = div_old | ~finite | ~(err <= p["divergence_bound"])
-    keep = ~div
-    s.x = np.where(keep, x_new, s.x)
-    s.v = np.where(keep, v_new, s.v)
-    s.a = np.where(keep, a, s.a)
-    s.xhat = np.where(keep, xhat, s.xhat)
-    s.info = np.where(keep, info, s.info)
-    s.vprev = np.where(keep, vel, s.vprev)
-    s.kappa = np.where(keep, kappa, s.kappa)
-    s.div = div
-    # score the (old) true state at t_k
-    e_bar = -np.sum(g.disp(xt), axis=1) / g.deg[:, None, :]
-    local = np.sum(_norm(e_bar), axis=0)
-    glob = np.sum(_norm(xt), axis=0)
-    num = p["vartheta"] + local
-    index = np.where(div_old, 0.0, num / (num + p["alpha"] * glob))
+    div_old = _integrate(cfg, p, s, u, h, xhat, info, vel, kappa)
+    index = _score(p, g, xt, div_old)
     return index, kl, active, div_old
+
+
+def _accumulate(m: dict, p, k: int, dt: float, t_a, index, index_ref, kl, active, div) -> None:
+    """Add step ``k`` to the running sums of the summary metrics ``m`` (in place)."""
+    t = k * dt
+    alarm = kl >= p["chi"]
+    after = t >= t_a
+    loss = 1.0 - index
+    m["cum"] = m["cum"] + np.where(after, loss * dt, 0.0)
+    unrec = after & (index < index_ref - p["recover_eps"])
+    m["rest"] = np.where(unrec, m["cum"], m["rest"])
+    m["last"] = np.where(unrec, k, m["last"])
+    m["mn"] = np.where(after, np.minimum(m["mn"], index), m["mn"])
+    in_w = ((t >= p["window"][0]) & (t < p["window"][1])) * dt
+    m["wi"] = m["wi"] + in_w * index
+    m["wr"] = m["wr"] + in_w * index_ref
+    m["wl"] = m["wl"] + in_w * loss
+    m["first"] = np.where((m["first"] < 0) & alarm & (active > 0), k, m["first"])
+    clean = ((p["attack_on"] <= 0) | (t < p["attack_t_start"])).astype(np.float64)
+    m["fa"] = m["fa"] + np.sum(clean * alarm, axis=0)
+    m["cs"] = m["cs"] + np.sum(clean, axis=0)
+    m["ds"] = np.where(div & (m["ds"] < 0), k, m["ds"])
 
 
 def run_batched(cfg, params, batch: int, noise_fn, desired_fn, n_steps=None) -> dict:
@@ -213,24 +247,7 @@ def run_batched(cfg, params, batch: int, noise_fn, desired_fn, n_steps=None) -> 
             z = zero
         outs = [_step(cfg, p, g, s, t, h, hd, hdd, z, gate) for s, gate in zip(systems, gates)]
         index, kl, active, div = outs[0]
-        index_ref = outs[1][0] if cfg.reference_twin else 1.0
-        alarm = kl >= p["chi"]
-        after = t >= t_a
-        loss = 1.0 - index
-        m["cum"] = m["cum"] + np.where(after, loss * dt, 0.0)
-        unrec = after & (index < index_ref - p["recover_eps"])
-        m["rest"] = np.where(unrec, m["cum"], m["rest"])
-        m["last"] = np.where(unrec, k, m["last"])
-        m["mn"] = np.where(after, np.minimum(m["mn"], index), m["mn"])
-        in_w = ((t >= p["window"][0]) & (t < p["window"][1])) * dt
-        m["wi"] = m["wi"] + in_w * index
-        m["wr"] = m["wr"] + in_w * index_ref
-        m["wl"] = m["wl"] + in_w * loss
-        m["first"] = np.where((m["first"] < 0) & alarm & (active > 0), k, m["first"])
-        clean = ((p["attack_on"] <= 0) | (t < p["attack_t_start"])).astype(np.float64)
-        m["fa"] = m["fa"] + np.sum(clean * alarm, axis=0)
-        m["cs"] = m["cs"] + np.sum(clean, axis=0)
-        m["ds"] = np.where(div & (m["ds"] < 0), k, m["ds"])
+        _accumulate(m, p, k, dt, t_a, index, outs[1][0] if cfg.reference_twin else 1.0, kl, active, div)
     recovered = m["last"] < T - 1
     t_r = np.where(m["last"] >= 0, (m["last"] + 1.0) * dt, t_a)
     w_len = p["window"][1] - p["window"][0]

@@ -2,7 +2,7 @@
 
 Every ``fig_*`` function takes the loaded scenarios and the in-memory results of
 :func:`jaxtvfc.analysis.paper.run_groups` and writes ``<name>.png`` and ``<name>.pdf``, sized for a
-two-column paper (7.2 in wide) in the shipped style (:mod:`jaxtvfc.analysis.style`). Noisy cases
+two-column paper (7.2 in wide) in the shipped style (:mod:`jaxtvfc.views.style`). Noisy cases
 are drawn as the mean over seeds with a 2.5-97.5 % band. Rules that make each point visible:
 
 * **Shading only where it belongs.** An attack window every attacked case of a panel shares is
@@ -22,16 +22,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.lines import Line2D
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.lines import Line2D  # noqa: E402
-
-from jaxtvfc.io import save_figure  # noqa: E402
-from jaxtvfc.analysis.style import PALETTE, agent_color, fig_title, fit_width, styled, tag_png, tidy  # noqa: E402
-from jaxtvfc.tables import mean_interval, t_half_width  # noqa: E402
+from jaxtvfc.io import save_figure
+from jaxtvfc.tables import mean_interval, t_half_width
+from jaxtvfc.views.style import PALETTE, agent_color, fig_title, fit_width, styled, tag_png, tidy
 
 DPI = 200
 WIDTH = 7.2  # inches: a two-column paper's full width

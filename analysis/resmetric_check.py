@@ -1,4 +1,4 @@
-r"""Reproduce one run's resilience family with resmetric, from its export (issue 28 item 4).
+r"""Reproduce one run's resilience family with resmetric, from its export.
 
 ``jaxtvfc run SCENARIO --out DIR --export-resmetric`` writes ``DIR/resmetric.json``
 (:func:`jaxtvfc.tables.resmetric_figure`): the index series as the Plotly figure resmetric reads,

@@ -31,14 +31,13 @@ import argparse
 import time
 from pathlib import Path
 
-import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from jaxtvfc.analysis.sweep_plots import close, heatmap, place_legend, save_figure  # noqa: E402
-from jaxtvfc.analysis.sweep_tables import load  # noqa: E402
+from jaxtvfc.views import style as views_style
+from jaxtvfc.views.figure import close, place_legend, save_figure
+from jaxtvfc.views.heatmap import heatmap
+from jaxtvfc.views.table import load
 
 STUDIES = ("strength_x_gain", "unstable_map", "unstable_uhybrid", "unstable_points", "topology_random",
            "topology_families", "detector_chi")
@@ -419,6 +418,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     from jaxtvfc.resources import configure_process
 
+    views_style.apply()  # the shipped style and the Agg backend for every figure of the run, pyplot's ones too
     configure_process()  # one host device per core and the SIMD width, before JAX's backend starts
     import jax
 

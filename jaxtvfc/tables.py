@@ -36,7 +36,7 @@ SUMMARY_SCALARS = tuple(f for f in metrics.Summary._fields if not _per_agent(f))
 """The metric names of one number per scenario (values and flags), in :class:`~jaxtvfc.metrics.Summary`'s
 order: derived from its annotations, the one source of metric names (the sweep's
 :data:`jaxtvfc.sweep.spec.METRICS`, :func:`jaxtvfc.sweep.store.metric_columns` and
-``jaxtvfc.analysis.sweep_tables`` read them from here)."""
+:mod:`jaxtvfc.views.table` read them from here)."""
 
 SUMMARY_PER_AGENT = tuple(f for f in metrics.Summary._fields if _per_agent(f))
 """The per-agent metric names (one number per agent), in :class:`~jaxtvfc.metrics.Summary`'s order."""

@@ -1,5 +1,5 @@
 r"""The detector family of :mod:`jaxtvfc.detector` beyond the paper's KL test: NIS, windowed NIS,
-CUSUM (issue 13).
+CUSUM.
 
 * the KL-NIS relation :math:`D = \tfrac12\nu^T(R^{-1} - S^{-1})\nu + \tfrac12[\mathrm{tr}(R^{-1}P^-)
   - \ln\det(I + R^{-1}P^-)]` on random SPD covariances, its isotropic form

@@ -1,4 +1,4 @@
-"""Figures a reader can read (issue 21): ``heatmap`` options, ``plot line``, ``table --where/--json/--by``,
+"""Figures a reader can read: ``heatmap`` options, ``plot line``, ``table --where/--json/--by``,
 the shipped style, the triangle's area, the paper figures' shading rule.
 
 The suite's one sweep (``tests.test_sweep_cli.SPEC``: 12 variants x 2 draws of BASE, its kernel shared
@@ -17,7 +17,9 @@ import pytest
 from matplotlib.colors import LogNorm
 
 from jaxtvfc import cli
-from jaxtvfc.analysis import paper_plots, rows, style, sweep_plots, sweep_tables
+from jaxtvfc.analysis import paper_plots
+from jaxtvfc.views import figure, heatmap, lines, rows, style, triangle
+from jaxtvfc.views import table as sweep_tables
 from tests.test_sweep_cli import BASE, assert_figure_files, write_sweep
 
 BIAS = "attack[0].bias"
@@ -45,7 +47,7 @@ def _mesh(ax) -> np.ndarray:
 
 
 def test_heatmap_defaults_fit_a_paper_and_name_what_they_average(run_dir, table):
-    fig, paths = sweep_plots.heatmap_run(run_dir, x="gains.kappa_g", y=BIAS, metric="restoration")
+    fig, paths = heatmap.heatmap_run(run_dir, x="gains.kappa_g", y=BIAS, metric="restoration")
     try:
         assert fig.get_size_inches()[0] <= 7.2
         ax = fig.axes[0]
@@ -56,12 +58,12 @@ def test_heatmap_defaults_fit_a_paper_and_name_what_they_average(run_dir, table)
         expect = table.groupby([BIAS, "gains.kappa_g"])["restoration"].mean().unstack().to_numpy()
         np.testing.assert_allclose(_mesh(ax).reshape(expect.shape), expect, rtol=1e-12)
     finally:
-        sweep_plots.close(fig)
+        figure.close(fig)
     assert_figure_files(paths)
 
 
 def test_heatmap_where_filters_and_the_title_says_so(run_dir, table, tmp_path):
-    fig, _ = sweep_plots.heatmap_run(run_dir, x="gains.kappa_g", y=BIAS, metric="restoration",
+    fig, _ = heatmap.heatmap_run(run_dir, x="gains.kappa_g", y=BIAS, metric="restoration",
                                      where=["gains.kappa_f=1"], path=tmp_path / "w")
     try:
         title = fig._suptitle.get_text()
@@ -70,11 +72,11 @@ def test_heatmap_where_filters_and_the_title_says_so(run_dir, table, tmp_path):
         expect = sub.groupby([BIAS, "gains.kappa_g"])["restoration"].mean().unstack().to_numpy()
         np.testing.assert_allclose(_mesh(fig.axes[0]).reshape(expect.shape), expect, rtol=1e-12)
     finally:
-        sweep_plots.close(fig)
+        figure.close(fig)
 
 
 def test_heatmap_relative_to_is_the_difference_to_the_baseline(table):
-    fig = sweep_plots.heatmap(table, "gains.kappa_g", "gains.kappa_f", "restoration", facet=BIAS,
+    fig = heatmap.heatmap(table, "gains.kappa_g", "gains.kappa_f", "restoration", facet=BIAS,
                               relative_to=f"{BIAS}={LOW}")
     try:
         *panels, cbar = fig.axes
@@ -87,11 +89,11 @@ def test_heatmap_relative_to_is_the_difference_to_the_baseline(table):
         assert (lo, hi) == pytest.approx((-np.abs(expect).max(), np.abs(expect).max()), rel=1e-12)
         assert cbar.get_ylabel().endswith(f"minus {BIAS} = {LOW}")
     finally:
-        sweep_plots.close(fig)
+        figure.close(fig)
 
 
 def test_heatmap_scales_panel_and_log(table):
-    fig = sweep_plots.heatmap(table, "gains.kappa_g", "gains.kappa_f", "restoration", facet=BIAS, scale="panel")
+    fig = heatmap.heatmap(table, "gains.kappa_g", "gains.kappa_f", "restoration", facet=BIAS, scale="panel")
     try:
         panels = [a for a in fig.axes if a.get_title().startswith(BIAS)]
         assert len(panels) == 2 and len(fig.axes) == 4  # one colour bar per panel
@@ -99,8 +101,8 @@ def test_heatmap_scales_panel_and_log(table):
             v = table[table[BIAS] == b].groupby(["gains.kappa_f", "gains.kappa_g"])["restoration"].mean()
             assert a.collections[0].get_clim() == pytest.approx((v.min(), v.max()), rel=1e-12)
     finally:
-        sweep_plots.close(fig)
-    fig = sweep_plots.heatmap(table, "gains.kappa_g", "gains.kappa_f", "restoration", facet=BIAS,
+        figure.close(fig)
+    fig = heatmap.heatmap(table, "gains.kappa_g", "gains.kappa_f", "restoration", facet=BIAS,
                               scale="log", figsize=(5.0, 2.0))
     try:
         norm = fig.axes[0].collections[0].norm
@@ -108,16 +110,16 @@ def test_heatmap_scales_panel_and_log(table):
         assert isinstance(norm, LogNorm) and (norm.vmin, norm.vmax) == pytest.approx((cells.min(), cells.max()))
         assert tuple(fig.get_size_inches()) == (5.0, 2.0)
     finally:
-        sweep_plots.close(fig)
+        figure.close(fig)
 
 
 def test_heatmap_cli_options_and_errors(run_dir, tmp_path, capsys):
     png = tmp_path / "cli.png"
     assert cli.main(["heatmap", str(run_dir), "--x", "gains.kappa_g", "--y", BIAS, "--scale", "log",
                      "--where", "gains.kappa_f=2", "--figsize", "4,3", "--out", str(png)]) == 0
-    fig, api = sweep_plots.heatmap_run(run_dir, x="gains.kappa_g", y=BIAS, scale="log", where=["gains.kappa_f=2"],
+    fig, api = heatmap.heatmap_run(run_dir, x="gains.kappa_g", y=BIAS, scale="log", where=["gains.kappa_f=2"],
                                        figsize=(4.0, 3.0), path=tmp_path / "api")
-    sweep_plots.close(fig)
+    figure.close(fig)
     assert_figure_files([png, png.with_suffix(".pdf")], like=api)
     capsys.readouterr()
     for argv, field in ((["--where", "nokey=1"], "--where"), (["--relative-to", "gains.kappa_g=0.5"], "--relative-to"),
@@ -137,7 +139,7 @@ def test_heatmap_cli_options_and_errors(run_dir, tmp_path, capsys):
 def test_line_is_the_mean_and_t_band_over_draws(table):
     from scipy import stats
 
-    fig = sweep_plots.line(table, "gains.kappa_g", "restoration", hue=BIAS, where=["gains.kappa_f=1"])
+    fig = lines.line(table, "gains.kappa_g", "restoration", hue=BIAS, where=["gains.kappa_f=1"])
     try:
         (ax,) = fig.axes
         assert ax.get_xscale() == "log"
@@ -159,7 +161,7 @@ def test_line_is_the_mean_and_t_band_over_draws(table):
         assert labels[:2] == [f"{BIAS} = {LOW}", f"{BIAS} = {HIGH}"]
         assert "95 % t interval over 2 draws" in labels[2]
     finally:
-        sweep_plots.close(fig)
+        figure.close(fig)
 
 
 def test_plot_line_cli(run_dir, tmp_path, capsys):
@@ -169,9 +171,9 @@ def test_plot_line_cli(run_dir, tmp_path, capsys):
         assert cli.main(["plot", "line", str(run_dir), "--x", "gains.kappa_g", "--metric", "min_index",
                          "--hue", BIAS, "--where", "gains.kappa_f>1.5", "--style", "ggplot", "--out", str(out)]) == 0
         style.set_style("ggplot")
-        fig, api = sweep_plots.line_run(run_dir, x="gains.kappa_g", metric="min_index", hue=BIAS,
+        fig, api = lines.line_run(run_dir, x="gains.kappa_g", metric="min_index", hue=BIAS,
                                         where=["gains.kappa_f>1.5"], path=tmp_path / "api")
-        sweep_plots.close(fig)
+        figure.close(fig)
     finally:
         style.set_style(None)
     assert_figure_files([out.with_suffix(".png"), out.with_suffix(".pdf")], like=api)
@@ -227,14 +229,14 @@ def test_shipped_style_is_used_and_replaceable(table):
     with style.context():
         assert mpl.rcParams["font.size"] == 8.0
         assert mpl.rcParams["axes.prop_cycle"].by_key()["color"][0].lower() == style.PALETTE[0].lower()
-    fig = sweep_plots.heatmap(table, "gains.kappa_g", BIAS)
+    fig = heatmap.heatmap(table, "gains.kappa_g", BIAS)
     assert fig.axes[0].xaxis.label.get_fontsize() == 8.0
-    sweep_plots.close(fig)
+    figure.close(fig)
     style.set_style("default")
     try:
-        fig = sweep_plots.heatmap(table, "gains.kappa_g", BIAS)
+        fig = heatmap.heatmap(table, "gains.kappa_g", BIAS)
         assert fig.axes[0].xaxis.label.get_fontsize() == 10.0  # matplotlib's own default
-        sweep_plots.close(fig)
+        figure.close(fig)
     finally:
         style.set_style(None)
     assert style.current() == "paper"
@@ -243,9 +245,9 @@ def test_shipped_style_is_used_and_replaceable(table):
 def test_figures_are_deterministic(table, tmp_path):
     out = []
     for name in ("a", "b"):
-        fig = sweep_plots.line(table, "gains.kappa_g", "restoration", hue=BIAS)
-        out.append(sweep_plots.save_figure(fig, tmp_path / name))
-        sweep_plots.close(fig)
+        fig = lines.line(table, "gains.kappa_g", "restoration", hue=BIAS)
+        out.append(figure.save_figure(fig, tmp_path / name))
+        figure.close(fig)
     assert_figure_files(out[0], like=out[1])
 
 
@@ -269,7 +271,7 @@ def test_triangle_area_is_the_reported_restoration(tmp_path):
     path = tmp_path / "variant.toml"  # a variant of the suite's sweep (bias [2, 2], kappa_g 4, kappa_f 2)
     path.write_text(BASE.replace("bias = [1.0, 1.0]", "bias = [2.0, 2.0]") + "[gains]\nkappa_g = 4.0\nkappa_f = 2.0\n")
     sc = jaxtvfc.load_scenario(path)
-    fig = sweep_plots.triangle(sc)
+    fig = triangle.triangle(sc)
     try:
         (ax,) = fig.axes
         (loss,) = [c for c in ax.collections if str(c.get_label()).startswith("loss area")]
@@ -290,7 +292,7 @@ def test_triangle_area_is_the_reported_restoration(tmp_path):
         leg, box = ax.get_legend().get_window_extent(), ax.get_window_extent()
         assert leg.y1 <= box.y0
     finally:
-        sweep_plots.close(fig)
+        figure.close(fig)
 
 
 # --- paper figures: shading only where it belongs ----------------------------------------------
@@ -337,7 +339,7 @@ def test_triangle_draws_the_attack_attributable_area_and_both_end_at_t_r(tmp_pat
     steps = (t >= t_a - 1e-12) & (t < t_r - 1e-12)  # the steps restoration integrates: t_a .. t_r - dt
     expect = float(np.sum((ref - index)[steps]) * sc.config.dt)
     assert float(np.sum((1 - index)[steps]) * sc.config.dt) == pytest.approx(float(sm.restoration), rel=1e-9)
-    fig = sweep_plots.triangle(sc)
+    fig = triangle.triangle(sc)
     try:
         (ax,) = fig.axes
         (rs,) = [c for c in ax.collections if str(c.get_label()).startswith("loss area")]
@@ -350,42 +352,42 @@ def test_triangle_draws_the_attack_attributable_area_and_both_end_at_t_r(tmp_pat
             xs = area.get_paths()[0].vertices[:, 0]
             assert xs.max() == pytest.approx(t_r, abs=1e-9) and xs.min() == pytest.approx(t_a, abs=1e-9)
     finally:
-        sweep_plots.close(fig)
+        figure.close(fig)
 
 
-# --- honest options (issue 30) -------------------------------------------------------------------
+# --- honest options ------------------------------------------------------------------------------
 
 
 def test_relative_to_refuses_silent_averages_and_log_and_labels_the_pair(table):
     from jaxtvfc.errors import SweepError
 
     with pytest.raises(SweepError, match="log cannot draw a difference") as info:
-        sweep_plots.heatmap(table, "gains.kappa_g", "gains.kappa_f", facet=BIAS, relative_to=f"{BIAS}={LOW}",
+        heatmap.heatmap(table, "gains.kappa_g", "gains.kappa_f", facet=BIAS, relative_to=f"{BIAS}={LOW}",
                             scale="log")
     assert info.value.field == "--scale"
     three = pd.concat([table, table.assign(**{BIAS: "[3, 3]"})], ignore_index=True)
     with pytest.raises(SweepError, match="takes 3 values: with --facet") as info:
-        sweep_plots.heatmap(three, "gains.kappa_g", "gains.kappa_f", relative_to=f"{BIAS}={LOW}")
+        heatmap.heatmap(three, "gains.kappa_g", "gains.kappa_f", relative_to=f"{BIAS}={LOW}")
     assert info.value.field == "--relative-to"
-    fig = sweep_plots.heatmap(table, "gains.kappa_g", "gains.kappa_f", relative_to=f"{BIAS}={LOW}")
+    fig = heatmap.heatmap(table, "gains.kappa_g", "gains.kappa_f", relative_to=f"{BIAS}={LOW}")
     try:  # one other value: the difference is of that value, and the colour bar says which
         cell = table.groupby([BIAS, "gains.kappa_f", "gains.kappa_g"])["restoration"].mean()
         expect = (cell.loc[HIGH] - cell.loc[LOW]).unstack().to_numpy()
         np.testing.assert_allclose(_mesh(fig.axes[0]).reshape(expect.shape), expect, rtol=1e-12)
         assert fig.axes[-1].get_ylabel().endswith(f"({BIAS} = {HIGH}) minus ({BIAS} = {LOW})")
     finally:
-        sweep_plots.close(fig)
+        figure.close(fig)
 
 
 def test_default_figure_names_encode_the_options_and_out_suffix_is_checked(run_dir, tmp_path, capsys):
     paths = set()
     for kw in (dict(), dict(scale="log"), dict(where=["gains.kappa_f=1"]), dict(scale="panel", where=["gains.kappa_f>=1"])):
-        fig, written = sweep_plots.heatmap_run(run_dir, x="gains.kappa_g", y="gains.kappa_f", **kw)
-        sweep_plots.close(fig)
+        fig, written = heatmap.heatmap_run(run_dir, x="gains.kappa_g", y="gains.kappa_f", **kw)
+        figure.close(fig)
         paths.add(written[0].name)
-    fig, written = sweep_plots.heatmap_run(run_dir, x="gains.kappa_g", y="gains.kappa_f", facet=BIAS,
+    fig, written = heatmap.heatmap_run(run_dir, x="gains.kappa_g", y="gains.kappa_f", facet=BIAS,
                                            relative_to=f"{BIAS}={LOW}")
-    sweep_plots.close(fig)
+    figure.close(fig)
     paths.add(written[0].name)
     assert len(paths) == 5, paths  # five figures, five files: none overwrote another
     assert "heatmap_restoration_gains.kappa_g_gains.kappa_f_log.png" in paths
@@ -403,7 +405,7 @@ def test_yes_no_metrics_get_the_wilson_interval(table):
 
     t = table.assign(recovered=table["gains.kappa_g"] > 1.0)  # a yes/no column with 0 < k < n somewhere
     t.loc[t.index[:3], "recovered"] = True
-    fig = sweep_plots.line(t, "gains.kappa_g", "recovered")
+    fig = lines.line(t, "gains.kappa_g", "recovered")
     try:
         (ax,) = fig.axes
         band = ax.collections[0].get_paths()[0].vertices[:, 1]
@@ -418,7 +420,7 @@ def test_yes_no_metrics_get_the_wilson_interval(table):
         assert 0.0 <= band.min() and band.max() <= 1.0
         assert "Wilson" in " ".join(tx.get_text() for tx in fig.legends[0].get_texts())
     finally:
-        sweep_plots.close(fig)
+        figure.close(fig)
 
 
 def _overlaps(a, b) -> bool:
@@ -447,20 +449,20 @@ def assert_legends_off_the_data(fig, need: bool = True) -> None:
 def test_labels_readable_titles_wrapped_legends_off_the_data(table):
     long = "a long run name that would clip at one paper column: " * 3
     t = table.assign(**{"gains.kappa_f": table["gains.kappa_f"] * (1.9999999999999998 / 2.0)})
-    fig = sweep_plots.line(t, "gains.kappa_g", "restoration", hue="gains.kappa_f", title=long)
+    fig = lines.line(t, "gains.kappa_g", "restoration", hue="gains.kappa_f", title=long)
     try:
         labels = [tx.get_text() for tx in fig.legends[0].get_texts()]
         assert labels[:2] == ["gains.kappa_f = 1", "gains.kappa_f = 2"]  # not 1.9999999999999998
         assert "\n" in fig._suptitle.get_text()
         assert_legends_off_the_data(fig)
     finally:
-        sweep_plots.close(fig)
-    fig = sweep_plots.heatmap(t, "gains.kappa_g", BIAS, facet="gains.kappa_f", title=long)
+        figure.close(fig)
+    fig = heatmap.heatmap(t, "gains.kappa_g", BIAS, facet="gains.kappa_f", title=long)
     try:
         assert [a.get_title() for a in fig.axes[:2]] == ["gains.kappa_f = 1", "gains.kappa_f = 2"]
         assert_legends_off_the_data(fig, need=False)
     finally:
-        sweep_plots.close(fig)
+        figure.close(fig)
     assert style.fmt_value(1.9999999999999998) == "2" and style.fmt_value("[0.30000000000000004, 1]") == "[0.3, 1]"
 
 
@@ -485,7 +487,7 @@ def test_style_applies_to_what_callers_draw_after_a_figure_function(table):
     import matplotlib as mpl
     import matplotlib.pyplot as plt
 
-    fig = sweep_plots.heatmap(table, "gains.kappa_g", BIAS)
+    fig = heatmap.heatmap(table, "gains.kappa_g", BIAS)
     ax = fig.axes[0]
     (ln,) = ax.plot([0.5, 4], [0, 1], label="a caller's line")
     leg = ax.legend()
@@ -493,14 +495,14 @@ def test_style_applies_to_what_callers_draw_after_a_figure_function(table):
         assert mpl.colors.to_hex(ln.get_color()) == style.PALETTE[0].lower()
         assert leg.get_texts()[0].get_fontsize() == 6.5  # paper.mplstyle's legend.fontsize
     finally:
-        sweep_plots.close(fig)
+        figure.close(fig)
     fig2, ax2 = plt.subplots()
     try:
         assert tuple(fig2.get_size_inches()) == (7.2, 3.0)
         assert mpl.colors.to_hex(ax2.plot([0, 1])[0].get_color()) == style.PALETTE[0].lower()
     finally:
         plt.close(fig2)
-    import jaxtvfc.analysis.style as st
+    import jaxtvfc.views.style as st
 
     big, _ = plt.subplots(figsize=(13.5, 4.0))
     st.fit_width(big)

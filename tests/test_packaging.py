@@ -2,7 +2,9 @@
 
 The wheel test builds the wheel from a copy of the checkout (so the build's ``build/`` and
 ``*.egg-info`` never touch the working tree), installs it into a fresh virtual environment and
-runs the installed console script from an empty directory.
+runs the installed console script from an empty directory: a packaged example (``run``), a tiny
+sweep with ``table`` and ``report`` (the view layer ``jaxtvfc.views``), the detectors study's
+scenario lookup (package data), ``paper --quick`` and the tiny bench.
 
 Isolation from the checkout and from the editable install. The test environment has jaxtvfc
 installed in editable mode: a ``.pth`` file in site-packages that installs a finder mapping
@@ -162,6 +164,52 @@ def test_installed_wheel_paper_quick_and_tiny_bench(installed):
             f"bench.run({str(bench_out)!r}, 'tiny', log=lambda *a: None)\n")
     _ok(_run([installed["python"], "-c", code], cwd=empty))
     assert "| target" in (bench_out / "REPORT.md").read_text()  # the report ends with its targets table
+
+
+_SPEC = """
+[sweep]
+base = "base.toml"
+seeds = 2
+[[sweep.grid]]
+key = "attack[0].bias"
+values = [[0.5, 0.5], [2, 2]]
+"""
+
+
+@pytest.mark.slow
+def test_installed_wheel_sweep_table_report_and_detector_data(installed):
+    """From the installed wheel, outside the checkout: a tiny sweep, ``jaxtvfc table`` and
+    ``jaxtvfc report`` of it (the view layer), and the detectors study finding its scenario files
+    in the package data without turning float64 on at import (about a minute)."""
+    from tests.helpers import tiny_scenario
+
+    script, empty, venv = installed["script"], installed["empty"], installed["venv"]
+    work = installed["tmp"] / "sweep"
+    work.mkdir()
+    (work / "base.toml").write_text(tiny_scenario(record_every=0))
+    (work / "spec.toml").write_text(_SPEC)
+    run = work / "run"
+    _ok(_run([script, "sweep", work / "spec.toml", "--out", run, "--quiet"], cwd=empty))
+    table = _ok(_run([script, "table", run, "--by", "attack[0].bias", "--metric", "restoration"], cwd=empty))
+    assert "| attack[0].bias" in table and "restoration_mean" in table, table
+    assert len([ln for ln in table.splitlines() if ln.startswith("| [")]) == 2, table  # one row per bias
+    report = _ok(_run([script, "report", run], cwd=empty))
+    assert report.strip() == f"wrote {run / 'report.html'}"
+    page = (run / "report.html").read_text()
+    assert "<h2 id=\"summary\">Summary</h2>" in page and page.count("<img") >= 1  # a default figure, embedded
+    probe = ("import json, jax\n"
+             "from jaxtvfc.analysis import detectors_study as d\n"
+             "x64_at_import = bool(jax.config.jax_enable_x64)\n"
+             "doc = d._doc('none', 10.0, False, 3.0, 1e9, 'kl')\n"
+             "print(json.dumps(dict(study=d.__file__, specs=str(d.spec_dir()), x64=x64_at_import,\n"
+             "    detector=doc['detector']['kind'], n_specs=len(list(d.spec_dir().glob('*.toml'))))))\n")
+    where = json.loads(_ok(_run([installed["python"], "-c", probe], cwd=empty)).strip().splitlines()[-1])
+    assert where["x64"] is False  # float64 only in the study's main
+    assert where["detector"] == "kl"
+    assert where["n_specs"] == len(list((REPO / "sweeps" / "detectors").glob("*.toml")))
+    for what in ("study", "specs"):
+        assert Path(where[what]).resolve().is_relative_to(venv), (what, where[what])
+    assert list(empty.iterdir()) == []  # nothing written to the working directory
 
 
 def test_no_top_level_analysis_imports():

@@ -59,7 +59,7 @@ def test_report_is_one_self_contained_page(run_dir):
     table = pd.read_parquet(run_dir / "table.parquet")
     assert f"{len(table):,} runs (12 variants x 2 draws" in head and "s wall" in head
     assert "Command: <code>jaxtvfc sweep " in head
-    from jaxtvfc.analysis.sweep_tables import aggregate
+    from jaxtvfc.views.table import aggregate
 
     a = aggregate(table, by=[], metrics=["restoration"])
     assert (f"restoration R_s [s]</b>: {a['restoration_mean'][0]:.4g} [{a['restoration_ci_low'][0]:.4g}, "
@@ -88,7 +88,7 @@ def test_report_of_a_fresh_sweep_draws_default_figures(run_dir, tmp_path):
     written into the run directory), captioned with the figure's title."""
     import shutil as sh
 
-    from jaxtvfc.analysis.report import build_html
+    from jaxtvfc.views.report import build_html
 
     fresh = tmp_path / "fresh"
     sh.copytree(run_dir, fresh, ignore=sh.ignore_patterns("figures", "*.html"))
@@ -106,8 +106,8 @@ def test_report_of_a_run_and_of_a_results_folder(tmp_path, capsys):
     PNGs' titles; a folder of loose PNGs and a missing folder are refused."""
     import matplotlib.pyplot as plt
 
-    from jaxtvfc.analysis import style, sweep_plots
-    from jaxtvfc.analysis.report import build_html
+    from jaxtvfc.views import figure, style
+    from jaxtvfc.views.report import build_html
     from tests.test_sweep_cli import BASE
 
     (tmp_path / "s.toml").write_text(BASE)
@@ -125,7 +125,7 @@ def test_report_of_a_run_and_of_a_results_folder(tmp_path, capsys):
         fig, ax = plt.subplots(figsize=(3.0, 2.0))
         ax.plot([0, 1])
         ax.set_title(title)
-        sweep_plots.save_figure(fig, res / name)
+        figure.save_figure(fig, res / name)
         plt.close(fig)
     assert style.png_title(res / "fig3_index.png") == "Fig. 3: index"
     capsys.readouterr()

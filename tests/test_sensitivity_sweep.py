@@ -128,9 +128,9 @@ def test_rows_are_the_runs_of_the_sweep(run, plain):
 
 
 def test_heatmap_and_table_read_the_run(run, tmp_path, capsys):
-    from jaxtvfc.analysis import sweep_plots
+    from jaxtvfc.views import figure, heatmap
 
-    fig, _ = sweep_plots.heatmap_run(run, x="gains.kappa_g", y="attack[0].bias", metric="dJ/dgains.kappa_f",
+    fig, _ = heatmap.heatmap_run(run, x="gains.kappa_g", y="attack[0].bias", metric="dJ/dgains.kappa_f",
                                      path=tmp_path / "k")
     try:
         mesh = fig.axes[0].collections[0]
@@ -141,7 +141,7 @@ def test_heatmap_and_table_read_the_run(run, tmp_path, capsys):
         expect = table.groupby(["attack[0].bias", "gains.kappa_g"])["dJ/dgains.kappa_f"].mean().unstack()
         np.testing.assert_allclose(np.asarray(mesh.get_array()).reshape(expect.shape), expect, rtol=1e-12)
     finally:
-        sweep_plots.close(fig)
+        figure.close(fig)
     capsys.readouterr()
     assert cli.main(["table", str(run), "--by", "gains.kappa_g"]) == 0
     head = capsys.readouterr().out.splitlines()[0]

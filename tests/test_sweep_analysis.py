@@ -1,4 +1,4 @@
-"""Sweep tables and figures (``jaxtvfc.analysis.sweep_tables``, ``jaxtvfc.analysis.sweep_plots``).
+"""Sweep tables and figures (``jaxtvfc.views.table``, ``jaxtvfc.views.heatmap``).
 
 * :func:`aggregate` equals a pandas groupby written out by hand: the mean, the rows' standard
   deviation, the interval of the mean from the per-draw cell means with Student's t, the
@@ -22,7 +22,8 @@ from matplotlib.collections import PolyQuadMesh, QuadMesh
 from matplotlib.patches import Rectangle
 
 from jaxtvfc import tables
-from jaxtvfc.analysis import sweep_plots, sweep_tables
+from jaxtvfc.views import figure, heatmap
+from jaxtvfc.views import table as sweep_tables
 from jaxtvfc.errors import SweepError
 
 
@@ -110,7 +111,7 @@ def test_mean_interval_is_the_t_interval_of_a_hand_case():
 
 def test_heatmap_axes_read_back_from_the_figure():
     t = _table()
-    fig = sweep_plots.heatmap(t, "gains.kappa_g", "attack[0].bias", "restoration", facet="scenario.mode",
+    fig = heatmap.heatmap(t, "gains.kappa_g", "attack[0].bias", "restoration", facet="scenario.mode",
                               scales={"gains.kappa_g": "log"})
     try:
         *panels, cbar = fig.axes
@@ -134,14 +135,14 @@ def test_heatmap_axes_read_back_from_the_figure():
         texts = [tx.get_text() for tx in legend.get_texts()]
         assert any("diverged" in s for s in texts) and not any("recovered" in s for s in texts)
     finally:
-        sweep_plots.close(fig)
+        figure.close(fig)
 
 
 def test_vector_key_component_is_a_numeric_axis_with_the_contour():
     """``attack[0].bias[0]`` (component 0 of the list key) is numeric: numeric ticks and the recovery
     contour; ``|attack[0].bias|`` is the norm (sqrt 2 x the component here)."""
     t = _table()
-    fig = sweep_plots.heatmap(t, "gains.kappa_g", "attack[0].bias[0]", "restoration", facet="scenario.mode",
+    fig = heatmap.heatmap(t, "gains.kappa_g", "attack[0].bias[0]", "restoration", facet="scenario.mode",
                               scales={"gains.kappa_g": "log"})
     try:
         ax = fig.axes[0]
@@ -151,8 +152,8 @@ def test_vector_key_component_is_a_numeric_axis_with_the_contour():
         rec = t[t["scenario.mode"] == "none"].groupby(["attack[0].bias", "gains.kappa_g"])["recovered"].mean()
         assert rec.min() < 0.5 < rec.max()  # the contour has a boundary to draw
     finally:
-        sweep_plots.close(fig)
-    from jaxtvfc.analysis import rows
+        figure.close(fig)
+    from jaxtvfc.views import rows
 
     d = rows.with_columns(t, ["|attack[0].bias|", "attack[0].bias[1]"])
     np.testing.assert_allclose(d["|attack[0].bias|"], np.sqrt(2) * d["attack[0].bias[1]"], rtol=1e-15)
@@ -163,9 +164,9 @@ def test_heatmap_files_are_deterministic(tmp_path):
     t = _table()
     paths = []
     for name in ("a", "b"):
-        fig = sweep_plots.heatmap(t, "gains.kappa_g", "attack[0].bias", "min_index", scales={})
-        paths.append(sweep_plots.save_figure(fig, tmp_path / f"{name}.png"))
-        sweep_plots.close(fig)
+        fig = heatmap.heatmap(t, "gains.kappa_g", "attack[0].bias", "min_index", scales={})
+        paths.append(figure.save_figure(fig, tmp_path / f"{name}.png"))
+        figure.close(fig)
     assert [p.suffix for p in paths[0]] == [".png", ".pdf"]
     for a, b in zip(*paths):
         assert a.read_bytes() == b.read_bytes(), a
@@ -174,5 +175,5 @@ def test_heatmap_files_are_deterministic(tmp_path):
 
 def test_heatmap_refuses_unknown_keys():
     with pytest.raises(SweepError, match="not a column") as info:
-        sweep_plots.heatmap(_table(), "gains.kappa_x", "attack[0].bias")
+        heatmap.heatmap(_table(), "gains.kappa_x", "attack[0].bias")
     assert info.value.field == "--x"

@@ -185,7 +185,7 @@ def test_table_command(swept, tmp_path):
 
 def test_heatmap_command_draws_heatmap_run(swept, tmp_path):
     """The command writes exactly the figure :func:`heatmap_run` draws with the same options."""
-    from jaxtvfc.analysis import sweep_plots
+    from jaxtvfc.views import figure, heatmap
 
     out, _ = swept
     r = run_cli("heatmap", out, "--x", "gains.kappa_g", "--y", "attack[0].bias", "--metric", "min_index",
@@ -194,19 +194,19 @@ def test_heatmap_command_draws_heatmap_run(swept, tmp_path):
     stem = out / "figures" / "heatmap_min_index_gains.kappa_g_attack_0_.bias_by_gains.kappa_f_panel"  # --scale panel: in the name
     paths = [stem.with_name(stem.name + ext) for ext in (".png", ".pdf")]
     assert r.stdout == f"wrote {paths[0]}, {paths[1]}\n"
-    fig, api = sweep_plots.heatmap_run(out, x="gains.kappa_g", y="attack[0].bias", metric="min_index",
+    fig, api = heatmap.heatmap_run(out, x="gains.kappa_g", y="attack[0].bias", metric="min_index",
                                        facet="gains.kappa_f", scale="panel", path=tmp_path / "api")
-    sweep_plots.close(fig)
+    figure.close(fig)
     assert_figure_files(paths, like=api)
     r = run_cli("heatmap", out, "--x", "gains.kappa_g", "--y", "nope")
     assert r.returncode == 2 and r.stderr.startswith("ERROR: --y: 'nope' is not a column"), r.stderr
 
 
 def test_triangle_command_with_overrides(files, tmp_path):
-    """``triangle BASE KEY=VALUE ...``: the figure of :func:`sweep_plots.triangle` for the scenario with
+    """``triangle BASE KEY=VALUE ...``: the figure of :func:`triangle.triangle` for the scenario with
     the overrides applied (the same bytes as drawing it from an edited file)."""
     import jaxtvfc
-    from jaxtvfc.analysis import sweep_plots
+    from jaxtvfc.views import figure, triangle
 
     r = run_cli("triangle", files / "base.toml", "attack[0].bias=[2, 2]", "gains.kappa_f=2.0",
                 "--out", tmp_path / "tri")
@@ -214,9 +214,9 @@ def test_triangle_command_with_overrides(files, tmp_path):
     assert r.stdout == f"wrote {tmp_path / 'tri.png'}, {tmp_path / 'tri.pdf'}\n"
     edited = tmp_path / "edited.toml"
     edited.write_text(BASE.replace("bias = [1.0, 1.0]", "bias = [2.0, 2.0]") + "[gains]\nkappa_f = 2.0\n")
-    fig = sweep_plots.triangle(jaxtvfc.load_scenario(edited))
-    api = sweep_plots.save_figure(fig, tmp_path / "api")
-    sweep_plots.close(fig)
+    fig = triangle.triangle(jaxtvfc.load_scenario(edited))
+    api = figure.save_figure(fig, tmp_path / "api")
+    figure.close(fig)
     assert_figure_files([tmp_path / "tri.png", tmp_path / "tri.pdf"], like=api)
     r = run_cli("triangle", files / "base.toml", "--seeds", "0", "--out", tmp_path / "t0")
     assert r.returncode == 2 and r.stderr.startswith("ERROR: --seeds: must be >= 1"), r.stderr

@@ -34,7 +34,6 @@ __all__ = [
     "EXIT_USAGE",
     "Progress",
     "add_precision",
-    "analysis",
     "enable_precision",
     "integer",
     "load_scenario",
@@ -103,13 +102,6 @@ def out_dir(path, field: str = "--out", create: bool = True) -> Path:
     from jaxtvfc.io import check_out_dir
 
     return check_out_dir(path, field=field, create=create)
-
-
-def analysis(name: str):
-    """``jaxtvfc.analysis.<name>`` (the repository's ``analysis/`` folder, installed as a subpackage)."""
-    import importlib
-
-    return importlib.import_module(f"jaxtvfc.analysis.{name}")
 
 
 # --- loading with overrides ------------------------------------------------------------------------------

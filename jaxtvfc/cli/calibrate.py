@@ -145,10 +145,11 @@ class CalibrateCommand:
                 opts = CalibrateCommand.options(args, doc0["calibrate"])
                 text = C.run_study(Path(args.spec), doc0, opts, out)
                 results = json.loads((out / "calibration.json").read_text())
-            from jaxtvfc.cli._common import analysis
+            from jaxtvfc.views.calibration_plots import calibration_figure
+            from jaxtvfc.views.figure import save_figure
 
-            fig = analysis("calibration_plots").calibration_figure(results)
-            analysis("sweep_plots").save_figure(fig, out / "calibration")
+            fig = calibration_figure(results)
+            save_figure(fig, out / "calibration")
             print(text)
         else:
             targets = _targets(args.target)

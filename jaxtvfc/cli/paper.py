@@ -11,15 +11,19 @@ precision set-up of :mod:`jaxtvfc.cli._common`.
 
 from __future__ import annotations
 
-from jaxtvfc.cli._common import analysis, enable_precision, integer
+from jaxtvfc.cli._common import enable_precision, integer
 
 __all__ = ["BenchCommand", "COMMANDS", "PaperCommand"]
 
 
 def _run_analysis(name: str, args) -> int:
-    """Enable the precision, then hand ``args`` to ``jaxtvfc.analysis.<name>.main``."""
+    """Enable the precision, then hand ``args`` to ``jaxtvfc.analysis.<name>.main`` (imported after)."""
     enable_precision(args)
-    return analysis(name).main(args)
+    if name == "bench":
+        from jaxtvfc.analysis import bench as study
+    else:
+        from jaxtvfc.analysis import paper as study
+    return study.main(args)
 
 
 class PaperCommand:

@@ -3,25 +3,19 @@ the sweep commands share.
 
 * ``jaxtvfc plot line RUN_DIR --x KEY --metric NAME [--hue KEY] [--where KEY=VALUE ...]``: a metric
   against one swept key, the mean over draws with its t confidence band, one line per value of
-  ``--hue`` (:func:`jaxtvfc.analysis.sweep_plots.line_run`);
+  ``--hue`` (:func:`jaxtvfc.views.lines.line_run`);
 * ``jaxtvfc report RUN_DIR [--out FILE]``: one self-contained static ``report.html``
-  (:func:`jaxtvfc.analysis.report.write_report`).
+  (:func:`jaxtvfc.views.report.write_report`).
 
 :func:`add_where`, :func:`add_style` and :func:`add_figsize` are the flags every figure command
 takes (``table``, ``heatmap``, ``triangle`` of :mod:`jaxtvfc.cli.sweep` too); :func:`use_style`
-applies ``--style`` (:mod:`jaxtvfc.analysis.style`).
+applies ``--style`` (:mod:`jaxtvfc.views.style`). The views layer is imported when a command runs
+(the CLI starts fast).
 """
 
 from __future__ import annotations
 
-import importlib
-
 __all__ = ["COMMANDS", "PlotCommand", "ReportCommand", "add_figsize", "add_style", "add_where", "use_style"]
-
-
-def _analysis(name: str):
-    """``jaxtvfc.analysis.<name>`` (imported only when a command runs: the CLI starts fast)."""
-    return importlib.import_module(f"jaxtvfc.analysis.{name}")
 
 
 def add_where(p) -> None:
@@ -44,7 +38,9 @@ def add_figsize(p) -> None:
 
 def use_style(args) -> None:
     """Apply ``args.style`` to every figure drawn after this call (checked first: ``ERROR: --style``)."""
-    _analysis("style").set_style(getattr(args, "style", None))
+    from jaxtvfc.views.style import set_style
+
+    set_style(getattr(args, "style", None))
 
 
 class PlotCommand:
@@ -75,13 +71,15 @@ class PlotCommand:
     @staticmethod
     def run(args) -> int:
         use_style(args)
-        sp = _analysis("sweep_plots")
+        from jaxtvfc.views import figure as sp
+        from jaxtvfc.views.lines import line_run
+
         if not 0 < args.level < 1:
             from jaxtvfc.errors import SweepError
 
             raise SweepError("--level", f"must be in (0, 1), got {args.level}")
-        fig, paths = sp.line_run(args.out, x=args.x, metric=args.metric, hue=args.hue, where=args.where,
-                                 level=args.level, path=args.path, figsize=sp.parse_figsize(args.figsize))
+        fig, paths = line_run(args.out, x=args.x, metric=args.metric, hue=args.hue, where=args.where,
+                              level=args.level, path=args.path, figsize=sp.parse_figsize(args.figsize))
         sp.close(fig)
         print("wrote " + ", ".join(str(p) for p in paths))
         return 0
@@ -101,7 +99,9 @@ class ReportCommand:
 
     @staticmethod
     def run(args) -> int:
-        path = _analysis("report").write_report(args.out, args.path)
+        from jaxtvfc.views.report import write_report
+
+        path = write_report(args.out, args.path)
         print(f"wrote {path}")
         return 0
 

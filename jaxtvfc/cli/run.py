@@ -24,7 +24,6 @@ from pathlib import Path
 from jaxtvfc.cli._common import (
     Progress,
     add_precision,
-    analysis,
     enable_precision,
     integer,
     load_scenario,
@@ -213,7 +212,9 @@ class RunCommand:
                 tables.timeseries_frame(res.trajectory).to_parquet(tmp, index=False)
             written.append("timeseries.parquet")
             if not args.no_plot:
-                analysis("plots").overview(sc, res.trajectory, out / "overview.png", summary=res.summary)
+                from jaxtvfc.views.overview import overview
+
+                overview(sc, res.trajectory, out / "overview.png", summary=res.summary)
                 written.append("overview.png")
         info = io.new_manifest(
             "run", started=started, scenario_file=str(Path(args.scenario).resolve()), overrides=list(args.overrides),

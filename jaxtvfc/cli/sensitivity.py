@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 from jaxtvfc import io
-from jaxtvfc.cli._common import analysis, enable_precision, load_scenario_doc, load_spec, memory_flag
+from jaxtvfc.cli._common import enable_precision, load_scenario_doc, load_spec, memory_flag
 
 
 def _positive(flag: str, value, integer: bool = False, upper=None) -> None:
@@ -104,8 +104,10 @@ def _write_timings(path: Path, command: str, wall_s: float) -> None:
 
 
 def _plots():
-    """``jaxtvfc.analysis.sensitivity_plots`` (host-side figures; imported only when drawing)."""
-    return analysis("sensitivity_plots")
+    """:mod:`jaxtvfc.views.sensitivity_plots` (host-side figures; imported only when drawing)."""
+    from jaxtvfc.views import sensitivity_plots
+
+    return sensitivity_plots
 
 
 def _interval(x, axis=0):

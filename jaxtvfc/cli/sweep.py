@@ -21,7 +21,6 @@ from pathlib import Path
 import jaxtvfc.cli.report as _fig  # the figure flags: --where, --figsize, --style
 from jaxtvfc.cli._common import (
     add_precision,
-    analysis,
     enable_precision,
     load_scenario,
     load_spec,
@@ -149,10 +148,10 @@ class TableCommand:
         from jaxtvfc import io
         import jaxtvfc.sweep.store as store
 
-        st = analysis("sweep_tables")
+        from jaxtvfc.views import rows
+        from jaxtvfc.views import table as st
 
         table, manifest = st.load(args.out)
-        rows = analysis("rows")
         table = rows.select(table, args.where) if args.where else table
         by = _split(args.by)
         agg = st.aggregate(table, by=by, metrics=_split(args.metric), level=args.level, manifest=manifest)
@@ -205,10 +204,12 @@ class HeatmapCommand:
     @staticmethod
     def run(args) -> int:
         _fig.use_style(args)
-        sp = analysis("sweep_plots")
-        fig, paths = sp.heatmap_run(args.out, x=args.x, y=args.y, metric=args.metric, facet=args.facet,
-                                    path=args.path, scale=args.scale, relative_to=args.relative_to,
-                                    where=args.where, figsize=sp.parse_figsize(args.figsize))
+        from jaxtvfc.views import figure as sp
+        from jaxtvfc.views.heatmap import heatmap_run
+
+        fig, paths = heatmap_run(args.out, x=args.x, y=args.y, metric=args.metric, facet=args.facet,
+                                 path=args.path, scale=args.scale, relative_to=args.relative_to,
+                                 where=args.where, figsize=sp.parse_figsize(args.figsize))
         sp.close(fig)
         print("wrote " + ", ".join(str(p) for p in paths))
         return 0
@@ -240,7 +241,8 @@ class TriangleCommand:
         enable_precision(args)
         from jaxtvfc.errors import ScenarioError
 
-        sp = analysis("sweep_plots")
+        from jaxtvfc.views import figure as sp
+        from jaxtvfc.views.triangle import triangle
 
         if args.seeds is not None and args.seeds < 1:
             raise ScenarioError("--seeds", f"must be >= 1, got {args.seeds}")
@@ -249,8 +251,8 @@ class TriangleCommand:
             sp.figure_stem(args.path)  # a wrong suffix (x.jpg) is refused before the run
         sc = load_scenario(args.scenario, args.overrides)
         path = args.path or Path("results") / "runs" / sc.name / "triangle"
-        fig = sp.triangle(sc, seeds=args.seeds, seed=args.seed, record_every=args.record_every,
-                          figsize=sp.parse_figsize(args.figsize))
+        fig = triangle(sc, seeds=args.seeds, seed=args.seed, record_every=args.record_every,
+                       figsize=sp.parse_figsize(args.figsize))
         paths = sp.save_figure(fig, path)
         sp.close(fig)
         print("wrote " + ", ".join(str(p) for p in paths))

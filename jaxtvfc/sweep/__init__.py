@@ -10,8 +10,8 @@
 Derivatives at every row of a sweep (the sweep form of ``jaxtvfc sensitivity``) live above this
 layer, in :mod:`jaxtvfc.sensitivity.gradients`; the commands in :mod:`jaxtvfc.cli.sweep`.
 
-Aggregates and figures of a finished sweep: ``jaxtvfc.analysis.sweep_tables`` and
-``jaxtvfc.analysis.sweep_plots``.
+Aggregates and figures of a finished sweep: :mod:`jaxtvfc.views.table` and the figures of
+:mod:`jaxtvfc.views` (``heatmap``, ``lines``, ``triangle``).
 """
 
 from jaxtvfc.sweep.run import dry_run as dry_run, run_sweep as run_sweep

@@ -235,7 +235,7 @@ def describe(where: Sequence[Where] | Sequence[str] | None) -> str:
     filters = [w if isinstance(w, Where) else parse_where([w])[0] for w in (where or ())]
     if not filters:
         return ""
-    from jaxtvfc.analysis.style import fmt_value
+    from jaxtvfc.views.style import fmt_value
 
     return "where " + ", ".join(f"{w.key} {w.op} {fmt_value(w.value)}" for w in filters)
 

@@ -1,20 +1,17 @@
 """Figures of the sensitivity tools (``jaxtvfc attack-search``, ``jaxtvfc sobol``, the README study).
 
 Host side only (matplotlib); each function returns a Figure the caller saves, drawn in the shipped
-style (:mod:`jaxtvfc.analysis.style`) at a paper's width.
+style (:mod:`jaxtvfc.views.style`) at a paper's width.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from jaxtvfc.analysis.style import styled
+from jaxtvfc.views.style import styled
 
 
 def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     return plt

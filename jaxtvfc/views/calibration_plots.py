@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from jaxtvfc.analysis.style import PALETTE, styled
+from jaxtvfc.views.style import PALETTE, styled
 
 
 @styled

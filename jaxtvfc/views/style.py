@@ -4,16 +4,18 @@ The shipped style ``paper`` is package data (``jaxtvfc/styles/paper.mplstyle``):
 (7-8 pt), thin lines, a light grid and the Okabe-Ito colour-blind-safe colour cycle, sized for a
 two-column paper (:data:`MAX_WIDTH` = 7.2 in full width).
 
-**Applied to the whole figure.** Importing this module (every figure module of
-:mod:`jaxtvfc.analysis` does, directly or through :mod:`~jaxtvfc.analysis.sweep_plots`) applies
-the current style to matplotlib's global ``rcParams`` (:func:`apply`), so whatever a caller draws
-after a drawing function returns (a legend, an annotation, a theoretical line, a whole figure of
-its own) is in the same style, not in matplotlib's defaults. The drawing functions also run under
+**Applied to the whole figure.** Importing this module changes nothing (no backend, no
+``rcParams``). The first figure drawn through the views layer (:func:`styled`, :func:`context`)
+applies the current style to matplotlib's global ``rcParams`` and selects the non-interactive
+``Agg`` backend (:func:`apply`, once per process), so whatever a caller draws after a drawing
+function returns (a legend, an annotation, a theoretical line, a whole figure of its own) is in
+the same style, not in matplotlib's defaults; a script that draws with ``pyplot`` before any
+views figure calls :func:`apply` itself first. The drawing functions also run under
 :func:`context` (:func:`styled`), so a figure looks the same from the CLI, the paper run, the
 studies and a notebook even where a caller changed ``rcParams``. ``--style NAME|FILE`` (or
 :func:`set_style`) picks another: a shipped name, one of matplotlib's
 (``matplotlib.style.available``) or a ``.mplstyle`` file; ``set_style("default")`` gives matplotlib's
-own defaults back. Every figure saved through :func:`jaxtvfc.analysis.sweep_plots.save_figure`
+own defaults back. Every figure saved through :func:`jaxtvfc.views.figure.save_figure`
 or the paper's saver is first fitted to :data:`MAX_WIDTH` (:func:`fit_width`), its axes titles
 wrapped and any axes legend that lies over data moved below its axes (:func:`tidy`), and the PNG
 tagged with its title (:func:`tag_png`: the report page's caption).
@@ -36,15 +38,13 @@ from collections.abc import Callable, Iterator
 from typing import Optional, TypeVar
 
 import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.pyplot as plt
 
 __all__ = ["COLORMAPS", "MAX_WIDTH", "PALETTE", "STYLE_DIR", "agent_color", "apply", "available", "context",
-           "covers_data", "current", "fig_title", "fit_width", "fmt_value", "palette_violations", "png_title",
+           "covers_data", "current", "ensure_applied", "fig_title", "fit_width", "fmt_value", "palette_violations", "png_title",
            "resolve", "set_style", "styled", "tag_png", "tidy", "wrap"]
 
-import jaxtvfc  # noqa: E402
+import jaxtvfc
 
 STYLE_DIR = Path(jaxtvfc.__file__).resolve().parent / "styles"
 """Where the shipped styles live (``jaxtvfc/styles``, package data)."""
@@ -58,7 +58,7 @@ COLORMAPS = ("viridis", "RdBu_r")
 MAX_WIDTH = 7.2
 """A two-column paper's full width [in]: no saved figure is wider."""
 
-_state = {"style": "paper"}
+_state = {"style": "paper", "applied": False}
 F = TypeVar("F", bound=Callable)
 
 
@@ -102,6 +102,13 @@ def apply(style: Optional[str] = None) -> None:
         matplotlib.rcdefaults()
     matplotlib.use("Agg")
     plt.style.use(resolve(style))
+    _state["applied"] = True
+
+
+def ensure_applied() -> None:
+    """:func:`apply` the current style once per process (the first views figure calls it)."""
+    if not _state["applied"]:
+        apply()
 
 
 def set_style(style: Optional[str]) -> None:
@@ -120,6 +127,7 @@ def current() -> str:
 @contextlib.contextmanager
 def context(style: Optional[str] = None) -> Iterator[None]:
     """Draw inside with ``style`` (default :func:`current`); rcParams restored on the way out."""
+    ensure_applied()
     with plt.style.context(resolve(style), after_reset=True):
         yield
 
@@ -153,7 +161,7 @@ def fmt_value(v) -> str:
         return "[" + ", ".join(fmt_value(x) for x in v) + "]"
     text = str(v)
     if text.startswith("[") and text.endswith("]"):
-        from jaxtvfc.analysis.rows import as_vector
+        from jaxtvfc.views.rows import as_vector
 
         vec = as_vector(text)
         if vec is not None:
@@ -387,6 +395,3 @@ def palette_violations(path, *, sat_min: float = 0.25, share_min: float = 0.002,
         if d.min() > tol:
             out.append((tuple(int(round(v)) for v in c), float(share[k])))
     return out
-
-
-apply()
