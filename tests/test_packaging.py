@@ -42,8 +42,15 @@ from packaging.utils import canonicalize_name
 from packaging.version import Version
 
 REPO = Path(__file__).resolve().parents[1]
-_SKIP = shutil.ignore_patterns(".git", "results", "build", "dist", "*.egg-info", "__pycache__",
-                               ".pytest_cache", ".venv", ".ruff_cache")
+_PATTERNS = shutil.ignore_patterns(".git", "results", "build", "dist", "*.egg-info", "__pycache__",
+                                   ".pytest_cache", ".venv", ".ruff_cache")
+
+
+def _SKIP(folder, names):
+    """The patterns above, and the symlinks a worktree may keep inside ``jaxtvfc/`` as import shims
+    (``jaxtvfc/analysis -> ../analysis``): the wheel gets those folders from ``package-dir``."""
+    skipped = set(_PATTERNS(folder, names))
+    return skipped | {n for n in names if (Path(folder) / n).is_symlink()}
 
 
 def _env() -> dict:

@@ -20,9 +20,9 @@ def _run_analysis(name: str, args) -> int:
     """Enable the precision, then hand ``args`` to ``jaxtvfc.analysis.<name>.main`` (imported after)."""
     enable_precision(args)
     if name == "bench":
-        from jaxtvfc.analysis import bench as study
+        from jaxtvfc.analysis import bench as study  # pyright: ignore[reportMissingImports]  (analysis/ in a checkout)
     else:
-        from jaxtvfc.analysis import paper as study
+        from jaxtvfc.analysis import paper as study  # pyright: ignore[reportMissingImports]  (analysis/ in a checkout)
     return study.main(args)
 
 

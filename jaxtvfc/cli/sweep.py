@@ -161,7 +161,7 @@ class TableCommand:
         if args.json is not None:
             import json
 
-            doc = {"meta": meta, "rows": json.loads(agg.to_json(orient="records", double_precision=15))}
+            doc = {"meta": meta, "rows": json.loads(agg.to_json(orient="records", double_precision=15))}  # pyright: ignore[reportArgumentType]  (to_json without a path returns str)
             text = json.dumps(doc, indent=1) + "\n"
             if args.json == "-":
                 sys.stdout.write(text)

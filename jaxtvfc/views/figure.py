@@ -192,7 +192,7 @@ def value_ticks(ax, axis: str, vals: list, numeric: bool, log: bool, max_ticks: 
         pos = np.arange(len(vals))
         labels = [fmt_value(v) for v in vals]
         step = max(1, int(np.ceil(len(vals) / max_ticks)))
-        a.set_major_locator(FixedLocator(pos[::step]))
+        a.set_major_locator(FixedLocator(pos[::step].tolist()))
         a.set_ticklabels(labels[::step])
         if axis == "x" and max(len(s) for s in labels) * min(len(vals), max_ticks) > 24:
             plt.setp(a.get_ticklabels(), rotation=30, ha="right")

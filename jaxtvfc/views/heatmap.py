@@ -26,6 +26,7 @@ from typing import NamedTuple, Optional
 import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Polygon, Rectangle
 
 from jaxtvfc.views import rows as _rows
@@ -205,7 +206,7 @@ def _legend(axes, hatched: bool, contour: bool, under: bool) -> None:
     if hatched:
         handles.append(Patch(facecolor="none", edgecolor="0.15", hatch="///", label="diverged (>= half of runs)"))
     if contour:
-        handles.append(plt.Line2D([], [], color="white", lw=1.4, label="recovered in half of runs"))
+        handles.append(Line2D([], [], color="white", lw=1.4, label="recovered in half of runs"))
     if under:
         handles.append(Patch(facecolor="0.75", label="<= 0 (log scale)"))
     for h in handles:  # legend proxies on the last panel: a caller's ax.legend() keeps them
@@ -265,10 +266,10 @@ def heatmap(table, x: str, y: str, metric: str = "restoration", *, facet: Option
     diverging = is_derivative_column(metric) or relative_to is not None
     if diverging:  # a sign matters: white at 0, red up, blue down
         cmap = cmap or "RdBu_r"
-    cmap = plt.get_cmap(cmap or "viridis").copy()
+    colormap = plt.get_cmap(cmap or "viridis").copy()
     shared = _norm_for(np.concatenate([z[0].ravel() for z in g.grids]), scale, diverging)
     if scale == "log":
-        cmap = cmap.with_extremes(under="0.75")
+        colormap = colormap.with_extremes(under="0.75")
     n = len(g.facets)
     if figsize is None:
         w = min(WIDTH, 1.75 * n + 1.1 + (0.45 * n if scale == "panel" else 0.0))
@@ -282,7 +283,7 @@ def heatmap(table, x: str, y: str, metric: str = "restoration", *, facet: Option
     any_hatch = any_contour = any_under = False
     for k, (ax, fv, Z) in enumerate(zip(axes, g.facets, g.grids)):
         norm = _norm_for(Z[0], scale, diverging) if scale == "panel" else shared
-        mesh, hatched, contour, under = _panel(ax, g, Z, norm, cmap, scale)
+        mesh, hatched, contour, under = _panel(ax, g, Z, norm, colormap, scale)
         meshes.append(mesh)
         any_hatch, any_contour, any_under = any_hatch or hatched, any_contour or contour, any_under or under
         _panel_axes(ax, g, x, y, k == 0, n, scale)
@@ -361,7 +362,8 @@ def heatmap_run(out, *, x: str, y: str, metric: str = "restoration", facet: Opti
     head = f"{name}: J = {objective}" if objective else f"{name}: {metric}"
     if relative_to is not None:
         head += f" minus {_rel_text(relative_to)}"
-    sub = ", ".join(s for s in (over_text(shown["draw"].nunique(), averaged, shown), _rows.describe(where)) if s)
+    n_draws: int = shown["draw"].nunique()  # pyright: ignore[reportAssignmentType]
+    sub = ", ".join(s for s in (over_text(n_draws, averaged, shown), _rows.describe(where)) if s)
     fig = heatmap(table, x, y, metric, facet=facet, scales=scales, title=head + "\n" + f"({sub})",
                   label=_sensitivity_label(metric, objective) if objective else None, scale=scale,
                   relative_to=relative_to, where=where, figsize=figsize)

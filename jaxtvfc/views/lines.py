@@ -140,7 +140,8 @@ def line_run(out, *, x: str, metric: str, hue: Optional[str] = None, where: Opti
     name = (manifest or {}).get("name", Path(out).name)
     shown = _rows.select(table, where) if where else table
     averaged = averaged_keys(shown, swept(table, manifest), (x, hue))
-    sub = ", ".join(s for s in (over_text(shown["draw"].nunique(), averaged, shown), _rows.describe(where)) if s)
+    n_draws: int = shown["draw"].nunique()  # pyright: ignore[reportAssignmentType]
+    sub = ", ".join(s for s in (over_text(n_draws, averaged, shown), _rows.describe(where)) if s)
     fig = line(table, x, metric, hue=hue, where=where, level=level, scales=scales, figsize=figsize,
                title=f"{name}: {metric} ({sub})")
     if path is None:

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.lines import Line2D
 
 from jaxtvfc.io import save_figure
 from jaxtvfc.views.style import PALETTE, agent_color, styled, tag_png
@@ -105,8 +106,8 @@ def _trajectories(ax, pos, des, attacked, N: int) -> None:
     else:
         ax.set_aspect("equal", adjustable="datalim")
     ax.set(xlabel="x [m]", ylabel="y [m]", title="trajectories")
-    ax.legend(handles=[plt.Line2D([], [], color="k", ls=(0, (1, 1.5)), lw=0.8, label="desired $h_i$"),
-                       plt.Line2D([], [], color="0.3", marker="o", ls="none", ms=3, label="start")],
+    ax.legend(handles=[Line2D([], [], color="k", ls=(0, (1, 1.5)), lw=0.8, label="desired $h_i$"),
+                       Line2D([], [], color="0.3", marker="o", ls="none", ms=3, label="start")],
               loc="lower right", fontsize=6)
 
 
@@ -156,10 +157,10 @@ def _per_agent_panel(ax, scenario, t, traj, attacked, field: str, label: str, yl
 def _agent_legend(fig, attacked, N: int) -> int:
     """One legend naming the agents (attacked ones marked; at most 12 named); returns its entries."""
     shown = [i for i in range(N) if N <= 12 or attacked[i]]
-    handles = [plt.Line2D([], [], color=agent_color(i), lw=1.6 if attacked[i] else 1.0,
+    handles = [Line2D([], [], color=agent_color(i), lw=1.6 if attacked[i] else 1.0,
                           label=f"agent {i + 1}" + (" (attacked)" if attacked[i] else "")) for i in shown]
     if len(shown) < N:
-        handles.append(plt.Line2D([], [], color="0.5", lw=0.9, label=f"{N - len(shown)} other agents (thin)"))
+        handles.append(Line2D([], [], color="0.5", lw=0.9, label=f"{N - len(shown)} other agents (thin)"))
     fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 6), fontsize=6.5, frameon=False)
     return len(handles)
 
@@ -189,6 +190,7 @@ def overview(scenario, traj, path, summary=None) -> None:
         save_figure(fig, Path(path), dpi=200)
         plt.close(fig)
         return
+    assert traj is not None  # t has >= 2 records
     pos, des = np.asarray(traj.position), np.asarray(traj.desired)
     _trajectories(axes[0, 0], pos, des, attacked, N)
     _index(axes[0, 1], scenario, t, traj)

@@ -206,11 +206,11 @@ def _headline_sweep(table, man, keys, metrics) -> list[str]:
             overall = f"{_fmt(k / n)} of the runs [{_fmt(lo[0])}, {_fmt(hi[0])}] (Wilson 95 % over {n:,} runs)"
         else:
             a = aggregate(table, by=[], metrics=[m])
-            overall = (_interval_text(a[f"{m}_mean"][0], a[f"{m}_ci_low"][0], a[f"{m}_ci_high"][0])
+            overall = (_interval_text(a[f"{m}_mean"][0], a[f"{m}_ci_low"][0], a[f"{m}_ci_high"][0])  # pyright: ignore[reportArgumentType]
                        + f" (mean over every run, 95 % t interval over {table['draw'].nunique()} draws)")
         text = f"<b>{esc(_metric_label(m))}</b>: {esc(overall)}"
         col = cells[f"{m}_mean"]
-        if keys and len(cells) > 1 and col.notna().any() and col.max() > col.min():
+        if keys and len(cells) > 1 and bool(col.notna().any()) and bool(col.max() > col.min()):
             parts = []
             for word, i in (("lowest", col.idxmin()), ("highest", col.idxmax())):
                 row = cells.loc[i]
@@ -305,11 +305,11 @@ def _summary_sweep(table, man, keys, metrics, tid: str = "summary-table") -> str
             cls = "s" + (" g" if new_group else "")
             tds.append(f'<td class="{cls}" data-v="{esc(sort_value(v))}" title="{esc(_fmt(v))}">{esc(text)}</td>')
         for m in metrics:
-            mean = float(row[f"{m}_mean"])
+            mean = float(row[f"{m}_mean"])  # pyright: ignore[reportArgumentType]
             tds.append(f'<td class="n{" g" if new_group else ""}" data-v="{esc(sort_value(mean))}">'
-                       f'{esc(_interval_text(mean, float(row[f"{m}_ci_low"]), float(row[f"{m}_ci_high"])))}</td>')
+                       f'{esc(_interval_text(mean, float(row[f"{m}_ci_low"]), float(row[f"{m}_ci_high"])))}</td>')  # pyright: ignore[reportArgumentType]
         for c in extra:
-            tds.append(f'<td class="n{" g" if new_group else ""}" data-v="{int(row[c])}">{int(row[c])}</td>')
+            tds.append(f'<td class="n{" g" if new_group else ""}" data-v="{int(row[c])}">{int(row[c])}</td>')  # pyright: ignore[reportArgumentType]
         body.append("<tr>" + "".join(tds) + "</tr>")
         prev = first
     boxes = "".join(f'<label><input type="checkbox" data-table="{tid}" data-col="{i}" checked> {esc(text)}</label>'
@@ -373,7 +373,8 @@ def _provenance(manifest: Optional[dict], name: str) -> str:
             rows.append(f"<dt>{esc(k)}</dt><dd>{esc(v)}</dd>")
 
     add("command line", _command_line(m))
-    sessions = m.get("sessions") if isinstance(m.get("sessions"), list) else []
+    recorded = m.get("sessions")
+    sessions = recorded if isinstance(recorded, list) else []
     devices = sorted({str(s.get("devices")) for s in sessions if s.get("devices") is not None})
     add("devices", ", ".join(devices) + (" (per session)" if len(sessions) > 1 else "") if devices else m.get("devices"))
     add("executor", ", ".join(sorted({str(s.get("executor")) for s in sessions if s.get("executor")})))

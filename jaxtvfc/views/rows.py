@@ -15,9 +15,12 @@ from __future__ import annotations
 
 import re
 from collections.abc import Sequence
-from typing import Any, Optional
+from typing import TYPE_CHECKING, Any, Optional
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 __all__ = ["Where", "as_vector", "derived_columns", "order_by", "parse_where", "select", "describe", "with_columns"]
 
@@ -240,7 +243,7 @@ def describe(where: Sequence[Where] | Sequence[str] | None) -> str:
     return "where " + ", ".join(f"{w.key} {w.op} {fmt_value(w.value)}" for w in filters)
 
 
-def order_by(agg, by: Sequence[str], reference=None):
+def order_by(agg: pd.DataFrame, by: Sequence[str], reference=None) -> pd.DataFrame:
     """Rows of an aggregate sorted by the ``by`` keys in the order given (the first key varies
     slowest); each key's values in their order in ``reference`` (default ``agg``): numbers
     ascending, other values in order of first appearance (the spec's axis order)."""
@@ -258,7 +261,7 @@ def order_by(agg, by: Sequence[str], reference=None):
         if numeric:
             order = sorted(vals)
         elif vals and all(v is not None for v in vecs):
-            order = [v for _, v in sorted(zip(vecs, vals), key=lambda p: p[0])]  # vectors: element-wise
+            order = [v for _, v in sorted(zip(vecs, vals), key=lambda p: p[0])]  # pyright: ignore[reportCallIssue, reportArgumentType]  (vectors: element-wise)
         else:
             order = vals
         rank = {v: i for i, v in enumerate(order)}

@@ -240,13 +240,13 @@ def covers_data(ax, box, renderer=None) -> bool:
             continue
         if isinstance(c, QuadMesh):
             return True
-        if isinstance(c, PathCollection) and len(c.get_offsets()):
+        if isinstance(c, PathCollection) and len(np.asarray(c.get_offsets())):
             if inside(c.get_offset_transform().transform(c.get_offsets())):
                 return True
         elif isinstance(c, PolyCollection):
             tr = c.get_transform()
             for path in c.get_paths():
-                if path.vertices.size and path.transformed(tr).contains_points(probe).any():
+                if np.asarray(path.vertices).size and path.transformed(tr).contains_points(probe).any():
                     return True
     return False
 
@@ -348,7 +348,9 @@ def png_title(path) -> str:
 def _palette_points():
     import numpy as np
 
-    pts = [np.array(matplotlib.colors.to_rgb(c)) * 255 for c in PALETTE]
+    from matplotlib.colors import to_rgb
+
+    pts = [np.array(to_rgb(c)) * 255 for c in PALETTE]
     for name in COLORMAPS:
         cm = plt.get_cmap(name)
         pts += list(cm(np.linspace(0, 1, 64))[:, :3] * 255)

@@ -25,14 +25,19 @@ also a run with no attacked agent). Cells keep the order of the
 variants (the spec's axis order).
 """
 
+# pyright: reportAttributeAccessIssue=false, reportIndexIssue=false, reportArgumentType=false, reportCallIssue=false
+# (the pandas stubs type groupby results as unions of Series, DataFrame and scalars)
 from __future__ import annotations
 
 import json
 from pathlib import Path
 from collections.abc import Sequence
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 __all__ = ["aggregate", "load", "to_markdown", "metric_columns", "swept_keys"]
 
@@ -93,7 +98,7 @@ def metric_columns(table) -> list[str]:
 
 
 def aggregate(table, by: Optional[Sequence[str]] = None, metrics: Optional[Sequence[str]] = None,
-              level: float = 0.95, manifest: Optional[dict] = None):
+              level: float = 0.95, manifest: Optional[dict] = None) -> pd.DataFrame:
     """Aggregate a sweep's table over draws (see the module docstring).
 
     Args:

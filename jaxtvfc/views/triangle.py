@@ -65,6 +65,7 @@ def _draws(scenario, seeds: Optional[int], seed: int, every: int) -> tuple[dict,
         keys = fold_key(jr.key(seed), np.arange(int(seeds)))  # a sweep's draws d = 0..K-1
         res = engine.run_batch(scenario.config, engine.broadcast_params(scenario.params, int(seeds)), keys,
                                record_every=every)
+        assert res.trajectory is not None  # record_every >= 1
         traj = {k: np.asarray(v) for k, v in res.trajectory._asdict().items()}
         summ = {k: np.asarray(v) for k, v in res.summary._asdict().items()}
     return traj, summ
