@@ -128,3 +128,39 @@ def test_the_string_scan_finds_planted_loads(tmp_path):
     assert analysis_mentions(pkg) == ["a.py:5: jaxtvfc.analysis.", "b.py:1: jaxtvfc.analysis",
                                       "b.py:1: jaxtvfc.analysis.paper", "c.py:1: analysis.bench",
                                       "cli/e.py:2: jaxtvfc.views.report"]
+
+
+_IMPORT_PROBE = """
+import json, pkgutil, importlib, sys
+import jax, matplotlib
+import matplotlib.pyplot  # noqa: F401 (the baseline: pyplot imported; reading rcParams["backend"] would resolve it)
+before = dict(x64=bool(jax.config.jax_enable_x64), backend=matplotlib.rcParams._get_backend_or_none(),
+              rc=sorted((k, repr(matplotlib.rcParams[k])) for k in list(matplotlib.rcParams) if k != "backend"))
+import jaxtvfc.views, jaxtvfc.analysis
+names = [f"{pkg.__name__}.{m.name}" for pkg in (jaxtvfc.views, jaxtvfc.analysis)
+         for m in pkgutil.iter_modules(pkg.__path__)]
+for name in names:
+    importlib.import_module(name)
+after = dict(x64=bool(jax.config.jax_enable_x64), backend=matplotlib.rcParams._get_backend_or_none(),
+             rc=sorted((k, repr(matplotlib.rcParams[k])) for k in list(matplotlib.rcParams) if k != "backend"))
+print(json.dumps(dict(names=names, same=before == after, before=before["x64"], after=after["x64"],
+                      backends=[before["backend"], after["backend"]])))
+"""
+
+
+def test_importing_the_views_and_the_studies_changes_nothing_global():
+    """Importing every module of ``jaxtvfc.views`` and ``jaxtvfc.analysis`` (a fresh process)
+    leaves JAX's float64 flag, matplotlib's backend (after pyplot's own import) and every rcParam
+    as they were: the studies
+    turn float64 on in their ``main``, the style is applied when the first figure is drawn."""
+    import json
+    import sys
+
+    proc = subprocess.run([sys.executable, "-c", _IMPORT_PROBE], cwd=REPO, capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert {"jaxtvfc.views.style", "jaxtvfc.views.heatmap", "jaxtvfc.analysis.detectors_study",
+            "jaxtvfc.analysis.studies"} <= set(got["names"]), got["names"]
+    assert got["before"] is False and got["after"] is False, got
+    assert got["same"], got
