@@ -20,7 +20,7 @@ import json
 import time
 from pathlib import Path
 
-from jaxtvfc.cli._common import analysis, enable_precision, load_scenario_doc, parse_ranges
+from jaxtvfc.cli._common import enable_precision, load_scenario_doc, parse_ranges
 
 __all__ = ["CalibrateCommand"]
 
@@ -110,8 +110,10 @@ class CalibrateCommand:
             else:
                 opts = CalibrateCommand.options(args, doc0["calibrate"])
                 text = calibrate_study.run_study(Path(args.spec), doc0, opts, out)
-            fig = analysis("calibration_plots").calibration_figure(_results(out))
-            analysis("sweep_plots").save_figure(fig, out / "calibration")
+            from jaxtvfc.views.calibration_plots import calibration_figure
+            from jaxtvfc.views.figure import save_figure
+
+            save_figure(calibration_figure(_results(out)), out / "calibration")
             print(text)
         else:
             targets = _targets(args.target)

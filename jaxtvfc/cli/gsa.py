@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import sys
 
-from jaxtvfc.cli._common import analysis, enable_precision, load_scenario_doc, parse_ranges
+from jaxtvfc.cli._common import enable_precision, load_scenario_doc, parse_ranges
 
 __all__ = ["GsaCommand", "SobolCommand"]
 
@@ -39,7 +39,9 @@ def _run(args, method: str, second_order: bool, elasticity: bool, layout: str) -
 
         print(f"{len(res.Y)} runs in {res.wall_s:.1f} s")
         print(res.text)
-        io.save_figure(analysis("sensitivity_plots").sobol_figure(res.rows), Path(args.out) / "sobol.png", dpi=120)
+        from jaxtvfc.views.sensitivity_plots import sobol_figure
+
+        io.save_figure(sobol_figure(res.rows), Path(args.out) / "sobol.png", dpi=120)
     else:
         print(res.text)
     return 0

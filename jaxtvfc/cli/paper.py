@@ -11,15 +11,19 @@ precision set-up of :mod:`jaxtvfc.cli._common`.
 
 from __future__ import annotations
 
-from jaxtvfc.cli._common import analysis, enable_precision, integer
+from jaxtvfc.cli._common import enable_precision, integer
 
 __all__ = ["BenchCommand", "COMMANDS", "PaperCommand"]
 
 
 def _run_analysis(name: str, args) -> int:
-    """Enable the precision, then hand ``args`` to ``jaxtvfc.analysis.<name>.main``."""
+    """Enable the precision, then hand ``args`` to ``jaxtvfc.analysis.<name>.main`` (imported after)."""
     enable_precision(args)
-    return analysis(name).main(args)
+    if name == "bench":
+        from jaxtvfc.analysis import bench as study  # pyright: ignore[reportMissingImports]  (analysis/ in a checkout)
+    else:
+        from jaxtvfc.analysis import paper as study  # pyright: ignore[reportMissingImports]  (analysis/ in a checkout)
+    return study.main(args)
 
 
 class PaperCommand:
@@ -47,7 +51,8 @@ class PaperCommand:
         :class:`jaxtvfc.sweep.session.Interrupted`) and SIGTERM's exception reach :func:`jaxtvfc.cli.main`,
         which prints the resume hint set here and exits 130 (143)."""
         enable_precision(args)
-        paper = analysis("paper")
+        from jaxtvfc.analysis import paper  # pyright: ignore[reportMissingImports]  (analysis/ in a checkout)
+
         parts = paper._resolve_out(args, bool(args.quick)) / paper.PARTIAL
         args._resume_hint = f"finished groups are kept in {parts}: rerun the same command to resume"
         return paper.main(args)

@@ -16,7 +16,6 @@ from pathlib import Path
 from jaxtvfc.cli._common import (
     Progress,
     add_precision,
-    analysis,
     enable_precision,
     integer,
     load_scenario_doc,
@@ -32,7 +31,9 @@ __all__ = ["COMMANDS", "RunCommand"]
 
 def _draw_overview(sc, res, out: Path) -> list[str]:
     """``overview.png`` of a recorded run (the view layer)."""
-    analysis("plots").overview(sc, res.trajectory, out / "overview.png", summary=res.summary)
+    from jaxtvfc.views.overview import overview
+
+    overview(sc, res.trajectory, out / "overview.png", summary=res.summary)
     return ["overview.png"]
 
 

@@ -25,7 +25,6 @@ from typing import Any
 import jaxtvfc.cli.report as _fig  # the figure flags: --where, --figsize, --style
 from jaxtvfc.cli._common import (
     add_precision,
-    analysis,
     enable_precision,
     load_scenario,
     load_spec,
@@ -193,10 +192,10 @@ class TableCommand:
         from jaxtvfc import io
         import jaxtvfc.sweep.store as store
 
-        st = analysis("sweep_tables")
+        from jaxtvfc.views import rows
+        from jaxtvfc.views import table as st
 
         table, manifest = st.load(args.out)
-        rows = analysis("rows")
         table = rows.select(table, args.where) if args.where else table
         by = _split(args.by)
         agg = st.aggregate(table, by=by, metrics=_split(args.metric), level=args.level, manifest=manifest)
@@ -206,7 +205,7 @@ class TableCommand:
         if args.json is not None:
             import json
 
-            doc = {"meta": meta, "rows": json.loads(agg.to_json(orient="records", double_precision=15))}
+            doc = {"meta": meta, "rows": json.loads(agg.to_json(orient="records", double_precision=15))}  # pyright: ignore[reportArgumentType]  (to_json without a path returns str)
             text = json.dumps(doc, indent=1) + "\n"
             if args.json == "-":
                 sys.stdout.write(text)
@@ -249,10 +248,12 @@ class HeatmapCommand:
     @staticmethod
     def run(args) -> int:
         _fig.use_style(args)
-        sp = analysis("sweep_plots")
-        fig, paths = sp.heatmap_run(args.out, x=args.x, y=args.y, metric=args.metric, facet=args.facet,
-                                    path=args.path, scale=args.scale, relative_to=args.relative_to,
-                                    where=args.where, figsize=sp.parse_figsize(args.figsize))
+        from jaxtvfc.views import figure as sp
+        from jaxtvfc.views.heatmap import heatmap_run
+
+        fig, paths = heatmap_run(args.out, x=args.x, y=args.y, metric=args.metric, facet=args.facet,
+                                 path=args.path, scale=args.scale, relative_to=args.relative_to,
+                                 where=args.where, figsize=sp.parse_figsize(args.figsize))
         sp.close(fig)
         print("wrote " + ", ".join(str(p) for p in paths))
         return 0
@@ -284,7 +285,8 @@ class TriangleCommand:
         enable_precision(args)
         from jaxtvfc.errors import ScenarioError
 
-        sp = analysis("sweep_plots")
+        from jaxtvfc.views import figure as sp
+        from jaxtvfc.views.triangle import triangle
 
         if args.seeds is not None and args.seeds < 1:
             raise ScenarioError("--seeds", f"must be >= 1, got {args.seeds}")
@@ -293,8 +295,8 @@ class TriangleCommand:
             sp.figure_stem(args.path)  # a wrong suffix (x.jpg) is refused before the run
         sc = load_scenario(args.scenario, args.overrides)
         path = args.path or Path("results") / "runs" / sc.name / "triangle"
-        fig = sp.triangle(sc, seeds=args.seeds, seed=args.seed, record_every=args.record_every,
-                          figsize=sp.parse_figsize(args.figsize))
+        fig = triangle(sc, seeds=args.seeds, seed=args.seed, record_every=args.record_every,
+                       figsize=sp.parse_figsize(args.figsize))
         paths = sp.save_figure(fig, path)
         sp.close(fig)
         print("wrote " + ", ".join(str(p) for p in paths))
