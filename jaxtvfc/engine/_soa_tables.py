@@ -1,0 +1,244 @@
+"""The primitive tables of the scalarized evaluators (:mod:`jaxtvfc.engine._soa`, :mod:`jaxtvfc.engine._swarm`).
+
+Which primitives are elementwise, structural (their data operands' positions tracked), reductions,
+calls, identities or indexing; the NumPy evaluation of constants and of position arrays (the same
+bits as XLA where used); the sub-jaxprs of call equations; and the coverage queries
+(:func:`handled_primitives`, :func:`primitives`, :func:`unhandled`). The tables are keyed by the
+primitive objects themselves (``lax.add_p``, ...), so a name that a JAX release renames or drops
+fails at import, not silently at run time.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import jax
+import jax.extend.core.primitives as _prims
+import numpy as np
+from jax import lax
+from jax.extend.core import ClosedJaxpr, Jaxpr, Primitive
+
+from jaxtvfc.errors import JaxtvfcError
+
+__all__ = ["UnsupportedPrimitiveError", "handled_primitives", "primitives", "unhandled"]
+
+class UnsupportedPrimitiveError(JaxtvfcError, NotImplementedError):
+    """The scalarized (``soa``) engine met a primitive it cannot evaluate on a batched input.
+
+    Args:
+        primitive: the primitive's name.
+    """
+
+    def __init__(self, primitive: str):
+        self.primitive = primitive
+        super().__init__(
+            f"engine: the scalarized 'soa' engine cannot evaluate the JAX primitive {primitive!r} on batched "
+            "input (it handles elementwise operations, reductions, dot_general, calls and indexing); "
+            "set JAXTVFC_ENGINE=vmap (or engine='vmap') to run this model with jax.vmap instead")
+
+
+_P = _prims
+_ELEMENTWISE: frozenset[Primitive] = frozenset([
+    _P.abs_p, _P.acos_p, _P.acosh_p, _P.add_p, _P.add_jaxvals_p, _P.and_p, _P.asin_p, _P.asinh_p, _P.atan_p,
+    _P.atan2_p, _P.atanh_p, _P.cbrt_p, _P.ceil_p, _P.clamp_p, _P.conj_p, _P.cos_p, _P.cosh_p, _P.div_p, _P.eq_p,
+    _P.erf_p, _P.erf_inv_p, _P.erfc_p, _P.exp_p, _P.exp2_p, _P.expm1_p, _P.floor_p, _P.ge_p, _P.gt_p, _P.imag_p,
+    _P.integer_pow_p, _P.is_finite_p, _P.le_p, _P.lgamma_p, _P.log_p, _P.log1p_p, _P.logistic_p, _P.lt_p,
+    _P.max_p, _P.min_p, _P.mul_p, _P.ne_p, _P.neg_p, _P.nextafter_p, _P.not_p, _P.or_p, _P.population_count_p,
+    _P.pow_p, _P.real_p, _P.reduce_precision_p, _P.rem_p, _P.round_p, _P.rsqrt_p, _P.select_n_p,
+    _P.shift_left_p, _P.shift_right_arithmetic_p, _P.shift_right_logical_p, _P.sign_p, _P.sin_p, _P.sinh_p,
+    _P.sqrt_p, _P.square_p, _P.stop_gradient_p, _P.sub_p, _P.tan_p, _P.tanh_p, _P.xor_p,
+    _P.convert_element_type_p,
+])
+
+
+# Structural primitives: operands listed here are *data* (positions tracked); any other operand
+# (indices, start offsets) must be a constant.
+_STRUCTURAL_DATA: dict[Primitive, Any] = {
+    _P.reshape_p: (0,), _P.transpose_p: (0,), _P.broadcast_in_dim_p: (0,), _P.squeeze_p: (0,),
+    _P.slice_p: (0,), _P.rev_p: (0,), _P.concatenate_p: "all", _P.pad_p: (0, 1), _P.gather_p: (0,),
+    _P.dynamic_slice_p: (0,), _P.dynamic_update_slice_p: (0, 1), _P.scatter_p: (0, 2), lax.stack_p: "all",
+    lax.split_p: (0,), lax.tile_p: (0,), _P.copy_p: (0,),
+}
+_REDUCERS: dict[Primitive, Primitive] = {
+    _P.reduce_sum_p: _P.add_p, _P.reduce_max_p: _P.max_p, _P.reduce_min_p: _P.min_p,
+    _P.reduce_prod_p: _P.mul_p, _P.reduce_and_p: _P.and_p, _P.reduce_or_p: _P.or_p,
+    _P.reduce_xor_p: _P.xor_p,
+}
+_CUMULATIVE: dict[Primitive, Primitive] = {
+    _P.cumsum_p: _P.add_p, _P.cumprod_p: _P.mul_p, _P.cummax_p: _P.max_p, _P.cummin_p: _P.min_p,
+}
+_ARGEXT: dict[Primitive, Primitive] = {_P.argmax_p: _P.gt_p, _P.argmin_p: _P.lt_p}
+_CALLS: frozenset[Primitive] = frozenset([
+    _P.jit_p, _P.closed_call_p, _P.call_p, _P.remat_p, _P.custom_jvp_call_p, _P.custom_vjp_call_p,
+])
+"""Call primitives: their one sub-jaxpr (:func:`_sub_jaxprs`) is evaluated inline. ``jax.checkpoint``
+(``remat_p``) is only a differentiation policy; ``custom_jvp``/``custom_vjp`` calls are evaluated
+through their primal jaxpr (the emitted program differentiates that primal)."""
+
+
+# Exactly rounded IEEE operations on constants, evaluated with NumPy at trace time (no eager XLA
+# compile per distinct operation): the same bits XLA computes (basic arithmetic, sqrt, comparisons,
+# logic, selects and float conversions are correctly rounded or exact in both).
+_NP_FLOAT = {
+    _P.add_p: np.add, _P.add_jaxvals_p: np.add, _P.sub_p: np.subtract, _P.mul_p: np.multiply,
+    _P.div_p: np.divide, _P.neg_p: np.negative, _P.abs_p: np.abs, _P.sqrt_p: np.sqrt,
+}
+_NP_ANY = {
+    _P.gt_p: np.greater, _P.lt_p: np.less, _P.ge_p: np.greater_equal, _P.le_p: np.less_equal,
+    _P.eq_p: np.equal, _P.ne_p: np.not_equal,
+}
+_NP_BOOL = {_P.and_p: np.logical_and, _P.or_p: np.logical_or, _P.not_p: np.logical_not, _P.xor_p: np.logical_xor}
+
+
+def _numpy_const(prim: Primitive, params, vals: list, out_dtype):
+    """The value of an elementwise primitive on NumPy 0-d constants, or None where NumPy is not
+    known to give XLA's bits (then the primitive is evaluated eagerly)."""
+    dts = {np.asarray(v).dtype for v in vals}
+    is_float = all(np.issubdtype(d, np.floating) for d in dts)
+    with np.errstate(all="ignore"):
+        if prim in _NP_FLOAT and is_float:
+            return np.asarray(_NP_FLOAT[prim](*vals), out_dtype)
+        if prim in _NP_ANY and (is_float or all(np.issubdtype(d, np.integer) or d == np.bool_ for d in dts)):
+            return np.asarray(_NP_ANY[prim](*vals), np.bool_)
+        if prim in _NP_BOOL and dts == {np.dtype(np.bool_)}:
+            return np.asarray(_NP_BOOL[prim](*vals), np.bool_)
+        if prim is _P.select_n_p:
+            return np.asarray(vals[1 + int(vals[0])], out_dtype)
+        if prim is _P.convert_element_type_p and np.issubdtype(np.dtype(out_dtype), np.floating) and (
+                is_float or dts <= {np.dtype(np.bool_), np.dtype(np.int32), np.dtype(np.int64)}):
+            return np.asarray(vals[0]).astype(out_dtype)
+    return None
+
+
+def _const_bind(prim, params, vals: list, out_dtype) -> np.ndarray:
+    """An elementwise primitive on constants: NumPy where it gives XLA's bits, else bound eagerly."""
+    r = _numpy_const(prim, params, vals, out_dtype)
+    if r is None:
+        with jax.ensure_compile_time_eval():
+            r = prim.bind(*vals, **params)
+    return np.asarray(r)
+_SCATTER_COMBINE: dict[Primitive, Primitive] = {
+    _P.scatter_add_p: _P.add_p, _P.scatter_mul_p: _P.mul_p, _P.scatter_min_p: _P.min_p, _P.scatter_max_p: _P.max_p,
+}
+
+
+def _numpy_structural(prim: Primitive, params, args: list):
+    """The common structural primitives on NumPy position arrays (no eager XLA compile per shape),
+    or None for the others (then bound eagerly)."""
+    a = np.asarray(args[0])
+    if prim is _P.reshape_p and params.get("dimensions") is None:
+        return [a.reshape(tuple(params["new_sizes"]))]
+    if prim is _P.transpose_p:
+        return [np.transpose(a, tuple(params["permutation"]))]
+    if prim is _P.broadcast_in_dim_p:
+        shape, bdims = tuple(params["shape"]), tuple(params["broadcast_dimensions"])
+        expanded = a.reshape([a.shape[bdims.index(d)] if d in bdims else 1 for d in range(len(shape))])
+        return [np.broadcast_to(expanded, shape)]
+    if prim is _P.squeeze_p:
+        return [np.squeeze(a, axis=tuple(params["dimensions"]))]
+    if prim is _P.slice_p:
+        strides = params.get("strides") or (1,) * a.ndim
+        return [a[tuple(slice(lo, hi, st) for lo, hi, st in
+                        zip(params["start_indices"], params["limit_indices"], strides))]]
+    if prim is _P.rev_p:
+        return [np.flip(a, axis=tuple(params["dimensions"]))]
+    if prim is _P.concatenate_p:
+        return [np.concatenate([np.asarray(x) for x in args], axis=params["dimension"])]
+    if prim is _P.dynamic_slice_p:  # constant starts, clamped into range as XLA does
+        sizes = tuple(params["slice_sizes"])
+        starts = [int(np.clip(int(np.asarray(i)), 0, d - z)) for i, d, z in zip(args[1:], a.shape, sizes)]
+        return [a[tuple(slice(st, st + z) for st, z in zip(starts, sizes))]]
+    if prim is _P.copy_p:
+        return [a]
+    return None
+_DYNAMIC: frozenset[Primitive] = frozenset([
+    _P.gather_p, _P.scatter_p, _P.scatter_add_p, _P.scatter_mul_p, _P.scatter_min_p, _P.scatter_max_p,
+    _P.dynamic_slice_p, _P.dynamic_update_slice_p,
+])
+"""Indexing primitives whose indices may be traced (a ring buffer written at step k): evaluated on
+arrays restacked from the elements, with the primitive's own batching rule over the trailing batch
+axis, then split again."""
+
+
+def _sub_jaxprs(params) -> list[tuple[Any, Sequence]]:
+    """Every sub-jaxpr an equation's params hold, as ``(jaxpr, consts)``: any param value (or item
+    of a tuple/list value) that is a :class:`~jax.extend.core.ClosedJaxpr` or a
+    :class:`~jax.extend.core.Jaxpr`, whatever the param's name."""
+    out = []
+    for value in params.values():
+        for j in value if isinstance(value, (tuple, list)) else (value,):
+            if isinstance(j, ClosedJaxpr):
+                out.append((j.jaxpr, j.consts))
+            elif isinstance(j, Jaxpr):
+                out.append((j, ()))
+    return out
+
+
+def _call_body(eqn):
+    """The one sub-jaxpr of a call equation (:data:`_CALLS`), or None."""
+    if eqn.primitive not in _CALLS:
+        return None
+    subs = _sub_jaxprs(eqn.params)
+    return subs[0] if len(subs) == 1 else None
+
+
+def _private_primitives(*where: tuple[str, str]) -> list[Primitive]:
+    """Primitive objects JAX 0.10.1 has no public name for (``reshard`` under a mesh, ``pvary`` in
+    ``shard_map``, ``copy``): looked up by module and attribute, skipped where a JAX version lacks
+    one (never by the primitive's string name)."""
+    import importlib
+
+    found = []
+    for module, attr in where:
+        try:
+            prim = getattr(importlib.import_module(module), attr, None)
+        except ImportError:  # pragma: no cover - a JAX without the module
+            prim = None
+        if isinstance(prim, Primitive):
+            found.append(prim)
+    return found
+_IDENTITY: frozenset[Primitive] = frozenset(
+    [_P.sharding_constraint_p, _P.device_put_p, lax.optimization_barrier_p]
+    + _private_primitives(
+        ("jax._src.pjit", "reshard_p"),
+        ("jax._src.pjit", "layout_constraint_p"),
+        ("jax._src.core", "pvary_p"),
+        ("jax._src.lax.lax", "copy_p"),
+    )
+)
+"""Primitives that only place, copy or annotate values (``device_put``, sharding and layout
+constraints, ``reshard``, ``pvary``, ``copy``, barriers): identities on the elements of one shard."""
+
+
+def handled_primitives() -> frozenset:
+    """The primitives :func:`scalarize` evaluates on batched inputs (any primitive is evaluated as
+    is when all its inputs are shared)."""
+    return (_ELEMENTWISE | frozenset(_STRUCTURAL_DATA) | frozenset(_REDUCERS) | frozenset(_CUMULATIVE)
+            | frozenset(_ARGEXT) | frozenset(_SCATTER_COMBINE) | _DYNAMIC | _CALLS | _IDENTITY
+            | {_P.dot_general_p})
+
+
+def primitives(fun: Callable, *args, with_operands: bool = False) -> frozenset:
+    """Every primitive of ``fun``'s jaxpr on ``args`` (abstract values suffice), the bodies of
+    calls included (as :func:`scalarize` inlines them); ``with_operands``: only those of equations
+    that have operands (an equation without any, e.g. ``iota``, can never meet a batched input)."""
+    found: set = set()
+
+    def walk(jx):
+        for eqn in jx.eqns:
+            if eqn.invars or not with_operands:
+                found.add(eqn.primitive)
+            body = _call_body(eqn)
+            if body is not None:
+                walk(body[0])
+
+    walk(jax.make_jaxpr(fun)(*args).jaxpr)
+    return frozenset(found)
+
+
+def unhandled(fun: Callable, *args) -> frozenset:
+    """The primitives of ``fun`` (:func:`primitives`) that :func:`scalarize` could meet on a
+    batched input and cannot evaluate there (empty: every equation runs scalarized whatever is
+    batched)."""
+    return primitives(fun, *args, with_operands=True) - handled_primitives()
