@@ -17,8 +17,9 @@ from jaxtvfc.errors import JaxtvfcError
 
 __all__ = ["Chunks", "ENGINES", "Engine", "EngineError", "Record", "as_chunks", "as_engine"]
 
-ENGINES = ("soa", "vmap")
-"""The chunk kernels: ``soa`` (scalarized, :mod:`jaxtvfc.engine._soa`) and ``vmap``."""
+ENGINES = ("soa", "swarm", "vmap")
+"""The chunk kernels: ``soa`` (scalarized, :mod:`jaxtvfc.engine._soa`), ``swarm`` (the agent axis kept as
+rows, :mod:`jaxtvfc.engine._swarm`) and ``vmap``."""
 
 
 class EngineError(JaxtvfcError, ValueError):

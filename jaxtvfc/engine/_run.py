@@ -28,6 +28,7 @@ from jaxtvfc.engine._kernels import soa_chunk, trajectories, vmap_chunk
 from jaxtvfc.engine._lanes import chunk_width
 from jaxtvfc.engine._options import Chunks, Engine, EngineError, Record, as_chunks, as_engine
 from jaxtvfc.engine._shard import shard_devices, sharded_chunk
+from jaxtvfc.engine._swarm_chunk import swarm_chunk
 from jaxtvfc.engine._twin import chunk_inputs
 from jaxtvfc.noise import NOISE_MODES, drawn_channels
 
@@ -143,7 +144,7 @@ def _run_trajectories(cfg: Config, params, key, B: int, chunk: int, noise: str, 
     if noise == "hash":
         raise EngineError("noise: 'hash' has no one-scenario counterpart; record trajectories with "
                           "'independent' or 'common' noise")
-    if eng.kind == "soa":
+    if eng.kind in ("soa", "swarm"):
         raise EngineError("engine: trajectories (record.every > 0) run on the vmap kernel; give "
                           "engine=None or 'vmap'")
     if chk.devices is not None:
@@ -174,7 +175,7 @@ def _run_summaries(cfg: Config, get: Callable[[int, int], Params], key, B: int, 
     kind = choose_engine(cfg, work=float(B) * cfg.n_agents * steps) if eng.kind is None else engine_for(cfg, eng.kind)
     devs = shard_devices(chk.devices, chunk)
     width = chunk_width(chunk, len(devs))
-    bake = eng.bake_shared and kind == "soa"
+    bake = eng.bake_shared and kind in ("soa", "swarm")
 
     def kernel(p, k):
         arrays, (groups, gather, tbatched, fixed) = chunk_inputs(cfg, p, batched, noise, bake=bake)
@@ -185,6 +186,8 @@ def _run_summaries(cfg: Config, get: Callable[[int, int], Params], key, B: int, 
                   draw=draw, n_steps=steps, unroll=eng.unroll)
         if kind == "vmap":
             return vmap_chunk(cfg, *jax.device_put((*arrays, k), devs[0]), **kw)
+        if kind == "swarm":
+            return swarm_chunk(cfg, *jax.device_put((*arrays, k), devs[0]), fixed=fixed, **kw)
         return soa_chunk(cfg, *jax.device_put((*arrays, k), devs[0]), fixed=fixed, **kw)
 
     pending: list = []

@@ -20,6 +20,7 @@ import numpy as np
 from jaxtvfc import metrics
 from jaxtvfc.config import Config
 from jaxtvfc.engine._kernels import soa_chunk, vmap_chunk
+from jaxtvfc.engine._swarm_chunk import swarm_chunk
 from jaxtvfc.engine._twin import Fixed, noise_batched
 
 __all__ = ["SHARD_MIN_BATCH", "shard_devices", "sharded_chunk"]
@@ -58,7 +59,8 @@ def sharded_chunk(cfg: Config, devices: tuple, engine: str, batch: int, groups: 
     n = len(devices)
     per = batch // n
     twin_per_variant = groups == batch and not gather and noise_batched(cfg, noise)
-    fn = vmap_chunk if engine == "vmap" else functools.partial(soa_chunk, fixed=fixed)
+    fn = vmap_chunk if engine == "vmap" else functools.partial(swarm_chunk if engine == "swarm" else soa_chunk,
+                                                               fixed=fixed)
     kernel = functools.partial(fn, cfg, batch=per, groups=per if twin_per_variant else groups, gather=gather,
                                batched=batched, twin_batched=twin_batched, noise=noise, draw=draw,
                                n_steps=n_steps, unroll=unroll)
