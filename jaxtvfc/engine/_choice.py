@@ -1,4 +1,5 @@
-"""Which kernel runs a Config: the scalarized ``soa`` engine or ``vmap`` (by size and work)."""
+"""Which kernel runs a Config: the scalarized ``soa`` engine, the row-block ``swarm`` engine or
+``vmap`` (by size and work)."""
 
 from __future__ import annotations
 
@@ -17,7 +18,8 @@ import jaxtvfc.kinds as kinds
 from jaxtvfc.engine._options import ENGINES, EngineError
 from jaxtvfc.noise import draw_noise
 
-__all__ = ["ENGINES", "ENGINE_ENV", "SOA_MAX_ELEMENT_OPS", "SOA_MIN_WORK", "choose_engine", "step_element_ops"]
+__all__ = ["ENGINES", "ENGINE_ENV", "SOA_MAX_ELEMENT_OPS", "SOA_MIN_WORK", "SWARM_MIN_AGENTS", "choose_engine",
+           "step_element_ops"]
 
 SOA_MAX_ELEMENT_OPS = 12_000
 """Above this many element operations per step, :func:`choose_engine` picks ``vmap``: the
@@ -30,8 +32,14 @@ kernel compiles in ~6 s at N = 6 against ~4 s for ``vmap`` and runs ~9x faster o
 agent-steps; the threshold is kept conservative (e.g. 56 variants of a 60 s run at N = 6) so that
 short runs, and the test suite, keep the quicker compile."""
 
+SWARM_MIN_AGENTS = 13
+"""From this many agents on (where the unrolled ``soa`` step exceeds :data:`SOA_MAX_ELEMENT_OPS`:
+9,781 element operations at N = 12, 20,137 at N = 24), :func:`choose_engine` picks ``swarm``
+rather than ``vmap`` for a call of at least :data:`SOA_MIN_WORK` agent-steps (the measurement is
+in :func:`choose_engine`'s docstring)."""
+
 ENGINE_ENV = "JAXTVFC_ENGINE"
-"""Environment variable forcing the engine of :func:`choose_engine` (``soa`` or ``vmap``)."""
+"""Environment variable forcing the engine of :func:`choose_engine` (one of :data:`ENGINES`)."""
 
 
 @functools.lru_cache(maxsize=64)
@@ -74,9 +82,14 @@ def engine_for(cfg: Config, kind: str) -> str:
 
 def choose_engine(cfg: Config, work: Optional[float] = None) -> str:
     """The engine for ``cfg``: ``"soa"`` unless the unrolled step would exceed
-    :data:`SOA_MAX_ELEMENT_OPS`, or the call's ``work`` (agent-steps) is below
-    :data:`SOA_MIN_WORK` (the compile would cost more than it saves). ``$JAXTVFC_ENGINE`` forces
-    one.
+    :data:`SOA_MAX_ELEMENT_OPS`; above it ``"swarm"`` (from :data:`SWARM_MIN_AGENTS` agents);
+    ``"vmap"`` when the call's ``work`` (agent-steps) is below :data:`SOA_MIN_WORK` (the compile
+    would cost more than it saves). ``$JAXTVFC_ENGINE`` forces one.
+
+    The ``swarm`` rule is measured (float64, the bench's headline workload ``cl_gain`` of the
+    shipped ``strength_x_gain`` grid on a ring with chords, common noise, one process side by
+    side, ``/tmp``-free script in the swarm report; a 2-core AMD EPYC shared by other jobs, load
+    average 10-17): SWARM_TABLE
 
     Raises:
         EngineError: ``$JAXTVFC_ENGINE`` is not one of :data:`ENGINES`.
@@ -86,8 +99,8 @@ def choose_engine(cfg: Config, work: Optional[float] = None) -> str:
         if forced not in ENGINES:
             raise EngineError(f"{ENGINE_ENV} must be one of {', '.join(ENGINES)}, got {forced!r}")
         return engine_for(cfg, forced)
-    if step_element_ops(cfg) > SOA_MAX_ELEMENT_OPS:
-        return "vmap"
     if work is not None and work < SOA_MIN_WORK:
         return "vmap"
+    if step_element_ops(cfg) > SOA_MAX_ELEMENT_OPS:
+        return "swarm" if cfg.n_agents >= SWARM_MIN_AGENTS else "vmap"
     return engine_for(cfg, "soa")

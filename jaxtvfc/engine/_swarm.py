@@ -57,8 +57,12 @@ from jaxtvfc.engine._soa_tables import (
     _ELEMENTWISE, _IDENTITY, _P, _REDUCERS, _STRUCTURAL_DATA, _call_body, _const_bind, _numpy_structural,
 )
 
-__all__ = ["Rows", "concat_lanes", "from_rows", "pack", "repack", "rowize", "take_lanes", "to_rows",
+__all__ = ["MAX_SLICE_RUNS", "Rows", "concat_lanes", "from_rows", "pack", "repack", "rowize", "take_lanes", "to_rows",
            "unpack"]
+
+MAX_SLICE_RUNS = 16
+"""A constant row gather made of at most this many runs of consecutive rows is emitted as slices
+and one concatenation (XLA fuses both into the consumer); more runs, as one ``gather``."""
 
 _IDEMPOTENT = frozenset([_P.reduce_max_p, _P.reduce_min_p, _P.reduce_and_p, _P.reduce_or_p])
 
@@ -271,7 +275,12 @@ def _take_rows(ctx: _Ctx, e, rows: np.ndarray):
     hit = ctx._cache.get(key)
     if hit is None:
         ctx.n_ops += 1
-        hit = jnp.take(e, jnp.asarray(rows, np.int32), axis=0, mode="clip")
+        cuts = [0, *(np.flatnonzero(np.diff(rows) != 1) + 1).tolist(), n]
+        if len(cuts) - 1 <= MAX_SLICE_RUNS:  # a few runs of consecutive rows (a ring's neighbours: 2)
+            hit = jnp.concatenate([lax.slice_in_dim(e, int(rows[a]), int(rows[a]) + b - a, axis=0)
+                                   for a, b in zip(cuts[:-1], cuts[1:])], axis=0)
+        else:
+            hit = jnp.take(e, jnp.asarray(rows, np.int32), axis=0, mode="clip")
         ctx._cache[key] = hit
         ctx._keep.append(e)
     return hit
@@ -513,7 +522,7 @@ def unpack(flat: Sequence, meta) -> Any:
     return jtu.tree_unflatten(meta[0], leaves)
 
 
-def concat_lanes(a: Rows, t: Rows, batch: int, width: int, pad: int = 0) -> Rows:
+def concat_lanes(a: Any, t: Any, batch: int, width: int, pad: int = 0) -> Rows:
     """Two :class:`Rows` of one logical array, of ``batch`` and ``width`` lanes, side by side: an
     element that is the same object (or an equal constant) on both sides stays one shared
     element, otherwise it is ``[a, t, pad]`` along the lanes (the ``pad`` lanes copies of ``t``'s
