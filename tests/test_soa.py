@@ -261,8 +261,15 @@ def test_engine_choice_and_bad_engine(monkeypatch):
     with pytest.raises(ValueError, match=engine.ENGINE_ENV):
         engine.choose_engine(cfg)
     monkeypatch.delenv(engine.ENGINE_ENV)
-    # A step past the element-op limit (a large swarm) compiles too long unrolled: vmap.
+    # A step past the element-op limit compiles too long unrolled: the row-block swarm kernel from
+    # SWARM_MIN_AGENTS agents on, vmap below (a small team with a large step) or for a short call.
     monkeypatch.setattr(_choice, "SOA_MAX_ELEMENT_OPS", engine.step_element_ops(cfg) - 1)
     assert engine.choose_engine(cfg, work=engine.SOA_MIN_WORK * 2) == "vmap"
-    with pytest.raises(engine.EngineError, match="engine: one of soa, vmap"):
+    monkeypatch.setattr(_choice, "SWARM_MIN_AGENTS", cfg.n_agents)
+    assert engine.choose_engine(cfg, work=engine.SOA_MIN_WORK * 2) == "swarm"
+    assert engine.choose_engine(cfg, work=engine.SOA_MIN_WORK / 2) == "vmap"
+    assert _choice.swarm_lanes(cfg) == _choice.SWARM_MAX_LANES
+    monkeypatch.setattr(_choice, "SWARM_MAX_ROW_LANES", cfg.n_agents * 51 + 1)
+    assert _choice.swarm_lanes(cfg) == 51  # agents x lanes capped
+    with pytest.raises(engine.EngineError, match="engine: one of soa, swarm, vmap"):
         engine.run(cfg, batch(), KEY, engine="fast")

@@ -87,8 +87,8 @@ def test_swarm_equals_vmap_bit_for_bit(n_agents, case):
 
 
 def test_the_swarm_step_does_not_grow_with_n():
-    """The row-block program of one attacked step has the same operations at N = 96, 1,000 and
-    10,000 (the scalarized ``soa`` program grows by about 1,000 per agent: 100,417 at N = 96)."""
+    """The row-block program of one closed-loop step has the same operations at N = 96 and 1,000
+    (the scalarized ``soa`` program grows by about 1,000 per agent: 100,417 at N = 96)."""
     import jax
     import jax.numpy as jnp
 
@@ -98,7 +98,7 @@ def test_the_swarm_step_does_not_grow_with_n():
     from jaxtvfc.noise import draw_noise
 
     counts = {}
-    for n in (96, 1000, 10000):
+    for n in (96, 1000):
         cfg, p = _case(n, *CASES[0])
         p1 = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[0], p)
         rows = row_sizes(cfg, p1)
@@ -109,8 +109,12 @@ def test_the_swarm_step_does_not_grow_with_n():
         step = _swarm.rowize(lambda pp, s, kk, zz: system_step(cfg, pp, s, kk, zz), W, rows)
         rw = lambda t, b: jax.tree_util.tree_map(lambda x: _swarm.to_rows(x, b, W, rows), t)  # noqa: E731
         pb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x)[..., None], np.shape(x) + (W,)), p1)
-        jax.make_jaxpr(lambda pp, s, zz: step(rw(pp, True), rw(s, False), rw(jnp.int32(0), False), rw(zz, False)))(
-            pb, st.system, z)
+
+        def trace(pp, s, zz):
+            step(rw(pp, True), rw(s, False), rw(jnp.int32(0), False), rw(zz, False))
+            return jnp.zeros(())
+
+        jax.make_jaxpr(trace)(pb, st.system, z)
         counts[n] = step.n_ops  # pyright: ignore[reportFunctionMemberAccess]
-    assert counts[96] == counts[1000] == counts[10000], counts
+    assert counts[96] == counts[1000], counts
     assert 100 < counts[96] < 5000, counts

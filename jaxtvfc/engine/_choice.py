@@ -18,8 +18,8 @@ import jaxtvfc.kinds as kinds
 from jaxtvfc.engine._options import ENGINES, EngineError
 from jaxtvfc.noise import draw_noise
 
-__all__ = ["ENGINES", "ENGINE_ENV", "SOA_MAX_ELEMENT_OPS", "SOA_MIN_WORK", "SWARM_MIN_AGENTS", "choose_engine",
-           "step_element_ops"]
+__all__ = ["ENGINES", "ENGINE_ENV", "SOA_MAX_ELEMENT_OPS", "SOA_MIN_WORK", "SWARM_MAX_LANES", "SWARM_MAX_ROW_LANES",
+           "SWARM_MIN_AGENTS", "choose_engine", "step_element_ops", "swarm_lanes"]
 
 SOA_MAX_ELEMENT_OPS = 12_000
 """Above this many element operations per step, :func:`choose_engine` picks ``vmap``: the
@@ -37,6 +37,12 @@ SWARM_MIN_AGENTS = 13
 9,781 element operations at N = 12, 20,137 at N = 24), :func:`choose_engine` picks ``swarm``
 rather than ``vmap`` for a call of at least :data:`SOA_MIN_WORK` agent-steps (the measurement is
 in :func:`choose_engine`'s docstring)."""
+
+SWARM_MAX_LANES = 512
+"""At most this many variants per compiled call of the ``swarm`` kernel (:func:`swarm_lanes`)."""
+
+SWARM_MAX_ROW_LANES = 512_000
+"""At most this many agents x variants per compiled call of the ``swarm`` kernel (:func:`swarm_lanes`)."""
 
 ENGINE_ENV = "JAXTVFC_ENGINE"
 """Environment variable forcing the engine of :func:`choose_engine` (one of :data:`ENGINES`)."""
@@ -78,6 +84,15 @@ def engine_for(cfg: Config, kind: str) -> str:
 
     warn_fallback(cfg, missing)
     return "vmap"
+
+
+def swarm_lanes(cfg: Config) -> int:
+    """Variants per compiled call of the ``swarm`` kernel: :data:`SWARM_MAX_LANES`, fewer from
+    :data:`SWARM_MAX_ROW_LANES` / N on (at least 8). Each element is an ``(N, lanes)`` block, and
+    a step streams a few hundred of them: measured (float64, the headline workload, common noise,
+    one process, load average 26 on the shared 2-core EPYC), N = 96: 3.63e6 agent-steps/s with 512
+    variants per call against 1.91e6 with 4,096; N = 1,000: 1.86e6 with 512 against 1.30e6 with 64."""
+    return int(max(8, min(SWARM_MAX_LANES, SWARM_MAX_ROW_LANES // max(cfg.n_agents, 1))))
 
 
 def choose_engine(cfg: Config, work: Optional[float] = None) -> str:

@@ -23,7 +23,7 @@ from jaxtvfc.config import Config, Params
 from jaxtvfc.engine._batched import (
     batch_size, batched_mask, pad_rows, seed_keys, take, variant_keys, varying_fields,
 )
-from jaxtvfc.engine._choice import choose_engine, engine_for
+from jaxtvfc.engine._choice import choose_engine, engine_for, swarm_lanes
 from jaxtvfc.engine._kernels import soa_chunk, trajectories, vmap_chunk
 from jaxtvfc.engine._lanes import chunk_width
 from jaxtvfc.engine._options import Chunks, Engine, EngineError, Record, as_chunks, as_engine
@@ -169,10 +169,12 @@ def _run_summaries(cfg: Config, get: Callable[[int, int], Params], key, B: int, 
     """The fast kernels chunk by chunk: the Summary of preallocated ``(B, ...)`` host arrays."""
     steps = cfg.n_steps if rec.n_steps is None else rec.n_steps
     per_key = jnp.ndim(key) == 1
+    kind = choose_engine(cfg, work=float(B) * cfg.n_agents * steps) if eng.kind is None else engine_for(cfg, eng.kind)
+    if kind == "swarm":  # row blocks of at most swarm_lanes(cfg) lanes (measured, _choice.swarm_lanes)
+        chunk = min(chunk, swarm_lanes(cfg))
     first = get(0, min(chunk, B))
     batched = batched_mask(vary)
     draw = drawn_channels(cfg, first, batched, noise)
-    kind = choose_engine(cfg, work=float(B) * cfg.n_agents * steps) if eng.kind is None else engine_for(cfg, eng.kind)
     devs = shard_devices(chk.devices, chunk)
     width = chunk_width(chunk, len(devs))
     bake = eng.bake_shared and kind in ("soa", "swarm")
