@@ -101,10 +101,22 @@ def choose_engine(cfg: Config, work: Optional[float] = None) -> str:
     ``"vmap"`` when the call's ``work`` (agent-steps) is below :data:`SOA_MIN_WORK` (the compile
     would cost more than it saves). ``$JAXTVFC_ENGINE`` forces one.
 
-    The ``swarm`` rule is measured (float64, the bench's headline workload ``cl_gain`` of the
-    shipped ``strength_x_gain`` grid on a ring with chords, common noise, one process side by
-    side, ``/tmp``-free script in the swarm report; a 2-core AMD EPYC shared by other jobs, load
-    average 10-17): SWARM_TABLE
+    The ``swarm`` rule is measured (float64; the bench's headline group ``cl_gain`` of the shipped
+    ``strength_x_gain`` grid with ``scenario.n_agents`` set, a ring with chords, common noise,
+    shared numbers baked; one process, the kinds one after the other, each timed on its second
+    call; a 2-core AMD EPYC shared with other jobs, load average 20-29, so single runs, +-2x):
+
+    ======  ======  ===================  =========  =============
+    N       engine  variants (per call)  compile s  agent-steps/s
+    ======  ======  ===================  =========  =============
+    6       soa     4,096                59.4       2.37e6
+    96      swarm   4,096 (512)          60.0       1.79e6
+    96      vmap    4,096                46.6       6.55e5
+    1,000   swarm   512                  56.9       1.30e6
+    1,000   vmap    512                  39.9       4.50e5
+    10,000  swarm   512 (51)             132        4.37e5
+    10,000  vmap    64                   91.1       2.76e5
+    ======  ======  ===================  =========  =============
 
     Raises:
         EngineError: ``$JAXTVFC_ENGINE`` is not one of :data:`ENGINES`.
