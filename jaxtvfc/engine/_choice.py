@@ -110,6 +110,8 @@ def choose_engine(cfg: Config, work: Optional[float] = None) -> str:
     N       engine  variants (per call)  compile s  agent-steps/s
     ======  ======  ===================  =========  =============
     6       soa     4,096                59.4       2.37e6
+    24      swarm   4,096 (512)          54.6       2.43e6
+    24      vmap    4,096                37.6       6.90e5
     96      swarm   4,096 (512)          60.0       1.79e6
     96      vmap    4,096                46.6       6.55e5
     1,000   swarm   512                  56.9       1.30e6
