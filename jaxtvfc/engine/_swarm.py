@@ -37,9 +37,10 @@ Equations:
   ``jax.vmap`` over the lanes, its own batching rule, as the ``vmap`` engine applies it.
 
 The one-scenario functions stay the single source of truth (STYLE C9): nothing here
-re-implements the model. Every elementwise operation is the one ``jax.vmap`` evaluates, so the
-results equal the ``vmap`` engine's wherever XLA sums in the same order (tested bit for bit,
-``tests/test_swarm_engine.py``).
+re-implements the model. Every elementwise operation is the one ``jax.vmap`` evaluates; measured
+against the ``vmap`` engine on the engine matrix's cases at N = 24, 96 and 1,000
+(``tests/test_swarm_engine.py``): every Summary field bit for bit, but one float of one case one
+unit in the last place apart (XLA's code generation differs between the two layouts).
 """
 
 from __future__ import annotations
