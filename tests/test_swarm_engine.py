@@ -90,7 +90,7 @@ def test_swarm_equals_vmap_bit_for_bit_n24():
                          + [(1000, c) for c in CASES], ids=lambda x: str(x) if isinstance(x, int) else _IDS(x))
 def test_swarm_equals_vmap_bit_for_bit(n_agents, case):
     """Every matrix case at N = 24, 96 and 1,000 (slow: two compiles per case, 20-120 s each on a
-    shared 2-core machine). Bit for bit but for one unit in the last place: at N = 96 the 3-D
+    shared 2-core machine). Bit for bit but for one unit in the last place: at N = 96 and 1,000 the 3-D
     masked common-noise case's ``peak_error`` differs by 1 ulp (1.4e-20 on 8.7e-5), where the model
     adds the same products in the same order (``_linalg.small_sum``): XLA's CPU code generation
     may contract a multiply-add differently in the two layouts (reasoning, not verified)."""
