@@ -251,6 +251,10 @@ def trajectories(cfg: Config, params: Params, keys, record_every: int):
 
 def chunk(spec: Kernel, params: Params, twin_params: Params, gidx, key):
     """Run one chunk on the kernel ``spec.kind`` names (asynchronously): the Summary, batch last."""
+    if spec.kind == "swarm":
+        from jaxtvfc.engine._swarm_chunk import swarm_chunk
+
+        return swarm_chunk(spec, params, twin_params, gidx, key)
     return (soa_chunk if spec.kind == "soa" else vmap_chunk)(spec, params, twin_params, gidx, key)
 
 

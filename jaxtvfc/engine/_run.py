@@ -23,7 +23,7 @@ from jaxtvfc.config import Config, Params
 from jaxtvfc.engine._batched import (
     batch_size, batched_mask, pad_rows, seed_keys, take, variant_keys, varying_fields,
 )
-from jaxtvfc.engine._choice import choose_engine, engine_for
+from jaxtvfc.engine._choice import choose_engine, engine_for, swarm_lanes
 from jaxtvfc.engine._kernels import chunk, trajectories
 from jaxtvfc.engine._lanes import chunk_width
 from jaxtvfc.engine._noise import NoiseMode, as_noise
@@ -131,7 +131,7 @@ def _run_trajectories(cfg: Config, params, key, B: int, size: int, noise: NoiseM
     if not noise.one_scenario:
         raise EngineError(f"noise: {noise.name!r} has no one-scenario counterpart; record trajectories with "
                           "'independent' or 'common' noise")
-    if eng.kind == "soa":
+    if eng.kind in ("soa", "swarm"):
         raise EngineError("engine: trajectories (record.every > 0) run on the vmap kernel; give "
                           "engine=None or 'vmap'")
     if chk.devices is not None:
@@ -150,13 +150,15 @@ def _run_summaries(cfg: Config, get: Callable[[int, int], Params], key, B: int, 
                    vary: Sequence[str], noise: NoiseMode, eng: Engine, chk: Chunks, rec: Record):
     """The fast kernels chunk by chunk: the Summary of preallocated ``(B, ...)`` host arrays."""
     steps = cfg.n_steps if rec.n_steps is None else rec.n_steps
+    kind = choose_engine(cfg, work=float(B) * cfg.n_agents * steps) if eng.kind is None else engine_for(cfg, eng.kind)
+    if kind == "swarm":  # row blocks of at most swarm_lanes(cfg) lanes (measured, _choice.swarm_lanes)
+        size = min(size, swarm_lanes(cfg))
     first = get(0, min(size, B))
     batched = batched_mask(vary)
-    kind = choose_engine(cfg, work=float(B) * cfg.n_agents * steps) if eng.kind is None else engine_for(cfg, eng.kind)
     devs = shard_devices(chk.devices, size)
     width = chunk_width(size, len(devs))
-    bake = eng.bake_shared and kind == "soa"
-    skip = eng.twin_skip and twin_skip_exact(cfg, noise, baked=bake)
+    bake = eng.bake_shared and kind in ("soa", "swarm")
+    skip = eng.twin_skip and kind != "swarm" and twin_skip_exact(cfg, noise, baked=bake)
     draw = noise.drawn(cfg, first, batched)
 
     def kernel(p, k):
