@@ -189,7 +189,7 @@ def test_options_are_checked_when_built():
     sc = tiny.scenario(MEMBER)
     pb = engine.broadcast_params(sc.params, MC)
     bad = [
-        (lambda: engine.Engine("fast"), "engine: one of soa, vmap"),
+        (lambda: engine.Engine("fast"), "engine: one of soa, swarm, vmap"),
         (lambda: engine.Engine(unroll=0), "engine.unroll"),
         (lambda: engine.Chunks(0), "chunks.size"),
         (lambda: engine.Chunks(2, devices=[]), "chunks.devices"),

@@ -260,4 +260,6 @@ def chunk(spec: Kernel, params: Params, twin_params: Params, gidx, key):
 
 def cache_size() -> int:
     """Number of compiled chunk kernels (for no-recompile checks)."""
-    return sum(f._cache_size() for f in (soa_chunk, vmap_chunk))  # pyright: ignore[reportAttributeAccessIssue]
+    from jaxtvfc.engine._swarm_chunk import swarm_chunk
+
+    return sum(f._cache_size() for f in (soa_chunk, vmap_chunk, swarm_chunk))  # pyright: ignore[reportAttributeAccessIssue]
