@@ -92,13 +92,14 @@ def test_soa_equals_vmap(case):
     key = jr.key(3)
     got = {kind: engine.run(cfg, p, key, noise=noise, engine=kind).summary for kind in engine.ENGINES}
     soa, vm = got["soa"], got["vmap"]
-    for f in soa._fields:
-        a, b = np.asarray(getattr(soa, f)), np.asarray(getattr(vm, f))
-        assert a.shape == b.shape and a.dtype == b.dtype, f
-        if np.issubdtype(a.dtype, np.floating):
-            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12, err_msg=f)
-        else:
-            np.testing.assert_array_equal(a, b, err_msg=f)
+    for kind in ("soa", "swarm"):  # every kernel against vmap (swarm: the agent axis as row blocks)
+        for f in soa._fields:
+            a, b = np.asarray(getattr(got[kind], f)), np.asarray(getattr(vm, f))
+            assert a.shape == b.shape and a.dtype == b.dtype, (kind, f)
+            if np.issubdtype(a.dtype, np.floating):
+                np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12, err_msg=f"{kind}: {f}")
+            else:
+                np.testing.assert_array_equal(a, b, err_msg=f"{kind}: {f}")
     # The attack kinds do act differently (not a vacuous comparison).
     assert any(np.ptp(np.asarray(getattr(soa, f), float)) > 0 for f in soa._fields)
 
@@ -135,6 +136,7 @@ def test_soa_equals_vmap_with_plugins():
     assert not engine._choice.plugin_unhandled(cfg)  # covered: soa runs it
     got = {kind: engine.run(cfg, p, jr.key(5), engine=kind).summary for kind in engine.ENGINES}
     _assert_same(got["soa"], got["vmap"])
+    _assert_same(got["swarm"], got["vmap"])
     assert np.ptp(np.asarray(got["soa"].restoration_window)) > 0  # the plug-in numbers do act
 
 
@@ -192,7 +194,7 @@ def _assert_skip_exact(cfg, p):
     assert not engine._twin.twin_skip_exact(cfg, engine.IndependentNoise(), baked=True)  # measured 1-ulp apart
     for when, k0 in (("start", 0), ("inside", 2), ("after", STEPS)):
         assert _first_onset(cfg, _onsets(p, when)) == k0, when
-    for kind in engine.ENGINES:
+    for kind in ("soa", "vmap"):  # the kernels with a twin skip (swarm runs the twin from step 0)
         for when in ONSETS:
             pw = _onsets(p, when)
             on = engine.run(cfg, pw, jr.key(3), noise="independent", engine=engine.Engine(kind)).summary
