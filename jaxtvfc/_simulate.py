@@ -30,6 +30,7 @@ draw a whole batch's noise at once (:mod:`jaxtvfc.noise`).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, NamedTuple, Optional
 
 import jax
@@ -155,37 +156,26 @@ def init_system(cfg: Config, params: Params) -> SystemState:
     )
 
 
-def init_sim(cfg: Config, params: Params) -> SimState:
-    """Initial scan carry (the twin, if any, starts from the same state)."""
+def init_sim(cfg: Config, params: Params, metric_groups: Optional[tuple] = None) -> SimState:
+    """Initial scan carry (the twin, if any, starts from the same state); the running summaries of
+    the metric groups ``metric_groups`` (:func:`jaxtvfc.metrics.selection`; None = every group)."""
     twin = init_system(cfg, attacks.attack_free(params)) if cfg.reference_twin else None
-    return SimState(init_system(cfg, params), twin, metrics.init_metrics(cfg, params),
+    return SimState(init_system(cfg, params), twin, metrics.init_metrics(cfg, params, metric_groups),
                     jnp.zeros((), jnp.int32))
 
 
-def _system_step(cfg: Config, params: Params, s: SystemState, k, des, des_sensed, noise: NoiseSample):
-    """Advance one closed loop by one step.
-
-    ``des_sensed`` is the desired motion at the measurement time (``latency_steps`` earlier): the
-    attacker's :math:`\\xi` is formed from the state it spoofs, at the time it was measured.
+def _command(cfg: Config, params: Params, s: SystemState, readings, k, t, des):
+    """Steps 2-4 of one closed loop: estimate and detect (``alg:1``), tune :math:`\\kappa_g`
+    (``eq:CL:gain:regu``) and control (``eq:control:input``), every ``command_every`` steps (held
+    in between).
 
     Returns:
-        ``(new_state, StepOut-without-index_ref, alarm)``: ``alarm`` is the (held) detector's.
+        ``(eif, detector state, DetectorOut, kappa_g, command)``.
     """
     dtype = s.position.dtype
-    dt = jnp.asarray(cfg.dt, dtype)
-    t = k.astype(dtype) * dt
     h, h_dot, h_ddot = des
     mask = graph.present(cfg, params.edge_weights)  # cooperative localization: present neighbours only
-
-    # 1. Sense.
-    sens, active = sensors.sensors_step(
-        cfg, params, s.sensors, s.position, s.velocity, s.kappa_g, k, des_sensed, noise,
-        filter_view=(s.eif, s.detector, dt * cfg.command_every),
-    )
-    readings = sens.readings
-
-    # 2-4. Estimate, detect, tune, control (every command_every steps).
-    dt_c = dt * cfg.command_every
+    dt_c = jnp.asarray(cfg.dt, dtype) * cfg.command_every
     n_i = graph.present_degrees(cfg, params.edge_weights).astype(dtype)
     h_nbr = graph.gather_neighbours(cfg, h)
     pseudo_sum = small_sum(jnp.where(mask[..., None], h_nbr - readings.rel, 0.0), 1) - readings.rel_sum_noise
@@ -209,6 +199,32 @@ def _system_step(cfg: Config, params: Params, s: SystemState, k, des, des_sensed
         det = jtu.tree_map(pick, det, s.detection)
         kappa_new = pick(kappa_new, s.kappa_g)
         u_new = pick(u_new, s.command)
+    return eif_new, dstate, det, kappa_new, u_new
+
+
+def _system_step(cfg: Config, params: Params, s: SystemState, k, des, des_sensed, noise: NoiseSample):
+    """Advance one closed loop by one step.
+
+    ``des_sensed`` is the desired motion at the measurement time (``latency_steps`` earlier): the
+    attacker's :math:`\\xi` is formed from the state it spoofs, at the time it was measured.
+
+    Returns:
+        ``(new_state, StepOut-without-index_ref, alarm)``: ``alarm`` is the (held) detector's.
+    """
+    dtype = s.position.dtype
+    dt = jnp.asarray(cfg.dt, dtype)
+    t = k.astype(dtype) * dt
+    h, h_dot, h_ddot = des
+
+    # 1. Sense.
+    sens, active = sensors.sensors_step(
+        cfg, params, s.sensors, s.position, s.velocity, s.kappa_g, k, des_sensed, noise,
+        filter_view=(s.eif, s.detector, dt * cfg.command_every),
+    )
+    readings = sens.readings
+
+    # 2-4. Estimate, detect, tune, control (every command_every steps).
+    eif_new, dstate, det, kappa_new, u_new = _command(cfg, params, s, readings, k, t, des)
 
     # 5. Actuate and integrate.
     a_new = dynamics.actuator_step(s.accel, dynamics.saturate(u_new, params.u_max), params.actuator_tau, dt)
@@ -301,12 +317,14 @@ def system_step(cfg: Config, params: Params, s: SystemState, k, noise: NoiseSamp
 
 
 def attacked_step(cfg: Config, params: Params, system: SystemState, m: metrics.MetricState, k,
-                  noise: NoiseSample, index_ref):
+                  noise: NoiseSample, index_ref, metric_groups: Optional[tuple] = None):
     """One step of the attacked system and its running metrics, given the reference index.
 
     Args:
         index_ref: the attack-free twin's index at :math:`t_k` (:func:`twin_step`; 1 without a
             twin).
+        metric_groups: the metric groups ``m`` carries (:func:`jaxtvfc.metrics.selection`; None =
+            every group).
 
     Returns:
         ``(new_system, new_metrics, StepOut)``.
@@ -315,15 +333,17 @@ def attacked_step(cfg: Config, params: Params, system: SystemState, m: metrics.M
     out = out._replace(index_ref=jnp.asarray(index_ref, params.x0.dtype))
     m = metrics.metrics_step(
         cfg, params, m, k, out.index, out.index_ref, alarm, out.attack_active, out.diverged,
-        out.position - out.desired,
+        out.position - out.desired, metric_groups,
     )
     return system, m, out
 
 
-def sim_step(cfg: Config, params: Params, state: SimState, noise: NoiseSample):
+def sim_step(cfg: Config, params: Params, state: SimState, noise: NoiseSample,
+             metric_groups: Optional[tuple] = None):
     """One step of the whole scenario (system, twin, metrics) given this step's noise.
 
-    Composes :func:`twin_step` (when ``cfg.reference_twin``) and :func:`attacked_step`.
+    Composes :func:`twin_step` (when ``cfg.reference_twin``) and :func:`attacked_step` (the metric
+    groups ``metric_groups``; None = every group).
 
     Returns:
         ``(new_state, StepOut)`` of the attacked system (``index_ref`` = the twin's index).
@@ -334,26 +354,28 @@ def sim_step(cfg: Config, params: Params, state: SimState, noise: NoiseSample):
         twin, index_ref = twin_step(cfg, params, state.twin, k, noise)
     else:
         twin, index_ref = None, jnp.ones((), params.x0.dtype)
-    system, m, out = attacked_step(cfg, params, state.system, state.metrics, k, noise, index_ref)
+    system, m, out = attacked_step(cfg, params, state.system, state.metrics, k, noise, index_ref, metric_groups)
     return SimState(system, twin, m, k + 1), out
 
 
-def run_scan(cfg: Config, params: Params, state: SimState, noise_fn, n_steps: int, record_every: int):
+def run_scan(cfg: Config, params: Params, state: SimState, noise_fn, n_steps: int, record_every: int,
+             metric_groups: Optional[tuple] = None):
     """Scan ``sim_step`` for ``n_steps`` steps, recording every ``record_every`` (0 = never).
 
     Args:
         noise_fn: ``k -> NoiseSample``.
+        metric_groups: the metric groups ``state`` carries (None = every group).
 
     Returns:
         ``(final_state, StepOut stacked over records or None)``.
     """
 
     def body(st, _):
-        new, out = sim_step(cfg, params, st, noise_fn(st.step))
+        new, out = sim_step(cfg, params, st, noise_fn(st.step), metric_groups)
         return new, out
 
     def body_quiet(st, _):
-        new, _ = sim_step(cfg, params, st, noise_fn(st.step))
+        new, _ = sim_step(cfg, params, st, noise_fn(st.step), metric_groups)
         return new, None
 
     if record_every <= 0:
@@ -373,7 +395,8 @@ def run_scan(cfg: Config, params: Params, state: SimState, noise_fn, n_steps: in
     return state, outs
 
 
-def simulate_one(cfg: Config, params: Params, key, record_every: Optional[int] = None) -> SimResult:
+def simulate_one(cfg: Config, params: Params, key, record_every: Optional[int] = None,
+                 metric_groups: Optional[tuple] = None) -> SimResult:
     """Run one scenario under one noise key (pure; jit/vmap/grad it from outside).
 
     Args:
@@ -381,24 +404,26 @@ def simulate_one(cfg: Config, params: Params, key, record_every: Optional[int] =
         params: dynamic numbers.
         key: PRNG key; noise at step k is ``standard_normal(jr.fold_in(key, k), ...)``.
         record_every: override ``cfg.record_every``.
+        metric_groups: the metric groups to compute (:func:`jaxtvfc.metrics.selection`; None =
+            every group); the Summary fields of the others hold :data:`jaxtvfc.metrics.BLANK`.
 
     Returns:
         :class:`SimResult`.
     """
     every = cfg.record_every if record_every is None else record_every
     dtype = params.x0.dtype
-    state = init_sim(cfg, params)
+    state = init_sim(cfg, params, metric_groups)
     final, outs = run_scan(
-        cfg, params, state, lambda k: draw_noise(cfg, key, k, dtype), cfg.n_steps, every
+        cfg, params, state, lambda k: draw_noise(cfg, key, k, dtype), cfg.n_steps, every, metric_groups
     )
-    return SimResult(metrics.finalize(cfg, params, final.metrics, cfg.n_steps), outs)
+    return SimResult(metrics.finalize(cfg, params, final.metrics, cfg.n_steps, metric_groups), outs)
 
 
-_simulate_jit = jax.jit(simulate_one, static_argnames=("cfg", "record_every"))
+_simulate_jit = jax.jit(simulate_one, static_argnames=("cfg", "record_every", "metric_groups"))
 
 
 def simulate(scenario, key=None, *, seed: int = 0, params: Optional[Params] = None,
-             record_every: Optional[int] = None) -> SimResult:
+             record_every: Optional[int] = None, metric_groups: Optional[Sequence[str]] = None) -> SimResult:
     """Public entry point: run a :class:`~jaxtvfc.scenario.Scenario` (jit-compiled, cached per Config).
 
     Args:
@@ -407,16 +432,21 @@ def simulate(scenario, key=None, *, seed: int = 0, params: Optional[Params] = No
         seed: used when ``key`` is None.
         params: override the scenario's Params (same Config, no recompilation).
         record_every: override the Config's trajectory decimation (0 = summary only).
+        metric_groups: the metric groups to compute (names of :data:`jaxtvfc.metrics.GROUPS`;
+            None = every group); the Summary fields of the others hold :data:`jaxtvfc.metrics.BLANK`.
 
     Returns:
         :class:`SimResult` with device arrays.
+
+    Raises:
+        jaxtvfc.metrics.MetricGroupError: an unknown metric group.
     """
     cfg, p = scenario[0], scenario[1]
     p = p if params is None else params
     validate(cfg, p)
     if key is None:
         key = jr.key(seed)
-    return _simulate_jit(cfg, p, key, record_every=record_every)
+    return _simulate_jit(cfg, p, key, record_every=record_every, metric_groups=metrics.selection(metric_groups))
 
 
 def trajectory_to_numpy(traj: StepOut) -> dict:

@@ -1,4 +1,4 @@
-r"""The exact stability reference of the attacked closed loop (issue 28), host side (NumPy/SciPy).
+r"""The exact stability reference of the attacked closed loop, host side (NumPy/SciPy).
 
 The fitted exponent ``growth_rate`` (:mod:`jaxtvfc.metrics`) is a Monte Carlo measurement; this
 module gives the number it measures: the growth exponent of the linearized closed loop of a

@@ -192,16 +192,16 @@ def test_signatures():
     assert params(jaxtvfc.with_params) == ["scenario", "overrides"]
     sig = inspect.signature(jaxtvfc.simulate)
     assert list(sig.parameters)[:2] == ["scenario", "key"]
-    for kw in ("seed", "params", "record_every"):
+    for kw in ("seed", "params", "record_every", "metric_groups"):
         assert sig.parameters[kw].kind is inspect.Parameter.KEYWORD_ONLY, kw
     assert params(jaxtvfc.enable_x64) == ["enable"]
     from jaxtvfc import engine
 
     sig = inspect.signature(engine.run)
     assert list(sig.parameters)[:3] == ["cfg", "params", "key"]
-    for kw in ("vary", "batch", "noise", "engine", "chunks", "record"):
+    for kw in ("vary", "batch", "noise", "engine", "chunks", "record", "metric_groups"):
         assert sig.parameters[kw].kind is inspect.Parameter.KEYWORD_ONLY, kw
-    assert len(sig.parameters) == 9
+    assert len(sig.parameters) == 10
 
 
 def test_container_kinds():

@@ -32,7 +32,7 @@ def _step_loss(cfg, state, noise, p, scale, kappa_f, chi):
     q = p._replace(attack_scale=scale, kappa_f=kappa_f, chi=chi)
     new, out = jaxtvfc.sim_step(cfg, q, state, noise)
     return (jnp.sum(new.system.position ** 2) + jnp.sum(new.system.kappa_g) + jnp.sum(out.beta)
-            + new.metrics.cum_loss + jnp.sum(new.system.eif.position) + jnp.sum(jnp.log1p(out.kl)))
+            + new.metrics.restoration.cum_loss + jnp.sum(new.system.eif.position) + jnp.sum(jnp.log1p(out.kl)))
 
 
 def test_grad_under_vmap_equals_per_item_grad():

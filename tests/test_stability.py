@@ -1,4 +1,4 @@
-"""Stability (issues 23, 28): the exact reference (``jaxtvfc.stability``) and the in-jit fit
+"""Stability: the exact reference (``jaxtvfc.stability``) and the in-jit fit
 (``growth_rate``, ``growth_rate_se``, ``growth_rate_lo``, ``growth_detect``, ``growth_points``,
 ``unstable``, ``peak_error``).
 

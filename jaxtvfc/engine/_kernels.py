@@ -39,7 +39,8 @@ from jaxtvfc.noise import _batch_draw, _batch_sample
 
 __all__ = ["cache_size", "call_chunk", "soa_chunk", "trajectories", "vmap_chunk"]
 
-_STATIC = ("cfg", "batch", "groups", "gather", "batched", "twin_batched", "noise", "draw", "n_steps", "unroll")
+_STATIC = ("cfg", "batch", "groups", "gather", "batched", "twin_batched", "noise", "draw", "n_steps", "unroll",
+           "metric_groups")
 
 
 def _elements_of(tree, flags):
@@ -49,8 +50,9 @@ def _elements_of(tree, flags):
 @functools.partial(jax.jit, static_argnames=_STATIC + ("fixed",))
 def soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, batch: int,
               groups: int, gather: bool, batched: tuple, twin_batched: tuple, noise: str, draw: tuple,
-              n_steps: int, unroll: int, fixed: Optional[Fixed] = None):
-    """One chunk of the scalarized kernel: the ``Summary`` with a trailing batch axis.
+              n_steps: int, unroll: int, fixed: Optional[Fixed] = None, metric_groups: Optional[tuple] = None):
+    """One chunk of the scalarized kernel: the ``Summary`` with a trailing batch axis (of the
+    metric groups ``metric_groups``, :func:`jaxtvfc.metrics.selection`; None = every group).
 
     ``params``: batched leaves ``(..., batch)``, shared leaves unbatched. ``twin_params``: the
     twin's numbers, batched leaves ``(..., groups)`` (none when the chunk shares one twin); with
@@ -91,10 +93,11 @@ def soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, ba
         le = Params._make([_soa.concat_lanes(a, t, batch, G, x.dtype, P) for a, t, x in zip(pe, te, params)])
     else:
         le = pe
-    one = jax.eval_shape(lambda p: init_sim(cfg, p), jtu.tree_map(
+    one = jax.eval_shape(lambda p: init_sim(cfg, p, metric_groups), jtu.tree_map(
         lambda x, v: jax.ShapeDtypeStruct(x.shape[:-1] if v else x.shape, x.dtype), params, Params(*batched)))
     sys0, sys_meta = _soa.pack(_soa.scalarize(lambda p: init_system(cfg, p), W)(le), one.system, W)
-    met0, met_meta = _soa.pack(_soa.scalarize(lambda p: metrics.init_metrics(cfg, p), batch)(pe), one.metrics,
+    met0, met_meta = _soa.pack(_soa.scalarize(lambda p: metrics.init_metrics(cfg, p, metric_groups), batch)(pe),
+                               one.metrics,
                                batch)
     k0 = jnp.zeros((), jnp.int32)
     carry0 = (sys0, met0, k0, _batch_draw(cfg, key, k0, noise, draw))
@@ -102,7 +105,7 @@ def soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, ba
     step = _soa.scalarize(lambda p, s, kk, zz: system_step(cfg, p, s, kk, zz), W)
     met_step = _soa.scalarize(
         lambda p, m, kk, i, r, a, act, dv, pos, des: metrics.metrics_step(cfg, p, m, kk, i, r, a, act, dv,
-                                                                           pos - des), batch)
+                                                                           pos - des, metric_groups), batch)
 
     def body(carry, _):
         sys_c, met_c, k, raw = carry
@@ -131,7 +134,7 @@ def soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, ba
         return (sys_c, met_c, k + 1, _batch_draw(cfg, key, k + 1, noise, draw)), None
 
     (_, met_c, _, _), _ = lax.scan(body, carry0, None, length=n_steps, unroll=unroll)
-    summ = _soa.scalarize(lambda p, m: metrics.finalize(cfg, p, m, n_steps), batch)(
+    summ = _soa.scalarize(lambda p, m: metrics.finalize(cfg, p, m, n_steps, metric_groups), batch)(
         pe, _soa.unpack(met_c, met_meta))
     return jtu.tree_map(lambda e: _soa.from_elements(e, batch), summ, is_leaf=_soa.is_elements)
 
@@ -139,7 +142,7 @@ def soa_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, ba
 @functools.partial(jax.jit, static_argnames=_STATIC + ("layout",))
 def vmap_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, batch: int, groups: int,
                gather: bool, batched: tuple, twin_batched: tuple, noise: str, draw: tuple, n_steps: int,
-               unroll: int, layout: str = "first"):
+               unroll: int, layout: str = "first", metric_groups: Optional[tuple] = None):
     """The same chunk as :func:`soa_chunk` with ``jax.vmap``: for large structures, where
     unrolling every element would explode the compile time. ``layout``: the carried state's batch
     axis first (``"first"``, the engine) or last (``"last"``, ``in_axes=out_axes=-1``; compared in
@@ -157,7 +160,7 @@ def vmap_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, b
     # The twin is vmapped over its groups (at least 2 under common noise,
     # :func:`~jaxtvfc.engine._twin.chunk_inputs`) or per variant, and its index gathered to the variants.
     n_twin = batch if nb else groups
-    state = jax.vmap(lambda p: init_sim(cfg, p)._replace(twin=None, step=None), in_axes=(pax,),
+    state = jax.vmap(lambda p: init_sim(cfg, p, metric_groups)._replace(twin=None, step=None), in_axes=(pax,),
                      out_axes=ax, axis_size=batch)(params)
     if twin_on:
         twin = jax.vmap(lambda p: init_system(cfg, attacks.attack_free(p)), in_axes=(tax,), out_axes=ax,
@@ -178,7 +181,7 @@ def vmap_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, b
             ref = jnp.ones((), dtype)
         rax = 0 if jnp.ndim(ref) == 1 else None
         sys_, m = jax.vmap(
-            lambda p, s, mm, zz, r: attacked_step(cfg, p, s, mm, k, zz, r)[:2],
+            lambda p, s, mm, zz, r: attacked_step(cfg, p, s, mm, k, zz, r, metric_groups)[:2],
             in_axes=(pax, ax, ax, zax, rax), out_axes=ax, axis_size=batch,
         )(params, st.system, st.metrics, z, ref)
         return (st._replace(system=sys_, metrics=m), tw, k + 1, _batch_draw(cfg, key, k + 1, noise, draw)), None
@@ -186,15 +189,15 @@ def vmap_chunk(cfg: Config, params: Params, twin_params: Params, gidx, key, *, b
     k0 = jnp.zeros((), jnp.int32)
     carry0 = (state, twin, k0, _batch_draw(cfg, key, k0, noise, draw))
     (final, _, _, _), _ = lax.scan(body, carry0, None, length=n_steps, unroll=unroll)
-    summ = jax.vmap(lambda p, m: metrics.finalize(cfg, p, m, n_steps), in_axes=(pax, ax),
+    summ = jax.vmap(lambda p, m: metrics.finalize(cfg, p, m, n_steps, metric_groups), in_axes=(pax, ax),
                     axis_size=batch)(params, final.metrics)
     return jtu.tree_map(lambda x: jnp.moveaxis(x, 0, -1), summ)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "record_every"))
-def trajectories(cfg: Config, params: Params, keys, record_every: int):
+@functools.partial(jax.jit, static_argnames=("cfg", "record_every", "metric_groups"))
+def trajectories(cfg: Config, params: Params, keys, record_every: int, metric_groups: Optional[tuple] = None):
     """``jit(vmap(simulate_one))`` over batch-first Params and ``(B,)`` keys (STYLE C12)."""
-    return jax.vmap(lambda p, k: simulate_one(cfg, p, k, record_every), in_axes=(0, 0))(params, keys)
+    return jax.vmap(lambda p, k: simulate_one(cfg, p, k, record_every, metric_groups), in_axes=(0, 0))(params, keys)
 
 
 def cache_size() -> int:
@@ -203,7 +206,8 @@ def cache_size() -> int:
 
 
 def call_chunk(cfg: Config, p: Params, key, batched: tuple, noise: str, draw: tuple, n_steps: int,
-               unroll: int = 1, engine: str = "soa", layout: str = "first", bake_shared: bool = False):
+               unroll: int = 1, engine: str = "soa", layout: str = "first", bake_shared: bool = False,
+               metric_groups: Optional[tuple] = None):
     """Run one chunk of batch-first Params (and its key, or ``(B,)`` keys) on the default device
     (asynchronously): the Summary with a trailing batch axis. The scalarized engine runs it
     padded to :func:`~jaxtvfc.engine._lanes.stride_friendly` variants, as :func:`jaxtvfc.engine.run`
@@ -216,7 +220,7 @@ def call_chunk(cfg: Config, p: Params, key, batched: tuple, noise: str, draw: tu
     (pp, tp, gidx), (groups, gather, tbatched, fixed) = chunk_inputs(cfg, p, batched, noise,
                                                                       bake=bake_shared and engine == "soa")
     kw = dict(batch=m, groups=groups, gather=gather, batched=batched, twin_batched=tbatched, noise=noise,
-              draw=draw, n_steps=n_steps, unroll=unroll)
+              draw=draw, n_steps=n_steps, unroll=unroll, metric_groups=metrics.selection(metric_groups))
     if engine == "vmap":
         return vmap_chunk(cfg, pp, tp, gidx, key, layout=layout, **kw)
     out = soa_chunk(cfg, pp, tp, gidx, key, fixed=fixed, **kw)

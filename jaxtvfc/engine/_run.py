@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import jax.tree_util as jtu
 import numpy as np
 
+from jaxtvfc import metrics
 from jaxtvfc._simulate import SimResult
 from jaxtvfc.config import Config, Params
 from jaxtvfc.engine._batched import (
@@ -45,6 +46,7 @@ def run(
     engine: Union[None, str, Engine] = None,
     chunks: Union[None, int, Chunks] = None,
     record: Optional[Record] = None,
+    metric_groups: Optional[Sequence[str]] = None,
 ) -> SimResult:
     r"""Run a batch of scenarios of one Config: their summaries (and, on request, trajectories).
 
@@ -87,6 +89,10 @@ def run(
             (the whole batch in one call, default devices).
         record: a :class:`~jaxtvfc.engine.Record` (trajectory decimation, a shorter horizon for
             summaries), or None (summaries of the whole run).
+        metric_groups: the metric groups to compute (names of :data:`jaxtvfc.metrics.GROUPS`, e.g.
+            :func:`jaxtvfc.metrics.groups_for` of the metrics wanted), or None (every group); the
+            Summary fields of the others hold :data:`jaxtvfc.metrics.BLANK`. A static choice: one
+            compiled kernel per selection.
 
     Returns:
         :class:`~jaxtvfc.SimResult` of host (NumPy) arrays, batch axis first: the
@@ -97,11 +103,13 @@ def run(
             per-variant keys with ``common`` noise or of the wrong length, ``vary`` naming unknown
             fields, a later chunk varying in a leaf declared shared, or trajectories asked of
             ``hash`` noise, a callable ``params``, explicit devices or the ``soa`` engine.
+        jaxtvfc.metrics.MetricGroupError: an unknown metric group.
         UnsupportedPrimitiveError: the ``soa`` engine met a primitive it cannot scalarize (one
             line naming it and the ``JAXTVFC_ENGINE=vmap`` workaround).
     """
     eng = as_engine(engine)
     chk = as_chunks(chunks)
+    sel = metrics.selection(metric_groups)
     rec = Record() if record is None else record
     if not isinstance(rec, Record):
         raise EngineError(f"record: a Record or None, got {record!r}")
@@ -129,14 +137,14 @@ def run(
         raise EngineError(f"key: {key.shape[0]} per-variant keys for a batch of {B}")
     chunk = B if chk.size is None else min(chk.size, B)
     if rec.every:
-        return _run_trajectories(cfg, params, key, B, chunk, noise, eng, chk, rec)
+        return _run_trajectories(cfg, params, key, B, chunk, noise, eng, chk, rec, sel)
     if vary is None:  # found from the data: the whole batch, or the first chunk of a callable
         vary = varying_fields(get(0, min(chunk, B)) if callable(params) else params)
-    return SimResult(_run_summaries(cfg, get, key, B, chunk, vary, noise, eng, chk, rec), None)
+    return SimResult(_run_summaries(cfg, get, key, B, chunk, vary, noise, eng, chk, rec, sel), None)
 
 
 def _run_trajectories(cfg: Config, params, key, B: int, chunk: int, noise: str, eng: Engine, chk: Chunks,
-                      rec: Record) -> SimResult:
+                      rec: Record, sel: tuple) -> SimResult:
     """``jit(vmap(simulate_one))`` in chunks of ``chunk`` (the last padded: one compiled kernel)."""
     if callable(params):
         raise EngineError("params: trajectories (record.every > 0) take batched Params, not a callable")
@@ -158,13 +166,13 @@ def _run_trajectories(cfg: Config, params, key, B: int, chunk: int, noise: str, 
     for start in range(0, B, chunk):
         stop = min(start + chunk, B)
         p, k = pad_rows((take(params, start, stop), keys[start:stop]), chunk)
-        res = jax.device_get(trajectories(cfg, p, k, rec.every))
+        res = jax.device_get(trajectories(cfg, p, k, rec.every, sel))
         outs.append(jtu.tree_map(lambda x: np.asarray(x)[: stop - start], res))
     return jtu.tree_map(lambda *x: np.concatenate(x), *outs)
 
 
 def _run_summaries(cfg: Config, get: Callable[[int, int], Params], key, B: int, chunk: int,
-                   vary: Sequence[str], noise: str, eng: Engine, chk: Chunks, rec: Record):
+                   vary: Sequence[str], noise: str, eng: Engine, chk: Chunks, rec: Record, sel: tuple):
     """The fast kernels chunk by chunk: the Summary of preallocated ``(B, ...)`` host arrays."""
     steps = cfg.n_steps if rec.n_steps is None else rec.n_steps
     per_key = jnp.ndim(key) == 1
@@ -180,9 +188,9 @@ def _run_summaries(cfg: Config, get: Callable[[int, int], Params], key, B: int, 
         arrays, (groups, gather, tbatched, fixed) = chunk_inputs(cfg, p, batched, noise, bake=bake)
         if len(devs) > 1:  # shard_map places the shards
             return sharded_chunk(cfg, tuple(devs), kind, width, groups, gather, batched, tbatched, noise, draw,
-                                 steps, eng.unroll, fixed)(*arrays, k)
+                                 steps, eng.unroll, fixed, sel)(*arrays, k)
         kw = dict(batch=width, groups=groups, gather=gather, batched=batched, twin_batched=tbatched, noise=noise,
-                  draw=draw, n_steps=steps, unroll=eng.unroll)
+                  draw=draw, n_steps=steps, unroll=eng.unroll, metric_groups=sel)
         if kind == "vmap":
             return vmap_chunk(cfg, *jax.device_put((*arrays, k), devs[0]), **kw)
         return soa_chunk(cfg, *jax.device_put((*arrays, k), devs[0]), fixed=fixed, **kw)

@@ -40,7 +40,7 @@ _SHARDED: dict = {}  # static signature -> jitted sharded kernel
 
 def sharded_chunk(cfg: Config, devices: tuple, engine: str, batch: int, groups: int, gather: bool,
                   batched: tuple, twin_batched: tuple, noise: str, draw: tuple, n_steps: int, unroll: int,
-                  fixed: Optional[Fixed] = None):
+                  fixed: Optional[Fixed] = None, metric_groups: Optional[tuple] = None):
     """The chunk kernel under ``jax.shard_map`` on a 1-D mesh over ``devices`` (batch axis).
 
     Every batched kernel array (batched Params leaves, the per-variant keys, ``gidx``, the
@@ -50,7 +50,8 @@ def sharded_chunk(cfg: Config, devices: tuple, engine: str, batch: int, groups: 
     runs the one-device kernel on its shard: the same program with ``batch / len(devices)``, so
     every variant's numbers are the same as unsharded (tested). Built once per static signature.
     """
-    sig = (cfg, devices, engine, batch, groups, gather, batched, twin_batched, noise, draw, n_steps, unroll, fixed)
+    sig = (cfg, devices, engine, batch, groups, gather, batched, twin_batched, noise, draw, n_steps, unroll, fixed,
+           metric_groups)
     if sig in _SHARDED:
         return _SHARDED[sig]
     mesh = jax.sharding.Mesh(np.asarray(devices, dtype=object), ("batch",))
@@ -61,7 +62,7 @@ def sharded_chunk(cfg: Config, devices: tuple, engine: str, batch: int, groups: 
     fn = vmap_chunk if engine == "vmap" else functools.partial(soa_chunk, fixed=fixed)
     kernel = functools.partial(fn, cfg, batch=per, groups=per if twin_per_variant else groups, gather=gather,
                                batched=batched, twin_batched=twin_batched, noise=noise, draw=draw,
-                               n_steps=n_steps, unroll=unroll)
+                               n_steps=n_steps, unroll=unroll, metric_groups=metric_groups)
     keys_batched = noise != "common"
 
     def run(params, twin_params, gidx, key):
@@ -72,7 +73,8 @@ def sharded_chunk(cfg: Config, devices: tuple, engine: str, batch: int, groups: 
         # The summary's shapes from one scenario (cheap), not by tracing the whole kernel again.
         one = params._make([jax.ShapeDtypeStruct(x.shape[:-1] if v else x.shape, x.dtype)
                             for x, v in zip(params, batched)])
-        shapes = jax.eval_shape(lambda p: metrics.finalize(cfg, p, metrics.init_metrics(cfg, p), n_steps), one)
+        shapes = jax.eval_shape(lambda p: metrics.finalize(cfg, p, metrics.init_metrics(cfg, p, metric_groups), n_steps,
+                                                           metric_groups), one)
         out_specs = jtu.tree_map(lambda s: _batch_spec(len(s.shape) + 1), shapes)
         # check_vma=False: the scalarized step mixes shard-varying and replicated operands
         # without the ``pvary`` casts the check wants; every output is per-shard by construction

@@ -220,13 +220,16 @@ def run_summary(ctx: SweepContext, inp: ChunkInputs, devices: Optional[Sequence]
 
     A group's shared numbers are the same in every chunk: compiled in as constants (one compile
     per group, the branches on them resolved while tracing).
+    Only the metric groups the spec's metrics (and the table's flags, :data:`~jaxtvfc.sweep.store.ALWAYS`)
+    need are computed (:func:`jaxtvfc.metrics.groups_for`); the others' fields are NaN / False.
     """
-    from jaxtvfc import engine
+    from jaxtvfc import engine, metrics
 
     g = inp.group
     summary = engine.run(g.config, batched_params(inp), inp.key, vary=g.varying, noise=inp.noise,
                          engine=engine.Engine(_engine(ctx.spec, g), bake_shared=True),
-                         chunks=engine.Chunks(inp.size, devices), record=engine.Record(n_steps=n_steps)).summary
+                         chunks=engine.Chunks(inp.size, devices), record=engine.Record(n_steps=n_steps),
+                         metric_groups=metrics.groups_for(ctx.spec.metrics + store.ALWAYS, stability.SWEEP_COLUMNS)).summary
     return {k: np.asarray(v) for k, v in summary._asdict().items()}
 
 
