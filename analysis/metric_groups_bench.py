@@ -49,7 +49,7 @@ def main(argv=None) -> dict:
     from jaxtvfc.sweep import spec as sweep_spec
     from jaxtvfc.sweep import store
 
-    from analysis import bench
+    from jaxtvfc.analysis import bench
 
     spec, pl = bench.workload_plan(points=a.points, modes=[bench.HEADLINE_MODE])
     g = bench._headline_group(pl)
