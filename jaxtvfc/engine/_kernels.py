@@ -48,17 +48,17 @@ __all__ = ["cache_size", "chunk", "soa_chunk", "summary_shapes", "trajectories",
 
 def _init_metrics(spec: Kernel, p: Params):
     """The running summaries at t = 0 (one scenario)."""
-    return metrics.init_metrics(spec.cfg, p)
+    return metrics.init_metrics(spec.cfg, p, spec.metric_groups)
 
 
 def _metrics_step(spec: Kernel, p: Params, m, k, index, index_ref, alarm, active, diverged, err):
     """One step of the running summaries (one scenario): the attacked index, the twin's."""
-    return metrics.metrics_step(spec.cfg, p, m, k, index, index_ref, alarm, active, diverged, err)
+    return metrics.metrics_step(spec.cfg, p, m, k, index, index_ref, alarm, active, diverged, err, spec.metric_groups)
 
 
 def _finalize(spec: Kernel, p: Params, m):
     """The :class:`~jaxtvfc.metrics.Summary` of the running summaries after ``spec.n_steps`` steps."""
-    return metrics.finalize(spec.cfg, p, m, spec.n_steps)
+    return metrics.finalize(spec.cfg, p, m, spec.n_steps, spec.metric_groups)
 
 
 def summary_shapes(spec: Kernel, one: Params):
@@ -125,7 +125,7 @@ def soa_chunk(spec: Kernel, params: Params, twin_params: Params, gidx, key):
     G = spec.groups if spec.twin_on else 0
     P, W = twin_width(batch, G) if G else (0, batch)
     le = _twin_lanes(spec, params, twin_params, pe, G, P) if G else pe
-    one = jax.eval_shape(lambda p: init_sim(cfg, p), jtu.tree_map(
+    one = jax.eval_shape(lambda p: init_sim(cfg, p, spec.metric_groups), jtu.tree_map(
         lambda x, v: jax.ShapeDtypeStruct(x.shape[:-1] if v else x.shape, x.dtype), params, Params(*spec.batched)))
     met0, met_meta = _soa.pack(_soa.scalarize(lambda p: _init_metrics(spec, p), batch)(pe), one.metrics, batch)
     met_step = _soa.scalarize(
@@ -196,7 +196,7 @@ def vmap_chunk(spec: Kernel, params: Params, twin_params: Params, gidx, key):
     # The twin is vmapped over its groups (at least 2 under common noise,
     # :func:`~jaxtvfc.engine._twin.chunk_inputs`) or per variant, and its index gathered to the variants.
     n_twin = batch if spec.twin_per_variant else spec.groups
-    state = jax.vmap(lambda p: init_sim(cfg, p)._replace(twin=None, step=None), in_axes=(pax,),
+    state = jax.vmap(lambda p: init_sim(cfg, p, spec.metric_groups)._replace(twin=None, step=None), in_axes=(pax,),
                      out_axes=ax, axis_size=batch)(params)
 
     def attacked(st, k, z, zax, ref):  # the attacked system's step and its metrics
@@ -243,10 +243,10 @@ def vmap_chunk(spec: Kernel, params: Params, twin_params: Params, gidx, key):
     return jtu.tree_map(lambda x: jnp.moveaxis(x, 0, -1), summ)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "record_every"))
-def trajectories(cfg: Config, params: Params, keys, record_every: int):
+@functools.partial(jax.jit, static_argnames=("cfg", "record_every", "metric_groups"))
+def trajectories(cfg: Config, params: Params, keys, record_every: int, metric_groups: Optional[tuple] = None):
     """``jit(vmap(simulate_one))`` over batch-first Params and ``(B,)`` keys (STYLE C12)."""
-    return jax.vmap(lambda p, k: simulate_one(cfg, p, k, record_every), in_axes=(0, 0))(params, keys)
+    return jax.vmap(lambda p, k: simulate_one(cfg, p, k, record_every, metric_groups), in_axes=(0, 0))(params, keys)
 
 
 def chunk(spec: Kernel, params: Params, twin_params: Params, gidx, key):

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import jax.tree_util as jtu
 import numpy as np
 
+from jaxtvfc import metrics
 from jaxtvfc._simulate import SimResult
 from jaxtvfc.config import Config, Params
 from jaxtvfc.engine._batched import (
@@ -46,6 +47,7 @@ def run(
     engine: Union[None, str, Engine] = None,
     chunks: Union[None, int, Chunks] = None,
     record: Optional[Record] = None,
+    metric_groups: Optional[Sequence[str]] = None,
 ) -> SimResult:
     r"""Run a batch of scenarios of one Config: their summaries (and, on request, trajectories).
 
@@ -80,6 +82,10 @@ def run(
             (the whole batch in one call, default devices).
         record: a :class:`~jaxtvfc.engine.Record` (trajectory decimation, a shorter horizon for
             summaries), or None (summaries of the whole run).
+        metric_groups: the metric groups to compute (names of :data:`jaxtvfc.metrics.GROUPS`, e.g.
+            :func:`jaxtvfc.metrics.groups_for` of the metrics wanted), or None (every group); the
+            Summary fields of the others hold :data:`jaxtvfc.metrics.BLANK`. A static choice: one
+            compiled kernel per selection.
 
     Returns:
         :class:`~jaxtvfc.SimResult` of host (NumPy) arrays, batch axis first: the
@@ -90,11 +96,13 @@ def run(
             per-variant keys with ``common`` noise or of the wrong length, ``vary`` naming unknown
             fields, a later chunk varying in a leaf declared shared, or trajectories asked of
             ``hash`` noise, a callable ``params``, explicit devices or the ``soa`` engine.
+        jaxtvfc.metrics.MetricGroupError: an unknown metric group.
         UnsupportedPrimitiveError: the ``soa`` engine met a primitive it cannot scalarize (one
             line naming it and the ``JAXTVFC_ENGINE=vmap`` workaround).
     """
     eng = as_engine(engine)
     chk = as_chunks(chunks)
+    sel = metrics.selection(metric_groups)
     rec = Record() if record is None else record
     if not isinstance(rec, Record):
         raise EngineError(f"record: a Record or None, got {record!r}")
@@ -117,14 +125,14 @@ def run(
     mode.check_key(key, B)
     size = B if chk.size is None else min(chk.size, B)
     if rec.every:
-        return _run_trajectories(cfg, params, key, B, size, mode, eng, chk, rec)
+        return _run_trajectories(cfg, params, key, B, size, mode, eng, chk, rec, sel)
     if vary is None:  # found from the data: the whole batch, or the first chunk of a callable
         vary = varying_fields(get(0, min(size, B)) if callable(params) else params)
-    return SimResult(_run_summaries(cfg, get, key, B, size, vary, mode, eng, chk, rec), None)
+    return SimResult(_run_summaries(cfg, get, key, B, size, vary, mode, eng, chk, rec, sel), None)
 
 
 def _run_trajectories(cfg: Config, params, key, B: int, size: int, noise: NoiseMode, eng: Engine,
-                      chk: Chunks, rec: Record) -> SimResult:
+                      chk: Chunks, rec: Record, sel: Optional[tuple]) -> SimResult:
     """``jit(vmap(simulate_one))`` in chunks of ``size`` (the last padded: one compiled kernel)."""
     if callable(params):
         raise EngineError("params: trajectories (record.every > 0) take batched Params, not a callable")
@@ -141,13 +149,14 @@ def _run_trajectories(cfg: Config, params, key, B: int, size: int, noise: NoiseM
     for start in range(0, B, size):
         stop = min(start + size, B)
         p, k = pad_rows((take(params, start, stop), keys[start:stop]), size)
-        res = jax.device_get(trajectories(cfg, p, k, rec.every))
+        res = jax.device_get(trajectories(cfg, p, k, rec.every, sel))
         outs.append(jtu.tree_map(lambda x: np.asarray(x)[: stop - start], res))
     return jtu.tree_map(lambda *x: np.concatenate(x), *outs)
 
 
 def _run_summaries(cfg: Config, get: Callable[[int, int], Params], key, B: int, size: int,
-                   vary: Sequence[str], noise: NoiseMode, eng: Engine, chk: Chunks, rec: Record):
+                   vary: Sequence[str], noise: NoiseMode, eng: Engine, chk: Chunks, rec: Record,
+                   sel: Optional[tuple]):
     """The fast kernels chunk by chunk: the Summary of preallocated ``(B, ...)`` host arrays."""
     steps = cfg.n_steps if rec.n_steps is None else rec.n_steps
     kind = choose_engine(cfg, work=float(B) * cfg.n_agents * steps) if eng.kind is None else engine_for(cfg, eng.kind)
@@ -164,7 +173,7 @@ def _run_summaries(cfg: Config, get: Callable[[int, int], Params], key, B: int, 
     def kernel(p, k):
         arrays, (groups, gather, tbatched, fixed) = chunk_inputs(cfg, p, batched, noise, bake=bake)
         spec = Kernel(cfg, kind, width, groups, gather, batched, tbatched, noise, draw, steps, unroll=eng.unroll,
-                      fixed=fixed, twin_skip=skip)
+                      fixed=fixed, twin_skip=skip, metric_groups=sel)
         if len(devs) > 1:  # shard_map places the shards
             return sharded_chunk(spec, tuple(devs))(*arrays, k)
         return chunk(spec, *jax.device_put((*arrays, k), devs[0]))
