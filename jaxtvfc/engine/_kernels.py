@@ -27,6 +27,7 @@ asks for). :func:`trajectories` is ``jit(vmap(simulate_one))`` for runs that rec
 from __future__ import annotations
 
 import functools
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
