@@ -50,6 +50,7 @@ from typing import NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 import jax.random as jr
+from jax.typing import ArrayLike
 
 from jaxtvfc._types import AgentVector, Array, Float
 from jaxtvfc.config import Config
@@ -67,7 +68,7 @@ __all__ = [
 ]
 
 
-def draw_key(key, draw, variant=0):
+def draw_key(key, draw: ArrayLike, variant: ArrayLike = 0):
     r"""The one Monte Carlo key rule: the noise key of draw ``draw`` of variant ``variant``.
 
     :math:`k_{d,v} = \mathrm{threefry2x32}(\mathrm{key}(s), (v, d))`: the threefry hash of the

@@ -252,7 +252,7 @@ def heatmap(table, x: str, y: str, metric: str = "restoration", *, facet: Option
     Raises:
         SweepError: an unknown key, metric, scale or filter.
     """
-    from jaxtvfc.sensitivity.gradients import is_derivative_column
+    from jaxtvfc.sensitivity.sweep_form import is_derivative_column
 
     scales = scales or {}
     _check_request(x, y, facet, scale, relative_to)
