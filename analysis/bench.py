@@ -324,7 +324,7 @@ def workload_document(points: Optional[int] = None, modes: Optional[Sequence[str
 def workload_plan(**kw):
     """``(spec, plan)`` of :func:`workload_document` through the sweep layer (at the current
     precision: float32 when x64 is off)."""
-    from jaxtvfc.sweep import spec as sweep_spec
+    import jaxtvfc.sweep as sweep_spec
 
     doc, path = workload_document(**kw)
     spec = sweep_spec.parse_spec(doc, path.parent, path.stem)

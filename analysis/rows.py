@@ -52,13 +52,9 @@ class Where(tuple):
 
 
 def _value(raw: str) -> Any:
-    import tomllib
+    from jaxtvfc.sweep.keys import parse_value
 
-    raw = raw.strip()
-    try:
-        return tomllib.loads(f"v = {raw}")["v"]
-    except tomllib.TOMLDecodeError:
-        return raw
+    return parse_value(raw)
 
 
 def parse_where(texts: Optional[Sequence[str]]) -> list[Where]:

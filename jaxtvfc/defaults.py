@@ -12,8 +12,8 @@ Assumption 5's start on the desired motion, :math:`x_0 = h(0)`, which needs
 from __future__ import annotations
 
 import functools
-from collections.abc import Mapping
-from typing import Any, Callable, Optional
+from collections.abc import Callable, Mapping
+from typing import Any, Optional
 
 import jax
 import jax.core

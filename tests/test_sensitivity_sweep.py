@@ -30,7 +30,7 @@ import jaxtvfc
 from jaxtvfc import cli
 from jaxtvfc.scenario import build_scenario
 from jaxtvfc.sensitivity import gradients
-from jaxtvfc.sweep import spec as specmod
+import jaxtvfc.sweep as specmod
 from tests.test_sweep_cli import write_sweep
 
 WRT = "gains.kappa_g,gains.kappa_f,attack[0].bias"
@@ -108,7 +108,7 @@ def test_derivatives_are_central_differences_of_the_simulator(run, files):
     of ``jaxtvfc.simulate`` of the variant's own scenario under the sweep's key fold_in(key(seed), d)."""
     table = pd.read_parquet(run / "table.parquet").set_index(["variant", "draw"])
     spec = specmod.load_spec(files / "spec.toml")
-    idx = specmod._point_indices(spec)
+    idx = specmod.point_indices(spec)
     m = json.loads((run / "manifest.json").read_text())
     assert m["sensitivity"]["fd"] is None and not (run / "fd.parquet").exists()  # no --check-fd
     for v, d in ((0, 1), (5, 0), (11, 1)):  # variant 11 of a draw: the padded chunk's second row

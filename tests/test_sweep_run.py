@@ -42,7 +42,8 @@ from jaxtvfc import cli
 from jaxtvfc.errors import SweepError
 from jaxtvfc.scenario import build_scenario
 from jaxtvfc.sweep import run, store
-from jaxtvfc.sweep.spec import _point_indices, load_spec, plan, variant_document
+from jaxtvfc.sweep import load_spec, plan, variant_document
+from jaxtvfc.sweep.variants import point_indices as _point_indices
 from tests.helpers import default_sigint
 from tests.test_sweep_cli import SPEC, write_sweep
 

@@ -20,7 +20,7 @@ import pytest
 from jaxtvfc.errors import SweepError
 from jaxtvfc.params import Params
 from jaxtvfc.scenario import build_scenario
-from jaxtvfc.sweep.spec import load_spec, parse_override, plan, variant_document
+from jaxtvfc.sweep import load_spec, parse_override, plan, variant_document
 
 BASE = """
 [scenario]

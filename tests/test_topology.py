@@ -27,7 +27,7 @@ import pytest
 import jaxtvfc
 from jaxtvfc import engine, graph
 from jaxtvfc.errors import GraphError
-from jaxtvfc.sweep.spec import load_spec, plan, variant_document
+from jaxtvfc.sweep import load_spec, plan, variant_document
 from jaxtvfc.sweep.store import toml_dumps
 from tests import tiny
 from tests.helpers import assert_tree_allclose

@@ -144,12 +144,9 @@ def load_scenario(path, overrides: Sequence[str] = ()):
 
 def _toml_value(raw: str):
     """A command-line value as TOML (``8``, ``[1, 2]``, ``"x"``), else the bare string."""
-    import tomllib
+    from jaxtvfc.sweep.keys import parse_value
 
-    try:
-        return tomllib.loads(f"v = {raw.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
-        return raw.strip()
+    return parse_value(raw)
 
 
 def load_spec(path, overrides: Sequence[str] = ()):

@@ -78,7 +78,8 @@ from jaxtvfc.params import Params
 import jaxtvfc.sweep.pipeline as pipeline
 import jaxtvfc.sweep.store as store
 import jaxtvfc.sweep.run as runmod
-from jaxtvfc.sweep.spec import Plan, SweepSpec, plan
+from jaxtvfc.sweep.planner import Plan, plan
+from jaxtvfc.sweep.spec import SweepSpec
 
 __all__ = [
     "FD_POINTS",
@@ -186,7 +187,7 @@ def resolve_wrt(pl: Plan, keys: Sequence[str]) -> tuple[tuple[WrtInput, ...], di
             scale to differentiate).
     """
     import jaxtvfc.sensitivity.derivatives as S
-    from jaxtvfc.sweep.spec import _base_document
+    from jaxtvfc.sweep.variants import base_document as _base_document
 
     if not keys:
         raise ScenarioError("--wrt", "give at least one key, e.g. --wrt attack[0].delta,gains.kappa_g")

@@ -1,7 +1,13 @@
 """The sweep layer: spec files over attack, gain and topology variants -> tidy tables.
 
-* :mod:`jaxtvfc.sweep.spec`: parse and check a spec, expand it into structure groups of batched
-  Params (:func:`load_spec`, :func:`plan`).
+* :mod:`jaxtvfc.sweep.keys`: the dotted-key grammar (``attack[0].bias``) and the one reading of a
+  typed value (TOML, else bare text), for specs, overrides and filters.
+* :mod:`jaxtvfc.sweep.spec`: the spec's keys as a declaration table, parsed and checked into a
+  :class:`SweepSpec` (:func:`load_spec`).
+* :mod:`jaxtvfc.sweep.variants`: each variant's scenario document, the check of every axis point,
+  the size refusals from the counts.
+* :mod:`jaxtvfc.sweep.planner`: structure groups of batched Params (:func:`plan`), in one
+  vectorized path equal to building every variant.
 * :mod:`jaxtvfc.sweep.run`: run or resume a sweep in chunks (:func:`run_sweep`, :func:`dry_run`),
   locally, over local devices or on a Dask cluster.
 * :mod:`jaxtvfc.sweep.store`: the run directory (spec, resolved spec, manifest, chunk files,
@@ -14,13 +20,19 @@ Aggregates and figures of a finished sweep: ``jaxtvfc.analysis.sweep_tables`` an
 ``jaxtvfc.analysis.sweep_plots``.
 """
 
-from jaxtvfc.sweep.run import dry_run as dry_run, run_sweep as run_sweep
+from jaxtvfc.sweep.keys import parse_key as parse_key, parse_override as parse_override, parse_value as parse_value
+from jaxtvfc.sweep.keys import set_key as set_key
 from jaxtvfc.sweep.spec import (
-    Plan as Plan,
+    DEFAULT_METRICS as DEFAULT_METRICS,
+    METRICS as METRICS,
     SweepSpec as SweepSpec,
     load_spec as load_spec,
-    parse_override as parse_override,
-    plan as plan,
+    parse_spec as parse_spec,
 )
+from jaxtvfc.sweep.variants import point_indices as point_indices, variant_document as variant_document
+from jaxtvfc.sweep.planner import Group as Group, Plan as Plan, plan as plan
+from jaxtvfc.sweep.run import dry_run as dry_run, run_sweep as run_sweep
 
-__all__ = ["Plan", "SweepSpec", "dry_run", "load_spec", "parse_override", "plan", "run_sweep"]
+__all__ = ["DEFAULT_METRICS", "Group", "METRICS", "Plan", "SweepSpec", "dry_run", "load_spec", "parse_key",
+           "parse_override", "parse_spec", "parse_value", "plan", "point_indices", "run_sweep", "set_key",
+           "variant_document"]

@@ -33,7 +33,8 @@ import numpy as np
 
 import jaxtvfc.stability as stability
 import jaxtvfc.sweep.store as store
-from jaxtvfc.sweep.spec import Group, Plan, SweepSpec, plan
+from jaxtvfc.sweep.planner import Group, Plan, plan
+from jaxtvfc.sweep.spec import SweepSpec
 
 __all__ = [
     "ChunkInputs",

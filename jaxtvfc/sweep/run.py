@@ -54,7 +54,8 @@ import jaxtvfc.sweep.pipeline as pipeline
 import jaxtvfc.sweep.store as store
 from jaxtvfc.sweep.pipeline import SweepContext, chunk_metadata, chunk_plan, chunk_records, run_chunks
 from jaxtvfc.sweep.spec import check_counts, table_bytes
-from jaxtvfc.sweep.spec import Group, Plan, SweepSpec, plan
+from jaxtvfc.sweep.planner import Group, Plan, plan
+from jaxtvfc.sweep.spec import SweepSpec
 
 __all__ = [
     "MAX_CHUNK",
