@@ -175,11 +175,12 @@ def resolve(cfg, given: dict, *, dtype=None, rows: Optional[int] = None, batched
                 batched.add(name)
     K = int(np.shape(values["formation_offsets"])[0 if "formation_offsets" not in batched else 1])
     M = int(np.shape(values["traj_times"])[0 if "traj_times" not in batched else 1])
-    shapes = params_shapes(cfg, K, M)
+    shapes = _shapes(cfg, K, M)
     out = {}
     for name in Params._fields:
         want = ((rows,) if name in batched else ()) + shapes[name]
-        out[name] = np.asarray(np.broadcast_to(np.asarray(values[name], dtype=float), want), np_dtype)
+        a = np.asarray(values[name], dtype=float)
+        out[name] = np.asarray(a if a.shape == want else np.broadcast_to(a, want), np_dtype)
     motion = Params(**{n: out[n] for n in Params._fields})._replace(edge_weights=np.zeros(0, np_dtype))
     if rows is None:
         h0, hd0 = (np.asarray(a, np_dtype) for a in _desired_at_zero(_motion_cfg(cfg))(motion))
@@ -204,6 +205,12 @@ def resolve(cfg, given: dict, *, dtype=None, rows: Optional[int] = None, batched
     return out
 
 
+@functools.lru_cache(maxsize=256)
+def _shapes(cfg, K: int, M: int) -> dict:
+    """:func:`jaxtvfc.params.params_shapes`, once per structure (a plan reads thousands of points)."""
+    return params_shapes(cfg, K, M)
+
+
 def given_leaves(cfg, overrides: dict) -> dict:
     """The leaves a scenario gives, as float64 arrays at their declared shapes (a matrix as a
     scalar times I or a diagonal; a value broadcast to its shape).
@@ -226,7 +233,7 @@ def given_leaves(cfg, overrides: dict) -> dict:
     fo, tt = base.get("formation_offsets"), base.get("traj_times")
     K = int(np.shape(fo)[0]) if fo is not None and np.ndim(fo) == 3 else 1
     M = int(np.shape(tt)[0]) if tt is not None and np.ndim(tt) == 1 else 2
-    shapes = params_shapes(cfg, K, M)
+    shapes = _shapes(cfg, K, M)
     out = {}
     for name in Params._fields:
         if name not in base:
@@ -348,7 +355,8 @@ def _rules(cfg, leaves: dict, batched: frozenset) -> list:
 
     def get(name):
         x = np.asarray(leaves[name], dtype=np.float64)
-        return (lambda sel: x[sel]) if name in batched else (lambda sel: np.broadcast_to(x, (len(sel),) + x.shape))
+        shared = x[None]  # one row, broadcast against the others by every rule
+        return (lambda sel: x[sel]) if name in batched else (lambda sel: shared)
 
     g = {name: get(name) for name in Params._fields}
     rules = [_bounds_rule(name, DECLS[name], g[name]) for name in Params._fields]
@@ -423,7 +431,7 @@ def _connectivity_rule(cfg, get):
 
     def bad(sel):
         w = get(sel)
-        out = np.zeros(len(sel), dtype=bool)
+        out = np.zeros(w.shape[0], dtype=bool)
         some = np.nonzero(np.any(w <= 0, axis=1))[0]
         if some.size:
             pats, inv = np.unique(w[some] > 0, axis=0, return_inverse=True)
@@ -493,7 +501,8 @@ def check_rows(cfg, leaves: dict, batched=frozenset(), rows: Optional[int] = Non
         sel = np.nonzero(ok)[0]
         if not sel.size:
             break
-        hit = sel[np.broadcast_to(bad(sel), sel.shape)]
+        b = bad(sel)
+        hit = sel[b if b.shape == sel.shape else np.broadcast_to(b, sel.shape)]
         first_rule[hit] = k
         ok[hit] = False
     if ok.all():

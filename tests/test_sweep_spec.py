@@ -2,9 +2,10 @@
 
 * a table of malformed specs, each refused with :class:`jaxtvfc.errors.SweepError` naming the key
   as written in the spec (``sweep.grid[1].values[3]``), before anything runs;
-* the plan's assembled Params equal building every variant's scenario document in full (derived
-  defaults included: ``tuning.kappa_g_max`` follows a swept ``gains.kappa_g``), structural keys
-  group variants by Config, and two axes touching one leaf fall back to full builds;
+* the plan's batched Params equal, bit for bit and row by row, ``build_scenario`` of every
+  variant's resolved TOML, on a spec family that covers every derived default, structural keys,
+  topologies, moving attack rows and plug-in numbers; a combination of valid points that breaks
+  a rule is refused with the error ``build_scenario`` gives that variant;
 * the variant order is row-major over the axes; random axes are reproducible from the seed;
 * dotted command-line overrides parse as TOML values and are checked like spec keys.
 """
@@ -198,20 +199,20 @@ def test_large_random_axis_plans_as_full_builds(tmp_path, draws):
     _assert_plan_is_full_builds(spec, p)
 
 
-def test_a_random_axis_of_copied_keys_is_not_built_per_draw(tmp_path, monkeypatch):
-    """2,000 draws of copied keys: the plan builds a few probes and spot checks, not 2,000 scenarios
-    (the shipped 100,000-variant study plans in about a second)."""
-    import jaxtvfc.sweep.spec as spec_mod
+def test_a_random_axis_plans_without_building_every_variant(tmp_path, monkeypatch):
+    """2,000 draws: the plan reads each draw's keys (``read_scenario``), never builds (defaults,
+    validation) a scenario per draw: the defaults and the rules run once on the batched rows."""
+    import jaxtvfc.sweep.variants as variants_mod
 
     calls = []
-    real = spec_mod.build_scenario
-    monkeypatch.setattr(spec_mod, "build_scenario", lambda *a, **k: calls.append(1) or real(*a, **k))
+    real = variants_mod.build_scenario
+    monkeypatch.setattr(variants_mod, "build_scenario", lambda *a, **k: calls.append(1) or real(*a, **k))
     path = _spec(tmp_path, HEAD + '[sweep.random]\nn = 2000\n"attack[0].bias" = { uniform = [0.5, 3.0] }\n'
                  '"gains.kappa_f" = { uniform = [0.5, 5.0] }\n')
     spec = load_spec(path)
     calls.clear()
     p = plan(spec)
-    assert len(p.variants) == 2000 and len(calls) <= 20, len(calls)
+    assert len(p.variants) == 2000 and len(calls) <= 2, len(calls)
     kf = np.asarray(p.groups[0].params.kappa_f)
     np.testing.assert_array_equal(kf, [pt[1] for pt in spec.axes[0].points])
 
@@ -223,7 +224,8 @@ def test_large_random_axis_out_of_bounds_draw_is_refused(tmp_path):
     assert err.value.field.startswith("sweep.random[") and "kappa_f" in err.value.message
 
 
-def test_axes_touching_the_same_leaf_fall_back_to_full_builds(tmp_path):
+def test_axes_touching_the_same_leaf_combine_like_the_document(tmp_path):
+    """A given ``tuning.kappa_g_max`` wins over its default (max kappa_g), whatever the order of the axes."""
     path = _spec(tmp_path, HEAD + textwrap.dedent("""
         [[sweep.grid]]
         key = "gains.kappa_g"
@@ -316,3 +318,178 @@ def test_metric_names_come_from_summary(tmp_path):
     for name in unhandled[:1]:
         with pytest.raises(SweepError, match="unknown metric"):
             load_spec(_spec(tmp_path, HEAD + f'metrics = ["{name}"]\n'))
+
+
+# --- the planner against building every variant ----------------------------------------------------
+
+_PLUGINS = Path(__file__).resolve().parents[1] / "examples" / "plugins"
+
+
+def _tiny_base(member: str, **drop) -> dict:
+    """A tiny member's sections as a base document (tests/tiny.py: its Config is the family's)."""
+    from tests import tiny
+
+    doc = tiny.sections(member)
+    for section, keys in drop.items():
+        for k in keys:
+            doc[section].pop(k, None)
+    return doc
+
+
+FAMILY = {
+    # every derived default from swept numbers: kappa_g_max <- kappa_g, det_threshold <- alpha,
+    # P0 <- R_gps, x0/v0 = h(0) <- the motion and the formation, xhat0 <- x0, x0 <- the offset;
+    # attack rows that move (attack[0].agent) beside another table's numbers
+    "derived": (dict(member="2d_cl_gain_gen", drop=dict(tuning=("kappa_g_max",), estimator=("P0",))), textwrap.dedent("""
+        [[sweep.grid]]
+        key = "gains.kappa_g"
+        values = [1.0, [2.0, 1.5, 2.0, 3.5]]
+        [[sweep.zip]]
+        keys = ["attack[0].agent", "attack[1].bias"]
+        values = [[1, [-0.4, 0.2]], [2, [0.3, 0.1]]]
+        [sweep.random]
+        n = 3
+        "detector.alpha" = { loguniform = [1e-4, 1e-2] }
+        "estimator.R_gps" = { uniform = [2e-7, 4e-7] }
+        "trajectory.period" = { uniform = [4.0, 8.0] }
+        "trajectory.center" = { choice = [[0.0, 0.0], [0.5, -0.25]] }
+        "formation.size" = { uniform = [0.5, 1.5] }
+        "initial.offset" = { choice = [[0.0, 0.0], [0.01, 0.02]] }
+    """)),
+    # keys that change the structure: the mode (one group each) and random graphs of one N
+    # (merged, masked on the complete graph), numbers crossed with them
+    "structure": (dict(member="2d_none_iso_real", drop=dict(graph=("chords", "weights"))), textwrap.dedent("""
+        [sweep.set]
+        "graph.kind" = "random"
+        "graph.p" = 0.6
+        "formation.keyframes" = [{ shape = "line", leave = 0.2 }, { shape = "line", reach = 0.3 }]
+        [[sweep.grid]]
+        key = "scenario.mode"
+        values = ["none", "cl"]
+        [[sweep.grid]]
+        key = "graph.seed"
+        range = [0, 3]
+        [[sweep.grid]]
+        key = "attack[0].t_start"
+        values = [0.05, 0.1]
+    """)),
+    # plug-in numbers: a detector kind's own number and an attack kind's, beside built-in ones
+    "plugins": (dict(member="2d_cl_gain_iso"), textwrap.dedent("""
+        [sweep.set]
+        "detector.kind" = "sprt"
+        "attack[0].kind" = "oscillating"
+        "attack[0].osc_period" = 0.2
+        "attack[0].bias" = [0.0, 0.0]
+        [[sweep.grid]]
+        key = "detector.sprt_lambda"
+        values = [2.0, 4.0]
+        [sweep.random]
+        n = 3
+        "attack[0].osc_amplitude" = { uniform = [0.002, 0.01] }
+        "attack[1].delta" = { uniform = [1.1, 1.5] }
+    """)),
+}
+
+
+def _family_spec(tmp_path: Path, name: str, extra: str = "") -> Path:
+    from jaxtvfc.sweep.store import toml_dumps
+
+    how, body = FAMILY[name]
+    doc = {"sweep": {"name": name}, "base": _tiny_base(how["member"], **how.get("drop", {}))}
+    head = f'plugins = ["{_PLUGINS / "sprt.py"}", "{_PLUGINS / "oscillating.py"}"]\n' if name == "plugins" else ""
+    path = tmp_path / f"{name}.toml"
+    path.write_text(head + toml_dumps(doc) + body + extra)
+    return path
+
+
+def _variant_reference(spec, v: int):
+    """``build_scenario`` of variant v's document, written as TOML and read back (what a user
+    running that one scenario would load)."""
+    import tomllib
+
+    from jaxtvfc.sweep import point_indices
+    from jaxtvfc.sweep.store import toml_dumps
+
+    doc = variant_document(spec, tuple(int(i) for i in point_indices(spec)[v]))
+    return build_scenario(tomllib.loads(toml_dumps(doc)), host=True)
+
+
+@pytest.mark.parametrize("name", list(FAMILY))
+def test_plan_rows_are_build_scenario_of_every_variant_bit_for_bit(tmp_path, name):
+    """Row i of its group, every leaf, bit for bit (``array_equal`` on the same dtype), equals the
+    variant's own build, for every variant; the leaves marked as varying are those that vary."""
+    spec = load_spec(_family_spec(tmp_path, name))
+    p = plan(spec)
+    assert sum(g.size for g in p.groups) == spec.n_variants
+    seen_varying = set()
+    for g in p.groups:
+        for b, v in enumerate(g.variants):
+            ref = _variant_reference(spec, int(v))
+            cfg = ref.config
+            if g.config != cfg:  # a merged topology: the reference on the complete graph
+                from jaxtvfc import graph
+
+                cfg, ref_params = graph.as_masked(cfg, ref.params)
+                ref = ref._replace(config=cfg, params=ref_params)
+            assert g.config == ref.config, f"variant {v}"
+            for leaf in Params._fields:
+                arr = np.asarray(getattr(g.params, leaf))
+                got = arr[b] if leaf in g.varying else arr
+                want = np.asarray(getattr(ref.params, leaf))
+                assert got.dtype == want.dtype and np.array_equal(got, want), f"{name}: {leaf}, variant {v}"
+        seen_varying |= set(g.varying)
+    expected = {"derived": {"kappa_g", "kappa_g_max", "det_alpha", "det_threshold", "R_gps", "P0", "traj_omega",
+                            "traj_center", "formation_offsets", "x0", "v0", "xhat0", "attack_on", "attack_bias"},
+                "structure": {"edge_weights", "attack_t_start"},
+                "plugins": {"plugin_numbers", "attack_scale"}}[name]
+    assert expected <= seen_varying, expected - seen_varying
+
+
+COMBINED = [
+    # (family, axes added, the rule): every point builds alone; one combination breaks the rule
+    ("derived", '[[sweep.grid]]\nkey = "attack[0].t_end"\nvalues = [0.22, 0.06]\n'
+                '[[sweep.grid]]\nkey = "attack[0].t_start"\nvalues = [0.05, 0.1]\n', "t_end"),
+    ("structure", '[[sweep.grid]]\nkey = "formation.keyframes[0].leave"\nvalues = [0.2, 0.28]\n'
+                  '[[sweep.grid]]\nkey = "formation.keyframes[1].reach"\nvalues = [0.3, 0.25]\n', "formation"),
+    ("derived", '[[sweep.grid]]\nkey = "initial.x0"\nvalues = [[[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]]\n'
+                '[[sweep.grid]]\nkey = "metrics.recover_eps"\nvalues = [1e-3, 2e-3]\n', None),
+    ("structure", '[[sweep.zip]]\nkeys = ["attack[1].kind", "attack[1].delta"]\nvalues = [["hybrid", 1.3], '
+                  '["additive", 1.0]]\n[[sweep.grid]]\nkey = "attack[1].bias"\nvalues = [[0.5, 0.0], [0.0, 0.0]]\n',
+     "bias"),
+]
+
+
+@pytest.mark.parametrize("name,extra,rule", COMBINED, ids=["window", "keyframes", "given-x0", "kind-numbers"])
+def test_a_combination_is_refused_as_its_own_build_refuses_it(tmp_path, name, extra, rule):
+    """The plan and the variants' own builds agree on which variants are valid: every variant
+    builds and the plan has them all, or the plan refuses naming the first variant that does not
+    build, with its error."""
+    from jaxtvfc.errors import ScenarioError
+
+    body = FAMILY[name][1]
+    if "[sweep.random]" in body and "[[sweep" in extra:  # TOML: arrays of tables before the random table
+        head, _, tail = body.partition("[sweep.random]")
+        FAMILY_extra = head + extra + "[sweep.random]" + tail
+        path = tmp_path / "x.toml"
+        _family_spec(tmp_path, name)
+        text = (tmp_path / f"{name}.toml").read_text().replace(body, FAMILY_extra)
+        path.write_text(text)
+    else:
+        path = _family_spec(tmp_path, name, extra)
+    spec = load_spec(path)
+    bad = None
+    for v in range(spec.n_variants):
+        try:
+            _variant_reference(spec, v)
+        except ScenarioError as err:
+            bad = (v, err)
+            break
+    if bad is None:
+        assert rule is None
+        assert sum(g.size for g in plan(spec).groups) == spec.n_variants
+        return
+    with pytest.raises(SweepError) as info:
+        plan(spec)
+    v, err = bad
+    assert rule is not None and rule in err.field
+    assert f"variant {v}: " in info.value.message and err.message in info.value.message, (info.value, err)

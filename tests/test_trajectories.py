@@ -347,9 +347,8 @@ def test_desired_follows_float32_inputs():
 
 
 def test_start_on_the_desired_motion_is_h0_whatever_was_built_before():
-    """Assumption 5's x0 = h(0), v0 = ḣ(0) (memoized by the values h(0) reads) equals h(0)
-    evaluated directly, for builds that share the motion and builds that change one motion number,
-    in any order; numbers h(0) does not read (gains, attacks) share one evaluation."""
+    """Assumption 5's x0 = h(0), v0 = ḣ(0) equals h(0) evaluated directly, for builds that share
+    the motion and builds that change one motion number, in any order."""
     cfg = _cfg(n_agents=4)
     cases = [dict(), dict(kappa_g=3.0), dict(traj_center=[0.5, -1.0]), dict(traj_amplitude=[1.0, 2.0]),
              dict(traj_omega=0.3), dict(kappa_g=3.0), dict(traj_center=[0.5, -1.0], kappa_f=1.5), dict()]
@@ -359,12 +358,3 @@ def test_start_on_the_desired_motion_is_h0_whatever_was_built_before():
         np.testing.assert_allclose(np.asarray(p.x0), np.asarray(want[0]), rtol=1e-14, atol=1e-15)
         np.testing.assert_allclose(np.asarray(p.v0), np.asarray(want[1]), rtol=1e-14, atol=1e-15)
         np.testing.assert_array_equal(np.asarray(p.xhat0), np.asarray(p.x0))
-    from jaxtvfc import defaults
-
-    motion = cfg.replace(edges=tuple((i, i + 1) for i in range(cfg.n_agents - 1)))
-    base = default_params(cfg)
-    reads = defaults._desired_reads(motion, tuple((tuple(np.shape(x)), np.dtype(x.dtype))
-                                                  for x in base._replace(edge_weights=base.edge_weights[:0])))
-    names = {Params._fields[i] for i in reads}
-    assert {"kappa_g", "kappa_f", "attack_bias", "edge_weights"}.isdisjoint(names), names
-    assert any(n.startswith("traj_") for n in names), names

@@ -323,13 +323,16 @@ def _combo_rows(spec: SweepSpec, numeric: list, doc: dict, sc: Scenario, rows: n
     batched: set = set()
     taken: dict[str, np.ndarray] = {}  # leaf -> elements already given by a cluster
     for axes, units in _clusters(spec, numeric):
-        combos, inverse = np.unique(idx[rows][:, axes], axis=0, return_inverse=True)
+        combos, first, inverse = np.unique(idx[rows][:, axes], axis=0, return_index=True, return_inverse=True)
         inverse = np.asarray(inverse).reshape(-1)
         reads = []
-        for combo in combos:
+        for combo, r0 in zip(combos, first):
             points = [(spec.axes[a], int(p)) for a, p in zip(axes, combo)]
             field = ", ".join(point_field(ax, p) for ax, p in points)
-            r = _read(point_document(doc, points), field)
+            try:
+                r = _read(point_document(doc, points), field)
+            except SweepError as err:  # named by the first variant that holds the combination
+                raise SweepError(err.field, f"variant {int(rows[r0])}: {err.message}") from None
             if r.config != rd.config:
                 raise _Promote(axes)
             reads.append((r, _given(r, field)))
@@ -344,7 +347,7 @@ def _combo_rows(spec: SweepSpec, numeric: list, doc: dict, sc: Scenario, rows: n
                     continue  # a derived default: computed from the rows below
                 raise _Promote(axes)
             stack = np.stack([np.asarray(x, dtype=float) for x in got]) if len({np.shape(x) for x in got}) == 1 else None
-            if stack is None or (leaf in values and np.shape(values[leaf]) != stack.shape[1:]):
+            if stack is None or (leaf in values and np.shape(values[leaf])[leaf in batched:] != stack.shape[1:]):
                 raise SweepError(spec.axes[axes[0]].field, f"{toml_key(leaf)} changes shape across the points "
                                  "(a count of keyframes or waypoints): sweep it as separate specs")
             if leaf not in values and not mask.all():
@@ -353,7 +356,7 @@ def _combo_rows(spec: SweepSpec, numeric: list, doc: dict, sc: Scenario, rows: n
                 raise _Promote(axes)  # two clusters' elements overlap: no independent reading
             taken[leaf] = taken.get(leaf, np.zeros_like(mask)) | mask
             col = np.array(np.broadcast_to(values[leaf], (B,) + mask.shape), dtype=float) if leaf in values else \
-                np.zeros((B,) + mask.shape)
+                np.zeros((B,) + mask.shape)  # (a batched leaf broadcasts as itself)
             col[:, mask] = stack[inverse][:, mask]
             values[leaf] = col
             batched.add(leaf)
