@@ -349,9 +349,10 @@ def _psd_rules(name: str, get, strict: bool):
             (indefinite, lambda r: (name, f"must be positive {'definite' if strict else 'semidefinite'}"))]
 
 
-def _rules(cfg, leaves: dict, batched: frozenset) -> list:
+def _rules(cfg, leaves: dict, batched: frozenset) -> list[tuple[Callable, Callable]]:
     """Every check of one scenario's numbers, in order, each ``(bad, message)``: ``bad(sel)`` the
-    rows ``sel`` that break it (a boolean per row), ``message(r)`` the ``(field, text)`` of row r."""
+    rows ``sel`` that break it (a boolean per row), ``message(r)`` the ``(field, text)`` of row r
+    (or the error itself, when it is a subclass such as a ``GraphError``)."""
 
     def get(name):
         x = np.asarray(leaves[name], dtype=np.float64)
@@ -359,7 +360,7 @@ def _rules(cfg, leaves: dict, batched: frozenset) -> list:
         return (lambda sel: x[sel]) if name in batched else (lambda sel: shared)
 
     g = {name: get(name) for name in Params._fields}
-    rules = [_bounds_rule(name, DECLS[name], g[name]) for name in Params._fields]
+    rules: list[tuple[Callable, Callable]] = [_bounds_rule(name, DECLS[name], g[name]) for name in Params._fields]
 
     def row(name, r):
         return g[name](np.array([r]))[0]
@@ -442,7 +443,7 @@ def _connectivity_rule(cfg, get):
     def message(r):
         err = failure(tuple(get(np.array([r]))[0] > 0))
         assert err is not None
-        return err.field, err.message
+        return err  # a GraphError
 
     return bad, message
 
@@ -508,8 +509,8 @@ def check_rows(cfg, leaves: dict, batched=frozenset(), rows: Optional[int] = Non
     if ok.all():
         return None
     r = int(np.nonzero(~ok)[0][0])
-    field, message = rules[first_rule[r]][1](r)
-    return r, ScenarioError(field, message)
+    out = rules[first_rule[r]][1](r)
+    return r, out if isinstance(out, ScenarioError) else ScenarioError(*out)
 
 
 def validate(cfg, params: Params) -> None:

@@ -274,7 +274,7 @@ def _owned(units: set, rd: Reading, given: dict) -> dict:
     cfg, N = rd.config, rd.config.n_agents
     out: dict[str, np.ndarray] = {}
 
-    def own(leaf: str, shape: tuple, where=slice(None)):
+    def own(leaf: str, shape: tuple, where: Any = slice(None)):
         mask = out.setdefault(leaf, np.zeros(shape, dtype=bool))
         mask[where] = True
 
@@ -364,9 +364,9 @@ def _combo_rows(spec: SweepSpec, numeric: list, doc: dict, sc: Scenario, rows: n
     if "_offset" in batched:
         batched.discard("_offset")
         offset = offset[:, None, :]
-    leaves = resolve(rd.config, values, dtype=sc.params.x0.dtype, rows=B, batched=batched, offset=offset)
+    leaves = resolve(rd.config, values, dtype=sc.params.x0.dtype, rows=B, batched=frozenset(batched), offset=offset)
     batched = set(leaves.pop("__batched__"))
-    failed = check_rows(rd.config, leaves, batched, B)
+    failed = check_rows(rd.config, leaves, frozenset(batched), B)
     if failed is not None:
         r, err = failed
         where = ", ".join(point_field(spec.axes[a], int(idx[rows[r], a])) for a in range(len(spec.axes)))

@@ -453,11 +453,9 @@ def _grid_axis(place: str, entry: dict) -> "Axis":
 
 
 def _zip_axis(place: str, entry: dict) -> "Axis":
-    if entry["keys"] is None:
-        _zip_keys(f"{place}.keys", None, entry)
-    if entry["values"] is None:
-        _zip_values(f"{place}.values", None, entry)
-    return Axis("zip", tuple(entry["keys"]), tuple(tuple(r) for r in entry["values"]), place, "category")
+    keys = entry["keys"] if entry["keys"] is not None else _zip_keys(f"{place}.keys", None, entry)
+    values = entry["values"] if entry["values"] is not None else _zip_values(f"{place}.values", None, entry)
+    return Axis("zip", tuple(keys), tuple(tuple(r) for r in values), place, "category")
 
 
 SWEEP_FIELDS = (
