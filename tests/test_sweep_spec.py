@@ -377,16 +377,15 @@ FAMILY = {
     "plugins": (dict(member="2d_cl_gain_iso"), textwrap.dedent("""
         [sweep.set]
         "detector.kind" = "sprt"
-        "attack[0].kind" = "oscillating"
-        "attack[0].osc_period" = 0.2
-        "attack[0].bias" = [0.0, 0.0]
+        "attack[1].kind" = "oscillating"
+        "attack[1].osc_period" = 0.2
         [[sweep.grid]]
         key = "detector.sprt_lambda"
         values = [2.0, 4.0]
         [sweep.random]
         n = 3
-        "attack[0].osc_amplitude" = { uniform = [0.002, 0.01] }
-        "attack[1].delta" = { uniform = [1.1, 1.5] }
+        "attack[1].osc_amplitude" = { uniform = [0.002, 0.01] }
+        "attack[0].delta" = { uniform = [1.1, 1.5] }
     """)),
 }
 
