@@ -115,12 +115,12 @@ def _structural_guess(spec: SweepSpec, base_doc: dict, base_cfg: Config) -> set:
     return out
 
 
-def plan(spec: SweepSpec, *, max_builds: int = 20000) -> Plan:
+def plan(spec: SweepSpec, *, max_groups: int = 20000) -> Plan:
     """Group the variants by static structure and compute each group's batched Params.
 
     Args:
         spec: a checked spec.
-        max_builds: refuse a random axis that changes the structure into more groups than this.
+        max_groups: refuse a random axis that changes the structure into more groups than this.
 
     Returns:
         :class:`Plan`.
@@ -133,9 +133,9 @@ def plan(spec: SweepSpec, *, max_builds: int = 20000) -> Plan:
     structural = _structural_guess(spec, base_doc, base.config)
     while True:
         n_groups = math.prod(len(spec.axes[a].points) for a in structural) if structural else 1
-        if any(spec.axes[a].kind == "random" for a in structural) and n_groups > max_builds:
+        if any(spec.axes[a].kind == "random" for a in structural) and n_groups > max_groups:
             raise SweepError("sweep.random", f"the random keys change the static structure: {n_groups} "
-                             f"compiled groups is more than {max_builds}")
+                             f"compiled groups is more than {max_groups}")
         try:
             return _plan(spec, base_doc, sorted(structural))
         except _Promote as more:
