@@ -29,10 +29,11 @@ from jaxtvfc.sweep.spec import (
     load_spec as load_spec,
     parse_spec as parse_spec,
 )
+from jaxtvfc.sweep.variants import check_counts as check_counts, table_bytes as table_bytes
 from jaxtvfc.sweep.variants import point_indices as point_indices, variant_document as variant_document
 from jaxtvfc.sweep.planner import Group as Group, Plan as Plan, plan as plan
 from jaxtvfc.sweep.run import dry_run as dry_run, run_sweep as run_sweep
 
-__all__ = ["DEFAULT_METRICS", "Group", "METRICS", "Plan", "SweepSpec", "dry_run", "load_spec", "parse_key",
-           "parse_override", "parse_spec", "parse_value", "plan", "point_indices", "run_sweep", "set_key",
+__all__ = ["DEFAULT_METRICS", "Group", "METRICS", "Plan", "SweepSpec", "check_counts", "dry_run", "load_spec", "parse_key",
+           "parse_override", "parse_spec", "parse_value", "plan", "point_indices", "run_sweep", "set_key", "table_bytes",
            "variant_document"]
