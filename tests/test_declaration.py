@@ -33,9 +33,12 @@ def test_docs_tables_are_generated_from_the_declarations():
     assert render_docs(text) == text, (
         "docs/scenario.md disagrees with the declarations: run python -m jaxtvfc._schema_doc docs/scenario.md"
     )
+    from jaxtvfc.scenario import _PLUGIN_KEYS  # a loaded plug-in's numbers: documented by the plug-in
+
     for section in SCHEMA:
-        for key in SCHEMA[section]:
-            assert f"| `{key}` |" in schema_markdown(section)
+        for key, d in SCHEMA[section].items():
+            if d.key not in _PLUGIN_KEYS:
+                assert f"| `{key}` |" in schema_markdown(section)
 
 
 def test_every_params_leaf_is_declared_once_with_a_loadable_key():

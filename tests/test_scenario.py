@@ -311,7 +311,7 @@ def test_docs_example_is_the_demo_file():
 
 
 def test_docs_cover_every_schema_section_and_key():
-    from jaxtvfc.scenario import SCHEMA
+    from jaxtvfc.scenario import _PLUGIN_KEYS, SCHEMA  # a loaded plug-in's numbers: documented by the plug-in
 
     doc = _doc()
     sections = doc.split("\n## ")
@@ -319,8 +319,9 @@ def test_docs_cover_every_schema_section_and_key():
         header = f"`[[{section}]]`" if section == "attack" else f"`[{section}]`"
         body = [s for s in sections if s.startswith(header)]
         assert body, f"docs/scenario.md has no section {header}"
-        for key in keys:
-            assert f"| `{key}` |" in body[0], f"{section}.{key} is not documented"
+        for key, d in keys.items():
+            if d.key not in _PLUGIN_KEYS:
+                assert f"| `{key}` |" in body[0], f"{section}.{key} is not documented"
 
 
 def test_toml_infinite_t_end_and_u_max_are_allowed(tmp_path):

@@ -322,9 +322,6 @@ def test_metric_names_come_from_summary(tmp_path):
 
 # --- the planner against building every variant ----------------------------------------------------
 
-_PLUGINS = Path(__file__).resolve().parents[1] / "examples" / "plugins"
-
-
 def _tiny_base(member: str, **drop) -> dict:
     """A tiny member's sections as a base document (tests/tiny.py: its Config is the family's)."""
     from tests import tiny
@@ -373,21 +370,44 @@ FAMILY = {
         key = "attack[0].t_start"
         values = [0.05, 0.1]
     """)),
-    # plug-in numbers: a detector kind's own number and an attack kind's, beside built-in ones
+    # plug-in numbers: an attack kind's own numbers (on agent 3's row), beside built-in ones
     "plugins": (dict(member="2d_cl_gain_iso"), textwrap.dedent("""
         [sweep.set]
-        "detector.kind" = "sprt"
-        "attack[1].kind" = "oscillating"
-        "attack[1].osc_period" = 0.2
+        "attack[1].kind" = "sweep_spec_sway"
         [[sweep.grid]]
-        key = "detector.sprt_lambda"
-        values = [2.0, 4.0]
+        key = "attack[1].sway_period"
+        values = [0.2, 0.4]
         [sweep.random]
         n = 3
-        "attack[1].osc_amplitude" = { uniform = [0.002, 0.01] }
+        "attack[1].sway_amplitude" = { uniform = [0.002, 0.01] }
         "attack[0].delta" = { uniform = [1.1, 1.5] }
     """)),
 }
+
+
+def _register_sway() -> None:
+    """A plug-in attack kind of this file's own (``examples/plugins/oscillating.py``'s sway under
+    other names, so that the example plug-ins' registrations in tests/test_extend.py are untouched)."""
+    import jax.numpy as jnp
+
+    from jaxtvfc import extend, kinds
+
+    class Sway:
+        name = "sweep_spec_sway"
+        numbers = (extend.Number("sway_amplitude", 0.0, "amplitude", unit="m", lo=0.0),
+                   extend.Number("sway_period", 5.0, "period", unit="s", lo=0.0, lo_open=True))
+
+        @staticmethod
+        def init(cfg, p):
+            return ()
+
+        @staticmethod
+        def step(cfg, p, state, inp):
+            bias = p.sway_amplitude * jnp.sin(2.0 * jnp.pi * (inp.t - p.attack_t_start) / p.sway_period)
+            return state, inp.reading + bias[:, None]
+
+    if Sway.name not in kinds.ATTACKS:
+        extend.register(Sway)
 
 
 def _family_spec(tmp_path: Path, name: str, extra: str = "") -> Path:
@@ -395,7 +415,9 @@ def _family_spec(tmp_path: Path, name: str, extra: str = "") -> Path:
 
     how, body = FAMILY[name]
     doc = {"sweep": {"name": name}, "base": _tiny_base(how["member"], **how.get("drop", {}))}
-    head = f'plugins = ["{_PLUGINS / "sprt.py"}", "{_PLUGINS / "oscillating.py"}"]\n' if name == "plugins" else ""
+    if name == "plugins":
+        _register_sway()
+    head = ""
     path = tmp_path / f"{name}.toml"
     path.write_text(head + toml_dumps(doc) + body + extra)
     return path
