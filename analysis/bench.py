@@ -7,7 +7,7 @@ machine, so the ratios are meaningful even where the absolute rates are not:
 
 * **headline**: the shipped strength x gain sweep (``sweeps/studies/strength_x_gain.toml``: common
   noise, additive attack on agent 1, ``kappa_g`` swept, one structure group per resilience mode;
-  N = 6, 60 s at dt = 0.01), planned by :func:`jaxtvfc.sweep.spec.plan` and run chunk by chunk by
+  N = 6, 60 s at dt = 0.01), planned by :func:`jaxtvfc.sweep.plan` and run chunk by chunk by
   :func:`jaxtvfc.sweep.run.run_chunks` (the code path of ``jaxtvfc sweep``), in agent-steps/s and
   variants/s (full 6000-step runs), float64 and float32, with the compile time of every structure
   group on its own; the headline group also with the paper's three metrics and with every metric

@@ -1,6 +1,6 @@
 """The bench's shared parts: presets, the section registry, the machine and the workload.
 
-The workload is the shipped sweep spec :data:`SPEC`, planned by :func:`jaxtvfc.sweep.spec.plan`
+The workload is the shipped sweep spec :data:`SPEC`, planned by :func:`jaxtvfc.sweep.plan`
 (the planner of ``jaxtvfc sweep``), optionally scaled (more grid points over the same ranges),
 restricted to some modes, at another agent count or noise mode, or with another ``metrics`` list
 (:data:`METRIC_LISTS`). Everything here is host-side; the timing lives in
@@ -318,11 +318,11 @@ def workload_document(points: Optional[int] = None, modes: Optional[Sequence[str
 def workload_plan(**kw):
     """``(spec, plan)`` of :func:`workload_document` through the sweep layer (at the current
     precision: float32 when x64 is off)."""
-    from jaxtvfc.sweep import spec as sweep_spec
+    import jaxtvfc.sweep as sweep
 
     doc, path = workload_document(**kw)
-    spec = sweep_spec.parse_spec(doc, path.parent, path.stem)
-    return spec, sweep_spec.plan(spec)
+    spec = sweep.parse_spec(doc, path.parent, path.stem)
+    return spec, sweep.plan(spec)
 
 
 def headline_group(pl):

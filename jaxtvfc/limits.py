@@ -304,7 +304,7 @@ def sanity_rows(cfg, params, *, record_every: Optional[int] = None, record_field
     """The sanity rules of :data:`RULES` for one Config and a batch of its scenarios (vectorized).
 
     The one implementation behind :func:`sanity` (``jaxtvfc run``: one scenario) and the sweep's
-    plan (:func:`jaxtvfc.sweep.spec.plan`: every variant of a structure group): the rule leaves
+    plan (:func:`jaxtvfc.sweep.plan`: every variant of a structure group): the rule leaves
     (attack windows, metrics window, ``t_tune``) may carry a leading batch axis, the others are
     shared.
 

@@ -34,7 +34,7 @@ import jaxtvfc
 from jaxtvfc import cli
 from jaxtvfc.scenario import build_scenario
 from jaxtvfc.sensitivity import sweep_form as gradients
-from jaxtvfc.sweep import spec as specmod
+import jaxtvfc.sweep as specmod
 from jaxtvfc.sweep.session import Interrupted
 from tests.helpers import default_sigint
 from tests.test_session import crash_mid_write, sessions, sigint_mid_chunk, sigint_to_main  # noqa: F401  (a fixture)
@@ -116,7 +116,7 @@ def test_derivatives_are_central_differences_of_the_simulator(run, files):
     of ``jaxtvfc.simulate`` of the variant's own scenario under the sweep's key fold_in(key(seed), d)."""
     table = pd.read_parquet(run / "table.parquet").set_index(["variant", "draw"])
     spec = specmod.load_spec(files / "spec.toml")
-    idx = specmod._point_indices(spec)
+    idx = specmod.point_indices(spec)
     m = json.loads((run / "manifest.json").read_text())
     assert m["sensitivity"]["fd"] is None and not (run / "fd.parquet").exists()  # no --check-fd
     for v, d in ((0, 1), (5, 0), (11, 1)):  # variant 11 of a draw: the padded chunk's second row

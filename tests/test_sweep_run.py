@@ -43,7 +43,8 @@ from jaxtvfc.errors import SweepError
 from jaxtvfc.noise import draw_key
 from jaxtvfc.scenario import build_scenario
 from jaxtvfc.sweep import pipeline, run, store
-from jaxtvfc.sweep.spec import _point_indices, load_spec, plan, variant_document
+from jaxtvfc.sweep import load_spec, plan, variant_document
+from jaxtvfc.sweep.variants import point_indices as _point_indices
 from tests.helpers import default_sigint
 from tests.test_session import crash_mid_write, sigint_mid_chunk, sigint_to_main  # noqa: F401  (a fixture)
 from tests.test_sweep_cli import SPEC, write_sweep

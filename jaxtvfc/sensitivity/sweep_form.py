@@ -12,7 +12,7 @@ gains through the control input (``eq:control:input``); the accept/reject of ``a
 switch where derivatives are one-sided (smoothness per objective and mode:
 :mod:`jaxtvfc.sensitivity`).
 
-**Kernel.** Per structure group of the plan (:func:`jaxtvfc.sweep.spec.plan`) one compiled
+**Kernel.** Per structure group of the plan (:func:`jaxtvfc.sweep.planner.plan`) one compiled
 ``jit(vmap(jacfwd | jacrev))`` of :func:`value_and_derivative`, a one-scenario function, over
 the chunk's rows; the mode is picked as the scenario form picks it
 (:func:`jaxtvfc.sensitivity.choose_mode`: forward for at most 8 scalar inputs, else reverse
@@ -80,7 +80,8 @@ import jaxtvfc.sweep.pipeline as pipeline
 import jaxtvfc.sweep.run as runmod
 import jaxtvfc.sweep.session as session
 import jaxtvfc.sweep.store as store
-from jaxtvfc.sweep.spec import Plan, SweepSpec, plan
+from jaxtvfc.sweep.planner import Plan, plan
+from jaxtvfc.sweep.spec import SweepSpec
 
 __all__ = [
     "FD_POINTS",

@@ -19,7 +19,7 @@ from typing import Any, NamedTuple, Optional
 import numpy as np
 
 from jaxtvfc.errors import ScenarioError
-from jaxtvfc.sweep.spec import Plan
+from jaxtvfc.sweep.planner import Plan
 
 __all__ = ["WrtInput", "resolve_wrt", "theta_of", "with_theta"]
 
@@ -99,7 +99,7 @@ def resolve_wrt(pl: Plan, keys: Sequence[str]) -> tuple[tuple[WrtInput, ...], di
             scale to differentiate).
     """
     import jaxtvfc.sensitivity.derivatives as S
-    from jaxtvfc.sweep.spec import _base_document
+    from jaxtvfc.sweep.variants import base_document as _base_document
 
     if not keys:
         raise ScenarioError("--wrt", "give at least one key, e.g. --wrt attack[0].delta,gains.kappa_g")

@@ -1,6 +1,6 @@
 r"""Running a sweep: structure groups -> chunks -> the fast batch kernel -> chunk files.
 
-:func:`run_sweep` plans the spec (:func:`jaxtvfc.sweep.spec.plan`), cuts every structure group
+:func:`run_sweep` plans the spec (:func:`jaxtvfc.sweep.plan`), cuts every structure group
 into chunks (:func:`chunk_plan`), runs the chunks that have no file yet in ``OUT/chunks/`` with
 :func:`jaxtvfc.engine.run` (summary mode) and assembles ``OUT/table.parquet``
 (:mod:`jaxtvfc.sweep.store`). One compiled kernel per (group, chunk size): the last chunk of a
@@ -56,7 +56,8 @@ import jaxtvfc.sweep.store as store
 from jaxtvfc.sweep.pipeline import SweepContext, chunk_plan, chunk_records
 from jaxtvfc.sweep.session import Interrupted
 from jaxtvfc.sweep.spec import check_counts, table_bytes
-from jaxtvfc.sweep.spec import Group, Plan, SweepSpec, plan
+from jaxtvfc.sweep.planner import Group, Plan, plan
+from jaxtvfc.sweep.spec import SweepSpec
 
 __all__ = [
     "MAX_CHUNK",
