@@ -6,7 +6,7 @@ user never sees a traceback from deep inside JAX for a malformed scenario.
 
 from __future__ import annotations
 
-__all__ = ["GraphError", "JaxtvfcError", "ScenarioError", "SweepError", "did_you_mean"]
+__all__ = ["GraphError", "JaxtvfcError", "ResourceError", "ScenarioError", "SweepError", "did_you_mean"]
 
 
 class JaxtvfcError(Exception):
@@ -29,6 +29,10 @@ class ScenarioError(JaxtvfcError, ValueError):
 
 class GraphError(ScenarioError):
     """The sensing graph is malformed or disconnected."""
+
+
+class ResourceError(ScenarioError):
+    """A run would exceed a resource limit (steps, sizes, memory); ``field`` is the setting to change."""
 
 
 class SweepError(ScenarioError):

@@ -1,4 +1,4 @@
-r"""Kinds as tables: one record per detector, attack and control-law kind (issue 29 item 7).
+r"""Kinds as tables: one record per detector, attack and control-law kind.
 
 A *kind* is one record (a frozen dataclass of functions and names), kept in one registry per
 mechanism; nothing else in the library branches on a kind's name. The built-in kinds register

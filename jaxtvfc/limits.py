@@ -26,7 +26,7 @@ import dataclasses
 import math
 from typing import Any, Optional, TypeGuard
 
-from jaxtvfc.errors import ScenarioError
+from jaxtvfc.errors import ResourceError, ScenarioError
 
 __all__ = [
     "DENSE_GRAPH_KINDS",
@@ -39,7 +39,6 @@ __all__ = [
     "MAX_WAYPOINTS",
     "RULES",
     "SanityWarning",
-    "ResourceError",
     "check_seed",
     "check_sizes",
     "check_steps",
@@ -90,10 +89,6 @@ RULES = {
     "memory estimate above the budget": "refused (names the setting that would fit)",
 }
 """Each sanity rule and what a command does about it (also in ``docs/scenario.md``)."""
-
-
-class ResourceError(ScenarioError):
-    """A run would exceed a resource limit (steps, sizes, memory); ``field`` is the setting to change."""
 
 
 # ----------------------------------------------------------------------------------------------

@@ -46,7 +46,7 @@ from jaxtvfc.host import (  # noqa: F401  (the process set-up, re-exported)
     preferred_vector_width,
     requested_devices,
 )
-from jaxtvfc.limits import ResourceError
+from jaxtvfc.errors import ResourceError
 
 __all__ = [
     "BASELINE_BYTES",

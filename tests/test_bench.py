@@ -280,10 +280,10 @@ def test_engines_section_agree():
     import jax.random as jr
 
     import jaxtvfc
-    from jaxtvfc import io as _resources
+    from jaxtvfc import io as _io
     from jaxtvfc import engine
 
-    sc = jaxtvfc.load_scenario(_resources.sweeps_dir() / "studies" / "base_sim.toml")
+    sc = jaxtvfc.load_scenario(_io.sweeps_dir() / "studies" / "base_sim.toml")
     cfg = dataclasses.replace(sc.config, mode="cl_gain", duration=0.5)
     p = engine.broadcast_params(sc.params, 3)
     p = p._replace(attack_bias=p.attack_bias * np.arange(1.0, 4.0)[:, None, None])  # (B, N, n)

@@ -36,7 +36,6 @@ from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
-import jax.random as jr
 import numpy as np
 
 import jaxtvfc.sensitivity.derivatives as S
@@ -341,8 +340,3 @@ def reference_attacks(cfg: Config, params: Params, key, agent: int, peak, t_star
         kl = np.asarray(kl[:, agent])
         out[name] = (float(vals.restoration_window), float(kl.max()), bool(np.any(kl >= float(p.chi))), kl)
     return out
-
-
-def default_key(seed: int = 0):
-    """The noise key of a search (``jr.key(seed)``)."""
-    return jr.key(seed)

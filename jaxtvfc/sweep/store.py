@@ -29,8 +29,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import sys
-from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
@@ -271,11 +269,3 @@ def assemble(chunk_frames: list, variants, keys: tuple) -> Any:
         if c not in ("variant", "draw", "group"):
             data[c] = rows[c].to_numpy()
     return pd.DataFrame(data)
-
-
-def python_command() -> list[str]:
-    """How this process was started, for "resume with" messages."""
-    argv = list(sys.argv)
-    if argv and Path(argv[0]).name in ("jaxtvfc", "__main__.py"):
-        argv[0] = "jaxtvfc"
-    return argv

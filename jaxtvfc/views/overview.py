@@ -23,18 +23,8 @@ AGENT_COLORS = list(PALETTE)
 """The agents' colours (the shipped style's colour-blind-safe cycle; :func:`agent_color`)."""
 
 
-def shade_attacks(ax, scenario, t_max=None):
-    """Shade every agent's attack window on a time axis (the paper's figures)."""
-    p = scenario.params
-    on = np.asarray(p.attack_on) > 0
-    for i in np.nonzero(on)[0]:
-        t0 = float(p.attack_t_start[i])
-        t1 = float(min(p.attack_t_end[i], t_max if t_max is not None else scenario.config.duration))
-        ax.axvspan(t0, t1, color=agent_color(int(i)), alpha=0.12, lw=0, label=f"attack on {i + 1}")
-
-
 def _shade(ax, scenario, label=True):
-    """:func:`shade_attacks` for the overview: windows clipped to the run, empty ones skipped."""
+    """Shade every attacked agent's window on a time axis: clipped to the run, empty ones skipped."""
     p = scenario.params
     on = np.asarray(p.attack_on) > 0
     for i in np.nonzero(on)[0]:
