@@ -46,13 +46,13 @@ def main(argv=None) -> dict:
     from jaxtvfc import engine, metrics, stability
     from jaxtvfc.resources import memory_budget
     from jaxtvfc.sweep import run as sweep_run
-    from jaxtvfc.sweep import spec as sweep_spec
+    import jaxtvfc.sweep as sweep_spec
     from jaxtvfc.sweep import store
 
     from jaxtvfc.analysis import bench
 
     spec, pl = bench.workload_plan(points=a.points, modes=[bench.HEADLINE_MODE])
-    g = bench._headline_group(pl)
+    g = bench.headline_group(pl)
     K = min(sweep_run.choose_chunk_size(pl, memory_budget()), g.size)
     p = bench.chunk_params(g, K)
     key = jr.key(0)
@@ -99,21 +99,29 @@ def main(argv=None) -> dict:
     for name, r in out["rows"].items():
         r["rate_vs_all"] = r["agent_steps_per_s"] / base["agent_steps_per_s"]
         r["compile_vs_all"] = r["compile_s"] / base["compile_s"]
-    # The computed fields agree bit for bit across the three (the shared ones).
+    _check_same(metrics, sels, results)
+    out["machine"]["load_after"] = list(np.round(_load(), 2))
+    _print(out)
+    if a.out:
+        with open(a.out, "w") as fh:
+            json.dump(out, fh, indent=1)
+    return out
+
+
+def _check_same(metrics, sels: dict, results: dict) -> None:
+    """The computed fields agree bit for bit across the selections (the shared ones)."""
     for name, sel in sels.items():
         for f in metrics.computed_fields(sel):
             x, y = np.asarray(getattr(results[name], f)), np.asarray(getattr(results["all"], f))
             assert x.tobytes() == y.tobytes(), (name, f)
-    out["machine"]["load_after"] = list(np.round(_load(), 2))
+
+
+def _print(out: dict) -> None:
     for name, r in out["rows"].items():
         print(f"{name:8s} groups={','.join(r['groups']):45s} carried={r['carried_elements']:4d} "
               f"compile={r['compile_s']:6.2f} s ({', '.join(f'{c:.1f}' for c in r['compiles_s'])})  rate={r['agent_steps_per_s']:.3e} agent-steps/s "
               f"(x{r['rate_vs_all']:.2f} of all; walls {', '.join(f'{w:.2f}' for w in r['walls'])} s)")
     print(f"load average before {out['machine']['load_before']}, after {out['machine']['load_after']}")
-    if a.out:
-        with open(a.out, "w") as fh:
-            json.dump(out, fh, indent=1)
-    return out
 
 
 def _load():

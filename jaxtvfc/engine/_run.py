@@ -107,28 +107,36 @@ def run(
     if not isinstance(rec, Record):
         raise EngineError(f"record: a Record or None, got {record!r}")
     mode = as_noise(noise)
-    get: Callable[[int, int], Params]
-    if callable(params):
-        if batch is None:
-            raise EngineError("batch: required when params is a callable")
-        B = int(batch)
-        get = cast(Callable[[int, int], Params], params)
-    else:
-        B = batch_size(params)
-        get = lambda a, b: take(params, a, b)  # noqa: E731
-    if B < 1:
-        raise EngineError(f"batch: at least one variant, got {B}")
-    if not jnp.issubdtype(jnp.asarray(key).dtype, jax.dtypes.prng_key):
-        raise EngineError("key: give a typed PRNG key (jax.random.key) or an array of them")
-    if jnp.ndim(key) > 1:
-        raise EngineError(f"key: one key or a (B,) array of keys, got shape {key.shape}")
-    mode.check_key(key, B)
+    B, get = _batch_source(params, batch)
+    _check_key(key, mode, B)
     size = B if chk.size is None else min(chk.size, B)
     if rec.every:
         return _run_trajectories(cfg, params, key, B, size, mode, eng, chk, rec, sel)
     if vary is None:  # found from the data: the whole batch, or the first chunk of a callable
         vary = varying_fields(get(0, min(size, B)) if callable(params) else params)
     return SimResult(_run_summaries(cfg, get, key, B, size, vary, mode, eng, chk, rec, sel), None)
+
+
+def _batch_source(params, batch: Optional[int]) -> tuple[int, Callable[[int, int], Params]]:
+    """The batch size and a ``(start, stop) -> Params`` source of batched Params (or a callable)."""
+    if callable(params):
+        if batch is None:
+            raise EngineError("batch: required when params is a callable")
+        B, get = int(batch), cast(Callable[[int, int], Params], params)
+    else:
+        B, get = batch_size(params), (lambda a, b: take(params, a, b))
+    if B < 1:
+        raise EngineError(f"batch: at least one variant, got {B}")
+    return B, get
+
+
+def _check_key(key, mode: NoiseMode, B: int) -> None:
+    """A typed PRNG key, or ``(B,)`` of them, as the noise mode allows (:class:`EngineError`)."""
+    if not jnp.issubdtype(jnp.asarray(key).dtype, jax.dtypes.prng_key):
+        raise EngineError("key: give a typed PRNG key (jax.random.key) or an array of them")
+    if jnp.ndim(key) > 1:
+        raise EngineError(f"key: one key or a (B,) array of keys, got shape {key.shape}")
+    mode.check_key(key, B)
 
 
 def _run_trajectories(cfg: Config, params, key, B: int, size: int, noise: NoiseMode, eng: Engine,
