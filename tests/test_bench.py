@@ -376,7 +376,8 @@ def test_headline_kernel_is_attributed_to_the_model():
     files = {r["file"]: 0.0 for r in att["rows"]}
     for r in att["rows"]:
         files[r["file"]] += r["total"]
-    assert {"jaxtvfc/estimator.py", "jaxtvfc/detector.py", "jaxtvfc/metrics.py"} <= set(files)
+    assert {"jaxtvfc/estimator.py", "jaxtvfc/detector.py"} <= set(files)
+    assert any(f.startswith("jaxtvfc/metrics/") for f in files), sorted(files)  # the metrics package
     assert files.get("jaxtvfc/engine/_soa.py", 0.0) < 0.05 * sum(files.values())
     assert att["variants"] == 4 and att["N"] == 6
 

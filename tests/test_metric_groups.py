@@ -141,7 +141,7 @@ def test_simulate_with_a_selection_is_bit_identical():
 def test_every_single_group_on_every_matrix_case(case):
     cfg, p = matrix._case(*case)
     p = _open(p)
-    for kind in engine.ENGINES:
+    for kind in ("soa", "vmap"):  # swarm: the default test above (21 compiles per case otherwise)
         run = lambda sel: engine.run(cfg, p, jr.key(3), noise=case[4], engine=kind,  # noqa: E731
                                      metric_groups=sel).summary
         full = run(None)
