@@ -9,7 +9,7 @@ whole group at once). Variants are numbered row-major over the axes (:func:`poin
 from __future__ import annotations
 
 import copy
-from typing import TYPE_CHECKING, Optional
+from typing import Optional
 
 import numpy as np
 
@@ -17,8 +17,7 @@ from jaxtvfc.errors import ScenarioError, SweepError
 from jaxtvfc.scenario import Scenario, build_scenario
 from jaxtvfc.sweep.keys import set_key
 
-if TYPE_CHECKING:
-    from jaxtvfc.sweep.spec import Axis, SweepSpec
+from jaxtvfc.sweep.spec_data import Axis, SweepSpec
 
 __all__ = ["base_document", "variant_document", "point_document", "point_indices", "point_field", "check_points",
            "check_counts", "table_bytes", "MAX_AXIS_POINTS"]
