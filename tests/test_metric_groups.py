@@ -136,15 +136,34 @@ def test_simulate_with_a_selection_is_bit_identical():
         engine.run(sc.config, engine.broadcast_params(sc.params, 2), jr.key(0), metric_groups=["bogus"])
 
 
+@pytest.fixture
+def no_cache_writes():
+    """No persistent-cache writes while the test compiles: its kernels (one per single group) are
+    never loaded by another process, and serializing many large executables in one long-lived
+    xdist worker crashed it twice in CI (SIGSEGV inside ``executable.serialize()``, jaxlib 0.10.1).
+    Reads stay on."""
+    import jax
+
+    before = jax.config.jax_persistent_cache_min_compile_time_secs
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1e9)
+    yield
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", before)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("case", matrix.CASES, ids=lambda c: "-".join(str(x) for x in c[:5]))
-def test_every_single_group_on_every_matrix_case(case):
+def test_every_single_group_on_every_matrix_case(case, no_cache_writes):
+    """Each single group against the same engine's all-groups run. The engine alternates with the
+    group and the case (soa / vmap), so each engine meets every group over the cases and each case
+    meets every group: 8 compiles per case instead of 14 (swarm: the default test above)."""
     cfg, p = matrix._case(*case)
     p = _open(p)
-    for kind in ("soa", "vmap"):  # swarm: the default test above (21 compiles per case otherwise)
-        run = lambda sel: engine.run(cfg, p, jr.key(3), noise=case[4], engine=kind,  # noqa: E731
-                                     metric_groups=sel).summary
-        full = run(None)
-        for name in metrics.ALL_GROUPS:
-            sel = metrics.selection([name])
-            _check_selection(run(sel), full, sel)
+    shift = matrix.CASES.index(case)
+    kinds = ("soa", "vmap")
+    runs = {kind: (lambda sel, kind=kind: engine.run(cfg, p, jr.key(3), noise=case[4], engine=kind,
+                                                     metric_groups=sel).summary) for kind in kinds}
+    full = {kind: runs[kind](None) for kind in kinds}
+    for i, name in enumerate(metrics.ALL_GROUPS):
+        kind = kinds[(i + shift) % 2]
+        sel = metrics.selection([name])
+        _check_selection(runs[kind](sel), full[kind], sel)
