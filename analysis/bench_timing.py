@@ -142,8 +142,11 @@ def digest(summary) -> str:
 
 def kernel_rate(spec, g, B: int, steps: int, noise: str) -> dict:
     """Rate of the sweep's kernel on ``B`` variants of group ``g`` for ``steps`` steps: a first
-    call (compiles) on draw 0, a timed call on draw 1 (same compiled kernel)."""
+    call (compiles) on draw 0, a timed call on draw 1 (same compiled kernel). The kernel is the
+    one ``jaxtvfc sweep`` runs for ``spec``: its engine, the shared numbers baked in, and only the
+    metric groups the spec's ``metrics`` need (:func:`jaxtvfc.sweep.pipeline.metric_groups`)."""
     from jaxtvfc import engine
+    from jaxtvfc.sweep.pipeline import metric_groups
 
     params = chunk_params(g, B)
 
@@ -151,7 +154,7 @@ def kernel_rate(spec, g, B: int, steps: int, noise: str) -> dict:
         return engine.run(g.config, params, noise_keys(spec, draw, B, noise), vary=g.varying, noise=noise,
                           engine=engine.Engine(engine.choose_engine(g.config),  # a full-length run's engine
                                                bake_shared=True),  # as the sweep runs it
-                          chunks=B, record=engine.Record(n_steps=steps)).summary
+                          chunks=B, record=engine.Record(n_steps=steps), metric_groups=metric_groups(spec)).summary
 
     _, _, comp = timed(lambda: call(0))
     out, wall, again = timed(lambda: call(1))

@@ -404,3 +404,28 @@ def test_one_core_pins_every_thread_and_restores_them():
         assert os.sched_getaffinity(int(tid)) == before, tid
     stop.set()
     t.join()
+
+
+@pytest.mark.parametrize("metrics", bench.METRIC_LISTS)
+def test_rows_beside_the_headline_run_the_sweeps_metric_groups(monkeypatch, metrics):
+    """``kernel_rate`` (independent noise, agents, swarms, batch sizes) calls the engine with the
+    metric groups ``jaxtvfc sweep`` computes for the same spec, never every group regardless."""
+    from jaxtvfc import engine
+    from jaxtvfc import metrics as metrics_mod
+    from jaxtvfc.sweep import pipeline
+
+    spec, pl = bench.workload_plan(points=2, modes=(bench.HEADLINE_MODE,), metrics=metrics)
+    g = bench.headline_group(pl)
+    seen = []
+
+    def fake_run(cfg, params, key, **kw):
+        seen.append(kw["metric_groups"])
+        fields = {f: np.zeros(np.asarray(params.x0).shape[:1]) for f in metrics_mod.Summary._fields}
+        return types.SimpleNamespace(summary=metrics_mod.Summary(**fields))
+
+    monkeypatch.setattr(engine, "run", fake_run)
+    bench.kernel_rate(spec, g, 4, 3, "common")
+    want = pipeline.metric_groups(spec)
+    assert seen == [want, want]
+    assert want == {"paper": ("core", "restoration"), "study": ("core", "detection", "restoration", "window"),
+                    "every": metrics_mod.ALL_GROUPS}[metrics]

@@ -188,13 +188,13 @@ def _first_onset(cfg, p) -> int:
                  if engine._twin.first_active(cfg, kl, flags, B, np.asarray(k, np.int32))), STEPS)
 
 
-def _assert_skip_exact(cfg, p):
+def _assert_skip_exact(cfg, p, kinds=("soa", "vmap")):
     assert engine._twin.twin_skip_exact(cfg, engine.IndependentNoise())
     assert not engine._twin.twin_skip_exact(cfg, engine.CommonNoise())  # one twin per group: no skip
     assert not engine._twin.twin_skip_exact(cfg, engine.IndependentNoise(), baked=True)  # measured 1-ulp apart
     for when, k0 in (("start", 0), ("inside", 2), ("after", STEPS)):
         assert _first_onset(cfg, _onsets(p, when)) == k0, when
-    for kind in ("soa", "vmap"):  # the kernels with a twin skip (swarm runs the twin from step 0)
+    for kind in kinds:  # the kernels with a twin skip (swarm runs the twin from step 0)
         for when in ONSETS:
             pw = _onsets(p, when)
             on = engine.run(cfg, pw, jr.key(3), noise="independent", engine=engine.Engine(kind)).summary
@@ -209,8 +209,9 @@ def _assert_skip_exact(cfg, p):
 
 def test_twin_skip_is_exact_for_every_attack_kind():
     """One Config holding every attack kind (realism on: latency, held readings and commands),
-    both kernels, the three onset placements: skip on == skip off, every Summary field, bit for bit."""
-    _assert_skip_exact(*_case("kl", 2, True, False, "independent", ATTACKS))
+    the three onset placements: skip on == skip off, every Summary field, bit for bit. The
+    scalarized kernel here; ``vmap`` in the slow matrix test below (both kernels, every case)."""
+    _assert_skip_exact(*_case("kl", 2, True, False, "independent", ATTACKS), kinds=("soa",))
 
 
 @pytest.mark.slow

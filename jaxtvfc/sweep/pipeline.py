@@ -43,6 +43,7 @@ __all__ = [
     "chunk_inputs",
     "chunk_plan",
     "chunk_records",
+    "metric_groups",
     "row_inputs",
     "row_keys",
     "run_chunk",
@@ -212,6 +213,16 @@ def _engine(spec: SweepSpec, g: Group) -> str:
     return engine.choose_engine(g.config, work=float(g.size) * spec.seeds * g.config.n_agents * g.config.n_steps)
 
 
+def metric_groups(spec: SweepSpec) -> tuple:
+    """The metric groups a sweep of ``spec`` computes: those its ``metrics`` list and the table's
+    flags (:data:`~jaxtvfc.sweep.store.ALWAYS`) need (:func:`jaxtvfc.metrics.groups_for`; the exact
+    stability columns are computed on the host, after the kernel). One static selection, so one
+    compiled kernel per selection."""
+    from jaxtvfc import metrics
+
+    return metrics.groups_for(spec.metrics + store.ALWAYS, stability.SWEEP_COLUMNS)
+
+
 def run_summary(ctx: SweepContext, inp: ChunkInputs, devices: Optional[Sequence] = None,
                 n_steps: Optional[int] = None) -> dict:
     """The batch engine's summaries of a chunk's K padded rows (Summary fields as NumPy arrays).
@@ -221,13 +232,13 @@ def run_summary(ctx: SweepContext, inp: ChunkInputs, devices: Optional[Sequence]
     Only the metric groups the spec's metrics (and the table's flags, :data:`~jaxtvfc.sweep.store.ALWAYS`)
     need are computed (:func:`jaxtvfc.metrics.groups_for`); the others' fields are NaN / False.
     """
-    from jaxtvfc import engine, metrics
+    from jaxtvfc import engine
 
     g = inp.group
     summary = engine.run(g.config, batched_params(inp), inp.key, vary=g.varying, noise=inp.noise,
                          engine=engine.Engine(_engine(ctx.spec, g), bake_shared=True),
                          chunks=engine.Chunks(inp.size, devices), record=engine.Record(n_steps=n_steps),
-                         metric_groups=metrics.groups_for(ctx.spec.metrics + store.ALWAYS, stability.SWEEP_COLUMNS)).summary
+                         metric_groups=metric_groups(ctx.spec)).summary
     return {k: np.asarray(v) for k, v in summary._asdict().items()}
 
 
