@@ -141,3 +141,53 @@ def test_callable_params_chunks_built_on_demand():
     assert_same(lazy, summary("independent", "vmap", SPLIT), "callable")
     with pytest.raises(engine.EngineError, match="batch: required"):
         engine.run(cfg, lambda a, b: engine.take(p, a, b), KEY, noise="independent")
+
+
+class _Compiles:
+    """XLA compiles (``jax.monitoring``'s backend-compile event) while the block runs."""
+
+    EVENT = "/jax/core/compile/backend_compile_duration"
+
+    def __init__(self):
+        self.n = 0
+
+    def __call__(self, event, duration_secs, **kwargs):
+        self.n += event == self.EVENT
+
+    def __enter__(self):
+        jax.monitoring.register_event_duration_secs_listener(self)
+        return self
+
+    def __exit__(self, *exc):
+        jax.monitoring.unregister_event_duration_listener(self)
+
+
+def test_chunk_preparation_compiles_no_small_programs():
+    """The host-side steps before a kernel (padding a chunk's rows, a sweep chunk's Params, the
+    engine choice's op count) compile nothing: each small program compiled op by op cost the first
+    chunk of a sweep about 2 s of its compile time (measured, docs/bench.md)."""
+    from jaxtvfc.engine import _batched, _choice
+    from jaxtvfc.params import Params
+
+    p = batch()
+    host = jax.tree.map(np.asarray, p)
+    dev = jax.tree.map(jnp.asarray, host)
+    jax.block_until_ready(dev)
+    with _Compiles() as c:
+        for tree in (host, dev):
+            padded = _batched.pad_rows(tree, B + 3)
+            for f in Params._fields:
+                got, src = np.asarray(getattr(padded, f)), np.asarray(getattr(tree, f))
+                assert got.shape == (B + 3,) + src.shape[1:] and got.dtype == src.dtype, f
+                np.testing.assert_array_equal(got[:B], src)
+                np.testing.assert_array_equal(got[B:], np.repeat(src[-1:], 3, axis=0))
+    assert c.n == 0
+    keys = jr.split(jr.key(1), 4)
+    assert _batched.pad_rows(keys, 6).shape == (6,)  # key arrays: padded with jnp
+    cfg = tiny.scenario("3d_cl_gain_iso_real").config
+    _choice.step_element_ops.cache_clear()
+    from jaxtvfc.defaults import default_params
+    default_params(cfg)  # its derived defaults' own compiled helpers, once
+    with _Compiles() as c:
+        assert _choice.step_element_ops(cfg) > 0
+    assert c.n == 0

@@ -78,10 +78,19 @@ def variant_keys(key, start, n: int):
 
 def pad_rows(tree, n: int):
     """Every leaf of ``tree`` (arrays or key arrays, batch first) extended to ``n`` rows by
-    repeating its last row: the padding of a chunk, whose rows past the real ones are dropped."""
+    repeating its last row: the padding of a chunk, whose rows past the real ones are dropped.
+
+    Concrete arrays are padded on the host (NumPy: the same values, and no small compiled
+    program per leaf shape before the kernel's own compile); key arrays and traced values with
+    ``jnp``."""
     def pad(x):
         extra = n - x.shape[0]
-        return x if extra <= 0 else jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)])
+        if extra <= 0:
+            return x
+        if isinstance(x, jax.core.Tracer) or jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            return jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)])
+        a = np.asarray(x)
+        return np.concatenate([a, np.repeat(a[-1:], extra, axis=0)])
     return jtu.tree_map(pad, tree)
 
 

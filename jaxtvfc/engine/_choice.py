@@ -54,7 +54,7 @@ def step_element_ops(cfg: Config) -> int:
     from jaxtvfc.defaults import default_params
 
     p = default_params(cfg)
-    st = init_sim(cfg, p)
+    st = jax.eval_shape(lambda: init_sim(cfg, p))  # shapes only: no small program compiled per op
     z = jax.eval_shape(lambda: draw_noise(cfg, jr.key(0), jnp.zeros((), jnp.int32), p.x0.dtype))
     return _soa.element_count(
         lambda pp, s, zz: attacked_step(cfg, pp, s.system, s.metrics, s.step, zz, 1.0), p, st, z)
@@ -67,7 +67,7 @@ def plugin_unhandled(cfg: Config) -> frozenset:
     from jaxtvfc.defaults import default_params
 
     p = default_params(cfg)
-    st = init_sim(cfg, p)
+    st = jax.eval_shape(lambda: init_sim(cfg, p))  # shapes only: no small program compiled per op
     z = jax.eval_shape(lambda: draw_noise(cfg, jr.key(0), jnp.zeros((), jnp.int32), p.x0.dtype))
     return _soa.unhandled(lambda pp, s, zz: attacked_step(cfg, pp, s.system, s.metrics, s.step, zz, 1.0), p, st, z)
 

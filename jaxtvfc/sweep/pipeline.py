@@ -186,13 +186,16 @@ def chunk_inputs(ctx: SweepContext, c: dict) -> ChunkInputs:
 
 
 def batched_params(inp: ChunkInputs):
-    """The chunk's Params with every leaf batched (shared leaves broadcast to K rows)."""
-    import jax.numpy as jnp
+    """The chunk's Params with every leaf batched (shared leaves broadcast to K rows), as host
+    arrays in the precision's dtypes (what ``jnp.asarray`` would give, without a small compiled
+    program per leaf before the kernel's own compile)."""
+    import jax
 
     from jaxtvfc.params import Params
 
     K = inp.size
-    return Params(**{n: jnp.asarray(a if n in inp.group.varying else np.broadcast_to(a, (K,) + a.shape))
+    return Params(**{n: np.ascontiguousarray(a if n in inp.group.varying else np.broadcast_to(a, (K,) + a.shape),
+                                             dtype=jax.dtypes.canonicalize_dtype(np.asarray(a).dtype))
                      for n, a in inp.leaves.items()})
 
 
