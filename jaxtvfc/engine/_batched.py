@@ -87,7 +87,7 @@ def pad_rows(tree, n: int):
         extra = n - x.shape[0]
         if extra <= 0:
             return x
-        if isinstance(x, jax.core.Tracer) or jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+        if isinstance(x, jax.core.Tracer) or jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
             return jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)])
         a = np.asarray(x)
         return np.concatenate([a, np.repeat(a[-1:], extra, axis=0)])

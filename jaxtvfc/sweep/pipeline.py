@@ -194,9 +194,10 @@ def batched_params(inp: ChunkInputs):
     from jaxtvfc.params import Params
 
     K = inp.size
-    return Params(**{n: np.ascontiguousarray(a if n in inp.group.varying else np.broadcast_to(a, (K,) + a.shape),
-                                             dtype=jax.dtypes.canonicalize_dtype(np.asarray(a).dtype))
-                     for n, a in inp.leaves.items()})
+    leaves = {n: np.ascontiguousarray(a if n in inp.group.varying else np.broadcast_to(a, (K,) + a.shape),
+                                      dtype=jax.dtypes.canonicalize_dtype(np.asarray(a).dtype))
+              for n, a in inp.leaves.items()}
+    return Params(**leaves)  # pyright: ignore[reportArgumentType]  (host arrays: engine.run takes them)
 
 
 def shared_params(inp: ChunkInputs):
