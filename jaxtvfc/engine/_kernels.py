@@ -20,7 +20,8 @@ step's noise drawn for the whole chunk at once by the noise mode
 has two phases: the attacked lanes alone up to the chunk's first attack onset (a dynamic bound:
 onsets are Params numbers, so no recompile per onset), then the attacked system with its twin
 (:func:`jaxtvfc.engine._twin.twin_skip_exact`). The metrics functions are called in one place,
-:func:`_init_metrics`, :func:`_metrics_step` and :func:`_finalize` (the summaries the description
+:func:`~jaxtvfc.engine._spec.init_metrics`, :func:`~jaxtvfc.engine._spec.metrics_step` and
+:func:`~jaxtvfc.engine._spec.finalize_metrics` (the summaries the description
 asks for). :func:`trajectories` is ``jit(vmap(simulate_one))`` for runs that record trajectories.
 """
 
@@ -34,37 +35,21 @@ import jax.numpy as jnp
 import jax.tree_util as jtu
 from jax import lax
 
-from jaxtvfc import attacks, metrics
+from jaxtvfc import attacks
 from jaxtvfc._simulate import init_sim, init_system, simulate_one, system_step, twin_step
 from jaxtvfc.config import Config, Params
 import jaxtvfc.engine._soa as _soa
 from jaxtvfc.engine._lanes import twin_width
-from jaxtvfc.engine._spec import Kernel
+from jaxtvfc.engine._spec import Kernel, finalize_metrics, init_metrics, metrics_step
+from jaxtvfc.engine._swarm_chunk import swarm_chunk
 from jaxtvfc.engine._twin import first_active
 
 __all__ = ["cache_size", "chunk", "soa_chunk", "summary_shapes", "trajectories", "vmap_chunk"]
 
 
-# --- the metrics the kernels compute (every call of jaxtvfc.metrics is here) ---------------------
-
-def _init_metrics(spec: Kernel, p: Params):
-    """The running summaries at t = 0 (one scenario)."""
-    return metrics.init_metrics(spec.cfg, p, spec.metric_groups)
-
-
-def _metrics_step(spec: Kernel, p: Params, m, k, index, index_ref, alarm, active, diverged, err):
-    """One step of the running summaries (one scenario): the attacked index, the twin's."""
-    return metrics.metrics_step(spec.cfg, p, m, k, index, index_ref, alarm, active, diverged, err, spec.metric_groups)
-
-
-def _finalize(spec: Kernel, p: Params, m):
-    """The :class:`~jaxtvfc.metrics.Summary` of the running summaries after ``spec.n_steps`` steps."""
-    return metrics.finalize(spec.cfg, p, m, spec.n_steps, spec.metric_groups)
-
-
 def summary_shapes(spec: Kernel, one: Params):
     """The Summary's shapes and dtypes for one scenario of abstract Params ``one`` (cheap)."""
-    return jax.eval_shape(lambda p: _finalize(spec, p, _init_metrics(spec, p)), one)
+    return jax.eval_shape(lambda p: finalize_metrics(spec, p, init_metrics(spec, p)), one)
 
 
 def _loop(spec: Kernel, body, carry, dynamic: bool = False):
@@ -128,9 +113,9 @@ def soa_chunk(spec: Kernel, params: Params, twin_params: Params, gidx, key):
     le = _twin_lanes(spec, params, twin_params, pe, G, P) if G else pe
     one = jax.eval_shape(lambda p: init_sim(cfg, p, spec.metric_groups), jtu.tree_map(
         lambda x, v: jax.ShapeDtypeStruct(x.shape[:-1] if v else x.shape, x.dtype), params, Params(*spec.batched)))
-    met0, met_meta = _soa.pack(_soa.scalarize(lambda p: _init_metrics(spec, p), batch)(pe), one.metrics, batch)
+    met0, met_meta = _soa.pack(_soa.scalarize(lambda p: init_metrics(spec, p), batch)(pe), one.metrics, batch)
     met_step = _soa.scalarize(
-        lambda p, m, kk, i, r, a, act, dv, pos, des: _metrics_step(spec, p, m, kk, i, r, a, act, dv, pos - des),
+        lambda p, m, kk, i, r, a, act, dv, pos, des: metrics_step(spec, p, m, kk, i, r, a, act, dv, pos - des),
         batch)
 
     def packed(lanes, width):  # the closed loops' initial carry over ``width`` lanes, and its layout
@@ -175,7 +160,7 @@ def soa_chunk(spec: Kernel, params: Params, twin_params: Params, gidx, key):
         _, met_c, _, _ = _loop(spec, body_for(le, W, True, sys_meta), (wide,) + carry[1:], dynamic=True)
     else:
         _, met_c, _, _ = _loop(spec, body_for(le, W, bool(G), sys_meta), (sys0, met0, k0, raw0))
-    summ = _soa.scalarize(lambda p, m: _finalize(spec, p, m), batch)(pe, _soa.unpack(met_c, met_meta))
+    summ = _soa.scalarize(lambda p, m: finalize_metrics(spec, p, m), batch)(pe, _soa.unpack(met_c, met_meta))
     return jtu.tree_map(lambda e: _soa.from_elements(e, batch), summ, is_leaf=_soa.is_elements)
 
 
@@ -206,7 +191,7 @@ def vmap_chunk(spec: Kernel, params: Params, twin_params: Params, gidx, key):
         def one(p, s, mm, zz, r):
             s, out, alarm = system_step(cfg, p, s, k, zz)
             r = out.index if r is None else jnp.asarray(r, dtype)
-            return s, _metrics_step(spec, p, mm, k, out.index, r, alarm, out.attack_active, out.diverged,
+            return s, metrics_step(spec, p, mm, k, out.index, r, alarm, out.attack_active, out.diverged,
                                     out.position - out.desired)
 
         sys_, m = jax.vmap(one, in_axes=(pax, ax, ax, zax, rax), out_axes=ax, axis_size=batch)(
@@ -240,7 +225,7 @@ def vmap_chunk(spec: Kernel, params: Params, twin_params: Params, gidx, key):
             twin = jax.vmap(lambda p: init_system(cfg, attacks.attack_free(p)), in_axes=(tax,), out_axes=ax,
                             axis_size=n_twin)(twin_params)
         final, _, _, _ = _loop(spec, body, (state, twin, k0, raw0))
-    summ = jax.vmap(lambda p, m: _finalize(spec, p, m), in_axes=(pax, ax), axis_size=batch)(params, final.metrics)
+    summ = jax.vmap(lambda p, m: finalize_metrics(spec, p, m), in_axes=(pax, ax), axis_size=batch)(params, final.metrics)
     return jtu.tree_map(lambda x: jnp.moveaxis(x, 0, -1), summ)
 
 
@@ -253,14 +238,10 @@ def trajectories(cfg: Config, params: Params, keys, record_every: int, metric_gr
 def chunk(spec: Kernel, params: Params, twin_params: Params, gidx, key):
     """Run one chunk on the kernel ``spec.kind`` names (asynchronously): the Summary, batch last."""
     if spec.kind == "swarm":
-        from jaxtvfc.engine._swarm_chunk import swarm_chunk
-
         return swarm_chunk(spec, params, twin_params, gidx, key)
     return (soa_chunk if spec.kind == "soa" else vmap_chunk)(spec, params, twin_params, gidx, key)
 
 
 def cache_size() -> int:
     """Number of compiled chunk kernels (for no-recompile checks)."""
-    from jaxtvfc.engine._swarm_chunk import swarm_chunk
-
     return sum(f._cache_size() for f in (soa_chunk, vmap_chunk, swarm_chunk))  # pyright: ignore[reportAttributeAccessIssue]

@@ -13,11 +13,12 @@ from __future__ import annotations
 import dataclasses
 from typing import Optional
 
-from jaxtvfc.config import Config
+from jaxtvfc import metrics
+from jaxtvfc.config import Config, Params
 from jaxtvfc.engine._noise import NoiseMode
 from jaxtvfc.engine._options import ENGINES
 
-__all__ = ["Kernel"]
+__all__ = ["Kernel", "finalize_metrics", "init_metrics", "metrics_step"]
 
 LAYOUTS = ("first", "last")
 
@@ -83,3 +84,20 @@ class Kernel:
         the twin's groups split with them when it is per variant, else replicated)."""
         per = self.batch // n_devices
         return dataclasses.replace(self, batch=per, groups=per if self.twin_per_variant else self.groups)
+
+
+# --- the metrics the kernels compute (every kernel's call of jaxtvfc.metrics is here) -------------
+
+def init_metrics(spec: Kernel, p: Params):
+    """The running summaries at t = 0 (one scenario) of the groups ``spec`` asks for."""
+    return metrics.init_metrics(spec.cfg, p, spec.metric_groups)
+
+
+def metrics_step(spec: Kernel, p: Params, m, k, index, index_ref, alarm, active, diverged, err):
+    """One step of the running summaries (one scenario): the attacked index, the twin's."""
+    return metrics.metrics_step(spec.cfg, p, m, k, index, index_ref, alarm, active, diverged, err, spec.metric_groups)
+
+
+def finalize_metrics(spec: Kernel, p: Params, m):
+    """The :class:`~jaxtvfc.metrics.Summary` of the running summaries after ``spec.n_steps`` steps."""
+    return metrics.finalize(spec.cfg, p, m, spec.n_steps, spec.metric_groups)

@@ -26,7 +26,7 @@ from jaxtvfc._simulate import init_sim, init_system, system_step
 from jaxtvfc.config import Config, Params
 import jaxtvfc.engine._swarm as _sw
 from jaxtvfc.engine._lanes import twin_width
-from jaxtvfc.engine._spec import Kernel
+from jaxtvfc.engine._spec import Kernel, finalize_metrics, init_metrics, metrics_step
 from jaxtvfc.noise import draw_noise
 
 __all__ = ["row_sizes", "swarm_chunk"]
@@ -97,8 +97,7 @@ def swarm_chunk(spec: Kernel, params: Params, twin_params: Params, gidx, key):
     """One chunk of the ``swarm`` kernel: the ``Summary`` with a trailing batch axis. Arguments as
     :func:`jaxtvfc.engine._kernels.soa_chunk` (the twin as ``groups`` extra lanes, gathered by
     ``gidx`` under common noise, per variant otherwise; no twin skip). The metrics are the kernel
-    description's (``_kernels._init_metrics``, ``_metrics_step``, ``_finalize``)."""
-    from jaxtvfc.engine._kernels import _finalize, _init_metrics, _metrics_step
+    description's (``_spec.init_metrics``, ``metrics_step``, ``finalize_metrics``)."""
 
     cfg, batch, groups, gather = spec.cfg, spec.batch, spec.groups, spec.gather
     batched, twin_batched, noise, draw, n_steps = spec.batched, spec.twin_batched, spec.noise, spec.draw, spec.n_steps
@@ -110,12 +109,12 @@ def swarm_chunk(spec: Kernel, params: Params, twin_params: Params, gidx, key):
     P, W = twin_width(batch, G) if spec.twin_on else (0, batch)
     pe, le = _lane_params(cfg, params, twin_params, batched, twin_batched, batch, G, P, W, rows)
     sys0, sys_meta = _sw.pack(_sw.rowize(lambda p: init_system(cfg, p), W, rows)(le), W, rows)
-    met0, met_meta = _sw.pack(_sw.rowize(lambda p: _init_metrics(spec, p), batch, rows)(pe), batch, rows)
+    met0, met_meta = _sw.pack(_sw.rowize(lambda p: init_metrics(spec, p), batch, rows)(pe), batch, rows)
     k0 = jnp.zeros((), jnp.int32)
     carry0 = (sys0, met0, k0, noise.draw(cfg, key, k0, draw))
     step = _sw.rowize(lambda p, s, kk, zz: system_step(cfg, p, s, kk, zz), W, rows)
     met_step = _sw.rowize(
-        lambda p, m, kk, i, r, a, act, dv, pos, des: _metrics_step(spec, p, m, kk, i, r, a, act, dv, pos - des),
+        lambda p, m, kk, i, r, a, act, dv, pos, des: metrics_step(spec, p, m, kk, i, r, a, act, dv, pos - des),
         batch, rows)
 
     def body(carry, _):
@@ -139,5 +138,5 @@ def swarm_chunk(spec: Kernel, params: Params, twin_params: Params, gidx, key):
                 noise.draw(cfg, key, k + 1, draw)), None
 
     (_, met_c, _, _), _ = lax.scan(body, carry0, None, length=n_steps, unroll=spec.unroll)
-    summ = _sw.rowize(lambda p, m: _finalize(spec, p, m), batch, rows)(pe, _sw.unpack(met_c, met_meta))
+    summ = _sw.rowize(lambda p, m: finalize_metrics(spec, p, m), batch, rows)(pe, _sw.unpack(met_c, met_meta))
     return jtu.tree_map(lambda e: _sw.from_rows(e, batch, rows), summ, is_leaf=lambda x: isinstance(x, _sw.Rows))

@@ -138,17 +138,6 @@ NPZ = ItemFormat(".npz", _write_npz, _read_npz_meta, _read_npz)
 ``jaxtvfc paper``'s groups."""
 
 
-def _parquet_format() -> ItemFormat:
-    import jaxtvfc.sweep.store as store
-
-    def read(path):
-        import pandas as pd
-
-        return pd.read_parquet(path)
-
-    return ItemFormat(".parquet", store.write_parquet, store.read_parquet_metadata, read)
-
-
 def item_metadata(run_hash: str, item: dict) -> dict:
     """The metadata of an item's file: the run's hash (what a resume checks), its index, group
     and row range."""
@@ -164,14 +153,15 @@ class RunDir:
 
     Args:
         path: the directory.
-        fmt: the item files' format (default Parquet).
+        fmt: the item files' format (:data:`NPZ`, or the sweep's Parquet chunks,
+            :data:`jaxtvfc.sweep.store.PARQUET`).
         owned: file names in ``DIR`` that the run writes (``--force`` removes them; a directory
             holding other files and no manifest is refused).
     """
 
-    def __init__(self, path, fmt: Optional[ItemFormat] = None, owned: Sequence[str] = ()):
+    def __init__(self, path, fmt: ItemFormat, owned: Sequence[str] = ()):
         self.path = Path(path)
-        self.fmt = _parquet_format() if fmt is None else fmt
+        self.fmt = fmt
         self.owned = (io.SWEEP_MANIFEST, *owned)
         self.chunks = self.path / "chunks"
         self.manifest_path = self.path / io.SWEEP_MANIFEST

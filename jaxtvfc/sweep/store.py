@@ -95,6 +95,24 @@ def read_parquet_metadata(path) -> tuple[int, dict]:
 # --- the run directory ---------------------------------------------------------------------------------
 
 
+def _write_item(path, df, metadata: Optional[dict] = None) -> None:
+    write_parquet(path, df, metadata)  # looked up at call time (one place to replace, e.g. in tests)
+
+
+def _read_item_metadata(path) -> tuple[int, dict]:
+    return read_parquet_metadata(path)
+
+
+def _read_parquet(path):
+    import pandas as pd
+
+    return pd.read_parquet(path)
+
+
+PARQUET = session.ItemFormat(".parquet", _write_item, _read_item_metadata, _read_parquet)
+"""Items as Parquet tables with the run's metadata: a sweep's and a sensitivity sweep's chunks."""
+
+
 class RunDir(session.RunDir):
     """``OUT/`` of one sweep or sensitivity sweep (see the module docstring): the run directory of
     :mod:`jaxtvfc.sweep.session` with Parquet chunks, the spec files and the table.
@@ -106,7 +124,7 @@ class RunDir(session.RunDir):
     OWNED = ("spec.toml", "resolved.toml", io.SWEEP_MANIFEST, "table.parquet", "table.csv", "fd.parquet", "fd.csv")
 
     def __init__(self, path):
-        super().__init__(path, owned=self.OWNED)
+        super().__init__(path, PARQUET, owned=self.OWNED)
         self.table_path = self.path / "table.parquet"
 
     def read_chunks(self, indices) -> list:

@@ -22,7 +22,7 @@ import numpy as np
 if TYPE_CHECKING:
     import pandas as pd
 
-__all__ = ["Where", "as_vector", "derived_columns", "order_by", "parse_where", "select", "describe", "with_columns"]
+__all__ = ["Where", "as_vector", "fmt_value", "derived_columns", "order_by", "parse_where", "select", "describe", "with_columns"]
 
 _OPS = ("!=", "<=", ">=", "==", "=", "<", ">")
 _RTOL = 1e-6
@@ -80,6 +80,25 @@ def parse_where(texts: Optional[Sequence[str]]) -> list[Where]:
 
 def _norm_text(v) -> str:
     return re.sub(r"\s+", "", str(v))
+
+
+def fmt_value(v) -> str:
+    """A swept value for a tick, legend or title: numbers to 4 significant digits
+    (``1.9999999999999998`` -> ``2``), lists element-wise (``[0.5, 0.5]``), text as it is."""
+    if isinstance(v, (bool, np.bool_)):
+        return str(bool(v)).lower()
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        return f"{float(v):.4g}"
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return "[" + ", ".join(fmt_value(x) for x in v) + "]"
+    text = str(v)
+    if text.startswith("[") and text.endswith("]"):
+        vec = as_vector(text)
+        if vec is not None:
+            return fmt_value(list(vec))
+    return text
 
 
 def as_vector(v) -> Optional[tuple]:
@@ -234,8 +253,6 @@ def describe(where: Sequence[Where] | Sequence[str] | None) -> str:
     filters = [w if isinstance(w, Where) else parse_where([w])[0] for w in (where or ())]
     if not filters:
         return ""
-    from jaxtvfc.views.style import fmt_value
-
     return "where " + ", ".join(f"{w.key} {w.op} {fmt_value(w.value)}" for w in filters)
 
 

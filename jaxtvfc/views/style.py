@@ -45,6 +45,7 @@ __all__ = ["COLORMAPS", "MAX_WIDTH", "PALETTE", "STYLE_DIR", "agent_color", "app
            "resolve", "set_style", "styled", "tag_png", "tidy", "wrap"]
 
 import jaxtvfc
+from jaxtvfc.views.rows import fmt_value  # noqa: F401  (re-exported: the views' one value formatter)
 
 STYLE_DIR = Path(jaxtvfc.__file__).resolve().parent / "styles"
 """Where the shipped styles live (``jaxtvfc/styles``, package data)."""
@@ -144,29 +145,6 @@ def styled(fn: F) -> F:
 
 
 # --- text -----------------------------------------------------------------------------------------
-
-
-def fmt_value(v) -> str:
-    """A swept value for a tick, legend or title: numbers to 4 significant digits
-    (``1.9999999999999998`` -> ``2``), lists element-wise (``[0.5, 0.5]``), text as it is."""
-    import numpy as np
-
-    if isinstance(v, (bool, np.bool_)):
-        return str(bool(v)).lower()
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    if isinstance(v, (float, np.floating)):
-        return f"{float(v):.4g}"
-    if isinstance(v, (list, tuple, np.ndarray)):
-        return "[" + ", ".join(fmt_value(x) for x in v) + "]"
-    text = str(v)
-    if text.startswith("[") and text.endswith("]"):
-        from jaxtvfc.views.rows import as_vector
-
-        vec = as_vector(text)
-        if vec is not None:
-            return fmt_value(list(vec))
-    return text
 
 
 def wrap(text: str, width_in: float, fontsize: float = 8.0) -> str:
