@@ -30,7 +30,7 @@ from tests.helpers import tol
 
 MEMBER = "2d_cl_gain_iso"  # 2-D, cooperative localization and gain tuning: the attack-free twin is on
 B = 70  # past 64 variants: the chunk runs as 72 lanes (its twin's lanes padded too, tests/test_soa.py)
-SPLIT = 65  # chunks of 65 run as 72 lanes too (the same kernel): 65 variants, then 5 and 67 padding lanes
+SPLIT = 24  # chunks of at most 24: three equal calls of 24 lanes, the last holding variants 48-69 and 2 padding lanes
 CHUNK = 4  # chunks of 4 (another kernel): 2 twin groups each, the last 2 variants and 2 padding lanes
 VARY = ("attack_t_start", "kappa_f")
 KEY = jr.key(4)
@@ -109,8 +109,9 @@ def test_independent_keys_and_run_batch_equal_simulate():
 
 def test_independent_streams_do_not_depend_on_chunk_size_or_position():
     """Variant v's noise is a function of (master key, v, step): the same summaries bit for bit in
-    one chunk of 70 (2 padding lanes) and in chunks of 65 (variants 65-69 in lanes 0-4 of a chunk
-    of 67 padding lanes), and a variant moved to another position with its key keeps its numbers.
+    one chunk of 70 (2 padding lanes) and in chunks of at most 24 (three calls of 24 lanes:
+    variants 48-69 in lanes 0-21 of the last, then 2 padding lanes), and a variant moved to
+    another position with its key keeps its numbers.
     (Other lane counts: the 35 per device of ``tests/test_devices.py``.)"""
     whole, split = summary("independent", "vmap"), summary("independent", "vmap", SPLIT)
     assert_same(split, whole, f"chunks of {SPLIT}")
@@ -122,7 +123,7 @@ def test_independent_streams_do_not_depend_on_chunk_size_or_position():
 
 
 def test_second_chunk_and_call_do_not_recompile():
-    """Two chunks (the second padded from 5), then new numbers and a new key: the one kernel."""
+    """Three chunks (the last padded from 22), then new numbers and a new key: the one kernel."""
     summary("independent", "vmap", SPLIT)  # compiled (or reused) once
     before = engine.cache_size()
     p2 = batch()._replace(attack_t_start=batch().attack_t_start + tiny.DT, kappa_f=batch().kappa_f + 1.0)
@@ -132,6 +133,39 @@ def test_second_chunk_and_call_do_not_recompile():
     # the new numbers did run: variants 0 and 69 are simulate of their new Params with their keys
     for b in (0, B - 1):
         assert_row(r2, b, simulated(b, jr.fold_in(jr.key(5), b), p2), "new numbers")
+
+
+def test_a_chunked_run_makes_equal_calls(monkeypatch):
+    """``engine.run`` with chunks of at most 24 runs the 70 variants as three calls of 24 lanes."""
+    from jaxtvfc.engine import _run
+
+    widths = []
+    real = _run.chunk
+
+    def spy(spec, *args):
+        widths.append(spec.batch)
+        return real(spec, *args)
+
+    monkeypatch.setattr(_run, "chunk", spy)
+    got = engine.run(scenario().config, batch(), KEY, vary=VARY, noise="independent", engine="vmap",
+                     chunks=SPLIT).summary
+    assert widths == [24, 24, 24]
+    assert_same(got, summary("independent", "vmap", SPLIT), "the spied run")
+
+
+def test_calls_are_as_few_as_the_chunk_size_allows_and_equal():
+    """A batch runs in ``ceil(B / size)`` calls, no call over ``size`` variants, and the calls
+    equal: the padding is under one variant per call (chunks of 51 for 64 variants were two calls
+    of 51, 38 of the 102 lanes padding; now two of 32)."""
+    from jaxtvfc.engine._lanes import balanced_chunk
+
+    for size in (1, 2, 3, 7, 24, 35, 51, 64, 65, 69, 70, 500):
+        for n in (1, 2, 5, 64, B, 1000, 10_001):
+            per = balanced_chunk(n, size)
+            calls = -(-n // per)
+            assert per <= min(size, n) and calls == -(-n // min(size, n)), (n, size, per)
+            assert calls * per - n < calls, (n, size, per)
+    assert balanced_chunk(64, 51) == 32
 
 
 def test_callable_params_chunks_built_on_demand():

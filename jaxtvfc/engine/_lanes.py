@@ -9,7 +9,7 @@ number (tested).
 
 from __future__ import annotations
 
-__all__ = ["chunk_width", "stride_friendly", "twin_width"]
+__all__ = ["balanced_chunk", "chunk_width", "stride_friendly", "twin_width"]
 
 
 def stride_friendly(n: int, twos: int) -> int:
@@ -35,6 +35,21 @@ def stride_friendly(n: int, twos: int) -> int:
     while m % (2 ** (twos + 1)) == 0:
         m += 8
     return m
+
+
+def balanced_chunk(batch: int, size: int) -> int:
+    """Variants per compiled call when ``batch`` variants run in calls of at most ``size``: as
+    many calls as ``size`` needs, of equal size, so the last one is not mostly padding
+    (``ceil(batch / ceil(batch / size))``; every call runs one compiled kernel either way).
+
+    Measured (``docs/bench.md``, "Round 4, third pass"): the swarm kernel at N = 10,000 runs at
+    most 51 variants per call (:func:`jaxtvfc.engine._choice.swarm_lanes`), so 64 variants ran as
+    two calls of 51 lanes (102 lanes of work, 63 % of it real): 7.04e6 agent-steps/s against
+    1.08e7 for two calls of 32 lanes, one process side by side, the same summaries bit for bit.
+    """
+    size = max(1, min(int(size), int(batch)))
+    calls = -(-int(batch) // size)
+    return -(-int(batch) // calls)
 
 
 def chunk_width(chunk: int, n_devices: int) -> int:

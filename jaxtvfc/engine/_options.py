@@ -73,8 +73,10 @@ class Chunks:
     """How a batch is cut into compiled calls and placed on devices.
 
     Attributes:
-        size: variants per compiled call (the memory bound); the last chunk is padded so that
-            one compiled kernel serves every chunk. None: the whole batch in one call.
+        size: at most this many variants per compiled call (the memory bound). A batch runs in
+            as few calls as this allows, of equal size (:func:`~jaxtvfc.engine._lanes.balanced_chunk`),
+            the last one padded so that one compiled kernel serves every call. None: the whole
+            batch in one call.
         devices: devices to shard every chunk over (``jax.shard_map`` on a 1-D mesh over the
             batch; same numbers bit for bit). None: every local device when a chunk has at
             least :data:`~jaxtvfc.engine.SHARD_MIN_BATCH` variants and there are several, else

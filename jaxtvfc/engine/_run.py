@@ -26,7 +26,7 @@ from jaxtvfc.engine._batched import (
 )
 from jaxtvfc.engine._choice import choose_engine, engine_for, swarm_lanes
 from jaxtvfc.engine._kernels import chunk, trajectories
-from jaxtvfc.engine._lanes import chunk_width
+from jaxtvfc.engine._lanes import balanced_chunk, chunk_width
 from jaxtvfc.engine._noise import NoiseMode, as_noise
 from jaxtvfc.engine._options import Chunks, Engine, EngineError, Record, as_chunks, as_engine
 from jaxtvfc.engine._shard import shard_devices, sharded_chunk
@@ -153,6 +153,7 @@ def _run_trajectories(cfg: Config, params, key, B: int, size: int, noise: NoiseM
     if chk.devices is not None:
         raise EngineError("chunks.devices: trajectories (record.every > 0) run on the default device")
     keys = noise.variant_keys(key, B)
+    size = balanced_chunk(B, size)  # equal calls: the last one not mostly padding
     outs = []
     for start in range(0, B, size):
         stop = min(start + size, B)
@@ -170,6 +171,7 @@ def _run_summaries(cfg: Config, get: Callable[[int, int], Params], key, B: int, 
     kind = choose_engine(cfg, work=float(B) * cfg.n_agents * steps) if eng.kind is None else engine_for(cfg, eng.kind)
     if kind == "swarm":  # row blocks of at most swarm_lanes(cfg) lanes (measured, _choice.swarm_lanes)
         size = min(size, swarm_lanes(cfg))
+    size = balanced_chunk(B, size)  # equal calls: the last one not mostly padding
     first = get(0, min(size, B))
     batched = batched_mask(vary)
     devs = shard_devices(chk.devices, size)
