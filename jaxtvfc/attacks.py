@@ -188,7 +188,13 @@ def attack_free(params: Params) -> Params:
     shared computation in the batched kernel. Its GPS reading is the true position exactly
     (``x + 0 (x - x) = x``).
     """
-    return params._replace(**{f: jnp.full_like(getattr(params, f), v) for f, v in _NEUTRAL.items()})
+    return params._replace(**{f: _full_like(getattr(params, f), v) for f, v in _NEUTRAL.items()})
+
+
+def _full_like(x, v):
+    """``jnp.full_like``; host (NumPy) leaves stay host arrays, with no small program compiled
+    (a sweep chunk's Params are host arrays, ``jaxtvfc.sweep.pipeline.batched_params``)."""
+    return np.full_like(x, v) if isinstance(x, np.ndarray) else jnp.full_like(x, v)
 
 
 class AttackState(NamedTuple):

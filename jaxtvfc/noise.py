@@ -50,6 +50,7 @@ from typing import NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 import jax.random as jr
+import numpy as np
 from jax.typing import ArrayLike
 
 from jaxtvfc._types import AgentVector, Array, Float
@@ -61,6 +62,7 @@ __all__ = [
     "NoiseSample",
     "draw_noise",
     "draw_key",
+    "master_key",
     "noise_from_flat",
     "noise_size",
     "standard_normal",
@@ -94,6 +96,9 @@ def draw_key(key, draw: ArrayLike, variant: ArrayLike = 0):
     """
     import jax.extend.random as jexr
 
+    host = _host_draw_key(key, draw, variant)
+    if host is not None:
+        return host
     d, v = jnp.broadcast_arrays(jnp.asarray(draw, jnp.uint32), jnp.asarray(variant, jnp.uint32))
     data = jr.key_data(key)
     impl = jr.key_impl(key)
@@ -105,6 +110,53 @@ def draw_key(key, draw: ArrayLike, variant: ArrayLike = 0):
         return jr.wrap_key_data(one(v, d), impl=impl)
     out = jax.vmap(one)(v.reshape(-1), d.reshape(-1))
     return jr.wrap_key_data(out.reshape(d.shape + (2,)), impl=impl)
+
+
+def master_key(seed: int):
+    """``jr.key(seed)``, the sweep's master key, built on the host for ``0 <= seed < 2**31``
+    (its key data is ``(0, seed)`` in both precisions: no small program compiled; tested against
+    ``jr.key``); other seeds go to ``jr.key``."""
+    if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool) and 0 <= int(seed) < 2**31:
+        return jr.wrap_key_data(np.asarray([0, int(seed)], np.uint32), impl="threefry2x32")  # pyright: ignore[reportArgumentType]
+    return jr.key(seed)
+
+
+_ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
+_TRACER = jax.core.Tracer  # pyright: ignore[reportAttributeAccessIssue]
+
+
+def _threefry2x32(k0, k1, x0, x1):
+    """Threefry-2x32 (20 rounds) of uint32 counter words ``(x0, x1)`` under the key ``(k0, k1)``,
+    elementwise in NumPy: JAX's ``threefry_2x32`` (integer arithmetic, so the same bits; tested
+    against it and against an independent scalar reference, ``tests/test_noise.py``)."""
+    ks = (np.uint32(k0), np.uint32(k1), np.uint32(k0) ^ np.uint32(k1) ^ np.uint32(0x1BD11BDA))
+    x0, x1 = x0 + ks[0], x1 + ks[1]
+    for i in range(5):
+        for r in _ROTATIONS[i % 2]:
+            x0 = x0 + x1
+            x1 = (x1 << np.uint32(r)) | (x1 >> np.uint32(32 - r))
+            x1 = x1 ^ x0
+        x0 = x0 + ks[(i + 1) % 3]
+        x1 = x1 + ks[(i + 2) % 3] + np.uint32(i + 1)
+    return x0, x1
+
+
+def _host_draw_key(key, draw, variant):
+    """:func:`draw_key` on the host (NumPy) for a concrete threefry key and concrete indices in
+    ``[0, 2**32)``: no small program compiled per call; else None (then JAX computes it)."""
+    if any(isinstance(x, _TRACER) for x in (key, draw, variant)):
+        return None
+    if str(jr.key_impl(key)) != "threefry2x32" or jnp.ndim(key) != 0:
+        return None
+    d, v = np.asarray(draw), np.asarray(variant)
+    for a in (d, v):
+        if a.dtype.kind not in "iu" or (a.size and (a.min() < 0 or a.max() >= 2**32)):
+            return None
+    d, v = np.broadcast_arrays(d.astype(np.uint32), v.astype(np.uint32))
+    k0, k1 = np.asarray(jr.key_data(key), np.uint32)
+    with np.errstate(over="ignore"):
+        y0, y1 = _threefry2x32(k0, k1, v, d)
+    return jr.wrap_key_data(np.stack([y0, y1], axis=-1).astype(np.uint32), impl="threefry2x32")  # pyright: ignore[reportArgumentType]
 
 
 class NoiseSample(NamedTuple):

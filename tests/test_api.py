@@ -108,6 +108,7 @@ MODULE_ALL = {
         "NoiseSample",
         "draw_noise",
         "draw_key",
+        "master_key",
         "noise_from_flat",
         "noise_size",
         "standard_normal",

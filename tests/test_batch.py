@@ -198,7 +198,7 @@ class _Compiles:
 
 def test_chunk_preparation_compiles_no_small_programs():
     """The host-side steps before a kernel (padding a chunk's rows, a sweep chunk's Params, the
-    engine choice's op count) compile nothing: each small program compiled op by op cost the first
+    engine choice's op count, the noise keys, the twin's attack-free Params) compile nothing: each small program compiled op by op cost the first
     chunk of a sweep about 2 s of its compile time (measured, docs/bench.md)."""
     from jaxtvfc.engine import _batched, _choice
     from jaxtvfc.params import Params
@@ -225,3 +225,11 @@ def test_chunk_preparation_compiles_no_small_programs():
     with _Compiles() as c:
         assert _choice.step_element_ops(cfg) > 0
     assert c.n == 0
+    # a sweep chunk's keys (master key, per-row keys) and the twin's neutral attack fields
+    from jaxtvfc import attacks, noise
+
+    with _Compiles() as c:
+        keys = noise.draw_key(noise.master_key(3), np.arange(5), np.arange(5) * 7)
+        free = attacks.attack_free(host)
+    assert c.n == 0
+    assert keys.shape == (5,) and isinstance(free.attack_bias, np.ndarray)

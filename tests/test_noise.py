@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
+import pytest
 
 import jaxtvfc
 from jaxtvfc import attacks, engine, noise, sensors, trajectories
@@ -116,6 +117,25 @@ def _threefry2x32(key, x0, x1):
         x[0] = (x[0] + ks[(i + 1) % 3]) & m
         x[1] = (x[1] + ks[(i + 2) % 3] + i + 1) & m
     return np.array(x, np.uint32)
+
+
+def test_host_keys_are_jaxs_keys_bit_for_bit():
+    """Concrete keys and indices are hashed on the host (NumPy, no compiled program): the same key
+    data as the traced path (the same call under ``jit``) for many keys, draws and variants
+    (indices up to 2**32 - 1), and ``master_key(s)`` is ``jr.key(s)``'s data; a traced call still
+    takes JAX's path."""
+    for seed in (0, 1, 5, 12345, 2**31 - 1):
+        np.testing.assert_array_equal(jr.key_data(noise.master_key(seed)), jr.key_data(jr.key(seed)))
+        master = jr.key(seed)
+        d = np.arange(200, dtype=np.int64)
+        v = (d * 2654435761) % 2**32  # the whole uint32 range of variants
+        host = noise.draw_key(master, d, v)
+        traced = jax.jit(noise.draw_key)(master, jnp.asarray(d, jnp.uint32), jnp.asarray(v, jnp.uint32))
+        np.testing.assert_array_equal(jr.key_data(host), jr.key_data(traced))
+        np.testing.assert_array_equal(jr.key_data(noise.draw_key(master, 2**32 - 1, 2**32 - 1)),
+                                      _threefry2x32(np.asarray(jr.key_data(master), np.uint32), 2**32 - 1, 2**32 - 1))
+    with pytest.raises(OverflowError):  # past the counter's range: JAX's own error, as before
+        noise.draw_key(jr.key(0), 2**32)
 
 
 def test_batch_engine_draws_with_the_draw_key_rule():

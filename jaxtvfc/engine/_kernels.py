@@ -33,6 +33,7 @@ from typing import Optional
 import jax
 import jax.numpy as jnp
 import jax.tree_util as jtu
+import numpy as np
 from jax import lax
 
 from jaxtvfc import attacks
@@ -70,10 +71,9 @@ def _twin_lanes(spec: Kernel, params: Params, twin_params: Params, pe, G: int, P
     attack fields neutral constants, every leaf shared by both parts one element), padded by P."""
     batch = spec.batch
     te = _elements_of(twin_params, Params(*spec.twin_batched))
-    shapes = jtu.tree_map(lambda x, v: jnp.zeros(x.shape[:-1] if v else x.shape, x.dtype),
+    shapes = jtu.tree_map(lambda x, v: np.zeros(x.shape[:-1] if v else x.shape, x.dtype),
                           twin_params, Params(*spec.twin_batched))
-    with jax.ensure_compile_time_eval():
-        free = attacks.attack_free(shapes)
+    free = attacks.attack_free(shapes)  # host constants: no small program compiled
     te = Params._make([
         _soa.constant(getattr(free, f)) if f in attacks.ATTACK_FIELDS
         else (pa if not (v or tv) else ta)

@@ -93,7 +93,25 @@ _NP_BOOL = {_P.and_p: np.logical_and, _P.or_p: np.logical_or, _P.not_p: np.logic
 
 def _numpy_const(prim: Primitive, params, vals: list, out_dtype):
     """The value of an elementwise primitive on NumPy 0-d constants, or None where NumPy is not
-    known to give XLA's bits (then the primitive is evaluated eagerly)."""
+    known to give XLA's bits (then the primitive is evaluated eagerly).
+
+    Subnormal floats, in or out, are left to XLA: its CPU code flushes them to zero (measured:
+    float32 ``1.5 / 3e38`` is 0 in XLA, 5.0e-39 in NumPy; ``tests/test_soa_constants.py``)."""
+    if any(_subnormal(v) for v in vals):
+        return None
+    r = _numpy_const_rule(prim, params, vals, out_dtype)
+    return None if r is None or _subnormal(r) else r
+
+
+def _subnormal(x) -> bool:
+    x = np.asarray(x)
+    if x.dtype.kind != "f":
+        return False
+    a = np.abs(x)
+    return bool(np.any((a > 0) & (a < np.finfo(x.dtype).tiny)))
+
+
+def _numpy_const_rule(prim: Primitive, params, vals: list, out_dtype):
     dts = {np.asarray(v).dtype for v in vals}
     is_float = all(np.issubdtype(d, np.floating) for d in dts)
     with np.errstate(all="ignore"):
@@ -108,7 +126,44 @@ def _numpy_const(prim: Primitive, params, vals: list, out_dtype):
         if prim is _P.convert_element_type_p and np.issubdtype(np.dtype(out_dtype), np.floating) and (
                 is_float or dts <= {np.dtype(np.bool_), np.dtype(np.int32), np.dtype(np.int64)}):
             return np.asarray(vals[0]).astype(out_dtype)
+        if prim is _P.convert_element_type_p and dts == {np.dtype(np.bool_)}:  # 0 / 1 in any dtype
+            return np.asarray(vals[0]).astype(out_dtype)
+        if prim in _NP_INT and len(dts) == 1 and np.issubdtype(next(iter(dts)), np.integer):
+            # two's complement: wraps as XLA does
+            return np.asarray(_NP_INT[prim](*[np.asarray(v) for v in vals], dtype=out_dtype))
+        if prim is _P.is_finite_p and is_float:
+            return np.asarray(np.isfinite(vals[0]), np.bool_)
+        if prim in _NP_MINMAX and is_float and _minmax_exact(*vals):
+            return np.asarray(_NP_MINMAX[prim](*vals), out_dtype)
+        if prim is _P.integer_pow_p and is_float and int(params["y"]) > 0:
+            return np.asarray(_integer_pow(np.asarray(vals[0]), int(params["y"])), out_dtype)
     return None
+
+
+_NP_INT = {_P.add_p: np.add, _P.sub_p: np.subtract, _P.mul_p: np.multiply}
+_NP_MINMAX = {_P.max_p: np.maximum, _P.min_p: np.minimum}
+
+
+def _minmax_exact(a, b) -> bool:
+    """NumPy's ``maximum`` / ``minimum`` give XLA's bits: no NaN, and no pair of zeros of opposite
+    signs (XLA's ``max(0.0, -0.0)`` is ``0.0``, NumPy's ``-0.0``)."""
+    a, b = np.asarray(a), np.asarray(b)
+    if np.isnan(a).any() or np.isnan(b).any():
+        return False
+    return not np.any((a == 0) & (b == 0) & (np.signbit(a) != np.signbit(b)))
+
+
+def _integer_pow(x: np.ndarray, y: int) -> Any:
+    """``x ** y`` (``y >= 1``) by the products XLA's lowering of ``integer_pow`` makes (binary
+    exponentiation, JAX's ``lax._integer_pow``), so the same roundings."""
+    acc = None
+    while y > 0:
+        if y & 1:
+            acc = x if acc is None else np.multiply(acc, x)
+        y >>= 1
+        if y > 0:
+            x = np.multiply(x, x)
+    return acc
 
 
 def _const_bind(prim, params, vals: list, out_dtype) -> np.ndarray:
@@ -151,7 +206,26 @@ def _numpy_structural(prim: Primitive, params, args: list):
         return [a[tuple(slice(st, st + z) for st, z in zip(starts, sizes))]]
     if prim is _P.copy_p:
         return [a]
+    if prim is lax.stack_p:
+        return [np.stack([np.asarray(x) for x in args], axis=params["axis"])]
+    if prim is _P.gather_p:
+        return _numpy_take(a, np.asarray(args[1]), params)
     return None
+
+
+def _numpy_take(a: np.ndarray, idx: np.ndarray, params):
+    """A gather that takes whole rows of the leading axis at constant in-range indices
+    (``x[i]`` with an index array ``i``, the rows in the trailing axes), else None."""
+    dn = params["dimension_numbers"]
+    if (idx.ndim < 1 or idx.shape[-1] != 1 or a.ndim < 1 or tuple(dn.collapsed_slice_dims) != (0,)
+            or tuple(dn.start_index_map) != (0,) or tuple(dn.operand_batching_dims)
+            or tuple(dn.start_indices_batching_dims) or tuple(params["slice_sizes"]) != (1,) + a.shape[1:]
+            or tuple(dn.offset_dims) != tuple(range(idx.ndim - 1, idx.ndim - 2 + a.ndim))):
+        return None
+    rows = idx[..., 0]
+    if not np.issubdtype(rows.dtype, np.integer) or rows.size == 0 or rows.min() < 0 or rows.max() >= a.shape[0]:
+        return None  # out-of-range indices follow the gather's mode: XLA's own rule
+    return [a[rows]]
 _DYNAMIC: frozenset[Primitive] = frozenset([
     _P.gather_p, _P.scatter_p, _P.scatter_add_p, _P.scatter_mul_p, _P.scatter_min_p, _P.scatter_max_p,
     _P.dynamic_slice_p, _P.dynamic_update_slice_p,

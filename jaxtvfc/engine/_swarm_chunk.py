@@ -80,9 +80,8 @@ def _lane_params(cfg: Config, params: Params, twin_params: Params, batched: tupl
     if not G:
         return pe, pe
     te = Params._make([_sw.to_rows(x, b, G, rows) for x, b in zip(twin_params, twin_batched)])
-    shapes = jtu.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), _shapes(twin_params, Params(*twin_batched)))
-    with jax.ensure_compile_time_eval():
-        free = attacks.attack_free(shapes)
+    shapes = jtu.tree_map(lambda s: np.zeros(s.shape, s.dtype), _shapes(twin_params, Params(*twin_batched)))
+    free = attacks.attack_free(shapes)  # host constants: no small program compiled
     te = Params._make([
         _sw.to_rows(np.asarray(getattr(free, f)), False, G, rows) if f in attacks.ATTACK_FIELDS
         else (pa if not (v or tv) else ta)

@@ -135,13 +135,12 @@ def _pad(a: np.ndarray, n: int) -> np.ndarray:
 
 def row_keys(spec: SweepSpec, draws, variants):
     """The noise key of each row (one key per row, also under ``common`` noise: :math:`k_d`)."""
-    import jax.random as jr
 
-    from jaxtvfc.noise import draw_key
+    from jaxtvfc.noise import draw_key, master_key
 
     if spec.noise == "common":
-        return draw_key(jr.key(spec.seed), np.asarray(draws))
-    return draw_key(jr.key(spec.seed), np.asarray(draws), np.asarray(variants))
+        return draw_key(master_key(spec.seed), np.asarray(draws))
+    return draw_key(master_key(spec.seed), np.asarray(draws), np.asarray(variants))
 
 
 def row_inputs(ctx: SweepContext, g: Group, local, draws, size: Optional[int] = None, *,
@@ -158,9 +157,8 @@ def row_inputs(ctx: SweepContext, g: Group, local, draws, size: Optional[int] = 
         one_key: ``common`` noise and a single draw: one key :math:`k_d` for every row (else one
             key per row, :func:`row_keys`).
     """
-    import jax.random as jr
 
-    from jaxtvfc.noise import draw_key
+    from jaxtvfc.noise import draw_key, master_key
 
     spec = ctx.spec
     local, draws = np.asarray(local, np.int64), np.asarray(draws, np.int64)
@@ -171,7 +169,7 @@ def row_inputs(ctx: SweepContext, g: Group, local, draws, size: Optional[int] = 
     leaves = {n: (a[padded] if n in g.varying else a) for n, a in host.items()}
     if one_key:
         (d,) = np.unique(draws)
-        key = draw_key(jr.key(spec.seed), int(d))
+        key = draw_key(master_key(spec.seed), int(d))
     else:
         key = row_keys(spec, _pad(draws, K), _pad(variants, K))
     return ChunkInputs(g, K, padded, variants, draws, leaves, key, spec.noise)
