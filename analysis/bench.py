@@ -68,12 +68,12 @@ from jaxtvfc.analysis.bench_timing import (
 
 __all__ = [
     "BATCH_SIZES", "BEFORE", "CHECKS", "COMPILE_EVENTS", "DEFAULT_OUT", "DEVICE_OUT", "ENGINE_CASES", "HEADLINE_MODE",
-    "MAX_BATCH", "METRIC_LISTS", "PAPER_METRICS", "PRESETS", "QUICK_OUT", "SECTIONS", "SPEC", "TARGETS", "YARDSTICK",
-    "YARDSTICK_ARGS", "Bench", "CompileClock", "Section", "check_preset", "checks", "chunk_params",
+    "MAX_BATCH", "METRIC_LISTS", "PAPER_METRICS", "PRESETS", "QUICK_OUT", "RUN_FIRST", "SECTIONS", "SPEC", "TARGETS",
+    "YARDSTICK", "YARDSTICK_ARGS", "Bench", "CompileClock", "Section", "check_preset", "checks", "chunk_params",
     "describe_machine", "device_note", "engine_rate", "find_yardstick", "headline_group", "hlo_inventory",
     "kernel_rate", "main", "measure_yardstick", "metric_list", "noise_keys", "one_core", "plan_batch_sizes",
-    "precision", "report", "run", "section", "step_attribution", "table_lines", "targets", "timed", "twin_groups",
-    "update_sections", "workload_document", "workload_plan",
+    "precision", "report", "run", "run_order", "section", "step_attribution", "table_lines", "targets", "timed",
+    "twin_groups", "update_sections", "workload_document", "workload_plan",
 ]
 
 DEFAULT_OUT = "results/bench"
@@ -128,7 +128,7 @@ def run(out, preset: str = "full", log=print, max_batch: Optional[int] = None, y
         b.note("batch", line)
     log(f"jaxtvfc bench ({preset}): {machine['cpu']}, {machine['cores']} cores, JAX {machine['jax']}, "
         f"{machine['device_note']}")
-    for s in SECTIONS:
+    for s in run_order(SECTIONS):
         if sections is not None and s.name not in sections:
             continue
         log(f"{s.name}:")
@@ -139,6 +139,19 @@ def run(out, preset: str = "full", log=print, max_batch: Optional[int] = None, y
     log("")
     log(text)
     return data
+
+
+RUN_FIRST = ("headline", "yardstick")
+"""Sections measured first, in this order, the others after them in :data:`SECTIONS`' order (the
+report keeps that order). The targets' ratio divides the headline's rate by the yardstick's, and
+this VM's speed drifts by tens of percent within an hour (``docs/bench.md``, round 4): measured
+one after the other, the two rates are a minute apart rather than ten."""
+
+
+def run_order(sections: Sequence) -> list:
+    """``sections`` with :data:`RUN_FIRST` first."""
+    first = [s for name in RUN_FIRST for s in sections if s.name == name]
+    return first + [s for s in sections if s.name not in RUN_FIRST]
 
 
 def update_sections(out, names: Sequence[str], log=print) -> str:

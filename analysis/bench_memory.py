@@ -15,6 +15,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from jaxtvfc import io
 from jaxtvfc.analysis.bench_core import Bench, section
 
 _RSS_SCRIPT = r"""
@@ -87,10 +88,32 @@ def _cli_peak(argv: list, cwd=None, timeout: int = 1800) -> tuple[int, int, floa
     return int(code), int(peak), wall, r.stderr.strip()[-300:]
 
 
+PROVENANCE = ("started", "finished", "written", "git", "host", "versions", "compilation_cache", "cpu_count",
+              "load_avg")
+"""Keys of a run's manifest (``run_info.json``) that record when, where and by which commit it ran
+rather than what it computed; with every ``*_s`` timing, they are left out when a regenerated
+manifest is compared with the committed one (every other key, e.g. the paper's growth fit,
+must match)."""
+
+
+def _manifest_content(path: Path):
+    doc = json.loads(path.read_text())
+    return {k: v for k, v in doc.items() if k not in PROVENANCE and not k.endswith("_s")}
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    if not a.is_file():
+        return False
+    if b.name == io.MANIFEST:
+        return _manifest_content(a) == _manifest_content(b)
+    return a.read_bytes() == b.read_bytes()
+
+
 def _same_files(a: Path, b: Path) -> tuple[int, list]:
-    """``(files compared, names that differ or are missing)`` of every file of ``b`` against ``a``."""
+    """``(files compared, names that differ or are missing)`` of every file of ``b`` against ``a``:
+    byte for byte, manifests by their content (:data:`PROVENANCE` and timings left out)."""
     names = sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
-    differ = [str(n) for n in names if not (a / n).is_file() or (a / n).read_bytes() != (b / n).read_bytes()]
+    differ = [str(n) for n in names if not _same_file(a / n, b / n)]
     return len(names), differ
 
 
@@ -147,8 +170,6 @@ def _scale_reverse(b: Bench) -> list:
 
 def _scale_cli(b: Bench, tmp: Path) -> list:
     """The 100,000-variant study's dry run, and the full paper against the committed results."""
-    from jaxtvfc import io
-
     rows = []
     code, peak, wall, err = _cli_peak(["sweep", io.sweeps_dir() / "studies" / "grid_100k.toml", "--dry-run",
                                        "--no-time", "--out", tmp / "grid_100k"])
@@ -165,7 +186,8 @@ def _scale_cli(b: Bench, tmp: Path) -> list:
     elif committed.is_dir():
         n, differ = _same_files(tmp / "paper", committed)
         rows.append(dict(check="paper_full", measured=len(differ), unit="files differing",
-                         detail=f"{n} committed files compared; peak {peak / 2**20:.0f} MiB"
+                         detail=f"{n} committed files compared, {io.MANIFEST} without its provenance and timings; "
+                                f"peak {peak / 2**20:.0f} MiB"
                          + (f"; differ: {', '.join(differ[:5])}" if differ else ""), wall_s=wall))
         b.log(f"  full paper: {wall:.0f} s, peak {peak / 2**20:.0f} MiB, {len(differ)} of {n} files differ")
     else:

@@ -191,7 +191,7 @@ def report(b: Bench, wall: float) -> str:
     """The Markdown report of a finished run."""
     L = [f"# jaxtvfc benchmark ({b.preset} preset)", ""]
     L += machine_lines(b.machine)
-    L += ["", f"Whole benchmark: {wall:.0f} s (sections: "
+    L += ["", f"Whole benchmark: {wall:.0f} s (sections, in the order they ran: "
           + ", ".join(f"{k} {v:.0f} s" for k, v in b.wall.items()) + "). Rates are agent-steps/s = "
           "variants x agents x steps / wall time, compile excluded (reported on its own); variants/s "
           "counts complete 60 s runs. Rows beside the headline run fewer steps (column `n_steps`): the "

@@ -253,6 +253,15 @@ def test_section_registry_takes_a_new_section():
         bench.SECTIONS[:] = [s for s in bench.SECTIONS if s.name != "extra"]
 
 
+def test_the_yardstick_runs_right_after_the_headline():
+    """The targets' ratio is measured a minute apart, not at the two ends of the run; the other
+    sections keep the registry's order."""
+    order = [s.name for s in bench.run_order(bench.SECTIONS)]
+    assert order[:2] == ["headline", "yardstick"]
+    rest = [s.name for s in bench.SECTIONS if s.name not in ("headline", "yardstick")]
+    assert order[2:] == rest and sorted(order) == sorted(s.name for s in bench.SECTIONS)
+
+
 def test_hlo_inventory_counts_elementwise_arithmetic():
     import jax.numpy as jnp
 
@@ -429,3 +438,26 @@ def test_rows_beside_the_headline_run_the_sweeps_metric_groups(monkeypatch, metr
     assert seen == [want, want]
     assert want == {"paper": ("core", "restoration"), "study": ("core", "detection", "restoration", "window"),
                     "every": metrics_mod.ALL_GROUPS}[metrics]
+
+
+def test_regenerated_manifest_is_compared_by_its_content(tmp_path):
+    """The full-paper check compares files byte for byte, but a run manifest by what it computed:
+    its times, host and commit may differ (they always do), its numbers may not."""
+    import json
+
+    from jaxtvfc import io
+    from jaxtvfc.analysis import bench_memory
+
+    committed, fresh = tmp_path / "committed", tmp_path / "fresh"
+    for d in (committed, fresh):
+        d.mkdir()
+        (d / "table.csv").write_text("a,b\n1,2\n")
+    doc = dict(command="paper", seeds=32, growth_fit=dict(mean=8.75), started="t0", wall_s=71.4,
+               git=dict(commit="abc"), load_avg=[1.0, 1.0, 1.0])
+    (committed / io.MANIFEST).write_text(json.dumps(doc))
+    (fresh / io.MANIFEST).write_text(json.dumps(dict(doc, started="t1", wall_s=60.0, git=dict(commit="def"))))
+    assert bench_memory._same_files(fresh, committed) == (2, [])
+    (fresh / io.MANIFEST).write_text(json.dumps(dict(doc, growth_fit=dict(mean=8.76))))
+    assert bench_memory._same_files(fresh, committed) == (2, [io.MANIFEST])
+    (fresh / "table.csv").write_text("a,b\n1,3\n")
+    assert bench_memory._same_files(fresh, committed)[1] == [io.MANIFEST, "table.csv"]

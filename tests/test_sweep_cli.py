@@ -98,7 +98,7 @@ def swept(files):
 
 def test_sweep_command_writes_the_run_directory(swept, files):
     out, r = swept
-    # The final line states the real chunk sizes (12 runs: one draw), not the budget's 16,384.
+    # The final line states the real chunk sizes (12 runs: one draw), not the budget's 4,096.
     assert re.fullmatch(rf"spec: 24 rows \(2 chunk\(s\) run, 0 already done; chunks of 12 runs\) in [\d.]+ s -> "
                         rf"{re.escape(str(out / 'table.parquet'))}\n", r.stdout), r.stdout
     # Not a terminal: no bar, one progress line at the start and one per chunk (issue 20 item 7).
@@ -140,7 +140,7 @@ def test_dry_run_measures_on_the_sweeps_own_kernel(swept, files):
     r = run_cli("sweep", files / "spec.toml", "--dry-run")
     assert r.returncode == 0, r.stderr
     for phrase in ("variants: 12 x 2 draw(s) = 24 runs, noise common, seed 0", "structure groups: 1",
-                   "chunks: 2 of at most 16384 runs (memory budget", "memory: ~",
+                   "chunks: 2 of at most 4096 runs (memory budget", "memory: ~",
                    "      0        12  6  none        100     12       2  attack_bias, kappa_f, kappa_g, kappa_g_max\n",
                    f"work: {24 * 6 * 100:.3g} agent-steps\n", "time: ~", "agent-steps/s on group 0 with a short "
                    "warm run of 12 runs"):

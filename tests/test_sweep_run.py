@@ -328,10 +328,10 @@ def test_chunk_plan_rows_and_draw_boundaries(specs):
 def test_chunk_size_from_the_memory_budget(specs):
     pl = plan(load_spec(specs["modes"]))
     assert run.choose_chunk_size(pl, 64 * 2**30) == run.MAX_CHUNK
-    # Independent noise: the twin is per variant, two closed loops per variant.
+    # Independent noise: the twin is per variant, two closed loops per variant: its own cap.
     ind = plan(load_spec(specs["independent"]))
     assert any(g.config.reference_twin for g in ind.groups)
-    assert run.choose_chunk_size(ind, 64 * 2**30) == run.max_chunk(ind) == run.MAX_CHUNK // 2
+    assert run.choose_chunk_size(ind, 64 * 2**30) == run.max_chunk(ind) == run.TWIN_CHUNK < run.MAX_CHUNK
     fixed = run.estimate_memory(pl, 0)
     per_row = run.estimate_memory(pl, 1) - fixed
     small = run.choose_chunk_size(pl, fixed + 30 * per_row)

@@ -25,9 +25,9 @@ executor (so neither does the table, tested bit for bit):
 
 Chunk size: ``chunk_size`` (``--chunk-size``) or the largest that fits a memory budget
 (``--memory``, default half the machine's available memory; :func:`estimate_memory`), capped at
-:data:`MAX_CHUNK` closed loops (:func:`max_chunk`: half as many variants under independent noise,
-whose twins are per variant) so that a chunk takes seconds to a minute (resume and Ctrl-C
-granularity).
+:data:`MAX_CHUNK` variants (:data:`TWIN_CHUNK` under independent noise, whose twins are per
+variant; :func:`max_chunk`), the sizes measured fastest on this 2-core CPU; a chunk takes seconds
+(resume and Ctrl-C granularity).
 
 Executors: ``local`` runs the chunks here, one at a time, each sharded over ``devices`` (local
 JAX devices; by default every local device once a chunk is large enough,
@@ -61,6 +61,7 @@ from jaxtvfc.sweep.spec import SweepSpec
 
 __all__ = [
     "MAX_CHUNK",
+    "TWIN_CHUNK",
     "Interrupted",
     "SweepContext",
     "SweepResult",
@@ -80,12 +81,21 @@ __all__ = [
     "TableRun",
 ]
 
-MAX_CHUNK = 16384
-"""Largest default chunk (closed loops: :func:`max_chunk`). The scalarized kernel's throughput
-grows up to about here (N = 6, ``cl_gain``, float64, 2 host devices, ``jaxtvfc bench`` of
-2026-12-15 17:03 UTC: 2.47e7 agent-steps/s at 1,000 variants per chunk, 3.42e7 at 10,000, 3.34e7
-at 16,384: the per-step dispatch of its fused loops is amortized over the chunk), and a chunk of
-N = 6, 60 s runs still takes well under a minute (resume and Ctrl-C granularity)."""
+MAX_CHUNK = 4096
+"""Largest default chunk (closed loops: :func:`max_chunk`). Measured side by side (the bench's
+headline group ``cl_gain``, N = 6, the paper's three metrics, common noise, 2 host devices,
+512-bit vectors, one process, sizes in alternating order, 2026-12-24; agent-steps/s, best of
+two): float64 1,024: 6.97e7, 2,048: 8.31e7, 3,072: 8.94e7, **4,096: 9.15e7**, 6,144: 8.29e7,
+8,192: 8.69e7, 10,240: 7.33e7, 16,384: 6.82e7; float32 2,048: 1.65e8, **4,096: 1.89e8**, 8,192:
+1.87e8, 16,384: 1.74e8. Below about 4,096 the per-step dispatch of the fused loops is not
+amortized; above it a step's vectors no longer stay in the cache (the cap was 16,384 until then,
+measured on an earlier kernel that kept every metric group). A chunk of N = 6, 60 s runs takes a
+few seconds (resume and Ctrl-C granularity)."""
+
+TWIN_CHUNK = 1024
+"""Largest default chunk when every variant runs its own attack-free twin (per-variant noise):
+measured as :data:`MAX_CHUNK` (``noise = "independent"``, float64, best of two): 512: 1.92e7,
+**1,024: 2.1e7**, 1,536: 1.76e7, 2,048: 1.78e7, 4,096: 1.76e7, 8,192: 1.61e7 agent-steps/s."""
 
 _BASE_BYTES = 768 * 2**20  # JAX runtime, compiled kernels and the plan (measured ~500 MiB)
 _STATE_FACTOR = 4  # scan carry (in and out), step temporaries: measured ~1x the state; 4x is safe
@@ -187,12 +197,11 @@ def choose_chunk_size(pl: Plan, budget: int, n_devices: int = 1) -> int:
 
 
 def max_chunk(pl: Plan) -> int:
-    """The default chunk cap: :data:`MAX_CHUNK` closed loops per chunk. Under independent noise
-    each variant runs its own attack-free twin (two closed loops), so half as many variants:
-    measured on this 2-core EPYC (``cl_gain``, float64, 2 devices), 1.04e7 agent-steps/s at
-    8,192 variants per chunk, 8.95e6 at 16,384 (the kernel's vectors no longer fit the cache)."""
+    """The default chunk cap: :data:`MAX_CHUNK` variants per chunk, or :data:`TWIN_CHUNK` under
+    per-variant noise, where each variant runs its own attack-free twin (two closed loops per
+    variant, and the per-variant draws)."""
     twins = pl.spec.noise != "common" and any(g.config.reference_twin for g in pl.groups)
-    return MAX_CHUNK // 2 if twins else MAX_CHUNK
+    return TWIN_CHUNK if twins else MAX_CHUNK
 
 
 def _fmt_time(s) -> str:
