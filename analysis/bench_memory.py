@@ -97,8 +97,14 @@ must match)."""
 
 
 def _manifest_content(path: Path):
-    doc = json.loads(path.read_text())
-    return {k: v for k, v in doc.items() if k not in PROVENANCE and not k.endswith("_s")}
+    """A manifest without :data:`PROVENANCE` and timings (``*_s``), at every depth (the paper's
+    ``groups`` carry their own ``wall_s``)."""
+    def strip(x):
+        if isinstance(x, dict):
+            return {k: strip(v) for k, v in x.items() if k not in PROVENANCE and not k.endswith("_s")}
+        return [strip(v) for v in x] if isinstance(x, list) else x
+
+    return strip(json.loads(path.read_text()))
 
 
 def _same_file(a: Path, b: Path) -> bool:

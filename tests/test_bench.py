@@ -453,9 +453,14 @@ def test_regenerated_manifest_is_compared_by_its_content(tmp_path):
         d.mkdir()
         (d / "table.csv").write_text("a,b\n1,2\n")
     doc = dict(command="paper", seeds=32, growth_fit=dict(mean=8.75), started="t0", wall_s=71.4,
-               git=dict(commit="abc"), load_avg=[1.0, 1.0, 1.0])
+               git=dict(commit="abc"), load_avg=[1.0, 1.0, 1.0], groups=[dict(batch=69, wall_s=14.1)])
     (committed / io.MANIFEST).write_text(json.dumps(doc))
-    (fresh / io.MANIFEST).write_text(json.dumps(dict(doc, started="t1", wall_s=60.0, git=dict(commit="def"))))
+    (fresh / io.MANIFEST).write_text(json.dumps(dict(doc, started="t1", wall_s=60.0, git=dict(commit="def"),
+                                                     groups=[dict(batch=69, wall_s=15.6)])))
+    assert bench_memory._same_files(fresh, committed) == (2, [])
+    (fresh / io.MANIFEST).write_text(json.dumps(dict(doc, groups=[dict(batch=70, wall_s=14.1)])))
+    assert bench_memory._same_files(fresh, committed) == (2, [io.MANIFEST])
+    (fresh / io.MANIFEST).write_text(json.dumps(doc))
     assert bench_memory._same_files(fresh, committed) == (2, [])
     (fresh / io.MANIFEST).write_text(json.dumps(dict(doc, growth_fit=dict(mean=8.76))))
     assert bench_memory._same_files(fresh, committed) == (2, [io.MANIFEST])
