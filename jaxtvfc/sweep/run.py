@@ -82,20 +82,23 @@ __all__ = [
 ]
 
 MAX_CHUNK = 4096
-"""Largest default chunk (closed loops: :func:`max_chunk`). Measured side by side (the bench's
+"""Largest default chunk (variants: :func:`max_chunk`). Measured side by side (the bench's
 headline group ``cl_gain``, N = 6, the paper's three metrics, common noise, 2 host devices,
-512-bit vectors, one process, sizes in alternating order, 2026-12-24; agent-steps/s, best of
-two): float64 1,024: 6.97e7, 2,048: 8.31e7, 3,072: 8.94e7, **4,096: 9.15e7**, 6,144: 8.29e7,
-8,192: 8.69e7, 10,240: 7.33e7, 16,384: 6.82e7; float32 2,048: 1.65e8, **4,096: 1.89e8**, 8,192:
-1.87e8, 16,384: 1.74e8. Below about 4,096 the per-step dispatch of the fused loops is not
-amortized; above it a step's vectors no longer stay in the cache (the cap was 16,384 until then,
-measured on an earlier kernel that kept every metric group). A chunk of N = 6, 60 s runs takes a
-few seconds (resume and Ctrl-C granularity)."""
+512-bit vectors; one process per scan, each size twice, the second pass in reverse order; best of
+two, agent-steps/s; 2026-12-24), float64, three scans: 4,096 / 8,192 / 10,240 / 16,384: 9.27e7 /
+8.69e7 / 7.33e7 / 7.2e7; 1,024 / 2,048 / 4,096 / 16,384: 6.97e7 / 8.31e7 / 9.07e7 / 6.82e7;
+3,072 / 4,096 / 6,144: 8.94e7 / 9.15e7 / 8.29e7; float32, one scan: 2,048 / 4,096 / 8,192 /
+16,384: 1.65e8 / 1.89e8 / 1.87e8 / 1.74e8. So 4,096 runs 1.29-1.33x 16,384 in float64 and 1.09x
+in float32. Below it the per-step dispatch of the fused loops is not amortized; above it a step's
+vectors no longer stay in the cache (the cap was 16,384 until then, measured on an earlier kernel
+that kept every metric group). A chunk of N = 6, 60 s runs takes a few seconds (resume and
+Ctrl-C granularity)."""
 
 TWIN_CHUNK = 1024
 """Largest default chunk when every variant runs its own attack-free twin (per-variant noise):
-measured as :data:`MAX_CHUNK` (``noise = "independent"``, float64, best of two): 512: 1.92e7,
-**1,024: 2.1e7**, 1,536: 1.76e7, 2,048: 1.78e7, 4,096: 1.76e7, 8,192: 1.61e7 agent-steps/s."""
+measured as :data:`MAX_CHUNK` (``noise = "independent"``, float64), two scans: 1,024 / 2,048 /
+4,096 / 8,192: 2.07e7 / 1.78e7 / 1.76e7 / 1.61e7; 512 / 1,024 / 1,536: 1.92e7 / 2.1e7 / 1.76e7
+agent-steps/s (1,024 is 1.29x the former cap of 8,192)."""
 
 _BASE_BYTES = 768 * 2**20  # JAX runtime, compiled kernels and the plan (measured ~500 MiB)
 _STATE_FACTOR = 4  # scan carry (in and out), step temporaries: measured ~1x the state; 4x is safe
