@@ -125,17 +125,22 @@ _ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
 _TRACER = jax.core.Tracer  # pyright: ignore[reportAttributeAccessIssue]
 
 
-def _threefry2x32(k0, k1, x0, x1):
-    """Threefry-2x32 (20 rounds) of uint32 counter words ``(x0, x1)`` under the key ``(k0, k1)``,
-    elementwise in NumPy: JAX's ``threefry_2x32`` (integer arithmetic, so the same bits; tested
-    against it and against an independent scalar reference, ``tests/test_noise.py``)."""
-    ks = (np.uint32(k0), np.uint32(k1), np.uint32(k0) ^ np.uint32(k1) ^ np.uint32(0x1BD11BDA))
+def threefry2x32_words(k0, k1, x0, x1):
+    """Threefry-2x32, 20 rounds (Salmon et al., SC'11): JAX's counter hash, written out.
+
+    The very function of ``jax.random``'s ``threefry2x32`` primitive (the same rotations, key
+    schedule and round count, so the same bits; tested against it and against an independent
+    scalar reference, ``tests/test_noise.py``). Arguments are ``uint32`` arrays of broadcastable
+    shapes, NumPy or JAX: the host's key rule (:func:`draw_key` on concrete keys) and the batch
+    engine's per-variant draws (``jaxtvfc.engine._noise.threefry_normals``, where the unrolled
+    hash fuses with what consumes it) both call it.
+    """
+    ks = (k0, k1, k0 ^ k1 ^ np.uint32(0x1BD11BDA))
     x0, x1 = x0 + ks[0], x1 + ks[1]
     for i in range(5):
         for r in _ROTATIONS[i % 2]:
             x0 = x0 + x1
-            x1 = (x1 << np.uint32(r)) | (x1 >> np.uint32(32 - r))
-            x1 = x1 ^ x0
+            x1 = x0 ^ ((x1 << np.uint32(r)) | (x1 >> np.uint32(32 - r)))
         x0 = x0 + ks[(i + 1) % 3]
         x1 = x1 + ks[(i + 2) % 3] + np.uint32(i + 1)
     return x0, x1
@@ -155,7 +160,7 @@ def _host_draw_key(key, draw, variant):
     d, v = np.broadcast_arrays(d.astype(np.uint32), v.astype(np.uint32))
     k0, k1 = np.asarray(jr.key_data(key), np.uint32)
     with np.errstate(over="ignore"):
-        y0, y1 = _threefry2x32(k0, k1, v, d)
+        y0, y1 = threefry2x32_words(k0, k1, v, d)
     return jr.wrap_key_data(np.stack([y0, y1], axis=-1).astype(np.uint32), impl="threefry2x32")  # pyright: ignore[reportArgumentType]
 
 

@@ -42,7 +42,15 @@ from jaxtvfc.config import Config, Params
 from jaxtvfc.engine._batched import variant_keys
 from jaxtvfc.engine._options import EngineError
 from jaxtvfc.graph import neighbour_table
-from jaxtvfc.noise import ATTACK_CHANNELS, CHANNELS, noise_from_flat, noise_size, standard_normal, zero_noise
+from jaxtvfc.noise import (
+    ATTACK_CHANNELS,
+    CHANNELS,
+    noise_from_flat,
+    noise_size,
+    standard_normal,
+    threefry2x32_words,
+    zero_noise,
+)
 
 __all__ = [
     "NOISE_MODES", "CommonNoise", "HashNoise", "IndependentNoise", "NoiseMode", "as_noise", "hash_normals",
@@ -227,26 +235,10 @@ def _drawn_prefix(cfg: Config, draw: tuple) -> int:
     return per * (last + 1)
 
 
-_ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
-
-
-def _threefry2x32(k0, k1, x0, x1):
-    """Threefry-2x32, 20 rounds (Salmon et al., SC'11): JAX's counter hash, written out.
-
-    The very function of ``jax.random``'s ``threefry2x32`` primitive (the same rotations, key
-    schedule and round count, so the same bits; tested), unrolled: JAX lowers it on CPU as a
-    5-trip rolled loop, each trip a pass over memory; unrolled, XLA fuses the whole hash and what
-    consumes it into one loop. Arguments are ``uint32`` arrays of broadcastable shapes.
-    """
-    ks = (k0, k1, k0 ^ k1 ^ np.uint32(0x1BD11BDA))
-    x0, x1 = x0 + ks[0], x1 + ks[1]
-    for i in range(5):
-        for r in _ROTATIONS[i % 2]:
-            x0 = x0 + x1
-            x1 = x0 ^ ((x1 << np.uint32(r)) | (x1 >> np.uint32(32 - r)))
-        x0 = x0 + ks[(i + 1) % 3]
-        x1 = x1 + ks[(i + 2) % 3] + np.uint32(i + 1)
-    return x0, x1
+_threefry2x32 = threefry2x32_words
+"""The written-out hash (:func:`jaxtvfc.noise.threefry2x32_words`, shared with the host key rule):
+JAX lowers the primitive on CPU as a 5-trip rolled loop, each trip a pass over memory; unrolled,
+XLA fuses the whole hash and what consumes it into one loop."""
 
 
 def threefry_normals(key_words, k, size: int, dtype):
