@@ -21,7 +21,9 @@ Step k (time :math:`t_k = k\,\Delta t`), for one scenario:
 
 Divergence (NOTES items 3 and 16): when a tracking error exceeds ``divergence_bound`` or any state
 turns non-finite, the run is flagged, its state frozen at the last good step, and its index is 0
-from then on; nothing non-finite reaches an output.
+from then on; nothing non-finite reaches an output. (A summary kernel whose metric groups read only
+the index after a divergence lets the state run on instead, the same summaries bit for bit:
+:func:`jaxtvfc.metrics.needs_freeze`.)
 
 Noise at step k is a pure function of ``(key, k)`` (``jr.fold_in``, STYLE C11): the step function
 itself takes the noise sample as an input so that the batch engine (:mod:`jaxtvfc.engine`) can
@@ -202,11 +204,16 @@ def _command(cfg: Config, params: Params, s: SystemState, readings, k, t, des):
     return eif_new, dstate, det, kappa_new, u_new
 
 
-def _system_step(cfg: Config, params: Params, s: SystemState, k, des, des_sensed, noise: NoiseSample):
+def _system_step(cfg: Config, params: Params, s: SystemState, k, des, des_sensed, noise: NoiseSample,
+                 freeze: bool = True):
     """Advance one closed loop by one step.
 
     ``des_sensed`` is the desired motion at the measurement time (``latency_steps`` earlier): the
     attacker's :math:`\\xi` is formed from the state it spoofs, at the time it was measured.
+    ``freeze`` (static): hold the state at its last finite value once diverged (trajectories,
+    gradients, the detector's alarm); a summary kernel whose metric groups read only the index
+    after a divergence passes False (:func:`jaxtvfc.metrics.needs_freeze`): the index is 0 from the
+    step the run diverged on either way, and the flag stays set.
 
     Returns:
         ``(new_state, StepOut-without-index_ref, alarm)``: ``alarm`` is the (held) detector's.
@@ -252,7 +259,8 @@ def _system_step(cfg: Config, params: Params, s: SystemState, k, des, des_sensed
         detection=det,
         diverged=diverged,
     )
-    new = jtu.tree_map(lambda old, nw: jnp.where(diverged, old, nw), s, new)
+    if freeze:
+        new = jtu.tree_map(lambda old, nw: jnp.where(diverged, old, nw), s, new)
     new = new._replace(diverged=diverged)
 
     # 6. Score the true state at t_k.
@@ -291,7 +299,7 @@ def _desired_pair(cfg: Config, params: Params, k):
     return des, des_sensed
 
 
-def twin_step(cfg: Config, params: Params, twin: SystemState, k, noise: NoiseSample):
+def twin_step(cfg: Config, params: Params, twin: SystemState, k, noise: NoiseSample, freeze: bool = True):
     """One step of the attack-free twin (same noise, every attack field neutral).
 
     It depends on the noise draw and the non-attack numbers only, so the batch engine computes it
@@ -300,20 +308,21 @@ def twin_step(cfg: Config, params: Params, twin: SystemState, k, noise: NoiseSam
     Returns:
         ``(new_twin, index)``: the twin's state and its performance index at :math:`t_k`.
     """
-    twin, tout, _ = system_step(cfg, attacks.attack_free(params), twin, k, noise)
+    twin, tout, _ = system_step(cfg, attacks.attack_free(params), twin, k, noise, freeze)
     return twin, tout.index
 
 
-def system_step(cfg: Config, params: Params, s: SystemState, k, noise: NoiseSample):
+def system_step(cfg: Config, params: Params, s: SystemState, k, noise: NoiseSample, freeze: bool = True):
     """One step of one closed loop at step k (the desired motion, then sensors, estimator,
     detector, controller and plant): what :func:`twin_step` (with every attack field neutral)
-    and :func:`attacked_step` (before its metrics) both advance.
+    and :func:`attacked_step` (before its metrics) both advance. ``freeze`` (static): see
+    :func:`_system_step` (False only in summary kernels, :func:`jaxtvfc.metrics.needs_freeze`).
 
     Returns:
         ``(new_state, StepOut-without-index_ref, alarm)``.
     """
     des, des_sensed = _desired_pair(cfg, params, k)
-    return _system_step(cfg, params, s, k, des, des_sensed, noise)
+    return _system_step(cfg, params, s, k, des, des_sensed, noise, freeze)
 
 
 def attacked_step(cfg: Config, params: Params, system: SystemState, m: metrics.MetricState, k,

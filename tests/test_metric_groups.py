@@ -122,6 +122,36 @@ def test_selected_groups_are_bit_identical_to_every_group(kind):
         _check_selection(got[PAPER], full, REST)
 
 
+def test_which_selections_freeze_a_diverged_run():
+    """A summary kernel freezes a diverged closed loop only where a selected group reads its state
+    after the divergence (``Group.reads_state``); a group one registers keeps the freeze."""
+    assert not metrics.needs_freeze(PAPER) and not metrics.needs_freeze(["family", "window"])
+    assert metrics.needs_freeze(None) and metrics.needs_freeze(["detection"]) and metrics.needs_freeze(["growth"])
+    assert {n for n, g in metrics.GROUPS.items() if g.reads_state} == {"detection", "growth"}
+    g = metrics.GROUPS["core"]
+    assert metrics.Group(g.name, g.fields, g.needs, g.init, g.step, g.finalize, g.doc).reads_state
+
+
+@pytest.mark.parametrize("kind", engine.ENGINES)
+def test_an_unfrozen_diverged_run_gives_the_frozen_runs_bits(kind):
+    """Runs that diverge mid-run, after the attack onset (an initial velocity error of 10 m/s
+    against a bound of 0.4 m): the paper's selection, whose kernel lets a diverged closed loop run
+    on, gives the bytes of the every-group run, whose kernel freezes it (``metrics.needs_freeze``),
+    in every field it computes."""
+    case = matrix.CASES[0]
+    cfg, p = matrix._case(*case)
+    p = _open(p)._replace(v0=p.v0 + 10.0, divergence_bound=jnp.full_like(p.divergence_bound, 0.4))
+    run = lambda sel: engine.run(cfg, p, jr.key(3), noise=case[4], engine=kind, metric_groups=sel).summary  # noqa: E731
+    full, got = run(None), run(PAPER)
+    t_div = np.asarray(full.diverged_time)
+    assert np.all(np.asarray(full.diverged)) and np.all(t_div > np.asarray(full.attack_onset)), t_div
+    assert np.all(t_div < DT_END), t_div  # diverged before the last step: the unfrozen loop ran on
+    _check_selection(got, full, PAPER)
+
+
+DT_END = matrix.DT * (matrix.STEPS - 1)
+
+
 @pytest.mark.slow  # (two closed-loop compiles; the vmap engine above runs the same step functions)
 def test_simulate_with_a_selection_is_bit_identical():
     sc = tiny.scenario("3d_cl_gain_iso_real")

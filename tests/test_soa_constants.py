@@ -96,3 +96,85 @@ def test_structural_stack_and_row_gathers_match_jax():
         xs = [np.arange(3, dtype=np.int64) + 10 * k for k in range(4)]
         got = T._numpy_structural(lax.stack_p, {"axis": axis}, xs)
         np.testing.assert_array_equal(got[0], np.asarray(jnp.stack(xs, axis=axis)))
+
+
+# --- sums and products with a constant 0 or 1 (``trivial_operand``) ------------------------------
+
+
+def _xla_with_constant(prim, c, x, c_first: bool, dtype):
+    """XLA's compiled result of ``prim`` on a traced ``x`` and the constant ``c`` inlined (so that
+    XLA's algebraic simplifier sees the constant, as it does in the kernel)."""
+    cc = np.asarray(c, dtype)
+    fn = jax.jit(lambda v: prim.bind(cc, v) if c_first else prim.bind(v, cc))
+    return np.asarray(fn(jnp.asarray(x, dtype)))
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_identities_are_xlas_own_folds_bit_for_bit(dtype):
+    """``x + 0``, ``0 + x``, ``x - 0``, ``x * 1``, ``1 * x``, ``x / 1`` -> ``x``: on every edge value
+    (signed zeros, NaN, infinities) the result is what XLA computes with the constant in the program."""
+    cases = [(P.add_p, 0.0, True), (P.add_p, 0.0, False), (P.add_p, -0.0, True), (P.add_p, -0.0, False),
+             (P.sub_p, 0.0, False), (P.sub_p, -0.0, False), (P.mul_p, 1.0, True), (P.mul_p, 1.0, False),
+             (P.div_p, 1.0, False)]
+    for prim, c, c_first in cases:
+        consts = [np.asarray(c, dtype), None] if c_first else [None, np.asarray(c, dtype)]
+        t = T.trivial_operand(prim, consts)
+        assert t == (1 if c_first else 0), (prim, c, c_first)
+        for x in FLOATS:
+            want = _xla_with_constant(prim, c, x, c_first, dtype)
+            np.testing.assert_array_equal(bits(np.asarray(x, dtype)), bits(want), err_msg=f"{prim} {c} {x}")
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_a_product_by_zero_is_the_zero_for_every_finite_factor(dtype):
+    """``0 * x`` -> the constant zero: the value XLA computes for every finite ``x`` (the zero's sign
+    aside, which a sum with any non-zero value drops); for a non-finite ``x`` XLA gives NaN, the
+    documented difference (``trivial_operand``)."""
+    for c_first in (True, False):
+        consts = [np.asarray(0.0, dtype), None] if c_first else [None, np.asarray(0.0, dtype)]
+        assert T.trivial_operand(P.mul_p, consts) == (0 if c_first else 1)
+        for x in FLOATS:
+            want = _xla_with_constant(P.mul_p, 0.0, x, c_first, dtype)
+            if np.isfinite(x):
+                assert want == 0
+                # in a sum with a non-zero value the zero's sign is gone: a + 0*x == a, bit for bit
+                for a in (1.5, -2.25, 3.0e38):
+                    s = np.asarray(np.asarray(a, dtype) + want, dtype)
+                    np.testing.assert_array_equal(bits(s), bits(np.asarray(a, dtype)))
+            else:
+                assert np.isnan(want)
+
+
+def test_other_operations_and_non_trivial_constants_are_left_alone():
+    f = np.asarray(2.0)
+    for prim, consts in [
+        (P.mul_p, [f, None]), (P.add_p, [np.asarray(1.0), None]), (P.sub_p, [np.asarray(0.0), None]),
+        (P.div_p, [np.asarray(1.0), None]), (P.max_p, [np.asarray(0.0), None]), (P.mul_p, [None, None]),
+        (P.mul_p, [np.asarray(0.0), np.asarray(1.0)]), (P.and_p, [np.asarray(True), None]),
+        (P.mul_p, [np.asarray([0.0, 1.0]), None]),
+    ]:
+        assert T.trivial_operand(prim, consts) is None, (prim, consts)
+    # a row of constants folds when every entry is the neutral value (the swarm engine's rows)
+    assert T.trivial_operand(P.mul_p, [None, np.zeros((3, 1))]) == 1
+    assert T.trivial_operand(P.add_p, [np.zeros((3, 1)), None]) == 1
+    assert T.trivial_operand(P.mul_p, [np.asarray(0, np.int32), None]) == 0
+
+
+def test_a_zero_coefficient_removes_the_work_only_it_needed():
+    """Scalarized with the coefficient baked in: ``c * expensive(x) + x`` compiles the expensive
+    chain for ``c = 0.5`` and nothing of it for ``c = 0`` (the product's other factor is dead and
+    XLA drops it); both give the plain JAX function's values."""
+    from jaxtvfc.engine import _soa
+
+    def fun(c, x):
+        return c * jnp.tanh(jnp.exp(x) * 3.0 + jnp.sin(x)) + x
+
+    xs = jnp.arange(4.0) - 1.5
+    for c, kept in [(0.5, True), (0.0, False)]:
+        def run(v, c=c):
+            out = _soa.scalarize(fun, 4)(_soa.constant(np.asarray(c)), _soa.to_elements(v, True))
+            return _soa.from_elements(out, 4)
+
+        hlo = jax.jit(run).lower(xs).compile().as_text()
+        assert (" tanh(" in hlo) == kept and (" exponential(" in hlo) == kept, (c, hlo[-600:])
+        np.testing.assert_array_equal(np.asarray(jax.jit(run)(xs)), np.asarray(fun(c, xs)))

@@ -122,7 +122,7 @@ def soa_chunk(spec: Kernel, params: Params, twin_params: Params, gidx, key):
         return _soa.pack(_soa.scalarize(lambda p: init_system(cfg, p), width)(lanes), one.system, width)
 
     def body_for(lanes, width, with_twin, sys_meta):
-        step = _soa.scalarize(lambda p, s, kk, zz: system_step(cfg, p, s, kk, zz), width)
+        step = _soa.scalarize(lambda p, s, kk, zz: system_step(cfg, p, s, kk, zz, spec.freeze), width)
 
         def body(carry):
             sys_c, met_c, k, raw = carry
@@ -189,7 +189,7 @@ def vmap_chunk(spec: Kernel, params: Params, twin_params: Params, gidx, key):
         rax = 0 if ref is not None and jnp.ndim(ref) == 1 else None
 
         def one(p, s, mm, zz, r):
-            s, out, alarm = system_step(cfg, p, s, k, zz)
+            s, out, alarm = system_step(cfg, p, s, k, zz, spec.freeze)
             r = out.index if r is None else jnp.asarray(r, dtype)
             return s, metrics_step(spec, p, mm, k, out.index, r, alarm, out.attack_active, out.diverged,
                                     out.position - out.desired)
@@ -203,7 +203,7 @@ def vmap_chunk(spec: Kernel, params: Params, twin_params: Params, gidx, key):
         z, zb = spec.noise.sample(cfg, raw, batch, dtype)
         zax = -1 if zb else None
         if tw is not None:
-            tw, ref = jax.vmap(lambda p, s, zz: twin_step(cfg, p, s, k, zz), in_axes=(tax, ax, zax),
+            tw, ref = jax.vmap(lambda p, s, zz: twin_step(cfg, p, s, k, zz, spec.freeze), in_axes=(tax, ax, zax),
                                out_axes=(ax, 0), axis_size=n_twin)(twin_params, tw, z)
             if spec.gather:
                 ref = jnp.take(ref, gidx)

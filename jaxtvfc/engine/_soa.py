@@ -68,7 +68,7 @@ from jaxtvfc.engine._soa_elements import (  # noqa: F401  (the element API, re-e
 from jaxtvfc.engine._soa_tables import (  # noqa: F401  (the primitive tables, re-exported)
     _ARGEXT, _CALLS, _CUMULATIVE, _DYNAMIC, _ELEMENTWISE, _IDENTITY, _P, _REDUCERS, _SCATTER_COMBINE,
     _STRUCTURAL_DATA, UnsupportedPrimitiveError, _call_body, _const_bind, _numpy_structural, handled_primitives,
-    primitives, unhandled,
+    primitives, trivial_operand, unhandled,
 )
 
 __all__ = [
@@ -76,6 +76,20 @@ __all__ = [
     "handled_primitives", "is_batched", "is_elements", "pack", "primitives", "repack", "scalarize", "single",
     "take_lanes", "to_elements", "unhandled", "unpack",
 ]
+
+
+def _trivial(es: list, dtype, prim):
+    """The element a binary product or sum with a constant 0 or 1 is (:func:`~jaxtvfc.engine._soa_tables.trivial_operand`:
+    a traced operand of the output's dtype, or the constant zero), or None."""
+    if len(es) != 2:
+        return None
+    t = trivial_operand(prim, [np.asarray(e) if _is_const(e) else None for e in es])
+    if t is None:
+        return None
+    e = es[t]
+    if _is_const(e):
+        return np.asarray(e, dtype)
+    return e if jnp.result_type(e) == np.dtype(dtype) else None
 
 
 def _bind_elementwise(ctx: _Ctx, prim, params, avals, args: Sequence[np.ndarray], out_aval):
@@ -92,6 +106,10 @@ def _bind_elementwise(ctx: _Ctx, prim, params, avals, args: Sequence[np.ndarray]
             continue
         if prim is _P.select_n_p and _is_const(es[0]):
             out[idx] = es[1 + int(es[0])]
+            continue
+        t = _trivial(es, out_aval.dtype, prim)
+        if t is not None:
+            out[idx] = t
             continue
         if any(_batched(e) for e in es):
             es = [ctx.full(e, av.dtype) for e, av in zip(es, avals)]
@@ -111,6 +129,10 @@ def _fold(ctx: _Ctx, prim, items: list, dtype):
             a, b = items[i], items[i + 1]
             if _is_const(a) and _is_const(b):
                 nxt.append(_const_bind(prim, {}, [np.asarray(a, dtype), np.asarray(b, dtype)], dtype))
+                continue
+            t = _trivial([a, b], dtype, prim)
+            if t is not None:
+                nxt.append(t)
                 continue
             if _batched(a) or _batched(b):
                 a, b = ctx.full(a, dtype), ctx.full(b, dtype)

@@ -11,7 +11,7 @@ fails at import, not silently at run time.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, Optional
 
 import jax
 import jax.extend.core.primitives as _prims
@@ -164,6 +164,51 @@ def _integer_pow(x: np.ndarray, y: int) -> Any:
         if y > 0:
             x = np.multiply(x, x)
     return acc
+
+
+_ADDS = frozenset([_P.add_p, _P.add_jaxvals_p])
+
+
+def trivial_operand(prim: Primitive, consts: Sequence) -> Optional[int]:
+    """The operand that *is* the result of a binary product or sum with a constant 0 or 1, or None.
+
+    ``consts``: per operand, its constant value (a NumPy array, the whole element) or None where
+    it is traced. The rules, each XLA's own or a product by zero:
+
+    * ``x + 0``, ``0 + x``, ``x - 0`` -> ``x`` and ``x * 1``, ``1 * x`` -> ``x``: the identities
+      XLA's algebraic simplifier applies itself to a constant operand (measured on this JAX:
+      ``jit(lambda x: x + 0.0)(-0.0)`` is ``-0.0``, the sum folded away), so the bits are XLA's.
+      ``x / 1`` -> ``x``: exact in IEEE arithmetic for every ``x`` (XLA keeps the division).
+    * ``x * 0``, ``0 * x`` -> that constant 0: what XLA computes for every *finite* ``x``, up to
+      the zero's sign (``x < 0`` gives ``-0`` in XLA), which any sum with a non-zero value drops;
+      for a non-finite ``x`` XLA gives NaN (``tests/test_soa_constants.py`` pins both). A kernel's
+      factors are finite while its run has not diverged (``_simulate._system_step`` checks the
+      state every step and freezes it at the last finite one), so by reasoning a difference can
+      only arise in a step in which a value overflows, and the bits agree with ``vmap`` (which
+      keeps every product) on the whole engine matrix, measured by its bit-for-bit tests. This is
+      what lets a zero coefficient cost nothing (an attack term the kind does not use, the
+      off-diagonal entries of a diagonal gain): the product's other factor, and every operation
+      only it needed, are dead and XLA drops them (``docs/bench.md``, "Round 4, fourth pass":
+      733 -> 471 element-ops per agent-step on the headline kernel, float64).
+
+    Integer operands follow the same rules (exact there); boolean ones are left alone.
+    """
+    if len(consts) != 2 or all(c is None for c in consts) or all(c is not None for c in consts):
+        return None
+    i = 0 if consts[0] is not None else 1
+    c = np.asarray(consts[i])
+    if c.dtype == np.bool_:
+        return None
+    zero, one = bool(np.all(c == 0)), bool(np.all(c == 1))
+    if prim is _P.mul_p:
+        return i if zero else (1 - i if one else None)
+    if prim in _ADDS:
+        return 1 - i if zero else None
+    if prim is _P.sub_p:
+        return 0 if zero and i == 1 else None
+    if prim is _P.div_p:
+        return 0 if one and i == 1 else None
+    return None
 
 
 def _const_bind(prim, params, vals: list, out_dtype) -> np.ndarray:

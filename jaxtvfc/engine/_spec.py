@@ -75,6 +75,12 @@ class Kernel:
         return bool(self.cfg.reference_twin)
 
     @property
+    def freeze(self) -> bool:
+        """Whether the closed loops freeze at their last finite state once diverged: only when a
+        selected metric group reads the state after a divergence (:func:`jaxtvfc.metrics.needs_freeze`)."""
+        return metrics.needs_freeze(self.metric_groups)
+
+    @property
     def twin_per_variant(self) -> bool:
         """Whether the twin is one per variant (the noise differs per variant)."""
         return self.noise.batched(self.cfg)

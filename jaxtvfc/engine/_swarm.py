@@ -56,6 +56,7 @@ from jax import lax
 
 from jaxtvfc.engine._soa_tables import (
     _ELEMENTWISE, _IDENTITY, _P, _REDUCERS, _STRUCTURAL_DATA, _call_body, _const_bind, _numpy_structural,
+    trivial_operand,
 )
 
 __all__ = ["MAX_SLICE_RUNS", "Rows", "concat_lanes", "from_rows", "pack", "repack", "rowize", "take_lanes", "to_rows",
@@ -167,6 +168,21 @@ def _const_eval(prim, params, vals: list, out_dtype) -> np.ndarray:
     return np.asarray(_const_bind(prim, params, vals, out_dtype)).reshape(shape)
 
 
+def _trivial(es: list, dtype, prim):
+    """The element a binary product or sum with a constant 0 or 1 is (:func:`~jaxtvfc.engine._soa_tables.trivial_operand`),
+    laid out as the output (rows of the larger operand), or None."""
+    if len(es) != 2:
+        return None
+    t = trivial_operand(prim, [np.asarray(e) if _is_const(e) else None for e in es])
+    if t is None:
+        return None
+    rows = max(_shape2(e)[0] for e in es)
+    e = es[t]
+    if _is_const(e):
+        return np.ascontiguousarray(np.broadcast_to(np.asarray(e, dtype), (rows, _shape2(e)[1])))
+    return e if _shape2(e)[0] == rows and jnp.result_type(e) == np.dtype(dtype) else None
+
+
 def _elementwise(ctx: _Ctx, eqn, ins: list[np.ndarray]) -> np.ndarray:
     prim, params = eqn.primitive, eqn.params
     out_aval = eqn.outvars[0].aval
@@ -183,6 +199,10 @@ def _elementwise(ctx: _Ctx, eqn, ins: list[np.ndarray]) -> np.ndarray:
             continue
         if prim is _P.select_n_p and _is_const(es[0]) and np.all(es[0] == es[0].flat[0]):
             out[idx] = es[1 + int(es[0].flat[0])]
+            continue
+        t = _trivial(es, out_aval.dtype, prim)
+        if t is not None:
+            out[idx] = t
             continue
         shape = (max(_shape2(e)[0] for e in es), max(_shape2(e)[1] for e in es))
         ctx.n_ops += 1
@@ -208,6 +228,10 @@ def _fold(ctx: _Ctx, prim, items: list, dtype):
         a = acc
         if _is_const(a) and _is_const(b):
             acc = _const_eval(prim, {}, [np.asarray(a, dtype), np.asarray(b, dtype)], dtype)
+            continue
+        t = _trivial([a, b], dtype, prim)
+        if t is not None:
+            acc = t
             continue
         shape = (max(_shape2(a)[0], _shape2(b)[0]), max(_shape2(a)[1], _shape2(b)[1]))
         ctx.n_ops += 1

@@ -111,7 +111,7 @@ def swarm_chunk(spec: Kernel, params: Params, twin_params: Params, gidx, key):
     met0, met_meta = _sw.pack(_sw.rowize(lambda p: init_metrics(spec, p), batch, rows)(pe), batch, rows)
     k0 = jnp.zeros((), jnp.int32)
     carry0 = (sys0, met0, k0, noise.draw(cfg, key, k0, draw))
-    step = _sw.rowize(lambda p, s, kk, zz: system_step(cfg, p, s, kk, zz), W, rows)
+    step = _sw.rowize(lambda p, s, kk, zz: system_step(cfg, p, s, kk, zz, spec.freeze), W, rows)
     met_step = _sw.rowize(
         lambda p, m, kk, i, r, a, act, dv, pos, des: metrics_step(spec, p, m, kk, i, r, a, act, dv, pos - des),
         batch, rows)

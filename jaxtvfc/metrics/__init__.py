@@ -59,6 +59,7 @@ from jaxtvfc.metrics._groups import (
     groups_for,
     init_metrics,
     metrics_step,
+    needs_freeze,
     selection,
 )
 from jaxtvfc.metrics._growth import GROWTH_CEILING_MAX, GROWTH_FIT_DECADES, GROWTH_LEVELS, GROWTH_NAN
@@ -86,6 +87,7 @@ __all__ = [
     "groups_for",
     "init_metrics",
     "metrics_step",
+    "needs_freeze",
     "performance_index",
     "segment_end",
     "selection",

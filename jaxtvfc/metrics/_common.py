@@ -127,6 +127,12 @@ class Group(NamedTuple):
         step: ``(cfg, params, state, StepInputs) -> state``, one step folded in.
         finalize: ``(cfg, params, state, n_steps) -> {field: value}`` for every name in ``fields``.
         doc: one line on what it measures.
+        reads_state: whether its step reads what the closed loop computes after a divergence
+            without selecting it away by the diverged flag (the detector's alarm, the tracking
+            errors). A summary kernel whose groups all answer False does not freeze the closed
+            loop at its last finite state (:func:`jaxtvfc.metrics.needs_freeze`): every index
+            they read is already 0 once diverged, so their fields are the same bits either way.
+            True (the default) keeps the freeze: the safe answer for a group one registers.
     """
 
     name: str
@@ -136,3 +142,4 @@ class Group(NamedTuple):
     step: Callable[..., Any]
     finalize: Callable[..., dict]
     doc: str
+    reads_state: bool = True

@@ -194,4 +194,4 @@ def _family_finalize(cfg: Config, params: Params, m: FamilyState, n_steps: int) 
 
 
 FAMILY = Group("family", PER_WINDOW, ("core",), _family_init, _family_step, _family_finalize,
-               "the resilience family per attack window (resmetric's IRM, robustness, AUC, ...)")
+               "the resilience family per attack window (resmetric's IRM, robustness, AUC, ...)", reads_state=False)

@@ -20,7 +20,7 @@ from jaxtvfc.metrics._paper import (
 )
 
 __all__ = ["ALL_GROUPS", "BLANK", "GROUPS", "MetricGroupError", "MetricState", "Summary", "computed_fields", "finalize",
-           "groups_for", "init_metrics", "metrics_step", "selection"]
+           "groups_for", "init_metrics", "metrics_step", "needs_freeze", "selection"]
 
 
 class MetricGroupError(JaxtvfcError, ValueError):
@@ -114,6 +114,22 @@ def selection(groups: Union[None, str, Iterable[str]] = None) -> tuple:
             todo.extend(GROUPS[name].needs)
     out.add("core")
     return tuple(sorted(out))
+
+
+def needs_freeze(groups: Union[None, str, Iterable[str]] = None) -> bool:
+    """Whether a summary kernel computing the selection ``groups`` (:func:`selection`; None =
+    every group) must freeze the closed loop at its last finite state once it diverges: True when
+    any selected group reads the state after a divergence (:attr:`~jaxtvfc.metrics.Group.reads_state`).
+
+    With False the kernel lets a diverged closed loop run on (``_simulate._system_step``'s
+    ``freeze``): nothing the groups read depends on it, because the index is 0 from the step the
+    run diverged on whatever the state is, and the diverged flag stays set. The saving is the
+    freeze's select on every leaf of the state, one pass over the state per step that XLA cannot
+    fuse with the step (its predicate needs the whole step's finiteness check): 1.27x the rate of
+    the headline kernel in float64, 1.10x in float32, paired medians over alternating runs
+    (``docs/bench.md``, "Round 4, fourth pass").
+    """
+    return any(GROUPS[n].reads_state for n in selection(groups))
 
 
 def groups_for(columns: Iterable[str], ignore: Iterable[str] = ()) -> tuple:

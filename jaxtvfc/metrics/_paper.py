@@ -58,7 +58,7 @@ def _core_finalize(cfg: Config, params: Params, m: CoreState, n_steps: int) -> d
 
 
 CORE = Group("core", ("diverged", "diverged_time", "attack_onset"), (), _core_init, _core_step, _core_finalize,
-             "the run's status: divergence and the attack onset")
+             "the run's status: divergence and the attack onset", reads_state=False)
 
 
 class RestorationState(NamedTuple):
@@ -98,7 +98,7 @@ def _restoration_finalize(cfg: Config, params: Params, m: RestorationState, n_st
 
 RESTORATION = Group("restoration", ("restoration", "time_to_recover", "recovered", "min_index"), ("core",),
                     _restoration_init, _restoration_step, _restoration_finalize,
-                    "eq:def:RS: the restoration R_s, the time to recover, the minimum index")
+                    "eq:def:RS: the restoration R_s, the time to recover, the minimum index", reads_state=False)
 
 
 class WindowState(NamedTuple):
@@ -130,7 +130,7 @@ def _window_finalize(cfg: Config, params: Params, m: WindowState, n_steps: int) 
 
 WINDOW = Group("window", ("modified_restoration", "restoration_window", "mean_index_window"), ("core",),
                _window_init, _window_step, _window_finalize,
-               "eq:def:RS:exp: the modified restoration and the index over the fixed window")
+               "eq:def:RS:exp: the modified restoration and the index over the fixed window", reads_state=False)
 
 
 class DetectionState(NamedTuple):
