@@ -382,7 +382,11 @@ def _render_attribution(b: Bench, rows: list) -> list:
         L.append("Element-ops: elements written by the arithmetic instructions of one iteration of the "
                  "optimized module's main loop (the step; fusions, calls and inner loops included, data movement "
                  "excluded; a transcendental counts one), per agent-step of the variants, each attributed to the "
-                 "innermost named function holding its innermost source line (HLO metadata, `ast` over the file).")
+                 "innermost named function holding its innermost source line (HLO metadata, `ast` over the file). "
+                 "The `_loop` row of the headline kernel is not a model function: instructions whose only frame on "
+                 "record is the kernel's time-scan line, mostly products by baked constants that XLA merged with the "
+                 "constant's broadcast (op name `mul;broadcast_in_dim`) and, where the metric groups need it, the "
+                 "divergence freeze's selects (`docs/bench.md`, Round 4, fourth pass).")
     return L
 
 
