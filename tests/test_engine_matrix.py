@@ -85,7 +85,10 @@ def test_the_design_covers_every_value():
     assert len(pairs) == 4  # dim x realism: every combination
 
 
-@pytest.mark.parametrize("case", CASES, ids=lambda c: "-".join(str(x) for x in c[:5]))
+# Two cases in the default suite (2-D common noise, 3-D masked common noise); the two under
+# independent noise with realism (the costliest compiles) in the slow one.
+@pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.slow) if c[4] == "independent" else c
+                                  for c in CASES], ids=lambda c: "-".join(str(x) for x in c[:5]))
 def test_soa_equals_vmap(case):
     cfg, p = _case(*case)
     noise = case[4]

@@ -132,7 +132,7 @@ def test_which_selections_freeze_a_diverged_run():
     assert metrics.Group(g.name, g.fields, g.needs, g.init, g.step, g.finalize, g.doc).reads_state
 
 
-@pytest.mark.parametrize("kind", engine.ENGINES)
+@pytest.mark.parametrize("kind", [k if k == "soa" else pytest.param(k, marks=pytest.mark.slow) for k in engine.ENGINES])
 def test_an_unfrozen_diverged_run_gives_the_frozen_runs_bits(kind):
     """Runs that diverge mid-run, after the attack onset (an initial velocity error of 10 m/s
     against a bound of 0.4 m): the paper's selection, whose kernel lets a diverged closed loop run
