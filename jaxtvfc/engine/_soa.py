@@ -81,9 +81,7 @@ __all__ = [
 def _trivial(es: list, dtype, prim):
     """The element a binary product or sum with a constant 0 or 1 is (:func:`~jaxtvfc.engine._soa_tables.trivial_operand`:
     a traced operand of the output's dtype, or the constant zero), or None."""
-    if len(es) != 2:
-        return None
-    t = trivial_operand(prim, [np.asarray(e) if _is_const(e) else None for e in es])
+    t = trivial_operand(prim, [np.asarray(e) if _is_const(e) else None for e in es])  # None unless binary
     if t is None:
         return None
     e = es[t]

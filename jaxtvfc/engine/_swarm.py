@@ -171,9 +171,7 @@ def _const_eval(prim, params, vals: list, out_dtype) -> np.ndarray:
 def _trivial(es: list, dtype, prim):
     """The element a binary product or sum with a constant 0 or 1 is (:func:`~jaxtvfc.engine._soa_tables.trivial_operand`),
     laid out as the output (rows of the larger operand), or None."""
-    if len(es) != 2:
-        return None
-    t = trivial_operand(prim, [np.asarray(e) if _is_const(e) else None for e in es])
+    t = trivial_operand(prim, [np.asarray(e) if _is_const(e) else None for e in es])  # None unless binary
     if t is None:
         return None
     rows = max(_shape2(e)[0] for e in es)
