@@ -221,5 +221,10 @@ def test_twin_skip_is_exact_for_every_attack_kind():
 @pytest.mark.parametrize("case", CASES, ids=lambda c: "-".join(str(x) for x in c[:4]))
 def test_twin_skip_is_exact_on_the_matrix(case):
     """The same on every case of the matrix (every detector, dim, realism and topology), under
-    independent noise."""
-    _assert_skip_exact(*_case(*case[:4], "independent", case[5]))
+    independent noise. One kernel per case, alternating: ``vmap`` on the first two cases (both dims,
+    realism off and on, static and masked topology), ``soa`` on the last two (the same four values;
+    its every-kind case is the default test above). The skip is each kernel's own code, the
+    per-kind exactness the model's (shared by both), so each kernel meets every factor value while
+    each case compiles 2 kernels instead of 4."""
+    kind = ("vmap", "vmap", "soa", "soa")[CASES.index(case)]
+    _assert_skip_exact(*_case(*case[:4], "independent", case[5]), kinds=(kind,))

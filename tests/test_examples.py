@@ -48,7 +48,10 @@ INSTEAD: dict[str, tuple[str | None, str]] = {
               "(its wall time, peak memory and byte-identity with results/paper), --quick runs below"),
     "pip install -e '.[dev]' && pytest": (None, "the install and the suite are .ci/run itself"),
     "jaxtvfc paper [--out results/paper] [--quick]": (
-        "jaxtvfc paper --quick", "options in brackets: the full run is a bench target; this runs --quick"),
+        None, "options in brackets: the full run is a bench target; `jaxtvfc paper --quick` runs verbatim "
+              "(the console script, from the installed wheel) in tests/test_packaging.py and five times as "
+              "`python -m jaxtvfc paper --quick` in tests/test_reliability.py (uninterrupted, interrupted, "
+              "killed, resumed), so not a sixth time here"),
     "jaxtvfc bench [--out results/bench] [--quick]": (
         "jaxtvfc bench --quick --out results/quick/bench-a", "options in brackets: --quick (the full preset: below)"),
     "jaxtvfc bench": (None, "the full preset takes 23 min on the 2-core machine (docs/bench.md); it is the quick "
@@ -303,13 +306,22 @@ def assert_same_results(got: Path, want: Path) -> None:
                 assert list(g[c]) == list(w[c]), c
 
 
+def _committed() -> set[str] | None:
+    """The files under ``results/`` that git tracks (None outside a git checkout, e.g. an sdist)."""
+    ls = subprocess.run(["git", "ls-files", "--", "results"], cwd=REPO, capture_output=True, text=True)
+    return set(ls.stdout.splitlines()) if ls.returncode == 0 else None
+
+
 def _committed_results_written(work: Path) -> list[Path]:
-    """Result files (JSON, CSV) the commands wrote under ``work/results`` that the checkout commits."""
+    """Result files (JSON, CSV) the commands wrote under ``work/results`` that the checkout commits
+    (tracked by git: an untracked file a local run left in ``results/`` is no reference)."""
     root = work / "results"
+    tracked = _committed()
     out = []
     for f in sorted(root.rglob("*")) if root.exists() else []:
         rel = f.relative_to(work)
-        if f.suffix in (".json", ".csv") and "run_info" not in f.name and (REPO / rel).exists():
+        known = rel.as_posix() in tracked if tracked is not None else (REPO / rel).exists()
+        if f.suffix in (".json", ".csv") and "run_info" not in f.name and known:
             out.append(rel)
     return out
 

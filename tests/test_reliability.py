@@ -519,12 +519,16 @@ def _paper(out, cache, **kw):
 
 @pytest.fixture(scope="session")
 def paper_reference(tmp_path_factory, paper_cache):
-    """One uninterrupted ``jaxtvfc paper --quick`` (about 1 min), shared by the paper tests."""
+    """One uninterrupted ``jaxtvfc paper --quick`` (about 1 min), shared by the paper tests of this
+    file (also the outputs' no-timings check: one paper run fewer than the in-process fixture
+    would cost): ``(out directory, wall seconds measured around the subprocess)``."""
     out = tmp_path_factory.mktemp("paper_ref")
+    t0 = time.perf_counter()
     proc = _paper(out, paper_cache)
     stdout, stderr = proc.communicate(timeout=1200)
+    wall = time.perf_counter() - t0
     assert proc.returncode == 0, stderr[-3000:]
-    return out
+    return out, wall
 
 
 def _parts(out: Path) -> list:
@@ -547,6 +551,7 @@ def _outputs(out: Path) -> dict:
 
 @pytest.mark.slow
 def test_paper_interrupted_killed_and_resumed_equals_uninterrupted(tmp_path, paper_reference, paper_cache):
+    reference, _ = paper_reference
     out = tmp_path / "paper"
     # 1. SIGINT once the first group is stored: one line, exit 130, nothing marked complete.
     proc = _paper(out, paper_cache)
@@ -578,7 +583,7 @@ def test_paper_interrupted_killed_and_resumed_equals_uninterrupted(tmp_path, pap
     assert (out / "run_info.json").is_file() and not (out / ".partial").exists()
     info = json.loads((out / "run_info.json").read_text())
     assert sum(g["resumed"] for g in info["groups"]) == n_done
-    ref, got = _outputs(paper_reference), _outputs(out)
+    ref, got = _outputs(reference), _outputs(out)
     assert sorted(got) == sorted(ref)
     assert {p for p in got if p.endswith((".png", ".pdf"))}, got.keys()
     differ = [name for name in ref if ref[name] != got[name]]
@@ -586,11 +591,11 @@ def test_paper_interrupted_killed_and_resumed_equals_uninterrupted(tmp_path, pap
     assert not any(p.name.endswith(".tmp") for p in out.iterdir())
 
 
-@pytest.mark.slow  # the shared paper --quick fixture (about a minute)
-def test_paper_outputs_hold_no_timings_or_dates(paper_quick):
+@pytest.mark.slow  # the reference paper --quick run above (about a minute)
+def test_paper_outputs_hold_no_timings_or_dates(paper_reference):
     import jax
 
-    out, res = paper_quick
+    out, wall_s = paper_reference
     report = (out / "REPORT.md").read_text()
     assert not re.search(r"wall time \d|wall \[s\]|load average|\d+(\.\d+)? s wall", report)
     for pdf in out.glob("*.pdf"):
@@ -601,14 +606,14 @@ def test_paper_outputs_hold_no_timings_or_dates(paper_quick):
     info = json.loads((out / "run_info.json").read_text())
     assert info["quick"] is True and info["seeds"] == 2 and info["command"] == "paper"
     assert info["wall_s"] >= info["simulate_s"] + info["outputs_s"] - 0.15  # the whole, rounded to 0.1 s
-    assert info["wall_s"] <= res["fixture_wall_s"] + 0.05  # within the time the fixture measured around the run
+    assert info["wall_s"] <= wall_s + 0.05  # within the time the fixture measured around the subprocess
     assert info["versions"]["jaxlib"] == jax.__version__ and set(info["git"]) == {"commit", "dirty"}
 
 
 @pytest.mark.slow
 def test_paper_uses_the_compile_cache_it_is_given(paper_reference, paper_cache):
     """The compile cache the run was given is in use, under a CPU-keyed subdirectory."""
-    info = json.loads((paper_reference / "run_info.json").read_text())
+    info = json.loads((paper_reference[0] / "run_info.json").read_text())
     used = Path(info["compilation_cache"])
     assert used.parent == paper_cache and any(used.iterdir())
 
