@@ -226,5 +226,5 @@ def test_twin_skip_is_exact_on_the_matrix(case):
     its every-kind case is the default test above). The skip is each kernel's own code, the
     per-kind exactness the model's (shared by both), so each kernel meets every factor value while
     each case compiles 2 kernels instead of 4."""
-    kind = ("vmap", "vmap", "soa", "soa")[CASES.index(case)]
+    kind = "vmap" if CASES.index(case) < 2 else "soa"
     _assert_skip_exact(*_case(*case[:4], "independent", case[5]), kinds=(kind,))

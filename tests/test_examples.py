@@ -26,6 +26,7 @@ verbatim.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -306,10 +307,12 @@ def assert_same_results(got: Path, want: Path) -> None:
                 assert list(g[c]) == list(w[c]), c
 
 
-def _committed() -> set[str] | None:
-    """The files under ``results/`` that git tracks (None outside a git checkout, e.g. an sdist)."""
+@functools.cache
+def _committed() -> frozenset[str] | None:
+    """The files under ``results/`` that git tracks (None outside a git checkout, e.g. an sdist);
+    asked once per process, not once per README block."""
     ls = subprocess.run(["git", "ls-files", "--", "results"], cwd=REPO, capture_output=True, text=True)
-    return set(ls.stdout.splitlines()) if ls.returncode == 0 else None
+    return frozenset(ls.stdout.splitlines()) if ls.returncode == 0 else None
 
 
 def _committed_results_written(work: Path) -> list[Path]:

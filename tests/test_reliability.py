@@ -613,7 +613,8 @@ def test_paper_outputs_hold_no_timings_or_dates(paper_reference):
 @pytest.mark.slow
 def test_paper_uses_the_compile_cache_it_is_given(paper_reference, paper_cache):
     """The compile cache the run was given is in use, under a CPU-keyed subdirectory."""
-    info = json.loads((paper_reference[0] / "run_info.json").read_text())
+    out, _ = paper_reference
+    info = json.loads((out / "run_info.json").read_text())
     used = Path(info["compilation_cache"])
     assert used.parent == paper_cache and any(used.iterdir())
 
