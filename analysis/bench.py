@@ -58,21 +58,23 @@ from jaxtvfc.analysis.bench_core import (
     YARDSTICK_ARGS, Bench, Section, describe_machine, device_note, headline_group, metric_list, precision, section,
     twin_groups, workload_document, workload_plan,
 )
-from jaxtvfc.analysis.bench_compare import find_yardstick, measure_yardstick
+from jaxtvfc.analysis.bench_compare import find_yardstick, measure_pairs, measure_yardstick, pair_medians
 from jaxtvfc.analysis.bench_hlo import hlo_inventory, step_attribution
 from jaxtvfc.analysis.bench_report import BEFORE, CHECKS, TARGETS, checks, report, table_lines, targets, write_outputs
 from jaxtvfc.analysis.bench_sweep import plan_batch_sizes
 from jaxtvfc.analysis.bench_timing import (
-    COMPILE_EVENTS, ENGINE_CASES, CompileClock, chunk_params, engine_rate, kernel_rate, noise_keys, one_core, timed,
+    COMPILE_EVENTS, ENGINE_CASES, CompileClock, KernelCall, alternate, chunk_params, engine_rate, kernel_rate,
+    noise_keys, one_core, paired_ratios, timed,
 )
 
 __all__ = [
     "BATCH_SIZES", "BEFORE", "CHECKS", "COMPILE_EVENTS", "DEFAULT_OUT", "DEVICE_OUT", "ENGINE_CASES", "HEADLINE_MODE",
     "MAX_BATCH", "METRIC_LISTS", "PAPER_METRICS", "PRESETS", "QUICK_OUT", "RUN_FIRST", "SECTIONS", "SPEC", "TARGETS",
-    "YARDSTICK", "YARDSTICK_ARGS", "Bench", "CompileClock", "Section", "check_preset", "checks", "chunk_params",
-    "describe_machine", "device_note", "engine_rate", "find_yardstick", "headline_group", "hlo_inventory",
-    "kernel_rate", "main", "measure_yardstick", "metric_list", "noise_keys", "one_core", "plan_batch_sizes",
-    "precision", "report", "run", "run_order", "section", "step_attribution", "table_lines", "targets", "timed",
+    "YARDSTICK", "YARDSTICK_ARGS", "Bench", "CompileClock", "KernelCall", "Section", "alternate", "check_preset",
+    "checks", "chunk_params", "describe_machine", "device_note", "engine_rate", "find_yardstick", "headline_group",
+    "hlo_inventory", "kernel_rate", "main", "measure_pairs", "measure_yardstick", "metric_list", "noise_keys",
+    "one_core", "pair_medians", "paired_ratios", "plan_batch_sizes", "precision", "report", "run", "run_order",
+    "section", "step_attribution", "table_lines", "targets", "timed",
     "twin_groups", "update_sections", "workload_document", "workload_plan",
 ]
 
@@ -141,11 +143,12 @@ def run(out, preset: str = "full", log=print, max_batch: Optional[int] = None, y
     return data
 
 
-RUN_FIRST = ("headline", "yardstick")
+RUN_FIRST = ("headline", "yardstick", "pairs")
 """Sections measured first, in this order, the others after them in :data:`SECTIONS`' order (the
 report keeps that order). The targets' ratio divides the headline's rate by the yardstick's, and
 this VM's speed drifts by tens of percent within an hour (``docs/bench.md``, round 4): measured
-one after the other, the two rates are a minute apart rather than ten."""
+one after the other, the two rates are a minute apart rather than ten; the ``pairs`` section then
+times the two in turn, round by round (seconds apart), and the targets read its median."""
 
 
 def run_order(sections: Sequence) -> list:

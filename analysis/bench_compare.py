@@ -3,7 +3,8 @@
 Sections (in report order): ``engines`` (one chunk of the headline group through
 :func:`jaxtvfc.engine.run` on each engine), ``numpy`` (the batched NumPy implementation
 :mod:`jaxtvfc.analysis.numpy_batched` on the same work and the same noise) and ``yardstick``
-(``../shared/perf/proto_jax.py`` as subprocesses, when it is there).
+(``../shared/perf/proto_jax.py`` as subprocesses, when it is there), and ``pairs`` (the
+headline and the yardstick timed in turn, round by round: the targets' ratio side by side).
 """
 
 from __future__ import annotations
@@ -222,4 +223,94 @@ def measure_yardstick(b: Bench) -> list:
         row = _yardstick_row(b, case, dname, ndev, args)
         rows.append(row)
         b.log(f"  yardstick {case} {dname}: {row.get('agent_steps_per_s', float('nan')):.3g} ({row['status']})")
+    return rows
+
+
+def _render_pairs(b: Bench, rows: list) -> list:
+    L = ["| dtype | devices | round | order | headline agent-steps/s | yardstick agent-steps/s | headline / yardstick |",
+         "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        L.append(f"| {r['dtype']} | {r['devices']} | {r['round']} | {r['order']} | {r['headline']:.3g} | "
+                 f"{r['yardstick']:.3g} | {r['ratio']:.2f} |")
+    for dname, (med, lo, hi, n) in pair_medians(rows).items():
+        L.append("")
+        L.append(f"{dname}: headline / yardstick, median of {n} round(s) **{med:.2f}x** (range {lo:.2f}-{hi:.2f}).")
+    if rows:
+        L += ["", "Each round times one warm draw of the headline group (the paper's three metrics, through the sweep "
+              "path, every chunk of the draw: what the headline table's bold rows time) and one yardstick subprocess "
+              "(its best clean repetition of one, `--reps 1`), in turn, the order reversed every other round, so the "
+              "two rates of a round are seconds apart where the headline and yardstick tables are minutes apart. The "
+              "targets' ratio is the median over the rounds."]
+    return L
+
+
+def pair_medians(rows: list) -> dict:
+    """Per dtype of the ``pairs`` rows: ``(median ratio, lowest, highest, rounds)``."""
+    out = {}
+    for dname in dict.fromkeys(r["dtype"] for r in rows):
+        v = [r["ratio"] for r in rows if r["dtype"] == dname]
+        out[dname] = (float(np.median(v)), min(v), max(v), len(v))
+    return out
+
+
+def _with_reps(args: list, reps: int) -> list:
+    """The yardstick's arguments with ``--reps`` set to ``reps``."""
+    a = list(args)
+    if "--reps" in a:
+        a[a.index("--reps") + 1] = str(reps)
+    else:
+        a += ["--reps", str(reps)]
+    return a
+
+
+@section("pairs", "The headline and the yardstick, paired (timed in turn, round by round)", render=_render_pairs)
+def measure_pairs(b: Bench) -> list:
+    """The targets' ratio side by side: for each dtype, ``b.P["pairs"]`` rounds of one warm draw
+    of the headline group with the paper's three metrics on every local device (the bold rows of
+    the headline table) and one yardstick subprocess on as many devices, alternating which goes
+    first. A round whose yardstick failed is left out (and noted)."""
+    import jax
+
+    from jaxtvfc.analysis.bench_sweep import group_waves
+    from jaxtvfc.resources import memory_budget
+    from jaxtvfc.sweep import run as sweep_run
+
+    if not b.P.get("pairs") or not b.P["yardstick"] or b.yardstick is None:
+        b.note("pairs", "Skipped in this preset or without the yardstick.")
+        return []
+    ndev = jax.local_device_count()
+    runs = {(d, n): (case, args) for case, d, n, args in _yardstick_runs(b)}
+    rows = []
+    for dname in b.P["dtypes"]:
+        if (dname, ndev) not in runs:
+            b.note("pairs", f"{dname}: no yardstick run on {ndev} device(s).")
+            continue
+        case, args = runs[(dname, ndev)]
+        with precision(dname):
+            spec, pl = workload_plan(points=b.P["points"], modes=(HEADLINE_MODE,), metrics="paper")
+            K = sweep_run.choose_chunk_size(pl, memory_budget())
+            ctx = sweep_run.SweepContext.build(spec, K, pl)
+            g = headline_group(pl)
+            N, T = g.config.n_agents, g.config.n_steps
+            group_waves(b, ctx, g, ndev, [0], dname, "paper")  # warm (compiles unless the headline did)
+            for rnd in range(b.P["pairs"]):
+                draw = 1 + rnd % max(spec.seeds - 1, 1) if spec.seeds > 1 else 0
+                got: dict = {}
+                order = ("headline", "yardstick") if rnd % 2 == 0 else ("yardstick", "headline")
+                for who in order:
+                    if who == "headline":
+                        waves = group_waves(b, ctx, g, ndev, [draw], dname, "paper")
+                        wall = sum(w["wall"] - w["compile"] for w in waves)
+                        got["headline"] = sum(w["rows"] for w in waves) * N * T / wall
+                    else:
+                        y = _yardstick_row(b, case, dname, ndev, _with_reps(args, 1))
+                        got["yardstick"] = y.get("agent_steps_per_s") if y["status"].startswith("ok") else None
+                if not got["yardstick"]:
+                    b.note("pairs", f"{dname}, round {rnd}: the yardstick failed ({y['status']}); round left out.")
+                    continue
+                rows.append(dict(dtype=dname, devices=ndev, round=rnd, order=" then ".join(order), draw=draw,
+                                 headline=got["headline"], yardstick=got["yardstick"],
+                                 ratio=got["headline"] / got["yardstick"]))
+                b.log(f"  pair {dname} round {rnd}: {got['headline']:.3g} / {got['yardstick']:.3g} = "
+                      f"{rows[-1]['ratio']:.2f}x")
     return rows

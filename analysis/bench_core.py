@@ -52,7 +52,9 @@ PRESETS = {
     # points: points per numeric axis of the headline grid (None = the shipped grid); modes: the
     # structure groups run (None = every mode of the spec); draws: draws of the headline group
     # (draw 0 compiles, later draws give the warm rate; the other groups run draw 0 only).
-    "full": dict(points=128, modes=None, draws=2, dtypes=("float64", "float32"), target_s=1.0,
+    # reps: timed calls of each row beside the headline (the fastest gives the rate; the agents'
+    # rows alternate them, round by round); pairs: rounds of the headline / yardstick pairs.
+    "full": dict(points=128, modes=None, draws=2, dtypes=("float64", "float32"), target_s=1.0, reps=3, pairs=3,
                  min_steps=8, max_steps=600, independent_dtypes=("float64", "float32"),
                  agents=(6, 24, 96), agents_B=4096, batch_dtypes=("float64", "float32"),
                  engine_dtypes=("float64", "float32"), engines_B=16384, np_batched_steps=10,
@@ -61,7 +63,7 @@ PRESETS = {
                  swarm=(1_000, 3_000, 10_000), swarm_B=64, swarm_steps=20, swarm_dtypes=("float64",),
                  swarm_memory=(1_000, 3_000, 10_000), vector_width=dict(B=16384, steps=300, reps=2), scale=True,
                  attribution_dtypes=("float64", "float32")),
-    "quick": dict(points=None, modes=(HEADLINE_MODE,), draws=2, dtypes=("float64", "float32"),
+    "quick": dict(points=None, modes=(HEADLINE_MODE,), draws=2, dtypes=("float64", "float32"), reps=1, pairs=0,
                   target_s=0.3, min_steps=8, max_steps=200, independent_dtypes=("float64",),
                   agents=(), agents_B=256, batch_dtypes=("float64",), engine_dtypes=(), engines_B=256,
                   np_batched_steps=4, agree_steps=60, yardstick=None, rss=None, rss_chunk=1024, rss_steps=10,
@@ -70,6 +72,7 @@ PRESETS = {
     # (317 x 317 points), the kernel at B = 1e5 and 1e6 (batch section), the yardstick at B = 1e6,
     # peak host memory at 1e5 and 1e6 variants, N up to 3,000; about 5 minutes on an H100-class card.
     "device": dict(points=317, modes=(HEADLINE_MODE,), draws=2, dtypes=("float32", "float64"), target_s=1.0,
+                   reps=2, pairs=2,
                    min_steps=8, max_steps=300, independent_dtypes=("float64",), agents=(6, 96),
                    agents_B=100_000, batch_dtypes=("float32", "float64"), batch_sizes=(100_000, 1_000_000),
                    engine_dtypes=(), engines_B=256, np_batched_steps=3, agree_steps=30,
@@ -77,7 +80,7 @@ PRESETS = {
                    rss=(100_000, 1_000_000), rss_chunk=100_000, rss_steps=10,
                    swarm=(1_000, 3_000), swarm_B=1_000, swarm_steps=50, swarm_dtypes=("float32", "float64"),
                    attribution_dtypes=()),
-    "tiny": dict(points=2, modes=(HEADLINE_MODE,), draws=2, dtypes=("float64", "float32"),
+    "tiny": dict(points=2, modes=(HEADLINE_MODE,), draws=2, dtypes=("float64", "float32"), reps=2, pairs=2,
                  target_s=0.05, min_steps=4, max_steps=20, independent_dtypes=(),
                  agents=(), agents_B=8, batch_dtypes=(), engine_dtypes=(), engines_B=8, np_batched_steps=3,
                  agree_steps=20, yardstick=dict(B=8, T=200, budget=1, reps=1, timeout=120), rss=None, rss_chunk=4,

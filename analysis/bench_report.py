@@ -15,6 +15,7 @@ from typing import Optional
 
 import numpy as np
 
+from jaxtvfc.analysis.bench_compare import pair_medians
 from jaxtvfc.analysis.bench_core import HEADLINE_MODE, SECTIONS, Bench, machine_lines
 
 TARGETS = dict(vs_yardstick=0.8, agents_96=0.5, compile_96_s=10.0, swarm_f64=1e7, independent_f64=1.5e7,
@@ -70,20 +71,27 @@ def targets(b: Bench) -> list:
     T = TARGETS
     most = _most_devices(b)
     yard = {(r["dtype"], r["devices"]): r for r in b.rows.get("yardstick", []) if r.get("agent_steps_per_s")}
-    ratios = [_ratio(b.headline(d, most, "paper"), yard.get((d, most))) for d in ("float32", "float64")]
+    paired = pair_medians([r for r in b.rows.get("pairs", []) if r["devices"] == most])
+    # The paired rounds' median where the run has them (side by side), else the two tables' rates.
+    ratios = [paired[d][0] if d in paired else _ratio(b.headline(d, most, "paper"), yard.get((d, most)))
+              for d in ("float32", "float64")]
     agents = {(r["dtype"], r["N"]): r for r in b.rows.get("agents", [])}
     a96 = agents.get(("float64", 96))
+    a6 = agents.get(("float64", 6))
+    # The alternating rounds' median ratio where the row has it (and its reference is N = 6).
+    first = next((r["N"] for r in b.rows.get("agents", []) if r["dtype"] == "float64"), None)
+    r96 = a96["vs_first"] if a96 and a96.get("vs_first") is not None and first == 6 else _ratio(a96, a6)
     swarm = {r["N"]: r for r in b.rows.get("swarm", []) if r["dtype"] == "float64"}
     ind = next((r for r in b.rows.get("independent", []) if r["dtype"] == "float64"), None)
     comp = [r["compile_s"] for r in b.rows.get("headline", []) if r["mode"] == HEADLINE_MODE
             and r.get("metrics") == "paper" and r.get("devices", 1) == most]
     return [
         _row("vs_yardstick", f"headline / yardstick, paper's three metrics, float32 and float64 ({most} device(s) "
-             "each)", BEFORE["vs_yardstick"], f">= {T['vs_yardstick']}x", ratios, lambda v: min(v) >= T["vs_yardstick"],
+             f"each; {'the median of the paired rounds' if paired else 'the headline and yardstick tables'})", BEFORE["vs_yardstick"], f">= {T['vs_yardstick']}x", ratios, lambda v: min(v) >= T["vs_yardstick"],
              lambda v: " / ".join(f"{x:.2f}x" for x in v)),
         _row("agents_96", "per-agent-step rate N = 96 / N = 6, float64; compile at N = 96", BEFORE["agents_96"],
              f">= {T['agents_96']}x, compile <= {T['compile_96_s']:.0f} s",
-             [_ratio(a96, agents.get(("float64", 6))), a96["compile_s"] if a96 else None],
+             [r96, a96["compile_s"] if a96 else None],
              lambda v: v[0] >= T["agents_96"] and v[1] <= T["compile_96_s"],
              lambda v: f"{v[0]:.2f}x (compile {v[1]:.1f} s)"),
         _row("swarm", "N = 1,000 and 10,000, sparse graph, float64 (agent-steps/s)", BEFORE["swarm"],

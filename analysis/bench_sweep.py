@@ -26,7 +26,7 @@ from jaxtvfc.analysis.bench_core import (
     BATCH_SIZES, HEADLINE_MODE, MAX_BATCH, PRESETS, SPEC, Bench, describe_axes, headline_group, precision, section,
     twin_note, workload_plan,
 )
-from jaxtvfc.analysis.bench_timing import kernel_rate, one_core, steps_for, timed
+from jaxtvfc.analysis.bench_timing import KernelCall, alternate, kernel_rate, one_core, paired_ratios, steps_for, timed
 
 METRIC_LABELS = {"paper": "the paper's three", "study": "the study's list", "every": "every metric"}
 """How the report names each ``metrics`` list of the headline (:data:`bench_core.METRIC_LISTS`)."""
@@ -52,9 +52,10 @@ def _render_headline(b: Bench, rows: list) -> list:
     return L
 
 
-def _group_waves(b: Bench, ctx, g, ndev: int, ndraw: int, dname: str, metrics: str) -> list:
-    """Run draws ``0..ndraw-1`` of group ``g`` chunk by chunk through the sweep path on ``ndev``
-    devices; one ``dict(draw, rows, wall, compile)`` per chunk."""
+def group_waves(b: Bench, ctx, g, ndev: int, draws, dname: str, metrics: str) -> list:
+    """Run the draws ``draws`` (a count: ``0..draws-1``, or the draws' indices) of group ``g``
+    chunk by chunk through the sweep path on ``ndev`` devices; one ``dict(draw, rows, wall,
+    compile)`` per chunk."""
     import jax
 
     from jaxtvfc.sweep import run as sweep_run
@@ -62,7 +63,7 @@ def _group_waves(b: Bench, ctx, g, ndev: int, ndraw: int, dname: str, metrics: s
     n_local = jax.local_device_count()
     devs = None if ndev == n_local else jax.local_devices()[:ndev]
     waves = []
-    for d in range(ndraw):
+    for d in (range(draws) if isinstance(draws, int) else draws):
         for c in ctx.chunks:
             if c["group"] != g.index or not d * g.size <= c["start"] < (d + 1) * g.size:
                 continue
@@ -85,7 +86,7 @@ def _headline_row(b: Bench, spec, ctx, g, K: int, ndev: int, dname: str, metrics
     """One row of the headline table: group ``g`` through the sweep path (draw 0 compiles; the
     rate is from the later draws of the headline group, else draw 0 minus its compile time)."""
     ndraw = min(b.P["draws"] if g.config.mode.value == HEADLINE_MODE else 1, spec.seeds)
-    waves = _group_waves(b, ctx, g, ndev, ndraw, dname, metrics)
+    waves = group_waves(b, ctx, g, ndev, ndraw, dname, metrics)
     cold = [w for w in waves if w["draw"] == 0]
     warm = [w for w in waves if w["draw"] > 0]
     wall = sum(w["wall"] - (w["compile"] if not warm else 0.0) for w in (warm or cold))
@@ -157,29 +158,56 @@ def measure_independent(b: Bench) -> list:
             B = min(sweep_run.choose_chunk_size(pl, memory_budget()), g.size)
             guess = head["agent_steps_per_s"] / 3 if head else 1e6
             steps = steps_for(b.P, B * g.config.n_agents, guess)
-            r = dict(dtype=dname, **kernel_rate(spec, g, B, steps, "independent"))
+            r = dict(dtype=dname, **kernel_rate(spec, g, B, steps, "independent", b.P["reps"]))
             rows.append(r)
             b.log(f"  independent {dname} B={B}: {r['agent_steps_per_s']:.3g} agent-steps/s")
     return rows
 
 
-@section("agents", "Agents: N in {6, 24, 96} (headline workload, common noise)",
-         columns=("dtype", "N", "B", "n_steps", "compile_s", "agent_steps_per_s"))
+def _render_agents(b: Bench, rows: list) -> list:
+    first = rows[0]["N"] if rows else 6
+    L = [f"| dtype | N | B | n_steps | compile_s | agent_steps_per_s | vs N = {first} (rounds) | spread |",
+         "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        pairs = r.get("vs_first_pairs") or []
+        vs = (f"{r['vs_first']:.2f}x ({', '.join(f'{x:.2f}' for x in pairs)})" if r.get("vs_first") is not None
+              else "-")
+        L.append(f"| {r['dtype']} | {r['N']} | {r['B']} | {r['n_steps']} | {r['compile_s']:.3g} | "
+                 f"{r['agent_steps_per_s']:.3g} | {vs} | {r.get('spread', 1.0):.2f} |")
+    if rows:
+        L += ["", f"Each N's kernel compiled first; then {rows[0].get('reps', 1)} round(s), each timing every N once "
+              f"(the order reversed every other round). agent_steps_per_s: the fastest round; vs N = {first}: the "
+              f"median of the rounds' ratios to N = {first} (each round's, in brackets, measured seconds apart); "
+              "spread: the slowest round's time / the fastest's."]
+    return L
+
+
+@section("agents", "Agents: N in {6, 24, 96} (headline workload, common noise)", render=_render_agents)
 def measure_agents(b: Bench) -> list:
-    """The headline group (shipped grid) with ``scenario.n_agents`` set, common noise."""
+    """The headline group (shipped grid) with ``scenario.n_agents`` set, common noise: every N
+    compiled, then timed in alternating rounds (:func:`~jaxtvfc.analysis.bench_timing.alternate`),
+    so that the per-agent-step ratio to the first N is measured side by side."""
     rows = []
     for dname in b.P["dtypes"]:
         with precision(dname):
+            calls = []
             for N in b.P["agents"]:
                 spec, pl = workload_plan(modes=(HEADLINE_MODE,), n_agents=N)
                 g = headline_group(pl)
                 head = b.headline(dname)
                 guess = head["agent_steps_per_s"] if head else 1e6
                 B = b.P["agents_B"]
-                r = dict(dtype=dname, **kernel_rate(spec, g, B, steps_for(b.P, B * N, guess), "common"))
+                calls.append(KernelCall(spec, g, B, steps_for(b.P, B * N, guess), "common"))
+                b.log(f"  N={N} {dname} B={B}: compiled in {calls[-1].compile_s:.1f} s")
+            alternate(calls, b.P["reps"])
+            for c in calls:
+                r = dict(dtype=dname, **c.row())
+                if c is not calls[0]:
+                    pairs = paired_ratios(c, calls[0])
+                    r.update(vs_first=float(np.median(pairs)), vs_first_pairs=pairs)
                 rows.append(r)
-                b.log(f"  N={N} {dname} B={B}: {r['agent_steps_per_s']:.3g} agent-steps/s "
-                      f"(compile {r['compile_s']:.1f} s)")
+                b.log(f"  N={c.N} {dname}: {r['agent_steps_per_s']:.3g} agent-steps/s"
+                      + (f", {r['vs_first']:.2f}x N = {calls[0].N}" if "vs_first" in r else ""))
     return rows
 
 
@@ -254,7 +282,8 @@ def measure_swarm(b: Bench) -> list:
                 spec, pl = workload_plan(modes=(HEADLINE_MODE,), n_agents=N)
                 g = headline_group(pl)
                 B = b.P["swarm_B"]
-                r = dict(dtype=dname, E=g.config.n_edges, **kernel_rate(spec, g, B, b.P["swarm_steps"], "common"))
+                r = dict(dtype=dname, E=g.config.n_edges,
+                         **kernel_rate(spec, g, B, b.P["swarm_steps"], "common", b.P["reps"]))
                 r["variants_per_s"] = r["agent_steps_per_s"] / (N * g.config.n_steps)
                 rows.append(r)
                 b.log(f"  N={N} {dname} B={B}: {r['agent_steps_per_s']:.3g} agent-steps/s, "
@@ -382,7 +411,7 @@ def measure_batch(b: Bench) -> list:
             guess = head["agent_steps_per_s"] if head else 1e6
             for B in b.batch_sizes:
                 r = dict(dtype=dname, **kernel_rate(spec, g, B, steps_for(b.P, B * g.config.n_agents, guess),
-                                                    "common"))
+                                                    "common", b.P["reps"]))
                 rows.append(r)
                 b.log(f"  B={B} {dname}: {r['agent_steps_per_s']:.3g} agent-steps/s")
         mine = [r for r in rows if r["dtype"] == dname]

@@ -12,7 +12,7 @@ import contextlib
 import hashlib
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, Optional
 
 import numpy as np
@@ -140,28 +140,80 @@ def digest(summary) -> str:
     return hashlib.sha256(b"".join(np.ascontiguousarray(np.asarray(x)).tobytes() for x in summary)).hexdigest()[:16]
 
 
-def kernel_rate(spec, g, B: int, steps: int, noise: str) -> dict:
-    """Rate of the sweep's kernel on ``B`` variants of group ``g`` for ``steps`` steps: a first
-    call (compiles) on draw 0, a timed call on draw 1 (same compiled kernel). The kernel is the
-    one ``jaxtvfc sweep`` runs for ``spec``: its engine, the shared numbers baked in, and only the
-    metric groups the spec's ``metrics`` need (:func:`jaxtvfc.sweep.pipeline.metric_groups`)."""
-    from jaxtvfc import engine
-    from jaxtvfc.sweep.pipeline import metric_groups
+class KernelCall:
+    """The sweep's kernel on ``B`` variants of group ``g`` for ``steps`` steps, compiled and ready
+    to time: constructing it makes the first call (draw 0: it compiles, :attr:`compile_s`);
+    :meth:`time` makes one timed call on draw 1 (the same compiled kernel) and :meth:`row` turns
+    the timed calls into a row, its rate from the fastest of them. The kernel is the one
+    ``jaxtvfc sweep`` runs for ``spec``: its engine, the shared numbers baked in, and only the
+    metric groups the spec's ``metrics`` need (:func:`jaxtvfc.sweep.pipeline.metric_groups`).
 
-    params = chunk_params(g, B)
+    Several prepared kernels can be timed in turn (:func:`alternate`), so that a ratio of two
+    rates is measured side by side, round by round, rather than minutes apart."""
 
-    def call(draw):
-        return engine.run(g.config, params, noise_keys(spec, draw, B, noise), vary=g.varying, noise=noise,
-                          engine=engine.Engine(engine.choose_engine(g.config),  # a full-length run's engine
-                                               bake_shared=True),  # as the sweep runs it
-                          chunks=B, record=engine.Record(n_steps=steps), metric_groups=metric_groups(spec)).summary
+    def __init__(self, spec, g, B: int, steps: int, noise: str):
+        from jaxtvfc import engine
+        from jaxtvfc.sweep.pipeline import metric_groups
 
-    _, _, comp = timed(lambda: call(0))
-    out, wall, again = timed(lambda: call(1))
-    wall -= again  # a second call compiles nothing (the kernel is cached); if it did, it is not run time
-    N = g.config.n_agents
-    return dict(N=N, B=B, n_steps=steps, wall_s=wall, compile_s=comp, agent_steps_per_s=B * N * steps / wall,
-                recompile_s=again, out_dtype=str(np.asarray(out.restoration).dtype), digest=digest(out))
+        params = chunk_params(g, B)
+        groups = metric_groups(spec)
+        eng = engine.Engine(engine.choose_engine(g.config), bake_shared=True)  # a full-length run's engine, baked
+
+        def call(draw):
+            return engine.run(g.config, params, noise_keys(spec, draw, B, noise), vary=g.varying, noise=noise,
+                              engine=eng, chunks=B, record=engine.Record(n_steps=steps), metric_groups=groups).summary
+
+        self._call = call
+        self.N, self.B, self.n_steps = g.config.n_agents, B, steps
+        _, _, self.compile_s = timed(lambda: call(0))
+        self.walls: list = []
+        self.recompile_s = 0.0
+        self.out = None
+
+    def time(self) -> float:
+        """One timed call (draw 1); its wall seconds, also kept in :attr:`walls`."""
+        out, wall, again = timed(lambda: self._call(1))
+        self.out, self.recompile_s = out, self.recompile_s + again
+        self.walls.append(wall - again)  # a later call compiles nothing (cached); if it did, it is not run time
+        return self.walls[-1]
+
+    def rate(self, wall: float) -> float:
+        """Agent-steps/s of a call that took ``wall`` seconds."""
+        return self.B * self.N * self.n_steps / wall
+
+    def row(self) -> dict:
+        """The row of the timed calls so far: the rate of the fastest (``timeit``'s rule, as the
+        yardstick takes its best clean repetition), their count and spread (slowest / fastest)."""
+        wall = min(self.walls)
+        return dict(N=self.N, B=self.B, n_steps=self.n_steps, wall_s=wall, compile_s=self.compile_s,
+                    agent_steps_per_s=self.rate(wall), reps=len(self.walls), spread=max(self.walls) / wall,
+                    recompile_s=self.recompile_s, out_dtype=str(np.asarray(self.out.restoration).dtype),
+                    digest=digest(self.out))
+
+
+def alternate(calls: Sequence, rounds: int) -> None:
+    """Time each of ``calls`` (:class:`KernelCall`) once per round, ``rounds`` rounds, the order
+    reversed every other round (A B, B A, A B, ...: a drift of the machine's speed within a round
+    falls on both ends alike)."""
+    for r in range(max(int(rounds), 1)):
+        for c in (calls if r % 2 == 0 else calls[::-1]):
+            c.time()
+
+
+def paired_ratios(num, den) -> list:
+    """Per round of :func:`alternate`, the rate of ``num`` / the rate of ``den`` (:class:`KernelCall`,
+    or anything with its ``walls`` and ``rate``; measured seconds
+    apart)."""
+    return [num.rate(a) / den.rate(b) for a, b in zip(num.walls, den.walls)]
+
+
+def kernel_rate(spec, g, B: int, steps: int, noise: str, reps: int = 1) -> dict:
+    """Rate of the sweep's kernel (:class:`KernelCall`) on ``B`` variants of group ``g`` for
+    ``steps`` steps: a first call compiles, then ``reps`` timed calls; the rate is the fastest's."""
+    c = KernelCall(spec, g, B, steps, noise)
+    for _ in range(max(int(reps), 1)):
+        c.time()
+    return c.row()
 
 
 ENGINE_CASES = (

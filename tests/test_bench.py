@@ -72,11 +72,22 @@ def test_tiny_bench_ratios_and_targets_are_computed(tiny):
     assert yard[("float32", 1)]["agent_steps_per_s"] == 4e5 and yard[("float64", 1)]["agent_steps_per_s"] == 2e5
     most = max(r["devices"] for r in data["rows"]["headline"])
     paper = {r["dtype"]: r for r in data["rows"]["headline"] if r["metrics"] == "paper" and r["devices"] == most}
-    ratios = [paper[d]["agent_steps_per_s"] / yard[(d, most)]["agent_steps_per_s"] for d in ("float32", "float64")]
+    tables = [paper[d]["agent_steps_per_s"] / yard[(d, most)]["agent_steps_per_s"] for d in ("float32", "float64")]
+    assert yard[("float64", most)]["headline_over_this"] == pytest.approx(tables[1])
+    # The paired rounds: per dtype, the preset's rounds, headline and yardstick in turn (the order
+    # reversed every other round), each round's ratio its own two rates'; the target is their median.
+    pairs = data["rows"]["pairs"]
+    assert [(r["dtype"], r["round"]) for r in pairs] == [(d, i) for d in ("float64", "float32") for i in range(2)]
+    assert [r["order"] for r in pairs[:2]] == ["headline then yardstick", "yardstick then headline"]
+    for r in pairs:
+        assert r["devices"] == most and r["draw"] >= 1  # a warm draw, not the one that compiled
+        assert r["yardstick"] == yard[(r["dtype"], most)]["agent_steps_per_s"]  # the fake's rate
+        assert r["ratio"] == pytest.approx(r["headline"] / r["yardstick"]) and r["headline"] > 0
+    ratios = [float(np.median([r["ratio"] for r in pairs if r["dtype"] == d])) for d in ("float32", "float64")]
     by = {t["key"]: t for t in data["targets"]}
     assert by["vs_yardstick"]["measured"] == pytest.approx(ratios)
     assert by["vs_yardstick"]["status"] == ("met" if min(ratios) >= 0.8 else "not met")
-    assert yard[("float64", most)]["headline_over_this"] == pytest.approx(ratios[1])
+    assert "paired rounds" in by["vs_yardstick"]["target"]
     assert by["compile_headline"]["measured"] == pytest.approx(max(r["compile_s"] for r in paper.values()))
     for key in ("independent", "agents_96", "swarm"):  # not in the tiny preset
         assert by[key]["status"] == "not measured", key
@@ -126,6 +137,83 @@ def test_targets_from_rows():
         "compile_headline": (4.5, "met"),  # the paper's-three rows, not the study's or the "none" group's
     }
     assert [t["before"] for t in bench.targets(b)] == list(bench.BEFORE.values())
+
+
+def test_targets_read_the_rounds_measured_side_by_side():
+    """Where the run has them, the ratio targets read the rounds timed in turn: the median of the
+    paired headline / yardstick rounds at the most devices, and the agents' median per-round ratio
+    to N = 6, not the ratio of the tables' rates measured minutes apart."""
+    head = [dict(dtype=d, mode="cl_gain", metrics="paper", devices=2, agent_steps_per_s=4e7, compile_s=4.0)
+            for d in ("float64", "float32")]
+    pairs = [dict(dtype=d, devices=n, round=i, ratio=v) for d, n, i, v in (
+        ("float64", 2, 0, 0.7), ("float64", 2, 1, 0.9), ("float64", 2, 2, 0.85),
+        ("float32", 2, 0, 1.1), ("float32", 2, 1, 0.5), ("float32", 1, 0, 0.01))]
+    b = _rows_bench(
+        headline=head, pairs=pairs,
+        yardstick=[dict(dtype=d, devices=2, agent_steps_per_s=1.0) for d in ("float64", "float32")],
+        agents=[dict(dtype="float64", N=6, agent_steps_per_s=2e7, compile_s=3.0),
+                dict(dtype="float64", N=96, agent_steps_per_s=1e7, compile_s=4.0, vs_first=0.55,
+                     vs_first_pairs=[0.4, 0.55, 0.6])])
+    got = {t["key"]: t for t in bench.targets(b)}
+    assert got["vs_yardstick"]["measured"] == pytest.approx([0.8, 0.85])  # medians; the 1-device pair ignored
+    assert got["vs_yardstick"]["status"] == "met" and "paired rounds" in got["vs_yardstick"]["target"]
+    assert got["agents_96"]["measured"] == pytest.approx([0.55, 4.0])  # not 1e7 / 2e7 = 0.5
+    assert bench.pair_medians(pairs[:3]) == {"float64": (pytest.approx(0.85), 0.7, 0.9, 3)}
+
+
+class _FakeCall:
+    """A stand-in for ``KernelCall``: a fixed wall per round, the order of its calls logged."""
+
+    def __init__(self, name, walls, log):
+        self.name, self.todo, self.log, self.walls = name, list(walls), log, []
+        self.B, self.N, self.n_steps = 1, 1, 1
+
+    def time(self):
+        self.log.append(self.name)
+        self.walls.append(self.todo.pop(0))
+        return self.walls[-1]
+
+    def rate(self, wall):
+        return 1.0 / wall
+
+
+def test_alternating_rounds_reverse_the_order_and_pair_round_by_round():
+    from jaxtvfc.analysis import bench_timing
+
+    log: list = []
+    a, c = _FakeCall("a", [1.0, 2.0, 4.0], log), _FakeCall("c", [2.0, 2.0, 2.0], log)
+    bench_timing.alternate([a, c], 3)
+    assert log == ["a", "c", "c", "a", "a", "c"]
+    assert bench_timing.paired_ratios(a, c) == pytest.approx([2.0, 1.0, 0.5])  # rate a / rate c per round
+
+
+def test_kernel_rate_is_the_fastest_of_its_timed_calls(monkeypatch):
+    """``kernel_rate(..., reps)``: one call that compiles, then ``reps`` timed calls of the same
+    kernel; the rate is the fastest's, the spread the slowest / the fastest."""
+    from jaxtvfc import engine
+    from jaxtvfc import metrics as metrics_mod
+    from jaxtvfc.analysis import bench_timing
+
+    spec, pl = bench.workload_plan(points=2, modes=(bench.HEADLINE_MODE,), metrics="paper")
+    g = bench.headline_group(pl)
+    calls = []
+
+    def fake_run(cfg, params, key, **kw):
+        calls.append(kw["record"].n_steps)
+        fields = {f: np.zeros(np.asarray(params.x0).shape[:1]) for f in metrics_mod.Summary._fields}
+        return types.SimpleNamespace(summary=metrics_mod.Summary(**fields))
+
+    walls = iter([0.5, 3.0, 1.0, 2.0])  # the compiling call, then three timed calls
+
+    def fake_timed(fn):
+        return fn(), next(walls), 0.0
+
+    monkeypatch.setattr(engine, "run", fake_run)
+    monkeypatch.setattr(bench_timing, "timed", fake_timed)
+    r = bench_timing.kernel_rate(spec, g, 4, 5, "common", reps=3)
+    assert calls == [5, 5, 5, 5]
+    assert r["reps"] == 3 and r["wall_s"] == 1.0 and r["spread"] == 3.0 and r["compile_s"] == 0.0
+    assert r["agent_steps_per_s"] == pytest.approx(4 * g.config.n_agents * 5 / 1.0)
 
 
 def test_checks_from_rows():
@@ -254,12 +342,12 @@ def test_section_registry_takes_a_new_section():
 
 
 def test_the_yardstick_runs_right_after_the_headline():
-    """The targets' ratio is measured a minute apart, not at the two ends of the run; the other
-    sections keep the registry's order."""
+    """The targets' ratio is measured a minute apart, not at the two ends of the run, then in
+    paired rounds; the other sections keep the registry's order."""
     order = [s.name for s in bench.run_order(bench.SECTIONS)]
-    assert order[:2] == ["headline", "yardstick"]
-    rest = [s.name for s in bench.SECTIONS if s.name not in ("headline", "yardstick")]
-    assert order[2:] == rest and sorted(order) == sorted(s.name for s in bench.SECTIONS)
+    assert order[:3] == ["headline", "yardstick", "pairs"]
+    rest = [s.name for s in bench.SECTIONS if s.name not in ("headline", "yardstick", "pairs")]
+    assert order[3:] == rest and sorted(order) == sorted(s.name for s in bench.SECTIONS)
 
 
 def test_hlo_inventory_counts_elementwise_arithmetic():
