@@ -184,6 +184,8 @@ class KernelCall:
     def row(self) -> dict:
         """The row of the timed calls so far: the rate of the fastest (``timeit``'s rule, as the
         yardstick takes its best clean repetition), their count and spread (slowest / fastest)."""
+        if not self.walls or self.out is None:
+            raise RuntimeError("KernelCall.row: no timed call yet (call .time() first)")
         wall = min(self.walls)
         return dict(N=self.N, B=self.B, n_steps=self.n_steps, wall_s=wall, compile_s=self.compile_s,
                     agent_steps_per_s=self.rate(wall), reps=len(self.walls), spread=max(self.walls) / wall,
