@@ -145,6 +145,64 @@ def test_a_product_by_zero_is_the_zero_for_every_finite_factor(dtype):
                 assert np.isnan(want)
 
 
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_a_quotient_by_infinity_is_the_zero_for_every_finite_dividend(dtype):
+    """``x / inf`` -> ``+0``, ``x / -inf`` -> ``-0``: XLA's value for every finite ``x`` (its sign
+    too for ``x >= 0``, and gone in a sum with any non-zero value); for a non-finite ``x`` XLA
+    gives NaN, the documented difference (``zero_quotient``)."""
+    for c in (np.inf, -np.inf):
+        z = T.zero_quotient(P.div_p, [None, np.asarray(c, dtype)])
+        assert z is not None and z.dtype == dtype and z == 0 and np.signbit(z) == (c < 0)
+        for x in FLOATS:
+            want = _xla_with_constant(P.div_p, c, x, False, dtype)
+            if not np.isfinite(x):
+                assert np.isnan(want), (c, x)
+                continue
+            assert want == 0, (c, x)
+            if not np.signbit(np.asarray(x, dtype)):
+                np.testing.assert_array_equal(bits(z), bits(want), err_msg=f"{c} {x}")
+            for a in (1.5, -2.25, 3.0e38):
+                s = np.asarray(np.asarray(a, dtype) + want, dtype)
+                np.testing.assert_array_equal(bits(np.asarray(np.asarray(a, dtype) + z, dtype)), bits(s))
+    # a row of infinities of both signs: each entry's zero
+    row = T.zero_quotient(P.div_p, [None, np.asarray([np.inf, -np.inf], dtype)])
+    assert row is not None and list(np.signbit(row)) == [False, True]
+
+
+def test_quotients_that_are_not_by_an_infinity_are_left_alone():
+    for consts in ([np.asarray(np.inf), None],  # inf / x: not zero
+                   [None, np.asarray(2.0)], [None, np.asarray([np.inf, 1.0])],  # a finite divisor in the row
+                   [None, np.asarray(np.nan)], [None, None], [np.asarray(1.0), np.asarray(np.inf)],
+                   [None, np.asarray(7, np.int32)]):
+        assert T.zero_quotient(P.div_p, consts) is None, consts
+    for prim in (P.mul_p, P.add_p, P.sub_p, P.max_p):
+        assert T.zero_quotient(prim, [None, np.asarray(np.inf)]) is None, prim
+
+
+def test_an_infinite_bound_drops_the_norm_it_divides():
+    """The actuator saturation ``u / max(|u| / u_max, 1)`` (``dynamics.saturate``), scalarized with
+    ``u_max`` a constant: for ``u_max = 2`` the compiled program keeps the norm (its ``sqrt``), for
+    ``u_max = inf`` nothing of it (the quotient folds to 0, the divisor to 1, ``u / 1`` to ``u``);
+    both give the plain JAX function's values (bit for bit where it folds)."""
+    from jaxtvfc import dynamics
+    from jaxtvfc.engine import _soa
+
+    us = jnp.asarray(np.random.default_rng(0).normal(size=(3, 2, 4)) * 3.0)  # (agents, space, lanes)
+    for u_max, kept in [(2.0, True), (np.inf, False)]:
+        def run(v, u_max=u_max):
+            out = _soa.scalarize(dynamics.saturate, 4)(_soa.to_elements(v, True), _soa.constant(np.asarray(u_max)))
+            return _soa.from_elements(out, 4)
+
+        hlo = jax.jit(run).lower(us).compile().as_text()
+        assert (" sqrt(" in hlo) == kept and (" divide(" in hlo) == kept, (u_max, hlo[-600:])
+        want = jax.jit(jax.vmap(lambda v, u_max=u_max: dynamics.saturate(v, u_max), in_axes=-1, out_axes=-1))(us)
+        if kept:  # XLA compiles the two programs' divisions alike up to the last bit (measured: 1 ulp)
+            np.testing.assert_allclose(np.asarray(jax.jit(run)(us)), np.asarray(want), rtol=4e-16, atol=0)
+        else:  # the fold: exactly the command
+            np.testing.assert_array_equal(np.asarray(jax.jit(run)(us)), np.asarray(want))
+            np.testing.assert_array_equal(np.asarray(jax.jit(run)(us)), np.asarray(us))
+
 def test_other_operations_and_non_trivial_constants_are_left_alone():
     f = np.asarray(2.0)
     for prim, consts in [

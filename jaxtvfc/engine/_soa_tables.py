@@ -211,6 +211,28 @@ def trivial_operand(prim: Primitive, consts: Sequence) -> Optional[int]:
     return None
 
 
+def zero_quotient(prim: Primitive, consts: Sequence) -> Optional[np.ndarray]:
+    """The constant a traced ``x`` divided by a constant infinity is, or None: ``x / inf`` ->
+    ``+0``, ``x / -inf`` -> ``-0`` (``np.copysign(0, c)``, the divisor's shape).
+
+    Like the product by zero (:func:`trivial_operand`): what XLA computes for every *finite* ``x``
+    up to the zero's sign (XLA's is ``sign(x) * sign(c)``; for ``x >= 0`` they agree), NaN for a
+    non-finite ``x`` (``tests/test_soa_constants.py`` pins both). It is what makes an infinite
+    bound cost nothing: the actuator saturation :func:`jaxtvfc.dynamics.saturate` with its default
+    ``u_max = inf`` divides the command by ``max(|u| / u_max, 1)``, which then folds to ``u / 1``
+    -> ``u``, and the norm of the command is dead (``docs/bench.md``, "Round 4, fifth pass").
+    A command is finite while its run has not diverged, so by reasoning a difference can only
+    arise in the step in which it overflows (the state is non-finite from that step on either
+    way, and the divergence flag reads only finiteness).
+    """
+    if prim is not _P.div_p or len(consts) != 2 or consts[0] is not None or consts[1] is None:
+        return None
+    c = np.asarray(consts[1])
+    if not np.issubdtype(c.dtype, np.floating) or not bool(np.all(np.isinf(c))):
+        return None
+    return np.asarray(np.copysign(np.zeros_like(c), c))
+
+
 def _const_bind(prim, params, vals: list, out_dtype) -> np.ndarray:
     """An elementwise primitive on constants: NumPy where it gives XLA's bits, else bound eagerly."""
     r = _numpy_const(prim, params, vals, out_dtype)

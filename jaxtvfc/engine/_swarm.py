@@ -56,7 +56,7 @@ from jax import lax
 
 from jaxtvfc.engine._soa_tables import (
     _ELEMENTWISE, _IDENTITY, _P, _REDUCERS, _STRUCTURAL_DATA, _call_body, _const_bind, _numpy_structural,
-    trivial_operand,
+    trivial_operand, zero_quotient,
 )
 
 __all__ = ["MAX_SLICE_RUNS", "Rows", "concat_lanes", "from_rows", "pack", "repack", "rowize", "take_lanes", "to_rows",
@@ -170,11 +170,16 @@ def _const_eval(prim, params, vals: list, out_dtype) -> np.ndarray:
 
 def _trivial(es: list, dtype, prim):
     """The element a binary product or sum with a constant 0 or 1 is (:func:`~jaxtvfc.engine._soa_tables.trivial_operand`),
+    or the constant zero of a quotient by an infinity (:func:`~jaxtvfc.engine._soa_tables.zero_quotient`),
     laid out as the output (rows of the larger operand), or None."""
-    t = trivial_operand(prim, [np.asarray(e) if _is_const(e) else None for e in es])  # None unless binary
+    consts = [np.asarray(e) if _is_const(e) else None for e in es]
+    rows = max(_shape2(e)[0] for e in es)
+    z = zero_quotient(prim, consts)
+    if z is not None:
+        return np.ascontiguousarray(np.broadcast_to(np.asarray(z, dtype), (rows, _shape2(z)[1])))
+    t = trivial_operand(prim, consts)  # None unless binary
     if t is None:
         return None
-    rows = max(_shape2(e)[0] for e in es)
     e = es[t]
     if _is_const(e):
         return np.ascontiguousarray(np.broadcast_to(np.asarray(e, dtype), (rows, _shape2(e)[1])))
