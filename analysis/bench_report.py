@@ -203,7 +203,9 @@ def report(b: Bench, wall: float) -> str:
           + ", ".join(f"{k} {v:.0f} s" for k, v in b.wall.items()) + "). Rates are agent-steps/s = "
           "variants x agents x steps / wall time, compile excluded (reported on its own); variants/s "
           "counts complete 60 s runs. Rows beside the headline run fewer steps (column `n_steps`): the "
-          "kernel is a `lax.scan`, so the rate is per step.", ""]
+          "kernel is a `lax.scan`, so the rate is per step. A row with columns `reps` and `spread` is the "
+          "fastest of `reps` timed calls of one compiled kernel (`timeit`'s rule, as the yardstick takes its best "
+          "clean repetition); `spread` = the slowest call's time / the fastest's.", ""]
     for s in SECTIONS:
         rows = b.rows.get(s.name, [])
         L += [f"## {s.title}", ""]

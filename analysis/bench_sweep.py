@@ -141,7 +141,7 @@ def measure_headline(b: Bench) -> list:
 
 
 @section("independent", "Independent noise (the sweep's `noise = \"independent\"`: one key per variant)",
-         columns=("dtype", "N", "B", "n_steps", "compile_s", "agent_steps_per_s"))
+         columns=("dtype", "N", "B", "n_steps", "compile_s", "agent_steps_per_s", "reps", "spread"))
 def measure_independent(b: Bench) -> list:
     """The headline group with the spec's noise set to ``independent`` (per-variant keys
     ``draw_key(key(seed), draw, variant)``), at the chunk size ``jaxtvfc sweep`` picks
@@ -270,23 +270,30 @@ def measure_vector_width(b: Bench) -> list:
 
 
 @section("swarm", "Thousands of agents: N in {1,000, 3,000, 10,000} (headline workload, common noise, sparse graph)",
-         columns=("dtype", "N", "E", "B", "n_steps", "compile_s", "agent_steps_per_s", "variants_per_s"))
+         columns=("dtype", "N", "E", "B", "n_steps", "compile_s", "agent_steps_per_s", "variants_per_s", "reps",
+                  "spread"))
 def measure_swarm(b: Bench) -> list:
     """The headline group with ``scenario.n_agents`` = 1,000 to 10,000 (the shipped ring with
     chords: 2-3 neighbours per agent), a small batch, few steps; variants/s counts complete
-    6000-step runs at this rate (the kernel is a ``lax.scan``: the cost per step is constant)."""
+    6000-step runs at this rate (the kernel is a ``lax.scan``: the cost per step is constant).
+    Every N compiles first, then the preset's rounds time each N once (the order reversed every
+    other round): each rate is the fastest of its N's calls, which a slow phase of the machine
+    lasting seconds no longer meets all at once."""
     rows = []
     for dname in b.P.get("swarm_dtypes", ()):
         with precision(dname):
+            calls, groups = [], []
             for N in b.P["swarm"]:
                 spec, pl = workload_plan(modes=(HEADLINE_MODE,), n_agents=N)
                 g = headline_group(pl)
-                B = b.P["swarm_B"]
-                r = dict(dtype=dname, E=g.config.n_edges,
-                         **kernel_rate(spec, g, B, b.P["swarm_steps"], "common", b.P["reps"]))
-                r["variants_per_s"] = r["agent_steps_per_s"] / (N * g.config.n_steps)
+                calls.append(KernelCall(spec, g, b.P["swarm_B"], b.P["swarm_steps"], "common"))
+                groups.append(g)
+            alternate(calls, b.P["reps"])  # each N's timed calls interleaved with the others'
+            for c, g in zip(calls, groups):
+                r = dict(dtype=dname, E=g.config.n_edges, **c.row())
+                r["variants_per_s"] = r["agent_steps_per_s"] / (c.N * g.config.n_steps)
                 rows.append(r)
-                b.log(f"  N={N} {dname} B={B}: {r['agent_steps_per_s']:.3g} agent-steps/s, "
+                b.log(f"  N={c.N} {dname} B={c.B}: {r['agent_steps_per_s']:.3g} agent-steps/s, "
                       f"{r['variants_per_s']:.3g} variants/s (compile {r['compile_s']:.1f} s)")
     return rows
 
@@ -397,7 +404,7 @@ def plan_batch_sizes(preset: str, machine: dict, max_batch: Optional[int] = None
 
 
 @section("batch", "Batch size (headline workload, common noise, one chunk of B variants)",
-         columns=("dtype", "N", "B", "n_steps", "compile_s", "agent_steps_per_s"))
+         columns=("dtype", "N", "B", "n_steps", "compile_s", "agent_steps_per_s", "reps", "spread"))
 def measure_batch(b: Bench) -> list:
     """The headline group at the batch sizes of :func:`plan_batch_sizes` (one chunk each)."""
     from jaxtvfc.sweep.run import MAX_CHUNK

@@ -103,7 +103,7 @@ def timed(fn: Callable[[], Any]) -> tuple[Any, float, float]:
     return out, time.perf_counter() - t0, _CLOCK.total - c0
 
 
-def steps_for(P: dict, work_per_step: float, guess_rate: float) -> int:
+def steps_for(P: dict, work_per_step: int | float, guess_rate: int | float) -> int:
     """Steps for about ``P["target_s"]`` seconds at ``guess_rate``, clipped to the preset's range."""
     return int(np.clip(P["target_s"] * guess_rate / max(work_per_step, 1.0), P["min_steps"], P["max_steps"]))
 

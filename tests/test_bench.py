@@ -554,3 +554,50 @@ def test_regenerated_manifest_is_compared_by_its_content(tmp_path):
     assert bench_memory._same_files(fresh, committed) == (2, [io.MANIFEST])
     (fresh / "table.csv").write_text("a,b\n1,3\n")
     assert bench_memory._same_files(fresh, committed)[1] == [io.MANIFEST, "table.csv"]
+
+
+def test_agents_and_swarms_compile_every_size_then_time_them_in_rounds(monkeypatch):
+    """The agents and swarm sections compile each N first, then time every N once per round (the
+    order reversed every other round); each row is its N's fastest call, and an agents row beside
+    the first N carries the median of the rounds' ratios to it."""
+    from jaxtvfc.analysis import bench_sweep
+
+    log: list = []
+    walls = {6: [1.0, 2.0, 1.0], 96: [8.0, 4.0, 16.0], 1000: [1.0, 1.0, 1.0], 10000: [2.0, 3.0, 2.0]}
+
+    class Fake(_FakeCall):
+        def __init__(self, spec, g, B, steps, noise):
+            super().__init__(g.config.n_agents, walls[g.config.n_agents], log)
+            self.B, self.N, self.n_steps, self.compile_s = B, g.config.n_agents, steps, 0.5
+            log.append(f"compile {self.N}")
+
+        def rate(self, wall):
+            return self.B * self.N * self.n_steps / wall
+
+        def row(self):
+            w = min(self.walls)
+            return dict(N=self.N, B=self.B, n_steps=self.n_steps, compile_s=self.compile_s, wall_s=w,
+                        agent_steps_per_s=self.rate(w), reps=len(self.walls), spread=max(self.walls) / w)
+
+    monkeypatch.setattr(bench_sweep, "KernelCall", Fake)
+    # the timing protocol only: a group is its agent count (the planning is tested elsewhere)
+    monkeypatch.setattr(bench_sweep, "workload_plan", lambda modes, n_agents: (None, n_agents))
+    monkeypatch.setattr(bench_sweep, "headline_group", lambda N: types.SimpleNamespace(
+        config=types.SimpleNamespace(n_agents=N, n_edges=N + 2, n_steps=6000)))
+    machine = dict(devices=[dict(platform="cpu", kind="cpu", id=0, memory=None)], cores=2)
+    P = dict(bench.PRESETS["tiny"], dtypes=("float64",), agents=(6, 96), agents_B=4, reps=3,
+             swarm=(1000, 10000), swarm_B=8, swarm_steps=2, swarm_dtypes=("float64",))
+    b = bench.Bench("tiny", P, lambda *a: None, machine, (), None)
+    rows = bench_sweep.measure_agents(b)
+    assert log == ["compile 6", "compile 96", 6, 96, 96, 6, 6, 96]
+    by = {r["N"]: r for r in rows}
+    assert by[6]["wall_s"] == 1.0 and by[96]["wall_s"] == 4.0 and by[96]["spread"] == 4.0
+    steps = {N: by[N]["n_steps"] for N in (6, 96)}
+    pairs = [(96 * steps[96] / w96) / (6 * steps[6] / w6) for w6, w96 in zip(walls[6], walls[96])]
+    assert by[96]["vs_first_pairs"] == pytest.approx(pairs) and by[96]["vs_first"] == pytest.approx(np.median(pairs))
+    assert "vs_first" not in by[6]
+    log.clear()
+    rows = bench_sweep.measure_swarm(b)
+    assert log == ["compile 1000", "compile 10000", 1000, 10000, 10000, 1000, 1000, 10000]
+    assert [r["E"] for r in rows] == [1002, 10002]
+    assert [r["wall_s"] for r in rows] == [1.0, 2.0] and all(r["reps"] == 3 for r in rows)
