@@ -335,6 +335,33 @@ def headline_attribution(dname: str, points: Optional[int], metrics: str = "pape
     return dict(step_attribution(text, d["rows"] * d["N"]), variants=d["rows"], N=d["N"])
 
 
+_AGENTS_SCRIPT = r"""
+import json, sys
+import jax
+if sys.argv[1] == "float64":
+    jax.config.update("jax_enable_x64", True)
+from jaxtvfc import engine
+from jaxtvfc.analysis import bench
+N, B = int(sys.argv[2]), int(sys.argv[3])
+spec, pl = bench.workload_plan(modes=(bench.HEADLINE_MODE,), n_agents=N)
+g = bench.headline_group(pl)
+bench.KernelCall(spec, g, B, 20, "common")
+kind = engine.choose_engine(g.config)
+print(json.dumps(dict(N=N, kind=kind, rows=min(B, engine.swarm_lanes(g.config)) if kind == "swarm" else B)))
+"""
+
+
+def agents_attribution(dname: str, N: int, B: int) -> dict:
+    """:func:`step_attribution` of the agents section's kernel at ``N`` agents (the headline group
+    with ``scenario.n_agents = N``, the study's list, common noise, ``B`` variants: the engine
+    :func:`~jaxtvfc.engine.choose_engine` picks, and for ``swarm`` its compiled call of
+    :func:`~jaxtvfc.engine.swarm_lanes` variants), compiled in a fresh process."""
+    cmd = [sys.executable, "-c", _AGENTS_SCRIPT, dname, str(N), str(B)]
+    text, out = dump_main_module(cmd)
+    d = json.loads(out.strip().splitlines()[-1])
+    return dict(step_attribution(text, d["rows"] * d["N"]), variants=d["rows"], N=d["N"], engine=d["kind"])
+
+
 def yardstick_attribution(path: Path, dname: str, B: int = 2000, T: int = 200) -> dict:
     """:func:`step_attribution` of the yardstick's best single-process layout on one device."""
     cmd = [sys.executable, str(path), *YARDSTICK_ARGS, "--B", str(B), "--T", str(T), "--reps", "1", "--budget", "1"]
@@ -361,8 +388,43 @@ def _rows_of(kernel: str, dname: str, att: dict) -> list:
                  num_partitions=att["num_partitions"]) for r in att["rows"]]
 
 
+def _render_agents(rows: list) -> list:
+    """The agents kernels side by side: per function, element-ops per agent-step at each N and the
+    difference of the last N from the first (largest first)."""
+    L: list = []
+    for dname in dict.fromkeys(r["dtype"] for r in rows):
+        mine = [r for r in rows if r["dtype"] == dname]
+        Ns = list(dict.fromkeys(r["N"] for r in mine))
+        if len(Ns) < 2:
+            continue
+        by = {N: {(r["file"], r["function"]): r["total"] for r in mine if r["N"] == N} for N in Ns}
+        eng = {r["N"]: r["engine"] for r in mine}
+        loops = {r["N"]: r["fused_loops"] for r in mine}
+        tot = {N: sum(by[N].values()) for N in Ns}
+        first, last = Ns[0], Ns[-1]
+        keys = sorted(set().union(*by.values()), key=lambda k: -(by[last].get(k, 0.0) - by[first].get(k, 0.0)))
+        L += [f"**The agents section's kernels, {dname}** (the headline group with `scenario.n_agents` set, the "
+              f"study's list, common noise; each on the engine `choose_engine` picks): element-ops per agent-step "
+              + ", ".join(f"N = {N} (`{eng[N]}`, {loops[N]} fused loops): {tot[N]:,.0f}" for N in Ns)
+              + f"; N = {last} / N = {first}: {tot[last] / tot[first]:.2f}x the arithmetic per agent-step.", "",
+              "| function | file | " + " | ".join(f"N = {N}" for N in Ns) + f" | N = {last} - N = {first} |",
+              "|---|---|" + "---|" * (len(Ns) + 1)]
+        for k in keys[:TOP]:
+            L.append(f"| `{k[1]}` | {k[0]} | " + " | ".join(f"{by[N].get(k, 0.0):,.1f}" for N in Ns)
+                     + f" | {by[last].get(k, 0.0) - by[first].get(k, 0.0):+,.1f} |")
+        rest = keys[TOP:]
+        if rest:
+            L.append(f"| ({len(rest)} other functions) | | " + " | ".join(
+                f"{sum(by[N].get(k, 0.0) for k in rest):,.1f}" for N in Ns)
+                + f" | {sum(by[last].get(k, 0.0) - by[first].get(k, 0.0) for k in rest):+,.1f} |")
+        L.append("")
+    return L
+
+
 def _render_attribution(b: Bench, rows: list) -> list:
     L: list = []
+    agents = [r for r in rows if r["kernel"].startswith("agents")]
+    rows = [r for r in rows if not r["kernel"].startswith("agents")]
     for kernel, dname in dict.fromkeys((r["kernel"], r["dtype"]) for r in rows):
         mine = [r for r in rows if r["kernel"] == kernel and r["dtype"] == dname]
         tot = {k: sum(r[k] for r in mine) for k in ("f64", "f32", "int", "pred")}
@@ -387,15 +449,17 @@ def _render_attribution(b: Bench, rows: list) -> list:
                  "record is the kernel's time-scan line, mostly products by baked constants that XLA merged with the "
                  "constant's broadcast (op name `mul;broadcast_in_dim`) and, where the metric groups need it, the "
                  "divergence freeze's selects (`docs/bench.md`, Round 4, fourth pass).")
-    return L
+        L.append("")
+    return L + _render_agents(agents)
 
 
 @section("attribution", "Where the step's arithmetic comes from: the optimized step by source function",
          render=_render_attribution)
 def measure_attribution(b: Bench) -> list:
     """The headline group's kernel (the paper's three metrics, the first chunk through the sweep
-    path) and the yardstick (its best layout, one device), each compiled in a fresh process that
-    dumps its optimized HLO; :func:`step_attribution` of each."""
+    path) and the yardstick (its best layout, one device), and the agents section's kernels at the
+    preset's ``attribution_agents`` (N = 6 and 96: where the per-agent-step gap comes from), each
+    compiled in a fresh process that dumps its optimized HLO; :func:`step_attribution` of each."""
     rows = []
     for dname in b.P.get("attribution_dtypes", ()):
         try:
@@ -412,6 +476,16 @@ def measure_attribution(b: Bench) -> list:
             b.log(f"  yardstick {dname}: {sum(att['total'].values()):,.0f} element-ops per agent-step")
         except (RuntimeError, subprocess.TimeoutExpired, ValueError, KeyError) as err:
             b.note("attribution", f"The yardstick's attribution failed ({dname}): {err}")
+    agents = b.P.get("attribution_agents", ())
+    for dname in b.P.get("attribution_agents_dtypes", ()):
+        for N in agents:
+            try:
+                att = agents_attribution(dname, N, b.P["agents_B"])
+                rows += [dict(r, engine=att["engine"]) for r in _rows_of(f"agents N = {N}", dname, att)]
+                b.log(f"  agents N = {N} {dname} ({att['engine']}): {sum(att['total'].values()):,.0f} "
+                      "element-ops per agent-step")
+            except (RuntimeError, subprocess.TimeoutExpired, ValueError) as err:
+                b.note("attribution", f"The agents kernel's attribution failed (N = {N}, {dname}): {err}")
     if not b.P.get("attribution_dtypes"):
         b.note("attribution", "Skipped in this preset.")
     return rows

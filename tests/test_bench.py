@@ -479,6 +479,47 @@ def test_headline_kernel_is_attributed_to_the_model():
     assert att["variants"] == 4 and att["N"] == 6
 
 
+@pytest.mark.slow  # two fresh processes compile the agents kernels (N = 6 soa, N = 96 swarm) and dump them
+def test_swarm_kernel_is_attributed_to_the_model():
+    """The row engine's instructions carry the model's source lines too, and the side-by-side table
+    of the two kernels differences them function by function."""
+    from jaxtvfc.analysis import bench_hlo
+
+    rows = []
+    for N in (6, 96):
+        att = bench_hlo.agents_attribution("float32", N, 16)
+        rows += [dict(r, engine=att["engine"]) for r in bench_hlo._rows_of(f"agents N = {N}", "float32", att)]
+        files: dict = {}
+        for r in att["rows"]:
+            files[r["file"]] = files.get(r["file"], 0.0) + r["total"]
+        assert {"jaxtvfc/estimator.py", "jaxtvfc/detector.py", "jaxtvfc/controller.py"} <= set(files)
+        assert files.get(f"jaxtvfc/engine/_{att['engine']}.py", 0.0) < 0.05 * sum(files.values())
+        assert att["engine"] == ("soa" if N == 6 else "swarm") and att["variants"] == 16
+    text = "\n".join(bench_hlo._render_agents(rows))
+    assert "N = 96 - N = 6" in text and "`kl_gaussian`" in text
+
+
+def test_agents_attribution_table_differences_each_function():
+    """The agents table: per function, each N's count and the last minus the first, largest
+    difference first; the functions past the top rows summed in one row; totals in the header."""
+    from jaxtvfc.analysis import bench_hlo
+
+    def row(N, fn, total):
+        return dict(kernel=f"agents N = {N}", dtype="float64", function=fn, file="m.py", total=total, N=N,
+                    engine="soa" if N == 6 else "swarm", fused_loops=10 * N)
+
+    rows = [row(6, "a", 10.0), row(6, "b", 5.0), row(96, "a", 12.0), row(96, "b", 25.0), row(96, "c", 3.0)]
+    rows += [row(96, f"x{i}", 0.5) for i in range(bench_hlo.TOP)]
+    L = bench_hlo._render_agents(rows)
+    body = [ln for ln in L if ln.startswith("| `")]
+    assert body[0] == "| `b` | m.py | 5.0 | 25.0 | +20.0 |"
+    assert body[1] == "| `c` | m.py | 0.0 | 3.0 | +3.0 |" and body[2] == "| `a` | m.py | 10.0 | 12.0 | +2.0 |"
+    assert L[-2] == "| (3 other functions) | | 0.0 | 1.5 | +1.5 |"
+    assert "N = 6 (`soa`, 60 fused loops): 15, N = 96 (`swarm`, 960 fused loops): 46" in L[0]
+    assert "3.07x" in L[0]
+    assert bench_hlo._render_agents([r for r in rows if r["N"] == 6]) == []  # one N: nothing to compare
+
+
 def test_one_core_pins_every_thread_and_restores_them():
     """The 1-device rows run with every thread of the process on one core (threads started while
     pinned included), and the affinity is what it was afterwards."""

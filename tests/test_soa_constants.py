@@ -180,6 +180,28 @@ def test_quotients_that_are_not_by_an_infinity_are_left_alone():
         assert T.zero_quotient(prim, [None, np.asarray(np.inf)]) is None, prim
 
 
+def test_both_element_engines_fold_by_one_rule():
+    """``fold_binary`` is the one folding rule of the ``soa`` and ``swarm`` engines: the operand's
+    index where the other is an identity or a zero factor, the signed zero of a quotient by an
+    infinity, None otherwise; and each engine lays that result out as its elements."""
+    from jaxtvfc.engine import _soa, _swarm
+
+    f = np.float64
+    assert T.fold_binary(P.mul_p, [None, np.asarray(1.0, f)]) == 0
+    assert T.fold_binary(P.add_p, [np.asarray(0.0, f), None]) == 1
+    assert T.fold_binary(P.mul_p, [np.asarray(0.0, f), None]) == 0
+    z = T.fold_binary(P.div_p, [None, np.asarray(-np.inf, f)])
+    assert isinstance(z, np.ndarray) and z == 0.0 and np.signbit(z)
+    for prim, consts in ((P.div_p, [None, np.asarray(2.0, f)]), (P.mul_p, [None, None]),
+                         (P.max_p, [None, np.asarray(0.0, f)])):
+        assert T.fold_binary(prim, consts) is None, prim
+    x = jnp.arange(4.0)
+    assert _soa._trivial([x, np.asarray(1.0, f)], np.float64, P.mul_p) is x
+    row = _swarm._trivial([x[None, :], np.asarray([[np.inf], [-np.inf]], f)], np.float64, P.div_p)
+    assert row.shape == (2, 1) and list(np.signbit(row[:, 0])) == [False, True]
+    assert _soa._trivial([x, np.asarray(3.0, f)], np.float64, P.mul_p) is None
+
+
 def test_an_infinite_bound_drops_the_norm_it_divides():
     """The actuator saturation ``u / max(|u| / u_max, 1)`` (``dynamics.saturate``), scalarized with
     ``u_max`` a constant: for ``u_max = 2`` the compiled program keeps the norm (its ``sqrt``), for

@@ -14,7 +14,8 @@ is the one place scenarios are batched. Its public surface:
   :func:`take`, :func:`seed_keys`; :func:`unpaired_rbar` (Rbar_s^exp against the attack-free run
   of another seed: the paper's two-flight reading, host side).
 * the engine choice: :func:`choose_engine`, :data:`ENGINES`, :data:`ENGINE_ENV`,
-  :data:`SOA_MIN_WORK`, :data:`SOA_MAX_ELEMENT_OPS`, :func:`step_element_ops`; sharding:
+  :data:`SOA_MIN_WORK`, :data:`SOA_MAX_ELEMENT_OPS`, :func:`step_element_ops`, :func:`swarm_lanes`
+  (variants per compiled ``swarm`` call); sharding:
   :data:`SHARD_MIN_BATCH`; :func:`cache_size` (compiled kernels, for no-recompile checks);
   the errors :class:`EngineError` and :class:`UnsupportedPrimitiveError`.
 
@@ -40,6 +41,7 @@ from jaxtvfc.engine._choice import (
     SOA_MIN_WORK as SOA_MIN_WORK,
     choose_engine as choose_engine,
     step_element_ops as step_element_ops,
+    swarm_lanes as swarm_lanes,
 )
 from jaxtvfc.engine._kernels import cache_size as cache_size
 from jaxtvfc.engine._noise import (
@@ -65,5 +67,6 @@ __all__ = [
     "ENGINES", "ENGINE_ENV", "NOISE_MODES", "SHARD_MIN_BATCH", "SOA_MAX_ELEMENT_OPS", "SOA_MIN_WORK", "Chunks",
     "CommonNoise", "Engine", "EngineError", "HashNoise", "IndependentNoise", "NoiseMode", "Record",
     "UnsupportedPrimitiveError", "batch_size", "broadcast_params", "cache_size",
-    "choose_engine", "run", "run_batch", "seed_keys", "stack_params", "step_element_ops", "take", "unpaired_rbar",
+    "choose_engine", "run", "run_batch", "seed_keys", "stack_params", "step_element_ops", "swarm_lanes", "take",
+    "unpaired_rbar",
 ]

@@ -68,7 +68,7 @@ from jaxtvfc.engine._soa_elements import (  # noqa: F401  (the element API, re-e
 from jaxtvfc.engine._soa_tables import (  # noqa: F401  (the primitive tables, re-exported)
     _ARGEXT, _CALLS, _CUMULATIVE, _DYNAMIC, _ELEMENTWISE, _IDENTITY, _P, _REDUCERS, _SCATTER_COMBINE,
     _STRUCTURAL_DATA, UnsupportedPrimitiveError, _call_body, _const_bind, _numpy_structural, handled_primitives,
-    primitives, trivial_operand, unhandled, zero_quotient,
+    fold_binary, primitives, unhandled,
 )
 
 __all__ = [
@@ -79,17 +79,13 @@ __all__ = [
 
 
 def _trivial(es: list, dtype, prim):
-    """The element a binary product or sum with a constant 0 or 1 is (:func:`~jaxtvfc.engine._soa_tables.trivial_operand`:
-    a traced operand of the output's dtype, or the constant zero), or the constant zero of a
-    quotient by an infinity (:func:`~jaxtvfc.engine._soa_tables.zero_quotient`), or None."""
-    consts = [np.asarray(e) if _is_const(e) else None for e in es]
-    z = zero_quotient(prim, consts)
-    if z is not None:
-        return np.asarray(z, dtype)
-    t = trivial_operand(prim, consts)  # None unless binary
-    if t is None:
+    """The element a binary equation with a constant operand folds to
+    (:func:`~jaxtvfc.engine._soa_tables.fold_binary`: a traced operand of the output's dtype, or a
+    constant), or None."""
+    r = fold_binary(prim, [np.asarray(e) if _is_const(e) else None for e in es])
+    if r is None:
         return None
-    e = es[t]
+    e = r if isinstance(r, np.ndarray) else es[r]
     if _is_const(e):
         return np.asarray(e, dtype)
     return e if jnp.result_type(e) == np.dtype(dtype) else None

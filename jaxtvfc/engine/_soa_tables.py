@@ -233,6 +233,16 @@ def zero_quotient(prim: Primitive, consts: Sequence) -> Optional[np.ndarray]:
     return np.asarray(np.copysign(np.zeros_like(c), c))
 
 
+def fold_binary(prim: Primitive, consts: Sequence) -> Optional[int | np.ndarray]:
+    """What a binary equation with one constant operand folds to while scalarizing, or None: the
+    index of the operand that is the result (:func:`trivial_operand`) or the constant result
+    (:func:`zero_quotient`). ``consts``: per operand, its constant value or None where traced.
+    Both element engines (:mod:`~jaxtvfc.engine._soa`, :mod:`~jaxtvfc.engine._swarm`) fold by this
+    one rule and only lay its result out their own way."""
+    z = zero_quotient(prim, consts)
+    return z if z is not None else trivial_operand(prim, consts)
+
+
 def _const_bind(prim, params, vals: list, out_dtype) -> np.ndarray:
     """An elementwise primitive on constants: NumPy where it gives XLA's bits, else bound eagerly."""
     r = _numpy_const(prim, params, vals, out_dtype)

@@ -53,10 +53,11 @@ import jax.numpy as jnp
 import jax.tree_util as jtu
 import numpy as np
 from jax import lax
+from jax.extend.source_info_util import current_name_stack, user_context
 
 from jaxtvfc.engine._soa_tables import (
     _ELEMENTWISE, _IDENTITY, _P, _REDUCERS, _STRUCTURAL_DATA, _call_body, _const_bind, _numpy_structural,
-    trivial_operand, zero_quotient,
+    fold_binary,
 )
 
 __all__ = ["MAX_SLICE_RUNS", "Rows", "concat_lanes", "from_rows", "pack", "repack", "rowize", "take_lanes", "to_rows",
@@ -169,18 +170,14 @@ def _const_eval(prim, params, vals: list, out_dtype) -> np.ndarray:
 
 
 def _trivial(es: list, dtype, prim):
-    """The element a binary product or sum with a constant 0 or 1 is (:func:`~jaxtvfc.engine._soa_tables.trivial_operand`),
-    or the constant zero of a quotient by an infinity (:func:`~jaxtvfc.engine._soa_tables.zero_quotient`),
-    laid out as the output (rows of the larger operand), or None."""
-    consts = [np.asarray(e) if _is_const(e) else None for e in es]
-    rows = max(_shape2(e)[0] for e in es)
-    z = zero_quotient(prim, consts)
-    if z is not None:
-        return np.ascontiguousarray(np.broadcast_to(np.asarray(z, dtype), (rows, _shape2(z)[1])))
-    t = trivial_operand(prim, consts)  # None unless binary
-    if t is None:
+    """The element a binary equation with a constant operand folds to
+    (:func:`~jaxtvfc.engine._soa_tables.fold_binary`), laid out as the output (rows of the larger
+    operand), or None."""
+    r = fold_binary(prim, [np.asarray(e) if _is_const(e) else None for e in es])
+    if r is None:
         return None
-    e = es[t]
+    rows = max(_shape2(e)[0] for e in es)
+    e = r if isinstance(r, np.ndarray) else es[r]
     if _is_const(e):
         return np.ascontiguousarray(np.broadcast_to(np.asarray(e, dtype), (rows, _shape2(e)[1])))
     return e if _shape2(e)[0] == rows and jnp.result_type(e) == np.dtype(dtype) else None
@@ -458,7 +455,10 @@ def _eval(ctx: _Ctx, jaxpr, consts: list[np.ndarray], args: list[np.ndarray]) ->
     for v, a in zip(jaxpr.invars, args):
         env[v] = a
     for eqn in jaxpr.eqns:
-        outs = _eqn(ctx, eqn, [read(v) for v in eqn.invars])
+        # As in jaxtvfc.engine._soa: the row ops carry the model's source location and name stack
+        # (HLO metadata, read by the bench's attribution), not the interpreter's.
+        with user_context(eqn.source_info.traceback, name_stack=current_name_stack() + eqn.source_info.name_stack):
+            outs = _eqn(ctx, eqn, [read(v) for v in eqn.invars])
         for v, o in zip(eqn.outvars, outs):
             env[v] = o
     return [read(v) for v in jaxpr.outvars]
