@@ -271,7 +271,7 @@ def measure_pairs(b: Bench) -> list:
     first. A round whose yardstick failed is left out (and noted)."""
     import jax
 
-    from jaxtvfc.analysis.bench_sweep import group_waves
+    from jaxtvfc.analysis.bench_sweep import group_waves, run_seconds
     from jaxtvfc.resources import memory_budget
     from jaxtvfc.sweep import run as sweep_run
 
@@ -292,7 +292,9 @@ def measure_pairs(b: Bench) -> list:
             ctx = sweep_run.SweepContext.build(spec, K, pl)
             g = headline_group(pl)
             N, T = g.config.n_agents, g.config.n_steps
-            group_waves(b, ctx, g, ndev, [0], dname, "paper")  # warm (compiles unless the headline did)
+            # Warm: the first chunk compiles the kernel unless the headline section did (one chunk,
+            # not a whole draw: the rounds time every chunk of their draw).
+            sweep_run.run_chunks(ctx, ctx.chunks[:1], lambda _c, _f: None)
             for rnd in range(b.P["pairs"]):
                 draw = 1 + rnd % max(spec.seeds - 1, 1) if spec.seeds > 1 else 0
                 got: dict = {}
@@ -300,8 +302,7 @@ def measure_pairs(b: Bench) -> list:
                 for who in order:
                     if who == "headline":
                         waves = group_waves(b, ctx, g, ndev, [draw], dname, "paper")
-                        wall = sum(w["wall"] - w["compile"] for w in waves)
-                        got["headline"] = sum(w["rows"] for w in waves) * N * T / wall
+                        got["headline"] = sum(w["rows"] for w in waves) * N * T / run_seconds(waves)
                     else:
                         y = _yardstick_row(b, case, dname, ndev, _with_reps(args, 1))
                         got["yardstick"] = y.get("agent_steps_per_s") if y["status"].startswith("ok") else None

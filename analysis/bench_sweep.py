@@ -82,6 +82,14 @@ def group_waves(b: Bench, ctx, g, ndev: int, draws, dname: str, metrics: str) ->
     return waves
 
 
+def run_seconds(waves: list) -> float:
+    """Run time of ``waves`` (:func:`group_waves`): their walls less the compile time JAX reported in
+    each (none in a warm draw; if a draw did compile, that is not run time, as in
+    :class:`~jaxtvfc.analysis.bench_timing.KernelCall`). The headline rows and the paired rounds
+    take their rates by this one rule."""
+    return sum(w["wall"] - w["compile"] for w in waves)
+
+
 def _headline_row(b: Bench, spec, ctx, g, K: int, ndev: int, dname: str, metrics: str) -> dict:
     """One row of the headline table: group ``g`` through the sweep path (draw 0 compiles; the
     rate is from the later draws of the headline group, else draw 0 minus its compile time)."""
@@ -89,7 +97,7 @@ def _headline_row(b: Bench, spec, ctx, g, K: int, ndev: int, dname: str, metrics
     waves = group_waves(b, ctx, g, ndev, ndraw, dname, metrics)
     cold = [w for w in waves if w["draw"] == 0]
     warm = [w for w in waves if w["draw"] > 0]
-    wall = sum(w["wall"] - (w["compile"] if not warm else 0.0) for w in (warm or cold))
+    wall = run_seconds(warm or cold)
     n = sum(w["rows"] for w in (warm or cold))
     N, T = g.config.n_agents, g.config.n_steps
     return dict(dtype=dname, group=g.index, mode=g.config.mode.value, metrics=metrics, n_metrics=len(spec.metrics),
