@@ -63,14 +63,14 @@ from jaxtvfc.analysis.bench_hlo import hlo_inventory, step_attribution
 from jaxtvfc.analysis.bench_report import BEFORE, CHECKS, TARGETS, checks, report, table_lines, targets, write_outputs
 from jaxtvfc.analysis.bench_sweep import plan_batch_sizes
 from jaxtvfc.analysis.bench_timing import (
-    COMPILE_EVENTS, ENGINE_CASES, CompileClock, KernelCall, alternate, chunk_params, engine_rate, kernel_rate,
-    noise_keys, one_core, paired_ratios, timed,
+    COMPILE_EVENTS, ENGINE_CASES, CompileClock, KernelCall, NoiseCall, alternate, chunk_params, engine_rate,
+    kernel_rate, noise_keys, one_core, paired_ratios, timed,
 )
 
 __all__ = [
     "BATCH_SIZES", "BEFORE", "CHECKS", "COMPILE_EVENTS", "DEFAULT_OUT", "DEVICE_OUT", "ENGINE_CASES", "HEADLINE_MODE",
     "MAX_BATCH", "METRIC_LISTS", "PAPER_METRICS", "PRESETS", "QUICK_OUT", "RUN_FIRST", "SECTIONS", "SPEC", "TARGETS",
-    "YARDSTICK", "YARDSTICK_ARGS", "Bench", "CompileClock", "KernelCall", "Section", "alternate", "check_preset",
+    "YARDSTICK", "YARDSTICK_ARGS", "Bench", "CompileClock", "KernelCall", "NoiseCall", "Section", "alternate", "check_preset",
     "checks", "chunk_params", "describe_machine", "device_note", "engine_rate", "find_yardstick", "headline_group",
     "hlo_inventory", "kernel_rate", "main", "measure_pairs", "measure_yardstick", "metric_list", "noise_keys",
     "one_core", "pair_medians", "paired_ratios", "plan_batch_sizes", "precision", "report", "run", "run_order",

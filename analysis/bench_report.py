@@ -99,7 +99,8 @@ def targets(b: Bench) -> list:
              lambda v: min(v) >= T["swarm_f64"], lambda v: " / ".join(f"{x:.3g}" for x in v)),
         _row("independent", "independent noise, float64 (agent-steps/s)", BEFORE["independent"],
              f">= {_sci(T['independent_f64'])}", [_rate(ind)], lambda v: v[0] >= T["independent_f64"],
-             lambda v: f"{v[0]:.3g}"),
+             lambda v: f"{v[0]:.3g}" + (f" (its draws alone {ind['draws_alone']:.3g}: {100 * ind['draws_share']:.0f} % "
+                                         "of its time)" if ind and ind.get("draws_share") is not None else "")),
         _row("compile_headline", f"compile of the headline group (`{HEADLINE_MODE}`, paper's three metrics, every "
              "device, slowest over dtypes)", BEFORE["compile_headline"], f"<= {T['compile_headline_s']:.0f} s",
              [max(comp) if comp else None], lambda v: v[0] <= T["compile_headline_s"], lambda v: f"{v[0]:.1f} s"),

@@ -26,7 +26,9 @@ from jaxtvfc.analysis.bench_core import (
     BATCH_SIZES, HEADLINE_MODE, MAX_BATCH, PRESETS, SPEC, Bench, describe_axes, headline_group, precision, section,
     twin_note, workload_plan,
 )
-from jaxtvfc.analysis.bench_timing import KernelCall, alternate, kernel_rate, one_core, paired_ratios, steps_for, timed
+from jaxtvfc.analysis.bench_timing import (
+    KernelCall, NoiseCall, alternate, kernel_rate, one_core, paired_ratios, steps_for, timed,
+)
 
 METRIC_LABELS = {"paper": "the paper's three", "study": "the study's list", "every": "every metric"}
 """How the report names each ``metrics`` list of the headline (:data:`bench_core.METRIC_LISTS`)."""
@@ -148,12 +150,34 @@ def measure_headline(b: Bench) -> list:
 # Beside it: independent noise, agents, vector width, swarms, batch size (the sweep's kernel)
 
 
+def _render_independent(b: Bench, rows: list) -> list:
+    L = ["| dtype | N | B | n_steps | compile_s | agent_steps_per_s | reps | spread | draws alone | "
+         "draws' share of the time (rounds) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        alone = f"{r['draws_alone']:.3g}" if r.get("draws_alone") else "-"
+        share = (f"{100 * r['draws_share']:.0f} % ({', '.join(f'{100 * v:.0f}' for v in r['draws_share_rounds'])})"
+                 if r.get("draws_share") is not None else "-")
+        L.append(f"| {r['dtype']} | {r['N']} | {r['B']} | {r['n_steps']} | {r['compile_s']:.3g} | "
+                 f"{r['agent_steps_per_s']:.3g} | {r['reps']} | {r['spread']:.3g} | {alone} | {share} |")
+    if rows:
+        L += ["", "Draws alone: the kernel's noise draws and nothing else (`bench_timing.NoiseCall`: the same keys, "
+              "the same drawn channels, drawn a step ahead and carried as the kernel carries them, each normal "
+              "summed so none is dead, sharded as the kernel's chunk), in agent-steps/s of the kernel they feed; "
+              "timed in alternating rounds with the kernel. Share: per round, the draws' time / the kernel's "
+              "(median, each round in brackets): the part of the kernel's time that the per-variant threefry "
+              "stream, which the numbers require (`jaxtvfc.simulate`'s with each variant's key), takes by itself."]
+    return L
+
+
 @section("independent", "Independent noise (the sweep's `noise = \"independent\"`: one key per variant)",
-         columns=("dtype", "N", "B", "n_steps", "compile_s", "agent_steps_per_s", "reps", "spread"))
+         render=_render_independent,
+         columns=("dtype", "N", "B", "n_steps", "compile_s", "agent_steps_per_s", "reps", "spread", "draws_alone",
+                  "draws_share"))
 def measure_independent(b: Bench) -> list:
     """The headline group with the spec's noise set to ``independent`` (per-variant keys
     ``draw_key(key(seed), draw, variant)``), at the chunk size ``jaxtvfc sweep`` picks
-    for it (:func:`jaxtvfc.sweep.run.choose_chunk_size`)."""
+    for it (:func:`jaxtvfc.sweep.run.choose_chunk_size`); beside it, in alternating rounds, its
+    draws alone (:class:`~jaxtvfc.analysis.bench_timing.NoiseCall`)."""
     from jaxtvfc.resources import memory_budget
     from jaxtvfc.sweep import run as sweep_run
 
@@ -166,9 +190,15 @@ def measure_independent(b: Bench) -> list:
             B = min(sweep_run.choose_chunk_size(pl, memory_budget()), g.size)
             guess = head["agent_steps_per_s"] / 3 if head else 1e6
             steps = steps_for(b.P, B * g.config.n_agents, guess)
-            r = dict(dtype=dname, **kernel_rate(spec, g, B, steps, "independent", b.P["reps"]))
+            kernel = KernelCall(spec, g, B, steps, "independent")
+            draws = NoiseCall(spec, g, B, steps, "independent")
+            alternate([kernel, draws], b.P["reps"])
+            shares = [d / k for d, k in zip(draws.walls, kernel.walls)]
+            r = dict(dtype=dname, **kernel.row(), draws_alone=draws.row()["agent_steps_per_s"],
+                     draws_share=float(np.median(shares)), draws_share_rounds=shares)
             rows.append(r)
-            b.log(f"  independent {dname} B={B}: {r['agent_steps_per_s']:.3g} agent-steps/s")
+            b.log(f"  independent {dname} B={B}: {r['agent_steps_per_s']:.3g} agent-steps/s; its draws alone "
+                  f"{r['draws_alone']:.3g} ({100 * r['draws_share']:.0f} % of its time)")
     return rows
 
 

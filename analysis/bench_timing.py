@@ -193,6 +193,75 @@ class KernelCall:
                     digest=digest(self.out))
 
 
+class NoiseCall:
+    """The draws of :class:`KernelCall` ``(spec, g, B, steps, noise)`` alone: the same keys (draw 1),
+    the same drawn channels (the noise mode's :meth:`~jaxtvfc.engine.NoiseMode.drawn` on the
+    group's Params and varying fields, as the engine asks it), drawn one step ahead and carried as
+    the kernels carry them, each step's standard normals summed per variant (so none is dead), on
+    the devices the kernel's chunk is sharded over. Timed beside the kernel (:func:`alternate`), the
+    ratio of the two rates is the share of the kernel's time the draws alone take (measured, not
+    counted). Same interface as :class:`KernelCall` (:meth:`time`, :meth:`row`)."""
+
+    def __init__(self, spec, g, B: int, steps: int, noise: str):
+        import jax
+        import jax.numpy as jnp
+        import jax.random as jr
+        from jax import lax
+        from jax.sharding import Mesh, PartitionSpec
+
+        from jaxtvfc import engine
+        from jaxtvfc.params import Params
+
+        cfg, mode = g.config, engine.as_noise(noise)
+        if not mode.per_variant:
+            raise ValueError(f"NoiseCall: noise must be a per-variant mode (one key per variant), got {noise!r}")
+        drawn = mode.drawn(cfg, g.params, tuple(f in g.varying for f in Params._fields))
+        dtype = jnp.result_type(float)
+        devs = jax.local_devices() if B >= engine.SHARD_MIN_BATCH and B % jax.local_device_count() == 0 \
+            else jax.local_devices()[:1]
+
+        def draws(keys):
+            b = keys.shape[0]
+
+            def body(c, k):
+                acc, raw = c
+                z, _ = mode.sample(cfg, raw, b, dtype)
+                acc = acc + sum(jnp.sum(x, axis=tuple(range(x.ndim - 1))) for x in jax.tree_util.tree_leaves(z))
+                return (acc, mode.draw(cfg, keys, k + 1, drawn)), None
+
+            acc0 = (jr.key_data(keys)[:, 0] * 0).astype(dtype)  # per shard, as the keys
+            raw0 = mode.draw(cfg, keys, jnp.int32(0), drawn)
+            return lax.scan(body, (acc0, raw0), jnp.arange(steps, dtype=jnp.int32))[0][0]
+
+        mesh = Mesh(np.array(devs), ("batch",))
+        fun = jax.jit(jax.shard_map(draws, mesh=mesh, in_specs=PartitionSpec("batch"),
+                                    out_specs=PartitionSpec("batch")))
+        keys = noise_keys(spec, 1, B, noise)
+        self._call = lambda: np.asarray(fun(keys))
+        self.N, self.B, self.n_steps, self.devices = cfg.n_agents, B, steps, len(devs)
+        _, _, self.compile_s = timed(self._call)
+        self.walls: list = []
+        self.out = None
+
+    def time(self) -> float:
+        """One timed call; its wall seconds, also kept in :attr:`walls`."""
+        self.out, wall, again = timed(self._call)
+        self.walls.append(wall - again)
+        return self.walls[-1]
+
+    def rate(self, wall: float) -> float:
+        """Agent-steps/s of the kernel whose draws took ``wall`` seconds."""
+        return self.B * self.N * self.n_steps / wall
+
+    def row(self) -> dict:
+        """The fastest timed call's rate, with ``reps`` and ``spread`` (as :meth:`KernelCall.row`)."""
+        if not self.walls:
+            raise RuntimeError("NoiseCall.row: no timed call yet (call .time() first)")
+        wall = min(self.walls)
+        return dict(N=self.N, B=self.B, n_steps=self.n_steps, wall_s=wall, compile_s=self.compile_s,
+                    agent_steps_per_s=self.rate(wall), reps=len(self.walls), spread=max(self.walls) / wall)
+
+
 def alternate(calls: Sequence, rounds: int) -> None:
     """Time each of ``calls`` (:class:`KernelCall`) once per round, ``rounds`` rounds, the order
     reversed every other round (A B, B A, A B, ...: a drift of the machine's speed within a round

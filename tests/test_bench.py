@@ -216,6 +216,37 @@ def test_kernel_rate_is_the_fastest_of_its_timed_calls(monkeypatch):
     assert r["agent_steps_per_s"] == pytest.approx(4 * g.config.n_agents * 5 / 1.0)
 
 
+def test_noise_call_draws_what_the_kernel_draws_and_times_it():
+    """``NoiseCall``: the per-variant draws alone, one step ahead and carried as the kernels do: its
+    output is each variant's sum of every normal the noise mode samples at steps 0 .. T-1 (recomputed
+    here step by step, no scan); a row from its fastest call; a shared-noise mode is refused."""
+    import jax.numpy as jnp
+
+    from jaxtvfc import engine
+    from jaxtvfc.analysis import bench_timing
+    from jaxtvfc.params import Params
+
+    spec, pl = bench.workload_plan(points=2, modes=(bench.HEADLINE_MODE,), noise="independent")
+    g = bench.headline_group(pl)
+    B, T = 4, 3
+    call = bench_timing.NoiseCall(spec, g, B, T, "independent")
+    call.time()
+    call.time()
+    mode = engine.as_noise("independent")
+    drawn = mode.drawn(g.config, g.params, tuple(f in g.varying for f in Params._fields))
+    keys = bench_timing.noise_keys(spec, 1, B, "independent")
+    want = np.zeros(B)
+    for k in range(T):
+        z, _ = mode.sample(g.config, mode.draw(g.config, keys, jnp.int32(k), drawn), B, jnp.float32)
+        want += sum(np.asarray(x, np.float64).reshape(-1, B).sum(0) for x in jax.tree_util.tree_leaves(z))
+    np.testing.assert_allclose(np.asarray(call.out, np.float64), want, rtol=1e-5, atol=1e-5)
+    assert np.all(np.asarray(call.out) != 0)
+    r = call.row()
+    assert r["reps"] == 2 and r["wall_s"] == min(call.walls) and r["agent_steps_per_s"] == B * 6 * T / r["wall_s"]
+    with pytest.raises(ValueError, match="per-variant"):
+        bench_timing.NoiseCall(spec, g, B, T, "common")
+
+
 def test_checks_from_rows():
     b = _rows_bench(
         headline=[dict(dtype="float64", mode="cl_gain", metrics="study", devices=2, agent_steps_per_s=3e7, compile_s=4.0),

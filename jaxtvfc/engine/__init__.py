@@ -8,7 +8,8 @@ is the one place scenarios are batched. Its public surface:
   :class:`Engine` (kernel kind, shared numbers baked in, scan unroll, the twin's skip before the
   first onset), :class:`Chunks` (chunk size, devices) and :class:`Record` (trajectory decimation,
   horizon), and the noise mode (:data:`NOISE_MODES`, or its :class:`NoiseMode` object:
-  :class:`CommonNoise`, :class:`IndependentNoise`, :class:`HashNoise`); :func:`run_batch` the
+  :class:`CommonNoise`, :class:`IndependentNoise`, :class:`HashNoise`; :func:`as_noise` from a
+  name); :func:`run_batch` the
   Monte Carlo convenience over it (independent noise, one key per variant).
 * batched Params: :func:`stack_params`, :func:`broadcast_params`, :func:`batch_size`,
   :func:`take`, :func:`seed_keys`; :func:`unpaired_rbar` (Rbar_s^exp against the attack-free run
@@ -50,6 +51,7 @@ from jaxtvfc.engine._noise import (
     HashNoise as HashNoise,
     IndependentNoise as IndependentNoise,
     NoiseMode as NoiseMode,
+    as_noise as as_noise,
 )
 from jaxtvfc.engine._options import (
     ENGINES as ENGINES,
@@ -66,7 +68,7 @@ from jaxtvfc.engine._twin import unpaired_rbar as unpaired_rbar
 __all__ = [
     "ENGINES", "ENGINE_ENV", "NOISE_MODES", "SHARD_MIN_BATCH", "SOA_MAX_ELEMENT_OPS", "SOA_MIN_WORK", "Chunks",
     "CommonNoise", "Engine", "EngineError", "HashNoise", "IndependentNoise", "NoiseMode", "Record",
-    "UnsupportedPrimitiveError", "batch_size", "broadcast_params", "cache_size",
+    "UnsupportedPrimitiveError", "as_noise", "batch_size", "broadcast_params", "cache_size",
     "choose_engine", "run", "run_batch", "seed_keys", "stack_params", "step_element_ops", "swarm_lanes", "take",
     "unpaired_rbar",
 ]
