@@ -140,7 +140,46 @@ def digest(summary) -> str:
     return hashlib.sha256(b"".join(np.ascontiguousarray(np.asarray(x)).tobytes() for x in summary)).hexdigest()[:16]
 
 
-class KernelCall:
+class _TimedCall:
+    """A compiled call ready to time (:class:`KernelCall`, :class:`NoiseCall`): a subclass sets
+    ``_call`` (host data out), ``N``, ``B``, ``n_steps`` and calls :meth:`_compile`; :meth:`time`
+    makes one timed call, :meth:`row` gives the fastest's rate (``timeit``'s rule, as the yardstick
+    takes its best clean repetition), their count and spread (slowest / fastest)."""
+
+    _call: Callable[[], Any]
+    N: int
+    B: int
+    n_steps: int
+
+    def _compile(self, first: Callable[[], Any]) -> None:
+        _, _, self.compile_s = timed(first)
+        self.walls: list = []
+        self.recompile_s = 0.0
+        self.out = None
+
+    def time(self) -> float:
+        """One timed call; its wall seconds, also kept in :attr:`walls`."""
+        out, wall, again = timed(self._call)
+        self.out, self.recompile_s = out, self.recompile_s + again
+        self.walls.append(wall - again)  # a later call compiles nothing (cached); if it did, it is not run time
+        return self.walls[-1]
+
+    def rate(self, wall: float) -> float:
+        """Agent-steps/s of a call that took ``wall`` seconds (for :class:`NoiseCall`: of the
+        kernel whose draws took that long)."""
+        return self.B * self.N * self.n_steps / wall
+
+    def row(self) -> dict:
+        """The row of the timed calls so far (raises before the first)."""
+        if not self.walls or self.out is None:
+            raise RuntimeError(f"{type(self).__name__}.row: no timed call yet (call .time() first)")
+        wall = min(self.walls)
+        return dict(N=self.N, B=self.B, n_steps=self.n_steps, wall_s=wall, compile_s=self.compile_s,
+                    agent_steps_per_s=self.rate(wall), reps=len(self.walls), spread=max(self.walls) / wall,
+                    recompile_s=self.recompile_s)
+
+
+class KernelCall(_TimedCall):
     """The sweep's kernel on ``B`` variants of group ``g`` for ``steps`` steps, compiled and ready
     to time: constructing it makes the first call (draw 0: it compiles, :attr:`compile_s`);
     :meth:`time` makes one timed call on draw 1 (the same compiled kernel) and :meth:`row` turns
@@ -163,44 +202,26 @@ class KernelCall:
             return engine.run(g.config, params, noise_keys(spec, draw, B, noise), vary=g.varying, noise=noise,
                               engine=eng, chunks=B, record=engine.Record(n_steps=steps), metric_groups=groups).summary
 
-        self._call = call
+        self._call = lambda: call(1)  # timed calls: draw 1, the same compiled kernel
         self.N, self.B, self.n_steps = g.config.n_agents, B, steps
-        _, _, self.compile_s = timed(lambda: call(0))
-        self.walls: list = []
-        self.recompile_s = 0.0
-        self.out = None
-
-    def time(self) -> float:
-        """One timed call (draw 1); its wall seconds, also kept in :attr:`walls`."""
-        out, wall, again = timed(lambda: self._call(1))
-        self.out, self.recompile_s = out, self.recompile_s + again
-        self.walls.append(wall - again)  # a later call compiles nothing (cached); if it did, it is not run time
-        return self.walls[-1]
-
-    def rate(self, wall: float) -> float:
-        """Agent-steps/s of a call that took ``wall`` seconds."""
-        return self.B * self.N * self.n_steps / wall
+        self._compile(lambda: call(0))
 
     def row(self) -> dict:
-        """The row of the timed calls so far: the rate of the fastest (``timeit``'s rule, as the
-        yardstick takes its best clean repetition), their count and spread (slowest / fastest)."""
-        if not self.walls or self.out is None:
-            raise RuntimeError("KernelCall.row: no timed call yet (call .time() first)")
-        wall = min(self.walls)
-        return dict(N=self.N, B=self.B, n_steps=self.n_steps, wall_s=wall, compile_s=self.compile_s,
-                    agent_steps_per_s=self.rate(wall), reps=len(self.walls), spread=max(self.walls) / wall,
-                    recompile_s=self.recompile_s, out_dtype=str(np.asarray(self.out.restoration).dtype),
-                    digest=digest(self.out))
+        """The row of the timed calls so far, with the summary's dtype and digest."""
+        r, out = super().row(), self.out
+        assert out is not None  # super().row() raises before the first timed call
+        return dict(r, out_dtype=str(np.asarray(out.restoration).dtype), digest=digest(out))
 
 
-class NoiseCall:
+class NoiseCall(_TimedCall):
     """The draws of :class:`KernelCall` ``(spec, g, B, steps, noise)`` alone: the same keys (draw 1),
     the same drawn channels (the noise mode's :meth:`~jaxtvfc.engine.NoiseMode.drawn` on the
     group's Params and varying fields, as the engine asks it), drawn one step ahead and carried as
     the kernels carry them, each step's standard normals summed per variant (so none is dead), on
     the devices the kernel's chunk is sharded over. Timed beside the kernel (:func:`alternate`), the
     ratio of the two rates is the share of the kernel's time the draws alone take (measured, not
-    counted). Same interface as :class:`KernelCall` (:meth:`time`, :meth:`row`)."""
+    counted). The device rule is the engine's (every local device from ``SHARD_MIN_BATCH``
+    variants on), where ``B`` divides evenly (the kernel pads; this does not)."""
 
     def __init__(self, spec, g, B: int, steps: int, noise: str):
         import jax
@@ -239,33 +260,13 @@ class NoiseCall:
         keys = noise_keys(spec, 1, B, noise)
         self._call = lambda: np.asarray(fun(keys))
         self.N, self.B, self.n_steps, self.devices = cfg.n_agents, B, steps, len(devs)
-        _, _, self.compile_s = timed(self._call)
-        self.walls: list = []
-        self.out = None
-
-    def time(self) -> float:
-        """One timed call; its wall seconds, also kept in :attr:`walls`."""
-        self.out, wall, again = timed(self._call)
-        self.walls.append(wall - again)
-        return self.walls[-1]
-
-    def rate(self, wall: float) -> float:
-        """Agent-steps/s of the kernel whose draws took ``wall`` seconds."""
-        return self.B * self.N * self.n_steps / wall
-
-    def row(self) -> dict:
-        """The fastest timed call's rate, with ``reps`` and ``spread`` (as :meth:`KernelCall.row`)."""
-        if not self.walls:
-            raise RuntimeError("NoiseCall.row: no timed call yet (call .time() first)")
-        wall = min(self.walls)
-        return dict(N=self.N, B=self.B, n_steps=self.n_steps, wall_s=wall, compile_s=self.compile_s,
-                    agent_steps_per_s=self.rate(wall), reps=len(self.walls), spread=max(self.walls) / wall)
+        self._compile(self._call)
 
 
 def alternate(calls: Sequence, rounds: int) -> None:
-    """Time each of ``calls`` (:class:`KernelCall`) once per round, ``rounds`` rounds, the order
-    reversed every other round (A B, B A, A B, ...: a drift of the machine's speed within a round
-    falls on both ends alike)."""
+    """Time each of ``calls`` (:class:`KernelCall`, :class:`NoiseCall`) once per round, ``rounds``
+    rounds, the order reversed every other round (A B, B A, A B, ...: a drift of the machine's speed
+    within a round falls on both ends alike)."""
     for r in range(max(int(rounds), 1)):
         for c in (calls if r % 2 == 0 else calls[::-1]):
             c.time()
